@@ -1,0 +1,382 @@
+"""Domain types: modes, transitions, detector settings and threshold sets.
+
+Everything here is a frozen value. The numbers come from the paper
+(Table I for the default thresholds, section II-E for the search spaces Ω)
+and from ``ARCHITECTURE.md`` section 1-2 of the shared design.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from enum import Enum
+from typing import Any
+
+
+class Mode(str, Enum):
+    """Steady locomotion state of the four-state FSM (Cheng et al. 2021)."""
+
+    WALK = "walk"
+    SIT = "sit"
+    STAIR_ASCENT = "stair_ascent"
+    STAIR_DESCENT = "stair_descent"
+
+    @property
+    def code(self) -> int:
+        """Small integer used in mode arrays (``MODE_CODES``); -1 means unlabelled."""
+        return MODE_CODES[self]
+
+    @classmethod
+    def from_code(cls, code: int) -> Mode:
+        """Return the mode for an integer code of a mode array."""
+        return MODES[code]
+
+
+MODES: tuple[Mode, ...] = (Mode.WALK, Mode.SIT, Mode.STAIR_ASCENT, Mode.STAIR_DESCENT)
+MODE_CODES: dict[Mode, int] = {m: i for i, m in enumerate(MODES)}
+UNLABELLED = -1
+
+
+class Transition(str, Enum):
+    """The six walk-to-other (and back) transitions, written as in the paper."""
+
+    W_S = "W-S"
+    S_W = "S-W"
+    W_SA = "W-SA"
+    SA_W = "SA-W"
+    W_SD = "W-SD"
+    SD_W = "SD-W"
+
+    @property
+    def source(self) -> Mode:
+        """Mode the FSM is in before the transition."""
+        return _TRANSITION_MODES[self][0]
+
+    @property
+    def target(self) -> Mode:
+        """Mode the FSM is in after the transition."""
+        return _TRANSITION_MODES[self][1]
+
+    @property
+    def lower_bounded(self) -> bool:
+        """True when the ICF must *exceed* the threshold (W-S, W-SA, W-SD)."""
+        return self.source is Mode.WALK
+
+    @property
+    def pair(self) -> Pair:
+        """The tuning pair this transition belongs to."""
+        return _PAIR_OF[self]
+
+    @classmethod
+    def between(cls, source: Mode, target: Mode) -> Transition | None:
+        """Return the transition ``source → target``, or None if the FSM has no such edge."""
+        return _TRANSITION_BY_MODES.get((source, target))
+
+
+_TRANSITION_MODES: dict[Transition, tuple[Mode, Mode]] = {
+    Transition.W_S: (Mode.WALK, Mode.SIT),
+    Transition.S_W: (Mode.SIT, Mode.WALK),
+    Transition.W_SA: (Mode.WALK, Mode.STAIR_ASCENT),
+    Transition.SA_W: (Mode.STAIR_ASCENT, Mode.WALK),
+    Transition.W_SD: (Mode.WALK, Mode.STAIR_DESCENT),
+    Transition.SD_W: (Mode.STAIR_DESCENT, Mode.WALK),
+}
+_TRANSITION_BY_MODES = {modes: t for t, modes in _TRANSITION_MODES.items()}
+TRANSITIONS: tuple[Transition, ...] = tuple(Transition)
+
+
+class Pair(str, Enum):
+    """Thresholds are tuned in pairs (paper section II-E)."""
+
+    SIT = "W-S/S-W"
+    STAIR_ASCENT = "W-SA/SA-W"
+    STAIR_DESCENT = "W-SD/SD-W"
+
+    @property
+    def transitions(self) -> tuple[Transition, Transition]:
+        """The (walk → other, other → walk) transitions of this pair."""
+        return _PAIR_TRANSITIONS[self]
+
+    @property
+    def bounds_deg(self) -> tuple[float, float]:
+        """Search space Ω of both thresholds of the pair (deg or deg/s)."""
+        return SEARCH_SPACE[self]
+
+    @classmethod
+    def parse(cls, text: str) -> Pair:
+        """Parse ``"W-SD/SD-W"``, ``"SD"``, ``"stair_descent"`` and similar spellings."""
+        key = text.strip().upper().replace("_", "-")
+        for pair in cls:
+            names = {pair.value, *(t.value for t in pair.transitions), pair.name.replace("_", "-")}
+            short = pair.transitions[0].value.split("-")[1]
+            if key in names or key == short:
+                return pair
+        raise ValueError(f"unknown transition pair {text!r}; use one of {[p.value for p in cls]}")
+
+
+_PAIR_TRANSITIONS: dict[Pair, tuple[Transition, Transition]] = {
+    Pair.SIT: (Transition.W_S, Transition.S_W),
+    Pair.STAIR_ASCENT: (Transition.W_SA, Transition.SA_W),
+    Pair.STAIR_DESCENT: (Transition.W_SD, Transition.SD_W),
+}
+_PAIR_OF = {t: p for p, ts in _PAIR_TRANSITIONS.items() for t in ts}
+
+#: Search spaces Ω (paper section II-E).
+SEARCH_SPACE: dict[Pair, tuple[float, float]] = {
+    Pair.SIT: (-60.0, 60.0),
+    Pair.STAIR_ASCENT: (30.0, 65.0),
+    Pair.STAIR_DESCENT: (0.0, 25.0),
+}
+
+
+class ICF(str, Enum):
+    """Instantaneous characteristic features (paper Table I)."""
+
+    MHF_ANGLE = "ICF-1"  # θ at maximum hip flexion
+    MHF_MINUS_HS = "ICF-2"  # θ at the last MHF minus θ at the following heel strike
+    THR_VELOCITY = "ICF-3"  # θ̇ when θ enters the THR band
+
+
+ICF_OF: dict[Transition, ICF] = {
+    Transition.W_S: ICF.THR_VELOCITY,
+    Transition.S_W: ICF.THR_VELOCITY,
+    Transition.W_SA: ICF.MHF_ANGLE,
+    Transition.SA_W: ICF.MHF_ANGLE,
+    Transition.W_SD: ICF.MHF_MINUS_HS,
+    Transition.SD_W: ICF.MHF_MINUS_HS,
+}
+
+
+class ThresholdOutOfBoundsError(ValueError):
+    """A threshold lies outside its search space Ω (or is not a finite number)."""
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorConfig:
+    """Settings of the MHF, HS and THR detectors (ARCHITECTURE 2.1).
+
+    All durations are in seconds and all filters are designed from the sample
+    rate, so the same movement gives the same events at 100, 200 or 500 Hz.
+
+    Attributes
+    ----------
+    velocity_cutoff_hz
+        Cut-off of the causal 2nd-order Butterworth low-pass applied to the
+        backward-difference thigh velocity (only when the trial has no velocity).
+    mhf_velocity_band_deg_s
+        MHF fires when θ̇ falls from above this band to at or below it.
+    mhf_arm_velocity_deg_s
+        θ̇ must have exceeded this since the last MHF (a real swing), so the
+        small loading-response bump of the thigh after heel strike is ignored.
+    mhf_min_angle_deg
+        No MHF below this thigh angle (standing sway).
+    mhf_refractory_s
+        Minimum time between two MHF events.
+    mhf_requires_swing
+        Only accept an MHF while the foot is unloaded (GRF below the release
+        level): maximum hip flexion is a swing-phase event.
+    hs_threshold_fraction, hs_release_fraction
+        HS fires when GRF rises through ``hs_threshold_fraction × reference``
+        after having been below ``hs_release_fraction × reference`` (hysteresis).
+    hs_reference_percentile
+        Offline, the reference GRF is this percentile of the trial's GRF, so the
+        unit of GRF does not matter.
+    grf_reference
+        Fixed reference GRF (in the trial's unit). Online detection (the device)
+        must set it; offline it overrides the percentile.
+    hs_refractory_s
+        Minimum time between two heel strikes.
+    thr_hysteresis_deg
+        After θ entered the THR band from below, it must fall this far below the
+        band before another entry from below counts (and likewise from above).
+    """
+
+    velocity_cutoff_hz: float = 12.0
+    mhf_velocity_band_deg_s: float = 5.0
+    mhf_arm_velocity_deg_s: float = 30.0
+    mhf_min_angle_deg: float = 10.0
+    mhf_refractory_s: float = 0.3
+    mhf_requires_swing: bool = True
+    hs_threshold_fraction: float = 0.2
+    hs_release_fraction: float = 0.1
+    hs_reference_percentile: float = 95.0
+    grf_reference: float | None = None
+    hs_refractory_s: float = 0.3
+    thr_hysteresis_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.hs_release_fraction < self.hs_threshold_fraction < 1:
+            raise ValueError("need 0 < hs_release_fraction < hs_threshold_fraction < 1")
+        if self.velocity_cutoff_hz <= 0:
+            raise ValueError("velocity_cutoff_hz must be positive")
+        if self.grf_reference is not None and not self.grf_reference > 0:
+            raise ValueError("grf_reference must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the settings as a JSON-ready dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DetectorConfig:
+        """Build settings from a dict, refusing unknown keys."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown detector settings: {sorted(unknown)}")
+        return cls(**dict(data))
+
+
+#: THR band per exoskeleton (paper section II-A).
+THR_BAND_DEG: dict[str, tuple[float, float]] = {
+    "ewalk": (62.0, 75.0),
+    "autonomyo": (55.0, 70.0),
+}
+
+#: Default (population) thresholds, paper Table I.
+_TABLE_I: dict[str, dict[Transition, float]] = {
+    "ewalk": {
+        Transition.W_S: 23.32,
+        Transition.S_W: -4.32,
+        Transition.W_SA: 50.52,
+        Transition.SA_W: 51.21,
+        Transition.W_SD: 10.37,
+        Transition.SD_W: 9.62,
+    },
+    "autonomyo": {
+        Transition.W_S: 23.32,
+        Transition.S_W: -4.32,
+        Transition.W_SA: 50.52,
+        Transition.SA_W: 51.21,
+        Transition.W_SD: 13.37,
+        Transition.SD_W: 9.62,
+    },
+}
+EXO_MODELS: tuple[str, ...] = tuple(_TABLE_I)
+
+
+def _check_exo(exo_model: str) -> str:
+    key = exo_model.strip().lower()
+    if key not in _TABLE_I:
+        raise ValueError(f"unknown exoskeleton model {exo_model!r}; use one of {list(EXO_MODELS)}")
+    return key
+
+
+@dataclass(frozen=True, slots=True)
+class ThresholdSet:
+    """The six transition thresholds plus what a device needs to use them.
+
+    Units: ICF-1 and ICF-2 thresholds in degrees, ICF-3 thresholds in deg/s.
+    """
+
+    exo_model: str
+    values: tuple[float, float, float, float, float, float]
+    thr_band_deg: tuple[float, float]
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+
+    def __post_init__(self) -> None:
+        if len(self.values) != len(TRANSITIONS):
+            raise ValueError(f"a threshold set has {len(TRANSITIONS)} values")
+        low, high = self.thr_band_deg
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(f"THR band must be two finite angles low < high, got {low}, {high}")
+
+    def __getitem__(self, transition: Transition) -> float:
+        return self.values[TRANSITIONS.index(transition)]
+
+    def as_dict(self) -> dict[Transition, float]:
+        """Return ``{transition: threshold}``."""
+        return dict(zip(TRANSITIONS, self.values, strict=True))
+
+    def with_values(self, updates: Mapping[Transition, float]) -> ThresholdSet:
+        """Return a copy with some thresholds replaced."""
+        merged = self.as_dict() | {Transition(k): float(v) for k, v in updates.items()}
+        values = tuple(merged[t] for t in TRANSITIONS)
+        return replace(self, values=values)  # type: ignore[arg-type]
+
+    def out_of_bounds(self) -> list[str]:
+        """Describe every threshold outside Ω (empty when all are in bounds)."""
+        problems = []
+        for transition, value in self.as_dict().items():
+            low, high = transition.pair.bounds_deg
+            if not math.isfinite(value) or not low <= value <= high:
+                problems.append(f"{transition.value} = {value} is outside [{low:g}, {high:g}]")
+        return problems
+
+    def validate(self) -> ThresholdSet:
+        """Raise ThresholdOutOfBoundsError unless every threshold lies in Ω; return self."""
+        problems = self.out_of_bounds()
+        if problems:
+            raise ThresholdOutOfBoundsError("; ".join(problems))
+        return self
+
+    @classmethod
+    def default(cls, exo_model: str) -> ThresholdSet:
+        """Return the paper's Table I population thresholds for ``ewalk`` or ``autonomyo``."""
+        key = _check_exo(exo_model)
+        table = _TABLE_I[key]
+        values = tuple(table[t] for t in TRANSITIONS)
+        return cls(exo_model=key, values=values, thr_band_deg=THR_BAND_DEG[key])  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON document shape (see docs/cli.md)."""
+        return {
+            "exo_model": self.exo_model,
+            "thresholds": {t.value: v for t, v in self.as_dict().items()},
+            "thr_band_deg": list(self.thr_band_deg),
+            "detector": self.detector.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ThresholdSet:
+        """Parse the JSON document shape; missing band/detector fall back to the model's defaults."""
+        try:
+            exo_model = str(data["exo_model"])
+            raw = data["thresholds"]
+        except KeyError as exc:
+            raise ValueError(f"threshold document lacks {exc.args[0]!r}") from None
+        if not isinstance(raw, Mapping):
+            raise ValueError("'thresholds' must be an object of transition → number")
+        names = {t.value for t in TRANSITIONS}
+        unknown = set(raw) - names
+        missing = names - set(raw)
+        if unknown or missing:
+            raise ValueError(
+                f"'thresholds' must name exactly {sorted(names)}"
+                + (f"; unknown {sorted(unknown)}" if unknown else "")
+                + (f"; missing {sorted(missing)}" if missing else "")
+            )
+        values = []
+        for t in TRANSITIONS:
+            v = raw[t.value]
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"threshold {t.value} must be a number, got {v!r}")
+            values.append(float(v))
+        key = exo_model.strip().lower()
+        band = data.get("thr_band_deg")
+        if band is None:
+            if key not in THR_BAND_DEG:
+                raise ValueError(f"'thr_band_deg' is required for exoskeleton model {exo_model!r}")
+            band_t = THR_BAND_DEG[key]
+        else:
+            if len(band) != 2:
+                raise ValueError("'thr_band_deg' must be [low, high]")
+            band_t = (float(band[0]), float(band[1]))
+        detector = DetectorConfig.from_dict(data.get("detector") or {})
+        return cls(exo_model=key, values=tuple(values), thr_band_deg=band_t, detector=detector)  # type: ignore[arg-type]
+
+    def to_json(self) -> str:
+        """Serialize to JSON text."""
+        return json.dumps(self.to_dict(), indent=2, sort_keys=False)
+
+    @classmethod
+    def from_json(cls, text: str) -> ThresholdSet:
+        """Parse JSON text produced by ``to_json`` (or written by hand)."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"threshold file is not valid JSON: {exc}") from None
+        if not isinstance(data, Mapping):
+            raise ValueError("threshold file must hold a JSON object")
+        return cls.from_dict(data)
