@@ -1,0 +1,334 @@
+"""Gait-event detectors: maximum hip flexion (MHF), heel strike (HS), THR band entries.
+
+The detectors see θ, θ̇, GRF and their own settings only — never the FSM state
+or the thresholds. A subject's event streams are therefore built once and
+replayed through the FSM for every threshold candidate during tuning.
+
+Each event carries the value of its instantaneous characteristic feature:
+
+========  ==========================================  =======
+kind      value                                        ICF
+========  ==========================================  =======
+MHF       θ at maximum hip flexion (deg)               ICF-1
+HS        θ(last MHF) − θ(HS) (deg); NaN if no MHF     ICF-2
+          happened since the previous heel strike
+THR_UP    θ̇ when θ enters the band from below (deg/s)  ICF-3
+THR_DOWN  θ̇ when θ enters the band from above (deg/s)  ICF-3
+========  ==========================================  =======
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from .signals import hysteresis_state, rising_edges, thigh_velocity
+from .trial import Trial
+from .types import DetectorConfig
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+class EventKind(IntEnum):
+    """Kinds of gait events; the integer order is the order of events on one sample."""
+
+    MHF = 0
+    HS = 1
+    THR_UP = 2
+    THR_DOWN = 3
+
+
+@dataclass(frozen=True, eq=False)
+class EventStream:
+    """Time-ordered events of one trial.
+
+    Attributes
+    ----------
+    index
+        Sample index at which each event is detected (causal: known at that sample).
+    time_s
+        Time of that sample.
+    kind
+        ``EventKind`` values.
+    value
+        The event's ICF value (see module docstring).
+    angle_deg
+        θ at the event sample.
+    n_samples
+        Number of samples of the trial (for timelines).
+    grf_reference
+        The GRF reference level the HS detector used (trial unit).
+    """
+
+    index: IntArray
+    time_s: FloatArray
+    kind: npt.NDArray[np.int8]
+    value: FloatArray
+    angle_deg: FloatArray
+    n_samples: int
+    grf_reference: float
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def of_kind(self, kind: EventKind) -> npt.NDArray[np.bool_]:
+        """Boolean mask of the events of one kind."""
+        return np.asarray(self.kind == int(kind))
+
+    def times(self, kind: EventKind) -> FloatArray:
+        """Times (s) of the events of one kind."""
+        return self.time_s[self.of_kind(kind)]
+
+
+def grf_reference_level(grf: FloatArray, config: DetectorConfig) -> float:
+    """Return the GRF reference level: ``config.grf_reference`` or the trial percentile."""
+    if config.grf_reference is not None:
+        return float(config.grf_reference)
+    level = float(np.percentile(grf, config.hs_reference_percentile)) if len(grf) else 0.0
+    if not np.isfinite(level) or level <= 0:
+        raise ValueError("GRF never rises above zero: heel strikes cannot be detected")
+    return level
+
+
+def _accept_with_refractory(
+    candidates: IntArray, time_s: FloatArray, refractory_s: float
+) -> IntArray:
+    """Keep candidates at least ``refractory_s`` after the last kept one."""
+    kept: list[int] = []
+    last_t = -np.inf
+    for k in candidates.tolist():
+        t = time_s[k]
+        if t - last_t >= refractory_s:
+            kept.append(k)
+            last_t = t
+    return np.asarray(kept, dtype=np.int64)
+
+
+def _mhf_indices(
+    angle: FloatArray,
+    velocity: FloatArray,
+    loaded: npt.NDArray[np.bool_],
+    time_s: FloatArray,
+    config: DetectorConfig,
+) -> IntArray:
+    band = config.mhf_velocity_band_deg_s
+    n = len(angle)
+    if n < 2:
+        return np.zeros(0, dtype=np.int64)
+    crossing = np.zeros(n, dtype=np.bool_)
+    crossing[1:] = (velocity[:-1] > band) & (velocity[1:] <= band)
+    crossing &= angle >= config.mhf_min_angle_deg
+    if config.mhf_requires_swing:
+        crossing &= ~loaded
+    candidates = np.flatnonzero(crossing)
+    # Armed: θ̇ reached the arming velocity at some sample after the last MHF.
+    arm_count = np.cumsum(velocity >= config.mhf_arm_velocity_deg_s)
+    kept: list[int] = []
+    last_k = -1
+    last_t = -np.inf
+    for k in candidates.tolist():
+        armed = arm_count[k] - (arm_count[last_k] if last_k >= 0 else 0) > 0
+        if armed and time_s[k] - last_t >= config.mhf_refractory_s:
+            kept.append(k)
+            last_k, last_t = k, time_s[k]
+    return np.asarray(kept, dtype=np.int64)
+
+
+def detect_events(
+    trial: Trial,
+    thr_band_deg: tuple[float, float],
+    config: DetectorConfig | None = None,
+    *,
+    thigh_angle_deg: FloatArray | None = None,
+) -> EventStream:
+    """Detect MHF, HS and THR events of one trial (vectorized).
+
+    Parameters
+    ----------
+    trial
+        The trial; its ``thigh_velocity_deg_s`` is used when present, else θ̇ is
+        estimated with :func:`~exotune.core.signals.thigh_velocity`.
+    thr_band_deg
+        The THR band ``(low, high)`` of the exoskeleton.
+    config
+        Detector settings; defaults to ``DetectorConfig()``.
+    thigh_angle_deg
+        Use this angle instead of the trial's (e.g. after misalignment mapping).
+
+    Returns
+    -------
+    EventStream
+        Events sorted by sample index, then by ``EventKind``.
+    """
+    cfg = config or DetectorConfig()
+    angle = trial.thigh_angle_deg if thigh_angle_deg is None else thigh_angle_deg
+    fs = trial.sample_rate_hz
+    if trial.thigh_velocity_deg_s is not None and thigh_angle_deg is None:
+        velocity = trial.thigh_velocity_deg_s
+    else:
+        velocity = thigh_velocity(angle, fs, cfg.velocity_cutoff_hz)
+    time_s = trial.time_s
+    reference = grf_reference_level(trial.grf, cfg)
+
+    loaded = hysteresis_state(
+        trial.grf, cfg.hs_threshold_fraction * reference, cfg.hs_release_fraction * reference
+    )
+    hs = _accept_with_refractory(rising_edges(loaded), time_s, cfg.hs_refractory_s)
+    mhf = _mhf_indices(angle, velocity, loaded, time_s, cfg)
+
+    low, high = thr_band_deg
+    h = cfg.thr_hysteresis_deg
+    thr_up = rising_edges(hysteresis_state(angle, low, low - h))
+    thr_down = rising_edges(~hysteresis_state(angle, high + h, high))
+
+    index = np.concatenate([mhf, hs, thr_up, thr_down])
+    kind = np.concatenate(
+        [
+            np.full(len(a), int(k), dtype=np.int8)
+            for a, k in zip((mhf, hs, thr_up, thr_down), EventKind, strict=True)
+        ]
+    )
+    order = np.lexsort((kind, index))
+    index, kind = index[order], kind[order]
+    value = np.where(kind <= EventKind.HS, angle[index], velocity[index]).astype(np.float64)
+    value[kind == EventKind.HS] = _icf2(kind, angle[index])
+    return EventStream(
+        index=index,
+        time_s=time_s[index],
+        kind=kind,
+        value=value,
+        angle_deg=angle[index].astype(np.float64),
+        n_samples=len(trial),
+        grf_reference=reference,
+    )
+
+
+def _icf2(kind: npt.NDArray[np.int8], angle_at_event: FloatArray) -> FloatArray:
+    """ICF-2 for every HS: θ at the last MHF since the previous HS minus θ at this HS."""
+    out: list[float] = []
+    last_mhf = np.nan
+    for k, theta in zip(kind.tolist(), angle_at_event.tolist(), strict=True):
+        if k == EventKind.MHF:
+            last_mhf = theta
+        elif k == EventKind.HS:
+            out.append(last_mhf - theta)
+            last_mhf = np.nan
+    return np.asarray(out, dtype=np.float64)
+
+
+class OnlineDetector:
+    """Sample-by-sample twin of :func:`detect_events`, for the device.
+
+    It needs a fixed ``config.grf_reference`` (a device cannot know the
+    percentile of a trial that has not finished). Fed the same samples, it
+    emits exactly the events of :func:`detect_events` run with that reference.
+    """
+
+    def __init__(
+        self,
+        thr_band_deg: tuple[float, float],
+        config: DetectorConfig,
+        sample_rate_hz: float,
+    ) -> None:
+        if config.grf_reference is None:
+            raise ValueError("online detection needs DetectorConfig.grf_reference")
+        from .signals import velocity_filter
+
+        self._cfg = config
+        self._fs = sample_rate_hz
+        self._b, self._a = velocity_filter(sample_rate_hz, config.velocity_cutoff_hz)
+        self._zi = np.zeros(2)
+        self._low, self._high = thr_band_deg
+        ref = config.grf_reference
+        self._hs_on = config.hs_threshold_fraction * ref
+        self._hs_off = config.hs_release_fraction * ref
+        self._k = -1
+        self._prev_angle = np.nan
+        self._prev_velocity = np.nan
+        self._loaded = False
+        self._thr_up_state = False
+        self._thr_down_state = False
+        self._armed = False
+        self._last_mhf_t = -np.inf
+        self._last_hs_t = -np.inf
+        self._last_mhf_angle = np.nan
+
+    def update(
+        self,
+        time_s: float,
+        thigh_angle_deg: float,
+        grf: float,
+        thigh_velocity_deg_s: float | None = None,
+    ) -> list[tuple[EventKind, float]]:
+        """Consume one sample; return the events detected at it as ``(kind, value)``."""
+        from scipy import signal
+
+        cfg = self._cfg
+        self._k += 1
+        first = self._k == 0
+        angle = float(thigh_angle_deg)
+        if thigh_velocity_deg_s is None:
+            diff = 0.0 if first else (angle - self._prev_angle) * self._fs
+            out, self._zi = signal.lfilter(self._b, self._a, [diff], zi=self._zi)
+            velocity = float(out[0])
+        else:
+            velocity = float(thigh_velocity_deg_s)
+
+        events: list[tuple[EventKind, float]] = []
+        # Heel strike (GRF hysteresis).
+        was_loaded = self._loaded
+        if first:
+            self._loaded = grf >= self._hs_on
+        elif grf >= self._hs_on:
+            self._loaded = True
+        elif grf <= self._hs_off:
+            self._loaded = False
+        hs_now = (not first) and self._loaded and not was_loaded
+        if hs_now and time_s - self._last_hs_t < cfg.hs_refractory_s:
+            hs_now = False
+        # MHF.
+        if velocity >= cfg.mhf_arm_velocity_deg_s:
+            self._armed = True
+        band = cfg.mhf_velocity_band_deg_s
+        if (
+            not first
+            and self._prev_velocity > band >= velocity
+            and angle >= cfg.mhf_min_angle_deg
+            and not (cfg.mhf_requires_swing and self._loaded)
+            and self._armed
+            and time_s - self._last_mhf_t >= cfg.mhf_refractory_s
+        ):
+            events.append((EventKind.MHF, angle))
+            self._armed = False
+            self._last_mhf_t = time_s
+            self._last_mhf_angle = angle
+        if hs_now:
+            events.append((EventKind.HS, self._last_mhf_angle - angle))
+            self._last_hs_t = time_s
+            self._last_mhf_angle = np.nan
+        # THR band entries.
+        h = cfg.thr_hysteresis_deg
+        up_before, down_before = self._thr_up_state, self._thr_down_state
+        if first:
+            self._thr_up_state = angle >= self._low
+            self._thr_down_state = not angle >= self._high + h
+        else:
+            if angle >= self._low:
+                self._thr_up_state = True
+            elif angle <= self._low - h:
+                self._thr_up_state = False
+            if angle >= self._high + h:
+                self._thr_down_state = False
+            elif angle <= self._high:
+                self._thr_down_state = True
+            if self._thr_up_state and not up_before:
+                events.append((EventKind.THR_UP, velocity))
+            if self._thr_down_state and not down_before:
+                events.append((EventKind.THR_DOWN, velocity))
+        self._prev_angle = angle
+        self._prev_velocity = velocity
+        return events

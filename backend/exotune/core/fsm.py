@@ -1,0 +1,164 @@
+"""The four-state transition FSM (Cheng et al. 2021, star topology; ARCHITECTURE 2.2).
+
+=============  ==========  ======================================
+state          event       switch when
+=============  ==========  ======================================
+walk           MHF         ICF-1 > th[W-SA]  → stair_ascent
+walk           HS          ICF-2 > th[W-SD]  → stair_descent
+walk           THR_UP      ICF-3 > th[W-S]   → sit
+stair_ascent   MHF         ICF-1 < th[SA-W]  → walk
+stair_descent  HS          ICF-2 < th[SD-W]  → walk
+sit            THR_DOWN    ICF-3 < th[S-W]   → walk
+=============  ==========  ======================================
+
+Every other (state, event) pair leaves the state unchanged. A NaN ICF (an HS
+with no MHF since the previous HS) never switches. The same table serves the
+offline replay over an event stream (:func:`replay`) and the online
+sample-by-sample recognizer (:class:`OnlineRecognizer`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from .events import EventKind, EventStream, OnlineDetector
+from .types import MODE_CODES, Mode, ThresholdSet, Transition
+
+ModeArray = npt.NDArray[np.int8]
+
+_WALK, _SIT, _SA, _SD = (
+    MODE_CODES[m] for m in (Mode.WALK, Mode.SIT, Mode.STAIR_ASCENT, Mode.STAIR_DESCENT)
+)
+_MHF, _HS, _UP, _DOWN = (int(k) for k in EventKind)
+
+
+def transition_rule(
+    thresholds: ThresholdSet,
+) -> dict[tuple[int, int], tuple[float, bool, int]]:
+    """Return the FSM table ``(state code, event kind) → (threshold, fires_above, next state)``."""
+    th = thresholds
+    return {
+        (_WALK, _MHF): (th[Transition.W_SA], True, _SA),
+        (_WALK, _HS): (th[Transition.W_SD], True, _SD),
+        (_WALK, _UP): (th[Transition.W_S], True, _SIT),
+        (_SA, _MHF): (th[Transition.SA_W], False, _WALK),
+        (_SD, _HS): (th[Transition.SD_W], False, _WALK),
+        (_SIT, _DOWN): (th[Transition.S_W], False, _WALK),
+    }
+
+
+def next_state(
+    table: dict[tuple[int, int], tuple[float, bool, int]], state: int, kind: int, value: float
+) -> int:
+    """Apply one event to a state code; return the new state code."""
+    rule = table.get((state, kind))
+    if rule is None:
+        return state
+    threshold, above, target = rule
+    if (value > threshold) if above else (value < threshold):
+        return target
+    return state
+
+
+@dataclass(frozen=True, eq=False)
+class Timeline:
+    """FSM output of one trial as switches.
+
+    ``switch_index[i]`` is the first sample in mode ``modes[i + 1]``;
+    ``modes[0]`` holds from sample 0.
+    """
+
+    switch_index: npt.NDArray[np.int64]
+    modes: ModeArray
+    n_samples: int
+
+    def mode_per_sample(self) -> ModeArray:
+        """Expand to one mode code per sample."""
+        bounds = np.concatenate(([0], self.switch_index, [self.n_samples]))
+        return np.repeat(self.modes, np.diff(bounds)).astype(np.int8)
+
+    def switches(self) -> list[tuple[int, Mode, Mode]]:
+        """List ``(sample index, from, to)`` of every switch."""
+        return [
+            (int(k), Mode.from_code(int(a)), Mode.from_code(int(b)))
+            for k, a, b in zip(self.switch_index, self.modes[:-1], self.modes[1:], strict=True)
+        ]
+
+
+def replay(events: EventStream, thresholds: ThresholdSet, *, initial: Mode = Mode.WALK) -> Timeline:
+    """Run the FSM over an event stream and return its mode timeline."""
+    table = transition_rule(thresholds)
+    state = MODE_CODES[initial]
+    switch_index: list[int] = []
+    modes = [state]
+    for idx, kind, value in zip(
+        events.index.tolist(), events.kind.tolist(), events.value.tolist(), strict=True
+    ):
+        new = next_state(table, state, kind, value)
+        if new != state:
+            state = new
+            if switch_index and switch_index[-1] == idx:
+                # Two switches on one sample: the later one is what the sample shows.
+                switch_index.pop()
+                modes.pop()
+                if modes[-1] == state:
+                    continue
+            switch_index.append(idx)
+            modes.append(state)
+    return Timeline(
+        switch_index=np.asarray(switch_index, dtype=np.int64),
+        modes=np.asarray(modes, dtype=np.int8),
+        n_samples=events.n_samples,
+    )
+
+
+class OnlineRecognizer:
+    """Detectors and FSM one sample at a time, as the device runs them.
+
+    ``step`` returns the mode after the sample; feeding a whole trial gives the
+    same per-sample modes as ``replay(detect_events(...))`` with the same
+    ``grf_reference``.
+    """
+
+    def __init__(
+        self, thresholds: ThresholdSet, sample_rate_hz: float, *, initial: Mode = Mode.WALK
+    ) -> None:
+        self.thresholds = thresholds
+        self._detector = OnlineDetector(
+            thresholds.thr_band_deg, thresholds.detector, sample_rate_hz
+        )
+        self._table = transition_rule(thresholds)
+        self._state = MODE_CODES[initial]
+
+    @property
+    def mode(self) -> Mode:
+        """Current mode."""
+        return Mode.from_code(self._state)
+
+    def set_thresholds(self, thresholds: ThresholdSet) -> None:
+        """Use new thresholds from the next event on (detectors keep their state)."""
+        if thresholds.thr_band_deg != self.thresholds.thr_band_deg or (
+            thresholds.detector != self.thresholds.detector
+        ):
+            raise ValueError(
+                "a new threshold set with other detector settings needs a new recognizer"
+            )
+        self.thresholds = thresholds
+        self._table = transition_rule(thresholds)
+
+    def step(
+        self,
+        time_s: float,
+        thigh_angle_deg: float,
+        grf: float,
+        thigh_velocity_deg_s: float | None = None,
+    ) -> Mode:
+        """Consume one sample and return the mode the FSM is in after it."""
+        for kind, value in self._detector.update(
+            time_s, thigh_angle_deg, grf, thigh_velocity_deg_s
+        ):
+            self._state = next_state(self._table, self._state, int(kind), value)
+        return Mode.from_code(self._state)

@@ -1,0 +1,123 @@
+"""Trial → events → FSM timeline → accuracy, and ICF samples for training.
+
+This is the one place that chains the core steps; the CLI, the server and the
+tuning code call it rather than wiring detectors and FSM themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .accuracy import AccuracyConfig, AccuracyReport, TrialAccuracy, gait_cycle_s, match_transitions
+from .events import EventKind, EventStream, detect_events
+from .fsm import Timeline, replay
+from .trial import Trial, gt_transitions
+from .types import ICF, ICF_OF, MODE_CODES, ThresholdSet, Transition
+
+_EVENT_OF_TRANSITION: dict[Transition, EventKind] = {
+    Transition.W_S: EventKind.THR_UP,
+    Transition.S_W: EventKind.THR_DOWN,
+    Transition.W_SA: EventKind.MHF,
+    Transition.SA_W: EventKind.MHF,
+    Transition.W_SD: EventKind.HS,
+    Transition.SD_W: EventKind.HS,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class ProcessedTrial:
+    """A trial with its (threshold-independent) event stream."""
+
+    trial: Trial
+    events: EventStream
+
+    def timeline(self, thresholds: ThresholdSet) -> Timeline:
+        """Replay the FSM with some thresholds."""
+        return replay(self.events, thresholds)
+
+    def accuracy(
+        self, thresholds: ThresholdSet, config: AccuracyConfig | None = None
+    ) -> TrialAccuracy:
+        """Accuracy of this trial with some thresholds."""
+        return match_transitions(self.trial, self.events, self.timeline(thresholds), config)
+
+
+def process_trial(trial: Trial, thresholds: ThresholdSet) -> ProcessedTrial:
+    """Detect the events of a trial with the band and detector settings of ``thresholds``."""
+    return ProcessedTrial(trial, detect_events(trial, thresholds.thr_band_deg, thresholds.detector))
+
+
+def evaluate(
+    trials: Iterable[Trial | ProcessedTrial],
+    thresholds: ThresholdSet,
+    config: AccuracyConfig | None = None,
+) -> AccuracyReport:
+    """Accuracy of ``thresholds`` over labelled trials, pooled."""
+    out = []
+    for item in trials:
+        processed = item if isinstance(item, ProcessedTrial) else process_trial(item, thresholds)
+        out.append(processed.accuracy(thresholds, config))
+    return AccuracyReport(tuple(out))
+
+
+@dataclass(frozen=True, eq=False)
+class IcfObservations:
+    """ICF values of one transition type: at its GT transitions and at steady source-mode events."""
+
+    transition: Transition
+    icf: ICF
+    positives: np.ndarray
+    negatives: np.ndarray
+
+
+def icf_observations(
+    processed: Sequence[ProcessedTrial],
+    transition: Transition,
+    *,
+    lead_s: float = 0.5,
+    config: AccuracyConfig | None = None,
+) -> IcfObservations:
+    """Collect ICF samples of one transition type from labelled trials (ARCHITECTURE 2.7).
+
+    Positive: the first event of the transition's kind at or after
+    ``t_gt − lead_s`` and within the accuracy window after ``t_gt`` — the
+    transition cycle (observers label after the real moment, so the cycle's
+    event lies shortly before or after the label). Negative: events of that kind
+    while the ground truth is the transition's source mode and no GT transition
+    lies within a gait cycle (steady state).
+    """
+    cfg = config or AccuracyConfig()
+    kind = _EVENT_OF_TRANSITION[transition]
+    positives: list[float] = []
+    negatives: list[float] = []
+    source_code = MODE_CODES[transition.source]
+    for p in processed:
+        trial, ev = p.trial, p.events
+        if trial.mode is None:
+            continue
+        window = cfg.window_s if cfg.window_s is not None else gait_cycle_s(ev)
+        mask = ev.of_kind(kind) & np.isfinite(ev.value)
+        t_ev, v_ev, i_ev = ev.time_s[mask], ev.value[mask], ev.index[mask]
+        gts = gt_transitions(trial.mode, trial.time_s)
+        for gt in gts:
+            if gt.transition is not transition:
+                continue
+            hit = np.flatnonzero((t_ev >= gt.time_s - lead_s) & (t_ev <= gt.time_s + window))
+            if len(hit):
+                positives.append(float(v_ev[hit[0]]))
+        gt_times = np.asarray([g.time_s for g in gts])
+        for t, v, i in zip(t_ev.tolist(), v_ev.tolist(), i_ev.tolist(), strict=True):
+            if trial.mode[i] != source_code:
+                continue
+            if len(gt_times) and np.min(np.abs(gt_times - t)) <= window + lead_s:
+                continue
+            negatives.append(v)
+    return IcfObservations(
+        transition,
+        ICF_OF[transition],
+        np.asarray(positives, dtype=np.float64),
+        np.asarray(negatives, dtype=np.float64),
+    )

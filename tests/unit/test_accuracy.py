@@ -1,0 +1,151 @@
+"""Accuracy (paper eq. 10) against hand-built ground truth: early, late, missed, doubles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from exotune.core.accuracy import AccuracyConfig, match_transitions, pool, report_dict
+from exotune.core.events import EventStream
+from exotune.core.fsm import Timeline
+from exotune.core.trial import Trial
+from exotune.core.types import Mode, Transition
+
+FS = 100.0
+N = 2000  # 20 s
+W, S, SA = Mode.WALK.code, Mode.SIT.code, Mode.STAIR_ASCENT.code
+
+
+def trial_with_gt(changes: list[tuple[float, Mode]]) -> Trial:
+    t = np.arange(N) / FS
+    mode = np.full(N, W, dtype=np.int8)
+    for t0, m in changes:
+        mode[t >= t0] = m.code
+    return Trial(t, np.zeros(N), np.ones(N), mode=mode, metadata={"sample_rate_hz": "100"})
+
+
+def timeline(switches: list[tuple[float, Mode]]) -> Timeline:
+    modes = [W] + [m.code for _, m in switches]
+    idx = [round(t * FS) for t, _ in switches]
+    return Timeline(np.asarray(idx, dtype=np.int64), np.asarray(modes, dtype=np.int8), N)
+
+
+NO_EVENTS = EventStream(
+    index=np.zeros(0, dtype=np.int64),
+    time_s=np.zeros(0),
+    kind=np.zeros(0, dtype=np.int8),
+    value=np.zeros(0),
+    angle_deg=np.zeros(0),
+    n_samples=N,
+    grf_reference=1.0,
+)
+CFG = AccuracyConfig(early_s=1.0, window_s=1.2)
+
+
+@pytest.mark.parametrize(
+    ("switch_at", "detected"),
+    [
+        (5.0, True),  # exactly at the label
+        (4.0, True),  # 1.0 s early: the edge of the early allowance
+        (3.9, False),  # too early
+        (6.2, True),  # late by exactly one gait cycle
+        (6.3, False),  # later than one step
+    ],
+)
+def test_window_edges(switch_at: float, detected: bool) -> None:
+    trial = trial_with_gt([(5.0, Mode.SIT), (12.0, Mode.WALK)])
+    acc = match_transitions(trial, NO_EVENTS, timeline([(switch_at, Mode.SIT)]), CFG)
+    d = acc.detections[0]
+    assert d.transition is Transition.W_S
+    assert d.detected is detected
+    if detected:
+        assert d.delay_s == pytest.approx(switch_at - 5.0)
+    else:
+        assert d.delay_s is None
+        assert len(acc.false_switches) == 1
+
+
+def test_missed_when_fsm_never_switches() -> None:
+    trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT), (10.0, Mode.WALK)])
+    acc = match_transitions(trial, NO_EVENTS, timeline([]), CFG)
+    counts = acc.counts()
+    assert counts[Transition.W_SA].total == 1
+    assert counts[Transition.W_SA].correct == 0
+    assert counts[Transition.SA_W].correct == 0
+    assert math.isnan(counts[Transition.W_S].accuracy)
+
+
+def test_wrong_target_is_not_a_detection() -> None:
+    trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT), (10.0, Mode.WALK)])
+    acc = match_transitions(trial, NO_EVENTS, timeline([(5.2, Mode.SIT), (10.1, Mode.WALK)]), CFG)
+    assert [d.detected for d in acc.detections] == [False, False]
+    assert len(acc.false_switches) == 2
+
+
+def test_double_detection_counts_once_and_reports_the_extra_switches() -> None:
+    trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT), (15.0, Mode.WALK)])
+    tl = timeline([(5.2, Mode.STAIR_ASCENT), (5.5, Mode.WALK), (5.9, Mode.STAIR_ASCENT)])
+    acc = match_transitions(trial, NO_EVENTS, tl, CFG)
+    w_sa = [d for d in acc.detections if d.transition is Transition.W_SA]
+    assert len(w_sa) == 1
+    assert w_sa[0].detected
+    assert w_sa[0].detected_time_s == pytest.approx(5.2)
+    assert len(acc.false_switches) == 2
+
+
+def test_one_switch_serves_one_transition_only() -> None:
+    # Two W-S within one window (sit, stand, sit quickly); one FSM switch.
+    trial = trial_with_gt([(5.0, Mode.SIT), (5.5, Mode.WALK), (6.0, Mode.SIT)])
+    acc = match_transitions(trial, NO_EVENTS, timeline([(5.7, Mode.SIT)]), CFG)
+    w_s = [d for d in acc.detections if d.transition is Transition.W_S]
+    assert [d.detected for d in w_s] == [True, False]
+
+
+def test_unlabelled_gap_bridges_modes() -> None:
+    trial = trial_with_gt([(5.0, Mode.SIT)])
+    assert trial.mode is not None
+    mode = trial.mode.copy()
+    mode[400:500] = -1  # unlabelled 4-5 s, then sit
+    trial = Trial(trial.time_s, trial.thigh_angle_deg, trial.grf, mode=mode)
+    acc = match_transitions(trial, NO_EVENTS, timeline([(5.1, Mode.SIT)]), CFG)
+    assert [(d.transition, d.detected) for d in acc.detections] == [(Transition.W_S, True)]
+
+
+def test_pooled_report_and_json_shape() -> None:
+    trial = trial_with_gt([(5.0, Mode.SIT), (12.0, Mode.WALK)])
+    a = match_transitions(trial, NO_EVENTS, timeline([(5.3, Mode.SIT), (12.1, Mode.WALK)]), CFG)
+    b = match_transitions(trial, NO_EVENTS, timeline([(5.3, Mode.SIT)]), CFG)
+    report = pool([a, b])
+    assert report.counts()[Transition.W_S].accuracy == 100.0
+    assert report.counts()[Transition.S_W].accuracy == 50.0
+    assert report.overall().correct == 3
+    assert report.overall().total == 4
+    data = report_dict(report)
+    assert data["overall"] == {"correct": 3, "total": 4, "accuracy": 75.0}
+    transitions = data["transitions"]
+    assert isinstance(transitions, dict)
+    assert transitions["W-SA"] == {"correct": 0, "total": 0, "accuracy": None}
+    trials = data["trials"]
+    assert isinstance(trials, list)
+    assert trials[1]["detections"][1]["detected"] is False
+
+
+def test_window_defaults_to_median_heel_strike_interval() -> None:
+    hs_times = np.arange(1.0, 10.0, 1.1)
+    ev = EventStream(
+        index=np.round(hs_times * FS).astype(np.int64),
+        time_s=hs_times,
+        kind=np.ones(len(hs_times), dtype=np.int8),
+        value=np.full(len(hs_times), 2.0),
+        angle_deg=np.zeros(len(hs_times)),
+        n_samples=N,
+        grf_reference=1.0,
+    )
+    trial = trial_with_gt([(5.0, Mode.SIT)])
+    acc = match_transitions(trial, ev, timeline([(6.05, Mode.SIT)]), AccuracyConfig())
+    assert acc.window_s == pytest.approx(1.1)
+    assert acc.detections[0].detected
+    late = match_transitions(trial, ev, timeline([(6.15, Mode.SIT)]), AccuracyConfig())
+    assert not late.detections[0].detected

@@ -1,0 +1,106 @@
+"""The FSM transition table, exhaustively: each state × each event × above/below threshold."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from exotune.core.events import EventKind, EventStream
+from exotune.core.fsm import replay
+from exotune.core.types import MODES, Mode, ThresholdSet, Transition
+
+TH = ThresholdSet.default("ewalk")
+
+# (state, event) → (transition that may fire, fires when value is above the threshold)
+EXPECTED = {
+    (Mode.WALK, EventKind.MHF): (Transition.W_SA, True),
+    (Mode.WALK, EventKind.HS): (Transition.W_SD, True),
+    (Mode.WALK, EventKind.THR_UP): (Transition.W_S, True),
+    (Mode.STAIR_ASCENT, EventKind.MHF): (Transition.SA_W, False),
+    (Mode.STAIR_DESCENT, EventKind.HS): (Transition.SD_W, False),
+    (Mode.SIT, EventKind.THR_DOWN): (Transition.S_W, False),
+}
+
+
+def stream(kinds: list[EventKind], values: list[float]) -> EventStream:
+    n = len(kinds)
+    return EventStream(
+        index=np.arange(1, n + 1, dtype=np.int64) * 10,
+        time_s=np.arange(1, n + 1, dtype=np.float64) / 10,
+        kind=np.asarray([int(k) for k in kinds], dtype=np.int8),
+        value=np.asarray(values, dtype=np.float64),
+        angle_deg=np.zeros(n),
+        n_samples=10 * n + 20,
+        grf_reference=1.0,
+    )
+
+
+@pytest.mark.parametrize(
+    ("state", "kind", "side"),
+    list(itertools.product(MODES, EventKind, ("above", "below", "equal"))),
+)
+def test_every_state_event_and_side(state: Mode, kind: EventKind, side: str) -> None:
+    rule = EXPECTED.get((state, kind))
+    # Value relative to the rule's threshold (or to 0 when the pair has no rule).
+    threshold = TH[rule[0]] if rule else 0.0
+    value = {"above": threshold + 1.0, "below": threshold - 1.0, "equal": threshold}[side]
+    timeline = replay(stream([kind], [value]), TH, initial=state)
+    fires = rule is not None and ((side == "above") if rule[1] else (side == "below"))
+    if fires:
+        assert rule is not None
+        assert timeline.switches() == [(10, state, rule[0].target)]
+    else:
+        assert timeline.switches() == []
+        assert list(timeline.modes) == [state.code]
+
+
+def test_extreme_values_outside_rules_never_switch() -> None:
+    # Events with no rule in a state do nothing whatever their value.
+    for state in MODES:
+        for kind in EventKind:
+            if (state, kind) in EXPECTED:
+                continue
+            for value in (-1e9, 1e9):
+                assert replay(stream([kind], [value]), TH, initial=state).switches() == []
+
+
+def test_nan_icf2_never_switches() -> None:
+    assert replay(stream([EventKind.HS], [np.nan]), TH).switches() == []
+    timeline = replay(stream([EventKind.HS], [np.nan]), TH, initial=Mode.STAIR_DESCENT)
+    assert timeline.switches() == []
+
+
+def test_round_trip_sequence_and_per_sample_expansion() -> None:
+    kinds = [EventKind.MHF, EventKind.MHF, EventKind.HS, EventKind.HS, EventKind.THR_UP]
+    values = [55.0, 27.0, 15.0, 2.0, 40.0]
+    tl = replay(stream(kinds, values), TH)
+    assert [(a, b) for _, a, b in tl.switches()] == [
+        (Mode.WALK, Mode.STAIR_ASCENT),
+        (Mode.STAIR_ASCENT, Mode.WALK),
+        (Mode.WALK, Mode.STAIR_DESCENT),
+        (Mode.STAIR_DESCENT, Mode.WALK),
+        (Mode.WALK, Mode.SIT),
+    ]
+    per_sample = tl.mode_per_sample()
+    assert len(per_sample) == tl.n_samples
+    assert per_sample[9] == Mode.WALK.code
+    assert per_sample[10] == Mode.STAIR_ASCENT.code
+    assert per_sample[19] == Mode.STAIR_ASCENT.code
+    assert per_sample[20] == Mode.WALK.code
+    assert per_sample[-1] == Mode.SIT.code
+
+
+def test_two_switches_on_one_sample_keep_the_last() -> None:
+    ev = EventStream(
+        index=np.asarray([5, 5], dtype=np.int64),
+        time_s=np.asarray([0.05, 0.05]),
+        kind=np.asarray([EventKind.MHF, EventKind.HS], dtype=np.int8),
+        value=np.asarray([60.0, 20.0]),
+        angle_deg=np.zeros(2),
+        n_samples=10,
+        grf_reference=1.0,
+    )
+    # MHF 60 → stair ascent, then the HS rule of stair ascent does not exist: one switch.
+    assert [(k, b) for k, _, b in replay(ev, TH).switches()] == [(5, Mode.STAIR_ASCENT)]

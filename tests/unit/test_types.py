@@ -1,0 +1,118 @@
+"""Domain types: Table I defaults, Ω validation, JSON round trip."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from exotune.core.types import (
+    ICF,
+    ICF_OF,
+    SEARCH_SPACE,
+    DetectorConfig,
+    Mode,
+    Pair,
+    ThresholdOutOfBoundsError,
+    ThresholdSet,
+    Transition,
+)
+
+
+def test_table_i_defaults() -> None:
+    ewalk = ThresholdSet.default("ewalk")
+    auto = ThresholdSet.default("autonomyo")
+    assert ewalk.as_dict() == {
+        Transition.W_S: 23.32,
+        Transition.S_W: -4.32,
+        Transition.W_SA: 50.52,
+        Transition.SA_W: 51.21,
+        Transition.W_SD: 10.37,
+        Transition.SD_W: 9.62,
+    }
+    assert auto[Transition.W_SD] == 13.37
+    assert ewalk.thr_band_deg == (62.0, 75.0)
+    assert auto.thr_band_deg == (55.0, 70.0)
+    ewalk.validate()
+    auto.validate()
+
+
+def test_transition_structure() -> None:
+    assert Transition.W_SA.source is Mode.WALK
+    assert Transition.SA_W.target is Mode.WALK
+    assert [t.lower_bounded for t in Transition] == [True, False, True, False, True, False]
+    assert Transition.between(Mode.SIT, Mode.STAIR_ASCENT) is None
+    assert Pair.parse("W-SD/SD-W") is Pair.STAIR_DESCENT
+    assert Pair.parse("sd") is Pair.STAIR_DESCENT
+    assert Pair.parse("SA-W") is Pair.STAIR_ASCENT
+    assert ICF_OF[Transition.W_S] is ICF.THR_VELOCITY
+    with pytest.raises(ValueError, match="unknown transition pair"):
+        Pair.parse("W-X")
+
+
+def test_out_of_omega_is_refused_with_a_message() -> None:
+    bad = ThresholdSet.default("ewalk").with_values(
+        {Transition.W_SD: 30.0, Transition.S_W: float("nan")}
+    )
+    with pytest.raises(ThresholdOutOfBoundsError) as err:
+        bad.validate()
+    assert "W-SD = 30.0 is outside [0, 25]" in str(err.value)
+    assert "S-W" in str(err.value)
+
+
+@given(
+    st.tuples(
+        *[
+            st.floats(min_value=SEARCH_SPACE[t.pair][0], max_value=SEARCH_SPACE[t.pair][1])
+            for t in Transition
+        ]
+    ),
+    st.sampled_from(["ewalk", "autonomyo"]),
+    st.floats(min_value=0.5, max_value=50.0),
+)
+def test_json_round_trip(values: tuple[float, ...], exo: str, cutoff: float) -> None:
+    ts = ThresholdSet.default(exo).with_values(dict(zip(Transition, values, strict=True)))
+    ts = ThresholdSet(
+        ts.exo_model, ts.values, ts.thr_band_deg, DetectorConfig(velocity_cutoff_hz=cutoff)
+    )
+    back = ThresholdSet.from_json(ts.to_json())
+    assert back == ts
+    assert back.validate() is back
+
+
+@pytest.mark.parametrize(
+    ("doc", "message"),
+    [
+        ("{", "not valid JSON"),
+        ("[]", "JSON object"),
+        ('{"thresholds": {}}', "lacks 'exo_model'"),
+        ('{"exo_model": "ewalk", "thresholds": {"W-S": 1}}', "missing"),
+        (
+            '{"exo_model": "ewalk", "thresholds": {"W-S": "x", "S-W": 0, "W-SA": 50,'
+            ' "SA-W": 50, "W-SD": 10, "SD-W": 9}}',
+            "must be a number",
+        ),
+        (
+            '{"exo_model": "other", "thresholds": {"W-S": 1, "S-W": 0, "W-SA": 50,'
+            ' "SA-W": 50, "W-SD": 10, "SD-W": 9}}',
+            "thr_band_deg",
+        ),
+    ],
+)
+def test_bad_threshold_documents(doc: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        ThresholdSet.from_json(doc)
+
+
+def test_unknown_detector_setting_is_refused() -> None:
+    doc = json.loads(ThresholdSet.default("ewalk").to_json())
+    doc["detector"]["bogus"] = 1
+    with pytest.raises(ValueError, match="bogus"):
+        ThresholdSet.from_dict(doc)
+
+
+def test_detector_config_checks_hysteresis_order() -> None:
+    with pytest.raises(ValueError, match="hs_release_fraction"):
+        DetectorConfig(hs_threshold_fraction=0.1, hs_release_fraction=0.2)
