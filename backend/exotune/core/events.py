@@ -25,7 +25,13 @@ from enum import IntEnum
 import numpy as np
 import numpy.typing as npt
 
-from .signals import hysteresis_state, rising_edges, thigh_velocity
+from .signals import (
+    causal_derivative,
+    hysteresis_state,
+    rising_edges,
+    thigh_velocity,
+    velocity_filter,
+)
 from .trial import Trial
 from .types import DetectorConfig
 
@@ -108,19 +114,27 @@ def _accept_with_refractory(
     return np.asarray(kept, dtype=np.int64)
 
 
+def mhf_band(acceleration: FloatArray, config: DetectorConfig, sample_rate_hz: float) -> FloatArray:
+    """Adaptive MHF band: θ̇ at which the peak is ``lead_s`` ahead, given the deceleration."""
+    lead = config.lead_s(sample_rate_hz)
+    return np.clip(-acceleration * lead, config.mhf_velocity_band_deg_s, config.mhf_max_band_deg_s)
+
+
 def _mhf_indices(
     angle: FloatArray,
     velocity: FloatArray,
     loaded: npt.NDArray[np.bool_],
     time_s: FloatArray,
     config: DetectorConfig,
+    sample_rate_hz: float,
 ) -> IntArray:
-    band = config.mhf_velocity_band_deg_s
     n = len(angle)
     if n < 2:
         return np.zeros(0, dtype=np.int64)
+    acceleration = causal_derivative(velocity, sample_rate_hz, config.acceleration_cutoff_hz)
+    band = mhf_band(acceleration, config, sample_rate_hz)
     crossing = np.zeros(n, dtype=np.bool_)
-    crossing[1:] = (velocity[:-1] > band) & (velocity[1:] <= band)
+    crossing[1:] = (velocity[:-1] > band[:-1]) & (velocity[1:] <= band[1:])
     crossing &= angle >= config.mhf_min_angle_deg
     if config.mhf_requires_swing:
         crossing &= ~loaded
@@ -178,7 +192,7 @@ def detect_events(
         trial.grf, cfg.hs_threshold_fraction * reference, cfg.hs_release_fraction * reference
     )
     hs = _accept_with_refractory(rising_edges(loaded), time_s, cfg.hs_refractory_s)
-    mhf = _mhf_indices(angle, velocity, loaded, time_s, cfg)
+    mhf = _mhf_indices(angle, velocity, loaded, time_s, cfg, fs)
 
     low, high = thr_band_deg
     h = cfg.thr_hysteresis_deg
@@ -236,12 +250,14 @@ class OnlineDetector:
     ) -> None:
         if config.grf_reference is None:
             raise ValueError("online detection needs DetectorConfig.grf_reference")
-        from .signals import velocity_filter
-
         self._cfg = config
         self._fs = sample_rate_hz
         self._b, self._a = velocity_filter(sample_rate_hz, config.velocity_cutoff_hz)
         self._zi = np.zeros(2)
+        self._ba, self._aa = velocity_filter(sample_rate_hz, config.acceleration_cutoff_hz)
+        self._zi_acc = np.zeros(2)
+        self._lead_s = config.lead_s(sample_rate_hz)
+        self._prev_band = np.nan
         self._low, self._high = thr_band_deg
         ref = config.grf_reference
         self._hs_on = config.hs_threshold_fraction * ref
@@ -277,6 +293,13 @@ class OnlineDetector:
             velocity = float(out[0])
         else:
             velocity = float(thigh_velocity_deg_s)
+        dv = 0.0 if first else (velocity - self._prev_velocity) * self._fs
+        acc, self._zi_acc = signal.lfilter(self._ba, self._aa, [dv], zi=self._zi_acc)
+        band = float(
+            np.clip(
+                -float(acc[0]) * self._lead_s, cfg.mhf_velocity_band_deg_s, cfg.mhf_max_band_deg_s
+            )
+        )
 
         events: list[tuple[EventKind, float]] = []
         # Heel strike (GRF hysteresis).
@@ -293,10 +316,10 @@ class OnlineDetector:
         # MHF.
         if velocity >= cfg.mhf_arm_velocity_deg_s:
             self._armed = True
-        band = cfg.mhf_velocity_band_deg_s
         if (
             not first
-            and self._prev_velocity > band >= velocity
+            and self._prev_velocity > self._prev_band
+            and velocity <= band
             and angle >= cfg.mhf_min_angle_deg
             and not (cfg.mhf_requires_swing and self._loaded)
             and self._armed
@@ -331,4 +354,5 @@ class OnlineDetector:
                 events.append((EventKind.THR_DOWN, velocity))
         self._prev_angle = angle
         self._prev_velocity = velocity
+        self._prev_band = band
         return events

@@ -30,6 +30,24 @@ def velocity_filter(sample_rate_hz: float, cutoff_hz: float) -> tuple[FloatArray
     return np.asarray(b, dtype=np.float64), np.asarray(a, dtype=np.float64)
 
 
+def butterworth_delay_s(sample_rate_hz: float, cutoff_hz: float) -> float:
+    """Low-frequency group delay of the 2nd-order Butterworth of :func:`velocity_filter`."""
+    cutoff = min(cutoff_hz, 0.9 * sample_rate_hz / 2.0)
+    return float(np.sqrt(2.0) / (2.0 * np.pi * cutoff))
+
+
+def causal_derivative(x: FloatArray, sample_rate_hz: float, cutoff_hz: float) -> FloatArray:
+    """Backward difference (first one 0) times the rate, then the causal Butterworth low-pass."""
+    diff = np.empty_like(x, dtype=np.float64)
+    if len(diff) == 0:
+        return diff
+    diff[0] = 0.0
+    np.subtract(x[1:], x[:-1], out=diff[1:])
+    diff *= sample_rate_hz
+    b, a = velocity_filter(sample_rate_hz, cutoff_hz)
+    return np.asarray(signal.lfilter(b, a, diff), dtype=np.float64)
+
+
 def thigh_velocity(
     thigh_angle_deg: FloatArray, sample_rate_hz: float, cutoff_hz: float
 ) -> FloatArray:
@@ -48,18 +66,10 @@ def thigh_velocity(
     -----
     The first difference is taken as 0 (the filter starts at rest). The
     2nd-order Butterworth at 12 Hz delays θ̇ by about 19 ms; the MHF detector
-    fires slightly *before* θ̇ reaches zero (``mhf_velocity_band_deg_s``),
-    which offsets most of that delay at swing-phase decelerations.
+    fires when the delayed θ̇ predicts the peak within that delay
+    (``DetectorConfig.lead_s``), which cancels the lag at any peak curvature.
     """
-    diff = np.empty_like(thigh_angle_deg, dtype=np.float64)
-    if len(diff) == 0:
-        return diff
-    diff[0] = 0.0
-    np.subtract(thigh_angle_deg[1:], thigh_angle_deg[:-1], out=diff[1:])
-    diff *= sample_rate_hz
-    b, a = velocity_filter(sample_rate_hz, cutoff_hz)
-    filtered = signal.lfilter(b, a, diff)
-    return np.asarray(filtered, dtype=np.float64)
+    return causal_derivative(thigh_angle_deg, sample_rate_hz, cutoff_hz)
 
 
 def hysteresis_state(x: FloatArray, on: float, off: float) -> BoolArray:

@@ -165,8 +165,16 @@ class DetectorConfig:
     velocity_cutoff_hz
         Cut-off of the causal 2nd-order Butterworth low-pass applied to the
         backward-difference thigh velocity (only when the trial has no velocity).
-    mhf_velocity_band_deg_s
-        MHF fires when θ̇ falls from above this band to at or below it.
+    acceleration_cutoff_hz
+        Cut-off of the causal low-pass applied to the difference of θ̇ (θ̈ estimate).
+    mhf_lead_s
+        How far ahead of the peak the MHF detector aims; None means the group delay
+        of the velocity filter plus half a sample, which cancels the filter's lag.
+    mhf_velocity_band_deg_s, mhf_max_band_deg_s
+        MHF fires when θ̇ falls from above its band to at or below it. The band
+        is adaptive: ``clip(−θ̈ · lead, mhf_velocity_band_deg_s, mhf_max_band_deg_s)``,
+        i.e. the detector fires when the (delayed) θ̇ predicts the peak within
+        ``lead``, whatever the curvature of the peak.
     mhf_arm_velocity_deg_s
         θ̇ must have exceeded this since the last MHF (a real swing), so the
         small loading-response bump of the thigh after heel strike is ignored.
@@ -197,7 +205,10 @@ class DetectorConfig:
     """
 
     velocity_cutoff_hz: float = 12.0
-    mhf_velocity_band_deg_s: float = 5.0
+    acceleration_cutoff_hz: float = 6.0
+    mhf_lead_s: float | None = None
+    mhf_velocity_band_deg_s: float = 0.0
+    mhf_max_band_deg_s: float = 40.0
     mhf_arm_velocity_deg_s: float = 30.0
     mhf_min_angle_deg: float = 10.0
     mhf_refractory_s: float = 0.3
@@ -207,13 +218,25 @@ class DetectorConfig:
     hs_reference_percentile: float = 95.0
     grf_reference: float | None = None
     hs_refractory_s: float = 0.3
-    thr_hysteresis_deg: float = 1.0
+    thr_hysteresis_deg: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0 < self.hs_release_fraction < self.hs_threshold_fraction < 1:
             raise ValueError("need 0 < hs_release_fraction < hs_threshold_fraction < 1")
-        if self.velocity_cutoff_hz <= 0:
-            raise ValueError("velocity_cutoff_hz must be positive")
+        if self.velocity_cutoff_hz <= 0 or self.acceleration_cutoff_hz <= 0:
+            raise ValueError("velocity_cutoff_hz and acceleration_cutoff_hz must be positive")
+        if not 0 <= self.mhf_velocity_band_deg_s <= self.mhf_max_band_deg_s:
+            raise ValueError("need 0 <= mhf_velocity_band_deg_s <= mhf_max_band_deg_s")
+        if self.mhf_lead_s is not None and not 0 <= self.mhf_lead_s < 0.2:
+            raise ValueError("mhf_lead_s must lie in [0, 0.2) s")
+
+    def lead_s(self, sample_rate_hz: float) -> float:
+        """Lead of the MHF detector: the velocity filter's delay plus half a sample."""
+        if self.mhf_lead_s is not None:
+            return self.mhf_lead_s
+        from .signals import butterworth_delay_s
+
+        return butterworth_delay_s(sample_rate_hz, self.velocity_cutoff_hz) + 0.5 / sample_rate_hz
         if self.grf_reference is not None and not self.grf_reference > 0:
             raise ValueError("grf_reference must be positive")
 
