@@ -1,0 +1,280 @@
+"""The `exotune` command: every command, its JSON contract, and its errors (exit code 2)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from exotune.cli import app
+from exotune.core.trialio import read_trial
+from exotune.core.types import TRANSITIONS, ThresholdSet, Transition
+
+runner = CliRunner()
+
+
+def run(*args: str | Path) -> tuple[int, str, str]:
+    result = runner.invoke(app, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim")
+    code, stdout, stderr = run(
+        "simulate",
+        "--out",
+        out,
+        "--subjects",
+        "2",
+        "--trials",
+        "2",
+        "--seed",
+        "3",
+        "--profile",
+        "mixed",
+        "--json",
+    )
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert [s["subject"] for s in data["subjects"]] == ["SIM-001", "SIM-002"]
+    return out
+
+
+def trial_files(cohort: Path) -> list[Path]:
+    return sorted(cohort.glob("*/trial-*.csv"))
+
+
+def test_simulate_writes_labelled_simulated_trials(cohort: Path) -> None:
+    files = trial_files(cohort)
+    assert len(files) == 4
+    trial = read_trial(files[0])
+    assert trial.metadata["source"] == "simulated"
+    assert trial.subject == "SIM-001"
+    assert trial.is_labelled
+    assert files[0].read_text().startswith("# ")
+
+
+def test_simulate_table_on_terminal_output(tmp_path: Path) -> None:
+    code, stdout, _ = run("simulate", "--out", tmp_path, "--subjects", "1", "--trials", "1")
+    assert code == 0
+    assert "SIM-001" in stdout
+    assert "simulated" in stdout
+
+
+def test_evaluate_json_contract(cohort: Path) -> None:
+    code, stdout, stderr = run("evaluate", *trial_files(cohort), "--exo", "ewalk", "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert set(data) == {"exo_model", "thresholds", "transitions", "overall", "trials"}
+    assert list(data["transitions"]) == [t.value for t in TRANSITIONS]
+    for counts in [*data["transitions"].values(), data["overall"]]:
+        assert set(counts) == {"correct", "total", "accuracy"}
+    assert data["overall"]["total"] == 4 * 6  # every trial has all six transitions
+    trial = data["trials"][0]
+    assert set(trial) == {"name", "window_s", "detections", "false_switches"}
+    det = trial["detections"][0]
+    assert set(det) == {"transition", "gt_time_s", "detected", "detected_time_s", "delay_s"}
+    assert data["thresholds"] == ThresholdSet.default("ewalk").to_dict()
+
+
+def test_evaluate_table(cohort: Path) -> None:
+    code, stdout, _ = run("evaluate", *trial_files(cohort))
+    assert code == 0
+    assert "overall" in stdout
+    assert "W-SD" in stdout
+
+
+def test_evaluate_with_thresholds_file(cohort: Path, tmp_path: Path) -> None:
+    custom = ThresholdSet.default("ewalk").with_values(
+        {Transition.W_SD: 24.0, Transition.SD_W: 0.5}
+    )
+    path = tmp_path / "th.json"
+    path.write_text(custom.to_json())
+    code, stdout, _ = run("evaluate", *trial_files(cohort), "--thresholds", path, "--json")
+    assert code == 0
+    data = json.loads(stdout)
+    assert data["thresholds"]["thresholds"]["W-SD"] == 24.0
+    assert data["transitions"]["W-SD"]["correct"] == 0  # nobody descends with ICF-2 > 24°
+
+
+def test_train_json_contract(cohort: Path) -> None:
+    code, stdout, stderr = run("train", *trial_files(cohort), "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    for key in ("exo_model", "method", "thresholds", "positive_stats", "comparison", "untrained"):
+        assert key in data
+    assert set(data["thresholds"]["thresholds"]) == {t.value for t in TRANSITIONS}
+    trained = [t for t in data["comparison"] if data["comparison"][t]]
+    assert trained, "at least one transition has a classifier comparison"
+    families = [row["classifier"] for row in data["comparison"][trained[0]]]
+    assert families == ["LR", "SVM", "KNN", "NB", "RF", "GB"]
+
+
+def test_train_table(cohort: Path) -> None:
+    code, stdout, _ = run("train", *trial_files(cohort))
+    assert code == 0
+    assert "Population thresholds" in stdout
+
+
+def test_map_fit_then_apply(cohort: Path, tmp_path: Path) -> None:
+    weights = tmp_path / "w.json"
+    code, stdout, stderr = run("map", "fit", *trial_files(cohort), "--out", weights, "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert data["rmse_after_deg"] <= data["rmse_before_deg"]
+    assert len(json.loads(weights.read_text())["w"]) == 7
+    out = tmp_path / "mapped"
+    code, stdout, stderr = run(
+        "map", "apply", trial_files(cohort)[0], "--weights", weights, "--out", out
+    )
+    assert code == 0, stderr
+    mapped = read_trial(out / "trial-01.csv")
+    assert mapped.metadata["mapping"] == "fitted"
+
+
+def test_map_apply_paper_preset(cohort: Path, tmp_path: Path) -> None:
+    code, stdout, _ = run(
+        "map", "apply", trial_files(cohort)[0], "--preset", "paper", "--out", tmp_path, "--json"
+    )
+    assert code == 0
+    assert json.loads(stdout)["weights"]["w"][0] == 5.7
+
+
+def test_demo_json() -> None:
+    code, stdout, stderr = run("demo", "--subjects", "2", "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert set(data) == {"typical", "outlier"}
+    assert data["typical"]["overall"]["total"] > 0
+
+
+# --- bad input: one clear line on stderr, exit code 2, nothing on stdout ----------------------
+
+
+def bad_file(tmp_path: Path, cohort: Path, edit: str) -> Path:
+    src = trial_files(cohort)[0].read_text().splitlines()
+    header = next(i for i, line in enumerate(src) if not line.startswith("#"))
+    if edit == "nan":
+        cols = src[header + 5].split(",")
+        cols[1] = "nan"
+        src[header + 5] = ",".join(cols)
+    elif edit == "missing_column":
+        src[header] = src[header].replace("grf", "force")
+    elif edit == "time_backwards":
+        src[header + 3], src[header + 4] = src[header + 4], src[header + 3]
+    elif edit == "unknown_mode":
+        cols = src[header].split(",")
+        row = src[header + 2].split(",")
+        row[cols.index("mode")] = "running"
+        src[header + 2] = ",".join(row)
+    elif edit == "angle_range":
+        cols = src[header].split(",")
+        row = src[header + 7].split(",")
+        row[cols.index("thigh_angle_deg")] = "200"
+        src[header + 7] = ",".join(row)
+    path = tmp_path / f"{edit}.csv"
+    path.write_text("\n".join(src) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "needles"),
+    [
+        ("nan", ["line", "thigh_angle_deg"]),
+        ("missing_column", ["grf"]),
+        ("time_backwards", ["line", "time_s"]),
+        ("unknown_mode", ["line", "mode", "running"]),
+        ("angle_range", ["line", "thigh_angle_deg", "200"]),
+    ],
+)
+@pytest.mark.parametrize("command", ["evaluate", "train"])
+def test_bad_trial_files(
+    cohort: Path, tmp_path: Path, command: str, edit: str, needles: list[str]
+) -> None:
+    path = bad_file(tmp_path, cohort, edit)
+    code, stdout, stderr = run(command, path, "--json")
+    assert code == 2
+    assert stdout == ""
+    assert stderr.startswith("error:")
+    assert path.name in stderr
+    for needle in needles:
+        assert needle in stderr
+    assert "Traceback" not in stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["evaluate", "nope.csv"], "nope.csv"),
+        (["evaluate", "{file}", "--exo", "hal"], "--exo must be one of"),
+        (["evaluate", "{file}", "--thresholds", "{bad_json}"], "not valid JSON"),
+        (["evaluate", "{file}", "--thresholds", "{out_of_omega}"], "outside"),
+        (["evaluate", "{unlabelled}"], "no ground-truth"),
+        (["train", "{file}", "--method", "tree"], "--method must be lr or svm"),
+        (["simulate", "--out", "{tmp}", "--profile", "weird"], "--profile must be"),
+        (["map", "apply", "{file}", "--out", "{tmp}"], "exactly one of --weights"),
+        (["map", "apply", "{file}", "--out", "{tmp}", "--preset", "x"], "unknown --preset"),
+        (["map", "apply", "{file}", "--out", "{tmp}", "--weights", "{bad_json}"], "not valid JSON"),
+        (["map", "fit", "{file}", "--out", "{tmp}/w.json", "--mode", "swim"], "--mode must be"),
+    ],
+)
+def test_bad_options(cohort: Path, tmp_path: Path, args: list[str], needle: str) -> None:
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{nope")
+    out_of_omega = tmp_path / "omega.json"
+    out_of_omega.write_text(
+        ThresholdSet.default("ewalk").with_values({Transition.W_SA: 90.0}).to_json()
+    )
+    src = trial_files(cohort)[0]
+    unlabelled = tmp_path / "unlabelled.csv"
+    unlabelled.write_text(
+        "\n".join(
+            ",".join(c for i, c in enumerate(line.split(",")) if i < 3)
+            if not line.startswith("#")
+            else line
+            for line in src.read_text().splitlines()
+        )
+        + "\n"
+    )
+    assert read_trial(unlabelled).mode is None
+    subst = {
+        "{file}": str(src),
+        "{bad_json}": str(bad_json),
+        "{out_of_omega}": str(out_of_omega),
+        "{unlabelled}": str(unlabelled),
+        "{tmp}": str(tmp_path),
+    }
+    argv = []
+    for a in args:
+        for key, value in subst.items():
+            a = a.replace(key, value)
+        argv.append(a)
+    code, stdout, stderr = run(*argv)
+    assert code == 2, stderr
+    assert needle in stderr
+    assert "Traceback" not in stderr
+
+
+def test_console_script_runs_as_a_process(cohort: Path) -> None:
+    exe = shutil.which("exotune", path=str(Path(sys.executable).parent))
+    assert exe, "the exotune console script is installed next to the interpreter"
+    proc = subprocess.run(
+        [exe, "evaluate", str(trial_files(cohort)[0]), "--json"],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["overall"]["total"] == 6
+    proc = subprocess.run(
+        [exe, "evaluate", "missing.csv"], capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error:")
