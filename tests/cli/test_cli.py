@@ -166,6 +166,18 @@ def bad_file(tmp_path: Path, cohort: Path, edit: str) -> Path:
         src[header + 5] = ",".join(cols)
     elif edit == "missing_column":
         src[header] = src[header].replace("grf", "force")
+    elif edit == "inf":
+        cols = src[header].split(",")
+        row = src[header + 6].split(",")
+        row[cols.index("grf")] = "inf"
+        src[header + 6] = ",".join(row)
+    elif edit == "duplicated_time":
+        cols = src[header].split(",")
+        row = src[header + 9].split(",")
+        row[cols.index("time_s")] = src[header + 8].split(",")[cols.index("time_s")]
+        src[header + 9] = ",".join(row)
+    elif edit == "irregular":
+        del src[header + 20 : header + 23]  # three samples dropped: a gap in the sampling
     elif edit == "time_backwards":
         src[header + 3], src[header + 4] = src[header + 4], src[header + 3]
     elif edit == "unknown_mode":
@@ -187,6 +199,9 @@ def bad_file(tmp_path: Path, cohort: Path, edit: str) -> Path:
     ("edit", "needles"),
     [
         ("nan", ["line", "thigh_angle_deg"]),
+        ("inf", ["line", "grf"]),
+        ("duplicated_time", ["line", "time_s"]),
+        ("irregular", ["line", "time_s"]),
         ("missing_column", ["grf"]),
         ("time_backwards", ["line", "time_s"]),
         ("unknown_mode", ["line", "mode", "running"]),
