@@ -8,6 +8,7 @@ several repeats (``time.perf_counter``), on one core (numpy/scipy are single-thr
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -48,6 +49,18 @@ def five_minute_trial(sample_rate_hz: float, seed: int = 0) -> Trial:
         metadata={"sample_rate_hz": str(sample_rate_hz), "source": "simulated"},
         name="bench-5min",
     )
+
+
+def cpu_model() -> str:
+    """CPU model name from /proc/cpuinfo (Linux), else the platform's processor string."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def best_of(fn: Callable[[], object], repeats: int) -> float:
