@@ -91,7 +91,7 @@ def main() -> None:
     args = parser.parse_args()
     thresholds = ThresholdSet.default("ewalk")
     print(
-        f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
+        f"machine: {platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}, numpy {np.__version__}"
     )
     print(f"{'case':<44}{'samples':>10}{'seconds':>12}{'M samples/s':>14}")
