@@ -1,209 +1,26 @@
-"""Human-exoskeleton misalignment mapping (paper eqs. 1-4, ARCHITECTURE 2.6).
-
-The measured joint angle ``x`` is mapped to a corrected angle
-
-    t = φ(x) · w,   φ = [1, x, ẋ, ẍ, x·ẋ, x·ẍ, ẋ·ẍ],
-
-with ``w`` fitted by least squares to reference (literature) cycles. Units are
-fixed and not normalized, as in the paper: x in deg, ẋ in deg/s, ẍ in deg/s². The
-paper's Table II weights (``PAPER_TABLE_II``) only make sense in those units.
-"""
+"""Fitting the mapping weights by least squares on paired gait cycles (paper eq. 3)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
-from .reference import load_curve
-
-FloatArray = npt.NDArray[np.float64]
-Task = Literal["walk", "stair_ascent", "stair_descent"]
-Source = Literal["bovi2011", "reznick2021"]
-
-#: Names of the basis terms, in the order of the weights.
-BASIS_TERMS: tuple[str, ...] = ("1", "x", "xdot", "xddot", "x*xdot", "x*xddot", "xdot*xddot")
-N_WEIGHTS = len(BASIS_TERMS)
-_MIN_SAMPLES = 3  # np.gradient with edge_order=2 needs three samples
-
-
-class MappingError(ValueError):
-    """Mapping inputs that cannot be fitted or applied (empty, mismatched, NaN, degenerate)."""
-
-
-@dataclass(frozen=True)
-class MappingWeights:
-    """The seven weights of the mapping and where they came from.
-
-    Attributes
-    ----------
-    w
-        ``(w0, …, w6)`` for the terms ``BASIS_TERMS``, in units that turn deg, deg/s and
-        deg/s² into deg (w0 in deg, w1 dimensionless, w2 in s, …).
-    source
-        Free text: which data or publication the weights come from.
-    """
-
-    w: tuple[float, float, float, float, float, float, float]
-    source: str = ""
-
-    def __post_init__(self) -> None:
-        values = tuple(self.w)
-        if len(values) != N_WEIGHTS:
-            raise MappingError(
-                f"mapping weights need exactly {N_WEIGHTS} numbers, got {len(values)}"
-            )
-        for i, v in enumerate(values):
-            if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
-                raise MappingError(f"mapping weight w{i} must be a number, got {v!r}")
-            if not math.isfinite(float(v)):
-                raise MappingError(f"mapping weight w{i} must be finite, got {v!r}")
-        object.__setattr__(self, "w", tuple(float(v) for v in values))
-        object.__setattr__(self, "source", str(self.source))
-
-    @property
-    def vector(self) -> FloatArray:
-        """The weights as a float64 array of shape (7,)."""
-        return np.array(self.w, dtype=np.float64)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return ``{"w": [7 floats], "source": str}``."""
-        return {"w": list(self.w), "source": self.source}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> MappingWeights:
-        """Parse ``to_dict`` output: ``w`` must be a list of exactly 7 finite numbers."""
-        if not isinstance(data, Mapping):
-            raise MappingError("mapping weights must be an object with 'w' and 'source'")
-        unknown = set(data) - {"w", "source"}
-        if unknown:
-            raise MappingError(f"unknown mapping-weight keys: {sorted(unknown)}")
-        if "w" not in data:
-            raise MappingError("mapping weights lack 'w'")
-        raw = data["w"]
-        if isinstance(raw, str | bytes) or not isinstance(raw, Sequence):
-            raise MappingError(f"'w' must be a list of {N_WEIGHTS} numbers, got {raw!r}")
-        source = data.get("source", "")
-        if not isinstance(source, str):
-            raise MappingError(f"'source' must be a string, got {source!r}")
-        return cls(w=tuple(raw), source=source)
-
-
-#: The identity mapping, t = x.
-IDENTITY = MappingWeights(w=(0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0), source="identity (t = x)")
-
-#: The paper's trained weights (Table II): autonomyo hip angle, 12 W-SA cycles of 10
-#: subjects against literature means; units deg, deg/s, deg/s², not normalized.
-PAPER_TABLE_II = MappingWeights(
-    w=(5.7, 6.7e-1, 3.3e-2, 3.1e-4, -4.6e-4, 5.7e-6, -2.5e-6),
-    source="paper Table II (autonomyo, 12 W-SA cycles vs literature means)",
+from .basis import (
+    _MIN_SAMPLES,
+    BASIS_TERMS,
+    N_WEIGHTS,
+    FloatArray,
+    MappingError,
+    MappingWeights,
+    _signal,
+    basis,
+    derivatives,
+    time_normalize,
 )
-
-
-def _signal(values: Any, label: str) -> FloatArray:
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.ndim != 1:
-        raise MappingError(f"{label} must be 1-D, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise MappingError(f"{label} contains NaN or infinite values")
-    return arr
-
-
-def basis(x_deg: Any, xdot_deg_s: Any, xddot_deg_s2: Any) -> FloatArray:
-    """Evaluate the basis φ = [1, x, ẋ, ẍ, x·ẋ, x·ẍ, ẋ·ẍ] sample by sample.
-
-    Parameters
-    ----------
-    x_deg, xdot_deg_s, xddot_deg_s2
-        Angle (deg), velocity (deg/s) and acceleration (deg/s²), 1-D of equal length.
-
-    Returns
-    -------
-    ndarray, shape (n, 7)
-        One row per sample, columns in the order of ``BASIS_TERMS``.
-    """
-    x = _signal(x_deg, "x_deg")
-    xd = _signal(xdot_deg_s, "xdot_deg_s")
-    xdd = _signal(xddot_deg_s2, "xddot_deg_s2")
-    if not x.shape == xd.shape == xdd.shape:
-        raise MappingError(
-            f"x, ẋ and ẍ must have the same length, got {x.size}, {xd.size}, {xdd.size}"
-        )
-    return np.column_stack([np.ones_like(x), x, xd, xdd, x * xd, x * xdd, xd * xdd])
-
-
-def derivatives(x_deg: Any, sample_rate_hz: float) -> tuple[FloatArray, FloatArray]:
-    """Return velocity (deg/s) and acceleration (deg/s²) of a uniformly sampled angle.
-
-    Parameters
-    ----------
-    x_deg
-        Angle in deg, 1-D, at least 3 samples.
-    sample_rate_hz
-        Sampling rate in Hz.
-
-    Returns
-    -------
-    xdot_deg_s, xddot_deg_s2
-        ``np.gradient`` of x, and ``np.gradient`` of that, with ``edge_order=2``: second-order
-        central differences inside, second-order one-sided differences at both ends (exact
-        for quadratics, so a linear ramp gives ẍ = 0 everywhere).
-
-    Notes
-    -----
-    Central differences use the next sample, so this is **not causal**: it is meant for
-    offline fitting of cut cycles and offline application to recorded signals. The
-    device's online pipeline differentiates causally (ARCHITECTURE 2.1) and would see
-    slightly delayed, filtered derivatives. No low-pass is applied; smooth noisy data first.
-    """
-    x = _signal(x_deg, "x_deg")
-    if x.size < _MIN_SAMPLES:
-        raise MappingError(f"need at least {_MIN_SAMPLES} samples to differentiate, got {x.size}")
-    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise MappingError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
-    dt_s = 1.0 / sample_rate_hz
-    xdot = np.gradient(x, dt_s, edge_order=2)
-    xddot = np.gradient(xdot, dt_s, edge_order=2)
-    return xdot, xddot
-
-
-def apply_mapping(x_deg: Any, sample_rate_hz: float, weights: MappingWeights) -> FloatArray:
-    """Map a whole measured angle signal: t = φ(x, ẋ, ẍ) · w, derivatives from ``derivatives``.
-
-    Parameters
-    ----------
-    x_deg
-        Measured angle in deg, uniformly sampled.
-    sample_rate_hz
-        Sampling rate in Hz (sets the units of ẋ and ẍ, hence the meaning of the weights).
-    weights
-        The mapping weights, e.g. ``PAPER_TABLE_II`` or ``fit_mapping(...).weights``.
-
-    Returns
-    -------
-    ndarray
-        The corrected angle in deg, same length as ``x_deg``.
-    """
-    xdot, xddot = derivatives(x_deg, sample_rate_hz)
-    return basis(x_deg, xdot, xddot) @ weights.vector
-
-
-def time_normalize(values: Any, n_points: int = 101) -> FloatArray:
-    """Resample a cycle to ``n_points`` points over 0-100 % by linear interpolation.
-
-    The first and last samples are kept at 0 % and 100 %; a cycle that already has
-    ``n_points`` samples is returned unchanged (as a copy).
-    """
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.ndim != 1 or arr.size < 2:
-        raise MappingError(f"a cycle must be 1-D with at least 2 samples, got shape {arr.shape}")
-    if arr.size == n_points:
-        return arr.copy()
-    return np.interp(np.linspace(0.0, 1.0, n_points), np.linspace(0.0, 1.0, arr.size), arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -470,57 +287,3 @@ def fit_mapping(
         mapped_cycles_deg=mapped_arr,
         reference_cycles_deg=reference_arr,
     )
-
-
-_REZNICK_INCLINES_DEG = (20, 25, 30, 35)
-
-
-def reference_cycle(
-    task: Task = "stair_ascent", source: Source = "bovi2011", *, incline_deg: int = 35
-) -> FloatArray:
-    """Return a normative mean thigh-angle cycle (deg) from the shipped package data.
-
-    Parameters
-    ----------
-    task
-        ``"stair_ascent"`` (default: the paper fits on W-SA cycles), ``"walk"`` or
-        ``"stair_descent"``.
-    source
-        ``"bovi2011"``: young group, 101 points, 0 % = foot strike, so it pairs with cycles
-        cut heel strike to heel strike. ``"reznick2021"``: stairs only, subject mean at
-        ``incline_deg``, aligned so that sample 0 = MHF; the 150 stored samples cover
-        0-99.33 % and the cycle is closed here by repeating sample 0 at 100 %, giving 151
-        points that pair with cycles cut MHF to MHF.
-    incline_deg
-        Stair incline of the Reznick curve: 20, 25, 30 or 35 (ignored for Bovi).
-
-    Returns
-    -------
-    ndarray
-        The mean curve, read-only.
-
-    Notes
-    -----
-    The default is Bovi stair ascent rather than Reznick, which the paper cites: the
-    Reznick curves are MHF-aligned while cycles are usually cut at heel strikes, and
-    Bovi's ascent MHF (60.15°) is close to the paper's reference value (60.55°), whereas
-    Reznick's 20-35° stairs peak at 40-48°.
-    """
-    tasks = ("walk", "stair_ascent", "stair_descent")
-    if task not in tasks:
-        raise ValueError(f"unknown task {task!r}; use one of {list(tasks)}")
-    if source == "bovi2011":
-        curve = load_curve("bovi2011_thigh")[f"{task}_mean_deg"]
-    elif source == "reznick2021":
-        if task == "walk":
-            raise ValueError("the Reznick 2021 reference data shipped here has stair curves only")
-        if incline_deg not in _REZNICK_INCLINES_DEG:
-            raise ValueError(f"incline_deg must be one of {_REZNICK_INCLINES_DEG}")
-        key = f"thigh_{'i' if task == 'stair_ascent' else 'd'}{incline_deg}_deg"
-        stored = load_curve("reznick2021_stair_thigh")[key]
-        curve = np.append(stored, stored[0])
-    else:
-        raise ValueError(f"unknown reference source {source!r}; use 'bovi2011' or 'reznick2021'")
-    out = np.array(curve, dtype=np.float64)
-    out.setflags(write=False)
-    return out
