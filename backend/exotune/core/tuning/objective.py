@@ -1,0 +1,242 @@
+"""Objective J(TH) for tuning one threshold pair (paper Algorithm 2, ARCHITECTURE 2.4).
+
+For the pair's *class1* (sit, stair ascent or stair descent) J sums, over every
+sample of every training trial,
+
+* ``C1`` where the ground truth is class1 and the FSM output is not, and
+* ``C2`` where the ground truth is walk and the FSM output is not, once the
+  ground truth has been class1 at least once earlier in the same trial,
+
+plus a regularization term (:func:`regularization`). Unlabelled samples (-1)
+add nothing.
+
+The detectors do not depend on thresholds, so a subject's events are detected
+once; each evaluation only replays the FSM. Both the FSM output and the ground
+truth are piecewise constant, so J is a telescoping sum over FSM switches of
+per-state prefix costs ``P_s(k) = Σ_{j<k} cost(GT_j, s)``, which are looked up
+at event positions: O(events) per evaluation, never O(samples).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..events import EventKind
+from ..fsm import next_state, transition_rule
+from ..pipeline import ProcessedTrial
+from ..types import MODE_CODES, MODES, UNLABELLED, Mode, Pair, ThresholdSet
+from .result import TuningError
+
+C1 = 0.005
+C2 = 0.001
+ALPHA = 2e-5
+#: Regularization limit per pair and the side on which it applies (paper section II-E).
+REGULARIZATION: dict[Pair, tuple[float, str]] = {
+    Pair.STAIR_ASCENT: (55.0, "above"),
+    Pair.STAIR_DESCENT: (5.0, "below"),
+}
+
+_WALK = MODE_CODES[Mode.WALK]
+_N_STATES = len(MODES)
+_IDENTITY = tuple(range(_N_STATES))
+_ZERO = (0.0,) * _N_STATES
+#: Event kind that carries the ICF of each pair's (walk → class1, class1 → walk) rule.
+_PAIR_KINDS: dict[Pair, tuple[int, int]] = {
+    Pair.SIT: (int(EventKind.THR_UP), int(EventKind.THR_DOWN)),
+    Pair.STAIR_ASCENT: (int(EventKind.MHF), int(EventKind.MHF)),
+    Pair.STAIR_DESCENT: (int(EventKind.HS), int(EventKind.HS)),
+}
+
+# One step of the compiled replay: the composite of the fixed-threshold events
+# since the previous tuned event (next state and cost per entry state), then the
+# tuned event itself: (seg_next, seg_cost, is_go, is_back, value, d).
+_Step = tuple[tuple[int, ...], tuple[float, ...], bool, bool, float, float]
+
+
+def regularization(pair: Pair, values: tuple[float, float], alpha: float = ALPHA) -> float:
+    """Return the paper's penalty ``α/2 · ‖TH − [limit, limit]‖²`` where it applies.
+
+    W-SA/SA-W: when either threshold exceeds 55; W-SD/SD-W: when either is below 5;
+    W-S/S-W: never (the paper gives no limit for that pair).
+    """
+    rule = REGULARIZATION.get(pair)
+    if rule is None:
+        return 0.0
+    limit, side = rule
+    a, b = values
+    triggered = (a > limit or b > limit) if side == "above" else (a < limit or b < limit)
+    if not triggered:
+        return 0.0
+    return alpha / 2.0 * ((a - limit) ** 2 + (b - limit) ** 2)
+
+
+class Objective:
+    """J of one subject's training trials as a function of one pair's two thresholds.
+
+    Parameters
+    ----------
+    trials
+        Labelled training trials with their events (``process_trial``).
+    pair
+        The pair being tuned; its two thresholds are the arguments of ``__call__``.
+    base
+        The other four thresholds are taken from here and held fixed.
+    c1, c2, alpha
+        Penalty constants (paper: 0.005, 0.001, 2e-5).
+
+    Notes
+    -----
+    "After a class1 epoch" (the paper's *transition_to_class1_happened_before*)
+    is defined from the ground truth: the C2 term counts a sample once the GT
+    has been class1 at some earlier sample of the same trial, and does not reset
+    when the GT returns to walk. The regularization is added once per
+    evaluation, not per trial. J counts samples, so it scales with the sample
+    rate, as in the paper. The FSM starts every trial in walk, as ``replay`` does.
+
+    Building the objective compiles each trial once: events whose kind carries
+    the tuned pair's ICF are kept (the NaN ICF-2 of an HS without MHF never
+    switches and is dropped); all other events are judged against the fixed
+    thresholds, those that switch no state are dropped, and each run of the rest
+    between two tuned events becomes one table ``entry state → (exit state, cost)``.
+    The result is exactly what ``replay(...).mode_per_sample()`` gives.
+    """
+
+    def __init__(
+        self,
+        trials: Sequence[ProcessedTrial],
+        pair: Pair,
+        base: ThresholdSet,
+        *,
+        c1: float = C1,
+        c2: float = C2,
+        alpha: float = ALPHA,
+    ) -> None:
+        if not trials:
+            raise TuningError("the objective needs at least one training trial")
+        self.pair = pair
+        self.base = base
+        self.alpha = alpha
+        self.n_evaluations = 0
+        self._go, self._back = pair.transitions
+        self._class1 = MODE_CODES[self._go.target]
+        steps: list[_Step] = []
+        for processed in trials:
+            steps.extend(_compile_trial(processed, pair, base, self._class1, c1, c2))
+        self._steps = steps
+
+    @property
+    def n_steps(self) -> int:
+        """Number of compiled replay steps (for benchmarks)."""
+        return len(self._steps)
+
+    def thresholds(self, pair_values: tuple[float, float]) -> ThresholdSet:
+        """The base set with the pair's two thresholds replaced."""
+        return self.base.with_values({self._go: pair_values[0], self._back: pair_values[1]})
+
+    def __call__(self, pair_values: tuple[float, float]) -> float:
+        """Return J for ``(th[walk → class1], th[class1 → walk])``."""
+        a, b = float(pair_values[0]), float(pair_values[1])
+        self.n_evaluations += 1
+        class1 = self._class1
+        walk = _WALK
+        state = walk
+        total = 0.0
+        for seg_next, seg_cost, is_go, is_back, value, d in self._steps:
+            total += seg_cost[state]
+            state = seg_next[state]
+            if state == walk:
+                if is_go and value > a:
+                    state = class1
+                    total += d
+            elif state == class1 and is_back and value < b:
+                state = walk
+                total -= d
+        return total + regularization(self.pair, (a, b), self.alpha)
+
+
+def _compile_trial(
+    processed: ProcessedTrial,
+    pair: Pair,
+    base: ThresholdSet,
+    class1: int,
+    c1: float,
+    c2: float,
+) -> list[_Step]:
+    """Compile one trial into replay steps; the last step closes the trial."""
+    trial, events = processed.trial, processed.events
+    if trial.mode is None or not bool(np.any(trial.mode != UNLABELLED)):
+        raise TuningError(f"{trial.name or 'a training trial'} has no ground-truth labels")
+    gt = np.asarray(trial.mode, dtype=np.int64)
+    n = len(gt)
+    is_class1 = gt == class1
+    hits = np.flatnonzero(is_class1)
+    first = int(hits[0]) if len(hits) else n
+    after_walk = (gt == _WALK) & (np.arange(n) > first)
+    # Prefix counts at every event position and at the end of the trial.
+    cum_class1 = np.concatenate(([0], np.cumsum(is_class1)))
+    cum_walk = np.concatenate(([0], np.cumsum(after_walk)))
+
+    def prefix_costs(position: int) -> tuple[float, ...]:
+        n1, n2 = float(cum_class1[position]), float(cum_walk[position])
+        return tuple(
+            (c1 * n1 if s != class1 else 0.0) + (c2 * n2 if s != _WALK else 0.0)
+            for s in range(_N_STATES)
+        )
+
+    kind_go, kind_back = _PAIR_KINDS[pair]
+    table = transition_rule(base)
+    steps: list[_Step] = []
+    segment: list[tuple[tuple[int, ...], tuple[float, ...]]] = []
+    for idx, kind, value in zip(
+        events.index.tolist(), events.kind.tolist(), events.value.tolist(), strict=True
+    ):
+        if kind in (kind_go, kind_back):
+            if math.isnan(value):
+                continue  # NaN never switches (and tuned kinds only act in walk/class1)
+            seg_next, seg_cost = _compose(segment)
+            costs = prefix_costs(idx)
+            d = costs[_WALK] - costs[class1]
+            steps.append((seg_next, seg_cost, kind == kind_go, kind == kind_back, value, d))
+            segment = []
+            continue
+        nxt = tuple(next_state(table, s, kind, value) for s in range(_N_STATES))
+        if nxt != _IDENTITY:
+            segment.append((nxt, prefix_costs(idx)))
+    # Closing step: last fixed events, then the cost of the final state up to the end,
+    # then back to walk for the next trial.
+    seg_next, seg_cost = _compose(segment)
+    end_costs = prefix_costs(n)
+    closing = tuple(seg_cost[s] + end_costs[seg_next[s]] for s in range(_N_STATES))
+    steps.append(((_WALK,) * _N_STATES, closing, False, False, math.nan, 0.0))
+    return steps
+
+
+def _compose(
+    segment: list[tuple[tuple[int, ...], tuple[float, ...]]],
+) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """Fold a run of fixed-threshold events into ``(exit state, cost)`` per entry state."""
+    if not segment:
+        return _IDENTITY, _ZERO
+    exits: list[int] = []
+    costs: list[float] = []
+    for entry in range(_N_STATES):
+        state, cost = entry, 0.0
+        for nxt, prefix in segment:
+            new = nxt[state]
+            if new != state:
+                cost += prefix[state] - prefix[new]
+                state = new
+        exits.append(state)
+        costs.append(cost)
+    return tuple(exits), tuple(costs)
+
+
+def objective_value(
+    trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet
+) -> float:
+    """J of ``thresholds`` on some labelled trials (e.g. the trial just recorded live)."""
+    go, back = pair.transitions
+    return Objective(trials, pair, thresholds)((thresholds[go], thresholds[back]))

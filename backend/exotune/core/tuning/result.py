@@ -1,0 +1,100 @@
+"""The one result type every tuning method returns, and the tuning error."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..accuracy import AccuracyReport, report_dict
+from ..types import Pair, ThresholdSet
+
+
+class TuningError(ValueError):
+    """Tuning cannot run (or cannot propose thresholds) on this input; the message says why."""
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """Outcome of one tuning run (SBA, BO or GSA) of one threshold pair.
+
+    Attributes
+    ----------
+    method
+        ``"sba"``, ``"bo"`` or ``"gsa"``.
+    pair
+        The tuned pair.
+    thresholds
+        All six thresholds; only the two of ``pair`` differ from the base set.
+    before, after
+        Accuracy of the base and of the tuned thresholds on the evaluation trials.
+    evaluations
+        Objective evaluations the method used to choose the thresholds (SBA: 0).
+    seconds
+        Wall time of the search: building the objective plus the method itself
+        (event detection and the before/after accuracy are not included).
+    best_j
+        Objective J of the chosen thresholds on the training trials.
+    trace
+        One dict per evaluation: ``iteration`` (1-based), ``thresholds`` (the pair's
+        two values), ``j``, ``best_j`` and ``source`` (where the point came from).
+    notes
+        Plain-language remarks, e.g. why the SBA warm start was skipped.
+    """
+
+    method: str
+    pair: Pair
+    thresholds: ThresholdSet
+    before: AccuracyReport
+    after: AccuracyReport
+    evaluations: int
+    seconds: float
+    best_j: float
+    trace: list[dict[str, Any]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def pair_values(self) -> tuple[float, float]:
+        """The tuned pair's two thresholds (walk → other, other → walk)."""
+        go, back = self.pair.transitions
+        return (self.thresholds[go], self.thresholds[back])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON shape of ``exotune tune --json`` (docs/cli.md); nan becomes None."""
+        return {
+            "method": self.method,
+            "pair": self.pair.value,
+            "thresholds": self.thresholds.to_dict(),
+            "before": report_dict(self.before),
+            "after": report_dict(self.after),
+            "evaluations": int(self.evaluations),
+            "seconds": float(self.seconds),
+            "best_j": _json_float(self.best_j),
+            "trace": [_json_trace(row) for row in self.trace],
+            "notes": list(self.notes),
+        }
+
+
+def trace_row(
+    iteration: int, values: tuple[float, float], j: float, best_j: float, source: str
+) -> dict[str, Any]:
+    """Build one trace entry with plain Python numbers."""
+    return {
+        "iteration": int(iteration),
+        "thresholds": [float(values[0]), float(values[1])],
+        "j": float(j),
+        "best_j": float(best_j),
+        "source": source,
+    }
+
+
+def _json_float(value: float) -> float | None:
+    return None if not math.isfinite(value) else float(value)
+
+
+def _json_trace(row: dict[str, Any]) -> dict[str, Any]:
+    out = dict(row)
+    for key in ("j", "best_j"):
+        if key in out:
+            out[key] = _json_float(float(out[key]))
+    return out

@@ -1,0 +1,234 @@
+"""Objective J(TH): event-based evaluation against a literal per-sample oracle (Algorithm 2)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from exotune.core.events import EventKind, EventStream
+from exotune.core.fsm import replay
+from exotune.core.pipeline import ProcessedTrial, process_trial
+from exotune.core.sim import simulate_cohort
+from exotune.core.trial import Trial
+from exotune.core.tuning import ALPHA, C1, C2, Objective, TuningError, regularization
+from exotune.core.types import UNLABELLED, Mode, Pair, ThresholdSet
+
+BASE = ThresholdSet.default("ewalk")
+W, S, SA, SD = (m.code for m in (Mode.WALK, Mode.SIT, Mode.STAIR_ASCENT, Mode.STAIR_DESCENT))
+
+
+def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet) -> float:
+    """Algorithm 2 literally: loop over every sample of every trial."""
+    go, back = pair.transitions
+    class1 = go.target.code
+    j = 0.0
+    for processed in trials:
+        fsm = replay(processed.events, thresholds).mode_per_sample()
+        gt = processed.trial.mode
+        assert gt is not None
+        happened_before = False
+        for k in range(len(gt)):
+            if gt[k] == class1 and fsm[k] != class1:
+                j += C1
+            if happened_before and gt[k] == W and fsm[k] != W:
+                j += C2
+            if gt[k] == class1:
+                happened_before = True
+    a, b = thresholds[go], thresholds[back]
+    if pair is Pair.STAIR_ASCENT and (a > 55 or b > 55):
+        j += ALPHA / 2 * ((a - 55) ** 2 + (b - 55) ** 2)
+    if pair is Pair.STAIR_DESCENT and (a < 5 or b < 5):
+        j += ALPHA / 2 * ((a - 5) ** 2 + (b - 5) ** 2)
+    return j
+
+
+def make_trial(
+    events: Sequence[tuple[int, int, float]], labels: Sequence[int], name: str = "t"
+) -> ProcessedTrial:
+    """A processed trial from (index, kind, value) events and a per-sample GT list."""
+    n = len(labels)
+    ordered = sorted(events, key=lambda e: e[0])
+    index = np.asarray([e[0] for e in ordered], dtype=np.int64)
+    stream = EventStream(
+        index=index,
+        time_s=index / 100.0,
+        kind=np.asarray([e[1] for e in ordered], dtype=np.int8),
+        value=np.asarray([e[2] for e in ordered], dtype=np.float64),
+        angle_deg=np.zeros(len(ordered)),
+        n_samples=n,
+        grf_reference=1.0,
+    )
+    trial = Trial(
+        time_s=np.arange(n) / 100.0,
+        thigh_angle_deg=np.zeros(n),
+        grf=np.zeros(n),
+        mode=np.asarray(labels, dtype=np.int8),
+        name=name,
+    )
+    return ProcessedTrial(trial, stream)
+
+
+# Values on a coarse grid so that event values often equal thresholds (strict comparisons).
+GRID = [-60.0, -20.0, -4.32, 0.0, 2.5, 5.0, 9.62, 10.0, 12.5, 23.32, 40.0, 50.52, 51.21, 55.0, 60.0]
+values = st.one_of(st.sampled_from(GRID), st.floats(-70, 80), st.just(float("nan")))
+
+
+@st.composite
+def trials_strategy(draw: st.DrawFn) -> ProcessedTrial:
+    runs = draw(
+        st.lists(
+            st.tuples(st.sampled_from([UNLABELLED, W, S, SA, SD]), st.integers(1, 40)),
+            min_size=1,
+            max_size=8,
+        ).filter(lambda rs: any(code != UNLABELLED for code, _ in rs))
+    )
+    labels = [code for code, length in runs for _ in range(length)]
+    n = len(labels)
+    events = draw(
+        st.lists(
+            st.tuples(st.integers(0, n - 1), st.sampled_from([int(k) for k in EventKind]), values),
+            max_size=40,
+        )
+    )
+    return make_trial(events, labels)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    trials=st.lists(trials_strategy(), min_size=1, max_size=3),
+    pair=st.sampled_from(list(Pair)),
+    a=st.one_of(st.sampled_from(GRID), st.floats(-70, 80)),
+    b=st.one_of(st.sampled_from(GRID), st.floats(-70, 80)),
+    others=st.lists(st.sampled_from(GRID), min_size=6, max_size=6),
+)
+def test_event_based_j_equals_per_sample_oracle(
+    trials: list[ProcessedTrial], pair: Pair, a: float, b: float, others: list[float]
+) -> None:
+    base = BASE.with_values(dict(zip(BASE.as_dict(), others, strict=True)))
+    objective = Objective(trials, pair, base)
+    go, back = pair.transitions
+    expected = oracle_j(trials, pair, base.with_values({go: a, back: b}))
+    assert objective((a, b)) == pytest.approx(expected, abs=1e-9, rel=0)
+
+
+def test_perfect_fsm_gives_zero() -> None:
+    # GT: walk, descent from 30 to 60, walk again; HS events switch exactly there.
+    labels = [W] * 30 + [SD] * 30 + [W] * 40
+    events = [(10, int(EventKind.HS), 4.0), (30, int(EventKind.HS), 15.0)]
+    events += [(45, int(EventKind.HS), 14.0), (60, int(EventKind.HS), 3.0)]
+    events += [(80, int(EventKind.HS), 4.0)]
+    trial = make_trial(events, labels)
+    objective = Objective([trial], Pair.STAIR_DESCENT, BASE)
+    pair_values = (BASE[Pair.STAIR_DESCENT.transitions[0]], BASE[Pair.STAIR_DESCENT.transitions[1]])
+    assert objective(pair_values) == 0.0
+    assert oracle_j([trial], Pair.STAIR_DESCENT, BASE) == 0.0
+
+
+def test_late_detection_costs_c1_per_sample_and_late_return_c2() -> None:
+    labels = [W] * 30 + [SD] * 30 + [W] * 40
+    # Switch to descent 5 samples late, back to walk 7 samples late.
+    events = [(35, int(EventKind.HS), 15.0), (67, int(EventKind.HS), 3.0)]
+    trial = make_trial(events, labels)
+    j = Objective([trial], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    assert j == pytest.approx(5 * C1 + 7 * C2, abs=1e-12)
+
+
+def test_c2_only_after_a_class1_epoch() -> None:
+    # The FSM is in descent during the first walk (no penalty: no class1 epoch yet),
+    # and again during the walk after the GT descent (penalized).
+    labels = [W] * 20 + [SD] * 10 + [W] * 20
+    events = [(5, int(EventKind.HS), 15.0), (20, int(EventKind.HS), 15.0)]
+    events += [(45, int(EventKind.HS), 3.0)]
+    trial = make_trial(events, labels)
+    j = Objective([trial], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    # FSM: walk 0-4, SD 5-44, walk 45-49. GT SD 20-29 fully matched; walk 30-44 penalized.
+    assert j == pytest.approx(15 * C2, abs=1e-12)
+
+
+def test_unlabelled_samples_add_nothing() -> None:
+    labels = [W] * 10 + [UNLABELLED] * 20 + [SD] * 10 + [UNLABELLED] * 10 + [W] * 10
+    events = [(5, int(EventKind.HS), 15.0)]  # descent from sample 5 to the end
+    trial = make_trial(events, labels)
+    j = Objective([trial], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    assert j == pytest.approx(10 * C2, abs=1e-12)  # only the labelled final walk counts
+
+
+def test_j_sums_over_trials_and_each_trial_restarts_in_walk() -> None:
+    labels = [SD] * 10
+    one = make_trial([], labels, "one")
+    j1 = Objective([one], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    j3 = Objective([one, one, one], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    assert j1 == pytest.approx(10 * C1)
+    assert j3 == pytest.approx(30 * C1)
+
+
+@pytest.mark.parametrize(
+    ("pair", "values", "expected"),
+    [
+        (Pair.STAIR_ASCENT, (50.0, 54.0), 0.0),
+        (Pair.STAIR_ASCENT, (55.0, 55.0), 0.0),
+        (Pair.STAIR_ASCENT, (60.0, 50.0), ALPHA / 2 * (25 + 25)),
+        (Pair.STAIR_ASCENT, (65.0, 65.0), ALPHA / 2 * 200),
+        (Pair.STAIR_DESCENT, (10.0, 5.0), 0.0),
+        (Pair.STAIR_DESCENT, (2.0, 9.0), ALPHA / 2 * (9 + 16)),
+        (Pair.STAIR_DESCENT, (0.0, 0.0), ALPHA / 2 * 50),
+        (Pair.SIT, (-60.0, 60.0), 0.0),
+    ],
+)
+def test_regularization_by_hand(pair: Pair, values: tuple[float, float], expected: float) -> None:
+    assert regularization(pair, values) == pytest.approx(expected, abs=1e-15)
+    # And it is what an objective with no penalized samples returns.
+    empty = make_trial([], [W] * 5)
+    assert Objective([empty], pair, BASE)(values) == pytest.approx(expected, abs=1e-15)
+
+
+def test_counts_evaluations_and_builds_threshold_sets() -> None:
+    objective = Objective([make_trial([], [W] * 5)], Pair.SIT, BASE)
+    objective((1.0, 2.0))
+    objective((1.0, 2.0))
+    assert objective.n_evaluations == 2
+    ths = objective.thresholds((1.0, 2.0))
+    assert ths.values[:2] == (1.0, 2.0)
+    assert ths.values[2:] == BASE.values[2:]
+
+
+def test_unlabelled_trial_is_refused() -> None:
+    trial = make_trial([], [UNLABELLED] * 10, "blank.csv")
+    with pytest.raises(TuningError, match="blank.csv has no ground-truth labels"):
+        Objective([trial], Pair.SIT, BASE)
+    with pytest.raises(TuningError, match="at least one training trial"):
+        Objective([], Pair.SIT, BASE)
+
+
+@pytest.fixture(scope="module")
+def cohort() -> list[list[ProcessedTrial]]:
+    """Two typical and two outlier simulated subjects, two trials each."""
+    out = []
+    for exo in ("ewalk", "autonomyo"):
+        base = ThresholdSet.default(exo)
+        for _subject, trials in simulate_cohort(
+            2, seed=11, exo_model=exo, profile="mixed", n_trials=2
+        ):
+            out.append([process_trial(s.trial, base) for s in trials])
+    return out
+
+
+@pytest.mark.parametrize("pair", list(Pair))
+def test_event_based_j_equals_oracle_on_simulated_subjects(
+    cohort: list[list[ProcessedTrial]], pair: Pair
+) -> None:
+    rng = np.random.default_rng(5)
+    low, high = pair.bounds_deg
+    go, back = pair.transitions
+    for trials in cohort:
+        base = ThresholdSet.default(trials[0].trial.exo_model)
+        objective = Objective(trials, pair, base)
+        points = [(base[go], base[back]), (low, low), (high, high)]
+        points += [tuple(rng.uniform(low, high, 2)) for _ in range(4)]
+        for a, b in points:
+            expected = oracle_j(trials, pair, base.with_values({go: a, back: b}))
+            assert objective((a, b)) == pytest.approx(expected, abs=1e-9, rel=0)
