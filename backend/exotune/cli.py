@@ -26,7 +26,7 @@ from .core.pipeline import evaluate, icf_observations, process_trial
 from .core.sim import simulate_cohort
 from .core.training import IcfSamples, TrainingError, train_population
 from .core.trial import Trial
-from .core.types import EXO_MODELS, MODE_CODES, TRANSITIONS, Mode, ThresholdSet
+from .core.types import EXO_MODELS, MODE_CODES, TRANSITIONS, Mode, Pair, ThresholdSet
 
 app = typer.Typer(
     help="exotune: personalized locomotion-transition detection for lower-limb exoskeletons.",
@@ -230,6 +230,98 @@ def train(
         emit_json(result.to_dict())
     else:
         out.print_training(stdout, result)
+
+
+@app.command("tune")
+def tune_cmd(
+    files: Annotated[
+        list[Path] | None,
+        typer.Argument(
+            help="The subject's trials in protocol order (default split).", show_default=False
+        ),
+    ] = None,
+    method: Annotated[str, typer.Option("--method", help="sba, bo or gsa.")] = "bo",
+    pair: Annotated[
+        str, typer.Option("--pair", help="W-S/S-W, W-SA/SA-W, W-SD/SD-W or all.")
+    ] = "all",
+    exo: ExoOpt = "ewalk",
+    train_files: Annotated[
+        list[Path] | None, typer.Option("--train", help="Training trial (repeat the option).")
+    ] = None,
+    eval_files: Annotated[
+        list[Path] | None, typer.Option("--eval", help="Evaluation trial (repeat the option).")
+    ] = None,
+    thresholds_file: Annotated[
+        Path | None, typer.Option("--thresholds", help="Current thresholds (default: Table I).")
+    ] = None,
+    iterations: Annotated[int, typer.Option("--iterations", min=1, max=500)] = 30,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write the tuned threshold set JSON here.")
+    ] = None,
+    json_mode: JsonOpt = False,
+) -> None:
+    """Tune threshold pairs of one subject: statistics-based (sba), Bayesian (bo) or grid (gsa)."""
+    from threadpoolctl import threadpool_limits
+
+    from .core.tuning import TuningError, tune
+
+    with user_errors():
+        exo = check_exo(exo)
+        thresholds = load_thresholds(thresholds_file, exo)
+        pairs = list(Pair) if pair.strip().lower() == "all" else [_parse_pair(pair)]
+        if not files and not train_files:
+            raise UsageError("give the subject's trial files, or --train (and --eval) files")
+        trials = read_trials(files or [], json_mode) if files else []
+        train = read_trials(train_files, json_mode) if train_files else None
+        evals = read_trials(eval_files, json_mode) if eval_files else None
+        require_labels([*trials, *(train or []), *(evals or [])])
+        results = []
+        for p in pairs:
+            with progress(json_mode) as bar:
+                task = bar.add_task(f"{method} {p.value}", total=None)
+
+                def tick(prog: Any, bar: Progress = bar, task: Any = task) -> None:
+                    bar.update(task, completed=prog.iteration, total=prog.total)
+
+                try:
+                    # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
+                    # 2-core machine made BO ~6x slower (docs/benchmarks.md).
+                    with threadpool_limits(1, "blas"):
+                        result = tune(
+                            method,
+                            p,
+                            trials or [*(train or []), *(evals or [])],
+                            thresholds,
+                            train=train,
+                            eval=evals,
+                            iterations=iterations,
+                            seed=seed,
+                            on_iteration=tick,
+                        )
+                except TuningError as exc:
+                    raise UsageError(f"{p.value}: {exc}") from None
+            results.append((thresholds, result))
+            thresholds = result.thresholds
+        if out_file is not None:
+            out_file.parent.mkdir(parents=True, exist_ok=True)
+            out_file.write_text(thresholds.to_json() + "\n", encoding="utf-8")
+    if json_mode:
+        if len(results) == 1:
+            emit_json(results[0][1].to_dict())
+        else:
+            emit_json(
+                {"thresholds": thresholds.to_dict(), "results": [r.to_dict() for _, r in results]}
+            )
+    else:
+        out.print_tuning(stdout, results, out_file)
+
+
+def _parse_pair(text: str) -> Pair:
+    try:
+        return Pair.parse(text)
+    except ValueError as exc:
+        raise UsageError(f"--pair: {exc}") from None
 
 
 def _cycles_of_mode(trial: Trial, mode: Mode) -> tuple[list[Any], list[float]]:

@@ -186,3 +186,30 @@ def print_mapping_fit(console: Console, fit: Any, n_cycles: int, out_file: Path)
     )
     console.print(table)
     console.print("weights w0…w6: " + ", ".join(f"{w:.4g}" for w in data["weights"]["w"]))
+
+
+def print_tuning(
+    console: Console, runs: Sequence[tuple[ThresholdSet, Any]], out_file: Path | None
+) -> None:
+    """Per tuned pair: thresholds before → after, accuracy before → after, cost."""
+    for base_set, result in runs:
+        go, back = result.pair.transitions
+        table = Table(
+            title=f"{result.method.upper()} on {result.pair.value}: {result.evaluations} "
+            f"objective evaluations in {result.seconds:.2f} s, best J {result.best_j:.4g}"
+        )
+        for col in ("transition", "threshold before", "after", "accuracy before", "after"):
+            table.add_column(col, justify="left" if col == "transition" else "right")
+        for t in (go, back):
+            table.add_row(
+                t.value,
+                f"{base_set[t]:.2f}",
+                f"{result.thresholds[t]:.2f}",
+                fmt_pct(result.before.counts()[t]),
+                fmt_pct(result.after.counts()[t]),
+            )
+        console.print(table)
+        for note in result.notes:
+            console.print(f"[yellow]note:[/] {note}")
+    if out_file is not None:
+        console.print(f"tuned threshold set written to {out_file}")

@@ -293,3 +293,125 @@ def test_console_script_runs_as_a_process(cohort: Path) -> None:
     )
     assert proc.returncode == 2
     assert proc.stderr.startswith("error:")
+
+
+# --- tune ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def descent_outlier(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """One simulated small-step-descent subject, five protocol trials."""
+    out = tmp_path_factory.mktemp("outlier")
+    code, _, stderr = run(
+        "simulate", "--out", out, "--subjects", "1", "--seed", "1", "--profile", "outlier"
+    )
+    assert code == 0, stderr
+    files = sorted(out.glob("SIM-001/trial-*.csv"))
+    assert read_trial(files[0]).metadata["outlier_kind"] == "small_step_descent"
+    return files
+
+
+def test_tune_bo_json_contract_and_improvement(descent_outlier: list[Path]) -> None:
+    code, stdout, stderr = run(
+        "tune",
+        *descent_outlier,
+        "--method",
+        "bo",
+        "--pair",
+        "W-SD/SD-W",
+        "--iterations",
+        "12",
+        "--json",
+    )
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert set(data) == {
+        "method",
+        "pair",
+        "thresholds",
+        "before",
+        "after",
+        "evaluations",
+        "seconds",
+        "best_j",
+        "trace",
+        "notes",
+    }
+    assert data["method"] == "bo"
+    assert data["pair"] == "W-SD/SD-W"
+    assert data["evaluations"] == len(data["trace"]) == 12
+    assert set(data["before"]) == {"transitions", "overall", "trials"}  # the evaluate shape
+    before = data["before"]["transitions"]["W-SD"]
+    after = data["after"]["transitions"]["W-SD"]
+    assert before["total"] == after["total"] == 3  # trials 3-5 are the evaluation set
+    assert after["correct"] > before["correct"]
+    tuned = ThresholdSet.from_dict(data["thresholds"]).validate()
+    default = ThresholdSet.default("ewalk")
+    for t in (Transition.W_S, Transition.S_W, Transition.W_SA, Transition.SA_W):
+        assert tuned[t] == default[t]  # only the tuned pair changes
+
+
+def test_tune_all_pairs_with_grid_writes_a_threshold_file(
+    descent_outlier: list[Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "tuned.json"
+    code, stdout, stderr = run("tune", *descent_outlier, "--method", "gsa", "--out", out, "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert [r["pair"] for r in data["results"]] == ["W-S/S-W", "W-SA/SA-W", "W-SD/SD-W"]
+    assert data["results"][0]["evaluations"] == 13 * 13
+    written = ThresholdSet.from_json(out.read_text()).validate()
+    assert written.to_dict() == data["thresholds"]
+    code, stdout, _ = run("evaluate", *descent_outlier[2:], "--thresholds", out, "--json")
+    assert code == 0
+    assert json.loads(stdout)["transitions"]["W-SD"]["correct"] == 3
+
+
+def test_tune_explicit_train_and_eval_and_table(descent_outlier: list[Path]) -> None:
+    args = ["tune", "--method", "sba", "--pair", "SD"]
+    args += [x for f in descent_outlier[:2] for x in ("--train", str(f))]
+    args += [x for f in descent_outlier[2:] for x in ("--eval", str(f))]
+    code, stdout, stderr = run(*args)
+    assert code == 0, stderr
+    assert "SBA on W-SD/SD-W" in stdout
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--method", "anneal"], "unknown tuning method"),
+        (["--pair", "W-X"], "unknown transition pair"),
+        (["--iterations", "1", "--pair", "SD"], "warm-start points"),
+        (["--thresholds", "{out_of_omega}"], "outside"),
+    ],
+)
+def test_tune_bad_options(
+    descent_outlier: list[Path], tmp_path: Path, extra: list[str], needle: str
+) -> None:
+    out_of_omega = tmp_path / "omega.json"
+    out_of_omega.write_text(
+        ThresholdSet.default("ewalk").with_values({Transition.SD_W: -3.0}).to_json()
+    )
+    argv = [a.replace("{out_of_omega}", str(out_of_omega)) for a in extra]
+    code, stdout, stderr = run("tune", *descent_outlier, *argv)
+    assert code == 2, stderr
+    assert stdout == ""
+    assert needle in stderr
+    assert "Traceback" not in stderr
+
+
+def test_tune_without_transitions_of_the_pair(descent_outlier: list[Path], tmp_path: Path) -> None:
+    # Keep only the first 8 s of each trial: level walking, no transition at all.
+    cut = []
+    for f in descent_outlier[:3]:
+        lines = f.read_text().splitlines()
+        header = next(i for i, line in enumerate(lines) if not line.startswith("#"))
+        path = tmp_path / f.name
+        path.write_text("\n".join(lines[: header + 1 + 800]) + "\n")
+        cut.append(path)
+    code, _, stderr = run("tune", *cut, "--pair", "SD", "--method", "gsa")
+    assert code == 2
+    assert "W-SD" in stderr
+    code, _, stderr = run("tune", "--pair", "SD")
+    assert code == 2
+    assert "give the subject's trial files" in stderr
