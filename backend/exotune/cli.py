@@ -36,6 +36,8 @@ app = typer.Typer(
 )
 map_app = typer.Typer(help="Misalignment mapping (paper eqs. 1-4): fit weights, apply them.")
 app.add_typer(map_app, name="map")
+db_app = typer.Typer(help="Database schema (Alembic migrations).")
+app.add_typer(db_app, name="db")
 
 stdout = Console()
 stderr = Console(stderr=True)
@@ -474,3 +476,53 @@ def demo(
         emit_json({k: report_dict(r, with_trials=False) for k, r in reports.items()})
         return
     out.print_demo(stdout, reports, subjects_rows, exo)
+
+
+@db_app.command("upgrade")
+def db_upgrade() -> None:
+    """Bring the schema to the newest migration (EXOTUNE_DATABASE_URL or the embedded default)."""
+    from .server.db.engine import make_engine
+    from .server.db.migrate import current_revision, upgrade
+    from .server.settings import Settings
+
+    with user_errors():
+        settings = Settings()
+        engine = make_engine(settings)
+        upgrade(engine)
+        stdout.print(
+            f"database {_redacted(settings.effective_database_url)} is at schema "
+            f"{current_revision(engine)}"
+        )
+        engine.dispose()
+
+
+def _redacted(url: str) -> str:
+    """A database URL without its password, for messages."""
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+@app.command()
+def serve(
+    host: Annotated[
+        str | None, typer.Option("--host", help="Default: EXOTUNE_HOST or 127.0.0.1.")
+    ] = None,
+    port: Annotated[
+        int | None, typer.Option("--port", help="Default: EXOTUNE_PORT or 8000.")
+    ] = None,
+) -> None:
+    """Run the server (the embedded default upgrades its SQLite schema itself)."""
+    import uvicorn
+
+    from .server.app import create_app
+    from .server.settings import Settings
+
+    with user_errors():
+        settings = Settings()
+        application = create_app(settings)
+        stdout.print(
+            f"exotune serving on http://{host or settings.host}:{port or settings.port} "
+            f"(database {_redacted(settings.effective_database_url)})"
+        )
+    uvicorn.run(application, host=host or settings.host, port=port or settings.port)

@@ -1,0 +1,79 @@
+"""``create_app(settings)``: the FastAPI application (routers, error handler, lifespan)."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from sqlalchemy import text
+
+from .. import __version__
+from .db.engine import make_engine, session_factory
+from .db.migrate import current_revision, head_revision, upgrade
+from .errors import AppError
+from .settings import Settings
+
+
+def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
+    """Build the app for ``settings``.
+
+    ``migrate`` upgrades the schema at start-up; by default only for the embedded
+    SQLite database (production runs ``exotune db upgrade`` before serving).
+    """
+    settings = settings or Settings()
+    engine = make_engine(settings)
+    do_migrate = settings.is_embedded if migrate is None else migrate
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        if do_migrate:
+            upgrade(engine)
+        yield
+        engine.dispose()
+
+    app = FastAPI(
+        title="exotune",
+        version=__version__,
+        description="Personalized locomotion-transition detection for lower-limb exoskeletons.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessions = session_factory(engine)
+
+    @app.exception_handler(AppError)
+    async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
+        return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
+
+    @app.get("/healthz", tags=["ops"])
+    def healthz() -> dict[str, str]:
+        """Report that the process is alive."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["ops"])
+    def readyz() -> JSONResponse:
+        """Report whether the database is reachable and its schema current."""
+        try:
+            with engine.connect() as connection:
+                connection.execute(text("SELECT 1"))
+            current, head = current_revision(engine), head_revision()
+        except Exception as exc:  # any failure means "not ready"; the reason is in the body
+            return JSONResponse(
+                {
+                    "status": "unavailable",
+                    "detail": f"database unreachable: {exc.__class__.__name__}",
+                },
+                status_code=503,
+            )
+        body = {"status": "ok", "schema": current, "schema_head": head}
+        if current != head:
+            body |= {
+                "status": "unavailable",
+                "detail": "database schema is not current; run `exotune db upgrade`",
+            }
+            return JSONResponse(body, status_code=503)
+        return JSONResponse(body)
+
+    return app

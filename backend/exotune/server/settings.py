@@ -1,0 +1,53 @@
+"""One typed configuration object; nothing else in the server reads ``os.environ``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Server settings, from ``EXOTUNE_*`` environment variables or explicit arguments.
+
+    The embedded default needs nothing: SQLite in ``data_dir``, in-process jobs.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="EXOTUNE_", extra="forbid")
+
+    data_dir: Path = Field(default=Path("data"), description="Where the embedded database lives.")
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL; default: SQLite file exotune.db in data_dir.",
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
+
+    @field_validator("database_url")
+    @classmethod
+    def _known_backend(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        if not value.startswith(("sqlite", "postgresql")):
+            raise ValueError("EXOTUNE_DATABASE_URL must be a sqlite:// or postgresql:// URL")
+        if value.startswith("postgresql://"):
+            # psycopg 3 is the driver we ship (extra "postgres").
+            value = "postgresql+psycopg://" + value.removeprefix("postgresql://")
+        return value
+
+    @model_validator(mode="after")
+    def _absolute_data_dir(self) -> Settings:
+        self.data_dir = self.data_dir.expanduser().resolve()
+        return self
+
+    @property
+    def effective_database_url(self) -> str:
+        """The database URL in use (the embedded SQLite file unless configured)."""
+        return self.database_url or f"sqlite:///{self.data_dir / 'exotune.db'}"
+
+    @property
+    def is_embedded(self) -> bool:
+        """True for the embedded default (SQLite in the data directory)."""
+        return self.database_url is None
