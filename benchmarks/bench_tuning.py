@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_tuning.py [--seed 1] [--bo-runs 3]
 
 Measures: the event-based objective against the literal per-sample oracle
-(Algorithm 2, copied from tests/unit/test_objective.py), µs per J evaluation,
+(Algorithm 2, tests/oracle.py), µs per J evaluation,
 the full GSA grid of each pair, and BO with 30 iterations — the latter with the
 process's default BLAS threads and with BLAS limited to one thread (GP fits on
 ≤ 30 points gain nothing from threads and lose a lot on a busy 2-core machine).
@@ -14,44 +14,23 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
+from pathlib import Path
 
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from exotune.core.fsm import replay
 from exotune.core.pipeline import ProcessedTrial, process_trial
 from exotune.core.sim import simulate_cohort
-from exotune.core.tuning import ALPHA, C1, C2, Objective, grid_axis, grid_search, tune
-from exotune.core.types import Mode, Pair, ThresholdSet
+from exotune.core.tuning import Objective, grid_axis, grid_search, tune
+from exotune.core.types import Pair, ThresholdSet
 
-WALK = Mode.WALK.code
+# the oracle lives with the tests, as the issue asks
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from oracle import oracle_j  # noqa: E402
+
 N_EVAL = 2000  # J evaluations per timing of the event-based objective
-
-
-def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet) -> float:
-    """Algorithm 2 literally: loop over every sample of every trial (the tests' oracle)."""
-    go, back = pair.transitions
-    class1 = go.target.code
-    j = 0.0
-    for processed in trials:
-        fsm = replay(processed.events, thresholds).mode_per_sample()
-        gt = processed.trial.mode
-        assert gt is not None
-        happened_before = False
-        for k in range(len(gt)):
-            if gt[k] == class1 and fsm[k] != class1:
-                j += C1
-            if happened_before and gt[k] == WALK and fsm[k] != WALK:
-                j += C2
-            if gt[k] == class1:
-                happened_before = True
-    a, b = thresholds[go], thresholds[back]
-    if pair is Pair.STAIR_ASCENT and (a > 55 or b > 55):
-        j += ALPHA / 2 * ((a - 55) ** 2 + (b - 55) ** 2)
-    if pair is Pair.STAIR_DESCENT and (a < 5 or b < 5):
-        j += ALPHA / 2 * ((a - 5) ** 2 + (b - 5) ** 2)
-    return j
 
 
 def best_of(fn: Callable[[], object], repeats: int) -> float:

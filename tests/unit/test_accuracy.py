@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from exotune.core.accuracy import AccuracyConfig, match_transitions, pool, report_dict
-from exotune.core.events import EventStream
+from exotune.core.events import EventKind
 from exotune.core.fsm import Timeline
 from exotune.core.trial import Trial
 from exotune.core.types import Mode, Transition
+from factories import event_stream, no_events
 
 FS = 100.0
 N = 2000  # 20 s
@@ -32,15 +33,7 @@ def timeline(switches: list[tuple[float, Mode]]) -> Timeline:
     return Timeline(np.asarray(idx, dtype=np.int64), np.asarray(modes, dtype=np.int8), N)
 
 
-NO_EVENTS = EventStream(
-    index=np.zeros(0, dtype=np.int64),
-    time_s=np.zeros(0),
-    kind=np.zeros(0, dtype=np.int8),
-    value=np.zeros(0),
-    angle_deg=np.zeros(0),
-    n_samples=N,
-    grf_reference=1.0,
-)
+NO_EVENTS = no_events(N)
 CFG = AccuracyConfig(early_s=1.0, window_s=1.2)
 
 
@@ -134,15 +127,8 @@ def test_pooled_report_and_json_shape() -> None:
 
 def test_window_defaults_to_median_heel_strike_interval() -> None:
     hs_times = np.arange(1.0, 10.0, 1.1)
-    ev = EventStream(
-        index=np.round(hs_times * FS).astype(np.int64),
-        time_s=hs_times,
-        kind=np.ones(len(hs_times), dtype=np.int8),
-        value=np.full(len(hs_times), 2.0),
-        angle_deg=np.zeros(len(hs_times)),
-        n_samples=N,
-        grf_reference=1.0,
-    )
+    index = np.round(hs_times * FS).astype(np.int64)
+    ev = event_stream(index, EventKind.HS, 2.0, n_samples=N, time_s=hs_times)
     trial = trial_with_gt([(5.0, Mode.SIT)])
     acc = match_transitions(trial, ev, timeline([(6.05, Mode.SIT)]), AccuracyConfig())
     assert acc.window_s == pytest.approx(1.1)

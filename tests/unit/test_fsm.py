@@ -10,6 +10,7 @@ import pytest
 from exotune.core.events import EventKind, EventStream
 from exotune.core.fsm import replay
 from exotune.core.types import MODES, Mode, ThresholdSet, Transition
+from factories import event_stream
 
 TH = ThresholdSet.default("ewalk")
 
@@ -25,16 +26,10 @@ EXPECTED = {
 
 
 def stream(kinds: list[EventKind], values: list[float]) -> EventStream:
+    """One event every 10 samples from sample 10, in a trial 20 samples longer."""
     n = len(kinds)
-    return EventStream(
-        index=np.arange(1, n + 1, dtype=np.int64) * 10,
-        time_s=np.arange(1, n + 1, dtype=np.float64) / 10,
-        kind=np.asarray([int(k) for k in kinds], dtype=np.int8),
-        value=np.asarray(values, dtype=np.float64),
-        angle_deg=np.zeros(n),
-        n_samples=10 * n + 20,
-        grf_reference=1.0,
-    )
+    index = np.arange(1, n + 1, dtype=np.int64) * 10
+    return event_stream(index, kinds, values, n_samples=10 * n + 20)
 
 
 @pytest.mark.parametrize(
@@ -93,14 +88,6 @@ def test_round_trip_sequence_and_per_sample_expansion() -> None:
 
 
 def test_two_switches_on_one_sample_keep_the_last() -> None:
-    ev = EventStream(
-        index=np.asarray([5, 5], dtype=np.int64),
-        time_s=np.asarray([0.05, 0.05]),
-        kind=np.asarray([EventKind.MHF, EventKind.HS], dtype=np.int8),
-        value=np.asarray([60.0, 20.0]),
-        angle_deg=np.zeros(2),
-        n_samples=10,
-        grf_reference=1.0,
-    )
+    ev = event_stream([5, 5], [EventKind.MHF, EventKind.HS], [60.0, 20.0], n_samples=10)
     # MHF 60 → stair ascent, then the HS rule of stair ascent does not exist: one switch.
     assert [(k, b) for k, _, b in replay(ev, TH).switches()] == [(5, Mode.STAIR_ASCENT)]

@@ -7,9 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from exotune.core.events import EventKind, EventStream
+from exotune.core.events import EventKind
 from exotune.core.pipeline import ProcessedTrial
-from exotune.core.trial import Trial
 from exotune.core.tuning import (
     BoProgress,
     IcfSummary,
@@ -22,6 +21,7 @@ from exotune.core.tuning import (
     tune,
 )
 from exotune.core.types import Mode, Pair, ThresholdSet, Transition
+from factories import processed
 
 BASE = ThresholdSet.default("ewalk")
 W, SD = Mode.WALK.code, Mode.STAIR_DESCENT.code
@@ -64,25 +64,9 @@ def descent_trials() -> list[ProcessedTrial]:
     out = []
     for k, (go, back) in enumerate([(6.0, 4.0), (8.0, 2.0)]):
         labels = [W] * 200 + [SD] * 200 + [W] * 200
-        n = len(labels)
-        idx = np.asarray([100, 210, 300, 410, 500], dtype=np.int64)
-        events = EventStream(
-            index=idx,
-            time_s=idx / 100.0,
-            kind=np.full(len(idx), int(EventKind.HS), dtype=np.int8),
-            value=np.asarray([3.0 + k, go, 14.0, back, 3.5]),
-            angle_deg=np.zeros(len(idx)),
-            n_samples=n,
-            grf_reference=1.0,
-        )
-        trial = Trial(
-            time_s=np.arange(n) / 100.0,
-            thigh_angle_deg=np.zeros(n),
-            grf=np.zeros(n),
-            mode=np.asarray(labels, dtype=np.int8),
-            name=f"trial-{k + 1}",
-        )
-        out.append(ProcessedTrial(trial, events))
+        idx = [100, 210, 300, 410, 500]
+        value = [3.0 + k, go, 14.0, back, 3.5]
+        out.append(processed(labels, idx, EventKind.HS, value, name=f"trial-{k + 1}"))
     return out
 
 
@@ -149,19 +133,8 @@ def test_tune_gsa_result() -> None:
 
 
 def labelled(name: str, labels: list[int]) -> ProcessedTrial:
-    n = len(labels)
-    events = EventStream(
-        index=np.zeros(0, dtype=np.int64),
-        time_s=np.zeros(0),
-        kind=np.zeros(0, dtype=np.int8),
-        value=np.zeros(0),
-        angle_deg=np.zeros(0),
-        n_samples=n,
-        grf_reference=1.0,
-    )
-    mode = np.asarray(labels, dtype=np.int8)
-    trial = Trial(np.arange(n) / 100.0, np.zeros(n), np.zeros(n), mode=mode, name=name)
-    return ProcessedTrial(trial, events)
+    """A trial with ground truth ``labels`` and no events."""
+    return processed(labels, name=name)
 
 
 ONE_DESCENT = [W] * 50 + [SD] * 50 + [W] * 50

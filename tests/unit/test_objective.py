@@ -9,67 +9,27 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from exotune.core.events import EventKind, EventStream
-from exotune.core.fsm import replay
+from exotune.core.events import EventKind
 from exotune.core.pipeline import ProcessedTrial, process_trial
 from exotune.core.sim import simulate_cohort
-from exotune.core.trial import Trial
 from exotune.core.tuning import ALPHA, C1, C2, Objective, TuningError, regularization
 from exotune.core.types import UNLABELLED, Mode, Pair, ThresholdSet
+from factories import processed
+from oracle import oracle_j
 
 BASE = ThresholdSet.default("ewalk")
 W, S, SA, SD = (m.code for m in (Mode.WALK, Mode.SIT, Mode.STAIR_ASCENT, Mode.STAIR_DESCENT))
-
-
-def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet) -> float:
-    """Algorithm 2 literally: loop over every sample of every trial."""
-    go, back = pair.transitions
-    class1 = go.target.code
-    j = 0.0
-    for processed in trials:
-        fsm = replay(processed.events, thresholds).mode_per_sample()
-        gt = processed.trial.mode
-        assert gt is not None
-        happened_before = False
-        for k in range(len(gt)):
-            if gt[k] == class1 and fsm[k] != class1:
-                j += C1
-            if happened_before and gt[k] == W and fsm[k] != W:
-                j += C2
-            if gt[k] == class1:
-                happened_before = True
-    a, b = thresholds[go], thresholds[back]
-    if pair is Pair.STAIR_ASCENT and (a > 55 or b > 55):
-        j += ALPHA / 2 * ((a - 55) ** 2 + (b - 55) ** 2)
-    if pair is Pair.STAIR_DESCENT and (a < 5 or b < 5):
-        j += ALPHA / 2 * ((a - 5) ** 2 + (b - 5) ** 2)
-    return j
 
 
 def make_trial(
     events: Sequence[tuple[int, int, float]], labels: Sequence[int], name: str = "t"
 ) -> ProcessedTrial:
     """A processed trial from (index, kind, value) events and a per-sample GT list."""
-    n = len(labels)
     ordered = sorted(events, key=lambda e: e[0])
-    index = np.asarray([e[0] for e in ordered], dtype=np.int64)
-    stream = EventStream(
-        index=index,
-        time_s=index / 100.0,
-        kind=np.asarray([e[1] for e in ordered], dtype=np.int8),
-        value=np.asarray([e[2] for e in ordered], dtype=np.float64),
-        angle_deg=np.zeros(len(ordered)),
-        n_samples=n,
-        grf_reference=1.0,
-    )
-    trial = Trial(
-        time_s=np.arange(n) / 100.0,
-        thigh_angle_deg=np.zeros(n),
-        grf=np.zeros(n),
-        mode=np.asarray(labels, dtype=np.int8),
-        name=name,
-    )
-    return ProcessedTrial(trial, stream)
+    index = [e[0] for e in ordered]
+    kind = [e[1] for e in ordered]
+    value = [e[2] for e in ordered]
+    return processed(labels, index, kind, value, name=name)
 
 
 # Values on a coarse grid so that event values often equal thresholds (strict comparisons).

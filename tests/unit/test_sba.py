@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from exotune.core.events import EventKind, EventStream
+from exotune.core.events import EventKind
 from exotune.core.pipeline import ProcessedTrial
-from exotune.core.trial import Trial
 from exotune.core.tuning import (
     IcfSummary,
     PopulationStats,
@@ -20,6 +19,7 @@ from exotune.core.tuning import (
     tune,
 )
 from exotune.core.types import EXO_MODELS, TRANSITIONS, Mode, Pair, ThresholdSet, Transition
+from factories import processed
 
 BASE = ThresholdSet.default("ewalk")
 W, SD = Mode.WALK.code, Mode.STAIR_DESCENT.code
@@ -82,30 +82,12 @@ def descent_trial(go_values: list[float], back_values: list[float]) -> Processed
     for _ in range(n_cycles):
         labels += [W] * 200 + [SD] * 200
     labels += [W] * 200
-    n = len(labels)
     index, value = [], []
     for k in range(n_cycles):
         start = 400 * k
         index += [start + 100, start + 210, start + 300, start + 410]
         value += [3.0, go_values[k], 15.0, back_values[k]]
-    idx = np.asarray(index, dtype=np.int64)
-    events = EventStream(
-        index=idx,
-        time_s=idx / 100.0,
-        kind=np.full(len(idx), int(EventKind.HS), dtype=np.int8),
-        value=np.asarray(value),
-        angle_deg=np.zeros(len(idx)),
-        n_samples=n,
-        grf_reference=1.0,
-    )
-    trial = Trial(
-        time_s=np.arange(n) / 100.0,
-        thigh_angle_deg=np.zeros(n),
-        grf=np.zeros(n),
-        mode=np.asarray(labels, dtype=np.int8),
-        name="descent.csv",
-    )
-    return ProcessedTrial(trial, events)
+    return processed(labels, index, EventKind.HS, value, name="descent.csv")
 
 
 POPULATION = PopulationStats(

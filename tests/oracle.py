@@ -1,0 +1,44 @@
+"""The literal per-sample oracle of the objective J, shared by the tests and the benchmark."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from exotune.core.fsm import replay
+from exotune.core.pipeline import ProcessedTrial
+from exotune.core.tuning import ALPHA, C1, C2
+from exotune.core.types import Mode, Pair, ThresholdSet
+
+WALK = Mode.WALK.code
+
+
+def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet) -> float:
+    """J of Algorithm 2, literally: loop over every sample of every trial.
+
+    Each sample labelled class 1 (the target of the pair's first transition) that the
+    replayed FSM does not call class 1 costs C1; each sample labelled walk that the FSM
+    does not call walk costs C2, once a class-1 sample has occurred in that trial.
+    Unlabelled samples cost nothing.  The stair pairs' regularization term is added once.
+    The event-based ``Objective`` must agree with this to rounding.
+    """
+    go, back = pair.transitions
+    class1 = go.target.code
+    j = 0.0
+    for processed in trials:
+        fsm = replay(processed.events, thresholds).mode_per_sample()
+        gt = processed.trial.mode
+        assert gt is not None
+        happened_before = False
+        for k in range(len(gt)):
+            if gt[k] == class1 and fsm[k] != class1:
+                j += C1
+            if happened_before and gt[k] == WALK and fsm[k] != WALK:
+                j += C2
+            if gt[k] == class1:
+                happened_before = True
+    a, b = thresholds[go], thresholds[back]
+    if pair is Pair.STAIR_ASCENT and (a > 55 or b > 55):
+        j += ALPHA / 2 * ((a - 55) ** 2 + (b - 55) ** 2)
+    if pair is Pair.STAIR_DESCENT and (a < 5 or b < 5):
+        j += ALPHA / 2 * ((a - 5) ** 2 + (b - 5) ** 2)
+    return j
