@@ -14,8 +14,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import cli_output as out
@@ -26,6 +28,7 @@ from .core.pipeline import evaluate, icf_observations, process_trial
 from .core.sim import simulate_cohort
 from .core.training import IcfSamples, TrainingError, train_population
 from .core.trial import Trial
+from .core.trialio import THIGH_ANGLE_RANGE_DEG
 from .core.types import EXO_MODELS, MODE_CODES, TRANSITIONS, Mode, Pair, ThresholdSet
 
 app = typer.Typer(
@@ -59,13 +62,12 @@ def user_errors() -> Iterator[None]:
     try:
         yield
     except (trialio.TrialFormatError, TrainingError, MappingError, UsageError, ValueError) as exc:
-        stderr.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        stderr.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except OSError as exc:
         where = f": {exc.filename}" if exc.filename else ""
-        stderr.print(
-            f"[bold red]error:[/] {exc.strerror or exc}{where}", highlight=False, soft_wrap=True
-        )
+        message = escape(f"{exc.strerror or exc}{where}")
+        stderr.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
 
 
@@ -103,6 +105,11 @@ def load_thresholds(path: Path | None, exo: str) -> ThresholdSet:
         thresholds = ThresholdSet.from_json(path.read_text(encoding="utf-8"))
     except ValueError as exc:
         raise UsageError(f"{path}: {exc}") from None
+    if thresholds.exo_model != exo:
+        raise UsageError(
+            f"{path} holds thresholds for {thresholds.exo_model!r} but --exo is {exo!r}; "
+            f"pass --exo {thresholds.exo_model}"
+        )
     return thresholds.validate()
 
 
@@ -274,10 +281,16 @@ def tune_cmd(
         pairs = list(Pair) if pair.strip().lower() == "all" else [_parse_pair(pair)]
         if not files and not train_files:
             raise UsageError("give the subject's trial files, or --train (and --eval) files")
-        trials = read_trials(files or [], json_mode) if files else []
-        train = read_trials(train_files, json_mode) if train_files else None
-        evals = read_trials(eval_files, json_mode) if eval_files else None
-        require_labels([*trials, *(train or []), *(evals or [])])
+        # Read every file once, so a file named twice is one trial (the engine refuses a
+        # trial that is both a training and an evaluation trial).
+        paths = {
+            p.resolve(): p for p in [*(files or []), *(train_files or []), *(eval_files or [])]
+        }
+        loaded = dict(zip(paths, read_trials(list(paths.values()), json_mode), strict=True))
+        trials = [loaded[p.resolve()] for p in dict.fromkeys(files or [])]
+        train = [loaded[p.resolve()] for p in train_files] if train_files else None
+        evals = [loaded[p.resolve()] for p in eval_files] if eval_files else None
+        require_labels(list(loaded.values()))
         results = []
         for p in pairs:
             with progress(json_mode) as bar:
@@ -293,7 +306,7 @@ def tune_cmd(
                         result = tune(
                             method,
                             p,
-                            trials or [*(train or []), *(evals or [])],
+                            trials or list(loaded.values()),
                             thresholds,
                             train=train,
                             eval=evals,
@@ -401,29 +414,54 @@ def map_apply(
     with user_errors():
         weights = _weights(weights_file, preset)
         trials = read_trials(files, json_mode)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        written = []
+        targets = _mapped_paths(files, out_dir)
+        mapped_trials = []
         for path, trial in zip(files, trials, strict=True):
             mapped = apply_mapping(trial.thigh_angle_deg, trial.sample_rate_hz, weights)
+            low, high = THIGH_ANGLE_RANGE_DEG
+            if not np.all(np.isfinite(mapped)) or mapped.min() < low or mapped.max() > high:
+                raise UsageError(
+                    f"{path}: the mapped thigh angle reaches {mapped.min():.1f}…{mapped.max():.1f}"
+                    f" deg, outside [{low:g}, {high:g}]; these weights do not fit this trial "
+                    "(nothing was written)"
+                )
             meta = dict(trial.metadata) | {"mapping": weights.source}
-            new = Trial(
-                trial.time_s,
-                mapped,
-                trial.grf,
-                mode=trial.mode,
-                thigh_velocity_deg_s=None,
-                fsm_mode=trial.fsm_mode,
-                metadata=meta,
-                name=str(out_dir / path.name),
+            mapped_trials.append(
+                Trial(
+                    trial.time_s,
+                    mapped,
+                    trial.grf,
+                    mode=trial.mode,
+                    thigh_velocity_deg_s=None,
+                    fsm_mode=trial.fsm_mode,
+                    metadata=meta,
+                )
             )
-            trialio.write_trial(new, out_dir / path.name)
-            written.append(str(out_dir / path.name))
+        written = []
+        for target, new in zip(targets, mapped_trials, strict=True):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            trialio.write_trial(new, target)
+            written.append(str(target))
     if json_mode:
         emit_json({"weights": weights.to_dict(), "files": written})
     else:
         stdout.print(
             f"wrote {len(written)} mapped trial(s) to {out_dir} (weights: {weights.source})"
         )
+
+
+def _mapped_paths(files: Sequence[Path], out_dir: Path) -> list[Path]:
+    """Output path per input: DIR/name, or DIR/<folder>/name when names clash; never an input."""
+    targets = [out_dir / p.name for p in files]
+    if len(set(targets)) < len(targets):
+        targets = [out_dir / p.parent.name / p.name for p in files]
+    if len(set(targets)) < len(targets):
+        raise UsageError("several input trials would be written to the same output file")
+    inputs = {p.resolve() for p in files}
+    clash = [t for t in targets if t.resolve() in inputs]
+    if clash:
+        raise UsageError(f"refusing to overwrite the input trial {clash[0]}; choose another --out")
+    return targets
 
 
 def _weights(weights_file: Path | None, preset: str | None) -> MappingWeights:

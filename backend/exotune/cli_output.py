@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from .core.accuracy import AccuracyReport, Counts
@@ -162,9 +163,9 @@ def print_training(console: Console, result: Any) -> None:
             comp.add_row(fam, *cells)
         console.print(comp)
     for key, reason in data["untrained"].items():
-        console.print(f"[yellow]{key} not trained:[/] {reason}")
+        console.print(f"[yellow]{key} not trained:[/] {escape(reason)}")
     for warning in data["warnings"]:
-        console.print(f"[yellow]warning:[/] {warning}")
+        console.print(f"[yellow]warning:[/] {escape(warning)}")
 
 
 def print_mapping_fit(console: Console, fit: Any, n_cycles: int, out_file: Path) -> None:
@@ -210,6 +211,6 @@ def print_tuning(
             )
         console.print(table)
         for note in result.notes:
-            console.print(f"[yellow]note:[/] {note}")
+            console.print(f"[yellow]note:[/] {escape(note)}")
     if out_file is not None:
         console.print(f"tuned threshold set written to {out_file}")

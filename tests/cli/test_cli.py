@@ -164,8 +164,12 @@ def bad_file(tmp_path: Path, cohort: Path, edit: str) -> Path:
         cols = src[header + 5].split(",")
         cols[1] = "nan"
         src[header + 5] = ",".join(cols)
-    elif edit == "missing_column":
-        src[header] = src[header].replace("grf", "force")
+    elif edit == "missing_column":  # drop the grf column entirely
+        cols = src[header].split(",")
+        drop = cols.index("grf")
+        src[header:] = [
+            ",".join(c for i, c in enumerate(line.split(",")) if i != drop) for line in src[header:]
+        ]
     elif edit == "inf":
         cols = src[header].split(",")
         row = src[header + 6].split(",")
@@ -202,7 +206,7 @@ def bad_file(tmp_path: Path, cohort: Path, edit: str) -> Path:
         ("inf", ["line", "grf"]),
         ("duplicated_time", ["line", "time_s"]),
         ("irregular", ["line", "time_s"]),
-        ("missing_column", ["grf"]),
+        ("missing_column", ["missing", "grf"]),
         ("time_backwards", ["line", "time_s"]),
         ("unknown_mode", ["line", "mode", "running"]),
         ("angle_range", ["line", "thigh_angle_deg", "200"]),
@@ -415,3 +419,71 @@ def test_tune_without_transitions_of_the_pair(descent_outlier: list[Path], tmp_p
     code, _, stderr = run("tune", "--pair", "SD")
     assert code == 2
     assert "give the subject's trial files" in stderr
+
+
+def test_tune_reads_a_file_named_twice_once_and_refuses_train_eval_overlap(
+    descent_outlier: list[Path],
+) -> None:
+    train = [x for f in descent_outlier[:2] for x in ("--train", str(f))]
+    code, stdout, stderr = run(
+        "tune", *descent_outlier, *train, "--method", "gsa", "--pair", "SD", "--json"
+    )
+    assert code == 0, stderr
+    assert json.loads(stdout)["after"]["transitions"]["W-SD"]["total"] == 3  # trials 3-5 only
+    both = ["--train", str(descent_outlier[0]), "--eval", str(descent_outlier[0])]
+    code, _, stderr = run("tune", *both, "--method", "gsa", "--pair", "SD")
+    assert code == 2
+    assert "both a training and an evaluation trial" in stderr
+
+
+def test_tune_sba_does_not_compound_on_rerun(descent_outlier: list[Path], tmp_path: Path) -> None:
+    first, second = tmp_path / "1.json", tmp_path / "2.json"
+    for base, out in ((None, first), (first, second)):
+        extra = [] if base is None else ["--thresholds", str(base)]
+        code, _, stderr = run(
+            "tune", *descent_outlier, "--method", "sba", "--pair", "SD", *extra, "--out", out
+        )
+        assert code == 0, stderr
+    a = ThresholdSet.from_json(first.read_text())
+    b = ThresholdSet.from_json(second.read_text())
+    assert a[Transition.W_SD] == pytest.approx(b[Transition.W_SD])  # eq. 5 scales TH_tr, not TH
+    assert a[Transition.W_SD] != ThresholdSet.default("ewalk")[Transition.W_SD]
+
+
+def test_thresholds_file_for_another_exoskeleton_is_refused(cohort: Path, tmp_path: Path) -> None:
+    path = tmp_path / "auto.json"
+    path.write_text(ThresholdSet.default("autonomyo").to_json())
+    code, _, stderr = run("evaluate", trial_files(cohort)[0], "--thresholds", path)
+    assert code == 2
+    assert "pass --exo autonomyo" in stderr
+
+
+def test_map_apply_keeps_same_named_trials_apart_and_never_overwrites_inputs(
+    cohort: Path, tmp_path: Path
+) -> None:
+    a, b = trial_files(cohort)[0], trial_files(cohort)[2]  # SIM-001/trial-01, SIM-002/trial-01
+    assert a.name == b.name
+    out = tmp_path / "mapped"
+    code, stdout, stderr = run("map", "apply", a, b, "--preset", "paper", "--out", out, "--json")
+    assert code == 0, stderr
+    assert sorted(json.loads(stdout)["files"]) == [
+        str(out / "SIM-001" / a.name),
+        str(out / "SIM-002" / b.name),
+    ]
+    before = a.read_text()
+    code, _, stderr = run("map", "apply", a, "--preset", "paper", "--out", a.parent)
+    assert code == 2
+    assert "refusing to overwrite" in stderr
+    assert a.read_text() == before
+
+
+def test_map_apply_refuses_weights_that_leave_the_angle_range(cohort: Path, tmp_path: Path) -> None:
+    weights = tmp_path / "w.json"
+    weights.write_text(json.dumps({"w": [300, 1, 0, 0, 0, 0, 0], "source": "bad"}))
+    out = tmp_path / "out"
+    code, _, stderr = run(
+        "map", "apply", trial_files(cohort)[0], "--weights", weights, "--out", out
+    )
+    assert code == 2
+    assert "outside [-90, 180]" in stderr
+    assert not out.exists() or not any(out.iterdir())

@@ -230,7 +230,7 @@ def test_tune_warm_starts_with_current_then_sba_and_can_be_stopped(
         own = IcfSummary.of(icf_observations(train, t).positives)
         stats[t] = IcfSummary(1.1 * own.mean, own.std, own.n)  # a population 10 % above
     population = PopulationStats("ewalk", stats, "test")
-    estimate = sba_estimate(train, PAIR, BASE, population)
+    estimate = sba_estimate(train, PAIR, population)
 
     def stop_after_three(p: BoProgress) -> bool:
         return p.iteration < 3
@@ -251,3 +251,21 @@ def test_tune_notes_why_the_sba_warm_start_was_skipped(outlier: list[ProcessedTr
     result = tune("bo", PAIR, outlier, BASE, population=empty, iterations=2)
     assert [row["source"] for row in result.trace] == ["current", "initial"]
     assert any("warm start skipped: W-SD: no population ICF statistics" in n for n in result.notes)
+
+
+def test_bo_uses_the_papers_surrogate_and_acquisition() -> None:
+    """GP with an RBF kernel plus white noise, normalized y, LCB with kappa = 1 (k = 0.5)."""
+    from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+
+    from exotune.core.tuning import BayesianOptimizer, BoConfig
+
+    bo = BayesianOptimizer(BoConfig(PAIR))
+    opt = bo._opt  # the skopt Optimizer in ask/tell form
+    assert opt.acq_func == "LCB"
+    assert opt.acq_func_kwargs["kappa"] == 1.0
+    gp = opt.base_estimator_
+    assert gp.normalize_y is True
+    parts = [gp.kernel.k1.k2, gp.kernel.k2]
+    assert isinstance(parts[0], RBF)
+    assert isinstance(parts[1], WhiteKernel)
+    assert BoConfig(PAIR).iterations == 30

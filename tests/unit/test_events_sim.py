@@ -182,3 +182,40 @@ def test_events_are_time_ordered_and_causal(seed: int) -> None:
     keep = ev_full.index < cut
     assert np.array_equal(ev_full.index[keep], ev_head.index)
     assert np.array_equal(ev_full.kind[keep], ev_head.kind)
+
+
+@pytest.mark.parametrize("with_velocity", [False, True])
+@pytest.mark.parametrize(("exo", "seed", "rate"), [("ewalk", 2, 100.0), ("autonomyo", 3, 200.0)])
+def test_online_detector_emits_the_batch_events_one_by_one(
+    exo: str, seed: int, rate: float, with_velocity: bool
+) -> None:
+    from exotune.core.events import OnlineDetector
+    from exotune.core.signals import thigh_velocity
+
+    sim = simulated(exo, seed, rate)
+    t = sim.trial
+    th = ThresholdSet.default(exo)
+    if with_velocity:  # a device that sends its own velocity column
+        v = thigh_velocity(t.thigh_angle_deg, rate, 8.0) + 0.5
+        t = Trial(
+            t.time_s,
+            t.thigh_angle_deg,
+            t.grf,
+            mode=t.mode,
+            thigh_velocity_deg_s=v,
+            metadata=t.metadata,
+            name=t.name,
+        )
+    batch = detect_events(t, th.thr_band_deg)
+    cfg = DetectorConfig(grf_reference=batch.grf_reference)
+    online = OnlineDetector(th.thr_band_deg, cfg, rate)
+    got: list[tuple[int, int, float]] = []
+    velocity = t.thigh_velocity_deg_s
+    for k in range(len(t)):
+        v_k = None if velocity is None else float(velocity[k])
+        for kind, value in online.update(t.time_s[k], t.thigh_angle_deg[k], t.grf[k], v_k):
+            got.append((k, int(kind), value))
+    assert len(got) == len(batch) > 50
+    assert [g[0] for g in got] == batch.index.tolist()
+    assert [g[1] for g in got] == batch.kind.tolist()
+    np.testing.assert_allclose([g[2] for g in got], batch.value, rtol=0, atol=1e-9, equal_nan=True)

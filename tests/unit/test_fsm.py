@@ -91,3 +91,20 @@ def test_two_switches_on_one_sample_keep_the_last() -> None:
     ev = event_stream([5, 5], [EventKind.MHF, EventKind.HS], [60.0, 20.0], n_samples=10)
     # MHF 60 → stair ascent, then the HS rule of stair ascent does not exist: one switch.
     assert [(k, b) for k, _, b in replay(ev, TH).switches()] == [(5, Mode.STAIR_ASCENT)]
+
+
+def test_two_switches_on_one_sample_show_the_later_state() -> None:
+    # MHF 60 (walk → stair ascent) and MHF 27 on the same sample is impossible for one
+    # detector, so use HS then MHF: walk →(HS 15)→ stair descent, and stair descent has no
+    # MHF rule, so build walk →(MHF 60)→ SA →(MHF 27 same sample)→ walk: no net switch.
+    ev = event_stream([5, 5], [EventKind.MHF, EventKind.MHF], [60.0, 27.0], n_samples=10)
+    assert replay(ev, TH).switches() == []
+    ev = event_stream(
+        [5, 5, 5],
+        [EventKind.MHF, EventKind.MHF, EventKind.THR_UP],
+        [60.0, 27.0, 40.0],
+        n_samples=10,
+    )
+    tl = replay(ev, TH)
+    assert tl.switches() == [(5, Mode.WALK, Mode.SIT)]
+    assert tl.mode_per_sample().tolist() == [Mode.WALK.code] * 5 + [Mode.SIT.code] * 5

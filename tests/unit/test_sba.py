@@ -102,7 +102,7 @@ POPULATION = PopulationStats(
 
 def test_estimate_from_a_subjects_transition_cycles() -> None:
     trial = descent_trial(go_values=[7.0, 9.0], back_values=[1.0, 2.0])
-    estimate = sba_estimate([trial], Pair.STAIR_DESCENT, BASE, POPULATION)
+    estimate = sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION)
     new_go = 8.0 + np.std([7.0, 9.0], ddof=1)
     new_back = 1.5 - np.std([1.0, 2.0], ddof=1)
     assert estimate.values[0] == pytest.approx(BASE[Transition.W_SD] * new_go / 16.0)
@@ -113,21 +113,21 @@ def test_estimate_from_a_subjects_transition_cycles() -> None:
 def test_fewer_than_two_cycles_is_refused() -> None:
     trial = descent_trial(go_values=[7.0], back_values=[1.0])
     with pytest.raises(TuningError, match="1 detected transition cycle"):
-        sba_estimate([trial], Pair.STAIR_DESCENT, BASE, POPULATION)
+        sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION)
 
 
 def test_result_outside_the_search_space_is_refused_not_clipped() -> None:
     # SD-W: 9.62 · (8 − 0.7) / 2 ≈ 35 > 25.
     trial = descent_trial(go_values=[7.0, 9.0], back_values=[7.5, 8.5])
     with pytest.raises(TuningError, match=r"outside the search space \[0, 25\]"):
-        sba_estimate([trial], Pair.STAIR_DESCENT, BASE, POPULATION)
+        sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION)
 
 
 def test_missing_population_transition_is_refused() -> None:
     trial = descent_trial(go_values=[7.0, 9.0], back_values=[1.0, 2.0])
     partial = PopulationStats("ewalk", {Transition.W_SD: IcfSummary(15.0, 1.0, 100)})
     with pytest.raises(TuningError, match="SD-W: no population ICF statistics"):
-        sba_estimate([trial], Pair.STAIR_DESCENT, BASE, partial)
+        sba_estimate([trial], Pair.STAIR_DESCENT, partial)
 
 
 def test_tune_sba_changes_only_the_pair_and_evaluates_nothing() -> None:

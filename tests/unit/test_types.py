@@ -116,3 +116,39 @@ def test_unknown_detector_setting_is_refused() -> None:
 def test_detector_config_checks_hysteresis_order() -> None:
     with pytest.raises(ValueError, match="hs_release_fraction"):
         DetectorConfig(hs_threshold_fraction=0.1, hs_release_fraction=0.2)
+
+
+@pytest.mark.parametrize(
+    ("detector", "message"),
+    [
+        ({"grf_reference": 0}, "grf_reference must be positive"),
+        ({"grf_reference": -5.0}, "grf_reference must be positive"),
+        ({"hs_reference_percentile": 150}, "hs_reference_percentile"),
+        ({"thr_hysteresis_deg": -1}, "thr_hysteresis_deg must not be negative"),
+        ({"velocity_cutoff_hz": "x"}, "must be a number"),
+        ({"mhf_min_angle_deg": None}, "must be a number"),
+        ({"hs_refractory_s": "0.3"}, "must be a number"),
+        ({"mhf_requires_swing": 1}, "true or false"),
+        ({"velocity_cutoff_hz": float("nan")}, "finite"),
+    ],
+)
+def test_bad_detector_settings_are_refused(detector: dict[str, object], message: str) -> None:
+    doc = ThresholdSet.default("ewalk").to_dict()
+    doc["detector"] = detector
+    with pytest.raises(ValueError, match=message):
+        ThresholdSet.from_dict(doc)
+
+
+@pytest.mark.parametrize("band", [5, [None, 1], ["a", "b"], [1, 2, 3], [True, 70]])
+def test_bad_thr_band_is_refused(band: object) -> None:
+    doc = ThresholdSet.default("ewalk").to_dict()
+    doc["thr_band_deg"] = band
+    with pytest.raises(ValueError, match="thr_band_deg"):
+        ThresholdSet.from_dict(doc)
+
+
+def test_detector_must_be_an_object() -> None:
+    doc = ThresholdSet.default("ewalk").to_dict()
+    doc["detector"] = 5
+    with pytest.raises(ValueError, match="'detector' must be an object"):
+        ThresholdSet.from_dict(doc)

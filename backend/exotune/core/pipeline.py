@@ -47,7 +47,11 @@ class ProcessedTrial:
 
 def process_trial(trial: Trial, thresholds: ThresholdSet) -> ProcessedTrial:
     """Detect the events of a trial with the band and detector settings of ``thresholds``."""
-    return ProcessedTrial(trial, detect_events(trial, thresholds.thr_band_deg, thresholds.detector))
+    try:
+        events = detect_events(trial, thresholds.thr_band_deg, thresholds.detector)
+    except ValueError as exc:
+        raise ValueError(f"{trial.name or 'trial'}: {exc}") from None
+    return ProcessedTrial(trial, events)
 
 
 def evaluate(

@@ -229,6 +229,15 @@ class DetectorConfig:
             raise ValueError("need 0 <= mhf_velocity_band_deg_s <= mhf_max_band_deg_s")
         if self.mhf_lead_s is not None and not 0 <= self.mhf_lead_s < 0.2:
             raise ValueError("mhf_lead_s must lie in [0, 0.2) s")
+        if self.grf_reference is not None and not self.grf_reference > 0:
+            raise ValueError("grf_reference must be positive")
+        if not 0 < self.hs_reference_percentile <= 100:
+            raise ValueError("hs_reference_percentile must lie in (0, 100]")
+        for name in ("mhf_refractory_s", "hs_refractory_s", "thr_hysteresis_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must not be negative")
+        if not self.mhf_arm_velocity_deg_s > 0:
+            raise ValueError("mhf_arm_velocity_deg_s must be positive")
 
     def lead_s(self, sample_rate_hz: float) -> float:
         """Lead of the MHF detector: the velocity filter's delay plus half a sample."""
@@ -237,8 +246,6 @@ class DetectorConfig:
         from .signals import butterworth_delay_s
 
         return butterworth_delay_s(sample_rate_hz, self.velocity_cutoff_hz) + 0.5 / sample_rate_hz
-        if self.grf_reference is not None and not self.grf_reference > 0:
-            raise ValueError("grf_reference must be positive")
 
     def to_dict(self) -> dict[str, Any]:
         """Return the settings as a JSON-ready dict."""
@@ -247,12 +254,26 @@ class DetectorConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DetectorConfig:
         """Build settings from a dict, refusing unknown keys."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
+        if not isinstance(data, Mapping):
+            raise ValueError("'detector' must be an object of detector settings")
+        known = {f.name: f for f in fields(cls)}
+        unknown = set(data) - set(known)
         if unknown:
             raise ValueError(f"unknown detector settings: {sorted(unknown)}")
+        for name, value in data.items():
+            if name == "mhf_requires_swing":
+                if not isinstance(value, bool):
+                    raise ValueError(f"detector setting {name} must be true or false")
+            elif value is None and name in _OPTIONAL_DETECTOR_SETTINGS:
+                continue
+            elif isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"detector setting {name} must be a number, got {value!r}")
+            elif not math.isfinite(value):
+                raise ValueError(f"detector setting {name} must be a finite number")
         return cls(**dict(data))
 
+
+_OPTIONAL_DETECTOR_SETTINGS = frozenset({"grf_reference", "mhf_lead_s"})
 
 #: THR band per exoskeleton (paper section II-A).
 THR_BAND_DEG: dict[str, tuple[float, float]] = {
@@ -386,8 +407,12 @@ class ThresholdSet:
                 raise ValueError(f"'thr_band_deg' is required for exoskeleton model {exo_model!r}")
             band_t = THR_BAND_DEG[key]
         else:
-            if len(band) != 2:
-                raise ValueError("'thr_band_deg' must be [low, high]")
+            if (
+                not isinstance(band, list | tuple)
+                or len(band) != 2
+                or any(isinstance(b, bool) or not isinstance(b, int | float) for b in band)
+            ):
+                raise ValueError("'thr_band_deg' must be [low, high], two numbers in degrees")
             band_t = (float(band[0]), float(band[1]))
         detector = DetectorConfig.from_dict(data.get("detector") or {})
         return cls(exo_model=key, values=tuple(values), thr_band_deg=band_t, detector=detector)  # type: ignore[arg-type]

@@ -95,6 +95,10 @@ class BayesianOptimizer:
         bo = cls(state.config, state.warm_start)
         for obs in state.history:
             bo._check_point(bo.config.pair, obs.x)
+            if not math.isfinite(obs.y):
+                raise TuningError(
+                    f"stored BO observation {obs.x} has J = {obs.y!r}; J must be a finite number"
+                )
             bo._record(obs.x, obs.y, obs.source)
         return bo
 

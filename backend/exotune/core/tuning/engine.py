@@ -143,7 +143,7 @@ def tune(
     trace: list[dict[str, Any]] = []
     if method == "sba":
         stats = population or population_stats(base_thresholds.exo_model)
-        best = sba_estimate(train_set, pair, base_thresholds, stats).values
+        best = sba_estimate(train_set, pair, stats).values
         evaluations, best_j = 0, objective(best)  # J reported, not searched
     elif method == "gsa":
         grid = grid_search(
@@ -182,6 +182,11 @@ def tune(
     )
 
 
+def _key(p: ProcessedTrial) -> str | int:
+    """Identity of a trial: its name (file path or id) when it has one, else the object."""
+    return p.trial.name or id(p.trial)
+
+
 def _select_trials(
     trials: Sequence[TrialLike],
     train: Sequence[TrialLike] | None,
@@ -216,6 +221,13 @@ def _select_trials(
             train_set = rest
         elif evaluation is None:
             eval_set = rest
+    in_both = {_key(p) for p in train_set} & {_key(p) for p in eval_set}
+    if in_both:
+        names = ", ".join(sorted(str(k) for k in in_both))
+        raise TuningError(
+            f"a trial cannot be both a training and an evaluation trial: {names}; "
+            "evaluating on training data would overstate the accuracy"
+        )
     if not train_set:
         raise TuningError("the training set is empty; give at least one labelled trial to tune on")
     _require_labelled(train_set, "training")
@@ -249,7 +261,7 @@ def warm_start_points(
     warm: list[tuple[Point, str]] = [(current, "current")]
     try:
         stats = population or population_stats(base.exo_model)
-        estimate = sba_estimate(train, pair, base, stats).values
+        estimate = sba_estimate(train, pair, stats).values
     except TuningError as exc:
         notes.append(f"statistics-based warm start skipped: {exc}")
         return warm

@@ -129,11 +129,11 @@ class HumanInTheLoop:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> HumanInTheLoop:
         """Rebuild a session stored with ``to_dict`` (replays every observation)."""
-        if data.get("kind") != _KIND:
+        if not isinstance(data, Mapping) or data.get("kind") != _KIND:
             raise TuningError("this is not a stored human-in-the-loop tuning session")
         try:
             base = ThresholdSet.from_dict(data["base"])
-        except (KeyError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise TuningError(f"stored session has no valid base thresholds: {exc}") from None
         state = BoState.from_dict(data.get("state", {}))
         session = cls(base, BayesianOptimizer.from_state(state))

@@ -66,6 +66,19 @@ class PopulationStats:
     exo_model: str
     stats: Mapping[Transition, IcfSummary]
     provenance: str = ""
+    thresholds: Mapping[Transition, float] | None = None
+
+    def training_threshold(self, transition: Transition) -> float:
+        """``TH_tr`` of eq. 5: the threshold trained on this population (default: Table I)."""
+        if self.thresholds is not None and transition in self.thresholds:
+            return float(self.thresholds[transition])
+        try:
+            return ThresholdSet.default(self.exo_model)[transition]
+        except ValueError:
+            raise TuningError(
+                f"{transition.value}: the population statistics name no training threshold "
+                f"and {self.exo_model!r} has no Table I default"
+            ) from None
 
     @classmethod
     def from_training(
@@ -83,6 +96,11 @@ class PopulationStats:
         return {
             "exo_model": self.exo_model,
             "provenance": self.provenance,
+            "thresholds": (
+                None
+                if self.thresholds is None
+                else {t.value: float(v) for t, v in self.thresholds.items()}
+            ),
             "stats": {
                 t.value: {"mean": s.mean, "std": s.std, "n": s.n} for t, s in self.stats.items()
             },
@@ -97,7 +115,11 @@ class PopulationStats:
                 Transition(k): IcfSummary(float(v["mean"]), float(v["std"]), int(v["n"]))
                 for k, v in raw.items()
             }
-            return cls(str(data["exo_model"]), stats, str(data.get("provenance", "")))
+            raw_th = data.get("thresholds")
+            thresholds = (
+                None if raw_th is None else {Transition(k): float(v) for k, v in raw_th.items()}
+            )
+            return cls(str(data["exo_model"]), stats, str(data.get("provenance", "")), thresholds)
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed population ICF statistics: {exc}") from None
 
@@ -158,10 +180,9 @@ class SbaEstimate:
 def sba_estimate(
     trials: Sequence[ProcessedTrial],
     pair: Pair,
-    base: ThresholdSet,
     population: PopulationStats,
 ) -> SbaEstimate:
-    """Scale the pair's base thresholds with eq. 5 from the subject's labelled trials.
+    """Scale the population's trained thresholds with eq. 5 from the subject's labelled trials.
 
     Parameters
     ----------
@@ -169,10 +190,14 @@ def sba_estimate(
         The subject's labelled trials (training trials).
     pair
         The pair to tune.
-    base
-        ``TH_tr``: the thresholds the population statistics belong to.
     population
-        ``ICF_tr`` statistics per transition.
+        ``ICF_tr`` statistics per transition and the thresholds ``TH_tr`` trained on the
+        same population (:meth:`PopulationStats.training_threshold`).
+
+    Notes
+    -----
+    ``TH_tr`` is the population's threshold, never the subject's current one: scaling the
+    current set would compound on every re-run (10.37 → 4.42 → 1.88 for W-SD in a review).
 
     Raises
     ------
@@ -198,7 +223,7 @@ def sba_estimate(
         if tr is None:
             raise TuningError(f"{transition.value}: no population ICF statistics")
         value = sba_threshold(
-            base[transition],
+            population.training_threshold(transition),
             new,
             tr,
             lower_bounded=transition.lower_bounded,
