@@ -182,11 +182,6 @@ def tune(
     )
 
 
-def _key(p: ProcessedTrial) -> str | int:
-    """Identity of a trial: its name (file path or id) when it has one, else the object."""
-    return p.trial.name or id(p.trial)
-
-
 def _select_trials(
     trials: Sequence[TrialLike],
     train: Sequence[TrialLike] | None,
@@ -221,9 +216,10 @@ def _select_trials(
             train_set = rest
         elif evaluation is None:
             eval_set = rest
-    in_both = {_key(p) for p in train_set} & {_key(p) for p in eval_set}
+    eval_ids = {id(p) for p in eval_set}
+    in_both = [p.trial.name or "(unnamed trial)" for p in train_set if id(p) in eval_ids]
     if in_both:
-        names = ", ".join(sorted(str(k) for k in in_both))
+        names = ", ".join(in_both)
         raise TuningError(
             f"a trial cannot be both a training and an evaluation trial: {names}; "
             "evaluating on training data would overstate the accuracy"
