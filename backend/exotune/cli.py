@@ -21,6 +21,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import cli_output as out
+from .cli_server import audit_app, users_app
 from .core import trialio
 from .core.accuracy import AccuracyReport, report_dict
 from .core.mapping import PAPER_TABLE_II, MappingError, MappingWeights, apply_mapping, fit_mapping
@@ -41,6 +42,8 @@ map_app = typer.Typer(help="Misalignment mapping (paper eqs. 1-4): fit weights, 
 app.add_typer(map_app, name="map")
 db_app = typer.Typer(help="Database schema (Alembic migrations).")
 app.add_typer(db_app, name="db")
+app.add_typer(users_app, name="users")
+app.add_typer(audit_app, name="audit")
 
 stdout = Console()
 stderr = Console(stderr=True)

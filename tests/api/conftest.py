@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import uuid
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
@@ -16,6 +16,8 @@ from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
 from exotune.server.settings import Settings
+
+from .helpers import Api, serving
 
 POSTGRES_ADMIN_URL = os.environ.get(
     "EXOTUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
@@ -67,3 +69,16 @@ def settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
         conn.execute(text("CREATE SCHEMA public"))
     engine.dispose()
     return Settings(data_dir=tmp_path / "data", database_url=url)
+
+
+@pytest.fixture
+def anyio_backend() -> str:
+    """Run async tests on asyncio only."""
+    return "asyncio"
+
+
+@pytest.fixture
+async def api(settings: Settings) -> AsyncIterator[Api]:
+    """The app on this test's database, with an httpx client."""
+    async with serving(settings) as running:
+        yield running

@@ -5,14 +5,21 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
 from .. import __version__
+from .api import API_PREFIX
+from .api import audit as audit_api
+from .api import auth as auth_api
+from .api import devices as devices_api
+from .api import subjects as subjects_api
+from .api import users as users_api
 from .db.engine import make_engine, session_factory
 from .db.migrate import current_revision, head_revision, upgrade
-from .errors import AppError
+from .handlers import install_error_handlers
+from .middleware import BodyLimitMiddleware
 from .settings import Settings
 
 
@@ -43,9 +50,16 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
 
-    @app.exception_handler(AppError)
-    async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
-        return JSONResponse({"detail": exc.message}, status_code=exc.status_code)
+    install_error_handlers(app)
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    for router in (
+        auth_api.router,
+        users_api.router,
+        subjects_api.router,
+        devices_api.router,
+        audit_api.router,
+    ):
+        app.include_router(router, prefix=API_PREFIX)
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:

@@ -24,6 +24,23 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
     max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
+    session_ttl_s: int = Field(
+        default=12 * 3600, ge=60, description="Lifetime of a browser session (cookie)."
+    )
+    token_ttl_s: int = Field(
+        default=24 * 3600, ge=60, description="Lifetime of a bearer token from /auth/token."
+    )
+    login_max_failures: int = Field(
+        default=5, ge=1, description="Failed logins per email within login_window_s before 429."
+    )
+    login_max_failures_per_client: int = Field(
+        default=20, ge=1, description="Failed logins per client IP within login_window_s."
+    )
+    login_window_s: int = Field(default=15 * 60, ge=1)
+    cookie_secure: bool | None = Field(
+        default=None,
+        description="Secure flag of the session cookie; default: set when the request is https.",
+    )
 
     @field_validator("database_url")
     @classmethod

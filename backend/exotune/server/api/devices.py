@@ -1,0 +1,42 @@
+"""``/devices``: admins register devices and rotate their tokens; everyone lists them."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from ..db.models import Device
+from ..deps import CurrentUser, RequireAdmin, SessionDep
+from ..schemas.devices import DeviceCreate, DeviceOut, DeviceWithToken
+from ..services import devices
+from ..services.audit import actor_of
+from . import documented
+
+router = APIRouter(prefix="/devices", tags=["devices"])
+
+
+def _with_token(device: Device, token: str) -> DeviceWithToken:
+    return DeviceWithToken.model_validate(
+        DeviceOut.model_validate(device).model_dump() | {"token": token}
+    )
+
+
+@router.post(
+    "", status_code=status.HTTP_201_CREATED, responses=documented(status_409="Serial taken.")
+)
+def create_device(body: DeviceCreate, session: SessionDep, admin: RequireAdmin) -> DeviceWithToken:
+    """Register a device and return its token (shown this once only)."""
+    device, token = devices.create_device(session, device_in=body, actor=actor_of(user=admin))
+    return _with_token(device, token)
+
+
+@router.get("")
+def list_devices(session: SessionDep, _user: CurrentUser) -> list[DeviceOut]:
+    """List devices (never their tokens)."""
+    return [DeviceOut.model_validate(d) for d in devices.list_devices(session)]
+
+
+@router.post("/{device_id}/rotate-token", responses=documented(status_404="No such device."))
+def rotate_token(device_id: int, session: SessionDep, admin: RequireAdmin) -> DeviceWithToken:
+    """Give a device a new token; the old one stops working at once."""
+    device, token = devices.rotate_token(session, device_id=device_id, actor=actor_of(user=admin))
+    return _with_token(device, token)

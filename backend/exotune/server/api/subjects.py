@@ -1,0 +1,55 @@
+"""``/subjects``: pseudonymous subjects; clinicians create and change them, everyone reads."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+
+from ..deps import CurrentUser, RequireClinician, SessionDep
+from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectUpdate
+from ..services import subjects
+from ..services.audit import actor_of
+from . import documented
+
+router = APIRouter(prefix="/subjects", tags=["subjects"])
+
+_404 = documented(status_404="No such subject.")
+_409 = documented(status_409="The code is taken by another subject.")
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, responses=_409)
+def create_subject(body: SubjectCreate, session: SessionDep, user: RequireClinician) -> SubjectOut:
+    """Create a subject."""
+    subject = subjects.create_subject(session, subject_in=body, actor=actor_of(user=user))
+    return SubjectOut.model_validate(subject)
+
+
+@router.get("")
+def list_subjects(
+    session: SessionDep,
+    _user: CurrentUser,
+    q: Annotated[str | None, Query(max_length=64, description="Part of the code.")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[SubjectOut]:
+    """List subjects by code, optionally those whose code contains ``q``."""
+    found = subjects.list_subjects(session, q=q, limit=limit, offset=offset)
+    return [SubjectOut.model_validate(s) for s in found]
+
+
+@router.get("/{subject_id}", responses=_404)
+def get_subject(subject_id: int, session: SessionDep, _user: CurrentUser) -> SubjectOut:
+    """Show one subject."""
+    return SubjectOut.model_validate(subjects.get_subject(session, subject_id=subject_id))
+
+
+@router.patch("/{subject_id}", responses=_404 | _409)
+def update_subject(
+    subject_id: int, body: SubjectUpdate, session: SessionDep, user: RequireClinician
+) -> SubjectOut:
+    """Change the fields sent of one subject."""
+    subject = subjects.update_subject(
+        session, subject_id=subject_id, changes=body, actor=actor_of(user=user)
+    )
+    return SubjectOut.model_validate(subject)

@@ -1,0 +1,34 @@
+"""``/users`` (admin): list and create accounts; responses never include password hashes."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from ..deps import RequireAdmin, SessionDep
+from ..schemas.users import UserCreate, UserOut
+from ..services import users
+from ..services.audit import actor_of
+from . import documented
+
+router = APIRouter(prefix="/users", tags=["users"])
+
+
+@router.get("")
+def list_users(session: SessionDep, _admin: RequireAdmin) -> list[UserOut]:
+    """List every account."""
+    return [UserOut.model_validate(u) for u in users.list_users(session)]
+
+
+@router.post(
+    "", status_code=status.HTTP_201_CREATED, responses=documented(status_409="Email taken.")
+)
+def create_user(body: UserCreate, session: SessionDep, admin: RequireAdmin) -> UserOut:
+    """Create an account (password at least 10 characters)."""
+    user = users.create_user(
+        session,
+        email=body.email,
+        role=body.role,
+        password=body.password,
+        actor=actor_of(user=admin),
+    )
+    return UserOut.model_validate(user)

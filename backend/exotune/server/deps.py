@@ -1,0 +1,158 @@
+"""Annotated dependencies: SessionDep, CurrentUser, RequireClinician, RequireAdmin, DeviceAuth.
+
+The session dependency is the one transaction boundary: it commits when the route
+returns and rolls back when it raises (except an ``AppError`` with ``keep_writes``,
+such as a failed login, whose record is the point). It has ``scope="function"``, so
+the commit happens before the response is sent: a failed commit is an error response,
+never a success the database does not hold.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import (
+    APIKeyCookie,
+    HTTPAuthorizationCredentials,
+    HTTPBearer,
+    OAuth2PasswordBearer,
+)
+from sqlalchemy.orm import Session
+
+from .db.models import AuthToken, Device, User
+from .errors import AppError, AuthenticationError
+from .services import auth
+from .services.devices import authenticate_device
+from .settings import Settings
+
+SESSION_COOKIE = "exotune_session"
+CSRF_COOKIE = "exotune_csrf"
+CSRF_HEADER = "X-CSRF-Token"
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+_user_bearer = OAuth2PasswordBearer(
+    tokenUrl="/api/v1/auth/token",
+    auto_error=False,
+    scheme_name="UserToken",
+    description="A user's bearer token from POST /api/v1/auth/token.",
+)
+_session_cookie = APIKeyCookie(
+    name=SESSION_COOKIE,
+    auto_error=False,
+    scheme_name="SessionCookie",
+    description=f"Browser session from POST /api/v1/auth/login; writes also need {CSRF_HEADER}.",
+)
+_device_bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="DeviceToken",
+    description="A device's bearer token from POST /api/v1/devices (admin).",
+)
+
+
+def get_settings(request: Request) -> Settings:
+    """The app's settings."""
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One database session per request: commit on success, roll back on error."""
+    session: Session = request.app.state.sessions()
+    try:
+        yield session
+    except AppError as exc:
+        if exc.keep_writes:
+            session.commit()
+        else:
+            session.rollback()
+        raise
+    except BaseException:
+        session.rollback()
+        raise
+    else:
+        session.commit()
+    finally:
+        session.close()
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+
+
+@dataclass(frozen=True)
+class Authenticated:
+    """Who is calling, and with which session or token."""
+
+    user: User
+    token: AuthToken
+
+
+def get_auth(
+    request: Request,
+    session: SessionDep,
+    bearer: Annotated[str | None, Depends(_user_bearer)],
+    cookie: Annotated[str | None, Depends(_session_cookie)],
+) -> Authenticated:
+    """Authenticate a user by bearer token, else by session cookie (+ CSRF header on writes)."""
+    if bearer:
+        token = auth.authenticate(session, token=bearer, kind="bearer")
+    elif cookie:
+        token = auth.authenticate(session, token=cookie, kind="cookie")
+        if request.method not in SAFE_METHODS:
+            auth.check_csrf(token, request.headers.get(CSRF_HEADER))
+    else:
+        raise AuthenticationError(
+            "Log in first: send a bearer token (POST /api/v1/auth/token) "
+            "or the session cookie (POST /api/v1/auth/login)."
+        )
+    return Authenticated(token.user, token)
+
+
+CurrentAuth = Annotated[Authenticated, Depends(get_auth)]
+
+
+def get_current_user(current: CurrentAuth) -> User:
+    """The logged-in user (any role)."""
+    return current.user
+
+
+CurrentUser = Annotated[User, Depends(get_current_user)]
+
+
+def require_clinician(user: CurrentUser) -> User:
+    """The logged-in user, who must be a clinician or an admin."""
+    auth.require_role(user, "clinician")
+    return user
+
+
+def require_admin(user: CurrentUser) -> User:
+    """The logged-in user, who must be an admin."""
+    auth.require_role(user, "admin")
+    return user
+
+
+RequireClinician = Annotated[User, Depends(require_clinician)]
+RequireAdmin = Annotated[User, Depends(require_admin)]
+
+
+def get_device(
+    session: SessionDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],
+) -> Device:
+    """The device whose bearer token came with the request (user tokens never match)."""
+    if credentials is None:
+        raise AuthenticationError(
+            "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
+        )
+    return authenticate_device(session, token=credentials.credentials)
+
+
+DeviceAuth = Annotated[Device, Depends(get_device)]
+
+
+def client_address(request: Request) -> str:
+    """The client's IP address (behind a reverse proxy, run uvicorn with --proxy-headers)."""
+    return request.client.host if request.client else "unknown"

@@ -1,0 +1,52 @@
+"""Subjects: pseudonymous codes, never names."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import Field, model_validator
+
+from .common import Code, ExoModel, InputModel, OutputModel
+
+_height = Field(default=None, gt=0, le=300, description="Body height in cm.")
+_weight = Field(default=None, gt=0, le=500, description="Body mass in kg.")
+_notes = Field(default=None, max_length=4000, description="Free text; no identifying data.")
+
+
+class SubjectCreate(InputModel):
+    """A new subject."""
+
+    code: Code
+    exo_model: ExoModel
+    height_cm: float | None = _height
+    weight_kg: float | None = _weight
+    notes: str | None = _notes
+
+
+class SubjectUpdate(InputModel):
+    """Changes to a subject: only the fields sent are changed; ``null`` clears an optional one."""
+
+    code: Code | None = None
+    exo_model: ExoModel | None = None
+    height_cm: float | None = _height
+    weight_kg: float | None = _weight
+    notes: str | None = _notes
+
+    @model_validator(mode="after")
+    def _required_fields_not_null(self) -> SubjectUpdate:
+        for name in ("code", "exo_model"):
+            if name in self.model_fields_set and getattr(self, name) is None:
+                raise ValueError(f"{name} cannot be null")
+        return self
+
+
+class SubjectOut(OutputModel):
+    """A subject as the API shows it."""
+
+    id: int
+    code: str
+    exo_model: str
+    height_cm: float | None
+    weight_kg: float | None
+    notes: str | None
+    created_at: datetime

@@ -1,0 +1,230 @@
+"""Append-only, hash-chained audit log: record entries, list them, verify the chain.
+
+Each entry stores ``prev_hash`` (the hash of the entry before it; 64 zeros for the
+first) and ``hash = sha256(prev_hash + canonical JSON of the entry)``. The canonical
+JSON has sorted keys, no whitespace, UTF-8 text and UTC times as
+``YYYY-MM-DDTHH:MM:SS.ffffffZ``; the entry is ``at, actor, action, entity_type,
+entity_id, before, after`` (the row id is not hashed: it is assigned by the database;
+the order of the chain is the order of ids).
+
+Concurrency: the previous hash is read inside the writing transaction, after taking
+the chain lock, so two transactions can never chain onto the same entry.
+
+* PostgreSQL: ``pg_advisory_xact_lock`` on one fixed key. Unlike ``SELECT … FOR
+  UPDATE`` on the newest row it also serializes the very first entry (an empty
+  table has no row to lock), and it is released by commit or rollback.
+* SQLite: a no-op ``UPDATE`` takes the database write lock (SQLite has one writer
+  at a time), and the lock is held until commit; the read after it sees the newest entry.
+
+The lock is held until the request's transaction ends, so services record the audit
+entry as their last step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import func, select, text
+from sqlalchemy.orm import Session
+
+from ..db.base import utcnow
+from ..db.models import AuditEvent, Device, User
+
+GENESIS_HASH = "0" * 64
+_POSTGRES_LOCK_KEY = 0x6578_6F74_756E_6501  # b"exotune" + 1: the audit chain's advisory lock
+
+# Keys that would carry secrets; record() refuses them anywhere in before/after.
+SECRET_KEYS = frozenset(
+    {
+        "password",
+        "password_hash",
+        "token",
+        "token_hash",
+        "access_token",
+        "csrf_token",
+        "csrf_token_hash",
+    }
+)
+
+
+def actor_of(*, user: User | None = None, device: Device | None = None) -> str:
+    """The actor name of an audit entry: a user's email, ``device:<serial>`` or ``system``."""
+    if user is not None:
+        return user.email
+    if device is not None:
+        return f"device:{device.serial}"
+    return "system"
+
+
+def canonical_json(value: Any) -> str:
+    """JSON with sorted keys and no whitespace: the form that is hashed."""
+    return json.dumps(
+        value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False
+    )
+
+
+def format_time(at: datetime) -> str:
+    """A UTC time as hashed: ``2026-01-31T12:00:00.000000Z``."""
+    return at.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def entry_hash(
+    prev_hash: str,
+    *,
+    at: datetime,
+    actor: str,
+    action: str,
+    entity_type: str,
+    entity_id: str | None,
+    before: Mapping[str, Any] | None,
+    after: Mapping[str, Any] | None,
+) -> str:
+    """The hash of one entry chained onto ``prev_hash``."""
+    entry = {
+        "at": format_time(at),
+        "actor": actor,
+        "action": action,
+        "entity_type": entity_type,
+        "entity_id": entity_id,
+        "before": before,
+        "after": after,
+    }
+    return hashlib.sha256((prev_hash + canonical_json(entry)).encode("utf-8")).hexdigest()
+
+
+def _refuse_secrets(value: Any, where: str) -> None:
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            if str(key).lower() in SECRET_KEYS:
+                raise ValueError(f"audit {where} must not contain {key!r}")
+            _refuse_secrets(item, where)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _refuse_secrets(item, where)
+
+
+def _lock_chain(session: Session) -> None:
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        session.execute(select(func.pg_advisory_xact_lock(_POSTGRES_LOCK_KEY)))
+    elif dialect == "sqlite":
+        session.execute(text("UPDATE audit_events SET hash = hash WHERE 1 = 0"))
+
+
+def record(
+    session: Session,
+    *,
+    actor: str,
+    action: str,
+    entity_type: str,
+    entity_id: str | int | None = None,
+    before: Mapping[str, Any] | None = None,
+    after: Mapping[str, Any] | None = None,
+) -> AuditEvent:
+    """Append one entry to the audit chain (in the caller's transaction)."""
+    _refuse_secrets(before, "before")
+    _refuse_secrets(after, "after")
+    before_json = json.loads(canonical_json(before)) if before is not None else None
+    after_json = json.loads(canonical_json(after)) if after is not None else None
+    session.flush()  # the audited change goes first; then the chain lock is taken last
+    _lock_chain(session)
+    prev_hash = session.scalar(select(AuditEvent.hash).order_by(AuditEvent.id.desc()).limit(1))
+    prev_hash = prev_hash or GENESIS_HASH
+    at = utcnow()
+    key = None if entity_id is None else str(entity_id)
+    event = AuditEvent(
+        at=at,
+        actor=actor,
+        action=action,
+        entity_type=entity_type,
+        entity_id=key,
+        before=before_json,
+        after=after_json,
+        prev_hash=prev_hash,
+        hash=entry_hash(
+            prev_hash,
+            at=at,
+            actor=actor,
+            action=action,
+            entity_type=entity_type,
+            entity_id=key,
+            before=before_json,
+            after=after_json,
+        ),
+    )
+    session.add(event)
+    session.flush()
+    return event
+
+
+def list_events(
+    session: Session,
+    *,
+    entity_type: str | None = None,
+    entity_id: str | None = None,
+    action: str | None = None,
+    limit: int = 100,
+    offset: int = 0,
+) -> list[AuditEvent]:
+    """List audit entries, newest first."""
+    query = select(AuditEvent).order_by(AuditEvent.id.desc()).limit(limit).offset(offset)
+    if entity_type is not None:
+        query = query.where(AuditEvent.entity_type == entity_type)
+    if entity_id is not None:
+        query = query.where(AuditEvent.entity_id == entity_id)
+    if action is not None:
+        query = query.where(AuditEvent.action == action)
+    return list(session.scalars(query))
+
+
+@dataclass(frozen=True)
+class ChainReport:
+    """Result of walking the chain: how many entries are intact, and the first broken one."""
+
+    entries: int
+    head_hash: str
+    broken_id: int | None = None
+    reason: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when every entry matches its hash and links to the one before it."""
+        return self.broken_id is None
+
+
+def verify_chain(session: Session) -> ChainReport:
+    """Walk the audit chain in id order and report the first entry that does not match."""
+    prev_hash, count = GENESIS_HASH, 0
+    rows = session.scalars(
+        select(AuditEvent).order_by(AuditEvent.id).execution_options(yield_per=500)
+    )
+    for event in rows:
+        if event.prev_hash != prev_hash:
+            return ChainReport(
+                count,
+                prev_hash,
+                event.id,
+                "its prev_hash is not the hash of the entry before it "
+                "(an entry was removed, reordered or rewritten)",
+            )
+        expected = entry_hash(
+            prev_hash,
+            at=event.at,
+            actor=event.actor,
+            action=event.action,
+            entity_type=event.entity_type,
+            entity_id=event.entity_id,
+            before=event.before,
+            after=event.after,
+        )
+        if expected != event.hash:
+            return ChainReport(
+                count, prev_hash, event.id, "its content does not match its hash (it was edited)"
+            )
+        prev_hash, count = event.hash, count + 1
+    return ChainReport(count, prev_hash)

@@ -1,0 +1,239 @@
+"""Logins, sessions and bearer tokens, roles, CSRF, and the failed-login rate limit.
+
+A login creates an ``AuthToken`` row: ``kind="bearer"`` for scripts (``/auth/token``)
+or ``kind="cookie"`` for browsers (``/auth/login``, with a CSRF token). Only SHA-256
+digests of both tokens are stored.
+
+Rate limit: failures are rows of ``login_failures`` (shared by every server process).
+An email is blocked after ``login_max_failures`` failures within ``login_window_s``
+counted since that user's last successful login (nothing is deleted: the rows stay as
+the trail); a client address after ``login_max_failures_per_client`` failures in the
+window, whatever the emails. A blocked attempt does not check the password.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Literal
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, joinedload
+
+from ..db.base import utcnow
+from ..db.models import ROLES, AuthToken, LoginFailure, User
+from ..errors import AuthenticationError, ForbiddenError, InvalidInputError, RateLimitedError
+from ..settings import Settings
+from . import audit
+from .security import (
+    burn_verification,
+    hash_password,
+    needs_rehash,
+    new_token,
+    same_token,
+    token_digest,
+    verify_password,
+)
+from .users import get_by_email, normalize_email
+
+TokenKind = Literal["bearer", "cookie"]
+ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}  # observer < clinician < admin
+BAD_CREDENTIALS = "Incorrect email or password."
+
+
+def has_role(user: User, minimum: str) -> bool:
+    """True when the user's role is ``minimum`` or above it."""
+    return ROLE_RANK[user.role] >= ROLE_RANK[minimum]
+
+
+def require_role(user: User, minimum: str) -> None:
+    """Refuse users below ``minimum`` with 403."""
+    if not has_role(user, minimum):
+        raise ForbiddenError(
+            f"This needs the {minimum} role or higher; you are signed in as {user.role}."
+        )
+
+
+@dataclass(frozen=True)
+class LoginResult:
+    """A successful login: the raw tokens, shown to the client once."""
+
+    user: User
+    auth_token: AuthToken
+    token: str
+    csrf_token: str | None
+    expires_at: datetime
+
+
+def _claimed(email: str) -> str:
+    """An email as typed, for the audit trail only if it looks like one (not a pasted password)."""
+    try:
+        return normalize_email(email)
+    except InvalidInputError:
+        return "anonymous"
+
+
+def _retry_after_s(times: list[datetime], limit: int, window_s: int, now: datetime) -> int | None:
+    """Seconds until fewer than ``limit`` of these failures are inside the window."""
+    if len(times) < limit:
+        return None
+    times = sorted(times)
+    release = times[len(times) - limit] + timedelta(seconds=window_s)
+    return max(1, math.ceil((release - now).total_seconds()))
+
+
+def _blocked_for_s(session: Session, *, email: str, client: str, settings: Settings) -> int | None:
+    now = utcnow()
+    since = now - timedelta(seconds=settings.login_window_s)
+    last_success = session.scalar(
+        select(func.max(AuthToken.created_at)).join(User).where(User.email == email)
+    )
+    email_since = max(since, last_success) if last_success is not None else since
+    by_email = list(
+        session.scalars(
+            select(LoginFailure.at).where(
+                LoginFailure.email == email, LoginFailure.at > email_since
+            )
+        )
+    )
+    by_client = list(
+        session.scalars(
+            select(LoginFailure.at).where(LoginFailure.client == client, LoginFailure.at > since)
+        )
+    )
+    waits = [
+        _retry_after_s(by_email, settings.login_max_failures, settings.login_window_s, now),
+        _retry_after_s(
+            by_client, settings.login_max_failures_per_client, settings.login_window_s, now
+        ),
+    ]
+    blocked = [w for w in waits if w is not None]
+    return max(blocked) if blocked else None
+
+
+def login(
+    session: Session,
+    *,
+    email: str,
+    password: str,
+    client: str,
+    kind: TokenKind,
+    settings: Settings,
+) -> LoginResult:
+    """Check an email and password and start a session (cookie) or issue a bearer token."""
+    address = email.strip().lower()[:320]
+    client = client[:64]
+    retry_after = _blocked_for_s(session, email=address, client=client, settings=settings)
+    if retry_after is not None:
+        audit.record(
+            session,
+            actor=_claimed(email),
+            action="auth.login_blocked",
+            entity_type="user",
+            after={"client": client, "kind": kind, "retry_after_s": retry_after},
+        )
+        raise RateLimitedError(
+            f"Too many failed logins; try again in {retry_after} seconds.",
+            retry_after_s=retry_after,
+            keep_writes=True,
+        )
+    user = get_by_email(session, address)
+    if user is None:
+        burn_verification(password)
+        reason = "unknown email"
+    elif not verify_password(user.password_hash, password):
+        reason = "wrong password"
+    elif not user.active:
+        reason = "inactive user"
+    else:
+        return _start(
+            session, user=user, password=password, client=client, kind=kind, settings=settings
+        )
+    session.add(LoginFailure(email=address, client=client))
+    audit.record(
+        session,
+        actor=_claimed(email),
+        action="auth.login_failed",
+        entity_type="user",
+        entity_id=None if user is None else user.id,
+        after={"client": client, "kind": kind, "reason": reason},
+    )
+    raise AuthenticationError(BAD_CREDENTIALS, keep_writes=True)
+
+
+def _start(
+    session: Session, *, user: User, password: str, client: str, kind: TokenKind, settings: Settings
+) -> LoginResult:
+    if needs_rehash(user.password_hash):
+        user.password_hash = hash_password(password)
+    token = new_token()
+    csrf_token = new_token() if kind == "cookie" else None
+    ttl_s = settings.session_ttl_s if kind == "cookie" else settings.token_ttl_s
+    now = utcnow()
+    row = AuthToken(
+        user_id=user.id,
+        token_hash=token_digest(token),
+        kind=kind,
+        csrf_token_hash=None if csrf_token is None else token_digest(csrf_token),
+        created_at=now,
+        expires_at=now + timedelta(seconds=ttl_s),
+    )
+    session.add(row)
+    session.flush()
+    audit.record(
+        session,
+        actor=user.email,
+        action="auth.login",
+        entity_type="user",
+        entity_id=user.id,
+        after={
+            "client": client,
+            "kind": kind,
+            "auth_token_id": row.id,
+            "expires_at": audit.format_time(row.expires_at),
+        },
+    )
+    return LoginResult(user, row, token, csrf_token, row.expires_at)
+
+
+def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthToken:
+    """The live session or bearer token for a presented token (its user loaded), or 401."""
+    row = session.scalar(
+        select(AuthToken)
+        .options(joinedload(AuthToken.user))
+        .where(AuthToken.token_hash == token_digest(token), AuthToken.kind == kind)
+    )
+    if row is None:
+        raise AuthenticationError("This token or session is not valid; log in again.")
+    if row.revoked_at is not None:
+        raise AuthenticationError("This session was logged out; log in again.")
+    if row.expires_at <= utcnow():
+        raise AuthenticationError("This session has expired; log in again.")
+    if not row.user.active:
+        raise AuthenticationError("This account is deactivated; ask an administrator.")
+    return row
+
+
+def check_csrf(auth_token: AuthToken, csrf_header: str | None) -> None:
+    """Refuse a cookie-authenticated write whose X-CSRF-Token header does not match (403)."""
+    if auth_token.csrf_token_hash is None:
+        return
+    if not csrf_header or not same_token(csrf_header, auth_token.csrf_token_hash):
+        raise ForbiddenError(
+            "Missing or wrong X-CSRF-Token header: a browser session must send the "
+            "csrf_token it got at login with every write."
+        )
+
+
+def logout(session: Session, *, auth_token: AuthToken, user: User) -> None:
+    """End a session or revoke a bearer token."""
+    auth_token.revoked_at = utcnow()
+    audit.record(
+        session,
+        actor=user.email,
+        action="auth.logout",
+        entity_type="user",
+        entity_id=user.id,
+        after={"kind": auth_token.kind, "auth_token_id": auth_token.id},
+    )

@@ -1,0 +1,84 @@
+"""Devices: registered by an admin; authenticated by a bearer token stored as a digest only."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from ..db.base import utcnow
+from ..db.models import Device
+from ..errors import AuthenticationError, ConflictError, NotFoundError
+from ..schemas.devices import DeviceCreate
+from . import audit
+from .security import new_token, token_digest
+
+
+def snapshot(device: Device) -> dict[str, Any]:
+    """What the audit log records of a device (never its token or digest)."""
+    return {"serial": device.serial, "exo_model": device.exo_model}
+
+
+def create_device(session: Session, *, device_in: DeviceCreate, actor: str) -> tuple[Device, str]:
+    """Register a device; return it with its token (the only time the token exists in clear)."""
+    duplicate = ConflictError(f"A device with the serial {device_in.serial!r} already exists.")
+    if session.scalar(select(Device.id).where(Device.serial == device_in.serial)) is not None:
+        raise duplicate
+    token = new_token()
+    device = Device(
+        serial=device_in.serial, exo_model=device_in.exo_model, token_hash=token_digest(token)
+    )
+    session.add(device)
+    try:
+        session.flush()
+    except IntegrityError:
+        raise duplicate from None
+    audit.record(
+        session,
+        actor=actor,
+        action="device.created",
+        entity_type="device",
+        entity_id=device.id,
+        after=snapshot(device) | {"token_issued": True},
+    )
+    return device, token
+
+
+def get_device(session: Session, *, device_id: int) -> Device:
+    """The device with this id, or 404."""
+    device = session.get(Device, device_id)
+    if device is None:
+        raise NotFoundError(f"There is no device with id {device_id}.")
+    return device
+
+
+def list_devices(session: Session) -> list[Device]:
+    """List devices by serial."""
+    return list(session.scalars(select(Device).order_by(Device.serial)))
+
+
+def rotate_token(session: Session, *, device_id: int, actor: str) -> tuple[Device, str]:
+    """Give a device a new token; the old one stops working at once."""
+    device = get_device(session, device_id=device_id)
+    token = new_token()
+    device.token_hash = token_digest(token)
+    device.token_rotated_at = utcnow()
+    audit.record(
+        session,
+        actor=actor,
+        action="device.token_rotated",
+        entity_type="device",
+        entity_id=device.id,
+        after=snapshot(device) | {"token_rotated_at": audit.format_time(device.token_rotated_at)},
+    )
+    return device, token
+
+
+def authenticate_device(session: Session, *, token: str) -> Device:
+    """The device a bearer token belongs to, or 401 (a user's token never matches)."""
+    device = session.scalar(select(Device).where(Device.token_hash == token_digest(token)))
+    if device is None:
+        raise AuthenticationError("This device token is not valid (it may have been rotated).")
+    return device

@@ -1,0 +1,46 @@
+"""Run the app in-process (lifespan included) and talk to it over httpx."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager, contextmanager
+from dataclasses import dataclass
+
+import httpx
+from fastapi import FastAPI
+from sqlalchemy.orm import Session
+
+from exotune.server.app import create_app
+from exotune.server.db.engine import transaction
+from exotune.server.settings import Settings
+
+API = "/api/v1"
+
+
+@dataclass
+class Api:
+    """A running app and a client for it."""
+
+    app: FastAPI
+    client: httpx.AsyncClient
+
+    @contextmanager
+    def db(self) -> Iterator[Session]:
+        """A committed unit of work on the app's database (for factories and checks)."""
+        with transaction(self.app.state.sessions) as session:
+            yield session
+
+
+@asynccontextmanager
+async def serving(settings: Settings) -> AsyncIterator[Api]:
+    """Start the app for ``settings`` (schema migrated) and yield a client for it."""
+    app = create_app(settings, migrate=True)
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+            yield Api(app, client)
+
+
+def bearer(token: str) -> dict[str, str]:
+    """The Authorization header for a bearer token."""
+    return {"Authorization": f"Bearer {token}"}
