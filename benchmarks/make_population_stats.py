@@ -13,7 +13,9 @@ simulator or the detectors:
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 from pathlib import Path
 
 from exotune.core.pipeline import icf_observations, process_trial
@@ -28,6 +30,14 @@ OUT = Path(__file__).resolve().parents[1] / "backend/exotune/core/tuning/data"
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing; exit 1 if the packaged files differ from a fresh computation",
+    )
+    args = parser.parse_args()
+    stale = []
     for exo in EXO_MODELS:
         base = ThresholdSet.default(exo)
         cohort = simulate_cohort(N_SUBJECTS, seed=SEED[exo], exo_model=exo, profile="typical")
@@ -48,10 +58,19 @@ def main() -> None:
         stats = PopulationStats.from_training(exo, training.positive_stats, provenance)
         data = stats.to_dict() | {"seed": SEED[exo], "n_subjects": N_SUBJECTS}
         path = OUT / f"population_icf_{exo}.json"
-        path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        text = json.dumps(data, indent=2) + "\n"
+        if args.check:
+            if path.read_text(encoding="utf-8") != text:
+                stale.append(path.name)
+            continue
+        path.write_text(text, encoding="utf-8")
         print(f"wrote {path}")
         for t, s in stats.stats.items():
             print(f"  {t.value:5s} mean {s.mean:8.3f} std {s.std:7.3f} n {s.n}")
+
+    if stale:
+        print(f"stale: {', '.join(stale)}; re-run benchmarks/make_population_stats.py")
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -12,13 +12,20 @@ from exotune.core.types import Mode, Pair, ThresholdSet
 WALK = Mode.WALK.code
 
 
-def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet) -> float:
+def oracle_j(
+    trials: Sequence[ProcessedTrial],
+    pair: Pair,
+    thresholds: ThresholdSet,
+    variant: str = "paper",
+) -> float:
     """J of Algorithm 2, literally: loop over every sample of every trial.
 
     Each sample labelled class 1 (the target of the pair's first transition) that the
     replayed FSM does not call class 1 costs C1; each sample labelled walk that the FSM
     does not call walk costs C2, once a class-1 sample has occurred in that trial.
     Unlabelled samples cost nothing.  The stair pairs' regularization term is added once.
+    ``variant="guarded"``: instead, every sample labelled a mode other than class 1 that
+    the FSM does not call that mode costs C2, from the first sample on.
     The event-based ``Objective`` must agree with this to rounding.
     """
     go, back = pair.transitions
@@ -32,7 +39,10 @@ def oracle_j(trials: Sequence[ProcessedTrial], pair: Pair, thresholds: Threshold
         for k in range(len(gt)):
             if gt[k] == class1 and fsm[k] != class1:
                 j += C1
-            if happened_before and gt[k] == WALK and fsm[k] != WALK:
+            if variant == "paper":
+                if happened_before and gt[k] == WALK and fsm[k] != WALK:
+                    j += C2
+            elif gt[k] not in (class1, -1) and fsm[k] != gt[k]:
                 j += C2
             if gt[k] == class1:
                 happened_before = True

@@ -268,6 +268,9 @@ def tune_cmd(
     ] = None,
     iterations: Annotated[int, typer.Option("--iterations", min=1, max=500)] = 30,
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    objective: Annotated[
+        str, typer.Option("--objective", help="guarded (default) or paper (Algorithm 2 exactly).")
+    ] = "guarded",
     out_file: Annotated[
         Path | None, typer.Option("--out", help="Write the tuned threshold set JSON here.")
     ] = None,
@@ -316,6 +319,7 @@ def tune_cmd(
                             iterations=iterations,
                             seed=seed,
                             on_iteration=tick,
+                            objective=objective,
                         )
                 except TuningError as exc:
                     raise UsageError(f"{p.value}: {exc}") from None

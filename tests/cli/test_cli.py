@@ -340,6 +340,7 @@ def test_tune_bo_json_contract_and_improvement(descent_outlier: list[Path]) -> N
         "best_j",
         "trace",
         "notes",
+        "objective",
     }
     assert data["method"] == "bo"
     assert data["pair"] == "W-SD/SD-W"

@@ -216,7 +216,7 @@ def test_bo_on_an_outlier_nears_the_grid_minimum_and_improves_accuracy(
         improved = after[go].correct + after[back].correct > 0
         reached += bo.best_j <= 1.05 * gsa.best_j and improved
         # The reported J is the objective's value at the chosen thresholds.
-        objective = Objective(outlier[:2], PAIR, BASE)
+        objective = Objective(outlier[:2], PAIR, BASE, variant=bo.objective)
         assert objective(bo.pair_values) == pytest.approx(bo.best_j, abs=1e-12)
     assert reached >= 2
 

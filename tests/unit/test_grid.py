@@ -113,7 +113,8 @@ def test_tune_gsa_result() -> None:
     assert result.method == "gsa"
     assert result.evaluations == 121
     assert result.thresholds.values[:4] == BASE.values[:4]
-    assert result.best_j <= Objective(trials[:2], Pair.STAIR_DESCENT, BASE)(result.pair_values)
+    objective = Objective(trials[:2], Pair.STAIR_DESCENT, BASE, variant=result.objective)
+    assert result.best_j <= objective(result.pair_values)
     data = result.to_dict()
     assert set(data) >= {"method", "pair", "thresholds", "before", "after", "evaluations"}
     assert set(data) >= {"seconds", "best_j", "trace"}

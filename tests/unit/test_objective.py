@@ -13,6 +13,7 @@ from exotune.core.events import EventKind
 from exotune.core.pipeline import ProcessedTrial, process_trial
 from exotune.core.sim import simulate_cohort
 from exotune.core.tuning import ALPHA, C1, C2, Objective, TuningError, regularization
+from exotune.core.tuning.objective import VARIANTS
 from exotune.core.types import UNLABELLED, Mode, Pair, ThresholdSet
 from factories import processed
 from oracle import oracle_j
@@ -64,14 +65,20 @@ def trials_strategy(draw: st.DrawFn) -> ProcessedTrial:
     a=st.one_of(st.sampled_from(GRID), st.floats(-70, 80)),
     b=st.one_of(st.sampled_from(GRID), st.floats(-70, 80)),
     others=st.lists(st.sampled_from(GRID), min_size=6, max_size=6),
+    variant=st.sampled_from(VARIANTS),
 )
 def test_event_based_j_equals_per_sample_oracle(
-    trials: list[ProcessedTrial], pair: Pair, a: float, b: float, others: list[float]
+    trials: list[ProcessedTrial],
+    pair: Pair,
+    a: float,
+    b: float,
+    others: list[float],
+    variant: str,
 ) -> None:
     base = BASE.with_values(dict(zip(BASE.as_dict(), others, strict=True)))
-    objective = Objective(trials, pair, base)
+    objective = Objective(trials, pair, base, variant=variant)
     go, back = pair.transitions
-    expected = oracle_j(trials, pair, base.with_values({go: a, back: b}))
+    expected = oracle_j(trials, pair, base.with_values({go: a, back: b}), variant)
     assert objective((a, b)) == pytest.approx(expected, abs=1e-9, rel=0)
 
 
@@ -177,18 +184,32 @@ def cohort() -> list[list[ProcessedTrial]]:
     return out
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("pair", list(Pair))
 def test_event_based_j_equals_oracle_on_simulated_subjects(
-    cohort: list[list[ProcessedTrial]], pair: Pair
+    cohort: list[list[ProcessedTrial]], pair: Pair, variant: str
 ) -> None:
     rng = np.random.default_rng(5)
     low, high = pair.bounds_deg
     go, back = pair.transitions
     for trials in cohort:
         base = ThresholdSet.default(trials[0].trial.exo_model)
-        objective = Objective(trials, pair, base)
+        objective = Objective(trials, pair, base, variant=variant)
         points = [(base[go], base[back]), (low, low), (high, high)]
         points += [tuple(rng.uniform(low, high, 2)) for _ in range(4)]
         for a, b in points:
-            expected = oracle_j(trials, pair, base.with_values({go: a, back: b}))
+            expected = oracle_j(trials, pair, base.with_values({go: a, back: b}), variant)
             assert objective((a, b)) == pytest.approx(expected, abs=1e-9, rel=0)
+
+
+def test_guarded_variant_charges_a_false_early_switch_the_paper_j_ignores() -> None:
+    # GT: walk for 60 samples, then descent; the FSM enters descent at sample 10 (too early)
+    # and returns to walk at 20: Algorithm 2 charges nothing for samples 10-19 (no class-1
+    # epoch yet), the guarded variant charges C2 for each of them.
+    labels = [W] * 60 + [SD] * 40
+    trial = processed(labels, [10, 20], EventKind.HS, [15.0, 2.0], name="early")
+    paper = Objective([trial], Pair.STAIR_DESCENT, BASE)((10.0, 9.0))
+    guarded = Objective([trial], Pair.STAIR_DESCENT, BASE, variant="guarded")((10.0, 9.0))
+    assert guarded - paper == pytest.approx(10 * 0.001, abs=1e-12)
+    with pytest.raises(TuningError, match="unknown objective variant"):
+        Objective([trial], Pair.STAIR_DESCENT, BASE, variant="exact")

@@ -13,7 +13,16 @@ from .bo_state import BoConfig, BoProgress, BoState, Observation
 from .engine import METHODS, N_TRAIN_TRANSITIONS, split_trials, tune, warm_start_points
 from .grid import GRID_STEP, GridResult, grid_axis, grid_search
 from .hitl import HumanInTheLoop
-from .objective import ALPHA, C1, C2, REGULARIZATION, Objective, objective_value, regularization
+from .objective import (
+    ALPHA,
+    C1,
+    C2,
+    REGULARIZATION,
+    VARIANTS,
+    Objective,
+    objective_value,
+    regularization,
+)
 from .result import TuningError, TuningResult
 from .sba import (
     MIN_CYCLES,
@@ -48,6 +57,7 @@ __all__ = [
     "SbaEstimate",
     "SurrogateGrid",
     "TuningError",
+    "VARIANTS",
     "TuningResult",
     "grid_axis",
     "grid_search",

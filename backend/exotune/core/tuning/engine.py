@@ -13,7 +13,7 @@ from ..types import Pair, ThresholdSet
 from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, Observation, Point, ProgressCallback
 from .grid import grid_search
-from .objective import Objective
+from .objective import VARIANTS, Objective
 from .result import TuningError, TuningResult, trace_row
 from .sba import PopulationStats, population_stats, sba_estimate
 
@@ -90,6 +90,7 @@ def tune(
     should_stop: Callable[[], bool] | None = None,
     population: PopulationStats | None = None,
     n_initial_points: int = 5,
+    objective: str = "guarded",
 ) -> TuningResult:
     """Tune one threshold pair of one subject with SBA, BO or GSA.
 
@@ -114,6 +115,9 @@ def tune(
     population
         ICF statistics for SBA (method and BO warm start); default: the packaged
         statistics of ``base_thresholds.exo_model``.
+    objective
+        ``"guarded"`` (default) or ``"paper"``: the variant of J that BO and GSA
+        minimize (see :mod:`exotune.core.tuning.objective`).
 
     Raises
     ------
@@ -122,6 +126,8 @@ def tune(
         training set, training trials without the pair's transitions, too few
         iterations for the warm start, or an SBA estimate that cannot be made.
     """
+    if objective not in VARIANTS:
+        raise TuningError(f"unknown objective {objective!r}; use one of {list(VARIANTS)}")
     method = method.strip().lower()
     if method not in METHODS:
         raise TuningError(f"unknown tuning method {method!r}; use one of {list(METHODS)}")
@@ -137,24 +143,24 @@ def tune(
     train_set, eval_set, notes = _select_trials(trials, train, eval, pair, base_thresholds)
 
     start = time.perf_counter()
-    objective = Objective(train_set, pair, base_thresholds)
+    objective_fn = Objective(train_set, pair, base_thresholds, variant=objective)
     go, back = pair.transitions
     current: Point = (base_thresholds[go], base_thresholds[back])
     trace: list[dict[str, Any]] = []
     if method == "sba":
         stats = population or population_stats(base_thresholds.exo_model)
         best = sba_estimate(train_set, pair, stats).values
-        evaluations, best_j = 0, objective(best)  # J reported, not searched
+        evaluations, best_j = 0, objective_fn(best)  # J reported, not searched
     elif method == "gsa":
         grid = grid_search(
-            objective, pair, current, on_iteration=on_iteration, should_stop=should_stop
+            objective_fn, pair, current, on_iteration=on_iteration, should_stop=should_stop
         )
         best, best_j, evaluations, trace = grid.best, grid.best_j, grid.evaluations, grid.trace
     else:
         warm = warm_start_points(train_set, pair, base_thresholds, population, notes)
         config = BoConfig(pair, iterations=iterations, n_initial_points=n_initial_points, seed=seed)
         run = run_bo(
-            objective,
+            objective_fn,
             BayesianOptimizer(config, warm),
             on_iteration=on_iteration,
             should_stop=should_stop,
@@ -179,6 +185,7 @@ def tune(
         best_j=best_j,
         trace=trace,
         notes=notes,
+        objective=objective,
     )
 
 

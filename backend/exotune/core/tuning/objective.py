@@ -8,7 +8,16 @@ sample of every training trial,
   ground truth has been class1 at least once earlier in the same trial,
 
 plus a regularization term (:func:`regularization`). Unlabelled samples (-1)
-add nothing.
+add nothing. That is ``variant="paper"``, Algorithm 2 exactly.
+
+``variant="guarded"`` (exotune's default for tuning) charges ``C2`` wherever the
+ground truth is a labelled mode other than class1 and the FSM output differs from
+it, from the first sample on. Algorithm 2 charges nothing when the FSM enters
+class1 *before* the first class1 label, or sits in class1 while the person sits
+or climbs another staircase, so its minimum can lie at thresholds that break the
+other transitions (docs/reproduction.md: 8 of 20 simulated outlier subjects lost
+2-7 detections of other transitions at the paper-J minimum). The guarded
+variant keeps the paper's C1/C2 weights and differs only on those samples.
 
 The detectors do not depend on thresholds, so a subject's events are detected
 once; each evaluation only replays the FSM. Both the FSM output and the ground
@@ -38,6 +47,9 @@ REGULARIZATION: dict[Pair, tuple[float, str]] = {
     Pair.STAIR_ASCENT: (55.0, "above"),
     Pair.STAIR_DESCENT: (5.0, "below"),
 }
+
+#: Objective variants: Algorithm 2 exactly, or with the guard described above.
+VARIANTS = ("paper", "guarded")
 
 _WALK = MODE_CODES[Mode.WALK]
 _N_STATES = len(MODES)
@@ -86,6 +98,8 @@ class Objective:
         The other four thresholds are taken from here and held fixed.
     c1, c2, alpha
         Penalty constants (paper: 0.005, 0.001, 2e-5).
+    variant
+        ``"paper"`` (Algorithm 2) or ``"guarded"`` (see the module docstring).
 
     Notes
     -----
@@ -113,18 +127,24 @@ class Objective:
         c1: float = C1,
         c2: float = C2,
         alpha: float = ALPHA,
+        variant: str = "paper",
     ) -> None:
+        if variant not in VARIANTS:
+            raise TuningError(f"unknown objective variant {variant!r}; use one of {VARIANTS}")
         if not trials:
             raise TuningError("the objective needs at least one training trial")
         self.pair = pair
         self.base = base
         self.alpha = alpha
+        self.variant = variant
         self.n_evaluations = 0
         self._go, self._back = pair.transitions
         self._class1 = MODE_CODES[self._go.target]
         steps: list[_Step] = []
         for processed in trials:
-            steps.extend(_compile_trial(processed, pair, base, self._class1, c1, c2))
+            steps.extend(
+                _compile_trial(processed, pair, base, self._class1, c1, c2, variant=variant)
+            )
         self._steps = steps
 
     @property
@@ -164,6 +184,8 @@ def _compile_trial(
     class1: int,
     c1: float,
     c2: float,
+    *,
+    variant: str = "paper",
 ) -> list[_Step]:
     """Compile one trial into replay steps; the last step closes the trial."""
     trial, events = processed.trial, processed.events
@@ -172,18 +194,25 @@ def _compile_trial(
     gt = np.asarray(trial.mode, dtype=np.int64)
     n = len(gt)
     is_class1 = gt == class1
-    hits = np.flatnonzero(is_class1)
-    first = int(hits[0]) if len(hits) else n
-    after_walk = (gt == _WALK) & (np.arange(n) > first)
-    # Prefix counts at every event position and at the end of the trial.
-    cum_class1 = np.concatenate(([0], np.cumsum(is_class1)))
-    cum_walk = np.concatenate(([0], np.cumsum(after_walk)))
+    # Per state s, the number of samples before each position where being in s costs
+    # C1 (cost1[s]) and where it costs C2 (cost2[s]); prefix_costs reads them off.
+    zero = np.zeros((_N_STATES, 1), dtype=np.int64)
+    states = np.arange(_N_STATES)[:, None]
+    c1_mask = is_class1[None, :] & (states != class1)
+    if variant == "paper":
+        hits = np.flatnonzero(is_class1)
+        first = int(hits[0]) if len(hits) else n
+        after_walk = (gt == _WALK) & (np.arange(n) > first)
+        c2_mask = after_walk[None, :] & (states != _WALK)
+    else:
+        other = ~is_class1 & (gt != UNLABELLED)
+        c2_mask = other[None, :] & (gt[None, :] != states)
+    cum1 = np.concatenate((zero, np.cumsum(c1_mask, axis=1)), axis=1)
+    cum2 = np.concatenate((zero, np.cumsum(c2_mask, axis=1)), axis=1)
 
     def prefix_costs(position: int) -> tuple[float, ...]:
-        n1, n2 = float(cum_class1[position]), float(cum_walk[position])
         return tuple(
-            (c1 * n1 if s != class1 else 0.0) + (c2 * n2 if s != _WALK else 0.0)
-            for s in range(_N_STATES)
+            c1 * float(cum1[s, position]) + c2 * float(cum2[s, position]) for s in range(_N_STATES)
         )
 
     kind_go, kind_back = _PAIR_KINDS[pair]
@@ -235,8 +264,13 @@ def _compose(
 
 
 def objective_value(
-    trials: Sequence[ProcessedTrial], pair: Pair, thresholds: ThresholdSet
+    trials: Sequence[ProcessedTrial],
+    pair: Pair,
+    thresholds: ThresholdSet,
+    *,
+    variant: str = "guarded",
 ) -> float:
     """J of ``thresholds`` on some labelled trials (e.g. the trial just recorded live)."""
     go, back = pair.transitions
-    return Objective(trials, pair, thresholds)((thresholds[go], thresholds[back]))
+    objective = Objective(trials, pair, thresholds, variant=variant)
+    return objective((thresholds[go], thresholds[back]))

@@ -40,6 +40,8 @@ class TuningResult:
         two values), ``j``, ``best_j`` and ``source`` (where the point came from).
     notes
         Plain-language remarks, e.g. why the SBA warm start was skipped.
+    objective
+        The variant of J that was minimized (``"guarded"`` or ``"paper"``).
     """
 
     method: str
@@ -52,6 +54,7 @@ class TuningResult:
     best_j: float
     trace: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    objective: str = "guarded"
 
     @property
     def pair_values(self) -> tuple[float, float]:
@@ -70,6 +73,7 @@ class TuningResult:
             "evaluations": int(self.evaluations),
             "seconds": float(self.seconds),
             "best_j": _json_float(self.best_j),
+            "objective": self.objective,
             "trace": [_json_trace(row) for row in self.trace],
             "notes": list(self.notes),
         }
