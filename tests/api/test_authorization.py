@@ -1,24 +1,35 @@
-"""Authorization matrix: every endpoint × {anonymous, observer, clinician, admin, device}."""
+"""Authorization matrix: every endpoint × {anonymous, observer, clinician, admin, device, other}.
+
+"device" is the device of the session the trials belong to; "other_device" is any other.
+"""
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from sqlalchemy.orm import Session
 
 from exotune.server.app import create_app
+from exotune.server.db.models import Label, VisitSession
+from exotune.server.services.sessions import new_trial
+from exotune.server.services.trial_import import import_trial
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
+from .trialdata import trial_csv
 
 pytestmark = pytest.mark.anyio
 
-CALLERS = ("anonymous", "observer", "clinician", "admin", "device")
+CALLERS = ("anonymous", "observer", "clinician", "admin", "device", "other_device")
 LOGIN_EMAIL = "matrix@clinic.example"
+MATRIX_SUBJECT = "SIM-M"
+IDS: dict[str, int] = {}  # filled by the matrix test before the cases run
+SESSION_DEVICE_TOKEN: list[str] = []
 _n = itertools.count(1)
 
 
@@ -28,16 +39,20 @@ class Case:
 
     method: str
     path: str
-    expected: tuple[int, int, int, int, int]  # in the order of CALLERS
+    expected: tuple[int, int, int, int, int, int]  # in the order of CALLERS
     json: Callable[[int], dict[str, Any]] | None = None
     form: Callable[[int], dict[str, str]] | None = None
+    files: Callable[[int], dict[str, Any]] | None = None
+    use: dict[str, str] = field(default_factory=dict)  # path parameter → key of the ids
 
 
-PUBLIC = (200, 200, 200, 200, 200)
-ANY_USER = (401, 200, 200, 200, 401)
-CLINICIAN = (401, 403, 201, 201, 401)
-ADMIN = (401, 403, 403, 200, 401)
-ADMIN_CREATES = (401, 403, 403, 201, 401)
+PUBLIC = (200, 200, 200, 200, 200, 200)
+ANY_USER = (401, 200, 200, 200, 401, 401)
+USER_CREATES = (401, 201, 201, 201, 401, 401)
+CLINICIAN = (401, 403, 201, 201, 401, 401)
+ADMIN = (401, 403, 403, 200, 401, 401)
+ADMIN_CREATES = (401, 403, 403, 201, 401, 401)
+DEVICE_WRITES = (401, 401, 401, 401, 201, 403)
 
 CASES = [
     Case(
@@ -49,7 +64,7 @@ CASES = [
     Case(
         "POST", "/auth/login", PUBLIC, json=lambda _n: {"email": LOGIN_EMAIL, "password": PASSWORD}
     ),
-    Case("POST", "/auth/logout", (401, 204, 204, 204, 401)),
+    Case("POST", "/auth/logout", (401, 204, 204, 204, 401, 401)),
     Case("GET", "/auth/me", ANY_USER),
     Case("GET", "/users", ADMIN),
     Case(
@@ -64,7 +79,7 @@ CASES = [
     Case(
         "PATCH",
         "/subjects/{subject_id}",
-        (401, 403, 200, 200, 401),
+        (401, 403, 200, 200, 401, 401),
         json=lambda n: {"notes": f"note {n}"},
     ),
     Case(
@@ -73,6 +88,41 @@ CASES = [
     Case("GET", "/devices", ANY_USER),
     Case("POST", "/devices/{device_id}/rotate-token", ADMIN),
     Case("GET", "/audit", ADMIN),
+    Case("POST", "/sessions", USER_CREATES, json=lambda _n: {"subject_id": IDS["subject_id"]}),
+    Case("GET", "/sessions/{session_id}", ANY_USER),
+    Case("POST", "/sessions/{session_id}/trials", USER_CREATES),
+    Case(
+        "POST",
+        "/sessions/{session_id}/trials/import",
+        USER_CREATES,
+        files=lambda n: {"file": (f"m{n}.csv", trial_csv(MATRIX_SUBJECT, n=300).encode())},
+    ),
+    Case("GET", "/trials/{trial_id}", ANY_USER),
+    Case("POST", "/trials/{trial_id}/stop", ANY_USER, use={"trial_id": "stopping_trial_id"}),
+    Case("GET", "/trials/{trial_id}/samples", ANY_USER),
+    Case("GET", "/trials/{trial_id}/evaluation", ANY_USER),
+    Case(
+        "POST",
+        "/trials/{trial_id}/labels",
+        USER_CREATES,
+        json=lambda n: {"t_s": float(n), "mode": "walk", "client_id": f"m-{n}"},
+    ),
+    Case("GET", "/trials/{trial_id}/labels", ANY_USER),
+    Case("PATCH", "/labels/{label_id}", ANY_USER, json=lambda n: {"t_s": float(n)}),
+    Case(
+        "DELETE",
+        "/labels/{label_id}",
+        (401, 204, 204, 204, 401, 401),
+        use={"label_id": "deleted_label_id"},
+    ),
+    Case(
+        "PUT",
+        "/device/trials/{trial_id}/chunks/{seq}",
+        DEVICE_WRITES,
+        json=lambda n: {"t0": n, "sample_rate_hz": 100, "thigh_angle_deg": [1.0], "grf": [0.0]},
+        use={"trial_id": "recording_trial_id"},
+    ),
+    Case("GET", "/time", PUBLIC),
 ]
 
 
@@ -91,26 +141,68 @@ def credentials(api: Api, caller: str) -> dict[str, str]:
     """Fresh credentials per request: logout and rotation must not spoil the next cell."""
     if caller == "anonymous":
         return {}
+    if caller == "device":
+        return bearer(SESSION_DEVICE_TOKEN[0])  # never rotated: rotate-token has its own device
     with api.db() as s:
-        if caller == "device":
+        if caller == "other_device":
             return bearer(make_device(s)[1])
         return bearer(make_token(s, make_user(s, role=caller)))
+
+
+def _setup(s: Session) -> dict[str, int]:
+    """A session of the session device with a labelled imported trial and two recording ones."""
+    user = make_user(s, role="observer")
+    subject = make_subject(s, code=MATRIX_SUBJECT)
+    device, token = make_device(s)
+    SESSION_DEVICE_TOKEN[:] = [token]
+    visit = VisitSession(subject_id=subject.id, device_id=device.id, created_by=user.id)
+    s.add(visit)
+    s.flush()
+    trial = import_trial(
+        s,
+        session_id=visit.id,
+        data=trial_csv(MATRIX_SUBJECT).encode(),
+        filename="matrix.csv",
+        user_id=user.id,
+        actor="system",
+    )
+    recording = new_trial(s, visit=visit, status="recording")
+    stopping = new_trial(s, visit=visit, status="recording")
+    labels = s.query(Label).filter_by(trial_id=trial.id).order_by(Label.t_s).all()
+    return {
+        "subject_id": subject.id,
+        "device_id": make_device(s)[0].id,
+        "session_id": visit.id,
+        "trial_id": trial.id,
+        "recording_trial_id": recording.id,
+        "stopping_trial_id": stopping.id,
+        "label_id": labels[-1].id,
+        "deleted_label_id": labels[-2].id,
+    }
+
+
+def path_ids(case: Case, ids: dict[str, int], n: int) -> dict[str, int]:
+    """The ids to put in the case's path (a fresh seq per request)."""
+    return ids | {name: ids[key] for name, key in case.use.items()} | {"seq": n}
 
 
 async def test_authorization_matrix(api: Api) -> None:
     with api.db() as s:
         make_user(s, email=LOGIN_EMAIL)
-        ids = {"subject_id": make_subject(s).id, "device_id": make_device(s)[0].id}
+        ids = _setup(s)
+    IDS.clear()
+    IDS.update(ids)
     mismatches = []
     for case in CASES:
         for caller, expected in zip(CALLERS, case.expected, strict=True):
             n = next(_n)
             response = await api.client.request(
                 case.method,
-                API + case.path.format(**ids),
+                API + case.path.format(**path_ids(case, ids, n)),
                 headers=credentials(api, caller),
                 json=case.json(n) if case.json else None,
                 data=case.form(n) if case.form else None,
+                files=case.files(n) if case.files else None,
             )
             api.client.cookies.clear()  # the login cell's session cookie is not the next caller's
             body = response.json() if response.content else {}

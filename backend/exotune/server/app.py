@@ -13,8 +13,13 @@ from .. import __version__
 from .api import API_PREFIX
 from .api import audit as audit_api
 from .api import auth as auth_api
+from .api import clock as clock_api
+from .api import device as device_api
 from .api import devices as devices_api
+from .api import labels as labels_api
+from .api import sessions as sessions_api
 from .api import subjects as subjects_api
+from .api import trials as trials_api
 from .api import users as users_api
 from .db.engine import make_engine, session_factory
 from .db.migrate import current_revision, head_revision, upgrade
@@ -57,6 +62,11 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         users_api.router,
         subjects_api.router,
         devices_api.router,
+        sessions_api.router,
+        trials_api.router,
+        labels_api.router,
+        device_api.router,
+        clock_api.router,
         audit_api.router,
     ):
         app.include_router(router, prefix=API_PREFIX)

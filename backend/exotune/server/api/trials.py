@@ -1,0 +1,97 @@
+"""``/trials``: metadata, stop, samples, evaluation and the labels of one trial."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Response, status
+
+from ..deps import CurrentUser, SessionDep
+from ..schemas.labels import LabelCreate, LabelOut
+from ..schemas.trials import SamplesOut, TrialOut
+from ..serialization import jsonable
+from ..services import evaluation, labels, samples, sessions
+from ..services.audit import actor_of
+from . import documented
+
+router = APIRouter(prefix="/trials", tags=["sessions and trials"])
+
+_404 = documented(status_404="No such trial.")
+
+
+@router.get("/{trial_id}", responses=_404)
+def get_trial(trial_id: int, session: SessionDep, _user: CurrentUser) -> TrialOut:
+    """Show a trial: status, sample counts, received and missing seqs, label count."""
+    return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
+
+
+@router.post("/{trial_id}/stop", responses=_404 | documented(status_409="The trial was imported."))
+def stop_trial(trial_id: int, session: SessionDep, user: CurrentUser) -> TrialOut:
+    """Stop a recording trial (again: no change)."""
+    sessions.stop_trial(session, trial_id=trial_id, actor=actor_of(user=user))
+    return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
+
+
+@router.get("/{trial_id}/samples", responses=_404)
+def get_samples(
+    trial_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    max_points: Annotated[
+        int | None, Query(ge=2, le=10_000_000, description="Decimate (stride) to at most this.")
+    ] = None,
+) -> SamplesOut:
+    """Return the samples of a trial in seq order, optionally decimated."""
+    trial = sessions.get_trial(session, trial_id=trial_id)
+    document = samples.samples_document(session, trial=trial, max_points=max_points)
+    return SamplesOut.model_validate(document)
+
+
+@router.get(
+    "/{trial_id}/evaluation",
+    responses=_404
+    | documented(
+        status_409="No samples, no labels, or missing chunks.",
+        status_422="No default thresholds for the subject's exoskeleton.",
+    ),
+)
+def get_evaluation(
+    trial_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    threshold_set_id: Annotated[
+        int | None, Query(description="A threshold set of the subject; default: Table I.")
+    ] = None,
+) -> dict[str, Any]:
+    """Evaluate a labelled trial: accuracy per transition and the detected/missed list."""
+    report = evaluation.evaluate_trial(
+        session, trial_id=trial_id, threshold_set_id=threshold_set_id
+    )
+    return dict(jsonable(report))
+
+
+@router.post(
+    "/{trial_id}/labels",
+    status_code=status.HTTP_201_CREATED,
+    responses=_404
+    | documented(
+        status_200="A retry of a stored label (same client_id, same values).",
+        status_409="The client_id is taken by a different label.",
+    ),
+)
+def create_label(
+    trial_id: int, body: LabelCreate, response: Response, session: SessionDep, user: CurrentUser
+) -> LabelOut:
+    """Label a mode change; idempotent by client_id."""
+    label, created = labels.create_label(
+        session, trial_id=trial_id, label_in=body, user_id=user.id, actor=actor_of(user=user)
+    )
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return LabelOut.model_validate(label)
+
+
+@router.get("/{trial_id}/labels", responses=_404)
+def list_labels(trial_id: int, session: SessionDep, _user: CurrentUser) -> list[LabelOut]:
+    """List the trial's labels by corrected time (deleted ones excluded)."""
+    return [LabelOut.model_validate(x) for x in labels.list_labels(session, trial_id=trial_id)]

@@ -1,0 +1,184 @@
+"""Compact sample chunks: float32 little-endian columns, zlib-compressed, hashed by value.
+
+Payload: ``zlib(column_0 ‖ column_1 ‖ …)``, each column ``n`` float32 little-endian
+values in the order of ``columns``. Mode columns (``fsm_mode``) hold mode codes
+(``Mode.code``; -1 for none), which float32 represents exactly.
+
+``content_hash`` is the SHA-256 of the *decoded values*, not of the request text or
+of the compressed bytes: ``b"exotune-chunk-1" ‖ float64 t0 ‖ float64 rate ‖ uint32 n ‖
+",".join(columns) ‖ the uncompressed payload``. A JSON and a binary upload of the same
+float32 values therefore have the same hash, whatever the JSON spelling.
+
+Times are never stored as float32 (UNIX seconds would lose milliseconds): a sample's
+time is ``t0 + i / sample_rate_hz`` in float64, plus the optional float32 column
+``time_offset_s`` (relative to that) for imported files whose clock was not exactly uniform.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ...core.trialio import THIGH_ANGLE_RANGE_DEG
+from ...core.types import UNLABELLED, Mode
+from ..db.models import SampleChunk
+from ..errors import InvalidInputError
+from ..schemas.trials import MAX_CHUNK_SAMPLES, ChunkIn
+
+Array = npt.NDArray[np.float32]
+
+REQUIRED = ("thigh_angle_deg", "grf")
+OPTIONAL = ("thigh_velocity_deg_s", "fsm_mode", "time_offset_s")
+COLUMN_ORDER = REQUIRED + OPTIONAL
+_DTYPE = np.dtype("<f4")
+_HASH_PREFIX = b"exotune-chunk-1"
+
+BINARY_MAGIC = b"EXO1"
+BINARY_HEADER = struct.Struct("<4sIddB")  # magic, n, t0, sample_rate_hz, flags
+FLAG_VELOCITY = 0x01
+FLAG_FSM = 0x02
+
+
+@dataclass(frozen=True)
+class ChunkData:
+    """A validated chunk: start time, rate and float32 columns of equal length."""
+
+    t0_s: float
+    sample_rate_hz: float
+    columns: dict[str, Array]
+
+    @property
+    def n_samples(self) -> int:
+        """How many samples the chunk holds."""
+        return len(self.columns["thigh_angle_deg"])
+
+
+def content_hash(t0_s: float, sample_rate_hz: float, columns: Mapping[str, Array]) -> str:
+    """The SHA-256 of a chunk's decoded values (see the module docstring)."""
+    names = [name for name in COLUMN_ORDER if name in columns]
+    n = len(columns[names[0]]) if names else 0
+    digest = hashlib.sha256(_HASH_PREFIX)
+    digest.update(struct.pack("<ddI", t0_s, sample_rate_hz, n))
+    digest.update(",".join(names).encode("ascii"))
+    for name in names:
+        digest.update(np.ascontiguousarray(columns[name], dtype=_DTYPE).tobytes())
+    return digest.hexdigest()
+
+
+def encode_chunk(
+    arrays: Mapping[str, Array], *, t0_s: float, sample_rate_hz: float
+) -> tuple[bytes, str]:
+    """Compress float32 columns into a payload; return it with the hash of its values."""
+    columns = {n: np.asarray(arrays[n], dtype=_DTYPE) for n in COLUMN_ORDER if n in arrays}
+    raw = b"".join(values.tobytes() for values in columns.values())
+    return zlib.compress(raw, 1), content_hash(t0_s, sample_rate_hz, columns)
+
+
+def stored_columns(arrays: Mapping[str, Array]) -> list[str]:
+    """The names ``encode_chunk`` stores, in payload order."""
+    return [name for name in COLUMN_ORDER if name in arrays]
+
+
+def decode_chunk(row: SampleChunk) -> dict[str, npt.NDArray[np.floating]]:
+    """The columns of a stored chunk, plus its float64 ``time_s``."""
+    values = np.frombuffer(zlib.decompress(row.payload), dtype=_DTYPE)
+    n = row.n_samples
+    out: dict[str, npt.NDArray[np.floating]] = {
+        name: values[i * n : (i + 1) * n] for i, name in enumerate(row.columns)
+    }
+    time_s = row.t0_s + np.arange(n, dtype=np.float64) / row.sample_rate_hz
+    offset = out.pop("time_offset_s", None)
+    out["time_s"] = time_s if offset is None else time_s + offset.astype(np.float64)
+    return out
+
+
+def check_chunk(chunk: ChunkData) -> ChunkData:
+    """Refuse empty, ragged, non-finite or out-of-range chunks (422)."""
+    n = chunk.n_samples
+    if n == 0:
+        raise InvalidInputError("The chunk is empty: send at least one sample.")
+    if n > MAX_CHUNK_SAMPLES:
+        raise InvalidInputError(f"The chunk has {n} samples; at most {MAX_CHUNK_SAMPLES}.")
+    if not np.isfinite(chunk.t0_s) or not (np.isfinite(chunk.sample_rate_hz)):
+        raise InvalidInputError("t0 and sample_rate_hz must be finite numbers.")
+    if chunk.sample_rate_hz <= 0:
+        raise InvalidInputError("sample_rate_hz must be greater than 0.")
+    for name, values in chunk.columns.items():
+        if len(values) != n:
+            raise InvalidInputError(
+                f"'{name}' has {len(values)} samples but 'thigh_angle_deg' has {n}: "
+                "every column must have the same length."
+            )
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad):
+            raise InvalidInputError(f"'{name}' has a non-finite value at index {int(bad[0])}.")
+    low, high = THIGH_ANGLE_RANGE_DEG
+    angle = chunk.columns["thigh_angle_deg"]
+    outside = np.flatnonzero((angle < low) | (angle > high))
+    if len(outside):
+        i = int(outside[0])
+        raise InvalidInputError(
+            f"'thigh_angle_deg' at index {i} is {float(angle[i]):g}, "
+            f"outside [{low:g}, {high:g}] degrees."
+        )
+    return chunk
+
+
+def _mode_codes(modes: list[Mode | None]) -> Array:
+    return np.array([UNLABELLED if m is None else m.code for m in modes], dtype=_DTYPE)
+
+
+def from_json(body: ChunkIn) -> ChunkData:
+    """A chunk from its (already parsed) JSON body."""
+    columns = {
+        "thigh_angle_deg": np.asarray(body.thigh_angle_deg, dtype=_DTYPE),
+        "grf": np.asarray(body.grf, dtype=_DTYPE),
+    }
+    if body.thigh_velocity_deg_s is not None:
+        columns["thigh_velocity_deg_s"] = np.asarray(body.thigh_velocity_deg_s, dtype=_DTYPE)
+    if body.fsm_mode is not None:
+        columns["fsm_mode"] = _mode_codes(body.fsm_mode)
+    return ChunkData(body.t0, body.sample_rate_hz, columns)
+
+
+def from_binary(body: bytes) -> ChunkData:
+    """A chunk from the compact binary body (layout in docs/api.md)."""
+    if len(body) < BINARY_HEADER.size:
+        raise InvalidInputError(
+            f"The binary body is {len(body)} bytes; its header alone is {BINARY_HEADER.size}."
+        )
+    magic, n, t0_s, rate, flags = BINARY_HEADER.unpack_from(body)
+    if magic != BINARY_MAGIC:
+        raise InvalidInputError(f"The binary body must start with {BINARY_MAGIC!r}, not {magic!r}.")
+    if flags & ~(FLAG_VELOCITY | FLAG_FSM):
+        raise InvalidInputError(f"Unknown flag bits 0x{flags:02x} in the binary header.")
+    if n > MAX_CHUNK_SAMPLES:
+        raise InvalidInputError(f"The chunk has {n} samples; at most {MAX_CHUNK_SAMPLES}.")
+    names = ["thigh_angle_deg", "grf"] + (["thigh_velocity_deg_s"] if flags & FLAG_VELOCITY else [])
+    expected = BINARY_HEADER.size + 4 * n * len(names) + (n if flags & FLAG_FSM else 0)
+    if len(body) != expected:
+        raise InvalidInputError(
+            f"The binary body is {len(body)} bytes; a header announcing {n} samples "
+            f"and flags 0x{flags:02x} needs exactly {expected}."
+        )
+    offset = BINARY_HEADER.size
+    columns: dict[str, Array] = {}
+    for name in names:
+        columns[name] = np.frombuffer(body, dtype=_DTYPE, count=n, offset=offset)
+        offset += 4 * n
+    if flags & FLAG_FSM:
+        codes = np.frombuffer(body, dtype=np.int8, count=n, offset=offset)
+        unknown = np.flatnonzero((codes < UNLABELLED) | (codes >= len(Mode)))
+        if len(unknown):
+            raise InvalidInputError(
+                f"'fsm_mode' code {int(codes[unknown[0]])} at index {int(unknown[0])} is not "
+                f"a mode (0..{len(Mode) - 1}, or -1 for none)."
+            )
+        columns["fsm_mode"] = codes.astype(_DTYPE)
+    return ChunkData(float(t0_s), float(rate), columns)

@@ -1,0 +1,82 @@
+"""Evaluate a trial: the core pipeline on its stored samples and labels, with a threshold set."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ...core.accuracy import report_dict
+from ...core.pipeline import evaluate
+from ...core.types import EXO_MODELS, ThresholdSet
+from ..db.models import SampleChunk, Subject, ThresholdSetRow, VisitSession
+from ..errors import ConflictError, InvalidInputError, NotFoundError
+from .samples import active_labels, core_trial, load_samples
+from .sessions import get_trial, missing_seqs
+
+
+def _thresholds(
+    session: Session, *, subject: Subject, threshold_set_id: int | None
+) -> tuple[ThresholdSet, dict[str, Any]]:
+    if threshold_set_id is None:
+        if subject.exo_model not in EXO_MODELS:
+            raise InvalidInputError(
+                f"Subject {subject.code} wears a {subject.exo_model!r} exoskeleton, which has no "
+                "Table I defaults: pass threshold_set_id."
+            )
+        return ThresholdSet.default(subject.exo_model), {"id": None, "source": "table_i"}
+    row = session.get(ThresholdSetRow, threshold_set_id)
+    if row is None or row.subject_id != subject.id:
+        raise NotFoundError(
+            f"Subject {subject.code} has no threshold set with id {threshold_set_id}."
+        )
+    try:
+        thresholds = ThresholdSet.from_dict(row.document)
+    except ValueError as exc:
+        raise InvalidInputError(f"Threshold set {row.id} cannot be used: {exc}.") from None
+    return thresholds, {"id": row.id, "source": "threshold_set", "version": row.version}
+
+
+def evaluate_trial(
+    session: Session, *, trial_id: int, threshold_set_id: int | None = None
+) -> dict[str, Any]:
+    """Accuracy per transition and the detected/missed list of one labelled trial."""
+    trial = get_trial(session, trial_id=trial_id)
+    visit = session.get_one(VisitSession, trial.session_id)
+    subject = session.get_one(Subject, visit.subject_id)
+    thresholds, used = _thresholds(session, subject=subject, threshold_set_id=threshold_set_id)
+    samples = load_samples(session, trial=trial)
+    if len(samples["time_s"]) < 2:
+        raise ConflictError(f"Trial {trial.id} has no samples yet to evaluate.")
+    seqs = list(
+        session.scalars(
+            select(SampleChunk.seq)
+            .where(SampleChunk.trial_id == trial.id)
+            .order_by(SampleChunk.seq)
+        )
+    )
+    gaps = missing_seqs(seqs)
+    if gaps:
+        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
+        raise ConflictError(
+            f"Trial {trial.id} is missing chunks {shown}: evaluation needs every chunk."
+        )
+    labels = active_labels(session, trial_id=trial.id)
+    if not labels:
+        raise ConflictError(f"Trial {trial.id} has no labels: label it before evaluating.")
+    metadata = {
+        "subject": subject.code,
+        "exo_model": thresholds.exo_model,
+        "sample_rate_hz": repr(trial.sample_rate_hz),
+    }
+    core = core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}")
+    try:
+        report = evaluate([core], thresholds)
+    except ValueError as exc:
+        raise InvalidInputError(f"Trial {trial.id} cannot be evaluated: {exc}.") from None
+    return report_dict(report) | {
+        "trial_id": trial.id,
+        "label_revision": trial.label_revision,
+        "threshold_set": used | {"thresholds": thresholds.to_dict()["thresholds"]},
+    }

@@ -1,0 +1,155 @@
+"""Labels: idempotent creation by client_id, edits and soft deletes with history and audit."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from ..db.base import utcnow
+from ..db.models import Label, LabelEdit, Trial
+from ..errors import ConflictError, NotFoundError
+from ..schemas.labels import LabelCreate, LabelUpdate
+from . import audit
+from .samples import active_labels
+from .sessions import get_trial
+
+
+def snapshot(label: Label) -> dict[str, Any]:
+    """What the edit history and the audit log record of a label."""
+    return {
+        "trial_id": label.trial_id,
+        "client_id": label.client_id,
+        "mode": label.mode,
+        "pressed_t_s": label.pressed_t_s,
+        "latency_correction_s": label.latency_correction_s,
+        "t_s": label.t_s,
+        "deleted": label.deleted_at is not None,
+    }
+
+
+def _by_client_id(session: Session, trial_id: int, client_id: str) -> Label | None:
+    return session.scalar(
+        select(Label).where(Label.trial_id == trial_id, Label.client_id == client_id)
+    )
+
+
+def _retry_of(label: Label, label_in: LabelCreate) -> Label:
+    """The stored label if ``label_in`` repeats it, else 409."""
+    same = (
+        label.deleted_at is None
+        and label.mode == label_in.mode.value
+        and label.pressed_t_s == label_in.t_s
+        and label.latency_correction_s == label_in.latency_correction_s
+    )
+    if not same:
+        state = "was deleted" if label.deleted_at is not None else "has different values"
+        raise ConflictError(
+            f"The label with client_id {label.client_id!r} on trial {label.trial_id} {state}; "
+            "a new label needs a new client_id."
+        )
+    return label
+
+
+def _changed(
+    session: Session,
+    label: Label,
+    trial: Trial,
+    before: dict[str, Any] | None,
+    *,
+    actor_id: int | None,
+    actor: str,
+    action: str,
+) -> None:
+    """Keep the edit, bump the trial's label revision and audit it."""
+    after = snapshot(label)
+    session.add(LabelEdit(label_id=label.id, actor_id=actor_id, before=before, after=after))
+    trial.label_revision += 1
+    audit.record(
+        session,
+        actor=actor,
+        action=action,
+        entity_type="label",
+        entity_id=label.id,
+        before=before,
+        after=after,
+    )
+
+
+def create_label(
+    session: Session, *, trial_id: int, label_in: LabelCreate, user_id: int, actor: str
+) -> tuple[Label, bool]:
+    """Create a label; return it and whether it is new (False: a retry of the same label)."""
+    trial = get_trial(session, trial_id=trial_id)
+    existing = _by_client_id(session, trial.id, label_in.client_id)
+    if existing is not None:
+        return _retry_of(existing, label_in), False
+    label = Label(
+        trial_id=trial.id,
+        client_id=label_in.client_id,
+        mode=label_in.mode.value,
+        pressed_t_s=label_in.t_s,
+        latency_correction_s=label_in.latency_correction_s,
+        t_s=label_in.t_s - label_in.latency_correction_s,
+        created_by=user_id,
+    )
+    try:
+        with session.begin_nested():
+            session.add(label)
+    except IntegrityError:  # a concurrent retry with the same client_id committed first
+        concurrent = _by_client_id(session, trial.id, label_in.client_id)
+        if concurrent is None:
+            raise
+        return _retry_of(concurrent, label_in), False
+    _changed(session, label, trial, None, actor_id=user_id, actor=actor, action="label.created")
+    return label, True
+
+
+def list_labels(session: Session, *, trial_id: int) -> list[Label]:
+    """The trial's labels that are not deleted, by corrected time."""
+    get_trial(session, trial_id=trial_id)
+    return active_labels(session, trial_id=trial_id)
+
+
+def get_label(session: Session, *, label_id: int) -> Label:
+    """The label with this id, or 404."""
+    label = session.get(Label, label_id)
+    if label is None:
+        raise NotFoundError(f"There is no label with id {label_id}.")
+    return label
+
+
+def update_label(
+    session: Session, *, label_id: int, changes: LabelUpdate, user_id: int, actor: str
+) -> Label:
+    """Change the fields sent and recompute the corrected time; keep the edit."""
+    label = get_label(session, label_id=label_id)
+    if label.deleted_at is not None:
+        raise ConflictError(f"Label {label.id} was deleted; it cannot be edited.")
+    before = snapshot(label)
+    values = changes.model_dump(exclude_unset=True)
+    if "t_s" in values:
+        label.pressed_t_s = values["t_s"]
+    if "mode" in values:
+        label.mode = values["mode"].value
+    if "latency_correction_s" in values:
+        label.latency_correction_s = values["latency_correction_s"]
+    label.t_s = label.pressed_t_s - label.latency_correction_s
+    if snapshot(label) == before:
+        return label
+    trial = session.get_one(Trial, label.trial_id)
+    _changed(session, label, trial, before, actor_id=user_id, actor=actor, action="label.updated")
+    return label
+
+
+def delete_label(session: Session, *, label_id: int, user_id: int, actor: str) -> None:
+    """Soft-delete a label (deleting it again changes nothing); keep the edit."""
+    label = get_label(session, label_id=label_id)
+    if label.deleted_at is not None:
+        return
+    before = snapshot(label)
+    label.deleted_at = utcnow()
+    trial = session.get_one(Trial, label.trial_id)
+    _changed(session, label, trial, before, actor_id=user_id, actor=actor, action="label.deleted")

@@ -1,0 +1,155 @@
+"""Sessions (visits) and their trials: start, stop, metadata with received and missing seqs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from ..db.base import utcnow
+from ..db.models import Device, Label, SampleChunk, Subject, Trial, VisitSession
+from ..errors import ConflictError, NotFoundError
+from ..schemas.trials import SessionCreate
+from . import audit
+
+
+def create_session(
+    session: Session, *, session_in: SessionCreate, user_id: int, actor: str
+) -> VisitSession:
+    """Open a session of a known subject, optionally with a known device."""
+    if session.get(Subject, session_in.subject_id) is None:
+        raise NotFoundError(f"There is no subject with id {session_in.subject_id}.")
+    if session_in.device_id is not None and session.get(Device, session_in.device_id) is None:
+        raise NotFoundError(f"There is no device with id {session_in.device_id}.")
+    visit = VisitSession(
+        subject_id=session_in.subject_id, device_id=session_in.device_id, created_by=user_id
+    )
+    session.add(visit)
+    session.flush()
+    audit.record(
+        session,
+        actor=actor,
+        action="session.created",
+        entity_type="session",
+        entity_id=visit.id,
+        after=session_in.model_dump(),
+    )
+    return visit
+
+
+def get_session(session: Session, *, session_id: int) -> VisitSession:
+    """The session with this id, or 404."""
+    visit = session.get(VisitSession, session_id)
+    if visit is None:
+        raise NotFoundError(f"There is no session with id {session_id}.")
+    return visit
+
+
+def list_trials(session: Session, *, session_id: int) -> list[Trial]:
+    """The trials of a session, by number."""
+    return list(
+        session.scalars(select(Trial).where(Trial.session_id == session_id).order_by(Trial.number))
+    )
+
+
+def new_trial(session: Session, *, visit: VisitSession, status: str, **values: Any) -> Trial:
+    """Add the next-numbered trial of a session (409 if a concurrent request took the number)."""
+    last = session.scalar(select(func.max(Trial.number)).where(Trial.session_id == visit.id))
+    trial = Trial(session_id=visit.id, number=(last or 0) + 1, status=status, **values)
+    session.add(trial)
+    try:
+        session.flush()
+    except IntegrityError:
+        raise ConflictError("Another trial was started in this session just now; retry.") from None
+    return trial
+
+
+def start_trial(session: Session, *, session_id: int, actor: str) -> Trial:
+    """Start the next trial of a session (status ``recording``)."""
+    visit = get_session(session, session_id=session_id)
+    trial = new_trial(session, visit=visit, status="recording")
+    audit.record(
+        session,
+        actor=actor,
+        action="trial.started",
+        entity_type="trial",
+        entity_id=trial.id,
+        after={"session_id": visit.id, "number": trial.number},
+    )
+    return trial
+
+
+def get_trial(session: Session, *, trial_id: int) -> Trial:
+    """The trial with this id, or 404."""
+    trial = session.get(Trial, trial_id)
+    if trial is None:
+        raise NotFoundError(f"There is no trial with id {trial_id}.")
+    return trial
+
+
+def stop_trial(session: Session, *, trial_id: int, actor: str) -> Trial:
+    """Stop a recording trial; stopping a stopped trial again changes nothing."""
+    trial = get_trial(session, trial_id=trial_id)
+    if trial.status == "stopped":
+        return trial
+    if trial.status != "recording":
+        raise ConflictError(f"Trial {trial.id} is {trial.status}, not recording: it cannot stop.")
+    trial.status, trial.stopped_at = "stopped", utcnow()
+    audit.record(
+        session,
+        actor=actor,
+        action="trial.stopped",
+        entity_type="trial",
+        entity_id=trial.id,
+        before={"status": "recording"},
+        after={"status": "stopped"},
+    )
+    return trial
+
+
+def seq_ranges(seqs: list[int]) -> list[dict[str, int]]:
+    """Sorted seqs as runs ``{first, last}`` without gaps."""
+    runs: list[dict[str, int]] = []
+    for seq in seqs:
+        if runs and seq == runs[-1]["last"] + 1:
+            runs[-1]["last"] = seq
+        else:
+            runs.append({"first": seq, "last": seq})
+    return runs
+
+
+def missing_seqs(seqs: list[int]) -> list[int]:
+    """Seqs from 0 to the highest received one that never arrived (sorted input)."""
+    if not seqs:
+        return []
+    received = set(seqs)
+    return [seq for seq in range(seqs[-1]) if seq not in received]
+
+
+def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
+    """A trial's metadata with chunk and sample counts, received and missing seqs, labels."""
+    trial = get_trial(session, trial_id=trial_id)
+    rows = session.execute(
+        select(SampleChunk.seq, SampleChunk.n_samples)
+        .where(SampleChunk.trial_id == trial.id)
+        .order_by(SampleChunk.seq)
+    ).all()
+    seqs = [seq for seq, _ in rows]
+    labels = session.scalar(
+        select(func.count())
+        .select_from(Label)
+        .where(Label.trial_id == trial.id, Label.deleted_at.is_(None))
+    )
+    fields = (
+        "id session_id number status name sample_rate_hz file_metadata label_revision "
+        "started_at stopped_at"
+    ).split()
+    return {name: getattr(trial, name) for name in fields} | {
+        "chunk_count": len(rows),
+        "sample_count": sum(n for _, n in rows),
+        "received_seqs": seq_ranges(seqs),
+        "missing_seqs": missing_seqs(seqs),
+        "label_count": labels or 0,
+    }

@@ -1,0 +1,169 @@
+"""Chunk ingestion: 201 new, 200 identical re-send, 409 conflicts, 422 bad payloads, gaps."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+import pytest
+
+from exotune.server.db.models import Device, SampleChunk, Trial, VisitSession
+
+from .factories import count_rows, make_device, make_subject, make_token, make_user
+from .helpers import API, Api, bearer
+from .trialdata import binary_chunk
+
+pytestmark = pytest.mark.anyio
+
+BINARY = {"Content-Type": "application/octet-stream"}
+JSON = {"Content-Type": "application/json"}
+
+
+def chunk(n: int = 5, *, t0: float = 0.0, angle: float = 10.0, **extra: Any) -> dict[str, Any]:
+    """A small valid JSON chunk."""
+    return {
+        "t0": t0,
+        "sample_rate_hz": 100.0,
+        "thigh_angle_deg": [angle + i for i in range(n)],
+        "grf": [1.0] * n,
+    } | extra
+
+
+async def _recording(api: Api) -> tuple[int, dict[str, str], dict[str, str], dict[str, str]]:
+    """A recording trial, its device's headers, another device's and an observer's."""
+    with api.db() as s:
+        device, token = make_device(s)
+        _other, other_token = make_device(s)
+        user = make_user(s, role="observer")
+        visit = VisitSession(subject_id=make_subject(s).id, device_id=device.id, created_by=user.id)
+        s.add(visit)
+        s.flush()
+        trial = Trial(session_id=visit.id, number=1, status="recording")
+        s.add(trial)
+        s.flush()
+        return trial.id, bearer(token), bearer(other_token), bearer(make_token(s, user))
+
+
+async def test_resend_conflict_out_of_order_and_gaps(api: Api) -> None:
+    trial_id, device, other, observer = await _recording(api)
+    url = f"{API}/device/trials/{trial_id}/chunks"
+    first = await api.client.put(f"{url}/0", json=chunk(), headers=device)
+    assert first.status_code == 201, first.text
+    again = await api.client.put(f"{url}/0", json=chunk(), headers=device)
+    assert again.status_code == 200
+    assert again.json() == first.json()
+    # The same float32 values as a binary body are the same chunk.
+    same = binary_chunk(0.0, 100.0, [10.0 + i for i in range(5)], [1.0] * 5)
+    assert (
+        await api.client.put(f"{url}/0", content=same, headers=device | BINARY)
+    ).status_code == 200
+    changed = await api.client.put(f"{url}/0", json=chunk(angle=11.0), headers=device)
+    assert changed.status_code == 409
+    assert "different samples" in changed.json()["detail"]
+
+    for seq in (5, 2, 3):
+        response = await api.client.put(f"{url}/{seq}", json=chunk(t0=seq * 0.05), headers=device)
+        assert response.status_code == 201, response.text
+    meta = (await api.client.get(f"{API}/trials/{trial_id}", headers=observer)).json()
+    assert meta["missing_seqs"] == [1, 4]
+    assert meta["received_seqs"] == [
+        {"first": 0, "last": 0},
+        {"first": 2, "last": 3},
+        {"first": 5, "last": 5},
+    ]
+    assert meta["sample_count"] == 20
+    gaps = await api.client.get(f"{API}/trials/{trial_id}/evaluation", headers=observer)
+    assert gaps.status_code == 409
+    assert "missing chunks 1, 4" in gaps.json()["detail"]
+
+    assert (await api.client.put(f"{url}/9", json=chunk(), headers=other)).status_code == 403
+    assert (await api.client.put(f"{url}/9", json=chunk(), headers=observer)).status_code == 401
+    missing = await api.client.put(
+        f"{API}/device/trials/99999/chunks/0", json=chunk(), headers=device
+    )
+    assert missing.status_code == 404
+
+    with api.db() as s:
+        seen = s.query(Device.last_seen_at).filter(Device.last_seen_at.is_not(None)).all()
+    assert len(seen) == 1
+    assert isinstance(seen[0][0], datetime)
+
+    stop = await api.client.post(f"{API}/trials/{trial_id}/stop", headers=observer)
+    assert stop.status_code == 200
+    late = await api.client.put(f"{url}/6", json=chunk(), headers=device)
+    assert late.status_code == 409
+    assert "stopped" in late.json()["detail"]
+    resent = await api.client.put(f"{url}/5", json=chunk(t0=0.25), headers=device)
+    assert resent.status_code == 200  # an unacknowledged chunk can still be confirmed
+
+
+async def test_binary_with_velocity_and_fsm(api: Api) -> None:
+    trial_id, device, _other, observer = await _recording(api)
+    body = binary_chunk(
+        1.5, 100.0, [1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [0.5, 0.25, 0.125], [0, -1, 2]
+    )
+    url = f"{API}/device/trials/{trial_id}/chunks/0"
+    assert (await api.client.put(url, content=body, headers=device | BINARY)).status_code == 201
+    as_json = chunk(3, t0=1.5, angle=1.0) | {
+        "grf": [4.0, 5.0, 6.0],
+        "thigh_velocity_deg_s": [0.5, 0.25, 0.125],
+        "fsm_mode": ["walk", None, "stair_ascent"],
+    }
+    assert (await api.client.put(url, json=as_json, headers=device)).status_code == 200
+    samples = (await api.client.get(f"{API}/trials/{trial_id}/samples", headers=observer)).json()
+    assert samples["time_s"] == pytest.approx([1.5, 1.51, 1.52])
+    assert samples["thigh_velocity_deg_s"] == [0.5, 0.25, 0.125]
+    assert samples["fsm_mode"] == ["walk", None, "stair_ascent"]
+
+
+INF_BODY = b'{"t0": 0, "sample_rate_hz": 100, "thigh_angle_deg": [1], "grf": [Infinity]}'
+BAD: list[tuple[str, dict[str, Any], str]] = [
+    ("0", {"json": chunk() | {"grf": [1.0]}}, "same length"),
+    ("0", {"json": chunk(0)}, "empty"),
+    ("0", {"content": b'{"t0": 0, "sample_rate_hz": 100, "thigh_angle_deg": [NaN], "grf": [1]}'},
+     "finite"),
+    ("0", {"content": INF_BODY},
+     "finite"),
+    ("0", {"json": chunk(angle=178.0)}, "outside [-90, 180]"),
+    ("0", {"json": chunk(angle=-91.0)}, "outside [-90, 180]"),
+    ("-1", {"json": chunk()}, "seq must be 0 or more"),
+    ("1", {"json": chunk() | {"sample_rate_hz": 200.0}}, "records at 100 Hz"),
+    ("0", {"json": chunk() | {"sample_rate_hz": 0}}, "greater than 0"),
+    ("0", {"json": chunk() | {"fsm_mode": ["run"] * 5}}, "'fsm_mode.0'"),
+    ("0", {"json": chunk() | {"extra": 1}}, "not a known field"),
+    ("0", {"json": {"t0": 0}}, "'sample_rate_hz' is required"),
+    ("0", {"content": b"{", "headers": JSON}, "not valid JSON"),
+    ("0", {"content": b"EXO2" + bytes(21), "headers": BINARY}, "must start with"),
+    ("0", {"content": b"EXO1", "headers": BINARY}, "header alone"),
+    ("0", {"content": binary_chunk(0, 100, [1.0], [1.0])[:-2], "headers": BINARY}, "needs exactly"),
+    ("0", {"content": binary_chunk(0, 100, [1.0], [1.0], fsm_codes=[7]), "headers": BINARY},
+     "is not a mode"),
+    ("0", {"content": binary_chunk(0, 100, [float("nan")], [1.0]), "headers": BINARY},
+     "non-finite"),
+]  # fmt: skip
+
+
+async def test_bad_payloads_are_refused_and_write_nothing(api: Api) -> None:
+    trial_id, device, _other, _observer = await _recording(api)
+    url = f"{API}/device/trials/{trial_id}/chunks"
+    # Seq 0 sets the trial's rate (100 Hz); the cases below try other seqs.
+    assert (await api.client.put(f"{url}/0", json=chunk(), headers=device)).status_code == 201
+    with api.db() as s:
+        before = count_rows(s, SampleChunk)
+    problems = []
+    for seq, kwargs, words in BAD:
+        request = dict(kwargs)
+        request["headers"] = device | request.get("headers", JSON)
+        seq_used = "7" if seq == "0" else seq
+        response = await api.client.put(f"{url}/{seq_used}", **request)
+        detail = response.json().get("detail", "")
+        if response.status_code != 422 or words not in detail or not detail.endswith("."):
+            problems.append(f"{seq} {kwargs}: {response.status_code} {detail}")
+    wrong_type = await api.client.put(
+        f"{url}/7", content=b"x", headers=device | {"Content-Type": "text/plain"}
+    )
+    assert wrong_type.status_code == 415
+    assert "text/plain" in wrong_type.json()["detail"]
+    assert not problems, "\n".join(problems)
+    with api.db() as s:
+        assert count_rows(s, SampleChunk) == before
