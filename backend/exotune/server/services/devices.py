@@ -10,9 +10,10 @@ from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
 from ..db.models import Device
-from ..errors import AuthenticationError, ConflictError, NotFoundError
+from ..errors import AuthenticationError, ConflictError
 from ..schemas.devices import DeviceCreate
 from . import audit
+from .common import get_or_404
 from .security import new_token, token_digest
 
 
@@ -48,10 +49,7 @@ def create_device(session: Session, *, device_in: DeviceCreate, actor: str) -> t
 
 def get_device(session: Session, *, device_id: int) -> Device:
     """The device with this id, or 404."""
-    device = session.get(Device, device_id)
-    if device is None:
-        raise NotFoundError(f"There is no device with id {device_id}.")
-    return device
+    return get_or_404(session, Device, device_id, "device")
 
 
 def list_devices(session: Session) -> list[Device]:

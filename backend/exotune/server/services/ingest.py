@@ -10,16 +10,15 @@ from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
 from ..db.models import Device, SampleChunk, Trial, VisitSession
-from ..errors import ConflictError, ForbiddenError, InvalidInputError, NotFoundError
+from ..errors import ConflictError, ForbiddenError, InvalidInputError
 from .chunks import ChunkData, check_chunk, encode_chunk, stored_columns
+from .common import get_or_404
 
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
 
 
 def _trial_of_device(session: Session, *, device: Device, trial_id: int) -> Trial:
-    trial = session.get(Trial, trial_id)
-    if trial is None:
-        raise NotFoundError(f"There is no trial with id {trial_id}.")
+    trial = get_or_404(session, Trial, trial_id, "trial")
     device_id = session.scalar(
         select(VisitSession.device_id).where(VisitSession.id == trial.session_id)
     )

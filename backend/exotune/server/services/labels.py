@@ -10,9 +10,10 @@ from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
 from ..db.models import Label, LabelEdit, Trial
-from ..errors import ConflictError, NotFoundError
+from ..errors import ConflictError
 from ..schemas.labels import LabelCreate, LabelUpdate
 from . import audit
+from .common import get_or_404
 from .samples import active_labels
 from .sessions import get_trial
 
@@ -115,10 +116,7 @@ def list_labels(session: Session, *, trial_id: int) -> list[Label]:
 
 def get_label(session: Session, *, label_id: int) -> Label:
     """The label with this id, or 404."""
-    label = session.get(Label, label_id)
-    if label is None:
-        raise NotFoundError(f"There is no label with id {label_id}.")
-    return label
+    return get_or_404(session, Label, label_id, "label")
 
 
 def update_label(

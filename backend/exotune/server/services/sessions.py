@@ -10,19 +10,19 @@ from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
 from ..db.models import Device, Label, SampleChunk, Subject, Trial, VisitSession
-from ..errors import ConflictError, NotFoundError
+from ..errors import ConflictError
 from ..schemas.trials import SessionCreate
 from . import audit
+from .common import get_or_404
 
 
 def create_session(
     session: Session, *, session_in: SessionCreate, user_id: int, actor: str
 ) -> VisitSession:
     """Open a session of a known subject, optionally with a known device."""
-    if session.get(Subject, session_in.subject_id) is None:
-        raise NotFoundError(f"There is no subject with id {session_in.subject_id}.")
-    if session_in.device_id is not None and session.get(Device, session_in.device_id) is None:
-        raise NotFoundError(f"There is no device with id {session_in.device_id}.")
+    get_or_404(session, Subject, session_in.subject_id, "subject")
+    if session_in.device_id is not None:
+        get_or_404(session, Device, session_in.device_id, "device")
     visit = VisitSession(
         subject_id=session_in.subject_id, device_id=session_in.device_id, created_by=user_id
     )
@@ -41,10 +41,7 @@ def create_session(
 
 def get_session(session: Session, *, session_id: int) -> VisitSession:
     """The session with this id, or 404."""
-    visit = session.get(VisitSession, session_id)
-    if visit is None:
-        raise NotFoundError(f"There is no session with id {session_id}.")
-    return visit
+    return get_or_404(session, VisitSession, session_id, "session")
 
 
 def list_trials(session: Session, *, session_id: int) -> list[Trial]:
@@ -83,10 +80,7 @@ def start_trial(session: Session, *, session_id: int, actor: str) -> Trial:
 
 def get_trial(session: Session, *, trial_id: int) -> Trial:
     """The trial with this id, or 404."""
-    trial = session.get(Trial, trial_id)
-    if trial is None:
-        raise NotFoundError(f"There is no trial with id {trial_id}.")
-    return trial
+    return get_or_404(session, Trial, trial_id, "trial")
 
 
 def stop_trial(session: Session, *, trial_id: int, actor: str) -> Trial:

@@ -9,9 +9,10 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.models import Subject
-from ..errors import ConflictError, NotFoundError
+from ..errors import ConflictError
 from ..schemas.subjects import SubjectCreate, SubjectUpdate
 from . import audit
+from .common import get_or_404
 
 FIELDS = ("code", "exo_model", "height_cm", "weight_kg", "notes")
 
@@ -55,10 +56,7 @@ def create_subject(session: Session, *, subject_in: SubjectCreate, actor: str) -
 
 def get_subject(session: Session, *, subject_id: int) -> Subject:
     """The subject with this id, or 404."""
-    subject = session.get(Subject, subject_id)
-    if subject is None:
-        raise NotFoundError(f"There is no subject with id {subject_id}.")
-    return subject
+    return get_or_404(session, Subject, subject_id, "subject")
 
 
 def _escape_like(text: str) -> str:
