@@ -14,7 +14,7 @@ import pytest
 from sqlalchemy.orm import Session
 
 from exotune.server.app import create_app
-from exotune.server.db.models import Label, VisitSession
+from exotune.server.db.models import Label, ThresholdSetRow, TuningJob, VisitSession
 from exotune.server.services.sessions import new_trial
 from exotune.server.services.trial_import import import_trial
 from exotune.server.settings import Settings
@@ -123,6 +123,36 @@ CASES = [
         use={"trial_id": "recording_trial_id"},
     ),
     Case("GET", "/time", PUBLIC),
+    Case("GET", "/subjects/{subject_id}/threshold-sets", ANY_USER),
+    Case(
+        "POST",
+        "/subjects/{subject_id}/threshold-sets",
+        CLINICIAN,
+        json=lambda n: {"thresholds": {"W-S": 20.0 + n / 1000}},
+    ),
+    # no If-Match: a clinician passes authorization and gets 428 (the rules: test_tuning_flow)
+    Case(
+        "POST",
+        "/threshold-sets/{set_id}/approve",
+        (401, 403, 428, 428, 401, 401),
+        json=lambda _n: {"password": PASSWORD, "meaning": "approved for use"},
+    ),
+    # the clinician rejects the proposed set; the admin then finds it rejected already
+    Case(
+        "POST",
+        "/threshold-sets/{set_id}/reject",
+        (401, 403, 200, 409, 401, 401),
+        json=lambda _n: {"reason": "not for this subject"},
+    ),
+    Case(
+        "POST",
+        "/subjects/{subject_id}/tuning-jobs",
+        (401, 403, 202, 202, 401, 401),
+        json=lambda _n: {"method": "sba", "pair": "W-S"},
+    ),
+    Case("GET", "/tuning-jobs/{job_id}", ANY_USER),
+    Case("POST", "/tuning-jobs/{job_id}/cancel", (401, 403, 200, 409, 401, 401)),
+    Case("GET", "/tuning-jobs/{job_id}/events", ANY_USER, use={"job_id": "done_job_id"}),
 ]
 
 
@@ -169,6 +199,13 @@ def _setup(s: Session) -> dict[str, int]:
     recording = new_trial(s, visit=visit, status="recording")
     stopping = new_trial(s, visit=visit, status="recording")
     labels = s.query(Label).filter_by(trial_id=trial.id).order_by(Label.t_s).all()
+    proposed = ThresholdSetRow(
+        subject_id=subject.id, version=1, status="proposed", document={}, source_method="manual"
+    )
+    queued = TuningJob(subject_id=subject.id, method="bo", pair="W-S", status="queued")
+    done = TuningJob(subject_id=subject.id, method="bo", pair="W-S", status="succeeded")
+    s.add_all([proposed, queued, done])
+    s.flush()
     return {
         "subject_id": subject.id,
         "device_id": make_device(s)[0].id,
@@ -178,6 +215,9 @@ def _setup(s: Session) -> dict[str, int]:
         "stopping_trial_id": stopping.id,
         "label_id": labels[-1].id,
         "deleted_label_id": labels[-2].id,
+        "set_id": proposed.id,
+        "job_id": queued.id,
+        "done_job_id": done.id,
     }
 
 
@@ -205,7 +245,8 @@ async def test_authorization_matrix(api: Api) -> None:
                 files=case.files(n) if case.files else None,
             )
             api.client.cookies.clear()  # the login cell's session cookie is not the next caller's
-            body = response.json() if response.content else {}
+            is_json = response.headers.get("content-type", "").startswith("application/json")
+            body = response.json() if response.content and is_json else {}
             if response.status_code >= 400:
                 assert set(body) == {"detail"}, body
                 assert body["detail"].endswith("."), body

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
+from sqlalchemy.exc import SQLAlchemyError
 
 from .. import __version__
 from .api import API_PREFIX
@@ -16,16 +18,22 @@ from .api import auth as auth_api
 from .api import clock as clock_api
 from .api import device as device_api
 from .api import devices as devices_api
+from .api import jobs as jobs_api
 from .api import labels as labels_api
 from .api import sessions as sessions_api
 from .api import subjects as subjects_api
+from .api import threshold_sets as threshold_sets_api
 from .api import trials as trials_api
 from .api import users as users_api
-from .db.engine import make_engine, session_factory
+from .db.engine import make_engine, session_factory, transaction
 from .db.migrate import current_revision, head_revision, upgrade
 from .handlers import install_error_handlers
+from .jobs.queue import LocalJobQueue
 from .middleware import BodyLimitMiddleware
+from .services import jobs as jobs_service
 from .settings import Settings
+
+log = logging.getLogger(__name__)
 
 
 def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
@@ -42,8 +50,23 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         if do_migrate:
             upgrade(engine)
-        yield
-        engine.dispose()
+        queue = LocalJobQueue(settings)
+        _app.state.job_queue = queue
+        # Jobs left running by a previous process are failed with a reason (never left
+        # running); jobs still queued go to the new queue.
+        queued: list[int] = []
+        try:
+            with transaction(_app.state.sessions) as session:
+                _failed, queued = jobs_service.recover(session, stale_s=settings.job_stale_s)
+        except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
+            log.warning("tuning-job recovery skipped: the database is not ready", exc_info=True)
+        for job_id in queued:
+            queue.submit(job_id)
+        try:
+            yield
+        finally:
+            queue.shutdown()
+            engine.dispose()
 
     app = FastAPI(
         title="exotune",
@@ -68,6 +91,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         device_api.router,
         clock_api.router,
         audit_api.router,
+        threshold_sets_api.router,
+        jobs_api.router,
     ):
         app.include_router(router, prefix=API_PREFIX)
 

@@ -37,6 +37,14 @@ class Settings(BaseSettings):
         default=20, ge=1, description="Failed logins per client IP within login_window_s."
     )
     login_window_s: int = Field(default=15 * 60, ge=1)
+    job_workers: int = Field(
+        default=1, ge=1, le=64, description="Tuning jobs run at once by the local job queue."
+    )
+    job_stale_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="A running job whose heartbeat is older than this at start-up is recovered.",
+    )
     cookie_secure: bool | None = Field(
         default=None,
         description="Secure flag of the session cookie; default: set when the request is https.",

@@ -9,8 +9,9 @@ from sqlalchemy.orm import Session
 
 from ...core.accuracy import report_dict
 from ...core.pipeline import evaluate
+from ...core.trial import Trial as CoreTrial
 from ...core.types import EXO_MODELS, ThresholdSet
-from ..db.models import SampleChunk, Subject, ThresholdSetRow, VisitSession
+from ..db.models import SampleChunk, Subject, ThresholdSetRow, Trial, VisitSession
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
 from .sessions import get_trial, missing_seqs
@@ -80,3 +81,28 @@ def evaluate_trial(
         "label_revision": trial.label_revision,
         "threshold_set": used | {"thresholds": thresholds.to_dict()["thresholds"]},
     }
+
+
+def subject_trials(
+    session: Session, *, subject: Subject, trial_ids: list[int] | None = None
+) -> list[tuple[Trial, CoreTrial]]:
+    """The subject's labelled trials (all, or those of ``trial_ids``) as core Trials, by id."""
+    query = (
+        select(Trial)
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject.id)
+        .order_by(Trial.id)
+    )
+    if trial_ids is not None:
+        query = query.where(Trial.id.in_(trial_ids))
+    out = []
+    for trial in session.scalars(query):
+        labels = active_labels(session, trial_id=trial.id)
+        samples = load_samples(session, trial=trial)
+        if not labels or len(samples["time_s"]) < 2:
+            continue
+        metadata = {"subject": subject.code, "sample_rate_hz": repr(trial.sample_rate_hz)}
+        out.append(
+            (trial, core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}"))
+        )
+    return out

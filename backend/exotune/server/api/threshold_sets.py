@@ -1,0 +1,94 @@
+"""Threshold sets: list a subject's versions, propose manually, approve (signed) or reject."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Response, status
+
+from ..deps import CurrentUser, RequireClinician, SessionDep
+from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
+from ..services import threshold_sets
+from . import documented
+
+router = APIRouter(tags=["threshold sets"])
+
+_404 = documented(status_404="No such subject or threshold set.")
+
+
+def _etag(version: int) -> str:
+    return f'"{version}"'
+
+
+@router.get("/subjects/{subject_id}/threshold-sets", responses=_404)
+def list_threshold_sets(
+    subject_id: int, response: Response, session: SessionDep, _user: CurrentUser
+) -> list[ThresholdSetOut]:
+    """List the subject's threshold sets, newest first; the ETag is the current version."""
+    rows = threshold_sets.list_sets(session, subject_id=subject_id)
+    response.headers["ETag"] = _etag(rows[0].version if rows else 0)
+    return [ThresholdSetOut.model_validate(row) for row in rows]
+
+
+@router.post(
+    "/subjects/{subject_id}/threshold-sets",
+    status_code=status.HTTP_201_CREATED,
+    responses=_404 | documented(status_422="A threshold outside Ω, or an invalid document."),
+)
+def propose_threshold_set(
+    subject_id: int,
+    body: ThresholdSetCreate,
+    response: Response,
+    session: SessionDep,
+    user: RequireClinician,
+) -> ThresholdSetOut:
+    """Propose a manual threshold set (the subject's next version)."""
+    row = threshold_sets.propose_manual(
+        session, subject_id=subject_id, document=body.model_dump(exclude_none=True), user=user
+    )
+    response.headers["ETag"] = _etag(row.version)
+    return ThresholdSetOut.model_validate(row)
+
+
+@router.post(
+    "/threshold-sets/{set_id}/approve",
+    responses=_404
+    | documented(
+        status_403="Wrong password (the attempt is audited).",
+        status_409="The set is not proposed, or a newer version is approved.",
+        status_412="If-Match is not the subject's current version.",
+        status_428="If-Match is missing.",
+    ),
+)
+def approve_threshold_set(
+    set_id: int,
+    body: ApprovalIn,
+    session: SessionDep,
+    user: RequireClinician,
+    if_match: Annotated[
+        str | None, Header(description="The subject's current threshold-set version (ETag).")
+    ] = None,
+) -> ThresholdSetOut:
+    """Approve a proposed set, signed with the password; the approved one is superseded."""
+    version = threshold_sets.parse_if_match(if_match)
+    row = threshold_sets.approve(
+        session,
+        set_id=set_id,
+        user=user,
+        password=body.password,
+        meaning=body.meaning,
+        if_match=version,
+    )
+    return ThresholdSetOut.model_validate(row)
+
+
+@router.post(
+    "/threshold-sets/{set_id}/reject",
+    responses=_404 | documented(status_409="The set is not proposed."),
+)
+def reject_threshold_set(
+    set_id: int, body: RejectionIn, session: SessionDep, user: RequireClinician
+) -> ThresholdSetOut:
+    """Reject a proposed set, with the reason."""
+    row = threshold_sets.reject(session, set_id=set_id, user=user, reason=body.reason)
+    return ThresholdSetOut.model_validate(row)

@@ -1,0 +1,1 @@
+"""Tuning jobs: the queue Protocol, its local implementation and the one job function."""

@@ -1,0 +1,185 @@
+"""The one job function: ``run_job(settings, job_id)`` runs a tuning job from its row."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+from threadpoolctl import threadpool_limits
+
+from ...core.tuning import BoProgress, TuningError, TuningResult, tune
+from ..db.base import utcnow
+from ..db.engine import make_engine, session_factory, transaction
+from ..db.models import BoObservation, Subject, TuningJob
+from ..serialization import jsonable
+from ..services import audit
+from ..services.evaluation import subject_trials
+from ..services.jobs import observations, snapshot
+from ..services.threshold_sets import add_proposed, base_thresholds
+from ..settings import Settings
+
+log = logging.getLogger(__name__)
+SHUTDOWN_REASON = "the server shut down while the job was running; start the job again"
+
+
+def _claim(session: Session, job_id: int) -> bool:
+    """Move the job from queued to running (False: cancelled or taken meanwhile)."""
+    now = utcnow()
+    claimed = session.execute(
+        update(TuningJob)
+        .where(TuningJob.id == job_id, TuningJob.status == "queued")
+        .values(status="running", started_at=now, heartbeat_at=now)
+    )
+    return bool(getattr(claimed, "rowcount", 0))
+
+
+def _finish(session: Session, job: TuningJob, status: str, **values: Any) -> None:
+    before = snapshot(job)
+    job.status, job.finished_at = status, utcnow()
+    for name, value in values.items():
+        setattr(job, name, value)
+    session.flush()
+    audit.record(
+        session,
+        actor="system",
+        action=f"tuning_job.{status}",
+        entity_type="tuning_job",
+        entity_id=job.id,
+        before=before,
+        after=snapshot(job),
+    )
+
+
+def _overall(report: dict[str, Any]) -> float | None:
+    value = report.get("overall", {}).get("accuracy")
+    return None if value is None else float(value)
+
+
+def run_job(settings: Settings, job_id: int, stopping: threading.Event | None = None) -> None:
+    """Run the job ``job_id``: load its trials, tune, store progress and the result."""
+    engine = make_engine(settings)
+    sessions = session_factory(engine)
+    try:
+        with transaction(sessions) as session:
+            if not _claim(session, job_id):
+                return
+        _run(sessions, job_id, stopping or threading.Event())
+    except Exception:  # a bug must not leave the job running: record it, then log it
+        log.exception("tuning job %s crashed", job_id)
+        with transaction(sessions) as session:
+            job = session.get_one(TuningJob, job_id)
+            if job.status == "running":
+                _finish(session, job, "failed", error="internal error while tuning; see server log")
+    finally:
+        engine.dispose()
+
+
+def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
+    with transaction(sessions) as session:
+        job = session.get_one(TuningJob, job_id)
+        if observations(session, job_id=job.id):
+            # The core's tune() cannot continue a BO run from stored history (yet).
+            _finish(
+                session,
+                job,
+                "failed",
+                error="the job has stored observations from an "
+                "earlier run; resuming is not supported: start the job again",
+            )
+            return
+        subject = session.get_one(Subject, job.subject_id)
+        base = base_thresholds(session, subject=subject)
+        params = job.params
+        picked = (params.get("train_trial_ids") or []) + (params.get("eval_trial_ids") or [])
+        loaded = subject_trials(session, subject=subject, trial_ids=picked or None)
+        job.label_revisions = {str(row.id): row.label_revision for row, _ in loaded}
+        by_id = {row.id: core for row, core in loaded}
+        trials = [core for _, core in loaded]
+        train = (
+            [by_id[i] for i in params["train_trial_ids"]] if params.get("train_trial_ids") else None
+        )
+        evaluation = (
+            [by_id[i] for i in params["eval_trial_ids"]] if params.get("eval_trial_ids") else None
+        )
+        method, pair = job.method, job.pair
+
+    def should_stop() -> bool:
+        if stopping.is_set():
+            return True
+        with transaction(sessions) as session:
+            return bool(
+                session.scalar(select(TuningJob.cancel_requested).where(TuningJob.id == job_id))
+            )
+
+    def on_iteration(progress: BoProgress) -> None:
+        with transaction(sessions) as session:
+            session.add(
+                BoObservation(
+                    job_id=job_id,
+                    iteration=progress.iteration,
+                    x=[float(v) for v in progress.thresholds_tried],
+                    y=float(progress.j),
+                    source=progress.source,
+                )
+            )
+            job = session.get_one(TuningJob, job_id)
+            job.progress = jsonable(
+                {
+                    "iteration": progress.iteration,
+                    "total": progress.total,
+                    "j": progress.j,
+                    "best_j": progress.best_j,
+                    "best_thresholds": list(progress.best_thresholds),
+                }
+            )
+            job.heartbeat_at = utcnow()
+
+    error: str | None = None
+    result: TuningResult | None = None
+    try:
+        with threadpool_limits(1, "blas"):
+            result = tune(
+                method,
+                pair,
+                trials,
+                base,
+                train=train,
+                eval=evaluation,
+                iterations=int(params.get("iterations", 30)),
+                seed=int(params.get("seed", 0)),
+                on_iteration=on_iteration,
+                should_stop=should_stop,
+            )
+    except TuningError as exc:
+        error = str(exc)
+
+    with transaction(sessions) as session:
+        job = session.get_one(TuningJob, job_id)
+        if result is None:
+            _finish(session, job, "failed", error=f"Tuning cannot run: {error}.")
+            return
+        document = jsonable(result.to_dict())
+        if stopping.is_set() and not job.cancel_requested:
+            _finish(session, job, "failed", result=document, error=SHUTDOWN_REASON)
+        elif job.cancel_requested:
+            _finish(session, job, "cancelled", result=document)
+        else:
+            _finish(session, job, "succeeded", result=document)
+            subject = session.get_one(Subject, job.subject_id)
+            add_proposed(
+                session,
+                subject=subject,
+                thresholds=result.thresholds,
+                source_method=job.method,
+                actor="system",
+                tuning_job_id=job.id,
+                metrics={
+                    "before_overall_accuracy": _overall(document["before"]),
+                    "after_overall_accuracy": _overall(document["after"]),
+                    "best_j": document["best_j"],
+                    "evaluations": document["evaluations"],
+                },
+            )

@@ -1,0 +1,53 @@
+"""Threshold sets: a manual proposal, an approval (signature), a rejection, a set as shown."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import Field
+
+from .common import InputModel, OutputModel
+
+
+class ThresholdSetCreate(InputModel):
+    """``{thresholds: {W-S: …}}`` over the subject's current set, or a full threshold document."""
+
+    thresholds: dict[str, float] = Field(
+        description="Transition → threshold (deg, deg/s for S-W and W-S).",
+        examples=[{"W-SD": 7.5, "SD-W": 7.0}],
+    )
+    exo_model: str | None = Field(default=None, max_length=32)
+    thr_band_deg: list[float] | None = Field(default=None, min_length=2, max_length=2)
+    detector: dict[str, Any] | None = None
+
+
+class ApprovalIn(InputModel):
+    """The approving clinician's password (an electronic signature) and its meaning."""
+
+    password: str = Field(min_length=1, max_length=1024)
+    meaning: str = Field(min_length=1, max_length=255, examples=["approved for use"])
+
+
+class RejectionIn(InputModel):
+    """Why the set is rejected."""
+
+    reason: str = Field(min_length=1, max_length=255)
+
+
+class ThresholdSetOut(OutputModel):
+    """One version of a subject's thresholds."""
+
+    id: int
+    subject_id: int
+    version: int
+    status: str
+    source_method: str
+    tuning_job_id: int | None
+    thresholds: dict[str, Any] = Field(validation_alias="document")
+    metrics: dict[str, Any]
+    created_by: int | None
+    created_at: datetime
+    decided_by: int | None
+    decided_at: datetime | None
+    meaning: str | None = Field(validation_alias="decision_meaning")

@@ -1,0 +1,243 @@
+"""Tuning jobs: create (validated up front), show (with trace and staleness), cancel, recover.
+
+The database is the job's state; :func:`exotune.server.jobs.runner.run_job` does the work.
+"""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from ...core.tuning import METHODS
+from ...core.types import Pair
+from ..db.base import utcnow
+from ..db.models import BoObservation, Label, Trial, TuningJob, User, VisitSession
+from ..errors import ConflictError, InvalidInputError
+from ..schemas.jobs import TuningJobCreate
+from . import audit
+from .common import get_or_404
+from .subjects import get_subject
+from .threshold_sets import base_thresholds
+
+FINISHED = ("succeeded", "failed", "cancelled")
+RESTART_REASON = (
+    "server restarted while the job was running; resuming from stored BO history is not "
+    "supported yet: start the job again"
+)
+
+
+def snapshot(job: TuningJob) -> dict[str, Any]:
+    """What the audit log records of a job."""
+    return {
+        "subject_id": job.subject_id,
+        "method": job.method,
+        "pair": job.pair,
+        "params": job.params,
+        "status": job.status,
+        "error": job.error,
+    }
+
+
+def _subject_trial_ids(session: Session, subject_id: int) -> set[int]:
+    query = (
+        select(Trial.id)
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject_id)
+    )
+    return set(session.scalars(query))
+
+
+def _labelled(session: Session, trial_ids: set[int]) -> set[int]:
+    if not trial_ids:
+        return set()
+    query = (
+        select(Label.trial_id)
+        .where(Label.trial_id.in_(trial_ids), Label.deleted_at.is_(None))
+        .distinct()
+    )
+    return set(session.scalars(query))
+
+
+def create_job(
+    session: Session, *, subject_id: int, job_in: TuningJobCreate, user: User
+) -> TuningJob:
+    """Validate a tuning request and store it as a queued job (the caller submits it)."""
+    subject = get_subject(session, subject_id=subject_id)
+    method = job_in.method.strip().lower()
+    if method not in METHODS:
+        raise InvalidInputError(
+            f"Unknown tuning method {job_in.method!r}; use one of {list(METHODS)}."
+        )
+    try:
+        pair = Pair.parse(job_in.pair)
+    except ValueError as exc:
+        raise InvalidInputError(f"Unknown pair {job_in.pair!r}: {exc}.") from None
+    base_thresholds(session, subject=subject)  # 422 now, not in the worker, if there is none
+    own = _subject_trial_ids(session, subject.id)
+    chosen = set(job_in.train_trial_ids or []) | set(job_in.eval_trial_ids or [])
+    foreign = sorted(chosen - own)
+    if foreign:
+        raise InvalidInputError(
+            f"Trials {foreign} are not trials of subject {subject.code}; "
+            "tune on the subject's own trials."
+        )
+    both = sorted(set(job_in.train_trial_ids or []) & set(job_in.eval_trial_ids or []))
+    if both:
+        raise InvalidInputError(
+            f"Trials {both} are both training and evaluation trials; "
+            "evaluating on training data would overstate the accuracy."
+        )
+    labelled = _labelled(session, chosen or own)
+    unlabelled = sorted(chosen - labelled)
+    if unlabelled:
+        raise InvalidInputError(f"Trials {unlabelled} have no labels: label them before tuning.")
+    if not labelled:
+        raise InvalidInputError(
+            f"Subject {subject.code} has no labelled trials: import or label trials first."
+        )
+    job = TuningJob(
+        subject_id=subject.id,
+        method=method,
+        pair=pair.value,
+        params=job_in.model_dump(exclude={"method", "pair"}),
+        status="queued",
+        progress={},
+        created_by=user.id,
+    )
+    session.add(job)
+    session.flush()
+    audit.record(
+        session,
+        actor=audit.actor_of(user=user),
+        action="tuning_job.created",
+        entity_type="tuning_job",
+        entity_id=job.id,
+        after=snapshot(job),
+    )
+    return job
+
+
+def get_job(session: Session, *, job_id: int) -> TuningJob:
+    """The job with this id, or 404."""
+    return get_or_404(session, TuningJob, job_id, "tuning job")
+
+
+def observations(session: Session, *, job_id: int) -> list[BoObservation]:
+    """The job's stored observations, in iteration order."""
+    return list(
+        session.scalars(
+            select(BoObservation)
+            .where(BoObservation.job_id == job_id)
+            .order_by(BoObservation.iteration)
+        )
+    )
+
+
+def is_stale(session: Session, *, job: TuningJob) -> bool:
+    """True when a label of a trial the job used changed since the job read it."""
+    if not job.label_revisions:
+        return False
+    ids = [int(key) for key in job.label_revisions]
+    rows = session.execute(select(Trial.id, Trial.label_revision).where(Trial.id.in_(ids)))
+    now = dict(rows.all())
+    return any(now.get(int(key)) != revision for key, revision in job.label_revisions.items())
+
+
+def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
+    """A job as the API shows it: status, progress, trace so far, result, error, stale."""
+    job = get_job(session, job_id=job_id)
+    trace = []
+    best = float("inf")
+    for obs in observations(session, job_id=job.id):
+        best = min(best, obs.y)
+        trace.append(
+            {
+                "iteration": obs.iteration,
+                "thresholds": obs.x,
+                "j": obs.y,
+                "best_j": best,
+                "source": obs.source,
+            }
+        )
+    return {
+        "id": job.id,
+        "subject_id": job.subject_id,
+        "method": job.method,
+        "pair": job.pair,
+        "params": job.params,
+        "status": job.status,
+        "progress": job.progress,
+        "trace": trace,
+        "result": job.result,
+        "error": job.error,
+        "label_revisions": job.label_revisions,
+        "stale": is_stale(session, job=job),
+        "cancel_requested": job.cancel_requested,
+        "created_by": job.created_by,
+        "created_at": job.created_at,
+        "started_at": job.started_at,
+        "heartbeat_at": job.heartbeat_at,
+        "finished_at": job.finished_at,
+    }
+
+
+def cancel_job(session: Session, *, job_id: int, user: User) -> TuningJob:
+    """Cancel a queued job now; ask a running one to stop after its current evaluation."""
+    job = get_job(session, job_id=job_id)
+    if job.status in FINISHED:
+        raise ConflictError(
+            f"Tuning job {job.id} is {job.status} already; there is nothing to cancel."
+        )
+    before = snapshot(job)
+    # Conditional updates: the worker may move the job from queued to running meanwhile.
+    done = session.execute(
+        update(TuningJob)
+        .where(TuningJob.id == job.id, TuningJob.status == "queued")
+        .values(status="cancelled", finished_at=utcnow(), cancel_requested=True)
+    )
+    if not getattr(done, "rowcount", 0):
+        session.execute(
+            update(TuningJob).where(TuningJob.id == job.id).values(cancel_requested=True)
+        )
+    session.refresh(job)
+    audit.record(
+        session,
+        actor=audit.actor_of(user=user),
+        action="tuning_job.cancel_requested" if job.status == "running" else "tuning_job.cancelled",
+        entity_type="tuning_job",
+        entity_id=job.id,
+        before=before,
+        after=snapshot(job),
+    )
+    return job
+
+
+def recover(session: Session, *, stale_s: float) -> tuple[list[int], list[int]]:
+    """At start-up: fail running jobs whose heartbeat stopped; return (failed, queued) ids."""
+    cutoff = utcnow() - timedelta(seconds=stale_s)
+    stale = list(
+        session.scalars(
+            select(TuningJob).where(
+                TuningJob.status == "running",
+                func.coalesce(TuningJob.heartbeat_at, TuningJob.started_at, TuningJob.created_at)
+                < cutoff,
+            )
+        )
+    )
+    for job in stale:
+        before = snapshot(job)
+        job.status, job.error, job.finished_at = "failed", RESTART_REASON, utcnow()
+        audit.record(
+            session,
+            actor="system",
+            action="tuning_job.failed",
+            entity_type="tuning_job",
+            entity_id=job.id,
+            before=before,
+            after=snapshot(job),
+        )
+    queued = list(session.scalars(select(TuningJob.id).where(TuningJob.status == "queued")))
+    return [job.id for job in stale], queued

@@ -1,0 +1,288 @@
+"""Threshold sets of a subject: versions, manual proposals, approval (a signature) and rejection.
+
+Versions count per subject (1, 2, …); the subject's *current version* is the highest one
+("0" with none) and is what ``If-Match`` must name when approving. An approved set is
+immutable: approval supersedes the previously approved set in the same transaction, and
+no service changes an approved set's document.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from ...core.types import ThresholdSet, Transition
+from ..db.base import utcnow
+from ..db.models import Subject, ThresholdSetRow, User
+from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
+from . import audit
+from .common import get_or_404
+from .security import verify_password
+from .subjects import get_subject
+
+APPROVAL_MEANING = "approved for use"
+
+
+class PreconditionRequiredError(AppError):
+    """The request must say which version it is based on (``If-Match``)."""
+
+    status_code = 428
+
+
+class PreconditionFailedError(AppError):
+    """The version the request is based on is no longer current."""
+
+    status_code = 412
+
+
+def snapshot(row: ThresholdSetRow) -> dict[str, Any]:
+    """What the audit log records of a threshold set."""
+    return {
+        "subject_id": row.subject_id,
+        "version": row.version,
+        "status": row.status,
+        "source_method": row.source_method,
+        "tuning_job_id": row.tuning_job_id,
+        "thresholds": row.document.get("thresholds"),
+        "decision_meaning": row.decision_meaning,
+    }
+
+
+def current_version(session: Session, *, subject_id: int) -> int:
+    """The subject's highest threshold-set version (0 with none)."""
+    found = session.scalar(
+        select(func.max(ThresholdSetRow.version)).where(ThresholdSetRow.subject_id == subject_id)
+    )
+    return int(found or 0)
+
+
+def approved_set(session: Session, *, subject_id: int) -> ThresholdSetRow | None:
+    """The subject's approved threshold set, if any (what the device channel serves)."""
+    return session.scalar(
+        select(ThresholdSetRow).where(
+            ThresholdSetRow.subject_id == subject_id, ThresholdSetRow.status == "approved"
+        )
+    )
+
+
+def base_thresholds(session: Session, *, subject: Subject) -> ThresholdSet:
+    """The subject's approved thresholds, else the Table I defaults of its exoskeleton."""
+    row = approved_set(session, subject_id=subject.id)
+    if row is not None:
+        return ThresholdSet.from_dict(row.document)
+    try:
+        return ThresholdSet.default(subject.exo_model)
+    except ValueError:
+        raise InvalidInputError(
+            f"Subject {subject.code} wears a {subject.exo_model!r} exoskeleton, which has no "
+            "Table I defaults: send a full threshold document (with exo_model)."
+        ) from None
+
+
+def list_sets(session: Session, *, subject_id: int) -> list[ThresholdSetRow]:
+    """The subject's threshold sets, newest version first."""
+    get_subject(session, subject_id=subject_id)
+    return list(
+        session.scalars(
+            select(ThresholdSetRow)
+            .where(ThresholdSetRow.subject_id == subject_id)
+            .order_by(ThresholdSetRow.version.desc())
+        )
+    )
+
+
+def _in_omega(thresholds: ThresholdSet) -> ThresholdSet:
+    problems = thresholds.out_of_bounds()
+    if problems:
+        raise InvalidInputError(
+            "Thresholds outside the search space Ω: " + "; ".join(problems) + "."
+        )
+    return thresholds
+
+
+def parse_document(session: Session, *, subject: Subject, document: dict[str, Any]) -> ThresholdSet:
+    """A full threshold document, or ``{thresholds: {…}}`` over the subject's current set."""
+    if "exo_model" in document:
+        try:
+            thresholds = ThresholdSet.from_dict(document)
+        except ValueError as exc:
+            raise InvalidInputError(f"Not a valid threshold document: {exc}.") from None
+        if thresholds.exo_model != subject.exo_model:
+            raise InvalidInputError(
+                f"The document is for a {thresholds.exo_model!r} exoskeleton but subject "
+                f"{subject.code} wears a {subject.exo_model!r} one."
+            )
+        return _in_omega(thresholds)
+    raw = document.get("thresholds") or {}
+    updates: dict[Transition, float] = {}
+    for name, value in raw.items():
+        try:
+            updates[Transition(name)] = float(value)
+        except ValueError:
+            names = ", ".join(t.value for t in Transition)
+            raise InvalidInputError(f"Unknown transition {name!r}; use one of {names}.") from None
+    if not updates:
+        raise InvalidInputError("Send at least one threshold, e.g. {'thresholds': {'W-S': 20}}.")
+    return _in_omega(base_thresholds(session, subject=subject).with_values(updates))
+
+
+def add_proposed(
+    session: Session,
+    *,
+    subject: Subject,
+    thresholds: ThresholdSet,
+    source_method: str,
+    actor: str,
+    created_by: int | None = None,
+    tuning_job_id: int | None = None,
+    metrics: dict[str, Any] | None = None,
+) -> ThresholdSetRow:
+    """Store a proposed set as the subject's next version and audit it."""
+    row = ThresholdSetRow(
+        subject_id=subject.id,
+        version=current_version(session, subject_id=subject.id) + 1,
+        status="proposed",
+        document=thresholds.to_dict(),
+        source_method=source_method,
+        tuning_job_id=tuning_job_id,
+        metrics=metrics or {},
+        created_by=created_by,
+    )
+    session.add(row)
+    session.flush()
+    audit.record(
+        session,
+        actor=actor,
+        action="threshold_set.proposed",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        after=snapshot(row),
+    )
+    return row
+
+
+def propose_manual(
+    session: Session, *, subject_id: int, document: dict[str, Any], user: User
+) -> ThresholdSetRow:
+    """Propose a manual threshold set (validated against Ω)."""
+    subject = get_subject(session, subject_id=subject_id)
+    thresholds = parse_document(session, subject=subject, document=document)
+    return add_proposed(
+        session,
+        subject=subject,
+        thresholds=thresholds,
+        source_method="manual",
+        actor=audit.actor_of(user=user),
+        created_by=user.id,
+    )
+
+
+def get_set(session: Session, *, set_id: int) -> ThresholdSetRow:
+    """The threshold set with this id, or 404."""
+    return get_or_404(session, ThresholdSetRow, set_id, "threshold set")
+
+
+def _lock_subject(session: Session, subject_id: int) -> None:
+    # PostgreSQL: row lock, so two approvals of one subject run one after the other.
+    # SQLite has one writer at a time; the version check below runs inside that writer.
+    session.execute(select(Subject.id).where(Subject.id == subject_id).with_for_update())
+
+
+def parse_if_match(value: str | None) -> int:
+    """The version named by an ``If-Match`` header (``3`` or ``"3"``); 428 when absent."""
+    if value is None or not value.strip():
+        raise PreconditionRequiredError(
+            "Send If-Match with the subject's current threshold-set version "
+            "(the ETag of GET /subjects/{id}/threshold-sets)."
+        )
+    text = value.strip().removeprefix("W/").strip('"')
+    if not text.isdigit():
+        raise InvalidInputError(f"If-Match must be a version number, got {value!r}.")
+    return int(text)
+
+
+def approve(
+    session: Session, *, set_id: int, user: User, password: str, meaning: str, if_match: int
+) -> ThresholdSetRow:
+    """Approve a proposed set (signed by the user's password); supersede the approved one."""
+    row = get_set(session, set_id=set_id)
+    actor = audit.actor_of(user=user)
+    if not verify_password(user.password_hash, password):
+        audit.record(
+            session,
+            actor=actor,
+            action="threshold_set.approval_refused",
+            entity_type="threshold_set",
+            entity_id=row.id,
+            after={"reason": "wrong password"},
+        )
+        raise ForbiddenError(
+            "The password is not correct: approval is signed by re-entering your password.",
+            keep_writes=True,
+        )
+    _lock_subject(session, row.subject_id)
+    current = current_version(session, subject_id=row.subject_id)
+    if if_match != current:
+        raise PreconditionFailedError(
+            f"If-Match names version {if_match} but the subject's current version is {current}: "
+            "someone approved or proposed a newer set in between; reload and decide again."
+        )
+    if row.status != "proposed":
+        raise ConflictError(
+            f"Threshold set {row.id} is {row.status}; only a proposed set can be approved."
+        )
+    previous = approved_set(session, subject_id=row.subject_id)
+    if previous is not None and previous.version > row.version:
+        raise ConflictError(
+            f"Version {previous.version} of this subject is approved already; "
+            f"approving the older version {row.version} would replace newer thresholds."
+        )
+    try:
+        ThresholdSet.from_dict(row.document).validate()
+    except ValueError as exc:
+        raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+    before = snapshot(row)
+    now = utcnow()
+    superseded = None
+    if previous is not None:
+        superseded = snapshot(previous)
+        previous.status = "superseded"
+        session.flush()  # the old approved set goes first
+    row.status, row.decided_by, row.decided_at = "approved", user.id, now
+    row.decision_meaning = meaning
+    session.flush()
+    audit.record(
+        session,
+        actor=actor,
+        action="threshold_set.approved",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        before=before | {"superseded": superseded},
+        after=snapshot(row) | {"superseded_set_id": previous.id if previous else None},
+    )
+    return row
+
+
+def reject(session: Session, *, set_id: int, user: User, reason: str) -> ThresholdSetRow:
+    """Reject a proposed set, with the reason."""
+    row = get_set(session, set_id=set_id)
+    if row.status != "proposed":
+        raise ConflictError(
+            f"Threshold set {row.id} is {row.status}; only a proposed set can be rejected."
+        )
+    before = snapshot(row)
+    row.status, row.decided_by, row.decided_at = "rejected", user.id, utcnow()
+    row.decision_meaning = reason
+    session.flush()
+    audit.record(
+        session,
+        actor=audit.actor_of(user=user),
+        action="threshold_set.rejected",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        before=before,
+        after=snapshot(row),
+    )
+    return row

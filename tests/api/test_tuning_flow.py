@@ -1,0 +1,258 @@
+"""Tuning jobs and threshold sets: the full path, approval rules, cancel, failure, recovery."""
+
+from __future__ import annotations
+
+import asyncio
+from datetime import timedelta
+from functools import cache
+from typing import Any
+
+import pytest
+from sqlalchemy import select
+
+from exotune.core.sim import simulate_cohort
+from exotune.core.trial import Trial
+from exotune.core.trialio import format_trial
+from exotune.server.db.base import utcnow
+from exotune.server.db.models import AuditEvent, BoObservation, ThresholdSetRow, TuningJob
+from exotune.server.settings import Settings
+
+from .factories import PASSWORD, make_subject, make_token, make_user
+from .helpers import API, Api, bearer, serving
+from .trialdata import for_subject
+
+pytestmark = pytest.mark.anyio
+CODE = "SIM-001"
+
+
+@cache
+def outlier_trials() -> list[Trial]:
+    """Three trials of a small-step-descent outlier subject (eWALK)."""
+    cohort = simulate_cohort(1, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
+    assert cohort[0][0].outlier_kind == "small_step_descent"
+    return [t.trial for t in cohort[0][1]]
+
+
+async def _subject_with_trials(api: Api, n: int = 3) -> tuple[dict[str, str], int, list[int]]:
+    """Clinician headers, a subject and ``n`` imported labelled trials of it."""
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=clinician
+    )
+    assert visit.status_code == 201, visit.text
+    trial_ids = []
+    for k, trial in enumerate(outlier_trials()[:n]):
+        text = format_trial(for_subject(trial, CODE))
+        response = await api.client.post(
+            f"{API}/sessions/{visit.json()['id']}/trials/import",
+            files={"file": (f"t{k}.csv", text.encode())},
+            headers=clinician,
+        )
+        assert response.status_code == 201, response.text
+        trial_ids.append(response.json()["id"])
+    return clinician, subject_id, trial_ids
+
+
+async def _wait(api: Api, job_id: int, headers: dict[str, str]) -> dict[str, Any]:
+    for _ in range(300):
+        response = await api.client.get(f"{API}/tuning-jobs/{job_id}", headers=headers)
+        assert response.status_code == 200, response.text
+        if response.json()["status"] in ("succeeded", "failed", "cancelled"):
+            return dict(response.json())
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not finish in 30 s")
+
+
+async def _approve(
+    api: Api, set_id: int, headers: dict[str, str], *, etag: str | None, password: str = PASSWORD
+) -> Any:
+    extra = {} if etag is None else {"If-Match": etag}
+    return await api.client.post(
+        f"{API}/threshold-sets/{set_id}/approve",
+        json={"password": password, "meaning": "approved for use"},
+        headers=headers | extra,
+    )
+
+
+async def _etag(api: Api, subject_id: int, headers: dict[str, str]) -> str:
+    response = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=headers)
+    assert response.status_code == 200
+    return response.headers["ETag"]
+
+
+async def test_bo_job_to_approved_set(api: Api) -> None:
+    clinician, subject_id, _trials = await _subject_with_trials(api)
+    manual = await api.client.post(
+        f"{API}/subjects/{subject_id}/threshold-sets",
+        json={"thresholds": {"W-SD": 9.0}},
+        headers=clinician,
+    )
+    assert manual.status_code == 201, manual.text
+    approved = await _approve(api, manual.json()["id"], clinician, etag='"1"')
+    assert approved.status_code == 200, approved.text
+
+    started = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "bo", "pair": "W-SD", "iterations": 8, "seed": 1},
+        headers=clinician,
+    )
+    assert started.status_code == 202, started.text
+    assert started.json()["status"] in ("queued", "running")
+    job = await _wait(api, started.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+    assert len(job["trace"]) == 8
+    assert job["result"]["after"]["overall"]["accuracy"] >= 99.0
+    assert job["stale"] is False
+    with api.db() as s:
+        stored = s.scalars(select(BoObservation).where(BoObservation.job_id == job["id"])).all()
+        assert len(stored) == 8
+
+    listed = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
+    assert listed.headers["ETag"] == '"2"'
+    newest = listed.json()[0]
+    assert (newest["status"], newest["source_method"], newest["tuning_job_id"]) == (
+        "proposed",
+        "bo",
+        job["id"],
+    )
+    assert (
+        newest["metrics"]["after_overall_accuracy"] >= newest["metrics"]["before_overall_accuracy"]
+    )
+
+    done = await _approve(api, newest["id"], clinician, etag=listed.headers["ETag"])
+    assert done.status_code == 200, done.text
+    assert done.json()["status"] == "approved"
+    assert done.json()["meaning"] == "approved for use"
+    statuses = {
+        row["version"]: row["status"]
+        for row in (
+            await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
+        ).json()
+    }
+    assert statuses == {1: "superseded", 2: "approved"}
+    with api.db() as s:
+        actions = {(e.actor, e.action) for e in s.scalars(select(AuditEvent))}
+    assert ("system", "tuning_job.succeeded") in actions
+    assert ("system", "threshold_set.proposed") in actions
+    assert any(action == "threshold_set.approved" for _, action in actions)
+
+    # editing a label the job used marks its result stale
+    labels = await api.client.get(f"{API}/trials/{_trials[0]}/labels", headers=clinician)
+    edited = await api.client.patch(
+        f"{API}/labels/{labels.json()[-1]['id']}", json={"t_s": 1.0}, headers=clinician
+    )
+    assert edited.status_code == 200, edited.text
+    again = await api.client.get(f"{API}/tuning-jobs/{job['id']}", headers=clinician)
+    assert again.json()["stale"] is True
+
+    events = await api.client.get(f"{API}/tuning-jobs/{job['id']}/events", headers=clinician)
+    assert events.headers["content-type"].startswith("text/event-stream")
+    assert "event: progress" in events.text
+    assert "event: done" in events.text
+
+
+async def test_approval_rules(api: Api) -> None:
+    with api.db() as s:
+        user = make_user(s, role="clinician")
+        clinician = bearer(make_token(s, user))
+        subject_id = make_subject(s).id
+    url = f"{API}/subjects/{subject_id}/threshold-sets"
+    out_of_omega = await api.client.post(url, json={"thresholds": {"W-SA": 500}}, headers=clinician)
+    assert out_of_omega.status_code == 422
+    assert "W-SA" in out_of_omega.json()["detail"]
+    unknown = await api.client.post(url, json={"thresholds": {"X-Y": 1}}, headers=clinician)
+    assert unknown.status_code == 422
+
+    first = (await api.client.post(url, json={"thresholds": {"W-S": 20}}, headers=clinician)).json()
+    assert first["version"] == 1
+    assert first["status"] == "proposed"
+    wrong = await _approve(api, first["id"], clinician, etag='"1"', password="not it")
+    assert wrong.status_code == 403
+    missing = await _approve(api, first["id"], clinician, etag=None)
+    assert missing.status_code == 428
+    second = (
+        await api.client.post(url, json={"thresholds": {"W-S": 21}}, headers=clinician)
+    ).json()
+    stale = await _approve(api, first["id"], clinician, etag='"1"')
+    assert stale.status_code == 412
+    assert "newer set" in stale.json()["detail"]
+    rejected = await api.client.post(
+        f"{API}/threshold-sets/{first['id']}/reject", json={"reason": "too low"}, headers=clinician
+    )
+    assert rejected.status_code == 200
+    assert rejected.json()["status"] == "rejected"
+    not_proposed = await _approve(api, first["id"], clinician, etag='"2"')
+    assert not_proposed.status_code == 409
+    ok = await _approve(api, second["id"], clinician, etag="2")
+    assert ok.status_code == 200
+    assert ok.json()["decided_by"] == user.id
+    with api.db() as s:
+        actions = [e.action for e in s.scalars(select(AuditEvent).order_by(AuditEvent.id))]
+        row = s.get_one(ThresholdSetRow, second["id"])
+        assert row.status == "approved"
+    assert "threshold_set.approval_refused" in actions
+    assert actions[-1] == "threshold_set.approved"
+
+
+async def test_job_input_checks_cancel_and_failure(api: Api) -> None:
+    clinician, subject_id, trials = await _subject_with_trials(api, n=1)
+    url = f"{API}/subjects/{subject_id}/tuning-jobs"
+    for body in (
+        {"method": "magic", "pair": "W-SD"},
+        {"method": "bo", "pair": "X-Y"},
+        {"method": "bo", "pair": "W-SD", "train_trial_ids": [trials[0] + 999]},
+    ):
+        response = await api.client.post(url, json=body, headers=clinician)
+        assert response.status_code == 422, (body, response.text)
+    with api.db() as s:
+        empty = make_subject(s).id
+    none = await api.client.post(
+        f"{API}/subjects/{empty}/tuning-jobs",
+        json={"method": "bo", "pair": "W-S"},
+        headers=clinician,
+    )
+    assert none.status_code == 422
+    assert "no labelled trials" in none.json()["detail"]
+
+    failed = await api.client.post(url, json={"method": "sba", "pair": "W-SD"}, headers=clinician)
+    assert failed.status_code == 202
+    job = await _wait(api, failed.json()["id"], clinician)
+    assert job["status"] == "failed"
+    assert "at least 2" in job["error"]
+
+    with api.db() as s:
+        queued = TuningJob(subject_id=subject_id, method="bo", pair="W-SD", status="queued")
+        s.add(queued)
+        s.flush()
+        queued_id = queued.id
+    cancelled = await api.client.post(f"{API}/tuning-jobs/{queued_id}/cancel", headers=clinician)
+    assert cancelled.status_code == 200
+    assert cancelled.json()["status"] == "cancelled"
+    again = await api.client.post(f"{API}/tuning-jobs/{queued_id}/cancel", headers=clinician)
+    assert again.status_code == 409
+
+
+async def test_startup_fails_a_stale_running_job(settings: Settings) -> None:
+    async with serving(settings) as api:
+        with api.db() as s:
+            subject_id = make_subject(s).id
+            old = utcnow() - timedelta(seconds=settings.job_stale_s + 5)
+            job = TuningJob(
+                subject_id=subject_id,
+                method="bo",
+                pair="W-SD",
+                status="running",
+                started_at=old,
+                heartbeat_at=old,
+            )
+            s.add(job)
+            s.flush()
+            job_id = job.id
+    async with serving(settings) as api:
+        with api.db() as s:
+            recovered = s.get_one(TuningJob, job_id)
+            assert recovered.status == "failed"
+            assert recovered.error is not None
+            assert "server restarted" in recovered.error
