@@ -9,12 +9,22 @@ from typing import Any
 
 import pytest
 from sqlalchemy import select
+from threadpoolctl import threadpool_limits
 
 from exotune.core.sim import simulate_cohort
 from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
+from exotune.core.tuning import tune
+from exotune.core.types import ThresholdSet
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuditEvent, BoObservation, ThresholdSetRow, TuningJob
+from exotune.server.db.models import (
+    AuditEvent,
+    BoObservation,
+    Subject,
+    ThresholdSetRow,
+    TuningJob,
+)
+from exotune.server.services.evaluation import subject_trials
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_subject, make_token, make_user
@@ -234,15 +244,36 @@ async def test_job_input_checks_cancel_and_failure(api: Api) -> None:
     assert again.status_code == 409
 
 
-async def test_startup_fails_a_stale_running_job(settings: Settings) -> None:
+async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: Settings) -> None:
     async with serving(settings) as api:
+        clinician, subject_id, trial_ids = await _subject_with_trials(api)
         with api.db() as s:
-            subject_id = make_subject(s).id
-            old = utcnow() - timedelta(seconds=settings.job_stale_s + 5)
+            subject = s.get_one(Subject, subject_id)
+            trials = [core for _, core in subject_trials(s, subject=subject)]
+        # The first three evaluations of the run that was interrupted, computed for real.
+        calls = {"n": 0}
+
+        def after_three() -> bool:
+            calls["n"] += 1
+            return calls["n"] > 3
+
+        with threadpool_limits(1, "blas"):
+            part = tune(
+                "bo",
+                "W-SD",
+                trials,
+                ThresholdSet.default("ewalk"),
+                iterations=8,
+                should_stop=after_three,
+            )
+        assert part.evaluations == 3
+        old = utcnow() - timedelta(seconds=settings.job_stale_s + 5)
+        with api.db() as s:
             job = TuningJob(
                 subject_id=subject_id,
                 method="bo",
-                pair="W-SD",
+                pair="W-SD/SD-W",
+                params={"iterations": 8, "seed": 0},
                 status="running",
                 started_at=old,
                 heartbeat_at=old,
@@ -250,9 +281,30 @@ async def test_startup_fails_a_stale_running_job(settings: Settings) -> None:
             s.add(job)
             s.flush()
             job_id = job.id
-    async with serving(settings) as api:
+            for k, row in enumerate(part.trace, start=1):
+                s.add(
+                    BoObservation(
+                        job_id=job_id,
+                        iteration=k,
+                        x=row["thresholds"],
+                        y=row["j"],
+                        source=row["source"],
+                    )
+                )
+    async with serving(settings) as api:  # the "restart"
+        job = await _wait(api, job_id, clinician)
+        assert job["status"] == "succeeded", job
+        assert any("resumed after 3 stored evaluation" in n for n in job["result"]["notes"])
+        assert job["result"]["evaluations"] == 8
         with api.db() as s:
-            recovered = s.get_one(TuningJob, job_id)
-            assert recovered.status == "failed"
-            assert recovered.error is not None
-            assert "server restarted" in recovered.error
+            stored = s.scalars(
+                select(BoObservation)
+                .where(BoObservation.job_id == job_id)
+                .order_by(BoObservation.iteration)
+            ).all()
+            assert [o.iteration for o in stored] == list(range(1, 9))
+            assert [o.x for o in stored[:3]] == [r["thresholds"] for r in part.trace]
+            actions = s.scalars(
+                select(AuditEvent.action).where(AuditEvent.entity_type == "tuning_job")
+            ).all()
+            assert "tuning_job.requeued" in actions

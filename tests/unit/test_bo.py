@@ -269,3 +269,37 @@ def test_bo_uses_the_papers_surrogate_and_acquisition() -> None:
     assert isinstance(parts[0], RBF)
     assert isinstance(parts[1], WhiteKernel)
     assert BoConfig(PAIR).iterations == 30
+
+
+def test_tune_resumes_an_interrupted_bo_run_from_its_history(
+    outlier: list[ProcessedTrial],
+) -> None:
+    from exotune.core.tuning import Observation
+
+    whole = tune("bo", PAIR, outlier, BASE, iterations=12, seed=3)
+    calls = {"n": 0}
+
+    def stop_after_five() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 5
+
+    part = tune("bo", PAIR, outlier, BASE, iterations=12, seed=3, should_stop=stop_after_five)
+    assert part.evaluations == 5
+    history = [Observation(tuple(r["thresholds"]), r["j"], r["source"]) for r in part.trace]
+    seen: list[int] = []
+    resumed = tune(
+        "bo",
+        PAIR,
+        outlier,
+        BASE,
+        iterations=12,
+        seed=3,
+        history=history,
+        on_iteration=lambda p: seen.append(p.iteration),
+    )
+    assert seen == list(range(6, 13))  # only the new evaluations are reported
+    assert [r["thresholds"] for r in resumed.trace] == [r["thresholds"] for r in whole.trace]
+    assert resumed.best_j == whole.best_j
+    assert resumed.thresholds == whole.thresholds
+    with pytest.raises(TuningError, match="only a Bayesian-optimization run"):
+        tune("gsa", PAIR, outlier, BASE, history=history)

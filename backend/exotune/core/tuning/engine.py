@@ -11,7 +11,7 @@ from ..pipeline import ProcessedTrial, evaluate, process_trial
 from ..trial import Trial, gt_transitions
 from ..types import Pair, ThresholdSet
 from .bo import BayesianOptimizer, run_bo
-from .bo_state import BoConfig, Observation, Point, ProgressCallback
+from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
 from .objective import VARIANTS, Objective
 from .result import TuningError, TuningResult, trace_row
@@ -91,6 +91,7 @@ def tune(
     population: PopulationStats | None = None,
     n_initial_points: int = 5,
     objective: str = "guarded",
+    history: Sequence[Observation] = (),
 ) -> TuningResult:
     """Tune one threshold pair of one subject with SBA, BO or GSA.
 
@@ -118,6 +119,11 @@ def tune(
     objective
         ``"guarded"`` (default) or ``"paper"``: the variant of J that BO and GSA
         minimize (see :mod:`exotune.core.tuning.objective`).
+    history
+        BO only: observations of an interrupted run of the same job (same trials,
+        thresholds, settings and seed). The optimizer is rebuilt by replaying them
+        (``BayesianOptimizer.from_state``) and the run continues where it stopped;
+        ``on_iteration`` is called for the new evaluations only.
 
     Raises
     ------
@@ -129,6 +135,8 @@ def tune(
     if objective not in VARIANTS:
         raise TuningError(f"unknown objective {objective!r}; use one of {list(VARIANTS)}")
     method = method.strip().lower()
+    if history and method != "bo":
+        raise TuningError("only a Bayesian-optimization run can be resumed from its history")
     if method not in METHODS:
         raise TuningError(f"unknown tuning method {method!r}; use one of {list(METHODS)}")
     try:
@@ -159,9 +167,16 @@ def tune(
     else:
         warm = warm_start_points(train_set, pair, base_thresholds, population, notes)
         config = BoConfig(pair, iterations=iterations, n_initial_points=n_initial_points, seed=seed)
+        optimizer = (
+            BayesianOptimizer.from_state(BoState(config, tuple(warm), tuple(history)))
+            if history
+            else BayesianOptimizer(config, warm)
+        )
+        if history:
+            notes.append(f"resumed after {len(history)} stored evaluation(s)")
         run = run_bo(
             objective_fn,
-            BayesianOptimizer(config, warm),
+            optimizer,
             on_iteration=on_iteration,
             should_stop=should_stop,
         )

@@ -10,19 +10,19 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from threadpoolctl import threadpool_limits
 
-from ...core.tuning import BoProgress, TuningError, TuningResult, tune
+from ...core.tuning import BoProgress, Observation, TuningError, TuningResult, tune
 from ..db.base import utcnow
 from ..db.engine import make_engine, session_factory, transaction
 from ..db.models import BoObservation, Subject, TuningJob
 from ..serialization import jsonable
 from ..services import audit
 from ..services.evaluation import subject_trials
-from ..services.jobs import observations, snapshot
+from ..services.jobs import observations, requeue, snapshot
 from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
 
 log = logging.getLogger(__name__)
-SHUTDOWN_REASON = "the server shut down while the job was running; start the job again"
+SHUTDOWN_REASON = "the server shut down while the job was running; it resumes at the next start"
 
 
 def _claim(session: Session, job_id: int) -> bool:
@@ -31,7 +31,7 @@ def _claim(session: Session, job_id: int) -> bool:
     claimed = session.execute(
         update(TuningJob)
         .where(TuningJob.id == job_id, TuningJob.status == "queued")
-        .values(status="running", started_at=now, heartbeat_at=now)
+        .values(status="running", started_at=now, heartbeat_at=now, error=None)
     )
     return bool(getattr(claimed, "rowcount", 0))
 
@@ -80,16 +80,15 @@ def run_job(settings: Settings, job_id: int, stopping: threading.Event | None = 
 def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
     with transaction(sessions) as session:
         job = session.get_one(TuningJob, job_id)
-        if observations(session, job_id=job.id):
-            # The core's tune() cannot continue a BO run from stored history (yet).
-            _finish(
-                session,
-                job,
-                "failed",
-                error="the job has stored observations from an "
-                "earlier run; resuming is not supported: start the job again",
-            )
-            return
+        stored = observations(session, job_id=job.id)
+        history: list[Observation] = []
+        if stored and job.method == "bo":
+            # Interrupted BO run: replay its stored evaluations and continue from there.
+            history = [Observation((o.x[0], o.x[1]), o.y, o.source) for o in stored]
+        else:
+            # GSA and SBA are cheap and deterministic: run them again from the start.
+            for row in stored:
+                session.delete(row)
         subject = session.get_one(Subject, job.subject_id)
         base = base_thresholds(session, subject=subject)
         params = job.params
@@ -152,6 +151,7 @@ def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
                 seed=int(params.get("seed", 0)),
                 on_iteration=on_iteration,
                 should_stop=should_stop,
+                history=history,
             )
     except TuningError as exc:
         error = str(exc)
@@ -163,7 +163,8 @@ def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
             return
         document = jsonable(result.to_dict())
         if stopping.is_set() and not job.cancel_requested:
-            _finish(session, job, "failed", result=document, error=SHUTDOWN_REASON)
+            # Shut down mid-run: back to the queue; the next start resumes from history.
+            requeue(session, job, reason=SHUTDOWN_REASON)
         elif job.cancel_requested:
             _finish(session, job, "cancelled", result=document)
         else:

@@ -24,8 +24,8 @@ from .threshold_sets import base_thresholds
 
 FINISHED = ("succeeded", "failed", "cancelled")
 RESTART_REASON = (
-    "server restarted while the job was running; resuming from stored BO history is not "
-    "supported yet: start the job again"
+    "the server restarted while the job was running; the job was queued again and resumes "
+    "from its stored evaluations"
 )
 
 
@@ -216,7 +216,7 @@ def cancel_job(session: Session, *, job_id: int, user: User) -> TuningJob:
 
 
 def recover(session: Session, *, stale_s: float) -> tuple[list[int], list[int]]:
-    """At start-up: fail running jobs whose heartbeat stopped; return (failed, queued) ids."""
+    """At start-up: re-queue running jobs whose heartbeat stopped; return (requeued, queued) ids."""
     cutoff = utcnow() - timedelta(seconds=stale_s)
     stale = list(
         session.scalars(
@@ -228,16 +228,22 @@ def recover(session: Session, *, stale_s: float) -> tuple[list[int], list[int]]:
         )
     )
     for job in stale:
-        before = snapshot(job)
-        job.status, job.error, job.finished_at = "failed", RESTART_REASON, utcnow()
-        audit.record(
-            session,
-            actor="system",
-            action="tuning_job.failed",
-            entity_type="tuning_job",
-            entity_id=job.id,
-            before=before,
-            after=snapshot(job),
-        )
+        requeue(session, job, reason=RESTART_REASON)
     queued = list(session.scalars(select(TuningJob.id).where(TuningJob.status == "queued")))
     return [job.id for job in stale], queued
+
+
+def requeue(session: Session, job: TuningJob, *, reason: str) -> None:
+    """Put an interrupted running job back in the queue (its observations are kept)."""
+    before = snapshot(job)
+    job.status, job.error = "queued", reason
+    job.heartbeat_at = None
+    audit.record(
+        session,
+        actor="system",
+        action="tuning_job.requeued",
+        entity_type="tuning_job",
+        entity_id=job.id,
+        before=before,
+        after=snapshot(job),
+    )
