@@ -217,3 +217,20 @@ def test_bad_input_gives_a_clear_error(kwargs: dict[str, object], match: str) ->
             iterations=int(kwargs.get("iterations", 30)),
             population=population if kwargs.get("population") else None,
         )
+
+
+def test_tuning_never_proposes_a_pair_that_loses_other_detections() -> None:
+    """Misaligned subjects: the lowest-J W-SA/SA-W pair breaks other transitions; never offer it."""
+    from exotune.core.sim import simulate_cohort
+
+    cohort = simulate_cohort(10, seed=0, exo_model="ewalk", profile="outlier")
+    guarded = 0
+    for params, sims in cohort:
+        if params.outlier_kind != "misaligned":
+            continue
+        trials = [s.trial for s in sims]
+        result = tune("gsa", Pair.STAIR_ASCENT, trials, BASE)
+        before, after = result.before.counts(), result.after.counts()
+        assert sum(max(0, before[t].correct - after[t].correct) for t in before) == 0
+        guarded += any("would lose detections" in note for note in result.notes)
+    assert guarded >= 1  # the guard really acted on at least one subject

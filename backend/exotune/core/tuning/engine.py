@@ -186,6 +186,9 @@ def tune(
         evaluations = len(trace)
         if run.stopped_early:
             notes.append(f"stopped after {evaluations} of {iterations} iterations")
+    best, best_j = _do_no_harm(
+        train_set, pair, base_thresholds, best, best_j, trace, notes, objective_fn
+    )
     seconds = time.perf_counter() - start
 
     tuned = base_thresholds.with_values({go: best[0], back: best[1]})
@@ -202,6 +205,56 @@ def tune(
         notes=notes,
         objective=objective,
     )
+
+
+def _lost_detections(
+    train: Sequence[ProcessedTrial], before: ThresholdSet, after: ThresholdSet
+) -> int:
+    """Transitions of any type detected with ``before`` but not with ``after`` (training trials)."""
+    a, b = evaluate(train, before).counts(), evaluate(train, after).counts()
+    return sum(max(0, a[t].correct - b[t].correct) for t in a)
+
+
+def _do_no_harm(
+    train: Sequence[ProcessedTrial],
+    pair: Pair,
+    base: ThresholdSet,
+    best: Point,
+    best_j: float,
+    trace: Sequence[dict[str, Any]],
+    notes: list[str],
+    objective_fn: Objective,
+) -> tuple[Point, float]:
+    """Never propose a pair that detects fewer transitions on the training trials than now.
+
+    J weighs samples, not detections: its minimum can trade a detection of another
+    transition for many cheaper samples (e.g. an FSM that flickers into stair descent
+    during level walking). A clinician should never be offered a set that loses what the
+    current one finds, so the best-J point that loses nothing is chosen instead, or the
+    current thresholds are kept.
+    """
+    go, back = pair.transitions
+
+    def lost(point: Point) -> int:
+        return _lost_detections(train, base, base.with_values({go: point[0], back: point[1]}))
+
+    if lost(best) == 0:
+        return best, best_j
+    for row in sorted(trace, key=lambda r: r["j"]):
+        point = (float(row["thresholds"][0]), float(row["thresholds"][1]))
+        if lost(point) == 0:
+            notes.append(
+                f"the lowest-J thresholds {best[0]:.4g}, {best[1]:.4g} would lose detections of "
+                f"other transitions on the training trials; chose {point[0]:.4g}, {point[1]:.4g} "
+                f"(J {row['j']:.4g}), the best that loses none"
+            )
+            return point, float(row["j"])
+    current = (base[go], base[back])
+    notes.append(
+        "every evaluated threshold pair would lose detections of other transitions on the "
+        "training trials; the current thresholds are kept"
+    )
+    return current, float(objective_fn(current))
 
 
 def _select_trials(
