@@ -232,5 +232,5 @@ def test_tuning_never_proposes_a_pair_that_loses_other_detections() -> None:
         result = tune("gsa", Pair.STAIR_ASCENT, trials, BASE)
         before, after = result.before.counts(), result.after.counts()
         assert sum(max(0, before[t].correct - after[t].correct) for t in before) == 0
-        guarded += any("would lose detections" in note for note in result.notes)
+        guarded += any("does no harm" in note for note in result.notes)
     assert guarded >= 1  # the guard really acted on at least one subject

@@ -7,9 +7,12 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
+from ..accuracy import AccuracyReport
 from ..pipeline import ProcessedTrial, evaluate, process_trial
 from ..trial import Trial, gt_transitions
-from ..types import Pair, ThresholdSet
+from ..types import MODE_CODES, Pair, ThresholdSet
 from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
@@ -207,12 +210,37 @@ def tune(
     )
 
 
-def _lost_detections(
-    train: Sequence[ProcessedTrial], before: ThresholdSet, after: ThresholdSet
-) -> int:
-    """Transitions of any type detected with ``before`` but not with ``after`` (training trials)."""
-    a, b = evaluate(train, before).counts(), evaluate(train, after).counts()
-    return sum(max(0, a[t].correct - b[t].correct) for t in a)
+def _harm(
+    train: Sequence[ProcessedTrial], pair: Pair, before: ThresholdSet, after: ThresholdSet
+) -> str:
+    """Why ``after`` is worse than ``before`` on the training trials ('' when it is not).
+
+    Worse means: a transition of any type detected before is missed now, or the FSM makes
+    more than one extra false switch per trial *outside* the pair's own mode (a pair that
+    makes the FSM flicker into stair descent during level walking loses other transitions
+    on new trials; flicker inside the pair's own mode is what J itself already weighs).
+    """
+    a, b = evaluate(train, before), evaluate(train, after)
+    ca, cb = a.counts(), b.counts()
+    lost = sum(max(0, ca[t].correct - cb[t].correct) for t in ca)
+    if lost:
+        return f"would lose {lost} detection(s) of other transitions"
+    own = MODE_CODES[pair.transitions[0].target]
+
+    def outside(report: AccuracyReport) -> int:
+        count = 0
+        for p, acc in zip(train, report.trials, strict=True):
+            mode, time_s = p.trial.mode, p.trial.time_s
+            assert mode is not None
+            for f in acc.false_switches:
+                k = min(int(np.searchsorted(time_s, f.time_s)), len(mode) - 1)
+                count += int(mode[k] != own)
+        return count
+
+    extra = outside(b) - outside(a)
+    if extra > len(train):
+        return f"would add {extra} false FSM switches outside {pair.transitions[0].target.value}"
+    return ""
 
 
 def _do_no_harm(
@@ -225,7 +253,7 @@ def _do_no_harm(
     notes: list[str],
     objective_fn: Objective,
 ) -> tuple[Point, float]:
-    """Never propose a pair that detects fewer transitions on the training trials than now.
+    """Never propose a pair that does worse than the current one on the training trials.
 
     J weighs samples, not detections: its minimum can trade a detection of another
     transition for many cheaper samples (e.g. an FSM that flickers into stair descent
@@ -235,24 +263,25 @@ def _do_no_harm(
     """
     go, back = pair.transitions
 
-    def lost(point: Point) -> int:
-        return _lost_detections(train, base, base.with_values({go: point[0], back: point[1]}))
+    def harm(point: Point) -> str:
+        return _harm(train, pair, base, base.with_values({go: point[0], back: point[1]}))
 
-    if lost(best) == 0:
+    why = harm(best)
+    if not why:
         return best, best_j
     for row in sorted(trace, key=lambda r: r["j"]):
         point = (float(row["thresholds"][0]), float(row["thresholds"][1]))
-        if lost(point) == 0:
+        if not harm(point):
             notes.append(
-                f"the lowest-J thresholds {best[0]:.4g}, {best[1]:.4g} would lose detections of "
-                f"other transitions on the training trials; chose {point[0]:.4g}, {point[1]:.4g} "
-                f"(J {row['j']:.4g}), the best that loses none"
+                f"the lowest-J thresholds {best[0]:.4g}, {best[1]:.4g} {why} on the training "
+                f"trials; chose {point[0]:.4g}, {point[1]:.4g} (J {row['j']:.4g}), the best "
+                "that does no harm"
             )
             return point, float(row["j"])
     current = (base[go], base[back])
     notes.append(
-        "every evaluated threshold pair would lose detections of other transitions on the "
-        "training trials; the current thresholds are kept"
+        f"every evaluated threshold pair does harm on the training trials (the best {why}); "
+        "the current thresholds are kept"
     )
     return current, float(objective_fn(current))
 
