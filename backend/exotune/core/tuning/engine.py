@@ -211,16 +211,16 @@ def tune(
 
 
 def _harm(
-    train: Sequence[ProcessedTrial], pair: Pair, before: ThresholdSet, after: ThresholdSet
+    train: Sequence[ProcessedTrial], pair: Pair, a: AccuracyReport, after: ThresholdSet
 ) -> str:
-    """Why ``after`` is worse than ``before`` on the training trials ('' when it is not).
+    """Why ``after`` is worse than the baseline report ``a`` on the training trials ('' if not).
 
     Worse means: a transition of any type detected before is missed now, or the FSM makes
     more than one extra false switch per trial *outside* the pair's own mode (a pair that
     makes the FSM flicker into stair descent during level walking loses other transitions
     on new trials; flicker inside the pair's own mode is what J itself already weighs).
     """
-    a, b = evaluate(train, before), evaluate(train, after)
+    b = evaluate(train, after)
     ca, cb = a.counts(), b.counts()
     lost = sum(max(0, ca[t].correct - cb[t].correct) for t in ca)
     if lost:
@@ -258,13 +258,14 @@ def _do_no_harm(
     J weighs samples, not detections: its minimum can trade a detection of another
     transition for many cheaper samples (e.g. an FSM that flickers into stair descent
     during level walking). A clinician should never be offered a set that loses what the
-    current one finds, so the best-J point that loses nothing is chosen instead, or the
+    current one finds, so the best-J point that does no harm is chosen instead, or the
     current thresholds are kept.
     """
     go, back = pair.transitions
+    baseline = evaluate(train, base)
 
     def harm(point: Point) -> str:
-        return _harm(train, pair, base, base.with_values({go: point[0], back: point[1]}))
+        return _harm(train, pair, baseline, base.with_values({go: point[0], back: point[1]}))
 
     why = harm(best)
     if not why:
