@@ -14,7 +14,7 @@ from ...core.types import EXO_MODELS, ThresholdSet
 from ..db.models import SampleChunk, Subject, ThresholdSetRow, Trial, VisitSession
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
-from .sessions import get_trial, missing_seqs
+from .sessions import get_trial, missing_seqs, trials_of_subject
 
 
 def _thresholds(
@@ -87,12 +87,7 @@ def subject_trials(
     session: Session, *, subject: Subject, trial_ids: list[int] | None = None
 ) -> list[tuple[Trial, CoreTrial]]:
     """The subject's labelled trials (all, or those of ``trial_ids``) as core Trials, by id."""
-    query = (
-        select(Trial)
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject.id)
-        .order_by(Trial.id)
-    )
+    query = trials_of_subject(subject.id)
     if trial_ids is not None:
         query = query.where(Trial.id.in_(trial_ids))
     out = []

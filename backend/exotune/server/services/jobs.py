@@ -14,11 +14,12 @@ from sqlalchemy.orm import Session
 from ...core.tuning import METHODS
 from ...core.types import Pair
 from ..db.base import utcnow
-from ..db.models import BoObservation, Label, Trial, TuningJob, User, VisitSession
+from ..db.models import BoObservation, Label, Trial, TuningJob, User
 from ..errors import ConflictError, InvalidInputError
 from ..schemas.jobs import TuningJobCreate
 from . import audit
 from .common import get_or_404
+from .sessions import trials_of_subject
 from .subjects import get_subject
 from .threshold_sets import base_thresholds
 
@@ -42,11 +43,7 @@ def snapshot(job: TuningJob) -> dict[str, Any]:
 
 
 def _subject_trial_ids(session: Session, subject_id: int) -> set[int]:
-    query = (
-        select(Trial.id)
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject_id)
-    )
+    query = trials_of_subject(subject_id).with_only_columns(Trial.id)
     return set(session.scalars(query))
 
 

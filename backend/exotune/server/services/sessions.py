@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -147,3 +147,13 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
         "missing_seqs": missing_seqs(seqs),
         "label_count": labels or 0,
     }
+
+
+def trials_of_subject(subject_id: int) -> Select[tuple[Trial]]:
+    """Query of every trial of a subject, across its sessions, in id order."""
+    return (
+        select(Trial)
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject_id)
+        .order_by(Trial.id)
+    )
