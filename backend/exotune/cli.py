@@ -556,6 +556,14 @@ def serve(
     port: Annotated[
         int | None, typer.Option("--port", help="Default: EXOTUNE_PORT or 8000.")
     ] = None,
+    demo: Annotated[
+        bool,
+        typer.Option(
+            "--demo",
+            help="Seed an empty database once with simulated subjects, trials, labels and "
+            "demo accounts (their passwords are printed).",
+        ),
+    ] = False,
 ) -> None:
     """Run the server (the embedded default upgrades its SQLite schema itself)."""
     import uvicorn
@@ -565,9 +573,30 @@ def serve(
 
     with user_errors():
         settings = Settings()
+        if demo:
+            _seed_demo(settings)
         application = create_app(settings)
         stdout.print(
             f"exotune serving on http://{host or settings.host}:{port or settings.port} "
             f"(database {_redacted(settings.effective_database_url)})"
         )
     uvicorn.run(application, host=host or settings.host, port=port or settings.port)
+
+
+def _seed_demo(settings: Any) -> None:
+    """Seed the demo data (schema upgraded first) and print the demo accounts."""
+    from .server.db.engine import make_engine, session_factory
+    from .server.db.migrate import is_current, upgrade
+    from .server.demo import seed_demo
+
+    engine = make_engine(settings)
+    try:
+        if settings.is_embedded:
+            upgrade(engine)
+        elif not is_current(engine):
+            raise UsageError("the database schema is not current; run `exotune db upgrade` first")
+        with stdout.status("seeding demo data (simulating subjects)…"):
+            seed = seed_demo(settings, session_factory(engine))
+    finally:
+        engine.dispose()
+    out.print_demo_seed(stdout, seed)

@@ -116,6 +116,21 @@ def print_demo(
     )
 
 
+def print_demo_seed(console: Console, seed: Any) -> None:
+    """What ``serve --demo`` seeded and the demo accounts to log in with."""
+    console.print(seed.message, highlight=False)
+    if not seed.accounts:
+        return
+    table = Table(title="Demo accounts (for the simulated demo data only)")
+    table.add_column("role")
+    table.add_column("email")
+    table.add_column("password")
+    for account in seed.accounts:
+        table.add_row(account.role, account.email, escape(account.password))
+    console.print(table)
+    console.print(f"(also in {seed.accounts_file}, readable by you only)", highlight=False)
+
+
 def print_training(console: Console, result: Any) -> None:
     """Population thresholds, ICF statistics and the classifier comparison."""
     data = jsonable(result.to_dict())

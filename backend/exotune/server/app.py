@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -46,26 +48,40 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     engine = make_engine(settings)
     do_migrate = settings.is_embedded if migrate is None else migrate
 
+    def recover_jobs(queue: LocalJobQueue, *, at_start: bool) -> None:
+        """Re-queue running jobs whose heartbeat stopped and submit them (at start: all queued)."""
+        try:
+            with transaction(app.state.sessions) as session:
+                requeued, queued = jobs_service.recover(session, stale_s=settings.job_stale_s)
+        except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
+            log.warning("tuning-job recovery skipped: the database is not ready", exc_info=True)
+            return
+        for job_id in queued if at_start else requeued:
+            queue.submit(job_id)
+
+    async def sweep(queue: LocalJobQueue) -> None:
+        """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue."""
+        while True:
+            await asyncio.sleep(settings.job_stale_s / 2)
+            await asyncio.to_thread(recover_jobs, queue, at_start=False)
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         if do_migrate:
             upgrade(engine)
         queue = LocalJobQueue(settings)
         _app.state.job_queue = queue
-        # Jobs left running by a previous process are failed with a reason (never left
-        # running); jobs still queued go to the new queue.
-        queued: list[int] = []
-        try:
-            with transaction(_app.state.sessions) as session:
-                _failed, queued = jobs_service.recover(session, stale_s=settings.job_stale_s)
-        except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
-            log.warning("tuning-job recovery skipped: the database is not ready", exc_info=True)
-        for job_id in queued:
-            queue.submit(job_id)
+        # Jobs left running by a previous process are re-queued with a reason (never
+        # left running); they and the jobs still queued go to the new queue.
+        recover_jobs(queue, at_start=True)
+        sweeper = asyncio.create_task(sweep(queue))
         try:
             yield
         finally:
-            queue.shutdown()
+            sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sweeper
+            await asyncio.to_thread(queue.shutdown)
             engine.dispose()
 
     app = FastAPI(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -40,10 +41,15 @@ class Settings(BaseSettings):
     job_workers: int = Field(
         default=1, ge=1, le=64, description="Tuning jobs run at once by the local job queue."
     )
+    job_pool: Literal["process", "thread"] = Field(
+        default="process",
+        description="Where the local job queue runs jobs: worker processes or server threads.",
+    )
     job_stale_s: float = Field(
         default=60.0,
         gt=0,
-        description="A running job whose heartbeat is older than this at start-up is recovered.",
+        description="A running job whose heartbeat is older than this is re-queued "
+        "(checked at start-up and every job_stale_s / 2).",
     )
     cookie_secure: bool | None = Field(
         default=None,
@@ -66,6 +72,11 @@ class Settings(BaseSettings):
     def _absolute_data_dir(self) -> Settings:
         self.data_dir = self.data_dir.expanduser().resolve()
         return self
+
+    @property
+    def job_heartbeat_s(self) -> float:
+        """How often a running job stamps its heartbeat: a quarter of ``job_stale_s``."""
+        return self.job_stale_s / 4
 
     @property
     def effective_database_url(self) -> str:

@@ -1,17 +1,32 @@
-"""The job queue: a Protocol, and a local thread pool in the server process.
+"""The job queue: a Protocol, and the local pool of the embedded default.
 
-A queue gets only a job id; the job function reloads everything from the database,
-so a Celery implementation can call the same :func:`~.runner.run_job` later.
+A queue gets only a job id; the job function :func:`~.runner.run_job` reloads
+everything from the database, so any queue (the local pool here, a Celery worker
+later) runs the same code and leaves the same rows behind.
 """
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Protocol
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Protocol
 
+from ..db.engine import make_engine, session_factory, transaction
 from ..settings import Settings
-from .runner import run_job
+from .runner import StopFlag, fail_if_running, run_job
+
+log = logging.getLogger(__name__)
+WORKER_DIED = (
+    "the worker process running this job stopped unexpectedly (killed or out of memory); "
+    "start the job again"
+)
+
+# The stop flag of a worker process, inherited from the queue at the process's start.
+_worker_stop: StopFlag | None = None
 
 
 class JobQueue(Protocol):
@@ -21,27 +36,102 @@ class JobQueue(Protocol):
         """Run the job with this id (its row is committed already)."""
 
     def shutdown(self) -> None:
-        """Stop taking jobs; ask running ones to stop and wait for them."""
+        """Stop taking jobs; ask running ones to stop and wait for them.
+
+        A job stopped this way goes back to ``queued`` and resumes at the next start.
+        """
+
+
+def _init_worker(stop: StopFlag) -> None:
+    global _worker_stop
+    _worker_stop = stop
+
+
+def _run_in_worker(settings: Settings, job_id: int) -> None:
+    run_job(settings, job_id, _worker_stop)
 
 
 class LocalJobQueue:
-    """Jobs in a thread pool of the server process (``settings.job_workers`` at once).
+    """Jobs in a pool of the server process: ``settings.job_workers`` at once.
 
-    Threads, not processes: the numeric work runs in numpy/scikit-learn with BLAS
-    limited to one thread per job, and the job function opens its own database engine.
+    ``settings.job_pool == "process"`` (the default) runs each job in a worker
+    process (started with ``spawn``, so it shares no threads, locks or database
+    connections with the server): the numeric work then never competes with the
+    API for the interpreter lock. ``"thread"`` runs jobs in threads of the server
+    process (less memory, no process start-up; tuning then slows the API down).
+    Either way the job opens its own database engine and limits BLAS to one thread.
     """
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.stopping = threading.Event()
-        self._pool = ThreadPoolExecutor(settings.job_workers, thread_name_prefix="exotune-job")
         self.futures: dict[int, Future[None]] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        if settings.job_pool == "process":
+            context = multiprocessing.get_context("spawn")
+            self.stopping: StopFlag = context.Event()
+        else:
+            self.stopping = threading.Event()
+        self._pool = self._new_pool()
+
+    def _new_pool(self) -> Executor:
+        workers = self.settings.job_workers
+        if self.settings.job_pool == "thread":
+            return ThreadPoolExecutor(workers, thread_name_prefix="exotune-job")
+        return ProcessPoolExecutor(
+            workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self.stopping,),
+        )
+
+    def _call(self, job_id: int) -> tuple[Callable[..., None], tuple[Any, ...]]:
+        if self.settings.job_pool == "thread":
+            return run_job, (self.settings, job_id, self.stopping)
+        return _run_in_worker, (self.settings, job_id)
 
     def submit(self, job_id: int) -> None:
-        """Run the job in the pool."""
-        self.futures[job_id] = self._pool.submit(run_job, self.settings, job_id, self.stopping)
+        """Run the job in the pool (a pool broken by a dead worker is replaced first)."""
+        with self._lock:
+            if self._closed:
+                return  # shutting down: the job stays queued and runs at the next start
+            function, args = self._call(job_id)
+            try:
+                future = self._pool.submit(function, *args)
+            except BrokenProcessPool:
+                self._pool = self._new_pool()
+                future = self._pool.submit(function, *args)
+            self.futures[job_id] = future
+        future.add_done_callback(lambda done: self._finished(job_id, done))
+
+    def _finished(self, job_id: int, future: Future[None]) -> None:
+        if future.cancelled():
+            return  # cancelled by shutdown before it started: still queued in the database
+        error = future.exception()
+        if error is None:
+            return
+        if isinstance(error, BrokenProcessPool):
+            # The job that was running is failed; jobs that had not started yet are
+            # still queued in the database and go to a new pool.
+            log.error("a job worker process died (tuning job %s was in the pool)", job_id)
+            if self._fail(job_id, WORKER_DIED) == "queued":
+                self.submit(job_id)
+        else:  # run_job records its own failures; this is a bug in the queue itself
+            log.error("tuning job %s raised outside run_job", job_id, exc_info=error)
+            self._fail(job_id, "internal error while tuning; see server log")
+
+    def _fail(self, job_id: int, reason: str) -> str:
+        """Fail the job if it is running; return its status afterwards."""
+        engine = make_engine(self.settings)
+        try:
+            with transaction(session_factory(engine)) as session:
+                return fail_if_running(session, job_id, reason)
+        finally:
+            engine.dispose()
 
     def shutdown(self) -> None:
-        """Stop: queued jobs stay queued in the database (re-submitted at start-up)."""
-        self.stopping.set()
+        """Stop: running jobs are asked to stop (they go back to queued); queued ones stay."""
+        with self._lock:
+            self._closed = True
+            self.stopping.set()
         self._pool.shutdown(wait=True, cancel_futures=True)

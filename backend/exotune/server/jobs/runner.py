@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, Protocol
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -23,6 +25,18 @@ from ..settings import Settings
 
 log = logging.getLogger(__name__)
 SHUTDOWN_REASON = "the server shut down while the job was running; it resumes at the next start"
+
+
+class StopFlag(Protocol):
+    """Set when the queue shuts down (a ``threading.Event`` or a ``multiprocessing`` one)."""
+
+    def is_set(self) -> bool:
+        """True once the queue asked its jobs to stop."""
+        ...
+
+    def set(self) -> None:
+        """Ask the jobs to stop."""
+        ...
 
 
 def _claim(session: Session, job_id: int) -> bool:
@@ -58,7 +72,45 @@ def _overall(report: dict[str, Any]) -> float | None:
     return None if value is None else float(value)
 
 
-def run_job(settings: Settings, job_id: int, stopping: threading.Event | None = None) -> None:
+def fail_if_running(session: Session, job_id: int, reason: str) -> str:
+    """Fail a job that is still ``running`` with ``reason``; return its status afterwards."""
+    job = session.get_one(TuningJob, job_id)
+    if job.status == "running":
+        _finish(session, job, "failed", error=reason)
+    return job.status
+
+
+@contextmanager
+def _heartbeat(sessions: Any, job_id: int, every_s: float) -> Iterator[None]:
+    """Stamp the job's heartbeat every ``every_s`` while the block runs.
+
+    A thread of its own, so that a long evaluation (a large grid, a long trial)
+    cannot look like a dead job to the sweep that re-queues stale ones.
+    """
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(every_s):
+            try:
+                with transaction(sessions) as session:
+                    session.execute(
+                        update(TuningJob)
+                        .where(TuningJob.id == job_id, TuningJob.status == "running")
+                        .values(heartbeat_at=utcnow())
+                    )
+            except Exception:  # a missed beat is logged; the next one may succeed
+                log.warning("heartbeat of tuning job %s failed", job_id, exc_info=True)
+
+    thread = threading.Thread(target=beat, name=f"exotune-job-{job_id}-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+
+
+def run_job(settings: Settings, job_id: int, stopping: StopFlag | None = None) -> None:
     """Run the job ``job_id``: load its trials, tune, store progress and the result."""
     engine = make_engine(settings)
     sessions = session_factory(engine)
@@ -66,18 +118,17 @@ def run_job(settings: Settings, job_id: int, stopping: threading.Event | None = 
         with transaction(sessions) as session:
             if not _claim(session, job_id):
                 return
-        _run(sessions, job_id, stopping or threading.Event())
+        with _heartbeat(sessions, job_id, settings.job_heartbeat_s):
+            _run(sessions, job_id, stopping or threading.Event())
     except Exception:  # a bug must not leave the job running: record it, then log it
         log.exception("tuning job %s crashed", job_id)
         with transaction(sessions) as session:
-            job = session.get_one(TuningJob, job_id)
-            if job.status == "running":
-                _finish(session, job, "failed", error="internal error while tuning; see server log")
+            fail_if_running(session, job_id, "internal error while tuning; see server log")
     finally:
         engine.dispose()
 
 
-def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
+def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
     with transaction(sessions) as session:
         job = session.get_one(TuningJob, job_id)
         stored = observations(session, job_id=job.id)
@@ -109,9 +160,11 @@ def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
         if stopping.is_set():
             return True
         with transaction(sessions) as session:
-            return bool(
-                session.scalar(select(TuningJob.cancel_requested).where(TuningJob.id == job_id))
-            )
+            status, cancel = session.execute(
+                select(TuningJob.status, TuningJob.cancel_requested).where(TuningJob.id == job_id)
+            ).one()
+            # Not running any more: the sweep took this run for dead and re-queued the job.
+            return bool(cancel) or status != "running"
 
     def on_iteration(progress: BoProgress) -> None:
         with transaction(sessions) as session:
@@ -158,6 +211,11 @@ def _run(sessions: Any, job_id: int, stopping: threading.Event) -> None:
 
     with transaction(sessions) as session:
         job = session.get_one(TuningJob, job_id)
+        if job.status != "running":
+            log.warning(
+                "tuning job %s was re-queued while this run went on; result dropped", job_id
+            )
+            return
         if result is None:
             _finish(session, job, "failed", error=f"Tuning cannot run: {error}.")
             return

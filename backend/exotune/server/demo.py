@@ -1,0 +1,174 @@
+"""``exotune serve --demo``: seed an empty database once with simulated subjects and accounts.
+
+A newcomer sees real content at once: four simulated subjects (two typical, two
+outliers whose transitions the default thresholds miss), each with one session of
+five imported trials whose ground-truth modes became labels, two registered devices,
+an admin, a clinician and an observer account, and a queued BO tuning job for the
+first outlier subject whose transitions tuning can fix (for the pair
+its simulated outlier kind gets wrong), which the server runs as soon as it starts (its result is a
+*proposed* threshold set waiting for the clinician's approval).
+
+Everything goes through the same services as the API (audit entries included), in
+one transaction: the database is seeded completely or not at all. The data are
+simulated and say so (``source: simulated`` in every trial's metadata and the
+subjects' notes).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from ..core.sim import simulate_cohort
+from ..core.trialio import format_trial
+from .db.engine import transaction
+from .db.models import User
+from .schemas.devices import DeviceCreate
+from .schemas.jobs import TuningJobCreate
+from .schemas.subjects import SubjectCreate
+from .schemas.trials import SessionCreate
+from .services.devices import create_device
+from .services.jobs import create_job
+from .services.sessions import create_session
+from .services.subjects import create_subject
+from .services.trial_import import import_trial
+from .services.users import create_user
+from .settings import Settings
+
+ACCOUNTS_FILE = "demo-accounts.txt"
+ROLES = ("admin", "clinician", "observer")
+DEMO_EXO = "ewalk"
+DEMO_SUBJECTS = 4
+DEMO_SEED = 0
+ACTOR = "system:demo"
+#: The pair each simulated outlier kind gets wrong with the default thresholds (docs/accuracy.md).
+PAIR_OF_KIND = {
+    "low_stair_flexion": "W-SA",
+    "small_step_descent": "W-SD",
+    "slow_sit": "W-S",
+}  # "misaligned" subjects need the misalignment mapping more than new thresholds
+
+
+@dataclass(frozen=True)
+class DemoAccount:
+    """One seeded login."""
+
+    role: str
+    email: str
+    password: str
+
+
+@dataclass(frozen=True)
+class DemoSeed:
+    """What ``--demo`` did: ``accounts`` is empty when nothing was seeded."""
+
+    seeded: bool
+    accounts: tuple[DemoAccount, ...]
+    subjects: tuple[str, ...]
+    message: str
+    accounts_file: Path
+
+
+def _email(role: str) -> str:
+    return f"{role}@demo.exotune.invalid"
+
+
+def _write_accounts(path: Path, accounts: tuple[DemoAccount, ...]) -> None:
+    """The demo passwords, readable by the owner only (a later ``--demo`` points here)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["# exotune demo accounts (demo data only; create real accounts for real use)"]
+    lines += [f"{a.role:<10} {a.email:<32} {a.password}" for a in accounts]
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
+    accounts = tuple(DemoAccount(r, _email(r), secrets.token_urlsafe(12)) for r in ROLES)
+    users = {
+        a.role: create_user(session, email=a.email, role=a.role, password=a.password, actor=ACTOR)
+        for a in accounts
+    }
+    clinician = users["clinician"]
+    devices = [
+        create_device(
+            session, device_in=DeviceCreate(serial=f"EXO-DEMO-{n}", exo_model=DEMO_EXO), actor=ACTOR
+        )[0]
+        for n in (1, 2)
+    ]
+    codes: list[str] = []
+    outlier: tuple[int, str] | None = None
+    cohort = simulate_cohort(DEMO_SUBJECTS, seed=DEMO_SEED, exo_model=DEMO_EXO, profile="mixed")
+    for index, (params, sims) in enumerate(cohort):
+        meta = sims[0].trial.metadata
+        kind = meta.get("profile", "typical")
+        if meta.get("outlier_kind"):
+            kind += f", {meta['outlier_kind']}"
+        subject = create_subject(
+            session,
+            subject_in=SubjectCreate(
+                code=params.code,
+                exo_model=DEMO_EXO,
+                notes=f"Simulated demo subject ({kind}); not a real person.",
+            ),
+            actor=ACTOR,
+        )
+        visit = create_session(
+            session,
+            session_in=SessionCreate(
+                subject_id=subject.id, device_id=devices[index % len(devices)].id
+            ),
+            user_id=clinician.id,
+            actor=ACTOR,
+        )
+        for number, sim in enumerate(sims, start=1):
+            import_trial(
+                session,
+                session_id=visit.id,
+                data=format_trial(sim.trial).encode("utf-8"),
+                filename=f"{params.code}-trial{number}.csv",
+                user_id=clinician.id,
+                actor=ACTOR,
+            )
+        if outlier is None and meta.get("outlier_kind") in PAIR_OF_KIND:
+            outlier = (subject.id, PAIR_OF_KIND[meta["outlier_kind"]])
+        codes.append(params.code)
+    if outlier is not None:
+        subject_id, pair = outlier
+        create_job(
+            session,
+            subject_id=subject_id,
+            job_in=TuningJobCreate(method="bo", pair=pair, iterations=30, seed=DEMO_SEED),
+            user=clinician,
+        )
+    return accounts, tuple(codes)
+
+
+def _read_accounts(path: Path) -> tuple[DemoAccount, ...]:
+    rows = [line.split() for line in path.read_text(encoding="utf-8").splitlines()]
+    return tuple(DemoAccount(*row) for row in rows if len(row) == 3 and not row[0].startswith("#"))
+
+
+def seed_demo(settings: Settings, sessions: sessionmaker[Session]) -> DemoSeed:
+    """Seed an empty database once; later calls return the accounts seeded then."""
+    accounts_file = settings.data_dir / ACCOUNTS_FILE
+    with transaction(sessions) as session:
+        if session.scalar(select(func.count()).select_from(User)):
+            if accounts_file.exists():
+                message = f"demo data seeded earlier; accounts from {accounts_file}"
+                return DemoSeed(False, _read_accounts(accounts_file), (), message, accounts_file)
+            message = "the database already has user accounts, so --demo seeded nothing"
+            return DemoSeed(False, (), (), message, accounts_file)
+        accounts, codes = _seed(session)
+        # Written before the commit: if the commit fails, the next --demo seeds (and writes) again.
+        _write_accounts(accounts_file, accounts)
+    message = (
+        f"seeded {len(codes)} simulated subjects ({', '.join(codes)}) with labelled trials, "
+        "2 devices and a queued BO tuning job"
+    )
+    return DemoSeed(True, accounts, codes, message, accounts_file)
