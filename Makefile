@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/exotune demo
+	$(BIN)/exotune serve --demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check backend tests benchmarks
