@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, cast
 
 import numpy as np
 import typer
@@ -237,7 +237,9 @@ def train(
         for transition in TRANSITIONS:
             obs = icf_observations(processed, transition)
             samples[transition] = IcfSamples(positives=obs.positives, negatives=obs.negatives)
-        result = train_population(samples, exo_model=exo, method=method, seed=seed)
+        result = train_population(
+            samples, exo_model=exo, method=cast(Literal["lr", "svm"], method), seed=seed
+        )
     if json_mode:
         emit_json(result.to_dict())
     else:
@@ -386,7 +388,10 @@ def map_fit(
             ) from None
         trials = read_trials(files, json_mode)
         require_labels(trials)
-        ref = reference_cycle(reference)
+        tasks = ("walk", "stair_ascent", "stair_descent")
+        if reference not in tasks:
+            raise UsageError(f"--reference must be one of {list(tasks)}, got {reference!r}")
+        ref = reference_cycle(cast(Literal["walk", "stair_ascent", "stair_descent"], reference))
         cycles, durations = [], []
         for trial in trials:
             c, d = _cycles_of_mode(trial, gt_mode)

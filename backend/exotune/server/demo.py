@@ -28,6 +28,7 @@ from ..core.sim import simulate_cohort
 from ..core.trialio import format_trial
 from .db.engine import transaction
 from .db.models import User
+from .schemas.common import ExoModel
 from .schemas.devices import DeviceCreate
 from .schemas.jobs import TuningJobCreate
 from .schemas.subjects import SubjectCreate
@@ -42,7 +43,7 @@ from .settings import Settings
 
 ACCOUNTS_FILE = "demo-accounts.txt"
 ROLES = ("admin", "clinician", "observer")
-DEMO_EXO = "ewalk"
+DEMO_EXO: ExoModel = "ewalk"
 DEMO_SUBJECTS = 4
 DEMO_SEED = 0
 ACTOR = "system:demo"

@@ -149,7 +149,7 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
     }
 
 
-def trials_of_subject(subject_id: int) -> Select[tuple[Trial]]:
+def trials_of_subject(subject_id: int) -> Select[Trial]:
     """Query of every trial of a subject, across its sessions, in id order."""
     return (
         select(Trial)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 from sqlalchemy.orm import Session
 
 from ...core.trial import Trial as CoreTrial
@@ -41,15 +42,16 @@ def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
         part = slice(start, start + CHUNK_SAMPLES)
         t0_s = float(parsed.time_s[start])
         nominal = t0_s + np.arange(len(parsed.time_s[part])) / rate
-        arrays = {
+        columns: dict[str, npt.NDArray[np.generic]] = {
             "thigh_angle_deg": parsed.thigh_angle_deg[part],
             "grf": parsed.grf[part],
             "time_offset_s": parsed.time_s[part] - nominal,
         }
         if parsed.thigh_velocity_deg_s is not None:
-            arrays["thigh_velocity_deg_s"] = parsed.thigh_velocity_deg_s[part]
+            columns["thigh_velocity_deg_s"] = parsed.thigh_velocity_deg_s[part]
         if parsed.fsm_mode is not None:
-            arrays["fsm_mode"] = parsed.fsm_mode[part]
+            columns["fsm_mode"] = parsed.fsm_mode[part]
+        arrays = {name: values.astype(np.float32) for name, values in columns.items()}
         payload, digest = encode_chunk(arrays, t0_s=t0_s, sample_rate_hz=rate)
         rows.append(
             SampleChunk(
@@ -70,7 +72,8 @@ def _gt_labels(trial_id: int, parsed: CoreTrial, time_s: np.ndarray, user_id: in
     """One label per change of the labelled mode, at the (stored) time of the change."""
     if parsed.mode is None:
         return []
-    labels, previous = [], UNLABELLED
+    labels: list[Label] = []
+    previous = UNLABELLED
     for index in np.flatnonzero(parsed.mode != UNLABELLED):
         code = int(parsed.mode[index])
         if code == previous:
