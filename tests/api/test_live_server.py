@@ -245,6 +245,13 @@ def test_serve_demo_seeds_once_and_its_accounts_log_in(tmp_path: Path) -> None:
     with running_server(env, "--demo") as (client, output):
         text = "\n".join(output)
         assert "seeded 4 simulated subjects" in text
+        home = client.get("/")
+        assert (home.status_code, home.headers["location"]) == (307, "/docs")
+        docs = client.get("/docs").text  # served from the package: a clinic may be offline
+        assert "cdn" not in docs.lower()
+        script = re.search(r'src="([^"]*swagger-ui-bundle\.js)"', docs)
+        assert script is not None, docs
+        assert client.get(script.group(1)).status_code == 200
         accounts = dict(re.findall(r"│ (admin|clinician|observer) +│ \S+ +│ (\S+) +│", text))
         assert set(accounts) == {"admin", "clinician", "observer"}
         clinician = _token(client, "clinician@demo.exotune.invalid", accounts["clinician"])

@@ -9,7 +9,8 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
+from fastapi.responses import JSONResponse, RedirectResponse
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -84,7 +85,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             await asyncio.to_thread(queue.shutdown)
             engine.dispose()
 
-    app = FastAPI(
+    # FastAPIOffline: /docs and /redoc from packaged assets, not a CDN (clinics may be offline).
+    app = FastAPIOffline(
         title="exotune",
         version=__version__,
         description="Personalized locomotion-transition detection for lower-limb exoskeletons.",
@@ -111,6 +113,11 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         jobs_api.router,
     ):
         app.include_router(router, prefix=API_PREFIX)
+
+    @app.get("/", include_in_schema=False)
+    def home() -> RedirectResponse:
+        """Open the interactive API documentation (the dashboard will live here)."""
+        return RedirectResponse("/docs")
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:
