@@ -53,6 +53,7 @@ CLINICIAN = (401, 403, 201, 201, 401, 401)
 ADMIN = (401, 403, 403, 200, 401, 401)
 ADMIN_CREATES = (401, 403, 403, 201, 401, 401)
 DEVICE_WRITES = (401, 401, 401, 401, 201, 403)
+ANY_DEVICE = (401, 401, 401, 401, 200, 200)  # each device sees and reports only its own twin
 
 CASES = [
     Case(
@@ -73,6 +74,8 @@ CASES = [
         ADMIN_CREATES,
         json=lambda n: {"email": f"u{n}@clinic.example", "role": "observer", "password": "x" * 12},
     ),
+    Case("GET", "/users/{user_id}", ADMIN),
+    Case("PATCH", "/users/{user_id}", ADMIN, json=lambda _n: {"role": "clinician"}),
     Case("POST", "/subjects", CLINICIAN, json=lambda n: {"code": f"M-{n}", "exo_model": "ewalk"}),
     Case("GET", "/subjects", ANY_USER),
     Case("GET", "/subjects/{subject_id}", ANY_USER),
@@ -89,7 +92,15 @@ CASES = [
     Case("POST", "/devices/{device_id}/rotate-token", ADMIN),
     Case("GET", "/audit", ADMIN),
     Case("POST", "/sessions", USER_CREATES, json=lambda _n: {"subject_id": IDS["subject_id"]}),
+    Case("GET", "/sessions", ANY_USER),
     Case("GET", "/sessions/{session_id}", ANY_USER),
+    # the observer ends the session; the clinician and the admin then find it ended already
+    Case(
+        "POST",
+        "/sessions/{session_id}/end",
+        (401, 200, 409, 409, 401, 401),
+        use={"session_id": "ending_session_id"},
+    ),
     Case("POST", "/sessions/{session_id}/trials", USER_CREATES),
     Case(
         "POST",
@@ -109,6 +120,7 @@ CASES = [
     ),
     Case("GET", "/trials/{trial_id}/labels", ANY_USER),
     Case("PATCH", "/labels/{label_id}", ANY_USER, json=lambda n: {"t_s": float(n)}),
+    Case("GET", "/labels/{label_id}/history", ANY_USER),
     Case(
         "DELETE",
         "/labels/{label_id}",
@@ -121,6 +133,14 @@ CASES = [
         DEVICE_WRITES,
         json=lambda n: {"t0": n, "sample_rate_hz": 100, "thigh_angle_deg": [1.0], "grf": [0.0]},
         use={"trial_id": "recording_trial_id"},
+    ),
+    Case("GET", "/device/signing-key", PUBLIC),
+    Case("GET", "/device/state", ANY_DEVICE),
+    Case(
+        "POST",
+        "/device/state/reported",
+        ANY_DEVICE,
+        json=lambda n: {"applied_version": None, "firmware": f"fw-{n}"},
     ),
     Case("GET", "/time", PUBLIC),
     Case("GET", "/subjects/{subject_id}/threshold-sets", ANY_USER),
@@ -153,6 +173,23 @@ CASES = [
     Case("GET", "/tuning-jobs/{job_id}", ANY_USER),
     Case("POST", "/tuning-jobs/{job_id}/cancel", (401, 403, 200, 409, 401, 401)),
     Case("GET", "/tuning-jobs/{job_id}/events", ANY_USER, use={"job_id": "done_job_id"}),
+    Case("GET", "/plots/trials/{trial_id}/timeline", ANY_USER),
+    Case("GET", "/plots/subjects/{subject_id}/icf", ANY_USER),
+    Case("GET", "/plots/subjects/{subject_id}/threshold-history", ANY_USER),
+    # the done job has no result and no observations: users pass authorization and get 409
+    Case(
+        "GET",
+        "/plots/tuning-jobs/{job_id}/accuracy",
+        (401, 409, 409, 409, 401, 401),
+        use={"job_id": "done_job_id"},
+    ),
+    Case(
+        "GET",
+        "/plots/tuning-jobs/{job_id}/surrogate",
+        (401, 409, 409, 409, 401, 401),
+        use={"job_id": "done_job_id"},
+    ),
+    Case("GET", "/plots/tuning-jobs/{job_id}/convergence", ANY_USER, use={"job_id": "done_job_id"}),
 ]
 
 
@@ -180,7 +217,8 @@ def credentials(api: Api, caller: str) -> dict[str, str]:
 
 
 def _setup(s: Session) -> dict[str, int]:
-    """A session of the session device with a labelled imported trial and two recording ones."""
+    """A session of the session device with a labelled imported trial and two recording ones,
+    a session without trials to end, and a user to change."""
     user = make_user(s, role="observer")
     subject = make_subject(s, code=MATRIX_SUBJECT)
     device, token = make_device(s)
@@ -198,6 +236,8 @@ def _setup(s: Session) -> dict[str, int]:
     )
     recording = new_trial(s, visit=visit, status="recording")
     stopping = new_trial(s, visit=visit, status="recording")
+    ending = VisitSession(subject_id=subject.id, created_by=user.id)
+    s.add(ending)
     labels = s.query(Label).filter_by(trial_id=trial.id).order_by(Label.t_s).all()
     proposed = ThresholdSetRow(
         subject_id=subject.id, version=1, status="proposed", document={}, source_method="manual"
@@ -210,6 +250,7 @@ def _setup(s: Session) -> dict[str, int]:
         "subject_id": subject.id,
         "device_id": make_device(s)[0].id,
         "session_id": visit.id,
+        "ending_session_id": ending.id,
         "trial_id": trial.id,
         "recording_trial_id": recording.id,
         "stopping_trial_id": stopping.id,
@@ -218,6 +259,7 @@ def _setup(s: Session) -> dict[str, int]:
         "set_id": proposed.id,
         "job_id": queued.id,
         "done_job_id": done.id,
+        "user_id": make_user(s, role="observer").id,
     }
 
 

@@ -7,15 +7,23 @@ from typing import Any
 
 import pytest
 
-from exotune.server.db.models import AuditEvent, AuthToken, Device, LoginFailure, Subject, User
+from exotune.server.db.models import (
+    AuditEvent,
+    AuthToken,
+    Device,
+    LoginFailure,
+    Subject,
+    User,
+    VisitSession,
+)
 from exotune.server.settings import Settings
 
-from .factories import count_rows, make_subject, make_token, make_user
+from .factories import count_rows, make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer, serving
 
 pytestmark = pytest.mark.anyio
 
-TABLES = (User, AuthToken, LoginFailure, Subject, Device, AuditEvent)
+TABLES = (User, AuthToken, LoginFailure, Subject, Device, VisitSession, AuditEvent)
 JSON = {"Content-Type": "application/json"}
 CSV = {"Content-Type": "text/csv"}
 
@@ -36,6 +44,15 @@ CASES: list[tuple[str, str, dict[str, Any], int, tuple[str, ...]]] = [
         ("'role'", "'observer', 'clinician' or 'admin'"),
     ),
     ("POST", "/users", {"json": {"role": "admin"}}, 422, ("'email' is required", "'password'")),
+    ("PATCH", "/users/{uid}", {"json": {"password": "p" * 12}}, 422, ("'password' is not",)),
+    ("PATCH", "/users/{uid}", {"json": {"email": "x@y.example"}}, 422, ("'email' is not a known",)),
+    ("PATCH", "/users/{uid}", {"json": {"role": "root"}}, 422, ("'role'", "or 'admin'")),
+    ("PATCH", "/users/{uid}", {"json": {"role": None}}, 422, ("role cannot be null",)),
+    ("PATCH", "/users/{uid}", {"json": {"active": "maybe"}}, 422, ("'active'", "boolean")),
+    ("PATCH", "/users/{uid}", {"json": [True]}, 422, ("JSON object",)),
+    ("PATCH", "/users/{uid}", {"data": {"active": "false"}}, 415, ("JSON",)),
+    ("PATCH", "/users/me", {"json": {"active": False}}, 422, ("path parameter 'user_id'",)),
+    ("GET", "/users/me", {}, 422, ("path parameter 'user_id'",)),
     (
         "POST",
         "/subjects",
@@ -76,6 +93,18 @@ CASES: list[tuple[str, str, dict[str, Any], int, tuple[str, ...]]] = [
     ("POST", "/devices/x/rotate-token", {}, 422, ("path parameter 'device_id'",)),
     ("GET", "/subjects", {"params": {"limit": 0}}, 422, ("query parameter 'limit'",)),
     ("GET", "/audit", {"params": {"limit": "many"}}, 422, ("query parameter 'limit'", "integer")),
+    ("GET", "/sessions", {"params": {"limit": 1001}}, 422, ("query parameter 'limit'",)),
+    ("GET", "/sessions", {"params": {"offset": -1}}, 422, ("query parameter 'offset'",)),
+    ("GET", "/sessions", {"params": {"subject_id": "S-1"}}, 422, ("query parameter 'subject_id'",)),
+    ("POST", "/sessions/x/end", {}, 422, ("path parameter 'session_id'",)),
+    ("GET", "/labels/x/history", {}, 422, ("path parameter 'label_id'",)),
+    (
+        "GET",
+        "/trials/1/labels",
+        {"params": {"include_deleted": "perhaps"}},
+        422,
+        ("query parameter 'include_deleted'", "boolean"),
+    ),
     ("GET", "/nowhere", {}, 404, ("no endpoint /api/v1/nowhere",)),
     ("DELETE", "/subjects", {}, 405, ("DELETE is not allowed",)),
 ]  # fmt: skip
@@ -98,12 +127,13 @@ async def test_bad_input_is_refused_readably_and_writes_nothing(api: Api) -> Non
     with api.db() as s:
         headers = bearer(make_token(s, make_user(s, role="admin")))
         sid = make_subject(s, code="S-1").id
+        uid = make_user(s, role="observer").id
         before = count_rows(s, *TABLES)
     problems = []
     for method, path, kwargs, status, words in CASES:
         request = dict(kwargs)
         request["headers"] = headers | request.get("headers", {})
-        response = await api.client.request(method, API + path.format(sid=sid), **request)
+        response = await api.client.request(method, API + path.format(sid=sid, uid=uid), **request)
         try:
             assert_readable(response, status, words)
         except AssertionError as exc:
@@ -111,6 +141,77 @@ async def test_bad_input_is_refused_readably_and_writes_nothing(api: Api) -> Non
     assert not problems, "\n".join(problems)
     with api.db() as s:
         assert count_rows(s, *TABLES) == before
+
+
+GOOD_REPORT = {"applied_version": None, "firmware": "fw 1"}
+# The device's own report (POST /device/state/reported, with a device token).
+REPORT_CASES: list[tuple[dict[str, Any], int, tuple[str, ...]]] = [
+    ({"json": GOOD_REPORT | {"colour": "red"}}, 422, ("'colour' is not a known field",)),
+    ({"json": {"applied_version": 1}}, 422, ("'firmware' is required",)),
+    ({"json": GOOD_REPORT | {"applied_version": "two"}}, 422, ("'applied_version'", "integer")),
+    ({"json": GOOD_REPORT | {"applied_version": 0}}, 422, ("'applied_version'", "greater than")),
+    (
+        {"json": GOOD_REPORT | {"applied_version": 2}},
+        422,
+        ("applied_version and applied_document_hash go together",),
+    ),
+    (
+        {"json": GOOD_REPORT | {"applied_version": 2, "applied_document_hash": "xyz"}},
+        422,
+        ("'applied_document_hash'",),
+    ),
+    (
+        {"content": b'{"firmware": "f", "battery_pct": NaN}', "headers": JSON},
+        422,
+        ("'battery_pct'", "finite"),
+    ),
+    ({"json": GOOD_REPORT | {"battery_pct": 140}}, 422, ("'battery_pct'", "less than")),
+    (
+        {"json": GOOD_REPORT | {"applied_at": "2026-12-14T19:45:12"}},
+        422,
+        ("'applied_at'", "timezone"),
+    ),
+    ({"json": GOOD_REPORT | {"rejected": {"version": 2}}}, 422, ("'rejected.reason' is required",)),
+    (
+        {"json": GOOD_REPORT | {"rejected": {"reason": "", "at": "2026-12-14T19:45:12Z"}}},
+        422,
+        ("'rejected.reason'",),
+    ),
+    ({"json": GOOD_REPORT | {"firmware": ""}}, 422, ("'firmware'",)),
+    ({"json": ["fw"]}, 422, ("JSON object",)),
+    ({"content": b'{"firmware": ', "headers": JSON}, 422, ("not valid JSON",)),
+    ({"content": b"firmware=1", "headers": CSV}, 415, ("JSON",)),
+    ({}, 422, ("request body is required",)),
+]  # fmt: skip
+
+
+async def test_bad_device_twin_input_is_refused_readably_and_stores_nothing(api: Api) -> None:
+    with api.db() as s:
+        device, token = make_device(s)
+        before = count_rows(s, *TABLES)
+    problems = []
+    for kwargs, status, words in REPORT_CASES:
+        request = dict(kwargs)
+        request["headers"] = bearer(token) | request.get("headers", {})
+        response = await api.client.post(f"{API}/device/state/reported", **request)
+        try:
+            assert_readable(response, status, words)
+        except AssertionError as exc:
+            problems.append(f"{kwargs}: {exc}")
+    for wait, words in (("61", ("'wait'", "less than or equal to 60")), ("soon", ("'wait'",))):
+        response = await api.client.get(
+            f"{API}/device/state", params={"wait": wait}, headers=bearer(token)
+        )
+        try:
+            assert_readable(response, 422, ("query parameter", *words))
+        except AssertionError as exc:
+            problems.append(f"wait={wait}: {exc}")
+    assert not problems, "\n".join(problems)
+    with api.db() as s:
+        assert count_rows(s, *TABLES) == before
+        stored = s.get(Device, device.id)
+        assert stored is not None
+        assert (stored.reported, stored.last_seen_at) == ({}, None)
 
 
 async def test_oversized_bodies_get_413_before_parsing(settings: Settings) -> None:

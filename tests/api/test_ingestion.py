@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from datetime import datetime
 from typing import Any
 
@@ -95,6 +96,33 @@ async def test_resend_conflict_out_of_order_and_gaps(api: Api) -> None:
     assert "stopped" in late.json()["detail"]
     resent = await api.client.put(f"{url}/5", json=chunk(t0=0.25), headers=device)
     assert resent.status_code == 200  # an unacknowledged chunk can still be confirmed
+
+
+async def test_concurrent_uploads_are_each_decided_once(api: Api) -> None:
+    """Uploads in flight together (with SQLite: written by one group commit) each get theirs."""
+    trial_id, device, _other, observer = await _recording(api)
+    url = f"{API}/device/trials/{trial_id}/chunks"
+    assert (await api.client.put(f"{url}/0", json=chunk(), headers=device)).status_code == 201
+    uploads = [(seq, chunk(t0=seq * 0.05)) for seq in range(1, 9)]
+    uploads += [(9, chunk(angle=20.0)), (9, chunk(angle=20.0)), (9, chunk(angle=21.0))]
+    uploads += [(10, chunk() | {"sample_rate_hz": 200.0})]
+    responses = await asyncio.gather(
+        *(api.client.put(f"{url}/{seq}", json=body, headers=device) for seq, body in uploads)
+    )
+    assert [r.status_code for r in responses[:8]] == [201] * 8
+    assert responses[-1].status_code == 422  # the others' batch is not spoiled by it
+    contenders = responses[8:11]
+    (winner,) = [r for r in contenders if r.status_code == 201]
+    for response in contenders:
+        if response is not winner:
+            same = response.request.content == winner.request.content
+            assert response.status_code == (200 if same else 409), response.text
+    meta = (await api.client.get(f"{API}/trials/{trial_id}", headers=observer)).json()
+    assert meta["received_seqs"] == [{"first": 0, "last": 9}]
+    with api.db() as s:
+        assert count_rows(s, SampleChunk) == {"sample_chunks": 10}
+        stored = s.query(SampleChunk.content_hash).filter(SampleChunk.seq == 9).scalar()
+    assert stored == winner.json()["content_hash"]
 
 
 async def test_binary_with_velocity_and_fsm(api: Api) -> None:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from datetime import datetime
+
 import pytest
 
 from exotune.server.db.models import AuditEvent, Label, LabelEdit, Trial, VisitSession
 
 from .factories import count_rows, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
+from .trialdata import trial_csv
 
 pytestmark = pytest.mark.anyio
 
@@ -110,3 +113,130 @@ async def test_edit_history_revision_and_soft_delete(api: Api) -> None:
     assert actions == ["label.created", "label.updated", "label.deleted"]
     missing = await api.client.patch(f"{API}/labels/99999", json={"t_s": 1.0}, headers=headers)
     assert missing.status_code == 404
+
+
+async def test_history_lists_creation_edits_and_deletion_oldest_first(api: Api) -> None:
+    trial_id, headers = await _trial(api)
+    with api.db() as s:
+        editor = make_user(s, role="clinician", email="editor@clinic.example")
+        editor_headers = bearer(make_token(s, editor))
+    made = await api.client.post(
+        f"{API}/trials/{trial_id}/labels",
+        json={"t_s": 10.0, "mode": "sit", "client_id": "h"},
+        headers=headers,
+    )
+    label = made.json()
+    url = f"{API}/labels/{label['id']}"
+    await api.client.patch(url, json={"t_s": 11.0}, headers=editor_headers)
+    await api.client.delete(url, headers=editor_headers)
+
+    with api.db() as s:
+        before = count_rows(s, Label, LabelEdit, AuditEvent)
+    history = await api.client.get(f"{url}/history", headers=headers)
+    assert history.status_code == 200, history.text
+    entries = history.json()
+    with api.db() as s:
+        assert count_rows(s, Label, LabelEdit, AuditEvent) == before
+    assert [e["action"] for e in entries] == ["created", "updated", "deleted"]
+    assert set(entries[0]) == {"at", "action", "actor_id", "actor_email", "before", "after"}
+    assert [e["actor_id"] for e in entries] == [label["created_by"], editor.id, editor.id]
+    assert entries[0]["actor_email"].startswith("observer-")
+    assert [e["actor_email"] for e in entries[1:]] == ["editor@clinic.example"] * 2
+    assert entries[0]["before"] is None
+    assert entries[0]["after"]["pressed_t_s"] == 10.0
+    assert entries[1]["before"] == entries[0]["after"]
+    assert entries[1]["after"]["pressed_t_s"] == 11.0
+    assert (entries[2]["before"]["deleted"], entries[2]["after"]["deleted"]) == (False, True)
+    times = [datetime.fromisoformat(e["at"]) for e in entries]
+    assert times == sorted(times)
+
+    missing = await api.client.get(f"{API}/labels/99999/history", headers=headers)
+    assert missing.status_code == 404
+    assert missing.json() == {"detail": "There is no label with id 99999."}
+
+
+async def test_imported_labels_have_their_creation_in_the_history(api: Api) -> None:
+    with api.db() as s:
+        user = make_user(s, role="observer", email="importer@clinic.example")
+        headers = bearer(make_token(s, user))
+        subject_id = make_subject(s, code="SIM-001").id
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=headers
+    )
+    imported = await api.client.post(
+        f"{API}/sessions/{visit.json()['id']}/trials/import",
+        files={"file": ("h.csv", trial_csv("SIM-001").encode())},
+        headers=headers,
+    )
+    assert imported.status_code == 201, imported.text
+    labels = (
+        await api.client.get(f"{API}/trials/{imported.json()['id']}/labels", headers=headers)
+    ).json()
+    entries = (
+        await api.client.get(f"{API}/labels/{labels[1]['id']}/history", headers=headers)
+    ).json()
+    assert [(e["action"], e["actor_email"], e["before"]) for e in entries] == [
+        ("created", "importer@clinic.example", None)
+    ]
+    assert entries[0]["after"]["client_id"] == "import-1"
+    assert entries[0]["after"]["t_s"] == labels[1]["corrected_t_s"]
+
+
+async def test_a_label_without_a_stored_creation_gets_one_from_its_first_edit(api: Api) -> None:
+    trial_id, headers = await _trial(api)
+    with api.db() as s:  # as imports stored labels before they recorded the creation
+        label = Label(
+            trial_id=trial_id,
+            client_id="old",
+            mode="walk",
+            pressed_t_s=2.0,
+            t_s=2.0,
+            created_by=None,
+        )
+        s.add(label)
+        s.flush()
+        label_id = label.id
+    untouched = (await api.client.get(f"{API}/labels/{label_id}/history", headers=headers)).json()
+    assert [(e["action"], e["actor_id"], e["after"]["t_s"]) for e in untouched] == [
+        ("created", None, 2.0)
+    ]
+    await api.client.patch(f"{API}/labels/{label_id}", json={"t_s": 3.0}, headers=headers)
+    entries = (await api.client.get(f"{API}/labels/{label_id}/history", headers=headers)).json()
+    assert [e["action"] for e in entries] == ["created", "updated"]
+    assert entries[0]["after"]["pressed_t_s"] == 2.0
+    assert entries[0]["after"] == entries[1]["before"]
+    assert entries[1]["after"]["pressed_t_s"] == 3.0
+
+
+async def test_include_deleted_lists_deleted_labels_too(api: Api) -> None:
+    trial_id, headers = await _trial(api)
+    url = f"{API}/trials/{trial_id}/labels"
+    ids = []
+    for t_s, client_id in [(5.0, "late"), (1.0, "early")]:
+        made = await api.client.post(
+            url, json={"t_s": t_s, "mode": "walk", "client_id": client_id}, headers=headers
+        )
+        ids.append(made.json()["id"])
+    assert (await api.client.delete(f"{API}/labels/{ids[0]}", headers=headers)).status_code == 204
+
+    default = (await api.client.get(url, headers=headers)).json()
+    assert [x["client_id"] for x in default] == ["early"]
+    explicit = (
+        await api.client.get(url, params={"include_deleted": "false"}, headers=headers)
+    ).json()
+    assert explicit == default
+    everything = await api.client.get(url, params={"include_deleted": "true"}, headers=headers)
+    assert everything.status_code == 200
+    rows = everything.json()
+    assert [(x["client_id"], x["deleted_at"] is not None) for x in rows] == [
+        ("early", False),
+        ("late", True),
+    ]
+    bad = await api.client.get(url, params={"include_deleted": "perhaps"}, headers=headers)
+    assert bad.status_code == 422
+    assert "query parameter 'include_deleted'" in bad.json()["detail"]
+    unknown = await api.client.get(
+        f"{API}/trials/99999/labels", params={"include_deleted": "true"}, headers=headers
+    )
+    assert unknown.status_code == 404
+    assert unknown.json() == {"detail": "There is no trial with id 99999."}

@@ -116,7 +116,15 @@ async def test_device_token_is_shown_once_and_rotates(api: Api) -> None:
     first_token = device.pop("token")
     assert len(first_token) >= 43
     listed = await api.client.get(f"{API}/devices", headers=headers_for(api, "observer"))
-    assert listed.json() == [device]
+    twin = {  # a new device: nothing desired, nothing applied, never seen
+        "desired_version": None,
+        "applied_version": None,
+        "in_sync": True,
+        "online": False,
+        "active_trial": None,
+        "last_rejection": None,
+    }
+    assert listed.json() == [device | twin]
     assert first_token not in listed.text
     assert "token_hash" not in listed.text
     with api.db() as s:

@@ -9,11 +9,11 @@ from typer.testing import CliRunner
 from exotune.cli import app as cli
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import AuditEvent, User
+from exotune.server.db.models import AuditEvent, AuthToken, User
 from exotune.server.services.security import verify_password
 from exotune.server.settings import Settings
 
-from .factories import count_rows, make_token, make_user
+from .factories import PASSWORD, count_rows, make_token, make_user
 from .helpers import API, Api, bearer
 
 pytestmark = pytest.mark.anyio
@@ -89,6 +89,192 @@ async def test_duplicate_email_is_a_conflict(api: Api) -> None:
     )
     assert again.status_code == 409
     assert again.json() == {"detail": "A user with the email twice@clinic.example already exists."}
+
+
+async def test_admin_reads_one_user(api: Api) -> None:
+    headers = await admin_headers(api)
+    with api.db() as s:
+        user = make_user(s, role="clinician", email="one@clinic.example")
+    shown = await api.client.get(f"{API}/users/{user.id}", headers=headers)
+    assert shown.status_code == 200
+    assert shown.json() | {"created_at": None} == {
+        "id": user.id,
+        "email": "one@clinic.example",
+        "role": "clinician",
+        "active": True,
+        "created_at": None,
+    }
+    missing = await api.client.get(f"{API}/users/99999", headers=headers)
+    assert missing.status_code == 404
+    assert missing.json() == {"detail": "There is no user with id 99999."}
+
+
+def _user_events(api: Api, user_id: int) -> list[AuditEvent]:
+    with api.db() as s:
+        return list(
+            s.scalars(
+                select(AuditEvent)
+                .where(AuditEvent.action == "user.updated", AuditEvent.entity_id == str(user_id))
+                .order_by(AuditEvent.id)
+            )
+        )
+
+
+async def test_admin_changes_the_role_and_it_is_audited(api: Api) -> None:
+    headers = await admin_headers(api)
+    with api.db() as s:
+        user = make_user(s, role="observer", email="obs@clinic.example")
+        own = bearer(make_token(s, user))
+    url = f"{API}/users/{user.id}"
+    changed = await api.client.patch(url, json={"role": "clinician"}, headers=headers)
+    assert changed.status_code == 200, changed.text
+    assert (changed.json()["role"], changed.json()["active"]) == ("clinician", True)
+    [event] = _user_events(api, user.id)
+    assert event.before == {"email": "obs@clinic.example", "role": "observer", "active": True}
+    assert event.after == {"email": "obs@clinic.example", "role": "clinician", "active": True}
+    me = await api.client.get(f"{API}/auth/me", headers=own)  # a role change keeps sessions
+    assert me.json()["role"] == "clinician"
+
+    with api.db() as s:
+        before = count_rows(s, User, AuditEvent)
+    same = await api.client.patch(url, json={"role": "clinician", "active": True}, headers=headers)
+    assert same.status_code == 200
+    nothing = await api.client.patch(url, json={}, headers=headers)
+    assert nothing.status_code == 200
+    with api.db() as s:
+        assert count_rows(s, User, AuditEvent) == before  # no change, no audit entry
+    missing = await api.client.patch(f"{API}/users/99999", json={"role": "admin"}, headers=headers)
+    assert missing.status_code == 404
+    assert missing.json() == {"detail": "There is no user with id 99999."}
+
+
+@pytest.mark.parametrize(
+    ("body", "problem"),
+    [
+        ({"password": "a new long password"}, "'password' is not a known field"),
+        ({"role": "admin", "email": "boss@clinic.example"}, "'email' is not a known field"),
+        ({"password_hash": "$argon2id$x"}, "'password_hash' is not a known field"),
+        ({"active": None}, "active cannot be null"),
+        ({"role": "root"}, "'role': input should be 'observer', 'clinician' or 'admin'"),
+    ],
+)
+async def test_only_role_and_active_can_change(
+    api: Api, body: dict[str, object], problem: str
+) -> None:
+    headers = await admin_headers(api)
+    with api.db() as s:
+        user = make_user(s, role="observer", email="fixed@clinic.example")
+        password_hash = user.password_hash
+        before = count_rows(s, User, AuditEvent)
+    response = await api.client.patch(f"{API}/users/{user.id}", json=body, headers=headers)
+    assert response.status_code == 422
+    assert response.json() == {"detail": f"Invalid request: {problem}."}
+    with api.db() as s:
+        assert count_rows(s, User, AuditEvent) == before
+        row = s.get_one(User, user.id)
+        assert (row.email, row.role, row.active) == ("fixed@clinic.example", "observer", True)
+        assert row.password_hash == password_hash
+
+
+async def test_deactivating_ends_every_session_of_the_user(api: Api) -> None:
+    headers = await admin_headers(api)
+    with api.db() as s:
+        user = make_user(s, role="clinician", email="leaver@clinic.example")
+        tokens = [make_token(s, user), make_token(s, user, kind="cookie")]
+    login = await api.client.post(
+        f"{API}/auth/token", data={"username": "leaver@clinic.example", "password": PASSWORD}
+    )
+    token = login.json()["access_token"]
+    assert (await api.client.get(f"{API}/auth/me", headers=bearer(token))).status_code == 200
+
+    off = await api.client.patch(f"{API}/users/{user.id}", json={"active": False}, headers=headers)
+    assert off.status_code == 200, off.text
+    assert off.json()["active"] is False
+    after = await api.client.get(f"{API}/auth/me", headers=bearer(token))
+    assert after.status_code == 401
+    assert after.json() == {"detail": "This account is deactivated; ask an administrator."}
+    cookie = await api.client.get(
+        f"{API}/auth/me", headers={"Cookie": f"exotune_session={tokens[1]}"}
+    )
+    assert cookie.status_code == 401
+    with api.db() as s:
+        rows = s.scalars(select(AuthToken).where(AuthToken.user_id == user.id)).all()
+        assert len(rows) == 3
+        assert all(row.revoked_at is not None for row in rows)
+    [event] = _user_events(api, user.id)
+    assert (event.before["active"], event.after["active"]) == (True, False)
+    again = await api.client.post(
+        f"{API}/auth/token", data={"username": "leaver@clinic.example", "password": PASSWORD}
+    )
+    assert again.status_code == 401
+    assert again.json() == {"detail": "Incorrect email or password."}
+
+    # Reactivated, the account logs in anew; the revoked tokens stay revoked.
+    on = await api.client.patch(f"{API}/users/{user.id}", json={"active": True}, headers=headers)
+    assert on.status_code == 200
+    old = await api.client.get(f"{API}/auth/me", headers=bearer(tokens[0]))
+    assert old.status_code == 401
+    assert old.json() == {"detail": "This session was logged out; log in again."}
+    fresh = await api.client.post(
+        f"{API}/auth/token", data={"username": "leaver@clinic.example", "password": PASSWORD}
+    )
+    assert fresh.status_code == 200
+
+
+async def test_the_last_active_admin_cannot_demote_or_deactivate_themselves(api: Api) -> None:
+    with api.db() as s:
+        admin = make_user(s, role="admin", email="root@clinic.example")
+        headers = bearer(make_token(s, admin))
+        make_user(s, role="admin", email="retired@clinic.example", active=False)
+        before = count_rows(s, User, AuthToken, AuditEvent)
+    url = f"{API}/users/{admin.id}"
+    for body, change in [
+        ({"active": False}, "deactivated"),
+        ({"role": "clinician"}, "made clinician"),
+        ({"role": "observer", "active": False}, "deactivated"),
+    ]:
+        response = await api.client.patch(url, json=body, headers=headers)
+        assert response.status_code == 409, body
+        assert response.json() == {
+            "detail": f"root@clinic.example is the last active admin and cannot be {change}; "
+            "make another user an admin first."
+        }
+    with api.db() as s:
+        assert count_rows(s, User, AuthToken, AuditEvent) == before
+        row = s.get_one(User, admin.id)
+        assert (row.role, row.active) == ("admin", True)
+    assert (await api.client.get(f"{API}/auth/me", headers=headers)).status_code == 200
+
+    # With a second active admin, the first may step down; the second is then the last.
+    with api.db() as s:
+        other = make_user(s, role="observer", email="next@clinic.example")
+        other_headers = bearer(make_token(s, other))
+    promoted = await api.client.patch(
+        f"{API}/users/{other.id}", json={"role": "admin"}, headers=headers
+    )
+    assert promoted.status_code == 200
+    stepped_down = await api.client.patch(url, json={"role": "clinician"}, headers=headers)
+    assert stepped_down.status_code == 200, stepped_down.text
+    assert (await api.client.get(url, headers=headers)).status_code == 403  # no longer admin
+    last = await api.client.patch(
+        f"{API}/users/{other.id}", json={"active": False}, headers=other_headers
+    )
+    assert last.status_code == 409
+    assert "next@clinic.example is the last active admin" in last.json()["detail"]
+
+
+async def test_an_admin_who_deactivates_themselves_is_logged_out(api: Api) -> None:
+    with api.db() as s:
+        make_user(s, role="admin")
+        admin = make_user(s, role="admin", email="going@clinic.example")
+        headers = bearer(make_token(s, admin))
+    response = await api.client.patch(
+        f"{API}/users/{admin.id}", json={"active": False}, headers=headers
+    )
+    assert response.status_code == 200
+    assert response.json()["active"] is False
+    after = await api.client.get(f"{API}/auth/me", headers=headers)
+    assert after.status_code == 401
 
 
 def _env(settings: Settings) -> dict[str, str | None]:

@@ -9,8 +9,8 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from fastapi_offline import FastAPIOffline
 from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi_offline import FastAPIOffline
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -20,9 +20,11 @@ from .api import audit as audit_api
 from .api import auth as auth_api
 from .api import clock as clock_api
 from .api import device as device_api
+from .api import device_state as device_state_api
 from .api import devices as devices_api
 from .api import jobs as jobs_api
 from .api import labels as labels_api
+from .api import plots as plots_api
 from .api import sessions as sessions_api
 from .api import subjects as subjects_api
 from .api import threshold_sets as threshold_sets_api
@@ -107,10 +109,12 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         trials_api.router,
         labels_api.router,
         device_api.router,
+        device_state_api.router,
         clock_api.router,
         audit_api.router,
         threshold_sets_api.router,
         jobs_api.router,
+        plots_api.router,
     ):
         app.include_router(router, prefix=API_PREFIX)
 

@@ -1,5 +1,7 @@
 """Annotated dependencies: SessionDep, CurrentUser, RequireClinician, RequireAdmin, DeviceAuth.
 
+Also DeviceToken (a device's unchecked bearer token), SigningKeyDep and TwinHubDep.
+
 The session dependency is the one transaction boundary: it commits when the route
 returns and rolls back when it raises (except an ``AppError`` with ``keep_writes``,
 such as a failed login, whose record is the point). It has ``scope="function"``, so
@@ -24,8 +26,10 @@ from sqlalchemy.orm import Session
 
 from .db.models import AuthToken, Device, User
 from .errors import AppError, AuthenticationError
+from .push.hub import TwinHub
 from .services import auth
 from .services.devices import authenticate_device
+from .services.signing import SigningKey
 from .settings import Settings
 
 SESSION_COOKIE = "exotune_session"
@@ -138,19 +142,46 @@ RequireClinician = Annotated[User, Depends(require_clinician)]
 RequireAdmin = Annotated[User, Depends(require_admin)]
 
 
-def get_device(
-    session: SessionDep,
+def get_device_token(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],
-) -> Device:
-    """The device whose bearer token came with the request (user tokens never match)."""
+) -> str:
+    """The device bearer token of the request, not yet checked against the database.
+
+    For routes that check it in their own short transaction: a long-poll must not hold
+    a database connection while it waits.
+    """
     if credentials is None:
         raise AuthenticationError(
             "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
         )
-    return authenticate_device(session, token=credentials.credentials)
+    return credentials.credentials
+
+
+DeviceToken = Annotated[str, Depends(get_device_token)]
+
+
+def get_device(session: SessionDep, token: DeviceToken) -> Device:
+    """The device whose bearer token came with the request (user tokens never match)."""
+    return authenticate_device(session, token=token)
 
 
 DeviceAuth = Annotated[Device, Depends(get_device)]
+
+
+def get_signing_key(request: Request) -> SigningKey:
+    """The key that signs threshold documents (loaded at start-up)."""
+    key: SigningKey = request.app.state.signing_key
+    return key
+
+
+def get_twin_hub(request: Request) -> TwinHub:
+    """The in-process notifier of device-twin changes."""
+    hub: TwinHub = request.app.state.twin_hub
+    return hub
+
+
+SigningKeyDep = Annotated[SigningKey, Depends(get_signing_key)]
+TwinHubDep = Annotated[TwinHub, Depends(get_twin_hub)]
 
 
 def client_address(request: Request) -> str:

@@ -55,6 +55,22 @@ class Settings(BaseSettings):
         default=None,
         description="Secure flag of the session cookie; default: set when the request is https.",
     )
+    ingest_max_inflight: int = Field(
+        default=16,
+        ge=1,
+        description="Chunk uploads handled at once by this process; more get 503 at once.",
+    )
+    ingest_max_chunks_per_s_per_device: float = Field(
+        default=50.0,
+        gt=0,
+        description="Chunk uploads per second one device may make (bursts of one second's "
+        "worth); faster gets 429.",
+    )
+    ingest_lock_timeout_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="How long a chunk write waits for a database lock before 503.",
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -87,3 +103,29 @@ class Settings(BaseSettings):
     def is_embedded(self) -> bool:
         """True for the embedded default (SQLite in the data directory)."""
         return self.database_url is None
+
+    # Device channel (docs/device-channel.md)
+    signing_key_file: Path | None = Field(
+        default=None,
+        description="Ed25519 private key (PEM) that signs threshold documents; default: "
+        "signing-key.pem in data_dir, generated (mode 0600) on first start if absent.",
+    )
+    mqtt_url: str | None = Field(
+        default=None,
+        description="MQTT broker for pushing desired device state, mqtt://[user:pass@]host[:port] "
+        "(or mqtts://); unset: devices long-poll only.",
+    )
+
+    @field_validator("mqtt_url")
+    @classmethod
+    def _mqtt_scheme(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("mqtt://", "mqtts://")):
+            raise ValueError("EXOTUNE_MQTT_URL must be an mqtt:// or mqtts:// URL")
+        return value
+
+    @property
+    def effective_signing_key_file(self) -> Path:
+        """The signing key's path (``signing-key.pem`` in the data directory unless configured)."""
+        if self.signing_key_file is None:
+            return self.data_dir / "signing-key.pem"
+        return self.signing_key_file.expanduser().resolve()

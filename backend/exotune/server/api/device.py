@@ -1,17 +1,29 @@
-"""``/device``: what devices call with their own token; today, chunk ingestion."""
+"""``/device``: what devices call with their own token; today, chunk ingestion.
+
+An upload is refused before anything is stored when the process has
+``ingest_max_inflight`` uploads in hand (503), when the device sends faster than its
+allowance (429) or when the database is momentarily busy (503); every refusal carries
+``Retry-After`` (services/overload.py). The work of one upload — authenticate, parse,
+store and commit — runs in one worker thread (services/ingest.py says why it owns its
+transaction).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request, Response, status
+from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
-from ..deps import DeviceAuth, SessionDep
-from ..errors import AppError, InvalidInputError
+from ..deps import _device_bearer  # the DeviceToken scheme; authentication happens below
+from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..handlers import describe_validation_errors
 from ..schemas.trials import ChunkIn, ChunkOut
-from ..services import chunks, ingest
+from ..services import chunks, ingest, overload
+from ..settings import Settings
 from . import documented
 
 router = APIRouter(prefix="/device", tags=["device ingestion"])
@@ -60,6 +72,43 @@ def parse_chunk(media_type: str, body: bytes) -> chunks.ChunkData:
         raise InvalidInputError(describe_validation_errors(located)) from None
 
 
+@dataclass(frozen=True)
+class Ingestion:
+    """One app's chunk writer and overload limits."""
+
+    writer: ingest.ChunkWriter
+    inflight: overload.InflightLimit
+    rate: overload.DeviceRateLimit
+
+    @classmethod
+    def of(cls, request: Request) -> Ingestion:
+        """The app's ingestion state, made with its first upload (on the event loop: no race).
+
+        It belongs with the app (``app.state``) but needs nothing at start-up; made here, the
+        router stays self-contained.
+        """
+        state = request.app.state
+        found: Ingestion | None = getattr(state, "ingestion", None)
+        if found is None:
+            settings: Settings = state.settings
+            found = state.ingestion = cls(
+                writer=ingest.ChunkWriter(state.engine, settings),
+                inflight=overload.InflightLimit(settings.ingest_max_inflight),
+                rate=overload.DeviceRateLimit(settings.ingest_max_chunks_per_s_per_device),
+            )
+        return found
+
+
+def receive_chunk(
+    ingestion: Ingestion, *, token: str, trial_id: int, seq: int, media_type: str, body: bytes
+) -> tuple[ingest.StoredChunk, bool]:
+    """Authenticate (401), check the rate (429), parse (415/422) and store one chunk."""
+    device_id = ingestion.writer.authenticate(token)
+    ingestion.rate.take(device_id)
+    encoded = ingest.encode(parse_chunk(media_type, body), seq=seq)
+    return ingestion.writer.store(device_id=device_id, trial_id=trial_id, seq=seq, encoded=encoded)
+
+
 @router.put(
     "/trials/{trial_id}/chunks/{seq}",
     status_code=status.HTTP_201_CREATED,
@@ -71,21 +120,35 @@ def parse_chunk(media_type: str, body: bytes) -> chunks.ChunkData:
         status_409="A different chunk is stored under this seq, or the trial is stopped.",
         status_415="Neither JSON nor the binary layout.",
         status_422="Bad payload: ragged, empty, non-finite, out of range, wrong rate.",
+        status_429="This device sends too fast; nothing stored, re-send after Retry-After.",
+        status_503="The server or database is busy; nothing stored, re-send after Retry-After.",
     ),
 )
-def put_chunk(
+async def put_chunk(
     trial_id: int,
     seq: int,
+    request: Request,
     body: Annotated[tuple[str, bytes], Depends(raw_body)],
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],
     response: Response,
-    session: SessionDep,
-    device: DeviceAuth,
 ) -> ChunkOut:
     """Store one chunk of samples: 201 new, 200 identical re-send, 409 a different one."""
-    chunk = parse_chunk(*body)
-    row, created = ingest.store_chunk(
-        session, device=device, trial_id=trial_id, seq=seq, chunk=chunk
-    )
+    if credentials is None:
+        raise AuthenticationError(
+            "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
+        )
+    ingestion = Ingestion.of(request)
+    media_type, data = body
+    with ingestion.inflight.slot():
+        stored, created = await run_in_threadpool(
+            receive_chunk,
+            ingestion,
+            token=credentials.credentials,
+            trial_id=trial_id,
+            seq=seq,
+            media_type=media_type,
+            body=data,
+        )
     if not created:
         response.status_code = status.HTTP_200_OK
-    return ChunkOut.model_validate(row)
+    return ChunkOut.model_validate(stored)

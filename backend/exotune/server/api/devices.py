@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from ..db.models import Device
-from ..deps import CurrentUser, RequireAdmin, SessionDep
-from ..schemas.devices import DeviceCreate, DeviceOut, DeviceWithToken
-from ..services import devices
+from ..deps import CurrentUser, RequireAdmin, SessionDep, SigningKeyDep
+from ..schemas.devices import DeviceCreate, DeviceListItem, DeviceOut, DeviceWithToken
+from ..services import device_reports, devices
 from ..services.audit import actor_of
 from . import documented
 
@@ -30,9 +30,11 @@ def create_device(body: DeviceCreate, session: SessionDep, admin: RequireAdmin) 
 
 
 @router.get("")
-def list_devices(session: SessionDep, _user: CurrentUser) -> list[DeviceOut]:
-    """List devices (never their tokens)."""
-    return [DeviceOut.model_validate(d) for d in devices.list_devices(session)]
+def list_devices(
+    session: SessionDep, _user: CurrentUser, key: SigningKeyDep
+) -> list[DeviceListItem]:
+    """List devices with their desired and applied thresholds (never their tokens)."""
+    return [DeviceListItem.model_validate(d) for d in device_reports.device_list(session, key=key)]
 
 
 @router.post("/{device_id}/rotate-token", responses=documented(status_404="No such device."))

@@ -1,20 +1,22 @@
-"""``/sessions``: visits of a subject; start trials in them or import recorded trial files."""
+"""``/sessions``: visits of a subject; list and end them, start or import trials in them."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, UploadFile, status
+from fastapi import APIRouter, BackgroundTasks, File, Query, UploadFile, status
+from sqlalchemy.orm import Session
 
-from ..deps import CurrentUser, SessionDep
-from ..schemas.trials import SessionCreate, SessionOut, TrialBrief, TrialOut
-from ..services import sessions, trial_import
+from ..deps import CurrentUser, SessionDep, TwinHubDep
+from ..schemas.trials import SessionCreate, SessionListItem, SessionOut, TrialBrief, TrialOut
+from ..services import sessions, trial_import, twin
 from ..services.audit import actor_of
 from . import documented
 
 router = APIRouter(prefix="/sessions", tags=["sessions and trials"])
 
 _404 = documented(status_404="No such session.")
+_ENDED = documented(status_409="The session has ended.")
 
 
 @router.post(
@@ -22,17 +24,35 @@ _404 = documented(status_404="No such session.")
     status_code=status.HTTP_201_CREATED,
     responses=documented(status_404="No such subject or device."),
 )
-def create_session(body: SessionCreate, session: SessionDep, user: CurrentUser) -> SessionOut:
+def create_session(
+    body: SessionCreate,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    hub: TwinHubDep,
+) -> SessionOut:
     """Open a session of a subject, optionally with the device that streams its trials."""
     visit = sessions.create_session(
         session, session_in=body, user_id=user.id, actor=actor_of(user=user)
     )
+    background.add_task(hub.notify, twin.device_of_session(session, session_id=visit.id))
     return SessionOut.model_validate(visit)
 
 
-@router.get("/{session_id}", responses=_404)
-def get_session(session_id: int, session: SessionDep, _user: CurrentUser) -> SessionOut:
-    """Show a session and its trials."""
+@router.get("", responses=documented(status_404="No such subject."))
+def list_sessions(
+    session: SessionDep,
+    _user: CurrentUser,
+    subject_id: Annotated[int | None, Query(description="Only this subject's sessions.")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[SessionListItem]:
+    """List sessions newest first, of one subject or all, with their trial counts."""
+    found = sessions.list_sessions(session, subject_id=subject_id, limit=limit, offset=offset)
+    return [SessionListItem.model_validate(x) for x in found]
+
+
+def _with_trials(session: Session, session_id: int) -> SessionOut:
     visit = sessions.get_session(session, session_id=session_id)
     trials = sessions.list_trials(session, session_id=visit.id)
     out = SessionOut.model_validate(visit)
@@ -40,17 +60,49 @@ def get_session(session_id: int, session: SessionDep, _user: CurrentUser) -> Ses
     return out
 
 
-@router.post("/{session_id}/trials", status_code=status.HTTP_201_CREATED, responses=_404)
-def start_trial(session_id: int, session: SessionDep, user: CurrentUser) -> TrialOut:
+@router.get("/{session_id}", responses=_404)
+def get_session(session_id: int, session: SessionDep, _user: CurrentUser) -> SessionOut:
+    """Show a session and its trials."""
+    return _with_trials(session, session_id)
+
+
+@router.post(
+    "/{session_id}/end",
+    responses=_404 | documented(status_409="The session has ended, or a trial is recording."),
+)
+def end_session(
+    session_id: int,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    hub: TwinHubDep,
+) -> SessionOut:
+    """End a session (no trial may be recording); it then takes no new trials."""
+    sessions.end_session(session, session_id=session_id, actor=actor_of(user=user))
+    background.add_task(hub.notify, twin.device_of_session(session, session_id=session_id))
+    return _with_trials(session, session_id)
+
+
+@router.post("/{session_id}/trials", status_code=status.HTTP_201_CREATED, responses=_404 | _ENDED)
+def start_trial(
+    session_id: int,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    hub: TwinHubDep,
+) -> TrialOut:
     """Start the next trial of a session (status recording)."""
     trial = sessions.start_trial(session, session_id=session_id, actor=actor_of(user=user))
+    background.add_task(hub.notify, twin.device_of_session(session, session_id=session_id))
     return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial.id))
 
 
 @router.post(
     "/{session_id}/trials/import",
     status_code=status.HTTP_201_CREATED,
-    responses=_404 | documented(status_422="Not a valid trial file, or of another subject."),
+    responses=_404
+    | _ENDED
+    | documented(status_422="Not a valid trial file, or of another subject."),
 )
 def import_trial(
     session_id: int,

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, BackgroundTasks, Query, status
 
-from ..deps import CurrentUser, RequireClinician, SessionDep
+from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectUpdate
-from ..services import subjects
+from ..services import subjects, twin
 from ..services.audit import actor_of
 from . import documented
 
@@ -46,10 +46,17 @@ def get_subject(subject_id: int, session: SessionDep, _user: CurrentUser) -> Sub
 
 @router.patch("/{subject_id}", responses=_404 | _409)
 def update_subject(
-    subject_id: int, body: SubjectUpdate, session: SessionDep, user: RequireClinician
+    subject_id: int,
+    body: SubjectUpdate,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: RequireClinician,
+    hub: TwinHubDep,
 ) -> SubjectOut:
     """Change the fields sent of one subject."""
     subject = subjects.update_subject(
         session, subject_id=subject_id, changes=body, actor=actor_of(user=user)
     )
+    # The signed document names the subject's code: its devices get it re-issued.
+    background.add_task(hub.notify, twin.devices_following(session, subject_id=subject.id))
     return SubjectOut.model_validate(subject)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Response, status
+from fastapi import APIRouter, BackgroundTasks, Header, Response, status
 
-from ..deps import CurrentUser, RequireClinician, SessionDep
+from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
-from ..services import threshold_sets
+from ..services import threshold_sets, twin
 from . import documented
 
 router = APIRouter(tags=["threshold sets"])
@@ -63,8 +63,10 @@ def propose_threshold_set(
 def approve_threshold_set(
     set_id: int,
     body: ApprovalIn,
+    background: BackgroundTasks,
     session: SessionDep,
     user: RequireClinician,
+    hub: TwinHubDep,
     if_match: Annotated[
         str | None, Header(description="The subject's current threshold-set version (ETag).")
     ] = None,
@@ -79,6 +81,8 @@ def approve_threshold_set(
         meaning=body.meaning,
         if_match=version,
     )
+    # Devices in a session of this subject get the new document: wake them after the commit.
+    background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
     return ThresholdSetOut.model_validate(row)
 
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, BackgroundTasks, Query, Response, status
 
-from ..deps import CurrentUser, SessionDep
+from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.labels import LabelCreate, LabelOut
 from ..schemas.trials import SamplesOut, TrialOut
 from ..serialization import jsonable
-from ..services import evaluation, labels, samples, sessions
+from ..services import evaluation, labels, samples, sessions, twin
 from ..services.audit import actor_of
 from . import documented
 
@@ -26,9 +26,16 @@ def get_trial(trial_id: int, session: SessionDep, _user: CurrentUser) -> TrialOu
 
 
 @router.post("/{trial_id}/stop", responses=_404 | documented(status_409="The trial was imported."))
-def stop_trial(trial_id: int, session: SessionDep, user: CurrentUser) -> TrialOut:
+def stop_trial(
+    trial_id: int,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    hub: TwinHubDep,
+) -> TrialOut:
     """Stop a recording trial (again: no change)."""
     sessions.stop_trial(session, trial_id=trial_id, actor=actor_of(user=user))
+    background.add_task(hub.notify, twin.device_of_trial(session, trial_id=trial_id))
     return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
 
 
@@ -92,6 +99,14 @@ def create_label(
 
 
 @router.get("/{trial_id}/labels", responses=_404)
-def list_labels(trial_id: int, session: SessionDep, _user: CurrentUser) -> list[LabelOut]:
-    """List the trial's labels by corrected time (deleted ones excluded)."""
-    return [LabelOut.model_validate(x) for x in labels.list_labels(session, trial_id=trial_id)]
+def list_labels(
+    trial_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    include_deleted: Annotated[
+        bool, Query(description="Also the deleted labels (with their deleted_at).")
+    ] = False,
+) -> list[LabelOut]:
+    """List the trial's labels by corrected time (deleted ones only if asked for)."""
+    found = labels.list_labels(session, trial_id=trial_id, include_deleted=include_deleted)
+    return [LabelOut.model_validate(x) for x in found]

@@ -1,11 +1,11 @@
-"""``/users`` (admin): list and create accounts; responses never include password hashes."""
+"""``/users`` (admin): list, create and change accounts; responses never include password hashes."""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, status
 
 from ..deps import RequireAdmin, SessionDep
-from ..schemas.users import UserCreate, UserOut
+from ..schemas.users import UserCreate, UserOut, UserUpdate
 from ..services import users
 from ..services.audit import actor_of
 from . import documented
@@ -31,4 +31,22 @@ def create_user(body: UserCreate, session: SessionDep, admin: RequireAdmin) -> U
         password=body.password,
         actor=actor_of(user=admin),
     )
+    return UserOut.model_validate(user)
+
+
+@router.get("/{user_id}", responses=documented(status_404="No such user."))
+def get_user(user_id: int, session: SessionDep, _admin: RequireAdmin) -> UserOut:
+    """Show one account."""
+    return UserOut.model_validate(users.get_user(session, user_id=user_id))
+
+
+@router.patch(
+    "/{user_id}",
+    responses=documented(status_404="No such user.", status_409="It would leave no active admin."),
+)
+def update_user(
+    user_id: int, body: UserUpdate, session: SessionDep, admin: RequireAdmin
+) -> UserOut:
+    """Change the role and/or active flag of an account; deactivating ends its sessions."""
+    user = users.update_user(session, user_id=user_id, changes=body, actor=actor_of(user=admin))
     return UserOut.model_validate(user)

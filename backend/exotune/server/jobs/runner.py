@@ -18,8 +18,7 @@ from ..db.engine import make_engine, session_factory, transaction
 from ..db.models import BoObservation, Subject, TuningJob
 from ..serialization import jsonable
 from ..services import audit
-from ..services.evaluation import subject_trials
-from ..services.jobs import observations, requeue, snapshot
+from ..services.jobs import job_trials, observations, requeue, snapshot
 from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
 
@@ -143,17 +142,8 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
         subject = session.get_one(Subject, job.subject_id)
         base = base_thresholds(session, subject=subject)
         params = job.params
-        picked = (params.get("train_trial_ids") or []) + (params.get("eval_trial_ids") or [])
-        loaded = subject_trials(session, subject=subject, trial_ids=picked or None)
-        job.label_revisions = {str(row.id): row.label_revision for row, _ in loaded}
-        by_id = {row.id: core for row, core in loaded}
-        trials = [core for _, core in loaded]
-        train = (
-            [by_id[i] for i in params["train_trial_ids"]] if params.get("train_trial_ids") else None
-        )
-        evaluation = (
-            [by_id[i] for i in params["eval_trial_ids"]] if params.get("eval_trial_ids") else None
-        )
+        chosen = job_trials(session, job=job)
+        job.label_revisions = chosen.label_revisions
         method, pair = job.method, job.pair
 
     def should_stop() -> bool:
@@ -196,10 +186,10 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             result = tune(
                 method,
                 pair,
-                trials,
+                chosen.trials,
                 base,
-                train=train,
-                eval=evaluation,
+                train=chosen.train,
+                eval=chosen.eval,
                 iterations=int(params.get("iterations", 30)),
                 seed=int(params.get("seed", 0)),
                 on_iteration=on_iteration,

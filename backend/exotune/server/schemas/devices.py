@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
 from pydantic import Field
 
 from .common import Code, ExoModel, InputModel, OutputModel
+from .twin import ActiveTrialOut
 
 
 class DeviceCreate(InputModel):
@@ -32,4 +34,22 @@ class DeviceWithToken(DeviceOut):
 
     token: str = Field(
         description="Bearer token of the device; store it now, it is not shown again."
+    )
+
+
+class DeviceListItem(DeviceOut):
+    """A device as listed: also whether it runs what the server wants (the device twin)."""
+
+    desired_version: int | None = Field(
+        description="Version of the threshold set the device should run (null: none)."
+    )
+    applied_version: int | None = Field(description="The version the device reports applied.")
+    in_sync: bool = Field(
+        description="The document the device reports applied is the desired one (by hash); "
+        "with nothing desired, the device reports nothing applied."
+    )
+    online: bool = Field(description="The device was seen within the last 90 s.")
+    active_trial: ActiveTrialOut | None
+    last_rejection: dict[str, Any] | None = Field(
+        description="The last threshold document the device rejected: version, reason, at."
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -51,3 +52,14 @@ class LabelOut(OutputModel):
     created_by: int | None
     created_at: datetime
     deleted_at: datetime | None
+
+
+class LabelEditOut(OutputModel):
+    """One entry of a label's history: who changed it when, and its values before and after."""
+
+    at: datetime
+    action: Literal["created", "updated", "deleted"]
+    actor_id: int | None
+    actor_email: str | None = Field(description="The actor's email; null when actor_id is.")
+    before: dict[str, Any] | None = Field(description="null for the creation.")
+    after: dict[str, Any] | None

@@ -40,6 +40,20 @@ class SessionOut(OutputModel):
     trials: list[TrialBrief] = []
 
 
+class SessionListItem(OutputModel):
+    """A session as listed: its subject's code, its device's serial and how many trials."""
+
+    id: int
+    subject_id: int
+    subject_code: str
+    device_id: int | None
+    device_serial: str | None
+    created_by: int
+    started_at: datetime
+    ended_at: datetime | None
+    trial_count: int
+
+
 class SeqRange(OutputModel):
     """Received chunk seqs ``first`` … ``last`` (inclusive), without a gap."""
 

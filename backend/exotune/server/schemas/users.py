@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from .common import InputModel, OutputModel, Role
 
@@ -16,6 +16,22 @@ class UserCreate(InputModel):
     email: str = Field(max_length=320, examples=["ana@clinic.example"])
     role: Role
     password: str = Field(max_length=1024, description="At least 10 characters.")
+
+
+class UserUpdate(InputModel):
+    """Changes to an account: its role and whether it is active (nothing else changes here)."""
+
+    role: Role | None = None
+    active: bool | None = Field(
+        default=None, description="false: the user cannot log in; their sessions end at once."
+    )
+
+    @model_validator(mode="after")
+    def _not_null(self) -> UserUpdate:
+        for name in self.model_fields_set:
+            if getattr(self, name) is None:
+                raise ValueError(f"{name} cannot be null")
+        return self
 
 
 class UserOut(OutputModel):

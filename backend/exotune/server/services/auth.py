@@ -206,12 +206,12 @@ def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthToken:
     )
     if row is None:
         raise AuthenticationError("This token or session is not valid; log in again.")
+    if not row.user.active:  # before "logged out": deactivating revokes the tokens too
+        raise AuthenticationError("This account is deactivated; ask an administrator.")
     if row.revoked_at is not None:
         raise AuthenticationError("This session was logged out; log in again.")
     if row.expires_at <= utcnow():
         raise AuthenticationError("This session has expired; log in again.")
-    if not row.user.active:
-        raise AuthenticationError("This account is deactivated; ask an administrator.")
     return row
 
 

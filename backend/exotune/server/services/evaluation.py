@@ -17,9 +17,10 @@ from .samples import active_labels, core_trial, load_samples
 from .sessions import get_trial, missing_seqs, trials_of_subject
 
 
-def _thresholds(
+def thresholds_for(
     session: Session, *, subject: Subject, threshold_set_id: int | None
 ) -> tuple[ThresholdSet, dict[str, Any]]:
+    """The subject's set ``threshold_set_id`` (None: Table I) and its id, source and version."""
     if threshold_set_id is None:
         if subject.exo_model not in EXO_MODELS:
             raise InvalidInputError(
@@ -46,7 +47,7 @@ def evaluate_trial(
     trial = get_trial(session, trial_id=trial_id)
     visit = session.get_one(VisitSession, trial.session_id)
     subject = session.get_one(Subject, visit.subject_id)
-    thresholds, used = _thresholds(session, subject=subject, threshold_set_id=threshold_set_id)
+    thresholds, used = thresholds_for(session, subject=subject, threshold_set_id=threshold_set_id)
     samples = load_samples(session, trial=trial)
     if len(samples["time_s"]) < 2:
         raise ConflictError(f"Trial {trial.id} has no samples yet to evaluate.")

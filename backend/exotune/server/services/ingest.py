@@ -1,42 +1,247 @@
-"""Device ingestion: store one chunk per (trial, seq), idempotently, decided by content hash."""
+"""Device ingestion: store one chunk per (trial, seq), idempotently, decided by content hash.
+
+This is the server's hot path (docs/benchmarks.md), and it departs from the other
+services in three measured ways:
+
+- It owns its transactions instead of using the request's session: it commits before it
+  returns (the answer is sent after the commit, so an acknowledged chunk is durable), and
+  a passing database failure becomes 503 with nothing written.
+- With SQLite, which has one writer at a time, the uploads of this process queue for one
+  lock and are written by group commit (``ChunkWriter``). Left to SQLite, contending
+  connections poll for its lock with sleeps of up to 100 ms (p99 over a second at 10
+  devices), and one fsync per chunk capped the rate.
+- It runs prepared Core statements, not the unit of work, which cost several times the CPU.
+
+Lock waits are bounded by ``ingest_lock_timeout_s`` (SQLite ``busy_timeout`` towards other
+processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-sends later.
+"""
 
 from __future__ import annotations
 
 import math
+import threading
+from dataclasses import dataclass, field
+from datetime import datetime
+from functools import partial
+from typing import Any, cast
 
-from sqlalchemy import select
+from sqlalchemy import Connection, Engine, Table, bindparam, event, insert, select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
+from ..db.engine import make_engine
 from ..db.models import Device, SampleChunk, Trial, VisitSession
-from ..errors import ConflictError, ForbiddenError, InvalidInputError
+from ..errors import (
+    AppError,
+    AuthenticationError,
+    ConflictError,
+    ForbiddenError,
+    InvalidInputError,
+    NotFoundError,
+)
+from ..settings import Settings
 from .chunks import ChunkData, check_chunk, encode_chunk, stored_columns
-from .common import get_or_404
+from .overload import ServerBusyError, busy_error, busy_message, database_busy_is_503
+from .security import token_digest
 
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
+BAD_DEVICE_TOKEN = "This device token is not valid (it may have been rotated)."
+
+_devices = cast(Table, Device.__table__)
+_trials = cast(Table, Trial.__table__)
+_sessions = cast(Table, VisitSession.__table__)
+_chunks = cast(Table, SampleChunk.__table__)
+
+# The statements are built once: building one and computing its cache key per chunk was
+# a tenth of the server's CPU time.
+_DEVICE_BY_TOKEN = select(_devices.c.id).where(_devices.c.token_hash == bindparam("digest"))
+_TRIAL = (
+    select(_trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
+    .join(_sessions, _sessions.c.id == _trials.c.session_id)
+    .where(_trials.c.id == bindparam("trial_id"))
+)
+_TOUCH_DEVICE = (
+    update(_devices)
+    .where(_devices.c.id == bindparam("device_id"))
+    .values(last_seen_at=bindparam("now", type_=_devices.c.last_seen_at.type))
+)
+_STORED = select(
+    _chunks.c.trial_id,
+    _chunks.c.seq,
+    _chunks.c.n_samples,
+    _chunks.c.t0_s,
+    _chunks.c.sample_rate_hz,
+    _chunks.c.content_hash,
+    _chunks.c.received_at,
+).where(_chunks.c.trial_id == bindparam("trial_id"), _chunks.c.seq == bindparam("seq"))
+_CLAIM_RATE = (
+    update(_trials)
+    .where(_trials.c.id == bindparam("trial_id"), _trials.c.sample_rate_hz.is_(None))
+    .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
+)
+_TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
+_INSERT = insert(_chunks)
 
 
-def _trial_of_device(session: Session, *, device: Device, trial_id: int) -> Trial:
-    trial = get_or_404(session, Trial, trial_id, "trial")
-    device_id = session.scalar(
-        select(VisitSession.device_id).where(VisitSession.id == trial.session_id)
+@dataclass(frozen=True)
+class StoredChunk:
+    """What the device is told about a stored chunk (the fields of ``ChunkOut``)."""
+
+    trial_id: int
+    seq: int
+    n_samples: int
+    t0_s: float
+    sample_rate_hz: float
+    content_hash: str
+    received_at: datetime
+
+
+@dataclass(frozen=True)
+class EncodedChunk:
+    """A checked chunk ready to insert: its compressed payload and the hash of its values."""
+
+    chunk: ChunkData
+    payload: bytes
+    content_hash: str
+
+
+def encode(chunk: ChunkData, *, seq: int) -> EncodedChunk:
+    """Check a chunk and its seq (422) and compress it (done outside any transaction)."""
+    if seq < 0:
+        raise InvalidInputError(f"seq must be 0 or more, not {seq}.")
+    check_chunk(chunk)
+    payload, digest = encode_chunk(
+        chunk.columns, t0_s=chunk.t0_s, sample_rate_hz=chunk.sample_rate_hz
     )
-    if device_id != device.id:
-        raise ForbiddenError(
-            f"Trial {trial_id} belongs to a session of another device; "
-            "a device writes only to trials of its own sessions."
-        )
-    return trial
+    return EncodedChunk(chunk, payload, digest)
 
 
-def _stored(session: Session, trial_id: int, seq: int) -> SampleChunk | None:
-    return session.scalar(
-        select(SampleChunk).where(SampleChunk.trial_id == trial_id, SampleChunk.seq == seq)
-    )
+@dataclass(eq=False)
+class _Pending:
+    """A chunk waiting for the group commit; ``done`` is set once it is decided."""
+
+    device_id: int
+    trial_id: int
+    seq: int
+    encoded: EncodedChunk
+    done: threading.Event = field(default_factory=threading.Event)
+    result: tuple[StoredChunk, bool] | None = None
+    error: AppError | None = None
+    failure: BaseException | None = None  # the batch's database failure, if it failed
 
 
-def _same_or_conflict(stored: SampleChunk, digest: str) -> SampleChunk:
+class ChunkWriter:
+    """Authenticates devices and stores chunks; with SQLite, by group commit.
+
+    PostgreSQL: one transaction per chunk (``lock_timeout`` bounded; a concurrent insert
+    of the same seq by another transaction is decided again by its hash).
+
+    SQLite has one writer at a time. Uploads queue here; whichever thread gets the write
+    lock writes every queued chunk in one ``BEGIN IMMEDIATE`` transaction, commits (one
+    fsync for all of them) and wakes the others: each gets its own answer, and only after
+    the commit. Writes go through an engine of their own, whose ``busy_timeout`` is
+    ``lock_timeout_s`` (another process holding the database lock); it is disposed with
+    the app's engine.
+    """
+
+    def __init__(self, engine: Engine, settings: Settings) -> None:
+        self.engine = engine
+        self.lock_timeout_s = settings.ingest_lock_timeout_s
+        self.is_sqlite = engine.dialect.name == "sqlite"
+        self._write_lock = threading.Lock()
+        self._queue: list[_Pending] = []
+        self._queue_lock = threading.Lock()
+        self._write_engine = engine
+        if self.is_sqlite and engine.url.database not in (None, "", ":memory:"):
+            self._write_engine = make_engine(settings)
+            wait_ms = max(1, round(self.lock_timeout_s * 1000))
+            event.listen(self._write_engine, "connect", partial(_busy_timeout, wait_ms=wait_ms))
+            event.listen(engine, "engine_disposed", lambda _engine: self._write_engine.dispose())
+
+    def authenticate(self, token: str) -> int:
+        """The id of the device a bearer token belongs to, or 401."""
+        with database_busy_is_503(), self.engine.connect() as conn:
+            device_id = conn.scalar(_DEVICE_BY_TOKEN, {"digest": token_digest(token)})
+        if device_id is None:
+            raise AuthenticationError(BAD_DEVICE_TOKEN)
+        return int(device_id)
+
+    def store(
+        self, *, device_id: int, trial_id: int, seq: int, encoded: EncodedChunk
+    ) -> tuple[StoredChunk, bool]:
+        """Store a chunk and commit; return it and whether it is new (False: a re-send)."""
+        pending = _Pending(device_id, trial_id, seq, encoded)
+        if not self.is_sqlite:
+            return self._store_alone(pending)
+        self._group_commit(pending)
+        if pending.failure is not None:  # shared by the batch: each thread raises its own
+            busy = busy_error(pending.failure)
+            if busy is None:
+                raise RuntimeError("writing a batch of chunks failed") from pending.failure
+            raise busy from pending.failure
+        if pending.error is not None:
+            raise pending.error
+        assert pending.result is not None
+        return pending.result
+
+    def _store_alone(self, pending: _Pending) -> tuple[StoredChunk, bool]:
+        with database_busy_is_503():
+            try:
+                return self._one_transaction(pending)
+            except IntegrityError:  # another transaction committed this seq first
+                return self._one_transaction(pending)  # … so its hash decides: 200 or 409
+
+    def _one_transaction(self, pending: _Pending) -> tuple[StoredChunk, bool]:
+        with self.engine.begin() as conn:
+            wait_ms = max(1, round(self.lock_timeout_s * 1000))
+            conn.exec_driver_sql(f"SET LOCAL lock_timeout = {wait_ms}")
+            return _store(conn, pending)
+
+    def _group_commit(self, pending: _Pending) -> None:
+        """Have ``pending`` written: by this thread, or by the one writing when it queued."""
+        with self._queue_lock:
+            self._queue.append(pending)
+        if not self._write_lock.acquire(timeout=self.lock_timeout_s):
+            with self._queue_lock:
+                if pending in self._queue:  # no writer took it: refuse it, unwritten
+                    self._queue.remove(pending)
+                    raise ServerBusyError(busy_message("The server is busy writing other chunks"))
+            pending.done.wait()  # a writer holds it: its answer comes with that commit
+            return
+        try:
+            if not pending.done.is_set():
+                with self._queue_lock:
+                    batch, self._queue = self._queue, []
+                self._write_batch(batch)
+        finally:
+            self._write_lock.release()
+
+    def _write_batch(self, batch: list[_Pending]) -> None:
+        """Write and commit a batch in one transaction; decide every chunk of it."""
+        try:
+            with self._write_engine.connect() as conn:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
+                for pending in batch:
+                    try:
+                        pending.result = _store(conn, pending)
+                    except AppError as exc:  # raised before the chunk wrote anything
+                        pending.error = exc
+                conn.commit()
+        except Exception as exc:  # the database failed: nothing of the batch is stored
+            for pending in batch:
+                pending.result, pending.error, pending.failure = None, None, exc
+        finally:
+            for pending in batch:
+                pending.done.set()
+
+
+def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute(f"PRAGMA busy_timeout={wait_ms}")
+    cursor.close()
+
+
+def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
     if stored.content_hash != digest:
         raise ConflictError(
             f"Chunk {stored.seq} of trial {stored.trial_id} is already stored with different "
@@ -45,49 +250,72 @@ def _same_or_conflict(stored: SampleChunk, digest: str) -> SampleChunk:
     return stored
 
 
-def store_chunk(
-    session: Session, *, device: Device, trial_id: int, seq: int, chunk: ChunkData
-) -> tuple[SampleChunk, bool]:
-    """Store a chunk; return it and whether it is new (False: an identical re-send)."""
-    trial = _trial_of_device(session, device=device, trial_id=trial_id)
-    device.last_seen_at = utcnow()
-    if seq < 0:
-        raise InvalidInputError(f"seq must be 0 or more, not {seq}.")
-    check_chunk(chunk)
-    payload, digest = encode_chunk(
-        chunk.columns, t0_s=chunk.t0_s, sample_rate_hz=chunk.sample_rate_hz
-    )
-    existing = _stored(session, trial.id, seq)
+def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> None:
+    """The first chunk sets the trial's rate; later ones must agree with it (422).
+
+    The rate is claimed only when no refusal can follow (the insert comes next).
+    """
+    if trial_rate is None:
+        claimed = conn.execute(_CLAIM_RATE, {"trial_id": trial_id, "rate": rate_hz})
+        if claimed.rowcount == 1:
+            return
+        # A concurrent first chunk (PostgreSQL) set it meanwhile.
+        trial_rate = conn.scalar(_TRIAL_RATE, {"trial_id": trial_id})
+        assert trial_rate is not None
+    if not math.isclose(rate_hz, trial_rate, rel_tol=RATE_AGREEMENT):
+        raise InvalidInputError(
+            f"sample_rate_hz is {rate_hz:g} but trial {trial_id} records at "
+            f"{trial_rate:g} Hz (set by its first chunk)."
+        )
+
+
+def _store(conn: Connection, pending: _Pending) -> tuple[StoredChunk, bool]:
+    """Check and write one chunk; every refusal is raised before anything is written."""
+    trial_id, seq, encoded = pending.trial_id, pending.seq, pending.encoded
+    trial = conn.execute(_TRIAL, {"trial_id": trial_id}).one_or_none()
+    if trial is None:
+        raise NotFoundError(f"There is no trial with id {trial_id}.")
+    status, trial_rate, owner_id = trial
+    if owner_id != pending.device_id:
+        raise ForbiddenError(
+            f"Trial {trial_id} belongs to a session of another device; "
+            "a device writes only to trials of its own sessions."
+        )
+    now = utcnow()
+    existing = conn.execute(_STORED, {"trial_id": trial_id, "seq": seq}).one_or_none()
     if existing is not None:  # a re-send is answered even after the trial stopped
-        return _same_or_conflict(existing, digest), False
-    if trial.status != "recording":
+        stored = _same_or_conflict(StoredChunk(*existing), encoded.content_hash)
+        conn.execute(_TOUCH_DEVICE, {"device_id": pending.device_id, "now": now})
+        return stored, False
+    if status != "recording":
         raise ConflictError(
-            f"Trial {trial.id} is {trial.status}: it takes no new chunks "
+            f"Trial {trial_id} is {status}: it takes no new chunks "
             "(start a new trial to record more)."
         )
-    if trial.sample_rate_hz is None:
-        trial.sample_rate_hz = chunk.sample_rate_hz
-    elif not math.isclose(chunk.sample_rate_hz, trial.sample_rate_hz, rel_tol=RATE_AGREEMENT):
-        raise InvalidInputError(
-            f"sample_rate_hz is {chunk.sample_rate_hz:g} but trial {trial.id} records at "
-            f"{trial.sample_rate_hz:g} Hz (set by its first chunk)."
-        )
-    row = SampleChunk(
-        trial_id=trial.id,
+    chunk = encoded.chunk
+    _check_rate(conn, trial_id, chunk.sample_rate_hz, trial_rate)
+    conn.execute(
+        _INSERT,
+        {
+            "trial_id": trial_id,
+            "seq": seq,
+            "t0_s": chunk.t0_s,
+            "sample_rate_hz": chunk.sample_rate_hz,
+            "n_samples": chunk.n_samples,
+            "columns": stored_columns(chunk.columns),
+            "payload": encoded.payload,
+            "content_hash": encoded.content_hash,
+            "received_at": now,
+        },
+    )
+    conn.execute(_TOUCH_DEVICE, {"device_id": pending.device_id, "now": now})
+    stored = StoredChunk(
+        trial_id=trial_id,
         seq=seq,
+        n_samples=chunk.n_samples,
         t0_s=chunk.t0_s,
         sample_rate_hz=chunk.sample_rate_hz,
-        n_samples=chunk.n_samples,
-        columns=stored_columns(chunk.columns),
-        payload=payload,
-        content_hash=digest,
+        content_hash=encoded.content_hash,
+        received_at=now,
     )
-    try:
-        with session.begin_nested():
-            session.add(row)
-    except IntegrityError:  # a concurrent upload of the same seq committed first
-        concurrent = _stored(session, trial.id, seq)
-        if concurrent is None:
-            raise
-        return _same_or_conflict(concurrent, digest), False
-    return row, True
+    return stored, True

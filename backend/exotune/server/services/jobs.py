@@ -5,20 +5,23 @@ The database is the job's state; :func:`exotune.server.jobs.runner.run_job` does
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from ...core.trial import Trial as CoreTrial
 from ...core.tuning import METHODS
 from ...core.types import Pair
 from ..db.base import utcnow
-from ..db.models import BoObservation, Label, Trial, TuningJob, User
+from ..db.models import BoObservation, Label, Subject, Trial, TuningJob, User
 from ..errors import ConflictError, InvalidInputError
 from ..schemas.jobs import TuningJobCreate
 from . import audit
 from .common import get_or_404
+from .evaluation import subject_trials
 from .sessions import trials_of_subject
 from .subjects import get_subject
 from .threshold_sets import base_thresholds
@@ -130,6 +133,31 @@ def observations(session: Session, *, job_id: int) -> list[BoObservation]:
             .where(BoObservation.job_id == job_id)
             .order_by(BoObservation.iteration)
         )
+    )
+
+
+@dataclass(frozen=True)
+class JobTrials:
+    """A job's trials as the tuner takes them: all, training and evaluation (None: not chosen)."""
+
+    trials: list[CoreTrial]
+    train: list[CoreTrial] | None
+    eval: list[CoreTrial] | None
+    label_revisions: dict[str, int]  # trial id → the label revision read, for ``is_stale``
+
+
+def job_trials(session: Session, *, job: TuningJob) -> JobTrials:
+    """Load the job's labelled trials; a KeyError names a chosen trial that has none now."""
+    subject = session.get_one(Subject, job.subject_id)
+    train_ids = job.params.get("train_trial_ids") or []
+    eval_ids = job.params.get("eval_trial_ids") or []
+    loaded = subject_trials(session, subject=subject, trial_ids=(train_ids + eval_ids) or None)
+    by_id = {row.id: core for row, core in loaded}
+    return JobTrials(
+        trials=[core for _, core in loaded],
+        train=[by_id[i] for i in train_ids] or None,
+        eval=[by_id[i] for i in eval_ids] or None,
+        label_revisions={str(row.id): row.label_revision for row, _ in loaded},
     )
 
 

@@ -9,7 +9,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import Label, LabelEdit, Trial
+from ..db.models import Label, LabelEdit, Trial, User
 from ..errors import ConflictError
 from ..schemas.labels import LabelCreate, LabelUpdate
 from . import audit
@@ -108,10 +108,63 @@ def create_label(
     return label, True
 
 
-def list_labels(session: Session, *, trial_id: int) -> list[Label]:
-    """The trial's labels that are not deleted, by corrected time."""
+def list_labels(session: Session, *, trial_id: int, include_deleted: bool = False) -> list[Label]:
+    """The trial's labels by corrected time: those not deleted, or all of them."""
     get_trial(session, trial_id=trial_id)
-    return active_labels(session, trial_id=trial_id)
+    if not include_deleted:
+        return active_labels(session, trial_id=trial_id)
+    return list(
+        session.scalars(
+            select(Label).where(Label.trial_id == trial_id).order_by(Label.t_s, Label.id)
+        )
+    )
+
+
+def _action(before: dict[str, Any] | None, after: dict[str, Any] | None) -> str:
+    if before is None:
+        return "created"
+    if (after or {}).get("deleted") and not before.get("deleted"):
+        return "deleted"
+    return "updated"
+
+
+def label_history(session: Session, *, label_id: int) -> list[dict[str, Any]]:
+    """The label's edits, oldest first: creation, changes and deletion, each with its actor."""
+    label = get_label(session, label_id=label_id)
+    rows = session.execute(
+        select(LabelEdit, User.email)
+        .outerjoin(User, User.id == LabelEdit.actor_id)
+        .where(LabelEdit.label_id == label.id)
+        .order_by(LabelEdit.id)
+    ).all()
+    history = [
+        {
+            "at": edit.at,
+            "action": _action(edit.before, edit.after),
+            "actor_id": edit.actor_id,
+            "actor_email": email,
+            "before": edit.before,
+            "after": edit.after,
+        }
+        for edit, email in rows
+    ]
+    if not history or history[0]["before"] is not None:
+        # A label imported before imports recorded the creation edit: rebuild that entry
+        # from the label (its values then are the first edit's "before", or its values now).
+        creator = session.get(User, label.created_by) if label.created_by is not None else None
+        first = history[0]["before"] if history else snapshot(label)
+        history.insert(
+            0,
+            {
+                "at": label.created_at,
+                "action": "created",
+                "actor_id": label.created_by,
+                "actor_email": None if creator is None else creator.email,
+                "before": None,
+                "after": first,
+            },
+        )
+    return history
 
 
 def get_label(session: Session, *, label_id: int) -> Label:

@@ -52,13 +52,18 @@ def _mode_names(codes: FloatArray) -> list[Mode | None]:
     return [None if not np.isfinite(c) or c < 0 else modes[int(c)] for c in codes]
 
 
+def decimation_step(n_samples: int, max_points: int | None) -> int:
+    """The stride that keeps at most ``max_points`` of ``n_samples``; 1 (all) without a limit."""
+    return max(1, -(-n_samples // max_points)) if max_points else 1
+
+
 def samples_document(
     session: Session, *, trial: Trial, max_points: int | None = None
 ) -> dict[str, Any]:
     """The samples of a trial as JSON arrays, decimated to at most ``max_points`` by striding."""
     samples = load_samples(session, trial=trial)
     n = len(samples["time_s"])
-    step = max(1, -(-n // max_points)) if max_points else 1
+    step = decimation_step(n, max_points)
     doc: dict[str, Any] = {
         "trial_id": trial.id,
         "sample_rate_hz": trial.sample_rate_hz,

@@ -1,4 +1,4 @@
-"""Sessions (visits) and their trials: start, stop, metadata with received and missing seqs."""
+"""Sessions (visits) and their trials: open, list, end; start, stop, received and missing seqs."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
 from ..db.models import Device, Label, SampleChunk, Subject, Trial, VisitSession
-from ..errors import ConflictError
+from ..errors import ConflictError, NotFoundError
 from ..schemas.trials import SessionCreate
 from . import audit
 from .common import get_or_404
@@ -44,6 +44,92 @@ def get_session(session: Session, *, session_id: int) -> VisitSession:
     return get_or_404(session, VisitSession, session_id, "session")
 
 
+def list_sessions(
+    session: Session, *, subject_id: int | None = None, limit: int = 100, offset: int = 0
+) -> list[dict[str, Any]]:
+    """Sessions newest first (of one subject, or all), with subject code, serial, trial count."""
+    if subject_id is not None:
+        get_or_404(session, Subject, subject_id, "subject")
+    trial_count = (
+        select(func.count(Trial.id))
+        .where(Trial.session_id == VisitSession.id)
+        .correlate(VisitSession)
+        .scalar_subquery()
+    )
+    query = (
+        select(
+            VisitSession,
+            Subject.code.label("subject_code"),
+            Device.serial.label("device_serial"),
+            trial_count.label("trial_count"),
+        )
+        .join(Subject, Subject.id == VisitSession.subject_id)
+        .outerjoin(Device, Device.id == VisitSession.device_id)
+        .order_by(VisitSession.started_at.desc(), VisitSession.id.desc())
+        .limit(limit)
+        .offset(offset)
+    )
+    if subject_id is not None:
+        query = query.where(VisitSession.subject_id == subject_id)
+    fields = "id subject_id device_id created_by started_at ended_at".split()
+    return [
+        {name: getattr(visit, name) for name in fields}
+        | {"subject_code": code, "device_serial": serial, "trial_count": count}
+        for visit, code, serial, count in session.execute(query)
+    ]
+
+
+def _locked(session: Session, *, session_id: int) -> VisitSession:
+    """The session with this id, its row locked until commit, or 404."""
+    # The lock serializes ending a session with starting or importing a trial in it
+    # (PostgreSQL; SQLite has one writer at a time and renders no FOR UPDATE).
+    visit = session.get(VisitSession, session_id, with_for_update=True, populate_existing=True)
+    if visit is None:
+        raise NotFoundError(f"There is no session with id {session_id}.")
+    return visit
+
+
+def open_session(session: Session, *, session_id: int) -> VisitSession:
+    """The session, locked, if it has not ended (404 unknown, 409 ended): it takes new trials."""
+    visit = _locked(session, session_id=session_id)
+    if visit.ended_at is not None:
+        raise ConflictError(
+            f"Session {visit.id} ended at {audit.format_time(visit.ended_at)}; open a new session."
+        )
+    return visit
+
+
+def end_session(session: Session, *, session_id: int, actor: str) -> VisitSession:
+    """End a session that has no recording trial; it then takes no new trials."""
+    visit = _locked(session, session_id=session_id)
+    if visit.ended_at is not None:
+        raise ConflictError(
+            f"Session {visit.id} already ended at {audit.format_time(visit.ended_at)}."
+        )
+    recording = session.scalar(
+        select(Trial)
+        .where(Trial.session_id == visit.id, Trial.status == "recording")
+        .order_by(Trial.number)
+        .limit(1)
+    )
+    if recording is not None:
+        raise ConflictError(
+            f"Session {visit.id} cannot end while trial {recording.number} (id {recording.id}) "
+            f"is recording; stop trial {recording.number} first."
+        )
+    visit.ended_at = utcnow()
+    audit.record(
+        session,
+        actor=actor,
+        action="session.ended",
+        entity_type="session",
+        entity_id=visit.id,
+        before={"ended_at": None},
+        after={"ended_at": audit.format_time(visit.ended_at)},
+    )
+    return visit
+
+
 def list_trials(session: Session, *, session_id: int) -> list[Trial]:
     """The trials of a session, by number."""
     return list(
@@ -64,8 +150,8 @@ def new_trial(session: Session, *, visit: VisitSession, status: str, **values: A
 
 
 def start_trial(session: Session, *, session_id: int, actor: str) -> Trial:
-    """Start the next trial of a session (status ``recording``)."""
-    visit = get_session(session, session_id=session_id)
+    """Start the next trial of a session that has not ended (status ``recording``)."""
+    visit = open_session(session, session_id=session_id)
     trial = new_trial(session, visit=visit, status="recording")
     audit.record(
         session,

@@ -10,11 +10,12 @@ from ...core.trial import Trial as CoreTrial
 from ...core.trialio import TrialFormatError, parse_trial
 from ...core.types import UNLABELLED, Mode
 from ..db.base import utcnow
-from ..db.models import Label, SampleChunk, Subject, Trial
+from ..db.models import Label, LabelEdit, SampleChunk, Subject, Trial
 from ..errors import InvalidInputError
 from . import audit
 from .chunks import decode_chunk, encode_chunk, stored_columns
-from .sessions import get_session, new_trial
+from .labels import snapshot as label_snapshot
+from .sessions import new_trial, open_session
 
 CHUNK_SAMPLES = 1000
 
@@ -96,8 +97,11 @@ def _gt_labels(trial_id: int, parsed: CoreTrial, time_s: np.ndarray, user_id: in
 def import_trial(
     session: Session, *, session_id: int, data: bytes, filename: str, user_id: int, actor: str
 ) -> Trial:
-    """Store a trial file of the session's subject as an ``imported`` trial with its GT labels."""
-    visit = get_session(session, session_id=session_id)
+    """Store a trial file of the session's subject as an ``imported`` trial with its GT labels.
+
+    The session must not have ended (409).
+    """
+    visit = open_session(session, session_id=session_id)
     parsed = _parse(data, filename)
     code = session.get_one(Subject, visit.subject_id).code
     if parsed.subject and parsed.subject != code:
@@ -120,6 +124,11 @@ def import_trial(
     stored_time_s = np.concatenate([decode_chunk(row)["time_s"] for row in chunks])
     labels = _gt_labels(trial.id, parsed, stored_time_s, user_id)
     session.add_all([*chunks, *labels])
+    session.flush()  # the labels get their ids; their history starts with the import
+    session.add_all(
+        LabelEdit(label_id=label.id, actor_id=user_id, before=None, after=label_snapshot(label))
+        for label in labels
+    )
     trial.label_revision = 1 if labels else 0
     audit.record(
         session,

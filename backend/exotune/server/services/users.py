@@ -1,17 +1,20 @@
-"""User accounts: create and list; passwords are stored as argon2 hashes only."""
+"""User accounts: create, list, change role and active flag; passwords kept as argon2 hashes."""
 
 from __future__ import annotations
 
 import re
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import and_, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from ..db.models import ROLES, User
-from ..errors import ConflictError, InvalidInputError
+from ..db.base import utcnow
+from ..db.models import ROLES, AuthToken, User
+from ..errors import ConflictError, InvalidInputError, NotFoundError
+from ..schemas.users import UserUpdate
 from . import audit
+from .common import get_or_404
 from .security import hash_password
 
 MIN_PASSWORD_LENGTH = 10
@@ -75,3 +78,70 @@ def create_user(session: Session, *, email: str, role: str, password: str, actor
 def list_users(session: Session) -> list[User]:
     """List every account, oldest first."""
     return list(session.scalars(select(User).order_by(User.id)))
+
+
+def get_user(session: Session, *, user_id: int) -> User:
+    """The user with this id, or 404."""
+    return get_or_404(session, User, user_id, "user")
+
+
+def _lock_with_admins(session: Session, user_id: int) -> tuple[User | None, list[User]]:
+    """The user with this id, and every active admin, their rows locked until commit."""
+    # One statement in id order, so two admins demoting each other at once queue up
+    # instead of deadlocking; the second then re-reads the first's row and finds
+    # itself the last admin (PostgreSQL). SQLite has one writer at a time.
+    rows = session.scalars(
+        select(User)
+        .where(or_(User.id == user_id, and_(User.role == "admin", User.active.is_(True))))
+        .order_by(User.id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    ).all()
+    user = next((row for row in rows if row.id == user_id), None)
+    return user, [row for row in rows if row.role == "admin" and row.active]
+
+
+def revoke_tokens(session: Session, *, user_id: int) -> None:
+    """End every live session and bearer token of a user."""
+    session.execute(
+        update(AuthToken)
+        .where(AuthToken.user_id == user_id, AuthToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())
+        .execution_options(synchronize_session=False)
+    )
+
+
+def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: str) -> User:
+    """Change a user's role and/or active flag; deactivating revokes their tokens.
+
+    Refused (409) when it would leave no active admin.
+    """
+    user, admins = _lock_with_admins(session, user_id)
+    if user is None:
+        raise NotFoundError(f"There is no user with id {user_id}.")
+    before = snapshot(user)
+    values = changes.model_dump(exclude_unset=True)
+    role, active = values.get("role", user.role), values.get("active", user.active)
+    if user in admins and not (role == "admin" and active):
+        if admins == [user]:
+            change = "deactivated" if not active else f"made {role}"
+            raise ConflictError(
+                f"{user.email} is the last active admin and cannot be {change}; "
+                "make another user an admin first."
+            )
+    user.role, user.active = role, active
+    after = snapshot(user)
+    if after == before:
+        return user
+    if not user.active:
+        revoke_tokens(session, user_id=user.id)
+    audit.record(
+        session,
+        actor=actor,
+        action="user.updated",
+        entity_type="user",
+        entity_id=user.id,
+        before=before,
+        after=after,
+    )
+    return user

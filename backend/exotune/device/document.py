@@ -1,0 +1,145 @@
+"""Signed threshold documents: canonical bytes, signing, and the checks a device makes.
+
+Shared by the server (which signs) and the device client (which verifies), so both
+compute the same bytes. The format is in docs/device-channel.md, section 1.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
+
+from ..core.types import ThresholdSet
+
+FORMAT = "exotune.threshold-document/1"
+FIELDS = (
+    "format",
+    "subject_code",
+    "device_serial",
+    "exo_model",
+    "version",
+    "threshold_set_id",
+    "thresholds",
+    "thr_band_deg",
+    "detector",
+    "approved_by",
+    "approved_at",
+    "meaning",
+    "issued_at",
+    "key_id",
+)
+
+
+class DocumentRejected(ValueError):
+    """A threshold document that must not be applied; the message says why."""
+
+
+def canonical_bytes(document: Mapping[str, Any], *, with_signature: bool = False) -> bytes:
+    """The bytes that are signed: sorted keys, no spaces, ASCII, no NaN."""
+    body = {k: v for k, v in document.items() if with_signature or k != "signature"}
+    text = json.dumps(
+        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return text.encode("ascii")
+
+
+def document_hash(document: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of the canonical document, signature included: what a device reports."""
+    return hashlib.sha256(canonical_bytes(document, with_signature=True)).hexdigest()
+
+
+def raw_public_key(key: Ed25519PublicKey) -> bytes:
+    """The 32 raw bytes of an Ed25519 public key."""
+    return key.public_bytes(Encoding.Raw, PublicFormat.Raw)
+
+
+def key_id(key: Ed25519PublicKey) -> str:
+    """First 16 hex digits of the SHA-256 of the raw public key."""
+    return hashlib.sha256(raw_public_key(key)).hexdigest()[:16]
+
+
+def public_key_from_base64(text: str) -> Ed25519PublicKey:
+    """The public key from its base64 raw form (``GET /device/signing-key``'s ``public_key``)."""
+    try:
+        raw = base64.b64decode(text, validate=True)
+        return Ed25519PublicKey.from_public_bytes(raw)
+    except (binascii.Error, ValueError) as exc:
+        raise ValueError(f"not a base64 Ed25519 public key: {exc}") from None
+
+
+def sign(document: Mapping[str, Any], key: Ed25519PrivateKey) -> dict[str, Any]:
+    """The document with ``key_id`` set and its ``signature`` added (server side)."""
+    body = {k: v for k, v in document.items() if k != "signature"}
+    body["key_id"] = key_id(key.public_key())
+    missing = [name for name in FIELDS if name not in body]
+    if missing:
+        raise ValueError(f"a threshold document needs {missing}")
+    signature = key.sign(canonical_bytes(body))
+    return body | {"signature": base64.b64encode(signature).decode("ascii")}
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """A document that passed every check, with its parsed thresholds."""
+
+    document: dict[str, Any]
+    thresholds: ThresholdSet
+    version: int
+    hash: str
+
+
+def verify(
+    document: Any,
+    *,
+    public_key: Ed25519PublicKey,
+    device_serial: str,
+    exo_model: str,
+) -> Accepted:
+    """Check a document as a device must before applying it; raise ``DocumentRejected``.
+
+    Checks, in order: shape and format, ``key_id`` and signature, the device serial, the
+    exoskeleton model, and that every threshold parses and lies inside Ω. Whether the
+    version is newer than the applied one is the caller's check (it knows that version).
+    """
+    if not isinstance(document, Mapping):
+        raise DocumentRejected("the threshold document is not a JSON object")
+    if document.get("format") != FORMAT:
+        raise DocumentRejected(f"unknown document format {document.get('format')!r}")
+    missing = [name for name in (*FIELDS, "signature") if name not in document]
+    if missing:
+        raise DocumentRejected(f"the threshold document lacks {missing}")
+    if document["key_id"] != key_id(public_key):
+        raise DocumentRejected(
+            f"signed with key {document['key_id']!r}, not with this device's pinned server key "
+            f"{key_id(public_key)!r}"
+        )
+    try:
+        signature = base64.b64decode(str(document["signature"]), validate=True)
+        public_key.verify(signature, canonical_bytes(document))
+    except (binascii.Error, ValueError, InvalidSignature):
+        raise DocumentRejected("the signature does not verify: the document was altered") from None
+    if document["device_serial"] != device_serial:
+        raise DocumentRejected(
+            f"the document is for device {document['device_serial']!r}, not {device_serial!r}"
+        )
+    if document["exo_model"] != exo_model:
+        raise DocumentRejected(
+            f"the document is for a {document['exo_model']!r} exoskeleton, not {exo_model!r}"
+        )
+    version = document["version"]
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise DocumentRejected(f"version must be a positive integer, not {version!r}")
+    try:
+        thresholds = ThresholdSet.from_dict(document).validate()
+    except ValueError as exc:
+        raise DocumentRejected(f"the thresholds are not acceptable: {exc}") from None
+    return Accepted(dict(document), thresholds, version, document_hash(document))

@@ -1,0 +1,43 @@
+"""Device delivery: the twin's long-poll hub and the optional MQTT publisher.
+
+:func:`lifespan` is the device channel's part of the app's lifespan (the device-state
+router carries it; FastAPI merges a router's lifespan into the app's, after the app's own
+start-up: migrations first). It loads the signing key once, starts the hub and, with
+``EXOTUNE_MQTT_URL``, the MQTT publisher, and keeps them on ``app.state``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from ..services import signing
+from ..settings import Settings
+from .hub import TwinHub
+from .mqtt import MqttPublisher
+
+__all__ = ["MqttPublisher", "TwinHub", "lifespan"]
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Signing key, twin hub and MQTT publisher on ``app.state`` for the app's lifetime."""
+    settings: Settings = app.state.settings
+    key = await asyncio.to_thread(signing.load_or_create, settings.effective_signing_key_file)
+    hub = TwinHub()
+    hub.start(asyncio.get_running_loop())
+    publisher = None
+    if settings.mqtt_url is not None:
+        publisher = MqttPublisher(settings.mqtt_url, sessions=app.state.sessions, key=key)
+        hub.add_listener(publisher.notify)
+        publisher.start()
+    app.state.signing_key, app.state.twin_hub, app.state.mqtt = key, hub, publisher
+    try:
+        yield
+    finally:
+        hub.stop()
+        if publisher is not None:
+            await asyncio.to_thread(publisher.stop)

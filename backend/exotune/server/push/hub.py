@@ -1,0 +1,113 @@
+"""In-process wake-ups for the device twin: a version counter per device, and listeners.
+
+Routes call :meth:`TwinHub.notify` with the devices whose desired state a committed change
+may have altered (as a background task, so after the commit). Waiting long-polls wake at
+once; listeners (the MQTT publisher) hear of it too. The hub only says "look again": what
+the desired state *is* always comes from the database, so a wasted wake-up costs one query
+and a missed one (a change made by another process) is caught by the waiters' periodic
+re-check.
+
+The waiting side runs on the event loop; ``notify`` may be called from any thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable, Iterator
+
+from ..errors import RateLimitedError
+
+Listener = Callable[[frozenset[int]], None]
+
+
+class TwinHub:
+    """Per-device change counters that waiting requests can await, and a waiter cap."""
+
+    def __init__(self, *, max_waiters_per_device: int = 2) -> None:
+        self.max_waiters_per_device = max_waiters_per_device
+        self.generation = 0  # bumped by every notification, whichever devices it names
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._versions: Counter[int] = Counter()
+        self._events: dict[int, asyncio.Event] = {}
+        self._deadlines: defaultdict[int, list[float]] = defaultdict(list)
+        self._listeners: list[Listener] = []
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Bind the hub to the loop its waiters run on."""
+        self._loop = loop
+
+    def stop(self) -> None:
+        """Forget the loop: later notifications only reach the listeners."""
+        self._loop = None
+
+    def add_listener(self, listener: Listener) -> None:
+        """Call ``listener(device_ids)`` on every notification (from the notifying thread)."""
+        self._listeners.append(listener)
+
+    def notify(self, device_ids: Iterable[int]) -> None:
+        """Say that these devices' desired state may have changed (call after the commit)."""
+        ids = frozenset(device_ids)
+        if not ids:
+            return
+        for listener in self._listeners:
+            listener(ids)
+        loop = self._loop
+        if loop is None:
+            return
+        try:
+            on_loop = asyncio.get_running_loop() is loop
+        except RuntimeError:
+            on_loop = False
+        if on_loop:
+            self._wake(ids)
+        else:
+            with contextlib.suppress(RuntimeError):  # the loop closed: nobody waits any more
+                loop.call_soon_threadsafe(self._wake, ids)
+
+    def _wake(self, ids: frozenset[int]) -> None:
+        self.generation += 1
+        for device_id in ids:
+            self._versions[device_id] += 1
+            event = self._events.pop(device_id, None)
+            if event is not None:
+                event.set()
+
+    def version(self, device_id: int) -> int:
+        """How many notifications named this device so far (in this process)."""
+        return self._versions[device_id]
+
+    async def wait(self, device_id: int, *, seen: int, timeout_s: float) -> None:
+        """Return when the device's version differs from ``seen``, or after ``timeout_s``."""
+        if self._versions[device_id] != seen or timeout_s <= 0:
+            return
+        event = self._events.setdefault(device_id, asyncio.Event())
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout_s):
+                await event.wait()
+
+    @contextlib.contextmanager
+    def waiting(self, device_id: int, *, until: float) -> Iterator[None]:
+        """Hold one of the device's waiter slots until ``until`` (time.monotonic); else 429."""
+        deadlines = self._deadlines[device_id]
+        if len(deadlines) >= self.max_waiters_per_device:
+            retry_after_s = max(1, math.ceil(min(deadlines) - time.monotonic()))
+            raise RateLimitedError(
+                f"This device already has {len(deadlines)} waiting requests for its state "
+                f"(at most {self.max_waiters_per_device}); retry in {retry_after_s} s.",
+                retry_after_s=retry_after_s,
+            )
+        deadlines.append(until)
+        try:
+            yield
+        finally:
+            deadlines.remove(until)
+            if not deadlines:
+                del self._deadlines[device_id]
+
+    def waiters(self, device_id: int) -> int:
+        """How many requests wait for this device's state now."""
+        return len(self._deadlines.get(device_id, ()))

@@ -1,0 +1,94 @@
+"""The device twin (docs/device-channel.md, section 2): signing key, state, reported state."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, AwareDatetime, BaseModel, Field, model_validator
+
+from .common import InputModel
+
+UtcTime = Annotated[AwareDatetime, AfterValidator(lambda at: at.astimezone(UTC))]
+Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256, lowercase hex.")]
+
+
+class SigningKeyOut(BaseModel):
+    """The public half of the key that signs threshold documents."""
+
+    algorithm: Literal["Ed25519"]
+    key_id: str = Field(description="First 16 hex digits of the SHA-256 of the raw public key.")
+    public_key: str = Field(description="The raw 32-byte public key, base64.")
+    pem: str = Field(description="The public key as PEM (SubjectPublicKeyInfo).")
+
+
+class ActiveTrialOut(BaseModel):
+    """The session's recording trial."""
+
+    id: int
+    session_id: int
+    number: int
+
+
+class DesiredOut(BaseModel):
+    """What the server wants the device to run."""
+
+    threshold_set: dict[str, Any] | None = Field(
+        description="The signed threshold document (docs/device-channel.md, section 1), or null."
+    )
+    session_id: int | None
+    active_trial: ActiveTrialOut | None
+
+
+class TwinOut(BaseModel):
+    """The device twin: desired state (ETag) and the state the device last reported."""
+
+    device_serial: str
+    desired: DesiredOut
+    reported: dict[str, Any] | None = Field(
+        description="The last report as sent, with received_at; null before the first."
+    )
+    server_time: datetime
+
+
+class DocumentRejection(InputModel):
+    """A threshold document the device refused to apply, and why."""
+
+    version: int | None = Field(default=None, ge=1)
+    reason: str = Field(min_length=1, max_length=1000)
+    at: UtcTime
+
+
+class ReportIn(InputModel):
+    """The device's own state: what it applied, what it records, what it rejected."""
+
+    applied_version: int | None = Field(default=None, ge=1)
+    applied_document_hash: Sha256Hex | None = None
+    applied_at: UtcTime | None = None
+    recording_trial_id: int | None = Field(default=None, ge=1)
+    firmware: str = Field(min_length=1, max_length=128)
+    battery_pct: float | None = Field(default=None, ge=0, le=100)
+    rejected: DocumentRejection | None = None
+    clock_offset_s: float | None = None
+
+    @model_validator(mode="after")
+    def _version_with_hash(self) -> ReportIn:
+        if (self.applied_version is None) != (self.applied_document_hash is None):
+            raise ValueError(
+                "applied_version and applied_document_hash go together: send both or neither"
+            )
+        return self
+
+
+class ReportOut(BaseModel):
+    """The stored report: as sent, with the server time it arrived."""
+
+    applied_version: int | None
+    applied_document_hash: str | None
+    applied_at: datetime | None
+    recording_trial_id: int | None
+    firmware: str
+    battery_pct: float | None
+    rejected: dict[str, Any] | None
+    clock_offset_s: float | None
+    received_at: datetime

@@ -1,0 +1,181 @@
+"""A tuning job's accuracy before and after, and its convergence; what the job figures share."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import plotly.graph_objects as go
+from sqlalchemy.orm import Session
+
+from ....core.tuning import Observation
+from ....core.types import TRANSITIONS, Mode
+from ...db.models import BoObservation, TuningJob
+from ...errors import ConflictError
+from ..jobs import get_job, observations
+from .common import (
+    ACCENT,
+    INK,
+    MODE_COLOURS,
+    NEUTRAL,
+    Figure,
+    add_note,
+    figure_json,
+    laid_out,
+    transition_colour,
+)
+
+#: How the figures name and mark an evaluation by where its point came from.
+SOURCE_NAMES = {
+    "current": "current thresholds",
+    "sba": "SBA estimate",
+    "initial": "initial (Halton)",
+    "model": "GP-guided",
+    "manual": "manual",
+    "grid": "grid point",
+}
+SOURCE_SYMBOLS = {
+    "current": "square",
+    "sba": "diamond",
+    "initial": "circle-open",
+    "model": "circle",
+    "manual": "star",
+    "grid": "circle",
+}
+
+
+def refuse_sba(job: TuningJob, what: str) -> None:
+    """Refuse (409) to plot ``what`` of an SBA job, which evaluates no objective."""
+    if job.method == "sba":
+        raise ConflictError(
+            f"Tuning job {job.id} is an SBA job. SBA evaluates no objective; "
+            f"there is no {what} to plot."
+        )
+
+
+def job_title(job: TuningJob) -> str:
+    """How a figure's title names the job."""
+    return f"job {job.id}, {job.method.upper()} {job.pair}"
+
+
+def stored_observations(rows: Sequence[BoObservation]) -> list[Observation]:
+    """The job's stored evaluations as core Observations."""
+    return [Observation((float(o.x[0]), float(o.x[1])), float(o.y), o.source) for o in rows]
+
+
+def _finished_result(job: TuningJob, what: str) -> dict[str, Any]:
+    if job.result is not None:
+        return job.result
+    if job.status in ("queued", "running"):
+        raise ConflictError(
+            f"Tuning job {job.id} is {job.status}: its {what} is known when it has finished."
+        )
+    reason = f" ({job.error})" if job.error else ""
+    raise ConflictError(f"Tuning job {job.id} {job.status} without a result{reason}.")
+
+
+def job_accuracy(session: Session, *, job_id: int) -> Figure:
+    """Accuracy per transition before and after a finished job, on its evaluation trials."""
+    job = get_job(session, job_id=job_id)
+    result = _finished_result(job, "accuracy")
+    n = len(result["before"].get("trials", []))
+    trials = f"{n} evaluation trial{'' if n == 1 else 's'}"
+    title = f"Accuracy before and after tuning ({job_title(job)}, {trials})"
+    meta = {"job_id": job.id, "method": job.method, "pair": job.pair, "status": job.status}
+    return accuracy_figure(result["before"], result["after"], title=title, meta=meta)
+
+
+def accuracy_figure(
+    before: dict[str, Any], after: dict[str, Any], *, title: str, meta: dict[str, Any]
+) -> Figure:
+    """Grouped bars per transition (and overall): before in grey, after in the mode colours."""
+    names = [t.value for t in TRANSITIONS] + ["overall"]
+    fig = go.Figure()
+    for label, report, colours in (
+        ("before (current thresholds)", before, [NEUTRAL] * len(names)),
+        (
+            "after (tuned thresholds)",
+            after,
+            [transition_colour(t) for t in TRANSITIONS] + [INK],
+        ),
+    ):
+        counts = [report["transitions"].get(n, {}) for n in names[:-1]] + [report["overall"]]
+        y = [c.get("accuracy") for c in counts]
+        text = [f"{c.get('correct', 0)}/{c.get('total', 0)}" for c in counts]
+        hover = [
+            f"{n} {label.split(' ')[0]}: {c.get('correct', 0)} of {c.get('total', 0)} correct"
+            + ("" if a is None else f" ({a:.1f} %)")
+            for n, c, a in zip(names, counts, y, strict=True)
+        ]
+        fig.add_bar(
+            x=names,
+            y=y,
+            name=label,
+            text=text,
+            textposition="outside",
+            marker_color=colours,
+            hovertext=hover,
+            hoverinfo="text",
+        )
+    fig.update_yaxes(title_text="correctly detected transitions (%)", range=[0, 110])
+    fig.update_xaxes(title_text="transition")
+    if not any(before["transitions"][n]["total"] for n in names[:-1]):
+        add_note(fig, "no labelled transitions in the evaluation trials")
+    return figure_json(laid_out(fig, title, meta, barmode="group", height=480))
+
+
+def job_convergence(session: Session, *, job_id: int) -> Figure:
+    """J per evaluation and the best so far, from the stored observations (also while running)."""
+    job = get_job(session, job_id=job_id)
+    refuse_sba(job, "convergence")
+    stored = stored_observations(observations(session, job_id=job.id))
+    chosen = None if not job.result else job.result.get("best_j")
+    total = job.progress.get("total") if job.progress else None
+    meta = {"job_id": job.id, "method": job.method, "status": job.status, "total": total}
+    done = f"{len(stored)} of {total}" if total else str(len(stored))
+    title = f"Convergence of {job_title(job)}: {done} evaluations ({job.status})"
+    return convergence_figure(stored, chosen, title=title, meta=meta)
+
+
+def convergence_figure(
+    samples: Sequence[Observation], chosen_j: float | None, *, title: str, meta: dict[str, Any]
+) -> Figure:
+    """J of every evaluation (symbol by source) and the best so far as a step line."""
+    fig = go.Figure()
+    x = list(range(1, len(samples) + 1))
+    y = [o.y for o in samples]
+    best = np.minimum.accumulate(y).tolist() if y else []
+    fig.add_scatter(
+        x=x,
+        y=y,
+        name="J of the evaluation",
+        mode="markers",
+        marker={
+            "color": MODE_COLOURS[Mode.WALK],
+            "size": 8,
+            "symbol": [SOURCE_SYMBOLS.get(o.source, "circle") for o in samples],
+        },
+        hovertext=[
+            f"#{k} ({SOURCE_NAMES.get(o.source, o.source)}): {o.x[0]:.3g}, {o.x[1]:.3g}"
+            f" → J {o.y:.4g}"
+            for k, o in zip(x, samples, strict=True)
+        ],
+        hoverinfo="text",
+    )
+    fig.add_scatter(
+        x=x, y=best, name="best so far", mode="lines", line={"shape": "hv", "color": ACCENT}
+    )
+    if chosen_j is not None and math.isfinite(chosen_j):
+        fig.add_hline(
+            y=chosen_j,
+            line={"dash": "dash", "color": INK, "width": 1},
+            name="J of the proposed thresholds",
+            showlegend=True,
+        )
+    fig.update_xaxes(title_text="evaluation (iteration)", rangemode="tozero")
+    fig.update_yaxes(title_text="J on the training trials")
+    if not samples:
+        add_note(fig, "no evaluations yet")
+    return figure_json(laid_out(fig, title, meta, height=440))

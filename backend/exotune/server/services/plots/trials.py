@@ -1,0 +1,325 @@
+"""The timeline of one trial: signals, gait events, GT vs FSM mode bands, transitions."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+from sqlalchemy.orm import Session
+
+from ....core.accuracy import TrialAccuracy
+from ....core.events import EventKind, EventStream
+from ....core.pipeline import process_trial
+from ....core.signals import thigh_velocity
+from ....core.types import MODES
+from ...db.models import Subject, VisitSession
+from ...errors import ConflictError, InvalidInputError
+from ...serialization import finite_list
+from ..samples import active_labels, core_trial, decimation_step, load_samples
+from ..sessions import get_trial
+from .common import (
+    ACCENT,
+    EVENT,
+    FALSE_SWITCH,
+    INK,
+    MODE_COLOURS,
+    MODE_NAMES,
+    NEUTRAL,
+    Figure,
+    FloatArray,
+    figure_json,
+    laid_out,
+    plot_thresholds,
+)
+
+DEFAULT_MAX_POINTS = 4000
+
+
+def trial_timeline(
+    session: Session,
+    *,
+    trial_id: int,
+    threshold_set_id: int | None = None,
+    t0_s: float | None = None,
+    t1_s: float | None = None,
+    max_points: int = DEFAULT_MAX_POINTS,
+) -> Figure:
+    """θ, θ̇, GRF, events, GT vs FSM bands and detected/missed transitions of a trial."""
+    trial = get_trial(session, trial_id=trial_id)
+    subject = session.get_one(Subject, session.get_one(VisitSession, trial.session_id).subject_id)
+    thresholds, used = plot_thresholds(session, subject=subject, threshold_set_id=threshold_set_id)
+    samples = load_samples(session, trial=trial)
+    if len(samples["time_s"]) < 2:
+        raise ConflictError(f"Trial {trial.id} has no samples yet to plot.")
+    labels = active_labels(session, trial_id=trial.id)
+    metadata = {"subject": subject.code, "sample_rate_hz": repr(trial.sample_rate_hz)}
+    core = core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}")
+    try:
+        processed = process_trial(core, thresholds)
+    except ValueError as exc:
+        raise InvalidInputError(f"Trial {trial.id} cannot be plotted: {exc}.") from None
+    velocity = core.thigh_velocity_deg_s
+    if velocity is None:  # what the detectors used (detect_events)
+        cutoff = thresholds.detector.velocity_cutoff_hz
+        velocity = thigh_velocity(core.thigh_angle_deg, core.sample_rate_hz, cutoff)
+    timeline = processed.timeline(thresholds)
+    device = samples.get("fsm_mode")
+    rows = {
+        "labels (GT)": core.mode if labels else None,
+        "FSM replay": timeline.mode_per_sample(),
+        "device FSM": None if device is None else np.where(np.isfinite(device), device, -1),
+    }
+    origin = float(core.time_s[0])
+    relative = core.time_s - origin
+    start = 0.0 if t0_s is None else t0_s
+    stop = float(relative[-1]) if t1_s is None else t1_s
+    if not start <= stop:
+        raise InvalidInputError(f"The window needs t0 ≤ t1, got t0 = {start:g} > t1 = {stop:g}.")
+    window = np.flatnonzero((relative >= start) & (relative <= stop))
+    if not len(window):
+        raise InvalidInputError(
+            f"The window [{start:g}, {stop:g}] s holds no samples of trial {trial.id}, "
+            f"which lasts {relative[-1]:.2f} s (times count from its first sample)."
+        )
+    step = decimation_step(len(window), max_points)  # as the samples endpoint strides
+    meta = {
+        "trial_id": trial.id,
+        "subject": subject.code,
+        "threshold_set": {k: used[k] for k in ("id", "source", "caption")},
+        "time_origin_s": origin,
+        "window_s": [float(relative[window[0]]), float(relative[window[-1]])],
+        "n_samples": len(core),
+        "step": step,
+    }
+    title = f"Trial {trial.id} of {subject.code}: GT vs FSM with {used['caption']}"
+    accuracy = processed.accuracy(thresholds) if labels else None
+    return timeline_figure(
+        relative,
+        core.thigh_angle_deg,
+        velocity,
+        core.grf,
+        processed.events,
+        rows,
+        accuracy,
+        origin=origin,
+        thr_band_deg=thresholds.thr_band_deg,
+        window=window,
+        step=step,
+        title=title,
+        meta=meta,
+    )
+
+
+def _runs(
+    time_s: FloatArray, codes: npt.NDArray[Any], end_s: float
+) -> list[tuple[float, float, int]]:
+    """(start, end, code) of each run of equal codes; runs of -1 (no mode) are left out."""
+    change = np.flatnonzero(codes[1:] != codes[:-1]) + 1
+    starts = np.concatenate(([0], change)).astype(int)
+    ends = np.concatenate((time_s[change], [end_s]))
+    return [
+        (float(time_s[s]), float(e), int(codes[s]))
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True)
+        if codes[s] >= 0
+    ]
+
+
+def timeline_figure(
+    time_s: FloatArray,
+    angle_deg: FloatArray,
+    velocity_deg_s: FloatArray,
+    grf: FloatArray,
+    events: EventStream,
+    mode_rows: dict[str, npt.NDArray[Any] | None],
+    accuracy: TrialAccuracy | None,
+    *,
+    origin: float,
+    thr_band_deg: tuple[float, float],
+    window: npt.NDArray[np.int64],
+    step: int,
+    title: str,
+    meta: dict[str, Any],
+) -> Figure:
+    """Four stacked rows over time: θ, θ̇, GRF and the mode bands with the transitions.
+
+    ``time_s`` counts from the first sample (``origin`` is its absolute time); ``window``
+    holds the indices of the samples in the window, of which every ``step``-th is drawn;
+    bands and events are clipped to the window but never decimated.
+    """
+    fig = make_subplots(
+        rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.03, row_heights=[0.3, 0.25, 0.25, 0.2]
+    )
+    shown = window[::step]
+    t = time_s[shown]
+    lo, hi = float(time_s[window[0]]), float(time_s[window[-1]])
+    dt = float(np.median(np.diff(time_s))) if len(time_s) > 1 else 0.0
+    for row, name, values in (
+        (1, "θ", angle_deg),
+        (2, "θ̇", velocity_deg_s),
+        (3, "GRF", grf),
+    ):
+        fig.add_scatter(
+            x=finite_list(t),
+            y=finite_list(values[shown]),
+            name=name,
+            mode="lines",
+            line={"color": "#333333", "width": 1.2},
+            legendgroup="signals",
+            legendgrouptitle_text="signals",
+            row=row,
+            col=1,
+        )
+    fig.add_hrect(
+        y0=thr_band_deg[0],
+        y1=thr_band_deg[1],
+        row=1,
+        col=1,
+        fillcolor=NEUTRAL,
+        opacity=0.2,
+        line_width=0,
+        layer="below",
+        name="THR band",
+        showlegend=True,
+        legendgroup="signals",
+    )
+    rel_ev = events.time_s - origin
+    in_window = (rel_ev >= lo) & (rel_ev <= hi + dt)
+    for kind, name, row, symbol in (
+        (EventKind.MHF, "MHF", 1, "triangle-up"),
+        (EventKind.HS, "HS", 3, "triangle-down"),
+        (EventKind.THR_UP, "THR up", 2, "triangle-right"),
+        (EventKind.THR_DOWN, "THR down", 2, "triangle-left"),
+    ):
+        pick = np.flatnonzero(events.of_kind(kind) & in_window)
+        value = events.value[pick]
+        y = {1: events.angle_deg[pick], 2: value, 3: grf[events.index[pick]]}[row]
+        hover = [
+            f"{name} at {x:.2f} s<br>{_icf_text(kind, v)}"
+            for x, v in zip(rel_ev[pick].tolist(), value.tolist(), strict=True)
+        ]
+        fig.add_scatter(
+            x=finite_list(rel_ev[pick]),
+            y=finite_list(y),
+            name=name,
+            mode="markers",
+            marker={"symbol": symbol, "size": 8, "color": EVENT},
+            hovertext=hover,
+            hoverinfo="text",
+            legendgroup="events",
+            legendgrouptitle_text="events",
+            row=row,
+            col=1,
+        )
+    _mode_bands(fig, time_s, mode_rows, lo, hi + dt, row=4)
+    if accuracy is not None:
+        _transition_marks(fig, accuracy, origin, lo, hi + dt, row=4)
+    categories = [name for name in mode_rows if mode_rows[name] is not None]
+    fig.update_yaxes(title_text="θ (deg)", row=1, col=1)
+    fig.update_yaxes(title_text="θ̇ (deg/s)", row=2, col=1)
+    fig.update_yaxes(title_text="GRF (device units)", row=3, col=1)
+    fig.update_yaxes(
+        type="category", categoryorder="array", categoryarray=categories[::-1], row=4, col=1
+    )
+    fig.update_xaxes(title_text="time since the trial's first sample (s)", row=4, col=1)
+    fig.update_xaxes(range=[lo, hi + dt])
+    return figure_json(
+        laid_out(fig, title, meta, barmode="overlay", height=820, hovermode="closest")
+    )
+
+
+def _icf_text(kind: EventKind, value: float) -> str:
+    if kind is EventKind.MHF:
+        return f"ICF-1 = θ = {value:.1f} deg"
+    if kind is EventKind.HS:
+        if math.isnan(value):
+            return "ICF-2: no MHF since the previous HS"
+        return f"ICF-2 = θ(MHF) − θ(HS) = {value:.1f} deg"
+    return f"ICF-3 = θ̇ = {value:.1f} deg/s"
+
+
+def _mode_bands(
+    fig: go.Figure,
+    time_s: FloatArray,
+    rows: dict[str, npt.NDArray[Any] | None],
+    lo: float,
+    hi: float,
+    *,
+    row: int,
+) -> None:
+    """One horizontal bar trace per mode: its intervals in each band row (GT, FSM, device)."""
+    end = float(time_s[-1]) + (float(time_s[-1] - time_s[-2]) if len(time_s) > 1 else 0.0)
+    spans: dict[int, list[tuple[str, float, float]]] = {m.code: [] for m in MODES}
+    for band, codes in rows.items():
+        if codes is None:
+            continue
+        for a, b, code in _runs(time_s, np.asarray(codes, dtype=np.int64), end):
+            a, b = max(a, lo), min(b, hi)
+            if b > a:
+                spans[code].append((band, a, b))
+    for mode in MODES:
+        items = spans[mode.code]
+        fig.add_bar(
+            y=[band for band, _, _ in items],
+            x=[b - a for _, a, b in items],
+            base=[a for _, a, _ in items],
+            orientation="h",
+            name=MODE_NAMES[mode],
+            marker={"color": MODE_COLOURS[mode]},
+            legendgroup="modes",
+            legendgrouptitle_text="modes",
+            hoverinfo="text",
+            hovertext=[f"{band}: {MODE_NAMES[mode]}, {a:.2f}–{b:.2f} s" for band, a, b in items],
+            row=row,
+            col=1,
+        )
+
+
+def _transition_marks(
+    fig: go.Figure, accuracy: TrialAccuracy, origin: float, lo: float, hi: float, *, row: int
+) -> None:
+    """Detected (on the FSM row) and missed (on the GT row) transitions, and false switches."""
+    detected, missed, false = [], [], []
+    for d in accuracy.detections:
+        gt = d.gt_time_s - origin
+        if d.detected and d.detected_time_s is not None and d.delay_s is not None:
+            text = f"{d.transition.value} labelled at {gt:.2f} s<br>"
+            text += f"detected at {d.detected_time_s - origin:.2f} s (delay {d.delay_s:+.2f} s)"
+            detected.append((d.detected_time_s - origin, text))
+        else:
+            missed.append((gt, f"{d.transition.value} labelled at {gt:.2f} s<br>missed"))
+    for f in accuracy.false_switches:
+        t = f.time_s - origin
+        text = f"false switch {MODE_NAMES[f.source]} → {MODE_NAMES[f.target]} at {t:.2f} s"
+        false.append((t, text))
+    for name, items, band, symbol, colour in (
+        ("detected", detected, "FSM replay", "circle", INK),
+        ("missed", missed, "labels (GT)", "x", ACCENT),
+        ("false switch", false, "FSM replay", "diamond-open", FALSE_SWITCH),
+    ):
+        shown = [(x, text) for x, text in items if lo <= x <= hi]
+        fig.add_scatter(
+            x=[x for x, _ in shown],
+            y=[band] * len(shown),
+            name=name,
+            mode="markers",
+            marker={
+                "symbol": symbol,
+                "size": 10,
+                "color": colour,
+                "line": {"width": 1.5, "color": "white" if symbol == "circle" else colour},
+            },
+            hovertext=[text for _, text in shown],
+            hoverinfo="text",
+            legendgroup="transitions",
+            legendgrouptitle_text="transitions",
+            row=row,
+            col=1,
+        )
+    for d in accuracy.detections:
+        gt = d.gt_time_s - origin
+        if lo <= gt <= hi:  # a dotted line through every row at each labelled transition
+            fig.add_vline(x=gt, line={"color": NEUTRAL, "width": 1, "dash": "dot"}, layer="below")

@@ -1,0 +1,211 @@
+"""The device twin's desired state: the signed threshold document, the session, the trial.
+
+*Desired* (docs/device-channel.md, section 2) is computed from the database on every
+read, never cached: the approved set of the subject of the device's newest session that
+has not ended, as a document signed by the server, plus that session's recording trial.
+The document is deterministic (``issued_at`` is the later of the approval and the session
+start; Ed25519 signatures are deterministic), so the same state always yields the same
+bytes and the same ETag.
+
+Only an approved set that is inside Ω and made for the device's exoskeleton is ever
+signed. Anything else is refused: logged, audited once per set and device
+(``threshold_set.signing_refused``), and served as ``null``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ...core.types import ThresholdSet
+from ...device import document as documents
+from ..db.models import AuditEvent, Device, Subject, ThresholdSetRow, Trial, User, VisitSession
+from . import audit
+from .signing import SigningKey
+
+log = logging.getLogger(__name__)
+
+REFUSED = "threshold_set.signing_refused"
+
+
+@dataclass(frozen=True)
+class Desired:
+    """One device's desired state, as served, with what the device list shows of it."""
+
+    body: dict[str, Any]  # {"threshold_set": doc | None, "session_id": …, "active_trial": …}
+    etag: str
+    version: int | None  # the threshold set's version, if one is desired
+    document_hash: str | None  # what the device reports once it applied the document
+
+
+def etag_of(desired: dict[str, Any]) -> str:
+    """A quoted hash of the canonical JSON of ``desired``."""
+    text = json.dumps(
+        desired, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return '"' + hashlib.sha256(text.encode("ascii")).hexdigest()[:32] + '"'
+
+
+def current_session(session: Session, *, device_id: int) -> VisitSession | None:
+    """The device's newest session that has not ended."""
+    return session.scalar(
+        select(VisitSession)
+        .where(VisitSession.device_id == device_id, VisitSession.ended_at.is_(None))
+        .order_by(VisitSession.started_at.desc(), VisitSession.id.desc())
+        .limit(1)
+    )
+
+
+def desired_state(session: Session, *, device: Device, key: SigningKey) -> Desired:
+    """The device's desired state now (refusals are audited in the caller's transaction)."""
+    visit = current_session(session, device_id=device.id)
+    document = None
+    active_trial = None
+    if visit is not None:
+        document = _threshold_document(session, device=device, visit=visit, key=key)
+        trial = session.scalar(
+            select(Trial)
+            .where(Trial.session_id == visit.id, Trial.status == "recording")
+            .order_by(Trial.number.desc())
+            .limit(1)
+        )
+        if trial is not None:
+            active_trial = {"id": trial.id, "session_id": visit.id, "number": trial.number}
+    body = {
+        "threshold_set": document,
+        "session_id": visit.id if visit is not None else None,
+        "active_trial": active_trial,
+    }
+    return Desired(
+        body=body,
+        etag=etag_of(body),
+        version=document["version"] if document else None,
+        document_hash=documents.document_hash(document) if document else None,
+    )
+
+
+def _threshold_document(
+    session: Session, *, device: Device, visit: VisitSession, key: SigningKey
+) -> dict[str, Any] | None:
+    """The signed document of the approved set of the session's subject, or None."""
+    found = session.execute(
+        select(ThresholdSetRow, Subject.code, User.email)
+        .join(Subject, Subject.id == ThresholdSetRow.subject_id)
+        .outerjoin(User, User.id == ThresholdSetRow.decided_by)
+        .where(ThresholdSetRow.subject_id == visit.subject_id, ThresholdSetRow.status == "approved")
+        .order_by(ThresholdSetRow.version.desc())
+        .limit(1)
+    ).first()
+    if found is None:
+        return None
+    row, subject_code, approver = found
+    try:
+        return key.sign(_unsigned(row, subject_code, approver, device=device, visit=visit))
+    except (ValueError, TypeError) as exc:  # out of Ω, wrong model, not JSON-safe
+        _refuse(session, row=row, device=device, reason=str(exc))
+        return None
+
+
+def _unsigned(
+    row: ThresholdSetRow,
+    subject_code: str,
+    approver: str | None,
+    *,
+    device: Device,
+    visit: VisitSession,
+) -> dict[str, Any]:
+    """The document to sign; ValueError says why this set must not be signed for this device."""
+    if row.status != "approved":  # the query asks for approved sets; never sign anything else
+        raise ValueError(f"the set is {row.status}, not approved")
+    if row.decided_at is None or approver is None:
+        raise ValueError("the approval has no recorded approver or time")
+    thresholds = ThresholdSet.from_dict(row.document).validate()  # Ω, checked again
+    if thresholds.exo_model != device.exo_model:
+        raise ValueError(
+            f"the set is for a {thresholds.exo_model!r} exoskeleton but device {device.serial} "
+            f"is a {device.exo_model!r} one"
+        )
+    return {
+        "format": documents.FORMAT,
+        "subject_code": subject_code,
+        "device_serial": device.serial,
+        "version": row.version,
+        "threshold_set_id": row.id,
+        **thresholds.to_dict(),  # exo_model, thresholds, thr_band_deg, detector
+        "approved_by": approver,
+        "approved_at": audit.format_time(row.decided_at),
+        "meaning": row.decision_meaning or "",
+        "issued_at": audit.format_time(max(row.decided_at, visit.started_at)),
+    }
+
+
+def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: str) -> None:
+    """Log and audit (once per set, device and reason) that a set was not signed."""
+    log.error(
+        "not signing threshold set %s (version %s) for device %s: %s",
+        row.id,
+        row.version,
+        device.serial,
+        reason,
+    )
+    after = {"device_serial": device.serial, "version": row.version, "reason": reason}
+    earlier = session.scalars(
+        select(AuditEvent.after).where(
+            AuditEvent.action == REFUSED,
+            AuditEvent.entity_type == "threshold_set",
+            AuditEvent.entity_id == str(row.id),
+        )
+    )
+    if any(entry == after for entry in earlier):
+        return
+    audit.record(
+        session,
+        actor="system",
+        action=REFUSED,
+        entity_type="threshold_set",
+        entity_id=row.id,
+        after=after,
+    )
+
+
+def devices_following(session: Session, *, subject_id: int) -> list[int]:
+    """The devices whose current session is of this subject (their desired set is its set)."""
+    candidates = session.scalars(
+        select(VisitSession.device_id)
+        .where(
+            VisitSession.subject_id == subject_id,
+            VisitSession.ended_at.is_(None),
+            VisitSession.device_id.is_not(None),
+        )
+        .distinct()
+    )
+    following = []
+    for device_id in candidates:
+        if device_id is None:
+            continue
+        visit = current_session(session, device_id=device_id)
+        if visit is not None and visit.subject_id == subject_id:
+            following.append(device_id)
+    return following
+
+
+def device_of_session(session: Session, *, session_id: int) -> list[int]:
+    """The device of a session, as a list (empty for a session without a device)."""
+    device_id = session.scalar(select(VisitSession.device_id).where(VisitSession.id == session_id))
+    return [] if device_id is None else [device_id]
+
+
+def device_of_trial(session: Session, *, trial_id: int) -> list[int]:
+    """The device of a trial's session, as a list (empty without one)."""
+    device_id = session.scalar(
+        select(VisitSession.device_id)
+        .join(Trial, Trial.session_id == VisitSession.id)
+        .where(Trial.id == trial_id)
+    )
+    return [] if device_id is None else [device_id]

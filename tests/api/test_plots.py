@@ -1,0 +1,432 @@
+"""Plots: the figure JSON of every /plots endpoint, checked against what the other endpoints say."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from functools import cache
+from typing import Any
+
+import numpy as np
+import pytest
+
+from exotune.core.pipeline import icf_observations, process_trial
+from exotune.core.sim import simulate_cohort
+from exotune.core.trial import Trial
+from exotune.core.trialio import format_trial
+from exotune.core.tuning import BoConfig, BoState, Observation, grid_axis, surrogate_grid
+from exotune.core.types import Pair, ThresholdSet, Transition
+from exotune.server.db.models import BoObservation, Subject, TuningJob
+from exotune.server.jobs.runner import run_job
+from exotune.server.services.evaluation import subject_trials
+from exotune.server.services.plots import MODE_COLOURS
+
+from .factories import PASSWORD, make_device, make_subject, make_token, make_user
+from .helpers import API, Api, bearer
+from .trialdata import for_subject, trial_csv
+
+pytestmark = pytest.mark.anyio
+CODE = "SIM-001"
+
+
+@cache
+def outlier_trials() -> list[Trial]:
+    """Three trials of a small-step-descent outlier subject (eWALK): tuning W-SD helps."""
+    cohort = simulate_cohort(1, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
+    return [t.trial for t in cohort[0][1]]
+
+
+def _strict(text: str) -> dict[str, Any]:
+    """The JSON body, refusing NaN/Infinity tokens; no base64-encoded arrays either."""
+
+    def refuse(token: str) -> None:
+        raise AssertionError(f"{token} in a figure")
+
+    assert '"bdata"' not in text
+    return dict(json.loads(text, parse_constant=refuse))
+
+
+async def _figure(api: Api, path: str, headers: dict[str, str]) -> dict[str, Any]:
+    response = await api.client.get(f"{API}/plots{path}", headers=headers)
+    assert response.status_code == 200, response.text
+    figure = _strict(response.text)
+    assert set(figure) == {"data", "layout"}
+    assert figure["layout"]["title"]["text"]
+    return figure
+
+
+def _trace(figure: dict[str, Any], name: str, axis: str | None = None) -> dict[str, Any]:
+    found = [
+        t
+        for t in figure["data"]
+        if t.get("name") == name and (axis is None or t.get("xaxis", "x") == axis)
+    ]
+    assert len(found) == 1, (name, axis, [t.get("name") for t in figure["data"]])
+    return found[0]
+
+
+async def _import(
+    api: Api, headers: dict[str, str], subject_id: int, texts: list[str]
+) -> list[int]:
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=headers
+    )
+    assert visit.status_code == 201, visit.text
+    ids = []
+    for k, text in enumerate(texts):
+        response = await api.client.post(
+            f"{API}/sessions/{visit.json()['id']}/trials/import",
+            files={"file": (f"t{k}.csv", text.encode())},
+            headers=headers,
+        )
+        assert response.status_code == 201, response.text
+        ids.append(response.json()["id"])
+    return ids
+
+
+async def _run_job(api: Api, headers: dict[str, str], subject_id: int, method: str) -> Any:
+    """A W-SD job of ``method`` run by the one job function (here, not in a worker process)."""
+    with api.db() as s:
+        job = TuningJob(
+            subject_id=subject_id,
+            method=method,
+            pair="W-SD/SD-W",
+            params={"iterations": 6, "seed": 1},
+            status="queued",
+            progress={},
+        )
+        s.add(job)
+        s.flush()
+        job_id = job.id
+    await asyncio.to_thread(run_job, api.app.state.settings, job_id)
+    response = await api.client.get(f"{API}/tuning-jobs/{job_id}", headers=headers)
+    assert response.json()["status"] == "succeeded", response.text
+    return response.json()
+
+
+async def test_trial_timeline(api: Api) -> None:
+    with api.db() as s:
+        observer = bearer(make_token(s, make_user(s, role="observer")))
+        subject_id = make_subject(s, code=CODE).id
+    (trial_id,) = await _import(api, observer, subject_id, [trial_csv(CODE)])
+
+    figure = await _figure(api, f"/trials/{trial_id}/timeline?max_points=300", observer)
+    layout = figure["layout"]
+    assert layout["meta"]["threshold_set"]["source"] == "table_i"
+    n = layout["meta"]["n_samples"]
+    assert layout["meta"]["step"] == math.ceil(n / 300)
+    for name, axis, title in (
+        ("θ", "x", "θ (deg)"),
+        ("θ̇", "x2", "θ̇ (deg/s)"),
+        ("GRF", "x3", "GRF (device units)"),
+    ):
+        trace = _trace(figure, name)
+        assert trace["type"] == "scatter"
+        assert trace.get("xaxis", "x") == axis
+        assert 2 <= len(trace["x"]) <= 300
+        assert len(trace["x"]) == len(trace["y"])
+        assert layout["yaxis" + axis[1:]]["title"]["text"] == title
+    assert layout["xaxis4"]["title"]["text"].endswith("(s)")
+    for name in ("MHF", "HS", "THR up", "THR down"):
+        assert _trace(figure, name)["mode"] == "markers"
+    assert len(_trace(figure, "MHF")["x"]) > 20  # a minute of walking, sitting and stairs
+    origin = layout["meta"]["time_origin_s"]
+    samples = await api.client.get(
+        f"{API}/trials/{trial_id}/samples?max_points=300", headers=observer
+    )
+    assert _trace(figure, "θ")["y"] == pytest.approx(samples.json()["thigh_angle_deg"])
+    assert _trace(figure, "GRF")["x"] == pytest.approx(
+        [t - origin for t in samples.json()["time_s"]]
+    )
+    full = await _figure(api, f"/trials/{trial_id}/timeline?t0=5&t1=15&max_points=5000", observer)
+    velocity = _trace(full, "θ̇")
+    assert full["layout"]["meta"]["step"] == 1
+    assert len(velocity["x"]) == 1001  # 100 Hz, both ends included
+    for name in ("THR up", "THR down"):  # θ̇ at the band entry is the ICF-3 of the event
+        marks = _trace(full, name)
+        assert marks["x"]
+        at = np.searchsorted(velocity["x"], marks["x"])
+        assert np.asarray(velocity["y"])[at] == pytest.approx(marks["y"])
+
+    # mode bands: one bar trace per mode, GT and FSM rows, one palette
+    bands = {t["name"]: t for t in figure["data"] if t["type"] == "bar"}
+    assert set(bands) == {"walk", "sit", "stair ascent", "stair descent"}
+    assert {b["marker"]["color"] for b in bands.values()} == set(MODE_COLOURS.values())
+    rows = {y for b in bands.values() for y in b["y"]}
+    assert rows == {"labels (GT)", "FSM replay"}
+    assert layout["yaxis4"]["categoryarray"] == ["FSM replay", "labels (GT)"]
+    labels = (await api.client.get(f"{API}/trials/{trial_id}/labels", headers=observer)).json()
+    gt = sorted(
+        (base, name)
+        for name, b in bands.items()
+        for base, row in zip(b["base"], b["y"], strict=True)
+        if row == "labels (GT)"
+    )
+    expected_gt = [(x["corrected_t_s"] - origin, x["mode"].replace("_", " ")) for x in labels]
+    assert [name for _, name in gt] == [name for _, name in expected_gt]
+    assert [base for base, _ in gt] == pytest.approx([t for t, _ in expected_gt], abs=0.011)
+    duration = layout["xaxis4"]["range"][1] - layout["xaxis4"]["range"][0]
+    assert sum(
+        w
+        for b in bands.values()
+        for w, row in zip(b["x"], b["y"], strict=True)
+        if row == "FSM replay"
+    ) == pytest.approx(duration)  # the FSM has a mode at every sample
+
+    # detected/missed markers are the evaluation endpoint's detections
+    evaluation = await api.client.get(f"{API}/trials/{trial_id}/evaluation", headers=observer)
+    assert evaluation.status_code == 200, evaluation.text
+    detections = evaluation.json()["trials"][0]["detections"]
+    detected = _trace(figure, "detected")
+    expected = [d["detected_time_s"] - origin for d in detections if d["detected"]]
+    assert detected["x"] == pytest.approx(expected)
+    assert len(_trace(figure, "missed")["x"]) == sum(not d["detected"] for d in detections)
+    first = next(d for d in detections if d["detected"])
+    assert f"delay {first['delay_s']:+.2f} s" in detected["hovertext"][0]
+
+    window = await _figure(api, f"/trials/{trial_id}/timeline?t0=10&t1=20", observer)
+    theta = _trace(window, "θ")
+    assert 10.0 <= min(theta["x"])
+    assert max(theta["x"]) <= 20.0
+    assert all(10.0 <= x <= 20.05 for x in _trace(window, "MHF")["x"])
+    assert window["layout"]["xaxis4"]["range"][0] >= 10.0
+
+    for query, status in (
+        ("?t0=20&t1=10", 422),
+        ("?t0=500", 422),
+        ("?max_points=1", 422),
+        ("?threshold_set_id=9999", 404),
+    ):
+        response = await api.client.get(
+            f"{API}/plots/trials/{trial_id}/timeline{query}", headers=observer
+        )
+        assert response.status_code == status, (query, response.text)
+        assert response.json()["detail"]
+    missing = await api.client.get(f"{API}/plots/trials/9999/timeline", headers=observer)
+    assert missing.status_code == 404
+    assert missing.json()["detail"] == "There is no trial with id 9999."
+
+
+async def _approve(api: Api, set_id: int, headers: dict[str, str], version: int) -> None:
+    response = await api.client.post(
+        f"{API}/threshold-sets/{set_id}/approve",
+        json={"password": PASSWORD, "meaning": "approved for use"},
+        headers=headers | {"If-Match": f'"{version}"'},
+    )
+    assert response.status_code == 200, response.text
+
+
+async def test_icf_and_threshold_history(api: Api) -> None:
+    with api.db() as s:
+        user = make_user(s, role="clinician")
+        clinician = bearer(make_token(s, user))
+        subject_id = make_subject(s, code=CODE).id
+    await _import(api, clinician, subject_id, [trial_csv(CODE)])
+    url = f"{API}/subjects/{subject_id}/threshold-sets"
+    ids = []
+    for value in (9.0, 11.0, 12.0):
+        response = await api.client.post(
+            url, json={"thresholds": {"W-SD": value}}, headers=clinician
+        )
+        assert response.status_code == 201, response.text
+        ids.append(response.json()["id"])
+    await _approve(api, ids[0], clinician, 3)
+    rejected = await api.client.post(
+        f"{API}/threshold-sets/{ids[1]}/reject", json={"reason": "too high"}, headers=clinician
+    )
+    assert rejected.status_code == 200, rejected.text
+    await _approve(api, ids[2], clinician, 3)  # v1 is superseded
+
+    history = await _figure(api, f"/subjects/{subject_id}/threshold-history", clinician)
+    w_sd = {t["name"]: t for t in history["data"] if t.get("xaxis") == "x5"}
+    assert (w_sd["superseded"]["x"], w_sd["superseded"]["y"]) == ([1], [9.0])
+    assert (w_sd["rejected"]["x"], w_sd["rejected"]["y"]) == ([2], [11.0])
+    assert (w_sd["approved"]["x"], w_sd["approved"]["y"]) == ([3], [12.0])
+    assert "proposed" not in w_sd
+    assert user.email in w_sd["approved"]["hovertext"][0]
+    assert "approved for use" in w_sd["approved"]["hovertext"][0]
+    assert w_sd["W-SD"]["y"] == [9.0, 11.0, 12.0]
+    table_i = [s for s in history["layout"]["shapes"] if s["name"] == "Table I default"]
+    assert [s["y0"] for s in table_i] == [ThresholdSet.default("ewalk")[t] for t in Transition]
+    assert history["layout"]["xaxis5"]["title"]["text"] == "version"
+
+    # ICF: default = the approved set (v3); compare with the rejected v2 as "new"
+    figure = await _figure(
+        api, f"/subjects/{subject_id}/icf?compare_threshold_set_id={ids[1]}", clinician
+    )
+    shapes = figure["layout"]["shapes"]
+    current = [s for s in shapes if s["name"].startswith("current")]
+    new = [s for s in shapes if s["name"].startswith("new")]
+    approved = ThresholdSet.default("ewalk").with_values({Transition.W_SD: 12.0})
+    assert [s["x0"] for s in current] == [approved[t] for t in Transition]
+    assert all(s["x0"] == s["x1"] for s in current)
+    assert new[4]["x0"] == 11.0
+    assert current[0]["name"] == "current: threshold set v3 (approved)"
+    with api.db() as s:
+        subject = s.get_one(Subject, subject_id)
+        processed = [
+            process_trial(core, approved) for _, core in subject_trials(s, subject=subject)
+        ]
+    for k, t in enumerate(Transition, start=1):
+        oracle = icf_observations(processed, t)
+        axis = "x" if k == 1 else f"x{k}"
+        cycles = _trace(figure, f"{t.value}: {t.value} cycles", axis)
+        assert cycles["type"] == "box"
+        assert cycles["x"] == pytest.approx(oracle.positives.tolist())
+        assert len(cycles["x"]) >= 1
+        steady = next(tr for tr in figure["data"] if tr["name"].startswith(f"{t.value}: steady"))
+        assert sorted(steady["x"]) == pytest.approx(sorted(oracle.negatives.tolist()))
+        assert figure["layout"][f"xaxis{'' if k == 1 else k}"]["title"]["text"].startswith("ICF")
+        assert cycles["marker"]["color"] == MODE_COLOURS[t.target]
+
+    for path, status in (
+        (f"/subjects/{subject_id}/icf?threshold_set_id=9999", 404),
+        ("/subjects/9999/icf", 404),
+        ("/subjects/9999/threshold-history", 404),
+    ):
+        response = await api.client.get(f"{API}/plots{path}", headers=clinician)
+        assert response.status_code == status, (path, response.text)
+    with api.db() as s:
+        empty = make_subject(s).id
+    unlabelled = await api.client.get(f"{API}/plots/subjects/{empty}/icf", headers=clinician)
+    assert unlabelled.status_code == 409
+    assert "no labelled trials" in unlabelled.json()["detail"]
+    nothing = await _figure(api, f"/subjects/{empty}/threshold-history", clinician)
+    assert "no threshold sets yet" in nothing["layout"]["annotations"][-1]["text"]
+
+
+async def test_tuning_job_plots(api: Api) -> None:
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    texts = [format_trial(for_subject(trial, CODE)) for trial in outlier_trials()]
+    await _import(api, clinician, subject_id, texts)
+    bo = await _run_job(api, clinician, subject_id, "bo")
+    gsa = await _run_job(api, clinician, subject_id, "gsa")
+
+    # accuracy: the bars are the result's before/after accuracies
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/accuracy", clinician)
+    names = [t.value for t in Transition] + ["overall"]
+    for trace, key in zip(figure["data"], ("before", "after"), strict=True):
+        report = bo["result"][key]
+        assert trace["type"] == "bar"
+        assert trace["name"].startswith(key)
+        assert trace["x"] == names
+        assert trace["y"] == [report["transitions"][n]["accuracy"] for n in names[:-1]] + [
+            report["overall"]["accuracy"]
+        ]
+    assert figure["data"][1]["marker"]["color"][4] == MODE_COLOURS[Transition.W_SD.target]
+
+    # convergence: J per evaluation and a non-increasing best so far, as stored
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/convergence", clinician)
+    j = _trace(figure, "J of the evaluation")
+    best = _trace(figure, "best so far")
+    assert j["y"] == [row["j"] for row in bo["trace"]]
+    assert best["y"] == [row["best_j"] for row in bo["trace"]]
+    assert all(b <= a for a, b in zip(best["y"], best["y"][1:], strict=False))
+    assert j["x"] == best["x"] == list(range(1, 7))
+
+    # surrogate: the samples in order, the GP surface of a faithful rebuild, GSA's own grid
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
+    for axis in ("x", "x2", "x3"):
+        samples = _trace(figure, "BO samples, in order", axis)
+        assert samples["x"] == [row["thresholds"][0] for row in bo["trace"]]
+        assert samples["y"] == [row["thresholds"][1] for row in bo["trace"]]
+        assert samples["text"] == [str(k) for k in range(1, 7)]
+    history = [Observation(tuple(r["thresholds"]), r["j"], r["source"]) for r in bo["trace"]]
+    warm = tuple((o.x, o.source) for o in history if o.source in ("current", "sba"))
+    assert warm == tuple((o.x, o.source) for o in history[: len(warm)])
+    expected = surrogate_grid(
+        BoState(BoConfig(Pair.STAIR_DESCENT, iterations=6, seed=1), warm, tuple(history))
+    )
+    mean = _trace(figure, "surrogate mean")
+    assert mean["type"] == "heatmap"
+    assert np.allclose(mean["z"], expected.mean, rtol=1e-6, atol=1e-9)
+    assert np.allclose(_trace(figure, "acquisition")["z"], expected.acquisition, atol=1e-9)
+    axis = grid_axis(Pair.STAIR_DESCENT)
+    gsa_z = np.full((len(axis), len(axis)), np.nan)
+    for row in gsa["trace"]:
+        x, y = row["thresholds"]
+        gsa_z[np.argmin(abs(axis - y)), np.argmin(abs(axis - x))] = row["j"]
+    grid = _trace(figure, "J (grid)")
+    assert np.allclose(np.array(grid["z"], dtype=float), gsa_z, atol=1e-12)
+    assert grid["x"] == axis.tolist()
+    assert figure["layout"]["xaxis"]["title"]["text"] == "W-SD threshold (deg)"
+    assert figure["layout"]["yaxis3"]["title"]["text"] == "SD-W threshold (deg)"
+
+    # a GSA job shows its own grid
+    figure = await _figure(api, f"/tuning-jobs/{gsa['id']}/surrogate", clinician)
+    assert np.allclose(np.array(_trace(figure, "J (grid)")["z"], dtype=float), gsa_z)
+    proposed = _trace(figure, "proposed thresholds")
+    tuned = gsa["result"]["thresholds"]["thresholds"]
+    assert (proposed["x"], proposed["y"]) == ([tuned["W-SD"]], [tuned["SD-W"]])
+
+    # while running (observations stored so far) and before anything is known
+    with api.db() as s:
+        running = TuningJob(
+            subject_id=subject_id,
+            method="bo",
+            pair="W-SD/SD-W",
+            params={"iterations": 6, "seed": 1},
+            status="running",
+            progress={"iteration": 2, "total": 6},
+        )
+        sba = TuningJob(subject_id=subject_id, method="sba", pair="W-SD/SD-W", status="queued")
+        s.add_all([running, sba])
+        s.flush()
+        for row in bo["trace"][:2]:
+            s.add(
+                BoObservation(
+                    job_id=running.id,
+                    iteration=row["iteration"],
+                    x=row["thresholds"],
+                    y=row["j"],
+                    source=row["source"],
+                )
+            )
+        running_id, sba_id = running.id, sba.id
+    figure = await _figure(api, f"/tuning-jobs/{running_id}/convergence", clinician)
+    assert _trace(figure, "best so far")["y"] == [r["best_j"] for r in bo["trace"][:2]]
+    assert "2 of 6" in figure["layout"]["title"]["text"]
+    samples = _trace(
+        await _figure(api, f"/tuning-jobs/{running_id}/surrogate", clinician),
+        "BO samples, in order",
+        "x2",
+    )
+    assert len(samples["x"]) == 2
+    for path, status, words in (
+        (f"/tuning-jobs/{running_id}/accuracy", 409, "is running"),
+        (f"/tuning-jobs/{sba_id}/surrogate", 409, "SBA evaluates no objective"),
+        (f"/tuning-jobs/{sba_id}/convergence", 409, "SBA evaluates no objective"),
+        (f"/tuning-jobs/{sba_id}/accuracy", 409, "is queued"),
+        ("/tuning-jobs/9999/accuracy", 404, "There is no tuning job with id 9999."),
+        ("/tuning-jobs/9999/surrogate", 404, "There is no tuning job"),
+        ("/tuning-jobs/9999/convergence", 404, "There is no tuning job"),
+    ):
+        response = await api.client.get(f"{API}/plots{path}", headers=clinician)
+        assert response.status_code == status, (path, response.text)
+        assert words in response.json()["detail"]
+
+
+PLOT_PATHS = (
+    "/plots/trials/1/timeline",
+    "/plots/subjects/1/icf",
+    "/plots/subjects/1/threshold-history",
+    "/plots/tuning-jobs/1/accuracy",
+    "/plots/tuning-jobs/1/surrogate",
+    "/plots/tuning-jobs/1/convergence",
+)
+
+
+async def test_plots_need_a_logged_in_user(api: Api) -> None:
+    with api.db() as s:
+        _device, device_token = make_device(s)
+        observer = bearer(make_token(s, make_user(s, role="observer")))
+    for path in PLOT_PATHS:
+        anonymous = await api.client.get(f"{API}{path}")
+        assert anonymous.status_code == 401, path
+        device = await api.client.get(f"{API}{path}", headers=bearer(device_token))
+        assert device.status_code == 401, path
+        user = await api.client.get(f"{API}{path}", headers=observer)
+        assert user.status_code == 404, path  # past authorization: nothing with id 1 exists
