@@ -21,6 +21,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from . import cli_output as out
+from .cli_device import device_app
 from .cli_server import audit_app, users_app
 from .core import trialio
 from .core.accuracy import AccuracyReport, report_dict
@@ -44,6 +45,7 @@ db_app = typer.Typer(help="Database schema (Alembic migrations).")
 app.add_typer(db_app, name="db")
 app.add_typer(users_app, name="users")
 app.add_typer(audit_app, name="audit")
+app.add_typer(device_app, name="device")
 
 stdout = Console()
 stderr = Console(stderr=True)

@@ -273,6 +273,31 @@ class OnlineDetector:
         self._last_hs_t = -np.inf
         self._last_mhf_angle = np.nan
 
+    @property
+    def samples_seen(self) -> int:
+        """Number of samples consumed so far."""
+        return self._k + 1
+
+    @property
+    def stance(self) -> bool:
+        """True while the foot is loaded as the HS detector sees it (from a heel strike on).
+
+        The state of the GRF hysteresis after the last sample: it turns True at a heel
+        strike (or at the first sample, if loaded) and False once GRF falls to the
+        release level. With ``mhf_requires_swing`` no MHF can happen while it is True.
+        """
+        return self._loaded
+
+    @property
+    def below_thr_band(self) -> bool:
+        """True when θ is below the THR band and the next entry from below would count."""
+        return not self._thr_up_state
+
+    @property
+    def above_thr_band(self) -> bool:
+        """True when θ is above the THR band and the next entry from above would count."""
+        return not self._thr_down_state
+
     def update(
         self,
         time_s: float,

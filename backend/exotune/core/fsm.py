@@ -138,6 +138,39 @@ class OnlineRecognizer:
         """Current mode."""
         return Mode.from_code(self._state)
 
+    @property
+    def detector(self) -> OnlineDetector:
+        """The event detectors (read their state; feeding them directly would desync the FSM)."""
+        return self._detector
+
+    @property
+    def safe_to_switch(self) -> bool:
+        """True at a moment where new thresholds (or detectors) cannot split a step.
+
+        - walk: the foot is loaded (stance, from a heel strike on) and θ is below the THR
+          band. The next event that can switch the FSM is then the next swing's MHF, its
+          heel strike, or a THR entry from below; each is judged wholly by the thresholds
+          in force when it happens, and a new detector started here misses no half of one
+          (with ``mhf_requires_swing`` no MHF happens in stance).
+        - sit: θ is above the THR band (seated, not standing up).
+        - stair ascent or descent: never; the FSM first has to return to walk.
+        - before the first sample: always (nothing is under way).
+
+        Notes
+        -----
+        The paper's FSM has no pending-candidate state: a transition fires on one event.
+        "Not mid-transition" therefore means "not between the events of one step", which
+        is what stance-in-walk and seated-in-sit guarantee.
+        """
+        detector = self._detector
+        if detector.samples_seen == 0:
+            return True
+        if self._state == _WALK:
+            return detector.stance and detector.below_thr_band
+        if self._state == _SIT:
+            return detector.above_thr_band
+        return False
+
     def set_thresholds(self, thresholds: ThresholdSet) -> None:
         """Use new thresholds from the next event on (detectors keep their state)."""
         if thresholds.thr_band_deg != self.thresholds.thr_band_deg or (

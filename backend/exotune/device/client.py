@@ -1,0 +1,479 @@
+"""The device client: the twin, the online FSM, the clock and the upload spool together.
+
+:class:`DeviceClient` runs three background threads (twin long-poll, uploader,
+housekeeping: clock, reports, idle application, trust-on-first-use key) plus paho's
+network thread with ``--mqtt``; the caller's sample loop calls :meth:`DeviceClient.feed`
+for every sample. Nothing here needs the server to be reachable: the FSM runs on the
+last-known-good document (or the Table I defaults), chunks wait in the spool.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from ..core.types import Mode
+from .applier import OfferStatus, ThresholdApplier
+from .chunks import CONTENT_TYPE, ChunkBuffer
+from .clock import LocalClock, OffsetEstimate, ServerClock
+from .document import key_id
+from .report import Reporter
+from .sources import Sample
+from .spool import Spool
+from .state import StateDir
+from .twin import TwinFollower, fetch_signing_key
+from .uploader import Attempt, Outcome, Uploader, backoff_s
+
+FIRMWARE = "exotune-device/0.1"
+NOT_CONTACTED = "not contacted yet"
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """What a device is told at provisioning (command-line options of ``exotune device``)."""
+
+    server_url: str
+    token: str
+    serial: str
+    exo_model: str
+    state_dir: Path
+    server_key: Ed25519PublicKey | None = None
+    mqtt_url: str | None = None
+    firmware: str = FIRMWARE
+    chunk_s: float = 0.1
+    long_poll_s: float = 30.0
+    clock_refresh_s: float = 60.0
+    report_every_s: float = 30.0
+    http_timeout_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class DeviceStatus:
+    """A snapshot for status displays."""
+
+    server_problem: str | None
+    mqtt_problem: str | None
+    applied_version: int | None
+    applied_hash: str | None
+    pending_version: int | None
+    last_rejection: str | None
+    desired_trial_id: int | None
+    streaming_trial_id: int | None
+    mode: Mode
+    samples_fed: int
+    spooled: int
+    acknowledged: int
+    dead_letters: int
+    upload_problem: str | None
+    clock_offset_s: float | None
+    clock_rtt_s: float | None
+
+
+class DeviceClient:
+    """One device: follow the twin, run the FSM on what it approved, stream the samples."""
+
+    def __init__(
+        self,
+        config: DeviceConfig,
+        *,
+        sample_rate_hz: float,
+        grf_reference: float | None,
+        local_clock: LocalClock = time.time,
+        rng: random.Random | None = None,
+        on_event: Callable[[str], object] | None = None,
+    ) -> None:
+        self.config = config
+        self.sample_rate_hz = sample_rate_hz
+        self.local_clock = local_clock
+        self.rng = rng or random.Random()
+        self._on_event = on_event
+        self.state = StateDir(config.state_dir)
+        key = self._pinned_key()
+        loaded = self.state.load_lkg(
+            public_key=key, device_serial=config.serial, exo_model=config.exo_model
+        )
+        self._lkg_unverified = key is None and self.state.lkg_path.exists()
+        self.applier = ThresholdApplier(
+            device_serial=config.serial,
+            exo_model=config.exo_model,
+            public_key=key,
+            sample_rate_hz=sample_rate_hz,
+            grf_reference=grf_reference,
+            initial=loaded.accepted,
+            save_lkg=self.state.save_lkg,
+            local_clock=local_clock,
+        )
+        if loaded.accepted is not None:
+            self._event(f"running on last-known-good v{loaded.accepted.version}")
+        else:
+            self._event(f"running on the Table I defaults of {config.exo_model}")
+        if loaded.problem is not None and loaded.quarantined_to is not None:
+            self.applier.record_rejection(loaded.version, loaded.problem)
+            self._event(f"{loaded.problem} (kept as {loaded.quarantined_to.name})")
+        self.spool = Spool(self.state.spool_path)
+        self._http = [self._new_http() for _ in range(3)]
+        poll_http, upload_http, misc_http = self._http
+        self.clock = ServerClock(
+            misc_http, local_clock=local_clock, refresh_s=config.clock_refresh_s
+        )
+        self.uploader = Uploader(upload_http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        self.follower = TwinFollower(
+            poll_http,
+            on_desired=self.handle_desired,
+            on_status=self._server_status,
+            wait_s=config.long_poll_s,
+            rng=self.rng,
+        )
+        self._mqtt: Any = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._desired_lock = threading.Lock()
+        self._server_problem: str | None = NOT_CONTACTED
+        self._mqtt_problem: str | None = None
+        self._desired_trial: int | None = None
+        self._streaming_trial: int | None = None
+        self._buffer: ChunkBuffer | None = None
+        self._samples_per_chunk = max(1, round(config.chunk_s * sample_rate_hz))
+        self._last_mode = Mode.WALK
+        self._samples_fed = 0
+        self._discarded = 0
+        self.reporter = Reporter(
+            misc_http,
+            applier=self.applier,
+            clock=self.clock,
+            firmware=config.firmware,
+            every_s=config.report_every_s,
+            rng=self.rng,
+            on_problem=self._event,
+        )
+        self._next_key_try = 0.0
+        self._key_failures = 0
+        self._logged_applied = len(self.applier.history)
+        self._remembered: OffsetEstimate | None = None
+        self._last_document: Any = None
+        self._key_lock = threading.Lock()
+        self._resume_from_state()
+
+    # ----- set-up -----------------------------------------------------------------------
+
+    def _new_http(self) -> httpx.Client:
+        return httpx.Client(
+            base_url=self.config.server_url,
+            headers={"Authorization": f"Bearer {self.config.token}"},
+            timeout=self.config.http_timeout_s,
+        )
+
+    def _pinned_key(self) -> Ed25519PublicKey | None:
+        pinned = self.state.pinned_key()
+        given = self.config.server_key
+        if given is None:
+            return pinned
+        if pinned is None or key_id(pinned) != key_id(given):
+            self.state.pin_key(given)
+            self._event(f"pinned the provisioned server key {key_id(given)}")
+        return given
+
+    def _resume_from_state(self) -> None:
+        """Go on with the trial and clock offset of the last run (see state.py, twin.json)."""
+        remembered = self.state.load_twin()
+        trial_id = remembered.get("active_trial_id")
+        clock = remembered.get("clock")
+        try:
+            if isinstance(clock, dict):
+                estimate = OffsetEstimate(
+                    float(clock["offset_s"]), float(clock["rtt_s"]), float(clock["at_local_s"]), 0
+                )
+                self.clock.seed(estimate)
+                self._remembered = estimate
+        except (KeyError, TypeError, ValueError):
+            pass
+        if isinstance(trial_id, int) and not isinstance(trial_id, bool):
+            self._desired_trial = trial_id
+            self._event(f"resuming trial {trial_id} (recording when this device last knew)")
+
+    def _remember(self) -> None:
+        """Write the recording trial and the clock estimate to the state directory."""
+        estimate = self.clock.estimate_now
+        clock = None
+        if estimate is not None:
+            clock = {
+                "offset_s": estimate.offset_s,
+                "rtt_s": estimate.rtt_s,
+                "at_local_s": estimate.at_local_s,
+            }
+        try:
+            self.state.save_twin({"active_trial_id": self._desired_trial, "clock": clock})
+        except OSError as exc:
+            self._event(f"cannot remember the twin in {self.state.twin_path}: {exc}")
+        self._remembered = estimate
+
+    def _event(self, message: str) -> None:
+        if self._on_event is not None:
+            self._on_event(message)
+
+    def start(self) -> DeviceClient:
+        """Start following the twin, uploading and housekeeping (returns at once)."""
+        targets = {
+            "twin": self.follower.run,
+            "upload": self.uploader.run,
+            "housekeeping": self._housekeeping,
+        }
+        for name, target in targets.items():
+            thread = threading.Thread(target=target, name=f"exotune-device-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        if self.config.mqtt_url:
+            from .mqtt import MqttDesired
+
+            self._mqtt = MqttDesired(
+                self.config.mqtt_url,
+                serial=self.config.serial,
+                on_desired=self.handle_desired,
+                on_status=self._mqtt_status,
+            )
+            self._mqtt.start()
+        return self
+
+    def stop(self, *, flush: bool = True) -> None:
+        """Stop the threads; with ``flush`` the partial chunk is spooled first (nothing lost).
+
+        Chunks not yet acknowledged stay in the spool for the next start.
+        """
+        if flush:
+            with self._lock:
+                self._close_chunk()
+        self._stop.set()
+        self.follower.stop()
+        self.uploader.stop()
+        if self._mqtt is not None:
+            self._mqtt.stop()
+        follower, others = self._threads[:1], self._threads[1:]
+        for thread in others:
+            thread.join(timeout=self.config.http_timeout_s + 5)
+        if self._threads:
+            # a last report on the way out (errors are only noted)
+            self.reporter.send(recording_trial_id=self._streaming_trial, timeout_s=3.0)
+        for http in self._http:
+            http.close()
+        # Closing does not interrupt a long-poll blocked in a read: its (daemon) thread ends
+        # when the server answers, at the latest after ``long_poll_s``.
+        for thread in follower:
+            thread.join(timeout=2)
+        self.spool.close()
+
+    def __enter__(self) -> DeviceClient:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ----- the twin ---------------------------------------------------------------------
+
+    def handle_desired(self, desired: dict[str, Any], via: str) -> None:
+        """Act on a desired state (from the long-poll or MQTT): thresholds and active trial."""
+        with self._desired_lock:
+            document = desired.get("threshold_set")
+            if document is not None:
+                self._last_document = document
+                if self.applier.public_key is None:
+                    self._tofu_key(at_once=True)
+                self._offer(document, via)
+            trial = desired.get("active_trial")
+            trial_id = trial.get("id") if isinstance(trial, dict) else None
+            if trial_id is not None and self.clock.offset_s is None:
+                try:
+                    self.clock.estimate()
+                except (httpx.HTTPError, KeyError, TypeError, ValueError):
+                    pass  # streaming starts once the clock is known (housekeeping)
+            if not isinstance(trial_id, int) or isinstance(trial_id, bool):
+                trial_id = None
+            with self._lock:
+                changed = trial_id != self._desired_trial
+                if changed:
+                    self._event(
+                        f"trial {trial_id} is recording: streaming it"
+                        if trial_id is not None
+                        else f"trial {self._desired_trial} is no longer recording"
+                    )
+                self._desired_trial = trial_id
+            if changed:
+                self._remember()
+
+    def _offer(self, document: Any, via: str) -> None:
+        offer = self.applier.offer(document)
+        if offer.status is OfferStatus.PENDING:
+            self._event(f"v{offer.version} accepted via {via}; applying at a safe moment")
+        elif offer.status is OfferStatus.REJECTED:
+            self._event(f"v{offer.version} rejected ({via}): {offer.reason}")
+            self.reporter.due = True
+
+    def _server_status(self, problem: str | None) -> None:
+        before = self._server_problem
+        if problem is None and before is not None:
+            self._event("server reachable")
+        elif problem is not None and before in (None, NOT_CONTACTED):
+            self._event(problem)
+        self._server_problem = problem
+
+    def _mqtt_status(self, problem: str | None) -> None:
+        if problem != self._mqtt_problem:
+            self._event("MQTT subscribed" if problem is None else problem)
+        self._mqtt_problem = problem
+
+    # ----- samples ----------------------------------------------------------------------
+
+    def feed(self, sample: Sample) -> Mode:
+        """Run one sample through the FSM and, while a trial records, into the spool."""
+        mode = self.applier.step(
+            sample.local_time_s, sample.thigh_angle_deg, sample.grf, sample.thigh_velocity_deg_s
+        )
+        with self._lock:
+            self._samples_fed += 1
+            self._last_mode = mode
+            streaming = self._desired_trial if self.clock.offset_s is not None else None
+            buffer = self._buffer
+            if buffer is not None and buffer.trial_id != streaming:
+                # The twin says that trial stopped recording: the server refuses its late
+                # samples (409), so the unspooled rest is counted, not sent.
+                self._discarded += len(buffer)
+                self._buffer = None
+            if streaming != self._streaming_trial:
+                self._streaming_trial = streaming
+                self.reporter.due = True
+            if streaming is None:
+                return mode
+            if self._buffer is None:
+                self._buffer = ChunkBuffer(streaming, self.sample_rate_hz)
+            self._buffer.add(
+                self.clock.to_server(sample.local_time_s),
+                sample.thigh_angle_deg,
+                sample.grf,
+                sample.thigh_velocity_deg_s,
+                mode,
+            )
+            if len(self._buffer) >= self._samples_per_chunk:
+                self._close_chunk()
+        return mode
+
+    def _close_chunk(self) -> None:
+        """Spool the buffered samples (caller holds ``_lock``)."""
+        buffer, self._buffer = self._buffer, None
+        if buffer is None or not len(buffer):
+            return
+        self.spool.append(
+            buffer.trial_id, buffer.encode(), content_type=CONTENT_TYPE, n_samples=len(buffer)
+        )
+
+    def flush(self, timeout_s: float) -> bool:
+        """Spool the partial chunk and wait until the spool is empty (True) or time is up."""
+        with self._lock:
+            self._close_chunk()
+        return self.spool.wait_until_empty(timeout_s)
+
+    def _attempt(self, attempt: Attempt) -> None:
+        if attempt.outcome is Outcome.DEAD:
+            chunk = attempt.chunk
+            self._event(
+                f"chunk {chunk.seq} of trial {chunk.trial_id} refused ({attempt.status}): "
+                f"{attempt.detail} — kept in the dead-letter table"
+            )
+
+    # ----- housekeeping -----------------------------------------------------------------
+
+    def _housekeeping(self) -> None:
+        while not self._stop.wait(0.1):
+            self._tofu_key()
+            self.applier.apply_if_idle()
+            history = self.applier.history
+            for record in history[self._logged_applied :]:
+                how = "new detector settings" if record.new_recognizer else "same detectors"
+                self._event(
+                    f"v{record.version} applied at sample {record.sample_index} "
+                    f"in {record.mode.value} ({how})"
+                )
+                self.reporter.due = True
+            self._logged_applied = len(history)
+            if self.clock.refresh_if_due() is not self._remembered:
+                self._remember()
+            self.reporter.maybe_send(recording_trial_id=self._streaming_trial)
+
+    def _tofu_key(self, *, at_once: bool = False) -> None:
+        """Without a pinned key, fetch the server's once and pin it (trust on first use)."""
+        with self._key_lock:
+            if self.applier.public_key is not None:
+                return
+            if not at_once and time.monotonic() < self._next_key_try:
+                return
+            try:
+                with self._new_http() as http:
+                    key = fetch_signing_key(http)
+            except (httpx.HTTPError, KeyError, TypeError, ValueError) as exc:
+                self._key_failures += 1
+                self._next_key_try = time.monotonic() + backoff_s(self._key_failures, self.rng)
+                if self._key_failures == 1:
+                    self._event(f"no server key pinned and cannot fetch it yet ({exc})")
+                return
+            self.state.pin_key(key)
+            self.applier.public_key = key
+        self._event(f"pinned the server key {key_id(key)} on first use (trust on first use)")
+        if self._lkg_unverified:
+            self._lkg_unverified = False
+            loaded = self.state.load_lkg(
+                public_key=key, device_serial=self.config.serial, exo_model=self.config.exo_model
+            )
+            if loaded.accepted is not None:
+                self.applier.offer(loaded.accepted.document)
+            elif loaded.problem is not None:
+                self.applier.record_rejection(loaded.version, loaded.problem)
+                self._event(loaded.problem)
+        if self._last_document is not None:  # refused before for want of a key
+            self._offer(self._last_document, "the twin, now that the key is pinned")
+
+    def report_body(self) -> dict[str, Any]:
+        """The reported state as it would be sent now."""
+        return self.reporter.body(recording_trial_id=self._streaming_trial)
+
+    # ----- status -----------------------------------------------------------------------
+
+    def status(self) -> DeviceStatus:
+        """A snapshot of the client's state."""
+        applied = self.applier.applied
+        pending = self.applier.pending
+        rejection = self.applier.last_rejection
+        estimate = self.clock.estimate_now
+        stats = self.uploader.stats
+        with self._lock:
+            return DeviceStatus(
+                server_problem=self._server_problem,
+                mqtt_problem=self._mqtt_problem,
+                applied_version=None if applied is None else applied.version,
+                applied_hash=None if applied is None else applied.hash,
+                pending_version=None if pending is None else pending.version,
+                last_rejection=None
+                if rejection is None
+                else f"v{rejection.version}: {rejection.reason}",
+                desired_trial_id=self._desired_trial,
+                streaming_trial_id=self._streaming_trial,
+                mode=self._last_mode,
+                samples_fed=self._samples_fed,
+                spooled=self.spool.pending_count(),
+                acknowledged=stats.acknowledged,
+                dead_letters=self.spool.dead_letter_count(),
+                upload_problem=stats.last_error,
+                clock_offset_s=None if estimate is None else estimate.offset_s,
+                clock_rtt_s=None if estimate is None else estimate.rtt_s,
+            )
+
+    @property
+    def discarded_samples(self) -> int:
+        """Samples buffered when their trial stopped (the server would refuse them)."""
+        return self._discarded

@@ -1,0 +1,189 @@
+"""Sends the spool to the server, oldest first, until every chunk is acknowledged.
+
+``PUT /api/v1/device/trials/{trial_id}/chunks/{seq}`` (docs/api.md). The server is
+idempotent by content hash, so re-sending after a lost acknowledgement is safe (``200``).
+
+=====================  ============================================================
+answer                 what the uploader does
+=====================  ============================================================
+201, 200               acknowledged: the chunk is deleted from the spool
+429, 503               wait ``Retry-After`` (plus up to 20 % jitter), re-send
+409, 422, 403, 404,    refused for good (another chunk under that seq, a stopped
+413, 415               trial, a bad body, a trial of another device): dead letter
+401, other 5xx,        back off exponentially with jitter (0.5 s doubling to 30 s)
+network errors         and re-send; the chunk stays first in line
+=====================  ============================================================
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import httpx
+
+from .spool import Spool, SpooledChunk
+
+DEAD_STATUSES = frozenset({403, 404, 409, 413, 415, 422})
+RETRY_AFTER_STATUSES = frozenset({429, 503})
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 30.0
+
+
+class Outcome(StrEnum):
+    """What one send attempt came to."""
+
+    ACKNOWLEDGED = "acknowledged"
+    DEAD = "dead"
+    RETRY_AFTER = "retry_after"  # the server asked to wait
+    BACKOFF = "backoff"  # a network error or an unexpected answer
+
+
+@dataclass(frozen=True, slots=True)
+class Attempt:
+    """One send: the outcome, the HTTP status (None: no answer), detail, and the wait."""
+
+    chunk: SpooledChunk
+    outcome: Outcome
+    status: int | None
+    detail: str
+    wait_s: float = 0.0
+
+
+@dataclass
+class UploadStats:
+    """Counters of an uploader (read by status displays)."""
+
+    acknowledged: int = 0
+    created: int = 0
+    duplicates: int = 0
+    dead: int = 0
+    retries: int = 0
+    last_error: str | None = None
+    last_attempts: list[Attempt] = field(default_factory=list)
+
+
+def backoff_s(failures: int, rng: random.Random) -> float:
+    """Wait after ``failures`` consecutive failures: 0.5 s doubling to 30 s, equal jitter."""
+    ceiling = min(BACKOFF_MAX_S, BACKOFF_START_S * 2.0 ** max(failures - 1, 0))
+    return ceiling / 2 + rng.uniform(0.0, ceiling / 2)
+
+
+def retry_after_s(response: httpx.Response, rng: random.Random) -> float:
+    """The server's ``Retry-After`` (seconds; 1 if absent or unreadable) plus 0–20 % jitter."""
+    try:
+        base = max(float(response.headers.get("Retry-After", "1")), 0.0)
+    except ValueError:
+        base = 1.0
+    return base + rng.uniform(0.0, 0.2 * max(base, 0.5))
+
+
+def _detail(response: httpx.Response) -> str:
+    try:
+        body = response.json()
+    except ValueError:
+        return response.text[:500] or response.reason_phrase
+    detail = body.get("detail") if isinstance(body, dict) else None
+    return detail if isinstance(detail, str) else str(body)[:500]
+
+
+class Uploader:
+    """Drains a spool over one httpx client (whose base URL and device token are set)."""
+
+    def __init__(
+        self,
+        http: httpx.Client,
+        spool: Spool,
+        *,
+        rng: random.Random | None = None,
+        sleep: Callable[[float], object] | None = None,
+        on_attempt: Callable[[Attempt], object] | None = None,
+    ) -> None:
+        self.http = http
+        self.spool = spool
+        self.rng = rng or random.Random()
+        self._stop = threading.Event()
+        self._sleep = sleep or self._stop.wait
+        self.on_attempt = on_attempt
+        self.stats = UploadStats()
+        self._failures = 0
+
+    def stop(self) -> None:
+        """Ask ``run`` to return (after the request in flight)."""
+        self._stop.set()
+
+    def send(self, chunk: SpooledChunk) -> Attempt:
+        """One attempt to send ``chunk``; updates the spool by its outcome."""
+        url = f"/api/v1/device/trials/{chunk.trial_id}/chunks/{chunk.seq}"
+        try:
+            response = self.http.put(
+                url, content=chunk.body, headers={"Content-Type": chunk.content_type}
+            )
+        except httpx.HTTPError as exc:
+            self._failures += 1
+            message = f"{type(exc).__name__}: {exc}"
+            self.spool.record_failure(chunk.id, message)
+            return Attempt(
+                chunk, Outcome.BACKOFF, None, message, backoff_s(self._failures, self.rng)
+            )
+        status = response.status_code
+        if status in (200, 201):
+            self.spool.acknowledge(chunk.id)
+            self._failures = 0
+            return Attempt(chunk, Outcome.ACKNOWLEDGED, status, "")
+        detail = _detail(response)
+        if status in DEAD_STATUSES:
+            self.spool.dead_letter(chunk, status=status, detail=detail)
+            return Attempt(chunk, Outcome.DEAD, status, detail)
+        self.spool.record_failure(chunk.id, f"{status}: {detail}")
+        if status in RETRY_AFTER_STATUSES:
+            return Attempt(
+                chunk, Outcome.RETRY_AFTER, status, detail, retry_after_s(response, self.rng)
+            )
+        self._failures += 1
+        return Attempt(chunk, Outcome.BACKOFF, status, detail, backoff_s(self._failures, self.rng))
+
+    def _count(self, attempt: Attempt) -> None:
+        stats = self.stats
+        if attempt.outcome is Outcome.ACKNOWLEDGED:
+            stats.acknowledged += 1
+            if attempt.status == 201:
+                stats.created += 1
+            else:
+                stats.duplicates += 1
+        elif attempt.outcome is Outcome.DEAD:
+            stats.dead += 1
+            chunk = attempt.chunk
+            stats.last_error = (
+                f"chunk {chunk.seq} of trial {chunk.trial_id} refused ({attempt.status}): "
+                f"{attempt.detail}"
+            )
+        else:
+            stats.retries += 1
+            stats.last_error = (
+                f"{attempt.status or 'no answer'}: {attempt.detail}"
+                f" (re-sending in {attempt.wait_s:.1f} s)"
+            )
+        stats.last_attempts = [*stats.last_attempts[-19:], attempt]
+        if self.on_attempt is not None:
+            self.on_attempt(attempt)
+
+    def run_once(self) -> Attempt | None:
+        """Send the oldest chunk (if any) and wait as its outcome asks; return the attempt."""
+        chunk = self.spool.oldest()
+        if chunk is None:
+            return None
+        attempt = self.send(chunk)
+        self._count(attempt)
+        if attempt.wait_s > 0:
+            self._sleep(attempt.wait_s)
+        return attempt
+
+    def run(self, *, idle_wait_s: float = 0.2) -> None:
+        """Send until ``stop()``; with an empty spool wait for new chunks."""
+        while not self._stop.is_set():
+            if self.run_once() is None:
+                self.spool.wait_for_chunk(idle_wait_s)

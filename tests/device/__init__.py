@@ -1,0 +1,1 @@
+"""Tests of the device client (exotune.device) against real files, SQLite and servers."""

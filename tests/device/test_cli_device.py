@@ -1,0 +1,112 @@
+"""``exotune device run|simulate``: configuration errors exit 2, an absent server does not."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from api.test_live_server import EXOTUNE
+from exotune.cli import app
+
+from .helpers import API, Clinic, ok
+
+runner = CliRunner()
+
+
+def _run(*args: object) -> tuple[int, str, str]:
+    result = runner.invoke(app, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def _closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+@pytest.fixture
+def token_file(tmp_path: Path) -> Path:
+    path = tmp_path / "token"
+    path.write_text("not-a-real-token\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"--token-file": "missing"}, "No such file or directory"),
+        ({"--token-file": "empty"}, "the token file is empty"),
+        ({"--server": "ftp://x"}, "--server must be an http(s) URL"),
+        ({"--exo": "exo9000"}, "--exo must be one of ewalk, autonomyo"),
+        ({"--server-key": "garbage"}, "not a base64 Ed25519 public key"),
+        ({"--mqtt": "http://broker"}, "--mqtt must look like mqtt://host:1883"),
+        ({"--source": "webcam"}, "--source must be none, sim:typical"),
+    ],
+    ids=["no-token", "empty-token", "url", "exo", "key", "mqtt", "source"],
+)
+def test_configuration_errors_exit_2(
+    tmp_path: Path, token_file: Path, change: dict[str, str], message: str
+) -> None:
+    (tmp_path / "empty").write_text("\n")
+    (tmp_path / "garbage").write_text("hello\n")
+    options = {
+        "--server": f"http://127.0.0.1:{_closed_port()}",
+        "--token-file": str(token_file),
+        "--spool": str(tmp_path / "state"),
+        "--serial": "EW-9",
+        "--exo": "ewalk",
+    }
+    for name, value in change.items():
+        options[name] = str(tmp_path / value) if value in ("missing", "empty", "garbage") else value
+    code, stdout, stderr = _run("device", "run", *[x for kv in options.items() for x in kv])
+    assert code == 2, (stdout, stderr)
+    assert stderr.startswith("error: ")
+    assert message in stderr.replace("\n", " ")
+    assert stdout == ""
+
+
+def test_simulate_starts_without_a_server_and_keeps_going(tmp_path: Path, token_file: Path) -> None:
+    code, stdout, stderr = _run(
+        "device", "simulate",
+        "--server", f"http://127.0.0.1:{_closed_port()}",
+        "--token-file", token_file, "--serial", "EW-9", "--state", tmp_path / "state",
+        "--drain-timeout-s", "0", "--seed", "2",
+    )  # fmt: skip
+    assert code == 0, stderr
+    assert "server unreachable" in stderr
+    assert "Table I defaults" in stdout
+    assert "mode switches" in stdout
+
+
+def test_simulate_streams_a_trial_in_server_time(clinic: Clinic, tmp_path: Path) -> None:
+    device = clinic.provision("EW-CLI-1", "SIM-CLI-1")
+    token = tmp_path / "token"
+    token.write_text(device.token)
+    started = time.time()
+    done = subprocess.run(
+        [
+            EXOTUNE, "device", "simulate", "--server", clinic.url, "--token-file", str(token),
+            "--serial", device.serial, "--state", str(tmp_path / "state"),
+            "--subject-profile", "outlier", "--seed", "4", "--clock-offset-s", "5",
+            "--chunk-s", "0.5",
+        ],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert f"trial {device.trial_id} is recording: streaming it" in done.stderr
+    with clinic.client() as http:
+        trial = ok(http.get(f"{API}/trials/{device.trial_id}"))
+        stored = ok(http.get(f"{API}/trials/{device.trial_id}/samples"))
+    assert trial["sample_count"] > 3000
+    assert trial["missing_seqs"] == []
+    assert str(trial["sample_count"]) in done.stdout  # the summary counts what it fed
+    assert set(stored["fsm_mode"]) <= {"walk", "sit", "stair_ascent", "stair_descent"}
+    # the simulated clock is 5 s fast; the client stamps chunks in server time
+    assert started - 1 < stored["time_s"][0] < started + 30
+    assert np.all(np.diff(stored["time_s"]) > 0)
