@@ -118,6 +118,53 @@ def test_kill_the_server_mid_stream_and_reboot_the_device(tmp_path: Path) -> Non
         clinic.server.stop()
 
 
+def test_a_thirty_second_network_drop_loses_nothing(tmp_path: Path) -> None:
+    # SIGSTOP, unlike a kill, leaves the sockets open: requests hang until they time out,
+    # which is what a Wi-Fi drop looks like to the device.
+    clinic = start_clinic(tmp_path / "data")
+    try:
+        device = clinic.provision("EW-DROP-1", "SIM-DROP-1")
+        sim = simulated()
+        samples = samples_of(sim, time.time() + CLOCK_ERROR_S)
+        half = len(samples) // 2
+        config = DeviceConfig(
+            server_url=clinic.url,
+            token=device.token,
+            serial=device.serial,
+            exo_model="ewalk",
+            state_dir=tmp_path / "device",
+            chunk_s=0.5,
+            long_poll_s=3.0,
+        )
+        events: list[str] = []
+        client = _client(config, grf_reference(sim), events).start()
+        assert _wait(lambda: client.status().desired_trial_id == device.trial_id, 10), events
+        modes = _feed(client, samples[:half])
+        assert _wait(lambda: client.uploader.stats.acknowledged >= 5, 15), events
+        clinic.server.freeze()
+        try:
+            modes += _feed(client, samples[half:])
+            time.sleep(30)
+        finally:
+            clinic.server.thaw()
+        assert client.flush(60), (client.status(), events[-10:])
+        stats = client.uploader.stats
+        client.stop()
+
+        with clinic.client() as http:
+            trial = ok(http.get(f"{API}/trials/{device.trial_id}"))
+            stored = ok(http.get(f"{API}/trials/{device.trial_id}/samples"))
+        assert trial["sample_count"] == len(samples)
+        assert trial["missing_seqs"] == []
+        assert stored["fsm_mode"] == modes
+        angle = np.asarray(sim.trial.thigh_angle_deg, dtype=np.float32)
+        assert np.array_equal(np.asarray(stored["thigh_angle_deg"], dtype=np.float32), angle)
+        assert stats.dead == 0
+    finally:
+        clinic.server.thaw()
+        clinic.server.stop()
+
+
 def test_refused_chunks_go_to_the_dead_letter_table_with_the_reason(
     clinic: Clinic, tmp_path: Path
 ) -> None:
