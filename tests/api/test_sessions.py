@@ -179,3 +179,26 @@ async def test_ending_an_unknown_session_is_404(api: Api) -> None:
     assert response.json() == {"detail": "There is no session with id 99999."}
     with api.db() as s:
         assert count_rows(s, AuditEvent) == before
+
+
+async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
+    headers = await _observer(api)
+    with api.db() as s:
+        a, b = make_subject(s, code="S-A").id, make_subject(s, code="S-B").id
+        device_id = make_device(s, serial="EW-8")[0].id
+    first = await _open(api, headers, a, device_id=device_id)
+    with api.db() as s:
+        before = count_rows(s, VisitSession, AuditEvent)
+    second = await api.client.post(
+        f"{API}/sessions", json={"subject_id": b, "device_id": device_id}, headers=headers
+    )
+    assert second.status_code == 409, second.text
+    assert second.json()["detail"] == (
+        f"Device EW-8 is in session {first} (subject S-A), which has not ended; "
+        "end that session first."
+    )
+    with api.db() as s:
+        assert count_rows(s, VisitSession, AuditEvent) == before  # nothing written
+    ended = await api.client.post(f"{API}/sessions/{first}/end", headers=headers)
+    assert ended.status_code == 200, ended.text
+    await _open(api, headers, b, device_id=device_id)  # now it may

@@ -35,7 +35,7 @@ from .schemas.subjects import SubjectCreate
 from .schemas.trials import SessionCreate
 from .services.devices import create_device
 from .services.jobs import create_job
-from .services.sessions import create_session
+from .services.sessions import create_session, end_session
 from .services.subjects import create_subject
 from .services.trial_import import import_trial
 from .services.users import create_user
@@ -136,6 +136,10 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
                 user_id=clinician.id,
                 actor=ACTOR,
             )
+        if index < len(cohort) - len(devices):
+            # A device is worn by one subject at a time: the last subject per device
+            # keeps its session open (the device twin follows it), earlier ones end.
+            end_session(session, session_id=visit.id, actor=ACTOR)
         if outlier is None and meta.get("outlier_kind") in PAIR_OF_KIND:
             outlier = (subject.id, PAIR_OF_KIND[meta["outlier_kind"]])
         codes.append(params.code)

@@ -22,7 +22,24 @@ def create_session(
     """Open a session of a known subject, optionally with a known device."""
     get_or_404(session, Subject, session_in.subject_id, "subject")
     if session_in.device_id is not None:
-        get_or_404(session, Device, session_in.device_id, "device")
+        device = session.scalar(
+            select(Device).where(Device.id == session_in.device_id).with_for_update()
+        )
+        if device is None:
+            raise NotFoundError(f"There is no device with id {session_in.device_id}.")
+        # One subject wears a device at a time: the device twin follows its open session,
+        # so a second open session would make the device's thresholds ambiguous.
+        busy = session.scalar(
+            select(VisitSession).where(
+                VisitSession.device_id == device.id, VisitSession.ended_at.is_(None)
+            )
+        )
+        if busy is not None:
+            code = session.get_one(Subject, busy.subject_id).code
+            raise ConflictError(
+                f"Device {device.serial} is in session {busy.id} (subject {code}), which has "
+                f"not ended; end that session first."
+            )
     visit = VisitSession(
         subject_id=session_in.subject_id, device_id=session_in.device_id, created_by=user_id
     )
