@@ -182,19 +182,45 @@ def test_without_samples_it_applies_when_idle(signing_key: Ed25519PrivateKey) ->
         grf_reference=grf_reference(sim),
         monotonic=lambda: now[0],
     )
-    t = sim.trial
-    k = _mid_swing_sample(sim)
-    for ts, a, g in zip(t.time_s[:k], t.thigh_angle_deg[:k], t.grf[:k], strict=True):
-        applier.step(float(ts), float(a), float(g))
     applier.offer(make_document(signing_key, thresholds=NEW))
-    assert applier.apply_if_idle() is None  # samples are flowing: wait for a safe moment
-    now[0] += 1.5  # the sensor stopped: nothing can be mid-step
+    now[0] += 1.5  # no sensor sample ever: nothing can be under way
     record = applier.apply_if_idle()
     assert record is not None
     assert record.version == 1
     assert applier.thresholds == replace(
         NEW, detector=DetectorConfig(grf_reference=grf_reference(sim))
     )
+
+
+def test_a_stream_stalled_mid_swing_waits_for_a_safe_moment(
+    signing_key: Ed25519PrivateKey,
+) -> None:
+    sim = simulated()
+    now = [100.0]
+    applier = ThresholdApplier(
+        device_serial=SERIAL,
+        exo_model="ewalk",
+        public_key=signing_key.public_key(),
+        sample_rate_hz=100.0,
+        grf_reference=grf_reference(sim),
+        monotonic=lambda: now[0],
+    )
+    t = sim.trial
+    k = _mid_swing_sample(sim)
+    for ts, a, g in zip(t.time_s[:k], t.thigh_angle_deg[:k], t.grf[:k], strict=True):
+        applier.step(float(ts), float(a), float(g))
+    applier.offer(make_document(signing_key, thresholds=NEW))
+    assert applier.apply_if_idle() is None  # samples are flowing: wait for a safe moment
+    now[0] += 1.5  # the sample thread stalled mid-swing (slow disk, busy CPU)
+    assert applier.apply_if_idle() is None  # still mid-step: not now
+    applied_at = None
+    for i in range(k, len(t.time_s)):
+        applier.step(float(t.time_s[i]), float(t.thigh_angle_deg[i]), float(t.grf[i]))
+        if applier.applied is not None:
+            applied_at = i
+            break
+    assert applied_at is not None  # applied once the stream resumed, at a safe moment
+    assert float(t.grf[applied_at]) > 0  # the foot is loaded (stance), not in the air
 
 
 @pytest.mark.parametrize(

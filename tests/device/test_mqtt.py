@@ -58,7 +58,8 @@ def test_a_device_applies_a_pushed_document_with_the_rest_server_down(
     desired = {
         "threshold_set": make_document(signing_key, thresholds=thresholds, serial=serial),
         "session_id": 1,
-        "active_trial": None,
+        # unsigned: whoever can publish on the broker could write it, so it is ignored
+        "active_trial": {"id": 77, "session_id": 1, "number": 1},
         "etag": '"x"',
     }
     _publish_retained(desired_topic(serial), json.dumps(desired).encode())
@@ -89,5 +90,6 @@ def test_a_device_applies_a_pushed_document_with_the_rest_server_down(
             assert client.applier.thresholds[Transition.W_SD] == 8.5
             assert any("via mqtt" in e for e in events), events
             assert client.status().mqtt_problem is None
+            assert client.status().desired_trial_id is None  # only the long-poll sets it
     finally:
         _publish_retained(desired_topic(serial), b"")  # clear the retained message

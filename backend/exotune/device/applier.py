@@ -243,12 +243,18 @@ class ThresholdApplier:
         return mode
 
     def apply_if_idle(self) -> Applied | None:
-        """Apply a pending document when no sample came for ``idle_after_s`` (FSM not running)."""
+        """Apply a pending document when no sample came for ``idle_after_s`` (FSM not running).
+
+        Still only at a safe moment of the FSM: a sample thread that stalled mid-swing
+        (a slow disk, a busy CPU) must not get new thresholds between two samples of a step.
+        """
         with self._lock:
             if self._pending is None:
                 return None
             last = self._last_sample_at
             if last is not None and self._monotonic() - last < self.idle_after_s:
+                return None
+            if not self._recognizer.safe_to_switch:
                 return None
             return self._apply_pending_locked()
 

@@ -279,7 +279,12 @@ class DeviceClient:
     # ----- the twin ---------------------------------------------------------------------
 
     def handle_desired(self, desired: dict[str, Any], via: str) -> None:
-        """Act on a desired state (from the long-poll or MQTT): thresholds and active trial."""
+        """Act on a desired state (from the long-poll or MQTT): thresholds and active trial.
+
+        Only the signed threshold document is taken from MQTT: anyone who can publish on
+        the broker could forge the rest, so the active trial comes from the authenticated
+        long-poll alone.
+        """
         with self._desired_lock:
             document = desired.get("threshold_set")
             if document is not None:
@@ -287,6 +292,8 @@ class DeviceClient:
                 if self.applier.public_key is None:
                     self._tofu_key(at_once=True)
                 self._offer(document, via)
+            if via == "mqtt":
+                return
             trial = desired.get("active_trial")
             trial_id = trial.get("id") if isinstance(trial, dict) else None
             if trial_id is not None and self.clock.offset_s is None:
