@@ -497,7 +497,9 @@ async def _connected(api: Api) -> None:
 async def test_mqtt_publishes_the_desired_state_retained(settings: Settings, broker: str) -> None:
     serial = f"MQ-{uuid.uuid4().hex[:10]}"  # retained messages outlive the test: a fresh topic
     topic = f"exotune/devices/{serial}/desired"
-    async with serving(settings.model_copy(update={"mqtt_url": broker})) as api:
+    # Reports over MQTT are opted into (in production only with an authenticating broker).
+    configured = settings.model_copy(update={"mqtt_url": broker, "mqtt_accept_reports": True})
+    async with serving(configured) as api:
         await _connected(api)
         w = _world(api, serial=serial)
         await _open_session(api, w)
@@ -593,3 +595,23 @@ async def test_the_server_key_is_made_at_first_start_and_kept(tmp_path: Path) ->
     assert first["pem"].startswith("-----BEGIN PUBLIC KEY-----")
     public = document.public_key_from_base64(first["public_key"])
     assert document.key_id(public) == first["key_id"]
+
+
+async def test_mqtt_reports_are_ignored_unless_accepted(settings: Settings, broker: str) -> None:
+    # On a broker anyone may publish to, a report on a device's topic proves nothing.
+    serial = f"MQ-{uuid.uuid4().hex[:10]}"
+    async with serving(settings.model_copy(update={"mqtt_url": broker})) as api:
+        await _connected(api)
+        w = _world(api, serial=serial)
+        forger = Subscriber(f"exotune/devices/{serial}/desired")
+        try:
+            report = {"applied_version": 3, "applied_document_hash": "0" * 64, "firmware": "x"}
+            forger.client.publish(
+                f"exotune/devices/{serial}/reported", json.dumps(report), qos=1
+            ).wait_for_publish(5)
+            await asyncio.sleep(1.0)  # the worker would have stored it well within this
+            listed = await _devices(api, w)
+            assert listed["applied_version"] is None
+            assert _audits(api, "device.applied") == []
+        finally:
+            forger.close()

@@ -116,6 +116,13 @@ class Settings(BaseSettings):
         "(or mqtts://); unset: devices long-poll only.",
     )
 
+    mqtt_accept_reports: bool = Field(
+        default=False,
+        description="Store device reports published on exotune/devices/<serial>/reported. "
+        "Turn on only when the broker authenticates devices and its ACL lets each write "
+        "its own topic alone (deploy/mosquitto); else anyone could report for any device.",
+    )
+
     @field_validator("mqtt_url")
     @classmethod
     def _mqtt_scheme(cls, value: str | None) -> str | None:

@@ -31,7 +31,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     hub.start(asyncio.get_running_loop())
     publisher = None
     if settings.mqtt_url is not None:
-        publisher = MqttPublisher(settings.mqtt_url, sessions=app.state.sessions, key=key)
+        publisher = MqttPublisher(
+            settings.mqtt_url,
+            sessions=app.state.sessions,
+            key=key,
+            accept_reports=settings.mqtt_accept_reports,
+        )
         hub.add_listener(publisher.notify)
         publisher.start()
     app.state.signing_key, app.state.twin_hub, app.state.mqtt = key, hub, publisher

@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 
 DESIRED_TOPIC = "exotune/devices/{serial}/desired"
 REPORTED_TOPICS = "exotune/devices/+/reported"
+#: Work items (reports, publish requests) waiting for the worker before reports are dropped.
+MAX_PENDING_WORK = 10_000
 RESYNC_S = 5.0
 MAX_QUEUED_MESSAGES = 1000
 
@@ -114,12 +116,14 @@ class MqttPublisher:
         sessions: sessionmaker[Session],
         key: SigningKey,
         resync_s: float = RESYNC_S,
+        accept_reports: bool = False,
     ) -> None:
         self.address = BrokerAddress.parse(url)
+        self.accept_reports = accept_reports
         self.sessions = sessions
         self.key = key
         self.resync_s = resync_s
-        self._work: queue.Queue[_Work] = queue.Queue()
+        self._work: queue.Queue[_Work] = queue.Queue(maxsize=MAX_PENDING_WORK)
         self._published: dict[int, str] = {}  # device id → ETag last published (worker only)
         self._worker = threading.Thread(target=self._run, name="exotune-mqtt", daemon=True)
         client_id = f"exotune-server-{socket.gethostname()}-{os.getpid()}"
@@ -166,7 +170,8 @@ class MqttPublisher:
             log.warning("MQTT broker %s refused the connection: %s", self.address, reason_code)
             return
         log.info("connected to the MQTT broker %s", self.address)
-        client.subscribe(REPORTED_TOPICS, qos=1)
+        if self.accept_reports:
+            client.subscribe(REPORTED_TOPICS, qos=1)
         self._work.put(_Publish(_ALL, force=True))
 
     def _on_connect_fail(self, _client: mqtt.Client, _userdata: Any) -> None:
@@ -189,7 +194,12 @@ class MqttPublisher:
     def _on_message(self, _client: mqtt.Client, _userdata: Any, message: mqtt.MQTTMessage) -> None:
         parts = message.topic.split("/")
         if len(parts) == 4 and parts[3] == "reported":
-            self._work.put(_Report(parts[2], bytes(message.payload)))
+            try:
+                self._work.put_nowait(_Report(parts[2], bytes(message.payload)))
+            except queue.Full:  # a flood of reports must not exhaust memory
+                log.warning(
+                    "MQTT report of %r dropped: %d reports waiting", parts[2], MAX_PENDING_WORK
+                )
 
     # the worker thread: database work and publishing
 
