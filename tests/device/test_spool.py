@@ -197,3 +197,17 @@ def test_backoff_doubles_from_half_a_second_to_thirty(failures: int) -> None:
     ceiling = min(BACKOFF_MAX_S, 0.5 * 2 ** (failures - 1))
     for seed in range(20):
         assert ceiling / 2 <= backoff_s(failures, random.Random(seed)) <= ceiling
+
+
+def test_a_refusal_that_is_not_the_servers_is_retried_not_dead_lettered(tmp_path: Path) -> None:
+    # A proxy or a wrong base URL answers 404/403 without exotune's {"detail": ...}.
+    script = _Script([(404, {}, "<html>Not Found</html>"), (201, {}, {})])
+    with Spool(tmp_path / "spool.sqlite") as spool, _server(script) as url:
+        spool.append(4, _body(1.0), content_type=CONTENT_TYPE, n_samples=3)
+        uploader = _uploader(url, spool, [])
+        first, second = uploader.run_once(), uploader.run_once()
+        assert first is not None
+        assert second is not None
+        assert (first.outcome, first.status) == (Outcome.BACKOFF, 404)
+        assert (second.outcome, second.status) == (Outcome.ACKNOWLEDGED, 201)
+        assert spool.dead_letters() == []

@@ -17,6 +17,7 @@ network errors         and re-send; the chunk stays first in line
 
 from __future__ import annotations
 
+import logging
 import random
 import threading
 from collections.abc import Callable
@@ -27,6 +28,7 @@ import httpx
 
 from .spool import Spool, SpooledChunk
 
+log = logging.getLogger(__name__)
 DEAD_STATUSES = frozenset({403, 404, 409, 413, 415, 422})
 RETRY_AFTER_STATUSES = frozenset({429, 503})
 BACKOFF_START_S = 0.5
@@ -81,13 +83,19 @@ def retry_after_s(response: httpx.Response, rng: random.Random) -> float:
     return base + rng.uniform(0.0, 0.2 * max(base, 0.5))
 
 
-def _detail(response: httpx.Response) -> str:
+def _server_detail(response: httpx.Response) -> str | None:
+    """The exotune server's ``detail`` sentence, or None for any other body (e.g. a proxy's)."""
     try:
         body = response.json()
     except ValueError:
-        return response.text[:500] or response.reason_phrase
+        return None
     detail = body.get("detail") if isinstance(body, dict) else None
-    return detail if isinstance(detail, str) else str(body)[:500]
+    return detail if isinstance(detail, str) else None
+
+
+def _detail(response: httpx.Response) -> str:
+    detail = _server_detail(response)
+    return detail if detail is not None else (response.text[:500] or response.reason_phrase)
 
 
 class Uploader:
@@ -135,7 +143,9 @@ class Uploader:
             self._failures = 0
             return Attempt(chunk, Outcome.ACKNOWLEDGED, status, "")
         detail = _detail(response)
-        if status in DEAD_STATUSES:
+        # Refused for good only by the server itself: the same status from a proxy or a
+        # wrong base URL (no exotune ``detail``) is retried, never dead-lettered.
+        if status in DEAD_STATUSES and _server_detail(response) is not None:
             self.spool.dead_letter(chunk, status=status, detail=detail)
             return Attempt(chunk, Outcome.DEAD, status, detail)
         self.spool.record_failure(chunk.id, f"{status}: {detail}")
@@ -185,5 +195,11 @@ class Uploader:
     def run(self, *, idle_wait_s: float = 0.2) -> None:
         """Send until ``stop()``; with an empty spool wait for new chunks."""
         while not self._stop.is_set():
-            if self.run_once() is None:
-                self.spool.wait_for_chunk(idle_wait_s)
+            try:
+                if self.run_once() is None:
+                    self.spool.wait_for_chunk(idle_wait_s)
+            except Exception as exc:  # a spool or client error must not end the uploads
+                self._failures += 1
+                self.stats.last_error = f"uploader error: {type(exc).__name__}: {exc}"
+                log.exception("uploading failed; retrying")
+                self._sleep(backoff_s(self._failures, self.rng))
