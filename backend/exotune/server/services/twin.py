@@ -146,14 +146,11 @@ def _unsigned(
 
 
 def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: str) -> None:
-    """Log and audit (once per set, device and reason) that a set was not signed."""
-    log.error(
-        "not signing threshold set %s (version %s) for device %s: %s",
-        row.id,
-        row.version,
-        device.serial,
-        reason,
-    )
+    """Log and audit (once per set, device and reason) that a set was not signed.
+
+    Called on every read of the twin (a long-poll re-reads it every second), so the error
+    is logged only the first time, with the audit entry.
+    """
     after = {"device_serial": device.serial, "version": row.version, "reason": reason}
     earlier = session.scalars(
         select(AuditEvent.after).where(
@@ -164,6 +161,13 @@ def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: s
     )
     if any(entry == after for entry in earlier):
         return
+    log.error(
+        "not signing threshold set %s (version %s) for device %s: %s",
+        row.id,
+        row.version,
+        device.serial,
+        reason,
+    )
     audit.record(
         session,
         actor="system",
