@@ -123,6 +123,9 @@ class ThresholdApplier:
         self._monotonic = monotonic
         self.idle_after_s = idle_after_s
         self._lock = threading.Lock()
+        # One offer at a time, from ordering to pending: the long-poll, MQTT and the
+        # first-start key path may offer at once, and an older document must not win.
+        self._offer_lock = threading.Lock()
         self._applied: Accepted | None = None
         self._pending: Accepted | None = None
         self._history: list[Applied] = []
@@ -198,6 +201,10 @@ class ThresholdApplier:
             self._effective(accepted.thresholds)  # a document the FSM cannot run is refused
         except (DocumentRejected, ValueError) as exc:
             return self.record_rejection(version, str(exc))
+        with self._offer_lock:
+            return self._order_and_keep(accepted)
+
+    def _order_and_keep(self, accepted: Accepted) -> Offer:
         with self._lock:
             newest = self._pending or self._applied
             if newest is not None and accepted.hash == newest.hash:
