@@ -96,7 +96,10 @@ def _config(
     if mqtt is not None:
         mqtt_parts = urlsplit(mqtt)
         if mqtt_parts.scheme not in ("mqtt", "mqtts") or not mqtt_parts.hostname:
-            raise UsageError(f"--mqtt must look like mqtt://host:1883, not {mqtt!r}")
+            # not echoed: the URL may carry the broker password
+            raise UsageError(
+                "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
+            )
     return DeviceConfig(
         server_url=server.rstrip("/"),
         token=token,

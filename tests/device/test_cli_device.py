@@ -45,7 +45,7 @@ def token_file(tmp_path: Path) -> Path:
         ({"--server": "ftp://x"}, "--server must be an http(s) URL"),
         ({"--exo": "exo9000"}, "--exo must be one of ewalk, autonomyo"),
         ({"--server-key": "garbage"}, "not a base64 Ed25519 public key"),
-        ({"--mqtt": "http://broker"}, "--mqtt must look like mqtt://host:1883"),
+        ({"--mqtt": "http://user:secret@broker"}, "--mqtt must look like mqtt://"),
         ({"--source": "webcam"}, "--source must be none, sim:typical"),
     ],
     ids=["no-token", "empty-token", "url", "exo", "key", "mqtt", "source"],
@@ -68,6 +68,7 @@ def test_configuration_errors_exit_2(
     assert code == 2, (stdout, stderr)
     assert stderr.startswith("error: ")
     assert message in stderr.replace("\n", " ")
+    assert "secret" not in stderr  # a password in a URL is never echoed
     assert stdout == ""
 
 

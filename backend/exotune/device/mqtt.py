@@ -31,7 +31,10 @@ class MqttDesired:
     ) -> None:
         parts = urlsplit(url)
         if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
-            raise ValueError(f"--mqtt must look like mqtt://host:1883 or mqtts://host, not {url!r}")
+            # not echoed: the URL may carry the broker password
+            raise ValueError(
+                "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
+            )
         import paho.mqtt.client as paho
         from paho.mqtt.enums import CallbackAPIVersion
 
