@@ -381,9 +381,11 @@ async def test_reported_state_is_stored_listed_and_audited(api: Api) -> None:
         "battery_pct": 81.5,
         "rejected": None,
         "clock_offset_s": -0.012,
+        "dead_letter_chunks": 2,
     }
     stored = await api.client.post(f"{API}/device/state/reported", json=report, headers=w.device)
     assert stored.status_code == 200, stored.text
+    assert stored.json()["dead_letter_chunks"] == 2
     assert stored.json()["applied_at"] == "2026-12-14T18:45:13.500000Z"  # UTC
     assert stored.json()["firmware"] == "exo-fw 2.1"
     twin = (await _state(api, w)).json()

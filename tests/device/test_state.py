@@ -103,6 +103,7 @@ def test_a_spoiled_file_is_refused_kept_aside_and_the_defaults_run(
         body = client.report_body()
         assert body["applied_version"] is None
         assert reason in body["rejected"]["reason"]
+        assert body["dead_letter_chunks"] == 0
     finally:
         client.spool.close()
     assert not state.lkg_path.exists()

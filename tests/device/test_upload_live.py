@@ -194,3 +194,4 @@ def test_refused_chunks_go_to_the_dead_letter_table_with_the_reason(
         assert [(d.seq, d.status) for d in dead] == [(2, 422), (3, 409)]
         assert "sample_rate_hz" in dead[0].detail or "rate" in dead[0].detail
         assert "stopped" in dead[1].detail
+        assert spool.dead_letter_count() == 2  # what the device reports (dead_letter_chunks)

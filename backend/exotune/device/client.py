@@ -154,6 +154,7 @@ class DeviceClient:
             every_s=config.report_every_s,
             rng=self.rng,
             on_problem=self._event,
+            dead_letters=self.spool.dead_letter_count,
         )
         self._next_key_try = 0.0
         self._key_failures = 0

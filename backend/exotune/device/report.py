@@ -36,8 +36,10 @@ class Reporter:
         every_s: float,
         rng: random.Random,
         on_problem: Callable[[str], object],
+        dead_letters: Callable[[], int] | None = None,
     ) -> None:
         self.http = http
+        self.dead_letters = dead_letters
         self.applier = applier
         self.clock = clock
         self.firmware = firmware
@@ -81,6 +83,7 @@ class Reporter:
                 "at": self._rejected_stamp(rejection),
             },
             "clock_offset_s": self.clock.offset_s,
+            "dead_letter_chunks": None if self.dead_letters is None else self.dead_letters(),
         }
 
     def send(self, *, recording_trial_id: int | None, timeout_s: float | None = None) -> bool:

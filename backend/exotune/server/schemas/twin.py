@@ -70,6 +70,11 @@ class ReportIn(InputModel):
     battery_pct: float | None = Field(default=None, ge=0, le=100)
     rejected: DocumentRejection | None = None
     clock_offset_s: float | None = None
+    dead_letter_chunks: int | None = Field(
+        default=None,
+        ge=0,
+        description="Chunks the server refused for good (409/422), kept on the device.",
+    )
 
     @model_validator(mode="after")
     def _version_with_hash(self) -> ReportIn:
@@ -91,4 +96,5 @@ class ReportOut(BaseModel):
     battery_pct: float | None
     rejected: dict[str, Any] | None
     clock_offset_s: float | None
+    dead_letter_chunks: int | None = None
     received_at: datetime
