@@ -11,6 +11,7 @@ import asyncio
 import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -23,7 +24,7 @@ from exotune.server.db.models import Device, SampleChunk, Trial, VisitSession
 from exotune.server.services.overload import is_retryable
 from exotune.server.settings import Settings
 
-from .factories import make_device, make_subject, make_user
+from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer, serving
 
 pytestmark = pytest.mark.anyio
@@ -176,3 +177,24 @@ def test_only_passing_database_failures_count_as_busy() -> None:
     assert is_retryable(sqlite_error("database is locked"))
     assert not is_retryable(sqlite_error("no such table: sample_chunks"))  # a bug: 500
     assert not is_retryable(ValueError("database is locked"))
+
+
+async def test_a_locked_database_is_503_on_any_write(tmp_path: Path) -> None:
+    # Not only chunk uploads: a write that waited out SQLite's busy timeout (10 s) is a
+    # 503 to retry with nothing written, not a 500.
+    settings = Settings(data_dir=tmp_path / "data")
+    async with serving(settings) as api:
+        with api.db() as s:
+            admin = bearer(make_token(s, make_user(s, role="admin")))
+        with write_lock_held(settings):
+            response = await api.client.post(
+                "/api/v1/subjects", json={"code": "S-LOCK", "exo_model": "ewalk"}, headers=admin
+            )
+        assert response.status_code == 503, response.text
+        assert response.headers["Retry-After"] == "1"
+        assert "database is busy" in response.json()["detail"]
+        assert "nothing was stored" in response.json()["detail"]
+        again = await api.client.post(
+            "/api/v1/subjects", json={"code": "S-LOCK", "exo_model": "ewalk"}, headers=admin
+        )
+        assert again.status_code == 201, again.text

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -9,10 +10,15 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.params import Form
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException
 
 from .errors import AppError
 from .schemas.common import CODE_HINT, CODE_PATTERN
+from .services.overload import busy_error
+
+log = logging.getLogger(__name__)
 
 PATTERN_HINTS = {CODE_PATTERN: CODE_HINT}
 FORM_TYPES = ("application/x-www-form-urlencoded", "multipart/form-data")
@@ -113,8 +119,29 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=exc.headers)
 
 
+async def _database_error(_request: Request, exc: Exception) -> JSONResponse:
+    """A passing database failure (locked, timed out, disconnected) is a 503 to retry.
+
+    Any other database error is a bug: logged, and a 500 that says nothing was changed
+    (the session dependency rolled the transaction back).
+    """
+    busy = busy_error(exc)
+    if busy is not None:
+        return JSONResponse({"detail": busy.message}, status_code=503, headers=busy.headers)
+    log.error("database error", exc_info=exc)
+    return JSONResponse(
+        {
+            "detail": "Internal error in the database layer; nothing was changed. "
+            "See the server log."
+        },
+        status_code=500,
+    )
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Render every error the API can return as JSON with a readable ``detail``."""
+    app.add_exception_handler(DBAPIError, _database_error)
+    app.add_exception_handler(PoolTimeoutError, _database_error)
     app.add_exception_handler(AppError, _app_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(HTTPException, _http_error)
