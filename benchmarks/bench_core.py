@@ -22,6 +22,7 @@ from exotune.core.fsm import OnlineRecognizer, replay
 from exotune.core.sim import draw_subject, simulate_trial
 from exotune.core.trial import Trial
 from exotune.core.types import DetectorConfig, ThresholdSet
+from machine import cpu_model
 
 
 def five_minute_trial(sample_rate_hz: float, seed: int = 0) -> Trial:
@@ -49,18 +50,6 @@ def five_minute_trial(sample_rate_hz: float, seed: int = 0) -> Trial:
         metadata={"sample_rate_hz": str(sample_rate_hz), "source": "simulated"},
         name="bench-5min",
     )
-
-
-def cpu_model() -> str:
-    """CPU model name from /proc/cpuinfo (Linux), else the platform's processor string."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def best_of(fn: Callable[[], object], repeats: int) -> float:

@@ -45,6 +45,7 @@ import httpx
 import numpy as np
 
 from exotune.core.sim import draw_subject, simulate_trial
+from machine import cpu_model, process_cpu_s
 
 API = "/api/v1"
 ADMIN_EMAIL = "bench-admin@clinic.example"
@@ -84,25 +85,6 @@ class DeviceResult:
     statuses: dict[int, int] = field(default_factory=dict)
     refused: int = 0
     errors: list[str] = field(default_factory=list)
-
-
-def cpu_model() -> str:
-    """CPU model name from /proc/cpuinfo (Linux), else the platform's processor string."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def process_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far (Linux /proc)."""
-    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:

@@ -592,18 +592,9 @@ def serve(
 
 def _seed_demo(settings: Any) -> None:
     """Seed the demo data (schema upgraded first) and print the demo accounts."""
-    from .server.db.engine import make_engine, session_factory
-    from .server.db.migrate import is_current, upgrade
+    from .cli_server import database
     from .server.demo import seed_demo
 
-    engine = make_engine(settings)
-    try:
-        if settings.is_embedded:
-            upgrade(engine)
-        elif not is_current(engine):
-            raise UsageError("the database schema is not current; run `exotune db upgrade` first")
-        with stdout.status("seeding demo data (simulating subjects)…"):
-            seed = seed_demo(settings, session_factory(engine))
-    finally:
-        engine.dispose()
+    with database(settings) as sessions, stdout.status("seeding demo data (simulating subjects)…"):
+        seed = seed_demo(settings, sessions)
     out.print_demo_seed(stdout, seed)

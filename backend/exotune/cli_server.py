@@ -18,13 +18,19 @@ import typer
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
+    from .server.settings import Settings
+
 users_app = typer.Typer(help="User accounts (observer < clinician < admin).", no_args_is_help=True)
 audit_app = typer.Typer(help="The tamper-evident audit log.", no_args_is_help=True)
 
 
 @contextmanager
-def _database() -> Iterator[sessionmaker[Session]]:
-    """Sessions on the configured database, its schema current; AppErrors become usage errors."""
+def database(settings: Settings | None = None) -> Iterator[sessionmaker[Session]]:
+    """Sessions on the configured database, its schema current; AppErrors become usage errors.
+
+    The embedded SQLite database is upgraded first (as ``exotune serve`` does); another
+    database must have been upgraded with ``exotune db upgrade``.
+    """
     from sqlalchemy.exc import OperationalError
 
     from .cli import UsageError, _redacted
@@ -33,7 +39,7 @@ def _database() -> Iterator[sessionmaker[Session]]:
     from .server.errors import AppError
     from .server.settings import Settings
 
-    settings = Settings()
+    settings = settings or Settings()
     engine = make_engine(settings)
     try:
         if settings.is_embedded:
@@ -80,7 +86,7 @@ def users_create(
 
     with user_errors():
         password = _read_password()
-        with _database() as sessions, transaction(sessions) as session:
+        with database() as sessions, transaction(sessions) as session:
             user = create_user(
                 session, email=email, role=role.strip().lower(), password=password, actor="system"
             )
@@ -96,7 +102,7 @@ def audit_verify() -> None:
     from .server.services.audit import verify_chain
 
     with user_errors():
-        with _database() as sessions, transaction(sessions) as session:
+        with database() as sessions, transaction(sessions) as session:
             report = verify_chain(session)
         if not report.ok:
             raise UsageError(
