@@ -35,8 +35,6 @@ import random
 import secrets
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -53,6 +51,7 @@ import httpx
 import numpy as np
 
 from exotune.core.types import Transition
+from live_server import running_server
 from machine import cpu_model, process_cpu_s
 
 API = "/api/v1"
@@ -80,13 +79,6 @@ def machine_cpu() -> tuple[int, int]:
     return sum(values) - idle, sum(values)
 
 
-def free_port() -> int:
-    """A TCP port that was free a moment ago on the loopback interface."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def _ok(response: httpx.Response) -> Any:
     if response.status_code >= 300:
         raise RuntimeError(f"{response.request.method} {response.request.url}: {response.text}")
@@ -101,51 +93,13 @@ def _seconds(iso: str) -> float:
 
 
 @contextmanager
-def running_server(data_dir: Path, mqtt_url: str | None) -> Iterator[tuple[str, int]]:
-    """``exotune serve`` on a free loopback port with its own data directory; yields (url, pid)."""
-    exe = shutil.which("exotune", path=str(Path(sys.executable).parent))
-    if exe is None:
-        raise SystemExit("the exotune console script is not installed next to this Python")
+def clinic_server(data_dir: Path, mqtt_url: str | None) -> Iterator[tuple[str, int]]:
+    """The server of one mode (long-poll only, or with MQTT); yields (url, pid)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
-    env["EXOTUNE_DATA_DIR"] = str(data_dir)
     if mqtt_url is not None:
         env["EXOTUNE_MQTT_URL"] = mqtt_url
-    made = subprocess.run(
-        [exe, "users", "create", "--email", ADMIN[0], "--role", "admin"],
-        input=ADMIN[1] + "\n",
-        text=True,
-        env=env,
-        capture_output=True,
-        timeout=120,
-    )
-    if made.returncode != 0:
-        raise SystemExit(f"exotune users create failed:\n{made.stderr}")
-    port = free_port()
-    log_path = data_dir / "server.log"
-    with open(log_path, "w", encoding="utf-8") as log:
-        server = subprocess.Popen(
-            [exe, "serve", "--port", str(port)], env=env, stdout=log, stderr=log
-        )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"the server did not start:\n{log_path.read_text()}")
-            time.sleep(0.1)
-        yield url, server.pid
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+    with running_server(data_dir, env, admin=ADMIN) as served:
+        yield served
 
 
 def _login(api: httpx.Client, account: tuple[str, str]) -> dict[str, str]:
@@ -446,7 +400,7 @@ def run_mode(mode: str, args: argparse.Namespace, tag: str) -> ModeResult:
     phase = None
     try:
         with (
-            running_server(data_dir, mqtt_url) as (url, server_pid),
+            clinic_server(data_dir, mqtt_url) as (url, server_pid),
             httpx.Client(base_url=url, timeout=60.0) as api,
         ):
             try:

@@ -30,12 +30,10 @@ import multiprocessing as mp
 import os
 import platform
 import shutil
-import socket
 import struct
-import subprocess
-import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +43,7 @@ import httpx
 import numpy as np
 
 from exotune.core.sim import draw_subject, simulate_trial
+from live_server import running_server
 from machine import cpu_model, process_cpu_s
 
 API = "/api/v1"
@@ -52,7 +51,6 @@ ADMIN_EMAIL = "bench-admin@clinic.example"
 ADMIN_PASSWORD = "benchmark password"
 N_DEVICES = 10
 TARGET_SAMPLES_PER_S = 250_000
-READY_TIMEOUT_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -85,13 +83,6 @@ class DeviceResult:
     statuses: dict[int, int] = field(default_factory=dict)
     refused: int = 0
     errors: list[str] = field(default_factory=list)
-
-
-def free_port() -> int:
-    """A TCP port that was free a moment ago on the loopback interface."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 # --- bodies -------------------------------------------------------------------------------
@@ -286,52 +277,14 @@ def _client_process(
 # --- the server ---------------------------------------------------------------------------
 
 
-def _exotune() -> str:
-    exe = shutil.which("exotune", path=str(Path(sys.executable).parent))
-    if exe is None:
-        raise SystemExit("the exotune console script is not installed next to this Python")
-    return exe
-
-
 @contextmanager
-def running_server(data_dir: Path) -> Any:
-    """``exotune serve`` on a free loopback port with its own data directory; yields (url, pid)."""
+def ingest_server(data_dir: Path) -> Iterator[tuple[str, int]]:
+    """The server under test; yields (url, pid)."""
     # The per-device rate limit is lifted: the devices here send as fast as the server
     # answers, which is the point; the in-flight limit keeps its default.
-    env = os.environ | {
-        "EXOTUNE_DATA_DIR": str(data_dir),
-        "EXOTUNE_INGEST_MAX_CHUNKS_PER_S_PER_DEVICE": "100000",
-    }
-    subprocess.run(
-        [_exotune(), "users", "create", "--email", ADMIN_EMAIL, "--role", "admin"],
-        input=ADMIN_PASSWORD + "\n",
-        text=True,
-        env=env,
-        check=True,
-        capture_output=True,
-    )
-    port = free_port()
-    log_path = data_dir / "server.log"
-    with open(log_path, "w", encoding="utf-8") as log:
-        server = subprocess.Popen(
-            [_exotune(), "serve", "--port", str(port)], env=env, stdout=log, stderr=log
-        )
-    base_url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while True:
-            try:
-                if httpx.get(f"{base_url}/readyz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"the server did not start:\n{log_path.read_text()}")
-            time.sleep(0.1)
-        yield base_url, server.pid
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
+    env = os.environ | {"EXOTUNE_INGEST_MAX_CHUNKS_PER_S_PER_DEVICE": "100000"}
+    with running_server(data_dir, env, admin=(ADMIN_EMAIL, ADMIN_PASSWORD)) as served:
+        yield served
 
 
 def _ok(response: httpx.Response) -> Any:
@@ -534,7 +487,7 @@ def main() -> None:
     data_dir = Path(tempfile.mkdtemp(prefix="exotune-bench-"))
     try:
         with (
-            running_server(data_dir) as (base_url, pid),
+            ingest_server(data_dir) as (base_url, pid),
             httpx.Client(base_url=base_url, timeout=60.0) as api,
         ):
             admin, sessions = register_devices(api, args.devices)
