@@ -9,7 +9,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
@@ -32,6 +32,7 @@ from .api import trials as trials_api
 from .api import users as users_api
 from .db.engine import make_engine, session_factory, transaction
 from .db.migrate import current_revision, head_revision, upgrade
+from .frontend import mount_frontend
 from .handlers import install_error_handlers
 from .jobs.queue import LocalJobQueue
 from .middleware import BodyLimitMiddleware
@@ -118,11 +119,6 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     ):
         app.include_router(router, prefix=API_PREFIX)
 
-    @app.get("/", include_in_schema=False)
-    def home() -> RedirectResponse:
-        """Open the interactive API documentation (the dashboard will live here)."""
-        return RedirectResponse("/docs")
-
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:
         """Report that the process is alive."""
@@ -152,4 +148,5 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             return JSONResponse(body, status_code=503)
         return JSONResponse(body)
 
+    mount_frontend(app)  # last: "/" and the /static mount
     return app

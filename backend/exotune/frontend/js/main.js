@@ -1,0 +1,129 @@
+// The page shell: who is logged in, role-dependent navigation, and the #/… router.
+// Each view module exports render(main, ctx) and may return a cleanup function; ctx.signal
+// aborts when the person leaves the view, so its requests, streams and timers stop.
+
+import * as api from "./api.js";
+import { clearBanners, h, hook, replace, showError } from "./dom.js";
+
+const ROLE_RANK = { observer: 0, clinician: 1, admin: 2 };
+
+// [pattern, view module, least role, nav label]
+const ROUTES = [
+  [/^login$/, "login", null, null],
+  [/^subjects$/, "subjects", "observer", "Subjects"],
+  [/^subjects\/(\d+)$/, "subject", "observer", null],
+  [/^live$/, "live", "observer", "Live session"],
+  [/^trials\/(\d+)$/, "trial", "observer", null],
+  [/^jobs\/(\d+)$/, "job", "observer", null],
+  [/^devices$/, "devices", "observer", "Devices"],
+  [/^audit$/, "audit", "admin", "Audit log"],
+];
+const NAV = [["subjects", "Subjects"], ["live", "Live session"], ["devices", "Devices"],
+  ["audit", "Audit log", "admin"]];
+
+export const state = { user: null };
+
+/** True when the logged-in user has at least this role. */
+export function hasRole(role) {
+  return state.user !== null && ROLE_RANK[state.user.role] >= ROLE_RANK[role];
+}
+
+/** Go to a view: navigate("subjects/3") or navigate("live", {subject: 3}). */
+export function navigate(path, query = {}) {
+  const search = new URLSearchParams(Object.entries(query).filter(([, v]) => v !== undefined
+    && v !== null && v !== "")).toString();
+  const target = `#/${path}${search ? `?${search}` : ""}`;
+  if (window.location.hash === target) route();
+  else window.location.hash = target;
+}
+
+function parseHash() {
+  const raw = window.location.hash.replace(/^#\/?/, "");
+  const [path, search = ""] = raw.split("?");
+  return { path: path || "subjects", query: Object.fromEntries(new URLSearchParams(search)) };
+}
+
+function renderChrome(current) {
+  const nav = hook("nav");
+  const who = hook("who");
+  if (!state.user) {
+    replace(nav);
+    replace(who);
+    return;
+  }
+  replace(nav, NAV.filter(([, , role]) => !role || hasRole(role)).map(([path, label]) =>
+    h("a", { href: `#/${path}`, hook: `nav-${path}`,
+      "aria-current": current.startsWith(path) ? "page" : null }, label)));
+  const out = h("button", { type: "button", hook: "logout" }, "Log out");
+  out.addEventListener("click", async () => {
+    try { await api.logout(); } catch (err) { if (err.status !== 401) showError(err); }
+    state.user = null;
+    navigate("login");
+  });
+  replace(who, h("span", { hook: "whoami" }, state.user.email), " ",
+    h("span", { class: "role badge neutral", hook: "whoami-role",
+      style: { color: "inherit" } }, state.user.role), out);
+}
+
+let active = null; // {controller, cleanup}
+
+async function route() {
+  const { path, query } = parseHash();
+  const main = hook("main");
+  if (active) {
+    active.controller.abort();
+    try { if (active.cleanup) active.cleanup(); } catch (err) { console.warn(err); }
+    active = null;
+  }
+  clearBanners();
+  if (!state.user && path !== "login") {
+    try {
+      state.user = await api.me();
+    } catch (err) {
+      if (err.status !== 401) showError(err, "Could not check who is logged in");
+      const next = window.location.hash && path !== "login" ? window.location.hash : "";
+      window.location.hash = `#/login${next ? `?next=${encodeURIComponent(next)}` : ""}`;
+      return;
+    }
+  }
+  const found = ROUTES.find(([pattern]) => pattern.test(path));
+  renderChrome(path);
+  if (!found) {
+    replace(main, h("h1", {}, "Page not found"),
+      h("p", {}, "There is no page at this address. ", h("a", { href: "#/subjects" }, "Go to the subjects.")));
+    return;
+  }
+  const [pattern, viewName, role] = found;
+  if (role && !hasRole(role)) {
+    replace(main, h("h1", {}, "Not available for your role"),
+      h("p", {}, `This page is for the ${role} role and above; you are logged in as ${state.user.role}.`));
+    return;
+  }
+  const controller = new AbortController();
+  active = { controller, cleanup: null };
+  replace(main, h("p", { class: "loading" }, "Loading…"));
+  main.dataset.view = viewName;
+  try {
+    const view = await import(`./views/${viewName}.js`);
+    const params = path.match(pattern).slice(1);
+    const cleanup = await view.render(main, {
+      params, query, signal: controller.signal, user: state.user, navigate, hasRole,
+      setUser: (user) => { state.user = user; renderChrome(path); },
+    });
+    if (active && active.controller === controller) active.cleanup = cleanup || null;
+    main.dataset.ready = viewName;
+  } catch (err) {
+    if (controller.signal.aborted) return;
+    replace(main, h("h1", {}, "This page could not be shown"),
+      h("p", { hook: "view-error" }, err && err.message ? err.message : String(err)),
+      h("p", {}, h("button", { type: "button", onclick: () => route() }, "Try again")));
+  }
+}
+
+window.addEventListener("hashchange", route);
+window.addEventListener("exotune:unauthorized", () => {
+  if (parseHash().path === "login") return;
+  state.user = null;
+  navigate("login", { next: window.location.hash, expired: 1 });
+});
+route();
