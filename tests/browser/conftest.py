@@ -117,7 +117,9 @@ def _read_accounts(path: Path) -> dict[str, Account]:
     return accounts
 
 
-def start_demo_server(data_dir: Path, **extra_env: str) -> tuple[subprocess.Popen[bytes], DemoServer]:
+def start_demo_server(
+    data_dir: Path, **extra_env: str
+) -> tuple[subprocess.Popen[bytes], DemoServer]:
     """Start ``exotune serve --demo`` in ``data_dir``; return once ``/readyz`` answers."""
     port = free_port()
     env = {
@@ -247,7 +249,7 @@ def login(page: Page, server: DemoServer, role: str = "clinician") -> None:
     page.locator('[data-hook="login-password"]').fill(account.password)
     page.locator('[data-hook="login-submit"]').click()
     page.locator('[data-hook="whoami"]').wait_for()
-    page.locator('main[data-ready]').wait_for()
+    page.locator("main[data-ready]").wait_for()
 
 
 def screenshot(page: Page, name: str, *, docs: bool = False, full_page: bool = True) -> Path:

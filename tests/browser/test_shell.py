@@ -39,7 +39,7 @@ def test_navigation_follows_the_role_and_logout_ends_the_session(
     expect(page.locator('[data-hook="nav-audit"]')).to_be_visible()
 
 
-def test_pages_carry_a_content_security_policy(page: Page, demo_server: DemoServer) -> None:
+def test_pages_carry_a_content_security_policy(page: Page) -> None:
     response = page.goto("/")
     assert response is not None
     policy = response.headers["content-security-policy"]

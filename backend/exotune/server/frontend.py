@@ -68,8 +68,8 @@ class _WithHeaders:
 def mount_frontend(app: FastAPI) -> None:
     """Serve the dashboard at ``/`` and its files under ``/static``."""
     version = asset_version()
-    index_html = (FRONTEND_DIR / "index.html").read_text("utf-8").replace(
-        ASSET_VERSION_MARK, version
+    index_html = (
+        (FRONTEND_DIR / "index.html").read_text("utf-8").replace(ASSET_VERSION_MARK, version)
     )
 
     @app.get("/", include_in_schema=False)
