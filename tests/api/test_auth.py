@@ -46,6 +46,7 @@ async def test_token_me_logout(api: Api) -> None:
         "role": "clinician",
         "active": True,
         "created_at": me.json()["created_at"],
+        "reaction_latency_s": 0.25,
     }
     with api.db() as s:  # only the digest is stored
         stored = s.scalars(select(AuthToken.token_hash)).all()

@@ -67,6 +67,7 @@ CASES = [
     ),
     Case("POST", "/auth/logout", (401, 204, 204, 204, 401, 401)),
     Case("GET", "/auth/me", ANY_USER),
+    Case("PATCH", "/auth/me", ANY_USER, json=lambda n: {"reaction_latency_s": n % 20 / 10}),
     Case("GET", "/users", ADMIN),
     Case(
         "POST",
@@ -79,6 +80,7 @@ CASES = [
     Case("POST", "/subjects", CLINICIAN, json=lambda n: {"code": f"M-{n}", "exo_model": "ewalk"}),
     Case("GET", "/subjects", ANY_USER),
     Case("GET", "/subjects/{subject_id}", ANY_USER),
+    Case("GET", "/subjects/{subject_id}/trials", ANY_USER),
     Case(
         "PATCH",
         "/subjects/{subject_id}",
@@ -91,6 +93,7 @@ CASES = [
     Case("GET", "/devices", ANY_USER),
     Case("POST", "/devices/{device_id}/rotate-token", ADMIN),
     Case("GET", "/audit", ADMIN),
+    Case("GET", "/audit/verify", ADMIN),
     Case("POST", "/sessions", USER_CREATES, json=lambda _n: {"subject_id": IDS["subject_id"]}),
     Case("GET", "/sessions", ANY_USER),
     Case("GET", "/sessions/{session_id}", ANY_USER),
@@ -170,6 +173,7 @@ CASES = [
         (401, 403, 202, 202, 401, 401),
         json=lambda _n: {"method": "sba", "pair": "W-S"},
     ),
+    Case("GET", "/subjects/{subject_id}/tuning-jobs", ANY_USER),
     Case("GET", "/tuning-jobs/{job_id}", ANY_USER),
     Case("POST", "/tuning-jobs/{job_id}/cancel", (401, 403, 200, 409, 401, 401)),
     Case("GET", "/tuning-jobs/{job_id}/events", ANY_USER, use={"job_id": "done_job_id"}),

@@ -245,8 +245,10 @@ def test_serve_demo_seeds_once_and_its_accounts_log_in(tmp_path: Path) -> None:
     with running_server(env, "--demo") as (client, output):
         text = "\n".join(output)
         assert "seeded 4 simulated subjects" in text
-        home = client.get("/")
-        assert (home.status_code, home.headers["location"]) == (307, "/docs")
+        home = client.get("/")  # the dashboard, its assets from this server only
+        assert home.status_code == 200
+        assert '<script type="module" src="/static/js/main.js?v=' in home.text
+        assert "script-src 'self'" in home.headers["content-security-policy"]
         docs = client.get("/docs").text  # served from the package: a clinic may be offline
         assert "cdn" not in docs.lower()
         script = re.search(r'src="([^"]*swagger-ui-bundle\.js)"', docs)

@@ -208,6 +208,67 @@ async def test_trial_timeline(api: Api) -> None:
     assert missing.json()["detail"] == "There is no trial with id 9999."
 
 
+async def test_trial_timeline_for_review(api: Api) -> None:
+    """Disagreement intervals, Table I on demand, and a fresh figure after every label edit."""
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    (trial_id,) = await _import(api, clinician, subject_id, [trial_csv(CODE)])
+    url = f"/trials/{trial_id}/timeline"
+
+    figure = await _figure(api, url, clinician)
+    meta = figure["layout"]["meta"]
+    origin = meta["time_origin_s"]
+    spans = meta["disagreements"]
+    assert spans == sorted(spans, key=lambda d: d["t0"])
+    assert all(d["t0"] < d["t1"] and d["gt"] != d["fsm"] for d in spans)
+    assert {d["gt"] for d in spans} <= {"walk", "sit", "stair_ascent", "stair_descent"}
+    labels = (await api.client.get(f"{API}/trials/{trial_id}/labels", headers=clinician)).json()
+    evaluation = await api.client.get(f"{API}/trials/{trial_id}/evaluation", headers=clinician)
+    for d in evaluation.json()["trials"][0]["detections"]:
+        if not d["detected"] or abs(d["delay_s"]) < 0.02:
+            continue
+        # from the label to the FSM's switch (a late detection), or the other way round
+        gt, fsm = d["gt_time_s"] - origin, d["detected_time_s"] - origin
+        expected = pytest.approx(sorted([gt, fsm]), abs=0.011)
+        assert any([x["t0"], x["t1"]] == expected for x in spans), (d, spans)
+    # the windowed figure carries the same (whole-trial) intervals
+    window = await _figure(api, f"{url}?t0=10&t1=20", clinician)
+    assert window["layout"]["meta"]["disagreements"] == spans
+
+    # a label edit changes the next figure (nothing is served from before the edit)
+    moved = labels[1]
+    response = await api.client.patch(
+        f"{API}/labels/{moved['id']}", json={"t_s": moved["pressed_t_s"] - 3.0}, headers=clinician
+    )
+    assert response.status_code == 200, response.text
+    after = (await _figure(api, url, clinician))["layout"]["meta"]["disagreements"]
+    assert after != spans
+    assert any(abs(d["t0"] - (moved["corrected_t_s"] - 3.0 - origin)) <= 0.011 for d in after)
+
+    # Table I on demand, even with an approved set (the default then)
+    made = await api.client.post(
+        f"{API}/subjects/{subject_id}/threshold-sets",
+        json={"thresholds": {"W-SD": 9.0}},
+        headers=clinician,
+    )
+    assert made.status_code == 201, made.text
+    await _approve(api, made.json()["id"], clinician, 1)
+    default = await _figure(api, url, clinician)
+    assert default["layout"]["meta"]["threshold_set"]["id"] == made.json()["id"]
+    table_i = await _figure(api, f"{url}?table_i=true", clinician)
+    assert table_i["layout"]["meta"]["threshold_set"] == {
+        "id": None,
+        "source": "table_i",
+        "caption": "Table I defaults",
+    }
+    both = await api.client.get(
+        f"{API}/plots{url}?table_i=true&threshold_set_id={made.json()['id']}", headers=clinician
+    )
+    assert both.status_code == 422
+    assert "not both" in both.json()["detail"]
+
+
 async def _approve(api: Api, set_id: int, headers: dict[str, str], version: int) -> None:
     response = await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",

@@ -33,6 +33,13 @@ async def test_subject_lifecycle(api: Api) -> None:
         "weight_kg": 75.5,
         "notes": None,
         "created_at": "",
+        "last_session_at": None,
+        "trial_count": 0,
+        "labelled_trial_count": 0,
+        "approved_version": None,
+        "approved_set_id": None,
+        "approved_accuracy": None,
+        "proposed_count": 0,
     }
     url = f"{API}/subjects/{subject['id']}"
     assert (await api.client.get(url, headers=observer)).json() == subject

@@ -34,7 +34,7 @@ async def test_admin_creates_and_lists_users(api: Api) -> None:
     created = await api.client.post(f"{API}/users", json=body, headers=headers)
     assert created.status_code == 201
     user = created.json()
-    assert set(user) == {"id", "email", "role", "active", "created_at"}
+    assert set(user) == {"id", "email", "role", "active", "created_at", "reaction_latency_s"}
     assert user["email"] == "new.person@clinic.example"
     listed = await api.client.get(f"{API}/users", headers=headers)
     assert listed.status_code == 200
@@ -103,6 +103,7 @@ async def test_admin_reads_one_user(api: Api) -> None:
         "role": "clinician",
         "active": True,
         "created_at": None,
+        "reaction_latency_s": 0.25,
     }
     missing = await api.client.get(f"{API}/users/99999", headers=headers)
     assert missing.status_code == 404

@@ -24,6 +24,7 @@ from .api import device_state as device_state_api
 from .api import devices as devices_api
 from .api import jobs as jobs_api
 from .api import labels as labels_api
+from .api import live as live_api
 from .api import plots as plots_api
 from .api import sessions as sessions_api
 from .api import subjects as subjects_api
@@ -36,6 +37,7 @@ from .frontend import mount_frontend
 from .handlers import install_error_handlers
 from .jobs.queue import LocalJobQueue
 from .middleware import BodyLimitMiddleware
+from .push.live import LiveHub
 from .services import jobs as jobs_service
 from .settings import Settings
 
@@ -73,6 +75,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         if do_migrate:
             upgrade(engine)
+        live_hub: LiveHub = _app.state.live_hub
+        live_hub.start(asyncio.get_running_loop())
         queue = LocalJobQueue(settings)
         _app.state.job_queue = queue
         # Jobs left running by a previous process are re-queued with a reason (never
@@ -82,6 +86,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         try:
             yield
         finally:
+            live_hub.stop()
             sweeper.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await sweeper
@@ -98,6 +103,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
+    app.state.live_hub = LiveHub()  # started with the event loop, in the lifespan
 
     install_error_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
@@ -108,6 +114,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         devices_api.router,
         sessions_api.router,
         trials_api.router,
+        live_api.router,
         labels_api.router,
         device_api.router,
         device_state_api.router,

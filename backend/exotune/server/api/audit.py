@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 
 from ..deps import RequireAdmin, SessionDep
-from ..schemas.audit import AuditEventOut
+from ..schemas.audit import AuditEventOut, AuditVerifyOut
 from ..services import audit
 
 router = APIRouter(prefix="/audit", tags=["audit"])
@@ -33,3 +33,16 @@ def list_audit_events(
         offset=offset,
     )
     return [AuditEventOut.model_validate(e) for e in events]
+
+
+@router.get("/verify")
+def verify_audit_chain(session: SessionDep, _admin: RequireAdmin) -> AuditVerifyOut:
+    """Walk the audit chain and report whether every entry matches its hash."""
+    report = audit.verify_chain(session)
+    return AuditVerifyOut(
+        ok=report.ok,
+        entries=report.entries,
+        detail=audit.describe(report),
+        broken_id=report.broken_id,
+        head_hash=report.head_hash,
+    )

@@ -16,8 +16,9 @@ from ..deps import (
     SettingsDep,
     client_address,
 )
-from ..schemas.users import LoginIn, LoginOut, TokenOut, UserOut
-from ..services import auth
+from ..schemas.users import LoginIn, LoginOut, MeUpdate, TokenOut, UserOut
+from ..services import auth, users
+from ..services.audit import actor_of
 from ..settings import Settings
 from . import API_PREFIX, documented
 
@@ -110,3 +111,10 @@ def logout(current: CurrentAuth, session: SessionDep) -> Response:
 def me(user: CurrentUser) -> UserOut:
     """Show the logged-in user."""
     return UserOut.model_validate(user)
+
+
+@router.patch("/me", responses=documented(status_422="reaction_latency_s is not within 0–2 s."))
+def update_me(body: MeUpdate, session: SessionDep, user: CurrentUser) -> UserOut:
+    """Change one's own reaction latency (any role)."""
+    changed = users.update_me(session, user=user, changes=body, actor=actor_of(user=user))
+    return UserOut.model_validate(changed)

@@ -21,8 +21,9 @@ from starlette.concurrency import run_in_threadpool
 from ..deps import _device_bearer  # the DeviceToken scheme; authentication happens below
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..handlers import describe_validation_errors
+from ..push.live import LiveHub
 from ..schemas.trials import ChunkIn, ChunkOut
-from ..services import chunks, ingest, overload
+from ..services import chunks, ingest, live, overload
 from ..settings import Settings
 from . import documented
 
@@ -100,13 +101,29 @@ class Ingestion:
 
 
 def receive_chunk(
-    ingestion: Ingestion, *, token: str, trial_id: int, seq: int, media_type: str, body: bytes
+    ingestion: Ingestion,
+    *,
+    token: str,
+    trial_id: int,
+    seq: int,
+    media_type: str,
+    body: bytes,
+    live_hub: LiveHub | None = None,
 ) -> tuple[ingest.StoredChunk, bool]:
-    """Authenticate (401), check the rate (429), parse (415/422) and store one chunk."""
+    """Authenticate (401), check the rate (429), parse (415/422) and store one chunk.
+
+    A new chunk (committed by now) goes to the trial's live watchers; the message is
+    built here in the worker thread, and handing it to the hub does not wait.
+    """
     device_id = ingestion.writer.authenticate(token)
     ingestion.rate.take(device_id)
     encoded = ingest.encode(parse_chunk(media_type, body), seq=seq)
-    return ingestion.writer.store(device_id=device_id, trial_id=trial_id, seq=seq, encoded=encoded)
+    stored, created = ingestion.writer.store(
+        device_id=device_id, trial_id=trial_id, seq=seq, encoded=encoded
+    )
+    if created and live_hub is not None:
+        live_hub.publish(trial_id, live.chunk(trial_id=trial_id, seq=seq, data=encoded.chunk))
+    return stored, created
 
 
 @router.put(
@@ -148,6 +165,7 @@ async def put_chunk(
             seq=seq,
             media_type=media_type,
             body=data,
+            live_hub=getattr(request.app.state, "live_hub", None),
         )
     if not created:
         response.status_code = status.HTTP_200_OK

@@ -10,8 +10,9 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
+from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Request, status
+from fastapi import APIRouter, BackgroundTasks, Query, Request, status
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
@@ -46,6 +47,21 @@ def create_tuning_job(
     queue: JobQueue = request.app.state.job_queue
     background.add_task(queue.submit, job.id)  # runs after the commit and the response
     return TuningJobOut.model_validate(jobs.job_view(session, job_id=job.id))
+
+
+@router.get(
+    "/subjects/{subject_id}/tuning-jobs", responses=documented(status_404="No such subject.")
+)
+def list_tuning_jobs(
+    subject_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[TuningJobOut]:
+    """List a subject's jobs newest first (``trace`` is left empty: GET the job for it)."""
+    found = jobs.list_jobs(session, subject_id=subject_id, limit=limit, offset=offset)
+    return [TuningJobOut.model_validate(j) for j in found]
 
 
 @router.get("/tuning-jobs/{job_id}", responses=_404)

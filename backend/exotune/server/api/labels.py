@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, BackgroundTasks, Response, status
 
 from ..deps import CurrentUser, SessionDep
 from ..schemas.labels import LabelEditOut, LabelOut, LabelUpdate
-from ..services import labels
+from ..services import labels, live
 from ..services.audit import actor_of
 from . import documented
+from .live import LiveHubDep
 
 router = APIRouter(prefix="/labels", tags=["labels"])
 
@@ -17,19 +18,36 @@ _404 = documented(status_404="No such label.")
 
 @router.patch("/{label_id}", responses=_404 | documented(status_409="The label was deleted."))
 def update_label(
-    label_id: int, body: LabelUpdate, session: SessionDep, user: CurrentUser
+    label_id: int,
+    body: LabelUpdate,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    live_hub: LiveHubDep,
 ) -> LabelOut:
     """Change the fields sent of a label; the corrected time is recomputed."""
     label = labels.update_label(
         session, label_id=label_id, changes=body, user_id=user.id, actor=actor_of(user=user)
     )
-    return LabelOut.model_validate(label)
+    out = LabelOut.model_validate(label)
+    message = live.label("updated", out.model_dump(mode="json"))
+    background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
+    return out
 
 
 @router.delete("/{label_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_404)
-def delete_label(label_id: int, session: SessionDep, user: CurrentUser) -> Response:
+def delete_label(
+    label_id: int,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    live_hub: LiveHubDep,
+) -> Response:
     """Delete a label (soft: it stays in the history)."""
     labels.delete_label(session, label_id=label_id, user_id=user.id, actor=actor_of(user=user))
+    out = LabelOut.model_validate(labels.get_label(session, label_id=label_id))
+    message = live.label("deleted", out.model_dump(mode="json"))
+    background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -19,7 +19,10 @@ router = APIRouter(prefix="/plots", tags=["plots"])
 _TRIAL = documented(
     status_404="No such trial, or no such threshold set of its subject.",
     status_409="The trial has no samples yet.",
-    status_422="An empty or inverted window, or no Table I defaults for the exoskeleton.",
+    status_422=(
+        "An empty or inverted window, no Table I defaults for the exoskeleton, or both "
+        "threshold_set_id and table_i."
+    ),
 )
 _SUBJECT = documented(status_404="No such subject, or no such threshold set of it.")
 _JOB = documented(status_404="No such tuning job.")
@@ -49,6 +52,12 @@ def trial_timeline(
     max_points: Annotated[
         int, Query(ge=2, le=1_000_000, description="Decimate (stride) each signal to at most this.")
     ] = trial_plots.DEFAULT_MAX_POINTS,
+    table_i: Annotated[
+        bool,
+        Query(
+            description="Replay with the Table I defaults even if the subject has an approved set."
+        ),
+    ] = False,
 ) -> Figure:
     """Plot θ, θ̇, GRF, gait events, GT vs FSM modes and detected/missed transitions."""
     figure = trial_plots.trial_timeline(
@@ -58,6 +67,7 @@ def trial_timeline(
         t0_s=t0,
         t1_s=t1,
         max_points=max_points,
+        table_i=table_i,
     )
     return Figure.model_validate(figure)
 

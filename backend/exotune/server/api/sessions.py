@@ -39,16 +39,28 @@ def create_session(
     return SessionOut.model_validate(visit)
 
 
-@router.get("", responses=documented(status_404="No such subject."))
+@router.get("", responses=documented(status_404="No such subject or device."))
 def list_sessions(
     session: SessionDep,
     _user: CurrentUser,
     subject_id: Annotated[int | None, Query(description="Only this subject's sessions.")] = None,
+    device_id: Annotated[int | None, Query(description="Only this device's sessions.")] = None,
+    open_: Annotated[
+        bool | None,
+        Query(alias="open", description="true: only sessions not ended; false: only ended."),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> list[SessionListItem]:
-    """List sessions newest first, of one subject or all, with their trial counts."""
-    found = sessions.list_sessions(session, subject_id=subject_id, limit=limit, offset=offset)
+    """List sessions newest first (all, or of a subject or device, open or ended), with counts."""
+    found = sessions.list_sessions(
+        session,
+        subject_id=subject_id,
+        device_id=device_id,
+        is_open=open_,
+        limit=limit,
+        offset=offset,
+    )
     return [SessionListItem.model_validate(x) for x in found]
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, BackgroundTasks, Query, status
 
 from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
-from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectUpdate
+from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectTrialOut, SubjectUpdate
 from ..services import subjects, twin
 from ..services.audit import actor_of
 from . import documented
@@ -22,7 +22,7 @@ _409 = documented(status_409="The code is taken by another subject.")
 def create_subject(body: SubjectCreate, session: SessionDep, user: RequireClinician) -> SubjectOut:
     """Create a subject."""
     subject = subjects.create_subject(session, subject_in=body, actor=actor_of(user=user))
-    return SubjectOut.model_validate(subject)
+    return SubjectOut.model_validate(subjects.subject_view(session, subject=subject))
 
 
 @router.get("")
@@ -33,15 +33,25 @@ def list_subjects(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> list[SubjectOut]:
-    """List subjects by code, optionally those whose code contains ``q``."""
+    """List subjects by code (optionally those whose code contains ``q``), with summaries."""
     found = subjects.list_subjects(session, q=q, limit=limit, offset=offset)
-    return [SubjectOut.model_validate(s) for s in found]
+    return [SubjectOut.model_validate(s) for s in subjects.views(session, found)]
 
 
 @router.get("/{subject_id}", responses=_404)
 def get_subject(subject_id: int, session: SessionDep, _user: CurrentUser) -> SubjectOut:
-    """Show one subject."""
-    return SubjectOut.model_validate(subjects.get_subject(session, subject_id=subject_id))
+    """Show one subject with its summary."""
+    subject = subjects.get_subject(session, subject_id=subject_id)
+    return SubjectOut.model_validate(subjects.subject_view(session, subject=subject))
+
+
+@router.get("/{subject_id}/trials", responses=_404)
+def list_subject_trials(
+    subject_id: int, session: SessionDep, _user: CurrentUser
+) -> list[SubjectTrialOut]:
+    """List every trial of a subject, oldest first, with sample and label counts."""
+    found = subjects.list_trials(session, subject_id=subject_id)
+    return [SubjectTrialOut.model_validate(t) for t in found]
 
 
 @router.patch("/{subject_id}", responses=_404 | _409)
@@ -59,4 +69,4 @@ def update_subject(
     )
     # The signed document names the subject's code: its devices get it re-issued.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=subject.id))
-    return SubjectOut.model_validate(subject)
+    return SubjectOut.model_validate(subjects.subject_view(session, subject=subject))

@@ -10,9 +10,10 @@ from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.labels import LabelCreate, LabelOut
 from ..schemas.trials import SamplesOut, TrialOut
 from ..serialization import jsonable
-from ..services import evaluation, labels, samples, sessions, twin
+from ..services import evaluation, labels, live, samples, sessions, twin
 from ..services.audit import actor_of
 from . import documented
+from .live import LiveHubDep
 
 router = APIRouter(prefix="/trials", tags=["sessions and trials"])
 
@@ -32,11 +33,14 @@ def stop_trial(
     session: SessionDep,
     user: CurrentUser,
     hub: TwinHubDep,
+    live_hub: LiveHubDep,
 ) -> TrialOut:
     """Stop a recording trial (again: no change)."""
     sessions.stop_trial(session, trial_id=trial_id, actor=actor_of(user=user))
     background.add_task(hub.notify, twin.device_of_trial(session, trial_id=trial_id))
-    return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
+    out = TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
+    background.add_task(live_hub.publish, trial_id, live.trial(out.model_dump(mode="json")))
+    return out
 
 
 @router.get("/{trial_id}/samples", responses=_404)
@@ -87,15 +91,25 @@ def get_evaluation(
     ),
 )
 def create_label(
-    trial_id: int, body: LabelCreate, response: Response, session: SessionDep, user: CurrentUser
+    trial_id: int,
+    body: LabelCreate,
+    response: Response,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: CurrentUser,
+    live_hub: LiveHubDep,
 ) -> LabelOut:
     """Label a mode change; idempotent by client_id."""
     label, created = labels.create_label(
         session, trial_id=trial_id, label_in=body, user_id=user.id, actor=actor_of(user=user)
     )
-    if not created:
+    out = LabelOut.model_validate(label)
+    if created:
+        message = live.label("created", out.model_dump(mode="json"))
+        background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
+    else:
         response.status_code = status.HTTP_200_OK
-    return LabelOut.model_validate(label)
+    return out
 
 
 @router.get("/{trial_id}/labels", responses=_404)

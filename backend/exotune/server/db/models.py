@@ -19,6 +19,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
@@ -27,6 +28,7 @@ from .base import Base, UtcDateTime, utcnow
 ROLES = ("observer", "clinician", "admin")
 THRESHOLD_STATUSES = ("proposed", "approved", "superseded", "rejected")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+DEFAULT_REACTION_LATENCY_S = 0.25
 
 
 def _in(column: str, values: tuple[str, ...]) -> str:
@@ -45,6 +47,10 @@ class User(Base):
     role: Mapped[str] = mapped_column(String(16))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
+    # The observer's reaction latency (s), subtracted from label presses on the live page.
+    reaction_latency_s: Mapped[float] = mapped_column(
+        Float, default=DEFAULT_REACTION_LATENCY_S, server_default=text("0.25")
+    )
 
 
 class AuthToken(Base):

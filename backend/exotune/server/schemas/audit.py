@@ -5,6 +5,8 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
+from pydantic import Field
+
 from .common import OutputModel
 
 
@@ -21,3 +23,13 @@ class AuditEventOut(OutputModel):
     after: dict[str, Any] | None
     prev_hash: str
     hash: str
+
+
+class AuditVerifyOut(OutputModel):
+    """The result of walking the audit chain."""
+
+    ok: bool = Field(description="True when every entry matches its hash and its predecessor.")
+    entries: int = Field(description="Entries intact (before the broken one, if any).")
+    detail: str = Field(description="A sentence saying what was found.")
+    broken_id: int | None = Field(description="Id of the first entry that does not match.")
+    head_hash: str = Field(description="Hash of the last intact entry: keep it elsewhere.")

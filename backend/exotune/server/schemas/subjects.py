@@ -50,3 +50,28 @@ class SubjectOut(OutputModel):
     weight_kg: float | None
     notes: str | None
     created_at: datetime
+
+    last_session_at: datetime | None = Field(description="Start of the newest session.")
+    trial_count: int = Field(description="Trials in all its sessions.")
+    labelled_trial_count: int = Field(description="Trials with at least one label not deleted.")
+    approved_version: int | None = Field(description="Version of the approved threshold set.")
+    approved_set_id: int | None
+    approved_accuracy: float | None = Field(
+        description="Overall accuracy (0–1) after tuning of the approved set, from its metrics."
+    )
+    proposed_count: int = Field(description="Threshold sets awaiting approval.")
+
+
+class SubjectTrialOut(OutputModel):
+    """A trial as listed for its subject: its session, number, counts."""
+
+    id: int
+    session_id: int
+    number: int
+    status: str
+    name: str | None
+    sample_rate_hz: float | None
+    started_at: datetime
+    stopped_at: datetime | None
+    sample_count: int
+    label_count: int

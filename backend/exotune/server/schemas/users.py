@@ -42,6 +42,17 @@ class UserOut(OutputModel):
     role: Role
     active: bool
     created_at: datetime
+    reaction_latency_s: float = Field(
+        description="The user's reaction latency (s): the live page subtracts it from presses."
+    )
+
+
+class MeUpdate(InputModel):
+    """Changes to one's own account: today only the reaction latency."""
+
+    reaction_latency_s: float = Field(
+        ge=0, le=2, description="Reaction latency in seconds (0–2).", examples=[0.3]
+    )
 
 
 class LoginIn(InputModel):

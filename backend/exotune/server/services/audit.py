@@ -228,3 +228,13 @@ def verify_chain(session: Session) -> ChainReport:
             )
         prev_hash, count = event.hash, count + 1
     return ChainReport(count, prev_hash)
+
+
+def describe(report: ChainReport) -> str:
+    """A sentence for a chain report (what ``exotune audit verify`` prints)."""
+    if report.ok:
+        return f"chain intact: {report.entries} entries"
+    return (
+        f"audit chain broken at entry {report.broken_id}: {report.reason}; "
+        f"the {report.entries} entries before it are intact"
+    )

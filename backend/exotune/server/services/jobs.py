@@ -187,6 +187,11 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
                 "source": obs.source,
             }
         )
+    return _view(job, trace=trace, stale=is_stale(session, job=job))
+
+
+def _view(job: TuningJob, *, trace: list[dict[str, Any]], stale: bool) -> dict[str, Any]:
+    """The fields of ``TuningJobOut``."""
     return {
         "id": job.id,
         "subject_id": job.subject_id,
@@ -199,7 +204,7 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
         "result": job.result,
         "error": job.error,
         "label_revisions": job.label_revisions,
-        "stale": is_stale(session, job=job),
+        "stale": stale,
         "cancel_requested": job.cancel_requested,
         "created_by": job.created_by,
         "created_at": job.created_at,
@@ -207,6 +212,40 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
         "heartbeat_at": job.heartbeat_at,
         "finished_at": job.finished_at,
     }
+
+
+def list_jobs(
+    session: Session, *, subject_id: int, limit: int = 100, offset: int = 0
+) -> list[dict[str, Any]]:
+    """A subject's jobs newest first, as the API shows them but without their trace."""
+    get_subject(session, subject_id=subject_id)
+    found = list(
+        session.scalars(
+            select(TuningJob)
+            .where(TuningJob.subject_id == subject_id)
+            .order_by(TuningJob.created_at.desc(), TuningJob.id.desc())
+            .limit(limit)
+            .offset(offset)
+        )
+    )
+    # Staleness of every job from one query of the revisions their trials have now.
+    ids = {int(key) for job in found for key in (job.label_revisions or {})}
+    now: dict[int, int] = {}
+    if ids:
+        now = dict(
+            session.execute(select(Trial.id, Trial.label_revision).where(Trial.id.in_(ids))).all()
+        )
+    return [
+        _view(
+            job,
+            trace=[],
+            stale=any(
+                now.get(int(key)) != revision
+                for key, revision in (job.label_revisions or {}).items()
+            ),
+        )
+        for job in found
+    ]
 
 
 def cancel_job(session: Session, *, job_id: int, user: User) -> TuningJob:

@@ -62,11 +62,22 @@ def get_session(session: Session, *, session_id: int) -> VisitSession:
 
 
 def list_sessions(
-    session: Session, *, subject_id: int | None = None, limit: int = 100, offset: int = 0
+    session: Session,
+    *,
+    subject_id: int | None = None,
+    device_id: int | None = None,
+    is_open: bool | None = None,
+    limit: int = 100,
+    offset: int = 0,
 ) -> list[dict[str, Any]]:
-    """Sessions newest first (of one subject, or all), with subject code, serial, trial count."""
+    """Sessions newest first, with subject code, serial, trial count.
+
+    Optionally only one subject's, one device's, and only open (or only ended) ones.
+    """
     if subject_id is not None:
         get_or_404(session, Subject, subject_id, "subject")
+    if device_id is not None:
+        get_or_404(session, Device, device_id, "device")
     trial_count = (
         select(func.count(Trial.id))
         .where(Trial.session_id == VisitSession.id)
@@ -88,6 +99,11 @@ def list_sessions(
     )
     if subject_id is not None:
         query = query.where(VisitSession.subject_id == subject_id)
+    if device_id is not None:
+        query = query.where(VisitSession.device_id == device_id)
+    if is_open is not None:
+        ended = VisitSession.ended_at.is_(None) if is_open else VisitSession.ended_at.is_not(None)
+        query = query.where(ended)
     fields = "id subject_id device_id created_by started_at ended_at".split()
     return [
         {name: getattr(visit, name) for name in fields}

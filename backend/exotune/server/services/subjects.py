@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import distinct, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from ..db.models import Subject
+from ..db.models import Label, SampleChunk, Subject, ThresholdSetRow, Trial, VisitSession
 from ..errors import ConflictError
 from ..schemas.subjects import SubjectCreate, SubjectUpdate
 from . import audit
@@ -101,3 +101,105 @@ def update_subject(
         after=after,
     )
     return subject
+
+
+def _by_subject(session: Session, query: Any) -> dict[int, Any]:
+    return {row[0]: row[1] for row in session.execute(query)}
+
+
+def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str, Any]]:
+    """Per subject: newest session, trial counts, approved set and proposals (one query each)."""
+    if not subject_ids:
+        return {}
+    ids = list(subject_ids)
+    last_session = _by_subject(
+        session,
+        select(VisitSession.subject_id, func.max(VisitSession.started_at))
+        .where(VisitSession.subject_id.in_(ids))
+        .group_by(VisitSession.subject_id),
+    )
+    trials = _by_subject(
+        session,
+        select(VisitSession.subject_id, func.count(Trial.id))
+        .join(Trial, Trial.session_id == VisitSession.id)
+        .where(VisitSession.subject_id.in_(ids))
+        .group_by(VisitSession.subject_id),
+    )
+    labelled = _by_subject(
+        session,
+        select(VisitSession.subject_id, func.count(distinct(Trial.id)))
+        .join(Trial, Trial.session_id == VisitSession.id)
+        .join(Label, Label.trial_id == Trial.id)
+        .where(VisitSession.subject_id.in_(ids), Label.deleted_at.is_(None))
+        .group_by(VisitSession.subject_id),
+    )
+    proposed = _by_subject(
+        session,
+        select(ThresholdSetRow.subject_id, func.count(ThresholdSetRow.id))
+        .where(ThresholdSetRow.subject_id.in_(ids), ThresholdSetRow.status == "proposed")
+        .group_by(ThresholdSetRow.subject_id),
+    )
+    approved = {
+        row.subject_id: row
+        for row in session.scalars(
+            select(ThresholdSetRow).where(
+                ThresholdSetRow.subject_id.in_(ids), ThresholdSetRow.status == "approved"
+            )
+        )
+    }
+    out: dict[int, dict[str, Any]] = {}
+    for subject_id in ids:
+        row = approved.get(subject_id)
+        accuracy = None if row is None else (row.metrics or {}).get("after_overall_accuracy")
+        out[subject_id] = {
+            "last_session_at": last_session.get(subject_id),
+            "trial_count": int(trials.get(subject_id, 0)),
+            "labelled_trial_count": int(labelled.get(subject_id, 0)),
+            "approved_version": None if row is None else row.version,
+            "approved_set_id": None if row is None else row.id,
+            "approved_accuracy": float(accuracy) / 100.0
+            if isinstance(accuracy, int | float)
+            else None,
+            "proposed_count": int(proposed.get(subject_id, 0)),
+        }
+    return out
+
+
+def views(session: Session, found: list[Subject]) -> list[dict[str, Any]]:
+    """Subjects as the API shows them: their fields and their summary."""
+    summary = summaries(session, subject_ids=[s.id for s in found])
+    return [{"id": s.id, "created_at": s.created_at} | snapshot(s) | summary[s.id] for s in found]
+
+
+def subject_view(session: Session, *, subject: Subject) -> dict[str, Any]:
+    """One subject as the API shows it: its fields and its summary."""
+    return views(session, [subject])[0]
+
+
+def list_trials(session: Session, *, subject_id: int) -> list[dict[str, Any]]:
+    """Every trial of a subject, oldest first, with its sample and (not deleted) label counts."""
+    get_subject(session, subject_id=subject_id)
+    samples = (
+        select(func.coalesce(func.sum(SampleChunk.n_samples), 0))
+        .where(SampleChunk.trial_id == Trial.id)
+        .correlate(Trial)
+        .scalar_subquery()
+    )
+    labels = (
+        select(func.count(Label.id))
+        .where(Label.trial_id == Trial.id, Label.deleted_at.is_(None))
+        .correlate(Trial)
+        .scalar_subquery()
+    )
+    query = (
+        select(Trial, samples.label("sample_count"), labels.label("label_count"))
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject_id)
+        .order_by(Trial.started_at, Trial.id)
+    )
+    fields = "id session_id number status name sample_rate_hz started_at stopped_at".split()
+    return [
+        {name: getattr(trial, name) for name in fields}
+        | {"sample_count": int(sample_count or 0), "label_count": int(label_count or 0)}
+        for trial, sample_count, label_count in session.execute(query)
+    ]

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from ..db.base import utcnow
 from ..db.models import ROLES, AuthToken, User
 from ..errors import ConflictError, InvalidInputError, NotFoundError
-from ..schemas.users import UserUpdate
+from ..schemas.users import MeUpdate, UserUpdate
 from . import audit
 from .common import get_or_404
 from .security import hash_password
@@ -139,6 +139,25 @@ def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: s
         session,
         actor=actor,
         action="user.updated",
+        entity_type="user",
+        entity_id=user.id,
+        before=before,
+        after=after,
+    )
+    return user
+
+
+def update_me(session: Session, *, user: User, changes: MeUpdate, actor: str) -> User:
+    """Change the logged-in user's own settings (the reaction latency); audit the change."""
+    before = {"reaction_latency_s": user.reaction_latency_s}
+    after = {"reaction_latency_s": changes.reaction_latency_s}
+    if after == before:
+        return user
+    user.reaction_latency_s = changes.reaction_latency_s
+    audit.record(
+        session,
+        actor=actor,
+        action="user.settings_updated",
         entity_type="user",
         entity_id=user.id,
         before=before,

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from ....core.types import MODES, TRANSITIONS, Mode, Pair, ThresholdSet, Transition
 from ...db.models import Subject, ThresholdSetRow
+from ...errors import InvalidInputError
 from ...serialization import jsonable
 from ..evaluation import thresholds_for
 from ..threshold_sets import approved_set
@@ -73,10 +74,15 @@ def add_note(fig: go.Figure, text: str, xref: str = "paper", yref: str = "paper"
 
 
 def plot_thresholds(
-    session: Session, *, subject: Subject, threshold_set_id: int | None
+    session: Session, *, subject: Subject, threshold_set_id: int | None, table_i: bool = False
 ) -> tuple[ThresholdSet, dict[str, Any]]:
-    """The set to plot with (the given one, else the approved one, else Table I) and a caption."""
-    if threshold_set_id is None:
+    """The set to plot with (the given one, else the approved one, else Table I) and a caption.
+
+    ``table_i`` asks for the Table I defaults even when the subject has an approved set.
+    """
+    if table_i and threshold_set_id is not None:
+        raise InvalidInputError("Ask for a threshold set or for the Table I defaults, not both.")
+    if threshold_set_id is None and not table_i:
         row = approved_set(session, subject_id=subject.id)
         threshold_set_id = None if row is None else row.id
     thresholds, used = thresholds_for(session, subject=subject, threshold_set_id=threshold_set_id)

@@ -13,13 +13,11 @@ from sqlalchemy.orm import Session
 
 from ....core.accuracy import TrialAccuracy
 from ....core.events import EventKind, EventStream
-from ....core.pipeline import process_trial
-from ....core.signals import thigh_velocity
 from ....core.types import MODES
 from ...db.models import Subject, VisitSession
-from ...errors import ConflictError, InvalidInputError
+from ...errors import InvalidInputError
 from ...serialization import finite_list
-from ..samples import active_labels, core_trial, decimation_step, load_samples
+from ..samples import decimation_step
 from ..sessions import get_trial
 from .common import (
     ACCENT,
@@ -35,6 +33,7 @@ from .common import (
     laid_out,
     plot_thresholds,
 )
+from .timeline_data import timeline_data
 
 DEFAULT_MAX_POINTS = 4000
 
@@ -47,32 +46,16 @@ def trial_timeline(
     t0_s: float | None = None,
     t1_s: float | None = None,
     max_points: int = DEFAULT_MAX_POINTS,
+    table_i: bool = False,
 ) -> Figure:
     """θ, θ̇, GRF, events, GT vs FSM bands and detected/missed transitions of a trial."""
     trial = get_trial(session, trial_id=trial_id)
     subject = session.get_one(Subject, session.get_one(VisitSession, trial.session_id).subject_id)
-    thresholds, used = plot_thresholds(session, subject=subject, threshold_set_id=threshold_set_id)
-    samples = load_samples(session, trial=trial)
-    if len(samples["time_s"]) < 2:
-        raise ConflictError(f"Trial {trial.id} has no samples yet to plot.")
-    labels = active_labels(session, trial_id=trial.id)
-    metadata = {"subject": subject.code, "sample_rate_hz": repr(trial.sample_rate_hz)}
-    core = core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}")
-    try:
-        processed = process_trial(core, thresholds)
-    except ValueError as exc:
-        raise InvalidInputError(f"Trial {trial.id} cannot be plotted: {exc}.") from None
-    velocity = core.thigh_velocity_deg_s
-    if velocity is None:  # what the detectors used (detect_events)
-        cutoff = thresholds.detector.velocity_cutoff_hz
-        velocity = thigh_velocity(core.thigh_angle_deg, core.sample_rate_hz, cutoff)
-    timeline = processed.timeline(thresholds)
-    device = samples.get("fsm_mode")
-    rows = {
-        "labels (GT)": core.mode if labels else None,
-        "FSM replay": timeline.mode_per_sample(),
-        "device FSM": None if device is None else np.where(np.isfinite(device), device, -1),
-    }
+    thresholds, used = plot_thresholds(
+        session, subject=subject, threshold_set_id=threshold_set_id, table_i=table_i
+    )
+    data = timeline_data(session, trial=trial, subject=subject, thresholds=thresholds)
+    core = data.core
     origin = float(core.time_s[0])
     relative = core.time_s - origin
     start = 0.0 if t0_s is None else t0_s
@@ -94,17 +77,17 @@ def trial_timeline(
         "window_s": [float(relative[window[0]]), float(relative[window[-1]])],
         "n_samples": len(core),
         "step": step,
+        "disagreements": data.disagreements,
     }
     title = f"Trial {trial.id} of {subject.code}: GT vs FSM with {used['caption']}"
-    accuracy = processed.accuracy(thresholds) if labels else None
     return timeline_figure(
         relative,
         core.thigh_angle_deg,
-        velocity,
+        data.velocity_deg_s,
         core.grf,
-        processed.events,
-        rows,
-        accuracy,
+        data.events,
+        data.rows,
+        data.accuracy,
         origin=origin,
         thr_band_deg=thresholds.thr_band_deg,
         window=window,
@@ -319,7 +302,21 @@ def _transition_marks(
             row=row,
             col=1,
         )
-    for d in accuracy.detections:
-        gt = d.gt_time_s - origin
-        if lo <= gt <= hi:  # a dotted line through every row at each labelled transition
-            fig.add_vline(x=gt, line={"color": NEUTRAL, "width": 1, "dash": "dot"}, layer="below")
+    lines = [  # a dotted line through every row at each labelled transition
+        {
+            "type": "line",
+            "name": f"{d.transition.value} labelled",
+            "xref": "x",
+            "yref": "paper",
+            "x0": gt,
+            "x1": gt,
+            "y0": 0,
+            "y1": 1,
+            "line": {"color": NEUTRAL, "width": 1, "dash": "dot"},
+            "layer": "below",
+        }
+        for d in accuracy.detections
+        if lo <= (gt := d.gt_time_s - origin) <= hi
+    ]
+    # one update: add_vline per line re-validates every shape so far (quadratic time)
+    fig.update_layout(shapes=[*fig.layout.shapes, *lines])

@@ -1,0 +1,114 @@
+"""In-process fan-out of live trial events (chunks, labels, stop) to WebSocket subscribers.
+
+Each subscriber of a trial has a bounded queue. :meth:`LiveHub.publish` may be called from
+any thread (ingestion publishes from its worker thread, routes from their background
+tasks, after the commit); it hands the message to the event loop with
+``call_soon_threadsafe`` and returns at once. It is a no-op while nobody watches the trial
+or the hub is not started. A subscriber whose queue is full is *overflowed*: it gets no
+more messages, and its socket is closed with 1013 (the page reconnects and refetches).
+
+Only this process's events reach its subscribers; a multi-process deployment needs a
+broker-backed hub with the same four methods (``start``, ``stop``, ``publish``,
+``subscribe``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+Message = dict[str, Any]
+
+QUEUE_SIZE = 256
+
+
+class LiveOverflowError(Exception):
+    """The subscriber fell more than the queue size behind: it must reconnect and refetch."""
+
+
+class Subscription:
+    """One subscriber's queue of messages of one trial."""
+
+    def __init__(self, trial_id: int, *, maxsize: int = QUEUE_SIZE) -> None:
+        self.trial_id = trial_id
+        self.overflowed = False
+        self._queue: asyncio.Queue[Message | None] = asyncio.Queue(maxsize=maxsize)
+
+    def offer(self, message: Message) -> bool:
+        """Queue a message (on the loop); False when the queue was full (now overflowed)."""
+        try:
+            self._queue.put_nowait(message)
+        except asyncio.QueueFull:
+            self.overflowed = True
+            while not self._queue.empty():  # drop the backlog: the client refetches anyway
+                self._queue.get_nowait()
+            self._queue.put_nowait(None)  # wakes a waiting reader
+            return False
+        return True
+
+    async def next(self, *, timeout_s: float) -> Message | None:
+        """The next message, or None after ``timeout_s``; LiveOverflowError once overflowed."""
+        if self.overflowed:
+            raise LiveOverflowError
+        try:
+            async with asyncio.timeout(timeout_s):
+                message = await self._queue.get()
+        except TimeoutError:
+            return None
+        if message is None:
+            raise LiveOverflowError
+        return message
+
+
+class LiveHub:
+    """Per-trial sets of subscribers, fed from any thread through the event loop."""
+
+    def __init__(self, *, queue_size: int = QUEUE_SIZE) -> None:
+        self.queue_size = queue_size
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._subscribers: dict[int, set[Subscription]] = {}
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Bind the hub to the loop its subscribers run on."""
+        self._loop = loop
+
+    def stop(self) -> None:
+        """Forget the loop: later messages are dropped."""
+        self._loop = None
+
+    def publish(self, trial_id: int, message: Message) -> None:
+        """Send a message to the trial's subscribers (any thread; never blocks)."""
+        loop = self._loop
+        if loop is None or trial_id not in self._subscribers:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop closed: nobody listens any more
+            loop.call_soon_threadsafe(self._deliver, trial_id, message)
+
+    def _deliver(self, trial_id: int, message: Message) -> None:
+        for subscription in list(self._subscribers.get(trial_id, ())):
+            if not subscription.offer(message):
+                self._remove(subscription)
+
+    def _remove(self, subscription: Subscription) -> None:
+        subscribers = self._subscribers.get(subscription.trial_id)
+        if subscribers is None:
+            return
+        subscribers.discard(subscription)
+        if not subscribers:
+            del self._subscribers[subscription.trial_id]
+
+    @contextlib.contextmanager
+    def subscribe(self, trial_id: int) -> Iterator[Subscription]:
+        """Receive the trial's messages while inside (enter and leave on the event loop)."""
+        subscription = Subscription(trial_id, maxsize=self.queue_size)
+        self._subscribers.setdefault(trial_id, set()).add(subscription)
+        try:
+            yield subscription
+        finally:
+            self._remove(subscription)
+
+    def subscribers(self, trial_id: int) -> int:
+        """How many subscribers watch this trial now."""
+        return len(self._subscribers.get(trial_id, ()))
