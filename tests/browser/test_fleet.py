@@ -1,0 +1,208 @@
+"""The fleet pages: subjects list and creation, devices (tokens shown once), the audit log."""
+
+from __future__ import annotations
+
+import re
+import time
+
+from playwright.sync_api import Page, expect
+
+from .conftest import DemoServer, allow_console_errors, login, screenshot
+
+SIM_CODES = ["SIM-001", "SIM-002", "SIM-003", "SIM-004"]
+
+
+def sel(name: str, **data: str) -> str:
+    """A CSS selector for data-hook=name with optional data-* attributes."""
+    extra = "".join(f'[data-{k.replace("_", "-")}="{v}"]' for k, v in data.items())
+    return f'[data-hook="{name}"]{extra}'
+
+
+def wait_for_demo_proposal(server: DemoServer, code: str = "SIM-004") -> None:
+    """Wait until the demo's queued BO job has proposed its threshold set (it runs after start)."""
+    deadline = time.monotonic() + 120
+    with server.client("clinician") as client:
+        while True:
+            subjects = client.get("/subjects", params={"q": code}).raise_for_status().json()
+            if subjects and subjects[0]["proposed_count"] > 0:
+                return
+            assert time.monotonic() < deadline, "the demo BO job proposed nothing in 120 s"
+            time.sleep(0.5)
+
+
+def test_clinician_searches_and_creates_subjects(page: Page, demo_server: DemoServer) -> None:
+    wait_for_demo_proposal(demo_server)
+    login(page, demo_server, "clinician")
+    expect(page.locator('main[data-ready="subjects"]')).to_be_visible()
+    rows = page.locator(sel("subjects-row"))
+    expect(rows).to_have_count(4)
+    for code in SIM_CODES:
+        expect(page.locator(sel("subjects-row", code=code))).to_be_visible()
+    header = page.locator(f"{sel('subjects-table')} thead")
+    for column in ("Code", "Exoskeleton", "Last session", "Trials", "Thresholds", "Accuracy"):
+        expect(header).to_contain_text(column)
+    first = page.locator(sel("subjects-row", code="SIM-001"))
+    expect(first).to_contain_text("eWalk")
+    expect(first).to_contain_text("5 (5 labelled)")
+    expect(first).to_contain_text("Table I defaults")
+    outlier = page.locator(sel("subjects-row", code="SIM-004"))
+    expect(outlier).to_contain_text("1 proposal awaiting approval")
+    link = first.locator(sel("subjects-code-link"))
+    expect(link).to_have_attribute("href", re.compile(r"^#/subjects/\d+$"))
+
+    # Search narrows as one types; the address keeps it, so a reload shows the same list.
+    page.locator(sel("subjects-search")).fill("004")
+    expect(rows).to_have_count(1)
+    expect(rows.first).to_have_attribute("data-code", "SIM-004")
+    expect(page).to_have_url(re.compile(r"#/subjects\?q=004$"))
+    page.reload()
+    expect(page.locator('main[data-ready="subjects"]')).to_be_visible()
+    expect(page.locator(sel("subjects-search"))).to_have_value("004")
+    expect(rows).to_have_count(1)
+    page.locator(sel("subjects-search")).fill("no-such-code")
+    expect(page.locator(sel("empty"))).to_contain_text("No subject matches")
+    page.locator(sel("subjects-clear-search")).click()
+    expect(rows).to_have_count(4)
+
+    # Create a subject: it appears in the list, with a way to start a live session.
+    page.locator(sel("subjects-create-code")).fill("S-TEST-1")
+    page.locator(sel("subjects-create-model")).select_option("ewalk")
+    page.locator(sel("subjects-create-height")).fill("172")
+    page.locator(sel("subjects-create-submit")).click()
+    created = page.locator(sel("subjects-row", code="S-TEST-1"))
+    expect(created).to_be_visible()
+    expect(created).to_contain_text("never")
+    subject_id = created.get_attribute("data-subject-id")
+    expect(page.locator(sel("subjects-start-live"))).to_have_attribute(
+        "href", f"#/live?subject={subject_id}"
+    )
+    expect(rows).to_have_count(5)
+    screenshot(page, "subjects", docs=True)
+
+    # The same code again: the server's 409 sentence, inline.
+    allow_console_errors(page, "409")
+    page.locator(sel("subjects-create-code")).fill("S-TEST-1")
+    page.locator(sel("subjects-create-submit")).click()
+    error = page.locator(sel("subjects-create-error"))
+    expect(error).to_have_text("A subject with the code 'S-TEST-1' already exists.")
+    expect(page.locator(sel("subjects-create-code"))).to_have_attribute("aria-invalid", "true")
+
+    # A name is refused before it reaches the server.
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.locator(sel("subjects-create-code")).fill("Jane Doe")
+    page.locator(sel("subjects-create-submit")).click()
+    expect(error).to_contain_text("never a name")
+    assert posts == []
+    expect(rows).to_have_count(5)
+
+
+def test_observer_sees_no_create_form_and_no_audit_log(page: Page, demo_server: DemoServer) -> None:
+    login(page, demo_server, "observer")
+    expect(page.locator(sel("subjects-row")).first).to_be_visible()
+    expect(page.locator(sel("subjects-create-form"))).to_have_count(0)
+    expect(page.locator(sel("subjects-create-readonly"))).to_contain_text(
+        "a clinician or admin creates subjects"
+    )
+    page.goto("/#/devices")
+    expect(page.locator('main[data-ready="devices"]')).to_be_visible()
+    expect(page.locator(sel("devices-register-form"))).to_have_count(0)
+    expect(page.locator(sel("devices-rotate"))).to_have_count(0)
+    expect(page.locator(sel("devices-admin-only"))).to_be_visible()
+    page.goto("/#/audit")
+    expect(page.locator("main h1")).to_have_text("Not available for your role")
+
+
+def test_admin_lists_devices_and_registers_one(page: Page, demo_server: DemoServer) -> None:
+    page.context.grant_permissions(["clipboard-read", "clipboard-write"])
+    login(page, demo_server, "admin")
+    page.goto("/#/devices")
+    expect(page.locator('main[data-ready="devices"]')).to_be_visible()
+    header = page.locator(f"{sel('devices-table')} thead")
+    expect(header).to_contain_text("desired → applied")
+    for serial, subject in (("EXO-DEMO-1", "SIM-003"), ("EXO-DEMO-2", "SIM-004")):
+        row = page.locator(sel("devices-row", serial=serial))
+        expect(row.locator(sel("devices-desired"))).to_be_visible()
+        expect(row.locator(sel("devices-applied"))).to_be_visible()
+        expect(row.locator(sel("devices-sync"))).to_have_text(re.compile(r"(in sync|out of sync)$"))
+        expect(row.locator(sel("devices-online"))).to_contain_text("offline")
+        expect(row.locator(sel("devices-subject"))).to_contain_text(subject)
+    expect(page.locator(sel("devices-updated"))).to_have_text(re.compile(r"^updated \d+ s ago$"))
+    # The list refreshes by itself while the page is open.
+    with page.expect_request(lambda r: r.url.endswith("/api/v1/devices"), timeout=9_000):
+        pass
+
+    page.locator(sel("devices-register-serial")).fill("EXO-TEST-9")
+    page.locator(sel("devices-register-model")).select_option("autonomyo")
+    page.locator(sel("devices-register-submit")).click()
+    dialog = page.locator(sel("devices-token-dialog"))
+    expect(dialog).to_be_visible()
+    expect(dialog).to_contain_text("this token is shown only now", ignore_case=True)
+    token = page.locator(sel("devices-token-value")).input_value()
+    assert len(token) >= 20
+    screenshot(page, "devices-token", full_page=False)
+    page.locator(sel("devices-token-copy")).click()
+    expect(page.locator(sel("devices-token-copy-status"))).to_have_text("Copied to the clipboard.")
+    assert page.evaluate("navigator.clipboard.readText()") == token
+    page.locator(sel("devices-token-close")).click()
+    expect(dialog).to_be_hidden()
+    new_row = page.locator(sel("devices-row", serial="EXO-TEST-9"))
+    expect(new_row).to_be_visible()
+    expect(new_row).to_contain_text("Autonomyo")
+    expect(new_row).to_contain_text("never seen")
+
+    # Rotating asks first, then shows a new token the same way.
+    new_row.locator(sel("devices-rotate")).click()
+    expect(page.locator(sel("devices-rotate-dialog"))).to_be_visible()
+    page.locator(sel("devices-rotate-confirm")).click()
+    expect(dialog).to_be_visible()
+    expect(page.locator(sel("devices-token-value"))).not_to_have_value(token)
+    page.locator(sel("devices-token-close")).click()
+    expect(dialog).to_be_hidden()
+    screenshot(page, "devices", docs=True)
+
+
+def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServer) -> None:
+    login(page, demo_server, "admin")
+    page.goto("/#/audit")
+    expect(page.locator('main[data-ready="audit"]')).to_be_visible()
+    expect(page.locator(sel("audit-verify-status"))).to_contain_text(
+        re.compile(r"Chain verified: \d+ entries intact")
+    )
+    rows = page.locator(sel("audit-row"))
+    expect(rows.first).to_be_visible()
+    total = rows.count()
+    assert total > 4
+
+    page.locator(sel("audit-filter-action")).fill("subject.created")
+    page.locator(sel("audit-filter-apply")).click()
+    expect(page).to_have_url(re.compile(r"#/audit\?action=subject\.created$"))
+    filtered = page.locator(sel("audit-row", action="subject.created"))
+    expect(filtered.first).to_be_visible()
+    expect(page.locator(sel("audit-row") + ':not([data-action="subject.created"])')).to_have_count(
+        0
+    )
+    assert filtered.count() < total
+    first = rows.first
+    first.locator(sel("audit-diff-summary")).click()
+    expect(first.locator(sel("audit-diff-table"))).to_contain_text("code")
+
+    page.locator(sel("audit-verify-again")).click()
+    expect(page.locator(sel("audit-verify-ok"))).to_be_visible()
+    page.locator(sel("audit-filter-clear")).click()
+    expect(rows).to_have_count(total)
+
+    # Paging: 40 a page, then "Load more" appends the older ones.
+    assert total == 40
+    page.locator(sel("audit-load-more")).click()
+    expect(page.locator(sel("audit-count"))).not_to_contain_text("Showing 40 ")
+    ids = [int(i) for i in rows.evaluate_all("rows => rows.map(r => r.dataset.entryId)")]
+    assert len(ids) > 40
+    assert ids == sorted(set(ids), reverse=True)
+    expect(page.locator(sel("audit-load-more"))).to_be_hidden()
+    expect(page.locator(sel("audit-end"))).to_have_text("End of the log.")
+    page.locator(sel("audit-row", action="tuning_job.succeeded")).locator(
+        sel("audit-diff-summary")
+    ).click()
+    page.evaluate("window.scrollTo(0, 0)")
+    screenshot(page, "audit", docs=True, full_page=False)

@@ -1,0 +1,297 @@
+"""The live session page end to end: a real demo server, the real device simulator streaming.
+
+The observer ends the device's open session of another subject, starts a trial, watches the
+chunks arrive, labels with the keyboard (raw and latency-corrected times), undoes, edits,
+reloads mid-trial, loses the network for label posts and gets it back: every label reaches
+the server exactly once. Then the trial stops and the page offers its review.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import Page, expect
+
+from .conftest import EXOTUNE, DemoServer, allow_console_errors, login, screenshot
+
+DEVICE = "EXO-DEMO-1"
+SUBJECT = "SIM-001"  # not the subject of the device's open demo session (that is SIM-003)
+ROWS = '[data-hook="live-label"]'
+LABEL_POSTS = "**/api/v1/trials/*/labels"
+
+
+def hook(page: Page, name: str) -> Any:
+    return page.locator(f'[data-hook="{name}"]')
+
+
+def ids(client: httpx.Client) -> tuple[int, int]:
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
+    device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
+    return subject["id"], device["id"]
+
+
+@pytest.fixture
+def simulator(demo_server: DemoServer, tmp_path: Path) -> Iterator[Any]:
+    """A function that starts ``exotune device simulate`` for DEVICE; killed at the end."""
+    processes: list[subprocess.Popen[bytes]] = []
+
+    def start(device_id: int) -> subprocess.Popen[bytes]:
+        with demo_server.client("admin") as admin:
+            token = admin.post(f"/devices/{device_id}/rotate-token").json()["token"]
+        token_file = tmp_path / "device-token"
+        token_file.write_text(token)
+        token_file.chmod(0o600)
+        log = (tmp_path / "simulator.log").open("wb")
+        process = subprocess.Popen(
+            [
+                EXOTUNE, "device", "simulate", "--server", demo_server.url,
+                "--token-file", str(token_file), "--serial", DEVICE,
+                "--state", str(tmp_path / "device-state"), "--realtime", "--trials", "0",
+                "--status-every-s", "0", "--drain-timeout-s", "0",
+            ],
+            stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        processes.append(process)
+        return process
+
+    try:
+        yield start
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait(timeout=30)
+
+
+def server_labels(client: httpx.Client, trial_id: int) -> list[dict[str, Any]]:
+    response = client.get(f"/trials/{trial_id}/labels")
+    response.raise_for_status()
+    labels: list[dict[str, Any]] = response.json()
+    return labels
+
+
+def wait_for(predicate: Any, what: str, timeout_s: float = 15.0) -> None:
+    """Poll the server until ``predicate()`` holds (labels reach it after the page's POST)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def drawn_seq(page: Page) -> int:
+    value = page.evaluate("() => window.exotuneLive ? window.exotuneLive.lastDrawnSeq : null")
+    return -1 if value is None else int(value)
+
+
+def wait_for_chunks(page: Page, beyond: int) -> None:
+    page.wait_for_function(
+        f"() => window.exotuneLive && window.exotuneLive.lastDrawnSeq > {beyond}",
+        timeout=30_000,
+    )
+
+
+def press(page: Page, key: str, expected_rows: int) -> None:
+    page.keyboard.press(key)
+    expect(page.locator(ROWS)).to_have_count(expected_rows)
+
+
+def test_observer_labels_a_streaming_trial_through_reload_and_network_loss(
+    page: Page, demo_server: DemoServer, simulator: Any
+) -> None:
+    allow_console_errors(page, "ERR_FAILED")  # the label posts this test makes fail on purpose
+    client = demo_server.client("observer")
+    subject_id, device_id = ids(client)
+    login(page, demo_server, "observer")
+    page.goto(f"/#/live?subject={subject_id}&device={device_id}")
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    expect(hook(page, "live-subject")).to_have_value(str(subject_id))
+    expect(hook(page, "live-device")).to_have_value(str(device_id))
+    expect(hook(page, "live-status-clock")).to_have_attribute("data-offset-s", re.compile(r"\S"))
+    expect(hook(page, "live-mode-walk")).to_be_disabled()
+
+    # The demo left the device in SIM-003's open session: the page offers to end it.
+    hook(page, "live-start").click()
+    expect(hook(page, "live-conflict")).to_contain_text(f"{DEVICE} is in session")
+    expect(hook(page, "live-conflict")).to_contain_text("SIM-003")
+    hook(page, "live-end-session").click()
+    expect(hook(page, "live-stop")).to_be_visible()
+    trial_id = int(hook(page, "live-trial").get_attribute("data-trial-id"))
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
+    stored = page.evaluate("() => JSON.parse(localStorage.getItem('exotune.live.trial.v1'))")
+    assert stored["trial_id"] == trial_id
+    open_sessions = client.get("/sessions", params={"device_id": device_id, "open": True}).json()
+    assert [s["subject_id"] for s in open_sessions] == [subject_id]
+
+    # The simulated exoskeleton sees the active trial in its twin and streams into it.
+    simulator(device_id)
+    wait_for_chunks(page, 5)
+    expect(hook(page, "live-status-ws")).to_have_attribute("data-state", "open")
+    device_status = hook(page, "live-status-device")
+    expect(device_status).to_have_attribute("data-state", "online", timeout=20_000)
+    expect(device_status).to_contain_text(DEVICE)
+    expect(device_status).to_contain_text("seen")
+    expect(device_status).to_contain_text("Table I defaults")  # the applied thresholds
+    expect(hook(page, "live-plot")).to_have_attribute("data-drawn", "true")
+    expect(hook(page, "live-device-mode").locator(".mode")).to_be_visible()
+
+    # Label with the keyboard: raw press time and the 0.25 s default correction.
+    press(page, "w", 1)
+    press(page, "s", 2)
+    newest = page.locator(ROWS).first
+    expect(newest).to_have_attribute("data-mode", "sit")
+    expect(newest).to_have_attribute("data-state", "saved")
+    raw = float(newest.get_attribute("data-raw-t-s"))
+    corrected = float(newest.get_attribute("data-corrected-t-s"))
+    assert raw - corrected == pytest.approx(0.25)
+    expect(newest.locator('[data-hook="live-label-correction"]')).to_have_text("−0.25 s")
+
+    # The reaction latency is the observer's own setting (PATCH /auth/me); typing it
+    # (letters included) must not label anything.
+    hook(page, "live-latency").click()
+    page.keyboard.press("Control+a")
+    page.keyboard.type("0.3wasd")
+    expect(page.locator(ROWS)).to_have_count(2)
+    hook(page, "live-latency").fill("0.3")
+    hook(page, "live-latency-save").click()
+    expect(hook(page, "live-latency-form")).to_have_attribute("data-saved", "0.3")
+    assert client.get("/auth/me").json()["reaction_latency_s"] == pytest.approx(0.3)
+    page.locator("h1").click()  # leave the input: shortcuts work again
+    press(page, "a", 3)
+    press(page, "d", 4)
+    expect(page.locator(ROWS).first).to_have_attribute("data-latency-correction-s", "0.3")
+    wait_for(lambda: len(server_labels(client, trial_id)) == 4, "4 labels on the server")
+    on_server = server_labels(client, trial_id)
+    assert [x["mode"] for x in on_server] == ["walk", "sit", "stair_ascent", "stair_descent"]
+    assert [x["latency_correction_s"] for x in on_server] == pytest.approx([0.25, 0.25, 0.3, 0.3])
+    for label in on_server:
+        assert label["pressed_t_s"] - label["corrected_t_s"] == pytest.approx(
+            label["latency_correction_s"]
+        )
+        assert abs(label["pressed_t_s"] - time.time()) < 120  # server UNIX time
+
+    # Backspace undoes the last label (DELETE on the server).
+    page.keyboard.press("Backspace")
+    expect(page.locator(ROWS)).to_have_count(3)
+    expect(page.locator(ROWS).first).to_have_attribute("data-mode", "stair_ascent")
+    wait_for(lambda: len(server_labels(client, trial_id)) == 3, "the undo on the server")
+
+    # Edit: nudge the walk label 0.1 s earlier, make the stair-ascent one a stair descent.
+    walk_row = page.locator(f'{ROWS}[data-mode="walk"]')
+    walk_raw = float(walk_row.get_attribute("data-raw-t-s"))
+    walk_row.locator('[data-hook="live-label-earlier"]').click()
+    page.locator(ROWS).first.locator('[data-hook="live-label-mode-edit"]').select_option(
+        "stair_descent"
+    )
+
+    def edited() -> bool:
+        by_mode = {x["mode"]: x for x in server_labels(client, trial_id)}
+        return (
+            "stair_descent" in by_mode
+            and "walk" in by_mode
+            and by_mode["walk"]["pressed_t_s"] == pytest.approx(walk_raw - 0.1)
+        )
+
+    wait_for(edited, "the edits on the server")
+    expect(page.locator(f'{ROWS}[data-state="saved"]')).to_have_count(3)
+    page.evaluate("() => window.scrollTo(0, 0)")
+    screenshot(page, "live-session", docs=True)
+
+    # A reload mid-trial returns to the running trial with every label.
+    before = {x["client_id"] for x in server_labels(client, trial_id)}
+    seen = drawn_seq(page)
+    page.reload()
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    expect(hook(page, "live-trial")).to_have_attribute("data-trial-id", str(trial_id))
+    expect(page.locator(ROWS)).to_have_count(3)
+    shown = {page.locator(ROWS).nth(i).get_attribute("data-client-id") for i in range(3)}
+    assert shown == before
+    wait_for_chunks(page, seen)
+
+    # The network drops for label posts: the press waits in the outbox (localStorage),
+    # survives a reload, and is sent once the network is back: stored exactly once.
+    page.route(LABEL_POSTS, lambda route: route.abort())
+    press(page, "w", 4)
+    pending = page.locator(ROWS).first
+    expect(pending).to_have_attribute("data-state", "pending")
+    expect(hook(page, "live-status-outbox")).to_have_attribute("data-waiting", "1")
+    client_id = pending.get_attribute("data-client-id")
+    outbox = json.loads(page.evaluate("() => localStorage.getItem('exotune.outbox.v1')"))
+    assert [e["client_id"] for e in outbox] == [client_id]
+    page.reload()
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    expect(page.locator(f'{ROWS}[data-client-id="{client_id}"]')).to_have_attribute(
+        "data-state", "pending"
+    )
+    assert client_id not in {x["client_id"] for x in server_labels(client, trial_id)}
+    expect(hook(page, "live-outbox-send")).to_be_visible()
+    page.unroute(LABEL_POSTS)
+    # the Wi-Fi is back: the browser says so (the outbox also retries on its own, backing off)
+    page.evaluate("() => window.dispatchEvent(new Event('online'))")
+    expect(page.locator(f'{ROWS}[data-client-id="{client_id}"]')).to_have_attribute(
+        "data-state", "saved"
+    )
+    expect(page.locator(ROWS)).to_have_count(4)  # the others were fetched again, too
+    expect(hook(page, "live-status-outbox")).to_have_attribute("data-waiting", "0")
+    stored_ids = [x["client_id"] for x in server_labels(client, trial_id)]
+    assert stored_ids.count(client_id) == 1
+    assert len(stored_ids) == 4
+    assert page.evaluate("() => localStorage.getItem('exotune.outbox.v1')") == "[]"
+
+    # A tablet: everything the observer touches is at least 44 px.
+    page.set_viewport_size({"width": 1024, "height": 768})
+    page.evaluate("() => window.scrollTo(0, 0)")
+    for mode in ("walk", "sit", "stair_ascent", "stair_descent"):
+        box = hook(page, f"live-mode-{mode}").bounding_box()
+        assert box is not None
+        assert box["height"] >= 44
+        assert box["width"] >= 44
+        assert box["y"] + box["height"] <= 768  # the buttons are in view without scrolling
+    small = page.evaluate(
+        """() => [...document.querySelectorAll('.live button, .live select, .live input')]
+            .filter((el) => el.offsetParent !== null)
+            .map((el) => el.getBoundingClientRect())
+            .filter((r) => r.height < 44).length"""
+    )
+    assert small == 0
+    screenshot(page, "live-session-tablet", full_page=False)
+
+    # Stop: the trial ends, the device stops streaming into it, the page offers the review.
+    hook(page, "live-stop").click()
+    expect(hook(page, "live-review-link")).to_have_attribute("href", f"#/trials/{trial_id}")
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "stopped")
+    expect(hook(page, "live-mode-walk")).to_be_disabled()
+    assert client.get(f"/trials/{trial_id}").json()["status"] == "stopped"
+    assert page.evaluate("() => localStorage.getItem('exotune.live.trial.v1')") is None
+
+
+def test_a_trial_still_recording_in_the_session_is_offered_to_continue(
+    page: Page, demo_server: DemoServer
+) -> None:
+    """Another browser (or a cleared one) finds the device's running trial and rejoins it."""
+    client = demo_server.client("clinician")
+    device = next(d for d in client.get("/devices").json() if d["serial"] == "EXO-DEMO-2")
+    (visit,) = client.get("/sessions", params={"device_id": device["id"], "open": True}).json()
+    running = client.post(f"/sessions/{visit['id']}/trials").json()
+    login(page, demo_server, "observer")
+    page.goto(f"/#/live?subject={visit['subject_id']}&device={device['id']}")
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    hook(page, "live-start").click()
+    expect(hook(page, "live-running")).to_contain_text(f"Trial {running['number']}")
+    hook(page, "live-resume").click()
+    expect(hook(page, "live-trial")).to_have_attribute("data-trial-id", str(running["id"]))
+    expect(hook(page, "live-status-ws")).to_have_attribute("data-state", "open")
+    expect(hook(page, "live-labels-empty")).to_be_visible()
+    hook(page, "live-mode-sit").click()  # a tap on the button labels as the key does
+    expect(page.locator(f'{ROWS}[data-state="saved"]')).to_have_count(1)
+    hook(page, "live-stop").click()
+    expect(hook(page, "live-review-link")).to_be_visible()
+    assert client.get(f"/trials/{running['id']}").json()["status"] == "stopped"
+    assert [x["mode"] for x in server_labels(client, running["id"])] == ["sit"]

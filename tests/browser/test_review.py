@@ -1,0 +1,298 @@
+"""Trial review (#/trials/<id>): timeline, disagreement jumps, label corrections, evaluation."""
+
+from __future__ import annotations
+
+import io
+import json
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+import httpx
+import numpy as np
+import pytest
+from playwright.sync_api import Page, Request, expect
+
+from exotune.core.sim import simulate_cohort
+from exotune.core.types import MODES
+
+from .conftest import DemoServer, allow_console_errors, login, screenshot
+
+SIGNALS = ("θ", "θ̇", "GRF")
+
+
+def hook(page: Page, name: str) -> Any:
+    return page.locator(f'[data-hook="{name}"]')
+
+
+def trial_of(client: httpx.Client, code: str, index: int = 0) -> int:
+    """The id of the ``index``-th demo trial of subject ``code``."""
+    sessions = client.get("/sessions").json()
+    visit = next(s for s in sessions if s["subject_code"] == code)
+    return int(client.get(f"/sessions/{visit['id']}").json()["trials"][index]["id"])
+
+
+def query_of(request: Request) -> dict[str, str]:
+    return {k: v[0] for k, v in parse_qs(urlsplit(request.url).query).items()}
+
+
+def is_timeline(request: Request, trial_id: int) -> bool:
+    return request.method == "GET" and f"/plots/trials/{trial_id}/timeline" in request.url
+
+
+def open_trial(page: Page, demo_server: DemoServer, trial_id: int) -> None:
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/trials/{trial_id}")
+    expect(page.locator("main")).to_have_attribute("data-ready", "trial")
+    expect(hook(page, "trial-timeline")).to_have_attribute("data-drawn", "true", timeout=30_000)
+
+
+def test_timeline_draws_and_zooming_requests_the_window(
+    page: Page, demo_server: DemoServer
+) -> None:
+    trial_id = trial_of(demo_server.client("clinician"), "SIM-001", 0)
+    open_trial(page, demo_server, trial_id)
+    expect(hook(page, "trial-accuracy").locator("tbody tr")).to_have_count(6)
+    expect(hook(page, "trial-accuracy").locator("tbody tr[data-transition='W-SD']")).to_be_visible()
+    expect(hook(page, "trial-meta")).to_contain_text("SIM-001")
+    expect(hook(page, "trial-missing")).to_have_text("none")
+    expect(hook(page, "trial-subject-link")).to_have_attribute("href", "#/subjects/1")
+    expect(hook(page, "trial-keys")).to_contain_text("next disagreement")
+
+    # the next-disagreement key zooms to it: a windowed re-request
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=" in r.url) as jumped:
+        page.keyboard.press("n")
+    query = query_of(jumped.value)
+    assert float(query["t0"]) < float(query["t1"])
+    expect(hook(page, "trial-disagreement")).to_contain_text("1 of ")
+    expect(hook(page, "trial-timeline")).not_to_have_attribute("data-window", "all")
+
+    # zoom/pan (plotly_relayout) re-requests the window after a debounce, keeping the zoom
+    plot = hook(page, "trial-timeline")
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=20" in r.url) as zoomed:
+        plot.evaluate("el => Plotly.relayout(el, {'xaxis.range': [20, 30]})")
+    query = query_of(zoomed.value)
+    assert (float(query["t0"]), float(query["t1"])) == (20.0, 30.0)
+    expect(plot).to_have_attribute("data-window", "20.00,30.00")
+    shown = plot.evaluate("el => el.layout.xaxis4.range")
+    assert shown == pytest.approx([20, 30])
+
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=" not in r.url):
+        hook(page, "trial-whole").click()
+    expect(plot).to_have_attribute("data-window", "all")
+
+
+def test_label_corrections_are_sent_and_kept_in_the_history(
+    page: Page, demo_server: DemoServer
+) -> None:
+    client = demo_server.client("clinician")
+    email = demo_server.accounts["clinician"].email
+    trial_id = trial_of(client, "SIM-001", 1)
+    labels = client.get(f"/trials/{trial_id}/labels").json()
+    label = labels[1]  # the first labelled change (walk → something)
+    open_trial(page, demo_server, trial_id)
+
+    hook(page, "trial-label-select").nth(1).click()
+    expect(hook(page, "trial-selected")).to_contain_text(f"Label {label['id']}")
+    expect(hook(page, "trial-history-entry")).to_have_count(1)
+
+    # nudge with the keyboard: one PATCH of the raw press time, then the history shows it
+    with page.expect_request(
+        lambda r: r.method == "PATCH" and r.url.endswith(f"/labels/{label['id']}")
+    ) as nudged:
+        page.keyboard.press("ArrowRight")
+    assert nudged.value.post_data_json["t_s"] == pytest.approx(label["pressed_t_s"] + 0.05)
+    expect(hook(page, "trial-history-entry")).to_have_count(2)
+    latest = hook(page, "trial-history-entry").first
+    expect(latest).to_contain_text(email)
+    expect(latest).to_contain_text("+0.05 s")
+    history = client.get(f"/labels/{label['id']}/history").json()
+    assert [e["action"] for e in history] == ["created", "updated"]
+    assert history[-1]["actor_email"] == email
+
+    # re-label: the mode is stored and the evaluation is fetched again
+    new_mode = next(m.value for m in MODES if m.value not in (label["mode"], "walk"))
+    with page.expect_request(
+        lambda r: r.method == "GET" and f"/trials/{trial_id}/evaluation" in r.url
+    ):
+        hook(page, "trial-label-mode").select_option(new_mode)
+    expect(hook(page, "trial-history-entry")).to_have_count(3)
+    after = {x["id"]: x for x in client.get(f"/trials/{trial_id}/labels").json()}
+    assert after[label["id"]]["mode"] == new_mode
+    assert len(client.get(f"/labels/{label['id']}/history").json()) >= 2
+
+    # and back with the mode's key (W, S, A, D)
+    key = {"walk": "w", "sit": "s", "stair_ascent": "a", "stair_descent": "d"}[label["mode"]]
+    page.evaluate("document.activeElement && document.activeElement.blur()")
+    with page.expect_request(lambda r: r.method == "PATCH") as keyed:
+        page.keyboard.press(key)
+    assert keyed.value.post_data_json == {"mode": label["mode"]}
+    expect(hook(page, "trial-history-entry")).to_have_count(4)
+
+    # drag the label's line on the plot: plotly reports the shape's new x (as a drag does)
+    plot = hook(page, "trial-timeline")
+    index = plot.evaluate(
+        "(el, id) => el.layout.shapes.findIndex((s) => s.name === `label ${id}`)", label["id"]
+    )
+    assert index >= 0
+    origin = plot.evaluate("el => el.layout.meta.time_origin_s")
+    target = after[label["id"]]["corrected_t_s"] - origin - 0.2  # s from the first sample
+    with page.expect_request(
+        lambda r: r.method == "PATCH" and r.url.endswith(f"/labels/{label['id']}")
+    ) as dragged:
+        plot.evaluate(
+            "(el, [k, x]) => Plotly.relayout(el, {[`shapes[${k}].x0`]: x, [`shapes[${k}].x1`]: x})",
+            [index, target],
+        )
+    # corrected = raw − latency correction, so the raw time sent is the new x + correction
+    expected_raw = origin + target + label["latency_correction_s"]
+    assert dragged.value.post_data_json["t_s"] == pytest.approx(expected_raw, abs=1e-6)
+    expect(hook(page, "trial-history-entry")).to_have_count(5)
+
+    # add a label at the cursor, then delete it (two presses: the second confirms)
+    hook(page, "trial-add-time").fill("3.5")
+    hook(page, "trial-add-mode").select_option("sit")
+    with page.expect_response(lambda r: r.request.method == "POST" and "/labels" in r.url) as made:
+        hook(page, "trial-add").click()
+    created = made.value.json()
+    assert created["mode"] == "sit"
+    assert created["latency_correction_s"] == 0
+    expect(hook(page, "trial-selected")).to_contain_text(f"Label {created['id']}")
+    hook(page, "trial-label-delete").click()
+    with page.expect_request(lambda r: r.method == "DELETE"):
+        hook(page, "trial-label-delete").click()
+    expect(page.locator(f'tr[data-label-id="{created["id"]}"]')).to_have_count(0)
+
+    hook(page, "trial-label-select").nth(1).click()
+    expect(hook(page, "trial-history-entry")).to_have_count(5)
+    expect(hook(page, "trial-accuracy")).to_be_visible()
+    expect(plot).to_have_attribute("data-loading", "false")
+    page.evaluate("window.scrollTo(0, 0)")
+    screenshot(page, "trial-review", docs=True)
+
+
+def test_evaluating_with_another_threshold_set(page: Page, demo_server: DemoServer) -> None:
+    client = demo_server.client("clinician")
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-004")
+    sets = client.get(f"/subjects/{subject['id']}/threshold-sets").json()
+    if not sets:  # the demo BO job proposes one; without it, propose one here
+        made = client.post(
+            f"/subjects/{subject['id']}/threshold-sets", json={"thresholds": {"W-SA": 45.0}}
+        )
+        assert made.status_code == 201, made.text
+        sets = [made.json()]
+    chosen = sets[0]
+    trial_id = trial_of(client, "SIM-004", 0)
+    open_trial(page, demo_server, trial_id)
+    table = hook(page, "trial-accuracy")
+    expect(table.locator("tbody tr")).to_have_count(6)
+    expect(table).to_have_attribute("data-threshold-set", "table_i")
+
+    with (
+        page.expect_request(
+            lambda r: (
+                f"/trials/{trial_id}/evaluation" in r.url
+                and f"threshold_set_id={chosen['id']}" in r.url
+            )
+        ),
+        page.expect_request(
+            lambda r: is_timeline(r, trial_id) and f"threshold_set_id={chosen['id']}" in r.url
+        ),
+    ):
+        hook(page, "trial-threshold-set").select_option(str(chosen["id"]))
+    expect(table).to_have_attribute("data-threshold-set", str(chosen["id"]))
+    expect(table.locator("caption")).to_contain_text(f"threshold set v{chosen['version']}")
+    expect(table.locator("tbody tr")).to_have_count(6)
+    report = client.get(
+        f"/trials/{trial_id}/evaluation", params={"threshold_set_id": chosen["id"]}
+    ).json()
+    overall = report["overall"]
+    expect(hook(page, "trial-accuracy-overall")).to_contain_text(
+        f"{overall['correct']} / {overall['total']}"
+    )
+
+
+def long_trial_csv(minutes: float, sample_rate_hz: float = 500.0) -> bytes:
+    """Simulated protocol trials one after another: a long recording as a compact trial file."""
+    per_trial = 60.0
+    cohort = simulate_cohort(
+        1,
+        seed=7,
+        exo_model="ewalk",
+        profile="typical",
+        n_trials=int(minutes * 60 / per_trial) + 2,
+        sample_rate_hz=sample_rate_hz,
+    )
+    parts = [t.trial for t in cohort[0][1]]
+    n = int(minutes * 60 * sample_rate_hz)
+    angle = np.concatenate([p.thigh_angle_deg for p in parts])[:n]
+    grf = np.concatenate([p.grf for p in parts])[:n]
+    mode = np.concatenate([p.mode for p in parts])[:n]
+    assert len(angle) == n
+    names = {m.code: m.value for m in MODES}
+    out = io.StringIO()
+    out.write(f"# exo_model: ewalk\n# sample_rate_hz: {sample_rate_hz:g}\n")
+    out.write("time_s,thigh_angle_deg,grf,mode\n")
+    time_s = np.arange(n) / sample_rate_hz
+    rows = zip(time_s.tolist(), angle.tolist(), grf.tolist(), mode.tolist(), strict=True)
+    for t, a, g, m in rows:
+        out.write(f"{t:.3f},{a:.2f},{g:.0f},{names.get(m, '')}\n")
+    return out.getvalue().encode()
+
+
+def test_a_long_trial_is_drawn_from_a_bounded_figure(page: Page, demo_server: DemoServer) -> None:
+    client = demo_server.client("clinician")
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-003")
+    visit = client.post("/sessions", json={"subject_id": subject["id"]}).json()
+    body = long_trial_csv(10)  # 10 min at 500 Hz: 300 000 samples, just under the 8 MiB body limit
+    assert len(body) < 8 * 1024 * 1024
+    imported = client.post(
+        f"/sessions/{visit['id']}/trials/import",
+        files={"file": ("long.csv", body)},
+        timeout=120,
+    )
+    assert imported.status_code == 201, imported.text
+    trial_id = imported.json()["id"]
+    assert imported.json()["sample_count"] == 300_000
+
+    with page.expect_response(lambda r: is_timeline(r.request, trial_id), timeout=60_000) as first:
+        open_trial(page, demo_server, trial_id)
+    response = first.value
+    limit = int(query_of(response.request)["max_points"])
+    assert limit <= 4000
+    assert "t0" not in query_of(response.request)
+    figure = json.loads(response.body())
+    assert figure["layout"]["meta"]["n_samples"] == 300_000
+    for trace in figure["data"]:
+        if trace["name"] in SIGNALS:
+            assert 2 <= len(trace["x"]) <= limit
+    assert len(response.body()) < 2_000_000  # bounded whatever the length of the recording
+
+    plot = hook(page, "trial-timeline")
+    with page.expect_response(
+        lambda r: is_timeline(r.request, trial_id) and "t0=" in r.request.url, timeout=60_000
+    ) as zoomed:
+        plot.evaluate("el => Plotly.relayout(el, {'xaxis.range': [120, 130]})")
+    window = json.loads(zoomed.value.body())
+    assert window["layout"]["meta"]["step"] <= 2  # 5000 samples in 10 s: near full resolution
+    expect(plot).to_have_attribute("data-window", "120.00,130.00", timeout=30_000)
+
+
+def test_a_trial_without_samples_or_labels_says_what_to_do(
+    page: Page, demo_server: DemoServer
+) -> None:
+    allow_console_errors(page, "409")  # the timeline and the evaluation answer 409 here
+    client = demo_server.client("clinician")
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-002")
+    visit = client.post("/sessions", json={"subject_id": subject["id"]}).json()
+    trial = client.post(f"/sessions/{visit['id']}/trials").json()
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/trials/{trial['id']}")
+    expect(page.locator("main")).to_have_attribute("data-ready", "trial")
+    message = hook(page, "trial-timeline-message")
+    expect(message).to_contain_text("no samples yet")
+    expect(message.locator('a[href="#/live"]')).to_be_visible()
+    expect(hook(page, "trial-labels")).to_contain_text("No labels yet")
+    expect(hook(page, "trial-evaluation-error")).to_contain_text(
+        f"Trial {trial['id']} has no samples yet to evaluate."
+    )
+    expect(hook(page, "trial-status")).to_have_text("recording")

@@ -1,0 +1,244 @@
+"""Subject and job pages: trials and history, a BO job from the form, approval and rejection.
+
+The tests run in file order against one demo server: the BO job run from the form proposes
+version 2 of the outlier subject, which is approved; the demo's own proposal (version 1)
+is then looked at by an observer and rejected by the clinician.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+
+import pytest
+from playwright.sync_api import Page, expect
+
+from .conftest import DemoServer, allow_console_errors, login, screenshot
+
+TIMEOUT_MS = 30_000
+
+
+@dataclass(frozen=True)
+class Seeded:
+    """The demo's outlier subject and the threshold set its BO job proposed."""
+
+    subject_id: int
+    subject_code: str
+    set_id: int
+    job_id: int
+    trial_count: int
+
+
+@pytest.fixture(scope="module")
+def seeded(demo_server: DemoServer) -> Seeded:
+    """Wait for the demo's BO job to propose its set (it runs when the server starts)."""
+    deadline = time.monotonic() + 60
+    with demo_server.client("clinician") as client:
+        while True:
+            for subject in client.get("/subjects").json():
+                sets = client.get(f"/subjects/{subject['id']}/threshold-sets").json()
+                for row in sets:
+                    if row["status"] == "proposed" and row["tuning_job_id"] is not None:
+                        trials = client.get(f"/subjects/{subject['id']}/trials").json()
+                        return Seeded(
+                            subject["id"],
+                            subject["code"],
+                            row["id"],
+                            row["tuning_job_id"],
+                            len(trials),
+                        )
+            assert time.monotonic() < deadline, "the demo's BO job proposed no threshold set"
+            time.sleep(0.5)
+
+
+def test_subject_page_shows_trials_history_and_plots(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/subjects/{seeded.subject_id}")
+    expect(page.locator('main[data-ready="subject"]')).to_be_attached()
+    expect(page.locator('[data-hook="subject-code"]')).to_have_text(seeded.subject_code)
+    rows = page.locator('[data-hook="subject-trials"] tbody tr')
+    expect(rows).to_have_count(seeded.trial_count)
+    first = rows.first
+    expect(first.locator('[data-hook="subject-trial-link"]')).to_have_attribute(
+        "href", f"#/trials/{first.get_attribute('data-trial-id')}"
+    )
+    proposed = page.locator(f'[data-hook="subject-set-row"][data-set-id="{seeded.set_id}"]')
+    expect(proposed).to_have_attribute("data-status", "proposed")
+    expect(proposed.locator('[data-hook="subject-set-job"]')).to_have_attribute(
+        "href", f"#/jobs/{seeded.job_id}"
+    )
+    expect(page.locator('[data-hook="subject-approved-none"]')).to_be_visible()
+    expect(
+        page.locator(f'[data-hook="subject-jobs"] tr[data-job-id="{seeded.job_id}"]')
+    ).to_be_visible()
+    expect(page.locator('[data-hook="subject-live-link"]')).to_have_attribute(
+        "href", f"#/live?subject={seeded.subject_id}"
+    )
+    for name in ("subject-history-plot", "subject-icf-plot"):
+        expect(page.locator(f'[data-hook="{name}"]')).to_have_attribute(
+            "data-drawn", "true", timeout=TIMEOUT_MS
+        )
+    expect(page.locator('[data-hook="tune-form"]')).to_be_visible()
+    screenshot(page, "subject", docs=True)
+
+
+def _follow_progress(page: Page) -> tuple[set[int], set[str], int]:
+    """Poll the progress bar until the job has finished: (values seen, statuses seen, maximum)."""
+    values: set[int] = set()
+    statuses: set[str] = set()
+    bar = page.locator('[data-hook="job-progress"]')
+    job_page = page.locator('[data-hook="job-page"]')
+    read = "el => el.hasAttribute('value') ? el.value : null"
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while time.monotonic() < deadline:
+        value = bar.evaluate(read)
+        if value is not None:
+            values.add(int(value))
+        status = job_page.get_attribute("data-job-status") or ""
+        statuses.add(status)
+        if status in ("succeeded", "failed", "cancelled"):
+            break
+        page.wait_for_timeout(50)
+    value = bar.evaluate(read)
+    if value is not None:
+        values.add(int(value))
+    return values, statuses, int(bar.evaluate("el => el.max"))
+
+
+def test_bo_job_from_the_form_runs_and_its_set_is_approved_with_a_signature(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    allow_console_errors(page, "403")  # the wrong password, provoked below
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/subjects/{seeded.subject_id}")
+    expect(page.locator('[data-hook="tune-form"]')).to_be_visible()
+    page.locator('[data-hook="tune-method-bo"]').check()
+    page.locator('[data-hook="tune-pair"]').select_option("W-SA/SA-W")
+    page.locator('[data-hook="tune-iterations"]').fill("8")
+    page.locator('[data-hook="tune-seed"]').fill("3")
+    page.locator('[data-hook="tune-run"]').click()
+
+    expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
+    job_id = int(page.url.rsplit("/", 1)[1])
+    expect(page.locator('main[data-ready="job"]')).to_be_attached()
+    values, statuses, total = _follow_progress(page)
+    job_page = page.locator('[data-hook="job-page"]')
+    expect(job_page).to_have_attribute("data-job-status", "succeeded", timeout=TIMEOUT_MS)
+    assert total == 8
+    assert 8 in values, values
+    # Progress arrived as events: either several values were shown, or the page that opened
+    # on a running job turned to the result without being reloaded (the ``done`` event).
+    assert len(values) >= 2 or statuses & {"queued", "running"}, (values, statuses)
+    expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text("8 of 8")
+    for name in ("job-surrogate-plot", "job-accuracy-plot", "job-convergence-plot", "job-icf-plot"):
+        expect(page.locator(f'[data-hook="{name}"]')).to_have_attribute(
+            "data-drawn", "true", timeout=TIMEOUT_MS
+        )
+    expect(page.locator('[data-hook="job-accuracy-table"] tbody tr')).to_have_count(7)
+    changed = page.locator('[data-hook="job-diff"] tbody tr[data-changed="true"]')
+    expect(changed.first).to_contain_text("changed")
+    expect(page.locator('[data-hook="job-diff"] tr[data-transition="W-S"]')).to_contain_text(
+        "unchanged"
+    )
+    screenshot(page, "job-result", docs=True)
+
+    with demo_server.client("clinician") as client:
+        job = client.get(f"/tuning-jobs/{job_id}").json()
+        assert job["status"] == "succeeded"
+        assert job["params"]["iterations"] == 8
+        sets = client.get(f"/subjects/{seeded.subject_id}/threshold-sets").json()
+        (mine,) = [s for s in sets if s["tuning_job_id"] == job_id]
+        assert mine["status"] == "proposed"
+        me = client.get("/auth/me").json()
+
+    page.locator('[data-hook="job-approve"]').click()
+    dialog = page.locator('[data-hook="approve-dialog"]')
+    expect(dialog).to_be_visible()
+    expect(page.locator('[data-hook="approve-meaning"]')).to_have_value("approved for use")
+    page.locator('[data-hook="approve-password"]').fill("not my password")
+    screenshot(page, "approve-dialog", docs=True, full_page=False)
+    page.locator('[data-hook="approve-submit"]').click()
+    expect(page.locator('[data-hook="approve-error"]')).to_contain_text("password is not correct")
+    expect(dialog).to_be_visible()
+
+    meaning = "approved for use in the gait lab"
+    page.locator('[data-hook="approve-password"]').fill(demo_server.accounts["clinician"].password)
+    page.locator('[data-hook="approve-meaning"]').fill(meaning)
+    page.locator('[data-hook="approve-submit"]').click()
+    expect(dialog).to_have_count(0)
+    expect(page.locator('[data-hook="job-set-status"]')).to_have_text("approved")
+    decision = page.locator('[data-hook="job-decision"]')
+    expect(decision).to_contain_text(demo_server.accounts["clinician"].email)
+    expect(decision).to_contain_text(meaning)
+    expect(page.locator('[data-hook="job-approve"]')).to_have_count(0)
+
+    with demo_server.client("clinician") as client:
+        sets = client.get(f"/subjects/{seeded.subject_id}/threshold-sets").json()
+    (mine,) = [s for s in sets if s["tuning_job_id"] == job_id]
+    assert mine["status"] == "approved"
+    assert mine["decided_by"] == me["id"]
+    assert mine["meaning"] == meaning
+    with demo_server.client("admin") as admin:
+        entries = admin.get(
+            "/audit",
+            params={
+                "action": "threshold_set.approved",
+                "entity_type": "threshold_set",
+                "entity_id": str(mine["id"]),
+            },
+        ).json()
+        refused = admin.get(
+            "/audit",
+            params={"action": "threshold_set.approval_refused", "entity_id": str(mine["id"])},
+        ).json()
+    assert [e["actor"] for e in entries] == [demo_server.accounts["clinician"].email]
+    assert entries[0]["after"]["decision_meaning"] == meaning
+    assert len(refused) == 1
+
+
+def test_observer_sees_results_but_cannot_decide(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    login(page, demo_server, "observer")
+    page.goto(f"/#/jobs/{seeded.job_id}")
+    expect(page.locator('[data-hook="job-page"]')).to_have_attribute("data-job-status", "succeeded")
+    expect(page.locator('[data-hook="job-set"]')).to_have_attribute("data-status", "proposed")
+    expect(page.locator('[data-hook="job-diff"]')).to_be_visible()
+    expect(page.locator('[data-hook="job-accuracy-plot"]')).to_have_attribute(
+        "data-drawn", "true", timeout=TIMEOUT_MS
+    )
+    expect(page.locator('[data-hook="job-observer-note"]')).to_be_visible()
+    for name in ("job-approve", "job-reject", "job-cancel"):
+        expect(page.locator(f'[data-hook="{name}"]')).to_have_count(0)
+
+    page.goto(f"/#/subjects/{seeded.subject_id}")
+    expect(page.locator('main[data-ready="subject"]')).to_be_attached()
+    expect(page.locator('[data-hook="tune-observer-note"]')).to_be_visible()
+    expect(page.locator('[data-hook="tune-form"]')).to_have_count(0)
+
+
+def test_clinician_rejects_a_proposed_set_with_a_reason(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/jobs/{seeded.job_id}")
+    expect(page.locator('[data-hook="job-set"]')).to_have_attribute("data-status", "proposed")
+    page.locator('[data-hook="job-reject"]').click()
+    expect(page.locator('[data-hook="reject-dialog"]')).to_be_visible()
+    page.locator('[data-hook="reject-submit"]').click()
+    expect(page.locator('[data-hook="reject-error"]')).to_contain_text("reason")
+    reason = "superseded by the approved run with seed 3"
+    page.locator('[data-hook="reject-reason"]').fill(reason)
+    page.locator('[data-hook="reject-submit"]').click()
+    expect(page.locator('[data-hook="reject-dialog"]')).to_have_count(0)
+    expect(page.locator('[data-hook="job-set-status"]')).to_have_text("rejected")
+    expect(page.locator('[data-hook="job-decision"]')).to_contain_text(reason)
+
+    with demo_server.client("clinician") as client:
+        sets = client.get(f"/subjects/{seeded.subject_id}/threshold-sets").json()
+    (row,) = [s for s in sets if s["id"] == seeded.set_id]
+    assert row["status"] == "rejected"
+    assert row["meaning"] == reason
