@@ -206,6 +206,65 @@ async def test_approval_rules(api: Api) -> None:
     assert actions[-1] == "threshold_set.approved"
 
 
+async def test_sets_and_jobs_name_their_users_by_email(api: Api) -> None:
+    """An observer (who cannot list users) sees who proposed, decided and started, by email."""
+    with api.db() as s:
+        proposer = make_user(s, role="clinician", email="proposer@clinic.example")
+        decider = make_user(s, role="clinician", email="decider@clinic.example")
+        proposing, deciding = bearer(make_token(s, proposer)), bearer(make_token(s, decider))
+        observer = bearer(make_token(s, make_user(s, role="observer")))
+        subject_id = make_subject(s).id
+        job = TuningJob(
+            subject_id=subject_id, method="bo", pair="W-SD", status="queued", created_by=decider.id
+        )
+        system_job = TuningJob(subject_id=subject_id, method="sba", pair="W-S", status="queued")
+        s.add_all([job, system_job])
+        s.flush()
+        job_id, system_job_id = job.id, system_job.id
+    url = f"{API}/subjects/{subject_id}/threshold-sets"
+    first = await api.client.post(url, json={"thresholds": {"W-S": 20}}, headers=proposing)
+    assert first.status_code == 201, first.text
+    assert (first.json()["created_by_email"], first.json()["decided_by_email"]) == (
+        "proposer@clinic.example",
+        None,
+    )
+    rejected = await api.client.post(
+        f"{API}/threshold-sets/{first.json()['id']}/reject",
+        json={"reason": "too low"},
+        headers=deciding,
+    )
+    assert rejected.json()["decided_by_email"] == "decider@clinic.example"
+    second = await api.client.post(url, json={"thresholds": {"W-S": 21}}, headers=proposing)
+    approved = await _approve(api, second.json()["id"], deciding, etag='"2"')
+    assert approved.status_code == 200, approved.text
+    assert approved.json()["decided_by_email"] == "decider@clinic.example"
+
+    listed = (await api.client.get(url, headers=observer)).json()
+    assert [
+        (
+            r["version"],
+            r["created_by"],
+            r["created_by_email"],
+            r["decided_by"],
+            r["decided_by_email"],
+        )
+        for r in listed
+    ] == [
+        (2, proposer.id, "proposer@clinic.example", decider.id, "decider@clinic.example"),
+        (1, proposer.id, "proposer@clinic.example", decider.id, "decider@clinic.example"),
+    ]
+
+    shown = await api.client.get(f"{API}/tuning-jobs/{job_id}", headers=observer)
+    assert shown.json()["created_by_email"] == "decider@clinic.example"
+    jobs = await api.client.get(f"{API}/subjects/{subject_id}/tuning-jobs", headers=observer)
+    assert {j["id"]: j["created_by_email"] for j in jobs.json()} == {
+        job_id: "decider@clinic.example",
+        system_job_id: None,
+    }
+    cancelled = await api.client.post(f"{API}/tuning-jobs/{job_id}/cancel", headers=deciding)
+    assert cancelled.json()["created_by_email"] == "decider@clinic.example"
+
+
 async def test_job_input_checks_cancel_and_failure(api: Api) -> None:
     clinician, subject_id, trials = await _subject_with_trials(api, n=1)
     url = f"{API}/subjects/{subject_id}/tuning-jobs"

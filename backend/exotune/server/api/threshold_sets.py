@@ -27,7 +27,9 @@ def list_threshold_sets(
     """List the subject's threshold sets, newest first; the ETag is the current version."""
     rows = threshold_sets.list_sets(session, subject_id=subject_id)
     response.headers["ETag"] = _etag(rows[0].version if rows else 0)
-    return [ThresholdSetOut.model_validate(row) for row in rows]
+    return [
+        ThresholdSetOut.model_validate(view) for view in threshold_sets.set_views(session, rows)
+    ]
 
 
 @router.post(
@@ -47,7 +49,7 @@ def propose_threshold_set(
         session, subject_id=subject_id, document=body.model_dump(exclude_none=True), user=user
     )
     response.headers["ETag"] = _etag(row.version)
-    return ThresholdSetOut.model_validate(row)
+    return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))
 
 
 @router.post(
@@ -83,7 +85,7 @@ def approve_threshold_set(
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
-    return ThresholdSetOut.model_validate(row)
+    return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))
 
 
 @router.post(
@@ -95,4 +97,4 @@ def reject_threshold_set(
 ) -> ThresholdSetOut:
     """Reject a proposed set, with the reason."""
     row = threshold_sets.reject(session, set_id=set_id, user=user, reason=body.reason)
-    return ThresholdSetOut.model_validate(row)
+    return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))

@@ -38,6 +38,7 @@ class TuningJobOut(OutputModel):
     stale: bool
     cancel_requested: bool
     created_by: int | None
+    created_by_email: str | None = Field(description="Email of the user who started the job.")
     created_at: datetime
     started_at: datetime | None
     heartbeat_at: datetime | None

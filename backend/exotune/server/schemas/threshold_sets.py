@@ -47,7 +47,13 @@ class ThresholdSetOut(OutputModel):
     thresholds: dict[str, Any] = Field(validation_alias="document")
     metrics: dict[str, Any]
     created_by: int | None
+    created_by_email: str | None = Field(
+        description="Email of the user who proposed it (null when a tuning job proposed it)."
+    )
     created_at: datetime
     decided_by: int | None
+    decided_by_email: str | None = Field(
+        description="Email of the user who approved or rejected it (null until decided)."
+    )
     decided_at: datetime | None
     meaning: str | None = Field(validation_alias="decision_meaning")

@@ -24,7 +24,7 @@ from .common import get_or_404
 from .evaluation import subject_trials
 from .sessions import trials_of_subject
 from .subjects import get_subject
-from .threshold_sets import base_thresholds
+from .threshold_sets import base_thresholds, emails_of
 
 FINISHED = ("succeeded", "failed", "cancelled")
 RESTART_REASON = (
@@ -187,11 +187,14 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
                 "source": obs.source,
             }
         )
-    return _view(job, trace=trace, stale=is_stale(session, job=job))
+    emails = emails_of(session, [job.created_by])
+    return _view(job, trace=trace, stale=is_stale(session, job=job), emails=emails)
 
 
-def _view(job: TuningJob, *, trace: list[dict[str, Any]], stale: bool) -> dict[str, Any]:
-    """The fields of ``TuningJobOut``."""
+def _view(
+    job: TuningJob, *, trace: list[dict[str, Any]], stale: bool, emails: dict[int, str]
+) -> dict[str, Any]:
+    """The fields of ``TuningJobOut``; ``emails`` maps user ids to their emails."""
     return {
         "id": job.id,
         "subject_id": job.subject_id,
@@ -207,6 +210,7 @@ def _view(job: TuningJob, *, trace: list[dict[str, Any]], stale: bool) -> dict[s
         "stale": stale,
         "cancel_requested": job.cancel_requested,
         "created_by": job.created_by,
+        "created_by_email": emails.get(job.created_by) if job.created_by is not None else None,
         "created_at": job.created_at,
         "started_at": job.started_at,
         "heartbeat_at": job.heartbeat_at,
@@ -235,6 +239,7 @@ def list_jobs(
         now = dict(
             session.execute(select(Trial.id, Trial.label_revision).where(Trial.id.in_(ids))).all()
         )
+    emails = emails_of(session, [job.created_by for job in found])  # one query for all
     return [
         _view(
             job,
@@ -243,6 +248,7 @@ def list_jobs(
                 now.get(int(key)) != revision
                 for key, revision in (job.label_revisions or {}).items()
             ),
+            emails=emails,
         )
         for job in found
     ]

@@ -8,6 +8,7 @@ no service changes an approved set's document.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from sqlalchemy import func, select
@@ -91,6 +92,49 @@ def list_sets(session: Session, *, subject_id: int) -> list[ThresholdSetRow]:
             .order_by(ThresholdSetRow.version.desc())
         )
     )
+
+
+def emails_of(session: Session, user_ids: Iterable[int | None]) -> dict[int, str]:
+    """User id → email for these ids, in one query (ids of deleted users are absent)."""
+    ids = {i for i in user_ids if i is not None}
+    if not ids:
+        return {}
+    return {
+        int(uid): str(email)
+        for uid, email in session.execute(select(User.id, User.email).where(User.id.in_(ids)))
+    }
+
+
+def _fields(row: ThresholdSetRow, emails: dict[int, str]) -> dict[str, Any]:
+    """The fields of ``ThresholdSetOut`` (its validation aliases: document, decision_meaning)."""
+    return {
+        "id": row.id,
+        "subject_id": row.subject_id,
+        "version": row.version,
+        "status": row.status,
+        "source_method": row.source_method,
+        "tuning_job_id": row.tuning_job_id,
+        "document": row.document,
+        "metrics": row.metrics,
+        "created_by": row.created_by,
+        "created_by_email": emails.get(row.created_by) if row.created_by is not None else None,
+        "created_at": row.created_at,
+        "decided_by": row.decided_by,
+        "decided_by_email": emails.get(row.decided_by) if row.decided_by is not None else None,
+        "decided_at": row.decided_at,
+        "decision_meaning": row.decision_meaning,
+    }
+
+
+def set_views(session: Session, rows: Sequence[ThresholdSetRow]) -> list[dict[str, Any]]:
+    """Threshold sets as the API shows them, with who proposed and decided them (one query)."""
+    emails = emails_of(session, [i for row in rows for i in (row.created_by, row.decided_by)])
+    return [_fields(row, emails) for row in rows]
+
+
+def set_view(session: Session, row: ThresholdSetRow) -> dict[str, Any]:
+    """One threshold set as the API shows it."""
+    return set_views(session, [row])[0]
 
 
 def _in_omega(thresholds: ThresholdSet) -> ThresholdSet:

@@ -235,7 +235,9 @@ def grid_figure(
     _pair_axes(fig, pair, 1)
     if not points:
         add_note(fig, "no grid points evaluated yet")
-    return figure_json(laid_out(fig, title, meta, height=560))
+    # The legend goes below, as in the surrogate figure: on the right it covers the colour bar.
+    legend = {"orientation": "h", "y": -0.2}
+    return figure_json(laid_out(fig, title, meta, height=560, legend=legend))
 
 
 def surrogate_figure(
