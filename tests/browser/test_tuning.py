@@ -242,3 +242,25 @@ def test_clinician_rejects_a_proposed_set_with_a_reason(
     (row,) = [s for s in sets if s["id"] == seeded.set_id]
     assert row["status"] == "rejected"
     assert row["meaning"] == reason
+
+
+def test_observer_sees_who_started_and_decided_by_email(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    """An observer cannot list users: the emails come with the sets and jobs themselves."""
+    clinician = demo_server.accounts["clinician"].email
+    with demo_server.client("clinician") as client:
+        sets = client.get(f"/subjects/{seeded.subject_id}/threshold-sets").json()
+    (approved,) = [s for s in sets if s["status"] == "approved"]
+    login(page, demo_server, "observer")
+    page.goto(f"/#/subjects/{seeded.subject_id}")
+    expect(page.locator('main[data-ready="subject"]')).to_be_attached()
+    for set_id in (approved["id"], seeded.set_id):  # approved and rejected by the clinician
+        row = page.locator(f'[data-hook="subject-set-row"][data-set-id="{set_id}"]')
+        expect(row).to_contain_text(clinician)
+    expect(page.locator('[data-hook="subject-sets"]')).not_to_contain_text("user #")
+
+    page.goto(f"/#/jobs/{approved['tuning_job_id']}")
+    expect(page.locator('main[data-ready="job"]')).to_be_attached()
+    expect(page.locator('[data-hook="job-created-by"]')).to_have_text(clinician)
+    expect(page.locator('[data-hook="job-decision"]')).to_contain_text(f"Approved by {clinician}")

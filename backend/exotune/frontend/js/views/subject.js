@@ -51,8 +51,8 @@ export function percent(value) {
 }
 
 /**
- * Who a user id is. The API gives ids only; an admin can list users, anyone knows themself.
- * Returns a function id → text.
+ * Who a user id is, where the API gave no email with it: an admin can list users, anyone knows
+ * themself. Returns a function id → text.
  */
 export async function people(ctx) {
   const names = new Map();
@@ -207,11 +207,12 @@ function historySection(sets, who, ctx, plots) {
         : s.source_method) },
       { label: "Proposed by", value: (s) => (s.tuning_job_id
         ? h("a", { href: `#/jobs/${s.tuning_job_id}`, hook: "subject-set-job" }, `job ${s.tuning_job_id}`)
-        : who(s.created_by)) },
+        : s.created_by_email || who(s.created_by)) },
       { label: "Created", value: (s) => when(s.created_at) },
       { label: "Accuracy before → after", value: (s) => (s.metrics && "after_overall_accuracy" in s.metrics
         ? `${metric(s, "before_overall_accuracy")} → ${metric(s, "after_overall_accuracy")}` : "—") },
-      { label: "Decided by", value: (s) => (s.decided_at ? who(s.decided_by) : "—") },
+      { label: "Decided by", value: (s) => (s.decided_at ? s.decided_by_email || who(s.decided_by)
+        : "—") },
       { label: "Decided", value: (s) => when(s.decided_at) },
       { label: "Meaning / reason", value: (s) => s.meaning || "—" },
     ], sets.value.data, { hookName: "subject-sets",

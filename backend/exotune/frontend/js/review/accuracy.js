@@ -1,0 +1,82 @@
+// The trial review's evaluation: accuracy and mean delay per transition with the chosen
+// threshold set (or the Table I defaults), and the labelled transitions the FSM detected or missed.
+
+import * as api from "../api.js";
+import { TRANSITIONS, badge, h, replace, table } from "../dom.js";
+import { isAbort, sec, signed } from "./common.js";
+
+/** The evaluation panel of the review page. `page` is {ctx, trialId, state, controllerFor, timeline}. */
+export function createAccuracy(page) {
+  const { ctx, trialId, state } = page;
+  const accuracyEl = h("div", { hook: "trial-evaluation" });
+  const detectionsEl = h("div", { hook: "trial-detections" });
+
+  async function load() {
+    if (ctx.signal.aborted) return;
+    const seq = ++state.seq.evaluation;
+    const query = state.setId !== null ? { threshold_set_id: state.setId } : {};
+    accuracyEl.setAttribute("aria-busy", "true");
+    try {
+      const report = await api.get(`/trials/${trialId}/evaluation`, query,
+        { signal: page.controllerFor("evaluation") });
+      if (seq !== state.seq.evaluation) return;
+      replace(accuracyEl, accuracyTable(report));
+      replace(detectionsEl, detectionsTable(report));
+    } catch (err) {
+      if (isAbort(err) || seq !== state.seq.evaluation) return;
+      const next = err.status === 409 && /no labels/i.test(err.message)
+        ? " Add labels below, or label the trial on the live page while it is recorded." : "";
+      replace(accuracyEl, h("p", { class: "review-error", hook: "trial-evaluation-error", role: "status" },
+        `No evaluation: ${err.message}${next}`));
+      replace(detectionsEl);
+    } finally {
+      if (seq === state.seq.evaluation) accuracyEl.removeAttribute("aria-busy");
+    }
+  }
+
+  function accuracyTable(report) {
+    const detections = (report.trials && report.trials[0] ? report.trials[0].detections : []);
+    const rows = TRANSITIONS.map((t) => {
+      const counts = report.transitions[t] || { correct: 0, total: 0, accuracy: null };
+      const delays = detections.filter((d) => d.transition === t && d.detected && d.delay_s !== null)
+        .map((d) => d.delay_s);
+      return { t, ...counts, delay: delays.length ? delays.reduce((a, b) => a + b, 0) / delays.length : null };
+    });
+    const pctText = (a) => (a === null || a === undefined ? "—" : `${a.toFixed(1)} %`);
+    const grade = (r) => (r.total === 0 ? badge("none labelled", "neutral")
+      : badge(pctText(r.accuracy), r.accuracy >= 99.95 ? "ok" : r.accuracy >= 50 ? "warn" : "bad"));
+    const out = table([
+      { label: "Transition", value: (r) => h("strong", {}, r.t) },
+      { label: "Detected / total", value: (r) => `${r.correct} / ${r.total}`, num: true },
+      { label: "Accuracy", value: grade, num: true },
+      { label: "Mean delay", value: (r) => (r.delay === null ? "—" : signed(r.delay)), num: true },
+    ], rows, { hookName: "trial-accuracy", rowHook: (r) => ({ transition: r.t }),
+      caption: `FSM replay with ${report.threshold_set.source === "table_i" ? "the Table I defaults"
+        : `threshold set v${report.threshold_set.version}`}; detection window ${sec(report.trials[0].window_s)}.` });
+    out.dataset.thresholdSet = report.threshold_set.id === null ? "table_i" : String(report.threshold_set.id);
+    const o = report.overall;
+    out.append(h("tfoot", {}, h("tr", { hook: "trial-accuracy-overall" }, h("th", { scope: "row" }, "All"),
+      h("td", { class: "num" }, `${o.correct} / ${o.total}`), h("td", { class: "num" }, pctText(o.accuracy)),
+      h("td", {}))));
+    return out;
+  }
+
+  function detectionsTable(report) {
+    const trialReport = report.trials && report.trials[0];
+    const detections = trialReport ? trialReport.detections : [];
+    if (!detections.length) return h("p", { class: "muted small" }, "No labelled transitions.");
+    const origin = state.origin !== null ? state.origin : 0;
+    return [h("h3", {}, "Labelled transitions"), table([
+      { label: "Transition", value: (d) => d.transition },
+      { label: "Labelled at", value: (d) => sec(d.gt_time_s - origin), num: true },
+      { label: "FSM", value: (d) => (d.detected ? badge("detected", "ok") : badge("missed", "bad")) },
+      { label: "Delay", value: (d) => (d.delay_s === null ? "—" : signed(d.delay_s)), num: true },
+      { label: "", value: (d) => h("button", { type: "button", class: "small-button",
+        "aria-label": `Show the ${d.transition} labelled at ${sec(d.gt_time_s - origin)}`,
+        onclick: () => page.timeline.showWindow([d.gt_time_s - origin - 4, d.gt_time_s - origin + 4]) },
+      "Show") },
+    ], detections, { hookName: "trial-detection-table", rowHook: (d) => ({ transition: d.transition }) })];
+  }
+
+  return { accuracyEl, detectionsEl, load };
+}

@@ -1,0 +1,189 @@
+// The decision on a job's proposed threshold set: old → new per transition, and the approve
+// (electronic signature: password and its meaning, with If-Match) and reject (with a reason)
+// dialogs. Used by views/job.js.
+
+import * as api from "../api.js";
+import { TRANSITIONS, banner, busy, field, h, table, when } from "../dom.js";
+import { num, setBadge, unitOf } from "../views/subject.js";
+
+const CHANGED = 1e-9;
+
+function delta(oldValue, newValue, unit) {
+  if (oldValue === null || oldValue === undefined) return { changed: null, text: "—" };
+  const d = Number(newValue) - Number(oldValue);
+  if (Math.abs(d) <= CHANGED) return { changed: false, text: "unchanged" };
+  const arrow = d > 0 ? "↑" : "↓";
+  const sign = d > 0 ? "+" : "−";
+  return { changed: true, text: `changed ${arrow} ${sign}${Math.abs(d).toFixed(2)} ${unit}` };
+}
+
+/** Old → new per transition; a changed row says so in words and with an arrow, not only colour. */
+function diffTable(oldValues, newValues, oldCaption, newCaption) {
+  const rows = TRANSITIONS.map((t) => ({ transition: t, old: oldValues ? oldValues[t] : null,
+    new: newValues[t], ...delta(oldValues ? oldValues[t] : null, newValues[t], unitOf(t)) }));
+  const el = table([
+    { label: "Transition", value: (r) => h("strong", {}, r.transition) },
+    { label: oldCaption, value: (r) => num(r.old), num: true },
+    { label: "", value: () => h("span", { "aria-hidden": "true", class: "muted" }, "→") },
+    { label: newCaption, value: (r) => num(r.new), num: true },
+    { label: "Unit", value: (r) => unitOf(r.transition) },
+    { label: "Change", value: (r) => (r.changed ? h("strong", { class: "change" }, r.text)
+      : h("span", { class: "muted" }, r.text)) },
+  ], rows, { hookName: "job-diff", rowHook: (r) => ({ transition: r.transition,
+    changed: r.changed === null ? "unknown" : String(r.changed) }) });
+  el.classList.add("diff");
+  el.querySelectorAll('tbody tr[data-changed="true"]').forEach((tr) => tr.classList.add("changed"));
+  return { el, rows };
+}
+
+/**
+ * The "Proposed threshold set" panel of a job. `page` is {ctx, main, opts, who, reload};
+ * `baseline` is {id, values, caption} of the thresholds the set replaces, or null.
+ */
+export function decisionPanel(page, { job, subject, etag, proposed, baseline }) {
+  const { ctx } = page;
+  const title = h("h2", { id: "job-set-title" }, "Proposed threshold set");
+  const section = h("section", { class: "panel decision", hook: "job-set",
+    "aria-labelledby": "job-set-title" }, title);
+  if (!proposed) {
+    section.append(h("p", { class: "muted", hook: "job-set-none" }, job.status === "succeeded"
+      ? "This job's threshold set was not found among the subject's versions."
+      : "Only a job that succeeded proposes a threshold set."));
+    return section;
+  }
+  section.dataset.setId = String(proposed.id);
+  section.dataset.status = proposed.status;
+  const newValues = proposed.thresholds.thresholds;
+  const diff = diffTable(baseline && baseline.values, newValues,
+    baseline ? baseline.caption : "Before", `Proposed v${proposed.version}`);
+  const changedRows = diff.rows.filter((r) => r.changed);
+  section.append(h("p", {}, `Version ${proposed.version} of ${subject.code} `,
+    h("span", { hook: "job-set-status" }, setBadge(proposed.status)),
+    ` · ${changedRows.length} of 6 thresholds changed`));
+  if (!baseline) {
+    section.append(h("p", { class: "muted small" }, "Before this set the device ran the Table I "
+      + "defaults; their values are not shown here."));
+  }
+  section.append(diff.el);
+
+  if (proposed.status !== "proposed") {
+    const verb = proposed.status === "rejected" ? "Rejected" : "Approved";
+    const decider = proposed.decided_by_email || page.who(proposed.decided_by);
+    section.append(h("p", { class: `decision-note ${proposed.status}`, hook: "job-decision" },
+      h("strong", {}, `${verb} by ${decider}`), ` on ${when(proposed.decided_at)}`,
+      proposed.meaning ? [proposed.status === "rejected" ? " — reason: " : " — meaning: ",
+        h("q", {}, proposed.meaning)] : "",
+      proposed.status === "superseded" ? " (a newer version has been approved since)" : ""));
+    return section;
+  }
+  if (!ctx.hasRole("clinician")) {
+    section.append(h("p", { class: "muted", hook: "job-observer-note" }, "Approving or rejecting "
+      + `a threshold set is for clinicians; you are logged in as ${ctx.user.role}.`));
+    return section;
+  }
+  const approve = h("button", { type: "button", class: "primary", hook: "job-approve" },
+    "Approve…");
+  const reject = h("button", { type: "button", hook: "job-reject" }, "Reject…");
+  approve.addEventListener("click", () => approveDialog(page, proposed, subject, etag, changedRows, approve));
+  reject.addEventListener("click", () => rejectDialog(page, proposed, subject, reject));
+  section.append(h("div", { class: "row decision-actions" }, approve, reject,
+    h("span", { class: "muted small" }, "Approval is signed with your password; the device uses "
+      + "the approved set from its next step on.")));
+  return section;
+}
+
+function openDialog(page, dialog, opener, first) {
+  page.main.append(dialog);
+  dialog.addEventListener("close", () => { dialog.remove(); opener.focus(); });
+  dialog.showModal();
+  first.focus();
+}
+
+function approveDialog(page, set, subject, etag, changedRows, opener) {
+  const { ctx } = page;
+  const password = h("input", { type: "password", required: true, autocomplete: "current-password",
+    hook: "approve-password", name: "password" });
+  const meaning = h("input", { type: "text", required: true, maxlength: 255, value: "approved for use",
+    hook: "approve-meaning", name: "meaning" });
+  const error = h("p", { class: "field-error", role: "alert", hook: "approve-error" });
+  const submit = h("button", { type: "submit", class: "primary", hook: "approve-submit" },
+    "Sign and approve");
+  const cancel = h("button", { type: "button", hook: "approve-cancel" }, "Cancel");
+  const form = h("form", { novalidate: true },
+    h("h2", { id: "approve-title" }, `Approve v${set.version} for ${subject.code}`),
+    h("p", {}, "Re-enter your password to sign. The signature, its meaning and the time are "
+      + "recorded in the audit log; the previously approved set is superseded."),
+    changedRows.length ? h("ul", { class: "change-list", hook: "approve-changes" },
+      changedRows.map((r) => h("li", {}, h("strong", {}, r.transition), ` ${num(r.old)} → ${num(r.new)} `
+        + `${unitOf(r.transition)} (${r.text})`))) : null,
+    // Who signs (for password managers and screen readers; not editable).
+    h("input", { type: "text", name: "username", autocomplete: "username", value: ctx.user.email,
+      hidden: true, readonly: true }),
+    field("Password", password),
+    field("Meaning of the signature", meaning, "For example “approved for use”."),
+    error,
+    h("div", { class: "actions" }, cancel, submit));
+  const dialog = h("dialog", { hook: "approve-dialog", "aria-labelledby": "approve-title",
+    class: "approve-dialog" }, form);
+  cancel.addEventListener("click", () => dialog.close());
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    error.textContent = "";
+    if (!password.value) { error.textContent = "Enter your password to sign."; password.focus(); return; }
+    if (!meaning.value.trim()) { error.textContent = "Say what the signature means."; meaning.focus(); return; }
+    try {
+      await busy(submit, "Approving…", () => api.request("POST", `/threshold-sets/${set.id}/approve`, {
+        body: { password: password.value, meaning: meaning.value.trim() },
+        headers: { "If-Match": etag || '"0"' }, signal: ctx.signal }));
+    } catch (err) {
+      if (err.name === "AbortError") return;
+      error.textContent = err.message;
+      if (err.status === 412 || err.status === 409) {
+        // The versions changed meanwhile: decide again on what is current now.
+        const reload = h("button", { type: "button", hook: "approve-reload" }, "Reload the versions");
+        reload.addEventListener("click", () => { dialog.close(); page.reload(); });
+        error.append(" ", reload);
+      }
+      password.value = "";
+      password.focus();
+      return;
+    }
+    dialog.close();
+    banner(`Threshold set v${set.version} of ${subject.code} is approved.`, "ok");
+    await page.reload();
+  });
+  openDialog(page, dialog, opener, password);
+}
+
+function rejectDialog(page, set, subject, opener) {
+  const reason = h("textarea", { required: true, maxlength: 255, rows: 3, hook: "reject-reason",
+    name: "reason" });
+  const error = h("p", { class: "field-error", role: "alert", hook: "reject-error" });
+  const submit = h("button", { type: "submit", class: "danger", hook: "reject-submit" }, "Reject");
+  const cancel = h("button", { type: "button", hook: "reject-cancel" }, "Cancel");
+  const form = h("form", { novalidate: true },
+    h("h2", { id: "reject-title" }, `Reject v${set.version} for ${subject.code}`),
+    h("p", {}, "The set stays in the history as rejected, with your reason; the device keeps its "
+      + "current thresholds."),
+    field("Reason", reason, "For example “accuracy worse on stair descent”."),
+    error,
+    h("div", { class: "actions" }, cancel, submit));
+  const dialog = h("dialog", { hook: "reject-dialog", "aria-labelledby": "reject-title" }, form);
+  cancel.addEventListener("click", () => dialog.close());
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    error.textContent = "";
+    if (!reason.value.trim()) { error.textContent = "Give the reason for rejecting."; reason.focus(); return; }
+    try {
+      await busy(submit, "Rejecting…", () => api.post(`/threshold-sets/${set.id}/reject`,
+        { reason: reason.value.trim() }, page.opts));
+    } catch (err) {
+      if (err.name !== "AbortError") error.textContent = err.message;
+      return;
+    }
+    dialog.close();
+    banner(`Threshold set v${set.version} of ${subject.code} is rejected.`, "ok");
+    await page.reload();
+  });
+  openDialog(page, dialog, opener, reason);
+}

@@ -1,0 +1,120 @@
+// What a finished tuning job found: the summary, the BO surrogate vs the grid (or the GSA grid),
+// accuracy before/after per transition (table and plot), and the ICF with old vs new thresholds.
+// Used by views/job.js.
+
+import { TRANSITIONS, h, replace, table } from "../dom.js";
+import { percent, plotInto } from "../views/subject.js";
+
+/** A definition list of [term, value] pairs (falsy pairs are left out). */
+export function facts(pairs) {
+  return h("dl", { class: "facts" }, pairs.filter(Boolean).map(([k, v]) =>
+    h("div", {}, h("dt", {}, k), h("dd", {}, v))));
+}
+
+function accuracyTable(result) {
+  const before = (result.before && result.before.transitions) || {};
+  const after = (result.after && result.after.transitions) || {};
+  const cell = (c) => (c && c.total ? `${percent(c.accuracy)} (${c.correct}/${c.total})`
+    : h("span", { class: "muted" }, "no transitions"));
+  const change = (b, a) => {
+    if (!(b && b.total && a && a.total)) return h("span", { class: "muted" }, "—");
+    const d = a.accuracy - b.accuracy;
+    if (Math.abs(d) < 0.05) return h("span", { class: "muted" }, "same");
+    return h("strong", { class: d > 0 ? "better" : "worse" },
+      `${d > 0 ? "better ↑ +" : "worse ↓ −"}${Math.abs(d).toFixed(1)} points`);
+  };
+  const rows = [...TRANSITIONS.map((t) => ({ name: t, b: before[t], a: after[t] })),
+    { name: "Overall", b: result.before && result.before.overall, a: result.after && result.after.overall }];
+  return table([
+    { label: "Transition", value: (r) => h("strong", {}, r.name) },
+    { label: "Before (current)", value: (r) => cell(r.b), num: true },
+    { label: "After (tuned)", value: (r) => cell(r.a), num: true },
+    { label: "Change", value: (r) => change(r.b, r.a) },
+  ], rows, { hookName: "job-accuracy-table", rowHook: (r) => ({ transition: r.name }),
+    caption: "Detected transitions on the evaluation trials, before and after tuning" });
+}
+
+/** The "Result" panel: evaluations, search time, J, overall accuracy, notes, staleness. */
+export function summaryPanel(job, trialName) {
+  const r = job.result;
+  // The core names a server trial "trial <id>": show the subject's own trial names.
+  const evalNames = ((r.before && r.before.trials) || []).map((t) => {
+    const found = /^trial (\d+)$/.exec(t.name || "");
+    return found ? trialName(Number(found[1])) : t.name;
+  }).filter(Boolean);
+  return h("section", { class: "panel", hook: "job-summary", "aria-labelledby": "job-summary-title" },
+    h("h2", { id: "job-summary-title" }, "Result"),
+    facts([
+      ["Objective evaluations", String(r.evaluations)],
+      ["Search time", `${Number(r.seconds).toFixed(1)} s`],
+      ["J of the proposed thresholds", r.best_j === null ? "—" : Number(r.best_j).toPrecision(4)],
+      ["Overall accuracy", `${percent(r.before && r.before.overall && r.before.overall.accuracy)} → `
+        + `${percent(r.after && r.after.overall && r.after.overall.accuracy)}`],
+      ["Evaluation trials", evalNames.length ? evalNames.join(", ") : "none"],
+    ]),
+    r.notes && r.notes.length ? h("ul", { class: "notes" }, r.notes.map((n) => h("li", {}, n))) : null,
+    job.stale ? h("p", { class: "banner info", hook: "job-stale" }, "Labels of the trials this job "
+      + "used have changed since it ran: its result may not match the current labels.") : null,
+  );
+}
+
+/**
+ * The plot panels of a succeeded job. `page` is {ctx, plots} (every plot element is pushed to
+ * `plots`, to be purged); `baseline` is {id, values, caption} of the replaced thresholds, or null.
+ */
+export function resultPanels(page, { job, subject, proposed, baseline }) {
+  const { ctx, plots } = page;
+  const out = [];
+  const surface = h("div", { class: "plot plot-wide", hook: "job-surrogate-plot", role: "img",
+    "aria-label": "BO surrogate mean and acquisition beside the grid search's J" });
+  plots.push(surface);
+  if (job.method === "sba") {
+    surface.classList.add("plot-message");
+    replace(surface, h("p", { class: "muted" }, "SBA evaluates no objective, so there is no surface: "
+      + "BO and GSA jobs show the BO surrogate beside the grid search's J here."));
+  } else {
+    plotInto(surface, `/plots/tuning-jobs/${job.id}/surrogate`, {}, ctx.signal,
+      { top: 80, loading: "Computing the surrogate and the grid (a few seconds)…" });
+  }
+  out.push(h("section", { class: "panel", "aria-labelledby": "job-surface-title" },
+    h("h2", { id: "job-surface-title" }, { sba: "Objective surface", gsa: "Objective J over the grid" }[
+      job.method] || "BO surrogate and acquisition vs the grid search"),
+    job.method === "sba" ? null : h("p", { class: "muted small" }, "J is the tuning error on the "
+      + "training trials (lower is better). The grid shows J everywhere; BO models it from its "
+      + "samples (numbered in order)."),
+    surface));
+
+  const acc = h("div", { class: "plot", hook: "job-accuracy-plot", role: "img",
+    "aria-label": "Accuracy per transition before and after tuning" });
+  plots.push(acc);
+  plotInto(acc, `/plots/tuning-jobs/${job.id}/accuracy`, {}, ctx.signal);
+  out.push(h("section", { class: "panel", "aria-labelledby": "job-acc-title" },
+    h("h2", { id: "job-acc-title" }, "Accuracy before and after, per transition"),
+    h("div", { class: "grid-2" }, accuracyTable(job.result), acc)));
+
+  const icf = h("div", { class: "plot", hook: "job-icf-plot", role: "img",
+    "aria-label": "ICF distributions with the old and the new thresholds" });
+  plots.push(icf);
+  const query = {};
+  let icfNote = "Lines: the current thresholds and the proposed (“new”) ones.";
+  if (proposed) {
+    const decided = proposed.status === "approved" || proposed.status === "superseded";
+    if (baseline && baseline.id) {
+      query.threshold_set_id = baseline.id;
+      query.compare_threshold_set_id = proposed.id;
+      icfNote = `Lines: ${baseline.caption} and this job's set v${proposed.version} (“new”).`;
+    } else if (!decided) {
+      // Nothing approved: the server's default set is Table I, the thresholds in use.
+      query.compare_threshold_set_id = proposed.id;
+      icfNote = `Lines: the Table I defaults in use and this job's set v${proposed.version} (“new”).`;
+    } else {
+      query.threshold_set_id = proposed.id;
+      icfNote = `Lines: this job's set v${proposed.version}, approved over the Table I defaults.`;
+    }
+  }
+  plotInto(icf, `/plots/subjects/${subject.id}/icf`, query, ctx.signal, { top: 80 });
+  out.push(h("section", { class: "panel", "aria-labelledby": "job-icf-title" },
+    h("h2", { id: "job-icf-title" }, "Features at the transitions (ICF): old vs new thresholds"),
+    h("p", { class: "muted small" }, icfNote), icf));
+  return out;
+}
