@@ -40,6 +40,7 @@ def test_navigation_follows_the_role_and_logout_ends_the_session(
 
 
 def test_pages_carry_a_content_security_policy(page: Page) -> None:
+    allow_console_errors(page, "401")  # logged out: the shell's /auth/me is refused
     response = page.goto("/")
     assert response is not None
     policy = response.headers["content-security-policy"]

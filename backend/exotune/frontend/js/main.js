@@ -4,6 +4,7 @@
 
 import * as api from "./api.js";
 import { clearBanners, h, hook, replace, showError } from "./dom.js";
+import * as outbox from "./store.js";
 
 const ROLE_RANK = { observer: 0, clinician: 1, admin: 2 };
 
@@ -57,6 +58,7 @@ function renderChrome(current) {
   const out = h("button", { type: "button", hook: "logout" }, "Log out");
   out.addEventListener("click", async () => {
     try { await api.logout(); } catch (err) { if (err.status !== 401) showError(err); }
+    outbox.stop(); // unsent labels stay stored for the next login of their account
     state.user = null;
     navigate("login");
   });
@@ -79,6 +81,7 @@ async function route() {
   if (!state.user && path !== "login") {
     try {
       state.user = await api.me();
+      outbox.start(state.user); // unsent labels are sent from any page, not only the live one
     } catch (err) {
       if (err.status !== 401) showError(err, "Could not check who is logged in");
       const next = window.location.hash && path !== "login" ? window.location.hash : "";
@@ -108,7 +111,7 @@ async function route() {
     const params = path.match(pattern).slice(1);
     const cleanup = await view.render(main, {
       params, query, signal: controller.signal, user: state.user, navigate, hasRole,
-      setUser: (user) => { state.user = user; renderChrome(path); },
+      setUser: (user) => { state.user = user; outbox.start(user); renderChrome(path); },
     });
     if (active && active.controller === controller) active.cleanup = cleanup || null;
     main.dataset.ready = viewName;

@@ -26,6 +26,7 @@ let failures = 0;
 let nextAttemptAt = null;
 let lastError = null;
 let paused = false;        // after a 401: wait for the person to log in again
+let started = false;       // between start() (login) and stop() (logout)
 
 function load() {
   try {
@@ -219,11 +220,28 @@ export function discard(clientId) {
   notify();
 }
 
-/** Start sending (idempotent); entries of other accounts wait for them to log in here. */
+/** Start sending the entries of `user` (at login, from any page). Idempotent: calling it
+ * again for the same account while it is sending changes nothing (the back-off goes on);
+ * another account switches to its entries. Entries of other accounts wait for them. */
 export function start(user) {
-  userId = user ? user.id : null;
+  const id = user ? user.id : null;
+  if (started && id === userId && !paused) return;
+  started = true;
+  userId = id;
   paused = false;
   flush();
+}
+
+/** Stop sending (at logout); the stored entries stay for the next login of their account. */
+export function stop() {
+  started = false;
+  userId = null;
+  paused = false;
+  failures = 0;
+  lastError = null;
+  if (timer) { clearTimeout(timer); timer = null; }
+  nextAttemptAt = null;
+  notify();
 }
 
 /** Try now (after a press, the network coming back, or "Send now"). */
@@ -234,6 +252,7 @@ export function flush() {
 }
 
 function schedule(delayS) {
+  if (!started) return; // logged out while a request was on the way
   if (timer) clearTimeout(timer);
   nextAttemptAt = Date.now() + delayS * 1000;
   timer = setTimeout(() => { timer = null; nextAttemptAt = null; void run(); }, delayS * 1000);
@@ -304,10 +323,11 @@ async function step(entry) {
 }
 
 async function run() {
-  if (running || paused) return;
+  if (running || paused || !started) return;
   running = true;
   try {
     for (;;) {
+      if (!started) break;
       const next = load().find((e) => e.user_id === userId && !e.failed);
       if (!next) break;
       try {
