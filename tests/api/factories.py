@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuthToken, Device, Subject, User
+from exotune.server.db.models import AuthToken, Device, Subject, Trial, User, VisitSession
 from exotune.server.services.security import hash_password, new_token, token_digest
 
 PASSWORD = "correct horse battery staple"
@@ -83,6 +83,19 @@ def make_device(
     session.add(device)
     session.flush()
     return device, token
+
+
+def make_recording_trial(session: Session, *, device: Device, user: User) -> Trial:
+    """Trial 1, recording, of a new subject's session on ``device`` opened by ``user``."""
+    visit = VisitSession(
+        subject_id=make_subject(session).id, device_id=device.id, created_by=user.id
+    )
+    session.add(visit)
+    session.flush()
+    trial = Trial(session_id=visit.id, number=1, status="recording")
+    session.add(trial)
+    session.flush()
+    return trial
 
 
 def count_rows(session: Session, *models: type) -> dict[str, int]:

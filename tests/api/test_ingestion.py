@@ -8,9 +8,15 @@ from typing import Any
 
 import pytest
 
-from exotune.server.db.models import Device, SampleChunk, Trial, VisitSession
+from exotune.server.db.models import Device, SampleChunk
 
-from .factories import count_rows, make_device, make_subject, make_token, make_user
+from .factories import (
+    count_rows,
+    make_device,
+    make_recording_trial,
+    make_token,
+    make_user,
+)
 from .helpers import API, Api, bearer
 from .trialdata import binary_chunk
 
@@ -36,12 +42,7 @@ async def _recording(api: Api) -> tuple[int, dict[str, str], dict[str, str], dic
         device, token = make_device(s)
         _other, other_token = make_device(s)
         user = make_user(s, role="observer")
-        visit = VisitSession(subject_id=make_subject(s).id, device_id=device.id, created_by=user.id)
-        s.add(visit)
-        s.flush()
-        trial = Trial(session_id=visit.id, number=1, status="recording")
-        s.add(trial)
-        s.flush()
+        trial = make_recording_trial(s, device=device, user=user)
         return trial.id, bearer(token), bearer(other_token), bearer(make_token(s, user))
 
 

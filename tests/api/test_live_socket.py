@@ -15,11 +15,16 @@ from starlette.websockets import WebSocketDisconnect
 from exotune.server.api import live as live_api
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
-from exotune.server.db.models import Trial, VisitSession
 from exotune.server.push.live import LiveHub, LiveOverflowError
 from exotune.server.settings import Settings
 
-from .factories import PASSWORD, make_device, make_subject, make_token, make_user
+from .factories import (
+    PASSWORD,
+    make_device,
+    make_recording_trial,
+    make_token,
+    make_user,
+)
 from .helpers import API, bearer
 
 ORIGIN = {"Origin": "http://testserver"}  # TestClient's own origin
@@ -41,12 +46,7 @@ def _setup(client: TestClient) -> Live:
     with transaction(app.state.sessions) as s:  # type: ignore[attr-defined]
         user = make_user(s, role="observer")
         device, device_token = make_device(s)
-        visit = VisitSession(subject_id=make_subject(s).id, device_id=device.id, created_by=user.id)
-        s.add(visit)
-        s.flush()
-        trial = Trial(session_id=visit.id, number=1, status="recording")
-        s.add(trial)
-        s.flush()
+        trial = make_recording_trial(s, device=device, user=user)
         trial_id, email, user_token = trial.id, user.email, make_token(s, user)
     login = client.post(f"{API}/auth/login", json={"email": email, "password": PASSWORD})
     assert login.status_code == 200, login.text

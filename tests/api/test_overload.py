@@ -20,11 +20,11 @@ from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
-from exotune.server.db.models import Device, SampleChunk, Trial, VisitSession
+from exotune.server.db.models import Device, SampleChunk
 from exotune.server.services.overload import is_retryable
 from exotune.server.settings import Settings
 
-from .factories import make_device, make_subject, make_token, make_user
+from .factories import make_device, make_recording_trial, make_token, make_user
 from .helpers import API, Api, bearer, serving
 
 pytestmark = pytest.mark.anyio
@@ -45,12 +45,7 @@ def recording_trial(api: Api) -> tuple[str, dict[str, str]]:
     with api.db() as s:
         device, token = make_device(s)
         user = make_user(s)
-        visit = VisitSession(subject_id=make_subject(s).id, device_id=device.id, created_by=user.id)
-        s.add(visit)
-        s.flush()
-        trial = Trial(session_id=visit.id, number=1, status="recording")
-        s.add(trial)
-        s.flush()
+        trial = make_recording_trial(s, device=device, user=user)
         return f"{API}/device/trials/{trial.id}/chunks", bearer(token)
 
 

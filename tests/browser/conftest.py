@@ -20,7 +20,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -172,6 +172,43 @@ def demo_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DemoServer
         yield server
     finally:
         stop_server(process)
+
+
+@pytest.fixture
+def simulator(
+    demo_server: DemoServer, tmp_path: Path
+) -> Iterator[Callable[[int, str], subprocess.Popen[bytes]]]:
+    """``start(device_id, serial)``: ``exotune device simulate`` for that demo device, with a
+    fresh token (rotated as admin), walking a typical subject in real time until the test
+    ends (then killed). The device streams whichever trial its twin says is active."""
+    processes: list[subprocess.Popen[bytes]] = []
+
+    def start(device_id: int, serial: str) -> subprocess.Popen[bytes]:
+        with demo_server.client("admin") as admin:
+            response = admin.post(f"/devices/{device_id}/rotate-token")
+            response.raise_for_status()
+        token_file = tmp_path / "device-token"
+        token_file.write_text(response.json()["token"])
+        token_file.chmod(0o600)
+        with (tmp_path / "simulator.log").open("wb") as log:
+            process = subprocess.Popen(
+                [
+                    EXOTUNE, "device", "simulate", "--server", demo_server.url,
+                    "--token-file", str(token_file), "--serial", serial,
+                    "--state", str(tmp_path / "device-state"), "--realtime", "--trials", "0",
+                    "--status-every-s", "0", "--drain-timeout-s", "0",
+                ],
+                stdout=log, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+        processes.append(process)
+        return process
+
+    try:
+        yield start
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait(timeout=30)
 
 
 @pytest.fixture(scope="session")

@@ -11,19 +11,15 @@ chromium.
 
 from __future__ import annotations
 
-import subprocess
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
-import pytest
 from playwright.sync_api import Page, expect
 
 from exotune.core.sim import simulate_cohort
 from exotune.core.trialio import format_trial
 
-from .conftest import EXOTUNE, DemoServer, allow_console_errors, login, screenshot
+from .conftest import DemoServer, allow_console_errors, login, screenshot
 
 CODE = "LAB-E2E-01"
 DEVICE = "EXO-DEMO-1"
@@ -36,54 +32,6 @@ ROWS = '[data-hook="live-label"]'
 
 def hook(page: Page, name: str) -> Any:
     return page.locator(f'[data-hook="{name}"]')
-
-
-@pytest.fixture
-def simulator(demo_server: DemoServer, tmp_path: Path) -> Iterator[Any]:
-    """Start ``exotune device simulate`` (typical subject, real time) for a device id."""
-    processes: list[subprocess.Popen[bytes]] = []
-
-    def start(device_id: int) -> None:
-        with demo_server.client("admin") as admin:
-            response = admin.post(f"/devices/{device_id}/rotate-token")
-            response.raise_for_status()
-        token_file = tmp_path / "device-token"
-        token_file.write_text(response.json()["token"])
-        token_file.chmod(0o600)
-        log = (tmp_path / "simulator.log").open("wb")
-        processes.append(
-            subprocess.Popen(
-                [
-                    EXOTUNE,
-                    "device",
-                    "simulate",
-                    "--server",
-                    demo_server.url,
-                    "--token-file",
-                    str(token_file),
-                    "--serial",
-                    DEVICE,
-                    "--state",
-                    str(tmp_path / "device-state"),
-                    "--realtime",
-                    "--trials",
-                    "0",
-                    "--status-every-s",
-                    "0",
-                    "--drain-timeout-s",
-                    "0",
-                ],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )  # fmt: skip
-        )
-
-    try:
-        yield start
-    finally:
-        for process in processes:
-            process.kill()
-            process.wait(timeout=30)
 
 
 def import_recordings(demo_server: DemoServer, subject_id: int) -> None:
@@ -160,7 +108,7 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
     expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
     trial_id = int(hook(page, "live-trial").get_attribute("data-trial-id"))
 
-    simulator(device["id"])
+    simulator(device["id"], DEVICE)
     page.wait_for_function(
         "() => window.exotuneLive && window.exotuneLive.lastDrawnSeq > 5", timeout=30_000
     )

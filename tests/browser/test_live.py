@@ -10,17 +10,14 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
 from playwright.sync_api import Page, expect
 
-from .conftest import EXOTUNE, DemoServer, allow_console_errors, login, screenshot
+from .conftest import DemoServer, allow_console_errors, login, screenshot
 
 DEVICE = "EXO-DEMO-1"
 SUBJECT = "SIM-001"  # not the subject of the device's open demo session (that is SIM-003)
@@ -36,38 +33,6 @@ def ids(client: httpx.Client) -> tuple[int, int]:
     subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
     device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
     return subject["id"], device["id"]
-
-
-@pytest.fixture
-def simulator(demo_server: DemoServer, tmp_path: Path) -> Iterator[Any]:
-    """A function that starts ``exotune device simulate`` for DEVICE; killed at the end."""
-    processes: list[subprocess.Popen[bytes]] = []
-
-    def start(device_id: int) -> subprocess.Popen[bytes]:
-        with demo_server.client("admin") as admin:
-            token = admin.post(f"/devices/{device_id}/rotate-token").json()["token"]
-        token_file = tmp_path / "device-token"
-        token_file.write_text(token)
-        token_file.chmod(0o600)
-        log = (tmp_path / "simulator.log").open("wb")
-        process = subprocess.Popen(
-            [
-                EXOTUNE, "device", "simulate", "--server", demo_server.url,
-                "--token-file", str(token_file), "--serial", DEVICE,
-                "--state", str(tmp_path / "device-state"), "--realtime", "--trials", "0",
-                "--status-every-s", "0", "--drain-timeout-s", "0",
-            ],
-            stdout=log, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        processes.append(process)
-        return process
-
-    try:
-        yield start
-    finally:
-        for process in processes:
-            process.kill()
-            process.wait(timeout=30)
 
 
 def server_labels(client: httpx.Client, trial_id: int) -> list[dict[str, Any]]:
@@ -131,7 +96,7 @@ def test_observer_labels_a_streaming_trial_through_reload_and_network_loss(
     assert [s["subject_id"] for s in open_sessions] == [subject_id]
 
     # The simulated exoskeleton sees the active trial in its twin and streams into it.
-    simulator(device_id)
+    simulator(device_id, DEVICE)
     wait_for_chunks(page, 5)
     expect(hook(page, "live-status-ws")).to_have_attribute("data-state", "open")
     device_status = hook(page, "live-status-device")
