@@ -283,7 +283,7 @@ def tune_cmd(
     """Tune threshold pairs of one subject: statistics-based (sba), Bayesian (bo) or grid (gsa)."""
     from threadpoolctl import threadpool_limits
 
-    from .core.tuning import TuningError, tune
+    from .core.tuning import TuningError, tune_pairs
 
     with user_errors():
         exo = check_exo(exo)
@@ -301,34 +301,36 @@ def tune_cmd(
         train = [loaded[p.resolve()] for p in train_files] if train_files else None
         evals = [loaded[p.resolve()] for p in eval_files] if eval_files else None
         require_labels(list(loaded.values()))
-        results = []
-        for p in pairs:
-            with progress(json_mode) as bar:
-                task = bar.add_task(f"{method} {p.value}", total=None)
+        with progress(json_mode) as bar:
+            tasks: dict[Pair, Any] = {}
 
-                def tick(prog: Any, bar: Progress = bar, task: Any = task) -> None:
-                    bar.update(task, completed=prog.iteration, total=prog.total)
+            def tick(p: Pair, prog: Any) -> None:
+                if p not in tasks:
+                    tasks[p] = bar.add_task(f"{method} {p.value}", total=None)
+                bar.update(tasks[p], completed=prog.iteration, total=prog.total)
 
-                try:
-                    # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
-                    # 2-core machine made BO ~6x slower (docs/benchmarks.md).
-                    with threadpool_limits(1, "blas"):
-                        result = tune(
-                            method,
-                            p,
-                            trials or list(loaded.values()),
-                            thresholds,
-                            train=train,
-                            eval=evals,
-                            iterations=iterations,
-                            seed=seed,
-                            on_iteration=tick,
-                            objective=objective,
-                        )
-                except TuningError as exc:
-                    raise UsageError(f"{p.value}: {exc}") from None
-            results.append((thresholds, result))
-            thresholds = result.thresholds
+            try:
+                # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
+                # 2-core machine made BO ~6x slower (docs/benchmarks.md).
+                with threadpool_limits(1, "blas"):
+                    run = tune_pairs(
+                        method,
+                        pairs,
+                        trials or list(loaded.values()),
+                        thresholds,
+                        train=train,
+                        eval=evals,
+                        iterations=iterations,
+                        seed=seed,
+                        on_iteration=tick,
+                        objective=objective,
+                    )
+            except TuningError as exc:  # the message names the pair
+                raise UsageError(str(exc)) from None
+        # Each pair's thresholds before are the previous pair's result.
+        starts = [run.base_thresholds, *(r.thresholds for r in run.results[:-1])]
+        results = list(zip(starts, run.results, strict=True))
+        thresholds = run.thresholds
         if out_file is not None:
             out_file.parent.mkdir(parents=True, exist_ok=True)
             out_file.write_text(thresholds.to_json() + "\n", encoding="utf-8")

@@ -515,7 +515,7 @@ def test_migration_0002_adds_and_removes_the_latency_column(settings: Settings) 
             )
         assert _latency_column(engine) is None
 
-        upgrade(engine)
+        upgrade(engine, "0002")
         assert current_revision(engine) == "0002"
         column = _latency_column(engine)
         assert column is not None
@@ -530,7 +530,7 @@ def test_migration_0002_adds_and_removes_the_latency_column(settings: Settings) 
             for table in ("users", "auth_tokens", "sessions"):
                 assert conn.scalar(text(f"SELECT count(*) FROM {table}")) == 1, table
 
-        upgrade(engine)
+        upgrade(engine, "0002")
         assert current_revision(engine) == "0002"
     finally:
         engine.dispose()

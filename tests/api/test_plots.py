@@ -85,13 +85,15 @@ async def _import(
     return ids
 
 
-async def _run_job(api: Api, headers: dict[str, str], subject_id: int, method: str) -> Any:
-    """A W-SD job of ``method`` run by the one job function (here, not in a worker process)."""
+async def _run_job(
+    api: Api, headers: dict[str, str], subject_id: int, method: str, pair: str = "W-SD/SD-W"
+) -> Any:
+    """A W-SD (or ``pair``) job of ``method`` run by the one job function (not in a worker)."""
     with api.db() as s:
         job = TuningJob(
             subject_id=subject_id,
             method=method,
-            pair="W-SD/SD-W",
+            pair=pair,
             params={"iterations": 6, "seed": 1},
             status="queued",
             progress={},
@@ -468,6 +470,76 @@ async def test_tuning_job_plots(api: Api) -> None:
         response = await api.client.get(f"{API}/plots{path}", headers=clinician)
         assert response.status_code == status, (path, response.text)
         assert words in response.json()["detail"]
+
+
+def _in_group(figure: dict[str, Any], pair: Pair, name: str) -> dict[str, Any]:
+    found = [t for t in figure["data"] if t["name"] == name and t["legendgroup"] == pair.value]
+    assert len(found) == 1, (pair, name)
+    return found[0]
+
+
+async def test_all_pairs_job_plots(api: Api) -> None:
+    """A job of pair "all": convergence and surfaces per pair, accuracy of the whole run."""
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    texts = [format_trial(for_subject(trial, CODE)) for trial in outlier_trials()]
+    await _import(api, clinician, subject_id, texts)
+    bo = await _run_job(api, clinician, subject_id, "bo", "all")
+    gsa = await _run_job(api, clinician, subject_id, "gsa", "all")
+    pairs = list(Pair)
+
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/accuracy", clinician)
+    assert "BO all pairs" in figure["layout"]["title"]["text"]
+    overall = [trace["y"][-1] for trace in figure["data"]]
+    assert overall == [bo["result"][k]["overall"]["accuracy"] for k in ("before", "after")]
+
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/convergence", clinician)
+    assert figure["layout"]["meta"]["pairs"] == [p.value for p in pairs]
+    for k, pair in enumerate(pairs):
+        rows = [r for r in bo["trace"] if r["pair"] == pair.value]
+        j = _in_group(figure, pair, "J of the evaluation")
+        assert j["legendgrouptitle"]["text"] == pair.value
+        assert j["x"] == list(range(6 * k + 1, 6 * k + 7))
+        assert j["y"] == [r["j"] for r in rows]
+        assert j["marker"]["color"] == MODE_COLOURS[pair.transitions[0].target]
+        best = _in_group(figure, pair, "best so far")
+        assert best["y"] == [r["best_j"] for r in rows]  # each pair's best starts afresh
+        chosen = _in_group(figure, pair, "J of the proposed thresholds")
+        assert chosen["y"] == [bo["result"]["best_j_by_pair"][pair.value]] * 2
+
+    figure = await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
+    for k, pair in enumerate(pairs):
+        rows = [r for r in bo["trace"] if r["pair"] == pair.value]
+        history = [Observation(tuple(r["thresholds"]), r["j"], r["source"]) for r in rows]
+        warm = tuple((o.x, o.source) for o in history)
+        expected = surrogate_grid(
+            BoState(BoConfig(pair, iterations=6, seed=1), warm, tuple(history))
+        )  # noqa: E501
+        mean = _trace(figure, f"{pair.value}: surrogate mean")
+        assert mean["xaxis"] == f"x{3 * k + 2}"
+        assert np.allclose(mean["z"], expected.mean, rtol=1e-6, atol=1e-9)
+        samples = _trace(figure, "BO samples, in order", f"x{3 * k + 3}")
+        assert samples["x"] == [r["thresholds"][0] for r in rows]
+        assert _trace(figure, f"{pair.value}: J (grid)")["x"] == grid_axis(pair).tolist()
+        go_t = pair.transitions[0].value
+        title = figure["layout"][f"xaxis{'' if k == 0 else 3 * k + 1}"]["title"]["text"]
+        assert title.startswith(f"{go_t} threshold")
+
+    figure = await _figure(api, f"/tuning-jobs/{gsa['id']}/surrogate", clinician)
+    tuned = gsa["result"]["thresholds"]["thresholds"]
+    for k, pair in enumerate(pairs):
+        axis = grid_axis(pair)
+        z = np.full((len(axis), len(axis)), np.nan)
+        for row in (r for r in gsa["trace"] if r["pair"] == pair.value):
+            x, y = row["thresholds"]
+            z[np.argmin(abs(axis - y)), np.argmin(abs(axis - x))] = row["j"]
+        grid = _trace(figure, f"{pair.value}: J (grid)")
+        assert grid["xaxis"] == ("x" if k == 0 else f"x{k + 1}")
+        assert np.allclose(np.array(grid["z"], dtype=float), z, atol=1e-12, equal_nan=True)
+        go_t, back = pair.transitions
+        proposed = _trace(figure, "proposed thresholds", "x" if k == 0 else f"x{k + 1}")
+        assert (proposed["x"], proposed["y"]) == ([tuned[go_t.value]], [tuned[back.value]])
 
 
 PLOT_PATHS = (

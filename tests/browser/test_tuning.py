@@ -264,3 +264,49 @@ def test_observer_sees_who_started_and_decided_by_email(
     expect(page.locator('main[data-ready="job"]')).to_be_attached()
     expect(page.locator('[data-hook="job-created-by"]')).to_have_text(clinician)
     expect(page.locator('[data-hook="job-decision"]')).to_contain_text(f"Approved by {clinician}")
+
+
+def test_all_pairs_job_from_the_form_tunes_the_three_and_shows_the_diff(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    with demo_server.client("clinician") as client:
+        other = next(s for s in client.get("/subjects").json() if s["id"] != seeded.subject_id)
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/subjects/{other['id']}")
+    expect(page.locator('[data-hook="tune-form"]')).to_be_visible()
+    page.locator('[data-hook="tune-method-bo"]').check()
+    pair = page.locator('[data-hook="tune-pair"]')
+    expect(pair.locator("option").last).to_have_text("All three pairs, one after another")
+    pair.select_option("all")
+    expect(page.locator('[data-hook="tune-pair-hint"]')).to_contain_text("each starting from")
+    page.locator('[data-hook="tune-iterations"]').fill("4")
+    page.locator('[data-hook="tune-run"]').click()
+
+    expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
+    job_id = int(page.url.rsplit("/", 1)[1])
+    _, _, total = _follow_progress(page)
+    expect(page.locator('[data-hook="job-page"]')).to_have_attribute(
+        "data-job-status", "succeeded", timeout=TIMEOUT_MS
+    )
+    assert total == 12  # 3 pairs × 4 iterations
+    expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text(
+        "12 of 12 evaluations · now W-SD/SD-W (4 of 4)"
+    )
+    expect(page.locator("h1")).to_contain_text("all three pairs")  # the page says it in full
+    rows = page.locator('[data-hook="job-pairs-table"] tbody tr')
+    expect(rows).to_have_count(3)
+    for k, name in enumerate(("W-S/S-W", "W-SA/SA-W", "W-SD/SD-W")):
+        expect(rows.nth(k)).to_have_attribute("data-pair", name)
+    expect(page.locator('[data-hook="job-diff"]')).to_be_visible()
+    for name in ("job-surrogate-plot", "job-accuracy-plot", "job-convergence-plot"):
+        expect(page.locator(f'[data-hook="{name}"]')).to_have_attribute(
+            "data-drawn", "true", timeout=TIMEOUT_MS
+        )
+    screenshot(page, "job-result-all-pairs")
+
+    with demo_server.client("clinician") as client:
+        job = client.get(f"/tuning-jobs/{job_id}").json()
+    assert job["pair"] == "all"
+    assert [row["pair"] for row in job["trace"]] == [
+        p for p in ("W-S/S-W", "W-SA/SA-W", "W-SD/SD-W") for _ in range(4)
+    ]

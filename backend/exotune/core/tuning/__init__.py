@@ -6,6 +6,7 @@
   resumable from its history; :class:`HumanInTheLoop` runs it across live trials.
 * :func:`grid_search` — GSA over the grid of Ω.
 * :func:`tune` — one entry point for all three, returning a :class:`TuningResult`.
+* :func:`tune_pairs` — several pairs in order, chained, returning a :class:`MultiPairResult`.
 """
 
 from .bo import BayesianOptimizer, BoRun, SurrogateGrid, run_bo, surrogate_grid
@@ -23,6 +24,7 @@ from .objective import (
     objective_value,
     regularization,
 )
+from .pairs import MultiPairResult, PairProgressCallback, tune_pairs
 from .result import TuningError, TuningResult
 from .sba import (
     MIN_CYCLES,
@@ -51,8 +53,10 @@ __all__ = [
     "GridResult",
     "HumanInTheLoop",
     "IcfSummary",
+    "MultiPairResult",
     "Objective",
     "Observation",
+    "PairProgressCallback",
     "PopulationStats",
     "SbaEstimate",
     "SurrogateGrid",
@@ -70,5 +74,6 @@ __all__ = [
     "split_trials",
     "surrogate_grid",
     "tune",
+    "tune_pairs",
     "warm_start_points",
 ]

@@ -264,6 +264,9 @@ class BoObservation(Base):
     x: Mapped[list[float]] = mapped_column(JSON)
     y: Mapped[float] = mapped_column(Float)
     source: Mapped[str] = mapped_column(String(16))
+    # The pair this evaluation tuned: a job of pair "all" tunes three, one after another
+    # (its iterations are numbered across them). Null only in rows older than 0003.
+    pair: Mapped[str | None] = mapped_column(String(16), nullable=True, default=None)
 
 
 class AuditEvent(Base):

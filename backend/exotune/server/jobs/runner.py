@@ -6,19 +6,30 @@ import logging
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from itertools import accumulate
 from typing import Any, Protocol
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from threadpoolctl import threadpool_limits
 
-from ...core.tuning import BoProgress, Observation, TuningError, TuningResult, tune
+from ...core.tuning import (
+    BoProgress,
+    MultiPairResult,
+    Observation,
+    TuningError,
+    TuningResult,
+    grid_axis,
+    tune,
+    tune_pairs,
+)
+from ...core.types import Pair
 from ..db.base import utcnow
 from ..db.engine import make_engine, session_factory, transaction
 from ..db.models import BoObservation, Subject, TuningJob
 from ..serialization import jsonable
 from ..services import audit
-from ..services.jobs import job_trials, observations, requeue, snapshot
+from ..services.jobs import ALL_PAIRS, job_pairs, job_trials, observations, requeue, snapshot
 from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
 
@@ -127,14 +138,24 @@ def run_job(settings: Settings, job_id: int, stopping: StopFlag | None = None) -
         engine.dispose()
 
 
+def _pair_totals(method: str, pairs: list[Pair], iterations: int) -> dict[Pair, int]:
+    """Evaluations each pair of a multi-pair job makes: BO ``iterations``, GSA its grid."""
+    if method == "gsa":
+        return {p: len(grid_axis(p)) ** 2 for p in pairs}
+    return dict.fromkeys(pairs, iterations if method == "bo" else 0)
+
+
 def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
     with transaction(sessions) as session:
         job = session.get_one(TuningJob, job_id)
+        pairs = job_pairs(job)
         stored = observations(session, job_id=job.id)
-        history: list[Observation] = []
+        histories: dict[Pair, list[Observation]] = {}
         if stored and job.method == "bo":
-            # Interrupted BO run: replay its stored evaluations and continue from there.
-            history = [Observation((o.x[0], o.x[1]), o.y, o.source) for o in stored]
+            # Interrupted BO run: replay its stored evaluations (per pair) and continue.
+            for o in stored:
+                pair = Pair.parse(o.pair) if o.pair else pairs[0]
+                histories.setdefault(pair, []).append(Observation((o.x[0], o.x[1]), o.y, o.source))
         else:
             # GSA and SBA are cheap and deterministic: run them again from the start.
             for row in stored:
@@ -144,7 +165,10 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
         params = job.params
         chosen = job_trials(session, job=job)
         job.label_revisions = chosen.label_revisions
-        method, pair = job.method, job.pair
+        method, pair_text = job.method, job.pair
+    iterations, seed = int(params.get("iterations", 30)), int(params.get("seed", 0))
+    totals = _pair_totals(method, pairs, iterations)
+    offsets = dict(zip(pairs, accumulate([0, *totals.values()]), strict=False))
 
     def should_stop() -> bool:
         if stopping.is_set():
@@ -156,22 +180,22 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             # Not running any more: the sweep took this run for dead and re-queued the job.
             return bool(cancel) or status != "running"
 
-    def on_iteration(progress: BoProgress) -> None:
+    def store(pair: Pair, progress: BoProgress, shown: dict[str, Any]) -> None:
         with transaction(sessions) as session:
             session.add(
                 BoObservation(
                     job_id=job_id,
-                    iteration=progress.iteration,
+                    iteration=offsets[pair] + progress.iteration,  # unique across the pairs
                     x=[float(v) for v in progress.thresholds_tried],
                     y=float(progress.j),
                     source=progress.source,
+                    pair=pair.value,
                 )
             )
             job = session.get_one(TuningJob, job_id)
             job.progress = jsonable(
-                {
-                    "iteration": progress.iteration,
-                    "total": progress.total,
+                shown
+                | {
                     "j": progress.j,
                     "best_j": progress.best_j,
                     "best_thresholds": list(progress.best_thresholds),
@@ -179,23 +203,51 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             )
             job.heartbeat_at = utcnow()
 
+    def on_iteration(progress: BoProgress) -> None:
+        store(pairs[0], progress, {"iteration": progress.iteration, "total": progress.total})
+
+    def on_pair_iteration(pair: Pair, progress: BoProgress) -> None:
+        shown = {
+            "iteration": offsets[pair] + progress.iteration,
+            "total": sum(totals.values()),
+            "pair": pair.value,
+            "pair_iteration": progress.iteration,
+            "pair_total": progress.total,
+        }
+        store(pair, progress, shown)
+
     error: str | None = None
-    result: TuningResult | None = None
+    result: TuningResult | MultiPairResult | None = None
     try:
         with threadpool_limits(1, "blas"):
-            result = tune(
-                method,
-                pair,
-                chosen.trials,
-                base,
-                train=chosen.train,
-                eval=chosen.eval,
-                iterations=int(params.get("iterations", 30)),
-                seed=int(params.get("seed", 0)),
-                on_iteration=on_iteration,
-                should_stop=should_stop,
-                history=history,
-            )
+            if pair_text == ALL_PAIRS:
+                result = tune_pairs(
+                    method,
+                    pairs,
+                    chosen.trials,
+                    base,
+                    train=chosen.train,
+                    eval=chosen.eval,
+                    iterations=iterations,
+                    seed=seed,
+                    on_iteration=on_pair_iteration,
+                    should_stop=should_stop,
+                    histories=histories,
+                )
+            else:
+                result = tune(
+                    method,
+                    pair_text,
+                    chosen.trials,
+                    base,
+                    train=chosen.train,
+                    eval=chosen.eval,
+                    iterations=iterations,
+                    seed=seed,
+                    on_iteration=on_iteration,
+                    should_stop=should_stop,
+                    history=histories.get(pairs[0], []),
+                )
     except TuningError as exc:
         error = str(exc)
 
@@ -225,10 +277,18 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
                 source_method=job.method,
                 actor="system",
                 tuning_job_id=job.id,
-                metrics={
-                    "before_overall_accuracy": _overall(document["before"]),
-                    "after_overall_accuracy": _overall(document["after"]),
-                    "best_j": document["best_j"],
-                    "evaluations": document["evaluations"],
-                },
+                metrics=_metrics(document),
             )
+
+
+def _metrics(document: dict[str, Any]) -> dict[str, Any]:
+    """What the proposed set records of the job's result (one pair or several)."""
+    metrics = {
+        "before_overall_accuracy": _overall(document["before"]),
+        "after_overall_accuracy": _overall(document["after"]),
+        "best_j": document["best_j"],
+        "evaluations": document["evaluations"],
+    }
+    if "results" in document:  # several pairs: J per pair, the pairs that ran
+        metrics |= {"best_j_by_pair": document["best_j_by_pair"], "pairs": document["ran"]}
+    return metrics

@@ -14,7 +14,11 @@ class TuningJobCreate(InputModel):
     """A tuning request: method, pair and (optionally) the trial split and BO settings."""
 
     method: str = Field(max_length=8, description="sba, bo or gsa.", examples=["bo"])
-    pair: str = Field(max_length=16, description="The pair to tune, e.g. W-SD.", examples=["W-SD"])
+    pair: str = Field(
+        max_length=16,
+        description='The pair to tune, e.g. W-SD; "all" tunes the three one after another.',
+        examples=["W-SD", "all"],
+    )
     train_trial_ids: list[int] | None = Field(default=None, max_length=1000)
     eval_trial_ids: list[int] | None = Field(default=None, max_length=1000)
     iterations: int = Field(default=30, ge=1, le=500, description="BO evaluations.")

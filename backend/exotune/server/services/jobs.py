@@ -27,6 +27,8 @@ from .subjects import get_subject
 from .threshold_sets import base_thresholds, emails_of
 
 FINISHED = ("succeeded", "failed", "cancelled")
+#: The ``pair`` of a job that tunes every pair, one after another (``tune_pairs``).
+ALL_PAIRS = "all"
 RESTART_REASON = (
     "the server restarted while the job was running; the job was queued again and resumes "
     "from its stored evaluations"
@@ -71,10 +73,7 @@ def create_job(
         raise InvalidInputError(
             f"Unknown tuning method {job_in.method!r}; use one of {list(METHODS)}."
         )
-    try:
-        pair = Pair.parse(job_in.pair)
-    except ValueError as exc:
-        raise InvalidInputError(f"Unknown pair {job_in.pair!r}: {exc}.") from None
+    pair = _parse_pair(job_in.pair)
     base_thresholds(session, subject=subject)  # 422 now, not in the worker, if there is none
     own = _subject_trial_ids(session, subject.id)
     chosen = set(job_in.train_trial_ids or []) | set(job_in.eval_trial_ids or [])
@@ -101,7 +100,7 @@ def create_job(
     job = TuningJob(
         subject_id=subject.id,
         method=method,
-        pair=pair.value,
+        pair=pair,
         params=job_in.model_dump(exclude={"method", "pair"}),
         status="queued",
         progress={},
@@ -118,6 +117,25 @@ def create_job(
         after=snapshot(job),
     )
     return job
+
+
+def _parse_pair(text: str) -> str:
+    """The stored spelling of a requested pair: a ``Pair`` value, or ``"all"``."""
+    if text.strip().lower() == ALL_PAIRS:
+        return ALL_PAIRS
+    try:
+        return Pair.parse(text).value
+    except ValueError:
+        options = [p.value for p in Pair] + [ALL_PAIRS]
+        raise InvalidInputError(
+            f"Unknown pair {text!r}; use one of {options} ({ALL_PAIRS!r} tunes the three "
+            "one after another)."
+        ) from None
+
+
+def job_pairs(job: TuningJob) -> list[Pair]:
+    """The pairs a job tunes, in order (all three for a job of pair ``"all"``)."""
+    return list(Pair) if job.pair == ALL_PAIRS else [Pair.parse(job.pair)]
 
 
 def get_job(session: Session, *, job_id: int) -> TuningJob:
@@ -175,15 +193,16 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
     """A job as the API shows it: status, progress, trace so far, result, error, stale."""
     job = get_job(session, job_id=job_id)
     trace = []
-    best = float("inf")
+    best: dict[str | None, float] = {}  # per pair: J of different pairs do not compare
     for obs in observations(session, job_id=job.id):
-        best = min(best, obs.y)
+        best[obs.pair] = min(best.get(obs.pair, float("inf")), obs.y)
         trace.append(
             {
                 "iteration": obs.iteration,
+                "pair": obs.pair or job.pair,
                 "thresholds": obs.x,
                 "j": obs.y,
-                "best_j": best,
+                "best_j": best[obs.pair],
                 "source": obs.source,
             }
         )

@@ -3,7 +3,7 @@
 // Used by views/job.js.
 
 import { TRANSITIONS, h, replace, table } from "../dom.js";
-import { percent, plotInto } from "../views/subject.js";
+import { num, percent, plotInto } from "../views/subject.js";
 
 /** A definition list of [term, value] pairs (falsy pairs are left out). */
 export function facts(pairs) {
@@ -34,6 +34,32 @@ function accuracyTable(result) {
     caption: "Detected transitions on the evaluation trials, before and after tuning" });
 }
 
+/** A job of all three pairs: per pair that ran, its thresholds before → after, J and notes. */
+function pairsTable(r) {
+  const pairs = r.results || [];
+  // Each pair starts from the previous pair's result, the first from the job's base set.
+  const starts = pairs.map((p, k) => (k ? pairs[k - 1].thresholds.thresholds : null));
+  const values = (p, start) => {
+    const [go, back] = p.pair.split("/");
+    const before = start || (r.base_thresholds && r.base_thresholds.thresholds);
+    const shown = (t) => `${t} ${before ? `${num(before[t])} → ` : ""}${num(p.thresholds.thresholds[t])}`;
+    return `${shown(go)}; ${shown(back)}`;
+  };
+  return table([
+    { label: "Order", value: (row) => String(row.k + 1), num: true },
+    { label: "Pair", value: (row) => h("strong", {}, row.p.pair) },
+    { label: "Thresholds", value: (row) => values(row.p, starts[row.k]) },
+    { label: "Evaluations", value: (row) => String(row.p.evaluations), num: true },
+    { label: "J of its proposed thresholds", num: true,
+      value: (row) => (row.p.best_j === null ? "—" : Number(row.p.best_j).toPrecision(4)) },
+    { label: "Notes", value: (row) => (row.p.notes && row.p.notes.length
+      ? h("ul", { class: "notes" }, row.p.notes.map((n) => h("li", {}, n)))
+      : h("span", { class: "muted" }, "—")) },
+  ], pairs.map((p, k) => ({ p, k })), { hookName: "job-pairs-table",
+    rowHook: (row) => ({ pair: row.p.pair }),
+    caption: "The pairs in the order they were tuned; each starts from the previous one's result" });
+}
+
 /** The "Result" panel: evaluations, search time, J, overall accuracy, notes, staleness. */
 export function summaryPanel(job, trialName) {
   const r = job.result;
@@ -47,12 +73,16 @@ export function summaryPanel(job, trialName) {
     facts([
       ["Objective evaluations", String(r.evaluations)],
       ["Search time", `${Number(r.seconds).toFixed(1)} s`],
-      ["J of the proposed thresholds", r.best_j === null ? "—" : Number(r.best_j).toPrecision(4)],
+      r.results ? ["Pairs tuned", `${(r.ran || []).join(" → ") || "none"}`
+        + (r.stopped ? " (stopped before the end)" : "")]
+        : ["J of the proposed thresholds", r.best_j === null ? "—" : Number(r.best_j).toPrecision(4)],
       ["Overall accuracy", `${percent(r.before && r.before.overall && r.before.overall.accuracy)} → `
         + `${percent(r.after && r.after.overall && r.after.overall.accuracy)}`],
       ["Evaluation trials", evalNames.length ? evalNames.join(", ") : "none"],
     ]),
     r.notes && r.notes.length ? h("ul", { class: "notes" }, r.notes.map((n) => h("li", {}, n))) : null,
+    r.results ? h("h3", {}, "Per pair") : null,
+    r.results ? pairsTable(r) : null,
     job.stale ? h("p", { class: "banner info", hook: "job-stale" }, "Labels of the trials this job "
       + "used have changed since it ran: its result may not match the current labels.") : null,
   );
@@ -77,8 +107,9 @@ export function resultPanels(page, { job, subject, proposed, baseline }) {
       { top: 80, loading: "Computing the surrogate and the grid (a few seconds)…" });
   }
   out.push(h("section", { class: "panel", "aria-labelledby": "job-surface-title" },
-    h("h2", { id: "job-surface-title" }, { sba: "Objective surface", gsa: "Objective J over the grid" }[
-      job.method] || "BO surrogate and acquisition vs the grid search"),
+    h("h2", { id: "job-surface-title" }, ({ sba: "Objective surface", gsa: "Objective J over the grid" }[
+      job.method] || "BO surrogate and acquisition vs the grid search")
+      + (job.result && job.result.results && job.method !== "sba" ? ", one row per pair" : "")),
     job.method === "sba" ? null : h("p", { class: "muted small" }, "J is the tuning error on the "
       + "training trials (lower is better). The grid shows J everywhere; BO models it from its "
       + "samples (numbered in order)."),

@@ -9,7 +9,7 @@ import { purge } from "../charts/plot.js";
 import { banner, busy, h, replace, when } from "../dom.js";
 import { decisionPanel } from "../tuning/approval.js";
 import { facts, resultPanels, summaryPanel } from "../tuning/results.js";
-import { METHODS, jobBadge, people, plotInto } from "./subject.js";
+import { ALL_PAIRS, METHODS, jobBadge, pairLabel, people, plotInto } from "./subject.js";
 
 const FINISHED = ["succeeded", "failed", "cancelled"];
 const PLOT_EVERY_MS = 500; // the convergence plot is refreshed at most twice a second
@@ -17,7 +17,9 @@ const PLOT_EVERY_MS = 500; // the convergence plot is refreshed at most twice a 
 function splitText(job, trialName) {
   const { train_trial_ids: train, eval_trial_ids: evaluate } = job.params || {};
   if (!(train && train.length) && !(evaluate && evaluate.length)) {
-    return "default (first two transitions of the pair train, the rest evaluate)";
+    return job.pair === ALL_PAIRS
+      ? "default, per pair (its first two transitions train); the trials no pair trains on evaluate"
+      : "default (first two transitions of the pair train, the rest evaluate)";
   }
   const names = (ids) => (ids && ids.length ? ids.map(trialName).join(", ") : "the rest");
   return `train: ${names(train)}; evaluate: ${names(evaluate)}`;
@@ -84,8 +86,13 @@ export async function render(main, ctx) {
       if (p.total) {
         bar.max = p.total;
         bar.value = p.iteration || 0;
-        text.textContent = `${p.iteration || 0} of ${p.total} evaluations`
-          + (p.best_j !== undefined && p.best_j !== null ? ` · best J ${Number(p.best_j).toPrecision(4)}` : "");
+        const bestJ = p.best_j !== undefined && p.best_j !== null
+          ? ` · best J ${Number(p.best_j).toPrecision(4)}` : "";
+        // A job of all three pairs: the count runs across them; say which pair is being tuned.
+        text.textContent = p.pair
+          ? `${p.iteration || 0} of ${p.total} evaluations · now ${p.pair} `
+            + `(${p.pair_iteration ?? "?"} of ${p.pair_total ?? "?"})${bestJ ? `${bestJ} of this pair` : ""}`
+          : `${p.iteration || 0} of ${p.total} evaluations${bestJ}`;
       } else if (status === "queued") {
         bar.removeAttribute("value");
         text.textContent = "waiting for the job queue to start it…";
@@ -171,7 +178,9 @@ export async function render(main, ctx) {
     const timing = [
       ["Status", statusEl],
       ["Method", method ? method.label : job.method],
-      ["Pair", job.pair],
+      ["Pair", job.pair === ALL_PAIRS
+        ? "All three, one after another (W-S/S-W → W-SA/SA-W → W-SD/SD-W), each from the "
+          + "previous pair's result" : job.pair],
       ["Trials", splitText(job, trialName)],
       job.method === "bo" ? ["BO iterations", String(job.params.iterations ?? 30)] : null,
       ["Seed", String(job.params.seed ?? 0)],
@@ -227,7 +236,7 @@ export async function render(main, ctx) {
       h("header", { class: "panel job-header", hook: "job-header" },
         h("p", { class: "muted small crumbs" }, h("a", { href: "#/subjects" }, "Subjects"), " / ",
           h("a", { href: `#/subjects/${subject.id}`, hook: "job-subject-link" }, subject.code), " / "),
-        h("h1", {}, `Tuning job ${job.id}: ${method ? method.short : job.method} ${job.pair}`,
+        h("h1", {}, `Tuning job ${job.id}: ${method ? method.short : job.method} ${pairLabel(job.pair)}`,
           " ", h("span", { hook: "job-status-badge" }, jobBadge(job.status))),
         h("p", { class: "muted small" }, method ? method.explain : "")),
       progressPanel(job, trialName),

@@ -21,6 +21,19 @@ export const METHODS = {
       + "slowest, the exhaustive reference." },
 };
 
+/** The pair value of a job that tunes the three pairs one after another. */
+export const ALL_PAIRS = "all";
+const PAIR_HINTS = {
+  one: "One pair per job; the other four thresholds stay as they are.",
+  all: `Tunes ${PAIRS.join(", then ")}, each starting from the previous pair's result, and `
+    + "proposes one set with all changes; BO iterations are per pair.",
+};
+
+/** How a job's pair reads in a sentence ("all" is the three, one after another). */
+export function pairLabel(pair) {
+  return pair === ALL_PAIRS ? "all three pairs" : pair;
+}
+
 const SET_KIND = { proposed: "warn", approved: "ok", superseded: "neutral", rejected: "bad" };
 const JOB_KIND = { queued: "neutral", running: "neutral", succeeded: "ok", failed: "bad",
   cancelled: "neutral" };
@@ -255,7 +268,7 @@ function jobsSection(result) {
     body.push(table([
       { label: "Job", value: (j) => h("a", { href: `#/jobs/${j.id}`, hook: "subject-job-link" }, `job ${j.id}`) },
       { label: "Method", value: (j) => (METHODS[j.method] ? METHODS[j.method].short : j.method) },
-      { label: "Pair", value: (j) => j.pair },
+      { label: "Pair", value: (j) => pairLabel(j.pair) },
       { label: "Status", value: (j) => jobBadge(j.status) },
       { label: "Progress", value: (j) => progressText(j), num: true },
       { label: "Created", value: (j) => when(j.created_at) },
@@ -282,7 +295,13 @@ function tuneForm(ctx, trialsResult) {
       h("span", {}, h("strong", {}, m.label), h("span", { class: "muted small block" }, m.explain)));
   });
   const pair = h("select", { name: "pair", hook: "tune-pair" },
-    PAIRS.map((p) => h("option", { value: p }, p)));
+    PAIRS.map((p) => h("option", { value: p }, p)),
+    h("option", { value: ALL_PAIRS }, "All three pairs, one after another"));
+  const pairHint = h("span", { class: "muted small", hook: "tune-pair-hint", "aria-live": "polite" },
+    PAIR_HINTS.one);
+  pair.addEventListener("change", () => {
+    pairHint.textContent = pair.value === ALL_PAIRS ? PAIR_HINTS.all : PAIR_HINTS.one;
+  });
   const iterations = h("input", { type: "number", name: "iterations", min: 1, max: 500, value: "30",
     required: true, hook: "tune-iterations", inputmode: "numeric" });
   const seed = h("input", { type: "number", name: "seed", min: 0, value: "0", required: true,
@@ -329,7 +348,7 @@ function tuneForm(ctx, trialsResult) {
     novalidate: true },
     h("fieldset", {}, h("legend", {}, "Method"), methodInputs),
     h("div", { class: "row" },
-      field("Threshold pair", pair, "One pair per job; the other four thresholds stay as they are."),
+      h("label", {}, "Threshold pair", pair, pairHint),
       field("BO iterations", iterations, "Objective evaluations (BO only); default 30."),
       field("Random seed", seed, "Same seed, same trials: same result.")),
     h("fieldset", {}, h("legend", {}, "Training and evaluation trials"),

@@ -11,10 +11,10 @@ import plotly.graph_objects as go
 from sqlalchemy.orm import Session
 
 from ....core.tuning import Observation
-from ....core.types import TRANSITIONS, Mode
+from ....core.types import TRANSITIONS, Mode, Pair
 from ...db.models import BoObservation, TuningJob
 from ...errors import ConflictError
-from ..jobs import get_job, observations
+from ..jobs import ALL_PAIRS, get_job, job_pairs, observations
 from .common import (
     ACCENT,
     INK,
@@ -57,7 +57,24 @@ def refuse_sba(job: TuningJob, what: str) -> None:
 
 def job_title(job: TuningJob) -> str:
     """How a figure's title names the job."""
-    return f"job {job.id}, {job.method.upper()} {job.pair}"
+    pair = "all pairs" if job.pair == ALL_PAIRS else job.pair
+    return f"job {job.id}, {job.method.upper()} {pair}"
+
+
+def pair_colour(pair: Pair) -> str:
+    """The colour of a pair: that of its non-walk mode."""
+    return MODE_COLOURS[pair.transitions[0].target]
+
+
+def observations_by_pair(
+    job: TuningJob, rows: Sequence[BoObservation]
+) -> dict[Pair, list[tuple[int, Observation]]]:
+    """A multi-pair job's stored evaluations per pair (in the job's pair order), numbered."""
+    out: dict[Pair, list[tuple[int, Observation]]] = {p: [] for p in job_pairs(job)}
+    first = next(iter(out))
+    for row, obs in zip(rows, stored_observations(rows), strict=True):
+        out[Pair.parse(row.pair) if row.pair else first].append((row.iteration, obs))
+    return out
 
 
 def stored_observations(rows: Sequence[BoObservation]) -> list[Observation]:
@@ -77,7 +94,11 @@ def _finished_result(job: TuningJob, what: str) -> dict[str, Any]:
 
 
 def job_accuracy(session: Session, *, job_id: int) -> Figure:
-    """Accuracy per transition before and after a finished job, on its evaluation trials."""
+    """Accuracy per transition before and after a finished job, on its evaluation trials.
+
+    A job of pair ``"all"`` shows the whole run: the base set against the final one, on
+    the trials that no pair trained on.
+    """
     job = get_job(session, job_id=job_id)
     result = _finished_result(job, "accuracy")
     n = len(result["before"].get("trials", []))
@@ -130,13 +151,82 @@ def job_convergence(session: Session, *, job_id: int) -> Figure:
     """J per evaluation and the best so far, from the stored observations (also while running)."""
     job = get_job(session, job_id=job_id)
     refuse_sba(job, "convergence")
-    stored = stored_observations(observations(session, job_id=job.id))
+    rows = observations(session, job_id=job.id)
+    stored = stored_observations(rows)
     chosen = None if not job.result else job.result.get("best_j")
     total = job.progress.get("total") if job.progress else None
     meta = {"job_id": job.id, "method": job.method, "status": job.status, "total": total}
     done = f"{len(stored)} of {total}" if total else str(len(stored))
     title = f"Convergence of {job_title(job)}: {done} evaluations ({job.status})"
+    if job.pair == ALL_PAIRS:
+        by_pair = observations_by_pair(job, rows)
+        chosen_by_pair = (job.result or {}).get("best_j_by_pair") or {}
+        meta["pairs"] = [p.value for p in by_pair]
+        return pairs_convergence_figure(by_pair, chosen_by_pair, title=title, meta=meta)
     return convergence_figure(stored, chosen, title=title, meta=meta)
+
+
+def pairs_convergence_figure(
+    samples: dict[Pair, list[tuple[int, Observation]]],
+    chosen_j: dict[str, float | None],
+    *,
+    title: str,
+    meta: dict[str, Any],
+) -> Figure:
+    """A multi-pair job: per pair, J of its evaluations and its best so far, in run order.
+
+    The x axis counts evaluations across the pairs; each pair has its own colour and
+    legend group, titled with the pair (J of different pairs are different functions,
+    so each pair's best so far starts afresh).
+    """
+    fig = go.Figure()
+    for pair, numbered in samples.items():
+        colour, name = pair_colour(pair), pair.value
+        x = [k for k, _ in numbered]
+        y = [o.y for _, o in numbered]
+        fig.add_scatter(
+            x=x,
+            y=y,
+            name="J of the evaluation",
+            legendgroup=name,
+            legendgrouptitle={"text": name},
+            mode="markers",
+            marker={
+                "color": colour,
+                "size": 8,
+                "symbol": [SOURCE_SYMBOLS.get(o.source, "circle") for _, o in numbered],
+            },
+            hovertext=[
+                f"{name} #{k} ({SOURCE_NAMES.get(o.source, o.source)}): "
+                f"{o.x[0]:.3g}, {o.x[1]:.3g} → J {o.y:.4g}"
+                for k, o in numbered
+            ],
+            hoverinfo="text",
+        )
+        fig.add_scatter(
+            x=x,
+            y=np.minimum.accumulate(y).tolist() if y else [],
+            name="best so far",
+            legendgroup=name,
+            mode="lines",
+            line={"shape": "hv", "color": colour},
+        )
+        chosen = chosen_j.get(name)
+        if chosen is not None and math.isfinite(chosen) and x:
+            fig.add_scatter(
+                x=[x[0], x[-1]],
+                y=[chosen, chosen],
+                name="J of the proposed thresholds",
+                legendgroup=name,
+                mode="lines",
+                line={"dash": "dash", "color": INK, "width": 1},
+            )
+    fig.update_xaxes(title_text="evaluation (iteration, across the pairs)", rangemode="tozero")
+    fig.update_yaxes(title_text="J on the training trials")
+    if not any(samples.values()):
+        add_note(fig, "no evaluations yet")
+    legend = {"orientation": "h", "y": -0.25, "yanchor": "top", "groupclick": "togglegroup"}
+    return figure_json(laid_out(fig, title, meta, height=520, legend=legend))
 
 
 def convergence_figure(

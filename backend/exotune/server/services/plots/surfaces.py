@@ -25,7 +25,7 @@ from ....core.types import Pair, ThresholdSet
 from ...db.models import Subject, TuningJob
 from ...errors import ConflictError
 from ...serialization import finite_list
-from ..jobs import get_job, job_trials, observations
+from ..jobs import ALL_PAIRS, get_job, job_trials, observations
 from ..threshold_sets import base_thresholds
 from .common import ACCENT, Figure, FloatArray, add_note, figure_json, laid_out, unit
 from .jobs import SOURCE_NAMES, SOURCE_SYMBOLS, job_title, refuse_sba, stored_observations
@@ -37,6 +37,11 @@ def job_surrogate(session: Session, *, job_id: int, grid_n: int = SURROGATE_GRID
     """BO: surrogate mean and acquisition with the samples in order, beside GSA's J grid."""
     job = get_job(session, job_id=job_id)
     refuse_sba(job, "surface")
+    if job.pair == ALL_PAIRS:
+        # Imported here: the multi-pair figure is built from this module's parts.
+        from .pair_surfaces import job_surrogate_pairs
+
+        return job_surrogate_pairs(session, job=job, grid_n=grid_n)
     pair = Pair.parse(job.pair)
     stored = stored_observations(observations(session, job_id=job.id))
     proposed = _proposed(job, pair)
@@ -78,15 +83,20 @@ def _proposed(job: TuningJob, pair: Pair) -> tuple[float, float] | None:
 
 
 def _grid_on_training_trials(
-    session: Session, *, job: TuningJob, pair: Pair
+    session: Session, *, job: TuningJob, pair: Pair, base: ThresholdSet | None = None
 ) -> tuple[list[tuple[float, float, float]] | None, str | None]:
-    """GSA's J on the job's training trials (as the runner selects them), or why not."""
+    """GSA's J on the job's training trials (as the runner selects them), or why not.
+
+    ``base`` gives the other pairs' thresholds (default: the job's result, else the
+    subject's current set).
+    """
     subject = session.get_one(Subject, job.subject_id)
-    base = (
-        ThresholdSet.from_dict(job.result["thresholds"])
-        if job.result
-        else base_thresholds(session, subject=subject)
-    )
+    if base is None:
+        base = (
+            ThresholdSet.from_dict(job.result["thresholds"])
+            if job.result
+            else base_thresholds(session, subject=subject)
+        )
     try:
         chosen = job_trials(session, job=job)
         result = tune(
@@ -118,10 +128,10 @@ def _grid_z(
     return axis, z
 
 
-def _pair_axes(fig: go.Figure, pair: Pair, col: int) -> None:
+def _pair_axes(fig: go.Figure, pair: Pair, col: int, row: int = 1) -> None:
     go_t, back = pair.transitions
-    fig.update_xaxes(title_text=f"{go_t.value} threshold ({unit(go_t)})", row=1, col=col)
-    fig.update_yaxes(title_text=f"{back.value} threshold ({unit(back)})", row=1, col=col)
+    fig.update_xaxes(title_text=f"{go_t.value} threshold ({unit(go_t)})", row=row, col=col)
+    fig.update_yaxes(title_text=f"{back.value} threshold ({unit(back)})", row=row, col=col)
 
 
 def _point_marks(
@@ -131,6 +141,7 @@ def _point_marks(
     proposed: tuple[float, float] | None,
     *,
     first: bool,
+    row: int = 1,
 ) -> None:
     """The BO samples in order (numbered, joined), the lowest J and the proposed thresholds."""
     if samples:
@@ -157,7 +168,7 @@ def _point_marks(
                 for k, o in enumerate(samples, start=1)
             ],
             hoverinfo="text",
-            row=1,
+            row=row,
             col=col,
         )
         best = min(samples, key=lambda o: o.y)
@@ -169,7 +180,7 @@ def _point_marks(
             marker={"symbol": "star", "size": 15, "color": "#F0E442", "line": {"width": 1}},
             legendgroup="best",
             showlegend=first,
-            row=1,
+            row=row,
             col=col,
         )
     if proposed is not None:
@@ -181,12 +192,12 @@ def _point_marks(
             marker={"symbol": "diamond", "size": 13, "color": ACCENT, "line": {"width": 1}},
             legendgroup="proposed",
             showlegend=first,
-            row=1,
+            row=row,
             col=col,
         )
 
 
-def _grid_minimum(fig: go.Figure, axis: FloatArray, z: FloatArray, col: int) -> None:
+def _grid_minimum(fig: go.Figure, axis: FloatArray, z: FloatArray, col: int, row: int = 1) -> None:
     if not np.isfinite(z).any():
         return
     i_y, i_x = np.unravel_index(int(np.nanargmin(z)), z.shape)
@@ -198,26 +209,33 @@ def _grid_minimum(fig: go.Figure, axis: FloatArray, z: FloatArray, col: int) -> 
         marker={"symbol": "x", "size": 12, "color": "white", "line": {"width": 1}},
         hovertext=f"grid minimum J {z[i_y, i_x]:.4g}",
         hoverinfo="text",
-        row=1,
+        **({} if row == 1 else {"showlegend": False}),  # one legend entry for all rows
+        row=row,
         col=col,
     )
 
 
 def _grid_heatmap(
-    fig: go.Figure, pair: Pair, points: Sequence[tuple[float, float, float]], **colour: Any
+    fig: go.Figure,
+    pair: Pair,
+    points: Sequence[tuple[float, float, float]],
+    *,
+    row: int = 1,
+    name: str = "J (grid)",
+    **colour: Any,
 ) -> None:
-    """J on the grid (empty where not evaluated) and its minimum, in the first panel."""
+    """J on the grid (empty where not evaluated) and its minimum, in the row's first panel."""
     axis, z = _grid_z(pair, points)
     fig.add_heatmap(
         x=finite_list(axis),
         y=finite_list(axis),
         z=[finite_list(r) for r in z],
-        name="J (grid)",
-        row=1,
+        name=name,
+        row=row,
         col=1,
         **colour,
     )
-    _grid_minimum(fig, axis, z, 1)
+    _grid_minimum(fig, axis, z, 1, row)
 
 
 def grid_figure(

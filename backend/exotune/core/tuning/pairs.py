@@ -1,0 +1,290 @@
+"""Tune several threshold pairs one after another, each from the previous pair's result."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..accuracy import AccuracyReport, report_dict
+from ..pipeline import ProcessedTrial, evaluate, process_trial
+from ..types import Pair, ThresholdSet
+from .bo_state import BoProgress, Observation
+from .engine import METHODS, TrialLike, _select_trials, tune
+from .grid import grid_axis
+from .objective import VARIANTS
+from .result import TuningError, TuningResult
+from .sba import PopulationStats
+
+#: What a multi-pair run calls after every evaluation: the pair being tuned and its progress.
+PairProgressCallback = Callable[[Pair, BoProgress], bool | None]
+NO_EVAL_NOTE = "no trial is left for evaluation; accuracy before/after is empty"
+
+
+@dataclass(frozen=True)
+class MultiPairResult:
+    """Outcome of tuning several pairs in order, each starting from the previous result.
+
+    Attributes
+    ----------
+    method
+        ``"sba"``, ``"bo"`` or ``"gsa"``.
+    pairs
+        The pairs asked for, in the order they are tuned.
+    results
+        One :class:`TuningResult` per pair that ran, in order (fewer than ``pairs``
+        when the run was stopped); each one's ``before``/``after`` is on that
+        pair's own evaluation trials.
+    base_thresholds
+        The six thresholds the run started from.
+    thresholds
+        The six thresholds after the last pair that ran.
+    before, after
+        Accuracy of ``base_thresholds`` and of ``thresholds`` on one evaluation set
+        shared by all pairs: the explicit evaluation trials, or else the trials that
+        no pair used for training (empty when every trial trains some pair).
+    stopped
+        True when a stop request ended the run before every pair had run to the end.
+    notes
+        Plain-language remarks about the run as a whole (each result has its own).
+    objective
+        The variant of J that was minimized.
+    """
+
+    method: str
+    pairs: tuple[Pair, ...]
+    results: tuple[TuningResult, ...]
+    base_thresholds: ThresholdSet
+    thresholds: ThresholdSet
+    before: AccuracyReport
+    after: AccuracyReport
+    stopped: bool = False
+    notes: list[str] = field(default_factory=list)
+    objective: str = "guarded"
+
+    @property
+    def ran(self) -> tuple[Pair, ...]:
+        """The pairs that ran (the last one may have been stopped part-way)."""
+        return tuple(r.pair for r in self.results)
+
+    @property
+    def evaluations(self) -> int:
+        """Objective evaluations over all pairs."""
+        return sum(r.evaluations for r in self.results)
+
+    @property
+    def seconds(self) -> float:
+        """Search wall time over all pairs."""
+        return sum(r.seconds for r in self.results)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return a JSON-ready dict; ``results`` holds each pair's :meth:`TuningResult.to_dict`.
+
+        ``pair`` is ``"all"`` when all three pairs were asked for. ``best_j`` is None:
+        the pairs' objectives are different functions, so there is no one best J
+        (``best_j_by_pair`` has each).
+        """
+        everything = set(self.pairs) == set(Pair) and len(self.pairs) == len(Pair)
+        return {
+            "method": self.method,
+            "pair": "all" if everything else "+".join(p.value for p in self.pairs),
+            "pairs": [p.value for p in self.pairs],
+            "ran": [p.value for p in self.ran],
+            "stopped": self.stopped,
+            "base_thresholds": self.base_thresholds.to_dict(),
+            "thresholds": self.thresholds.to_dict(),
+            "before": report_dict(self.before),
+            "after": report_dict(self.after),
+            "evaluations": int(self.evaluations),
+            "seconds": float(self.seconds),
+            "best_j": None,
+            "best_j_by_pair": {r.pair.value: r.to_dict()["best_j"] for r in self.results},
+            "objective": self.objective,
+            "notes": list(self.notes),
+            "results": [r.to_dict() for r in self.results],
+        }
+
+
+def tune_pairs(
+    method: str,
+    pairs: Sequence[Pair | str],
+    trials: Sequence[TrialLike],
+    base_thresholds: ThresholdSet,
+    *,
+    train: Sequence[TrialLike] | None = None,
+    eval: Sequence[TrialLike] | None = None,  # shadows the builtin: the name tune() uses
+    iterations: int = 30,
+    seed: int = 0,
+    on_iteration: PairProgressCallback | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    histories: Mapping[Pair, Sequence[Observation]] | None = None,
+    population: PopulationStats | None = None,
+    n_initial_points: int = 5,
+    objective: str = "guarded",
+) -> MultiPairResult:
+    """Tune ``pairs`` in order with :func:`~.engine.tune`, chaining the thresholds.
+
+    Pair *k* starts from the six thresholds pair *k − 1* proposed (the first from
+    ``base_thresholds``), exactly as calling :func:`tune` by hand once per pair.
+
+    Parameters
+    ----------
+    method, trials, base_thresholds, train, eval, iterations, seed, population, \
+n_initial_points, objective
+        As for :func:`~.engine.tune`, applied to every pair (``iterations`` per pair).
+    pairs
+        The pairs to tune, in order (``Pair`` or spellings ``Pair.parse`` accepts).
+    on_iteration
+        Called after every evaluation with the pair being tuned and its
+        :class:`~.bo_state.BoProgress` (whose ``iteration`` counts within the pair).
+    should_stop
+        Stop request, checked before every evaluation (as by :func:`tune`) and
+        between pairs: once it is true, the current pair ends with what it has and
+        no further pair starts.
+    histories
+        BO only: each pair's stored observations of an interrupted run of the same
+        job. A pair whose history is complete replays without new evaluations.
+
+    Returns
+    -------
+    MultiPairResult
+        The per-pair results, the final thresholds, and accuracy before/after on
+        one evaluation set (see :class:`MultiPairResult`).
+
+    Raises
+    ------
+    TuningError
+        As :func:`tune`, prefixed with the pair it concerns (e.g. ``"W-SD/SD-W: ..."``),
+        or when ``pairs`` is empty or names a pair twice.
+
+    Notes
+    -----
+    Trials are processed (event detection) once: detection depends on the band and
+    detector settings only, which tuning a pair never changes.
+    """
+    method_key = method.strip().lower()
+    if method_key not in METHODS:
+        raise TuningError(f"unknown tuning method {method!r}; use one of {list(METHODS)}")
+    if objective not in VARIANTS:
+        raise TuningError(f"unknown objective {objective!r}; use one of {list(VARIANTS)}")
+    try:
+        order = tuple(p if isinstance(p, Pair) else Pair.parse(p) for p in pairs)
+    except ValueError as exc:
+        raise TuningError(str(exc)) from None
+    if not order:
+        raise TuningError("no pair to tune; name at least one")
+    if len(set(order)) != len(order):
+        raise TuningError(f"a pair is named twice: {[p.value for p in order]}")
+
+    processed = _processor(base_thresholds)
+    pool = processed(trials)
+    train_p = None if train is None else processed(train)
+    eval_p = None if eval is None else processed(eval)
+    eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds)
+
+    notes: list[str] = []
+    results: list[TuningResult] = []
+    thresholds = base_thresholds
+    stopped = False
+    for k, pair in enumerate(order):
+        if k and should_stop is not None and should_stop():
+            stopped = True
+            rest = ", ".join(p.value for p in order[k:])
+            notes.append(f"stopped after {order[k - 1].value}; {rest} not tuned")
+            break
+
+        def tick(progress: BoProgress, pair: Pair = pair) -> bool | None:
+            assert on_iteration is not None
+            return on_iteration(pair, progress)
+
+        try:
+            result = tune(
+                method_key,
+                pair,
+                pool,
+                thresholds,
+                train=train_p,
+                eval=eval_p,
+                iterations=iterations,
+                seed=seed,
+                on_iteration=tick if on_iteration is not None else None,
+                should_stop=should_stop,
+                population=population,
+                n_initial_points=n_initial_points,
+                objective=objective,
+                history=(histories or {}).get(pair, ()),
+            )
+        except TuningError as exc:
+            raise TuningError(f"{pair.value}: {exc}") from None
+        results.append(result)
+        thresholds = result.thresholds
+        if _incomplete(result, iterations):
+            stopped = True
+            if k + 1 < len(order):
+                rest = ", ".join(p.value for p in order[k + 1 :])
+                notes.append(f"stopped during {pair.value}; {rest} not tuned")
+            break
+    if not eval_set:
+        notes.append(NO_EVAL_NOTE)
+    return MultiPairResult(
+        method=method_key,
+        pairs=order,
+        results=tuple(results),
+        base_thresholds=base_thresholds,
+        thresholds=thresholds,
+        before=evaluate(eval_set, base_thresholds),
+        after=evaluate(eval_set, thresholds),
+        stopped=stopped,
+        notes=notes,
+        objective=objective,
+    )
+
+
+def _incomplete(result: TuningResult, iterations: int) -> bool:
+    """True when a stop request ended the pair's search before its end."""
+    if result.method == "bo":
+        return result.evaluations < iterations
+    if result.method == "gsa":
+        return result.evaluations < len(grid_axis(result.pair)) ** 2
+    return False
+
+
+def _processor(base: ThresholdSet) -> Callable[[Sequence[TrialLike]], list[ProcessedTrial]]:
+    """Process each trial once (by identity), so the same object is one trial everywhere."""
+    cache: dict[int, ProcessedTrial] = {}
+
+    def processed(items: Sequence[TrialLike]) -> list[ProcessedTrial]:
+        for item in items:
+            if id(item) in cache:
+                continue
+            if isinstance(item, ProcessedTrial):
+                cache[id(item)] = item
+            else:
+                cache[id(item)] = process_trial(item, base)
+        return [cache[id(item)] for item in items]
+
+    return processed
+
+
+def _shared_eval_set(
+    pool: list[ProcessedTrial],
+    train: list[ProcessedTrial] | None,
+    evaluation: list[ProcessedTrial] | None,
+    pairs: Sequence[Pair],
+    base: ThresholdSet,
+) -> list[ProcessedTrial]:
+    """The explicit evaluation trials, or else the trials no pair trains on.
+
+    Every pair's training set is decided as :func:`tune` decides it, so an input
+    that cannot be tuned is refused before the first pair runs.
+    """
+    trained: set[int] = set()
+    for pair in pairs:
+        try:
+            train_set, _, _ = _select_trials(pool, train, evaluation, pair, base)
+        except TuningError as exc:
+            raise TuningError(f"{pair.value}: {exc}") from None
+        trained |= {id(p) for p in train_set}
+    if evaluation is not None:
+        return evaluation
+    return [p for p in pool if id(p) not in trained]

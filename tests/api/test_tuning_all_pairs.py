@@ -1,0 +1,258 @@
+"""Tuning jobs of pair "all": the three pairs one after another, chained, stored, resumed."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import pytest
+from sqlalchemy import bindparam, inspect, select, text
+from threadpoolctl import threadpool_limits
+
+from exotune.core.tuning import Observation, tune_pairs
+from exotune.core.types import TRANSITIONS, Pair, ThresholdSet
+from exotune.server.db.base import UtcDateTime, utcnow
+from exotune.server.db.engine import make_engine
+from exotune.server.db.migrate import current_revision, upgrade
+from exotune.server.db.models import BoObservation, Subject, ThresholdSetRow, TuningJob
+from exotune.server.jobs.runner import run_job
+from exotune.server.services.evaluation import subject_trials
+from exotune.server.settings import Settings
+
+from .helpers import API, Api
+from .test_dashboard_api import _downgrade
+from .test_tuning_flow import _subject_with_trials, _wait
+
+pytestmark = pytest.mark.anyio
+PAIRS = [p.value for p in Pair]
+ITERATIONS = 6
+
+
+def _changed(document: dict[str, Any], base: ThresholdSet) -> set[str]:
+    """The transitions whose threshold differs from ``base`` (and nothing else may)."""
+    tuned = ThresholdSet.from_dict(document)
+    assert tuned.thr_band_deg == base.thr_band_deg
+    assert tuned.detector == base.detector
+    return {t.value for t in TRANSITIONS if tuned[t] != base[t]}
+
+
+def _allowed(pairs: list[str]) -> set[str]:
+    return {t.value for p in pairs for t in Pair.parse(p).transitions}
+
+
+async def _proposed(api: Api, subject_id: int, headers: dict[str, str]) -> dict[str, Any]:
+    response = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=headers)
+    assert response.status_code == 200, response.text
+    (row,) = [s for s in response.json() if s["status"] == "proposed"]
+    return dict(row)
+
+
+async def test_all_pairs_bo_job_tunes_the_three_in_order(api: Api) -> None:
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    url = f"{API}/subjects/{subject_id}/tuning-jobs"
+    bad = await api.client.post(url, json={"method": "bo", "pair": "every"}, headers=clinician)
+    assert bad.status_code == 422
+    assert "'all'" in bad.json()["detail"]
+
+    started = await api.client.post(
+        url,
+        json={"method": "bo", "pair": "ALL", "iterations": ITERATIONS, "seed": 1},
+        headers=clinician,
+    )
+    assert started.status_code == 202, started.text
+    assert started.json()["pair"] == "all"
+    job = await _wait(api, started.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+
+    total = 3 * ITERATIONS
+    assert job["progress"]["iteration"] == job["progress"]["total"] == total
+    assert job["progress"]["pair"] == "W-SD/SD-W"
+    assert [row["iteration"] for row in job["trace"]] == list(range(1, total + 1))
+    assert [row["pair"] for row in job["trace"]] == [p for p in PAIRS for _ in range(ITERATIONS)]
+    with api.db() as s:
+        stored = s.scalars(
+            select(BoObservation.pair)
+            .where(BoObservation.job_id == job["id"])
+            .order_by(BoObservation.iteration)
+        ).all()
+    assert list(stored) == [p for p in PAIRS for _ in range(ITERATIONS)]
+
+    result = job["result"]
+    assert result["pair"] == "all"
+    assert result["ran"] == PAIRS
+    assert result["stopped"] is False
+    assert [r["pair"] for r in result["results"]] == PAIRS
+    assert result["evaluations"] == total
+    assert len(result["after"]["trials"]) == 1  # trials 1-2 train every pair; 3 evaluates
+    # Pair k starts from pair k-1's thresholds.
+    for previous, current in zip(result["results"], result["results"][1:], strict=False):
+        go, back = Pair.parse(current["pair"]).transitions
+        values = previous["thresholds"]["thresholds"]
+        assert current["trace"][0]["thresholds"] == [values[go.value], values[back.value]]
+
+    proposed = await _proposed(api, subject_id, clinician)
+    assert proposed["tuning_job_id"] == job["id"]
+    assert proposed["thresholds"] == result["thresholds"]
+    base = ThresholdSet.default("ewalk")
+    changed = _changed(proposed["thresholds"], base)
+    assert changed
+    assert changed <= _allowed(result["ran"])
+    metrics = proposed["metrics"]
+    assert metrics["before_overall_accuracy"] == result["before"]["overall"]["accuracy"]
+    assert metrics["after_overall_accuracy"] == result["after"]["overall"]["accuracy"]
+    assert metrics["after_overall_accuracy"] >= metrics["before_overall_accuracy"]
+    assert metrics["evaluations"] == total
+    assert metrics["pairs"] == PAIRS
+    assert set(metrics["best_j_by_pair"]) == set(PAIRS)
+
+
+async def test_all_pairs_sba_job(api: Api) -> None:
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    started = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "sba", "pair": "all"},
+        headers=clinician,
+    )
+    assert started.status_code == 202, started.text
+    job = await _wait(api, started.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+    assert job["trace"] == []
+    assert [r["pair"] for r in job["result"]["results"]] == PAIRS
+    proposed = await _proposed(api, subject_id, clinician)
+    assert _changed(proposed["thresholds"], ThresholdSet.default("ewalk")) <= _allowed(PAIRS)
+    assert proposed["metrics"]["after_overall_accuracy"] is not None
+
+
+async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) -> None:
+    """Stored: pair 1 complete, pair 2 after 2 evaluations; the rerun ends as one run would."""
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    with api.db() as s:
+        subject = s.get_one(Subject, subject_id)
+        trials = [core for _, core in subject_trials(s, subject=subject)]
+    base = ThresholdSet.default("ewalk")
+    with threadpool_limits(1, "blas"):
+        whole = tune_pairs("bo", list(Pair), trials, base, iterations=ITERATIONS, seed=2)
+    kept = {Pair.SIT: ITERATIONS, Pair.STAIR_ASCENT: 2}
+    with api.db() as s:
+        job = TuningJob(
+            subject_id=subject_id,
+            method="bo",
+            pair="all",
+            params={"iterations": ITERATIONS, "seed": 2},
+            status="queued",
+            progress={},
+        )
+        s.add(job)
+        s.flush()
+        job_id = job.id
+        for k, (pair, n) in enumerate(kept.items()):
+            for row in whole.results[k].trace[:n]:
+                s.add(
+                    BoObservation(
+                        job_id=job_id,
+                        iteration=k * ITERATIONS + row["iteration"],
+                        x=row["thresholds"],
+                        y=row["j"],
+                        source=row["source"],
+                        pair=pair.value,
+                    )
+                )
+    await asyncio.to_thread(run_job, api.app.state.settings, job_id)
+    job_out = await _wait(api, job_id, clinician)
+    assert job_out["status"] == "succeeded", job_out
+    result = job_out["result"]
+    assert result["thresholds"] == whole.thresholds.to_dict()
+    notes = [r["notes"] for r in result["results"]]
+    assert any(f"resumed after {ITERATIONS} stored" in n for n in notes[0])
+    assert any("resumed after 2 stored" in n for n in notes[1])
+    assert not any("resumed" in n for n in notes[2])
+    for got, want in zip(result["results"], whole.results, strict=True):
+        assert [r["thresholds"] for r in got["trace"]] == [r["thresholds"] for r in want.trace]
+    with api.db() as s:
+        rows = s.scalars(
+            select(BoObservation)
+            .where(BoObservation.job_id == job_id)
+            .order_by(BoObservation.iteration)
+        ).all()
+        assert [o.iteration for o in rows] == list(range(1, 3 * ITERATIONS + 1))
+        assert [o.pair for o in rows] == [p for p in PAIRS for _ in range(ITERATIONS)]
+        history = [Observation((o.x[0], o.x[1]), o.y, o.source) for o in rows]
+        assert [o.x for o in history[ITERATIONS : ITERATIONS + 2]] == [
+            tuple(r["thresholds"]) for r in whole.results[1].trace[:2]
+        ]
+        proposed = s.scalars(
+            select(ThresholdSetRow).where(ThresholdSetRow.tuning_job_id == job_id)
+        ).one()
+        assert proposed.document == whole.thresholds.to_dict()
+
+
+async def test_single_pair_jobs_store_their_pair_on_each_observation(api: Api) -> None:
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    started = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "bo", "pair": "W-SD", "iterations": 5, "seed": 1},
+        headers=clinician,
+    )
+    job = await _wait(api, started.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+    assert set(job["progress"]) == {"iteration", "total", "j", "best_j", "best_thresholds"}
+    assert {row["pair"] for row in job["trace"]} == {"W-SD/SD-W"}
+    with api.db() as s:
+        pairs = s.scalars(select(BoObservation.pair).where(BoObservation.job_id == job["id"]))
+        assert set(pairs) == {"W-SD/SD-W"}
+
+
+def _observation_pair_column(engine: Any) -> dict[str, Any] | None:
+    columns = {c["name"]: c for c in inspect(engine).get_columns("bo_observations")}
+    return columns.get("pair")  # type: ignore[return-value]
+
+
+def test_migration_0003_adds_and_removes_the_observation_pair(settings: Settings) -> None:
+    engine = make_engine(settings)
+    try:
+        upgrade(engine, "0002")
+        at = bindparam("at", type_=UtcDateTime())
+        with engine.begin() as conn:  # a job and an observation written by a 0002 server
+            conn.execute(
+                text(
+                    "INSERT INTO subjects (code, exo_model, created_at) "
+                    "VALUES ('S-1', 'ewalk', :at)"
+                ).bindparams(at),
+                {"at": utcnow()},
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO tuning_jobs (subject_id, method, pair, params, status, progress,"
+                    " label_revisions, stale, cancel_requested, created_at) VALUES ("
+                    "(SELECT id FROM subjects), 'bo', 'W-SD/SD-W', '{}', 'running', '{}', '{}',"
+                    " :no, :no, :at)"
+                ).bindparams(at),
+                {"no": False, "at": utcnow()},
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO bo_observations (job_id, iteration, x, y, source) "
+                    "VALUES ((SELECT id FROM tuning_jobs), 1, '[9.0, 4.0]', 0.5, 'current')"
+                )
+            )
+        assert _observation_pair_column(engine) is None
+
+        upgrade(engine)
+        assert current_revision(engine) == "0003"
+        column = _observation_pair_column(engine)
+        assert column is not None
+        assert column["nullable"] is True
+        with engine.connect() as conn:  # old rows get the pair of their (one-pair) job
+            assert conn.scalar(text("SELECT pair FROM bo_observations")) == "W-SD/SD-W"
+
+        _downgrade(engine, "0002")
+        assert current_revision(engine) == "0002"
+        assert _observation_pair_column(engine) is None
+        with engine.connect() as conn:
+            for table in ("tuning_jobs", "bo_observations"):
+                assert conn.scalar(text(f"SELECT count(*) FROM {table}")) == 1, table
+
+        upgrade(engine)
+        assert current_revision(engine) == "0003"
+    finally:
+        engine.dispose()
