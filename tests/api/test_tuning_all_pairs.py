@@ -237,7 +237,7 @@ def test_migration_0003_adds_and_removes_the_observation_pair(settings: Settings
             )
         assert _observation_pair_column(engine) is None
 
-        upgrade(engine)
+        upgrade(engine, "0003")
         assert current_revision(engine) == "0003"
         column = _observation_pair_column(engine)
         assert column is not None
@@ -252,7 +252,7 @@ def test_migration_0003_adds_and_removes_the_observation_pair(settings: Settings
             for table in ("tuning_jobs", "bo_observations"):
                 assert conn.scalar(text(f"SELECT count(*) FROM {table}")) == 1, table
 
-        upgrade(engine)
+        upgrade(engine, "0003")
         assert current_revision(engine) == "0003"
     finally:
         engine.dispose()

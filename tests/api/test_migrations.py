@@ -1,0 +1,58 @@
+"""The migrations: empty → head → base → head on SQLite and PostgreSQL, and they build
+exactly the schema the models declare (a model change without its migration fails here)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import inspect
+
+from exotune.server.db.base import Base
+from exotune.server.db.engine import make_engine
+from exotune.server.db.migrate import alembic_config, current_revision, head_revision, upgrade
+from exotune.server.settings import Settings
+
+
+def _downgrade(engine: Any, revision: str) -> None:
+    cfg = alembic_config()
+    with engine.begin() as connection:
+        cfg.attributes["connection"] = connection
+        command.downgrade(cfg, revision)
+
+
+def _tables(engine: Any) -> set[str]:
+    return set(inspect(engine).get_table_names()) - {"alembic_version"}
+
+
+def test_empty_to_head_to_base_to_head(settings: Settings) -> None:
+    engine = make_engine(settings)
+    try:
+        assert _tables(engine) == set()
+        upgrade(engine)
+        assert current_revision(engine) == head_revision()
+        assert _tables(engine) == set(Base.metadata.tables)
+        _downgrade(engine, "base")
+        assert current_revision(engine) is None
+        assert _tables(engine) == set()
+        upgrade(engine)
+        assert current_revision(engine) == head_revision()
+        assert _tables(engine) == set(Base.metadata.tables)
+    finally:
+        engine.dispose()
+
+
+def test_the_migrated_schema_is_the_models_schema(settings: Settings) -> None:
+    engine = make_engine(settings)
+    try:
+        upgrade(engine)
+        with engine.connect() as connection:
+            context = MigrationContext.configure(
+                connection, opts={"compare_type": True, "compare_server_default": False}
+            )
+            differences = compare_metadata(context, Base.metadata)
+        assert differences == [], f"models and migrations disagree: {differences}"
+    finally:
+        engine.dispose()
