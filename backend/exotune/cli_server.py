@@ -1,4 +1,4 @@
-"""Server administration commands: ``exotune users …`` and ``exotune audit …``.
+"""Server administration commands: ``exotune users …``, ``exotune audit …``, ``exotune worker``.
 
 They call the server's services in one transaction, like a request does, on the
 configured database (``EXOTUNE_DATABASE_URL`` or the embedded SQLite in
@@ -111,3 +111,56 @@ def audit_verify() -> None:
             )
     stdout.print(f"chain intact: {report.entries} entries", highlight=False)
     stdout.print(f"head hash: {report.head_hash}", highlight=False)
+
+
+def worker(
+    concurrency: Annotated[
+        int, typer.Option("--concurrency", min=1, help="Tuning jobs this worker runs at once.")
+    ] = 1,
+    pool: Annotated[
+        str,
+        typer.Option(
+            "--pool",
+            help="prefork (a process per job) or solo (jobs in this process, one at once).",
+        ),
+    ] = "prefork",
+    loglevel: Annotated[str, typer.Option("--loglevel", help="Celery's log level.")] = "info",
+) -> None:
+    """Run a Celery worker for tuning jobs (settings from EXOTUNE_*: EXOTUNE_REDIS_URL …)."""
+    import os
+
+    from .cli import UsageError, stdout, user_errors
+    from .server.settings import Settings
+
+    with user_errors():
+        if pool not in ("prefork", "solo"):
+            raise UsageError(f"--pool must be prefork or solo, not {pool!r}")
+        if pool == "solo" and concurrency != 1:
+            raise UsageError("--pool solo runs one job at once; leave --concurrency at 1")
+        settings = Settings(job_backend="celery")  # the worker is the Celery backend
+        try:  # celery is an extra
+            from .server.jobs.celery_app import make_celery
+        except ImportError:
+            raise UsageError(
+                "exotune worker needs the celery extra: pip install 'exotune[celery]'"
+            ) from None
+        celery = make_celery(settings)
+        stdout.print(
+            f"exotune worker: queue {settings.celery_queue!r}, {pool} pool, "
+            f"concurrency {concurrency}",
+            highlight=False,
+        )
+    celery.worker_main(
+        [
+            "worker",
+            f"--concurrency={concurrency}",
+            f"--pool={pool}",
+            f"--queues={settings.celery_queue}",
+            f"--loglevel={loglevel}",
+            f"--hostname=exotune-{os.getpid()}@%h",
+            # Jobs need no worker-to-worker traffic; without it a worker is ready sooner.
+            "--without-gossip",
+            "--without-mingle",
+            "--without-heartbeat",
+        ]
+    )

@@ -51,6 +51,37 @@ class Settings(BaseSettings):
         description="A running job whose heartbeat is older than this is re-queued "
         "(checked at start-up and every job_stale_s / 2).",
     )
+    # Tuning jobs on Celery workers (docs/deployment.md, "Workers")
+    job_backend: Literal["local", "celery"] = Field(
+        default="local",
+        description="Where tuning jobs run: the server's own pool (local) or Celery workers "
+        "started with `exotune worker` (celery; needs a Redis URL).",
+    )
+    redis_url: str | None = Field(
+        default=None,
+        description="Redis, redis://[:password@]host[:port][/db] (or rediss://): the Celery "
+        "broker and result backend unless these are set apart, and the fan-out of live trial "
+        "events and device-twin wake-ups across API processes (pub/sub).",
+    )
+    celery_broker_url: str | None = Field(
+        default=None, description="Broker of the Celery job backend; default: redis_url."
+    )
+    celery_result_backend: str | None = Field(
+        default=None,
+        description="Result backend of Celery (jobs keep their results in the database; "
+        "Celery's own results are not stored); default: redis_url.",
+    )
+    celery_queue: str = Field(
+        default="exotune-tuning",
+        min_length=1,
+        description="The Celery queue tuning jobs go to and `exotune worker` consumes.",
+    )
+    celery_visibility_timeout_s: float = Field(
+        default=3600.0,
+        gt=0,
+        description="A job message a worker took but never acknowledged (the worker died) "
+        "is delivered again after this long.",
+    )
     cookie_secure: bool | None = Field(
         default=None,
         description="Secure flag of the session cookie; default: set when the request is https.",
@@ -71,6 +102,17 @@ class Settings(BaseSettings):
         gt=0,
         description="How long a chunk write waits for a database lock before 503.",
     )
+    # Observability (docs/deployment.md, "Observability")
+    log_format: Literal["text", "json"] = Field(
+        default="text",
+        description="Log lines of `exotune serve`: uvicorn's text, or one JSON object per line "
+        "with the request id and route template (and our access line instead of uvicorn's).",
+    )
+    metrics_enabled: bool = Field(
+        default=True,
+        description="Serve Prometheus metrics at /metrics (no login: keep it off the public "
+        "network); false: /metrics is 404.",
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -83,6 +125,32 @@ class Settings(BaseSettings):
             # psycopg 3 is the driver we ship (extra "postgres").
             value = "postgresql+psycopg://" + value.removeprefix("postgresql://")
         return value
+
+    @field_validator("redis_url")
+    @classmethod
+    def _redis_scheme(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError("EXOTUNE_REDIS_URL must be a redis://, rediss:// or unix:// URL")
+        return value
+
+    @model_validator(mode="after")
+    def _celery_needs_a_broker(self) -> Settings:
+        if self.job_backend == "celery" and self.effective_celery_broker_url is None:
+            raise ValueError(
+                "EXOTUNE_JOB_BACKEND=celery needs a broker: set EXOTUNE_REDIS_URL "
+                "(e.g. redis://127.0.0.1:6379/0) or EXOTUNE_CELERY_BROKER_URL"
+            )
+        return self
+
+    @property
+    def effective_celery_broker_url(self) -> str | None:
+        """The Celery broker: ``celery_broker_url``, else ``redis_url``."""
+        return self.celery_broker_url or self.redis_url
+
+    @property
+    def effective_celery_result_backend(self) -> str | None:
+        """The Celery result backend: ``celery_result_backend``, else ``redis_url``."""
+        return self.celery_result_backend or self.redis_url
 
     @model_validator(mode="after")
     def _absolute_data_dir(self) -> Settings:

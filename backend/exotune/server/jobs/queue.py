@@ -135,3 +135,16 @@ class LocalJobQueue:
             self._closed = True
             self.stopping.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_queue(settings: Settings) -> JobQueue:
+    """The queue ``settings.job_backend`` names: the local pool, or Celery workers."""
+    if settings.job_backend == "local":
+        return LocalJobQueue(settings)
+    try:  # celery is an extra: imported only when it is used
+        from .celery_app import CeleryJobQueue
+    except ImportError:
+        raise ValueError(
+            "EXOTUNE_JOB_BACKEND=celery needs the celery extra: pip install 'exotune[celery]'"
+        ) from None
+    return CeleryJobQueue(settings)
