@@ -8,7 +8,8 @@ own (a page of another site must not ride on the cookie: cross-site WebSocket hi
 The socket is accepted, then refused with a close code when it has to be (a browser sees
 the code only after the handshake): 4403 foreign Origin, 4401 not logged in (also when the
 login ends while the socket is open: it is checked again before every ping), 4404 no such
-trial; 1013 when the client reads too slowly (reconnect, refetch); 1011 no database.
+trial; 1013 when the client reads too slowly, or when messages of other server processes
+may have been lost in a Redis outage (reconnect, refetch); 1011 no database.
 Messages are listed in docs/api.md and built by services/live.py.
 """
 
@@ -133,8 +134,8 @@ async def _forward(
         if loop.time() < next_ping:  # checked first: steady traffic must not starve the ping
             try:
                 message = await subscription.next(timeout_s=next_ping - loop.time())
-            except LiveOverflowError:
-                await _close(websocket, CLOSE_TRY_LATER, TOO_SLOW)
+            except LiveOverflowError as exc:  # too slow, or messages of others were lost
+                await _close(websocket, CLOSE_TRY_LATER, exc.reason or TOO_SLOW)
                 return
         if message is None:
             try:

@@ -3,7 +3,8 @@
 :func:`lifespan` is the device channel's part of the app's lifespan (the device-state
 router carries it; FastAPI merges a router's lifespan into the app's, after the app's own
 start-up: migrations first). It loads the signing key once, starts the hub and, with
-``EXOTUNE_MQTT_URL``, the MQTT publisher, and keeps them on ``app.state``.
+``EXOTUNE_MQTT_URL``, the MQTT publisher, and keeps them on ``app.state``; with
+``EXOTUNE_REDIS_URL`` the hub's notifications also reach the other API processes.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from ..services import signing
 from ..settings import Settings
 from .hub import TwinHub
 from .mqtt import MqttPublisher
+from .relay import attach_twin
 
 __all__ = ["MqttPublisher", "TwinHub", "lifespan"]
 
@@ -29,6 +31,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     key = await asyncio.to_thread(signing.load_or_create, settings.effective_signing_key_file)
     hub = TwinHub()
     hub.start(asyncio.get_running_loop())
+    attach_twin(getattr(app.state, "redis_bridge", None), hub)  # the app's lifespan made it
     publisher = None
     if settings.mqtt_url is not None:
         publisher = MqttPublisher(

@@ -5,7 +5,10 @@ may have altered (as a background task, so after the commit). Waiting long-polls
 once; listeners (the MQTT publisher) hear of it too. The hub only says "look again": what
 the desired state *is* always comes from the database, so a wasted wake-up costs one query
 and a missed one (a change made by another process) is caught by the waiters' periodic
-re-check.
+re-check. With a relay attached (``EXOTUNE_REDIS_URL``: push/redis_bridge.py) every
+notification also goes to the other processes, whose waiters wake at once
+(:meth:`TwinHub.receive`; their listeners are not called: the notifying process's
+MQTT publisher has published already).
 
 The waiting side runs on the event loop; ``notify`` may be called from any thread.
 """
@@ -18,10 +21,15 @@ import math
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Iterator
+from typing import TYPE_CHECKING
 
 from ..errors import RateLimitedError
 
+if TYPE_CHECKING:
+    from .redis_bridge import Relay
+
 Listener = Callable[[frozenset[int]], None]
+RELAY_CHANNEL = "twin"  # the relay's channel for notifications to other processes
 
 
 class TwinHub:
@@ -35,6 +43,11 @@ class TwinHub:
         self._events: dict[int, asyncio.Event] = {}
         self._deadlines: defaultdict[int, list[float]] = defaultdict(list)
         self._listeners: list[Listener] = []
+        self._relay: Relay | None = None
+
+    def attach(self, relay: Relay) -> None:
+        """Also send every notification to the other processes, through ``relay``."""
+        self._relay = relay
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Bind the hub to the loop its waiters run on."""
@@ -55,6 +68,15 @@ class TwinHub:
             return
         for listener in self._listeners:
             listener(ids)
+        if self._relay is not None:
+            self._relay.publish(RELAY_CHANNEL, ",".join(map(str, sorted(ids))))
+        self._wake_soon(ids)
+
+    def receive(self, payload: str) -> None:
+        """Wake the waiters of another process's notification (``<id>,<id>,…``; on the loop)."""
+        self._wake_soon(frozenset(int(part) for part in payload.split(",")))
+
+    def _wake_soon(self, ids: frozenset[int]) -> None:
         loop = self._loop
         if loop is None:
             return

@@ -7,25 +7,40 @@ tasks, after the commit); it hands the message to the event loop with
 or the hub is not started. A subscriber whose queue is full is *overflowed*: it gets no
 more messages, and its socket is closed with 1013 (the page reconnects and refetches).
 
-Only this process's events reach its subscribers; a multi-process deployment needs a
-broker-backed hub with the same four methods (``start``, ``stop``, ``publish``,
-``subscribe``).
+Only this process's events reach its subscribers unless a relay is attached
+(:meth:`LiveHub.attach`, with ``EXOTUNE_REDIS_URL``: push/redis_bridge.py): then every
+message also goes to the other processes, and theirs arrive through :meth:`LiveHub.receive`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .redis_bridge import Relay
 
 Message = dict[str, Any]
 
 QUEUE_SIZE = 256
+RELAY_CHANNEL = "live"  # the relay's channel for messages to other processes
+
+
+RELAY_LOST = "Messages of other server processes may be lost; reconnect and fetch the trial again."
 
 
 class LiveOverflowError(Exception):
-    """The subscriber fell more than the queue size behind: it must reconnect and refetch."""
+    """The subscriber fell more than the queue size behind: it must reconnect and refetch.
+
+    ``reason``, when set, says why else (the relay to other processes was down).
+    """
+
+    def __init__(self, reason: str | None = None) -> None:
+        super().__init__(reason or "overflowed")
+        self.reason = reason
 
 
 class Subscription:
@@ -34,6 +49,7 @@ class Subscription:
     def __init__(self, trial_id: int, *, maxsize: int = QUEUE_SIZE) -> None:
         self.trial_id = trial_id
         self.overflowed = False
+        self.reason: str | None = None
         self._queue: asyncio.Queue[Message | None] = asyncio.Queue(maxsize=maxsize)
 
     def offer(self, message: Message) -> bool:
@@ -41,24 +57,28 @@ class Subscription:
         try:
             self._queue.put_nowait(message)
         except asyncio.QueueFull:
-            self.overflowed = True
-            while not self._queue.empty():  # drop the backlog: the client refetches anyway
-                self._queue.get_nowait()
-            self._queue.put_nowait(None)  # wakes a waiting reader
+            self.overflow()
             return False
         return True
+
+    def overflow(self, reason: str | None = None) -> None:
+        """Give up on this subscriber (on the loop): it must reconnect and refetch."""
+        self.overflowed, self.reason = True, reason
+        while not self._queue.empty():  # drop the backlog: the client refetches anyway
+            self._queue.get_nowait()
+        self._queue.put_nowait(None)  # wakes a waiting reader
 
     async def next(self, *, timeout_s: float) -> Message | None:
         """The next message, or None after ``timeout_s``; LiveOverflowError once overflowed."""
         if self.overflowed:
-            raise LiveOverflowError
+            raise LiveOverflowError(self.reason)
         try:
             async with asyncio.timeout(timeout_s):
                 message = await self._queue.get()
         except TimeoutError:
             return None
         if message is None:
-            raise LiveOverflowError
+            raise LiveOverflowError(self.reason)
         return message
 
 
@@ -69,6 +89,11 @@ class LiveHub:
         self.queue_size = queue_size
         self._loop: asyncio.AbstractEventLoop | None = None
         self._subscribers: dict[int, set[Subscription]] = {}
+        self._relay: Relay | None = None
+
+    def attach(self, relay: Relay) -> None:
+        """Also send every message to the other processes, through ``relay``."""
+        self._relay = relay
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Bind the hub to the loop its subscribers run on."""
@@ -81,10 +106,29 @@ class LiveHub:
     def publish(self, trial_id: int, message: Message) -> None:
         """Send a message to the trial's subscribers (any thread; never blocks)."""
         loop = self._loop
-        if loop is None or trial_id not in self._subscribers:
+        if loop is None:
+            return
+        if self._relay is not None:  # other processes may watch the trial: always send
+            payload = f"{trial_id}|{json.dumps(message, allow_nan=False)}"
+            self._relay.publish(RELAY_CHANNEL, payload)
+        if trial_id not in self._subscribers:
             return
         with contextlib.suppress(RuntimeError):  # the loop closed: nobody listens any more
             loop.call_soon_threadsafe(self._deliver, trial_id, message)
+
+    def receive(self, payload: str) -> None:
+        """Deliver another process's message (``<trial id>|<json>``; on the loop)."""
+        trial_id_text, _, body = payload.partition("|")
+        trial_id = int(trial_id_text)
+        if self._loop is not None and trial_id in self._subscribers:  # else: parse nothing
+            self._deliver(trial_id, json.loads(body))
+
+    def relay_restored(self) -> None:
+        """Other processes' messages were lost in an outage: every subscriber must refetch."""
+        for subscribers in list(self._subscribers.values()):
+            for subscription in list(subscribers):
+                subscription.overflow(RELAY_LOST)
+                self._remove(subscription)
 
     def _deliver(self, trial_id: int, message: Message) -> None:
         for subscription in list(self._subscribers.get(trial_id, ())):
