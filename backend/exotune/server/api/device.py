@@ -167,6 +167,8 @@ async def put_chunk(
             body=data,
             live_hub=getattr(request.app.state, "live_hub", None),
         )
-    if not created:
+    if created:
+        request.app.state.metrics.chunk_stored(stored.n_samples)
+    else:
         response.status_code = status.HTTP_200_OK
     return ChunkOut.model_validate(stored)
