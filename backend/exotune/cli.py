@@ -22,7 +22,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from . import cli_output as out
 from .cli_device import device_app
-from .cli_server import audit_app, users_app
+from .cli_export import export_cmd, import_cmd
+from .cli_server import audit_app, users_app, worker
 from .core import trialio
 from .core.accuracy import AccuracyReport, report_dict
 from .core.mapping import PAPER_TABLE_II, MappingError, MappingWeights, apply_mapping, fit_mapping
@@ -45,7 +46,10 @@ db_app = typer.Typer(help="Database schema (Alembic migrations).")
 app.add_typer(db_app, name="db")
 app.add_typer(users_app, name="users")
 app.add_typer(audit_app, name="audit")
+app.command("worker")(worker)  # Celery worker for tuning jobs (docs/deployment.md)
 app.add_typer(device_app, name="device")
+app.command("export")(export_cmd)  # one subject as a zip (docs/cli.md)
+app.command("import")(import_cmd)
 
 stdout = Console()
 stderr = Console(stderr=True)
@@ -578,10 +582,12 @@ def serve(
     import uvicorn
 
     from .server.app import create_app
+    from .server.observability import configure_logging, uvicorn_log_options
     from .server.settings import Settings
 
     with user_errors():
         settings = Settings()
+        configure_logging(settings.log_format)  # json: before the app logs anything
         if demo:
             _seed_demo(settings)
         application = create_app(settings)
@@ -589,7 +595,12 @@ def serve(
             f"exotune serving on http://{host or settings.host}:{port or settings.port} "
             f"(database {_redacted(settings.effective_database_url)})"
         )
-    uvicorn.run(application, host=host or settings.host, port=port or settings.port)
+    uvicorn.run(
+        application,
+        host=host or settings.host,
+        port=port or settings.port,
+        **uvicorn_log_options(settings.log_format),
+    )
 
 
 def _seed_demo(settings: Any) -> None:

@@ -35,8 +35,11 @@ from .db.engine import make_engine, session_factory, transaction
 from .db.migrate import current_revision, head_revision, upgrade
 from .frontend import mount_frontend
 from .handlers import install_error_handlers
-from .jobs.queue import LocalJobQueue
+from .jobs.queue import JobQueue, make_queue
+from .metrics import Metrics, install_metrics_route
 from .middleware import BodyLimitMiddleware
+from .observability import RequestObservabilityMiddleware, configure_logging
+from .push import relay
 from .push.live import LiveHub
 from .services import jobs as jobs_service
 from .settings import Settings
@@ -51,10 +54,12 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     SQLite database (production runs ``exotune db upgrade`` before serving).
     """
     settings = settings or Settings()
+    # json: also when uvicorn runs the factory itself (`uvicorn --factory`, deploy/compose).
+    configure_logging(settings.log_format)
     engine = make_engine(settings)
     do_migrate = settings.is_embedded if migrate is None else migrate
 
-    def recover_jobs(queue: LocalJobQueue, *, at_start: bool) -> None:
+    def recover_jobs(queue: JobQueue, *, at_start: bool) -> None:
         """Re-queue running jobs whose heartbeat stopped and submit them (at start: all queued)."""
         try:
             with transaction(app.state.sessions) as session:
@@ -65,7 +70,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         for job_id in queued if at_start else requeued:
             queue.submit(job_id)
 
-    async def sweep(queue: LocalJobQueue) -> None:
+    async def sweep(queue: JobQueue) -> None:
         """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue."""
         while True:
             await asyncio.sleep(settings.job_stale_s / 2)
@@ -77,7 +82,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             upgrade(engine)
         live_hub: LiveHub = _app.state.live_hub
         live_hub.start(asyncio.get_running_loop())
-        queue = LocalJobQueue(settings)
+        _app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
+        queue = make_queue(settings)  # settings.job_backend: the local pool or Celery
         _app.state.job_queue = queue
         # Jobs left running by a previous process are re-queued with a reason (never
         # left running); they and the jobs still queued go to the new queue.
@@ -87,6 +93,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             yield
         finally:
             live_hub.stop()
+            await relay.stop(_app.state.redis_bridge)
             sweeper.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await sweeper
@@ -104,9 +111,15 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
     app.state.live_hub = LiveHub()  # started with the event loop, in the lifespan
+    app.state.redis_bridge = None  # with EXOTUNE_REDIS_URL: the lifespan's RedisBridge
 
     install_error_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    # Outside the body limit, so a refused upload is logged and counted too.
+    app.state.metrics = Metrics(engine)
+    app.add_middleware(RequestObservabilityMiddleware, metrics=app.state.metrics)
+    if settings.metrics_enabled:
+        install_metrics_route(app, app.state.metrics)
     for router in (
         auth_api.router,
         users_api.router,
@@ -153,6 +166,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
                 "detail": "database schema is not current; run `exotune db upgrade`",
             }
             return JSONResponse(body, status_code=503)
+        if (problem := relay.check(app.state.redis_bridge)) is not None:
+            return JSONResponse(body | {"status": "unavailable", "detail": problem}, 503)
         return JSONResponse(body)
 
     mount_frontend(app)  # last: "/" and the /static mount

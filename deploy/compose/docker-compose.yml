@@ -1,0 +1,119 @@
+# exotune on one host: API (2 uvicorn workers), Celery worker, PostgreSQL, Redis, Mosquitto.
+# docs/deployment.md explains it and how it grows. Start: cp exotune.env.example exotune.env,
+# set the passwords, then `docker compose up -d --build` (from this folder).
+name: exotune
+
+x-exotune: &exotune
+  build:
+    context: ../..
+    dockerfile: deploy/compose/Dockerfile
+  image: exotune:latest
+  env_file: exotune.env
+  restart: unless-stopped
+  volumes:
+    - exotune-keys:/var/lib/exotune   # the signing key (EXOTUNE_SIGNING_KEY_FILE) lives here
+
+services:
+  migrate:
+    <<: *exotune
+    command: ["exotune", "db", "upgrade"]
+    restart: "no"
+    depends_on:
+      postgres: {condition: service_healthy}
+
+  api:
+    <<: *exotune
+    # Several worker processes: live events and device wake-ups cross them through Redis.
+    command:
+      - uvicorn
+      - exotune.server.app:create_app
+      - --factory
+      - --host=0.0.0.0
+      - --port=8000
+      - --workers=2
+      - --proxy-headers
+      - --forwarded-allow-ips=*
+    ports: ["8000:8000"]
+    # /metrics adds up the workers' counts (prometheus_client multi-process mode); a tmpfs is
+    # empty at every start, as that mode needs (docs/deployment.md, Observability).
+    environment:
+      PROMETHEUS_MULTIPROC_DIR: /run/exotune-metrics
+    tmpfs: [/run/exotune-metrics]
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      redis: {condition: service_healthy}
+      mosquitto: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
+
+  worker:
+    <<: *exotune
+    command: ["exotune", "worker", "--concurrency", "2"]
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      redis: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "celery", "-A", "exotune.server.jobs.celery_app", "inspect", "ping", "--timeout", "5"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_DB: exotune
+      POSTGRES_USER: exotune
+      POSTGRES_PASSWORD_FILE: /run/secrets/postgres_password
+    secrets: [postgres_password]
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U exotune -d exotune"]
+      interval: 5s
+      timeout: 5s
+      retries: 10
+    restart: unless-stopped
+
+  redis:
+    image: redis:7
+    command: ["redis-server", "--appendonly", "yes"]   # the job queue survives a restart
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+  mosquitto:
+    image: eclipse-mosquitto:2
+    ports: ["8883:8883"]   # devices, TLS (deploy/mosquitto/README.md)
+    volumes:
+      - ../mosquitto/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
+      - ../mosquitto/exotune.acl:/etc/mosquitto/exotune.acl:ro
+      - mosquitto-data:/var/lib/mosquitto
+      - ./mosquitto/exotune.passwd:/etc/mosquitto/exotune.passwd:ro   # mosquitto_passwd file
+      - ./mosquitto/certs:/etc/mosquitto/certs:ro                     # broker.crt, broker.key
+    healthcheck:
+      test: ["CMD-SHELL", "mosquitto_sub -h 127.0.0.1 -p 1883 -t '$$SYS/broker/uptime' -C 1 -W 3 -u \"$$MQTT_HEALTH_USER\" -P \"$$MQTT_HEALTH_PASSWORD\" || exit 1"]
+      interval: 15s
+      timeout: 5s
+      retries: 5
+    env_file: exotune.env
+    restart: unless-stopped
+
+volumes:
+  exotune-keys:
+  postgres-data:
+  redis-data:
+  mosquitto-data:
+
+secrets:
+  postgres_password:
+    file: ./postgres_password.txt
