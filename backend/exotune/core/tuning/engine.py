@@ -287,14 +287,8 @@ def _do_no_harm(
     return current, float(objective_fn(current))
 
 
-def _select_trials(
-    trials: Sequence[TrialLike],
-    train: Sequence[TrialLike] | None,
-    evaluation: Sequence[TrialLike] | None,
-    pair: Pair,
-    base: ThresholdSet,
-) -> tuple[list[ProcessedTrial], list[ProcessedTrial], list[str]]:
-    """Process the trials once each and decide the training and evaluation sets."""
+def _processor(base: ThresholdSet) -> Callable[[Sequence[TrialLike]], list[ProcessedTrial]]:
+    """Process each trial once (by identity), so the same object is one trial everywhere."""
     cache: dict[int, ProcessedTrial] = {}
 
     def processed(items: Sequence[TrialLike]) -> list[ProcessedTrial]:
@@ -307,6 +301,18 @@ def _select_trials(
                 cache[id(item)] = process_trial(item, base)
         return [cache[id(item)] for item in items]
 
+    return processed
+
+
+def _select_trials(
+    trials: Sequence[TrialLike],
+    train: Sequence[TrialLike] | None,
+    evaluation: Sequence[TrialLike] | None,
+    pair: Pair,
+    base: ThresholdSet,
+) -> tuple[list[ProcessedTrial], list[ProcessedTrial], list[str]]:
+    """Process the trials once each and decide the training and evaluation sets."""
+    processed = _processor(base)
     pool = processed(trials)
     notes: list[str] = []
     if train is None and evaluation is None:

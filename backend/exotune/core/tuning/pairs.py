@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..accuracy import AccuracyReport, report_dict
-from ..pipeline import ProcessedTrial, evaluate, process_trial
+from ..pipeline import ProcessedTrial, evaluate
 from ..types import Pair, ThresholdSet
 from .bo_state import BoProgress, Observation
-from .engine import METHODS, TrialLike, _select_trials, tune
+from .engine import METHODS, TrialLike, _processor, _select_trials, tune
 from .grid import grid_axis
 from .objective import VARIANTS
 from .result import TuningError, TuningResult
@@ -247,23 +247,6 @@ def _incomplete(result: TuningResult, iterations: int) -> bool:
     if result.method == "gsa":
         return result.evaluations < len(grid_axis(result.pair)) ** 2
     return False
-
-
-def _processor(base: ThresholdSet) -> Callable[[Sequence[TrialLike]], list[ProcessedTrial]]:
-    """Process each trial once (by identity), so the same object is one trial everywhere."""
-    cache: dict[int, ProcessedTrial] = {}
-
-    def processed(items: Sequence[TrialLike]) -> list[ProcessedTrial]:
-        for item in items:
-            if id(item) in cache:
-                continue
-            if isinstance(item, ProcessedTrial):
-                cache[id(item)] = item
-            else:
-                cache[id(item)] = process_trial(item, base)
-        return [cache[id(item)] for item in items]
-
-    return processed
 
 
 def _shared_eval_set(
