@@ -8,6 +8,7 @@ configured database (``EXOTUNE_DATABASE_URL`` or the embedded SQLite in
 from __future__ import annotations
 
 import getpass
+import logging
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -145,6 +146,15 @@ def worker(
                 "exotune worker needs the celery extra: pip install 'exotune[celery]'"
             ) from None
         celery = make_celery(settings)
+        if settings.log_format == "json":  # as `exotune serve` logs: one JSON object per line
+            from celery.signals import setup_logging
+
+            from .server.observability import configure_logging
+
+            # A receiver of setup_logging keeps Celery from configuring logging itself.
+            setup_logging.connect(
+                lambda **_: configure_logging("json", level=_log_level(loglevel)), weak=False
+            )
         stdout.print(
             f"exotune worker: queue {settings.celery_queue!r}, {pool} pool, "
             f"concurrency {concurrency}",
@@ -164,3 +174,9 @@ def worker(
             "--without-heartbeat",
         ]
     )
+
+
+def _log_level(name: str) -> int:
+    """The logging level named like Celery's --loglevel (info, WARNING …); INFO if unknown."""
+    level = logging.getLevelName(name.upper())
+    return level if isinstance(level, int) else logging.INFO

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -237,3 +238,23 @@ async def test_hub_fans_out_across_threads_and_overflows() -> None:
         hub.publish(1, {"n": 9})  # no-op once everyone overflowed
     assert hub.subscribers(2) == 0
     hub.stop()
+
+
+def test_sockets_get_an_access_line_and_metrics(
+    live: Live, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = f"{API}/trials/{live.trial_id}/live"
+    route = f"{API}/trials/{{trial_id}}/live"
+    with caplog.at_level(logging.INFO, logger="exotune.access"):
+        with live.client.websocket_connect(path, headers=ORIGIN) as ws:
+            assert ws.receive_json()["type"] == "hello"
+            scraped = live.client.get("/metrics").text
+            assert f'exotune_websockets_open{{route="{route}"}} 1.0' in scraped
+        assert _close_code(live, path, Origin="http://evil.example")[0] == 4403
+    scraped = live.client.get("/metrics").text
+    assert f'exotune_websockets_open{{route="{route}"}} 0.0' in scraped
+    assert f'exotune_websocket_sessions_total{{code="1000",route="{route}"}} 1.0' in scraped
+    assert f'exotune_websocket_sessions_total{{code="4403",route="{route}"}} 1.0' in scraped
+    lines = [r.getMessage() for r in caplog.records if r.name == "exotune.access"]
+    assert any(line.startswith(f"WEBSOCKET {route} closed 1000 after ") for line in lines)
+    assert any(f"WEBSOCKET {route} " in line and " 4403 " in line for line in lines)

@@ -117,6 +117,7 @@ async def test_json_lines_carry_ids_and_templates_but_no_secrets(
         "time": "",
         "level": "INFO",
         "logger": "exotune.access",
+        "pid": os.getpid(),  # which process, when several share a log
         "message": access["login-1"]["message"],
         "request_id": "login-1",
         "method": "POST",

@@ -19,6 +19,7 @@ from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
     Counter,
+    Gauge,
     Histogram,
     generate_latest,
     multiprocess,
@@ -72,6 +73,19 @@ class Metrics:
             "Newly stored chunks (identical re-sends not counted).",
             registry=self.registry,
         )
+        self.websockets_open = Gauge(
+            "exotune_websockets_open",
+            "WebSockets open now (live pages), by route template.",
+            ["route"],
+            multiprocess_mode="livesum",  # the open sockets of the processes alive now
+            registry=self.registry,
+        )
+        self.websocket_sessions = Counter(
+            "exotune_websocket_sessions",
+            "WebSockets ended, by route template and close code (HTTP status if refused).",
+            ["route", "code"],
+            registry=self.registry,
+        )
         self.database = DatabaseCollector(engine, online_window=online_window)
         self.registry.register(self.database)
 
@@ -79,6 +93,16 @@ class Metrics:
         """Count one answered request and its latency."""
         self.requests.labels(method=method, route=route, status=str(status)).inc()
         self.latency.labels(route=route).observe(duration_s)
+
+    def websocket_opened(self, route: str) -> None:
+        """Count a WebSocket as open."""
+        self.websockets_open.labels(route=route).inc()
+
+    def websocket_closed(self, route: str, *, code: int, was_open: bool) -> None:
+        """Count a WebSocket's end (and no longer open, if it was accepted)."""
+        if was_open:
+            self.websockets_open.labels(route=route).dec()
+        self.websocket_sessions.labels(route=route, code=str(code)).inc()
 
     def chunk_stored(self, n_samples: int) -> None:
         """Count one newly stored chunk of ``n_samples`` samples."""

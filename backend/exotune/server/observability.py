@@ -120,8 +120,8 @@ class RequestObservabilityMiddleware:
         context = RequestContext(request_id, method, scope, str(scope.get("root_path", "")))
         token = _current.set(context)
         try:
-            if scope["type"] == "websocket":  # ids in its log records; no access line
-                await self.app(scope, receive, send)
+            if scope["type"] == "websocket":
+                await self._websocket(context, scope, receive, send)
                 return
             await self._http(context, scope, receive, send)
         finally:
@@ -161,6 +161,49 @@ class RequestObservabilityMiddleware:
                 extra={"status": status, "duration_ms": duration_ms},
             )
 
+    async def _websocket(
+        self, context: RequestContext, scope: Scope, receive: Receive, send: Send
+    ) -> None:
+        """One access line when the socket ends (how, after how long); open-socket metrics."""
+        close_code: int | None = None  # None: it ended without a close frame (an error)
+        accepted = False
+        started = time.perf_counter()
+
+        async def receive_close() -> Message:  # the client's close
+            nonlocal close_code
+            message = await receive()
+            if message["type"] == "websocket.disconnect" and close_code is None:
+                close_code = int(message.get("code", 1005))
+            return message
+
+        async def send_close(message: Message) -> None:  # acceptance, the server's close
+            nonlocal accepted, close_code
+            if message["type"] == "websocket.accept":
+                accepted = True
+                if self.metrics is not None:
+                    self.metrics.websocket_opened(context.route)
+            elif message["type"] == "websocket.close" and close_code is None:
+                close_code = int(message.get("code", 1000))
+            elif message["type"] == "websocket.http.response.start":
+                close_code = int(message["status"])  # refused with an HTTP answer
+            await send(message)
+
+        try:
+            await self.app(scope, receive_close, send_close)
+        finally:
+            duration_s = time.perf_counter() - started
+            route, code = context.route, close_code if close_code is not None else 1011
+            if self.metrics is not None:
+                self.metrics.websocket_closed(route, code=code, was_open=accepted)
+            access_log.info(
+                "WEBSOCKET %s %s %s after %.1f s",
+                route,
+                "closed" if accepted else "refused",
+                code,
+                duration_s,
+                extra={"status": code, "duration_ms": round(duration_s * 1000, 2)},
+            )
+
 
 class RequestContextFilter(logging.Filter):
     """Copy the current request's id, method and route template onto each record."""
@@ -184,6 +227,7 @@ class JsonFormatter(logging.Formatter):
             "time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds"),
             "level": record.levelname,
             "logger": record.name,
+            "pid": record.process,  # which of several API or worker processes wrote it
             "message": record.getMessage(),
         }
         for name in _LINE_FIELDS:
