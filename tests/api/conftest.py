@@ -1,17 +1,21 @@
 """API tests run against real databases: SQLite always, PostgreSQL when it is reachable.
 
 PostgreSQL is required (not skipped) when EXOTUNE_REQUIRE_POSTGRES=1, which .ci/run sets.
-Each test session gets its own PostgreSQL database, created and dropped here.
+Each test session gets its own PostgreSQL database, created and dropped here. Likewise
+Redis (for the Celery and fan-out tests) with EXOTUNE_REQUIRE_REDIS=1.
 """
 
 from __future__ import annotations
 
 import os
+import random
+import socket
 import uuid
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
+import redis
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
@@ -23,6 +27,14 @@ POSTGRES_ADMIN_URL = os.environ.get(
     "EXOTUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
 REQUIRE_POSTGRES = os.environ.get("EXOTUNE_REQUIRE_POSTGRES") == "1"
+# A database number of its own per test session: the fan-out channels carry it, so other
+# test runs on this Redis (whose trial ids start at 1 too) stay apart.
+REDIS_URL = os.environ.get(
+    "EXOTUNE_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{random.randrange(1, 16)}"
+)
+REQUIRE_REDIS = os.environ.get("EXOTUNE_REQUIRE_REDIS") == "1"
+MQTT_HOST, MQTT_PORT = "127.0.0.1", 1883
+REQUIRE_MQTT = os.environ.get("EXOTUNE_REQUIRE_MQTT") == "1"
 
 
 def _postgres_reachable() -> str | None:
@@ -57,18 +69,37 @@ def postgres_url() -> Iterator[str]:
         admin.dispose()
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
-def settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
-    """Server settings for one backend; the PostgreSQL database is emptied per test."""
-    if request.param == "sqlite":
-        return Settings(data_dir=tmp_path / "data")
-    url = request.getfixturevalue("postgres_url")
+def empty_postgres(url: str) -> str:
+    """Drop every table of the test session's PostgreSQL database; returns ``url``."""
     engine = create_engine(url)
     with engine.begin() as conn:
         conn.execute(text("DROP SCHEMA public CASCADE"))
         conn.execute(text("CREATE SCHEMA public"))
     engine.dispose()
+    return url
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
+    """Server settings for one backend; the PostgreSQL database is emptied per test."""
+    if request.param == "sqlite":
+        return Settings(data_dir=tmp_path / "data")
+    url = empty_postgres(request.getfixturevalue("postgres_url"))
     return Settings(data_dir=tmp_path / "data", database_url=url)
+
+
+@pytest.fixture(scope="session")
+def redis_url() -> str:
+    """The test Redis, or a skip (a failure with EXOTUNE_REQUIRE_REDIS=1)."""
+    try:
+        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2) as client:
+            client.ping()
+    except (redis.RedisError, OSError) as exc:
+        message = f"Redis at {REDIS_URL} is not reachable ({exc.__class__.__name__}: {exc})"
+        if REQUIRE_REDIS:
+            pytest.fail(message + " and EXOTUNE_REQUIRE_REDIS=1")
+        pytest.skip(message)
+    return REDIS_URL
 
 
 @pytest.fixture
@@ -82,3 +113,23 @@ async def api(settings: Settings) -> AsyncIterator[Api]:
     """The app on this test's database, with an httpx client."""
     async with serving(settings) as running:
         yield running
+
+
+def _broker_problem() -> str | None:
+    try:
+        with socket.create_connection((MQTT_HOST, MQTT_PORT), timeout=1):
+            return None
+    except OSError as exc:
+        return f"{exc.__class__.__name__}: {exc}"
+
+
+@pytest.fixture
+def broker() -> str:
+    """The URL of the real MQTT broker (skip, or fail under EXOTUNE_REQUIRE_MQTT=1, if down)."""
+    problem = _broker_problem()
+    if problem is not None:
+        message = f"no MQTT broker at {MQTT_HOST}:{MQTT_PORT} ({problem})"
+        if REQUIRE_MQTT:
+            pytest.fail(message + " and EXOTUNE_REQUIRE_MQTT=1")
+        pytest.skip(message)
+    return f"mqtt://{MQTT_HOST}:{MQTT_PORT}"

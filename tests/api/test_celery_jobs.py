@@ -14,13 +14,17 @@ test uses a Celery queue of its own, so parallel runs do not take each other's j
 
 from __future__ import annotations
 
+import base64
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 import uuid
 from collections.abc import AsyncIterator, Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -28,31 +32,17 @@ import redis
 from sqlalchemy import func, select
 
 from exotune.server.db.models import AuditEvent, ThresholdSetRow
+from exotune.server.jobs.celery_app import CeleryJobQueue
 from exotune.server.settings import Settings
 
+from .conftest import REQUIRE_REDIS
 from .helpers import Api, serving
 from .test_job_queue import FINISHED, _job, _mid_run, _until
+from .test_live_server import _free_port
 from .test_tuning_flow import _subject_with_trials
 
 pytestmark = pytest.mark.anyio
-REDIS_URL = os.environ.get("EXOTUNE_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
-REQUIRE_REDIS = os.environ.get("EXOTUNE_REQUIRE_REDIS") == "1"
 EXOTUNE = Path(sys.executable).with_name("exotune")
-
-
-@pytest.fixture(scope="session")
-def redis_url() -> str:
-    """The Redis of these tests (skipped when absent unless EXOTUNE_REQUIRE_REDIS=1)."""
-    try:
-        client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-        client.ping()
-        client.close()
-    except redis.RedisError as exc:
-        message = f"Redis at {REDIS_URL} is not reachable ({exc.__class__.__name__}: {exc})"
-        if REQUIRE_REDIS:
-            pytest.fail(message + " and EXOTUNE_REQUIRE_REDIS=1")
-        pytest.skip(message)
-    return REDIS_URL
 
 
 @pytest.fixture
@@ -260,3 +250,58 @@ def test_exotune_worker_refuses_bad_options_in_a_sentence() -> None:
     result = CliRunner().invoke(app, ["worker", "--pool", "threads"])
     assert result.exit_code == 2
     assert "--pool must be prefork or solo" in result.output
+
+
+@contextmanager
+def _private_redis(port: int, tmp_path: Path) -> Iterator[str]:
+    """A redis-server of this test's own on ``port`` (so the test may stop and restart it)."""
+    binary = shutil.which("redis-server")
+    if binary is None:
+        message = "redis-server is not installed"
+        if REQUIRE_REDIS:
+            pytest.fail(message + " and EXOTUNE_REQUIRE_REDIS=1")
+        pytest.skip(message)
+    process = subprocess.Popen(
+        [binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+    )
+    url = f"redis://127.0.0.1:{port}/0"
+    try:
+        for _ in range(100):
+            try:
+                redis.Redis.from_url(url).ping()
+                break
+            except redis.ConnectionError:
+                time.sleep(0.05)
+        yield url
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+
+
+def test_a_job_the_broker_could_not_take_is_sent_once_it_is_back(tmp_path: Path) -> None:
+    port = _free_port()
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        job_backend="celery",
+        celery_broker_url=f"redis://127.0.0.1:{port}/0",
+        celery_queue="exotune-outage-test",
+    )
+    queue = CeleryJobQueue(settings)
+    try:
+        queue.submit(7)  # no broker at all: the job stays queued, kept for later
+        assert queue.check() is not None
+        queue.resend_unsent()  # still down: kept again
+        with _private_redis(port, tmp_path) as url:
+            assert queue.check() is None
+            assert redis.Redis.from_url(url).llen("exotune-outage-test") == 0
+            queue.resend_unsent()
+            waiting = redis.Redis.from_url(url).lrange("exotune-outage-test", 0, -1)
+            assert len(waiting) == 1
+            args, _kwargs, _embed = json.loads(base64.b64decode(json.loads(waiting[0])["body"]))
+            assert args == [7]  # the job id, as a worker will read it
+            queue.resend_unsent()  # sent once: nothing more goes out
+            assert redis.Redis.from_url(url).llen("exotune-outage-test") == 1
+    finally:
+        queue.shutdown()

@@ -35,13 +35,11 @@ from exotune.server.db.models import AuditEvent, Device, ThresholdSetRow, VisitS
 from exotune.server.services import signing
 from exotune.server.settings import Settings
 
+from .conftest import MQTT_HOST, MQTT_PORT
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer, serving
 
 pytestmark = pytest.mark.anyio
-
-MQTT_HOST, MQTT_PORT = "127.0.0.1", 1883
-REQUIRE_MQTT = os.environ.get("EXOTUNE_REQUIRE_MQTT") == "1"
 
 
 @dataclass
@@ -444,26 +442,6 @@ async def test_a_device_not_seen_for_90_s_is_offline(api: Api) -> None:
         assert device is not None
         device.last_seen_at = utcnow() - timedelta(seconds=91)
     assert (await _devices(api, w))["online"] is False
-
-
-def _broker_problem() -> str | None:
-    try:
-        with socket.create_connection((MQTT_HOST, MQTT_PORT), timeout=1):
-            return None
-    except OSError as exc:
-        return f"{exc.__class__.__name__}: {exc}"
-
-
-@pytest.fixture
-def broker() -> str:
-    """The URL of the real MQTT broker (skip, or fail under EXOTUNE_REQUIRE_MQTT=1, if down)."""
-    problem = _broker_problem()
-    if problem is not None:
-        message = f"no MQTT broker at {MQTT_HOST}:{MQTT_PORT} ({problem})"
-        if REQUIRE_MQTT:
-            pytest.fail(message + " and EXOTUNE_REQUIRE_MQTT=1")
-        pytest.skip(message)
-    return f"mqtt://{MQTT_HOST}:{MQTT_PORT}"
 
 
 class Subscriber:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import random
 import threading
 import time
@@ -40,27 +39,7 @@ from .factories import PASSWORD, make_device, make_recording_trial, make_token, 
 from .helpers import API, bearer, serving
 from .test_live_server import _env, _free_port, running_server
 
-# A database number of its own: the channels carry it, so other test runs on this Redis
-# (and their trial ids, which start at 1 too) stay apart.
-REDIS_URL = os.environ.get(
-    "EXOTUNE_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{random.randrange(1, 16)}"
-)
-REQUIRE_REDIS = os.environ.get("EXOTUNE_REQUIRE_REDIS") == "1"
 WAIT_S = 10.0  # generous bound on any one delivery (never a latency assertion)
-
-
-@pytest.fixture(scope="module")
-def redis_url() -> str:
-    """The test Redis, or a skip (a failure with EXOTUNE_REQUIRE_REDIS=1)."""
-    try:
-        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2) as client:
-            client.ping()
-    except (redis.RedisError, OSError) as exc:
-        message = f"Redis at {REDIS_URL} is not reachable ({exc.__class__.__name__}: {exc})"
-        if REQUIRE_REDIS:
-            pytest.fail(message + " and EXOTUNE_REQUIRE_REDIS=1")
-        pytest.skip(message)
-    return REDIS_URL
 
 
 # -- two server processes ---------------------------------------------------------------

@@ -71,10 +71,12 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             queue.submit(job_id)
 
     async def sweep(queue: JobQueue) -> None:
-        """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue."""
+        """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue,
+        and jobs the broker could not take are sent again."""
         while True:
             await asyncio.sleep(settings.job_stale_s / 2)
             await asyncio.to_thread(recover_jobs, queue, at_start=False)
+            await asyncio.to_thread(queue.resend_unsent)  # jobs a broker outage kept back
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -146,7 +148,9 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
 
     @app.get("/readyz", tags=["ops"])
     def readyz() -> JSONResponse:
-        """Report whether the database is reachable and its schema current."""
+        """Ready (200) when the database is reachable with a current schema, and Redis and
+        the job broker when configured; 503 with the reason otherwise. The MQTT broker's
+        state is reported (``mqtt``) but only degrades: devices can long-poll instead."""
         try:
             with engine.connect() as connection:
                 connection.execute(text("SELECT 1"))
@@ -168,6 +172,19 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             return JSONResponse(body, status_code=503)
         if (problem := relay.check(app.state.redis_bridge)) is not None:
             return JSONResponse(body | {"status": "unavailable", "detail": problem}, 503)
+        if (problem := app.state.job_queue.check()) is not None:
+            return JSONResponse(body | {"status": "unavailable", "detail": problem}, 503)
+        mqtt = getattr(app.state, "mqtt", None)
+        if mqtt is not None:
+            # Not a reason to take this process out of service: without the broker, devices
+            # long-poll this very process for their thresholds (docs/deployment.md).
+            body["mqtt"] = "connected" if mqtt.client.is_connected() else "disconnected"
+            if body["mqtt"] != "connected":
+                body |= {
+                    "status": "degraded",
+                    "detail": f"the MQTT broker {mqtt.address} is unreachable; devices "
+                    "receive their thresholds by long-polling until it is back",
+                }
         return JSONResponse(body)
 
     mount_frontend(app)  # last: "/" and the /static mount

@@ -22,6 +22,35 @@ class Settings(BaseSettings):
         default=None,
         description="SQLAlchemy URL; default: SQLite file exotune.db in data_dir.",
     )
+    # Connection pool of each process on PostgreSQL (docs/deployment.md, "PostgreSQL")
+    db_pool_size: int = Field(
+        default=5,
+        ge=1,
+        description="PostgreSQL connections each process keeps open (uvicorn worker, Celery "
+        "job process); SQLite ignores the pool settings.",
+    )
+    db_max_overflow: int = Field(
+        default=10,
+        ge=0,
+        description="Connections a process may open beyond db_pool_size under load; "
+        "processes × (size + overflow) must stay below PostgreSQL's max_connections.",
+    )
+    db_pool_timeout_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="How long a request waits for a free pooled connection before it fails.",
+    )
+    db_pool_recycle_s: int = Field(
+        default=1800,
+        ge=0,
+        description="Connections older than this are replaced (before a proxy or firewall "
+        "drops idle ones); 0: never.",
+    )
+    db_pool_pre_ping: bool = Field(
+        default=True,
+        description="Test a pooled connection before use, so a PostgreSQL restart or "
+        "failover costs a reconnect, not a failed request.",
+    )
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
     max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)

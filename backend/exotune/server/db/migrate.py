@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import cache
 from importlib import resources
 
 from alembic import command
@@ -26,6 +27,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
         command.upgrade(cfg, revision)
 
 
+@cache  # the shipped migrations do not change while the process runs (/readyz asks often)
 def head_revision() -> str | None:
     """The newest migration shipped with this version of exotune."""
     return ScriptDirectory.from_config(alembic_config()).get_current_head()

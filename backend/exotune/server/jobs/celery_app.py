@@ -28,6 +28,7 @@ Delivery is *at least once* and completion *exactly once*:
 from __future__ import annotations
 
 import logging
+import threading
 
 from celery import Celery
 
@@ -73,18 +74,47 @@ class CeleryJobQueue:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.app = make_celery(settings)
+        self._unsent: set[int] = set()  # jobs the broker did not take; sent again by the sweep
+        self._lock = threading.Lock()
 
     def submit(self, job_id: int) -> None:
         """Send the job to the workers; if the broker is unreachable it stays queued."""
-        try:
-            self.app.send_task(TASK_NAME, args=[job_id], queue=self.settings.celery_queue)
-        except Exception:  # kombu's errors vary by transport; the job row is unharmed
+        if not self._send(job_id):
             log.error(
                 "tuning job %s stays queued: the Celery broker is unreachable "
-                "(it is sent again at the next server start)",
+                "(it is sent again once the broker answers)",
                 job_id,
                 exc_info=True,
             )
+            with self._lock:
+                self._unsent.add(job_id)
+
+    def resend_unsent(self) -> None:
+        """Send the jobs the broker refused earlier (the server's sweep calls this)."""
+        with self._lock:
+            pending, self._unsent = sorted(self._unsent), set()
+        for k, job_id in enumerate(pending):
+            if not self._send(job_id):
+                with self._lock:
+                    self._unsent.update(pending[k:])
+                return
+            log.info("tuning job %s sent to the Celery broker after all", job_id)
+
+    def _send(self, job_id: int) -> bool:
+        try:
+            self.app.send_task(TASK_NAME, args=[job_id], queue=self.settings.celery_queue)
+        except Exception:  # kombu's errors vary by transport; the job row is unharmed
+            return False
+        return True
+
+    def check(self) -> str | None:
+        """Why the broker cannot take jobs now (a sentence), or None; blocks up to 2 s."""
+        try:
+            with self.app.connection_for_write() as connection:
+                connection.ensure_connection(max_retries=1, interval_start=0, timeout=2)
+        except Exception as exc:  # kombu's errors vary by transport
+            return f"the Celery broker is unreachable ({exc.__class__.__name__})."
+        return None
 
     def shutdown(self) -> None:
         """Close the broker connections; running jobs belong to the workers and go on."""

@@ -16,6 +16,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
 from ..db.engine import make_engine, session_factory, transaction
+from ..observability import configure_logging
 from ..settings import Settings
 from .runner import StopFlag, fail_if_running, run_job
 
@@ -41,6 +42,12 @@ class JobQueue(Protocol):
         A job stopped this way goes back to ``queued`` and resumes at the next start.
         """
 
+    def check(self) -> str | None:
+        """Why jobs cannot be sent now (a sentence for /readyz), or None."""
+
+    def resend_unsent(self) -> None:
+        """Send again the jobs that could not be sent (a broker outage); called periodically."""
+
 
 def _init_worker(stop: StopFlag) -> None:
     global _worker_stop
@@ -48,6 +55,7 @@ def _init_worker(stop: StopFlag) -> None:
 
 
 def _run_in_worker(settings: Settings, job_id: int) -> None:
+    configure_logging(settings.log_format)  # a spawned process starts with no logging set up
     run_job(settings, job_id, _worker_stop)
 
 
@@ -128,6 +136,13 @@ class LocalJobQueue:
                 return fail_if_running(session, job_id, reason)
         finally:
             engine.dispose()
+
+    def check(self) -> str | None:
+        """Always None: the pool is part of this process."""
+        return None
+
+    def resend_unsent(self) -> None:
+        """Nothing to do: submitting to the pool does not fail for want of a broker."""
 
     def shutdown(self) -> None:
         """Stop: running jobs are asked to stop (they go back to queued); queued ones stay."""
