@@ -17,8 +17,8 @@ demo: $(STAMP)
 	$(BIN)/exotune serve --demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check backend tests benchmarks
-	$(BIN)/ruff format --check backend tests benchmarks
+	$(BIN)/ruff check backend tests benchmarks scripts
+	$(BIN)/ruff format --check backend tests benchmarks scripts
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

@@ -117,127 +117,131 @@ def test_full_path_through_a_real_server_process(settings: Settings) -> None:
         stdin=PASSWORD + "\n",
     )
     assert made.returncode == 0, made.stderr
-    trials = [for_subject(t, CODE) for t in outlier_trials()]
-
     with running_server(env) as (client, _output):
-        admin = _token(client, "admin@clinic.test")
-        for email, role in (("clin@clinic.test", "clinician"), ("obs@clinic.test", "observer")):
-            body = {"email": email, "role": role, "password": PASSWORD}
-            _ok(client.post(f"{API}/users", json=body, headers=admin))
-        clinician, observer = _token(client, "clin@clinic.test"), _token(client, "obs@clinic.test")
-
-        subject = _ok(
-            client.post(
-                f"{API}/subjects", json={"code": CODE, "exo_model": "ewalk"}, headers=clinician
-            )
-        )
-        device = _ok(
-            client.post(
-                f"{API}/devices", json={"serial": "EW-7", "exo_model": "ewalk"}, headers=admin
-            )
-        )
-        device_auth = {"Authorization": f"Bearer {device['token']}"}
-        visit = _ok(
-            client.post(
-                f"{API}/sessions",
-                json={"subject_id": subject["id"], "device_id": device["id"]},
-                headers=clinician,
-            )
-        )
-
-        # Trial 1: streamed by the device (JSON and binary chunks), labelled by the observer.
-        streamed = _ok(client.post(f"{API}/sessions/{visit['id']}/trials", headers=observer))
-        first = trials[0]
-        for seq, (start, stop) in enumerate(bounds(len(first), 8)):
-            url = f"{API}/device/trials/{streamed['id']}/chunks/{seq}"
-            if seq % 2:
-                body = binary_chunk(
-                    float(first.time_s[start]),
-                    first.sample_rate_hz,
-                    first.thigh_angle_deg[start:stop],
-                    first.grf[start:stop],
-                )
-                headers = device_auth | {"Content-Type": "application/octet-stream"}
-                _ok(client.put(url, content=body, headers=headers))
-            else:
-                _ok(client.put(url, json=json_chunk(first, start, stop), headers=device_auth))
-        resent = client.put(
-            f"{API}/device/trials/{streamed['id']}/chunks/0",
-            json=json_chunk(first, *bounds(len(first), 8)[0]),
-            headers=device_auth,
-        )
-        assert resent.status_code == 200  # an identical re-send is acknowledged, not stored
-        _ok(client.post(f"{API}/trials/{streamed['id']}/stop", headers=observer), 200)
-        for label in gt_labels(first):
-            _ok(client.post(f"{API}/trials/{streamed['id']}/labels", json=label, headers=observer))
-        meta = _ok(client.get(f"{API}/trials/{streamed['id']}", headers=observer), 200)
-        assert (meta["sample_count"], meta["chunk_count"], meta["missing_seqs"]) == (
-            len(first),
-            8,
-            [],
-        )
-
-        # Trials 2 and 3: recorded elsewhere, imported as files with their labels.
-        for k, trial in enumerate(trials[1:], start=2):
-            files = {"file": (f"trial{k}.csv", format_trial(trial).encode())}
-            _ok(
-                client.post(
-                    f"{API}/sessions/{visit['id']}/trials/import", files=files, headers=clinician
-                )
-            )
-
-        job = _ok(
-            client.post(
-                f"{API}/subjects/{subject['id']}/tuning-jobs",
-                json={"method": "bo", "pair": "W-SD", "iterations": 8, "seed": 2},
-                headers=clinician,
-            ),
-            202,
-        )
-        for _ in range(1200):
-            job = _ok(client.get(f"{API}/tuning-jobs/{job['id']}", headers=clinician), 200)
-            if job["status"] in ("succeeded", "failed", "cancelled"):
-                break
-            time.sleep(0.1)
-        assert job["status"] == "succeeded", job
-        assert (
-            job["result"]["after"]["overall"]["accuracy"]
-            > (job["result"]["before"]["overall"]["accuracy"])
-        )
-
-        listed = client.get(f"{API}/subjects/{subject['id']}/threshold-sets", headers=clinician)
-        proposed = listed.json()[0]
-        assert (proposed["status"], proposed["tuning_job_id"]) == ("proposed", job["id"])
-        approved = _ok(
-            client.post(
-                f"{API}/threshold-sets/{proposed['id']}/approve",
-                json={"password": PASSWORD, "meaning": "approved for use"},
-                headers=clinician | {"If-Match": listed.headers["ETag"]},
-            ),
-            200,
-        )
-        assert approved["status"] == "approved"
-
-        audit = _ok(client.get(f"{API}/audit", params={"limit": 500}, headers=admin), 200)
-        actions = [event["action"] for event in audit]
-        for action in (
-            "subject.created",
-            "device.created",
-            "session.created",
-            "trial.started",
-            "trial.stopped",
-            "label.created",
-            "trial.imported",
-            "tuning_job.created",
-            "tuning_job.succeeded",
-            "threshold_set.proposed",
-            "threshold_set.approved",
-        ):
-            assert action in actions, (action, sorted(set(actions)))
-
+        walk_the_full_path(client)
     verified = _cli(env, "audit", "verify")
     assert verified.returncode == 0, verified.stderr
     assert "chain intact" in verified.stdout
+
+
+def walk_the_full_path(client: httpx.Client) -> None:
+    """The issue's path through a running server, as its users make it; the admin exists.
+
+    Subject, device, session; one trial streamed by the device (JSON and binary chunks, a
+    re-send), two imported as files, all labelled; a BO job that improves accuracy; the
+    proposed set approved with the password; the audit trail of every step.
+    """
+    trials = [for_subject(t, CODE) for t in outlier_trials()]
+    admin = _token(client, "admin@clinic.test")
+    for email, role in (("clin@clinic.test", "clinician"), ("obs@clinic.test", "observer")):
+        body = {"email": email, "role": role, "password": PASSWORD}
+        _ok(client.post(f"{API}/users", json=body, headers=admin))
+    clinician, observer = _token(client, "clin@clinic.test"), _token(client, "obs@clinic.test")
+
+    subject = _ok(
+        client.post(f"{API}/subjects", json={"code": CODE, "exo_model": "ewalk"}, headers=clinician)
+    )
+    device = _ok(
+        client.post(f"{API}/devices", json={"serial": "EW-7", "exo_model": "ewalk"}, headers=admin)
+    )
+    device_auth = {"Authorization": f"Bearer {device['token']}"}
+    visit = _ok(
+        client.post(
+            f"{API}/sessions",
+            json={"subject_id": subject["id"], "device_id": device["id"]},
+            headers=clinician,
+        )
+    )
+
+    # Trial 1: streamed by the device (JSON and binary chunks), labelled by the observer.
+    streamed = _ok(client.post(f"{API}/sessions/{visit['id']}/trials", headers=observer))
+    first = trials[0]
+    for seq, (start, stop) in enumerate(bounds(len(first), 8)):
+        url = f"{API}/device/trials/{streamed['id']}/chunks/{seq}"
+        if seq % 2:
+            body = binary_chunk(
+                float(first.time_s[start]),
+                first.sample_rate_hz,
+                first.thigh_angle_deg[start:stop],
+                first.grf[start:stop],
+            )
+            headers = device_auth | {"Content-Type": "application/octet-stream"}
+            _ok(client.put(url, content=body, headers=headers))
+        else:
+            _ok(client.put(url, json=json_chunk(first, start, stop), headers=device_auth))
+    resent = client.put(
+        f"{API}/device/trials/{streamed['id']}/chunks/0",
+        json=json_chunk(first, *bounds(len(first), 8)[0]),
+        headers=device_auth,
+    )
+    assert resent.status_code == 200  # an identical re-send is acknowledged, not stored
+    _ok(client.post(f"{API}/trials/{streamed['id']}/stop", headers=observer), 200)
+    for label in gt_labels(first):
+        _ok(client.post(f"{API}/trials/{streamed['id']}/labels", json=label, headers=observer))
+    meta = _ok(client.get(f"{API}/trials/{streamed['id']}", headers=observer), 200)
+    assert (meta["sample_count"], meta["chunk_count"], meta["missing_seqs"]) == (
+        len(first),
+        8,
+        [],
+    )
+
+    # Trials 2 and 3: recorded elsewhere, imported as files with their labels.
+    for k, trial in enumerate(trials[1:], start=2):
+        files = {"file": (f"trial{k}.csv", format_trial(trial).encode())}
+        _ok(
+            client.post(
+                f"{API}/sessions/{visit['id']}/trials/import", files=files, headers=clinician
+            )
+        )
+
+    job = _ok(
+        client.post(
+            f"{API}/subjects/{subject['id']}/tuning-jobs",
+            json={"method": "bo", "pair": "W-SD", "iterations": 8, "seed": 2},
+            headers=clinician,
+        ),
+        202,
+    )
+    for _ in range(1200):
+        job = _ok(client.get(f"{API}/tuning-jobs/{job['id']}", headers=clinician), 200)
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            break
+        time.sleep(0.1)
+    assert job["status"] == "succeeded", job
+    assert (
+        job["result"]["after"]["overall"]["accuracy"]
+        > (job["result"]["before"]["overall"]["accuracy"])
+    )
+
+    listed = client.get(f"{API}/subjects/{subject['id']}/threshold-sets", headers=clinician)
+    proposed = listed.json()[0]
+    assert (proposed["status"], proposed["tuning_job_id"]) == ("proposed", job["id"])
+    approved = _ok(
+        client.post(
+            f"{API}/threshold-sets/{proposed['id']}/approve",
+            json={"password": PASSWORD, "meaning": "approved for use"},
+            headers=clinician | {"If-Match": listed.headers["ETag"]},
+        ),
+        200,
+    )
+    assert approved["status"] == "approved"
+
+    audit = _ok(client.get(f"{API}/audit", params={"limit": 500}, headers=admin), 200)
+    actions = [event["action"] for event in audit]
+    for action in (
+        "subject.created",
+        "device.created",
+        "session.created",
+        "trial.started",
+        "trial.stopped",
+        "label.created",
+        "trial.imported",
+        "tuning_job.created",
+        "tuning_job.succeeded",
+        "threshold_set.proposed",
+        "threshold_set.approved",
+    ):
+        assert action in actions, (action, sorted(set(actions)))
 
 
 def test_serve_demo_seeds_once_and_its_accounts_log_in(tmp_path: Path) -> None:

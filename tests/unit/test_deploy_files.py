@@ -9,17 +9,21 @@ of Settings (a misspelt variable would be silently ignored in production).
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import sys
 from pathlib import Path
 from typing import Any
 
 import click
+import pytest
 import typer.main
 import yaml
 
 from exotune.cli import app as cli_app
 from exotune.server.settings import Settings
 
-COMPOSE_DIR = Path(__file__).resolve().parents[2] / "deploy" / "compose"
+ROOT = Path(__file__).resolve().parents[2]
+COMPOSE_DIR = ROOT / "deploy" / "compose"
 EXOTUNE_SERVICES = {"migrate", "api", "worker"}
 
 
@@ -93,3 +97,50 @@ def test_every_setting_of_the_env_example_is_a_settings_field() -> None:
     fields = {f"EXOTUNE_{field.upper()}" for field in Settings.model_fields}
     assert names
     assert set(names) <= fields, sorted(set(names) - fields)
+
+
+def _topology_runner() -> Any:
+    """scripts/topology.py as a module (it is a script, not part of the package)."""
+    spec = importlib.util.spec_from_file_location("topology", ROOT / "scripts" / "topology.py")
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("topology", module)  # its dataclass looks itself up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_procfile_runs_the_compose_services_commands() -> None:
+    runner = _topology_runner()
+    entries = runner.read_procfile(ROOT / "deploy" / "Procfile")
+    assert set(entries) == {"release", "api", "worker"}
+    env = runner.DEFAULTS | {"METRICS_DIR": "/tmp/m"}
+    services = _compose()["services"]
+    for line, service in (("release", "migrate"), ("api", "api"), ("worker", "worker")):
+        words = runner.command_words(entries[line], env)
+        while words[0] == "env" or "=" in words[0]:  # `env NAME=value … program`
+            words = words[1:]
+        compose = services[service]["command"]
+        assert words[:2] == compose[:2], (line, words, compose)  # program and command/app
+        if words[0] == "exotune":
+            assert _has_command(words[1:]), line
+    api = runner.command_words(entries["api"], env)
+    assert "PROMETHEUS_MULTIPROC_DIR=/tmp/m" in api  # as the compose api's environment
+    assert "--factory" in api
+    assert api[api.index("--workers") + 1] == "2"
+
+
+def test_the_runner_reads_env_files_as_compose_does(tmp_path: Path) -> None:
+    runner = _topology_runner()
+    env_file = tmp_path / "exotune.env"
+    env_file.write_text("# comment\n\nEXOTUNE_A=1\nEXOTUNE_B='two words'\nEXOTUNE_C=\"x=y\"\n")
+    assert runner.read_env_file(env_file) == {
+        "EXOTUNE_A": "1",
+        "EXOTUNE_B": "two words",
+        "EXOTUNE_C": "x=y",
+    }
+    example = runner.read_env_file(COMPOSE_DIR / "exotune.env.example")
+    assert example["EXOTUNE_JOB_BACKEND"] == "celery"
+    env_file.write_text("not a pair\n")
+    with pytest.raises(SystemExit, match="not a KEY=VALUE line"):
+        runner.read_env_file(env_file)
