@@ -10,12 +10,12 @@ from sqlalchemy.orm import Session
 
 from ....core.pipeline import IcfObservations, icf_observations, process_trial
 from ....core.types import EXO_MODELS, ICF, ICF_OF, TRANSITIONS, ThresholdSet, Transition
-from ...db.models import ThresholdSetRow, User
+from ...db.models import ThresholdSetRow
 from ...errors import ConflictError, InvalidInputError
 from ...serialization import finite_list
 from ..evaluation import subject_trials
 from ..subjects import get_subject
-from ..threshold_sets import list_sets
+from ..threshold_sets import emails_of, list_sets
 from .common import (
     MODE_COLOURS,
     MODE_NAMES,
@@ -159,8 +159,7 @@ def threshold_history(session: Session, *, subject_id: int) -> Figure:
     """Each of the six thresholds over the subject's threshold-set versions, by status."""
     subject = get_subject(session, subject_id=subject_id)
     rows = list_sets(session, subject_id=subject.id)[::-1]  # oldest first
-    ids = {i for r in rows for i in (r.created_by, r.decided_by) if i is not None}
-    emails = {i: session.get_one(User, i).email for i in ids}
+    emails = emails_of(session, (i for r in rows for i in (r.created_by, r.decided_by)))
     versions = [_version_view(r, emails) for r in rows]
     defaults = ThresholdSet.default(subject.exo_model) if subject.exo_model in EXO_MODELS else None
     meta = {"subject": subject.code, "versions": [v["version"] for v in versions]}
