@@ -36,6 +36,20 @@ def exotune_command() -> str:
     return exe
 
 
+def create_admin(env: Mapping[str, str], admin: tuple[str, str]) -> None:
+    """``exotune users create`` of the ``admin`` (email, password) on ``env``'s database."""
+    made = subprocess.run(
+        [exotune_command(), "users", "create", "--email", admin[0], "--role", "admin"],
+        input=admin[1] + "\n",
+        text=True,
+        env=dict(env),
+        capture_output=True,
+        timeout=120,
+    )
+    if made.returncode != 0:
+        raise SystemExit(f"exotune users create failed:\n{made.stderr}")
+
+
 @contextmanager
 def running_server(
     data_dir: Path, env: Mapping[str, str], *, admin: tuple[str, str]
@@ -44,16 +58,7 @@ def running_server(
     made the ``admin`` (email, password); yields (url, pid) once ``/readyz`` answers."""
     exe = exotune_command()
     environment = dict(env) | {"EXOTUNE_DATA_DIR": str(data_dir)}
-    made = subprocess.run(
-        [exe, "users", "create", "--email", admin[0], "--role", "admin"],
-        input=admin[1] + "\n",
-        text=True,
-        env=environment,
-        capture_output=True,
-        timeout=120,
-    )
-    if made.returncode != 0:
-        raise SystemExit(f"exotune users create failed:\n{made.stderr}")
+    create_admin(environment, admin)
     port = free_port()
     log_path = data_dir / "server.log"
     with open(log_path, "w", encoding="utf-8") as log:
@@ -116,9 +121,10 @@ def running_topology(
 ) -> Iterator[tuple[str, dict[str, int]]]:
     """``scripts/topology.py`` (deploy/Procfile: db upgrade, api, worker) with ``env``.
 
-    ``env`` names the database, Redis … (EXOTUNE_* variables) and may set PORT, API_WORKERS
-    and WORKER_CONCURRENCY; ``scale`` starts several of a line (``{"worker": 2}``). Creates
-    the ``admin`` once the topology is ready; yields (api url, {process name: pid}) — each
+    ``env`` is the whole environment of the processes (pass ``os.environ | {...}`` to keep
+    HOME and the like); it names the database, Redis … (EXOTUNE_* variables) and may set
+    API_WORKERS and WORKER_CONCURRENCY; ``scale`` starts several of a line (``{"worker": 2}``).
+    Creates the ``admin`` once the topology is ready; yields (api url, {process name: pid}) — each
     pid leads a process group (uvicorn's master, Celery's main process).
     """
     bin_dir = str(Path(sys.executable).parent)
@@ -143,16 +149,7 @@ def running_topology(
             runner.wait(timeout=60)
             raise SystemExit(f"the topology did not start:\n{log_path.read_text()[-5000:]}")
         ready = json.loads(line.removeprefix("topology ready "))
-        made = subprocess.run(
-            [exotune_command(), "users", "create", "--email", admin[0], "--role", "admin"],
-            input=admin[1] + "\n",
-            text=True,
-            env=environment,
-            capture_output=True,
-            timeout=120,
-        )
-        if made.returncode != 0:
-            raise SystemExit(f"exotune users create failed:\n{made.stderr}")
+        create_admin(environment, admin)
         yield ready["api"], ready["pids"]
     finally:
         runner.terminate()

@@ -101,22 +101,19 @@ def _ok(response: httpx.Response, status: int = 201) -> Any:
     return response.json()
 
 
+def create_admin(env: dict[str, str]) -> None:
+    """``exotune users create`` of admin@clinic.test (the full path's admin) on ``env``."""
+    args = ("users", "create", "--email", "admin@clinic.test", "--role", "admin")
+    made = _cli(env, *args, stdin=PASSWORD + "\n")
+    assert made.returncode == 0, made.stderr
+
+
 def test_full_path_through_a_real_server_process(settings: Settings) -> None:
     env = _env(settings, _free_port())
     if settings.database_url:  # production: the schema is upgraded before serving
         upgraded = _cli(env, "db", "upgrade")
         assert upgraded.returncode == 0, upgraded.stderr
-    made = _cli(
-        env,
-        "users",
-        "create",
-        "--email",
-        "admin@clinic.test",
-        "--role",
-        "admin",
-        stdin=PASSWORD + "\n",
-    )
-    assert made.returncode == 0, made.stderr
+    create_admin(env)
     with running_server(env) as (client, _output):
         walk_the_full_path(client)
     verified = _cli(env, "audit", "verify")

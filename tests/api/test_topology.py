@@ -30,7 +30,7 @@ from exotune.server.settings import Settings
 
 from .conftest import empty_postgres
 from .test_celery_jobs import _forget_queue
-from .test_live_server import PASSWORD, _cli, _env, _free_port, walk_the_full_path
+from .test_live_server import _cli, _env, _free_port, create_admin, walk_the_full_path
 
 ROOT = Path(__file__).resolve().parents[2]
 TOPOLOGY = ROOT / "scripts" / "topology.py"
@@ -93,17 +93,7 @@ def test_the_full_path_runs_on_the_topology_with_jobs_on_celery_workers(
     log = tmp_path / "topology.log"
     with topology(topology_env, log, "--scale", "worker=2") as (runner, ready):
         assert set(ready["pids"]) == {"api.1", "worker.1", "worker.2"}
-        made = _cli(
-            topology_env,
-            "users",
-            "create",
-            "--email",
-            "admin@clinic.test",
-            "--role",
-            "admin",
-            stdin=PASSWORD + "\n",
-        )
-        assert made.returncode == 0, made.stderr
+        create_admin(topology_env)
         with httpx.Client(base_url=ready["api"], timeout=30) as client:
             readiness = client.get("/readyz").json()
             assert readiness["status"] == "ok", readiness
@@ -164,23 +154,23 @@ def test_a_topology_whose_process_fails_does_not_start(
     assert "release failed with status 2" in failed.stderr
 
 
-def test_the_runner_refuses_a_procfile_it_cannot_read(tmp_path: Path) -> None:
-    procfile = tmp_path / "Procfile"
-    procfile.write_text("api uvicorn without a colon\n")
-    refused = subprocess.run(
+def _run_procfile(procfile: Path, text: str) -> subprocess.CompletedProcess[str]:
+    """The runner on a Procfile holding ``text`` (no topology can start from these)."""
+    procfile.write_text(text)
+    env = {k: v for k, v in os.environ.items() if k != "NOT_SET_ANYWHERE"}
+    return subprocess.run(
         [sys.executable, str(TOPOLOGY), "--procfile", str(procfile)],
         capture_output=True,
         text=True,
         timeout=60,
+        env=env,
     )
+
+
+def test_the_runner_refuses_a_procfile_it_cannot_read(tmp_path: Path) -> None:
+    refused = _run_procfile(tmp_path / "Procfile", "api uvicorn without a colon\n")
     assert refused.returncode == 1
     assert "not a 'name: command' line" in refused.stderr
-    procfile.write_text("api: uvicorn --port $NOT_SET_ANYWHERE\n")
-    refused = subprocess.run(
-        [sys.executable, str(TOPOLOGY), "--procfile", str(procfile)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={k: v for k, v in os.environ.items() if k != "NOT_SET_ANYWHERE"},
-    )
+    refused = _run_procfile(tmp_path / "Procfile", "api: uvicorn --port $NOT_SET_ANYWHERE\n")
+    assert refused.returncode == 1
     assert "the Procfile uses $NOT_SET_ANYWHERE, which is not set" in refused.stderr
