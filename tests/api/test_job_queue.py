@@ -122,6 +122,51 @@ async def test_shutdown_requeues_a_running_job_and_the_next_queue_resumes_it(
     assert _job(api, job_id)[1] == 15  # the stored ones were not evaluated again
 
 
+async def test_an_all_pairs_job_shut_down_in_its_second_pair_resumes_there(
+    api: Api, settings: Settings, pool: str
+) -> None:
+    _headers, subject_id, _trials = await _subject_with_trials(api, n=2)
+    per_pair = 8
+    with api.db() as s:
+        user = s.scalars(select(User).where(User.role == "clinician")).one()
+        job_in = TuningJobCreate(method="bo", pair="all", iterations=per_pair)
+        job_id = create_job(s, subject_id=subject_id, job_in=job_in, user=user).id
+    configured = settings.model_copy(update={"job_pool": pool})
+    first = LocalJobQueue(configured)
+    first.submit(job_id)
+
+    def in_second_pair(job: TuningJob, count: int) -> bool:
+        assert job.status not in FINISHED, f"the job ended before it could be interrupted: {job}"
+        return count >= per_pair + 1
+
+    await _until(api, job_id, in_second_pair, "an evaluation of the second pair")
+    await asyncio.to_thread(first.shutdown)
+    job, kept = _job(api, job_id)
+    assert job.status == "queued"
+    assert per_pair < kept < 3 * per_pair
+
+    second = LocalJobQueue(configured)
+    try:
+        second.submit(job_id)
+        job = await _until(api, job_id, lambda j, _n: j.status in FINISHED, "finishing")
+    finally:
+        second.shutdown()
+    assert job.status == "succeeded", job.error
+    assert job.result is not None
+    assert job.result["evaluations"] == 3 * per_pair
+    notes = [r["notes"] for r in job.result["results"]]
+    assert any(f"resumed after {per_pair} stored" in n for n in notes[0])
+    assert any(f"resumed after {kept - per_pair} stored" in n for n in notes[1])
+    assert _job(api, job_id)[1] == 3 * per_pair  # nothing stored was evaluated again
+    with api.db() as s:
+        proposed = s.scalar(
+            select(func.count())
+            .select_from(ThresholdSetRow)
+            .where(ThresholdSetRow.tuning_job_id == job_id)
+        )
+    assert proposed == 1
+
+
 async def test_cancelling_a_running_job_stops_it(api: Api, settings: Settings, pool: str) -> None:
     headers, subject_id, _trials = await _subject_with_trials(api, n=2)
     job_id = _new_job(api, subject_id, iterations=40)
