@@ -30,10 +30,12 @@ class Settings(BaseSettings):
         "job process); SQLite ignores the pool settings.",
     )
     db_max_overflow: int = Field(
-        default=10,
+        default=15,
         ge=0,
         description="Connections a process may open beyond db_pool_size under load; "
-        "processes × (size + overflow) must stay below PostgreSQL's max_connections.",
+        "processes × (size + overflow) must stay below PostgreSQL's max_connections. "
+        "Keep size + overflow above ingest_max_inflight, so that every admitted chunk "
+        "upload finds a connection and other requests still do.",
     )
     db_pool_timeout_s: float = Field(
         default=30.0,
