@@ -33,7 +33,8 @@ import shutil
 import struct
 import tempfile
 import time
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,7 +83,9 @@ class DeviceResult:
     latencies_s: list[float] = field(default_factory=list)
     statuses: dict[int, int] = field(default_factory=dict)
     refused: int = 0
+    refused_by: dict[str, int] = field(default_factory=dict)  # "503 The server is busy: …"
     errors: list[str] = field(default_factory=list)
+    max_late_s: float = 0.0  # paced sending: the latest a chunk went out after its due time
 
 
 # --- bodies -------------------------------------------------------------------------------
@@ -152,13 +155,25 @@ class LeanClient:
 
     async def put(self, url: str, body: bytes, headers: dict[str, str]) -> Answer:
         """Send one PUT and read its answer (reconnecting if the server closed)."""
-        if self._streams is None:
-            self._streams = await asyncio.open_connection(self.host, self.port)
-        reader, writer = self._streams
         lines = [f"PUT {url} HTTP/1.1", f"Host: {self.host}", f"Content-Length: {len(body)}"]
         lines += [f"{name}: {value}" for name, value in headers.items()]
-        writer.write(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body)
-        status = int((await reader.readline()).split()[1])
+        request = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body
+        while True:
+            reused = self._streams is not None
+            if self._streams is None:
+                self._streams = await asyncio.open_connection(self.host, self.port)
+            reader, writer = self._streams
+            writer.write(request)
+            try:
+                status_line = await reader.readline()
+            except ConnectionResetError:
+                status_line = b""
+            if status_line or not reused:
+                break
+            # The server closed the kept-alive connection while it was idle (uvicorn does
+            # after 5 s) before reading this request: send it again on a new connection.
+            await self.aclose()
+        status = int(status_line.split()[1])
         answer_headers = {}
         while (line := await reader.readline()) not in (b"\r\n", b""):
             name, _, value = line.decode("latin-1").partition(":")
@@ -212,6 +227,8 @@ async def _put(
             return
         if status in (429, 503):
             out.refused += 1
+            why = f"{status} {text[:60]}"
+            out.refused_by[why] = out.refused_by.get(why, 0) + 1
             await asyncio.sleep(float(retry_after or "1"))
             continue
         out.latencies_s.append(time.perf_counter() - started)
@@ -228,8 +245,14 @@ async def _devices(
     devices: list[tuple[str, int]],
     n_chunks: int,
     barrier: Any,
+    period_s: float | None = None,
 ) -> tuple[list[DeviceResult], float, float, float]:
-    """Warm up (seq 0), wait for the other processes, then send seqs 1..n_chunks per device."""
+    """Warm up (seq 0), wait for the other processes, then send seqs 1..n_chunks per device.
+
+    With ``period_s`` a device sends chunk k at its own t0 + k·period_s (t0 spread over one
+    period across the devices) or, when the last answer came later than that, at once: a
+    device streaming in real time; without, each chunk right after the last one's answer.
+    """
     media = "application/json" if case.body == "json" else "application/octet-stream"
     bodies = []
     for k, (_token, trial_id) in enumerate(devices):
@@ -241,8 +264,18 @@ async def _devices(
     results = [DeviceResult() for _ in devices]
     clients = [CLIENTS[client_kind](base_url) for _ in devices]
 
-    async def one_device(i: int, seqs: range, out: DeviceResult) -> None:
-        for seq in seqs:
+    async def one_device(
+        i: int, seqs: range, out: DeviceResult, period_s: float | None = None
+    ) -> None:
+        loop = asyncio.get_running_loop()
+        phase = 0.0 if period_s is None else period_s * ((devices[i][1] * 0.618034) % 1.0)
+        start = loop.time() + phase
+        for k, seq in enumerate(seqs):
+            if period_s is not None:
+                late_s = loop.time() - (start + k * period_s)
+                if late_s < 0:
+                    await asyncio.sleep(-late_s)
+                out.max_late_s = max(out.max_late_s, late_s)
             await _put(clients[i], f"{urls[i]}/{seq}", bodies[i][seq], headers[i], out)
 
     try:
@@ -253,7 +286,10 @@ async def _devices(
         await asyncio.get_running_loop().run_in_executor(None, barrier.wait)
         cpu0, t0 = time.process_time(), time.monotonic()
         await asyncio.gather(
-            *(one_device(i, range(1, n_chunks + 1), results[i]) for i in range(len(devices)))
+            *(
+                one_device(i, range(1, n_chunks + 1), results[i], period_s)
+                for i in range(len(devices))
+            )
         )
         t1, cpu1 = time.monotonic(), time.process_time()
     finally:
@@ -270,8 +306,11 @@ def _client_process(
     n_chunks: int,
     barrier: Any,
     queue: Any,
+    period_s: float | None = None,
 ) -> None:
-    queue.put(asyncio.run(_devices(base_url, client_kind, case, devices, n_chunks, barrier)))
+    queue.put(
+        asyncio.run(_devices(base_url, client_kind, case, devices, n_chunks, barrier, period_s))
+    )
 
 
 # --- the server ---------------------------------------------------------------------------
@@ -350,6 +389,18 @@ def stored_exactly_once(
 
 # --- one case -----------------------------------------------------------------------------
 
+CpuMeter = Callable[[], dict[int, float]]  # CPU seconds so far of each process measured
+
+
+def pid_meter(pid: int, read: Callable[[int], float] = process_cpu_s) -> CpuMeter:
+    """The meter of one process (``read=machine.tree_cpu_s``: with its descendants)."""
+    return lambda: {pid: read(pid)}
+
+
+def cpu_used_s(before: Mapping[int, float], after: Mapping[int, float]) -> float:
+    """CPU seconds between two readings of a meter (a process that ended is not counted)."""
+    return sum(cpu_s - before.get(pid, 0.0) for pid, cpu_s in after.items())
+
 
 @dataclass
 class CaseResult:
@@ -363,6 +414,9 @@ class CaseResult:
     errors: list[str]
     server_cpu_s: float
     client_cpu_s: float
+    other_cpu_s: dict[str, float] = field(default_factory=dict)  # Bench.other_cpu's meters
+    max_late_s: float = 0.0
+    refused_by: dict[str, int] = field(default_factory=dict)
 
     @property
     def samples_per_s(self) -> float:
@@ -375,16 +429,22 @@ class Bench:
     """The running server, its admin, the devices' sessions and how the clients run."""
 
     base_url: str
-    server_pid: int
+    server_cpu: CpuMeter
     api: httpx.Client
     admin: dict[str, str]
     sessions: list[tuple[str, int]]  # (device token, session id)
     client_kind: str
     n_processes: int
+    other_cpu: Mapping[str, CpuMeter] = field(default_factory=dict)  # measured with the server
 
 
-def run_case(bench: Bench, case: Case, n_chunks: int) -> CaseResult:
-    """Send ``n_chunks`` (after one warm-up chunk) from every device; read the trials back."""
+def run_case(
+    bench: Bench, case: Case, n_chunks: int, *, period_s: float | None = None
+) -> CaseResult:
+    """Send ``n_chunks`` (after one warm-up chunk) from every device; read the trials back.
+
+    ``period_s``: the devices stream in real time, one chunk per period (see ``_devices``).
+    """
     api, admin = bench.api, bench.admin
     trial_ids = start_trials(api, admin, [s for _, s in bench.sessions])
     devices = [(t, trial_id) for (t, _), trial_id in zip(bench.sessions, trial_ids, strict=True)]
@@ -395,16 +455,26 @@ def run_case(bench: Bench, case: Case, n_chunks: int) -> CaseResult:
     workers = [
         context.Process(
             target=_client_process,
-            args=(bench.base_url, bench.client_kind, case, group, n_chunks, barrier, queue),
+            args=(
+                bench.base_url,
+                bench.client_kind,
+                case,
+                group,
+                n_chunks,
+                barrier,
+                queue,
+                period_s,
+            ),
         )
         for group in groups
     ]
     for worker in workers:
         worker.start()
     barrier.wait()  # every client has warmed up
-    server_cpu0 = process_cpu_s(bench.server_pid)
+    meters = {"server": bench.server_cpu} | dict(bench.other_cpu)
+    before = {name: meter() for name, meter in meters.items()}
     outcomes = [queue.get() for _ in workers]
-    server_cpu_s = process_cpu_s(bench.server_pid) - server_cpu0
+    used_s = {name: cpu_used_s(before[name], meter()) for name, meter in meters.items()}
     for worker in workers:
         worker.join()
     results = [r for outcome in outcomes for r in outcome[0]]
@@ -418,8 +488,11 @@ def run_case(bench: Bench, case: Case, n_chunks: int) -> CaseResult:
         latencies_s=np.array([x for r in results for x in r.latencies_s]),
         refused=sum(r.refused for r in results),
         errors=errors,
-        server_cpu_s=server_cpu_s,
+        server_cpu_s=used_s.pop("server"),
         client_cpu_s=sum(o[3] for o in outcomes),
+        other_cpu_s=used_s,
+        max_late_s=max(r.max_late_s for r in results),
+        refused_by=dict(sum((Counter(r.refused_by) for r in results), Counter())),
     )
 
 
@@ -491,7 +564,9 @@ def main() -> None:
             httpx.Client(base_url=base_url, timeout=60.0) as api,
         ):
             admin, sessions = register_devices(api, args.devices)
-            bench = Bench(base_url, pid, api, admin, sessions, args.client, args.client_processes)
+            bench = Bench(
+                base_url, pid_meter(pid), api, admin, sessions, args.client, args.client_processes
+            )
             results = [run_case(bench, case, n_chunks) for case in cases]
     finally:
         if args.keep:
