@@ -582,12 +582,15 @@ def serve(
     import uvicorn
 
     from .server.app import create_app
+    from .server.db.engine import embedded_write_problem
     from .server.observability import configure_logging, uvicorn_log_options
     from .server.settings import Settings
 
     with user_errors():
         settings = Settings()
         configure_logging(settings.log_format)  # json: before the app logs anything
+        if (problem := embedded_write_problem(settings)) is not None:
+            raise UsageError(problem)
         if demo:
             _seed_demo(settings)
         application = create_app(settings)

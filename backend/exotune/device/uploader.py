@@ -7,7 +7,7 @@ idempotent by content hash, so re-sending after a lost acknowledgement is safe (
 answer                 what the uploader does
 =====================  ============================================================
 201, 200               acknowledged: the chunk is deleted from the spool
-429, 503               wait ``Retry-After`` (plus up to 20 % jitter), re-send
+429, 503, 507          wait ``Retry-After`` (plus up to 20 % jitter), re-send
 409, 422, 403, 404,    refused for good (another chunk under that seq, a stopped
 413, 415               trial, a bad body, a trial of another device): dead letter
 401, other 5xx,        back off exponentially with jitter (0.5 s doubling to 30 s)
@@ -30,7 +30,7 @@ from .spool import Spool, SpooledChunk
 
 log = logging.getLogger(__name__)
 DEAD_STATUSES = frozenset({403, 404, 409, 413, 415, 422})
-RETRY_AFTER_STATUSES = frozenset({429, 503})
+RETRY_AFTER_STATUSES = frozenset({429, 503, 507})  # 507: the server's disk is full
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 30.0
 

@@ -16,13 +16,15 @@ from starlette.exceptions import HTTPException
 
 from .errors import AppError
 from .schemas.common import CODE_HINT, CODE_PATTERN
-from .services.overload import busy_error
+from .services.overload import ServerBusyError, database_error
 
 log = logging.getLogger(__name__)
 
 PATTERN_HINTS = {CODE_PATTERN: CODE_HINT}
 FORM_TYPES = ("application/x-www-form-urlencoded", "multipart/form-data")
 MAX_PROBLEMS = 5
+TOO_LARGE = "Invalid request: a number in it is too large for the database."
+NUL_IN_TEXT = "Invalid request: text cannot contain the NUL character (\\u0000)."
 
 
 def _field(loc: Sequence[Any]) -> str:
@@ -120,14 +122,27 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 async def _database_error(_request: Request, exc: Exception) -> JSONResponse:
-    """A passing database failure (locked, timed out, disconnected) is a 503 to retry.
+    """A passing database failure (locked, timed out, disconnected, PostgreSQL restarting) is
+    a 503 to retry; a full disk a 507 (services/overload.py, ``database_error``).
 
     Any other database error is a bug: logged, and a 500 that says nothing was changed
     (the session dependency rolled the transaction back).
     """
-    busy = busy_error(exc)
-    if busy is not None:
-        return JSONResponse({"detail": busy.message}, status_code=503, headers=busy.headers)
+    orig = getattr(exc, "orig", None)
+    if getattr(orig, "sqlstate", None) == "22003":
+        # numeric_value_out_of_range: a number of the request past the column (PostgreSQL)
+        return JSONResponse({"detail": TOO_LARGE}, status_code=422)
+    if "cannot contain NUL" in str(orig):  # psycopg refuses a NUL in text for PostgreSQL
+        return JSONResponse({"detail": NUL_IN_TEXT}, status_code=422)
+    refusal = database_error(exc)
+    if refusal is not None:
+        if not isinstance(refusal, ServerBusyError):
+            log.error("database cannot take writes: %s", exc)  # an operator must act
+        return JSONResponse(
+            {"detail": refusal.message},
+            status_code=refusal.status_code,
+            headers=refusal.headers,
+        )
     log.error("database error", exc_info=exc)
     return JSONResponse(
         {
@@ -138,6 +153,51 @@ async def _database_error(_request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def _integer_too_large(_request: Request, exc: Exception) -> JSONResponse:
+    """An integer past 64 bits in a query or body reached SQLite, which raises OverflowError
+    instead of finding nothing: the request is at fault (422). Any other OverflowError is a
+    bug and stays a 500."""
+    if "too large to convert to SQLite INTEGER" not in str(exc):
+        raise exc
+    return JSONResponse({"detail": TOO_LARGE}, status_code=422)
+
+
+ERROR_SCHEMA = {
+    "title": "Error",
+    "type": "object",
+    "properties": {"detail": {"type": "string", "description": "What went wrong, a sentence."}},
+    "required": ["detail"],
+    "additionalProperties": False,
+}
+
+
+def _document_errors(app: FastAPI) -> None:
+    """Document the one error body in the OpenAPI schema: every 4xx/5xx is ``Error``.
+
+    FastAPI would document 422 as its list of validation errors (``HTTPValidationError``),
+    which this app never sends, and the other error statuses with no body at all.
+    """
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        schemas = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(name, None)
+        schemas["Error"] = ERROR_SCHEMA
+        error = {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                for status, response in operation.get("responses", {}).items():
+                    if str(status)[0] in "45":
+                        response["content"] = error
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Render every error the API can return as JSON with a readable ``detail``."""
     app.add_exception_handler(DBAPIError, _database_error)
@@ -145,3 +205,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(AppError, _app_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(HTTPException, _http_error)
+    app.add_exception_handler(OverflowError, _integer_too_large)
+    _document_errors(app)

@@ -114,8 +114,10 @@ def _check_values(
 def _time_resolution_s(time_s: FloatArray) -> float:
     """Return the coarsest power-of-ten grid (1 s ... 1 ns) all times lie on, or 0."""
     for decimals in range(_MAX_RESOLUTION_DECIMALS + 1):
-        scaled = time_s * 10.0**decimals
-        if np.all(np.abs(scaled - np.rint(scaled)) <= 1e-3):
+        with np.errstate(over="ignore", invalid="ignore"):  # times near 1e308: no grid
+            scaled = time_s * 10.0**decimals
+            off_grid = np.abs(scaled - np.rint(scaled))
+        if np.all(off_grid <= 1e-3):
             return float(10.0**-decimals)
     return 0.0
 
@@ -151,7 +153,8 @@ def _check_time(
     time_s: FloatArray, texts: Sequence[str], linenos: list[int], tolerance: float
 ) -> _Problem | None:
     """Check that time increases strictly and regularly."""
-    dt = np.diff(time_s)
+    with np.errstate(over="ignore"):  # an interval beyond float64 is refused below
+        dt = np.diff(time_s)
     not_increasing = np.flatnonzero(dt <= 0)
     if len(not_increasing):
         row = int(not_increasing[0]) + 1
@@ -161,7 +164,20 @@ def _check_time(
         else:
             what = f"time goes backwards: {now} s after {before} s (line {linenos[row - 1]})"
         return _Problem(row, "time_s", f"{what}; times must be strictly increasing")
+    overflow = np.flatnonzero(~np.isfinite(dt))
+    if len(overflow):
+        row = int(overflow[0]) + 1
+        return _Problem(
+            row,
+            "time_s",
+            f"time {texts[row].strip()} s is too far from the previous sample's time "
+            "(the interval overflows a float64)",
+        )
     dt0 = float(np.median(dt))
+    if not np.isfinite(1.0 / dt0):
+        return _Problem(
+            1, "time_s", f"the median sample interval {dt0:g} s is too small to give a sample rate"
+        )
     allowed = tolerance * dt0 + _rounding_allowance_s(time_s)
     irregular = np.flatnonzero(np.abs(dt - dt0) > allowed * (1 + 1e-9))
     if len(irregular):
@@ -192,7 +208,7 @@ def _check_declared_rate(declared: str, time_s: FloatArray, name: str, lineno: i
     measured_s = float(time_s[-1] - time_s[0])
     expected_s = (len(time_s) - 1) / rate_hz
     allowed_s = SAMPLE_RATE_AGREEMENT * expected_s + _rounding_allowance_s(time_s)
-    if abs(measured_s - expected_s) > allowed_s:
+    if not np.isfinite(expected_s) or abs(measured_s - expected_s) > allowed_s:
         measured_hz = (len(time_s) - 1) / measured_s
         raise TrialFormatError(
             f"sample_rate_hz is {declared} but the samples are {measured_hz:.4g} Hz "

@@ -25,7 +25,7 @@ from ..push.live import LiveHub
 from ..schemas.trials import ChunkIn, ChunkOut
 from ..services import chunks, ingest, live, overload
 from ..settings import Settings
-from . import documented
+from . import PathInt, documented
 
 router = APIRouter(prefix="/device", tags=["device ingestion"])
 
@@ -142,8 +142,8 @@ def receive_chunk(
     ),
 )
 async def put_chunk(
-    trial_id: int,
-    seq: int,
+    trial_id: PathInt,
+    seq: PathInt,
     request: Request,
     body: Annotated[tuple[str, bytes], Depends(raw_body)],
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],

@@ -50,11 +50,11 @@ def _first_look(
 
 
 def _look_again(
-    factory: sessionmaker[Session], key: SigningKey, device_id: int
+    factory: sessionmaker[Session], key: SigningKey, token: str
 ) -> tuple[dict[str, Any], str]:
-    """Read the device's twin again."""
+    """Authenticate again (401 once the token was rotated) and read the device's twin again."""
     with transaction(factory) as session:
-        device = devices.get_device(session, device_id=device_id)
+        device = devices.authenticate_device(session, token=token)
         desired = twin.desired_state(session, device=device, key=key)
         return device_reports.twin_view(device, desired), desired.etag
 
@@ -120,7 +120,7 @@ async def get_state(
             if await request.is_disconnected():
                 return _not_modified(etag)  # nobody reads it; the slot is free again
             seen = hub.version(device_id)
-            view, current = await run_in_threadpool(_look_again, factory, key, device_id)
+            view, current = await run_in_threadpool(_look_again, factory, key, token)
             if current != etag:
                 return _twin(view, current)
 

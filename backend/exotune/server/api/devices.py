@@ -9,7 +9,7 @@ from ..deps import CurrentUser, RequireAdmin, SessionDep, SigningKeyDep
 from ..schemas.devices import DeviceCreate, DeviceListItem, DeviceOut, DeviceWithToken
 from ..services import device_reports, devices
 from ..services.audit import actor_of
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(prefix="/devices", tags=["devices"])
 
@@ -31,10 +31,15 @@ def create_device(body: DeviceCreate, session: SessionDep, admin: RequireAdmin) 
 
 @router.get("")
 def list_devices(
-    session: SessionDep, _user: CurrentUser, key: SigningKeyDep
+    session: SessionDep,
+    _user: CurrentUser,
+    key: SigningKeyDep,
+    limit: PageLimit = MAX_PAGE,
+    offset: PageOffset = 0,
 ) -> list[DeviceListItem]:
     """List devices with their desired and applied thresholds (never their tokens)."""
-    return [DeviceListItem.model_validate(d) for d in device_reports.device_list(session, key=key)]
+    found = device_reports.device_list(session, key=key, limit=limit, offset=offset)
+    return [DeviceListItem.model_validate(d) for d in found]
 
 
 @router.post("/{device_id}/rotate-token", responses=documented(status_404="No such device."))

@@ -8,7 +8,7 @@ from ..deps import CurrentUser, SessionDep
 from ..schemas.labels import LabelEditOut, LabelOut, LabelUpdate
 from ..services import labels, live
 from ..services.audit import actor_of
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, PathInt, documented
 from .live import LiveHubDep
 
 router = APIRouter(prefix="/labels", tags=["labels"])
@@ -18,7 +18,7 @@ _404 = documented(status_404="No such label.")
 
 @router.patch("/{label_id}", responses=_404 | documented(status_409="The label was deleted."))
 def update_label(
-    label_id: int,
+    label_id: PathInt,
     body: LabelUpdate,
     background: BackgroundTasks,
     session: SessionDep,
@@ -52,7 +52,13 @@ def delete_label(
 
 
 @router.get("/{label_id}/history", responses=_404)
-def label_history(label_id: int, session: SessionDep, _user: CurrentUser) -> list[LabelEditOut]:
+def label_history(
+    label_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    limit: PageLimit = MAX_PAGE,
+    offset: PageOffset = 0,
+) -> list[LabelEditOut]:
     """List a label's edits oldest first: its creation, changes and deletion."""
-    edits = labels.label_history(session, label_id=label_id)
+    edits = labels.label_history(session, label_id=label_id, limit=limit, offset=offset)
     return [LabelEditOut.model_validate(x) for x in edits]

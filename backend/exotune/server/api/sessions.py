@@ -11,7 +11,7 @@ from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.trials import SessionCreate, SessionListItem, SessionOut, TrialBrief, TrialOut
 from ..services import sessions, trial_import, twin
 from ..services.audit import actor_of
-from . import documented
+from . import PathInt, documented
 
 router = APIRouter(prefix="/sessions", tags=["sessions and trials"])
 
@@ -117,7 +117,7 @@ def start_trial(
     | documented(status_422="Not a valid trial file, or of another subject."),
 )
 def import_trial(
-    session_id: int,
+    session_id: PathInt,
     file: Annotated[UploadFile, File(description="An exotune trial CSV file.")],
     session: SessionDep,
     user: CurrentUser,

@@ -10,7 +10,7 @@ from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectTrialOut, SubjectUpdate
 from ..services import subjects, twin
 from ..services.audit import actor_of
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(prefix="/subjects", tags=["subjects"])
 
@@ -47,10 +47,14 @@ def get_subject(subject_id: int, session: SessionDep, _user: CurrentUser) -> Sub
 
 @router.get("/{subject_id}/trials", responses=_404)
 def list_subject_trials(
-    subject_id: int, session: SessionDep, _user: CurrentUser
+    subject_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    limit: PageLimit = MAX_PAGE,
+    offset: PageOffset = 0,
 ) -> list[SubjectTrialOut]:
     """List every trial of a subject, oldest first, with sample and label counts."""
-    found = subjects.list_trials(session, subject_id=subject_id)
+    found = subjects.list_trials(session, subject_id=subject_id, limit=limit, offset=offset)
     return [SubjectTrialOut.model_validate(t) for t in found]
 
 

@@ -9,7 +9,7 @@ from fastapi import APIRouter, BackgroundTasks, Header, Response, status
 from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
 from ..services import threshold_sets, twin
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(tags=["threshold sets"])
 
@@ -22,11 +22,16 @@ def _etag(version: int) -> str:
 
 @router.get("/subjects/{subject_id}/threshold-sets", responses=_404)
 def list_threshold_sets(
-    subject_id: int, response: Response, session: SessionDep, _user: CurrentUser
+    subject_id: int,
+    response: Response,
+    session: SessionDep,
+    _user: CurrentUser,
+    limit: PageLimit = MAX_PAGE,
+    offset: PageOffset = 0,
 ) -> list[ThresholdSetOut]:
     """List the subject's threshold sets, newest first; the ETag is the current version."""
-    rows = threshold_sets.list_sets(session, subject_id=subject_id)
-    response.headers["ETag"] = _etag(rows[0].version if rows else 0)
+    rows = threshold_sets.list_sets(session, subject_id=subject_id, limit=limit, offset=offset)
+    response.headers["ETag"] = _etag(threshold_sets.current_version(session, subject_id=subject_id))
     return [
         ThresholdSetOut.model_validate(view) for view in threshold_sets.set_views(session, rows)
     ]

@@ -12,7 +12,7 @@ from ..schemas.trials import SamplesOut, TrialOut
 from ..serialization import jsonable
 from ..services import evaluation, labels, live, samples, sessions, twin
 from ..services.audit import actor_of
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, PathInt, documented
 from .live import LiveHubDep
 
 router = APIRouter(prefix="/trials", tags=["sessions and trials"])
@@ -91,7 +91,7 @@ def get_evaluation(
     ),
 )
 def create_label(
-    trial_id: int,
+    trial_id: PathInt,
     body: LabelCreate,
     response: Response,
     background: BackgroundTasks,
@@ -120,7 +120,11 @@ def list_labels(
     include_deleted: Annotated[
         bool, Query(description="Also the deleted labels (with their deleted_at).")
     ] = False,
+    limit: PageLimit = MAX_PAGE,
+    offset: PageOffset = 0,
 ) -> list[LabelOut]:
     """List the trial's labels by corrected time (deleted ones only if asked for)."""
-    found = labels.list_labels(session, trial_id=trial_id, include_deleted=include_deleted)
+    found = labels.list_labels(
+        session, trial_id=trial_id, include_deleted=include_deleted, limit=limit, offset=offset
+    )
     return [LabelOut.model_validate(x) for x in found]

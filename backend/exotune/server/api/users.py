@@ -8,15 +8,18 @@ from ..deps import RequireAdmin, SessionDep
 from ..schemas.users import UserCreate, UserOut, UserUpdate
 from ..services import users
 from ..services.audit import actor_of
-from . import documented
+from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(prefix="/users", tags=["users"])
 
 
 @router.get("")
-def list_users(session: SessionDep, _admin: RequireAdmin) -> list[UserOut]:
-    """List every account."""
-    return [UserOut.model_validate(u) for u in users.list_users(session)]
+def list_users(
+    session: SessionDep, _admin: RequireAdmin, limit: PageLimit = MAX_PAGE, offset: PageOffset = 0
+) -> list[UserOut]:
+    """List the accounts, oldest first (``limit``, ``offset`` page)."""
+    found = users.list_users(session, limit=limit, offset=offset)
+    return [UserOut.model_validate(u) for u in found]
 
 
 @router.post(

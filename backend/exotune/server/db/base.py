@@ -8,6 +8,10 @@ from sqlalchemy import DateTime, MetaData
 from sqlalchemy.orm import DeclarativeBase
 from sqlalchemy.types import TypeDecorator
 
+#: The largest id or seq an INTEGER column holds on PostgreSQL (32-bit; SQLite's are 64-bit).
+#: A larger number cannot name a row; PostgreSQL refuses even to compare with it.
+INT_MAX = 2**31 - 1
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_name)s",

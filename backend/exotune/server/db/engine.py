@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -40,6 +41,24 @@ def make_engine(settings: Settings) -> Engine:
         pool_recycle=settings.db_pool_recycle_s or -1,
         pool_pre_ping=settings.db_pool_pre_ping,
     )
+
+
+def embedded_write_problem(settings: Settings) -> str | None:
+    """Why the embedded SQLite database cannot be written (read-only file or directory), or None.
+
+    Checked before serving: SQLite would fail only at the first connection (its WAL files
+    live next to the database) or, for a read-only file, at the first write.
+    """
+    if not settings.is_embedded:
+        return None
+    database = settings.data_dir / "exotune.db"
+    for path in (database, settings.data_dir):
+        if path.exists() and not os.access(path, os.W_OK):
+            return (
+                f"the database {database} cannot be written: {path} is read-only (a read-only "
+                "file system, or permissions); make it writable and start again"
+            )
+    return None
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

@@ -19,9 +19,10 @@ Code = Annotated[
 
 
 class InputModel(BaseModel):
-    """A request body: unknown fields and NaN/inf are refused."""
+    """A request body: unknown fields and NaN/inf are refused, and so are values of another
+    JSON type than documented (``true`` or ``"1.5"`` for a number: strict, no coercion)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class OutputModel(BaseModel):

@@ -15,9 +15,12 @@ class LabelCreate(InputModel):
     """A new label: the raw press time and the observer's latency correction."""
 
     t_s: float = Field(description="Raw press time (s), server time base.")
-    mode: Mode
+    mode: Mode = Field(strict=False)  # from its JSON string (strict would want the enum)
     client_id: str = Field(
-        min_length=1, max_length=64, description="Chosen by the client; a retry sends the same."
+        min_length=1,
+        max_length=64,
+        pattern=r"^[^\x00-\x1f\x7f]+$",  # no control characters (PostgreSQL refuses NUL)
+        description="Chosen by the client; a retry sends the same. No control characters.",
     )
     latency_correction_s: float = Field(
         default=0.0, ge=0, le=10, description="Observer reaction latency (s), subtracted."
@@ -28,7 +31,7 @@ class LabelUpdate(InputModel):
     """Changes to a label: only the fields sent change; the corrected time is recomputed."""
 
     t_s: float | None = Field(default=None, description="New raw press time (s).")
-    mode: Mode | None = None
+    mode: Mode | None = Field(default=None, strict=False)
     latency_correction_s: float | None = Field(default=None, ge=0, le=10)
 
     @model_validator(mode="after")

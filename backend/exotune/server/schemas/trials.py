@@ -11,6 +11,7 @@ from ...core.types import Mode
 from .common import InputModel, OutputModel
 
 MAX_CHUNK_SAMPLES = 100_000
+MAX_SAMPLE_RATE_HZ = 100_000.0
 
 
 class SessionCreate(InputModel):
@@ -78,7 +79,8 @@ class TrialOut(OutputModel):
     sample_count: int = 0
     received_seqs: list[SeqRange] = []
     missing_seqs: list[int] = Field(
-        default=[], description="Seqs below the highest received one that never arrived."
+        default=[],
+        description="Seqs below the highest received one that never arrived (the first 10 000).",
     )
     label_count: int = 0
 
@@ -101,7 +103,7 @@ class ChunkIn(InputModel):
     """One chunk a device uploads (JSON body of ``PUT /device/trials/{id}/chunks/{seq}``)."""
 
     t0: float = Field(description="Time of the first sample, server time base (s).")
-    sample_rate_hz: float = Field(gt=0, le=100_000)
+    sample_rate_hz: float = Field(gt=0, le=MAX_SAMPLE_RATE_HZ)
     thigh_angle_deg: list[float] = Field(max_length=MAX_CHUNK_SAMPLES)
     grf: list[float] = Field(max_length=MAX_CHUNK_SAMPLES)
     thigh_velocity_deg_s: list[float] | None = Field(default=None, max_length=MAX_CHUNK_SAMPLES)

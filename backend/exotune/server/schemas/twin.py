@@ -5,11 +5,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, AwareDatetime, BaseModel, Field, model_validator
+from pydantic import AfterValidator, AwareDatetime, BaseModel, Field, Strict, model_validator
 
 from .common import InputModel
 
-UtcTime = Annotated[AwareDatetime, AfterValidator(lambda at: at.astimezone(UTC))]
+# Strict(False): from its ISO 8601 JSON string, also in the strict request bodies.
+UtcTime = Annotated[AwareDatetime, Strict(False), AfterValidator(lambda at: at.astimezone(UTC))]
 Sha256Hex = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256, lowercase hex.")]
 
 

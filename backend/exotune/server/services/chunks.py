@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +29,7 @@ from ...core.trialio import THIGH_ANGLE_RANGE_DEG
 from ...core.types import UNLABELLED, Mode
 from ..db.models import SampleChunk
 from ..errors import InvalidInputError
-from ..schemas.trials import MAX_CHUNK_SAMPLES, ChunkIn
+from ..schemas.trials import MAX_CHUNK_SAMPLES, MAX_SAMPLE_RATE_HZ, ChunkIn
 
 Array = npt.NDArray[np.float32]
 
@@ -37,6 +37,7 @@ REQUIRED = ("thigh_angle_deg", "grf")
 OPTIONAL = ("thigh_velocity_deg_s", "fsm_mode", "time_offset_s")
 COLUMN_ORDER = REQUIRED + OPTIONAL
 _DTYPE = np.dtype("<f4")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 _HASH_PREFIX = b"exotune-chunk-1"
 
 BINARY_MAGIC = b"EXO1"
@@ -107,8 +108,12 @@ def check_chunk(chunk: ChunkData) -> ChunkData:
         raise InvalidInputError(f"The chunk has {n} samples; at most {MAX_CHUNK_SAMPLES}.")
     if not np.isfinite(chunk.t0_s) or not (np.isfinite(chunk.sample_rate_hz)):
         raise InvalidInputError("t0 and sample_rate_hz must be finite numbers.")
-    if chunk.sample_rate_hz <= 0:
-        raise InvalidInputError("sample_rate_hz must be greater than 0.")
+    if not 0 < chunk.sample_rate_hz <= MAX_SAMPLE_RATE_HZ:  # the binary body skips ChunkIn
+        raise InvalidInputError(
+            f"sample_rate_hz must be greater than 0 and at most {MAX_SAMPLE_RATE_HZ:g}."
+        )
+    if not np.isfinite(chunk.t0_s + (n - 1) / chunk.sample_rate_hz):
+        raise InvalidInputError("The chunk's last sample time (t0 + (n - 1) / rate) is not finite.")
     for name, values in chunk.columns.items():
         if len(values) != n:
             raise InvalidInputError(
@@ -134,14 +139,29 @@ def _mode_codes(modes: list[Mode | None]) -> Array:
     return np.array([UNLABELLED if m is None else m.code for m in modes], dtype=_DTYPE)
 
 
+def float32_column(name: str, values: Sequence[float] | npt.NDArray[np.floating]) -> Array:
+    """Finite values as float32, or 422 for one beyond float32's range (it would become inf)."""
+    as_float64 = np.asarray(values, dtype=np.float64)
+    too_large = np.flatnonzero(np.abs(as_float64) > _FLOAT32_MAX)
+    if len(too_large):
+        i = int(too_large[0])
+        raise InvalidInputError(
+            f"'{name}' at index {i} is {float(as_float64[i]):g}, beyond the float32 range "
+            f"(±{_FLOAT32_MAX:.3g}) samples are stored in."
+        )
+    return as_float64.astype(_DTYPE)
+
+
 def from_json(body: ChunkIn) -> ChunkData:
     """A chunk from its (already parsed) JSON body."""
     columns = {
-        "thigh_angle_deg": np.asarray(body.thigh_angle_deg, dtype=_DTYPE),
-        "grf": np.asarray(body.grf, dtype=_DTYPE),
+        "thigh_angle_deg": float32_column("thigh_angle_deg", body.thigh_angle_deg),
+        "grf": float32_column("grf", body.grf),
     }
     if body.thigh_velocity_deg_s is not None:
-        columns["thigh_velocity_deg_s"] = np.asarray(body.thigh_velocity_deg_s, dtype=_DTYPE)
+        columns["thigh_velocity_deg_s"] = float32_column(
+            "thigh_velocity_deg_s", body.thigh_velocity_deg_s
+        )
     if body.fsm_mode is not None:
         columns["fsm_mode"] = _mode_codes(body.fsm_mode)
     return ChunkData(body.t0, body.sample_rate_hz, columns)

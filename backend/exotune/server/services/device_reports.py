@@ -86,12 +86,14 @@ def record_report(session: Session, *, device_id: int, report: dict[str, Any]) -
     return stored
 
 
-def device_list(session: Session, *, key: SigningKey) -> list[dict[str, Any]]:
+def device_list(
+    session: Session, *, key: SigningKey, limit: int | None = None, offset: int = 0
+) -> list[dict[str, Any]]:
     """Every device with its desired and applied versions, sync, online and trial."""
     now = utcnow()
     fields = "id serial exo_model created_at token_rotated_at last_seen_at".split()
     listed = []
-    for device in list_devices(session):
+    for device in list_devices(session, limit=limit, offset=offset):
         desired = twin.desired_state(session, device=device, key=key)
         report = last_report(device) or {}
         seen = device.last_seen_at

@@ -52,9 +52,9 @@ def get_device(session: Session, *, device_id: int) -> Device:
     return get_or_404(session, Device, device_id, "device")
 
 
-def list_devices(session: Session) -> list[Device]:
+def list_devices(session: Session, *, limit: int | None = None, offset: int = 0) -> list[Device]:
     """List devices by serial."""
-    return list(session.scalars(select(Device).order_by(Device.serial)))
+    return list(session.scalars(select(Device).order_by(Device.serial).limit(limit).offset(offset)))
 
 
 def rotate_token(session: Session, *, device_id: int, actor: str) -> tuple[Device, str]:

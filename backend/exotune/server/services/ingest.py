@@ -18,6 +18,7 @@ processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-send
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from dataclasses import dataclass, field
@@ -41,9 +42,10 @@ from ..errors import (
 )
 from ..settings import Settings
 from .chunks import ChunkData, check_chunk, encode_chunk, stored_columns
-from .overload import ServerBusyError, busy_error, busy_message, database_busy_is_503
+from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
 
+log = logging.getLogger(__name__)
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
 BAD_DEVICE_TOKEN = "This device token is not valid (it may have been rotated)."
 
@@ -175,10 +177,12 @@ class ChunkWriter:
             return self._store_alone(pending)
         self._group_commit(pending)
         if pending.failure is not None:  # shared by the batch: each thread raises its own
-            busy = busy_error(pending.failure)
-            if busy is None:
+            refusal = database_error(pending.failure)  # busy, disk full, read-only
+            if refusal is None:
                 raise RuntimeError("writing a batch of chunks failed") from pending.failure
-            raise busy from pending.failure
+            if not isinstance(refusal, ServerBusyError):  # a full disk: an operator must act
+                log.error("chunk not stored: %s", pending.failure)
+            raise refusal from pending.failure
         if pending.error is not None:
             raise pending.error
         assert pending.result is not None

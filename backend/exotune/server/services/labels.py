@@ -14,7 +14,6 @@ from ..errors import ConflictError
 from ..schemas.labels import LabelCreate, LabelUpdate
 from . import audit
 from .common import get_or_404
-from .samples import active_labels
 from .sessions import get_trial
 
 
@@ -108,16 +107,20 @@ def create_label(
     return label, True
 
 
-def list_labels(session: Session, *, trial_id: int, include_deleted: bool = False) -> list[Label]:
-    """The trial's labels by corrected time: those not deleted, or all of them."""
+def list_labels(
+    session: Session,
+    *,
+    trial_id: int,
+    include_deleted: bool = False,
+    limit: int | None = None,
+    offset: int = 0,
+) -> list[Label]:
+    """The trial's labels by corrected time: those not deleted, or all of them (or a page)."""
     get_trial(session, trial_id=trial_id)
+    query = select(Label).where(Label.trial_id == trial_id)
     if not include_deleted:
-        return active_labels(session, trial_id=trial_id)
-    return list(
-        session.scalars(
-            select(Label).where(Label.trial_id == trial_id).order_by(Label.t_s, Label.id)
-        )
-    )
+        query = query.where(Label.deleted_at.is_(None))
+    return list(session.scalars(query.order_by(Label.t_s, Label.id).limit(limit).offset(offset)))
 
 
 def _action(before: dict[str, Any] | None, after: dict[str, Any] | None) -> str:
@@ -128,7 +131,9 @@ def _action(before: dict[str, Any] | None, after: dict[str, Any] | None) -> str:
     return "updated"
 
 
-def label_history(session: Session, *, label_id: int) -> list[dict[str, Any]]:
+def label_history(
+    session: Session, *, label_id: int, limit: int | None = None, offset: int = 0
+) -> list[dict[str, Any]]:
     """The label's edits, oldest first: creation, changes and deletion, each with its actor."""
     label = get_label(session, label_id=label_id)
     rows = session.execute(
@@ -164,7 +169,8 @@ def label_history(session: Session, *, label_id: int) -> list[dict[str, Any]]:
                 "after": first,
             },
         )
-    return history
+    # Paged here, not in SQL: the rebuilt creation entry is not a row (a label has few edits).
+    return history[offset:] if limit is None else history[offset : offset + limit]
 
 
 def get_label(session: Session, *, label_id: int) -> Label:

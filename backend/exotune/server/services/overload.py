@@ -7,8 +7,12 @@ Three ways an upload is refused without being stored, each with ``Retry-After``:
 - one device faster than ``ingest_max_chunks_per_s_per_device`` (a token bucket holding
   one second's worth, at least one chunk): 429, ``Retry-After`` from the bucket;
 - the database momentarily busy (SQLite locked past the wait, a PostgreSQL lock or
-  statement timeout, a serialization failure or deadlock, a lost connection, no free
-  pooled connection): 503, the transaction rolled back.
+  statement timeout, a serialization failure or deadlock, a lost connection, PostgreSQL
+  down or restarting, no free pooled connection): 503, the transaction rolled back.
+
+A full disk (SQLite or PostgreSQL) needs an operator, and is refused the same way, with
+nothing stored: 507 with ``Retry-After`` (``StorageFullError``), so a device keeps the
+chunk and sends it again once there is space.
 
 The counters live in the API process: with several processes behind a proxy, each one
 applies the limits to the uploads it receives.
@@ -31,9 +35,14 @@ from ..errors import AppError, RateLimitedError
 BUSY_RETRY_AFTER_S = 1
 # PostgreSQL SQLSTATEs that mean "try again": lock_not_available, query_canceled (a
 # lock or statement timeout), serialization_failure, deadlock_detected,
-# too_many_connections, cannot_connect_now.
-RETRYABLE_SQLSTATES = frozenset({"55P03", "57014", "40001", "40P01", "53300", "57P03"})
+# too_many_connections, cannot_connect_now, admin_shutdown, crash_shutdown; and any
+# connection_exception (class 08).
+RETRYABLE_SQLSTATES = frozenset(
+    {"55P03", "57014", "40001", "40P01", "53300", "57P03", "57P01", "57P02"}
+)
 _SQLITE_BUSY_WORDS = ("database is locked", "database table is locked")  # BUSY, LOCKED
+FULL_RETRY_AFTER_S = 60
+POSTGRES_FULL_SQLSTATES = frozenset({"53100"})  # disk_full
 
 
 class ServerBusyError(AppError):
@@ -44,6 +53,19 @@ class ServerBusyError(AppError):
     def __init__(self, message: str, *, retry_after_s: int = BUSY_RETRY_AFTER_S) -> None:
         super().__init__(message, headers={"Retry-After": str(retry_after_s)})
         self.retry_after_s = retry_after_s
+
+
+class StorageFullError(AppError):
+    """Nothing was stored because the server's disk is full (507); send it again later."""
+
+    status_code = 507
+
+    def __init__(self) -> None:
+        super().__init__(
+            "The server's disk is full; nothing was stored. Keep the data and send it again "
+            f"later (retry after {FULL_RETRY_AFTER_S} s); an operator must free space.",
+            headers={"Retry-After": str(FULL_RETRY_AFTER_S)},
+        )
 
 
 def busy_message(what: str) -> str:
@@ -118,7 +140,12 @@ def is_retryable(exc: BaseException) -> bool:
     orig = exc.orig
     if isinstance(orig, sqlite3.OperationalError):
         return any(words in str(orig) for words in _SQLITE_BUSY_WORDS)
-    return getattr(orig, "sqlstate", None) in RETRYABLE_SQLSTATES
+    sqlstate = getattr(orig, "sqlstate", None)
+    if sqlstate is None or sqlstate.startswith("08"):
+        # No SQLSTATE: psycopg could not connect, or lost the connection (PostgreSQL
+        # restarting, refusing connections, a failover); the pool reconnects on its own.
+        return True
+    return sqlstate in RETRYABLE_SQLSTATES
 
 
 def busy_error(exc: BaseException) -> ServerBusyError | None:
@@ -130,13 +157,33 @@ def busy_error(exc: BaseException) -> ServerBusyError | None:
     )
 
 
+def is_storage_full(exc: BaseException) -> bool:
+    """True when the database refused a write because its disk is full."""
+    if not isinstance(exc, OperationalError):
+        return False
+    orig = exc.orig
+    if isinstance(orig, sqlite3.Error):  # the primary code of an extended one
+        return getattr(orig, "sqlite_errorcode", -1) & 0xFF == sqlite3.SQLITE_FULL
+    return getattr(orig, "sqlstate", None) in POSTGRES_FULL_SQLSTATES
+
+
+def database_error(exc: BaseException) -> AppError | None:
+    """The answer to a database failure a client may retry: busy (503) or disk full (507),
+    with ``Retry-After`` and nothing stored; None for any other."""
+    busy = busy_error(exc)
+    if busy is not None:
+        return busy
+    return StorageFullError() if is_storage_full(exc) else None
+
+
 @contextmanager
 def database_busy_is_503() -> Iterator[None]:
-    """Turn a passing database failure into ``ServerBusyError``; let every other error through."""
+    """Turn a database failure a client may retry into its ``AppError`` (``database_error``);
+    let every other error through."""
     try:
         yield
     except (DBAPIError, PoolTimeoutError) as exc:
-        busy = busy_error(exc)
-        if busy is None:
+        refusal = database_error(exc)
+        if refusal is None:
             raise
-        raise busy from exc
+        raise refusal from exc

@@ -233,12 +233,24 @@ def seq_ranges(seqs: list[int]) -> list[dict[str, int]]:
     return runs
 
 
-def missing_seqs(seqs: list[int]) -> list[int]:
-    """Seqs from 0 to the highest received one that never arrived (sorted input)."""
-    if not seqs:
-        return []
-    received = set(seqs)
-    return [seq for seq in range(seqs[-1]) if seq not in received]
+MAX_MISSING_SEQS = 10_000
+
+
+def missing_seqs(seqs: list[int], *, limit: int = MAX_MISSING_SEQS) -> list[int]:
+    """The first ``limit`` seqs from 0 to the highest received one that never arrived.
+
+    ``seqs`` is sorted. The limit bounds the answer: one chunk with seq 2³¹ - 1 would
+    otherwise make it two billion seqs long (``received_seqs`` still shows every gap).
+    """
+    missing: list[int] = []
+    expected = 0
+    for seq in seqs:
+        if seq > expected:
+            missing.extend(range(expected, min(seq, expected + limit - len(missing))))
+            if len(missing) >= limit:
+                break
+        expected = seq + 1
+    return missing
 
 
 def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:

@@ -176,7 +176,9 @@ def subject_view(session: Session, *, subject: Subject) -> dict[str, Any]:
     return views(session, [subject])[0]
 
 
-def list_trials(session: Session, *, subject_id: int) -> list[dict[str, Any]]:
+def list_trials(
+    session: Session, *, subject_id: int, limit: int | None = None, offset: int = 0
+) -> list[dict[str, Any]]:
     """Every trial of a subject, oldest first, with its sample and (not deleted) label counts."""
     get_subject(session, subject_id=subject_id)
     samples = (
@@ -196,6 +198,8 @@ def list_trials(session: Session, *, subject_id: int) -> list[dict[str, Any]]:
         .join(VisitSession, VisitSession.id == Trial.session_id)
         .where(VisitSession.subject_id == subject_id)
         .order_by(Trial.started_at, Trial.id)
+        .limit(limit)
+        .offset(offset)
     )
     fields = "id session_id number status name sample_rate_hz started_at stopped_at".split()
     return [

@@ -82,7 +82,9 @@ def base_thresholds(session: Session, *, subject: Subject) -> ThresholdSet:
         ) from None
 
 
-def list_sets(session: Session, *, subject_id: int) -> list[ThresholdSetRow]:
+def list_sets(
+    session: Session, *, subject_id: int, limit: int | None = None, offset: int = 0
+) -> list[ThresholdSetRow]:
     """The subject's threshold sets, newest version first."""
     get_subject(session, subject_id=subject_id)
     return list(
@@ -90,6 +92,8 @@ def list_sets(session: Session, *, subject_id: int) -> list[ThresholdSetRow]:
             select(ThresholdSetRow)
             .where(ThresholdSetRow.subject_id == subject_id)
             .order_by(ThresholdSetRow.version.desc())
+            .limit(limit)
+            .offset(offset)
         )
     )
 

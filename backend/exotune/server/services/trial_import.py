@@ -18,6 +18,7 @@ from .labels import snapshot as label_snapshot
 from .sessions import new_trial, open_session
 
 CHUNK_SAMPLES = 1000
+MAX_FILENAME_CHARS = 255
 
 
 def _parse(data: bytes, filename: str) -> CoreTrial:
@@ -52,7 +53,16 @@ def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
             columns["thigh_velocity_deg_s"] = parsed.thigh_velocity_deg_s[part]
         if parsed.fsm_mode is not None:
             columns["fsm_mode"] = parsed.fsm_mode[part]
-        arrays = {name: values.astype(np.float32) for name, values in columns.items()}
+        with np.errstate(over="ignore"):  # a value beyond float32 becomes inf: refused next
+            arrays = {name: values.astype(np.float32) for name, values in columns.items()}
+        for name, values in arrays.items():
+            bad = np.flatnonzero(~np.isfinite(values))
+            if len(bad):
+                what = "time, off the regular t0 + i / rate," if name == "time_offset_s" else name
+                raise InvalidInputError(
+                    f"The trial file's sample {start + int(bad[0]) + 1} has a {what} beyond "
+                    "the float32 range (±3.4e38) samples are stored in."
+                )
         payload, digest = encode_chunk(arrays, t0_s=t0_s, sample_rate_hz=rate)
         rows.append(
             SampleChunk(
@@ -102,6 +112,10 @@ def import_trial(
     The session must not have ended (409).
     """
     visit = open_session(session, session_id=session_id)
+    if len(filename) > MAX_FILENAME_CHARS:  # the trial's name column
+        raise InvalidInputError(
+            f"The file name has {len(filename)} characters; at most {MAX_FILENAME_CHARS}."
+        )
     parsed = _parse(data, filename)
     code = session.get_one(Subject, visit.subject_id).code
     if parsed.subject and parsed.subject != code:

@@ -75,9 +75,9 @@ def create_user(session: Session, *, email: str, role: str, password: str, actor
     return user
 
 
-def list_users(session: Session) -> list[User]:
-    """List every account, oldest first."""
-    return list(session.scalars(select(User).order_by(User.id)))
+def list_users(session: Session, *, limit: int | None = None, offset: int = 0) -> list[User]:
+    """List the accounts, oldest first (a page of them with ``limit``)."""
+    return list(session.scalars(select(User).order_by(User.id).limit(limit).offset(offset)))
 
 
 def get_user(session: Session, *, user_id: int) -> User:

@@ -110,7 +110,7 @@ def _grid_on_training_trials(
         )
     except KeyError as exc:
         return None, f"trial {exc.args[0]} of the job has no labels any more"
-    except TuningError as exc:
+    except ValueError as exc:  # TuningError, or a trial that cannot be processed (flat GRF)
         return None, str(exc)
     rows = result.trace
     return [(r["thresholds"][0], r["thresholds"][1], r["j"]) for r in rows], None

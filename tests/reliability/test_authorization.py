@@ -1,0 +1,546 @@
+"""Authorization matrix: every route of the app × every kind of caller, through HTTP.
+
+The table names, for each route the app serves, who may call it (a ``Rule`` from docs/api.md)
+and the status of a successful call; the status every caller must get follows from the rule
+(``expected_status``). The callers are the three roles, the device of the trial's session (A)
+and another device (B), clinician browser sessions with the right, no or another session's
+CSRF token, and ten dead credentials (none, expired, logged out, deactivated, a cookie
+presented as a bearer token and vice versa, a rotated device token, an unknown token).
+Cells that change state get fresh objects of their own, so the order of cells does not matter.
+A route missing from the table fails the coverage test.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+from fastapi import FastAPI
+from fastapi.routing import APIRoute, APIWebSocketRoute
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from api.factories import PASSWORD, count_rows, make_device, make_subject, make_token, make_user
+from api.helpers import API, Api, bearer, serving
+from api.trialdata import binary_chunk, trial_csv
+from exotune.server.app import create_app
+from exotune.server.db import models
+from exotune.server.db.engine import transaction
+from exotune.server.db.models import VisitSession
+from exotune.server.services.jobs import FINISHED
+from exotune.server.services.sessions import new_trial
+from exotune.server.settings import Settings
+
+from ._authz_routes import CASES, WEBSOCKETS, Case, route_template
+from ._authz_support import (
+    CALLERS,
+    DEAD_CREDENTIALS,
+    UNSAFE,
+    World,
+    build_world,
+    credentials,
+    expected_status,
+)
+from .conftest import FULL
+
+pytestmark = pytest.mark.anyio
+
+_n = itertools.count(1_000_000)  # unique values across cells (the rows' own counter is lower)
+
+
+def served_routes(app: FastAPI) -> tuple[set[tuple[str, str]], set[str]]:
+    """Every (method, path) the app answers over HTTP, and every WebSocket path."""
+    http: set[tuple[str, str]] = set()
+    sockets: set[str] = set()
+
+    def walk(routes: list[Any], prefix: str) -> None:
+        for route in routes:
+            original = getattr(route, "original_router", None)
+            if original is not None:  # an included router
+                walk(original.routes, prefix + route.include_context.prefix)
+            elif isinstance(route, APIWebSocketRoute):
+                sockets.add(prefix + route.path)
+            elif isinstance(route, APIRoute) or hasattr(route, "methods"):
+                http.update((m, prefix + route.path) for m in route.methods or ())
+
+    walk(app.routes, "")
+    return http, sockets
+
+
+def test_every_route_is_in_the_matrix(tmp_path: Any) -> None:
+    http, sockets = served_routes(create_app(Settings(data_dir=tmp_path), migrate=False))
+    table = {(case.method, route_template(case.path)) for case in CASES}
+    assert http - table == set(), "routes without a row in the authorization matrix"
+    assert table - http == set(), "rows of routes the app does not serve"
+    assert sockets == set(WEBSOCKETS)
+
+
+# Tables whose row counts prove that a refused write wrote nothing.
+WRITTEN = (
+    models.Subject,
+    models.Device,
+    models.VisitSession,
+    models.Trial,
+    models.SampleChunk,
+    models.Label,
+    models.LabelEdit,
+    models.ThresholdSetRow,
+    models.TuningJob,
+    models.AuditEvent,
+)
+
+
+@dataclass
+class Tally:
+    """Figures of a matrix run (printed for docs/reliability.md)."""
+
+    requests: int = 0
+    refused: int = 0
+    refused_writes_checked: int = 0
+    by_status: dict[int, int] = field(default_factory=dict)
+    started_jobs: list[int] = field(default_factory=list, repr=False)  # jobs the cells started
+    headers: dict[str, dict[str, str]] = field(default_factory=dict, repr=False)  # by caller
+
+
+async def _settle(api: Api, job_ids: list[int], *, timeout_s: float = 300.0) -> None:
+    """Wait until the tuning jobs the matrix started have finished writing (their results)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with api.db() as s:
+            jobs = [s.get(models.TuningJob, job_id) for job_id in job_ids]
+            if all(job is not None and job.status in FINISHED for job in jobs):
+                return
+        assert time.monotonic() < deadline, "the matrix's tuning jobs did not finish"
+        await asyncio.sleep(0.1)
+
+
+@pytest.fixture
+async def api(settings: Settings) -> AsyncIterator[Api]:
+    """The app with tuning jobs in threads (the matrix starts some)."""
+    async with serving(settings.model_copy(update={"job_pool": "thread"})) as running:
+        yield running
+
+
+def callers_of(index: int) -> tuple[str, ...]:
+    """Every caller (full run), or the live ones and one dead credential in turn (quick)."""
+    if FULL:
+        return CALLERS
+    live = tuple(c for c in CALLERS if c not in DEAD_CREDENTIALS)
+    return (*live, DEAD_CREDENTIALS[index % len(DEAD_CREDENTIALS)])
+
+
+async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tally) -> str | None:
+    """Send one request; the mismatch, if any, as a line of the failure message."""
+    n = next(_n)
+    with api.db() as s:
+        cell = case.cell(s, world)
+        if case.path.endswith("/logout"):  # it spends the credentials: fresh ones for it
+            headers = credentials(s, world, caller) | cell.headers
+        else:
+            if caller not in tally.headers:
+                tally.headers[caller] = credentials(s, world, caller)
+            headers = tally.headers[caller] | cell.headers
+    expected = expected_status(case.rule, case.ok, case.method, caller)
+    checks_writes = case.method in UNSAFE and expected in (401, 403)
+    if checks_writes:
+        await _settle(api, tally.started_jobs)  # a running job writes; a refused cell must not
+        with api.db() as s:
+            before = count_rows(s, *WRITTEN)
+    values = vars(world) | {"seq": n} | cell.params
+    response = await api.client.request(
+        case.method,
+        case.path.format(**values),
+        headers=headers,
+        json=case.json(world, n) if case.json else None,
+        data=case.form(world, n) if case.form else None,
+        files=case.files(world, n) if case.files else None,
+    )
+    api.client.cookies.clear()  # a login cell's cookie is not the next caller's
+    tally.requests += 1
+    status = response.status_code
+    if status == 202:
+        tally.started_jobs.append(response.json()["id"])
+    tally.by_status[status] = tally.by_status.get(status, 0) + 1
+    problem = None
+    if status in (401, 403):
+        tally.refused += 1
+        if set(response.json()) != {"detail"}:
+            problem = f"not one readable sentence: {response.text[:200]}"
+    if checks_writes:
+        tally.refused_writes_checked += 1
+        with api.db() as s:
+            if count_rows(s, *WRITTEN) != before:
+                problem = "a refused write changed the database"
+    if status != expected:
+        problem = f"{status} (expected {expected}) {response.text[:200]}"
+    return None if problem is None else f"{case.method} {case.path} as {caller}: {problem}"
+
+
+async def test_authorization_matrix(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+    tally = Tally()
+    mismatches = []
+    for index, case in enumerate(CASES):
+        for caller in callers_of(index):
+            mismatch = await _run_cell(api, world, case, caller, tally)
+            if mismatch is not None:
+                mismatches.append(mismatch)
+    print(f"authorization matrix: {tally}")  # noqa: T201 (the figure for docs/reliability.md)
+    assert not mismatches, "\n".join(mismatches)
+
+
+def test_the_quick_matrix_still_tries_every_dead_credential() -> None:
+    tried = {c for index in range(len(CASES)) for c in callers_of(index)}
+    assert tried == set(CALLERS)
+
+
+@pytest.fixture
+def socket_client(settings: Settings) -> Iterator[TestClient]:
+    """The app served by Starlette's TestClient (it speaks WebSocket)."""
+    with TestClient(create_app(settings, migrate=True)) as client:
+        yield client
+
+
+def test_live_socket_matrix(socket_client: TestClient) -> None:
+    factory = socket_client.app.state.sessions  # type: ignore[attr-defined]
+    with transaction(factory) as s:
+        world = build_world(s)
+    ((path, rule),) = WEBSOCKETS.items()
+    mismatches = []
+    for caller in CALLERS:
+        with transaction(factory) as s:
+            headers = credentials(s, world, caller)
+        expected = expected_status(rule, 200, "GET", caller)
+        with socket_client.websocket_connect(
+            path.format(trial_id=world.trial_id), headers=headers
+        ) as ws:
+            try:
+                got = 200 if ws.receive_json().get("type") == "hello" else -1
+            except WebSocketDisconnect as closed:
+                got = {4401: 401, 4403: 403}.get(closed.code, closed.code)
+        if got != expected:
+            mismatches.append(f"live socket as {caller}: {got} (expected {expected})")
+    assert not mismatches, "\n".join(mismatches)
+
+
+# --- Object level: a device touches only its own trials and twin ---------------------------
+
+
+async def test_device_b_cannot_touch_device_a_trials_or_twin(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+        clinician = make_user(s, role="clinician")
+        other, other_token = make_device(s)
+        # a trial of a session without a device, and one of device B's own session
+        loose = VisitSession(subject_id=world.subject_id, created_by=clinician.id)
+        s.add(loose)
+        s.flush()
+        loose_trial = new_trial(s, visit=loose, status="recording").id
+    device_a, device_b = bearer(world.device_a_token), bearer(other_token)
+    url = f"{API}/device/trials/{{}}/chunks/{{}}"
+    chunk = {"t0": 1.0, "sample_rate_hz": 100, "thigh_angle_deg": [1.0, 2.0], "grf": [0.0, 0.1]}
+    binary = binary_chunk(1.0, 100.0, [1.0, 2.0], [0.0, 0.1])
+    octet = {"Content-Type": "application/octet-stream"}
+    with api.db() as s:
+        before = count_rows(s, models.SampleChunk)
+    for seq in range(3):  # B on A's trial, JSON and binary; A and B on a trial of no device
+        attempts = [
+            await api.client.put(
+                url.format(world.recording_trial_id, seq), json=chunk, headers=device_b
+            ),
+            await api.client.put(
+                url.format(world.recording_trial_id, seq), content=binary, headers=device_b | octet
+            ),
+            await api.client.put(url.format(loose_trial, seq), json=chunk, headers=device_a),
+            await api.client.put(url.format(loose_trial, seq), json=chunk, headers=device_b),
+        ]
+        assert [r.status_code for r in attempts] == [403] * 4, [r.text for r in attempts]
+    assert (
+        await api.client.put(url.format(10**9, 0), json=chunk, headers=device_b)
+    ).status_code == 404
+    with api.db() as s:
+        assert count_rows(s, models.SampleChunk) == before
+
+    # each device reads and reports its own twin only
+    report = {"firmware": "fw-b", "recording_trial_id": world.recording_trial_id}
+    assert (
+        await api.client.post(f"{API}/device/state/reported", json=report, headers=device_b)
+    ).status_code == 200
+    twin_a = (await api.client.get(f"{API}/device/state", headers=device_a)).json()
+    twin_b = (await api.client.get(f"{API}/device/state", headers=device_b)).json()
+    assert twin_a["desired"]["session_id"] == world.session_id
+    assert twin_a["reported"] is None  # B's report is B's
+    assert twin_b["desired"] == {"threshold_set": None, "session_id": None, "active_trial": None}
+    assert twin_b["device_serial"] == other.serial
+
+
+async def test_tuning_on_another_subjects_trials_is_refused(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+        stranger = make_subject(s, code="S-REL-02")
+        token = make_token(s, make_user(s, role="clinician"))
+    for field_name in ("train_trial_ids", "eval_trial_ids"):
+        body = {"method": "sba", "pair": "W-S", field_name: [world.trial_id]}
+        response = await api.client.post(
+            f"{API}/subjects/{stranger.id}/tuning-jobs", json=body, headers=bearer(token)
+        )
+        assert response.status_code == 422, response.text
+        assert "not trials of subject S-REL-02" in response.json()["detail"]
+    with api.db() as s:
+        assert count_rows(s, models.TuningJob)["tuning_jobs"] == 1  # the world's done job
+
+
+# --- Mass assignment: privileged fields in bodies are refused, never applied -----------------
+
+PRIVILEGED = (
+    "id",
+    "role",
+    "active",
+    "status",
+    "approved",
+    "approved_by",
+    "approved_at",
+    "created_by",
+    "created_at",
+    "user_id",
+    "device_id",
+    "subject_id",
+    "token",
+    "token_hash",
+    "password_hash",
+    "version",
+    "signature",
+    "deleted_at",
+    "is_admin",
+)
+
+
+def _json_operations(app: FastAPI) -> dict[tuple[str, str], set[str]]:
+    """(method, path) of every operation with a JSON body, with the body's own field names."""
+    spec = app.openapi()
+    schemas = spec["components"]["schemas"]
+    found = {}
+    for path, operations in spec["paths"].items():
+        for method, operation in operations.items():
+            content = operation.get("requestBody", {}).get("content", {})
+            if "application/json" in content:
+                schema = content["application/json"]["schema"]
+                if "$ref" in schema:  # else inline (the chunk upload, which has two media types)
+                    schema = schemas[schema["$ref"].rsplit("/", 1)[-1]]
+                found[(method.upper(), path)] = set(schema.get("properties", {}))
+    return found
+
+
+async def test_privileged_fields_in_any_json_body_are_refused(api: Api) -> None:
+    operations = _json_operations(api.app)
+    cases = {(c.method, route_template(c.path)): c for c in CASES if c.json is not None}
+    assert set(operations) == set(cases), "JSON operations without a body in the matrix"
+    with api.db() as s:
+        world = build_world(s)
+        admin = bearer(make_token(s, make_user(s, role="admin")))
+    tried = 0
+    counts_after_setup: dict[str, int] = {}
+    for index, (key, case) in enumerate(cases.items()):
+        who = bearer(world.device_a_token) if key[1].startswith(API + "/device/") else admin
+        names = sorted(set(PRIVILEGED) - operations[key])
+        if not FULL:  # four fields per route, taken in turn (the full run: all of them)
+            names = [names[(4 * index + i) % len(names)] for i in range(4)]
+        for name in names:
+            with api.db() as s:
+                cell = case.cell(s, world)
+                counts_after_setup = count_rows(s, *WRITTEN, models.User, models.AuthToken)
+            n = next(_n)
+            body = case.json(world, n) | {name: "admin" if name == "role" else 1}
+            response = await api.client.request(
+                case.method,
+                case.path.format(**(vars(world) | {"seq": n} | cell.params)),
+                json=body,
+                headers=who | cell.headers,
+            )
+            tried += 1
+            assert response.status_code == 422, (key, name, response.text)
+            assert f"'{name}' is not a known field" in response.json()["detail"], response.text
+            with api.db() as s:
+                assert count_rows(s, *WRITTEN, models.User, models.AuthToken) == counts_after_setup
+    print(f"mass assignment: {tried} bodies with a privileged field, all 422")  # noqa: T201
+    assert tried >= 4 * len(cases)
+
+
+async def test_declared_privileged_fields_need_the_privilege(api: Api) -> None:
+    """role and active are fields of /users (admin); no other role can set them anywhere."""
+    with api.db() as s:
+        clinician = make_user(s, role="clinician")
+        token = bearer(make_token(s, clinician))
+        clinician_id = clinician.id
+    for method, path, body in [
+        ("PATCH", f"/users/{clinician_id}", {"role": "admin"}),
+        (
+            "POST",
+            "/users",
+            {"email": "rel-x@clinic.example", "role": "admin", "password": "x" * 12},
+        ),
+        ("PATCH", "/auth/me", {"role": "admin"}),
+        ("PATCH", "/auth/me", {"active": True}),
+    ]:
+        response = await api.client.request(method, API + path, json=body, headers=token)
+        assert response.status_code in (403, 422), response.text
+    me = (await api.client.get(f"{API}/auth/me", headers=token)).json()
+    assert me["role"] == "clinician"
+
+
+# --- Token reuse: logout, expiry, rotation, demotion -----------------------------------------
+
+
+async def test_tokens_are_dead_after_logout(api: Api) -> None:
+    with api.db() as s:
+        user = make_user(s, role="clinician")
+    form = {"username": user.email, "password": PASSWORD}
+    token = (await api.client.post(f"{API}/auth/token", data=form)).json()["access_token"]
+    assert (await api.client.post(f"{API}/auth/logout", headers=bearer(token))).status_code == 204
+    for method, path in [("GET", "/auth/me"), ("POST", "/subjects"), ("POST", "/auth/logout")]:
+        again = await api.client.request(method, API + path, headers=bearer(token), json={})
+        assert again.status_code == 401, again.text
+        assert again.json()["detail"] == "This session was logged out; log in again."
+
+    login = await api.client.post(
+        f"{API}/auth/login", json={"email": user.email, "password": PASSWORD}
+    )
+    csrf = {"X-CSRF-Token": login.json()["csrf_token"]}
+    cookie = {"Cookie": f"exotune_session={login.cookies['exotune_session']}"}
+    api.client.cookies.clear()
+    assert (await api.client.post(f"{API}/auth/logout", headers=cookie | csrf)).status_code == 204
+    again = await api.client.get(f"{API}/auth/me", headers=cookie)
+    assert again.status_code == 401
+    assert again.json()["detail"] == "This session was logged out; log in again."
+
+
+async def test_sessions_and_tokens_expire_when_their_stored_expiry_passes(api: Api) -> None:
+    with api.db() as s:
+        user = make_user(s, role="clinician")
+    login = await api.client.post(
+        f"{API}/auth/login", json={"email": user.email, "password": PASSWORD}
+    )
+    cookie = {"Cookie": f"exotune_session={login.cookies['exotune_session']}"}
+    api.client.cookies.clear()
+    form = {"username": user.email, "password": PASSWORD}
+    token = (await api.client.post(f"{API}/auth/token", data=form)).json()["access_token"]
+    for headers in (cookie, bearer(token)):
+        assert (await api.client.get(f"{API}/auth/me", headers=headers)).status_code == 200
+    with api.db() as s:  # the stored expiry moves into the past instead of the test waiting
+        for row in s.query(models.AuthToken).filter_by(user_id=user.id):
+            row.expires_at = row.created_at
+    for headers in (cookie, bearer(token)):
+        expired = await api.client.get(f"{API}/auth/me", headers=headers)
+        assert expired.status_code == 401
+        assert expired.json()["detail"] == "This session has expired; log in again."
+
+
+async def test_a_rotated_device_token_is_dead_everywhere_at_once(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+        admin = bearer(make_token(s, make_user(s, role="admin")))
+    old = bearer(world.device_a_token)
+    rotated = await api.client.post(
+        f"{API}/devices/{world.device_a_id}/rotate-token", headers=admin
+    )
+    new = bearer(rotated.json()["token"])
+    chunk = {"t0": 1.0, "sample_rate_hz": 100, "thigh_angle_deg": [1.0], "grf": [0.0]}
+    put = f"{API}/device/trials/{world.recording_trial_id}/chunks/0"
+    for headers, ok in ((old, False), (new, True)):
+        answers = [
+            await api.client.put(put, json=chunk, headers=headers),
+            await api.client.get(f"{API}/device/state", headers=headers),
+            await api.client.post(
+                f"{API}/device/state/reported", json={"firmware": "f"}, headers=headers
+            ),
+        ]
+        statuses = [r.status_code for r in answers]
+        assert statuses == ([201, 200, 200] if ok else [401, 401, 401]), statuses
+
+
+async def test_a_long_poll_waiting_with_a_rotated_token_gets_no_new_document(api: Api) -> None:
+    """The old token's waiting request must not receive the document approved after rotation."""
+    with api.db() as s:
+        world = build_world(s)
+        admin = bearer(make_token(s, make_user(s, role="admin")))
+    old = bearer(world.device_a_token)
+    first = await api.client.get(f"{API}/device/state", headers=old)
+    waiting = asyncio.create_task(
+        api.client.get(
+            f"{API}/device/state",
+            params={"wait": 20},
+            headers=old | {"If-None-Match": first.headers["etag"]},
+        )
+    )
+    hub = api.app.state.twin_hub
+    deadline = time.monotonic() + 20
+    while not hub._deadlines[world.device_a_id]:  # until it waits (it passed its first look)
+        assert time.monotonic() < deadline, "the long-poll did not start waiting"
+        await asyncio.sleep(0.02)
+    rotated = await api.client.post(
+        f"{API}/devices/{world.device_a_id}/rotate-token", headers=admin
+    )
+    assert rotated.status_code == 200
+    proposed = await api.client.post(
+        f"{API}/subjects/{world.subject_id}/threshold-sets",
+        json={"thresholds": {"W-S": 21.0}},
+        headers=admin,
+    )
+    approved = await api.client.post(
+        f"{API}/threshold-sets/{proposed.json()['id']}/approve",
+        json={"password": PASSWORD, "meaning": "approved for use"},
+        headers=admin | {"If-Match": proposed.headers["etag"]},
+    )
+    assert approved.status_code == 200, approved.text
+    answer = await asyncio.wait_for(waiting, timeout=30)
+    assert answer.status_code == 401, answer.text  # not 200 with the new signed document
+
+
+async def test_a_demoted_clinician_cannot_approve_with_the_old_token(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+        admin = bearer(make_token(s, make_user(s, role="admin")))
+        clinician = make_user(s, role="clinician")
+        token, clinician_id = bearer(make_token(s, clinician)), clinician.id
+    proposed = await api.client.post(
+        f"{API}/subjects/{world.subject_id}/threshold-sets",
+        json={"thresholds": {"W-S": 22.0}},
+        headers=token,
+    )
+    assert proposed.status_code == 201
+    demoted = await api.client.patch(
+        f"{API}/users/{clinician_id}", json={"role": "observer"}, headers=admin
+    )
+    assert demoted.status_code == 200
+    approve = await api.client.post(
+        f"{API}/threshold-sets/{proposed.json()['id']}/approve",
+        json={"password": PASSWORD, "meaning": "approved for use"},
+        headers=token | {"If-Match": proposed.headers["etag"]},
+    )
+    assert approve.status_code == 403, approve.text
+    with api.db() as s:
+        assert s.get(models.ThresholdSetRow, proposed.json()["id"]).status == "proposed"  # type: ignore[union-attr]
+
+
+async def test_a_trial_file_of_another_subject_is_refused(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+        make_subject(s, code="S-REL-02")
+        token = bearer(make_token(s, make_user(s, role="clinician")))
+        before = count_rows(s, models.Trial, models.Label)
+    csv = trial_csv("S-REL-02", n=300).encode()
+    response = await api.client.post(
+        f"{API}/sessions/{world.session_id}/trials/import",
+        files={"file": ("other.csv", csv)},
+        headers=token,
+    )
+    assert response.status_code == 422, response.text
+    assert "of subject 'S-REL-02'" in response.json()["detail"]
+    with api.db() as s:
+        assert count_rows(s, models.Trial, models.Label) == before
