@@ -211,9 +211,13 @@ def simulator(
             process.wait(timeout=30)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser() -> Iterator[Browser]:
-    """The Debian chromium, headless, driven by Playwright (no browser download)."""
+    """The Debian chromium, headless, driven by Playwright (no browser download).
+
+    Package-scoped: Playwright's sync API keeps an event loop in the main thread while it
+    runs, which would stop every later async test ("Cannot run the event loop while another
+    loop is running"); it ends with the browser tests."""
     _require_browser()
     assert sync_playwright is not None
     with sync_playwright() as playwright:
