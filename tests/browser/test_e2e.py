@@ -58,6 +58,31 @@ def import_recordings(demo_server: DemoServer, subject_id: int) -> None:
         ended.raise_for_status()
 
 
+# Reports every value the job page's progress bar takes, however fast the SSE events come
+# (polling from the test misses some on a loaded machine; the page reloads when the job ends).
+WATCH_PROGRESS = """() => {
+  if (window.__exotuneProgressWatch) return;
+  window.__exotuneProgressWatch = true;
+  let last = null;
+  new MutationObserver(() => {
+    const bar = document.querySelector('[data-hook="job-progress"]');
+    const value = bar && bar.getAttribute("value");
+    if (value !== null && value !== last) { last = value; window.exotuneTestProgress(value); }
+  }).observe(document, {
+    subtree: true, childList: true, attributes: true, attributeFilter: ["value"],
+  });
+}"""
+
+
+def watch_progress(page: Page) -> list[str]:
+    """The values the progress bar takes from now on, on this page and after its reloads."""
+    values: list[str] = []
+    page.expose_function("exotuneTestProgress", values.append)
+    page.add_init_script(f"({WATCH_PROGRESS})()")
+    page.evaluate(WATCH_PROGRESS)
+    return values
+
+
 def device_mode(page: Page) -> str | None:
     chip = hook(page, "live-device-mode").locator(".mode")
     return chip.inner_text().strip() if chip.count() else None
@@ -155,17 +180,16 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
     hook(page, "tune-method-bo").check()
     hook(page, "tune-pair").select_option(PAIR)
     hook(page, "tune-iterations").fill("12")
+    values = watch_progress(page)
     hook(page, "tune-run").click()
     expect(page.locator('main[data-ready="job"]')).to_be_visible()
-    progress = hook(page, "job-progress")
-    values: set[str] = set()
     deadline = time.monotonic() + 180
     while hook(page, "job-page").get_attribute("data-job-status") not in ("succeeded", "failed"):
         assert time.monotonic() < deadline, "the BO job did not finish"
-        values.add(progress.get_attribute("value") or "")
         page.wait_for_timeout(100)
     expect(hook(page, "job-page")).to_have_attribute("data-job-status", "succeeded")
-    assert len(values - {""}) >= 2, f"progress seen: {values}"  # it moved while we watched
+    assert len(set(values)) >= 2, f"progress seen: {values}"  # it moved while we watched
+    assert values[-1] == "12", f"progress seen: {values}"
     expect(hook(page, "job-surrogate-plot")).to_have_attribute("data-drawn", "true")
 
     # Approve with the password and a meaning.

@@ -105,7 +105,12 @@ async def _send(
     ok: tuple[int, ...],
     **kwargs: Any,
 ) -> httpx.Response | None:
-    """One request as a device or a browser makes it: again after refusals and lost answers."""
+    """One request as a device or a browser makes it: again after refusals and lost answers.
+
+    After a lost answer (a transport error, a client timeout on a loaded machine) the first
+    attempt may have been stored: the re-send's answer is then the replay's 200, which the
+    API documents for chunks and labels, and it counts as success.
+    """
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
         started = time.perf_counter()
@@ -113,6 +118,8 @@ async def _send(
             response = await client.request(method, url, **kwargs)
         except httpx.TransportError:
             tally.resent_after_error += 1
+            if method in ("PUT", "POST"):
+                ok = (*ok, 200)
             await asyncio.sleep(0.2)
             continue
         if response.status_code in (429, 503):
