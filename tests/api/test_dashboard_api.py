@@ -228,7 +228,8 @@ async def test_a_subjects_trials_oldest_first_with_counts(api: Api) -> None:
         f"{API}/sessions/{imported}/trials/import", files=upload, headers=headers
     )
     assert done.status_code == 201, done.text
-    imported_id, imported_labels = done.json()["id"], done.json()["label_count"]
+    imported_trial = done.json()["trials"][0]
+    imported_id, imported_labels = imported_trial["id"], imported_trial["label_count"]
     assert imported_labels >= 1
     labels = await api.client.get(f"{API}/trials/{imported_id}/labels", headers=headers)
     gone = labels.json()[0]["id"]

@@ -170,7 +170,9 @@ async def test_imported_labels_have_their_creation_in_the_history(api: Api) -> N
     )
     assert imported.status_code == 201, imported.text
     labels = (
-        await api.client.get(f"{API}/trials/{imported.json()['id']}/labels", headers=headers)
+        await api.client.get(
+            f"{API}/trials/{imported.json()['trials'][0]['id']}/labels", headers=headers
+        )
     ).json()
     entries = (
         await api.client.get(f"{API}/labels/{labels[1]['id']}/history", headers=headers)

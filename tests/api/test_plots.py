@@ -81,7 +81,7 @@ async def _import(
             headers=headers,
         )
         assert response.status_code == 201, response.text
-        ids.append(response.json()["id"])
+        ids.append(response.json()["trials"][0]["id"])
     return ids
 
 

@@ -124,7 +124,7 @@ async def test_import_a_trial_file(api: Api) -> None:
         headers=admin,
     )
     assert imported.status_code == 201, imported.text
-    meta = imported.json()
+    meta = imported.json()["trials"][0]
     trial = simulated()
     assert meta["status"] == "imported"
     assert meta["name"] == "sim-001.csv"

@@ -61,7 +61,7 @@ async def _subject_with_trials(api: Api, n: int = 3) -> tuple[dict[str, str], in
             headers=clinician,
         )
         assert response.status_code == 201, response.text
-        trial_ids.append(response.json()["id"])
+        trial_ids.append(response.json()["trials"][0]["id"])
     return clinician, subject_id, trial_ids
 
 

@@ -251,8 +251,8 @@ def test_a_long_trial_is_drawn_from_a_bounded_figure(page: Page, demo_server: De
         timeout=120,
     )
     assert imported.status_code == 201, imported.text
-    trial_id = imported.json()["id"]
-    assert imported.json()["sample_count"] == 300_000
+    trial_id = imported.json()["trials"][0]["id"]
+    assert imported.json()["trials"][0]["sample_count"] == 300_000
 
     with page.expect_response(lambda r: is_timeline(r.request, trial_id), timeout=60_000) as first:
         open_trial(page, demo_server, trial_id)

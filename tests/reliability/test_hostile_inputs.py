@@ -294,7 +294,7 @@ def test_hostile_trial_imports_get_a_4xx_and_store_nothing(settings: Settings) -
             path = f"/sessions/{server.session_id}/trials/import"
             response, delta = server.send("POST", path, files=files, headers=server.user)
             if response.status_code == 201:
-                out = response.json()
+                out = response.json()["trials"][0]
                 assert delta["trials"] == 1
                 assert delta["samples"] == out["sample_count"]
                 assert delta.get("labels", 0) == delta.get("label_edits", 0) == out["label_count"]

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, BackgroundTasks, File, Query, UploadFile, status
+from fastapi import APIRouter, BackgroundTasks, File, Form, Query, Response, UploadFile, status
 from sqlalchemy.orm import Session
 
 from ..deps import CurrentUser, SessionDep, TwinHubDep
+from ..schemas.trial_import import TrialImportOut
 from ..schemas.trials import SessionCreate, SessionListItem, SessionOut, TrialBrief, TrialOut
 from ..services import sessions, trial_import, twin
 from ..services.audit import actor_of
@@ -114,21 +115,41 @@ def start_trial(
     status_code=status.HTTP_201_CREATED,
     responses=_404
     | _ENDED
-    | documented(status_422="Not a valid trial file, or of another subject."),
+    | {200: {"model": TrialImportOut, "description": "A dry run: what would be imported."}}
+    | documented(
+        status_422="A file has problems (nothing stored), of another subject, or a bad mapping."
+    ),
 )
 def import_trial(
     session_id: PathInt,
-    file: Annotated[UploadFile, File(description="An exotune trial CSV file.")],
+    file: Annotated[
+        list[UploadFile],
+        File(description="Trial files: exotune CSV or Parquet, or recordings read with a mapping."),
+    ],
+    response: Response,
     session: SessionDep,
     user: CurrentUser,
-) -> TrialOut:
-    """Import a trial CSV file: its samples, and its ground-truth modes as labels."""
-    trial = trial_import.import_trial(
+    mapping: Annotated[
+        str | None, Form(description="A column mapping, TOML or JSON text (docs/import.md).")
+    ] = None,
+    preset: Annotated[
+        str | None, Form(description="A mapping preset, e.g. exomove; extended by mapping.")
+    ] = None,
+    leg: Annotated[Literal["left", "right"] | None, Form(description="The leg to import.")] = None,
+    dry_run: Annotated[bool, Form(description="Only report; store nothing.")] = False,
+) -> TrialImportOut:
+    """Import trial files, all or none: their samples, and their ground-truth modes as labels."""
+    outcome = trial_import.import_files(
         session,
         session_id=session_id,
-        data=file.file.read(),
-        filename=file.filename or "upload.csv",
+        files=[trial_import.UploadedFile(f.filename or "upload.csv", f.file.read()) for f in file],
+        mapping=trial_import.resolve_mapping(mapping_text=mapping, preset=preset),
+        leg=leg,
+        dry_run=dry_run,
         user_id=user.id,
         actor=actor_of(user=user),
     )
-    return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial.id))
+    if outcome.dry_run:
+        response.status_code = status.HTTP_200_OK
+    summaries = [sessions.trial_summary(session, trial_id=t.id) for t in outcome.trials]
+    return TrialImportOut.build(outcome.report, summaries, dry_run=outcome.dry_run)

@@ -1,16 +1,41 @@
-"""Import a recorded trial file: samples become chunks, its ground-truth modes become labels."""
+"""Import recorded trial files: samples become chunks, their ground-truth modes labels.
+
+One exotune trial CSV (:func:`import_trial`), or several files at once
+(:func:`import_files`): exotune CSV, exotune Parquet, or other tools' CSV/TSV read
+with a column mapping (``exotune.core.recordings``, docs/import.md). Parsing and
+storing are apart (:func:`parse_files`, :func:`store_trial`) so that a dry run
+reports what would be stored, and a real import stores all files or none.
+"""
 
 from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy.orm import Session
 
+from ...core.recordings import (
+    ColumnMapping,
+    FileResult,
+    ImportReport,
+    MappingError,
+    Problem,
+    decode,
+    label_count,
+    load_mapping,
+    load_preset,
+    parse_mapping_text,
+    preset_names,
+    read_recording,
+)
 from ...core.trial import Trial as CoreTrial
-from ...core.trialio import TrialFormatError, parse_trial
+from ...core.trialio import LEGS, TrialFormatError, parse_trial
 from ...core.types import UNLABELLED, Mode
 from ..db.base import utcnow
-from ..db.models import Label, LabelEdit, SampleChunk, Subject, Trial
+from ..db.models import Label, LabelEdit, SampleChunk, Subject, Trial, VisitSession
 from ..errors import InvalidInputError
 from . import audit
 from .chunks import decode_chunk, encode_chunk, stored_columns
@@ -18,7 +43,14 @@ from .labels import snapshot as label_snapshot
 from .sessions import new_trial, open_session
 
 CHUNK_SAMPLES = 1000
+#: Time steps closer than this on average are a jittery clock, not chunk boundaries.
+MIN_SAMPLES_BETWEEN_STEPS = 100
 MAX_FILENAME_CHARS = 255
+#: Files in one import request or command.
+MAX_FILES = 200
+#: Problems named in the sentence of a refused import (all are in a dry run's report).
+PROBLEMS_IN_DETAIL = 3
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _parse(data: bytes, filename: str) -> CoreTrial:
@@ -37,11 +69,35 @@ def _parse(data: bytes, filename: str) -> CoreTrial:
         ) from None
 
 
+def _chunk_bounds(time_s: npt.NDArray[np.float64], rate: float) -> list[tuple[int, int]]:
+    """(start, stop) of the stored chunks: at most CHUNK_SAMPLES each, and a new chunk at
+    each step of the time stamps when they step only now and then.
+
+    A live trial's times step at its device chunks' boundaries (each t0 is the device clock
+    at the chunk's first sample); starting a chunk there keeps every sample on its chunk's
+    grid t0 + i / rate (offset 0), so an exported live trial imports back bit for bit.
+    Times that wander at every sample (a jittery clock) are not split: the float32
+    offsets carry them.
+    """
+    n = len(time_s)
+    dt = np.diff(time_s)
+    resolution = 16 * float(np.spacing(np.max(np.abs(time_s)))) if n else 0.0
+    steps = np.flatnonzero(np.abs(dt - 1.0 / rate) > max(resolution, 1e-6 / rate)) + 1
+    if len(steps) * MIN_SAMPLES_BETWEEN_STEPS > n:
+        steps = steps[:0]
+    edges = [0, *steps.tolist(), n]
+    return [
+        (start, min(start + CHUNK_SAMPLES, stop))
+        for begin, stop in itertools.pairwise(edges)
+        for start in range(begin, stop, CHUNK_SAMPLES)
+    ]
+
+
 def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
     rate = parsed.sample_rate_hz
     rows = []
-    for seq, start in enumerate(range(0, len(parsed), CHUNK_SAMPLES)):
-        part = slice(start, start + CHUNK_SAMPLES)
+    for seq, (start, stop) in enumerate(_chunk_bounds(parsed.time_s, rate)):
+        part = slice(start, stop)
         t0_s = float(parsed.time_s[start])
         nominal = t0_s + np.arange(len(parsed.time_s[part])) / rate
         columns: dict[str, npt.NDArray[np.generic]] = {
@@ -119,10 +175,29 @@ def import_trial(
     parsed = _parse(data, filename)
     code = session.get_one(Subject, visit.subject_id).code
     if parsed.subject and parsed.subject != code:
-        raise InvalidInputError(
-            f"The file is of subject {parsed.subject!r} but session {visit.id} is of subject "
-            f"{code!r}; import it into a session of that subject."
-        )
+        raise InvalidInputError(_other_subject(parsed.subject, visit.id, code))
+    return store_trial(
+        session, visit=visit, parsed=parsed, filename=filename, user_id=user_id, actor=actor
+    )
+
+
+def _other_subject(found: str, session_id: int, code: str) -> str:
+    return (
+        f"The file is of subject {found!r} but session {session_id} is of subject "
+        f"{code!r}; import it into a session of that subject."
+    )
+
+
+def store_trial(
+    session: Session,
+    *,
+    visit: VisitSession,
+    parsed: CoreTrial,
+    filename: str,
+    user_id: int,
+    actor: str,
+) -> Trial:
+    """Store a parsed trial in an open session as an ``imported`` trial with its GT labels."""
     now = utcnow()
     trial = new_trial(
         session,
@@ -159,3 +234,204 @@ def import_trial(
         },
     )
     return trial
+
+
+@dataclass(frozen=True, slots=True)
+class UploadedFile:
+    """One file of a multi-file import: its name (or relative path) and bytes."""
+
+    name: str
+    data: bytes
+
+
+@dataclass(frozen=True, eq=False)
+class ImportOutcome:
+    """What an import found per file, and the trials it stored (none in a dry run)."""
+
+    report: ImportReport
+    trials: list[Trial]
+    dry_run: bool
+
+
+def resolve_mapping(*, mapping_text: str | None, preset: str | None) -> ColumnMapping | None:
+    """The mapping of an import: text (TOML/JSON), a preset, or text extending the preset.
+
+    None means the files are exotune trial files. A mistake is a 422 naming the key.
+    """
+    try:
+        if mapping_text is None:
+            if preset is None:
+                return None
+            if preset not in preset_names():
+                raise MappingError(
+                    "preset", f"no preset {preset!r}; presets: {', '.join(preset_names())}"
+                )
+            return load_preset(preset)
+        data = parse_mapping_text(mapping_text)
+        if "name_pattern" in data:
+            # Python's re has no time limit: a pattern sent over HTTP could hold a worker
+            # for minutes (catastrophic backtracking). Presets and CLI mapping files keep it.
+            raise MappingError(
+                "name_pattern",
+                "is not accepted over the API (a regular expression from a client could run "
+                "for minutes); the session names the subject, or use exotune import-trials",
+            )
+        if preset is not None:
+            if data.get("extends", preset) != preset:
+                raise MappingError(
+                    "extends", f"is {data['extends']!r} but the preset {preset!r} was chosen too"
+                )
+            data = {"extends": preset, "name": f"{preset} (corrected)"} | data
+        return load_mapping(data)
+    except MappingError as exc:
+        raise InvalidInputError(f"The mapping is not valid: {exc}.") from None
+
+
+def parse_file(
+    upload: UploadedFile, *, mapping: ColumnMapping | None, leg: str | None, subject: str
+) -> FileResult:
+    """Read one file (exotune CSV, exotune Parquet, or with ``mapping``) and check it fits."""
+    name = upload.name
+    if name.lower().endswith(".parquet"):
+        result = _exotune_file(name, lambda: _read_parquet(upload.data, name))
+    elif mapping is None:
+        result = _exotune_file(name, lambda: _parse_exotune_csv(upload.data, name))
+    else:
+        try:
+            result = read_recording(
+                upload.data, name=name, mapping=mapping, leg=leg, subject=subject
+            )
+        except MappingError as exc:
+            raise InvalidInputError(f"The mapping does not fit this import: {exc}.") from None
+    problems = list(result.problems)
+    trial = result.trial
+    if len(name) > MAX_FILENAME_CHARS:  # the trial's name column
+        message = f"the file name has {len(name)} characters; at most {MAX_FILENAME_CHARS}"
+        problems.append(Problem(name[:60] + "…", None, None, message))
+    if trial is not None:
+        if trial.subject and trial.subject != subject:
+            message = f"the file is of subject {trial.subject!r}, not {subject!r}"
+            problems.append(Problem(name, None, None, message))
+        file_leg = trial.metadata.get("leg")
+        if mapping is None and leg is not None and file_leg and file_leg != leg:
+            message = f"the file is of the {file_leg} leg, not the {leg} leg asked for"
+            problems.append(Problem(name, None, None, message))
+        problems.extend(_beyond_float32(name, trial))
+    if problems == list(result.problems):
+        return result
+    return FileResult(
+        result.name,
+        None,
+        tuple(problems),
+        result.sample_rate_hz,
+        result.jitter,
+        result.resampled,
+        result.samples,
+        result.labels,
+    )
+
+
+def _beyond_float32(name: str, trial: CoreTrial) -> list[Problem]:
+    """Samples are stored as float32: larger finite values would become inf."""
+    problems = []
+    for column in ("thigh_angle_deg", "grf", "thigh_velocity_deg_s"):
+        values = getattr(trial, column)
+        if values is None:
+            continue
+        bad = np.flatnonzero(np.abs(values) > _FLOAT32_MAX)
+        if len(bad):
+            message = (
+                f"sample {int(bad[0]) + 1} is beyond the float32 range (±3.4e38) "
+                "samples are stored in"
+            )
+            problems.append(Problem(name, None, column, message))
+    return problems
+
+
+def _parse_exotune_csv(data: bytes, name: str) -> CoreTrial:
+    text, problem = decode(data, name)
+    if problem is not None:
+        raise TrialFormatError(problem.message, path=name, line=problem.line)
+    return parse_trial(text or "", name=name)
+
+
+def _read_parquet(data: bytes, name: str) -> CoreTrial:
+    from ...interchange.parquet import read_parquet_trial  # pyarrow only when needed
+
+    return read_parquet_trial(data, name)
+
+
+def _exotune_file(name: str, read: Callable[[], CoreTrial]) -> FileResult:
+    try:
+        trial = read()
+    except TrialFormatError as exc:
+        return FileResult(name, None, (Problem(name, exc.line, exc.column, exc.message),))
+    dt = np.diff(trial.time_s)
+    dt0 = float(np.median(dt))
+    jitter = float(np.max(np.abs(dt - dt0)) / dt0)
+    return FileResult(
+        name, trial, (), 1.0 / dt0, jitter, False, len(trial), label_count(trial.mode)
+    )
+
+
+def parse_files(
+    files: Sequence[UploadedFile],
+    *,
+    mapping: ColumnMapping | None,
+    leg: str | None,
+    subject: str,
+) -> ImportReport:
+    """Read every file; the report has one result per file, in the given order."""
+    if not files:
+        raise InvalidInputError("No files to import.")
+    if len(files) > MAX_FILES:
+        raise InvalidInputError(f"{len(files)} files in one import; at most {MAX_FILES}.")
+    if leg is not None and leg not in LEGS:
+        raise InvalidInputError(f"The leg must be 'left' or 'right', not {leg!r}.")
+    return ImportReport(
+        tuple(parse_file(f, mapping=mapping, leg=leg, subject=subject) for f in files)
+    )
+
+
+def refusal(report: ImportReport) -> str:
+    """The sentence of a refused import: how many problems, and the first ones."""
+    problems = report.problems
+    files = sum(1 for f in report.files if f.problems)
+    shown = "; ".join(str(p) for p in problems[:PROBLEMS_IN_DETAIL])
+    more = len(problems) - PROBLEMS_IN_DETAIL
+    rest = f"; and {more} more (a dry run lists them all)" if more > 0 else ""
+    head = f"{len(problems)} problem{'s' if len(problems) != 1 else ''}"
+    return (
+        f"Nothing was imported: {head} in {files} file{'s' if files != 1 else ''}: "
+        f"{shown}{rest}" + ("" if (shown + rest).endswith(".") else ".")
+    )
+
+
+def import_files(
+    session: Session,
+    *,
+    session_id: int,
+    files: Sequence[UploadedFile],
+    mapping: ColumnMapping | None,
+    leg: str | None,
+    dry_run: bool,
+    user_id: int,
+    actor: str,
+) -> ImportOutcome:
+    """Import files into an open session, all or none; a dry run only reports (one audit
+    entry per stored trial)."""
+    visit = open_session(session, session_id=session_id)
+    code = session.get_one(Subject, visit.subject_id).code
+    report = parse_files(files, mapping=mapping, leg=leg, subject=code)
+    if dry_run:
+        return ImportOutcome(report, [], True)
+    if not report.ok:
+        raise InvalidInputError(refusal(report))
+    trials = [
+        store_trial(
+            session, visit=visit, parsed=f.trial, filename=f.name, user_id=user_id, actor=actor
+        )
+        for f in report.files
+        if f.trial is not None
+    ]
+    return ImportOutcome(report, trials, False)

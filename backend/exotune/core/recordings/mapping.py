@@ -1,0 +1,434 @@
+"""The column mapping: how a recorded CSV/TSV file's columns become an exotune trial.
+
+A mapping is written as TOML (or sent as the same structure in JSON); every key is
+documented in ``docs/import.md``. :func:`load_mapping` validates it completely and
+raises :class:`MappingError` naming the key of the first mistake.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+from ..trialio import LEGS
+from ..types import MODES, TRANSITIONS, Mode, Transition
+
+TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+ANGLE_UNITS: tuple[str, ...] = ("deg", "rad")
+DELIMITERS: dict[str, str | None] = {"auto": None, ",": ",", ";": ";", "\t": "\t", "tab": "\t"}
+DEFAULT_FILES: tuple[str, ...] = ("*.csv", "*.tsv", "*.txt")
+#: Default largest gap (dropped samples) bridged by resampling, in seconds.
+DEFAULT_MAX_GAP_S = 0.1
+#: Default allowed deviation of a sample interval from the median, as a fraction.
+DEFAULT_TOLERANCE = 0.05
+#: A mapping may extend a preset that extends another; deeper chains are a mistake.
+MAX_EXTENDS_DEPTH = 4
+
+Column = str | int  # a header name, or a 1-based field position in files without header
+
+
+class MappingError(ValueError):
+    """A column mapping is not valid; the message names the key."""
+
+    def __init__(self, key: str, message: str) -> None:
+        self.key = key
+        self.message = message
+        super().__init__(f"mapping key {key!r}: {message}" if key else message)
+
+
+@dataclass(frozen=True, slots=True)
+class AngleColumn:
+    """Where one leg's thigh angle is, and how to turn it into degrees, flexion positive."""
+
+    column: Column
+    unit: str = "deg"
+    sign: float = 1.0
+    offset_deg: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class LoadColumn:
+    """Where one leg's GRF is; with ``loaded_values`` the column is a loaded flag (GRF 0/1)."""
+
+    column: Column
+    loaded_values: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LabelSpec:
+    """Ground truth: a column of mode names, or of transition markers."""
+
+    column: Column
+    kind: str  # "modes" or "markers"
+    modes: Mapping[str, Mode]
+    markers: Mapping[str, Transition]
+    initial_mode: Mode
+    blank: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ColumnMapping:
+    """A validated column mapping (see ``docs/import.md`` for every key)."""
+
+    name: str
+    angle: Mapping[str, AngleColumn]
+    grf: Mapping[str, LoadColumn]
+    time_column: Column | None = None
+    time_unit: str = "s"
+    sample_rate_hz: float | None = None
+    tolerance: float = DEFAULT_TOLERANCE
+    max_gap_s: float = DEFAULT_MAX_GAP_S
+    resample_hz: float | None = None
+    labels: LabelSpec | None = None
+    files: tuple[str, ...] = DEFAULT_FILES
+    recursive: bool = False
+    delimiter: str | None = None
+    comment: str | None = "#"
+    header: bool = True
+    skip_lines: int = 0
+    decimal: str = "."
+    exo_model: str = ""
+    leg: str | None = None
+    name_pattern: re.Pattern[str] | None = None
+    source: Mapping[str, Any] = field(default_factory=dict)
+
+    def pick_leg(self, leg: str | None) -> str:
+        """Return the leg to import: ``leg``, else the mapping's ``leg``, else its only leg."""
+        chosen = leg or self.leg or (next(iter(self.angle)) if len(self.angle) == 1 else None)
+        if chosen is None:
+            raise MappingError(
+                "leg", f"the mapping has angles of both legs; choose one of {', '.join(LEGS)}"
+            )
+        if chosen not in LEGS:
+            raise MappingError("leg", f"must be 'left' or 'right', got {chosen!r}")
+        if chosen not in self.angle:
+            raise MappingError(f"angle.{chosen}", f"the mapping has no angle of the {chosen} leg")
+        return chosen
+
+
+_SCHEMA: dict[str, Any] = {
+    "name": str,
+    "extends": str,
+    "description": str,
+    "exo_model": str,
+    "leg": str,
+    "files": list,
+    "recursive": bool,
+    "name_pattern": str,
+    "format": {"delimiter": str, "comment": str, "header": bool, "skip_lines": int, "decimal": str},
+    "time": {
+        "column": (str, int),
+        "unit": str,
+        "sample_rate_hz": (int, float),
+        "tolerance": (int, float),
+        "max_gap_s": (int, float),
+        "resample_hz": (int, float),
+    },
+    "angle": {
+        leg: {"column": (str, int), "unit": str, "sign": int, "offset_deg": (int, float)}
+        for leg in LEGS
+    },
+    "grf": {leg: {"column": (str, int), "loaded_values": list} for leg in LEGS},
+    "labels": {
+        "column": (str, int),
+        "kind": str,
+        "initial_mode": str,
+        "blank": list,
+        "modes": dict,
+        "markers": dict,
+    },
+}
+
+
+def preset_names() -> list[str]:
+    """Names of the presets shipped with exotune."""
+    folder = resources.files(__package__).joinpath("presets")
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _preset_text(name: str) -> str:
+    if name not in preset_names():
+        raise MappingError("extends", f"no preset {name!r}; presets: {', '.join(preset_names())}")
+    return resources.files(__package__).joinpath("presets", f"{name}.toml").read_text("utf-8")
+
+
+def load_preset(name: str) -> ColumnMapping:
+    """Load a preset shipped with exotune (``exomove``, …) by name."""
+    return load_mapping(_preset_text(name), default_name=name)
+
+
+def parse_mapping_text(text: str) -> dict[str, Any]:
+    """Parse mapping text: a JSON object when it starts with '{', TOML otherwise."""
+    if text.lstrip().startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise MappingError("", f"the mapping is not valid JSON: {exc}") from None
+        if not isinstance(data, dict):
+            raise MappingError("", "the mapping must be a JSON object")
+        return data
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MappingError("", f"the mapping is not valid TOML: {exc}") from None
+
+
+def load_mapping(source: str | Mapping[str, Any], *, default_name: str = "custom") -> ColumnMapping:
+    """Validate a mapping given as TOML/JSON text or as a parsed object.
+
+    ``extends = "<preset>"`` starts from that preset and replaces its keys one by one
+    (tables are merged, every other value replaced).
+    """
+    data = parse_mapping_text(source) if isinstance(source, str) else dict(source)
+    merged = _resolve(data, depth=0)
+    return _build(merged, default_name=str(data.get("name", default_name)))
+
+
+def _resolve(data: Mapping[str, Any], *, depth: int) -> dict[str, Any]:
+    _check_keys(data, _SCHEMA, "")
+    base_name = data.get("extends")
+    if base_name is None:
+        return dict(data)
+    if depth >= MAX_EXTENDS_DEPTH:
+        raise MappingError("extends", f"presets extend each other more than {depth} deep")
+    base = _resolve(tomllib.loads(_preset_text(base_name)), depth=depth + 1)
+    return _merge(base, {k: v for k, v in data.items() if k != "extends"})
+
+
+def _merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _type_name(expected: Any) -> str:
+    names = {str: "text", int: "an integer", float: "a number", bool: "true or false"}
+    names |= {list: "a list", dict: "a table"}
+    kinds = expected if isinstance(expected, tuple) else (expected,)
+    return " or ".join(names[k] for k in kinds)
+
+
+def _check_keys(data: Mapping[str, Any], schema: Mapping[str, Any], prefix: str) -> None:
+    """Refuse unknown keys and values of the wrong type, naming the key."""
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        if key not in schema:
+            close = difflib.get_close_matches(str(key), list(schema), n=1)
+            hint = f"; did you mean {prefix + close[0]!r}?" if close else ""
+            raise MappingError(
+                path, f"unknown key{hint} (allowed here: {', '.join(sorted(schema))})"
+            )
+        expected = schema[key]
+        if isinstance(expected, dict):
+            if not isinstance(value, Mapping):
+                raise MappingError(path, f"must be a table, got {value!r}")
+            _check_keys(value, expected, f"{path}.")
+            continue
+        kinds = expected if isinstance(expected, tuple) else (expected,)
+        ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+        if not ok:
+            raise MappingError(path, f"must be {_type_name(expected)}, got {value!r}")
+
+
+def _column(value: Any, key: str, header: bool) -> Column:
+    if isinstance(value, int):
+        if value < 1:
+            raise MappingError(key, f"a field position counts from 1, got {value}")
+        return value
+    if not value.strip():
+        raise MappingError(key, "the column name is empty")
+    if not header:
+        raise MappingError(key, "format.header is false: give the field position (1, 2, …)")
+    return str(value).strip()
+
+
+def _finite(value: Any, key: str) -> float:
+    try:
+        number = float(value)
+    except OverflowError:  # a JSON integer beyond float64
+        number = math.inf
+    if not math.isfinite(number):
+        raise MappingError(key, f"must be a finite number, got {value!r}")
+    return number
+
+
+def _positive(value: Any, key: str) -> float:
+    number = _finite(value, key)
+    if not number > 0:
+        raise MappingError(key, f"must be a positive number, got {value!r}")
+    return number
+
+
+def _texts(value: list[Any], key: str) -> tuple[str, ...]:
+    if not all(isinstance(v, str) for v in value):
+        raise MappingError(key, f"must be a list of texts, got {value!r}")
+    return tuple(value)
+
+
+def _mode(value: Any, key: str) -> Mode:
+    names = [m.value for m in MODES]
+    if value not in names:
+        raise MappingError(key, f"must be one of {', '.join(names)}, got {value!r}")
+    return Mode(value)
+
+
+def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
+    fmt = d.get("format", {})
+    header = fmt.get("header", True)
+    delimiter_text = fmt.get("delimiter", "auto")
+    if delimiter_text not in DELIMITERS:
+        raise MappingError(
+            "format.delimiter", f"must be auto, ',', ';' or tab, got {delimiter_text!r}"
+        )
+    decimal = fmt.get("decimal", ".")
+    if decimal not in (".", ","):
+        raise MappingError("format.decimal", f"must be '.' or ',', got {decimal!r}")
+    delimiter = DELIMITERS[delimiter_text]
+    if decimal == "," and delimiter == ",":
+        raise MappingError(
+            "format.decimal", "',' cannot be both the decimal separator and delimiter"
+        )
+    skip_lines = fmt.get("skip_lines", 0)
+    if skip_lines < 0:
+        raise MappingError("format.skip_lines", f"must be 0 or more, got {skip_lines}")
+    comment = fmt.get("comment", "#") or None
+
+    time = d.get("time", {})
+    time_column = _column(time["column"], "time.column", header) if "column" in time else None
+    unit = time.get("unit", "s")
+    if unit not in TIME_UNITS:
+        raise MappingError("time.unit", f"must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
+    rate = (
+        _positive(time["sample_rate_hz"], "time.sample_rate_hz")
+        if "sample_rate_hz" in time
+        else None
+    )
+    if time_column is None and rate is None:
+        raise MappingError("time", "give time.column, or time.sample_rate_hz when there is none")
+    if time_column is not None and rate is not None:
+        raise MappingError(
+            "time.sample_rate_hz", "give it only without time.column (the rate is then detected)"
+        )
+    tolerance = _finite(time.get("tolerance", DEFAULT_TOLERANCE), "time.tolerance")
+    if not 0 <= tolerance < 0.5:
+        raise MappingError("time.tolerance", f"must be in [0, 0.5), got {tolerance!r}")
+    max_gap_s = _positive(time.get("max_gap_s", DEFAULT_MAX_GAP_S), "time.max_gap_s")
+    resample = _positive(time["resample_hz"], "time.resample_hz") if "resample_hz" in time else None
+
+    angle: dict[str, AngleColumn] = {}
+    for leg, spec in d.get("angle", {}).items():
+        key = f"angle.{leg}"
+        if "column" not in spec:
+            raise MappingError(f"{key}.column", "missing; which column holds this leg's angle?")
+        angle_unit = spec.get("unit", "deg")
+        if angle_unit not in ANGLE_UNITS:
+            raise MappingError(f"{key}.unit", f"must be 'deg' or 'rad', got {angle_unit!r}")
+        sign = spec.get("sign", 1)
+        if sign not in (1, -1):
+            raise MappingError(f"{key}.sign", f"must be 1 or -1 (flexion positive), got {sign!r}")
+        offset = _finite(spec.get("offset_deg", 0.0), f"{key}.offset_deg")
+        column = _column(spec["column"], f"{key}.column", header)
+        angle[leg] = AngleColumn(column, angle_unit, float(sign), offset)
+    if not angle:
+        raise MappingError("angle", "missing; give angle.left and/or angle.right")
+
+    grf: dict[str, LoadColumn] = {}
+    for leg, spec in d.get("grf", {}).items():
+        key = f"grf.{leg}"
+        if "column" not in spec:
+            raise MappingError(f"{key}.column", "missing; which column holds this leg's GRF?")
+        loaded = spec.get("loaded_values")
+        values = _texts(loaded, f"{key}.loaded_values") if loaded is not None else None
+        if values is not None and not values:
+            raise MappingError(f"{key}.loaded_values", "must list at least one value")
+        grf[leg] = LoadColumn(_column(spec["column"], f"{key}.column", header), values)
+    for leg in angle:
+        if leg not in grf:
+            raise MappingError(f"grf.{leg}", f"missing; the mapping has angle.{leg}")
+
+    leg_default = d.get("leg")
+    if leg_default is not None and leg_default not in angle:
+        raise MappingError(
+            "leg", f"must be a leg the mapping has ({', '.join(angle)}), got {leg_default!r}"
+        )
+
+    pattern = None
+    if "name_pattern" in d:
+        try:
+            pattern = re.compile(d["name_pattern"])
+        except re.error as exc:
+            raise MappingError(
+                "name_pattern", f"is not a valid regular expression ({exc})"
+            ) from None
+        unknown = set(pattern.groupindex) - {"subject", "trial", "exo_model"}
+        if unknown:
+            raise MappingError(
+                "name_pattern",
+                f"unknown group(s) {', '.join(sorted(unknown))}; use subject, trial, exo_model",
+            )
+    files = _texts(d.get("files", list(DEFAULT_FILES)), "files")
+    if not files:
+        raise MappingError("files", "must list at least one file pattern")
+    return ColumnMapping(
+        name=default_name,
+        angle=angle,
+        grf=grf,
+        time_column=time_column,
+        time_unit=unit,
+        sample_rate_hz=rate,
+        tolerance=tolerance,
+        max_gap_s=max_gap_s,
+        resample_hz=resample,
+        labels=_labels(d["labels"], header) if "labels" in d else None,
+        files=files,
+        recursive=bool(d.get("recursive", False)),
+        delimiter=delimiter,
+        comment=comment,
+        header=header,
+        skip_lines=skip_lines,
+        decimal=decimal,
+        exo_model=str(d.get("exo_model", "")),
+        leg=leg_default,
+        name_pattern=pattern,
+        source=d,
+    )
+
+
+def _labels(spec: Mapping[str, Any], header: bool) -> LabelSpec:
+    if "column" not in spec:
+        raise MappingError("labels.column", "missing; which column holds the ground truth?")
+    kind = spec.get("kind", "modes")
+    if kind not in ("modes", "markers"):
+        raise MappingError("labels.kind", f"must be 'modes' or 'markers', got {kind!r}")
+    modes = {m.value: m for m in MODES}
+    for name, target in spec.get("modes", {}).items():
+        modes[str(name)] = _mode(target, f"labels.modes.{name}")
+    markers = {t.value: t for t in TRANSITIONS}
+    for name, target in spec.get("markers", {}).items():
+        if not isinstance(target, str) or target not in {t.value for t in TRANSITIONS}:
+            raise MappingError(
+                f"labels.markers.{name}",
+                f"must be one of {', '.join(t.value for t in TRANSITIONS)}, got {target!r}",
+            )
+        markers[str(name)] = Transition(target)
+    return LabelSpec(
+        column=_column(spec["column"], "labels.column", header),
+        kind=kind,
+        modes=modes,
+        markers=markers,
+        initial_mode=_mode(spec.get("initial_mode", "walk"), "labels.initial_mode"),
+        blank=_texts(spec.get("blank", [""]), "labels.blank"),
+    )
