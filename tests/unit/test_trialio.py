@@ -567,6 +567,25 @@ BAD_CASES = {
         "leg must be 'left' or 'right', got 'both'",
     ),
     "leg capitalised": (csv_text(meta=("# leg: Left",)), 1, None, "got 'Left'"),
+    "declared tolerance beyond its bound": (
+        csv_text(meta=(M, "# sample_rate_tolerance: 1.5")),
+        2,
+        None,
+        "sample_rate_tolerance must be a number from 0 to 0.9 (a fraction of the sample "
+        "interval), got '1.5'",
+    ),
+    "declared tolerance not a number": (
+        csv_text(meta=("# sample_rate_tolerance: wide",)),
+        1,
+        None,
+        "got 'wide'",
+    ),
+    "jitter beyond the declared tolerance": (
+        csv_text(meta=("# sample_rate_tolerance: 0.2",), rows=with_row(5, "0.05600,1,1")),
+        8,
+        "time_s",
+        "more than 0.003 s apart (sample_rate_tolerance=0.2)",
+    ),
     "duplicate metadata key": (
         csv_text(meta=(M, "# leg: left", "# subject: S2")),
         3,
@@ -643,3 +662,15 @@ def test_arbitrary_text_raises_only_trial_format_error(text: str) -> None:
             parse_trial(candidate)
         except TrialFormatError:
             pass
+
+
+def test_a_file_may_declare_a_wider_tolerance_for_its_own_time_stamps() -> None:
+    """A live trial's export steps at its device chunks' boundaries and says so."""
+    stepped = with_row(5, "0.05400,1,1")  # 40 % of an interval off
+    with pytest.raises(TrialFormatError, match="irregular sampling"):
+        parse_trial(csv_text(rows=stepped))
+    trial = parse_trial(csv_text(meta=("# sample_rate_tolerance: 0.41",), rows=stepped))
+    assert trial.time_s[5] == 0.054
+    assert trial.metadata["sample_rate_tolerance"] == "0.41"
+    # never narrower than the reader's own tolerance
+    assert len(parse_trial(csv_text(meta=("# sample_rate_tolerance: 0",)))) == 12

@@ -13,8 +13,15 @@ from pathlib import Path
 
 from ..trial import Trial
 from .errors import TrialFormatError
-from .schema import _KEY_RE, _NUMBER_RE, COLUMNS, LEGS, MIN_SAMPLES, REQUIRED_COLUMNS
-from .validate import _check_declared_rate, _check_time, _check_values, _convert_columns
+from .schema import _KEY_RE, _NUMBER_RE, COLUMNS, MIN_SAMPLES, REQUIRED_COLUMNS
+from .validate import (
+    _check_declared_rate,
+    _check_time,
+    _check_values,
+    _convert_columns,
+    declared_tolerance,
+    metadata_value_problem,
+)
 
 
 def read_trial(path: str | os.PathLike[str], *, sample_rate_tolerance: float = 0.05) -> Trial:
@@ -134,7 +141,8 @@ def parse_trial(text: str, *, name: str = "<text>", sample_rate_tolerance: float
     if problem is None:
         problem = _check_values(floats, texts)
     if problem is None:
-        problem = _check_time(floats["time_s"], texts["time_s"], linenos, sample_rate_tolerance)
+        tolerance = declared_tolerance(sample_rate_tolerance, metadata)
+        problem = _check_time(floats["time_s"], texts["time_s"], linenos, tolerance)
     if problem is not None:
         raise TrialFormatError(
             problem.message, path=name, line=linenos[problem.row], column=problem.column
@@ -175,18 +183,9 @@ def _parse_preamble(lines: list[str], name: str) -> tuple[dict[str, str], int, i
                 path=name,
                 line=lineno,
             )
-        if key == "sample_rate_hz":
-            rate = float(value) if _NUMBER_RE.fullmatch(value) else math.nan
-            if not (math.isfinite(rate) and rate > 0):
-                raise TrialFormatError(
-                    f"sample_rate_hz must be a positive number of Hz, got {value!r}",
-                    path=name,
-                    line=lineno,
-                )
-        elif key == "leg" and value not in LEGS:
-            raise TrialFormatError(
-                f"leg must be 'left' or 'right', got {value!r}", path=name, line=lineno
-            )
+        problem = metadata_value_problem(key, value)
+        if problem is not None:
+            raise TrialFormatError(problem, path=name, line=lineno)
         metadata[key] = value
         seen_on[key] = lineno
     if any(line.strip() for line in lines):

@@ -14,7 +14,18 @@ REQUIRED_COLUMNS: tuple[str, ...] = ("time_s", "thigh_angle_deg", "grf")
 OPTIONAL_COLUMNS: tuple[str, ...] = ("mode", "thigh_velocity_deg_s", "fsm_mode")
 COLUMNS: tuple[str, ...] = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 MODE_COLUMNS: frozenset[str] = frozenset({"mode", "fsm_mode"})
-METADATA_KEYS: tuple[str, ...] = ("subject", "exo_model", "sample_rate_hz", "leg", "source")
+METADATA_KEYS: tuple[str, ...] = (
+    "subject",
+    "exo_model",
+    "sample_rate_hz",
+    "leg",
+    "source",
+    "sample_rate_tolerance",
+)
+#: The default of ``sample_rate_tolerance``: intervals within 5 % of the median interval.
+SAMPLE_RATE_TOLERANCE = 0.05
+#: Widest ``sample_rate_tolerance`` a file may declare: beyond it samples were lost or doubled.
+MAX_SAMPLE_RATE_TOLERANCE = 0.9
 LEGS: tuple[str, ...] = ("left", "right")
 THIGH_ANGLE_RANGE_DEG: tuple[float, float] = (-90.0, 180.0)
 #: Largest relative disagreement between ``sample_rate_hz`` and the measured rate.

@@ -6,6 +6,7 @@ the reader can report the first one in the file over all columns.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -16,6 +17,9 @@ from .errors import TrialFormatError
 from .schema import (
     _MODE_CODE_OF_NAME,
     _MODE_NAMES,
+    _NUMBER_RE,
+    LEGS,
+    MAX_SAMPLE_RATE_TOLERANCE,
     MODE_COLUMNS,
     ROUNDING_MAX_FRACTION,
     SAMPLE_RATE_AGREEMENT,
@@ -200,6 +204,36 @@ def _check_time(
             f"(sample_rate_tolerance={tolerance:g}); {hint}",
         )
     return None
+
+
+def metadata_value_problem(key: str, value: str) -> str | None:
+    """What is wrong with a metadata value the format checks (None when it is right)."""
+    number = float(value) if _NUMBER_RE.fullmatch(value) else math.nan
+    if key == "sample_rate_hz" and not (math.isfinite(number) and number > 0):
+        return f"sample_rate_hz must be a positive number of Hz, got {value!r}"
+    if key == "leg" and value not in LEGS:
+        return f"leg must be 'left' or 'right', got {value!r}"
+    if key == "sample_rate_tolerance" and not 0 <= number <= MAX_SAMPLE_RATE_TOLERANCE:
+        return (
+            f"sample_rate_tolerance must be a number from 0 to {MAX_SAMPLE_RATE_TOLERANCE:g} "
+            f"(a fraction of the sample interval), got {value!r}"
+        )
+    return None
+
+
+def declared_tolerance(tolerance: float, metadata: Mapping[str, str]) -> float:
+    """The tolerance of the time check: the caller's, or the wider one the file declares."""
+    declared = metadata.get("sample_rate_tolerance")
+    return tolerance if declared is None else max(tolerance, float(declared))
+
+
+def needed_tolerance(time_s: FloatArray) -> float:
+    """The narrowest ``sample_rate_tolerance`` that admits these (increasing) time stamps."""
+    dt = np.diff(time_s)
+    if not len(dt):
+        return 0.0
+    dt0 = float(np.median(dt))
+    return float(np.max(np.abs(dt - dt0)) / dt0) if dt0 > 0 else math.inf
 
 
 def _check_declared_rate(declared: str, time_s: FloatArray, name: str, lineno: int) -> None:

@@ -1,0 +1,274 @@
+"""Export stored trials as exotune CSV or Parquet files, and the cohort as one tidy CSV.
+
+A stored trial becomes a core Trial the way evaluation builds it (samples decoded from
+its chunks, the ground-truth mode per sample from its active labels), plus the
+device's ``fsm_mode``; the file formats and the cohort columns are in docs/export.md.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections import Counter
+from dataclasses import dataclass, replace
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from ... import __version__
+from ...core.accuracy import AccuracyReport
+from ...core.pipeline import evaluate
+from ...core.trial import Trial as CoreTrial
+from ...core.trial import gt_transitions
+from ...core.trialio import format_trial
+from ...core.trialio.schema import MAX_SAMPLE_RATE_TOLERANCE, SAMPLE_RATE_TOLERANCE
+from ...core.trialio.validate import needed_tolerance
+from ...core.types import EXO_MODELS, ICF, ICF_OF, TRANSITIONS, ThresholdSet, Transition
+from ...interchange.parquet import trial_to_parquet
+from ..db.base import utcnow
+from ..db.models import SampleChunk, Subject, Trial, VisitSession
+from ..errors import ConflictError, InvalidInputError, NotFoundError
+from .evaluation import subject_trials, thresholds_for
+from .export import iso, trial_key
+from .samples import active_labels, core_trial, load_samples
+from .sessions import get_trial, missing_seqs
+from .threshold_sets import approved_set
+
+#: Where a stored trial came from when its file said nothing (it was streamed live).
+RECORDED_SOURCE = "exotune recording"
+THRESHOLD_UNIT: dict[ICF, str] = {
+    ICF.MHF_ANGLE: "deg",
+    ICF.MHF_MINUS_HS: "deg",
+    ICF.THR_VELOCITY: "deg/s",
+}
+_SET_COLUMNS = ("detected", "missed", "false_switches", "accuracy_pct", "mean_delay_s")
+COHORT_COLUMNS: tuple[str, ...] = (
+    "subject",
+    "exo_model",
+    "transition",
+    "threshold_unit",
+    "sessions",
+    "trials",
+    "labelled_trials",
+    "gt_transitions",
+    "default_threshold",
+    "approved_version",
+    "approved_at",
+    "approved_threshold",
+    *(f"default_{name}" for name in _SET_COLUMNS),
+    *(f"approved_{name}" for name in _SET_COLUMNS),
+)
+
+
+@dataclass(frozen=True)
+class TrialFile:
+    """An exported trial: the file name to offer and its content."""
+
+    filename: str
+    content: bytes
+
+
+def _session_number(session: Session, visit: VisitSession) -> int:
+    """The session's position among its subject's sessions (1-based, by id), as the zip has it."""
+    before = session.scalar(
+        select(func.count())
+        .select_from(VisitSession)
+        .where(VisitSession.subject_id == visit.subject_id, VisitSession.id <= visit.id)
+    )
+    return int(before or 0)
+
+
+def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTrial:
+    """The core Trial of a stored trial: samples, GT modes from its labels, its device FSM modes.
+
+    Only pseudonymous metadata goes in: subject code, exo_model, sample_rate_hz, the leg
+    and source of its file (if imported). 409 when chunks are missing or it has no samples.
+    """
+    seqs = list(
+        session.scalars(
+            select(SampleChunk.seq)
+            .where(SampleChunk.trial_id == trial.id)
+            .order_by(SampleChunk.seq)
+        )
+    )
+    gaps = missing_seqs(seqs)
+    if gaps:
+        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
+        raise ConflictError(
+            f"Trial {trial.id} is missing chunks {shown}: export needs every chunk."
+        )
+    samples = load_samples(session, trial=trial)
+    if len(samples["time_s"]) < 2 or trial.sample_rate_hz is None:
+        raise ConflictError(f"Trial {trial.id} has no samples yet to export.")
+    file_metadata = trial.file_metadata or {}
+    metadata = {
+        "subject": subject.code,
+        "exo_model": subject.exo_model,
+        "sample_rate_hz": repr(trial.sample_rate_hz),
+    }
+    if file_metadata.get("leg") in ("left", "right"):
+        metadata["leg"] = str(file_metadata["leg"])
+    source = str(file_metadata.get("source") or RECORDED_SOURCE)
+    metadata["source"] = " ".join(source.split())  # one line, as the file formats require
+    # A live trial's times step at chunk boundaries (each chunk's t0 is the device clock at
+    # its first sample): the file says how irregular it is, so it imports back as it is.
+    needed = needed_tolerance(samples["time_s"])
+    if needed > SAMPLE_RATE_TOLERANCE:
+        widened = math.ceil(needed * 1000) / 1000 + 0.001
+        metadata["sample_rate_tolerance"] = f"{min(widened, MAX_SAMPLE_RATE_TOLERANCE):g}"
+    labels = active_labels(session, trial_id=trial.id)
+    core = core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}")
+    fsm = samples.get("fsm_mode")
+    return replace(
+        core,
+        mode=core.mode if labels else None,
+        fsm_mode=None if fsm is None else np.nan_to_num(fsm, nan=-1).astype(np.int8),
+    )
+
+
+def export_trial(session: Session, *, trial_id: int, file_format: str) -> TrialFile:
+    """One trial as an exotune trial CSV (``csv``) or Parquet (``parquet``) file."""
+    trial = get_trial(session, trial_id=trial_id)
+    visit = session.get_one(VisitSession, trial.session_id)
+    subject = session.get_one(Subject, visit.subject_id)
+    core = stored_trial(session, trial=trial, subject=subject)
+    session_n = _session_number(session, visit)
+    stem = f"{subject.code}_{trial_key(session_n, trial.number)}"
+    if file_format == "csv":
+        return TrialFile(f"{stem}.csv", format_trial(core).encode("utf-8"))
+    if file_format == "parquet":
+        extra = {
+            "session": str(session_n),
+            "trial": str(trial.number),
+            "status": trial.status,
+            "exported_at": iso(utcnow()) or "",
+            "exotune_version": __version__,
+        }
+        return TrialFile(f"{stem}.parquet", trial_to_parquet(core, extra))
+    raise InvalidInputError(f"Unknown export format {file_format!r}: csv or parquet.")
+
+
+def subject_trial_files(session: Session, *, code: str, file_format: str) -> list[TrialFile]:
+    """Every trial of a subject with samples, as files (trials without samples are skipped)."""
+    subject = session.scalar(select(Subject).where(Subject.code == code))
+    if subject is None:
+        raise NotFoundError(f"There is no subject with the code {code!r}.")
+    trial_ids = session.scalars(
+        select(Trial.id)
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject.id)
+        .order_by(VisitSession.id, Trial.number)
+    )
+    out = []
+    for trial_id in list(trial_ids):
+        chunks = (
+            select(func.count()).select_from(SampleChunk).where(SampleChunk.trial_id == trial_id)
+        )
+        if not session.scalar(chunks):
+            continue
+        out.append(export_trial(session, trial_id=trial_id, file_format=file_format))
+    return out
+
+
+# -- the cohort ------------------------------------------------------------------------
+
+
+def _number(value: float | int | None) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return ""
+    return repr(value)
+
+
+def _set_cells(report: AccuracyReport | None, transition: Transition) -> dict[str, str]:
+    """Detected (TP), missed (FN), false switches into the target (FP), accuracy, delay."""
+    if report is None:
+        return dict.fromkeys(_SET_COLUMNS, "")
+    detections = [d for t in report.trials for d in t.detections if d.transition is transition]
+    delays = [d.delay_s for d in detections if d.detected and d.delay_s is not None]
+    false = sum(
+        1
+        for t in report.trials
+        for f in t.false_switches
+        if Transition.between(f.source, f.target) is transition
+    )
+    counts = report.counts()[transition]
+    return {
+        "detected": str(counts.correct),
+        "missed": str(counts.total - counts.correct),
+        "false_switches": str(false),
+        "accuracy_pct": _number(counts.accuracy),
+        "mean_delay_s": _number(float(np.mean(delays)) if delays else None),
+    }
+
+
+def _evaluate(
+    subject: Subject, trials: list[CoreTrial], thresholds: ThresholdSet
+) -> AccuracyReport:
+    try:
+        return evaluate(trials, thresholds)
+    except ValueError as exc:
+        raise InvalidInputError(
+            f"The trials of subject {subject.code} cannot be evaluated: {exc}."
+        ) from None
+
+
+def _subject_rows(session: Session, subject: Subject) -> list[dict[str, str]]:
+    sessions_n = session.scalar(
+        select(func.count()).select_from(VisitSession).where(VisitSession.subject_id == subject.id)
+    )
+    trials_n = session.scalar(
+        select(func.count())
+        .select_from(Trial)
+        .join(VisitSession, VisitSession.id == Trial.session_id)
+        .where(VisitSession.subject_id == subject.id)
+    )
+    labelled = [core for _, core in subject_trials(session, subject=subject)]
+    default: ThresholdSet | None = None
+    default_report = None
+    if subject.exo_model in EXO_MODELS:
+        default, _ = thresholds_for(session, subject=subject, threshold_set_id=None)
+        default_report = _evaluate(subject, labelled, default) if labelled else None
+    row = approved_set(session, subject_id=subject.id)
+    approved: ThresholdSet | None = None
+    approved_report = None
+    if row is not None:
+        approved, _ = thresholds_for(session, subject=subject, threshold_set_id=row.id)
+        approved_report = _evaluate(subject, labelled, approved) if labelled else None
+    gt_counts = Counter(
+        gt.transition
+        for core in labelled
+        if core.mode is not None  # always: subject_trials gives labelled trials
+        for gt in gt_transitions(core.mode, core.time_s)
+    )
+    out = []
+    for transition in TRANSITIONS:
+        cells: dict[str, str] = {
+            "subject": subject.code,
+            "exo_model": subject.exo_model,
+            "transition": transition.value,
+            "threshold_unit": THRESHOLD_UNIT[ICF_OF[transition]],
+            "sessions": str(sessions_n or 0),
+            "trials": str(trials_n or 0),
+            "labelled_trials": str(len(labelled)),
+            "gt_transitions": str(gt_counts[transition]),
+            "default_threshold": "" if default is None else _number(default[transition]),
+            "approved_version": "" if row is None else str(row.version),
+            "approved_at": "" if row is None else iso(row.decided_at) or "",
+            "approved_threshold": "" if approved is None else _number(approved[transition]),
+        }
+        for prefix, report in (("default", default_report), ("approved", approved_report)):
+            cells |= {f"{prefix}_{k}": v for k, v in _set_cells(report, transition).items()}
+        out.append(cells)
+    return out
+
+
+def cohort_csv(session: Session) -> str:
+    """Every subject × transition as one tidy CSV: counts, thresholds and accuracies."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=COHORT_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for subject in session.scalars(select(Subject).order_by(Subject.code)):
+        writer.writerows(_subject_rows(session, subject))
+    return buffer.getvalue()
