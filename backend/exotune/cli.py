@@ -22,7 +22,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from . import cli_output as out
 from .cli_device import device_app
-from .cli_export import export_cmd, import_cmd
+from .cli_export import export_cmd, export_cohort_cmd, export_trials_cmd, import_cmd
+from .cli_import import import_trials_cmd
+from .cli_report import report_cmd
 from .cli_server import audit_app, users_app, worker
 from .core import trialio
 from .core.accuracy import AccuracyReport, report_dict
@@ -49,7 +51,11 @@ app.add_typer(audit_app, name="audit")
 app.command("worker")(worker)  # Celery worker for tuning jobs (docs/deployment.md)
 app.add_typer(device_app, name="device")
 app.command("export")(export_cmd)  # one subject as a zip (docs/cli.md)
+app.command("export-trials")(export_trials_cmd)  # trial files (docs/export.md)
+app.command("export-cohort")(export_cohort_cmd)
 app.command("import")(import_cmd)
+app.command("import-trials")(import_trials_cmd)  # recorded trial files (docs/import.md)
+app.command("report")(report_cmd)  # one subject's report, PDF or HTML (docs/report.md)
 
 stdout = Console()
 stderr = Console(stderr=True)

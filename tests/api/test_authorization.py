@@ -115,6 +115,9 @@ CASES = [
     Case("POST", "/trials/{trial_id}/stop", ANY_USER, use={"trial_id": "stopping_trial_id"}),
     Case("GET", "/trials/{trial_id}/samples", ANY_USER),
     Case("GET", "/trials/{trial_id}/evaluation", ANY_USER),
+    Case("GET", "/trials/{trial_id}/export.csv", ANY_USER),
+    Case("GET", "/trials/{trial_id}/export.parquet", ANY_USER),
+    Case("GET", "/cohort.csv", ANY_USER),
     Case(
         "POST",
         "/trials/{trial_id}/labels",
@@ -178,6 +181,8 @@ CASES = [
     Case("POST", "/tuning-jobs/{job_id}/cancel", (401, 403, 200, 409, 401, 401)),
     Case("GET", "/tuning-jobs/{job_id}/events", ANY_USER, use={"job_id": "done_job_id"}),
     Case("GET", "/plots/trials/{trial_id}/timeline", ANY_USER),
+    Case("GET", "/subjects/{subject_id}/report.html", ANY_USER),
+    Case("GET", "/subjects/{subject_id}/report.pdf", ANY_USER),
     Case("GET", "/plots/subjects/{subject_id}/icf", ANY_USER),
     Case("GET", "/plots/subjects/{subject_id}/threshold-history", ANY_USER),
     # the done job has no result and no observations: users pass authorization and get 409

@@ -165,6 +165,8 @@ CASES = [
     Case("GET", API + "/subjects", Rule.ANY_USER),
     Case("GET", API + "/subjects/{subject_id}", Rule.ANY_USER),
     Case("GET", API + "/subjects/{subject_id}/trials", Rule.ANY_USER),
+    Case("GET", API + "/subjects/{subject_id}/report.html", Rule.ANY_USER),
+    Case("GET", API + "/subjects/{subject_id}/report.pdf", Rule.ANY_USER),
     Case(
         "PATCH",
         API + "/subjects/{subject_id}",
@@ -208,6 +210,10 @@ CASES = [
     Case("POST", API + "/trials/{trial_id}/stop", Rule.ANY_USER, cell=_fresh_recording_trial),
     Case("GET", API + "/trials/{trial_id}/samples", Rule.ANY_USER),
     Case("GET", API + "/trials/{trial_id}/evaluation", Rule.ANY_USER),
+    # exports (docs/export.md)
+    Case("GET", API + "/trials/{trial_id}/export.csv", Rule.ANY_USER),
+    Case("GET", API + "/trials/{trial_id}/export.parquet", Rule.ANY_USER),
+    Case("GET", API + "/cohort.csv", Rule.ANY_USER),
     # labels
     Case(
         "POST",

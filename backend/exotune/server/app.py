@@ -22,10 +22,12 @@ from .api import clock as clock_api
 from .api import device as device_api
 from .api import device_state as device_state_api
 from .api import devices as devices_api
+from .api import exports as exports_api
 from .api import jobs as jobs_api
 from .api import labels as labels_api
 from .api import live as live_api
 from .api import plots as plots_api
+from .api import reports as reports_api
 from .api import sessions as sessions_api
 from .api import subjects as subjects_api
 from .api import threshold_sets as threshold_sets_api
@@ -138,6 +140,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         threshold_sets_api.router,
         jobs_api.router,
         plots_api.router,
+        exports_api.router,
+        reports_api.router,
     ):
         app.include_router(router, prefix=API_PREFIX)
 

@@ -139,6 +139,12 @@ class Settings(BaseSettings):
         description="Log lines of `exotune serve`: uvicorn's text, or one JSON object per line "
         "with the request id and route template (and our access line instead of uvicorn's).",
     )
+    # The PDF report (docs/report.md)
+    chromium_path: str | None = Field(
+        default=None,
+        description="The Chromium that prints the PDF report (headless); default: chromium, "
+        "chromium-browser or google-chrome on PATH. Without one, report.pdf is 503.",
+    )
     metrics_enabled: bool = Field(
         default=True,
         description="Serve Prometheus metrics at /metrics (no login: keep it off the public "

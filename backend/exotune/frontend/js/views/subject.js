@@ -158,7 +158,12 @@ function header(subject, sets) {
         h("h1", {}, "Subject ", h("span", { hook: "subject-code" }, subject.code)),
         subject.notes ? h("p", { class: "muted small" }, subject.notes) : null),
       h("a", { class: "button primary", href: `#/live?subject=${subject.id}`,
-        hook: "subject-live-link" }, "Start live session")),
+        hook: "subject-live-link" }, "Start live session"),
+      // Plain same-origin links: the session cookie authenticates them (docs/report.md).
+      h("a", { class: "button", href: `${api.API}/subjects/${subject.id}/report.pdf`, download: "",
+        hook: "subject-report-pdf" }, "Report (PDF)"),
+      h("a", { class: "button", href: `${api.API}/subjects/${subject.id}/report.html`,
+        target: "_blank", rel: "noopener", hook: "subject-report-html" }, "Report (HTML)")),
     h("dl", { class: "facts" }, facts.map(([k, v]) => h("div", {}, h("dt", {}, k), h("dd", {}, v)))));
 }
 

@@ -1,0 +1,71 @@
+"""``/subjects/{id}/report.html`` and ``.pdf``: the per-subject clinical report (docs/report.md)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import HTMLResponse, Response
+
+from ..deps import CurrentUser, SessionDep, SettingsDep
+from ..report.build import ReportCache, build_report
+from ..report.pdf import find_chromium, html_to_pdf
+from . import PathInt, Responses, documented
+
+router = APIRouter(prefix="/subjects", tags=["reports"])
+
+#: The document loads nothing: inline style and SVG only, no scripts, no other origin.
+REPORT_CSP = "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'"
+_404 = documented(status_404="No such subject.")
+
+
+def _reports(request: Request) -> ReportCache:
+    """This app's report cache (made on first use)."""
+    state = request.app.state
+    if not hasattr(state, "reports"):
+        state.reports = ReportCache()
+    cache: ReportCache = state.reports
+    return cache
+
+
+def _media(media_type: str, text: str) -> Responses:
+    schema = {"type": "string"} | ({"format": "binary"} if "pdf" in media_type else {})
+    return {200: {"description": text, "content": {media_type: {"schema": schema}}}}
+
+
+@router.get(
+    "/{subject_id}/report.html",
+    response_class=HTMLResponse,
+    responses=_media("text/html", "The report as one self-contained HTML document.") | _404,
+)
+def report_html(
+    subject_id: PathInt, request: Request, session: SessionDep, _user: CurrentUser
+) -> HTMLResponse:
+    """Show the subject's report as printable, self-contained HTML."""
+    report = build_report(session, subject_id=subject_id, cache=_reports(request))
+    return HTMLResponse(report.html, headers={"Content-Security-Policy": REPORT_CSP})
+
+
+@router.get(
+    "/{subject_id}/report.pdf",
+    response_class=Response,
+    responses=_media("application/pdf", "The report printed to PDF (A4), as a download.")
+    | _404
+    | documented(status_503="Chromium is missing or failed: the message says what to do."),
+)
+async def report_pdf(
+    subject_id: PathInt,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    _user: CurrentUser,
+) -> Response:
+    """Download the subject's report as PDF, printed by headless Chromium."""
+    report = await run_in_threadpool(
+        build_report, session, subject_id=subject_id, cache=_reports(request)
+    )
+    chromium = find_chromium(settings.chromium_path)
+    pdf = await run_in_threadpool(
+        html_to_pdf, report.html, chromium=chromium, key=report.content_key
+    )
+    disposition = f'attachment; filename="{report.filename_stem}.pdf"'
+    return Response(pdf, media_type="application/pdf", headers={"Content-Disposition": disposition})
