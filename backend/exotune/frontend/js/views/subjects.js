@@ -182,7 +182,11 @@ export async function render(main, ctx) {
     h("h1", {}, "Subjects"),
     h("div", { class: "fleet-layout" },
       h("section", { "aria-label": "Subject list", class: "fleet-main" },
-        h("div", { class: "fleet-toolbar" }, searchForm, count), list),
+        h("div", { class: "fleet-toolbar" }, searchForm, count), list,
+        h("p", { class: "small muted" }, "For statistics software: ",
+          h("a", { href: `${api.API}/cohort.csv`, download: "", hook: "subjects-cohort-csv" },
+            "cohort CSV"),
+          " (a row per subject and transition: thresholds and accuracy; docs/export.md).")),
       h("aside", { class: "fleet-aside" }, created, aside)));
   if (query) setUrl();
   await load();

@@ -65,7 +65,15 @@ export async function render(main, ctx) {
         `← Subject ${subject.code}`)),
       h("h1", {}, `Trial ${trial.number} of ${subject.code}`,
         h("span", { class: "muted review-sub" }, ` · session ${visit.id}`)),
-      metadata(trial, visit, subject)),
+      metadata(trial, visit, subject),
+      // Same-origin links (the session cookie authenticates them); docs/export.md.
+      trial.sample_count > 0
+        ? h("p", { class: "small review-downloads", hook: "trial-downloads" }, "Download: ",
+          h("a", { href: `${api.API}/trials/${trial.id}/export.csv`, download: "",
+            hook: "trial-export-csv" }, "exotune CSV"), " · ",
+          h("a", { href: `${api.API}/trials/${trial.id}/export.parquet`, download: "",
+            hook: "trial-export-parquet" }, "Parquet"))
+        : null),
     h("section", { class: "panel review-toolbar", "aria-label": "Review controls" },
       h("label", { for: "trial-threshold-set" }, "Thresholds (FSM replay and evaluation)", setSelect),
       h("div", { class: "review-nav", role: "group", "aria-label": "Disagreements of labels and FSM" },
