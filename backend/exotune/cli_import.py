@@ -82,7 +82,9 @@ def import_trials_cmd(
             raise UsageError("give --as EMAIL: the user recorded as the importer")
         mapping_text = mapping_file.read_text("utf-8") if mapping_file is not None else None
         with database() as sessions, transaction(sessions) as session:
-            mapping = trial_import.resolve_mapping(mapping_text=mapping_text, preset=preset)
+            mapping = trial_import.resolve_mapping(
+                mapping_text=mapping_text, preset=preset, allow_name_pattern=True
+            )
             patterns = EXOTUNE_FILES if mapping is None else (*mapping.files, "*.parquet")
             recursive = mapping is not None and mapping.recursive
             paths = find_files(folder, patterns, recursive=recursive)
@@ -101,11 +103,17 @@ def import_trials_cmd(
                 if visit is None or visit.subject_id != found.id:
                     raise UsageError(f"--session {session_id}: no session of subject {subject}")
                 visit = open_session(session, session_id=session_id)
+            # name_pattern sees the folder's own path too (…/autonomyo/S03/trial.csv when
+            # importing S03): files are named, shown and stored by their relative path only.
+            root = folder.resolve().as_posix().rstrip("/")
+            names = [p.relative_to(folder).as_posix() for p in paths]
             files = [
-                trial_import.UploadedFile(p.relative_to(folder).as_posix(), p.read_bytes())
-                for p in paths
+                trial_import.UploadedFile(name, p.read_bytes(), f"{root}/{name}")
+                for name, p in zip(names, paths, strict=True)
             ]
-            report = trial_import.parse_files(files, mapping=mapping, leg=leg, subject=subject)
+            report = trial_import.parse_files(
+                files, mapping=mapping, leg=leg, subject=subject, exo_model=found.exo_model
+            )
             stored: list[dict[str, Any]] = []
             if report.ok and not dry_run:
                 user = get_by_email(session, normalize_email(as_email or ""))

@@ -6,11 +6,14 @@ tests/recordings_synth.py): the real record's layout is unknown (docs/import.md)
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -32,10 +35,12 @@ TABLES = (Trial, SampleChunk, Label, AuditEvent, VisitSession)
 pytestmark = pytest.mark.anyio
 
 
-async def _session(api: Api, *, code: str = CODE) -> tuple[dict[str, str], str]:
+async def _session(
+    api: Api, *, code: str = CODE, exo_model: str = "ewalk"
+) -> tuple[dict[str, str], str]:
     with api.db() as s:
         headers = bearer(make_token(s, make_user(s, role="clinician")))
-        subject_id = make_subject(s, code=code).id
+        subject_id = make_subject(s, code=code, exo_model=exo_model).id
     visit = await api.client.post(
         f"{API}/sessions", json={"subject_id": subject_id}, headers=headers
     )
@@ -87,7 +92,7 @@ async def test_an_exomove_folder_is_imported_with_the_preset(api: Api) -> None:
     assert [t["status"] for t in trials] == ["imported", "imported"]
     assert [t["sample_count"] for t in trials] == [1200, 1200]
     meta = trials[0]["file_metadata"]
-    assert meta["source"] == "S01_trial_1.csv imported with mapping exomove"
+    assert meta["source"] == "imported with mapping exomove"
     assert (meta["subject"], meta["exo_model"], meta["leg"]) == (CODE, "ewalk", "right")
     samples = await _samples(api, headers, trials[0]["id"])
     expected = sim_trials(2)[0].thigh_angle_deg[:1200].astype(np.float32).astype(float)
@@ -113,7 +118,7 @@ async def test_the_left_leg_and_a_mapping_extending_the_preset(api: Api) -> None
     assert response.status_code == 201, response.text
     trial = response.json()["trials"][0]
     assert trial["file_metadata"]["leg"] == "left"
-    assert trial["file_metadata"]["source"] == "S01_a.csv imported with mapping our-exomove"
+    assert trial["file_metadata"]["source"] == "imported with mapping our-exomove"
     samples = await _samples(api, headers, trial["id"])
     expected = trials[1].thigh_angle_deg[:600].astype(np.float32).astype(float)
     assert np.array_equal(np.array(samples["thigh_angle_deg"], dtype=float), expected)
@@ -250,6 +255,80 @@ async def test_an_exotune_parquet_file_is_imported(api: Api) -> None:
     bad = await api.client.post(url, files={"file": ("b.parquet", b"PAR1 no")}, headers=headers)
     assert bad.status_code == 422, bad.text
     assert bad.json()["detail"].startswith("Nothing was imported: 1 problem in 1 file: b.parquet")
+
+
+async def test_a_very_long_file_name_is_refused_before_its_name_is_matched(api: Api) -> None:
+    # The old ExoMove name_pattern backtracked cubically on such a name (192 kB: 69 s). The
+    # multipart parser caps a part's headers at ~4 kB today; the refusal does not rely on it.
+    headers, url = await _session(api)
+    name = "ewalk/" * 600 + "x"
+    files = [("file", (name, b"time,hip_flexion_right\n"))]
+    before = _counts(api)
+    response = await api.client.post(url, files=files, data={"preset": "exomove"}, headers=headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        f"Nothing was imported: 1 problem in 1 file: {name[:60]}…: the file name has "
+        "3601 characters; at most 255."
+    )
+    assert _counts(api) == before
+
+
+async def test_more_samples_than_the_import_budget_stops_parsing(api: Api) -> None:
+    headers, url = await _session(api, code="SIM-001")
+    n = 2_000_000  # the most a Parquet trial file may hold
+    big = CoreTrial(
+        time_s=np.arange(n) / 1024.0,
+        thigh_angle_deg=np.zeros(n),
+        grf=np.zeros(n),
+        metadata={"subject": "SIM-001"},
+    )
+    table = pq.read_table(pa.BufferReader(parquet.trial_to_parquet(big)))
+    packed = io.BytesIO()  # ~2 MB: three fit in one request body (8 MiB)
+    pq.write_table(table, packed, compression="zstd", use_byte_stream_split=["time_s"])
+    data = packed.getvalue()
+    files = [("file", (f"t{k}.parquet", data)) for k in range(3)]
+    response = await api.client.post(url, files=files, data={"dry_run": "true"}, headers=headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        "The files hold more than 5000000 samples in all (reached at t2.parquet); import "
+        "them in several smaller parts."
+    )
+
+
+async def test_a_file_of_another_exoskeleton_than_the_subjects_stores_nothing(api: Api) -> None:
+    headers, url = await _session(api, exo_model="autonomyo")
+    before = _counts(api)
+    response = await api.client.post(
+        url,
+        files=_exomove_files(1),
+        data={"preset": "exomove", "mapping": 'exo_model = "ewalk"'},
+        headers=headers,
+    )
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        "Nothing was imported: 1 problem in 1 file: S01_trial_1.csv: the file is of "
+        "exoskeleton 'ewalk' (from the mapping's exo_model) but the subject's exoskeleton "
+        "is 'autonomyo'."
+    )
+    assert _counts(api) == before
+    # Without a model in the path or mapping, the subject's model applies.
+    response = await api.client.post(
+        url, files=_exomove_files(1), data={"preset": "exomove"}, headers=headers
+    )
+    assert response.status_code == 201, response.text
+    meta = response.json()["trials"][0]["file_metadata"]
+    assert (meta["exo_model"], meta["source"]) == ("autonomyo", "imported with mapping exomove")
+
+
+async def test_an_exotune_file_of_another_exoskeleton_stores_nothing(api: Api) -> None:
+    headers, url = await _session(api, code="SIM-001", exo_model="autonomyo")
+    files = [("file", ("t.csv", trial_csv("SIM-001", n=300).encode()))]  # exo_model: ewalk
+    response = await api.client.post(url, files=files, headers=headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        "Nothing was imported: 1 problem in 1 file: t.csv: the file is of exoskeleton "
+        "'ewalk', not the subject's 'autonomyo'."
+    )
 
 
 def _cli(settings: Settings, *args: str | Path) -> tuple[int, str, str]:

@@ -261,3 +261,62 @@ def test_a_mapping_file_correcting_the_preset(settings: Settings, tmp_path: Path
     assert "mapping key 'grf.right.colum': unknown key; did you mean 'grf.right.column'?" in (
         " ".join(err.split())
     )
+
+
+def test_a_mapping_file_may_have_a_name_pattern(settings: Settings, tmp_path: Path) -> None:
+    write_exomove_folder(tmp_path / "rec", subject="S01", n_files=1)
+    own = tmp_path / "own.toml"
+    own.write_text(
+        'extends = "exomove"\nname = "lab"\n'
+        "name_pattern = '(?P<subject>S\\d+)/trial_(?P<trial>\\d+)\\.csv$'\n"
+    )
+    code, out, err = cli(
+        settings,
+        "import-trials",
+        tmp_path / "rec",
+        "--subject",
+        "S01",
+        "--mapping",
+        own,
+        "--dry-run",
+        "--json",
+    )
+    assert code == 0, err
+    assert json.loads(out)["files"][0]["problems"] == []
+    code, out, _ = cli(
+        settings,
+        "import-trials",
+        tmp_path / "rec",
+        "--subject",
+        "S02",
+        "--mapping",
+        own,
+        "--dry-run",
+        "--json",
+    )
+    assert code == 1
+    assert [p["message"] for p in json.loads(out)["files"][0]["problems"]] == [
+        "the file is of subject 'S01' (from its name) but the import is for subject 'S02'"
+    ]
+
+
+def test_the_exoskeleton_of_the_folders_own_path_is_checked(
+    settings: Settings, tmp_path: Path
+) -> None:
+    """Importing …/autonomyo/S01 into an eWalk subject: the folder's own name says autonomyo."""
+    (source,) = write_exomove_folder(tmp_path / "rec", subject="S01", n_files=1)
+    folder = tmp_path / "exomove" / "autonomyo" / "S01"
+    folder.mkdir(parents=True)
+    (folder / "trial_1.csv").write_bytes(source.read_bytes())
+    args = ("--subject", "S01", "--preset", "exomove", "--dry-run", "--json")
+    code, out, _ = cli(settings, "import-trials", folder, *args)
+    assert code == 1
+    (result,) = json.loads(out)["files"]
+    assert result["name"] == "trial_1.csv"  # names stay relative to the folder
+    assert [p["message"] for p in result["problems"]] == [
+        "the file is of exoskeleton 'autonomyo' (from its path) but the subject's exoskeleton "
+        "is 'ewalk'"
+    ]
+    code, out, err = cli(settings, "import-trials", source.parent, *args)
+    assert code == 0, err
+    assert json.loads(out)["files"][0]["problems"] == []

@@ -245,7 +245,7 @@ def test_rad_and_deg_and_left_and_right_pick_the_right_column() -> None:
     assert left.grf[3] == 0.0
     assert right.metadata["leg"] == "right"
     assert left.metadata["leg"] == "left"
-    assert right.metadata["source"] == "r.csv imported with mapping test"
+    assert right.metadata["source"] == "imported with mapping test"
     assert right.mode is not None
     assert list(right.mode[:2]) == [Mode.WALK.code] * 2
     assert right.mode[-1] == Mode.SIT.code
@@ -504,7 +504,7 @@ def test_a_synthetic_exomove_folder_is_read_with_the_preset(tmp_path: Path) -> N
     assert np.array_equal(first.mode, simulated.mode[:1500])
     assert np.array_equal(first.thigh_angle_deg, simulated.thigh_angle_deg[:1500])
     assert first.metadata["exo_model"] == "ewalk"
-    assert first.metadata["source"] == "eWalk/S01/trial_1.csv imported with mapping exomove"
+    assert first.metadata["source"] == "imported with mapping exomove"
     left = scan_folder(tmp_path, load_preset("exomove"), subject="S01", leg="left")
     assert left.files[0].trial is not None
     assert np.array_equal(
@@ -528,3 +528,94 @@ def test_resampling_to_an_absurd_rate_is_a_problem_not_a_huge_trial() -> None:
         "rec.csv: resampling 20 samples over 0.19 s at 1e+06 Hz would give 1.9e+05 samples, "
         "more than 20 times as many; check time.unit and time.resample_hz"
     ]
+
+
+# --- review findings (issue 9): names, long fields, the exoskeleton model ------------------
+
+
+@pytest.mark.parametrize(
+    ("path", "groups"),
+    [
+        ("eWalk/S03/trial_2.csv", {"exo_model": "eWalk", "subject": "S03", "trial": "trial_2"}),
+        ("S03_trial_2.csv", {"subject": "S03", "trial": "trial_2"}),
+        ("data/S03/walk.csv", {"subject": "S03", "trial": "walk"}),
+        (
+            "exomove/autonomyo/S03/t1.csv",
+            {"exo_model": "autonomyo", "subject": "S03", "trial": "t1"},
+        ),
+        ("autonomyo-2/x/S03-t1.csv", {"exo_model": "autonomyo", "subject": "S03", "trial": "t1"}),
+        ("trial.csv", {"trial": "trial"}),
+        ("ewalk.csv", {"trial": "ewalk"}),
+    ],
+)
+def test_the_exomove_name_pattern_finds_exoskeleton_subject_and_trial(
+    path: str, groups: dict[str, str]
+) -> None:
+    pattern = load_preset("exomove").name_pattern
+    assert pattern is not None
+    found = pattern.search(path)
+    assert found is not None
+    assert {k: v for k, v in found.groupdict().items() if v} == groups
+
+
+def test_the_exomove_name_pattern_is_not_catastrophic_on_long_paths() -> None:
+    # The old pattern took ~70 s on this path (cubic backtracking); the new one is linear.
+    pattern = load_preset("exomove").name_pattern
+    assert pattern is not None
+    assert pattern.search("ewalk/" * 32_000 + "x") is None
+    found = pattern.search("ewalk/" * 32_000 + "S01_x.csv")
+    assert found is not None
+    assert found["subject"] == "S01"
+
+
+def test_a_quoted_field_beyond_the_csv_field_limit_is_a_problem_of_its_line() -> None:
+    lines = csv_text().split("\n")
+    lines[3] = lines[3] + ',"' + "x" * 200_000 + '"'
+    assert problems("\n".join(lines), leg="right") == [
+        'rec.csv, line 4: a field is longer than 131072 characters; is a quote (") left open?'
+    ]
+    lines = csv_text().split("\n")
+    lines[0] = '"' + "x" * 200_000 + '",' + lines[0]
+    assert problems("\n".join(lines), leg="right") == [
+        'rec.csv, line 1: a field is longer than 131072 characters; is a quote (") left open?'
+    ]
+
+
+def test_the_exoskeleton_comes_from_the_path_or_mapping_and_must_be_the_subjects() -> None:
+    preset = load_preset("exomove")
+    assert preset.exo_model == ""
+    right, left = sim_trials(2)
+    data = exomove_csv(right, left, n=300).encode()
+    plain = read_recording(data, name="S01/t.csv", mapping=preset, exo_model="autonomyo")
+    assert plain.trial is not None
+    assert plain.trial.metadata["exo_model"] == "autonomyo"  # the subject's model applies
+    own = read_recording(data, name="autonomyo/S01/t.csv", mapping=preset, exo_model="autonomyo")
+    assert own.trial is not None
+    assert own.trial.metadata["exo_model"] == "autonomyo"
+    other = read_recording(data, name="autonomyo/S01/t.csv", mapping=preset, exo_model="ewalk")
+    assert [str(p) for p in other.problems] == [
+        "autonomyo/S01/t.csv: the file is of exoskeleton 'autonomyo' (from its path) but the "
+        "subject's exoskeleton is 'ewalk'"
+    ]
+    named = load_mapping({"extends": "exomove", "exo_model": "autonomyo"})
+    wrong = read_recording(data, name="S01/t.csv", mapping=named, exo_model="ewalk")
+    assert [str(p) for p in wrong.problems] == [
+        "S01/t.csv: the file is of exoskeleton 'autonomyo' (from the mapping's exo_model) but "
+        "the subject's exoskeleton is 'ewalk'"
+    ]
+    # The pattern may see more of the path than the name shown in problems and metadata.
+    seen = read_recording(
+        data, name="t.csv", mapping=preset, exo_model="ewalk", path="x/autonomyo/S01/t.csv"
+    )
+    assert [str(p) for p in seen.problems] == [
+        "t.csv: the file is of exoskeleton 'autonomyo' (from its path) but the subject's "
+        "exoskeleton is 'ewalk'"
+    ]
+
+
+def test_the_source_names_the_mapping_not_the_file() -> None:
+    result = read_recording(
+        csv_text().encode(), name="Jane Doe.csv", mapping=mapping(), leg="right"
+    )
+    assert result.trial is not None
+    assert result.trial.metadata["source"] == "imported with mapping test"

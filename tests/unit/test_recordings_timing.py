@@ -130,6 +130,10 @@ def test_grid_and_hold_helpers() -> None:
     swap=st.booleans(),
     angle_scale=st.floats(0.1, 300),
     seed=st.integers(0, 2**16),
+    decimals=st.sampled_from([None, 2, 3]),
+    odd_label=st.sampled_from(["", '"', '"walk"', 'wa"lk', '"x', "x"]),
+    long_field=st.booleans(),
+    odd_row=st.integers(0, 119),
 )
 def test_import_never_crashes_problems_or_a_trial(
     rate_hz: float,
@@ -139,9 +143,15 @@ def test_import_never_crashes_problems_or_a_trial(
     swap: bool,
     angle_scale: float,
     seed: int,
+    decimals: int | None,
+    odd_label: str,
+    long_field: bool,
+    odd_row: int,
 ) -> None:
     rng = np.random.default_rng(seed)
     time_s = jittered(rate_hz, n, jitter, seed)
+    if decimals is not None:  # coarse time stamps (a logger writing ms or cs)
+        time_s = np.round(time_s, decimals)
     keep = np.ones(n, dtype=bool)
     keep[[d for d in drop if d < n]] = False
     time_s = time_s[keep]
@@ -150,6 +160,8 @@ def test_import_never_crashes_problems_or_a_trial(
     angle = rng.uniform(-1, 1, len(time_s)) * angle_scale
     grf = rng.uniform(0, 100, len(time_s))
     modes = [MODES[int(i)] for i in rng.integers(0, 4, len(time_s))]
+    if odd_label and odd_row < len(modes):  # quotes, and fields beyond csv's field limit
+        modes[odd_row] = odd_label + "x" * (140_000 if long_field else 0)
     result = read_recording(
         recording(time_s, angle, grf, modes), name="h.csv", mapping=load_mapping(MAPPING)
     )
@@ -163,3 +175,20 @@ def test_import_never_crashes_problems_or_a_trial(
     assert np.all(np.diff(trial.time_s) > 0)
     assert math.isfinite(float(trial.metadata["sample_rate_hz"]))
     parse_trial(format_trial(trial), name="h.csv")  # a valid exotune trial
+
+
+@pytest.mark.parametrize("rate_hz", [300.0, 256.0, 150.0, 120.0])
+def test_the_rate_of_ms_rounded_time_stamps_is_detected_within_half_a_percent(
+    rate_hz: float,
+) -> None:
+    n = 3000
+    time_s = np.round(np.arange(n) / rate_hz, 3)  # a logger writing milliseconds
+    angle = 20 + 10 * np.sin(np.arange(n) / 20)
+    data = recording(time_s, angle, np.zeros(n), ["walk"] * n)
+    result = read_recording(data, name="ms.csv", mapping=load_mapping(MAPPING))
+    assert result.trial is not None, result.problems
+    assert result.sample_rate_hz is not None
+    assert result.sample_rate_hz == pytest.approx(rate_hz, rel=0.005)
+    stored = float(result.trial.metadata["sample_rate_hz"])
+    assert stored == pytest.approx(rate_hz, rel=0.005)
+    assert result.trial.sample_rate_hz == pytest.approx(rate_hz, rel=0.005)

@@ -133,6 +133,14 @@ def trial_to_parquet(trial: Trial, extra: Mapping[str, str] = _NO_EXTRA) -> byte
     return data
 
 
+def parquet_rows(data: bytes) -> int | None:
+    """The row count a Parquet file's footer declares (nothing decoded); None if unreadable."""
+    try:
+        return int(pq.ParquetFile(pa.BufferReader(data)).metadata.num_rows)
+    except (pa.ArrowException, OSError):
+        return None
+
+
 def read_parquet_trial(data: bytes, name: str, *, sample_rate_tolerance: float = 0.05) -> Trial:
     """Read and validate a trial Parquet file.
 

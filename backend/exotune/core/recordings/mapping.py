@@ -26,7 +26,7 @@ DELIMITERS: dict[str, str | None] = {"auto": None, ",": ",", ";": ";", "\t": "\t
 DEFAULT_FILES: tuple[str, ...] = ("*.csv", "*.tsv", "*.txt")
 #: Default largest gap (dropped samples) bridged by resampling, in seconds.
 DEFAULT_MAX_GAP_S = 0.1
-#: Default allowed deviation of a sample interval from the median, as a fraction.
+#: Default allowed deviation of a sample interval from the mean interval, as a fraction.
 DEFAULT_TOLERANCE = 0.05
 #: A mapping may extend a preset that extends another; deeper chains are a mistake.
 MAX_EXTENDS_DEPTH = 4

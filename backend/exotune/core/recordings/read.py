@@ -46,6 +46,8 @@ def read_recording(
     mapping: ColumnMapping,
     leg: str | None = None,
     subject: str | None = None,
+    exo_model: str | None = None,
+    path: str | None = None,
 ) -> FileResult:
     """Read one recorded file with ``mapping`` into a trial of one leg.
 
@@ -54,14 +56,20 @@ def read_recording(
     data
         The file's bytes (UTF-8 text).
     name
-        The file's name (or path relative to the imported folder), used in problems,
-        ``name_pattern`` matching and the trial's ``source``.
+        The file's name (or path relative to the imported folder), used in problems
+        and as the trial's name; ``name_pattern`` is matched against it unless ``path``.
     mapping
         The column mapping.
     leg
         ``left`` or ``right``; default: the mapping's ``leg`` or its only leg.
     subject
         The subject being imported; a file whose name says another subject is a problem.
+    exo_model
+        The subject's exoskeleton model: the trial's when neither the path nor the mapping
+        names one; a file whose path or mapping names another model is a problem.
+    path
+        What ``name_pattern`` is matched against when more than ``name`` (e.g. the imported
+        folder's path before the relative path); never shown or stored.
 
     Returns
     -------
@@ -79,21 +87,26 @@ def read_recording(
     if problem is not None or text is None:
         out.problems.append(problem)  # type: ignore[arg-type]
         return out.result()
-    metadata = _name_metadata(name, mapping, subject, out)
+    metadata = _name_metadata(path or name, mapping, subject, out)
+    _check_exo_model(metadata, mapping, exo_model, out)
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     header_index = _find_header(lines, mapping)
     if header_index is None:
         out.add(None, None, "the file is empty" if not text.strip() else "the file has no data")
         return out.result()
     delimiter = mapping.delimiter or _sniff(lines[header_index], mapping.decimal)
-    header = _split(lines[header_index], delimiter) if mapping.header else []
+    try:
+        header = _split(lines[header_index], delimiter) if mapping.header else []
+    except csv.Error as exc:
+        out.add(header_index + 1, None, _csv_problem(exc))
+        return out.result()
     wanted = _wanted_columns(mapping, chosen_leg)
     index = _resolve_columns(wanted, header, lines[header_index], delimiter, header_index + 1, out)
     if index is None:
         return out.result()
 
     first_data = header_index + 1 if mapping.header else header_index
-    linenos, rows = _rows(lines, first_data, mapping, delimiter)
+    linenos, rows = _rows(lines, first_data, mapping, delimiter, out)
     if not rows:
         out.add(header_index + 1, None, "the file has a header but no samples")
         return out.result()
@@ -184,10 +197,11 @@ def read_recording(
     else:
         rate_hz = mean_rate_hz
     metadata |= {
-        "exo_model": metadata.get("exo_model") or mapping.exo_model,
+        "exo_model": metadata.get("exo_model") or mapping.exo_model or exo_model or "",
         "sample_rate_hz": f"{rate_hz:.10g}",
         "leg": chosen_leg,
-        "source": f"{name} imported with mapping {mapping.name}",
+        # Not the file's name: it may hold a person's name (pseudonymous data only).
+        "source": f"imported with mapping {mapping.name}",
     }
     trial = Trial(
         time_s=time_s,
@@ -231,6 +245,30 @@ def _name_metadata(
     if "exo_model" in groups:
         metadata["exo_model"] = groups["exo_model"].lower()
     return metadata
+
+
+def _check_exo_model(
+    metadata: dict[str, str], mapping: ColumnMapping, exo_model: str | None, out: _Collector
+) -> None:
+    """A file of another exoskeleton than the subject's is a problem (other thresholds)."""
+    named, where = metadata.get("exo_model"), "from its path"
+    if not named and mapping.exo_model:
+        named, where = mapping.exo_model.lower(), "from the mapping's exo_model"
+    if named and exo_model and named != exo_model.lower():
+        out.add(
+            None,
+            None,
+            f"the file is of exoskeleton {named!r} ({where}) but the subject's exoskeleton "
+            f"is {exo_model!r}",
+        )
+
+
+def _csv_problem(exc: csv.Error) -> str:
+    if "field limit" in str(exc):
+        return (
+            f'a field is longer than {csv.field_size_limit()} characters; is a quote (") left open?'
+        )
+    return f"the line is not valid CSV ({exc})"
 
 
 def _find_header(lines: list[str], mapping: ColumnMapping) -> int | None:
@@ -300,12 +338,20 @@ def _resolve_columns(
 
 
 def _rows(
-    lines: list[str], start: int, mapping: ColumnMapping, delimiter: str
+    lines: list[str], start: int, mapping: ColumnMapping, delimiter: str, out: _Collector
 ) -> tuple[list[int], list[list[str]]]:
+    """Line numbers and fields of the data lines; a line csv cannot split is a problem."""
     comment = mapping.comment
-    linenos = [
-        n
-        for n in range(start + 1, len(lines) + 1)
-        if (s := lines[n - 1].strip()) and not (comment and s.startswith(comment))
-    ]
-    return linenos, [_split(lines[n - 1], delimiter) for n in linenos]
+    linenos: list[int] = []
+    rows: list[list[str]] = []
+    for n in range(start + 1, len(lines) + 1):
+        stripped = lines[n - 1].strip()
+        if not stripped or (comment and stripped.startswith(comment)):
+            continue
+        try:
+            rows.append(_split(lines[n - 1], delimiter))
+        except csv.Error as exc:
+            out.add(n, None, _csv_problem(exc))
+            continue
+        linenos.append(n)
+    return linenos, rows

@@ -32,12 +32,14 @@ class Timing:
     Attributes
     ----------
     sample_rate_hz
-        Detected rate, 1 / median interval.
+        Detected rate, 1 / mean interval of the intervals that are not gaps (samples / time):
+        unbiased for coarse time stamps, whose median is a rounded interval (300 Hz in ms:
+        intervals 3, 3 and 4 ms, median 3 ms, mean 3.33 ms).
     jitter
-        Largest deviation of an interval from the median interval, as a fraction of it.
+        Largest deviation of an interval from the mean interval, as a fraction of it.
     regular
         True when every interval is within the tolerance (plus the rounding allowance of
-        ``docs/trial-format.md`` rule 7) of the median: no resampling needed.
+        ``docs/trial-format.md`` rule 7) of the mean: no resampling needed.
     problems
         Time going backwards or repeating, gaps longer than the limit.
     """
@@ -58,7 +60,7 @@ def analyse_time(
     time_s
         Sample times in seconds (finite), at least 2.
     tolerance
-        Allowed interval deviation from the median interval, as a fraction of it.
+        Allowed interval deviation from the mean interval, as a fraction of it.
     max_gap_s
         Longest interval bridged by interpolation when samples were dropped.
     lines
@@ -94,12 +96,15 @@ def analyse_time(
                 f"samples), longer than time.max_gap_s = {max_gap_s:g} s",
             )
         )
-    jitter = float(np.max(np.abs(positive - dt0)) / dt0)
-    allowed = tolerance * dt0
+    # The median finds the gaps; the rate is the mean of the rest (count / duration).
+    steady = positive[positive < GAP_FACTOR * dt0]
+    mean_dt = float(np.mean(steady)) if len(steady) else dt0
+    jitter = float(np.max(np.abs(positive - mean_dt)) / mean_dt)
+    allowed = tolerance * mean_dt
     if not problems:
         allowed += _rounding_allowance_s(time_s)
-    regular = not problems and bool(np.all(np.abs(dt - dt0) <= allowed * (1 + 1e-9)))
-    return Timing(1.0 / dt0, jitter, regular, tuple(problems))
+    regular = not problems and bool(np.all(np.abs(dt - mean_dt) <= allowed * (1 + 1e-9)))
+    return Timing(1.0 / mean_dt, jitter, regular, tuple(problems))
 
 
 def uniform_grid(t0_s: float, t_last_s: float, sample_rate_hz: float) -> FloatArray:

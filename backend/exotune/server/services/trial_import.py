@@ -33,7 +33,7 @@ from ...core.recordings import (
 )
 from ...core.trial import Trial as CoreTrial
 from ...core.trialio import LEGS, TrialFormatError, parse_trial
-from ...core.types import UNLABELLED, Mode
+from ...core.types import EXO_MODELS, UNLABELLED, Mode
 from ..db.base import utcnow
 from ..db.models import Label, LabelEdit, SampleChunk, Subject, Trial, VisitSession
 from ..errors import InvalidInputError
@@ -43,11 +43,15 @@ from .labels import snapshot as label_snapshot
 from .sessions import new_trial, open_session
 
 CHUNK_SAMPLES = 1000
-#: Time steps closer than this on average are a jittery clock, not chunk boundaries.
-MIN_SAMPLES_BETWEEN_STEPS = 100
+#: Time steps closer than this on average are a jittery clock, not chunk boundaries
+#: (a device sends 0.1 s chunks: 10 samples at 100 Hz, 50 at 500 Hz).
+MIN_SAMPLES_BETWEEN_STEPS = 8
 MAX_FILENAME_CHARS = 255
 #: Files in one import request or command.
 MAX_FILES = 200
+#: Samples of all files of one import request or command together (after resampling):
+#: about 40 bytes each while parsed, so at most ~200 MB (docs/import.md, docs/api.md).
+MAX_IMPORT_SAMPLES = 5_000_000
 #: Problems named in the sentence of a refused import (all are in a dry run's report).
 PROBLEMS_IN_DETAIL = 3
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -238,10 +242,15 @@ def store_trial(
 
 @dataclass(frozen=True, slots=True)
 class UploadedFile:
-    """One file of a multi-file import: its name (or relative path) and bytes."""
+    """One file of a multi-file import: its name (or relative path) and bytes.
+
+    ``path``, when given, is what a mapping's ``name_pattern`` sees instead of ``name``
+    (the CLI gives the imported folder's path too); it is never shown or stored.
+    """
 
     name: str
     data: bytes
+    path: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -253,10 +262,14 @@ class ImportOutcome:
     dry_run: bool
 
 
-def resolve_mapping(*, mapping_text: str | None, preset: str | None) -> ColumnMapping | None:
+def resolve_mapping(
+    *, mapping_text: str | None, preset: str | None, allow_name_pattern: bool = False
+) -> ColumnMapping | None:
     """The mapping of an import: text (TOML/JSON), a preset, or text extending the preset.
 
     None means the files are exotune trial files. A mistake is a 422 naming the key.
+    ``allow_name_pattern``: the text may hold a ``name_pattern`` (a mapping file of the
+    CLI, whose user runs it on their own files); never for text sent over the API.
     """
     try:
         if mapping_text is None:
@@ -268,7 +281,7 @@ def resolve_mapping(*, mapping_text: str | None, preset: str | None) -> ColumnMa
                 )
             return load_preset(preset)
         data = parse_mapping_text(mapping_text)
-        if "name_pattern" in data:
+        if "name_pattern" in data and not allow_name_pattern:
             # Python's re has no time limit: a pattern sent over HTTP could hold a worker
             # for minutes (catastrophic backtracking). Presets and CLI mapping files keep it.
             raise MappingError(
@@ -288,10 +301,21 @@ def resolve_mapping(*, mapping_text: str | None, preset: str | None) -> ColumnMa
 
 
 def parse_file(
-    upload: UploadedFile, *, mapping: ColumnMapping | None, leg: str | None, subject: str
+    upload: UploadedFile,
+    *,
+    mapping: ColumnMapping | None,
+    leg: str | None,
+    subject: str,
+    exo_model: str | None = None,
 ) -> FileResult:
-    """Read one file (exotune CSV, exotune Parquet, or with ``mapping``) and check it fits."""
+    """Read one file (exotune CSV, exotune Parquet, or with ``mapping``) and check it fits.
+
+    ``exo_model`` is the subject's: a file of another exoskeleton is a problem.
+    """
     name = upload.name
+    if len(name) > MAX_FILENAME_CHARS:  # the trial's name column; before any matching
+        message = f"the file name has {len(name)} characters; at most {MAX_FILENAME_CHARS}"
+        return FileResult(name[:60] + "…", None, (Problem(name[:60] + "…", None, None, message),))
     if name.lower().endswith(".parquet"):
         result = _exotune_file(name, lambda: _read_parquet(upload.data, name))
     elif mapping is None:
@@ -299,15 +323,18 @@ def parse_file(
     else:
         try:
             result = read_recording(
-                upload.data, name=name, mapping=mapping, leg=leg, subject=subject
+                upload.data,
+                name=name,
+                mapping=mapping,
+                leg=leg,
+                subject=subject,
+                exo_model=exo_model,
+                path=upload.path,
             )
         except MappingError as exc:
             raise InvalidInputError(f"The mapping does not fit this import: {exc}.") from None
     problems = list(result.problems)
     trial = result.trial
-    if len(name) > MAX_FILENAME_CHARS:  # the trial's name column
-        message = f"the file name has {len(name)} characters; at most {MAX_FILENAME_CHARS}"
-        problems.append(Problem(name[:60] + "…", None, None, message))
     if trial is not None:
         if trial.subject and trial.subject != subject:
             message = f"the file is of subject {trial.subject!r}, not {subject!r}"
@@ -315,6 +342,12 @@ def parse_file(
         file_leg = trial.metadata.get("leg")
         if mapping is None and leg is not None and file_leg and file_leg != leg:
             message = f"the file is of the {file_leg} leg, not the {leg} leg asked for"
+            problems.append(Problem(name, None, None, message))
+        file_model = trial.metadata.get("exo_model")
+        # Only a known exoskeleton conflicts: "none" (recorded without one) or free text not.
+        known = file_model in EXO_MODELS
+        if mapping is None and exo_model and known and file_model != exo_model:
+            message = f"the file is of exoskeleton {file_model!r}, not the subject's {exo_model!r}"
             problems.append(Problem(name, None, None, message))
         problems.extend(_beyond_float32(name, trial))
     if problems == list(result.problems):
@@ -380,17 +413,43 @@ def parse_files(
     mapping: ColumnMapping | None,
     leg: str | None,
     subject: str,
+    exo_model: str | None = None,
 ) -> ImportReport:
-    """Read every file; the report has one result per file, in the given order."""
+    """Read every file; the report has one result per file, in the given order.
+
+    More than MAX_IMPORT_SAMPLES samples in all stops the parsing (422): a Parquet file's
+    row count is checked from its footer before it is decoded, every file after reading.
+    """
     if not files:
         raise InvalidInputError("No files to import.")
     if len(files) > MAX_FILES:
         raise InvalidInputError(f"{len(files)} files in one import; at most {MAX_FILES}.")
     if leg is not None and leg not in LEGS:
         raise InvalidInputError(f"The leg must be 'left' or 'right', not {leg!r}.")
-    return ImportReport(
-        tuple(parse_file(f, mapping=mapping, leg=leg, subject=subject) for f in files)
-    )
+    results: list[FileResult] = []
+    total = 0
+    for upload in files:
+        if upload.name.lower().endswith(".parquet"):
+            _check_budget(total + (_parquet_rows(upload.data) or 0), upload.name)
+        result = parse_file(upload, mapping=mapping, leg=leg, subject=subject, exo_model=exo_model)
+        total += len(result.trial) if result.trial is not None else result.samples
+        _check_budget(total, upload.name)
+        results.append(result)
+    return ImportReport(tuple(results))
+
+
+def _check_budget(total: int, name: str) -> None:
+    if total > MAX_IMPORT_SAMPLES:
+        raise InvalidInputError(
+            f"The files hold more than {MAX_IMPORT_SAMPLES} samples in all (reached at "
+            f"{name[:60]}); import them in several smaller parts."
+        )
+
+
+def _parquet_rows(data: bytes) -> int | None:
+    from ...interchange.parquet import parquet_rows  # pyarrow only when needed
+
+    return parquet_rows(data)
 
 
 def refusal(report: ImportReport) -> str:
@@ -421,8 +480,10 @@ def import_files(
     """Import files into an open session, all or none; a dry run only reports (one audit
     entry per stored trial)."""
     visit = open_session(session, session_id=session_id)
-    code = session.get_one(Subject, visit.subject_id).code
-    report = parse_files(files, mapping=mapping, leg=leg, subject=code)
+    subject = session.get_one(Subject, visit.subject_id)
+    report = parse_files(
+        files, mapping=mapping, leg=leg, subject=subject.code, exo_model=subject.exo_model
+    )
     if dry_run:
         return ImportOutcome(report, [], True)
     if not report.ok:
