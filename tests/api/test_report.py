@@ -8,6 +8,7 @@ import re
 import unicodedata
 from dataclasses import dataclass
 from functools import cache
+from html.parser import HTMLParser
 
 import numpy as np
 import pytest
@@ -121,7 +122,44 @@ def pooled(api: Api, trial_ids: list[int], set_id: int | None) -> dict[str, tupl
 
 def cell(correct: int, total: int) -> str:
     """How the accuracy table prints one cell."""
-    return f"{100.0 * correct / total:.1f} % ({correct}/{total})"
+    accuracy = f"{100.0 * correct / total:.1f}" if total else "–"
+    return f"{accuracy} % ({correct}/{total})"
+
+
+class _TableRows(HTMLParser):
+    """The body rows (``td`` texts) of the table whose ``data-hook`` is ``hook``."""
+
+    def __init__(self, hook: str) -> None:
+        super().__init__()
+        self.hook, self.inside = hook, False
+        self.rows: list[list[str]] = []
+        self.cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "table" and ("data-hook", self.hook) in attrs:
+            self.inside = True
+        elif self.inside and tag == "tr":
+            self.rows.append([])
+        elif self.inside and tag == "td":
+            self.cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "table":
+            self.inside = False
+        elif tag == "td" and self.cell is not None:
+            self.rows[-1].append(" ".join("".join(self.cell).split()))
+            self.cell = None
+
+    def handle_data(self, data: str) -> None:
+        if self.cell is not None:
+            self.cell.append(data)
+
+
+def table_rows(html: str, hook: str) -> list[list[str]]:
+    """The cells of each body row of the ``data-hook=hook`` table, in order."""
+    parser = _TableRows(hook)
+    parser.feed(html)
+    return [row for row in parser.rows if row]  # the header row has th cells only
 
 
 def pdf_text(data: bytes) -> tuple[int, str]:
@@ -169,10 +207,13 @@ async def test_report_pdf_and_html_of_a_tuned_subject(api: Api) -> None:
     defaults = pooled(api, built.trial_ids, None)
     approved = pooled(api, built.trial_ids, built.approved_set_id)
     assert defaults["overall"][1] > 0
-    for name in [*NAMES, "overall"]:
-        assert name in text
-        assert cell(*defaults[name]) in text, name
-        assert cell(*approved[name]) in text, name
+    assert defaults != approved  # else a swap of the two columns would go unseen
+    expected = [
+        [name, cell(*defaults[name]), cell(*approved[name])] for name in [*NAMES, "overall"]
+    ]
+    assert table_rows(html, "report-accuracy") == expected  # in order: defaults, then approved
+    for row in expected:
+        assert " ".join(row) in text, row[0]  # the PDF's row reads the same, left to right
     squeezed = text.replace(" ", "")  # a table cell may break "W-SD" after its hyphen
     assert MEANING.replace(" ", "") in squeezed
     assert "approver@clinic.example" in squeezed

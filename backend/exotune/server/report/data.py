@@ -7,16 +7,16 @@ threshold history from ``threshold_sets.set_views`` and the audit log.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ...core.events import EventStream
 from ...core.pipeline import process_trial
 from ...core.trial import Trial as CoreTrial
-from ...core.types import EXO_MODELS, TRANSITIONS, ThresholdSet
+from ...core.types import EXO_MODELS, TRANSITIONS, Mode, ThresholdSet
 from ..db.models import AuditEvent, Subject
 from ..errors import AppError
 from ..services import subjects as subjects_service
@@ -24,13 +24,17 @@ from ..services.evaluation import evaluate_trial, subject_trials
 from ..services.plots.common import unit
 from ..services.sessions import list_sessions
 from ..services.threshold_sets import approved_set, list_sets, set_views
-from .trajectories import ModeTrajectory, trajectories
+from .trajectories import FloatArray, ModeTrajectory, trajectories, trial_cycles
 
 TRANSITION_NAMES = [t.value for t in TRANSITIONS]
+log = logging.getLogger(__name__)
 
 
 def sessions_and_trials(session: Session, *, subject: Subject) -> list[dict[str, Any]]:
-    """The subject's sessions, oldest first, each with its trials (samples, duration, labels)."""
+    """The subject's sessions, oldest first, each with its trials (samples, duration, labels).
+
+    A trial is shown by its number and id, never its name (the uploaded file's name).
+    """
     visits = list_sessions(session, subject_id=subject.id, limit=10_000)[::-1]
     trials = subjects_service.list_trials(session, subject_id=subject.id)
     out = []
@@ -40,7 +44,9 @@ def sessions_and_trials(session: Session, *, subject: Subject) -> list[dict[str,
         for t in own:
             rate = t["sample_rate_hz"]
             duration_s = t["sample_count"] / rate if rate and t["sample_count"] else None
-            rows.append(t | {"duration_s": duration_s, "labelled": t["label_count"] > 0})
+            # not the trial's name: an uploaded file's name may hold a person's name
+            shown = {k: v for k, v in t.items() if k != "name"}
+            rows.append(shown | {"duration_s": duration_s, "labelled": t["label_count"] > 0})
         out.append(
             {
                 "id": visit["id"],
@@ -178,11 +184,14 @@ def mode_trajectories(
         )
     except ValueError as exc:
         return [], [f"no detector settings to cut cycles with ({exc})"]
-    processed: list[tuple[CoreTrial, EventStream]] = []
+    per_trial: list[dict[Mode, list[FloatArray]]] = []
     problems = []
     for trial_id, core in loaded:
         try:
-            processed.append((core, process_trial(core, thresholds).events))
-        except ValueError as exc:
+            per_trial.append(trial_cycles(core, process_trial(core, thresholds).events))
+        except ValueError as exc:  # the pipeline refuses the trial, and says why
             problems.append(f"trial {trial_id}: {exc}")
-    return trajectories(processed), problems
+        except Exception as exc:  # a bug on an odd trial: logged and noted, the report goes on
+            log.exception("report: the cycles of trial %s could not be cut", trial_id)
+            problems.append(f"trial {trial_id}: its cycles could not be cut ({type(exc).__name__})")
+    return trajectories(per_trial), problems

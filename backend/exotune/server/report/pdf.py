@@ -1,7 +1,9 @@
 """Print the report's HTML to PDF with headless Chromium (Debian's ``chromium`` package).
 
-One render at a time per process (a Chromium takes a few hundred MB); a render that does
-not finish within ``RENDER_TIMEOUT_S`` is killed. The HTML goes through a temporary file
+One render at a time per process (a Chromium takes a few hundred MB): a request that finds
+another printing is refused at once (503 with Retry-After) rather than waiting, so waiting
+requests hold no worker thread; a render that does not finish within ``RENDER_TIMEOUT_S``
+is killed. The HTML goes through a temporary file
 that Chromium opens as ``file://`` (the document loads nothing else: everything is inline).
 """
 
@@ -19,6 +21,8 @@ from pathlib import Path
 from ..errors import AppError
 
 RENDER_TIMEOUT_S = 60.0
+#: What a request refused while another prints is told to wait (a print takes a few seconds).
+RETRY_AFTER_S = 5
 CANDIDATES = ("chromium", "chromium-browser", "google-chrome")
 #: PDFs kept per process, by the report's content key (a fuzzer or a reload asks again).
 CACHE_SIZE = 16
@@ -32,6 +36,17 @@ class RendererUnavailableError(AppError):
     """The PDF cannot be rendered here: Chromium is missing or failed."""
 
     status_code = 503
+
+
+class RendererBusyError(RendererUnavailableError):
+    """Another report is being printed in this process: try again after ``RETRY_AFTER_S``."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            "Another report is being printed to PDF right now; try again in a few seconds "
+            "(Retry-After), or download the HTML report and print it from a browser.",
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        )
 
 
 def find_chromium(configured: str | None) -> str:
@@ -59,20 +74,32 @@ def find_chromium(configured: str | None) -> str:
 def html_to_pdf(
     html: str, *, chromium: str, key: str | None = None, timeout_s: float = RENDER_TIMEOUT_S
 ) -> bytes:
-    """Print ``html`` to PDF (A4, no header/footer); cached by ``key`` when given."""
-    if key is not None:
-        with _cache_lock:
-            if key in _cache:
-                _cache.move_to_end(key)
-                return _cache[key]
-    if not _render_lock.acquire(timeout=timeout_s):
-        raise RendererUnavailableError(
-            "Another report is being printed and did not finish in time; try again in a minute."
-        )
+    """Print ``html`` to PDF (A4, no header/footer); cached by ``key`` when given.
+
+    Never waits for another print: busy is ``RendererBusyError`` (503, Retry-After) at once.
+    """
+    cached = _cached(key)
+    if cached is not None:
+        return cached
+    if not _render_lock.acquire(blocking=False):
+        raise RendererBusyError()
     try:
+        cached = _cached(key)  # printed by the request that held the lock just now
+        if cached is not None:
+            return cached
         return _print(html, chromium=chromium, key=key, timeout_s=timeout_s)
     finally:
         _render_lock.release()
+
+
+def _cached(key: str | None) -> bytes | None:
+    if key is None:
+        return None
+    with _cache_lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+    return None
 
 
 def _print(html: str, *, chromium: str, key: str | None, timeout_s: float) -> bytes:

@@ -96,6 +96,8 @@ def sit_movements(trial: Trial) -> list[FloatArray]:
             continue
         end = int(reached[0])
         first = int(np.searchsorted(time_s, time_s[end] - SIT_LOOKBACK_S))
+        if end - first < 2:  # seated from the trial's first samples: no movement into it
+            continue
         speed = np.gradient(angle[first : end + 1], time_s[first : end + 1])
         slow = np.flatnonzero(speed[:-1] < SIT_START_DEG_S)
         if not len(slow):
@@ -110,18 +112,26 @@ def _stack(cycles: Sequence[FloatArray]) -> FloatArray:
     return np.vstack(cycles) if cycles else np.empty((0, N_POINTS))
 
 
-def trajectories(processed: Sequence[tuple[Trial, EventStream]]) -> list[ModeTrajectory]:
-    """Per mode (walk, sit, stair ascent, stair descent): the cycles and the reference."""
+def trial_cycles(trial: Trial, events: EventStream) -> dict[Mode, list[FloatArray]]:
+    """One trial's cycles per mode: gait cycles for walk and stairs, stand-to-sit for sit."""
+    return {
+        mode: sit_movements(trial) if mode is Mode.SIT else gait_cycles(trial, events, mode)
+        for mode in MODES
+    }
+
+
+def trajectories(per_trial: Sequence[dict[Mode, list[FloatArray]]]) -> list[ModeTrajectory]:
+    """Per mode (walk, sit, stair ascent, stair descent): the trials' cycles and the reference."""
     bovi = load_curve("bovi2011_thigh")
     reznick = load_curve("reznick2021_sit_stand_hip")
     out = []
     for mode in MODES:
+        cycles = _stack([c for cut in per_trial for c in cut[mode]])
         if mode is Mode.SIT:
-            cycles = [c for trial, _ in processed for c in sit_movements(trial)]
             out.append(
                 ModeTrajectory(
                     mode,
-                    _stack(cycles),
+                    cycles,
                     reznick["stand2sit_hip_mean_deg"],
                     reznick["stand2sit_hip_sd_deg"],
                     "Reznick 2021 stand-to-sit: hip angle mean ± SD; thigh proxy dashed",
@@ -130,11 +140,10 @@ def trajectories(processed: Sequence[tuple[Trial, EventStream]]) -> list[ModeTra
                 )
             )
             continue
-        cycles = [c for trial, events in processed for c in gait_cycles(trial, events, mode)]
         out.append(
             ModeTrajectory(
                 mode,
-                _stack(cycles),
+                cycles,
                 bovi[f"{mode.value}_mean_deg"],
                 bovi[f"{mode.value}_sd_deg"],
                 f"Bovi 2011 {mode.value.replace('_', ' ')}: thigh angle mean ± SD",
