@@ -27,6 +27,7 @@ from exotune.server.db.models import Subject, VisitSession
 from exotune.server.db.models import Trial as TrialRow
 from exotune.server.services.samples import load_samples
 from exotune.server.services.trial_export import COHORT_COLUMNS
+from exotune.server.settings import Settings
 
 from .factories import (
     PASSWORD,
@@ -36,7 +37,7 @@ from .factories import (
     make_token,
     make_user,
 )
-from .helpers import API, Api, bearer
+from .helpers import API, Api, bearer, serving
 from .trialdata import binary_chunk, bounds, for_subject, gt_labels
 
 pytestmark = pytest.mark.anyio
@@ -202,78 +203,89 @@ async def test_round_trip_through_csv_and_parquet(api: Api) -> None:
         assert text.splitlines()[1:] == as_csv.text.splitlines()[1:]
 
 
-async def test_a_trial_streamed_by_a_device_round_trips_too(api: Api) -> None:
+async def test_a_trial_streamed_by_a_device_round_trips_too(settings: Settings) -> None:
     """Live trials are the common case: each chunk's t0 is the device's clock at its first
     sample, so the stored times step at chunk boundaries (the clock offset is re-estimated
     between chunks; a sleep-paced loop drifts). Their export must import back as it is."""
-    simulated = simulated_trials()[1]
-    with api.db() as s:
-        user = make_user(s, role="clinician")
-        headers = bearer(make_token(s, user))
-        device, token = make_device(s)
-        row = make_recording_trial(s, device=device, user=user)
-        trial_id = row.id
-        code = s.get_one(Subject, s.get_one(VisitSession, row.session_id).subject_id).code
-    device_auth = {"Authorization": f"Bearer {token}", "Content-Type": "application/octet-stream"}
-    rng = np.random.default_rng(11)
-    rate = simulated.sample_rate_hz
-    assert simulated.fsm_mode is not None
-    for seq, (start, stop) in enumerate(bounds(len(simulated), 14)):
-        step_s = float(rng.uniform(-4e-3, 4e-3))  # up to 40 % of a 10 ms interval
-        body = binary_chunk(
-            float(simulated.time_s[start]) + step_s,
-            rate,
-            simulated.thigh_angle_deg[start:stop],
-            simulated.grf[start:stop],
-            fsm_codes=simulated.fsm_mode[start:stop],
+    # A minute of 0.1 s chunks sent at once: above the per-device chunk rate limit.
+    fast = settings.model_copy(update={"ingest_max_chunks_per_s_per_device": 10_000.0})
+    async with serving(fast) as api:
+        simulated = simulated_trials()[1]
+        with api.db() as s:
+            user = make_user(s, role="clinician")
+            headers = bearer(make_token(s, user))
+            device, token = make_device(s)
+            row = make_recording_trial(s, device=device, user=user)
+            trial_id = row.id
+            code = s.get_one(Subject, s.get_one(VisitSession, row.session_id).subject_id).code
+        device_auth = {
+            "Authorization": f"Bearer {token}",
+            "Content-Type": "application/octet-stream",
+        }
+        rng = np.random.default_rng(11)
+        rate = simulated.sample_rate_hz
+        assert simulated.fsm_mode is not None
+        # 0.1 s chunks, as exotune device run sends them (10 samples at 100 Hz)
+        for seq, (start, stop) in enumerate(bounds(len(simulated), len(simulated) // 10)):
+            step_s = float(rng.uniform(-4e-3, 4e-3))  # up to 40 % of a 10 ms interval
+            body = binary_chunk(
+                float(simulated.time_s[start]) + step_s,
+                rate,
+                simulated.thigh_angle_deg[start:stop],
+                simulated.grf[start:stop],
+                fsm_codes=simulated.fsm_mode[start:stop],
+            )
+            url = f"{API}/device/trials/{trial_id}/chunks/{seq}"
+            put = await api.client.put(url, content=body, headers=device_auth)
+            assert put.status_code == 201, put.text
+        for label in gt_labels(simulated):
+            posted = await api.client.post(
+                f"{API}/trials/{trial_id}/labels", json=label, headers=headers
+            )
+            assert posted.status_code == 201, posted.text
+        stopped = await api.client.post(f"{API}/trials/{trial_id}/stop", headers=headers)
+        assert stopped.status_code == 200, stopped.text
+
+        as_csv = await api.client.get(f"{API}/trials/{trial_id}/export.csv", headers=headers)
+        assert as_csv.status_code == 200, as_csv.text
+        as_parquet = await api.client.get(
+            f"{API}/trials/{trial_id}/export.parquet", headers=headers
         )
-        url = f"{API}/device/trials/{trial_id}/chunks/{seq}"
-        put = await api.client.put(url, content=body, headers=device_auth)
-        assert put.status_code == 201, put.text
-    for label in gt_labels(simulated):
-        posted = await api.client.post(
-            f"{API}/trials/{trial_id}/labels", json=label, headers=headers
+        assert as_parquet.status_code == 200, as_parquet.text
+        from_parquet = read_parquet_trial(as_parquet.content, "export.parquet")
+        assert from_parquet.subject == code
+
+        _, csv_session = await _subject(api, headers, "LIVE-CSV")
+        via_csv = await _import(
+            api, headers, csv_session, "live.csv", _as_subject(as_csv.text, "LIVE-CSV")
         )
-        assert posted.status_code == 201, posted.text
-    stopped = await api.client.post(f"{API}/trials/{trial_id}/stop", headers=headers)
-    assert stopped.status_code == 200, stopped.text
+        _, parquet_session = await _subject(api, headers, "LIVE-PQ")
+        rewritten = replace(
+            from_parquet, metadata=dict(from_parquet.metadata) | {"subject": "LIVE-PQ"}
+        )
+        via_parquet = await _import(
+            api, headers, parquet_session, "live.parquet", trial_to_parquet(rewritten)
+        )
 
-    as_csv = await api.client.get(f"{API}/trials/{trial_id}/export.csv", headers=headers)
-    assert as_csv.status_code == 200, as_csv.text
-    as_parquet = await api.client.get(f"{API}/trials/{trial_id}/export.parquet", headers=headers)
-    assert as_parquet.status_code == 200, as_parquet.text
-    from_parquet = read_parquet_trial(as_parquet.content, "export.parquet")
-    assert from_parquet.subject == code
-
-    _, csv_session = await _subject(api, headers, "LIVE-CSV")
-    via_csv = await _import(
-        api, headers, csv_session, "live.csv", _as_subject(as_csv.text, "LIVE-CSV")
-    )
-    _, parquet_session = await _subject(api, headers, "LIVE-PQ")
-    rewritten = replace(from_parquet, metadata=dict(from_parquet.metadata) | {"subject": "LIVE-PQ"})
-    via_parquet = await _import(
-        api, headers, parquet_session, "live.parquet", trial_to_parquet(rewritten)
-    )
-
-    stored = _stored(api, trial_id)
-    labels = await _labels(api, headers, trial_id)
-    evaluation = _without_ids(await _evaluation(api, headers, trial_id))
-    assert evaluation["overall"]["total"] == 6
-    for copy in (via_csv, via_parquet):
-        again = _stored(api, copy)
-        assert set(again) == set(stored)
-        for name, values in stored.items():
-            np.testing.assert_array_equal(again[name], values, err_msg=name)
-        # A live label's corrected time lies between samples; the file carries the mode per
-        # sample, so the copy's label sits on the first sample of the new mode.
-        copied = await _labels(api, headers, copy)
-        assert [mode for mode, _ in copied] == [mode for mode, _ in labels]
-        for (_, t_copy), (_, t_live) in zip(copied, labels, strict=True):
-            assert 0.0 <= t_copy - t_live < 1.0 / rate + 1e-9
-        # The same evaluation; only the label revision differs (7 live posts, 1 import).
-        copy_evaluation = _without_ids(await _evaluation(api, headers, copy))
-        assert copy_evaluation.pop("label_revision") == 1
-        assert copy_evaluation == {k: v for k, v in evaluation.items() if k != "label_revision"}
+        stored = _stored(api, trial_id)
+        labels = await _labels(api, headers, trial_id)
+        evaluation = _without_ids(await _evaluation(api, headers, trial_id))
+        assert evaluation["overall"]["total"] == 6
+        for copy in (via_csv, via_parquet):
+            again = _stored(api, copy)
+            assert set(again) == set(stored)
+            for name, values in stored.items():
+                np.testing.assert_array_equal(again[name], values, err_msg=name)
+            # A live label's corrected time lies between samples; the file carries the mode per
+            # sample, so the copy's label sits on the first sample of the new mode.
+            copied = await _labels(api, headers, copy)
+            assert [mode for mode, _ in copied] == [mode for mode, _ in labels]
+            for (_, t_copy), (_, t_live) in zip(copied, labels, strict=True):
+                assert 0.0 <= t_copy - t_live < 1.0 / rate + 1e-9
+            # The same evaluation; only the label revision differs (7 live posts, 1 import).
+            copy_evaluation = _without_ids(await _evaluation(api, headers, copy))
+            assert copy_evaluation.pop("label_revision") == 1
+            assert copy_evaluation == {k: v for k, v in evaluation.items() if k != "label_revision"}
 
 
 async def test_export_errors(api: Api) -> None:
@@ -425,3 +437,20 @@ async def test_cohort_csv_matches_the_evaluation_service(api: Api) -> None:
     # the approved set changed what W-SD detects: nobody descends with ICF-2 > 24°
     assert by[("CO-A-TUNED", "W-SD")]["approved_detected"] == "0"
     assert by[("CO-A-TUNED", "W-SD")]["default_detected"] != "0"
+
+
+async def test_an_imported_files_free_text_source_is_not_exported(api: Api) -> None:
+    """Pseudonymous exports: a file's `source` may name a person; only 'simulated' survives."""
+    headers = await _clinician(api)
+    _, session_id = await _subject(api, headers, "SRC-1")
+    trial = for_subject(simulated_trials()[0], "SRC-1")
+    named = replace(trial, metadata=dict(trial.metadata) | {"source": "recorded by Jane Roe"})
+    trial_id = await _import(api, headers, session_id, "t.csv", format_trial(named).encode())
+    for suffix in ("csv", "parquet"):
+        response = await api.client.get(f"{API}/trials/{trial_id}/export.{suffix}", headers=headers)
+        assert response.status_code == 200, response.text
+        assert b"Roe" not in response.content
+    exported = parse_trial(
+        (await api.client.get(f"{API}/trials/{trial_id}/export.csv", headers=headers)).text
+    )
+    assert exported.metadata["source"] == "imported file"

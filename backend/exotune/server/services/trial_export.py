@@ -36,8 +36,11 @@ from .samples import active_labels, core_trial, load_samples
 from .sessions import get_trial, missing_seqs
 from .threshold_sets import approved_set
 
-#: Where a stored trial came from when its file said nothing (it was streamed live).
+#: The ``source`` of an exported trial that was streamed live.
 RECORDED_SOURCE = "exotune recording"
+#: The ``source`` of an exported trial that was imported from a file that is not simulated.
+IMPORTED_SOURCE = "imported file"
+SIMULATED_SOURCE = "simulated"
 THRESHOLD_UNIT: dict[ICF, str] = {
     ICF.MHF_ANGLE: "deg",
     ICF.MHF_MINUS_HS: "deg",
@@ -80,6 +83,18 @@ def _session_number(session: Session, visit: VisitSession) -> int:
     return int(before or 0)
 
 
+def export_source(trial: Trial) -> str:
+    """The exported ``source``: simulated, imported file, or exotune recording.
+
+    An imported file's own ``source`` is free text (it may name a person or a clinic), so it
+    is not copied; only whether the data was simulated survives, which must never be lost.
+    """
+    if trial.status != "imported":
+        return RECORDED_SOURCE
+    source = str((trial.file_metadata or {}).get("source", ""))
+    return SIMULATED_SOURCE if source.strip().lower() == SIMULATED_SOURCE else IMPORTED_SOURCE
+
+
 def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTrial:
     """The core Trial of a stored trial: samples, GT modes from its labels, its device FSM modes.
 
@@ -110,8 +125,7 @@ def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTri
     }
     if file_metadata.get("leg") in ("left", "right"):
         metadata["leg"] = str(file_metadata["leg"])
-    source = str(file_metadata.get("source") or RECORDED_SOURCE)
-    metadata["source"] = " ".join(source.split())  # one line, as the file formats require
+    metadata["source"] = export_source(trial)
     # A live trial's times step at chunk boundaries (each chunk's t0 is the device clock at
     # its first sample): the file says how irregular it is, so it imports back as it is.
     needed = needed_tolerance(samples["time_s"])
