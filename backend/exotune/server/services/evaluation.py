@@ -4,17 +4,16 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ...core.accuracy import report_dict
 from ...core.pipeline import evaluate
 from ...core.trial import Trial as CoreTrial
 from ...core.types import EXO_MODELS, ThresholdSet
-from ..db.models import SampleChunk, Subject, ThresholdSetRow, Trial, VisitSession
+from ..db.models import Subject, ThresholdSetRow, Trial, VisitSession
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
-from .sessions import get_trial, missing_seqs, trials_of_subject
+from .sessions import get_trial, require_every_chunk, trials_of_subject
 
 
 def thresholds_for(
@@ -51,19 +50,7 @@ def evaluate_trial(
     samples = load_samples(session, trial=trial)
     if len(samples["time_s"]) < 2:
         raise ConflictError(f"Trial {trial.id} has no samples yet to evaluate.")
-    seqs = list(
-        session.scalars(
-            select(SampleChunk.seq)
-            .where(SampleChunk.trial_id == trial.id)
-            .order_by(SampleChunk.seq)
-        )
-    )
-    gaps = missing_seqs(seqs)
-    if gaps:
-        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
-        raise ConflictError(
-            f"Trial {trial.id} is missing chunks {shown}: evaluation needs every chunk."
-        )
+    require_every_chunk(session, trial=trial, what="evaluation")
     labels = active_labels(session, trial_id=trial.id)
     if not labels:
         raise ConflictError(f"Trial {trial.id} has no labels: label it before evaluating.")

@@ -288,3 +288,20 @@ def trials_of_subject(subject_id: int) -> Select[Trial]:
         .where(VisitSession.subject_id == subject_id)
         .order_by(Trial.id)
     )
+
+
+def require_every_chunk(session: Session, *, trial: Trial, what: str) -> None:
+    """409 naming the missing chunks (the first ten) when the trial has gaps in its seqs."""
+    seqs = list(
+        session.scalars(
+            select(SampleChunk.seq)
+            .where(SampleChunk.trial_id == trial.id)
+            .order_by(SampleChunk.seq)
+        )
+    )
+    gaps = missing_seqs(seqs)
+    if gaps:
+        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
+        raise ConflictError(
+            f"Trial {trial.id} is missing chunks {shown}: {what} needs every chunk."
+        )

@@ -33,7 +33,7 @@ from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .evaluation import subject_trials, thresholds_for
 from .export import iso, trial_key
 from .samples import active_labels, core_trial, load_samples
-from .sessions import get_trial, missing_seqs
+from .sessions import get_trial, require_every_chunk
 from .threshold_sets import approved_set
 
 #: The ``source`` of an exported trial that was streamed live.
@@ -101,19 +101,7 @@ def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTri
     Only pseudonymous metadata goes in: subject code, exo_model, sample_rate_hz, the leg
     and source of its file (if imported). 409 when chunks are missing or it has no samples.
     """
-    seqs = list(
-        session.scalars(
-            select(SampleChunk.seq)
-            .where(SampleChunk.trial_id == trial.id)
-            .order_by(SampleChunk.seq)
-        )
-    )
-    gaps = missing_seqs(seqs)
-    if gaps:
-        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
-        raise ConflictError(
-            f"Trial {trial.id} is missing chunks {shown}: export needs every chunk."
-        )
+    require_every_chunk(session, trial=trial, what="export")
     samples = load_samples(session, trial=trial)
     if len(samples["time_s"]) < 2 or trial.sample_rate_hz is None:
         raise ConflictError(f"Trial {trial.id} has no samples yet to export.")
