@@ -280,7 +280,7 @@ async def test_report_needs_a_login(api: Api) -> None:
         assert response.status_code == 401
 
 
-async def test_pdf_without_chromium_is_503_with_what_to_do(settings: Settings) -> None:
+async def test_pdf_without_chromium_is_503_before_building_a_report(settings: Settings) -> None:
     missing = settings.model_copy(update={"chromium_path": "/nonexistent/chromium"})
     async with serving(missing) as api:
         with api.db() as s:
@@ -291,6 +291,10 @@ async def test_pdf_without_chromium_is_503_with_what_to_do(settings: Settings) -
         detail = response.json()["detail"]
         assert "EXOTUNE_CHROMIUM_PATH" in detail
         assert "apt-get install chromium" in detail
+        # found missing before any report was built; the login is still checked first
+        assert not getattr(api.app.state, "reports", None) or not api.app.state.reports.values
+        unauthenticated = await api.client.get(f"{API}/subjects/{subject_id}/report.pdf")
+        assert unauthenticated.status_code == 401
         html = await api.client.get(f"{API}/subjects/{subject_id}/report.html", headers=headers)
         assert html.status_code == 200  # the HTML needs no Chromium
     failing = settings.model_copy(update={"chromium_path": "/bin/false"})

@@ -15,10 +15,9 @@ from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
 from exotune.server.report import pdf
 from exotune.server.report.trajectories import sit_movements
-from exotune.server.settings import Settings
 
 from .factories import make_subject, make_token, make_user
-from .helpers import API, Api, bearer, serving
+from .helpers import API, Api, bearer
 from .test_report import pdf_text
 from .trialdata import for_subject, simulated
 
@@ -185,17 +184,3 @@ async def test_two_concurrent_pdf_requests_get_a_pdf_or_busy_and_print_once(
     # (unless the two reports were stamped in different minutes: then they differ).
     stamps = {re.search(r"generated (\S+ \S+) UTC", pdf_text(r.content)[1]) for r in printed}
     assert len(chromium_starts) == len({m.group(1) for m in stamps if m})
-
-
-async def test_pdf_without_chromium_is_503_before_any_report_is_built(settings: Settings) -> None:
-    missing = settings.model_copy(update={"chromium_path": "/nonexistent/chromium"})
-    async with serving(missing) as api:
-        with api.db() as s:
-            headers = bearer(make_token(s, make_user(s, role="observer")))
-            subject_id = make_subject(s).id
-        response = await api.client.get(f"{API}/subjects/{subject_id}/report.pdf", headers=headers)
-        assert response.status_code == 503
-        assert "EXOTUNE_CHROMIUM_PATH" in response.json()["detail"]
-        assert not getattr(api.app.state, "reports", None) or not api.app.state.reports.values
-        unauthenticated = await api.client.get(f"{API}/subjects/{subject_id}/report.pdf")
-        assert unauthenticated.status_code == 401  # the login is checked first
