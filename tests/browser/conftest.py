@@ -302,3 +302,82 @@ def screenshot(page: Page, name: str, *, docs: bool = False, full_page: bool = T
         DOC_SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(path, DOC_SCREENSHOTS / f"{name}.png")
     return path
+
+
+# Reports every value the job page's progress bar and status badge take, however fast the SSE events
+# come (polling from the test misses some on a loaded machine; the page reloads when a job ends).
+_WATCH_JOB = """() => {
+  if (window.__exotuneJobWatch) return;
+  window.__exotuneJobWatch = true;
+  const last = {};
+  const report = (kind, value) => {
+    if (value === null || value === last[kind]) return;
+    last[kind] = value;
+    window.exotuneTestJob(kind, value);
+  };
+  new MutationObserver(() => {
+    const bar = document.querySelector('[data-hook="job-progress"]');
+    report("progress", bar && bar.getAttribute("value"));
+    const status = document.querySelector('[data-hook="job-status"]');
+    report("status", status && status.textContent.trim().replace(/…$/, ""));
+  }).observe(document, {
+    subtree: true, childList: true, characterData: true, attributes: true,
+    attributeFilter: ["value"],
+  });
+}"""
+
+
+@dataclass
+class JobWatch:
+    """What the job page showed, in order: progress values and job statuses."""
+
+    progress: list[str] = field(default_factory=list)
+    statuses: list[str] = field(default_factory=list)
+
+
+def watch_job(page: Page) -> JobWatch:
+    """Record every progress value and status the job page shows from now on (and after reloads)."""
+    watch = JobWatch()
+
+    def seen(kind: str, value: str) -> None:
+        (watch.progress if kind == "progress" else watch.statuses).append(value)
+
+    page.expose_function("exotuneTestJob", seen)
+    page.add_init_script(f"({_WATCH_JOB})()")
+    page.evaluate(_WATCH_JOB)
+    return watch
+
+
+class BusyJobQueue:
+    """A long BO job that holds the demo server's one job slot, so the next job waits queued.
+
+    A job page opened on a queued job must follow it to the result by its events alone,
+    however fast the job itself runs once it starts.
+    """
+
+    def __init__(self, server: DemoServer, subject_id: int) -> None:
+        self._server = server
+        with server.client("clinician") as client:
+            response = client.post(
+                f"/subjects/{subject_id}/tuning-jobs",
+                json={"method": "bo", "pair": "W-S/S-W", "iterations": 500},
+            )
+            response.raise_for_status()
+            self.job_id = int(response.json()["id"])
+        self.wait_for({"running"})
+
+    def wait_for(self, statuses: set[str]) -> None:
+        """Wait (up to a minute) until the blocking job's status is one of ``statuses``."""
+        deadline = time.monotonic() + 60
+        with self._server.client("clinician") as client:
+            while (status := client.get(f"/tuning-jobs/{self.job_id}").json()["status"]) not in (
+                statuses
+            ):
+                assert time.monotonic() < deadline, f"the blocking job stays {status}"
+                time.sleep(0.1)
+
+    def release(self) -> None:
+        """Cancel the blocking job and wait until its slot is free."""
+        with self._server.client("clinician") as client:
+            client.post(f"/tuning-jobs/{self.job_id}/cancel").raise_for_status()
+        self.wait_for({"cancelled", "succeeded", "failed"})

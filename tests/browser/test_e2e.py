@@ -19,7 +19,14 @@ from playwright.sync_api import Page, expect
 from exotune.core.sim import simulate_cohort
 from exotune.core.trialio import format_trial
 
-from .conftest import DemoServer, allow_console_errors, login, screenshot
+from .conftest import (
+    BusyJobQueue,
+    DemoServer,
+    allow_console_errors,
+    login,
+    screenshot,
+    watch_job,
+)
 
 CODE = "LAB-E2E-01"
 DEVICE = "EXO-DEMO-1"
@@ -56,31 +63,6 @@ def import_recordings(demo_server: DemoServer, subject_id: int) -> None:
             assert response.status_code == 201, response.text
         ended = client.post(f"/sessions/{visit.json()['id']}/end")
         ended.raise_for_status()
-
-
-# Reports every value the job page's progress bar takes, however fast the SSE events come
-# (polling from the test misses some on a loaded machine; the page reloads when the job ends).
-WATCH_PROGRESS = """() => {
-  if (window.__exotuneProgressWatch) return;
-  window.__exotuneProgressWatch = true;
-  let last = null;
-  new MutationObserver(() => {
-    const bar = document.querySelector('[data-hook="job-progress"]');
-    const value = bar && bar.getAttribute("value");
-    if (value !== null && value !== last) { last = value; window.exotuneTestProgress(value); }
-  }).observe(document, {
-    subtree: true, childList: true, attributes: true, attributeFilter: ["value"],
-  });
-}"""
-
-
-def watch_progress(page: Page) -> list[str]:
-    """The values the progress bar takes from now on, on this page and after its reloads."""
-    values: list[str] = []
-    page.expose_function("exotuneTestProgress", values.append)
-    page.add_init_script(f"({WATCH_PROGRESS})()")
-    page.evaluate(WATCH_PROGRESS)
-    return values
 
 
 def device_mode(page: Page) -> str | None:
@@ -180,16 +162,23 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
     hook(page, "tune-method-bo").check()
     hook(page, "tune-pair").select_option(PAIR)
     hook(page, "tune-iterations").fill("12")
-    values = watch_progress(page)
+    # Another subject's job holds the one job slot: this one waits queued, its page follows it.
+    with demo_server.client("clinician") as client:
+        other = next(s for s in client.get("/subjects").json() if s["id"] != subject["id"])
+    busy = BusyJobQueue(demo_server, other["id"])
+    watch = watch_job(page)
     hook(page, "tune-run").click()
     expect(page.locator('main[data-ready="job"]')).to_be_visible()
+    expect(hook(page, "job-status")).to_have_text("queued")
+    busy.release()
     deadline = time.monotonic() + 180
     while hook(page, "job-page").get_attribute("data-job-status") not in ("succeeded", "failed"):
         assert time.monotonic() < deadline, "the BO job did not finish"
         page.wait_for_timeout(100)
     expect(hook(page, "job-page")).to_have_attribute("data-job-status", "succeeded")
-    assert len(set(values)) >= 2, f"progress seen: {values}"  # it moved while we watched
-    assert values[-1] == "12", f"progress seen: {values}"
+    assert watch.statuses[0] == "queued", watch  # the page followed it without a reload
+    assert watch.statuses[-1] == "succeeded", watch
+    assert watch.progress[-1] == "12", watch
     expect(hook(page, "job-surrogate-plot")).to_have_attribute("data-drawn", "true")
 
     # Approve with the password and a meaning.

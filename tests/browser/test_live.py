@@ -63,6 +63,16 @@ def wait_for_chunks(page: Page, beyond: int) -> None:
     )
 
 
+def block_label_posts(page: Page, trial_id: int) -> None:
+    """Make the page's label requests fail, and wait until a request of the page does."""
+    page.route(LABEL_POSTS, lambda route: route.abort())
+    probe = "url => fetch(url).then(() => 'through', () => 'blocked')"
+    deadline = time.monotonic() + 10
+    while page.evaluate(probe, f"/api/v1/trials/{trial_id}/labels") != "blocked":
+        assert time.monotonic() < deadline, "label requests still reach the server"
+        page.wait_for_timeout(100)
+
+
 def press(page: Page, key: str, expected_rows: int) -> None:
     page.keyboard.press(key)
     expect(page.locator(ROWS)).to_have_count(expected_rows)
@@ -182,7 +192,7 @@ def test_observer_labels_a_streaming_trial_through_reload_and_network_loss(
 
     # The network drops for label posts: the press waits in the outbox (localStorage),
     # survives a reload, and is sent once the network is back: stored exactly once.
-    page.route(LABEL_POSTS, lambda route: route.abort())
+    block_label_posts(page, trial_id)
     press(page, "w", 4)
     pending = page.locator(ROWS).first
     expect(pending).to_have_attribute("data-state", "pending")

@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import pytest
 from playwright.sync_api import Page, expect
 
-from .conftest import DemoServer, allow_console_errors, login, screenshot
+from .conftest import (
+    BusyJobQueue,
+    DemoServer,
+    allow_console_errors,
+    login,
+    screenshot,
+    watch_job,
+)
 
 TIMEOUT_MS = 30_000
 
@@ -85,29 +92,6 @@ def test_subject_page_shows_trials_history_and_plots(
     screenshot(page, "subject", docs=True)
 
 
-def _follow_progress(page: Page) -> tuple[set[int], set[str], int]:
-    """Poll the progress bar until the job has finished: (values seen, statuses seen, maximum)."""
-    values: set[int] = set()
-    statuses: set[str] = set()
-    bar = page.locator('[data-hook="job-progress"]')
-    job_page = page.locator('[data-hook="job-page"]')
-    read = "el => el.hasAttribute('value') ? el.value : null"
-    deadline = time.monotonic() + TIMEOUT_MS / 1000
-    while time.monotonic() < deadline:
-        value = bar.evaluate(read)
-        if value is not None:
-            values.add(int(value))
-        status = job_page.get_attribute("data-job-status") or ""
-        statuses.add(status)
-        if status in ("succeeded", "failed", "cancelled"):
-            break
-        page.wait_for_timeout(50)
-    value = bar.evaluate(read)
-    if value is not None:
-        values.add(int(value))
-    return values, statuses, int(bar.evaluate("el => el.max"))
-
-
 def test_bo_job_from_the_form_runs_and_its_set_is_approved_with_a_signature(
     page: Page, demo_server: DemoServer, seeded: Seeded
 ) -> None:
@@ -119,19 +103,43 @@ def test_bo_job_from_the_form_runs_and_its_set_is_approved_with_a_signature(
     page.locator('[data-hook="tune-pair"]').select_option("W-SA/SA-W")
     page.locator('[data-hook="tune-iterations"]').fill("8")
     page.locator('[data-hook="tune-seed"]').fill("3")
+    # Another job holds the one job slot: the page opens on a queued job and must follow it
+    # through running to the result by the job's events alone.
+    with demo_server.client("clinician") as client:
+        other = next(s for s in client.get("/subjects").json() if s["id"] != seeded.subject_id)
+    busy = BusyJobQueue(demo_server, other["id"])
+    watch = watch_job(page)
     page.locator('[data-hook="tune-run"]').click()
 
     expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
     job_id = int(page.url.rsplit("/", 1)[1])
-    expect(page.locator('main[data-ready="job"]')).to_be_attached()
-    values, statuses, total = _follow_progress(page)
     job_page = page.locator('[data-hook="job-page"]')
+    expect(page.locator('[data-hook="job-status"]')).to_have_text("queued")
+    expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text("waiting for the job")
+
+    # In a second tab the clinician watches the long job's progress move, and cancels it.
+    tab = page.context.new_page()
+    tab_watch = watch_job(tab)
+    tab.goto(f"/#/jobs/{busy.job_id}")
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while len(set(tab_watch.progress)) < 3:
+        assert time.monotonic() < deadline, tab_watch
+        tab.wait_for_timeout(100)
+    assert [int(v) for v in tab_watch.progress] == sorted(int(v) for v in tab_watch.progress)
+    tab.locator('[data-hook="job-cancel"]').click()
+    expect(tab.locator('[data-hook="job-live-note"]')).to_contain_text("Cancel requested")
+    expect(tab.locator('[data-hook="job-page"]')).to_have_attribute(
+        "data-job-status", "cancelled", timeout=TIMEOUT_MS
+    )
+    expect(tab.locator('[data-hook="job-cancelled"]')).to_be_visible()
+    tab.close()
+
+    # The job queued in the first tab now runs; its page turns to the result on its own.
     expect(job_page).to_have_attribute("data-job-status", "succeeded", timeout=TIMEOUT_MS)
-    assert total == 8
-    assert 8 in values, values
-    # Progress arrived as events: either several values were shown, or the page that opened
-    # on a running job turned to the result without being reloaded (the ``done`` event).
-    assert len(values) >= 2 or statuses & {"queued", "running"}, (values, statuses)
+    assert watch.statuses[0] == "queued", watch
+    assert watch.statuses[-1] == "succeeded", watch
+    assert watch.progress[-1] == "8", watch
+    assert page.locator('[data-hook="job-progress"]').evaluate("el => el.max") == 8
     expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text("8 of 8")
     for name in ("job-surrogate-plot", "job-accuracy-plot", "job-convergence-plot", "job-icf-plot"):
         expect(page.locator(f'[data-hook="{name}"]')).to_have_attribute(
@@ -284,11 +292,10 @@ def test_all_pairs_job_from_the_form_tunes_the_three_and_shows_the_diff(
 
     expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
     job_id = int(page.url.rsplit("/", 1)[1])
-    _, _, total = _follow_progress(page)
     expect(page.locator('[data-hook="job-page"]')).to_have_attribute(
         "data-job-status", "succeeded", timeout=TIMEOUT_MS
     )
-    assert total == 12  # 3 pairs × 4 iterations
+    assert page.locator('[data-hook="job-progress"]').evaluate("el => el.max") == 12  # 3 × 4
     expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text(
         "12 of 12 evaluations · now W-SD/SD-W (4 of 4)"
     )
