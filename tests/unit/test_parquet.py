@@ -228,7 +228,7 @@ def test_more_rows_than_a_trial_may_have_are_refused_before_reading_them() -> No
 @pytest.mark.parametrize(
     ("columns", "column", "message"),
     [
-        (good(grf=None), "grf", "missing required column(s) grf; a trial has the columns"),
+        (good(grf=None), "grf", "missing required column(s) grf; the file must contain"),
         (
             good(time_s=None, grf=None),
             "time_s",
@@ -259,7 +259,7 @@ def test_a_column_twice() -> None:
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     error = error_of(bytes(sink.getvalue().to_pybytes()))
-    assert error.message == "column 'grf' appears twice (columns 3 and 5)"
+    assert error.message == "column 'grf' appears twice in the file (columns 3 and 5)"
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,6 @@ message names the *row*: the 1-based index of the sample.
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Mapping, Sequence
 from types import MappingProxyType
@@ -22,10 +21,8 @@ import pyarrow.parquet as pq
 
 from ..core.trial import FloatArray, ModeArray, Trial
 from ..core.trialio import (
-    COLUMNS,
     MIN_SAMPLES,
     MODE_COLUMNS,
-    REQUIRED_COLUMNS,
     TrialFormatError,
 )
 
@@ -37,6 +34,7 @@ from ..core.trialio.validate import (
     _check_values,
     _convert_columns,
     _Problem,
+    column_names_problem,
     declared_tolerance,
     metadata_value_problem,
 )
@@ -298,39 +296,19 @@ def _metadata(raw: Mapping[bytes, bytes], name: str) -> dict[str, str]:
     return metadata
 
 
+def _pandas_index_hint(column: str) -> str:
+    if column.startswith("__index_level_"):
+        return " (a pandas index: write the DataFrame with index=False)"
+    return ""
+
+
 def _check_columns(schema: pa.Schema, name: str) -> None:
     """Every column known, none twice, the required ones present, each of the right type."""
     columns: list[str] = schema.names
-    allowed = ", ".join(COLUMNS)
-    for position, column in enumerate(columns, start=1):
-        if column not in COLUMNS:
-            hint = ""
-            if column.startswith("__index_level_"):
-                hint = " (a pandas index: write the DataFrame with index=False)"
-            elif column.lower() in COLUMNS:
-                hint = f"; did you mean {column.lower()!r}? (names are case-sensitive)"
-            elif close := difflib.get_close_matches(column, COLUMNS, n=1):
-                hint = f"; did you mean {close[0]!r}?"
-            raise TrialFormatError(
-                f"unknown column {column!r}{hint}; allowed columns: {allowed}",
-                path=name,
-                column=column,
-            )
-        if columns.index(column) < position - 1:
-            raise TrialFormatError(
-                f"column {column!r} appears twice (columns {columns.index(column) + 1} "
-                f"and {position})",
-                path=name,
-                column=column,
-            )
-    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-    if missing:
-        raise TrialFormatError(
-            f"missing required column(s) {', '.join(missing)}; "
-            f"a trial has the columns {', '.join(REQUIRED_COLUMNS)}",
-            path=name,
-            column=missing[0],
-        )
+    problem = column_names_problem(columns, container="the file", hint=_pandas_index_hint)
+    if problem is not None:
+        message, column = problem
+        raise TrialFormatError(message, path=name, column=column)
     for field in schema:
         kind = field.type
         if field.name in MODE_COLUMNS:

@@ -6,7 +6,6 @@ The values are checked by :mod:`.validate`; this module finds the lines and fiel
 from __future__ import annotations
 
 import csv
-import difflib
 import math
 import os
 from pathlib import Path
@@ -19,6 +18,7 @@ from .validate import (
     _check_time,
     _check_values,
     _convert_columns,
+    column_names_problem,
     declared_tolerance,
     metadata_value_problem,
 )
@@ -217,43 +217,22 @@ def _parse_header(line: str, name: str, lineno: int) -> list[str]:
             path=name,
             line=lineno,
         )
-    allowed = ", ".join(COLUMNS)
     for position, column in enumerate(columns, start=1):
         if not column:
             raise TrialFormatError(
-                f"column {position} of the header has no name; allowed columns: {allowed}",
+                f"column {position} of the header has no name; "
+                f"allowed columns: {', '.join(COLUMNS)}",
                 path=name,
                 line=lineno,
             )
-        if column not in COLUMNS:
-            hint = ""
-            if len(columns) == 1 and (";" in column or "\t" in column):
-                hint = "; trial files are comma-separated, not ';' or tab-separated"
-            elif column.lower() in COLUMNS:
-                hint = f"; did you mean {column.lower()!r}? (names are case-sensitive)"
-            elif close := difflib.get_close_matches(column, COLUMNS, n=1):
-                hint = f"; did you mean {close[0]!r}?"
-            raise TrialFormatError(
-                f"unknown column {column!r}{hint}; allowed columns: {allowed}",
-                path=name,
-                line=lineno,
-                column=column,
-            )
-        if columns.index(column) < position - 1:
-            raise TrialFormatError(
-                f"column {column!r} appears twice in the header "
-                f"(columns {columns.index(column) + 1} and {position})",
-                path=name,
-                line=lineno,
-                column=column,
-            )
-    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-    if missing:
-        raise TrialFormatError(
-            f"missing required column(s) {', '.join(missing)}; "
-            f"the header must contain {', '.join(REQUIRED_COLUMNS)}",
-            path=name,
-            line=lineno,
-            column=missing[0],
-        )
+
+    def delimiter_hint(column: str) -> str:
+        if len(columns) == 1 and (";" in column or "\t" in column):
+            return "; trial files are comma-separated, not ';' or tab-separated"
+        return ""
+
+    problem = column_names_problem(columns, container="the header", hint=delimiter_hint)
+    if problem is not None:
+        message, column = problem
+        raise TrialFormatError(message, path=name, line=lineno, column=column)
     return columns

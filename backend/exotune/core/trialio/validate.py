@@ -6,8 +6,9 @@ the reader can report the first one in the file over all columns.
 
 from __future__ import annotations
 
+import difflib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,15 +19,54 @@ from .schema import (
     _MODE_CODE_OF_NAME,
     _MODE_NAMES,
     _NUMBER_RE,
+    COLUMNS,
     LEGS,
     MAX_SAMPLE_RATE_TOLERANCE,
     MODE_COLUMNS,
+    REQUIRED_COLUMNS,
     ROUNDING_MAX_FRACTION,
     SAMPLE_RATE_AGREEMENT,
     THIGH_ANGLE_RANGE_DEG,
 )
 
 _MAX_RESOLUTION_DECIMALS = 9
+
+
+def column_names_problem(
+    columns: Sequence[str], *, container: str, hint: Callable[[str], str] | None = None
+) -> tuple[str, str] | None:
+    """The first problem with a trial's column names, as (message, column), or None.
+
+    Every name must be a trial column, none may appear twice and the required ones must be
+    there. ``container`` says where the names are ("the header", "the file"); ``hint`` gives
+    the reader's own explanation of an unknown name when it has one (a pandas index, the wrong
+    delimiter); else the case and spelling hints are given.
+    """
+    allowed = ", ".join(COLUMNS)
+    for position, column in enumerate(columns, start=1):
+        if column not in COLUMNS:
+            because = hint(column) if hint else ""
+            if because:
+                pass  # the reader knows why
+            elif column.lower() in COLUMNS:
+                because = f"; did you mean {column.lower()!r}? (names are case-sensitive)"
+            elif close := difflib.get_close_matches(column, COLUMNS, n=1):
+                because = f"; did you mean {close[0]!r}?"
+            return f"unknown column {column!r}{because}; allowed columns: {allowed}", column
+        first = columns.index(column) + 1
+        if first < position:
+            return (
+                f"column {column!r} appears twice in {container} (columns {first} and {position})",
+                column,
+            )
+    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        return (
+            f"missing required column(s) {', '.join(missing)}; "
+            f"{container} must contain {', '.join(REQUIRED_COLUMNS)}",
+            missing[0],
+        )
+    return None
 
 
 @dataclass(frozen=True, slots=True)
