@@ -1,4 +1,5 @@
-"""Benchmark: event extraction + FSM replay of a 5-minute 100 Hz trial (target ≥ 5 M samples/s).
+"""Benchmark: event extraction + FSM replay of a 5-minute 100 Hz trial (target ≥ 5 M samples/s),
+and reading/writing the exotune trial CSV of that trial.
 
 Run with ``make bench`` (or ``.venv/bin/python benchmarks/bench_core.py``). Prints a table;
 the results with the machine they ran on go into docs/benchmarks.md. Timings are the best of
@@ -21,6 +22,7 @@ from exotune.core.events import detect_events
 from exotune.core.fsm import OnlineRecognizer, replay
 from exotune.core.sim import draw_subject, simulate_trial
 from exotune.core.trial import Trial
+from exotune.core.trialio import format_trial, parse_trial
 from exotune.core.types import DetectorConfig, ThresholdSet
 from machine import cpu_model
 
@@ -99,6 +101,10 @@ def main() -> None:
         for name, fn in cases:
             seconds = best_of(fn, args.repeats)
             row(f"{name} @ {rate:g} Hz", n, seconds)
+        text = format_trial(trial)
+        repeats = max(1, args.repeats // 4)
+        row(f"write trial CSV @ {rate:g} Hz", n, best_of(partial(format_trial, trial), repeats))
+        row(f"read trial CSV @ {rate:g} Hz", n, best_of(partial(parse_trial, text), repeats))
         # The online twin, for comparison (the device runs it one sample at a time).
         online_th = replace(thresholds, detector=DetectorConfig(grf_reference=events.grf_reference))
         m = min(n, 6000)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import re
-import time
 from pathlib import Path
 from typing import Any
 
@@ -337,7 +336,8 @@ def test_negative_tolerance_is_a_programming_error() -> None:
         parse_trial(csv_text(), sample_rate_tolerance=-0.1)
 
 
-def test_thirty_thousand_rows_parse_fast() -> None:
+def test_thirty_thousand_rows_round_trip() -> None:
+    """A 1-minute 500 Hz trial with every column (its speed: benchmarks/bench_core.py)."""
     n = 30_000
     rng = np.random.default_rng(1)
     trial = make_trial(
@@ -348,12 +348,11 @@ def test_thirty_thousand_rows_parse_fast() -> None:
         fsm_mode=rng.integers(-1, 4, n).astype(np.int8),
         metadata={"sample_rate_hz": "500", "source": "simulated"},
     )
-    text = format_trial(trial)
-    start = time.perf_counter()
-    read = parse_trial(text)
-    elapsed_s = time.perf_counter() - start
+    read = parse_trial(format_trial(trial))
     assert len(read) == n
-    assert elapsed_s < 1.0
+    np.testing.assert_array_equal(read.mode, trial.mode)
+    np.testing.assert_array_equal(read.fsm_mode, trial.fsm_mode)
+    np.testing.assert_allclose(read.thigh_velocity_deg_s, trial.thigh_velocity_deg_s, rtol=1e-6)
 
 
 # --- the error ---------------------------------------------------------------------------
