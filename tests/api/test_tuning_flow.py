@@ -20,6 +20,7 @@ from exotune.server.db.base import utcnow
 from exotune.server.db.models import (
     AuditEvent,
     BoObservation,
+    SampleChunk,
     Subject,
     ThresholdSetRow,
     TuningJob,
@@ -301,6 +302,55 @@ async def test_job_input_checks_cancel_and_failure(api: Api) -> None:
     assert cancelled.json()["status"] == "cancelled"
     again = await api.client.post(f"{API}/tuning-jobs/{queued_id}/cancel", headers=clinician)
     assert again.status_code == 409
+
+
+async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
+    """Its samples would join across the gap: chosen, it is refused; by default, left out."""
+    clinician, subject_id, trials = await _subject_with_trials(api, n=3)
+    gappy = trials[2]
+    with api.db() as s:  # a chunk in the middle never arrived
+        chunks = s.scalars(select(SampleChunk).where(SampleChunk.trial_id == gappy)).all()
+        assert len(chunks) >= 3
+        s.delete(next(c for c in chunks if c.seq == 1))
+    url = f"{API}/subjects/{subject_id}/tuning-jobs"
+    chosen = await api.client.post(
+        url,
+        json={
+            "method": "sba",
+            "pair": "W-SD",
+            "train_trial_ids": trials[:1],
+            "eval_trial_ids": [gappy],
+        },
+        headers=clinician,
+    )
+    assert chosen.status_code == 422
+    assert chosen.json()["detail"] == (
+        f"Trials [{gappy}] are missing chunks: tuning needs every chunk (the trial page lists "
+        "the missing ones; tune once the device has sent them)."
+    )
+    with api.db() as s:
+        assert s.scalars(select(TuningJob)).all() == []
+        subject = s.get_one(Subject, subject_id)
+        assert [row.id for row, _ in subject_trials(s, subject=subject)] == trials[:2]
+
+    default = await api.client.post(url, json={"method": "sba", "pair": "W-SD"}, headers=clinician)
+    assert default.status_code == 202, default.text
+    job = await _wait(api, default.json()["id"], clinician)
+    assert job["status"] == "succeeded", job["error"]
+    assert sorted(job["label_revisions"]) == sorted(str(t) for t in trials[:2])
+
+    with api.db() as s:  # every labelled trial with a gap: nothing to tune on
+        for trial_id in trials[:2]:
+            first = s.scalars(
+                select(SampleChunk).where(SampleChunk.trial_id == trial_id, SampleChunk.seq == 1)
+            ).one()
+            s.delete(first)
+    none = await api.client.post(url, json={"method": "sba", "pair": "W-SD"}, headers=clinician)
+    assert none.status_code == 422
+    assert none.json()["detail"] == (
+        "Every labelled trial of subject SIM-001 is missing chunks: tuning needs a trial with "
+        "every chunk."
+    )
 
 
 async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: Settings) -> None:

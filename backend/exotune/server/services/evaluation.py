@@ -13,7 +13,12 @@ from ...core.types import EXO_MODELS, ThresholdSet
 from ..db.models import Subject, ThresholdSetRow, Trial, VisitSession
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
-from .sessions import get_trial, require_every_chunk, trials_of_subject
+from .sessions import (
+    get_trial,
+    require_every_chunk,
+    trials_missing_chunks,
+    trials_of_subject,
+)
 
 
 def thresholds_for(
@@ -74,12 +79,20 @@ def evaluate_trial(
 def subject_trials(
     session: Session, *, subject: Subject, trial_ids: list[int] | None = None
 ) -> list[tuple[Trial, CoreTrial]]:
-    """The subject's labelled trials (all, or those of ``trial_ids``) as core Trials, by id."""
+    """The subject's labelled trials (all, or those of ``trial_ids``) as core Trials, by id.
+
+    A trial missing chunks is left out like an unlabelled one: its samples would join across
+    the gap, and evaluating it alone is refused (``require_every_chunk``).
+    """
     query = trials_of_subject(subject.id)
     if trial_ids is not None:
         query = query.where(Trial.id.in_(trial_ids))
+    trials = list(session.scalars(query))
+    gappy = trials_missing_chunks(session, [trial.id for trial in trials])
     out = []
-    for trial in session.scalars(query):
+    for trial in trials:
+        if trial.id in gappy:
+            continue
         labels = active_labels(session, trial_id=trial.id)
         samples = load_samples(session, trial=trial)
         if not labels or len(samples["time_s"]) < 2:

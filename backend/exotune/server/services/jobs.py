@@ -22,7 +22,7 @@ from ..schemas.jobs import TuningJobCreate
 from . import audit
 from .common import get_or_404
 from .evaluation import subject_trials
-from .sessions import trials_of_subject
+from .sessions import trials_missing_chunks, trials_of_subject
 from .subjects import get_subject
 from .threshold_sets import base_thresholds, emails_of
 
@@ -96,6 +96,17 @@ def create_job(
     if not labelled:
         raise InvalidInputError(
             f"Subject {subject.code} has no labelled trials: import or label trials first."
+        )
+    gappy = trials_missing_chunks(session, labelled)
+    if chosen & gappy:
+        raise InvalidInputError(
+            f"Trials {sorted(chosen & gappy)} are missing chunks: tuning needs every chunk "
+            "(the trial page lists the missing ones; tune once the device has sent them)."
+        )
+    if not labelled - gappy:
+        raise InvalidInputError(
+            f"Every labelled trial of subject {subject.code} is missing chunks: tuning needs "
+            "a trial with every chunk."
         )
     job = TuningJob(
         subject_id=subject.id,

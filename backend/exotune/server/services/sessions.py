@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 from sqlalchemy import Select, func, select
@@ -288,6 +289,23 @@ def trials_of_subject(subject_id: int) -> Select[Trial]:
         .where(VisitSession.subject_id == subject_id)
         .order_by(Trial.id)
     )
+
+
+def trials_missing_chunks(session: Session, trial_ids: Collection[int]) -> set[int]:
+    """The trials among ``trial_ids`` with a gap in their chunk seqs (a chunk never arrived).
+
+    Seqs are unique per trial and start at 0, so a trial is complete when it holds
+    highest seq + 1 chunks: one grouped query for any number of trials.
+    """
+    if not trial_ids:
+        return set()
+    query = (
+        select(SampleChunk.trial_id)
+        .where(SampleChunk.trial_id.in_(list(trial_ids)))
+        .group_by(SampleChunk.trial_id)
+        .having(func.count() != func.max(SampleChunk.seq) + 1)
+    )
+    return set(session.scalars(query))
 
 
 def require_every_chunk(session: Session, *, trial: Trial, what: str) -> None:
