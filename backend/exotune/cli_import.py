@@ -126,17 +126,24 @@ def import_trials_cmd(
                         user_id=user.id,
                         actor=user.email,
                     )
-                for result in report.files:
+                for upload, result in zip(files, report.files, strict=True):
                     assert result.trial is not None  # report.ok
                     trial = trial_import.store_trial(
                         session,
                         visit=visit,
                         parsed=result.trial,
-                        filename=result.name,
+                        data=upload.data,
                         user_id=user.id,
                         actor=user.email,
                     )
-                    stored.append({"id": trial.id, "number": trial.number, "name": result.name})
+                    stored.append(
+                        {
+                            "id": trial.id,
+                            "number": trial.number,
+                            "name": result.name,
+                            "sha256": trial_import.file_digest(upload.data),
+                        }
+                    )
             visit_id = visit.id if visit is not None else None
     if json_mode:
         emit_json(
@@ -234,6 +241,14 @@ def _print(
     else:
         stdout.print(
             f"imported {len(stored)} trial(s) into session {session_id} of subject "
-            f"{escape(subject)}",
+            f"{escape(subject)} (file names are not stored; each trial's audit entry holds "
+            "its file's SHA-256):",
             highlight=False,
         )
+        for trial in stored:
+            stdout.print(
+                f"  {escape(trial['name'])} → trial {trial['number']} (id {trial['id']}), "
+                f"sha256 {trial['sha256']}",
+                highlight=False,
+                soft_wrap=True,
+            )

@@ -254,11 +254,7 @@ async def test_a_subjects_trials_oldest_first_with_counts(api: Api) -> None:
         100.0,
         None,
     )
-    assert (rows[1]["status"], rows[1]["name"], rows[1]["sample_count"]) == (
-        "imported",
-        "t.csv",
-        400,
-    )
+    assert (rows[1]["status"], rows[1]["name"], rows[1]["sample_count"]) == ("imported", None, 400)
     assert rows[1]["label_count"] == imported_labels - 1
 
     missing = await api.client.get(f"{API}/subjects/999999/trials", headers=headers)

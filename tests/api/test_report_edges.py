@@ -9,10 +9,11 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine
+from sqlalchemy import Engine, select
 
 from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
+from exotune.server.db.base import Base
 from exotune.server.report import pdf
 from exotune.server.report.trajectories import sit_movements
 
@@ -92,13 +93,21 @@ async def test_report_of_a_trial_that_starts_or_ends_in_sit(
     assert code in text
 
 
-async def test_report_shows_no_uploaded_file_name(api: Api) -> None:
+async def test_an_uploaded_file_name_is_kept_nowhere(api: Api) -> None:
+    """File names may hold a person's name: not in the database, the API or the report."""
     subject_id, headers = await subject_with_trials(
         api, "RPT-PSEUDO", [(PERSON_FILE, cut(0, 3000))]
     )
     base = f"{API}/subjects/{subject_id}"
     trials = (await api.client.get(f"{base}/trials", headers=headers)).json()
-    assert trials[0]["name"] == PERSON_FILE  # the API keeps it for the uploader
+    assert trials[0]["name"] is None
+    with api.db() as s:
+        stored = [
+            repr(row) for table in Base.metadata.sorted_tables for row in s.execute(select(table))
+        ]
+    assert stored
+    for part in ("Mueller", "Hans", "walk1"):
+        assert not [row for row in stored if part in row], part
     page = await api.client.get(f"{base}/report.html", headers=headers)
     assert page.status_code == 200, page.text
     response = await api.client.get(f"{base}/report.pdf", headers=headers)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 
@@ -127,7 +129,11 @@ async def test_import_a_trial_file(api: Api) -> None:
     meta = imported.json()["trials"][0]
     trial = simulated()
     assert meta["status"] == "imported"
-    assert meta["name"] == "sim-001.csv"
+    assert meta["name"] is None  # file names are not kept: the file is traced by its digest
+    (sent,) = imported.json()["files"]
+    assert sent["name"] == "sim-001.csv"
+    assert sent["sha256"] == hashlib.sha256(text.encode()).hexdigest()
+    assert sent["trial_id"] == meta["id"]
     assert meta["sample_count"] == len(trial)
     assert meta["chunk_count"] == 7
     assert meta["label_count"] == 7

@@ -6,6 +6,7 @@ PostgreSQL is tested in tests/api/test_trial_import_mapping.py.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -77,7 +78,7 @@ def cli(settings: Settings, *args: str | Path) -> tuple[int, str, str]:
 
 
 def test_a_synthetic_exomove_folder_is_imported(settings: Settings, tmp_path: Path) -> None:
-    write_exomove_folder(tmp_path / "rec", subject="S01", n_files=2)
+    paths = write_exomove_folder(tmp_path / "rec", subject="S01", n_files=2)
     trials, visits, events = counts(settings)
     code, out, err = cli(
         settings,
@@ -89,11 +90,30 @@ def test_a_synthetic_exomove_folder_is_imported(settings: Settings, tmp_path: Pa
         "exomove",
         "--as",
         EMAIL,
+        "--json",
     )
     assert code == 0, err
-    assert "eWalk/S01/trial_1.csv" in out
-    assert "imported 2 trial(s) into session 2 of subject S01" in out
+    result = json.loads(out)
+    assert result["session_id"] == 2
+    digests = [hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(paths)]
+    assert [t["sha256"] for t in result["trials"]] == digests
+    assert result["trials"][0]["name"] == "eWalk/S01/trial_1.csv"  # printed, not stored
     assert counts(settings) == (trials + 2, visits + 1, events + 3)  # session + 2 trials
+    engine = make_engine(settings)
+    with transaction(session_factory(engine)) as session:
+        stored = session.scalars(select(Trial).where(Trial.session_id == 2)).all()
+        assert [t.name for t in stored] == [None, None]
+        entries = session.scalars(
+            select(AuditEvent).where(AuditEvent.action == "trial.imported")
+        ).all()
+        assert [e.after["file_sha256"] for e in entries if e.after] == digests
+    engine.dispose()
+
+    code, out, err = cli(settings, "import-trials", tmp_path / "rec", "--subject", "S01",
+                         "--preset", "exomove", "--as", EMAIL)  # fmt: skip
+    assert code == 0, err
+    assert "imported 2 trial(s) into session 3 of subject S01" in out
+    assert f"eWalk/S01/trial_1.csv → trial 1 (id 3), sha256 {digests[0]}" in out
 
 
 def test_a_dry_run_prints_the_table_and_stores_nothing(settings: Settings, tmp_path: Path) -> None:

@@ -152,4 +152,10 @@ def import_trial(
     if outcome.dry_run:
         response.status_code = status.HTTP_200_OK
     summaries = [sessions.trial_summary(session, trial_id=t.id) for t in outcome.trials]
-    return TrialImportOut.build(outcome.report, summaries, dry_run=outcome.dry_run)
+    return TrialImportOut.build(
+        outcome.report,
+        summaries,
+        dry_run=outcome.dry_run,
+        digests=outcome.digests,
+        trial_ids=outcome.trial_ids,
+    )

@@ -23,10 +23,17 @@ class ImportProblemOut(OutputModel):
 class ImportedFileOut(OutputModel):
     """What one file gave (or would give, in a dry run)."""
 
-    name: str
+    name: str = Field(description="The uploaded file's name (not stored).")
+    sha256: str = Field(
+        description="SHA-256 of the file's bytes: stored in the trial's audit entry, it traces "
+        "the trial to its file (exotune keeps no file names; they may hold a person's name)."
+    )
+    trial_id: int | None = Field(description="The trial the file became; null in a dry run.")
     samples: int = Field(description="Samples of the trial (after resampling).")
     labels: int = Field(description="Ground-truth labels (one per change of mode).")
-    sample_rate_hz: float | None = Field(description="Detected rate: 1 / median interval.")
+    sample_rate_hz: float | None = Field(
+        description="Detected rate: 1 / the mean interval between samples (gaps left out)."
+    )
     jitter: float | None = Field(
         description="Largest interval deviation from the median, as a fraction of it."
     )
@@ -43,12 +50,21 @@ class TrialImportOut(OutputModel):
 
     @classmethod
     def build(
-        cls, report: ImportReport, summaries: Sequence[Mapping[str, Any]], *, dry_run: bool
+        cls,
+        report: ImportReport,
+        summaries: Sequence[Mapping[str, Any]],
+        *,
+        dry_run: bool,
+        digests: Sequence[str],
+        trial_ids: Sequence[int | None],
     ) -> TrialImportOut:
-        """The response from an import's report and the stored trials' summaries."""
+        """The response from an import's report, its files' digests and trials, and the
+        stored trials' summaries."""
         files = [
             ImportedFileOut(
                 name=f.name,
+                sha256=digest,
+                trial_id=trial_id,
                 samples=f.samples,
                 labels=f.labels,
                 sample_rate_hz=f.sample_rate_hz,
@@ -59,7 +75,7 @@ class TrialImportOut(OutputModel):
                     for p in f.problems
                 ],
             )
-            for f in report.files
+            for f, digest, trial_id in zip(report.files, digests, trial_ids, strict=True)
         ]
         trials = [TrialOut.model_validate(s) for s in summaries]
         return cls(dry_run=dry_run, trials=trials, files=files)

@@ -9,6 +9,7 @@ reports what would be stored, and a real import stores all files or none.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -46,6 +47,7 @@ CHUNK_SAMPLES = 1000
 #: Time steps closer than this on average are a jittery clock, not chunk boundaries
 #: (a device sends 0.1 s chunks: 10 samples at 100 Hz, 50 at 500 Hz).
 MIN_SAMPLES_BETWEEN_STEPS = 8
+#: Longest file name read (a name_pattern is matched against it; names are never stored).
 MAX_FILENAME_CHARS = 255
 #: Files in one import request or command.
 MAX_FILES = 200
@@ -164,6 +166,11 @@ def _gt_labels(trial_id: int, parsed: CoreTrial, time_s: np.ndarray, user_id: in
     return labels
 
 
+def file_digest(data: bytes) -> str:
+    """The SHA-256 of an uploaded file's bytes, in hex: what links a stored trial to its file."""
+    return hashlib.sha256(data).hexdigest()
+
+
 def import_trial(
     session: Session, *, session_id: int, data: bytes, filename: str, user_id: int, actor: str
 ) -> Trial:
@@ -172,7 +179,7 @@ def import_trial(
     The session must not have ended (409).
     """
     visit = open_session(session, session_id=session_id)
-    if len(filename) > MAX_FILENAME_CHARS:  # the trial's name column
+    if len(filename) > MAX_FILENAME_CHARS:
         raise InvalidInputError(
             f"The file name has {len(filename)} characters; at most {MAX_FILENAME_CHARS}."
         )
@@ -180,9 +187,7 @@ def import_trial(
     code = session.get_one(Subject, visit.subject_id).code
     if parsed.subject and parsed.subject != code:
         raise InvalidInputError(_other_subject(parsed.subject, visit.id, code))
-    return store_trial(
-        session, visit=visit, parsed=parsed, filename=filename, user_id=user_id, actor=actor
-    )
+    return store_trial(session, visit=visit, parsed=parsed, data=data, user_id=user_id, actor=actor)
 
 
 def _other_subject(found: str, session_id: int, code: str) -> str:
@@ -197,17 +202,22 @@ def store_trial(
     *,
     visit: VisitSession,
     parsed: CoreTrial,
-    filename: str,
+    data: bytes,
     user_id: int,
     actor: str,
 ) -> Trial:
-    """Store a parsed trial in an open session as an ``imported`` trial with its GT labels."""
+    """Store a parsed trial in an open session as an ``imported`` trial with its GT labels.
+
+    The file's name is not kept (it may hold a person's name: ``Mueller_Hans_walk1.csv``):
+    the trial is "trial N" of its session, and its audit entry holds the SHA-256 of the
+    uploaded bytes, which traces it to its file (``file_digest``, ``sha256sum``).
+    """
     now = utcnow()
     trial = new_trial(
         session,
         visit=visit,
         status="imported",
-        name=filename,
+        name=None,
         sample_rate_hz=parsed.sample_rate_hz,
         file_metadata=dict(parsed.metadata),
         started_at=now,
@@ -232,7 +242,8 @@ def store_trial(
         after={
             "session_id": visit.id,
             "number": trial.number,
-            "file": filename,
+            "file_sha256": file_digest(data),
+            "file_bytes": len(data),
             "samples": len(parsed),
             "labels": len(labels),
         },
@@ -260,6 +271,8 @@ class ImportOutcome:
     report: ImportReport
     trials: list[Trial]
     dry_run: bool
+    digests: list[str]  # per file, in the report's order
+    trial_ids: list[int | None]  # per file: the trial it became (None: a dry run)
 
 
 def resolve_mapping(
@@ -313,7 +326,7 @@ def parse_file(
     ``exo_model`` is the subject's: a file of another exoskeleton is a problem.
     """
     name = upload.name
-    if len(name) > MAX_FILENAME_CHARS:  # the trial's name column; before any matching
+    if len(name) > MAX_FILENAME_CHARS:  # before any matching
         message = f"the file name has {len(name)} characters; at most {MAX_FILENAME_CHARS}"
         return FileResult(name[:60] + "…", None, (Problem(name[:60] + "…", None, None, message),))
     if name.lower().endswith(".parquet"):
@@ -484,15 +497,22 @@ def import_files(
     report = parse_files(
         files, mapping=mapping, leg=leg, subject=subject.code, exo_model=subject.exo_model
     )
+    digests = [file_digest(f.data) for f in files]
     if dry_run:
-        return ImportOutcome(report, [], True)
+        return ImportOutcome(report, [], True, digests, [None] * len(files))
     if not report.ok:
         raise InvalidInputError(refusal(report))
-    trials = [
-        store_trial(
-            session, visit=visit, parsed=f.trial, filename=f.name, user_id=user_id, actor=actor
+    trials = []
+    for upload, result in zip(files, report.files, strict=True):
+        assert result.trial is not None  # report.ok
+        trials.append(
+            store_trial(
+                session,
+                visit=visit,
+                parsed=result.trial,
+                data=upload.data,
+                user_id=user_id,
+                actor=actor,
+            )
         )
-        for f in report.files
-        if f.trial is not None
-    ]
-    return ImportOutcome(report, trials, False)
+    return ImportOutcome(report, trials, False, digests, [t.id for t in trials])
