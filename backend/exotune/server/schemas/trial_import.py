@@ -32,7 +32,8 @@ class ImportedFileOut(OutputModel):
     samples: int = Field(description="Samples of the trial (after resampling).")
     labels: int = Field(description="Ground-truth labels (one per change of mode).")
     sample_rate_hz: float | None = Field(
-        description="Detected rate: 1 / the mean interval between samples (gaps left out)."
+        description="Detected rate: 1 / the median interval (exotune files), 1 / the mean "
+        "interval without gaps (recordings read with a mapping)."
     )
     jitter: float | None = Field(
         description="Largest interval deviation from the median, as a fraction of it."
