@@ -3,8 +3,10 @@ exactly the schema the models declare (a model change without its migration fail
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
+import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -40,6 +42,21 @@ def test_empty_to_head_to_base_to_head(settings: Settings) -> None:
         upgrade(engine)
         assert current_revision(engine) == head_revision()
         assert _tables(engine) == set(Base.metadata.tables)
+    finally:
+        engine.dispose()
+
+
+def test_reading_the_revision_logs_nothing(
+    settings: Settings, caplog: pytest.LogCaptureFixture
+) -> None:
+    """/readyz reads it on every health check: no alembic lines in the server's log."""
+    engine = make_engine(settings)
+    try:
+        upgrade(engine)
+        caplog.clear()
+        with caplog.at_level(logging.DEBUG):
+            assert current_revision(engine) == head_revision()
+        assert [r.getMessage() for r in caplog.records if r.name.startswith("alembic")] == []
     finally:
         engine.dispose()
 

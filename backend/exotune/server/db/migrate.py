@@ -7,9 +7,10 @@ from importlib import resources
 
 from alembic import command
 from alembic.config import Config
-from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine
+from sqlalchemy import Engine, column, inspect, select, table
+
+VERSION_TABLE = "alembic_version"
 
 
 def alembic_config() -> Config:
@@ -34,9 +35,17 @@ def head_revision() -> str | None:
 
 
 def current_revision(engine: Engine) -> str | None:
-    """The migration the database is at (None for an empty database)."""
+    """The migration the database is at (None for an empty database).
+
+    Read from alembic's version table directly: a MigrationContext logs two INFO lines each
+    time, and ``/readyz`` asks on every health check.
+    """
     with engine.connect() as connection:
-        return MigrationContext.configure(connection).get_current_revision()
+        if not inspect(connection).has_table(VERSION_TABLE):
+            return None
+        return connection.execute(
+            select(column("version_num")).select_from(table(VERSION_TABLE))
+        ).scalar()
 
 
 def is_current(engine: Engine) -> bool:
