@@ -25,6 +25,7 @@ from exotune.server.db.models import (
     ThresholdSetRow,
     TuningJob,
 )
+from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.settings import Settings
 
@@ -308,10 +309,11 @@ async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
     """Its samples would join across the gap: chosen, it is refused; by default, left out."""
     clinician, subject_id, trials = await _subject_with_trials(api, n=3)
     gappy = trials[2]
-    with api.db() as s:  # a chunk in the middle never arrived
+    with api.db() as s:  # chunks 1 … 2³¹ - 2 never arrived (the highest seq a device may use)
         chunks = s.scalars(select(SampleChunk).where(SampleChunk.trial_id == gappy)).all()
         assert len(chunks) >= 3
         s.delete(next(c for c in chunks if c.seq == 1))
+        max(chunks, key=lambda c: c.seq).seq = 2**31 - 1
     url = f"{API}/subjects/{subject_id}/tuning-jobs"
     chosen = await api.client.post(
         url,
@@ -351,6 +353,36 @@ async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
         "Every labelled trial of subject SIM-001 is missing chunks: tuning needs a trial with "
         "every chunk."
     )
+
+
+async def test_a_chosen_trial_that_loses_a_chunk_before_the_job_runs_fails_it_clearly(
+    api: Api,
+) -> None:
+    _, subject_id, trials = await _subject_with_trials(api, n=2)
+    with api.db() as s:  # queued, not submitted: it runs below, after the gap appeared
+        job = TuningJob(
+            subject_id=subject_id,
+            method="sba",
+            pair="W-SD",
+            params={"train_trial_ids": trials[:1], "eval_trial_ids": trials[1:]},
+            status="queued",
+            progress={},
+        )
+        s.add(job)
+        s.flush()
+        job_id = job.id
+        chunk = s.scalars(
+            select(SampleChunk).where(SampleChunk.trial_id == trials[1], SampleChunk.seq == 1)
+        ).one()
+        s.delete(chunk)
+    await asyncio.to_thread(run_job, api.app.state.settings, job_id)
+    with api.db() as s:
+        failed = s.get_one(TuningJob, job_id)
+        assert (failed.status, failed.error) == (
+            "failed",
+            f"Tuning cannot run: trial {trials[1]} of the job is missing chunks now.",
+        )
+        assert s.scalars(select(ThresholdSetRow)).all() == []
 
 
 async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: Settings) -> None:

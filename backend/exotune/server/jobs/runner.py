@@ -163,7 +163,11 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
         subject = session.get_one(Subject, job.subject_id)
         base = base_thresholds(session, subject=subject)
         params = job.params
-        chosen = job_trials(session, job=job)
+        try:
+            chosen = job_trials(session, job=job)
+        except TuningError as exc:  # a chosen trial lost its labels or a chunk since
+            _finish(session, job, "failed", error=f"Tuning cannot run: {exc}.")
+            return
         job.label_revisions = chosen.label_revisions
         method, pair_text = job.method, job.pair
     iterations, seed = int(params.get("iterations", 30)), int(params.get("seed", 0))

@@ -13,7 +13,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from ...core.trial import Trial as CoreTrial
-from ...core.tuning import METHODS
+from ...core.tuning import METHODS, TuningError
 from ...core.types import Pair
 from ..db.base import utcnow
 from ..db.models import BoObservation, Label, Subject, Trial, TuningJob, User
@@ -176,12 +176,21 @@ class JobTrials:
 
 
 def job_trials(session: Session, *, job: TuningJob) -> JobTrials:
-    """Load the job's labelled trials; a KeyError names a chosen trial that has none now."""
+    """Load the job's labelled trials; a TuningError names a chosen trial that cannot be used
+    now (its labels were deleted, or a later chunk came before an earlier one)."""
     subject = session.get_one(Subject, job.subject_id)
     train_ids = job.params.get("train_trial_ids") or []
     eval_ids = job.params.get("eval_trial_ids") or []
     loaded = subject_trials(session, subject=subject, trial_ids=(train_ids + eval_ids) or None)
     by_id = {row.id: core for row, core in loaded}
+    gone = [i for i in train_ids + eval_ids if i not in by_id]
+    if gone:
+        why = (
+            "is missing chunks now"
+            if trials_missing_chunks(session, gone[:1])
+            else "has no labels or samples any more"
+        )
+        raise TuningError(f"trial {gone[0]} of the job {why}")
     return JobTrials(
         trials=[core for _, core in loaded],
         train=[by_id[i] for i in train_ids] or None,

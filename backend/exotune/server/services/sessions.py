@@ -295,7 +295,8 @@ def trials_missing_chunks(session: Session, trial_ids: Collection[int]) -> set[i
     """The trials among ``trial_ids`` with a gap in their chunk seqs (a chunk never arrived).
 
     Seqs are unique per trial and start at 0, so a trial is complete when it holds
-    highest seq + 1 chunks: one grouped query for any number of trials.
+    highest seq + 1 chunks, and has a gap when it holds at most highest seq: one grouped
+    query for any number of trials.
     """
     if not trial_ids:
         return set()
@@ -303,7 +304,7 @@ def trials_missing_chunks(session: Session, trial_ids: Collection[int]) -> set[i
         select(SampleChunk.trial_id)
         .where(SampleChunk.trial_id.in_(list(trial_ids)))
         .group_by(SampleChunk.trial_id)
-        .having(func.count() != func.max(SampleChunk.seq) + 1)
+        .having(func.count() <= func.max(SampleChunk.seq))  # no arithmetic: seq may be 2³¹ - 1
     )
     return set(session.scalars(query))
 

@@ -108,8 +108,6 @@ def _grid_on_training_trials(
             eval=chosen.eval,
             objective=(job.result or {}).get("objective", "guarded"),
         )
-    except KeyError as exc:
-        return None, f"trial {exc.args[0]} of the job has no labels any more"
     except ValueError as exc:  # TuningError, or a trial that cannot be processed (flat GRF)
         return None, str(exc)
     rows = result.trace
