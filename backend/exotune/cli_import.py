@@ -104,7 +104,8 @@ def import_trials_cmd(
                     raise UsageError(f"--session {session_id}: no session of subject {subject}")
                 visit = open_session(session, session_id=session_id)
             # name_pattern sees the folder's own path too (…/autonomyo/S03/trial.csv when
-            # importing S03): files are named, shown and stored by their relative path only.
+            # importing S03): files are named and shown by their relative path only (never
+            # stored: a trial keeps its file's SHA-256 in its audit entry, not its name).
             root = folder.resolve().as_posix().rstrip("/")
             names = [p.relative_to(folder).as_posix() for p in paths]
             files = [
@@ -147,7 +148,14 @@ def import_trials_cmd(
             visit_id = visit.id if visit is not None else None
     if json_mode:
         emit_json(
-            _json(report, dry_run=dry_run, subject=subject, session_id=visit_id, stored=stored)
+            _json(
+                report,
+                dry_run=dry_run,
+                subject=subject,
+                session_id=visit_id,
+                stored=stored,
+                digests=[trial_import.file_digest(f.data) for f in files],
+            )
         )
     else:
         _print(report, dry_run=dry_run, subject=subject, session_id=visit_id, stored=stored)
@@ -155,10 +163,15 @@ def import_trials_cmd(
         raise typer.Exit(1)
 
 
-def _files_json(report: ImportReport) -> list[dict[str, Any]]:
+def _files_json(
+    report: ImportReport, digests: list[str], trial_ids: list[int | None]
+) -> list[dict[str, Any]]:
+    """The file entries of the API's answer (``ImportedFileOut``)."""
     return [
         {
             "name": f.name,
+            "sha256": digest,
+            "trial_id": trial_id,
             "samples": f.samples,
             "labels": f.labels,
             "sample_rate_hz": f.sample_rate_hz,
@@ -168,7 +181,7 @@ def _files_json(report: ImportReport) -> list[dict[str, Any]]:
                 {"line": p.line, "column": p.column, "message": p.message} for p in f.problems
             ],
         }
-        for f in report.files
+        for f, digest, trial_id in zip(report.files, digests, trial_ids, strict=True)
     ]
 
 
@@ -179,14 +192,16 @@ def _json(
     subject: str,
     session_id: int | None,
     stored: list[dict[str, Any]],
+    digests: list[str],
 ) -> dict[str, Any]:
+    trial_ids: list[int | None] = [t["id"] for t in stored] or [None] * len(digests)
     return {
         "dry_run": dry_run,
         "ok": report.ok,
         "subject": subject,
         "session_id": session_id,
         "trials": stored,
-        "files": _files_json(report),
+        "files": _files_json(report, digests, trial_ids),
     }
 
 

@@ -16,6 +16,7 @@ from exotune.core.trialio import format_trial
 from exotune.server.db.base import Base
 from exotune.server.report import pdf
 from exotune.server.report.trajectories import sit_movements
+from recordings_synth import exomove_csv, sim_trials
 
 from .factories import make_subject, make_token, make_user
 from .helpers import API, Api, bearer
@@ -101,6 +102,18 @@ async def test_an_uploaded_file_name_is_kept_nowhere(api: Api) -> None:
     base = f"{API}/subjects/{subject_id}"
     trials = (await api.client.get(f"{base}/trials", headers=headers)).json()
     assert trials[0]["name"] is None
+    # Read with the ExoMove preset, whose name pattern takes the file name apart.
+    right, left = sim_trials()
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=headers
+    )
+    preset = await api.client.post(
+        f"{API}/sessions/{visit.json()['id']}/trials/import",
+        data={"preset": "exomove", "leg": "right"},
+        files={"file": (f"eWalk/{PERSON_FILE}", exomove_csv(right, left, n=1500).encode())},
+        headers=headers,
+    )
+    assert preset.status_code == 201, preset.text
     with api.db() as s:
         stored = [
             repr(row) for table in Base.metadata.sorted_tables for row in s.execute(select(table))

@@ -97,6 +97,9 @@ def test_a_synthetic_exomove_folder_is_imported(settings: Settings, tmp_path: Pa
     assert result["session_id"] == 2
     digests = [hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(paths)]
     assert [t["sha256"] for t in result["trials"]] == digests
+    assert [(f["sha256"], f["trial_id"]) for f in result["files"]] == [
+        (t["sha256"], t["id"]) for t in result["trials"]
+    ]
     assert result["trials"][0]["name"] == "eWalk/S01/trial_1.csv"  # printed, not stored
     assert counts(settings) == (trials + 2, visits + 1, events + 3)  # session + 2 trials
     engine = make_engine(settings)

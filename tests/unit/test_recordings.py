@@ -467,7 +467,7 @@ def test_a_file_of_another_subject_by_its_name() -> None:
     own = read_recording(data, name="S01_walk.csv", mapping=m, leg="right", subject="S01")
     assert own.trial is not None
     assert own.trial.metadata["subject"] == "S01"
-    assert own.trial.metadata["trial"] == "walk"
+    assert "trial" not in own.trial.metadata  # a part of the file name: not kept
     other = read_recording(data, name="S02_walk.csv", mapping=m, leg="right", subject="S01")
     assert [str(p) for p in other.problems] == [
         "S02_walk.csv: the file is of subject 'S02' (from its name) but the import is for "

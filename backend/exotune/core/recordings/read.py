@@ -240,8 +240,8 @@ def _name_metadata(
             f"subject {subject!r}",
         )
     metadata["subject"] = subject or named or ""
-    if "trial" in groups:
-        metadata["trial"] = groups["trial"]
+    # Only the subject code and the exoskeleton are kept: other groups (a ``trial`` part of the
+    # name) may hold a person's name, and a trial is "trial N" of its session anyway.
     if "exo_model" in groups:
         metadata["exo_model"] = groups["exo_model"].lower()
     return metadata

@@ -201,7 +201,8 @@ def _sessions(
                 session_id=visit.id,
                 number=t["number"],
                 status=t["status"],
-                name=t["name"],
+                # an imported trial's name used to be its file's name (older bundles): dropped
+                name=None if t["status"] == "imported" else t["name"],
                 sample_rate_hz=t["sample_rate_hz"],
                 file_metadata=t["file_metadata"],
                 label_revision=t["label_revision"],
