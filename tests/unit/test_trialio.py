@@ -436,6 +436,12 @@ BAD_CASES = {
         None,
         "column 4 of the header has no name",
     ),
+    "the first wrong name in header order": (
+        "time_s,Grf,,thigh_angle_deg\n0,1,2,3\n0.01,1,2,3\n",
+        1,
+        "Grf",
+        "unknown column 'Grf'; did you mean 'grf'?",
+    ),
     "too many fields": (csv_text(rows=with_row(4, "0.04,1,2,3")), 6, None, "4 fields but"),
     "too few fields": (
         csv_text(rows=with_row(4, "0.04,1")),

@@ -308,7 +308,7 @@ def _check_columns(schema: pa.Schema, name: str) -> None:
     problem = column_names_problem(columns, container="the file", hint=_pandas_index_hint)
     if problem is not None:
         message, column = problem
-        raise TrialFormatError(message, path=name, column=column)
+        raise TrialFormatError(message, path=name, column=column or None)
     for field in schema:
         kind = field.type
         if field.name in MODE_COLUMNS:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..trial import Trial
 from .errors import TrialFormatError
-from .schema import _KEY_RE, _NUMBER_RE, COLUMNS, MIN_SAMPLES, REQUIRED_COLUMNS
+from .schema import _KEY_RE, _NUMBER_RE, MIN_SAMPLES, REQUIRED_COLUMNS
 from .validate import (
     _check_declared_rate,
     _check_time,
@@ -217,14 +217,6 @@ def _parse_header(line: str, name: str, lineno: int) -> list[str]:
             path=name,
             line=lineno,
         )
-    for position, column in enumerate(columns, start=1):
-        if not column:
-            raise TrialFormatError(
-                f"column {position} of the header has no name; "
-                f"allowed columns: {', '.join(COLUMNS)}",
-                path=name,
-                line=lineno,
-            )
 
     def delimiter_hint(column: str) -> str:
         if len(columns) == 1 and (";" in column or "\t" in column):
@@ -234,5 +226,5 @@ def _parse_header(line: str, name: str, lineno: int) -> list[str]:
     problem = column_names_problem(columns, container="the header", hint=delimiter_hint)
     if problem is not None:
         message, column = problem
-        raise TrialFormatError(message, path=name, line=lineno, column=column)
+        raise TrialFormatError(message, path=name, line=lineno, column=column or None)
     return columns

@@ -37,13 +37,16 @@ def column_names_problem(
 ) -> tuple[str, str] | None:
     """The first problem with a trial's column names, as (message, column), or None.
 
-    Every name must be a trial column, none may appear twice and the required ones must be
-    there. ``container`` says where the names are ("the header", "the file"); ``hint`` gives
-    the reader's own explanation of an unknown name when it has one (a pandas index, the wrong
-    delimiter); else the case and spelling hints are given.
+    Checked column by column, in order: every name must be given and be a trial column, and
+    none may appear twice; then the required ones must be there. ``container`` says where the
+    names are ("the header", "the file"); ``hint`` gives the reader's own explanation of an
+    unknown name when it has one (a pandas index, the wrong delimiter); else the case and
+    spelling hints are given.
     """
     allowed = ", ".join(COLUMNS)
     for position, column in enumerate(columns, start=1):
+        if not column:
+            return f"column {position} of {container} has no name; allowed columns: {allowed}", ""
         if column not in COLUMNS:
             because = hint(column) if hint else ""
             if because:
