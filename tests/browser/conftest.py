@@ -352,7 +352,8 @@ class BusyJobQueue:
     """A long BO job that holds the demo server's one job slot, so the next job waits queued.
 
     A job page opened on a queued job must follow it to the result by its events alone,
-    however fast the job itself runs once it starts.
+    however fast the job itself runs once it starts. Use it in a ``with`` block: the job is
+    cancelled at the end of it whatever happened.
     """
 
     def __init__(self, server: DemoServer, subject_id: int) -> None:
@@ -377,7 +378,15 @@ class BusyJobQueue:
                 time.sleep(0.1)
 
     def release(self) -> None:
-        """Cancel the blocking job and wait until its slot is free."""
+        """Cancel the blocking job (unless it has ended) and wait until its slot is free."""
         with self._server.client("clinician") as client:
-            client.post(f"/tuning-jobs/{self.job_id}/cancel").raise_for_status()
+            answer = client.post(f"/tuning-jobs/{self.job_id}/cancel")
+            if answer.status_code != 409:  # 409: it has ended already
+                answer.raise_for_status()
         self.wait_for({"cancelled", "succeeded", "failed"})
+
+    def __enter__(self) -> BusyJobQueue:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()  # also when the test failed: later tests need the slot

@@ -165,12 +165,11 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
     # Another subject's job holds the one job slot: this one waits queued, its page follows it.
     with demo_server.client("clinician") as client:
         other = next(s for s in client.get("/subjects").json() if s["id"] != subject["id"])
-    busy = BusyJobQueue(demo_server, other["id"])
-    watch = watch_job(page)
-    hook(page, "tune-run").click()
-    expect(page.locator('main[data-ready="job"]')).to_be_visible()
-    expect(hook(page, "job-status")).to_have_text("queued")
-    busy.release()
+    with BusyJobQueue(demo_server, other["id"]):  # cancelled when the block ends
+        watch = watch_job(page)
+        hook(page, "tune-run").click()
+        expect(page.locator('main[data-ready="job"]')).to_be_visible()
+        expect(hook(page, "job-status")).to_have_text("queued")
     deadline = time.monotonic() + 180
     while hook(page, "job-page").get_attribute("data-job-status") not in ("succeeded", "failed"):
         assert time.monotonic() < deadline, "the BO job did not finish"

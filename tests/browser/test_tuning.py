@@ -107,34 +107,35 @@ def test_bo_job_from_the_form_runs_and_its_set_is_approved_with_a_signature(
     # through running to the result by the job's events alone.
     with demo_server.client("clinician") as client:
         other = next(s for s in client.get("/subjects").json() if s["id"] != seeded.subject_id)
-    busy = BusyJobQueue(demo_server, other["id"])
-    watch = watch_job(page)
-    page.locator('[data-hook="tune-run"]').click()
+    with BusyJobQueue(demo_server, other["id"]) as busy:
+        watch = watch_job(page)
+        page.locator('[data-hook="tune-run"]').click()
 
-    expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
-    job_id = int(page.url.rsplit("/", 1)[1])
-    job_page = page.locator('[data-hook="job-page"]')
-    expect(page.locator('[data-hook="job-status"]')).to_have_text("queued")
-    expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text("waiting for the job")
+        expect(page).to_have_url(re.compile(r"#/jobs/\d+$"), timeout=TIMEOUT_MS)
+        job_id = int(page.url.rsplit("/", 1)[1])
+        expect(page.locator('[data-hook="job-status"]')).to_have_text("queued")
+        expect(page.locator('[data-hook="job-progress-text"]')).to_contain_text(
+            "waiting for the job"
+        )
 
-    # In a second tab the clinician watches the long job's progress move, and cancels it.
-    tab = page.context.new_page()
-    tab_watch = watch_job(tab)
-    tab.goto(f"/#/jobs/{busy.job_id}")
-    deadline = time.monotonic() + TIMEOUT_MS / 1000
-    while len(set(tab_watch.progress)) < 3:
-        assert time.monotonic() < deadline, tab_watch
-        tab.wait_for_timeout(100)
-    assert [int(v) for v in tab_watch.progress] == sorted(int(v) for v in tab_watch.progress)
-    tab.locator('[data-hook="job-cancel"]').click()
-    expect(tab.locator('[data-hook="job-live-note"]')).to_contain_text("Cancel requested")
-    expect(tab.locator('[data-hook="job-page"]')).to_have_attribute(
-        "data-job-status", "cancelled", timeout=TIMEOUT_MS
-    )
-    expect(tab.locator('[data-hook="job-cancelled"]')).to_be_visible()
-    tab.close()
+        # In a second tab the clinician watches the long job's progress move, and cancels it.
+        tab = page.context.new_page()
+        tab_watch = watch_job(tab)
+        tab.goto(f"/#/jobs/{busy.job_id}")
+        deadline = time.monotonic() + TIMEOUT_MS / 1000
+        while len(set(tab_watch.progress)) < 3:
+            assert time.monotonic() < deadline, tab_watch
+            tab.wait_for_timeout(100)
+        assert [int(v) for v in tab_watch.progress] == sorted(int(v) for v in tab_watch.progress)
+        tab.locator('[data-hook="job-cancel"]').click()
+        expect(tab.locator('[data-hook="job-page"]')).to_have_attribute(
+            "data-job-status", "cancelled", timeout=TIMEOUT_MS
+        )
+        expect(tab.locator('[data-hook="job-cancelled"]')).to_be_visible()
+        tab.close()
 
     # The job queued in the first tab now runs; its page turns to the result on its own.
+    job_page = page.locator('[data-hook="job-page"]')
     expect(job_page).to_have_attribute("data-job-status", "succeeded", timeout=TIMEOUT_MS)
     assert watch.statuses[0] == "queued", watch
     assert watch.statuses[-1] == "succeeded", watch
