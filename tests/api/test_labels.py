@@ -5,8 +5,12 @@ from __future__ import annotations
 from datetime import datetime
 
 import pytest
+from sqlalchemy import select
 
-from exotune.server.db.models import AuditEvent, Label, LabelEdit, Trial, VisitSession
+from exotune.core.types import Mode
+from exotune.server.db.models import AuditEvent, Label, LabelEdit, Trial, User, VisitSession
+from exotune.server.schemas.labels import LabelCreate
+from exotune.server.services import labels
 
 from .factories import count_rows, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
@@ -242,3 +246,34 @@ async def test_include_deleted_lists_deleted_labels_too(api: Api) -> None:
     )
     assert unknown.status_code == 404
     assert unknown.json() == {"detail": "There is no trial with id 99999."}
+
+
+async def test_a_label_is_stored_only_with_its_history_and_audit_entry(api: Api) -> None:
+    """The label is inserted in a savepoint after the request's reads: a failure of a later
+    write of the same request (a busy database) must take the label back too. (On SQLite the
+    savepoint used to start a transaction of its own, which its RELEASE committed.)"""
+    trial_id, _ = await _trial(api)
+    with api.db() as s:
+        user_id = s.scalars(select(User.id)).one()
+    before = _revision(api, trial_id)
+
+    def label_then_fail() -> None:
+        with api.db() as s:
+            s.execute(select(Trial.id))  # the request's reads come first, as a route's do
+            _, created = labels.create_label(
+                s,
+                trial_id=trial_id,
+                label_in=LabelCreate(client_id="half-done", mode=Mode.SIT, t_s=2.0),
+                user_id=user_id,
+                actor="observer@clinic.example",
+            )
+            assert created
+            s.flush()
+            raise RuntimeError("the next write found the database busy")
+
+    with pytest.raises(RuntimeError):
+        label_then_fail()
+    with api.db() as s:
+        assert count_rows(s, Label, LabelEdit) == {"labels": 0, "label_edits": 0}
+        assert s.scalars(select(AuditEvent).where(AuditEvent.action == "label.created")).all() == []
+    assert _revision(api, trial_id) == before

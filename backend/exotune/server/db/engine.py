@@ -24,6 +24,17 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor.close()
 
 
+def _begin_before_savepoint(connection: Any, _name: str | None) -> None:
+    # Python's sqlite3 begins a transaction only before INSERT/UPDATE/DELETE. A SAVEPOINT
+    # outside one makes SQLite start a transaction that the savepoint's RELEASE then commits:
+    # a label inserted in ``begin_nested()`` after the request's reads was committed on its
+    # own, before the audit entry and history the same request writes next (which may then
+    # fail on a busy database, leaving the label without them). Begin first, as DML would.
+    dbapi_connection = connection.connection.dbapi_connection
+    if not dbapi_connection.in_transaction:
+        dbapi_connection.execute("BEGIN")
+
+
 def make_engine(settings: Settings) -> Engine:
     """Create the engine for the configured database (creating the data directory if needed)."""
     url = settings.effective_database_url
@@ -32,6 +43,7 @@ def make_engine(settings: Settings) -> Engine:
             settings.data_dir.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False})
         event.listen(engine, "connect", _sqlite_pragmas)
+        event.listen(engine, "savepoint", _begin_before_savepoint)
         return engine
     return create_engine(
         url,
