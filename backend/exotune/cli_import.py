@@ -115,6 +115,7 @@ def import_trials_cmd(
             report = trial_import.parse_files(
                 files, mapping=mapping, leg=leg, subject=subject, exo_model=found.exo_model
             )
+            digests = [trial_import.file_digest(f.data) for f in files]
             stored: list[dict[str, Any]] = []
             if report.ok and not dry_run:
                 user = get_by_email(session, normalize_email(as_email or ""))
@@ -127,13 +128,14 @@ def import_trials_cmd(
                         user_id=user.id,
                         actor=user.email,
                     )
-                for upload, result in zip(files, report.files, strict=True):
+                for upload, result, digest in zip(files, report.files, digests, strict=True):
                     assert result.trial is not None  # report.ok
                     trial = trial_import.store_trial(
                         session,
                         visit=visit,
                         parsed=result.trial,
-                        data=upload.data,
+                        file_sha256=digest,
+                        file_bytes=len(upload.data),
                         user_id=user.id,
                         actor=user.email,
                     )
@@ -142,7 +144,7 @@ def import_trials_cmd(
                             "id": trial.id,
                             "number": trial.number,
                             "name": result.name,
-                            "sha256": trial_import.file_digest(upload.data),
+                            "sha256": digest,
                         }
                     )
             visit_id = visit.id if visit is not None else None
@@ -154,35 +156,13 @@ def import_trials_cmd(
                 subject=subject,
                 session_id=visit_id,
                 stored=stored,
-                digests=[trial_import.file_digest(f.data) for f in files],
+                digests=digests,
             )
         )
     else:
         _print(report, dry_run=dry_run, subject=subject, session_id=visit_id, stored=stored)
     if not report.ok:
         raise typer.Exit(1)
-
-
-def _files_json(
-    report: ImportReport, digests: list[str], trial_ids: list[int | None]
-) -> list[dict[str, Any]]:
-    """The file entries of the API's answer (``ImportedFileOut``)."""
-    return [
-        {
-            "name": f.name,
-            "sha256": digest,
-            "trial_id": trial_id,
-            "samples": f.samples,
-            "labels": f.labels,
-            "sample_rate_hz": f.sample_rate_hz,
-            "jitter": f.jitter,
-            "resampled": f.resampled,
-            "problems": [
-                {"line": p.line, "column": p.column, "message": p.message} for p in f.problems
-            ],
-        }
-        for f, digest, trial_id in zip(report.files, digests, trial_ids, strict=True)
-    ]
 
 
 def _json(
@@ -194,14 +174,17 @@ def _json(
     stored: list[dict[str, Any]],
     digests: list[str],
 ) -> dict[str, Any]:
+    from .server.schemas.trial_import import TrialImportOut  # the API's answer, its file entries
+
     trial_ids: list[int | None] = [t["id"] for t in stored] or [None] * len(digests)
+    answer = TrialImportOut.build(report, [], dry_run=dry_run, digests=digests, trial_ids=trial_ids)
     return {
         "dry_run": dry_run,
         "ok": report.ok,
         "subject": subject,
         "session_id": session_id,
         "trials": stored,
-        "files": _files_json(report, digests, trial_ids),
+        "files": answer.model_dump(mode="json")["files"],
     }
 
 

@@ -187,7 +187,15 @@ def import_trial(
     code = session.get_one(Subject, visit.subject_id).code
     if parsed.subject and parsed.subject != code:
         raise InvalidInputError(_other_subject(parsed.subject, visit.id, code))
-    return store_trial(session, visit=visit, parsed=parsed, data=data, user_id=user_id, actor=actor)
+    return store_trial(
+        session,
+        visit=visit,
+        parsed=parsed,
+        file_sha256=file_digest(data),
+        file_bytes=len(data),
+        user_id=user_id,
+        actor=actor,
+    )
 
 
 def _other_subject(found: str, session_id: int, code: str) -> str:
@@ -202,15 +210,17 @@ def store_trial(
     *,
     visit: VisitSession,
     parsed: CoreTrial,
-    data: bytes,
+    file_sha256: str,
+    file_bytes: int,
     user_id: int,
     actor: str,
 ) -> Trial:
     """Store a parsed trial in an open session as an ``imported`` trial with its GT labels.
 
     The file's name is not kept (it may hold a person's name: ``Mueller_Hans_walk1.csv``):
-    the trial is "trial N" of its session, and its audit entry holds the SHA-256 of the
-    uploaded bytes, which traces it to its file (``file_digest``, ``sha256sum``).
+    the trial is "trial N" of its session, and its audit entry holds the SHA-256
+    (``file_digest``) and size of the uploaded bytes, which trace it to its file
+    (``sha256sum``).
     """
     now = utcnow()
     trial = new_trial(
@@ -242,8 +252,8 @@ def store_trial(
         after={
             "session_id": visit.id,
             "number": trial.number,
-            "file_sha256": file_digest(data),
-            "file_bytes": len(data),
+            "file_sha256": file_sha256,
+            "file_bytes": file_bytes,
             "samples": len(parsed),
             "labels": len(labels),
         },
@@ -272,7 +282,13 @@ class ImportOutcome:
     trials: list[Trial]
     dry_run: bool
     digests: list[str]  # per file, in the report's order
-    trial_ids: list[int | None]  # per file: the trial it became (None: a dry run)
+
+    @property
+    def trial_ids(self) -> list[int | None]:
+        """Per file, the trial it became (None in a dry run)."""
+        if self.dry_run:
+            return [None] * len(self.digests)
+        return [trial.id for trial in self.trials]
 
 
 def resolve_mapping(
@@ -499,20 +515,21 @@ def import_files(
     )
     digests = [file_digest(f.data) for f in files]
     if dry_run:
-        return ImportOutcome(report, [], True, digests, [None] * len(files))
+        return ImportOutcome(report, [], True, digests)
     if not report.ok:
         raise InvalidInputError(refusal(report))
     trials = []
-    for upload, result in zip(files, report.files, strict=True):
+    for upload, result, digest in zip(files, report.files, digests, strict=True):
         assert result.trial is not None  # report.ok
         trials.append(
             store_trial(
                 session,
                 visit=visit,
                 parsed=result.trial,
-                data=upload.data,
+                file_sha256=digest,
+                file_bytes=len(upload.data),
                 user_id=user_id,
                 actor=actor,
             )
         )
-    return ImportOutcome(report, trials, False, digests, [t.id for t in trials])
+    return ImportOutcome(report, trials, False, digests)
