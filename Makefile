@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint typecheck unit bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
@@ -17,8 +17,8 @@ demo: $(STAMP)
 	$(BIN)/exotune serve --demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check backend tests benchmarks scripts
-	$(BIN)/ruff format --check backend tests benchmarks scripts
+	$(BIN)/ruff check backend frontend migrations tests benchmarks scripts setup.py
+	$(BIN)/ruff format --check backend frontend migrations tests benchmarks scripts setup.py
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

@@ -2,7 +2,7 @@
 """Start exotune's production topology from the host's installed services (no containers).
 
 Runs the processes of ``deploy/Procfile`` — the same commands as the services of
-``deploy/compose/docker-compose.yml`` — against the PostgreSQL, Redis and MQTT broker named
+``docker-compose.yml`` — against the PostgreSQL, Redis and MQTT broker named
 by the ``EXOTUNE_*`` variables of the environment or of ``--env-file``:
 
 1. ``release`` (``exotune db upgrade``) runs to its end; a failure stops everything.
@@ -17,7 +17,7 @@ by the ``EXOTUNE_*`` variables of the environment or of ``--env-file``:
    ``--grace`` seconds) or until one of the processes exits (then stops the others and exits
    with status 1).
 
-    .venv/bin/python scripts/topology.py --env-file deploy/compose/exotune.env --scale worker=2
+    .venv/bin/python scripts/topology.py --env-file deploy/exotune.env --scale worker=2
 
 The tests of the Celery path and the scale-out benchmarks start it this way.
 """

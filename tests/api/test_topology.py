@@ -2,7 +2,7 @@
 
 ``exotune db upgrade``, then the API as uvicorn with two worker processes, and two
 ``exotune worker`` Celery processes, on the machine's PostgreSQL, Redis and Mosquitto — the
-processes of deploy/compose/docker-compose.yml without containers. The full path of the
+processes of docker-compose.yml without containers. The full path of the
 server issue runs through it: its tuning job goes through Redis to a worker process, and
 the API runs as two processes (which one answers a connection is the kernel's choice;
 tests/api/test_redis_fanout.py shows events crossing them). Then SIGTERM stops everything

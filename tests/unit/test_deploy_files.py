@@ -23,12 +23,13 @@ from exotune.cli import app as cli_app
 from exotune.server.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
-COMPOSE_DIR = ROOT / "deploy" / "compose"
+COMPOSE_FILE = ROOT / "docker-compose.yml"  # at the top level; its Dockerfile under deploy/
+DEPLOY_DIR = ROOT / "deploy"
 EXOTUNE_SERVICES = {"migrate", "api", "worker"}
 
 
 def _compose() -> dict[str, Any]:
-    document: dict[str, Any] = yaml.safe_load((COMPOSE_DIR / "docker-compose.yml").read_text())
+    document: dict[str, Any] = yaml.safe_load(COMPOSE_FILE.read_text())
     return document
 
 
@@ -67,9 +68,9 @@ def test_named_volumes_secrets_and_mounted_files_exist() -> None:
         for mount in service.get("volumes", []):
             source = mount.split(":")[0]
             if source.startswith("."):
-                if "/mosquitto/" in source and not source.startswith("../"):
+                if source.endswith(("/exotune.passwd", "/certs")):
                     continue  # the operator's own secrets (passwd file, certificates)
-                assert (COMPOSE_DIR / source).exists(), f"{name}: {source}"
+                assert (ROOT / source).exists(), f"{name}: {source}"
             else:
                 assert source in volumes, f"{name}: {source}"
         assert set(service.get("secrets", [])) <= secrets, name
@@ -91,7 +92,7 @@ def test_every_command_of_the_exotune_image_exists() -> None:
 def test_every_setting_of_the_env_example_is_a_settings_field() -> None:
     names = [
         line.split("=", 1)[0]
-        for line in (COMPOSE_DIR / "exotune.env.example").read_text().splitlines()
+        for line in (DEPLOY_DIR / "exotune.env.example").read_text().splitlines()
         if line.startswith("EXOTUNE_")
     ]
     fields = {f"EXOTUNE_{field.upper()}" for field in Settings.model_fields}
@@ -139,8 +140,19 @@ def test_the_runner_reads_env_files_as_compose_does(tmp_path: Path) -> None:
         "EXOTUNE_B": "two words",
         "EXOTUNE_C": "x=y",
     }
-    example = runner.read_env_file(COMPOSE_DIR / "exotune.env.example")
+    example = runner.read_env_file(DEPLOY_DIR / "exotune.env.example")
     assert example["EXOTUNE_JOB_BACKEND"] == "celery"
     env_file.write_text("not a pair\n")
     with pytest.raises(SystemExit, match="not a KEY=VALUE line"):
         runner.read_env_file(env_file)
+
+
+def test_the_image_is_built_from_what_the_package_is_made_of() -> None:
+    document = _compose()
+    build = document["x-exotune"]["build"]
+    assert (ROOT / build["context"]).resolve() == ROOT
+    dockerfile = (ROOT / build["dockerfile"]).read_text()
+    copied = {line.split()[1] for line in dockerfile.splitlines() if line.startswith("COPY ")}
+    # setup.py and the two top-level folders are part of the package (pyproject.toml, package-dir)
+    assert {"backend", "frontend", "migrations"} <= copied
+    assert any("setup.py" in line for line in dockerfile.splitlines() if line.startswith("COPY "))

@@ -1,25 +1,98 @@
-"""The dashboard ships inside the package: every frontend file is declared package data."""
+"""The wheel carries the dashboard and the migrations, which live at the top level of the repo.
+
+``frontend/`` and ``migrations/`` are mapped into the package as ``exotune.frontend`` and
+``exotune.migrations`` (pyproject.toml ``package-dir``, setup.py). A wheel is built from a copy
+of the sources, installed into a folder of its own, and asked for its files from there.
+"""
 
 from __future__ import annotations
 
-import tomllib
-from fnmatch import fnmatch
+import shutil
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
-PACKAGE = REPO / "backend" / "exotune"
+SOURCES = ["pyproject.toml", "setup.py", "README.md", "backend", "frontend", "migrations"]
 
 
-def test_every_frontend_file_is_package_data() -> None:
-    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"][
-        "package-data"
-    ]["exotune"]
-    files = [
-        p.relative_to(PACKAGE).as_posix() for p in (PACKAGE / "frontend").rglob("*") if p.is_file()
+def _tracked_files(folder: str) -> list[str]:
+    """The files of a top-level folder as the package names them (``exotune/<folder>/…``)."""
+    root = REPO / folder
+    return sorted(
+        f"exotune/{folder}/{p.relative_to(root).as_posix()}"
+        for p in root.rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts
+    )
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A wheel built from a clean copy of the sources (no build/ or egg-info in the repo)."""
+    source = tmp_path_factory.mktemp("source")
+    for name in SOURCES:
+        if (REPO / name).is_dir():
+            skip = shutil.ignore_patterns("__pycache__", "*.egg-info")
+            shutil.copytree(REPO / name, source / name, ignore=skip)
+        else:
+            shutil.copy2(REPO / name, source / name)
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
+         "--wheel-dir", str(out), str(source)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    (built,) = out.glob("exotune-*.whl")
+    return built
+
+
+@pytest.mark.parametrize("folder", ["frontend", "migrations"])
+def test_the_wheel_holds_every_file_of_the_top_level_folder(wheel: Path, folder: str) -> None:
+    names = set(zipfile.ZipFile(wheel).namelist())
+    expected = _tracked_files(folder)
+    assert expected
+    missing = [name for name in expected if name not in names]
+    assert not missing, f"the wheel lacks {missing} (pyproject.toml package-data, setup.py)"
+
+
+def test_the_wheel_holds_the_core_package_data(wheel: Path) -> None:
+    names = set(zipfile.ZipFile(wheel).namelist())
+    package = REPO / "backend"
+    data = [
+        p.relative_to(package).as_posix()
+        for p in (package / "exotune").rglob("*")
+        if p.is_file() and p.suffix not in {".py", ".pyc"} and "__pycache__" not in p.parts
     ]
-    assert files
-    # fnmatch's * also crosses "/", so match folder by folder as setuptools does.
-    missing = [
-        f for f in files if not any(fnmatch(f, g) and f.count("/") == g.count("/") for g in globs)
-    ]
-    assert not missing, f"add these to [tool.setuptools.package-data] in pyproject.toml: {missing}"
+    assert data  # normative curves, presets, report templates
+    missing = [name for name in data if name not in names]
+    assert not missing, f"the wheel lacks {missing} (pyproject.toml package-data)"
+
+
+def test_the_installed_wheel_serves_the_dashboard_and_migrates(wheel: Path, tmp_path: Path) -> None:
+    target = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
+         str(wheel)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    probe = (
+        "import exotune, exotune.server.frontend as f, exotune.server.db.migrate as m;"
+        "print(exotune.__file__); print(f.FRONTEND_DIR / 'index.html');"
+        "print(m.alembic_config().get_main_option('script_location')); print(m.head_revision())"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
+        check=True, capture_output=True, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    package, index, migrations, head = result.stdout.split()
+    assert Path(package).is_relative_to(target)  # the wheel's copy, not the repository's
+    assert Path(index).is_relative_to(target)
+    assert Path(index).is_file()
+    assert Path(migrations).is_relative_to(target)
+    assert (Path(migrations) / "env.py").is_file()
+    versions = sorted((REPO / "migrations" / "versions").glob("*.py"))
+    assert head == versions[-1].name.split("_")[0]

@@ -56,7 +56,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     SQLite database (production runs ``exotune db upgrade`` before serving).
     """
     settings = settings or Settings()
-    # json: also when uvicorn runs the factory itself (`uvicorn --factory`, deploy/compose).
+    # json: also when uvicorn runs the factory itself (`uvicorn --factory`, docker-compose.yml).
     configure_logging(settings.log_format)
     engine = make_engine(settings)
     do_migrate = settings.is_embedded if migrate is None else migrate

@@ -1,4 +1,4 @@
-"""The dashboard: static pages from ``exotune/frontend`` (package data) and plotly.js.
+"""The dashboard: static pages from ``frontend/`` (shipped as ``exotune.frontend``) and plotly.js.
 
 Served with a Content-Security-Policy that allows nothing from outside the server and no
 inline script, so a clinic without internet works and an injected string cannot run. The
@@ -17,7 +17,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-FRONTEND_DIR = Path(str(files("exotune") / "frontend"))
+FRONTEND_DIR = Path(str(files("exotune.frontend")))
 PLOTLY_JS = Path(str(files("plotly") / "package_data" / "plotly.min.js"))
 ASSET_VERSION_MARK = "__ASSET_VERSION__"
 
@@ -36,10 +36,15 @@ SECURITY_HEADERS = {
 }
 
 
+def _is_asset(path: Path) -> bool:
+    """True for the dashboard's own files, not the package's ``__init__.py`` and its bytecode."""
+    return path.suffix not in {".py", ".pyc"}
+
+
 def asset_version(root: Path = FRONTEND_DIR) -> str:
-    """A short hash of every frontend file's path and bytes."""
+    """A short hash of every frontend file's path and bytes (the package marker aside)."""
     digest = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and _is_asset(p)):
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]

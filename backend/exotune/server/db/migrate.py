@@ -16,7 +16,7 @@ VERSION_TABLE = "alembic_version"
 def alembic_config() -> Config:
     """Alembic configuration pointing at the packaged migrations (works from a wheel too)."""
     cfg = Config()
-    cfg.set_main_option("script_location", str(resources.files("exotune") / "migrations"))
+    cfg.set_main_option("script_location", str(resources.files("exotune.migrations")))
     return cfg
 
 

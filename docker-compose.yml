@@ -1,14 +1,15 @@
 # exotune on one host: API (2 uvicorn workers), Celery worker, PostgreSQL, Redis, Mosquitto.
-# docs/deployment.md explains it and how it grows. Start: cp exotune.env.example exotune.env,
-# set the passwords, then `docker compose up -d --build` (from this folder).
+# docs/deployment.md explains it and how it grows. Start (from the repository root):
+# cp deploy/exotune.env.example deploy/exotune.env, set the passwords, put the broker's password
+# file and certificates in deploy/mosquitto/ (its README), then `docker compose up -d --build`.
 name: exotune
 
 x-exotune: &exotune
   build:
-    context: ../..
-    dockerfile: deploy/compose/Dockerfile
+    context: .
+    dockerfile: deploy/Dockerfile
   image: exotune:latest
-  env_file: exotune.env
+  env_file: deploy/exotune.env
   restart: unless-stopped
   volumes:
     - exotune-keys:/var/lib/exotune   # the signing key (EXOTUNE_SIGNING_KEY_FILE) lives here
@@ -95,17 +96,17 @@ services:
     image: eclipse-mosquitto:2
     ports: ["8883:8883"]   # devices, TLS (deploy/mosquitto/README.md)
     volumes:
-      - ../mosquitto/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
-      - ../mosquitto/exotune.acl:/etc/mosquitto/exotune.acl:ro
+      - ./deploy/mosquitto/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
+      - ./deploy/mosquitto/exotune.acl:/etc/mosquitto/exotune.acl:ro
       - mosquitto-data:/var/lib/mosquitto
-      - ./mosquitto/exotune.passwd:/etc/mosquitto/exotune.passwd:ro   # mosquitto_passwd file
-      - ./mosquitto/certs:/etc/mosquitto/certs:ro                     # broker.crt, broker.key
+      - ./deploy/mosquitto/exotune.passwd:/etc/mosquitto/exotune.passwd:ro   # mosquitto_passwd file
+      - ./deploy/mosquitto/certs:/etc/mosquitto/certs:ro                     # broker.crt, broker.key
     healthcheck:
       test: ["CMD-SHELL", "mosquitto_sub -h 127.0.0.1 -p 1883 -t '$$SYS/broker/uptime' -C 1 -W 3 -u \"$$MQTT_HEALTH_USER\" -P \"$$MQTT_HEALTH_PASSWORD\" || exit 1"]
       interval: 15s
       timeout: 5s
       retries: 5
-    env_file: exotune.env
+    env_file: deploy/exotune.env
     restart: unless-stopped
 
 volumes:

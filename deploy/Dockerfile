@@ -4,8 +4,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 RUN useradd --create-home --uid 10001 exotune && mkdir -p /var/lib/exotune \
     && chown exotune /var/lib/exotune
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY backend ./backend
+COPY frontend ./frontend
+COPY migrations ./migrations
 RUN pip install --no-cache-dir '.[postgres,celery]'
 USER exotune
 WORKDIR /var/lib/exotune
