@@ -67,7 +67,7 @@ def import_trials_cmd(
     from .cli_server import database
     from .core.recordings import find_files
     from .server.db.engine import transaction
-    from .server.db.models import Subject, VisitSession
+    from .server.db.models import SubjectRow, VisitSessionRow
     from .server.schemas.trials import SessionCreate
     from .server.services import trial_import
     from .server.services.sessions import create_session, open_session
@@ -94,12 +94,12 @@ def import_trials_cmd(
                 raise UsageError(
                     f"{len(paths)} files in {folder}; at most {trial_import.MAX_FILES} per import"
                 )
-            found = session.scalar(select(Subject).where(Subject.code == subject))
+            found = session.scalar(select(SubjectRow).where(SubjectRow.code == subject))
             if found is None:
                 raise UsageError(f"--subject {subject}: there is no subject with this code")
             visit = None
             if session_id is not None:
-                visit = session.get(VisitSession, session_id)
+                visit = session.get(VisitSessionRow, session_id)
                 if visit is None or visit.subject_id != found.id:
                     raise UsageError(f"--session {session_id}: no session of subject {subject}")
                 visit = open_session(session, session_id=session_id)

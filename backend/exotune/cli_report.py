@@ -27,7 +27,7 @@ def report_cmd(
     from .cli import UsageError, stdout, user_errors
     from .cli_server import database
     from .server.db.engine import transaction
-    from .server.db.models import Subject
+    from .server.db.models import SubjectRow
     from .server.errors import AppError
     from .server.report.build import build_report
     from .server.report.pdf import find_chromium, html_to_pdf
@@ -43,7 +43,7 @@ def report_cmd(
         try:  # Chromium first: no report is built for a PDF that cannot be printed
             chromium = find_chromium(settings.chromium_path) if kind == ".pdf" else None
             with database(settings) as sessions, transaction(sessions) as session:
-                found = session.scalar(select(Subject.id).where(Subject.code == subject))
+                found = session.scalar(select(SubjectRow.id).where(SubjectRow.code == subject))
                 if found is None:
                     raise UsageError(f"there is no subject with the code {subject!r}")
                 report = build_report(session, subject_id=found)

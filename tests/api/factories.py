@@ -10,7 +10,14 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuthToken, Device, Subject, Trial, User, VisitSession
+from exotune.server.db.models import (
+    AuthTokenRow,
+    DeviceRow,
+    SubjectRow,
+    TrialRow,
+    UserRow,
+    VisitSessionRow,
+)
 from exotune.server.services.security import hash_password, new_token, token_digest
 
 PASSWORD = "correct horse battery staple"
@@ -29,9 +36,9 @@ def make_user(
     email: str | None = None,
     password: str = PASSWORD,
     active: bool = True,
-) -> User:
+) -> UserRow:
     """A user with a known password."""
-    user = User(
+    user = UserRow(
         email=(email or f"{role}-{next(_serial)}@clinic.example").lower(),
         role=role,
         password_hash=_password_hash(password),
@@ -43,13 +50,13 @@ def make_user(
 
 
 def make_token(
-    session: Session, user: User, *, kind: str = "bearer", expires_in_s: float = 3600
+    session: Session, user: UserRow, *, kind: str = "bearer", expires_in_s: float = 3600
 ) -> str:
     """A live bearer token (or cookie session) of ``user``; returns the raw token."""
     token = new_token()
     now = utcnow()
     session.add(
-        AuthToken(
+        AuthTokenRow(
             user_id=user.id,
             token_hash=token_digest(token),
             kind=kind,
@@ -62,9 +69,11 @@ def make_token(
     return token
 
 
-def make_subject(session: Session, *, code: str | None = None, exo_model: str = "ewalk") -> Subject:
+def make_subject(
+    session: Session, *, code: str | None = None, exo_model: str = "ewalk"
+) -> SubjectRow:
     """A subject with a unique code."""
-    subject = Subject(code=code or f"S-{next(_serial):04d}", exo_model=exo_model)
+    subject = SubjectRow(code=code or f"S-{next(_serial):04d}", exo_model=exo_model)
     session.add(subject)
     session.flush()
     return subject
@@ -72,10 +81,10 @@ def make_subject(session: Session, *, code: str | None = None, exo_model: str = 
 
 def make_device(
     session: Session, *, serial: str | None = None, exo_model: str = "ewalk"
-) -> tuple[Device, str]:
+) -> tuple[DeviceRow, str]:
     """A device and its raw token."""
     token = new_token()
-    device = Device(
+    device = DeviceRow(
         serial=serial or f"EW-{next(_serial):04d}",
         exo_model=exo_model,
         token_hash=token_digest(token),
@@ -85,14 +94,14 @@ def make_device(
     return device, token
 
 
-def make_recording_trial(session: Session, *, device: Device, user: User) -> Trial:
+def make_recording_trial(session: Session, *, device: DeviceRow, user: UserRow) -> TrialRow:
     """Trial 1, recording, of a new subject's session on ``device`` opened by ``user``."""
-    visit = VisitSession(
+    visit = VisitSessionRow(
         subject_id=make_subject(session).id, device_id=device.id, created_by=user.id
     )
     session.add(visit)
     session.flush()
-    trial = Trial(session_id=visit.id, number=1, status="recording")
+    trial = TrialRow(session_id=visit.id, number=1, status="recording")
     session.add(trial)
     session.flush()
     return trial

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from exotune.cli import app as cli
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import AuditEvent
+from exotune.server.db.models import AuditEventRow
 from exotune.server.services import audit
 from exotune.server.settings import Settings
 
@@ -68,7 +68,7 @@ async def do_everything(api: Api) -> dict[str, str]:
 async def test_every_action_is_audited_without_secrets(api: Api, settings: Settings) -> None:
     secrets = await do_everything(api)
     with api.db() as s:
-        events = s.scalars(select(AuditEvent).order_by(AuditEvent.id)).all()
+        events = s.scalars(select(AuditEventRow).order_by(AuditEventRow.id)).all()
         rows = [(e.actor, e.action, e.entity_type) for e in events]
         logged = json.dumps([[e.before, e.after, e.actor] for e in events])
     assert rows == [
@@ -124,7 +124,9 @@ async def test_get_audit_filters_and_pages(api: Api) -> None:
 async def test_verify_names_the_tampered_entry(api: Api, settings: Settings) -> None:
     await do_everything(api)
     with api.db() as s:
-        target = s.scalars(select(AuditEvent).where(AuditEvent.action == "subject.updated")).one()
+        target = s.scalars(
+            select(AuditEventRow).where(AuditEventRow.action == "subject.updated")
+        ).one()
         target_id = target.id
         forged = dict(target.after or {}) | {"notes": "something else"}
         statement = text("UPDATE audit_events SET after = :after WHERE id = :id").bindparams(
@@ -140,8 +142,8 @@ async def test_verify_names_the_tampered_entry(api: Api, settings: Settings) -> 
 async def test_verify_notices_a_removed_entry(api: Api, settings: Settings) -> None:
     await do_everything(api)
     with api.db() as s:
-        ids = s.scalars(select(AuditEvent.id).order_by(AuditEvent.id)).all()
-        s.execute(delete(AuditEvent).where(AuditEvent.id == ids[3]))
+        ids = s.scalars(select(AuditEventRow.id).order_by(AuditEventRow.id)).all()
+        s.execute(delete(AuditEventRow).where(AuditEventRow.id == ids[3]))
     code, _stdout, stderr = verify(settings)
     assert code == 2
     assert f"broken at entry {ids[4]}" in stderr
@@ -176,7 +178,7 @@ def test_concurrent_writers_keep_one_chain(settings: Settings) -> None:
     with ThreadPoolExecutor(max_workers=6) as pool:
         list(pool.map(write, range(6)))
     with transaction(factory) as s:
-        events = s.scalars(select(AuditEvent).order_by(AuditEvent.id)).all()
+        events = s.scalars(select(AuditEventRow).order_by(AuditEventRow.id)).all()
         report = audit.verify_chain(s)
     engine.dispose()
     assert len(events) == 30

@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import select, update
 
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuditEvent, AuthToken, LoginFailure
+from exotune.server.db.models import AuditEventRow, AuthTokenRow, LoginFailureRow
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, count_rows, make_device, make_token, make_user
@@ -49,7 +49,7 @@ async def test_token_me_logout(api: Api) -> None:
         "reaction_latency_s": 0.25,
     }
     with api.db() as s:  # only the digest is stored
-        stored = s.scalars(select(AuthToken.token_hash)).all()
+        stored = s.scalars(select(AuthTokenRow.token_hash)).all()
         assert token not in stored
         assert len(stored) == 1
         assert len(stored[0]) == 64
@@ -90,7 +90,7 @@ async def test_cookie_session_needs_csrf_on_writes(api: Api) -> None:
     assert (await api.client.get(f"{API}/auth/me")).status_code == 200  # reads need no CSRF
     subject = {"code": "S-CSRF", "exo_model": "ewalk"}
     with api.db() as s:
-        before = count_rows(s, AuditEvent)
+        before = count_rows(s, AuditEventRow)
     denied = await api.client.post(f"{API}/subjects", json=subject)
     assert denied.status_code == 403
     assert "X-CSRF-Token" in denied.json()["detail"]
@@ -99,7 +99,7 @@ async def test_cookie_session_needs_csrf_on_writes(api: Api) -> None:
     )
     assert wrong.status_code == 403
     with api.db() as s:
-        assert count_rows(s, AuditEvent) == before
+        assert count_rows(s, AuditEventRow) == before
     ok = await api.client.post(f"{API}/subjects", json=subject, headers={"X-CSRF-Token": csrf})
     assert ok.status_code == 201
 
@@ -132,7 +132,7 @@ async def test_expired_token_is_refused(api: Api) -> None:
         token = make_token(s, user)
     assert (await api.client.get(f"{API}/auth/me", headers=bearer(token))).status_code == 200
     with api.db() as s:
-        s.execute(update(AuthToken).values(expires_at=utcnow() - timedelta(seconds=1)))
+        s.execute(update(AuthTokenRow).values(expires_at=utcnow() - timedelta(seconds=1)))
     response = await api.client.get(f"{API}/auth/me", headers=bearer(token))
     assert response.status_code == 401
     assert "expired" in response.json()["detail"]
@@ -164,8 +164,10 @@ async def test_unknown_email_and_wrong_password_look_the_same(api: Api) -> None:
         wrong_password.json() == unknown_email.json() == {"detail": "Incorrect email or password."}
     )
     with api.db() as s:  # both are recorded and audited, without the password
-        assert count_rows(s, LoginFailure)["login_failures"] == 2
-        events = s.scalars(select(AuditEvent).where(AuditEvent.action == "auth.login_failed")).all()
+        assert count_rows(s, LoginFailureRow)["login_failures"] == 2
+        events = s.scalars(
+            select(AuditEventRow).where(AuditEventRow.action == "auth.login_failed")
+        ).all()
         assert [e.actor for e in events] == ["known@clinic.example", "nobody@clinic.example"]
         assert [e.after["reason"] for e in events] == ["wrong password", "unknown email"]
         assert all("not the one" not in str(e.after) for e in events)
@@ -191,11 +193,11 @@ async def test_failed_logins_are_rate_limited_per_email(api: Api) -> None:
     await token_for(api, "other@clinic.example")
     # When the window has passed, the user gets in; the failures stay as the trail.
     with api.db() as s:
-        s.execute(update(LoginFailure).values(at=utcnow() - timedelta(minutes=16)))
+        s.execute(update(LoginFailureRow).values(at=utcnow() - timedelta(minutes=16)))
     await token_for(api, "target@clinic.example")
     with api.db() as s:
-        assert count_rows(s, LoginFailure)["login_failures"] == 5
-        actions = s.scalars(select(AuditEvent.action).order_by(AuditEvent.id)).all()
+        assert count_rows(s, LoginFailureRow)["login_failures"] == 5
+        actions = s.scalars(select(AuditEventRow.action).order_by(AuditEventRow.id)).all()
         assert actions.count("auth.login_failed") == 5
         assert actions.count("auth.login_blocked") == 2
 
@@ -210,7 +212,7 @@ async def test_success_resets_the_email_count_but_keeps_the_rows(api: Api) -> No
     for _ in range(4):  # four more mistakes after a success are still allowed
         assert (await api.client.post(f"{API}/auth/token", data=form)).status_code == 401
     with api.db() as s:
-        assert count_rows(s, LoginFailure)["login_failures"] == 8
+        assert count_rows(s, LoginFailureRow)["login_failures"] == 8
 
 
 async def test_failed_logins_are_rate_limited_per_client(settings: Settings) -> None:

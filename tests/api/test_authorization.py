@@ -14,7 +14,7 @@ import pytest
 from sqlalchemy.orm import Session
 
 from exotune.server.app import create_app
-from exotune.server.db.models import Label, ThresholdSetRow, TuningJob, VisitSession
+from exotune.server.db.models import LabelRow, ThresholdSetRow, TuningJobRow, VisitSessionRow
 from exotune.server.services.sessions import new_trial
 from exotune.server.services.trial_import import import_trial
 from exotune.server.settings import Settings
@@ -232,7 +232,7 @@ def _setup(s: Session) -> dict[str, int]:
     subject = make_subject(s, code=MATRIX_SUBJECT)
     device, token = make_device(s)
     SESSION_DEVICE_TOKEN[:] = [token]
-    visit = VisitSession(subject_id=subject.id, device_id=device.id, created_by=user.id)
+    visit = VisitSessionRow(subject_id=subject.id, device_id=device.id, created_by=user.id)
     s.add(visit)
     s.flush()
     trial = import_trial(
@@ -245,14 +245,14 @@ def _setup(s: Session) -> dict[str, int]:
     )
     recording = new_trial(s, visit=visit, status="recording")
     stopping = new_trial(s, visit=visit, status="recording")
-    ending = VisitSession(subject_id=subject.id, created_by=user.id)
+    ending = VisitSessionRow(subject_id=subject.id, created_by=user.id)
     s.add(ending)
-    labels = s.query(Label).filter_by(trial_id=trial.id).order_by(Label.t_s).all()
+    labels = s.query(LabelRow).filter_by(trial_id=trial.id).order_by(LabelRow.t_s).all()
     proposed = ThresholdSetRow(
         subject_id=subject.id, version=1, status="proposed", document={}, source_method="manual"
     )
-    queued = TuningJob(subject_id=subject.id, method="bo", pair="W-S", status="queued")
-    done = TuningJob(subject_id=subject.id, method="bo", pair="W-S", status="succeeded")
+    queued = TuningJobRow(subject_id=subject.id, method="bo", pair="W-S", status="queued")
+    done = TuningJobRow(subject_id=subject.id, method="bo", pair="W-S", status="succeeded")
     s.add_all([proposed, queued, done])
     s.flush()
     return {

@@ -8,13 +8,13 @@ from typing import Any
 import pytest
 
 from exotune.server.db.models import (
-    AuditEvent,
-    AuthToken,
-    Device,
-    LoginFailure,
-    Subject,
-    User,
-    VisitSession,
+    AuditEventRow,
+    AuthTokenRow,
+    DeviceRow,
+    LoginFailureRow,
+    SubjectRow,
+    UserRow,
+    VisitSessionRow,
 )
 from exotune.server.settings import Settings
 
@@ -23,7 +23,15 @@ from .helpers import API, Api, bearer, serving
 
 pytestmark = pytest.mark.anyio
 
-TABLES = (User, AuthToken, LoginFailure, Subject, Device, VisitSession, AuditEvent)
+TABLES = (
+    UserRow,
+    AuthTokenRow,
+    LoginFailureRow,
+    SubjectRow,
+    DeviceRow,
+    VisitSessionRow,
+    AuditEventRow,
+)
 JSON = {"Content-Type": "application/json"}
 CSV = {"Content-Type": "text/csv"}
 
@@ -209,7 +217,7 @@ async def test_bad_device_twin_input_is_refused_readably_and_stores_nothing(api:
     assert not problems, "\n".join(problems)
     with api.db() as s:
         assert count_rows(s, *TABLES) == before
-        stored = s.get(Device, device.id)
+        stored = s.get(DeviceRow, device.id)
         assert stored is not None
         assert (stored.reported, stored.last_seen_at) == ({}, None)
 

@@ -31,7 +31,7 @@ import pytest
 import redis
 from sqlalchemy import func, select
 
-from exotune.server.db.models import AuditEvent, ThresholdSetRow
+from exotune.server.db.models import AuditEventRow, ThresholdSetRow
 from exotune.server.jobs.celery_app import CeleryJobQueue
 from exotune.server.settings import Settings
 
@@ -159,9 +159,9 @@ def _audit_count(api: Api, job_id: int, action: str) -> int:
     with api.db() as s:
         count = s.scalar(
             select(func.count())
-            .select_from(AuditEvent)
-            .where(AuditEvent.entity_type == "tuning_job", AuditEvent.action == action)
-            .where(AuditEvent.entity_id == str(job_id))
+            .select_from(AuditEventRow)
+            .where(AuditEventRow.entity_type == "tuning_job", AuditEventRow.action == action)
+            .where(AuditEventRow.entity_id == str(job_id))
         )
     return int(count or 0)
 

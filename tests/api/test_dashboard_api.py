@@ -17,14 +17,14 @@ from exotune.server.db.base import UtcDateTime, utcnow
 from exotune.server.db.engine import make_engine
 from exotune.server.db.migrate import alembic_config, current_revision, upgrade
 from exotune.server.db.models import (
-    AuditEvent,
-    BoObservation,
-    Label,
+    AuditEventRow,
+    BoObservationRow,
+    LabelRow,
     ThresholdSetRow,
-    Trial,
-    TuningJob,
-    User,
-    VisitSession,
+    TrialRow,
+    TuningJobRow,
+    UserRow,
+    VisitSessionRow,
 )
 from exotune.server.deps import SESSION_COOKIE
 from exotune.server.services.security import token_digest
@@ -52,23 +52,23 @@ def _headers(api: Api, role: str = "observer") -> dict[str, str]:
         return bearer(make_token(s, make_user(s, role=role)))
 
 
-def _visit(s: Session, subject_id: int, user_id: int, **values: Any) -> VisitSession:
-    visit = VisitSession(subject_id=subject_id, created_by=user_id, **values)
+def _visit(s: Session, subject_id: int, user_id: int, **values: Any) -> VisitSessionRow:
+    visit = VisitSessionRow(subject_id=subject_id, created_by=user_id, **values)
     s.add(visit)
     s.flush()
     return visit
 
 
-def _trial(s: Session, visit: VisitSession, number: int, **values: Any) -> Trial:
-    trial = Trial(session_id=visit.id, number=number, status="stopped", **values)
+def _trial(s: Session, visit: VisitSessionRow, number: int, **values: Any) -> TrialRow:
+    trial = TrialRow(session_id=visit.id, number=number, status="stopped", **values)
     s.add(trial)
     s.flush()
     return trial
 
 
-def _label(s: Session, trial: Trial, client_id: str, *, deleted: bool = False) -> None:
+def _label(s: Session, trial: TrialRow, client_id: str, *, deleted: bool = False) -> None:
     s.add(
-        Label(
+        LabelRow(
             trial_id=trial.id,
             client_id=client_id,
             mode="walk",
@@ -272,7 +272,7 @@ async def test_a_subjects_tuning_jobs_newest_first_without_trace(api: Api) -> No
         trial = _trial(s, _visit(s, subject.id, user.id), 1, label_revision=2)
         revisions = {"old": {str(trial.id): 1}, "current": {str(trial.id): 2}}
         jobs = [
-            TuningJob(
+            TuningJobRow(
                 subject_id=subject.id,
                 method="bo",
                 pair="W-S",
@@ -282,9 +282,9 @@ async def test_a_subjects_tuning_jobs_newest_first_without_trace(api: Api) -> No
             )
             for i in range(3)
         ]
-        s.add_all([*jobs, TuningJob(subject_id=other.id, method="sba", pair="W-S")])
+        s.add_all([*jobs, TuningJobRow(subject_id=other.id, method="sba", pair="W-S")])
         s.flush()
-        s.add(BoObservation(job_id=jobs[2].id, iteration=1, x=[1.0, 2.0], y=0.3, source="bo"))
+        s.add(BoObservationRow(job_id=jobs[2].id, iteration=1, x=[1.0, 2.0], y=0.3, source="bo"))
         ids = [job.id for job in jobs]
 
     listed = await api.client.get(f"{API}/subjects/{subject.id}/tuning-jobs", headers=headers)
@@ -321,7 +321,7 @@ async def test_audit_verify_is_for_admins_and_sees_tampering(api: Api) -> None:
         f"{API}/subjects/{subject.json()['id']}", json={"notes": "x"}, headers=admin
     )
     with api.db() as s:
-        events = s.scalars(select(AuditEvent).order_by(AuditEvent.id)).all()
+        events = s.scalars(select(AuditEventRow).order_by(AuditEventRow.id)).all()
         first_id, head = events[0].id, events[-1].hash
         count = len(events)
 
@@ -376,7 +376,7 @@ async def test_each_user_sets_their_own_reaction_latency(api: Api) -> None:
     assert again.status_code == 200
     with api.db() as s:
         entries = s.scalars(
-            select(AuditEvent).where(AuditEvent.action == "user.settings_updated")
+            select(AuditEventRow).where(AuditEventRow.action == "user.settings_updated")
         ).all()
         assert [(e.actor, e.entity_id, e.before, e.after) for e in entries] == [
             (
@@ -420,7 +420,7 @@ async def test_each_user_sets_their_own_reaction_latency(api: Api) -> None:
     assert browser.json()["reaction_latency_s"] == 0.3
     api.client.cookies.clear()
     with api.db() as s:
-        assert s.get_one(User, observer.id).reaction_latency_s == 0.3
+        assert s.get_one(UserRow, observer.id).reaction_latency_s == 0.3
     users = await api.client.get(f"{API}/users", headers=_headers(api, "admin"))
     assert {u["id"]: u["reaction_latency_s"] for u in users.json()}[observer.id] == 0.3
 

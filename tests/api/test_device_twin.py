@@ -31,7 +31,7 @@ from sqlalchemy import select
 
 from exotune.device import document
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuditEvent, Device, ThresholdSetRow, VisitSession
+from exotune.server.db.models import AuditEventRow, DeviceRow, ThresholdSetRow, VisitSessionRow
 from exotune.server.services import signing
 from exotune.server.settings import Settings
 
@@ -113,9 +113,9 @@ def _canonical(value: Any) -> bytes:
     return json.dumps(value, sort_keys=True, separators=(",", ":")).encode()
 
 
-def _audits(api: Api, action: str) -> list[AuditEvent]:
+def _audits(api: Api, action: str) -> list[AuditEventRow]:
     with api.db() as s:
-        return list(s.scalars(select(AuditEvent).where(AuditEvent.action == action)))
+        return list(s.scalars(select(AuditEventRow).where(AuditEventRow.action == action)))
 
 
 async def test_twin_follows_sessions_approvals_and_trials(api: Api) -> None:
@@ -160,7 +160,7 @@ async def test_twin_follows_sessions_approvals_and_trials(api: Api) -> None:
     assert doc["approved_by"] == w.clinician_email
     assert doc["meaning"] == "approved for use"
     with api.db() as s:
-        started = s.get(VisitSession, session_id).started_at  # type: ignore[union-attr]
+        started = s.get(VisitSessionRow, session_id).started_at  # type: ignore[union-attr]
         approved = s.get(ThresholdSetRow, first["id"]).decided_at  # type: ignore[union-attr]
     assert approved is not None
     assert doc["approved_at"] == approved.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
@@ -317,7 +317,7 @@ async def test_long_poll_sees_a_change_made_by_another_process(api: Api) -> None
 
     def end_directly() -> None:  # no route, no notification: like the CLI or another worker
         with api.db() as s:
-            visit = s.get(VisitSession, session_id)
+            visit = s.get(VisitSessionRow, session_id)
             assert visit is not None
             visit.ended_at = utcnow()
 
@@ -438,7 +438,7 @@ async def test_a_device_not_seen_for_90_s_is_offline(api: Api) -> None:
     assert (await _devices(api, w))["online"] is True
     assert (await _devices(api, w))["in_sync"] is True  # nothing desired, nothing applied
     with api.db() as s:
-        device = s.get(Device, w.device_id)
+        device = s.get(DeviceRow, w.device_id)
         assert device is not None
         device.last_seen_at = utcnow() - timedelta(seconds=91)
     assert (await _devices(api, w))["online"] is False

@@ -24,7 +24,14 @@ from exotune.cli import app
 from exotune.core.types import Mode
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import Label, Subject, ThresholdSetRow, Trial, TuningJob, VisitSession
+from exotune.server.db.models import (
+    LabelRow,
+    SubjectRow,
+    ThresholdSetRow,
+    TrialRow,
+    TuningJobRow,
+    VisitSessionRow,
+)
 from exotune.server.jobs.runner import run_job
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.jobs import TuningJobCreate
@@ -171,13 +178,13 @@ def _state(settings: Settings) -> dict[str, Any]:
     """What must be equal on both sides: samples, labels with history, sets, evaluation."""
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:
-        subject = s.scalars(select(Subject).where(Subject.code == CODE)).one()
+        subject = s.scalars(select(SubjectRow).where(SubjectRow.code == CODE)).one()
         trials = list(
             s.scalars(
-                select(Trial)
-                .join(VisitSession, VisitSession.id == Trial.session_id)
-                .where(VisitSession.subject_id == subject.id)
-                .order_by(Trial.number)
+                select(TrialRow)
+                .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
+                .where(VisitSessionRow.subject_id == subject.id)
+                .order_by(TrialRow.number)
             )
         )
         samples = [load_samples(s, trial=t) for t in trials]
@@ -223,13 +230,17 @@ def _state(settings: Settings) -> dict[str, Any]:
                 is_stale(s, job=j),
             )
             for j in s.scalars(
-                select(TuningJob).where(TuningJob.subject_id == subject.id).order_by(TuningJob.id)
+                select(TuningJobRow)
+                .where(TuningJobRow.subject_id == subject.id)
+                .order_by(TuningJobRow.id)
             )
         ]
         trace = [
             [(o.iteration, o.x, o.y, o.source, o.pair) for o in observations(s, job_id=j.id)]
             for j in s.scalars(
-                select(TuningJob).where(TuningJob.subject_id == subject.id).order_by(TuningJob.id)
+                select(TuningJobRow)
+                .where(TuningJobRow.subject_id == subject.id)
+                .order_by(TuningJobRow.id)
             )
         ]
         chain = verify_chain(s)
@@ -276,7 +287,7 @@ def _rezip(path: Path, out: Path, change: dict[str, bytes]) -> Path:
 def _subjects(settings: Settings) -> int:
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:
-        count = s.scalar(select(func.count()).where(Subject.code == CODE)) or 0
+        count = s.scalar(select(func.count()).where(SubjectRow.code == CODE)) or 0
     engine.dispose()
     return count
 
@@ -342,9 +353,11 @@ def test_round_trip(source: Source, settings: Settings) -> None:
 
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:
-        observer_labels = s.scalars(select(Label).where(Label.client_id == "obs-1")).one()
+        observer_labels = s.scalars(select(LabelRow).where(LabelRow.client_id == "obs-1")).one()
         assert observer_labels.created_by is None  # no account here: no user created
-        (visit,) = s.scalars(select(VisitSession).join(Subject).where(Subject.code == CODE))
+        (visit,) = s.scalars(
+            select(VisitSessionRow).join(SubjectRow).where(SubjectRow.code == CODE)
+        )
         assert visit.device_id is None
         (entry,) = list_events(s, action="subject.imported")
         assert entry.after is not None

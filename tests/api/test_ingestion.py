@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from exotune.server.db.models import Device, SampleChunk
+from exotune.server.db.models import DeviceRow, SampleChunkRow
 
 from .factories import (
     count_rows,
@@ -86,7 +86,7 @@ async def test_resend_conflict_out_of_order_and_gaps(api: Api) -> None:
     assert missing.status_code == 404
 
     with api.db() as s:
-        seen = s.query(Device.last_seen_at).filter(Device.last_seen_at.is_not(None)).all()
+        seen = s.query(DeviceRow.last_seen_at).filter(DeviceRow.last_seen_at.is_not(None)).all()
     assert len(seen) == 1
     assert isinstance(seen[0][0], datetime)
 
@@ -121,8 +121,8 @@ async def test_concurrent_uploads_are_each_decided_once(api: Api) -> None:
     meta = (await api.client.get(f"{API}/trials/{trial_id}", headers=observer)).json()
     assert meta["received_seqs"] == [{"first": 0, "last": 9}]
     with api.db() as s:
-        assert count_rows(s, SampleChunk) == {"sample_chunks": 10}
-        stored = s.query(SampleChunk.content_hash).filter(SampleChunk.seq == 9).scalar()
+        assert count_rows(s, SampleChunkRow) == {"sample_chunks": 10}
+        stored = s.query(SampleChunkRow.content_hash).filter(SampleChunkRow.seq == 9).scalar()
     assert stored == winner.json()["content_hash"]
 
 
@@ -178,7 +178,7 @@ async def test_bad_payloads_are_refused_and_write_nothing(api: Api) -> None:
     # Seq 0 sets the trial's rate (100 Hz); the cases below try other seqs.
     assert (await api.client.put(f"{url}/0", json=chunk(), headers=device)).status_code == 201
     with api.db() as s:
-        before = count_rows(s, SampleChunk)
+        before = count_rows(s, SampleChunkRow)
     problems = []
     for seq, kwargs, words in BAD:
         request = dict(kwargs)
@@ -195,4 +195,4 @@ async def test_bad_payloads_are_refused_and_write_nothing(api: Api) -> None:
     assert "text/plain" in wrong_type.json()["detail"]
     assert not problems, "\n".join(problems)
     with api.db() as s:
-        assert count_rows(s, SampleChunk) == before
+        assert count_rows(s, SampleChunkRow) == before

@@ -19,7 +19,13 @@ import pytest
 from sqlalchemy import func, select
 
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuditEvent, BoObservation, ThresholdSetRow, TuningJob, User
+from exotune.server.db.models import (
+    AuditEventRow,
+    BoObservationRow,
+    ThresholdSetRow,
+    TuningJobRow,
+    UserRow,
+)
 from exotune.server.jobs.queue import WORKER_DIED, LocalJobQueue
 from exotune.server.schemas.jobs import TuningJobCreate
 from exotune.server.services.jobs import create_job
@@ -48,23 +54,27 @@ async def api(settings: Settings) -> AsyncIterator[Api]:
 def _new_job(api: Api, subject_id: int, **fields: Any) -> int:
     """A queued BO job of ``subject_id``, committed but submitted to no queue."""
     with api.db() as s:
-        user = s.scalars(select(User).where(User.role == "clinician")).one()
+        user = s.scalars(select(UserRow).where(UserRow.role == "clinician")).one()
         job_in = TuningJobCreate(method="bo", pair="W-SD", **fields)
         return create_job(s, subject_id=subject_id, job_in=job_in, user=user).id
 
 
-def _job(api: Api, job_id: int) -> tuple[TuningJob, int]:
+def _job(api: Api, job_id: int) -> tuple[TuningJobRow, int]:
     """The job row and how many BO observations it stored."""
     with api.db() as s:
-        job = s.get_one(TuningJob, job_id)
+        job = s.get_one(TuningJobRow, job_id)
         s.expunge(job)
         count = s.scalar(
-            select(func.count()).select_from(BoObservation).where(BoObservation.job_id == job_id)
+            select(func.count())
+            .select_from(BoObservationRow)
+            .where(BoObservationRow.job_id == job_id)
         )
     return job, int(count or 0)
 
 
-async def _until(api: Api, job_id: int, done: Any, what: str, timeout_s: float = 60) -> TuningJob:
+async def _until(
+    api: Api, job_id: int, done: Any, what: str, timeout_s: float = 60
+) -> TuningJobRow:
     for _ in range(int(timeout_s / 0.05)):
         job, count = _job(api, job_id)
         if done(job, count):
@@ -73,7 +83,7 @@ async def _until(api: Api, job_id: int, done: Any, what: str, timeout_s: float =
     raise AssertionError(f"job {job_id}: {what} did not happen within {timeout_s} s")
 
 
-def _mid_run(job: TuningJob, count: int) -> bool:
+def _mid_run(job: TuningJobRow, count: int) -> bool:
     assert job.status not in FINISHED, f"the job ended before the test could interrupt it: {job}"
     return job.status == "running" and count >= 2
 
@@ -128,14 +138,14 @@ async def test_an_all_pairs_job_shut_down_in_its_second_pair_resumes_there(
     _headers, subject_id, _trials = await _subject_with_trials(api, n=2)
     per_pair = 8
     with api.db() as s:
-        user = s.scalars(select(User).where(User.role == "clinician")).one()
+        user = s.scalars(select(UserRow).where(UserRow.role == "clinician")).one()
         job_in = TuningJobCreate(method="bo", pair="all", iterations=per_pair)
         job_id = create_job(s, subject_id=subject_id, job_in=job_in, user=user).id
     configured = settings.model_copy(update={"job_pool": pool})
     first = LocalJobQueue(configured)
     first.submit(job_id)
 
-    def in_second_pair(job: TuningJob, count: int) -> bool:
+    def in_second_pair(job: TuningJobRow, count: int) -> bool:
         assert job.status not in FINISHED, f"the job ended before it could be interrupted: {job}"
         return count >= per_pair + 1
 
@@ -232,7 +242,7 @@ async def test_the_sweep_requeues_a_job_whose_heartbeat_stopped_without_a_restar
         )
         assert live.status_code == 202, live.text
         with api.db() as s:
-            dead = TuningJob(
+            dead = TuningJobRow(
                 subject_id=subject_id,
                 method="bo",
                 pair="W-SD/SD-W",
@@ -249,6 +259,6 @@ async def test_the_sweep_requeues_a_job_whose_heartbeat_stopped_without_a_restar
             assert job.status == "succeeded", job.error
         with api.db() as s:
             requeued = s.scalars(
-                select(AuditEvent.entity_id).where(AuditEvent.action == "tuning_job.requeued")
+                select(AuditEventRow.entity_id).where(AuditEventRow.action == "tuning_job.requeued")
             ).all()
     assert [int(i) for i in requeued] == [dead_id]  # the live job was never taken for dead

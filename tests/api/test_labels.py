@@ -8,7 +8,14 @@ import pytest
 from sqlalchemy import select
 
 from exotune.core.types import Mode
-from exotune.server.db.models import AuditEvent, Label, LabelEdit, Trial, User, VisitSession
+from exotune.server.db.models import (
+    AuditEventRow,
+    LabelEditRow,
+    LabelRow,
+    TrialRow,
+    UserRow,
+    VisitSessionRow,
+)
 from exotune.server.schemas.labels import LabelCreate
 from exotune.server.services import labels
 
@@ -22,10 +29,10 @@ pytestmark = pytest.mark.anyio
 async def _trial(api: Api) -> tuple[int, dict[str, str]]:
     with api.db() as s:
         user = make_user(s, role="observer")
-        visit = VisitSession(subject_id=make_subject(s).id, created_by=user.id)
+        visit = VisitSessionRow(subject_id=make_subject(s).id, created_by=user.id)
         s.add(visit)
         s.flush()
-        trial = Trial(session_id=visit.id, number=1, status="recording")
+        trial = TrialRow(session_id=visit.id, number=1, status="recording")
         s.add(trial)
         s.flush()
         return trial.id, bearer(make_token(s, user))
@@ -33,7 +40,7 @@ async def _trial(api: Api) -> tuple[int, dict[str, str]]:
 
 def _revision(api: Api, trial_id: int) -> int:
     with api.db() as s:
-        return s.get_one(Trial, trial_id).label_revision
+        return s.get_one(TrialRow, trial_id).label_revision
 
 
 async def test_idempotent_create_and_conflicting_client_id(api: Api) -> None:
@@ -49,12 +56,12 @@ async def test_idempotent_create_and_conflicting_client_id(api: Api) -> None:
     assert retry.status_code == 200
     assert retry.json() == label
     with api.db() as s:
-        before = count_rows(s, Label, LabelEdit, AuditEvent)
+        before = count_rows(s, LabelRow, LabelEditRow, AuditEventRow)
     clash = await api.client.post(url, json=body | {"mode": "walk"}, headers=headers)
     assert clash.status_code == 409
     assert "'c-1'" in clash.json()["detail"]
     with api.db() as s:
-        assert count_rows(s, Label, LabelEdit, AuditEvent) == before
+        assert count_rows(s, LabelRow, LabelEditRow, AuditEventRow) == before
     default = await api.client.post(
         url, json={"t_s": 3.0, "mode": "walk", "client_id": "c-0"}, headers=headers
     )
@@ -103,12 +110,12 @@ async def test_edit_history_revision_and_soft_delete(api: Api) -> None:
     assert "was deleted" in retry.json()["detail"]
 
     with api.db() as s:
-        edits = s.query(LabelEdit).filter_by(label_id=label_id).order_by(LabelEdit.id).all()
+        edits = s.query(LabelEditRow).filter_by(label_id=label_id).order_by(LabelEditRow.id).all()
         actions = [
             a
-            for (a,) in s.query(AuditEvent.action)
+            for (a,) in s.query(AuditEventRow.action)
             .filter_by(entity_type="label")
-            .order_by(AuditEvent.id)
+            .order_by(AuditEventRow.id)
         ]
     assert [e.before is None for e in edits] == [True, False, False]
     assert edits[1].before["mode"] == "sit"
@@ -135,12 +142,12 @@ async def test_history_lists_creation_edits_and_deletion_oldest_first(api: Api) 
     await api.client.delete(url, headers=editor_headers)
 
     with api.db() as s:
-        before = count_rows(s, Label, LabelEdit, AuditEvent)
+        before = count_rows(s, LabelRow, LabelEditRow, AuditEventRow)
     history = await api.client.get(f"{url}/history", headers=headers)
     assert history.status_code == 200, history.text
     entries = history.json()
     with api.db() as s:
-        assert count_rows(s, Label, LabelEdit, AuditEvent) == before
+        assert count_rows(s, LabelRow, LabelEditRow, AuditEventRow) == before
     assert [e["action"] for e in entries] == ["created", "updated", "deleted"]
     assert set(entries[0]) == {"at", "action", "actor_id", "actor_email", "before", "after"}
     assert [e["actor_id"] for e in entries] == [label["created_by"], editor.id, editor.id]
@@ -191,7 +198,7 @@ async def test_imported_labels_have_their_creation_in_the_history(api: Api) -> N
 async def test_a_label_without_a_stored_creation_gets_one_from_its_first_edit(api: Api) -> None:
     trial_id, headers = await _trial(api)
     with api.db() as s:  # as imports stored labels before they recorded the creation
-        label = Label(
+        label = LabelRow(
             trial_id=trial_id,
             client_id="old",
             mode="walk",
@@ -254,12 +261,12 @@ async def test_a_label_is_stored_only_with_its_history_and_audit_entry(api: Api)
     savepoint used to start a transaction of its own, which its RELEASE committed.)"""
     trial_id, _ = await _trial(api)
     with api.db() as s:
-        user_id = s.scalars(select(User.id)).one()
+        user_id = s.scalars(select(UserRow.id)).one()
     before = _revision(api, trial_id)
 
     def label_then_fail() -> None:
         with api.db() as s:
-            s.execute(select(Trial.id))  # the request's reads come first, as a route's do
+            s.execute(select(TrialRow.id))  # the request's reads come first, as a route's do
             _, created = labels.create_label(
                 s,
                 trial_id=trial_id,
@@ -274,6 +281,9 @@ async def test_a_label_is_stored_only_with_its_history_and_audit_entry(api: Api)
     with pytest.raises(RuntimeError):
         label_then_fail()
     with api.db() as s:
-        assert count_rows(s, Label, LabelEdit) == {"labels": 0, "label_edits": 0}
-        assert s.scalars(select(AuditEvent).where(AuditEvent.action == "label.created")).all() == []
+        assert count_rows(s, LabelRow, LabelEditRow) == {"labels": 0, "label_edits": 0}
+        assert (
+            s.scalars(select(AuditEventRow).where(AuditEventRow.action == "label.created")).all()
+            == []
+        )
     assert _revision(api, trial_id) == before

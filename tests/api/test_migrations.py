@@ -15,7 +15,7 @@ from sqlalchemy import inspect, select
 from exotune.server.db.base import Base
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import alembic_config, current_revision, head_revision, upgrade
-from exotune.server.db.models import Trial, VisitSession
+from exotune.server.db.models import TrialRow, VisitSessionRow
 from exotune.server.settings import Settings
 
 from .factories import make_subject, make_user
@@ -70,16 +70,18 @@ def test_0005_clears_the_file_names_of_imported_trials(settings: Settings) -> No
         upgrade(engine, "0004")  # the schema is the same; only the data changes
         with transaction(session_factory(engine)) as s:
             user = make_user(s)
-            visit = VisitSession(subject_id=make_subject(s).id, created_by=user.id)
+            visit = VisitSessionRow(subject_id=make_subject(s).id, created_by=user.id)
             s.add(visit)
             s.flush()
             for number, (status, name) in enumerate(
                 [("imported", "Mueller_Hans_walk1.csv"), ("recording", "kept")], start=1
             ):
-                s.add(Trial(session_id=visit.id, number=number, status=status, name=name))
+                s.add(TrialRow(session_id=visit.id, number=number, status=status, name=name))
         upgrade(engine)
         with transaction(session_factory(engine)) as s:
-            names = s.execute(select(Trial.status, Trial.name).order_by(Trial.number)).all()
+            names = s.execute(
+                select(TrialRow.status, TrialRow.name).order_by(TrialRow.number)
+            ).all()
         assert [tuple(row) for row in names] == [("imported", None), ("recording", "kept")]
     finally:
         engine.dispose()

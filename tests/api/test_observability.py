@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import TuningJob
+from exotune.server.db.models import TuningJobRow
 from exotune.server.observability import (
     JsonFormatter,
     RequestObservabilityMiddleware,
@@ -179,9 +179,9 @@ async def test_metrics_count_requests_samples_jobs_and_devices(api: Api) -> None
         trial_id = make_recording_trial(s, device=device, user=user).id
         subject_id = make_subject(s).id
         now = utcnow()
-        s.add(TuningJob(subject_id=subject_id, method="bo", pair="LW-SA", status="queued"))
+        s.add(TuningJobRow(subject_id=subject_id, method="bo", pair="LW-SA", status="queued"))
         s.add(
-            TuningJob(
+            TuningJobRow(
                 subject_id=subject_id,
                 method="sba",
                 pair="LW-SA",

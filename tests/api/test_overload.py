@@ -20,7 +20,7 @@ from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
-from exotune.server.db.models import Device, SampleChunk
+from exotune.server.db.models import DeviceRow, SampleChunkRow
 from exotune.server.services.overload import is_retryable
 from exotune.server.settings import Settings
 
@@ -52,7 +52,7 @@ def recording_trial(api: Api) -> tuple[str, dict[str, str]]:
 def stored(api: Api, seq: int) -> int:
     """How many chunks are stored under ``seq`` (in any trial)."""
     with api.db() as s:
-        return s.scalar(select(func.count()).where(SampleChunk.seq == seq)) or 0
+        return s.scalar(select(func.count()).where(SampleChunkRow.seq == seq)) or 0
 
 
 def assert_refused(response: httpx.Response, status: int, words: str) -> int:
@@ -156,7 +156,7 @@ async def test_a_locked_database_is_503_and_writes_nothing(settings: Settings) -
             assert_refused(response, 503, "database is busy")
         assert stored(api, 0) == 0
         with api.db() as s:  # nothing half-written: the device's last_seen_at neither
-            assert s.scalar(select(Device.last_seen_at)) is None
+            assert s.scalar(select(DeviceRow.last_seen_at)) is None
 
         resent = await api.client.put(f"{url}/0", json=chunk(0), headers=device)
         assert resent.status_code == 201, resent.text

@@ -17,7 +17,7 @@ from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
 from exotune.core.tuning import BoConfig, BoState, Observation, grid_axis, surrogate_grid
 from exotune.core.types import Pair, ThresholdSet, Transition
-from exotune.server.db.models import BoObservation, Subject, TuningJob
+from exotune.server.db.models import BoObservationRow, SubjectRow, TuningJobRow
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.services.plots import MODE_COLOURS
@@ -90,7 +90,7 @@ async def _run_job(
 ) -> Any:
     """A W-SD (or ``pair``) job of ``method`` run by the one job function (not in a worker)."""
     with api.db() as s:
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject_id,
             method=method,
             pair=pair,
@@ -327,7 +327,7 @@ async def test_icf_and_threshold_history(api: Api) -> None:
     assert new[4]["x0"] == 11.0
     assert current[0]["name"] == "current: threshold set v3 (approved)"
     with api.db() as s:
-        subject = s.get_one(Subject, subject_id)
+        subject = s.get_one(SubjectRow, subject_id)
         processed = [
             process_trial(core, approved) for _, core in subject_trials(s, subject=subject)
         ]
@@ -427,7 +427,7 @@ async def test_tuning_job_plots(api: Api) -> None:
 
     # while running (observations stored so far) and before anything is known
     with api.db() as s:
-        running = TuningJob(
+        running = TuningJobRow(
             subject_id=subject_id,
             method="bo",
             pair="W-SD/SD-W",
@@ -435,12 +435,12 @@ async def test_tuning_job_plots(api: Api) -> None:
             status="running",
             progress={"iteration": 2, "total": 6},
         )
-        sba = TuningJob(subject_id=subject_id, method="sba", pair="W-SD/SD-W", status="queued")
+        sba = TuningJobRow(subject_id=subject_id, method="sba", pair="W-SD/SD-W", status="queued")
         s.add_all([running, sba])
         s.flush()
         for row in bo["trace"][:2]:
             s.add(
-                BoObservation(
+                BoObservationRow(
                     job_id=running.id,
                     iteration=row["iteration"],
                     x=row["thresholds"],

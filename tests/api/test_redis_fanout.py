@@ -29,7 +29,7 @@ from websockets.sync.client import connect
 
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import VisitSession
+from exotune.server.db.models import VisitSessionRow
 from exotune.server.push.hub import TwinHub
 from exotune.server.push.live import RELAY_LOST, LiveHub, LiveOverflowError
 from exotune.server.push.redis_bridge import LIVE_CHANNEL, TWIN_CHANNEL, RedisBridge
@@ -73,7 +73,7 @@ def test_two_processes_share_live_events_and_twin_wake_ups(tmp_path: Path, redis
         device, device_token = make_device(s)
         trial = make_recording_trial(s, device=device, user=clinician)
         user = bearer(make_token(s, clinician))
-        visit = s.get(VisitSession, trial.session_id)
+        visit = s.get(VisitSessionRow, trial.session_id)
         assert visit is not None
         ids = {"trial": trial.id, "subject": visit.subject_id}
     engine.dispose()

@@ -23,7 +23,7 @@ from exotune.core.sim import simulate_cohort
 from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
 from exotune.core.types import MODE_CODES, TRANSITIONS, Mode, ThresholdSet
-from exotune.server.db.models import TuningJob
+from exotune.server.db.models import TuningJobRow
 from exotune.server.jobs.runner import run_job
 from exotune.server.report.trajectories import N_POINTS, SIT_END_DEG, gait_cycles, sit_movements
 from exotune.server.services.evaluation import evaluate_trial
@@ -60,7 +60,7 @@ class Built:
 async def _run_job(api: Api, subject_id: int, method: str) -> int:
     """A W-SD job of ``method`` run by the one job function (not in a worker)."""
     with api.db() as s:
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject_id,
             method=method,
             pair="W-SD/SD-W",

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from exotune.server.db.models import AuditEvent, Label, SampleChunk, Trial, VisitSession
+from exotune.server.db.models import (
+    AuditEventRow,
+    LabelRow,
+    SampleChunkRow,
+    TrialRow,
+    VisitSessionRow,
+)
 from exotune.server.services.audit import format_time
 
 from .factories import count_rows, make_device, make_subject, make_token, make_user
@@ -13,7 +19,7 @@ from .trialdata import trial_csv
 
 pytestmark = pytest.mark.anyio
 
-WRITES = (VisitSession, Trial, SampleChunk, Label, AuditEvent)
+WRITES = (VisitSessionRow, TrialRow, SampleChunkRow, LabelRow, AuditEventRow)
 
 
 async def _observer(api: Api) -> dict[str, str]:
@@ -31,7 +37,7 @@ async def _open(api: Api, headers: dict[str, str], subject_id: int, **extra: int
 
 def _ended_at(api: Api, session_id: int) -> str | None:
     with api.db() as s:
-        ended = s.get_one(VisitSession, session_id).ended_at
+        ended = s.get_one(VisitSessionRow, session_id).ended_at
     return None if ended is None else format_time(ended)
 
 
@@ -135,7 +141,7 @@ async def test_ending_a_session_is_audited_and_it_then_takes_no_trials(api: Api)
     at = _ended_at(api, session_id)
     assert at is not None
     with api.db() as s:
-        event = s.query(AuditEvent).filter_by(action="session.ended").one()
+        event = s.query(AuditEventRow).filter_by(action="session.ended").one()
         assert (event.entity_type, event.entity_id) == ("session", str(session_id))
         assert event.before == {"ended_at": None}
         assert event.after == {"ended_at": at}
@@ -173,12 +179,12 @@ async def test_ending_a_session_is_audited_and_it_then_takes_no_trials(api: Api)
 async def test_ending_an_unknown_session_is_404(api: Api) -> None:
     headers = await _observer(api)
     with api.db() as s:
-        before = count_rows(s, AuditEvent)
+        before = count_rows(s, AuditEventRow)
     response = await api.client.post(f"{API}/sessions/99999/end", headers=headers)
     assert response.status_code == 404
     assert response.json() == {"detail": "There is no session with id 99999."}
     with api.db() as s:
-        assert count_rows(s, AuditEvent) == before
+        assert count_rows(s, AuditEventRow) == before
 
 
 async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
@@ -188,7 +194,7 @@ async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
         device_id = make_device(s, serial="EW-8")[0].id
     first = await _open(api, headers, a, device_id=device_id)
     with api.db() as s:
-        before = count_rows(s, VisitSession, AuditEvent)
+        before = count_rows(s, VisitSessionRow, AuditEventRow)
     second = await api.client.post(
         f"{API}/sessions", json={"subject_id": b, "device_id": device_id}, headers=headers
     )
@@ -198,7 +204,7 @@ async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
         "end that session first."
     )
     with api.db() as s:
-        assert count_rows(s, VisitSession, AuditEvent) == before  # nothing written
+        assert count_rows(s, VisitSessionRow, AuditEventRow) == before  # nothing written
     ended = await api.client.post(f"{API}/sessions/{first}/end", headers=headers)
     assert ended.status_code == 200, ended.text
     await _open(api, headers, b, device_id=device_id)  # now it may

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import select
 
-from exotune.server.db.models import AuditEvent, Device, Subject
+from exotune.server.db.models import AuditEventRow, DeviceRow, SubjectRow
 from exotune.server.deps import DeviceAuth
 
 from .factories import count_rows, make_device, make_subject, make_token, make_user
@@ -49,7 +49,9 @@ async def test_subject_lifecycle(api: Api) -> None:
     assert changed.status_code == 200
     assert changed.json() | {"weight_kg": 75.5, "notes": None} == subject
     with api.db() as s:
-        event = s.scalars(select(AuditEvent).where(AuditEvent.action == "subject.updated")).one()
+        event = s.scalars(
+            select(AuditEventRow).where(AuditEventRow.action == "subject.updated")
+        ).one()
         assert event.before is not None
         assert event.after is not None
         assert (event.before["weight_kg"], event.after["weight_kg"]) == (75.5, None)
@@ -57,7 +59,7 @@ async def test_subject_lifecycle(api: Api) -> None:
     same = await api.client.patch(url, json={"notes": "new socket"}, headers=clinician)
     assert same.status_code == 200
     with api.db() as s:  # nothing changed, nothing audited
-        assert len(s.scalars(select(AuditEvent)).all()) == 2
+        assert len(s.scalars(select(AuditEventRow)).all()) == 2
 
 
 async def test_subject_search_and_missing(api: Api) -> None:
@@ -95,7 +97,7 @@ async def test_duplicate_code_is_a_conflict(api: Api) -> None:
     )
     assert rename.status_code == 409
     with api.db() as s:
-        assert s.get(Subject, other.id).code == "S-002"  # type: ignore[union-attr]
+        assert s.get(SubjectRow, other.id).code == "S-002"  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize("code", ["", "-S1", "S 1", "Søren", "x" * 65, "S/1", "Dr. Who?"])
@@ -110,7 +112,7 @@ async def test_bad_codes_are_refused(api: Api, code: str) -> None:
         "starting with a letter or digit."
     }
     with api.db() as s:
-        assert count_rows(s, Subject, AuditEvent) == {"subjects": 0, "audit_events": 0}
+        assert count_rows(s, SubjectRow, AuditEventRow) == {"subjects": 0, "audit_events": 0}
 
 
 async def test_device_token_is_shown_once_and_rotates(api: Api) -> None:
@@ -135,7 +137,7 @@ async def test_device_token_is_shown_once_and_rotates(api: Api) -> None:
     assert first_token not in listed.text
     assert "token_hash" not in listed.text
     with api.db() as s:
-        row = s.get(Device, device["id"])
+        row = s.get(DeviceRow, device["id"])
         assert row is not None
         assert row.token_hash != first_token
         assert len(row.token_hash) == 64

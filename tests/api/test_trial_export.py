@@ -23,7 +23,7 @@ from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial, parse_trial
 from exotune.core.types import TRANSITIONS, UNLABELLED, ThresholdSet, Transition
 from exotune.interchange.parquet import read_parquet_trial, trial_to_parquet
-from exotune.server.db.models import Subject, VisitSession
+from exotune.server.db.models import SubjectRow, VisitSessionRow
 from exotune.server.db.models import Trial as TrialRow
 from exotune.server.services.samples import load_samples
 from exotune.server.services.trial_export import COHORT_COLUMNS
@@ -217,7 +217,7 @@ async def test_a_trial_streamed_by_a_device_round_trips_too(settings: Settings) 
             device, token = make_device(s)
             row = make_recording_trial(s, device=device, user=user)
             trial_id = row.id
-            code = s.get_one(Subject, s.get_one(VisitSession, row.session_id).subject_id).code
+            code = s.get_one(SubjectRow, s.get_one(VisitSessionRow, row.session_id).subject_id).code
         device_auth = {
             "Authorization": f"Bearer {token}",
             "Content-Type": "application/octet-stream",

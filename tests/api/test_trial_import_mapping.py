@@ -19,9 +19,15 @@ from typer.testing import CliRunner
 
 from exotune.cli import app
 from exotune.core.recordings import label_count
-from exotune.core.trial import Trial as CoreTrial
+from exotune.core.trial import Trial
 from exotune.interchange import parquet
-from exotune.server.db.models import AuditEvent, Label, SampleChunk, Trial, VisitSession
+from exotune.server.db.models import (
+    AuditEventRow,
+    LabelRow,
+    SampleChunkRow,
+    TrialRow,
+    VisitSessionRow,
+)
 from exotune.server.settings import Settings
 from recordings_synth import exomove_csv, sim_trials, write_exomove_folder
 
@@ -30,7 +36,7 @@ from .helpers import API, Api, bearer
 from .trialdata import trial_csv
 
 CODE = "S01"
-TABLES = (Trial, SampleChunk, Label, AuditEvent, VisitSession)
+TABLES = (TrialRow, SampleChunkRow, LabelRow, AuditEventRow, VisitSessionRow)
 
 pytestmark = pytest.mark.anyio
 
@@ -245,7 +251,7 @@ async def test_plain_exotune_files_several_at_once_and_the_file_count_bound(api:
 
 async def test_an_exotune_parquet_file_is_imported(api: Api) -> None:
     headers, url = await _session(api, code="SIM-001")
-    trial: CoreTrial = sim_trials(1)[0]
+    trial: Trial = sim_trials(1)[0]
     data = parquet.trial_to_parquet(trial)
     response = await api.client.post(
         url, files={"file": ("t.parquet", data)}, data={"dry_run": "false"}, headers=headers
@@ -276,7 +282,7 @@ async def test_a_very_long_file_name_is_refused_before_its_name_is_matched(api: 
 async def test_more_samples_than_the_import_budget_stops_parsing(api: Api) -> None:
     headers, url = await _session(api, code="SIM-001")
     n = 2_000_000  # the most a Parquet trial file may hold
-    big = CoreTrial(
+    big = Trial(
         time_s=np.arange(n) / 1024.0,
         thigh_angle_deg=np.zeros(n),
         grf=np.zeros(n),

@@ -7,7 +7,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from exotune.server.db.models import AuditEvent, Label, SampleChunk, Trial
+from exotune.server.db.models import AuditEventRow, LabelRow, SampleChunkRow, TrialRow
 from exotune.server.services.chunks import decode_chunk
 
 from .factories import count_rows, make_token, make_user
@@ -109,7 +109,7 @@ async def test_stream_label_and_evaluate(api: Api) -> None:
     assert report["threshold_set"]["source"] == "table_i"
 
     with api.db() as s:
-        actions = [a for (a,) in s.query(AuditEvent.action).order_by(AuditEvent.id)]
+        actions = [a for (a,) in s.query(AuditEventRow.action).order_by(AuditEventRow.id)]
     assert actions[:4] == ["subject.created", "device.created", "session.created", "trial.started"]
     assert "trial.stopped" in actions
     assert actions.count("label.created") == 7
@@ -146,7 +146,7 @@ async def test_import_a_trial_file(api: Api) -> None:
     assert labels[1]["corrected_t_s"] == pytest.approx(8.44)
 
     with api.db() as s:
-        rows = s.query(SampleChunk).filter_by(trial_id=meta["id"]).order_by(SampleChunk.seq)
+        rows = s.query(SampleChunkRow).filter_by(trial_id=meta["id"]).order_by(SampleChunkRow.seq)
         times = np.concatenate([decode_chunk(r)["time_s"] for r in rows])
     np.testing.assert_allclose(times, trial.time_s, atol=1e-6)
 
@@ -166,7 +166,7 @@ async def test_a_bad_trial_file_names_line_and_column_and_writes_nothing(api: Ap
     row[columns.index("grf")] = "heavy"
     lines[header_at + 3] = ",".join(row)
     with api.db() as s:
-        before = count_rows(s, Trial, SampleChunk, Label, AuditEvent)
+        before = count_rows(s, TrialRow, SampleChunkRow, LabelRow, AuditEventRow)
     bad = await api.client.post(
         url, files={"file": ("bad.csv", "\n".join(lines).encode(), "text/csv")}, headers=admin
     )
@@ -182,4 +182,4 @@ async def test_a_bad_trial_file_names_line_and_column_and_writes_nothing(api: Ap
     binary = await api.client.post(url, files={"file": ("x.csv", b"\xff\xfe\x00")}, headers=admin)
     assert binary.status_code == 422, binary.text
     with api.db() as s:
-        assert count_rows(s, Trial, SampleChunk, Label, AuditEvent) == before
+        assert count_rows(s, TrialRow, SampleChunkRow, LabelRow, AuditEventRow) == before

@@ -14,7 +14,7 @@ from exotune.core.types import TRANSITIONS, Pair, ThresholdSet
 from exotune.server.db.base import UtcDateTime, utcnow
 from exotune.server.db.engine import make_engine
 from exotune.server.db.migrate import current_revision, upgrade
-from exotune.server.db.models import BoObservation, Subject, ThresholdSetRow, TuningJob
+from exotune.server.db.models import BoObservationRow, SubjectRow, ThresholdSetRow, TuningJobRow
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.settings import Settings
@@ -71,9 +71,9 @@ async def test_all_pairs_bo_job_tunes_the_three_in_order(api: Api) -> None:
     assert [row["pair"] for row in job["trace"]] == [p for p in PAIRS for _ in range(ITERATIONS)]
     with api.db() as s:
         stored = s.scalars(
-            select(BoObservation.pair)
-            .where(BoObservation.job_id == job["id"])
-            .order_by(BoObservation.iteration)
+            select(BoObservationRow.pair)
+            .where(BoObservationRow.job_id == job["id"])
+            .order_by(BoObservationRow.iteration)
         ).all()
     assert list(stored) == [p for p in PAIRS for _ in range(ITERATIONS)]
 
@@ -127,14 +127,14 @@ async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) ->
     """Stored: pair 1 complete, pair 2 after 2 evaluations; the rerun ends as one run would."""
     clinician, subject_id, _ = await _subject_with_trials(api)
     with api.db() as s:
-        subject = s.get_one(Subject, subject_id)
+        subject = s.get_one(SubjectRow, subject_id)
         trials = [core for _, core in subject_trials(s, subject=subject)]
     base = ThresholdSet.default("ewalk")
     with threadpool_limits(1, "blas"):
         whole = tune_pairs("bo", list(Pair), trials, base, iterations=ITERATIONS, seed=2)
     kept = {Pair.SIT: ITERATIONS, Pair.STAIR_ASCENT: 2}
     with api.db() as s:
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject_id,
             method="bo",
             pair="all",
@@ -148,7 +148,7 @@ async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) ->
         for k, (pair, n) in enumerate(kept.items()):
             for row in whole.results[k].trace[:n]:
                 s.add(
-                    BoObservation(
+                    BoObservationRow(
                         job_id=job_id,
                         iteration=k * ITERATIONS + row["iteration"],
                         x=row["thresholds"],
@@ -170,9 +170,9 @@ async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) ->
         assert [r["thresholds"] for r in got["trace"]] == [r["thresholds"] for r in want.trace]
     with api.db() as s:
         rows = s.scalars(
-            select(BoObservation)
-            .where(BoObservation.job_id == job_id)
-            .order_by(BoObservation.iteration)
+            select(BoObservationRow)
+            .where(BoObservationRow.job_id == job_id)
+            .order_by(BoObservationRow.iteration)
         ).all()
         assert [o.iteration for o in rows] == list(range(1, 3 * ITERATIONS + 1))
         assert [o.pair for o in rows] == [p for p in PAIRS for _ in range(ITERATIONS)]
@@ -198,7 +198,7 @@ async def test_single_pair_jobs_store_their_pair_on_each_observation(api: Api) -
     assert set(job["progress"]) == {"iteration", "total", "j", "best_j", "best_thresholds"}
     assert {row["pair"] for row in job["trace"]} == {"W-SD/SD-W"}
     with api.db() as s:
-        pairs = s.scalars(select(BoObservation.pair).where(BoObservation.job_id == job["id"]))
+        pairs = s.scalars(select(BoObservationRow.pair).where(BoObservationRow.job_id == job["id"]))
         assert set(pairs) == {"W-SD/SD-W"}
 
 

@@ -18,12 +18,12 @@ from exotune.core.tuning import tune
 from exotune.core.types import ThresholdSet
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import (
-    AuditEvent,
-    BoObservation,
-    SampleChunk,
-    Subject,
+    AuditEventRow,
+    BoObservationRow,
+    SampleChunkRow,
+    SubjectRow,
     ThresholdSetRow,
-    TuningJob,
+    TuningJobRow,
 )
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
@@ -118,7 +118,9 @@ async def test_bo_job_to_approved_set(api: Api) -> None:
     assert job["result"]["after"]["overall"]["accuracy"] >= 99.0
     assert job["stale"] is False
     with api.db() as s:
-        stored = s.scalars(select(BoObservation).where(BoObservation.job_id == job["id"])).all()
+        stored = s.scalars(
+            select(BoObservationRow).where(BoObservationRow.job_id == job["id"])
+        ).all()
         assert len(stored) == 8
 
     listed = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
@@ -145,7 +147,7 @@ async def test_bo_job_to_approved_set(api: Api) -> None:
     }
     assert statuses == {1: "superseded", 2: "approved"}
     with api.db() as s:
-        actions = {(e.actor, e.action) for e in s.scalars(select(AuditEvent))}
+        actions = {(e.actor, e.action) for e in s.scalars(select(AuditEventRow))}
     assert ("system", "tuning_job.succeeded") in actions
     assert ("system", "threshold_set.proposed") in actions
     assert any(action == "threshold_set.approved" for _, action in actions)
@@ -201,7 +203,7 @@ async def test_approval_rules(api: Api) -> None:
     assert ok.status_code == 200
     assert ok.json()["decided_by"] == user.id
     with api.db() as s:
-        actions = [e.action for e in s.scalars(select(AuditEvent).order_by(AuditEvent.id))]
+        actions = [e.action for e in s.scalars(select(AuditEventRow).order_by(AuditEventRow.id))]
         row = s.get_one(ThresholdSetRow, second["id"])
         assert row.status == "approved"
     assert "threshold_set.approval_refused" in actions
@@ -216,10 +218,10 @@ async def test_sets_and_jobs_name_their_users_by_email(api: Api) -> None:
         proposing, deciding = bearer(make_token(s, proposer)), bearer(make_token(s, decider))
         observer = bearer(make_token(s, make_user(s, role="observer")))
         subject_id = make_subject(s).id
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject_id, method="bo", pair="W-SD", status="queued", created_by=decider.id
         )
-        system_job = TuningJob(subject_id=subject_id, method="sba", pair="W-S", status="queued")
+        system_job = TuningJobRow(subject_id=subject_id, method="sba", pair="W-S", status="queued")
         s.add_all([job, system_job])
         s.flush()
         job_id, system_job_id = job.id, system_job.id
@@ -294,7 +296,7 @@ async def test_job_input_checks_cancel_and_failure(api: Api) -> None:
     assert "at least 2" in job["error"]
 
     with api.db() as s:
-        queued = TuningJob(subject_id=subject_id, method="bo", pair="W-SD", status="queued")
+        queued = TuningJobRow(subject_id=subject_id, method="bo", pair="W-SD", status="queued")
         s.add(queued)
         s.flush()
         queued_id = queued.id
@@ -310,7 +312,7 @@ async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
     clinician, subject_id, trials = await _subject_with_trials(api, n=3)
     gappy = trials[2]
     with api.db() as s:  # chunks 1 … 2³¹ - 2 never arrived (the highest seq a device may use)
-        chunks = s.scalars(select(SampleChunk).where(SampleChunk.trial_id == gappy)).all()
+        chunks = s.scalars(select(SampleChunkRow).where(SampleChunkRow.trial_id == gappy)).all()
         assert len(chunks) >= 3
         s.delete(next(c for c in chunks if c.seq == 1))
         max(chunks, key=lambda c: c.seq).seq = 2**31 - 1
@@ -331,8 +333,8 @@ async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
         "the missing ones; tune once the device has sent them)."
     )
     with api.db() as s:
-        assert s.scalars(select(TuningJob)).all() == []
-        subject = s.get_one(Subject, subject_id)
+        assert s.scalars(select(TuningJobRow)).all() == []
+        subject = s.get_one(SubjectRow, subject_id)
         assert [row.id for row, _ in subject_trials(s, subject=subject)] == trials[:2]
 
     default = await api.client.post(url, json={"method": "sba", "pair": "W-SD"}, headers=clinician)
@@ -344,7 +346,9 @@ async def test_a_trial_missing_chunks_is_not_tuned_on(api: Api) -> None:
     with api.db() as s:  # every labelled trial with a gap: nothing to tune on
         for trial_id in trials[:2]:
             first = s.scalars(
-                select(SampleChunk).where(SampleChunk.trial_id == trial_id, SampleChunk.seq == 1)
+                select(SampleChunkRow).where(
+                    SampleChunkRow.trial_id == trial_id, SampleChunkRow.seq == 1
+                )
             ).one()
             s.delete(first)
     none = await api.client.post(url, json={"method": "sba", "pair": "W-SD"}, headers=clinician)
@@ -360,7 +364,7 @@ async def test_a_chosen_trial_that_loses_a_chunk_before_the_job_runs_fails_it_cl
 ) -> None:
     _, subject_id, trials = await _subject_with_trials(api, n=2)
     with api.db() as s:  # queued, not submitted: it runs below, after the gap appeared
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject_id,
             method="sba",
             pair="W-SD",
@@ -372,12 +376,14 @@ async def test_a_chosen_trial_that_loses_a_chunk_before_the_job_runs_fails_it_cl
         s.flush()
         job_id = job.id
         chunk = s.scalars(
-            select(SampleChunk).where(SampleChunk.trial_id == trials[1], SampleChunk.seq == 1)
+            select(SampleChunkRow).where(
+                SampleChunkRow.trial_id == trials[1], SampleChunkRow.seq == 1
+            )
         ).one()
         s.delete(chunk)
     await asyncio.to_thread(run_job, api.app.state.settings, job_id)
     with api.db() as s:
-        failed = s.get_one(TuningJob, job_id)
+        failed = s.get_one(TuningJobRow, job_id)
         assert (failed.status, failed.error) == (
             "failed",
             f"Tuning cannot run: trial {trials[1]} of the job is missing chunks now.",
@@ -389,7 +395,7 @@ async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: 
     async with serving(settings) as api:
         clinician, subject_id, trial_ids = await _subject_with_trials(api)
         with api.db() as s:
-            subject = s.get_one(Subject, subject_id)
+            subject = s.get_one(SubjectRow, subject_id)
             trials = [core for _, core in subject_trials(s, subject=subject)]
         # The first three evaluations of the run that was interrupted, computed for real.
         calls = {"n": 0}
@@ -410,7 +416,7 @@ async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: 
         assert part.evaluations == 3
         old = utcnow() - timedelta(seconds=settings.job_stale_s + 5)
         with api.db() as s:
-            job = TuningJob(
+            job = TuningJobRow(
                 subject_id=subject_id,
                 method="bo",
                 pair="W-SD/SD-W",
@@ -424,7 +430,7 @@ async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: 
             job_id = job.id
             for k, row in enumerate(part.trace, start=1):
                 s.add(
-                    BoObservation(
+                    BoObservationRow(
                         job_id=job_id,
                         iteration=k,
                         x=row["thresholds"],
@@ -439,13 +445,13 @@ async def test_startup_requeues_a_stale_running_bo_job_and_it_resumes(settings: 
         assert job["result"]["evaluations"] == 8
         with api.db() as s:
             stored = s.scalars(
-                select(BoObservation)
-                .where(BoObservation.job_id == job_id)
-                .order_by(BoObservation.iteration)
+                select(BoObservationRow)
+                .where(BoObservationRow.job_id == job_id)
+                .order_by(BoObservationRow.iteration)
             ).all()
             assert [o.iteration for o in stored] == list(range(1, 9))
             assert [o.x for o in stored[:3]] == [r["thresholds"] for r in part.trace]
             actions = s.scalars(
-                select(AuditEvent.action).where(AuditEvent.entity_type == "tuning_job")
+                select(AuditEventRow.action).where(AuditEventRow.entity_type == "tuning_job")
             ).all()
             assert "tuning_job.requeued" in actions

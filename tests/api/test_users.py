@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from exotune.cli import app as cli
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import AuditEvent, AuthToken, User
+from exotune.server.db.models import AuditEventRow, AuthTokenRow, UserRow
 from exotune.server.services.security import verify_password
 from exotune.server.settings import Settings
 
@@ -42,11 +42,11 @@ async def test_admin_creates_and_lists_users(api: Api) -> None:
     assert "hash" not in listed.text
     assert "argon2" not in listed.text
     with api.db() as s:
-        row = s.get(User, user["id"])
+        row = s.get(UserRow, user["id"])
         assert row is not None
         assert row.password_hash.startswith("$argon2id$")
         assert verify_password(row.password_hash, "a long password")
-        event = s.scalars(select(AuditEvent).where(AuditEvent.action == "user.created")).one()
+        event = s.scalars(select(AuditEventRow).where(AuditEventRow.action == "user.created")).one()
         assert event.after == {
             "email": "new.person@clinic.example",
             "role": "observer",
@@ -72,12 +72,12 @@ async def test_bad_users_are_refused(
 ) -> None:
     headers = await admin_headers(api)
     with api.db() as s:
-        before = count_rows(s, User, AuditEvent)
+        before = count_rows(s, UserRow, AuditEventRow)
     response = await api.client.post(f"{API}/users", json=body, headers=headers)
     assert response.status_code == status
     assert phrase in response.json()["detail"]
     with api.db() as s:
-        assert count_rows(s, User, AuditEvent) == before
+        assert count_rows(s, UserRow, AuditEventRow) == before
 
 
 async def test_duplicate_email_is_a_conflict(api: Api) -> None:
@@ -110,13 +110,15 @@ async def test_admin_reads_one_user(api: Api) -> None:
     assert missing.json() == {"detail": "There is no user with id 99999."}
 
 
-def _user_events(api: Api, user_id: int) -> list[AuditEvent]:
+def _user_events(api: Api, user_id: int) -> list[AuditEventRow]:
     with api.db() as s:
         return list(
             s.scalars(
-                select(AuditEvent)
-                .where(AuditEvent.action == "user.updated", AuditEvent.entity_id == str(user_id))
-                .order_by(AuditEvent.id)
+                select(AuditEventRow)
+                .where(
+                    AuditEventRow.action == "user.updated", AuditEventRow.entity_id == str(user_id)
+                )
+                .order_by(AuditEventRow.id)
             )
         )
 
@@ -137,13 +139,13 @@ async def test_admin_changes_the_role_and_it_is_audited(api: Api) -> None:
     assert me.json()["role"] == "clinician"
 
     with api.db() as s:
-        before = count_rows(s, User, AuditEvent)
+        before = count_rows(s, UserRow, AuditEventRow)
     same = await api.client.patch(url, json={"role": "clinician", "active": True}, headers=headers)
     assert same.status_code == 200
     nothing = await api.client.patch(url, json={}, headers=headers)
     assert nothing.status_code == 200
     with api.db() as s:
-        assert count_rows(s, User, AuditEvent) == before  # no change, no audit entry
+        assert count_rows(s, UserRow, AuditEventRow) == before  # no change, no audit entry
     missing = await api.client.patch(f"{API}/users/99999", json={"role": "admin"}, headers=headers)
     assert missing.status_code == 404
     assert missing.json() == {"detail": "There is no user with id 99999."}
@@ -166,13 +168,13 @@ async def test_only_role_and_active_can_change(
     with api.db() as s:
         user = make_user(s, role="observer", email="fixed@clinic.example")
         password_hash = user.password_hash
-        before = count_rows(s, User, AuditEvent)
+        before = count_rows(s, UserRow, AuditEventRow)
     response = await api.client.patch(f"{API}/users/{user.id}", json=body, headers=headers)
     assert response.status_code == 422
     assert response.json() == {"detail": f"Invalid request: {problem}."}
     with api.db() as s:
-        assert count_rows(s, User, AuditEvent) == before
-        row = s.get_one(User, user.id)
+        assert count_rows(s, UserRow, AuditEventRow) == before
+        row = s.get_one(UserRow, user.id)
         assert (row.email, row.role, row.active) == ("fixed@clinic.example", "observer", True)
         assert row.password_hash == password_hash
 
@@ -199,7 +201,7 @@ async def test_deactivating_ends_every_session_of_the_user(api: Api) -> None:
     )
     assert cookie.status_code == 401
     with api.db() as s:
-        rows = s.scalars(select(AuthToken).where(AuthToken.user_id == user.id)).all()
+        rows = s.scalars(select(AuthTokenRow).where(AuthTokenRow.user_id == user.id)).all()
         assert len(rows) == 3
         assert all(row.revoked_at is not None for row in rows)
     [event] = _user_events(api, user.id)
@@ -227,7 +229,7 @@ async def test_the_last_active_admin_cannot_demote_or_deactivate_themselves(api:
         admin = make_user(s, role="admin", email="root@clinic.example")
         headers = bearer(make_token(s, admin))
         make_user(s, role="admin", email="retired@clinic.example", active=False)
-        before = count_rows(s, User, AuthToken, AuditEvent)
+        before = count_rows(s, UserRow, AuthTokenRow, AuditEventRow)
     url = f"{API}/users/{admin.id}"
     for body, change in [
         ({"active": False}, "deactivated"),
@@ -241,8 +243,8 @@ async def test_the_last_active_admin_cannot_demote_or_deactivate_themselves(api:
             "make another user an admin first."
         }
     with api.db() as s:
-        assert count_rows(s, User, AuthToken, AuditEvent) == before
-        row = s.get_one(User, admin.id)
+        assert count_rows(s, UserRow, AuthTokenRow, AuditEventRow) == before
+        row = s.get_one(UserRow, admin.id)
         assert (row.role, row.active) == ("admin", True)
     assert (await api.client.get(f"{API}/auth/me", headers=headers)).status_code == 200
 
@@ -306,10 +308,10 @@ def test_cli_creates_a_user_from_stdin(settings: Settings) -> None:
     assert "a long password" not in result.stdout + result.stderr
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:
-        user = s.scalars(select(User)).one()
+        user = s.scalars(select(UserRow)).one()
         assert user.role == "admin"
         assert verify_password(user.password_hash, "a long password")
-        event = s.scalars(select(AuditEvent)).one()
+        event = s.scalars(select(AuditEventRow)).one()
         assert (event.actor, event.action) == ("system", "user.created")
     engine.dispose()
 

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from exotune.cli import app
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import AuditEvent, Trial, VisitSession
+from exotune.server.db.models import AuditEventRow, TrialRow, VisitSessionRow
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
 from exotune.server.services.sessions import create_session
@@ -62,7 +62,7 @@ def counts(settings: Settings) -> tuple[int, int, int]:
     with transaction(session_factory(engine)) as session:
         found = tuple(
             session.scalar(select(func.count()).select_from(m)) or 0
-            for m in (Trial, VisitSession, AuditEvent)
+            for m in (TrialRow, VisitSessionRow, AuditEventRow)
         )
     engine.dispose()
     return found  # type: ignore[return-value]
@@ -104,10 +104,10 @@ def test_a_synthetic_exomove_folder_is_imported(settings: Settings, tmp_path: Pa
     assert counts(settings) == (trials + 2, visits + 1, events + 3)  # session + 2 trials
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as session:
-        stored = session.scalars(select(Trial).where(Trial.session_id == 2)).all()
+        stored = session.scalars(select(TrialRow).where(TrialRow.session_id == 2)).all()
         assert [t.name for t in stored] == [None, None]
         entries = session.scalars(
-            select(AuditEvent).where(AuditEvent.action == "trial.imported")
+            select(AuditEventRow).where(AuditEventRow.action == "trial.imported")
         ).all()
         assert [e.after["file_sha256"] for e in entries if e.after] == digests
     engine.dispose()

@@ -16,7 +16,7 @@ from exotune.cli import app
 from exotune.core.trialio import format_trial
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import VisitSession
+from exotune.server.db.models import VisitSessionRow
 from exotune.server.services.trial_import import import_trial
 from exotune.server.settings import Settings
 
@@ -36,7 +36,7 @@ def _seed(data_dir: Path) -> None:
 def _subject_with_trial(session: Session) -> None:
     user = make_user(session, role="clinician")
     subject = make_subject(session, code=CODE)
-    visit = VisitSession(subject_id=subject.id, created_by=user.id)
+    visit = VisitSessionRow(subject_id=subject.id, created_by=user.id)
     session.add(visit)
     session.flush()
     import_trial(

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from api.factories import PASSWORD, make_subject, make_user
 from api.helpers import API
 from api.trialdata import trial_csv
-from exotune.server.db.models import Label, TuningJob, VisitSession
+from exotune.server.db.models import LabelRow, TuningJobRow, VisitSessionRow
 from exotune.server.services.sessions import new_trial
 from exotune.server.services.threshold_sets import propose_manual
 
@@ -36,21 +36,21 @@ def _world(_s: Session, _w: World) -> Cell:
 
 
 def _fresh_session(s: Session, w: World) -> Cell:
-    visit = VisitSession(subject_id=w.subject_id, created_by=make_user(s).id)
+    visit = VisitSessionRow(subject_id=w.subject_id, created_by=make_user(s).id)
     s.add(visit)
     s.flush()
     return Cell({"session_id": visit.id})
 
 
 def _fresh_recording_trial(s: Session, w: World) -> Cell:
-    visit = s.get(VisitSession, w.session_id)
+    visit = s.get(VisitSessionRow, w.session_id)
     assert visit is not None
     return Cell({"trial_id": new_trial(s, visit=visit, status="recording").id})
 
 
 def _fresh_label(s: Session, w: World) -> Cell:
     n = next(_n)
-    label = Label(trial_id=w.trial_id, client_id=f"rel-{n}", mode="walk", pressed_t_s=n, t_s=n)
+    label = LabelRow(trial_id=w.trial_id, client_id=f"rel-{n}", mode="walk", pressed_t_s=n, t_s=n)
     s.add(label)
     s.flush()
     return Cell({"label_id": label.id})
@@ -65,7 +65,7 @@ def _fresh_proposed_set(s: Session, _w: World) -> Cell:
 
 
 def _fresh_queued_job(s: Session, w: World) -> Cell:
-    job = TuningJob(subject_id=w.subject_id, method="sba", pair="W-S", status="queued")
+    job = TuningJobRow(subject_id=w.subject_id, method="sba", pair="W-S", status="queued")
     s.add(job)
     s.flush()
     return Cell({"job_id": job.id})

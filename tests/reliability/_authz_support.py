@@ -18,7 +18,14 @@ from api.factories import PASSWORD, make_device, make_subject, make_token, make_
 from api.helpers import bearer
 from api.trialdata import trial_csv
 from exotune.server.db.base import utcnow
-from exotune.server.db.models import AuthToken, Device, Label, TuningJob, User, VisitSession
+from exotune.server.db.models import (
+    AuthTokenRow,
+    DeviceRow,
+    LabelRow,
+    TuningJobRow,
+    UserRow,
+    VisitSessionRow,
+)
 from exotune.server.deps import CSRF_HEADER, SESSION_COOKIE
 from exotune.server.services.security import new_token, token_digest
 from exotune.server.services.sessions import new_trial
@@ -102,7 +109,7 @@ def build_world(s: Session) -> World:
     owner = make_user(s, role="clinician")
     subject = make_subject(s, code=WORLD_SUBJECT)
     device, token = make_device(s)
-    visit = VisitSession(subject_id=subject.id, device_id=device.id, created_by=owner.id)
+    visit = VisitSessionRow(subject_id=subject.id, device_id=device.id, created_by=owner.id)
     s.add(visit)
     s.flush()
     trial = import_trial(
@@ -114,9 +121,9 @@ def build_world(s: Session) -> World:
         actor="system",
     )
     recording = new_trial(s, visit=visit, status="recording")
-    label = s.query(Label).filter_by(trial_id=trial.id).order_by(Label.t_s).first()
+    label = s.query(LabelRow).filter_by(trial_id=trial.id).order_by(LabelRow.t_s).first()
     assert label is not None
-    done = TuningJob(subject_id=subject.id, method="bo", pair="W-S", status="succeeded")
+    done = TuningJobRow(subject_id=subject.id, method="bo", pair="W-S", status="succeeded")
     s.add(done)
     s.flush()
     return World(
@@ -139,12 +146,12 @@ def _cookie(token: str, csrf: str | None) -> dict[str, str]:
 
 
 def _expire(s: Session, token: str) -> None:
-    row = s.query(AuthToken).filter_by(token_hash=token_digest(token)).one()
+    row = s.query(AuthTokenRow).filter_by(token_hash=token_digest(token)).one()
     row.expires_at = utcnow() - timedelta(seconds=1)  # moved, not waited for
 
 
 def _revoke(s: Session, token: str) -> None:
-    s.query(AuthToken).filter_by(token_hash=token_digest(token)).one().revoked_at = utcnow()
+    s.query(AuthTokenRow).filter_by(token_hash=token_digest(token)).one().revoked_at = utcnow()
 
 
 def _rotated(s: Session) -> str:
@@ -161,7 +168,7 @@ def credentials(s: Session, world: World, caller: str) -> dict[str, str]:
         return bearer(world.device_a_token)
     if caller == "device_b":
         return bearer(make_device(s)[1])
-    clinician: User = make_user(s, role="clinician")
+    clinician: UserRow = make_user(s, role="clinician")
     if caller in COOKIE_CALLERS:
         token = make_token(s, clinician, kind="cookie")
         csrf = {
@@ -198,7 +205,7 @@ def credentials(s: Session, world: World, caller: str) -> dict[str, str]:
     return bearer(new_token())
 
 
-def fresh_device(s: Session) -> Device:
+def fresh_device(s: Session) -> DeviceRow:
     """A device of no session."""
     return make_device(s)[0]
 

@@ -30,7 +30,7 @@ from exotune.core.trialio import (
 )
 from exotune.core.types import MODES, UNLABELLED
 from exotune.server.api.device import parse_chunk
-from exotune.server.db.models import SampleChunk
+from exotune.server.db.models import SampleChunkRow
 from exotune.server.errors import InvalidInputError
 from exotune.server.schemas.trials import MAX_CHUNK_SAMPLES
 from exotune.server.services import chunks, ingest
@@ -420,7 +420,7 @@ def check_encoded(encoded: ingest.EncodedChunk) -> None:
     assert np.all((angle >= -90) & (angle <= 180))
     if "fsm_mode" in chunk.columns:
         assert set(chunk.columns["fsm_mode"].tolist()) <= {-1.0, 0.0, 1.0, 2.0, 3.0}
-    row = SampleChunk(
+    row = SampleChunkRow(
         n_samples=n,
         t0_s=chunk.t0_s,
         sample_rate_hz=chunk.sample_rate_hz,

@@ -30,7 +30,13 @@ from ._authz_support import World, build_world
 pytestmark = pytest.mark.anyio
 
 ONES = dict.fromkeys(("seq", "set_id", "job_id", "user_id", "device_id"), 1)  # path parameters
-LISTED = (models.Subject, models.Device, models.Trial, models.SampleChunk, models.Label)
+LISTED = (
+    models.SubjectRow,
+    models.DeviceRow,
+    models.TrialRow,
+    models.SampleChunkRow,
+    models.LabelRow,
+)
 
 
 def assert_readable(response: httpx.Response, status: int, *words: str) -> None:
@@ -135,7 +141,7 @@ async def test_every_body_route_refuses_a_body_over_the_limit(settings: Settings
         with api.db() as s:
             world = build_world(s)
             admin = bearer(make_token(s, make_user(s, role="admin")))
-            before = count_rows(s, *LISTED, models.AuditEvent)
+            before = count_rows(s, *LISTED, models.AuditEventRow)
         routes = _body_routes(api.app)
         # every unsafe route, body or not: the limit is the server's, before any route runs
         cases = [c for c in CASES if c.method in ("POST", "PUT", "PATCH", "DELETE")]
@@ -162,7 +168,7 @@ async def test_every_body_route_refuses_a_body_over_the_limit(settings: Settings
                 assert_readable(streamed, 413, "too large")
                 tried += 1
         with api.db() as s:
-            assert count_rows(s, *LISTED, models.AuditEvent) == before
+            assert count_rows(s, *LISTED, models.AuditEventRow) == before
     print(f"body limit: {tried} oversized bodies on {len(cases)} routes, all 413")  # noqa: T201
 
 
@@ -176,7 +182,7 @@ def _url(world: World, seq: int) -> str:
 async def test_a_chunk_holds_at_most_the_sample_limit(api: Api) -> None:
     with api.db() as s:
         world = build_world(s)
-        before = count_rows(s, models.SampleChunk)["sample_chunks"]
+        before = count_rows(s, models.SampleChunkRow)["sample_chunks"]
     device = bearer(world.device_a_token)
     octet = device | {"Content-Type": "application/octet-stream"}
     n = MAX_CHUNK_SAMPLES
@@ -194,7 +200,7 @@ async def test_a_chunk_holds_at_most_the_sample_limit(api: Api) -> None:
     }
     assert_readable(await api.client.put(_url(world, 2), json=as_json, headers=device), 422)
     with api.db() as s:
-        assert count_rows(s, models.SampleChunk)["sample_chunks"] == before + 1
+        assert count_rows(s, models.SampleChunkRow)["sample_chunks"] == before + 1
 
 
 async def test_a_device_over_its_chunk_rate_gets_429_and_others_do_not(settings: Settings) -> None:
@@ -205,7 +211,7 @@ async def test_a_device_over_its_chunk_rate_gets_429_and_others_do_not(settings:
         with api.db() as s:
             world = build_world(s)
             _other, other_token = make_device(s)
-            before = count_rows(s, models.SampleChunk)["sample_chunks"]
+            before = count_rows(s, models.SampleChunkRow)["sample_chunks"]
         chunk = {"t0": 1.0, "sample_rate_hz": 100, "thigh_angle_deg": [1.0], "grf": [0.0]}
         device = bearer(world.device_a_token)
         assert (await api.client.put(_url(world, 0), json=chunk, headers=device)).status_code == 201
@@ -215,7 +221,7 @@ async def test_a_device_over_its_chunk_rate_gets_429_and_others_do_not(settings:
         other = await api.client.get(f"{API}/device/state", headers=bearer(other_token))
         assert other.status_code == 200
         with api.db() as s:
-            assert count_rows(s, models.SampleChunk)["sample_chunks"] == before + 1
+            assert count_rows(s, models.SampleChunkRow)["sample_chunks"] == before + 1
 
 
 # --- Long-polls ------------------------------------------------------------------------------
@@ -319,8 +325,8 @@ async def test_every_list_pages_and_refuses_limits_out_of_range(api: Api) -> Non
         admin = bearer(make_token(s, make_user(s, role="admin")))
         make_device(s)  # second ones of everything: every list has two entries or more
         second = make_subject(s, code="S-REL-02")
-        s.add(models.VisitSession(subject_id=second.id, created_by=make_user(s).id))
-        s.add(models.TuningJob(subject_id=world.subject_id, method="sba", pair="S-W"))
+        s.add(models.VisitSessionRow(subject_id=second.id, created_by=make_user(s).id))
+        s.add(models.TuningJobRow(subject_id=world.subject_id, method="sba", pair="S-W"))
     label = f"{API}/labels/{world.label_id}"
     # a label with an edit, a second subject trial and threshold set, a second job: ≥ 2 each
     assert (await api.client.patch(label, json={"t_s": 1.5}, headers=admin)).status_code == 200

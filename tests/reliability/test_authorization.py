@@ -31,7 +31,7 @@ from api.trialdata import binary_chunk, trial_csv
 from exotune.server.app import create_app
 from exotune.server.db import models
 from exotune.server.db.engine import transaction
-from exotune.server.db.models import VisitSession
+from exotune.server.db.models import VisitSessionRow
 from exotune.server.services.jobs import FINISHED
 from exotune.server.services.sessions import new_trial
 from exotune.server.settings import Settings
@@ -82,16 +82,16 @@ def test_every_route_is_in_the_matrix(tmp_path: Any) -> None:
 
 # Tables whose row counts prove that a refused write wrote nothing.
 WRITTEN = (
-    models.Subject,
-    models.Device,
-    models.VisitSession,
-    models.Trial,
-    models.SampleChunk,
-    models.Label,
-    models.LabelEdit,
+    models.SubjectRow,
+    models.DeviceRow,
+    models.VisitSessionRow,
+    models.TrialRow,
+    models.SampleChunkRow,
+    models.LabelRow,
+    models.LabelEditRow,
     models.ThresholdSetRow,
-    models.TuningJob,
-    models.AuditEvent,
+    models.TuningJobRow,
+    models.AuditEventRow,
 )
 
 
@@ -112,7 +112,7 @@ async def _settle(api: Api, job_ids: list[int], *, timeout_s: float = 300.0) -> 
     deadline = time.monotonic() + timeout_s
     while True:
         with api.db() as s:
-            jobs = [s.get(models.TuningJob, job_id) for job_id in job_ids]
+            jobs = [s.get(models.TuningJobRow, job_id) for job_id in job_ids]
             if all(job is not None and job.status in FINISHED for job in jobs):
                 return
         assert time.monotonic() < deadline, "the matrix's tuning jobs did not finish"
@@ -238,7 +238,7 @@ async def test_device_b_cannot_touch_device_a_trials_or_twin(api: Api) -> None:
         clinician = make_user(s, role="clinician")
         other, other_token = make_device(s)
         # a trial of a session without a device, and one of device B's own session
-        loose = VisitSession(subject_id=world.subject_id, created_by=clinician.id)
+        loose = VisitSessionRow(subject_id=world.subject_id, created_by=clinician.id)
         s.add(loose)
         s.flush()
         loose_trial = new_trial(s, visit=loose, status="recording").id
@@ -248,7 +248,7 @@ async def test_device_b_cannot_touch_device_a_trials_or_twin(api: Api) -> None:
     binary = binary_chunk(1.0, 100.0, [1.0, 2.0], [0.0, 0.1])
     octet = {"Content-Type": "application/octet-stream"}
     with api.db() as s:
-        before = count_rows(s, models.SampleChunk)
+        before = count_rows(s, models.SampleChunkRow)
     for seq in range(3):  # B on A's trial, JSON and binary; A and B on a trial of no device
         attempts = [
             await api.client.put(
@@ -265,7 +265,7 @@ async def test_device_b_cannot_touch_device_a_trials_or_twin(api: Api) -> None:
         await api.client.put(url.format(10**9, 0), json=chunk, headers=device_b)
     ).status_code == 404
     with api.db() as s:
-        assert count_rows(s, models.SampleChunk) == before
+        assert count_rows(s, models.SampleChunkRow) == before
 
     # each device reads and reports its own twin only
     report = {"firmware": "fw-b", "recording_trial_id": world.recording_trial_id}
@@ -293,7 +293,7 @@ async def test_tuning_on_another_subjects_trials_is_refused(api: Api) -> None:
         assert response.status_code == 422, response.text
         assert "not trials of subject S-REL-02" in response.json()["detail"]
     with api.db() as s:
-        assert count_rows(s, models.TuningJob)["tuning_jobs"] == 1  # the world's done job
+        assert count_rows(s, models.TuningJobRow)["tuning_jobs"] == 1  # the world's done job
 
 
 # --- Mass assignment: privileged fields in bodies are refused, never applied -----------------
@@ -354,7 +354,7 @@ async def test_privileged_fields_in_any_json_body_are_refused(api: Api) -> None:
         for name in names:
             with api.db() as s:
                 cell = case.cell(s, world)
-                counts_after_setup = count_rows(s, *WRITTEN, models.User, models.AuthToken)
+                counts_after_setup = count_rows(s, *WRITTEN, models.UserRow, models.AuthTokenRow)
             n = next(_n)
             body = case.json(world, n) | {name: "admin" if name == "role" else 1}
             response = await api.client.request(
@@ -367,7 +367,10 @@ async def test_privileged_fields_in_any_json_body_are_refused(api: Api) -> None:
             assert response.status_code == 422, (key, name, response.text)
             assert f"'{name}' is not a known field" in response.json()["detail"], response.text
             with api.db() as s:
-                assert count_rows(s, *WRITTEN, models.User, models.AuthToken) == counts_after_setup
+                assert (
+                    count_rows(s, *WRITTEN, models.UserRow, models.AuthTokenRow)
+                    == counts_after_setup
+                )
     print(f"mass assignment: {tried} bodies with a privileged field, all 422")  # noqa: T201
     assert tried >= 4 * len(cases)
 
@@ -433,7 +436,7 @@ async def test_sessions_and_tokens_expire_when_their_stored_expiry_passes(api: A
     for headers in (cookie, bearer(token)):
         assert (await api.client.get(f"{API}/auth/me", headers=headers)).status_code == 200
     with api.db() as s:  # the stored expiry moves into the past instead of the test waiting
-        for row in s.query(models.AuthToken).filter_by(user_id=user.id):
+        for row in s.query(models.AuthTokenRow).filter_by(user_id=user.id):
             row.expires_at = row.created_at
     for headers in (cookie, bearer(token)):
         expired = await api.client.get(f"{API}/auth/me", headers=headers)
@@ -533,7 +536,7 @@ async def test_a_trial_file_of_another_subject_is_refused(api: Api) -> None:
         world = build_world(s)
         make_subject(s, code="S-REL-02")
         token = bearer(make_token(s, make_user(s, role="clinician")))
-        before = count_rows(s, models.Trial, models.Label)
+        before = count_rows(s, models.TrialRow, models.LabelRow)
     csv = trial_csv("S-REL-02", n=300).encode()
     response = await api.client.post(
         f"{API}/sessions/{world.session_id}/trials/import",
@@ -543,4 +546,4 @@ async def test_a_trial_file_of_another_subject_is_refused(api: Api) -> None:
     assert response.status_code == 422, response.text
     assert "of subject 'S-REL-02'" in response.json()["detail"]
     with api.db() as s:
-        assert count_rows(s, models.Trial, models.Label) == before
+        assert count_rows(s, models.TrialRow, models.LabelRow) == before

@@ -37,12 +37,12 @@ from exotune.server.api.device import JSON_TYPE
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
 from exotune.server.db.models import (
-    AuditEvent,
-    Label,
-    LabelEdit,
-    SampleChunk,
-    Trial,
-    VisitSession,
+    AuditEventRow,
+    LabelEditRow,
+    LabelRow,
+    SampleChunkRow,
+    TrialRow,
+    VisitSessionRow,
 )
 from exotune.server.errors import AppError, InvalidInputError
 from exotune.server.settings import Settings
@@ -153,9 +153,9 @@ class Server:
         with transaction(self.app.state.sessions) as s:
             out = {
                 m.__tablename__: s.scalar(select(func.count()).select_from(m)) or 0
-                for m in (Trial, SampleChunk, Label, LabelEdit, AuditEvent)
+                for m in (TrialRow, SampleChunkRow, LabelRow, LabelEditRow, AuditEventRow)
             }
-            out["samples"] = s.scalar(select(func.coalesce(func.sum(SampleChunk.n_samples), 0)))
+            out["samples"] = s.scalar(select(func.coalesce(func.sum(SampleChunkRow.n_samples), 0)))
         return out
 
     def send(self, method: str, path: str, **kwargs: Any) -> tuple[Any, dict[str, int]]:
@@ -187,12 +187,12 @@ def serving(settings: Settings) -> Iterator[Server]:
             token = make_token(s, user)
             device, device_token = make_device(s)
             trial = make_recording_trial(s, device=device, user=user)
-            visit = VisitSession(
+            visit = VisitSessionRow(
                 subject_id=make_subject(s, code=SUBJECT).id, device_id=None, created_by=user.id
             )
             s.add(visit)
             s.flush()
-            label = Label(
+            label = LabelRow(
                 trial_id=trial.id,
                 client_id="seed",
                 mode="walk",

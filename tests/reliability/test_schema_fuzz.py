@@ -50,7 +50,7 @@ from exotune.core.sim import simulate_cohort
 from exotune.core.trialio import format_trial
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
-from exotune.server.db.models import TuningJob, User, VisitSession
+from exotune.server.db.models import TuningJobRow, UserRow, VisitSessionRow
 from exotune.server.deps import SESSION_COOKIE
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.sessions import new_trial
@@ -119,7 +119,7 @@ def _trial_files() -> list[str]:
 
 def _token(app: Any, user_id: int) -> str:
     with transaction(app.state.sessions) as s:
-        return make_token(s, s.get_one(User, user_id))
+        return make_token(s, s.get_one(UserRow, user_id))
 
 
 def seed(app: Any, client: Any) -> World:
@@ -132,7 +132,9 @@ def seed(app: Any, client: Any) -> World:
         victim = make_user(s, role="observer").id
         subject = make_subject(s, code=SUBJECT)
         device, device_token = make_device(s, serial="D-REL-01")
-        visit = VisitSession(subject_id=subject.id, device_id=device.id, created_by=users["admin"])
+        visit = VisitSessionRow(
+            subject_id=subject.id, device_id=device.id, created_by=users["admin"]
+        )
         s.add(visit)
         s.flush()
         trials = [
@@ -147,8 +149,8 @@ def seed(app: Any, client: Any) -> World:
             for k, text in enumerate(_trial_files())
         ]
         recording = new_trial(s, visit=visit, status="recording").id
-        empty = VisitSession(subject_id=subject.id, created_by=users["admin"])
-        job = TuningJob(
+        empty = VisitSessionRow(subject_id=subject.id, created_by=users["admin"])
+        job = TuningJobRow(
             subject_id=subject.id,
             method="bo",
             pair="W-SD/SD-W",

@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from ..core.sim import simulate_cohort
 from ..core.trialio import format_trial
 from .db.engine import transaction
-from .db.models import User
+from .db.models import UserRow
 from .schemas.common import ExoModel
 from .schemas.devices import DeviceCreate
 from .schemas.jobs import TuningJobCreate
@@ -163,7 +163,7 @@ def seed_demo(settings: Settings, sessions: sessionmaker[Session]) -> DemoSeed:
     """Seed an empty database once; later calls return the accounts seeded then."""
     accounts_file = settings.data_dir / ACCOUNTS_FILE
     with transaction(sessions) as session:
-        if session.scalar(select(func.count()).select_from(User)):
+        if session.scalar(select(func.count()).select_from(UserRow)):
             if accounts_file.exists():
                 message = f"demo data seeded earlier; accounts from {accounts_file}"
                 return DemoSeed(False, _read_accounts(accounts_file), (), message, accounts_file)

@@ -24,7 +24,7 @@ from fastapi.security import (
 )
 from sqlalchemy.orm import Session
 
-from .db.models import AuthToken, Device, User
+from .db.models import AuthTokenRow, DeviceRow, UserRow
 from .errors import AppError, AuthenticationError
 from .push.hub import TwinHub
 from .services import auth
@@ -90,8 +90,8 @@ SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 class Authenticated:
     """Who is calling, and with which session or token."""
 
-    user: User
-    token: AuthToken
+    user: UserRow
+    token: AuthTokenRow
 
 
 def get_auth(
@@ -118,28 +118,28 @@ def get_auth(
 CurrentAuth = Annotated[Authenticated, Depends(get_auth)]
 
 
-def get_current_user(current: CurrentAuth) -> User:
+def get_current_user(current: CurrentAuth) -> UserRow:
     """The logged-in user (any role)."""
     return current.user
 
 
-CurrentUser = Annotated[User, Depends(get_current_user)]
+CurrentUser = Annotated[UserRow, Depends(get_current_user)]
 
 
-def require_clinician(user: CurrentUser) -> User:
+def require_clinician(user: CurrentUser) -> UserRow:
     """The logged-in user, who must be a clinician or an admin."""
     auth.require_role(user, "clinician")
     return user
 
 
-def require_admin(user: CurrentUser) -> User:
+def require_admin(user: CurrentUser) -> UserRow:
     """The logged-in user, who must be an admin."""
     auth.require_role(user, "admin")
     return user
 
 
-RequireClinician = Annotated[User, Depends(require_clinician)]
-RequireAdmin = Annotated[User, Depends(require_admin)]
+RequireClinician = Annotated[UserRow, Depends(require_clinician)]
+RequireAdmin = Annotated[UserRow, Depends(require_admin)]
 
 
 def get_device_token(
@@ -160,12 +160,12 @@ def get_device_token(
 DeviceToken = Annotated[str, Depends(get_device_token)]
 
 
-def get_device(session: SessionDep, token: DeviceToken) -> Device:
+def get_device(session: SessionDep, token: DeviceToken) -> DeviceRow:
     """The device whose bearer token came with the request (user tokens never match)."""
     return authenticate_device(session, token=token)
 
 
-DeviceAuth = Annotated[Device, Depends(get_device)]
+DeviceAuth = Annotated[DeviceRow, Depends(get_device)]
 
 
 def get_signing_key(request: Request) -> SigningKey:

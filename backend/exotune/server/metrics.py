@@ -32,7 +32,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.sql.elements import ColumnElement
 
 from .db.base import utcnow
-from .db.models import JOB_STATUSES, Device, TuningJob
+from .db.models import JOB_STATUSES, DeviceRow, TuningJobRow
 from .services.device_reports import ONLINE_WINDOW
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,7 @@ class Metrics:
 
 def _duration_s(dialect: str) -> ColumnElement[Any]:
     """``finished_at - started_at`` in seconds, in the database's own arithmetic."""
-    started, finished = TuningJob.started_at, TuningJob.finished_at
+    started, finished = TuningJobRow.started_at, TuningJobRow.finished_at
     if dialect == "postgresql":
         return func.extract("epoch", finished - started)
     # SQLite stores the UTC times as ISO text; julianday reads them (days, fractional).
@@ -165,22 +165,22 @@ class DatabaseCollector(Collector):
         with self.engine.connect() as connection:
             by_status = dict(
                 connection.execute(
-                    select(TuningJob.status, func.count()).group_by(TuningJob.status)
+                    select(TuningJobRow.status, func.count()).group_by(TuningJobRow.status)
                 ).all()
             )
-            finished = (TuningJob.status.in_(FINISHED), TuningJob.started_at.is_not(None))
+            finished = (TuningJobRow.status.in_(FINISHED), TuningJobRow.started_at.is_not(None))
             bucket_columns = [
                 func.sum(case((duration <= bound, 1), else_=0)) for bound in JOB_BUCKETS_S
             ]
             durations = connection.execute(
-                select(TuningJob.method, func.count(), func.sum(duration), *bucket_columns)
-                .where(*finished, TuningJob.finished_at.is_not(None))
-                .group_by(TuningJob.method)
+                select(TuningJobRow.method, func.count(), func.sum(duration), *bucket_columns)
+                .where(*finished, TuningJobRow.finished_at.is_not(None))
+                .group_by(TuningJobRow.method)
             ).all()
             online = connection.execute(
                 select(func.count())
-                .select_from(Device)
-                .where(Device.last_seen_at >= utcnow() - self.online_window)
+                .select_from(DeviceRow)
+                .where(DeviceRow.last_seen_at >= utcnow() - self.online_window)
             ).scalar_one()
 
         jobs = GaugeMetricFamily(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from ..db.models import Device
+from ..db.models import DeviceRow
 from ..deps import CurrentUser, RequireAdmin, SessionDep, SigningKeyDep
 from ..schemas.devices import DeviceCreate, DeviceListItem, DeviceOut, DeviceWithToken
 from ..services import device_reports, devices
@@ -14,7 +14,7 @@ from . import MAX_PAGE, PageLimit, PageOffset, documented
 router = APIRouter(prefix="/devices", tags=["devices"])
 
 
-def _with_token(device: Device, token: str) -> DeviceWithToken:
+def _with_token(device: DeviceRow, token: str) -> DeviceWithToken:
     return DeviceWithToken.model_validate(
         DeviceOut.model_validate(device).model_dump() | {"token": token}
     )

@@ -36,7 +36,7 @@ def _in(column: str, values: tuple[str, ...]) -> str:
     return f"{column} IN ({', '.join(repr(v) for v in values)})"
 
 
-class User(Base):
+class UserRow(Base):
     """A person who logs in: observer < clinician < admin."""
 
     __tablename__ = "users"
@@ -54,7 +54,7 @@ class User(Base):
     )
 
 
-class AuthToken(Base):
+class AuthTokenRow(Base):
     """A bearer token or a browser session; only the token's hash is stored."""
 
     __tablename__ = "auth_tokens"
@@ -69,10 +69,10 @@ class AuthToken(Base):
     expires_at: Mapped[datetime] = mapped_column(UtcDateTime)
     revoked_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
 
-    user: Mapped[User] = relationship(lazy="raise")
+    user: Mapped[UserRow] = relationship(lazy="raise")
 
 
-class LoginFailure(Base):
+class LoginFailureRow(Base):
     """One failed login, for rate limiting across server processes."""
 
     __tablename__ = "login_failures"
@@ -83,7 +83,7 @@ class LoginFailure(Base):
     at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow, index=True)
 
 
-class Subject(Base):
+class SubjectRow(Base):
     """A pseudonymous subject: a code such as ``S-017``, never a name."""
 
     __tablename__ = "subjects"
@@ -97,7 +97,7 @@ class Subject(Base):
     created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
-class Device(Base):
+class DeviceRow(Base):
     """An exoskeleton computer; only the hash of its bearer token is stored."""
 
     __tablename__ = "devices"
@@ -112,7 +112,7 @@ class Device(Base):
     created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
-class VisitSession(Base):
+class VisitSessionRow(Base):
     """One visit of a subject with one device (the API calls it a session)."""
 
     __tablename__ = "sessions"
@@ -124,11 +124,11 @@ class VisitSession(Base):
     started_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
     ended_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
 
-    subject: Mapped[Subject] = relationship(lazy="raise")
-    device: Mapped[Device | None] = relationship(lazy="raise")
+    subject: Mapped[SubjectRow] = relationship(lazy="raise")
+    device: Mapped[DeviceRow | None] = relationship(lazy="raise")
 
 
-class Trial(Base):
+class TrialRow(Base):
     """One recording: streamed by a device or imported from a trial file."""
 
     __tablename__ = "trials"
@@ -148,10 +148,10 @@ class Trial(Base):
     started_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
     stopped_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
 
-    session: Mapped[VisitSession] = relationship(lazy="raise")
+    session: Mapped[VisitSessionRow] = relationship(lazy="raise")
 
 
-class SampleChunk(Base):
+class SampleChunkRow(Base):
     """Samples of one trial, one chunk per device upload: compressed float32 columns."""
 
     __tablename__ = "sample_chunks"
@@ -169,7 +169,7 @@ class SampleChunk(Base):
     received_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
 
 
-class Label(Base):
+class LabelRow(Base):
     """An observer's ground-truth mode change; ``t_s`` (corrected) is what evaluation uses."""
 
     __tablename__ = "labels"
@@ -187,7 +187,7 @@ class Label(Base):
     deleted_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
 
 
-class LabelEdit(Base):
+class LabelEditRow(Base):
     """Edit history of labels: what changed, by whom, when."""
 
     __tablename__ = "label_edits"
@@ -224,7 +224,7 @@ class ThresholdSetRow(Base):
     decision_meaning: Mapped[str | None] = mapped_column(String(255))
 
 
-class TuningJob(Base):
+class TuningJobRow(Base):
     """A tuning run; the database is its state (progress, BO history, heartbeat)."""
 
     __tablename__ = "tuning_jobs"
@@ -249,7 +249,7 @@ class TuningJob(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
 
 
-class BoObservation(Base):
+class BoObservationRow(Base):
     """One BO evaluation, stored as it happens, so a restarted job resumes by replaying tell."""
 
     __tablename__ = "bo_observations"
@@ -270,7 +270,7 @@ class BoObservation(Base):
     pair: Mapped[str | None] = mapped_column(String(16), nullable=True, default=None)
 
 
-class AuditEvent(Base):
+class AuditEventRow(Base):
     """Append-only, hash-chained audit log: each entry carries the hash of the previous one."""
 
     __tablename__ = "audit_events"

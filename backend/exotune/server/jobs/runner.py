@@ -26,7 +26,7 @@ from ...core.tuning import (
 from ...core.types import Pair
 from ..db.base import utcnow
 from ..db.engine import make_engine, session_factory, transaction
-from ..db.models import BoObservation, Subject, TuningJob
+from ..db.models import BoObservationRow, SubjectRow, TuningJobRow
 from ..serialization import jsonable
 from ..services import audit
 from ..services.jobs import ALL_PAIRS, job_pairs, job_trials, observations, requeue, snapshot
@@ -53,14 +53,14 @@ def _claim(session: Session, job_id: int) -> bool:
     """Move the job from queued to running (False: cancelled or taken meanwhile)."""
     now = utcnow()
     claimed = session.execute(
-        update(TuningJob)
-        .where(TuningJob.id == job_id, TuningJob.status == "queued")
+        update(TuningJobRow)
+        .where(TuningJobRow.id == job_id, TuningJobRow.status == "queued")
         .values(status="running", started_at=now, heartbeat_at=now, error=None)
     )
     return bool(getattr(claimed, "rowcount", 0))
 
 
-def _finish(session: Session, job: TuningJob, status: str, **values: Any) -> None:
+def _finish(session: Session, job: TuningJobRow, status: str, **values: Any) -> None:
     before = snapshot(job)
     job.status, job.finished_at = status, utcnow()
     for name, value in values.items():
@@ -84,7 +84,7 @@ def _overall(report: dict[str, Any]) -> float | None:
 
 def fail_if_running(session: Session, job_id: int, reason: str) -> str:
     """Fail a job that is still ``running`` with ``reason``; return its status afterwards."""
-    job = session.get_one(TuningJob, job_id)
+    job = session.get_one(TuningJobRow, job_id)
     if job.status == "running":
         _finish(session, job, "failed", error=reason)
     return job.status
@@ -104,8 +104,8 @@ def _heartbeat(sessions: Any, job_id: int, every_s: float) -> Iterator[None]:
             try:
                 with transaction(sessions) as session:
                     session.execute(
-                        update(TuningJob)
-                        .where(TuningJob.id == job_id, TuningJob.status == "running")
+                        update(TuningJobRow)
+                        .where(TuningJobRow.id == job_id, TuningJobRow.status == "running")
                         .values(heartbeat_at=utcnow())
                     )
             except Exception:  # a missed beat is logged; the next one may succeed
@@ -147,7 +147,7 @@ def _pair_totals(method: str, pairs: list[Pair], iterations: int) -> dict[Pair, 
 
 def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
     with transaction(sessions) as session:
-        job = session.get_one(TuningJob, job_id)
+        job = session.get_one(TuningJobRow, job_id)
         pairs = job_pairs(job)
         stored = observations(session, job_id=job.id)
         histories: dict[Pair, list[Observation]] = {}
@@ -160,7 +160,7 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             # GSA and SBA are cheap and deterministic: run them again from the start.
             for row in stored:
                 session.delete(row)
-        subject = session.get_one(Subject, job.subject_id)
+        subject = session.get_one(SubjectRow, job.subject_id)
         base = base_thresholds(session, subject=subject)
         params = job.params
         try:
@@ -179,7 +179,9 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             return True
         with transaction(sessions) as session:
             status, cancel = session.execute(
-                select(TuningJob.status, TuningJob.cancel_requested).where(TuningJob.id == job_id)
+                select(TuningJobRow.status, TuningJobRow.cancel_requested).where(
+                    TuningJobRow.id == job_id
+                )
             ).one()
             # Not running any more: the sweep took this run for dead and re-queued the job.
             return bool(cancel) or status != "running"
@@ -187,7 +189,7 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
     def store(pair: Pair, progress: BoProgress, shown: dict[str, Any]) -> None:
         with transaction(sessions) as session:
             session.add(
-                BoObservation(
+                BoObservationRow(
                     job_id=job_id,
                     iteration=offsets[pair] + progress.iteration,  # unique across the pairs
                     x=[float(v) for v in progress.thresholds_tried],
@@ -196,7 +198,7 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
                     pair=pair.value,
                 )
             )
-            job = session.get_one(TuningJob, job_id)
+            job = session.get_one(TuningJobRow, job_id)
             job.progress = jsonable(
                 shown
                 | {
@@ -256,7 +258,7 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
         error = str(exc)
 
     with transaction(sessions) as session:
-        job = session.get_one(TuningJob, job_id)
+        job = session.get_one(TuningJobRow, job_id)
         if job.status != "running":
             log.warning(
                 "tuning job %s was re-queued while this run went on; result dropped", job_id
@@ -273,7 +275,7 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
             _finish(session, job, "cancelled", result=document)
         else:
             _finish(session, job, "succeeded", result=document)
-            subject = session.get_one(Subject, job.subject_id)
+            subject = session.get_one(SubjectRow, job.subject_id)
             add_proposed(
                 session,
                 subject=subject,

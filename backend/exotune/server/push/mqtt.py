@@ -38,7 +38,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from ..db.engine import transaction
-from ..db.models import Device
+from ..db.models import DeviceRow
 from ..schemas.twin import ReportIn
 from ..services import device_reports, twin
 from ..services.signing import SigningKey
@@ -225,9 +225,9 @@ class MqttPublisher:
         if item.force:
             self._published.clear()
         with transaction(self.sessions) as session:
-            query = select(Device).order_by(Device.id)
+            query = select(DeviceRow).order_by(DeviceRow.id)
             if item.device_ids is not None:
-                query = query.where(Device.id.in_(item.device_ids))
+                query = query.where(DeviceRow.id.in_(item.device_ids))
             for device in session.scalars(query):
                 desired = twin.desired_state(session, device=device, key=self.key)
                 if self._published.get(device.id) == desired.etag:
@@ -247,7 +247,7 @@ class MqttPublisher:
             log.warning("MQTT report of device %s refused: %s", item.serial, exc)
             return
         with transaction(self.sessions) as session:
-            device_id = session.scalar(select(Device.id).where(Device.serial == item.serial))
+            device_id = session.scalar(select(DeviceRow.id).where(DeviceRow.serial == item.serial))
             if device_id is None:
                 log.warning("MQTT report on the topic of unknown device %r ignored", item.serial)
                 return

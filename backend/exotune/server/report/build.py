@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from ... import __version__
 from ..db.base import utcnow
-from ..db.models import AuditEvent, SampleChunk, Subject
+from ..db.models import AuditEventRow, SampleChunkRow, SubjectRow
 from ..services.subjects import get_subject
 from . import data
 from .evidence import evidence, finished_jobs, job_table
@@ -65,7 +65,7 @@ def _utc(at: datetime | None) -> str:
     return "–" if at is None else f"{at:%Y-%m-%d %H:%M} UTC"
 
 
-def context(session: Session, *, subject: Subject) -> dict[str, Any]:
+def context(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
     """Everything the template shows of ``subject`` (the generation time aside)."""
     visits = data.sessions_and_trials(session, subject=subject)
     loaded = data.labelled_trials(session, subject=subject)
@@ -99,8 +99,10 @@ def data_version(session: Session, *, subject_id: int) -> tuple[Any, ...]:
     for all of them. Conservative: a write about another subject changes it too.
     """
     subject = get_subject(session, subject_id=subject_id)
-    audit_id = session.scalar(select(func.max(AuditEvent.id)))
-    chunks = session.execute(select(func.max(SampleChunk.id), func.count(SampleChunk.id))).one()
+    audit_id = session.scalar(select(func.max(AuditEventRow.id)))
+    chunks = session.execute(
+        select(func.max(SampleChunkRow.id), func.count(SampleChunkRow.id))
+    ).one()
     return (subject.id, subject.code, subject.created_at, audit_id, *chunks)
 
 
@@ -134,7 +136,7 @@ class ReportCache:
         self.lock = threading.Lock()
         self.values: OrderedDict[tuple[Any, ...], dict[str, Any]] = OrderedDict()
 
-    def context(self, session: Session, *, subject: Subject) -> dict[str, Any]:
+    def context(self, session: Session, *, subject: SubjectRow) -> dict[str, Any]:
         """The template values of the subject's current data: gathered again when it changed."""
         key = data_version(session, subject_id=subject.id)
         with self.lock:

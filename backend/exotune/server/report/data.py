@@ -15,9 +15,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ...core.pipeline import process_trial
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.types import EXO_MODELS, TRANSITIONS, Mode, ThresholdSet
-from ..db.models import AuditEvent, Subject
+from ..db.models import AuditEventRow, SubjectRow
 from ..errors import AppError
 from ..services import subjects as subjects_service
 from ..services.evaluation import evaluate_trial, subject_trials
@@ -30,7 +30,7 @@ TRANSITION_NAMES = [t.value for t in TRANSITIONS]
 log = logging.getLogger(__name__)
 
 
-def sessions_and_trials(session: Session, *, subject: Subject) -> list[dict[str, Any]]:
+def sessions_and_trials(session: Session, *, subject: SubjectRow) -> list[dict[str, Any]]:
     """The subject's sessions, oldest first, each with its trials (samples, duration, labels).
 
     A trial is shown by its number and id, never its name (the uploaded file's name).
@@ -77,7 +77,7 @@ def _pooled(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def accuracy(session: Session, *, subject: Subject, trial_ids: list[int]) -> dict[str, Any]:
+def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> dict[str, Any]:
     """Accuracy per transition with the Table I defaults and with the approved set.
 
     Each labelled trial is evaluated by ``evaluate_trial`` (as ``GET /trials/{id}/evaluation``
@@ -122,23 +122,23 @@ def accuracy(session: Session, *, subject: Subject, trial_ids: list[int]) -> dic
     }
 
 
-def _approval_entries(session: Session, set_ids: list[int]) -> dict[int, AuditEvent]:
+def _approval_entries(session: Session, set_ids: list[int]) -> dict[int, AuditEventRow]:
     """The audit entry of each set's approval or rejection, by set id."""
     if not set_ids:
         return {}
     query = (
-        select(AuditEvent)
+        select(AuditEventRow)
         .where(
-            AuditEvent.entity_type == "threshold_set",
-            AuditEvent.entity_id.in_([str(i) for i in set_ids]),
-            AuditEvent.action.in_(["threshold_set.approved", "threshold_set.rejected"]),
+            AuditEventRow.entity_type == "threshold_set",
+            AuditEventRow.entity_id.in_([str(i) for i in set_ids]),
+            AuditEventRow.action.in_(["threshold_set.approved", "threshold_set.rejected"]),
         )
-        .order_by(AuditEvent.id)
+        .order_by(AuditEventRow.id)
     )
     return {int(e.entity_id or 0): e for e in session.scalars(query)}
 
 
-def threshold_history(session: Session, *, subject: Subject) -> dict[str, Any]:
+def threshold_history(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
     """Every threshold-set version (oldest first): status, values, who proposed and decided."""
     rows = list_sets(session, subject_id=subject.id)[::-1]
     entries = _approval_entries(session, [r.id for r in rows])
@@ -166,13 +166,13 @@ def threshold_history(session: Session, *, subject: Subject) -> dict[str, Any]:
     }
 
 
-def labelled_trials(session: Session, *, subject: Subject) -> list[tuple[int, CoreTrial]]:
+def labelled_trials(session: Session, *, subject: SubjectRow) -> list[tuple[int, Trial]]:
     """The subject's labelled trials with samples, as core trials, by id."""
     return [(row.id, core) for row, core in subject_trials(session, subject=subject)]
 
 
 def mode_trajectories(
-    session: Session, *, subject: Subject, loaded: Sequence[tuple[int, CoreTrial]]
+    session: Session, *, subject: SubjectRow, loaded: Sequence[tuple[int, Trial]]
 ) -> tuple[list[ModeTrajectory], list[str]]:
     """Per mode the subject's cycles vs the reference; and the trials that could not be cut."""
     approved = approved_set(session, subject_id=subject.id)

@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 
 from ...core.tuning import Observation
 from ...core.types import Pair
-from ..db.models import Subject, ThresholdSetRow, TuningJob
+from ..db.models import SubjectRow, ThresholdSetRow, TuningJobRow
 from ..services.jobs import FINISHED, observations
 from ..services.plots.common import FloatArray
 from ..services.plots.jobs import observations_by_pair
@@ -55,23 +55,23 @@ class PairEvidence:
     grid_j: FloatArray | None = None  # J[i_y, i_x] of the newest grid job, nan where missing
 
 
-def _best_j(job: TuningJob, pair: Pair) -> float | None:
+def _best_j(job: TuningJobRow, pair: Pair) -> float | None:
     result = job.result or {}
     value = (result.get("best_j_by_pair") or {}).get(pair.value, result.get("best_j"))
     return float(value) if isinstance(value, int | float) else None
 
 
-def finished_jobs(session: Session, *, subject: Subject) -> list[TuningJob]:
+def finished_jobs(session: Session, *, subject: SubjectRow) -> list[TuningJobRow]:
     """The subject's finished jobs, oldest first."""
     query = (
-        select(TuningJob)
-        .where(TuningJob.subject_id == subject.id, TuningJob.status.in_(FINISHED))
-        .order_by(TuningJob.id)
+        select(TuningJobRow)
+        .where(TuningJobRow.subject_id == subject.id, TuningJobRow.status.in_(FINISHED))
+        .order_by(TuningJobRow.id)
     )
     return list(session.scalars(query))
 
 
-def job_table(session: Session, jobs: list[TuningJob]) -> list[dict[str, Any]]:
+def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]]:
     """One row per finished job: method, pair, evaluations, best J, accuracy, its proposal."""
     sets = {
         row.tuning_job_id: row
@@ -110,7 +110,7 @@ def job_table(session: Session, jobs: list[TuningJob]) -> list[dict[str, Any]]:
     return rows
 
 
-def evidence(session: Session, *, jobs: list[TuningJob]) -> list[PairEvidence]:
+def evidence(session: Session, *, jobs: list[TuningJobRow]) -> list[PairEvidence]:
     """Per pair with a finished BO or grid job: the runs, and the newest grid job's J grid."""
     by_pair: dict[Pair, PairEvidence] = {}
     for job in jobs:

@@ -33,7 +33,7 @@ from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import AuditEvent, Device, User
+from ..db.models import AuditEventRow, DeviceRow, UserRow
 
 GENESIS_HASH = "0" * 64
 _POSTGRES_LOCK_KEY = 0x6578_6F74_756E_6501  # b"exotune" + 1: the audit chain's advisory lock
@@ -52,7 +52,7 @@ SECRET_KEYS = frozenset(
 )
 
 
-def actor_of(*, user: User | None = None, device: Device | None = None) -> str:
+def actor_of(*, user: UserRow | None = None, device: DeviceRow | None = None) -> str:
     """The actor name of an audit entry: a user's email, ``device:<serial>`` or ``system``."""
     if user is not None:
         return user.email
@@ -125,7 +125,7 @@ def record(
     entity_id: str | int | None = None,
     before: Mapping[str, Any] | None = None,
     after: Mapping[str, Any] | None = None,
-) -> AuditEvent:
+) -> AuditEventRow:
     """Append one entry to the audit chain (in the caller's transaction)."""
     _refuse_secrets(before, "before")
     _refuse_secrets(after, "after")
@@ -133,11 +133,13 @@ def record(
     after_json = json.loads(canonical_json(after)) if after is not None else None
     session.flush()  # the audited change goes first; then the chain lock is taken last
     _lock_chain(session)
-    prev_hash = session.scalar(select(AuditEvent.hash).order_by(AuditEvent.id.desc()).limit(1))
+    prev_hash = session.scalar(
+        select(AuditEventRow.hash).order_by(AuditEventRow.id.desc()).limit(1)
+    )
     prev_hash = prev_hash or GENESIS_HASH
     at = utcnow()
     key = None if entity_id is None else str(entity_id)
-    event = AuditEvent(
+    event = AuditEventRow(
         at=at,
         actor=actor,
         action=action,
@@ -170,15 +172,15 @@ def list_events(
     action: str | None = None,
     limit: int = 100,
     offset: int = 0,
-) -> list[AuditEvent]:
+) -> list[AuditEventRow]:
     """List audit entries, newest first."""
-    query = select(AuditEvent).order_by(AuditEvent.id.desc()).limit(limit).offset(offset)
+    query = select(AuditEventRow).order_by(AuditEventRow.id.desc()).limit(limit).offset(offset)
     if entity_type is not None:
-        query = query.where(AuditEvent.entity_type == entity_type)
+        query = query.where(AuditEventRow.entity_type == entity_type)
     if entity_id is not None:
-        query = query.where(AuditEvent.entity_id == entity_id)
+        query = query.where(AuditEventRow.entity_id == entity_id)
     if action is not None:
-        query = query.where(AuditEvent.action == action)
+        query = query.where(AuditEventRow.action == action)
     return list(session.scalars(query))
 
 
@@ -201,7 +203,7 @@ def verify_chain(session: Session) -> ChainReport:
     """Walk the audit chain in id order and report the first entry that does not match."""
     prev_hash, count = GENESIS_HASH, 0
     rows = session.scalars(
-        select(AuditEvent).order_by(AuditEvent.id).execution_options(yield_per=500)
+        select(AuditEventRow).order_by(AuditEventRow.id).execution_options(yield_per=500)
     )
     for event in rows:
         if event.prev_hash != prev_hash:

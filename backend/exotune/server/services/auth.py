@@ -22,7 +22,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 
 from ..db.base import utcnow
-from ..db.models import ROLES, AuthToken, LoginFailure, User
+from ..db.models import ROLES, AuthTokenRow, LoginFailureRow, UserRow
 from ..errors import AuthenticationError, ForbiddenError, InvalidInputError, RateLimitedError
 from ..settings import Settings
 from . import audit
@@ -42,12 +42,12 @@ ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}  # observer < clinic
 BAD_CREDENTIALS = "Incorrect email or password."
 
 
-def has_role(user: User, minimum: str) -> bool:
+def has_role(user: UserRow, minimum: str) -> bool:
     """True when the user's role is ``minimum`` or above it."""
     return ROLE_RANK[user.role] >= ROLE_RANK[minimum]
 
 
-def require_role(user: User, minimum: str) -> None:
+def require_role(user: UserRow, minimum: str) -> None:
     """Refuse users below ``minimum`` with 403."""
     if not has_role(user, minimum):
         raise ForbiddenError(
@@ -59,8 +59,8 @@ def require_role(user: User, minimum: str) -> None:
 class LoginResult:
     """A successful login: the raw tokens, shown to the client once."""
 
-    user: User
-    auth_token: AuthToken
+    user: UserRow
+    auth_token: AuthTokenRow
     token: str
     csrf_token: str | None
     expires_at: datetime
@@ -87,19 +87,21 @@ def _blocked_for_s(session: Session, *, email: str, client: str, settings: Setti
     now = utcnow()
     since = now - timedelta(seconds=settings.login_window_s)
     last_success = session.scalar(
-        select(func.max(AuthToken.created_at)).join(User).where(User.email == email)
+        select(func.max(AuthTokenRow.created_at)).join(UserRow).where(UserRow.email == email)
     )
     email_since = max(since, last_success) if last_success is not None else since
     by_email = list(
         session.scalars(
-            select(LoginFailure.at).where(
-                LoginFailure.email == email, LoginFailure.at > email_since
+            select(LoginFailureRow.at).where(
+                LoginFailureRow.email == email, LoginFailureRow.at > email_since
             )
         )
     )
     by_client = list(
         session.scalars(
-            select(LoginFailure.at).where(LoginFailure.client == client, LoginFailure.at > since)
+            select(LoginFailureRow.at).where(
+                LoginFailureRow.client == client, LoginFailureRow.at > since
+            )
         )
     )
     waits = [
@@ -150,7 +152,7 @@ def login(
         return _start(
             session, user=user, password=password, client=client, kind=kind, settings=settings
         )
-    session.add(LoginFailure(email=address, client=client))
+    session.add(LoginFailureRow(email=address, client=client))
     audit.record(
         session,
         actor=_claimed(email),
@@ -163,7 +165,13 @@ def login(
 
 
 def _start(
-    session: Session, *, user: User, password: str, client: str, kind: TokenKind, settings: Settings
+    session: Session,
+    *,
+    user: UserRow,
+    password: str,
+    client: str,
+    kind: TokenKind,
+    settings: Settings,
 ) -> LoginResult:
     if needs_rehash(user.password_hash):
         user.password_hash = hash_password(password)
@@ -171,7 +179,7 @@ def _start(
     csrf_token = new_token() if kind == "cookie" else None
     ttl_s = settings.session_ttl_s if kind == "cookie" else settings.token_ttl_s
     now = utcnow()
-    row = AuthToken(
+    row = AuthTokenRow(
         user_id=user.id,
         token_hash=token_digest(token),
         kind=kind,
@@ -197,12 +205,12 @@ def _start(
     return LoginResult(user, row, token, csrf_token, row.expires_at)
 
 
-def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthToken:
+def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthTokenRow:
     """The live session or bearer token for a presented token (its user loaded), or 401."""
     row = session.scalar(
-        select(AuthToken)
-        .options(joinedload(AuthToken.user))
-        .where(AuthToken.token_hash == token_digest(token), AuthToken.kind == kind)
+        select(AuthTokenRow)
+        .options(joinedload(AuthTokenRow.user))
+        .where(AuthTokenRow.token_hash == token_digest(token), AuthTokenRow.kind == kind)
     )
     if row is None:
         raise AuthenticationError("This token or session is not valid; log in again.")
@@ -215,7 +223,7 @@ def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthToken:
     return row
 
 
-def check_csrf(auth_token: AuthToken, csrf_header: str | None) -> None:
+def check_csrf(auth_token: AuthTokenRow, csrf_header: str | None) -> None:
     """Refuse a cookie-authenticated write whose X-CSRF-Token header does not match (403)."""
     if auth_token.csrf_token_hash is None:
         return
@@ -226,7 +234,7 @@ def check_csrf(auth_token: AuthToken, csrf_header: str | None) -> None:
         )
 
 
-def logout(session: Session, *, auth_token: AuthToken, user: User) -> None:
+def logout(session: Session, *, auth_token: AuthTokenRow, user: UserRow) -> None:
     """End a session or revoke a bearer token."""
     auth_token.revoked_at = utcnow()
     audit.record(

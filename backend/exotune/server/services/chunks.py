@@ -27,7 +27,7 @@ import numpy.typing as npt
 
 from ...core.trialio import THIGH_ANGLE_RANGE_DEG
 from ...core.types import UNLABELLED, Mode
-from ..db.models import SampleChunk
+from ..db.models import SampleChunkRow
 from ..errors import InvalidInputError
 from ..schemas.trials import MAX_CHUNK_SAMPLES, MAX_SAMPLE_RATE_HZ, ChunkIn
 
@@ -86,7 +86,7 @@ def stored_columns(arrays: Mapping[str, Array]) -> list[str]:
     return [name for name in COLUMN_ORDER if name in arrays]
 
 
-def decode_chunk(row: SampleChunk) -> dict[str, npt.NDArray[np.floating]]:
+def decode_chunk(row: SampleChunkRow) -> dict[str, npt.NDArray[np.floating]]:
     """The columns of a stored chunk, plus its float64 ``time_s``."""
     values = np.frombuffer(zlib.decompress(row.payload), dtype=_DTYPE)
     n = row.n_samples

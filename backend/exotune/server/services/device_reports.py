@@ -12,7 +12,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import Device
+from ..db.models import DeviceRow
 from ..errors import NotFoundError
 from . import audit, twin
 from .devices import list_devices
@@ -22,19 +22,19 @@ ONLINE_WINDOW = timedelta(seconds=90)
 SEEN_RESOLUTION = timedelta(seconds=15)  # a poll refreshes last_seen_at at most this often
 
 
-def last_report(device: Device) -> dict[str, Any] | None:
+def last_report(device: DeviceRow) -> dict[str, Any] | None:
     """The device's last report (with received_at), or None before the first."""
     report = (device.reported or {}).get("report")
     return dict(report) if report else None
 
 
-def last_rejection(device: Device) -> dict[str, Any] | None:
+def last_rejection(device: DeviceRow) -> dict[str, Any] | None:
     """The last threshold document the device reported rejecting, or None."""
     rejection = (device.reported or {}).get("last_rejection")
     return dict(rejection) if rejection else None
 
 
-def mark_seen(device: Device, *, now: datetime | None = None) -> None:
+def mark_seen(device: DeviceRow, *, now: datetime | None = None) -> None:
     """Stamp ``last_seen_at`` (skipped when it is fresher than SEEN_RESOLUTION)."""
     now = now or utcnow()
     if device.last_seen_at is None or now - device.last_seen_at >= SEEN_RESOLUTION:
@@ -44,7 +44,7 @@ def mark_seen(device: Device, *, now: datetime | None = None) -> None:
 def record_report(session: Session, *, device_id: int, report: dict[str, Any]) -> dict[str, Any]:
     """Store a device's report; audit a change of the applied document and a new rejection."""
     # Locked (PostgreSQL): two reports at once must not both compare with the same old one.
-    device = session.get(Device, device_id, with_for_update=True, populate_existing=True)
+    device = session.get(DeviceRow, device_id, with_for_update=True, populate_existing=True)
     if device is None:
         raise NotFoundError(f"There is no device with id {device_id}.")
     previous = last_report(device) or {}
@@ -111,7 +111,7 @@ def device_list(
     return listed
 
 
-def twin_view(device: Device, desired: twin.Desired) -> dict[str, Any]:
+def twin_view(device: DeviceRow, desired: twin.Desired) -> dict[str, Any]:
     """The body of ``GET /device/state``."""
     return {
         "device_serial": device.serial,

@@ -9,7 +9,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import Device
+from ..db.models import DeviceRow
 from ..errors import AuthenticationError, ConflictError
 from ..schemas.devices import DeviceCreate
 from . import audit
@@ -17,18 +17,20 @@ from .common import get_or_404
 from .security import new_token, token_digest
 
 
-def snapshot(device: Device) -> dict[str, Any]:
+def snapshot(device: DeviceRow) -> dict[str, Any]:
     """What the audit log records of a device (never its token or digest)."""
     return {"serial": device.serial, "exo_model": device.exo_model}
 
 
-def create_device(session: Session, *, device_in: DeviceCreate, actor: str) -> tuple[Device, str]:
+def create_device(
+    session: Session, *, device_in: DeviceCreate, actor: str
+) -> tuple[DeviceRow, str]:
     """Register a device; return it with its token (the only time the token exists in clear)."""
     duplicate = ConflictError(f"A device with the serial {device_in.serial!r} already exists.")
-    if session.scalar(select(Device.id).where(Device.serial == device_in.serial)) is not None:
+    if session.scalar(select(DeviceRow.id).where(DeviceRow.serial == device_in.serial)) is not None:
         raise duplicate
     token = new_token()
-    device = Device(
+    device = DeviceRow(
         serial=device_in.serial, exo_model=device_in.exo_model, token_hash=token_digest(token)
     )
     session.add(device)
@@ -47,17 +49,19 @@ def create_device(session: Session, *, device_in: DeviceCreate, actor: str) -> t
     return device, token
 
 
-def get_device(session: Session, *, device_id: int) -> Device:
+def get_device(session: Session, *, device_id: int) -> DeviceRow:
     """The device with this id, or 404."""
-    return get_or_404(session, Device, device_id, "device")
+    return get_or_404(session, DeviceRow, device_id, "device")
 
 
-def list_devices(session: Session, *, limit: int | None = None, offset: int = 0) -> list[Device]:
+def list_devices(session: Session, *, limit: int | None = None, offset: int = 0) -> list[DeviceRow]:
     """List devices by serial."""
-    return list(session.scalars(select(Device).order_by(Device.serial).limit(limit).offset(offset)))
+    return list(
+        session.scalars(select(DeviceRow).order_by(DeviceRow.serial).limit(limit).offset(offset))
+    )
 
 
-def rotate_token(session: Session, *, device_id: int, actor: str) -> tuple[Device, str]:
+def rotate_token(session: Session, *, device_id: int, actor: str) -> tuple[DeviceRow, str]:
     """Give a device a new token; the old one stops working at once."""
     device = get_device(session, device_id=device_id)
     token = new_token()
@@ -74,9 +78,9 @@ def rotate_token(session: Session, *, device_id: int, actor: str) -> tuple[Devic
     return device, token
 
 
-def authenticate_device(session: Session, *, token: str) -> Device:
+def authenticate_device(session: Session, *, token: str) -> DeviceRow:
     """The device a bearer token belongs to, or 401 (a user's token never matches)."""
-    device = session.scalar(select(Device).where(Device.token_hash == token_digest(token)))
+    device = session.scalar(select(DeviceRow).where(DeviceRow.token_hash == token_digest(token)))
     if device is None:
         raise AuthenticationError("This device token is not valid (it may have been rotated).")
     return device

@@ -8,9 +8,9 @@ from sqlalchemy.orm import Session
 
 from ...core.accuracy import report_dict
 from ...core.pipeline import evaluate
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.types import EXO_MODELS, ThresholdSet
-from ..db.models import Subject, ThresholdSetRow, Trial, VisitSession
+from ..db.models import SubjectRow, ThresholdSetRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
 from .sessions import (
@@ -22,7 +22,7 @@ from .sessions import (
 
 
 def thresholds_for(
-    session: Session, *, subject: Subject, threshold_set_id: int | None
+    session: Session, *, subject: SubjectRow, threshold_set_id: int | None
 ) -> tuple[ThresholdSet, dict[str, Any]]:
     """The subject's set ``threshold_set_id`` (None: Table I) and its id, source and version."""
     if threshold_set_id is None:
@@ -49,8 +49,8 @@ def evaluate_trial(
 ) -> dict[str, Any]:
     """Accuracy per transition and the detected/missed list of one labelled trial."""
     trial = get_trial(session, trial_id=trial_id)
-    visit = session.get_one(VisitSession, trial.session_id)
-    subject = session.get_one(Subject, visit.subject_id)
+    visit = session.get_one(VisitSessionRow, trial.session_id)
+    subject = session.get_one(SubjectRow, visit.subject_id)
     thresholds, used = thresholds_for(session, subject=subject, threshold_set_id=threshold_set_id)
     samples = load_samples(session, trial=trial)
     if len(samples["time_s"]) < 2:
@@ -77,8 +77,8 @@ def evaluate_trial(
 
 
 def subject_trials(
-    session: Session, *, subject: Subject, trial_ids: list[int] | None = None
-) -> list[tuple[Trial, CoreTrial]]:
+    session: Session, *, subject: SubjectRow, trial_ids: list[int] | None = None
+) -> list[tuple[TrialRow, Trial]]:
     """The subject's labelled trials (all, or those of ``trial_ids``) as core Trials, by id.
 
     A trial missing chunks is left out like an unlabelled one: its samples would join across
@@ -86,7 +86,7 @@ def subject_trials(
     """
     query = trials_of_subject(subject.id)
     if trial_ids is not None:
-        query = query.where(Trial.id.in_(trial_ids))
+        query = query.where(TrialRow.id.in_(trial_ids))
     trials = list(session.scalars(query))
     gappy = trials_missing_chunks(session, [trial.id for trial in trials])
     out = []

@@ -28,22 +28,22 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from ... import __version__
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.trialio import format_trial
 from ..db.base import utcnow
 from ..db.models import (
-    AuditEvent,
-    BoObservation,
-    Device,
-    Label,
-    LabelEdit,
-    SampleChunk,
-    Subject,
+    AuditEventRow,
+    BoObservationRow,
+    DeviceRow,
+    LabelEditRow,
+    LabelRow,
+    SampleChunkRow,
+    SubjectRow,
     ThresholdSetRow,
-    Trial,
-    TuningJob,
-    User,
-    VisitSession,
+    TrialRow,
+    TuningJobRow,
+    UserRow,
+    VisitSessionRow,
 )
 from ..errors import NotFoundError
 from .samples import load_samples
@@ -72,8 +72,8 @@ def chunk_path(session_n: int, number: int, seq: int) -> str:
     return f"trials/{session_n}-{number}/chunk-{seq}.bin"
 
 
-def _subject(session: Session, code: str) -> Subject:
-    subject = session.scalar(select(Subject).where(Subject.code == code))
+def _subject(session: Session, code: str) -> SubjectRow:
+    subject = session.scalar(select(SubjectRow).where(SubjectRow.code == code))
     if subject is None:
         raise NotFoundError(f"There is no subject with the code {code!r}.")
     return subject
@@ -81,11 +81,11 @@ def _subject(session: Session, code: str) -> Subject:
 
 def _emails(session: Session) -> dict[int | None, str | None]:
     out: dict[int | None, str | None] = {None: None}
-    out.update(dict(session.execute(select(User.id, User.email)).all()))
+    out.update(dict(session.execute(select(UserRow.id, UserRow.email)).all()))
     return out
 
 
-def _trial_csv(session: Session, trial: Trial, code: str) -> bytes:
+def _trial_csv(session: Session, trial: TrialRow, code: str) -> bytes:
     samples = load_samples(session, trial=trial)
     velocity = samples.get("thigh_velocity_deg_s")
     fsm = samples.get("fsm_mode")
@@ -93,7 +93,7 @@ def _trial_csv(session: Session, trial: Trial, code: str) -> bytes:
     metadata |= {"subject": code}
     if trial.sample_rate_hz is not None:
         metadata["sample_rate_hz"] = repr(trial.sample_rate_hz)
-    core = CoreTrial(
+    core = Trial(
         time_s=samples["time_s"],
         thigh_angle_deg=samples["thigh_angle_deg"],
         grf=samples["grf"],
@@ -108,18 +108,18 @@ def _trial_csv(session: Session, trial: Trial, code: str) -> bytes:
 
 def _sessions(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     emails: dict[int | None, str | None],
     files: dict[str, bytes],
-) -> tuple[list[dict[str, Any]], dict[int, tuple[int, int]], list[Trial]]:
+) -> tuple[list[dict[str, Any]], dict[int, tuple[int, int]], list[TrialRow]]:
     visits = list(
         session.scalars(
-            select(VisitSession)
-            .where(VisitSession.subject_id == subject.id)
-            .order_by(VisitSession.id)
+            select(VisitSessionRow)
+            .where(VisitSessionRow.subject_id == subject.id)
+            .order_by(VisitSessionRow.id)
         )
     )
-    serials = dict(session.execute(select(Device.id, Device.serial)).all())
+    serials = dict(session.execute(select(DeviceRow.id, DeviceRow.serial)).all())
     out, trial_keys, trials = [], {}, []
     for n, visit in enumerate(visits, start=1):
         entry: dict[str, Any] = {
@@ -131,13 +131,13 @@ def _sessions(
             "trials": [],
         }
         for trial in session.scalars(
-            select(Trial).where(Trial.session_id == visit.id).order_by(Trial.number)
+            select(TrialRow).where(TrialRow.session_id == visit.id).order_by(TrialRow.number)
         ):
             chunks = list(
                 session.scalars(
-                    select(SampleChunk)
-                    .where(SampleChunk.trial_id == trial.id)
-                    .order_by(SampleChunk.seq)
+                    select(SampleChunkRow)
+                    .where(SampleChunkRow.trial_id == trial.id)
+                    .order_by(SampleChunkRow.seq)
                 )
             )
             for chunk in chunks:
@@ -179,14 +179,14 @@ def _labels(
 ) -> tuple[list[dict[str, Any]], list[int]]:
     labels = list(
         session.scalars(
-            select(Label).where(Label.trial_id.in_(list(trial_keys))).order_by(Label.id)
+            select(LabelRow).where(LabelRow.trial_id.in_(list(trial_keys))).order_by(LabelRow.id)
         )
     )
-    edits: dict[int, list[LabelEdit]] = {}
+    edits: dict[int, list[LabelEditRow]] = {}
     for edit in session.scalars(
-        select(LabelEdit)
-        .where(LabelEdit.label_id.in_([label.id for label in labels]))
-        .order_by(LabelEdit.id)
+        select(LabelEditRow)
+        .where(LabelEditRow.label_id.in_([label.id for label in labels]))
+        .order_by(LabelEditRow.id)
     ):
         edits.setdefault(edit.label_id, []).append(edit)
     out = []
@@ -224,7 +224,7 @@ def trial_key(session_n: int, number: int) -> str:
 
 
 def _job_trials(
-    job: TuningJob, trial_keys: dict[int, tuple[int, int]]
+    job: TuningJobRow, trial_keys: dict[int, tuple[int, int]]
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The job's params and label revisions with trial ids replaced by trial keys."""
     params = dict(job.params)
@@ -241,13 +241,15 @@ def _job_trials(
 
 def _jobs(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     emails: dict[int | None, str | None],
     trial_keys: dict[int, tuple[int, int]],
 ) -> tuple[list[dict[str, Any]], dict[int, int]]:
     jobs = list(
         session.scalars(
-            select(TuningJob).where(TuningJob.subject_id == subject.id).order_by(TuningJob.id)
+            select(TuningJobRow)
+            .where(TuningJobRow.subject_id == subject.id)
+            .order_by(TuningJobRow.id)
         )
     )
     out, numbers = [], {}
@@ -255,9 +257,9 @@ def _jobs(
         numbers[job.id] = n
         params, revisions = _job_trials(job, trial_keys)
         observations = session.scalars(
-            select(BoObservation)
-            .where(BoObservation.job_id == job.id)
-            .order_by(BoObservation.iteration)
+            select(BoObservationRow)
+            .where(BoObservationRow.job_id == job.id)
+            .order_by(BoObservationRow.iteration)
         )
         out.append(
             {
@@ -293,7 +295,7 @@ def _jobs(
 
 def _threshold_sets(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     emails: dict[int | None, str | None],
     job_numbers: dict[int, int],
     jobs: list[dict[str, Any]],
@@ -331,11 +333,13 @@ def _threshold_sets(
 
 def _audit(session: Session, entities: dict[str, list[int]]) -> list[dict[str, Any]]:
     conditions = [
-        (AuditEvent.entity_type == kind) & AuditEvent.entity_id.in_([str(i) for i in ids])
+        (AuditEventRow.entity_type == kind) & AuditEventRow.entity_id.in_([str(i) for i in ids])
         for kind, ids in entities.items()
         if ids
     ]
-    events = session.scalars(select(AuditEvent).where(or_(*conditions)).order_by(AuditEvent.id))
+    events = session.scalars(
+        select(AuditEventRow).where(or_(*conditions)).order_by(AuditEventRow.id)
+    )
     return [
         {
             "at": iso(e.at),
@@ -362,7 +366,7 @@ def export_subject(session: Session, *, code: str) -> bytes:
     jobs, job_numbers = _jobs(session, subject, emails, trial_keys)
     sets, set_ids = _threshold_sets(session, subject, emails, job_numbers, jobs)
     visit_ids = list(
-        session.scalars(select(VisitSession.id).where(VisitSession.subject_id == subject.id))
+        session.scalars(select(VisitSessionRow.id).where(VisitSessionRow.subject_id == subject.id))
     )
     audit = _audit(
         session,

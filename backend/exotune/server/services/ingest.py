@@ -31,7 +31,7 @@ from sqlalchemy.exc import IntegrityError
 
 from ..db.base import utcnow
 from ..db.engine import make_engine
-from ..db.models import Device, SampleChunk, Trial, VisitSession
+from ..db.models import DeviceRow, SampleChunkRow, TrialRow, VisitSessionRow
 from ..errors import (
     AppError,
     AuthenticationError,
@@ -49,10 +49,10 @@ log = logging.getLogger(__name__)
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
 BAD_DEVICE_TOKEN = "This device token is not valid (it may have been rotated)."
 
-_devices = cast(Table, Device.__table__)
-_trials = cast(Table, Trial.__table__)
-_sessions = cast(Table, VisitSession.__table__)
-_chunks = cast(Table, SampleChunk.__table__)
+_devices = cast(Table, DeviceRow.__table__)
+_trials = cast(Table, TrialRow.__table__)
+_sessions = cast(Table, VisitSessionRow.__table__)
+_chunks = cast(Table, SampleChunkRow.__table__)
 
 # The statements are built once: building one and computing its cache key per chunk was
 # a tenth of the server's CPU time.

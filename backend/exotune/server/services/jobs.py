@@ -12,11 +12,11 @@ from typing import Any
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.tuning import METHODS, TuningError
 from ...core.types import Pair
 from ..db.base import utcnow
-from ..db.models import BoObservation, Label, Subject, Trial, TuningJob, User
+from ..db.models import BoObservationRow, LabelRow, SubjectRow, TrialRow, TuningJobRow, UserRow
 from ..errors import ConflictError, InvalidInputError
 from ..schemas.jobs import TuningJobCreate
 from . import audit
@@ -35,7 +35,7 @@ RESTART_REASON = (
 )
 
 
-def snapshot(job: TuningJob) -> dict[str, Any]:
+def snapshot(job: TuningJobRow) -> dict[str, Any]:
     """What the audit log records of a job."""
     return {
         "subject_id": job.subject_id,
@@ -48,7 +48,7 @@ def snapshot(job: TuningJob) -> dict[str, Any]:
 
 
 def _subject_trial_ids(session: Session, subject_id: int) -> set[int]:
-    query = trials_of_subject(subject_id).with_only_columns(Trial.id)
+    query = trials_of_subject(subject_id).with_only_columns(TrialRow.id)
     return set(session.scalars(query))
 
 
@@ -56,16 +56,16 @@ def _labelled(session: Session, trial_ids: set[int]) -> set[int]:
     if not trial_ids:
         return set()
     query = (
-        select(Label.trial_id)
-        .where(Label.trial_id.in_(trial_ids), Label.deleted_at.is_(None))
+        select(LabelRow.trial_id)
+        .where(LabelRow.trial_id.in_(trial_ids), LabelRow.deleted_at.is_(None))
         .distinct()
     )
     return set(session.scalars(query))
 
 
 def create_job(
-    session: Session, *, subject_id: int, job_in: TuningJobCreate, user: User
-) -> TuningJob:
+    session: Session, *, subject_id: int, job_in: TuningJobCreate, user: UserRow
+) -> TuningJobRow:
     """Validate a tuning request and store it as a queued job (the caller submits it)."""
     subject = get_subject(session, subject_id=subject_id)
     method = job_in.method.strip().lower()
@@ -108,7 +108,7 @@ def create_job(
             f"Every labelled trial of subject {subject.code} is missing chunks: tuning needs "
             "a trial with every chunk."
         )
-    job = TuningJob(
+    job = TuningJobRow(
         subject_id=subject.id,
         method=method,
         pair=pair,
@@ -144,23 +144,23 @@ def _parse_pair(text: str) -> str:
         ) from None
 
 
-def job_pairs(job: TuningJob) -> list[Pair]:
+def job_pairs(job: TuningJobRow) -> list[Pair]:
     """The pairs a job tunes, in order (all three for a job of pair ``"all"``)."""
     return list(Pair) if job.pair == ALL_PAIRS else [Pair.parse(job.pair)]
 
 
-def get_job(session: Session, *, job_id: int) -> TuningJob:
+def get_job(session: Session, *, job_id: int) -> TuningJobRow:
     """The job with this id, or 404."""
-    return get_or_404(session, TuningJob, job_id, "tuning job")
+    return get_or_404(session, TuningJobRow, job_id, "tuning job")
 
 
-def observations(session: Session, *, job_id: int) -> list[BoObservation]:
+def observations(session: Session, *, job_id: int) -> list[BoObservationRow]:
     """The job's stored observations, in iteration order."""
     return list(
         session.scalars(
-            select(BoObservation)
-            .where(BoObservation.job_id == job_id)
-            .order_by(BoObservation.iteration)
+            select(BoObservationRow)
+            .where(BoObservationRow.job_id == job_id)
+            .order_by(BoObservationRow.iteration)
         )
     )
 
@@ -169,16 +169,16 @@ def observations(session: Session, *, job_id: int) -> list[BoObservation]:
 class JobTrials:
     """A job's trials as the tuner takes them: all, training and evaluation (None: not chosen)."""
 
-    trials: list[CoreTrial]
-    train: list[CoreTrial] | None
-    eval: list[CoreTrial] | None
+    trials: list[Trial]
+    train: list[Trial] | None
+    eval: list[Trial] | None
     label_revisions: dict[str, int]  # trial id → the label revision read, for ``is_stale``
 
 
-def job_trials(session: Session, *, job: TuningJob) -> JobTrials:
+def job_trials(session: Session, *, job: TuningJobRow) -> JobTrials:
     """Load the job's labelled trials; a TuningError names a chosen trial that cannot be used
     now (its labels were deleted, or a later chunk came before an earlier one)."""
-    subject = session.get_one(Subject, job.subject_id)
+    subject = session.get_one(SubjectRow, job.subject_id)
     train_ids = job.params.get("train_trial_ids") or []
     eval_ids = job.params.get("eval_trial_ids") or []
     loaded = subject_trials(session, subject=subject, trial_ids=(train_ids + eval_ids) or None)
@@ -199,12 +199,12 @@ def job_trials(session: Session, *, job: TuningJob) -> JobTrials:
     )
 
 
-def is_stale(session: Session, *, job: TuningJob) -> bool:
+def is_stale(session: Session, *, job: TuningJobRow) -> bool:
     """True when a label of a trial the job used changed since the job read it."""
     if not job.label_revisions:
         return False
     ids = [int(key) for key in job.label_revisions]
-    rows = session.execute(select(Trial.id, Trial.label_revision).where(Trial.id.in_(ids)))
+    rows = session.execute(select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids)))
     now = dict(rows.all())
     return any(now.get(int(key)) != revision for key, revision in job.label_revisions.items())
 
@@ -231,7 +231,7 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
 
 
 def _view(
-    job: TuningJob, *, trace: list[dict[str, Any]], stale: bool, emails: dict[int, str]
+    job: TuningJobRow, *, trace: list[dict[str, Any]], stale: bool, emails: dict[int, str]
 ) -> dict[str, Any]:
     """The fields of ``TuningJobOut``; ``emails`` maps user ids to their emails."""
     return {
@@ -264,9 +264,9 @@ def list_jobs(
     get_subject(session, subject_id=subject_id)
     found = list(
         session.scalars(
-            select(TuningJob)
-            .where(TuningJob.subject_id == subject_id)
-            .order_by(TuningJob.created_at.desc(), TuningJob.id.desc())
+            select(TuningJobRow)
+            .where(TuningJobRow.subject_id == subject_id)
+            .order_by(TuningJobRow.created_at.desc(), TuningJobRow.id.desc())
             .limit(limit)
             .offset(offset)
         )
@@ -276,7 +276,9 @@ def list_jobs(
     now: dict[int, int] = {}
     if ids:
         now = dict(
-            session.execute(select(Trial.id, Trial.label_revision).where(Trial.id.in_(ids))).all()
+            session.execute(
+                select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids))
+            ).all()
         )
     emails = emails_of(session, [job.created_by for job in found])  # one query for all
     return [
@@ -293,7 +295,7 @@ def list_jobs(
     ]
 
 
-def cancel_job(session: Session, *, job_id: int, user: User) -> TuningJob:
+def cancel_job(session: Session, *, job_id: int, user: UserRow) -> TuningJobRow:
     """Cancel a queued job now; ask a running one to stop after its current evaluation."""
     job = get_job(session, job_id=job_id)
     if job.status in FINISHED:
@@ -303,13 +305,13 @@ def cancel_job(session: Session, *, job_id: int, user: User) -> TuningJob:
     before = snapshot(job)
     # Conditional updates: the worker may move the job from queued to running meanwhile.
     done = session.execute(
-        update(TuningJob)
-        .where(TuningJob.id == job.id, TuningJob.status == "queued")
+        update(TuningJobRow)
+        .where(TuningJobRow.id == job.id, TuningJobRow.status == "queued")
         .values(status="cancelled", finished_at=utcnow(), cancel_requested=True)
     )
     if not getattr(done, "rowcount", 0):
         session.execute(
-            update(TuningJob).where(TuningJob.id == job.id).values(cancel_requested=True)
+            update(TuningJobRow).where(TuningJobRow.id == job.id).values(cancel_requested=True)
         )
     session.refresh(job)
     audit.record(
@@ -329,20 +331,22 @@ def recover(session: Session, *, stale_s: float) -> tuple[list[int], list[int]]:
     cutoff = utcnow() - timedelta(seconds=stale_s)
     stale = list(
         session.scalars(
-            select(TuningJob).where(
-                TuningJob.status == "running",
-                func.coalesce(TuningJob.heartbeat_at, TuningJob.started_at, TuningJob.created_at)
+            select(TuningJobRow).where(
+                TuningJobRow.status == "running",
+                func.coalesce(
+                    TuningJobRow.heartbeat_at, TuningJobRow.started_at, TuningJobRow.created_at
+                )
                 < cutoff,
             )
         )
     )
     for job in stale:
         requeue(session, job, reason=RESTART_REASON)
-    queued = list(session.scalars(select(TuningJob.id).where(TuningJob.status == "queued")))
+    queued = list(session.scalars(select(TuningJobRow.id).where(TuningJobRow.status == "queued")))
     return [job.id for job in stale], queued
 
 
-def requeue(session: Session, job: TuningJob, *, reason: str) -> None:
+def requeue(session: Session, job: TuningJobRow, *, reason: str) -> None:
     """Put an interrupted running job back in the queue (its observations are kept)."""
     before = snapshot(job)
     job.status, job.error = "queued", reason

@@ -9,7 +9,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import Label, LabelEdit, Trial, User
+from ..db.models import LabelEditRow, LabelRow, TrialRow, UserRow
 from ..errors import ConflictError
 from ..schemas.labels import LabelCreate, LabelUpdate
 from . import audit
@@ -17,7 +17,7 @@ from .common import get_or_404
 from .sessions import get_trial
 
 
-def snapshot(label: Label) -> dict[str, Any]:
+def snapshot(label: LabelRow) -> dict[str, Any]:
     """What the edit history and the audit log record of a label."""
     return {
         "trial_id": label.trial_id,
@@ -30,13 +30,13 @@ def snapshot(label: Label) -> dict[str, Any]:
     }
 
 
-def _by_client_id(session: Session, trial_id: int, client_id: str) -> Label | None:
+def _by_client_id(session: Session, trial_id: int, client_id: str) -> LabelRow | None:
     return session.scalar(
-        select(Label).where(Label.trial_id == trial_id, Label.client_id == client_id)
+        select(LabelRow).where(LabelRow.trial_id == trial_id, LabelRow.client_id == client_id)
     )
 
 
-def _retry_of(label: Label, label_in: LabelCreate) -> Label:
+def _retry_of(label: LabelRow, label_in: LabelCreate) -> LabelRow:
     """The stored label if ``label_in`` repeats it, else 409."""
     same = (
         label.deleted_at is None
@@ -55,8 +55,8 @@ def _retry_of(label: Label, label_in: LabelCreate) -> Label:
 
 def _changed(
     session: Session,
-    label: Label,
-    trial: Trial,
+    label: LabelRow,
+    trial: TrialRow,
     before: dict[str, Any] | None,
     *,
     actor_id: int | None,
@@ -65,7 +65,7 @@ def _changed(
 ) -> None:
     """Keep the edit, bump the trial's label revision and audit it."""
     after = snapshot(label)
-    session.add(LabelEdit(label_id=label.id, actor_id=actor_id, before=before, after=after))
+    session.add(LabelEditRow(label_id=label.id, actor_id=actor_id, before=before, after=after))
     trial.label_revision += 1
     audit.record(
         session,
@@ -80,13 +80,13 @@ def _changed(
 
 def create_label(
     session: Session, *, trial_id: int, label_in: LabelCreate, user_id: int, actor: str
-) -> tuple[Label, bool]:
+) -> tuple[LabelRow, bool]:
     """Create a label; return it and whether it is new (False: a retry of the same label)."""
     trial = get_trial(session, trial_id=trial_id)
     existing = _by_client_id(session, trial.id, label_in.client_id)
     if existing is not None:
         return _retry_of(existing, label_in), False
-    label = Label(
+    label = LabelRow(
         trial_id=trial.id,
         client_id=label_in.client_id,
         mode=label_in.mode.value,
@@ -114,13 +114,15 @@ def list_labels(
     include_deleted: bool = False,
     limit: int | None = None,
     offset: int = 0,
-) -> list[Label]:
+) -> list[LabelRow]:
     """The trial's labels by corrected time: those not deleted, or all of them (or a page)."""
     get_trial(session, trial_id=trial_id)
-    query = select(Label).where(Label.trial_id == trial_id)
+    query = select(LabelRow).where(LabelRow.trial_id == trial_id)
     if not include_deleted:
-        query = query.where(Label.deleted_at.is_(None))
-    return list(session.scalars(query.order_by(Label.t_s, Label.id).limit(limit).offset(offset)))
+        query = query.where(LabelRow.deleted_at.is_(None))
+    return list(
+        session.scalars(query.order_by(LabelRow.t_s, LabelRow.id).limit(limit).offset(offset))
+    )
 
 
 def _action(before: dict[str, Any] | None, after: dict[str, Any] | None) -> str:
@@ -137,10 +139,10 @@ def label_history(
     """The label's edits, oldest first: creation, changes and deletion, each with its actor."""
     label = get_label(session, label_id=label_id)
     rows = session.execute(
-        select(LabelEdit, User.email)
-        .outerjoin(User, User.id == LabelEdit.actor_id)
-        .where(LabelEdit.label_id == label.id)
-        .order_by(LabelEdit.id)
+        select(LabelEditRow, UserRow.email)
+        .outerjoin(UserRow, UserRow.id == LabelEditRow.actor_id)
+        .where(LabelEditRow.label_id == label.id)
+        .order_by(LabelEditRow.id)
     ).all()
     history = [
         {
@@ -156,7 +158,7 @@ def label_history(
     if not history or history[0]["before"] is not None:
         # A label imported before imports recorded the creation edit: rebuild that entry
         # from the label (its values then are the first edit's "before", or its values now).
-        creator = session.get(User, label.created_by) if label.created_by is not None else None
+        creator = session.get(UserRow, label.created_by) if label.created_by is not None else None
         first = history[0]["before"] if history else snapshot(label)
         history.insert(
             0,
@@ -173,14 +175,14 @@ def label_history(
     return history[offset:] if limit is None else history[offset : offset + limit]
 
 
-def get_label(session: Session, *, label_id: int) -> Label:
+def get_label(session: Session, *, label_id: int) -> LabelRow:
     """The label with this id, or 404."""
-    return get_or_404(session, Label, label_id, "label")
+    return get_or_404(session, LabelRow, label_id, "label")
 
 
 def update_label(
     session: Session, *, label_id: int, changes: LabelUpdate, user_id: int, actor: str
-) -> Label:
+) -> LabelRow:
     """Change the fields sent and recompute the corrected time; keep the edit."""
     label = get_label(session, label_id=label_id)
     if label.deleted_at is not None:
@@ -196,7 +198,7 @@ def update_label(
     label.t_s = label.pressed_t_s - label.latency_correction_s
     if snapshot(label) == before:
         return label
-    trial = session.get_one(Trial, label.trial_id)
+    trial = session.get_one(TrialRow, label.trial_id)
     _changed(session, label, trial, before, actor_id=user_id, actor=actor, action="label.updated")
     return label
 
@@ -208,5 +210,5 @@ def delete_label(session: Session, *, label_id: int, user_id: int, actor: str) -
         return
     before = snapshot(label)
     label.deleted_at = utcnow()
-    trial = session.get_one(Trial, label.trial_id)
+    trial = session.get_one(TrialRow, label.trial_id)
     _changed(session, label, trial, before, actor_id=user_id, actor=actor, action="label.deleted")

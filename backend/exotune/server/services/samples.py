@@ -9,9 +9,9 @@ import numpy.typing as npt
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.types import MODE_CODES, UNLABELLED, Mode
-from ..db.models import Label, SampleChunk, Trial
+from ..db.models import LabelRow, SampleChunkRow, TrialRow
 from ..serialization import finite_list
 from .chunks import OPTIONAL, decode_chunk
 
@@ -22,11 +22,13 @@ FloatArray = npt.NDArray[np.float64]
 LABEL_TIME_TOLERANCE_S = 1e-6
 
 
-def load_samples(session: Session, *, trial: Trial) -> dict[str, FloatArray]:
+def load_samples(session: Session, *, trial: TrialRow) -> dict[str, FloatArray]:
     """All samples of a trial in seq order; an optional column absent in a chunk is NaN there."""
     rows = list(
         session.scalars(
-            select(SampleChunk).where(SampleChunk.trial_id == trial.id).order_by(SampleChunk.seq)
+            select(SampleChunkRow)
+            .where(SampleChunkRow.trial_id == trial.id)
+            .order_by(SampleChunkRow.seq)
         )
     )
     decoded = [decode_chunk(row) for row in rows]
@@ -58,7 +60,7 @@ def decimation_step(n_samples: int, max_points: int | None) -> int:
 
 
 def samples_document(
-    session: Session, *, trial: Trial, max_points: int | None = None
+    session: Session, *, trial: TrialRow, max_points: int | None = None
 ) -> dict[str, Any]:
     """The samples of a trial as JSON arrays, decimated to at most ``max_points`` by striding."""
     samples = load_samples(session, trial=trial)
@@ -78,18 +80,18 @@ def samples_document(
     return doc
 
 
-def active_labels(session: Session, *, trial_id: int) -> list[Label]:
+def active_labels(session: Session, *, trial_id: int) -> list[LabelRow]:
     """The labels of a trial that are not deleted, by corrected time."""
     return list(
         session.scalars(
-            select(Label)
-            .where(Label.trial_id == trial_id, Label.deleted_at.is_(None))
-            .order_by(Label.t_s, Label.id)
+            select(LabelRow)
+            .where(LabelRow.trial_id == trial_id, LabelRow.deleted_at.is_(None))
+            .order_by(LabelRow.t_s, LabelRow.id)
         )
     )
 
 
-def mode_per_sample(time_s: FloatArray, labels: list[Label]) -> npt.NDArray[np.int8]:
+def mode_per_sample(time_s: FloatArray, labels: list[LabelRow]) -> npt.NDArray[np.int8]:
     """Mode codes from label intervals: each label holds until the next; before the first, -1."""
     times = np.array([label.t_s for label in labels], dtype=np.float64)
     codes = np.array([Mode(label.mode).code for label in labels] + [UNLABELLED], dtype=np.int8)
@@ -98,13 +100,13 @@ def mode_per_sample(time_s: FloatArray, labels: list[Label]) -> npt.NDArray[np.i
 
 
 def core_trial(
-    samples: dict[str, FloatArray], labels: list[Label], *, metadata: dict[str, str], name: str
-) -> CoreTrial:
+    samples: dict[str, FloatArray], labels: list[LabelRow], *, metadata: dict[str, str], name: str
+) -> Trial:
     """The core Trial of stored samples and labels (device velocity only when complete)."""
     velocity = samples.get("thigh_velocity_deg_s")
     if velocity is not None and not np.isfinite(velocity).all():
         velocity = None
-    return CoreTrial(
+    return Trial(
         time_s=samples["time_s"],
         thigh_angle_deg=samples["thigh_angle_deg"],
         grf=samples["grf"],

@@ -10,7 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import Device, Label, SampleChunk, Subject, Trial, VisitSession
+from ..db.models import DeviceRow, LabelRow, SampleChunkRow, SubjectRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, NotFoundError
 from ..schemas.trials import SessionCreate
 from . import audit
@@ -19,29 +19,29 @@ from .common import get_or_404
 
 def create_session(
     session: Session, *, session_in: SessionCreate, user_id: int, actor: str
-) -> VisitSession:
+) -> VisitSessionRow:
     """Open a session of a known subject, optionally with a known device."""
-    get_or_404(session, Subject, session_in.subject_id, "subject")
+    get_or_404(session, SubjectRow, session_in.subject_id, "subject")
     if session_in.device_id is not None:
         device = session.scalar(
-            select(Device).where(Device.id == session_in.device_id).with_for_update()
+            select(DeviceRow).where(DeviceRow.id == session_in.device_id).with_for_update()
         )
         if device is None:
             raise NotFoundError(f"There is no device with id {session_in.device_id}.")
         # One subject wears a device at a time: the device twin follows its open session,
         # so a second open session would make the device's thresholds ambiguous.
         busy = session.scalar(
-            select(VisitSession).where(
-                VisitSession.device_id == device.id, VisitSession.ended_at.is_(None)
+            select(VisitSessionRow).where(
+                VisitSessionRow.device_id == device.id, VisitSessionRow.ended_at.is_(None)
             )
         )
         if busy is not None:
-            code = session.get_one(Subject, busy.subject_id).code
+            code = session.get_one(SubjectRow, busy.subject_id).code
             raise ConflictError(
                 f"Device {device.serial} is in session {busy.id} (subject {code}), which has "
                 f"not ended; end that session first."
             )
-    visit = VisitSession(
+    visit = VisitSessionRow(
         subject_id=session_in.subject_id, device_id=session_in.device_id, created_by=user_id
     )
     session.add(visit)
@@ -57,9 +57,9 @@ def create_session(
     return visit
 
 
-def get_session(session: Session, *, session_id: int) -> VisitSession:
+def get_session(session: Session, *, session_id: int) -> VisitSessionRow:
     """The session with this id, or 404."""
-    return get_or_404(session, VisitSession, session_id, "session")
+    return get_or_404(session, VisitSessionRow, session_id, "session")
 
 
 def list_sessions(
@@ -76,34 +76,36 @@ def list_sessions(
     Optionally only one subject's, one device's, and only open (or only ended) ones.
     """
     if subject_id is not None:
-        get_or_404(session, Subject, subject_id, "subject")
+        get_or_404(session, SubjectRow, subject_id, "subject")
     if device_id is not None:
-        get_or_404(session, Device, device_id, "device")
+        get_or_404(session, DeviceRow, device_id, "device")
     trial_count = (
-        select(func.count(Trial.id))
-        .where(Trial.session_id == VisitSession.id)
-        .correlate(VisitSession)
+        select(func.count(TrialRow.id))
+        .where(TrialRow.session_id == VisitSessionRow.id)
+        .correlate(VisitSessionRow)
         .scalar_subquery()
     )
     query = (
         select(
-            VisitSession,
-            Subject.code.label("subject_code"),
-            Device.serial.label("device_serial"),
+            VisitSessionRow,
+            SubjectRow.code.label("subject_code"),
+            DeviceRow.serial.label("device_serial"),
             trial_count.label("trial_count"),
         )
-        .join(Subject, Subject.id == VisitSession.subject_id)
-        .outerjoin(Device, Device.id == VisitSession.device_id)
-        .order_by(VisitSession.started_at.desc(), VisitSession.id.desc())
+        .join(SubjectRow, SubjectRow.id == VisitSessionRow.subject_id)
+        .outerjoin(DeviceRow, DeviceRow.id == VisitSessionRow.device_id)
+        .order_by(VisitSessionRow.started_at.desc(), VisitSessionRow.id.desc())
         .limit(limit)
         .offset(offset)
     )
     if subject_id is not None:
-        query = query.where(VisitSession.subject_id == subject_id)
+        query = query.where(VisitSessionRow.subject_id == subject_id)
     if device_id is not None:
-        query = query.where(VisitSession.device_id == device_id)
+        query = query.where(VisitSessionRow.device_id == device_id)
     if is_open is not None:
-        ended = VisitSession.ended_at.is_(None) if is_open else VisitSession.ended_at.is_not(None)
+        ended = (
+            VisitSessionRow.ended_at.is_(None) if is_open else VisitSessionRow.ended_at.is_not(None)
+        )
         query = query.where(ended)
     fields = "id subject_id device_id created_by started_at ended_at".split()
     return [
@@ -113,17 +115,17 @@ def list_sessions(
     ]
 
 
-def _locked(session: Session, *, session_id: int) -> VisitSession:
+def _locked(session: Session, *, session_id: int) -> VisitSessionRow:
     """The session with this id, its row locked until commit, or 404."""
     # The lock serializes ending a session with starting or importing a trial in it
     # (PostgreSQL; SQLite has one writer at a time and renders no FOR UPDATE).
-    visit = session.get(VisitSession, session_id, with_for_update=True, populate_existing=True)
+    visit = session.get(VisitSessionRow, session_id, with_for_update=True, populate_existing=True)
     if visit is None:
         raise NotFoundError(f"There is no session with id {session_id}.")
     return visit
 
 
-def open_session(session: Session, *, session_id: int) -> VisitSession:
+def open_session(session: Session, *, session_id: int) -> VisitSessionRow:
     """The session, locked, if it has not ended (404 unknown, 409 ended): it takes new trials."""
     visit = _locked(session, session_id=session_id)
     if visit.ended_at is not None:
@@ -133,7 +135,7 @@ def open_session(session: Session, *, session_id: int) -> VisitSession:
     return visit
 
 
-def end_session(session: Session, *, session_id: int, actor: str) -> VisitSession:
+def end_session(session: Session, *, session_id: int, actor: str) -> VisitSessionRow:
     """End a session that has no recording trial; it then takes no new trials."""
     visit = _locked(session, session_id=session_id)
     if visit.ended_at is not None:
@@ -141,9 +143,9 @@ def end_session(session: Session, *, session_id: int, actor: str) -> VisitSessio
             f"Session {visit.id} already ended at {audit.format_time(visit.ended_at)}."
         )
     recording = session.scalar(
-        select(Trial)
-        .where(Trial.session_id == visit.id, Trial.status == "recording")
-        .order_by(Trial.number)
+        select(TrialRow)
+        .where(TrialRow.session_id == visit.id, TrialRow.status == "recording")
+        .order_by(TrialRow.number)
         .limit(1)
     )
     if recording is not None:
@@ -164,17 +166,19 @@ def end_session(session: Session, *, session_id: int, actor: str) -> VisitSessio
     return visit
 
 
-def list_trials(session: Session, *, session_id: int) -> list[Trial]:
+def list_trials(session: Session, *, session_id: int) -> list[TrialRow]:
     """The trials of a session, by number."""
     return list(
-        session.scalars(select(Trial).where(Trial.session_id == session_id).order_by(Trial.number))
+        session.scalars(
+            select(TrialRow).where(TrialRow.session_id == session_id).order_by(TrialRow.number)
+        )
     )
 
 
-def new_trial(session: Session, *, visit: VisitSession, status: str, **values: Any) -> Trial:
+def new_trial(session: Session, *, visit: VisitSessionRow, status: str, **values: Any) -> TrialRow:
     """Add the next-numbered trial of a session (409 if a concurrent request took the number)."""
-    last = session.scalar(select(func.max(Trial.number)).where(Trial.session_id == visit.id))
-    trial = Trial(session_id=visit.id, number=(last or 0) + 1, status=status, **values)
+    last = session.scalar(select(func.max(TrialRow.number)).where(TrialRow.session_id == visit.id))
+    trial = TrialRow(session_id=visit.id, number=(last or 0) + 1, status=status, **values)
     session.add(trial)
     try:
         session.flush()
@@ -183,7 +187,7 @@ def new_trial(session: Session, *, visit: VisitSession, status: str, **values: A
     return trial
 
 
-def start_trial(session: Session, *, session_id: int, actor: str) -> Trial:
+def start_trial(session: Session, *, session_id: int, actor: str) -> TrialRow:
     """Start the next trial of a session that has not ended (status ``recording``)."""
     visit = open_session(session, session_id=session_id)
     trial = new_trial(session, visit=visit, status="recording")
@@ -198,12 +202,12 @@ def start_trial(session: Session, *, session_id: int, actor: str) -> Trial:
     return trial
 
 
-def get_trial(session: Session, *, trial_id: int) -> Trial:
+def get_trial(session: Session, *, trial_id: int) -> TrialRow:
     """The trial with this id, or 404."""
-    return get_or_404(session, Trial, trial_id, "trial")
+    return get_or_404(session, TrialRow, trial_id, "trial")
 
 
-def stop_trial(session: Session, *, trial_id: int, actor: str) -> Trial:
+def stop_trial(session: Session, *, trial_id: int, actor: str) -> TrialRow:
     """Stop a recording trial; stopping a stopped trial again changes nothing."""
     trial = get_trial(session, trial_id=trial_id)
     if trial.status == "stopped":
@@ -258,15 +262,15 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
     """A trial's metadata with chunk and sample counts, received and missing seqs, labels."""
     trial = get_trial(session, trial_id=trial_id)
     rows = session.execute(
-        select(SampleChunk.seq, SampleChunk.n_samples)
-        .where(SampleChunk.trial_id == trial.id)
-        .order_by(SampleChunk.seq)
+        select(SampleChunkRow.seq, SampleChunkRow.n_samples)
+        .where(SampleChunkRow.trial_id == trial.id)
+        .order_by(SampleChunkRow.seq)
     ).all()
     seqs = [seq for seq, _ in rows]
     labels = session.scalar(
         select(func.count())
-        .select_from(Label)
-        .where(Label.trial_id == trial.id, Label.deleted_at.is_(None))
+        .select_from(LabelRow)
+        .where(LabelRow.trial_id == trial.id, LabelRow.deleted_at.is_(None))
     )
     fields = (
         "id session_id number status name sample_rate_hz file_metadata label_revision "
@@ -281,13 +285,13 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
     }
 
 
-def trials_of_subject(subject_id: int) -> Select[Trial]:
+def trials_of_subject(subject_id: int) -> Select[TrialRow]:
     """Query of every trial of a subject, across its sessions, in id order."""
     return (
-        select(Trial)
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject_id)
-        .order_by(Trial.id)
+        select(TrialRow)
+        .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
+        .where(VisitSessionRow.subject_id == subject_id)
+        .order_by(TrialRow.id)
     )
 
 
@@ -301,21 +305,21 @@ def trials_missing_chunks(session: Session, trial_ids: Collection[int]) -> set[i
     if not trial_ids:
         return set()
     query = (
-        select(SampleChunk.trial_id)
-        .where(SampleChunk.trial_id.in_(list(trial_ids)))
-        .group_by(SampleChunk.trial_id)
-        .having(func.count() <= func.max(SampleChunk.seq))  # no arithmetic: seq may be 2³¹ - 1
+        select(SampleChunkRow.trial_id)
+        .where(SampleChunkRow.trial_id.in_(list(trial_ids)))
+        .group_by(SampleChunkRow.trial_id)
+        .having(func.count() <= func.max(SampleChunkRow.seq))  # no arithmetic: seq may be 2³¹ - 1
     )
     return set(session.scalars(query))
 
 
-def require_every_chunk(session: Session, *, trial: Trial, what: str) -> None:
+def require_every_chunk(session: Session, *, trial: TrialRow, what: str) -> None:
     """409 naming the missing chunks (the first ten) when the trial has gaps in its seqs."""
     seqs = list(
         session.scalars(
-            select(SampleChunk.seq)
-            .where(SampleChunk.trial_id == trial.id)
-            .order_by(SampleChunk.seq)
+            select(SampleChunkRow.seq)
+            .where(SampleChunkRow.trial_id == trial.id)
+            .order_by(SampleChunkRow.seq)
         )
     )
     gaps = missing_seqs(seqs)

@@ -33,17 +33,17 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..db.models import (
-    BoObservation,
-    Device,
-    Label,
-    LabelEdit,
-    SampleChunk,
-    Subject,
+    BoObservationRow,
+    DeviceRow,
+    LabelEditRow,
+    LabelRow,
+    SampleChunkRow,
+    SubjectRow,
     ThresholdSetRow,
-    Trial,
-    TuningJob,
-    User,
-    VisitSession,
+    TrialRow,
+    TuningJobRow,
+    UserRow,
+    VisitSessionRow,
 )
 from ..errors import ConflictError, InvalidInputError
 from . import audit
@@ -116,8 +116,8 @@ def read_archive(data: bytes) -> tuple[dict[str, Any], dict[str, bytes], str]:
 class _People:
     """Users by email; emails without an account here are collected, never created."""
 
-    def __init__(self, session: Session, fallback: User | None) -> None:
-        self.ids: dict[str, int] = dict(session.execute(select(User.email, User.id)).all())
+    def __init__(self, session: Session, fallback: UserRow | None) -> None:
+        self.ids: dict[str, int] = dict(session.execute(select(UserRow.email, UserRow.id)).all())
         self.fallback = fallback
         self.unmatched: set[str] = set()
         self.attributed: set[str] = set()  # required creators given to the fallback user
@@ -142,7 +142,7 @@ class _People:
         return self.fallback.id
 
 
-def _hash_of(row: SampleChunk) -> str | None:
+def _hash_of(row: SampleChunkRow) -> str | None:
     """The content hash of a chunk's payload values; None when the payload is damaged."""
     try:
         values = np.frombuffer(zlib.decompress(row.payload), dtype="<f4")
@@ -155,8 +155,8 @@ def _hash_of(row: SampleChunk) -> str | None:
     return content_hash(row.t0_s, row.sample_rate_hz, columns)
 
 
-def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> SampleChunk:
-    row = SampleChunk(
+def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> SampleChunkRow:
+    row = SampleChunkRow(
         trial_id=trial_id,
         seq=meta["seq"],
         t0_s=meta["t0_s"],
@@ -174,20 +174,20 @@ def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> S
 
 def _sessions(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     docs: list[dict[str, Any]],
     files: dict[str, bytes],
     people: _People,
     unmatched_devices: set[str],
 ) -> tuple[dict[tuple[int, int], int], int, int]:
-    devices = dict(session.execute(select(Device.serial, Device.id)).all())
+    devices = dict(session.execute(select(DeviceRow.serial, DeviceRow.id)).all())
     trial_ids: dict[tuple[int, int], int] = {}
     n_trials = n_chunks = 0
     for doc in docs:
         serial = doc["device_serial"]
         if serial is not None and serial not in devices:
             unmatched_devices.add(serial)
-        visit = VisitSession(
+        visit = VisitSessionRow(
             subject_id=subject.id,
             device_id=devices.get(serial) if serial is not None else None,
             created_by=people.required(doc["created_by"], f"session {doc['n']}"),
@@ -197,7 +197,7 @@ def _sessions(
         session.add(visit)
         session.flush()
         for t in doc["trials"]:
-            trial = Trial(
+            trial = TrialRow(
                 session_id=visit.id,
                 number=t["number"],
                 status=t["status"],
@@ -236,7 +236,7 @@ def _labels(
 ) -> int:
     edits = 0
     for doc in docs:
-        label = Label(
+        label = LabelRow(
             trial_id=trial_ids[(doc["session"], doc["trial"])],
             client_id=doc["client_id"],
             mode=doc["mode"],
@@ -251,7 +251,7 @@ def _labels(
         session.flush()
         for edit in doc["history"]:
             session.add(
-                LabelEdit(
+                LabelEditRow(
                     label_id=label.id,
                     actor_id=people.id_of(edit["by"]),
                     at=_time(edit["at"]),
@@ -265,7 +265,7 @@ def _labels(
 
 def _jobs(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     docs: list[dict[str, Any]],
     trial_ids: dict[tuple[int, int], int],
     people: _People,
@@ -282,7 +282,7 @@ def _jobs(
         if status in ("queued", "running"):
             error = f"was {status} when exported; an imported job is not resumed"
             status = "cancelled"
-        job = TuningJob(
+        job = TuningJobRow(
             subject_id=subject.id,
             method=doc["method"],
             pair=doc["pair"],
@@ -302,13 +302,13 @@ def _jobs(
         session.add(job)
         session.flush()
         ids[doc["n"]] = job.id
-        session.add_all(BoObservation(job_id=job.id, **o) for o in doc["observations"])
+        session.add_all(BoObservationRow(job_id=job.id, **o) for o in doc["observations"])
     return ids
 
 
 def _threshold_sets(
     session: Session,
-    subject: Subject,
+    subject: SubjectRow,
     docs: list[dict[str, Any]],
     job_ids: dict[int, int],
     people: _People,
@@ -334,7 +334,9 @@ def _threshold_sets(
     session.flush()
 
 
-def import_subject(session: Session, *, data: bytes, as_user: User | None = None) -> ImportResult:
+def import_subject(
+    session: Session, *, data: bytes, as_user: UserRow | None = None
+) -> ImportResult:
     """Create the exported subject and everything of it (in the caller's transaction)."""
     manifest, files, manifest_sha256 = read_archive(data)
     try:
@@ -344,7 +346,7 @@ def import_subject(session: Session, *, data: bytes, as_user: User | None = None
             f"A JSON document of the export is not valid JSON ({exc})."
         ) from None
     s = docs["subject.json"]
-    if session.scalar(select(Subject.id).where(Subject.code == s["code"])) is not None:
+    if session.scalar(select(SubjectRow.id).where(SubjectRow.code == s["code"])) is not None:
         raise ConflictError(
             f"A subject with the code {s['code']!r} exists already; "
             "an import never merges into an existing subject."
@@ -352,7 +354,7 @@ def import_subject(session: Session, *, data: bytes, as_user: User | None = None
     people = _People(session, as_user)
     unmatched_devices: set[str] = set()
     try:
-        subject = Subject(
+        subject = SubjectRow(
             code=s["code"],
             exo_model=s["exo_model"],
             height_cm=s["height_cm"],

@@ -8,7 +8,14 @@ from sqlalchemy import distinct, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from ..db.models import Label, SampleChunk, Subject, ThresholdSetRow, Trial, VisitSession
+from ..db.models import (
+    LabelRow,
+    SampleChunkRow,
+    SubjectRow,
+    ThresholdSetRow,
+    TrialRow,
+    VisitSessionRow,
+)
 from ..errors import ConflictError
 from ..schemas.subjects import SubjectCreate, SubjectUpdate
 from . import audit
@@ -17,7 +24,7 @@ from .common import get_or_404
 FIELDS = ("code", "exo_model", "height_cm", "weight_kg", "notes")
 
 
-def snapshot(subject: Subject) -> dict[str, Any]:
+def snapshot(subject: SubjectRow) -> dict[str, Any]:
     """What the audit log records of a subject."""
     return {name: getattr(subject, name) for name in FIELDS}
 
@@ -27,17 +34,17 @@ def _duplicate(code: str) -> ConflictError:
 
 
 def _code_taken(session: Session, code: str, *, other_than: int | None = None) -> bool:
-    query = select(Subject.id).where(Subject.code == code)
+    query = select(SubjectRow.id).where(SubjectRow.code == code)
     if other_than is not None:
-        query = query.where(Subject.id != other_than)
+        query = query.where(SubjectRow.id != other_than)
     return session.scalar(query) is not None
 
 
-def create_subject(session: Session, *, subject_in: SubjectCreate, actor: str) -> Subject:
+def create_subject(session: Session, *, subject_in: SubjectCreate, actor: str) -> SubjectRow:
     """Create a subject with a new, unique code."""
     if _code_taken(session, subject_in.code):
         raise _duplicate(subject_in.code)
-    subject = Subject(**subject_in.model_dump())
+    subject = SubjectRow(**subject_in.model_dump())
     session.add(subject)
     try:
         session.flush()
@@ -54,9 +61,9 @@ def create_subject(session: Session, *, subject_in: SubjectCreate, actor: str) -
     return subject
 
 
-def get_subject(session: Session, *, subject_id: int) -> Subject:
+def get_subject(session: Session, *, subject_id: int) -> SubjectRow:
     """The subject with this id, or 404."""
-    return get_or_404(session, Subject, subject_id, "subject")
+    return get_or_404(session, SubjectRow, subject_id, "subject")
 
 
 def _escape_like(text: str) -> str:
@@ -65,17 +72,17 @@ def _escape_like(text: str) -> str:
 
 def list_subjects(
     session: Session, *, q: str | None = None, limit: int = 100, offset: int = 0
-) -> list[Subject]:
+) -> list[SubjectRow]:
     """List subjects by code, optionally those whose code contains ``q`` (any case)."""
-    query = select(Subject).order_by(Subject.code).limit(limit).offset(offset)
+    query = select(SubjectRow).order_by(SubjectRow.code).limit(limit).offset(offset)
     if q:
-        query = query.where(Subject.code.ilike(f"%{_escape_like(q)}%", escape="\\"))
+        query = query.where(SubjectRow.code.ilike(f"%{_escape_like(q)}%", escape="\\"))
     return list(session.scalars(query))
 
 
 def update_subject(
     session: Session, *, subject_id: int, changes: SubjectUpdate, actor: str
-) -> Subject:
+) -> SubjectRow:
     """Change the fields sent; audit the subject before and after."""
     subject = get_subject(session, subject_id=subject_id)
     before = snapshot(subject)
@@ -114,24 +121,24 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
     ids = list(subject_ids)
     last_session = _by_subject(
         session,
-        select(VisitSession.subject_id, func.max(VisitSession.started_at))
-        .where(VisitSession.subject_id.in_(ids))
-        .group_by(VisitSession.subject_id),
+        select(VisitSessionRow.subject_id, func.max(VisitSessionRow.started_at))
+        .where(VisitSessionRow.subject_id.in_(ids))
+        .group_by(VisitSessionRow.subject_id),
     )
     trials = _by_subject(
         session,
-        select(VisitSession.subject_id, func.count(Trial.id))
-        .join(Trial, Trial.session_id == VisitSession.id)
-        .where(VisitSession.subject_id.in_(ids))
-        .group_by(VisitSession.subject_id),
+        select(VisitSessionRow.subject_id, func.count(TrialRow.id))
+        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
+        .where(VisitSessionRow.subject_id.in_(ids))
+        .group_by(VisitSessionRow.subject_id),
     )
     labelled = _by_subject(
         session,
-        select(VisitSession.subject_id, func.count(distinct(Trial.id)))
-        .join(Trial, Trial.session_id == VisitSession.id)
-        .join(Label, Label.trial_id == Trial.id)
-        .where(VisitSession.subject_id.in_(ids), Label.deleted_at.is_(None))
-        .group_by(VisitSession.subject_id),
+        select(VisitSessionRow.subject_id, func.count(distinct(TrialRow.id)))
+        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
+        .join(LabelRow, LabelRow.trial_id == TrialRow.id)
+        .where(VisitSessionRow.subject_id.in_(ids), LabelRow.deleted_at.is_(None))
+        .group_by(VisitSessionRow.subject_id),
     )
     proposed = _by_subject(
         session,
@@ -165,13 +172,13 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
     return out
 
 
-def views(session: Session, found: list[Subject]) -> list[dict[str, Any]]:
+def views(session: Session, found: list[SubjectRow]) -> list[dict[str, Any]]:
     """Subjects as the API shows them: their fields and their summary."""
     summary = summaries(session, subject_ids=[s.id for s in found])
     return [{"id": s.id, "created_at": s.created_at} | snapshot(s) | summary[s.id] for s in found]
 
 
-def subject_view(session: Session, *, subject: Subject) -> dict[str, Any]:
+def subject_view(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
     """One subject as the API shows it: its fields and its summary."""
     return views(session, [subject])[0]
 
@@ -182,22 +189,22 @@ def list_trials(
     """Every trial of a subject, oldest first, with its sample and (not deleted) label counts."""
     get_subject(session, subject_id=subject_id)
     samples = (
-        select(func.coalesce(func.sum(SampleChunk.n_samples), 0))
-        .where(SampleChunk.trial_id == Trial.id)
-        .correlate(Trial)
+        select(func.coalesce(func.sum(SampleChunkRow.n_samples), 0))
+        .where(SampleChunkRow.trial_id == TrialRow.id)
+        .correlate(TrialRow)
         .scalar_subquery()
     )
     labels = (
-        select(func.count(Label.id))
-        .where(Label.trial_id == Trial.id, Label.deleted_at.is_(None))
-        .correlate(Trial)
+        select(func.count(LabelRow.id))
+        .where(LabelRow.trial_id == TrialRow.id, LabelRow.deleted_at.is_(None))
+        .correlate(TrialRow)
         .scalar_subquery()
     )
     query = (
-        select(Trial, samples.label("sample_count"), labels.label("label_count"))
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject_id)
-        .order_by(Trial.started_at, Trial.id)
+        select(TrialRow, samples.label("sample_count"), labels.label("label_count"))
+        .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
+        .where(VisitSessionRow.subject_id == subject_id)
+        .order_by(TrialRow.started_at, TrialRow.id)
         .limit(limit)
         .offset(offset)
     )

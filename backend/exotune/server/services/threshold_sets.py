@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 
 from ...core.types import ThresholdSet, Transition
 from ..db.base import utcnow
-from ..db.models import Subject, ThresholdSetRow, User
+from ..db.models import SubjectRow, ThresholdSetRow, UserRow
 from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
 from . import audit
 from .common import get_or_404
@@ -68,7 +68,7 @@ def approved_set(session: Session, *, subject_id: int) -> ThresholdSetRow | None
     )
 
 
-def base_thresholds(session: Session, *, subject: Subject) -> ThresholdSet:
+def base_thresholds(session: Session, *, subject: SubjectRow) -> ThresholdSet:
     """The subject's approved thresholds, else the Table I defaults of its exoskeleton."""
     row = approved_set(session, subject_id=subject.id)
     if row is not None:
@@ -105,7 +105,9 @@ def emails_of(session: Session, user_ids: Iterable[int | None]) -> dict[int, str
         return {}
     return {
         int(uid): str(email)
-        for uid, email in session.execute(select(User.id, User.email).where(User.id.in_(ids)))
+        for uid, email in session.execute(
+            select(UserRow.id, UserRow.email).where(UserRow.id.in_(ids))
+        )
     }
 
 
@@ -150,7 +152,9 @@ def _in_omega(thresholds: ThresholdSet) -> ThresholdSet:
     return thresholds
 
 
-def parse_document(session: Session, *, subject: Subject, document: dict[str, Any]) -> ThresholdSet:
+def parse_document(
+    session: Session, *, subject: SubjectRow, document: dict[str, Any]
+) -> ThresholdSet:
     """A full threshold document, or ``{thresholds: {…}}`` over the subject's current set."""
     if "exo_model" in document:
         try:
@@ -179,7 +183,7 @@ def parse_document(session: Session, *, subject: Subject, document: dict[str, An
 def add_proposed(
     session: Session,
     *,
-    subject: Subject,
+    subject: SubjectRow,
     thresholds: ThresholdSet,
     source_method: str,
     actor: str,
@@ -212,7 +216,7 @@ def add_proposed(
 
 
 def propose_manual(
-    session: Session, *, subject_id: int, document: dict[str, Any], user: User
+    session: Session, *, subject_id: int, document: dict[str, Any], user: UserRow
 ) -> ThresholdSetRow:
     """Propose a manual threshold set (validated against Ω)."""
     subject = get_subject(session, subject_id=subject_id)
@@ -235,7 +239,7 @@ def get_set(session: Session, *, set_id: int) -> ThresholdSetRow:
 def _lock_subject(session: Session, subject_id: int) -> None:
     # PostgreSQL: row lock, so two approvals of one subject run one after the other.
     # SQLite has one writer at a time; the version check below runs inside that writer.
-    session.execute(select(Subject.id).where(Subject.id == subject_id).with_for_update())
+    session.execute(select(SubjectRow.id).where(SubjectRow.id == subject_id).with_for_update())
 
 
 def parse_if_match(value: str | None) -> int:
@@ -252,7 +256,7 @@ def parse_if_match(value: str | None) -> int:
 
 
 def approve(
-    session: Session, *, set_id: int, user: User, password: str, meaning: str, if_match: int
+    session: Session, *, set_id: int, user: UserRow, password: str, meaning: str, if_match: int
 ) -> ThresholdSetRow:
     """Approve a proposed set (signed by the user's password); supersede the approved one."""
     row = get_set(session, set_id=set_id)
@@ -313,7 +317,7 @@ def approve(
     return row
 
 
-def reject(session: Session, *, set_id: int, user: User, reason: str) -> ThresholdSetRow:
+def reject(session: Session, *, set_id: int, user: UserRow, reason: str) -> ThresholdSetRow:
     """Reject a proposed set, with the reason."""
     row = get_set(session, set_id=set_id)
     if row.status != "proposed":

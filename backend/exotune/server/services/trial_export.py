@@ -20,15 +20,14 @@ from sqlalchemy.orm import Session
 from ... import __version__
 from ...core.accuracy import AccuracyReport
 from ...core.pipeline import evaluate
-from ...core.trial import Trial as CoreTrial
-from ...core.trial import gt_transitions
+from ...core.trial import Trial, gt_transitions
 from ...core.trialio import format_trial
 from ...core.trialio.schema import MAX_SAMPLE_RATE_TOLERANCE, SAMPLE_RATE_TOLERANCE
 from ...core.trialio.validate import needed_tolerance
 from ...core.types import EXO_MODELS, ICF, ICF_OF, TRANSITIONS, ThresholdSet, Transition
 from ...interchange.parquet import trial_to_parquet
 from ..db.base import utcnow
-from ..db.models import SampleChunk, Subject, Trial, VisitSession
+from ..db.models import SampleChunkRow, SubjectRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .evaluation import subject_trials, thresholds_for
 from .export import iso, trial_key
@@ -73,17 +72,17 @@ class TrialFile:
     content: bytes
 
 
-def _session_number(session: Session, visit: VisitSession) -> int:
+def _session_number(session: Session, visit: VisitSessionRow) -> int:
     """The session's position among its subject's sessions (1-based, by id), as the zip has it."""
     before = session.scalar(
         select(func.count())
-        .select_from(VisitSession)
-        .where(VisitSession.subject_id == visit.subject_id, VisitSession.id <= visit.id)
+        .select_from(VisitSessionRow)
+        .where(VisitSessionRow.subject_id == visit.subject_id, VisitSessionRow.id <= visit.id)
     )
     return int(before or 0)
 
 
-def export_source(trial: Trial) -> str:
+def export_source(trial: TrialRow) -> str:
     """The exported ``source``: simulated, imported file, or exotune recording.
 
     An imported file's own ``source`` is free text (it may name a person or a clinic), so it
@@ -95,7 +94,7 @@ def export_source(trial: Trial) -> str:
     return SIMULATED_SOURCE if source.strip().lower() == SIMULATED_SOURCE else IMPORTED_SOURCE
 
 
-def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTrial:
+def stored_trial(session: Session, *, trial: TrialRow, subject: SubjectRow) -> Trial:
     """The core Trial of a stored trial: samples, GT modes from its labels, its device FSM modes.
 
     Only pseudonymous metadata goes in: subject code, exo_model, sample_rate_hz, the leg
@@ -133,8 +132,8 @@ def stored_trial(session: Session, *, trial: Trial, subject: Subject) -> CoreTri
 def export_trial(session: Session, *, trial_id: int, file_format: str) -> TrialFile:
     """One trial as an exotune trial CSV (``csv``) or Parquet (``parquet``) file."""
     trial = get_trial(session, trial_id=trial_id)
-    visit = session.get_one(VisitSession, trial.session_id)
-    subject = session.get_one(Subject, visit.subject_id)
+    visit = session.get_one(VisitSessionRow, trial.session_id)
+    subject = session.get_one(SubjectRow, visit.subject_id)
     core = stored_trial(session, trial=trial, subject=subject)
     session_n = _session_number(session, visit)
     stem = f"{subject.code}_{trial_key(session_n, trial.number)}"
@@ -154,19 +153,21 @@ def export_trial(session: Session, *, trial_id: int, file_format: str) -> TrialF
 
 def subject_trial_files(session: Session, *, code: str, file_format: str) -> list[TrialFile]:
     """Every trial of a subject with samples, as files (trials without samples are skipped)."""
-    subject = session.scalar(select(Subject).where(Subject.code == code))
+    subject = session.scalar(select(SubjectRow).where(SubjectRow.code == code))
     if subject is None:
         raise NotFoundError(f"There is no subject with the code {code!r}.")
     trial_ids = session.scalars(
-        select(Trial.id)
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject.id)
-        .order_by(VisitSession.id, Trial.number)
+        select(TrialRow.id)
+        .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
+        .where(VisitSessionRow.subject_id == subject.id)
+        .order_by(VisitSessionRow.id, TrialRow.number)
     )
     out = []
     for trial_id in list(trial_ids):
         chunks = (
-            select(func.count()).select_from(SampleChunk).where(SampleChunk.trial_id == trial_id)
+            select(func.count())
+            .select_from(SampleChunkRow)
+            .where(SampleChunkRow.trial_id == trial_id)
         )
         if not session.scalar(chunks):
             continue
@@ -205,9 +206,7 @@ def _set_cells(report: AccuracyReport | None, transition: Transition) -> dict[st
     }
 
 
-def _evaluate(
-    subject: Subject, trials: list[CoreTrial], thresholds: ThresholdSet
-) -> AccuracyReport:
+def _evaluate(subject: SubjectRow, trials: list[Trial], thresholds: ThresholdSet) -> AccuracyReport:
     try:
         return evaluate(trials, thresholds)
     except ValueError as exc:
@@ -216,15 +215,17 @@ def _evaluate(
         ) from None
 
 
-def _subject_rows(session: Session, subject: Subject) -> list[dict[str, str]]:
+def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]:
     sessions_n = session.scalar(
-        select(func.count()).select_from(VisitSession).where(VisitSession.subject_id == subject.id)
+        select(func.count())
+        .select_from(VisitSessionRow)
+        .where(VisitSessionRow.subject_id == subject.id)
     )
     trials_n = session.scalar(
         select(func.count())
-        .select_from(Trial)
-        .join(VisitSession, VisitSession.id == Trial.session_id)
-        .where(VisitSession.subject_id == subject.id)
+        .select_from(TrialRow)
+        .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
+        .where(VisitSessionRow.subject_id == subject.id)
     )
     labelled = [core for _, core in subject_trials(session, subject=subject)]
     default: ThresholdSet | None = None
@@ -271,6 +272,6 @@ def cohort_csv(session: Session) -> str:
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=COHORT_COLUMNS, lineterminator="\n")
     writer.writeheader()
-    for subject in session.scalars(select(Subject).order_by(Subject.code)):
+    for subject in session.scalars(select(SubjectRow).order_by(SubjectRow.code)):
         writer.writerows(_subject_rows(session, subject))
     return buffer.getvalue()

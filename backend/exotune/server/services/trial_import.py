@@ -32,11 +32,18 @@ from ...core.recordings import (
     preset_names,
     read_recording,
 )
-from ...core.trial import Trial as CoreTrial
+from ...core.trial import Trial
 from ...core.trialio import LEGS, TrialFormatError, parse_trial
 from ...core.types import EXO_MODELS, UNLABELLED, Mode
 from ..db.base import utcnow
-from ..db.models import Label, LabelEdit, SampleChunk, Subject, Trial, VisitSession
+from ..db.models import (
+    LabelEditRow,
+    LabelRow,
+    SampleChunkRow,
+    SubjectRow,
+    TrialRow,
+    VisitSessionRow,
+)
 from ..errors import InvalidInputError
 from . import audit
 from .chunks import decode_chunk, encode_chunk, stored_columns
@@ -59,7 +66,7 @@ PROBLEMS_IN_DETAIL = 3
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-def _parse(data: bytes, filename: str) -> CoreTrial:
+def _parse(data: bytes, filename: str) -> Trial:
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -99,7 +106,7 @@ def _chunk_bounds(time_s: npt.NDArray[np.float64], rate: float) -> list[tuple[in
     ]
 
 
-def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
+def _chunks(trial_id: int, parsed: Trial) -> list[SampleChunkRow]:
     rate = parsed.sample_rate_hz
     rows = []
     for seq, (start, stop) in enumerate(_chunk_bounds(parsed.time_s, rate)):
@@ -127,7 +134,7 @@ def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
                 )
         payload, digest = encode_chunk(arrays, t0_s=t0_s, sample_rate_hz=rate)
         rows.append(
-            SampleChunk(
+            SampleChunkRow(
                 trial_id=trial_id,
                 seq=seq,
                 t0_s=t0_s,
@@ -141,11 +148,11 @@ def _chunks(trial_id: int, parsed: CoreTrial) -> list[SampleChunk]:
     return rows
 
 
-def _gt_labels(trial_id: int, parsed: CoreTrial, time_s: np.ndarray, user_id: int) -> list[Label]:
+def _gt_labels(trial_id: int, parsed: Trial, time_s: np.ndarray, user_id: int) -> list[LabelRow]:
     """One label per change of the labelled mode, at the (stored) time of the change."""
     if parsed.mode is None:
         return []
-    labels: list[Label] = []
+    labels: list[LabelRow] = []
     previous = UNLABELLED
     for index in np.flatnonzero(parsed.mode != UNLABELLED):
         code = int(parsed.mode[index])
@@ -153,7 +160,7 @@ def _gt_labels(trial_id: int, parsed: CoreTrial, time_s: np.ndarray, user_id: in
             continue
         previous, t_s = code, float(time_s[index])
         labels.append(
-            Label(
+            LabelRow(
                 trial_id=trial_id,
                 client_id=f"import-{len(labels)}",
                 mode=Mode.from_code(code).value,
@@ -173,7 +180,7 @@ def file_digest(data: bytes) -> str:
 
 def import_trial(
     session: Session, *, session_id: int, data: bytes, filename: str, user_id: int, actor: str
-) -> Trial:
+) -> TrialRow:
     """Store a trial file of the session's subject as an ``imported`` trial with its GT labels.
 
     The session must not have ended (409).
@@ -184,7 +191,7 @@ def import_trial(
             f"The file name has {len(filename)} characters; at most {MAX_FILENAME_CHARS}."
         )
     parsed = _parse(data, filename)
-    code = session.get_one(Subject, visit.subject_id).code
+    code = session.get_one(SubjectRow, visit.subject_id).code
     if parsed.subject and parsed.subject != code:
         raise InvalidInputError(_other_subject(parsed.subject, visit.id, code))
     return store_trial(
@@ -208,13 +215,13 @@ def _other_subject(found: str, session_id: int, code: str) -> str:
 def store_trial(
     session: Session,
     *,
-    visit: VisitSession,
-    parsed: CoreTrial,
+    visit: VisitSessionRow,
+    parsed: Trial,
     file_sha256: str,
     file_bytes: int,
     user_id: int,
     actor: str,
-) -> Trial:
+) -> TrialRow:
     """Store a parsed trial in an open session as an ``imported`` trial with its GT labels.
 
     The file's name is not kept (it may hold a person's name: ``Mueller_Hans_walk1.csv``):
@@ -239,7 +246,7 @@ def store_trial(
     session.add_all([*chunks, *labels])
     session.flush()  # the labels get their ids; their history starts with the import
     session.add_all(
-        LabelEdit(label_id=label.id, actor_id=user_id, before=None, after=label_snapshot(label))
+        LabelEditRow(label_id=label.id, actor_id=user_id, before=None, after=label_snapshot(label))
         for label in labels
     )
     trial.label_revision = 1 if labels else 0
@@ -279,7 +286,7 @@ class ImportOutcome:
     """What an import found per file, and the trials it stored (none in a dry run)."""
 
     report: ImportReport
-    trials: list[Trial]
+    trials: list[TrialRow]
     dry_run: bool
     digests: list[str]  # per file, in the report's order
 
@@ -393,7 +400,7 @@ def parse_file(
     )
 
 
-def _beyond_float32(name: str, trial: CoreTrial) -> list[Problem]:
+def _beyond_float32(name: str, trial: Trial) -> list[Problem]:
     """Samples are stored as float32: larger finite values would become inf."""
     problems = []
     for column in ("thigh_angle_deg", "grf", "thigh_velocity_deg_s"):
@@ -410,20 +417,20 @@ def _beyond_float32(name: str, trial: CoreTrial) -> list[Problem]:
     return problems
 
 
-def _parse_exotune_csv(data: bytes, name: str) -> CoreTrial:
+def _parse_exotune_csv(data: bytes, name: str) -> Trial:
     text, problem = decode(data, name)
     if problem is not None:
         raise TrialFormatError(problem.message, path=name, line=problem.line)
     return parse_trial(text or "", name=name)
 
 
-def _read_parquet(data: bytes, name: str) -> CoreTrial:
+def _read_parquet(data: bytes, name: str) -> Trial:
     from ...interchange.parquet import read_parquet_trial  # pyarrow only when needed
 
     return read_parquet_trial(data, name)
 
 
-def _exotune_file(name: str, read: Callable[[], CoreTrial]) -> FileResult:
+def _exotune_file(name: str, read: Callable[[], Trial]) -> FileResult:
     try:
         trial = read()
     except TrialFormatError as exc:
@@ -509,7 +516,7 @@ def import_files(
     """Import files into an open session, all or none; a dry run only reports (one audit
     entry per stored trial)."""
     visit = open_session(session, session_id=session_id)
-    subject = session.get_one(Subject, visit.subject_id)
+    subject = session.get_one(SubjectRow, visit.subject_id)
     report = parse_files(
         files, mapping=mapping, leg=leg, subject=subject.code, exo_model=subject.exo_model
     )

@@ -25,7 +25,15 @@ from sqlalchemy.orm import Session
 
 from ...core.types import ThresholdSet
 from ...device import document as documents
-from ..db.models import AuditEvent, Device, Subject, ThresholdSetRow, Trial, User, VisitSession
+from ..db.models import (
+    AuditEventRow,
+    DeviceRow,
+    SubjectRow,
+    ThresholdSetRow,
+    TrialRow,
+    UserRow,
+    VisitSessionRow,
+)
 from . import audit
 from .signing import SigningKey
 
@@ -52,17 +60,17 @@ def etag_of(desired: dict[str, Any]) -> str:
     return '"' + hashlib.sha256(text.encode("ascii")).hexdigest()[:32] + '"'
 
 
-def current_session(session: Session, *, device_id: int) -> VisitSession | None:
+def current_session(session: Session, *, device_id: int) -> VisitSessionRow | None:
     """The device's newest session that has not ended."""
     return session.scalar(
-        select(VisitSession)
-        .where(VisitSession.device_id == device_id, VisitSession.ended_at.is_(None))
-        .order_by(VisitSession.started_at.desc(), VisitSession.id.desc())
+        select(VisitSessionRow)
+        .where(VisitSessionRow.device_id == device_id, VisitSessionRow.ended_at.is_(None))
+        .order_by(VisitSessionRow.started_at.desc(), VisitSessionRow.id.desc())
         .limit(1)
     )
 
 
-def desired_state(session: Session, *, device: Device, key: SigningKey) -> Desired:
+def desired_state(session: Session, *, device: DeviceRow, key: SigningKey) -> Desired:
     """The device's desired state now (refusals are audited in the caller's transaction)."""
     visit = current_session(session, device_id=device.id)
     document = None
@@ -70,9 +78,9 @@ def desired_state(session: Session, *, device: Device, key: SigningKey) -> Desir
     if visit is not None:
         document = _threshold_document(session, device=device, visit=visit, key=key)
         trial = session.scalar(
-            select(Trial)
-            .where(Trial.session_id == visit.id, Trial.status == "recording")
-            .order_by(Trial.number.desc())
+            select(TrialRow)
+            .where(TrialRow.session_id == visit.id, TrialRow.status == "recording")
+            .order_by(TrialRow.number.desc())
             .limit(1)
         )
         if trial is not None:
@@ -91,13 +99,13 @@ def desired_state(session: Session, *, device: Device, key: SigningKey) -> Desir
 
 
 def _threshold_document(
-    session: Session, *, device: Device, visit: VisitSession, key: SigningKey
+    session: Session, *, device: DeviceRow, visit: VisitSessionRow, key: SigningKey
 ) -> dict[str, Any] | None:
     """The signed document of the approved set of the session's subject, or None."""
     found = session.execute(
-        select(ThresholdSetRow, Subject.code, User.email)
-        .join(Subject, Subject.id == ThresholdSetRow.subject_id)
-        .outerjoin(User, User.id == ThresholdSetRow.decided_by)
+        select(ThresholdSetRow, SubjectRow.code, UserRow.email)
+        .join(SubjectRow, SubjectRow.id == ThresholdSetRow.subject_id)
+        .outerjoin(UserRow, UserRow.id == ThresholdSetRow.decided_by)
         .where(ThresholdSetRow.subject_id == visit.subject_id, ThresholdSetRow.status == "approved")
         .order_by(ThresholdSetRow.version.desc())
         .limit(1)
@@ -117,8 +125,8 @@ def _unsigned(
     subject_code: str,
     approver: str | None,
     *,
-    device: Device,
-    visit: VisitSession,
+    device: DeviceRow,
+    visit: VisitSessionRow,
 ) -> dict[str, Any]:
     """The document to sign; ValueError says why this set must not be signed for this device."""
     if row.status != "approved":  # the query asks for approved sets; never sign anything else
@@ -145,7 +153,7 @@ def _unsigned(
     }
 
 
-def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: str) -> None:
+def _refuse(session: Session, *, row: ThresholdSetRow, device: DeviceRow, reason: str) -> None:
     """Log and audit (once per set, device and reason) that a set was not signed.
 
     Called on every read of the twin (a long-poll re-reads it every second), so the error
@@ -153,10 +161,10 @@ def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: s
     """
     after = {"device_serial": device.serial, "version": row.version, "reason": reason}
     earlier = session.scalars(
-        select(AuditEvent.after).where(
-            AuditEvent.action == REFUSED,
-            AuditEvent.entity_type == "threshold_set",
-            AuditEvent.entity_id == str(row.id),
+        select(AuditEventRow.after).where(
+            AuditEventRow.action == REFUSED,
+            AuditEventRow.entity_type == "threshold_set",
+            AuditEventRow.entity_id == str(row.id),
         )
     )
     if any(entry == after for entry in earlier):
@@ -181,11 +189,11 @@ def _refuse(session: Session, *, row: ThresholdSetRow, device: Device, reason: s
 def devices_following(session: Session, *, subject_id: int) -> list[int]:
     """The devices whose current session is of this subject (their desired set is its set)."""
     candidates = session.scalars(
-        select(VisitSession.device_id)
+        select(VisitSessionRow.device_id)
         .where(
-            VisitSession.subject_id == subject_id,
-            VisitSession.ended_at.is_(None),
-            VisitSession.device_id.is_not(None),
+            VisitSessionRow.subject_id == subject_id,
+            VisitSessionRow.ended_at.is_(None),
+            VisitSessionRow.device_id.is_not(None),
         )
         .distinct()
     )
@@ -201,15 +209,17 @@ def devices_following(session: Session, *, subject_id: int) -> list[int]:
 
 def device_of_session(session: Session, *, session_id: int) -> list[int]:
     """The device of a session, as a list (empty for a session without a device)."""
-    device_id = session.scalar(select(VisitSession.device_id).where(VisitSession.id == session_id))
+    device_id = session.scalar(
+        select(VisitSessionRow.device_id).where(VisitSessionRow.id == session_id)
+    )
     return [] if device_id is None else [device_id]
 
 
 def device_of_trial(session: Session, *, trial_id: int) -> list[int]:
     """The device of a trial's session, as a list (empty without one)."""
     device_id = session.scalar(
-        select(VisitSession.device_id)
-        .join(Trial, Trial.session_id == VisitSession.id)
-        .where(Trial.id == trial_id)
+        select(VisitSessionRow.device_id)
+        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
+        .where(TrialRow.id == trial_id)
     )
     return [] if device_id is None else [device_id]

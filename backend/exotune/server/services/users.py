@@ -10,7 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
-from ..db.models import ROLES, AuthToken, User
+from ..db.models import ROLES, AuthTokenRow, UserRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from ..schemas.users import MeUpdate, UserUpdate
 from . import audit
@@ -40,17 +40,17 @@ def check_password(password: str) -> None:
         raise InvalidInputError(f"The password must be at most {MAX_PASSWORD_LENGTH} characters.")
 
 
-def snapshot(user: User) -> dict[str, Any]:
+def snapshot(user: UserRow) -> dict[str, Any]:
     """What the audit log records of a user (never the password hash)."""
     return {"email": user.email, "role": user.role, "active": user.active}
 
 
-def get_by_email(session: Session, email: str) -> User | None:
+def get_by_email(session: Session, email: str) -> UserRow | None:
     """The user with this (normalized) email, if any."""
-    return session.scalar(select(User).where(User.email == email))
+    return session.scalar(select(UserRow).where(UserRow.email == email))
 
 
-def create_user(session: Session, *, email: str, role: str, password: str, actor: str) -> User:
+def create_user(session: Session, *, email: str, role: str, password: str, actor: str) -> UserRow:
     """Create an account with a hashed password."""
     address = normalize_email(email)
     if role not in ROLES:
@@ -58,7 +58,7 @@ def create_user(session: Session, *, email: str, role: str, password: str, actor
     check_password(password)
     if get_by_email(session, address) is not None:
         raise ConflictError(f"A user with the email {address} already exists.")
-    user = User(email=address, role=role, password_hash=hash_password(password), active=True)
+    user = UserRow(email=address, role=role, password_hash=hash_password(password), active=True)
     session.add(user)
     try:
         session.flush()
@@ -75,25 +75,25 @@ def create_user(session: Session, *, email: str, role: str, password: str, actor
     return user
 
 
-def list_users(session: Session, *, limit: int | None = None, offset: int = 0) -> list[User]:
+def list_users(session: Session, *, limit: int | None = None, offset: int = 0) -> list[UserRow]:
     """List the accounts, oldest first (a page of them with ``limit``)."""
-    return list(session.scalars(select(User).order_by(User.id).limit(limit).offset(offset)))
+    return list(session.scalars(select(UserRow).order_by(UserRow.id).limit(limit).offset(offset)))
 
 
-def get_user(session: Session, *, user_id: int) -> User:
+def get_user(session: Session, *, user_id: int) -> UserRow:
     """The user with this id, or 404."""
-    return get_or_404(session, User, user_id, "user")
+    return get_or_404(session, UserRow, user_id, "user")
 
 
-def _lock_with_admins(session: Session, user_id: int) -> tuple[User | None, list[User]]:
+def _lock_with_admins(session: Session, user_id: int) -> tuple[UserRow | None, list[UserRow]]:
     """The user with this id, and every active admin, their rows locked until commit."""
     # One statement in id order, so two admins demoting each other at once queue up
     # instead of deadlocking; the second then re-reads the first's row and finds
     # itself the last admin (PostgreSQL). SQLite has one writer at a time.
     rows = session.scalars(
-        select(User)
-        .where(or_(User.id == user_id, and_(User.role == "admin", User.active.is_(True))))
-        .order_by(User.id)
+        select(UserRow)
+        .where(or_(UserRow.id == user_id, and_(UserRow.role == "admin", UserRow.active.is_(True))))
+        .order_by(UserRow.id)
         .with_for_update()
         .execution_options(populate_existing=True)
     ).all()
@@ -104,14 +104,14 @@ def _lock_with_admins(session: Session, user_id: int) -> tuple[User | None, list
 def revoke_tokens(session: Session, *, user_id: int) -> None:
     """End every live session and bearer token of a user."""
     session.execute(
-        update(AuthToken)
-        .where(AuthToken.user_id == user_id, AuthToken.revoked_at.is_(None))
+        update(AuthTokenRow)
+        .where(AuthTokenRow.user_id == user_id, AuthTokenRow.revoked_at.is_(None))
         .values(revoked_at=utcnow())
         .execution_options(synchronize_session=False)
     )
 
 
-def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: str) -> User:
+def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: str) -> UserRow:
     """Change a user's role and/or active flag; deactivating revokes their tokens.
 
     Refused (409) when it would leave no active admin.
@@ -147,7 +147,7 @@ def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: s
     return user
 
 
-def update_me(session: Session, *, user: User, changes: MeUpdate, actor: str) -> User:
+def update_me(session: Session, *, user: UserRow, changes: MeUpdate, actor: str) -> UserRow:
     """Change the logged-in user's own settings (the reaction latency); audit the change."""
     before = {"reaction_latency_s": user.reaction_latency_s}
     after = {"reaction_latency_s": changes.reaction_latency_s}

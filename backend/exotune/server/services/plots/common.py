@@ -10,7 +10,7 @@ import plotly.graph_objects as go
 from sqlalchemy.orm import Session
 
 from ....core.types import MODES, TRANSITIONS, Mode, Pair, ThresholdSet, Transition
-from ...db.models import Subject, ThresholdSetRow
+from ...db.models import SubjectRow, ThresholdSetRow
 from ...errors import InvalidInputError
 from ...serialization import jsonable
 from ..evaluation import thresholds_for
@@ -74,7 +74,7 @@ def add_note(fig: go.Figure, text: str, xref: str = "paper", yref: str = "paper"
 
 
 def plot_thresholds(
-    session: Session, *, subject: Subject, threshold_set_id: int | None, table_i: bool = False
+    session: Session, *, subject: SubjectRow, threshold_set_id: int | None, table_i: bool = False
 ) -> tuple[ThresholdSet, dict[str, Any]]:
     """The set to plot with (the given one, else the approved one, else Table I) and a caption.
 

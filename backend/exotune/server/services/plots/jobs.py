@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from ....core.tuning import Observation
 from ....core.types import TRANSITIONS, Mode, Pair
-from ...db.models import BoObservation, TuningJob
+from ...db.models import BoObservationRow, TuningJobRow
 from ...errors import ConflictError
 from ..jobs import ALL_PAIRS, get_job, job_pairs, observations
 from .common import (
@@ -46,7 +46,7 @@ SOURCE_SYMBOLS = {
 }
 
 
-def refuse_sba(job: TuningJob, what: str) -> None:
+def refuse_sba(job: TuningJobRow, what: str) -> None:
     """Refuse (409) to plot ``what`` of an SBA job, which evaluates no objective."""
     if job.method == "sba":
         raise ConflictError(
@@ -55,7 +55,7 @@ def refuse_sba(job: TuningJob, what: str) -> None:
         )
 
 
-def job_title(job: TuningJob) -> str:
+def job_title(job: TuningJobRow) -> str:
     """How a figure's title names the job."""
     pair = "all pairs" if job.pair == ALL_PAIRS else job.pair
     return f"job {job.id}, {job.method.upper()} {pair}"
@@ -67,7 +67,7 @@ def pair_colour(pair: Pair) -> str:
 
 
 def observations_by_pair(
-    job: TuningJob, rows: Sequence[BoObservation]
+    job: TuningJobRow, rows: Sequence[BoObservationRow]
 ) -> dict[Pair, list[tuple[int, Observation]]]:
     """A multi-pair job's stored evaluations per pair (in the job's pair order), numbered."""
     out: dict[Pair, list[tuple[int, Observation]]] = {p: [] for p in job_pairs(job)}
@@ -77,12 +77,12 @@ def observations_by_pair(
     return out
 
 
-def stored_observations(rows: Sequence[BoObservation]) -> list[Observation]:
+def stored_observations(rows: Sequence[BoObservationRow]) -> list[Observation]:
     """The job's stored evaluations as core Observations."""
     return [Observation((float(o.x[0]), float(o.x[1])), float(o.y), o.source) for o in rows]
 
 
-def _finished_result(job: TuningJob, what: str) -> dict[str, Any]:
+def _finished_result(job: TuningJobRow, what: str) -> dict[str, Any]:
     if job.result is not None:
         return job.result
     if job.status in ("queued", "running"):

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from ....core.tuning import BoConfig, BoState, Observation, SurrogateGrid, TuningError
 from ....core.tuning import surrogate_grid as build_surrogate
 from ....core.types import Pair, ThresholdSet
-from ...db.models import TuningJob
+from ...db.models import TuningJobRow
 from ...errors import ConflictError
 from ...serialization import finite_list
 from ..jobs import observations
@@ -29,7 +29,7 @@ Points = list[tuple[float, float, float]]
 ROW_HEIGHT_PX = 380
 
 
-def job_surrogate_pairs(session: Session, *, job: TuningJob, grid_n: int) -> Figure:
+def job_surrogate_pairs(session: Session, *, job: TuningJobRow, grid_n: int) -> Figure:
     """GSA: each pair's J grid. BO: per pair, its grid, surrogate mean and acquisition."""
     by_pair = observations_by_pair(job, observations(session, job_id=job.id))
     pairs = list(by_pair)

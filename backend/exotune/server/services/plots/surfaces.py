@@ -22,7 +22,7 @@ from ....core.tuning import (
     tune,
 )
 from ....core.types import Pair, ThresholdSet
-from ...db.models import Subject, TuningJob
+from ...db.models import SubjectRow, TuningJobRow
 from ...errors import ConflictError
 from ...serialization import finite_list
 from ..jobs import ALL_PAIRS, get_job, job_trials, observations
@@ -74,7 +74,7 @@ def job_surrogate(session: Session, *, job_id: int, grid_n: int = SURROGATE_GRID
     return surrogate_figure(pair, surrogate, stored, grid, proposed, title=title, meta=meta)
 
 
-def _proposed(job: TuningJob, pair: Pair) -> tuple[float, float] | None:
+def _proposed(job: TuningJobRow, pair: Pair) -> tuple[float, float] | None:
     if not job.result:
         return None
     go_t, back = pair.transitions
@@ -83,14 +83,14 @@ def _proposed(job: TuningJob, pair: Pair) -> tuple[float, float] | None:
 
 
 def _grid_on_training_trials(
-    session: Session, *, job: TuningJob, pair: Pair, base: ThresholdSet | None = None
+    session: Session, *, job: TuningJobRow, pair: Pair, base: ThresholdSet | None = None
 ) -> tuple[list[tuple[float, float, float]] | None, str | None]:
     """GSA's J on the job's training trials (as the runner selects them), or why not.
 
     ``base`` gives the other pairs' thresholds (default: the job's result, else the
     subject's current set).
     """
-    subject = session.get_one(Subject, job.subject_id)
+    subject = session.get_one(SubjectRow, job.subject_id)
     if base is None:
         base = (
             ThresholdSet.from_dict(job.result["thresholds"])

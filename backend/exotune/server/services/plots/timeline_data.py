@@ -24,9 +24,9 @@ from ....core.accuracy import TrialAccuracy
 from ....core.events import EventStream
 from ....core.pipeline import process_trial
 from ....core.signals import thigh_velocity
-from ....core.trial import Trial as CoreTrial
+from ....core.trial import Trial
 from ....core.types import MODES, ThresholdSet
-from ...db.models import SampleChunk, Subject, Trial
+from ...db.models import SampleChunkRow, SubjectRow, TrialRow
 from ...errors import ConflictError, InvalidInputError
 from ..samples import active_labels, core_trial, load_samples
 from .common import FloatArray
@@ -39,7 +39,7 @@ CACHE_SIZE = 2
 class TimelineData:
     """A trial's signals, events, mode rows, accuracy and disagreements (whole trial)."""
 
-    core: CoreTrial
+    core: Trial
     velocity_deg_s: FloatArray
     events: EventStream
     rows: dict[str, npt.NDArray[Any] | None]
@@ -52,11 +52,13 @@ _lock = threading.Lock()
 
 
 def timeline_data(
-    session: Session, *, trial: Trial, subject: Subject, thresholds: ThresholdSet
+    session: Session, *, trial: TrialRow, subject: SubjectRow, thresholds: ThresholdSet
 ) -> TimelineData:
     """The trial analysed with ``thresholds``: from the cache when nothing changed since."""
     count, last_seq = session.execute(
-        select(func.count(), func.max(SampleChunk.seq)).where(SampleChunk.trial_id == trial.id)
+        select(func.count(), func.max(SampleChunkRow.seq)).where(
+            SampleChunkRow.trial_id == trial.id
+        )
     ).one()
     key = (
         str(session.get_bind().engine.url),
@@ -80,7 +82,7 @@ def timeline_data(
 
 
 def _analyse(
-    session: Session, *, trial: Trial, subject: Subject, thresholds: ThresholdSet
+    session: Session, *, trial: TrialRow, subject: SubjectRow, thresholds: ThresholdSet
 ) -> TimelineData:
     samples = load_samples(session, trial=trial)
     if len(samples["time_s"]) < 2:

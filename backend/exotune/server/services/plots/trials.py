@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from ....core.accuracy import TrialAccuracy
 from ....core.events import EventKind, EventStream
 from ....core.types import MODES
-from ...db.models import Subject, VisitSession
+from ...db.models import SubjectRow, VisitSessionRow
 from ...errors import InvalidInputError
 from ...serialization import finite_list
 from ..samples import decimation_step
@@ -50,7 +50,9 @@ def trial_timeline(
 ) -> Figure:
     """θ, θ̇, GRF, events, GT vs FSM bands and detected/missed transitions of a trial."""
     trial = get_trial(session, trial_id=trial_id)
-    subject = session.get_one(Subject, session.get_one(VisitSession, trial.session_id).subject_id)
+    subject = session.get_one(
+        SubjectRow, session.get_one(VisitSessionRow, trial.session_id).subject_id
+    )
     thresholds, used = plot_thresholds(
         session, subject=subject, threshold_set_id=threshold_set_id, table_i=table_i
     )
