@@ -1208,7 +1208,7 @@ def build_report(
             else " (guarded J)"
         )
         + ". The remedy is the "
-        "misalignment mapping (paper section II-D, `exotune.core.mapping`), as in the "
+        "misalignment mapping (paper section II-D, `exotune.core.misalignment`), as in the "
         "paper, where the mapping, not BO, raised autonomyo's W-SD median from 70 % to 90 %.",
         "- **SBA.** The paper found SBA helpful on eWalk and not on autonomyo. Here SBA is "
         "not applicable where eq. 5 leaves Ω (e.g. the misaligned subjects' inflated ICF-1) "

@@ -28,7 +28,13 @@ from .cli_report import report_cmd
 from .cli_server import audit_app, users_app, worker
 from .core import trialio
 from .core.accuracy import AccuracyReport, report_dict
-from .core.mapping import PAPER_TABLE_II, MappingError, MappingWeights, apply_mapping, fit_mapping
+from .core.misalignment import (
+    PAPER_TABLE_II,
+    MisalignmentError,
+    MisalignmentWeights,
+    apply_misalignment,
+    fit_misalignment,
+)
 from .core.pipeline import evaluate, icf_observations, process_trial
 from .core.sim import simulate_cohort
 from .core.training import IcfSamples, TrainingError, train_population
@@ -76,7 +82,13 @@ def user_errors() -> Iterator[None]:
     """Turn errors a user can cause into one stderr line and exit code 2."""
     try:
         yield
-    except (trialio.TrialFormatError, TrainingError, MappingError, UsageError, ValueError) as exc:
+    except (
+        trialio.TrialFormatError,
+        TrainingError,
+        MisalignmentError,
+        UsageError,
+        ValueError,
+    ) as exc:
         stderr.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except OSError as exc:
@@ -391,7 +403,7 @@ def map_fit(
     json_mode: JsonOpt = False,
 ) -> None:
     """Fit misalignment-mapping weights: measured cycles against a normative reference curve."""
-    from .core.mapping import reference_cycle
+    from .core.misalignment import reference_cycle
 
     with user_errors():
         try:
@@ -415,7 +427,7 @@ def map_fit(
             raise UsageError(
                 f"no complete heel-strike-to-heel-strike {mode} cycles in these trials"
             )
-        fit = fit_mapping(cycles, ref, cycle_durations_s=durations)
+        fit = fit_misalignment(cycles, ref, cycle_durations_s=durations)
         out_file.parent.mkdir(parents=True, exist_ok=True)
         out_file.write_text(json.dumps(fit.weights.to_dict(), indent=2) + "\n", encoding="utf-8")
     if json_mode:
@@ -443,7 +455,7 @@ def map_apply(
         targets = _mapped_paths(files, out_dir)
         mapped_trials = []
         for path, trial in zip(files, trials, strict=True):
-            mapped = apply_mapping(trial.thigh_angle_deg, trial.sample_rate_hz, weights)
+            mapped = apply_misalignment(trial.thigh_angle_deg, trial.sample_rate_hz, weights)
             low, high = THIGH_ANGLE_RANGE_DEG
             if not np.all(np.isfinite(mapped)) or mapped.min() < low or mapped.max() > high:
                 raise UsageError(
@@ -490,7 +502,7 @@ def _mapped_paths(files: Sequence[Path], out_dir: Path) -> list[Path]:
     return targets
 
 
-def _weights(weights_file: Path | None, preset: str | None) -> MappingWeights:
+def _weights(weights_file: Path | None, preset: str | None) -> MisalignmentWeights:
     if (weights_file is None) == (preset is None):
         raise UsageError("give exactly one of --weights FILE or --preset paper")
     if preset is not None:
@@ -499,7 +511,7 @@ def _weights(weights_file: Path | None, preset: str | None) -> MappingWeights:
         return PAPER_TABLE_II
     assert weights_file is not None
     try:
-        return MappingWeights.from_dict(json.loads(weights_file.read_text(encoding="utf-8")))
+        return MisalignmentWeights.from_dict(json.loads(weights_file.read_text(encoding="utf-8")))
     except json.JSONDecodeError as exc:
         raise UsageError(f"{weights_file}: not valid JSON ({exc})") from None
     except ValueError as exc:

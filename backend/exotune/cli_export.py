@@ -22,7 +22,7 @@ def export_cmd(
     from .cli import UsageError, stdout, user_errors
     from .cli_server import database
     from .server.db.engine import transaction
-    from .server.services.export import export_subject
+    from .server.services.archive import export_subject
 
     with user_errors():
         if out.exists():
@@ -51,7 +51,7 @@ def import_cmd(
     from .cli import UsageError, stdout, user_errors
     from .cli_server import database
     from .server.db.engine import transaction
-    from .server.services.subject_import import import_subject
+    from .server.services.archive_import import import_subject
     from .server.services.users import get_by_email, normalize_email
 
     with user_errors():

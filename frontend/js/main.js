@@ -4,7 +4,7 @@
 
 import * as api from "./api.js";
 import { clearBanners, h, hook, replace, showError } from "./dom.js";
-import * as outbox from "./store.js";
+import * as outbox from "./outbox.js";
 
 const ROLE_RANK = { observer: 0, clinician: 1, admin: 2 };
 

@@ -18,7 +18,7 @@ from exotune.device.sources import TrialSource
 
 from .helpers import API, Clinic, grf_reference, ok, simulated
 
-TWIN = Path(__file__).parents[2] / "backend/exotune/server/api/device_state.py"
+TWIN = Path(__file__).parents[2] / "backend/exotune/server/api/twin.py"
 needs_twin = pytest.mark.skipif(
     not TWIN.exists(), reason="needs the server twin (GET /api/v1/device/state)"
 )

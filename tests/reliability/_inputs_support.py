@@ -29,7 +29,7 @@ from exotune.core.trialio import (
     parse_trial,
 )
 from exotune.core.types import MODES, UNLABELLED
-from exotune.server.api.device import parse_chunk
+from exotune.server.api.ingest import parse_chunk
 from exotune.server.db.models import SampleChunkRow
 from exotune.server.errors import InvalidInputError
 from exotune.server.schemas.trials import MAX_CHUNK_SAMPLES

@@ -33,7 +33,7 @@ from sqlalchemy import func, select
 
 from api.factories import make_device, make_recording_trial, make_subject, make_token, make_user
 from exotune.core.trialio import TrialFormatError, parse_trial, read_trial
-from exotune.server.api.device import JSON_TYPE
+from exotune.server.api.ingest import JSON_TYPE
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
 from exotune.server.db.models import (

@@ -25,7 +25,7 @@ from .applier import OfferStatus, ThresholdApplier
 from .chunks import CONTENT_TYPE, ChunkBuffer
 from .clock import LocalClock, OffsetEstimate, ServerClock
 from .document import key_id
-from .report import Reporter
+from .reported_state import StateReporter
 from .sources import Sample
 from .spool import Spool
 from .state import StateDir
@@ -146,7 +146,7 @@ class DeviceClient:
         self._last_mode = Mode.WALK
         self._samples_fed = 0
         self._discarded = 0
-        self.reporter = Reporter(
+        self.reporter = StateReporter(
             misc_http,
             applier=self.applier,
             clock=self.clock,

@@ -19,10 +19,9 @@ from .api import API_PREFIX
 from .api import audit as audit_api
 from .api import auth as auth_api
 from .api import clock as clock_api
-from .api import device as device_api
-from .api import device_state as device_state_api
 from .api import devices as devices_api
 from .api import exports as exports_api
+from .api import ingest as ingest_api
 from .api import jobs as jobs_api
 from .api import labels as labels_api
 from .api import live as live_api
@@ -32,6 +31,7 @@ from .api import sessions as sessions_api
 from .api import subjects as subjects_api
 from .api import threshold_sets as threshold_sets_api
 from .api import trials as trials_api
+from .api import twin as twin_api
 from .api import users as users_api
 from .db.engine import make_engine, session_factory, transaction
 from .db.migrate import current_revision, head_revision, upgrade
@@ -133,8 +133,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         trials_api.router,
         live_api.router,
         labels_api.router,
-        device_api.router,
-        device_state_api.router,
+        ingest_api.router,
+        twin_api.router,
         clock_api.router,
         audit_api.router,
         threshold_sets_api.router,

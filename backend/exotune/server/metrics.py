@@ -33,7 +33,7 @@ from sqlalchemy.sql.elements import ColumnElement
 
 from .db.base import utcnow
 from .db.models import JOB_STATUSES, DeviceRow, TuningJobRow
-from .services.device_reports import ONLINE_WINDOW
+from .services.reported_state import ONLINE_WINDOW
 
 log = logging.getLogger(__name__)
 

@@ -1,11 +1,11 @@
 // Labelling on the live page: four large mode buttons (keys W S A D), the observer's reaction
 // latency, and the trial's label list with undo (Backspace / Ctrl+Z), edit and delete. Each
 // press is stamped in server time (the clock offset the status strip measured) with the
-// reaction latency as correction, and kept in the outbox (store.js) until the server has it.
+// reaction latency as correction, and kept in the outbox (outbox.js) until the server has it.
 
 import * as api from "../api.js";
 import { MODES, badge, field, h, modeChip, replace } from "../dom.js";
-import * as outbox from "../store.js";
+import * as outbox from "../outbox.js";
 import { recording, secs } from "./common.js";
 
 const NUDGE_S = 0.1;

@@ -5,7 +5,7 @@
 
 import * as api from "../api.js";
 import { ago, badge, h, replace, when } from "../dom.js";
-import * as outbox from "../store.js";
+import * as outbox from "../outbox.js";
 import { secs } from "./common.js";
 
 const DEVICE_POLL_MS = 4000;

@@ -12,7 +12,7 @@ import { message, readStored, recording, writeStored } from "../live/common.js";
 import { createLabels } from "../live/labels.js";
 import { createStatus } from "../live/status.js";
 import { createStream } from "../live/stream.js";
-import * as outbox from "../store.js";
+import * as outbox from "../outbox.js";
 
 const DEFAULT_LATENCY_S = 0.25;
 

@@ -7,7 +7,7 @@ from fastapi import APIRouter, status
 from ..db.models import DeviceRow
 from ..deps import CurrentUser, RequireAdmin, SessionDep, SigningKeyDep
 from ..schemas.devices import DeviceCreate, DeviceListItem, DeviceOut, DeviceWithToken
-from ..services import device_reports, devices
+from ..services import devices, reported_state
 from ..services.audit import actor_of
 from . import MAX_PAGE, PageLimit, PageOffset, documented
 
@@ -38,7 +38,7 @@ def list_devices(
     offset: PageOffset = 0,
 ) -> list[DeviceListItem]:
     """List devices with their desired and applied thresholds (never their tokens)."""
-    found = device_reports.device_list(session, key=key, limit=limit, offset=offset)
+    found = reported_state.device_list(session, key=key, limit=limit, offset=offset)
     return [DeviceListItem.model_validate(d) for d in found]
 
 

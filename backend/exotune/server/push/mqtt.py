@@ -40,7 +40,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from ..db.engine import transaction
 from ..db.models import DeviceRow
 from ..schemas.twin import ReportIn
-from ..services import device_reports, twin
+from ..services import reported_state, twin
 from ..services.signing import SigningKey
 
 log = logging.getLogger(__name__)
@@ -251,6 +251,6 @@ class MqttPublisher:
             if device_id is None:
                 log.warning("MQTT report on the topic of unknown device %r ignored", item.serial)
                 return
-            device_reports.record_report(
+            reported_state.record_reported_state(
                 session, device_id=device_id, report=report.model_dump(mode="json")
             )

@@ -29,8 +29,8 @@ from ...interchange.parquet import trial_to_parquet
 from ..db.base import utcnow
 from ..db.models import SampleChunkRow, SubjectRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
+from .archive import iso, trial_key
 from .evaluation import subject_trials, thresholds_for
-from .export import iso, trial_key
 from .samples import active_labels, core_trial, load_samples
 from .sessions import get_trial, require_every_chunk
 from .threshold_sets import approved_set

@@ -14,8 +14,8 @@ from .basis import (
     BASIS_TERMS,
     N_WEIGHTS,
     FloatArray,
-    MappingError,
-    MappingWeights,
+    MisalignmentError,
+    MisalignmentWeights,
     _signal,
     basis,
     derivatives,
@@ -24,8 +24,8 @@ from .basis import (
 
 
 @dataclass(frozen=True, eq=False)
-class MappingFit:
-    """Result of ``fit_mapping``: the weights and how well they align the cycles.
+class MisalignmentFit:
+    """Result of ``fit_misalignment``: the weights and how well they align the cycles.
 
     All cycles are time-normalized to ``n_points``. "before" is the measured angle x,
     "after" the mapped angle φ(x)·w, "reference" the target cycles t.
@@ -58,7 +58,7 @@ class MappingFit:
     spread described above.
     """
 
-    weights: MappingWeights
+    weights: MisalignmentWeights
     n_cycles: int
     n_points: int
     rank: int
@@ -122,18 +122,20 @@ def _cycle_rates_hz(
 ) -> list[float]:
     """Sample rate of each cycle from the common rate or from each cycle's duration."""
     if (sample_rate_hz is None) == (cycle_durations_s is None):
-        raise MappingError("give exactly one of sample_rate_hz and cycle_durations_s")
+        raise MisalignmentError("give exactly one of sample_rate_hz and cycle_durations_s")
     if sample_rate_hz is not None:
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-            raise MappingError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
+            raise MisalignmentError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
         return [float(sample_rate_hz)] * len(cycles_x)
     assert cycle_durations_s is not None
     if len(cycle_durations_s) != len(cycles_x):
-        raise MappingError(f"{len(cycles_x)} cycles but {len(cycle_durations_s)} cycle durations")
+        raise MisalignmentError(
+            f"{len(cycles_x)} cycles but {len(cycle_durations_s)} cycle durations"
+        )
     rates = []
     for i, (x, duration_s) in enumerate(zip(cycles_x, cycle_durations_s, strict=True)):
         if not (math.isfinite(duration_s) and duration_s > 0):
-            raise MappingError(f"cycle {i}: duration must be positive, got {duration_s} s")
+            raise MisalignmentError(f"cycle {i}: duration must be positive, got {duration_s} s")
         rates.append((x.size - 1) / float(duration_s))
     return rates
 
@@ -161,7 +163,7 @@ def _flush_unexcited(
     return velocity, acceleration
 
 
-def fit_mapping(
+def fit_misalignment(
     cycles_x: Sequence[Any],
     cycles_t: Sequence[Any] | FloatArray,
     *,
@@ -169,7 +171,7 @@ def fit_mapping(
     cycle_durations_s: Sequence[float] | None = None,
     n_points: int = 101,
     source: str = "fitted",
-) -> MappingFit:
+) -> MisalignmentFit:
     """Fit the mapping weights by least squares on paired gait cycles (paper eq. 3).
 
     Parameters
@@ -187,15 +189,15 @@ def fit_mapping(
     n_points
         Points per time-normalized cycle (default 101, i.e. every 1 %).
     source
-        Text stored in ``MappingWeights.source``.
+        Text stored in ``MisalignmentWeights.source``.
 
     Returns
     -------
-    MappingFit
+    MisalignmentFit
 
     Raises
     ------
-    MappingError
+    MisalignmentError
         No cycles, mismatched counts, NaN/inf, too few samples or points, or a
         rank-deficient design (the cycles do not excite all seven basis terms).
 
@@ -216,21 +218,25 @@ def fit_mapping(
     rounding noise into a spurious full rank.
     """
     if n_points < _MIN_SAMPLES:
-        raise MappingError(f"n_points must be at least {_MIN_SAMPLES}, got {n_points}")
+        raise MisalignmentError(f"n_points must be at least {_MIN_SAMPLES}, got {n_points}")
     if len(cycles_x) == 0:
-        raise MappingError("no cycles to fit")
+        raise MisalignmentError("no cycles to fit")
     if isinstance(cycles_t, np.ndarray) and cycles_t.ndim == 1:
         cycles_t = [cycles_t] * len(cycles_x)
     if len(cycles_t) != len(cycles_x):
-        raise MappingError(f"{len(cycles_x)} measured cycles but {len(cycles_t)} reference cycles")
+        raise MisalignmentError(
+            f"{len(cycles_x)} measured cycles but {len(cycles_t)} reference cycles"
+        )
     xs = []
     for i, cycle in enumerate(cycles_x):
         try:
             x = _signal(cycle, "measured cycle")
-        except MappingError as exc:
-            raise MappingError(f"cycle {i}: {exc}") from None
+        except MisalignmentError as exc:
+            raise MisalignmentError(f"cycle {i}: {exc}") from None
         if x.size < _MIN_SAMPLES:
-            raise MappingError(f"cycle {i}: needs at least {_MIN_SAMPLES} samples, got {x.size}")
+            raise MisalignmentError(
+                f"cycle {i}: needs at least {_MIN_SAMPLES} samples, got {x.size}"
+            )
         xs.append(x)
     rates = _cycle_rates_hz(xs, sample_rate_hz, cycle_durations_s)
 
@@ -238,8 +244,8 @@ def fit_mapping(
     for i, t_raw in enumerate(cycles_t):
         try:
             reference.append(time_normalize(_signal(t_raw, "reference cycle"), n_points))
-        except MappingError as exc:
-            raise MappingError(f"reference cycle {i}: {exc}") from None
+        except MisalignmentError as exc:
+            raise MisalignmentError(f"reference cycle {i}: {exc}") from None
     measured = [time_normalize(x, n_points) for x in xs]
     velocity, acceleration = _flush_unexcited(
         [derivatives(x, rate_hz) for x, rate_hz in zip(xs, rates, strict=True)], xs, rates
@@ -252,7 +258,7 @@ def fit_mapping(
     )
     target = np.concatenate(reference)
     if design.shape[0] < N_WEIGHTS:
-        raise MappingError(f"{design.shape[0]} points are too few to fit {N_WEIGHTS} weights")
+        raise MisalignmentError(f"{design.shape[0]} points are too few to fit {N_WEIGHTS} weights")
 
     norms = np.linalg.norm(design, axis=0)
     rank = int(np.linalg.matrix_rank(design))
@@ -260,17 +266,17 @@ def fit_mapping(
         w_scaled, _, rank_scaled, _ = np.linalg.lstsq(design / norms, target, rcond=None)
         rank = min(rank, int(rank_scaled))
     if rank < N_WEIGHTS:
-        raise MappingError(
+        raise MisalignmentError(
             f"the design matrix has rank {rank} < {N_WEIGHTS}: the cycles do not excite all "
             f"basis terms {BASIS_TERMS} independently (e.g. constant x gives ẋ = 0, a linear "
             "ramp gives ẍ = 0); use real, varied gait cycles"
         )
-    weights = MappingWeights(w=tuple(w_scaled / norms), source=source)
+    weights = MisalignmentWeights(w=tuple(w_scaled / norms), source=source)
 
     measured_arr = np.vstack(measured)
     reference_arr = np.vstack(reference)
     mapped_arr = (design @ weights.vector).reshape(len(xs), n_points)
-    return MappingFit(
+    return MisalignmentFit(
         weights=weights,
         n_cycles=len(xs),
         n_points=n_points,

@@ -9,16 +9,16 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from exotune.core.mapping import (
+from exotune.core.misalignment import (
     BASIS_TERMS,
     IDENTITY,
     PAPER_TABLE_II,
-    MappingError,
-    MappingWeights,
-    apply_mapping,
+    MisalignmentError,
+    MisalignmentWeights,
+    apply_misalignment,
     basis,
     derivatives,
-    fit_mapping,
+    fit_misalignment,
     reference_cycle,
     time_normalize,
 )
@@ -108,7 +108,7 @@ def test_apply_on_a_ramp_matches_the_analytic_mapping() -> None:
     x = 10.0 + slope_deg_s * np.arange(200) / rate_hz  # ẋ = 40 deg/s, ẍ = 0
     w0, w1, w2, _, w4, _, _ = PAPER_TABLE_II.w
     expected = w0 + w1 * x + w2 * slope_deg_s + w4 * x * slope_deg_s
-    np.testing.assert_allclose(apply_mapping(x, rate_hz, PAPER_TABLE_II), expected, rtol=1e-10)
+    np.testing.assert_allclose(apply_misalignment(x, rate_hz, PAPER_TABLE_II), expected, rtol=1e-10)
 
 
 def test_apply_on_a_parabola_uses_all_terms() -> None:
@@ -118,12 +118,12 @@ def test_apply_on_a_parabola_uses_all_terms() -> None:
     v, a = 60.0 - 50.0 * time_s, -50.0
     w = PAPER_TABLE_II.w
     expected = w[0] + w[1] * x + w[2] * v + w[3] * a + w[4] * x * v + w[5] * x * a + w[6] * v * a
-    np.testing.assert_allclose(apply_mapping(x, rate_hz, PAPER_TABLE_II), expected, rtol=1e-9)
+    np.testing.assert_allclose(apply_misalignment(x, rate_hz, PAPER_TABLE_II), expected, rtol=1e-9)
 
 
 def test_identity_mapping_returns_the_signal() -> None:
     x = np.sin(np.linspace(0, 6, 100)) * 30.0
-    np.testing.assert_allclose(apply_mapping(x, 100.0, IDENTITY), x)
+    np.testing.assert_allclose(apply_misalignment(x, 100.0, IDENTITY), x)
 
 
 @pytest.mark.parametrize(
@@ -136,12 +136,12 @@ def test_identity_mapping_returns_the_signal() -> None:
     ],
 )
 def test_derivative_input_errors(x: object, rate_hz: float, match: str) -> None:
-    with pytest.raises(MappingError, match=match):
+    with pytest.raises(MisalignmentError, match=match):
         derivatives(x, rate_hz)
 
 
 def test_basis_refuses_mismatched_lengths() -> None:
-    with pytest.raises(MappingError, match="same length"):
+    with pytest.raises(MisalignmentError, match="same length"):
         basis([1.0, 2.0], [1.0], [1.0, 2.0])
 
 
@@ -155,7 +155,7 @@ def test_time_normalize_keeps_ends() -> None:
 
 def test_weights_json_round_trip() -> None:
     text = json.dumps(PAPER_TABLE_II.to_dict())
-    assert MappingWeights.from_dict(json.loads(text)) == PAPER_TABLE_II
+    assert MisalignmentWeights.from_dict(json.loads(text)) == PAPER_TABLE_II
     assert PAPER_TABLE_II.w == (5.7, 0.67, 0.033, 3.1e-4, -4.6e-4, 5.7e-6, -2.5e-6)
 
 
@@ -174,17 +174,17 @@ def test_weights_json_round_trip() -> None:
     ],
 )
 def test_weights_validation(doc: dict[str, object], match: str) -> None:
-    with pytest.raises(MappingError, match=match):
-        MappingWeights.from_dict(doc)
+    with pytest.raises(MisalignmentError, match=match):
+        MisalignmentWeights.from_dict(doc)
 
 
-# --- fit_mapping -----------------------------------------------------------------------------
+# --- fit_misalignment -----------------------------------------------------------------------------
 
 
 def test_fit_recovers_known_weights_exactly() -> None:
     cycles, durations = gait_like_cycles()
     targets = mapped_exactly(cycles, durations)
-    fit = fit_mapping(cycles, targets, cycle_durations_s=durations, source="synthetic")
+    fit = fit_misalignment(cycles, targets, cycle_durations_s=durations, source="synthetic")
     np.testing.assert_allclose(fit.weights.vector, W_TRUE, rtol=1e-8)
     assert fit.weights.source == "synthetic"
     assert fit.rank == 7
@@ -196,7 +196,7 @@ def test_fit_with_a_common_sample_rate() -> None:
     cycles, _ = gait_like_cycles(6, seed=1, n_samples=101)
     durations = [1.0] * 6  # 101 samples at 100 Hz
     targets = mapped_exactly(cycles, durations)
-    fit = fit_mapping(cycles, targets, sample_rate_hz=100.0)
+    fit = fit_misalignment(cycles, targets, sample_rate_hz=100.0)
     np.testing.assert_allclose(fit.weights.vector, W_TRUE, rtol=1e-8)
 
 
@@ -204,7 +204,7 @@ def test_fit_with_noise_recovers_weights_approximately() -> None:
     cycles, durations = gait_like_cycles(seed=3)
     rng = np.random.default_rng(30)
     targets = [t + rng.normal(0.0, 0.1, t.size) for t in mapped_exactly(cycles, durations)]
-    fit = fit_mapping(cycles, targets, cycle_durations_s=durations)
+    fit = fit_misalignment(cycles, targets, cycle_durations_s=durations)
     np.testing.assert_allclose(fit.weights.vector, W_TRUE, rtol=0.2)
     np.testing.assert_allclose(fit.weights.w[:2], W_TRUE[:2], rtol=0.01)
     assert fit.rmse_after_deg == pytest.approx(0.1, rel=0.2)
@@ -220,7 +220,7 @@ def test_fit_reduces_a_known_distortion() -> None:
         # Misaligned encoder: gain 1.25, offset +6 deg, plus a little per-cycle wobble.
         cycles.append(1.25 * t + 6.0 + rng.normal(0.0, 0.5) + rng.normal(0.0, 0.3, n))
         durations.append(float(rng.uniform(1.0, 1.5)))
-    fit = fit_mapping(cycles, reference, cycle_durations_s=durations)
+    fit = fit_misalignment(cycles, reference, cycle_durations_s=durations)
     assert fit.rmse_after_deg <= fit.rmse_before_deg
     assert fit.rmse_reduction_deg > 5.0
     assert fit.mean_mhf_reference_deg == pytest.approx(float(reference.max()))
@@ -242,12 +242,12 @@ def test_fit_reduces_a_known_distortion() -> None:
         "std_reference_deg",
     ):
         assert isinstance(doc[key], float)
-    assert MappingWeights.from_dict(doc["weights"]) == fit.weights
+    assert MisalignmentWeights.from_dict(doc["weights"]) == fit.weights
 
 
 def test_single_cycle_has_no_across_cycle_std() -> None:
     cycles, durations = gait_like_cycles(1)
-    fit = fit_mapping(cycles, mapped_exactly(cycles, durations), cycle_durations_s=durations)
+    fit = fit_misalignment(cycles, mapped_exactly(cycles, durations), cycle_durations_s=durations)
     assert math.isnan(fit.std_before_deg)
     assert fit.to_dict()["std_before_deg"] is None
 
@@ -255,32 +255,32 @@ def test_single_cycle_has_no_across_cycle_std() -> None:
 def test_fit_input_errors() -> None:
     cycles, durations = gait_like_cycles(3)
     targets = mapped_exactly(cycles, durations)
-    with pytest.raises(MappingError, match="no cycles"):
-        fit_mapping([], [], sample_rate_hz=100.0)
-    with pytest.raises(MappingError, match="3 measured cycles but 2 reference"):
-        fit_mapping(cycles, targets[:2], cycle_durations_s=durations)
-    with pytest.raises(MappingError, match="3 cycles but 1 cycle durations"):
-        fit_mapping(cycles, targets, cycle_durations_s=durations[:1])
-    with pytest.raises(MappingError, match="exactly one of"):
-        fit_mapping(cycles, targets)
-    with pytest.raises(MappingError, match="exactly one of"):
-        fit_mapping(cycles, targets, sample_rate_hz=100.0, cycle_durations_s=durations)
-    with pytest.raises(MappingError, match="cycle 1: duration must be positive"):
-        fit_mapping(cycles, targets, cycle_durations_s=[1.0, -1.0, 1.0])
+    with pytest.raises(MisalignmentError, match="no cycles"):
+        fit_misalignment([], [], sample_rate_hz=100.0)
+    with pytest.raises(MisalignmentError, match="3 measured cycles but 2 reference"):
+        fit_misalignment(cycles, targets[:2], cycle_durations_s=durations)
+    with pytest.raises(MisalignmentError, match="3 cycles but 1 cycle durations"):
+        fit_misalignment(cycles, targets, cycle_durations_s=durations[:1])
+    with pytest.raises(MisalignmentError, match="exactly one of"):
+        fit_misalignment(cycles, targets)
+    with pytest.raises(MisalignmentError, match="exactly one of"):
+        fit_misalignment(cycles, targets, sample_rate_hz=100.0, cycle_durations_s=durations)
+    with pytest.raises(MisalignmentError, match="cycle 1: duration must be positive"):
+        fit_misalignment(cycles, targets, cycle_durations_s=[1.0, -1.0, 1.0])
     bad = [c.copy() for c in cycles]
     bad[2][5] = math.nan
-    with pytest.raises(MappingError, match="cycle 2: .*NaN"):
-        fit_mapping(bad, targets, cycle_durations_s=durations)
+    with pytest.raises(MisalignmentError, match="cycle 2: .*NaN"):
+        fit_misalignment(bad, targets, cycle_durations_s=durations)
     bad_t = [t.copy() for t in targets]
     bad_t[0][0] = math.inf
-    with pytest.raises(MappingError, match="reference cycle 0: .*NaN or infinite"):
-        fit_mapping(cycles, bad_t, cycle_durations_s=durations)
-    with pytest.raises(MappingError, match="at least 3 samples"):
-        fit_mapping([np.array([1.0, 2.0])], [np.array([1.0, 2.0])], sample_rate_hz=100.0)
-    with pytest.raises(MappingError, match="n_points"):
-        fit_mapping(cycles, targets, cycle_durations_s=durations, n_points=2)
-    with pytest.raises(MappingError, match="too few"):
-        fit_mapping(cycles[:1], targets[:1], cycle_durations_s=durations[:1], n_points=5)
+    with pytest.raises(MisalignmentError, match="reference cycle 0: .*NaN or infinite"):
+        fit_misalignment(cycles, bad_t, cycle_durations_s=durations)
+    with pytest.raises(MisalignmentError, match="at least 3 samples"):
+        fit_misalignment([np.array([1.0, 2.0])], [np.array([1.0, 2.0])], sample_rate_hz=100.0)
+    with pytest.raises(MisalignmentError, match="n_points"):
+        fit_misalignment(cycles, targets, cycle_durations_s=durations, n_points=2)
+    with pytest.raises(MisalignmentError, match="too few"):
+        fit_misalignment(cycles[:1], targets[:1], cycle_durations_s=durations[:1], n_points=5)
 
 
 RAMP = np.linspace(0.0, 50.0, 101)
@@ -297,8 +297,8 @@ RAMP = np.linspace(0.0, 50.0, 101)
     ids=["constant", "parallel-ramps", "ramps"],
 )
 def test_rank_deficient_design_is_reported(cycles: list[np.ndarray], rank: int) -> None:
-    with pytest.raises(MappingError, match=rf"rank {rank} < 7"):
-        fit_mapping(cycles, reference_cycle(), sample_rate_hz=100.0)
+    with pytest.raises(MisalignmentError, match=rf"rank {rank} < 7"):
+        fit_misalignment(cycles, reference_cycle(), sample_rate_hz=100.0)
 
 
 # --- reference curves ------------------------------------------------------------------------

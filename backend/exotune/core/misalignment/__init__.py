@@ -10,7 +10,7 @@ paper's Table II weights (``PAPER_TABLE_II``) only make sense in those units.
 
 The package separates :mod:`.basis` (weights, basis, derivatives, applying the
 mapping) from :mod:`.fit` (least squares and its metrics) and :mod:`.normative`
-(the reference cycles). Import from ``exotune.core.mapping``.
+(the reference cycles). Import from ``exotune.core.misalignment``.
 """
 
 from __future__ import annotations
@@ -21,14 +21,14 @@ from .basis import (
     N_WEIGHTS,
     PAPER_TABLE_II,
     FloatArray,
-    MappingError,
-    MappingWeights,
-    apply_mapping,
+    MisalignmentError,
+    MisalignmentWeights,
+    apply_misalignment,
     basis,
     derivatives,
     time_normalize,
 )
-from .fit import MappingFit, fit_mapping
+from .fit import MisalignmentFit, fit_misalignment
 from .normative import Source, Task, reference_cycle
 
 __all__ = [
@@ -37,15 +37,15 @@ __all__ = [
     "N_WEIGHTS",
     "PAPER_TABLE_II",
     "FloatArray",
-    "MappingError",
-    "MappingFit",
-    "MappingWeights",
+    "MisalignmentError",
+    "MisalignmentFit",
+    "MisalignmentWeights",
     "Source",
     "Task",
-    "apply_mapping",
+    "apply_misalignment",
     "basis",
     "derivatives",
-    "fit_mapping",
+    "fit_misalignment",
     "reference_cycle",
     "time_normalize",
 ]

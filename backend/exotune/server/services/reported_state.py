@@ -22,7 +22,7 @@ ONLINE_WINDOW = timedelta(seconds=90)
 SEEN_RESOLUTION = timedelta(seconds=15)  # a poll refreshes last_seen_at at most this often
 
 
-def last_report(device: DeviceRow) -> dict[str, Any] | None:
+def last_reported_state(device: DeviceRow) -> dict[str, Any] | None:
     """The device's last report (with received_at), or None before the first."""
     report = (device.reported or {}).get("report")
     return dict(report) if report else None
@@ -41,13 +41,15 @@ def mark_seen(device: DeviceRow, *, now: datetime | None = None) -> None:
         device.last_seen_at = now
 
 
-def record_report(session: Session, *, device_id: int, report: dict[str, Any]) -> dict[str, Any]:
+def record_reported_state(
+    session: Session, *, device_id: int, report: dict[str, Any]
+) -> dict[str, Any]:
     """Store a device's report; audit a change of the applied document and a new rejection."""
     # Locked (PostgreSQL): two reports at once must not both compare with the same old one.
     device = session.get(DeviceRow, device_id, with_for_update=True, populate_existing=True)
     if device is None:
         raise NotFoundError(f"There is no device with id {device_id}.")
-    previous = last_report(device) or {}
+    previous = last_reported_state(device) or {}
     rejection = last_rejection(device)
     now = utcnow()
     stored = report | {"received_at": audit.format_time(now)}
@@ -95,7 +97,7 @@ def device_list(
     listed = []
     for device in list_devices(session, limit=limit, offset=offset):
         desired = twin.desired_state(session, device=device, key=key)
-        report = last_report(device) or {}
+        report = last_reported_state(device) or {}
         seen = device.last_seen_at
         listed.append(
             {name: getattr(device, name) for name in fields}
@@ -116,6 +118,6 @@ def twin_view(device: DeviceRow, desired: twin.Desired) -> dict[str, Any]:
     return {
         "device_serial": device.serial,
         "desired": desired.body,
-        "reported": last_report(device),
+        "reported": last_reported_state(device),
         "server_time": audit.format_time(utcnow()),
     }

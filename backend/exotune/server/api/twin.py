@@ -22,7 +22,7 @@ from .. import push
 from ..db.engine import transaction
 from ..deps import DeviceAuth, DeviceToken, SessionDep, SigningKeyDep, TwinHubDep
 from ..schemas.twin import ReportIn, ReportOut, SigningKeyOut, TwinOut
-from ..services import device_reports, devices, twin
+from ..services import devices, reported_state, twin
 from ..services.signing import SigningKey
 from . import documented
 
@@ -44,9 +44,9 @@ def _first_look(
     """Authenticate (401), note that the device was seen, and read its twin."""
     with transaction(factory) as session:
         device = devices.authenticate_device(session, token=token)
-        device_reports.mark_seen(device)
+        reported_state.mark_seen(device)
         desired = twin.desired_state(session, device=device, key=key)
-        return device.id, device_reports.twin_view(device, desired), desired.etag
+        return device.id, reported_state.twin_view(device, desired), desired.etag
 
 
 def _look_again(
@@ -56,7 +56,7 @@ def _look_again(
     with transaction(factory) as session:
         device = devices.authenticate_device(session, token=token)
         desired = twin.desired_state(session, device=device, key=key)
-        return device_reports.twin_view(device, desired), desired.etag
+        return reported_state.twin_view(device, desired), desired.etag
 
 
 def _matches(if_none_match: str | None, etag: str) -> bool:
@@ -131,7 +131,7 @@ async def get_state(
 )
 def report_state(body: ReportIn, session: SessionDep, device: DeviceAuth) -> ReportOut:
     """Store the device's report of itself: applied document, recording trial, rejection."""
-    stored = device_reports.record_report(
+    stored = reported_state.record_reported_state(
         session, device_id=device.id, report=body.model_dump(mode="json")
     )
     return ReportOut.model_validate(stored)

@@ -18,12 +18,12 @@ N_WEIGHTS = len(BASIS_TERMS)
 _MIN_SAMPLES = 3  # np.gradient with edge_order=2 needs three samples
 
 
-class MappingError(ValueError):
+class MisalignmentError(ValueError):
     """Mapping inputs that cannot be fitted or applied (empty, mismatched, NaN, degenerate)."""
 
 
 @dataclass(frozen=True)
-class MappingWeights:
+class MisalignmentWeights:
     """The seven weights of the mapping and where they came from.
 
     Attributes
@@ -41,14 +41,14 @@ class MappingWeights:
     def __post_init__(self) -> None:
         values = tuple(self.w)
         if len(values) != N_WEIGHTS:
-            raise MappingError(
+            raise MisalignmentError(
                 f"mapping weights need exactly {N_WEIGHTS} numbers, got {len(values)}"
             )
         for i, v in enumerate(values):
             if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
-                raise MappingError(f"mapping weight w{i} must be a number, got {v!r}")
+                raise MisalignmentError(f"mapping weight w{i} must be a number, got {v!r}")
             if not math.isfinite(float(v)):
-                raise MappingError(f"mapping weight w{i} must be finite, got {v!r}")
+                raise MisalignmentError(f"mapping weight w{i} must be finite, got {v!r}")
         object.__setattr__(self, "w", tuple(float(v) for v in values))
         object.__setattr__(self, "source", str(self.source))
 
@@ -62,30 +62,30 @@ class MappingWeights:
         return {"w": list(self.w), "source": self.source}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> MappingWeights:
+    def from_dict(cls, data: Mapping[str, Any]) -> MisalignmentWeights:
         """Parse ``to_dict`` output: ``w`` must be a list of exactly 7 finite numbers."""
         if not isinstance(data, Mapping):
-            raise MappingError("mapping weights must be an object with 'w' and 'source'")
+            raise MisalignmentError("mapping weights must be an object with 'w' and 'source'")
         unknown = set(data) - {"w", "source"}
         if unknown:
-            raise MappingError(f"unknown mapping-weight keys: {sorted(unknown)}")
+            raise MisalignmentError(f"unknown mapping-weight keys: {sorted(unknown)}")
         if "w" not in data:
-            raise MappingError("mapping weights lack 'w'")
+            raise MisalignmentError("mapping weights lack 'w'")
         raw = data["w"]
         if isinstance(raw, str | bytes) or not isinstance(raw, Sequence):
-            raise MappingError(f"'w' must be a list of {N_WEIGHTS} numbers, got {raw!r}")
+            raise MisalignmentError(f"'w' must be a list of {N_WEIGHTS} numbers, got {raw!r}")
         source = data.get("source", "")
         if not isinstance(source, str):
-            raise MappingError(f"'source' must be a string, got {source!r}")
+            raise MisalignmentError(f"'source' must be a string, got {source!r}")
         return cls(w=tuple(raw), source=source)
 
 
 #: The identity mapping, t = x.
-IDENTITY = MappingWeights(w=(0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0), source="identity (t = x)")
+IDENTITY = MisalignmentWeights(w=(0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0), source="identity (t = x)")
 
 #: The paper's trained weights (Table II): autonomyo hip angle, 12 W-SA cycles of 10
 #: subjects against literature means; units deg, deg/s, deg/s², not normalized.
-PAPER_TABLE_II = MappingWeights(
+PAPER_TABLE_II = MisalignmentWeights(
     w=(5.7, 6.7e-1, 3.3e-2, 3.1e-4, -4.6e-4, 5.7e-6, -2.5e-6),
     source="paper Table II (autonomyo, 12 W-SA cycles vs literature means)",
 )
@@ -94,9 +94,9 @@ PAPER_TABLE_II = MappingWeights(
 def _signal(values: Any, label: str) -> FloatArray:
     arr = np.asarray(values, dtype=np.float64)
     if arr.ndim != 1:
-        raise MappingError(f"{label} must be 1-D, got shape {arr.shape}")
+        raise MisalignmentError(f"{label} must be 1-D, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise MappingError(f"{label} contains NaN or infinite values")
+        raise MisalignmentError(f"{label} contains NaN or infinite values")
     return arr
 
 
@@ -117,7 +117,7 @@ def basis(x_deg: Any, xdot_deg_s: Any, xddot_deg_s2: Any) -> FloatArray:
     xd = _signal(xdot_deg_s, "xdot_deg_s")
     xdd = _signal(xddot_deg_s2, "xddot_deg_s2")
     if not x.shape == xd.shape == xdd.shape:
-        raise MappingError(
+        raise MisalignmentError(
             f"x, ẋ and ẍ must have the same length, got {x.size}, {xd.size}, {xdd.size}"
         )
     return np.column_stack([np.ones_like(x), x, xd, xdd, x * xd, x * xdd, xd * xdd])
@@ -149,16 +149,20 @@ def derivatives(x_deg: Any, sample_rate_hz: float) -> tuple[FloatArray, FloatArr
     """
     x = _signal(x_deg, "x_deg")
     if x.size < _MIN_SAMPLES:
-        raise MappingError(f"need at least {_MIN_SAMPLES} samples to differentiate, got {x.size}")
+        raise MisalignmentError(
+            f"need at least {_MIN_SAMPLES} samples to differentiate, got {x.size}"
+        )
     if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise MappingError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
+        raise MisalignmentError(f"sample_rate_hz must be positive, got {sample_rate_hz}")
     dt_s = 1.0 / sample_rate_hz
     xdot = np.gradient(x, dt_s, edge_order=2)
     xddot = np.gradient(xdot, dt_s, edge_order=2)
     return xdot, xddot
 
 
-def apply_mapping(x_deg: Any, sample_rate_hz: float, weights: MappingWeights) -> FloatArray:
+def apply_misalignment(
+    x_deg: Any, sample_rate_hz: float, weights: MisalignmentWeights
+) -> FloatArray:
     """Map a whole measured angle signal: t = φ(x, ẋ, ẍ) · w, derivatives from ``derivatives``.
 
     Parameters
@@ -168,7 +172,7 @@ def apply_mapping(x_deg: Any, sample_rate_hz: float, weights: MappingWeights) ->
     sample_rate_hz
         Sampling rate in Hz (sets the units of ẋ and ẍ, hence the meaning of the weights).
     weights
-        The mapping weights, e.g. ``PAPER_TABLE_II`` or ``fit_mapping(...).weights``.
+        The mapping weights, e.g. ``PAPER_TABLE_II`` or ``fit_misalignment(...).weights``.
 
     Returns
     -------
@@ -187,7 +191,9 @@ def time_normalize(values: Any, n_points: int = 101) -> FloatArray:
     """
     arr = np.asarray(values, dtype=np.float64)
     if arr.ndim != 1 or arr.size < 2:
-        raise MappingError(f"a cycle must be 1-D with at least 2 samples, got shape {arr.shape}")
+        raise MisalignmentError(
+            f"a cycle must be 1-D with at least 2 samples, got shape {arr.shape}"
+        )
     if arr.size == n_points:
         return arr.copy()
     return np.interp(np.linspace(0.0, 1.0, n_points), np.linspace(0.0, 1.0, arr.size), arr)

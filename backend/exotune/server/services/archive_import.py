@@ -47,8 +47,8 @@ from ..db.models import (
 )
 from ..errors import ConflictError, InvalidInputError
 from . import audit
+from .archive import FORMAT_VERSION, MANIFEST, chunk_path, trial_key
 from .chunks import content_hash
-from .export import FORMAT_VERSION, MANIFEST, chunk_path, trial_key
 
 DOCUMENTS = ("subject.json", "sessions.json", "labels.json", "threshold_sets.json",
              "tuning_jobs.json", "audit.json")  # fmt: skip

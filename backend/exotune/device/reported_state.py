@@ -23,7 +23,7 @@ from .uploader import backoff_s
 MAX_REASON_CHARS = 1000  # the server's limit
 
 
-class Reporter:
+class StateReporter:
     """Builds and sends the reported state of one device."""
 
     def __init__(
