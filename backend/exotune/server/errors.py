@@ -74,9 +74,3 @@ class RateLimitedError(AppError):
             message, headers={"Retry-After": str(retry_after_s)}, keep_writes=keep_writes
         )
         self.retry_after_s = retry_after_s
-
-
-class NotReadyError(AppError):
-    """The server cannot serve yet (database unreachable, schema not current)."""
-
-    status_code = 503

@@ -87,12 +87,6 @@ class RequestContext:
 _current: ContextVar[RequestContext | None] = ContextVar("exotune_request", default=None)
 
 
-def current_request_id() -> str | None:
-    """The id of the request being handled in this context, if any."""
-    context = _current.get()
-    return None if context is None else context.request_id
-
-
 def incoming_request_id(scope: Scope) -> str:
     """The client's ``X-Request-ID`` when it is sane, else a new random id."""
     for name, value in scope.get("headers", ()):
