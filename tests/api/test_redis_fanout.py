@@ -30,9 +30,10 @@ from websockets.sync.client import connect
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
 from exotune.server.db.models import VisitSessionRow
+from exotune.server.push.channels import LIVE_CHANNEL, TWIN_CHANNEL
 from exotune.server.push.hub import TwinHub
 from exotune.server.push.live import RELAY_LOST, LiveHub, LiveOverflowError
-from exotune.server.push.redis_bridge import LIVE_CHANNEL, TWIN_CHANNEL, RedisBridge
+from exotune.server.push.redis_bridge import RedisBridge
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_device, make_recording_trial, make_token, make_user

@@ -5,7 +5,7 @@ may have altered (as a background task, so after the commit). Waiting long-polls
 once; listeners (the MQTT publisher) hear of it too. The hub only says "look again": what
 the desired state *is* always comes from the database, so a wasted wake-up costs one query
 and a missed one (a change made by another process) is caught by the waiters' periodic
-re-check. With a relay attached (``EXOTUNE_REDIS_URL``: push/redis_bridge.py) every
+re-check. With a relay attached (``EXOTUNE_REDIS_URL``: push/relay.py) every
 notification also goes to the other processes, whose waiters wake at once
 (:meth:`TwinHub.receive`; their listeners are not called: the notifying process's
 MQTT publisher has published already).
@@ -21,41 +21,29 @@ import math
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Iterator
-from typing import TYPE_CHECKING
 
 from ..errors import RateLimitedError
-
-if TYPE_CHECKING:
-    from .redis_bridge import Relay
+from .channels import TWIN_CHANNEL, RelayedHub
 
 Listener = Callable[[frozenset[int]], None]
-RELAY_CHANNEL = "twin"  # the relay's channel for notifications to other processes
 
 
-class TwinHub:
-    """Per-device change counters that waiting requests can await, and a waiter cap."""
+class TwinHub(RelayedHub):
+    """Per-device change counters that waiting requests can await, and a waiter cap.
+
+    Stopped (no loop), a notification only reaches the listeners.
+    """
+
+    channel = TWIN_CHANNEL
 
     def __init__(self, *, max_waiters_per_device: int = 2) -> None:
+        super().__init__()
         self.max_waiters_per_device = max_waiters_per_device
         self.generation = 0  # bumped by every notification, whichever devices it names
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._versions: Counter[int] = Counter()
         self._events: dict[int, asyncio.Event] = {}
         self._deadlines: defaultdict[int, list[float]] = defaultdict(list)
         self._listeners: list[Listener] = []
-        self._relay: Relay | None = None
-
-    def attach(self, relay: Relay) -> None:
-        """Also send every notification to the other processes, through ``relay``."""
-        self._relay = relay
-
-    def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Bind the hub to the loop its waiters run on."""
-        self._loop = loop
-
-    def stop(self) -> None:
-        """Forget the loop: later notifications only reach the listeners."""
-        self._loop = None
 
     def add_listener(self, listener: Listener) -> None:
         """Call ``listener(device_ids)`` on every notification (from the notifying thread)."""
@@ -68,8 +56,7 @@ class TwinHub:
             return
         for listener in self._listeners:
             listener(ids)
-        if self._relay is not None:
-            self._relay.publish(RELAY_CHANNEL, ",".join(map(str, sorted(ids))))
+        self._relay_publish(",".join(map(str, sorted(ids))))
         self._wake_soon(ids)
 
     def receive(self, payload: str) -> None:

@@ -8,7 +8,7 @@ or the hub is not started. A subscriber whose queue is full is *overflowed*: it 
 more messages, and its socket is closed with 1013 (the page reconnects and refetches).
 
 Only this process's events reach its subscribers unless a relay is attached
-(:meth:`LiveHub.attach`, with ``EXOTUNE_REDIS_URL``: push/redis_bridge.py): then every
+(:meth:`LiveHub.attach`, with ``EXOTUNE_REDIS_URL``: push/relay.py): then every
 message also goes to the other processes, and theirs arrive through :meth:`LiveHub.receive`.
 """
 
@@ -18,16 +18,13 @@ import asyncio
 import contextlib
 import json
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from .redis_bridge import Relay
+from .channels import LIVE_CHANNEL, RelayedHub
 
 Message = dict[str, Any]
 
 QUEUE_SIZE = 256
-RELAY_CHANNEL = "live"  # the relay's channel for messages to other processes
-
 
 RELAY_LOST = "Messages of other server processes may be lost; reconnect and fetch the trial again."
 
@@ -82,26 +79,18 @@ class Subscription:
         return message
 
 
-class LiveHub:
-    """Per-trial sets of subscribers, fed from any thread through the event loop."""
+class LiveHub(RelayedHub):
+    """Per-trial sets of subscribers, fed from any thread through the event loop.
+
+    Stopped (no loop), it drops every message, the other processes' share included.
+    """
+
+    channel = LIVE_CHANNEL
 
     def __init__(self, *, queue_size: int = QUEUE_SIZE) -> None:
+        super().__init__()
         self.queue_size = queue_size
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._subscribers: dict[int, set[Subscription]] = {}
-        self._relay: Relay | None = None
-
-    def attach(self, relay: Relay) -> None:
-        """Also send every message to the other processes, through ``relay``."""
-        self._relay = relay
-
-    def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Bind the hub to the loop its subscribers run on."""
-        self._loop = loop
-
-    def stop(self) -> None:
-        """Forget the loop: later messages are dropped."""
-        self._loop = None
 
     def publish(self, trial_id: int, message: Message) -> None:
         """Send a message to the trial's subscribers (any thread; never blocks)."""
@@ -109,8 +98,7 @@ class LiveHub:
         if loop is None:
             return
         if self._relay is not None:  # other processes may watch the trial: always send
-            payload = f"{trial_id}|{json.dumps(message, allow_nan=False)}"
-            self._relay.publish(RELAY_CHANNEL, payload)
+            self._relay_publish(f"{trial_id}|{json.dumps(message, allow_nan=False)}")
         if trial_id not in self._subscribers:
             return
         with contextlib.suppress(RuntimeError):  # the loop closed: nobody listens any more

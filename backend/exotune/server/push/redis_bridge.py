@@ -28,7 +28,6 @@ import contextlib
 import logging
 import uuid
 from collections.abc import Callable
-from typing import Protocol
 
 import redis
 import redis.asyncio as aioredis
@@ -36,14 +35,12 @@ from redis.asyncio.retry import Retry as AsyncRetry
 from redis.backoff import NoBackoff
 from redis.exceptions import RedisError
 
-from .hub import RELAY_CHANNEL as TWIN_CHANNEL
-from .live import RELAY_CHANNEL as LIVE_CHANNEL
+from .channels import CHANNELS
 
-__all__ = ["CHANNELS", "LIVE_CHANNEL", "TWIN_CHANNEL", "Handler", "RedisBridge", "Relay"]
+__all__ = ["Handler", "RedisBridge"]
 
 log = logging.getLogger(__name__)
 
-CHANNELS = (LIVE_CHANNEL, TWIN_CHANNEL)
 #: Messages waiting to be published before new ones are dropped (Redis slow or down).
 MAX_PENDING = 1000
 BACKOFF_MIN_S = 0.5
@@ -55,15 +52,11 @@ HEALTH_CHECK_S = 10.0  # an idle subscription pings Redis this often (finds dead
 Handler = Callable[[str], None]
 
 
-class Relay(Protocol):
-    """Where a hub sends what it publishes, for the other processes."""
-
-    def publish(self, channel: str, payload: str) -> None:
-        """Send ``payload`` to the other processes' handlers of ``channel`` (any thread)."""
-
-
 class RedisBridge:
-    """One process's link to the others: publishes its hubs' events, delivers theirs."""
+    """One process's link to the others: publishes its hubs' events, delivers theirs.
+
+    A :class:`~.channels.Relay` for the hubs.
+    """
 
     def __init__(self, url: str, *, backoff_max_s: float = BACKOFF_MAX_S) -> None:
         self.url = url

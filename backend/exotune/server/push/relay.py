@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from ..settings import Settings
+from .channels import RelayedHub
 from .hub import TwinHub
 from .live import LiveHub
 
@@ -21,11 +22,10 @@ async def start(settings: Settings, live_hub: LiveHub) -> RedisBridge | None:
     """With ``redis_url``: a started bridge carrying ``live_hub``'s messages; else None."""
     if settings.redis_url is None:
         return None
-    from .redis_bridge import LIVE_CHANNEL, RedisBridge  # the redis extra, needed only here
+    from .redis_bridge import RedisBridge  # the redis extra, needed only here
 
     bridge = RedisBridge(settings.redis_url)
-    live_hub.attach(bridge)
-    bridge.on(LIVE_CHANNEL, live_hub.receive)
+    _carry(bridge, live_hub)
     bridge.on_restored(live_hub.relay_restored)
     await bridge.start()
     return bridge
@@ -33,12 +33,14 @@ async def start(settings: Settings, live_hub: LiveHub) -> RedisBridge | None:
 
 def attach_twin(bridge: RedisBridge | None, twin_hub: TwinHub) -> None:
     """Carry ``twin_hub``'s notifications over ``bridge`` too (nothing without a bridge)."""
-    if bridge is None:
-        return
-    from .redis_bridge import TWIN_CHANNEL
+    if bridge is not None:
+        _carry(bridge, twin_hub)
 
-    twin_hub.attach(bridge)
-    bridge.on(TWIN_CHANNEL, twin_hub.receive)
+
+def _carry(bridge: RedisBridge, hub: RelayedHub) -> None:
+    """Send the hub's events over the bridge, and hand it the other processes' on its channel."""
+    hub.attach(bridge)
+    bridge.on(hub.channel, hub.receive)
 
 
 async def stop(bridge: RedisBridge | None) -> None:
