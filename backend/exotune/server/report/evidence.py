@@ -1,7 +1,7 @@
 """The tuning evidence: BO against the grid search, per pair, from the subject's finished jobs.
 
 The data come from the dashboard's job figures (``services/plots/jobs.py`` and
-``surfaces.py``): the stored evaluations per pair, the proposal of a job's result and the
+``surface_parts.py``): the stored evaluations per pair, the proposal of a job's result and the
 grid of J that a grid-search (GSA) job evaluated. No objective is recomputed here.
 """
 
@@ -20,9 +20,9 @@ from ..db.models import SubjectRow, ThresholdSetRow, TuningJobRow
 from ..services.jobs import FINISHED, observations
 from ..services.plots.common import FloatArray
 from ..services.plots.jobs import observations_by_pair
-from ..services.plots.surfaces import _grid_z, _proposed
+from ..services.plots.surface_parts import grid_z, job_proposal
 
-# The report reads two private helpers of surfaces.py (the grid of J and a job's proposal)
+# The report reads the grid of J and a job's proposal from the surface figures' parts
 # rather than copying them: the dashboard's surface figure and the report must agree.
 
 
@@ -125,7 +125,7 @@ def evidence(session: Session, *, jobs: list[TuningJobRow]) -> list[PairEvidence
                 job.method,
                 job.status,
                 [o for _, o in numbered],
-                _proposed(job, pair),
+                job_proposal(job, pair),
                 _best_j(job, pair),
             )
             found = by_pair.setdefault(pair, PairEvidence(pair))
@@ -135,7 +135,7 @@ def evidence(session: Session, *, jobs: list[TuningJobRow]) -> list[PairEvidence
             found.grid.append(run)
             points = [(o.x[0], o.x[1], o.y) for o in run.evaluations]
             try:
-                found.grid_axis, found.grid_j = _grid_z(pair, points)
+                found.grid_axis, found.grid_j = grid_z(pair, points)
             except IndexError:  # a stored point off today's grid: the convergence only
                 found.grid_axis, found.grid_j = None, None
     return [by_pair[p] for p in Pair if p in by_pair]

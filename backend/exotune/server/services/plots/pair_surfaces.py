@@ -8,24 +8,24 @@ from typing import Any
 from plotly.subplots import make_subplots
 from sqlalchemy.orm import Session
 
-from ....core.tuning import BoConfig, BoState, Observation, SurrogateGrid, TuningError
-from ....core.tuning import surrogate_grid as build_surrogate
+from ....core.tuning import Observation, SurrogateGrid
 from ....core.types import Pair, ThresholdSet
 from ...db.models import TuningJobRow
-from ...errors import ConflictError
 from ...serialization import finite_list
 from ..jobs import observations
 from .common import Figure, add_note, axis_id, figure_json, laid_out
 from .jobs import job_title, observations_by_pair
-from .surfaces import (
-    _grid_heatmap,
-    _grid_on_training_trials,
-    _pair_axes,
-    _point_marks,
-    _proposed,
+from .surface_parts import (
+    Points,
+    grid_heatmap,
+    grid_on_training_trials,
+    job_proposal,
+    pair_axes,
+    point_marks,
+    rebuilt_surrogate,
+    require_evaluations,
 )
 
-Points = list[tuple[float, float, float]]
 ROW_HEIGHT_PX = 380
 
 
@@ -34,7 +34,7 @@ def job_surrogate_pairs(session: Session, *, job: TuningJobRow, grid_n: int) -> 
     by_pair = observations_by_pair(job, observations(session, job_id=job.id))
     pairs = list(by_pair)
     samples = {p: [o for _, o in numbered] for p, numbered in by_pair.items()}
-    proposed = {p: _proposed(job, p) for p in pairs}
+    proposed = {p: job_proposal(job, p) for p in pairs}
     meta: dict[str, Any] = {
         "job_id": job.id,
         "method": job.method,
@@ -47,10 +47,7 @@ def job_surrogate_pairs(session: Session, *, job: TuningJobRow, grid_n: int) -> 
         grids = {p: [(o.x[0], o.x[1], o.y) for o in samples[p]] for p in pairs}
         title = f"J on the grid over Ω, per pair ({job_title(job)}, {n} evaluations)"
         return pairs_grid_figure(grids, proposed, title=title, meta=meta)
-    if not n:
-        raise ConflictError(
-            f"Tuning job {job.id} has no evaluations yet: the surrogate needs at least one."
-        )
+    require_evaluations(job, n)
     # Each pair's grid is J with the other thresholds as that pair saw them: its own
     # result's set (only its two values differ from where it started, and the grid
     # replaces those two).
@@ -64,22 +61,11 @@ def job_surrogate_pairs(session: Session, *, job: TuningJobRow, grid_n: int) -> 
             surrogates[pair], grids_of[pair] = None, None
             problems[pair.value] = "not tuned yet"
             continue
-        config = BoConfig(
-            pair,
-            iterations=max(int(job.params.get("iterations", 30)), len(samples[pair])),
-            seed=int(job.params.get("seed", 0)),
+        surrogates[pair], kappa = rebuilt_surrogate(
+            job, pair, samples[pair], grid_n=grid_n, named=f" ({pair.value})"
         )
-        kappa = config.kappa
-        state = BoState(config, tuple((o.x, o.source) for o in samples[pair]), tuple(samples[pair]))
-        try:
-            surrogates[pair] = build_surrogate(state, n=grid_n)
-        except TuningError as exc:
-            message = (
-                f"The surrogate of tuning job {job.id} ({pair.value}) cannot be rebuilt: {exc}."
-            )
-            raise ConflictError(message) from None
         base = ThresholdSet.from_dict(started[pair.value]) if pair.value in started else None
-        grids_of[pair], problems[pair.value] = _grid_on_training_trials(
+        grids_of[pair], problems[pair.value] = grid_on_training_trials(
             session, job=job, pair=pair, base=base
         )
     meta |= {"kappa": kappa, "grid_note": problems}
@@ -129,9 +115,7 @@ def pairs_surrogate_figure(
         cell = (row - 1) * 3 + 1
         grid, surrogate = grids[pair], surrogates[pair]
         if grid is not None:
-            _grid_heatmap(
-                fig, pair, grid, row=row, name=f"{pair.value}: J (grid)", coloraxis=j_axis
-            )
+            grid_heatmap(fig, pair, grid, row=row, name=f"{pair.value}: J (grid)", coloraxis=j_axis)
         else:
             why = problems.get(pair.value) or "not known"
             add_note(fig, f"no grid: {why}", f"x{axis_id(cell)} domain", f"y{axis_id(cell)} domain")
@@ -158,8 +142,8 @@ def pairs_surrogate_figure(
             )
         for col in (1, 2, 3):
             first = row == 1 and col == 1
-            _point_marks(fig, col, samples[pair], proposed[pair], first=first, row=row)
-            _pair_axes(fig, pair, col, row)
+            point_marks(fig, col, samples[pair], proposed[pair], first=first, row=row)
+            pair_axes(fig, pair, col, row)
         x2_end = fig.layout[f"xaxis{axis_id(cell + 1)}"].domain[1]
         layout[j_axis] = {
             "colorscale": "Viridis",
@@ -193,11 +177,11 @@ def pairs_grid_figure(
     layout: dict[str, Any] = {}
     for row, pair in enumerate(pairs, start=1):
         axis_name = "coloraxis" if row == 1 else f"coloraxis{row}"
-        _grid_heatmap(
+        grid_heatmap(
             fig, pair, grids[pair], row=row, name=f"{pair.value}: J (grid)", coloraxis=axis_name
         )
-        _point_marks(fig, 1, [], proposed[pair], first=row == 1, row=row)
-        _pair_axes(fig, pair, 1, row)
+        point_marks(fig, 1, [], proposed[pair], first=row == 1, row=row)
+        pair_axes(fig, pair, 1, row)
         low, high = fig.layout[f"yaxis{axis_id(row)}"].domain
         layout[axis_name] = {
             "colorscale": "Viridis",
