@@ -4,32 +4,44 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import cached_property, partial
 from itertools import accumulate
-from typing import Any, Protocol
+from typing import Any, Protocol, TypedDict
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from threadpoolctl import threadpool_limits
 
+from ...core.trial import Trial
 from ...core.tuning import (
     BoProgress,
     MultiPairResult,
     Observation,
+    PairProgressCallback,
     TuningError,
     TuningResult,
     grid_axis,
     tune,
     tune_pairs,
 )
-from ...core.types import Pair
+from ...core.types import Pair, ThresholdSet
 from ..db.base import utcnow
 from ..db.engine import make_engine, session_factory, transaction
 from ..db.models import BoObservationRow, SubjectRow, TuningJobRow
 from ..serialization import jsonable
 from ..services import audit
-from ..services.jobs import ALL_PAIRS, job_pairs, job_trials, observations, requeue, snapshot
+from ..services.jobs import (
+    ALL_PAIRS,
+    JobTrials,
+    job_pairs,
+    job_trials,
+    observations,
+    requeue,
+    snapshot,
+)
 from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
 
@@ -138,153 +150,227 @@ def run_job(settings: Settings, job_id: int, stopping: StopFlag | None = None) -
         engine.dispose()
 
 
-def _pair_totals(method: str, pairs: list[Pair], iterations: int) -> dict[Pair, int]:
-    """Evaluations each pair of a multi-pair job makes: BO ``iterations``, GSA its grid."""
-    if method == "gsa":
-        return {p: len(grid_axis(p)) ** 2 for p in pairs}
-    return dict.fromkeys(pairs, iterations if method == "bo" else 0)
+@dataclass(frozen=True)
+class _Plan:
+    """What a run of the job needs, read from its row and the database before tuning."""
+
+    method: str
+    pairs: list[Pair]  # one pair, or all three for a job of pair "all", in order
+    every_pair: bool  # pair "all": tuned one after another (tune_pairs), progress per pair
+    chosen: JobTrials
+    base: ThresholdSet
+    iterations: int
+    seed: int
+    histories: dict[Pair, list[Observation]]  # BO: the stored evaluations of a resumed run
+
+    @cached_property
+    def totals(self) -> dict[Pair, int]:
+        """Evaluations each pair makes: BO ``iterations``, GSA its grid (SBA none)."""
+        if self.method == "gsa":
+            return {p: len(grid_axis(p)) ** 2 for p in self.pairs}
+        return dict.fromkeys(self.pairs, self.iterations if self.method == "bo" else 0)
+
+    @cached_property
+    def offsets(self) -> dict[Pair, int]:
+        """The job-wide iteration each pair's first evaluation follows."""
+        return dict(zip(self.pairs, accumulate([0, *self.totals.values()]), strict=False))
 
 
 def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
+    """Plan the claimed job, tune with progress, stop requests and resume, store the outcome."""
+    plan = _plan(sessions, job_id)
+    if plan is None:
+        return
+    should_stop = partial(_should_stop, sessions, job_id, stopping)
+    on_iteration = partial(_store_progress, sessions, job_id, plan)
+    try:
+        result = _tune(plan, on_iteration, should_stop)
+    except TuningError as exc:
+        with transaction(sessions) as session:
+            if (job := _still_ours(session, job_id)) is not None:
+                _finish(session, job, "failed", error=f"Tuning cannot run: {exc}.")
+        return
+    with transaction(sessions) as session:
+        if (job := _still_ours(session, job_id)) is not None:
+            _conclude(session, job, result, shutting_down=stopping.is_set())
+
+
+def _plan(sessions: Any, job_id: int) -> _Plan | None:
+    """Read the job's trials and thresholds, and its history to resume (None: it failed)."""
     with transaction(sessions) as session:
         job = session.get_one(TuningJobRow, job_id)
         pairs = job_pairs(job)
-        stored = observations(session, job_id=job.id)
-        histories: dict[Pair, list[Observation]] = {}
-        if stored and job.method == "bo":
-            # Interrupted BO run: replay its stored evaluations (per pair) and continue.
-            for o in stored:
-                pair = Pair.parse(o.pair) if o.pair else pairs[0]
-                histories.setdefault(pair, []).append(Observation((o.x[0], o.x[1]), o.y, o.source))
-        else:
-            # GSA and SBA are cheap and deterministic: run them again from the start.
-            for row in stored:
-                session.delete(row)
+        histories = _resume_or_restart(session, job, pairs)
         subject = session.get_one(SubjectRow, job.subject_id)
         base = base_thresholds(session, subject=subject)
-        params = job.params
         try:
             chosen = job_trials(session, job=job)
         except TuningError as exc:  # a chosen trial lost its labels or a chunk since
             _finish(session, job, "failed", error=f"Tuning cannot run: {exc}.")
-            return
+            return None
         job.label_revisions = chosen.label_revisions
-        method, pair_text = job.method, job.pair
-    iterations, seed = int(params.get("iterations", 30)), int(params.get("seed", 0))
-    totals = _pair_totals(method, pairs, iterations)
-    offsets = dict(zip(pairs, accumulate([0, *totals.values()]), strict=False))
+        return _Plan(
+            method=job.method,
+            pairs=pairs,
+            every_pair=job.pair == ALL_PAIRS,
+            chosen=chosen,
+            base=base,
+            iterations=int(job.params.get("iterations", 30)),
+            seed=int(job.params.get("seed", 0)),
+            histories=histories,
+        )
 
-    def should_stop() -> bool:
-        if stopping.is_set():
-            return True
-        with transaction(sessions) as session:
-            status, cancel = session.execute(
-                select(TuningJobRow.status, TuningJobRow.cancel_requested).where(
-                    TuningJobRow.id == job_id
-                )
-            ).one()
-            # Not running any more: the sweep took this run for dead and re-queued the job.
-            return bool(cancel) or status != "running"
 
-    def store(pair: Pair, progress: BoProgress, shown: dict[str, Any]) -> None:
-        with transaction(sessions) as session:
-            session.add(
-                BoObservationRow(
-                    job_id=job_id,
-                    iteration=offsets[pair] + progress.iteration,  # unique across the pairs
-                    x=[float(v) for v in progress.thresholds_tried],
-                    y=float(progress.j),
-                    source=progress.source,
-                    pair=pair.value,
-                )
+def _resume_or_restart(
+    session: Session, job: TuningJobRow, pairs: list[Pair]
+) -> dict[Pair, list[Observation]]:
+    """BO: the stored evaluations per pair, to replay. GSA, SBA: none (the stored deleted)."""
+    stored = observations(session, job_id=job.id)
+    histories: dict[Pair, list[Observation]] = {}
+    if stored and job.method == "bo":
+        # Interrupted BO run: replay its stored evaluations (per pair) and continue.
+        for o in stored:
+            pair = Pair.parse(o.pair) if o.pair else pairs[0]
+            histories.setdefault(pair, []).append(Observation((o.x[0], o.x[1]), o.y, o.source))
+    else:
+        # GSA and SBA are cheap and deterministic: run them again from the start.
+        for row in stored:
+            session.delete(row)
+    return histories
+
+
+class _Shared(TypedDict):
+    """The arguments that ``tune`` and ``tune_pairs`` take alike."""
+
+    train: list[Trial] | None
+    eval: list[Trial] | None
+    iterations: int
+    seed: int
+    should_stop: Callable[[], bool]
+
+
+def _tune(
+    plan: _Plan, on_iteration: PairProgressCallback, should_stop: Callable[[], bool]
+) -> TuningResult | MultiPairResult:
+    """Tune the plan's pairs: one pair with ``tune``, every pair in order with ``tune_pairs``."""
+    chosen = plan.chosen
+    shared = _Shared(
+        train=chosen.train,
+        eval=chosen.eval,
+        iterations=plan.iterations,
+        seed=plan.seed,
+        should_stop=should_stop,
+    )
+    with threadpool_limits(1, "blas"):
+        if plan.every_pair:
+            return tune_pairs(
+                plan.method,
+                plan.pairs,
+                chosen.trials,
+                plan.base,
+                on_iteration=on_iteration,
+                histories=plan.histories,
+                **shared,
             )
-            job = session.get_one(TuningJobRow, job_id)
-            job.progress = jsonable(
-                shown
-                | {
-                    "j": progress.j,
-                    "best_j": progress.best_j,
-                    "best_thresholds": list(progress.best_thresholds),
-                }
+        (pair,) = plan.pairs
+        return tune(
+            plan.method,
+            pair,
+            chosen.trials,
+            plan.base,
+            on_iteration=partial(on_iteration, pair),
+            history=plan.histories.get(pair, []),
+            **shared,
+        )
+
+
+def _should_stop(sessions: Any, job_id: int, stopping: StopFlag) -> bool:
+    """True once the queue shuts down, the job is cancelled, or another run took it over."""
+    if stopping.is_set():
+        return True
+    with transaction(sessions) as session:
+        status, cancel = session.execute(
+            select(TuningJobRow.status, TuningJobRow.cancel_requested).where(
+                TuningJobRow.id == job_id
             )
-            job.heartbeat_at = utcnow()
+        ).one()
+        # Not running any more: the sweep took this run for dead and re-queued the job.
+        return bool(cancel) or status != "running"
 
-    def on_iteration(progress: BoProgress) -> None:
-        store(pairs[0], progress, {"iteration": progress.iteration, "total": progress.total})
 
-    def on_pair_iteration(pair: Pair, progress: BoProgress) -> None:
-        shown = {
-            "iteration": offsets[pair] + progress.iteration,
-            "total": sum(totals.values()),
+def _store_progress(
+    sessions: Any, job_id: int, plan: _Plan, pair: Pair, progress: BoProgress
+) -> None:
+    """Store one evaluation and the job's progress (iterations count across the pairs)."""
+    offset = plan.offsets[pair]
+    shown: dict[str, Any] = {"iteration": offset + progress.iteration}
+    if plan.every_pair:
+        shown |= {
+            "total": sum(plan.totals.values()),
             "pair": pair.value,
             "pair_iteration": progress.iteration,
             "pair_total": progress.total,
         }
-        store(pair, progress, shown)
-
-    error: str | None = None
-    result: TuningResult | MultiPairResult | None = None
-    try:
-        with threadpool_limits(1, "blas"):
-            if pair_text == ALL_PAIRS:
-                result = tune_pairs(
-                    method,
-                    pairs,
-                    chosen.trials,
-                    base,
-                    train=chosen.train,
-                    eval=chosen.eval,
-                    iterations=iterations,
-                    seed=seed,
-                    on_iteration=on_pair_iteration,
-                    should_stop=should_stop,
-                    histories=histories,
-                )
-            else:
-                result = tune(
-                    method,
-                    pair_text,
-                    chosen.trials,
-                    base,
-                    train=chosen.train,
-                    eval=chosen.eval,
-                    iterations=iterations,
-                    seed=seed,
-                    on_iteration=on_iteration,
-                    should_stop=should_stop,
-                    history=histories.get(pairs[0], []),
-                )
-    except TuningError as exc:
-        error = str(exc)
-
+    else:
+        shown["total"] = progress.total
     with transaction(sessions) as session:
+        session.add(
+            BoObservationRow(
+                job_id=job_id,
+                iteration=offset + progress.iteration,  # unique across the pairs
+                x=[float(v) for v in progress.thresholds_tried],
+                y=float(progress.j),
+                source=progress.source,
+                pair=pair.value,
+            )
+        )
         job = session.get_one(TuningJobRow, job_id)
-        if job.status != "running":
-            log.warning(
-                "tuning job %s was re-queued while this run went on; result dropped", job_id
-            )
-            return
-        if result is None:
-            _finish(session, job, "failed", error=f"Tuning cannot run: {error}.")
-            return
-        document = jsonable(result.to_dict())
-        if stopping.is_set() and not job.cancel_requested:
-            # Shut down mid-run: back to the queue; the next start resumes from history.
-            requeue(session, job, reason=SHUTDOWN_REASON)
-        elif job.cancel_requested:
-            _finish(session, job, "cancelled", result=document)
-        else:
-            _finish(session, job, "succeeded", result=document)
-            subject = session.get_one(SubjectRow, job.subject_id)
-            add_proposed(
-                session,
-                subject=subject,
-                thresholds=result.thresholds,
-                source_method=job.method,
-                actor="system",
-                tuning_job_id=job.id,
-                metrics=_metrics(document),
-            )
+        job.progress = jsonable(
+            shown
+            | {
+                "j": progress.j,
+                "best_j": progress.best_j,
+                "best_thresholds": list(progress.best_thresholds),
+            }
+        )
+        job.heartbeat_at = utcnow()
+
+
+def _still_ours(session: Session, job_id: int) -> TuningJobRow | None:
+    """The job, unless the sweep re-queued it while this run went on (then its outcome drops)."""
+    job = session.get_one(TuningJobRow, job_id)
+    if job.status != "running":
+        log.warning("tuning job %s was re-queued while this run went on; result dropped", job_id)
+        return None
+    return job
+
+
+def _conclude(
+    session: Session,
+    job: TuningJobRow,
+    result: TuningResult | MultiPairResult,
+    *,
+    shutting_down: bool,
+) -> None:
+    """Store the result: re-queued (shut down), cancelled, or succeeded with a proposed set."""
+    document = jsonable(result.to_dict())
+    if shutting_down and not job.cancel_requested:
+        # Shut down mid-run: back to the queue; the next start resumes from history.
+        requeue(session, job, reason=SHUTDOWN_REASON)
+    elif job.cancel_requested:
+        _finish(session, job, "cancelled", result=document)
+    else:
+        _finish(session, job, "succeeded", result=document)
+        subject = session.get_one(SubjectRow, job.subject_id)
+        add_proposed(
+            session,
+            subject=subject,
+            thresholds=result.thresholds,
+            source_method=job.method,
+            actor="system",
+            tuning_job_id=job.id,
+            metrics=_metrics(document),
+        )
 
 
 def _metrics(document: dict[str, Any]) -> dict[str, Any]:
