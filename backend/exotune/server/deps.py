@@ -1,6 +1,7 @@
 """Annotated dependencies: SessionDep, CurrentUser, RequireClinician, RequireAdmin, DeviceAuth.
 
-Also DeviceToken (a device's unchecked bearer token), SigningKeyDep and TwinHubDep.
+Also DeviceToken (a device's unchecked bearer token), SigningKeyDep and TwinHubDep. The
+decisions (who may call) are authz.py's policies; this module hands them the request.
 
 The session dependency is the one transaction boundary: it commits when the route
 returns and rolls back when it raises (except an ``AppError`` with ``keep_writes``,
@@ -24,8 +25,9 @@ from fastapi.security import (
 )
 from sqlalchemy.orm import Session
 
+from . import authz
 from .db.models import AuthTokenRow, DeviceRow, UserRow
-from .errors import AppError, AuthenticationError
+from .errors import AppError
 from .push.hub import TwinHub
 from .services import auth
 from .services.devices import authenticate_device
@@ -35,7 +37,6 @@ from .settings import Settings
 SESSION_COOKIE = "exotune_session"
 CSRF_COOKIE = "exotune_csrf"
 CSRF_HEADER = "X-CSRF-Token"
-SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 _user_bearer = OAuth2PasswordBearer(
     tokenUrl="/api/v1/auth/token",
@@ -101,17 +102,14 @@ def get_auth(
     cookie: Annotated[str | None, Depends(_session_cookie)],
 ) -> Authenticated:
     """Authenticate a user by bearer token, else by session cookie (+ CSRF header on writes)."""
+    authz.require_user_login(bearer=bearer, cookie=cookie)
     if bearer:
         token = auth.authenticate(session, token=bearer, kind="bearer")
-    elif cookie:
-        token = auth.authenticate(session, token=cookie, kind="cookie")
-        if request.method not in SAFE_METHODS:
-            auth.check_csrf(token, request.headers.get(CSRF_HEADER))
     else:
-        raise AuthenticationError(
-            "Log in first: send a bearer token (POST /api/v1/auth/token) "
-            "or the session cookie (POST /api/v1/auth/login)."
-        )
+        assert cookie  # require_user_login
+        token = auth.authenticate(session, token=cookie, kind="cookie")
+        csrf_header = request.headers.get(CSRF_HEADER)
+        authz.require_csrf(token, method=request.method, csrf_header=csrf_header)
     return Authenticated(token.user, token)
 
 
@@ -128,13 +126,13 @@ CurrentUser = Annotated[UserRow, Depends(get_current_user)]
 
 def require_clinician(user: CurrentUser) -> UserRow:
     """The logged-in user, who must be a clinician or an admin."""
-    auth.require_role(user, "clinician")
+    authz.require_role(user, "clinician")
     return user
 
 
 def require_admin(user: CurrentUser) -> UserRow:
     """The logged-in user, who must be an admin."""
-    auth.require_role(user, "admin")
+    authz.require_role(user, "admin")
     return user
 
 
@@ -142,19 +140,18 @@ RequireClinician = Annotated[UserRow, Depends(require_clinician)]
 RequireAdmin = Annotated[UserRow, Depends(require_admin)]
 
 
-def get_device_token(
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],
-) -> str:
+#: The device bearer credentials as sent (None without them), for a route that refuses
+#: their absence itself, after its path is validated (the chunk upload).
+DeviceCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)]
+
+
+def get_device_token(credentials: DeviceCredentials) -> str:
     """The device bearer token of the request, not yet checked against the database.
 
     For routes that check it in their own short transaction: a long-poll must not hold
     a database connection while it waits.
     """
-    if credentials is None:
-        raise AuthenticationError(
-            "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
-        )
-    return credentials.credentials
+    return authz.require_device_token(None if credentials is None else credentials.credentials)
 
 
 DeviceToken = Annotated[str, Depends(get_device_token)]

@@ -1,4 +1,8 @@
-"""``/devices``: admins register devices and rotate their tokens; everyone lists them."""
+"""``/devices``: the device registry; admins register devices and rotate tokens, all list them.
+
+What a device itself calls, with its token, is under ``/device``: api/ingest.py (chunk
+uploads) and api/twin.py (its state and the signing key).
+"""
 
 from __future__ import annotations
 

@@ -1,11 +1,11 @@
-"""``/device``: what devices call with their own token; today, chunk ingestion.
+"""``/device/trials/{id}/chunks/{seq}``: device chunk uploads (ingestion), with the device's token.
 
 An upload is refused before anything is stored when the process has
 ``ingest_max_inflight`` uploads in hand (503), when the device sends faster than its
 allowance (429) or when the database is momentarily busy (503); every refusal carries
 ``Retry-After`` (services/overload.py). The work of one upload — authenticate, parse,
 store and commit — runs in one worker thread (services/ingest.py says why it owns its
-transaction).
+transaction; services/chunk_store.py what a stored chunk must satisfy).
 """
 
 from __future__ import annotations
@@ -14,16 +14,16 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request, Response, status
-from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from ..deps import _device_bearer  # the DeviceToken scheme; authentication happens below
-from ..errors import AppError, AuthenticationError, InvalidInputError
+from .. import authz
+from ..deps import DeviceCredentials  # authentication happens below, in the worker thread
+from ..errors import AppError, InvalidInputError
 from ..handlers import describe_validation_errors
 from ..push.live import LiveHub
 from ..schemas.trials import ChunkIn, ChunkOut
-from ..services import chunks, ingest, live, overload
+from ..services import chunk_store, chunks, ingest, live, overload
 from ..settings import Settings
 from . import PathInt, documented
 
@@ -109,7 +109,7 @@ def receive_chunk(
     media_type: str,
     body: bytes,
     live_hub: LiveHub | None = None,
-) -> tuple[ingest.StoredChunk, bool]:
+) -> tuple[chunk_store.StoredChunk, bool]:
     """Authenticate (401), check the rate (429), parse (415/422) and store one chunk.
 
     A new chunk (committed by now) goes to the trial's live watchers; the message is
@@ -146,21 +146,18 @@ async def put_chunk(
     seq: PathInt,
     request: Request,
     body: Annotated[tuple[str, bytes], Depends(raw_body)],
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)],
+    credentials: DeviceCredentials,
     response: Response,
 ) -> ChunkOut:
     """Store one chunk of samples: 201 new, 200 identical re-send, 409 a different one."""
-    if credentials is None:
-        raise AuthenticationError(
-            "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
-        )
+    token = authz.require_device_token(None if credentials is None else credentials.credentials)
     ingestion = Ingestion.of(request)
     media_type, data = body
     with ingestion.inflight.slot():
         stored, created = await run_in_threadpool(
             receive_chunk,
             ingestion,
-            token=credentials.credentials,
+            token=token,
             trial_id=trial_id,
             seq=seq,
             media_type=media_type,

@@ -4,6 +4,7 @@ Authentication is the browser's session cookie (or a user's bearer token); it an
 trial are read in a worker thread, in a short transaction of their own, so an open
 socket holds no database connection. The Origin header, when sent, must be this server's
 own (a page of another site must not ride on the cookie: cross-site WebSocket hijacking).
+Both refusals are policies of authz.py.
 
 The socket is accepted, then refused with a close code when it has to be (a browser sees
 the code only after the handshake): 4403 foreign Origin, 4401 not logged in (also when the
@@ -28,9 +29,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
+from .. import authz
 from ..db.engine import transaction
 from ..deps import SESSION_COOKIE
-from ..errors import AuthenticationError, NotFoundError
+from ..errors import AuthenticationError, ForbiddenError, NotFoundError
 from ..push.live import LiveHub, LiveOverflowError, Subscription
 from ..schemas.trials import TrialOut
 from ..services import auth, live, sessions
@@ -59,15 +61,6 @@ def get_live_hub(request: Request) -> LiveHub:
 LiveHubDep = Annotated[LiveHub, Depends(get_live_hub)]
 
 
-def _foreign_origin(websocket: WebSocket) -> bool:
-    """True when the Origin header names another site than the Host this socket came to."""
-    origin = websocket.headers.get("origin")
-    if origin is None:
-        return False  # not a browser: nothing to hijack
-    host = websocket.headers.get("host", "").lower()
-    return origin.lower() not in {f"http://{host}", f"https://{host}"}
-
-
 def _credentials(websocket: WebSocket) -> Credentials | None:
     """A bearer token from the Authorization header, else the session cookie."""
     scheme, _, token = websocket.headers.get("authorization", "").partition(" ")
@@ -84,10 +77,9 @@ def _open(
     factory: sessionmaker[Session], credentials: Credentials | None, trial_id: int
 ) -> dict[str, Any]:
     """Authenticate (AuthenticationError) and read the trial (NotFoundError) as JSON."""
-    if credentials is None:
-        raise AuthenticationError("Log in first: this socket needs the session cookie.")
+    token, kind = authz.require_socket_login(credentials)
     with transaction(factory) as session:
-        auth.authenticate(session, token=credentials[0], kind=credentials[1])
+        auth.authenticate(session, token=token, kind=kind)
         summary = sessions.trial_summary(session, trial_id=trial_id)
         return TrialOut.model_validate(summary).model_dump(mode="json")
 
@@ -188,17 +180,18 @@ async def trial_live(websocket: WebSocket, trial_id: int) -> None:
     # Subscribed before the trial is read: whatever is stored after the hello's snapshot
     # arrives as a message (a chunk may come both ways; the client keys chunks by seq).
     with hub.subscribe(trial_id) as subscription:
-        if _foreign_origin(websocket):
-            refusal = (CLOSE_FOREIGN_ORIGIN, "This socket takes pages of this server only.")
-        else:
-            try:
-                trial = await run_in_threadpool(_open, factory, credentials, trial_id)
-            except AuthenticationError as exc:
-                refusal = (CLOSE_UNAUTHENTICATED, exc.message)
-            except NotFoundError as exc:
-                refusal = (CLOSE_NOT_FOUND, exc.message)
-            except SQLAlchemyError:
-                refusal = (CLOSE_SERVER_ERROR, "The database is not reachable; try again.")
+        try:
+            headers = websocket.headers
+            authz.require_same_origin(headers.get("origin"), headers.get("host", ""))
+            trial = await run_in_threadpool(_open, factory, credentials, trial_id)
+        except ForbiddenError as exc:
+            refusal = (CLOSE_FOREIGN_ORIGIN, exc.message)
+        except AuthenticationError as exc:
+            refusal = (CLOSE_UNAUTHENTICATED, exc.message)
+        except NotFoundError as exc:
+            refusal = (CLOSE_NOT_FOUND, exc.message)
+        except SQLAlchemyError:
+            refusal = (CLOSE_SERVER_ERROR, "The database is not reachable; try again.")
         await websocket.accept()
         if refusal is not None:
             await _close(websocket, *refusal)

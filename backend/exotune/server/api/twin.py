@@ -1,4 +1,9 @@
-"""``/device/state`` and ``/device/signing-key``: the device twin (docs/device-channel.md).
+"""The device twin (docs/device-channel.md): ``/device/state`` and ``/device/signing-key``.
+
+A device reads its desired state (``GET /device/state``), reports what it applied
+(``POST /device/state/reported``) and fetches the key its documents are signed with
+(``GET /device/signing-key``). Chunk uploads under the same ``/device`` prefix are
+api/ingest.py's; the registry of devices (``/devices``) is api/devices.py's.
 
 ``GET /device/state`` is a long-poll. It does not use the request's database session:
 it authenticates and reads in a worker thread, each time in its own short transaction,

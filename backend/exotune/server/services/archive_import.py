@@ -23,12 +23,10 @@ import hashlib
 import io
 import json
 import zipfile
-import zlib
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -37,7 +35,6 @@ from ..db.models import (
     DeviceRow,
     LabelEditRow,
     LabelRow,
-    SampleChunkRow,
     SubjectRow,
     ThresholdSetRow,
     TrialRow,
@@ -48,7 +45,7 @@ from ..db.models import (
 from ..errors import ConflictError, InvalidInputError
 from . import audit
 from .archive import FORMAT_VERSION, MANIFEST, chunk_path, trial_key
-from .chunks import content_hash
+from .chunk_store import NewChunk, check_content_hash, insert_chunks
 
 DOCUMENTS = ("subject.json", "sessions.json", "labels.json", "threshold_sets.json",
              "tuning_jobs.json", "audit.json")  # fmt: skip
@@ -142,21 +139,8 @@ class _People:
         return self.fallback.id
 
 
-def _hash_of(row: SampleChunkRow) -> str | None:
-    """The content hash of a chunk's payload values; None when the payload is damaged."""
-    try:
-        values = np.frombuffer(zlib.decompress(row.payload), dtype="<f4")
-    except zlib.error:
-        return None
-    n = row.n_samples
-    if len(values) != n * len(row.columns):
-        return None
-    columns = {name: values[i * n : (i + 1) * n] for i, name in enumerate(row.columns)}
-    return content_hash(row.t0_s, row.sample_rate_hz, columns)
-
-
-def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> SampleChunkRow:
-    row = SampleChunkRow(
+def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> NewChunk:
+    chunk = NewChunk(
         trial_id=trial_id,
         seq=meta["seq"],
         t0_s=meta["t0_s"],
@@ -167,9 +151,7 @@ def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> S
         content_hash=meta["content_hash"],
         received_at=_time(meta["received_at"]),
     )
-    if _hash_of(row) != row.content_hash:
-        raise InvalidInputError(f"The values of {where} do not match its content_hash.")
-    return row
+    return check_content_hash(chunk, where=where)
 
 
 def _sessions(
@@ -212,11 +194,13 @@ def _sessions(
             session.add(trial)
             session.flush()
             trial_ids[(doc["n"], t["number"])] = trial.id
+            chunks = []
             for meta in t["chunks"]:
                 path = chunk_path(doc["n"], t["number"], meta["seq"])
                 if path not in files:
                     raise InvalidInputError(f"The export has no {path}.")
-                session.add(_chunk(trial.id, meta, files[path], path))
+                chunks.append(_chunk(trial.id, meta, files[path], path))
+            insert_chunks(session.connection(), chunks)
             n_trials, n_chunks = n_trials + 1, n_chunks + len(t["chunks"])
     return trial_ids, n_trials, n_chunks
 

@@ -1,4 +1,6 @@
-"""Logins, sessions and bearer tokens, roles, CSRF, and the failed-login rate limit.
+"""Logins, sessions and bearer tokens, and the failed-login rate limit (who is calling).
+
+What a caller may do (roles, CSRF) is decided in ``server/authz.py``.
 
 A login creates an ``AuthToken`` row: ``kind="bearer"`` for scripts (``/auth/token``)
 or ``kind="cookie"`` for browsers (``/auth/login``, with a CSRF token). Only SHA-256
@@ -22,8 +24,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 
 from ..db.base import utcnow
-from ..db.models import ROLES, AuthTokenRow, LoginFailureRow, UserRow
-from ..errors import AuthenticationError, ForbiddenError, InvalidInputError, RateLimitedError
+from ..db.models import AuthTokenRow, LoginFailureRow, UserRow
+from ..errors import AuthenticationError, InvalidInputError, RateLimitedError
 from ..settings import Settings
 from . import audit
 from .security import (
@@ -31,28 +33,13 @@ from .security import (
     hash_password,
     needs_rehash,
     new_token,
-    same_token,
     token_digest,
     verify_password,
 )
 from .users import get_by_email, normalize_email
 
 TokenKind = Literal["bearer", "cookie"]
-ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}  # observer < clinician < admin
 BAD_CREDENTIALS = "Incorrect email or password."
-
-
-def has_role(user: UserRow, minimum: str) -> bool:
-    """True when the user's role is ``minimum`` or above it."""
-    return ROLE_RANK[user.role] >= ROLE_RANK[minimum]
-
-
-def require_role(user: UserRow, minimum: str) -> None:
-    """Refuse users below ``minimum`` with 403."""
-    if not has_role(user, minimum):
-        raise ForbiddenError(
-            f"This needs the {minimum} role or higher; you are signed in as {user.role}."
-        )
 
 
 @dataclass(frozen=True)
@@ -221,17 +208,6 @@ def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthTokenR
     if row.expires_at <= utcnow():
         raise AuthenticationError("This session has expired; log in again.")
     return row
-
-
-def check_csrf(auth_token: AuthTokenRow, csrf_header: str | None) -> None:
-    """Refuse a cookie-authenticated write whose X-CSRF-Token header does not match (403)."""
-    if auth_token.csrf_token_hash is None:
-        return
-    if not csrf_header or not same_token(csrf_header, auth_token.csrf_token_hash):
-        raise ForbiddenError(
-            "Missing or wrong X-CSRF-Token header: a browser session must send the "
-            "csrf_token it got at login with every write."
-        )
 
 
 def logout(session: Session, *, auth_token: AuthTokenRow, user: UserRow) -> None:

@@ -21,13 +21,13 @@ import struct
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from ...core.trialio import THIGH_ANGLE_RANGE_DEG
 from ...core.types import UNLABELLED, Mode
-from ..db.models import SampleChunkRow
 from ..errors import InvalidInputError
 from ..schemas.trials import MAX_CHUNK_SAMPLES, MAX_SAMPLE_RATE_HZ, ChunkIn
 
@@ -60,6 +60,30 @@ class ChunkData:
         return len(self.columns["thigh_angle_deg"])
 
 
+@dataclass(frozen=True)
+class EncodedChunk:
+    """A checked chunk ready to insert: its compressed payload and the hash of its values."""
+
+    chunk: ChunkData
+    payload: bytes
+    content_hash: str
+
+
+class StoredValues(Protocol):
+    """What decoding needs of a chunk: a row of ``sample_chunks``, or one about to be."""
+
+    @property
+    def t0_s(self) -> float: ...
+    @property
+    def sample_rate_hz(self) -> float: ...
+    @property
+    def n_samples(self) -> int: ...
+    @property
+    def columns(self) -> list[str]: ...
+    @property
+    def payload(self) -> bytes: ...
+
+
 def content_hash(t0_s: float, sample_rate_hz: float, columns: Mapping[str, Array]) -> str:
     """The SHA-256 of a chunk's decoded values (see the module docstring)."""
     names = [name for name in COLUMN_ORDER if name in columns]
@@ -86,7 +110,7 @@ def stored_columns(arrays: Mapping[str, Array]) -> list[str]:
     return [name for name in COLUMN_ORDER if name in arrays]
 
 
-def decode_chunk(row: SampleChunkRow) -> dict[str, npt.NDArray[np.floating]]:
+def decode_chunk(row: StoredValues) -> dict[str, npt.NDArray[np.floating]]:
     """The columns of a stored chunk, plus its float64 ``time_s``."""
     values = np.frombuffer(zlib.decompress(row.payload), dtype=_DTYPE)
     n = row.n_samples

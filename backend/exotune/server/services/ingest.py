@@ -1,7 +1,9 @@
-"""Device ingestion: store one chunk per (trial, seq), idempotently, decided by content hash.
+"""Device ingestion: authenticate the device, store its chunk and commit, per upload.
 
-This is the server's hot path (docs/benchmarks.md), and it departs from the other
-services in three measured ways:
+What a chunk must satisfy to be stored (its trial, owner, seq and content hash) is
+services/chunk_store.py's, the one writer of chunks; this module is how a device's
+upload gets there. It is the server's hot path (docs/benchmarks.md), and it departs
+from the other services in three measured ways:
 
 - It owns its transactions instead of using the request's session: it commits before it
   returns (the answer is sent after the commit, so an acknowledged chunk is durable), and
@@ -19,92 +21,28 @@ processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-send
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from dataclasses import dataclass, field
-from datetime import datetime
 from functools import partial
 from typing import Any, cast
 
-from sqlalchemy import Connection, Engine, Table, bindparam, event, insert, select, update
+from sqlalchemy import Connection, Engine, Table, bindparam, event, select
 from sqlalchemy.exc import IntegrityError
 
-from ..db.base import utcnow
 from ..db.engine import make_engine
-from ..db.models import DeviceRow, SampleChunkRow, TrialRow, VisitSessionRow
-from ..errors import (
-    AppError,
-    AuthenticationError,
-    ConflictError,
-    ForbiddenError,
-    InvalidInputError,
-    NotFoundError,
-)
+from ..db.models import DeviceRow
+from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..settings import Settings
-from .chunks import ChunkData, check_chunk, encode_chunk, stored_columns
+from .chunk_store import StoredChunk, store_device_chunk
+from .chunks import ChunkData, EncodedChunk, check_chunk, encode_chunk
 from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
 
 log = logging.getLogger(__name__)
-RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
 BAD_DEVICE_TOKEN = "This device token is not valid (it may have been rotated)."
 
 _devices = cast(Table, DeviceRow.__table__)
-_trials = cast(Table, TrialRow.__table__)
-_sessions = cast(Table, VisitSessionRow.__table__)
-_chunks = cast(Table, SampleChunkRow.__table__)
-
-# The statements are built once: building one and computing its cache key per chunk was
-# a tenth of the server's CPU time.
 _DEVICE_BY_TOKEN = select(_devices.c.id).where(_devices.c.token_hash == bindparam("digest"))
-_TRIAL = (
-    select(_trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
-    .join(_sessions, _sessions.c.id == _trials.c.session_id)
-    .where(_trials.c.id == bindparam("trial_id"))
-)
-_TOUCH_DEVICE = (
-    update(_devices)
-    .where(_devices.c.id == bindparam("device_id"))
-    .values(last_seen_at=bindparam("now", type_=_devices.c.last_seen_at.type))
-)
-_STORED = select(
-    _chunks.c.trial_id,
-    _chunks.c.seq,
-    _chunks.c.n_samples,
-    _chunks.c.t0_s,
-    _chunks.c.sample_rate_hz,
-    _chunks.c.content_hash,
-    _chunks.c.received_at,
-).where(_chunks.c.trial_id == bindparam("trial_id"), _chunks.c.seq == bindparam("seq"))
-_CLAIM_RATE = (
-    update(_trials)
-    .where(_trials.c.id == bindparam("trial_id"), _trials.c.sample_rate_hz.is_(None))
-    .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
-)
-_TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
-_INSERT = insert(_chunks)
-
-
-@dataclass(frozen=True)
-class StoredChunk:
-    """What the device is told about a stored chunk (the fields of ``ChunkOut``)."""
-
-    trial_id: int
-    seq: int
-    n_samples: int
-    t0_s: float
-    sample_rate_hz: float
-    content_hash: str
-    received_at: datetime
-
-
-@dataclass(frozen=True)
-class EncodedChunk:
-    """A checked chunk ready to insert: its compressed payload and the hash of its values."""
-
-    chunk: ChunkData
-    payload: bytes
-    content_hash: str
 
 
 def encode(chunk: ChunkData, *, seq: int) -> EncodedChunk:
@@ -245,81 +183,11 @@ def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
     cursor.close()
 
 
-def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
-    if stored.content_hash != digest:
-        raise ConflictError(
-            f"Chunk {stored.seq} of trial {stored.trial_id} is already stored with different "
-            "samples; a seq is written once (re-send the same samples, or use a new seq)."
-        )
-    return stored
-
-
-def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> None:
-    """The first chunk sets the trial's rate; later ones must agree with it (422).
-
-    The rate is claimed only when no refusal can follow (the insert comes next).
-    """
-    if trial_rate is None:
-        claimed = conn.execute(_CLAIM_RATE, {"trial_id": trial_id, "rate": rate_hz})
-        if claimed.rowcount == 1:
-            return
-        # A concurrent first chunk (PostgreSQL) set it meanwhile.
-        trial_rate = conn.scalar(_TRIAL_RATE, {"trial_id": trial_id})
-        assert trial_rate is not None
-    if not math.isclose(rate_hz, trial_rate, rel_tol=RATE_AGREEMENT):
-        raise InvalidInputError(
-            f"sample_rate_hz is {rate_hz:g} but trial {trial_id} records at "
-            f"{trial_rate:g} Hz (set by its first chunk)."
-        )
-
-
 def _store(conn: Connection, pending: _Pending) -> tuple[StoredChunk, bool]:
-    """Check and write one chunk; every refusal is raised before anything is written."""
-    trial_id, seq, encoded = pending.trial_id, pending.seq, pending.encoded
-    trial = conn.execute(_TRIAL, {"trial_id": trial_id}).one_or_none()
-    if trial is None:
-        raise NotFoundError(f"There is no trial with id {trial_id}.")
-    status, trial_rate, owner_id = trial
-    if owner_id != pending.device_id:
-        raise ForbiddenError(
-            f"Trial {trial_id} belongs to a session of another device; "
-            "a device writes only to trials of its own sessions."
-        )
-    now = utcnow()
-    existing = conn.execute(_STORED, {"trial_id": trial_id, "seq": seq}).one_or_none()
-    if existing is not None:  # a re-send is answered even after the trial stopped
-        stored = _same_or_conflict(StoredChunk(*existing), encoded.content_hash)
-        conn.execute(_TOUCH_DEVICE, {"device_id": pending.device_id, "now": now})
-        return stored, False
-    if status != "recording":
-        raise ConflictError(
-            f"Trial {trial_id} is {status}: it takes no new chunks "
-            "(start a new trial to record more)."
-        )
-    chunk = encoded.chunk
-    _check_rate(conn, trial_id, chunk.sample_rate_hz, trial_rate)
-    conn.execute(
-        _INSERT,
-        {
-            "trial_id": trial_id,
-            "seq": seq,
-            "t0_s": chunk.t0_s,
-            "sample_rate_hz": chunk.sample_rate_hz,
-            "n_samples": chunk.n_samples,
-            "columns": stored_columns(chunk.columns),
-            "payload": encoded.payload,
-            "content_hash": encoded.content_hash,
-            "received_at": now,
-        },
+    return store_device_chunk(
+        conn,
+        device_id=pending.device_id,
+        trial_id=pending.trial_id,
+        seq=pending.seq,
+        encoded=pending.encoded,
     )
-    conn.execute(_TOUCH_DEVICE, {"device_id": pending.device_id, "now": now})
-    stored = StoredChunk(
-        trial_id=trial_id,
-        seq=seq,
-        n_samples=chunk.n_samples,
-        t0_s=chunk.t0_s,
-        sample_rate_hz=chunk.sample_rate_hz,
-        content_hash=encoded.content_hash,
-        received_at=now,
-    )
-    return stored, True

@@ -15,12 +15,12 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ...core.types import ThresholdSet, Transition
+from .. import authz
 from ..db.base import utcnow
 from ..db.models import SubjectRow, ThresholdSetRow, UserRow
 from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
 from . import audit
 from .common import get_or_404
-from .security import verify_password
 from .subjects import get_subject
 
 APPROVAL_MEANING = "approved for use"
@@ -261,7 +261,9 @@ def approve(
     """Approve a proposed set (signed by the user's password); supersede the approved one."""
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
-    if not verify_password(user.password_hash, password):
+    try:
+        authz.require_signature(user, password)
+    except ForbiddenError:  # the refusal is kept in the trail (keep_writes)
         audit.record(
             session,
             actor=actor,
@@ -270,10 +272,7 @@ def approve(
             entity_id=row.id,
             after={"reason": "wrong password"},
         )
-        raise ForbiddenError(
-            "The password is not correct: approval is signed by re-entering your password.",
-            keep_writes=True,
-        )
+        raise
     _lock_subject(session, row.subject_id)
     current = current_version(session, subject_id=row.subject_id)
     if if_match != current:

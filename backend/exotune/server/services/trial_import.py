@@ -13,6 +13,7 @@ import hashlib
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 
 import numpy as np
 import numpy.typing as npt
@@ -39,14 +40,14 @@ from ..db.base import utcnow
 from ..db.models import (
     LabelEditRow,
     LabelRow,
-    SampleChunkRow,
     SubjectRow,
     TrialRow,
     VisitSessionRow,
 )
 from ..errors import InvalidInputError
 from . import audit
-from .chunks import decode_chunk, encode_chunk, stored_columns
+from .chunk_store import NewChunk, insert_chunks
+from .chunks import decode_chunk
 from .labels import snapshot as label_snapshot
 from .sessions import new_trial, open_session
 
@@ -106,7 +107,7 @@ def _chunk_bounds(time_s: npt.NDArray[np.float64], rate: float) -> list[tuple[in
     ]
 
 
-def _chunks(trial_id: int, parsed: Trial) -> list[SampleChunkRow]:
+def _chunks(trial_id: int, parsed: Trial, received_at: datetime) -> list[NewChunk]:
     rate = parsed.sample_rate_hz
     rows = []
     for seq, (start, stop) in enumerate(_chunk_bounds(parsed.time_s, rate)):
@@ -132,17 +133,14 @@ def _chunks(trial_id: int, parsed: Trial) -> list[SampleChunkRow]:
                     f"The trial file's sample {start + int(bad[0]) + 1} has a {what} beyond "
                     "the float32 range (±3.4e38) samples are stored in."
                 )
-        payload, digest = encode_chunk(arrays, t0_s=t0_s, sample_rate_hz=rate)
         rows.append(
-            SampleChunkRow(
+            NewChunk.encode(
+                arrays,
                 trial_id=trial_id,
                 seq=seq,
                 t0_s=t0_s,
                 sample_rate_hz=rate,
-                n_samples=len(arrays["grf"]),
-                columns=stored_columns(arrays),
-                payload=payload,
-                content_hash=digest,
+                received_at=received_at,
             )
         )
     return rows
@@ -240,10 +238,11 @@ def store_trial(
         started_at=now,
         stopped_at=now,
     )
-    chunks = _chunks(trial.id, parsed)
+    chunks = _chunks(trial.id, parsed, now)
     stored_time_s = np.concatenate([decode_chunk(row)["time_s"] for row in chunks])
     labels = _gt_labels(trial.id, parsed, stored_time_s, user_id)
-    session.add_all([*chunks, *labels])
+    insert_chunks(session.connection(), chunks)  # the trial is flushed (it has its id)
+    session.add_all(labels)
     session.flush()  # the labels get their ids; their history starts with the import
     session.add_all(
         LabelEditRow(label_id=label.id, actor_id=user_id, before=None, after=label_snapshot(label))

@@ -1,0 +1,116 @@
+"""Every authorization policy of the server, by name: the decision and the error of a refusal.
+
+Authentication (which user or device is calling) is services/auth.py and
+services/devices.py; this module decides what a caller may do. It imports no FastAPI,
+so services call it too; deps.py wraps the request policies as ``Annotated`` dependencies.
+
+=====================  ==============================================  ==================
+policy                 applied by                                      refusal
+=====================  ==============================================  ==================
+require_user_login     deps.get_auth (every user endpoint)             401
+require_csrf           deps.get_auth (cookie-authenticated writes)     403
+require_role           deps.RequireClinician, deps.RequireAdmin        403
+require_device_token   deps.DeviceToken, api/ingest (chunk uploads)    401
+require_own_trial      services/chunk_store (a device's chunks)        403
+require_same_origin    api/live (the live socket)                      close 4403
+require_socket_login   api/live (the live socket)                      close 4401
+require_signature      services/threshold_sets.approve                 403, audited
+=====================  ==============================================  ==================
+
+A device's twin (``/device/state``) is the twin of the device its token names: no id
+in the path, so nothing to decide. The matrix test (tests/reliability/test_authorization.py)
+holds every route to these policies.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+from .db.models import ROLES, AuthTokenRow, UserRow
+from .errors import AuthenticationError, ForbiddenError
+from .services.security import same_token, verify_password
+
+ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}  # observer < clinician < admin
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+T = TypeVar("T")
+
+
+def has_role(user: UserRow, minimum: str) -> bool:
+    """True when the user's role is ``minimum`` or above it."""
+    return ROLE_RANK[user.role] >= ROLE_RANK[minimum]
+
+
+def require_role(user: UserRow, minimum: str) -> None:
+    """Refuse users below ``minimum`` (observer < clinician < admin) with 403."""
+    if not has_role(user, minimum):
+        raise ForbiddenError(
+            f"This needs the {minimum} role or higher; you are signed in as {user.role}."
+        )
+
+
+def require_user_login(*, bearer: str | None, cookie: str | None) -> None:
+    """Refuse a user endpoint's request with neither a bearer token nor a session cookie (401)."""
+    if not bearer and not cookie:
+        raise AuthenticationError(
+            "Log in first: send a bearer token (POST /api/v1/auth/token) "
+            "or the session cookie (POST /api/v1/auth/login)."
+        )
+
+
+def require_csrf(auth_token: AuthTokenRow, *, method: str, csrf_header: str | None) -> None:
+    """Refuse a cookie-authenticated write whose X-CSRF-Token header does not match (403)."""
+    if method in SAFE_METHODS or auth_token.csrf_token_hash is None:
+        return
+    if not csrf_header or not same_token(csrf_header, auth_token.csrf_token_hash):
+        raise ForbiddenError(
+            "Missing or wrong X-CSRF-Token header: a browser session must send the "
+            "csrf_token it got at login with every write."
+        )
+
+
+def require_device_token(token: str | None) -> str:
+    """The bearer token of a device endpoint's request; 401 without one (checked later)."""
+    if token is None:
+        raise AuthenticationError(
+            "This endpoint is for devices: send the device token as 'Authorization: Bearer …'."
+        )
+    return token
+
+
+def require_own_trial(*, trial_id: int, owner_device_id: int | None, device_id: int) -> None:
+    """Refuse a device writing to a trial of another device's (or no device's) session (403)."""
+    if owner_device_id != device_id:
+        raise ForbiddenError(
+            f"Trial {trial_id} belongs to a session of another device; "
+            "a device writes only to trials of its own sessions."
+        )
+
+
+def is_foreign_origin(origin: str | None, host: str) -> bool:
+    """True when an Origin header names another site than the Host the request came to."""
+    if origin is None:
+        return False  # not a browser: nothing to hijack
+    host = host.lower()
+    return origin.lower() not in {f"http://{host}", f"https://{host}"}
+
+
+def require_same_origin(origin: str | None, host: str) -> None:
+    """Refuse a socket opened by a page of another site (cross-site WebSocket hijacking, 403)."""
+    if is_foreign_origin(origin, host):
+        raise ForbiddenError("This socket takes pages of this server only.")
+
+
+def require_socket_login(credentials: T | None) -> T:
+    """The credentials a live socket came with; 401 without a user's cookie or bearer token."""
+    if credentials is None:
+        raise AuthenticationError("Log in first: this socket needs the session cookie.")
+    return credentials
+
+
+def require_signature(user: UserRow, password: str) -> None:
+    """Refuse a signature whose re-entered password is not the signer's (403, kept writes)."""
+    if not verify_password(user.password_hash, password):
+        raise ForbiddenError(
+            "The password is not correct: approval is signed by re-entering your password.",
+            keep_writes=True,
+        )

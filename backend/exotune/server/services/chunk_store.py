@@ -1,0 +1,231 @@
+"""The one writer of the ``sample_chunks`` table: device uploads and both importers.
+
+Every chunk is written by :func:`insert_chunks` (one prepared Core ``INSERT``) on the
+caller's connection, in the caller's transaction: ingestion's own, which it commits
+before answering (services/ingest.py), or the request's session for the importers
+(``session.connection()``; they flush their trial first). What each caller checks
+before it writes stays its own:
+
+- A device's chunk (:func:`store_device_chunk`): the trial exists (404) and is of the
+  device's session (``authz.require_own_trial``, 403). A seq stored already is a replay
+  when its content hash is the same (answered, even after the trial stopped) and a
+  conflict when not (409); a new seq needs a ``recording`` trial (409) whose rate it
+  agrees with (422). Each answered chunk touches the device's ``last_seen_at``.
+- A trial file's chunks (services/trial_import.py): cut from a new ``imported`` trial,
+  so no seq is stored already; ``NewChunk.encode`` compresses and hashes them.
+- A subject archive's chunks (services/archive_import.py): stored as exported, after
+  :func:`check_content_hash` proved that their values match their ``content_hash`` (422).
+
+The content hash is always that of the decoded values (services/chunks.py).
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, cast
+
+import numpy as np
+from sqlalchemy import Connection, Table, bindparam, insert, select, update
+
+from .. import authz
+from ..db.base import utcnow
+from ..db.models import DeviceRow, SampleChunkRow, TrialRow, VisitSessionRow
+from ..errors import ConflictError, InvalidInputError, NotFoundError
+from .chunks import Array, EncodedChunk, content_hash, encode_chunk, stored_columns
+
+RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
+
+_devices = cast(Table, DeviceRow.__table__)
+_trials = cast(Table, TrialRow.__table__)
+_sessions = cast(Table, VisitSessionRow.__table__)
+_chunks = cast(Table, SampleChunkRow.__table__)
+
+# The statements are built once: building one and computing its cache key per chunk was
+# a tenth of the server's CPU time (ingestion is the hot path, docs/benchmarks.md).
+_INSERT = insert(_chunks)
+_TRIAL = (
+    select(_trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
+    .join(_sessions, _sessions.c.id == _trials.c.session_id)
+    .where(_trials.c.id == bindparam("trial_id"))
+)
+_TOUCH_DEVICE = (
+    update(_devices)
+    .where(_devices.c.id == bindparam("device_id"))
+    .values(last_seen_at=bindparam("now", type_=_devices.c.last_seen_at.type))
+)
+_STORED = select(
+    _chunks.c.trial_id,
+    _chunks.c.seq,
+    _chunks.c.n_samples,
+    _chunks.c.t0_s,
+    _chunks.c.sample_rate_hz,
+    _chunks.c.content_hash,
+    _chunks.c.received_at,
+).where(_chunks.c.trial_id == bindparam("trial_id"), _chunks.c.seq == bindparam("seq"))
+_CLAIM_RATE = (
+    update(_trials)
+    .where(_trials.c.id == bindparam("trial_id"), _trials.c.sample_rate_hz.is_(None))
+    .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
+)
+_TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
+
+
+@dataclass(frozen=True)
+class NewChunk:
+    """One row of ``sample_chunks`` to insert."""
+
+    trial_id: int
+    seq: int
+    t0_s: float
+    sample_rate_hz: float
+    n_samples: int
+    columns: list[str]
+    payload: bytes
+    content_hash: str
+    received_at: datetime | None  # None only from an archive without it: NOT NULL refuses it
+
+    @classmethod
+    def encode(
+        cls,
+        arrays: Mapping[str, Array],
+        *,
+        trial_id: int,
+        seq: int,
+        t0_s: float,
+        sample_rate_hz: float,
+        received_at: datetime,
+    ) -> NewChunk:
+        """Compress and hash float32 columns of equal length into a chunk."""
+        payload, digest = encode_chunk(arrays, t0_s=t0_s, sample_rate_hz=sample_rate_hz)
+        n_samples = len(next(iter(arrays.values())))
+        columns = stored_columns(arrays)
+        return cls(
+            trial_id, seq, t0_s, sample_rate_hz, n_samples, columns, payload, digest, received_at
+        )
+
+    def params(self) -> dict[str, Any]:
+        """The INSERT's parameters."""
+        return {
+            "trial_id": self.trial_id,
+            "seq": self.seq,
+            "t0_s": self.t0_s,
+            "sample_rate_hz": self.sample_rate_hz,
+            "n_samples": self.n_samples,
+            "columns": self.columns,
+            "payload": self.payload,
+            "content_hash": self.content_hash,
+            "received_at": self.received_at,
+        }
+
+
+def insert_chunks(conn: Connection, chunks: Sequence[NewChunk]) -> None:
+    """Insert chunks in the caller's transaction (a stored (trial, seq) is an IntegrityError)."""
+    if chunks:
+        conn.execute(_INSERT, [chunk.params() for chunk in chunks])
+
+
+@dataclass(frozen=True)
+class StoredChunk:
+    """What the device is told about a stored chunk (the fields of ``ChunkOut``)."""
+
+    trial_id: int
+    seq: int
+    n_samples: int
+    t0_s: float
+    sample_rate_hz: float
+    content_hash: str
+    received_at: datetime
+
+
+def store_device_chunk(
+    conn: Connection, *, device_id: int, trial_id: int, seq: int, encoded: EncodedChunk
+) -> tuple[StoredChunk, bool]:
+    """Check and write a device's chunk; return it and whether it is new (False: a replay).
+
+    Every refusal is raised before anything is written; the caller commits.
+    """
+    trial = conn.execute(_TRIAL, {"trial_id": trial_id}).one_or_none()
+    if trial is None:
+        raise NotFoundError(f"There is no trial with id {trial_id}.")
+    status, trial_rate, owner_id = trial
+    authz.require_own_trial(trial_id=trial_id, owner_device_id=owner_id, device_id=device_id)
+    now = utcnow()
+    existing = conn.execute(_STORED, {"trial_id": trial_id, "seq": seq}).one_or_none()
+    if existing is not None:  # a re-send is answered even after the trial stopped
+        stored = _same_or_conflict(StoredChunk(*existing), encoded.content_hash)
+        conn.execute(_TOUCH_DEVICE, {"device_id": device_id, "now": now})
+        return stored, False
+    if status != "recording":
+        raise ConflictError(
+            f"Trial {trial_id} is {status}: it takes no new chunks "
+            "(start a new trial to record more)."
+        )
+    chunk = encoded.chunk
+    _check_rate(conn, trial_id, chunk.sample_rate_hz, trial_rate)
+    new = NewChunk(
+        trial_id=trial_id,
+        seq=seq,
+        t0_s=chunk.t0_s,
+        sample_rate_hz=chunk.sample_rate_hz,
+        n_samples=chunk.n_samples,
+        columns=stored_columns(chunk.columns),
+        payload=encoded.payload,
+        content_hash=encoded.content_hash,
+        received_at=now,
+    )
+    insert_chunks(conn, [new])
+    conn.execute(_TOUCH_DEVICE, {"device_id": device_id, "now": now})
+    fields = (new.n_samples, new.t0_s, new.sample_rate_hz, new.content_hash)
+    return StoredChunk(trial_id, seq, *fields, received_at=now), True
+
+
+def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
+    if stored.content_hash != digest:
+        raise ConflictError(
+            f"Chunk {stored.seq} of trial {stored.trial_id} is already stored with different "
+            "samples; a seq is written once (re-send the same samples, or use a new seq)."
+        )
+    return stored
+
+
+def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> None:
+    """The first chunk sets the trial's rate; later ones must agree with it (422).
+
+    The rate is claimed only when no refusal can follow (the insert comes next).
+    """
+    if trial_rate is None:
+        claimed = conn.execute(_CLAIM_RATE, {"trial_id": trial_id, "rate": rate_hz})
+        if claimed.rowcount == 1:
+            return
+        # A concurrent first chunk (PostgreSQL) set it meanwhile.
+        trial_rate = conn.scalar(_TRIAL_RATE, {"trial_id": trial_id})
+        assert trial_rate is not None
+    if not math.isclose(rate_hz, trial_rate, rel_tol=RATE_AGREEMENT):
+        raise InvalidInputError(
+            f"sample_rate_hz is {rate_hz:g} but trial {trial_id} records at "
+            f"{trial_rate:g} Hz (set by its first chunk)."
+        )
+
+
+def _hash_of(chunk: NewChunk) -> str | None:
+    """The content hash of a chunk's payload values; None when the payload is damaged."""
+    try:
+        values = np.frombuffer(zlib.decompress(chunk.payload), dtype="<f4")
+    except zlib.error:
+        return None
+    n = chunk.n_samples
+    if len(values) != n * len(chunk.columns):
+        return None
+    columns = {name: values[i * n : (i + 1) * n] for i, name in enumerate(chunk.columns)}
+    return content_hash(chunk.t0_s, chunk.sample_rate_hz, columns)
+
+
+def check_content_hash(chunk: NewChunk, *, where: str) -> NewChunk:
+    """Refuse a chunk whose decoded values do not match its ``content_hash`` (422)."""
+    if _hash_of(chunk) != chunk.content_hash:
+        raise InvalidInputError(f"The values of {where} do not match its content_hash.")
+    return chunk
