@@ -1,17 +1,24 @@
-"""``create_app(settings)``: the FastAPI application (routers, error handler, lifespan)."""
+"""``create_app(settings)``: the FastAPI application, built in named steps.
+
+The steps, in order: the database (engine and session factory on ``app.state``), the live
+hub, error handlers and middleware, the API routers (in a fixed order: several share the
+``/device`` prefix), the operations routes (/healthz, /readyz) and last the frontend. The
+lifespan migrates (embedded SQLite by default), starts the live hub and its Redis relay,
+makes the job queue and recovers the jobs a previous process left, and sweeps stale ones.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
-from sqlalchemy import text
+from sqlalchemy import Engine, text
 from sqlalchemy.exc import SQLAlchemyError
 
 from .. import __version__
@@ -41,12 +48,34 @@ from .jobs.queue import JobQueue, make_queue
 from .metrics import Metrics, install_metrics_route
 from .middleware import BodyLimitMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
-from .push import relay
+from .push import MqttPublisher, relay
 from .push.live import LiveHub
 from .services import jobs as jobs_service
 from .settings import Settings
 
 log = logging.getLogger(__name__)
+
+
+# Included in this order, each under API_PREFIX (ingest and twin both serve /device).
+ROUTERS: tuple[APIRouter, ...] = (
+    auth_api.router,
+    users_api.router,
+    subjects_api.router,
+    devices_api.router,
+    sessions_api.router,
+    trials_api.router,
+    live_api.router,
+    labels_api.router,
+    ingest_api.router,
+    twin_api.router,
+    clock_api.router,
+    audit_api.router,
+    threshold_sets_api.router,
+    jobs_api.router,
+    plots_api.router,
+    exports_api.router,
+    reports_api.router,
+)
 
 
 def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
@@ -60,90 +89,117 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     configure_logging(settings.log_format)
     engine = make_engine(settings)
     do_migrate = settings.is_embedded if migrate is None else migrate
-
-    def recover_jobs(queue: JobQueue, *, at_start: bool) -> None:
-        """Re-queue running jobs whose heartbeat stopped and submit them (at start: all queued)."""
-        try:
-            with transaction(app.state.sessions) as session:
-                requeued, queued = jobs_service.recover(session, stale_s=settings.job_stale_s)
-        except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
-            log.warning("tuning-job recovery skipped: the database is not ready", exc_info=True)
-            return
-        for job_id in queued if at_start else requeued:
-            queue.submit(job_id)
-
-    async def sweep(queue: JobQueue) -> None:
-        """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue,
-        and jobs the broker could not take are sent again."""
-        while True:
-            await asyncio.sleep(settings.job_stale_s / 2)
-            await asyncio.to_thread(recover_jobs, queue, at_start=False)
-            await asyncio.to_thread(queue.resend_unsent)  # jobs a broker outage kept back
-
-    @asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        if do_migrate:
-            upgrade(engine)
-        live_hub: LiveHub = _app.state.live_hub
-        live_hub.start(asyncio.get_running_loop())
-        _app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
-        queue = make_queue(settings)  # settings.job_backend: the local pool or Celery
-        _app.state.job_queue = queue
-        # Jobs left running by a previous process are re-queued with a reason (never
-        # left running); they and the jobs still queued go to the new queue.
-        recover_jobs(queue, at_start=True)
-        sweeper = asyncio.create_task(sweep(queue))
-        try:
-            yield
-        finally:
-            live_hub.stop()
-            await relay.stop(_app.state.redis_bridge)
-            sweeper.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sweeper
-            await asyncio.to_thread(queue.shutdown)
-            engine.dispose()
-
     # FastAPIOffline: /docs and /redoc from packaged assets, not a CDN (clinics may be offline).
     app = FastAPIOffline(
         title="exotune",
         version=__version__,
         description="Personalized locomotion-transition detection for lower-limb exoskeletons.",
-        lifespan=lifespan,
+        lifespan=_lifespan(settings, engine, migrate=do_migrate),
     )
+    _add_database(app, settings, engine)
+    _add_live_hub(app)
+    install_error_handlers(app)
+    _add_middleware(app, settings, engine)
+    _include_routers(app)
+    _add_ops_routes(app, engine)
+    mount_frontend(app)  # last: "/" and the /static mount
+    return app
+
+
+def _add_database(app: FastAPI, settings: Settings, engine: Engine) -> None:
+    """The settings, the engine and the session factory, on ``app.state``."""
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
-    app.state.live_hub = LiveHub()  # started with the event loop, in the lifespan
+
+
+def _add_live_hub(app: FastAPI) -> None:
+    """The live hub (started with the event loop, in the lifespan) and its Redis bridge slot."""
+    app.state.live_hub = LiveHub()
     app.state.redis_bridge = None  # with EXOTUNE_REDIS_URL: the lifespan's RedisBridge
 
-    install_error_handlers(app)
+
+def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
+    """The body limit, request logging with metrics, and /metrics."""
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     # Outside the body limit, so a refused upload is logged and counted too.
     app.state.metrics = Metrics(engine)
     app.add_middleware(RequestObservabilityMiddleware, metrics=app.state.metrics)
     if settings.metrics_enabled:
         install_metrics_route(app, app.state.metrics)
-    for router in (
-        auth_api.router,
-        users_api.router,
-        subjects_api.router,
-        devices_api.router,
-        sessions_api.router,
-        trials_api.router,
-        live_api.router,
-        labels_api.router,
-        ingest_api.router,
-        twin_api.router,
-        clock_api.router,
-        audit_api.router,
-        threshold_sets_api.router,
-        jobs_api.router,
-        plots_api.router,
-        exports_api.router,
-        reports_api.router,
-    ):
+
+
+def _include_routers(app: FastAPI) -> None:
+    """Every API router under ``/api/v1``, in the order of ``ROUTERS``."""
+    for router in ROUTERS:
         app.include_router(router, prefix=API_PREFIX)
+
+
+def _lifespan(
+    settings: Settings, engine: Engine, *, migrate: bool
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """Start-up and shut-down: migrations, the live hub and its relay, the job queue."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if migrate:
+            upgrade(engine)
+        live_hub: LiveHub = app.state.live_hub
+        live_hub.start(asyncio.get_running_loop())
+        app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
+        queue, sweeper = _start_job_queue(app, settings)
+        try:
+            yield
+        finally:
+            live_hub.stop()
+            await relay.stop(app.state.redis_bridge)
+            await _stop_job_queue(queue, sweeper)
+            engine.dispose()
+
+    return lifespan
+
+
+def _start_job_queue(app: FastAPI, settings: Settings) -> tuple[JobQueue, asyncio.Task[None]]:
+    """The job queue on ``app.state``, the jobs a previous process left, and their sweeper."""
+    queue = make_queue(settings)  # settings.job_backend: the local pool or Celery
+    app.state.job_queue = queue
+    # Jobs left running by a previous process are re-queued with a reason (never
+    # left running); they and the jobs still queued go to the new queue.
+    _recover_jobs(app, settings, queue, at_start=True)
+    return queue, asyncio.create_task(_sweep(app, settings, queue))
+
+
+async def _stop_job_queue(queue: JobQueue, sweeper: asyncio.Task[None]) -> None:
+    """Stop the sweeper, then the queue."""
+    sweeper.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await sweeper
+    await asyncio.to_thread(queue.shutdown)
+
+
+def _recover_jobs(app: FastAPI, settings: Settings, queue: JobQueue, *, at_start: bool) -> None:
+    """Re-queue running jobs whose heartbeat stopped and submit them (at start: all queued)."""
+    try:
+        with transaction(app.state.sessions) as session:
+            requeued, queued = jobs_service.recover(session, stale_s=settings.job_stale_s)
+    except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
+        log.warning("tuning-job recovery skipped: the database is not ready", exc_info=True)
+        return
+    for job_id in queued if at_start else requeued:
+        queue.submit(job_id)
+
+
+async def _sweep(app: FastAPI, settings: Settings, queue: JobQueue) -> None:
+    """Every ``job_stale_s / 2``: a job whose worker stopped beating goes back to the queue,
+    and jobs the broker could not take are sent again."""
+    while True:
+        await asyncio.sleep(settings.job_stale_s / 2)
+        await asyncio.to_thread(_recover_jobs, app, settings, queue, at_start=False)
+        await asyncio.to_thread(queue.resend_unsent)  # jobs a broker outage kept back
+
+
+def _add_ops_routes(app: FastAPI, engine: Engine) -> None:
+    """``/healthz`` (alive) and ``/readyz`` (database, schema, Redis, broker; MQTT degrades)."""
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:
@@ -178,18 +234,20 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
             return JSONResponse(body | {"status": "unavailable", "detail": problem}, 503)
         if (problem := app.state.job_queue.check()) is not None:
             return JSONResponse(body | {"status": "unavailable", "detail": problem}, 503)
-        mqtt = getattr(app.state, "mqtt", None)
-        if mqtt is not None:
-            # Not a reason to take this process out of service: without the broker, devices
-            # long-poll this very process for their thresholds (docs/deployment.md).
-            body["mqtt"] = "connected" if mqtt.client.is_connected() else "disconnected"
-            if body["mqtt"] != "connected":
-                body |= {
-                    "status": "degraded",
-                    "detail": f"the MQTT broker {mqtt.address} is unreachable; devices "
-                    "receive their thresholds by long-polling until it is back",
-                }
-        return JSONResponse(body)
+        return JSONResponse(_with_mqtt(body, getattr(app.state, "mqtt", None)))
 
-    mount_frontend(app)  # last: "/" and the /static mount
-    return app
+
+def _with_mqtt(body: dict[str, str | None], mqtt: MqttPublisher | None) -> dict[str, str | None]:
+    """The ready body with the MQTT broker's state (``degraded`` while it is unreachable)."""
+    if mqtt is None:
+        return body
+    # Not a reason to take this process out of service: without the broker, devices
+    # long-poll this very process for their thresholds (docs/deployment.md).
+    body["mqtt"] = "connected" if mqtt.client.is_connected() else "disconnected"
+    if body["mqtt"] != "connected":
+        body |= {
+            "status": "degraded",
+            "detail": f"the MQTT broker {mqtt.address} is unreachable; devices "
+            "receive their thresholds by long-polling until it is back",
+        }
+    return body
