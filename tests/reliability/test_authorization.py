@@ -1,13 +1,17 @@
 """Authorization matrix: every route of the app × every kind of caller, through HTTP.
 
-The table names, for each route the app serves, who may call it (a ``Rule`` from docs/api.md)
-and the status of a successful call; the status every caller must get follows from the rule
-(``expected_status``). The callers are the three roles, the device of the trial's session (A)
-and another device (B), clinician browser sessions with the right, no or another session's
-CSRF token, and ten dead credentials (none, expired, logged out, deactivated, a cookie
-presented as a bearer token and vice versa, a rotated device token, an unknown token).
-Cells that change state get fresh objects of their own, so the order of cells does not matter.
-A route missing from the table fails the coverage test.
+The one matrix of the project (the API tests' matrix was merged into it). The table names,
+for each route the app serves, who may call it (a ``Rule`` from docs/api.md; the policies
+are ``exotune.server.authz``) and the status of a successful call; the status every caller
+must get follows from the rule (``expected_status``). The callers are the three roles, the
+device of the trial's session (A) and another device (B), clinician browser sessions with
+the right, no or another session's CSRF token, and ten dead credentials (none, expired,
+logged out, deactivated, a cookie presented as a bearer token and vice versa, a rotated
+device token, an unknown token). Cells that change state get fresh objects of their own,
+so the order of cells does not matter; ``SEQUENCES`` are the few routes also called in
+turn on one object, which shows that authorization is decided before the object's state.
+A route missing from the table (served, or documented in the OpenAPI schema) fails the
+coverage test. Every refusal is one readable sentence (``{"detail": "…."}``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from typing import Any
 import pytest
 from fastapi import FastAPI
 from fastapi.routing import APIRoute, APIWebSocketRoute
+from httpx import Response
 from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
@@ -73,11 +78,19 @@ def served_routes(app: FastAPI) -> tuple[set[tuple[str, str]], set[str]]:
 
 
 def test_every_route_is_in_the_matrix(tmp_path: Any) -> None:
-    http, sockets = served_routes(create_app(Settings(data_dir=tmp_path), migrate=False))
+    app = create_app(Settings(data_dir=tmp_path), migrate=False)
+    http, sockets = served_routes(app)
     table = {(case.method, route_template(case.path)) for case in CASES}
     assert http - table == set(), "routes without a row in the authorization matrix"
     assert table - http == set(), "rows of routes the app does not serve"
     assert sockets == set(WEBSOCKETS)
+    documented = {
+        (method.upper(), path)
+        for path, operations in app.openapi()["paths"].items()
+        if path.startswith(API)
+        for method in operations
+    }
+    assert documented == {row for row in table if row[1].startswith(API)}
 
 
 # Tables whose row counts prove that a refused write wrote nothing.
@@ -127,11 +140,22 @@ async def api(settings: Settings) -> AsyncIterator[Api]:
 
 
 def callers_of(index: int) -> tuple[str, ...]:
-    """Every caller (full run), or the live ones and one dead credential in turn (quick)."""
+    """Every caller (full run), or the live ones, anonymous and one other dead credential in
+    turn (quick)."""
     if FULL:
         return CALLERS
     live = tuple(c for c in CALLERS if c not in DEAD_CREDENTIALS)
-    return (*live, DEAD_CREDENTIALS[index % len(DEAD_CREDENTIALS)])
+    others = tuple(c for c in DEAD_CREDENTIALS if c != "anonymous")
+    return (*live, "anonymous", others[index % len(others)])
+
+
+def unreadable(response: Response) -> str | None:
+    """Why an error response is not one readable sentence (``{"detail": "…."}``), if it is not."""
+    is_json = response.headers.get("content-type", "").startswith("application/json")
+    body = response.json() if response.content and is_json else {}
+    if set(body) != {"detail"} or not str(body["detail"]).endswith("."):
+        return f"not one readable sentence: {response.text[:200]}"
+    return None
 
 
 async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tally) -> str | None:
@@ -166,11 +190,9 @@ async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tall
     if status == 202:
         tally.started_jobs.append(response.json()["id"])
     tally.by_status[status] = tally.by_status.get(status, 0) + 1
-    problem = None
+    problem = unreadable(response) if status >= 400 else None
     if status in (401, 403):
         tally.refused += 1
-        if set(response.json()) != {"detail"}:
-            problem = f"not one readable sentence: {response.text[:200]}"
     if checks_writes:
         tally.refused_writes_checked += 1
         with api.db() as s:
@@ -198,6 +220,47 @@ async def test_authorization_matrix(api: Api) -> None:
 def test_the_quick_matrix_still_tries_every_dead_credential() -> None:
     tried = {c for index in range(len(CASES)) for c in callers_of(index)}
     assert tried == set(CALLERS)
+    assert all("anonymous" in callers_of(index) for index in range(len(CASES)))
+
+
+# Routes called by each caller in turn on one object (the first to pass changes it): the
+# callers who pass authorization meet the object's state (409, or 428 without If-Match),
+# the others are refused first. Callers: anonymous, observer, clinician, admin, A, B.
+SEQUENCE_CALLERS = ("anonymous", "observer", "clinician", "admin", "device_a", "device_b")
+SEQUENCES = {
+    # the observer ends the session; the clinician and the admin then find it ended already
+    "/sessions/{session_id}/end": (401, 200, 409, 409, 401, 401),
+    # no If-Match: a clinician passes authorization and gets 428 (the rules: test_tuning_flow)
+    "/threshold-sets/{set_id}/approve": (401, 403, 428, 428, 401, 401),
+    # the clinician rejects the proposed set; the admin then finds it rejected already
+    "/threshold-sets/{set_id}/reject": (401, 403, 200, 409, 401, 401),
+    "/tuning-jobs/{job_id}/cancel": (401, 403, 200, 409, 401, 401),
+}
+
+
+async def test_authorization_is_decided_before_the_object_state(api: Api) -> None:
+    with api.db() as s:
+        world = build_world(s)
+    mismatches = []
+    for path, statuses in SEQUENCES.items():
+        (case,) = (c for c in CASES if c.method == "POST" and c.path == API + path)
+        with api.db() as s:
+            params = case.cell(s, world).params  # not its headers: approve goes without If-Match
+        for caller, expected in zip(SEQUENCE_CALLERS, statuses, strict=True):
+            n = next(_n)
+            with api.db() as s:
+                headers = credentials(s, world, caller)
+            response = await api.client.post(
+                case.path.format(**(vars(world) | params)),
+                headers=headers,
+                json=case.json(world, n) if case.json else None,
+            )
+            problem = unreadable(response) if response.status_code >= 400 else None
+            if response.status_code != expected:
+                problem = f"{response.status_code} (expected {expected}) {response.text[:200]}"
+            if problem is not None:
+                mismatches.append(f"POST {path} as {caller}: {problem}")
+    assert not mismatches, "\n".join(mismatches)
 
 
 @pytest.fixture
