@@ -1,7 +1,8 @@
 """``exotune report``: one subject's clinical report as PDF or HTML (docs/report.md).
 
 Like the other server commands it calls the services in one transaction on the configured
-database (``exotune.cli_server.database``), never the HTTP API.
+database (:func:`~exotune.cli.common.database`), never the HTTP API. The server stack is
+imported inside the command, so that the other commands start without it.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from .common import UsageError, database, stdout, user_errors
 
 
 def report_cmd(
@@ -24,14 +27,12 @@ def report_cmd(
     """Write the subject's report: sessions, accuracy, threshold history, cycles, tuning."""
     from sqlalchemy import select
 
-    from .cli import UsageError, stdout, user_errors
-    from .cli_server import database
-    from .server.db.engine import transaction
-    from .server.db.models import SubjectRow
-    from .server.errors import AppError
-    from .server.report.build import build_report
-    from .server.report.pdf import find_chromium, html_to_pdf
-    from .server.settings import Settings
+    from ..server.db.engine import transaction
+    from ..server.db.models import SubjectRow
+    from ..server.errors import AppError
+    from ..server.report.build import build_report
+    from ..server.report.pdf import find_chromium, html_to_pdf
+    from ..server.settings import Settings
 
     kind = out.suffix.lower()
     with user_errors():

@@ -24,10 +24,12 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
+from .common import UsageError, check_exo, progress, stderr, stdout, user_errors
+
 if TYPE_CHECKING:
-    from .core.trial import Trial
-    from .device.client import DeviceClient, DeviceConfig, DeviceStatus
-    from .device.sources import SampleSource
+    from ..core.trial import Trial
+    from ..device.client import DeviceClient, DeviceConfig, DeviceStatus
+    from ..device.sources import SampleSource
 
 device_app = typer.Typer(
     help="The device client that runs on the exoskeleton's computer.", no_args_is_help=True
@@ -73,9 +75,8 @@ def _config(
     long_poll_s: float,
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
-    from .cli import UsageError, check_exo
-    from .device.client import DeviceConfig
-    from .device.state import load_public_key
+    from ..device.client import DeviceConfig
+    from ..device.state import load_public_key
 
     parts = urlsplit(server)
     if parts.scheme not in ("http", "https") or not parts.hostname:
@@ -114,8 +115,6 @@ def _config(
 
 
 def _say(message: str) -> None:
-    from .cli import stderr
-
     stamp = datetime.now().strftime("%H:%M:%S")
     stderr.print(f"[dim]{stamp}[/] {escape(message)}", highlight=False, soft_wrap=True)
 
@@ -168,7 +167,7 @@ def _summary(status: DeviceStatus, extra: dict[str, Any]) -> Table:
 
 def _wait_for_twin(client: DeviceClient, timeout_s: float) -> None:
     """Give the first twin answer (and the clock) a moment before samples flow."""
-    from .device.client import NOT_CONTACTED
+    from ..device.client import NOT_CONTACTED
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -238,11 +237,10 @@ def _interrupt_on_sigterm() -> None:
 
 def _load_source(spec: str, *, exo: str, seed: int) -> SampleSource:
     """``none``, ``sim:typical|outlier``, ``csv:FILE`` or ``py:MODULE:FACTORY``."""
-    from .cli import UsageError
-    from .core import trialio
-    from .core.events import grf_reference_level
-    from .core.types import DetectorConfig
-    from .device.sources import NoSource, TrialSource, simulated_source
+    from ..core import trialio
+    from ..core.events import grf_reference_level
+    from ..core.types import DetectorConfig
+    from ..device.sources import NoSource, TrialSource, simulated_source
 
     kind, _, rest = spec.partition(":")
     if kind == "none" and not rest:
@@ -308,8 +306,7 @@ def run(
     status_every_s: Annotated[float, typer.Option("--status-every-s", min=0.0)] = 10.0,
 ) -> None:
     """Run the device client: follow the twin, apply approved thresholds, stream samples."""
-    from .cli import UsageError, stdout, user_errors
-    from .device.client import DeviceClient
+    from ..device.client import DeviceClient
 
     with user_errors():
         config = _config(
@@ -383,9 +380,8 @@ def simulate(
     status_every_s: Annotated[float, typer.Option("--status-every-s", min=0.0)] = 5.0,
 ) -> None:
     """Walk a simulated subject through the client and online FSM, streaming active trials."""
-    from .cli import UsageError, progress, stdout, user_errors
-    from .device.client import DeviceClient
-    from .device.sources import simulated_source
+    from ..device.client import DeviceClient
+    from ..device.sources import simulated_source
 
     with user_errors():
         if subject_profile not in ("typical", "outlier"):

@@ -1,0 +1,80 @@
+"""``exotune export`` and ``exotune import``: one subject as a portable zip (docs/cli.md).
+
+Like the other server commands they call the services in one transaction on the
+configured database (:func:`~exotune.cli.common.database`), never the HTTP API. The
+server stack is imported inside each command, so that the other commands start without it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import UsageError, database, stdout, user_errors
+
+
+def export_cmd(
+    subject: Annotated[
+        str, typer.Option("--subject", help="The subject's code.", show_default=False)
+    ],
+    out: Annotated[Path, typer.Option("--out", help="The zip file to write.", show_default=False)],
+) -> None:
+    """Write one subject, its sessions, samples, labels, threshold sets, jobs and audit entries."""
+    from ..server.db.engine import transaction
+    from ..server.services.archive import export_subject
+
+    with user_errors():
+        if out.exists():
+            raise UsageError(f"{out} exists already; choose another --out")
+        with database() as sessions, transaction(sessions) as session:
+            data = export_subject(session, code=subject)
+        partial = out.with_name(out.name + ".partial")
+        partial.write_bytes(data)
+        partial.replace(out)
+    stdout.print(f"exported subject {subject} to {out} ({len(data)} bytes)", highlight=False)
+
+
+def import_cmd(
+    file: Annotated[Path, typer.Argument(help="A zip written by `exotune export`.")],
+    as_email: Annotated[
+        str | None,
+        typer.Option(
+            "--as",
+            help="An existing user to record as the creator of sessions whose creator "
+            "has no account here (and as the actor of the audit entry).",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Create the exported subject in this database, in one transaction (all or nothing)."""
+    from ..server.db.engine import transaction
+    from ..server.services.archive_import import import_subject
+    from ..server.services.users import get_by_email, normalize_email
+
+    with user_errors():
+        data = file.read_bytes()
+        with database() as sessions, transaction(sessions) as session:
+            user = None
+            if as_email is not None:
+                user = get_by_email(session, normalize_email(as_email))
+                if user is None:
+                    raise UsageError(f"--as {as_email}: there is no user with this email")
+            result = import_subject(session, data=data, as_user=user)
+    counts = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in result.counts.items())
+    stdout.print(
+        f"imported subject {result.code} (id {result.subject_id}): {counts}", highlight=False
+    )
+    if result.unmatched_users:
+        stdout.print(
+            "users without an account here (kept in the audit entry): "
+            + ", ".join(result.unmatched_users),
+            highlight=False,
+        )
+    if result.unmatched_devices:
+        stdout.print(
+            "devices not registered here (sessions without device; serials in the audit entry): "
+            + ", ".join(result.unmatched_devices),
+            highlight=False,
+        )

@@ -1,0 +1,190 @@
+"""What every ``exotune`` command module needs: consoles, usage errors, JSON, the database.
+
+Every command prints a readable rich table on a terminal, or with ``--json`` one JSON
+document on stdout (:func:`emit_json`; shapes in docs/cli.md). Errors a user can cause (bad
+files, bad options) print one ``error: …`` line on stderr and exit 2 (:func:`user_errors`).
+
+The command modules import this one; it imports none of them (tests/cli/test_cli_layering.py).
+The server stack (SQLAlchemy, the settings, the services) is imported inside the functions
+that use it, here and in the command modules: ``exotune --help``, the research commands and
+the device client start without loading it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from ..core import trialio
+from ..core.misalignment import MisalignmentError
+from ..core.training import TrainingError
+from ..core.trial import Trial
+from ..core.types import EXO_MODELS
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session, sessionmaker
+
+    from ..core.accuracy import Counts
+    from ..server.settings import Settings
+
+stdout = Console()
+stderr = Console(stderr=True)
+
+ExoOpt = Annotated[str, typer.Option("--exo", help=f"Exoskeleton model: {', '.join(EXO_MODELS)}.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+FilesArg = Annotated[
+    list[Path], typer.Argument(help="exotune trial CSV files.", show_default=False)
+]
+
+
+class UsageError(ValueError):
+    """A bad option value, reported like a bad file."""
+
+
+@contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn errors a user can cause into one stderr line and exit code 2."""
+    try:
+        yield
+    except (
+        trialio.TrialFormatError,
+        TrainingError,
+        MisalignmentError,
+        UsageError,
+        ValueError,
+    ) as exc:
+        stderr.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename else ""
+        message = escape(f"{exc.strerror or exc}{where}")
+        stderr.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+
+
+def progress(json_mode: bool) -> Progress:
+    """A progress bar on stderr, shown only on a terminal and never in --json mode."""
+    return Progress(
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=stderr,
+        transient=True,
+        disable=json_mode or not stderr.is_terminal,
+    )
+
+
+def jsonable(value: Any) -> Any:
+    """Convert numpy scalars/arrays, enums and non-finite floats into plain JSON values."""
+    if isinstance(value, Mapping):
+        return {str(jsonable(k)): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [jsonable(v) for v in value.tolist()]
+    if isinstance(value, Enum):
+        return value.value
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def emit_json(data: Any) -> None:
+    """Write one JSON document to stdout (NaN/inf become null)."""
+    sys.stdout.write(json.dumps(jsonable(data), indent=2) + "\n")
+
+
+def fmt_pct(counts: Counts) -> str:
+    """'93.3 % (14/15)' or '—' when there is nothing to count."""
+    if not counts.total:
+        return "—"
+    return f"{counts.accuracy:5.1f} % ({counts.correct}/{counts.total})"
+
+
+def check_exo(exo: str) -> str:
+    """Validate an --exo value."""
+    key = exo.strip().lower()
+    if key not in EXO_MODELS:
+        raise UsageError(f"--exo must be one of {', '.join(EXO_MODELS)}, got {exo!r}")
+    return key
+
+
+def read_trials(files: Sequence[Path], json_mode: bool, label: str = "reading") -> list[Trial]:
+    """Read trial files with a progress bar; the first bad file stops with its error."""
+    if not files:
+        raise UsageError("no trial files given")
+    trials = []
+    with progress(json_mode) as bar:
+        task = bar.add_task(label, total=len(files))
+        for path in files:
+            trials.append(trialio.read_trial(path))
+            bar.advance(task)
+    return trials
+
+
+def require_labels(trials: Sequence[Trial]) -> None:
+    """Refuse trials without ground truth where it is needed."""
+    unlabelled = [t.name for t in trials if not t.is_labelled]
+    if unlabelled:
+        raise UsageError(
+            "these trials have no ground-truth 'mode' column (or it is blank): "
+            + ", ".join(unlabelled)
+        )
+
+
+def redacted(url: str) -> str:
+    """A database URL without its password, for messages."""
+    from sqlalchemy.engine import make_url  # the server stack: imported on use (docstring)
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+@contextmanager
+def database(settings: Settings | None = None) -> Iterator[sessionmaker[Session]]:
+    """Sessions on the configured database, its schema current; AppErrors become usage errors.
+
+    The server commands call the services in one transaction on these sessions, like a
+    request does, never the HTTP API. The embedded SQLite database is upgraded first (as
+    ``exotune serve`` does); another database must have been upgraded with ``exotune db
+    upgrade``.
+    """
+    # The server stack: imported on use (module docstring).
+    from sqlalchemy.exc import OperationalError
+
+    from ..server.db.engine import make_engine, session_factory
+    from ..server.db.migrate import is_current, upgrade
+    from ..server.errors import AppError
+    from ..server.settings import Settings
+
+    settings = settings or Settings()
+    engine = make_engine(settings)
+    try:
+        if settings.is_embedded:
+            upgrade(engine)
+        elif not is_current(engine):
+            raise UsageError("the database schema is not current; run `exotune db upgrade` first")
+        yield session_factory(engine)
+    except OperationalError as exc:
+        where = redacted(settings.effective_database_url)
+        raise UsageError(f"cannot use the database {where}: {exc.orig or exc}") from None
+    except AppError as exc:
+        raise UsageError(exc.message) from None
+    finally:
+        engine.dispose()
