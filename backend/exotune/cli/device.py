@@ -4,6 +4,9 @@ Both run the same :class:`~exotune.device.client.DeviceClient`: ``run`` on sampl
 source (the sensor driver plugs in with ``--source py:MODULE:FACTORY``), ``simulate`` on
 a simulated subject. Only configuration errors exit (code 2); a server that cannot be
 reached is retried while the FSM runs on the last-known-good thresholds.
+
+The device client (httpx, cryptography) is imported inside the functions
+that use it, so that the other commands start without it.
 """
 
 from __future__ import annotations
@@ -24,6 +27,9 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
+from ..core import trialio
+from ..core.events import grf_reference_level
+from ..core.types import DetectorConfig
 from .common import UsageError, check_exo, progress, stderr, stdout, user_errors
 
 if TYPE_CHECKING:
@@ -237,9 +243,6 @@ def _interrupt_on_sigterm() -> None:
 
 def _load_source(spec: str, *, exo: str, seed: int) -> SampleSource:
     """``none``, ``sim:typical|outlier``, ``csv:FILE`` or ``py:MODULE:FACTORY``."""
-    from ..core import trialio
-    from ..core.events import grf_reference_level
-    from ..core.types import DetectorConfig
     from ..device.sources import NoSource, TrialSource, simulated_source
 
     kind, _, rest = spec.partition(":")

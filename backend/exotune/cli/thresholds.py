@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import numpy as np
 import typer
@@ -20,6 +20,7 @@ from rich.table import Table
 from ..core.accuracy import AccuracyReport, report_dict
 from ..core.pipeline import evaluate, icf_observations, process_trial
 from ..core.training import IcfSamples, train_population
+from ..core.trial import Trial
 from ..core.types import TRANSITIONS, Pair, ThresholdSet
 from .common import (
     ExoOpt,
@@ -36,6 +37,9 @@ from .common import (
     stdout,
     user_errors,
 )
+
+if TYPE_CHECKING:
+    from ..core.tuning import MultiPairResult
 
 
 def evaluate_cmd(
@@ -121,54 +125,23 @@ def tune_cmd(
     json_mode: JsonOpt = False,
 ) -> None:
     """Tune threshold pairs of one subject: statistics-based (sba), Bayesian (bo) or grid (gsa)."""
-    # Imported on use: the tuning engine loads scikit-optimize, which the other commands
-    # (and `exotune --help`) do without.
-    from threadpoolctl import threadpool_limits
-
-    from ..core.tuning import TuningError, tune_pairs
-
     with user_errors():
         exo = check_exo(exo)
         thresholds = load_thresholds(thresholds_file, exo)
         pairs = list(Pair) if pair.strip().lower() == "all" else [_parse_pair(pair)]
-        if not files and not train_files:
-            raise UsageError("give the subject's trial files, or --train (and --eval) files")
-        # Read every file once, so a file named twice is one trial (the engine refuses a
-        # trial that is both a training and an evaluation trial).
-        paths = {
-            p.resolve(): p for p in [*(files or []), *(train_files or []), *(eval_files or [])]
-        }
-        loaded = dict(zip(paths, read_trials(list(paths.values()), json_mode), strict=True))
-        trials = [loaded[p.resolve()] for p in dict.fromkeys(files or [])]
-        train = [loaded[p.resolve()] for p in train_files] if train_files else None
-        evals = [loaded[p.resolve()] for p in eval_files] if eval_files else None
-        require_labels(list(loaded.values()))
-        with progress(json_mode) as bar:
-            tasks: dict[Pair, Any] = {}
-
-            def tick(p: Pair, prog: Any) -> None:
-                if p not in tasks:
-                    tasks[p] = bar.add_task(f"{method} {p.value}", total=None)
-                bar.update(tasks[p], completed=prog.iteration, total=prog.total)
-
-            try:
-                # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
-                # 2-core machine made BO ~6x slower (docs/benchmarks.md).
-                with threadpool_limits(1, "blas"):
-                    run = tune_pairs(
-                        method,
-                        pairs,
-                        trials or list(loaded.values()),
-                        thresholds,
-                        train=train,
-                        eval=evals,
-                        iterations=iterations,
-                        seed=seed,
-                        on_iteration=tick,
-                        objective=objective,
-                    )
-            except TuningError as exc:  # the message names the pair
-                raise UsageError(str(exc)) from None
+        trials, train, evals = _tuning_trials(files, train_files, eval_files, json_mode)
+        run = _tune(
+            method,
+            pairs,
+            trials,
+            thresholds,
+            train=train,
+            evals=evals,
+            iterations=iterations,
+            seed=seed,
+            objective=objective,
+            json_mode=json_mode,
+        )
         # Each pair's thresholds before are the previous pair's result.
         starts = [run.base_thresholds, *(r.thresholds for r in run.results[:-1])]
         results = list(zip(starts, run.results, strict=True))
@@ -185,6 +158,74 @@ def tune_cmd(
             )
     else:
         print_tuning(stdout, results, out_file)
+
+
+def _tuning_trials(
+    files: list[Path] | None,
+    train_files: list[Path] | None,
+    eval_files: list[Path] | None,
+    json_mode: bool,
+) -> tuple[list[Trial], list[Trial] | None, list[Trial] | None]:
+    """The labelled trials to tune on (all of them if no FILES), --train's and --eval's."""
+    if not files and not train_files:
+        raise UsageError("give the subject's trial files, or --train (and --eval) files")
+    # Read every file once, so a file named twice is one trial (the engine refuses a
+    # trial that is both a training and an evaluation trial).
+    paths = {p.resolve(): p for p in [*(files or []), *(train_files or []), *(eval_files or [])]}
+    loaded = dict(zip(paths, read_trials(list(paths.values()), json_mode), strict=True))
+    require_labels(list(loaded.values()))
+    trials = [loaded[p.resolve()] for p in dict.fromkeys(files or [])]
+    train = [loaded[p.resolve()] for p in train_files] if train_files else None
+    evals = [loaded[p.resolve()] for p in eval_files] if eval_files else None
+    return trials or list(loaded.values()), train, evals
+
+
+def _tune(
+    method: str,
+    pairs: list[Pair],
+    trials: list[Trial],
+    thresholds: ThresholdSet,
+    *,
+    train: list[Trial] | None,
+    evals: list[Trial] | None,
+    iterations: int,
+    seed: int,
+    objective: str,
+    json_mode: bool,
+) -> MultiPairResult:
+    """Run the tuning engine on the pairs with a progress bar per pair; TuningError → UsageError."""
+    # Imported on use: the tuning engine loads scikit-optimize, which the other commands
+    # (and `exotune --help`) do without.
+    from threadpoolctl import threadpool_limits
+
+    from ..core.tuning import TuningError, tune_pairs
+
+    with progress(json_mode) as bar:
+        tasks: dict[Pair, Any] = {}
+
+        def tick(p: Pair, prog: Any) -> None:
+            if p not in tasks:
+                tasks[p] = bar.add_task(f"{method} {p.value}", total=None)
+            bar.update(tasks[p], completed=prog.iteration, total=prog.total)
+
+        try:
+            # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
+            # 2-core machine made BO ~6x slower (docs/benchmarks.md).
+            with threadpool_limits(1, "blas"):
+                return tune_pairs(
+                    method,
+                    pairs,
+                    trials,
+                    thresholds,
+                    train=train,
+                    eval=evals,
+                    iterations=iterations,
+                    seed=seed,
+                    on_iteration=tick,
+                    objective=objective,
+                )
+        except TuningError as exc:  # the message names the pair
+            raise UsageError(str(exc)) from None
 
 
 def load_thresholds(path: Path | None, exo: str) -> ThresholdSet:
