@@ -3,8 +3,8 @@
 One module per concept; they share :mod:`.common` (consoles, usage errors, JSON, the
 database) and never import each other (tests/cli/test_cli_layering.py):
 
-- :mod:`.simulation` ``simulate``, ``demo``; :mod:`.thresholds` ``evaluate``, ``train``,
-  ``tune``; :mod:`.misalignment` ``map fit|apply`` (trial files, no database)
+- :mod:`.simulation` ``simulate``, ``demo``; :mod:`.thresholds` ``evaluate``, ``train``;
+  :mod:`.tuning` ``tune``; :mod:`.misalignment` ``map fit|apply`` (trial files, no database)
 - :mod:`.serve` ``serve``, ``worker``; :mod:`.admin` ``db upgrade``, ``users``, ``audit``
 - :mod:`.archive` ``export``, ``import`` (one subject as a zip); :mod:`.trial_import`
   ``import-trials``; :mod:`.trial_export` ``export-trials``, ``export-cohort``;
@@ -27,9 +27,10 @@ from .misalignment import map_app
 from .report import report_cmd
 from .serve import serve_cmd, worker
 from .simulation import demo, simulate
-from .thresholds import evaluate_cmd, train, tune_cmd
+from .thresholds import evaluate_cmd, train
 from .trial_export import export_cohort_cmd, export_trials_cmd
 from .trial_import import import_trials_cmd
+from .tuning import tune_cmd
 
 __all__ = ["app"]
 

@@ -31,7 +31,7 @@ from ..core import trialio
 from ..core.misalignment import MisalignmentError
 from ..core.training import TrainingError
 from ..core.trial import Trial
-from ..core.types import EXO_MODELS
+from ..core.types import EXO_MODELS, ThresholdSet
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
@@ -124,6 +124,22 @@ def check_exo(exo: str) -> str:
     if key not in EXO_MODELS:
         raise UsageError(f"--exo must be one of {', '.join(EXO_MODELS)}, got {exo!r}")
     return key
+
+
+def load_thresholds(path: Path | None, exo: str) -> ThresholdSet:
+    """The thresholds of --thresholds FILE, or the paper's defaults for the exoskeleton."""
+    if path is None:
+        return ThresholdSet.default(exo)
+    try:
+        thresholds = ThresholdSet.from_json(path.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise UsageError(f"{path}: {exc}") from None
+    if thresholds.exo_model != exo:
+        raise UsageError(
+            f"{path} holds thresholds for {thresholds.exo_model!r} but --exo is {exo!r}; "
+            f"pass --exo {thresholds.exo_model}"
+        )
+    return thresholds.validate()
 
 
 def read_trials(files: Sequence[Path], json_mode: bool, label: str = "reading") -> list[Trial]:

@@ -1,0 +1,205 @@
+"""``exotune tune``: one subject's threshold pairs, tuned on its trial files (no database).
+
+Statistics-based (sba), Bayesian (bo) or grid (gsa) tuning of one pair or all three; the
+tables before → after are printed here, or the JSON document (docs/cli.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from ..core.trial import Trial
+from ..core.types import Pair, ThresholdSet
+from .common import (
+    ExoOpt,
+    JsonOpt,
+    UsageError,
+    check_exo,
+    emit_json,
+    fmt_pct,
+    load_thresholds,
+    progress,
+    read_trials,
+    require_labels,
+    stdout,
+    user_errors,
+)
+
+if TYPE_CHECKING:
+    from ..core.tuning import MultiPairResult
+
+
+def tune_cmd(
+    files: Annotated[
+        list[Path] | None,
+        typer.Argument(
+            help="The subject's trials in protocol order (default split).", show_default=False
+        ),
+    ] = None,
+    method: Annotated[str, typer.Option("--method", help="sba, bo or gsa.")] = "bo",
+    pair: Annotated[
+        str, typer.Option("--pair", help="W-S/S-W, W-SA/SA-W, W-SD/SD-W or all.")
+    ] = "all",
+    exo: ExoOpt = "ewalk",
+    train_files: Annotated[
+        list[Path] | None, typer.Option("--train", help="Training trial (repeat the option).")
+    ] = None,
+    eval_files: Annotated[
+        list[Path] | None, typer.Option("--eval", help="Evaluation trial (repeat the option).")
+    ] = None,
+    thresholds_file: Annotated[
+        Path | None, typer.Option("--thresholds", help="Current thresholds (default: Table I).")
+    ] = None,
+    iterations: Annotated[int, typer.Option("--iterations", min=1, max=500)] = 30,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    objective: Annotated[
+        str, typer.Option("--objective", help="guarded (default) or paper (Algorithm 2 exactly).")
+    ] = "guarded",
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write the tuned threshold set JSON here.")
+    ] = None,
+    json_mode: JsonOpt = False,
+) -> None:
+    """Tune threshold pairs of one subject: statistics-based (sba), Bayesian (bo) or grid (gsa)."""
+    with user_errors():
+        exo = check_exo(exo)
+        thresholds = load_thresholds(thresholds_file, exo)
+        pairs = list(Pair) if pair.strip().lower() == "all" else [_parse_pair(pair)]
+        trials, train, evals = _tuning_trials(files, train_files, eval_files, json_mode)
+        run = _tune(
+            method,
+            pairs,
+            trials,
+            thresholds,
+            train=train,
+            evals=evals,
+            iterations=iterations,
+            seed=seed,
+            objective=objective,
+            json_mode=json_mode,
+        )
+        # Each pair's thresholds before are the previous pair's result.
+        starts = [run.base_thresholds, *(r.thresholds for r in run.results[:-1])]
+        results = list(zip(starts, run.results, strict=True))
+        thresholds = run.thresholds
+        if out_file is not None:
+            out_file.parent.mkdir(parents=True, exist_ok=True)
+            out_file.write_text(thresholds.to_json() + "\n", encoding="utf-8")
+    if json_mode:
+        if len(results) == 1:
+            emit_json(results[0][1].to_dict())
+        else:
+            emit_json(
+                {"thresholds": thresholds.to_dict(), "results": [r.to_dict() for _, r in results]}
+            )
+    else:
+        print_tuning(stdout, results, out_file)
+
+
+def _tuning_trials(
+    files: list[Path] | None,
+    train_files: list[Path] | None,
+    eval_files: list[Path] | None,
+    json_mode: bool,
+) -> tuple[list[Trial], list[Trial] | None, list[Trial] | None]:
+    """The labelled trials to tune on (all of them if no FILES), --train's and --eval's."""
+    if not files and not train_files:
+        raise UsageError("give the subject's trial files, or --train (and --eval) files")
+    # Read every file once, so a file named twice is one trial (the engine refuses a
+    # trial that is both a training and an evaluation trial).
+    paths = {p.resolve(): p for p in [*(files or []), *(train_files or []), *(eval_files or [])]}
+    loaded = dict(zip(paths, read_trials(list(paths.values()), json_mode), strict=True))
+    require_labels(list(loaded.values()))
+    trials = [loaded[p.resolve()] for p in dict.fromkeys(files or [])]
+    train = [loaded[p.resolve()] for p in train_files] if train_files else None
+    evals = [loaded[p.resolve()] for p in eval_files] if eval_files else None
+    return trials or list(loaded.values()), train, evals
+
+
+def _tune(
+    method: str,
+    pairs: list[Pair],
+    trials: list[Trial],
+    thresholds: ThresholdSet,
+    *,
+    train: list[Trial] | None,
+    evals: list[Trial] | None,
+    iterations: int,
+    seed: int,
+    objective: str,
+    json_mode: bool,
+) -> MultiPairResult:
+    """Run the tuning engine on the pairs with a progress bar per pair; TuningError → UsageError."""
+    # Imported on use: the tuning engine loads scikit-optimize, which the other commands
+    # (and `exotune --help`) do without.
+    from threadpoolctl import threadpool_limits
+
+    from ..core.tuning import TuningError, tune_pairs
+
+    with progress(json_mode) as bar:
+        tasks: dict[Pair, Any] = {}
+
+        def tick(p: Pair, prog: Any) -> None:
+            if p not in tasks:
+                tasks[p] = bar.add_task(f"{method} {p.value}", total=None)
+            bar.update(tasks[p], completed=prog.iteration, total=prog.total)
+
+        try:
+            # One BLAS thread: the GP is tiny, and OpenBLAS threads on a loaded
+            # 2-core machine made BO ~6x slower (docs/benchmarks.md).
+            with threadpool_limits(1, "blas"):
+                return tune_pairs(
+                    method,
+                    pairs,
+                    trials,
+                    thresholds,
+                    train=train,
+                    eval=evals,
+                    iterations=iterations,
+                    seed=seed,
+                    on_iteration=tick,
+                    objective=objective,
+                )
+        except TuningError as exc:  # the message names the pair
+            raise UsageError(str(exc)) from None
+
+
+def _parse_pair(text: str) -> Pair:
+    try:
+        return Pair.parse(text)
+    except ValueError as exc:
+        raise UsageError(f"--pair: {exc}") from None
+
+
+def print_tuning(
+    console: Console, runs: Sequence[tuple[ThresholdSet, Any]], out_file: Path | None
+) -> None:
+    """Per tuned pair: thresholds before → after, accuracy before → after, cost."""
+    for base_set, result in runs:
+        go, back = result.pair.transitions
+        table = Table(
+            title=f"{result.method.upper()} on {result.pair.value}: {result.evaluations} "
+            f"objective evaluations in {result.seconds:.2f} s, best J {result.best_j:.4g}"
+        )
+        for col in ("transition", "threshold before", "after", "accuracy before", "after"):
+            table.add_column(col, justify="left" if col == "transition" else "right")
+        for t in (go, back):
+            table.add_row(
+                t.value,
+                f"{base_set[t]:.2f}",
+                f"{result.thresholds[t]:.2f}",
+                fmt_pct(result.before.counts()[t]),
+                fmt_pct(result.after.counts()[t]),
+            )
+        console.print(table)
+        for note in result.notes:
+            console.print(f"[yellow]note:[/] {escape(note)}")
+    if out_file is not None:
+        console.print(f"tuned threshold set written to {out_file}")
