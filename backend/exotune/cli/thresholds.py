@@ -1,0 +1,172 @@
+"""``exotune evaluate`` and ``exotune train``: threshold sets on labelled trial files (no database).
+
+``evaluate`` measures one threshold set's recognition accuracy per transition, ``train``
+derives population thresholds; each prints its rich tables here, or its JSON document
+(docs/cli.md). Tuning one subject's thresholds is :mod:`.tuning`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal, cast
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from ..core.accuracy import AccuracyReport, report_dict
+from ..core.pipeline import evaluate, icf_observations, process_trial
+from ..core.training import IcfSamples, train_population
+from ..core.types import TRANSITIONS, ThresholdSet
+from .common import (
+    ExoOpt,
+    FilesArg,
+    JsonOpt,
+    UsageError,
+    check_exo,
+    emit_json,
+    fmt_pct,
+    jsonable,
+    load_thresholds,
+    read_trials,
+    require_labels,
+    stdout,
+    user_errors,
+)
+
+
+def evaluate_cmd(
+    files: FilesArg,
+    exo: ExoOpt = "ewalk",
+    thresholds_file: Annotated[
+        Path | None,
+        typer.Option("--thresholds", help="Threshold set JSON (default: paper Table I)."),
+    ] = None,
+    json_mode: JsonOpt = False,
+) -> None:
+    """Recognition accuracy per transition of labelled trials (paper eq. 10)."""
+    with user_errors():
+        exo = check_exo(exo)
+        thresholds = load_thresholds(thresholds_file, exo)
+        trials = read_trials(files, json_mode)
+        require_labels(trials)
+        report = evaluate(trials, thresholds)
+    if json_mode:
+        emit_json({"exo_model": exo, "thresholds": thresholds.to_dict()} | report_dict(report))
+    else:
+        stdout.print(accuracy_table(report, title=f"Accuracy ({exo}, {len(trials)} trials)"))
+
+
+def train(
+    files: FilesArg,
+    exo: ExoOpt = "ewalk",
+    method: Annotated[str, typer.Option("--method", help="lr or svm.")] = "lr",
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    json_mode: JsonOpt = False,
+) -> None:
+    """Train population thresholds (LR/SVM) and compare six classifier families."""
+    with user_errors():
+        exo = check_exo(exo)
+        if method not in ("lr", "svm"):
+            raise UsageError(f"--method must be lr or svm, got {method!r}")
+        trials = read_trials(files, json_mode)
+        require_labels(trials)
+        defaults = ThresholdSet.default(exo)
+        processed = [process_trial(t, defaults) for t in trials]
+        samples = {}
+        for transition in TRANSITIONS:
+            obs = icf_observations(processed, transition)
+            samples[transition] = IcfSamples(positives=obs.positives, negatives=obs.negatives)
+        result = train_population(
+            samples, exo_model=exo, method=cast(Literal["lr", "svm"], method), seed=seed
+        )
+    if json_mode:
+        emit_json(result.to_dict())
+    else:
+        print_training(stdout, result)
+
+
+def accuracy_table(report: AccuracyReport, *, title: str) -> Table:
+    """Per-transition accuracy with the pooled row."""
+    table = Table(title=title)
+    table.add_column("transition")
+    table.add_column("accuracy", justify="right")
+    table.add_column("median delay (s)", justify="right")
+    for transition, counts in report.counts().items():
+        delays = [
+            d.delay_s
+            for t in report.trials
+            for d in t.detections
+            if d.transition is transition and d.delay_s is not None
+        ]
+        delay = f"{np.median(delays):+.2f}" if delays else "—"
+        table.add_row(transition.value, fmt_pct(counts), delay)
+    table.add_section()
+    table.add_row("[bold]overall[/]", f"[bold]{fmt_pct(report.overall())}[/]", "")
+    false = sum(len(t.false_switches) for t in report.trials)
+    table.caption = f"{false} FSM switch(es) matched no ground-truth transition"
+    return table
+
+
+def print_training(console: Console, result: Any) -> None:
+    """Population thresholds, ICF statistics and the classifier comparison."""
+    data = jsonable(result.to_dict())
+    console.print(_thresholds_table(data))
+    compared = {key: rows for key, rows in data["comparison"].items() if rows}
+    if compared:
+        console.print(_comparison_table(compared))
+    for key, reason in data["untrained"].items():
+        console.print(f"[yellow]{key} not trained:[/] {escape(reason)}")
+    for warning in data["warnings"]:
+        console.print(f"[yellow]warning:[/] {escape(warning)}")
+
+
+def _thresholds_table(data: dict[str, Any]) -> Table:
+    """Per transition: the trained threshold, the default, the ICF statistics and counts."""
+    defaults = ThresholdSet.default(data["exo_model"])
+    table = Table(title=f"Population thresholds ({data['exo_model']}, {data['method']})")
+    for col in (
+        "transition",
+        "threshold",
+        "default",
+        "ICF mean ± sd (transition cycles)",
+        "n+",
+        "n−",
+    ):
+        table.add_column(col, justify="right" if col != "transition" else "left")
+    for t in TRANSITIONS:
+        key = t.value
+        stats = data["positive_stats"][key]
+        counts = data["sample_counts"][key]
+        mean, std = stats["mean"], stats["std"]
+        ms = f"{mean:.2f} ± {std:.2f}" if mean is not None and std is not None else "—"
+        note = " (untrained)" if key in data["untrained"] else ""
+        table.add_row(
+            key,
+            f"{data['thresholds']['thresholds'][key]:.2f}{note}",
+            f"{defaults[t]:.2f}",
+            ms,
+            str(counts["positives"]),
+            str(counts["negatives"]),
+        )
+    return table
+
+
+def _comparison_table(compared: dict[str, list[dict[str, Any]]]) -> Table:
+    """Per classifier family and transition: its 1-D threshold and test accuracy."""
+    comp = Table(title="Classifier comparison: 1-D threshold (test accuracy %)")
+    comp.add_column("classifier")
+    for key in compared:
+        comp.add_column(key, justify="right")
+    families = [r["classifier"] for r in next(iter(compared.values()))]
+    for i, fam in enumerate(families):
+        cells = []
+        for rows in compared.values():
+            r = rows[i]
+            thr = "—" if r["threshold"] is None else f"{r['threshold']:.2f}"
+            acc = "—" if r["accuracy_pct"] is None else f"{r['accuracy_pct']:.0f}"
+            cells.append(f"{thr} ({acc})")
+        comp.add_row(fam, *cells)
+    return comp
