@@ -21,21 +21,7 @@ PACKAGE = "exotune"
 
 #: Cycles known today, each the set of modules of one strongly connected component; the
 #: test fails on any other cycle, and on a known one that is gone (remove it here then).
-KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset(
-    {
-        # fixed by the cli package split
-        frozenset(
-            {
-                "exotune.cli",
-                "exotune.cli_device",
-                "exotune.cli_export",
-                "exotune.cli_import",
-                "exotune.cli_report",
-                "exotune.cli_server",
-            }
-        ),
-    }
-)
+KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset()
 
 
 def module_name(path: Path) -> str:
