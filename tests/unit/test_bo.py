@@ -1,4 +1,4 @@
-"""Bayesian optimization: reproducibility, warm start, stopping, resume, human in the loop."""
+"""Bayesian optimization: reproducibility, warm start, stopping, resume."""
 
 from __future__ import annotations
 
@@ -17,12 +17,10 @@ from exotune.core.tuning import (
     BoConfig,
     BoProgress,
     BoState,
-    HumanInTheLoop,
     IcfSummary,
     Objective,
     PopulationStats,
     TuningError,
-    objective_value,
     run_bo,
     sba_estimate,
     surrogate_grid,
@@ -169,31 +167,6 @@ def outlier() -> list[ProcessedTrial]:
         if trials[0].trial.metadata.get("outlier_kind") == "small_step_descent":
             return [process_trial(s.trial, BASE) for s in trials]
     raise AssertionError("the seeded cohort holds a small_step_descent subject")
-
-
-def test_human_in_the_loop_round_trip(outlier: list[ProcessedTrial]) -> None:
-    session = HumanInTheLoop.start(BASE, PAIR, trials=outlier[:2], iterations=6, seed=1)
-    first = session.ask()
-    assert first == BASE  # the current thresholds are tried first
-    progress = session.tell_trial(outlier[2], first)
-    assert progress.iteration == 1
-    assert progress.j == pytest.approx(objective_value([outlier[2]], PAIR, BASE))
-    second = session.ask()
-    assert second.values[:4] == BASE.values[:4]
-    stored = json.loads(json.dumps(session.to_dict()))
-    restored = HumanInTheLoop.from_dict(stored)
-    assert restored.ask() == second
-    assert restored.notes == session.notes
-    for k in range(3, 5):
-        ths = restored.ask()
-        restored.tell_trial(outlier[k], ths)
-        session.tell_trial(outlier[k], session.ask())
-    assert restored.optimizer.history == session.optimizer.history
-    assert restored.best_thresholds == session.best_thresholds
-    with pytest.raises(TuningError, match="differ from the session's outside"):
-        restored.tell(BASE.with_values({Transition.W_S: 20.0}), 1.0)
-    with pytest.raises(TuningError, match="not a stored human-in-the-loop"):
-        HumanInTheLoop.from_dict({"kind": "other"})
 
 
 def test_bo_on_an_outlier_nears_the_grid_minimum_and_improves_accuracy(

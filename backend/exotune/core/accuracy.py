@@ -11,7 +11,7 @@ ground-truth transition are reported as false switches.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -199,8 +199,3 @@ def _trial_dict(trial: TrialAccuracy) -> dict[str, object]:
             for f in trial.false_switches
         ],
     }
-
-
-def detections_of(report: AccuracyReport, transition: Transition) -> Sequence[Detection]:
-    """All detections of one transition type across the report's trials."""
-    return [d for t in report.trials for d in t.detections if d.transition is transition]

@@ -203,14 +203,6 @@ class Spool:
             ).fetchall()
         return [int(r[0]) for r in rows]
 
-    def next_seq(self, trial_id: int) -> int:
-        """The seq the trial's next chunk will get."""
-        with self._lock:
-            row = self._db.execute(
-                "SELECT next_seq FROM trial_seqs WHERE trial_id = ?", (trial_id,)
-            ).fetchone()
-        return 0 if row is None else int(row[0])
-
     def dead_letter_count(self) -> int:
         """Chunks the server refused for good."""
         with self._lock:

@@ -3,7 +3,7 @@
 * :class:`Objective` — J(TH) of Algorithm 2, event-based.
 * :func:`sba_estimate` — statistics-based tuning (eq. 5).
 * :class:`BayesianOptimizer`, :func:`run_bo` — BO in ask/tell form (Algorithm 1),
-  resumable from its history; :class:`HumanInTheLoop` runs it across live trials.
+  resumable from its history.
 * :func:`grid_search` — GSA over the grid of Ω.
 * :func:`tune` — one entry point for all three, returning a :class:`TuningResult`.
 * :func:`tune_pairs` — several pairs in order, chained, returning a :class:`MultiPairResult`.
@@ -13,7 +13,6 @@ from .bo import BayesianOptimizer, BoRun, SurrogateGrid, run_bo, surrogate_grid
 from .bo_state import BoConfig, BoProgress, BoState, Observation
 from .engine import METHODS, N_TRAIN_TRANSITIONS, split_trials, tune, warm_start_points
 from .grid import GRID_STEP, GridResult, grid_axis, grid_search
-from .hitl import HumanInTheLoop
 from .objective import (
     ALPHA,
     C1,
@@ -51,7 +50,6 @@ __all__ = [
     "BoRun",
     "BoState",
     "GridResult",
-    "HumanInTheLoop",
     "IcfSummary",
     "MultiPairResult",
     "Objective",

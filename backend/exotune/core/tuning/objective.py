@@ -147,11 +147,6 @@ class Objective:
             )
         self._steps = steps
 
-    @property
-    def n_steps(self) -> int:
-        """Number of compiled replay steps (for benchmarks)."""
-        return len(self._steps)
-
     def thresholds(self, pair_values: tuple[float, float]) -> ThresholdSet:
         """The base set with the pair's two thresholds replaced."""
         return self.base.with_values({self._go: pair_values[0], self._back: pair_values[1]})
