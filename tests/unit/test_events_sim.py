@@ -219,3 +219,53 @@ def test_online_detector_emits_the_batch_events_one_by_one(
     assert [g[0] for g in got] == batch.index.tolist()
     assert [g[1] for g in got] == batch.kind.tolist()
     np.testing.assert_allclose([g[2] for g in got], batch.value, rtol=0, atol=1e-9, equal_nan=True)
+
+
+def _online_events(
+    trial: Trial, thr_band_deg: tuple[float, float], config: DetectorConfig, rate: float
+) -> list[tuple[int, int, float]]:
+    """(sample, kind, value) of every event the online detector emits, fed sample by sample."""
+    from exotune.core.events import OnlineDetector
+
+    online = OnlineDetector(thr_band_deg, config, rate)
+    velocity = trial.thigh_velocity_deg_s
+    got: list[tuple[int, int, float]] = []
+    for k in range(len(trial)):
+        v_k = None if velocity is None else float(velocity[k])
+        for kind, value in online.update(
+            trial.time_s[k], trial.thigh_angle_deg[k], trial.grf[k], v_k
+        ):
+            got.append((k, int(kind), value))
+    return got
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    rate=st.sampled_from(RATES),
+    exo=st.sampled_from(["ewalk", "autonomyo"]),
+    with_velocity=st.booleans(),
+)
+def test_online_detector_equals_batch_detection_on_random_signals(
+    seed: int, rate: float, exo: str, with_velocity: bool
+) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 1500))
+    t = np.arange(n) / rate
+    cadence_hz = rng.uniform(0.3, 1.5)
+    phase = 2 * np.pi * cadence_hz * t + rng.uniform(0, 2 * np.pi)
+    angle = (
+        rng.uniform(0, 80)
+        + rng.uniform(5, 50) * np.sin(phase)
+        + np.cumsum(rng.normal(0, rng.uniform(0, 0.5), n))
+    ).clip(-80, 170)
+    grf = np.where(np.cos(phase) > rng.uniform(-0.5, 0.5), 600.0, 20.0) + rng.normal(0, 40, n)
+    velocity = rng.normal(0, 100, n).cumsum() * 0.05 if with_velocity else None
+    trial = Trial(t, angle, np.abs(grf), thigh_velocity_deg_s=velocity)
+    th = ThresholdSet.default(exo)
+    config = DetectorConfig(grf_reference=float(rng.uniform(100, 800)))
+    batch = detect_events(trial, th.thr_band_deg, config)
+    got = _online_events(trial, th.thr_band_deg, config, rate)
+    assert [g[0] for g in got] == batch.index.tolist()
+    assert [g[1] for g in got] == batch.kind.tolist()
+    np.testing.assert_allclose([g[2] for g in got], batch.value, rtol=0, atol=1e-9, equal_nan=True)

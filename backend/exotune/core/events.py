@@ -24,6 +24,7 @@ from enum import IntEnum
 
 import numpy as np
 import numpy.typing as npt
+from scipy import signal
 
 from .signals import (
     causal_derivative,
@@ -306,28 +307,51 @@ class OnlineDetector:
         thigh_velocity_deg_s: float | None = None,
     ) -> list[tuple[EventKind, float]]:
         """Consume one sample; return the events detected at it as ``(kind, value)``."""
-        from scipy import signal
-
-        cfg = self._cfg
         self._k += 1
         first = self._k == 0
         angle = float(thigh_angle_deg)
-        if thigh_velocity_deg_s is None:
-            diff = 0.0 if first else (angle - self._prev_angle) * self._fs
-            out, self._zi = signal.lfilter(self._b, self._a, [diff], zi=self._zi)
-            velocity = float(out[0])
-        else:
-            velocity = float(thigh_velocity_deg_s)
+        velocity = self._velocity(first, angle, thigh_velocity_deg_s)
+        band = self._mhf_band(first, velocity)
+        # The loaded state first: the MHF detector reads it (no MHF in stance).
+        hs_now = self._detect_heel_strike(first, time_s, grf)
+        events: list[tuple[EventKind, float]] = []
+        if self._detect_mhf(first, time_s, angle, velocity, band):
+            events.append((EventKind.MHF, angle))
+        if hs_now:
+            events.append((EventKind.HS, self._last_mhf_angle - angle))
+            self._last_hs_t = time_s
+            self._last_mhf_angle = np.nan
+        up, down = self._detect_thr_entries(first, angle)
+        if up:
+            events.append((EventKind.THR_UP, velocity))
+        if down:
+            events.append((EventKind.THR_DOWN, velocity))
+        self._prev_angle = angle
+        self._prev_velocity = velocity
+        self._prev_band = band
+        return events
+
+    def _velocity(self, first: bool, angle: float, given: float | None) -> float:
+        """θ̇ of this sample: the given one, else the filtered derivative of θ."""
+        if given is not None:
+            return float(given)
+        diff = 0.0 if first else (angle - self._prev_angle) * self._fs
+        out, self._zi = signal.lfilter(self._b, self._a, [diff], zi=self._zi)
+        return float(out[0])
+
+    def _mhf_band(self, first: bool, velocity: float) -> float:
+        """The adaptive MHF band of this sample (:func:`mhf_band`, one sample at a time)."""
+        cfg = self._cfg
         dv = 0.0 if first else (velocity - self._prev_velocity) * self._fs
         acc, self._zi_acc = signal.lfilter(self._ba, self._aa, [dv], zi=self._zi_acc)
-        band = float(
+        return float(
             np.clip(
                 -float(acc[0]) * self._lead_s, cfg.mhf_velocity_band_deg_s, cfg.mhf_max_band_deg_s
             )
         )
 
-        events: list[tuple[EventKind, float]] = []
-        # Heel strike (GRF hysteresis).
+    def _detect_heel_strike(self, first: bool, time_s: float, grf: float) -> bool:
+        """Step the GRF hysteresis; True at a rising edge outside the HS refractory period."""
         was_loaded = self._loaded
         if first:
             self._loaded = grf >= self._hs_on
@@ -336,12 +360,16 @@ class OnlineDetector:
         elif grf <= self._hs_off:
             self._loaded = False
         hs_now = (not first) and self._loaded and not was_loaded
-        if hs_now and time_s - self._last_hs_t < cfg.hs_refractory_s:
-            hs_now = False
-        # MHF.
+        return hs_now and not time_s - self._last_hs_t < self._cfg.hs_refractory_s
+
+    def _detect_mhf(
+        self, first: bool, time_s: float, angle: float, velocity: float, band: float
+    ) -> bool:
+        """True when θ̇ falls into the band, armed, in swing and outside the refractory period."""
+        cfg = self._cfg
         if velocity >= cfg.mhf_arm_velocity_deg_s:
             self._armed = True
-        if (
+        found = (
             not first
             and self._prev_velocity > self._prev_band
             and velocity <= band
@@ -349,35 +377,27 @@ class OnlineDetector:
             and not (cfg.mhf_requires_swing and self._loaded)
             and self._armed
             and time_s - self._last_mhf_t >= cfg.mhf_refractory_s
-        ):
-            events.append((EventKind.MHF, angle))
+        )
+        if found:
             self._armed = False
             self._last_mhf_t = time_s
             self._last_mhf_angle = angle
-        if hs_now:
-            events.append((EventKind.HS, self._last_mhf_angle - angle))
-            self._last_hs_t = time_s
-            self._last_mhf_angle = np.nan
-        # THR band entries.
-        h = cfg.thr_hysteresis_deg
+        return found
+
+    def _detect_thr_entries(self, first: bool, angle: float) -> tuple[bool, bool]:
+        """Step both THR hysteresis states; (entered from below, entered from above)."""
+        h = self._cfg.thr_hysteresis_deg
         up_before, down_before = self._thr_up_state, self._thr_down_state
         if first:
             self._thr_up_state = angle >= self._low
             self._thr_down_state = not angle >= self._high + h
-        else:
-            if angle >= self._low:
-                self._thr_up_state = True
-            elif angle <= self._low - h:
-                self._thr_up_state = False
-            if angle >= self._high + h:
-                self._thr_down_state = False
-            elif angle <= self._high:
-                self._thr_down_state = True
-            if self._thr_up_state and not up_before:
-                events.append((EventKind.THR_UP, velocity))
-            if self._thr_down_state and not down_before:
-                events.append((EventKind.THR_DOWN, velocity))
-        self._prev_angle = angle
-        self._prev_velocity = velocity
-        self._prev_band = band
-        return events
+            return False, False
+        if angle >= self._low:
+            self._thr_up_state = True
+        elif angle <= self._low - h:
+            self._thr_up_state = False
+        if angle >= self._high + h:
+            self._thr_down_state = False
+        elif angle <= self._high:
+            self._thr_down_state = True
+        return self._thr_up_state and not up_before, self._thr_down_state and not down_before
