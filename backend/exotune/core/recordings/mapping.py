@@ -286,7 +286,54 @@ def _mode(value: Any, key: str) -> Mode:
 
 
 def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
-    fmt = d.get("format", {})
+    """Validate a merged mapping section by section, in the order the keys are documented."""
+    fmt = _format(d.get("format", {}))
+    time = _time(d.get("time", {}), fmt.header)
+    angle = _angles(d.get("angle", {}), fmt.header)
+    grf = _loads(d.get("grf", {}), fmt.header, angle)
+    leg_default = _default_leg(d.get("leg"), angle)
+    pattern = _name_pattern(d["name_pattern"]) if "name_pattern" in d else None
+    files = _texts(d.get("files", list(DEFAULT_FILES)), "files")
+    if not files:
+        raise MappingError("files", "must list at least one file pattern")
+    return ColumnMapping(
+        name=default_name,
+        angle=angle,
+        grf=grf,
+        time_column=time.column,
+        time_unit=time.unit,
+        sample_rate_hz=time.sample_rate_hz,
+        tolerance=time.tolerance,
+        max_gap_s=time.max_gap_s,
+        resample_hz=time.resample_hz,
+        labels=_labels(d["labels"], fmt.header) if "labels" in d else None,
+        files=files,
+        recursive=bool(d.get("recursive", False)),
+        delimiter=fmt.delimiter,
+        comment=fmt.comment,
+        header=fmt.header,
+        skip_lines=fmt.skip_lines,
+        decimal=fmt.decimal,
+        exo_model=str(d.get("exo_model", "")),
+        leg=leg_default,
+        name_pattern=pattern,
+        source=d,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _Format:
+    """The validated ``format`` table."""
+
+    delimiter: str | None
+    comment: str | None
+    header: bool
+    skip_lines: int
+    decimal: str
+
+
+def _format(fmt: Mapping[str, Any]) -> _Format:
+    """Validate the ``format`` table: delimiter, decimal separator, skipped lines, comment."""
     header = fmt.get("header", True)
     delimiter_text = fmt.get("delimiter", "auto")
     if delimiter_text not in DELIMITERS:
@@ -305,9 +352,24 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
     if skip_lines < 0:
         raise MappingError("format.skip_lines", f"must be 0 or more, got {skip_lines}")
     comment = fmt.get("comment", "#") or None
+    return _Format(delimiter, comment, header, skip_lines, decimal)
 
-    time = d.get("time", {})
-    time_column = _column(time["column"], "time.column", header) if "column" in time else None
+
+@dataclass(frozen=True, slots=True)
+class _Time:
+    """The validated ``time`` table."""
+
+    column: Column | None
+    unit: str
+    sample_rate_hz: float | None
+    tolerance: float
+    max_gap_s: float
+    resample_hz: float | None
+
+
+def _time(time: Mapping[str, Any], header: bool) -> _Time:
+    """Validate the ``time`` table: a column or a fixed rate, its unit, tolerance and gaps."""
+    column = _column(time["column"], "time.column", header) if "column" in time else None
     unit = time.get("unit", "s")
     if unit not in TIME_UNITS:
         raise MappingError("time.unit", f"must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
@@ -316,9 +378,9 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
         if "sample_rate_hz" in time
         else None
     )
-    if time_column is None and rate is None:
+    if column is None and rate is None:
         raise MappingError("time", "give time.column, or time.sample_rate_hz when there is none")
-    if time_column is not None and rate is not None:
+    if column is not None and rate is not None:
         raise MappingError(
             "time.sample_rate_hz", "give it only without time.column (the rate is then detected)"
         )
@@ -327,9 +389,13 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
         raise MappingError("time.tolerance", f"must be in [0, 0.5), got {tolerance!r}")
     max_gap_s = _positive(time.get("max_gap_s", DEFAULT_MAX_GAP_S), "time.max_gap_s")
     resample = _positive(time["resample_hz"], "time.resample_hz") if "resample_hz" in time else None
+    return _Time(column, unit, rate, tolerance, max_gap_s, resample)
 
+
+def _angles(tables: Mapping[str, Any], header: bool) -> dict[str, AngleColumn]:
+    """Validate the ``angle.<leg>`` tables; at least one leg."""
     angle: dict[str, AngleColumn] = {}
-    for leg, spec in d.get("angle", {}).items():
+    for leg, spec in tables.items():
         key = f"angle.{leg}"
         if "column" not in spec:
             raise MappingError(f"{key}.column", "missing; which column holds this leg's angle?")
@@ -344,9 +410,15 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
         angle[leg] = AngleColumn(column, angle_unit, float(sign), offset)
     if not angle:
         raise MappingError("angle", "missing; give angle.left and/or angle.right")
+    return angle
 
+
+def _loads(
+    tables: Mapping[str, Any], header: bool, angle: Mapping[str, AngleColumn]
+) -> dict[str, LoadColumn]:
+    """Validate the ``grf.<leg>`` tables; one for every leg with an angle."""
     grf: dict[str, LoadColumn] = {}
-    for leg, spec in d.get("grf", {}).items():
+    for leg, spec in tables.items():
         key = f"grf.{leg}"
         if "column" not in spec:
             raise MappingError(f"{key}.column", "missing; which column holds this leg's GRF?")
@@ -358,53 +430,31 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
     for leg in angle:
         if leg not in grf:
             raise MappingError(f"grf.{leg}", f"missing; the mapping has angle.{leg}")
+    return grf
 
-    leg_default = d.get("leg")
-    if leg_default is not None and leg_default not in angle:
+
+def _default_leg(leg: str | None, angle: Mapping[str, AngleColumn]) -> str | None:
+    """Validate ``leg``: one of the legs the mapping has an angle of (or none)."""
+    if leg is not None and leg not in angle:
         raise MappingError(
-            "leg", f"must be a leg the mapping has ({', '.join(angle)}), got {leg_default!r}"
+            "leg", f"must be a leg the mapping has ({', '.join(angle)}), got {leg!r}"
         )
+    return leg
 
-    pattern = None
-    if "name_pattern" in d:
-        try:
-            pattern = re.compile(d["name_pattern"])
-        except re.error as exc:
-            raise MappingError(
-                "name_pattern", f"is not a valid regular expression ({exc})"
-            ) from None
-        unknown = set(pattern.groupindex) - {"subject", "trial", "exo_model"}
-        if unknown:
-            raise MappingError(
-                "name_pattern",
-                f"unknown group(s) {', '.join(sorted(unknown))}; use subject, trial, exo_model",
-            )
-    files = _texts(d.get("files", list(DEFAULT_FILES)), "files")
-    if not files:
-        raise MappingError("files", "must list at least one file pattern")
-    return ColumnMapping(
-        name=default_name,
-        angle=angle,
-        grf=grf,
-        time_column=time_column,
-        time_unit=unit,
-        sample_rate_hz=rate,
-        tolerance=tolerance,
-        max_gap_s=max_gap_s,
-        resample_hz=resample,
-        labels=_labels(d["labels"], header) if "labels" in d else None,
-        files=files,
-        recursive=bool(d.get("recursive", False)),
-        delimiter=delimiter,
-        comment=comment,
-        header=header,
-        skip_lines=skip_lines,
-        decimal=decimal,
-        exo_model=str(d.get("exo_model", "")),
-        leg=leg_default,
-        name_pattern=pattern,
-        source=d,
-    )
+
+def _name_pattern(text: str) -> re.Pattern[str]:
+    """Compile ``name_pattern``; only the groups subject, trial and exo_model are known."""
+    try:
+        pattern = re.compile(text)
+    except re.error as exc:
+        raise MappingError("name_pattern", f"is not a valid regular expression ({exc})") from None
+    unknown = set(pattern.groupindex) - {"subject", "trial", "exo_model"}
+    if unknown:
+        raise MappingError(
+            "name_pattern",
+            f"unknown group(s) {', '.join(sorted(unknown))}; use subject, trial, exo_model",
+        )
+    return pattern
 
 
 def _labels(spec: Mapping[str, Any], header: bool) -> LabelSpec:

@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
-import csv
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..trial import Trial
+from ..trial import FloatArray, ModeArray, Trial
 from ..trialio import MIN_SAMPLES
 from .columns import flags, labels, numbers, spec_column, to_degrees
-from .mapping import TIME_UNITS, Column, ColumnMapping
+from .mapping import TIME_UNITS, ColumnMapping
 from .results import FileResult, Problem, _Collector, label_count
-from .timing import analyse_time, resample_hold, resample_linear, uniform_grid
+from .table import Table, read_table
+from .timing import Timing, analyse_time, resample_hold, resample_linear, uniform_grid
 
 #: Resampling may make at most this many times the file's samples (a wrong unit, not data).
 MAX_RESAMPLE_FACTOR = 20
-_CANDIDATE_DELIMITERS = (",", ";", "\t")
 
 
 def decode(data: bytes, name: str) -> tuple[str | None, Problem | None]:
@@ -89,113 +89,24 @@ def read_recording(
         return out.result()
     metadata = _name_metadata(path or name, mapping, subject, out)
     _check_exo_model(metadata, mapping, exo_model, out)
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    header_index = _find_header(lines, mapping)
-    if header_index is None:
-        out.add(None, None, "the file is empty" if not text.strip() else "the file has no data")
+    table = read_table(text, mapping, chosen_leg, out)
+    if table is None:
         return out.result()
-    delimiter = mapping.delimiter or _sniff(lines[header_index], mapping.decimal)
-    try:
-        header = _split(lines[header_index], delimiter) if mapping.header else []
-    except csv.Error as exc:
-        out.add(header_index + 1, None, _csv_problem(exc))
-        return out.result()
-    wanted = _wanted_columns(mapping, chosen_leg)
-    index = _resolve_columns(wanted, header, lines[header_index], delimiter, header_index + 1, out)
-    if index is None:
-        return out.result()
-
-    first_data = header_index + 1 if mapping.header else header_index
-    linenos, rows = _rows(lines, first_data, mapping, delimiter, out)
-    if not rows:
-        out.add(header_index + 1, None, "the file has a header but no samples")
-        return out.result()
-    width = max(index.values()) + 1
-    keep = [k for k, row in enumerate(rows) if len(row) >= width]
-    shown = {label: spec_column(column) for label, (_key, column) in wanted.items()}
-    for k, row in enumerate(rows):
-        if len(row) < width:
-            short = next(label for label, i in index.items() if i >= len(row))
-            out.add(
-                linenos[k],
-                shown[short],
-                f"the row has {len(row)} fields but column {shown[short]} is field "
-                f"{index[short] + 1}",
-            )
-    rows = [rows[k] for k in keep]
-    linenos = [linenos[k] for k in keep]
-    if len(rows) < MIN_SAMPLES:
-        out.add(
-            linenos[0] if linenos else None,
-            None,
-            f"only {len(rows)} complete sample(s); a trial needs at least {MIN_SAMPLES}",
-        )
-        return out.result()
-    cells = {label: [row[i] for row in rows] for label, i in index.items()}
-
-    spec = mapping.angle[chosen_leg]
-    raw_angle = numbers(cells["angle"], spec_column(spec.column), linenos, mapping.decimal, out)
-    angle = (
-        to_degrees(raw_angle, cells["angle"], spec, linenos, out) if raw_angle is not None else None
-    )
-    load = mapping.grf[chosen_leg]
-    if load.loaded_values is None:
-        grf = numbers(cells["grf"], spec_column(load.column), linenos, mapping.decimal, out)
-    else:
-        grf = flags(cells["grf"], load.loaded_values, spec_column(load.column), linenos, out)
-    mode = labels(cells["labels"], mapping, linenos, out) if "labels" in cells else None
-    if mapping.time_column is not None:
-        raw_time = numbers(
-            cells["time"], spec_column(mapping.time_column), linenos, mapping.decimal, out
-        )
-        time_s = raw_time * TIME_UNITS[mapping.time_unit] if raw_time is not None else None
-    else:
-        rate = mapping.sample_rate_hz or 1.0
-        time_s = np.arange(len(rows), dtype=np.float64) / rate
-    timing = None
-    if time_s is not None:
-        timing = analyse_time(
-            time_s, tolerance=mapping.tolerance, max_gap_s=mapping.max_gap_s, lines=linenos
-        )
-        time_label = spec_column(mapping.time_column) if mapping.time_column is not None else None
-        for p in timing.problems:
-            out.add(linenos[p.row], time_label, p.message)
+    time_s, angle, grf, mode = _convert(table, mapping, chosen_leg, out)
+    timing = _check_timing(time_s, mapping, table.linenos, out)
     detected = timing.sample_rate_hz if timing and math.isfinite(timing.sample_rate_hz) else None
     jitter = timing.jitter if timing and math.isfinite(timing.jitter) else None
     if out.problems or angle is None or grf is None or time_s is None or timing is None:
         return out.result(
-            sample_rate_hz=detected, jitter=jitter, samples=len(rows), labels=label_count(mode)
+            sample_rate_hz=detected, jitter=jitter, samples=len(table), labels=label_count(mode)
         )
-
     resampled = mapping.resample_hz is not None or not timing.regular
-    duration_s = float(time_s[-1] - time_s[0])
-    rate_hz = (mapping.resample_hz or timing.sample_rate_hz) if resampled else 0.0
-    with np.errstate(over="ignore"):
-        grid_samples = duration_s * rate_hz + 1 if resampled else float(len(time_s))
-        mean_rate_hz = (len(time_s) - 1) / duration_s
-    if not (math.isfinite(mean_rate_hz) and math.isfinite(grid_samples)) or grid_samples > (
-        MAX_RESAMPLE_FACTOR * len(time_s)
-    ):
-        out.add(
-            None,
-            None,
-            f"resampling {len(time_s)} samples over {duration_s:.6g} s at {rate_hz:.6g} Hz "
-            f"would give {grid_samples:.3g} samples, more than {MAX_RESAMPLE_FACTOR} times "
-            "as many; check time.unit and time.resample_hz",
-        )
-        return out.result(sample_rate_hz=detected, jitter=jitter, samples=len(rows))
-    if resampled:
-        grid = uniform_grid(float(time_s[0]), float(time_s[-1]), rate_hz)
-        angle = resample_linear(time_s, angle, grid)
-        flag = load.loaded_values is not None
-        grf = resample_hold(time_s, grf, grid) if flag else resample_linear(time_s, grf, grid)
-        mode = resample_hold(time_s, mode, grid) if mode is not None else None
-        time_s = grid
-        if len(grid) < MIN_SAMPLES:
-            out.add(None, None, f"resampling at {rate_hz:g} Hz leaves {len(grid)} sample(s)")
-            return out.result(sample_rate_hz=detected, jitter=jitter, samples=len(grid))
-    else:
-        rate_hz = mean_rate_hz
+    samples, rate_hz, message = _on_grid(
+        _Samples(time_s, angle, grf, mode), timing, mapping, chosen_leg, resampled=resampled
+    )
+    if message is not None:
+        out.add(None, None, message)
+        return out.result(sample_rate_hz=detected, jitter=jitter, samples=len(samples.time_s))
     metadata |= {
         "exo_model": metadata.get("exo_model") or mapping.exo_model or exo_model or "",
         "sample_rate_hz": f"{rate_hz:.10g}",
@@ -204,16 +115,118 @@ def read_recording(
         "source": f"imported with mapping {mapping.name}",
     }
     trial = Trial(
-        time_s=time_s,
-        thigh_angle_deg=angle,
-        grf=grf,
-        mode=mode,
+        time_s=samples.time_s,
+        thigh_angle_deg=samples.angle,
+        grf=samples.grf,
+        mode=samples.mode,
         metadata={k: v for k, v in metadata.items() if v},
         name=name,
     )
     return FileResult(
         name, trial, (), detected, jitter, resampled, len(trial), label_count(trial.mode)
     )
+
+
+@dataclass(frozen=True, slots=True)
+class _Samples:
+    """The converted columns of a file whose every value is right."""
+
+    time_s: FloatArray
+    angle: FloatArray
+    grf: FloatArray
+    mode: ModeArray | None
+
+
+def _convert(
+    table: Table, mapping: ColumnMapping, leg: str, out: _Collector
+) -> tuple[FloatArray | None, FloatArray | None, FloatArray | None, ModeArray | None]:
+    """Time (s), thigh angle (deg), GRF and ground truth of the table; None where a problem."""
+    cells, linenos = table.cells, table.linenos
+    spec = mapping.angle[leg]
+    raw_angle = numbers(cells["angle"], spec_column(spec.column), linenos, mapping.decimal, out)
+    angle = (
+        to_degrees(raw_angle, cells["angle"], spec, linenos, out) if raw_angle is not None else None
+    )
+    load = mapping.grf[leg]
+    if load.loaded_values is None:
+        grf = numbers(cells["grf"], spec_column(load.column), linenos, mapping.decimal, out)
+    else:
+        grf = flags(cells["grf"], load.loaded_values, spec_column(load.column), linenos, out)
+    mode = labels(cells["labels"], mapping, linenos, out) if "labels" in cells else None
+    if mapping.time_column is None:
+        rate = mapping.sample_rate_hz or 1.0
+        return np.arange(len(table), dtype=np.float64) / rate, angle, grf, mode
+    raw_time = numbers(
+        cells["time"], spec_column(mapping.time_column), linenos, mapping.decimal, out
+    )
+    time_s = raw_time * TIME_UNITS[mapping.time_unit] if raw_time is not None else None
+    return time_s, angle, grf, mode
+
+
+def _check_timing(
+    time_s: FloatArray | None, mapping: ColumnMapping, linenos: list[int], out: _Collector
+) -> Timing | None:
+    """Detect the sample rate (:func:`.timing.analyse_time`); its problems are the file's."""
+    if time_s is None:
+        return None
+    timing = analyse_time(
+        time_s, tolerance=mapping.tolerance, max_gap_s=mapping.max_gap_s, lines=linenos
+    )
+    time_label = spec_column(mapping.time_column) if mapping.time_column is not None else None
+    for p in timing.problems:
+        out.add(linenos[p.row], time_label, p.message)
+    return timing
+
+
+def _on_grid(
+    samples: _Samples, timing: Timing, mapping: ColumnMapping, leg: str, *, resampled: bool
+) -> tuple[_Samples, float, str | None]:
+    """The samples on a regular grid and its rate (Hz), or the problem that stops resampling."""
+    time_s = samples.time_s
+    if not resampled:
+        message = _resampling_problem(time_s, None)
+        return samples, (len(time_s) - 1) / float(time_s[-1] - time_s[0]), message
+    rate_hz = mapping.resample_hz or timing.sample_rate_hz
+    message = _resampling_problem(time_s, rate_hz)
+    if message is not None:
+        return samples, rate_hz, message
+    flag = mapping.grf[leg].loaded_values is not None
+    samples = _resample(samples, rate_hz, grf_is_flag=flag)
+    if len(samples.time_s) < MIN_SAMPLES:
+        message = f"resampling at {rate_hz:g} Hz leaves {len(samples.time_s)} sample(s)"
+    return samples, rate_hz, message
+
+
+def _resampling_problem(time_s: FloatArray, rate_hz: float | None) -> str | None:
+    """Refuse a grid (at ``rate_hz``; None: no resampling) far denser than the file."""
+    duration_s = float(time_s[-1] - time_s[0])
+    with np.errstate(over="ignore"):
+        grid_samples = duration_s * rate_hz + 1 if rate_hz is not None else float(len(time_s))
+        mean_rate_hz = (len(time_s) - 1) / duration_s
+    if (
+        math.isfinite(mean_rate_hz)
+        and math.isfinite(grid_samples)
+        and not grid_samples > MAX_RESAMPLE_FACTOR * len(time_s)
+    ):
+        return None
+    return (
+        f"resampling {len(time_s)} samples over {duration_s:.6g} s at "
+        f"{0.0 if rate_hz is None else rate_hz:.6g} Hz would give {grid_samples:.3g} samples, "
+        f"more than {MAX_RESAMPLE_FACTOR} times as many; check time.unit and time.resample_hz"
+    )
+
+
+def _resample(samples: _Samples, rate_hz: float, *, grf_is_flag: bool) -> _Samples:
+    """The samples on a uniform grid: θ and GRF linear (a loaded flag held), modes held."""
+    time_s = samples.time_s
+    grid = uniform_grid(float(time_s[0]), float(time_s[-1]), rate_hz)
+    grf = (
+        resample_hold(time_s, samples.grf, grid)
+        if grf_is_flag
+        else resample_linear(time_s, samples.grf, grid)
+    )
+    mode = resample_hold(time_s, samples.mode, grid) if samples.mode is not None else None
+    return _Samples(grid, resample_linear(time_s, samples.angle, grid), grf, mode)
 
 
 def _name_metadata(
@@ -261,97 +274,3 @@ def _check_exo_model(
             f"the file is of exoskeleton {named!r} ({where}) but the subject's exoskeleton "
             f"is {exo_model!r}",
         )
-
-
-def _csv_problem(exc: csv.Error) -> str:
-    if "field limit" in str(exc):
-        return (
-            f'a field is longer than {csv.field_size_limit()} characters; is a quote (") left open?'
-        )
-    return f"the line is not valid CSV ({exc})"
-
-
-def _find_header(lines: list[str], mapping: ColumnMapping) -> int | None:
-    """Index of the header line (of the first data line without header), or None."""
-    for k in range(mapping.skip_lines, len(lines)):
-        stripped = lines[k].strip()
-        if stripped and not (mapping.comment and stripped.startswith(mapping.comment)):
-            return k
-    return None
-
-
-def _sniff(line: str, decimal: str) -> str:
-    """The delimiter of a line: the most frequent of ',', ';' and tab (',' not if decimal)."""
-    candidates = [d for d in _CANDIDATE_DELIMITERS if not (d == "," and decimal == ",")]
-    counts = {d: line.count(d) for d in candidates}
-    best = max(candidates, key=lambda d: counts[d])
-    return best if counts[best] else candidates[0]
-
-
-def _split(line: str, delimiter: str) -> list[str]:
-    if '"' not in line:
-        return [f.strip() for f in line.split(delimiter)]
-    return [f.strip() for f in next(csv.reader([line], delimiter=delimiter), [])]
-
-
-def _wanted_columns(mapping: ColumnMapping, leg: str) -> dict[str, tuple[str, Column]]:
-    """label → (mapping key, column) for every column the import reads."""
-    wanted: dict[str, tuple[str, Column]] = {}
-    if mapping.time_column is not None:
-        wanted["time"] = ("time.column", mapping.time_column)
-    wanted["angle"] = (f"angle.{leg}.column", mapping.angle[leg].column)
-    wanted["grf"] = (f"grf.{leg}.column", mapping.grf[leg].column)
-    if mapping.labels is not None:
-        wanted["labels"] = ("labels.column", mapping.labels.column)
-    return wanted
-
-
-def _resolve_columns(
-    wanted: dict[str, tuple[str, Column]],
-    header: list[str],
-    line: str,
-    delimiter: str,
-    lineno: int,
-    out: _Collector,
-) -> dict[str, int] | None:
-    index: dict[str, int] = {}
-    for label, (key, column) in wanted.items():
-        if isinstance(column, int):
-            index[label] = column - 1
-            continue
-        if column in header:
-            index[label] = header.index(column)
-            continue
-        shown = ", ".join(repr(h) for h in header[:20]) + (" …" if len(header) > 20 else "")
-        hint = ""
-        if len(header) == 1 and any(d in line for d in _CANDIDATE_DELIMITERS if d != delimiter):
-            other = next(d for d in _CANDIDATE_DELIMITERS if d != delimiter and d in line)
-            named = "tab" if other == "\t" else repr(other)
-            hint = f"; is the delimiter {named}? (mapping key format.delimiter)"
-        out.add(
-            lineno,
-            str(column),
-            f"column {column!r} (mapping key {key}) is not in the header; "
-            f"the header has {shown}{hint}",
-        )
-    return None if len(index) < len(wanted) else index
-
-
-def _rows(
-    lines: list[str], start: int, mapping: ColumnMapping, delimiter: str, out: _Collector
-) -> tuple[list[int], list[list[str]]]:
-    """Line numbers and fields of the data lines; a line csv cannot split is a problem."""
-    comment = mapping.comment
-    linenos: list[int] = []
-    rows: list[list[str]] = []
-    for n in range(start + 1, len(lines) + 1):
-        stripped = lines[n - 1].strip()
-        if not stripped or (comment and stripped.startswith(comment)):
-            continue
-        try:
-            rows.append(_split(lines[n - 1], delimiter))
-        except csv.Error as exc:
-            out.add(n, None, _csv_problem(exc))
-            continue
-        linenos.append(n)
-    return linenos, rows
