@@ -9,7 +9,6 @@ message names the *row*: the 1-based index of the sample.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from types import MappingProxyType
 from typing import overload
@@ -20,22 +19,23 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..core.trial import FloatArray, ModeArray, Trial
-from ..core.trialio import (
-    MIN_SAMPLES,
-    MODE_COLUMNS,
-    TrialFormatError,
-)
+from ..core.trialio import MIN_SAMPLES, MODE_COLUMNS, TrialFormatError
 
 # The CSV reader's own checks, so both formats accept and refuse the same values alike.
+from ..core.trialio.samples import (
+    build_trial,
+    check_metadata_item,
+    check_tolerance_argument,
+    float_columns,
+    mode_code_columns,
+    samples_problem,
+)
 from ..core.trialio.schema import _KEY_RE, _MODE_NAMES
 from ..core.trialio.validate import (
     _check_declared_rate,
-    _check_time,
-    _check_values,
     _convert_columns,
     _Problem,
     column_names_problem,
-    declared_tolerance,
     metadata_value_problem,
 )
 from ..core.types import UNLABELLED
@@ -49,7 +49,6 @@ VERSION_KEY = RESERVED_PREFIX + "format_version"
 #: Keys other tools write for themselves; the reader skips them.
 FOREIGN_KEYS = frozenset({"pandas"})
 FOREIGN_PREFIX = "ARROW:"
-FLOAT_COLUMNS: tuple[str, ...] = ("time_s", "thigh_angle_deg", "grf", "thigh_velocity_deg_s")
 UNITS: dict[str, str] = {
     "time_s": "s",
     "thigh_angle_deg": "deg",
@@ -87,41 +86,27 @@ def trial_to_parquet(trial: Trial, extra: Mapping[str, str] = _NO_EXTRA) -> byte
     """
     metadata = {FORMAT_KEY: FORMAT, VERSION_KEY: str(FORMAT_VERSION)}
     for key, value in trial.metadata.items():
-        _check_pair(key, value)
+        check_metadata_item(key, value)
         if key.startswith(RESERVED_PREFIX):
             raise ValueError(
                 f"metadata key {key!r}: keys starting with {RESERVED_PREFIX!r} are reserved"
             )
         metadata[key] = value
     for key, value in extra.items():
-        _check_pair(key, value)
+        check_metadata_item(key, value)
         if RESERVED_PREFIX + key in metadata:
             raise ValueError(f"extra key {key!r} names the file format; choose another key")
         metadata[RESERVED_PREFIX + key] = value
 
     fields: list[pa.Field] = []
     arrays: list[pa.Array] = []
-    for column in FLOAT_COLUMNS:
-        values = getattr(trial, column)
-        if values is None:
-            continue
-        floats = np.asarray(values, dtype=np.float64)
-        if not np.all(np.isfinite(floats)):
-            bad = int(np.flatnonzero(~np.isfinite(floats))[0])
-            raise ValueError(f"{column}[{bad}] is {floats[bad]}; trial files hold finite numbers")
+    for column, floats in float_columns(trial):
         fields.append(
             pa.field(column, pa.float64(), nullable=False, metadata={"unit": UNITS[column]})
         )
         arrays.append(pa.array(floats, type=pa.float64()))
     names = np.array([*_MODE_NAMES, None], dtype=object)  # code -1 indexes the null
-    for column in ("mode", "fsm_mode"):
-        codes = getattr(trial, column)
-        if codes is None:
-            continue
-        ints = np.asarray(codes, dtype=np.int64)
-        bad_codes = np.flatnonzero((ints < UNLABELLED) | (ints >= len(_MODE_NAMES)))
-        if len(bad_codes):
-            raise ValueError(f"{column}[{bad_codes[0]}] = {ints[bad_codes[0]]} is not a mode code")
+    for column, ints in mode_code_columns(trial):
         fields.append(pa.field(column, pa.string()))
         arrays.append(pa.array(names[ints], type=pa.string()))
     table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
@@ -164,8 +149,7 @@ def read_parquet_trial(data: bytes, name: str, *, sample_rate_tolerance: float =
         columns, row count, values (the earliest row over all columns), time, the
         declared sample rate. Row numbers count samples from 1.
     """
-    if not (math.isfinite(sample_rate_tolerance) and sample_rate_tolerance >= 0):
-        raise ValueError(f"sample_rate_tolerance must be >= 0, got {sample_rate_tolerance}")
+    check_tolerance_argument(sample_rate_tolerance)
     try:
         # ParquetFile, not read_table: read_table refuses a column name that appears twice.
         # The footer first: metadata, columns and row count are checked before any data is read.
@@ -175,6 +159,31 @@ def read_parquet_trial(data: bytes, name: str, *, sample_rate_tolerance: float =
         raise _unreadable(exc, name) from None
     metadata = _metadata(schema.metadata or {}, name)
     _check_columns(schema, name)
+    _check_row_count(n, name)
+    try:
+        table = file.read()
+    except (pa.ArrowException, OSError) as exc:
+        raise _unreadable(exc, name) from None
+    floats, modes, problem = _convert(table)
+    if problem is None:
+        texts = {c: _Shown(v) for c, v in floats.items()}
+        rows = list(range(1, n + 1))
+        problem = samples_problem(floats, texts, rows, metadata, sample_rate_tolerance)
+    if problem is not None:
+        message = problem.message.replace("(line ", "(row ")  # the core speaks of CSV lines
+        raise TrialFormatError(
+            f"row {problem.row + 1}: {message}", path=name, column=problem.column
+        )
+    if "sample_rate_hz" in metadata:
+        try:
+            _check_declared_rate(metadata["sample_rate_hz"], floats["time_s"], name, 0)
+        except TrialFormatError as exc:
+            raise TrialFormatError(f"metadata: {exc.message}", path=name) from None
+    return build_trial(floats, modes, metadata, name)
+
+
+def _check_row_count(n: int, name: str) -> None:
+    """Refuse fewer samples than a trial needs, and more than one trial may have."""
     if n < MIN_SAMPLES:
         raise TrialFormatError(
             f"only {n} sample{'' if n == 1 else 's'}; a trial needs at least {MIN_SAMPLES}",
@@ -185,11 +194,12 @@ def read_parquet_trial(data: bytes, name: str, *, sample_rate_tolerance: float =
             f"the file has {n} samples; at most {MAX_ROWS} can be read as one trial",
             path=name,
         )
-    try:
-        table = file.read()
-    except (pa.ArrowException, OSError) as exc:
-        raise _unreadable(exc, name) from None
 
+
+def _convert(
+    table: pa.Table,
+) -> tuple[dict[str, FloatArray], dict[str, ModeArray], _Problem | None]:
+    """Every column as floats or mode codes, and the earliest problem over all columns."""
     floats: dict[str, FloatArray] = {}
     modes: dict[str, ModeArray] = {}
     problems: list[_Problem] = []
@@ -205,40 +215,7 @@ def read_parquet_trial(data: bytes, name: str, *, sample_rate_tolerance: float =
                 floats[column] = values.to_numpy().astype(np.float64)
         if problem is not None:
             problems.append(problem)
-    problem = min(problems, key=lambda p: p.row, default=None)
-    if problem is None:
-        problem = _check_values(floats, {c: _Shown(v) for c, v in floats.items()})
-    time_s = floats.get("time_s", np.zeros(0))
-    if problem is None:
-        tolerance = declared_tolerance(sample_rate_tolerance, metadata)
-        problem = _check_time(time_s, _Shown(time_s), list(range(1, n + 1)), tolerance)
-    if problem is not None:
-        message = problem.message.replace("(line ", "(row ")  # the core speaks of CSV lines
-        raise TrialFormatError(
-            f"row {problem.row + 1}: {message}", path=name, column=problem.column
-        )
-    if "sample_rate_hz" in metadata:
-        try:
-            _check_declared_rate(metadata["sample_rate_hz"], time_s, name, 0)
-        except TrialFormatError as exc:
-            raise TrialFormatError(f"metadata: {exc.message}", path=name) from None
-    return Trial(
-        time_s=time_s,
-        thigh_angle_deg=floats["thigh_angle_deg"],
-        grf=floats["grf"],
-        mode=modes.get("mode"),
-        thigh_velocity_deg_s=floats.get("thigh_velocity_deg_s"),
-        fsm_mode=modes.get("fsm_mode"),
-        metadata=metadata,
-        name=name,
-    )
-
-
-def _check_pair(key: str, value: str) -> None:
-    if not _KEY_RE.fullmatch(key):
-        raise ValueError(f"metadata key {key!r} must be a word (letters, digits, _ . -)")
-    if any(c in value for c in "\r\n\x00"):
-        raise ValueError(f"metadata value of {key!r} must be one line, got {value!r}")
+    return floats, modes, min(problems, key=lambda p: p.row, default=None)
 
 
 def _unreadable(exc: BaseException, name: str) -> TrialFormatError:

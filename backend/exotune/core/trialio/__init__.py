@@ -6,8 +6,10 @@ Reading validates everything a user can get wrong and reports it as a
 :class:`TrialFormatError` that names the file, the line and the column.
 
 The package splits along the file's life: :mod:`.read` (lines and fields),
-:mod:`.validate` (values), :mod:`.write`, with the shared :mod:`.schema` and
-:mod:`.errors`. Import from ``exotune.core.trialio``; the submodules are internal.
+:mod:`.validate` (values), :mod:`.write`, with the shared :mod:`.schema`,
+:mod:`.errors` and :mod:`.samples` (the columns every trial format checks and builds a
+trial from; ``exotune.interchange.parquet`` uses it too). Import from
+``exotune.core.trialio``; the submodules are internal.
 """
 
 from __future__ import annotations

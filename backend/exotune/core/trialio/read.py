@@ -6,20 +6,17 @@ The values are checked by :mod:`.validate`; this module finds the lines and fiel
 from __future__ import annotations
 
 import csv
-import math
 import os
 from pathlib import Path
 
 from ..trial import Trial
 from .errors import TrialFormatError
+from .samples import build_trial, check_tolerance_argument, samples_problem
 from .schema import _KEY_RE, _NUMBER_RE, MIN_SAMPLES, REQUIRED_COLUMNS
 from .validate import (
     _check_declared_rate,
-    _check_time,
-    _check_values,
     _convert_columns,
     column_names_problem,
-    declared_tolerance,
     metadata_value_problem,
 )
 
@@ -86,8 +83,7 @@ def parse_trial(text: str, *, name: str = "<text>", sample_rate_tolerance: float
     TrialFormatError
         For every problem with the text.
     """
-    if not (math.isfinite(sample_rate_tolerance) and sample_rate_tolerance >= 0):
-        raise ValueError(f"sample_rate_tolerance must be >= 0, got {sample_rate_tolerance}")
+    check_tolerance_argument(sample_rate_tolerance)
     text = text.removeprefix("\ufeff").replace("\r\n", "\n").replace("\r", "\n")
     lines = text.split("\n")
     nul = text.find("\x00")
@@ -139,27 +135,14 @@ def parse_trial(text: str, *, name: str = "<text>", sample_rate_tolerance: float
     texts = dict(zip(columns, zip(*rows, strict=True), strict=True))
     floats, modes, problem = _convert_columns(texts)
     if problem is None:
-        problem = _check_values(floats, texts)
-    if problem is None:
-        tolerance = declared_tolerance(sample_rate_tolerance, metadata)
-        problem = _check_time(floats["time_s"], texts["time_s"], linenos, tolerance)
+        problem = samples_problem(floats, texts, linenos, metadata, sample_rate_tolerance)
     if problem is not None:
         raise TrialFormatError(
             problem.message, path=name, line=linenos[problem.row], column=problem.column
         )
-    time_s = floats["time_s"]
     if "sample_rate_hz" in metadata:
-        _check_declared_rate(metadata["sample_rate_hz"], time_s, name, metadata_line)
-    return Trial(
-        time_s=time_s,
-        thigh_angle_deg=floats["thigh_angle_deg"],
-        grf=floats["grf"],
-        mode=modes.get("mode"),
-        thigh_velocity_deg_s=floats.get("thigh_velocity_deg_s"),
-        fsm_mode=modes.get("fsm_mode"),
-        metadata=metadata,
-        name=name,
-    )
+        _check_declared_rate(metadata["sample_rate_hz"], floats["time_s"], name, metadata_line)
+    return build_trial(floats, modes, metadata, name)
 
 
 def _parse_preamble(lines: list[str], name: str) -> tuple[dict[str, str], int, int]:

@@ -8,9 +8,9 @@ import secrets
 
 import numpy as np
 
-from ..trial import FloatArray, Trial
-from ..types import UNLABELLED
-from .schema import _KEY_RE, _MODE_NAMES
+from ..trial import Trial
+from .samples import check_metadata_item, float_columns, mode_code_columns
+from .schema import _MODE_NAMES
 
 
 def format_trial(trial: Trial) -> str:
@@ -29,37 +29,15 @@ def format_trial(trial: Trial) -> str:
     """
     out: list[str] = []
     for key, value in trial.metadata.items():
-        if not _KEY_RE.fullmatch(key):
-            raise ValueError(f"metadata key {key!r} must be a word (letters, digits, _ . -)")
-        if any(c in value for c in "\r\n\x00"):
-            raise ValueError(f"metadata value of {key!r} must be one line, got {value!r}")
+        check_metadata_item(key, value)
         out.append(f"# {key}: {value}".rstrip())
-
-    float_columns: list[tuple[str, FloatArray | None]] = [
-        ("time_s", trial.time_s),
-        ("thigh_angle_deg", trial.thigh_angle_deg),
-        ("grf", trial.grf),
-        ("thigh_velocity_deg_s", trial.thigh_velocity_deg_s),
-    ]
     names: list[str] = []
     cells: list[list[str]] = []
-    for column, values in float_columns:
-        if values is None:
-            continue
-        floats = np.asarray(values, dtype=np.float64)
-        if not np.all(np.isfinite(floats)):
-            bad = int(np.flatnonzero(~np.isfinite(floats))[0])
-            raise ValueError(f"{column}[{bad}] is {floats[bad]}; trial files hold finite numbers")
+    for column, floats in float_columns(trial):
         names.append(column)
         cells.append([repr(x) for x in floats.tolist()])
     mode_names = np.array([*_MODE_NAMES, ""])  # code -1 indexes the blank
-    for column, codes in (("mode", trial.mode), ("fsm_mode", trial.fsm_mode)):
-        if codes is None:
-            continue
-        ints = np.asarray(codes, dtype=np.int64)
-        bad_codes = np.flatnonzero((ints < UNLABELLED) | (ints >= len(_MODE_NAMES)))
-        if len(bad_codes):
-            raise ValueError(f"{column}[{bad_codes[0]}] = {ints[bad_codes[0]]} is not a mode code")
+    for column, ints in mode_code_columns(trial):
         names.append(column)
         cells.append(mode_names[ints].tolist())
     out.append(",".join(names))
