@@ -2,9 +2,9 @@
 
 The layout is documented for users in ``docs/export.md``. Reading applies the rules of
 the trial CSV (``docs/trial-format.md``) with the core's own checks
-(:mod:`exotune.core.trialio.validate`) and reports problems as the same
-:class:`~exotune.core.trialio.TrialFormatError`; where the CSV names a line, a Parquet
-message names the *row*: the 1-based index of the sample.
+(:mod:`exotune.core.trialio.validate`, :mod:`exotune.core.trialio.samples`) and reports
+problems as the same :class:`~exotune.core.trialio.TrialFormatError`; where the CSV names
+a line, a Parquet message names the *row*: the 1-based index of the sample.
 """
 
 from __future__ import annotations
