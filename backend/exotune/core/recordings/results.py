@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..trial import ModeArray, Trial
+from ..trialio.errors import located
 from ..types import UNLABELLED
 
 #: Problems kept per file; the rest are counted in one last problem.
@@ -23,12 +24,7 @@ class Problem:
     message: str
 
     def __str__(self) -> str:
-        where = [self.file]
-        if self.line is not None:
-            where.append(f"line {self.line}")
-        if self.column is not None:
-            where.append(f"column {self.column}")
-        return f"{', '.join(where)}: {self.message}"
+        return located(self.file, self.line, self.column, self.message)
 
 
 @dataclass(frozen=True, eq=False)

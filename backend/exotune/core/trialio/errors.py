@@ -28,15 +28,20 @@ class TrialFormatError(ValueError):
         super().__init__(str(self))
 
     def __str__(self) -> str:
-        where = [self.path]
-        if self.line is not None:
-            where.append(f"line {self.line}")
-        if self.column is not None:
-            where.append(f"column {self.column}")
-        return f"{', '.join(where)}: {self.message}"
+        return located(self.path, self.line, self.column, self.message)
 
     def __reduce__(self) -> tuple[object, ...]:
         return (_restore_error, (type(self), self.message, self.path, self.line, self.column))
+
+
+def located(path: str, line: int | None, column: str | None, message: str) -> str:
+    """``path, line N, column C: message``, with the parts that are known."""
+    where = [path]
+    if line is not None:
+        where.append(f"line {line}")
+    if column is not None:
+        where.append(f"column {column}")
+    return f"{', '.join(where)}: {message}"
 
 
 def _restore_error(
