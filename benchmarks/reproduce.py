@@ -1006,7 +1006,8 @@ def build_report(
         "paper evaluated J by replaying the recordings sample by sample, so there each "
         "evaluation was expensive and the number of evaluations set the time (30 vs 100+ "
         "gives roughly their 4×). With a J this cheap, full GSA is the better offline tool; "
-        "BO pays off when each J costs a real trial (`HumanInTheLoop`).",
+        "BO pays off when each J costs a real trial (human-in-the-loop tuning across live "
+        "trials).",
         f"- Over all {len(steps)} BO steps of the all-pairs runs, BO's best J is within 5 % of "
         f"the grid minimum (or below it) in {all_within} "
         f"({100 * all_within / max(len(steps), 1):.0f} %).",
