@@ -23,8 +23,7 @@ from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial, parse_trial
 from exotune.core.types import TRANSITIONS, UNLABELLED, ThresholdSet, Transition
 from exotune.interchange.parquet import read_parquet_trial, trial_to_parquet
-from exotune.server.db.models import SubjectRow, VisitSessionRow
-from exotune.server.db.models import Trial as TrialRow
+from exotune.server.db.models import SubjectRow, TrialRow, VisitSessionRow
 from exotune.server.services.samples import load_samples
 from exotune.server.services.trial_export import COHORT_COLUMNS
 from exotune.server.settings import Settings

@@ -17,7 +17,7 @@ from exotune.core.types import TRANSITIONS
 from exotune.interchange.parquet import read_parquet_trial
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
-from exotune.server.db.models import Trial as TrialRow
+from exotune.server.db.models import TrialRow
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
 from exotune.server.services.samples import load_samples
