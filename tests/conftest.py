@@ -6,7 +6,22 @@ from pathlib import Path
 
 import pytest
 
-DATA_DIR = Path(__file__).parent / "data"
+TESTS = Path(__file__).parent
+DATA_DIR = TESTS / "data"
+# `make unit` hands whole files to its pytest-xdist workers in collection order
+# (--dist loadfile --no-loadscope-reorder): the folders of the longest files come first, so no
+# worker starts a long file while the others are about to run out of work.
+SLOWEST_FIRST = ("reliability", "browser")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Collect the slowest folders first (a stable sort: the order within a folder stays)."""
+
+    def rank(item: pytest.Item) -> int:
+        folder = item.path.relative_to(TESTS).parts[0] if item.path.is_relative_to(TESTS) else ""
+        return SLOWEST_FIRST.index(folder) if folder in SLOWEST_FIRST else len(SLOWEST_FIRST)
+
+    items.sort(key=rank)
 
 
 @pytest.fixture

@@ -1,8 +1,10 @@
 """API tests run against real databases: SQLite always, PostgreSQL when it is reachable.
 
 PostgreSQL is required (not skipped) when EXOTUNE_REQUIRE_POSTGRES=1, which .ci/run sets.
-Each test session gets its own PostgreSQL database, created and dropped here. Likewise
-Redis (for the Celery and fan-out tests) with EXOTUNE_REQUIRE_REDIS=1.
+Each test session gets its own PostgreSQL database, created and dropped here; under
+pytest-xdist every worker is a session of its own, so every worker has its own database.
+Likewise Redis (for the Celery and fan-out tests) with EXOTUNE_REQUIRE_REDIS=1: a database
+number per session, and under xdist one per worker (``redis_url``).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import os
 import random
 import socket
 import uuid
+import zlib
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
@@ -27,11 +30,9 @@ POSTGRES_ADMIN_URL = os.environ.get(
     "EXOTUNE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
 REQUIRE_POSTGRES = os.environ.get("EXOTUNE_REQUIRE_POSTGRES") == "1"
-# A database number of its own per test session: the fan-out channels carry it, so other
-# test runs on this Redis (whose trial ids start at 1 too) stay apart.
-REDIS_URL = os.environ.get(
-    "EXOTUNE_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{random.randrange(1, 16)}"
-)
+# Given, it is used as it is (by every xdist worker); else 127.0.0.1:6379 (``redis_url``).
+REDIS_URL = os.environ.get("EXOTUNE_TEST_REDIS_URL")
+REDIS_DATABASES = 15  # numbers 1..15; 0 is left to whatever else uses this Redis
 REQUIRE_REDIS = os.environ.get("EXOTUNE_REQUIRE_REDIS") == "1"
 MQTT_HOST, MQTT_PORT = "127.0.0.1", 1883
 REQUIRE_MQTT = os.environ.get("EXOTUNE_REQUIRE_MQTT") == "1"
@@ -88,18 +89,37 @@ def settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
     return Settings(data_dir=tmp_path / "data", database_url=url)
 
 
+def redis_database(config: pytest.Config) -> int:
+    """This session's Redis database number (1..15).
+
+    The fan-out channels carry the number, so test runs on one Redis (whose trial ids all
+    start at 1) stay apart; so do the Celery workers' broadcasts. A run without xdist draws
+    one; the workers of an xdist run take consecutive numbers from an offset drawn from the
+    run's id, so no two workers of a run share one (at most 15 workers).
+    """
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is None:
+        return random.randrange(1, REDIS_DATABASES + 1)
+    count, index = int(workerinput["workercount"]), int(workerinput["workerid"].removeprefix("gw"))
+    if count > REDIS_DATABASES:
+        pytest.fail(f"{count} xdist workers, but only {REDIS_DATABASES} Redis databases to give")
+    offset = zlib.crc32(str(workerinput["testrunuid"]).encode())
+    return 1 + (offset + index) % REDIS_DATABASES
+
+
 @pytest.fixture(scope="session")
-def redis_url() -> str:
+def redis_url(pytestconfig: pytest.Config) -> str:
     """The test Redis, or a skip (a failure with EXOTUNE_REQUIRE_REDIS=1)."""
+    url = REDIS_URL or f"redis://127.0.0.1:6379/{redis_database(pytestconfig)}"
     try:
-        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2) as client:
+        with redis.Redis.from_url(url, socket_connect_timeout=2) as client:
             client.ping()
     except (redis.RedisError, OSError) as exc:
-        message = f"Redis at {REDIS_URL} is not reachable ({exc.__class__.__name__}: {exc})"
+        message = f"Redis at {url} is not reachable ({exc.__class__.__name__}: {exc})"
         if REQUIRE_REDIS:
             pytest.fail(message + " and EXOTUNE_REQUIRE_REDIS=1")
         pytest.skip(message)
-    return REDIS_URL
+    return url
 
 
 @pytest.fixture

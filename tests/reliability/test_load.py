@@ -33,6 +33,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 
 from api.test_live_server import (
     _cli,
@@ -47,6 +48,9 @@ from api.trialdata import binary_chunk
 from exotune.server.settings import Settings
 
 from .conftest import FULL, budget
+
+# Its figures (throughput, p50/p99) are those of this load alone: never beside other tests.
+pytestmark = pytest.mark.serial
 
 API = "/api/v1"
 PASSWORD = "correct horse battery"  # create_admin's
