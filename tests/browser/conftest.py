@@ -34,6 +34,7 @@ CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = Path(__file__).parent / "screenshots"
 DOC_SCREENSHOTS = REPO / "docs" / "screenshots"
+DEMO_START_TIMEOUT_S = 300.0
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -136,7 +137,8 @@ def start_demo_server(
             [EXOTUNE, "serve", "--demo"], env=env, stdout=log, stderr=subprocess.STDOUT
         )
     server = DemoServer(f"http://127.0.0.1:{port}", data_dir, env)
-    deadline = time.monotonic() + 120
+    # Seeding runs a BO job: beside other xdist workers on 2 cores it took over 120 s.
+    deadline = time.monotonic() + DEMO_START_TIMEOUT_S
     while True:
         if process.poll() is not None:
             raise AssertionError(f"exotune serve --demo exited:\n{server.log()}")

@@ -30,6 +30,7 @@ from typing import Any
 import httpx
 import numpy as np
 import paho.mqtt.client as mqtt
+import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
 from api.test_live_server import PASSWORD
@@ -58,6 +59,10 @@ from ._faults_support import (
     wait_for,
 )
 from .conftest import budget
+
+# Kills, restarts and full disks on a starved machine turn into waits past their deadlines
+# (seen with 4 xdist workers at load average 16): these run alone, after the parallel pass.
+pytestmark = pytest.mark.serial
 
 # ----- SIGKILL during ingestion --------------------------------------------------------
 
