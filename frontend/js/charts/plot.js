@@ -1,4 +1,8 @@
-// Render the server's plotly figure JSON (the server builds figures; pages only draw them).
+// Render the server's plotly figure JSON (the server builds figures; pages only draw them):
+// draw a figure into an element, or fetch the server's figure at a path and draw it there.
+
+import * as api from "../api.js";
+import { h, replace } from "../dom.js";
 
 const CONFIG = { responsive: true, displaylogo: false, modeBarButtonsToRemove: ["sendDataToCloud"] };
 
@@ -20,4 +24,38 @@ export async function drawFigure(el, figure, config = {}) {
 /** Free a plot's resources when its view goes away. */
 export function purge(el) {
   if (el && window.Plotly) window.Plotly.purge(el);
+}
+
+/**
+ * Draw the server's figure at path into el; on failure show the server's sentence instead.
+ * `top` makes room between the figure's title and its subplot titles; y-axis labels get the
+ * left margin they need (category names such as "steady walk (n=114)").
+ */
+export async function plotInto(el, path, query, signal, { top = null, loading = "Loading the figure…" } = {}) {
+  if (el.dataset.drawn !== "true") {
+    el.classList.add("plot-message");
+    replace(el, h("p", { class: "muted", role: "status" }, loading));
+  }
+  try {
+    const figure = await api.get(path, query, { signal });
+    const layout = { ...(figure.layout || {}) };
+    if (top !== null) layout.margin = { t: top, r: 20, b: 45, l: 60, ...(layout.margin || {}) };
+    for (const key of Object.keys(layout)) {
+      if (/^yaxis\d*$/.test(key)) layout[key] = { automargin: true, ...layout[key] };
+    }
+    if (el.dataset.drawn !== "true") replace(el);
+    el.classList.remove("plot-message");
+    delete el.dataset.error;
+    // A fixed height: a responsive redraw (window resize) keeps the figure's own height.
+    el.style.height = layout.height ? `${layout.height}px` : "";
+    await drawFigure(el, { data: figure.data, layout });
+  } catch (err) {
+    if (err.name === "AbortError") return;
+    purge(el);
+    el.classList.add("plot-message");
+    el.style.height = "";
+    delete el.dataset.drawn;
+    el.dataset.error = "true";
+    replace(el, h("p", { class: "muted" }, err.message));
+  }
 }

@@ -4,7 +4,7 @@
 
 import * as api from "../api.js";
 import { TRANSITIONS, banner, busy, field, h, table, when } from "../dom.js";
-import { num, setBadge, unitOf } from "../views/subject.js";
+import { num, setBadge, unitOf } from "./terms.js";
 
 const CHANGED = 1e-9;
 

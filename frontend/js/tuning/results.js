@@ -2,8 +2,9 @@
 // accuracy before/after per transition (table and plot), and the ICF with old vs new thresholds.
 // Used by views/job.js.
 
+import { plotInto } from "../charts/plot.js";
 import { TRANSITIONS, h, replace, table } from "../dom.js";
-import { num, percent, plotInto } from "../views/subject.js";
+import { num, percent } from "./terms.js";
 
 /** A definition list of [term, value] pairs (falsy pairs are left out). */
 export function facts(pairs) {
