@@ -1,12 +1,12 @@
 // Labelling on the live page: four large mode buttons (keys W S A D), the observer's reaction
-// latency, and the trial's label list with undo (Backspace / Ctrl+Z), edit and delete. Each
+// latency (js/live/latency.js), and the trial's label list with undo (Backspace / Ctrl+Z), edit and delete. Each
 // press is stamped in server time (the clock offset the status strip measured) with the
 // reaction latency as correction, and kept in the outbox (outbox.js) until the server has it.
 
-import * as api from "../api.js";
-import { MODES, badge, field, h, modeChip, replace } from "../dom.js";
+import { MODES, badge, h, modeChip, replace } from "../dom.js";
 import * as outbox from "../outbox.js";
 import { recording, secs } from "./common.js";
+import { createLatencyForm } from "./latency.js";
 
 const NUDGE_S = 0.1;
 const KEY_MODES = { w: "walk", s: "sit", a: "stair_ascent", d: "stair_descent" };
@@ -15,34 +15,87 @@ const STATE_BADGE = { saved: ["saved", "ok"], pending: ["waiting to be sent", "w
 
 const typing = (el) => el && (el.isContentEditable || ["INPUT", "SELECT", "TEXTAREA"].includes(el.tagName));
 
+/** A large mode button; a press counts from when the finger or pointer went down. */
+function modeButton(mode, meta, press) {
+  const button = h("button", { type: "button", class: `live-mode live-mode-${mode}`,
+    hook: `live-mode-${mode}`, disabled: true, "aria-keyshortcuts": meta.key,
+    dataset: { mode } },
+  h("kbd", {}, meta.key), h("span", { class: `mode mode-${mode}` }, meta.label));
+  let downAt = null;
+  button.addEventListener("pointerdown", (event) => { downAt = event.timeStamp; });
+  button.addEventListener("click", (event) => {
+    const at = downAt !== null && event.timeStamp - downAt < 1500 ? downAt : event.timeStamp;
+    downAt = null;
+    press(mode, at);
+  });
+  return button;
+}
+
+/** Backspace, or Ctrl/Cmd+Z, undoes the last label. */
+function isUndoKey(event, key) {
+  return (key === "backspace" && !event.ctrlKey && !event.metaKey && !event.altKey)
+    || (key === "z" && (event.ctrlKey || event.metaKey) && !event.shiftKey && !event.altKey);
+}
+
+/** The "Status" cell: saved / waiting / refused, why, and Discard for a refused one. */
+function stateCell(r, lastTry, discard) {
+  const [text, kind] = STATE_BADGE[r.state];
+  return h("td", { hook: "live-label-state" }, badge(text, kind),
+    r.error ? h("span", { class: "field-error" }, ` ${r.error} `) : null,
+    r.state === "pending" && lastTry ? h("span", { class: "small muted live-label-why" },
+      ` Last try: ${lastTry}`) : null,
+    r.state === "failed" ? h("button", { type: "button", hook: "live-label-discard",
+      onclick: () => discard(r) }, "Discard") : null);
+}
+
+/** The "Change" cell: another mode, 0.1 s earlier or later, delete. */
+function changeCell(r, rel, { edit, removeRow }) {
+  const select = h("select", { hook: "live-label-mode-edit", "aria-label": `Mode of the label at ${rel(r.corrected_t_s)}` },
+    Object.entries(MODES).map(([m, meta]) => h("option", { value: m, selected: m === r.mode },
+      `${meta.key} · ${meta.label}`)));
+  select.addEventListener("change", () => edit(r, { mode: select.value }));
+  return h("td", { class: "live-label-actions" }, select,
+    h("button", { type: "button", hook: "live-label-earlier", "aria-label": `0.1 s earlier`,
+      onclick: () => edit(r, { t_s: r.pressed_t_s - NUDGE_S }) }, "−0.1 s"),
+    h("button", { type: "button", hook: "live-label-later", "aria-label": `0.1 s later`,
+      onclick: () => edit(r, { t_s: r.pressed_t_s + NUDGE_S }) }, "+0.1 s"),
+    h("button", { type: "button", hook: "live-label-delete", onclick: () => removeRow(r) }, "Delete"));
+}
+
+/** The label list, newest first; `actions` is {rel(t), lastTry, edit, removeRow, discard}. */
+function labelTable(rows, { rel, lastTry, ...actions }) {
+  return h("table", { class: "data live-label-table" },
+    h("caption", { class: "small muted" }, "Newest first. Time = press time minus the reaction "
+      + "latency, in seconds since the trial started."),
+    h("thead", {}, h("tr", {}, ["Mode", "Time", "Pressed", "Correction", "Status", "Change"].map((c) =>
+      h("th", { scope: "col", class: ["Time", "Pressed", "Correction"].includes(c) ? "num" : null }, c)))),
+    h("tbody", {}, rows.map((r, i) => h("tr", { dataset: { hook: "live-label", clientId: r.client_id,
+      labelId: r.id ?? "", mode: r.mode, state: r.state, rawTS: String(r.pressed_t_s),
+      correctedTS: String(r.corrected_t_s), latencyCorrectionS: String(r.latency_correction_s),
+      index: String(rows.length - i) } },
+    h("td", { hook: "live-label-mode" }, modeChip(r.mode)),
+    h("td", { class: "num", hook: "live-label-corrected" }, rel(r.corrected_t_s)),
+    h("td", { class: "num", hook: "live-label-raw" }, rel(r.pressed_t_s)),
+    h("td", { class: "num", hook: "live-label-correction" }, `−${secs(r.latency_correction_s)}`),
+    stateCell(r, lastTry, actions.discard),
+    changeCell(r, rel, actions)))));
+}
+
+/** After a redraw: focus the control (by hook) of the row (by client id) that had it. */
+function refocus(labelList, [hookName, clientId]) {
+  const row = labelList.querySelector(`[data-client-id="${clientId}"]`);
+  const target = row && row.querySelector(`[data-hook="${hookName}"]`);
+  if (target) target.focus();
+}
+
 /**
  * The "subject is now…" panel (`act`) and the label list panel (`list`) on the page state `s`;
  * render() redraws the list (and the plot's label lines), setRecording(rec) enables the
  * buttons. Listens to the keyboard and the outbox until destroy().
  */
 export function createLabels(s, { signal, plot, status, say, setUser }) {
-  const modeButtons = Object.entries(MODES).map(([mode, meta]) => {
-    const button = h("button", { type: "button", class: `live-mode live-mode-${mode}`,
-      hook: `live-mode-${mode}`, disabled: true, "aria-keyshortcuts": meta.key,
-      dataset: { mode } },
-    h("kbd", {}, meta.key), h("span", { class: `mode mode-${mode}` }, meta.label));
-    let downAt = null;
-    button.addEventListener("pointerdown", (event) => { downAt = event.timeStamp; });
-    button.addEventListener("click", (event) => {
-      const at = downAt !== null && event.timeStamp - downAt < 1500 ? downAt : event.timeStamp;
-      downAt = null;
-      press(mode, at);
-    });
-    return button;
-  });
-  const latencyInput = h("input", { type: "number", hook: "live-latency", min: "0", max: "2",
-    step: "0.01", inputmode: "decimal", value: s.latencyS.toFixed(2), required: true });
-  const latencyError = h("span", { class: "field-error", hook: "live-latency-error", role: "alert" });
-  const latencyForm = h("form", { class: "live-latency", hook: "live-latency-form",
-    "aria-label": "Reaction latency" },
-  field("Your reaction latency (s)", latencyInput,
-    "Subtracted from every press: the label's time is the press time minus this."),
-  h("button", { type: "submit", hook: "live-latency-save" }, "Save"), latencyError);
+  const modeButtons = Object.entries(MODES).map(([mode, meta]) => modeButton(mode, meta, press));
+  const latencyForm = createLatencyForm(s, { signal, say, setUser });
   const modesHint = h("p", { class: "small muted", hook: "live-modes-hint" });
   const undoButton = h("button", { type: "button", hook: "live-undo", onclick: () => undo() },
     "Undo last label (Backspace)");
@@ -98,42 +151,9 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
     const startS = Date.parse(s.trial.started_at) / 1000;
     const rel = (t) => secs(t - startS);
     const lastTry = outbox.status().lastError;
-    replace(labelList, h("table", { class: "data live-label-table" },
-      h("caption", { class: "small muted" }, "Newest first. Time = press time minus the reaction "
-        + "latency, in seconds since the trial started."),
-      h("thead", {}, h("tr", {}, ["Mode", "Time", "Pressed", "Correction", "Status", "Change"].map((c) =>
-        h("th", { scope: "col", class: ["Time", "Pressed", "Correction"].includes(c) ? "num" : null }, c)))),
-      h("tbody", {}, rows.map((r, i) => {
-        const [text, kind] = STATE_BADGE[r.state];
-        const select = h("select", { hook: "live-label-mode-edit", "aria-label": `Mode of the label at ${rel(r.corrected_t_s)}` },
-          Object.entries(MODES).map(([m, meta]) => h("option", { value: m, selected: m === r.mode },
-            `${meta.key} · ${meta.label}`)));
-        select.addEventListener("change", () => edit(r, { mode: select.value }));
-        return h("tr", { dataset: { hook: "live-label", clientId: r.client_id, labelId: r.id ?? "",
-          mode: r.mode, state: r.state, rawTS: String(r.pressed_t_s), correctedTS: String(r.corrected_t_s),
-          latencyCorrectionS: String(r.latency_correction_s), index: String(rows.length - i) } },
-        h("td", { hook: "live-label-mode" }, modeChip(r.mode)),
-        h("td", { class: "num", hook: "live-label-corrected" }, rel(r.corrected_t_s)),
-        h("td", { class: "num", hook: "live-label-raw" }, rel(r.pressed_t_s)),
-        h("td", { class: "num", hook: "live-label-correction" }, `−${secs(r.latency_correction_s)}`),
-        h("td", { hook: "live-label-state" }, badge(text, kind),
-          r.error ? h("span", { class: "field-error" }, ` ${r.error} `) : null,
-          r.state === "pending" && lastTry ? h("span", { class: "small muted live-label-why" },
-            ` Last try: ${lastTry}`) : null,
-          r.state === "failed" ? h("button", { type: "button", hook: "live-label-discard",
-            onclick: () => { outbox.discard(r.client_id); renderLabels(); } }, "Discard") : null),
-        h("td", { class: "live-label-actions" }, select,
-          h("button", { type: "button", hook: "live-label-earlier", "aria-label": `0.1 s earlier`,
-            onclick: () => edit(r, { t_s: r.pressed_t_s - NUDGE_S }) }, "−0.1 s"),
-          h("button", { type: "button", hook: "live-label-later", "aria-label": `0.1 s later`,
-            onclick: () => edit(r, { t_s: r.pressed_t_s + NUDGE_S }) }, "+0.1 s"),
-          h("button", { type: "button", hook: "live-label-delete", onclick: () => removeRow(r) }, "Delete")));
-      }))));
-    if (focused) {
-      const row = labelList.querySelector(`[data-client-id="${focused[1]}"]`);
-      const target = row && row.querySelector(`[data-hook="${focused[0]}"]`);
-      if (target) target.focus();
-    }
+    replace(labelList, labelTable(rows, { rel, lastTry, edit, removeRow,
+      discard: (r) => { outbox.discard(r.client_id); renderLabels(); } }));
+    if (focused) refocus(labelList, focused);
   }
 
   function asLabel(r) {
@@ -161,41 +181,12 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
     removeRow(last);
   }
 
-  async function saveLatency(event) {
-    event.preventDefault();
-    latencyError.textContent = "";
-    const value = Number(latencyInput.value);
-    if (latencyInput.value === "" || !Number.isFinite(value) || value < 0 || value > 2) {
-      latencyInput.setAttribute("aria-invalid", "true");
-      latencyError.textContent = "Enter a latency between 0 and 2 seconds.";
-      return;
-    }
-    latencyInput.removeAttribute("aria-invalid");
-    const button = latencyForm.querySelector("button");
-    button.disabled = true;
-    try {
-      const user = await api.patch("/auth/me", { reaction_latency_s: value }, { signal });
-      s.latencyS = Number.isFinite(user.reaction_latency_s) ? user.reaction_latency_s : value;
-      latencyInput.value = s.latencyS.toFixed(2);
-      setUser(user);
-      say(`Reaction latency saved: ${secs(s.latencyS)}.`);
-      latencyError.textContent = "";
-      latencyForm.dataset.saved = String(s.latencyS);
-    } catch (err) {
-      if (err.name !== "AbortError") latencyError.textContent = `Not saved: ${err.message}`;
-    } finally {
-      button.disabled = false;
-    }
-  }
-  latencyForm.addEventListener("submit", saveLatency);
 
   function onKey(event) {
     if (event.defaultPrevented || typing(event.target) || typing(document.activeElement)) return;
     if (document.querySelector("dialog[open]")) return;
     const key = event.key.toLowerCase();
-    const undoKey = (key === "backspace" && !event.ctrlKey && !event.metaKey && !event.altKey)
-      || (key === "z" && (event.ctrlKey || event.metaKey) && !event.shiftKey && !event.altKey);
-    if (undoKey) {
+    if (isUndoKey(event, key)) {
       event.preventDefault();
       if (!event.repeat && s.trial) undo();
       return;
