@@ -10,21 +10,25 @@ import { MODES, badge, h, replace, when } from "../dom.js";
 import { plotly, purge } from "../charts/plot.js";
 import { createAccuracy } from "../review/accuracy.js";
 import { sec } from "../review/common.js";
-import { NUDGE_BIG_S, NUDGE_S, createLabels } from "../review/labels.js";
+import { NUDGE_BIG_S, NUDGE_S } from "../review/label-editor.js";
+import { createLabels } from "../review/labels.js";
 import { createTimeline } from "../review/timeline.js";
 
 const MODE_KEYS = Object.fromEntries(Object.entries(MODES).map(([m, meta]) => [meta.key, m]));
 
-export async function render(main, ctx) {
-  plotly(); // fail early and readably when plotly.js did not load
-  const trialId = Number(ctx.params[0]);
-  const trial = await api.get(`/trials/${trialId}`, {}, { signal: ctx.signal });
-  const visit = await api.get(`/sessions/${trial.session_id}`, {}, { signal: ctx.signal });
+/** The trial, its session (visit), its subject and the subject's threshold sets. */
+async function fetchTrial(trialId, signal) {
+  const trial = await api.get(`/trials/${trialId}`, {}, { signal });
+  const visit = await api.get(`/sessions/${trial.session_id}`, {}, { signal });
   const [subject, sets] = await Promise.all([
-    api.get(`/subjects/${visit.subject_id}`, {}, { signal: ctx.signal }),
-    api.get(`/subjects/${visit.subject_id}/threshold-sets`, {}, { signal: ctx.signal }),
+    api.get(`/subjects/${visit.subject_id}`, {}, { signal }),
+    api.get(`/subjects/${visit.subject_id}/threshold-sets`, {}, { signal }),
   ]);
+  return { trial, visit, subject, sets };
+}
 
+/** The page state shared by js/review/; the set asked for in the address, else the approved one. */
+function reviewState(trial, sets, askedSetId) {
   const state = {
     trial, labels: [], includeDeleted: false, selectedId: null, pending: null, cursor: null,
     origin: null, duration: null, view: null, figure: null, disagreements: [], current: -1,
@@ -32,8 +36,96 @@ export async function render(main, ctx) {
     listening: false,
   };
   const approved = sets.find((s) => s.status === "approved");
-  const asked = Number(ctx.query.threshold_set_id);
-  state.setId = sets.some((s) => s.id === asked) ? asked : (approved ? approved.id : null);
+  state.setId = sets.some((s) => s.id === askedSetId) ? askedSetId : (approved ? approved.id : null);
+  return state;
+}
+
+function setChooser(sets, state) {
+  return h("select", { hook: "trial-threshold-set", id: "trial-threshold-set" },
+    h("option", { value: "" }, "Table I defaults"),
+    sets.map((s) => h("option", { value: String(s.id), selected: s.id === state.setId },
+      `v${s.version} · ${s.status} · ${s.source_method}`)));
+}
+
+function reviewHeader(trial, visit, subject) {
+  return h("header", { class: "review-head" },
+    h("p", { class: "small" }, h("a", { href: `#/subjects/${subject.id}`, hook: "trial-subject-link" },
+      `← Subject ${subject.code}`)),
+    h("h1", {}, `Trial ${trial.number} of ${subject.code}`,
+      h("span", { class: "muted review-sub" }, ` · session ${visit.id}`)),
+    metadata(trial, visit, subject),
+    // Same-origin links (the session cookie authenticates them); docs/export.md.
+    trial.sample_count > 0
+      ? h("p", { class: "small review-downloads", hook: "trial-downloads" }, "Download: ",
+        h("a", { href: `${api.API}/trials/${trial.id}/export.csv`, download: "",
+          hook: "trial-export-csv" }, "exotune CSV"), " · ",
+        h("a", { href: `${api.API}/trials/${trial.id}/export.parquet`, download: "",
+          hook: "trial-export-parquet" }, "Parquet"))
+      : null);
+}
+
+function keysHint() {
+  return h("p", { class: "review-keys small muted", hook: "trial-keys" },
+    h("kbd", {}, "N"), "/", h("kbd", {}, "]"), " next disagreement · ",
+    h("kbd", {}, "P"), "/", h("kbd", {}, "["), " previous · ",
+    h("kbd", {}, "←"), h("kbd", {}, "→"), " move the selected label 50 ms (",
+    h("kbd", {}, "Shift"), " 500 ms) · ",
+    h("kbd", {}, "W"), h("kbd", {}, "S"), h("kbd", {}, "A"), h("kbd", {}, "D"),
+    " change its mode · ", h("kbd", {}, "Esc"), " deselect · click a label's line, then drag it · "
+    + "click a curve to set the cursor");
+}
+
+function toolbar(setSelect, timeline) {
+  return h("section", { class: "panel review-toolbar", "aria-label": "Review controls" },
+    h("label", { for: "trial-threshold-set" }, "Thresholds (FSM replay and evaluation)", setSelect),
+    h("div", { class: "review-nav", role: "group", "aria-label": "Disagreements of labels and FSM" },
+      timeline.prevBtn, timeline.nextBtn, timeline.wholeBtn, timeline.where),
+    keysHint());
+}
+
+function labelsPanel(labels) {
+  return h("section", { class: "panel", "aria-labelledby": "trial-labels-title" },
+    h("div", { class: "row review-panel-head" },
+      h("h2", { id: "trial-labels-title", class: "grow" }, "Labels"),
+      h("label", { class: "inline small" }, labels.deletedBox, "Show deleted labels")),
+    labels.labelList, labels.editor,
+    labels.addForm,
+    h("h3", {}, "History of the selected label"), labels.historyEl);
+}
+
+function accuracyPanel(accuracy) {
+  return h("section", { class: "panel", "aria-labelledby": "trial-eval-title" },
+    h("h2", { id: "trial-eval-title" }, "Accuracy per transition"),
+    accuracy.accuracyEl, accuracy.detectionsEl);
+}
+
+/** The page's keys (outside form fields and dialogs): jumps, nudges, modes, Esc. */
+function keyHandler(state, timeline, labels) {
+  return (event) => {
+    if (event.defaultPrevented || event.ctrlKey || event.metaKey || event.altKey) return;
+    const target = event.target;
+    if (target && (target.isContentEditable || ["INPUT", "SELECT", "TEXTAREA"].includes(target.tagName))) return;
+    if (document.querySelector("dialog[open]")) return;
+    const key = event.key;
+    let done = true;
+    if (key === "n" || key === "N" || key === "]") timeline.jump(1);
+    else if (key === "p" || key === "P" || key === "[") timeline.jump(-1);
+    else if (key === "ArrowRight" && state.selectedId !== null) labels.nudge(event.shiftKey ? NUDGE_BIG_S : NUDGE_S);
+    else if (key === "ArrowLeft" && state.selectedId !== null) labels.nudge(-(event.shiftKey ? NUDGE_BIG_S : NUDGE_S));
+    else if (MODE_KEYS[key.toUpperCase()] && state.selectedId !== null && !event.shiftKey) {
+      labels.relabel(state.selectedId, MODE_KEYS[key.toUpperCase()]);
+    } else if (key === "Escape" && state.selectedId !== null) {
+      labels.deselect();
+    } else done = false;
+    if (done) event.preventDefault();
+  };
+}
+
+export async function render(main, ctx) {
+  plotly(); // fail early and readably when plotly.js did not load
+  const trialId = Number(ctx.params[0]);
+  const { trial, visit, subject, sets } = await fetchTrial(trialId, ctx.signal);
+  const state = reviewState(trial, sets, Number(ctx.query.threshold_set_id));
 
   // One request of each kind at a time: a newer one aborts the one still running.
   function controllerFor(name) {
@@ -53,77 +145,18 @@ export async function render(main, ctx) {
     accuracy.load();
   };
 
-  // --- skeleton --------------------------------------------------------------------------
-  const setSelect = h("select", { hook: "trial-threshold-set", id: "trial-threshold-set" },
-    h("option", { value: "" }, "Table I defaults"),
-    sets.map((s) => h("option", { value: String(s.id), selected: s.id === state.setId },
-      `v${s.version} · ${s.status} · ${s.source_method}`)));
-
+  const setSelect = setChooser(sets, state);
   replace(main,
-    h("header", { class: "review-head" },
-      h("p", { class: "small" }, h("a", { href: `#/subjects/${subject.id}`, hook: "trial-subject-link" },
-        `← Subject ${subject.code}`)),
-      h("h1", {}, `Trial ${trial.number} of ${subject.code}`,
-        h("span", { class: "muted review-sub" }, ` · session ${visit.id}`)),
-      metadata(trial, visit, subject),
-      // Same-origin links (the session cookie authenticates them); docs/export.md.
-      trial.sample_count > 0
-        ? h("p", { class: "small review-downloads", hook: "trial-downloads" }, "Download: ",
-          h("a", { href: `${api.API}/trials/${trial.id}/export.csv`, download: "",
-            hook: "trial-export-csv" }, "exotune CSV"), " · ",
-          h("a", { href: `${api.API}/trials/${trial.id}/export.parquet`, download: "",
-            hook: "trial-export-parquet" }, "Parquet"))
-        : null),
-    h("section", { class: "panel review-toolbar", "aria-label": "Review controls" },
-      h("label", { for: "trial-threshold-set" }, "Thresholds (FSM replay and evaluation)", setSelect),
-      h("div", { class: "review-nav", role: "group", "aria-label": "Disagreements of labels and FSM" },
-        timeline.prevBtn, timeline.nextBtn, timeline.wholeBtn, timeline.where),
-      h("p", { class: "review-keys small muted", hook: "trial-keys" },
-        h("kbd", {}, "N"), "/", h("kbd", {}, "]"), " next disagreement · ",
-        h("kbd", {}, "P"), "/", h("kbd", {}, "["), " previous · ",
-        h("kbd", {}, "←"), h("kbd", {}, "→"), " move the selected label 50 ms (",
-        h("kbd", {}, "Shift"), " 500 ms) · ",
-        h("kbd", {}, "W"), h("kbd", {}, "S"), h("kbd", {}, "A"), h("kbd", {}, "D"),
-        " change its mode · ", h("kbd", {}, "Esc"), " deselect · click a label's line, then drag it · "
-        + "click a curve to set the cursor")),
+    reviewHeader(trial, visit, subject),
+    toolbar(setSelect, timeline),
     h("section", { class: "panel review-plot-panel", "aria-label": "Timeline" },
       timeline.plotStatus, timeline.plotMessage, timeline.plotEl),
-    h("div", { class: "review-grid" },
-      h("section", { class: "panel", "aria-labelledby": "trial-labels-title" },
-        h("div", { class: "row review-panel-head" },
-          h("h2", { id: "trial-labels-title", class: "grow" }, "Labels"),
-          h("label", { class: "inline small" }, labels.deletedBox, "Show deleted labels")),
-        labels.labelList, labels.editor,
-        labels.addForm,
-        h("h3", {}, "History of the selected label"), labels.historyEl),
-      h("section", { class: "panel", "aria-labelledby": "trial-eval-title" },
-        h("h2", { id: "trial-eval-title" }, "Accuracy per transition"),
-        accuracy.accuracyEl, accuracy.detectionsEl)));
-
+    h("div", { class: "review-grid" }, labelsPanel(labels), accuracyPanel(accuracy)));
   setSelect.addEventListener("change", () => {
     state.setId = setSelect.value ? Number(setSelect.value) : null;
     page.refreshAnalysis();
   });
-
-  // --- keyboard -----------------------------------------------------------------------------
-  function onKey(event) {
-    if (event.defaultPrevented || event.ctrlKey || event.metaKey || event.altKey) return;
-    const target = event.target;
-    if (target && (target.isContentEditable || ["INPUT", "SELECT", "TEXTAREA"].includes(target.tagName))) return;
-    if (document.querySelector("dialog[open]")) return;
-    const key = event.key;
-    let done = true;
-    if (key === "n" || key === "N" || key === "]") timeline.jump(1);
-    else if (key === "p" || key === "P" || key === "[") timeline.jump(-1);
-    else if (key === "ArrowRight" && state.selectedId !== null) labels.nudge(event.shiftKey ? NUDGE_BIG_S : NUDGE_S);
-    else if (key === "ArrowLeft" && state.selectedId !== null) labels.nudge(-(event.shiftKey ? NUDGE_BIG_S : NUDGE_S));
-    else if (MODE_KEYS[key.toUpperCase()] && state.selectedId !== null && !event.shiftKey) {
-      labels.relabel(state.selectedId, MODE_KEYS[key.toUpperCase()]);
-    } else if (key === "Escape" && state.selectedId !== null) {
-      labels.deselect();
-    } else done = false;
-    if (done) event.preventDefault();
-  }
+  const onKey = keyHandler(state, timeline, labels);
   document.addEventListener("keydown", onKey);
 
   // --- start --------------------------------------------------------------------------------
