@@ -42,7 +42,7 @@ function clip(text, n = 48) {
 }
 
 /** Top-level fields that differ between before and after: [{key, before, after}]. */
-export function diff(before, after) {
+function diff(before, after) {
   const keys = [...new Set([...Object.keys(before || {}), ...Object.keys(after || {})])].sort();
   return keys.map((key) => ({ key, before: before ? before[key] : undefined,
     after: after ? after[key] : undefined }))
@@ -108,12 +108,8 @@ const COLUMNS = [
   { label: "Change (before → after)", value: changeCell },
 ];
 
-export async function render(main, ctx) {
-  const filters = Object.fromEntries(FILTERS.map((k) => [k, (ctx.query[k] || "").trim()]));
-  let entries = 0;
-  let generation = 0;
-
-  // Chain verification.
+/** The chain's verification status (`el`); verify() checks the chain again. */
+function verifyPanel(ctx) {
   const verifyStatus = h("div", { hook: "audit-verify-status", class: "fleet-verify-status",
     "aria-live": "polite" });
   const verifyAgain = h("button", { type: "button", hook: "audit-verify-again" }, "Verify again");
@@ -122,17 +118,7 @@ export async function render(main, ctx) {
     replace(verifyStatus, h("span", { class: "muted" }, "Verifying the chain…"));
     try {
       const result = await api.get("/audit/verify", {}, { signal: ctx.signal });
-      if (result.ok) {
-        replace(verifyStatus, h("span", { class: "badge ok fleet-big-badge", hook: "audit-verify-ok",
-          title: result.detail || null }, `✓ Chain verified: ${result.entries} entries intact`),
-        h("span", { class: "muted small" }, ` · checked ${stamp(new Date().toISOString())}`));
-      } else {
-        replace(verifyStatus, h("div", { class: "fleet-alarm", hook: "audit-verify-broken",
-          role: "alert" }, h("strong", {}, "⚠ The audit chain is broken."),
-        h("p", { hook: "audit-verify-detail" }, result.detail || "An entry does not match its hash."),
-        h("p", { class: "small" }, "Entries may have been changed or removed outside exotune: "
-          + "keep a copy of the database and investigate before trusting this log.")));
-      }
+      replace(verifyStatus, result.ok ? chainIntact(result) : chainBroken(result));
     } catch (err) {
       if (err.name === "AbortError") return;
       replace(verifyStatus, err.status === 404
@@ -147,7 +133,31 @@ export async function render(main, ctx) {
     try { await verify(); } finally { verifyAgain.disabled = false; }
   });
 
-  // Filters.
+  const el = h("section", { class: "panel fleet-verify", hook: "audit-verify",
+    "aria-label": "Chain verification" },
+  h("div", { class: "row", style: { alignItems: "center" } },
+    h("div", { class: "grow" }, verifyStatus), verifyAgain),
+  h("p", { class: "muted small" }, "Each entry carries the hash of the one before it; "
+    + "verifying recomputes every hash from the first entry on."));
+  return { el, verify };
+}
+
+function chainIntact(result) {
+  return [h("span", { class: "badge ok fleet-big-badge", hook: "audit-verify-ok",
+    title: result.detail || null }, `✓ Chain verified: ${result.entries} entries intact`),
+  h("span", { class: "muted small" }, ` · checked ${stamp(new Date().toISOString())}`)];
+}
+
+function chainBroken(result) {
+  return h("div", { class: "fleet-alarm", hook: "audit-verify-broken",
+    role: "alert" }, h("strong", {}, "⚠ The audit chain is broken."),
+  h("p", { hook: "audit-verify-detail" }, result.detail || "An entry does not match its hash."),
+  h("p", { class: "small" }, "Entries may have been changed or removed outside exotune: "
+    + "keep a copy of the database and investigate before trusting this log."));
+}
+
+/** The filter form and its fields, set to `filters` (an unknown entity type is kept). */
+function filterForm(filters) {
   const entityType = h("select", { name: "entity_type", hook: "audit-filter-entity-type" },
     h("option", { value: "" }, "any"), ENTITY_TYPES.map((t) => h("option", { value: t }, t)));
   if (filters.entity_type && !ENTITY_TYPES.includes(filters.entity_type)) {
@@ -168,18 +178,37 @@ export async function render(main, ctx) {
     h("label", { class: "grow" }, "Action", action), actions,
     h("button", { type: "submit", class: "primary", hook: "audit-filter-apply" }, "Apply filters"),
     clear));
+  return { form, entityType, entityId, action, clear };
+}
 
+/** Keep the filters in the address, so a reload keeps them. */
+function setUrl(filters) {
+  const search = new URLSearchParams(Object.entries(filters).filter(([, v]) => v)).toString();
+  const target = `#/audit${search ? `?${search}` : ""}`;
+  if (window.location.hash !== target) window.history.replaceState(null, "", target);
+}
+
+const rowHook = (e) => ({ hook: "audit-row", entryId: String(e.id), action: e.action });
+
+/** What the list says when a first page came back empty. */
+function noEntries(filters) {
+  const any = FILTERS.some((k) => filters[k]);
+  return empty(any ? "No audit entries match these filters"
+    : "The audit log is empty", any ? "Change or clear the filters." : "Entries appear "
+    + "here as people log in and change subjects, devices, labels and thresholds.");
+}
+
+export async function render(main, ctx) {
+  const filters = Object.fromEntries(FILTERS.map((k) => [k, (ctx.query[k] || "").trim()]));
+  let entries = 0;
+  let generation = 0;
+  const chain = verifyPanel(ctx);
+  const { form, entityType, entityId, action, clear } = filterForm(filters);
   const count = h("p", { class: "muted small", hook: "audit-count", "aria-live": "polite" });
   const list = h("div", { hook: "audit-list" });
   const more = h("button", { type: "button", hook: "audit-load-more" }, "Load more");
   const end = h("p", { class: "muted small", hook: "audit-end" });
   let tbody = null;
-
-  function setUrl() {
-    const search = new URLSearchParams(Object.entries(filters).filter(([, v]) => v)).toString();
-    const target = `#/audit${search ? `?${search}` : ""}`;
-    if (window.location.hash !== target) window.history.replaceState(null, "", target);
-  }
 
   async function page(first) {
     const mine = first ? ++generation : generation;
@@ -190,20 +219,15 @@ export async function render(main, ctx) {
       entries = 0;
       tbody = null;
       if (!found.length) {
-        const any = FILTERS.some((k) => filters[k]);
-        replace(list, empty(any ? "No audit entries match these filters"
-          : "The audit log is empty", any ? "Change or clear the filters." : "Entries appear "
-          + "here as people log in and change subjects, devices, labels and thresholds."));
+        replace(list, noEntries(filters));
       } else {
-        const tbl = table(COLUMNS, found, { hookName: "audit-table",
-          rowHook: (e) => ({ hook: "audit-row", entryId: String(e.id), action: e.action }) });
+        const tbl = table(COLUMNS, found, { hookName: "audit-table", rowHook });
         tbl.classList.add("fleet-table", "fleet-audit");
         tbody = tbl.tBodies[0];
         replace(list, tbl);
       }
     } else if (tbody) {
-      const extra = table(COLUMNS, found, {
-        rowHook: (e) => ({ hook: "audit-row", entryId: String(e.id), action: e.action }) });
+      const extra = table(COLUMNS, found, { rowHook });
       tbody.append(...extra.tBodies[0].rows);
     }
     entries += found.length;
@@ -218,7 +242,7 @@ export async function render(main, ctx) {
     filters.entity_type = entityType.value;
     filters.entity_id = entityId.value.trim();
     filters.action = action.value.trim();
-    setUrl();
+    setUrl(filters);
     list.setAttribute("aria-busy", "true");
     try {
       await page(true);
@@ -250,13 +274,8 @@ export async function render(main, ctx) {
 
   replace(main,
     h("div", { class: "fleet-head" }, h("h1", {}, "Audit log")),
-    h("section", { class: "panel fleet-verify", hook: "audit-verify",
-      "aria-label": "Chain verification" },
-    h("div", { class: "row", style: { alignItems: "center" } },
-      h("div", { class: "grow" }, verifyStatus), verifyAgain),
-    h("p", { class: "muted small" }, "Each entry carries the hash of the one before it; "
-      + "verifying recomputes every hash from the first entry on.")),
+    chain.el,
     form, count, list,
     h("div", { class: "row fleet-more" }, more, end));
-  await Promise.all([verify(), page(true)]);
+  await Promise.all([chain.verify(), page(true)]);
 }

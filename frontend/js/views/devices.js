@@ -65,26 +65,14 @@ function rejectionCell(d) {
     r.at ? h("span", { class: "muted small" }, when(r.at)) : null);
 }
 
-export async function render(main, ctx) {
-  const admin = ctx.hasRole("admin");
-  let devices = [];
-  let sessions = new Map();
-  let updatedAt = null;
-  let refreshTimer = null;
-
-  const updated = h("span", { class: "muted small", hook: "devices-updated" }, "");
-  const refreshError = h("p", { class: "field-error", hook: "devices-refresh-error",
-    role: "status" });
-  const list = h("div", { hook: "devices-list" });
-  const tokenDialog = makeTokenDialog();
-  const confirmDialog = makeConfirmDialog();
-
+/** The table's columns; sessionOf(id) is a device's open session, rotate(d) rotates its token. */
+function deviceColumns(admin, sessionOf, rotate) {
   const columns = [
     { label: "Serial", value: (d) => h("div", { class: "fleet-stack" },
       h("strong", { class: "fleet-code", hook: "devices-serial" }, d.serial),
       h("span", { class: "muted small" }, EXO_LABEL[d.exo_model] || d.exo_model)) },
     { label: "Subject (open session)", value: (d) => {
-      const s = sessions.get(d.id);
+      const s = sessionOf(d.id);
       return s ? h("a", { href: `#/subjects/${s.subject_id}`, hook: "devices-subject",
         dataset: { focusKey: `subject-${d.id}` } }, s.subject_code,
       h("span", { class: "muted small" }, ` · session ${s.id}`))
@@ -101,16 +89,38 @@ export async function render(main, ctx) {
       "aria-label": `Rotate the token of ${d.serial}`,
       onclick: () => rotate(d) }, "Rotate…") });
   }
+  return columns;
+}
+
+function noDevices(admin) {
+  return empty("No devices registered yet",
+    admin ? "Register each exoskeleton below with its serial and model. The token shown once "
+      + "goes on the exoskeleton's computer (exotune device run --token-file …); the device "
+      + "shows as online once it connects."
+      : "An admin registers each exoskeleton with its serial and model; it then appears here.");
+}
+
+export async function render(main, ctx) {
+  const admin = ctx.hasRole("admin");
+  let devices = [];
+  let sessions = new Map();
+  let updatedAt = null;
+  let refreshTimer = null;
+
+  const updated = h("span", { class: "muted small", hook: "devices-updated" }, "");
+  const refreshError = h("p", { class: "field-error", hook: "devices-refresh-error",
+    role: "status" });
+  const list = h("div", { hook: "devices-list" });
+  const tokenDialog = makeTokenDialog();
+  const confirmDialog = makeConfirmDialog();
+
+  const columns = deviceColumns(admin, (id) => sessions.get(id), (d) => rotate(d));
 
   function draw() {
     const focused = document.activeElement && list.contains(document.activeElement)
       ? document.activeElement.dataset.focusKey : null;
     if (!devices.length) {
-      replace(list, empty("No devices registered yet",
-        admin ? "Register each exoskeleton below with its serial and model. The token shown once "
-          + "goes on the exoskeleton's computer (exotune device run --token-file …); the device "
-          + "shows as online once it connects."
-          : "An admin registers each exoskeleton with its serial and model; it then appears here."));
+      replace(list, noDevices(admin));
       return;
     }
     const tbl = table(columns, devices, { hookName: "devices-table",

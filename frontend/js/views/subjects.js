@@ -12,7 +12,7 @@ const EXO_LABEL = Object.fromEntries(EXO_MODELS);
 const SEARCH_DELAY_MS = 250;
 
 /** Why a code is refused before it goes to the server, or null when it is well-formed. */
-export function codeProblem(code) {
+function codeProblem(code) {
   if (!code) return "Enter a pseudonymous code, e.g. S-014.";
   if (CODE_PATTERN.test(code)) return null;
   if (/\s/.test(code)) {
@@ -64,6 +64,52 @@ const COLUMNS = [
   { label: "Status", value: status },
 ];
 
+/** The list's empty state: nothing matches the search (clear() clears it), or no subjects yet. */
+function noSubjects(ctx, query, clear) {
+  if (query) {
+    const button = h("button", { type: "button", hook: "subjects-clear-search", onclick: clear },
+      "Clear the search");
+    return empty(`No subject matches “${query}”`,
+      "Codes are matched by any part (e.g. 004). Check the code or clear the search.", button);
+  }
+  return empty("No subjects yet — create the first with a pseudonymous code",
+    ctx.hasRole("clinician") ? "Use the form “New subject”: a code such as S-001, never a name."
+      : "A clinician or admin creates subjects; they will appear here.");
+}
+
+/** The subjects table; the row of `highlight` (the subject just created) is marked. */
+function subjectTable(subjects, highlight) {
+  const tbl = table(COLUMNS, subjects, { hookName: "subjects-table",
+    rowHook: (s) => ({ hook: "subjects-row", subjectId: String(s.id), code: s.code }),
+    caption: "Pseudonymous codes only. Trials: recorded (labelled). Accuracy: overall detection "
+      + "accuracy of the approved thresholds after tuning." });
+  tbl.classList.add("fleet-table");
+  if (highlight !== null) {
+    const row = tbl.querySelector(`tr[data-subject-id="${highlight}"]`);
+    if (row) row.classList.add("fleet-new");
+  }
+  return tbl;
+}
+
+/** "<code> was created." with the two next steps. */
+function createdNotice(subject) {
+  return h("div", { class: "panel fleet-created" },
+    h("p", {}, h("strong", {}, subject.code), " was created."),
+    h("div", { class: "row" },
+      h("a", { class: "button primary", href: `#/live?subject=${subject.id}`,
+        hook: "subjects-start-live" }, "Start live session"),
+      h("a", { class: "button", href: `#/subjects/${subject.id}`,
+        hook: "subjects-open-created" }, "Open subject")));
+}
+
+function readOnlyAside() {
+  return h("section", { class: "panel", "aria-labelledby": "subjects-new-title" },
+    h("h2", { id: "subjects-new-title" }, "New subject"),
+    h("p", { hook: "subjects-create-readonly", class: "muted" },
+      "As an observer you can view subjects and label trials; a clinician or admin "
+      + "creates subjects."));
+}
+
 export async function render(main, ctx) {
   let query = (ctx.query.q || "").trim();
   let highlight = null; // id of the subject just created
@@ -89,30 +135,12 @@ export async function render(main, ctx) {
   function drawList(subjects) {
     if (!subjects.length) {
       count.textContent = "";
-      if (query) {
-        const clear = h("button", { type: "button", hook: "subjects-clear-search",
-          onclick: () => { search.value = ""; runSearch(""); search.focus(); } }, "Clear the search");
-        replace(list, empty(`No subject matches “${query}”`,
-          "Codes are matched by any part (e.g. 004). Check the code or clear the search.", clear));
-      } else {
-        replace(list, empty("No subjects yet — create the first with a pseudonymous code",
-          ctx.hasRole("clinician") ? "Use the form “New subject”: a code such as S-001, never a name."
-            : "A clinician or admin creates subjects; they will appear here."));
-      }
+      replace(list, noSubjects(ctx, query, () => { search.value = ""; runSearch(""); search.focus(); }));
       return;
     }
     count.textContent = `${subjects.length} subject${subjects.length === 1 ? "" : "s"}`
       + (query ? ` matching “${query}”` : "");
-    const tbl = table(COLUMNS, subjects, { hookName: "subjects-table",
-      rowHook: (s) => ({ hook: "subjects-row", subjectId: String(s.id), code: s.code }),
-      caption: "Pseudonymous codes only. Trials: recorded (labelled). Accuracy: overall detection "
-        + "accuracy of the approved thresholds after tuning." });
-    tbl.classList.add("fleet-table");
-    if (highlight !== null) {
-      const row = tbl.querySelector(`tr[data-subject-id="${highlight}"]`);
-      if (row) row.classList.add("fleet-new");
-    }
-    replace(list, tbl);
+    replace(list, subjectTable(subjects, highlight));
   }
 
   async function load() {
@@ -163,20 +191,10 @@ export async function render(main, ctx) {
         query = "";
         setUrl();
       }
-      replace(created, h("div", { class: "panel fleet-created" },
-        h("p", {}, h("strong", {}, subject.code), " was created."),
-        h("div", { class: "row" },
-          h("a", { class: "button primary", href: `#/live?subject=${subject.id}`,
-            hook: "subjects-start-live" }, "Start live session"),
-          h("a", { class: "button", href: `#/subjects/${subject.id}`,
-            hook: "subjects-open-created" }, "Open subject"))));
+      replace(created, createdNotice(subject));
       try { await load(); } catch (err) { showError(err, "The subjects could not be reloaded"); }
     })
-    : h("section", { class: "panel", "aria-labelledby": "subjects-new-title" },
-      h("h2", { id: "subjects-new-title" }, "New subject"),
-      h("p", { hook: "subjects-create-readonly", class: "muted" },
-        "As an observer you can view subjects and label trials; a clinician or admin "
-        + "creates subjects."));
+    : readOnlyAside();
 
   replace(main,
     h("h1", {}, "Subjects"),
