@@ -1,15 +1,21 @@
 // The trial review's timeline: the server's figure (θ, θ̇, GRF, events, GT vs FSM bands) with the
-// labels drawn on it, the windowed re-request after zoom/pan, and the jumps between
-// disagreements of labels and FSM.
+// labels drawn on it (review/timeline-figure.js), the windowed re-request after zoom/pan, and
+// the jumps between disagreements of labels and FSM.
 
 import * as api from "../api.js";
-import { MODE_COLORS, MODES, empty, h, replace } from "../dom.js";
 import { drawFigure, purge } from "../charts/plot.js";
-import { isAbort, modeName, plotTime, sec } from "./common.js";
+import { empty, h, replace } from "../dom.js";
+import { isAbort, modeName, sec } from "./common.js";
+import { MARKS_NAME, composeFigure, draggedShape, rangeOf } from "./timeline-figure.js";
 
 const ZOOM_FETCH_MS = 250;     // debounce of the windowed re-request after zoom/pan
-const GT_ROW = "labels (GT)";
-const MAX_LABEL_LINES = 60;
+
+/** "6,390 samples; showing 1 in 3 samples of 0.00 s – 63.89 s. FSM replay with …." */
+function shownText(meta) {
+  return `${(meta.n_samples || 0).toLocaleString()} samples; showing `
+    + `${meta.step === 1 ? "every sample" : `1 in ${meta.step} samples`} of ${sec(meta.window_s[0])} – `
+    + `${sec(meta.window_s[1])}. ${meta.threshold_set ? `FSM replay with ${meta.threshold_set.caption}.` : ""}`;
+}
 
 /**
  * The timeline of the review page. `page` is {ctx, trialId, subject, state, controllerFor,
@@ -30,7 +36,6 @@ export function createTimeline(page) {
   const wholeBtn = h("button", { type: "button", hook: "trial-whole", onclick: () => showWindow(null) },
     "Whole trial");
 
-  const rel = (label) => plotTime(state, label);
   const active = () => state.labels.filter((l) => !l.deleted_at);
 
   function maxPoints() {
@@ -59,9 +64,7 @@ export function createTimeline(page) {
       state.disagreements = meta.disagreements || [];
       replace(plotMessage);
       await draw();
-      plotStatus.textContent = `${(meta.n_samples || 0).toLocaleString()} samples; showing `
-        + `${meta.step === 1 ? "every sample" : `1 in ${meta.step} samples`} of ${sec(meta.window_s[0])} – `
-        + `${sec(meta.window_s[1])}. ${meta.threshold_set ? `FSM replay with ${meta.threshold_set.caption}.` : ""}`;
+      plotStatus.textContent = shownText(meta);
       updateWhere();
       if (state.labels.length || state.origin !== null) page.labels.render();
       plotEl.dataset.loading = "false";
@@ -70,17 +73,7 @@ export function createTimeline(page) {
       plotStatus.textContent = "";
       plotEl.dataset.loading = "false";
       if (err.status === 409 && !state.figure) {
-        purge(plotEl);
-        plotEl.hidden = true;
-        replace(plotMessage, empty("This trial has no samples yet",
-          "Record it on the live page (the exoskeleton streams its samples there), or import a trial "
-          + "file from the subject's page.",
-          h("a", { class: "button", href: "#/live" }, "Open the live page"),
-          h("a", { class: "button", href: `#/subjects/${subject.id}` }, "Subject page")));
-        replace(where, "Disagreements: none (no samples).");
-        prevBtn.disabled = nextBtn.disabled = wholeBtn.disabled = true;
-        page.labels.addForm.hidden = true; // nothing to place a label on yet
-        page.labels.render();
+        showNoSamples();
       } else {
         replace(plotMessage, h("p", { class: "field-error", hook: "trial-timeline-error", role: "alert" },
           `The timeline could not be drawn: ${err.message}`));
@@ -88,64 +81,26 @@ export function createTimeline(page) {
     }
   }
 
-  // --- the plot ---------------------------------------------------------------------------
-  function composed() {
-    const { data, layout } = state.figure;
-    const base = layout.shapes || [];
-    const labels = state.origin === null ? [] : active();
-    const shapes = [...base];
-    const disagreement = state.disagreements[state.current];
-    if (disagreement) {
-      shapes.push({ type: "rect", name: "current disagreement", xref: "x", yref: "paper",
-        x0: disagreement.t0, x1: Math.max(disagreement.t1, disagreement.t0 + 0.02), y0: 0, y1: 1,
-        fillcolor: "#D55E00", opacity: 0.12, line: { width: 0 }, layer: "below" });
-    }
-    if (state.cursor !== null) {
-      shapes.push({ type: "line", name: "cursor", xref: "x", yref: "paper", x0: state.cursor,
-        x1: state.cursor, y0: 0, y1: 1, line: { color: "#1b2430", width: 1, dash: "dash" } });
-    }
-    const firstLabelShape = shapes.length;
-    // a line per label while they are few enough in view to tell apart (the markers stay)
-    const view = state.view || [0, state.duration === null ? Infinity : state.duration];
-    const inView = labels.filter((l) => rel(l) >= view[0] && rel(l) <= view[1]).length;
-    const lines = inView <= MAX_LABEL_LINES ? labels
-      : labels.filter((l) => l.id === state.selectedId);
-    for (const label of lines) {
-      const selected = label.id === state.selectedId;
-      const x = rel(label);
-      shapes.push({ type: "line", name: `label ${label.id}`, xref: "x", yref: "paper", x0: x, x1: x,
-        y0: 0, y1: 1, editable: true, layer: "above", opacity: selected ? 1 : 0.55,
-        line: { color: selected ? "#1b2430" : MODE_COLORS[label.mode], width: selected ? 2.5 : 1 } });
-    }
-    state.firstLabelShape = firstLabelShape;
-    state.shapeLabels = lines.map((l) => l.id);
-    const marks = {
-      type: "scatter", mode: "markers+text", name: "labels (click to select)", xaxis: "x4", yaxis: "y4",
-      x: labels.map(rel), y: labels.map(() => GT_ROW), customdata: labels.map((l) => l.id),
-      text: labels.map((l) => MODES[l.mode].key), textfont: { color: "#1b2430", size: 11 },
-      textposition: "middle center", cliponaxis: false,
-      marker: { size: labels.map((l) => (l.id === state.selectedId ? 22 : 17)), color: "#ffffff",
-        line: { width: labels.map((l) => (l.id === state.selectedId ? 3 : 2)),
-          color: labels.map((l) => (l.id === state.selectedId ? "#1b2430" : MODE_COLORS[l.mode])) } },
-      hovertext: labels.map((l) => `Label ${l.id}: ${MODES[l.mode].label} from ${sec(rel(l))}<br>click to select`),
-      hoverinfo: "text", legendgroup: "labels", showlegend: labels.length > 0,
-    };
-    const caption = layout.meta && layout.meta.threshold_set ? layout.meta.threshold_set.caption : "";
-    const out = { ...layout, shapes, uirevision: `trial-${trialId}`, height: 760,
-      title: { ...(layout.title || {}), text: `Labels (GT) vs FSM replay with ${caption}` },
-      margin: { t: 50, r: 20, b: 50, l: 70 }, legend: { ...(layout.legend || {}), groupclick: "toggleitem" } };
-    if (state.view) {
-      for (const axis of ["xaxis", "xaxis2", "xaxis3", "xaxis4"]) {
-        out[axis] = { ...(layout[axis] || {}), range: [...state.view], autorange: false };
-      }
-    }
-    return { data: [...data, marks], layout: out };
+  /** A trial without samples: say so, and offer the live page and the subject page. */
+  function showNoSamples() {
+    purge(plotEl);
+    plotEl.hidden = true;
+    replace(plotMessage, empty("This trial has no samples yet",
+      "Record it on the live page (the exoskeleton streams its samples there), or import a trial "
+      + "file from the subject's page.",
+      h("a", { class: "button", href: "#/live" }, "Open the live page"),
+      h("a", { class: "button", href: `#/subjects/${subject.id}` }, "Subject page")));
+    replace(where, "Disagreements: none (no samples).");
+    prevBtn.disabled = nextBtn.disabled = wholeBtn.disabled = true;
+    page.labels.addForm.hidden = true; // nothing to place a label on yet
+    page.labels.render();
   }
 
+  // --- the plot ---------------------------------------------------------------------------
   async function draw() {
     if (!state.figure) return;
     plotEl.hidden = false;
-    await drawFigure(plotEl, composed(), { scrollZoom: false, doubleClick: "autosize" });
+    await drawFigure(plotEl, composeFigure(state, state.origin === null ? [] : active(), trialId), { scrollZoom: false, doubleClick: "autosize" });
     plotEl.dataset.window = state.view ? state.view.map((t) => t.toFixed(2)).join(",") : "all";
     if (!state.listening) {
       state.listening = true;
@@ -157,7 +112,7 @@ export function createTimeline(page) {
   function onClick(event) {
     const point = event && event.points && event.points[0];
     if (!point || !point.data || point.data.type !== "scatter") return; // a bar's x is its length
-    if (point.data.name === "labels (click to select)" && point.customdata !== undefined) {
+    if (point.data.name === MARKS_NAME && point.customdata !== undefined) {
       page.labels.select(Number(point.customdata), { reveal: false });
       return;
     }
@@ -171,15 +126,11 @@ export function createTimeline(page) {
   }
 
   function onRelayout(event) {
-    for (const key of Object.keys(event || {})) {
-      const moved = key.match(/^shapes\[(\d+)\]\.x[01]$/);
-      if (moved) { // a label line was dragged (or one of its ends)
-        const k = Number(moved[1]);
-        const id = state.shapeLabels[k - state.firstLabelShape];
-        const x = event[`shapes[${k}].x0`] ?? event[`shapes[${k}].x1`];
-        if (id !== undefined) page.labels.moveLabelTo(id, Number(x));
-        return;
-      }
+    const dragged = draggedShape(event);
+    if (dragged) {
+      const id = state.shapeLabels[dragged.k - state.firstLabelShape];
+      if (id !== undefined) page.labels.moveLabelTo(id, Number(dragged.x));
+      return;
     }
     const range = rangeOf(event);
     if (range === null) return;
@@ -188,17 +139,6 @@ export function createTimeline(page) {
       if (range === "all") showWindow(null, { keepCurrent: true });
       else showWindow(range, { keepCurrent: true });
     }, ZOOM_FETCH_MS);
-  }
-
-  function rangeOf(event) {
-    for (const [key, value] of Object.entries(event || {})) {
-      if (/^xaxis\d*\.autorange$/.test(key) && value) return "all";
-      const whole = key.match(/^xaxis\d*\.range$/);
-      if (whole && Array.isArray(value)) return [Number(value[0]), Number(value[1])];
-      const start = key.match(/^(xaxis\d*)\.range\[0\]$/);
-      if (start) return [Number(value), Number(event[`${start[1]}.range[1]`])];
-    }
-    return null;
   }
 
   function showWindow(range, { keepCurrent = false } = {}) {
