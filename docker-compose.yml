@@ -117,4 +117,4 @@ volumes:
 
 secrets:
   postgres_password:
-    file: ./postgres_password.txt
+    file: ./deploy/postgres_password.txt   # written by the operator, never committed
