@@ -85,6 +85,10 @@ def samples_of(sim: SimulatedTrial, start_s: float) -> list[Sample]:
 # ----- a real server -------------------------------------------------------------------
 
 
+#: How long ``ServerProcess.start`` waits for ``/readyz`` before it gives up.
+START_TIMEOUT_S = 120.0
+
+
 class ServerProcess:
     """``exotune serve`` on one data directory and port; it can be killed and started again."""
 
@@ -100,8 +104,10 @@ class ServerProcess:
             self.process = subprocess.Popen(
                 [EXOTUNE, "serve"], env=self.env, stdout=out, stderr=subprocess.STDOUT, text=True
             )
+        # A start-up wait, not a speed check: a loaded CI machine may need far more than 30 s.
+        deadline = time.monotonic() + START_TIMEOUT_S
         with httpx.Client(base_url=self.url, timeout=5) as client:
-            for _ in range(600):
+            while time.monotonic() < deadline:
                 if self.process.poll() is not None:
                     raise AssertionError(f"exotune serve exited:\n{self.log.read_text()}")
                 try:
@@ -110,6 +116,7 @@ class ServerProcess:
                 except httpx.TransportError:
                     pass
                 time.sleep(0.05)
+        self.stop()  # no server left running after a failed start
         raise AssertionError(f"exotune serve never became ready:\n{self.log.read_text()}")
 
     def kill(self) -> None:
