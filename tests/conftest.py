@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# pytest-xdist's workers start with COLUMNS=80 and LINES=24 in their environment (a plain
+# pytest process has neither). rich fixes a console's width from COLUMNS when the console is
+# made, at import, so every table the CLI prints in a worker would be cut at 80 columns and
+# a test's own COLUMNS (CliRunner env) would be ignored: the workers run as a plain process does.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for name in ("COLUMNS", "LINES"):
+        os.environ.pop(name, None)
 
 TESTS = Path(__file__).parent
 DATA_DIR = TESTS / "data"
