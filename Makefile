@@ -23,15 +23,14 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-# pytest on PYTEST_WORKERS pytest-xdist workers: the tests wait on servers, browsers and
-# sleeps as much as they compute, so a worker more than the 2 cores should pay; 3 is provisional
-# until measured on an idle machine (docs/benchmarks.md, "Test suite wall time"). A file stays on
-# one worker (its module fixtures: one demo server, one wheel); each worker has its own
-# databases, Redis number, temporary directories and ports (tests/*/conftest.py). Tests marked
-# `serial` (load figures; kills, restarts and full disks) run afterwards, alone. Either pass
-# fails the target on a failed test or when it collects nothing (pytest exits 5).
-# `make unit PYTEST_WORKERS=0` runs the first pass in one process.
-PYTEST_WORKERS ?= 3
+# pytest in two passes: every test not marked `serial`, then the `serial` ones (load figures;
+# kills, restarts and full disks) alone. Either pass fails the target on a failed test or when it
+# collects nothing (pytest exits 5). PYTEST_WORKERS > 0 runs the first pass on that many
+# pytest-xdist workers (a file per worker; each worker has its own databases, Redis number,
+# temporary directories and ports: tests/*/conftest.py). Measured on the 2-core machine the suite
+# is CPU-bound and 3 workers were slower than one process (docs/benchmarks.md, "Test suite wall
+# time"), so the default is one process; on a machine with more cores try `make unit PYTEST_WORKERS=4`.
+PYTEST_WORKERS ?= 0
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not serial"
