@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from exotune.cli import app
 from exotune.core.trialio import read_trial
-from exotune.core.types import TRANSITIONS, ThresholdSet, Transition
+from exotune.core.types import TRANSITIONS, Mode, ThresholdSet, Transition
 
 runner = CliRunner()
 
@@ -71,13 +71,37 @@ def test_evaluate_json_contract(cohort: Path) -> None:
     code, stdout, stderr = run("evaluate", *trial_files(cohort), "--exo", "ewalk", "--json")
     assert code == 0, stderr
     data = json.loads(stdout)
-    assert set(data) == {"exo_model", "thresholds", "transitions", "overall", "trials"}
+    assert set(data) == {
+        "exo_model",
+        "thresholds",
+        "window",
+        "transitions",
+        "overall",
+        "labelled_s",
+        "false_switches",
+        "wrong_mode",
+        "confusion_s",
+        "delays_s",
+        "trials",
+    }
+    assert data["window"] == {"early_s": 1.0, "late_strides": 1.0}
+    assert set(data["false_switches"]) == {"count", "per_min", "by_change"}
+    assert set(data["wrong_mode"]["by_mode"]) == {m.value for m in Mode}
+    assert len(data["confusion_s"]["rows"]) == 4
+    assert sum(map(sum, data["confusion_s"]["rows"])) == pytest.approx(data["labelled_s"])
     assert list(data["transitions"]) == [t.value for t in TRANSITIONS]
     for counts in [*data["transitions"].values(), data["overall"]]:
         assert set(counts) == {"correct", "total", "accuracy"}
     assert data["overall"]["total"] == 4 * 6  # every trial has all six transitions
     trial = data["trials"][0]
-    assert set(trial) == {"name", "window_s", "detections", "false_switches"}
+    assert set(trial) == {
+        "name",
+        "window_s",
+        "labelled_s",
+        "wrong_mode_s",
+        "detections",
+        "false_switches",
+    }
     det = trial["detections"][0]
     assert set(det) == {"transition", "gt_time_s", "detected", "detected_time_s", "delay_s"}
     assert data["thresholds"] == ThresholdSet.default("ewalk").to_dict()
@@ -88,6 +112,22 @@ def test_evaluate_table(cohort: Path) -> None:
     assert code == 0
     assert "overall" in stdout
     assert "W-SD" in stdout
+    assert "in a wrong mode" in stdout
+    assert "false switches:" in stdout
+    assert "detection delay: median" in stdout
+
+
+def test_evaluate_window_options_change_what_counts(cohort: Path) -> None:
+    def detected(*options: str) -> tuple[int, list[float]]:
+        code, stdout, stderr = run("evaluate", *trial_files(cohort), *options, "--json")
+        assert code == 0, stderr
+        data = json.loads(stdout)
+        return data["overall"]["correct"], [t["window_s"] for t in data["trials"]]
+
+    default, windows = detected()
+    tight, tight_windows = detected("--early-s", "0", "--late-strides", "0.05")
+    assert tight_windows == pytest.approx([0.05 * w for w in windows])
+    assert tight < default
 
 
 def test_evaluate_with_thresholds_file(cohort: Path, tmp_path: Path) -> None:
@@ -235,6 +275,8 @@ def test_bad_trial_files(
         (["evaluate", "{file}", "--thresholds", "{bad_json}"], "not valid JSON"),
         (["evaluate", "{file}", "--thresholds", "{out_of_omega}"], "outside"),
         (["evaluate", "{unlabelled}"], "no ground-truth"),
+        (["evaluate", "{file}", "--early-s", "-1"], "--early-s must be a finite number"),
+        (["evaluate", "{file}", "--late-strides", "0"], "--late-strides must be a finite number"),
         (["train", "{file}", "--method", "tree"], "--method must be lr or svm"),
         (["simulate", "--out", "{tmp}", "--profile", "weird"], "--profile must be"),
         (["map", "apply", "{file}", "--out", "{tmp}"], "exactly one of --weights"),

@@ -135,3 +135,138 @@ def test_window_defaults_to_median_heel_strike_interval() -> None:
     assert acc.detections[0].detected
     late = match_transitions(trial, ev, timeline([(6.15, Mode.SIT)]), AccuracyConfig())
     assert not late.detections[0].detected
+
+
+# --- What the user feels: false switches, wrong-mode time, confusion, delays ---------------
+
+
+def _slow_confusion(trial: Trial, tl: Timeline) -> np.ndarray:
+    """Per-sample reference: walk every sample, find the FSM mode by scanning the switches."""
+    assert trial.mode is not None
+    out = np.zeros((4, 4))
+    switches = list(zip(tl.switch_index.tolist(), tl.modes[1:].tolist(), strict=True))
+    for k, g in enumerate(trial.mode.tolist()):
+        f = int(tl.modes[0])
+        for at, m in switches:
+            if at <= k:
+                f = m
+        if g >= 0:
+            out[g, f] += 1.0 / FS
+    return out
+
+
+def test_wrong_mode_time_and_confusion_match_a_per_sample_count() -> None:
+    trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT), (12.0, Mode.WALK)])
+    assert trial.mode is not None
+    mode = trial.mode.copy()
+    mode[1500:1600] = -1  # 15-16 s unlabelled: counts nowhere
+    trial = Trial(
+        trial.time_s,
+        trial.thigh_angle_deg,
+        trial.grf,
+        mode=mode,
+        metadata={"sample_rate_hz": "100"},
+    )
+    # Late into SA (0.5 s), a flicker to walk mid-stair (0.3 s), late back (0.8 s), a false SA.
+    tl = timeline(
+        [
+            (5.5, Mode.STAIR_ASCENT),
+            (8.0, Mode.WALK),
+            (8.3, Mode.STAIR_ASCENT),
+            (12.8, Mode.WALK),
+            (17.0, Mode.STAIR_ASCENT),
+            (17.4, Mode.WALK),
+        ]
+    )
+    acc = match_transitions(trial, NO_EVENTS, tl, CFG)
+    np.testing.assert_allclose(acc.confusion_s, _slow_confusion(trial, tl), atol=1e-9)
+    assert acc.labelled_s == pytest.approx(19.0)
+    # SA labelled 7 s: 0.5 + 0.3 in walk; walk labelled 12 s: 0.8 + 0.4 in SA.
+    assert acc.wrong_mode_s == pytest.approx(0.5 + 0.3 + 0.8 + 0.4)
+    report = pool([acc])
+    by_mode = report.wrong_mode_by_mode()
+    assert by_mode[Mode.STAIR_ASCENT] == pytest.approx((0.8, 7.0))
+    assert by_mode[Mode.WALK] == pytest.approx((1.2, 12.0))
+    assert by_mode[Mode.SIT] == (0.0, 0.0)
+    # The flicker (walk, back to SA) and the false SA episode: 4 false switches.
+    assert report.n_false_switches == 4
+    assert report.false_switches_per_min == pytest.approx(4 / (19.0 / 60.0))
+    assert report.false_switches_by_change() == {
+        (Mode.WALK, Mode.STAIR_ASCENT): 2,
+        (Mode.STAIR_ASCENT, Mode.WALK): 2,
+    }
+    np.testing.assert_allclose(report.delays_s(), [0.5, 0.8])
+    feel = report_dict(report)
+    assert feel["false_switches"] == {
+        "count": 4,
+        "per_min": pytest.approx(4 / (19.0 / 60.0)),
+        "by_change": [
+            {"from": "walk", "to": "stair_ascent", "count": 2},
+            {"from": "stair_ascent", "to": "walk", "count": 2},
+        ],
+    }
+    wrong = feel["wrong_mode"]
+    assert isinstance(wrong, dict)
+    assert wrong["s"] == pytest.approx(2.0)
+    assert wrong["pct"] == pytest.approx(100 * 2.0 / 19.0)
+    assert wrong["by_mode"]["sit"] == {"s": 0.0, "labelled_s": 0.0, "pct": None}
+    assert feel["delays_s"] == {
+        "n": 2,
+        "median": pytest.approx(0.65),
+        "p90": pytest.approx(0.77),
+        "max": pytest.approx(0.8),
+    }
+    confusion = feel["confusion_s"]
+    assert isinstance(confusion, dict)
+    assert confusion["modes"] == ["walk", "sit", "stair_ascent", "stair_descent"]
+    assert confusion["rows"][2][0] == pytest.approx(0.8)
+
+
+def test_a_perfect_fsm_feels_nothing_but_its_delays() -> None:
+    trial = trial_with_gt([(5.0, Mode.SIT), (12.0, Mode.WALK)])
+    report = pool(
+        [match_transitions(trial, NO_EVENTS, timeline([(5.0, Mode.SIT), (12.0, Mode.WALK)]), CFG)]
+    )
+    assert report.n_false_switches == 0
+    assert report.false_switches_per_min == 0.0
+    assert report.wrong_mode_s == pytest.approx(0.0)
+    np.testing.assert_allclose(report.delays_s(), [0.0, 0.0])
+
+
+def test_an_empty_report_has_no_rates() -> None:
+    report = pool([])
+    assert math.isnan(report.false_switches_per_min)
+    data = report_dict(report)
+    assert data["false_switches"] == {"count": 0, "per_min": None, "by_change": []}
+    assert data["delays_s"] == {"n": 0, "median": None, "p90": None, "max": None}
+
+
+def test_late_strides_scales_the_window() -> None:
+    hs_times = np.arange(1.0, 10.0, 1.1)
+    index = np.round(hs_times * FS).astype(np.int64)
+    ev = event_stream(index, EventKind.HS, 2.0, n_samples=N, time_s=hs_times)
+    trial = trial_with_gt([(5.0, Mode.SIT)])
+    two = AccuracyConfig(late_strides=2.0)
+    acc = match_transitions(trial, ev, timeline([(7.15, Mode.SIT)]), two)
+    assert acc.window_s == pytest.approx(2.2)
+    assert acc.detections[0].detected
+    assert (
+        not match_transitions(trial, ev, timeline([(7.15, Mode.SIT)]), AccuracyConfig())
+        .detections[0]
+        .detected
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"early_s": -0.1},
+        {"early_s": math.nan},
+        {"late_strides": 0.0},
+        {"window_s": 0.0},
+        {"window_s": math.inf},
+    ],
+)
+def test_a_bad_window_is_refused(kwargs: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match="must be a finite number"):
+        AccuracyConfig(**kwargs)

@@ -28,6 +28,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ..core import trialio
+from ..core.accuracy import AccuracyConfig
 from ..core.misalignment import MisalignmentError
 from ..core.training import TrainingError
 from ..core.trial import Trial
@@ -44,6 +45,22 @@ stderr = Console(stderr=True)
 
 ExoOpt = Annotated[str, typer.Option("--exo", help=f"Exoskeleton model: {', '.join(EXO_MODELS)}.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+#: The accuracy window's defaults (ARCHITECTURE 2.3): 1.0 s early, one stride late.
+DEFAULT_WINDOW = AccuracyConfig()
+EarlyOpt = Annotated[
+    float,
+    typer.Option(
+        "--early-s",
+        help="A switch up to this many seconds before the label still counts as detected.",
+    ),
+]
+LateOpt = Annotated[
+    float,
+    typer.Option(
+        "--late-strides",
+        help="A switch up to this many gait cycles (median HS-HS) after the label counts.",
+    ),
+]
 FilesArg = Annotated[
     list[Path], typer.Argument(help="exotune trial CSV files.", show_default=False)
 ]
@@ -51,6 +68,21 @@ FilesArg = Annotated[
 
 class UsageError(ValueError):
     """A bad option value, reported like a bad file."""
+
+
+def accuracy_config(early_s: float, late_strides: float) -> AccuracyConfig:
+    """The accuracy window of ``--early-s`` / ``--late-strides``; a bad value is a usage error."""
+    try:
+        return AccuracyConfig(early_s=early_s, late_strides=late_strides)
+    except ValueError as exc:
+        raise UsageError(
+            str(exc).replace("early_s", "--early-s").replace("late_strides", "--late-strides")
+        ) from None
+
+
+def window_dict(window: AccuracyConfig) -> dict[str, float]:
+    """The accuracy window as it appears in ``--json`` output."""
+    return {"early_s": window.early_s, "late_strides": window.late_strides}
 
 
 @contextmanager

@@ -21,10 +21,14 @@ from ..core.pipeline import evaluate, icf_observations, process_trial
 from ..core.training import IcfSamples, train_population
 from ..core.types import TRANSITIONS, ThresholdSet
 from .common import (
+    DEFAULT_WINDOW,
+    EarlyOpt,
     ExoOpt,
     FilesArg,
     JsonOpt,
+    LateOpt,
     UsageError,
+    accuracy_config,
     check_exo,
     emit_json,
     fmt_pct,
@@ -34,6 +38,7 @@ from .common import (
     require_labels,
     stdout,
     user_errors,
+    window_dict,
 )
 
 
@@ -44,19 +49,26 @@ def evaluate_cmd(
         Path | None,
         typer.Option("--thresholds", help="Threshold set JSON (default: paper Table I)."),
     ] = None,
+    early_s: EarlyOpt = DEFAULT_WINDOW.early_s,
+    late_strides: LateOpt = DEFAULT_WINDOW.late_strides,
     json_mode: JsonOpt = False,
 ) -> None:
-    """Recognition accuracy per transition of labelled trials (paper eq. 10)."""
+    """Accuracy per transition (paper eq. 10), false switches and time in a wrong mode."""
     with user_errors():
         exo = check_exo(exo)
+        window = accuracy_config(early_s, late_strides)
         thresholds = load_thresholds(thresholds_file, exo)
         trials = read_trials(files, json_mode)
         require_labels(trials)
-        report = evaluate(trials, thresholds)
+        report = evaluate(trials, thresholds, window)
     if json_mode:
-        emit_json({"exo_model": exo, "thresholds": thresholds.to_dict()} | report_dict(report))
+        emit_json(
+            {"exo_model": exo, "thresholds": thresholds.to_dict(), "window": window_dict(window)}
+            | report_dict(report)
+        )
     else:
         stdout.print(accuracy_table(report, title=f"Accuracy ({exo}, {len(trials)} trials)"))
+        stdout.print(feel_table(report))
 
 
 def train(
@@ -105,8 +117,41 @@ def accuracy_table(report: AccuracyReport, *, title: str) -> Table:
         table.add_row(transition.value, fmt_pct(counts), delay)
     table.add_section()
     table.add_row("[bold]overall[/]", f"[bold]{fmt_pct(report.overall())}[/]", "")
-    false = sum(len(t.false_switches) for t in report.trials)
-    table.caption = f"{false} FSM switch(es) matched no ground-truth transition"
+    return table
+
+
+def feel_table(report: AccuracyReport) -> Table:
+    """What the user feels: false switches, time in a wrong mode per labelled mode, delays."""
+    table = Table(title="False switches and time in a wrong mode", caption_justify="left")
+    table.add_column("labelled mode")
+    table.add_column("labelled", justify="right")
+    table.add_column("in a wrong mode", justify="right")
+    for mode, (wrong, total) in report.wrong_mode_by_mode().items():
+        if total > 0:
+            table.add_row(
+                mode.value, f"{total:.1f} s", f"{wrong:.1f} s ({100 * wrong / total:.1f} %)"
+            )
+    table.add_section()
+    labelled = report.labelled_s
+    share = f" ({100 * report.wrong_mode_s / labelled:.1f} %)" if labelled > 0 else ""
+    table.add_row(
+        "[bold]all[/]", f"{labelled:.1f} s", f"[bold]{report.wrong_mode_s:.1f} s{share}[/]"
+    )
+    rate = report.false_switches_per_min
+    lines = [
+        f"false switches: {report.n_false_switches}"
+        + (f" ({rate:.2f} per minute)" if rate == rate else "")
+    ]
+    lines += [
+        f"  {a.value} → {b.value}: {n}" for (a, b), n in report.false_switches_by_change().items()
+    ]
+    delays = report.delays_s()
+    if len(delays):
+        median, p90 = np.percentile(delays, [50, 90])
+        lines.append(
+            f"detection delay: median {median:+.2f} s, p90 {p90:+.2f} s, max {delays.max():+.2f} s"
+        )
+    table.caption = "\n".join(lines)
     return table
 
 

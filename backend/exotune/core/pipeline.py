@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accuracy import AccuracyConfig, AccuracyReport, TrialAccuracy, gait_cycle_s, match_transitions
+from .accuracy import AccuracyConfig, AccuracyReport, TrialAccuracy, match_transitions
 from .events import EventKind, EventStream, detect_events
 from .fsm import Timeline, replay
 from .trial import Trial, gt_transitions
@@ -102,7 +102,7 @@ def icf_observations(
         trial, ev = p.trial, p.events
         if trial.mode is None:
             continue
-        window = cfg.window_s if cfg.window_s is not None else gait_cycle_s(ev)
+        window = cfg.window_for(ev)
         mask = ev.of_kind(kind) & np.isfinite(ev.value)
         t_ev, v_ev, i_ev = ev.time_s[mask], ev.value[mask], ev.index[mask]
         gts = gt_transitions(trial.mode, trial.time_s)
