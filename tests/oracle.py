@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from exotune.core.fsm import replay
+from exotune.core.accuracy import AccuracyConfig
+from exotune.core.fsm import next_state, replay, transition_rule
 from exotune.core.pipeline import ProcessedTrial
+from exotune.core.trial import gt_transitions
 from exotune.core.tuning import ALPHA, C1, C2
+from exotune.core.tuning.objective import C_SWITCH_S
 from exotune.core.types import Mode, Pair, ThresholdSet
 
 WALK = Mode.WALK.code
@@ -26,6 +29,9 @@ def oracle_j(
     Unlabelled samples cost nothing.  The stair pairs' regularization term is added once.
     ``variant="guarded"``: instead, every sample labelled a mode other than class 1 that
     the FSM does not call that mode costs C2, from the first sample on.
+    ``variant="strict"``: the guarded J plus, for every state change of the FSM (event by
+    event) that no ground-truth transition of the same from → to expects within
+    [t_gt − 1 s, t_gt + one gait cycle], C1 · f_s · C_SWITCH_S.
     The event-based ``Objective`` must agree with this to rounding.
     """
     go, back = pair.transitions
@@ -46,9 +52,36 @@ def oracle_j(
                 j += C2
             if gt[k] == class1:
                 happened_before = True
+        if variant == "strict":
+            j += _false_switch_cost(processed, thresholds)
     a, b = thresholds[go], thresholds[back]
     if pair is Pair.STAIR_ASCENT and (a > 55 or b > 55):
         j += ALPHA / 2 * ((a - 55) ** 2 + (b - 55) ** 2)
     if pair is Pair.STAIR_DESCENT and (a < 5 or b < 5):
         j += ALPHA / 2 * ((a - 5) ** 2 + (b - 5) ** 2)
     return j
+
+
+def _false_switch_cost(processed: ProcessedTrial, thresholds: ThresholdSet) -> float:
+    """Every FSM state change, event by event, that no GT transition expects, priced."""
+    trial, events = processed.trial, processed.events
+    assert trial.mode is not None
+    window = AccuracyConfig()
+    late = window.window_for(events)
+    gts = gt_transitions(trial.mode, trial.time_s)
+    table = transition_rule(thresholds)
+    state, cost = WALK, 0.0
+    for t, kind, value in zip(events.time_s, events.kind, events.value, strict=True):
+        new = next_state(table, state, int(kind), float(value))
+        if new == state:
+            continue
+        expected = any(
+            g.transition.source.code == state
+            and g.transition.target.code == new
+            and g.time_s - window.early_s <= t <= g.time_s + late
+            for g in gts
+        )
+        if not expected:
+            cost += C1 * trial.sample_rate_hz * C_SWITCH_S
+        state = new
+    return cost

@@ -179,7 +179,7 @@ def test_wrong_mode_time_and_confusion_match_a_per_sample_count() -> None:
         ]
     )
     acc = match_transitions(trial, NO_EVENTS, tl, CFG)
-    np.testing.assert_allclose(acc.confusion_s, _slow_confusion(trial, tl), atol=1e-9)
+    np.testing.assert_allclose(acc.confusion, _slow_confusion(trial, tl), atol=1e-9)
     assert acc.labelled_s == pytest.approx(19.0)
     # SA labelled 7 s: 0.5 + 0.3 in walk; walk labelled 12 s: 0.8 + 0.4 in SA.
     assert acc.wrong_mode_s == pytest.approx(0.5 + 0.3 + 0.8 + 0.4)

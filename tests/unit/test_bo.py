@@ -215,8 +215,12 @@ def test_tune_warm_starts_with_current_then_sba_and_can_be_stopped(
     assert result.evaluations == 3
     assert "stopped after 3 of 30 iterations" in result.notes
     best = min(result.trace, key=lambda row: row["j"])
-    assert result.pair_values == tuple(best["thresholds"])
-    assert result.best_j == best["j"]
+    # Three points leave J's minimum unexplored: the proposal is the centre of the
+    # near-optimal region the fine grid finds (robust.py), never worse than the best seen.
+    assert result.best_j <= best["j"]
+    assert any("chose its centre" in note for note in result.notes)
+    objective = Objective(train, PAIR, BASE, variant="strict")
+    assert objective(result.pair_values) == pytest.approx(result.best_j)
 
 
 def test_tune_notes_why_the_sba_warm_start_was_skipped(outlier: list[ProcessedTrial]) -> None:

@@ -45,7 +45,9 @@ def trials_strategy(draw: st.DrawFn) -> ProcessedTrial:
             st.tuples(st.sampled_from([UNLABELLED, W, S, SA, SD]), st.integers(1, 40)),
             min_size=1,
             max_size=8,
-        ).filter(lambda rs: any(code != UNLABELLED for code, _ in rs))
+        ).filter(
+            lambda rs: any(code != UNLABELLED for code, _ in rs) and sum(n for _, n in rs) >= 2
+        )
     )
     labels = [code for code, length in runs for _ in range(length)]
     n = len(labels)
@@ -213,3 +215,36 @@ def test_guarded_variant_charges_a_false_early_switch_the_paper_j_ignores() -> N
     assert guarded - paper == pytest.approx(10 * 0.001, abs=1e-12)
     with pytest.raises(TuningError, match="unknown objective variant"):
         Objective([trial], Pair.STAIR_DESCENT, BASE, variant="exact")
+
+
+def test_strict_charges_each_false_switch_a_second_of_class1() -> None:
+    # GT: walk 0-0.99 s, stair ascent 1-5.99 s, walk 6-7 s (100 Hz). The FSM enters SA on time,
+    # drops to walk mid-stair for 10 samples (an MHF below SA-W), climbs again, leaves on time.
+    labels = [W] * 100 + [SA] * 500 + [W] * 100
+    mhf = int(EventKind.MHF)
+    events = [(100, mhf, 60.0), (350, mhf, 40.0), (360, mhf, 60.0), (600, mhf, 30.0)]
+    trial = make_trial(events, labels)
+    pair_values = (50.0, 45.0)
+    guarded = Objective([trial], Pair.STAIR_ASCENT, BASE, variant="guarded")(pair_values)
+    strict = Objective([trial], Pair.STAIR_ASCENT, BASE, variant="strict")(pair_values)
+    assert guarded == pytest.approx(10 * C1)
+    # SA → walk at 3.5 s and walk → SA at 3.6 s match no transition (no heel strikes: the
+    # window is 1.2 s after each label): two false switches.
+    assert strict == pytest.approx(10 * C1 + 2 * C1 * 100 * 1.0)
+    go, back = Pair.STAIR_ASCENT.transitions
+    chosen = BASE.with_values({go: 50.0, back: 45.0})
+    assert strict == pytest.approx(oracle_j([trial], Pair.STAIR_ASCENT, chosen, "strict"))
+    # Missing the whole 5-s epoch (no switch at all) costs 500 · C1 = 2.5, more than detecting
+    # it with the flicker (1.05), and a cleaner detection (SA-W = 35) costs nothing.
+    missed = Objective([trial], Pair.STAIR_ASCENT, BASE, variant="strict")((65.0, 30.0))
+    assert missed == pytest.approx(500 * C1 + regularization(Pair.STAIR_ASCENT, (65.0, 30.0)))
+    assert missed > strict
+    clean = Objective([trial], Pair.STAIR_ASCENT, BASE, variant="strict")((50.0, 35.0))
+    assert clean == pytest.approx(0.0)
+
+
+def test_strict_switch_cost_scales_with_the_sample_rate() -> None:
+    labels = [W] * 400
+    trial = make_trial([(100, int(EventKind.HS), 20.0)], labels)  # a false W → SD
+    j = Objective([trial], Pair.STAIR_DESCENT, BASE, variant="strict")((10.0, 9.0))
+    assert j == pytest.approx(300 * C2 + C1 * 100 * 1.0)

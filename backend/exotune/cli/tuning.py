@@ -16,6 +16,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..core.trial import Trial
+from ..core.tuning.objective import DEFAULT_VARIANT
 from ..core.types import Pair, ThresholdSet
 from .common import (
     ExoOpt,
@@ -60,8 +61,11 @@ def tune_cmd(
     iterations: Annotated[int, typer.Option("--iterations", min=1, max=500)] = 30,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     objective: Annotated[
-        str, typer.Option("--objective", help="guarded (default) or paper (Algorithm 2 exactly).")
-    ] = "guarded",
+        str,
+        typer.Option(
+            "--objective", help="strict (default), guarded or paper (Algorithm 2 exactly)."
+        ),
+    ] = DEFAULT_VARIANT,
     out_file: Annotated[
         Path | None, typer.Option("--out", help="Write the tuned threshold set JSON here.")
     ] = None,

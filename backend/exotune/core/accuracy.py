@@ -101,15 +101,22 @@ class Counts:
         return Counts(self.correct + other.correct, self.total + other.total)
 
 
+Confusion = tuple[tuple[float, ...], ...]
+
+
 def _no_confusion() -> ConfusionArray:
     return np.zeros((len(MODES), len(MODES)), dtype=np.float64)
+
+
+def _as_tuple(array: ConfusionArray) -> Confusion:
+    return tuple(tuple(float(v) for v in row) for row in array)
 
 
 @dataclass(frozen=True)
 class TrialAccuracy:
     """Per-transition outcome of one trial, and what its FSM output costs the user.
 
-    ``confusion_s[g, f]`` is the time (s) during which the ground truth was mode
+    ``confusion_s[g][f]`` is the time (s) during which the ground truth was mode
     code ``g`` and the FSM output mode code ``f`` (unlabelled samples are left
     out); ``labelled_s`` is its sum, the time the minute rates are taken over.
     """
@@ -118,7 +125,12 @@ class TrialAccuracy:
     window_s: float
     detections: tuple[Detection, ...]
     false_switches: tuple[FalseSwitch, ...]
-    confusion_s: ConfusionArray = field(default_factory=_no_confusion)
+    confusion_s: Confusion = field(default_factory=lambda: _as_tuple(_no_confusion()))
+
+    @property
+    def confusion(self) -> ConfusionArray:
+        """``confusion_s`` as an array (rows: labelled mode, columns: FSM mode)."""
+        return np.asarray(self.confusion_s, dtype=np.float64)
 
     def counts(self) -> dict[Transition, Counts]:
         """Correct/total per transition type (all six, zeros included)."""
@@ -130,12 +142,12 @@ class TrialAccuracy:
     @property
     def labelled_s(self) -> float:
         """Time with a ground-truth label (s)."""
-        return float(self.confusion_s.sum())
+        return float(self.confusion.sum())
 
     @property
     def wrong_mode_s(self) -> float:
         """Time during which the FSM was in another mode than the label (s)."""
-        return float(self.confusion_s.sum() - np.trace(self.confusion_s))
+        return float(self.confusion.sum() - np.trace(self.confusion))
 
 
 @dataclass(frozen=True)
@@ -187,7 +199,7 @@ class AccuracyReport:
         """Labelled mode × FSM mode (s), summed over trials (rows: label, columns: FSM)."""
         total = _no_confusion()
         for trial in self.trials:
-            total = total + trial.confusion_s
+            total = total + trial.confusion
         return total
 
     @property
@@ -252,7 +264,7 @@ def match_transitions(
     false_switches = tuple(
         FalseSwitch(t, a, b) for (t, a, b), u in zip(switches, used, strict=True) if not u
     )
-    confusion = confusion_seconds(trial, timeline)
+    confusion = _as_tuple(confusion_seconds(trial, timeline))
     return TrialAccuracy(trial.name, window, tuple(detections), false_switches, confusion)
 
 

@@ -5,25 +5,27 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from ..accuracy import AccuracyReport
+from ..accuracy import AccuracyReport, TrialAccuracy
 from ..pipeline import ProcessedTrial, evaluate, process_trial
 from ..trial import Trial, gt_transitions
-from ..types import MODE_CODES, Pair, ThresholdSet
+from ..types import Pair, ThresholdSet, Transition
 from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
-from .objective import VARIANTS, Objective
+from .objective import DEFAULT_VARIANT, VARIANTS, Objective
+from .proof import WRONG_MODE_TOLERANCE_S, Verdict, judge
 from .result import TuningError, TuningResult, trace_row
+from .robust import robust_point
 from .sba import PopulationStats, population_stats, sba_estimate
 
 METHODS = ("sba", "bo", "gsa")
 #: Default split: train on the trials holding the first this-many walk → class1 transitions.
 N_TRAIN_TRANSITIONS = 2
 TrialLike = Trial | ProcessedTrial
+NO_EVAL_NOTE = "no trial is left for evaluation; accuracy before/after is empty"
 
 
 def _name(p: ProcessedTrial) -> str:
@@ -75,7 +77,7 @@ def split_trials(
             f"only {found} {go.value} transition(s) found; all of them are used for training"
         )
     if not evaluation:
-        notes.append("no trial is left for evaluation; accuracy before/after is empty")
+        notes.append(NO_EVAL_NOTE)
     return train, evaluation, notes
 
 
@@ -93,10 +95,11 @@ def tune(
     should_stop: Callable[[], bool] | None = None,
     population: PopulationStats | None = None,
     n_initial_points: int = 5,
-    objective: str = "guarded",
+    objective: str = DEFAULT_VARIANT,
     history: Sequence[Observation] = (),
+    prove: bool = True,
 ) -> TuningResult:
-    """Tune one threshold pair of one subject with SBA, BO or GSA.
+    """Tune one threshold pair of one subject with SBA, BO or GSA, and prove it on unseen trials.
 
     Parameters
     ----------
@@ -120,13 +123,21 @@ def tune(
         ICF statistics for SBA (method and BO warm start); default: the packaged
         statistics of ``base_thresholds.exo_model``.
     objective
-        ``"guarded"`` (default) or ``"paper"``: the variant of J that BO and GSA
-        minimize (see :mod:`exotune.core.tuning.objective`).
+        ``"strict"`` (default), ``"guarded"`` or ``"paper"``: the variant of J that BO
+        and GSA minimize (see :mod:`exotune.core.tuning.objective`).
     history
         BO only: observations of an interrupted run of the same job (same trials,
         thresholds, settings and seed). The optimizer is rebuilt by replaying them
         (``BayesianOptimizer.from_state``) and the run continues where it stopped;
         ``on_iteration`` is called for the new evaluations only.
+    prove
+        Judge the proposal on unseen trials (:mod:`.proof`). The evaluation split is the
+        proof when it holds at least ``N_PROOF_TRANSITIONS`` of the pair's walk → class1
+        transitions (or was given explicitly); otherwise, when at least two labelled
+        trials hold the pair's transitions, the proposal is tuned on all of them and
+        proven by leave-one-trial-out cross-validation (each trial judged with the
+        proposal of the same method run on the others). ``before``/``after`` of the
+        result are the proof's reports.
 
     Raises
     ------
@@ -152,24 +163,150 @@ def tune(
             "the current thresholds lie outside the search space: " + "; ".join(problems)
         )
     train_set, eval_set, notes = _select_trials(trials, train, eval, pair, base_thresholds)
-
+    basis = "evaluation trials"
+    if prove:
+        basis = proof_basis(train_set, eval_set, pair, explicit_eval=bool(eval))
+        if basis == "leave-one-trial-out":
+            train_set, eval_set = train_set + eval_set, []
+            notes = [n for n in notes if n != NO_EVAL_NOTE]
+            notes.append(
+                f"too few {pair.transitions[0].value} transitions outside the training trials "
+                "to prove the proposal there: it is tuned on all labelled trials and proven "
+                "by leave-one-trial-out cross-validation"
+            )
+    search = _Search(
+        method, pair, base_thresholds, objective, iterations, seed, n_initial_points, population
+    )
     start = time.perf_counter()
-    objective_fn = Objective(train_set, pair, base_thresholds, variant=objective)
+    found = search.run(
+        train_set, on_iteration=on_iteration, should_stop=should_stop, history=history
+    )
+    seconds = time.perf_counter() - start
+    notes += found.notes
     go, back = pair.transitions
-    current: Point = (base_thresholds[go], base_thresholds[back])
-    trace: list[dict[str, Any]] = []
-    if method == "sba":
-        stats = population or population_stats(base_thresholds.exo_model)
-        best = sba_estimate(train_set, pair, stats).values
-        evaluations, best_j = 0, objective_fn(best)  # J reported, not searched
-    elif method == "gsa":
-        grid = grid_search(
-            objective_fn, pair, current, on_iteration=on_iteration, should_stop=should_stop
+    tuned = base_thresholds.with_values({go: found.best[0], back: found.best[1]})
+    verdict = None
+    if prove:
+        verdict = _prove(search, basis, train_set, eval_set, tuned, should_stop)
+    return TuningResult(
+        method=method,
+        pair=pair,
+        thresholds=tuned,
+        before=verdict.before if verdict else evaluate([], base_thresholds),
+        after=verdict.after if verdict else evaluate([], tuned),
+        evaluations=found.evaluations,
+        seconds=seconds,
+        best_j=found.best_j,
+        trace=found.trace,
+        notes=notes,
+        objective=objective,
+        proof=verdict,
+    )
+
+
+#: The evaluation split proves a proposal when it holds at least this many of the pair's
+#: walk → class1 transitions; with fewer, leave-one-trial-out cross-validation does.
+N_PROOF_TRANSITIONS = 2
+
+
+def proof_basis(
+    train: Sequence[ProcessedTrial],
+    evaluation: Sequence[ProcessedTrial],
+    pair: Pair,
+    *,
+    explicit_eval: bool = False,
+) -> str:
+    """Which unseen trials prove a proposal: the evaluation split, cross-validation, or none."""
+    go = pair.transitions[0]
+    held_out = sum(_count(p, go) for p in evaluation)
+    if explicit_eval or held_out >= N_PROOF_TRANSITIONS:
+        return "evaluation trials"
+    wanted = set(pair.transitions)
+    with_pair = [p for p in (*train, *evaluation) if any(_count(p, t) for t in wanted)]
+    if len(with_pair) >= 2:
+        return "leave-one-trial-out"
+    return "evaluation trials" if held_out else "none"
+
+
+def _count(p: ProcessedTrial, transition: Transition) -> int:
+    mode = p.trial.mode
+    if mode is None:
+        return 0
+    return sum(g.transition is transition for g in gt_transitions(mode, p.trial.time_s))
+
+
+@dataclass
+class _Found:
+    """What one search chose on its training trials."""
+
+    best: Point
+    best_j: float
+    evaluations: int
+    trace: list[dict[str, Any]]
+    notes: list[str]
+
+
+@dataclass(frozen=True)
+class _Search:
+    """One method with its settings, runnable on any training set (the proof reruns it)."""
+
+    method: str
+    pair: Pair
+    base: ThresholdSet
+    objective: str
+    iterations: int
+    seed: int
+    n_initial_points: int
+    population: PopulationStats | None
+
+    def run(
+        self,
+        train_set: list[ProcessedTrial],
+        *,
+        on_iteration: ProgressCallback | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        history: Sequence[Observation] = (),
+    ) -> _Found:
+        """Search, move a flat optimum to its centre, and never keep a harmful point."""
+        base, pair = self.base, self.pair
+        notes: list[str] = []
+        objective_fn = Objective(train_set, pair, base, variant=self.objective)
+        go, back = pair.transitions
+        current: Point = (base[go], base[back])
+        trace: list[dict[str, Any]] = []
+        if self.method == "sba":
+            stats = self.population or population_stats(base.exo_model)
+            best = sba_estimate(train_set, pair, stats).values
+            evaluations, best_j = 0, objective_fn(best)  # J reported, not searched
+        elif self.method == "gsa":
+            grid = grid_search(
+                objective_fn, pair, current, on_iteration=on_iteration, should_stop=should_stop
+            )
+            best, best_j, evaluations, trace = grid.best, grid.best_j, grid.evaluations, grid.trace
+        else:
+            best, best_j, evaluations, trace = self._bo(
+                train_set, objective_fn, notes, on_iteration, should_stop, history
+            )
+        if self.method != "sba":
+            best, best_j = _centre(objective_fn, pair, best, best_j, notes)
+        best, best_j = _do_no_harm(train_set, pair, base, best, best_j, trace, notes, objective_fn)
+        return _Found(best, best_j, evaluations, trace, notes)
+
+    def _bo(
+        self,
+        train_set: list[ProcessedTrial],
+        objective_fn: Objective,
+        notes: list[str],
+        on_iteration: ProgressCallback | None,
+        should_stop: Callable[[], bool] | None,
+        history: Sequence[Observation],
+    ) -> tuple[Point, float, int, list[dict[str, Any]]]:
+        pair, base = self.pair, self.base
+        go, back = pair.transitions
+        warm = warm_start_points(train_set, pair, base, self.population, notes)
+        config = BoConfig(
+            pair, iterations=self.iterations, n_initial_points=self.n_initial_points, seed=self.seed
         )
-        best, best_j, evaluations, trace = grid.best, grid.best_j, grid.evaluations, grid.trace
-    else:
-        warm = warm_start_points(train_set, pair, base_thresholds, population, notes)
-        config = BoConfig(pair, iterations=iterations, n_initial_points=n_initial_points, seed=seed)
         optimizer = (
             BayesianOptimizer.from_state(BoState(config, tuple(warm), tuple(history)))
             if history
@@ -177,69 +314,103 @@ def tune(
         )
         if history:
             notes.append(f"resumed after {len(history)} stored evaluation(s)")
-        run = run_bo(
-            objective_fn,
-            optimizer,
-            on_iteration=on_iteration,
-            should_stop=should_stop,
-        )
+        run = run_bo(objective_fn, optimizer, on_iteration=on_iteration, should_stop=should_stop)
         best_obs = run.optimizer.best
+        current: Point = (base[go], base[back])
         best, best_j = (best_obs.x, best_obs.y) if best_obs else (current, math.nan)
         trace = _bo_trace(run.optimizer.history)
-        evaluations = len(trace)
         if run.stopped_early:
-            notes.append(f"stopped after {evaluations} of {iterations} iterations")
-    best, best_j = _do_no_harm(
-        train_set, pair, base_thresholds, best, best_j, trace, notes, objective_fn
-    )
-    seconds = time.perf_counter() - start
+            notes.append(f"stopped after {len(trace)} of {self.iterations} iterations")
+        return best, best_j, len(trace), trace
 
-    tuned = base_thresholds.with_values({go: best[0], back: best[1]})
-    return TuningResult(
-        method=method,
-        pair=pair,
-        thresholds=tuned,
-        before=evaluate(eval_set, base_thresholds),
-        after=evaluate(eval_set, tuned),
-        evaluations=evaluations,
-        seconds=seconds,
-        best_j=best_j,
-        trace=trace,
+
+def _centre(
+    objective_fn: Objective, pair: Pair, best: Point, best_j: float, notes: list[str]
+) -> tuple[Point, float]:
+    """Move the search's best point to the centre of J's near-optimal region (:mod:`.robust`).
+
+    The trace keeps the search's own evaluations; the result's thresholds are the centre.
+    """
+    choice = robust_point(objective_fn, pair, best, best_j)
+    if not choice.moved:
+        return best, best_j
+    notes.append(choice.note(pair, best))
+    return choice.point, choice.j
+
+
+def _prove(
+    search: _Search,
+    basis: str,
+    train_set: list[ProcessedTrial],
+    eval_set: list[ProcessedTrial],
+    tuned: ThresholdSet,
+    should_stop: Callable[[], bool] | None,
+) -> Verdict:
+    """Judge ``tuned`` on unseen trials: the evaluation split, or every trial left out in turn."""
+    base, pair = search.base, search.pair
+    changed = tuned.as_dict() != base.as_dict()
+    if basis != "leave-one-trial-out":
+        return judge(
+            evaluate(eval_set, base),
+            evaluate(eval_set, tuned),
+            basis=basis,
+            trials=tuple(_name(p) for p in eval_set),
+            changed=changed,
+        )
+    go, back = pair.transitions
+    before: list[TrialAccuracy] = []
+    after: list[TrialAccuracy] = []
+    names: list[str] = []
+    skipped: list[str] = []
+    for k, held_out in enumerate(train_set):
+        if should_stop is not None and should_stop():
+            note = "stopped before the cross-validation finished"
+            empty = evaluate([], base)
+            return judge(empty, empty, basis="none", trials=(), changed=changed, notes=(note,))
+        rest = train_set[:k] + train_set[k + 1 :]
+        try:
+            _require_pair_transitions(rest, pair)
+            found = search.run(rest)
+        except TuningError as exc:
+            skipped.append(f"{_name(held_out)} ({exc})")
+            continue
+        fold = base.with_values({go: found.best[0], back: found.best[1]})
+        before.append(held_out.accuracy(base))
+        after.append(held_out.accuracy(fold))
+        names.append(_name(held_out))
+    notes = tuple(f"not held out: {s}" for s in skipped)
+    if not names:
+        empty = evaluate([], base)
+        return judge(empty, empty, basis="none", trials=(), changed=changed, notes=notes)
+    return judge(
+        AccuracyReport(tuple(before)),
+        AccuracyReport(tuple(after)),
+        basis=basis,
+        trials=tuple(names),
+        changed=changed,
         notes=notes,
-        objective=objective,
     )
 
 
-def _harm(
-    train: Sequence[ProcessedTrial], pair: Pair, a: AccuracyReport, after: ThresholdSet
-) -> str:
+def _harm(train: Sequence[ProcessedTrial], a: AccuracyReport, after: ThresholdSet) -> str:
     """Why ``after`` is worse than the baseline report ``a`` on the training trials ('' if not).
 
-    Worse means: a transition of any type detected before is missed now, or the FSM makes
-    more than one extra false switch per trial *outside* the pair's own mode (a pair that
-    makes the FSM flicker into stair descent during level walking loses other transitions
-    on new trials; flicker inside the pair's own mode is what J itself already weighs).
+    Worse means what :mod:`.proof` calls a regression: a transition of any type detected
+    before is missed now, the FSM makes more false switches (in any mode, the pair's own
+    included: a flicker from stair ascent to walk mid-stair is felt as two changes of
+    assistance), or it spends more time in a wrong mode.
     """
     b = evaluate(train, after)
     ca, cb = a.counts(), b.counts()
     lost = sum(max(0, ca[t].correct - cb[t].correct) for t in ca)
     if lost:
-        return f"would lose {lost} detection(s) of other transitions"
-    own = MODE_CODES[pair.transitions[0].target]
-
-    def outside(report: AccuracyReport) -> int:
-        count = 0
-        for p, acc in zip(train, report.trials, strict=True):
-            mode, time_s = p.trial.mode, p.trial.time_s
-            assert mode is not None
-            for f in acc.false_switches:
-                k = min(int(np.searchsorted(time_s, f.time_s)), len(mode) - 1)
-                count += int(mode[k] != own)
-        return count
-
-    extra = outside(b) - outside(a)
-    if extra > len(train):
-        return f"would add {extra} false FSM switches outside {pair.transitions[0].target.value}"
+        return f"would lose {lost} detection(s)"
+    extra = b.n_false_switches - a.n_false_switches
+    if extra > 0:
+        return f"would add {extra} false FSM switch(es)"
+    wrong = b.wrong_mode_s - a.wrong_mode_s
+    if wrong > WRONG_MODE_TOLERANCE_S:
+        return f"would add {wrong:.1f} s in a wrong mode"
     return ""
 
 
@@ -255,17 +426,17 @@ def _do_no_harm(
 ) -> tuple[Point, float]:
     """Never propose a pair that does worse than the current one on the training trials.
 
-    J weighs samples, not detections: its minimum can trade a detection of another
-    transition for many cheaper samples (e.g. an FSM that flickers into stair descent
-    during level walking). A clinician should never be offered a set that loses what the
-    current one finds, so the best-J point that does no harm is chosen instead, or the
-    current thresholds are kept.
+    J weighs samples and switches, not detections: its minimum can trade a detection of
+    another transition for many cheaper samples (e.g. an FSM that flickers into stair
+    descent during level walking). A clinician should never be offered a set that loses
+    what the current one finds, so the best-J point that does no harm (:func:`_harm`) is
+    chosen instead, or the current thresholds are kept.
     """
     go, back = pair.transitions
     baseline = evaluate(train, base)
 
     def harm(point: Point) -> str:
-        return _harm(train, pair, baseline, base.with_values({go: point[0], back: point[1]}))
+        return _harm(train, baseline, base.with_values({go: point[0], back: point[1]}))
 
     why = harm(best)
     if not why:

@@ -10,15 +10,14 @@ from ..accuracy import AccuracyReport, report_dict
 from ..pipeline import ProcessedTrial, evaluate
 from ..types import Pair, ThresholdSet
 from .bo_state import BoProgress, Observation
-from .engine import METHODS, TrialLike, _processor, _select_trials, tune
+from .engine import METHODS, NO_EVAL_NOTE, TrialLike, _processor, _select_trials, tune
 from .grid import grid_axis
-from .objective import VARIANTS
+from .objective import DEFAULT_VARIANT, VARIANTS
 from .result import TuningError, TuningResult
 from .sba import PopulationStats
 
 #: What a multi-pair run calls after every evaluation: the pair being tuned and its progress.
 PairProgressCallback = Callable[[Pair, BoProgress], bool | None]
-NO_EVAL_NOTE = "no trial is left for evaluation; accuracy before/after is empty"
 
 
 @dataclass(frozen=True)
@@ -60,7 +59,7 @@ class MultiPairResult:
     after: AccuracyReport
     stopped: bool = False
     notes: list[str] = field(default_factory=list)
-    objective: str = "guarded"
+    objective: str = DEFAULT_VARIANT
 
     @property
     def ran(self) -> tuple[Pair, ...]:
@@ -120,7 +119,7 @@ def tune_pairs(
     histories: Mapping[Pair, Sequence[Observation]] | None = None,
     population: PopulationStats | None = None,
     n_initial_points: int = 5,
-    objective: str = "guarded",
+    objective: str = DEFAULT_VARIANT,
 ) -> MultiPairResult:
     """Tune ``pairs`` in order with :func:`~.engine.tune`, chaining the thresholds.
 

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..accuracy import AccuracyReport, report_dict
 from ..types import Pair, ThresholdSet
+
+if TYPE_CHECKING:
+    from .proof import Verdict
 
 
 class TuningError(ValueError):
@@ -27,7 +30,8 @@ class TuningResult:
     thresholds
         All six thresholds; only the two of ``pair`` differ from the base set.
     before, after
-        Accuracy of the base and of the tuned thresholds on the evaluation trials.
+        The base and the tuned thresholds on the unseen trials of the proof: the
+        evaluation trials, or each trial with its leave-one-trial-out proposal.
     evaluations
         Objective evaluations the method used to choose the thresholds (SBA: 0).
     seconds
@@ -41,7 +45,10 @@ class TuningResult:
     notes
         Plain-language remarks, e.g. why the SBA warm start was skipped.
     objective
-        The variant of J that was minimized (``"guarded"`` or ``"paper"``).
+        The variant of J that was minimized (``"strict"``, ``"guarded"`` or ``"paper"``).
+    proof
+        The verdict on unseen trials (:class:`~.proof.Verdict`): whether the proposal may be
+        offered for signing, and why; None when tuning was run without a proof.
     """
 
     method: str
@@ -54,7 +61,8 @@ class TuningResult:
     best_j: float
     trace: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
-    objective: str = "guarded"
+    objective: str = "strict"  # objective.DEFAULT_VARIANT (that module imports this one)
+    proof: Verdict | None = None
 
     @property
     def pair_values(self) -> tuple[float, float]:
@@ -74,6 +82,7 @@ class TuningResult:
             "seconds": float(self.seconds),
             "best_j": _json_float(self.best_j),
             "objective": self.objective,
+            "proof": self.proof.to_dict() if self.proof is not None else None,
             "trace": [_json_trace(row) for row in self.trace],
             "notes": list(self.notes),
         }
