@@ -125,7 +125,8 @@ def test_a_flat_minimum_resolves_to_its_centre_never_its_edge(
     step = FINE_STEP[Pair.STAIR_ASCENT]
     # The centre of the rectangle, to the grid step (Ω's border is an edge too).
     half = min(a1 - a0, b1 - b0) / 2
-    assert a0 <= a <= a1 and b0 <= b <= b1
+    assert a0 <= a <= a1
+    assert b0 <= b <= b1
     assert min(a - a0, a1 - a, b - b0, b1 - b) >= half - step - 1e-9
     assert choice.j == 1.0
 
