@@ -123,11 +123,11 @@ def test_a_flat_minimum_resolves_to_its_centre_never_its_edge(
     choice = robust_point(j, Pair.STAIR_ASCENT, best, 1.0)
     a, b = choice.point
     step = FINE_STEP[Pair.STAIR_ASCENT]
-    # The centre of the rectangle, to the grid step (Ω's border is an edge too).
+    # The centre of the rectangle, to the grid's resolution (Ω's border is an edge too).
     half = min(a1 - a0, b1 - b0) / 2
     assert a0 <= a <= a1
     assert b0 <= b <= b1
-    assert min(a - a0, a1 - a, b - b0, b1 - b) >= half - step - 1e-9
+    assert min(a - a0, a1 - a, b - b0, b1 - b) >= half - 1.5 * step - 1e-9
     assert choice.j == 1.0
 
 

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from ..accuracy import AccuracyReport, TrialAccuracy
+from ..accuracy import AccuracyReport
 from ..pipeline import ProcessedTrial, evaluate, process_trial
 from ..trial import Trial, gt_transitions
 from ..types import Pair, ThresholdSet, Transition
@@ -16,7 +16,7 @@ from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
 from .objective import DEFAULT_VARIANT, VARIANTS, Objective
-from .proof import WRONG_MODE_TOLERANCE_S, Verdict, judge
+from .proof import WRONG_MODE_TOLERANCE_S, Verdict, cross_validate, judge
 from .result import TuningError, TuningResult, trace_row
 from .robust import robust_point
 from .sba import PopulationStats, population_stats, sba_estimate
@@ -97,7 +97,7 @@ def tune(
     n_initial_points: int = 5,
     objective: str = DEFAULT_VARIANT,
     history: Sequence[Observation] = (),
-    prove: bool = True,
+    proof: str = "auto",
 ) -> TuningResult:
     """Tune one threshold pair of one subject with SBA, BO or GSA, and prove it on unseen trials.
 
@@ -130,14 +130,15 @@ def tune(
         thresholds, settings and seed). The optimizer is rebuilt by replaying them
         (``BayesianOptimizer.from_state``) and the run continues where it stopped;
         ``on_iteration`` is called for the new evaluations only.
-    prove
-        Judge the proposal on unseen trials (:mod:`.proof`). The evaluation split is the
-        proof when it holds at least ``N_PROOF_TRANSITIONS`` of the pair's walk → class1
-        transitions (or was given explicitly); otherwise, when at least two labelled
-        trials hold the pair's transitions, the proposal is tuned on all of them and
-        proven by leave-one-trial-out cross-validation (each trial judged with the
-        proposal of the same method run on the others). ``before``/``after`` of the
-        result are the proof's reports.
+    proof
+        How the proposal is judged on unseen trials (:mod:`.proof`). ``"auto"``: the
+        evaluation split when it holds at least ``N_PROOF_TRANSITIONS`` of the pair's
+        walk → class1 transitions (or was given explicitly); otherwise, when at least two
+        labelled trials hold the pair's transitions, the proposal is tuned on all of them
+        and proven by leave-one-trial-out cross-validation (each trial judged with the
+        proposal of the same method run on the others). ``"split"``: the evaluation
+        split only. ``"none"``: no verdict (before/after empty; the cross-validation's
+        own folds). ``before``/``after`` of the result are the proof's reports.
 
     Raises
     ------
@@ -162,10 +163,13 @@ def tune(
         raise TuningError(
             "the current thresholds lie outside the search space: " + "; ".join(problems)
         )
+    if proof not in PROOFS:
+        raise TuningError(f"unknown proof {proof!r}; use one of {list(PROOFS)}")
     train_set, eval_set, notes = _select_trials(trials, train, eval, pair, base_thresholds)
     basis = "evaluation trials"
-    if prove:
-        basis = proof_basis(train_set, eval_set, pair, explicit_eval=bool(eval))
+    if proof != "none":
+        explicit = bool(eval) or proof == "split"
+        basis = proof_basis(train_set, eval_set, pair, explicit_eval=explicit)
         if basis == "leave-one-trial-out":
             train_set, eval_set = train_set + eval_set, []
             notes = [n for n in notes if n != NO_EVAL_NOTE]
@@ -186,7 +190,7 @@ def tune(
     go, back = pair.transitions
     tuned = base_thresholds.with_values({go: found.best[0], back: found.best[1]})
     verdict = None
-    if prove:
+    if proof != "none":
         verdict = _prove(search, basis, train_set, eval_set, tuned, should_stop)
     return TuningResult(
         method=method,
@@ -207,6 +211,8 @@ def tune(
 #: The evaluation split proves a proposal when it holds at least this many of the pair's
 #: walk → class1 transitions; with fewer, leave-one-trial-out cross-validation does.
 N_PROOF_TRANSITIONS = 2
+#: How ``tune`` proves a proposal (see its ``proof`` parameter).
+PROOFS = ("auto", "split", "none")
 
 
 def proof_basis(
@@ -216,12 +222,28 @@ def proof_basis(
     *,
     explicit_eval: bool = False,
 ) -> str:
-    """Which unseen trials prove a proposal: the evaluation split, cross-validation, or none."""
-    go = pair.transitions[0]
-    held_out = sum(_count(p, go) for p in evaluation)
-    if explicit_eval or held_out >= N_PROOF_TRANSITIONS:
+    """Which unseen trials prove a proposal: the evaluation split, cross-validation, or none.
+
+    With ``explicit_eval`` the evaluation trials do (``"none"`` when there are none).
+    """
+    return proof_basis_of(train, evaluation, (pair,), explicit_eval=explicit_eval)
+
+
+def proof_basis_of(
+    train: Sequence[ProcessedTrial],
+    evaluation: Sequence[ProcessedTrial],
+    pairs: Sequence[Pair],
+    *,
+    explicit_eval: bool = False,
+) -> str:
+    """:func:`proof_basis` for a set tuned on several pairs: their transitions pooled."""
+    gos = [pair.transitions[0] for pair in pairs]
+    held_out = sum(_count(p, go) for p in evaluation for go in gos)
+    if explicit_eval:
+        return "evaluation trials" if evaluation else "none"
+    if held_out >= N_PROOF_TRANSITIONS:
         return "evaluation trials"
-    wanted = set(pair.transitions)
+    wanted = {t for pair in pairs for t in pair.transitions}
     with_pair = [p for p in (*train, *evaluation) if any(_count(p, t) for t in wanted)]
     if len(with_pair) >= 2:
         return "leave-one-trial-out"
@@ -358,38 +380,13 @@ def _prove(
             changed=changed,
         )
     go, back = pair.transitions
-    before: list[TrialAccuracy] = []
-    after: list[TrialAccuracy] = []
-    names: list[str] = []
-    skipped: list[str] = []
-    for k, held_out in enumerate(train_set):
-        if should_stop is not None and should_stop():
-            note = "stopped before the cross-validation finished"
-            empty = evaluate([], base)
-            return judge(empty, empty, basis="none", trials=(), changed=changed, notes=(note,))
-        rest = train_set[:k] + train_set[k + 1 :]
-        try:
-            _require_pair_transitions(rest, pair)
-            found = search.run(rest)
-        except TuningError as exc:
-            skipped.append(f"{_name(held_out)} ({exc})")
-            continue
-        fold = base.with_values({go: found.best[0], back: found.best[1]})
-        before.append(held_out.accuracy(base))
-        after.append(held_out.accuracy(fold))
-        names.append(_name(held_out))
-    notes = tuple(f"not held out: {s}" for s in skipped)
-    if not names:
-        empty = evaluate([], base)
-        return judge(empty, empty, basis="none", trials=(), changed=changed, notes=notes)
-    return judge(
-        AccuracyReport(tuple(before)),
-        AccuracyReport(tuple(after)),
-        basis=basis,
-        trials=tuple(names),
-        changed=changed,
-        notes=notes,
-    )
+
+    def fit(rest: list[ProcessedTrial]) -> ThresholdSet:
+        _require_pair_transitions(rest, pair)
+        found = search.run(rest)
+        return base.with_values({go: found.best[0], back: found.best[1]})
+
+    return cross_validate(train_set, fit, base, changed=changed, should_stop=should_stop)
 
 
 def _harm(train: Sequence[ProcessedTrial], a: AccuracyReport, after: ThresholdSet) -> str:
