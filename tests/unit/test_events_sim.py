@@ -14,7 +14,7 @@ from exotune.core.events import EventKind, EventStream, detect_events
 from exotune.core.fsm import OnlineRecognizer, replay
 from exotune.core.sim import SimulatedTrial, draw_subject, simulate_trial
 from exotune.core.trial import Trial
-from exotune.core.types import DetectorConfig, ThresholdSet
+from exotune.core.types import ICF2_MAX_MHF_AGE_BOUNDS_S, DetectorConfig, ThresholdSet
 
 TOLERANCE_S = 0.020
 RATES = (100.0, 200.0, 500.0)
@@ -245,9 +245,10 @@ def _online_events(
     rate=st.sampled_from(RATES),
     exo=st.sampled_from(["ewalk", "autonomyo"]),
     with_velocity=st.booleans(),
+    max_age_s=st.floats(*ICF2_MAX_MHF_AGE_BOUNDS_S),
 )
 def test_online_detector_equals_batch_detection_on_random_signals(
-    seed: int, rate: float, exo: str, with_velocity: bool
+    seed: int, rate: float, exo: str, with_velocity: bool, max_age_s: float
 ) -> None:
     rng = np.random.default_rng(seed)
     n = int(rng.integers(2, 1500))
@@ -263,7 +264,9 @@ def test_online_detector_equals_batch_detection_on_random_signals(
     velocity = rng.normal(0, 100, n).cumsum() * 0.05 if with_velocity else None
     trial = Trial(t, angle, np.abs(grf), thigh_velocity_deg_s=velocity)
     th = ThresholdSet.default(exo)
-    config = DetectorConfig(grf_reference=float(rng.uniform(100, 800)))
+    config = DetectorConfig(
+        grf_reference=float(rng.uniform(100, 800)), icf2_max_mhf_age_s=max_age_s
+    )
     batch = detect_events(trial, th.thr_band_deg, config)
     got = _online_events(trial, th.thr_band_deg, config, rate)
     assert [g[0] for g in got] == batch.index.tolist()

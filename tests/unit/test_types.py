@@ -130,6 +130,9 @@ def test_detector_config_checks_hysteresis_order() -> None:
         ({"hs_refractory_s": "0.3"}, "must be a number"),
         ({"mhf_requires_swing": 1}, "true or false"),
         ({"velocity_cutoff_hz": float("nan")}, "finite"),
+        ({"icf2_max_mhf_age_s": 0.3}, r"icf2_max_mhf_age_s must lie in \[0.5, 2\] s"),
+        ({"icf2_max_mhf_age_s": 15.0}, r"icf2_max_mhf_age_s must lie in \[0.5, 2\] s"),
+        ({"icf2_max_mhf_age_s": None}, "must be a number"),
     ],
 )
 def test_bad_detector_settings_are_refused(detector: dict[str, object], message: str) -> None:
@@ -145,6 +148,17 @@ def test_bad_thr_band_is_refused(band: object) -> None:
     doc["thr_band_deg"] = band
     with pytest.raises(ValueError, match="thr_band_deg"):
         ThresholdSet.from_dict(doc)
+
+
+def test_a_document_from_before_the_mhf_age_bound_loads_with_the_default() -> None:
+    doc = ThresholdSet.default("ewalk").to_dict()
+    assert doc["detector"]["icf2_max_mhf_age_s"] == 1.0
+    del doc["detector"]["icf2_max_mhf_age_s"]
+    loaded = ThresholdSet.from_dict(doc)
+    assert loaded.detector.icf2_max_mhf_age_s == 1.0
+    assert loaded == ThresholdSet.default("ewalk")
+    doc["detector"]["icf2_max_mhf_age_s"] = 1.5
+    assert ThresholdSet.from_json(json.dumps(doc)).detector.icf2_max_mhf_age_s == 1.5
 
 
 def test_detector_must_be_an_object() -> None:

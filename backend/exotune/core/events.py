@@ -10,11 +10,29 @@ Each event carries the value of its instantaneous characteristic feature:
 kind      value                                        ICF
 ========  ==========================================  =======
 MHF       θ at maximum hip flexion (deg)               ICF-1
-HS        θ(last MHF) − θ(HS) (deg); NaN if no MHF     ICF-2
-          happened since the previous heel strike
+HS        θ(MHF) − θ(HS) (deg) with the MHF of this    ICF-2
+          heel strike's swing; NaN if there is none
 THR_UP    θ̇ when θ enters the band from below (deg/s)  ICF-3
 THR_DOWN  θ̇ when θ enters the band from above (deg/s)  ICF-3
 ========  ==========================================  =======
+
+The MHF of a heel strike's swing is the last MHF since the previous heel strike,
+provided it is at most ``DetectorConfig.icf2_max_mhf_age_s`` (1 s) old. Without
+the age bound a heel strike paired with any earlier MHF: a subject whose seated
+foot is lighter than the HS release level has the seated thigh peak (θ ≈ 88°)
+detected as an MHF, and the loading of that foot while standing up is a heel
+strike, 3–8 s later and ≈ 30–45° lower: ICF-2 far above th[W-SD], a false
+stair descent after every stand-up. A swing's MHF is at most 0.27 s before its
+heel strike on every simulated stride.
+
+The MHF detector itself is left as it is: the seated peak reaches the FSM while
+it sits (W-S fired on the way down), and sit has no MHF edge. No causal test
+tells that peak from a swing's: the foot unloads 0.03–0.48 s before it, as in
+a swing (0–0.72 s), and the sit-down flexes faster than the arming velocity; a
+cap on θ would have to pass between a misaligned sensor's stair MHFs (up to
+78° simulated) and a seated thigh (85–95°), too thin a margin to trust.
+When W-S is missed (FSM in walk while seated), the seated peak still switches
+to stair ascent; docs/architecture.md 2.1 gives the numbers.
 """
 
 from __future__ import annotations
@@ -210,7 +228,7 @@ def detect_events(
     order = np.lexsort((kind, index))
     index, kind = index[order], kind[order]
     value = np.where(kind <= EventKind.HS, angle[index], velocity[index]).astype(np.float64)
-    value[kind == EventKind.HS] = _icf2(kind, angle[index])
+    value[kind == EventKind.HS] = _icf2(kind, angle[index], time_s[index], cfg.icf2_max_mhf_age_s)
     return EventStream(
         index=index,
         time_s=time_s[index],
@@ -222,15 +240,26 @@ def detect_events(
     )
 
 
-def _icf2(kind: npt.NDArray[np.int8], angle_at_event: FloatArray) -> FloatArray:
-    """ICF-2 for every HS: θ at the last MHF since the previous HS minus θ at this HS."""
+def _icf2(
+    kind: npt.NDArray[np.int8],
+    angle_at_event: FloatArray,
+    time_at_event: FloatArray,
+    max_age_s: float,
+) -> FloatArray:
+    """ICF-2 for every HS: θ at the MHF of its swing minus θ at this HS (NaN without one).
+
+    The MHF of its swing is the last MHF since the previous HS, if at most ``max_age_s``
+    before this HS (see the module docstring).
+    """
     out: list[float] = []
-    last_mhf = np.nan
-    for k, theta in zip(kind.tolist(), angle_at_event.tolist(), strict=True):
+    last_mhf, last_mhf_t = np.nan, -np.inf
+    for k, theta, t in zip(
+        kind.tolist(), angle_at_event.tolist(), time_at_event.tolist(), strict=True
+    ):
         if k == EventKind.MHF:
-            last_mhf = theta
+            last_mhf, last_mhf_t = theta, t
         elif k == EventKind.HS:
-            out.append(last_mhf - theta)
+            out.append(last_mhf - theta if t - last_mhf_t <= max_age_s else np.nan)
             last_mhf = np.nan
     return np.asarray(out, dtype=np.float64)
 
@@ -318,7 +347,7 @@ class OnlineDetector:
         if self._detect_mhf(first, time_s, angle, velocity, band):
             events.append((EventKind.MHF, angle))
         if hs_now:
-            events.append((EventKind.HS, self._last_mhf_angle - angle))
+            events.append((EventKind.HS, self._icf2(time_s, angle)))
             self._last_hs_t = time_s
             self._last_mhf_angle = np.nan
         up, down = self._detect_thr_entries(first, angle)
@@ -383,6 +412,12 @@ class OnlineDetector:
             self._last_mhf_t = time_s
             self._last_mhf_angle = angle
         return found
+
+    def _icf2(self, time_s: float, angle: float) -> float:
+        """ICF-2 of a heel strike now: with the MHF of its swing (:func:`_icf2`), else NaN."""
+        if time_s - self._last_mhf_t <= self._cfg.icf2_max_mhf_age_s:
+            return self._last_mhf_angle - angle  # NaN when no MHF since the previous HS
+        return np.nan
 
     def _detect_thr_entries(self, first: bool, angle: float) -> tuple[bool, bool]:
         """Step both THR hysteresis states; (entered from below, entered from above)."""

@@ -12,7 +12,7 @@ sit            THR_DOWN    ICF-3 < th[S-W]   → walk
 =============  ==========  ======================================
 
 Every other (state, event) pair leaves the state unchanged. A NaN ICF (an HS
-with no MHF since the previous HS) never switches. The same table serves the
+with no MHF of its own swing, ``events``) never switches. The same table serves the
 offline replay over an event stream (:func:`replay`) and the online
 sample-by-sample recognizer (:class:`OnlineRecognizer`).
 """

@@ -149,6 +149,15 @@ ICF_OF: dict[Transition, ICF] = {
 }
 
 
+#: Safe envelope of ``DetectorConfig.icf2_max_mhf_age_s`` (s). Below 0.5 s the heel strikes
+#: of a slow stair descent (MHF ≈ a quarter of a 2 s stride before the heel strike) would
+#: lose their ICF-2, and a FSM in stair descent could never leave it (SD-W fires on ICF-2
+#: only). Above 2 s (a whole slow stair stride, Bovi 2011: 1.5 ± 0.19 s) the MHF can no
+#: longer be of the swing that ends in this heel strike, and a short sit pairs its seated
+#: thigh peak with the stand-up's loading again (a false W-SD).
+ICF2_MAX_MHF_AGE_BOUNDS_S = (0.5, 2.0)
+
+
 class ThresholdOutOfBoundsError(ValueError):
     """A threshold lies outside its search space Ω (or is not a finite number)."""
 
@@ -185,6 +194,15 @@ class DetectorConfig:
     mhf_requires_swing
         Only accept an MHF while the foot is unloaded (GRF below the release
         level): maximum hip flexion is a swing-phase event.
+    icf2_max_mhf_age_s
+        A heel strike pairs with the last MHF since the previous heel strike only if
+        that MHF is at most this old; otherwise its ICF-2 is NaN (it never switches).
+        A swing's MHF is detected 0.04–0.27 s before the heel strike that ends it on
+        simulated trials (15 524 swings, stairs included, strides up to 1.9 s), and about
+        a quarter of a stride before it in slow stair descent (≈ 0.5 s at 2 s strides); a
+        seated thigh peak detected as an MHF comes 3.3–7.7 s before the stand-up's
+        loading (180 simulated light-seat trials). The default, 1 s, keeps the first
+        with a factor of two and drops the second. Bounds: ``ICF2_MAX_MHF_AGE_BOUNDS_S``.
     hs_threshold_fraction, hs_release_fraction
         HS fires when GRF rises through ``hs_threshold_fraction × reference``
         after having been below ``hs_release_fraction × reference`` (hysteresis).
@@ -213,6 +231,7 @@ class DetectorConfig:
     mhf_min_angle_deg: float = 10.0
     mhf_refractory_s: float = 0.3
     mhf_requires_swing: bool = True
+    icf2_max_mhf_age_s: float = 1.0
     hs_threshold_fraction: float = 0.15
     hs_release_fraction: float = 0.075
     hs_reference_percentile: float = 95.0
@@ -238,6 +257,9 @@ class DetectorConfig:
                 raise ValueError(f"{name} must not be negative")
         if not self.mhf_arm_velocity_deg_s > 0:
             raise ValueError("mhf_arm_velocity_deg_s must be positive")
+        low, high = ICF2_MAX_MHF_AGE_BOUNDS_S
+        if not low <= self.icf2_max_mhf_age_s <= high:
+            raise ValueError(f"icf2_max_mhf_age_s must lie in [{low:g}, {high:g}] s")
 
     def lead_s(self, sample_rate_hz: float) -> float:
         """Lead of the MHF detector: the velocity filter's delay plus half a sample."""

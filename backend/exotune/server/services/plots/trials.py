@@ -221,7 +221,7 @@ def _icf_text(kind: EventKind, value: float) -> str:
         return f"ICF-1 = θ = {value:.1f} deg"
     if kind is EventKind.HS:
         if math.isnan(value):
-            return "ICF-2: no MHF since the previous HS"
+            return "ICF-2: no MHF of this swing (none since the previous HS, or too old)"
         return f"ICF-2 = θ(MHF) − θ(HS) = {value:.1f} deg"
     return f"ICF-3 = θ̇ = {value:.1f} deg/s"
 
