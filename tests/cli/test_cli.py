@@ -67,6 +67,34 @@ def test_simulate_table_on_terminal_output(tmp_path: Path) -> None:
     assert "simulated" in stdout
 
 
+def test_light_seat_cohort_stands_up_without_a_false_switch(tmp_path: Path) -> None:
+    code, stdout, stderr = run(
+        "simulate", "--out", tmp_path, "--subjects", "2", "--trials", "1", "--seed", "5",
+        "--light-seat", "--json",
+    )  # fmt: skip
+    assert code == 0, stderr
+    assert [s["light_seat"] for s in json.loads(stdout)["subjects"]] == [True, True]
+    files = trial_files(tmp_path)
+    assert read_trial(files[0]).metadata["habit"] == "light_seat"
+    code, stdout, stderr = run("evaluate", *files, "--json")
+    assert code == 0, stderr
+    data = json.loads(stdout)
+    assert data["overall"]["correct"] == data["overall"]["total"] == 2 * 6
+    assert [t["false_switches"] for t in data["trials"]] == [[], []]
+
+
+def test_a_thresholds_file_without_the_mhf_age_bound_gets_the_default(
+    cohort: Path, tmp_path: Path
+) -> None:
+    doc = ThresholdSet.default("ewalk").to_dict()
+    del doc["detector"]["icf2_max_mhf_age_s"]  # written before the setting existed
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(doc))
+    code, stdout, stderr = run("evaluate", *trial_files(cohort), "--thresholds", path, "--json")
+    assert code == 0, stderr
+    assert json.loads(stdout)["thresholds"]["detector"]["icf2_max_mhf_age_s"] == 1.0
+
+
 def test_evaluate_json_contract(cohort: Path) -> None:
     code, stdout, stderr = run("evaluate", *trial_files(cohort), "--exo", "ewalk", "--json")
     assert code == 0, stderr

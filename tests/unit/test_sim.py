@@ -17,9 +17,17 @@ from exotune.core.sim import (
     simulate_subject,
     simulate_trial,
 )
+from exotune.core.sim.subject import LIGHT_SEAT_GRF_BW
 from exotune.core.sim.templates import STANCE_FRACTION, stride_templates
 from exotune.core.trial import gt_transitions
-from exotune.core.types import THR_BAND_DEG, TRANSITIONS, Mode, ThresholdSet, Transition
+from exotune.core.types import (
+    THR_BAND_DEG,
+    TRANSITIONS,
+    DetectorConfig,
+    Mode,
+    ThresholdSet,
+    Transition,
+)
 
 EXOS = ("ewalk", "autonomyo")
 
@@ -348,6 +356,35 @@ def test_pre_sit_shuffles_are_small_walking_steps() -> None:
     assert 2 <= np.sum(shuffle) <= 3
     assert np.all(truth.mhf_angle_deg[shuffle] >= 12.0)
     assert np.all(truth.icf2_deg()[shuffle] < 3.5)
+
+
+@pytest.mark.parametrize("exo", EXOS)
+def test_a_light_seat_is_the_same_subject_with_a_light_seated_foot(exo: str) -> None:
+    for seed in (40, 41, 42):
+        plain = subject(exo, seed)
+        light = draw_subject(
+            np.random.default_rng(seed), code=f"SIM-{seed:03d}", exo_model=exo, light_seat=True
+        )
+        assert light.light_seat
+        assert not plain.light_seat
+        assert LIGHT_SEAT_GRF_BW[0] <= light.seated_grf_bw <= LIGHT_SEAT_GRF_BW[1]
+        assert replace(light, light_seat=False, seated_grf_bw=plain.seated_grf_bw) == plain
+        sim = simulate_trial(light, np.random.default_rng(seed))
+        assert sim.trial.metadata["habit"] == "light_seat"
+        assert "habit" not in simulate_trial(plain, np.random.default_rng(seed)).trial.metadata
+        truth, sig = sim.truth, sim.signal
+        (_, w_s), (_, s_w) = truth.real_transitions[:2]
+        # Seated, the foot is below the HS detector's release level (0.075 × the 95th
+        # percentile of GRF, about the stance peak)...
+        release = DetectorConfig().hs_release_fraction * np.percentile(sim.trial.grf, 95)
+        seated = sig.grf_n(np.arange(truth.seated_peak_s[0], s_w, 0.002))
+        assert seated.max() < 0.8 * release
+        # ... and standing up loads it through the HS threshold after θ has left the band.
+        on = DetectorConfig().hs_threshold_fraction * np.percentile(sim.trial.grf, 95)
+        rising = np.arange(s_w, truth.toe_offs_s[truth.toe_offs_s > s_w][0], 0.002)
+        loaded_at = rising[np.argmax(sig.grf_n(rising) >= on)]
+        assert truth.thr_down_s[0] < loaded_at
+        assert 30.0 <= sig.thigh_angle_deg(np.array([loaded_at]))[0] <= 65.0
 
 
 def test_subject_durations_and_parameters_follow_the_documented_ranges() -> None:

@@ -44,6 +44,14 @@ def simulate(
     ] = "typical",
     sample_rate: Annotated[float, typer.Option("--sample-rate", min=50, max=2000)] = 100.0,
     trials: Annotated[int, typer.Option("--trials", min=1, max=50)] = 5,
+    light_seat: Annotated[
+        bool,
+        typer.Option(
+            "--light-seat",
+            help="Every subject's seated foot carries 3-6 % of body weight (below the HS "
+            "release level); otherwise the same cohort.",
+        ),
+    ] = False,
     json_mode: JsonOpt = False,
 ) -> None:
     """Simulate labelled trials of a cohort (for tests and demos; files say 'source: simulated')."""
@@ -62,6 +70,7 @@ def simulate(
                 sample_rate_hz=sample_rate,
                 n_trials=trials,
                 on_subject=lambda: bar.advance(task),
+                light_seat=light_seat,
             )
         for params, sims in cohort:
             folder = out_dir / params.code
@@ -76,6 +85,7 @@ def simulate(
                     "subject": params.code,
                     "profile": sim.trial.metadata.get("profile", profile),
                     "outlier_kind": sim.trial.metadata.get("outlier_kind"),
+                    "light_seat": params.light_seat,
                     "files": files,
                 }
             )

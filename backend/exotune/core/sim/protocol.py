@@ -6,6 +6,11 @@ SA-W, W-SD, SD-W. Every random number of the plan (segment lengths, per-stride v
 reaction delays) is drawn before anything is sampled, and the sensor noise comes from a
 separate generator, so the continuous signal does not depend on the sample rate.
 
+The stand-up cross-fades the foot's load from seated to standing over the whole movement;
+for a light-seat subject (``draw_subject``) that load crosses the HS detector's threshold
+partway up, at θ ≈ 40–60°, after θ has left the THR band: a heel strike the detector
+reports, seconds after the seated thigh peak it must not be paired with.
+
 Real transition moments (before the observer's delay): W-S / S-W at the start of the
 sit-down / stand-up movement; W-SA / W-SD at the toe-off of the instrumented leg's first
 stride onto the stairs; SA-W / SD-W at the toe-off of its first stride back on level ground.
@@ -256,6 +261,8 @@ def simulate_trial(
     }
     if subject.outlier_kind:
         metadata["outlier_kind"] = subject.outlier_kind
+    if subject.light_seat:
+        metadata["habit"] = "light_seat"
     trial = Trial(
         time_s=time_s,
         thigh_angle_deg=angle,
@@ -301,13 +308,15 @@ def simulate_cohort(
     sample_rate_hz: float = 100.0,
     n_trials: int = 5,
     on_subject: Callable[[], object] | None = None,
+    light_seat: bool = False,
 ) -> list[tuple[SubjectParams, list[SimulatedTrial]]]:
     """Simulate a cohort ``SIM-001`` … fully determined by ``seed``.
 
     ``profile``: ``"typical"``, ``"outlier"`` or ``"mixed"`` (typical, outlier, typical, …).
     Outlier kinds are dealt in turn from a seeded starting kind, so that every four
     consecutive outliers cover the four kinds. ``on_subject`` is called after each
-    subject (for progress bars).
+    subject (for progress bars). ``light_seat`` gives every subject a light seated foot
+    (``draw_subject``); the cohort is otherwise the same as without it.
     """
     if profile not in ("typical", "outlier", "mixed"):
         raise ValueError("profile must be 'typical', 'outlier' or 'mixed'")
@@ -328,6 +337,7 @@ def simulate_cohort(
             exo_model=exo_model,
             profile="outlier" if is_outlier else "typical",
             outlier_kind=kind,
+            light_seat=light_seat,
         )
         trials = simulate_subject(
             subject,

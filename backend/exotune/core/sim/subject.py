@@ -30,6 +30,14 @@ band at the band speed and settles slowly into the seat.
 
 Habits of typical subjects: 15 % shuffle before sitting (and sit a little slower,
 42–50 deg/s), 15 % climb stairs running-like (ascent stride 0.85–1.05 s).
+
+On request only (``draw_subject(light_seat=True)``), a *light seat*: the seated foot
+carries 3–6 % of body weight instead of 20–30 %, below the HS detector's release level
+(0.075 × the stance peak of ≈ 1.1 BW), as on the held-out recordings of issue 16. The
+seated thigh peak (85–95°) is then detected as an MHF, and the foot's loading while
+standing up as a heel strike. It is not drawn at random and not an outlier kind: the
+default thresholds work for such a subject (an outlier is one they fail), and a fifth
+kind would change the deal of every outlier cohort (docs/reproduction.md).
 """
 
 from __future__ import annotations
@@ -49,6 +57,8 @@ OUTLIER_KINDS: tuple[str, ...] = (
     "slow_sit",
     "misaligned",
 )
+#: Seated load on the instrumented foot of a light-seat subject (body weights).
+LIGHT_SEAT_GRF_BW = (0.03, 0.06)
 GRAVITY_M_S2 = 9.81
 #: Clip of the standard normal used for every per-stride / per-trial draw.
 CLIP_SD = 2.0
@@ -110,7 +120,8 @@ class SubjectParams:
     sit_stand_duration_cv
         Trial-to-trial coefficient of variation of both movements (speeds scale by 1/f).
     standing_grf_bw, seated_grf_bw
-        Load on the instrumented foot standing still / seated, in body weights.
+        Load on the instrumented foot standing still / seated, in body weights. The
+        stand-up cross-fades from the one to the other over the whole movement.
     angle_noise_sd_deg, grf_noise_sd_n
         White sensor noise on the measured angle and GRF.
     misalignment_offset_deg, misalignment_gain
@@ -119,6 +130,9 @@ class SubjectParams:
         A few small shuffling steps before sitting down.
     running_stairs
         Short, fast stair-ascent strides.
+    light_seat
+        A record, like ``outlier_kind``: ``draw_subject(light_seat=True)`` drew
+        ``seated_grf_bw`` from ``LIGHT_SEAT_GRF_BW`` (below the HS release level).
     reaction_delay_s, reaction_delay_sd_s
         The observer's labelling delay after each real transition.
     """
@@ -164,6 +178,7 @@ class SubjectParams:
     misalignment_gain: float = 1.0
     pre_sit_adjustment: bool = False
     running_stairs: bool = False
+    light_seat: bool = False
     reaction_delay_s: float = 0.3
     reaction_delay_sd_s: float = 0.1
 
@@ -265,8 +280,13 @@ def draw_subject(
     exo_model: str,
     profile: str = "typical",
     outlier_kind: str | None = None,
+    light_seat: bool = False,
 ) -> SubjectParams:
     """Draw a simulated subject.
+
+    ``light_seat`` draws the seated foot load from ``LIGHT_SEAT_GRF_BW`` (see the module
+    docstring). It is drawn after every other parameter, so the subject is otherwise the
+    one drawn without it from the same ``rng``.
 
     The typical parameters are always drawn first; an outlier then overrides those of
     its kind (picked from ``rng`` when ``outlier_kind`` is None):
@@ -336,6 +356,8 @@ def draw_subject(
         sit_v, stand_v = u(9.0, 16.0), u(9.0, 16.0)
     elif kind == "misaligned":
         gain, offset = u(1.25, 1.35), u(3.0, 6.0)
+    if light_seat:
+        seated_grf = u(*LIGHT_SEAT_GRF_BW)
 
     subject = SubjectParams(
         code=code,
@@ -379,6 +401,7 @@ def draw_subject(
         misalignment_gain=gain,
         pre_sit_adjustment=pre_sit,
         running_stairs=running,
+        light_seat=light_seat,
         reaction_delay_s=delay,
         reaction_delay_sd_s=delay_sd,
     )
