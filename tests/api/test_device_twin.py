@@ -29,6 +29,7 @@ import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 from sqlalchemy import select
 
+from exotune.core.types import ThresholdSet
 from exotune.device import document
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import AuditEventRow, DeviceRow, ThresholdSetRow, VisitSessionRow
@@ -279,6 +280,42 @@ async def test_sets_outside_omega_or_for_another_model_are_never_signed(api: Api
     last = _audits(api, "threshold_set.signing_refused")[-1].after
     assert last is not None
     assert "'autonomyo' exoskeleton" in last["reason"]
+
+
+async def test_detector_settings_outside_their_envelope_are_refused_at_propose(
+    api: Api,
+) -> None:
+    w = _world(api)
+    doc = ThresholdSet.default("ewalk").to_dict()
+    doc["detector"]["icf2_max_mhf_age_s"] = 15.0  # an MHF of any age again
+    response = await api.client.post(
+        f"{API}/subjects/{w.subject_id}/threshold-sets", json=doc, headers=w.clinician
+    )
+    assert response.status_code == 422, response.text
+    assert "icf2_max_mhf_age_s must lie in [0.5, 2] s" in response.json()["detail"]
+
+
+async def test_a_set_stored_before_the_mhf_age_bound_is_signed_with_the_default(
+    api: Api,
+) -> None:
+    w = _world(api)
+    set_row = await _propose(api, w, W_SD=9.0)
+    await _open_session(api, w)
+    await _approve(api, w, set_row["id"])
+    with api.db() as s:  # a row written before icf2_max_mhf_age_s existed
+        row = s.get(ThresholdSetRow, set_row["id"])
+        assert row is not None
+        detector = dict(row.document["detector"])
+        del detector["icf2_max_mhf_age_s"]
+        row.document = row.document | {"detector": detector}
+    doc = (await _state(api, w)).json()["desired"]["threshold_set"]
+    assert doc is not None
+    assert doc["detector"]["icf2_max_mhf_age_s"] == 1.0
+    accepted = document.verify(
+        doc, public_key=await _public_key(api), device_serial=w.serial, exo_model="ewalk"
+    )
+    assert accepted.thresholds.detector.icf2_max_mhf_age_s == 1.0
+    assert _audits(api, "threshold_set.signing_refused") == []
 
 
 async def test_long_poll_wakes_on_an_approval_and_times_out_with_304(api: Api) -> None:

@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from exotune.core.types import ThresholdSet, Transition
+from exotune.core.types import DetectorConfig, ThresholdSet, Transition
 from exotune.device import document
 from exotune.device.applier import OfferStatus, ThresholdApplier
 from exotune.device.state import StateDir
@@ -75,6 +75,44 @@ def test_out_of_omega_is_refused_even_when_signed(signing_key: Ed25519PrivateKey
     bad = ThresholdSet.default("ewalk").with_values({Transition.W_SA: 80.0})
     with pytest.raises(document.DocumentRejected, match=r"W-SA = 80.0 is outside \[30, 65\]"):
         _verify(make_document(signing_key, thresholds=bad), signing_key)
+
+
+def test_a_detector_setting_outside_its_envelope_is_refused_even_when_signed(
+    signing_key: Ed25519PrivateKey,
+) -> None:
+    detector = DetectorConfig().to_dict() | {"icf2_max_mhf_age_s": 15.0}
+    doc = make_document(signing_key, detector=detector)
+    with pytest.raises(document.DocumentRejected, match=r"icf2_max_mhf_age_s must lie in"):
+        _verify(doc, signing_key)
+
+
+def _without_the_mhf_age_bound() -> dict[str, Any]:
+    """Detector settings as documents signed before ``icf2_max_mhf_age_s`` existed carry them."""
+    detector = DetectorConfig().to_dict()
+    del detector["icf2_max_mhf_age_s"]
+    return detector
+
+
+def test_a_document_signed_before_the_mhf_age_bound_applies_with_the_default(
+    signing_key: Ed25519PrivateKey, tmp_path: Path
+) -> None:
+    old = make_document(signing_key, version=1, detector=_without_the_mhf_age_bound())
+    assert _verify(old, signing_key).thresholds.detector.icf2_max_mhf_age_s == 1.0
+    state = StateDir(tmp_path / "state")
+    applier = _applier(signing_key, state)
+    assert applier.offer(old).status is OfferStatus.PENDING
+    assert applier.apply_if_idle() is not None
+    # Kept as last-known-good, it still loads after a restart of the new client.
+    loaded = state.load_lkg(
+        public_key=signing_key.public_key(), device_serial=SERIAL, exo_model="ewalk"
+    )
+    assert loaded.accepted is not None
+    assert loaded.accepted.thresholds.detector == DetectorConfig()
+    # An upgraded server re-issues the same version with the setting written out: the same
+    # thresholds, so not "a changed set needs a new version".
+    reissued = make_document(signing_key, version=1, issued_at="2026-12-15T08:00:00Z")
+    assert reissued["detector"]["icf2_max_mhf_age_s"] == 1.0
+    assert applier.offer(reissued).status is OfferStatus.PENDING
 
 
 def test_wrong_key_is_refused(signing_key: Ed25519PrivateKey) -> None:
