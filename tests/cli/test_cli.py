@@ -411,11 +411,15 @@ def test_tune_bo_json_contract_and_improvement(descent_outlier: list[Path]) -> N
         "trace",
         "notes",
         "objective",
+        "proof",
     }
+    assert data["proof"]["basis"] == "evaluation trials"
+    assert data["proof"]["offered"] is True, data["proof"]["reason"]
+    assert data["proof"]["deltas"]["transitions"]["W-SD"]["delta"] > 0
     assert data["method"] == "bo"
     assert data["pair"] == "W-SD/SD-W"
     assert data["evaluations"] == len(data["trace"]) == 12
-    assert set(data["before"]) == {"transitions", "overall", "trials"}  # the evaluate shape
+    assert set(data["before"]) >= {"transitions", "overall", "false_switches", "trials"}
     before = data["before"]["transitions"]["W-SD"]
     after = data["after"]["transitions"]["W-SD"]
     assert before["total"] == after["total"] == 3  # trials 3-5 are the evaluation set

@@ -43,10 +43,22 @@ def bo_run(subject: list[ProcessedTrial]) -> MultiPairResult:
     return tune_pairs("bo", ALL, subject, BASE, iterations=ITERATIONS, seed=3)
 
 
+def _starts(run: MultiPairResult) -> tuple[list[ThresholdSet], ThresholdSet]:
+    """Where each pair started, and the set: a pair not offered is not chained."""
+    starts, current = [], run.base_thresholds
+    for result in run.results:
+        starts.append(current)
+        assert result.proof is not None
+        if result.proof.offered:
+            current = result.thresholds
+    return starts, current
+
+
 def test_pairs_run_in_order_each_from_the_previous_result(bo_run: MultiPairResult) -> None:
     assert bo_run.ran == tuple(ALL)
     assert not bo_run.stopped
-    starts = [BASE, *(r.thresholds for r in bo_run.results[:-1])]
+    starts, final = _starts(bo_run)
+    assert any(r.proof is not None and r.proof.offered for r in bo_run.results)
     for start, result in zip(starts, bo_run.results, strict=True):
         # The first BO point is the current thresholds, i.e. the previous pair's result.
         go, back = result.pair.transitions
@@ -55,7 +67,11 @@ def test_pairs_run_in_order_each_from_the_previous_result(bo_run: MultiPairResul
         # Only the pair's own two thresholds change.
         others = [t for t in TRANSITIONS if t not in (go, back)]
         assert all(result.thresholds[t] == start[t] for t in others)
-    assert bo_run.thresholds == bo_run.results[-1].thresholds
+    assert bo_run.thresholds == final
+    for result in bo_run.results:
+        assert result.proof is not None
+        if result.proof.changed and not result.proof.offered:
+            assert any(n.startswith(f"{result.pair.value} kept as it was: ") for n in bo_run.notes)
     assert bo_run.evaluations == 3 * ITERATIONS
 
 
@@ -68,7 +84,9 @@ def test_equals_calling_tune_per_pair_by_hand(
         assert by_hand.thresholds == result.thresholds
         assert by_hand.trace == result.trace
         assert by_hand.notes == result.notes
-        thresholds = by_hand.thresholds
+        assert by_hand.proof is not None
+        if by_hand.proof.offered:
+            thresholds = by_hand.thresholds
     assert bo_run.thresholds == thresholds
 
 
@@ -113,8 +131,15 @@ def test_evaluation_set_without_and_with_explicit_eval_trials() -> None:
     assert run.to_dict()["pair"] == "W-S/S-W+W-SD/SD-W"
     run = tune_pairs("gsa", pairs, trials, BASE, eval=[trials[4]])
     assert [t.name for t in run.after.trials] == ["s3"]
-    # Every trial trains some pair: nothing left to evaluate on, said in a note.
+    # Every trial trains some pair: the set is proven by leave-one-trial-out instead, every
+    # pair tuned on all four trials and each trial judged with the run made without it.
     run = tune_pairs("gsa", pairs, trials[:4], BASE)
+    assert run.proof is not None
+    assert run.proof.basis == "leave-one-trial-out"
+    assert [t.name for t in run.after.trials] == ["s1", "d1", "s2", "d2"]
+    assert any("leave-one-trial-out" in n for n in run.notes)
+    # Without a proof, nothing is left to evaluate on, said in a note.
+    run = tune_pairs("gsa", pairs, trials[:4], BASE, proof="none")
     assert run.after.trials == ()
     assert run.before.trials == ()
     assert any("no trial is left for evaluation" in n for n in run.notes)

@@ -101,10 +101,17 @@ def tune_cmd(
             emit_json(results[0][1].to_dict())
         else:
             emit_json(
-                {"thresholds": thresholds.to_dict(), "results": [r.to_dict() for _, r in results]}
+                {
+                    "thresholds": thresholds.to_dict(),
+                    "proof": run.proof.to_dict() if run.proof is not None else None,
+                    "results": [r.to_dict() for _, r in results],
+                }
             )
     else:
         print_tuning(stdout, results, out_file)
+        if len(results) > 1 and run.proof is not None:
+            stdout.print("[bold]The tuned set as a whole[/]")
+            print_verdict(stdout, run.proof)
 
 
 def _tuning_trials(
@@ -205,5 +212,22 @@ def print_tuning(
         console.print(table)
         for note in result.notes:
             console.print(f"[yellow]note:[/] {escape(note)}")
+        if result.proof is not None:
+            print_verdict(console, result.proof)
     if out_file is not None:
         console.print(f"tuned threshold set written to {out_file}")
+
+
+def print_verdict(console: Console, proof: Any) -> None:
+    """The proof on unseen trials: what the user would feel before → after, and the verdict."""
+    before, after = proof.before, proof.after
+    if before.trials:
+        console.print(
+            f"on {len(before.trials)} unseen trial(s) ({proof.basis}): false switches "
+            f"{before.n_false_switches} → {after.n_false_switches}, "
+            f"time in a wrong mode {before.wrong_mode_s:.1f} → {after.wrong_mode_s:.1f} s"
+        )
+    colour = "green" if proof.offered else "red"
+    console.print(f"[{colour}]{escape(proof.reason)}[/]")
+    for note in proof.notes:
+        console.print(f"[yellow]note:[/] {escape(note)}")

@@ -4,15 +4,25 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from ..accuracy import AccuracyReport, report_dict
 from ..pipeline import ProcessedTrial, evaluate
 from ..types import Pair, ThresholdSet
 from .bo_state import BoProgress, Observation
-from .engine import METHODS, NO_EVAL_NOTE, TrialLike, _processor, _select_trials, tune
+from .engine import (
+    METHODS,
+    NO_EVAL_NOTE,
+    TrialLike,
+    _processor,
+    _select_trials,
+    proof_basis_of,
+    tune,
+)
 from .grid import grid_axis
 from .objective import DEFAULT_VARIANT, VARIANTS
+from .proof import Verdict, cross_validate, judge
 from .result import TuningError, TuningResult
 from .sba import PopulationStats
 
@@ -39,15 +49,18 @@ class MultiPairResult:
     thresholds
         The six thresholds after the last pair that ran.
     before, after
-        Accuracy of ``base_thresholds`` and of ``thresholds`` on one evaluation set
-        shared by all pairs: the explicit evaluation trials, or else the trials that
-        no pair used for training (empty when every trial trains some pair).
+        ``base_thresholds`` and ``thresholds`` on the unseen trials of ``proof``: one
+        evaluation set shared by all pairs (the explicit evaluation trials, or else the
+        trials that no pair used for training), or each trial with the set the run
+        proposes without it (leave-one-trial-out).
     stopped
         True when a stop request ended the run before every pair had run to the end.
     notes
         Plain-language remarks about the run as a whole (each result has its own).
     objective
         The variant of J that was minimized.
+    proof
+        The verdict on the final set (:class:`~.proof.Verdict`); None without a proof.
     """
 
     method: str
@@ -60,6 +73,7 @@ class MultiPairResult:
     stopped: bool = False
     notes: list[str] = field(default_factory=list)
     objective: str = DEFAULT_VARIANT
+    proof: Verdict | None = None
 
     @property
     def ran(self) -> tuple[Pair, ...]:
@@ -99,6 +113,7 @@ class MultiPairResult:
             "best_j": None,
             "best_j_by_pair": {r.pair.value: r.to_dict()["best_j"] for r in self.results},
             "objective": self.objective,
+            "proof": self.proof.to_dict() if self.proof is not None else None,
             "notes": list(self.notes),
             "results": [r.to_dict() for r in self.results],
         }
@@ -120,11 +135,14 @@ def tune_pairs(
     population: PopulationStats | None = None,
     n_initial_points: int = 5,
     objective: str = DEFAULT_VARIANT,
+    proof: str = "auto",
 ) -> MultiPairResult:
     """Tune ``pairs`` in order with :func:`~.engine.tune`, chaining the thresholds.
 
     Pair *k* starts from the six thresholds pair *k − 1* proposed (the first from
-    ``base_thresholds``), exactly as calling :func:`tune` by hand once per pair.
+    ``base_thresholds``), exactly as calling :func:`tune` by hand once per pair — except
+    that a pair whose proposal is not offered on its own evaluation trials (its proof's
+    verdict) is not chained: the set keeps that pair's thresholds as they were.
 
     Parameters
     ----------
@@ -143,6 +161,12 @@ n_initial_points, objective
     histories
         BO only: each pair's stored observations of an interrupted run of the same
         job. A pair whose history is complete replays without new evaluations.
+    proof
+        How the final six thresholds are judged on unseen trials, as for :func:`tune`:
+        the shared evaluation set when it holds enough of the tuned pairs' transitions,
+        else leave-one-trial-out cross-validation of the whole multi-pair run (every
+        pair then trains on all labelled trials), else no proof. Each pair's own result
+        is judged on its own evaluation trials (``"split"``).
 
     Returns
     -------
@@ -166,14 +190,7 @@ n_initial_points, objective
         raise TuningError(f"unknown tuning method {method!r}; use one of {list(METHODS)}")
     if objective not in VARIANTS:
         raise TuningError(f"unknown objective {objective!r}; use one of {list(VARIANTS)}")
-    try:
-        order = tuple(p if isinstance(p, Pair) else Pair.parse(p) for p in pairs)
-    except ValueError as exc:
-        raise TuningError(str(exc)) from None
-    if not order:
-        raise TuningError("no pair to tune; name at least one")
-    if len(set(order)) != len(order):
-        raise TuningError(f"a pair is named twice: {[p.value for p in order]}")
+    order = _parse_pairs(pairs)
 
     processed = _processor(base_thresholds)
     pool = processed(trials)
@@ -182,60 +199,166 @@ n_initial_points, objective
     eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds)
 
     notes: list[str] = []
-    results: list[TuningResult] = []
-    thresholds = base_thresholds
-    stopped = False
-    for k, pair in enumerate(order):
-        if k and should_stop is not None and should_stop():
-            stopped = True
-            rest = ", ".join(p.value for p in order[k:])
-            notes.append(f"stopped after {order[k - 1].value}; {rest} not tuned")
-            break
+    single = len(order) == 1  # one pair: its own proof is the set's
+    basis, pair_proof = "evaluation trials", proof if single or proof == "none" else "split"
+    if proof != "none" and not single:
+        trained = [p for p in pool if all(id(p) != id(q) for q in eval_set)]
+        explicit = eval is not None or proof == "split"
+        basis = proof_basis_of(trained, eval_set, order, explicit_eval=explicit)
+    if basis == "leave-one-trial-out":
+        train_p = [p for p in pool if p.trial.is_labelled]
+        eval_p, eval_set, pair_proof = [], [], "none"
+        notes.append(
+            "too few transitions outside the training trials to prove the set there: every "
+            "pair is tuned on all labelled trials and the set is proven by leave-one-trial-out "
+            "cross-validation"
+        )
+    results, thresholds, stopped = _run_in_order(
+        order,
+        notes,
+        base_thresholds,
+        should_stop,
+        on_iteration,
+        iterations,
+        chained=not single,
+        tune_one=partial(
+            tune,
+            method_key,
+            trials=pool,
+            train=train_p,
+            eval=eval_p,
+            iterations=iterations,
+            seed=seed,
+            should_stop=should_stop,
+            population=population,
+            n_initial_points=n_initial_points,
+            objective=objective,
+            proof=pair_proof,
+        ),
+        histories=histories or {},
+    )
+    if not eval_set and basis != "leave-one-trial-out":
+        notes.append(NO_EVAL_NOTE)
+    verdict = results[0].proof if single and results else None
+    if proof != "none" and not single:
 
-        def tick(progress: BoProgress, pair: Pair = pair) -> bool | None:
-            assert on_iteration is not None
-            return on_iteration(pair, progress)
-
-        try:
-            result = tune(
+        def refit(rest: list[ProcessedTrial]) -> ThresholdSet:
+            return tune_pairs(
                 method_key,
-                pair,
-                pool,
-                thresholds,
-                train=train_p,
-                eval=eval_p,
+                order,
+                rest,
+                base_thresholds,
+                train=rest,
+                eval=[],
                 iterations=iterations,
                 seed=seed,
-                on_iteration=tick if on_iteration is not None else None,
-                should_stop=should_stop,
                 population=population,
                 n_initial_points=n_initial_points,
                 objective=objective,
-                history=(histories or {}).get(pair, ()),
-            )
-        except TuningError as exc:
-            raise TuningError(f"{pair.value}: {exc}") from None
-        results.append(result)
-        thresholds = result.thresholds
-        if _incomplete(result, iterations):
-            stopped = True
-            if k + 1 < len(order):
-                rest = ", ".join(p.value for p in order[k + 1 :])
-                notes.append(f"stopped during {pair.value}; {rest} not tuned")
-            break
-    if not eval_set:
-        notes.append(NO_EVAL_NOTE)
+                proof="none",
+            ).thresholds
+
+        labelled = train_p or []
+        verdict = _prove_set(
+            basis, eval_set, labelled, base_thresholds, thresholds, refit, should_stop
+        )
     return MultiPairResult(
         method=method_key,
         pairs=order,
         results=tuple(results),
         base_thresholds=base_thresholds,
         thresholds=thresholds,
-        before=evaluate(eval_set, base_thresholds),
-        after=evaluate(eval_set, thresholds),
+        before=verdict.before if verdict else evaluate(eval_set, base_thresholds),
+        after=verdict.after if verdict else evaluate(eval_set, thresholds),
         stopped=stopped,
         notes=notes,
         objective=objective,
+        proof=verdict,
+    )
+
+
+def _run_in_order(
+    order: tuple[Pair, ...],
+    notes: list[str],
+    base: ThresholdSet,
+    should_stop: Callable[[], bool] | None,
+    on_iteration: PairProgressCallback | None,
+    iterations: int,
+    *,
+    chained: bool,
+    tune_one: Callable[..., TuningResult],
+    histories: Mapping[Pair, Sequence[Observation]],
+) -> tuple[list[TuningResult], ThresholdSet, bool]:
+    """Tune each pair from the set so far; ``(results, set, stopped)``; notes appended."""
+    results: list[TuningResult] = []
+    thresholds = base
+    for k, pair in enumerate(order):
+        if k and should_stop is not None and should_stop():
+            rest = ", ".join(p.value for p in order[k:])
+            notes.append(f"stopped after {order[k - 1].value}; {rest} not tuned")
+            return results, thresholds, True
+
+        def tick(progress: BoProgress, pair: Pair = pair) -> bool | None:
+            assert on_iteration is not None
+            return on_iteration(pair, progress)
+
+        try:
+            result = tune_one(
+                pair=pair,
+                base_thresholds=thresholds,
+                on_iteration=tick if on_iteration is not None else None,
+                history=histories.get(pair, ()),
+            )
+        except TuningError as exc:
+            raise TuningError(f"{pair.value}: {exc}") from None
+        results.append(result)
+        if chained and result.proof is not None and not result.proof.offered:
+            # A pair that is worse (or no better) on its unseen trials is not chained into
+            # the set: the next pair starts from, and the set keeps, the thresholds before.
+            if result.proof.changed:
+                notes.append(f"{pair.value} kept as it was: {result.proof.reason}")
+        else:
+            thresholds = result.thresholds
+        if _incomplete(result, iterations):
+            if k + 1 < len(order):
+                rest = ", ".join(p.value for p in order[k + 1 :])
+                notes.append(f"stopped during {pair.value}; {rest} not tuned")
+            return results, thresholds, True
+    return results, thresholds, False
+
+
+def _parse_pairs(pairs: Sequence[Pair | str]) -> tuple[Pair, ...]:
+    """The pairs in order; none, a bad spelling or a pair named twice is a TuningError."""
+    try:
+        order = tuple(p if isinstance(p, Pair) else Pair.parse(p) for p in pairs)
+    except ValueError as exc:
+        raise TuningError(str(exc)) from None
+    if not order:
+        raise TuningError("no pair to tune; name at least one")
+    if len(set(order)) != len(order):
+        raise TuningError(f"a pair is named twice: {[p.value for p in order]}")
+    return order
+
+
+def _prove_set(
+    basis: str,
+    eval_set: list[ProcessedTrial],
+    labelled: list[ProcessedTrial],
+    base: ThresholdSet,
+    thresholds: ThresholdSet,
+    refit: Callable[[list[ProcessedTrial]], ThresholdSet],
+    should_stop: Callable[[], bool] | None,
+) -> Verdict:
+    """The final set on the shared evaluation trials, or the whole run cross-validated."""
+    changed = thresholds.as_dict() != base.as_dict()
+    if basis == "leave-one-trial-out":
+        return cross_validate(labelled, refit, base, changed=changed, should_stop=should_stop)
+    return judge(
+        evaluate(eval_set, base),
+        evaluate(eval_set, thresholds),
+        basis=basis,
+        trials=tuple(p.trial.name or "(unnamed trial)" for p in eval_set),
+        changed=changed,
     )
 
 

@@ -51,7 +51,8 @@ class RobustChoice:
         Distance (deg, or deg/s for the S pair) from ``point`` to the nearest point outside
         the near-optimal region or Ω: how far a new trial's ICF may move before J changes.
     extent
-        Width of the connected near-optimal region along each threshold (same unit).
+        Width of the connected near-optimal region along each threshold (same unit; the
+        grid cells it covers, so a single grid point is one step wide).
     moved
         True when ``point`` differs from the method's best point.
     evaluations
@@ -124,7 +125,8 @@ def robust_point(
     point: Point = (float(axis[ix]), float(axis[iy]))
     labels, _ = ndimage.label(near)
     ys, xs = np.nonzero(labels == labels[iy, ix])
-    extent = (float((xs.max() - xs.min()) * step), float((ys.max() - ys.min()) * step))
+    # Width covered by the region's grid cells (one point covers one step).
+    extent = (float((xs.max() - xs.min() + 1) * step), float((ys.max() - ys.min() + 1) * step))
     # J changes somewhere between the last grid point inside and the first outside.
     margin = max(0.0, float(distance[iy, ix]) - step / 2)
     moved = abs(point[0] - best[0]) > 1e-9 or abs(point[1] - best[1]) > 1e-9
