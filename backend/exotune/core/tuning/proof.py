@@ -18,7 +18,7 @@ from typing import Any
 from ..accuracy import AccuracyReport, TrialAccuracy, feel_dict
 from ..pipeline import ProcessedTrial
 from ..types import TRANSITIONS, ThresholdSet
-from .result import TuningError
+from .errors import TuningError
 
 #: The unseen trials a proof can rest on.
 BASES = ("evaluation trials", "leave-one-trial-out", "none")

@@ -1,4 +1,4 @@
-"""The one result type every tuning method returns, and the tuning error."""
+"""The one result type every tuning method returns (and, from errors.py, the tuning error)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,12 @@ from typing import TYPE_CHECKING, Any
 
 from ..accuracy import AccuracyReport, report_dict
 from ..types import Pair, ThresholdSet
+from .errors import TuningError
+
+__all__ = ["TuningError", "TuningResult", "trace_row"]
 
 if TYPE_CHECKING:
     from .proof import Verdict
-
-
-class TuningError(ValueError):
-    """Tuning cannot run (or cannot propose thresholds) on this input; the message says why."""
 
 
 @dataclass(frozen=True)
