@@ -12,9 +12,9 @@ from exotune.core.pipeline import ProcessedTrial, evaluate, process_trial
 from exotune.core.sim import simulate_cohort
 from exotune.core.tuning import tune
 from exotune.core.tuning.engine import proof_basis
-from exotune.core.tuning.proof import judge
 from exotune.core.tuning.robust import FINE_STEP, robust_point
 from exotune.core.types import Mode, Pair, ThresholdSet, Transition
+from exotune.core.verdict import judge
 from factories import processed
 
 BASE = ThresholdSet.default("ewalk")

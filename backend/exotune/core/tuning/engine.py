@@ -12,11 +12,12 @@ from ..accuracy import AccuracyReport
 from ..pipeline import ProcessedTrial, evaluate, process_trial
 from ..trial import Trial, gt_transitions
 from ..types import Pair, ThresholdSet, Transition
+from ..verdict import WRONG_MODE_TOLERANCE_S, Verdict, judge
 from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
 from .objective import DEFAULT_VARIANT, VARIANTS, Objective
-from .proof import WRONG_MODE_TOLERANCE_S, Verdict, cross_validate, judge
+from .proof import cross_validate
 from .result import TuningError, TuningResult, trace_row
 from .robust import robust_point
 from .sba import PopulationStats, population_stats, sba_estimate
@@ -392,10 +393,10 @@ def _prove(
 def _harm(train: Sequence[ProcessedTrial], a: AccuracyReport, after: ThresholdSet) -> str:
     """Why ``after`` is worse than the baseline report ``a`` on the training trials ('' if not).
 
-    Worse means what :mod:`.proof` calls a regression: a transition of any type detected
-    before is missed now, the FSM makes more false switches (in any mode, the pair's own
-    included: a flicker from stair ascent to walk mid-stair is felt as two changes of
-    assistance), or it spends more time in a wrong mode.
+    Worse means what :mod:`exotune.core.verdict` calls a regression: a transition of any
+    type detected before is missed now, the FSM makes more false switches (in any mode,
+    the pair's own included: a flicker from stair ascent to walk mid-stair is felt as two
+    changes of assistance), or it spends more time in a wrong mode.
     """
     b = evaluate(train, after)
     ca, cb = a.counts(), b.counts()

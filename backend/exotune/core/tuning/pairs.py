@@ -10,6 +10,7 @@ from typing import Any
 from ..accuracy import AccuracyReport, report_dict
 from ..pipeline import ProcessedTrial, evaluate
 from ..types import Pair, ThresholdSet
+from ..verdict import Verdict, judge
 from .bo_state import BoProgress, Observation
 from .engine import (
     METHODS,
@@ -22,7 +23,7 @@ from .engine import (
 )
 from .grid import grid_axis
 from .objective import DEFAULT_VARIANT, VARIANTS
-from .proof import Verdict, cross_validate, judge
+from .proof import cross_validate
 from .result import TuningError, TuningResult
 from .sba import PopulationStats
 
@@ -60,7 +61,7 @@ class MultiPairResult:
     objective
         The variant of J that was minimized.
     proof
-        The verdict on the final set (:class:`~.proof.Verdict`); None without a proof.
+        The verdict on the final set (:class:`~exotune.core.verdict.Verdict`); None without a proof.
     """
 
     method: str

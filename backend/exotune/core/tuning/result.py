@@ -13,7 +13,7 @@ from .errors import TuningError
 __all__ = ["TuningError", "TuningResult", "trace_row"]
 
 if TYPE_CHECKING:
-    from .proof import Verdict
+    from ..verdict import Verdict
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,8 @@ class TuningResult:
     objective
         The variant of J that was minimized (``"strict"``, ``"guarded"`` or ``"paper"``).
     proof
-        The verdict on unseen trials (:class:`~.proof.Verdict`): whether the proposal may be
-        offered for signing, and why; None when tuning was run without a proof.
+        The verdict on unseen trials (:class:`~exotune.core.verdict.Verdict`): whether the
+        proposal may be offered for signing, and why; None when tuning ran without a proof.
     """
 
     method: str
