@@ -197,21 +197,41 @@ def test_map_fit_then_apply(cohort: Path, tmp_path: Path) -> None:
     data = json.loads(stdout)
     assert data["rmse_after_deg"] <= data["rmse_before_deg"]
     assert len(json.loads(weights.read_text())["w"]) == 7
+    # Typical subjects' angles need no mapping: fitted on the others' cycles it loses
+    # detections on each held-out trial, and says so.
+    proof = data["proof"]
+    assert proof["basis"] == "leave-one-trial-out"
+    assert len(proof["trials"]) == len(trial_files(cohort))
+    assert proof["offered"] is False
+    assert "loses" in proof["reason"]
     out = tmp_path / "mapped"
     code, stdout, stderr = run(
         "map", "apply", trial_files(cohort)[0], "--weights", weights, "--out", out
     )
+    assert code == 2
+    assert "Not offered: on the evaluation trials it loses" in stderr
+    assert "Nothing was written" in stderr
+    assert not out.exists()
+    code, stdout, stderr = run(
+        "map", "apply", trial_files(cohort)[0], "--weights", weights, "--out", out, "--force"
+    )
     assert code == 0, stderr
+    assert "Not offered" in stdout
     mapped = read_trial(out / "trial-01.csv")
     assert mapped.metadata["mapping"] == "fitted"
 
 
 def test_map_apply_paper_preset(cohort: Path, tmp_path: Path) -> None:
-    code, stdout, _ = run(
-        "map", "apply", trial_files(cohort)[0], "--preset", "paper", "--out", tmp_path, "--json"
-    )
+    args = ("map", "apply", trial_files(cohort)[0], "--preset", "paper", "--out", tmp_path)
+    code, stdout, stderr = run(*args, "--json")
+    assert code == 2
+    assert "paper Table II" in stderr
+    code, stdout, _ = run(*args, "--json", "--force")
     assert code == 0
-    assert json.loads(stdout)["weights"]["w"][0] == 5.7
+    data = json.loads(stdout)
+    assert data["weights"]["w"][0] == 5.7
+    assert data["proof"]["offered"] is False
+    assert data["proof"]["deltas"]["transitions"]["W-S"]["total"] == 1
 
 
 def test_demo_json() -> None:
@@ -539,7 +559,9 @@ def test_map_apply_keeps_same_named_trials_apart_and_never_overwrites_inputs(
     a, b = trial_files(cohort)[0], trial_files(cohort)[2]  # SIM-001/trial-01, SIM-002/trial-01
     assert a.name == b.name
     out = tmp_path / "mapped"
-    code, stdout, stderr = run("map", "apply", a, b, "--preset", "paper", "--out", out, "--json")
+    code, stdout, stderr = run(
+        "map", "apply", a, b, "--preset", "paper", "--out", out, "--json", "--force"
+    )
     assert code == 0, stderr
     assert sorted(json.loads(stdout)["files"]) == [
         str(out / "SIM-001" / a.name),

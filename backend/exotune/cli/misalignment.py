@@ -1,7 +1,10 @@
 """``exotune map fit|apply``: the misalignment mapping (paper eqs. 1-4) on trial files.
 
 ``fit`` learns the weights from measured cycles against a normative reference curve;
-``apply`` writes copies of trials with the thigh angle corrected. No database.
+``apply`` writes copies of trials with the thigh angle corrected. No database. Both judge the
+mapping on labelled trials it was not fitted on, with the figures of tuning
+(:mod:`exotune.core.misalignment.proof`); ``apply`` writes nothing when the mapping is not
+offered there, unless ``--force``.
 """
 
 from __future__ import annotations
@@ -11,28 +14,32 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from ..core import trialio
-from ..core.events import EventKind
 from ..core.misalignment import (
     PAPER_TABLE_II,
+    MisalignmentError,
     MisalignmentWeights,
-    apply_misalignment,
-    fit_misalignment,
     reference_cycle,
 )
-from ..core.pipeline import process_trial
+from ..core.misalignment.proof import (
+    cross_validate_fit,
+    fit_on_trials,
+    judge_weights,
+    mapped_trial,
+)
 from ..core.trial import Trial
-from ..core.trialio import THIGH_ANGLE_RANGE_DEG
-from ..core.types import MODE_CODES, Mode, ThresholdSet
+from ..core.types import Mode, ThresholdSet
+from ..core.verdict import Verdict
 from .common import (
+    ExoOpt,
     FilesArg,
     JsonOpt,
     UsageError,
+    check_exo,
     emit_json,
     jsonable,
     read_trials,
@@ -40,6 +47,7 @@ from .common import (
     stdout,
     user_errors,
 )
+from .tuning import print_verdict
 
 map_app = typer.Typer(help="Misalignment mapping (paper eqs. 1-4): fit weights, apply them.")
 
@@ -54,10 +62,12 @@ def map_fit(
     reference: Annotated[
         str, typer.Option("--reference", help="Reference curve: stair_ascent, walk, stair_descent.")
     ] = "stair_ascent",
+    exo: ExoOpt = "ewalk",
     json_mode: JsonOpt = False,
 ) -> None:
-    """Fit misalignment-mapping weights: measured cycles against a normative reference curve."""
+    """Fit misalignment-mapping weights, and judge them on trials they were not fitted on."""
     with user_errors():
+        exo = check_exo(exo)
         try:
             gt_mode = Mode(mode)
         except ValueError:
@@ -70,36 +80,20 @@ def map_fit(
         if reference not in tasks:
             raise UsageError(f"--reference must be one of {list(tasks)}, got {reference!r}")
         ref = reference_cycle(cast(Literal["walk", "stair_ascent", "stair_descent"], reference))
-        cycles, durations = [], []
-        for trial in trials:
-            c, d = _cycles_of_mode(trial, gt_mode)
-            cycles += c
-            durations += d
-        if not cycles:
-            raise UsageError(
-                f"no complete heel-strike-to-heel-strike {mode} cycles in these trials"
-            )
-        fit = fit_misalignment(cycles, ref, cycle_durations_s=durations)
+        try:
+            fit, n_cycles = fit_on_trials(trials, gt_mode, ref)
+        except MisalignmentError as exc:
+            raise UsageError(str(exc)) from None
+        proof = cross_validate_fit(trials, gt_mode, ref, ThresholdSet.default(exo))
         out_file.parent.mkdir(parents=True, exist_ok=True)
         out_file.write_text(json.dumps(fit.weights.to_dict(), indent=2) + "\n", encoding="utf-8")
     if json_mode:
-        emit_json(fit.to_dict() | {"out": str(out_file), "cycles": len(cycles)})
+        emit_json(
+            fit.to_dict() | {"out": str(out_file), "cycles": n_cycles, "proof": proof.to_dict()}
+        )
     else:
-        print_mapping_fit(stdout, fit, len(cycles), out_file)
-
-
-def _cycles_of_mode(trial: Trial, mode: Mode) -> tuple[list[Any], list[float]]:
-    """Cut heel-strike-to-heel-strike cycles lying wholly in one ground-truth mode."""
-    processed = process_trial(trial, ThresholdSet.default("ewalk"))
-    hs = processed.events.index[processed.events.of_kind(EventKind.HS)]
-    cycles, durations = [], []
-    code = MODE_CODES[mode]
-    assert trial.mode is not None
-    for a, b in zip(hs[:-1], hs[1:], strict=True):
-        if (trial.mode[a : b + 1] == code).all():
-            cycles.append(trial.thigh_angle_deg[a : b + 1])
-            durations.append(float(trial.time_s[b] - trial.time_s[a]))
-    return cycles, durations
+        print_mapping_fit(stdout, fit, n_cycles, out_file)
+        print_verdict(stdout, proof)
 
 
 @map_app.command("apply")
@@ -112,49 +106,66 @@ def map_apply(
     preset: Annotated[
         str | None, typer.Option("--preset", help="'paper' for the paper's Table II weights.")
     ] = None,
+    exo: ExoOpt = "ewalk",
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Write the mapped trials even when the mapping is not offered."
+        ),
+    ] = False,
     json_mode: JsonOpt = False,
 ) -> None:
-    """Write copies of trials with the thigh angle corrected by the mapping."""
+    """Write copies of trials with the thigh angle corrected — only if it does no harm there."""
     with user_errors():
+        exo = check_exo(exo)
         weights = _weights(weights_file, preset)
         trials = read_trials(files, json_mode)
         targets = _mapped_paths(files, out_dir)
         mapped_trials = [
             _mapped(path, trial, weights) for path, trial in zip(files, trials, strict=True)
         ]
+        proof = _judge(trials, weights, exo)
+        if proof is not None and not proof.offered and not force:
+            raise UsageError(
+                f"the mapping ({weights.source}): {proof.reason} Nothing was written; "
+                "--force writes the mapped trials anyway."
+            )
         written = []
         for target, new in zip(targets, mapped_trials, strict=True):
             target.parent.mkdir(parents=True, exist_ok=True)
             trialio.write_trial(new, target)
             written.append(str(target))
     if json_mode:
-        emit_json({"weights": weights.to_dict(), "files": written})
+        emit_json(
+            {
+                "weights": weights.to_dict(),
+                "files": written,
+                "proof": proof.to_dict() if proof is not None else None,
+            }
+        )
     else:
+        if proof is not None:
+            print_verdict(stdout, proof)
+        else:
+            stdout.print("[yellow]not judged:[/] the trials have no labels to judge the mapping on")
         stdout.print(
             f"wrote {len(written)} mapped trial(s) to {out_dir} (weights: {weights.source})"
         )
 
 
+def _judge(trials: list[Trial], weights: MisalignmentWeights, exo: str) -> Verdict | None:
+    """The mapping judged on the labelled trials with the defaults of ``exo`` (None: unlabelled)."""
+    if not all(t.is_labelled for t in trials):
+        return None
+    return judge_weights(trials, weights, ThresholdSet.default(exo))
+
+
 def _mapped(path: Path, trial: Trial, weights: MisalignmentWeights) -> Trial:
     """A copy of the trial with its thigh angle mapped; UsageError if it leaves the valid range."""
-    mapped = apply_misalignment(trial.thigh_angle_deg, trial.sample_rate_hz, weights)
-    low, high = THIGH_ANGLE_RANGE_DEG
-    if not np.all(np.isfinite(mapped)) or mapped.min() < low or mapped.max() > high:
-        raise UsageError(
-            f"{path}: the mapped thigh angle reaches {mapped.min():.1f}…{mapped.max():.1f}"
-            f" deg, outside [{low:g}, {high:g}]; these weights do not fit this trial "
-            "(nothing was written)"
-        )
-    meta = dict(trial.metadata) | {"mapping": weights.source}
-    return Trial(
-        trial.time_s,
-        mapped,
-        trial.grf,
-        mode=trial.mode,
-        thigh_velocity_deg_s=None,
-        fsm_mode=trial.fsm_mode,
-        metadata=meta,
-    )
+    try:
+        return mapped_trial(trial, weights)
+    except MisalignmentError as exc:
+        raise UsageError(f"{path}: {exc} (nothing was written)") from None
 
 
 def _mapped_paths(files: Sequence[Path], out_dir: Path) -> list[Path]:

@@ -44,6 +44,9 @@ class Verdict:
         Each way it is better there.
     notes
         Remarks on the proof itself (e.g. folds that could not be run).
+    what
+        What the proposal changes, for the reason sentence: ``"threshold"`` or ``"angle"``
+        (a misalignment mapping).
     """
 
     basis: str
@@ -54,6 +57,7 @@ class Verdict:
     regressions: tuple[str, ...] = ()
     gains: tuple[str, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
+    what: str = "threshold"
 
     @property
     def offered(self) -> bool:
@@ -64,12 +68,9 @@ class Verdict:
     def reason(self) -> str:
         """One sentence: why it is offered, or why not."""
         if not self.changed:
-            return "Not offered: it changes no threshold."
+            return f"Not offered: it changes no {self.what}."
         if self.basis == "none":
-            return (
-                "Not offered: there is no unseen trial to prove it on (label at least two "
-                "trials with the pair's transitions)."
-            )
+            return "Not offered: there is no unseen trial to prove it on (label more trials)."
         where = (
             "on the evaluation trials"
             if self.basis == "evaluation trials"
@@ -106,8 +107,9 @@ def judge(
     trials: tuple[str, ...],
     changed: bool,
     notes: tuple[str, ...] = (),
+    what: str = "threshold",
 ) -> Verdict:
-    """Compare the proposal with the current thresholds on the same unseen trials."""
+    """Compare the proposal with what is in use now, on the same unseen trials."""
     if basis not in BASES:
         raise ValueError(f"unknown proof basis {basis!r}")
     regressions: list[str] = []
@@ -142,6 +144,7 @@ def judge(
         regressions=tuple(regressions),
         gains=tuple(gains),
         notes=notes,
+        what=what,
     )
 
 
