@@ -120,6 +120,20 @@ def pooled(api: Api, trial_ids: list[int], set_id: int | None) -> dict[str, tupl
     return out
 
 
+def felt_cells(api: Api, trial_ids: list[int], set_id: int | None) -> tuple[str, str]:
+    """How the table prints false switches and wrong-mode time, from the evaluation service."""
+    labelled = count = wrong = 0.0
+    with api.db() as s:
+        for trial_id in trial_ids:
+            report = evaluate_trial(s, trial_id=trial_id, threshold_set_id=set_id)
+            labelled += report["labelled_s"]
+            count += report["false_switches"]["count"]
+            wrong += report["wrong_mode"]["s"]
+    assert labelled > 0
+    switches = f"{int(count)} ({count / (labelled / 60):.2f} per min)"
+    return switches, f"{wrong:.1f} s ({100 * wrong / labelled:.1f} %)"
+
+
 def cell(correct: int, total: int) -> str:
     """How the accuracy table prints one cell."""
     accuracy = f"{100.0 * correct / total:.1f}" if total else "–"
@@ -210,6 +224,11 @@ async def test_report_pdf_and_html_of_a_tuned_subject(api: Api) -> None:
     assert defaults != approved  # else a swap of the two columns would go unseen
     expected = [
         [name, cell(*defaults[name]), cell(*approved[name])] for name in [*NAMES, "overall"]
+    ]
+    felt = [felt_cells(api, built.trial_ids, s) for s in (None, built.approved_set_id)]
+    expected += [
+        ["false switches", felt[0][0], felt[1][0]],
+        ["time in a wrong mode", felt[0][1], felt[1][1]],
     ]
     assert table_rows(html, "report-accuracy") == expected  # in order: defaults, then approved
     for row in expected:

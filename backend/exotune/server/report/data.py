@@ -62,6 +62,20 @@ def sessions_and_trials(session: Session, *, subject: SubjectRow) -> list[dict[s
     return out
 
 
+def _felt(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """False switches (count, per minute) and time in a wrong mode, summed over trials."""
+    labelled = sum(float(r.get("labelled_s") or 0.0) for r in reports)
+    count = sum(int((r.get("false_switches") or {}).get("count") or 0) for r in reports)
+    wrong = sum(float((r.get("wrong_mode") or {}).get("s") or 0.0) for r in reports)
+    return {
+        "false_switches": count,
+        "per_min": count / (labelled / 60.0) if labelled > 0 else None,
+        "wrong_mode_s": wrong,
+        "wrong_mode_pct": 100.0 * wrong / labelled if labelled > 0 else None,
+        "labelled_s": labelled,
+    }
+
+
 def _pooled(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Correct/total per transition and overall, summed over per-trial evaluations."""
     out: dict[str, Any] = {}
@@ -78,7 +92,7 @@ def _pooled(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> dict[str, Any]:
-    """Accuracy per transition with the Table I defaults and with the approved set.
+    """Accuracy per transition, false switches and wrong-mode time: Table I and the approved set.
 
     Each labelled trial is evaluated by ``evaluate_trial`` (as ``GET /trials/{id}/evaluation``
     does); a trial it refuses (missing chunks, …) is listed with the reason.
@@ -112,6 +126,7 @@ def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> 
                 except AppError as exc:
                     skipped[trial_id] = exc.message
             column["counts"] = _pooled(reports) if reports else None
+            column["felt"] = _felt(reports) if reports else None
             column["n_trials"] = len(reports)
         columns.append(column)
     return {

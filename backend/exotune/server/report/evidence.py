@@ -72,7 +72,7 @@ def finished_jobs(session: Session, *, subject: SubjectRow) -> list[TuningJobRow
 
 
 def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]]:
-    """One row per finished job: method, pair, evaluations, best J, accuracy, its proposal."""
+    """One row per finished job: method, pair, evaluations, best J, accuracy, verdict, proposal."""
     sets = {
         row.tuning_job_id: row
         for row in session.scalars(
@@ -90,6 +90,8 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
             value = ((result.get(key) or {}).get("overall") or {}).get("accuracy")
             return float(value) if isinstance(value, int | float) else None
 
+        proof = result.get("proof") or {}
+        switches = (proof.get("deltas") or {}).get("false_switches")
         rows.append(
             {
                 "id": job.id,
@@ -104,6 +106,8 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
                 "proposal": None
                 if proposal is None
                 else {"version": proposal.version, "status": proposal.status},
+                "switches": switches,
+                "verdict": proof.get("reason"),
                 "error": job.error,
             }
         )
