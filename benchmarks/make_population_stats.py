@@ -1,12 +1,14 @@
-"""Write the packaged population ICF statistics that SBA divides by (eq. 5, ICF_tr).
+"""Write the packaged population statistics of SBA (eq. 5): TH_tr and ICF_tr of one run.
 
 No real population data ship with exotune, so the statistics come from the
 simulator's *typical* cohort: ``N_SUBJECTS`` subjects × 5 protocol trials per
-exoskeleton, events detected with the Table I thresholds' band and detector
-settings, ICF samples at the ground-truth transition cycles collected with
-``pipeline.icf_observations`` and summarized by ``training.train_population``
-(mean and sample std, ddof=1, of the positives). Re-run after any change to the
-simulator or the detectors:
+exoskeleton, trained exactly as ``exotune train --population-out`` trains labelled
+trial files (``exotune.core.tuning.train_on_trials`` and ``population_of_trials``):
+events with the Table I band and detector settings, LR thresholds (TH_tr; Table I
+where a transition cannot be trained, listed under ``untrained``) and the ICF
+statistics at the same trials' transition cycles (ICF_tr). The files say they are
+simulated (``data``, ``provenance``). Re-run after any change to the simulator, the
+detectors or the definition of a transition cycle:
 
     .venv/bin/python benchmarks/make_population_stats.py
 """
@@ -18,15 +20,37 @@ import json
 import sys
 from pathlib import Path
 
-from exotune.core.pipeline import icf_observations, process_trial
 from exotune.core.sim import simulate_cohort
-from exotune.core.training import IcfSamples, train_population
-from exotune.core.tuning import PopulationStats
-from exotune.core.types import EXO_MODELS, TRANSITIONS, ThresholdSet
+from exotune.core.tuning import population_of_trials, train_on_trials
+from exotune.core.types import EXO_MODELS
 
 N_SUBJECTS = 20
+N_TRIALS = 5
 SEED = {"ewalk": 20240, "autonomyo": 20241}
+METHOD = "lr"
 OUT = Path(__file__).resolve().parents[1] / "backend/exotune/core/tuning/data"
+
+
+def statistics_text(exo: str) -> str:
+    """The JSON text of one exoskeleton's packaged statistics."""
+    cohort = simulate_cohort(
+        N_SUBJECTS, seed=SEED[exo], exo_model=exo, profile="typical", n_trials=N_TRIALS
+    )
+    trials = [s.trial for _, simulated in cohort for s in simulated]
+    training = train_on_trials(trials, exo_model=exo, method=METHOD, compare=False)
+    note = (
+        f"Cohort: exotune.core.sim.simulate_cohort({N_SUBJECTS}, seed={SEED[exo]}, "
+        f"exo_model={exo!r}, profile='typical', n_trials={N_TRIALS}); written by "
+        "benchmarks/make_population_stats.py."
+    )
+    stats = population_of_trials(trials, training, note=note)
+    simulation = {
+        "seed": SEED[exo],
+        "profile": "typical",
+        "n_subjects": N_SUBJECTS,
+        "n_trials_per_subject": N_TRIALS,
+    }
+    return json.dumps(stats.to_dict() | {"simulation": simulation}, indent=2) + "\n"
 
 
 def main() -> None:
@@ -39,34 +63,22 @@ def main() -> None:
     args = parser.parse_args()
     stale = []
     for exo in EXO_MODELS:
-        base = ThresholdSet.default(exo)
-        cohort = simulate_cohort(N_SUBJECTS, seed=SEED[exo], exo_model=exo, profile="typical")
-        processed = [process_trial(s.trial, base) for _, trials in cohort for s in trials]
-        samples = {}
-        for t in TRANSITIONS:
-            obs = icf_observations(processed, t)
-            samples[t] = IcfSamples(obs.positives, obs.negatives)
-        training = train_population(samples, exo_model=exo, compare=False)
-        provenance = (
-            f"SIMULATED, not measured: exotune.core.sim.simulate_cohort({N_SUBJECTS}, "
-            f"seed={SEED[exo]}, exo_model={exo!r}, profile='typical'), 5 trials per subject, "
-            "events detected with the Table I band and default detector settings; ICF at the "
-            "ground-truth transition cycles (pipeline.icf_observations positives), mean and "
-            "std (ddof=1) from training.train_population. Written by "
-            "benchmarks/make_population_stats.py."
-        )
-        stats = PopulationStats.from_training(exo, training.positive_stats, provenance)
-        data = stats.to_dict() | {"seed": SEED[exo], "n_subjects": N_SUBJECTS}
+        text = statistics_text(exo)
         path = OUT / f"population_icf_{exo}.json"
-        text = json.dumps(data, indent=2) + "\n"
         if args.check:
             if path.read_text(encoding="utf-8") != text:
                 stale.append(path.name)
             continue
         path.write_text(text, encoding="utf-8")
+        data = json.loads(text)
         print(f"wrote {path}")
-        for t, s in stats.stats.items():
-            print(f"  {t.value:5s} mean {s.mean:8.3f} std {s.std:7.3f} n {s.n}")
+        for key, s in data["stats"].items():
+            th = data["thresholds"][key]
+            origin = "Table I" if key in data["untrained"] else METHOD
+            print(
+                f"  {key:5s} TH_tr {th:7.2f} ({origin:7s})  ICF_tr mean {s['mean']:8.3f} "
+                f"std {s['std']:7.3f} n {s['n']}"
+            )
 
     if stale:
         print(f"stale: {', '.join(stale)}; re-run benchmarks/make_population_stats.py")

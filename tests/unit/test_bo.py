@@ -202,7 +202,7 @@ def test_tune_warm_starts_with_current_then_sba_and_can_be_stopped(
     for t in PAIR.transitions:
         own = IcfSummary.of(icf_observations(train, t).positives)
         stats[t] = IcfSummary(1.1 * own.mean, own.std, own.n)  # a population 10 % above
-    population = PopulationStats("ewalk", stats, "test")
+    population = PopulationStats("ewalk", stats, "test", thresholds=BASE.as_dict())
     estimate = sba_estimate(train, PAIR, population)
 
     def stop_after_three(p: BoProgress) -> bool:

@@ -205,6 +205,7 @@ def test_bad_input_gives_a_clear_error(kwargs: dict[str, object], match: str) ->
     population = PopulationStats(
         "ewalk",
         {Transition.W_SD: IcfSummary(7.0, 1.0, 50), Transition.SD_W: IcfSummary(3.0, 1.0, 50)},
+        thresholds=BASE.as_dict(),
     )
     with pytest.raises(TuningError, match=match):
         tune(

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 
+import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
@@ -13,11 +15,13 @@ from exotune.core.tuning import (
     BoProgress,
     MultiPairResult,
     Observation,
+    PairNotTunable,
     TuningError,
+    population_stats,
     tune,
     tune_pairs,
 )
-from exotune.core.types import TRANSITIONS, Mode, Pair, ThresholdSet
+from exotune.core.types import TRANSITIONS, Mode, Pair, ThresholdSet, Transition
 from factories import processed
 
 BASE = ThresholdSet.default("ewalk")
@@ -118,9 +122,14 @@ def test_evaluation_set_without_and_with_explicit_eval_trials() -> None:
     assert run.after.trials == ()
     assert run.before.trials == ()
     assert any("no trial is left for evaluation" in n for n in run.notes)
-    # An input a later pair cannot be tuned on is refused before the first pair runs.
-    with pytest.raises(TuningError, match=r"^W-SA/SA-W: none of the trials contains a W-SA"):
-        tune_pairs("gsa", ALL, trials, BASE, on_iteration=_fail)
+    # A pair without data does not stop the others, nor train on the evaluation trials.
+    run = tune_pairs("gsa", ALL, trials, BASE)
+    assert run.ran == (Pair.SIT, Pair.STAIR_DESCENT)
+    assert list(run.skipped) == [Pair.STAIR_ASCENT]
+    assert [t.name for t in run.after.trials] == ["s3", "d3"]
+    # An input no pair can be tuned on is refused before the first pair runs.
+    with pytest.raises(TuningError, match=r"^no pair can be tuned on these trials \(W-S/S-W: "):
+        tune_pairs("gsa", ALL, [processed([W] * 150, name="w")], BASE, on_iteration=_fail)
     with pytest.raises(TuningError, match="a pair is named twice"):
         tune_pairs("gsa", [Pair.SIT, "W-S"], trials, BASE)
 
@@ -202,3 +211,50 @@ def test_resume_replays_each_pairs_history(
     assert resumed.thresholds == bo_run.thresholds
     for a, b in zip(resumed.results, bo_run.results, strict=True):
         assert a.trace == b.trace
+
+
+def _without_descent(trials: list[ProcessedTrial]) -> list[ProcessedTrial]:
+    """The trials with their stair-descent labels turned into walk (no W-SD/SD-W left)."""
+    out = []
+    for p in trials:
+        assert p.trial.mode is not None
+        mode = np.where(p.trial.mode == SD, W, p.trial.mode).astype(np.int8)
+        out.append(ProcessedTrial(replace(p.trial, mode=mode), p.events))
+    return out
+
+
+def test_all_pairs_tunes_the_pairs_with_data_and_notes_the_others(
+    subject: list[ProcessedTrial],
+) -> None:
+    trials = _without_descent(subject)
+    run = tune_pairs("gsa", ALL, trials, BASE)
+    assert run.ran == (Pair.SIT, Pair.STAIR_ASCENT)
+    reason = "none of the trials contains a W-SD ground-truth transition"
+    assert reason in run.skipped[Pair.STAIR_DESCENT]
+    assert run.notes[0].startswith(f"W-SD/SD-W not tuned: {reason}")
+    for t in Pair.STAIR_DESCENT.transitions:
+        assert run.thresholds[t] == BASE[t]
+    data = run.to_dict()
+    assert data["pair"] == "all"
+    assert data["ran"] == ["W-S/S-W", "W-SA/SA-W"]
+    assert list(data["skipped"]) == ["W-SD/SD-W"]
+    # The same with explicit training trials: the skip names them.
+    run = tune_pairs("gsa", ALL, trials, BASE, train=trials[:2], eval=trials[2:])
+    assert "no training trial contains a W-SD or SD-W" in run.skipped[Pair.STAIR_DESCENT]
+    assert run.after == evaluate(trials[2:], run.thresholds)
+    # One pair asked for and nothing to tune it on: the pair's reason, as an error.
+    with pytest.raises(PairNotTunable, match=rf"^W-SD/SD-W: {reason}"):
+        tune_pairs("gsa", [Pair.STAIR_DESCENT], trials, BASE)
+
+
+def test_all_pairs_sba_skips_a_pair_it_cannot_estimate(subject: list[ProcessedTrial]) -> None:
+    packaged = population_stats("ewalk")
+    stats = {t: s for t, s in packaged.stats.items() if t is not Transition.SD_W}
+    run = tune_pairs("sba", ALL, subject, BASE, population=replace(packaged, stats=stats))
+    assert run.ran == (Pair.SIT, Pair.STAIR_ASCENT)
+    assert run.skipped == {Pair.STAIR_DESCENT: "SD-W: no population ICF statistics"}
+    assert "W-SD/SD-W not tuned: SD-W: no population ICF statistics" in run.notes
+    # An error about the input as a whole is not a skip: nothing runs.
+    outside = BASE.with_values({Transition.SD_W: 30.0})
+    with pytest.raises(TuningError, match="outside the search space"):
+        tune_pairs("sba", ALL, subject, outside)

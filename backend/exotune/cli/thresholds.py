@@ -7,6 +7,7 @@ derives population thresholds; each prints its rich tables here, or its JSON doc
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
 
@@ -17,8 +18,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..core.accuracy import AccuracyReport, report_dict
-from ..core.pipeline import evaluate, icf_observations, process_trial
-from ..core.training import IcfSamples, train_population
+from ..core.pipeline import evaluate
 from ..core.types import TRANSITIONS, ThresholdSet
 from .common import (
     ExoOpt,
@@ -64,28 +64,39 @@ def train(
     exo: ExoOpt = "ewalk",
     method: Annotated[str, typer.Option("--method", help="lr or svm.")] = "lr",
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    population_out: Annotated[
+        Path | None,
+        typer.Option(
+            "--population-out",
+            help="Also write TH_tr and ICF_tr of this run for SBA (`exotune tune --population`).",
+        ),
+    ] = None,
     json_mode: JsonOpt = False,
 ) -> None:
     """Train population thresholds (LR/SVM) and compare six classifier families."""
+    # Imported on use: the tuning package loads scikit-optimize (see cli/tuning.py).
+    from ..core.tuning import population_of_trials, train_on_trials
+
     with user_errors():
         exo = check_exo(exo)
         if method not in ("lr", "svm"):
             raise UsageError(f"--method must be lr or svm, got {method!r}")
         trials = read_trials(files, json_mode)
         require_labels(trials)
-        defaults = ThresholdSet.default(exo)
-        processed = [process_trial(t, defaults) for t in trials]
-        samples = {}
-        for transition in TRANSITIONS:
-            obs = icf_observations(processed, transition)
-            samples[transition] = IcfSamples(positives=obs.positives, negatives=obs.negatives)
-        result = train_population(
-            samples, exo_model=exo, method=cast(Literal["lr", "svm"], method), seed=seed
+        result = train_on_trials(
+            trials, exo_model=exo, method=cast(Literal["lr", "svm"], method), seed=seed
         )
+        if population_out is not None:
+            stats = population_of_trials(trials, result)
+            population_out.parent.mkdir(parents=True, exist_ok=True)
+            text = json.dumps(stats.to_dict(), indent=2) + "\n"
+            population_out.write_text(text, encoding="utf-8")
     if json_mode:
         emit_json(result.to_dict())
     else:
         print_training(stdout, result)
+        if population_out is not None:
+            stdout.print(f"population statistics for SBA written to {escape(str(population_out))}")
 
 
 def accuracy_table(report: AccuracyReport, *, title: str) -> Table:

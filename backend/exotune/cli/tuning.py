@@ -6,6 +6,7 @@ tables before → after are printed here, or the JSON document (docs/cli.md).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -33,7 +34,7 @@ from .common import (
 )
 
 if TYPE_CHECKING:
-    from ..core.tuning import MultiPairResult
+    from ..core.tuning import MultiPairResult, PopulationStats
 
 
 def tune_cmd(
@@ -56,6 +57,14 @@ def tune_cmd(
     ] = None,
     thresholds_file: Annotated[
         Path | None, typer.Option("--thresholds", help="Current thresholds (default: Table I).")
+    ] = None,
+    population_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--population",
+            help="TH_tr and ICF_tr for SBA, as `exotune train --population-out` writes them "
+            "(default: the packaged, simulated statistics).",
+        ),
     ] = None,
     iterations: Annotated[int, typer.Option("--iterations", min=1, max=500)] = 30,
     seed: Annotated[int, typer.Option("--seed")] = 0,
@@ -83,6 +92,7 @@ def tune_cmd(
             iterations=iterations,
             seed=seed,
             objective=objective,
+            population=_read_population(population_file, exo),
             json_mode=json_mode,
         )
         # Each pair's thresholds before are the previous pair's result.
@@ -93,14 +103,20 @@ def tune_cmd(
             out_file.parent.mkdir(parents=True, exist_ok=True)
             out_file.write_text(thresholds.to_json() + "\n", encoding="utf-8")
     if json_mode:
-        if len(results) == 1:
+        if len(pairs) == 1:
             emit_json(results[0][1].to_dict())
         else:
+            skipped = {p.value: why for p, why in run.skipped.items()}
             emit_json(
-                {"thresholds": thresholds.to_dict(), "results": [r.to_dict() for _, r in results]}
+                {
+                    "thresholds": thresholds.to_dict(),
+                    "results": [r.to_dict() for _, r in results],
+                    "skipped": skipped,
+                    "notes": list(run.notes),
+                }
             )
     else:
-        print_tuning(stdout, results, out_file)
+        print_tuning(stdout, results, out_file, notes=run.notes if len(pairs) > 1 else ())
 
 
 def _tuning_trials(
@@ -134,6 +150,7 @@ def _tune(
     iterations: int,
     seed: int,
     objective: str,
+    population: PopulationStats | None,
     json_mode: bool,
 ) -> MultiPairResult:
     """Run the tuning engine on the pairs with a progress bar per pair; TuningError → UsageError."""
@@ -166,9 +183,30 @@ def _tune(
                     seed=seed,
                     on_iteration=tick,
                     objective=objective,
+                    population=population,
                 )
         except TuningError as exc:  # the message names the pair
             raise UsageError(str(exc)) from None
+
+
+def _read_population(path: Path | None, exo: str) -> PopulationStats | None:
+    """The statistics file of ``--population`` (None: the packaged ones)."""
+    if path is None:
+        return None
+    from ..core.tuning import PopulationStats
+
+    try:
+        population = PopulationStats.from_dict(json.loads(path.read_text(encoding="utf-8")))
+    except OSError as exc:
+        raise UsageError(f"--population: cannot read {path}: {exc.strerror}") from None
+    except ValueError as exc:  # JSONDecodeError is a ValueError
+        raise UsageError(f"--population: {path} is no population statistics file: {exc}") from None
+    if population.exo_model != exo:
+        raise UsageError(
+            f"--population: {path} describes a {population.exo_model} population; "
+            f"pass --exo {population.exo_model} or statistics of {exo}"
+        )
+    return population
 
 
 def _parse_pair(text: str) -> Pair:
@@ -179,9 +217,13 @@ def _parse_pair(text: str) -> Pair:
 
 
 def print_tuning(
-    console: Console, runs: Sequence[tuple[ThresholdSet, Any]], out_file: Path | None
+    console: Console,
+    runs: Sequence[tuple[ThresholdSet, Any]],
+    out_file: Path | None,
+    *,
+    notes: Sequence[str] = (),
 ) -> None:
-    """Per tuned pair: thresholds before → after, accuracy before → after, cost."""
+    """Per tuned pair: thresholds before → after, accuracy before → after, cost; run notes."""
     for base_set, result in runs:
         go, back = result.pair.transitions
         table = Table(
@@ -201,5 +243,7 @@ def print_tuning(
         console.print(table)
         for note in result.notes:
             console.print(f"[yellow]note:[/] {escape(note)}")
+    for note in notes:
+        console.print(f"[yellow]note:[/] {escape(note)}")
     if out_file is not None:
         console.print(f"tuned threshold set written to {out_file}")

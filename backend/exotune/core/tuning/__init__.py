@@ -1,7 +1,8 @@
 """Personalization of the transition thresholds (paper section II-E, ARCHITECTURE 2.4-2.5).
 
 * :class:`Objective` — J(TH) of Algorithm 2, event-based.
-* :func:`sba_estimate` — statistics-based tuning (eq. 5).
+* :func:`sba_estimate` — statistics-based tuning (eq. 5), with :class:`PopulationStats`
+  (``TH_tr`` and ``ICF_tr`` from one :func:`train_on_trials` run, :func:`population_of_trials`).
 * :class:`BayesianOptimizer`, :func:`run_bo` — BO in ask/tell form (Algorithm 1),
   resumable from its history.
 * :func:`grid_search` — GSA over the grid of Ω.
@@ -24,16 +25,16 @@ from .objective import (
     regularization,
 )
 from .pairs import MultiPairResult, PairProgressCallback, tune_pairs
-from .result import TuningError, TuningResult
-from .sba import (
-    MIN_CYCLES,
+from .population import (
     IcfSummary,
     PopulationStats,
-    SbaEstimate,
+    icf_samples,
+    population_of_trials,
     population_stats,
-    sba_estimate,
-    sba_threshold,
+    train_on_trials,
 )
+from .result import PairNotTunable, TuningError, TuningResult
+from .sba import MIN_CYCLES, SbaEstimate, sba_estimate, sba_threshold, subject_summary
 
 __all__ = [
     "ALPHA",
@@ -54,6 +55,7 @@ __all__ = [
     "MultiPairResult",
     "Objective",
     "Observation",
+    "PairNotTunable",
     "PairProgressCallback",
     "PopulationStats",
     "SbaEstimate",
@@ -63,14 +65,18 @@ __all__ = [
     "TuningResult",
     "grid_axis",
     "grid_search",
+    "icf_samples",
     "objective_value",
+    "population_of_trials",
     "population_stats",
     "regularization",
     "run_bo",
     "sba_estimate",
     "sba_threshold",
     "split_trials",
+    "subject_summary",
     "surrogate_grid",
+    "train_on_trials",
     "tune",
     "tune_pairs",
     "warm_start_points",

@@ -17,8 +17,9 @@ from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
 from .objective import VARIANTS, Objective
-from .result import TuningError, TuningResult, trace_row
-from .sba import PopulationStats, population_stats, sba_estimate
+from .population import PopulationStats, population_stats
+from .result import PairNotTunable, TuningError, TuningResult, trace_row
+from .sba import sba_estimate
 
 METHODS = ("sba", "bo", "gsa")
 #: Default split: train on the trials holding the first this-many walk → class1 transitions.
@@ -66,7 +67,7 @@ def split_trials(
             evaluation.append(p)
     notes = []
     if found == 0:
-        raise TuningError(
+        raise PairNotTunable(
             f"none of the trials contains a {go.value} ground-truth transition, so there is "
             f"nothing to tune {pair.value} on"
         )
@@ -160,7 +161,8 @@ def tune(
     trace: list[dict[str, Any]] = []
     if method == "sba":
         stats = population or population_stats(base_thresholds.exo_model)
-        best = sba_estimate(train_set, pair, stats).values
+        estimate = sba_estimate(train_set, pair, stats)
+        best, notes = estimate.values, [*notes, *estimate.notes]
         evaluations, best_j = 0, objective_fn(best)  # J reported, not searched
     elif method == "gsa":
         grid = grid_search(
@@ -387,7 +389,7 @@ def _require_pair_transitions(train: Sequence[ProcessedTrial], pair: Pair) -> No
         ):
             return
     names = " or ".join(t.value for t in pair.transitions)
-    raise TuningError(
+    raise PairNotTunable(
         f"no training trial contains a {names} ground-truth transition; "
         f"there is nothing to tune {pair.value} on"
     )

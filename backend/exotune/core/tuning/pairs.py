@@ -13,8 +13,8 @@ from .bo_state import BoProgress, Observation
 from .engine import METHODS, TrialLike, _processor, _select_trials, tune
 from .grid import grid_axis
 from .objective import VARIANTS
-from .result import TuningError, TuningResult
-from .sba import PopulationStats
+from .population import PopulationStats
+from .result import PairNotTunable, TuningError, TuningResult
 
 #: What a multi-pair run calls after every evaluation: the pair being tuned and its progress.
 PairProgressCallback = Callable[[Pair, BoProgress], bool | None]
@@ -33,8 +33,8 @@ class MultiPairResult:
         The pairs asked for, in the order they are tuned.
     results
         One :class:`TuningResult` per pair that ran, in order (fewer than ``pairs``
-        when the run was stopped); each one's ``before``/``after`` is on that
-        pair's own evaluation trials.
+        when the run was stopped or a pair was skipped); each one's
+        ``before``/``after`` is on that pair's own evaluation trials.
     base_thresholds
         The six thresholds the run started from.
     thresholds
@@ -46,9 +46,13 @@ class MultiPairResult:
     stopped
         True when a stop request ended the run before every pair had run to the end.
     notes
-        Plain-language remarks about the run as a whole (each result has its own).
+        Plain-language remarks about the run as a whole (each result has its own),
+        among them one "<pair> not tuned: <reason>" per skipped pair.
     objective
         The variant of J that was minimized.
+    skipped
+        The pairs that could not be tuned on these trials, with the reason
+        (:class:`~.result.PairNotTunable`); their thresholds are left as they were.
     """
 
     method: str
@@ -61,6 +65,7 @@ class MultiPairResult:
     stopped: bool = False
     notes: list[str] = field(default_factory=list)
     objective: str = "guarded"
+    skipped: Mapping[Pair, str] = field(default_factory=dict)
 
     @property
     def ran(self) -> tuple[Pair, ...]:
@@ -101,6 +106,7 @@ class MultiPairResult:
             "best_j_by_pair": {r.pair.value: r.to_dict()["best_j"] for r in self.results},
             "objective": self.objective,
             "notes": list(self.notes),
+            "skipped": {p.value: reason for p, reason in self.skipped.items()},
             "results": [r.to_dict() for r in self.results],
         }
 
@@ -155,12 +161,17 @@ n_initial_points, objective
     ------
     TuningError
         As :func:`tune`, prefixed with the pair it concerns (e.g. ``"W-SD/SD-W: ..."``),
-        or when ``pairs`` is empty or names a pair twice.
+        when no pair can be tuned, or when ``pairs`` is empty or names a pair twice.
 
     Notes
     -----
-    Trials are processed (event detection) once: detection depends on the band and
-    detector settings only, which tuning a pair never changes.
+    A pair that cannot be tuned on these trials (:class:`~.result.PairNotTunable`: no
+    labelled transition of it in the training trials, or no statistics-based estimate)
+    is skipped, its thresholds kept, and the result says why in ``skipped`` and
+    ``notes``; the other pairs are tuned. Only when no pair can be tuned is it an error
+    (for one pair: that pair's reason). Trials are processed (event detection) once:
+    detection depends on the band and detector settings only, which tuning a pair never
+    changes.
     """
     method_key = method.strip().lower()
     if method_key not in METHODS:
@@ -180,13 +191,16 @@ n_initial_points, objective
     pool = processed(trials)
     train_p = None if train is None else processed(train)
     eval_p = None if eval is None else processed(eval)
-    eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds)
+    skipped: dict[Pair, str] = {}
+    eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds, skipped)
 
     notes: list[str] = []
     results: list[TuningResult] = []
     thresholds = base_thresholds
     stopped = False
     for k, pair in enumerate(order):
+        if pair in skipped:
+            continue
         if k and should_stop is not None and should_stop():
             stopped = True
             rest = ", ".join(p.value for p in order[k:])
@@ -214,6 +228,9 @@ n_initial_points, objective
                 objective=objective,
                 history=(histories or {}).get(pair, ()),
             )
+        except PairNotTunable as exc:
+            skipped[pair] = str(exc)
+            continue
         except TuningError as exc:
             raise TuningError(f"{pair.value}: {exc}") from None
         results.append(result)
@@ -224,6 +241,8 @@ n_initial_points, objective
                 rest = ", ".join(p.value for p in order[k + 1 :])
                 notes.append(f"stopped during {pair.value}; {rest} not tuned")
             break
+    _refuse_if_nothing_ran(order, skipped, stopped=stopped, ran=bool(results))
+    notes[:0] = [f"{p.value} not tuned: {why}" for p, why in skipped.items()]
     if not eval_set:
         notes.append(NO_EVAL_NOTE)
     return MultiPairResult(
@@ -237,7 +256,21 @@ n_initial_points, objective
         stopped=stopped,
         notes=notes,
         objective=objective,
+        skipped={p: skipped[p] for p in order if p in skipped},
     )
+
+
+def _refuse_if_nothing_ran(
+    order: Sequence[Pair], skipped: Mapping[Pair, str], *, stopped: bool, ran: bool
+) -> None:
+    """Raise when every pair was skipped: the run would propose nothing."""
+    if ran or stopped or len(skipped) < len(order):
+        return
+    if len(order) == 1:
+        (pair,) = order
+        raise PairNotTunable(f"{pair.value}: {skipped[pair]}")
+    reasons = "; ".join(f"{p.value}: {skipped[p]}" for p in order)
+    raise TuningError(f"no pair can be tuned on these trials ({reasons})")
 
 
 def _incomplete(result: TuningResult, iterations: int) -> bool:
@@ -255,16 +288,21 @@ def _shared_eval_set(
     evaluation: list[ProcessedTrial] | None,
     pairs: Sequence[Pair],
     base: ThresholdSet,
+    skipped: dict[Pair, str],
 ) -> list[ProcessedTrial]:
-    """The explicit evaluation trials, or else the trials no pair trains on.
+    """The explicit evaluation trials, or else the trials no tuned pair trains on.
 
     Every pair's training set is decided as :func:`tune` decides it, so an input
-    that cannot be tuned is refused before the first pair runs.
+    that cannot be tuned is refused before the first pair runs, and a pair without
+    data for it is put in ``skipped`` (its trials then evaluate the others).
     """
     trained: set[int] = set()
     for pair in pairs:
         try:
             train_set, _, _ = _select_trials(pool, train, evaluation, pair, base)
+        except PairNotTunable as exc:
+            skipped[pair] = str(exc)
+            continue
         except TuningError as exc:
             raise TuningError(f"{pair.value}: {exc}") from None
         trained |= {id(p) for p in train_set}

@@ -14,6 +14,16 @@ class TuningError(ValueError):
     """Tuning cannot run (or cannot propose thresholds) on this input; the message says why."""
 
 
+class PairNotTunable(TuningError):
+    """This pair cannot be tuned on these trials, though other pairs may be.
+
+    Raised when the training trials hold no labelled transition of the pair, or when
+    statistics-based tuning cannot estimate the pair from them. A run of several pairs
+    (``tune_pairs``) skips such a pair with a note; any other ``TuningError`` (unknown
+    method, thresholds outside Ω, unlabelled trials, …) concerns every pair and ends it.
+    """
+
+
 @dataclass(frozen=True)
 class TuningResult:
     """Outcome of one tuning run (SBA, BO or GSA) of one threshold pair.
