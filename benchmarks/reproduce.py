@@ -518,8 +518,10 @@ def sba_reason(message: str) -> str:
         return "sign flip (mean ± std changes sign)"
     if "about zero" in message:
         return "denominator about zero"
-    if "cycles" in message or "not all finite" in message:
+    if "cycle" in message or "labelled" in message or "not all finite" in message:
         return "too few transition cycles"
+    if "TH_tr" in message or "no population ICF statistics" in message:
+        return "no population statistics"
     return "other"
 
 
@@ -820,8 +822,10 @@ def build_report(
         "- **All pairs** (columns *SBA all*, *BO all*): every pair of every subject tuned the "
         "same way (what `exotune tune --pair all` does), to show what tuning does to pairs "
         "that already work.",
-        "- **Methods**: SBA (eq. 5: the population's Table I thresholds TH_tr scaled by the "
-        "subject's ICF mean ± std over the packaged population ICF statistics); BO "
+        "- **Methods**: SBA (eq. 5: the packaged population's thresholds TH_tr, trained on the "
+        "same simulated typical cohort as its ICF statistics ICF_tr (Table I for W-S/S-W, "
+        "which that cohort cannot train), scaled by the subject's ICF mean ± std at its "
+        "labelled transitions over ICF_tr); BO "
         f"({BO_ITERATIONS} iterations, seed {BO_SEED}, warm start at the current thresholds "
         "and the SBA estimate where it exists); GSA (full grid) on every BO step from the "
         "same starting thresholds, for the J comparison of section 3.",
@@ -1213,7 +1217,7 @@ def build_report(
         "paper, where the mapping, not BO, raised autonomyo's W-SD median from 70 % to 90 %.",
         "- **SBA.** The paper found SBA helpful on eWalk and not on autonomyo. Here SBA is "
         "not applicable where eq. 5 leaves Ω (e.g. the misaligned subjects' inflated ICF-1) "
-        "and otherwise scales the population's Table I threshold by the subject's mean ± std "
+        "and otherwise scales the population's trained threshold by the subject's mean ± std "
         "of only 2 training transitions over the population's, often not enough for the "
         "back transition of the pair. "
         + (

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import asyncio
+from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import bindparam, inspect, select, text
 from threadpoolctl import threadpool_limits
 
+from exotune.core.trialio import format_trial
 from exotune.core.tuning import Observation, tune_pairs
-from exotune.core.types import TRANSITIONS, Pair, ThresholdSet
+from exotune.core.types import TRANSITIONS, Mode, Pair, ThresholdSet
 from exotune.server.db.base import UtcDateTime, utcnow
 from exotune.server.db.engine import make_engine
 from exotune.server.db.migrate import current_revision, upgrade
@@ -19,9 +22,11 @@ from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.settings import Settings
 
-from .helpers import API, Api
+from .factories import make_subject, make_token, make_user
+from .helpers import API, Api, bearer
 from .test_dashboard_api import _downgrade
-from .test_tuning_flow import _subject_with_trials, _wait
+from .test_tuning_flow import CODE, _subject_with_trials, _wait, outlier_trials
+from .trialdata import for_subject
 
 pytestmark = pytest.mark.anyio
 PAIRS = [p.value for p in Pair]
@@ -121,6 +126,98 @@ async def test_all_pairs_sba_job(api: Api) -> None:
     proposed = await _proposed(api, subject_id, clinician)
     assert _changed(proposed["thresholds"], ThresholdSet.default("ewalk")) <= _allowed(PAIRS)
     assert proposed["metrics"]["after_overall_accuracy"] is not None
+
+
+async def _subject_without_descent(api: Api, *, keep: Mode | None = None) -> tuple[Any, int]:
+    """Clinician headers and a subject of 3 trials whose stair-descent labels say walk.
+
+    With ``keep``, every mode but walk and ``keep`` is relabelled walk too.
+    """
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=clinician
+    )
+    assert visit.status_code == 201, visit.text
+    for k, trial in enumerate(outlier_trials()):
+        assert trial.mode is not None
+        gone = [m.code for m in Mode if m not in (Mode.WALK, keep)] if keep else []
+        gone = gone or [Mode.STAIR_DESCENT.code]
+        mode = np.where(np.isin(trial.mode, gone), Mode.WALK.code, trial.mode).astype(np.int8)
+        text = format_trial(for_subject(replace(trial, mode=mode), CODE))
+        response = await api.client.post(
+            f"{API}/sessions/{visit.json()['id']}/trials/import",
+            files={"file": (f"t{k}.csv", text.encode())},
+            headers=clinician,
+        )
+        assert response.status_code == 201, response.text
+    return clinician, subject_id
+
+
+async def test_all_pairs_job_tunes_the_pairs_with_data_and_notes_the_other(api: Api) -> None:
+    clinician, subject_id = await _subject_without_descent(api)
+    started = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "bo", "pair": "all", "iterations": ITERATIONS, "seed": 1},
+        headers=clinician,
+    )
+    assert started.status_code == 202, started.text
+    job = await _wait(api, started.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+    result = job["result"]
+    assert result["pair"] == "all"
+    assert result["ran"] == ["W-S/S-W", "W-SA/SA-W"]
+    (reason,) = result["skipped"].values()
+    assert list(result["skipped"]) == ["W-SD/SD-W"]
+    assert "none of the trials contains a W-SD ground-truth transition" in reason
+    assert f"W-SD/SD-W not tuned: {reason}" in result["notes"]
+    assert {row["pair"] for row in job["trace"]} == {"W-S/S-W", "W-SA/SA-W"}
+    proposed = await _proposed(api, subject_id, clinician)
+    assert _changed(proposed["thresholds"], ThresholdSet.default("ewalk")) <= _allowed(
+        result["ran"]
+    )
+    assert proposed["metrics"]["pairs"] == result["ran"]
+
+
+async def test_all_pairs_job_fails_only_when_no_pair_can_be_tuned(api: Api) -> None:
+    # Only sitting is labelled: the sit pair is tuned, both stair pairs noted.
+    clinician, subject_id = await _subject_without_descent(api, keep=Mode.SIT)
+    sit = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "gsa", "pair": "all"},
+        headers=clinician,
+    )
+    job = await _wait(api, sit.json()["id"], clinician)
+    assert job["status"] == "succeeded", job
+    assert job["result"]["ran"] == ["W-S/S-W"]
+    assert list(job["result"]["skipped"]) == ["W-SA/SA-W", "W-SD/SD-W"]
+
+    # Only walking is labelled: nothing to tune at all, the job fails and says why per pair.
+    with api.db() as s:
+        nothing = make_subject(s, code="SIM-002").id
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": nothing}, headers=clinician
+    )
+    walk_only = outlier_trials()[0]
+    labels = np.full(walk_only.time_s.shape, Mode.WALK.code, dtype=np.int8)
+    text = format_trial(for_subject(replace(walk_only, mode=labels), "SIM-002"))
+    imported = await api.client.post(
+        f"{API}/sessions/{visit.json()['id']}/trials/import",
+        files={"file": ("walk.csv", text.encode())},
+        headers=clinician,
+    )
+    assert imported.status_code == 201, imported.text
+    failed = await api.client.post(
+        f"{API}/subjects/{nothing}/tuning-jobs",
+        json={"method": "gsa", "pair": "all"},
+        headers=clinician,
+    )
+    job = await _wait(api, failed.json()["id"], clinician)
+    assert job["status"] == "failed"
+    assert job["error"].startswith("Tuning cannot run: no pair can be tuned on these trials (")
+    for pair in PAIRS:
+        assert f"{pair}: " in job["error"]
 
 
 async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) -> None:

@@ -3,8 +3,10 @@
 ``TH_new = TH_tr · (mean(ICF_new) ± std(ICF_new)) / (mean(ICF_tr) ± std(ICF_tr))``
 with ``+`` for lower-bounded transitions (the ICF must exceed the threshold:
 W-S, W-SA, W-SD) and ``−`` for upper-bounded ones (S-W, SA-W, SD-W).
-``ICF_new`` are the subject's ICF values at its ground-truth transition cycles
-(``icf_observations(...).positives``), ``ICF_tr`` the training population's.
+``ICF_new`` are the subject's ICF values at the cycles of its labelled transitions
+(``icf_observations(...).positives``); ``TH_tr`` and ``ICF_tr`` are one training
+population's thresholds and ICF statistics (:mod:`.population`). Every refusal is a
+:class:`~.result.PairNotTunable`, so a run of several pairs tunes the others.
 """
 
 from __future__ import annotations
