@@ -17,10 +17,11 @@ from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
 from .grid import grid_search
 from .objective import DEFAULT_VARIANT, VARIANTS, Objective
+from .population import PopulationStats, population_stats
 from .proof import cross_validate
-from .result import TuningError, TuningResult, trace_row
+from .result import PairNotTunable, TuningError, TuningResult, trace_row
 from .robust import robust_point
-from .sba import PopulationStats, population_stats, sba_estimate
+from .sba import sba_estimate
 
 METHODS = ("sba", "bo", "gsa")
 #: Default split: train on the trials holding the first this-many walk → class1 transitions.
@@ -69,7 +70,7 @@ def split_trials(
             evaluation.append(p)
     notes = []
     if found == 0:
-        raise TuningError(
+        raise PairNotTunable(
             f"none of the trials contains a {go.value} ground-truth transition, so there is "
             f"nothing to tune {pair.value} on"
         )
@@ -299,7 +300,9 @@ class _Search:
         trace: list[dict[str, Any]] = []
         if self.method == "sba":
             stats = self.population or population_stats(base.exo_model)
-            best = sba_estimate(train_set, pair, stats).values
+            estimate = sba_estimate(train_set, pair, stats)
+            best = estimate.values
+            notes.extend(estimate.notes)
             evaluations, best_j = 0, objective_fn(best)  # J reported, not searched
         elif self.method == "gsa":
             grid = grid_search(
@@ -556,7 +559,7 @@ def _require_pair_transitions(train: Sequence[ProcessedTrial], pair: Pair) -> No
         ):
             return
     names = " or ".join(t.value for t in pair.transitions)
-    raise TuningError(
+    raise PairNotTunable(
         f"no training trial contains a {names} ground-truth transition; "
         f"there is nothing to tune {pair.value} on"
     )

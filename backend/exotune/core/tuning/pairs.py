@@ -23,9 +23,9 @@ from .engine import (
 )
 from .grid import grid_axis
 from .objective import DEFAULT_VARIANT, VARIANTS
+from .population import PopulationStats
 from .proof import cross_validate
-from .result import TuningError, TuningResult
-from .sba import PopulationStats
+from .result import PairNotTunable, TuningError, TuningResult
 
 #: What a multi-pair run calls after every evaluation: the pair being tuned and its progress.
 PairProgressCallback = Callable[[Pair, BoProgress], bool | None]
@@ -43,8 +43,8 @@ class MultiPairResult:
         The pairs asked for, in the order they are tuned.
     results
         One :class:`TuningResult` per pair that ran, in order (fewer than ``pairs``
-        when the run was stopped); each one's ``before``/``after`` is on that
-        pair's own evaluation trials.
+        when the run was stopped or a pair was skipped); each one's
+        ``before``/``after`` is on that pair's own evaluation trials.
     base_thresholds
         The six thresholds the run started from.
     thresholds
@@ -57,11 +57,15 @@ class MultiPairResult:
     stopped
         True when a stop request ended the run before every pair had run to the end.
     notes
-        Plain-language remarks about the run as a whole (each result has its own).
+        Plain-language remarks about the run as a whole (each result has its own),
+        among them one "<pair> not tuned: <reason>" per skipped pair.
     objective
         The variant of J that was minimized.
     proof
         The verdict on the final set (:class:`~exotune.core.verdict.Verdict`); None without a proof.
+    skipped
+        The pairs that could not be tuned on these trials, with the reason
+        (:class:`~.result.PairNotTunable`); their thresholds are left as they were.
     """
 
     method: str
@@ -75,6 +79,7 @@ class MultiPairResult:
     notes: list[str] = field(default_factory=list)
     objective: str = DEFAULT_VARIANT
     proof: Verdict | None = None
+    skipped: Mapping[Pair, str] = field(default_factory=dict)
 
     @property
     def ran(self) -> tuple[Pair, ...]:
@@ -116,6 +121,7 @@ class MultiPairResult:
             "objective": self.objective,
             "proof": self.proof.to_dict() if self.proof is not None else None,
             "notes": list(self.notes),
+            "skipped": {p.value: reason for p, reason in self.skipped.items()},
             "results": [r.to_dict() for r in self.results],
         }
 
@@ -179,12 +185,17 @@ n_initial_points, objective
     ------
     TuningError
         As :func:`tune`, prefixed with the pair it concerns (e.g. ``"W-SD/SD-W: ..."``),
-        or when ``pairs`` is empty or names a pair twice.
+        when no pair can be tuned, or when ``pairs`` is empty or names a pair twice.
 
     Notes
     -----
-    Trials are processed (event detection) once: detection depends on the band and
-    detector settings only, which tuning a pair never changes.
+    A pair that cannot be tuned on these trials (:class:`~.result.PairNotTunable`: no
+    labelled transition of it in the training trials, or no statistics-based estimate)
+    is skipped, its thresholds kept, and the result says why in ``skipped`` and
+    ``notes``; the other pairs are tuned. Only when no pair can be tuned is it an error
+    (for one pair: that pair's reason). Trials are processed (event detection) once:
+    detection depends on the band and detector settings only, which tuning a pair never
+    changes.
     """
     method_key = method.strip().lower()
     if method_key not in METHODS:
@@ -197,7 +208,8 @@ n_initial_points, objective
     pool = processed(trials)
     train_p = None if train is None else processed(train)
     eval_p = None if eval is None else processed(eval)
-    eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds)
+    skipped: dict[Pair, str] = {}
+    eval_set = _shared_eval_set(pool, train_p, eval_p, order, base_thresholds, skipped)
 
     notes: list[str] = []
     single = len(order) == 1  # one pair: its own proof is the set's
@@ -205,7 +217,8 @@ n_initial_points, objective
     if proof != "none" and not single:
         trained = [p for p in pool if all(id(p) != id(q) for q in eval_set)]
         explicit = eval is not None or proof == "split"
-        basis = proof_basis_of(trained, eval_set, order, explicit_eval=explicit)
+        tunable = [p for p in order if p not in skipped]
+        basis = proof_basis_of(trained, eval_set, tunable, explicit_eval=explicit)
     if basis == "leave-one-trial-out":
         train_p = [p for p in pool if p.trial.is_labelled]
         eval_p, eval_set, pair_proof = [], [], "none"
@@ -237,7 +250,10 @@ n_initial_points, objective
             proof=pair_proof,
         ),
         histories=histories or {},
+        skipped=skipped,
     )
+    _refuse_if_nothing_ran(order, skipped, stopped=stopped, ran=bool(results))
+    notes[:0] = [f"{p.value} not tuned: {why}" for p, why in skipped.items()]
     if not eval_set and basis != "leave-one-trial-out":
         notes.append(NO_EVAL_NOTE)
     verdict = results[0].proof if single and results else None
@@ -275,6 +291,7 @@ n_initial_points, objective
         notes=notes,
         objective=objective,
         proof=verdict,
+        skipped={p: skipped[p] for p in order if p in skipped},
     )
 
 
@@ -289,11 +306,18 @@ def _run_in_order(
     chained: bool,
     tune_one: Callable[..., TuningResult],
     histories: Mapping[Pair, Sequence[Observation]],
+    skipped: dict[Pair, str],
 ) -> tuple[list[TuningResult], ThresholdSet, bool]:
-    """Tune each pair from the set so far; ``(results, set, stopped)``; notes appended."""
+    """Tune each pair from the set so far; ``(results, set, stopped)``; notes appended.
+
+    A pair that cannot be tuned on these trials (:class:`PairNotTunable`) is added to
+    ``skipped`` with the reason, and the run goes on with the next one.
+    """
     results: list[TuningResult] = []
     thresholds = base
     for k, pair in enumerate(order):
+        if pair in skipped:
+            continue
         if k and should_stop is not None and should_stop():
             rest = ", ".join(p.value for p in order[k:])
             notes.append(f"stopped after {order[k - 1].value}; {rest} not tuned")
@@ -310,6 +334,9 @@ def _run_in_order(
                 on_iteration=tick if on_iteration is not None else None,
                 history=histories.get(pair, ()),
             )
+        except PairNotTunable as exc:
+            skipped[pair] = str(exc)
+            continue
         except TuningError as exc:
             raise TuningError(f"{pair.value}: {exc}") from None
         results.append(result)
@@ -363,6 +390,19 @@ def _prove_set(
     )
 
 
+def _refuse_if_nothing_ran(
+    order: Sequence[Pair], skipped: Mapping[Pair, str], *, stopped: bool, ran: bool
+) -> None:
+    """Raise when every pair was skipped: the run would propose nothing."""
+    if ran or stopped or len(skipped) < len(order):
+        return
+    if len(order) == 1:
+        (pair,) = order
+        raise PairNotTunable(f"{pair.value}: {skipped[pair]}")
+    reasons = "; ".join(f"{p.value}: {skipped[p]}" for p in order)
+    raise TuningError(f"no pair can be tuned on these trials ({reasons})")
+
+
 def _incomplete(result: TuningResult, iterations: int) -> bool:
     """True when a stop request ended the pair's search before its end."""
     if result.method == "bo":
@@ -378,16 +418,21 @@ def _shared_eval_set(
     evaluation: list[ProcessedTrial] | None,
     pairs: Sequence[Pair],
     base: ThresholdSet,
+    skipped: dict[Pair, str],
 ) -> list[ProcessedTrial]:
-    """The explicit evaluation trials, or else the trials no pair trains on.
+    """The explicit evaluation trials, or else the trials no tuned pair trains on.
 
     Every pair's training set is decided as :func:`tune` decides it, so an input
-    that cannot be tuned is refused before the first pair runs.
+    that cannot be tuned is refused before the first pair runs, and a pair without
+    data for it is put in ``skipped`` (its trials then evaluate the others).
     """
     trained: set[int] = set()
     for pair in pairs:
         try:
             train_set, _, _ = _select_trials(pool, train, evaluation, pair, base)
+        except PairNotTunable as exc:
+            skipped[pair] = str(exc)
+            continue
         except TuningError as exc:
             raise TuningError(f"{pair.value}: {exc}") from None
         trained |= {id(p) for p in train_set}
