@@ -63,6 +63,8 @@ N_DEVICES = budget(5, 50)
 N_OBSERVERS = budget(2, 10)
 DURATION_S = float(budget(4, 60))
 LONG_POLL_WAIT_S = budget(2, 20)
+#: How long a device or browser keeps re-sending one request before it counts as lost.
+PATIENCE_S = 180.0
 
 
 @dataclass
@@ -114,8 +116,14 @@ async def _send(
     After a lost answer (a transport error, a client timeout on a loaded machine) the first
     attempt may have been stored: the re-send's answer is then the replay's 200, which the
     API documents for chunks and labels, and it counts as success.
+
+    Like the device client's spool, a chunk is held until the server answers it, also past
+    the end of the load (the last chunk in hand is finished, no new one is started): on a
+    slow machine the server sheds load with 503s and the backlog drains once the load stops.
+    Only a server that answers nothing for ``PATIENCE_S`` is an error (then the request
+    counts as not sent).
     """
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + PATIENCE_S
     while time.monotonic() < deadline:
         started = time.perf_counter()
         try:
@@ -135,7 +143,7 @@ async def _send(
         if response.status_code not in ok:
             tally.errors.append(f"{method} {url}: {response.status_code} {response.text[:200]}")
         return response
-    tally.errors.append(f"{method} {url}: not answered within 60 s")
+    tally.errors.append(f"{method} {url}: not answered within {PATIENCE_S:g} s")
     return None
 
 
@@ -161,7 +169,11 @@ async def _stream(base: str, device: Device, stop_at: float, tally: Tally) -> in
             angle = 20.0 * np.sin(2 * np.pi * 0.9 * (t + seq * CHUNK_S)) + 0.01 * device.trial_id
             body = binary_chunk(t0, RATE_HZ, angle, np.ones(SAMPLES))
             url = f"{API}/device/trials/{device.trial_id}/chunks/{seq}"
-            await _send(client, "PUT", url, tally, (201,), content=body, headers=headers)
+            if (
+                await _send(client, "PUT", url, tally, (201,), content=body, headers=headers)
+                is None
+            ):
+                break  # never answered: the device still holds it (reported as an error)
             seq += 1
             await asyncio.sleep(max(0.0, start + seq * CHUNK_S - time.monotonic()))
     return seq
