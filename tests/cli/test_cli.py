@@ -532,17 +532,19 @@ def test_tune_reads_a_file_named_twice_once_and_refuses_train_eval_overlap(
 
 
 def test_tune_sba_does_not_compound_on_rerun(descent_outlier: list[Path], tmp_path: Path) -> None:
+    # The stair-ascent pair: SBA moves it (and does no harm on the training trials); the
+    # descent pair's estimate would add false switches there, so it is kept as it was.
     first, second = tmp_path / "1.json", tmp_path / "2.json"
     for base, out in ((None, first), (first, second)):
         extra = [] if base is None else ["--thresholds", str(base)]
         code, _, stderr = run(
-            "tune", *descent_outlier, "--method", "sba", "--pair", "SD", *extra, "--out", out
+            "tune", *descent_outlier, "--method", "sba", "--pair", "SA", *extra, "--out", out
         )
         assert code == 0, stderr
     a = ThresholdSet.from_json(first.read_text())
     b = ThresholdSet.from_json(second.read_text())
-    assert a[Transition.W_SD] == pytest.approx(b[Transition.W_SD])  # eq. 5 scales TH_tr, not TH
-    assert a[Transition.W_SD] != ThresholdSet.default("ewalk")[Transition.W_SD]
+    assert a[Transition.SA_W] == pytest.approx(b[Transition.SA_W])  # eq. 5 scales TH_tr, not TH
+    assert a[Transition.SA_W] != ThresholdSet.default("ewalk")[Transition.SA_W]
 
 
 def test_thresholds_file_for_another_exoskeleton_is_refused(cohort: Path, tmp_path: Path) -> None:

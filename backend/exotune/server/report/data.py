@@ -115,7 +115,7 @@ def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> 
         ),
     ]
     for title, set_id, missing in candidates:
-        column: dict[str, Any] = {"title": title, "missing": missing, "counts": None}
+        column: dict[str, Any] = {"title": title, "missing": missing, "counts": None, "felt": None}
         if missing is None:
             reports = []
             for trial_id in trial_ids:
