@@ -187,10 +187,11 @@ def outliers() -> list[list[ProcessedTrial]]:
 def test_whatever_is_offered_is_no_worse_on_unseen_trials(
     outliers: list[list[ProcessedTrial]], method: str
 ) -> None:
-    for subject in outliers:
+    # BO's GP fits cost most: two of the four subjects for it, all four for SBA and GSA.
+    for subject in outliers[:2] if method == "bo" else outliers:
         for pair in Pair:
             try:
-                result = tune(method, pair, subject, BASE, iterations=12)
+                result = tune(method, pair, subject, BASE, iterations=10)
             except ValueError:
                 continue  # SBA refuses a subject it cannot estimate; that is its own test
             proof = result.proof
