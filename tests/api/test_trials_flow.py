@@ -107,6 +107,24 @@ async def test_stream_label_and_evaluate(api: Api) -> None:
     detections = report["trials"][0]["detections"]
     assert {d["transition"] for d in detections} == TRANSITIONS
     assert report["threshold_set"]["source"] == "table_i"
+    assert report["window"] == {"early_s": 1.0, "late_strides": 1.0}
+    assert report["labelled_s"] > 0
+    assert report["false_switches"]["count"] == len(report["trials"][0]["false_switches"])
+    assert report["wrong_mode"]["s"] == pytest.approx(report["trials"][0]["wrong_mode_s"])
+    # The window is a setting: a tighter one detects fewer; a bad one is a 422 in words.
+    tight = await api.client.get(
+        f"{API}/trials/{trial_id}/evaluation",
+        params={"early_s": 0, "late_strides": 0.05},
+        headers=observer,
+    )
+    assert tight.status_code == 200, tight.text
+    assert tight.json()["window"] == {"early_s": 0.0, "late_strides": 0.05}
+    assert tight.json()["overall"]["correct"] < report["overall"]["correct"]
+    for bad in ({"early_s": -1}, {"late_strides": 0}, {"late_strides": "wide"}):
+        refused = await api.client.get(
+            f"{API}/trials/{trial_id}/evaluation", params=bad, headers=observer
+        )
+        assert refused.status_code == 422, (bad, refused.text)
 
     with api.db() as s:
         actions = [a for (a,) in s.query(AuditEventRow.action).order_by(AuditEventRow.id)]

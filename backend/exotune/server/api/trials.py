@@ -73,10 +73,22 @@ def get_evaluation(
     threshold_set_id: Annotated[
         int | None, Query(description="A threshold set of the subject; default: Table I.")
     ] = None,
+    early_s: Annotated[
+        float,
+        Query(ge=0, le=5, description="A switch up to this long before the label counts."),
+    ] = evaluation.DEFAULT_EARLY_S,
+    late_strides: Annotated[
+        float,
+        Query(gt=0, le=5, description="A switch up to this many gait cycles after it counts."),
+    ] = evaluation.DEFAULT_LATE_STRIDES,
 ) -> dict[str, Any]:
-    """Evaluate a labelled trial: accuracy per transition and the detected/missed list."""
+    """Evaluate a labelled trial: accuracy, false switches and time in a wrong mode."""
     report = evaluation.evaluate_trial(
-        session, trial_id=trial_id, threshold_set_id=threshold_set_id
+        session,
+        trial_id=trial_id,
+        threshold_set_id=threshold_set_id,
+        early_s=early_s,
+        late_strides=late_strides,
     )
     return dict(jsonable(report))
 

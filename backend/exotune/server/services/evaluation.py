@@ -6,7 +6,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from ...core.accuracy import report_dict
+from ...core.accuracy import AccuracyConfig, report_dict
 from ...core.pipeline import evaluate
 from ...core.trial import Trial
 from ...core.types import EXO_MODELS, ThresholdSet
@@ -19,6 +19,10 @@ from .sessions import (
     trials_missing_chunks,
     trials_of_subject,
 )
+
+#: The accuracy window's defaults (ARCHITECTURE 2.3): 1 s before the label, one stride after.
+DEFAULT_EARLY_S = AccuracyConfig().early_s
+DEFAULT_LATE_STRIDES = AccuracyConfig().late_strides
 
 
 def thresholds_for(
@@ -45,9 +49,14 @@ def thresholds_for(
 
 
 def evaluate_trial(
-    session: Session, *, trial_id: int, threshold_set_id: int | None = None
+    session: Session,
+    *,
+    trial_id: int,
+    threshold_set_id: int | None = None,
+    early_s: float = DEFAULT_EARLY_S,
+    late_strides: float = DEFAULT_LATE_STRIDES,
 ) -> dict[str, Any]:
-    """Accuracy per transition and the detected/missed list of one labelled trial."""
+    """Accuracy per transition, the detected/missed list and what the user feels, of one trial."""
     trial = get_trial(session, trial_id=trial_id)
     visit = session.get_one(VisitSessionRow, trial.session_id)
     subject = session.get_one(SubjectRow, visit.subject_id)
@@ -65,11 +74,13 @@ def evaluate_trial(
         "sample_rate_hz": repr(trial.sample_rate_hz),
     }
     core = core_trial(samples, labels, metadata=metadata, name=f"trial {trial.id}")
+    window = AccuracyConfig(early_s=early_s, late_strides=late_strides)
     try:
-        report = evaluate([core], thresholds)
+        report = evaluate([core], thresholds, window)
     except ValueError as exc:
         raise InvalidInputError(f"Trial {trial.id} cannot be evaluated: {exc}.") from None
     return report_dict(report) | {
+        "window": {"early_s": window.early_s, "late_strides": window.late_strides},
         "trial_id": trial.id,
         "label_revision": trial.label_revision,
         "threshold_set": used | {"thresholds": thresholds.to_dict()["thresholds"]},
