@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from exotune.core.types import (
+    ENVELOPE,
+    EXO_MODELS,
     ICF,
     ICF_OF,
     SEARCH_SPACE,
@@ -70,7 +73,7 @@ def test_out_of_omega_is_refused_with_a_message() -> None:
         ]
     ),
     st.sampled_from(["ewalk", "autonomyo"]),
-    st.floats(min_value=0.5, max_value=50.0),
+    st.floats(min_value=2.0, max_value=50.0),  # the envelope of velocity_cutoff_hz
 )
 def test_json_round_trip(values: tuple[float, ...], exo: str, cutoff: float) -> None:
     ts = ThresholdSet.default(exo).with_values(dict(zip(Transition, values, strict=True)))
@@ -166,3 +169,51 @@ def test_detector_must_be_an_object() -> None:
     doc["detector"] = 5
     with pytest.raises(ValueError, match="'detector' must be an object"):
         ThresholdSet.from_dict(doc)
+
+
+# --- the safe envelope (ARCHITECTURE 2.10) ------------------------------------------------
+
+
+def test_every_numeric_detector_setting_has_a_documented_bound() -> None:
+    numeric = {f.name for f in fields(DetectorConfig) if f.name != "mhf_requires_swing"}
+    bounded = {name for name in ENVELOPE if not name.startswith("thr_band_")}
+    assert numeric == bounded  # a new setting cannot reach a device unbounded
+    for bound in ENVELOPE.values():
+        assert bound.low < bound.high
+        assert len(bound.reason) > 20  # the physiological or engineering reason, in words
+    default = DetectorConfig()
+    for name in bounded:
+        value = getattr(default, name)
+        assert value is None or ENVELOPE[name].low <= value <= ENVELOPE[name].high, name
+    for exo in EXO_MODELS:
+        assert ThresholdSet.default(exo).envelope_problems() == []
+
+
+@pytest.mark.parametrize(
+    ("band", "detector", "needle"),
+    [
+        ((-1e300, 1e300), {}, "thr_band_low_deg"),
+        ((62.0, 62.5), {}, "thr_band_width_deg"),
+        ((10.0, 20.0), {}, "thr_band_low_deg"),
+        ((62.0, 75.0), {"mhf_refractory_s": 1e300}, "mhf_refractory_s"),
+        ((62.0, 75.0), {"hs_refractory_s": 5.0}, "hs_refractory_s"),
+        ((62.0, 75.0), {"thr_hysteresis_deg": 1e308}, "thr_hysteresis_deg"),
+        ((62.0, 75.0), {"grf_reference": 1e-300}, "grf_reference"),
+        ((62.0, 75.0), {"velocity_cutoff_hz": 1e6}, "velocity_cutoff_hz"),
+        ((62.0, 75.0), {"mhf_arm_velocity_deg_s": 1e9}, "mhf_arm_velocity_deg_s"),
+    ],
+)
+def test_a_set_outside_the_envelope_is_refused_in_words(
+    band: tuple[float, float], detector: dict[str, float], needle: str
+) -> None:
+    # The values an attack got signed and applied (issue 17): each is named, with its reason.
+    ts = ThresholdSet(
+        "ewalk", ThresholdSet.default("ewalk").values, band, DetectorConfig(**detector)
+    )
+    problems = ts.envelope_problems()
+    assert [p for p in problems if p.startswith(needle)], problems
+    assert all("safe envelope" in p for p in problems)
+    with pytest.raises(ThresholdOutOfBoundsError, match=needle):
+        ts.validate()
+    with pytest.raises(ThresholdOutOfBoundsError, match=needle):
+        ThresholdSet.from_dict(ts.to_dict()).validate()

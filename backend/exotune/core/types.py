@@ -159,7 +159,8 @@ ICF2_MAX_MHF_AGE_BOUNDS_S = (0.5, 2.0)
 
 
 class ThresholdOutOfBoundsError(ValueError):
-    """A threshold lies outside its search space Ω (or is not a finite number)."""
+    """A device-facing value lies outside the safe envelope: a threshold outside Ω, a THR band
+    or detector setting outside its documented bounds (:data:`ENVELOPE`), or a non-finite number."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -297,6 +298,110 @@ class DetectorConfig:
 
 _OPTIONAL_DETECTOR_SETTINGS = frozenset({"grf_reference", "mhf_lead_s"})
 
+
+@dataclass(frozen=True, slots=True)
+class Bound:
+    """The safe range of one device-facing setting and why (ARCHITECTURE 2.10)."""
+
+    low: float
+    high: float
+    reason: str
+
+
+#: The safe envelope of every device-facing setting besides the six thresholds (whose envelope
+#: is Ω). A document outside it is refused at propose, approve and import, and by the device
+#: client before it applies it: each bound keeps the detectors doing what they are for.
+ENVELOPE: dict[str, Bound] = {
+    "thr_band_low_deg": Bound(
+        30.0,
+        90.0,
+        "below 30° every walking swing (MHF ≈ 25–30°) enters the band; above 90° a "
+        "seated thigh (85–95°) never does, so sitting down could not be detected",
+    ),
+    "thr_band_width_deg": Bound(
+        3.0,
+        40.0,
+        "narrower than 3° the hysteresis and sensor noise decide the entry; wider "
+        "than 40° the band reaches from walking swings to the seat",
+    ),
+    "velocity_cutoff_hz": Bound(
+        2.0,
+        50.0,
+        "gait is below ~10 Hz: below 2 Hz the filter smears the peak of a swing, "
+        "above 50 Hz it passes sensor noise as velocity",
+    ),
+    "acceleration_cutoff_hz": Bound(1.0, 30.0, "as the velocity filter, one derivative further"),
+    "mhf_velocity_band_deg_s": Bound(
+        0.0,
+        40.0,
+        "the MHF fires as θ̇ falls through this band near zero; above 40 deg/s it "
+        "fires a fifth of a swing early",
+    ),
+    "mhf_max_band_deg_s": Bound(
+        0.0, 200.0, "the band's adaptive ceiling: a swing peaks at ~200 deg/s"
+    ),
+    "mhf_arm_velocity_deg_s": Bound(
+        5.0,
+        200.0,
+        "a swing's thigh flexes at 70–250 deg/s (slow to fast walking): below 5 "
+        "deg/s sway arms the MHF, above 200 deg/s slow walkers' swings never do",
+    ),
+    "mhf_min_angle_deg": Bound(
+        -10.0, 40.0, "no MHF below it: above 40° the MHF of walking (25–30°) and descent is lost"
+    ),
+    "mhf_refractory_s": Bound(
+        0.05, 1.0, "one MHF per swing: above 1 s a fast stride's (0.8 s) swings are skipped"
+    ),
+    "icf2_max_mhf_age_s": Bound(
+        ICF2_MAX_MHF_AGE_BOUNDS_S[0],
+        ICF2_MAX_MHF_AGE_BOUNDS_S[1],
+        "the MHF of the swing that ends in this heel strike (see ICF2_MAX_MHF_AGE_BOUNDS_S)",
+    ),
+    "hs_threshold_fraction": Bound(
+        0.05,
+        0.6,
+        "a heel strike loads the foot: below 5 % of the reference a standing foot's "
+        "noise is a heel strike, above 60 % a light step is none",
+    ),
+    "hs_release_fraction": Bound(0.01, 0.5, "the unloaded level, below the loaded one"),
+    "hs_reference_percentile": Bound(50.0, 100.0, "the loaded level of a trial's GRF"),
+    "grf_reference": Bound(
+        1e-3,
+        1e6,
+        "any unit (N, kgf, % body weight, raw counts), but a positive, finite level: "
+        "near zero every sensor flicker is a heel strike",
+    ),
+    "hs_refractory_s": Bound(
+        0.05, 1.0, "one heel strike per stride: above 1 s a fast stride's are skipped"
+    ),
+    "thr_hysteresis_deg": Bound(
+        0.0, 10.0, "re-entry margin of the THR band; wider than the band's use"
+    ),
+    "mhf_lead_s": Bound(0.0, 0.2, "the velocity filter's delay; more would fire before the peak"),
+}
+
+
+def envelope_problems(band: tuple[float, float], detector: DetectorConfig) -> list[str]:
+    """Describe every THR-band or detector value outside :data:`ENVELOPE` (empty if none)."""
+    low, high = band
+    values: dict[str, float | None] = {
+        "thr_band_low_deg": low,
+        "thr_band_width_deg": high - low,
+        **{name: getattr(detector, name) for name in ENVELOPE if not name.startswith("thr_band_")},
+    }
+    problems = []
+    for name, value in values.items():
+        if value is None:
+            continue  # an optional setting left to its default behaviour
+        bound = ENVELOPE[name]
+        if not (math.isfinite(value) and bound.low <= value <= bound.high):
+            problems.append(
+                f"{name} = {value:g} is outside the safe envelope [{bound.low:g}, {bound.high:g}] "
+                f"({bound.reason})"
+            )
+    return problems
+
+
 #: THR band per exoskeleton (paper section II-A).
 THR_BAND_DEG: dict[str, tuple[float, float]] = {
     "ewalk": (62.0, 75.0),
@@ -373,9 +478,17 @@ class ThresholdSet:
                 problems.append(f"{transition.value} = {value} is outside [{low:g}, {high:g}]")
         return problems
 
+    def envelope_problems(self) -> list[str]:
+        """Every device-facing value outside the safe envelope: Ω, the THR band, the detector."""
+        return self.out_of_bounds() + envelope_problems(self.thr_band_deg, self.detector)
+
     def validate(self) -> ThresholdSet:
-        """Raise ThresholdOutOfBoundsError unless every threshold lies in Ω; return self."""
-        problems = self.out_of_bounds()
+        """Raise ThresholdOutOfBoundsError unless the set lies in the safe envelope; return self.
+
+        The six thresholds in Ω, the THR band and every detector setting in :data:`ENVELOPE`:
+        what may reach a device (ARCHITECTURE 2.10).
+        """
+        problems = self.envelope_problems()
         if problems:
             raise ThresholdOutOfBoundsError("; ".join(problems))
         return self

@@ -144,10 +144,18 @@ def set_view(session: Session, row: ThresholdSetRow) -> dict[str, Any]:
 
 
 def _in_omega(thresholds: ThresholdSet) -> ThresholdSet:
+    """The set, if every device-facing value lies in the safe envelope (Ω, band, detector)."""
     problems = thresholds.out_of_bounds()
     if problems:
         raise InvalidInputError(
             "Thresholds outside the search space Ω: " + "; ".join(problems) + "."
+        )
+    outside = thresholds.envelope_problems()
+    if outside:
+        raise InvalidInputError(
+            "Settings outside the safe envelope (docs/architecture.md §2.10): "
+            + "; ".join(outside)
+            + "."
         )
     return thresholds
 
