@@ -1,7 +1,8 @@
 """``exotune export`` / ``import``: a subject built on SQLite travels to SQLite and PostgreSQL.
 
-The source is made through the services (an imported simulated trial, label edits, an SBA
-job run by the real runner, its proposed set approved); the zip goes through the CLI.
+The source is made through the services (two imported simulated trials of an outlier, label
+edits, a BO job run by the real runner, its offered set approved, and a second BO job whose set
+is not offered and stays proposed); the zip goes through the CLI.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from typer.testing import CliRunner
 
 from exotune.cli import app
+from exotune.core.trialio import format_trial
 from exotune.core.types import Mode
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
@@ -51,7 +53,8 @@ from exotune.server.services.trial_import import import_trial
 from exotune.server.services.users import create_user
 from exotune.server.settings import Settings
 
-from .trialdata import trial_csv
+from .test_tuning_flow import outlier_trials
+from .trialdata import for_subject
 
 CODE = "EXP-001"
 PASSWORD = "correct horse battery"
@@ -105,12 +108,12 @@ def _build(settings: Settings) -> None:
             import_trial(
                 s,
                 session_id=visit.id,
-                data=trial_csv(CODE).encode(),
+                data=format_trial(for_subject(trial, CODE)).encode(),
                 filename=f"t{n}.csv",
                 user_id=clinician.id,
                 actor=CLINICIAN,
             )
-            for n in (1, 2)
+            for n, trial in enumerate(outlier_trials()[:2], start=1)
         ]
         first = label_service.list_labels(s, trial_id=trials[0].id)
         label_service.update_label(
@@ -133,7 +136,7 @@ def _build(settings: Settings) -> None:
         job = create_job(
             s,
             subject_id=subject.id,
-            job_in=TuningJobCreate(method="sba", pair="W-SD"),
+            job_in=TuningJobCreate(method="bo", pair="W-SD", iterations=3),
             user=clinician,
         )
         job_id, subject_id = job.id, subject.id
@@ -141,6 +144,7 @@ def _build(settings: Settings) -> None:
     run_job(settings, job_id)
     with transaction(sessions) as s:
         (proposed,) = list_sets(s, subject_id=subject_id)
+        assert proposed.metrics["offered"] is True, proposed.metrics
         user = s.scalar(select(type(clinician)).where(type(clinician).email == CLINICIAN))
         assert user is not None
         approve(s, set_id=proposed.id, user=user, password=PASSWORD, meaning="reviewed", if_match=1)
@@ -158,6 +162,9 @@ def _build(settings: Settings) -> None:
         )
         bo_id = bo.id
     run_job(settings, bo_id)  # its observations travel too; its set stays proposed
+    with transaction(sessions) as s:  # not offered (no better on trial 2): its verdict travels
+        newest = list_sets(s, subject_id=subject_id)[0]
+        assert (newest.status, newest.metrics["offered"]) == ("proposed", False), newest.metrics
     engine.dispose()
 
 
@@ -344,11 +351,13 @@ def test_round_trip(source: Source, settings: Settings) -> None:
     assert after["jobs"] == before["jobs"]
     assert after["trace"] == before["trace"]
     assert after["jobs"][1][6:9] == ([1], [2], {1: 4, 2: 1})  # BO: trial 1 trains, 2 evaluates
-    assert [len(t) for t in after["trace"]] == [0, 3]
+    assert [len(t) for t in after["trace"]] == [3, 3]
     assert sorted((v[0], v[1], v[-1]) for v in after["sets"]) == [
         (1, "approved", True),
         (2, "proposed", True),
     ]
+    # The verdict travels with the set: imported, it is still approved only despite it.
+    assert sorted((v[0], v[3]["offered"]) for v in after["sets"]) == [(1, True), (2, False)]
     assert after["chain_ok"]
 
     engine = make_engine(settings)

@@ -104,6 +104,14 @@ async def test_all_pairs_bo_job_tunes_the_three_in_order(api: Api) -> None:
     assert metrics["evaluations"] == total
     assert metrics["pairs"] == PAIRS
     assert set(metrics["best_j_by_pair"]) == set(PAIRS)
+    # The set as a whole is proven on the unseen trials, and offered.
+    assert (metrics["offered"], metrics["reason"]) == (True, result["proof"]["reason"])
+    assert result["threshold_set"] == {
+        "proposed": True,
+        "id": proposed["id"],
+        "version": proposed["version"],
+        "offered": True,
+    }
 
 
 async def test_all_pairs_sba_job(api: Api) -> None:
@@ -118,9 +126,16 @@ async def test_all_pairs_sba_job(api: Api) -> None:
     assert job["status"] == "succeeded", job
     assert job["trace"] == []
     assert [r["pair"] for r in job["result"]["results"]] == PAIRS
-    proposed = await _proposed(api, subject_id, clinician)
-    assert _changed(proposed["thresholds"], ThresholdSet.default("ewalk")) <= _allowed(PAIRS)
-    assert proposed["metrics"]["after_overall_accuracy"] is not None
+    # On this subject SBA keeps every pair as it was (do-no-harm, or not offered on its own
+    # unseen trials): a result that changes no threshold proposes no set.
+    assert _changed(job["result"]["thresholds"], ThresholdSet.default("ewalk")) == set()
+    assert job["result"]["proof"]["changed"] is False
+    assert job["result"]["threshold_set"] == {
+        "proposed": False,
+        "message": "No threshold set proposed: it changes no threshold.",
+    }
+    listed = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
+    assert listed.json() == []
 
 
 async def test_an_interrupted_all_pairs_bo_job_resumes_pair_by_pair(api: Api) -> None:

@@ -134,6 +134,8 @@ async def test_bo_job_to_approved_set(api: Api) -> None:
     assert (
         newest["metrics"]["after_overall_accuracy"] >= newest["metrics"]["before_overall_accuracy"]
     )
+    # Offered on unseen trials: it approves with no acknowledgement, as before.
+    assert (newest["metrics"]["offered"], newest["metrics"]["approve_despite"]) == (True, [])
 
     done = await _approve(api, newest["id"], clinician, etag=listed.headers["ETag"])
     assert done.status_code == 200, done.text

@@ -62,7 +62,10 @@ def propose_threshold_set(
     responses=_404
     | documented(
         status_403="Wrong password (the attempt is audited).",
-        status_409="The set is not proposed, or a newer version is approved.",
+        status_409=(
+            "The set is not proposed, a newer version is approved, or the set is not offered "
+            "for approval and approve_despite does not name exactly what it is approved despite."
+        ),
         status_412="If-Match is not the subject's current version.",
         status_428="If-Match is missing.",
     ),
@@ -78,7 +81,7 @@ def approve_threshold_set(
         str | None, Header(description="The subject's current threshold-set version (ETag).")
     ] = None,
 ) -> ThresholdSetOut:
-    """Approve a proposed set, signed with the password; the approved one is superseded."""
+    """Approve a proposed set, signed with the password (one not offered: with approve_despite)."""
     version = threshold_sets.parse_if_match(if_match)
     row = threshold_sets.approve(
         session,
@@ -87,6 +90,7 @@ def approve_threshold_set(
         password=body.password,
         meaning=body.meaning,
         if_match=version,
+        approve_despite=body.approve_despite,
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))

@@ -221,7 +221,8 @@ class ThresholdSetRow(Base):
     created_at: Mapped[datetime] = mapped_column(UtcDateTime, default=utcnow)
     decided_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
     decided_at: Mapped[datetime | None] = mapped_column(UtcDateTime)
-    decision_meaning: Mapped[str | None] = mapped_column(String(255))
+    # Text: an approval despite the verdict adds each phrase it is approved despite.
+    decision_meaning: Mapped[str | None] = mapped_column(Text)
 
 
 class TuningJobRow(Base):

@@ -42,7 +42,7 @@ from ..services.jobs import (
     requeue,
     snapshot,
 )
-from ..services.threshold_sets import add_proposed, base_thresholds
+from ..services.threshold_sets import NOT_OFFERED, add_proposed, base_thresholds
 from ..settings import Settings
 
 log = logging.getLogger(__name__)
@@ -352,17 +352,26 @@ def _conclude(
     *,
     shutting_down: bool,
 ) -> None:
-    """Store the result: re-queued (shut down), cancelled, or succeeded with a proposed set."""
+    """Store the result: re-queued (shut down), cancelled, or succeeded with a proposed set.
+
+    A result that changes no threshold (its proof says ``changed`` False) succeeds but
+    proposes no set: there would be nothing to sign. ``threshold_set`` in the stored result
+    says which set the job proposed, or why none.
+    """
     document = jsonable(result.to_dict())
     if shutting_down and not job.cancel_requested:
         # Shut down mid-run: back to the queue; the next start resumes from history.
         requeue(session, job, reason=SHUTDOWN_REASON)
     elif job.cancel_requested:
-        _finish(session, job, "cancelled", result=document)
+        cancelled = _no_set("the job was cancelled.")
+        _finish(session, job, "cancelled", result=document | cancelled)
+    elif document["proof"] is not None and not document["proof"]["changed"]:
+        unchanged = _no_set(_without_verdict_word(document["proof"]["reason"]))
+        _finish(session, job, "succeeded", result=document | unchanged)
     else:
         _finish(session, job, "succeeded", result=document)
         subject = session.get_one(SubjectRow, job.subject_id)
-        add_proposed(
+        row = add_proposed(
             session,
             subject=subject,
             thresholds=result.thresholds,
@@ -371,6 +380,19 @@ def _conclude(
             tuning_job_id=job.id,
             metrics=_metrics(document),
         )
+        offered = None if document["proof"] is None else bool(document["proof"]["offered"])
+        proposed = {"proposed": True, "id": row.id, "version": row.version, "offered": offered}
+        job.result = document | {"threshold_set": proposed}
+
+
+def _no_set(why: str) -> dict[str, Any]:
+    """The ``threshold_set`` entry of a result that proposes no set, and why."""
+    return {"threshold_set": {"proposed": False, "message": f"No threshold set proposed: {why}"}}
+
+
+def _without_verdict_word(reason: str) -> str:
+    """The verdict's reason without its leading "Not offered: " (the caller says what it means)."""
+    return reason.removeprefix(NOT_OFFERED)
 
 
 def _metrics(document: dict[str, Any]) -> dict[str, Any]:
@@ -383,4 +405,34 @@ def _metrics(document: dict[str, Any]) -> dict[str, Any]:
     }
     if "results" in document:  # several pairs: J per pair, the pairs that ran
         metrics |= {"best_j_by_pair": document["best_j_by_pair"], "pairs": document["ran"]}
+    if document["proof"] is not None:
+        metrics |= _verdict_metrics(document["proof"])
     return metrics
+
+
+def _verdict_metrics(proof: dict[str, Any]) -> dict[str, Any]:
+    """The verdict on unseen trials as the set records it, and what an approval must confirm.
+
+    ``approve_despite`` is what the approve request must name to approve a set that is not
+    offered: its regressions, or, when it has none (it changes nothing on the unseen trials,
+    or there are none), the reason itself. Empty for an offered set.
+    """
+    regressions = list(proof["regressions"])
+    despite: list[str] = []
+    if not proof["offered"]:
+        despite = regressions or [_without_verdict_word(proof["reason"]).rstrip(".")]
+    switches, wrong = proof["deltas"]["false_switches"], proof["deltas"]["wrong_mode_s"]
+    return {
+        "offered": bool(proof["offered"]),
+        "reason": proof["reason"],
+        "regressions": regressions,
+        "approve_despite": despite,
+        "proof_basis": proof["basis"],
+        "proof_trials": list(proof["trials"]),
+        "before_false_switches": switches["before"],
+        "after_false_switches": switches["after"],
+        "before_false_switches_per_min": switches["per_min_before"],
+        "after_false_switches_per_min": switches["per_min_after"],
+        "before_wrong_mode_s": wrong["before"],
+        "after_wrong_mode_s": wrong["after"],
+    }

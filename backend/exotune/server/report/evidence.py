@@ -103,7 +103,13 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
                 "after": overall("after"),
                 "proposal": None
                 if proposal is None
-                else {"version": proposal.version, "status": proposal.status},
+                else {
+                    "version": proposal.version,
+                    "status": proposal.status,
+                    "offered": proposal.metrics.get("offered"),  # None: no verdict
+                },
+                # A result that changes no threshold proposes none, and says so.
+                "no_set": (result.get("threshold_set") or {}).get("message"),
                 "error": job.error,
             }
         )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import Field
 
@@ -23,10 +23,23 @@ class ThresholdSetCreate(InputModel):
 
 
 class ApprovalIn(InputModel):
-    """The approving clinician's password (an electronic signature) and its meaning."""
+    """The approving clinician's password (an electronic signature) and its meaning.
+
+    ``approve_despite`` acknowledges, phrase by phrase, what a set that is not offered for
+    approval is approved despite: exactly the set's ``metrics.approve_despite``.
+    """
 
     password: str = Field(min_length=1, max_length=1024)
     meaning: str = Field(min_length=1, max_length=255, examples=["approved for use"])
+    approve_despite: list[Annotated[str, Field(min_length=1, max_length=500)]] | None = Field(
+        default=None,
+        max_length=32,
+        description=(
+            "Only for a set that is not offered (metrics.offered false): every phrase of its "
+            "metrics.approve_despite, in any order; a partial or stale list is refused (409)."
+        ),
+        examples=[["loses 1 of 3 W-S detection(s)", "adds 2 false switch(es)"]],
+    )
 
 
 class RejectionIn(InputModel):

@@ -24,6 +24,8 @@ from .common import get_or_404
 from .subjects import get_subject
 
 APPROVAL_MEANING = "approved for use"
+#: How the verdict on unseen trials (core.tuning.proof) begins a reason when not offered.
+NOT_OFFERED = "Not offered: "
 
 
 class PreconditionRequiredError(AppError):
@@ -256,9 +258,20 @@ def parse_if_match(value: str | None) -> int:
 
 
 def approve(
-    session: Session, *, set_id: int, user: UserRow, password: str, meaning: str, if_match: int
+    session: Session,
+    *,
+    set_id: int,
+    user: UserRow,
+    password: str,
+    meaning: str,
+    if_match: int,
+    approve_despite: Sequence[str] | None = None,
 ) -> ThresholdSetRow:
-    """Approve a proposed set (signed by the user's password); supersede the approved one."""
+    """Approve a proposed set (signed by the user's password); supersede the approved one.
+
+    A set its tuning job did not offer (``metrics.offered`` false) is approved only when
+    ``approve_despite`` names exactly what it is approved despite (:func:`despite`).
+    """
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
     try:
@@ -294,6 +307,7 @@ def approve(
         ThresholdSet.from_dict(row.document).validate()
     except ValueError as exc:
         raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+    confirmed = despite(row, approve_despite)
     before = snapshot(row)
     now = utcnow()
     superseded = None
@@ -302,6 +316,8 @@ def approve(
         previous.status = "superseded"
         session.flush()  # the old approved set goes first
     row.status, row.decided_by, row.decided_at = "approved", user.id, now
+    if confirmed:
+        meaning += "; approved despite: " + "; ".join(confirmed)
     row.decision_meaning = meaning
     session.flush()
     audit.record(
@@ -311,9 +327,40 @@ def approve(
         entity_type="threshold_set",
         entity_id=row.id,
         before=before | {"superseded": superseded},
-        after=snapshot(row) | {"superseded_set_id": previous.id if previous else None},
+        after=snapshot(row)
+        | {"superseded_set_id": previous.id if previous else None, "despite": confirmed},
     )
     return row
+
+
+def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[str]:
+    """What approving ``row`` is despite: [] for a set offered as is, or one without a verdict.
+
+    A set that is not offered (its tuning job's proof found it worse, or no better, on
+    trials it did not train on) is approved only when ``acknowledged`` names every phrase of
+    its ``metrics.approve_despite``, no more and no fewer (in any order); a stale or partial
+    acknowledgement is refused, and so is one for a set with nothing to acknowledge.
+    """
+    offered = row.metrics.get("offered")
+    why = str(row.metrics.get("reason") or "Not offered.").removeprefix(NOT_OFFERED)
+    required = [str(p) for p in row.metrics.get("approve_despite") or [why.rstrip(".")]]
+    given = list(acknowledged or [])
+    if offered is not False:  # offered, or no verdict (manual, imported, older jobs)
+        if given:
+            raise ConflictError(
+                f"Threshold set {row.id} is not one to approve despite anything: "
+                + ("its tuning job offered it as it is. " if offered else "it has no verdict. ")
+                + "Approve it without approve_despite."
+            )
+        return []
+    if sorted(given) == sorted(required):
+        return required
+    each = "each regression" if row.metrics.get("regressions") else "that you approve it despite"
+    stale = "The acknowledgement does not name this set's regressions exactly. " if given else ""
+    raise ConflictError(
+        f"{stale}This set is not offered for approval: {why} To approve it anyway, confirm "
+        f"{each}: " + "; ".join(required) + "."
+    )
 
 
 def reject(session: Session, *, set_id: int, user: UserRow, reason: str) -> ThresholdSetRow:
