@@ -150,10 +150,12 @@ async def test_a_job_that_changes_no_threshold_proposes_no_set(api: Api) -> None
         actions = set(s.scalars(select(AuditEventRow.action)))
     assert "tuning_job.succeeded" in actions
     assert "threshold_set.proposed" not in actions
+    report = await api.client.get(f"{API}/subjects/{subject_id}/report.html", headers=clinician)
+    assert "No threshold set proposed: it changes no threshold." in report.text
 
 
 async def test_a_set_not_offered_records_why_and_what_the_user_would_feel(api: Api) -> None:
-    _, job, proposed = await _not_offered_set(api)
+    clinician, job, proposed = await _not_offered_set(api)
     proof = job["result"]["proof"]
     assert proof["basis"] == "evaluation trials"
     assert (proof["changed"], proof["offered"]) == (True, False)
@@ -189,6 +191,10 @@ async def test_a_set_not_offered_records_why_and_what_the_user_would_feel(api: A
         deltas["wrong_mode_s"]["after"],
     )
     assert metrics["before_overall_accuracy"] == job["result"]["before"]["overall"]["accuracy"]
+    report = await api.client.get(
+        f"{API}/subjects/{proposed['subject_id']}/report.html", headers=clinician
+    )
+    assert "v1 (proposed, not offered: worse or no better on unseen trials)" in report.text
 
 
 async def test_a_set_not_offered_is_approved_only_despite_each_regression(api: Api) -> None:

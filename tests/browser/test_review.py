@@ -209,6 +209,15 @@ def test_evaluating_with_another_threshold_set(page: Page, demo_server: DemoServ
     expect(hook(page, "trial-accuracy-overall")).to_contain_text(
         f"{overall['correct']} / {overall['total']}"
     )
+    # What the subject feels with that set, as the API reports it.
+    feel = hook(page, "trial-feel")
+    switches = report["false_switches"]
+    expect(feel.locator("tr[data-measure='false_switches'] td").nth(1)).to_have_text(
+        f"{switches['count']} ({switches['per_min']:.2f} per minute)"
+    )
+    expect(feel.locator("tr[data-measure='wrong_mode'] td").nth(1)).to_contain_text(
+        f"{report['wrong_mode']['s']:.2f} s"
+    )
 
 
 def long_trial_csv(minutes: float, sample_rate_hz: float = 500.0) -> bytes:

@@ -9,10 +9,15 @@ from __future__ import annotations
 
 import re
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import pytest
 from playwright.sync_api import Page, expect
+
+from exotune.core.sim import simulate_cohort
+from exotune.core.trial import Trial
+from exotune.core.trialio import format_trial
 
 from .conftest import (
     BusyJobQueue,
@@ -305,7 +310,14 @@ def test_all_pairs_job_from_the_form_tunes_the_three_and_shows_the_diff(
     expect(rows).to_have_count(3)
     for k, name in enumerate(("W-S/S-W", "W-SA/SA-W", "W-SD/SD-W")):
         expect(rows.nth(k)).to_have_attribute("data-pair", name)
-    expect(page.locator('[data-hook="job-diff"]')).to_be_visible()
+    # A typical subject: no pair is better on its unseen trials, so the set changes no threshold
+    # and the job proposes none, saying why.
+    expect(page.locator('[data-hook="job-set-none"]')).to_have_text(
+        "No threshold set proposed: it changes no threshold."
+    )
+    expect(page.locator('[data-hook="job-verdict"]')).to_have_attribute("data-offered", "false")
+    expect(page.locator('[data-hook="job-diff"]')).to_have_count(0)
+    expect(page.locator('[data-hook="job-approve"]')).to_have_count(0)
     for name in ("job-surrogate-plot", "job-accuracy-plot", "job-convergence-plot"):
         expect(page.locator(f'[data-hook="{name}"]')).to_have_attribute(
             "data-drawn", "true", timeout=TIMEOUT_MS
@@ -314,7 +326,120 @@ def test_all_pairs_job_from_the_form_tunes_the_three_and_shows_the_diff(
 
     with demo_server.client("clinician") as client:
         job = client.get(f"/tuning-jobs/{job_id}").json()
+        sets = client.get(f"/subjects/{other['id']}/threshold-sets").json()
     assert job["pair"] == "all"
+    assert job["result"]["threshold_set"]["proposed"] is False
+    assert [s for s in sets if s["tuning_job_id"] == job_id] == []
     assert [row["pair"] for row in job["trace"]] == [
         p for p in ("W-S/S-W", "W-SA/SA-W", "W-SD/SD-W") for _ in range(4)
     ]
+
+
+def _import(client: Any, subject_id: int, code: str, trials: list[Trial]) -> list[int]:
+    visit = client.post("/sessions", json={"subject_id": subject_id})
+    visit.raise_for_status()
+    ids = []
+    for k, trial in enumerate(trials, start=1):
+        text = format_trial(replace(trial, metadata=dict(trial.metadata) | {"subject": code}))
+        files = {"file": (f"{code}-{k}.csv", text, "text/csv")}
+        response = client.post(f"/sessions/{visit.json()['id']}/trials/import", files=files)
+        assert response.status_code == 201, response.text
+        ids.append(response.json()["trials"][0]["id"])
+    client.post(f"/sessions/{visit.json()['id']}/end").raise_for_status()
+    return ids
+
+
+def test_a_set_not_offered_is_approved_only_despite_each_regression(
+    page: Page, demo_server: DemoServer
+) -> None:
+    """SBA of W-SD trained on a misaligned outlier, evaluated on a typical subject's trials:
+    worse there (tests/api/test_tuning_verdict.py pins the same case), so not offered."""
+    code = "LAB-DESPITE-01"
+    outliers = simulate_cohort(3, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
+    typical = simulate_cohort(1, seed=5, exo_model="ewalk", profile="typical", n_trials=3)
+    with demo_server.client("clinician") as client:
+        subject = client.post("/subjects", json={"code": code, "exo_model": "ewalk"})
+        subject.raise_for_status()
+        subject_id = subject.json()["id"]
+        train = _import(client, subject_id, code, [t.trial for t in outliers[2][1]])
+        evaluation = _import(client, subject_id, code, [t.trial for t in typical[0][1]])
+        started = client.post(
+            f"/subjects/{subject_id}/tuning-jobs",
+            json={"method": "sba", "pair": "W-SD", "train_trial_ids": train,
+                  "eval_trial_ids": evaluation},
+        )  # fmt: skip
+        started.raise_for_status()
+        job_id = started.json()["id"]
+        deadline = time.monotonic() + 60
+        while (job := client.get(f"/tuning-jobs/{job_id}").json())["status"] != "succeeded":
+            assert job["status"] in ("queued", "running"), job
+            assert time.monotonic() < deadline, "the SBA job did not finish"
+            time.sleep(0.2)
+        (proposed,) = client.get(f"/subjects/{subject_id}/threshold-sets").json()
+    regressions = proposed["metrics"]["regressions"]
+    assert proposed["metrics"]["offered"] is False
+    assert len(regressions) >= 2, regressions
+
+    allow_console_errors(page, "409")  # the approval refused until every regression is ticked
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/jobs/{job_id}")
+    expect(page.locator('[data-hook="job-page"]')).to_have_attribute("data-job-status", "succeeded")
+    verdict = page.locator('[data-hook="job-verdict"]')
+    expect(verdict).to_have_attribute("data-offered", "false")
+    expect(verdict).to_contain_text(job["result"]["proof"]["reason"])
+    feel = page.locator('[data-hook="job-feel-table"]')
+    expect(feel.locator('tr[data-measure="false_switches"]')).to_contain_text("worse")
+    expect(feel.locator('tr[data-measure="wrong_mode"]')).to_contain_text("worse")
+    listed = page.locator('[data-hook="job-not-offered"] li')
+    expect(listed).to_have_count(len(regressions))
+    approve = page.locator('[data-hook="job-approve"]')
+    expect(approve).to_have_text("Approve despite…")
+    expect(approve).to_have_attribute("data-despite", "true")
+    screenshot(page, "job-not-offered", docs=True)
+
+    approve.click()
+    dialog = page.locator('[data-hook="approve-dialog"]')
+    expect(dialog).to_be_visible()
+    expect(dialog.locator('[data-hook="approve-verdict"]')).to_have_attribute(
+        "data-offered", "false"
+    )
+    rows = dialog.locator('[data-hook="approve-feel"] tbody tr')
+    expect(rows).to_have_count(3)
+    expect(dialog.locator('tr[data-measure="false_switches_per_min"]')).to_contain_text("per min")
+    items = dialog.locator('[data-hook="approve-despite-item"]')
+    expect(items).to_have_count(len(regressions))
+    for k, phrase in enumerate(regressions):
+        expect(items.nth(k)).to_contain_text(phrase)
+    page.locator('[data-hook="approve-password"]').fill(demo_server.accounts["clinician"].password)
+    checks = dialog.locator('[data-hook="approve-despite-check"]')
+    for k in range(len(regressions) - 1):  # all but the last: the page does not send it
+        checks.nth(k).check()
+    screenshot(page, "approve-despite-dialog", docs=True, full_page=False)
+    page.locator('[data-hook="approve-submit"]').click()
+    expect(page.locator('[data-hook="approve-error"]')).to_contain_text("Tick each point")
+    expect(dialog).to_be_visible()
+    with demo_server.client("clinician") as client:
+        assert client.get(f"/subjects/{subject_id}/threshold-sets").json()[0]["status"] == (
+            "proposed"
+        )
+
+    checks.nth(len(regressions) - 1).check()
+    page.locator('[data-hook="approve-submit"]').click()
+    expect(dialog).to_have_count(0)
+    expect(page.locator('[data-hook="job-set-status"]')).to_have_text("approved")
+    signed = "approved for use; approved despite: " + "; ".join(regressions)
+    expect(page.locator('[data-hook="job-decision"]')).to_contain_text(signed)
+
+    with demo_server.client("admin") as admin:
+        (entry,) = admin.get(
+            "/audit",
+            params={"action": "threshold_set.approved", "entity_type": "threshold_set",
+                    "entity_id": str(proposed["id"])},
+        ).json()  # fmt: skip
+    assert entry["after"]["despite"] == regressions
+    assert entry["after"]["decision_meaning"] == signed
+
+    page.goto(f"/#/subjects/{subject_id}")
+    row = page.locator(f'[data-hook="subject-set-row"][data-set-id="{proposed["id"]}"]')
+    expect(row.locator('[data-hook="subject-set-not-offered"]')).to_have_text("was not offered")
+    expect(page.locator('[data-hook="subject-approved-false-switches"]')).to_contain_text("per min")

@@ -1,9 +1,10 @@
 // The trial review's evaluation: accuracy and mean delay per transition with the chosen
-// threshold set (or the Table I defaults), and the labelled transitions the FSM detected or missed.
+// threshold set (or the Table I defaults), what the subject feels (false switches, time in a
+// wrong mode), and the labelled transitions the FSM detected or missed.
 
 import * as api from "../api.js";
 import { TRANSITIONS, badge, h, replace, table } from "../dom.js";
-import { isAbort, sec, signed } from "./common.js";
+import { isAbort, modeName, sec, signed } from "./common.js";
 
 /** The evaluation panel of the review page. `page` is {ctx, trialId, state, controllerFor, timeline}. */
 export function createAccuracy(page) {
@@ -20,7 +21,7 @@ export function createAccuracy(page) {
       const report = await api.get(`/trials/${trialId}/evaluation`, query,
         { signal: page.controllerFor("evaluation") });
       if (seq !== state.seq.evaluation) return;
-      replace(accuracyEl, accuracyTable(report));
+      replace(accuracyEl, accuracyTable(report), feelTable(report));
       replace(detectionsEl, detectionsTable(report));
     } catch (err) {
       if (isAbort(err) || seq !== state.seq.evaluation) return;
@@ -58,6 +59,32 @@ export function createAccuracy(page) {
     out.append(h("tfoot", {}, h("tr", { hook: "trial-accuracy-overall" }, h("th", { scope: "row" }, "All"),
       h("td", { class: "num" }, `${o.correct} / ${o.total}`), h("td", { class: "num" }, pctText(o.accuracy)),
       h("td", {}))));
+    return out;
+  }
+
+  /** False switches (count, per minute, from → to) and time in a wrong mode (overall, per mode). */
+  function feelTable(report) {
+    const fs = report.false_switches;
+    const wm = report.wrong_mode;
+    if (!fs || !wm) return null; // an older server
+    const pctText = (p) => (p === null || p === undefined ? "" : ` (${p.toFixed(1)} % of the labelled time)`);
+    const changes = (fs.by_change || []).map((c) => `${modeName(c.from)} → ${modeName(c.to)}: ${c.count}`);
+    const modes = Object.entries(wm.by_mode || {}).filter(([, m]) => m.s > 0)
+      .map(([mode, m]) => `labelled ${modeName(mode)}: ${sec(m.s)}`);
+    const rows = [
+      { measure: "false_switches", name: "False switches",
+        value: `${fs.count}${fs.per_min === null ? "" : ` (${fs.per_min.toFixed(2)} per minute)`}`,
+        detail: changes.join("; ") || "none" },
+      { measure: "wrong_mode", name: "Time in a wrong mode", value: `${sec(wm.s)}${pctText(wm.pct)}`,
+        detail: modes.join("; ") || "none" },
+    ];
+    const out = table([
+      { label: "What the subject feels", value: (r) => h("strong", {}, r.name) },
+      { label: "This trial", value: (r) => r.value, num: true },
+      { label: "Where", value: (r) => h("span", { class: "small" }, r.detail) },
+    ], rows, { hookName: "trial-feel", rowHook: (r) => ({ measure: r.measure }),
+      caption: `A false switch is an FSM mode change that matches no labelled transition; labelled time ${sec(report.labelled_s || 0)}.` });
+    out.classList.add("review-feel");
     return out;
   }
 

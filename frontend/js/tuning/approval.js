@@ -1,10 +1,12 @@
-// The decision on a job's proposed threshold set: old → new per transition, and the approve
-// (electronic signature: password and its meaning, with If-Match) and reject (with a reason)
-// dialogs. Used by views/job.js.
+// The decision on a job's proposed threshold set: old → new per transition, the verdict on
+// unseen trials, and the approve (electronic signature: password and its meaning, with If-Match;
+// for a set that is not offered, a confirmation of each thing it is approved despite) and reject
+// (with a reason) dialogs. Used by views/job.js.
 
 import * as api from "../api.js";
 import { TRANSITIONS, banner, busy, field, h, table, when } from "../dom.js";
-import { num, setBadge, unitOf } from "./terms.js";
+import { PROOF_BASIS, num, perMinute, percent, secondsText, setBadge, unitOf, verdictLine }
+  from "./terms.js";
 
 const CHANGED = 1e-9;
 
@@ -46,9 +48,12 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
   const section = h("section", { class: "panel decision", hook: "job-set",
     "aria-labelledby": "job-set-title" }, title);
   if (!proposed) {
-    section.append(h("p", { class: "muted", hook: "job-set-none" }, job.status === "succeeded"
-      ? "This job's threshold set was not found among the subject's versions."
-      : "Only a job that succeeded proposes a threshold set."));
+    // A result that changes no threshold proposes no set; the result says why.
+    const none = job.result && job.result.threshold_set;
+    section.append(h("p", { class: "muted", hook: "job-set-none" },
+      none && none.proposed === false ? none.message
+        : job.status === "succeeded" ? "This job's threshold set was not found among the subject's versions."
+          : "Only a job that succeeded proposes a threshold set."));
     return section;
   }
   section.dataset.setId = String(proposed.id);
@@ -65,6 +70,8 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
       + "defaults; their values are not shown here."));
   }
   section.append(diff.el);
+  const verdict = verdictPart(proposed);
+  if (verdict) section.append(verdict);
 
   if (proposed.status !== "proposed") {
     const verb = proposed.status === "rejected" ? "Rejected" : "Approved";
@@ -81,8 +88,9 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
       + `a threshold set is for clinicians; you are logged in as ${ctx.user.role}.`));
     return section;
   }
-  const approve = h("button", { type: "button", class: "primary", hook: "job-approve" },
-    "Approve…");
+  const despite = despiteOf(proposed);
+  const approve = h("button", { type: "button", class: "primary", hook: "job-approve",
+    dataset: { despite: String(despite.length > 0) } }, despite.length ? "Approve despite…" : "Approve…");
   const reject = h("button", { type: "button", hook: "job-reject" }, "Reject…");
   approve.addEventListener("click", () => approveDialog(page, proposed, subject, etag, changedRows, approve));
   reject.addEventListener("click", () => rejectDialog(page, proposed, subject, reject));
@@ -90,6 +98,58 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
     h("span", { class: "muted small" }, "Approval is signed with your password; the device uses "
       + "the approved set from its next step on.")));
   return section;
+}
+
+/** What approving `set` must confirm it is approved despite ([] for a set offered as is). */
+function despiteOf(set) {
+  const m = set.metrics || {};
+  return m.offered === false ? (m.approve_despite || []) : [];
+}
+
+/** For a set not offered, what it would be approved despite; for one without a verdict, that note. */
+function verdictPart(set) {
+  const m = set.metrics || {};
+  if (m.offered === undefined) {
+    return h("p", { class: "muted small", hook: "job-set-no-verdict" }, "This set has no verdict on "
+      + "unseen trials (its job ran before verdicts were recorded): compare the accuracy, false "
+      + "switches and time in a wrong mode below yourself before approving it.");
+  }
+  // The verdict's sentence is in the Result panel above; here, what a decision must weigh.
+  const despite = despiteOf(set);
+  if (!despite.length || set.status !== "proposed") return null;
+  return h("div", { class: "not-offered-panel", hook: "job-not-offered" },
+    h("p", {}, h("strong", {}, "Not offered for approval. "), "A clinician can still approve it, "
+      + "by confirming in the signature dialog each thing it is approved despite:"),
+    h("ul", {}, despite.map((phrase) => h("li", {}, phrase))));
+}
+
+/** Accuracy, false switches per minute and time in a wrong mode before → after, from a set's metrics. */
+function feelSummary(set) {
+  const m = set.metrics || {};
+  const rows = [
+    ["Overall accuracy", "before_overall_accuracy", "after_overall_accuracy", percent],
+    ["False switches", "before_false_switches_per_min", "after_false_switches_per_min", perMinute],
+    ["Time in a wrong mode", "before_wrong_mode_s", "after_wrong_mode_s", secondsText],
+  ].filter(([, b]) => b in m);
+  if (!rows.length) return null;
+  return table([
+    { label: "", value: ([name]) => h("strong", {}, name) },
+    { label: "Before", value: ([, b, , f]) => f(m[b]), num: true },
+    { label: "After", value: ([, , a, f]) => f(m[a]), num: true },
+  ], rows, { hookName: "approve-feel", rowHook: ([, b]) => ({ measure: b.replace(/^before_/, "") }),
+    caption: m.proof_basis ? `Before → after ${PROOF_BASIS[m.proof_basis] || m.proof_basis}, `
+      + "which it did not train on" : "Before → after on the job's evaluation trials" });
+}
+
+/** One checkbox per thing a not-offered set is approved despite; all must be ticked. */
+function despiteChecks(despite) {
+  const boxes = despite.map((phrase) => h("input", { type: "checkbox", name: "approve_despite",
+    value: phrase, hook: "approve-despite-check" }));
+  const el = h("fieldset", { class: "despite-list", hook: "approve-despite" },
+    h("legend", {}, "Approve despite — tick each to confirm"),
+    despite.map((phrase, k) => h("label", { hook: "approve-despite-item" }, boxes[k],
+      h("span", {}, phrase))));
+  return { el, boxes };
 }
 
 function openDialog(page, dialog, opener, first) {
@@ -106,13 +166,19 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
   const meaning = h("input", { type: "text", required: true, maxlength: 255, value: "approved for use",
     hook: "approve-meaning", name: "meaning" });
   const error = h("p", { class: "field-error", role: "alert", hook: "approve-error" });
+  const despite = despiteOf(set);
+  const checks = despite.length ? despiteChecks(despite) : null;
   const submit = h("button", { type: "submit", class: "primary", hook: "approve-submit" },
-    "Sign and approve");
+    despite.length ? "Sign and approve despite" : "Sign and approve");
   const cancel = h("button", { type: "button", hook: "approve-cancel" }, "Cancel");
+  const m = set.metrics || {};
   const form = h("form", { novalidate: true },
-    h("h2", { id: "approve-title" }, `Approve v${set.version} for ${subject.code}`),
+    h("h2", { id: "approve-title" }, `Approve v${set.version} for ${subject.code}`
+      + (despite.length ? " despite its verdict" : "")),
     h("p", {}, "Re-enter your password to sign. The signature, its meaning and the time are "
       + "recorded in the audit log; the previously approved set is superseded."),
+    verdictLine(m.offered, m.reason, "approve-verdict"),
+    feelSummary(set),
     changedRows.length ? h("ul", { class: "change-list", hook: "approve-changes" },
       changedRows.map((r) => h("li", {}, h("strong", {}, r.transition), ` ${num(r.old)} → ${num(r.new)} `
         + `${unitOf(r.transition)} (${r.text})`))) : null,
@@ -120,7 +186,9 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
     h("input", { type: "text", name: "username", autocomplete: "username", value: ctx.user.email,
       hidden: true, readonly: true }),
     field("Password", password),
-    field("Meaning of the signature", meaning, "For example “approved for use”."),
+    field("Meaning of the signature", meaning, "For example “approved for use”."
+      + (despite.length ? " What you confirm below is added to it." : "")),
+    checks ? checks.el : null,
     error,
     h("div", { class: "actions" }, cancel, submit));
   const dialog = h("dialog", { hook: "approve-dialog", "aria-labelledby": "approve-title",
@@ -131,9 +199,17 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
     error.textContent = "";
     if (!password.value) { error.textContent = "Enter your password to sign."; password.focus(); return; }
     if (!meaning.value.trim()) { error.textContent = "Say what the signature means."; meaning.focus(); return; }
+    const unticked = checks ? checks.boxes.find((box) => !box.checked) : null;
+    if (unticked) {
+      error.textContent = "Tick each point to confirm that you approve the set despite it.";
+      unticked.focus();
+      return;
+    }
+    const body = { password: password.value, meaning: meaning.value.trim() };
+    if (checks) body.approve_despite = checks.boxes.map((box) => box.value);
     try {
       await busy(submit, "Approving…", () => api.request("POST", `/threshold-sets/${set.id}/approve`, {
-        body: { password: password.value, meaning: meaning.value.trim() },
+        body,
         headers: { "If-Match": etag || '"0"' }, signal: ctx.signal }));
     } catch (err) {
       if (err.name === "AbortError") return;
@@ -149,7 +225,8 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
       return;
     }
     dialog.close();
-    banner(`Threshold set v${set.version} of ${subject.code} is approved.`, "ok");
+    banner(`Threshold set v${set.version} of ${subject.code} is approved`
+      + (despite.length ? " despite its verdict." : "."), "ok");
     await page.reload();
   });
   openDialog(page, dialog, opener, password);

@@ -1,10 +1,18 @@
-// What a finished tuning job found: the summary, the BO surrogate vs the grid (or the GSA grid),
-// accuracy before/after per transition (table and plot), and the ICF with old vs new thresholds.
-// Used by views/job.js.
+// What a finished tuning job found: the summary with the verdict on unseen trials, the BO
+// surrogate vs the grid (or the GSA grid), accuracy, false switches and time in a wrong mode
+// before/after (tables and plot), and the ICF with old vs new thresholds. Used by views/job.js.
 
 import { plotInto } from "../charts/plot.js";
 import { TRANSITIONS, h, replace, table } from "../dom.js";
-import { num, percent } from "./terms.js";
+import { PROOF_BASIS, num, perMinute, percent, secondsText, verdictLine } from "./terms.js";
+
+/** Less wrong-mode time than this (s) is no change (core.tuning.proof.WRONG_MODE_TOLERANCE_S). */
+const WRONG_MODE_TOLERANCE_S = 0.05;
+
+/** Where a result's before/after were measured, for captions ("on the evaluation trials"). */
+function where(result) {
+  return (result.proof && PROOF_BASIS[result.proof.basis]) || "on the evaluation trials";
+}
 
 /** A definition list of [term, value] pairs (falsy pairs are left out). */
 export function facts(pairs) {
@@ -32,7 +40,41 @@ function accuracyTable(result) {
     { label: "After (tuned)", value: (r) => cell(r.a), num: true },
     { label: "Change", value: (r) => change(r.b, r.a) },
   ], rows, { hookName: "job-accuracy-table", rowHook: (r) => ({ transition: r.name }),
-    caption: "Detected transitions on the evaluation trials, before and after tuning" });
+    caption: `Detected transitions ${where(result)}, before and after tuning` });
+}
+
+/** A change of a "lower is better" figure in words: better ↓, worse ↑ or same. */
+function lowerIsBetter(b, a, tolerance, text) {
+  if (b === null || b === undefined || a === null || a === undefined) {
+    return h("span", { class: "muted" }, "—");
+  }
+  const d = a - b;
+  if (Math.abs(d) <= tolerance) return h("span", { class: "muted" }, "same");
+  return h("strong", { class: d < 0 ? "better" : "worse" },
+    `${d < 0 ? "better ↓ −" : "worse ↑ +"}${text(Math.abs(d))}`);
+}
+
+/** What the subject would feel before → after: false switches and time in a wrong mode. */
+function feelTable(result) {
+  const fs = (r) => (r && r.false_switches) || null;
+  const wm = (r) => (r && r.wrong_mode) || null;
+  const rows = [
+    { measure: "false_switches", name: "False switches", b: fs(result.before), a: fs(result.after),
+      shown: (f) => (f ? `${f.count} (${perMinute(f.per_min)})` : "—"),
+      change: (b, a) => lowerIsBetter(b && b.count, a && a.count, 0, (d) => `${d}`) },
+    { measure: "wrong_mode", name: "Time in a wrong mode", b: wm(result.before), a: wm(result.after),
+      shown: (w) => (w ? `${secondsText(w.s)}${w.pct === null || w.pct === undefined ? ""
+        : ` (${Number(w.pct).toFixed(1)} %)`}` : "—"),
+      change: (b, a) => lowerIsBetter(b && b.s, a && a.s, WRONG_MODE_TOLERANCE_S,
+        (d) => secondsText(d)) },
+  ];
+  return table([
+    { label: "What the subject feels", value: (r) => h("strong", {}, r.name) },
+    { label: "Before (current)", value: (r) => r.shown(r.b), num: true },
+    { label: "After (tuned)", value: (r) => r.shown(r.a), num: true },
+    { label: "Change", value: (r) => r.change(r.b, r.a) },
+  ], rows, { hookName: "job-feel-table", rowHook: (r) => ({ measure: r.measure }),
+    caption: `False switches (per minute of labelled time) and time in a wrong mode ${where(result)}` });
 }
 
 /** A job of all three pairs: per pair that ran, its thresholds before → after, J and notes. */
@@ -61,7 +103,15 @@ function pairsTable(r) {
     caption: "The pairs in the order they were tuned; each starts from the previous one's result" });
 }
 
-/** The "Result" panel: evaluations, search time, J, overall accuracy, notes, staleness. */
+/** "a → b" of a result's before/after through `pick` and `format`. */
+function beforeAfter(r, pick, format) {
+  return `${format(pick(r.before))} → ${format(pick(r.after))}`;
+}
+
+/**
+ * The "Result" panel: the verdict on unseen trials, evaluations, search time, J, accuracy,
+ * false switches and wrong-mode time before → after, notes, staleness.
+ */
 export function summaryPanel(job, trialName) {
   const r = job.result;
   // The core names a server trial "trial <id>": show the subject's own trial names.
@@ -69,18 +119,27 @@ export function summaryPanel(job, trialName) {
     const found = /^trial (\d+)$/.exec(t.name || "");
     return found ? trialName(Number(found[1])) : t.name;
   }).filter(Boolean);
+  const proof = r.proof || null;
+  const feel = r.before && r.before.false_switches;
   return h("section", { class: "panel", hook: "job-summary", "aria-labelledby": "job-summary-title" },
     h("h2", { id: "job-summary-title" }, "Result"),
+    proof ? verdictLine(proof.offered, proof.reason, "job-verdict") : null,
     facts([
       ["Objective evaluations", String(r.evaluations)],
       ["Search time", `${Number(r.seconds).toFixed(1)} s`],
       r.results ? ["Pairs tuned", `${(r.ran || []).join(" → ") || "none"}`
         + (r.stopped ? " (stopped before the end)" : "")]
         : ["J of the proposed thresholds", r.best_j === null ? "—" : Number(r.best_j).toPrecision(4)],
-      ["Overall accuracy", `${percent(r.before && r.before.overall && r.before.overall.accuracy)} → `
-        + `${percent(r.after && r.after.overall && r.after.overall.accuracy)}`],
-      ["Evaluation trials", evalNames.length ? evalNames.join(", ") : "none"],
+      ["Overall accuracy", beforeAfter(r, (x) => x && x.overall && x.overall.accuracy, percent)],
+      feel && ["False switches", beforeAfter(r, (x) => x && x.false_switches.per_min, perMinute)],
+      feel && ["Time in a wrong mode", beforeAfter(r, (x) => x && x.wrong_mode.s, secondsText)],
+      [proof ? "Unseen trials" : "Evaluation trials", evalNames.length ? evalNames.join(", ")
+        : "none"],
+      proof && ["Proven", PROOF_BASIS[proof.basis] || proof.basis],
     ]),
+    proof && proof.notes && proof.notes.length
+      ? h("ul", { class: "notes", hook: "job-proof-notes" }, proof.notes.map((n) => h("li", {}, n)))
+      : null,
     r.notes && r.notes.length ? h("ul", { class: "notes" }, r.notes.map((n) => h("li", {}, n))) : null,
     r.results ? h("h3", {}, "Per pair") : null,
     r.results ? pairsTable(r) : null,
@@ -121,8 +180,9 @@ export function resultPanels(page, { job, subject, proposed, baseline }) {
   plots.push(acc);
   plotInto(acc, `/plots/tuning-jobs/${job.id}/accuracy`, {}, ctx.signal);
   out.push(h("section", { class: "panel", "aria-labelledby": "job-acc-title" },
-    h("h2", { id: "job-acc-title" }, "Accuracy before and after, per transition"),
-    h("div", { class: "grid-2" }, accuracyTable(job.result), acc)));
+    h("h2", { id: "job-acc-title" }, "Accuracy, false switches and time in a wrong mode, before and after"),
+    h("div", { class: "grid-2" }, h("div", { class: "stack" }, accuracyTable(job.result),
+      job.result.before && job.result.before.false_switches ? feelTable(job.result) : null), acc)));
 
   const icf = h("div", { class: "plot", hook: "job-icf-plot", role: "img",
     "aria-label": "ICF distributions with the old and the new thresholds" });

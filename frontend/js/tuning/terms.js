@@ -1,8 +1,9 @@
 // The tuning vocabulary, as every page names and shows it: the three methods, the threshold
-// pairs (and "all" of them), a threshold's unit and value, an accuracy, and the badges of a
-// threshold set's and a tuning job's status. Used by the subject and job pages and js/tuning/.
+// pairs (and "all" of them), a threshold's unit and value, an accuracy, false switches per minute
+// and seconds in a wrong mode, the verdict on unseen trials, and the badges of a threshold set's
+// and a tuning job's status. Used by the subject and job pages and js/tuning/.
 
-import { badge } from "../dom.js";
+import { badge, h } from "../dom.js";
 
 /** The three tuning methods, as the form and the job page name and explain them. */
 export const METHODS = {
@@ -54,4 +55,34 @@ export function jobBadge(status) {
 /** A 0–100 accuracy from a job result or set metrics as text ("66.7 %"). */
 export function percent(value) {
   return value === null || value === undefined ? "—" : `${Number(value).toFixed(1)} %`;
+}
+
+/** False switches per minute of labelled time as text ("0.63 per min"; — when unknown). */
+export function perMinute(value) {
+  return value === null || value === undefined ? "—" : `${Number(value).toFixed(2)} per min`;
+}
+
+/** Seconds as text ("3.7 s"; — when unknown). */
+export function secondsText(value) {
+  return value === null || value === undefined ? "—" : `${Number(value).toFixed(1)} s`;
+}
+
+/** Where a verdict was proven, in words (its `basis`). */
+export const PROOF_BASIS = {
+  "evaluation trials": "on the evaluation trials",
+  "leave-one-trial-out": "on held-out trials (leave-one-trial-out)",
+  none: "on no unseen trial",
+};
+
+/**
+ * The verdict on unseen trials (a job result's `proof`, or a set's `metrics`): a badge that says
+ * offered or not offered, and the sentence why. Null when there is no verdict (older jobs,
+ * manual sets).
+ */
+export function verdictLine(offered, reason, hookName) {
+  if (offered === null || offered === undefined) return null;
+  return h("p", { class: `verdict ${offered ? "offered" : "not-offered"}`, hook: hookName,
+    dataset: { offered: String(Boolean(offered)) } },
+  badge(offered ? "offered" : "not offered", offered ? "ok" : "bad"), " ",
+  h("span", { hook: `${hookName}-reason` }, reason || ""));
 }

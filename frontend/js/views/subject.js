@@ -5,7 +5,8 @@ import * as api from "../api.js";
 import { plotInto, purge } from "../charts/plot.js";
 import { TRANSITIONS, badge, empty, h, pct, replace, table, when } from "../dom.js";
 import { people } from "../people.js";
-import { METHODS, jobBadge, num, pairLabel, percent, setBadge, unitOf } from "../tuning/terms.js";
+import { METHODS, jobBadge, num, pairLabel, perMinute, percent, setBadge, unitOf }
+  from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
 
 const TRIAL_KIND = { recording: "warn", stopped: "neutral", imported: "neutral" };
@@ -35,6 +36,11 @@ function header(subject, sets) {
     ? sets.value.data.find((x) => x.status === "approved") : null;
   const accuracy = approvedSet && approvedSet.metrics
     ? percent(approvedSet.metrics.after_overall_accuracy) : pct(subject.approved_accuracy);
+  // Beside it, the false switches its job measured on unseen trials (sets proven since issue 16).
+  const switches = approvedSet && approvedSet.metrics
+    && approvedSet.metrics.after_false_switches_per_min !== undefined
+    ? h("span", { hook: "subject-approved-false-switches" },
+      ` · false switches ${perMinute(approvedSet.metrics.after_false_switches_per_min)}`) : null;
   const approved = subject.approved_version !== null && subject.approved_version !== undefined
     ? h("span", {}, `version ${subject.approved_version} `, badge("approved", "ok"))
     : h("span", { class: "muted" }, "none yet (Table I defaults)");
@@ -43,7 +49,7 @@ function header(subject, sets) {
     ["Height", subject.height_cm ? `${subject.height_cm} cm` : "—"],
     ["Weight", subject.weight_kg ? `${subject.weight_kg} kg` : "—"],
     ["Approved thresholds", approved],
-    ["Approved set accuracy", accuracy],
+    ["Approved set accuracy", switches ? h("span", {}, accuracy, switches) : accuracy],
     ["Awaiting approval", subject.proposed_count ? `${subject.proposed_count} set(s)`
       : "none"],
   ];
@@ -114,17 +120,25 @@ function historySection(sets, who, ctx, plots) {
       + "version 1 and waits for a clinician's approval."));
   } else {
     const metric = (s, key) => (s.metrics && s.metrics[key] !== undefined ? percent(s.metrics[key]) : "—");
+    const has = (s, key) => Boolean(s.metrics) && key in s.metrics;
     body.push(table([
       { label: "Version", value: (s) => `v${s.version}`, num: true },
-      { label: "Status", value: (s) => setBadge(s.status) },
+      // A set its job did not offer says so beside its status (approving it needs a confirmation).
+      { label: "Status", value: (s) => (has(s, "offered") && s.metrics.offered === false
+        ? [setBadge(s.status), " ", h("span", { hook: "subject-set-not-offered" },
+          badge(s.status === "proposed" ? "not offered" : "was not offered", "bad"))]
+        : setBadge(s.status)) },
       { label: "Method", value: (s) => (METHODS[s.source_method] ? METHODS[s.source_method].short
         : s.source_method) },
       { label: "Proposed by", value: (s) => (s.tuning_job_id
         ? h("a", { href: `#/jobs/${s.tuning_job_id}`, hook: "subject-set-job" }, `job ${s.tuning_job_id}`)
         : s.created_by_email || who(s.created_by)) },
       { label: "Created", value: (s) => when(s.created_at) },
-      { label: "Accuracy before → after", value: (s) => (s.metrics && "after_overall_accuracy" in s.metrics
+      { label: "Accuracy before → after", value: (s) => (has(s, "after_overall_accuracy")
         ? `${metric(s, "before_overall_accuracy")} → ${metric(s, "after_overall_accuracy")}` : "—") },
+      { label: "False switches before → after", value: (s) => (has(s, "after_false_switches_per_min")
+        ? `${perMinute(s.metrics.before_false_switches_per_min)} → `
+          + `${perMinute(s.metrics.after_false_switches_per_min)}` : "—") },
       { label: "Decided by", value: (s) => (s.decided_at ? s.decided_by_email || who(s.decided_by)
         : "—") },
       { label: "Decided", value: (s) => when(s.decided_at) },
