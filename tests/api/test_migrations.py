@@ -15,7 +15,7 @@ from sqlalchemy import inspect, select
 from exotune.server.db.base import Base
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import alembic_config, current_revision, head_revision, upgrade
-from exotune.server.db.models import TrialRow, VisitSessionRow
+from exotune.server.db.models import ThresholdSetRow, TrialRow, VisitSessionRow
 from exotune.server.settings import Settings
 
 from .factories import make_subject, make_user
@@ -83,6 +83,39 @@ def test_0005_clears_the_file_names_of_imported_trials(settings: Settings) -> No
                 select(TrialRow.status, TrialRow.name).order_by(TrialRow.number)
             ).all()
         assert [tuple(row) for row in names] == [("imported", None), ("recording", "kept")]
+    finally:
+        engine.dispose()
+
+
+def test_0006_keeps_every_meaning_and_takes_a_longer_one(settings: Settings) -> None:
+    """An approval despite the verdict appends its regressions to the meaning (over 255 chars)."""
+    engine = make_engine(settings)
+    try:
+        upgrade(engine, "0005")
+        with transaction(session_factory(engine)) as s:
+            subject = make_subject(s)
+            s.add(
+                ThresholdSetRow(
+                    subject_id=subject.id,
+                    version=1,
+                    status="approved",
+                    document={},
+                    source_method="manual",
+                    metrics={},
+                    decision_meaning="approved for use",
+                )
+            )
+        upgrade(engine)
+        longer = "approved for use; approved despite: " + "; ".join(
+            ["adds 19 false switch(es) (0.00 → 6.43 per minute)"] * 8
+        )
+        with transaction(session_factory(engine)) as s:
+            (row,) = s.scalars(select(ThresholdSetRow))
+            assert row.decision_meaning == "approved for use"
+            row.decision_meaning = longer
+        with transaction(session_factory(engine)) as s:
+            assert s.scalars(select(ThresholdSetRow.decision_meaning)).one() == longer
+        assert len(longer) > 255
     finally:
         engine.dispose()
 
