@@ -286,3 +286,36 @@ async def test_an_offered_set_and_a_manual_one_approve_as_before(api: Api) -> No
     done = await _approve(api, manual.json()["id"], clinician)
     assert done.status_code == 200, done.text
     assert done.json()["meaning"] == MEANING
+
+
+async def test_a_set_no_better_on_unseen_trials_is_approved_only_despite_the_reason(
+    api: Api,
+) -> None:
+    """Not offered without a regression (it changes nothing there): the reason is confirmed."""
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    # SBA of the sit pair on the small-step-descent outlier: W-S/S-W move, nothing changes.
+    started = await api.client.post(
+        f"{API}/subjects/{subject_id}/tuning-jobs",
+        json={"method": "sba", "pair": "W-S"},
+        headers=clinician,
+    )
+    assert started.status_code == 202, started.text
+    job = await _wait(api, started.json()["id"], clinician)
+    proof = job["result"]["proof"]
+    assert (proof["changed"], proof["offered"], proof["regressions"]) == (True, False, [])
+    (proposed,) = (
+        await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
+    ).json()
+    phrase = proof["reason"].removeprefix("Not offered: ").rstrip(".")
+    assert phrase.endswith("it changes nothing"), phrase
+    assert proposed["metrics"]["approve_despite"] == [phrase]
+
+    refused = await _approve(api, proposed["id"], clinician, despite=[])
+    assert refused.status_code == 409, refused.text
+    assert refused.json()["detail"] == (
+        f"This set is not offered for approval: {phrase}. To approve it anyway, confirm that "
+        f"you approve it despite: {phrase}."
+    )
+    approved = await _approve(api, proposed["id"], clinician, despite=[phrase])
+    assert approved.status_code == 200, approved.text
+    assert approved.json()["meaning"] == f"{MEANING}; approved despite: {phrase}"
