@@ -188,11 +188,17 @@ async def test_all_pairs_job_tunes_the_pairs_with_data_and_notes_the_other(api: 
     assert "none of the trials contains a W-SD ground-truth transition" in reason
     assert f"W-SD/SD-W not tuned: {reason}" in result["notes"]
     assert {row["pair"] for row in job["trace"]} == {"W-S/S-W", "W-SA/SA-W"}
-    proposed = await _proposed(api, subject_id, clinician)
-    assert _changed(proposed["thresholds"], ThresholdSet.default("ewalk")) <= _allowed(
-        result["ran"]
-    )
-    assert proposed["metrics"]["pairs"] == result["ran"]
+    # The sit and stair-ascent pairs already work with Table I for this subject: whatever BO
+    # finds changes nothing on their unseen trials, so neither is chained into the set, the
+    # set changes no threshold, and no set is proposed (the skipped pair is not touched).
+    assert result["proof"]["changed"] is False
+    assert result["thresholds"] == ThresholdSet.default("ewalk").to_dict()
+    assert result["threshold_set"] == {
+        "proposed": False,
+        "message": "No threshold set proposed: it changes no threshold.",
+    }
+    for pair_result in result["results"]:
+        assert not pair_result["proof"]["offered"], pair_result["proof"]["reason"]
 
 
 async def test_all_pairs_job_fails_only_when_no_pair_can_be_tuned(api: Api) -> None:
