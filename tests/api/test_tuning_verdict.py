@@ -31,7 +31,7 @@ MEANING = "approved for use"
 
 @cache
 def mixed_trials() -> tuple[list[Trial], list[Trial]]:
-    """Three trials of a misaligned outlier (to train on) and three of a typical subject.
+    """Two trials of a misaligned outlier (to train on) and three of a typical subject.
 
     SBA scales W-SD/SD-W to the misaligned subject's ICF-2; on the typical subject's trials
     (the evaluation trials) those thresholds lose an SD-W detection and add false switches
@@ -40,7 +40,8 @@ def mixed_trials() -> tuple[list[Trial], list[Trial]]:
     outliers = simulate_cohort(3, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
     assert outliers[2][0].outlier_kind == "misaligned"
     typical = simulate_cohort(1, seed=5, exo_model="ewalk", profile="typical", n_trials=3)
-    return [t.trial for t in outliers[2][1]], [t.trial for t in typical[0][1]]
+    # Two: on all three, SBA's W-SD/SD-W (14.2, 15.7) changes nothing on the typical trials.
+    return [t.trial for t in outliers[2][1][:2]], [t.trial for t in typical[0][1]]
 
 
 async def _import(
