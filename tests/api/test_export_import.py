@@ -205,13 +205,19 @@ def _state(settings: Settings) -> dict[str, Any]:
                         [(h["action"], h["actor_email"], h["at"], _norm(h, t.id)) for h in history],
                     )
                 )
+        # What the set is travels; its decision does not (imported sets are proposals,
+        # tests/api/test_bundle_trust.py): status and decision are compared in the test.
         sets = [
-            (r.version, r.status, r.document, r.metrics, r.source_method, r.decision_meaning,
-             r.decided_at, r.created_at, r.tuning_job_id is not None)
+            (r.version, r.document, r.source_method, r.tuning_job_id is not None,
+             {k: v for k, v in r.metrics.items() if k != "imported"})
             for r in list_sets(s, subject_id=subject.id)
         ]  # fmt: skip
-        approved = next(r.id for r in list_sets(s, subject_id=subject.id) if r.status == "approved")
-        report = evaluate_trial(s, trial_id=trials[0].id, threshold_set_id=approved)
+        decisions = [
+            (r.version, r.status, r.decision_meaning, r.decided_at, r.metrics.get("imported"))
+            for r in list_sets(s, subject_id=subject.id)
+        ]
+        first = next(r.id for r in list_sets(s, subject_id=subject.id) if r.version == 1)
+        report = evaluate_trial(s, trial_id=trials[0].id, threshold_set_id=first)
         report.pop("trial_id")
         report["threshold_set"].pop("id")
         for part in report["trials"]:
@@ -245,7 +251,8 @@ def _state(settings: Settings) -> dict[str, Any]:
         ]
         chain = verify_chain(s)
     engine.dispose()
-    return {"samples": samples, "labels": labels, "sets": sets, "report": report,
+    return {"samples": samples, "labels": labels, "sets": sets, "decisions": decisions,
+            "report": report,
             "jobs": jobs, "trace": trace, "chain_ok": chain.ok}  # fmt: skip
 
 
@@ -345,10 +352,20 @@ def test_round_trip(source: Source, settings: Settings) -> None:
     assert after["trace"] == before["trace"]
     assert after["jobs"][1][6:9] == ([1], [2], {1: 4, 2: 1})  # BO: trial 1 trains, 2 evaluates
     assert [len(t) for t in after["trace"]] == [0, 3]
-    assert sorted((v[0], v[1], v[-1]) for v in after["sets"]) == [
-        (1, "approved", True),
-        (2, "proposed", True),
+    assert [(v[0], v[3]) for v in after["sets"]] == [(2, True), (1, True)]  # newest first
+    # The approved set of the source is a proposal here, its decision kept as information.
+    (v2, v1) = before["decisions"]
+    assert [d[:4] for d in after["decisions"]] == [
+        (2, "proposed", None, None),
+        (1, "proposed", None, None),
     ]
+    assert v1[1] == "approved"
+    origin = after["decisions"][1][4]
+    assert origin["status"] == "approved"
+    assert origin["decided_by"] == CLINICIAN
+    assert origin["decision_meaning"] == v1[2]
+    assert origin["decided_at"] == v1[3].isoformat()
+    assert after["decisions"][0][4]["status"] == v2[1] == "proposed"
     assert after["chain_ok"]
 
     engine = make_engine(settings)

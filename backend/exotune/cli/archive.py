@@ -7,12 +7,13 @@ server stack is imported inside each command, so that the other commands start w
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from .common import UsageError, database, stdout, user_errors
+from .common import UsageError, database, stdout, subject_code, user_errors
 
 
 def export_cmd(
@@ -26,6 +27,7 @@ def export_cmd(
     from ..server.services.archive import export_subject
 
     with user_errors():
+        subject_code(subject)
         if out.exists():
             raise UsageError(f"{out} exists already; choose another --out")
         with database() as sessions, transaction(sessions) as session:
@@ -63,18 +65,26 @@ def import_cmd(
                     raise UsageError(f"--as {as_email}: there is no user with this email")
             result = import_subject(session, data=data, as_user=user)
     counts = ", ".join(f"{n} {name.replace('_', ' ')}" for name, n in result.counts.items())
-    stdout.print(
-        f"imported subject {result.code} (id {result.subject_id}): {counts}", highlight=False
-    )
+    say = partial(stdout.print, highlight=False, soft_wrap=True)
+    say(f"imported subject {result.code} (id {result.subject_id}): {counts}")
+    if result.proposed_versions:
+        versions = ", ".join(str(v) for v in result.proposed_versions)
+        say(
+            f"{len(result.proposed_versions)} threshold sets (proposed here, versions {versions}): "
+            "an import approves nothing; a clinician of this database approves the set to use"
+        )
+    if result.sessions_ended:
+        say(
+            "sessions open in the export, ended here (an import binds no device): "
+            + ", ".join(str(n) for n in result.sessions_ended)
+        )
     if result.unmatched_users:
-        stdout.print(
+        say(
             "users without an account here (kept in the audit entry): "
-            + ", ".join(result.unmatched_users),
-            highlight=False,
+            + ", ".join(result.unmatched_users)
         )
     if result.unmatched_devices:
-        stdout.print(
+        say(
             "devices not registered here (sessions without device; serials in the audit entry): "
-            + ", ".join(result.unmatched_devices),
-            highlight=False,
+            + ", ".join(result.unmatched_devices)
         )

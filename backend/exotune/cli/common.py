@@ -80,6 +80,19 @@ def accuracy_config(early_s: float, late_strides: float) -> AccuracyConfig:
         ) from None
 
 
+def subject_code(value: str) -> str:
+    """The code of ``--subject`` if it is one the API accepts; a usage error otherwise."""
+    from ..server.schemas.common import CODE_HINT  # the server stack: imported on use
+    from ..server.services.codes import is_code, shown
+
+    if not is_code(value):
+        raise UsageError(
+            f"--subject {shown(value)} is not a subject code ({CODE_HINT}); a subject an older "
+            "exotune stored with such a code is renamed first (PATCH /api/v1/subjects/{id})"
+        )
+    return value
+
+
 def window_dict(window: AccuracyConfig) -> dict[str, float]:
     """The accuracy window as it appears in ``--json`` output."""
     return {"early_s": window.early_s, "late_strides": window.late_strides}

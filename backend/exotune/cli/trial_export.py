@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from .common import UsageError, database, stdout, user_errors
+from .common import UsageError, database, stdout, subject_code, user_errors
 
 
 def export_trials_cmd(
@@ -33,12 +33,15 @@ def export_trials_cmd(
     from ..server.services.trial_export import subject_trial_files
 
     with user_errors():
+        subject_code(subject)
         if file_format not in ("csv", "parquet"):
             raise UsageError(f"--format must be csv or parquet, not {file_format!r}")
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out {out} is a file; give a folder")
         with database() as sessions, transaction(sessions) as session:
             files = subject_trial_files(session, code=subject, file_format=file_format)
+        for file in files:
+            _inside(out, file.filename)
         taken = [f.filename for f in files if (out / f.filename).exists()]
         if taken:
             raise UsageError(
@@ -54,6 +57,13 @@ def export_trials_cmd(
         f"exported {len(files)} trials of subject {subject} to {out} ({file_format})",
         highlight=False,
     )
+
+
+def _inside(folder: Path, name: str) -> None:
+    """Refuse a file name that would leave ``folder`` (a code cannot make one; this checks)."""
+    root = folder.resolve()
+    if (root / name).resolve().parent != root:
+        raise UsageError(f"the file name {name!r} would leave --out {folder}; nothing written")
 
 
 def export_cohort_cmd(

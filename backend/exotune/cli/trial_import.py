@@ -16,7 +16,16 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..core.recordings import ColumnMapping, ImportReport, find_files
-from .common import JsonOpt, UsageError, database, emit_json, stderr, stdout, user_errors
+from .common import (
+    JsonOpt,
+    UsageError,
+    database,
+    emit_json,
+    stderr,
+    stdout,
+    subject_code,
+    user_errors,
+)
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session
@@ -72,6 +81,7 @@ def import_trials_cmd(
     from ..server.services import trial_import
 
     with user_errors():
+        subject_code(subject)
         _check_options(folder, leg=leg, dry_run=dry_run, as_email=as_email)
         mapping_text = mapping_file.read_text("utf-8") if mapping_file is not None else None
         with database() as sessions, transaction(sessions) as session:

@@ -46,6 +46,7 @@ from ..db.models import (
     VisitSessionRow,
 )
 from ..errors import NotFoundError
+from .codes import exportable_code, spreadsheet_line
 from .samples import load_samples
 
 FORMAT_VERSION = 1
@@ -76,6 +77,7 @@ def _subject(session: Session, code: str) -> SubjectRow:
     subject = session.scalar(select(SubjectRow).where(SubjectRow.code == code))
     if subject is None:
         raise NotFoundError(f"There is no subject with the code {code!r}.")
+    exportable_code(subject.code, subject_id=subject.id)  # no import would take it
     return subject
 
 
@@ -89,7 +91,8 @@ def _trial_csv(session: Session, trial: TrialRow, code: str) -> bytes:
     samples = load_samples(session, trial=trial)
     velocity = samples.get("thigh_velocity_deg_s")
     fsm = samples.get("fsm_mode")
-    metadata = {str(k): str(v) for k, v in (trial.file_metadata or {}).items()}
+    # Free text of the imported file (a note, a source) stays, neutralised for spreadsheets.
+    metadata = {str(k): spreadsheet_line(str(v)) for k, v in (trial.file_metadata or {}).items()}
     metadata |= {"subject": code}
     if trial.sample_rate_hz is not None:
         metadata["sample_rate_hz"] = repr(trial.sample_rate_hz)

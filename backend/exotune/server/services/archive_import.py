@@ -1,8 +1,16 @@
 """Import a subject zip written by ``exotune export`` (``exotune import``), all or nothing.
 
-Refused before anything is written: a file whose SHA-256 differs from the manifest's, a
-missing or unlisted file, an unknown format version, a subject code already taken, a
-chunk whose decoded values do not match its ``content_hash``.
+Nothing in the zip is trusted: its manifest's SHA-256s are checksums that anyone can
+recompute, not a signature (docs/export.md). Refused before anything is written: a file
+whose SHA-256 differs from the manifest's, a missing or unlisted file, an unknown format
+version, a field that breaks the rules of ``archive_documents`` (the API's own, where it
+has them: subject codes and device serials with ``CODE_PATTERN``), a subject code already
+taken, a reference to a trial or job the zip does not have, a threshold document that a
+proposal through the API would be refused for, a chunk whose decoded values do not match
+its ``content_hash``.
+
+**Threshold sets arrive proposed**, whatever status the zip gives them (``archive_sets``):
+no device gets the imported subject's thresholds until a clinician here approves a set.
 
 Attribution: users are matched by email and devices by serial; nothing is created for
 the ones this database does not know. A nullable user column then stays null and a
@@ -10,11 +18,12 @@ session's device stays null; the original emails and serials are kept in the
 ``subject.imported`` audit entry (``unmatched_users`` / ``unmatched_devices``), next to
 the manifest's hash. A session's creator is required (NOT NULL): when that email has no
 account here the import is refused unless ``as_user`` is given, who is then recorded as
-the creator (and the original email in the audit entry). Jobs that were queued or running
-when exported are imported as cancelled: an import never starts work. The label edit
-snapshots are kept, their ``trial_id`` changed to the trial's id here. The source's audit
-entries stay in the zip (``audit.json``): this chain gets the one ``subject.imported``
-entry, so it keeps verifying.
+the creator (and the original email in the audit entry). An import never starts work nor
+binds a device: jobs that were queued or running when exported are imported as cancelled,
+sessions that had not ended are imported ended (at the import), their recording trials
+stopped. The label edit snapshots are kept, their ``trial_id`` changed to the trial's id
+here. The source's audit entries stay in the zip (``audit.json``): this chain gets the
+``subject.imported`` and ``threshold_set.imported`` entries, so it keeps verifying.
 """
 
 from __future__ import annotations
@@ -23,20 +32,21 @@ import hashlib
 import io
 import json
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.orm import Session
 
+from ..db.base import utcnow
 from ..db.models import (
     BoObservationRow,
     DeviceRow,
     LabelEditRow,
     LabelRow,
     SubjectRow,
-    ThresholdSetRow,
     TrialRow,
     TuningJobRow,
     UserRow,
@@ -45,7 +55,18 @@ from ..db.models import (
 from ..errors import ConflictError, InvalidInputError
 from . import audit
 from .archive import FORMAT_VERSION, MANIFEST, chunk_path, trial_key
+from .archive_documents import (
+    ChunkDoc,
+    JobDoc,
+    LabelDoc,
+    SessionDoc,
+    SubjectDoc,
+    TrialDoc,
+    read_documents,
+)
+from .archive_sets import import_sets
 from .chunk_store import NewChunk, check_content_hash, insert_chunks
+from .codes import shown
 
 DOCUMENTS = ("subject.json", "sessions.json", "labels.json", "threshold_sets.json",
              "tuning_jobs.json", "audit.json")  # fmt: skip
@@ -61,10 +82,8 @@ class ImportResult:
     manifest_sha256: str
     unmatched_users: list[str]
     unmatched_devices: list[str]
-
-
-def _time(text: str | None) -> datetime | None:
-    return None if text is None else datetime.fromisoformat(text)
+    proposed_versions: list[int]  # every threshold set, proposed here
+    sessions_ended: list[int]  # sessions (by position) open in the zip, ended by the import
 
 
 def read_archive(data: bytes) -> tuple[dict[str, Any], dict[str, bytes], str]:
@@ -139,70 +158,89 @@ class _People:
         return self.fallback.id
 
 
-def _chunk(trial_id: int, meta: dict[str, Any], payload: bytes, where: str) -> NewChunk:
+def _chunk(trial_id: int, meta: ChunkDoc, payload: bytes, where: str) -> NewChunk:
     chunk = NewChunk(
         trial_id=trial_id,
-        seq=meta["seq"],
-        t0_s=meta["t0_s"],
-        sample_rate_hz=meta["sample_rate_hz"],
-        n_samples=meta["n_samples"],
-        columns=meta["columns"],
+        seq=meta.seq,
+        t0_s=meta.t0_s,
+        sample_rate_hz=meta.sample_rate_hz,
+        n_samples=meta.n_samples,
+        columns=list(meta.columns),
         payload=payload,
-        content_hash=meta["content_hash"],
-        received_at=_time(meta["received_at"]),
+        content_hash=meta.content_hash,
+        received_at=meta.received_at,
     )
     return check_content_hash(chunk, where=where)
+
+
+@dataclass
+class _Stored:
+    """What the sessions became here."""
+
+    trial_ids: dict[tuple[int, int], int] = field(default_factory=dict)
+    trials: int = 0
+    chunks: int = 0
+    ended: list[int] = field(default_factory=list)  # sessions open in the zip, ended here
+    unmatched_devices: set[str] = field(default_factory=set)
+
+
+def _trial(session: Session, visit: VisitSessionRow, doc: TrialDoc, now: datetime) -> TrialRow:
+    status, stopped_at = doc.status, doc.stopped_at
+    if status == "recording":  # its device records into it no more: it is stopped here
+        status, stopped_at = "stopped", stopped_at or now
+    trial = TrialRow(
+        session_id=visit.id,
+        number=doc.number,
+        status=status,
+        # an imported trial's name used to be its file's name (older bundles): dropped
+        name=None if doc.status == "imported" else doc.name,
+        sample_rate_hz=doc.sample_rate_hz,
+        file_metadata=dict(doc.file_metadata),
+        label_revision=doc.label_revision,
+        started_at=doc.started_at,
+        stopped_at=stopped_at,
+    )
+    session.add(trial)
+    session.flush()
+    return trial
 
 
 def _sessions(
     session: Session,
     subject: SubjectRow,
-    docs: list[dict[str, Any]],
+    docs: list[SessionDoc],
     files: dict[str, bytes],
     people: _People,
-    unmatched_devices: set[str],
-) -> tuple[dict[tuple[int, int], int], int, int]:
+) -> _Stored:
     devices = dict(session.execute(select(DeviceRow.serial, DeviceRow.id)).all())
-    trial_ids: dict[tuple[int, int], int] = {}
-    n_trials = n_chunks = 0
+    stored, now = _Stored(), utcnow()
     for doc in docs:
-        serial = doc["device_serial"]
+        serial = doc.device_serial
         if serial is not None and serial not in devices:
-            unmatched_devices.add(serial)
+            stored.unmatched_devices.add(serial)
+        if doc.ended_at is None:
+            stored.ended.append(doc.n)
         visit = VisitSessionRow(
             subject_id=subject.id,
             device_id=devices.get(serial) if serial is not None else None,
-            created_by=people.required(doc["created_by"], f"session {doc['n']}"),
-            started_at=_time(doc["started_at"]),
-            ended_at=_time(doc["ended_at"]),
+            created_by=people.required(doc.created_by, f"session {doc.n}"),
+            started_at=doc.started_at,
+            ended_at=doc.ended_at or now,
         )
         session.add(visit)
         session.flush()
-        for t in doc["trials"]:
-            trial = TrialRow(
-                session_id=visit.id,
-                number=t["number"],
-                status=t["status"],
-                # an imported trial's name used to be its file's name (older bundles): dropped
-                name=None if t["status"] == "imported" else t["name"],
-                sample_rate_hz=t["sample_rate_hz"],
-                file_metadata=t["file_metadata"],
-                label_revision=t["label_revision"],
-                started_at=_time(t["started_at"]),
-                stopped_at=_time(t["stopped_at"]),
-            )
-            session.add(trial)
-            session.flush()
-            trial_ids[(doc["n"], t["number"])] = trial.id
+        for t in doc.trials:
+            trial = _trial(session, visit, t, now)
+            stored.trial_ids[(doc.n, t.number)] = trial.id
             chunks = []
-            for meta in t["chunks"]:
-                path = chunk_path(doc["n"], t["number"], meta["seq"])
+            for meta in t.chunks:
+                path = chunk_path(doc.n, t.number, meta.seq)
                 if path not in files:
                     raise InvalidInputError(f"The export has no {path}.")
                 chunks.append(_chunk(trial.id, meta, files[path], path))
             insert_chunks(session.connection(), chunks)
-            n_trials, n_chunks = n_trials + 1, n_chunks + len(t["chunks"])
-    return trial_ids, n_trials, n_chunks
+            stored.trials, stored.chunks = stored.trials + 1, stored.chunks + len(t.chunks)
+    return stored
 
 
 def _here(snapshot: dict[str, Any] | None, trial_id: int) -> dict[str, Any] | None:
@@ -212,110 +250,111 @@ def _here(snapshot: dict[str, Any] | None, trial_id: int) -> dict[str, Any] | No
     return snapshot | {"trial_id": trial_id}
 
 
+def _trial_id(trial_ids: dict[str, int], key: str, where: str) -> int:
+    if key not in trial_ids:
+        raise InvalidInputError(f"{where} names trial {shown(key)}, which is not in sessions.json.")
+    return trial_ids[key]
+
+
 def _labels(
-    session: Session,
-    docs: list[dict[str, Any]],
-    trial_ids: dict[tuple[int, int], int],
-    people: _People,
+    session: Session, docs: list[LabelDoc], trial_ids: dict[str, int], people: _People
 ) -> int:
     edits = 0
-    for doc in docs:
+    for n, doc in enumerate(docs):
         label = LabelRow(
-            trial_id=trial_ids[(doc["session"], doc["trial"])],
-            client_id=doc["client_id"],
-            mode=doc["mode"],
-            pressed_t_s=doc["pressed_t_s"],
-            latency_correction_s=doc["latency_correction_s"],
-            t_s=doc["t_s"],
-            created_by=people.id_of(doc["created_by"]),
-            created_at=_time(doc["created_at"]),
-            deleted_at=_time(doc["deleted_at"]),
+            trial_id=_trial_id(trial_ids, trial_key(doc.session, doc.trial), f"labels.json, [{n}]"),
+            client_id=doc.client_id,
+            mode=doc.mode.value,
+            pressed_t_s=doc.pressed_t_s,
+            latency_correction_s=doc.latency_correction_s,
+            t_s=doc.t_s,
+            created_by=people.id_of(doc.created_by),
+            created_at=doc.created_at,
+            deleted_at=doc.deleted_at,
         )
         session.add(label)
         session.flush()
-        for edit in doc["history"]:
+        for edit in doc.history:
             session.add(
                 LabelEditRow(
                     label_id=label.id,
-                    actor_id=people.id_of(edit["by"]),
-                    at=_time(edit["at"]),
-                    before=_here(edit["before"], label.trial_id),
-                    after=_here(edit["after"], label.trial_id),
+                    actor_id=people.id_of(edit.by),
+                    at=edit.at,
+                    before=_here(edit.before, label.trial_id),
+                    after=_here(edit.after, label.trial_id),
                 )
             )
             edits += 1
     return edits
 
 
+def _job_row(
+    subject: SubjectRow, doc: JobDoc, trial_ids: dict[str, int], people: _People
+) -> TuningJobRow:
+    where = f"tuning_jobs.json, job {doc.n}"
+    params = dict(doc.params)
+    for name in ("train_trial_ids", "eval_trial_ids"):
+        if params.get(name):
+            params[name] = [_trial_id(trial_ids, key, where) for key in params[name]]
+    revisions = {
+        str(_trial_id(trial_ids, key, where)): rev for key, rev in doc.label_revisions.items()
+    }
+    status, error = doc.status, doc.error
+    if status in ("queued", "running"):
+        error = f"was {status} when exported; an imported job is not resumed"
+        status = "cancelled"
+    return TuningJobRow(
+        subject_id=subject.id,
+        method=doc.method,
+        pair=doc.pair,
+        params=params,
+        status=status,
+        progress=doc.progress,
+        result=doc.result,
+        error=error,
+        label_revisions=revisions,
+        stale=doc.stale,
+        created_by=people.id_of(doc.created_by),
+        created_at=doc.created_at,
+        started_at=doc.started_at,
+        heartbeat_at=doc.heartbeat_at,
+        finished_at=doc.finished_at,
+    )
+
+
 def _jobs(
     session: Session,
     subject: SubjectRow,
-    docs: list[dict[str, Any]],
-    trial_ids: dict[tuple[int, int], int],
+    docs: list[JobDoc],
+    trial_ids: dict[str, int],
     people: _People,
 ) -> dict[int, int]:
-    by_key = {trial_key(*key): trial_id for key, trial_id in trial_ids.items()}
     ids: dict[int, int] = {}
     for doc in docs:
-        params = dict(doc["params"])
-        for name in ("train_trial_ids", "eval_trial_ids"):
-            if params.get(name):
-                params[name] = [by_key[key] for key in params[name]]
-        revisions = {str(by_key[key]): rev for key, rev in doc["label_revisions"].items()}
-        status, error = doc["status"], doc["error"]
-        if status in ("queued", "running"):
-            error = f"was {status} when exported; an imported job is not resumed"
-            status = "cancelled"
-        job = TuningJobRow(
-            subject_id=subject.id,
-            method=doc["method"],
-            pair=doc["pair"],
-            params=params,
-            status=status,
-            progress=doc["progress"],
-            result=doc["result"],
-            error=error,
-            label_revisions=revisions,
-            stale=doc["stale"],
-            created_by=people.id_of(doc["created_by"]),
-            created_at=_time(doc["created_at"]),
-            started_at=_time(doc["started_at"]),
-            heartbeat_at=_time(doc["heartbeat_at"]),
-            finished_at=_time(doc["finished_at"]),
-        )
+        job = _job_row(subject, doc, trial_ids, people)
         session.add(job)
         session.flush()
-        ids[doc["n"]] = job.id
-        session.add_all(BoObservationRow(job_id=job.id, **o) for o in doc["observations"])
+        ids[doc.n] = job.id
+        session.add_all(BoObservationRow(job_id=job.id, **o.model_dump()) for o in doc.observations)
     return ids
 
 
-def _threshold_sets(
-    session: Session,
-    subject: SubjectRow,
-    docs: list[dict[str, Any]],
-    job_ids: dict[int, int],
-    people: _People,
-) -> None:
-    for doc in docs:
-        job = doc["tuning_job"]
-        session.add(
-            ThresholdSetRow(
-                subject_id=subject.id,
-                version=doc["version"],
-                status=doc["status"],
-                document=doc["document"],
-                source_method=doc["source_method"],
-                tuning_job_id=None if job is None else job_ids[job["n"]],
-                metrics=doc["metrics"],
-                created_by=people.id_of(doc["created_by"]),
-                created_at=_time(doc["created_at"]),
-                decided_by=people.id_of(doc["decided_by"]),
-                decided_at=_time(doc["decided_at"]),
-                decision_meaning=doc["decision_meaning"],
-            )
+def _manifest_text(manifest: dict[str, Any], key: str) -> str | None:
+    """A short text of the manifest for the audit entry (it is not checked otherwise)."""
+    value = manifest.get(key)
+    return shown(value, 80) if isinstance(value, str) else None
+
+
+def _new_subject(session: Session, doc: SubjectDoc) -> SubjectRow:
+    if session.scalar(select(SubjectRow.id).where(SubjectRow.code == doc.code)) is not None:
+        raise ConflictError(
+            f"A subject with the code {doc.code!r} exists already; "
+            "an import never merges into an existing subject."
         )
+    subject = SubjectRow(**doc.model_dump())
+    session.add(subject)
     session.flush()
+    return subject
 
 
 def import_subject(
@@ -323,47 +362,33 @@ def import_subject(
 ) -> ImportResult:
     """Create the exported subject and everything of it (in the caller's transaction)."""
     manifest, files, manifest_sha256 = read_archive(data)
-    try:
-        docs = {name: json.loads(files[name]) for name in DOCUMENTS}
-    except ValueError as exc:
-        raise InvalidInputError(
-            f"A JSON document of the export is not valid JSON ({exc})."
-        ) from None
-    s = docs["subject.json"]
-    if session.scalar(select(SubjectRow.id).where(SubjectRow.code == s["code"])) is not None:
-        raise ConflictError(
-            f"A subject with the code {s['code']!r} exists already; "
-            "an import never merges into an existing subject."
-        )
+    docs = read_documents(files)
     people = _People(session, as_user)
-    unmatched_devices: set[str] = set()
     try:
-        subject = SubjectRow(
-            code=s["code"],
-            exo_model=s["exo_model"],
-            height_cm=s["height_cm"],
-            weight_kg=s["weight_kg"],
-            notes=s["notes"],
-            created_at=_time(s["created_at"]),
+        subject = _new_subject(session, docs.subject)
+        stored = _sessions(session, subject, docs.sessions, files, people)
+        trial_ids = {trial_key(*key): trial_id for key, trial_id in stored.trial_ids.items()}
+        n_edits = _labels(session, docs.labels, trial_ids, people)
+        job_ids = _jobs(session, subject, docs.jobs, trial_ids, people)
+        proposed = import_sets(
+            session,
+            subject=subject,
+            docs=docs.sets,
+            job_ids=job_ids,
+            importer=as_user,
+            manifest_sha256=manifest_sha256,
         )
-        session.add(subject)
-        session.flush()
-        trial_ids, n_trials, n_chunks = _sessions(
-            session, subject, docs["sessions.json"], files, people, unmatched_devices
-        )
-        n_edits = _labels(session, docs["labels.json"], trial_ids, people)
-        job_ids = _jobs(session, subject, docs["tuning_jobs.json"], trial_ids, people)
-        _threshold_sets(session, subject, docs["threshold_sets.json"], job_ids, people)
-    except (KeyError, TypeError) as exc:
-        raise InvalidInputError(f"The export's documents lack a field ({exc}).") from None
+    except (IntegrityError, DataError) as exc:  # what the checks above did not foresee
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else exc.__class__.__name__
+        raise InvalidInputError(f"The export breaks a rule of this database ({reason}).") from None
     counts = {
-        "sessions": len(docs["sessions.json"]),
-        "trials": n_trials,
-        "chunks": n_chunks,
-        "labels": len(docs["labels.json"]),
+        "sessions": len(docs.sessions),
+        "trials": stored.trials,
+        "chunks": stored.chunks,
+        "labels": len(docs.labels),
         "label_edits": n_edits,
-        "threshold_sets": len(docs["threshold_sets.json"]),
-        "tuning_jobs": len(docs["tuning_jobs.json"]),
+        "threshold_sets": len(docs.sets),
+        "tuning_jobs": len(docs.jobs),
     }
     result = ImportResult(
         subject.id,
@@ -371,25 +396,29 @@ def import_subject(
         counts,
         manifest_sha256,
         sorted(people.unmatched),
-        sorted(unmatched_devices),
+        sorted(stored.unmatched_devices),
+        proposed,
+        stored.ended,
     )
     audit.record(
         session,
-        actor=audit.actor_of(user=as_user) if as_user is not None else "system",
+        actor=audit.actor_of(user=as_user),
         action="subject.imported",
         entity_type="subject",
         entity_id=subject.id,
         after={
             "code": subject.code,
             "manifest_sha256": manifest_sha256,
-            "exported_at": manifest.get("created_at"),
-            "exotune_version": manifest.get("exotune_version"),
+            "exported_at": _manifest_text(manifest, "created_at"),
+            "exotune_version": _manifest_text(manifest, "exotune_version"),
             "counts": counts,
             "unmatched_users": result.unmatched_users,
             "unmatched_devices": result.unmatched_devices,
             "session_creators_attributed": dict.fromkeys(sorted(people.attributed), as_user.email)
             if as_user is not None
             else {},
+            "threshold_sets_proposed": proposed,
+            "sessions_ended": stored.ended,
         },
     )
     return result

@@ -30,6 +30,7 @@ from ..db.base import utcnow
 from ..db.models import SampleChunkRow, SubjectRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .archive import iso, trial_key
+from .codes import exportable_code, spreadsheet_cell
 from .evaluation import subject_trials, thresholds_for
 from .samples import active_labels, core_trial, load_samples
 from .sessions import get_trial, require_every_chunk
@@ -134,9 +135,12 @@ def export_trial(session: Session, *, trial_id: int, file_format: str) -> TrialF
     trial = get_trial(session, trial_id=trial_id)
     visit = session.get_one(VisitSessionRow, trial.session_id)
     subject = session.get_one(SubjectRow, visit.subject_id)
+    # The code names the file and fills the subject line: one stored before codes were
+    # checked (a line break, "../", "=…") is refused with the way out, never written.
+    code = exportable_code(subject.code, subject_id=subject.id)
     core = stored_trial(session, trial=trial, subject=subject)
     session_n = _session_number(session, visit)
-    stem = f"{subject.code}_{trial_key(session_n, trial.number)}"
+    stem = f"{code}_{trial_key(session_n, trial.number)}"
     if file_format == "csv":
         return TrialFile(f"{stem}.csv", format_trial(core).encode("utf-8"))
     if file_format == "parquet":
@@ -268,10 +272,15 @@ def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]
 
 
 def cohort_csv(session: Session) -> str:
-    """Every subject × transition as one tidy CSV: counts, thresholds and accuracies."""
+    """Every subject × transition as one tidy CSV: counts, thresholds and accuracies.
+
+    Every cell goes through :func:`~.codes.spreadsheet_cell`: a subject code stored before
+    codes were checked may start with ``=`` (numbers are left as they are).
+    """
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=COHORT_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for subject in session.scalars(select(SubjectRow).order_by(SubjectRow.code)):
-        writer.writerows(_subject_rows(session, subject))
+        for row in _subject_rows(session, subject):
+            writer.writerow({name: spreadsheet_cell(cell) for name, cell in row.items()})
     return buffer.getvalue()

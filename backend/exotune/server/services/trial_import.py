@@ -45,9 +45,11 @@ from ..db.models import (
     VisitSessionRow,
 )
 from ..errors import InvalidInputError
+from ..schemas.common import CODE_HINT
 from . import audit
 from .chunk_store import NewChunk, insert_chunks
 from .chunks import decode_chunk
+from .codes import is_code, shown
 from .labels import snapshot as label_snapshot
 from .sessions import new_trial, open_session
 
@@ -190,6 +192,8 @@ def import_trial(
         )
     parsed = _parse(data, filename)
     code = session.get_one(SubjectRow, visit.subject_id).code
+    if parsed.subject and not is_code(parsed.subject):
+        raise InvalidInputError(f"The file cannot be imported: {not_a_code(parsed.subject)}.")
     if parsed.subject and parsed.subject != code:
         raise InvalidInputError(_other_subject(parsed.subject, visit.id, code))
     return store_trial(
@@ -201,6 +205,11 @@ def import_trial(
         user_id=user_id,
         actor=actor,
     )
+
+
+def not_a_code(found: str) -> str:
+    """The problem of a file whose subject line is no code the API would accept."""
+    return f"the file's subject {shown(found)} is not a subject code ({CODE_HINT})"
 
 
 def _other_subject(found: str, session_id: int, code: str) -> str:
@@ -371,7 +380,9 @@ def parse_file(
     problems = list(result.problems)
     trial = result.trial
     if trial is not None:
-        if trial.subject and trial.subject != subject:
+        if trial.subject and not is_code(trial.subject):
+            problems.append(Problem(name, None, None, not_a_code(trial.subject)))
+        elif trial.subject and trial.subject != subject:
             message = f"the file is of subject {trial.subject!r}, not {subject!r}"
             problems.append(Problem(name, None, None, message))
         file_leg = trial.metadata.get("leg")
