@@ -88,15 +88,29 @@ def read_zip(path: Path) -> dict[str, bytes]:
 
 
 def forge(path: Path, out: Path, edit: Callable[[Docs], None]) -> Path:
-    """A copy of the zip at ``path`` whose documents ``edit`` changed, with a matching manifest."""
+    """A copy of the zip at ``path`` whose documents ``edit`` changed, with a matching
+    manifest; its ``manifest.sig`` is kept as it was (so it no longer matches)."""
     files = read_zip(path)
     docs = {name: json.loads(files[name]) for name in DOCUMENTS}
     edit(docs)
     files |= {name: json.dumps(doc, indent=1).encode() for name, doc in docs.items()}
     manifest = json.loads(files.pop("manifest.json"))
+    old_signature = files.pop("manifest.sig", None)
     manifest["sha256"] = {name: hashlib.sha256(data).hexdigest() for name, data in files.items()}
     with zipfile.ZipFile(out, "w") as archive:
         archive.writestr("manifest.json", json.dumps(manifest))
+        if old_signature is not None:
+            archive.writestr("manifest.sig", old_signature)
         for name, data in files.items():
             archive.writestr(name, data)
+    return out
+
+
+def replaced(path: Path, out: Path, name: str, data: bytes | None) -> Path:
+    """A copy of the zip at ``path`` with the file ``name`` replaced by ``data`` (None: dropped)."""
+    files: dict[str, bytes | None] = {**read_zip(path), name: data}
+    with zipfile.ZipFile(out, "w") as archive:
+        for other, content in files.items():
+            if content is not None:
+                archive.writestr(other, content)
     return out

@@ -15,9 +15,21 @@ import pytest
 from sqlalchemy import func, select
 from typer.testing import CliRunner
 
-from bundles import CLINICIAN, CODE, FORMULA_NOTE, PASSWORD, Docs, build_source, forge, read_zip
+from bundles import (
+    CLINICIAN,
+    CODE,
+    FORMULA_NOTE,
+    PASSWORD,
+    Docs,
+    build_source,
+    forge,
+    read_zip,
+    replaced,
+)
 from exotune.cli import app
 from exotune.core.types import ThresholdSet
+from exotune.device.document import key_id
+from exotune.device.state import load_public_key
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
 from exotune.server.db.models import (
@@ -31,10 +43,11 @@ from exotune.server.errors import InvalidInputError
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
+from exotune.server.services.archive_signature import sign_manifest
 from exotune.server.services.audit import list_events, verify_chain
 from exotune.server.services.devices import create_device
 from exotune.server.services.sessions import create_session
-from exotune.server.services.signing import load_or_create
+from exotune.server.services.signing import SigningKey, load_or_create
 from exotune.server.services.subjects import create_subject
 from exotune.server.services.threshold_sets import approve, parse_document
 from exotune.server.services.twin import current_session, desired_state
@@ -56,13 +69,17 @@ def cli(settings: Settings, *args: str | Path) -> tuple[int, str, str]:
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The zip of the source's subject (SQLite)."""
+    """The zip of the source's subject (SQLite), signed; its public key in ``source-key.pem``
+    beside it."""
     root = tmp_path_factory.mktemp("bundle")
     settings = Settings(data_dir=root / "data")
     build_source(settings)
     out = root / f"{CODE}.zip"
-    code, _, stderr = cli(settings, "export", "--subject", CODE, "--out", out)
+    code, stdout, stderr = cli(settings, "export", "--subject", CODE, "--out", out)
     assert code == 0, stderr
+    key = load_or_create(settings.effective_signing_key_file)
+    assert f"signed with key {key.key_id}" in stdout
+    (root / "source-key.pem").write_text(key.public_info()["pem"])
     return out
 
 
@@ -401,3 +418,71 @@ def test_the_zip_trial_file_has_no_live_formula(source: Path) -> None:
     text = read_zip(source)["trials/1-1.csv"].decode()
     (note,) = [line for line in text.splitlines() if line.startswith("# note:")]
     assert note == "# note: " + FORMULA_NOTE.replace(",=", ",'=")
+
+
+def _signature(settings: Settings) -> dict[str, Any]:
+    engine = make_engine(settings)
+    with transaction(session_factory(engine)) as s:
+        (entry,) = list_events(s, action="subject.imported")
+        assert entry.after is not None
+        found: dict[str, Any] = entry.after["signature"]
+    engine.dispose()
+    return found
+
+
+def test_a_signed_zip_verifies_with_the_exporters_key(source: Path, settings: Settings) -> None:
+    """``--trusted-key`` (the exporting server's public key) verifies manifest.sig."""
+    _target(settings)
+    trusted = source.parent / "source-key.pem"
+    code, stdout, stderr = cli(settings, "import", source, "--as", HERE, "--trusted-key", trusted)
+    assert code == 0, stderr
+    assert "signature verified" in stdout
+    signature = _signature(settings)
+    assert signature["signed"]
+    assert signature["verified"]
+    assert [r.status for r in _sets(settings)] == ["proposed", "proposed"]  # still proposals
+
+
+def test_without_a_trusted_key_the_signature_is_not_taken_on_trust(
+    source: Path, settings: Settings
+) -> None:
+    _target(settings)
+    code, stdout, stderr = _import(settings, source)
+    assert code == 0, stderr
+    assert "not verified (give --trusted-key" in stdout
+    pinned = load_public_key((source.parent / "source-key.pem").read_bytes())
+    assert _signature(settings) == {"signed": True, "key_id": key_id(pinned), "verified": False}
+
+
+def _other_key(tmp_path: Path) -> SigningKey:
+    return load_or_create(tmp_path / "other" / "key.pem")
+
+
+def test_a_trusted_key_refuses_every_other_zip(
+    source: Path, settings: Settings, tmp_path: Path
+) -> None:
+    """Changed after signing, signed with another key, not signed: refused, nothing written."""
+    _target(settings)
+    trusted = source.parent / "source-key.pem"
+
+    def refused(path: Path) -> str:
+        code, _, stderr = cli(settings, "import", path, "--as", HERE, "--trusted-key", trusted)
+        assert code == 2, stderr
+        assert stderr.count("\n") == 1
+        _nothing_written(settings)
+        return stderr
+
+    forged = forge(source, tmp_path / "f.zip", _set("status", "approved"))
+    assert "does not verify with the trusted key" in refused(forged)
+    other = _other_key(tmp_path)
+    manifest = read_zip(source)["manifest.json"]
+    resigned = replaced(source, tmp_path / "o.zip", "manifest.sig", sign_manifest(manifest, other))
+    assert f"signed with key {other.key_id}, not with the trusted key" in refused(resigned)
+    unsigned = replaced(source, tmp_path / "u.zip", "manifest.sig", None)
+    assert "The zip is not signed" in refused(unsigned)
+    # The other key verifies its own signature: the check is the key, not the file.
+    (tmp_path / "other.pem").write_text(other.public_info()["pem"])
+    code, _, stderr = cli(
+        settings, "import", resigned, "--as", HERE, "--trusted-key", tmp_path / "other.pem"
+    )
+    assert code == 0, stderr

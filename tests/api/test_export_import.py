@@ -306,7 +306,8 @@ def test_zip_layout(source: Source, tmp_path: Path) -> None:
         header = archive.read("trials/1-1.csv").decode().splitlines()
     assert {"subject.json", "sessions.json", "labels.json", "threshold_sets.json"} <= names
     assert {"tuning_jobs.json", "audit.json", "trials/1-2.csv", "trials/1-1/chunk-0.bin"} <= names
-    assert set(manifest["sha256"]) == names - {"manifest.json"}
+    assert "manifest.sig" in names  # signed with the source's key (test_bundle_trust.py)
+    assert set(manifest["sha256"]) == names - {"manifest.json", "manifest.sig"}
     assert manifest["format_version"] == 1
     assert manifest["subject"] == CODE
     assert manifest["counts"]["trials"] == 2

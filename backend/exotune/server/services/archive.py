@@ -46,8 +46,10 @@ from ..db.models import (
     VisitSessionRow,
 )
 from ..errors import NotFoundError
+from .archive_signature import SIGNATURE, sign_manifest
 from .codes import exportable_code, spreadsheet_line
 from .samples import load_samples
+from .signing import SigningKey
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -359,8 +361,9 @@ def _audit(session: Session, entities: dict[str, list[int]]) -> list[dict[str, A
     ]
 
 
-def export_subject(session: Session, *, code: str) -> bytes:
-    """The zip of one subject: manifest, JSON documents, trial files and chunk payloads."""
+def export_subject(session: Session, *, code: str, key: SigningKey | None = None) -> bytes:
+    """The zip of one subject: manifest, JSON documents, trial files and chunk payloads;
+    with ``key``, ``manifest.sig`` too (services/archive_signature.py)."""
     subject = _subject(session, code)
     emails = _emails(session)
     files: dict[str, bytes] = {}
@@ -417,9 +420,12 @@ def export_subject(session: Session, *, code: str) -> bytes:
         "audit_excerpt": AUDIT_NOTE,
         "sha256": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
+    raw_manifest = _dumps(manifest)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        archive.writestr(MANIFEST, _dumps(manifest))
+        archive.writestr(MANIFEST, raw_manifest)
+        if key is not None:
+            archive.writestr(SIGNATURE, sign_manifest(raw_manifest, key))
         for name in sorted(files):
             archive.writestr(name, files[name])
     return buffer.getvalue()

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from sqlalchemy import select
 from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.orm import Session
@@ -65,6 +66,7 @@ from .archive_documents import (
     read_documents,
 )
 from .archive_sets import import_sets
+from .archive_signature import SIGNATURE, SignatureCheck, check_signature
 from .chunk_store import NewChunk, check_content_hash, insert_chunks
 from .codes import shown
 
@@ -84,10 +86,14 @@ class ImportResult:
     unmatched_devices: list[str]
     proposed_versions: list[int]  # every threshold set, proposed here
     sessions_ended: list[int]  # sessions (by position) open in the zip, ended by the import
+    signature: SignatureCheck
 
 
-def read_archive(data: bytes) -> tuple[dict[str, Any], dict[str, bytes], str]:
-    """The manifest, the checked files and the manifest's SHA-256 (InvalidInputError if not)."""
+def read_archive(
+    data: bytes, *, trusted_key: Ed25519PublicKey | None = None
+) -> tuple[dict[str, Any], dict[str, bytes], str, SignatureCheck]:
+    """The manifest, the checked files, the manifest's SHA-256 and what its signature shows
+    (InvalidInputError when the zip is not whole, or not signed with ``trusted_key``)."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
         files = {info.filename: archive.read(info) for info in archive.infolist()}
@@ -96,6 +102,7 @@ def read_archive(data: bytes) -> tuple[dict[str, Any], dict[str, bytes], str]:
     if MANIFEST not in files:
         raise InvalidInputError("The zip has no manifest.json: it is not an exotune export.")
     raw = files.pop(MANIFEST)
+    signature = check_signature(raw, files.pop(SIGNATURE, None), trusted_key)
     try:
         manifest = json.loads(raw)
     except ValueError as exc:
@@ -126,7 +133,7 @@ def read_archive(data: bytes) -> tuple[dict[str, Any], dict[str, bytes], str]:
     absent = [name for name in DOCUMENTS if name not in files]
     if absent:
         raise InvalidInputError(f"The export has no {absent[0]}.")
-    return manifest, files, hashlib.sha256(raw).hexdigest()
+    return manifest, files, hashlib.sha256(raw).hexdigest(), signature
 
 
 class _People:
@@ -358,10 +365,14 @@ def _new_subject(session: Session, doc: SubjectDoc) -> SubjectRow:
 
 
 def import_subject(
-    session: Session, *, data: bytes, as_user: UserRow | None = None
+    session: Session,
+    *,
+    data: bytes,
+    as_user: UserRow | None = None,
+    trusted_key: Ed25519PublicKey | None = None,
 ) -> ImportResult:
     """Create the exported subject and everything of it (in the caller's transaction)."""
-    manifest, files, manifest_sha256 = read_archive(data)
+    manifest, files, manifest_sha256, signature = read_archive(data, trusted_key=trusted_key)
     docs = read_documents(files)
     people = _People(session, as_user)
     try:
@@ -399,6 +410,7 @@ def import_subject(
         sorted(stored.unmatched_devices),
         proposed,
         stored.ended,
+        signature,
     )
     audit.record(
         session,
@@ -419,6 +431,7 @@ def import_subject(
             else {},
             "threshold_sets_proposed": proposed,
             "sessions_ended": stored.ended,
+            "signature": signature.as_dict(),
         },
     )
     return result
