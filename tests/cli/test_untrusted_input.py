@@ -16,10 +16,12 @@ import pytest
 from sqlalchemy import update
 from typer.testing import CliRunner
 
-from bundles import CLINICIAN, CODE, Docs, build_source, forge
+from bundles import CLINICIAN, CODE, PASSWORD, Docs, build_source, forge
 from exotune.cli import app
 from exotune.server.db.engine import make_engine, session_factory, transaction
+from exotune.server.db.migrate import upgrade
 from exotune.server.db.models import SubjectRow
+from exotune.server.services.users import create_user
 from exotune.server.settings import Settings
 
 runner = CliRunner()
@@ -60,10 +62,16 @@ def test_a_bad_status_in_a_zip_is_one_line_not_a_traceback(
         docs["sessions.json"][0]["trials"][0]["status"] = "bogus"
 
     forged = forge(source[1], tmp_path / "bad.zip", bad_status)
+    target = Settings(data_dir=tmp_path / "data")
+    engine = make_engine(target)
+    upgrade(engine)
+    with transaction(session_factory(engine)) as s:  # the creator has an account: no refusal
+        create_user(s, email=CLINICIAN, role="clinician", password=PASSWORD, actor="t")
+    engine.dispose()
     exe = shutil.which("exotune", path=str(Path(sys.executable).parent))
     assert exe
     proc = subprocess.run(
-        [exe, "import", str(forged)],
+        [exe, "import", str(forged), "--as", CLINICIAN],
         capture_output=True,
         text=True,
         check=False,
