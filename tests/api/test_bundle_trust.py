@@ -347,6 +347,13 @@ def _label(name: str, value: Any) -> Any:
     return edit
 
 
+def _subject(name: str, value: Any) -> Any:
+    def edit(docs: Docs) -> None:
+        docs["subject.json"][name] = value
+
+    return edit
+
+
 def _duplicate_version(docs: Docs) -> None:
     docs["threshold_sets.json"][1]["version"] = docs["threshold_sets.json"][0]["version"]
 
@@ -376,6 +383,15 @@ BAD_FIELDS = {
     "label time": (_label("t_s", "soon"), "labels.json, [0].t_s:"),
     "label of no trial": (_unknown_trial, "names trial '1-9', which is not in sessions.json"),
     "creator not an email": (_label("created_by", "a\nb"), "labels.json, [0].created_by:"),
+    "time without a zone": (
+        _label("created_at", "2026-01-01T00:00:00"),
+        "labels.json, [0].created_at:",
+    ),
+    "latency as a bool": (
+        _label("latency_correction_s", True),
+        "labels.json, [0].latency_correction_s:",
+    ),
+    "subject height 1e9": (_subject("height_cm", 1e9), "subject.json, height_cm:"),
 }
 
 

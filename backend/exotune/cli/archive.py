@@ -51,6 +51,7 @@ def export_cmd(
     stdout.print(
         f"exported subject {subject} to {out} ({len(data)} bytes), signed with key {key.key_id}",
         highlight=False,
+        soft_wrap=True,
     )
 
 

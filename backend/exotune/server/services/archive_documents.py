@@ -16,10 +16,17 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Annotated, Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+)
 
 from ...core.trialio.samples import check_metadata_item
 from ...core.tuning import METHODS
@@ -81,7 +88,7 @@ class SubjectDoc(SubjectCreate):
 
     model_config = ConfigDict(extra="ignore")
 
-    created_at: datetime
+    created_at: AwareDatetime
 
 
 class ChunkDoc(_Doc):
@@ -93,7 +100,7 @@ class ChunkDoc(_Doc):
     n_samples: Count
     columns: list[Word] = Field(min_length=1, max_length=16)
     content_hash: str = Field(pattern=r"^[0-9a-f]{64}$")
-    received_at: datetime
+    received_at: AwareDatetime
 
 
 class TrialDoc(_Doc):
@@ -105,8 +112,8 @@ class TrialDoc(_Doc):
     sample_rate_hz: Rate | None
     file_metadata: dict[str, str]
     label_revision: Count
-    started_at: datetime
-    stopped_at: datetime | None
+    started_at: AwareDatetime
+    stopped_at: AwareDatetime | None
     chunks: list[ChunkDoc]
 
     @field_validator("status")
@@ -134,8 +141,8 @@ class SessionDoc(_Doc):
     n: Number
     device_serial: Code | None
     created_by: Email | None
-    started_at: datetime
-    ended_at: datetime | None
+    started_at: AwareDatetime
+    ended_at: AwareDatetime | None
     trials: list[TrialDoc]
 
     @field_validator("trials")
@@ -149,7 +156,7 @@ class LabelEditDoc(_Doc):
     """One entry of a label's history (the snapshots are kept as they are)."""
 
     by: Email | None
-    at: datetime
+    at: AwareDatetime
     before: dict[str, Any] | None
     after: dict[str, Any] | None
 
@@ -165,8 +172,8 @@ class LabelDoc(_Doc):
     latency_correction_s: Annotated[float, LabelCreate.model_fields["latency_correction_s"]]
     t_s: float
     created_by: Email | None
-    created_at: datetime
-    deleted_at: datetime | None
+    created_at: AwareDatetime
+    deleted_at: AwareDatetime | None
     history: list[LabelEditDoc]
 
 
@@ -199,10 +206,10 @@ class JobDoc(_Doc):
     label_revisions: dict[str, Count]
     stale: bool
     created_by: Email | None
-    created_at: datetime
-    started_at: datetime | None
-    heartbeat_at: datetime | None
-    finished_at: datetime | None
+    created_at: AwareDatetime
+    started_at: AwareDatetime | None
+    heartbeat_at: AwareDatetime | None
+    finished_at: AwareDatetime | None
     observations: list[ObservationDoc]
 
     @field_validator("method")
@@ -253,9 +260,9 @@ class SetDoc(_Doc):
     source_method: str
     metrics: dict[str, Any]
     created_by: Email | None
-    created_at: datetime
+    created_at: AwareDatetime
     decided_by: Email | None
-    decided_at: datetime | None
+    decided_at: AwareDatetime | None
     decision_meaning: str | None = Field(max_length=4000)
     tuning_job: JobRef | None
 
@@ -300,7 +307,8 @@ def _problem(error: Any) -> str:
         message = message[:1].lower() + message[1:]
     value = error.get("input")
     if kind not in ("missing", "value_error") and isinstance(value, str | int | float | bool):
-        message += f" (got {shown(str(value)) if isinstance(value, str) else value!r})"
+        got = shown(value) if isinstance(value, str) else repr(value)
+        message += f" (got {got})"
     return message
 
 
