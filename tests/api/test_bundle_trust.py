@@ -358,6 +358,11 @@ def _duplicate_version(docs: Docs) -> None:
     docs["threshold_sets.json"][1]["version"] = docs["threshold_sets.json"][0]["version"]
 
 
+def _duplicate_label(docs: Docs) -> None:
+    """Caught by the database's unique constraint, the checks' backstop."""
+    docs["labels.json"][1]["client_id"] = docs["labels.json"][0]["client_id"]
+
+
 def _unknown_trial(docs: Docs) -> None:
     docs["labels.json"][0]["trial"] = 9
 
@@ -392,6 +397,7 @@ BAD_FIELDS = {
         "labels.json, [0].latency_correction_s:",
     ),
     "subject height 1e9": (_subject("height_cm", 1e9), "subject.json, height_cm:"),
+    "label client id twice": (_duplicate_label, "The export breaks a rule of this database"),
 }
 
 
