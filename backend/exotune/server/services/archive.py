@@ -46,7 +46,10 @@ from ..db.models import (
     VisitSessionRow,
 )
 from ..errors import NotFoundError
+from .archive_signature import SIGNATURE, sign_manifest
+from .codes import exportable_code, spreadsheet_line
 from .samples import load_samples
+from .signing import SigningKey
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -76,6 +79,7 @@ def _subject(session: Session, code: str) -> SubjectRow:
     subject = session.scalar(select(SubjectRow).where(SubjectRow.code == code))
     if subject is None:
         raise NotFoundError(f"There is no subject with the code {code!r}.")
+    exportable_code(subject.code, subject_id=subject.id)  # no import would take it
     return subject
 
 
@@ -89,7 +93,8 @@ def _trial_csv(session: Session, trial: TrialRow, code: str) -> bytes:
     samples = load_samples(session, trial=trial)
     velocity = samples.get("thigh_velocity_deg_s")
     fsm = samples.get("fsm_mode")
-    metadata = {str(k): str(v) for k, v in (trial.file_metadata or {}).items()}
+    # Free text of the imported file (a note, a source) stays, neutralised for spreadsheets.
+    metadata = {str(k): spreadsheet_line(str(v)) for k, v in (trial.file_metadata or {}).items()}
     metadata |= {"subject": code}
     if trial.sample_rate_hz is not None:
         metadata["sample_rate_hz"] = repr(trial.sample_rate_hz)
@@ -356,8 +361,9 @@ def _audit(session: Session, entities: dict[str, list[int]]) -> list[dict[str, A
     ]
 
 
-def export_subject(session: Session, *, code: str) -> bytes:
-    """The zip of one subject: manifest, JSON documents, trial files and chunk payloads."""
+def export_subject(session: Session, *, code: str, key: SigningKey | None = None) -> bytes:
+    """The zip of one subject: manifest, JSON documents, trial files and chunk payloads;
+    with ``key``, ``manifest.sig`` too (services/archive_signature.py)."""
     subject = _subject(session, code)
     emails = _emails(session)
     files: dict[str, bytes] = {}
@@ -414,9 +420,12 @@ def export_subject(session: Session, *, code: str) -> bytes:
         "audit_excerpt": AUDIT_NOTE,
         "sha256": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
     }
+    raw_manifest = _dumps(manifest)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        archive.writestr(MANIFEST, _dumps(manifest))
+        archive.writestr(MANIFEST, raw_manifest)
+        if key is not None:
+            archive.writestr(SIGNATURE, sign_manifest(raw_manifest, key))
         for name in sorted(files):
             archive.writestr(name, files[name])
     return buffer.getvalue()
