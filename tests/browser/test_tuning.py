@@ -361,7 +361,8 @@ def test_a_set_not_offered_is_approved_only_despite_each_regression(
         subject = client.post("/subjects", json={"code": code, "exo_model": "ewalk"})
         subject.raise_for_status()
         subject_id = subject.json()["id"]
-        train = _import(client, subject_id, code, [t.trial for t in outliers[2][1]])
+        # Two training trials, as tests/api/test_tuning_verdict.py (on three it changes nothing).
+        train = _import(client, subject_id, code, [t.trial for t in outliers[2][1][:2]])
         evaluation = _import(client, subject_id, code, [t.trial for t in typical[0][1]])
         started = client.post(
             f"/subjects/{subject_id}/tuning-jobs",
