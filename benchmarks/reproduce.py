@@ -1,22 +1,28 @@
 """Reproduction of the paper's tuning results on simulated cohorts; writes docs/reproduction.md.
 
-Run: ``.venv/bin/python benchmarks/reproduce.py`` (about 6 minutes on a 2-core machine;
-``--quick`` runs 2 typical + 4 outlier subjects per exoskeleton into a temporary
-directory as a smoke test). Progress goes to stderr.
+Run: ``.venv/bin/python benchmarks/reproduce.py`` (about 15 minutes on a 2-core machine;
+``--quick`` runs 2 typical + 4 outlier + 1 light-seat subjects per exoskeleton and seed into
+a temporary directory as a smoke test). Progress goes to stderr.
 
-Per exoskeleton (ewalk, autonomyo) and profile (typical, outlier): 10 simulated
-subjects × 5 protocol trials, seed 0 (the cohorts of docs/accuracy.md). For every
-subject the three pairs are tuned one after another in the order W-S/S-W,
-W-SA/SA-W, W-SD/SD-W, each step starting from the previous step's thresholds
-(what ``exotune tune --pair all`` does), once with SBA and once with BO (30
-iterations, seed 0); GSA runs on every BO step with the same starting thresholds,
-so BO's best J can be compared with the grid minimum. Training: trials 1-2 (the
-default split), evaluation: trials 3-5.
+Sections 1-5 (the paper's results, issue 3): per exoskeleton (ewalk, autonomyo) and
+profile (typical, outlier), 10 simulated subjects, seed 0 (the cohorts of
+docs/accuracy.md), 5 protocol trials each. For every subject the pairs are tuned one
+after another in the order W-S/S-W, W-SA/SA-W, W-SD/SD-W, as ``exotune tune --pair all``
+does (``tune_pairs``: each pair starts from the set so far; a pair not offered on its
+unseen trials is not chained), once with SBA, once with BO (30 iterations, seed 0) and
+once with GSA; GSA also runs on every BO step from the same starting thresholds, so BO's
+J can be compared with the grid minimum. Training: trials 1-2 (the default split),
+evaluation (the proof's unseen trials): trials 3-5.
 
-BO and GSA minimize exotune's default objective (``objective="guarded"``, see
+BO and GSA minimize exotune's default objective (``objective="strict"``, see
 ``exotune.core.tuning.objective``). For the outlier cohorts under the paper protocol
-BO and GSA are run a second time with ``objective="paper"`` (Algorithm 2 exactly), so
-the report can show what the guard changes.
+BO and GSA are run again with ``objective="guarded"`` and ``objective="paper"``
+(Algorithm 2 exactly), so the report can show what the guard and the switch cost change.
+
+Sections 6-7 (issue 16): the same runs on seeds 0 and 1, with a light-seat cohort added,
+and 5 new trials per subject (6-10) that neither tuning nor its proof sees: what a
+proposal offered for signing does on unseen trials, edge vs centre, and the
+misalignment mapping's effect (``reproduce_evidence``).
 """
 
 from __future__ import annotations
@@ -55,14 +61,29 @@ from exotune.core.tuning import (  # noqa: E402
     split_trials,
     surrogate_grid,
     tune,
+    tune_pairs,
 )
 from exotune.core.types import TRANSITIONS, Pair, ThresholdSet, Transition  # noqa: E402
+from exotune.core.verdict import Verdict  # noqa: E402
+from reproduce_evidence import (  # noqa: E402
+    EdgeCentre,
+    MappingRun,
+    edge_and_centre,
+    evidence_sections,
+    j_ratio,
+    mapping_run,
+    search_min_j,
+    why_not,
+)
 
 EXOS = ("ewalk", "autonomyo")
 PROFILES = ("typical", "outlier")
-SEED = 0
+SEED = 0  # sections 1-5
+SEEDS = (0, 1)  # sections 6-7
 N_SUBJECTS = 10
+N_LIGHT_SEAT = 5
 N_TRIALS = 5
+N_NEW_TRIALS = 5  # trials 6-10: seen by neither the search nor the proof
 BO_ITERATIONS = 30
 BO_SEED = 0
 #: The pair each outlier kind gets wrong with the default thresholds (docs/accuracy.md).
@@ -77,9 +98,14 @@ MIN_GAIN_POINTS = 20.0
 MAX_LOST = 1
 VARIANTS = ("paper", "all")
 METHODS = ("sba", "bo", "gsa")
-#: Chains that minimize Algorithm 2's J (``objective="paper"``); outlier cohorts, paper
-#: protocol only. Every other chain uses the default ``objective="guarded"``.
-PAPER_J = {"bo_pj": "bo", "gsa_pj": "gsa"}
+#: Chains that minimize another J than the default; outlier cohorts of seed 0, paper
+#: protocol only. Every other chain uses the default ``objective="strict"``.
+OTHER_J = {
+    "bo_gj": ("bo", "guarded"),
+    "gsa_gj": ("gsa", "guarded"),
+    "bo_pj": ("bo", "paper"),
+    "gsa_pj": ("gsa", "paper"),
+}
 MIN_J_SHARE = 0.8
 
 # The paper's numbers, as its text states them (LaTeX "\%" written as "%").
@@ -140,11 +166,25 @@ def log(message: str) -> None:
 
 @dataclass
 class Chain:
-    """One method applied to a list of pairs, one after another, from the defaults."""
+    """One method applied to a list of pairs by ``tune_pairs``, from the defaults.
+
+    ``thresholds`` is the set ``tune_pairs`` proposes (pairs not offered on their own
+    unseen trials are not chained into it); ``offered`` is that set when its verdict
+    offers it, else the defaults: what a clinician can sign without naming a regression.
+    Reports: ``report``/``offered_report`` on the evaluation trials 3-5, ``fresh``/
+    ``fresh_offered`` on the new trials 6-10.
+    """
 
     thresholds: ThresholdSet
-    report: AccuracyReport  # evaluation trials 3-5, final thresholds
-    steps: dict[Pair, TuningResult | str]  # str: the TuningError message (SBA)
+    offered: ThresholdSet
+    proof: Verdict | None
+    report: AccuracyReport
+    offered_report: AccuracyReport
+    fresh: AccuracyReport
+    fresh_offered: AccuracyReport
+    steps: dict[Pair, TuningResult | str]  # str: why the pair was not tuned (SBA)
+    bases: dict[Pair, ThresholdSet] = field(default_factory=dict)  # each step's start
+    pair_new: dict[Pair, tuple[AccuracyReport, AccuracyReport]] = field(default_factory=dict)
     gsa_same_base: dict[Pair, TuningResult] = field(default_factory=dict)  # BO chains
 
 
@@ -153,12 +193,16 @@ class SubjectRun:
     """Everything measured for one simulated subject."""
 
     exo: str
-    profile: str
+    profile: str  # "typical", "outlier" or "light_seat"
     code: str
-    kind: str  # outlier kind or "typical"
-    default: AccuracyReport
+    kind: str  # outlier kind, "typical" or "light_seat"
+    seed: int
+    default: AccuracyReport  # trials 3-5
+    default_new: AccuracyReport  # trials 6-10
     selected: tuple[Pair, ...]  # pairs the default thresholds miss on the training trials
     chains: dict[tuple[str, str], Chain] = field(default_factory=dict)
+    edges: list[EdgeCentre] = field(default_factory=list)
+    mapping: MappingRun | None = None
 
     @property
     def affected(self) -> Pair | None:
@@ -166,7 +210,11 @@ class SubjectRun:
 
     @property
     def label(self) -> str:
-        return f"{self.code} ({self.kind})" if self.profile == "outlier" else self.code
+        if self.profile == "outlier":
+            return f"{self.code} ({self.kind})"
+        if self.profile == "light_seat":
+            return f"{self.code} (light seat)"
+        return self.code
 
     def report(self, variant: str, method: str) -> AccuracyReport:
         return self.default if method == "default" else self.chains[(variant, method)].report
@@ -176,7 +224,7 @@ class SubjectRun:
     ) -> tuple[TuningResult, TuningResult] | None:
         """BO's step on ``pair`` in ``variant`` and GSA from the same thresholds, if tuned.
 
-        ``method="bo_pj"``: the same with Algorithm 2's J (outlier cohorts, paper protocol).
+        ``method="bo_pj"`` / ``"bo_gj"``: the same with Algorithm 2's / the guarded J.
         """
         chain = self.chains[(variant, method)]
         bo = chain.steps.get(pair)
@@ -185,42 +233,89 @@ class SubjectRun:
         return bo, chain.gsa_same_base[pair]
 
 
+def not_tuned_reason(
+    method: str, pair: Pair, processed: list[ProcessedTrial], base: ThresholdSet
+) -> str:
+    """Why ``pair`` cannot be tuned on these trials (SBA's estimate), as tune says it."""
+    try:
+        tune(method, pair, processed, base)
+    except TuningError as exc:
+        return str(exc)
+    raise AssertionError(f"{pair.value} can be tuned alone but not in the run")
+
+
 def run_chain(
     method: str,
     pairs: Sequence[Pair],
     processed: list[ProcessedTrial],
     base: ThresholdSet,
     evaluation: list[ProcessedTrial],
-    objective: str = "guarded",
+    fresh: list[ProcessedTrial],
+    objective: str = "strict",
 ) -> Chain:
-    th = base
     steps: dict[Pair, TuningResult | str] = {}
-    gsa: dict[Pair, TuningResult] = {}
-    for pair in pairs:
+    bases: dict[Pair, ThresholdSet] = {}
+    th, proof = base, None
+    multi = None
+    if pairs:
         try:
-            result = tune(
+            multi = tune_pairs(
                 method,
-                pair,
+                list(pairs),
                 processed,
-                th,
+                base,
                 iterations=BO_ITERATIONS,
                 seed=BO_SEED,
                 objective=objective,
             )
-        except TuningError as exc:
+        except TuningError:
             if method != "sba":
                 raise
-            steps[pair] = str(exc)  # SBA not applicable: the pair stays as it is
+            # SBA cannot estimate any of the pairs: each stays as it is
+            steps = {p: not_tuned_reason(method, p, processed, base) for p in pairs}
+    if multi is not None:
+        steps.update(multi.skipped)
+        for r in multi.results:  # the set each step started from, as tune_pairs chains it
+            bases[r.pair] = th
+            steps[r.pair] = r
+            if len(pairs) == 1 or r.proof is None or r.proof.offered:
+                th = r.thresholds
+        assert th.as_dict() == multi.thresholds.as_dict()
+        proof = multi.proof
+        steps = {p: steps[p] for p in pairs if p in steps}
+    offered = th if proof is not None and proof.offered else base
+    chain = Chain(
+        thresholds=th,
+        offered=offered,
+        proof=proof,
+        report=evaluate(evaluation, th),
+        offered_report=evaluate(evaluation, offered),
+        fresh=evaluate(fresh, th),
+        fresh_offered=evaluate(fresh, offered),
+        steps=steps,
+        bases=bases,
+    )
+    for pair, step in steps.items():
+        if not isinstance(step, TuningResult):
             continue
+        assert step.proof is not None, pair
+        assert step.proof.basis == "evaluation trials", pair
+        chain.pair_new[pair] = (evaluate(fresh, bases[pair]), evaluate(fresh, step.thresholds))
         if method == "bo":
-            gsa[pair] = tune("gsa", pair, processed, th, objective=objective)
-        steps[pair] = result
-        th = result.thresholds
-    return Chain(th, evaluate(evaluation, th), steps, gsa)
+            chain.gsa_same_base[pair] = tune(
+                "gsa", pair, processed, bases[pair], objective=objective
+            )
+    return chain
 
 
 def run_subject(
-    exo: str, profile: str, code: str, kind: str, processed: list[ProcessedTrial]
+    exo: str,
+    profile: str,
+    code: str,
+    kind: str,
+    seed: int,
+    processed: list[ProcessedTrial],
+    fresh: list[ProcessedTrial],
 ) -> SubjectRun:
     base = ThresholdSet.default(exo)
     train, evaluation = processed[:2], processed[2:]
@@ -232,45 +327,90 @@ def run_subject(
     selected = tuple(
         p for p in Pair if any(on_train[t].correct < on_train[t].total for t in p.transitions)
     )
-    run = SubjectRun(exo, profile, code, kind, evaluate(evaluation, base), selected)
+    run = SubjectRun(
+        exo,
+        profile,
+        code,
+        kind,
+        seed,
+        evaluate(evaluation, base),
+        evaluate(fresh, base),
+        selected,
+    )
     for variant, pairs in (("paper", selected), ("all", tuple(Pair))):
         for method in METHODS:
-            run.chains[(variant, method)] = run_chain(method, pairs, processed, base, evaluation)
-    if profile == "outlier":  # the blind spot of Algorithm 2's J, side by side
-        for name, method in PAPER_J.items():
-            run.chains[("paper", name)] = run_chain(
-                method, selected, processed, base, evaluation, objective="paper"
+            run.chains[(variant, method)] = run_chain(
+                method, pairs, processed, base, evaluation, fresh
             )
+    if profile == "outlier" and seed == SEED:  # other objectives, side by side
+        for name, (method, objective) in OTHER_J.items():
+            run.chains[("paper", name)] = run_chain(
+                method, selected, processed, base, evaluation, fresh, objective=objective
+            )
+    for method in ("bo", "gsa"):
+        chain = run.chains[("all", method)]
+        for pair, step in chain.steps.items():
+            if isinstance(step, TuningResult):
+                train_p = split_trials(processed, pair)[0]
+                run.edges.append(
+                    edge_and_centre(step, chain.bases[pair], train_p, evaluation, fresh)
+                )
+    if kind in ("typical", "misaligned"):
+        run.mapping = mapping_run([p.trial for p in processed], [p.trial for p in fresh], exo)
     return run
 
 
-def run_all(n_typical: int, n_outlier: int) -> list[SubjectRun]:
+def simulated(
+    n: int, seed: int, exo: str, profile: str
+) -> list[tuple[str, str, list[ProcessedTrial], list[ProcessedTrial]]]:
+    """``(code, kind, trials 1-5, trials 6-10)`` per subject of one cohort, processed."""
+    base = ThresholdSet.default(exo)
+    cohort = simulate_cohort(
+        n,
+        seed=seed,
+        exo_model=exo,
+        profile="typical" if profile == "light_seat" else profile,
+        n_trials=N_TRIALS + N_NEW_TRIALS,
+        light_seat=profile == "light_seat",
+    )
+    out = []
+    for params, sims in cohort:
+        processed = [process_trial(s.trial, base) for s in sims]
+        kind = "light_seat" if profile == "light_seat" else params.outlier_kind or "typical"
+        out.append((params.code, kind, processed[:N_TRIALS], processed[N_TRIALS:]))
+    return out
+
+
+def run_all(n_typical: int, n_outlier: int, n_light: int, seeds: Sequence[int]) -> list[SubjectRun]:
     runs: list[SubjectRun] = []
-    for exo in EXOS:
-        base = ThresholdSet.default(exo)
-        for profile, n in (("typical", n_typical), ("outlier", n_outlier)):
-            start = time.perf_counter()
-            cohort = simulate_cohort(
-                n, seed=SEED, exo_model=exo, profile=profile, n_trials=N_TRIALS
-            )
-            log(f"{exo}/{profile}: simulated {n} subjects in {time.perf_counter() - start:.1f} s")
-            for params, sims in cohort:
+    for seed in seeds:
+        for exo in EXOS:
+            for profile, n in (
+                ("typical", n_typical),
+                ("outlier", n_outlier),
+                ("light_seat", n_light),
+            ):
                 start = time.perf_counter()
-                processed = [process_trial(s.trial, base) for s in sims]
-                kind = params.outlier_kind or "typical"
-                run = run_subject(exo, profile, params.code, kind, processed)
-                runs.append(run)
-                overall = {
-                    f"{m}/{v}": run.report(v, m).overall().accuracy
-                    for v in VARIANTS
-                    for m in ("sba", "bo")
-                }
+                subjects = simulated(n, seed, exo, profile)
                 log(
-                    f"  {exo} {run.label}: {time.perf_counter() - start:.1f} s, tuned "
-                    f"{[p.value for p in run.selected]}; overall default "
-                    f"{run.default.overall().accuracy:.0f} % → "
-                    + ", ".join(f"{k} {v:.0f} %" for k, v in overall.items())
+                    f"seed {seed} {exo}/{profile}: simulated {n} subjects in "
+                    f"{time.perf_counter() - start:.1f} s"
                 )
+                for code, kind, processed, fresh in subjects:
+                    start = time.perf_counter()
+                    run = run_subject(exo, profile, code, kind, seed, processed, fresh)
+                    runs.append(run)
+                    offered = {m: run.chains[("all", m)].proof for m in METHODS}
+                    log(
+                        f"  {exo} {run.label}: {time.perf_counter() - start:.1f} s, tuned "
+                        f"{[p.value for p in run.selected]}; overall default "
+                        f"{run.default.overall().accuracy:.0f} % → "
+                        + ", ".join(
+                            f"{m}/all {run.report('all', m).overall().accuracy:.0f} % "
+                            f"({'offered' if v and v.offered else 'not offered'})"
+                            for m, v in offered.items()
+                        )
+                    )
     return runs
 
 
@@ -308,12 +448,6 @@ def worst_change(before: AccuracyReport, after: AccuracyReport) -> tuple[int, Tr
 
 def net_change(before: AccuracyReport, after: AccuracyReport) -> int:
     return after.overall().correct - before.overall().correct
-
-
-def j_ratio(bo: TuningResult, gsa: TuningResult) -> float:
-    if gsa.best_j > 0:
-        return bo.best_j / gsa.best_j
-    return 1.0 if bo.best_j <= gsa.best_j else math.inf
 
 
 def cohort(runs: Sequence[SubjectRun], exo: str, profile: str) -> list[SubjectRun]:
@@ -411,14 +545,15 @@ def plot_landscape(run: SubjectRun, pair: Pair, path: Path) -> None:
     extent = (axis[0] - step / 2, axis[-1] + step / 2, axis[0] - step / 2, axis[-1] + step / 2)
     surrogate = surrogate_grid(bo_state(bo), n=60)
     low, high = pair.bounds_deg
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.6))
     panels = (
         (axes[0], j, extent, f"GSA: J on the {len(axis)}×{len(axis)} grid (log colour)", True),
         (axes[1], surrogate.mean, (low, high, low, high), "BO: GP surrogate mean", False),
     )
     pts = np.array([r["thresholds"] for r in bo.trace])
-    bx, by = bo.pair_values
-    gx, gy = gsa.pair_values
+    bx, by = min(bo.trace, key=lambda r: r["j"])["thresholds"]
+    gx, gy = min(gsa.trace, key=lambda r: r["j"])["thresholds"]
+    cx, cy = bo.pair_values
     for ax, values, ext, title, log_scale in panels:
         norm = None
         if log_scale:
@@ -453,7 +588,7 @@ def plot_landscape(run: SubjectRun, pair: Pair, path: Path) -> None:
             facecolors="none",
             edgecolors="red",
             linewidths=2,
-            label=f"GSA minimum ({gx:.1f}, {gy:.1f}), J = {gsa.best_j:.3f}",
+            label=f"GSA grid minimum ({gx:.1f}, {gy:.1f}), J = {search_min_j(gsa):.3f}",
         )
         ax.scatter(
             [bx],
@@ -462,17 +597,26 @@ def plot_landscape(run: SubjectRun, pair: Pair, path: Path) -> None:
             s=240,
             c="orange",
             edgecolors="black",
-            label=f"BO best ({bx:.1f}, {by:.1f}), J = {bo.best_j:.3f}",
+            label=f"BO's best sample ({bx:.1f}, {by:.1f}), J = {search_min_j(bo):.3f}",
+        )
+        ax.scatter(
+            [cx],
+            [cy],
+            marker="D",
+            s=90,
+            c="cyan",
+            edgecolors="black",
+            label=f"BO's proposal: robust centre ({cx:.2f}, {cy:.2f}), J = {bo.best_j:.3f}",
         )
         ax.set_xlim(ext[0], ext[1])
         ax.set_ylim(ext[2], ext[3])
         ax.set_xlabel(f"threshold {go.value} (deg)")
         ax.set_ylabel(f"threshold {back.value} (deg)")
         ax.set_title(title, fontsize=10)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), fontsize=8, ncol=2)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), fontsize=7, ncol=2)
     fig.suptitle(
         f"{run.exo} {run.code} ({run.kind}), pair {pair.value}: BO (30 iterations) vs GSA, "
-        "default (guarded) J",
+        "default (strict) J",
         fontsize=11,
     )
     fig.tight_layout()
@@ -487,7 +631,7 @@ def plot_convergence(runs: Sequence[SubjectRun], path: Path) -> None:
             if found is None:
                 continue
             bo, gsa = found
-            best = [row["best_j"] / gsa.best_j for row in bo.trace]
+            best = [row["best_j"] / search_min_j(gsa) for row in bo.trace]
             ax.plot(
                 range(1, len(best) + 1),
                 best,
@@ -500,7 +644,7 @@ def plot_convergence(runs: Sequence[SubjectRun], path: Path) -> None:
         ax.axhline(1.0 + J_TOLERANCE, ls=":", color="gray", lw=1, label="GSA minimum + 5 %")
         ax.set_yscale("log")
         ax.set_xlabel("BO iteration")
-        ax.set_title(f"{exo}: outlier subjects, affected pair (guarded J)", fontsize=11)
+        ax.set_title(f"{exo}: outlier subjects, affected pair (strict J)", fontsize=11)
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("best J so far / GSA minimum")
     axes[1].legend(fontsize=7, ncol=2, loc="upper right")
@@ -571,8 +715,9 @@ def subject_table(runs: Sequence[SubjectRun], exo: str, profile: str) -> list[st
         "",
         "| subject | tuned (paper protocol) | "
         + " | ".join(p.value for p in Pair)
-        + " | worst Δ | net Δ | lost | worst Δ (all) | net Δ (all) | lost (all) |",
-        "|---" * 11 + "|",
+        + " | worst Δ | net Δ | lost | worst Δ (all) | net Δ (all) | lost (all) | "
+        "verdict / verdict (all) |",
+        "|---" * 12 + "|",
     ]
     for run in cohort(runs, exo, profile):
         paper, every = run.report("paper", "bo"), run.report("all", "bo")
@@ -590,10 +735,18 @@ def subject_table(runs: Sequence[SubjectRun], exo: str, profile: str) -> list[st
                 f"{net_change(run.default, after):+d}",
                 str(lost_detections(run.default, after)),
             ]
+        verdicts = " / ".join(verdict_word(run.chains[(v, "bo")].proof) for v in ("paper", "all"))
         tuned = ", ".join(p.value for p in run.selected) or "none"
-        lines.append(f"| {run.label} | {tuned} | " + " | ".join(cells + stats) + " |")
+        lines.append(f"| {run.label} | {tuned} | " + " | ".join([*cells, *stats, verdicts]) + " |")
     lines.append("")
     return lines
+
+
+def verdict_word(proof: Verdict | None) -> str:
+    """The proof's verdict in a word or two (— when nothing was tuned)."""
+    if proof is None:
+        return "—"
+    return "offered" if proof.offered else "not: " + ", ".join(why_not(proof))
 
 
 def pass_fail(ok: bool) -> str:
@@ -605,7 +758,8 @@ def acceptance(
 ) -> tuple[list[str], list[bool]]:
     """Lines and verdicts of the three acceptance criteria for one variant.
 
-    ``method="bo_pj"``: BO (and GSA for criterion 3) minimizing Algorithm 2's J.
+    ``method="bo_pj"`` / ``"bo_gj"``: BO (and GSA for criterion 3) minimizing Algorithm 2's /
+    the guarded J. The reports are the proposed sets (before the proof's verdict).
     """
     lines: list[str] = []
     verdicts: list[bool] = []
@@ -660,8 +814,9 @@ def acceptance(
         "in correct detections of one transition type, all six types; lost detections = "
         "detected before, missed after; both must stay ≤ 1):",
         *rows2,
-        "  3. BO's best J within 5 % of the GSA grid minimum (or better) for ≥ 80 % of "
-        "outlier subjects (affected pair):",
+        "  3. BO's lowest sampled J within 5 % of the GSA grid minimum (or better) for ≥ 80 % "
+        "of outlier subjects (affected pair; the searches' own minima, before the robust "
+        "centre):",
         *rows3,
     ]
     return lines, verdicts
@@ -673,13 +828,14 @@ def overall_table(runs: Sequence[SubjectRun]) -> list[str]:
     names = {"sba": "SBA", "bo": "BO", "gsa": "GSA"}
     lines = [
         "All six transitions together (mean over subjects of the accuracy on all 18 "
-        "evaluation transitions, %; GSA = the grid minimum chosen instead of BO's best; "
-        "*BO paper J*: BO on Algorithm 2's J, paper protocol, outlier cohorts only):",
+        "evaluation transitions, %, the proposed sets; GSA = the grid search instead of BO; "
+        "*BO guarded J* / *BO paper J*: BO on the guarded J / on Algorithm 2's J, paper "
+        "protocol, outlier cohorts only):",
         "",
         "| exo | cohort | default | "
         + " | ".join(f"{names[m]}{' all' if v == 'all' else ''}" for v, m in columns)
-        + " | BO paper J |",
-        "|---" * (4 + len(columns)) + "|",
+        + " | BO guarded J | BO paper J |",
+        "|---" * (5 + len(columns)) + "|",
     ]
     for exo in EXOS:
         for profile in PROFILES:
@@ -689,11 +845,12 @@ def overall_table(runs: Sequence[SubjectRun]) -> list[str]:
                 statistics.fmean(r.report(v, m).overall().accuracy for r in group)
                 for v, m in columns
             ]
-            cells.append(
-                statistics.fmean(r.report("paper", "bo_pj").overall().accuracy for r in group)
+            cells += [
+                statistics.fmean(r.report("paper", m).overall().accuracy for r in group)
                 if profile == "outlier"
                 else math.nan
-            )
+                for m in ("bo_gj", "bo_pj")
+            ]
             lines.append(f"| {exo} | {profile} | " + " | ".join(pct(c) for c in cells) + " |")
     lines.append("")
     return lines
@@ -702,9 +859,10 @@ def overall_table(runs: Sequence[SubjectRun]) -> list[str]:
 def attribution_table(runs: Sequence[SubjectRun], method: str = "bo") -> list[str]:
     """Outlier subjects that lose more than one detection with BO (paper protocol).
 
-    ``method="bo_pj"``: the same for BO and GSA minimizing Algorithm 2's J.
+    ``method="bo_pj"`` / ``"bo_gj"``: the same for BO and GSA minimizing Algorithm 2's / the
+    guarded J. Proposed sets, before the proof's verdict.
     """
-    gsa_method = "gsa_pj" if method == "bo_pj" else "gsa"
+    gsa_method = "gsa" + method[2:]
     rows = []
     for r in runs:
         if r.profile != "outlier":
@@ -723,7 +881,8 @@ def attribution_table(runs: Sequence[SubjectRun], method: str = "bo") -> list[st
             gx, gy = gsa.pair_values
             tuned.append(
                 f"{p.value}: BO ({bx:.1f}, {by:.1f}) J {step.best_j:.3f}, "
-                f"GSA ({gx:.1f}, {gy:.1f}) J {gsa.best_j:.3f}"
+                f"GSA ({gx:.1f}, {gy:.1f}) J {gsa.best_j:.3f}; BO's verdict: "
+                f"{verdict_word(step.proof)}"
             )
         cause = (
             "the J minimum loses them too (objective)"
@@ -733,7 +892,10 @@ def attribution_table(runs: Sequence[SubjectRun], method: str = "bo") -> list[st
         rows.append(
             f"| {r.exo} | {r.label} | {'; '.join(tuned)} | {lost_bo} | {lost_gsa} | {cause} |"
         )
-    which = "Algorithm 2's J" if method == "bo_pj" else "the default (guarded) J"
+    which = {
+        "bo_pj": "Algorithm 2's J",
+        "bo_gj": "the guarded J",
+    }.get(method, "the default (strict) J")
     if not rows:
         return [
             f"**Who loses detections, and why** ({which}, paper protocol): no outlier "
@@ -742,8 +904,8 @@ def attribution_table(runs: Sequence[SubjectRun], method: str = "bo") -> list[st
         ]
     return [
         f"**Who loses detections, and why** ({which}, paper protocol; *GSA lost*: the "
-        "same protocol with GSA's grid minimum instead of BO's best, which tells an "
-        "objective problem from a search problem):",
+        "same protocol with GSA instead of BO, which tells an objective problem from a "
+        "search problem):",
         "",
         "| exo | subject | tuned pair: thresholds and J | BO lost | GSA lost | cause |",
         "|---" * 6 + "|",
@@ -753,32 +915,35 @@ def attribution_table(runs: Sequence[SubjectRun], method: str = "bo") -> list[st
 
 
 def blind_spot_table(runs: Sequence[SubjectRun]) -> list[str]:
-    """Outlier subjects, paper protocol: BO with the guarded J vs BO with Algorithm 2's J."""
+    """Outlier subjects, paper protocol: BO with the strict, the guarded and Algorithm 2's J."""
+    chains = ("bo", "bo_gj", "bo_pj")
     lines = [
-        "| exo | subject | tuned | affected pair: default → guarded / paper J (%) | "
-        "lost: guarded / paper J | worst Δ: guarded / paper J | "
-        "lost at GSA min: guarded / paper J |",
-        "|---" * 7 + "|",
+        "| exo | subject | tuned | affected pair: default → strict / guarded / paper J (%) | "
+        "lost: strict / guarded / paper J | worst Δ: strict / guarded / paper J | "
+        "lost with GSA: strict / guarded / paper J | BO's verdict: strict / guarded / paper J |",
+        "|---" * 8 + "|",
     ]
     for r in runs:
         if r.profile != "outlier":
             continue
         cells = []
         b = affected_acc(r, "paper", "default")
-        g, pj = affected_acc(r, "paper", "bo"), affected_acc(r, "paper", "bo_pj")
-        cells.append(f"{b:.0f} → {g:.0f} / {pj:.0f}")
-        lost = [lost_detections(r.default, r.report("paper", m)) for m in ("bo", "bo_pj")]
+        cells.append(
+            f"{b:.0f} → " + " / ".join(f"{affected_acc(r, 'paper', m):.0f}" for m in chains)
+        )
+        lost = [lost_detections(r.default, r.report("paper", m)) for m in chains]
         cells.append(" / ".join(f"**{n}**" if n > MAX_LOST else str(n) for n in lost))
         worst = []
-        for m in ("bo", "bo_pj"):
+        for m in chains:
             d, t = worst_change(r.default, r.report("paper", m))
             worst.append(f"{d:+d} ({t.value})" if d < 0 else "0")
         cells.append(" / ".join(worst))
         cells.append(
             " / ".join(
-                str(lost_detections(r.default, r.report("paper", m))) for m in ("gsa", "gsa_pj")
+                str(lost_detections(r.default, r.report("paper", "gsa" + m[2:]))) for m in chains
             )
         )
+        cells.append(" / ".join(verdict_word(r.chains[("paper", m)].proof) for m in chains))
         tuned = ", ".join(p.value for p in r.selected) or "none"
         lines.append(f"| {r.exo} | {r.label} | {tuned} | " + " | ".join(cells) + " |")
     lines.append("")
@@ -786,12 +951,19 @@ def blind_spot_table(runs: Sequence[SubjectRun]) -> list[str]:
 
 
 def build_report(
-    runs: list[SubjectRun], img: dict[str, str], heat: SubjectRun, seconds: float, quick: bool
+    all_runs: list[SubjectRun],
+    img: dict[str, str],
+    heat: SubjectRun,
+    seconds: float,
+    quick: bool,
+    seeds: Sequence[int],
 ) -> list[str]:
+    runs = [r for r in all_runs if r.seed == SEED and r.profile in PROFILES]  # sections 1-5
     outliers = [r for r in runs if r.profile == "outlier"]
     typicals = [r for r in runs if r.profile == "typical"]
     n_t = len([r for r in typicals if r.exo == EXOS[0]])
     n_o = len([r for r in outliers if r.exo == EXOS[0]])
+    evidence, verdicts16 = evidence_sections(all_runs, seeds)
     lines = [
         "# Reproduction of the paper's tuning results on simulated cohorts",
         "",
@@ -800,6 +972,13 @@ def build_report(
         + f" on {dt.date.today().isoformat()} ({platform.machine()}, {os.cpu_count()} CPUs, "
         f"Python {platform.python_version()}, BLAS limited to one thread); the whole run took "
         f"{seconds / 60:.1f} min. Do not edit by hand: rerun the script.",
+        "",
+        "Sections 1-5 reproduce the paper's tuning results (issue 3) on seed 0; sections 6-7 "
+        "are the evidence that a proposal offered for signing is worth trusting (issue 16): "
+        "two seeds, a light-seat cohort and new trials that neither tuning nor its proof "
+        "has seen. Issue 16 in one line: "
+        + "; ".join(f"{k}: {'PASS' if v else '**FAIL**'}" for k, v in verdicts16.items())
+        + " (section 6.5).",
         "",
         "## Setup",
         "",
@@ -816,8 +995,8 @@ def build_report(
         'transitions with poor performance". Here a pair is tuned when the default '
         "thresholds miss at least one of its transitions on the *training* trials (the "
         "evaluation trials are not looked at); the selected pairs are tuned one after "
-        "another in the order W-S/S-W, W-SA/SA-W, W-SD/SD-W, each step starting from the "
-        "previous step's thresholds. No typical subject has a pair selected, so their "
+        "another in the order W-S/S-W, W-SA/SA-W, W-SD/SD-W by `tune_pairs`, each step "
+        "starting from the set so far. No typical subject has a pair selected, so their "
         "paper-protocol columns equal the defaults.",
         "- **All pairs** (columns *SBA all*, *BO all*): every pair of every subject tuned the "
         "same way (what `exotune tune --pair all` does), to show what tuning does to pairs "
@@ -827,23 +1006,37 @@ def build_report(
         "which that cohort cannot train), scaled by the subject's ICF mean ± std at its "
         "labelled transitions over ICF_tr); BO "
         f"({BO_ITERATIONS} iterations, seed {BO_SEED}, warm start at the current thresholds "
-        "and the SBA estimate where it exists); GSA (full grid) on every BO step from the "
-        "same starting thresholds, for the J comparison of section 3.",
-        '- **Objective**: BO and GSA minimize exotune\'s default J, `objective="guarded"` '
-        "(`exotune.core.tuning.objective`), which **departs from the paper's Algorithm 2**: "
-        "C2 is charged wherever the ground truth is a labelled mode other than the pair's "
-        "class1 and the FSM output differs from it, from the first sample on, instead of "
-        "only where the ground truth is walk after the first class1 sample. C1, C2 and the "
-        "regularization are the paper's. All results below use the guarded J unless marked "
-        "*paper J*: for the outlier cohorts under the paper protocol, BO and GSA were also "
-        'run with `objective="paper"` (Algorithm 2 exactly) to show why (section 4).',
+        "and the SBA estimate where it exists); GSA (full grid); GSA also on every BO step "
+        "from the same starting thresholds, for the J comparison of section 3.",
+        '- **Objective**: BO and GSA minimize exotune\'s default J, `objective="strict"` '
+        "(`exotune.core.tuning.objective`), which **departs from the paper's Algorithm 2** "
+        "twice. The guard: C2 is charged wherever the ground truth is a labelled mode other "
+        "than the pair's class1 and the FSM output differs from it, from the first sample "
+        "on, instead of only where the ground truth is walk after the first class1 sample. "
+        "The switch cost: every false FSM switch (one that matches no ground-truth "
+        "transition within its accuracy window) costs as much as 1 s of the class1 mode "
+        "missed (C1 · f_s · 1 s). C1, C2 and the regularization are the paper's. All "
+        "results below use the strict J unless marked *guarded J* (the guard without the "
+        'switch cost, `objective="guarded"`, the default before issue 16) or *paper J* '
+        '(`objective="paper"`, Algorithm 2 exactly): for the outlier cohorts under the '
+        "paper protocol, BO and GSA were also run with those, to show why (section 4).",
+        "- **Robust choice** (exotune, not in the paper): J is piecewise constant, so its "
+        "minimum is often a plateau, and the point a search returns tends to lie on its "
+        "edge, next to one of the subject's ICF values. BO's and GSA's proposal is moved to "
+        "the centre of J's near-optimal region (within 1 % of the minimum on a fine grid); "
+        "section 6.4 compares the two points.",
         "- **Do no harm** (exotune, not in the paper): whatever J says, `tune` never "
-        "proposes a pair that, on the *training* trials, detects fewer transitions of any "
-        "type than the current thresholds or adds more than one false FSM switch per trial "
-        "outside the pair's own mode; it takes the lowest-J evaluated point that does no "
-        "harm, or keeps the current thresholds (the result's notes say so). The rule "
-        "applies to every method and to both objectives below, so the paper-J rows show "
-        "J's blind spot only where the training trials did not reveal it.",
+        "proposes a pair that, on the *training* trials, loses a detection the current "
+        "thresholds make, adds a false switch or adds time in a wrong mode; it takes the "
+        "lowest-J evaluated point that does no harm, or keeps the current thresholds (the "
+        "result's notes say so). The rule applies to every method and objective.",
+        "- **Proof** (exotune, not in the paper): every proposal is judged on trials it did "
+        "not train on — here the evaluation trials 3-5 — and *offered* for signing only "
+        "when there it loses no detection, adds no false switch or wrong-mode time and "
+        "changes something (`TuningResult.proof`, `core.verdict`). In a run of several "
+        "pairs, a pair not offered is not chained into the set, and the set has its own "
+        "verdict. Sections 1-5 show the *proposed* thresholds (what `tune` returns, "
+        "offered or not) with the verdict beside them; section 6 shows what is offered.",
         "- **Simulated data, not the paper's subjects**: the simulator is calibrated on "
         "public normative gait data; typical subjects are at 100 % with the default "
         "thresholds by construction, outlier subjects have one pair clearly off "
@@ -881,8 +1074,8 @@ def build_report(
     paper_failures = [(r, p) for r, p, _ in failures if p in r.selected]
     lines += [
         "**SBA not applicable**: where eq. 5 cannot give thresholds in Ω, `tune` raises "
-        "`TuningError`; that pair is then left at its current thresholds, i.e. counted as "
-        "unchanged (default) in the SBA columns. Paper protocol: "
+        "`PairNotTunable` and `tune_pairs` skips the pair, leaving it at its current "
+        "thresholds, i.e. counted as unchanged (default) in the SBA columns. Paper protocol: "
         f"{len(paper_failures)} of {sum(len(r.selected) for r in runs)} tuned subject-pairs "
         f"({len({(r.exo, r.profile, r.code) for r, _ in paper_failures})} subjects); all "
         f"pairs: {len(failures)} of {len(runs) * len(Pair)} subject-pairs "
@@ -912,22 +1105,23 @@ def build_report(
     lines += [
         f"![per-transition accuracy, outlier cohorts]({img['accuracy']})",
         "",
-        "Above: outlier cohorts, mean per-subject accuracy per transition; the last (red, "
-        'dotted) bar is BO on Algorithm 2\'s J (`objective="paper"`, paper protocol), '
-        "every other bar uses the default guarded J.",
+        "Above: outlier cohorts, mean per-subject accuracy per transition of the proposed "
+        'sets; the last (red, dotted) bar is BO on Algorithm 2\'s J (`objective="paper"`, '
+        "paper protocol), every other bar uses the default strict J.",
         "",
     ]
 
     # 2. per-subject -------------------------------------------------------------------
     lines += [
-        "## 2. Per-subject changes with BO (guarded J)",
+        "## 2. Per-subject changes with BO (strict J)",
         "",
         "Each pair's accuracy (its two transitions pooled: 6 evaluation transitions) as "
         "*default → BO paper protocol / BO all pairs*; changed cells in bold. *Worst Δ*: the "
         "most negative change in correct detections of one transition type (of 3); *net Δ*: "
         "change in correct detections over all 18 evaluation transitions; *lost*: evaluation "
         "transitions detected with the default thresholds and missed after BO. Columns "
-        "without *(all)* are the paper protocol.",
+        "without *(all)* are the paper protocol. *Verdict*: the proof's verdict on the "
+        "proposed set (offered, or not and why; — where nothing was tuned).",
         "",
     ]
     for exo in EXOS:
@@ -959,27 +1153,32 @@ def build_report(
         "",
         "Affected pair: `low_stair_flexion`/`misaligned` → W-SA/SA-W, `small_step_descent` → "
         "W-SD/SD-W, `slow_sit` → W-S/S-W (paper protocol; the affected pair is the one "
-        "selected from the training trials). Both searches minimize the same (guarded) J on trials "
-        "1-2 from the same starting thresholds; wall times are `TuningResult.seconds` "
-        "(objective build + search), measured in this run.",
+        "selected from the training trials). Both searches minimize the same (strict) J on "
+        "trials 1-2 from the same starting thresholds. *BO min J*: the lowest J among BO's "
+        "30 samples; *GSA min J*: the grid minimum; *proposal J*: J at the robust centre "
+        "each proposes instead (within 1 % of the lower of the two minima and the fine "
+        "grid's). Wall times are `TuningResult.seconds` (objective build + search + the "
+        "robust centre's fine grid + the do-no-harm check), measured in this run.",
         "",
-        "| exo | subject | pair | BO best J | GSA min J | BO/GSA | ≤ 1.05 | BO evals | "
-        "GSA evals | BO s | GSA s | GSA/BO time |",
-        "|---" * 12 + "|",
+        "| exo | subject | pair | BO min J | GSA min J | BO/GSA | ≤ 1.05 | proposal J: BO / "
+        "GSA | BO evals | GSA evals | BO s | GSA s | GSA/BO time |",
+        "|---" * 13 + "|",
     ]
     time_ratios = []
     for r in outliers:
         found = r.bo_pair("paper", r.affected) if r.affected else None
         if found is None:
-            lines.append(f"| {r.exo} | {r.label} | not tuned | | | | | | | | | |")
+            lines.append(f"| {r.exo} | {r.label} | not tuned | | | | | | | | | | |")
             continue
         bo, gsa = found
         ratio = j_ratio(bo, gsa)
         time_ratios.append(gsa.seconds / bo.seconds)
         lines.append(
-            f"| {r.exo} | {r.label} | {bo.pair.value} | {bo.best_j:.4f} | {gsa.best_j:.4f} | "
+            f"| {r.exo} | {r.label} | {bo.pair.value} | {search_min_j(bo):.4f} | "
+            f"{search_min_j(gsa):.4f} | "
             f"{ratio:.3f} | {'yes' if ratio <= 1 + J_TOLERANCE else '**no**'} | "
-            f"{bo.evaluations} | {gsa.evaluations} | {bo.seconds:.2f} | {gsa.seconds:.4f} | "
+            f"{bo.best_j:.4f} / {gsa.best_j:.4f} | {bo.evaluations} | {gsa.evaluations} | "
+            f"{bo.seconds:.2f} | {gsa.seconds:.4f} | "
             f"{gsa.seconds / bo.seconds:.4f} |"
         )
     steps = [found for r in runs for p in Pair if (found := r.bo_pair("all", p)) is not None]
@@ -1005,23 +1204,25 @@ def build_report(
         f"{statistics.fmean(gsa_s) * 1e3:.1f} ms). Paper: GSA about 4× *slower* than BO, BO "
         "about 2 minutes. Why: our J is event-based — the detectors do not depend on the "
         "thresholds, so one evaluation only replays the FSM over the subject's events and "
-        "costs tens of microseconds (`docs/benchmarks.md`); GSA's 121-225 evaluations cost a "
-        "few milliseconds, while BO pays for 30 GP fits and acquisition optimizations. The "
+        "costs microseconds (`docs/benchmarks.md`); GSA's 121-225 evaluations and the "
+        "robust centre's fine grid (10 201-58 081 points, the same for both methods) cost "
+        "milliseconds, while BO pays for 30 GP fits and acquisition optimizations. The "
         "paper evaluated J by replaying the recordings sample by sample, so there each "
         "evaluation was expensive and the number of evaluations set the time (30 vs 100+ "
         "gives roughly their 4×). With a J this cheap, full GSA is the better offline tool; "
         "BO pays off when each J costs a real trial (human-in-the-loop tuning across live "
         "trials).",
-        f"- Over all {len(steps)} BO steps of the all-pairs runs, BO's best J is within 5 % of "
-        f"the grid minimum (or below it) in {all_within} "
+        f"- Over all {len(steps)} BO steps of the all-pairs runs, BO's lowest sampled J is "
+        f"within 5 % of the grid minimum (or below it) in {all_within} "
         f"({100 * all_within / max(len(steps), 1):.0f} %).",
         "",
         f"![BO vs GSA landscape]({img['landscape']})",
         "",
         f"Above: {heat.exo} {heat.code} ({heat.kind}), pair "
         f"{heat.affected.value if heat.affected else '?'}, the analogue of the paper's Fig. 10 "
-        "(eWalk S5, W-SD/SD-W). Left: J on the GSA grid with BO's 30 samples in order; right: "
-        "BO's GP surrogate mean after the 30 samples (`surrogate_grid`). Below: BO "
+        "(eWalk S5, W-SD/SD-W). Left: J on the GSA grid with BO's 30 samples in order, "
+        "BO's best sample, GSA's grid minimum and the robust centre BO proposes instead; "
+        "right: BO's GP surrogate mean after the 30 samples (`surrogate_grid`). Below: BO "
         "convergence, best J so far divided by each subject's GSA minimum (dashed: the grid "
         "minimum; below 1: BO found a point between grid nodes with a lower J).",
         "",
@@ -1032,19 +1233,24 @@ def build_report(
     # 4. acceptance ------------------------------------------------------------------------
     paper_lines, paper_ok = acceptance(runs, "paper")
     all_lines, all_ok = acceptance(runs, "all")
+    gj_lines, gj_ok = acceptance(runs, "paper", "bo_gj")
     pj_lines, pj_ok = acceptance(runs, "paper", "bo_pj")
     lines += [
         "## 4. Acceptance (issue 3)",
         "",
         "On the outlier cohorts (each exoskeleton separately; the affected pair pooled over "
-        "its two transitions on trials 3-5, averaged over subjects). The acceptance "
-        "verdicts are those of exotune's default objective (guarded J); the paper-J rows "
-        "are the evidence for that departure from Algorithm 2.",
+        "its two transitions on trials 3-5, averaged over subjects), for the *proposed* "
+        "sets (offered or not; section 6 judges what is offered). The acceptance "
+        "verdicts are those of exotune's default objective (strict J); the guarded-J and "
+        "paper-J rows are the evidence for its departures from Algorithm 2.",
         "",
-        "- **Paper protocol** (tune the pairs that fail on the training trials; guarded J):",
+        "- **Paper protocol** (tune the pairs that fail on the training trials; strict J):",
         *paper_lines,
-        "- **All pairs tuned** (guarded J):",
+        "- **All pairs tuned** (strict J):",
         *all_lines,
+        '- **Paper protocol, guarded J** (`objective="guarded"`; criterion 3 compares with '
+        "GSA on the same J):",
+        *gj_lines,
         '- **Paper protocol, paper J** (`objective="paper"`, Algorithm 2 exactly; '
         "criterion 3 compares with GSA on the same J):",
         *pj_lines,
@@ -1068,18 +1274,20 @@ def build_report(
         )
     lines += ["- **SBA's effect** (reported, no threshold; paper protocol):", *sba_rows, ""]
     lines += [
-        "**Guarded vs paper J, side by side** (outlier subjects, paper protocol, BO; "
-        "*lost*: evaluation detections of any of the six transitions lost against the "
-        "defaults, bold where > 1; *lost at GSA min*: the same with the GSA grid minimum "
-        "of each J instead of BO's best):",
+        "**Strict vs guarded vs paper J, side by side** (outlier subjects, paper protocol, "
+        "BO, proposed sets; *lost*: evaluation detections of any of the six transitions "
+        "lost against the defaults, bold where > 1; *lost with GSA*: the same with GSA "
+        "instead of BO; *verdict*: whether the proof offers BO's proposal):",
         "",
         *blind_spot_table(runs),
     ]
     lines += attribution_table(runs, "bo")
+    lines += attribution_table(runs, "bo_gj")
     lines += attribution_table(runs, "bo_pj")
     summary = {
         "paper protocol": paper_ok,
         "all pairs": all_ok,
+        "paper protocol, guarded J": gj_ok,
         "paper protocol, paper J": pj_ok,
     }
     names = ("gain ≥ 20 points", "no drop > 1 transition", "BO J within 5 % of GSA")
@@ -1095,35 +1303,125 @@ def build_report(
         lines.append("")
 
     # 5. differences ------------------------------------------------------------------------
+    lines += differences(runs, bo_s, summary, names)
+    lines.append("")
+    lines += evidence
+    return lines
+
+
+def losers_of(outliers: Sequence[SubjectRun], method: str) -> list[SubjectRun]:
+    """Outlier subjects whose proposed set (paper protocol) loses more than one detection."""
+    return [r for r in outliers if lost_detections(r.default, r.report("paper", method)) > MAX_LOST]
+
+
+def named(runs: Sequence[SubjectRun], method: str) -> str:
+    return ", ".join(
+        f"{r.exo} {r.label} {lost_detections(r.default, r.report('paper', method))}" for r in runs
+    )
+
+
+def objective_bullet(runs: Sequence[SubjectRun]) -> str:
+    """Section 5: why the default J departs from Algorithm 2, with this run's evidence."""
+    outliers = [r for r in runs if r.profile == "outlier"]
+    typicals = [r for r in runs if r.profile == "typical"]
+    js = (("strict", ""), ("guarded", "_gj"), ("paper", "_pj"))
+    lost = {(j, m): losers_of(outliers, m + suffix) for j, suffix in js for m in ("bo", "gsa")}
+    offered = {
+        j: sum(
+            bool(r.chains[("paper", "bo" + suffix)].proof)
+            and r.chains[("paper", "bo" + suffix)].proof.offered  # type: ignore[union-attr]
+            for r in outliers
+        )
+        for j, suffix in js
+    }
+    gains = {
+        exo: [
+            statistics.fmean(
+                affected_acc(r, "paper", "bo" + suffix) - affected_acc(r, "paper", "default")
+                for r in cohort(runs, exo, "outlier")
+            )
+            for _, suffix in js
+        ]
+        for exo in EXOS
+    }
+    typical_broken = {
+        m: [r for r in typicals if lost_detections(r.default, r.report("all", m)) > MAX_LOST]
+        for m in ("bo", "gsa")
+    }
+    evidence = "; ".join(
+        f"{j} J: BO {len(lost[(j, 'bo')])}"
+        + (f" ({named(lost[(j, 'bo')], 'bo' + suffix)})" if lost[(j, "bo")] else "")
+        + f", GSA {len(lost[(j, 'gsa')])}"
+        + (f" ({named(lost[(j, 'gsa')], 'gsa' + suffix)})" if lost[(j, "gsa")] else "")
+        for j, suffix in js
+    )
+    return (
+        "- **exotune's default objective departs from Algorithm 2** (criterion 2). "
+        "Algorithm 2's J of a pair counts only samples where the ground truth is the pair's "
+        "class1 (C1) or walk *after* the first class1 sample (C2). Leaving walk for class1 "
+        "before the first class1 label, or staying in class1 while the ground truth is "
+        "another mode, costs nothing, and neither do the other pairs' missed transitions. "
+        "Low W-SA/SA-W or W-SD thresholds make the FSM enter class1 early — it is already "
+        "there when the label arrives, so J drops a little — and an FSM that is not in walk "
+        "misses the next transition of the protocol (sit, ascent, descent); the α = 2e-5 "
+        'regularization is far too weak to stop it. The guard (`objective="guarded"`) '
+        "charges C2 wherever the ground truth is a labelled mode other than class1 and the "
+        "FSM output differs, from the first sample on, which takes that incentive away. The "
+        'strict J (`objective="strict"`, the default since issue 16) adds a cost of 1 s of '
+        "class1 wrong mode per false switch: the per-sample terms weigh a flicker (stair "
+        "ascent → walk → stair ascent mid-stair) by its few samples, although the user "
+        "feels two changes of assistance. Evidence from this run (outlier cohorts, paper "
+        f"protocol, proposed sets), subjects of {len(outliers)} that lose more than "
+        f"{MAX_LOST} evaluation detection: {evidence}. BO's proposals the proof offers: "
+        + ", ".join(f"{j} J {offered[j]} of {len(outliers)}" for j, _ in js)
+        + ". Mean gain on the affected pair, strict / guarded / paper J: "
+        + "; ".join(
+            f"{exo} " + " / ".join(f"{g:+.1f}" for g in gs) + " points" for exo, gs in gains.items()
+        )
+        + f". Under *all pairs* (strict J) {len(typical_broken['bo'])} of {len(typicals)} "
+        f"typical subjects lose more than {MAX_LOST} detection with BO and "
+        f'{len(typical_broken["gsa"])} with GSA. The paper tuned only "subjects and '
+        'transitions with poor performance" and reports no such losses. Before the '
+        "do-no-harm rule existed (same cohorts, an earlier run of this script on "
+        "2026-12-14): with the paper J, 8 of 20 outlier subjects lost 2-7 evaluation "
+        "detections with BO and 7 at the GSA minimum; with the guarded J, 4 of 20, all "
+        "misaligned. "
+        + (
+            "In this run the three objectives lose and gain the same: the do-no-harm rule "
+            "catches on the training trials what Algorithm 2's blind spot would have cost, "
+            "and the proof the rest. "
+            if len({len(lost[(j, m)]) for j, _ in js for m in ("bo",)}) == 1
+            and len({offered[j] for j, _ in js}) == 1
+            else ""
+        )
+        + "The strict J is the default for what these simulated cohorts rarely show: a "
+        "proposal that detects every transition but flickers (docs/architecture.md 2.4: a "
+        "real prosthesis user's false switches went 2 → 5 on unseen trials under the "
+        "guarded J). Its cost here is for BO's own search: outside a narrow basin the "
+        "strict J of a small-step-descent subject is flat, and BO's 30 samples can miss "
+        "the basin (section 3; section 6.5 for how often and why the proposal is still at "
+        "the minimum)."
+    )
+
+
+def differences(
+    runs: Sequence[SubjectRun],
+    bo_s: Sequence[float],
+    summary: dict[str, list[bool]],
+    names: Sequence[str],
+) -> list[str]:
+    """Section 5: where this reproduction differs from the paper, and why."""
+    outliers = [r for r in runs if r.profile == "outlier"]
     misaligned = [r for r in outliers if r.kind == "misaligned"]
     mis_after = [affected_acc(r, "paper", "bo") for r in misaligned]
     mis_lost = [lost_detections(r.default, r.report("paper", "bo")) for r in misaligned]
     mis_gsa_lost = [lost_detections(r.default, r.report("paper", "gsa")) for r in misaligned]
-
-    def losers_of(method: str) -> list[SubjectRun]:
-        return [
-            r for r in outliers if lost_detections(r.default, r.report("paper", method)) > MAX_LOST
-        ]
-
-    losers, losers_pj = losers_of("bo"), losers_of("bo_pj")
-    gsa_losers, gsa_losers_pj = losers_of("gsa"), losers_of("gsa_pj")
-    lost_pj = [lost_detections(r.default, r.report("paper", "bo_pj")) for r in losers_pj]
-    gsa_named = ", ".join(
-        f"{r.exo} {r.code} {lost_detections(r.default, r.report('paper', 'gsa_pj'))}"
-        for r in gsa_losers_pj
+    mapped = [r for r in misaligned if r.mapping is not None]
+    mapping_offered = sum(
+        bool(v and v.offered)
+        for r in mapped
+        for v in (r.mapping.fitted, r.mapping.preset)  # type: ignore[union-attr]
     )
-    pj_named = ", ".join(f"{r.exo} {r.code} {n}" for r, n in zip(losers_pj, lost_pj, strict=True))
-    pj_not_mis = [r for r in losers_pj if r.kind != "misaligned"]
-    gains = {
-        exo: tuple(
-            statistics.fmean(
-                affected_acc(r, "paper", m) - affected_acc(r, "paper", "default")
-                for r in cohort(runs, exo, "outlier")
-            )
-            for m in ("bo", "bo_pj")
-        )
-        for exo in EXOS
-    }
     sba_lost = max(lost_detections(r.default, r.report("paper", "sba")) for r in outliers)
     overall_outlier = {
         exo: tuple(
@@ -1134,13 +1432,7 @@ def build_report(
         )
         for exo in EXOS
     }
-    typical_broken = [
-        r for r in typicals if lost_detections(r.default, r.report("all", "bo")) > MAX_LOST
-    ]
-    gsa_broken = [
-        r for r in typicals if lost_detections(r.default, r.report("all", "gsa")) > MAX_LOST
-    ]
-    lines += [
+    lines = [
         "## 5. Where we differ from the paper, and why",
         "",
         "- **Simulated, not real, subjects.** The paper's cohorts are 10 (eWalk) and 8 "
@@ -1154,67 +1446,23 @@ def build_report(
         "70-100 %) and mix both kinds, which is why the paper reports gains of 2-15 points "
         "on cohort means, while ours are concentrated on the outliers' affected pair and are "
         "large (each simulated outlier has exactly one pair at 0 %).",
-        "- **exotune's default objective departs from Algorithm 2** (criterion 2). "
-        "Algorithm 2's J of a pair counts only samples where the ground truth is the pair's "
-        "class1 (C1) or walk *after* the first class1 sample (C2). Leaving walk for class1 "
-        "before the first class1 label, or staying in class1 while the ground truth is "
-        "another mode, costs nothing, and neither do the other pairs' missed transitions. "
-        "Low W-SA/SA-W or W-SD thresholds make the FSM enter class1 early — it is already "
-        "there when the label arrives, so J drops a little — and an FSM that is not in walk "
-        "misses the next transition of the protocol (sit, ascent, descent); the α = 2e-5 "
-        "regularization is far too weak to stop it. Evidence from this run (outlier "
-        f"cohorts, paper protocol): with the paper J, {len(losers_pj)} of {len(outliers)} "
-        f"outlier subjects lose more than {MAX_LOST} evaluation detection with BO"
-        + (f" ({pj_named})" if losers_pj else "")
-        + f" and {len(gsa_losers_pj)} at the paper J's GSA grid minimum"
-        + (
-            f" ({gsa_named}) — the minimum of Algorithm 2's J itself, not only BO's search, "
-            "gives up other transitions"
-            if gsa_losers_pj
-            else ""
-        )
-        + "; with the guarded J, "
-        f"{len(losers)} with BO and {len(gsa_losers)} at the GSA minimum"
-        + (
-            f", all of them misaligned subjects (next bullet); of the {len(pj_not_mis)} "
-            "other subjects that lose detections under the paper J, "
-            f"{len([r for r in pj_not_mis if r in losers])} still do under the guarded J"
-            if losers and all(r.kind == "misaligned" for r in losers)
-            else ""
-        )
-        + ". Mean gain on the "
-        "affected pair, guarded vs paper J: "
-        + "; ".join(f"{exo} {g:+.1f} vs {pj:+.1f} points" for exo, (g, pj) in gains.items())
-        + '. The guarded J (`objective="guarded"`, the default of `tune`) charges C2 '
-        "wherever the ground truth is a labelled mode other than class1 and the FSM "
-        "output differs, from the first sample on, which takes the incentive away; it keeps "
-        'the paper\'s C1/C2 weights and differs only on those samples. `objective="paper"` '
-        "still gives Algorithm 2 exactly. Under *all pairs* (guarded J) "
-        f"{len(typical_broken)} of {len(typicals)} typical subjects lose more than "
-        f"{MAX_LOST} detection with BO and {len(gsa_broken)} with GSA's grid minimum. The "
-        'paper tuned only "subjects and transitions with poor performance" and reports no '
-        "such losses. Before the do-no-harm rule existed (same cohorts, an earlier run of "
-        "this script on 2026-12-14): with the paper J, 8 of 20 outlier subjects lost 2-7 "
-        "evaluation detections with BO and 7 at the GSA minimum; with the guarded J, 4 of 20, "
-        "all misaligned. With the rule (this run), both objectives pass criterion 2; the "
-        "guarded J is kept as the default because it does not rely on the training trials "
-        "revealing the blind spot.",
+        objective_bullet(runs),
         "- **Misaligned subjects are not fixed by threshold tuning.** Their measured angle is "
         "gain·θ + offset, which pushes stair-ascent swings through the THR band and produces "
-        "false sit switches that pre-empt W-SA (`docs/accuracy.md`). BO (paper protocol) "
-        f"brings their W-SA/SA-W pair to {', '.join(f'{a:.0f}' for a in mis_after)} % and costs "
-        f"{', '.join(str(n) for n in mis_lost)} detections elsewhere"
+        "false sit switches that pre-empt W-SA (`docs/accuracy.md`). BO (paper protocol, "
+        f"strict J) brings their W-SA/SA-W pair to {', '.join(f'{a:.0f}' for a in mis_after)} % "
+        f"and its proposals cost {', '.join(str(n) for n in mis_lost)} detections elsewhere "
+        f"(GSA's: {', '.join(str(n) for n in mis_gsa_lost)}). The paper's remedy is the "
+        "misalignment mapping (section II-D, `exotune.core.misalignment`), where the "
+        "mapping, not BO, raised autonomyo's W-SD median from 70 % to 90 %. "
         + (
-            " (guarded J; the only subjects losing more than "
-            f"{MAX_LOST} with it, and GSA's grid minimum of the guarded J loses "
-            f"{', '.join(str(n) for n in mis_gsa_lost)}"
-            ")"
-            if losers and all(r.kind == "misaligned" for r in losers)
-            else " (guarded J)"
-        )
-        + ". The remedy is the "
-        "misalignment mapping (paper section II-D, `exotune.core.misalignment`), as in the "
-        "paper, where the mapping, not BO, raised autonomyo's W-SD median from 70 % to 90 %.",
+            f"Here, of {2 * len(mapped)} mapping proposals (the fitted weights and the Table "
+            f"II preset) for the {len(mapped)} misaligned subjects of this seed, "
+            f"{mapping_offered} {'is' if mapping_offered == 1 else 'are'} offered "
+            "(section 7 says which, what each does and why)."
+            if mapped
+            else ""
+        ),
         "- **SBA.** The paper found SBA helpful on eWalk and not on autonomyo. Here SBA is "
         "not applicable where eq. 5 leaves Ω (e.g. the misaligned subjects' inflated ICF-1) "
         "and otherwise scales the population's trained threshold by the subject's mean ± std "
@@ -1246,6 +1494,7 @@ def build_report(
     chain_of = {
         "paper protocol": ("paper", "bo"),
         "all pairs": ("all", "bo"),
+        "paper protocol, guarded J": ("paper", "bo_gj"),
         "paper protocol, paper J": ("paper", "bo_pj"),
     }
     for title, ok in summary.items():
@@ -1258,34 +1507,33 @@ def build_report(
             for i, exo in enumerate(EXOS)
             if not ok[3 * i + k]
         ]
-        if failed:
-            lines.append(
-                f"- **FAIL, {title}**: {', '.join(failed)}. The subjects that miss are named "
-                "in section 4; "
+        if not failed:
+            continue
+        only_misaligned = bool(title_losers) and all(r.kind == "misaligned" for r in title_losers)
+        lines.append(
+            f"- **FAIL, {title}**: {', '.join(failed)}. The subjects that miss are named in "
+            "section 4; "
+            + (
+                "the side-by-side table there shows the lost detections of each J."
+                if title.endswith(" J")
+                else "the per-subject rows of section 2 show which transitions"
                 + (
-                    "the guarded vs paper J table there shows the lost detections; those of "
-                    "the subjects that lose none with the guarded J are Algorithm 2's blind "
-                    "spot, and why exotune's default objective departs from it."
-                    if title.endswith("paper J")
-                    else "the per-subject rows of section 2 show which transitions"
-                    + (
-                        "; every subject that loses more than one detection is a misaligned "
-                        "subject, which threshold tuning cannot fix (above). "
-                        "`tests/unit/test_reproduce_acceptance.py` checks the criteria on the "
-                        "first four eWalk outlier subjects (SIM-001 to SIM-004, one per kind), "
-                        "which lose no detection with the guarded J."
-                        if title_losers and all(r.kind == "misaligned" for r in title_losers)
-                        else "."
-                    )
+                    "; every subject that loses more than one detection is a misaligned "
+                    "subject, which threshold tuning cannot fix (above), and none of those "
+                    "proposals is offered (section 6)."
+                    if only_misaligned
+                    else "."
                 )
             )
-    lines.append("")
+        )
     return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="2 typical + 4 outlier subjects")
+    parser.add_argument(
+        "--quick", action="store_true", help="2 typical + 4 outlier + 1 light-seat subjects"
+    )
     parser.add_argument("--out", type=Path, help="markdown file (default docs/reproduction.md)")
     parser.add_argument("--img-dir", type=Path, help="plot directory (default docs/img)")
     args = parser.parse_args()
@@ -1293,15 +1541,17 @@ def main() -> None:
         tmp = Path(tempfile.gettempdir()) / "exotune-reproduction-quick"
         out = args.out or tmp / "reproduction.md"
         img_dir = args.img_dir or tmp / "img"
-        n_typical, n_outlier = 2, 4
+        n_typical, n_outlier, n_light = 2, 4, 1
     else:
         out = args.out or Path("docs/reproduction.md")
         img_dir = args.img_dir or Path("docs/img")
         n_typical = n_outlier = N_SUBJECTS
+        n_light = N_LIGHT_SEAT
 
     start = time.perf_counter()
     with threadpool_limits(1, "blas"):
-        runs = run_all(n_typical, n_outlier)
+        all_runs = run_all(n_typical, n_outlier, n_light, SEEDS)
+        runs = [r for r in all_runs if r.seed == SEED and r.profile in PROFILES]
         paths = {
             "accuracy": img_dir / "reproduction-accuracy.png",
             "landscape": img_dir / "reproduction-bo-vs-gsa.png",
@@ -1323,7 +1573,8 @@ def main() -> None:
     seconds = time.perf_counter() - start
     out.parent.mkdir(parents=True, exist_ok=True)
     img = {k: os.path.relpath(p, out.parent) for k, p in paths.items()}
-    out.write_text("\n".join(build_report(runs, img, heat, seconds, args.quick)), encoding="utf-8")
+    report = build_report(all_runs, img, heat, seconds, args.quick, SEEDS)
+    out.write_text("\n".join(report), encoding="utf-8")
     log(f"wrote {out} ({seconds:.0f} s in all)")
 
 
