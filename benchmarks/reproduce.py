@@ -48,7 +48,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from exotune.core.accuracy import AccuracyReport  # noqa: E402
+from exotune.core.accuracy import AccuracyReport, lost_detections  # noqa: E402
 from exotune.core.pipeline import ProcessedTrial, evaluate, process_trial  # noqa: E402
 from exotune.core.sim import simulate_cohort  # noqa: E402
 from exotune.core.tuning import (  # noqa: E402
@@ -426,17 +426,6 @@ def accuracy(report: AccuracyReport, transitions: Sequence[Transition]) -> float
     correct = sum(counts[t].correct for t in transitions)
     total = sum(counts[t].total for t in transitions)
     return 100.0 * correct / total if total else math.nan
-
-
-def lost_detections(before: AccuracyReport, after: AccuracyReport) -> int:
-    """Ground-truth transitions detected before and missed after (all six types)."""
-    lost = 0
-    for tb, ta in zip(before.trials, after.trials, strict=True):
-        for db, da in zip(tb.detections, ta.detections, strict=True):
-            assert db.transition is da.transition
-            assert db.gt_time_s == da.gt_time_s
-            lost += db.detected and not da.detected
-    return lost
 
 
 def worst_change(before: AccuracyReport, after: AccuracyReport) -> tuple[int, Transition]:

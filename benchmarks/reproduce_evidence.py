@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
-from exotune.core.accuracy import AccuracyReport
+from exotune.core.accuracy import AccuracyReport, lost_detections
 from exotune.core.events import EventKind
 from exotune.core.misalignment import (
     PAPER_TABLE_II,
@@ -300,17 +300,6 @@ def pooled(reports: Iterable[AccuracyReport]) -> AccuracyReport:
 
 def wrong_pct(report: AccuracyReport) -> float:
     return 100.0 * report.wrong_mode_s / report.labelled_s if report.labelled_s else math.nan
-
-
-def lost_detections(before: AccuracyReport, after: AccuracyReport) -> int:
-    """Ground-truth transitions detected before and missed after (all six types)."""
-    lost = 0
-    for tb, ta in zip(before.trials, after.trials, strict=True):
-        for db, da in zip(tb.detections, ta.detections, strict=True):
-            assert db.transition is da.transition
-            assert db.gt_time_s == da.gt_time_s
-            lost += db.detected and not da.detected
-    return lost
 
 
 def lost_where(before: AccuracyReport, after: AccuracyReport) -> str:

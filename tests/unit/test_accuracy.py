@@ -7,7 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from exotune.core.accuracy import AccuracyConfig, match_transitions, pool, report_dict
+from exotune.core.accuracy import (
+    AccuracyConfig,
+    lost_detections,
+    match_transitions,
+    pool,
+    report_dict,
+)
 from exotune.core.events import EventKind
 from exotune.core.fsm import Timeline
 from exotune.core.trial import Trial
@@ -270,3 +276,22 @@ def test_late_strides_scales_the_window() -> None:
 def test_a_bad_window_is_refused(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError, match="must be a finite number"):
         AccuracyConfig(**kwargs)
+
+
+def test_lost_detections_counts_what_the_second_report_misses() -> None:
+    trial = trial_with_gt([(5.0, Mode.SIT), (12.0, Mode.WALK)])
+    both = pool(
+        [match_transitions(trial, NO_EVENTS, timeline([(5.3, Mode.SIT), (12.1, Mode.WALK)]), CFG)]
+    )
+    one = pool([match_transitions(trial, NO_EVENTS, timeline([(5.3, Mode.SIT)]), CFG)])
+    assert lost_detections(both, one) == 1
+    assert lost_detections(one, both) == 0
+    other = pool(
+        [
+            match_transitions(
+                trial_with_gt([(6.0, Mode.SIT), (12.0, Mode.WALK)]), NO_EVENTS, timeline([]), CFG
+            )
+        ]
+    )
+    with pytest.raises(ValueError, match="not of the same trials"):
+        lost_detections(both, other)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import pytest
 from threadpoolctl import threadpool_limits
 
-from exotune.core.accuracy import AccuracyReport
+from exotune.core.accuracy import AccuracyReport, lost_detections
 from exotune.core.pipeline import process_trial
 from exotune.core.sim import OUTLIER_KINDS, simulate_cohort
 from exotune.core.tuning import TuningResult, tune
@@ -44,16 +44,6 @@ def pair_accuracy(report: AccuracyReport, pair: Pair) -> float:
     counts = report.counts()
     a, b = (counts[t] for t in pair.transitions)
     return 100.0 * (a.correct + b.correct) / (a.total + b.total)
-
-
-def lost_detections(before: AccuracyReport, after: AccuracyReport) -> int:
-    """Evaluation transitions (all six types) detected before and missed after."""
-    lost = 0
-    for tb, ta in zip(before.trials, after.trials, strict=True):
-        for db, da in zip(tb.detections, ta.detections, strict=True):
-            assert db.transition is da.transition
-            lost += db.detected and not da.detected
-    return lost
 
 
 @pytest.fixture(scope="module")

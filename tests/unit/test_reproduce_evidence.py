@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import pytest
 from threadpoolctl import threadpool_limits
 
-from exotune.core.accuracy import AccuracyReport
+from exotune.core.accuracy import AccuracyReport, lost_detections
 from exotune.core.pipeline import ProcessedTrial, evaluate, process_trial
 from exotune.core.sim import OUTLIER_KINDS, simulate_cohort
 from exotune.core.tuning import MultiPairResult, TuningError, TuningResult, tune, tune_pairs
@@ -180,16 +180,6 @@ def pair_accuracy(report: AccuracyReport, pair: Pair) -> float:
     counts = report.counts()
     a, b = (counts[t] for t in pair.transitions)
     return 100.0 * (a.correct + b.correct) / (a.total + b.total)
-
-
-def lost_detections(before: AccuracyReport, after: AccuracyReport) -> int:
-    """Transitions (all six types) detected before and missed after, trial by trial."""
-    lost = 0
-    for tb, ta in zip(before.trials, after.trials, strict=True):
-        for db, da in zip(tb.detections, ta.detections, strict=True):
-            assert db.gt_time_s == da.gt_time_s
-            lost += db.detected and not da.detected
-    return lost
 
 
 def harm(before: AccuracyReport, after: AccuracyReport) -> str:

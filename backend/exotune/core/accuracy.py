@@ -280,6 +280,21 @@ def confusion_seconds(trial: Trial, timeline: Timeline) -> ConfusionArray:
     return counts.astype(np.float64) * period
 
 
+def lost_detections(before: AccuracyReport, after: AccuracyReport) -> int:
+    """Ground-truth transitions (all six types) detected in ``before`` and missed in ``after``.
+
+    Both reports must be of the same trials in the same order (e.g. current and proposed
+    thresholds on the same unseen trials); a mismatch is a ValueError.
+    """
+    lost = 0
+    for tb, ta in zip(before.trials, after.trials, strict=True):
+        for db, da in zip(tb.detections, ta.detections, strict=True):
+            if db.transition is not da.transition or db.gt_time_s != da.gt_time_s:
+                raise ValueError("the two reports are not of the same trials")
+            lost += db.detected and not da.detected
+    return lost
+
+
 def pool(trials: Iterable[TrialAccuracy]) -> AccuracyReport:
     """Pool per-trial outcomes into one report."""
     return AccuracyReport(tuple(trials))
