@@ -59,10 +59,7 @@ def split_trials(
     evaluation: list[ProcessedTrial] = []
     found = 0
     for p in trials:
-        mode = p.trial.mode
-        count = 0
-        if mode is not None:
-            count = sum(g.transition is go for g in gt_transitions(mode, p.trial.time_s))
+        count = _count(p, go)
         if found < n_transitions and count:
             train.append(p)
             found += count
@@ -253,6 +250,7 @@ def proof_basis_of(
 
 
 def _count(p: ProcessedTrial, transition: Transition) -> int:
+    """Ground-truth transitions of one type in a trial (0 without ground truth)."""
     mode = p.trial.mode
     if mode is None:
         return 0
