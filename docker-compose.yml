@@ -1,4 +1,5 @@
-# exotune on one host: API (2 uvicorn workers), Celery worker, PostgreSQL, Redis, Mosquitto.
+# exotune on one host: TLS proxy, API (2 uvicorn workers), Celery worker, PostgreSQL, Redis,
+# Mosquitto.
 # docs/deployment.md explains it and how it grows. Start (from the repository root):
 # cp deploy/exotune.env.example deploy/exotune.env, set the passwords, put the broker's password
 # file and certificates in deploy/mosquitto/ (its README), then `docker compose up -d --build`.
@@ -32,13 +33,18 @@ services:
       - --host=0.0.0.0
       - --port=8000
       - --workers=2
-      - --proxy-headers
-      - --forwarded-allow-ips=*
-    ports: ["8000:8000"]
+      # Forwarded client addresses are believed only from the proxy below
+      # (EXOTUNE_TRUSTED_PROXIES, the app's own rule), never from uvicorn's defaults.
+      - --no-proxy-headers
+    # Not published: clients reach the API only through the proxy (a published port would let
+    # anyone send its own X-Forwarded-For past it).
+    expose: ["8000"]
+    networks: [default, edge]
     # /metrics adds up the workers' counts (prometheus_client multi-process mode); a tmpfs is
     # empty at every start, as that mode needs (docs/deployment.md, Observability).
     environment:
       PROMETHEUS_MULTIPROC_DIR: /run/exotune-metrics
+      EXOTUNE_TRUSTED_PROXIES: 172.30.0.10   # the proxy's fixed address on the edge network
     tmpfs: [/run/exotune-metrics]
     depends_on:
       migrate: {condition: service_completed_successfully}
@@ -50,6 +56,27 @@ services:
       timeout: 5s
       retries: 5
       start_period: 20s
+
+  # TLS in front of the API (Caddy: automatic certificates for EXOTUNE_SITE_ADDRESS); it sets
+  # X-Forwarded-For / -Proto, the only forwarding headers the API believes.
+  proxy:
+    image: caddy:2
+    ports: ["443:443", "80:80"]
+    environment:
+      EXOTUNE_SITE_ADDRESS: ${EXOTUNE_SITE_ADDRESS:-localhost}
+    volumes:
+      - ./deploy/Caddyfile:/etc/caddy/Caddyfile:ro
+      - caddy-data:/data
+    networks:
+      edge: {ipv4_address: 172.30.0.10}
+    depends_on:
+      api: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:2019/config/"]
+      interval: 15s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
 
   worker:
     <<: *exotune
@@ -109,7 +136,14 @@ services:
     env_file: deploy/exotune.env
     restart: unless-stopped
 
+networks:
+  default: {}
+  edge:   # the proxy and the API; the proxy's address is fixed so the API can name it
+    ipam:
+      config: [{subnet: 172.30.0.0/24}]
+
 volumes:
+  caddy-data:
   exotune-keys:
   postgres-data:
   redis-data:

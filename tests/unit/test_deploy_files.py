@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import ipaddress
 import sys
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ def _has_command(words: list[str]) -> bool:
 
 def test_the_topology_has_its_services_with_health_checks() -> None:
     services = _compose()["services"]
-    assert set(services) == EXOTUNE_SERVICES | {"postgres", "redis", "mosquitto"}
+    assert set(services) == EXOTUNE_SERVICES | {"proxy", "postgres", "redis", "mosquitto"}
     for name, service in services.items():
         if name != "migrate":  # a one-shot job
             assert "healthcheck" in service, name
@@ -59,6 +60,23 @@ def test_the_topology_has_its_services_with_health_checks() -> None:
     assert workers
     assert int(workers[0].split("=")[1]) >= 2
     assert api["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
+
+
+def test_the_api_is_reached_only_through_the_proxy_it_trusts() -> None:
+    """Issue 17 #7: no published API port, and forwarded addresses from the proxy alone."""
+    document = _compose()
+    services = document["services"]
+    api, proxy = services["api"], services["proxy"]
+    assert "ports" not in api  # a published port lets anyone forge X-Forwarded-For
+    assert "--no-proxy-headers" in api["command"]
+    assert not [w for w in api["command"] if w.startswith("--forwarded-allow-ips")]
+    trusted = api["environment"]["EXOTUNE_TRUSTED_PROXIES"]
+    assert Settings(trusted_proxies=trusted).trusted_proxy_list == [proxy_address := trusted]
+    assert proxy["networks"]["edge"]["ipv4_address"] == proxy_address
+    (subnet,) = (c["subnet"] for c in document["networks"]["edge"]["ipam"]["config"])
+    assert ipaddress.ip_address(proxy_address) in ipaddress.ip_network(subnet)
+    assert "edge" in api["networks"]
+    assert "reverse_proxy api:8000" in (DEPLOY_DIR / "Caddyfile").read_text()
 
 
 def test_named_volumes_secrets_and_mounted_files_exist() -> None:
@@ -129,6 +147,7 @@ def test_the_procfile_runs_the_compose_services_commands() -> None:
     assert "PROMETHEUS_MULTIPROC_DIR=/tmp/m" in api  # as the compose api's environment
     assert "--factory" in api
     assert api[api.index("--workers") + 1] == "2"
+    assert "--no-proxy-headers" in api  # forwarded addresses: EXOTUNE_TRUSTED_PROXIES only
 
 
 def test_the_runner_reads_env_files_as_compose_does(tmp_path: Path) -> None:

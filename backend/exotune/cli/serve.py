@@ -62,6 +62,7 @@ def serve_cmd(
         application,
         host=host or settings.host,
         port=port or settings.port,
+        proxy_headers=False,  # forwarded headers only from EXOTUNE_TRUSTED_PROXIES (the app's)
         **uvicorn_log_options(settings.log_format),
     )
 

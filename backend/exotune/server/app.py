@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import SQLAlchemyError
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from .. import __version__
 from .api import API_PREFIX
@@ -120,13 +121,18 @@ def _add_live_hub(app: FastAPI) -> None:
 
 
 def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
-    """The body limit, request logging with metrics, and /metrics."""
+    """The body limit, request logging with metrics, /metrics, and trusted proxies."""
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     # Outside the body limit, so a refused upload is logged and counted too.
     app.state.metrics = Metrics(engine)
     app.add_middleware(RequestObservabilityMiddleware, metrics=app.state.metrics)
     if settings.metrics_enabled:
         install_metrics_route(app, app.state.metrics)
+    if settings.trusted_proxy_list:
+        # Outermost: the client's address and scheme are the forwarded ones, but only for a
+        # peer named in EXOTUNE_TRUSTED_PROXIES (uvicorn's own --proxy-headers is turned off
+        # by `exotune serve` and the deployment files, so this setting alone decides).
+        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.trusted_proxy_list)
 
 
 def _include_routers(app: FastAPI) -> None:

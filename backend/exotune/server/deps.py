@@ -182,5 +182,9 @@ TwinHubDep = Annotated[TwinHub, Depends(get_twin_hub)]
 
 
 def client_address(request: Request) -> str:
-    """The client's IP address (behind a reverse proxy, run uvicorn with --proxy-headers)."""
+    """The client's IP address: the peer's, or the one a trusted proxy forwarded.
+
+    Forwarded addresses are believed only from ``EXOTUNE_TRUSTED_PROXIES`` (the app's proxy
+    headers middleware rewrites the peer address then); anyone else's X-Forwarded-For is ignored.
+    """
     return request.client.host if request.client else "unknown"

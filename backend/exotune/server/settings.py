@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Literal
 
@@ -117,6 +118,13 @@ class Settings(BaseSettings):
         default=None,
         description="Secure flag of the session cookie; default: set when the request is https.",
     )
+    trusted_proxies: str = Field(
+        default="",
+        description="Comma-separated addresses or networks of the reverse proxies whose "
+        "X-Forwarded-For / X-Forwarded-Proto are believed (e.g. 172.28.0.10 or 10.0.0.0/24); "
+        "default: none, the peer's own address is the client (login limits, audit log).",
+    )
+
     ingest_max_inflight: int = Field(
         default=16,
         ge=1,
@@ -162,6 +170,25 @@ class Settings(BaseSettings):
             # psycopg 3 is the driver we ship (extra "postgres").
             value = "postgresql+psycopg://" + value.removeprefix("postgresql://")
         return value
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxy_addresses(cls, value: str) -> str:
+        for item in _split_list(value):
+            try:
+                ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                raise ValueError(
+                    f"EXOTUNE_TRUSTED_PROXIES: {item!r} is not an IP address or network "
+                    "(e.g. 172.28.0.10 or 10.0.0.0/24); '*' is refused, since any client "
+                    "could then forge its address"
+                ) from None
+        return value
+
+    @property
+    def trusted_proxy_list(self) -> list[str]:
+        """The trusted proxies' addresses and networks (empty: trust no forwarding header)."""
+        return _split_list(self.trusted_proxies)
 
     @field_validator("redis_url")
     @classmethod
@@ -241,3 +268,8 @@ class Settings(BaseSettings):
         if self.signing_key_file is None:
             return self.data_dir / "signing-key.pem"
         return self.signing_key_file.expanduser().resolve()
+
+
+def _split_list(value: str) -> list[str]:
+    """The non-empty items of a comma-separated setting."""
+    return [item.strip() for item in value.split(",") if item.strip()]
