@@ -189,6 +189,10 @@ def simulator(
         with demo_server.client("admin") as admin:
             response = admin.post(f"/devices/{device_id}/rotate-token")
             response.raise_for_status()
+            served = admin.get("/device/signing-key")  # provisioned, as the README does
+            served.raise_for_status()
+        key_file = tmp_path / "server-key.pem"
+        key_file.write_text(served.json()["pem"])
         token_file = tmp_path / "device-token"
         token_file.write_text(response.json()["token"])
         token_file.chmod(0o600)
@@ -197,6 +201,7 @@ def simulator(
                 [
                     EXOTUNE, "device", "simulate", "--server", demo_server.url,
                     "--token-file", str(token_file), "--serial", serial,
+                    "--server-key", str(key_file),
                     "--state", str(tmp_path / "device-state"), "--realtime", "--trials", "0",
                     "--status-every-s", "0", "--drain-timeout-s", "0",
                 ],

@@ -12,7 +12,7 @@ from typing import Any
 
 import httpx
 import numpy as np
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from api.test_live_server import EXOTUNE, PASSWORD, _cli, _env, _free_port
 from exotune.core.events import detect_events
@@ -20,6 +20,7 @@ from exotune.core.sim import SimulatedTrial, draw_subject, simulate_trial
 from exotune.core.types import ThresholdSet
 from exotune.device import document
 from exotune.device.sources import Sample
+from exotune.device.state import load_public_key
 from exotune.server.settings import Settings
 
 API = "/api/v1"
@@ -159,6 +160,10 @@ class Clinic:
     def client(self) -> httpx.Client:
         return httpx.Client(base_url=self.url, timeout=30, headers=self.admin)
 
+    def server_key(self) -> Ed25519PublicKey:
+        """The server's public key, as a device is provisioned with it (``--server-key``)."""
+        return served_server_key(self.url)
+
     def provision(self, serial: str, code: str, *, exo: str = "ewalk") -> Provisioned:
         """A device, a subject, a session of both, and a recording trial."""
         with self.client() as http:
@@ -180,6 +185,12 @@ class Provisioned:
     subject_id: int
     session_id: int
     trial_id: int
+
+
+def served_server_key(url: str) -> Ed25519PublicKey:
+    """The public key the server at ``url`` signs with (``GET /device/signing-key``)."""
+    with httpx.Client(base_url=url, timeout=30) as http:
+        return load_public_key(ok(http.get(f"{API}/device/signing-key"))["pem"].encode())
 
 
 def ok(response: httpx.Response, status: int | tuple[int, ...] = (200, 201)) -> Any:

@@ -9,10 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from typer.testing import CliRunner
 
 from api.test_live_server import EXOTUNE
 from exotune.cli import app
+from exotune.device.state import StateDir, load_public_key, public_key_pem
+from exotune.server.services.signing import load_or_create
 
 from .helpers import API, Clinic, ok
 
@@ -37,6 +40,23 @@ def token_file(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.fixture
+def key_file(tmp_path: Path) -> Path:
+    """A server public key (PEM), as `exotune server-key --out` writes it."""
+    path = tmp_path / "server-key.pem"
+    path.write_bytes(public_key_pem(Ed25519PrivateKey.generate().public_key()))
+    return path
+
+
+def _served_key(clinic: Clinic, tmp_path: Path) -> Path:
+    """The clinic server's public key, provisioned as a file (the README's recipe)."""
+    with clinic.client() as http:
+        pem = ok(http.get(f"{API}/device/signing-key"))["pem"]
+    path = tmp_path / "server-key.pem"
+    path.write_text(pem)
+    return path
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [
@@ -47,11 +67,12 @@ def token_file(tmp_path: Path) -> Path:
         ({"--server-key": "garbage"}, "not a base64 Ed25519 public key"),
         ({"--mqtt": "http://user:secret@broker"}, "--mqtt must look like mqtt://"),
         ({"--source": "webcam"}, "--source must be none, sim:typical"),
+        ({"--server-key": None}, "no server key to verify thresholds with: pass --server-key"),
     ],
-    ids=["no-token", "empty-token", "url", "exo", "key", "mqtt", "source"],
+    ids=["no-token", "empty-token", "url", "exo", "key", "mqtt", "source", "no-key"],
 )
 def test_configuration_errors_exit_2(
-    tmp_path: Path, token_file: Path, change: dict[str, str], message: str
+    tmp_path: Path, token_file: Path, key_file: Path, change: dict[str, str | None], message: str
 ) -> None:
     (tmp_path / "empty").write_text("\n")
     (tmp_path / "garbage").write_text("hello\n")
@@ -61,9 +82,15 @@ def test_configuration_errors_exit_2(
         "--spool": str(tmp_path / "state"),
         "--serial": "EW-9",
         "--exo": "ewalk",
+        "--server-key": str(key_file),
     }
     for name, value in change.items():
-        options[name] = str(tmp_path / value) if value in ("missing", "empty", "garbage") else value
+        if value is None:
+            del options[name]
+        else:
+            options[name] = (
+                str(tmp_path / value) if value in ("missing", "empty", "garbage") else value
+            )
     code, stdout, stderr = _run("device", "run", *[x for kv in options.items() for x in kv])
     assert code == 2, (stdout, stderr)
     assert stderr.startswith("error: ")
@@ -77,7 +104,7 @@ def test_simulate_starts_without_a_server_and_keeps_going(tmp_path: Path, token_
         "device", "simulate",
         "--server", f"http://127.0.0.1:{_closed_port()}",
         "--token-file", token_file, "--serial", "EW-9", "--state", tmp_path / "state",
-        "--drain-timeout-s", "0", "--seed", "2",
+        "--drain-timeout-s", "0", "--seed", "2", "--trust-on-first-use",
     )  # fmt: skip
     assert code == 0, stderr
     assert "server unreachable" in stderr
@@ -94,6 +121,7 @@ def test_simulate_streams_a_trial_in_server_time(clinic: Clinic, tmp_path: Path)
         [
             EXOTUNE, "device", "simulate", "--server", clinic.url, "--token-file", str(token),
             "--serial", device.serial, "--state", str(tmp_path / "state"),
+            "--server-key", str(_served_key(clinic, tmp_path)),
             "--subject-profile", "outlier", "--seed", "4", "--clock-offset-s", "5",
             "--chunk-s", "0.5",
         ],
@@ -111,3 +139,35 @@ def test_simulate_streams_a_trial_in_server_time(clinic: Clinic, tmp_path: Path)
     # the simulated clock is 5 s fast; the client stamps chunks in server time
     assert started - 1 < stored["time_s"][0] < started + 30
     assert np.all(np.diff(stored["time_s"]) > 0)
+
+
+def test_a_state_directory_that_pinned_a_key_needs_no_key_option(
+    tmp_path: Path, token_file: Path, key_file: Path
+) -> None:
+    """Provisioned once (the key pinned in the state directory), later starts need no option."""
+    StateDir(tmp_path / "state").pin_key(load_public_key(key_file.read_bytes()))
+    code, stdout, stderr = _run(
+        "device", "simulate",
+        "--server", f"http://127.0.0.1:{_closed_port()}",
+        "--token-file", token_file, "--serial", "EW-9", "--state", tmp_path / "state",
+        "--drain-timeout-s", "0", "--seed", "2",
+    )  # fmt: skip
+    assert code == 0, stderr
+    assert "first use" not in stderr
+
+
+def test_server_key_writes_the_key_the_server_signs_with(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("EXOTUNE_DATA_DIR", str(tmp_path / "data"))
+    code, stdout, stderr = _run("server-key", "--out", tmp_path / "server-key.pem")
+    assert code == 0, stderr
+    signing = load_or_create(tmp_path / "data" / "signing-key.pem")  # made by the command
+    written = load_public_key((tmp_path / "server-key.pem").read_bytes())
+    assert public_key_pem(written) == public_key_pem(signing.private_key.public_key())
+    assert signing.key_id in stdout
+    again = _run("server-key", "--out", tmp_path / "server-key.pem")
+    assert again[0] == 2
+    assert "exists already" in again[2]
+    printed = _run("server-key")
+    assert printed[1].strip() == signing.public_info()["pem"].strip()

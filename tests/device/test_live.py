@@ -73,6 +73,7 @@ def test_an_approved_set_reaches_a_walking_device_by_long_poll(
             serial=device.serial,
             exo_model="ewalk",
             state_dir=tmp_path / "state",
+            server_key=clinic.server_key(),  # provisioned (`--server-key`)
             long_poll_s=20.0,  # so an answer within seconds proves the server woke it
         ),
         sample_rate_hz=100.0,
@@ -142,6 +143,7 @@ def test_a_restarted_device_runs_on_last_known_good_while_the_server_is_away(
         serial=device.serial,
         exo_model="ewalk",
         state_dir=tmp_path / "state",
+        trust_on_first_use=True,  # asked for: the first start pins the key the server presents
         long_poll_s=3.0,
     )
     first: list[str] = []
@@ -150,7 +152,9 @@ def test_a_restarted_device_runs_on_last_known_good_while_the_server_is_away(
     ) as client:
         assert _wait(lambda: client.applier.applied is not None, 10), first  # idle: at once
     # Reboot with the server unreachable: the pinned key and last-known-good suffice.
-    away = DeviceConfig(**{**config.__dict__, "server_url": "http://127.0.0.1:9"})
+    away = DeviceConfig(
+        **{**config.__dict__, "server_url": "http://127.0.0.1:9", "trust_on_first_use": False}
+    )
     events: list[str] = []
     client = DeviceClient(away, sample_rate_hz=100.0, grf_reference=700.0, on_event=events.append)
     with client:
@@ -160,3 +164,31 @@ def test_a_restarted_device_runs_on_last_known_good_while_the_server_is_away(
         assert _wait(lambda: client.status().server_problem not in (None, NOT_CONTACTED), 5)
         assert client.status().desired_trial_id == device.trial_id  # remembered
     assert any("unreachable" in e for e in events)
+
+
+@needs_twin
+def test_without_a_provisioned_key_nothing_is_applied_unless_first_use_is_trusted(
+    clinic: Clinic, tmp_path: Path
+) -> None:
+    """Issue 17 #9: a device never pins whatever key answers first unless told to."""
+    device = clinic.provision("EW-LIVE-3", "SIM-LIVE-3")
+    _approve(clinic, device.subject_id, **{"SD-W": 8.0})
+    config = DeviceConfig(
+        server_url=clinic.url,
+        token=device.token,
+        serial=device.serial,
+        exo_model="ewalk",
+        state_dir=tmp_path / "state",
+        long_poll_s=3.0,
+    )
+    events: list[str] = []
+    with DeviceClient(
+        config, sample_rate_hz=100.0, grf_reference=700.0, on_event=events.append
+    ) as client:
+        # The twin's signed document arrives and is refused for want of a key.
+        refused = lambda: "no server key" in (client.status().last_rejection or "")  # noqa: E731
+        assert _wait(refused, 10), events
+        assert client.applier.applied is None
+        assert client.applier.public_key is None
+    assert not (tmp_path / "state" / "server-key.pem").exists()
+    assert sum("no server key is provisioned or pinned" in e for e in events) == 1

@@ -34,7 +34,7 @@ import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
 from api.test_live_server import PASSWORD
-from device.helpers import grf_reference, samples_of
+from device.helpers import grf_reference, samples_of, served_server_key
 from device.helpers import simulated as walking_trial
 from exotune.device.client import DeviceClient, DeviceConfig
 from exotune.device.uploader import Attempt, Outcome
@@ -551,6 +551,7 @@ def test_a_broker_outage_falls_back_to_long_poll_and_loses_nothing(tmp_path: Pat
                 serial=device.serial,
                 exo_model="ewalk",
                 state_dir=tmp_path / "state",
+                server_key=served_server_key(clinic.server.url),  # as `--server-key`
                 mqtt_url=broker.url,
                 chunk_s=1.0,
                 long_poll_s=3.0,  # short: a held poll delays the server's SIGTERM

@@ -5,7 +5,8 @@ database) and never import each other (tests/cli/test_cli_layering.py):
 
 - :mod:`.simulation` ``simulate``, ``demo``; :mod:`.thresholds` ``evaluate``, ``train``;
   :mod:`.tuning` ``tune``; :mod:`.misalignment` ``map fit|apply`` (trial files, no database)
-- :mod:`.serve` ``serve``, ``worker``; :mod:`.admin` ``db upgrade``, ``users``, ``audit``
+- :mod:`.serve` ``serve``, ``worker``; :mod:`.admin` ``db upgrade``, ``users``, ``audit``,
+  ``server-key``
 - :mod:`.archive` ``export``, ``import`` (one subject as a zip); :mod:`.trial_import`
   ``import-trials``; :mod:`.trial_export` ``export-trials``, ``export-cohort``;
   :mod:`.report` ``report``
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import typer
 
-from .admin import audit_app, db_app, users_app
+from .admin import audit_app, db_app, server_key_cmd, users_app
 from .archive import export_cmd, import_cmd
 from .device import device_app
 from .misalignment import map_app
@@ -45,6 +46,7 @@ app.add_typer(map_app, name="map")
 app.add_typer(db_app, name="db")
 app.add_typer(users_app, name="users")
 app.add_typer(audit_app, name="audit")
+app.command("server-key")(server_key_cmd)  # the public key devices are provisioned with
 app.command("worker")(worker)  # Celery worker for tuning jobs (docs/deployment.md)
 app.add_typer(device_app, name="device")
 app.command("export")(export_cmd)  # one subject as a zip (docs/cli.md)

@@ -1,4 +1,4 @@
-"""Database administration: ``exotune db upgrade``, ``exotune users …``, ``exotune audit …``.
+"""Server administration: ``exotune db upgrade``, ``users …``, ``audit …``, ``server-key``.
 
 They call the server's services in one transaction, like a request does, on the
 configured database (``EXOTUNE_DATABASE_URL`` or the embedded SQLite in
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import getpass
 import sys
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -91,3 +92,33 @@ def audit_verify() -> None:
             )
     stdout.print(f"chain intact: {report.entries} entries", highlight=False)
     stdout.print(f"head hash: {report.head_hash}", highlight=False)
+
+
+def server_key_cmd(
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Write the PEM here (else: print it).", show_default=False),
+    ] = None,
+) -> None:
+    """The public key devices verify thresholds with (PEM): provision it with `--server-key`.
+
+    Reads this server's signing key (``signing-key.pem`` in EXOTUNE_DATA_DIR or
+    EXOTUNE_SIGNING_KEY_FILE), creating it as the server's first start would.
+    """
+    from ..server.services.signing import SigningKeyError, load_or_create
+    from ..server.settings import Settings
+
+    with user_errors():
+        settings = Settings()
+        try:
+            key = load_or_create(settings.effective_signing_key_file)
+        except SigningKeyError as exc:
+            raise UsageError(f"cannot read the signing key: {exc}") from None
+        pem = key.public_info()["pem"]
+        if out is None:
+            stdout.print(pem.rstrip("\n"), highlight=False, soft_wrap=True)
+            return
+        if out.exists():
+            raise UsageError(f"{out} exists already; choose another --out")
+        out.write_text(pem, encoding="ascii")
+    stdout.print(f"wrote the server key {key.key_id} to {out}", highlight=False)

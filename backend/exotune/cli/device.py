@@ -33,6 +33,8 @@ from ..core.types import DetectorConfig
 from .common import UsageError, check_exo, progress, stderr, stdout, user_errors
 
 if TYPE_CHECKING:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     from ..core.trial import Trial
     from ..device.client import DeviceClient, DeviceConfig, DeviceStatus
     from ..device.sources import SampleSource
@@ -57,7 +59,16 @@ KeyOpt = Annotated[
     Path | None,
     typer.Option(
         "--server-key",
-        help="The server's public key (PEM) to pin; without it: trust on first use.",
+        help="The server's public key (PEM, from `exotune server-key` on the server) to pin. "
+        "Needed unless the state directory pinned one already or --trust-on-first-use is given.",
+    ),
+]
+TofuOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-on-first-use",
+        help="Without --server-key, pin whatever key the server presents first (weaker: "
+        "whoever answers first, a proxy in the middle included, is trusted).",
     ),
 ]
 MqttOpt = Annotated[
@@ -76,13 +87,13 @@ def _config(
     exo: str,
     state_dir: Path,
     server_key: Path | None,
+    trust_on_first_use: bool,
     mqtt: str | None,
     chunk_s: float,
     long_poll_s: float,
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
     from ..device.client import DeviceConfig
-    from ..device.state import load_public_key
 
     parts = urlsplit(server)
     if parts.scheme not in ("http", "https") or not parts.hostname:
@@ -94,12 +105,6 @@ def _config(
         raise UsageError(f"{token_file}: the token file is empty")
     if not serial.strip():
         raise UsageError("--serial must not be empty")
-    key = None
-    if server_key is not None:
-        try:
-            key = load_public_key(server_key.read_bytes())
-        except ValueError as exc:
-            raise UsageError(f"{server_key}: {exc}") from None
     if mqtt is not None:
         mqtt_parts = urlsplit(mqtt)
         if mqtt_parts.scheme not in ("mqtt", "mqtts") or not mqtt_parts.hostname:
@@ -107,17 +112,50 @@ def _config(
             raise UsageError(
                 "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
             )
+    exo_model = check_exo(exo)
+    key = _trust_anchor(server_key, state_dir, trust_on_first_use=trust_on_first_use)
     return DeviceConfig(
         server_url=server.rstrip("/"),
         token=token,
         serial=serial.strip(),
-        exo_model=check_exo(exo),
+        exo_model=exo_model,
         state_dir=state_dir,
         server_key=key,
+        trust_on_first_use=trust_on_first_use,
         mqtt_url=mqtt,
         chunk_s=chunk_s,
         long_poll_s=long_poll_s,
     )
+
+
+def _trust_anchor(
+    server_key: Path | None, state_dir: Path, *, trust_on_first_use: bool
+) -> Ed25519PublicKey | None:
+    """The provisioned key, or None when the state directory pins one or TOFU is chosen.
+
+    A device that would pin whatever key answers first is refused unless that is asked for:
+    a proxy at first contact could otherwise sign thresholds the device then applies.
+    """
+    from ..device.state import StateDir, load_public_key
+
+    if server_key is not None:
+        try:
+            return load_public_key(server_key.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"{server_key}: {exc}") from None
+    if trust_on_first_use:
+        return None
+    try:
+        pinned = StateDir(state_dir).pinned_key() if state_dir.is_dir() else None
+    except ValueError as exc:
+        raise UsageError(f"{state_dir}: the pinned server key cannot be read ({exc})") from None
+    if pinned is None:
+        raise UsageError(
+            "no server key to verify thresholds with: pass --server-key FILE (on the server: "
+            "`exotune server-key --out server-key.pem`), or --trust-on-first-use to pin the "
+            "key the server presents first (weaker)"
+        )
+    return None
 
 
 def _say(message: str) -> None:
@@ -290,6 +328,7 @@ def run(
     serial: SerialOpt,
     exo: Annotated[str, typer.Option("--exo", help="This device's model: ewalk or autonomyo.")],
     server_key: KeyOpt = None,
+    trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
     source: Annotated[
         str,
@@ -319,6 +358,7 @@ def run(
             exo=exo,
             state_dir=spool,
             server_key=server_key,
+            trust_on_first_use=trust_on_first_use,
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,
@@ -375,6 +415,7 @@ def simulate(
         int, typer.Option("--trials", min=0, help="Protocol trials to walk (0: until Ctrl-C).")
     ] = 1,
     server_key: KeyOpt = None,
+    trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
     chunk_s: ChunkOpt = 0.1,
     drain_timeout_s: Annotated[
@@ -398,6 +439,7 @@ def simulate(
             exo=exo,
             state_dir=state,
             server_key=server_key,
+            trust_on_first_use=trust_on_first_use,
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,

@@ -46,6 +46,9 @@ class DeviceConfig:
     exo_model: str
     state_dir: Path
     server_key: Ed25519PublicKey | None = None
+    #: Without a provisioned or pinned key, pin the key the server presents first (weaker:
+    #: whoever answers first, a proxy in the middle included, is trusted). Off by default.
+    trust_on_first_use: bool = False
     mqtt_url: str | None = None
     firmware: str = FIRMWARE
     chunk_s: float = 0.1
@@ -158,6 +161,7 @@ class DeviceClient:
         )
         self._next_key_try = 0.0
         self._key_failures = 0
+        self._said_unprovisioned = False
         self._logged_applied = len(self.applier.history)
         self._remembered: OffsetEstimate | None = None
         self._last_document: Any = None
@@ -415,9 +419,21 @@ class DeviceClient:
             self.reporter.maybe_send(recording_trial_id=self._streaming_trial)
 
     def _tofu_key(self, *, at_once: bool = False) -> None:
-        """Without a pinned key, fetch the server's once and pin it (trust on first use)."""
+        """Without a pinned key, fetch the server's once and pin it (trust on first use).
+
+        Only with ``trust_on_first_use``: otherwise a device without a provisioned key applies
+        nothing (every document is refused for want of a key) and says so once.
+        """
         with self._key_lock:
             if self.applier.public_key is not None:
+                return
+            if not self.config.trust_on_first_use:
+                if not self._said_unprovisioned:
+                    self._said_unprovisioned = True
+                    self._event(
+                        "no server key is provisioned or pinned and trust on first use is off: "
+                        "no thresholds are applied until the server's key is provisioned"
+                    )
                 return
             if not at_once and time.monotonic() < self._next_key_try:
                 return
