@@ -157,7 +157,7 @@ REPORT_CASES: list[tuple[dict[str, Any], int, tuple[str, ...]]] = [
     ({"json": GOOD_REPORT | {"colour": "red"}}, 422, ("'colour' is not a known field",)),
     ({"json": {"applied_version": 1}}, 422, ("'firmware' is required",)),
     ({"json": GOOD_REPORT | {"applied_version": "two"}}, 422, ("'applied_version'", "integer")),
-    ({"json": GOOD_REPORT | {"applied_version": 0}}, 422, ("'applied_version'", "greater than")),
+    ({"json": GOOD_REPORT | {"applied_version": -1}}, 422, ("'applied_version'", "greater than")),
     (
         {"json": GOOD_REPORT | {"applied_version": 2}},
         422,

@@ -29,8 +29,9 @@ import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 from sqlalchemy import select
 
-from exotune.core.types import ThresholdSet
+from exotune.core.types import ThresholdSet, Transition
 from exotune.device import document
+from exotune.device.applier import OfferStatus, ThresholdApplier
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import AuditEventRow, DeviceRow, ThresholdSetRow, VisitSessionRow
 from exotune.server.services import signing
@@ -143,7 +144,14 @@ async def test_twin_follows_sessions_approvals_and_trials(api: Api) -> None:
     session_id = await _open_session(api, w)
     assert woken()
     proposed_only = (await _state(api, w)).json()["desired"]
-    assert proposed_only == {"threshold_set": None, "session_id": session_id, "active_trial": None}
+    defaults = proposed_only.pop("threshold_set")  # nothing approved: the signed defaults
+    assert proposed_only == {"session_id": session_id, "active_trial": None}
+    held = document.verify(
+        defaults, public_key=await _public_key(api), device_serial=w.serial, exo_model="ewalk"
+    )
+    assert (held.version, defaults["threshold_set_id"]) == (document.DEFAULTS_VERSION, None)
+    assert held.thresholds == ThresholdSet.default("ewalk")
+    assert (defaults["approved_by"], defaults["approved_at"]) == (None, None)
 
     await _approve(api, w, first["id"])
     assert woken()
@@ -266,8 +274,10 @@ async def test_sets_outside_omega_or_for_another_model_are_never_signed(api: Api
         row = s.get(ThresholdSetRow, set_row["id"])
         assert row is not None
         row.document = row.document | {"thresholds": row.document["thresholds"] | {"W-S": 500.0}}
-    for _ in range(2):
-        assert (await _state(api, w)).json()["desired"]["threshold_set"] is None
+    for _ in range(2):  # the exoskeleton's defaults are served instead
+        served = (await _state(api, w)).json()["desired"]["threshold_set"]
+        assert (served["version"], served["threshold_set_id"]) == (0, None)
+        assert served["thresholds"] == ThresholdSet.default("ewalk").to_dict()["thresholds"]
     refused = _audits(api, "threshold_set.signing_refused")
     assert len(refused) == 1  # audited once, not per poll
     assert refused[0].after is not None
@@ -276,10 +286,64 @@ async def test_sets_outside_omega_or_for_another_model_are_never_signed(api: Api
     other = _world(api, subject_model="autonomyo")  # an autonomyo subject on an ewalk device
     await _open_session(api, other)
     await _approve(api, other, (await _propose(api, other, W_S=20.0))["id"])
-    assert (await _state(api, other)).json()["desired"]["threshold_set"] is None
+    assert (await _state(api, other)).json()["desired"]["threshold_set"]["version"] == 0
     last = _audits(api, "threshold_set.signing_refused")[-1].after
     assert last is not None
     assert "'autonomyo' exoskeleton" in last["reason"]
+
+
+async def test_a_device_given_to_a_subject_without_an_approved_set_drops_the_previous_set(
+    api: Api,
+) -> None:
+    """Issue 17 #6: a new session's subject gets its own set or the defaults, never the last one.
+
+    The server's documents go through the device's own applier (ordering, last-known-good).
+    """
+    a = _world(api)
+    await _open_session(api, a)
+    await _approve(api, a, (await _propose(api, a, W_S=21.0, SD_W=8.0))["id"])
+    key = await _public_key(api)
+    applier = ThresholdApplier(
+        device_serial=a.serial,
+        exo_model="ewalk",
+        public_key=key,
+        sample_rate_hz=100.0,
+        grf_reference=700.0,
+    )
+    tuned = (await _state(api, a)).json()["desired"]
+    assert applier.offer(tuned["threshold_set"]).status is OfferStatus.PENDING
+    assert applier.apply_if_idle() is not None  # no samples yet: idle, applied at once
+    assert applier.thresholds[Transition.W_S] == 21.0
+
+    ended = await api.client.post(f"{API}/sessions/{tuned['session_id']}/end", headers=a.clinician)
+    assert ended.status_code == 200
+    with api.db() as s:  # another subject, with nothing approved, on the same device
+        b_subject = make_subject(s, exo_model="ewalk")
+    b = World(a.clinician, a.clinician_email, a.device, a.device_id, a.serial, b_subject.id)
+    await _open_session(api, b)
+    desired = (await _state(api, b)).json()["desired"]["threshold_set"]
+    assert desired["subject_code"] != tuned["threshold_set"]["subject_code"]
+    assert applier.offer(desired).status is OfferStatus.PENDING
+    assert applier.apply_if_idle() is not None
+    assert applier.thresholds.values == ThresholdSet.default("ewalk").values
+    report = {
+        "applied_version": 0,
+        "applied_document_hash": document.document_hash(desired),
+        "firmware": "fw 1",
+    }
+    reported = await api.client.post(f"{API}/device/state/reported", json=report, headers=b.device)
+    assert reported.status_code == 200, reported.text
+    listed = await api.client.get(f"{API}/devices", headers=b.clinician)
+    mine = next(d for d in listed.json() if d["serial"] == b.serial)
+    assert (mine["desired_version"], mine["applied_version"], mine["in_sync"]) == (0, 0, True)
+    # The previous subject's document, replayed (a retained MQTT message), is refused.
+    replayed = applier.offer(tuned["threshold_set"])
+    assert replayed.status is OfferStatus.REJECTED
+    assert "replay" in (replayed.reason or "")
+    # Approving B's own set replaces the defaults.
+    await _approve(api, b, (await _propose(api, b, W_SD=9.5))["id"])
+    own = (await _state(api, b)).json()["desired"]["threshold_set"]
+    assert (own["version"], applier.offer(own).status) == (1, OfferStatus.PENDING)
 
 
 async def test_detector_settings_outside_their_envelope_are_refused_at_propose(
@@ -526,9 +590,9 @@ async def test_mqtt_publishes_the_desired_state_retained(settings: Settings, bro
             await _approve(api, w, proposed["id"])
             twin = await _state(api, w)
             expected = twin.json()["desired"] | {"etag": twin.headers["ETag"]}
-            for _ in range(5):  # the session's own state (no set yet) may come first
+            for _ in range(5):  # the session's own state (the defaults, v0) may come first
                 message = await first.next()
-                if json.loads(message.payload)["threshold_set"] is not None:
+                if (json.loads(message.payload)["threshold_set"] or {}).get("version"):
                     break
             assert message.qos == 1
             assert json.loads(message.payload) == expected

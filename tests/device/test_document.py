@@ -186,3 +186,24 @@ def test_equal_version_and_hash_is_a_noop(signing_key: Ed25519PrivateKey, tmp_pa
     applier.apply_if_idle()
     assert applier.offer(copy.deepcopy(doc)).status is OfferStatus.NOOP
     assert len(applier.history) == 1
+
+
+def test_a_version_0_document_must_hold_the_defaults(signing_key: Ed25519PrivateKey) -> None:
+    """Version 0 is the exoskeleton's Table I defaults for a subject with nothing approved."""
+    defaults = make_document(signing_key, version=0, threshold_set_id=None, approved_by=None)
+    accepted = _verify(defaults, signing_key)
+    assert (accepted.version, accepted.thresholds) == (0, ThresholdSet.default("ewalk"))
+    tuned = ThresholdSet.default("ewalk").with_values({Transition.W_S: 21.0})
+    forged = make_document(signing_key, thresholds=tuned, version=0, threshold_set_id=None)
+    with pytest.raises(document.DocumentRejected, match="must hold the ewalk Table I defaults"):
+        _verify(forged, signing_key)
+    named = make_document(signing_key, version=0, threshold_set_id=7)
+    with pytest.raises(document.DocumentRejected, match="names no threshold set"):
+        _verify(named, signing_key)
+    other_model = make_document(
+        signing_key, version=0, threshold_set_id=None, exo_model="autonomyo"
+    )
+    with pytest.raises(document.DocumentRejected, match="autonomyo"):
+        _verify(other_model, signing_key)
+    with pytest.raises(document.DocumentRejected, match="integer ≥ 0"):
+        _verify(make_document(signing_key, version=-1), signing_key)

@@ -95,9 +95,16 @@ def test_an_approved_set_reaches_a_walking_device_by_long_poll(
         assert client.clock.offset_s is not None
         walker.start()
         assert _wait(lambda: len(modes) > 150, 10)  # walking, the long-poll waiting
+
+        def running(version: int) -> bool:
+            applied = client.applier.applied
+            return applied is not None and applied.version == version
+
+        # Nothing approved yet: the subject's signed Table I defaults (version 0) are in force.
+        assert _wait(lambda: running(0), 10), events
         approved = _approve(clinic, device.subject_id, **{"W-SD": 7.5})
         approved_at = time.monotonic()
-        assert _wait(lambda: client.applier.applied is not None, 10), events
+        assert _wait(lambda: running(approved["version"]), 10), events
         latency_s = time.monotonic() - approved_at
         assert latency_s < 10  # generous: long-poll plus the next safe moment
         record = client.applier.history[-1]

@@ -164,8 +164,14 @@ def _say(message: str) -> None:
 
 
 def _status_line(status: DeviceStatus) -> str:
+    from ..device.document import DEFAULTS_VERSION
+
     server = "server ok" if status.server_problem is None else "server unreachable"
-    applied = "Table I" if status.applied_version is None else f"v{status.applied_version}"
+    applied = (
+        "Table I"
+        if status.applied_version in (None, DEFAULTS_VERSION)
+        else f"v{status.applied_version}"
+    )
     pending = "" if status.pending_version is None else f" (v{status.pending_version} pending)"
     trial = (
         "no trial"
@@ -185,12 +191,16 @@ def _status_line(status: DeviceStatus) -> str:
 
 
 def _summary(status: DeviceStatus, extra: dict[str, Any]) -> Table:
+    from ..device.document import DEFAULTS_VERSION
+
     table = Table(title="device client", show_header=False)
     table.add_column("what")
     table.add_column("value")
     rows: dict[str, Any] = {
         "thresholds in force": "Table I defaults"
         if status.applied_version is None
+        else "Table I defaults (the subject has no approved set)"
+        if status.applied_version == DEFAULTS_VERSION
         else f"v{status.applied_version} ({(status.applied_hash or '')[:12]}…)",
         "pending": status.pending_version,
         "last rejection": status.last_rejection,

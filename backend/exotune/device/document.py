@@ -39,6 +39,11 @@ FIELDS = (
 )
 
 
+#: The version of a document that holds the exoskeleton's Table I defaults: what a device runs
+#: for a subject with no approved set (so it never keeps another subject's set).
+DEFAULTS_VERSION = 0
+
+
 class DocumentRejected(ValueError):
     """A threshold document that must not be applied; the message says why."""
 
@@ -136,10 +141,23 @@ def verify(
             f"the document is for a {document['exo_model']!r} exoskeleton, not {exo_model!r}"
         )
     version = document["version"]
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise DocumentRejected(f"version must be a positive integer, not {version!r}")
+    if isinstance(version, bool) or not isinstance(version, int) or version < DEFAULTS_VERSION:
+        raise DocumentRejected(f"version must be an integer ≥ 0, not {version!r}")
     try:
         thresholds = ThresholdSet.from_dict(document).validate()
     except ValueError as exc:
         raise DocumentRejected(f"the thresholds are not acceptable: {exc}") from None
+    if version == DEFAULTS_VERSION:
+        _check_defaults(document, thresholds, exo_model)
     return Accepted(dict(document), thresholds, version, document_hash(document))
+
+
+def _check_defaults(document: Mapping[str, Any], thresholds: ThresholdSet, exo_model: str) -> None:
+    """A version-0 document must be the exoskeleton's defaults, and no approved set."""
+    if document["threshold_set_id"] is not None:
+        raise DocumentRejected("a version-0 document names no threshold set (it holds defaults)")
+    if thresholds != ThresholdSet.default(exo_model):
+        raise DocumentRejected(
+            f"a version-0 document must hold the {exo_model} Table I defaults, and this one "
+            "holds other values"
+        )

@@ -59,7 +59,8 @@ export function createStatus(s, { signal }) {
       deviceStat.dataset.state = "none";
       return;
     }
-    const applied = device.applied_version === null || device.applied_version === undefined
+    // Version 0: the Table I defaults, signed for a subject with no approved set.
+    const applied = [null, undefined, 0].includes(device.applied_version)
       ? "Table I defaults" : `thresholds v${device.applied_version}`;
     replace(deviceStat, h("strong", {}, device.serial), " ",
       badge(device.online ? "online" : "offline", device.online ? "ok" : "bad"), " ",

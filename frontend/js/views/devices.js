@@ -10,7 +10,8 @@ const EXO_MODELS = [["ewalk", "eWalk"], ["autonomyo", "Autonomyo"], ["other", "O
 const EXO_LABEL = Object.fromEntries(EXO_MODELS);
 const CODE_PATTERN = /^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$/;
 
-const version = (v) => (v === null || v === undefined ? null : `v${v}`);
+// Version 0 is the exoskeleton's Table I defaults, signed for a subject with no approved set.
+const version = (v) => (v === null || v === undefined ? null : v === 0 ? "defaults" : `v${v}`);
 
 /** The subject each device follows: that of its newest session that has not ended. */
 function subjectsByDevice(sessions) {

@@ -55,7 +55,7 @@ class TwinOut(BaseModel):
 class DocumentRejection(InputModel):
     """A threshold document the device refused to apply, and why."""
 
-    version: int | None = Field(default=None, ge=1)
+    version: int | None = Field(default=None, ge=0)
     reason: str = Field(min_length=1, max_length=1000)
     at: UtcTime
 
@@ -63,7 +63,9 @@ class DocumentRejection(InputModel):
 class ReportIn(InputModel):
     """The device's own state: what it applied, what it records, what it rejected."""
 
-    applied_version: int | None = Field(default=None, ge=1)
+    applied_version: int | None = Field(
+        default=None, ge=0, description="0: the exoskeleton's signed Table I defaults."
+    )
     applied_document_hash: Sha256Hex | None = None
     applied_at: UtcTime | None = None
     recording_trial_id: int | None = Field(default=None, ge=1)

@@ -2,14 +2,15 @@
 
 *Desired* (docs/device-channel.md, section 2) is computed from the database on every
 read, never cached: the approved set of the subject of the device's newest session that
-has not ended, as a document signed by the server, plus that session's recording trial.
+has not ended, as a document signed by the server (the exoskeleton's Table I defaults as
+version 0 when the subject has none), plus that session's recording trial.
 The document is deterministic (``issued_at`` is the later of the approval and the session
 start; Ed25519 signatures are deterministic), so the same state always yields the same
 bytes and the same ETag.
 
 Only an approved set that is inside Ω and made for the device's exoskeleton is ever
 signed. Anything else is refused: logged, audited once per set and device
-(``threshold_set.signing_refused``), and served as ``null``.
+(``threshold_set.signing_refused``), and the defaults are served instead.
 """
 
 from __future__ import annotations
@@ -100,8 +101,8 @@ def desired_state(session: Session, *, device: DeviceRow, key: SigningKey) -> De
 
 def _threshold_document(
     session: Session, *, device: DeviceRow, visit: VisitSessionRow, key: SigningKey
-) -> dict[str, Any] | None:
-    """The signed document of the approved set of the session's subject, or None."""
+) -> dict[str, Any]:
+    """The signed document of the approved set of the session's subject, else its defaults."""
     found = session.execute(
         select(ThresholdSetRow, SubjectRow.code, UserRow.email)
         .join(SubjectRow, SubjectRow.id == ThresholdSetRow.subject_id)
@@ -111,13 +112,37 @@ def _threshold_document(
         .limit(1)
     ).first()
     if found is None:
-        return None
+        return key.sign(_defaults(session, device=device, visit=visit))
     row, subject_code, approver = found
     try:
         return key.sign(_unsigned(row, subject_code, approver, device=device, visit=visit))
     except (ValueError, TypeError) as exc:  # out of Ω, wrong model, not JSON-safe
         _refuse(session, row=row, device=device, reason=str(exc))
-        return None
+        return key.sign(_defaults(session, device=device, visit=visit))
+
+
+def _defaults(session: Session, *, device: DeviceRow, visit: VisitSessionRow) -> dict[str, Any]:
+    """The exoskeleton's Table I defaults for this session's subject (version 0).
+
+    Served when the subject has no approved set (or its set cannot be signed), so a device
+    that ran another subject's set before this session never keeps it (issue 17 #6): the
+    document is issued at the session's start, after anything the previous subject's
+    session issued, so the device's ordering rule takes it; a later approval (version ≥ 1)
+    replaces it as any newer version does.
+    """
+    code = session.get_one(SubjectRow, visit.subject_id).code
+    return {
+        "format": documents.FORMAT,
+        "subject_code": code,
+        "device_serial": device.serial,
+        "version": documents.DEFAULTS_VERSION,
+        "threshold_set_id": None,
+        **ThresholdSet.default(device.exo_model).to_dict(),
+        "approved_by": None,
+        "approved_at": None,
+        "meaning": f"no threshold set is approved for {code}: the Table I defaults",
+        "issued_at": audit.format_time(visit.started_at),
+    }
 
 
 def _unsigned(
