@@ -214,7 +214,9 @@ class Approvals:
                 else:
                     assert row["status"] == "proposed", row
                     assert set_id not in audited, (set_id, audited)
-                    assert document is None, document  # a device never sees an unapproved set
+                    # A device never sees an unapproved set: it gets the signed defaults (v0).
+                    assert document is not None
+                    assert (document["version"], document["threshold_set_id"]) == (0, None)
                     assert self.answered.get(set_id) != 200, row  # answered 200 means approved
                 counts[row["status"]] += 1
                 self.status[set_id] = row["status"]
