@@ -36,6 +36,7 @@ services:
       # Forwarded client addresses are believed only from the proxy below
       # (EXOTUNE_TRUSTED_PROXIES, the app's own rule), never from uvicorn's defaults.
       - --no-proxy-headers
+      - --no-server-header
     # Not published: clients reach the API only through the proxy (a published port would let
     # anyone send its own X-Forwarded-For past it).
     expose: ["8000"]

@@ -63,6 +63,7 @@ def serve_cmd(
         host=host or settings.host,
         port=port or settings.port,
         proxy_headers=False,  # forwarded headers only from EXOTUNE_TRUSTED_PROXIES (the app's)
+        server_header=False,  # no "server: uvicorn" advertised
         **uvicorn_log_options(settings.log_format),
     )
 

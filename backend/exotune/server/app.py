@@ -47,7 +47,7 @@ from .frontend import mount_frontend
 from .handlers import install_error_handlers
 from .jobs.queue import JobQueue, make_queue
 from .metrics import Metrics, install_metrics_route
-from .middleware import BodyLimitMiddleware
+from .middleware import BodyLimitMiddleware, NoSniffMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
 from .push import MqttPublisher, relay
 from .push.live import LiveHub
@@ -121,8 +121,9 @@ def _add_live_hub(app: FastAPI) -> None:
 
 
 def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
-    """The body limit, request logging with metrics, /metrics, and trusted proxies."""
+    """The body limit, nosniff, request logging with metrics, /metrics, trusted proxies."""
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(NoSniffMiddleware)  # on refusals of the body limit too
     # Outside the body limit, so a refused upload is logged and counted too.
     app.state.metrics = Metrics(engine)
     app.add_middleware(RequestObservabilityMiddleware, metrics=app.state.metrics)

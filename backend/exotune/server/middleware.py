@@ -1,4 +1,10 @@
-"""Refuse request bodies larger than ``settings.max_body_bytes`` with 413, before parsing."""
+"""HTTP middleware of the app's own: the body size limit and the headers every answer carries.
+
+- :class:`BodyLimitMiddleware` refuses request bodies larger than ``settings.max_body_bytes``
+  with 413, before parsing.
+- :class:`NoSniffMiddleware` adds ``X-Content-Type-Options: nosniff`` to every HTTP answer, so
+  a browser never takes a JSON or CSV body for HTML or script.
+"""
 
 from __future__ import annotations
 
@@ -93,3 +99,27 @@ async def _reply(send: Send, status: int, detail: str) -> None:
         }
     )
     await send({"type": "http.response.body", "body": body})
+
+
+class NoSniffMiddleware:
+    """``X-Content-Type-Options: nosniff`` on every HTTP response that does not set it."""
+
+    HEADER = (b"x-content-type-options", b"nosniff")
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_header(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                if all(name.lower() != self.HEADER[0] for name, _ in headers):
+                    headers.append(self.HEADER)
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, with_header)

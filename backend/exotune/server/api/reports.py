@@ -24,7 +24,10 @@ from . import PathInt, Responses, documented
 router = APIRouter(prefix="/subjects", tags=["reports"])
 
 #: The document loads nothing: inline style and SVG only, no scripts, no other origin.
-REPORT_CSP = "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'"
+REPORT_CSP = (
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'; "
+    "frame-ancestors 'none'"  # never inside another site's frame (clickjacking)
+)
 _404 = documented(status_404="No such subject.")
 
 
