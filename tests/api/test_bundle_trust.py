@@ -140,6 +140,11 @@ def _desired(settings: Settings) -> dict[str, Any] | None:
     return document
 
 
+def _defaults_only(document: dict[str, Any] | None) -> bool:
+    """The twin serves the exoskeleton's Table I defaults (version 0), no set of the zip."""
+    return document is not None and (document["version"], document["threshold_set_id"]) == (0, None)
+
+
 def _sets(settings: Settings) -> list[ThresholdSetRow]:
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:
@@ -180,7 +185,8 @@ def test_imported_sets_are_proposals_here(source: Path, settings: Settings) -> N
         assert verify_chain(s).ok
     engine.dispose()
 
-    assert _desired(settings) is None  # nothing approved here: no device gets these thresholds
+    # Nothing approved here: no device gets these thresholds, only the signed defaults (v0).
+    assert _defaults_only(_desired(settings))
 
 
 def test_forged_approvals_are_signed_here_or_never(
@@ -203,7 +209,7 @@ def test_forged_approvals_are_signed_here_or_never(
     with transaction(session_factory(engine)) as s:
         assert list_events(s, action="threshold_set.approved") == []
     engine.dispose()
-    assert _desired(settings) is None
+    assert _defaults_only(_desired(settings))
 
     engine = make_engine(settings)
     with transaction(session_factory(engine)) as s:

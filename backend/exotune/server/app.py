@@ -23,6 +23,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from .. import __version__
+from .admission import AdmissionMiddleware, default_capacity
 from .api import API_PREFIX
 from .api import audit as audit_api
 from .api import auth as auth_api
@@ -121,7 +122,19 @@ def _add_live_hub(app: FastAPI) -> None:
 
 
 def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
-    """The body limit, nosniff, request logging with metrics, /metrics, trusted proxies."""
+    """Admission, the body limit, nosniff, request logging with metrics, trusted proxies.
+
+    Starlette runs the last added outermost: a proxy's forwarded address first, then the
+    request's log line and metrics, nosniff on every answer, the body limit, and innermost the
+    admission (admission.py), so every refusal is logged, counted and carries the headers.
+    """
+    app.add_middleware(
+        AdmissionMiddleware,
+        max_concurrent=settings.api_max_concurrent
+        or default_capacity(settings.db_pool_size, settings.db_max_overflow),
+        max_per_caller=settings.api_max_inflight_per_caller,
+        wait_s=settings.api_admission_wait_s,
+    )
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(NoSniffMiddleware)  # on refusals of the body limit too
     # Outside the body limit, so a refused upload is logged and counted too.

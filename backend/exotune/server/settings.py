@@ -118,6 +118,25 @@ class Settings(BaseSettings):
         default=None,
         description="Secure flag of the session cookie; default: set when the request is https.",
     )
+    api_max_inflight_per_caller: int = Field(
+        default=10,
+        ge=1,
+        description="API requests one caller (a token, a session, or else a client address) "
+        "may have in hand at once in this process; more get 429 with Retry-After.",
+    )
+    api_max_concurrent: int | None = Field(
+        default=None,
+        ge=1,
+        description="API requests this process handles at once (each may hold a database "
+        "connection); default: db_pool_size + db_max_overflow - 2. Others wait "
+        "api_admission_wait_s, then get 503 with Retry-After.",
+    )
+    api_admission_wait_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="How long a request waits for one of the api_max_concurrent places.",
+    )
+
     trusted_proxies: str = Field(
         default="",
         description="Comma-separated addresses or networks of the reverse proxies whose "

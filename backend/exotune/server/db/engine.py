@@ -41,7 +41,15 @@ def make_engine(settings: Settings) -> Engine:
     if url.startswith("sqlite"):
         if settings.is_embedded:
             settings.data_dir.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False})
+        engine = create_engine(
+            url,
+            connect_args={"check_same_thread": False},
+            # The same pool bounds as PostgreSQL: the admission of API requests (admission.py)
+            # is sized from them.
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+            pool_timeout=settings.db_pool_timeout_s,
+        )
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "savepoint", _begin_before_savepoint)
         return engine
