@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from exotune.core.accuracy import AccuracyConfig
+from exotune.core.events import swing_confirmed
 from exotune.core.fsm import next_state, replay, transition_rule
 from exotune.core.pipeline import ProcessedTrial
 from exotune.core.trial import gt_transitions
@@ -64,7 +65,7 @@ def oracle_j(
 
 def _false_switch_cost(processed: ProcessedTrial, thresholds: ThresholdSet) -> float:
     """Every FSM state change, event by event, that no GT transition expects, priced."""
-    trial, events = processed.trial, processed.events
+    trial, events = processed.trial, swing_confirmed(processed.events)  # what replay judges
     assert trial.mode is not None
     window = AccuracyConfig()
     late = window.window_for(events)

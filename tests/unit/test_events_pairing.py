@@ -16,9 +16,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exotune.core.events import EventKind, EventStream, OnlineDetector, detect_events
-from exotune.core.fsm import replay
+from exotune.core.fsm import OnlineRecognizer, replay
 from exotune.core.pipeline import evaluate
-from exotune.core.sim import SimulatedTrial, draw_subject, simulate_trial
+from exotune.core.sim import SimulatedTrial, draw_subject, simulate_cohort, simulate_trial
 from exotune.core.trial import Trial
 from exotune.core.types import (
     ICF2_MAX_MHF_AGE_BOUNDS_S,
@@ -168,13 +168,15 @@ def test_standing_up_from_a_light_seat_is_no_stair_descent(exo: str, seed: int) 
     assert report.overall().correct == report.overall().total == 6
     assert report.trials[0].false_switches == ()
 
-    # Paired with the seated peak, as before, the heel strike switches to stair descent.
+    # Paired with the seated peak, as before, the heel strike would switch out of walk: its
+    # ICF-2 lies far above W-SD, and it would confirm the seated peak as its swing's MHF,
+    # which the FSM judges first (stair ascent; before swing_confirmed: stair descent).
     old_icf2 = events.value[seated][0] - events.angle_deg[k]
     assert old_icf2 > th[Transition.W_SD] + 10.0
     old_value = events.value.copy()
     old_value[k] = old_icf2
     old = replay(replace(events, value=old_value), th)
-    assert (events.index[k], Mode.WALK, Mode.STAIR_DESCENT) in old.switches()
+    assert (events.index[k], Mode.WALK, Mode.STAIR_ASCENT) in old.switches()
 
 
 @pytest.mark.parametrize("rate", [100.0, 200.0])
@@ -191,3 +193,69 @@ def test_online_detector_equals_batch_on_a_light_seat(exo: str, seed: int, rate:
     assert [g[:2] for g in got] == list(zip(batch.index.tolist(), batch.kind.tolist(), strict=True))
     np.testing.assert_allclose([g[2] for g in got], batch.value, rtol=0, atol=1e-9, equal_nan=True)
     assert np.isnan(batch.value[stand_up_heel_strike(sim, batch)])
+
+
+# -- a slow sitter with a light seat: the seated peak while the FSM is still in walk ---------------
+
+
+@cache
+def slow_sit_light_seat(exo: str, seed: int) -> tuple[SimulatedTrial, ...]:
+    """Two trials of each ``slow_sit`` subject of an 8-subject light-seat outlier cohort."""
+    cohort = simulate_cohort(
+        8, seed=seed, exo_model=exo, profile="outlier", light_seat=True, n_trials=2
+    )
+    return tuple(
+        sim for subject, sims in cohort if subject.outlier_kind == "slow_sit" for sim in sims
+    )
+
+
+@pytest.mark.parametrize(("exo", "seed"), [("ewalk", 0), ("autonomyo", 1)])
+def test_a_seated_peak_is_no_stair_ascent_when_w_s_is_missed(exo: str, seed: int) -> None:
+    sims = slow_sit_light_seat(exo, seed)
+    assert len(sims) == 4
+    th = ThresholdSet.default(exo)
+    for sim in sims:
+        events = detect_events(sim.trial, th.thr_band_deg, th.detector)
+        # The case is there: W-S is missed (the band is crossed below th[W-S]), so the FSM
+        # is in walk when the seated peak, far above th[W-SA], is detected as an MHF.
+        up = events.value[events.of_kind(EventKind.THR_UP)]
+        assert np.all(up < th[Transition.W_S])
+        real = dict(sim.truth.real_transitions)
+        seated = events.of_kind(EventKind.MHF) & (events.time_s > real[Transition.W_S])
+        seated &= events.time_s < real[Transition.S_W]  # the slow approach peaks flat, early
+        assert seated.sum() == 1
+        assert events.value[seated][0] > th[Transition.W_SA] + 25.0
+        # No heel strike pairs with it, so the FSM never judges it: no stair ascent at all
+        # outside the stairs, and every switch is one the labels expect.
+        report = evaluate([sim.trial], th)
+        assert report.trials[0].false_switches == ()
+        counts = report.trials[0].counts()
+        assert counts[Transition.W_SA].correct == counts[Transition.SA_W].correct == 1
+        first_sa = min(k for k, _, b in replay(events, th).switches() if b is Mode.STAIR_ASCENT)
+        assert sim.trial.time_s[first_sa] > real[Transition.S_W]
+
+
+@pytest.mark.parametrize(("exo", "seed", "rate"), [("ewalk", 0, 100.0), ("autonomyo", 1, 200.0)])
+def test_online_recognizer_equals_replay_for_a_slow_sitter_with_a_light_seat(
+    exo: str, seed: int, rate: float
+) -> None:
+    subject = next(
+        s
+        for s, _ in simulate_cohort(
+            8, seed=seed, exo_model=exo, profile="outlier", light_seat=True, n_trials=0
+        )
+        if s.outlier_kind == "slow_sit"
+    )
+    sim = simulate_trial(subject, np.random.default_rng(seed + 50), sample_rate_hz=rate)
+    base = ThresholdSet.default(exo)
+    batch = detect_events(sim.trial, base.thr_band_deg, base.detector)
+    th = replace(base, detector=DetectorConfig(grf_reference=batch.grf_reference))
+    recognizer = OnlineRecognizer(th, rate)
+    t = sim.trial
+    modes = [
+        recognizer.step(a, b, c).code
+        for a, b, c in zip(t.time_s, t.thigh_angle_deg, t.grf, strict=True)
+    ]
+    expected = replay(batch, th)
+    assert modes == expected.mode_per_sample().tolist()
+    assert len(expected.switches()) == 4  # the stairs only: W-S and S-W are missed

@@ -272,3 +272,39 @@ def test_online_detector_equals_batch_detection_on_random_signals(
     assert [g[0] for g in got] == batch.index.tolist()
     assert [g[1] for g in got] == batch.kind.tolist()
     np.testing.assert_allclose([g[2] for g in got], batch.value, rtol=0, atol=1e-9, equal_nan=True)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    rate=st.sampled_from(RATES),
+    exo=st.sampled_from(["ewalk", "autonomyo"]),
+    max_age_s=st.floats(*ICF2_MAX_MHF_AGE_BOUNDS_S),
+    offsets=st.lists(st.floats(-15.0, 15.0), min_size=6, max_size=6),
+)
+def test_online_recognizer_equals_the_replay_on_random_signals(
+    seed: int, rate: float, exo: str, max_age_s: float, offsets: list[float]
+) -> None:
+    """The FSM judges each MHF at its swing's heel strike in both, whatever the thresholds."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 1500))
+    t = np.arange(n) / rate
+    phase = 2 * np.pi * rng.uniform(0.3, 1.5) * t + rng.uniform(0, 2 * np.pi)
+    angle = (rng.uniform(0, 80) + rng.uniform(5, 50) * np.sin(phase)).clip(-80, 170)
+    grf = np.where(np.cos(phase) > rng.uniform(-0.5, 0.5), 600.0, 20.0) + rng.normal(0, 40, n)
+    trial = Trial(t, angle + rng.normal(0, 0.3, n), np.abs(grf))
+    base = ThresholdSet.default(exo)
+    config = DetectorConfig(grf_reference=300.0, icf2_max_mhf_age_s=max_age_s)
+    th = replace(
+        base.with_values(
+            {k: v + o for (k, v), o in zip(base.as_dict().items(), offsets, strict=True)}
+        ),
+        detector=config,
+    )
+    recognizer = OnlineRecognizer(th, rate)
+    modes = [
+        recognizer.step(a, b, c).code
+        for a, b, c in zip(t, trial.thigh_angle_deg, trial.grf, strict=True)
+    ]
+    expected = replay(detect_events(trial, th.thr_band_deg, config), th).mode_per_sample()
+    assert modes == expected.tolist()

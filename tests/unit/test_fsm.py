@@ -25,11 +25,31 @@ EXPECTED = {
 }
 
 
+#: ICF-2 of the heel strike that ends an MHF's swing in ``stream``: switches neither walk
+#: (W-SD 10.37) nor stair descent (SD-W 9.62).
+NEUTRAL_ICF2 = 10.0
+
+
 def stream(kinds: list[EventKind], values: list[float]) -> EventStream:
-    """One event every 10 samples from sample 10, in a trial 20 samples longer."""
+    """One event every 10 samples from sample 10, in a trial 20 samples longer.
+
+    Each MHF is followed on its sample by the heel strike that ends its swing (ICF-2
+    ``NEUTRAL_ICF2``), since the FSM judges an MHF at that heel strike only.
+    """
     n = len(kinds)
     index = np.arange(1, n + 1, dtype=np.int64) * 10
-    return event_stream(index, kinds, values, n_samples=10 * n + 20)
+    rows = [
+        row
+        for k, kind, value in zip(index.tolist(), kinds, values, strict=True)
+        for row in (
+            [(k, kind, value), (k, EventKind.HS, NEUTRAL_ICF2)]
+            if kind is EventKind.MHF
+            else [(k, kind, value)]
+        )
+    ]
+    return event_stream(
+        [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], n_samples=10 * n + 20
+    )
 
 
 @pytest.mark.parametrize(
@@ -108,3 +128,19 @@ def test_two_switches_on_one_sample_show_the_later_state() -> None:
     tl = replay(ev, TH)
     assert tl.switches() == [(5, Mode.WALK, Mode.SIT)]
     assert tl.mode_per_sample().tolist() == [Mode.WALK.code] * 5 + [Mode.SIT.code] * 5
+
+
+def test_an_mhf_is_judged_at_the_heel_strike_that_pairs_with_it_or_never() -> None:
+    mhf, hs, up = EventKind.MHF, EventKind.HS, EventKind.THR_UP
+    # A swing: MHF 60 at sample 5, its heel strike (ICF-2 2°) at 9: stair ascent from 9.
+    ev = event_stream([5, 9], [mhf, hs], [60.0, 2.0], n_samples=20)
+    assert replay(ev, TH).switches() == [(9, Mode.WALK, Mode.STAIR_ASCENT)]
+    # A seated peak: no heel strike pairs with it (NaN ICF-2, or none at all): never judged.
+    for kinds, values in (([mhf, hs], [88.0, np.nan]), ([mhf, up], [88.0, 0.0]), ([mhf], [88.0])):
+        ev = event_stream([5, 9][: len(kinds)], kinds, values, n_samples=20)
+        assert replay(ev, TH).switches() == []
+    # Of two MHFs before one heel strike, the later is its swing's (the one ICF-2 pairs with).
+    ev = event_stream([3, 6, 9], [mhf, mhf, hs], [60.0, 27.0, 2.0], n_samples=20)
+    assert replay(ev, TH).switches() == []
+    ev = event_stream([3, 6, 9], [mhf, mhf, hs], [27.0, 60.0, 2.0], n_samples=20)
+    assert replay(ev, TH).switches() == [(9, Mode.WALK, Mode.STAIR_ASCENT)]

@@ -220,9 +220,15 @@ def test_guarded_variant_charges_a_false_early_switch_the_paper_j_ignores() -> N
 def test_strict_charges_each_false_switch_a_second_of_class1() -> None:
     # GT: walk 0-0.99 s, stair ascent 1-5.99 s, walk 6-7 s (100 Hz). The FSM enters SA on time,
     # drops to walk mid-stair for 10 samples (an MHF below SA-W), climbs again, leaves on time.
+    # Each MHF's swing ends in a heel strike on its sample (ICF-2 2°, no W-SD), which is
+    # where the FSM judges the MHF (events.swing_confirmed).
     labels = [W] * 100 + [SA] * 500 + [W] * 100
-    mhf = int(EventKind.MHF)
-    events = [(100, mhf, 60.0), (350, mhf, 40.0), (360, mhf, 60.0), (600, mhf, 30.0)]
+    mhf, hs = int(EventKind.MHF), int(EventKind.HS)
+    events = [
+        e
+        for k, v in ((100, 60.0), (350, 40.0), (360, 60.0), (600, 30.0))
+        for e in ((k, mhf, v), (k, hs, 2.0))
+    ]
     trial = make_trial(events, labels)
     pair_values = (50.0, 45.0)
     guarded = Objective([trial], Pair.STAIR_ASCENT, BASE, variant="guarded")(pair_values)

@@ -264,6 +264,50 @@ def _icf2(
     return np.asarray(out, dtype=np.float64)
 
 
+def swing_confirmed(events: EventStream) -> EventStream:
+    """The events as the FSM judges them: each swing's MHF at the heel strike that ends it.
+
+    An MHF counts for the FSM once a heel strike pairs with it, i.e. the heel strike has a
+    finite ICF-2 (:func:`_icf2`: the last MHF since the previous heel strike, at most
+    ``icf2_max_mhf_age_s`` before it). That MHF moves to the heel strike's sample, just
+    before it (same value, ICF-1; ``angle_deg`` of that sample). Every other MHF is
+    dropped: one no heel strike follows within the bound, such as the seated thigh peak of
+    a light seat (3.3–7.7 s before the stand-up's loading), or the earlier of two MHFs of
+    one swing.
+
+    Notes
+    -----
+    Maximum hip flexion is a swing event, and a swing ends in a heel strike. A seated
+    peak looks like a swing's peak at the moment it happens (module docstring), but no
+    heel strike follows it. Judged at its peak, it switched a FSM still in walk (a sit-down
+    whose W-S was missed) to stair ascent while seated, and the FSM stayed there through the
+    stand-up (issue 16; docs/architecture.md 2.1). The cost: W-SA and SA-W switch at the
+    heel strike after the peak instead of at it, 0.04–0.27 s later on simulated swings.
+    """
+    kind, value = events.kind, events.value
+    keep = kind != EventKind.MHF
+    index, time_s, angle = events.index.copy(), events.time_s.copy(), events.angle_deg.copy()
+    last = -1
+    for i, (k, v) in enumerate(zip(kind.tolist(), value.tolist(), strict=True)):
+        if k == EventKind.MHF:
+            last = i
+        elif k == EventKind.HS:
+            if last >= 0 and np.isfinite(v):
+                keep[last] = True
+                index[last], time_s[last], angle[last] = index[i], time_s[i], angle[i]
+            last = -1
+    order = np.lexsort((kind[keep], index[keep]))
+    return EventStream(
+        index=index[keep][order],
+        time_s=time_s[keep][order],
+        kind=kind[keep][order],
+        value=value[keep][order],
+        angle_deg=angle[keep][order],
+        n_samples=events.n_samples,
+        grf_reference=events.grf_reference,
+    )
+
+
 class OnlineDetector:
     """Sample-by-sample twin of :func:`detect_events`, for the device.
 

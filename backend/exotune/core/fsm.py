@@ -12,19 +12,23 @@ sit            THR_DOWN    ICF-3 < th[S-W]   → walk
 =============  ==========  ======================================
 
 Every other (state, event) pair leaves the state unchanged. A NaN ICF (an HS
-with no MHF of its own swing, ``events``) never switches. The same table serves the
+with no MHF of its own swing, ``events``) never switches. **(exotune)** An MHF is
+judged when the heel strike that ends its swing pairs with it, on that heel strike's
+sample and before it (``events.swing_confirmed``); an MHF no heel strike pairs with
+(a seated thigh peak) is never judged. The same table serves the
 offline replay over an event stream (:func:`replay`) and the online
 sample-by-sample recognizer (:class:`OnlineRecognizer`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from .events import EventKind, EventStream, OnlineDetector
+from .events import EventKind, EventStream, OnlineDetector, swing_confirmed
 from .types import MODE_CODES, Mode, ThresholdSet, Transition
 
 ModeArray = npt.NDArray[np.int8]
@@ -89,7 +93,11 @@ class Timeline:
 
 
 def replay(events: EventStream, thresholds: ThresholdSet, *, initial: Mode = Mode.WALK) -> Timeline:
-    """Run the FSM over an event stream and return its mode timeline."""
+    """Run the FSM over an event stream and return its mode timeline.
+
+    The FSM sees each swing's MHF at the heel strike that ends it (:func:`swing_confirmed`).
+    """
+    events = swing_confirmed(events)
     table = transition_rule(thresholds)
     state = MODE_CODES[initial]
     switch_index: list[int] = []
@@ -132,6 +140,7 @@ class OnlineRecognizer:
         )
         self._table = transition_rule(thresholds)
         self._state = MODE_CODES[initial]
+        self._pending_mhf = math.nan  # ICF-1 of this swing's MHF, until its heel strike
 
     @property
     def mode(self) -> Mode:
@@ -193,5 +202,12 @@ class OnlineRecognizer:
         for kind, value in self._detector.update(
             time_s, thigh_angle_deg, grf, thigh_velocity_deg_s
         ):
+            if kind is EventKind.MHF:  # judged at its heel strike (swing_confirmed)
+                self._pending_mhf = value
+                continue
+            if kind is EventKind.HS:
+                mhf, self._pending_mhf = self._pending_mhf, math.nan
+                if math.isfinite(value) and math.isfinite(mhf):
+                    self._state = next_state(self._table, self._state, _MHF, mhf)
             self._state = next_state(self._table, self._state, int(kind), value)
         return Mode.from_code(self._state)

@@ -50,7 +50,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..accuracy import AccuracyConfig
-from ..events import EventKind
+from ..events import EventKind, swing_confirmed
 from ..fsm import next_state, transition_rule
 from ..pipeline import ProcessedTrial
 from ..trial import gt_transitions
@@ -222,7 +222,7 @@ def _compile_trial(
     window: AccuracyConfig | None,
 ) -> list[_Step]:
     """Compile one trial into replay steps; the last step closes the trial."""
-    trial, events = processed.trial, processed.events
+    trial, events = processed.trial, swing_confirmed(processed.events)  # as ``replay`` does
     if trial.mode is None or not bool(np.any(trial.mode != UNLABELLED)):
         raise TuningError(f"{trial.name or 'a training trial'} has no ground-truth labels")
     prefix_costs = _prefix_costs(np.asarray(trial.mode, dtype=np.int64), class1, costs)
