@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from typer.testing import CliRunner
 
 from api.test_live_server import EXOTUNE
 from exotune.cli import app
+from exotune.core.trial import Trial
 
 from .helpers import API, Clinic, ok
 
@@ -111,3 +113,49 @@ def test_simulate_streams_a_trial_in_server_time(clinic: Clinic, tmp_path: Path)
     # the simulated clock is 5 s fast; the client stamps chunks in server time
     assert started - 1 < stored["time_s"][0] < started + 30
     assert np.all(np.diff(stored["time_s"]) > 0)
+
+
+def test_subject_is_the_person_of_the_simulated_cohort_in_new_trials() -> None:
+    from exotune.core.sim import simulate_cohort
+    from exotune.device.sources import cohort_subject, simulated_source
+
+    # serve --demo seeds simulate_cohort(4, seed=0, exo "ewalk", profile "mixed").
+    demo = simulate_cohort(4, seed=0, exo_model="ewalk", profile="mixed", n_trials=1)
+    subject, _ = cohort_subject("sim-004", seed=0, exo_model="ewalk")
+    assert subject == demo[3][0]
+    assert subject.code == "SIM-004"
+    seen: list[Trial] = []
+    source = simulated_source(
+        profile="mixed", exo_model="ewalk", seed=0, n_trials=1, realtime=False,
+        subject_code="SIM-004", on_trial=lambda _i, trial: seen.append(trial),
+    )  # fmt: skip
+    next(source.samples(threading.Event()))
+    (streamed,) = seen
+    assert streamed.metadata["subject"] == "SIM-004"
+    assert streamed.metadata.get("outlier_kind") == subject.outlier_kind
+    # new trials of that person, not the ones its files hold (tuned on those)
+    assert len(streamed) != len(demo[3][1][0].trial)
+    for bad in ("SIM-000", "SIM-501", "P-004", "SIM-4"):
+        with pytest.raises(ValueError, match="a simulated subject code is SIM-001"):
+            cohort_subject(bad, seed=0, exo_model="ewalk")
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--subject", "Alice"], "--subject: a simulated subject code is SIM-001"),
+        (["--subject", "SIM-002", "--subject-profile", "weird"], "typical, outlier or mixed"),
+        (["--subject-profile", "mixed"], "--subject-profile must be typical or outlier"),
+    ],
+)
+def test_simulate_refuses_a_bad_subject(
+    tmp_path: Path, token_file: Path, options: list[str], message: str
+) -> None:
+    code, stdout, stderr = _run(
+        "device", "simulate", "--server", f"http://127.0.0.1:{_closed_port()}",
+        "--token-file", token_file, "--serial", "EW-9", "--state", tmp_path / "state",
+        "--drain-timeout-s", "0", *options,
+    )  # fmt: skip
+    assert code == 2, (stdout, stderr)
+    assert stderr.startswith("error: ")
+    assert message in stderr.replace("\n", " ")

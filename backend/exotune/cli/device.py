@@ -346,6 +346,22 @@ def run(
     stdout.print(_summary(status, {}))
 
 
+def _simulated_profile(subject: str | None, subject_profile: str | None) -> str:
+    """The simulated subject's profile, or with ``--subject`` its cohort's."""
+    if subject is None:
+        profile = subject_profile or "typical"
+        if profile not in ("typical", "outlier"):
+            raise UsageError(f"--subject-profile must be typical or outlier, not {profile!r}")
+        return profile
+    profile = subject_profile or "mixed"
+    if profile not in ("typical", "outlier", "mixed"):
+        raise UsageError(
+            f"--subject-profile (the cohort of --subject) must be typical, outlier or mixed, "
+            f"not {profile!r}"
+        )
+    return profile
+
+
 @device_app.command("simulate")
 def simulate(
     server: ServerOpt,
@@ -359,9 +375,24 @@ def simulate(
             show_default=False,
         ),
     ],
+    subject: Annotated[
+        str | None,
+        typer.Option(
+            "--subject",
+            help="Walk this subject of the simulated cohort of --seed and --subject-profile "
+            "(SIM-004 after `serve --demo`: seed 0, mixed), in new trials.",
+            show_default=False,
+        ),
+    ] = None,
     subject_profile: Annotated[
-        str, typer.Option("--subject-profile", help="typical or outlier.")
-    ] = "typical",
+        str | None,
+        typer.Option(
+            "--subject-profile",
+            help="typical or outlier (default typical); with --subject the cohort's profile: "
+            "typical, outlier or mixed (default mixed).",
+            show_default=False,
+        ),
+    ] = None,
     exo: Annotated[str, typer.Option("--exo", help="The simulated device's model.")] = "ewalk",
     realtime: Annotated[
         bool, typer.Option("--realtime", help="Pace samples at the sample rate (else: at once).")
@@ -387,10 +418,7 @@ def simulate(
     from ..device.sources import simulated_source
 
     with user_errors():
-        if subject_profile not in ("typical", "outlier"):
-            raise UsageError(
-                f"--subject-profile must be typical or outlier, not {subject_profile!r}"
-            )
+        profile = _simulated_profile(subject, subject_profile)
         config = _config(
             server=server,
             token_file=token_file,
@@ -407,15 +435,19 @@ def simulate(
             return time.time() + clock_offset_s
 
         feed = _Feed()
-        source = simulated_source(
-            profile=subject_profile,
-            exo_model=config.exo_model,
-            seed=seed,
-            n_trials=trials or None,
-            realtime=realtime,
-            local_clock=local_clock,
-            on_trial=feed.on_trial,
-        )
+        try:
+            source = simulated_source(
+                profile=profile,
+                exo_model=config.exo_model,
+                seed=seed,
+                n_trials=trials or None,
+                realtime=realtime,
+                local_clock=local_clock,
+                on_trial=feed.on_trial,
+                subject_code=subject,
+            )
+        except ValueError as exc:
+            raise UsageError(f"--subject: {exc}") from None
         client = DeviceClient(
             config,
             sample_rate_hz=source.sample_rate_hz,

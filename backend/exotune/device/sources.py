@@ -11,6 +11,7 @@ replayed from files or simulated (:class:`TrialSource`, :func:`simulated_source`
 from __future__ import annotations
 
 import itertools
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -20,7 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from ..core.events import grf_reference_level
-from ..core.sim import draw_subject, simulate_trial
+from ..core.sim import SubjectParams, draw_cohort, draw_subject, simulate_trial
 from ..core.trial import Trial
 from ..core.types import DetectorConfig
 
@@ -129,6 +130,31 @@ class TrialSource:
                 return
 
 
+#: The codes ``simulate_cohort`` gives its subjects: SIM-001, SIM-002, …
+_COHORT_CODE = re.compile(r"SIM-(\d{3})")
+#: The largest cohort ``exotune simulate`` writes (its ``--subjects`` bound).
+MAX_COHORT_SUBJECTS = 500
+
+
+def cohort_subject(
+    code: str, *, seed: int, exo_model: str, profile: str = "mixed"
+) -> tuple[SubjectParams, int]:
+    """Subject ``code`` of the cohort ``simulate_cohort(…, seed=seed, profile=profile)`` makes.
+
+    The same person as ``exotune simulate --seed SEED --profile PROFILE`` writes under that
+    code, and as ``exotune serve --demo`` seeds (seed 0, ``mixed``, eWalk). Returns the
+    subject and the seed of its trials' generator.
+    """
+    match = _COHORT_CODE.fullmatch(code.strip().upper())
+    number = int(match.group(1)) if match else 0
+    if not 1 <= number <= MAX_COHORT_SUBJECTS:
+        raise ValueError(
+            f"a simulated subject code is SIM-001 … SIM-{MAX_COHORT_SUBJECTS:03d}, not {code!r}"
+        )
+    deal = draw_cohort(number, seed=seed, exo_model=exo_model, profile=profile)
+    return deal[-1]
+
+
 def simulated_source(
     *,
     profile: str,
@@ -139,15 +165,27 @@ def simulated_source(
     sample_rate_hz: float = 100.0,
     local_clock: Callable[[], float] = time.time,
     on_trial: Callable[[int, Trial], object] | None = None,
+    subject_code: str | None = None,
 ) -> TrialSource:
     """A simulated subject walking the trial protocol ``n_trials`` times (None: forever).
+
+    Without ``subject_code``: a subject of ``profile`` (typical or outlier) drawn from
+    ``seed``, coded ``SIM-<seed>``. With it: that subject of the cohort of ``seed`` and
+    ``profile`` (typical, outlier or mixed; :func:`cohort_subject`), walking new trials
+    (not the ones that cohort's files hold: the thresholds were tuned on those).
 
     The GRF calibration is the 95th percentile of a separate calibration trial of the
     same subject (what the server's offline replay uses per trial), as a device would
     calibrate its force sensor on the subject before the session.
     """
-    rng = np.random.default_rng(seed)
-    subject = draw_subject(rng, code=f"SIM-{seed:03d}", exo_model=exo_model, profile=profile)
+    if subject_code is None:
+        rng = np.random.default_rng(seed)
+        subject = draw_subject(rng, code=f"SIM-{seed:03d}", exo_model=exo_model, profile=profile)
+    else:
+        subject, trials_seed = cohort_subject(
+            subject_code, seed=seed, exo_model=exo_model, profile=profile
+        )
+        rng = np.random.default_rng([trials_seed, 1])  # a later session of that person
     calibration = simulate_trial(subject, rng, sample_rate_hz=sample_rate_hz, trial_index=0)
     reference = grf_reference_level(calibration.trial.grf, DetectorConfig())
     counter = itertools.count(1) if n_trials is None else iter(range(1, n_trials + 1))

@@ -12,7 +12,13 @@ in its metadata.
 from __future__ import annotations
 
 from .gait import GaitSignal
-from .protocol import SimulatedTrial, simulate_cohort, simulate_subject, simulate_trial
+from .protocol import (
+    SimulatedTrial,
+    draw_cohort,
+    simulate_cohort,
+    simulate_subject,
+    simulate_trial,
+)
 from .subject import OUTLIER_KINDS, PROFILES, GaitParams, SubjectParams, draw_subject
 from .truth import TrueEvents
 
@@ -24,6 +30,7 @@ __all__ = [
     "SimulatedTrial",
     "SubjectParams",
     "TrueEvents",
+    "draw_cohort",
     "draw_subject",
     "simulate_cohort",
     "simulate_subject",

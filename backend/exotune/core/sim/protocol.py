@@ -299,6 +299,44 @@ def simulate_subject(
     ]
 
 
+def draw_cohort(
+    n_subjects: int,
+    *,
+    seed: int,
+    exo_model: str,
+    profile: str,
+    light_seat: bool = False,
+) -> list[tuple[SubjectParams, int]]:
+    """The subjects ``simulate_cohort`` makes, each with the seed of its trials' generator.
+
+    Nothing is sampled: this is the cohort's deal alone, so one subject of a large cohort
+    (``exotune device simulate --subject``) costs no more than drawing parameters.
+    """
+    if profile not in ("typical", "outlier", "mixed"):
+        raise ValueError("profile must be 'typical', 'outlier' or 'mixed'")
+    master = np.random.default_rng(seed)
+    first_kind = int(master.integers(len(OUTLIER_KINDS)))
+    out: list[tuple[SubjectParams, int]] = []
+    n_outliers = 0
+    for j in range(n_subjects):
+        subject_seed, trials_seed = (int(x) for x in master.integers(0, 2**63, size=2))
+        is_outlier = profile == "outlier" or (profile == "mixed" and j % 2 == 1)
+        kind = None
+        if is_outlier:
+            kind = OUTLIER_KINDS[(first_kind + n_outliers) % len(OUTLIER_KINDS)]
+            n_outliers += 1
+        subject = draw_subject(
+            np.random.default_rng(subject_seed),
+            code=f"SIM-{j + 1:03d}",
+            exo_model=exo_model,
+            profile="outlier" if is_outlier else "typical",
+            outlier_kind=kind,
+            light_seat=light_seat,
+        )
+        out.append((subject, trials_seed))
+    return out
+
+
 def simulate_cohort(
     n_subjects: int,
     *,
@@ -318,27 +356,11 @@ def simulate_cohort(
     subject (for progress bars). ``light_seat`` gives every subject a light seated foot
     (``draw_subject``); the cohort is otherwise the same as without it.
     """
-    if profile not in ("typical", "outlier", "mixed"):
-        raise ValueError("profile must be 'typical', 'outlier' or 'mixed'")
-    master = np.random.default_rng(seed)
-    first_kind = int(master.integers(len(OUTLIER_KINDS)))
     cohort: list[tuple[SubjectParams, list[SimulatedTrial]]] = []
-    n_outliers = 0
-    for j in range(n_subjects):
-        subject_seed, trials_seed = (int(x) for x in master.integers(0, 2**63, size=2))
-        is_outlier = profile == "outlier" or (profile == "mixed" and j % 2 == 1)
-        kind = None
-        if is_outlier:
-            kind = OUTLIER_KINDS[(first_kind + n_outliers) % len(OUTLIER_KINDS)]
-            n_outliers += 1
-        subject = draw_subject(
-            np.random.default_rng(subject_seed),
-            code=f"SIM-{j + 1:03d}",
-            exo_model=exo_model,
-            profile="outlier" if is_outlier else "typical",
-            outlier_kind=kind,
-            light_seat=light_seat,
-        )
+    deal = draw_cohort(
+        n_subjects, seed=seed, exo_model=exo_model, profile=profile, light_seat=light_seat
+    )
+    for subject, trials_seed in deal:
         trials = simulate_subject(
             subject,
             np.random.default_rng(trials_seed),
