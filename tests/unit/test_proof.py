@@ -19,15 +19,21 @@ from factories import processed
 
 BASE = ThresholdSet.default("ewalk")
 W, SA = Mode.WALK.code, Mode.STAIR_ASCENT.code
-MHF = int(EventKind.MHF)
+MHF, HS = int(EventKind.MHF), int(EventKind.HS)
+
+
+def swings(index: list[int], mhf_deg: list[float]) -> list[tuple[int, int, float]]:
+    """Each MHF with the heel strike that ends its swing on its sample (ICF-2 2°): the FSM
+    judges an MHF at that heel strike (events.swing_confirmed)."""
+    return [e for k, v in zip(index, mhf_deg, strict=True) for e in ((k, MHF, v), (k, HS, 2.0))]
 
 
 def stair_trial(name: str, ascent_mhf: float, walk_mhf: float = 30.0) -> ProcessedTrial:
-    """Walk 3 s, stair ascent 5 s, walk 3 s at 100 Hz; an MHF every second."""
+    """Walk 3 s, stair ascent 5 s, walk 3 s at 100 Hz; a swing every second."""
     labels = [W] * 300 + [SA] * 500 + [W] * 300
-    events = [(k * 100 + 50, MHF, walk_mhf) for k in range(3)]
-    events += [(300 + k * 100 + 10, MHF, ascent_mhf) for k in range(5)]
-    events += [(800 + k * 100 + 10, MHF, walk_mhf) for k in range(3)]
+    events = swings([k * 100 + 50 for k in range(3)], [walk_mhf] * 3)
+    events += swings([300 + k * 100 + 10 for k in range(5)], [ascent_mhf] * 5)
+    events += swings([800 + k * 100 + 10 for k in range(3)], [walk_mhf] * 3)
     return processed(
         labels, [e[0] for e in events], [e[1] for e in events], [e[2] for e in events], name=name
     )
@@ -70,13 +76,13 @@ def test_judge_refuses_false_switches_even_with_gains() -> None:
     # Gains W-SA, but one stair MHF below SA-W drops the FSM to walk mid-stair and back.
     trial = stair_trial("t1", 48.0)
     assert trial.trial.mode is not None
-    index = np.r_[trial.events.index, 550]
+    index = np.r_[trial.events.index, 550, 550]
     order = np.argsort(index, kind="stable")
     flicker = processed(
         trial.trial.mode.tolist(),
         index[order],
-        np.r_[trial.events.kind, MHF][order],
-        np.r_[trial.events.value, 41.0][order],
+        np.r_[trial.events.kind, MHF, HS][order],
+        np.r_[trial.events.value, 41.0, 2.0][order],
         name="flicker",
     )
     before = evaluate([flicker], BASE)

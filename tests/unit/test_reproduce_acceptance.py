@@ -64,7 +64,13 @@ def test_one_subject_per_kind_with_its_pair_missed(outcomes: dict[str, Outcome])
     assert set(outcomes) == set(OUTLIER_KINDS)
     for o in outcomes.values():
         assert len(o.bo.before.trials) == 3  # evaluation trials 3-5
-        assert pair_accuracy(o.bo.before, o.pair) == 0.0, o.kind
+        if o.kind == "misaligned":
+            # Its stair swings pass through the THR band (a false sit each); judged at its
+            # heel strike, the swing's MHF now meets a FSM back in walk and W-SA fires
+            # (docs/architecture.md 2.2): the pair is no longer missed outright, nor whole.
+            assert 0.0 < pair_accuracy(o.bo.before, o.pair) < 100.0, o.kind
+        else:
+            assert pair_accuracy(o.bo.before, o.pair) == 0.0, o.kind
         assert o.bo.evaluations == 30
 
 
