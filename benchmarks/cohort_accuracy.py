@@ -83,7 +83,10 @@ def main() -> None:
         "`slow_sit` misses W-S (thigh velocity through the band below 23 deg/s) and then S-W,",
         "which the FSM can only detect from sit; `misaligned` (measured angle = gain·θ + offset)",
         "crosses the THR band on stair-ascent swings and produces false sit switches, which",
-        "threshold tuning cannot fix — the misalignment mapping is for that case.",
+        "threshold tuning cannot fix — the misalignment mapping is for that case. Since the FSM",
+        "judges an MHF at the heel strike that ends its swing (docs/architecture.md 2.2), some",
+        "of those swings reach stair ascent after their false sit, so its W-SA/SA-W are partly",
+        "detected (before that change: 0 %, and 156 / 227 false switches).",
         "",
     ]
     args.out.write_text("\n".join(lines), encoding="utf-8")

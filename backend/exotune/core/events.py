@@ -25,14 +25,15 @@ strike, 3–8 s later and ≈ 30–45° lower: ICF-2 far above th[W-SD], a false
 stair descent after every stand-up. A swing's MHF is at most 0.27 s before its
 heel strike on every simulated stride.
 
-The MHF detector itself is left as it is: the seated peak reaches the FSM while
-it sits (W-S fired on the way down), and sit has no MHF edge. No causal test
-tells that peak from a swing's: the foot unloads 0.03–0.48 s before it, as in
-a swing (0–0.72 s), and the sit-down flexes faster than the arming velocity; a
-cap on θ would have to pass between a misaligned sensor's stair MHFs (up to
-78° simulated) and a seated thigh (85–95°), too thin a margin to trust.
-When W-S is missed (FSM in walk while seated), the seated peak still switches
-to stair ascent; docs/architecture.md 2.1 gives the numbers.
+The MHF detector itself is left as it is: no causal test tells a seated peak
+from a swing's at the peak (the foot unloads 0.03–0.48 s before it, as in a
+swing, 0–0.72 s, and the sit-down flexes faster than the arming velocity; a cap
+on θ would have to pass between a misaligned sensor's stair MHFs, up to 78°
+simulated, and a seated thigh, 85–95°). What follows tells them apart: a swing
+ends in a heel strike, a seated peak in seconds of sitting. So the FSM judges an
+MHF at the heel strike that pairs with it (:func:`swing_confirmed`), and a
+seated peak not at all, even when W-S was missed and the FSM is in walk while
+seated (docs/architecture.md 2.2).
 """
 
 from __future__ import annotations

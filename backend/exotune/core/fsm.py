@@ -157,10 +157,11 @@ class OnlineRecognizer:
         """True at a moment where new thresholds (or detectors) cannot split a step.
 
         - walk: the foot is loaded (stance, from a heel strike on) and θ is below the THR
-          band. The next event that can switch the FSM is then the next swing's MHF, its
-          heel strike, or a THR entry from below; each is judged wholly by the thresholds
-          in force when it happens, and a new detector started here misses no half of one
-          (with ``mhf_requires_swing`` no MHF happens in stance).
+          band. The next event that can switch the FSM is then the next swing's heel strike
+          (with that swing's MHF, judged there) or a THR entry from below; each is judged
+          wholly by the thresholds in force when it happens, and a new detector started
+          here misses no half of one (with ``mhf_requires_swing`` no MHF happens in stance,
+          and the heel strike that began it consumed the last swing's MHF).
         - sit: θ is above the THR band (seated, not standing up).
         - stair ascent or descent: never; the FSM first has to return to walk.
         - before the first sample: always (nothing is under way).
