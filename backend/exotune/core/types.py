@@ -152,9 +152,11 @@ ICF_OF: dict[Transition, ICF] = {
 #: Safe envelope of ``DetectorConfig.icf2_max_mhf_age_s`` (s). Below 0.5 s the heel strikes
 #: of a slow stair descent (MHF ≈ a quarter of a 2 s stride before the heel strike) would
 #: lose their ICF-2, and a FSM in stair descent could never leave it (SD-W fires on ICF-2
-#: only). Above 2 s (a whole slow stair stride, Bovi 2011: 1.5 ± 0.19 s) the MHF can no
-#: longer be of the swing that ends in this heel strike, and a short sit pairs its seated
-#: thigh peak with the stand-up's loading again (a false W-SD).
+#: only); a slow ascent's MHFs would go unjudged likewise (the FSM judges an MHF at the heel
+#: strike that pairs with it). Above 2 s (a whole slow stair stride, Bovi 2011: 1.5 ±
+#: 0.19 s) the MHF can no longer be of the swing that ends in this heel strike, and a short
+#: sit pairs its seated thigh peak with the stand-up's loading again (a false switch out of
+#: walk: stair ascent, judged first, or stair descent).
 ICF2_MAX_MHF_AGE_BOUNDS_S = (0.5, 2.0)
 
 
@@ -204,6 +206,8 @@ class DetectorConfig:
         seated thigh peak detected as an MHF comes 3.3–7.7 s before the stand-up's
         loading (180 simulated light-seat trials). The default, 1 s, keeps the first
         with a factor of two and drops the second. Bounds: ``ICF2_MAX_MHF_AGE_BOUNDS_S``.
+        The same pairing decides which MHFs the FSM judges for W-SA / SA-W, and when: at
+        the heel strike that pairs with them (``events.swing_confirmed``).
     hs_threshold_fraction, hs_release_fraction
         HS fires when GRF rises through ``hs_threshold_fraction × reference``
         after having been below ``hs_release_fraction × reference`` (hysteresis).
