@@ -25,14 +25,15 @@ strike, 3–8 s later and ≈ 30–45° lower: ICF-2 far above th[W-SD], a false
 stair descent after every stand-up. A swing's MHF is at most 0.27 s before its
 heel strike on every simulated stride.
 
-The MHF detector itself is left as it is: the seated peak reaches the FSM while
-it sits (W-S fired on the way down), and sit has no MHF edge. No causal test
-tells that peak from a swing's: the foot unloads 0.03–0.48 s before it, as in
-a swing (0–0.72 s), and the sit-down flexes faster than the arming velocity; a
-cap on θ would have to pass between a misaligned sensor's stair MHFs (up to
-78° simulated) and a seated thigh (85–95°), too thin a margin to trust.
-When W-S is missed (FSM in walk while seated), the seated peak still switches
-to stair ascent; docs/architecture.md 2.1 gives the numbers.
+The MHF detector itself is left as it is: no causal test tells a seated peak
+from a swing's at the peak (the foot unloads 0.03–0.48 s before it, as in a
+swing, 0–0.72 s, and the sit-down flexes faster than the arming velocity; a cap
+on θ would have to pass between a misaligned sensor's stair MHFs, up to 78°
+simulated, and a seated thigh, 85–95°). What follows tells them apart: a swing
+ends in a heel strike, a seated peak in seconds of sitting. So the FSM judges an
+MHF at the heel strike that pairs with it (:func:`swing_confirmed`), and a
+seated peak not at all, even when W-S was missed and the FSM is in walk while
+seated (docs/architecture.md 2.2).
 """
 
 from __future__ import annotations
@@ -262,6 +263,50 @@ def _icf2(
             out.append(last_mhf - theta if t - last_mhf_t <= max_age_s else np.nan)
             last_mhf = np.nan
     return np.asarray(out, dtype=np.float64)
+
+
+def swing_confirmed(events: EventStream) -> EventStream:
+    """The events as the FSM judges them: each swing's MHF at the heel strike that ends it.
+
+    An MHF counts for the FSM once a heel strike pairs with it, i.e. the heel strike has a
+    finite ICF-2 (:func:`_icf2`: the last MHF since the previous heel strike, at most
+    ``icf2_max_mhf_age_s`` before it). That MHF moves to the heel strike's sample, just
+    before it (same value, ICF-1; ``angle_deg`` of that sample). Every other MHF is
+    dropped: one no heel strike follows within the bound, such as the seated thigh peak of
+    a light seat (3.3–7.7 s before the stand-up's loading), or the earlier of two MHFs of
+    one swing.
+
+    Notes
+    -----
+    Maximum hip flexion is a swing event, and a swing ends in a heel strike. A seated
+    peak looks like a swing's peak at the moment it happens (module docstring), but no
+    heel strike follows it. Judged at its peak, it switched a FSM still in walk (a sit-down
+    whose W-S was missed) to stair ascent while seated, and the FSM stayed there through the
+    stand-up (issue 16; docs/architecture.md 2.1). The cost: W-SA and SA-W switch at the
+    heel strike after the peak instead of at it, 0.04–0.27 s later on simulated swings.
+    """
+    kind, value = events.kind, events.value
+    keep = kind != EventKind.MHF
+    index, time_s, angle = events.index.copy(), events.time_s.copy(), events.angle_deg.copy()
+    last = -1
+    for i, (k, v) in enumerate(zip(kind.tolist(), value.tolist(), strict=True)):
+        if k == EventKind.MHF:
+            last = i
+        elif k == EventKind.HS:
+            if last >= 0 and np.isfinite(v):
+                keep[last] = True
+                index[last], time_s[last], angle[last] = index[i], time_s[i], angle[i]
+            last = -1
+    order = np.lexsort((kind[keep], index[keep]))
+    return EventStream(
+        index=index[keep][order],
+        time_s=time_s[keep][order],
+        kind=kind[keep][order],
+        value=value[keep][order],
+        angle_deg=angle[keep][order],
+        n_samples=events.n_samples,
+        grf_reference=events.grf_reference,
+    )
 
 
 class OnlineDetector:

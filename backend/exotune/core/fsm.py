@@ -12,19 +12,23 @@ sit            THR_DOWN    ICF-3 < th[S-W]   → walk
 =============  ==========  ======================================
 
 Every other (state, event) pair leaves the state unchanged. A NaN ICF (an HS
-with no MHF of its own swing, ``events``) never switches. The same table serves the
+with no MHF of its own swing, ``events``) never switches. **(exotune)** An MHF is
+judged when the heel strike that ends its swing pairs with it, on that heel strike's
+sample and before it (``events.swing_confirmed``); an MHF no heel strike pairs with
+(a seated thigh peak) is never judged. The same table serves the
 offline replay over an event stream (:func:`replay`) and the online
 sample-by-sample recognizer (:class:`OnlineRecognizer`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from .events import EventKind, EventStream, OnlineDetector
+from .events import EventKind, EventStream, OnlineDetector, swing_confirmed
 from .types import MODE_CODES, Mode, ThresholdSet, Transition
 
 ModeArray = npt.NDArray[np.int8]
@@ -89,7 +93,11 @@ class Timeline:
 
 
 def replay(events: EventStream, thresholds: ThresholdSet, *, initial: Mode = Mode.WALK) -> Timeline:
-    """Run the FSM over an event stream and return its mode timeline."""
+    """Run the FSM over an event stream and return its mode timeline.
+
+    The FSM sees each swing's MHF at the heel strike that ends it (:func:`swing_confirmed`).
+    """
+    events = swing_confirmed(events)
     table = transition_rule(thresholds)
     state = MODE_CODES[initial]
     switch_index: list[int] = []
@@ -132,6 +140,7 @@ class OnlineRecognizer:
         )
         self._table = transition_rule(thresholds)
         self._state = MODE_CODES[initial]
+        self._pending_mhf = math.nan  # ICF-1 of this swing's MHF, until its heel strike
 
     @property
     def mode(self) -> Mode:
@@ -148,10 +157,11 @@ class OnlineRecognizer:
         """True at a moment where new thresholds (or detectors) cannot split a step.
 
         - walk: the foot is loaded (stance, from a heel strike on) and θ is below the THR
-          band. The next event that can switch the FSM is then the next swing's MHF, its
-          heel strike, or a THR entry from below; each is judged wholly by the thresholds
-          in force when it happens, and a new detector started here misses no half of one
-          (with ``mhf_requires_swing`` no MHF happens in stance).
+          band. The next event that can switch the FSM is then the next swing's heel strike
+          (with that swing's MHF, judged there) or a THR entry from below; each is judged
+          wholly by the thresholds in force when it happens, and a new detector started
+          here misses no half of one (with ``mhf_requires_swing`` no MHF happens in stance,
+          and the heel strike that began it consumed the last swing's MHF).
         - sit: θ is above the THR band (seated, not standing up).
         - stair ascent or descent: never; the FSM first has to return to walk.
         - before the first sample: always (nothing is under way).
@@ -193,5 +203,12 @@ class OnlineRecognizer:
         for kind, value in self._detector.update(
             time_s, thigh_angle_deg, grf, thigh_velocity_deg_s
         ):
+            if kind is EventKind.MHF:  # judged at its heel strike (swing_confirmed)
+                self._pending_mhf = value
+                continue
+            if kind is EventKind.HS:
+                mhf, self._pending_mhf = self._pending_mhf, math.nan
+                if math.isfinite(value) and math.isfinite(mhf):
+                    self._state = next_state(self._table, self._state, _MHF, mhf)
             self._state = next_state(self._table, self._state, int(kind), value)
         return Mode.from_code(self._state)
