@@ -196,3 +196,35 @@ async def test_bad_payloads_are_refused_and_write_nothing(api: Api) -> None:
     assert not problems, "\n".join(problems)
     with api.db() as s:
         assert count_rows(s, SampleChunkRow) == before
+
+
+async def test_a_chunk_far_from_the_trials_newest_in_seq_or_time_is_refused(api: Api) -> None:
+    """Issue 17 low findings: one chunk at seq 2**31 - 1 made a trial unevaluable and
+    unexportable for good (a gap no device fills); chunks stamped 1970 and in the year 33658
+    were taken into one trial."""
+    trial_id, device, _other, _observer = await _recording(api)
+    url = f"{API}/device/trials/{trial_id}/chunks"
+    now = 1_798_070_000.0  # 2026, epoch seconds as the device client stamps them
+    first = await api.client.put(f"{url}/0", json=chunk(t0=now), headers=device)
+    assert first.status_code == 201, first.text
+    with api.db() as s:
+        before = count_rows(s, SampleChunkRow)
+    refused = {
+        "far seq": await api.client.put(f"{url}/{2**31 - 1}", json=chunk(t0=now), headers=device),
+        "seq 10001": await api.client.put(f"{url}/10001", json=chunk(t0=now), headers=device),
+        "1970": await api.client.put(f"{url}/1", json=chunk(t0=0.0), headers=device),
+        "year 33658": await api.client.put(f"{url}/1", json=chunk(t0=1e12), headers=device),
+    }
+    details = {k: (r.status_code, r.json()["detail"]) for k, r in refused.items()}
+    assert {k: code for k, (code, _) in details.items()} == dict.fromkeys(refused, 422)
+    assert "seq 2147483647 is more than 10000 past its newest chunk, seq 0" in details["far seq"][1]
+    assert "more than 24 h from the trial's newest chunk" in details["1970"][1]
+    assert "is not a plausible time" in details["year 33658"][1]
+    with api.db() as s:
+        assert count_rows(s, SampleChunkRow) == before  # nothing of them stored
+    # Within the window, in order or not, and re-sends of old seqs, all still go in.
+    for seq in (10_000, 5, 1):
+        ok = await api.client.put(f"{url}/{seq}", json=chunk(t0=now + seq * 0.05), headers=device)
+        assert ok.status_code == 201, ok.text
+    again = await api.client.put(f"{url}/0", json=chunk(t0=now), headers=device)
+    assert again.status_code == 200

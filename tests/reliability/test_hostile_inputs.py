@@ -400,7 +400,8 @@ def test_ids_and_seqs_beyond_the_columns_get_a_422_and_gaps_stay_bounded(
     """Found by the chunk property: seqs and ids past 2**31 - 1 were 500s (PostgreSQL; SQLite
     past 2**63), and one chunk at seq 2**31 - 1 made GET /trials/{id} list two billion
     missing seqs (gigabytes). Fixed in api/__init__.py (PathInt), services/common.py
-    (db.base.INT_MAX) and services/sessions.py."""
+    (db.base.INT_MAX) and services/sessions.py; since, a new seq may run at most
+    MAX_SEQ_AHEAD past the trial's newest (services/chunk_store.py)."""
     with serving(settings) as server:
         body = {"t0": 0.0, "sample_rate_hz": RATE_HZ, "thigh_angle_deg": [1.0], "grf": [2.0]}
         top = 2**31 - 1
@@ -415,12 +416,19 @@ def test_ids_and_seqs_beyond_the_columns_get_a_422_and_gaps_stay_bounded(
         for trial_id in (top + 1, 2**63):  # looked up by services/common.get_or_404
             response, _ = server.send("GET", f"/trials/{trial_id}", headers=server.user)
             assert response.status_code == 404, response.text
+        # A seq far past the trial's newest chunk is refused (issue 17 low finding: one chunk
+        # at 2**31 - 1 left a gap no device fills, and the trial unevaluable for good).
         path = f"/device/trials/{server.trial_id}/chunks/{top}"
+        response, delta = server.send("PUT", path, json=body, headers=server.device)
+        assert response.status_code == 422, response.text
+        assert "more than 10000 past its first chunk" in response.json()["detail"]
+        assert delta == {}
+        path = f"/device/trials/{server.trial_id}/chunks/9999"  # the farthest a new trial takes
         response, delta = server.send("PUT", path, json=body, headers=server.device)
         assert response.status_code == 201, response.text
         trial = server.client.get(f"{API}/trials/{server.trial_id}", headers=server.user).json()
-        assert trial["received_seqs"] == [{"first": top, "last": top}]
-        assert trial["missing_seqs"] == list(range(10_000))
+        assert trial["received_seqs"] == [{"first": 9999, "last": 9999}]
+        assert trial["missing_seqs"] == list(range(9999))
 
 
 @pytest.fixture(scope="module", autouse=True)

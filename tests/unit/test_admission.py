@@ -134,3 +134,14 @@ async def test_without_a_credential_the_address_is_the_caller() -> None:
 def test_the_default_capacity_leaves_the_pool_a_reserve() -> None:
     assert default_capacity(5, 15) == 18
     assert default_capacity(1, 0) == 1
+
+
+async def test_device_chunk_uploads_are_left_to_ingestions_own_limits() -> None:
+    inner = HeldApp()
+    app = AdmissionMiddleware(inner, max_concurrent=10, max_per_caller=1, wait_s=5)
+    put = _scope("/api/v1/device/trials/4/chunks/7", token="dev", method="PUT")
+    tasks = [asyncio.create_task(_call(app, put)) for _ in range(3)]
+    await _settle()
+    assert inner.running == 3  # the per-caller share does not apply, the process places do
+    inner.release.set()
+    assert [s for s, _, _ in await asyncio.gather(*tasks)] == [200] * 3

@@ -9,7 +9,9 @@ nothing was answered until the pool timeout (200 concurrent observer requests: 0
 
 - **per caller** (a bearer token, a session cookie or, without either, the client address):
   at most ``api_max_inflight_per_caller`` requests at once; more get 429 with
-  ``Retry-After`` at once, so one caller cannot fill the process;
+  ``Retry-After`` at once, so one caller cannot fill the process. Device chunk uploads are
+  not counted per caller: ingestion has its own limits per device and per process
+  (``services/overload.py``: a chunk rate per device, 16 uploads in hand per process);
 - **per process**: at most ``api_max_concurrent`` requests hold a database session at once
   (default: the pool's size + overflow, less two for the work that runs beside requests: job
   progress, twin checks); a request waits up to ``api_admission_wait_s`` for a place, then
@@ -41,6 +43,7 @@ from .api import API_PREFIX
 POOL_RESERVE = 2
 RETRY_AFTER_S = 1
 _LONG_POLL = f"{API_PREFIX}/device/state"
+_CHUNKS = f"{API_PREFIX}/device/trials/"
 
 
 def default_capacity(pool_size: int, max_overflow: int) -> int:
@@ -69,7 +72,9 @@ class AdmissionMiddleware:
             await self.app(scope, receive, send)
             return
         caller = _caller(scope)
-        if self._by_caller[caller] >= self.max_per_caller:
+        if str(scope["path"]).startswith(_CHUNKS):  # ingestion's own limits (services/overload)
+            caller = ""
+        if caller and self._by_caller[caller] >= self.max_per_caller:
             await _refuse(
                 send,
                 429,
@@ -95,6 +100,9 @@ class AdmissionMiddleware:
 
     @contextmanager
     def _counted(self, caller: str) -> Iterator[None]:
+        if not caller:  # not counted per caller
+            yield
+            return
         self._by_caller[caller] += 1
         try:
             yield

@@ -10,7 +10,8 @@ before it writes stays its own:
   device's session (``authz.require_own_trial``, 403). A seq stored already is a replay
   when its content hash is the same (answered, even after the trial stopped) and a
   conflict when not (409); a new seq needs a ``recording`` trial (409) whose rate it
-  agrees with (422). Each answered chunk touches the device's ``last_seen_at``.
+  agrees with (422), near the trial's newest chunk in seq and in time (422). Each
+  answered chunk touches the device's ``last_seen_at``.
 - A trial file's chunks (services/trial_import.py): cut from a new ``imported`` trial,
   so no seq is stored already; ``NewChunk.encode`` compresses and hashes them.
 - A subject archive's chunks (services/archive_import.py): stored as exported, after
@@ -38,6 +39,14 @@ from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .chunks import Array, EncodedChunk, content_hash, encode_chunk, stored_columns
 
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
+#: A new seq may run at most this far past the trial's newest one (a device's spool sends in
+#: order; 10 000 chunks of 0.1 s are 17 min): one far seq (2³¹ − 1) would leave a gap that no
+#: device ever fills, and the trial could never be evaluated or exported.
+MAX_SEQ_AHEAD = 10_000
+#: A chunk's t0 must lie within this of the trial's newest chunk (one time base per trial).
+MAX_T0_GAP_S = 24 * 3600.0
+#: |t0| at most this (s): epoch seconds up to the year 2286, or times from a trial's start.
+MAX_ABS_T0_S = 1e10
 
 _devices = cast(Table, DeviceRow.__table__)
 _trials = cast(Table, TrialRow.__table__)
@@ -72,6 +81,12 @@ _CLAIM_RATE = (
     .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
 )
 _TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
+_NEWEST = (
+    select(_chunks.c.seq, _chunks.c.t0_s)
+    .where(_chunks.c.trial_id == bindparam("trial_id"))
+    .order_by(_chunks.c.seq.desc())
+    .limit(1)
+)
 
 
 @dataclass(frozen=True)
@@ -165,6 +180,7 @@ def store_device_chunk(
             "(start a new trial to record more)."
         )
     chunk = encoded.chunk
+    _check_place(conn, trial_id, seq, chunk.t0_s)
     _check_rate(conn, trial_id, chunk.sample_rate_hz, trial_rate)
     new = NewChunk(
         trial_id=trial_id,
@@ -190,6 +206,36 @@ def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
             "samples; a seq is written once (re-send the same samples, or use a new seq)."
         )
     return stored
+
+
+def _check_place(conn: Connection, trial_id: int, seq: int, t0_s: float) -> None:
+    """A new chunk belongs near the trial's newest one, in seq and in time (422).
+
+    One index lookup (the newest seq of the trial). Refused: a seq more than
+    ``MAX_SEQ_AHEAD`` past it (a gap no device fills, which would make the trial unevaluable
+    and unexportable for good), a t0 more than ``MAX_T0_GAP_S`` from the newest chunk's (a
+    1970 stamp beside a 2026 one: two time bases in one trial), and any |t0| over
+    ``MAX_ABS_T0_S``.
+    """
+    if abs(t0_s) > MAX_ABS_T0_S:
+        raise InvalidInputError(
+            f"t0 = {t0_s:.6g} s is not a plausible time (|t0| at most {MAX_ABS_T0_S:.0e} s: "
+            "seconds since the epoch, or since the trial's start)."
+        )
+    newest = conn.execute(_NEWEST, {"trial_id": trial_id}).one_or_none()
+    newest_seq = -1 if newest is None else int(newest.seq)
+    if seq > newest_seq + MAX_SEQ_AHEAD:
+        where = "its first chunk" if newest is None else f"its newest chunk, seq {newest_seq}"
+        raise InvalidInputError(
+            f"seq {seq} is more than {MAX_SEQ_AHEAD} past {where} of trial {trial_id}: "
+            "number chunks consecutively (the gap could never be filled)."
+        )
+    if newest is not None and abs(t0_s - float(newest.t0_s)) > MAX_T0_GAP_S:
+        raise InvalidInputError(
+            f"t0 = {t0_s:.6g} s is more than {MAX_T0_GAP_S / 3600:g} h from the trial's newest "
+            f"chunk (seq {newest_seq}, t0 = {float(newest.t0_s):.6g} s): one trial's chunks "
+            "share one time base."
+        )
 
 
 def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> None:
