@@ -175,3 +175,25 @@ async def test_duplicate_serial_is_a_conflict(api: Api) -> None:
     )
     assert response.status_code == 409
     assert "AU-1" in response.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("notes", "char"),
+    [("ring\x07bell", "U+0007"), ("a\x00b", "U+0000"), ("gpj.\u202eexe", "U+202E")],
+    ids=["BEL", "NUL", "RLO"],
+)
+async def test_notes_with_invisible_control_characters_are_refused(
+    api: Api, notes: str, char: str
+) -> None:
+    """Issue 17 low finding: notes took BEL, NUL (SQLite) and a right-to-left override."""
+    clinician = headers_for(api, "clinician")
+    body = {"code": "CTRL-1", "exo_model": "ewalk", "notes": notes}
+    response = await api.client.post(f"{API}/subjects", json=body, headers=clinician)
+    assert response.status_code == 422
+    assert f"invisible control character {char}" in response.json()["detail"]
+    with api.db() as s:
+        assert count_rows(s, SubjectRow) == {"subjects": 0}
+    fine = body | {"notes": "two lines\n\tand a tab; ünïcode 🦿"}
+    assert (
+        await api.client.post(f"{API}/subjects", json=fine, headers=clinician)
+    ).status_code == 201

@@ -63,6 +63,10 @@ async def test_admin_creates_and_lists_users(api: Api) -> None:
             422,
             "email",
         ),
+        *(  # issue 17 low finding: markup, spaces, no domain (the first was accepted before)
+            ({"email": bad, "role": "observer", "password": "a long password"}, 422, "email")
+            for bad in ("<img/src=x/onerror=alert(1)>@x.y", "a b@clinic.example", "a@b", "a@-x.y")
+        ),
         ({"email": "x@clinic.example", "role": "boss", "password": "a long password"}, 422, "role"),
         ({"email": "x@clinic.example", "role": "observer"}, 422, "'password' is required"),
     ],

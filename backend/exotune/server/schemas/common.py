@@ -1,10 +1,10 @@
-"""Shared field types: exoskeleton models, roles, pseudonymous codes."""
+"""Shared field types: exoskeleton models, roles, pseudonymous codes, free text."""
 
 from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 ExoModel = Literal["ewalk", "autonomyo", "other"]
 Role = Literal["observer", "clinician", "admin"]
@@ -16,6 +16,30 @@ Code = Annotated[
     str,
     Field(pattern=CODE_PATTERN, description=f"Pseudonymous identifier: {CODE_HINT}."),
 ]
+
+#: Characters free text never holds: C0/C1 controls but tab, line feed and carriage return
+#: (a BEL, a NUL that SQLite stores and PostgreSQL refuses), and the Unicode bidirectional
+#: overrides and isolates, which make a text display as something else than it says.
+_FORBIDDEN_TEXT = frozenset(
+    [chr(c) for c in range(0x20) if chr(c) not in "\t\n\r"]
+    + [chr(c) for c in range(0x7F, 0xA0)]
+    + [chr(c) for c in (*range(0x202A, 0x202F), *range(0x2066, 0x206A))]
+)
+
+
+def plain_text(value: str) -> str:
+    """``value`` unless it holds a control or bidirectional-override character (ValueError)."""
+    for position, char in enumerate(value):
+        if char in _FORBIDDEN_TEXT:
+            raise ValueError(
+                f"holds the invisible control character U+{ord(char):04X} at position "
+                f"{position}; remove it (tabs and line breaks are fine)"
+            )
+    return value
+
+
+#: Free text (notes, reasons, meanings): no control or bidi-override characters.
+Text = Annotated[str, AfterValidator(plain_text)]
 
 
 class InputModel(BaseModel):

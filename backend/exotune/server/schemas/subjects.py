@@ -6,7 +6,7 @@ from datetime import datetime
 
 from pydantic import Field, model_validator
 
-from .common import Code, ExoModel, InputModel, OutputModel
+from .common import Code, ExoModel, InputModel, OutputModel, Text
 
 _height = Field(default=None, gt=0, le=300, description="Body height in cm.")
 _weight = Field(default=None, gt=0, le=500, description="Body mass in kg.")
@@ -20,7 +20,7 @@ class SubjectCreate(InputModel):
     exo_model: ExoModel
     height_cm: float | None = _height
     weight_kg: float | None = _weight
-    notes: str | None = _notes
+    notes: Text | None = _notes
 
 
 class SubjectUpdate(InputModel):
@@ -30,7 +30,7 @@ class SubjectUpdate(InputModel):
     exo_model: ExoModel | None = None
     height_cm: float | None = _height
     weight_kg: float | None = _weight
-    notes: str | None = _notes
+    notes: Text | None = _notes
 
     @model_validator(mode="after")
     def _required_fields_not_null(self) -> SubjectUpdate:

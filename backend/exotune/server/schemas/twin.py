@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, Field, Strict, model_validator
 
-from .common import InputModel
+from .common import InputModel, Text
 
 # Strict(False): from its ISO 8601 JSON string, also in the strict request bodies.
 UtcTime = Annotated[AwareDatetime, Strict(False), AfterValidator(lambda at: at.astimezone(UTC))]
@@ -56,7 +56,7 @@ class DocumentRejection(InputModel):
     """A threshold document the device refused to apply, and why."""
 
     version: int | None = Field(default=None, ge=0)
-    reason: str = Field(min_length=1, max_length=1000)
+    reason: Text = Field(min_length=1, max_length=1000)
     at: UtcTime
 
 
@@ -69,7 +69,7 @@ class ReportIn(InputModel):
     applied_document_hash: Sha256Hex | None = None
     applied_at: UtcTime | None = None
     recording_trial_id: int | None = Field(default=None, ge=1)
-    firmware: str = Field(min_length=1, max_length=128)
+    firmware: Text = Field(min_length=1, max_length=128)
     battery_pct: float | None = Field(default=None, ge=0, le=100)
     rejected: DocumentRejection | None = None
     clock_offset_s: float | None = None

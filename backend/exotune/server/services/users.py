@@ -19,7 +19,11 @@ from .security import hash_password
 
 MIN_PASSWORD_LENGTH = 10
 MAX_PASSWORD_LENGTH = 1024
-_EMAIL = re.compile(r"^[^@\s]+@[^@\s]+$")
+# RFC 5322 dot-atom local part (no quoted forms) at a domain of letter/digit/hyphen labels:
+# nothing a page could take for markup (``<img/src=x/onerror=…>@x.y`` was accepted before).
+_ATOM = r"[a-z0-9!#$%&'*+/=?^_`{|}~-]+"
+_LABEL = r"[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?"
+_EMAIL = re.compile(rf"^{_ATOM}(?:\.{_ATOM})*@{_LABEL}(?:\.{_LABEL})+$")
 
 
 def normalize_email(email: str) -> str:
