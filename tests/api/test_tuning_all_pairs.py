@@ -131,16 +131,23 @@ async def test_all_pairs_sba_job(api: Api) -> None:
     assert job["status"] == "succeeded", job
     assert job["trace"] == []
     assert [r["pair"] for r in job["result"]["results"]] == PAIRS
-    # On this subject SBA keeps every pair as it was (do-no-harm, or not offered on its own
-    # unseen trials): a result that changes no threshold proposes no set.
-    assert _changed(job["result"]["thresholds"], ThresholdSet.default("ewalk")) == set()
-    assert job["result"]["proof"]["changed"] is False
-    assert job["result"]["threshold_set"] == {
-        "proposed": False,
-        "message": "No threshold set proposed: it changes no threshold.",
+    # This small-step-descent subject's eq. 5 W-SD/SD-W lie next to / across its own ICF-2
+    # values; SBA's margin step moves both to the centre of the gap between its walking and
+    # its descent steps, which lifts W-SD and SD-W on trial 3. The other pairs change nothing
+    # there and are not chained into the set.
+    result = job["result"]
+    assert _changed(result["thresholds"], ThresholdSet.default("ewalk")) == {"W-SD", "SD-W"}
+    descent = result["results"][2]
+    assert sum("moved to the gap's centre" in n for n in descent["notes"]) == 2
+    assert result["proof"]["offered"] is True, result["proof"]["reason"]
+    proposed = await _proposed(api, subject_id, clinician)
+    assert proposed["thresholds"] == result["thresholds"]
+    assert result["threshold_set"] == {
+        "proposed": True,
+        "id": proposed["id"],
+        "version": proposed["version"],
+        "offered": True,
     }
-    listed = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
-    assert listed.json() == []
 
 
 async def _subject_without_descent(api: Api, *, keep: Mode | None = None) -> tuple[Any, int]:

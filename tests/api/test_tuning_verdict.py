@@ -33,15 +33,17 @@ MEANING = "approved for use"
 def mixed_trials() -> tuple[list[Trial], list[Trial]]:
     """Two trials of a misaligned outlier (to train on) and three of a typical subject.
 
-    SBA scales W-SD/SD-W to the misaligned subject's ICF-2; on the typical subject's trials
-    (the evaluation trials) those thresholds lose an SD-W detection and add false switches
-    into stair descent and time in a wrong mode: a proposal the verdict does not offer.
+    SBA scales W-SD/SD-W to the misaligned subject's ICF-2 (its margin step keeps them clear
+    of that subject's own values); on the typical subject's trials (the evaluation trials)
+    those thresholds lose a W-SD detection and add false switches into stair descent and time
+    in a wrong mode: a proposal the verdict does not offer. (Before SBA's margin step, the
+    third outlier of seed 1 and the first typical subject of seed 5 made this case; with it,
+    SBA's proposal from them changes nothing there.)
     """
-    outliers = simulate_cohort(3, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
-    assert outliers[2][0].outlier_kind == "misaligned"
-    typical = simulate_cohort(1, seed=5, exo_model="ewalk", profile="typical", n_trials=3)
-    # Two: on all three, SBA's W-SD/SD-W (14.2, 15.7) changes nothing on the typical trials.
-    return [t.trial for t in outliers[2][1][:2]], [t.trial for t in typical[0][1]]
+    outliers = simulate_cohort(7, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
+    assert outliers[6][0].outlier_kind == "misaligned"
+    typical = simulate_cohort(3, seed=6, exo_model="ewalk", profile="typical", n_trials=3)
+    return [t.trial for t in outliers[6][1][:2]], [t.trial for t in typical[2][1]]
 
 
 async def _import(
@@ -126,17 +128,29 @@ async def _not_offered_set(api: Api) -> tuple[dict[str, str], dict[str, Any], di
     return clinician, job, proposed
 
 
-async def test_a_job_that_changes_no_threshold_proposes_no_set(api: Api) -> None:
-    clinician, subject_id, _ = await _subject_with_trials(api)
-    # SBA on the small-step-descent outlier: do-no-harm keeps the current W-SD/SD-W.
+async def _sba_w_sd(api: Api, subject_id: int, headers: dict[str, str]) -> dict[str, Any]:
     started = await api.client.post(
         f"{API}/subjects/{subject_id}/tuning-jobs",
         json={"method": "sba", "pair": "W-SD"},
-        headers=clinician,
+        headers=headers,
     )
     assert started.status_code == 202, started.text
-    job = await _wait(api, started.json()["id"], clinician)
+    job = await _wait(api, started.json()["id"], headers)
     assert job["status"] == "succeeded", job
+    return job
+
+
+async def test_a_job_that_changes_no_threshold_proposes_no_set(api: Api) -> None:
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    # SBA on the small-step-descent outlier, twice: the first job's W-SD/SD-W is offered and
+    # approved; the second, on the same trials, proposes exactly the thresholds in use.
+    first = await _sba_w_sd(api, subject_id, clinician)
+    assert first["result"]["proof"]["offered"] is True, first["result"]["proof"]
+    (offered,) = (
+        await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
+    ).json()
+    assert (await _approve(api, offered["id"], clinician)).status_code == 200
+    job = await _sba_w_sd(api, subject_id, clinician)
     proof = job["result"]["proof"]
     assert (proof["changed"], proof["offered"]) == (False, False)
     assert job["result"]["threshold_set"] == {
@@ -144,13 +158,13 @@ async def test_a_job_that_changes_no_threshold_proposes_no_set(api: Api) -> None
         "message": "No threshold set proposed: it changes no threshold.",
     }
     listed = await api.client.get(f"{API}/subjects/{subject_id}/threshold-sets", headers=clinician)
-    assert (listed.json(), listed.headers["ETag"]) == ([], '"0"')
+    assert [(row["id"], row["status"]) for row in listed.json()] == [(offered["id"], "approved")]
     subject = await api.client.get(f"{API}/subjects/{subject_id}", headers=clinician)
     assert subject.json()["proposed_count"] == 0
     with api.db() as s:
-        actions = set(s.scalars(select(AuditEventRow.action)))
-    assert "tuning_job.succeeded" in actions
-    assert "threshold_set.proposed" not in actions
+        actions = list(s.scalars(select(AuditEventRow.action)))
+    assert actions.count("tuning_job.succeeded") == 2
+    assert actions.count("threshold_set.proposed") == 1  # the first job's, none for the second
     report = await api.client.get(f"{API}/subjects/{subject_id}/report.html", headers=clinician)
     assert "No threshold set proposed: it changes no threshold." in report.text
 
@@ -161,7 +175,7 @@ async def test_a_set_not_offered_records_why_and_what_the_user_would_feel(api: A
     assert proof["basis"] == "evaluation trials"
     assert (proof["changed"], proof["offered"]) == (True, False)
     regressions = proof["regressions"]
-    assert any("SD-W detection" in r for r in regressions), regressions
+    assert any("W-SD detection" in r for r in regressions), regressions
     assert any("false switch" in r for r in regressions), regressions
     assert job["result"]["threshold_set"] == {
         "proposed": True,

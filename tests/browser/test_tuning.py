@@ -355,15 +355,15 @@ def test_a_set_not_offered_is_approved_only_despite_each_regression(
     """SBA of W-SD trained on a misaligned outlier, evaluated on a typical subject's trials:
     worse there (tests/api/test_tuning_verdict.py pins the same case), so not offered."""
     code = "LAB-DESPITE-01"
-    outliers = simulate_cohort(3, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
-    typical = simulate_cohort(1, seed=5, exo_model="ewalk", profile="typical", n_trials=3)
+    outliers = simulate_cohort(7, seed=1, exo_model="ewalk", profile="outlier", n_trials=3)
+    typical = simulate_cohort(3, seed=6, exo_model="ewalk", profile="typical", n_trials=3)
     with demo_server.client("clinician") as client:
         subject = client.post("/subjects", json={"code": code, "exo_model": "ewalk"})
         subject.raise_for_status()
         subject_id = subject.json()["id"]
-        # Two training trials, as tests/api/test_tuning_verdict.py (on three it changes nothing).
-        train = _import(client, subject_id, code, [t.trial for t in outliers[2][1][:2]])
-        evaluation = _import(client, subject_id, code, [t.trial for t in typical[0][1]])
+        # Two training trials, as tests/api/test_tuning_verdict.py.
+        train = _import(client, subject_id, code, [t.trial for t in outliers[6][1][:2]])
+        evaluation = _import(client, subject_id, code, [t.trial for t in typical[2][1]])
         started = client.post(
             f"/subjects/{subject_id}/tuning-jobs",
             json={"method": "sba", "pair": "W-SD", "train_trial_ids": train,

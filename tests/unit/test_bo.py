@@ -203,7 +203,7 @@ def test_tune_warm_starts_with_current_then_sba_and_can_be_stopped(
         own = IcfSummary.of(icf_observations(train, t).positives)
         stats[t] = IcfSummary(1.1 * own.mean, own.std, own.n)  # a population 10 % above
     population = PopulationStats("ewalk", stats, "test", thresholds=BASE.as_dict())
-    estimate = sba_estimate(train, PAIR, population)
+    estimate = sba_estimate(train, PAIR, population, margin=False)  # BO warms with eq. 5
 
     def stop_after_three(p: BoProgress) -> bool:
         return p.iteration < 3

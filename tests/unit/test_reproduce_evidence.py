@@ -4,8 +4,8 @@ The full evidence is ``benchmarks/reproduce.py`` → ``docs/reproduction.md`` se
 and 1, both exoskeletons, every outlier kind, light-seat subjects). Here, seed 0: the first four
 eWalk outliers (one per kind), autonomyo's SIM-005 (misaligned: the subject whose GSA proposal
 harms with the guarded J when nothing gates it), an eWalk light-seat subject and a typical one;
-and eWalk's SIM-008 (slow sit), whose offered SBA proposal harms on a new trial (a known failure
-of the full run, kept here as a strict xfail).
+and eWalk's SIM-008 (slow sit), whose offered SBA proposal harmed on a new trial until SBA's
+margin step (``core/tuning/sba_margin.py``) moved its S-W off the subject's own stand-ups.
 Each has the 5 protocol trials (tuning trains on 1-2, the proof judges on 3-5) and 5 new trials
 that neither the search nor the proof sees. SBA and GSA tune all three pairs (``tune_pairs``, as
 ``exotune tune --pair all``); BO tunes the outliers' affected pair and all pairs of the other two
@@ -79,7 +79,7 @@ class Proposal:
     new_after: AccuracyReport
 
 
-#: eWalk seed 0 SIM-008 (slow sit): SBA's offered W-S/S-W loses a new trial's stair transitions.
+#: eWalk seed 0 SIM-008 (slow sit): eq. 5's W-S/S-W alone loses a new trial's stair transitions.
 KNOWN_FAILURE = ("ewalk", "outlier", 8)
 
 
@@ -279,13 +279,12 @@ def test_the_proof_offers_sba_for_the_slow_sit_subject(
     assert len(known_sba) == 2  # the W-S/S-W result and the set holding it
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known (docs/reproduction.md 6.5): SBA's S-W for this slow-sit subject lies inside "
-    "the spread of its stand-up speeds; on a new trial the stand-up is slower, the FSM stays in "
-    "sit and misses the trial's stair transitions, which the proof's three trials did not show",
-)
 def test_sba_offered_for_a_slow_sit_subject_does_no_harm_on_new_trials(
     known_sba: list[Proposal],
 ) -> None:
+    """Eq. 5's S-W (-2.14 deg/s) keeps 6.6 deg/s from the subject's slower training stand-up
+    (-8.71), less than a quarter of the gap up to Ω's border; SBA's margin step moves it to
+    the gap's centre, which a new trial's near-still stand-up (-0.87 deg/s) still passes.
+    Without the margin step (``sba_estimate(..., margin=False)`` in the engine) this fails:
+    trial-07 loses its four stair transitions."""
     assert [harm(p.new_before, p.new_after) for p in known_sba] == ["", ""]

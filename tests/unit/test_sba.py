@@ -122,10 +122,11 @@ def test_estimate_scales_the_populations_trained_threshold_by_eq_5() -> None:
     estimate = sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION)
     new_go = 8.0 + np.std([7.0, 9.0], ddof=1)
     new_back = 1.5 - np.std([1.0, 2.0], ddof=1)
-    assert estimate.values[0] == pytest.approx(12.0 * new_go / 16.0)
-    assert estimate.values[1] == pytest.approx(6.0 * new_back / 2.0)
+    assert estimate.formula is not None  # eq. 5's own values, before the margin step
+    assert estimate.formula[0] == pytest.approx(12.0 * new_go / 16.0)
+    assert estimate.formula[1] == pytest.approx(6.0 * new_back / 2.0)
     assert estimate.subject[Transition.W_SD].n == 2
-    assert estimate.notes == ()
+    assert len(estimate.notes) == 2  # one margin check per threshold (test_sba_margin.py)
 
 
 def test_a_subject_the_defaults_miss_still_gets_an_estimate() -> None:
@@ -144,7 +145,9 @@ def test_a_cycle_later_than_one_gait_cycle_still_counts() -> None:
     # The walking HS comes 1.5 s after the SD-W label (a gait cycle here is 1.0 s), but
     # before the next label: it is that transition's cycle.
     trial = descent_trial(go_values=[7.0, 9.0], back_values=[1.0, 2.0], back_delay=150)
-    estimate = sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION)
+    # eq. 5 alone: the late heel strike also ends the next W-SD cycle, which leaves the
+    # margin step no gap for W-SD (test_sba_margin.py); the cycles are what this test checks.
+    estimate = sba_estimate([trial], Pair.STAIR_DESCENT, POPULATION, margin=False)
     assert estimate.subject[Transition.SD_W].n == 2
     assert estimate.values[1] == pytest.approx(6.0 * (1.5 - np.std([1.0, 2.0], ddof=1)) / 2.0)
 
@@ -201,7 +204,8 @@ def test_a_table_i_th_tr_of_an_untrained_transition_is_said_in_the_notes() -> No
     trial = descent_trial(go_values=[7.0, 9.0], back_values=[1.0, 2.0])
     untrained = replace(POPULATION, untrained={Transition.SD_W: "SD-W: no negatives"})
     estimate = sba_estimate([trial], Pair.STAIR_DESCENT, untrained)
-    (note,) = estimate.notes
+    note, *margin_notes = estimate.notes
+    assert len(margin_notes) == 2
     assert note.startswith("SD-W: TH_tr = 6 is the Table I default")
     assert "(SD-W: no negatives)" in note
     other = descent_trial(go_values=[8.0, 8.5], back_values=[1.5, 1.0])

@@ -531,14 +531,15 @@ def warm_start_points(
 ) -> list[tuple[Point, str]]:
     """BO's first points: the current thresholds, then the SBA estimate when it can be made.
 
-    Why SBA was skipped is appended to ``notes``.
+    The SBA point is eq. 5's own value, without SBA's margin step (BO's search and robust
+    centre judge the margins with J). Why SBA was skipped is appended to ``notes``.
     """
     go, back = pair.transitions
     current: Point = (base[go], base[back])
     warm: list[tuple[Point, str]] = [(current, "current")]
     try:
         stats = population or population_stats(base.exo_model)
-        estimate = sba_estimate(train, pair, stats).values
+        estimate = sba_estimate(train, pair, stats, margin=False).values
     except TuningError as exc:
         notes.append(f"statistics-based warm start skipped: {exc}")
         return warm

@@ -5,7 +5,10 @@ with ``+`` for lower-bounded transitions (the ICF must exceed the threshold:
 W-S, W-SA, W-SD) and ``−`` for upper-bounded ones (S-W, SA-W, SD-W).
 ``ICF_new`` are the subject's ICF values at the cycles of its labelled transitions
 (``icf_observations(...).positives``); ``TH_tr`` and ``ICF_tr`` are one training
-population's thresholds and ICF statistics (:mod:`.population`). Every refusal is a
+population's thresholds and ICF statistics (:mod:`.population`). Eq. 5's value then goes
+through a separate margin step (:mod:`.sba_margin`, exotune, not the paper): it must keep a
+margin from the subject's own ICF values at its transitions and at steady state, or it is
+moved to the largest-margin point between them, or the pair is refused. Every refusal is a
 :class:`~.result.PairNotTunable`, so a run of several pairs tunes the others.
 """
 
@@ -15,10 +18,11 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from ..pipeline import ProcessedTrial, icf_observations
+from ..pipeline import IcfObservations, ProcessedTrial, icf_observations
 from ..types import Pair, Transition
 from .population import IcfSummary, MeanStd, PopulationStats
 from .result import PairNotTunable
+from .sba_margin import MarginCheck, margin_step
 
 #: Fewest transition cycles of one type a subject needs for a standard deviation.
 MIN_CYCLES = 2
@@ -69,12 +73,19 @@ def sba_threshold(
 
 @dataclass(frozen=True)
 class SbaEstimate:
-    """The SBA thresholds of one pair, the subject statistics they came from, and remarks."""
+    """The SBA thresholds of one pair, the subject statistics they came from, and remarks.
+
+    ``values`` are what SBA proposes: eq. 5's values after the margin step (``formula``
+    without it). ``margins`` holds each threshold's margin check (empty without the step);
+    ``notes`` says what the step did, one sentence per threshold.
+    """
 
     pair: Pair
     values: tuple[float, float]
     subject: Mapping[Transition, IcfSummary]
     notes: tuple[str, ...] = ()
+    formula: tuple[float, float] | None = None
+    margins: tuple[MarginCheck, ...] = ()
 
 
 def subject_summary(trials: Sequence[ProcessedTrial], transition: Transition) -> IcfSummary:
@@ -86,7 +97,12 @@ def subject_summary(trials: Sequence[ProcessedTrial], transition: Transition) ->
         Fewer than ``MIN_CYCLES`` transition cycles: the message says how many labelled
         transitions the trials hold and which of them had no event of the ICF's kind.
     """
-    obs = icf_observations(trials, transition)
+    return _summary_of(icf_observations(trials, transition))
+
+
+def _summary_of(obs: IcfObservations) -> IcfSummary:
+    """:func:`subject_summary` of observations already collected."""
+    transition = obs.transition
     summary = IcfSummary.of(obs.positives)
     if summary.n >= MIN_CYCLES:
         return summary
@@ -110,6 +126,8 @@ def sba_estimate(
     trials: Sequence[ProcessedTrial],
     pair: Pair,
     population: PopulationStats,
+    *,
+    margin: bool = True,
 ) -> SbaEstimate:
     """Scale the population's trained thresholds with eq. 5 from the subject's labelled trials.
 
@@ -122,6 +140,10 @@ def sba_estimate(
     population
         ``ICF_tr`` statistics per transition and the thresholds ``TH_tr`` trained on the
         same population (:meth:`PopulationStats.training_threshold`).
+    margin
+        Run the margin step (:func:`~.sba_margin.margin_step`) on eq. 5's values (default).
+        Without it, ``values`` are eq. 5's own (BO's warm start uses them: BO's search and
+        robust centre judge margins with J).
 
     Notes
     -----
@@ -142,14 +164,17 @@ def sba_estimate(
         degenerate statistics (see :func:`sba_threshold`), or a result outside Ω:
         only thresholds inside the search space may be proposed to a device, so
         the estimate is refused rather than clipped to an edge of Ω that the formula
-        did not give.
+        did not give; or, with ``margin``, no threshold that keeps a margin from the
+        subject's own transition and steady-state ICF values.
     """
     low, high = pair.bounds_deg
-    out: list[float] = []
+    formula: list[float] = []
     subject: dict[Transition, IcfSummary] = {}
     notes: list[str] = []
+    observations: list[IcfObservations] = []
     for transition in pair.transitions:
-        new = subject_summary(trials, transition)
+        obs = icf_observations(trials, transition)
+        new = _summary_of(obs)
         subject[transition] = new
         tr = population.stats.get(transition)
         if tr is None:
@@ -168,5 +193,12 @@ def sba_estimate(
                 f"{transition.value}: TH_tr = {th_tr:.4g} is the Table I default, not trained "
                 f"on the population of ICF_tr ({population.untrained[transition]})"
             )
-        out.append(value)
-    return SbaEstimate(pair, (out[0], out[1]), subject, tuple(notes))
+        formula.append(value)
+        observations.append(obs)
+    eq5 = (formula[0], formula[1])
+    if not margin:
+        return SbaEstimate(pair, eq5, subject, tuple(notes), eq5)
+    checks = tuple(margin_step(o, v) for o, v in zip(observations, formula, strict=True))
+    notes += [c.note() for c in checks]
+    values = (checks[0].value, checks[1].value)
+    return SbaEstimate(pair, values, subject, tuple(notes), eq5, checks)
