@@ -75,6 +75,7 @@ from reproduce_evidence import (  # noqa: E402
     search_min_j,
     why_not,
 )
+from reproduce_loto import FEW_OUTLIERS, FEW_TYPICAL, FewRun, few_trials_run, loto_section  # noqa: E402
 
 EXOS = ("ewalk", "autonomyo")
 PROFILES = ("typical", "outlier")
@@ -203,6 +204,7 @@ class SubjectRun:
     chains: dict[tuple[str, str], Chain] = field(default_factory=dict)
     edges: list[EdgeCentre] = field(default_factory=list)
     mapping: MappingRun | None = None
+    few: FewRun | None = None  # the same subject with only 2-3 labelled trials (section 8)
 
     @property
     def affected(self) -> Pair | None:
@@ -396,9 +398,15 @@ def run_all(n_typical: int, n_outlier: int, n_light: int, seeds: Sequence[int]) 
                     f"seed {seed} {exo}/{profile}: simulated {n} subjects in "
                     f"{time.perf_counter() - start:.1f} s"
                 )
-                for code, kind, processed, fresh in subjects:
+                few = {"outlier": FEW_OUTLIERS, "typical": FEW_TYPICAL}.get(profile, 0)
+                for k, (code, kind, processed, fresh) in enumerate(subjects):
                     start = time.perf_counter()
                     run = run_subject(exo, profile, code, kind, seed, processed, fresh)
+                    if k < few:
+                        run.few = few_trials_run(
+                            exo, seed, code, kind, processed, fresh,
+                            iterations=BO_ITERATIONS, bo_seed=BO_SEED,
+                        )  # fmt: skip
                     runs.append(run)
                     offered = {m: run.chains[("all", m)].proof for m in METHODS}
                     log(
@@ -953,6 +961,8 @@ def build_report(
     n_t = len([r for r in typicals if r.exo == EXOS[0]])
     n_o = len([r for r in outliers if r.exo == EXOS[0]])
     evidence, verdicts16 = evidence_sections(all_runs, seeds)
+    loto, verdicts_loto = loto_section([r.few for r in all_runs if r.few is not None])
+    verdicts16 = verdicts16 | verdicts_loto
     lines = [
         "# Reproduction of the paper's tuning results on simulated cohorts",
         "",
@@ -962,12 +972,13 @@ def build_report(
         f"Python {platform.python_version()}, BLAS limited to one thread); the whole run took "
         f"{seconds / 60:.1f} min. Do not edit by hand: rerun the script.",
         "",
-        "Sections 1-5 reproduce the paper's tuning results (issue 3) on seed 0; sections 6-7 "
+        "Sections 1-5 reproduce the paper's tuning results (issue 3) on seed 0; sections 6-8 "
         "are the evidence that a proposal offered for signing is worth trusting (issue 16): "
-        "two seeds, a light-seat cohort and new trials that neither tuning nor its proof "
-        "has seen. Issue 16 in one line: "
+        "two seeds, a light-seat cohort, subjects with only 2-3 labelled trials (proven by "
+        "leave-one-trial-out) and new trials that neither tuning nor its proof has seen. "
+        "Issue 16 in one line: "
         + "; ".join(f"{k}: {'PASS' if v else '**FAIL**'}" for k, v in verdicts16.items())
-        + " (section 6.5).",
+        + " (sections 6.5 and 8.4).",
         "",
         "## Setup",
         "",
@@ -993,7 +1004,11 @@ def build_report(
         "- **Methods**: SBA (eq. 5: the packaged population's thresholds TH_tr, trained on the "
         "same simulated typical cohort as its ICF statistics ICF_tr (Table I for W-S/S-W, "
         "which that cohort cannot train), scaled by the subject's ICF mean ± std at its "
-        "labelled transitions over ICF_tr); BO "
+        "labelled transitions over ICF_tr; then exotune's margin step, `core/tuning/"
+        "sba_margin.py`: a value that keeps less than a quarter of the gap between the "
+        "subject's own transition and steady-state ICFs (Ω's border where it has none) moves "
+        "to the gap's centre, and a gap narrower than twice 1° (2 deg/s for ICF-3) refuses "
+        "the pair); BO "
         f"({BO_ITERATIONS} iterations, seed {BO_SEED}, warm start at the current thresholds "
         "and the SBA estimate where it exists); GSA (full grid); GSA also on every BO step "
         "from the same starting thresholds, for the J comparison of section 3.",
@@ -1295,6 +1310,7 @@ def build_report(
     lines += differences(runs, bo_s, summary, names)
     lines.append("")
     lines += evidence
+    lines += loto
     return lines
 
 
@@ -1455,8 +1471,13 @@ def differences(
         "- **SBA.** The paper found SBA helpful on eWalk and not on autonomyo. Here SBA is "
         "not applicable where eq. 5 leaves Ω (e.g. the misaligned subjects' inflated ICF-1) "
         "and otherwise scales the population's trained threshold by the subject's mean ± std "
-        "of only 2 training transitions over the population's, often not enough for the "
-        "back transition of the pair. "
+        "of only 2 training transitions over the population's. Eq. 5 never looks at where "
+        "the subject's own values lie, so exotune adds a margin step (not in the paper, "
+        "`core/tuning/sba_margin.py`): a value within a quarter of the gap of the subject's "
+        "own transition or steady-state ICFs (Ω's border where it has none) moves to the "
+        "gap's centre. Without it, eq. 5's SD-W lay above the descent steps of most "
+        "small-step-descent subjects and a slow-sit subject's S-W inside its own stand-up "
+        "speeds (docs/architecture.md 2.5 has the before/after). "
         + (
             "Under the paper protocol it never costs other transitions"
             if sba_lost == 0

@@ -626,10 +626,10 @@ def _why_new_harm(bad: Sequence[Proposal]) -> str:
         )
     return (
         f"Why: every one is SBA's W-S/S-W of a slow-sit subject ({', '.join(subjects)}), "
-        "the same proposal counted as a pair result and in its set. Eq. 5 puts S-W at "
-        f"{', '.join(f'{v:g}' for v in s_w)} deg/s, inside the spread of each subject's own "
-        "stand-up speeds through the THR band; SBA's estimate is a point, not an optimum, so "
-        "no robust centre moves it. On one new trial the stand-up crosses the band more "
+        "the same proposal counted as a pair result and in its set. SBA puts S-W at "
+        f"{', '.join(f'{v:g}' for v in s_w)} deg/s (after its margin step), inside the spread "
+        "of each subject's stand-up speeds through the THR band on the new trials. On one "
+        "new trial the stand-up crosses the band more "
         "slowly than S-W: the FSM stays in sit and misses that trial's four stair "
         "transitions (the losses listed). The proof's three trials held no such stand-up. "
         "The same proposals gain W-S and S-W on the other new trials, so the accuracy "

@@ -24,7 +24,7 @@ paper) runs after eq. 5, on the training trials' ICF values (``pipeline.icf_obse
 Evidence (seeds 0 and 1, both exoskeletons, 100 simulated subjects, 600 eq. 5 thresholds;
 docs/architecture.md 2.5): eq. 5 alone put 8 new-trial transition cycles on the wrong side
 of the threshold and 280 new-trial steady-state cycles on the detecting side; with this step
-none, 123 thresholds moved, none refused.
+none; 164 thresholds moved, 436 kept, none refused.
 """
 
 from __future__ import annotations
