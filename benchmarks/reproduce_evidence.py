@@ -597,6 +597,17 @@ def acceptance_offered(props: Sequence[Proposal]) -> tuple[list[str], bool, bool
     ]
     if bad_new:
         lines.append("    " + _why_new_harm([p for p, _ in bad_new]))
+    lines.append(
+        "  - Before SBA's margin step (`core/tuning/sba_margin.py`; this script's run of "
+        "2026-12-24 without it): 6 of 231 offered proposals harmed on the new trials, all "
+        "SBA's W-S/S-W of two slow-sit subjects (ewalk seed 0 SIM-008, autonomyo seed 1 "
+        "SIM-002), each counted as a pair result in both protocols and in its all-pairs set: "
+        "eq. 5's S-W (-2.14, -0.84 deg/s) lay inside the spread of the subject's own "
+        "stand-up speeds, and one new trial's near-still stand-up (-0.87, -0.76 deg/s) left "
+        "the FSM in sit, missing that trial's four stair transitions. The step moves both "
+        "to the centre of the gap between the subject's training stand-ups and Ω's border "
+        "(docs/architecture.md 2.5)."
+    )
     return lines, not bad_proof, not bad_new
 
 
