@@ -1475,9 +1475,10 @@ def differences(
         "the subject's own values lie, so exotune adds a margin step (not in the paper, "
         "`core/tuning/sba_margin.py`): a value within a quarter of the gap of the subject's "
         "own transition or steady-state ICFs (Ω's border where it has none) moves to the "
-        "gap's centre. Without it, eq. 5's SD-W lay above the descent steps of most "
-        "small-step-descent subjects and a slow-sit subject's S-W inside its own stand-up "
-        "speeds (docs/architecture.md 2.5 has the before/after). "
+        "gap's centre. Without it, eq. 5's SD-W lay above the ICF-2 of some of the subject's "
+        "own steady descent steps for most small-step-descent subjects (it would end stair "
+        "descent mid-flight) and a slow-sit subject's S-W inside its own stand-up speeds "
+        "(docs/architecture.md 2.5 has the before/after). "
         + (
             "Under the paper protocol it never costs other transitions"
             if sba_lost == 0
