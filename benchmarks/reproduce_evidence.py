@@ -597,6 +597,17 @@ def acceptance_offered(props: Sequence[Proposal]) -> tuple[list[str], bool, bool
     ]
     if bad_new:
         lines.append("    " + _why_new_harm([p for p, _ in bad_new]))
+    lines.append(
+        "  - Before SBA's margin step (`core/tuning/sba_margin.py`; this script's run of "
+        "2026-12-24 without it): 6 of 231 offered proposals harmed on the new trials, all "
+        "SBA's W-S/S-W of two slow-sit subjects (ewalk seed 0 SIM-008, autonomyo seed 1 "
+        "SIM-002), each counted as a pair result in both protocols and in its all-pairs set: "
+        "eq. 5's S-W (-2.14, -0.84 deg/s) lay inside the spread of the subject's own "
+        "stand-up speeds, and one new trial's near-still stand-up (-0.87, -0.76 deg/s) left "
+        "the FSM in sit, missing that trial's four stair transitions. The step moves both "
+        "to the centre of the gap between the subject's training stand-ups and Ω's border "
+        "(docs/architecture.md 2.5)."
+    )
     return lines, not bad_proof, not bad_new
 
 
@@ -626,10 +637,10 @@ def _why_new_harm(bad: Sequence[Proposal]) -> str:
         )
     return (
         f"Why: every one is SBA's W-S/S-W of a slow-sit subject ({', '.join(subjects)}), "
-        "the same proposal counted as a pair result and in its set. Eq. 5 puts S-W at "
-        f"{', '.join(f'{v:g}' for v in s_w)} deg/s, inside the spread of each subject's own "
-        "stand-up speeds through the THR band; SBA's estimate is a point, not an optimum, so "
-        "no robust centre moves it. On one new trial the stand-up crosses the band more "
+        "the same proposal counted as a pair result and in its set. SBA puts S-W at "
+        f"{', '.join(f'{v:g}' for v in s_w)} deg/s (after its margin step), inside the spread "
+        "of each subject's stand-up speeds through the THR band on the new trials. On one "
+        "new trial the stand-up crosses the band more "
         "slowly than S-W: the FSM stays in sit and misses that trial's four stair "
         "transitions (the losses listed). The proof's three trials held no such stand-up. "
         "The same proposals gain W-S and S-W on the other new trials, so the accuracy "
