@@ -17,9 +17,17 @@ from sqlalchemy import select
 from exotune.core.sim import simulate_cohort
 from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
-from exotune.server.db.models import AuditEventRow, ThresholdSetRow
+from exotune.server.db.models import (
+    AuditEventRow,
+    LoginFailureRow,
+    SubjectRow,
+    ThresholdSetRow,
+    TuningJobRow,
+    UserRow,
+)
+from exotune.server.services import audit
 
-from .factories import PASSWORD, make_subject, make_token, make_user
+from .factories import PASSWORD, count_rows, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
 from .test_tuning_flow import _subject_with_trials, _wait
 from .trialdata import for_subject
@@ -27,6 +35,8 @@ from .trialdata import for_subject
 pytestmark = pytest.mark.anyio
 CODE = "SIM-101"
 MEANING = "approved for use"
+#: What a refused approval must leave as it was (beside its one audit entry).
+TABLES = (AuditEventRow, ThresholdSetRow, SubjectRow, TuningJobRow, LoginFailureRow)
 
 
 @cache
@@ -220,9 +230,10 @@ async def test_a_set_not_offered_is_approved_only_despite_each_regression(api: A
     # The password is checked first, as for every approval.
     wrong = await _approve(api, set_id, clinician, despite=regressions, password="not it")
     assert wrong.status_code == 403, wrong.text
+    # Each refusal is audited (issue 16: the four 409s above were not).
     assert [a for a, _ in _actions(api, set_id)] == [
         "threshold_set.proposed",
-        "threshold_set.approval_refused",
+        *["threshold_set.approval_refused"] * 5,
     ]
 
     # The signature's own meaning may be 255 characters; what it is despite comes after it.
@@ -238,6 +249,44 @@ async def test_a_set_not_offered_is_approved_only_despite_each_regression(api: A
     assert action == "threshold_set.approved"
     assert after is not None
     assert (after["despite"], after["decision_meaning"]) == (regressions, signed)
+
+
+async def test_a_refused_acknowledgement_is_audited_and_writes_nothing_else(api: Api) -> None:
+    """A 409 for a set not offered keeps one attempt entry: who, which set, what was missing."""
+    clinician, _job, proposed = await _not_offered_set(api)
+    set_id = proposed["id"]
+    regressions = proposed["metrics"]["regressions"]
+    with api.db() as s:
+        email = s.scalar(select(UserRow.email).where(UserRow.role == "clinician"))
+        before = count_rows(s, *TABLES)
+    attempts: list[tuple[list[str] | None, list[str], list[str]]] = [
+        (None, regressions, []),
+        (regressions[:1], regressions[1:], []),
+        ([*regressions, "all fine"], [], ["all fine"]),
+    ]
+    for given, missing, extra in attempts:
+        refused = await _approve(api, set_id, clinician, despite=given)
+        assert refused.status_code == 409, refused.text
+        with api.db() as s:
+            entry = s.scalars(select(AuditEventRow).order_by(AuditEventRow.id.desc())).first()
+            assert entry is not None
+            assert (entry.action, entry.entity_type, entry.entity_id) == (
+                "threshold_set.approval_refused",
+                "threshold_set",
+                str(set_id),
+            )
+            assert entry.actor == email
+            assert entry.after == {
+                "reason": "not offered and not acknowledged",
+                "not_acknowledged": missing,
+                "not_required": extra,
+            }
+    with api.db() as s:
+        after = count_rows(s, *TABLES)
+        row = s.get_one(ThresholdSetRow, set_id)
+        assert (row.status, row.decided_by, row.decision_meaning) == ("proposed", None, None)
+        assert audit.verify_chain(s).ok
+    assert after == before | {"audit_events": before["audit_events"] + len(attempts)}
 
 
 async def test_an_offered_set_and_a_manual_one_approve_as_before(api: Api) -> None:

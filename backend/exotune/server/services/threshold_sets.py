@@ -40,6 +40,20 @@ class PreconditionFailedError(AppError):
     status_code = 412
 
 
+class NotAcknowledgedError(ConflictError):
+    """A set not offered for approval, without an acknowledgement of exactly what it lacks.
+
+    Its writes are kept: the refused attempt's audit entry is the only one (``approve``
+    writes nothing before the check).
+    """
+
+    keep_writes = True
+
+    def __init__(self, message: str, *, missing: list[str], extra: list[str]) -> None:
+        super().__init__(message)
+        self.missing, self.extra = missing, extra
+
+
 def snapshot(row: ThresholdSetRow) -> dict[str, Any]:
     """What the audit log records of a threshold set."""
     return {
@@ -315,7 +329,22 @@ def approve(
         ThresholdSet.from_dict(row.document).validate()
     except ValueError as exc:
         raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
-    confirmed = despite(row, approve_despite)
+    try:
+        confirmed = despite(row, approve_despite)
+    except NotAcknowledgedError as exc:  # the attempt is kept in the trail, nothing else
+        audit.record(
+            session,
+            actor=actor,
+            action="threshold_set.approval_refused",
+            entity_type="threshold_set",
+            entity_id=row.id,
+            after={
+                "reason": "not offered and not acknowledged",
+                "not_acknowledged": exc.missing,
+                "not_required": exc.extra,
+            },
+        )
+        raise
     before = snapshot(row)
     now = utcnow()
     superseded = None
@@ -365,9 +394,11 @@ def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[st
         return required
     each = "each regression" if row.metrics.get("regressions") else "that you approve it despite"
     stale = "The acknowledgement does not name this set's regressions exactly. " if given else ""
-    raise ConflictError(
+    raise NotAcknowledgedError(
         f"{stale}This set is not offered for approval: {why} To approve it anyway, confirm "
-        f"{each}: " + "; ".join(required) + "."
+        f"{each}: " + "; ".join(required) + ".",
+        missing=[p for p in required if p not in given],
+        extra=[p for p in given if p not in required],
     )
 
 
