@@ -73,7 +73,13 @@ def build_source(settings: Settings) -> None:
             s, subject_id=subject.id, document={"thresholds": {"W-S": 20.0}}, user=clinician
         )
         approve(
-            s, set_id=first.id, user=clinician, password=PASSWORD, meaning="reviewed", if_match=1
+            s,
+            set_id=first.id,
+            user=clinician,
+            password=PASSWORD,
+            meaning="reviewed",
+            if_match=1,
+            approve_despite=first.metrics["approve_despite"],  # judged on the one trial
         )
         propose_manual(
             s, subject_id=subject.id, document={"thresholds": {"W-S": 21.0}}, user=clinician

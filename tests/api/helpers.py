@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import httpx
 from fastapi import FastAPI
@@ -12,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
+from exotune.server.db.models import ThresholdSetRow
 from exotune.server.settings import Settings
 
 API = "/api/v1"
@@ -44,3 +46,20 @@ async def serving(settings: Settings) -> AsyncIterator[Api]:
 def bearer(token: str) -> dict[str, str]:
     """The Authorization header for a bearer token."""
     return {"Authorization": f"Bearer {token}"}
+
+
+def acknowledging(set_view: dict[str, Any]) -> dict[str, list[str]]:
+    """The approval body's ``approve_despite`` for a set: what its verdict asks to confirm.
+
+    A set is judged before it can be signed (issue 16): a manual one on a subject without
+    labelled trials is unproven, one that changes nothing there is not offered either.
+    Tests about other things than the verdict approve such sets by confirming that.
+    """
+    return {"approve_despite": list(set_view["metrics"].get("approve_despite") or [])}
+
+
+def acknowledging_stored(api: Api, set_id: int) -> dict[str, list[str]]:
+    """:func:`acknowledging` for a set by id, from the database."""
+    with api.db() as session:
+        metrics = session.get_one(ThresholdSetRow, set_id).metrics
+    return {"approve_despite": list(metrics.get("approve_despite") or [])}

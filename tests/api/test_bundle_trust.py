@@ -49,7 +49,7 @@ from exotune.server.services.devices import create_device
 from exotune.server.services.sessions import create_session
 from exotune.server.services.signing import SigningKey, load_or_create
 from exotune.server.services.subjects import create_subject
-from exotune.server.services.threshold_sets import approve, parse_document
+from exotune.server.services.threshold_sets import NotAcknowledgedError, approve, parse_document
 from exotune.server.services.twin import current_session, desired_state
 from exotune.server.services.users import create_user, get_by_email
 from exotune.server.settings import Settings
@@ -162,7 +162,10 @@ def test_imported_sets_are_proposals_here(source: Path, settings: Settings) -> N
     origin = sets[0].metrics["imported"]
     assert origin["status"] == "approved"
     assert origin["decided_by"] == CLINICIAN  # has an account here too: still not an approval
-    assert origin["decision_meaning"] == "reviewed"
+    # approved at the source despite its verdict (issue 16: manual sets are judged too)
+    assert origin["decision_meaning"] == (
+        "reviewed; approved despite: on the subject's labelled trials it changes nothing"
+    )
     assert origin["decided_at"] is not None
     assert len(origin["manifest_sha256"]) == 64
     assert sets[1].metrics["imported"]["status"] == "proposed"
@@ -209,7 +212,22 @@ def test_forged_approvals_are_signed_here_or_never(
     with transaction(session_factory(engine)) as s:
         here = get_by_email(s, HERE)
         assert here is not None
-        approve(s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2)
+        with pytest.raises(NotAcknowledgedError) as judged:  # judged here first (issue 16)
+            approve(
+                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+            )
+    with transaction(session_factory(engine)) as s:
+        here = get_by_email(s, HERE)
+        assert here is not None
+        approve(
+            s,
+            set_id=sets[1].id,
+            user=here,
+            password=PASSWORD,
+            meaning="reviewed",
+            if_match=2,
+            approve_despite=judged.value.missing,
+        )
     engine.dispose()
     document = _desired(settings)
     assert document is not None

@@ -34,11 +34,12 @@ from exotune.device import document
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import AuditEventRow, DeviceRow, ThresholdSetRow, VisitSessionRow
 from exotune.server.services import signing
+from exotune.server.services.set_verdicts import UNPROVEN
 from exotune.server.settings import Settings
 
 from .conftest import MQTT_HOST, MQTT_PORT
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
-from .helpers import API, Api, bearer, serving
+from .helpers import API, Api, acknowledging, bearer, serving
 
 pytestmark = pytest.mark.anyio
 
@@ -88,9 +89,10 @@ async def _approve(api: Api, w: World, set_id: int) -> dict[str, Any]:
     listed = await api.client.get(
         f"{API}/subjects/{w.subject_id}/threshold-sets", headers=w.clinician
     )
+    (view,) = [v for v in listed.json() if v["id"] == set_id]
     response = await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(view),
         headers=w.clinician | {"If-Match": listed.headers["ETag"]},
     )
     assert response.status_code == 200, response.text
@@ -159,7 +161,8 @@ async def test_twin_follows_sessions_approvals_and_trials(api: Api) -> None:
         first["thresholds"]
     )
     assert doc["approved_by"] == w.clinician_email
-    assert doc["meaning"] == "approved for use"
+    # Judged on no trial (the subject has none labelled): signed as unproven (issue 16).
+    assert doc["meaning"] == f"approved for use; approved despite: {UNPROVEN}"
     with api.db() as s:
         started = s.get(VisitSessionRow, session_id).started_at  # type: ignore[union-attr]
         approved = s.get(ThresholdSetRow, first["id"]).decided_at  # type: ignore[union-attr]

@@ -25,6 +25,7 @@ import httpx
 from exotune.core.trialio import format_trial
 from exotune.server.settings import Settings
 
+from .helpers import acknowledging
 from .test_tuning_flow import CODE, outlier_trials
 from .trialdata import binary_chunk, bounds, for_subject, gt_labels, json_chunk
 
@@ -216,7 +217,7 @@ def walk_the_full_path(client: httpx.Client) -> None:
     approved = _ok(
         client.post(
             f"{API}/threshold-sets/{proposed['id']}/approve",
-            json={"password": PASSWORD, "meaning": "approved for use"},
+            json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed),
             headers=clinician | {"If-Match": listed.headers["ETag"]},
         ),
         200,

@@ -23,7 +23,7 @@ from exotune.server.services.evaluation import subject_trials
 from exotune.server.services.plots import MODE_COLOURS
 
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
-from .helpers import API, Api, bearer
+from .helpers import API, Api, acknowledging_stored, bearer
 from .trialdata import for_subject, trial_csv
 
 pytestmark = pytest.mark.anyio
@@ -274,7 +274,8 @@ async def test_trial_timeline_for_review(api: Api) -> None:
 async def _approve(api: Api, set_id: int, headers: dict[str, str], version: int) -> None:
     response = await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"}
+        | acknowledging_stored(api, set_id),
         headers=headers | {"If-Match": f'"{version}"'},
     )
     assert response.status_code == 200, response.text

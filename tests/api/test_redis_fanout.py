@@ -37,7 +37,7 @@ from exotune.server.push.redis_bridge import RedisBridge
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_device, make_recording_trial, make_token, make_user
-from .helpers import API, bearer, serving
+from .helpers import API, acknowledging, bearer, serving
 from .test_live_server import _env, _free_port, running_server
 
 WAIT_S = 10.0  # generous bound on any one delivery (never a latency assertion)
@@ -130,7 +130,8 @@ def test_two_processes_share_live_events_and_twin_wake_ups(tmp_path: Path, redis
         approved_at = time.monotonic()
         approved = a.post(
             f"{API}/threshold-sets/{proposed.json()['id']}/approve",
-            json={"password": PASSWORD, "meaning": "approved for use"},
+            json={"password": PASSWORD, "meaning": "approved for use"}
+            | acknowledging(proposed.json()),
             headers=user | {"If-Match": listed.headers["ETag"]},
         )
         assert approved.status_code == 200, approved.text

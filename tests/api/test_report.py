@@ -30,7 +30,7 @@ from exotune.server.services.evaluation import evaluate_trial
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_subject, make_token, make_user
-from .helpers import API, Api, bearer, serving
+from .helpers import API, Api, acknowledging, bearer, serving
 from .trialdata import for_subject, simulated
 
 pytestmark = pytest.mark.anyio
@@ -100,7 +100,7 @@ async def build_subject(api: Api) -> Built:
     proposal = next(row for row in listed.json() if row["tuning_job_id"] == jobs["bo"])
     approved = await api.client.post(
         f"{API}/threshold-sets/{proposal['id']}/approve",
-        json={"password": PASSWORD, "meaning": MEANING},
+        json={"password": PASSWORD, "meaning": MEANING} | acknowledging(proposal),
         headers=headers | {"If-Match": listed.headers["ETag"]},
     )
     assert approved.status_code == 200, approved.text

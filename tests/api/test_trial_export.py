@@ -36,7 +36,7 @@ from .factories import (
     make_token,
     make_user,
 )
-from .helpers import API, Api, bearer, serving
+from .helpers import API, Api, acknowledging, bearer, serving
 from .trialdata import binary_chunk, bounds, for_subject, gt_labels
 
 pytestmark = pytest.mark.anyio
@@ -382,7 +382,7 @@ async def test_cohort_csv_matches_the_evaluation_service(api: Api) -> None:
     set_id = proposed.json()["id"]
     approved = await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed.json()),
         headers=clinician | {"If-Match": '"1"'},
     )
     assert approved.status_code == 200, approved.text

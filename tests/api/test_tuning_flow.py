@@ -30,7 +30,7 @@ from exotune.server.services.evaluation import subject_trials
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_subject, make_token, make_user
-from .helpers import API, Api, bearer, serving
+from .helpers import API, Api, acknowledging_stored, bearer, serving
 from .trialdata import for_subject
 
 pytestmark = pytest.mark.anyio
@@ -83,7 +83,8 @@ async def _approve(
     extra = {} if etag is None else {"If-Match": etag}
     return await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",
-        json={"password": password, "meaning": "approved for use"},
+        json={"password": password, "meaning": "approved for use"}
+        | acknowledging_stored(api, set_id),
         headers=headers | extra,
     )
 

@@ -3,7 +3,8 @@
 A job whose result changes no threshold proposes no set. A set its job did not offer
 (worse, or no better, on trials it did not train on) is approved only by a request that
 names exactly what it is approved despite; that goes into the signature's meaning and the
-audit entry. An offered set, and a set without a verdict (manual), approve as before.
+audit entry. An offered set approves as before; a manual one is judged too
+(tests/api/test_set_verdicts.py).
 """
 
 from __future__ import annotations
@@ -289,7 +290,7 @@ async def test_a_refused_acknowledgement_is_audited_and_writes_nothing_else(api:
     assert after == before | {"audit_events": before["audit_events"] + len(attempts)}
 
 
-async def test_an_offered_set_and_a_manual_one_approve_as_before(api: Api) -> None:
+async def test_an_offered_set_approves_as_before_and_a_manual_one_is_judged(api: Api) -> None:
     clinician, subject_id, _ = await _subject_with_trials(api)
     started = await api.client.post(
         f"{API}/subjects/{subject_id}/tuning-jobs",
@@ -329,13 +330,22 @@ async def test_an_offered_set_and_a_manual_one_approve_as_before(api: Api) -> No
         headers=clinician,
     )
     assert manual.status_code == 201, manual.text
-    assert "offered" not in manual.json()["metrics"]
+    # A manual set is judged too (issue 16; tests/api/test_set_verdicts.py), against the
+    # approved set, on every labelled trial: no longer approved as before.
+    metrics = manual.json()["metrics"]
+    assert metrics["judged"] == {
+        "at": "proposal",
+        "against": {"threshold_set_id": offered["id"], "version": offered["version"]},
+    }
+    assert metrics["offered"] is False
     refused = await _approve(api, manual.json()["id"], clinician, despite=["anything"])
     assert refused.status_code == 409
-    assert "it has no verdict" in refused.json()["detail"]
-    done = await _approve(api, manual.json()["id"], clinician)
+    assert "The acknowledgement does not name this set's regressions" in refused.json()["detail"]
+    done = await _approve(api, manual.json()["id"], clinician, despite=metrics["approve_despite"])
     assert done.status_code == 200, done.text
-    assert done.json()["meaning"] == MEANING
+    assert done.json()["meaning"] == (
+        f"{MEANING}; approved despite: " + "; ".join(metrics["approve_despite"])
+    )
 
 
 async def test_a_set_no_better_on_unseen_trials_is_approved_only_despite_the_reason(

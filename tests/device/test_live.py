@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
+from api.helpers import acknowledging
 from api.test_live_server import PASSWORD
 from exotune.core.types import Mode, Transition
 from exotune.device.client import NOT_CONTACTED, DeviceClient, DeviceConfig
@@ -43,7 +44,8 @@ def _approve(clinic: Clinic, subject_id: int, **values: float) -> dict[str, obje
         approved = ok(
             http.post(
                 f"{API}/threshold-sets/{proposed['id']}/approve",
-                json={"password": PASSWORD, "meaning": "approved for use"},
+                json={"password": PASSWORD, "meaning": "approved for use"}
+                | acknowledging(proposed),
                 headers={"If-Match": listed.headers["ETag"]},
             )
         )

@@ -15,6 +15,7 @@ from api.helpers import API
 from api.trialdata import trial_csv
 from exotune.server.db.models import LabelRow, TuningJobRow, VisitSessionRow
 from exotune.server.services.sessions import new_trial
+from exotune.server.services.set_verdicts import UNPROVEN
 from exotune.server.services.threshold_sets import propose_manual
 
 from ._authz_support import LOGIN_EMAIL, WORLD_SUBJECT, Rule, World, fresh_device
@@ -262,7 +263,12 @@ CASES = [
         "POST",
         API + "/threshold-sets/{set_id}/approve",
         Rule.CLINICIAN,
-        json=lambda _w, _n: {"password": PASSWORD, "meaning": "approved for use"},
+        # a fresh subject has no labelled trial: its set is unproven (issue 16)
+        json=lambda _w, _n: {
+            "password": PASSWORD,
+            "meaning": "approved for use",
+            "approve_despite": [UNPROVEN],
+        },
         cell=_fresh_proposed_set,
     ),
     Case(

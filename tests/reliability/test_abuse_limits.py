@@ -18,7 +18,7 @@ import pytest
 from fastapi import FastAPI
 
 from api.factories import PASSWORD, count_rows, make_device, make_subject, make_token, make_user
-from api.helpers import API, Api, bearer, serving
+from api.helpers import API, Api, acknowledging, bearer, serving
 from api.trialdata import binary_chunk
 from exotune.server.db import models
 from exotune.server.schemas.trials import MAX_CHUNK_SAMPLES
@@ -269,7 +269,7 @@ async def test_at_most_two_long_polls_wait_per_device(api: Api) -> None:
     )
     approved = await api.client.post(
         f"{API}/threshold-sets/{proposed.json()['id']}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed.json()),
         headers=admin | {"If-Match": proposed.headers["etag"]},
     )
     assert approved.status_code == 200

@@ -31,7 +31,7 @@ from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from api.factories import PASSWORD, count_rows, make_device, make_subject, make_token, make_user
-from api.helpers import API, Api, bearer, serving
+from api.helpers import API, Api, acknowledging, bearer, serving
 from api.trialdata import binary_chunk, trial_csv
 from exotune.server.app import create_app
 from exotune.server.db import models
@@ -560,7 +560,7 @@ async def test_a_long_poll_waiting_with_a_rotated_token_gets_no_new_document(api
     )
     approved = await api.client.post(
         f"{API}/threshold-sets/{proposed.json()['id']}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed.json()),
         headers=admin | {"If-Match": proposed.headers["etag"]},
     )
     assert approved.status_code == 200, approved.text

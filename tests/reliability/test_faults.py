@@ -33,6 +33,7 @@ import paho.mqtt.client as mqtt
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
+from api.helpers import acknowledging
 from api.test_live_server import PASSWORD
 from device.helpers import grf_reference, samples_of
 from device.helpers import simulated as walking_trial
@@ -169,6 +170,7 @@ class Approvals:
     set_ids: list[int]
     answered: dict[int, int] = field(default_factory=dict)  # set id → status
     unanswered: list[int] = field(default_factory=list)  # in flight when the server died
+    despite: dict[int, dict[str, list[str]]] = field(default_factory=dict)  # set id → its ack
     status: dict[int, str] = field(default_factory=dict)  # set id → status at the last check
     requests: int = 0
 
@@ -183,7 +185,8 @@ class Approvals:
                 try:
                     response = http.post(
                         f"{API}/threshold-sets/{set_id}/approve",
-                        json={"password": PASSWORD, "meaning": "approved for use"},
+                        json={"password": PASSWORD, "meaning": "approved for use"}
+                        | self.despite.get(set_id, {}),
                         headers={"If-Match": "1"},
                     )
                 except httpx.TransportError:
@@ -231,6 +234,7 @@ def test_sigkill_during_approval_leaves_each_set_approved_or_untouched(
             clinic.provision(f"EW-REL-APP-{k}", f"S-REL-2{k:02d}") for k in range(APPROVAL_SETS)
         ]
         set_ids: list[int] = []
+        despite: dict[int, dict[str, list[str]]] = {}
         with clinic.client() as http:
             for device in devices:
                 body = {"thresholds": {"W-SD": 7.0 + 0.01 * len(set_ids)}}
@@ -238,7 +242,8 @@ def test_sigkill_during_approval_leaves_each_set_approved_or_untouched(
                     http.post(f"{API}/subjects/{device.subject_id}/threshold-sets", json=body)
                 )
                 set_ids.append(proposed["id"])
-        approvals = Approvals(clinic, devices, set_ids)
+                despite[proposed["id"]] = acknowledging(proposed)
+        approvals = Approvals(clinic, devices, set_ids, despite=despite)
         counts = approvals.check()
         assert counts == {"approved": 0, "proposed": APPROVAL_SETS}
         in_flight: list[str] = []  # what became of the approval in flight at each kill
@@ -506,7 +511,8 @@ def approve(clinic: Clinic, subject_id: int, w_sd_deg: float) -> int:
         approved = ok(
             http.post(
                 f"{API}/threshold-sets/{proposed['id']}/approve",
-                json={"password": PASSWORD, "meaning": "approved for use"},
+                json={"password": PASSWORD, "meaning": "approved for use"}
+                | acknowledging(proposed),
                 headers={"If-Match": str(proposed["version"])},
             )
         )

@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 import pytest
 
+from api.helpers import acknowledging
 from api.test_live_server import PASSWORD
 from api.trialdata import gt_labels, simulated
 from exotune.server.settings import Settings
@@ -117,7 +118,7 @@ def test_lost_acknowledgements_are_resent_and_stored_once(
             proposed = ok(
                 http.post(f"{API}/subjects/{device.subject_id}/threshold-sets", json=body)
             )
-        approval = {"password": PASSWORD, "meaning": "approved for use"}
+        approval = {"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed)
         url = f"{API}/threshold-sets/{proposed['id']}/approve"
         with (
             LossyProxy(clinic.server.port, every_nth(1, "POST", "/approve")) as proxy,

@@ -44,7 +44,7 @@ from api.factories import (
     make_token,
     make_user,
 )
-from api.helpers import API, Api, bearer
+from api.helpers import API, Api, acknowledging, bearer
 from api.trialdata import for_subject
 from exotune.core.sim import simulate_cohort
 from exotune.core.trialio import format_trial
@@ -185,7 +185,7 @@ def seed(app: Any, client: Any) -> World:
     (proposed,) = listed.json()  # the job's
     approved = client.post(
         f"{API}/threshold-sets/{proposed['id']}/approve",
-        json={"password": PASSWORD, "meaning": "approved for use"},
+        json={"password": PASSWORD, "meaning": "approved for use"} | acknowledging(proposed),
         headers=clinician | {"If-Match": listed.headers["ETag"]},
     )
     assert approved.status_code == 200, approved.text

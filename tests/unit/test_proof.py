@@ -12,6 +12,7 @@ from exotune.core.pipeline import ProcessedTrial, evaluate, process_trial
 from exotune.core.sim import simulate_cohort
 from exotune.core.tuning import tune
 from exotune.core.tuning.engine import proof_basis
+from exotune.core.tuning.proof import judge_untrained
 from exotune.core.tuning.robust import FINE_STEP, robust_point
 from exotune.core.types import Mode, Pair, ThresholdSet, Transition
 from exotune.core.verdict import judge
@@ -204,3 +205,26 @@ def test_whatever_is_offered_is_no_worse_on_unseen_trials(
                 assert after.counts()[t].correct >= c.correct
             assert after.n_false_switches <= before.n_false_switches
             assert after.wrong_mode_s <= before.wrong_mode_s + 0.05
+
+
+def test_a_set_none_trained_is_judged_on_every_trial_with_its_own_detector() -> None:
+    """judge_untrained: every trial is unseen; each set runs with its band and detector."""
+    trials = [
+        t.trial
+        for t in simulate_cohort(1, seed=1, exo_model="ewalk", profile="typical", n_trials=2)[0][1]
+    ]
+    worse = BASE.with_values({Transition.W_S: 60.0})
+    verdict = judge_untrained(trials, BASE, worse)
+    assert (verdict.basis, len(verdict.trials), verdict.changed) == ("labelled trials", 2, True)
+    assert not verdict.offered
+    assert any("W-S detection" in r for r in verdict.regressions), verdict.regressions
+    assert verdict.reason.startswith("Not offered: on the subject's labelled trials it loses")
+    assert verdict.before == evaluate(trials, BASE)  # the same core evaluation as everywhere
+    assert verdict.after == evaluate(trials, worse)
+    same = judge_untrained(trials, BASE, BASE)
+    assert (same.changed, same.reason) == (False, "Not offered: it changes no threshold.")
+    none = judge_untrained([], BASE, worse)
+    assert (none.basis, none.offered, none.trials) == ("none", False, ())
+    assert none.reason == (
+        "Not offered: there is no unseen trial to prove it on (label more trials)."
+    )

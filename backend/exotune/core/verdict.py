@@ -16,8 +16,14 @@ from typing import Any
 from .accuracy import AccuracyReport, feel_dict
 from .types import TRANSITIONS
 
-#: The unseen trials a proof can rest on.
-BASES = ("evaluation trials", "leave-one-trial-out", "none")
+#: The unseen trials a proof can rest on. "labelled trials": every labelled trial of the
+#: subject, for a proposal that trained on none of them (a manual or imported set).
+BASES = ("evaluation trials", "leave-one-trial-out", "labelled trials", "none")
+_WHERE = {
+    "evaluation trials": "on the evaluation trials",
+    "leave-one-trial-out": "on held-out trials (leave-one-trial-out)",
+    "labelled trials": "on the subject's labelled trials",
+}
 #: More time in a wrong mode than this (s, over all unseen trials) is a regression: about
 #: one sample at 20 Hz, below what the FSM's own step granularity can change.
 WRONG_MODE_TOLERANCE_S = 0.05
@@ -71,11 +77,7 @@ class Verdict:
             return f"Not offered: it changes no {self.what}."
         if self.basis == "none":
             return "Not offered: there is no unseen trial to prove it on (label more trials)."
-        where = (
-            "on the evaluation trials"
-            if self.basis == "evaluation trials"
-            else "on held-out trials (leave-one-trial-out)"
-        )
+        where = _WHERE[self.basis]
         if self.regressions:
             return f"Not offered: {where} it {_join(self.regressions)}."
         if not self.gains:

@@ -110,9 +110,10 @@ function despiteOf(set) {
 function verdictPart(set) {
   const m = set.metrics || {};
   if (m.offered === undefined) {
-    return h("p", { class: "muted small", hook: "job-set-no-verdict" }, "This set has no verdict on "
-      + "unseen trials (its job ran before verdicts were recorded): compare the accuracy, false "
-      + "switches and time in a wrong mode below yourself before approving it.");
+    return h("p", { class: "muted small", hook: "job-set-no-verdict" }, "This set has no verdict of "
+      + "this server's yet (its job ran before verdicts were recorded, or it was imported): "
+      + "approving it judges it first on the subject's labelled trials; if it is not offered, "
+      + "the approval is refused and the page, reloaded, shows what to confirm.");
   }
   // The verdict's sentence is in the Result panel above; here, what a decision must weigh.
   const despite = despiteOf(set);

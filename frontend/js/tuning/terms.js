@@ -71,6 +71,7 @@ export function secondsText(value) {
 export const PROOF_BASIS = {
   "evaluation trials": "on the evaluation trials",
   "leave-one-trial-out": "on held-out trials (leave-one-trial-out)",
+  "labelled trials": "on the subject's labelled trials",
   none: "on no unseen trial",
 };
 

@@ -42,7 +42,8 @@ from ..services.jobs import (
     requeue,
     snapshot,
 )
-from ..services.threshold_sets import NOT_OFFERED, add_proposed, base_thresholds
+from ..services.set_verdicts import verdict_metrics, without_verdict_word
+from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
 
 log = logging.getLogger(__name__)
@@ -366,7 +367,7 @@ def _conclude(
         cancelled = _no_set("the job was cancelled.")
         _finish(session, job, "cancelled", result=document | cancelled)
     elif document["proof"] is not None and not document["proof"]["changed"]:
-        unchanged = _no_set(_without_verdict_word(document["proof"]["reason"]))
+        unchanged = _no_set(without_verdict_word(document["proof"]["reason"]))
         _finish(session, job, "succeeded", result=document | unchanged)
     else:
         _finish(session, job, "succeeded", result=document)
@@ -390,11 +391,6 @@ def _no_set(why: str) -> dict[str, Any]:
     return {"threshold_set": {"proposed": False, "message": f"No threshold set proposed: {why}"}}
 
 
-def _without_verdict_word(reason: str) -> str:
-    """The verdict's reason without its leading "Not offered: " (the caller says what it means)."""
-    return reason.removeprefix(NOT_OFFERED)
-
-
 def _metrics(document: dict[str, Any]) -> dict[str, Any]:
     """What the proposed set records of the job's result (one pair or several)."""
     metrics = {
@@ -406,33 +402,5 @@ def _metrics(document: dict[str, Any]) -> dict[str, Any]:
     if "results" in document:  # several pairs: J per pair, the pairs that ran
         metrics |= {"best_j_by_pair": document["best_j_by_pair"], "pairs": document["ran"]}
     if document["proof"] is not None:
-        metrics |= _verdict_metrics(document["proof"])
+        metrics |= verdict_metrics(document["proof"])
     return metrics
-
-
-def _verdict_metrics(proof: dict[str, Any]) -> dict[str, Any]:
-    """The verdict on unseen trials as the set records it, and what an approval must confirm.
-
-    ``approve_despite`` is what the approve request must name to approve a set that is not
-    offered: its regressions, or, when it has none (it changes nothing on the unseen trials,
-    or there are none), the reason itself. Empty for an offered set.
-    """
-    regressions = list(proof["regressions"])
-    despite: list[str] = []
-    if not proof["offered"]:
-        despite = regressions or [_without_verdict_word(proof["reason"]).rstrip(".")]
-    switches, wrong = proof["deltas"]["false_switches"], proof["deltas"]["wrong_mode_s"]
-    return {
-        "offered": bool(proof["offered"]),
-        "reason": proof["reason"],
-        "regressions": regressions,
-        "approve_despite": despite,
-        "proof_basis": proof["basis"],
-        "proof_trials": list(proof["trials"]),
-        "before_false_switches": switches["before"],
-        "after_false_switches": switches["after"],
-        "before_false_switches_per_min": switches["per_min_before"],
-        "after_false_switches_per_min": switches["per_min_after"],
-        "before_wrong_mode_s": wrong["before"],
-        "after_wrong_mode_s": wrong["after"],
-    }

@@ -14,10 +14,11 @@ since nothing imported is approved.
 
 What the source said of a set (its status, who proposed and decided it, when, with which
 meaning) is kept in ``metrics.imported`` as information, with the manifest's hash; the
-rest of its metrics (the tuning job's figures and verdict) are kept as they were, which
-can only make an approval ask for more (a set not offered needs ``approve_despite``),
-never less. The set's ``created_by`` is the importing user (None without ``--as``), and
-each set gets a ``threshold_set.imported`` audit entry by the importer.
+rest of its metrics (the tuning job's figures and verdict) are kept as they were, as the
+exporting server's word: approving an imported set judges it here first, on this database's
+trials (``set_verdicts``), and that verdict decides what the approval must confirm. The
+set's ``created_by`` is the importing user (None without ``--as``), and each set gets a
+``threshold_set.imported`` audit entry by the importer.
 """
 
 from __future__ import annotations
@@ -97,7 +98,9 @@ def import_sets(
             document=thresholds.to_dict(),
             source_method=doc.source_method,
             tuning_job_id=None if job is None else job_ids[job.n],
-            metrics=doc.metrics | {"imported": _origin(doc, manifest_sha256)},
+            # "judged" would say this server judged it (set_verdicts): it is judged here anew.
+            metrics={k: v for k, v in doc.metrics.items() if k != "judged"}
+            | {"imported": _origin(doc, manifest_sha256)},
             created_by=importer.id if importer is not None else None,
         )
         session.add(row)

@@ -19,13 +19,12 @@ from .. import authz
 from ..db.base import utcnow
 from ..db.models import SubjectRow, ThresholdSetRow, UserRow
 from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
-from . import audit
+from . import audit, set_verdicts
 from .common import get_or_404
+from .set_verdicts import NOT_OFFERED
 from .subjects import get_subject
 
 APPROVAL_MEANING = "approved for use"
-#: How the verdict on unseen trials (core.tuning.proof) begins a reason when not offered.
-NOT_OFFERED = "Not offered: "
 
 
 class PreconditionRequiredError(AppError):
@@ -242,9 +241,16 @@ def add_proposed(
 def propose_manual(
     session: Session, *, subject_id: int, document: dict[str, Any], user: UserRow
 ) -> ThresholdSetRow:
-    """Propose a manual threshold set (validated against Ω)."""
+    """Propose a manual threshold set (validated against Ω), judged on the subject's trials."""
     subject = get_subject(session, subject_id=subject_id)
     thresholds = parse_document(session, subject=subject, document=document)
+    metrics = set_verdicts.judge_set(
+        session,
+        subject=subject,
+        thresholds=thresholds,
+        base_row=approved_set(session, subject_id=subject.id),
+        at="proposal",
+    )
     return add_proposed(
         session,
         subject=subject,
@@ -252,7 +258,40 @@ def propose_manual(
         source_method="manual",
         actor=audit.actor_of(user=user),
         created_by=user.id,
+        metrics=metrics,
     )
+
+
+def _judge_unjudged(session: Session, row: ThresholdSetRow, *, actor: str) -> None:
+    """Give a set without a verdict of this server's one now (set_verdicts), audited."""
+    subject = session.get_one(SubjectRow, row.subject_id)
+    base_row = approved_set(session, subject_id=subject.id)
+    if not set_verdicts.needs_judging(row, base_row, subject):
+        return
+    try:
+        thresholds = ThresholdSet.from_dict(row.document)
+    except ValueError as exc:
+        raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+    judged = set_verdicts.judge_set(
+        session, subject=subject, thresholds=thresholds, base_row=base_row, at="approval"
+    )
+    row.metrics = row.metrics | judged
+    session.flush()
+    audit.record(
+        session,
+        actor=actor,
+        action="threshold_set.judged",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        after={k: judged[k] for k in ("offered", "reason", "approve_despite", "judged")},
+    )
+
+
+def _require_proposed(row: ThresholdSetRow) -> None:
+    if row.status != "proposed":
+        raise ConflictError(
+            f"Threshold set {row.id} is {row.status}; only a proposed set can be approved."
+        )
 
 
 def get_set(session: Session, *, set_id: int) -> ThresholdSetRow:
@@ -291,8 +330,9 @@ def approve(
 ) -> ThresholdSetRow:
     """Approve a proposed set (signed by the user's password); supersede the approved one.
 
-    A set its tuning job did not offer (``metrics.offered`` false) is approved only when
-    ``approve_despite`` names exactly what it is approved despite (:func:`despite`).
+    A set without a verdict of this server's is judged first (:mod:`.set_verdicts`). A set
+    that is not offered (``metrics.offered`` false) is approved only when ``approve_despite``
+    names exactly what it is approved despite (:func:`despite`).
     """
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
@@ -308,6 +348,8 @@ def approve(
             after={"reason": "wrong password"},
         )
         raise
+    _require_proposed(row)
+    _judge_unjudged(session, row, actor=actor)  # slow (every labelled trial): before the lock
     _lock_subject(session, row.subject_id)
     current = current_version(session, subject_id=row.subject_id)
     if if_match != current:
@@ -315,11 +357,15 @@ def approve(
             f"If-Match names version {if_match} but the subject's current version is {current}: "
             "someone approved or proposed a newer set in between; reload and decide again."
         )
-    if row.status != "proposed":
-        raise ConflictError(
-            f"Threshold set {row.id} is {row.status}; only a proposed set can be approved."
-        )
+    _require_proposed(row)
     previous = approved_set(session, subject_id=row.subject_id)
+    if "judged" in row.metrics and row.metrics["judged"].get("against") != set_verdicts.against(
+        previous, session.get_one(SubjectRow, row.subject_id)
+    ):
+        raise ConflictError(
+            f"Threshold set {row.id} was judged against another approved set than the one in "
+            "use now (someone approved a set meanwhile); approve it again to judge it anew."
+        )
     if previous is not None and previous.version > row.version:
         raise ConflictError(
             f"Version {previous.version} of this subject is approved already; "
@@ -386,7 +432,7 @@ def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[st
         if given:
             raise ConflictError(
                 f"Threshold set {row.id} is not one to approve despite anything: "
-                + ("its tuning job offered it as it is. " if offered else "it has no verdict. ")
+                + (_offered_by(row) if offered else "it has no verdict. ")
                 + "Approve it without approve_despite."
             )
         return []
@@ -399,6 +445,15 @@ def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[st
         f"{each}: " + "; ".join(required) + ".",
         missing=[p for p in required if p not in given],
         extra=[p for p in given if p not in required],
+    )
+
+
+def _offered_by(row: ThresholdSetRow) -> str:
+    judged_here = "judged" in row.metrics or row.tuning_job_id is None
+    return (
+        "its verdict offers it as it is. "
+        if judged_here
+        else ("its tuning job offered it as it is. ")
     )
 
 
