@@ -20,10 +20,11 @@ from exotune.server.db.migrate import upgrade
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
+from exotune.server.services.approvals import approve
 from exotune.server.services.devices import create_device
 from exotune.server.services.sessions import create_session
 from exotune.server.services.subjects import create_subject
-from exotune.server.services.threshold_sets import approve, propose_manual
+from exotune.server.services.threshold_sets import propose_manual
 from exotune.server.services.trial_import import import_trial
 from exotune.server.services.users import create_user
 from exotune.server.settings import Settings

@@ -43,13 +43,14 @@ from exotune.server.errors import InvalidInputError
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
+from exotune.server.services.approvals import NotAcknowledgedError, approve
 from exotune.server.services.archive_signature import sign_manifest
 from exotune.server.services.audit import list_events, verify_chain
 from exotune.server.services.devices import create_device
 from exotune.server.services.sessions import create_session
 from exotune.server.services.signing import SigningKey, load_or_create
 from exotune.server.services.subjects import create_subject
-from exotune.server.services.threshold_sets import NotAcknowledgedError, approve, parse_document
+from exotune.server.services.threshold_sets import parse_document
 from exotune.server.services.twin import current_session, desired_state
 from exotune.server.services.users import create_user, get_by_email
 from exotune.server.settings import Settings

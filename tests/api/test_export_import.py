@@ -41,6 +41,7 @@ from exotune.server.schemas.labels import LabelCreate, LabelUpdate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
 from exotune.server.services import labels as label_service
+from exotune.server.services.approvals import approve
 from exotune.server.services.audit import list_events, verify_chain
 from exotune.server.services.devices import create_device
 from exotune.server.services.evaluation import evaluate_trial
@@ -48,7 +49,7 @@ from exotune.server.services.jobs import create_job, is_stale, observations
 from exotune.server.services.samples import load_samples
 from exotune.server.services.sessions import create_session, start_trial
 from exotune.server.services.subjects import create_subject
-from exotune.server.services.threshold_sets import approve, list_sets
+from exotune.server.services.threshold_sets import list_sets
 from exotune.server.services.trial_import import import_trial
 from exotune.server.services.users import create_user
 from exotune.server.settings import Settings

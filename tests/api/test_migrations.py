@@ -11,6 +11,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, select
+from sqlalchemy.exc import IntegrityError
 
 from exotune.server.db.base import Base
 from exotune.server.db.engine import make_engine, session_factory, transaction
@@ -130,5 +131,47 @@ def test_the_migrated_schema_is_the_models_schema(settings: Settings) -> None:
             )
             differences = compare_metadata(context, Base.metadata)
         assert differences == [], f"models and migrations disagree: {differences}"
+    finally:
+        engine.dispose()
+
+
+def test_0007_keeps_the_newest_approved_set_and_refuses_a_second(settings: Settings) -> None:
+    """Two approved sets of one subject (the race of issue 17): the older is superseded."""
+    engine = make_engine(settings)
+    try:
+        upgrade(engine, "0006")
+        with transaction(session_factory(engine)) as s:
+            doubled, single = make_subject(s), make_subject(s)
+            for subject, version in ((doubled, 1), (doubled, 2), (single, 1)):
+                s.add(
+                    ThresholdSetRow(
+                        subject_id=subject.id,
+                        version=version,
+                        status="approved",
+                        document={},
+                        source_method="manual",
+                        metrics={},
+                    )
+                )
+            ids = (doubled.id, single.id)
+        upgrade(engine)
+        with transaction(session_factory(engine)) as s:
+            rows = s.execute(
+                select(
+                    ThresholdSetRow.subject_id, ThresholdSetRow.version, ThresholdSetRow.status
+                ).order_by(ThresholdSetRow.subject_id, ThresholdSetRow.version)
+            ).all()
+        assert [tuple(r) for r in rows] == [
+            (ids[0], 1, "superseded"),
+            (ids[0], 2, "approved"),
+            (ids[1], 1, "approved"),
+        ]
+        with pytest.raises(IntegrityError), transaction(session_factory(engine)) as s:
+            s.add(
+                ThresholdSetRow(
+                    subject_id=ids[1], version=2, status="approved", document={},
+                    source_method="manual", metrics={},
+                )
+            )  # fmt: skip
     finally:
         engine.dispose()

@@ -14,7 +14,7 @@ require_device_token   deps.DeviceToken, api/ingest (chunk uploads)    401
 require_own_trial      services/chunk_store (a device's chunks)        403
 require_same_origin    api/live (the live socket)                      close 4403
 require_socket_login   api/live (the live socket)                      close 4401
-require_signature      services/threshold_sets.approve                 403, audited
+require_signature      services/approvals.approve                      403, audited
 =====================  ==============================================  ==================
 
 A device's twin (``/device/state``) is the twin of the device its token names: no id

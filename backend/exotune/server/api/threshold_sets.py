@@ -8,7 +8,7 @@ from fastapi import APIRouter, BackgroundTasks, Header, Response, status
 
 from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
-from ..services import threshold_sets, twin
+from ..services import approvals, threshold_sets, twin
 from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(tags=["threshold sets"])
@@ -82,8 +82,8 @@ def approve_threshold_set(
     ] = None,
 ) -> ThresholdSetOut:
     """Approve a proposed set, signed with the password (one not offered: with approve_despite)."""
-    version = threshold_sets.parse_if_match(if_match)
-    row = threshold_sets.approve(
+    version = approvals.parse_if_match(if_match)
+    row = approvals.approve(
         session,
         set_id=set_id,
         user=user,
@@ -105,5 +105,5 @@ def reject_threshold_set(
     set_id: int, body: RejectionIn, session: SessionDep, user: RequireClinician
 ) -> ThresholdSetOut:
     """Reject a proposed set, with the reason."""
-    row = threshold_sets.reject(session, set_id=set_id, user=user, reason=body.reason)
+    row = approvals.reject(session, set_id=set_id, user=user, reason=body.reason)
     return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))

@@ -35,6 +35,24 @@ def _begin_before_savepoint(connection: Any, _name: str | None) -> None:
         dbapi_connection.execute("BEGIN")
 
 
+def begin_write(session: Session) -> bool:
+    """On SQLite, take the database's write lock now (``BEGIN IMMEDIATE``); True if SQLite.
+
+    For a decision that reads and then writes (an approval): the reads after this see the
+    newest commit and no other writer can commit until this transaction ends. Python's
+    sqlite3 begins a transaction only at the first write, so the reads before it would
+    run outside one; a transaction that has written already holds the lock. PostgreSQL:
+    False, nothing done (lock the rows instead, ``SELECT … FOR UPDATE``).
+    """
+    connection = session.connection()
+    if connection.dialect.name != "sqlite":
+        return False
+    dbapi_connection = connection.connection.dbapi_connection
+    if not dbapi_connection.in_transaction:  # type: ignore[union-attr]
+        dbapi_connection.execute("BEGIN IMMEDIATE")  # type: ignore[union-attr]
+    return True
+
+
 def make_engine(settings: Settings) -> Engine:
     """Create the engine for the configured database (creating the data directory if needed)."""
     url = settings.effective_database_url

@@ -207,6 +207,14 @@ class ThresholdSetRow(Base):
     __table_args__ = (
         CheckConstraint(_in("status", THRESHOLD_STATUSES), name="status"),
         UniqueConstraint("subject_id", "version", name="uq_threshold_sets_subject_version"),
+        # At most one approved set per subject, whatever races past the service (migration 0007).
+        Index(
+            "uq_threshold_sets_one_approved",
+            "subject_id",
+            unique=True,
+            sqlite_where=text("status = 'approved'"),
+            postgresql_where=text("status = 'approved'"),
+        ),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

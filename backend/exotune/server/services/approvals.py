@@ -1,0 +1,347 @@
+"""Deciding a proposed threshold set: approval (an electronic signature) and rejection.
+
+A decision is one atomic state change (issue 17, finding 1). The slow work (the password
+hash, judging a set without a verdict on every labelled trial) runs first, without a lock,
+and so do cheap refusals; then the decision takes the subject's write lock — SQLite:
+``BEGIN IMMEDIATE`` before it reads anything more; PostgreSQL: the subject's row
+``FOR UPDATE`` — reloads the set under it, checks again, and changes the status with a
+conditional ``UPDATE`` (on the status, and for an approval on ``If-Match`` being the
+subject's newest version) whose row count must be 1. A unique partial index (migration
+0007) keeps one approved set per subject whatever gets past all that.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, aliased
+
+from ...core.types import ThresholdSet
+from .. import authz
+from ..db.base import utcnow
+from ..db.models import SubjectRow, ThresholdSetRow, UserRow
+from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
+from . import audit, set_verdicts
+from .set_verdicts import NOT_OFFERED
+from .threshold_sets import current_version, get_set, lock_subject, snapshot
+
+
+class PreconditionRequiredError(AppError):
+    """The request must say which version it is based on (``If-Match``)."""
+
+    status_code = 428
+
+
+class PreconditionFailedError(AppError):
+    """The version the request is based on is no longer current."""
+
+    status_code = 412
+
+
+class NotAcknowledgedError(ConflictError):
+    """A set not offered for approval, without an acknowledgement of exactly what it lacks.
+
+    Its writes are kept: the refused attempt's audit entry (and the verdict of a set judged
+    by this request) is all ``approve`` has written when it raises this.
+    """
+
+    keep_writes = True
+
+    def __init__(self, message: str, *, missing: list[str], extra: list[str]) -> None:
+        super().__init__(message)
+        self.missing, self.extra = missing, extra
+
+
+def parse_if_match(value: str | None) -> int:
+    """The version named by an ``If-Match`` header (``3`` or ``"3"``); 428 when absent."""
+    if value is None or not value.strip():
+        raise PreconditionRequiredError(
+            "Send If-Match with the subject's current threshold-set version "
+            "(the ETag of GET /subjects/{id}/threshold-sets)."
+        )
+    text = value.strip().removeprefix("W/").strip('"')
+    if not text.isdigit():
+        raise InvalidInputError(f"If-Match must be a version number, got {value!r}.")
+    return int(text)
+
+
+def _reload_locked(session: Session, row: ThresholdSetRow) -> ThresholdSetRow:
+    """The set as it is now, under the subject's lock (what was loaded before may be stale)."""
+    lock_subject(session, row.subject_id)
+    return session.scalars(
+        select(ThresholdSetRow)
+        .where(ThresholdSetRow.id == row.id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()
+
+
+def _approved_now(session: Session, subject_id: int) -> ThresholdSetRow | None:
+    return session.scalar(
+        select(ThresholdSetRow)
+        .where(ThresholdSetRow.subject_id == subject_id, ThresholdSetRow.status == "approved")
+        .execution_options(populate_existing=True)
+    )
+
+
+def _change_status(
+    session: Session,
+    row: ThresholdSetRow,
+    old: str,
+    new: str,
+    *,
+    newest_version: int | None = None,
+    **values: Any,
+) -> None:
+    """``row.status``: ``old`` → ``new``, only if it is ``old`` (and the version is newest)."""
+    statement = update(ThresholdSetRow).where(
+        ThresholdSetRow.id == row.id, ThresholdSetRow.status == old
+    )
+    if newest_version is not None:
+        others = aliased(ThresholdSetRow)
+        newest = select(func.max(others.version)).where(others.subject_id == row.subject_id)
+        statement = statement.where(newest.scalar_subquery() == newest_version)
+    result = session.execute(
+        statement.values(status=new, **values).execution_options(synchronize_session="fetch")
+    )
+    if result.rowcount != 1:  # type: ignore[attr-defined]
+        raise ConflictError(
+            f"Threshold set {row.id} changed while it was being decided; reload and decide again."
+        )
+
+
+def _require_proposed(row: ThresholdSetRow, done: str = "approved") -> None:
+    if row.status != "proposed":
+        raise ConflictError(
+            f"Threshold set {row.id} is {row.status}; only a proposed set can be {done}."
+        )
+
+
+def _require_current(session: Session, row: ThresholdSetRow, if_match: int) -> None:
+    current = current_version(session, subject_id=row.subject_id)
+    if if_match != current:
+        raise PreconditionFailedError(
+            f"If-Match names version {if_match} but the subject's current version is {current}: "
+            "someone approved or proposed a newer set in between; reload and decide again."
+        )
+
+
+def _require_approvable(row: ThresholdSetRow, previous: ThresholdSetRow | None) -> None:
+    if previous is not None and previous.version > row.version:
+        raise ConflictError(
+            f"Version {previous.version} of this subject is approved already; "
+            f"approving the older version {row.version} would replace newer thresholds."
+        )
+    try:
+        ThresholdSet.from_dict(row.document).validate()
+    except ValueError as exc:
+        raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+
+
+def _check_signature(session: Session, row: ThresholdSetRow, user: UserRow, password: str) -> None:
+    try:
+        authz.require_signature(user, password)
+    except ForbiddenError:  # the refusal is kept in the trail (keep_writes)
+        audit.record(
+            session,
+            actor=audit.actor_of(user=user),
+            action="threshold_set.approval_refused",
+            entity_type="threshold_set",
+            entity_id=row.id,
+            after={"reason": "wrong password"},
+        )
+        raise
+
+
+def _verdict_to_record(session: Session, row: ThresholdSetRow) -> dict[str, Any] | None:
+    """The verdict of a set without one of this server's (set_verdicts), or None (has one)."""
+    subject = session.get_one(SubjectRow, row.subject_id)
+    base_row = _approved_now(session, subject.id)
+    if not set_verdicts.needs_judging(row, base_row, subject):
+        return None
+    try:
+        thresholds = ThresholdSet.from_dict(row.document)
+    except ValueError as exc:
+        raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+    return set_verdicts.judge_set(
+        session, subject=subject, thresholds=thresholds, base_row=base_row, at="approval"
+    )
+
+
+def _record_verdict(
+    session: Session,
+    row: ThresholdSetRow,
+    judged: dict[str, Any] | None,
+    previous: ThresholdSetRow | None,
+    actor: str,
+) -> None:
+    """Store the verdict judged for this approval, if it still compares with what is in use."""
+    if judged is None and "judged" not in row.metrics:
+        return  # a tuning job's own verdict
+    subject = session.get_one(SubjectRow, row.subject_id)
+    against = (judged or row.metrics)["judged"].get("against")
+    if against != set_verdicts.against(previous, subject):
+        raise ConflictError(
+            f"Threshold set {row.id} was judged against another approved set than the one in "
+            "use now (someone approved a set meanwhile); approve it again to judge it anew."
+        )
+    if judged is None:
+        return
+    row.metrics = row.metrics | judged
+    session.flush()
+    audit.record(
+        session,
+        actor=actor,
+        action="threshold_set.judged",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        after={k: judged[k] for k in ("offered", "reason", "approve_despite", "judged")},
+    )
+
+
+def approve(
+    session: Session,
+    *,
+    set_id: int,
+    user: UserRow,
+    password: str,
+    meaning: str,
+    if_match: int,
+    approve_despite: Sequence[str] | None = None,
+) -> ThresholdSetRow:
+    """Approve a proposed set (signed by the user's password); supersede the approved one.
+
+    A set without a verdict of this server's is judged first (:mod:`.set_verdicts`). A set
+    that is not offered (``metrics.offered`` false) is approved only when ``approve_despite``
+    names exactly what it is approved despite (:func:`despite`).
+    """
+    row = get_set(session, set_id=set_id)
+    actor = audit.actor_of(user=user)
+    _check_signature(session, row, user, password)
+    _require_proposed(row)
+    judged = _verdict_to_record(session, row)  # slow (every labelled trial): before the lock
+    row = _reload_locked(session, row)
+    _require_current(session, row, if_match)
+    _require_proposed(row)
+    previous = _approved_now(session, row.subject_id)
+    _require_approvable(row, previous)
+    _record_verdict(session, row, judged, previous, actor)
+    confirmed = _confirmed(session, row, approve_despite, actor)
+    before = snapshot(row)
+    superseded = None
+    if previous is not None:
+        superseded = snapshot(previous)
+        _change_status(session, previous, "approved", "superseded")  # the old one goes first
+    if confirmed:
+        meaning += "; approved despite: " + "; ".join(confirmed)
+    _change_status(
+        session,
+        row,
+        "proposed",
+        "approved",
+        newest_version=if_match,
+        decided_by=user.id,
+        decided_at=utcnow(),
+        decision_meaning=meaning,
+    )
+    audit.record(
+        session,
+        actor=actor,
+        action="threshold_set.approved",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        before=before | {"superseded": superseded},
+        after=snapshot(row)
+        | {"superseded_set_id": previous.id if previous else None, "despite": confirmed},
+    )
+    return row
+
+
+def _confirmed(
+    session: Session, row: ThresholdSetRow, acknowledged: Sequence[str] | None, actor: str
+) -> list[str]:
+    """:func:`despite`, with a refused acknowledgement kept in the trail as an attempt."""
+    try:
+        return despite(row, acknowledged)
+    except NotAcknowledgedError as exc:  # nothing else is written before this
+        audit.record(
+            session,
+            actor=actor,
+            action="threshold_set.approval_refused",
+            entity_type="threshold_set",
+            entity_id=row.id,
+            after={
+                "reason": "not offered and not acknowledged",
+                "not_acknowledged": exc.missing,
+                "not_required": exc.extra,
+            },
+        )
+        raise
+
+
+def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[str]:
+    """What approving ``row`` is despite: [] for a set offered as is, or one without a verdict.
+
+    A set that is not offered (its tuning job's proof found it worse, or no better, on
+    trials it did not train on) is approved only when ``acknowledged`` names every phrase of
+    its ``metrics.approve_despite``, no more and no fewer (in any order); a stale or partial
+    acknowledgement is refused, and so is one for a set with nothing to acknowledge.
+    """
+    offered = row.metrics.get("offered")
+    why = str(row.metrics.get("reason") or "Not offered.").removeprefix(NOT_OFFERED)
+    required = [str(p) for p in row.metrics.get("approve_despite") or [why.rstrip(".")]]
+    given = list(acknowledged or [])
+    if offered is not False:  # offered, or no verdict (manual, imported, older jobs)
+        if given:
+            raise ConflictError(
+                f"Threshold set {row.id} is not one to approve despite anything: "
+                + (_offered_by(row) if offered else "it has no verdict. ")
+                + "Approve it without approve_despite."
+            )
+        return []
+    if sorted(given) == sorted(required):
+        return required
+    each = "each regression" if row.metrics.get("regressions") else "that you approve it despite"
+    stale = "The acknowledgement does not name this set's regressions exactly. " if given else ""
+    raise NotAcknowledgedError(
+        f"{stale}This set is not offered for approval: {why} To approve it anyway, confirm "
+        f"{each}: " + "; ".join(required) + ".",
+        missing=[p for p in required if p not in given],
+        extra=[p for p in given if p not in required],
+    )
+
+
+def _offered_by(row: ThresholdSetRow) -> str:
+    if "judged" in row.metrics or row.tuning_job_id is None:
+        return "its verdict offers it as it is. "
+    return "its tuning job offered it as it is. "
+
+
+def reject(session: Session, *, set_id: int, user: UserRow, reason: str) -> ThresholdSetRow:
+    """Reject a proposed set, with the reason (one atomic state change, as an approval)."""
+    row = get_set(session, set_id=set_id)
+    _require_proposed(row, "rejected")
+    row = _reload_locked(session, row)
+    _require_proposed(row, "rejected")
+    before = snapshot(row)
+    _change_status(
+        session,
+        row,
+        "proposed",
+        "rejected",
+        decided_by=user.id,
+        decided_at=utcnow(),
+        decision_meaning=reason,
+    )
+    audit.record(
+        session,
+        actor=audit.actor_of(user=user),
+        action="threshold_set.rejected",
+        entity_type="threshold_set",
+        entity_id=row.id,
+        before=before,
+        after=snapshot(row),
+    )
+    return row
