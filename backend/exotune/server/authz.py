@@ -14,7 +14,8 @@ require_device_token   deps.DeviceToken, api/ingest (chunk uploads)    401
 require_own_trial      services/chunk_store (a device's chunks)        403
 require_same_origin    api/live (the live socket)                      close 4403
 require_socket_login   api/live (the live socket)                      close 4401
-require_signature      services/approvals.approve                      403, audited
+require_signature      services/approvals.approve (a failed login:     403, audited;
+                       services/auth.signature_failed)                 429 at the limit
 =====================  ==============================================  ==================
 
 A device's twin (``/device/state``) is the twin of the device its token names: no id

@@ -136,7 +136,15 @@ def require_admin(user: CurrentUser) -> UserRow:
     return user
 
 
+def require_clinician_auth(current: CurrentAuth) -> Authenticated:
+    """The logged-in clinician or admin with the session or token they came with."""
+    authz.require_role(current.user, "clinician")
+    return current
+
+
 RequireClinician = Annotated[UserRow, Depends(require_clinician)]
+#: A clinician's request whose session a security refusal may end (a signature).
+RequireClinicianAuth = Annotated[Authenticated, Depends(require_clinician_auth)]
 RequireAdmin = Annotated[UserRow, Depends(require_admin)]
 
 

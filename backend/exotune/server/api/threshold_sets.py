@@ -4,9 +4,17 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Header, Response, status
+from fastapi import APIRouter, BackgroundTasks, Header, Request, Response, status
 
-from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
+from ..deps import (
+    CurrentUser,
+    RequireClinician,
+    RequireClinicianAuth,
+    SessionDep,
+    SettingsDep,
+    TwinHubDep,
+    client_address,
+)
 from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
 from ..services import approvals, threshold_sets, twin
 from . import MAX_PAGE, PageLimit, PageOffset, documented
@@ -61,7 +69,11 @@ def propose_threshold_set(
     "/threshold-sets/{set_id}/approve",
     responses=_404
     | documented(
-        status_403="Wrong password (the attempt is audited).",
+        status_403="Wrong password (the attempt is audited and counts as a failed login).",
+        status_429=(
+            "Too many wrong passwords (signatures and logins): the session is ended and the "
+            "account's logins are blocked for Retry-After seconds."
+        ),
         status_409=(
             "The set is not proposed, a newer version is approved, or the set is not offered "
             "for approval and approve_despite does not name exactly what it is approved despite."
@@ -74,8 +86,10 @@ def approve_threshold_set(
     set_id: int,
     body: ApprovalIn,
     background: BackgroundTasks,
+    request: Request,
     session: SessionDep,
-    user: RequireClinician,
+    current: RequireClinicianAuth,
+    settings: SettingsDep,
     hub: TwinHubDep,
     if_match: Annotated[
         str | None, Header(description="The subject's current threshold-set version (ETag).")
@@ -86,11 +100,12 @@ def approve_threshold_set(
     row = approvals.approve(
         session,
         set_id=set_id,
-        user=user,
+        user=current.user,
         password=body.password,
         meaning=body.meaning,
         if_match=version,
         approve_despite=body.approve_despite,
+        limits=approvals.SignatureLimits(current.token, client_address(request), settings),
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))

@@ -13,6 +13,7 @@ subject's newest version) whose row count must be 1. A unique partial index (mig
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -21,9 +22,10 @@ from sqlalchemy.orm import Session, aliased
 from ...core.types import ThresholdSet
 from .. import authz
 from ..db.base import utcnow
-from ..db.models import SubjectRow, ThresholdSetRow, UserRow
-from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
-from . import audit, set_verdicts
+from ..db.models import AuthTokenRow, SubjectRow, ThresholdSetRow, UserRow
+from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError, RateLimitedError
+from ..settings import Settings
+from . import audit, auth, set_verdicts
 from .set_verdicts import NOT_OFFERED
 from .threshold_sets import current_version, get_set, lock_subject, snapshot
 
@@ -52,6 +54,19 @@ class NotAcknowledgedError(ConflictError):
     def __init__(self, message: str, *, missing: list[str], extra: list[str]) -> None:
         super().__init__(message)
         self.missing, self.extra = missing, extra
+
+
+@dataclass(frozen=True)
+class SignatureLimits:
+    """What counts a signature's password as a login (services/auth.py): session, client, limits."""
+
+    auth_token: AuthTokenRow
+    client: str
+    settings: Settings
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``auth.signature_blocked`` / ``signature_failed``."""
+        return {"auth_token": self.auth_token, "client": self.client, "settings": self.settings}
 
 
 def parse_if_match(value: str | None) -> int:
@@ -140,18 +155,42 @@ def _require_approvable(row: ThresholdSetRow, previous: ThresholdSetRow | None) 
         raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
 
 
-def _check_signature(session: Session, row: ThresholdSetRow, user: UserRow, password: str) -> None:
-    try:
-        authz.require_signature(user, password)
-    except ForbiddenError:  # the refusal is kept in the trail (keep_writes)
+def _check_signature(
+    session: Session,
+    row: ThresholdSetRow,
+    user: UserRow,
+    password: str,
+    limits: SignatureLimits | None,
+) -> None:
+    """The signer's password, counted as a login (``limits``; None: in-process, no limit)."""
+
+    def refused(**after: Any) -> None:  # the attempt is kept in the trail (keep_writes)
         audit.record(
             session,
             actor=audit.actor_of(user=user),
             action="threshold_set.approval_refused",
             entity_type="threshold_set",
             entity_id=row.id,
-            after={"reason": "wrong password"},
+            after=after,
         )
+
+    try:
+        if limits is not None:  # blocked: the password is not even checked
+            auth.signature_blocked(session, user=user, **limits.kwargs())
+        authz.require_signature(user, password)
+    except RateLimitedError as exc:
+        refused(reason="too many wrong passwords", retry_after_s=exc.retry_after_s)
+        raise
+    except ForbiddenError:
+        if limits is None:
+            refused(reason="wrong password")
+            raise
+        try:
+            failures = auth.signature_failed(session, user=user, **limits.kwargs())
+        except RateLimitedError as exc:
+            refused(reason="wrong password", client=limits.client, session_ended=True)
+            raise exc from None
+        refused(reason="wrong password", client=limits.client, failures=failures)
         raise
 
 
@@ -210,17 +249,22 @@ def approve(
     meaning: str,
     if_match: int,
     approve_despite: Sequence[str] | None = None,
+    limits: SignatureLimits | None = None,
 ) -> ThresholdSetRow:
     """Approve a proposed set (signed by the user's password); supersede the approved one.
 
-    A set without a verdict of this server's is judged first (:mod:`.set_verdicts`). A set
-    that is not offered (``metrics.offered`` false) is approved only when ``approve_despite``
-    names exactly what it is approved despite (:func:`despite`).
+    ``If-Match`` and the status are checked before the password, so that only a set one may
+    approve can be tried; a wrong password counts as a failed login (``limits``: the API's
+    request; None only in-process). A set without a verdict of this server's is judged
+    first (:mod:`.set_verdicts`). A set that is not offered (``metrics.offered`` false) is
+    approved only when ``approve_despite`` names exactly what it is approved despite
+    (:func:`despite`).
     """
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
-    _check_signature(session, row, user, password)
+    _require_current(session, row, if_match)
     _require_proposed(row)
+    _check_signature(session, row, user, password, limits)
     judged = _verdict_to_record(session, row)  # slow (every labelled trial): before the lock
     row = _reload_locked(session, row)
     _require_current(session, row, if_match)

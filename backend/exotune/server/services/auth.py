@@ -11,6 +11,13 @@ An email is blocked after ``login_max_failures`` failures within ``login_window_
 counted since that user's last successful login (nothing is deleted: the rows stay as
 the trail); a client address after ``login_max_failures_per_client`` failures in the
 window, whatever the emails. A blocked attempt does not check the password.
+
+A wrong password re-entered to sign an approval is a failed login too (issue 17: a stolen
+session must not be a password oracle): it is a row of ``login_failures`` for the signer's
+email and client, so it counts towards the same limits; the failure that reaches
+``login_max_failures`` ends the session it came with (and any later attempt through another
+of the user's sessions while the email is blocked), and the account's logins are blocked
+until the window has passed (:func:`signature_failed`, :func:`signature_blocked`).
 """
 
 from __future__ import annotations
@@ -221,3 +228,80 @@ def logout(session: Session, *, auth_token: AuthTokenRow, user: UserRow) -> None
         entity_id=user.id,
         after={"kind": auth_token.kind, "auth_token_id": auth_token.id},
     )
+
+
+def end_session(session: Session, *, auth_token: AuthTokenRow, user: UserRow, reason: str) -> None:
+    """End a session or revoke a bearer token for a security reason (audited as such)."""
+    auth_token.revoked_at = utcnow()
+    audit.record(
+        session,
+        actor=user.email,
+        action="auth.session_ended",
+        entity_type="user",
+        entity_id=user.id,
+        after={"kind": auth_token.kind, "auth_token_id": auth_token.id, "reason": reason},
+    )
+
+
+def _locked_out(
+    session: Session, *, user: UserRow, auth_token: AuthTokenRow, retry_after_s: int, why: str
+) -> RateLimitedError:
+    end_session(session, auth_token=auth_token, user=user, reason=why)
+    return RateLimitedError(
+        f"{why}: this session is ended, and logging in to this account is blocked for "
+        f"{retry_after_s} seconds.",
+        retry_after_s=retry_after_s,
+        keep_writes=True,
+    )
+
+
+def signature_blocked(
+    session: Session, *, user: UserRow, auth_token: AuthTokenRow, client: str, settings: Settings
+) -> None:
+    """Refuse (429, session ended) a signature while the signer's email or client is blocked."""
+    retry_after = _blocked_for_s(session, email=user.email, client=client[:64], settings=settings)
+    if retry_after is not None:
+        raise _locked_out(
+            session,
+            user=user,
+            auth_token=auth_token,
+            retry_after_s=retry_after,
+            why="Too many wrong passwords for this account",
+        )
+
+
+def signature_failed(
+    session: Session, *, user: UserRow, auth_token: AuthTokenRow, client: str, settings: Settings
+) -> int:
+    """Count a wrong signature password as a failed login; at the limit end the session (429).
+
+    Returns how many failures of the email count now (when below the limit).
+    """
+    client = client[:64]
+    session.add(LoginFailureRow(email=user.email, client=client))
+    session.flush()
+    retry_after = _blocked_for_s(session, email=user.email, client=client, settings=settings)
+    if retry_after is not None:
+        raise _locked_out(
+            session,
+            user=user,
+            auth_token=auth_token,
+            retry_after_s=retry_after,
+            why="Too many wrong passwords",
+        )
+    return _failures_since_login(session, email=user.email, settings=settings)
+
+
+def _failures_since_login(session: Session, *, email: str, settings: Settings) -> int:
+    since = utcnow() - timedelta(seconds=settings.login_window_s)
+    last_success = session.scalar(
+        select(func.max(AuthTokenRow.created_at)).join(UserRow).where(UserRow.email == email)
+    )
+    if last_success is not None:
+        since = max(since, last_success)
+    found = session.scalar(
+        select(func.count())
+        .select_from(LoginFailureRow)
+        .where(LoginFailureRow.email == email, LoginFailureRow.at > since)
+    )
+    return int(found or 0)
