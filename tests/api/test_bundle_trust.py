@@ -527,3 +527,33 @@ def test_a_trusted_key_refuses_every_other_zip(
         settings, "import", resigned, "--as", HERE, "--trusted-key", tmp_path / "other.pem"
     )
     assert code == 0, stderr
+
+
+def test_a_verdict_in_the_zip_is_the_exporters_word(
+    source: Path, settings: Settings, tmp_path: Path
+) -> None:
+    """A zip claiming its sets were judged and offered here: they are judged here anyway."""
+
+    def claim_offered(docs: Docs) -> None:
+        for doc in docs["threshold_sets.json"]:
+            doc["metrics"] = doc["metrics"] | {
+                "offered": True,
+                "approve_despite": [],
+                "regressions": [],
+                "judged": {"at": "proposal", "against": {"table_i": "ewalk"}},
+            }
+
+    _target(settings)
+    code, _, stderr = _import(settings, forge(source, tmp_path / "o.zip", claim_offered))
+    assert code == 0, stderr
+    sets = _sets(settings)
+    assert all("judged" not in r.metrics for r in sets)  # the claim of a judgement is dropped
+    engine = make_engine(settings)
+    with transaction(session_factory(engine)) as s:
+        here = get_by_email(s, HERE)
+        assert here is not None
+        with pytest.raises(NotAcknowledgedError):  # judged here: not offered on this trial
+            approve(
+                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+            )
+    engine.dispose()
