@@ -237,14 +237,19 @@ async def test_a_set_not_offered_is_approved_only_despite_each_regression(api: A
         *["threshold_set.approval_refused"] * 5,
     ]
 
-    # The signature's own meaning may be 255 characters; what it is despite comes after it.
-    meaning = ("approved for use after going through each regression with the subject. " * 4)[:255]
+    # The signature's meaning is one of a list (issue 17; it was free text up to 255
+    # characters); what it is despite comes after it.
+    free = await _approve(
+        api, set_id, clinician, despite=regressions, meaning="approved after a chat"
+    )
+    assert free.status_code == 422, free.text
+    assert "approved for a supervised trial" in free.json()["detail"]
+    meaning = "approved for a supervised trial"
     approved = await _approve(
         api, set_id, clinician, despite=list(reversed(regressions)), meaning=meaning
     )
     assert approved.status_code == 200, approved.text
     signed = f"{meaning}; approved despite: " + "; ".join(regressions)
-    assert len(signed) > 255
     assert (approved.json()["status"], approved.json()["meaning"]) == ("approved", signed)
     action, after = _actions(api, set_id)[-1]
     assert action == "threshold_set.approved"

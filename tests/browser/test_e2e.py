@@ -183,7 +183,7 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
     # Approve with the password and a meaning.
     hook(page, "job-approve").click()
     hook(page, "approve-password").fill(demo_server.accounts["clinician"].password)
-    hook(page, "approve-meaning").fill("approved for use")
+    hook(page, "approve-meaning").select_option("approved for use")
     hook(page, "approve-submit").click()
     expect(hook(page, "job-set")).to_have_attribute("data-status", "approved")
     with demo_server.client("clinician") as client:

@@ -178,9 +178,9 @@ def test_bo_job_from_the_form_runs_and_its_set_is_approved_with_a_signature(
     expect(page.locator('[data-hook="approve-error"]')).to_contain_text("password is not correct")
     expect(dialog).to_be_visible()
 
-    meaning = "approved for use in the gait lab"
+    meaning = "approved for a supervised trial"  # one of the list (issue 17)
     page.locator('[data-hook="approve-password"]').fill(demo_server.accounts["clinician"].password)
-    page.locator('[data-hook="approve-meaning"]').fill(meaning)
+    page.locator('[data-hook="approve-meaning"]').select_option(meaning)
     page.locator('[data-hook="approve-submit"]').click()
     expect(dialog).to_have_count(0)
     expect(page.locator('[data-hook="job-set-status"]')).to_have_text("approved")

@@ -9,6 +9,8 @@ import { PROOF_BASIS, num, perMinute, percent, secondsText, setBadge, unitOf, ve
   from "./terms.js";
 
 const CHANGED = 1e-9;
+/** What a signature can mean: the server's fixed list, the first is the default. */
+const MEANINGS = ["approved for use", "approved for a supervised trial", "reviewed and approved"];
 
 function delta(oldValue, newValue, unit) {
   if (oldValue === null || oldValue === undefined) return { changed: null, text: "—" };
@@ -164,8 +166,9 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
   const { ctx } = page;
   const password = h("input", { type: "password", required: true, autocomplete: "current-password",
     hook: "approve-password", name: "password" });
-  const meaning = h("input", { type: "text", required: true, maxlength: 255, value: "approved for use",
-    hook: "approve-meaning", name: "meaning" });
+  // The meaning is one of the server's list (schemas/threshold_sets.SIGNATURE_MEANINGS).
+  const meaning = h("select", { required: true, hook: "approve-meaning", name: "meaning" },
+    MEANINGS.map((text) => h("option", { value: text }, text)));
   const error = h("p", { class: "field-error", role: "alert", hook: "approve-error" });
   const despite = despiteOf(set);
   const checks = despite.length ? despiteChecks(despite) : null;
@@ -187,7 +190,7 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
     h("input", { type: "text", name: "username", autocomplete: "username", value: ctx.user.email,
       hidden: true, readonly: true }),
     field("Password", password),
-    field("Meaning of the signature", meaning, "For example “approved for use”."
+    field("Meaning of the signature", meaning, "What you sign for."
       + (despite.length ? " What you confirm below is added to it." : "")),
     checks ? checks.el : null,
     error,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import Field
 
@@ -22,6 +22,14 @@ class ThresholdSetCreate(InputModel):
     detector: dict[str, Any] | None = None
 
 
+#: What an approval's signature can mean (21 CFR 11.50: the meaning is part of the record);
+#: a fixed list, so that the trail says one of a few things a reviewer can rely on.
+SignatureMeaning = Literal[
+    "approved for use", "approved for a supervised trial", "reviewed and approved"
+]
+SIGNATURE_MEANINGS: tuple[str, ...] = get_args(SignatureMeaning)
+
+
 class ApprovalIn(InputModel):
     """The approving clinician's password (an electronic signature) and its meaning.
 
@@ -30,7 +38,10 @@ class ApprovalIn(InputModel):
     """
 
     password: str = Field(min_length=1, max_length=1024)
-    meaning: str = Field(min_length=1, max_length=255, examples=["approved for use"])
+    meaning: SignatureMeaning = Field(
+        description="What the signature means, one of a fixed list (issue 17).",
+        examples=["approved for use"],
+    )
     approve_despite: list[Annotated[str, Field(min_length=1, max_length=500)]] | None = Field(
         default=None,
         max_length=32,
