@@ -295,11 +295,18 @@ class Phase:
         try:
             body = {"thresholds": {Transition.W_SD.value: value}}
             proposed = http.post(f"{API}/subjects/{subject_id}/threshold-sets", json=body)
-            set_id = _ok(proposed)["id"]
+            made = _ok(proposed)
+            set_id = made["id"]
+            # judged on the subject's labelled trials (none here: unproven), issue 16
+            despite = made["metrics"].get("approve_despite") or []
             approval.t_sent = time.time()
             answer = http.post(
                 f"{API}/threshold-sets/{set_id}/approve",
-                json={"password": CLINICIAN[1], "meaning": "approved for use"},
+                json={
+                    "password": CLINICIAN[1],
+                    "meaning": "approved for use",
+                    "approve_despite": despite,
+                },
                 headers={"If-Match": proposed.headers["ETag"]},
             )
             approval.t_response = time.time()

@@ -183,7 +183,8 @@ def _twin(
         started = time.perf_counter()
         _ok(
             a.post(f"{API}/threshold-sets/{proposed['id']}/approve",
-                   json={"password": PASSWORD, "meaning": "approved for use"},
+                   json={"password": PASSWORD, "meaning": "approved for use",
+                         "approve_despite": proposed["metrics"].get("approve_despite") or []},
                    headers=w["clinician"] | {"If-Match": listed.headers["ETag"]})
         )  # fmt: skip
         answered = time.perf_counter()

@@ -35,7 +35,7 @@ from .trialdata import for_subject, simulated
 
 pytestmark = pytest.mark.anyio
 CODE = "RPT-007"
-MEANING = "approved for use in the W-SD pilot"
+MEANING = "approved for a supervised trial"  # one of the list (issue 17)
 NAMES = [t.value for t in TRANSITIONS]
 
 
