@@ -43,13 +43,14 @@ from exotune.server.errors import InvalidInputError
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
+from exotune.server.services.approvals import NotAcknowledgedError, approve
 from exotune.server.services.archive_signature import sign_manifest
 from exotune.server.services.audit import list_events, verify_chain
 from exotune.server.services.devices import create_device
 from exotune.server.services.sessions import create_session
 from exotune.server.services.signing import SigningKey, load_or_create
 from exotune.server.services.subjects import create_subject
-from exotune.server.services.threshold_sets import approve, parse_document
+from exotune.server.services.threshold_sets import parse_document
 from exotune.server.services.twin import current_session, desired_state
 from exotune.server.services.users import create_user, get_by_email
 from exotune.server.settings import Settings
@@ -167,7 +168,10 @@ def test_imported_sets_are_proposals_here(source: Path, settings: Settings) -> N
     origin = sets[0].metrics["imported"]
     assert origin["status"] == "approved"
     assert origin["decided_by"] == CLINICIAN  # has an account here too: still not an approval
-    assert origin["decision_meaning"] == "reviewed"
+    # approved at the source despite its verdict (issue 16: manual sets are judged too)
+    assert origin["decision_meaning"] == (
+        "reviewed; approved despite: on the subject's labelled trials it changes nothing"
+    )
     assert origin["decided_at"] is not None
     assert len(origin["manifest_sha256"]) == 64
     assert sets[1].metrics["imported"]["status"] == "proposed"
@@ -215,7 +219,22 @@ def test_forged_approvals_are_signed_here_or_never(
     with transaction(session_factory(engine)) as s:
         here = get_by_email(s, HERE)
         assert here is not None
-        approve(s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2)
+        with pytest.raises(NotAcknowledgedError) as judged:  # judged here first (issue 16)
+            approve(
+                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+            )
+    with transaction(session_factory(engine)) as s:
+        here = get_by_email(s, HERE)
+        assert here is not None
+        approve(
+            s,
+            set_id=sets[1].id,
+            user=here,
+            password=PASSWORD,
+            meaning="reviewed",
+            if_match=2,
+            approve_despite=judged.value.missing,
+        )
     engine.dispose()
     document = _desired(settings)
     assert document is not None
@@ -514,3 +533,33 @@ def test_a_trusted_key_refuses_every_other_zip(
         settings, "import", resigned, "--as", HERE, "--trusted-key", tmp_path / "other.pem"
     )
     assert code == 0, stderr
+
+
+def test_a_verdict_in_the_zip_is_the_exporters_word(
+    source: Path, settings: Settings, tmp_path: Path
+) -> None:
+    """A zip claiming its sets were judged and offered here: they are judged here anyway."""
+
+    def claim_offered(docs: Docs) -> None:
+        for doc in docs["threshold_sets.json"]:
+            doc["metrics"] = doc["metrics"] | {
+                "offered": True,
+                "approve_despite": [],
+                "regressions": [],
+                "judged": {"at": "proposal", "against": {"table_i": "ewalk"}},
+            }
+
+    _target(settings)
+    code, _, stderr = _import(settings, forge(source, tmp_path / "o.zip", claim_offered))
+    assert code == 0, stderr
+    sets = _sets(settings)
+    assert all("judged" not in r.metrics for r in sets)  # the claim of a judgement is dropped
+    engine = make_engine(settings)
+    with transaction(session_factory(engine)) as s:
+        here = get_by_email(s, HERE)
+        assert here is not None
+        with pytest.raises(NotAcknowledgedError):  # judged here: not offered on this trial
+            approve(
+                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+            )
+    engine.dispose()

@@ -4,11 +4,19 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Header, Response, status
+from fastapi import APIRouter, BackgroundTasks, Header, Request, Response, status
 
-from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
+from ..deps import (
+    CurrentUser,
+    RequireClinician,
+    RequireClinicianAuth,
+    SessionDep,
+    SettingsDep,
+    TwinHubDep,
+    client_address,
+)
 from ..schemas.threshold_sets import ApprovalIn, RejectionIn, ThresholdSetCreate, ThresholdSetOut
-from ..services import threshold_sets, twin
+from ..services import approvals, threshold_sets, twin
 from . import MAX_PAGE, PageLimit, PageOffset, documented
 
 router = APIRouter(tags=["threshold sets"])
@@ -61,7 +69,11 @@ def propose_threshold_set(
     "/threshold-sets/{set_id}/approve",
     responses=_404
     | documented(
-        status_403="Wrong password (the attempt is audited).",
+        status_403="Wrong password (the attempt is audited and counts as a failed login).",
+        status_429=(
+            "Too many wrong passwords (signatures and logins): the session is ended and the "
+            "account's logins are blocked for Retry-After seconds."
+        ),
         status_409=(
             "The set is not proposed, a newer version is approved, or the set is not offered "
             "for approval and approve_despite does not name exactly what it is approved despite."
@@ -74,23 +86,26 @@ def approve_threshold_set(
     set_id: int,
     body: ApprovalIn,
     background: BackgroundTasks,
+    request: Request,
     session: SessionDep,
-    user: RequireClinician,
+    current: RequireClinicianAuth,
+    settings: SettingsDep,
     hub: TwinHubDep,
     if_match: Annotated[
         str | None, Header(description="The subject's current threshold-set version (ETag).")
     ] = None,
 ) -> ThresholdSetOut:
     """Approve a proposed set, signed with the password (one not offered: with approve_despite)."""
-    version = threshold_sets.parse_if_match(if_match)
-    row = threshold_sets.approve(
+    version = approvals.parse_if_match(if_match)
+    row = approvals.approve(
         session,
         set_id=set_id,
-        user=user,
+        user=current.user,
         password=body.password,
         meaning=body.meaning,
         if_match=version,
         approve_despite=body.approve_despite,
+        limits=approvals.SignatureLimits(current.token, client_address(request), settings),
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
@@ -105,5 +120,5 @@ def reject_threshold_set(
     set_id: int, body: RejectionIn, session: SessionDep, user: RequireClinician
 ) -> ThresholdSetOut:
     """Reject a proposed set, with the reason."""
-    row = threshold_sets.reject(session, set_id=set_id, user=user, reason=body.reason)
+    row = approvals.reject(session, set_id=set_id, user=user, reason=body.reason)
     return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))
