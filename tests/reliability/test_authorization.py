@@ -56,6 +56,8 @@ from .conftest import FULL
 pytestmark = pytest.mark.anyio
 
 _n = itertools.count(1_000_000)  # unique values across cells (the rows' own counter is lower)
+SEQ_BASE = 1_000_000  # a chunk's seq is n - SEQ_BASE: unique, and near the trial's newest
+# (the server takes a new seq at most 10 000 past it, services/chunk_store.MAX_SEQ_AHEAD)
 
 
 def served_routes(app: FastAPI) -> tuple[set[tuple[str, str]], set[str]]:
@@ -175,7 +177,7 @@ async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tall
         await _settle(api, tally.started_jobs)  # a running job writes; a refused cell must not
         with api.db() as s:
             before = count_rows(s, *WRITTEN)
-    values = vars(world) | {"seq": n} | cell.params
+    values = vars(world) | {"seq": n - SEQ_BASE} | cell.params
     response = await api.client.request(
         case.method,
         case.path.format(**values),
@@ -422,7 +424,7 @@ async def test_privileged_fields_in_any_json_body_are_refused(api: Api) -> None:
             body = case.json(world, n) | {name: "admin" if name == "role" else 1}
             response = await api.client.request(
                 case.method,
-                case.path.format(**(vars(world) | {"seq": n} | cell.params)),
+                case.path.format(**(vars(world) | {"seq": n - SEQ_BASE} | cell.params)),
                 json=body,
                 headers=who | cell.headers,
             )
