@@ -362,6 +362,19 @@ async def test_detector_settings_outside_their_envelope_are_refused_at_propose(
     assert "icf2_max_mhf_age_s must lie in [0.5, 2] s" in response.json()["detail"]
 
 
+async def test_a_band_or_detector_without_exo_model_is_refused_not_dropped(api: Api) -> None:
+    """Issue 17 #5: without exo_model, thr_band_deg and detector were dropped (201, defaults)."""
+    w = _world(api)
+    url = f"{API}/subjects/{w.subject_id}/threshold-sets"
+    for extra in ({"thr_band_deg": [60.0, 70.0]}, {"detector": {"mhf_refractory_s": 0.3}}):
+        body = {"thresholds": {"W-S": 21.0}} | extra
+        response = await api.client.post(url, json=body, headers=w.clinician)
+        assert response.status_code == 422, response.text
+        assert "belong to a full threshold document" in response.json()["detail"]
+    listed = await api.client.get(url, headers=w.clinician)
+    assert listed.json() == []  # nothing stored
+
+
 async def test_a_set_stored_before_the_mhf_age_bound_is_signed_with_the_default(
     api: Api,
 ) -> None:

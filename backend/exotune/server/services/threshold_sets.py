@@ -162,6 +162,12 @@ def parse_document(
                 f"{subject.code} wears a {subject.exo_model!r} one."
             )
         return _in_omega(thresholds)
+    extra = [name for name in ("thr_band_deg", "detector") if document.get(name) is not None]
+    if extra:  # they were dropped without a word before (issue 17 #5)
+        raise InvalidInputError(
+            f"{' and '.join(extra)} belong to a full threshold document: send it with exo_model "
+            "(and every field), or send only thresholds to change them over the current set."
+        )
     raw = document.get("thresholds") or {}
     updates: dict[Transition, float] = {}
     for name, value in raw.items():
