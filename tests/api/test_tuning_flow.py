@@ -195,6 +195,13 @@ async def test_approval_rules(api: Api) -> None:
     stale = await _approve(api, first["id"], clinician, etag='"1"')
     assert stale.status_code == 412
     assert "newer set" in stale.json()["detail"]
+    hidden = await api.client.post(  # a reason that displays as something else (issue 17 low)
+        f"{API}/threshold-sets/{first['id']}/reject",
+        json={"reason": "fine\u202e\u0007 gnorw"},
+        headers=clinician,
+    )
+    assert hidden.status_code == 422
+    assert "invisible control character U+202E" in hidden.json()["detail"]
     rejected = await api.client.post(
         f"{API}/threshold-sets/{first['id']}/reject", json={"reason": "too low"}, headers=clinician
     )

@@ -16,6 +16,7 @@ answered 201 is stored once and none refused is stored. The counts are printed.
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 import uuid
 from collections import Counter
@@ -184,3 +185,57 @@ def test_one_caller_sending_200_at_once_is_answered_at_once(settings: Settings, 
     assert set(statuses) <= {200, 429}, statuses
     assert statuses[200] >= 1
     assert all(a.retry_after == "1" for a in answers if a.status == 429)
+
+
+def _served(settings: Settings) -> dict[str, str]:
+    env = _env(settings, _free_port())
+    if settings.database_url:
+        upgraded = _cli(env, "db", "upgrade")
+        assert upgraded.returncode == 0, upgraded.stderr
+    create_admin(env)
+    return env
+
+
+def test_event_streams_of_unknown_jobs_do_not_stall_the_process(settings: Settings) -> None:
+    """Found in review: 200 concurrent GET /tuning-jobs/999999/events (one observer's token)
+    held every connection while waiting for a thread, as the pool stall did: an ordinary
+    request waited 119 s. The stream's database work takes a place like any request's."""
+    with running_server(_served(settings)) as (client, _output):
+        admin = _token(client, "admin@clinic.test", PASSWORD)
+        calls = [Call("flood", "GET", f"{API}/tuning-jobs/999999/events", admin)] * 200
+        probe_auth = _token(client, "admin@clinic.test", PASSWORD)  # another token: own share
+        calls += [Call("probe", "GET", f"{API}/subjects?limit=1", probe_auth)]
+        answers = asyncio.run(_burst(str(client.base_url), calls))
+    statuses = Counter(a.status for a in answers if a.call.who == "flood")
+    (probe,) = [a for a in answers if a.call.who == "probe"]
+    assert set(statuses) <= {404, 503}, statuses  # every stream answered: no such job, or busy
+    assert probe.status in (200, 503), probe
+
+
+def test_bodies_sent_slowly_take_no_request_place(settings: Settings) -> None:
+    """Found in review: 18 connections each sending half a body took all 18 places for good
+    (the place was taken before the body was read), so every other request got 503."""
+    with running_server(_served(settings)) as (client, _output):
+        host, port = client.base_url.host, client.base_url.port
+        assert port is not None
+        slow = []
+        for i in range(30):
+            sock = socket.create_connection((host, port), timeout=30)
+            head = (
+                f"POST {API}/subjects HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer junk{i}\r\n"
+                "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"
+            )
+            sock.sendall(head.encode())
+            slow.append(sock)
+        try:
+            time.sleep(1.0)  # the server has read every head and waits for the bodies
+            login = client.post(
+                f"{API}/auth/token", data={"username": "admin@clinic.test", "password": PASSWORD}
+            )
+            assert login.status_code == 200, login.text
+            auth = {"Authorization": f"Bearer {login.json()['access_token']}"}
+            listed = client.get(f"{API}/subjects", headers=auth)
+            assert listed.status_code == 200, listed.text
+        finally:
+            for sock in slow:
+                sock.close()

@@ -1,7 +1,7 @@
 """The admission of API requests (exotune.server.admission), on an app that holds each request.
 
-A request to the inner app waits until the test releases it, so the places and the per-caller
-counts are known exactly when the next request arrives.
+A request to the inner app waits until the test releases it, so the per-caller counts and the
+process's places are known exactly when the next request arrives.
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from typing import Any
 
 import pytest
 
-from exotune.server.admission import AdmissionMiddleware, default_capacity
+from exotune.server.admission import AdmissionMiddleware, Places, default_capacity
+from exotune.server.services.overload import ServerBusyError
 
 pytestmark = pytest.mark.anyio
 
@@ -39,14 +40,21 @@ class HeldApp:
         await send({"type": "http.response.body", "body": b"{}"})
 
 
-def _scope(path: str, *, token: str | None = None, query: bytes = b"", method: str = "GET") -> Any:
-    headers = [(b"authorization", f"Bearer {token}".encode())] if token else []
+def _scope(
+    path: str,
+    *,
+    token: str | None = None,
+    query: bytes = b"",
+    method: str = "GET",
+    headers: list[tuple[bytes, bytes]] | None = None,
+) -> Any:
+    sent = [(b"authorization", f"Bearer {token}".encode())] if token else []
     return {
         "type": "http",
         "method": method,
         "path": path,
         "query_string": query,
-        "headers": headers,
+        "headers": sent + (headers or []),
         "client": ("192.0.2.1", 5000),
     }
 
@@ -73,10 +81,9 @@ async def _settle() -> None:
 
 async def test_one_caller_gets_429_beyond_its_share_at_once() -> None:
     inner = HeldApp()
-    app = AdmissionMiddleware(inner, max_concurrent=10, max_per_caller=3, wait_s=5)
-    held = [
-        asyncio.create_task(_call(app, _scope("/api/v1/subjects", token="a"))) for _ in range(3)
-    ]
+    app = AdmissionMiddleware(inner, max_per_caller=3)
+    subjects = _scope("/api/v1/subjects", token="a")
+    held = [asyncio.create_task(_call(app, subjects)) for _ in range(3)]
     await _settle()
     status, headers, body = await _call(app, _scope("/api/v1/subjects", token="a"))
     assert (status, headers[b"retry-after"]) == (429, b"1")
@@ -89,41 +96,68 @@ async def test_one_caller_gets_429_beyond_its_share_at_once() -> None:
     assert (await _call(app, _scope("/api/v1/subjects", token="a")))[0] == 200  # counts freed
 
 
-async def test_the_process_admits_its_capacity_and_refuses_after_the_wait() -> None:
+async def test_another_spelling_of_the_same_credential_is_the_same_caller() -> None:
+    """Found in review: the scheme's case and an extra cookie made a new caller."""
     inner = HeldApp()
-    app = AdmissionMiddleware(inner, max_concurrent=2, max_per_caller=10, wait_s=0.05)
-    held = [asyncio.create_task(_call(app, _scope("/api/v1/x", token=t))) for t in "ab"]
+    app = AdmissionMiddleware(inner, max_per_caller=1)
+    first = asyncio.create_task(_call(app, _scope("/api/v1/x", token="tok")))
     await _settle()
-    status, headers, body = await _call(app, _scope("/api/v1/x", token="c"))
-    assert (status, headers[b"retry-after"]) == (503, b"1")
-    assert "all 2 request places were taken for 0.05 s" in body["detail"]
-    assert inner.running == 2
-    waiting = asyncio.create_task(_call(app, _scope("/api/v1/x", token="d")))
+    spellings = [
+        _scope("/api/v1/x", headers=[(b"authorization", b"BEARER tok")]),
+        _scope("/api/v1/x", headers=[(b"authorization", b"bearer   tok")]),
+    ]
+    assert [(await _call(app, s))[0] for s in spellings] == [429, 429]
+    cookie = _scope("/api/v1/x", headers=[(b"cookie", b"exotune_session=abc")])
+    held = asyncio.create_task(_call(app, cookie))
     await _settle()
-    inner.release.set()  # a place frees in time for the waiting request
-    assert [s for s, _, _ in await asyncio.gather(*held, waiting)] == [200, 200, 200]
+    other_cookies = _scope("/api/v1/x", headers=[(b"cookie", b"junk=1; exotune_session=abc")])
+    assert (await _call(app, other_cookies))[0] == 429
+    inner.release.set()
+    assert [s for s, _, _ in await asyncio.gather(first, held)] == [200, 200]
 
 
-async def test_streams_and_non_api_paths_take_no_place_and_no_share() -> None:
+async def test_the_process_places_admit_their_capacity_and_refuse_after_the_wait() -> None:
+    places = Places(2, wait_s=0.05)
+    await places.acquire()
+    await places.acquire()
+    with pytest.raises(ServerBusyError, match="all 2 request places were taken for 0.05 s"):
+        await places.acquire()
+    waiting = asyncio.create_task(places.acquire())
+    await _settle()
+    places.release()  # a place frees in time for the waiting request
+    await asyncio.wait_for(waiting, 1)
+    busy = ServerBusyError("x")
+    assert (busy.status_code, busy.headers) == (503, {"Retry-After": "1"})
+
+
+async def test_streams_and_non_api_paths_are_not_counted_per_caller() -> None:
     inner = HeldApp()
-    app = AdmissionMiddleware(inner, max_concurrent=1, max_per_caller=1, wait_s=0.05)
-    poll = _scope("/api/v1/device/state", token="dev", query=b"wait=30")
+    app = AdmissionMiddleware(inner, max_per_caller=1)
+    waiting_poll = [(b"if-none-match", b'"x"')]
+    poll = _scope("/api/v1/device/state", token="dev", query=b"wait=30", headers=waiting_poll)
     events = _scope("/api/v1/tuning-jobs/3/events", token="dev")
     streams = (poll, _scope("/healthz"), poll, events, events)
     tasks = [asyncio.create_task(_call(app, s)) for s in streams]
     await _settle()
     assert inner.running == 5
-    # the one place is still free for a normal request
     normal = asyncio.create_task(_call(app, _scope("/api/v1/device/state", token="dev")))
     await _settle()
-    assert inner.running == 6
+    assert inner.running == 6  # the caller's one share is still free for a normal request
+    # Not streams, so counted: wait=0 or a wait without If-None-Match (answered at once),
+    # and any other path ending in /events.
+    for fake in (
+        _scope("/api/v1/device/state", token="dev", query=b"wait=0.0", headers=waiting_poll),
+        _scope("/api/v1/device/state", token="dev", query=b"wait=5"),
+        _scope("/api/v1/subjects/3/events", token="dev"),
+    ):
+        assert (await _call(app, fake))[0] == 429
     inner.release.set()
     assert [s for s, _, _ in await asyncio.gather(*tasks, normal)] == [200] * 6
 
 
 async def test_without_a_credential_the_address_is_the_caller() -> None:
     inner = HeldApp()
-    app = AdmissionMiddleware(inner, max_concurrent=10, max_per_caller=1, wait_s=5)
+    app = AdmissionMiddleware(inner, max_per_caller=1)
     first = asyncio.create_task(_call(app, _scope("/api/v1/auth/token", method="POST")))
     await _settle()
     assert (await _call(app, _scope("/api/v1/auth/token", method="POST")))[0] == 429
@@ -131,17 +165,17 @@ async def test_without_a_credential_the_address_is_the_caller() -> None:
     assert (await first)[0] == 200
 
 
-def test_the_default_capacity_leaves_the_pool_a_reserve() -> None:
-    assert default_capacity(5, 15) == 18
-    assert default_capacity(1, 0) == 1
-
-
 async def test_device_chunk_uploads_are_left_to_ingestions_own_limits() -> None:
     inner = HeldApp()
-    app = AdmissionMiddleware(inner, max_concurrent=10, max_per_caller=1, wait_s=5)
+    app = AdmissionMiddleware(inner, max_per_caller=1)
     put = _scope("/api/v1/device/trials/4/chunks/7", token="dev", method="PUT")
     tasks = [asyncio.create_task(_call(app, put)) for _ in range(3)]
     await _settle()
-    assert inner.running == 3  # the per-caller share does not apply, the process places do
+    assert inner.running == 3
     inner.release.set()
     assert [s for s, _, _ in await asyncio.gather(*tasks)] == [200] * 3
+
+
+def test_the_default_capacity_leaves_the_pool_a_reserve() -> None:
+    assert default_capacity(5, 15) == 18
+    assert default_capacity(1, 0) == 1

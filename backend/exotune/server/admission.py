@@ -5,7 +5,7 @@ Why (issue 17 #4): a request takes its pooled database connection in its first d
 endpoint. With 40 threads and 15-20 connections, 100-200 concurrent requests left every
 connection held by requests waiting for a thread, and every thread waiting for a connection:
 nothing was answered until the pool timeout (200 concurrent observer requests: 0 answers in
-90 s). Two limits, in the event loop, before any thread or connection is taken:
+90 s). Two limits, both in the event loop, before any thread or connection is taken:
 
 - **per caller** (a bearer token, a session cookie or, without either, the client address):
   at most ``api_max_inflight_per_caller`` requests at once; more get 429 with
@@ -14,16 +14,20 @@ nothing was answered until the pool timeout (200 concurrent observer requests: 0
   (``services/overload.py``: a chunk rate per device, 16 uploads in hand per process);
 - **per process**: at most ``api_max_concurrent`` requests hold a database session at once
   (default: the pool's size + overflow, less two for the work that runs beside requests: job
-  progress, twin checks); a request waits up to ``api_admission_wait_s`` for a place, then
-  gets 503 with ``Retry-After``.
+  progress, twin checks). The place is taken by the request's database session itself
+  (:class:`Places`, a dependency of ``deps.get_session``), so only once the request needs the
+  database: after its body has arrived (a client that sends its body slowly holds a socket, not
+  a place) and only for the endpoint's own work (a job's event stream gives its place back
+  before streaming). A request waits up to ``api_admission_wait_s`` for a place, in the event
+  loop, then gets 503 with ``Retry-After``.
 
-A place is held from the request's start to its last byte. Not counted at all (they last
-long and hold no connection or thread while they wait; each re-reads the database briefly on a
-thread of its own): a device long-poll that waits (``GET /device/state?wait=N``, at most two
-per device anyway) and a tuning job's server-sent events (``GET …/events``, whose database
-session ends before the stream starts); nor anything outside ``/api/`` (health, metrics, the
-dashboard's files). WebSockets are not HTTP requests here. The counters live in the
-process: behind a proxy each process applies them to what it receives.
+The per-caller count runs from the request's start to its last byte. Not counted per caller
+(they last long and hold no connection or thread while they wait): a device long-poll that
+waits (``GET /device/state?wait=N`` with ``If-None-Match``, at most two per device anyway) and
+a tuning job's server-sent events (``GET /tuning-jobs/{id}/events``); nor anything outside
+``/api/`` (health, metrics, the dashboard's files). WebSockets are not HTTP requests here.
+The counters live in the process: behind a proxy each process applies them to what it
+receives.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import re
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -38,12 +43,15 @@ from contextlib import contextmanager
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from .api import API_PREFIX
+from .services.overload import ServerBusyError
 
 #: Connections left for what runs beside requests (job progress, twin re-checks, readyz).
 POOL_RESERVE = 2
 RETRY_AFTER_S = 1
 _LONG_POLL = f"{API_PREFIX}/device/state"
 _CHUNKS = f"{API_PREFIX}/device/trials/"
+_EVENTS = re.compile(re.escape(API_PREFIX) + r"/tuning-jobs/[0-9]+/events")
+SESSION_COOKIE = b"exotune_session"
 
 
 def default_capacity(pool_size: int, max_overflow: int) -> int:
@@ -51,29 +59,45 @@ def default_capacity(pool_size: int, max_overflow: int) -> int:
     return max(1, pool_size + max_overflow - POOL_RESERVE)
 
 
-class AdmissionMiddleware:
-    """The per-caller cap (429) and the process's admission of API requests (503)."""
+class Places:
+    """The process's places for requests that hold a database session (503 when none frees)."""
 
-    def __init__(
-        self, app: ASGIApp, *, max_concurrent: int, max_per_caller: int, wait_s: float
-    ) -> None:
-        self.app = app
-        self.max_concurrent = max_concurrent
-        self.max_per_caller = max_per_caller
+    def __init__(self, capacity: int, *, wait_s: float) -> None:
+        self.capacity = capacity
         self.wait_s = wait_s
-        self._places = asyncio.Semaphore(max_concurrent)
+        self._free = asyncio.Semaphore(capacity)
+
+    async def acquire(self) -> None:
+        """Take a place, waiting up to ``wait_s``; ServerBusyError (503) when none frees."""
+        try:
+            await asyncio.wait_for(self._free.acquire(), timeout=self.wait_s)
+        except TimeoutError:
+            raise ServerBusyError(
+                f"The server is busy: all {self.capacity} request places were taken for "
+                f"{self.wait_s:g} s; retry after Retry-After seconds.",
+                retry_after_s=RETRY_AFTER_S,
+            ) from None
+
+    def release(self) -> None:
+        """Give a place back."""
+        self._free.release()
+
+
+class AdmissionMiddleware:
+    """The per-caller cap of API requests (429 with ``Retry-After``)."""
+
+    def __init__(self, app: ASGIApp, *, max_per_caller: int) -> None:
+        self.app = app
+        self.max_per_caller = max_per_caller
         self._by_caller: Counter[str] = Counter()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not str(scope["path"]).startswith(API_PREFIX + "/"):
+        path = str(scope.get("path", ""))
+        if scope["type"] != "http" or not path.startswith(API_PREFIX + "/") or _is_stream(scope):
             await self.app(scope, receive, send)
             return
-        if _is_stream(scope):  # holds no connection or thread while it waits
-            await self.app(scope, receive, send)
-            return
-        caller = _caller(scope)
-        if str(scope["path"]).startswith(_CHUNKS):  # ingestion's own limits (services/overload)
-            caller = ""
+        # Device chunk uploads: ingestion's own limits (services/overload.py).
+        caller = "" if path.startswith(_CHUNKS) else _caller(scope)
         if caller and self._by_caller[caller] >= self.max_per_caller:
             await _refuse(
                 send,
@@ -83,20 +107,7 @@ class AdmissionMiddleware:
             )
             return
         with self._counted(caller):
-            try:
-                await asyncio.wait_for(self._places.acquire(), timeout=self.wait_s)
-            except TimeoutError:
-                await _refuse(
-                    send,
-                    503,
-                    f"The server is busy: all {self.max_concurrent} request places were taken "
-                    f"for {self.wait_s:g} s; retry after Retry-After seconds.",
-                )
-                return
-            try:
-                await self.app(scope, receive, send)
-            finally:
-                self._places.release()
+            await self.app(scope, receive, send)
 
     @contextmanager
     def _counted(self, caller: str) -> Iterator[None]:
@@ -113,31 +124,42 @@ class AdmissionMiddleware:
 
 
 def _caller(scope: Scope) -> str:
-    """Who is asking: a digest of the credential sent, else the client's address."""
-    credential = b""
+    """Who is asking: a digest of the credential itself, else the client's address.
+
+    The bearer token after its scheme (any case), or the value of the session cookie alone:
+    another spelling of the scheme or another cookie beside it is the same caller.
+    """
     for name, value in scope.get("headers", []):
-        if name == b"authorization" and value[:7].lower() == b"bearer ":
-            credential = value
-            break
-        if name == b"cookie" and b"exotune_session=" in value:
-            credential = value
-    if credential:
-        return "c:" + hashlib.sha256(credential).hexdigest()[:32]
+        if name == b"authorization":
+            scheme, _, token = value.partition(b" ")
+            if scheme.lower() == b"bearer" and token.strip():
+                return "t:" + hashlib.sha256(token.strip()).hexdigest()[:32]
+        elif name == b"cookie":
+            for part in value.split(b";"):
+                key, _, cookie = part.strip().partition(b"=")
+                if key == SESSION_COOKIE and cookie:
+                    return "s:" + hashlib.sha256(cookie).hexdigest()[:32]
     client = scope.get("client")
     return "a:" + (str(client[0]) if client else "unknown")
 
 
 def _is_stream(scope: Scope) -> bool:
-    """A device long-poll that waits, or a job's server-sent events: long, and idle inside."""
+    """A device long-poll that waits, or a tuning job's server-sent events."""
     if scope["method"] != "GET":
         return False
     path = str(scope["path"])
-    if path.endswith("/events"):
+    if _EVENTS.fullmatch(path):
         return True
-    if path != _LONG_POLL:
+    if path != _LONG_POLL or not any(n == b"if-none-match" for n, _ in scope.get("headers", [])):
         return False
-    query = bytes(scope.get("query_string", b"")).decode("latin-1")
-    return any(part.startswith("wait=") and part != "wait=0" for part in query.split("&") if part)
+    for part in bytes(scope.get("query_string", b"")).decode("latin-1").split("&"):
+        name, _, value = part.partition("=")
+        if name == "wait":
+            try:
+                return float(value) > 0
+            except ValueError:
+                return False
+    return False
 
 
 async def _refuse(send: Send, status: int, detail: str) -> None:

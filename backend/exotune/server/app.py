@@ -23,7 +23,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from .. import __version__
-from .admission import AdmissionMiddleware, default_capacity
+from .admission import AdmissionMiddleware, Places, default_capacity
 from .api import API_PREFIX
 from .api import audit as audit_api
 from .api import auth as auth_api
@@ -128,13 +128,12 @@ def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
     request's log line and metrics, nosniff on every answer, the body limit, and innermost the
     admission (admission.py), so every refusal is logged, counted and carries the headers.
     """
-    app.add_middleware(
-        AdmissionMiddleware,
-        max_concurrent=settings.api_max_concurrent
+    app.state.places = Places(  # taken by each request's database session (deps.py)
+        settings.api_max_concurrent
         or default_capacity(settings.db_pool_size, settings.db_max_overflow),
-        max_per_caller=settings.api_max_inflight_per_caller,
         wait_s=settings.api_admission_wait_s,
     )
+    app.add_middleware(AdmissionMiddleware, max_per_caller=settings.api_max_inflight_per_caller)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(NoSniffMiddleware)  # on refusals of the body limit too
     # Outside the body limit, so a refused upload is logged and counted too.

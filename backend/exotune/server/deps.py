@@ -12,7 +12,7 @@ never a success the database does not hold.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -26,6 +26,7 @@ from fastapi.security import (
 from sqlalchemy.orm import Session
 
 from . import authz
+from .admission import Places
 from .db.models import AuthTokenRow, DeviceRow, UserRow
 from .errors import AppError
 from .push.hub import TwinHub
@@ -63,7 +64,23 @@ def get_settings(request: Request) -> Settings:
     return settings
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def admitted(request: Request) -> AsyncIterator[None]:
+    """One of the process's places for requests with a database session (admission.py).
+
+    Taken in the event loop once the body has arrived, before any thread or connection; given
+    back when the endpoint returns (503 with Retry-After when none frees in time).
+    """
+    places: Places = request.app.state.places
+    await places.acquire()
+    try:
+        yield
+    finally:
+        places.release()
+
+
+def get_session(
+    request: Request, _place: Annotated[None, Depends(admitted, scope="function")]
+) -> Iterator[Session]:
     """One database session per request: commit on success, roll back on error."""
     session: Session = request.app.state.sessions()
     try:

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import Field
 
-from .common import InputModel, OutputModel
+from .common import InputModel, OutputModel, Text
 
 
 class ThresholdSetCreate(InputModel):
@@ -56,7 +56,7 @@ class ApprovalIn(InputModel):
 class RejectionIn(InputModel):
     """Why the set is rejected."""
 
-    reason: str = Field(min_length=1, max_length=255)
+    reason: Text = Field(min_length=1, max_length=255)
 
 
 class ThresholdSetOut(OutputModel):
