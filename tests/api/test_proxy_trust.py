@@ -78,35 +78,29 @@ def test_a_wildcard_or_garbage_is_refused_with_a_sentence(value: str) -> None:
         Settings(trusted_proxies=value)
 
 
-def test_exotune_serve_ignores_forwarded_for_from_localhost(tmp_path: Path) -> None:
-    """uvicorn's own default trusts 127.0.0.1's headers; `exotune serve` turns that off."""
-    env = _env(Settings(data_dir=tmp_path / "data"), _free_port()) | {
-        "EXOTUNE_LOGIN_MAX_FAILURES_PER_CLIENT": "2"
-    }
+@pytest.mark.parametrize(
+    ("trusted", "codes"),
+    [
+        # uvicorn's own default trusts 127.0.0.1's headers; `exotune serve` turns that off.
+        (None, [401, 401, 429]),
+        ("127.0.0.1", [401, 401, 401]),  # a configured proxy is believed
+    ],
+    ids=["ignored-from-localhost", "believed-from-a-configured-proxy"],
+)
+def test_exotune_serve_believes_forwarded_for_only_from_configured_proxies(
+    tmp_path: Path, trusted: str | None, codes: list[int]
+) -> None:
+    env = _env(Settings(data_dir=tmp_path / "data"), _free_port())
+    env["EXOTUNE_LOGIN_MAX_FAILURES_PER_CLIENT"] = "2"
+    if trusted is not None:
+        env["EXOTUNE_TRUSTED_PROXIES"] = trusted
     with running_server(env) as (client, _output):
-        codes = []
-        for i in range(3):
-            response = client.post(
+        got = [
+            client.post(
                 f"{API}/auth/token",
                 data=_login_form(i),
                 headers={"X-Forwarded-For": f"198.51.100.{i + 1}"},
-            )
-            codes.append(response.status_code)
-    assert codes == [401, 401, 429]
-
-
-def test_exotune_serve_believes_a_configured_proxy(tmp_path: Path) -> None:
-    env = _env(Settings(data_dir=tmp_path / "data"), _free_port()) | {
-        "EXOTUNE_LOGIN_MAX_FAILURES_PER_CLIENT": "2",
-        "EXOTUNE_TRUSTED_PROXIES": "127.0.0.1",
-    }
-    with running_server(env) as (client, _output):
-        codes = []
-        for i in range(3):
-            response = client.post(
-                f"{API}/auth/token",
-                data=_login_form(i),
-                headers={"X-Forwarded-For": f"198.51.100.{i + 1}"},
-            )
-            codes.append(response.status_code)
-    assert codes == [401, 401, 401]
+            ).status_code
+            for i in range(3)
+        ]
+    assert got == codes

@@ -132,13 +132,18 @@ async def _burst(base_url: str, calls: list[Call]) -> list[Answer]:
         return list(await asyncio.gather(*(one(call) for call in calls)))
 
 
-def test_400_concurrent_logged_in_requests_are_all_answered(settings: Settings) -> None:
+def _served(settings: Settings) -> dict[str, str]:
+    """The environment of a server on ``settings``, its schema upgraded and its admin made."""
     env = _env(settings, _free_port())
     if settings.database_url:
         upgraded = _cli(env, "db", "upgrade")
         assert upgraded.returncode == 0, upgraded.stderr
     create_admin(env)
-    with running_server(env) as (client, _output):
+    return env
+
+
+def test_400_concurrent_logged_in_requests_are_all_answered(settings: Settings) -> None:
+    with running_server(_served(settings)) as (client, _output):
         calls, prefix = _set_up(client)
         assert len(calls) == 400
         answers = asyncio.run(_burst(str(client.base_url), calls))
@@ -172,12 +177,7 @@ def test_400_concurrent_logged_in_requests_are_all_answered(settings: Settings) 
 @pytest.mark.parametrize("n", [200])
 def test_one_caller_sending_200_at_once_is_answered_at_once(settings: Settings, n: int) -> None:
     """The reproduction of the finding: one observer, 200 concurrent GET /subjects?limit=1."""
-    env = _env(settings, _free_port())
-    if settings.database_url:
-        upgraded = _cli(env, "db", "upgrade")
-        assert upgraded.returncode == 0, upgraded.stderr
-    create_admin(env)
-    with running_server(env) as (client, _output):
+    with running_server(_served(settings)) as (client, _output):
         admin = _token(client, "admin@clinic.test", PASSWORD)
         calls = [Call("flood", "GET", f"{API}/subjects?limit=1", admin)] * n
         answers = asyncio.run(_burst(str(client.base_url), calls))
@@ -185,15 +185,6 @@ def test_one_caller_sending_200_at_once_is_answered_at_once(settings: Settings, 
     assert set(statuses) <= {200, 429}, statuses
     assert statuses[200] >= 1
     assert all(a.retry_after == "1" for a in answers if a.status == 429)
-
-
-def _served(settings: Settings) -> dict[str, str]:
-    env = _env(settings, _free_port())
-    if settings.database_url:
-        upgraded = _cli(env, "db", "upgrade")
-        assert upgraded.returncode == 0, upgraded.stderr
-    create_admin(env)
-    return env
 
 
 def test_event_streams_of_unknown_jobs_do_not_stall_the_process(settings: Settings) -> None:
