@@ -51,7 +51,9 @@ RETRY_AFTER_S = 1
 _LONG_POLL = f"{API_PREFIX}/device/state"
 _CHUNKS = f"{API_PREFIX}/device/trials/"
 _EVENTS = re.compile(re.escape(API_PREFIX) + r"/tuning-jobs/[0-9]+/events")
-SESSION_COOKIE = b"exotune_session"
+#: The browser session cookie (deps.py reads it under this name too).
+SESSION_COOKIE = "exotune_session"
+_SESSION_COOKIE = SESSION_COOKIE.encode()
 
 
 def default_capacity(pool_size: int, max_overflow: int) -> int:
@@ -137,7 +139,7 @@ def _caller(scope: Scope) -> str:
         elif name == b"cookie":
             for part in value.split(b";"):
                 key, _, cookie = part.strip().partition(b"=")
-                if key == SESSION_COOKIE and cookie:
+                if key == _SESSION_COOKIE and cookie:
                     return "s:" + hashlib.sha256(cookie).hexdigest()[:32]
     client = scope.get("client")
     return "a:" + (str(client[0]) if client else "unknown")

@@ -26,6 +26,7 @@ from fastapi.security import (
 from sqlalchemy.orm import Session
 
 from . import authz
+from .admission import SESSION_COOKIE as SESSION_COOKIE
 from .admission import Places
 from .db.models import AuthTokenRow, DeviceRow, UserRow
 from .errors import AppError
@@ -35,7 +36,6 @@ from .services.devices import authenticate_device
 from .services.signing import SigningKey
 from .settings import Settings
 
-SESSION_COOKIE = "exotune_session"
 CSRF_COOKIE = "exotune_csrf"
 CSRF_HEADER = "X-CSRF-Token"
 
