@@ -55,8 +55,8 @@ from live_server import running_server
 from machine import cpu_model, process_cpu_s
 
 API = "/api/v1"
-ADMIN = ("bench-admin@clinic.example", "benchmark admin password")
-CLINICIAN = ("bench-clinician@clinic.example", "benchmark clinician password")
+ADMIN = ("bench-admin@clinic.example", "quiet orchard lantern one")
+CLINICIAN = ("bench-clinician@clinic.example", "quiet orchard lantern two")
 MQTT_URL = "mqtt://127.0.0.1:1883"
 TARGETS_S = {"longpoll": 2.0, "mqtt": 1.0}
 APPLY_TIMEOUT_S = 30.0
@@ -96,6 +96,7 @@ def _seconds(iso: str) -> float:
 def clinic_server(data_dir: Path, mqtt_url: str | None) -> Iterator[tuple[str, int]]:
     """The server of one mode (long-poll only, or with MQTT); yields (url, pid)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
+    env["EXOTUNE_ALLOW_SELF_APPROVAL"] = "true"  # one clinician proposes and signs
     if mqtt_url is not None:
         env["EXOTUNE_MQTT_URL"] = mqtt_url
     with running_server(data_dir, env, admin=ADMIN) as served:

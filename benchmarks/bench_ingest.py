@@ -49,7 +49,7 @@ from machine import cpu_model, process_cpu_s
 
 API = "/api/v1"
 ADMIN_EMAIL = "bench-admin@clinic.example"
-ADMIN_PASSWORD = "benchmark password"
+ADMIN_PASSWORD = "quiet orchard lantern"
 N_DEVICES = 10
 TARGET_SAMPLES_PER_S = 250_000
 

@@ -43,7 +43,7 @@ from machine import cpu_model
 
 API = "/api/v1"
 ADMIN_EMAIL = "bench-admin@clinic.example"
-ADMIN_PASSWORD = "benchmark password"
+ADMIN_PASSWORD = "quiet orchard lantern"
 TARGET_P95_MS = 150.0
 WARMUP_CHUNKS = 5  # the first frames also build the plot: not measured
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"

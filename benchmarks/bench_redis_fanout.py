@@ -40,7 +40,7 @@ from live_server import exotune_command, free_port
 from machine import cpu_model
 
 API = "/api/v1"
-PASSWORD = "benchmark password"
+PASSWORD = "quiet orchard lantern"
 ADMIN = "bench-admin@clinic.example"
 CLINICIAN = "bench-clin@clinic.example"
 
@@ -216,6 +216,7 @@ def main() -> None:
           f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load {os.getloadavg()[0]:.1f}")  # fmt: skip
     base = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
+    base["EXOTUNE_ALLOW_SELF_APPROVAL"] = "true"  # one clinician proposes and signs
     rows = []
     with tempfile.TemporaryDirectory(prefix="exotune-fanout-") as tmp:
         data = Path(tmp) / "data"

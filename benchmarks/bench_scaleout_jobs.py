@@ -45,7 +45,7 @@ from live_server import exotune_command, postgres_database, running_server, runn
 from machine import cpu_model, process_cpu_s, tree_cpu_s
 
 API = "/api/v1"
-PASSWORD = "benchmark password"
+PASSWORD = "quiet orchard lantern"
 ADMIN = ("bench-admin@clinic.example", PASSWORD)
 CLINICIAN = "bench-clin@clinic.example"
 PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/test"

@@ -15,6 +15,12 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     for name in ("COLUMNS", "LINES"):
         os.environ.pop(name, None)
 
+# One person plays every clinician in most tests: they propose a set (or start its tuning job)
+# and sign it. The server's default refuses that (a second clinician signs: issue 17), so the
+# tests' servers and Settings allow it unless a test says otherwise; the rule itself is tested
+# with it off (tests/api/test_four_eyes.py) and the default is checked there too.
+os.environ.setdefault("EXOTUNE_ALLOW_SELF_APPROVAL", "true")
+
 TESTS = Path(__file__).parent
 DATA_DIR = TESTS / "data"
 # `make unit` hands whole files to its pytest-xdist workers in collection order

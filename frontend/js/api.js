@@ -135,3 +135,5 @@ export async function estimateClock(rounds = 5) {
 export const login = (email, password) => post("/auth/login", { email, password });
 export const logout = () => post("/auth/logout");
 export const me = () => get("/auth/me");
+export const changePassword = (currentPassword, newPassword) => post("/auth/password",
+  { current_password: currentPassword, new_password: newPassword });

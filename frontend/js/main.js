@@ -16,13 +16,26 @@ const ROUTES = [
   [/^live$/, "live", "observer", "Live session"],
   [/^trials\/(\d+)$/, "trial", "observer", null],
   [/^jobs\/(\d+)$/, "job", "observer", null],
+  [/^runs\/(\d+)$/, "run", "observer", null],
   [/^devices$/, "devices", "observer", "Devices"],
   [/^audit$/, "audit", "admin", "Audit log"],
+  [/^password$/, "password", "observer", null],
 ];
 const NAV = [["subjects", "Subjects"], ["live", "Live session"], ["devices", "Devices"],
   ["audit", "Audit log", "admin"]];
 
 export const state = { user: null };
+
+/** True when the logged-in user must change their password before anything else. */
+function passwordDue() {
+  return Boolean(state.user && state.user.must_change_password);
+}
+
+/** Who is logged in now; unsent labels are sent from any page once the password is current. */
+function setUser(user) {
+  state.user = user;
+  if (!passwordDue()) outbox.start(user);
+}
 
 /** True when the logged-in user has at least this role. */
 export function hasRole(role) {
@@ -52,7 +65,8 @@ function renderChrome(current) {
     replace(who);
     return;
   }
-  replace(nav, NAV.filter(([, , role]) => !role || hasRole(role)).map(([path, label]) =>
+  const links = passwordDue() ? [] : NAV.filter(([, , role]) => !role || hasRole(role));
+  replace(nav, links.map(([path, label]) =>
     h("a", { href: `#/${path}`, hook: `nav-${path}`,
       "aria-current": current.startsWith(path) ? "page" : null }, label)));
   const out = h("button", { type: "button", hook: "logout" }, "Log out");
@@ -62,9 +76,11 @@ function renderChrome(current) {
     state.user = null;
     navigate("login");
   });
+  const password = h("a", { href: "#/password", hook: "change-password",
+    "aria-current": current === "password" ? "page" : null }, "Change password");
   replace(who, h("span", { hook: "whoami" }, state.user.email), " ",
     h("span", { class: "role badge neutral", hook: "whoami-role",
-      style: { color: "inherit" } }, state.user.role), out);
+      style: { color: "inherit" } }, state.user.role), password, out);
 }
 
 let active = null; // {controller, cleanup}
@@ -80,14 +96,19 @@ async function route() {
   clearBanners();
   if (!state.user && path !== "login") {
     try {
-      state.user = await api.me();
-      outbox.start(state.user); // unsent labels are sent from any page, not only the live one
+      setUser(await api.me());
     } catch (err) {
       if (err.status !== 401) showError(err, "Could not check who is logged in");
       const next = window.location.hash && path !== "login" ? window.location.hash : "";
       window.location.hash = `#/login${next ? `?next=${encodeURIComponent(next)}` : ""}`;
       return;
     }
+  }
+  if (passwordDue() && path !== "password" && path !== "login") {
+    // the server answers 403 to everything else until the password is changed
+    const next = window.location.hash ? `?next=${encodeURIComponent(window.location.hash)}` : "";
+    window.location.hash = `#/password${next}`;
+    return;
   }
   const found = ROUTES.find(([pattern]) => pattern.test(path));
   renderChrome(path);
@@ -111,7 +132,7 @@ async function route() {
     const params = path.match(pattern).slice(1);
     const cleanup = await view.render(main, {
       params, query, signal: controller.signal, user: state.user, navigate, hasRole,
-      setUser: (user) => { state.user = user; outbox.start(user); renderChrome(path); },
+      setUser: (user) => { setUser(user); renderChrome(path); },
     });
     if (active && active.controller === controller) active.cleanup = cleanup || null;
     main.dataset.ready = viewName;

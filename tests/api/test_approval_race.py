@@ -14,7 +14,10 @@ from typing import Any
 import pytest
 from sqlalchemy import func, select
 
+from exotune.core.types import ThresholdSet
 from exotune.server.db.models import AuditEventRow, ThresholdSetRow
+from exotune.server.services.set_verdicts import UNPROVEN
+from exotune.server.services.threshold_sets import add_proposed
 
 from .factories import PASSWORD, make_subject, make_token, make_user
 from .helpers import API, Api, acknowledging, bearer
@@ -147,3 +150,40 @@ async def test_concurrent_proposals_each_get_their_own_version(api: Api) -> None
     )
     assert [a.status_code for a in answers] == [201] * SENDS, [a.text for a in answers]
     assert sorted(a.json()["version"] for a in answers) == list(range(1, SENDS + 1))
+
+
+async def test_concurrent_approvals_of_a_set_without_a_verdict_judge_and_approve_it_once(
+    api: Api,
+) -> None:
+    """A set no job judged (imported, manual from an older server) is judged at approval
+    (issue 16); eight sends at once, each naming what it is approved despite, still make one
+    approval and one verdict in the trail."""
+    for _ in range(ROUNDS):
+        with api.db() as s:
+            clinician = bearer(make_token(s, make_user(s, role="clinician")))
+            subject = make_subject(s)
+            document = ThresholdSet.default(subject.exo_model).to_dict()
+            document["thresholds"]["W-SD"] = 9.0
+            row = add_proposed(
+                s,
+                subject=subject,
+                thresholds=ThresholdSet.from_dict(document),
+                source_method="manual",
+                actor="t",
+            )
+            set_id, subject_id, version = row.id, subject.id, row.version
+        body = SIGNATURE | {"approve_despite": [UNPROVEN]}
+        headers = clinician | {"If-Match": f'"{version}"'}
+        url = f"{API}/threshold-sets/{set_id}/approve"
+        answers = await asyncio.gather(
+            *(api.client.post(url, json=body, headers=headers) for _ in range(SENDS))
+        )
+        codes = sorted(a.status_code for a in answers)
+        assert codes.count(200) == 1, [(a.status_code, a.text) for a in answers]
+        assert set(codes) <= {200, 409, 412}, codes
+        assert _statuses(api, subject_id) == ["approved"]
+        for action in ("threshold_set.approved", "threshold_set.judged"):
+            entries = _count(
+                api, AuditEventRow.action == action, AuditEventRow.entity_id == str(set_id)
+            )
+            assert entries == 1, action

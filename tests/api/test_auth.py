@@ -35,8 +35,9 @@ async def test_token_me_logout(api: Api) -> None:
     )
     assert response.status_code == 200
     body = response.json()
-    assert set(body) == {"access_token", "token_type", "expires_in"}
+    assert set(body) == {"access_token", "token_type", "expires_in", "must_change_password"}
     assert body["expires_in"] == 24 * 3600
+    assert body["must_change_password"] is False
     token = body["access_token"]
     me = await api.client.get(f"{API}/auth/me", headers=bearer(token))
     assert me.status_code == 200
@@ -47,6 +48,8 @@ async def test_token_me_logout(api: Api) -> None:
         "active": True,
         "created_at": me.json()["created_at"],
         "reaction_latency_s": 0.25,
+        "password_changed_at": me.json()["password_changed_at"],
+        "must_change_password": False,
     }
     with api.db() as s:  # only the digest is stored
         stored = s.scalars(select(AuthTokenRow.token_hash)).all()
@@ -199,7 +202,14 @@ async def test_failed_logins_are_rate_limited_per_email(api: Api) -> None:
         assert count_rows(s, LoginFailureRow)["login_failures"] == 5
         actions = s.scalars(select(AuditEventRow.action).order_by(AuditEventRow.id)).all()
         assert actions.count("auth.login_failed") == 5
-        assert actions.count("auth.login_blocked") == 2
+        # The block's first refusal is an entry; the second is counted in the block's entry,
+        # written at the pair's next login (issue 17, finding 8).
+        assert actions.count("auth.login_blocked") == 1
+        counted = s.scalars(
+            select(AuditEventRow.after).where(AuditEventRow.action == "auth.logins_refused")
+        ).all()
+        assert [e["refused"] for e in counted] == [1]
+        assert actions[-2:] == ["auth.logins_refused", "auth.login"]
 
 
 async def test_success_resets_the_email_count_but_keeps_the_rows(api: Api) -> None:

@@ -80,7 +80,7 @@ CASES: list[tuple[str, str, dict[str, Any], int, tuple[str, ...]]] = [
         "/subjects",
         {"json": {"code": "S-1", "exo_model": "ewalk", "weight_kg": -3}},
         422,
-        ("'weight_kg'", "greater than 0"),
+        ("'weight_kg'", "greater than or equal to 2"),
     ),
     (
         "POST",

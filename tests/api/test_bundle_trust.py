@@ -8,6 +8,7 @@ field is checked too, and a bad one is one ``error:`` line with nothing written.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -39,11 +40,12 @@ from exotune.server.db.models import (
     TrialRow,
     VisitSessionRow,
 )
-from exotune.server.errors import InvalidInputError
+from exotune.server.errors import ConflictError, InvalidInputError
 from exotune.server.schemas.devices import DeviceCreate
 from exotune.server.schemas.subjects import SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
 from exotune.server.services.approvals import NotAcknowledgedError, approve
+from exotune.server.services.archive_import import import_subject
 from exotune.server.services.archive_signature import sign_manifest
 from exotune.server.services.audit import list_events, verify_chain
 from exotune.server.services.devices import create_device
@@ -56,6 +58,7 @@ from exotune.server.services.users import create_user, get_by_email
 from exotune.server.settings import Settings
 
 HERE = "clinician@target.example"
+SENDS = 8  # imports at once
 GHOST = "chief@nowhere.example"  # signs nothing anywhere
 runner = CliRunner()
 
@@ -221,7 +224,13 @@ def test_forged_approvals_are_signed_here_or_never(
         assert here is not None
         with pytest.raises(NotAcknowledgedError) as judged:  # judged here first (issue 16)
             approve(
-                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+                s,
+                set_id=sets[1].id,
+                user=here,
+                password=PASSWORD,
+                meaning="reviewed",
+                if_match=2,
+                allow_self_approval=True,
             )
     with transaction(session_factory(engine)) as s:
         here = get_by_email(s, HERE)
@@ -233,6 +242,7 @@ def test_forged_approvals_are_signed_here_or_never(
             password=PASSWORD,
             meaning="reviewed",
             if_match=2,
+            allow_self_approval=True,
             approve_despite=judged.value.missing,
         )
     engine.dispose()
@@ -560,6 +570,51 @@ def test_a_verdict_in_the_zip_is_the_exporters_word(
         assert here is not None
         with pytest.raises(NotAcknowledgedError):  # judged here: not offered on this trial
             approve(
-                s, set_id=sets[1].id, user=here, password=PASSWORD, meaning="reviewed", if_match=2
+                s,
+                set_id=sets[1].id,
+                user=here,
+                password=PASSWORD,
+                meaning="reviewed",
+                if_match=2,
+                allow_self_approval=True,
             )
+    engine.dispose()
+
+
+def test_concurrent_imports_of_one_zip_make_one_subject(source: Path, settings: Settings) -> None:
+    """Eight imports of one zip at once (two operators, a retried script): exactly one makes
+    the subject; the others are refused in a sentence and write nothing of their own."""
+    _target(settings)
+    engine = make_engine(settings)
+    factory = session_factory(engine)
+    data = source.read_bytes()
+    start = threading.Barrier(SENDS)
+    outcomes: list[str] = []
+
+    def one() -> None:
+        start.wait()
+        try:
+            with transaction(factory) as s:
+                import_subject(s, data=data, as_user=get_by_email(s, HERE))
+            outcomes.append("imported")
+        except (ConflictError, InvalidInputError) as exc:
+            outcomes.append(exc.message)
+
+    threads = [threading.Thread(target=one) for _ in range(SENDS)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=300)
+    assert len(outcomes) == SENDS, outcomes
+    assert outcomes.count("imported") == 1, outcomes
+    refusal = (
+        f"A subject with the code {CODE!r} exists already; an import never merges into an "
+        "existing subject."
+    )
+    assert [o for o in outcomes if o != "imported"] == [refusal] * (SENDS - 1)
+    with transaction(factory) as s:
+        assert s.scalar(select(func.count()).select_from(SubjectRow)) == 1
+        assert len(list_events(s, action="subject.imported")) == 1
+        assert [r.version for r in _sets(settings)] == [1, 2]
+        assert verify_chain(s).ok
     engine.dispose()

@@ -89,6 +89,7 @@ def _worker_env(settings: Settings) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
     env |= {
         "EXOTUNE_DATA_DIR": str(settings.data_dir),
+        "EXOTUNE_ALLOW_SELF_APPROVAL": str(settings.allow_self_approval).lower(),
         "EXOTUNE_REDIS_URL": str(settings.redis_url),
         "EXOTUNE_CELERY_QUEUE": settings.celery_queue,
         "EXOTUNE_JOB_STALE_S": str(settings.job_stale_s),

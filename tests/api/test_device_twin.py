@@ -251,7 +251,7 @@ async def test_tampering_with_any_field_breaks_the_document(api: Api) -> None:
     doc = (await _state(api, w)).json()["desired"]["threshold_set"]
     key = await _public_key(api)
     document.verify(doc, public_key=key, device_serial=w.serial, exo_model="ewalk")
-    assert set(doc) == {*document.FIELDS, "signature"}
+    assert set(doc) == {*document.FIELDS, document.SUBJECT_ID, "signature"}
     for name in doc:
         if name == "signature":
             raw = bytearray(base64.b64decode(doc["signature"]))
@@ -266,6 +266,9 @@ async def test_tampering_with_any_field_breaks_the_document(api: Api) -> None:
     nested["thresholds"]["SD-W"] += 0.01
     with pytest.raises(document.DocumentRejected, match="signature"):
         document.verify(nested, public_key=key, device_serial=w.serial, exo_model="ewalk")
+    stripped = {k: v for k, v in doc.items() if k != document.SUBJECT_ID}  # signed: not removable
+    with pytest.raises(document.DocumentRejected, match="signature"):
+        document.verify(stripped, public_key=key, device_serial=w.serial, exo_model="ewalk")
 
 
 async def test_sets_outside_omega_or_for_another_model_are_never_signed(api: Api) -> None:
@@ -347,6 +350,48 @@ async def test_a_device_given_to_a_subject_without_an_approved_set_drops_the_pre
     await _approve(api, b, (await _propose(api, b, W_SD=9.5))["id"])
     own = (await _state(api, b)).json()["desired"]["threshold_set"]
     assert (own["version"], applier.offer(own).status) == (1, OfferStatus.PENDING)
+    assert applier.apply_if_idle() is not None
+
+
+async def test_renaming_the_subject_during_a_session_reissues_a_document_the_device_takes(
+    api: Api,
+) -> None:
+    """Review finding F6: the device orders another code's document by ``issued_at``; the
+    renamed subject's document was issued at the approval, so the device refused it as a
+    replay and kept the old code's copy. Issued at the rename, it is taken (both the
+    approved set and the defaults), and the old code's copy is then refused as a replay."""
+    w = _world(api)
+    await _open_session(api, w)
+    applier = ThresholdApplier(
+        device_serial=w.serial,
+        exo_model="ewalk",
+        public_key=await _public_key(api),
+        sample_rate_hz=100.0,
+        grf_reference=700.0,
+    )
+    defaults = (await _state(api, w)).json()["desired"]["threshold_set"]
+    for step in ("defaults", "approved"):
+        if step == "approved":
+            await _approve(api, w, (await _propose(api, w, W_S=21.0))["id"])
+        held = (await _state(api, w)).json()["desired"]["threshold_set"]
+        assert applier.offer(held).status is OfferStatus.PENDING, step
+        assert applier.apply_if_idle() is not None
+        code = f"{step[:3].upper()}-{w.serial}"
+        renamed = await api.client.patch(
+            f"{API}/subjects/{w.subject_id}", json={"code": code}, headers=w.clinician
+        )
+        assert renamed.status_code == 200, renamed.text
+        reissued = (await _state(api, w)).json()["desired"]["threshold_set"]
+        assert (reissued["subject_code"], reissued["version"]) == (code, held["version"])
+        assert reissued["issued_at"] > held["issued_at"]
+        offered = applier.offer(reissued)
+        assert offered.status is OfferStatus.PENDING, (step, offered.reason)
+        assert applier.pending is None  # same thresholds: in force at once
+        assert applier.applied is not None
+        assert applier.applied.document["subject_code"] == code
+        assert applier.offer(held).status is OfferStatus.REJECTED  # the old code's copy
+    assert applier.thresholds[Transition.W_S] == 21.0
+    assert defaults["version"] == document.DEFAULTS_VERSION
 
 
 async def test_detector_settings_outside_their_envelope_are_refused_at_propose(
@@ -712,3 +757,58 @@ async def test_mqtt_reports_are_ignored_unless_accepted(settings: Settings, brok
             assert _audits(api, "device.applied") == []
         finally:
             forger.close()
+
+
+async def test_a_code_reused_by_another_subject_does_not_keep_the_first_subjects_set(
+    api: Api,
+) -> None:
+    """Review finding H1: B (SIM-x, v2 approved) on the device; B renamed, A renamed to B's old
+    code and given the device with its v1. The device compared codes, held "SIM-x v2", and
+    refused A's v1 (and A's defaults) as a replay: it ran B's set on A. Documents carry the
+    subject's id now; the device orders by it."""
+    b = _world(api)
+    await _open_session(api, b)
+    await _approve(api, b, (await _propose(api, b, W_S=21.0))["id"])
+    await _approve(api, b, (await _propose(api, b, W_S=22.5))["id"])
+    applier = ThresholdApplier(
+        device_serial=b.serial,
+        exo_model="ewalk",
+        public_key=await _public_key(api),
+        sample_rate_hz=100.0,
+        grf_reference=700.0,
+    )
+    held = (await _state(api, b)).json()["desired"]
+    assert (held["threshold_set"]["version"], held["threshold_set"]["subject_id"]) == (
+        2,
+        b.subject_id,
+    )
+    assert applier.offer(held["threshold_set"]).status is OfferStatus.PENDING
+    assert applier.apply_if_idle() is not None
+    b_code = held["threshold_set"]["subject_code"]
+
+    with api.db() as s:
+        a_subject = make_subject(s, exo_model="ewalk")
+    a = World(b.clinician, b.clinician_email, b.device, b.device_id, b.serial, a_subject.id)
+    for what, subject_id, code in (
+        ("B", b.subject_id, f"OLD-{b.serial}"),
+        ("A", a.subject_id, b_code),
+    ):
+        renamed = await api.client.patch(
+            f"{API}/subjects/{subject_id}", json={"code": code}, headers=b.clinician
+        )
+        assert renamed.status_code == 200, (what, renamed.text)
+    ended = await api.client.post(f"{API}/sessions/{held['session_id']}/end", headers=b.clinician)
+    assert ended.status_code == 200
+    await _open_session(api, a)
+    for step in ("defaults", "approved"):
+        if step == "approved":
+            await _approve(api, a, (await _propose(api, a, W_S=25.0))["id"])
+        doc = (await _state(api, a)).json()["desired"]["threshold_set"]
+        assert (doc["subject_code"], doc["subject_id"]) == (b_code, a.subject_id)
+        offered = applier.offer(doc)
+        assert offered.status is OfferStatus.PENDING, (step, offered.reason)
+        assert applier.apply_if_idle() is not None
+    assert applier.thresholds[Transition.W_S] == 25.0  # A's own v1, not B's v2
+    replayed = applier.offer(held["threshold_set"])  # B's document under the same code
+    assert replayed.status is OfferStatus.REJECTED
+    assert "not after the held one" in (replayed.reason or "")

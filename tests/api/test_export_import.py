@@ -148,7 +148,15 @@ def _build(settings: Settings) -> None:
         assert proposed.metrics["offered"] is True, proposed.metrics
         user = s.scalar(select(type(clinician)).where(type(clinician).email == CLINICIAN))
         assert user is not None
-        approve(s, set_id=proposed.id, user=user, password=PASSWORD, meaning="reviewed", if_match=1)
+        approve(
+            s,
+            set_id=proposed.id,
+            user=user,
+            password=PASSWORD,
+            meaning="reviewed",
+            if_match=1,
+            allow_self_approval=True,
+        )
         bo = create_job(
             s,
             subject_id=subject_id,

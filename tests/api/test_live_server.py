@@ -43,6 +43,8 @@ def _free_port() -> int:
 def _env(settings: Settings, port: int) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
     env |= {"EXOTUNE_DATA_DIR": str(settings.data_dir), "EXOTUNE_PORT": str(port)}
+    # the test's own setting (tests/conftest.py: one person proposes and signs in most tests)
+    env["EXOTUNE_ALLOW_SELF_APPROVAL"] = str(settings.allow_self_approval).lower()
     if settings.database_url:
         env["EXOTUNE_DATABASE_URL"] = settings.database_url
     return env
@@ -266,6 +268,35 @@ def test_serve_demo_seeds_once_and_its_accounts_log_in(tmp_path: Path) -> None:
         assert job["method"] == "bo"
         assert job["status"] in ("queued", "running", "succeeded")
         _ok(client.post(f"{API}/tuning-jobs/1/cancel", headers=clinician), 200)  # keep it short
+        # A finished personalization run on SIM-004's open session: three steps over its first
+        # two, three and four trials, its budget spent; its candidate proven on the fifth.
+        sim4 = subjects[3]
+        (visit,) = _ok(
+            client.get(f"{API}/sessions", params={"subject_id": sim4["id"]}, headers=clinician),
+            200,
+        )
+        (run,) = _ok(
+            client.get(f"{API}/sessions/{visit['id']}/personalization-runs", headers=clinician),
+            200,
+        )
+        assert (run["status"], run["end_reason"], run["pairs"]) == (
+            "ended",
+            "budget",
+            ["W-SA/SA-W"],
+        )
+        assert run["evaluations"] == {"W-SA/SA-W": 18}
+        shown = _ok(client.get(f"{API}/sessions/{visit['id']}", headers=clinician), 200)
+        trials = sorted(t["id"] for t in shown["trials"])
+        assert [s["trial_ids"] for s in run["steps"]] == [trials[:2], trials[:3], trials[:4]]
+        assert [s["job_status"] for s in run["steps"]] == ["succeeded"] * 3
+        assert run["candidate"]["step"] == 3
+        board = _ok(
+            client.get(f"{API}/personalization-runs/{run['id']}/scoreboard", headers=clinician),
+            200,
+        )
+        assert board["unseen"]["trial_ids"] == trials[4:]
+        assert board["verdict"]["basis"] == "live trials"
+        assert board["ready_to_sign"] is True, board["verdict"]
     accounts_file = tmp_path / "data" / "demo-accounts.txt"
     assert accounts_file.stat().st_mode & 0o077 == 0  # readable by the owner only
 

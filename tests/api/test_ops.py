@@ -21,6 +21,7 @@ TABLES = {
     "users",
     "auth_tokens",
     "login_failures",
+    "login_refusals",
     "subjects",
     "devices",
     "sessions",
@@ -32,6 +33,10 @@ TABLES = {
     "tuning_jobs",
     "bo_observations",
     "audit_events",
+    "personalization_runs",
+    "personalization_steps",
+    "shadow_scores",
+    "exploration_grants",
     "alembic_version",
 }
 
@@ -40,7 +45,7 @@ def test_migrations_make_the_whole_schema(settings: Settings) -> None:
     engine = make_engine(settings)
     assert current_revision(engine) is None
     upgrade(engine)
-    assert current_revision(engine) == head_revision() == "0007"
+    assert current_revision(engine) == head_revision() == "0013"
     assert set(inspect(engine).get_table_names()) == TABLES
     upgrade(engine)  # idempotent
     engine.dispose()
@@ -61,7 +66,7 @@ async def test_ready_only_with_a_current_schema(settings: Settings) -> None:
     assert "exotune db upgrade" in response.json()["detail"]
     response = await _get(settings, "/readyz", migrate=True)
     assert response.status_code == 200
-    assert response.json() == {"status": "ok", "schema": "0007", "schema_head": "0007"}
+    assert response.json() == {"status": "ok", "schema": "0013", "schema_head": "0013"}
     assert (await _get(settings, "/healthz", migrate=False)).json() == {"status": "ok"}
 
 

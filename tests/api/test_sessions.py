@@ -22,9 +22,13 @@ pytestmark = pytest.mark.anyio
 WRITES = (VisitSessionRow, TrialRow, SampleChunkRow, LabelRow, AuditEventRow)
 
 
-async def _observer(api: Api) -> dict[str, str]:
+async def _observer(api: Api, role: str = "observer") -> dict[str, str]:
     with api.db() as s:
-        return bearer(make_token(s, make_user(s, role="observer")))
+        return bearer(make_token(s, make_user(s, role=role)))
+
+
+async def _clinician(api: Api) -> dict[str, str]:
+    return await _observer(api, role="clinician")
 
 
 async def _open(api: Api, headers: dict[str, str], subject_id: int, **extra: int) -> int:
@@ -44,7 +48,7 @@ def _ended_at(api: Api, session_id: int) -> str | None:
 async def test_sessions_are_listed_newest_first_with_subject_device_and_trial_count(
     api: Api,
 ) -> None:
-    headers = await _observer(api)
+    headers = await _clinician(api)
     with api.db() as s:
         a, b = make_subject(s, code="S-A").id, make_subject(s, code="S-B").id
         device_id = make_device(s, serial="EW-7")[0].id
@@ -188,7 +192,7 @@ async def test_ending_an_unknown_session_is_404(api: Api) -> None:
 
 
 async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
-    headers = await _observer(api)
+    headers = await _clinician(api)
     with api.db() as s:
         a, b = make_subject(s, code="S-A").id, make_subject(s, code="S-B").id
         device_id = make_device(s, serial="EW-8")[0].id
@@ -208,3 +212,29 @@ async def test_a_device_is_in_one_open_session_at_a_time(api: Api) -> None:
     ended = await api.client.post(f"{API}/sessions/{first}/end", headers=headers)
     assert ended.status_code == 200, ended.text
     await _open(api, headers, b, device_id=device_id)  # now it may
+
+
+async def test_only_a_clinician_binds_a_device_to_a_subject(api: Api) -> None:
+    """Issue 17 #6: the device runs its session subject's thresholds, so who wears it is a
+    clinician's decision; an observer may open a session without a device and work in one."""
+    observer = await _observer(api)
+    with api.db() as s:
+        subject = make_subject(s, code="S-BIND").id
+        device_id = make_device(s, serial="EW-BIND")[0].id
+        before = count_rows(s, *WRITES)
+    refused = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject, "device_id": device_id}, headers=observer
+    )
+    assert refused.status_code == 403, refused.text
+    assert refused.json()["detail"] == (
+        "Only a clinician may open a session with device EW-BIND: the device will run that "
+        "subject's approved thresholds. You are signed in as observer; ask a clinician, or "
+        "open the session without a device."
+    )
+    with api.db() as s:
+        assert count_rows(s, *WRITES) == before  # nothing written, not even an audit entry
+
+    await _open(api, observer, subject)  # without a device: fine
+    bound = await _open(api, await _clinician(api), subject, device_id=device_id)
+    trial = await api.client.post(f"{API}/sessions/{bound}/trials", headers=observer)
+    assert trial.status_code == 201, trial.text  # the observer works in the clinician's session

@@ -103,6 +103,7 @@ async def test_wrong_signature_passwords_end_the_session_and_throttle_the_accoun
         assert refused[LIMIT - 1] == {
             "reason": "wrong password",
             "client": "127.0.0.1",
+            "scope": "pair",
             "session_ended": True,
         }
         assert refused[LIMIT]["reason"] == "too many wrong passwords"  # type: ignore[index]
@@ -139,3 +140,90 @@ async def test_if_match_and_status_are_checked_before_the_password(api: Api) -> 
     assert (await _sign(api, headers, row, "guess")).status_code == 409
     assert _failures(api, email) == 0
     assert _entries(api, "threshold_set.approval_refused") == []
+
+
+# --- Review finding F4: whose failures end a session ----------------------------------------
+# Two addresses in-process: the peer 127.0.0.1 is trusted as a proxy, so X-Forwarded-For is
+# the client (tests/api/test_login_lockout.py).
+ATTACKER, OWNER = "203.0.113.66", "198.51.100.7"
+
+
+def _from(address: str) -> dict[str, str]:
+    return {"X-Forwarded-For": address}
+
+
+def _trusting(settings: Settings, **changes: Any) -> Settings:
+    return settings.model_copy(
+        update={"login_max_failures": LIMIT, "trusted_proxies": "127.0.0.1"} | changes
+    )
+
+
+async def _wrong_logins(api: Api, email: str, addresses: list[str]) -> None:
+    for address in addresses:
+        failed = await api.client.post(
+            f"{API}/auth/login",
+            json={"email": email, "password": "a guess"},
+            headers=_from(address),
+        )
+        assert failed.status_code == 401, failed.text
+
+
+async def test_an_attackers_failed_logins_elsewhere_neither_block_nor_end_the_signers_session(
+    settings: Settings,
+) -> None:
+    async with serving(_trusting(settings)) as api:
+        email, headers, row = await _world(api)
+        await _wrong_logins(api, email, [ATTACKER] * LIMIT)  # the attacker's address is blocked
+        signed = await _sign(api, headers | _from(OWNER), row, PASSWORD)
+        assert signed.status_code == 200, signed.text  # was 429, and the session ended
+        me = await api.client.get(f"{API}/auth/me", headers=headers | _from(OWNER))
+        assert me.status_code == 200
+        assert _entries(api, "auth.session_ended") == []
+
+
+async def test_an_account_blocked_everywhere_refuses_a_signature_but_keeps_the_session(
+    settings: Settings,
+) -> None:
+    limits = _trusting(settings, login_max_failures_per_account=4)
+    async with serving(limits) as api:
+        email, headers, row = await _world(api)
+        await _wrong_logins(api, email, [f"203.0.113.{i}" for i in range(1, 5)])
+        refused = await _sign(api, headers | _from(OWNER), row, PASSWORD)
+        assert refused.status_code == 429, refused.text
+        assert int(refused.headers["Retry-After"]) >= 1
+        assert "this session stays open" in refused.json()["detail"]
+        me = await api.client.get(f"{API}/auth/me", headers=headers | _from(OWNER))
+        assert me.status_code == 200  # was 401: the session had been ended
+        assert _entries(api, "auth.session_ended") == []
+        # A refusal that leaves the session open is a refused login (review finding M2): the
+        # block's first is one auth.login_blocked entry, further ones only count.
+        assert _entries(api, "threshold_set.approval_refused") == []
+        [attempt] = _entries(api, "auth.login_blocked")
+        assert attempt is not None
+        assert attempt.pop("retry_after_s") >= 1
+        assert attempt == {"client": OWNER, "kind": "signature", "scope": "account"}
+        assert _failures(api, email) == 4  # the password was not checked, nothing counted
+
+
+async def test_a_stolen_session_at_the_attackers_address_ends_after_its_own_failures(
+    settings: Settings,
+) -> None:
+    async with serving(_trusting(settings)) as api:
+        email, stolen, row = await _world(api)
+        with api.db() as s:
+            owner = bearer(
+                make_token(s, s.scalars(select(UserRow).where(UserRow.email == email)).one())
+            )
+        for attempt in range(1, LIMIT):
+            wrong = await _sign(api, stolen | _from(ATTACKER), row, f"guess {attempt}")
+            assert wrong.status_code == 403, wrong.text
+        last = await _sign(api, stolen | _from(ATTACKER), row, "one more guess")
+        assert last.status_code == 429, last.text
+        assert "this session is ended" in last.json()["detail"]
+        assert (await api.client.get(f"{API}/auth/me", headers=stolen)).status_code == 401
+        # The owner's own session at their own address signs (was 429, and ended too).
+        signed = await _sign(api, owner | _from(OWNER), row, PASSWORD)
+        assert signed.status_code == 200, signed.text
+        assert [e and e["reason"] for e in _entries(api, "auth.session_ended")] == [
+            "Too many wrong passwords"
+        ]

@@ -34,7 +34,16 @@ async def test_admin_creates_and_lists_users(api: Api) -> None:
     created = await api.client.post(f"{API}/users", json=body, headers=headers)
     assert created.status_code == 201
     user = created.json()
-    assert set(user) == {"id", "email", "role", "active", "created_at", "reaction_latency_s"}
+    assert set(user) == {
+        "id",
+        "email",
+        "role",
+        "active",
+        "created_at",
+        "reaction_latency_s",
+        "password_changed_at",
+        "must_change_password",
+    }
     assert user["email"] == "new.person@clinic.example"
     listed = await api.client.get(f"{API}/users", headers=headers)
     assert listed.status_code == 200
@@ -101,13 +110,15 @@ async def test_admin_reads_one_user(api: Api) -> None:
         user = make_user(s, role="clinician", email="one@clinic.example")
     shown = await api.client.get(f"{API}/users/{user.id}", headers=headers)
     assert shown.status_code == 200
-    assert shown.json() | {"created_at": None} == {
+    assert shown.json() | {"created_at": None, "password_changed_at": None} == {
         "id": user.id,
         "email": "one@clinic.example",
         "role": "clinician",
         "active": True,
         "created_at": None,
         "reaction_latency_s": 0.25,
+        "password_changed_at": None,
+        "must_change_password": False,
     }
     missing = await api.client.get(f"{API}/users/99999", headers=headers)
     assert missing.status_code == 404

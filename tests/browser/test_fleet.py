@@ -18,20 +18,24 @@ def sel(name: str, **data: str) -> str:
     return f'[data-hook="{name}"]{extra}'
 
 
-def wait_for_demo_proposal(server: DemoServer, code: str = "SIM-004") -> None:
-    """Wait until the demo's queued BO job has proposed its threshold set (it runs after start)."""
+def wait_for_demo_proposal(server: DemoServer, code: str = "SIM-004") -> int:
+    """Wait until the demo's queued BO job (its first) has finished (it runs after start);
+    return the subject's proposed sets then (the job's and its finished run's candidates)."""
     deadline = time.monotonic() + 120
     with server.client("clinician") as client:
         while True:
-            subjects = client.get("/subjects", params={"q": code}).raise_for_status().json()
-            if subjects and subjects[0]["proposed_count"] > 0:
-                return
-            assert time.monotonic() < deadline, "the demo BO job proposed nothing in 120 s"
+            (subject,) = client.get("/subjects", params={"q": code}).raise_for_status().json()
+            jobs = client.get(f"/subjects/{subject['id']}/tuning-jobs").raise_for_status().json()
+            first = min(jobs, key=lambda job: job["id"])
+            if first["status"] == "succeeded":
+                return int(subject["proposed_count"])
+            assert time.monotonic() < deadline, f"the demo BO job did not finish in 120 s: {first}"
             time.sleep(0.5)
 
 
 def test_clinician_searches_and_creates_subjects(page: Page, demo_server: DemoServer) -> None:
-    wait_for_demo_proposal(demo_server)
+    proposed = wait_for_demo_proposal(demo_server)
+    assert proposed >= 2  # the BO job's set and the finished run's candidate
     login(page, demo_server, "clinician")
     expect(page.locator('main[data-ready="subjects"]')).to_be_visible()
     rows = page.locator(sel("subjects-row"))
@@ -46,7 +50,7 @@ def test_clinician_searches_and_creates_subjects(page: Page, demo_server: DemoSe
     expect(first).to_contain_text("5 (5 labelled)")
     expect(first).to_contain_text("Table I defaults")
     outlier = page.locator(sel("subjects-row", code="SIM-004"))
-    expect(outlier).to_contain_text("1 proposal awaiting approval")
+    expect(outlier).to_contain_text(f"{proposed} proposals awaiting approval")
     link = first.locator(sel("subjects-code-link"))
     expect(link).to_have_attribute("href", re.compile(r"^#/subjects/\d+$"))
 
@@ -201,7 +205,7 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
     assert ids == sorted(set(ids), reverse=True)
     expect(page.locator(sel("audit-load-more"))).to_be_hidden()
     expect(page.locator(sel("audit-end"))).to_have_text("End of the log.")
-    page.locator(sel("audit-row", action="tuning_job.succeeded")).locator(
+    page.locator(sel("audit-row", action="tuning_job.succeeded")).first.locator(
         sel("audit-diff-summary")
     ).click()
     page.evaluate("window.scrollTo(0, 0)")

@@ -1,9 +1,11 @@
 """The live session page end to end: a real demo server, the real device simulator streaming.
 
-The observer ends the device's open session of another subject, starts a trial, watches the
-chunks arrive, labels with the keyboard (raw and latency-corrected times), undoes, edits,
-reloads mid-trial, loses the network for label posts and gets it back: every label reaches
-the server exactly once. Then the trial stops and the page offers its review.
+An observer may not put a device on a subject (only a clinician binds devices to subjects,
+issue 17 #6): the page says so and ends nothing. The clinician ends the device's open session
+of another subject, starts a trial, watches the chunks arrive, labels with the keyboard (raw
+and latency-corrected times), undoes, edits, reloads mid-trial, loses the network for label
+posts and gets it back: every label reaches the server exactly once. Then the trial stops and
+the page offers its review.
 """
 
 from __future__ import annotations
@@ -78,13 +80,34 @@ def press(page: Page, key: str, expected_rows: int) -> None:
     expect(page.locator(ROWS)).to_have_count(expected_rows)
 
 
-def test_observer_labels_a_streaming_trial_through_reload_and_network_loss(
+def test_an_observer_cannot_put_a_device_on_a_subject(page: Page, demo_server: DemoServer) -> None:
+    client = demo_server.client("observer")
+    subject_id, device_id = ids(client)
+    before = client.get("/sessions", params={"device_id": device_id, "open": True}).json()
+    login(page, demo_server, "observer")
+    page.goto(f"/#/live?subject={subject_id}&device={device_id}")
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    hook(page, "live-start").click()
+    notice = hook(page, "live-needs-clinician")
+    expect(notice).to_contain_text(f"{DEVICE} has no open session of {SUBJECT}")
+    expect(notice).to_contain_text("Only a clinician may put a device on a subject")
+    expect(hook(page, "live-end-session")).to_have_count(0)  # nothing offered to end
+    after = client.get("/sessions", params={"device_id": device_id, "open": True}).json()
+    assert after == before  # the demo's SIM-003 session is still the device's
+
+    # The server refuses it too, whatever the page does.
+    refused = client.post("/sessions", json={"subject_id": subject_id, "device_id": device_id})
+    assert refused.status_code == 403
+    assert "Only a clinician may open a session with device" in refused.json()["detail"]
+
+
+def test_clinician_starts_and_labels_a_streaming_trial_through_reload_and_network_loss(
     page: Page, demo_server: DemoServer, simulator: Any
 ) -> None:
     allow_console_errors(page, "ERR_FAILED")  # the label posts this test makes fail on purpose
-    client = demo_server.client("observer")
+    client = demo_server.client("clinician")
     subject_id, device_id = ids(client)
-    login(page, demo_server, "observer")
+    login(page, demo_server, "clinician")
     page.goto(f"/#/live?subject={subject_id}&device={device_id}")
     expect(page.locator('main[data-ready="live"]')).to_be_visible()
     expect(hook(page, "live-subject")).to_have_value(str(subject_id))

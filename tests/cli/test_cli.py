@@ -223,13 +223,14 @@ def test_map_fit_then_apply(cohort: Path, tmp_path: Path) -> None:
 
 def test_map_apply_paper_preset(cohort: Path, tmp_path: Path) -> None:
     args = ("map", "apply", trial_files(cohort)[0], "--preset", "paper", "--out", tmp_path)
-    code, stdout, stderr = run(*args, "--json")
+    code, stdout, stderr = run(*args, "--json", "--any-exo")
     assert code == 2
     assert "paper Table II" in stderr
-    code, stdout, _ = run(*args, "--json", "--force")
+    code, stdout, _ = run(*args, "--json", "--force", "--any-exo")
     assert code == 0
     data = json.loads(stdout)
     assert data["weights"]["w"][0] == 5.7
+    assert data["weights"]["exo_model"] == "autonomyo"
     assert data["proof"]["offered"] is False
     assert data["proof"]["deltas"]["transitions"]["W-S"]["total"] == 1
 
@@ -562,7 +563,7 @@ def test_map_apply_keeps_same_named_trials_apart_and_never_overwrites_inputs(
     assert a.name == b.name
     out = tmp_path / "mapped"
     code, stdout, stderr = run(
-        "map", "apply", a, b, "--preset", "paper", "--out", out, "--json", "--force"
+        "map", "apply", a, b, "--preset", "paper", "--out", out, "--json", "--force", "--any-exo"
     )
     assert code == 0, stderr
     assert sorted(json.loads(stdout)["files"]) == [

@@ -45,7 +45,9 @@ def database(tmp_path_factory: pytest.TempPathFactory) -> tuple[Settings, list[i
     engine = make_engine(settings)
     upgrade(engine)
     with transaction(session_factory(engine)) as s:
-        user = create_user(s, email="c@example.org", role="clinician", password="x" * 12, actor="t")
+        user = create_user(
+            s, email="c@example.org", role="clinician", password="correct horse battery", actor="t"
+        )
         subject = create_subject(
             s, subject_in=SubjectCreate(code=CODE, exo_model="ewalk"), actor="t"
         )

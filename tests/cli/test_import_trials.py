@@ -183,12 +183,17 @@ def test_problems_are_printed_one_a_line_and_exit_1(settings: Settings, tmp_path
         "--json",
     )
     assert code == 1
-    problems = json.loads(out)["files"][0]["problems"]
-    assert problems[0] == {
-        "line": 4,
-        "column": "hip_flexion_left",
-        "message": "value 'nan' is not a finite number",
-    }
+    (result,) = json.loads(out)["files"]
+    assert [p["line"] for p in result["problems"]] == [8]  # the marker
+    # One NaN of the left leg's angle is a sensor's dropout, bridged (and said), not a problem.
+    assert result["warnings"] == [
+        {
+            "line": 4,
+            "column": "hip_flexion_left",
+            "message": "no value (NaN) on 1 sample(s) in 1 run(s), bridged by linear "
+            "interpolation (the longest 0.02 s, lines 4-4; at most time.max_gap_s = 0.1 s)",
+        }
+    ]
 
 
 def test_files_of_another_subject_and_an_existing_session(
@@ -236,7 +241,10 @@ def test_files_of_another_subject_and_an_existing_session(
             "The mapping is not valid: mapping key 'preset': no preset 'nope'",
         ),
         (["--preset", "exomove"], "give --as EMAIL: the user recorded as the importer"),
-        (["--preset", "exomove", "--leg", "both"], "--leg must be left or right, got 'both'"),
+        (
+            ["--preset", "exomove", "--leg", "both"],
+            "--leg must be left, right or unknown, got 'both'",
+        ),
         (["--preset", "exomove", "--as", "nobody@x.org"], "--as nobody@x.org: there is no user"),
         (["--dry-run"], "no files matching *.csv, *.parquet in"),
     ],

@@ -37,9 +37,11 @@ def make_document(
     exo_model: str = "ewalk",
     subject_code: str = "SIM-001",
     issued_at: str = ISSUED_AT,
+    subject_id: int | None = None,
     **fields: Any,
 ) -> dict[str, Any]:
-    """A signed threshold document as the server makes them (docs/device-channel.md §1)."""
+    """A signed threshold document as the server makes them (docs/device-channel.md §1);
+    without ``subject_id`` as a server before issue 17's review made them."""
     body = (thresholds or ThresholdSet.default(exo_model)).to_dict()
     body.pop("exo_model")
     doc = {
@@ -56,6 +58,8 @@ def make_document(
         "issued_at": issued_at,
         "key_id": "",
     } | fields
+    if subject_id is not None:
+        doc[document.SUBJECT_ID] = subject_id
     return document.sign(doc, key)
 
 

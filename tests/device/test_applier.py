@@ -14,6 +14,7 @@ from exotune.core.fsm import OnlineRecognizer, replay
 from exotune.core.sim import SimulatedTrial
 from exotune.core.types import DetectorConfig, Mode, ThresholdSet, Transition
 from exotune.device.applier import Applied, OfferStatus, ThresholdApplier
+from exotune.device.document import DocumentRejected, verify
 from exotune.device.state import StateDir
 
 from .helpers import SERIAL, grf_reference, make_document, simulated
@@ -262,3 +263,66 @@ def test_ordering(
     if reason is not None:
         assert offer.reason is not None
         assert reason in offer.reason
+
+
+LATER = "2026-12-15T08:00:00Z"
+EARLIER = "2026-12-01T08:00:00Z"
+
+
+@pytest.mark.parametrize(
+    ("held", "new", "status", "reason"),
+    [
+        # H1: subject 4 (SIM-004, v2) held; subject 2 renamed to SIM-004 gets the device (v1)
+        ({"subject_id": 4, "version": 2}, {"subject_id": 2, "version": 1, "issued_at": LATER},
+         OfferStatus.PENDING, None),
+        # ... and subject 4's old document, replayed afterwards, is another subject's, older
+        ({"subject_id": 2, "version": 1, "issued_at": LATER}, {"subject_id": 4, "version": 2},
+         OfferStatus.REJECTED, "not after the held one"),
+        # a rename: the same subject under another code, re-issued later
+        ({"subject_id": 4, "version": 2}, {"subject_id": 4, "version": 2,
+         "subject_code": "SIM-104", "issued_at": LATER}, OfferStatus.PENDING, None),
+        # the same subject id: versions order it whatever the codes
+        ({"subject_id": 4, "version": 2}, {"subject_id": 4, "version": 1,
+         "subject_code": "SIM-104", "issued_at": LATER}, OfferStatus.REJECTED, "older than"),
+        # an older server's document (no id) after one with an id: a replay
+        ({"subject_id": 4, "version": 1}, {"version": 5, "issued_at": LATER},
+         OfferStatus.REJECTED, "without subject_id after one with it"),
+        # the first document with an id after an older server's: another subject's rule
+        ({"version": 5}, {"subject_id": 4, "version": 1, "issued_at": LATER},
+         OfferStatus.PENDING, None),
+        ({"version": 5, "issued_at": LATER}, {"subject_id": 4, "version": 9},
+         OfferStatus.REJECTED, "not after the held one"),
+    ],
+    ids=["code-reused", "reused-code-replayed", "renamed", "renamed-older", "legacy-replay",
+         "first-with-id", "first-with-id-older"],
+)  # fmt: skip
+def test_ordering_by_subject_id(
+    signing_key: Ed25519PrivateKey,
+    tmp_path: Path,
+    held: dict[str, object],
+    new: dict[str, object],
+    status: OfferStatus,
+    reason: str | None,
+) -> None:
+    """Review finding H1: a code renamed and reused by another subject must not make the
+    device order two subjects' versions against each other; the subject's id does."""
+    applier = _applier(signing_key, simulated(), tmp_path)
+    code = {"subject_code": "SIM-004"}
+    first = applier.offer(make_document(signing_key, **(code | held)))  # type: ignore[arg-type]
+    assert first.status is OfferStatus.PENDING
+    applier.apply_if_idle()
+    offer = applier.offer(make_document(signing_key, **(code | new)))  # type: ignore[arg-type]
+    assert offer.status is status, offer.reason
+    if reason is not None:
+        assert reason in (offer.reason or "")
+
+
+@pytest.mark.parametrize("value", [0, -1, True, "4", 1.5])
+def test_a_bad_subject_id_is_refused(signing_key: Ed25519PrivateKey, value: object) -> None:
+    with pytest.raises(DocumentRejected, match="subject_id must be an integer"):
+        verify(
+            make_document(signing_key, subject_id=value),  # type: ignore[arg-type]
+            public_key=signing_key.public_key(),
+            device_serial=SERIAL,
+            exo_model="ewalk",
+        )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import timedelta
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -13,7 +14,15 @@ from sqlalchemy.orm import Session
 from api.factories import PASSWORD, make_subject, make_user
 from api.helpers import API
 from api.trialdata import trial_csv
-from exotune.server.db.models import LabelRow, TuningJobRow, VisitSessionRow
+from exotune.server.db.base import utcnow
+from exotune.server.db.models import (
+    ExplorationGrantRow,
+    LabelRow,
+    PersonalizationRunRow,
+    ThresholdSetRow,
+    TuningJobRow,
+    VisitSessionRow,
+)
 from exotune.server.services.sessions import new_trial
 from exotune.server.services.set_verdicts import UNPROVEN
 from exotune.server.services.threshold_sets import propose_manual
@@ -70,6 +79,59 @@ def _fresh_queued_job(s: Session, w: World) -> Cell:
     s.add(job)
     s.flush()
     return Cell({"job_id": job.id})
+
+
+def _fresh_run(s: Session, w: World) -> Cell:
+    owner = make_user(s, role="clinician")
+    visit = VisitSessionRow(subject_id=w.subject_id, created_by=owner.id)
+    s.add(visit)
+    s.flush()
+    run = PersonalizationRunRow(
+        session_id=visit.id,
+        subject_id=w.subject_id,
+        method="bo",
+        pairs=["W-SD/SD-W"],
+        budget_per_pair=30,
+        step_iterations=10,
+        quiet_s=3600.0,
+        created_by=owner.id,
+    )
+    s.add(run)
+    s.flush()
+    return Cell({"run_id": run.id})
+
+
+def _explorable(s: Session) -> tuple[VisitSessionRow, ThresholdSetRow]:
+    """An open session with a device and no recording trial, and a proposed set of its subject."""
+    subject = make_subject(s)
+    device = fresh_device(s)
+    visit = VisitSessionRow(subject_id=subject.id, device_id=device.id, created_by=make_user(s).id)
+    s.add(visit)
+    s.flush()
+    row = propose_manual(
+        s, subject_id=subject.id, document={"thresholds": {"W-S": 20.0}}, user=make_user(s)
+    )
+    return visit, row
+
+
+def _fresh_explorable_set(s: Session, _w: World) -> Cell:
+    visit, row = _explorable(s)
+    return Cell({"set_id": row.id, "session_id": visit.id}, {"If-Match": f'"{row.version}"'})
+
+
+def _fresh_grant(s: Session, _w: World) -> Cell:
+    visit, row = _explorable(s)
+    grant = ExplorationGrantRow(
+        threshold_set_id=row.id,
+        session_id=visit.id,
+        status="pending",
+        max_duration_s=300,
+        granted_by=visit.created_by,
+        bind_before=utcnow() + timedelta(seconds=1800),
+    )
+    s.add(grant)
+    s.flush()
+    return Cell({"grant_id": grant.id})
 
 
 def _fresh_device(s: Session, _w: World) -> Cell:
@@ -134,6 +196,15 @@ CASES = [
         Rule.ANY_USER,
         json=lambda _w, n: {"reaction_latency_s": n % 20 / 10},
     ),
+    # the right current password and the same one as new: checked, refused, nothing changed
+    # (a change would end the caller's other sessions, which later cells use)
+    Case(
+        "POST",
+        API + "/auth/password",
+        Rule.ANY_USER,
+        422,
+        json=lambda _w, _n: {"current_password": PASSWORD, "new_password": PASSWORD},
+    ),
     # users
     Case("GET", API + "/users", Rule.ADMIN),
     Case(
@@ -144,7 +215,7 @@ CASES = [
         json=lambda _w, n: {
             "email": f"rel-u{n}@clinic.example",
             "role": "observer",
-            "password": "x" * 12,
+            "password": "correct horse battery",
         },
     ),
     Case("GET", API + "/users/{user_id}", Rule.ADMIN, cell=_fresh_user),
@@ -153,6 +224,13 @@ CASES = [
         API + "/users/{user_id}",
         Rule.ADMIN,
         json=lambda _w, _n: {"role": "clinician"},
+        cell=_fresh_user,
+    ),
+    Case(
+        "POST",
+        API + "/users/{user_id}/password",
+        Rule.ADMIN,
+        json=lambda _w, _n: {"password": "temporary gait lab"},
         cell=_fresh_user,
     ),
     # subjects
@@ -289,6 +367,31 @@ CASES = [
     Case("GET", API + "/tuning-jobs/{done_job_id}", Rule.ANY_USER),
     Case("POST", API + "/tuning-jobs/{job_id}/cancel", Rule.CLINICIAN, cell=_fresh_queued_job),
     Case("GET", API + "/tuning-jobs/{done_job_id}/events", Rule.ANY_USER),
+    # personalization runs (docs/personalization.md)
+    Case(
+        "POST",
+        API + "/sessions/{session_id}/personalization-runs",
+        Rule.CLINICIAN,
+        201,
+        json=lambda _w, _n: {"pairs": ["W-SD/SD-W"], "quiet_s": 3600.0},
+        cell=_fresh_session,
+    ),
+    Case("GET", API + "/sessions/{session_id}/personalization-runs", Rule.ANY_USER),
+    Case("GET", API + "/personalization-runs/{run_id}", Rule.ANY_USER, cell=_fresh_run),
+    Case("POST", API + "/personalization-runs/{run_id}/stop", Rule.CLINICIAN, cell=_fresh_run),
+    Case("POST", API + "/trials/{trial_id}/labels-done", Rule.ANY_USER),
+    # exploration trials (docs/personalization.md; the matrix's server has them on)
+    Case(
+        "POST",
+        API + "/threshold-sets/{set_id}/explore",
+        Rule.CLINICIAN,
+        201,
+        json=lambda w, _n: {"session_id": w.session_id, "password": PASSWORD},
+        cell=_fresh_explorable_set,
+    ),
+    Case("GET", API + "/sessions/{session_id}/exploration-grants", Rule.ANY_USER),
+    Case("GET", API + "/exploration-grants/{grant_id}", Rule.ANY_USER, cell=_fresh_grant),
+    Case("POST", API + "/exploration-grants/{grant_id}/revoke", Rule.CLINICIAN, cell=_fresh_grant),
     # plots (the done job has no result: users pass authorization and get 409 there)
     Case("GET", API + "/plots/trials/{trial_id}/timeline", Rule.ANY_USER),
     Case("GET", API + "/plots/subjects/{subject_id}/icf", Rule.ANY_USER),
@@ -296,6 +399,8 @@ CASES = [
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/accuracy", Rule.ANY_USER, 409),
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/surrogate", Rule.ANY_USER, 409),
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/convergence", Rule.ANY_USER),
+    # personalization runs: the shadow scoreboard
+    Case("GET", API + "/personalization-runs/{run_id}/scoreboard", Rule.ANY_USER, cell=_fresh_run),
 ]
 
 # Not HTTP: its cells are test_live_socket_matrix's (hello, or close code 4401).

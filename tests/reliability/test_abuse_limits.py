@@ -16,12 +16,15 @@ from typing import Any
 import httpx
 import pytest
 from fastapi import FastAPI
+from sqlalchemy.orm import Session
 
 from api.factories import PASSWORD, count_rows, make_device, make_subject, make_token, make_user
 from api.helpers import API, Api, acknowledging, bearer, serving
 from api.trialdata import binary_chunk
 from exotune.server.db import models
+from exotune.server.db.base import utcnow
 from exotune.server.schemas.trials import MAX_CHUNK_SAMPLES
+from exotune.server.services.threshold_sets import propose_manual
 from exotune.server.settings import Settings
 
 from ._authz_routes import CASES, route_template
@@ -29,7 +32,9 @@ from ._authz_support import World, build_world
 
 pytestmark = pytest.mark.anyio
 
-ONES = dict.fromkeys(("seq", "set_id", "job_id", "user_id", "device_id"), 1)  # path parameters
+ONES = dict.fromkeys(
+    ("seq", "set_id", "job_id", "user_id", "device_id", "run_id", "grant_id"), 1
+)  # path parameters
 LISTED = (
     models.SubjectRow,
     models.DeviceRow,
@@ -319,6 +324,40 @@ def test_every_list_has_a_bounded_limit_and_an_offset(tmp_path: Any) -> None:
     assert unbounded == {}, "lists without limit (1..≤1000) and offset (≥0)"
 
 
+def _two_runs_and_grants(s: Session, world: World) -> None:
+    """Two ended personalization runs and two ended exploration grants of the world's session."""
+    owner = make_user(s, role="clinician")
+    for _ in range(2):
+        s.add(
+            models.PersonalizationRunRow(
+                session_id=world.session_id,
+                subject_id=world.subject_id,
+                method="bo",
+                pairs=["W-S/S-W"],
+                budget_per_pair=30,
+                step_iterations=10,
+                quiet_s=20.0,
+                status="ended",
+                end_reason="stopped",
+                created_by=owner.id,
+            )
+        )
+        proposed = propose_manual(
+            s, subject_id=world.subject_id, document={"thresholds": {"W-S": 21.0}}, user=owner
+        )
+        s.add(
+            models.ExplorationGrantRow(
+                threshold_set_id=proposed.id,
+                session_id=world.session_id,
+                status="revoked",
+                max_duration_s=300,
+                granted_by=owner.id,
+                bind_before=utcnow(),
+            )
+        )
+    s.flush()
+
+
 async def test_every_list_pages_and_refuses_limits_out_of_range(api: Api) -> None:
     with api.db() as s:
         world = build_world(s)
@@ -327,6 +366,7 @@ async def test_every_list_pages_and_refuses_limits_out_of_range(api: Api) -> Non
         second = make_subject(s, code="S-REL-02")
         s.add(models.VisitSessionRow(subject_id=second.id, created_by=make_user(s).id))
         s.add(models.TuningJobRow(subject_id=world.subject_id, method="sba", pair="S-W"))
+        _two_runs_and_grants(s, world)
     label = f"{API}/labels/{world.label_id}"
     # a label with an edit, a second subject trial and threshold set, a second job: ≥ 2 each
     assert (await api.client.patch(label, json={"t_s": 1.5}, headers=admin)).status_code == 200

@@ -17,6 +17,7 @@ coverage test. Every refusal is one readable sentence (``{"detail": "…."}``).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import time
 from collections.abc import AsyncIterator, Iterator
@@ -41,7 +42,7 @@ from exotune.server.services.jobs import FINISHED
 from exotune.server.services.sessions import new_trial
 from exotune.server.settings import Settings
 
-from ._authz_routes import CASES, WEBSOCKETS, Case, route_template
+from ._authz_routes import CASES, WEBSOCKETS, Case, Cell, route_template
 from ._authz_support import (
     CALLERS,
     DEAD_CREDENTIALS,
@@ -106,6 +107,8 @@ WRITTEN = (
     models.LabelEditRow,
     models.ThresholdSetRow,
     models.TuningJobRow,
+    models.PersonalizationRunRow,
+    models.PersonalizationStepRow,
     models.AuditEventRow,
 )
 
@@ -136,8 +139,9 @@ async def _settle(api: Api, job_ids: list[int], *, timeout_s: float = 300.0) -> 
 
 @pytest.fixture
 async def api(settings: Settings) -> AsyncIterator[Api]:
-    """The app with tuning jobs in threads (the matrix starts some)."""
-    async with serving(settings.model_copy(update={"job_pool": "thread"})) as running:
+    """The app with tuning jobs in threads (the matrix starts some), exploration trials on."""
+    on = {"job_pool": "thread", "exploration_trials": True}
+    async with serving(settings.model_copy(update=on)) as running:
         yield running
 
 
@@ -158,6 +162,12 @@ def unreadable(response: Response) -> str | None:
     if set(body) != {"detail"} or not str(body["detail"]).endswith("."):
         return f"not one readable sentence: {response.text[:200]}"
     return None
+
+
+def _with_cell(world: World, cell: Cell) -> World:
+    """The world with the cell's own objects (a body can name the cell's session)."""
+    own = {k: v for k, v in cell.params.items() if k in vars(world)}
+    return dataclasses.replace(world, **own)
 
 
 async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tally) -> str | None:
@@ -182,7 +192,7 @@ async def _run_cell(api: Api, world: World, case: Case, caller: str, tally: Tall
         case.method,
         case.path.format(**values),
         headers=headers,
-        json=case.json(world, n) if case.json else None,
+        json=case.json(_with_cell(world, cell), n) if case.json else None,
         data=case.form(world, n) if case.form else None,
         files=case.files(world, n) if case.files else None,
     )
@@ -237,6 +247,8 @@ SEQUENCES = {
     # the clinician rejects the proposed set; the admin then finds it rejected already
     "/threshold-sets/{set_id}/reject": (401, 403, 200, 409, 401, 401),
     "/tuning-jobs/{job_id}/cancel": (401, 403, 200, 409, 401, 401),
+    # the clinician stops the run; the admin then finds it ended already
+    "/personalization-runs/{run_id}/stop": (401, 403, 200, 409, 401, 401),
 }
 
 
@@ -451,7 +463,7 @@ async def test_declared_privileged_fields_need_the_privilege(api: Api) -> None:
         (
             "POST",
             "/users",
-            {"email": "rel-x@clinic.example", "role": "admin", "password": "x" * 12},
+            {"email": "rel-x@clinic.example", "role": "admin", "password": "correct horse battery"},
         ),
         ("PATCH", "/auth/me", {"role": "admin"}),
         ("PATCH", "/auth/me", {"active": True}),

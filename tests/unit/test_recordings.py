@@ -42,14 +42,18 @@ def mapping(**changes: Any) -> ColumnMapping:
 
 
 def csv_text(
-    n: int = 20, *, rate_hz: float = 100.0, delimiter: str = ",", modes: list[str] | None = None
+    n: int = 101, *, rate_hz: float = 100.0, delimiter: str = ",", modes: list[str] | None = None
 ) -> str:
-    """A small recording: right angle in deg, left in rad (the same motion), GRF, modes."""
+    """A small recording: right angle in deg, left in rad (the same motion), GRF, modes.
+
+    The right GRF rises from 0 (a loading), the left falls to 0 (no loaded phase: a warning).
+    """
     lines = [delimiter.join(["t", "hip_r", "hip_l", "f_r", "f_l", "mode"])]
     for k in range(n):
         deg = 20.0 + 10.0 * math.sin(k / 5)
         mode = modes[k] if modes is not None else ("W" if k < n // 2 else "S")
-        values = [f"{k / rate_hz:.4f}", f"{deg:.4f}", repr(math.radians(-deg)), str(k), "0", mode]
+        rad = repr(math.radians(-deg))
+        values = [f"{k / rate_hz:.4f}", f"{deg:.4f}", rad, str(k), str(n - 1 - k), mode]
         lines.append(delimiter.join(values))
     return "\n".join(lines) + "\n"
 
@@ -79,12 +83,12 @@ def replace_cell(text: str, line: int, column: int, value: str) -> str:
         (
             {"tme": {}},
             "mapping key 'tme': unknown key; did you mean 'time'? (allowed here: angle, "
-            "description, exo_model, extends, files, format, grf, labels, leg, name, "
+            "checks, description, exo_model, extends, files, format, grf, labels, leg, name, "
             "name_pattern, recursive, time)",
         ),
         (
             {"time": {"column": "t", "unit": "sec"}},
-            "mapping key 'time.unit': must be one of s, ms, us, got 'sec'",
+            "mapping key 'time.unit': must be one of s, ms, us, ns, got 'sec'",
         ),
         (
             {"angle": {"right": {"column": "hip_r", "unit": "degree"}}},
@@ -100,7 +104,7 @@ def replace_cell(text: str, line: int, column: int, value: str) -> str:
         ),
         (
             {"angle": {"middle": {"column": "x"}}},
-            "mapping key 'angle.middle': unknown key (allowed here: left, right)",
+            "mapping key 'angle.middle': unknown key (allowed here: left, right, unknown)",
         ),
         (
             {"grf": {"right": {"column": "f_r"}}},
@@ -159,7 +163,7 @@ def replace_cell(text: str, line: int, column: int, value: str) -> str:
         (
             {"time": {"column": "t", "offset": 1}},
             "mapping key 'time.offset': unknown key (allowed here: column, max_gap_s, "
-            "resample_hz, sample_rate_hz, tolerance, unit)",
+            "origin, resample_hz, sample_rate_hz, tolerance, unit)",
         ),
         (
             {"leg": "both"},
@@ -242,7 +246,7 @@ def test_rad_and_deg_and_left_and_right_pick_the_right_column() -> None:
     assert left is not None
     assert np.allclose(right.thigh_angle_deg, left.thigh_angle_deg, atol=1e-9)
     assert right.grf[3] == 3.0
-    assert left.grf[3] == 0.0
+    assert left.grf[3] == 97.0
     assert right.metadata["leg"] == "right"
     assert left.metadata["leg"] == "left"
     assert right.metadata["source"] == "imported with mapping test"
@@ -260,13 +264,13 @@ def test_out_of_range_angle_after_rad_to_deg_is_named_on_every_line() -> None:
         "rec.csv, line 9, column hip_l: thigh angle -114.592 deg (from -2 rad) is outside the "
         "plausible range [-90, 180] deg; check the unit, sign and offset_deg of the mapping",
     ]
-    # The same file read as degrees would be in range: the unit is what is wrong.
-    assert (
-        problems(
-            csv_text(), mapping(angle={"left": {"column": "hip_l", "unit": "deg"}}), leg="left"
-        )
-        == []
-    )
+    # The same file read as degrees would be in range: the plausibility check finds the unit.
+    assert problems(
+        csv_text(), mapping(angle={"left": {"column": "hip_l", "unit": "deg"}}), leg="left"
+    ) == [
+        "rec.csv, column hip_l: the thigh angle read in degrees never goes beyond ±3.2 (largest "
+        '|value| 0.524): it looks like radians; set angle.left.unit = "rad"'
+    ]
 
 
 def test_every_bad_value_of_the_file_is_reported_not_only_the_first() -> None:
@@ -345,7 +349,7 @@ def test_header_without_samples_and_short_rows() -> None:
     assert problems(header + "\n", leg="right") == [
         "rec.csv, line 1: the file has a header but no samples"
     ]
-    text = csv_text(n=5).split("\n")
+    text = csv_text().split("\n")
     text[2] = "0.01,20"
     assert problems("\n".join(text), leg="right") == [
         "rec.csv, line 3, column f_r: the row has 2 fields but column f_r is field 4"
@@ -358,7 +362,7 @@ def test_time_going_backwards_or_repeating_and_gaps_too_long() -> None:
         "rec.csv, line 5, column t: time 0.01 s goes backwards from 0.02 s (line 4); "
         "times must increase strictly",
     ]
-    lines = csv_text(n=40).split("\n")
+    lines = csv_text(n=140).split("\n")
     gap = "\n".join(lines[:11] + lines[26:])  # 15 samples (0.15 s) dropped
     assert problems(gap, leg="right") == [
         "rec.csv, line 12, column t: gap of 0.16 s after line 11 (about 15 missing samples), "
@@ -369,7 +373,7 @@ def test_time_going_backwards_or_repeating_and_gaps_too_long() -> None:
     assert result.ok
     assert result.resampled
     assert result.trial is not None
-    assert len(result.trial) == 40
+    assert len(result.trial) == 140
     repeat = replace_cell(csv_text(), 5, 0, "0.0200")
     assert problems(repeat, leg="right") == [
         "rec.csv, line 5, column t: time 0.02 s repeats the time of the previous sample "
@@ -406,7 +410,7 @@ def test_time_units_and_a_given_sample_rate() -> None:
 
 
 def test_markers_and_per_sample_modes_give_the_same_labels() -> None:
-    modes = ["W"] * 6 + ["S"] * 8 + ["W"] * 6
+    modes = ["W"] * 6 + ["S"] * 8 + ["W"] * 87
     by_mode = read_recording(
         csv_text(modes=modes).encode(), name="m.csv", mapping=mapping(), leg="right"
     )
@@ -428,7 +432,7 @@ def test_markers_and_per_sample_modes_give_the_same_labels() -> None:
 
 def test_unknown_and_impossible_markers() -> None:
     marker_mapping = mapping(labels={"column": "mode", "kind": "markers", "initial_mode": "walk"})
-    column = [""] * 20
+    column = [""] * 101
     column[3], column[8], column[12] = "W-X", "S-W", "W-SA"
     assert problems(csv_text(modes=column), marker_mapping, leg="right") == [
         "rec.csv, line 5, column mode: unknown transition marker 'W-X'; known: W-S, S-W, W-SA, "
@@ -523,11 +527,13 @@ def test_exomove_files_with_tabs_are_detected() -> None:
 
 
 def test_resampling_to_an_absurd_rate_is_a_problem_not_a_huge_trial() -> None:
-    m = mapping(time={"column": "t", "resample_hz": 1e6})
+    m = mapping(time={"column": "t", "resample_hz": 5000})
     assert problems(csv_text(), m, leg="right") == [
-        "rec.csv: resampling 20 samples over 0.19 s at 1e+06 Hz would give 1.9e+05 samples, "
+        "rec.csv: resampling 101 samples over 1 s at 5000 Hz would give 5e+03 samples, "
         "more than 20 times as many; check time.unit and time.resample_hz"
     ]
+    with pytest.raises(MappingError, match=r"'time.resample_hz': must be a rate gait is recorded"):
+        mapping(time={"column": "t", "resample_hz": 1e6})
 
 
 # --- review findings (issue 9): names, long fields, the exoskeleton model ------------------

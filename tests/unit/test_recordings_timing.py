@@ -54,19 +54,25 @@ def recording(time_s: np.ndarray, angle: np.ndarray, grf: np.ndarray, modes: lis
     return ("\n".join(rows) + "\n").encode()
 
 
+def gait_grf(time_s: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A GRF shaped like strides (1.1 s, loaded half of each) with sensor noise."""
+    noise = np.random.default_rng(seed).uniform(0, 10, len(time_s))
+    return np.clip(800 * np.sin(2 * np.pi * time_s / 1.1), 0, None) + noise
+
+
 def jittered(rate_hz: float, n: int, jitter: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return np.arange(n) / rate_hz + rng.uniform(-jitter, jitter, n) / rate_hz
 
 
 def test_irregular_timing_is_resampled_like_the_per_sample_reference() -> None:
-    rng = np.random.default_rng(7)
     time_s = jittered(100.0, 300, 0.3, seed=1)
     angle = 30 + 20 * np.sin(time_s * 5)
-    grf = rng.uniform(0, 800, len(time_s))
+    grf = gait_grf(time_s, seed=7)
     modes = [MODES[(k // 70) % 4] for k in range(len(time_s))]
+    as_written = MAPPING | {"time": {"column": "t", "origin": "file"}}
     result = read_recording(
-        recording(time_s, angle, grf, modes), name="j.csv", mapping=load_mapping(MAPPING)
+        recording(time_s, angle, grf, modes), name="j.csv", mapping=load_mapping(as_written)
     )
     assert result.ok
     assert result.resampled
@@ -158,7 +164,7 @@ def test_import_never_crashes_problems_or_a_trial(
     if swap and len(time_s) > 3:
         time_s[[1, 2]] = time_s[[2, 1]]
     angle = rng.uniform(-1, 1, len(time_s)) * angle_scale
-    grf = rng.uniform(0, 100, len(time_s))
+    grf = gait_grf(time_s, seed)
     modes = [MODES[int(i)] for i in rng.integers(0, 4, len(time_s))]
     if odd_label and odd_row < len(modes):  # quotes, and fields beyond csv's field limit
         modes[odd_row] = odd_label + "x" * (140_000 if long_field else 0)
@@ -184,7 +190,7 @@ def test_the_rate_of_ms_rounded_time_stamps_is_detected_within_half_a_percent(
     n = 3000
     time_s = np.round(np.arange(n) / rate_hz, 3)  # a logger writing milliseconds
     angle = 20 + 10 * np.sin(np.arange(n) / 20)
-    data = recording(time_s, angle, np.zeros(n), ["walk"] * n)
+    data = recording(time_s, angle, gait_grf(time_s), ["walk"] * n)
     result = read_recording(data, name="ms.csv", mapping=load_mapping(MAPPING))
     assert result.trial is not None, result.problems
     assert result.sample_rate_hz is not None

@@ -7,6 +7,7 @@ database) and never import each other (tests/cli/test_cli_layering.py):
   :mod:`.tuning` ``tune``; :mod:`.misalignment` ``map fit|apply`` (trial files, no database)
 - :mod:`.serve` ``serve``, ``worker``; :mod:`.admin` ``db upgrade``, ``users``, ``audit``,
   ``server-key``
+- :mod:`.subjects` ``subjects create|list|show``
 - :mod:`.archive` ``export``, ``import`` (one subject as a zip); :mod:`.trial_import`
   ``import-trials``; :mod:`.trial_export` ``export-trials``, ``export-cohort``;
   :mod:`.report` ``report``
@@ -28,6 +29,7 @@ from .misalignment import map_app
 from .report import report_cmd
 from .serve import serve_cmd, worker
 from .simulation import demo, simulate
+from .subjects import subjects_app
 from .thresholds import evaluate_cmd, train
 from .trial_export import export_cohort_cmd, export_trials_cmd
 from .trial_import import import_trials_cmd
@@ -46,6 +48,7 @@ app.add_typer(map_app, name="map")
 app.add_typer(db_app, name="db")
 app.add_typer(users_app, name="users")
 app.add_typer(audit_app, name="audit")
+app.add_typer(subjects_app, name="subjects")  # as /api/v1/subjects (docs/cli.md)
 app.command("server-key")(server_key_cmd)  # the public key devices are provisioned with
 app.command("worker")(worker)  # Celery worker for tuning jobs (docs/deployment.md)
 app.add_typer(device_app, name="device")

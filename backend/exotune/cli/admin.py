@@ -76,6 +76,51 @@ def users_create(
     stdout.print(summary, highlight=False)
 
 
+def _temporary_password(email: str) -> str:
+    """A random temporary password that passes the password rules (shown once)."""
+    from ..server.services.passwords import random_password
+
+    return random_password(email=email)
+
+
+@users_app.command("reset-password")
+def users_reset_password(
+    email: Annotated[
+        str, typer.Option("--email", help="The account's login email.", show_default=False)
+    ],
+    generate: Annotated[
+        bool,
+        typer.Option(
+            "--generate",
+            help="Make a random temporary password and print it once (else: read it from stdin).",
+        ),
+    ] = False,
+) -> None:
+    """Set a temporary password: the account's sessions end; it must be changed at next login."""
+    from ..server.db.engine import transaction
+    from ..server.services.password_changes import reset_password
+    from ..server.services.users import get_by_email, normalize_email
+
+    with user_errors():
+        password = None if generate else _read_password()
+        with database() as sessions, transaction(sessions) as session:
+            address = normalize_email(email)
+            user = get_by_email(session, address)
+            if user is None:
+                raise UsageError(f"there is no user with the email {address}")
+            password = password or _temporary_password(address)
+            user, ended = reset_password(
+                session, user_id=user.id, password=password, actor="system"
+            )
+            summary = (
+                f"reset the password of {user.role} {user.email} (id {user.id}); "
+                f"{ended} session(s) ended; it must be changed at the next login"
+            )
+    stdout.print(summary, highlight=False, soft_wrap=True)
+    if generate:
+        stdout.print(f"temporary password: {password}", highlight=False, soft_wrap=True)
+
+
 @audit_app.command("verify")
 def audit_verify() -> None:
     """Walk the audit chain; exit 2 naming the first entry that does not match its hash."""

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -38,10 +38,40 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
     from ..core.accuracy import Counts
+    from ..server.db.models import UserRow
+    from ..server.schemas.subjects import SubjectCreate
     from ..server.settings import Settings
 
-stdout = Console()
-stderr = Console(stderr=True)
+#: How wide output that is not a terminal (a pipe, a file) is when ``COLUMNS`` does not say:
+#: wider than any table, so that each is printed whole at its own width.
+UNBOUNDED_WIDTH = 10_000
+
+
+class WideOffTerminal(Console):
+    """A rich console as wide as its content when it writes to no terminal.
+
+    On a terminal it is the terminal's width, and ``COLUMNS`` (or ``width=``) sets it
+    anywhere. Only elsewhere it differs from rich's console, whose fallback of 80 columns
+    cut the tables of a pipe or a file (the import table lost its last columns, issue 18):
+    here nothing is cut or wrapped, each line is as long as it needs.
+    """
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        """The terminal's size, ``COLUMNS``' width, or :data:`UNBOUNDED_WIDTH` off a terminal."""
+        size = super().size
+        given = self._width is not None or self._environ.get("COLUMNS", "").isdigit()
+        if given or self.is_terminal:
+            return size
+        return ConsoleDimensions(UNBOUNDED_WIDTH, size.height)
+
+    @size.setter
+    def size(self, new_size: tuple[int, int]) -> None:
+        self._width, self._height = new_size
+
+
+stdout = WideOffTerminal()
+stderr = WideOffTerminal(stderr=True)
 
 ExoOpt = Annotated[str, typer.Option("--exo", help=f"Exoskeleton model: {', '.join(EXO_MODELS)}.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
@@ -80,17 +110,82 @@ def accuracy_config(early_s: float, late_strides: float) -> AccuracyConfig:
         ) from None
 
 
-def subject_code(value: str) -> str:
-    """The code of ``--subject`` if it is one the API accepts; a usage error otherwise."""
+def subject_code(value: str, *, option: str = "--subject", new: bool = False) -> str:
+    """The code of ``option`` if it is one the API accepts; a usage error otherwise.
+
+    ``new``: the code of a subject to create (the error then says to choose another).
+    """
     from ..server.schemas.common import CODE_HINT  # the server stack: imported on use
     from ..server.services.codes import is_code, shown
 
     if not is_code(value):
-        raise UsageError(
-            f"--subject {shown(value)} is not a subject code ({CODE_HINT}); a subject an older "
-            "exotune stored with such a code is renamed first (PATCH /api/v1/subjects/{id})"
+        fix = (
+            "choose one that is"
+            if new
+            else "a subject an older exotune stored with such a code is renamed first "
+            "(PATCH /api/v1/subjects/{id})"
         )
+        raise UsageError(f"{option} {shown(value)} is not a subject code ({CODE_HINT}); {fix}")
     return value
+
+
+#: The options that give each field of a new subject (the body of POST /subjects).
+SUBJECT_OPTIONS = {
+    "code": "--subject",
+    "exo_model": "--exo",
+    "weight_kg": "--weight-kg",
+    "height_cm": "--height-cm",
+    "notes": "--notes",
+}
+
+
+def new_subject(
+    code: str,
+    *,
+    exo_model: str,
+    weight_kg: float | None = None,
+    height_cm: float | None = None,
+    notes: str | None = None,
+    code_option: str = SUBJECT_OPTIONS["code"],
+) -> SubjectCreate:
+    """A subject to create, validated as ``POST /api/v1/subjects`` validates its body.
+
+    A bad value is a usage error naming its option (``--weight-kg: …``; the code's is
+    ``code_option``).
+    """
+    from pydantic import ValidationError  # the server stack: imported on use
+
+    from ..server.schemas.subjects import SubjectCreate
+
+    options = SUBJECT_OPTIONS | {"code": code_option}
+    body = {"code": code, "exo_model": exo_model, "weight_kg": weight_kg, "height_cm": height_cm}
+    try:
+        return SubjectCreate.model_validate(body | {"notes": notes})
+    except ValidationError as exc:
+        messages = []
+        for error in exc.errors():
+            field = str(error["loc"][0]) if error["loc"] else ""
+            messages.append(f"{options.get(field, field)}: {error['msg']}")
+        raise UsageError("; ".join(messages)) from None
+
+
+def as_user(session: Session, email: str, *, creating_subject: bool = False) -> UserRow:
+    """The active user of ``--as EMAIL``; creating a subject needs the clinician role, as
+    ``POST /api/v1/subjects`` does."""
+    from ..server.authz import has_role  # the server stack: imported on use
+    from ..server.services.users import get_by_email, normalize_email
+
+    user = get_by_email(session, normalize_email(email))
+    if user is None:
+        raise UsageError(f"--as {email}: there is no user with this email")
+    if not user.active:  # the API refuses a deactivated account's every request
+        raise UsageError(f"--as {email}: this account is deactivated; act as an active user")
+    if creating_subject and not has_role(user, "clinician"):
+        raise UsageError(
+            f"--as {email}: creating a subject needs the clinician role or higher (as POST "
+            f"/api/v1/subjects does); this user is {user.role}"
+        )
+    return user
 
 
 def window_dict(window: AccuracyConfig) -> dict[str, float]:

@@ -323,6 +323,29 @@ def _load_source(spec: str, *, exo: str, seed: int) -> SampleSource:
     )
 
 
+def _calibration(spec: str, source: SampleSource, given: float | None) -> float | None:
+    """The GRF calibration: ``--grf-reference``, else the source's; None with no sensor."""
+    from ..device.sources import NoSource
+
+    if given is not None:
+        if not given > 0:
+            raise UsageError(
+                "--grf-reference must be above 0: it is the force sensor's loaded level"
+            )
+        return given
+    if isinstance(source, NoSource):
+        return None  # no sensor, no samples: nothing to calibrate
+    reference = source.grf_reference
+    if reference is None or not reference > 0:
+        raise UsageError(
+            f"--source {spec} has no GRF calibration, and the heel-strike detector needs one "
+            "(its thresholds are fractions of the force sensor's loaded level): pass "
+            "--grf-reference LEVEL in the sensor's units, e.g. the 95th percentile of its "
+            "signal over a few strides of walking"
+        )
+    return reference
+
+
 @device_app.command("run")
 def run(
     server: ServerOpt,
@@ -351,7 +374,9 @@ def run(
     grf_reference: Annotated[
         float | None,
         typer.Option(
-            "--grf-reference", min=0.0, help="GRF calibration (loaded level, sensor units)."
+            "--grf-reference",
+            help="GRF calibration (loaded level, sensor units), for a source without its "
+            "own; --source none needs none.",
         ),
     ] = None,
     chunk_s: ChunkOpt = 0.1,
@@ -374,11 +399,7 @@ def run(
             long_poll_s=30.0,
         )
         sample_source = _load_source(source, exo=config.exo_model, seed=0)
-        reference = grf_reference if grf_reference is not None else sample_source.grf_reference
-        if reference is None or not reference > 0:
-            raise UsageError(
-                "the sample source has no GRF calibration; pass --grf-reference (loaded level)"
-            )
+        reference = _calibration(source, sample_source, grf_reference)
         client = DeviceClient(
             config,
             sample_rate_hz=sample_source.sample_rate_hz,

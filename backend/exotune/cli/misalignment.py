@@ -4,18 +4,21 @@
 ``apply`` writes copies of trials with the thigh angle corrected. No database. Both judge the
 mapping on labelled trials it was not fitted on, with the figures of tuning
 (:mod:`exotune.core.misalignment.proof`); ``apply`` writes nothing when the mapping is not
-offered there, unless ``--force``.
+offered there, unless ``--force``, nor with weights fitted on another exoskeleton than the
+trials' (the paper's Table II is autonomyo's), unless ``--any-exo``.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from ..core import trialio
@@ -44,6 +47,7 @@ from .common import (
     jsonable,
     read_trials,
     require_labels,
+    stderr,
     stdout,
     user_errors,
 )
@@ -80,16 +84,24 @@ def map_fit(
         if reference not in tasks:
             raise UsageError(f"--reference must be one of {list(tasks)}, got {reference!r}")
         ref = reference_cycle(cast(Literal["walk", "stair_ascent", "stair_descent"], reference))
+        fitted_on = _fitted_exo(files, trials, exo)
         try:
             fit, n_cycles = fit_on_trials(trials, gt_mode, ref)
         except MisalignmentError as exc:
             raise UsageError(str(exc)) from None
+        weights = replace(fit.weights, exo_model=fitted_on)
         proof = cross_validate_fit(trials, gt_mode, ref, ThresholdSet.default(exo))
         out_file.parent.mkdir(parents=True, exist_ok=True)
-        out_file.write_text(json.dumps(fit.weights.to_dict(), indent=2) + "\n", encoding="utf-8")
+        out_file.write_text(json.dumps(weights.to_dict(), indent=2) + "\n", encoding="utf-8")
     if json_mode:
         emit_json(
-            fit.to_dict() | {"out": str(out_file), "cycles": n_cycles, "proof": proof.to_dict()}
+            fit.to_dict()
+            | {
+                "weights": weights.to_dict(),
+                "out": str(out_file),
+                "cycles": n_cycles,
+                "proof": proof.to_dict(),
+            }
         )
     else:
         print_mapping_fit(stdout, fit, n_cycles, out_file)
@@ -113,6 +125,13 @@ def map_apply(
             "--force", help="Write the mapped trials even when the mapping is not offered."
         ),
     ] = False,
+    any_exo: Annotated[
+        bool,
+        typer.Option(
+            "--any-exo",
+            help="Apply weights fitted on another exoskeleton than the trials' (with a warning).",
+        ),
+    ] = False,
     json_mode: JsonOpt = False,
 ) -> None:
     """Write copies of trials with the thigh angle corrected — only if it does no harm there."""
@@ -121,6 +140,7 @@ def map_apply(
         weights = _weights(weights_file, preset)
         trials = read_trials(files, json_mode)
         targets = _mapped_paths(files, out_dir)
+        warnings = _other_exo(files, trials, weights, exo, allowed=any_exo)
         mapped_trials = [
             _mapped(path, trial, weights) for path, trial in zip(files, trials, strict=True)
         ]
@@ -141,9 +161,14 @@ def map_apply(
                 "weights": weights.to_dict(),
                 "files": written,
                 "proof": proof.to_dict() if proof is not None else None,
+                "warnings": warnings,
             }
         )
     else:
+        for warning in warnings:
+            stderr.print(
+                f"[bold yellow]warning:[/] {escape(warning)}", highlight=False, soft_wrap=True
+            )
         if proof is not None:
             print_verdict(stdout, proof)
         else:
@@ -151,6 +176,54 @@ def map_apply(
         stdout.print(
             f"wrote {len(written)} mapped trial(s) to {out_dir} (weights: {weights.source})"
         )
+
+
+def _exo_of(trial: Trial, exo: str) -> str:
+    """The trial's exoskeleton: its metadata's, else ``--exo``."""
+    return trial.exo_model or exo
+
+
+def _fitted_exo(files: Sequence[Path], trials: Sequence[Trial], exo: str) -> str:
+    """The one exoskeleton of the trials a mapping is fitted on (a usage error if several)."""
+    models = {_exo_of(t, exo) for t in trials}
+    if len(models) > 1:
+        per_file = ", ".join(f"{p}: {_exo_of(t, exo)}" for p, t in zip(files, trials, strict=True))
+        raise UsageError(
+            f"the trials are of several exoskeletons ({per_file}); a mapping is fitted on one "
+            "exoskeleton's trials"
+        )
+    return models.pop()
+
+
+def _other_exo(
+    files: Sequence[Path],
+    trials: Sequence[Trial],
+    weights: MisalignmentWeights,
+    exo: str,
+    *,
+    allowed: bool,
+) -> list[str]:
+    """Refuse weights fitted on another exoskeleton than the trials' (``--any-exo``: warn)."""
+    others = [
+        (path, _exo_of(t, exo))
+        for path, t in zip(files, trials, strict=True)
+        if weights.exo_model is not None and _exo_of(t, exo) != weights.exo_model
+    ]
+    if not others:
+        return []
+    models = sorted({model for _, model in others})
+    named = f"{others[0][0]}" + (f" and {len(others) - 1} more" if len(others) > 1 else "")
+    problem = (
+        f"the weights ({weights.source}) were fitted on {weights.exo_model}, but the trials "
+        f"are {' and '.join(models)}'s ({named}): a mapping learns how one exoskeleton's "
+        "sensor sits on the thigh and does not carry over to another"
+    )
+    if not allowed:
+        raise UsageError(
+            f"{problem}. Nothing was written; fit weights on these trials with `exotune map "
+            "fit`, or give --any-exo to apply them anyway."
+        )
+    return [f"{problem} (applied anyway: --any-exo)"]
 
 
 def _judge(trials: list[Trial], weights: MisalignmentWeights, exo: str) -> Verdict | None:

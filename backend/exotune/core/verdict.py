@@ -17,12 +17,15 @@ from .accuracy import AccuracyReport, feel_dict
 from .types import TRANSITIONS
 
 #: The unseen trials a proof can rest on. "labelled trials": every labelled trial of the
-#: subject, for a proposal that trained on none of them (a manual or imported set).
-BASES = ("evaluation trials", "leave-one-trial-out", "labelled trials", "none")
+#: subject, for a proposal that trained on none of them (a manual or imported set). "live
+#: trials": the trials of a personalization run's session that its candidate did not train
+#: on (the shadow scoreboard, docs/personalization.md).
+BASES = ("evaluation trials", "leave-one-trial-out", "labelled trials", "live trials", "none")
 _WHERE = {
     "evaluation trials": "on the evaluation trials",
     "leave-one-trial-out": "on held-out trials (leave-one-trial-out)",
     "labelled trials": "on the subject's labelled trials",
+    "live trials": "on the live trials it did not train on",
 }
 #: More time in a wrong mode than this (s, over all unseen trials) is a regression: about
 #: one sample at 20 Hz, below what the FSM's own step granularity can change.

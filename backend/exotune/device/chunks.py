@@ -5,11 +5,14 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from ..core.types import MODE_CODES, UNLABELLED, Mode
 
 MAGIC = b"EXO1"
 CONTENT_TYPE = "application/octet-stream"
+#: Which set judged a binary chunk's samples (JSON; the JSON body's ``thresholds_in_force``).
+IN_FORCE_HEADER = "X-Exotune-Thresholds-In-Force"
 _HEADER = struct.Struct("<4sIddB")
 
 
@@ -62,6 +65,8 @@ class ChunkBuffer:
 
     trial_id: int
     sample_rate_hz: float
+    #: What judged every sample of the chunk (``thresholds_in_force``; a switch closes a chunk).
+    in_force: dict[str, Any] | None = None
     t0_s: float | None = None
     angle: list[float] = field(default_factory=list)
     grf: list[float] = field(default_factory=list)

@@ -1,7 +1,8 @@
 """The device client: the twin, the online FSM, the clock and the upload spool together.
 
-:class:`DeviceClient` runs three background threads (twin long-poll, uploader,
-housekeeping: clock, reports, idle application, trust-on-first-use key) plus paho's
+:class:`DeviceClient` runs four background threads (twin long-poll, uploader,
+housekeeping: clock, reports, idle application, trust-on-first-use key; and a watchdog of
+the single-trial document's limits, which makes no request) plus paho's
 network thread with ``--mqtt``; the caller's sample loop calls :meth:`DeviceClient.feed`
 for every sample. Nothing here needs the server to be reachable: the FSM runs on the
 last-known-good document (or the Table I defaults), chunks wait in the spool.
@@ -9,6 +10,7 @@ last-known-good document (or the Table I defaults), chunks wait in the spool.
 
 from __future__ import annotations
 
+import json
 import random
 import threading
 import time
@@ -56,6 +58,10 @@ class DeviceConfig:
     clock_refresh_s: float = 60.0
     report_every_s: float = 30.0
     http_timeout_s: float = 10.0
+    #: While a single-trial (exploration) document is held: without a successful twin
+    #: exchange for this long the link counts as lost and the approved set returns. The
+    #: long-poll then waits at most a third of it, so a working link answers in time.
+    exploration_link_timeout_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,10 @@ class DeviceStatus:
     upload_problem: str | None
     clock_offset_s: float | None
     clock_rtt_s: float | None
+    exploration: str | None = None
+
+
+_UNSEEN: Any = object()  # no twin answer yet in this process
 
 
 class DeviceClient:
@@ -113,6 +123,7 @@ class DeviceClient:
             initial=loaded.accepted,
             save_lkg=self.state.save_lkg,
             local_clock=local_clock,
+            server_now=self._server_now,
         )
         if loaded.accepted is not None:
             self._event(f"running on last-known-good v{loaded.accepted.version}")
@@ -166,6 +177,10 @@ class DeviceClient:
         self._remembered: OffsetEstimate | None = None
         self._last_document: Any = None
         self._key_lock = threading.Lock()
+        self._observed_trial: Any = _UNSEEN
+        self._seen_start: set[int] = set()
+        self._last_contact = time.monotonic()
+        self._logged_exploration: tuple[int, str] | None = None
         self._resume_from_state()
 
     # ----- set-up -----------------------------------------------------------------------
@@ -221,6 +236,10 @@ class DeviceClient:
             self._event(f"cannot remember the twin in {self.state.twin_path}: {exc}")
         self._remembered = estimate
 
+    def _server_now(self) -> float | None:
+        """Server time now, or None before the clock offset is known."""
+        return None if self.clock.offset_s is None else self.clock.now()
+
     def _event(self, message: str) -> None:
         if self._on_event is not None:
             self._on_event(message)
@@ -231,6 +250,7 @@ class DeviceClient:
             "twin": self.follower.run,
             "upload": self.uploader.run,
             "housekeeping": self._housekeeping,
+            "watchdog": self._watchdog,
         }
         for name, target in targets.items():
             thread = threading.Thread(target=target, name=f"exotune-device-{name}", daemon=True)
@@ -319,6 +339,32 @@ class DeviceClient:
                 self._desired_trial = trial_id
             if changed:
                 self._remember()
+            self._follow_exploration(desired.get("exploration"), trial_id)
+
+    def _follow_exploration(self, document: Any, trial_id: int | None) -> None:
+        """A single-trial document from the long-poll: offer it, or end the one held."""
+        if self._observed_trial is not _UNSEEN and trial_id not in (None, self._observed_trial):
+            self._seen_start.add(trial_id)  # this process saw the trial start
+        self._observed_trial = trial_id
+        held = self.applier.exploration
+        if document is None:
+            if held is not None and held.end_reason is None:
+                self.applier.end_exploration(
+                    f"trial {held.trial_id} stopped"
+                    if trial_id != held.trial_id
+                    else "the server no longer serves it (revoked, or its time is up)"
+                )
+            return
+        offer = self.applier.offer_exploration(
+            document, recording_trial_id=trial_id, seen_start=trial_id in self._seen_start
+        )
+        if offer.status is OfferStatus.PENDING:
+            # Before the follower's next request: it must wait briefly enough to prove the link.
+            self.follower.wait_s = self._exploration_wait_s()
+            self._event(f"single-trial v{offer.version} accepted for trial {trial_id}")
+        elif offer.status is OfferStatus.REJECTED:
+            self._event(f"single-trial v{offer.version} rejected: {offer.reason}")
+            self.reporter.due = True
 
     def _offer(self, document: Any, via: str) -> None:
         offer = self.applier.offer(document)
@@ -329,6 +375,8 @@ class DeviceClient:
             self.reporter.due = True
 
     def _server_status(self, problem: str | None) -> None:
+        if problem is None:
+            self._last_contact = time.monotonic()
         before = self._server_problem
         if problem is None and before is not None:
             self._event("server reachable")
@@ -345,9 +393,11 @@ class DeviceClient:
 
     def feed(self, sample: Sample) -> Mode:
         """Run one sample through the FSM and, while a trial records, into the spool."""
+        self._enforce_link()  # on the sample thread too: no network call can hold it up
         mode = self.applier.step(
             sample.local_time_s, sample.thigh_angle_deg, sample.grf, sample.thigh_velocity_deg_s
         )
+        in_force = self.applier.judged_by.as_json()
         with self._lock:
             self._samples_fed += 1
             self._last_mode = mode
@@ -363,8 +413,10 @@ class DeviceClient:
                 self.reporter.due = True
             if streaming is None:
                 return mode
+            if self._buffer is not None and self._buffer.in_force != in_force:
+                self._close_chunk()  # one set per chunk: the switch starts a new one
             if self._buffer is None:
-                self._buffer = ChunkBuffer(streaming, self.sample_rate_hz)
+                self._buffer = ChunkBuffer(streaming, self.sample_rate_hz, in_force)
             self._buffer.add(
                 self.clock.to_server(sample.local_time_s),
                 sample.thigh_angle_deg,
@@ -381,8 +433,13 @@ class DeviceClient:
         buffer, self._buffer = self._buffer, None
         if buffer is None or not len(buffer):
             return
+        in_force = None if buffer.in_force is None else json.dumps(buffer.in_force, sort_keys=True)
         self.spool.append(
-            buffer.trial_id, buffer.encode(), content_type=CONTENT_TYPE, n_samples=len(buffer)
+            buffer.trial_id,
+            buffer.encode(),
+            content_type=CONTENT_TYPE,
+            n_samples=len(buffer),
+            in_force=in_force,
         )
 
     def flush(self, timeout_s: float) -> bool:
@@ -417,6 +474,48 @@ class DeviceClient:
             if self.clock.refresh_if_due() is not self._remembered:
                 self._remember()
             self.reporter.maybe_send(recording_trial_id=self._streaming_trial)
+
+    def _exploration_wait_s(self) -> float:
+        """The long-poll's wait while a single-trial document is held: a third of the link limit."""
+        return min(self.config.long_poll_s, self.config.exploration_link_timeout_s / 3)
+
+    def _watchdog(self) -> None:
+        """The single-trial document's limits, every 0.1 s, in a thread that makes no request.
+
+        The housekeeping thread's requests (reports, the clock) can block for
+        ``http_timeout_s`` on a dead link, longer than the link limit itself.
+        """
+        while not self._stop.wait(0.1):
+            self._watch_exploration()
+            if self.applier.exploration is not None:
+                self.applier.apply_if_idle()  # a revert of an FSM that stopped meanwhile
+
+    def _enforce_link(self) -> None:
+        """End a held single-trial document when the twin has not answered for too long."""
+        held = self.applier.exploration
+        if held is None or held.end_reason is not None:
+            return
+        link_s = self.config.exploration_link_timeout_s
+        silent_s = time.monotonic() - self._last_contact
+        if silent_s > link_s:
+            self.applier.end_exploration(
+                f"link lost: no twin exchange for {silent_s:.1f} s (limit {link_s:g} s)"
+            )
+
+    def _watch_exploration(self) -> None:
+        """Time limits and the link while a single-trial document is held; log its changes."""
+        held = self.applier.exploration
+        active = held is not None and held.end_reason is None
+        self.follower.wait_s = self._exploration_wait_s() if active else self.config.long_poll_s
+        if active:
+            self.applier.check_exploration()
+            self._enforce_link()
+        held = self.applier.exploration
+        if held is not None and (held.trial_id, held.status.value) != self._logged_exploration:
+            self._logged_exploration = (held.trial_id, held.status.value)
+            why = f" ({held.end_reason})" if held.end_reason else ""
+            self._event(f"single-trial document of trial {held.trial_id}: {held.status.value}{why}")
+            self.reporter.due = True
 
     def _tofu_key(self, *, at_once: bool = False) -> None:
         """Without a pinned key, fetch the server's once and pin it (trust on first use).
@@ -495,6 +594,10 @@ class DeviceClient:
                 upload_problem=stats.last_error,
                 clock_offset_s=None if estimate is None else estimate.offset_s,
                 clock_rtt_s=None if estimate is None else estimate.rtt_s,
+                exploration=None
+                if self.applier.exploration is None
+                else f"trial {self.applier.exploration.trial_id}: "
+                f"{self.applier.exploration.status.value}",
             )
 
     @property

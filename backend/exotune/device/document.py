@@ -12,6 +12,7 @@ import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 from cryptography.exceptions import InvalidSignature
@@ -38,6 +39,19 @@ FIELDS = (
     "key_id",
 )
 
+
+#: Signed by the server since issue 17's review (H1): the subject's database id, which a device
+#: orders documents by (a code can be renamed and reused by another subject). Documents from
+#: before it lack the key; a device accepts them (ordered by code) until it has held one with it.
+SUBJECT_ID = "subject_id"
+
+#: A document signed for one exploration trial only carries ``scope`` (issue 19, item 4;
+#: docs/device-channel.md, section 4): ``{"single_trial": {"grant_id", "trial_id",
+#: "session_id", "not_after", "max_duration_s"}}``. :func:`verify` refuses it (it is never the
+#: device's threshold set, nor last-known-good); :func:`verify_single_trial` checks it.
+SCOPE = "scope"
+SINGLE_TRIAL = "single_trial"
+MAX_DURATION_RANGE_S = (10, 900)
 
 #: The version of a document that holds the exoskeleton's Table I defaults: what a device runs
 #: for a subject with no approved set (so it never keeps another subject's set).
@@ -114,7 +128,25 @@ def verify(
     Checks, in order: shape and format, ``key_id`` and signature, the device serial, the
     exoskeleton model, and that every threshold parses and lies inside Ω. Whether the
     version is newer than the applied one is the caller's check (it knows that version).
+    A single-trial document (``scope``) is refused: it is checked by :func:`verify_single_trial`.
     """
+    accepted = _verify_any(
+        document, public_key=public_key, device_serial=device_serial, exo_model=exo_model
+    )
+    if SCOPE in accepted.document:
+        raise DocumentRejected(
+            "a single-trial (exploration) document cannot be the device's threshold set"
+        )
+    return accepted
+
+
+def _verify_any(
+    document: Any,
+    *,
+    public_key: Ed25519PublicKey,
+    device_serial: str,
+    exo_model: str,
+) -> Accepted:
     if not isinstance(document, Mapping):
         raise DocumentRejected("the threshold document is not a JSON object")
     if document.get("format") != FORMAT:
@@ -140,6 +172,11 @@ def verify(
         raise DocumentRejected(
             f"the document is for a {document['exo_model']!r} exoskeleton, not {exo_model!r}"
         )
+    subject_id = document.get(SUBJECT_ID)
+    if SUBJECT_ID in document and (
+        isinstance(subject_id, bool) or not isinstance(subject_id, int) or subject_id < 1
+    ):
+        raise DocumentRejected(f"subject_id must be an integer ≥ 1, not {subject_id!r}")
     version = document["version"]
     if isinstance(version, bool) or not isinstance(version, int) or version < DEFAULTS_VERSION:
         raise DocumentRejected(f"version must be an integer ≥ 0, not {version!r}")
@@ -161,3 +198,67 @@ def _check_defaults(document: Mapping[str, Any], thresholds: ThresholdSet, exo_m
             f"a version-0 document must hold the {exo_model} Table I defaults, and this one "
             "holds other values"
         )
+
+
+@dataclass(frozen=True)
+class SingleTrial:
+    """A verified single-trial document: the document and its signed scope."""
+
+    accepted: Accepted
+    grant_id: int
+    trial_id: int
+    session_id: int
+    not_after_s: float  # UNIX seconds, server time
+    max_duration_s: float
+
+
+def _positive_int(scope: Mapping[str, Any], name: str) -> int:
+    value = scope.get(name)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise DocumentRejected(f"the single-trial scope's {name} must be an integer ≥ 1")
+    return value
+
+
+def verify_single_trial(
+    document: Any,
+    *,
+    public_key: Ed25519PublicKey,
+    device_serial: str,
+    exo_model: str,
+) -> SingleTrial:
+    """Check a single-trial (exploration) document: every check of :func:`verify`, and its scope.
+
+    The scope is signed with the rest; it must name a trial, a session, ``not_after`` (an ISO
+    time with a zone) and ``max_duration_s`` in [10, 900] s. Whether it is for the trial the
+    device records, and still in time, is the applier's check (it knows the trial and clock).
+    Version 0 (the defaults) is never explored.
+    """
+    accepted = _verify_any(
+        document, public_key=public_key, device_serial=device_serial, exo_model=exo_model
+    )
+    scope = accepted.document.get(SCOPE)
+    single = scope.get(SINGLE_TRIAL) if isinstance(scope, Mapping) else None
+    if not isinstance(single, Mapping):
+        raise DocumentRejected("the document has no single-trial scope")
+    if accepted.version == DEFAULTS_VERSION or accepted.document.get("threshold_set_id") is None:
+        raise DocumentRejected("a single-trial document names a proposed threshold set")
+    duration = single.get("max_duration_s")
+    low, high = MAX_DURATION_RANGE_S
+    if isinstance(duration, bool) or not isinstance(duration, int) or not low <= duration <= high:
+        raise DocumentRejected(
+            f"the single-trial scope's max_duration_s must be an integer in [{low}, {high}] s"
+        )
+    try:
+        not_after = datetime.fromisoformat(str(single.get("not_after")))
+    except ValueError:
+        raise DocumentRejected("the single-trial scope's not_after is not an ISO time") from None
+    if not_after.tzinfo is None:
+        raise DocumentRejected("the single-trial scope's not_after has no time zone")
+    return SingleTrial(
+        accepted,
+        grant_id=_positive_int(single, "grant_id"),
+        trial_id=_positive_int(single, "trial_id"),
+        session_id=_positive_int(single, "session_id"),
+        not_after_s=not_after.timestamp(),
+        max_duration_s=float(duration),
+    )

@@ -84,6 +84,27 @@ class StateReporter:
             },
             "clock_offset_s": self.clock.offset_s,
             "dead_letter_chunks": None if self.dead_letters is None else self.dead_letters(),
+            "exploration": self._exploration(),
+        }
+
+    def _exploration(self) -> dict[str, Any] | None:
+        """The single-trial document held now or last, and where it is in its life."""
+        found = self.applier.exploration
+        if found is None:
+            return None
+        accepted = found.single.accepted
+
+        def at(local_s: float | None) -> str | None:
+            return None if local_s is None else iso(self.clock.to_server(local_s))
+
+        return {
+            "trial_id": found.trial_id,
+            "threshold_set_id": accepted.document.get("threshold_set_id"),
+            "document_hash": accepted.hash,
+            "status": found.status.value,
+            "applied_at": at(found.applied_at_local_s),
+            "ended_at": at(found.ended_at_local_s),
+            "end_reason": None if found.end_reason is None else found.end_reason[:MAX_REASON_CHARS],
         }
 
     def send(self, *, recording_trial_id: int | None, timeout_s: float | None = None) -> bool:

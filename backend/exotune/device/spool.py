@@ -29,6 +29,7 @@ CREATE TABLE IF NOT EXISTS chunks (
     created_at REAL NOT NULL,
     attempts INTEGER NOT NULL DEFAULT 0,
     last_error TEXT,
+    in_force TEXT,
     UNIQUE (trial_id, seq)
 );
 CREATE TABLE IF NOT EXISTS trial_seqs (
@@ -63,6 +64,7 @@ class SpooledChunk:
     n_samples: int
     created_at: float
     attempts: int
+    in_force: str | None = None  # JSON: which set judged the chunk's samples (thresholds_in_force)
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +93,9 @@ class Spool:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA busy_timeout=5000")
         self._db.executescript(SCHEMA)
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(chunks)")}
+        if "in_force" not in columns:  # a spool of a client before exploration trials
+            self._db.execute("ALTER TABLE chunks ADD COLUMN in_force TEXT")
 
     def pragmas(self) -> dict[str, object]:
         """The durability settings in force (``journal_mode``, ``synchronous``: 2 = FULL)."""
@@ -111,7 +116,15 @@ class Spool:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def append(self, trial_id: int, body: bytes, *, content_type: str, n_samples: int) -> int:
+    def append(
+        self,
+        trial_id: int,
+        body: bytes,
+        *,
+        content_type: str,
+        n_samples: int,
+        in_force: str | None = None,
+    ) -> int:
         """Store a chunk under the trial's next seq (durably, before any send); return the seq."""
         with self._lock:
             db = self._db
@@ -122,9 +135,9 @@ class Spool:
                 ).fetchone()
                 seq = 0 if row is None else int(row[0])
                 db.execute(
-                    "INSERT INTO chunks (trial_id, seq, content_type, body, n_samples, created_at)"
-                    " VALUES (?, ?, ?, ?, ?, ?)",
-                    (trial_id, seq, content_type, body, n_samples, time.time()),
+                    "INSERT INTO chunks (trial_id, seq, content_type, body, n_samples, created_at,"
+                    " in_force) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (trial_id, seq, content_type, body, n_samples, time.time(), in_force),
                 )
                 db.execute(
                     "INSERT INTO trial_seqs (trial_id, next_seq) VALUES (?, ?) "
@@ -142,8 +155,8 @@ class Spool:
         """The oldest chunk waiting, or None."""
         with self._lock:
             row = self._db.execute(
-                "SELECT id, trial_id, seq, content_type, body, n_samples, created_at, attempts "
-                "FROM chunks ORDER BY id LIMIT 1"
+                "SELECT id, trial_id, seq, content_type, body, n_samples, created_at, attempts,"
+                " in_force FROM chunks ORDER BY id LIMIT 1"
             ).fetchone()
         return None if row is None else SpooledChunk(*row)
 

@@ -26,6 +26,7 @@ from enum import StrEnum
 
 import httpx
 
+from .chunks import IN_FORCE_HEADER
 from .spool import Spool, SpooledChunk
 
 log = logging.getLogger(__name__)
@@ -126,10 +127,11 @@ class Uploader:
     def send(self, chunk: SpooledChunk) -> Attempt:
         """One attempt to send ``chunk``; updates the spool by its outcome."""
         url = f"/api/v1/device/trials/{chunk.trial_id}/chunks/{chunk.seq}"
+        headers = {"Content-Type": chunk.content_type}
+        if chunk.in_force is not None:
+            headers[IN_FORCE_HEADER] = chunk.in_force
         try:
-            response = self.http.put(
-                url, content=chunk.body, headers={"Content-Type": chunk.content_type}
-            )
+            response = self.http.put(url, content=chunk.body, headers=headers)
         except httpx.HTTPError as exc:
             self._failures += 1
             message = f"{type(exc).__name__}: {exc}"

@@ -29,13 +29,16 @@ from .api import audit as audit_api
 from .api import auth as auth_api
 from .api import clock as clock_api
 from .api import devices as devices_api
+from .api import exploration as exploration_api
 from .api import exports as exports_api
 from .api import ingest as ingest_api
 from .api import jobs as jobs_api
 from .api import labels as labels_api
 from .api import live as live_api
+from .api import personalization as personalization_api
 from .api import plots as plots_api
 from .api import reports as reports_api
+from .api import scoreboard as scoreboard_api
 from .api import sessions as sessions_api
 from .api import subjects as subjects_api
 from .api import threshold_sets as threshold_sets_api
@@ -47,15 +50,19 @@ from .db.migrate import current_revision, head_revision, upgrade
 from .frontend import mount_frontend
 from .handlers import install_error_handlers
 from .jobs.queue import JobQueue, make_queue
+from .jobs.step_sweep import sweep_runs
 from .metrics import Metrics, install_metrics_route
 from .middleware import BodyLimitMiddleware, NoSniffMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
 from .push import MqttPublisher, relay
 from .push.live import LiveHub
 from .services import jobs as jobs_service
+from .services.shadow import ShadowService
 from .settings import Settings
 
 log = logging.getLogger(__name__)
+#: How often the personalization sweep looks for due steps (also woken by labels-done).
+STEP_SWEEP_S = 1.0
 
 
 # Included in this order, each under API_PREFIX (ingest and twin both serve /device).
@@ -74,9 +81,12 @@ ROUTERS: tuple[APIRouter, ...] = (
     audit_api.router,
     threshold_sets_api.router,
     jobs_api.router,
+    personalization_api.router,
     plots_api.router,
     exports_api.router,
     reports_api.router,
+    exploration_api.router,
+    scoreboard_api.router,
 )
 
 
@@ -118,7 +128,10 @@ def _add_database(app: FastAPI, settings: Settings, engine: Engine) -> None:
 def _add_live_hub(app: FastAPI) -> None:
     """The live hub (started with the event loop, in the lifespan) and its Redis bridge slot."""
     app.state.live_hub = LiveHub()
+    app.state.step_wake = asyncio.Event()  # set: the personalization sweep runs now
     app.state.redis_bridge = None  # with EXOTUNE_REDIS_URL: the lifespan's RedisBridge
+    # Replays stored chunks through a run's candidate (its worker starts with the first chunk).
+    app.state.shadow = ShadowService(app.state.sessions)
 
 
 def _add_middleware(app: FastAPI, settings: Settings, engine: Engine) -> None:
@@ -167,11 +180,14 @@ def _lifespan(
         live_hub.start(asyncio.get_running_loop())
         app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
         queue, sweeper = _start_job_queue(app, settings)
+        stepper = asyncio.create_task(_step_sweep(app, queue))
         try:
             yield
         finally:
+            await asyncio.to_thread(app.state.shadow.stop)
             live_hub.stop()
             await relay.stop(app.state.redis_bridge)
+            await _stop_task(stepper)
             await _stop_job_queue(queue, sweeper)
             engine.dispose()
 
@@ -188,12 +204,27 @@ def _start_job_queue(app: FastAPI, settings: Settings) -> tuple[JobQueue, asynci
     return queue, asyncio.create_task(_sweep(app, settings, queue))
 
 
+async def _stop_task(task: asyncio.Task[None]) -> None:
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+
+
 async def _stop_job_queue(queue: JobQueue, sweeper: asyncio.Task[None]) -> None:
     """Stop the sweeper, then the queue."""
-    sweeper.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await sweeper
+    await _stop_task(sweeper)
     await asyncio.to_thread(queue.shutdown)
+
+
+async def _step_sweep(app: FastAPI, queue: JobQueue) -> None:
+    """Every ``STEP_SWEEP_S``, and when woken (``app.state.step_wake``): make the due steps
+    of the personalization runs (jobs/step_sweep.py)."""
+    wake: asyncio.Event = app.state.step_wake
+    while True:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(wake.wait(), STEP_SWEEP_S)
+        wake.clear()
+        await asyncio.to_thread(sweep_runs, app.state.sessions, queue)
 
 
 def _recover_jobs(app: FastAPI, settings: Settings, queue: JobQueue, *, at_start: bool) -> None:

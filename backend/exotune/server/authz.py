@@ -4,19 +4,25 @@ Authentication (which user or device is calling) is services/auth.py and
 services/devices.py; this module decides what a caller may do. It imports no FastAPI,
 so services call it too; deps.py wraps the request policies as ``Annotated`` dependencies.
 
-=====================  ==============================================  ==================
-policy                 applied by                                      refusal
-=====================  ==============================================  ==================
-require_user_login     deps.get_auth (every user endpoint)             401
-require_csrf           deps.get_auth (cookie-authenticated writes)     403
-require_role           deps.RequireClinician, deps.RequireAdmin        403
-require_device_token   deps.DeviceToken, api/ingest (chunk uploads)    401
-require_own_trial      services/chunk_store (a device's chunks)        403
-require_same_origin    api/live (the live socket)                      close 4403
-require_socket_login   api/live (the live socket)                      close 4401
-require_signature      services/approvals.approve (a failed login:     403, audited;
-                       services/auth.signature_failed)                 429 at the limit
-=====================  ==============================================  ==================
+========================  ==============================================  ==================
+policy                    applied by                                      refusal
+========================  ==============================================  ==================
+require_user_login        deps.get_auth (every user endpoint)             401
+require_csrf              deps.get_auth (cookie-authenticated writes)     403
+require_password_current  deps.get_auth (every user endpoint but          403;
+                          /auth/me, /auth/logout, /auth/password);        close 4403
+                          api/live (the live socket)
+require_role              deps.RequireClinician, deps.RequireAdmin        403
+require_device_binding    services/sessions.create_session (a session     403
+                          with a device: the device runs its subject's
+                          thresholds)
+require_device_token      deps.DeviceToken, api/ingest (chunk uploads)    401
+require_own_trial         services/chunk_store (a device's chunks)        403
+require_same_origin       api/live (the live socket)                      close 4403
+require_socket_login      api/live (the live socket)                      close 4401
+require_signature         services/approvals.approve (a failed login:     403, audited;
+                          services/auth.signature_failed)                 429 at the limit
+========================  ==============================================  ==================
 
 A device's twin (``/device/state``) is the twin of the device its token names: no id
 in the path, so nothing to decide. The matrix test (tests/reliability/test_authorization.py)
@@ -27,8 +33,10 @@ from __future__ import annotations
 
 from typing import TypeVar
 
+from .db.base import utcnow
 from .db.models import ROLES, AuthTokenRow, UserRow
 from .errors import AuthenticationError, ForbiddenError
+from .services.passwords import change_due
 from .services.security import same_token, verify_password
 
 ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}  # observer < clinician < admin
@@ -49,6 +57,20 @@ def require_role(user: UserRow, minimum: str) -> None:
         )
 
 
+def require_device_binding(user: UserRow, *, device_serial: str) -> None:
+    """Refuse a non-clinician binding a device to a subject (a session with a device, 403).
+
+    The device runs the approved thresholds of its open session's subject (issue 17 #6), so
+    choosing who wears it is a clinical decision, as approving a set is.
+    """
+    if not has_role(user, "clinician"):
+        raise ForbiddenError(
+            f"Only a clinician may open a session with device {device_serial}: the device will "
+            f"run that subject's approved thresholds. You are signed in as {user.role}; ask a "
+            "clinician, or open the session without a device."
+        )
+
+
 def require_user_login(*, bearer: str | None, cookie: str | None) -> None:
     """Refuse a user endpoint's request with neither a bearer token nor a session cookie (401)."""
     if not bearer and not cookie:
@@ -66,6 +88,19 @@ def require_csrf(auth_token: AuthTokenRow, *, method: str, csrf_header: str | No
         raise ForbiddenError(
             "Missing or wrong X-CSRF-Token header: a browser session must send the "
             "csrf_token it got at login with every write."
+        )
+
+
+def require_password_current(user: UserRow, *, max_age_days: int) -> None:
+    """Refuse (403) a user whose password must be changed first (reset by an admin, or too old).
+
+    Such a user's session may only change the password, show who is logged in, and log out.
+    """
+    due = change_due(user, max_age_days=max_age_days, now=utcnow())
+    if due is not None:
+        raise ForbiddenError(
+            f"{due}: change your password before you go on (the dashboard's Change password "
+            "page, or POST /api/v1/auth/password with the current and a new password)."
         )
 
 

@@ -6,7 +6,13 @@ five imported trials whose ground-truth modes became labels, two registered devi
 an admin, a clinician and an observer account, and a queued BO tuning job for the
 first outlier subject whose transitions tuning can fix (for the pair
 its simulated outlier kind gets wrong), which the server runs as soon as it starts (its result is a
-*proposed* threshold set waiting for the clinician's approval).
+*proposed* threshold set waiting for the clinician's approval; the admin account started the
+job, since who proposes a set does not sign it unless EXOTUNE_ALLOW_SELF_APPROVAL is set).
+
+That outlier's open session also holds a finished personalization run (docs/personalization.md):
+three steps over its first two, three and four trials, each a real tuning job run by the job
+runner while ``--demo`` seeds (a few seconds), BO going on from the step before, ended when its
+budget was spent. Its candidate did not train on the fifth trial: the scoreboard proves it there.
 
 Everything goes through the same services as the API (audit entries included), in
 one transaction: the database is seeded completely or not at all. The data are
@@ -17,7 +23,6 @@ subjects' notes).
 from __future__ import annotations
 
 import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,13 +33,18 @@ from ..core.sim import simulate_cohort
 from ..core.trialio import format_trial
 from .db.engine import transaction
 from .db.models import UserRow
+from .jobs.runner import run_job
 from .schemas.common import ExoModel
 from .schemas.devices import DeviceCreate
 from .schemas.jobs import TuningJobCreate
+from .schemas.personalization import RunCreate
 from .schemas.subjects import SubjectCreate
 from .schemas.trials import SessionCreate
 from .services.devices import create_device
 from .services.jobs import create_job
+from .services.passwords import random_password
+from .services.personalization import start_run
+from .services.personalization_steps import queue_step
 from .services.sessions import create_session, end_session
 from .services.subjects import create_subject
 from .services.trial_import import import_trial
@@ -48,6 +58,9 @@ DEMO_SUBJECTS = 4
 DEMO_SEED = 0
 ACTOR = "system:demo"
 #: The pair each simulated outlier kind gets wrong with the default thresholds (docs/accuracy.md).
+#: The demo's finished run: BO evaluations per step and per pair over its three steps.
+RUN_STEP_ITERATIONS = 6
+RUN_STEPS = 3
 PAIR_OF_KIND = {
     "low_stair_flexion": "W-SA",
     "small_step_descent": "W-SD",
@@ -89,8 +102,20 @@ def _write_accounts(path: Path, accounts: tuple[DemoAccount, ...]) -> None:
         handle.write("\n".join(lines) + "\n")
 
 
-def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
-    accounts = tuple(DemoAccount(r, _email(r), secrets.token_urlsafe(12)) for r in ROLES)
+@dataclass(frozen=True)
+class _Outlier:
+    """The first outlier subject tuning can help: its pair, session and trials."""
+
+    subject_id: int
+    pair: str
+    session_id: int
+    session_open: bool
+    trial_ids: tuple[int, ...]
+
+
+def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...], list[int]]:
+    """Seed everything; return the accounts, the subject codes and the run's step jobs."""
+    accounts = tuple(DemoAccount(r, _email(r), random_password(email=_email(r))) for r in ROLES)
     users = {
         a.role: create_user(session, email=a.email, role=a.role, password=a.password, actor=ACTOR)
         for a in accounts
@@ -103,7 +128,7 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
         for n in (1, 2)
     ]
     codes: list[str] = []
-    outlier: tuple[int, str] | None = None
+    outlier: _Outlier | None = None
     cohort = simulate_cohort(DEMO_SUBJECTS, seed=DEMO_SEED, exo_model=DEMO_EXO, profile="mixed")
     for index, (params, sims) in enumerate(cohort):
         meta = sims[0].trial.metadata
@@ -127,8 +152,9 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
             user_id=clinician.id,
             actor=ACTOR,
         )
+        trial_ids = []
         for number, sim in enumerate(sims, start=1):
-            import_trial(
+            trial = import_trial(
                 session,
                 session_id=visit.id,
                 data=format_trial(sim.trial).encode("utf-8"),
@@ -136,22 +162,48 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...]]:
                 user_id=clinician.id,
                 actor=ACTOR,
             )
-        if index < len(cohort) - len(devices):
+            trial_ids.append(trial.id)
+        ends = index < len(cohort) - len(devices)
+        if ends:
             # A device is worn by one subject at a time: the last subject per device
             # keeps its session open (the device twin follows it), earlier ones end.
             end_session(session, session_id=visit.id, actor=ACTOR)
         if outlier is None and meta.get("outlier_kind") in PAIR_OF_KIND:
-            outlier = (subject.id, PAIR_OF_KIND[meta["outlier_kind"]])
+            pair = PAIR_OF_KIND[meta["outlier_kind"]]
+            outlier = _Outlier(subject.id, pair, visit.id, not ends, tuple(trial_ids))
         codes.append(params.code)
+    steps: list[int] = []
     if outlier is not None:
-        subject_id, pair = outlier
         create_job(
             session,
-            subject_id=subject_id,
-            job_in=TuningJobCreate(method="bo", pair=pair, iterations=30, seed=DEMO_SEED),
-            user=clinician,
+            subject_id=outlier.subject_id,
+            job_in=TuningJobCreate(method="bo", pair=outlier.pair, iterations=30, seed=DEMO_SEED),
+            user=users["admin"],  # the clinician signs its result: not who started it (four eyes)
         )
-    return accounts, tuple(codes)
+        if outlier.session_open:
+            steps = _finished_run_steps(session, outlier, users["admin"])
+    return accounts, tuple(codes), steps
+
+
+def _finished_run_steps(session: Session, outlier: _Outlier, admin: UserRow) -> list[int]:
+    """Start the demo's run and queue its steps over the first 2, 3, 4 trials; their job ids.
+
+    Started by the admin, so that the clinician may sign its candidate (four eyes); no step
+    comes by itself (quiet time an hour), and the last one spends the budget, ending the run.
+    """
+    run = start_run(
+        session,
+        session_id=outlier.session_id,
+        run_in=RunCreate(
+            pairs=[outlier.pair],
+            budget_per_pair=RUN_STEPS * RUN_STEP_ITERATIONS,
+            step_iterations=RUN_STEP_ITERATIONS,
+            quiet_s=3600.0,
+        ),
+        user=admin,
+    )
+    trials = list(outlier.trial_ids)
+    return [queue_step(session, run, trials[: 2 + k]).id for k in range(RUN_STEPS)]
 
 
 def _read_accounts(path: Path) -> tuple[DemoAccount, ...]:
@@ -169,11 +221,16 @@ def seed_demo(settings: Settings, sessions: sessionmaker[Session]) -> DemoSeed:
                 return DemoSeed(False, _read_accounts(accounts_file), (), message, accounts_file)
             message = "the database already has user accounts, so --demo seeded nothing"
             return DemoSeed(False, (), (), message, accounts_file)
-        accounts, codes = _seed(session)
+        accounts, codes, steps = _seed(session)
         # Written before the commit: if the commit fails, the next --demo seeds (and writes) again.
         _write_accounts(accounts_file, accounts)
+    # The run's steps, one after another by the job runner (each continues the one before);
+    # one interrupted here stays queued, and the server runs it when it starts.
+    for job_id in steps:
+        run_job(settings.model_copy(update={"job_pool": "thread"}), job_id)
     message = (
         f"seeded {len(codes)} simulated subjects ({', '.join(codes)}) with labelled trials, "
-        "2 devices and a queued BO tuning job"
+        "2 devices, a queued BO tuning job"
+        + (f" and a personalization run of {len(steps)} steps" if steps else "")
     )
     return DemoSeed(True, accounts, codes, message, accounts_file)

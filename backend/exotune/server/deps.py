@@ -112,11 +112,8 @@ class Authenticated:
     token: AuthTokenRow
 
 
-def get_auth(
-    request: Request,
-    session: SessionDep,
-    bearer: Annotated[str | None, Depends(_user_bearer)],
-    cookie: Annotated[str | None, Depends(_session_cookie)],
+def _authenticated(
+    request: Request, session: Session, bearer: str | None, cookie: str | None
 ) -> Authenticated:
     """Authenticate a user by bearer token, else by session cookie (+ CSRF header on writes)."""
     authz.require_user_login(bearer=bearer, cookie=cookie)
@@ -130,7 +127,33 @@ def get_auth(
     return Authenticated(token.user, token)
 
 
+def get_auth(
+    request: Request,
+    session: SessionDep,
+    bearer: Annotated[str | None, Depends(_user_bearer)],
+    cookie: Annotated[str | None, Depends(_session_cookie)],
+) -> Authenticated:
+    """The logged-in user, whose password need not be changed first (else 403)."""
+    current = _authenticated(request, session, bearer, cookie)
+    max_age_days = get_settings(request).password_max_age_days
+    authz.require_password_current(current.user, max_age_days=max_age_days)
+    return current
+
+
+def get_auth_password_due(
+    request: Request,
+    session: SessionDep,
+    bearer: Annotated[str | None, Depends(_user_bearer)],
+    cookie: Annotated[str | None, Depends(_session_cookie)],
+) -> Authenticated:
+    """The logged-in user, also one who must change their password first (/auth/me, …)."""
+    return _authenticated(request, session, bearer, cookie)
+
+
 CurrentAuth = Annotated[Authenticated, Depends(get_auth)]
+#: The caller of the endpoints open to a user whose password must be changed first:
+#: ``/auth/me``, ``/auth/logout`` and ``/auth/password`` (authz.require_password_current).
+PasswordDueAuth = Annotated[Authenticated, Depends(get_auth_password_due)]
 
 
 def get_current_user(current: CurrentAuth) -> UserRow:

@@ -63,13 +63,64 @@ class Settings(BaseSettings):
     token_ttl_s: int = Field(
         default=24 * 3600, ge=60, description="Lifetime of a bearer token from /auth/token."
     )
+    # The failed-login throttle (services/login_throttle.py; docs/api.md, Authentication)
     login_max_failures: int = Field(
-        default=5, ge=1, description="Failed logins per email within login_window_s before 429."
+        default=5,
+        ge=1,
+        description="Failed logins of one email from one client address (the pair) in one "
+        "run before that pair waits login_lockout_base_s; each further failure doubles the wait.",
     )
     login_max_failures_per_client: int = Field(
-        default=20, ge=1, description="Failed logins per client IP within login_window_s."
+        default=20,
+        ge=1,
+        description="Failed logins per client address within login_window_s, whatever the "
+        "emails, before that address is refused until fewer remain in the window.",
     )
-    login_window_s: int = Field(default=15 * 60, ge=1)
+    login_max_failures_per_account: int = Field(
+        default=50,
+        ge=1,
+        description="Failed logins of one email from all addresses together in one run before "
+        "every address waits (growing as for a pair): slows a guesser with many addresses, "
+        "at the price that such a guesser can also keep the account's owner out.",
+    )
+    login_lockout_base_s: int = Field(
+        default=30,
+        ge=1,
+        description="The first wait once a pair or an account reaches its limit; each further "
+        "failure doubles it, up to login_window_s.",
+    )
+    login_window_s: int = Field(
+        default=15 * 60,
+        ge=1,
+        description="The per-client window and the longest wait; twice this without a "
+        "failure ends a run of failures.",
+    )
+    password_max_age_days: int = Field(
+        default=0,
+        ge=0,
+        le=3650,
+        description="A password older than this many days must be changed before anything "
+        "else; 0: passwords never expire (NIST SP 800-63B advises against periodic changes: "
+        "they make people choose weaker, predictable passwords).",
+    )
+    allow_self_approval: bool = Field(
+        default=False,
+        description="Let a clinician approve a threshold set they proposed (a manual set, or "
+        "the result of a tuning job they started). Off: a second clinician signs (four eyes).",
+    )
+    exploration_trials: bool = Field(
+        default=False,
+        description="Let a clinician sign a proposed set for one exploration trial only "
+        "(POST /threshold-sets/{id}/explore; docs/personalization.md, Exploration trials). Off: "
+        "a candidate never reaches a device.",
+    )
+    exploration_pending_ttl_s: int = Field(
+        default=1800,
+        ge=60,
+        le=12 * 3600,
+        description="An exploration grant not bound to a trial within this many seconds of its "
+        "signature expires (stored per grant as bind_before when it is signed).",
+    )
     job_workers: int = Field(
         default=1, ge=1, le=64, description="Tuning jobs run at once by the local job queue."
     )

@@ -17,21 +17,28 @@ const freshStats = () => ({ lastDrawnSeq: null, drawnAt: {}, receivedAt: {}, fra
 /**
  * The signal panel (`panel`) and its stream, on the page state `s`. The callbacks reach back
  * into the page: onTrial() re-renders the trial, onStopped(trial) when the trial has stopped,
- * onLabels() when the server's labels changed, setNotice(node) for a page-level message.
+ * onLabels() when the server's labels changed, setNotice(node) for a page-level message,
+ * onScoreboard(runId) when the personalization run's scoreboard changed (js/live/run.js).
  */
-export function createStream(s, { signal, status, onTrial, onStopped, onLabels, setNotice }) {
+export function createStream(s, { signal, status, onTrial, onStopped, onLabels, setNotice,
+  onScoreboard = () => {} }) {
   const plotEl = h("div", { class: "live-plot", hook: "live-plot", role: "img",
     "aria-label": "Thigh angle θ over the last 30 seconds, with the device's detected mode "
       + "as a band below it and the labels as vertical lines." });
   const deviceMode = h("span", { hook: "live-device-mode" }, "—");
+  const candidateMode = h("span", { hook: "live-candidate-mode" }, "—");
+  const candidateNow = h("span", { class: "small", hook: "live-candidate-now", hidden: true },
+    "Candidate now: ", candidateMode);
+  const candidateLegend = h("span", { hook: "live-candidate-legend", hidden: true });
   const panel = h("section", { class: "panel live-signal", "aria-label": "Live signal" },
     h("div", { class: "row live-signal-head" },
       h("h2", {}, "θ and the device's mode"),
       h("span", { class: "grow" }),
-      h("span", { class: "small" }, "Device mode now: ", deviceMode)),
+      h("span", { class: "small" }, "Device mode now: ", deviceMode), candidateNow),
     plotEl,
     h("p", { class: "small muted live-legend" }, "Band: the device's own detected mode — ",
       Object.keys(MODES).map((m) => [modeChip(m), " "]),
+      candidateLegend,
       "Lines: your labels (dotted until the server has them)."));
 
   const plot = createLivePlot(plotEl, { onDrawn: recordDrawn });
@@ -41,7 +48,7 @@ export function createStream(s, { signal, status, onTrial, onStopped, onLabels, 
   function recordDrawn(seqs, drawMs) {
     const at = performance.timeOrigin + performance.now();
     const live = window.exotuneLive;
-    live.frameMs.push(drawMs);
+    if (seqs.length) live.frameMs.push(drawMs); // (a frame of shadow modes alone is not a chunk's)
     if (live.frameMs.length > 5000) live.frameMs.splice(0, 1000);
     for (const seq of seqs) {
       live.drawnAt[seq] = at;
@@ -50,6 +57,24 @@ export function createStream(s, { signal, status, onTrial, onStopped, onLabels, 
     plotEl.dataset.lastSeq = String(live.lastDrawnSeq);
     const current = plot.currentMode();
     replace(deviceMode, current ? modeChip(current) : "—");
+    showCandidate();
+  }
+
+  /** The candidate's band, once shadow messages arrive: its step, its mode now, the legend. */
+  function showCandidate() {
+    const shadow = plot.shadowInfo();
+    candidateNow.hidden = !shadow;
+    candidateLegend.hidden = !shadow;
+    plotEl.dataset.candidateStep = shadow ? String(shadow.step) : "";
+    plotEl.dataset.candidateSetId = shadow ? String(shadow.setId) : "";
+    plotEl.dataset.shadowSeq = shadow ? String(shadow.lastSeq) : "";
+    if (!shadow) return;
+    plotEl.setAttribute("aria-label", "Thigh angle θ over the last 30 seconds, with the device's "
+      + `detected mode as a band below it, the mode the candidate of step ${shadow.step} detects in `
+      + "shadow as a second band under that, and the labels as vertical lines.");
+    replace(candidateMode, shadow.mode ? modeChip(shadow.mode) : "—");
+    candidateLegend.textContent = `Under it: the candidate of step ${shadow.step} in shadow (what `
+      + "it would detect; the device keeps its approved set). ";
   }
 
   function connect() {
@@ -121,12 +146,17 @@ export function createStream(s, { signal, status, onTrial, onStopped, onLabels, 
       status.renderConnection();
       onTrial();
       void refetch();
+      onScoreboard(undefined); // what changed while the socket was away
       if (msg.trial && msg.trial.status !== "recording") onStopped(msg.trial);
     } else if (msg.type === "chunk") {
       window.exotuneLive.receivedAt[msg.seq] = performance.timeOrigin + performance.now();
       if (s.trial && msg.trial_id === s.trial.id && plot.addChunk(msg)) {
         s.chunks += 1;
       }
+    } else if (msg.type === "shadow") {
+      if (s.trial && msg.trial_id === s.trial.id) plot.addShadow(msg);
+    } else if (msg.type === "scoreboard") {
+      onScoreboard(msg.run_id);
     } else if (msg.type === "label") {
       const label = msg.label;
       if (!label || !s.trial || label.trial_id !== s.trial.id) return;

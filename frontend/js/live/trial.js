@@ -12,7 +12,7 @@ import { offerRunning, offerToEnd } from "./offers.js";
 const reviewLink = (trial) => h("a", { href: `#/trials/${trial.id}`, class: "button", hook: "live-review-link" },
   `Review trial ${trial.number}`);
 
-/** The trial flow; `parts` is {setup, status, stream, labels}, setNotice(...nodes) and say(text). */
+/** The trial flow; `parts` is {setup, status, stream, labels, run}, setNotice(...nodes) and say(text). */
 export function createTrialFlow(s, { signal, parts, setNotice, say }) {
   const { setup, status } = parts;
 
@@ -56,12 +56,26 @@ export function createTrialFlow(s, { signal, parts, setNotice, say }) {
       offerRunning(flow, running, mine.id, subjectId, deviceId);
       return null;
     }
+    if (s.user && s.user.role === "observer") {
+      // Binding a device to a subject is a clinician's call (the device runs that subject's
+      // approved thresholds): the server refuses it, so say so before anything is ended.
+      needsClinician(subjectId, deviceId);
+      return null;
+    }
     if (other) {
       offerToEnd(flow, other, subjectId, deviceId);
       return null;
     }
     const created = await api.post("/sessions", { subject_id: subjectId, device_id: deviceId }, { signal });
     return created.id;
+  }
+
+  function needsClinician(subjectId, deviceId) {
+    const serial = (status.deviceOf(deviceId) || {}).serial || `device ${deviceId}`;
+    setNotice(h("div", { class: "banner info live-message", hook: "live-needs-clinician", role: "alert" },
+      `${serial} has no open session of ${setup.codeOf(subjectId)}. Only a clinician may put a device `
+      + `on a subject (the device then runs that subject's approved thresholds): ask a clinician to `
+      + `open the session, then start the trial here.`));
   }
 
   async function startInSession(sessionId, subjectId, deviceId) {
@@ -117,6 +131,7 @@ export function createTrialFlow(s, { signal, parts, setNotice, say }) {
   function renderTrial() {
     setup.render();
     parts.labels.setRecording(recording(s));
+    parts.run.trialChanged();
   }
 
   /** After a reload: back into the trial this browser was recording, or say how it ended. */

@@ -1,10 +1,14 @@
 // The decision on a job's proposed threshold set: old → new per transition, the verdict on
 // unseen trials, and the approve (electronic signature: password and its meaning, with If-Match;
 // for a set that is not offered, a confirmation of each thing it is approved despite) and reject
-// (with a reason) dialogs. Used by views/job.js.
+// (with a reason) dialogs. A set a personalization run proposed also shows how it did on the
+// session's live trials it did not train on (the run's scoreboard); the live verdict's
+// regressions are more things to approve it despite. Used by views/job.js and views/run.js.
 
 import * as api from "../api.js";
 import { TRANSITIONS, banner, busy, field, h, table, when } from "../dom.js";
+import { getScoreboard } from "../runs/terms.js";
+import { liveDespite, liveProofView } from "../runs/scoreboard.js";
 import { PROOF_BASIS, num, perMinute, percent, secondsText, setBadge, unitOf, verdictLine }
   from "./terms.js";
 
@@ -67,6 +71,12 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
   section.append(h("p", {}, `Version ${proposed.version} of ${subject.code} `,
     h("span", { hook: "job-set-status" }, setBadge(proposed.status)),
     ` · ${changedRows.length} of 6 thresholds changed`));
+  if (proposed.personalization) {
+    const { run_id: runId, step } = proposed.personalization;
+    section.append(h("p", { class: "small", hook: "job-set-run" }, `The candidate of step ${step} of `,
+      h("a", { href: `#/runs/${runId}` }, `personalization run ${runId}`),
+      ": the signature dialog shows how it did on the session's live trials it did not train on."));
+  }
   if (!baseline) {
     section.append(h("p", { class: "muted small" }, "Before this set the device ran the Table I "
       + "defaults; their values are not shown here."));
@@ -94,7 +104,8 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
   const approve = h("button", { type: "button", class: "primary", hook: "job-approve",
     dataset: { despite: String(despite.length > 0) } }, despite.length ? "Approve despite…" : "Approve…");
   const reject = h("button", { type: "button", hook: "job-reject" }, "Reject…");
-  approve.addEventListener("click", () => approveDialog(page, proposed, subject, etag, changedRows, approve));
+  approve.addEventListener("click", () => void approveDialog(page, proposed, subject, etag, changedRows, approve)
+    .catch((err) => { if (err.name !== "AbortError") banner(err.message, "error"); }));
   reject.addEventListener("click", () => rejectDialog(page, proposed, subject, reject));
   section.append(h("div", { class: "row decision-actions" }, approve, reject,
     h("span", { class: "muted small" }, "Approval is signed with your password; the device uses "
@@ -103,7 +114,7 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
 }
 
 /** What approving `set` must confirm it is approved despite ([] for a set offered as is). */
-function despiteOf(set) {
+export function despiteOf(set) {
   const m = set.metrics || {};
   return m.offered === false ? (m.approve_despite || []) : [];
 }
@@ -162,15 +173,51 @@ function openDialog(page, dialog, opener, first) {
   first.focus();
 }
 
-function approveDialog(page, set, subject, etag, changedRows, opener) {
+/**
+ * For a set a personalization run proposed: "Live trials it did not train on" (approved vs this
+ * candidate on them, the verdict, ready to sign or the regressions) and what it adds to confirm.
+ */
+async function liveProof(page, set) {
+  const title = h("h3", {}, "Live trials it did not train on");
+  const { run_id: runId, step } = set.personalization;
+  let board;
+  try {
+    board = await getScoreboard(runId, { signal: page.ctx.signal });
+  } catch (err) {
+    if (err.name === "AbortError") throw err;
+    return { despite: [], el: h("section", { class: "approve-live", hook: "approve-live-section" }, title,
+      h("p", { class: "field-error", hook: "approve-live-error" }, `The run's scoreboard could not be loaded: ${err.message}`)) };
+  }
+  const current = board.candidate && board.candidate.set_id === set.id;
+  // A candidate a later step replaced is still proposed: the server judges it live on the
+  // trials its own step did not train on (the scoreboard's earlier_candidates), as the current.
+  const earlier = current ? null : (board.earlier_candidates || []).find((c) => c.set_id === set.id);
+  const proof = current ? board : earlier ? { ...board, candidate: { set_id: earlier.set_id,
+    version: earlier.version, step: earlier.step }, unseen: earlier.unseen, verdict: earlier.verdict,
+  ready_to_sign: earlier.ready_to_sign } : null;
+  const el = h("section", { class: "approve-live", hook: "approve-live-section",
+    dataset: { runId: String(runId), current: String(Boolean(current)) } }, title,
+  h("p", { class: "small muted" }, `Proposed by step ${step} of `, h("a", { href: `#/runs/${runId}` }, `run ${runId}`),
+    ". The approved set and this candidate, against the observer's labels on the session's trials the "
+    + "candidate did not train on."),
+  earlier ? h("p", { class: "muted", hook: "approve-live-replaced" }, board.candidate
+    ? `The run's candidate is now v${board.candidate.version} (step ${board.candidate.step}); this earlier one `
+      + "is judged on the trials its own step did not train on." : "The run has no candidate now.") : null,
+  proof ? liveProofView(proof, "approve-live") : h("p", { class: "muted", hook: "approve-live-stale" },
+    "This set was not evaluated live."));
+  return { el, despite: proof ? liveDespite(proof) : [] };
+}
+
+async function approveDialog(page, set, subject, etag, changedRows, opener) {
   const { ctx } = page;
+  const live = set.personalization ? await liveProof(page, set) : null;
   const password = h("input", { type: "password", required: true, autocomplete: "current-password",
     hook: "approve-password", name: "password" });
   // The meaning is one of the server's list (schemas/threshold_sets.SIGNATURE_MEANINGS).
   const meaning = h("select", { required: true, hook: "approve-meaning", name: "meaning" },
     MEANINGS.map((text) => h("option", { value: text }, text)));
   const error = h("p", { class: "field-error", role: "alert", hook: "approve-error" });
-  const despite = despiteOf(set);
+  const despite = [...new Set([...despiteOf(set), ...(live ? live.despite : [])])];
   const checks = despite.length ? despiteChecks(despite) : null;
   const submit = h("button", { type: "submit", class: "primary", hook: "approve-submit" },
     despite.length ? "Sign and approve despite" : "Sign and approve");
@@ -183,6 +230,7 @@ function approveDialog(page, set, subject, etag, changedRows, opener) {
       + "recorded in the audit log; the previously approved set is superseded."),
     verdictLine(m.offered, m.reason, "approve-verdict"),
     feelSummary(set),
+    live ? live.el : null,
     changedRows.length ? h("ul", { class: "change-list", hook: "approve-changes" },
       changedRows.map((r) => h("li", {}, h("strong", {}, r.transition), ` ${num(r.old)} → ${num(r.new)} `
         + `${unitOf(r.transition)} (${r.text})`))) : null,
@@ -267,4 +315,16 @@ function rejectDialog(page, set, subject, opener) {
     await page.reload();
   });
   openDialog(page, dialog, opener, reason);
+}
+
+/**
+ * Open the approval dialog for `set` from another page (the run page's candidate): `baseline`
+ * holds the thresholds it replaces (null: unknown), `opener` gets the focus back.
+ */
+export function openApproval(page, { set, subject, etag, baseline, opener }) {
+  const values = set.thresholds.thresholds;
+  const changedRows = TRANSITIONS.map((t) => ({ transition: t, old: baseline ? baseline[t] : null,
+    new: values[t], ...delta(baseline ? baseline[t] : null, values[t], unitOf(t)) }))
+    .filter((r) => r.changed);
+  return approveDialog(page, set, subject, etag, changedRows, opener);
 }

@@ -72,6 +72,7 @@ export const PROOF_BASIS = {
   "evaluation trials": "on the evaluation trials",
   "leave-one-trial-out": "on held-out trials (leave-one-trial-out)",
   "labelled trials": "on the subject's labelled trials",
+  "live trials": "on the live trials it did not train on",
   none: "on no unseen trial",
 };
 

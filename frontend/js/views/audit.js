@@ -8,8 +8,9 @@ const PAGE = 40;
 const ENTITY_TYPES = ["user", "subject", "device", "session", "trial", "label", "threshold_set",
   "tuning_job"];
 // Actions the server records (services/*: audit.record); the field also takes any other.
-const ACTIONS = ["auth.login", "auth.login_failed", "auth.login_blocked", "auth.logout",
-  "user.created", "user.updated", "subject.created", "subject.updated", "device.created",
+const ACTIONS = ["auth.login", "auth.login_failed", "auth.login_blocked", "auth.logins_refused",
+  "auth.session_ended", "auth.logout", "user.created", "user.updated", "subject.created",
+  "subject.updated", "device.created",
   "device.token_rotated", "device.applied", "device.document_rejected", "session.created",
   "session.ended", "trial.started", "trial.stopped", "trial.imported", "label.created",
   "label.updated", "label.deleted", "threshold_set.proposed", "threshold_set.approved",

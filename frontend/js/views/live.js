@@ -4,11 +4,13 @@
 // This module assembles the page; the parts are in js/live/: setup.js (the trial form),
 // trial.js (the trial flow: start, resume, stop), status.js (the status strip: connection,
 // device, clock, outbox), stream.js (WebSocket → θ plot), labels.js (mode buttons, latency,
-// label list, undo/edit, keyboard). They share the page state `s` below.
+// label list, undo/edit, keyboard), run.js (the session's personalization run, "labels done",
+// the scoreboard). They share the page state `s` below.
 
 import * as api from "../api.js";
 import { h, replace } from "../dom.js";
 import { createLabels } from "../live/labels.js";
+import { createRunPanel } from "../live/run.js";
 import { createSetup } from "../live/setup.js";
 import { createStatus } from "../live/status.js";
 import { createStream } from "../live/stream.js";
@@ -45,8 +47,10 @@ export async function render(main, ctx) {
   const parts = {};
   const status = parts.status = createStatus(s, { signal });
   const setup = parts.setup = createSetup(s, { subjects, devices, status, onStart: () => void flow.startTrial() });
+  const run = parts.run = createRunPanel(s, { signal, setup, say });
   const stream = parts.stream = createStream(s, { signal, status, onTrial: () => flow.renderTrial(),
-    onStopped: (trial) => flow.trialStopped(trial), onLabels: () => labels.render(), setNotice });
+    onStopped: (trial) => flow.trialStopped(trial), onLabels: () => labels.render(), setNotice,
+    onScoreboard: (runId) => run.scoreboardChanged(runId) });
   const labels = parts.labels = createLabels(s, { signal, plot: stream.plot, status, say, setUser: ctx.setUser });
   const flow = createTrialFlow(s, { signal, parts, setNotice, say });
 
@@ -57,10 +61,17 @@ export async function render(main, ctx) {
     notice,
     h("div", { class: "live-grid" }, stream.panel, labels.act),
     labels.list,
+    run.el,
+    run.board,
     announce));
 
   const { deviceSelect, subjectSelect } = setup;
-  deviceSelect.addEventListener("change", () => { s.deviceId = Number(deviceSelect.value) || null; status.renderDevice(); });
+  deviceSelect.addEventListener("change", () => {
+    s.deviceId = Number(deviceSelect.value) || null;
+    status.renderDevice();
+    if (!s.trial) void run.refresh();
+  });
+  subjectSelect.addEventListener("change", () => { if (!s.trial) void run.refresh(); });
   if (ctx.query.subject) subjectSelect.value = String(ctx.query.subject);
   if (ctx.query.device) deviceSelect.value = String(ctx.query.device);
   s.deviceId = Number(deviceSelect.value) || null;
@@ -78,6 +89,7 @@ export async function render(main, ctx) {
     status.stop();
     clearInterval(tick);
     labels.destroy();
+    run.destroy();
     stream.destroy();
   };
 

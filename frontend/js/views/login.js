@@ -27,7 +27,9 @@ export async function render(main, ctx) {
       ctx.setUser(result.user);
       const next = ctx.query.next && ctx.query.next.startsWith("#/") && !ctx.query.next.startsWith("#/login")
         ? ctx.query.next : "#/subjects";
-      window.location.hash = next;
+      // a temporary or expired password: the change page first, then where the person was going
+      window.location.hash = result.user.must_change_password
+        ? `#/password?next=${encodeURIComponent(next)}` : next;
     } catch (err) {
       error.textContent = err.message;
       password.select();

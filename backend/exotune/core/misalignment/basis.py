@@ -33,10 +33,15 @@ class MisalignmentWeights:
         deg/s² into deg (w0 in deg, w1 dimensionless, w2 in s, …).
     source
         Free text: which data or publication the weights come from.
+    exo_model
+        The exoskeleton whose angles they were fitted on (None: not known). A mapping
+        learns how one exoskeleton's sensor sits on the thigh; it does not carry over to
+        another (Table II, fitted on autonomyo, lost detections on simulated eWalk subjects).
     """
 
     w: tuple[float, float, float, float, float, float, float]
     source: str = ""
+    exo_model: str | None = None
 
     def __post_init__(self) -> None:
         values = tuple(self.w)
@@ -51,6 +56,8 @@ class MisalignmentWeights:
                 raise MisalignmentError(f"mapping weight w{i} must be finite, got {v!r}")
         object.__setattr__(self, "w", tuple(float(v) for v in values))
         object.__setattr__(self, "source", str(self.source))
+        if self.exo_model is not None and not isinstance(self.exo_model, str):
+            raise MisalignmentError(f"'exo_model' must be a string, got {self.exo_model!r}")
 
     @property
     def vector(self) -> FloatArray:
@@ -58,15 +65,15 @@ class MisalignmentWeights:
         return np.array(self.w, dtype=np.float64)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return ``{"w": [7 floats], "source": str}``."""
-        return {"w": list(self.w), "source": self.source}
+        """Return ``{"w": [7 floats], "source": str, "exo_model": str | None}``."""
+        return {"w": list(self.w), "source": self.source, "exo_model": self.exo_model}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> MisalignmentWeights:
         """Parse ``to_dict`` output: ``w`` must be a list of exactly 7 finite numbers."""
         if not isinstance(data, Mapping):
             raise MisalignmentError("mapping weights must be an object with 'w' and 'source'")
-        unknown = set(data) - {"w", "source"}
+        unknown = set(data) - {"w", "source", "exo_model"}
         if unknown:
             raise MisalignmentError(f"unknown mapping-weight keys: {sorted(unknown)}")
         if "w" not in data:
@@ -77,7 +84,7 @@ class MisalignmentWeights:
         source = data.get("source", "")
         if not isinstance(source, str):
             raise MisalignmentError(f"'source' must be a string, got {source!r}")
-        return cls(w=tuple(raw), source=source)
+        return cls(w=tuple(raw), source=source, exo_model=data.get("exo_model"))
 
 
 #: The identity mapping, t = x.
@@ -88,6 +95,7 @@ IDENTITY = MisalignmentWeights(w=(0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0), source="id
 PAPER_TABLE_II = MisalignmentWeights(
     w=(5.7, 6.7e-1, 3.3e-2, 3.1e-4, -4.6e-4, 5.7e-6, -2.5e-6),
     source="paper Table II (autonomyo, 12 W-SA cycles vs literature means)",
+    exo_model="autonomyo",
 )
 
 

@@ -9,6 +9,7 @@ Documented for users in ``docs/import.md``.
 
 from __future__ import annotations
 
+from .checks import CHECKS, Finding
 from .mapping import (
     AngleColumn,
     ColumnMapping,
@@ -24,12 +25,34 @@ from .read import decode, read_recording
 from .results import MAX_PROBLEMS_PER_FILE, FileResult, Problem, label_count
 from .scan import ImportReport, find_files, scan_folder
 from .timing import Timing, analyse_time, resample_hold, resample_linear, uniform_grid
+from .transforms import (
+    GRF_UNITS,
+    MAPPING_LEGS,
+    METHOD_LEG,
+    TIME_ORIGINS,
+    TIME_UNITS,
+    UNKNOWN_LEG,
+    angle_deg,
+    angle_raw,
+    grf_raw,
+    grf_value,
+    time_raw,
+    time_seconds,
+)
 
 __all__ = [
+    "CHECKS",
+    "GRF_UNITS",
+    "MAPPING_LEGS",
     "MAX_PROBLEMS_PER_FILE",
+    "METHOD_LEG",
+    "TIME_ORIGINS",
+    "TIME_UNITS",
+    "UNKNOWN_LEG",
     "AngleColumn",
     "ColumnMapping",
     "FileResult",
+    "Finding",
     "ImportReport",
     "LabelSpec",
     "LoadColumn",
@@ -37,8 +60,12 @@ __all__ = [
     "Problem",
     "Timing",
     "analyse_time",
+    "angle_deg",
+    "angle_raw",
     "decode",
     "find_files",
+    "grf_raw",
+    "grf_value",
     "label_count",
     "load_mapping",
     "load_preset",
@@ -48,5 +75,7 @@ __all__ = [
     "resample_hold",
     "resample_linear",
     "scan_folder",
+    "time_raw",
+    "time_seconds",
     "uniform_grid",
 ]

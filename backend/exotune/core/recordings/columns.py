@@ -10,8 +10,10 @@ import numpy as np
 from ..trial import FloatArray, ModeArray
 from ..trialio import THIGH_ANGLE_RANGE_DEG
 from ..types import UNLABELLED, Mode
+from .checks import bridge_nan, nan_runs
 from .mapping import AngleColumn, Column, ColumnMapping
 from .results import _Collector
+from .transforms import angle_deg
 
 
 def spec_column(column: Column | None) -> str:
@@ -20,9 +22,19 @@ def spec_column(column: Column | None) -> str:
 
 
 def numbers(
-    values: Sequence[str], column: str, linenos: list[int], decimal: str, out: _Collector
+    values: Sequence[str],
+    column: str,
+    linenos: list[int],
+    decimal: str,
+    out: _Collector,
+    *,
+    allow_nan: bool = False,
 ) -> FloatArray | None:
-    """Convert a column to floats; every empty, non-number or non-finite cell is a problem."""
+    """Convert a column to floats; every empty, non-number or non-finite cell is a problem.
+
+    ``allow_nan``: 'nan' cells are kept as NaN (a sensor's dropout, bridged or refused by
+    :func:`bridge_missing`); empty, text and infinite cells are still problems.
+    """
     texts = [v.replace(",", ".") for v in values] if decimal == "," else list(values)
     try:
         if "_" in "".join(texts):  # float() accepts '1_000'; a CSV should not
@@ -30,6 +42,7 @@ def numbers(
         numbers = np.array(texts, dtype=np.float64)
     except ValueError:
         numbers = np.full(len(texts), np.nan)
+        bad = False
         for k, value in enumerate(texts):
             try:
                 if not value or "_" in value:
@@ -38,22 +51,63 @@ def numbers(
             except ValueError:
                 what = "empty value; expected a number" if not value else None
                 out.add(linenos[k], column, what or f"value {values[k]!r} is not a number")
+                bad = True
                 continue
-            if not math.isfinite(numbers[k]):
+            if not (math.isfinite(numbers[k]) or (allow_nan and math.isnan(numbers[k]))):
                 out.add(linenos[k], column, f"value {values[k]!r} is not a finite number")
-        return None
-    for k in (int(i) for i in np.flatnonzero(~np.isfinite(numbers))):
+                bad = True
+        return None if bad else numbers
+    refused = np.isinf(numbers) if allow_nan else ~np.isfinite(numbers)
+    for k in (int(i) for i in np.flatnonzero(refused)):
         out.add(linenos[k], column, f"value {values[k]!r} is not a finite number")
-    return numbers if np.all(np.isfinite(numbers)) else None
+    return None if refused.any() else numbers
+
+
+def bridge_missing(
+    values: FloatArray,
+    time_s: FloatArray,
+    column: str,
+    linenos: list[int],
+    max_gap_s: float,
+    out: _Collector,
+) -> FloatArray | None:
+    """NaN samples bridged by linear interpolation (a warning) when no run of them spans
+    more than ``max_gap_s``; a longer run is a problem (interpolating it would invent gait).
+    """
+    runs = nan_runs(values, time_s)
+    if not runs:
+        return values
+    long = [r for r in runs if r.span_s > max_gap_s]
+    for run in long:
+        span = "every sample" if math.isinf(run.span_s) else f"{run.span_s:.3g} s"
+        out.add(
+            linenos[run.start],
+            column,
+            f"no value (NaN) on {run.stop - run.start} samples, lines {linenos[run.start]}-"
+            f"{linenos[run.stop - 1]} ({span}), longer than time.max_gap_s = {max_gap_s:g} s: "
+            "interpolating would invent gait; cut the file there, or raise time.max_gap_s",
+        )
+    if long:
+        return None
+    count = sum(r.stop - r.start for r in runs)
+    worst = max(runs, key=lambda r: r.span_s)
+    out.warn(
+        linenos[runs[0].start],
+        column,
+        f"no value (NaN) on {count} sample(s) in {len(runs)} run(s), bridged by linear "
+        f"interpolation (the longest {worst.span_s:.3g} s, lines {linenos[worst.start]}-"
+        f"{linenos[worst.stop - 1]}; at most time.max_gap_s = {max_gap_s:g} s)",
+    )
+    return bridge_nan(values, time_s)
 
 
 def to_degrees(
     raw: FloatArray, texts: Sequence[str], spec: AngleColumn, linenos: list[int], out: _Collector
 ) -> FloatArray | None:
-    degrees = np.degrees(raw) if spec.unit == "rad" else raw
-    angle_deg = spec.sign * degrees + spec.offset_deg
+    """The thigh angle in degrees (:func:`.transforms.angle_deg`); out of range: a problem."""
+    angle = angle_deg(raw, spec)
     low, high = THIGH_ANGLE_RANGE_DEG
-    outside = np.flatnonzero((angle_deg < low) | (angle_deg > high))
+    outside = np.flatnonzero((angle < low) | (angle > high))
     column = spec_column(spec.column)
     for k in (int(i) for i in outside):
         converted = (
@@ -69,10 +123,10 @@ def to_degrees(
         out.add(
             linenos[k],
             column,
-            f"thigh angle {angle_deg[k]:.6g} deg{converted} is outside the plausible range "
+            f"thigh angle {angle[k]:.6g} deg{converted} is outside the plausible range "
             f"[{low:g}, {high:g}] deg; check the unit, sign and offset_deg of the mapping",
         )
-    return None if len(outside) else angle_deg
+    return None if len(outside) else angle
 
 
 def flags(

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import difflib
 import json
-import math
 import re
 import tomllib
 from collections.abc import Mapping
@@ -17,48 +16,52 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
 
-from ..trialio import LEGS
 from ..types import MODES, TRANSITIONS, Mode, Transition
+from .channel_keys import (
+    DEFAULT_MAX_GAP_S,
+    DEFAULT_TOLERANCE,
+    angle_tables,
+    default_leg,
+    ignored_checks,
+    load_tables,
+    time_table,
+)
+from .mapping_values import MappingError, column_value, mode_name, texts
+from .transforms import (
+    ANGLE_UNITS,
+    GRF_UNITS,
+    MAPPING_LEGS,
+    TIME_ORIGINS,
+    TIME_UNITS,
+    UNKNOWN_LEG,
+    AngleColumn,
+    Column,
+    LoadColumn,
+)
 
-TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
-ANGLE_UNITS: tuple[str, ...] = ("deg", "rad")
 DELIMITERS: dict[str, str | None] = {"auto": None, ",": ",", ";": ";", "\t": "\t", "tab": "\t"}
 DEFAULT_FILES: tuple[str, ...] = ("*.csv", "*.tsv", "*.txt")
-#: Default largest gap (dropped samples) bridged by resampling, in seconds.
-DEFAULT_MAX_GAP_S = 0.1
-#: Default allowed deviation of a sample interval from the mean interval, as a fraction.
-DEFAULT_TOLERANCE = 0.05
 #: A mapping may extend a preset that extends another; deeper chains are a mistake.
 MAX_EXTENDS_DEPTH = 4
 
-Column = str | int  # a header name, or a 1-based field position in files without header
-
-
-class MappingError(ValueError):
-    """A column mapping is not valid; the message names the key."""
-
-    def __init__(self, key: str, message: str) -> None:
-        self.key = key
-        self.message = message
-        super().__init__(f"mapping key {key!r}: {message}" if key else message)
-
-
-@dataclass(frozen=True, slots=True)
-class AngleColumn:
-    """Where one leg's thigh angle is, and how to turn it into degrees, flexion positive."""
-
-    column: Column
-    unit: str = "deg"
-    sign: float = 1.0
-    offset_deg: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class LoadColumn:
-    """Where one leg's GRF is; with ``loaded_values`` the column is a loaded flag (GRF 0/1)."""
-
-    column: Column
-    loaded_values: tuple[str, ...] | None = None
+__all__ = [
+    "ANGLE_UNITS",
+    "DEFAULT_MAX_GAP_S",
+    "DEFAULT_TOLERANCE",
+    "GRF_UNITS",
+    "TIME_ORIGINS",
+    "TIME_UNITS",
+    "AngleColumn",
+    "Column",
+    "ColumnMapping",
+    "LabelSpec",
+    "LoadColumn",
+    "MappingError",
+    "load_mapping",
+    "load_preset",
+    "parse_mapping_text",
+    "preset_names",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,6 +85,7 @@ class ColumnMapping:
     grf: Mapping[str, LoadColumn]
     time_column: Column | None = None
     time_unit: str = "s"
+    time_origin: str = "first"
     sample_rate_hz: float | None = None
     tolerance: float = DEFAULT_TOLERANCE
     max_gap_s: float = DEFAULT_MAX_GAP_S
@@ -97,19 +101,20 @@ class ColumnMapping:
     exo_model: str = ""
     leg: str | None = None
     name_pattern: re.Pattern[str] | None = None
+    ignore_checks: frozenset[str] = frozenset()
     source: Mapping[str, Any] = field(default_factory=dict)
 
     def pick_leg(self, leg: str | None) -> str:
         """Return the leg to import: ``leg``, else the mapping's ``leg``, else its only leg."""
         chosen = leg or self.leg or (next(iter(self.angle)) if len(self.angle) == 1 else None)
         if chosen is None:
-            raise MappingError(
-                "leg", f"the mapping has angles of both legs; choose one of {', '.join(LEGS)}"
-            )
-        if chosen not in LEGS:
-            raise MappingError("leg", f"must be 'left' or 'right', got {chosen!r}")
+            legs = ", ".join(sorted(self.angle))
+            raise MappingError("leg", f"the mapping has angles of both legs; choose one of {legs}")
+        if chosen not in MAPPING_LEGS:
+            raise MappingError("leg", f"must be 'left', 'right' or 'unknown', got {chosen!r}")
         if chosen not in self.angle:
-            raise MappingError(f"angle.{chosen}", f"the mapping has no angle of the {chosen} leg")
+            what = "a leg of unknown side" if chosen == UNKNOWN_LEG else f"the {chosen} leg"
+            raise MappingError(f"angle.{chosen}", f"the mapping has no angle of {what}")
         return chosen
 
 
@@ -126,6 +131,7 @@ _SCHEMA: dict[str, Any] = {
     "time": {
         "column": (str, int),
         "unit": str,
+        "origin": str,
         "sample_rate_hz": (int, float),
         "tolerance": (int, float),
         "max_gap_s": (int, float),
@@ -133,9 +139,20 @@ _SCHEMA: dict[str, Any] = {
     },
     "angle": {
         leg: {"column": (str, int), "unit": str, "sign": int, "offset_deg": (int, float)}
-        for leg in LEGS
+        for leg in MAPPING_LEGS
     },
-    "grf": {leg: {"column": (str, int), "loaded_values": list} for leg in LEGS},
+    "grf": {
+        leg: {
+            "column": (str, int),
+            "loaded_values": list,
+            "sign": int,
+            "scale": (int, float),
+            "offset": (int, float),
+            "unit": str,
+        }
+        for leg in MAPPING_LEGS
+    },
+    "checks": {"ignore": list},
     "labels": {
         "column": (str, int),
         "kind": str,
@@ -243,57 +260,15 @@ def _check_keys(data: Mapping[str, Any], schema: Mapping[str, Any], prefix: str)
             raise MappingError(path, f"must be {_type_name(expected)}, got {value!r}")
 
 
-def _column(value: Any, key: str, header: bool) -> Column:
-    if isinstance(value, int):
-        if value < 1:
-            raise MappingError(key, f"a field position counts from 1, got {value}")
-        return value
-    if not value.strip():
-        raise MappingError(key, "the column name is empty")
-    if not header:
-        raise MappingError(key, "format.header is false: give the field position (1, 2, …)")
-    return str(value).strip()
-
-
-def _finite(value: Any, key: str) -> float:
-    try:
-        number = float(value)
-    except OverflowError:  # a JSON integer beyond float64
-        number = math.inf
-    if not math.isfinite(number):
-        raise MappingError(key, f"must be a finite number, got {value!r}")
-    return number
-
-
-def _positive(value: Any, key: str) -> float:
-    number = _finite(value, key)
-    if not number > 0:
-        raise MappingError(key, f"must be a positive number, got {value!r}")
-    return number
-
-
-def _texts(value: list[Any], key: str) -> tuple[str, ...]:
-    if not all(isinstance(v, str) for v in value):
-        raise MappingError(key, f"must be a list of texts, got {value!r}")
-    return tuple(value)
-
-
-def _mode(value: Any, key: str) -> Mode:
-    names = [m.value for m in MODES]
-    if value not in names:
-        raise MappingError(key, f"must be one of {', '.join(names)}, got {value!r}")
-    return Mode(value)
-
-
 def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
     """Validate a merged mapping section by section, in the order the keys are documented."""
     fmt = _format(d.get("format", {}))
-    time = _time(d.get("time", {}), fmt.header)
-    angle = _angles(d.get("angle", {}), fmt.header)
-    grf = _loads(d.get("grf", {}), fmt.header, angle)
-    leg_default = _default_leg(d.get("leg"), angle)
+    time = time_table(d.get("time", {}), fmt.header)
+    angle = angle_tables(d.get("angle", {}), fmt.header)
+    grf = load_tables(d.get("grf", {}), fmt.header, angle)
+    leg_default = default_leg(d.get("leg"), angle)
     pattern = _name_pattern(d["name_pattern"]) if "name_pattern" in d else None
-    files = _texts(d.get("files", list(DEFAULT_FILES)), "files")
+    files = texts(d.get("files", list(DEFAULT_FILES)), "files")
     if not files:
         raise MappingError("files", "must list at least one file pattern")
     return ColumnMapping(
@@ -302,6 +277,7 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
         grf=grf,
         time_column=time.column,
         time_unit=time.unit,
+        time_origin=time.origin,
         sample_rate_hz=time.sample_rate_hz,
         tolerance=time.tolerance,
         max_gap_s=time.max_gap_s,
@@ -317,6 +293,7 @@ def _build(d: Mapping[str, Any], *, default_name: str) -> ColumnMapping:
         exo_model=str(d.get("exo_model", "")),
         leg=leg_default,
         name_pattern=pattern,
+        ignore_checks=ignored_checks(d.get("checks", {})),
         source=d,
     )
 
@@ -355,93 +332,6 @@ def _format(fmt: Mapping[str, Any]) -> _Format:
     return _Format(delimiter, comment, header, skip_lines, decimal)
 
 
-@dataclass(frozen=True, slots=True)
-class _Time:
-    """The validated ``time`` table."""
-
-    column: Column | None
-    unit: str
-    sample_rate_hz: float | None
-    tolerance: float
-    max_gap_s: float
-    resample_hz: float | None
-
-
-def _time(time: Mapping[str, Any], header: bool) -> _Time:
-    """Validate the ``time`` table: a column or a fixed rate, its unit, tolerance and gaps."""
-    column = _column(time["column"], "time.column", header) if "column" in time else None
-    unit = time.get("unit", "s")
-    if unit not in TIME_UNITS:
-        raise MappingError("time.unit", f"must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
-    rate = (
-        _positive(time["sample_rate_hz"], "time.sample_rate_hz")
-        if "sample_rate_hz" in time
-        else None
-    )
-    if column is None and rate is None:
-        raise MappingError("time", "give time.column, or time.sample_rate_hz when there is none")
-    if column is not None and rate is not None:
-        raise MappingError(
-            "time.sample_rate_hz", "give it only without time.column (the rate is then detected)"
-        )
-    tolerance = _finite(time.get("tolerance", DEFAULT_TOLERANCE), "time.tolerance")
-    if not 0 <= tolerance < 0.5:
-        raise MappingError("time.tolerance", f"must be in [0, 0.5), got {tolerance!r}")
-    max_gap_s = _positive(time.get("max_gap_s", DEFAULT_MAX_GAP_S), "time.max_gap_s")
-    resample = _positive(time["resample_hz"], "time.resample_hz") if "resample_hz" in time else None
-    return _Time(column, unit, rate, tolerance, max_gap_s, resample)
-
-
-def _angles(tables: Mapping[str, Any], header: bool) -> dict[str, AngleColumn]:
-    """Validate the ``angle.<leg>`` tables; at least one leg."""
-    angle: dict[str, AngleColumn] = {}
-    for leg, spec in tables.items():
-        key = f"angle.{leg}"
-        if "column" not in spec:
-            raise MappingError(f"{key}.column", "missing; which column holds this leg's angle?")
-        angle_unit = spec.get("unit", "deg")
-        if angle_unit not in ANGLE_UNITS:
-            raise MappingError(f"{key}.unit", f"must be 'deg' or 'rad', got {angle_unit!r}")
-        sign = spec.get("sign", 1)
-        if sign not in (1, -1):
-            raise MappingError(f"{key}.sign", f"must be 1 or -1 (flexion positive), got {sign!r}")
-        offset = _finite(spec.get("offset_deg", 0.0), f"{key}.offset_deg")
-        column = _column(spec["column"], f"{key}.column", header)
-        angle[leg] = AngleColumn(column, angle_unit, float(sign), offset)
-    if not angle:
-        raise MappingError("angle", "missing; give angle.left and/or angle.right")
-    return angle
-
-
-def _loads(
-    tables: Mapping[str, Any], header: bool, angle: Mapping[str, AngleColumn]
-) -> dict[str, LoadColumn]:
-    """Validate the ``grf.<leg>`` tables; one for every leg with an angle."""
-    grf: dict[str, LoadColumn] = {}
-    for leg, spec in tables.items():
-        key = f"grf.{leg}"
-        if "column" not in spec:
-            raise MappingError(f"{key}.column", "missing; which column holds this leg's GRF?")
-        loaded = spec.get("loaded_values")
-        values = _texts(loaded, f"{key}.loaded_values") if loaded is not None else None
-        if values is not None and not values:
-            raise MappingError(f"{key}.loaded_values", "must list at least one value")
-        grf[leg] = LoadColumn(_column(spec["column"], f"{key}.column", header), values)
-    for leg in angle:
-        if leg not in grf:
-            raise MappingError(f"grf.{leg}", f"missing; the mapping has angle.{leg}")
-    return grf
-
-
-def _default_leg(leg: str | None, angle: Mapping[str, AngleColumn]) -> str | None:
-    """Validate ``leg``: one of the legs the mapping has an angle of (or none)."""
-    if leg is not None and leg not in angle:
-        raise MappingError(
-            "leg", f"must be a leg the mapping has ({', '.join(angle)}), got {leg!r}"
-        )
-    return leg
-
-
 def _name_pattern(text: str) -> re.Pattern[str]:
     """Compile ``name_pattern``; only the groups subject, trial and exo_model are known."""
     try:
@@ -465,7 +355,7 @@ def _labels(spec: Mapping[str, Any], header: bool) -> LabelSpec:
         raise MappingError("labels.kind", f"must be 'modes' or 'markers', got {kind!r}")
     modes = {m.value: m for m in MODES}
     for name, target in spec.get("modes", {}).items():
-        modes[str(name)] = _mode(target, f"labels.modes.{name}")
+        modes[str(name)] = mode_name(target, f"labels.modes.{name}")
     markers = {t.value: t for t in TRANSITIONS}
     for name, target in spec.get("markers", {}).items():
         if not isinstance(target, str) or target not in {t.value for t in TRANSITIONS}:
@@ -475,10 +365,10 @@ def _labels(spec: Mapping[str, Any], header: bool) -> LabelSpec:
             )
         markers[str(name)] = Transition(target)
     return LabelSpec(
-        column=_column(spec["column"], "labels.column", header),
+        column=column_value(spec["column"], "labels.column", header),
         kind=kind,
         modes=modes,
         markers=markers,
-        initial_mode=_mode(spec.get("initial_mode", "walk"), "labels.initial_mode"),
-        blank=_texts(spec.get("blank", [""]), "labels.blank"),
+        initial_mode=mode_name(spec.get("initial_mode", "walk"), "labels.initial_mode"),
+        blank=texts(spec.get("blank", [""]), "labels.blank"),
     )

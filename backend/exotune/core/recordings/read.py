@@ -3,17 +3,27 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..trial import FloatArray, ModeArray, Trial
 from ..trialio import MIN_SAMPLES
-from .columns import flags, labels, numbers, spec_column, to_degrees
-from .mapping import TIME_UNITS, ColumnMapping
+from . import checks
+from .columns import bridge_missing, flags, labels, numbers, spec_column, to_degrees
+from .mapping import ColumnMapping
 from .results import FileResult, Problem, _Collector, label_count
 from .table import Table, read_table
-from .timing import Timing, analyse_time, resample_hold, resample_linear, uniform_grid
+from .timing import (
+    Timing,
+    analyse_time,
+    duration_problem,
+    rate_problem,
+    resample_hold,
+    resample_linear,
+    uniform_grid,
+)
+from .transforms import METHOD_LEG, UNKNOWN_LEG, LoadColumn, grf_value, time_seconds
 
 #: Resampling may make at most this many times the file's samples (a wrong unit, not data).
 MAX_RESAMPLE_FACTOR = 20
@@ -48,6 +58,8 @@ def read_recording(
     subject: str | None = None,
     exo_model: str | None = None,
     path: str | None = None,
+    body_mass_kg: float | None = None,
+    subject_known: bool = True,
 ) -> FileResult:
     """Read one recorded file with ``mapping`` into a trial of one leg.
 
@@ -61,7 +73,9 @@ def read_recording(
     mapping
         The column mapping.
     leg
-        ``left`` or ``right``; default: the mapping's ``leg`` or its only leg.
+        ``left``, ``right`` or ``unknown``; default: the mapping's ``leg`` or its only leg.
+        A leg of unknown side is imported as the right leg (the method's), its metadata
+        ``leg_as_recorded`` is ``unknown``.
     subject
         The subject being imported; a file whose name says another subject is a problem.
     exo_model
@@ -70,6 +84,11 @@ def read_recording(
     path
         What ``name_pattern`` is matched against when more than ``name`` (e.g. the imported
         folder's path before the relative path); never shown or stored.
+    body_mass_kg
+        The subject's body mass, for a GRF in ``%BW``; without it such a file is a problem.
+    subject_known
+        False in a dry run for a subject not yet created: what needs the subject (the body
+        mass of ``%BW``) is not checked, and the GRF of ``%BW`` is checked as it is.
 
     Returns
     -------
@@ -89,10 +108,12 @@ def read_recording(
         return out.result()
     metadata = _name_metadata(path or name, mapping, subject, out)
     _check_exo_model(metadata, mapping, exo_model, out)
+    load = mapping.grf[chosen_leg]
+    mass = _body_mass(load, chosen_leg, body_mass_kg, subject, subject_known, out)
     table = read_table(text, mapping, chosen_leg, out)
     if table is None:
         return out.result()
-    time_s, angle, grf, mode = _convert(table, mapping, chosen_leg, out)
+    time_s, angle, grf, mode = _convert(table, mapping, chosen_leg, out, mass)
     timing = _check_timing(time_s, mapping, table.linenos, out)
     detected = timing.sample_rate_hz if timing and math.isfinite(timing.sample_rate_hz) else None
     jitter = timing.jitter if timing and math.isfinite(timing.jitter) else None
@@ -110,7 +131,9 @@ def read_recording(
     metadata |= {
         "exo_model": metadata.get("exo_model") or mapping.exo_model or exo_model or "",
         "sample_rate_hz": f"{rate_hz:.10g}",
-        "leg": chosen_leg,
+        "leg": METHOD_LEG if chosen_leg == UNKNOWN_LEG else chosen_leg,
+        "leg_as_recorded": UNKNOWN_LEG if chosen_leg == UNKNOWN_LEG else "",
+        "grf_unit": _stored_unit(load),
         # Not the file's name: it may hold a person's name (pseudonymous data only).
         "source": f"imported with mapping {mapping.name}",
     }
@@ -123,7 +146,15 @@ def read_recording(
         name=name,
     )
     return FileResult(
-        name, trial, (), detected, jitter, resampled, len(trial), label_count(trial.mode)
+        name,
+        trial,
+        (),
+        detected,
+        jitter,
+        resampled,
+        len(trial),
+        label_count(trial.mode),
+        out.sorted_warnings(),
     )
 
 
@@ -138,29 +169,170 @@ class _Samples:
 
 
 def _convert(
-    table: Table, mapping: ColumnMapping, leg: str, out: _Collector
+    table: Table, mapping: ColumnMapping, leg: str, out: _Collector, body_mass_kg: float | None
 ) -> tuple[FloatArray | None, FloatArray | None, FloatArray | None, ModeArray | None]:
     """Time (s), thigh angle (deg), GRF and ground truth of the table; None where a problem."""
-    cells, linenos = table.cells, table.linenos
-    spec = mapping.angle[leg]
-    raw_angle = numbers(cells["angle"], spec_column(spec.column), linenos, mapping.decimal, out)
-    angle = (
-        to_degrees(raw_angle, cells["angle"], spec, linenos, out) if raw_angle is not None else None
+    time_s = _time(table, mapping, out)
+    mode = (
+        labels(table.cells["labels"], mapping, table.linenos, out)
+        if "labels" in table.cells
+        else None
     )
-    load = mapping.grf[leg]
-    if load.loaded_values is None:
-        grf = numbers(cells["grf"], spec_column(load.column), linenos, mapping.decimal, out)
-    else:
-        grf = flags(cells["grf"], load.loaded_values, spec_column(load.column), linenos, out)
-    mode = labels(cells["labels"], mapping, linenos, out) if "labels" in cells else None
+    angle = _angle(table, mapping, leg, time_s, out)
+    grf = _grf(table, mapping, leg, time_s, out, body_mass_kg)
+    return time_s, angle, grf, mode
+
+
+def _time(table: Table, mapping: ColumnMapping, out: _Collector) -> FloatArray | None:
+    """The sample times in seconds (:func:`.transforms.time_seconds`), or None."""
     if mapping.time_column is None:
         rate = mapping.sample_rate_hz or 1.0
-        return np.arange(len(table), dtype=np.float64) / rate, angle, grf, mode
-    raw_time = numbers(
-        cells["time"], spec_column(mapping.time_column), linenos, mapping.decimal, out
+        return np.arange(len(table), dtype=np.float64) / rate
+    texts = table.cells["time"]
+    column = spec_column(mapping.time_column)
+    raw = numbers(texts, column, table.linenos, mapping.decimal, out)
+    if raw is None:
+        return None
+    return time_seconds(
+        raw, texts, unit=mapping.time_unit, origin=mapping.time_origin, decimal=mapping.decimal
     )
-    time_s = raw_time * TIME_UNITS[mapping.time_unit] if raw_time is not None else None
-    return time_s, angle, grf, mode
+
+
+def _channel(
+    table: Table,
+    label: str,
+    column: str,
+    time_s: FloatArray | None,
+    mapping: ColumnMapping,
+    out: _Collector,
+) -> FloatArray | None:
+    """A numeric channel's values, its NaN runs bridged (or refused) when the times are known."""
+    raw = numbers(
+        table.cells[label],
+        column,
+        table.linenos,
+        mapping.decimal,
+        out,
+        allow_nan=time_s is not None,
+    )
+    if raw is None or time_s is None:
+        return raw
+    return bridge_missing(raw, time_s, column, table.linenos, mapping.max_gap_s, out)
+
+
+def _angle(
+    table: Table, mapping: ColumnMapping, leg: str, time_s: FloatArray | None, out: _Collector
+) -> FloatArray | None:
+    """The thigh angle in degrees, and what the checks find in it."""
+    spec = mapping.angle[leg]
+    column = spec_column(spec.column)
+    raw = _channel(table, "angle", column, time_s, mapping, out)
+    if raw is None:
+        return None
+    texts = table.cells["angle"]
+    angle = to_degrees(raw, texts, spec, table.linenos, out)
+    found = checks.flat(raw, texts) or checks.radians_in_degrees(raw, f"angle.{leg}", spec.unit)
+    if found is None and time_s is not None:
+        found = checks.stuck(raw, time_s, texts, table.linenos)
+    _report(found, column, table.linenos, mapping, out)
+    return angle
+
+
+def _grf(
+    table: Table,
+    mapping: ColumnMapping,
+    leg: str,
+    time_s: FloatArray | None,
+    out: _Collector,
+    body_mass_kg: float | None,
+) -> FloatArray | None:
+    """The GRF in newtons or sensor units (a loaded flag 0/1), and what the checks find in it."""
+    load = mapping.grf[leg]
+    column, key = spec_column(load.column), f"grf.{leg}"
+    texts = table.cells["grf"]
+    if load.loaded_values is not None:
+        grf = flags(texts, load.loaded_values, column, table.linenos, out)
+        if grf is not None:
+            _report(
+                checks.grf(grf, key, "", load.sign, flag=True), column, table.linenos, mapping, out
+            )
+        return grf
+    raw = _channel(table, "grf", column, time_s, mapping, out)
+    if raw is None:
+        return None
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float64: grf_storable's error
+        if load.unit == "%BW" and body_mass_kg is None:  # a subject not known yet: in %BW
+            unit, grf = "%BW", grf_value(raw, replace(load, unit="raw"))
+        else:
+            unit, grf = _stored_unit(load), grf_value(raw, load, body_mass_kg)
+        found = (
+            checks.flat(raw, texts)
+            or checks.grf_storable(
+                grf,
+                key,
+                _transform_text(load, key, body_mass_kg),
+                body_mass=load.unit == "%BW" and body_mass_kg is not None,
+            )
+            or checks.grf(grf, key, unit, load.sign)
+        )
+    if found is None and time_s is not None:
+        found = checks.stuck(grf, time_s, texts, table.linenos, resting=float(np.min(grf)))
+    _report(found, column, table.linenos, mapping, out)
+    return grf
+
+
+def _transform_text(load: LoadColumn, key: str, body_mass_kg: float | None) -> str:
+    """The GRF's transform as the messages show it: ``grf.right.scale = 1e-50, unit N``."""
+    parts = [f"{key}.scale = {load.scale:g}"] if load.scale != 1 else []
+    parts += [f"{key}.offset = {load.offset:g}"] if load.offset != 0 else []
+    unit = f"unit {load.unit}"
+    if load.unit == "%BW" and body_mass_kg is not None:
+        unit += f" of a body mass of {body_mass_kg:g} kg"
+    return ", ".join([*parts, unit])
+
+
+def _stored_unit(load: LoadColumn) -> str:
+    """The unit of the stored GRF: N, the sensor's (raw), or a loaded flag's (0/1)."""
+    if load.loaded_values is not None:
+        return "flag"
+    return "raw" if load.unit == "raw" else "N"
+
+
+def _report(
+    found: checks.Finding | None,
+    column: str,
+    linenos: list[int],
+    mapping: ColumnMapping,
+    out: _Collector,
+) -> None:
+    """A check's finding as the file's problem (error) or warning, unless ignored."""
+    if found is None or found.check in mapping.ignore_checks:
+        return
+    line = linenos[found.row] if found.row is not None else None
+    (out.add if found.error else out.warn)(line, column, found.message)
+
+
+def _body_mass(
+    load: LoadColumn,
+    leg: str,
+    body_mass_kg: float | None,
+    subject: str | None,
+    subject_known: bool,
+    out: _Collector,
+) -> float | None:
+    """The body mass a GRF in %BW needs; none for a known subject is the file's problem."""
+    if load.loaded_values is not None or load.unit != "%BW" or body_mass_kg is not None:
+        return body_mass_kg
+    if subject_known:
+        out.add(
+            None,
+            spec_column(load.column),
+            f"grf.{leg}.unit is '%BW': converting it to newtons needs the subject's body "
+            f"mass, and subject {subject or '?'} has none; give it its weight_kg (PATCH "
+            "/api/v1/subjects/{id}, or --weight-kg with import-trials --create-subject), or "
+            f'use grf.{leg}.unit = "raw" (offline, only the GRF\'s shape matters)',
+        )
+    return None
 
 
 def _check_timing(
@@ -175,6 +347,15 @@ def _check_timing(
     time_label = spec_column(mapping.time_column) if mapping.time_column is not None else None
     for p in timing.problems:
         out.add(linenos[p.row], time_label, p.message)
+    if timing.problems:
+        return timing
+    implausible = duration_problem(time_s, linenos)
+    if mapping.time_column is not None:
+        implausible = rate_problem(timing.sample_rate_hz, mapping.time_unit) or implausible
+    if implausible is not None:
+        out.add(None, time_label, implausible)
+    elif mapping.time_column is not None:
+        _report(checks.rate_drift(time_s, linenos), time_label or "", linenos, mapping, out)
     return timing
 
 

@@ -29,7 +29,11 @@ class Problem:
 
 @dataclass(frozen=True, eq=False)
 class FileResult:
-    """What importing one file gave: the trial (None when any problem), and the problems."""
+    """What importing one file gave: the trial (None when any problem), and the problems.
+
+    ``warnings`` are what the plausibility checks found that does not stop the import
+    (``docs/import.md``, "Plausibility checks"): reported with the file, never hidden.
+    """
 
     name: str
     trial: Trial | None
@@ -39,6 +43,7 @@ class FileResult:
     resampled: bool = False
     samples: int = 0
     labels: int = 0
+    warnings: tuple[Problem, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -58,6 +63,7 @@ def label_count(mode: ModeArray | None) -> int:
 class _Collector:
     name: str
     problems: list[Problem] = field(default_factory=list)
+    warnings: list[Problem] = field(default_factory=list)
     dropped: int = 0
 
     def add(self, line: int | None, column: str | None, message: str) -> None:
@@ -66,11 +72,27 @@ class _Collector:
         else:
             self.dropped += 1
 
+    def warn(self, line: int | None, column: str | None, message: str) -> None:
+        self.warnings.append(Problem(self.name, line, column, message))
+
+    def sorted_warnings(self) -> tuple[Problem, ...]:
+        return tuple(sorted(self.warnings, key=_by_line))
+
     def result(self, **kwargs: object) -> FileResult:
         # By line, whatever order the checks ran in (file-wide problems, no line, first).
-        problems = sorted(self.problems, key=lambda p: -1 if p.line is None else p.line)
+        problems = sorted(self.problems, key=_by_line)
         if self.dropped:
             problems.append(
                 Problem(self.name, None, None, f"… and {self.dropped} more problems not listed")
             )
-        return FileResult(self.name, None, tuple(problems), **kwargs)  # type: ignore[arg-type]
+        return FileResult(
+            self.name,
+            None,
+            tuple(problems),
+            warnings=self.sorted_warnings(),
+            **kwargs,  # type: ignore[arg-type]
+        )
+
+
+def _by_line(problem: Problem) -> int:
+    return -1 if problem.line is None else problem.line

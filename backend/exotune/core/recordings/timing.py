@@ -10,11 +10,24 @@ import numpy as np
 
 from ..trial import FloatArray, ModeArray
 from ..trialio.validate import _rounding_allowance_s
+from .transforms import TIME_UNITS
 
 _Samples = TypeVar("_Samples", FloatArray, ModeArray)
 
 #: An interval this many median intervals long or more counts as dropped samples.
 GAP_FACTOR = 1.5
+#: The sample rates of gait recordings (Hz). Below 20 Hz gait's content (below ~10 Hz, the
+#: velocity filter's envelope in ``core/types.py``) aliases, and the 12 Hz velocity filter
+#: is capped below its cut-off (0.9 x Nyquist, ``core/signals.py``); above 5 kHz no gait
+#: sensor records (force plates 1-2 kHz), and a 5 kHz trial already spends the server's
+#: 5 000 000-sample import budget in 17 min. The range spans 250x, less than the 1000x
+#: between s, ms, us and ns: a time unit mistaken by one step always leaves it.
+MIN_SAMPLE_RATE_HZ = 20.0
+MAX_SAMPLE_RATE_HZ = 5000.0
+#: A trial shorter than one stride (about 1 s) holds no gait event; one longer than a day
+#: is a time unit or column mistake.
+MIN_DURATION_S = 1.0
+MAX_DURATION_S = 24 * 3600.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +118,52 @@ def analyse_time(
         allowed += _rounding_allowance_s(time_s)
     regular = not problems and bool(np.all(np.abs(dt - mean_dt) <= allowed * (1 + 1e-9)))
     return Timing(1.0 / mean_dt, jitter, regular, tuple(problems))
+
+
+def _hz(rate_hz: float) -> str:
+    """A rate with its SI prefix: 250 kHz, 0.25 Hz."""
+    for factor, prefix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if rate_hz >= factor:
+            return f"{rate_hz / factor:.3g} {prefix}Hz"
+    return f"{rate_hz:.3g} Hz"
+
+
+def rate_bounds() -> str:
+    """The plausible sample rates, as a text for messages."""
+    return f"{_hz(MIN_SAMPLE_RATE_HZ)} to {_hz(MAX_SAMPLE_RATE_HZ)}"
+
+
+def rate_problem(rate_hz: float, unit: str) -> str | None:
+    """A detected rate no gait recording has, and the ``time.unit`` that would fit.
+
+    ``unit`` is the time column's: its stamps are ``1 / rate_hz`` seconds apart.
+    """
+    if MIN_SAMPLE_RATE_HZ <= rate_hz <= MAX_SAMPLE_RATE_HZ:
+        return None
+    interval = 1.0 / rate_hz / TIME_UNITS[unit]
+    what = "faster" if rate_hz > MAX_SAMPLE_RATE_HZ else "slower"
+    head = (
+        f"the samples are {interval:.3g} {unit} apart ({_hz(rate_hz)}), {what} than any "
+        f"gait recording ({rate_bounds()})"
+    )
+    for other, factor in TIME_UNITS.items():
+        if MIN_SAMPLE_RATE_HZ <= rate_hz * TIME_UNITS[unit] / factor <= MAX_SAMPLE_RATE_HZ:
+            return f"{head}: is time.unit {other!r} rather than {unit!r}?"
+    return f"{head}: is time.column the time, and time.unit its unit?"
+
+
+def duration_problem(time_s: FloatArray, lines: list[int]) -> str | None:
+    """A recording shorter than a stride or longer than a day (``MIN/MAX_DURATION_S``)."""
+    duration_s = float(time_s[-1] - time_s[0])
+    span = f"the recording lasts {duration_s:.3g} s (lines {lines[0]}-{lines[-1]})"
+    if duration_s < MIN_DURATION_S:
+        return (
+            f"{span}, less than one stride ({MIN_DURATION_S:g} s): no gait event can be found "
+            "in it; import a longer recording (or check time.unit)"
+        )
+    if duration_s > MAX_DURATION_S:
+        return f"{span}, more than {MAX_DURATION_S / 3600:g} h: check time.unit and time.column"
+    return None
 
 
 def uniform_grid(t0_s: float, t_last_s: float, sample_rate_hz: float) -> FloatArray:

@@ -12,6 +12,7 @@
 
 from .bo import BayesianOptimizer, BoRun, SurrogateGrid, run_bo, surrogate_grid
 from .bo_state import BoConfig, BoProgress, BoState, Observation
+from .continuation import EARLIER, earlier_points, reevaluated
 from .engine import METHODS, N_TRAIN_TRANSITIONS, split_trials, tune, warm_start_points
 from .grid import GRID_STEP, GridResult, grid_axis, grid_search
 from .objective import (
@@ -40,6 +41,7 @@ __all__ = [
     "ALPHA",
     "C1",
     "C2",
+    "EARLIER",
     "GRID_STEP",
     "METHODS",
     "MIN_CYCLES",
@@ -63,12 +65,14 @@ __all__ = [
     "TuningError",
     "VARIANTS",
     "TuningResult",
+    "earlier_points",
     "grid_axis",
     "grid_search",
     "icf_samples",
     "objective_value",
     "population_of_trials",
     "population_stats",
+    "reevaluated",
     "regularization",
     "run_bo",
     "sba_estimate",

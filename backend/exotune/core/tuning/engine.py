@@ -15,6 +15,7 @@ from ..types import Pair, ThresholdSet, Transition
 from ..verdict import WRONG_MODE_TOLERANCE_S, Verdict, judge
 from .bo import BayesianOptimizer, run_bo
 from .bo_state import BoConfig, BoState, Observation, Point, ProgressCallback
+from .continuation import EARLIER, reevaluated
 from .grid import grid_search
 from .objective import DEFAULT_VARIANT, VARIANTS, Objective
 from .population import PopulationStats, population_stats
@@ -96,6 +97,7 @@ def tune(
     n_initial_points: int = 5,
     objective: str = DEFAULT_VARIANT,
     history: Sequence[Observation] = (),
+    earlier: Sequence[Point] = (),
     proof: str = "auto",
 ) -> TuningResult:
     """Tune one threshold pair of one subject with SBA, BO or GSA, and prove it on unseen trials.
@@ -129,6 +131,13 @@ def tune(
         thresholds, settings and seed). The optimizer is rebuilt by replaying them
         (``BayesianOptimizer.from_state``) and the run continues where it stopped;
         ``on_iteration`` is called for the new evaluations only.
+    earlier
+        BO only: the points of a previous search of the pair on fewer trials (a
+        personalization run's previous step, :mod:`.continuation`). Each is evaluated
+        again on these training trials (source ``"earlier"``, reported to
+        ``on_iteration``) and the search continues from them, up to ``iterations``
+        evaluations in all; with ``history`` too, the earlier points it holds already
+        are not evaluated again.
     proof
         How the proposal is judged on unseen trials (:mod:`.proof`). ``"auto"``: the
         evaluation split when it holds at least ``N_PROOF_TRANSITIONS`` of the pair's
@@ -149,7 +158,7 @@ def tune(
     if objective not in VARIANTS:
         raise TuningError(f"unknown objective {objective!r}; use one of {list(VARIANTS)}")
     method = method.strip().lower()
-    if history and method != "bo":
+    if (history or earlier) and method != "bo":
         raise TuningError("only a Bayesian-optimization run can be resumed from its history")
     if method not in METHODS:
         raise TuningError(f"unknown tuning method {method!r}; use one of {list(METHODS)}")
@@ -182,7 +191,11 @@ def tune(
     )
     start = time.perf_counter()
     found = search.run(
-        train_set, on_iteration=on_iteration, should_stop=should_stop, history=history
+        train_set,
+        on_iteration=on_iteration,
+        should_stop=should_stop,
+        history=history,
+        earlier=earlier,
     )
     seconds = time.perf_counter() - start
     notes += found.notes
@@ -288,6 +301,7 @@ class _Search:
         on_iteration: ProgressCallback | None = None,
         should_stop: Callable[[], bool] | None = None,
         history: Sequence[Observation] = (),
+        earlier: Sequence[Point] = (),
     ) -> _Found:
         """Search, move a flat optimum to its centre, and never keep a harmful point."""
         base, pair = self.base, self.pair
@@ -308,6 +322,8 @@ class _Search:
             )
             best, best_j, evaluations, trace = grid.best, grid.best_j, grid.evaluations, grid.trace
         else:
+            if earlier:
+                history = self._continued(objective_fn, earlier, history, on_iteration, notes)
             best, best_j, evaluations, trace = self._bo(
                 train_set, objective_fn, notes, on_iteration, should_stop, history
             )
@@ -315,6 +331,22 @@ class _Search:
             best, best_j = _centre(objective_fn, pair, best, best_j, notes)
         best, best_j = _do_no_harm(train_set, pair, base, best, best_j, trace, notes, objective_fn)
         return _Found(best, best_j, evaluations, trace, notes)
+
+    def _continued(
+        self,
+        objective_fn: Objective,
+        earlier: Sequence[Point],
+        history: Sequence[Observation],
+        on_iteration: ProgressCallback | None,
+        notes: list[str],
+    ) -> list[Observation]:
+        """The earlier points re-evaluated on this training set, then the stored history."""
+        out = reevaluated(
+            objective_fn, earlier, history, total=self.iterations, on_iteration=on_iteration
+        )
+        n_earlier = sum(o.source == EARLIER for o in out)
+        notes.append(f"continued from {n_earlier} earlier point(s), re-evaluated on these trials")
+        return out
 
     def _bo(
         self,
@@ -336,8 +368,9 @@ class _Search:
             if history
             else BayesianOptimizer(config, warm)
         )
-        if history:
-            notes.append(f"resumed after {len(history)} stored evaluation(s)")
+        resumed = sum(o.source != EARLIER for o in history)
+        if resumed:
+            notes.append(f"resumed after {resumed} stored evaluation(s)")
         run = run_bo(objective_fn, optimizer, on_iteration=on_iteration, should_stop=should_stop)
         best_obs = run.optimizer.best
         current: Point = (base[go], base[back])

@@ -11,7 +11,7 @@ from ..accuracy import AccuracyReport, report_dict
 from ..pipeline import ProcessedTrial, evaluate
 from ..types import Pair, ThresholdSet
 from ..verdict import Verdict, judge
-from .bo_state import BoProgress, Observation
+from .bo_state import BoProgress, Observation, Point
 from .engine import (
     METHODS,
     NO_EVAL_NOTE,
@@ -143,6 +143,8 @@ def tune_pairs(
     n_initial_points: int = 5,
     objective: str = DEFAULT_VARIANT,
     proof: str = "auto",
+    earlier: Mapping[Pair, Sequence[Point]] | None = None,
+    iterations_by_pair: Mapping[Pair, int] | None = None,
 ) -> MultiPairResult:
     """Tune ``pairs`` in order with :func:`~.engine.tune`, chaining the thresholds.
 
@@ -168,6 +170,12 @@ n_initial_points, objective
     histories
         BO only: each pair's stored observations of an interrupted run of the same
         job. A pair whose history is complete replays without new evaluations.
+    earlier
+        BO only: each pair's points of a previous search on fewer trials, evaluated again
+        and continued from (``tune``'s ``earlier``, :mod:`.continuation`).
+    iterations_by_pair
+        BO only: evaluations of a pair, where it differs from ``iterations`` (a continued
+        pair: its earlier points plus its new ones).
     proof
         How the final six thresholds are judged on unseen trials, as for :func:`tune`:
         the shared evaluation set when it holds enough of the tuned pairs' transitions,
@@ -251,6 +259,8 @@ n_initial_points, objective
         ),
         histories=histories or {},
         skipped=skipped,
+        earlier=earlier or {},
+        iterations_by_pair=iterations_by_pair or {},
     )
     _refuse_if_nothing_ran(order, skipped, stopped=stopped, ran=bool(results))
     notes[:0] = [f"{p.value} not tuned: {why}" for p, why in skipped.items()]
@@ -273,6 +283,7 @@ n_initial_points, objective
                 n_initial_points=n_initial_points,
                 objective=objective,
                 proof="none",
+                iterations_by_pair=iterations_by_pair,
             ).thresholds
 
         labelled = train_p or []
@@ -307,6 +318,8 @@ def _run_in_order(
     tune_one: Callable[..., TuningResult],
     histories: Mapping[Pair, Sequence[Observation]],
     skipped: dict[Pair, str],
+    earlier: Mapping[Pair, Sequence[Point]],
+    iterations_by_pair: Mapping[Pair, int],
 ) -> tuple[list[TuningResult], ThresholdSet, bool]:
     """Tune each pair from the set so far; ``(results, set, stopped)``; notes appended.
 
@@ -333,6 +346,8 @@ def _run_in_order(
                 base_thresholds=thresholds,
                 on_iteration=tick if on_iteration is not None else None,
                 history=histories.get(pair, ()),
+                earlier=earlier.get(pair, ()),
+                iterations=iterations_by_pair.get(pair, iterations),
             )
         except PairNotTunable as exc:
             skipped[pair] = str(exc)
@@ -347,7 +362,7 @@ def _run_in_order(
                 notes.append(f"{pair.value} kept as it was: {result.proof.reason}")
         else:
             thresholds = result.thresholds
-        if _incomplete(result, iterations):
+        if _incomplete(result, iterations_by_pair.get(pair, iterations)):
             if k + 1 < len(order):
                 rest = ", ".join(p.value for p in order[k + 1 :])
                 notes.append(f"stopped during {pair.value}; {rest} not tuned")

@@ -62,8 +62,17 @@ def cross_validate(
     )
 
 
-def judge_untrained(trials: Sequence[Trial], base: ThresholdSet, proposal: ThresholdSet) -> Verdict:
+def judge_untrained(
+    trials: Sequence[Trial],
+    base: ThresholdSet,
+    proposal: ThresholdSet,
+    *,
+    basis: str = "labelled trials",
+) -> Verdict:
     """A proposal that trained on none of ``trials``, judged on all of them against ``base``.
+
+    ``basis`` names those trials in the verdict (``"labelled trials"``: the subject's;
+    ``"live trials"``: a personalization run's session trials its candidate did not see).
 
     Each set runs with its own THR band and detector settings (a hand-written set may change
     them). A trial either set cannot process is left out with a note; with none left, there
@@ -87,7 +96,7 @@ def judge_untrained(trials: Sequence[Trial], base: ThresholdSet, proposal: Thres
     return judge(
         AccuracyReport(tuple(before)),
         AccuracyReport(tuple(after)),
-        basis="labelled trials" if names else "none",
+        basis=basis if names else "none",
         trials=tuple(names),
         changed=proposal != base,
         notes=tuple(notes),

@@ -10,17 +10,18 @@ from fastapi.security import OAuth2PasswordRequestForm
 from ..deps import (
     CSRF_COOKIE,
     SESSION_COOKIE,
-    CurrentAuth,
     CurrentUser,
+    PasswordDueAuth,
     SessionDep,
     SettingsDep,
     client_address,
 )
-from ..schemas.users import LoginIn, LoginOut, MeUpdate, TokenOut, UserOut
-from ..services import auth, users
+from ..schemas.users import LoginIn, LoginOut, MeUpdate, PasswordChange, TokenOut, UserOut
+from ..services import auth, password_changes, users
 from ..services.audit import actor_of
 from ..settings import Settings
 from . import API_PREFIX, documented
+from .users import user_out
 
 router = APIRouter(prefix="/auth", tags=["auth"])
 
@@ -52,7 +53,11 @@ def issue_token(
         kind="bearer",
         settings=settings,
     )
-    return TokenOut(access_token=result.token, expires_in=settings.token_ttl_s)
+    return TokenOut(
+        access_token=result.token,
+        expires_in=settings.token_ttl_s,
+        must_change_password=user_out(result.user, settings).must_change_password,
+    )
 
 
 @router.post("/login", responses=_LOGIN_ERRORS)
@@ -91,14 +96,14 @@ def login(
         samesite="strict",
     )
     return LoginOut(
-        user=UserOut.model_validate(result.user),
+        user=user_out(result.user, settings),
         csrf_token=result.csrf_token,
         expires_at=result.expires_at,
     )
 
 
 @router.post("/logout", status_code=status.HTTP_204_NO_CONTENT)
-def logout(current: CurrentAuth, session: SessionDep) -> Response:
+def logout(current: PasswordDueAuth, session: SessionDep) -> Response:
     """End this session or revoke this bearer token."""
     auth.logout(session, auth_token=current.token, user=current.user)
     response = Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -108,13 +113,45 @@ def logout(current: CurrentAuth, session: SessionDep) -> Response:
 
 
 @router.get("/me")
-def me(user: CurrentUser) -> UserOut:
-    """Show the logged-in user."""
-    return UserOut.model_validate(user)
+def me(current: PasswordDueAuth, settings: SettingsDep) -> UserOut:
+    """Show the logged-in user (also one who must change their password first)."""
+    return user_out(current.user, settings)
 
 
 @router.patch("/me", responses=documented(status_422="reaction_latency_s is not within 0–2 s."))
-def update_me(body: MeUpdate, session: SessionDep, user: CurrentUser) -> UserOut:
+def update_me(
+    body: MeUpdate, session: SessionDep, settings: SettingsDep, user: CurrentUser
+) -> UserOut:
     """Change one's own reaction latency (any role)."""
     changed = users.update_me(session, user=user, changes=body, actor=actor_of(user=user))
-    return UserOut.model_validate(changed)
+    return user_out(changed, settings)
+
+
+@router.post(
+    "/password",
+    responses=documented(
+        status_403="The current password is not correct (counted as a failed login).",
+        status_422="The new password is the current one, too short, names the account or is "
+        "guessable.",
+        status_429="Too many wrong passwords: this session is ended, logins are blocked for "
+        "Retry-After seconds.",
+    ),
+)
+def change_password(
+    body: PasswordChange,
+    request: Request,
+    current: PasswordDueAuth,
+    session: SessionDep,
+    settings: SettingsDep,
+) -> UserOut:
+    """Change one's own password (the current one too); every other session of the user ends."""
+    user = password_changes.change_password(
+        session,
+        user=current.user,
+        auth_token=current.token,
+        current_password=body.current_password,
+        new_password=body.new_password,
+        client=client_address(request),
+        settings=settings,
+    )
+    return user_out(user, settings)

@@ -10,20 +10,22 @@ transaction; services/chunk_store.py what a stored chunk must satisfy).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request, Response, status
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from ...device.chunks import IN_FORCE_HEADER
 from .. import authz
 from ..deps import DeviceCredentials  # authentication happens below, in the worker thread
 from ..errors import AppError, InvalidInputError
 from ..handlers import describe_validation_errors
 from ..push.live import LiveHub
-from ..schemas.trials import ChunkIn, ChunkOut
+from ..schemas.trials import ChunkIn, ChunkOut, InForceIn
 from ..services import chunk_store, chunks, ingest, live, overload
+from ..services.shadow import ShadowService
 from ..settings import Settings
 from . import PathInt, documented
 
@@ -52,10 +54,13 @@ async def raw_body(request: Request) -> tuple[str, bytes]:
     return media_type, await request.body()
 
 
-def parse_chunk(media_type: str, body: bytes) -> chunks.ChunkData:
-    """A chunk from a JSON or binary body, or a readable 415/422."""
+def parse_chunk(media_type: str, body: bytes, in_force: str | None = None) -> chunks.ChunkData:
+    """A chunk from a JSON or binary body (``in_force``: the binary body's header), or 415/422."""
     if media_type == BINARY_TYPE:
-        return chunks.from_binary(body)
+        parsed = chunks.from_binary(body)
+        return (
+            parsed if in_force is None else replace(parsed, thresholds_in_force=_in_force(in_force))
+        )
     if media_type != JSON_TYPE:
         raise AppError(
             f"This endpoint takes {JSON_TYPE} or {BINARY_TYPE}, "
@@ -71,6 +76,17 @@ def parse_chunk(media_type: str, body: bytes) -> chunks.ChunkData:
             raise InvalidInputError(f"The request body is not valid JSON ({reason}).") from None
         located = [{**e, "loc": ("body", *e["loc"])} for e in errors]
         raise InvalidInputError(describe_validation_errors(located)) from None
+
+
+def _in_force(header: str) -> dict[str, object]:
+    """The ``X-Exotune-Thresholds-In-Force`` header's JSON, checked like the JSON body's (422)."""
+    try:
+        return InForceIn.model_validate_json(header).model_dump()
+    except ValidationError as exc:
+        raise InvalidInputError(
+            f"The {IN_FORCE_HEADER} header is not a thresholds_in_force object: "
+            f"{exc.errors(include_url=False)[0]['msg']}."
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -109,20 +125,25 @@ def receive_chunk(
     media_type: str,
     body: bytes,
     live_hub: LiveHub | None = None,
+    in_force: str | None = None,
+    shadow: ShadowService | None = None,
 ) -> tuple[chunk_store.StoredChunk, bool]:
     """Authenticate (401), check the rate (429), parse (415/422) and store one chunk.
 
     A new chunk (committed by now) goes to the trial's live watchers; the message is
-    built here in the worker thread, and handing it to the hub does not wait.
+    built here in the worker thread, and handing it to the hub does not wait. Then it goes
+    to the shadow replay (services/shadow.py), which does not wait either.
     """
     device_id = ingestion.writer.authenticate(token)
     ingestion.rate.take(device_id)
-    encoded = ingest.encode(parse_chunk(media_type, body), seq=seq)
+    encoded = ingest.encode(parse_chunk(media_type, body, in_force), seq=seq)
     stored, created = ingestion.writer.store(
         device_id=device_id, trial_id=trial_id, seq=seq, encoded=encoded
     )
     if created and live_hub is not None:
         live_hub.publish(trial_id, live.chunk(trial_id=trial_id, seq=seq, data=encoded.chunk))
+    if created and shadow is not None and live_hub is not None:
+        shadow.submit(trial_id, seq, encoded.chunk, live_hub)
     return stored, created
 
 
@@ -163,6 +184,8 @@ async def put_chunk(
             media_type=media_type,
             body=data,
             live_hub=getattr(request.app.state, "live_hub", None),
+            in_force=request.headers.get(IN_FORCE_HEADER),
+            shadow=getattr(request.app.state, "shadow", None),
         )
     if created:
         request.app.state.metrics.chunk_stored(stored.n_samples)

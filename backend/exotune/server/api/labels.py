@@ -6,7 +6,7 @@ from fastapi import APIRouter, BackgroundTasks, Response, status
 
 from ..deps import CurrentUser, SessionDep
 from ..schemas.labels import LabelEditOut, LabelOut, LabelUpdate
-from ..services import labels, live
+from ..services import labels, live, scoreboard
 from ..services.audit import actor_of
 from . import MAX_PAGE, PageLimit, PageOffset, PathInt, documented
 from .live import LiveHubDep
@@ -32,6 +32,8 @@ def update_label(
     out = LabelOut.model_validate(label)
     message = live.label("updated", out.model_dump(mode="json"))
     background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
+    for target, notice in scoreboard.notices(session, trial_id=out.trial_id):
+        background.add_task(live_hub.publish, target, notice)
     return out
 
 
@@ -48,6 +50,8 @@ def delete_label(
     out = LabelOut.model_validate(labels.get_label(session, label_id=label_id))
     message = live.label("deleted", out.model_dump(mode="json"))
     background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
+    for target, notice in scoreboard.notices(session, trial_id=out.trial_id):
+        background.add_task(live_hub.publish, target, notice)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

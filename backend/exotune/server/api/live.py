@@ -7,7 +7,8 @@ own (a page of another site must not ride on the cookie: cross-site WebSocket hi
 Both refusals are policies of authz.py.
 
 The socket is accepted, then refused with a close code when it has to be (a browser sees
-the code only after the handshake): 4403 foreign Origin, 4401 not logged in (also when the
+the code only after the handshake): 4403 foreign Origin (or a password that must be changed
+first, authz.require_password_current), 4401 not logged in (also when the
 login ends while the socket is open: it is checked again before every ping), 4404 no such
 trial; 1013 when the client reads too slowly, or when messages of other server processes
 may have been lost in a Redis outage (reconnect, refetch); 1011 no database.
@@ -74,12 +75,18 @@ Credentials = tuple[str, TokenKind]
 
 
 def _open(
-    factory: sessionmaker[Session], credentials: Credentials | None, trial_id: int
+    factory: sessionmaker[Session],
+    credentials: Credentials | None,
+    trial_id: int,
+    *,
+    max_age_days: int,
 ) -> dict[str, Any]:
-    """Authenticate (AuthenticationError) and read the trial (NotFoundError) as JSON."""
+    """Authenticate (AuthenticationError; ForbiddenError while the password must be changed)
+    and read the trial (NotFoundError) as JSON."""
     token, kind = authz.require_socket_login(credentials)
     with transaction(factory) as session:
-        auth.authenticate(session, token=token, kind=kind)
+        user = auth.authenticate(session, token=token, kind=kind).user
+        authz.require_password_current(user, max_age_days=max_age_days)
         summary = sessions.trial_summary(session, trial_id=trial_id)
         return TrialOut.model_validate(summary).model_dump(mode="json")
 
@@ -183,7 +190,10 @@ async def trial_live(websocket: WebSocket, trial_id: int) -> None:
         try:
             headers = websocket.headers
             authz.require_same_origin(headers.get("origin"), headers.get("host", ""))
-            trial = await run_in_threadpool(_open, factory, credentials, trial_id)
+            max_age_days = websocket.app.state.settings.password_max_age_days
+            trial = await run_in_threadpool(
+                _open, factory, credentials, trial_id, max_age_days=max_age_days
+            )
         except ForbiddenError as exc:
             refusal = (CLOSE_FOREIGN_ORIGIN, exc.message)
         except AuthenticationError as exc:

@@ -23,7 +23,10 @@ _ENDED = documented(status_409="The session has ended.")
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
-    responses=documented(status_404="No such subject or device."),
+    responses=documented(
+        status_403="A device is given and the caller is not a clinician.",
+        status_404="No such subject or device.",
+    ),
 )
 def create_session(
     body: SessionCreate,
@@ -32,7 +35,11 @@ def create_session(
     user: CurrentUser,
     hub: TwinHubDep,
 ) -> SessionOut:
-    """Open a session of a subject, optionally with the device that streams its trials."""
+    """Open a session of a subject, optionally with the device that streams its trials.
+
+    With a device, only a clinician may: the device then runs this subject's approved
+    thresholds (its Table I defaults when it has none).
+    """
     visit = sessions.create_session(
         session, session_in=body, user_id=user.id, actor=actor_of(user=user)
     )
@@ -135,7 +142,10 @@ def import_trial(
     preset: Annotated[
         str | None, Form(description="A mapping preset, e.g. exomove; extended by mapping.")
     ] = None,
-    leg: Annotated[Literal["left", "right"] | None, Form(description="The leg to import.")] = None,
+    leg: Annotated[
+        Literal["left", "right", "unknown"] | None,
+        Form(description="The leg to import; unknown: a side not known, imported as the right."),
+    ] = None,
     dry_run: Annotated[bool, Form(description="Only report; store nothing.")] = False,
 ) -> TrialImportOut:
     """Import trial files, all or none: their samples, and their ground-truth modes as labels."""

@@ -106,6 +106,7 @@ def approve_threshold_set(
         if_match=version,
         approve_despite=body.approve_despite,
         limits=approvals.SignatureLimits(current.token, client_address(request), settings),
+        allow_self_approval=settings.allow_self_approval,
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
     background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
@@ -117,8 +118,15 @@ def approve_threshold_set(
     responses=_404 | documented(status_409="The set is not proposed."),
 )
 def reject_threshold_set(
-    set_id: int, body: RejectionIn, session: SessionDep, user: RequireClinician
+    set_id: int,
+    body: RejectionIn,
+    background: BackgroundTasks,
+    session: SessionDep,
+    user: RequireClinician,
+    hub: TwinHubDep,
 ) -> ThresholdSetOut:
-    """Reject a proposed set, with the reason."""
+    """Reject a proposed set, with the reason; its exploration grant ends (the device reverts)."""
     row = approvals.reject(session, set_id=set_id, user=user, reason=body.reason)
+    # A device exploring it (a session of this subject) loses it: wake it after the commit.
+    background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
     return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))

@@ -10,7 +10,7 @@ from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.labels import LabelCreate, LabelOut
 from ..schemas.trials import SamplesOut, TrialOut
 from ..serialization import jsonable
-from ..services import evaluation, labels, live, samples, sessions, twin
+from ..services import evaluation, labels, live, samples, scoreboard, sessions, trial_rows, twin
 from ..services.audit import actor_of
 from . import MAX_PAGE, PageLimit, PageOffset, PathInt, documented
 from .live import LiveHubDep
@@ -40,6 +40,8 @@ def stop_trial(
     background.add_task(hub.notify, twin.device_of_trial(session, trial_id=trial_id))
     out = TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
     background.add_task(live_hub.publish, trial_id, live.trial(out.model_dump(mode="json")))
+    for target, notice in scoreboard.notices(session, trial_id=trial_id):
+        background.add_task(live_hub.publish, target, notice)
     return out
 
 
@@ -53,7 +55,7 @@ def get_samples(
     ] = None,
 ) -> SamplesOut:
     """Return the samples of a trial in seq order, optionally decimated."""
-    trial = sessions.get_trial(session, trial_id=trial_id)
+    trial = trial_rows.get_trial(session, trial_id=trial_id)
     document = samples.samples_document(session, trial=trial, max_points=max_points)
     return SamplesOut.model_validate(document)
 
@@ -119,6 +121,8 @@ def create_label(
     if created:
         message = live.label("created", out.model_dump(mode="json"))
         background.add_task(live_hub.publish, out.trial_id, message)  # after the commit
+        for target, notice in scoreboard.notices(session, trial_id=out.trial_id):
+            background.add_task(live_hub.publish, target, notice)
     else:
         response.status_code = status.HTTP_200_OK
     return out

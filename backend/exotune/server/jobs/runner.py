@@ -32,7 +32,7 @@ from ..db.base import utcnow
 from ..db.engine import make_engine, session_factory, transaction
 from ..db.models import BoObservationRow, SubjectRow, TuningJobRow
 from ..serialization import jsonable
-from ..services import audit
+from ..services import audit, personalization
 from ..services.jobs import (
     ALL_PAIRS,
     JobTrials,
@@ -42,6 +42,7 @@ from ..services.jobs import (
     requeue,
     snapshot,
 )
+from ..services.personalization_steps import Continuation, continuation, step_of_job
 from ..services.set_verdicts import verdict_metrics, without_verdict_word
 from ..services.threshold_sets import add_proposed, base_thresholds
 from ..settings import Settings
@@ -163,13 +164,17 @@ class _Plan:
     iterations: int
     seed: int
     histories: dict[Pair, list[Observation]]  # BO: the stored evaluations of a resumed run
+    # A personalization run's step: earlier points to continue from, evaluations per pair.
+    continued: Continuation
 
     @cached_property
     def totals(self) -> dict[Pair, int]:
         """Evaluations each pair makes: BO ``iterations``, GSA its grid (SBA none)."""
         if self.method == "gsa":
             return {p: len(grid_axis(p)) ** 2 for p in self.pairs}
-        return dict.fromkeys(self.pairs, self.iterations if self.method == "bo" else 0)
+        if self.method != "bo":
+            return dict.fromkeys(self.pairs, 0)
+        return {p: self.continued.iterations.get(p, self.iterations) for p in self.pairs}
 
     @cached_property
     def offsets(self) -> dict[Pair, int]:
@@ -194,6 +199,8 @@ def _run(sessions: Any, job_id: int, stopping: StopFlag) -> None:
     with transaction(sessions) as session:
         if (job := _still_ours(session, job_id)) is not None:
             _conclude(session, job, result, shutting_down=stopping.is_set())
+            if job.status == "succeeded":  # a personalization step: its candidate, its budget
+                personalization.step_succeeded(session, job=job)
 
 
 def _plan(sessions: Any, job_id: int) -> _Plan | None:
@@ -210,6 +217,7 @@ def _plan(sessions: Any, job_id: int) -> _Plan | None:
             _finish(session, job, "failed", error=f"Tuning cannot run: {exc}.")
             return None
         job.label_revisions = chosen.label_revisions
+        step = step_of_job(session, job.id)
         return _Plan(
             method=job.method,
             pairs=pairs,
@@ -219,6 +227,7 @@ def _plan(sessions: Any, job_id: int) -> _Plan | None:
             iterations=int(job.params.get("iterations", 30)),
             seed=int(job.params.get("seed", 0)),
             histories=histories,
+            continued=continuation(session, step=step) if step is not None else Continuation(),
         )
 
 
@@ -271,9 +280,12 @@ def _tune(
                 plan.base,
                 on_iteration=on_iteration,
                 histories=plan.histories,
+                earlier=plan.continued.earlier,
+                iterations_by_pair=plan.continued.iterations,
                 **shared,
             )
         (pair,) = plan.pairs
+        shared["iterations"] = plan.continued.iterations.get(pair, plan.iterations)
         return tune(
             plan.method,
             pair,
@@ -281,6 +293,7 @@ def _tune(
             plan.base,
             on_iteration=partial(on_iteration, pair),
             history=plan.histories.get(pair, []),
+            earlier=plan.continued.earlier.get(pair, []),
             **shared,
         )
 

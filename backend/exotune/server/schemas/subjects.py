@@ -8,8 +8,10 @@ from pydantic import Field, model_validator
 
 from .common import Code, ExoModel, InputModel, OutputModel, Text
 
-_height = Field(default=None, gt=0, le=300, description="Body height in cm.")
-_weight = Field(default=None, gt=0, le=500, description="Body mass in kg.")
+# Physiological ranges (a newborn to the heaviest adults): the body mass converts a GRF in
+# %BW, so a typo such as 1e-300 kg would store a GRF of zeros (docs/import.md).
+_height = Field(default=None, ge=40, le=250, description="Body height in cm, 40-250.")
+_weight = Field(default=None, ge=2, le=500, description="Body mass in kg, 2-500.")
 _notes = Field(default=None, max_length=4000, description="Free text; no identifying data.")
 
 

@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal, get_args
 from pydantic import Field
 
 from .common import InputModel, OutputModel, Text
+from .personalization import PersonalizationRef
 
 
 class ThresholdSetCreate(InputModel):
@@ -81,3 +82,6 @@ class ThresholdSetOut(OutputModel):
     )
     decided_at: datetime | None
     meaning: str | None = Field(validation_alias="decision_meaning")
+    personalization: PersonalizationRef | None = Field(
+        default=None, description="The personalization run and step that proposed it, if any."
+    )

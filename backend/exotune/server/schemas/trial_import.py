@@ -39,7 +39,14 @@ class ImportedFileOut(OutputModel):
         description="Largest interval deviation from the median, as a fraction of it."
     )
     resampled: bool
-    problems: list[ImportProblemOut]
+    problems: list[ImportProblemOut] = Field(
+        description="What stops the import (nothing is stored while any file has one)."
+    )
+    warnings: list[ImportProblemOut] = Field(
+        description="What the plausibility checks found that does not stop the import: a "
+        "NaN run bridged, a stuck stretch, a drifting rate, a GRF with no loaded phase "
+        "(docs/import.md)."
+    )
 
 
 class TrialImportOut(OutputModel):
@@ -74,6 +81,10 @@ class TrialImportOut(OutputModel):
                 problems=[
                     ImportProblemOut(line=p.line, column=p.column, message=p.message)
                     for p in f.problems
+                ],
+                warnings=[
+                    ImportProblemOut(line=p.line, column=p.column, message=p.message)
+                    for p in f.warnings
                 ],
             )
             for f, digest, trial_id in zip(report.files, digests, trial_ids, strict=True)

@@ -75,6 +75,9 @@ class TrialOut(OutputModel):
     label_revision: int
     started_at: datetime
     stopped_at: datetime | None
+    labels_done_at: datetime | None = Field(
+        default=None, description="When an observer marked the trial's labels complete."
+    )
     chunk_count: int = 0
     sample_count: int = 0
     received_seqs: list[SeqRange] = []
@@ -99,6 +102,14 @@ class SamplesOut(OutputModel):
     fsm_mode: list[Mode | None] | None = None
 
 
+class InForceIn(InputModel):
+    """Which set judged a chunk's samples, as the device reports it (``thresholds_in_force``)."""
+
+    threshold_set_id: int | None = Field(default=None, ge=1)
+    document_hash: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
+    single_trial: bool = False
+
+
 class ChunkIn(InputModel):
     """One chunk a device uploads (JSON body of ``PUT /device/trials/{id}/chunks/{seq}``)."""
 
@@ -108,6 +119,11 @@ class ChunkIn(InputModel):
     grf: list[float] = Field(max_length=MAX_CHUNK_SAMPLES)
     thigh_velocity_deg_s: list[float] | None = Field(default=None, max_length=MAX_CHUNK_SAMPLES)
     fsm_mode: list[Mode | None] | None = Field(default=None, max_length=MAX_CHUNK_SAMPLES)
+    thresholds_in_force: InForceIn | None = Field(
+        default=None,
+        description="Which set judged these samples (the binary body: the "
+        "X-Exotune-Thresholds-In-Force header, the same JSON).",
+    )
 
 
 class ChunkOut(OutputModel):

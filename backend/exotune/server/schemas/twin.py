@@ -39,6 +39,11 @@ class DesiredOut(BaseModel):
     )
     session_id: int | None
     active_trial: ActiveTrialOut | None
+    exploration: dict[str, Any] | None = Field(
+        default=None,
+        description="Only while an exploration trial records: the signed single-trial "
+        "document of the set granted for it (docs/device-channel.md, section 4); absent else.",
+    )
 
 
 class TwinOut(BaseModel):
@@ -60,6 +65,18 @@ class DocumentRejection(InputModel):
     at: UtcTime
 
 
+class ExplorationReport(InputModel):
+    """The single-trial document the device holds now or last (docs/device-channel.md §4)."""
+
+    trial_id: int = Field(ge=1)
+    threshold_set_id: int | None = Field(default=None, ge=1)
+    document_hash: Sha256Hex
+    status: Literal["pending", "in_force", "reverting", "ended"]
+    applied_at: UtcTime | None = None
+    ended_at: UtcTime | None = None
+    end_reason: Text | None = Field(default=None, max_length=1000)
+
+
 class ReportIn(InputModel):
     """The device's own state: what it applied, what it records, what it rejected."""
 
@@ -78,6 +95,7 @@ class ReportIn(InputModel):
         ge=0,
         description="Chunks the server refused for good (409/422), kept on the device.",
     )
+    exploration: ExplorationReport | None = None
 
     @model_validator(mode="after")
     def _version_with_hash(self) -> ReportIn:
@@ -100,4 +118,5 @@ class ReportOut(BaseModel):
     rejected: dict[str, Any] | None
     clock_offset_s: float | None
     dead_letter_chunks: int | None = None
+    exploration: dict[str, Any] | None = None
     received_at: datetime

@@ -9,13 +9,18 @@ from pydantic import Field, model_validator
 
 from .common import InputModel, OutputModel, Role
 
+PASSWORD_RULES = (
+    "At least 10 characters, not guessable (no repeats, sequences, keyboard rows or common "
+    "passwords, nothing of the email name); a passphrase of a few unrelated words is best."
+)
+
 
 class UserCreate(InputModel):
     """A new account."""
 
     email: str = Field(max_length=320, examples=["ana@clinic.example"])
     role: Role
-    password: str = Field(max_length=1024, description="At least 10 characters.")
+    password: str = Field(max_length=1024, description=PASSWORD_RULES)
 
 
 class UserUpdate(InputModel):
@@ -45,6 +50,12 @@ class UserOut(OutputModel):
     reaction_latency_s: float = Field(
         description="The user's reaction latency (s): the live page subtracts it from presses."
     )
+    password_changed_at: datetime | None = Field(description="When the password was last set.")
+    must_change_password: bool = Field(
+        description="true: the password must be changed before anything else (an administrator "
+        "reset it, or it is older than EXOTUNE_PASSWORD_MAX_AGE_DAYS); until then only "
+        "POST /auth/password, GET /auth/me and POST /auth/logout are open."
+    )
 
 
 class MeUpdate(InputModel):
@@ -53,6 +64,19 @@ class MeUpdate(InputModel):
     reaction_latency_s: float = Field(
         ge=0, le=2, description="Reaction latency in seconds (0–2).", examples=[0.3]
     )
+
+
+class PasswordChange(InputModel):
+    """One's own password change: the current password and the new one."""
+
+    current_password: str = Field(max_length=1024)
+    new_password: str = Field(max_length=1024, description=PASSWORD_RULES)
+
+
+class PasswordReset(InputModel):
+    """An administrator's reset: a temporary password the user must change at the next login."""
+
+    password: str = Field(max_length=1024, description=PASSWORD_RULES)
 
 
 class LoginIn(InputModel):
@@ -76,3 +100,8 @@ class TokenOut(OutputModel):
     access_token: str
     token_type: Literal["bearer"] = "bearer"
     expires_in: int = Field(description="Seconds until the token expires.")
+    must_change_password: bool = Field(
+        default=False,
+        description="true: the token works only for POST /auth/password, GET /auth/me and "
+        "POST /auth/logout until the password is changed.",
+    )

@@ -22,12 +22,16 @@ from sqlalchemy.orm import Session, aliased
 from ...core.types import ThresholdSet
 from .. import authz
 from ..db.base import utcnow
-from ..db.models import AuthTokenRow, SubjectRow, ThresholdSetRow, UserRow
-from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError, RateLimitedError
+from ..db.models import AuthTokenRow, SubjectRow, ThresholdSetRow, TuningJobRow, UserRow
+from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
 from ..settings import Settings
-from . import audit, auth, set_verdicts
+from . import audit, auth, exploration_end, personalization_end, scoreboard, set_verdicts
 from .set_verdicts import NOT_OFFERED
 from .threshold_sets import current_version, get_set, lock_subject, snapshot
+
+REFUSED = "threshold_set.approval_refused"
+#: How an approval names a regression of the live verdict (a run's shadow scoreboard).
+LIVE_PREFIX = "live: "
 
 
 class PreconditionRequiredError(AppError):
@@ -65,7 +69,7 @@ class SignatureLimits:
     settings: Settings
 
     def kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of ``auth.signature_blocked`` / ``signature_failed``."""
+        """The keyword arguments of ``auth.reserve_signature`` / ``signature_failed``."""
         return {"auth_token": self.auth_token, "client": self.client, "settings": self.settings}
 
 
@@ -134,6 +138,51 @@ def _require_proposed(row: ThresholdSetRow, done: str = "approved") -> None:
         )
 
 
+def proposers_of(session: Session, row: ThresholdSetRow) -> set[int]:
+    """Who proposed a set: its author here, who started its tuning job, and for an imported
+    set its author at the source (by email, when they have an account here too)."""
+    found = {row.created_by, _job_starter(session, row)} - {None}
+    origin = row.metrics.get("imported") if isinstance(row.metrics, dict) else None
+    author = origin.get("created_by") if isinstance(origin, dict) else None
+    if isinstance(author, str):
+        user_id = session.scalar(select(UserRow.id).where(UserRow.email == author.lower()))
+        if user_id is not None:
+            found.add(user_id)
+    return {int(x) for x in found if x is not None}
+
+
+def _require_other_signer(
+    session: Session, row: ThresholdSetRow, user: UserRow, *, refused: str = REFUSED
+) -> None:
+    """Refuse (403) a signer who proposed the set: four eyes (setting allow_self_approval)."""
+    if user.id not in proposers_of(session, row):
+        return
+    if row.created_by == user.id:
+        how = "proposed it"
+    elif _job_starter(session, row) == user.id:
+        how = "started the tuning job that proposed it"
+    else:
+        how = "proposed it where it was exported from"
+    audit.record(  # the attempt is kept in the trail (keep_writes)
+        session,
+        actor=audit.actor_of(user=user),
+        action=refused,
+        entity_type="threshold_set",
+        entity_id=row.id,
+        after={"reason": f"the signer {how}"},
+    )
+    raise ForbiddenError(
+        f"You {how}: threshold set {row.id} must be approved by another clinician. "
+        "(A lab with one clinician can allow self-approval: EXOTUNE_ALLOW_SELF_APPROVAL=true.)",
+        keep_writes=True,
+    )
+
+
+def _job_starter(session: Session, row: ThresholdSetRow) -> int | None:
+    job = session.get(TuningJobRow, row.tuning_job_id) if row.tuning_job_id else None
+    return None if job is None else job.created_by
+
+
 def _require_current(session: Session, row: ThresholdSetRow, if_match: int) -> None:
     current = current_version(session, subject_id=row.subject_id)
     if if_match != current:
@@ -161,6 +210,8 @@ def _check_signature(
     user: UserRow,
     password: str,
     limits: SignatureLimits | None,
+    *,
+    action: str = REFUSED,
 ) -> None:
     """The signer's password, counted as a login (``limits``; None: in-process, no limit)."""
 
@@ -168,30 +219,46 @@ def _check_signature(
         audit.record(
             session,
             actor=audit.actor_of(user=user),
-            action="threshold_set.approval_refused",
+            action=action,
             entity_type="threshold_set",
             entity_id=row.id,
             after=after,
         )
 
-    try:
-        if limits is not None:  # blocked: the password is not even checked
-            auth.signature_blocked(session, user=user, **limits.kwargs())
-        authz.require_signature(user, password)
-    except RateLimitedError as exc:
-        refused(reason="too many wrong passwords", retry_after_s=exc.retry_after_s)
-        raise
-    except ForbiddenError:
-        if limits is None:
+    if limits is None:
+        try:
+            authz.require_signature(user, password)
+        except ForbiddenError:
             refused(reason="wrong password")
             raise
+        return
+    try:  # the failure slot first (blocked: the password is not even checked)
+        slot = auth.reserve_signature(session, user=user, **limits.kwargs())
+    except auth.SignatureRefusedError as exc:
+        if exc.session_ended:  # once per session; a refusal leaving it open is only counted
+            refused(
+                reason="too many wrong passwords",
+                retry_after_s=exc.retry_after_s,
+                scope=exc.scope,
+                session_ended=True,
+            )
+        raise
+    try:
+        authz.require_signature(user, password)
+    except ForbiddenError:
         try:
-            failures = auth.signature_failed(session, user=user, **limits.kwargs())
-        except RateLimitedError as exc:
-            refused(reason="wrong password", client=limits.client, session_ended=True)
+            failures = auth.signature_failed(session, slot=slot, user=user, **limits.kwargs())
+        except auth.SignatureRefusedError as exc:
+            refused(
+                reason="wrong password",
+                client=limits.client,
+                scope=exc.scope,
+                session_ended=exc.session_ended,
+            )
             raise exc from None
         refused(reason="wrong password", client=limits.client, failures=failures)
         raise
+    auth.signature_right(session, slot)
 
 
 def _verdict_to_record(session: Session, row: ThresholdSetRow) -> dict[str, Any] | None:
@@ -250,6 +317,7 @@ def approve(
     if_match: int,
     approve_despite: Sequence[str] | None = None,
     limits: SignatureLimits | None = None,
+    allow_self_approval: bool = False,
 ) -> ThresholdSetRow:
     """Approve a proposed set (signed by the user's password); supersede the approved one.
 
@@ -258,21 +326,24 @@ def approve(
     request; None only in-process). A set without a verdict of this server's is judged
     first (:mod:`.set_verdicts`). A set that is not offered (``metrics.offered`` false) is
     approved only when ``approve_despite`` names exactly what it is approved despite
-    (:func:`despite`).
+    (:func:`despite`). Who proposed the set does not sign it unless ``allow_self_approval``.
     """
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
     _require_current(session, row, if_match)
     _require_proposed(row)
+    if not allow_self_approval:
+        _require_other_signer(session, row, user)
     _check_signature(session, row, user, password, limits)
     judged = _verdict_to_record(session, row)  # slow (every labelled trial): before the lock
+    live = _live_regressions(session, row)  # slow too: the run's unseen trials
     row = _reload_locked(session, row)
     _require_current(session, row, if_match)
     _require_proposed(row)
     previous = _approved_now(session, row.subject_id)
     _require_approvable(row, previous)
     _record_verdict(session, row, judged, previous, actor)
-    confirmed = _confirmed(session, row, approve_despite, actor)
+    confirmed = _confirmed(session, row, approve_despite, actor, live)
     before = snapshot(row)
     superseded = None
     if previous is not None:
@@ -298,17 +369,38 @@ def approve(
         entity_id=row.id,
         before=before | {"superseded": superseded},
         after=snapshot(row)
-        | {"superseded_set_id": previous.id if previous else None, "despite": confirmed},
+        | {
+            "superseded_set_id": previous.id if previous else None,
+            "despite": confirmed,
+            "live_regressions": list(live),
+        },
     )
+    # A signed set ends the subject's personalization runs: their candidates were proposed
+    # against the set that was approved before (docs/personalization.md).
+    personalization_end.end_runs(
+        session, reason="approved", actor=actor, subject_id=row.subject_id, user_id=user.id
+    )
+    # ... and its exploration grants: each was signed to run beside the set approved then.
+    exploration_end.on_approved_set_changed(session, subject_id=row.subject_id, actor=actor)
     return row
 
 
+def _live_regressions(session: Session, row: ThresholdSetRow) -> list[str]:
+    """The live verdict's regressions when the set is a personalization run's candidate."""
+    verdict = scoreboard.live_verdict(session, set_row=row)
+    return [] if verdict is None else list(verdict.regressions)
+
+
 def _confirmed(
-    session: Session, row: ThresholdSetRow, acknowledged: Sequence[str] | None, actor: str
+    session: Session,
+    row: ThresholdSetRow,
+    acknowledged: Sequence[str] | None,
+    actor: str,
+    live: Sequence[str] = (),
 ) -> list[str]:
     """:func:`despite`, with a refused acknowledgement kept in the trail as an attempt."""
     try:
-        return despite(row, acknowledged)
+        return despite(row, acknowledged, live)
     except NotAcknowledgedError as exc:  # nothing else is written before this
         audit.record(
             session,
@@ -325,19 +417,27 @@ def _confirmed(
         raise
 
 
-def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[str]:
+def despite(
+    row: ThresholdSetRow, acknowledged: Sequence[str] | None, live: Sequence[str] = ()
+) -> list[str]:
     """What approving ``row`` is despite: [] for a set offered as is, or one without a verdict.
 
     A set that is not offered (its tuning job's proof found it worse, or no better, on
     trials it did not train on) is approved only when ``acknowledged`` names every phrase of
     its ``metrics.approve_despite``, no more and no fewer (in any order); a stale or partial
-    acknowledgement is refused, and so is one for a set with nothing to acknowledge.
+    acknowledgement is refused, and so is one for a set with nothing to acknowledge. ``live``
+    are the regressions of a personalization run's live verdict on the set (services/
+    scoreboard.py): each must be acknowledged too, as ``LIVE_PREFIX`` + the phrase, offered
+    by its job or not.
     """
     offered = row.metrics.get("offered")
     why = str(row.metrics.get("reason") or "Not offered.").removeprefix(NOT_OFFERED)
-    required = [str(p) for p in row.metrics.get("approve_despite") or [why.rstrip(".")]]
+    required = [LIVE_PREFIX + p for p in live]
+    if offered is False:
+        required = [str(p) for p in row.metrics.get("approve_despite") or [why.rstrip(".")]]
+        required += [LIVE_PREFIX + p for p in live]
     given = list(acknowledged or [])
-    if offered is not False:  # offered, or no verdict (manual, imported, older jobs)
+    if not required:  # offered, or no verdict (manual, imported, older jobs), none live
         if given:
             raise ConflictError(
                 f"Threshold set {row.id} is not one to approve despite anything: "
@@ -347,11 +447,19 @@ def despite(row: ThresholdSetRow, acknowledged: Sequence[str] | None) -> list[st
         return []
     if sorted(given) == sorted(required):
         return required
-    each = "each regression" if row.metrics.get("regressions") else "that you approve it despite"
+    each = (
+        "each regression"
+        if row.metrics.get("regressions") or live
+        else "that you approve it despite"
+    )
     stale = "The acknowledgement does not name this set's regressions exactly. " if given else ""
+    reason = (
+        f"This set is not offered for approval: {why}"
+        if offered is False
+        else "On the live trials it did not train on, this set is worse than the approved one."
+    )
     raise NotAcknowledgedError(
-        f"{stale}This set is not offered for approval: {why} To approve it anyway, confirm "
-        f"{each}: " + "; ".join(required) + ".",
+        f"{stale}{reason} To approve it anyway, confirm {each}: " + "; ".join(required) + ".",
         missing=[p for p in required if p not in given],
         extra=[p for p in given if p not in required],
     )
@@ -364,7 +472,10 @@ def _offered_by(row: ThresholdSetRow) -> str:
 
 
 def reject(session: Session, *, set_id: int, user: UserRow, reason: str) -> ThresholdSetRow:
-    """Reject a proposed set, with the reason (one atomic state change, as an approval)."""
+    """Reject a proposed set, with the reason (one atomic state change, as an approval).
+
+    Its pending or in-force exploration grant is revoked in the same transaction.
+    """
     row = get_set(session, set_id=set_id)
     _require_proposed(row, "rejected")
     row = _reload_locked(session, row)
@@ -379,13 +490,41 @@ def reject(session: Session, *, set_id: int, user: UserRow, reason: str) -> Thre
         decided_at=utcnow(),
         decision_meaning=reason,
     )
+    actor = audit.actor_of(user=user)
     audit.record(
         session,
-        actor=audit.actor_of(user=user),
+        actor=actor,
         action="threshold_set.rejected",
         entity_type="threshold_set",
         entity_id=row.id,
         before=before,
         after=snapshot(row),
     )
+    # A rejected set runs on no device: its exploration grant ends now, in force or not.
+    exploration_end.on_set_rejected(session, set_id=row.id, actor=actor)
     return row
+
+
+def check_signer(
+    session: Session,
+    row: ThresholdSetRow,
+    *,
+    user: UserRow,
+    password: str,
+    if_match: int,
+    limits: SignatureLimits | None,
+    allow_self_approval: bool,
+    refused: str,
+) -> None:
+    """The checks an approval makes of its signer, for another signed act on a proposed set.
+
+    The same order and rules as :func:`approve` (an exploration grant uses it): ``If-Match``
+    is the subject's current version (412), the set is proposed (409), its proposer does not
+    sign it (403, four eyes), and the password is right, counted as a login (403, 429).
+    A refusal is audited as ``refused``.
+    """
+    _require_current(session, row, if_match)
+    _require_proposed(row, "signed for an exploration trial")
+    if not allow_self_approval:
+        _require_other_signer(session, row, user, refused=refused)
+    _check_signature(session, row, user, password, limits, action=refused)

@@ -353,14 +353,18 @@ def _manifest_text(manifest: dict[str, Any], key: str) -> str | None:
 
 
 def _new_subject(session: Session, doc: SubjectDoc) -> SubjectRow:
+    exists = ConflictError(
+        f"A subject with the code {doc.code!r} exists already; "
+        "an import never merges into an existing subject."
+    )
     if session.scalar(select(SubjectRow.id).where(SubjectRow.code == doc.code)) is not None:
-        raise ConflictError(
-            f"A subject with the code {doc.code!r} exists already; "
-            "an import never merges into an existing subject."
-        )
+        raise exists
     subject = SubjectRow(**doc.model_dump())
     session.add(subject)
-    session.flush()
+    try:
+        session.flush()
+    except IntegrityError:  # a concurrent import of the same zip took the code first
+        raise exists from None
     return subject
 
 

@@ -6,35 +6,72 @@ A login creates an ``AuthToken`` row: ``kind="bearer"`` for scripts (``/auth/tok
 or ``kind="cookie"`` for browsers (``/auth/login``, with a CSRF token). Only SHA-256
 digests of both tokens are stored.
 
-Rate limit: failures are rows of ``login_failures`` (shared by every server process).
-An email is blocked after ``login_max_failures`` failures within ``login_window_s``
-counted since that user's last successful login (nothing is deleted: the rows stay as
-the trail); a client address after ``login_max_failures_per_client`` failures in the
-window, whatever the emails. A blocked attempt does not check the password.
+Rate limit (issue 17, finding 8; counted in :mod:`.login_throttle`): failures are rows of
+``login_failures`` (shared by every server process; nothing is deleted, the rows stay as the
+trail). A blocked attempt does not check the password. Three limits, the longest wait wins
+and is the ``Retry-After``:
+
+* **the (email, client) pair**: ``login_max_failures`` failures of one run block that pair for
+  ``login_lockout_base_s``; each further failure (one try after each wait) doubles the wait,
+  up to ``login_window_s``. A run is the pair's failures since its last successful login
+  from that address (``auth_tokens.client``), each less than twice ``login_window_s`` after
+  the one before: that long without a failure ends it. (Counted over a sliding window, old
+  failures would leave it and the doubling would start over; a run holds a persistent
+  guesser to one try per window.) So a guesser at one address locks out that address, not
+  the account's owner at theirs, and the owner's login does not let the guesser in.
+* **the client**, whatever the emails: ``login_max_failures_per_client`` failures within the
+  window block the address until fewer remain in it (a spray over many accounts).
+* **the account**, from every address together: ``login_max_failures_per_account`` (50) in one
+  run, with growing waits as for a pair, not ended by a successful login. The trade-off: a
+  guesser with many addresses (5 each stay below the pair's limit) is slowed to one try per
+  window for the whole account, but can then also keep its owner out, even at their own
+  address, for as long as the guessing goes on; without it, each new address would get
+  ``login_max_failures`` fresh tries. The limit is high so that one address, or a few, never
+  reach it before their pairs are blocked.
+
+Refused attempts are not one audit entry each (a flood of them took the audit chain's global
+lock 100 times in 0.9 s): a block's first refusal is an ``auth.login_blocked`` entry (with the
+``scope`` that blocks), the further ones only count in its ``login_refusals`` row (outside the
+chain; one open row per pair, per client or per account, by a unique index), and when the
+block is over the count goes into one ``auth.logins_refused`` entry
+(``{"refused": n, "first": …, "last": …, "blocked_entry_id": …}``), written at the next login
+of that pair that is checked, or at any login after the block has ended. So a block costs at
+most two audit entries, and login_failed + login_blocked + the counts is every attempt.
 
 A wrong password re-entered to sign an approval is a failed login too (issue 17: a stolen
-session must not be a password oracle): it is a row of ``login_failures`` for the signer's
-email and client, so it counts towards the same limits; the failure that reaches
-``login_max_failures`` ends the session it came with (and any later attempt through another
-of the user's sessions while the email is blocked), and the account's logins are blocked
-until the window has passed (:func:`signature_failed`, :func:`signature_blocked`).
+session must not be a password oracle): a ``login_failures`` row for the signer's email and
+client, so it counts towards the same limits. While the signer's pair, client or account is
+blocked, a signature is refused (429, the password unchecked); the session it came with is
+ended only when the signer's own pair is blocked, by failures made through that pair (the
+wrong signatures of a stolen session at the thief's address, or logins there), not when
+others' failures block the account or the address (review finding F4): then the session
+stays open (:func:`signature_failed`, :func:`reserve_signature`, :class:`SignatureRefusedError`).
+
+Second review (H2, M1–M3): every attempt (login, signature, current password) takes its
+failure slot before its password is verified (:func:`.login_throttle.reserve`: checked and
+inserted under a per-email and per-client lock, committed at once; given back when the
+password is right), so concurrent attempts get no more checks than the limits allow. A
+failure made through a session also counts for that session, which ends when its own
+failures reach ``login_max_failures`` from whatever addresses. A refusal that leaves the
+session open is counted as a refused login (:func:`.login_throttle.count_refusal`), not one
+audit entry each. A token is valid only for the ``password_version`` it was issued against:
+a login that verified the old password while it was changed keeps no live token.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Literal
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session, joinedload
 
 from ..db.base import utcnow
-from ..db.models import AuthTokenRow, LoginFailureRow, UserRow
-from ..errors import AuthenticationError, InvalidInputError, RateLimitedError
+from ..db.models import AuthTokenRow, UserRow
+from ..errors import AuthenticationError, RateLimitedError
 from ..settings import Settings
-from . import audit
+from . import audit, login_throttle
 from .security import (
     burn_verification,
     hash_password,
@@ -43,10 +80,11 @@ from .security import (
     token_digest,
     verify_password,
 )
-from .users import get_by_email, normalize_email
+from .users import get_by_email
 
 TokenKind = Literal["bearer", "cookie"]
 BAD_CREDENTIALS = "Incorrect email or password."
+PASSWORD_CHANGED = "The password was changed; log in again with the new password."
 
 
 @dataclass(frozen=True)
@@ -58,54 +96,6 @@ class LoginResult:
     token: str
     csrf_token: str | None
     expires_at: datetime
-
-
-def _claimed(email: str) -> str:
-    """An email as typed, for the audit trail only if it looks like one (not a pasted password)."""
-    try:
-        return normalize_email(email)
-    except InvalidInputError:
-        return "anonymous"
-
-
-def _retry_after_s(times: list[datetime], limit: int, window_s: int, now: datetime) -> int | None:
-    """Seconds until fewer than ``limit`` of these failures are inside the window."""
-    if len(times) < limit:
-        return None
-    times = sorted(times)
-    release = times[len(times) - limit] + timedelta(seconds=window_s)
-    return max(1, math.ceil((release - now).total_seconds()))
-
-
-def _blocked_for_s(session: Session, *, email: str, client: str, settings: Settings) -> int | None:
-    now = utcnow()
-    since = now - timedelta(seconds=settings.login_window_s)
-    last_success = session.scalar(
-        select(func.max(AuthTokenRow.created_at)).join(UserRow).where(UserRow.email == email)
-    )
-    email_since = max(since, last_success) if last_success is not None else since
-    by_email = list(
-        session.scalars(
-            select(LoginFailureRow.at).where(
-                LoginFailureRow.email == email, LoginFailureRow.at > email_since
-            )
-        )
-    )
-    by_client = list(
-        session.scalars(
-            select(LoginFailureRow.at).where(
-                LoginFailureRow.client == client, LoginFailureRow.at > since
-            )
-        )
-    )
-    waits = [
-        _retry_after_s(by_email, settings.login_max_failures, settings.login_window_s, now),
-        _retry_after_s(
-            by_client, settings.login_max_failures_per_client, settings.login_window_s, now
-        ),
-    ]
-    blocked = [w for w in waits if w is not None]
-    return max(blocked) if blocked else None
 
 
 def login(
@@ -120,42 +110,51 @@ def login(
     """Check an email and password and start a session (cookie) or issue a bearer token."""
     address = email.strip().lower()[:320]
     client = client[:64]
-    retry_after = _blocked_for_s(session, email=address, client=client, settings=settings)
-    if retry_after is not None:
-        audit.record(
-            session,
-            actor=_claimed(email),
-            action="auth.login_blocked",
-            entity_type="user",
-            after={"client": client, "kind": kind, "retry_after_s": retry_after},
+    actor = login_throttle.claimed(email)
+    # The failure slot first, committed: concurrent attempts cannot all pass the check.
+    taken = login_throttle.reserve(session, email=address, client=client, settings=settings)
+    if isinstance(taken, login_throttle.Block):  # the password is not checked
+        login_throttle.count_refusal(
+            session, block=taken, email=address, client=client, actor=actor, kind=kind
         )
         raise RateLimitedError(
-            f"Too many failed logins; try again in {retry_after} seconds.",
-            retry_after_s=retry_after,
+            f"Too many failed logins; try again in {taken.retry_after_s} seconds.",
+            retry_after_s=taken.retry_after_s,
             keep_writes=True,
         )
-    user = get_by_email(session, address)
-    if user is None:
-        burn_verification(password)
-        reason = "unknown email"
-    elif not verify_password(user.password_hash, password):
-        reason = "wrong password"
-    elif not user.active:
-        reason = "inactive user"
-    else:
+    user = get_by_email(session, address)  # its password_version is that of this hash
+    reason = _refusal(user, password)
+    if reason is None:
+        login_throttle.release(session, taken)
+    # After the slow password check: the audit entries take the chain's lock.
+    login_throttle.report_refusals(session, email=address, client=client)
+    if reason is None:
+        assert user is not None
         return _start(
             session, user=user, password=password, client=client, kind=kind, settings=settings
         )
-    session.add(LoginFailureRow(email=address, client=client))
+    login_throttle.settle(session, taken)
     audit.record(
         session,
-        actor=_claimed(email),
+        actor=actor,
         action="auth.login_failed",
         entity_type="user",
         entity_id=None if user is None else user.id,
         after={"client": client, "kind": kind, "reason": reason},
     )
     raise AuthenticationError(BAD_CREDENTIALS, keep_writes=True)
+
+
+def _refusal(user: UserRow | None, password: str) -> str | None:
+    """Why this login fails (for the audit trail), or None: it succeeds."""
+    if user is None:
+        burn_verification(password)
+        return "unknown email"
+    if not verify_password(user.password_hash, password):
+        return "wrong password"
+    if not user.active:
+        return "inactive user"
+    return None
 
 
 def _start(
@@ -180,6 +179,8 @@ def _start(
         csrf_token_hash=None if csrf_token is None else token_digest(csrf_token),
         created_at=now,
         expires_at=now + timedelta(seconds=ttl_s),
+        client=client,
+        password_version=user.password_version,  # as read with the hash just verified
     )
     session.add(row)
     session.flush()
@@ -214,6 +215,8 @@ def authenticate(session: Session, *, token: str, kind: TokenKind) -> AuthTokenR
         raise AuthenticationError("This session was logged out; log in again.")
     if row.expires_at <= utcnow():
         raise AuthenticationError("This session has expired; log in again.")
+    if row.password_version != row.user.password_version:  # issued for an older password
+        raise AuthenticationError(PASSWORD_CHANGED)
     return row
 
 
@@ -243,65 +246,123 @@ def end_session(session: Session, *, auth_token: AuthTokenRow, user: UserRow, re
     )
 
 
-def _locked_out(
-    session: Session, *, user: UserRow, auth_token: AuthTokenRow, retry_after_s: int, why: str
-) -> RateLimitedError:
-    end_session(session, auth_token=auth_token, user=user, reason=why)
-    return RateLimitedError(
-        f"{why}: this session is ended, and logging in to this account is blocked for "
-        f"{retry_after_s} seconds.",
-        retry_after_s=retry_after_s,
-        keep_writes=True,
+class SignatureRefusedError(RateLimitedError):
+    """A signature refused (429) while the signer's logins are blocked.
+
+    ``session_ended``: the signer's own (email, client) pair is blocked, and the session the
+    attempt came with is ended; else logins are blocked by the client's or the account's
+    limit (others' failures) and the session stays open. ``scope`` names the limit.
+    """
+
+    def __init__(
+        self, message: str, *, retry_after_s: int, scope: str, session_ended: bool
+    ) -> None:
+        super().__init__(message, retry_after_s=retry_after_s, keep_writes=True)
+        self.scope, self.session_ended = scope, session_ended
+
+
+_BLOCKED_ELSEWHERE = {
+    "client": "Logins from this address are blocked for {s} seconds after too many failed "
+    "logins from it; this session stays open: try again after that.",
+    "account": "Logins to this account are blocked for {s} seconds after too many failed "
+    "logins from other addresses; this session stays open: try again after that, and tell "
+    "an administrator if those attempts were not yours.",
+}
+SESSION_SPENT = (
+    "Too many wrong passwords in this session: it is ended. Log in again with your password."
+)
+
+
+def _refused(
+    session: Session,
+    *,
+    block: login_throttle.Block,
+    user: UserRow,
+    auth_token: AuthTokenRow,
+    why: str,
+) -> SignatureRefusedError:
+    """The signature's 429; the session is ended when its own failures or pair's block it."""
+    seconds = block.retry_after_s
+    ended = block.own_pair or block.own_session
+    if ended:
+        end_session(session, auth_token=auth_token, user=user, reason=why)
+    if block.own_pair:
+        message = (
+            f"{why}: this session is ended, and logging in to this account from this address "
+            f"is blocked for {seconds} seconds."
+        )
+    elif block.own_session:
+        message = SESSION_SPENT
+    else:
+        message = _BLOCKED_ELSEWHERE[block.scope].format(s=seconds)
+    return SignatureRefusedError(
+        message, retry_after_s=seconds, scope=block.scope, session_ended=ended
     )
 
 
-def signature_blocked(
-    session: Session, *, user: UserRow, auth_token: AuthTokenRow, client: str, settings: Settings
-) -> None:
-    """Refuse (429, session ended) a signature while the signer's email or client is blocked."""
-    retry_after = _blocked_for_s(session, email=user.email, client=client[:64], settings=settings)
-    if retry_after is not None:
-        raise _locked_out(
-            session,
-            user=user,
-            auth_token=auth_token,
-            retry_after_s=retry_after,
-            why="Too many wrong passwords for this account",
+def reserve_signature(
+    session: Session,
+    *,
+    user: UserRow,
+    auth_token: AuthTokenRow,
+    client: str,
+    settings: Settings,
+    kind: str = "signature",
+) -> login_throttle.Slot:
+    """Take a signature's failure slot before its password is verified (review finding H2).
+
+    Refused (429, the password unchecked) while the signer's logins or the session are
+    blocked. A refusal that ends the session is the caller's to audit (once: the session is
+    over); one that leaves it open is counted as a refused login (``kind``; one
+    ``auth.login_blocked`` entry per block, review finding M2). Give the slot back with
+    :func:`signature_right` when the password is right; it is the failure when not.
+    """
+    client = client[:64]
+    taken = login_throttle.reserve(
+        session, email=user.email, client=client, settings=settings, auth_token_id=auth_token.id
+    )
+    if isinstance(taken, login_throttle.Slot):
+        return taken
+    refused = _refused(
+        session,
+        block=taken,
+        user=user,
+        auth_token=auth_token,
+        why="Too many wrong passwords for this account",
+    )
+    if not refused.session_ended:
+        login_throttle.count_refusal(
+            session, block=taken, email=user.email, client=client, actor=user.email, kind=kind
         )
+    raise refused
+
+
+def signature_right(session: Session, slot: login_throttle.Slot) -> None:
+    """The signature's password was right: its slot is no failure."""
+    login_throttle.release(session, slot)
 
 
 def signature_failed(
-    session: Session, *, user: UserRow, auth_token: AuthTokenRow, client: str, settings: Settings
+    session: Session,
+    *,
+    slot: login_throttle.Slot,
+    user: UserRow,
+    auth_token: AuthTokenRow,
+    client: str,
+    settings: Settings,
 ) -> int:
-    """Count a wrong signature password as a failed login; at the limit end the session (429).
+    """A wrong signature password (its slot is the failed login); once blocked, 429.
 
-    Returns how many failures of the email count now (when below the limit).
+    Returns how many failures the signer's (email, client) pair has in its run (below the
+    limit).
     """
     client = client[:64]
-    session.add(LoginFailureRow(email=user.email, client=client))
-    session.flush()
-    retry_after = _blocked_for_s(session, email=user.email, client=client, settings=settings)
-    if retry_after is not None:
-        raise _locked_out(
-            session,
-            user=user,
-            auth_token=auth_token,
-            retry_after_s=retry_after,
-            why="Too many wrong passwords",
+    login_throttle.settle(session, slot)
+    block = login_throttle.check(
+        session, email=user.email, client=client, settings=settings, auth_token_id=auth_token.id
+    )
+    if block is not None:
+        raise _refused(
+            session, block=block, user=user, auth_token=auth_token, why="Too many wrong passwords"
         )
-    return _failures_since_login(session, email=user.email, settings=settings)
-
-
-def _failures_since_login(session: Session, *, email: str, settings: Settings) -> int:
-    since = utcnow() - timedelta(seconds=settings.login_window_s)
-    last_success = session.scalar(
-        select(func.max(AuthTokenRow.created_at)).join(UserRow).where(UserRow.email == email)
-    )
-    if last_success is not None:
-        since = max(since, last_success)
-    found = session.scalar(
-        select(func.count())
-        .select_from(LoginFailureRow)
-        .where(LoginFailureRow.email == email, LoginFailureRow.at > since)
-    )
-    return int(found or 0)
+    return login_throttle.pair_failures(session, email=user.email, client=client, settings=settings)

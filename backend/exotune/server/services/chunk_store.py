@@ -102,6 +102,7 @@ class NewChunk:
     payload: bytes
     content_hash: str
     received_at: datetime | None  # None only from an archive without it: NOT NULL refuses it
+    thresholds_in_force: dict[str, Any] | None = None  # a device's report (migration 0013)
 
     @classmethod
     def encode(
@@ -134,6 +135,7 @@ class NewChunk:
             "payload": self.payload,
             "content_hash": self.content_hash,
             "received_at": self.received_at,
+            "thresholds_in_force": self.thresholds_in_force,
         }
 
 
@@ -192,6 +194,7 @@ def store_device_chunk(
         payload=encoded.payload,
         content_hash=encoded.content_hash,
         received_at=now,
+        thresholds_in_force=chunk.thresholds_in_force,
     )
     insert_chunks(conn, [new])
     conn.execute(_TOUCH_DEVICE, {"device_id": device_id, "now": now})

@@ -21,7 +21,7 @@ import struct
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -53,6 +53,8 @@ class ChunkData:
     t0_s: float
     sample_rate_hz: float
     columns: dict[str, Array]
+    #: What the device reported in force for these samples (not part of the content hash).
+    thresholds_in_force: dict[str, Any] | None = None
 
     @property
     def n_samples(self) -> int:
@@ -188,7 +190,13 @@ def from_json(body: ChunkIn) -> ChunkData:
         )
     if body.fsm_mode is not None:
         columns["fsm_mode"] = _mode_codes(body.fsm_mode)
-    return ChunkData(body.t0, body.sample_rate_hz, columns)
+    in_force = body.thresholds_in_force
+    return ChunkData(
+        body.t0,
+        body.sample_rate_hz,
+        columns,
+        None if in_force is None else in_force.model_dump(),
+    )
 
 
 def from_binary(body: bytes) -> ChunkData:

@@ -13,7 +13,7 @@ from ...core.types import EXO_MODELS, ThresholdSet
 from ..db.models import SubjectRow, ThresholdSetRow, TrialRow, VisitSessionRow
 from ..errors import ConflictError, InvalidInputError, NotFoundError
 from .samples import active_labels, core_trial, load_samples
-from .sessions import (
+from .trial_rows import (
     get_trial,
     require_every_chunk,
     trials_missing_chunks,

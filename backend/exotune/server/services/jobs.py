@@ -22,9 +22,9 @@ from ..schemas.jobs import TuningJobCreate
 from . import audit
 from .common import get_or_404
 from .evaluation import subject_trials
-from .sessions import trials_missing_chunks, trials_of_subject
 from .subjects import get_subject
 from .threshold_sets import base_thresholds, emails_of
+from .trial_rows import trials_missing_chunks, trials_of_subject
 
 FINISHED = ("succeeded", "failed", "cancelled")
 #: The ``pair`` of a job that tunes every pair, one after another (``tune_pairs``).
@@ -64,9 +64,19 @@ def _labelled(session: Session, trial_ids: set[int]) -> set[int]:
 
 
 def create_job(
-    session: Session, *, subject_id: int, job_in: TuningJobCreate, user: UserRow
+    session: Session,
+    *,
+    subject_id: int,
+    job_in: TuningJobCreate,
+    user: UserRow,
+    actor: str | None = None,
+    extra_params: dict[str, Any] | None = None,
 ) -> TuningJobRow:
-    """Validate a tuning request and store it as a queued job (the caller submits it)."""
+    """Validate a tuning request and store it as a queued job (the caller submits it).
+
+    ``actor``: who the audit names (default the user; ``system`` for a personalization
+    run's step, started by the run). ``extra_params`` go into the job's params as well.
+    """
     subject = get_subject(session, subject_id=subject_id)
     method = job_in.method.strip().lower()
     if method not in METHODS:
@@ -112,7 +122,7 @@ def create_job(
         subject_id=subject.id,
         method=method,
         pair=pair,
-        params=job_in.model_dump(exclude={"method", "pair"}),
+        params=job_in.model_dump(exclude={"method", "pair"}) | (extra_params or {}),
         status="queued",
         progress={},
         created_by=user.id,
@@ -121,7 +131,7 @@ def create_job(
     session.flush()
     audit.record(
         session,
-        actor=audit.actor_of(user=user),
+        actor=actor or audit.actor_of(user=user),
         action="tuning_job.created",
         entity_type="tuning_job",
         entity_id=job.id,
@@ -145,7 +155,13 @@ def _parse_pair(text: str) -> str:
 
 
 def job_pairs(job: TuningJobRow) -> list[Pair]:
-    """The pairs a job tunes, in order (all three for a job of pair ``"all"``)."""
+    """The pairs a job tunes, in order (all three for a job of pair ``"all"``).
+
+    A personalization run's step over two pairs has pair ``"all"`` and names them in
+    ``params["pairs"]`` (the column holds one pair's name or ``"all"``).
+    """
+    if job.pair == ALL_PAIRS and job.params.get("pairs"):
+        return [Pair.parse(p) for p in job.params["pairs"]]
     return list(Pair) if job.pair == ALL_PAIRS else [Pair.parse(job.pair)]
 
 

@@ -14,7 +14,7 @@ from ..errors import ConflictError
 from ..schemas.labels import LabelCreate, LabelUpdate
 from . import audit
 from .common import get_or_404
-from .sessions import get_trial
+from .trial_rows import get_trial
 
 
 def snapshot(label: LabelRow) -> dict[str, Any]:

@@ -55,3 +55,32 @@ def label(action: LabelAction, label_json: Message) -> Message:
 def trial(trial_json: Message) -> Message:
     """The trial changed (it stopped): ``TrialOut`` JSON."""
     return {"type": "trial", "trial": trial_json}
+
+
+def shadow(
+    *,
+    trial_id: int,
+    seq: int,
+    t0_s: float,
+    sample_rate_hz: float,
+    set_id: int,
+    step: int | None,
+    fsm_mode: list[str],
+) -> Message:
+    """A stored chunk replayed through the run's candidate: its mode per sample."""
+    return {
+        "type": "shadow",
+        "trial_id": trial_id,
+        "seq": seq,
+        "t0_s": t0_s,
+        "sample_rate_hz": sample_rate_hz,
+        "n_samples": len(fsm_mode),
+        "set_id": set_id,
+        "step": step,
+        "fsm_mode": fsm_mode,
+    }
+
+
+def scoreboard(run_id: int) -> Message:
+    """The run's scoreboard changed: fetch it again."""
+    return {"type": "scoreboard", "run_id": run_id}

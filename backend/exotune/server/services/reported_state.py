@@ -76,6 +76,7 @@ def record_reported_state(
             before=before,
             after=after,
         )
+    _audit_exploration(session, actor, device, previous.get("exploration"), report)
     if new_rejection is not None and new_rejection != rejection:
         audit.record(
             session,
@@ -86,6 +87,29 @@ def record_reported_state(
             after=new_rejection,
         )
     return stored
+
+
+def _audit_exploration(
+    session: Session,
+    actor: str,
+    device: DeviceRow,
+    before: dict[str, Any] | None,
+    report: dict[str, Any],
+) -> None:
+    """Audit a change of the device's single-trial document or of its status, once."""
+    after = report.get("exploration")
+    keys = ("trial_id", "document_hash", "status")
+    if after is None or (before and all(before.get(k) == after.get(k) for k in keys)):
+        return
+    audit.record(
+        session,
+        actor=actor,
+        action="device.exploration",
+        entity_type="device",
+        entity_id=device.id,
+        before=None if before is None else {k: before.get(k) for k in keys},
+        after=after,
+    )
 
 
 def device_list(

@@ -2,25 +2,34 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection
 from typing import Any
 
-from sqlalchemy import Select, func, select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from .. import authz
 from ..db.base import utcnow
-from ..db.models import DeviceRow, LabelRow, SampleChunkRow, SubjectRow, TrialRow, VisitSessionRow
+from ..db.models import (
+    DeviceRow,
+    LabelRow,
+    SampleChunkRow,
+    SubjectRow,
+    TrialRow,
+    UserRow,
+    VisitSessionRow,
+)
 from ..errors import ConflictError, NotFoundError
 from ..schemas.trials import SessionCreate
-from . import audit
+from . import audit, exploration, personalization_end
 from .common import get_or_404
+from .trial_rows import get_trial, missing_seqs, seq_ranges
 
 
 def create_session(
     session: Session, *, session_in: SessionCreate, user_id: int, actor: str
 ) -> VisitSessionRow:
-    """Open a session of a known subject, optionally with a known device."""
+    """Open a session of a known subject, optionally with a known device (a clinician's call)."""
     get_or_404(session, SubjectRow, session_in.subject_id, "subject")
     if session_in.device_id is not None:
         device = session.scalar(
@@ -28,6 +37,7 @@ def create_session(
         )
         if device is None:
             raise NotFoundError(f"There is no device with id {session_in.device_id}.")
+        authz.require_device_binding(session.get_one(UserRow, user_id), device_serial=device.serial)
         # One subject wears a device at a time: the device twin follows its open session,
         # so a second open session would make the device's thresholds ambiguous.
         busy = session.scalar(
@@ -154,6 +164,7 @@ def end_session(session: Session, *, session_id: int, actor: str) -> VisitSessio
             f"is recording; stop trial {recording.number} first."
         )
     visit.ended_at = utcnow()
+    exploration.on_session_ended(session, visit=visit, actor=actor)
     audit.record(
         session,
         actor=actor,
@@ -163,6 +174,7 @@ def end_session(session: Session, *, session_id: int, actor: str) -> VisitSessio
         before={"ended_at": None},
         after={"ended_at": audit.format_time(visit.ended_at)},
     )
+    personalization_end.end_runs(session, reason="session_ended", actor=actor, session_id=visit.id)
     return visit
 
 
@@ -199,12 +211,8 @@ def start_trial(session: Session, *, session_id: int, actor: str) -> TrialRow:
         entity_id=trial.id,
         after={"session_id": visit.id, "number": trial.number},
     )
+    exploration.on_trial_started(session, trial=trial, actor=actor)
     return trial
-
-
-def get_trial(session: Session, *, trial_id: int) -> TrialRow:
-    """The trial with this id, or 404."""
-    return get_or_404(session, TrialRow, trial_id, "trial")
 
 
 def stop_trial(session: Session, *, trial_id: int, actor: str) -> TrialRow:
@@ -224,38 +232,8 @@ def stop_trial(session: Session, *, trial_id: int, actor: str) -> TrialRow:
         before={"status": "recording"},
         after={"status": "stopped"},
     )
+    exploration.on_trial_stopped(session, trial=trial, actor=actor)
     return trial
-
-
-def seq_ranges(seqs: list[int]) -> list[dict[str, int]]:
-    """Sorted seqs as runs ``{first, last}`` without gaps."""
-    runs: list[dict[str, int]] = []
-    for seq in seqs:
-        if runs and seq == runs[-1]["last"] + 1:
-            runs[-1]["last"] = seq
-        else:
-            runs.append({"first": seq, "last": seq})
-    return runs
-
-
-MAX_MISSING_SEQS = 10_000
-
-
-def missing_seqs(seqs: list[int], *, limit: int = MAX_MISSING_SEQS) -> list[int]:
-    """The first ``limit`` seqs from 0 to the highest received one that never arrived.
-
-    ``seqs`` is sorted. The limit bounds the answer: one chunk with seq 2³¹ - 1 would
-    otherwise make it two billion seqs long (``received_seqs`` still shows every gap).
-    """
-    missing: list[int] = []
-    expected = 0
-    for seq in seqs:
-        if seq > expected:
-            missing.extend(range(expected, min(seq, expected + limit - len(missing))))
-            if len(missing) >= limit:
-                break
-        expected = seq + 1
-    return missing
 
 
 def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
@@ -274,7 +252,7 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
     )
     fields = (
         "id session_id number status name sample_rate_hz file_metadata label_revision "
-        "started_at stopped_at"
+        "started_at stopped_at labels_done_at"
     ).split()
     return {name: getattr(trial, name) for name in fields} | {
         "chunk_count": len(rows),
@@ -283,48 +261,3 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
         "missing_seqs": missing_seqs(seqs),
         "label_count": labels or 0,
     }
-
-
-def trials_of_subject(subject_id: int) -> Select[TrialRow]:
-    """Query of every trial of a subject, across its sessions, in id order."""
-    return (
-        select(TrialRow)
-        .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
-        .where(VisitSessionRow.subject_id == subject_id)
-        .order_by(TrialRow.id)
-    )
-
-
-def trials_missing_chunks(session: Session, trial_ids: Collection[int]) -> set[int]:
-    """The trials among ``trial_ids`` with a gap in their chunk seqs (a chunk never arrived).
-
-    Seqs are unique per trial and start at 0, so a trial is complete when it holds
-    highest seq + 1 chunks, and has a gap when it holds at most highest seq: one grouped
-    query for any number of trials.
-    """
-    if not trial_ids:
-        return set()
-    query = (
-        select(SampleChunkRow.trial_id)
-        .where(SampleChunkRow.trial_id.in_(list(trial_ids)))
-        .group_by(SampleChunkRow.trial_id)
-        .having(func.count() <= func.max(SampleChunkRow.seq))  # no arithmetic: seq may be 2³¹ - 1
-    )
-    return set(session.scalars(query))
-
-
-def require_every_chunk(session: Session, *, trial: TrialRow, what: str) -> None:
-    """409 naming the missing chunks (the first ten) when the trial has gaps in its seqs."""
-    seqs = list(
-        session.scalars(
-            select(SampleChunkRow.seq)
-            .where(SampleChunkRow.trial_id == trial.id)
-            .order_by(SampleChunkRow.seq)
-        )
-    )
-    gaps = missing_seqs(seqs)
-    if gaps:
-        shown = ", ".join(map(str, gaps[:10])) + (" …" if len(gaps) > 10 else "")
-        raise ConflictError(
-            f"Trial {trial.id} is missing chunks {shown}: {what} needs every chunk."
-        )

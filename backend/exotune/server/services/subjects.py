@@ -8,6 +8,7 @@ from sqlalchemy import distinct, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from ..db.base import utcnow
 from ..db.models import (
     LabelRow,
     SampleChunkRow,
@@ -16,9 +17,10 @@ from ..db.models import (
     TrialRow,
     VisitSessionRow,
 )
-from ..errors import ConflictError
+from ..errors import ConflictError, NotFoundError
 from ..schemas.subjects import SubjectCreate, SubjectUpdate
 from . import audit
+from .codes import shown
 from .common import get_or_404
 
 FIELDS = ("code", "exo_model", "height_cm", "weight_kg", "notes")
@@ -66,6 +68,14 @@ def get_subject(session: Session, *, subject_id: int) -> SubjectRow:
     return get_or_404(session, SubjectRow, subject_id, "subject")
 
 
+def get_subject_by_code(session: Session, *, code: str) -> SubjectRow:
+    """The subject with this code, or 404."""
+    subject = session.scalar(select(SubjectRow).where(SubjectRow.code == code))
+    if subject is None:
+        raise NotFoundError(f"There is no subject with the code {shown(code)}.")
+    return subject
+
+
 def _escape_like(text: str) -> str:
     return text.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
 
@@ -94,6 +104,8 @@ def update_subject(
     after = snapshot(subject)
     if after == before:
         return subject
+    if after["code"] != before["code"]:
+        subject.code_changed_at = utcnow()  # its devices' documents are re-issued from now
     try:
         session.flush()
     except IntegrityError:

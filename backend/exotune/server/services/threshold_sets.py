@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 
 from ...core.types import ThresholdSet, Transition
 from ..db.engine import begin_write
-from ..db.models import SubjectRow, ThresholdSetRow, UserRow
+from ..db.models import PersonalizationStepRow, SubjectRow, ThresholdSetRow, UserRow
 from ..errors import InvalidInputError
 from . import audit, set_verdicts
 from .common import get_or_404
@@ -98,7 +98,9 @@ def emails_of(session: Session, user_ids: Iterable[int | None]) -> dict[int, str
     }
 
 
-def _fields(row: ThresholdSetRow, emails: dict[int, str]) -> dict[str, Any]:
+def _fields(
+    row: ThresholdSetRow, emails: dict[int, str], runs: dict[int, dict[str, int]]
+) -> dict[str, Any]:
     """The fields of ``ThresholdSetOut`` (its validation aliases: document, decision_meaning)."""
     return {
         "id": row.id,
@@ -116,13 +118,29 @@ def _fields(row: ThresholdSetRow, emails: dict[int, str]) -> dict[str, Any]:
         "decided_by_email": emails.get(row.decided_by) if row.decided_by is not None else None,
         "decided_at": row.decided_at,
         "decision_meaning": row.decision_meaning,
+        "personalization": runs.get(row.id),
     }
+
+
+def _runs_of(session: Session, set_ids: list[int]) -> dict[int, dict[str, int]]:
+    """Set id → ``{run_id, step}`` of the personalization step that proposed it."""
+    if not set_ids:
+        return {}
+    rows = session.execute(
+        select(
+            PersonalizationStepRow.threshold_set_id,
+            PersonalizationStepRow.run_id,
+            PersonalizationStepRow.number,
+        ).where(PersonalizationStepRow.threshold_set_id.in_(set_ids))
+    ).all()
+    return {int(s): {"run_id": run_id, "step": n} for s, run_id, n in rows if s is not None}
 
 
 def set_views(session: Session, rows: Sequence[ThresholdSetRow]) -> list[dict[str, Any]]:
     """Threshold sets as the API shows them, with who proposed and decided them (one query)."""
     emails = emails_of(session, [i for row in rows for i in (row.created_by, row.decided_by)])
-    return [_fields(row, emails) for row in rows]
+    runs = _runs_of(session, [row.id for row in rows])
+    return [_fields(row, emails, runs) for row in rows]
 
 
 def set_view(session: Session, row: ThresholdSetRow) -> dict[str, Any]:

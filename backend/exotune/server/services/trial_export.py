@@ -33,8 +33,8 @@ from .archive import iso, trial_key
 from .codes import exportable_code, spreadsheet_cell
 from .evaluation import subject_trials, thresholds_for
 from .samples import active_labels, core_trial, load_samples
-from .sessions import get_trial, require_every_chunk
 from .threshold_sets import approved_set
+from .trial_rows import get_trial, require_every_chunk
 
 #: The ``source`` of an exported trial that was streamed live.
 RECORDED_SOURCE = "exotune recording"
@@ -62,6 +62,7 @@ COHORT_COLUMNS: tuple[str, ...] = (
     "approved_threshold",
     *(f"default_{name}" for name in _SET_COLUMNS),
     *(f"approved_{name}" for name in _SET_COLUMNS),
+    "skipped_trials",
 )
 
 
@@ -99,7 +100,8 @@ def stored_trial(session: Session, *, trial: TrialRow, subject: SubjectRow) -> T
     """The core Trial of a stored trial: samples, GT modes from its labels, its device FSM modes.
 
     Only pseudonymous metadata goes in: subject code, exo_model, sample_rate_hz, the leg
-    and source of its file (if imported). 409 when chunks are missing or it has no samples.
+    and source of its file (if imported), and what a mapping's import said of it
+    (``leg_as_recorded: unknown``, ``grf_unit``). 409 when chunks are missing or it has no samples.
     """
     require_every_chunk(session, trial=trial, what="export")
     samples = load_samples(session, trial=trial)
@@ -113,6 +115,11 @@ def stored_trial(session: Session, *, trial: TrialRow, subject: SubjectRow) -> T
     }
     if file_metadata.get("leg") in ("left", "right"):
         metadata["leg"] = str(file_metadata["leg"])
+    # What the import's transforms said of the file: a side not known, the GRF's unit.
+    if file_metadata.get("leg_as_recorded") == "unknown":
+        metadata["leg_as_recorded"] = "unknown"
+    if file_metadata.get("grf_unit") in ("N", "raw", "flag"):
+        metadata["grf_unit"] = str(file_metadata["grf_unit"])
     metadata["source"] = export_source(trial)
     # A live trial's times step at chunk boundaries (each chunk's t0 is the device clock at
     # its first sample): the file says how irregular it is, so it imports back as it is.
@@ -219,6 +226,36 @@ def _evaluate(subject: SubjectRow, trials: list[Trial], thresholds: ThresholdSet
         ) from None
 
 
+def _evaluable(
+    trials: list[Trial], sets: list[ThresholdSet | None]
+) -> tuple[list[Trial], list[str]]:
+    """The trials every set evaluates, and why each other one is left out.
+
+    One trial that cannot be evaluated (a GRF that never rises, imported before the import
+    checked it) must not take the whole cohort with it: it is left out of the subject's
+    counts and accuracies, and ``skipped_trials`` says why. Trials are tried one by one only
+    when the subject's trials together fail.
+    """
+    chosen = [t for t in sets if t is not None]
+    try:
+        for thresholds in chosen:
+            evaluate(trials, thresholds)
+    except ValueError:
+        pass
+    else:
+        return trials, []
+    kept, reasons = [], []
+    for trial in trials:
+        try:
+            for thresholds in chosen:
+                evaluate([trial], thresholds)
+        except ValueError as exc:
+            reasons.append(str(exc))
+        else:
+            kept.append(trial)
+    return kept, reasons
+
+
 def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]:
     sessions_n = session.scalar(
         select(func.count())
@@ -231,18 +268,22 @@ def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]
         .join(VisitSessionRow, VisitSessionRow.id == TrialRow.session_id)
         .where(VisitSessionRow.subject_id == subject.id)
     )
-    labelled = [core for _, core in subject_trials(session, subject=subject)]
     default: ThresholdSet | None = None
-    default_report = None
     if subject.exo_model in EXO_MODELS:
         default, _ = thresholds_for(session, subject=subject, threshold_set_id=None)
-        default_report = _evaluate(subject, labelled, default) if labelled else None
     row = approved_set(session, subject_id=subject.id)
     approved: ThresholdSet | None = None
-    approved_report = None
     if row is not None:
         approved, _ = thresholds_for(session, subject=subject, threshold_set_id=row.id)
-        approved_report = _evaluate(subject, labelled, approved) if labelled else None
+    labelled, skipped = _evaluable(
+        [core for _, core in subject_trials(session, subject=subject)], [default, approved]
+    )
+    default_report = (
+        _evaluate(subject, labelled, default) if labelled and default is not None else None
+    )
+    approved_report = (
+        _evaluate(subject, labelled, approved) if labelled and approved is not None else None
+    )
     gt_counts = Counter(
         gt.transition
         for core in labelled
@@ -267,6 +308,7 @@ def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]
         }
         for prefix, report in (("default", default_report), ("approved", approved_report)):
             cells |= {f"{prefix}_{k}": v for k, v in _set_cells(report, transition).items()}
+        cells["skipped_trials"] = "; ".join(skipped)
         out.append(cells)
     return out
 

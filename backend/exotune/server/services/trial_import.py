@@ -20,6 +20,8 @@ import numpy.typing as npt
 from sqlalchemy.orm import Session
 
 from ...core.recordings import (
+    MAPPING_LEGS,
+    UNKNOWN_LEG,
     ColumnMapping,
     FileResult,
     ImportReport,
@@ -34,7 +36,7 @@ from ...core.recordings import (
     read_recording,
 )
 from ...core.trial import Trial
-from ...core.trialio import LEGS, TrialFormatError, parse_trial
+from ...core.trialio import TrialFormatError, parse_trial
 from ...core.types import EXO_MODELS, UNLABELLED, Mode
 from ..db.base import utcnow
 from ..db.models import (
@@ -351,10 +353,14 @@ def parse_file(
     leg: str | None,
     subject: str,
     exo_model: str | None = None,
+    body_mass_kg: float | None = None,
+    subject_known: bool = True,
 ) -> FileResult:
     """Read one file (exotune CSV, exotune Parquet, or with ``mapping``) and check it fits.
 
     ``exo_model`` is the subject's: a file of another exoskeleton is a problem.
+    ``body_mass_kg`` is the subject's, for a GRF in % body weight; ``subject_known`` False:
+    a dry run for a subject not created yet (what needs it is not checked).
     """
     name = upload.name
     if len(name) > MAX_FILENAME_CHARS:  # before any matching
@@ -374,6 +380,8 @@ def parse_file(
                 subject=subject,
                 exo_model=exo_model,
                 path=upload.path,
+                body_mass_kg=body_mass_kg,
+                subject_known=subject_known,
             )
         except MappingError as exc:
             raise InvalidInputError(f"The mapping does not fit this import: {exc}.") from None
@@ -407,6 +415,7 @@ def parse_file(
         result.resampled,
         result.samples,
         result.labels,
+        result.warnings,
     )
 
 
@@ -460,6 +469,8 @@ def parse_files(
     leg: str | None,
     subject: str,
     exo_model: str | None = None,
+    body_mass_kg: float | None = None,
+    subject_known: bool = True,
 ) -> ImportReport:
     """Read every file; the report has one result per file, in the given order.
 
@@ -470,14 +481,27 @@ def parse_files(
         raise InvalidInputError("No files to import.")
     if len(files) > MAX_FILES:
         raise InvalidInputError(f"{len(files)} files in one import; at most {MAX_FILES}.")
-    if leg is not None and leg not in LEGS:
-        raise InvalidInputError(f"The leg must be 'left' or 'right', not {leg!r}.")
+    if leg is not None and leg not in MAPPING_LEGS:
+        raise InvalidInputError(f"The leg must be 'left', 'right' or 'unknown', not {leg!r}.")
+    if leg == UNKNOWN_LEG and mapping is None:
+        raise InvalidInputError(
+            "The leg 'unknown' is for recordings read with a mapping (imported as the right "
+            "leg); exotune trial files name their own leg."
+        )
     results: list[FileResult] = []
     total = 0
     for upload in files:
         if upload.name.lower().endswith(".parquet"):
             _check_budget(total + (_parquet_rows(upload.data) or 0), upload.name)
-        result = parse_file(upload, mapping=mapping, leg=leg, subject=subject, exo_model=exo_model)
+        result = parse_file(
+            upload,
+            mapping=mapping,
+            leg=leg,
+            subject=subject,
+            exo_model=exo_model,
+            body_mass_kg=body_mass_kg,
+            subject_known=subject_known,
+        )
         total += len(result.trial) if result.trial is not None else result.samples
         _check_budget(total, upload.name)
         results.append(result)
@@ -528,7 +552,12 @@ def import_files(
     visit = open_session(session, session_id=session_id)
     subject = session.get_one(SubjectRow, visit.subject_id)
     report = parse_files(
-        files, mapping=mapping, leg=leg, subject=subject.code, exo_model=subject.exo_model
+        files,
+        mapping=mapping,
+        leg=leg,
+        subject=subject.code,
+        exo_model=subject.exo_model,
+        body_mass_kg=subject.weight_kg,
     )
     digests = [file_digest(f.data) for f in files]
     if dry_run:

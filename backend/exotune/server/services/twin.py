@@ -4,9 +4,9 @@
 read, never cached: the approved set of the subject of the device's newest session that
 has not ended, as a document signed by the server (the exoskeleton's Table I defaults as
 version 0 when the subject has none), plus that session's recording trial.
-The document is deterministic (``issued_at`` is the later of the approval and the session
-start; Ed25519 signatures are deterministic), so the same state always yields the same
-bytes and the same ETag.
+The document is deterministic (``issued_at`` is the latest of the approval, the session
+start and the last change of the subject's code; Ed25519 signatures are deterministic), so
+the same state always yields the same bytes and the same ETag.
 
 Only an approved set that is inside Ω and made for the device's exoskeleton is ever
 signed. Anything else is refused: logged, audited once per set and device
@@ -19,6 +19,7 @@ import hashlib
 import json
 import logging
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -35,7 +36,7 @@ from ..db.models import (
     UserRow,
     VisitSessionRow,
 )
-from . import audit
+from . import audit, exploration
 from .signing import SigningKey
 
 log = logging.getLogger(__name__)
@@ -91,6 +92,12 @@ def desired_state(session: Session, *, device: DeviceRow, key: SigningKey) -> De
         "session_id": visit.id if visit is not None else None,
         "active_trial": active_trial,
     }
+    if visit is not None and active_trial is not None:  # only while that trial records
+        single_trial = exploration.in_force_document(
+            session, visit=visit, trial_id=active_trial["id"], key=key
+        )
+        if single_trial is not None:
+            body["exploration"] = single_trial
     return Desired(
         body=body,
         etag=etag_of(body),
@@ -104,7 +111,7 @@ def _threshold_document(
 ) -> dict[str, Any]:
     """The signed document of the approved set of the session's subject, else its defaults."""
     found = session.execute(
-        select(ThresholdSetRow, SubjectRow.code, UserRow.email)
+        select(ThresholdSetRow, SubjectRow, UserRow.email)
         .join(SubjectRow, SubjectRow.id == ThresholdSetRow.subject_id)
         .outerjoin(UserRow, UserRow.id == ThresholdSetRow.decided_by)
         .where(ThresholdSetRow.subject_id == visit.subject_id, ThresholdSetRow.status == "approved")
@@ -113,9 +120,9 @@ def _threshold_document(
     ).first()
     if found is None:
         return key.sign(_defaults(session, device=device, visit=visit))
-    row, subject_code, approver = found
+    row, subject, approver = found
     try:
-        return key.sign(_unsigned(row, subject_code, approver, device=device, visit=visit))
+        return key.sign(_unsigned(row, subject, approver, device=device, visit=visit))
     except (ValueError, TypeError) as exc:  # out of Ω, wrong model, not JSON-safe
         _refuse(session, row=row, device=device, reason=str(exc))
         return key.sign(_defaults(session, device=device, visit=visit))
@@ -130,10 +137,12 @@ def _defaults(session: Session, *, device: DeviceRow, visit: VisitSessionRow) ->
     session issued, so the device's ordering rule takes it; a later approval (version ≥ 1)
     replaces it as any newer version does.
     """
-    code = session.get_one(SubjectRow, visit.subject_id).code
+    subject = session.get_one(SubjectRow, visit.subject_id)
+    code = subject.code
     return {
         "format": documents.FORMAT,
         "subject_code": code,
+        "subject_id": subject.id,
         "device_serial": device.serial,
         "version": documents.DEFAULTS_VERSION,
         "threshold_set_id": None,
@@ -141,13 +150,22 @@ def _defaults(session: Session, *, device: DeviceRow, visit: VisitSessionRow) ->
         "approved_by": None,
         "approved_at": None,
         "meaning": f"no threshold set is approved for {code}: the Table I defaults",
-        "issued_at": audit.format_time(visit.started_at),
+        "issued_at": _issued_at(visit.started_at, subject.code_changed_at),
     }
+
+
+def _issued_at(*moments: datetime | None) -> str:
+    """The latest of these moments: the document is issued no earlier than what it shows.
+
+    The device orders documents of another subject code by ``issued_at`` (section 1, rule
+    5), so a renamed subject's document is issued at the rename (issue 17, finding F6).
+    """
+    return audit.format_time(max(m for m in moments if m is not None))
 
 
 def _unsigned(
     row: ThresholdSetRow,
-    subject_code: str,
+    subject: SubjectRow,
     approver: str | None,
     *,
     device: DeviceRow,
@@ -166,7 +184,8 @@ def _unsigned(
         )
     return {
         "format": documents.FORMAT,
-        "subject_code": subject_code,
+        "subject_code": subject.code,
+        "subject_id": subject.id,
         "device_serial": device.serial,
         "version": row.version,
         "threshold_set_id": row.id,
@@ -174,7 +193,7 @@ def _unsigned(
         "approved_by": approver,
         "approved_at": audit.format_time(row.decided_at),
         "meaning": row.decision_meaning or "",
-        "issued_at": audit.format_time(max(row.decided_at, visit.started_at)),
+        "issued_at": _issued_at(row.decided_at, visit.started_at, subject.code_changed_at),
     }
 
 

@@ -1,4 +1,8 @@
-"""User accounts: create, list, change role and active flag; passwords kept as argon2 hashes."""
+"""User accounts: create, list, change role and active flag; passwords kept as argon2 hashes.
+
+What a password must be is services/passwords.py; changing and resetting one is
+services/password_changes.py.
+"""
 
 from __future__ import annotations
 
@@ -15,10 +19,9 @@ from ..errors import ConflictError, InvalidInputError, NotFoundError
 from ..schemas.users import MeUpdate, UserUpdate
 from . import audit
 from .common import get_or_404
+from .passwords import check_new_password
 from .security import hash_password
 
-MIN_PASSWORD_LENGTH = 10
-MAX_PASSWORD_LENGTH = 1024
 # RFC 5322 dot-atom local part (no quoted forms) at a domain of letter/digit/hyphen labels:
 # nothing a page could take for markup (``<img/src=x/onerror=…>@x.y`` was accepted before).
 _ATOM = r"[a-z0-9!#$%&'*+/=?^_`{|}~-]+"
@@ -32,16 +35,6 @@ def normalize_email(email: str) -> str:
     if not _EMAIL.match(value) or len(value) > 320:
         raise InvalidInputError(f"{email!r} is not an email address.")
     return value
-
-
-def check_password(password: str) -> None:
-    """Refuse passwords that are too short or too long."""
-    if len(password) < MIN_PASSWORD_LENGTH:
-        raise InvalidInputError(
-            f"The password must be at least {MIN_PASSWORD_LENGTH} characters long."
-        )
-    if len(password) > MAX_PASSWORD_LENGTH:
-        raise InvalidInputError(f"The password must be at most {MAX_PASSWORD_LENGTH} characters.")
 
 
 def snapshot(user: UserRow) -> dict[str, Any]:
@@ -59,7 +52,7 @@ def create_user(session: Session, *, email: str, role: str, password: str, actor
     address = normalize_email(email)
     if role not in ROLES:
         raise InvalidInputError(f"The role must be one of {', '.join(ROLES)}, not {role!r}.")
-    check_password(password)
+    check_new_password(password, email=address)
     if get_by_email(session, address) is not None:
         raise ConflictError(f"A user with the email {address} already exists.")
     user = UserRow(email=address, role=role, password_hash=hash_password(password), active=True)
@@ -105,14 +98,20 @@ def _lock_with_admins(session: Session, user_id: int) -> tuple[UserRow | None, l
     return user, [row for row in rows if row.role == "admin" and row.active]
 
 
-def revoke_tokens(session: Session, *, user_id: int) -> None:
-    """End every live session and bearer token of a user."""
-    session.execute(
-        update(AuthTokenRow)
-        .where(AuthTokenRow.user_id == user_id, AuthTokenRow.revoked_at.is_(None))
-        .values(revoked_at=utcnow())
-        .execution_options(synchronize_session=False)
+def revoke_tokens(session: Session, *, user_id: int, keep: int | None = None) -> int:
+    """End every live session and bearer token of a user (but the one with id ``keep``).
+
+    Returns how many were live.
+    """
+    statement = update(AuthTokenRow).where(
+        AuthTokenRow.user_id == user_id, AuthTokenRow.revoked_at.is_(None)
     )
+    if keep is not None:
+        statement = statement.where(AuthTokenRow.id != keep)
+    result = session.execute(
+        statement.values(revoked_at=utcnow()).execution_options(synchronize_session=False)
+    )
+    return int(result.rowcount)  # type: ignore[attr-defined]
 
 
 def update_user(session: Session, *, user_id: int, changes: UserUpdate, actor: str) -> UserRow:

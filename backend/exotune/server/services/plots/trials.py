@@ -18,7 +18,7 @@ from ...db.models import SubjectRow, VisitSessionRow
 from ...errors import InvalidInputError
 from ...serialization import finite_list
 from ..samples import decimation_step
-from ..sessions import get_trial
+from ..trial_rows import get_trial
 from .common import (
     ACCENT,
     EVENT,

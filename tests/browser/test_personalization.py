@@ -1,0 +1,157 @@
+"""The live page's personalization panel (issue 19) against a real demo server.
+
+A clinician starts a run on the device's open session (pairs, method, budget, step size, quiet
+seconds as typed), an observer on another browser sees the same run read-only (no form, no
+Stop), the clinician stops it and may start another; an observer stops a trial and says its
+labels are done (``POST /trials/{id}/labels-done``), which the page and the server then show.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import httpx
+from playwright.sync_api import Browser, Page, expect
+
+from .conftest import DemoServer, allow_console_errors, login, screenshot
+
+DEVICE = "EXO-DEMO-1"
+SUBJECT = "SIM-003"  # the subject of the device's open demo session
+
+
+def hook(page: Page, name: str) -> Any:
+    return page.locator(f'[data-hook="{name}"]')
+
+
+def demo_session(client: httpx.Client) -> tuple[int, int, int]:
+    """(subject id, device id, session id) of the device's open demo session."""
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
+    device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
+    sessions = client.get("/sessions", params={"device_id": device["id"], "open": True}).json()
+    session = next(s for s in sessions if s["subject_id"] == subject["id"])
+    return subject["id"], device["id"], session["id"]
+
+
+def open_live(page: Page, subject_id: int, device_id: int) -> None:
+    page.goto(f"/#/live?subject={subject_id}&device={device_id}")
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+
+
+def test_a_clinician_starts_and_stops_a_run_that_an_observer_follows_read_only(
+    page: Page, browser: Browser, demo_server: DemoServer
+) -> None:
+    client = demo_server.client("clinician")
+    subject_id, device_id, session_id = demo_session(client)
+    assert client.get(f"/sessions/{session_id}/personalization-runs").json() == []
+
+    login(page, demo_server, "clinician")
+    open_live(page, subject_id, device_id)
+    panel = hook(page, "live-run")
+    expect(panel).to_have_attribute("data-status", "none")
+    # The defaults: all three pairs, BO, 30 per pair, 10 per step, 20 s.
+    boxes = hook(page, "live-run-pair")
+    expect(boxes).to_have_count(3)
+    for k in range(3):
+        expect(boxes.nth(k)).to_be_checked()
+    expect(hook(page, "live-run-method")).to_have_value("bo")
+    expect(hook(page, "live-run-budget")).to_have_value("30")
+    expect(hook(page, "live-run-step-iterations")).to_have_value("10")
+    expect(hook(page, "live-run-quiet")).to_have_value("20")
+
+    # No pair: the page says so and sends nothing.
+    for k in range(3):
+        boxes.nth(k).uncheck()
+    hook(page, "live-run-start").click()
+    expect(hook(page, "live-run-error")).to_have_text("Choose at least one pair to tune.")
+    assert client.get(f"/sessions/{session_id}/personalization-runs").json() == []
+
+    page.locator('[data-hook="live-run-pair"][data-pair="W-SA/SA-W"]').check()
+    page.locator('[data-hook="live-run-pair"][data-pair="W-SD/SD-W"]').check()
+    hook(page, "live-run-budget").fill("24")
+    hook(page, "live-run-step-iterations").fill("8")
+    hook(page, "live-run-quiet").fill("12.5")
+    hook(page, "live-run-start").click()
+    expect(panel).to_have_attribute("data-status", "active")
+    run_id = int(panel.get_attribute("data-run-id"))
+    run = client.get(f"/personalization-runs/{run_id}").json()
+    assert run["session_id"] == session_id
+    assert run["pairs"] == ["W-SA/SA-W", "W-SD/SD-W"]
+    assert (run["method"], run["budget_per_pair"], run["step_iterations"]) == ("bo", 24, 8)
+    assert run["quiet_s"] == 12.5
+    assert run["created_by_email"] == demo_server.accounts["clinician"].email
+    # Its first step may be queued or already running by the time the page shows it.
+    waiting = re.escape(run["waiting_for"]).replace(r"queued", "(queued|running)")
+    expect(hook(page, "live-run-waiting")).to_have_text(re.compile(waiting))
+    expect(hook(page, "live-run-evaluations")).to_have_text(
+        "Evaluations: W-SA/SA-W 0 of 24 · W-SD/SD-W 0 of 24"
+    )
+    expect(hook(page, "live-run-form")).to_have_count(0)  # one active run per session
+    expect(hook(page, "live-run-link")).to_have_attribute("href", f"#/runs/{run_id}")
+    screenshot(page, "personalization-run-started")
+
+    # An observer, in another browser, sees the same run and cannot start or stop one.
+    observer_context = browser.new_context(
+        viewport={"width": 1366, "height": 900}, base_url=demo_server.url
+    )
+    try:
+        observer = observer_context.new_page()
+        login(observer, demo_server, "observer")
+        open_live(observer, subject_id, device_id)
+        expect(hook(observer, "live-run")).to_have_attribute("data-run-id", str(run_id))
+        expect(hook(observer, "live-run-waiting")).to_have_text(run["waiting_for"])
+        expect(hook(observer, "live-run-stop")).to_have_count(0)
+        expect(hook(observer, "live-run-form")).to_have_count(0)
+
+        # The clinician stops it; the observer's page follows by its polling.
+        hook(page, "live-run-stop").click()
+        expect(panel).to_have_attribute("data-status", "ended")
+        expect(hook(page, "live-run-status")).to_have_text("ended: stopped")
+        stopped = client.get(f"/personalization-runs/{run_id}").json()
+        assert (stopped["status"], stopped["end_reason"]) == ("ended", "stopped")
+        expect(hook(observer, "live-run")).to_have_attribute("data-status", "ended")
+        expect(hook(observer, "live-run-observer")).to_have_text(
+            "A clinician can start another run."
+        )
+        expect(hook(observer, "live-run-form")).to_have_count(0)
+    finally:
+        observer_context.close()
+
+    # A stopped run can be followed by another; stopping it twice is refused by the server.
+    expect(hook(page, "live-run-form")).to_be_visible()
+    again = client.post(f"/personalization-runs/{run_id}/stop")
+    assert again.status_code == 409
+
+
+def test_an_observer_says_a_stopped_trials_labels_are_done(
+    page: Page, demo_server: DemoServer
+) -> None:
+    allow_console_errors(page, "409")  # none expected; a refused repeat would say 409
+    client = demo_server.client("observer")
+    subject_id, device_id, _session_id = demo_session(client)
+    login(page, demo_server, "observer")
+    open_live(page, subject_id, device_id)
+    expect(hook(page, "live-labels-done")).to_have_count(0)  # no trial on the page yet
+
+    # The device's open session is the subject's: an observer may start a trial in it.
+    hook(page, "live-start").click()
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
+    trial_id = int(hook(page, "live-trial").get_attribute("data-trial-id"))
+    expect(hook(page, "live-labels-done")).to_have_count(0)  # not while it records
+    refused = client.post(f"/trials/{trial_id}/labels-done")
+    assert refused.status_code == 409  # the server refuses it too while recording
+
+    hook(page, "live-stop").click()
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "stopped")
+    button = hook(page, "live-labels-done")
+    expect(button).to_have_attribute("data-trial-id", str(trial_id))
+    assert client.get(f"/trials/{trial_id}").json()["labels_done_at"] is None
+    button.click()
+    done = hook(page, "live-labels-done-at")
+    expect(done).to_have_attribute("data-trial-id", str(trial_id))
+    expect(hook(page, "live-labels-done")).to_have_count(0)
+    stamped = client.get(f"/trials/{trial_id}").json()["labels_done_at"]
+    assert stamped is not None
+    number = client.get(f"/trials/{trial_id}").json()["number"]
+    expect(done).to_contain_text(f"Labels of trial {number} done")
+    screenshot(page, "personalization-labels-done")
