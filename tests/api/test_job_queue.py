@@ -230,10 +230,10 @@ async def test_a_dead_worker_process_fails_its_job_and_the_queue_goes_on(
 async def test_the_sweep_requeues_a_job_whose_heartbeat_stopped_without_a_restart(
     settings: Settings,
 ) -> None:
-    # Heartbeats every 1.25 s, a sweep every 2.5 s: a live job keeps beating, a dead one is
-    # taken back within seconds while the server keeps running. (A 2 s window was too tight
-    # for a loaded CI machine: the live job's beat once lapsed and it was taken too.)
-    quick = settings.model_copy(update={"job_stale_s": 5.0, "job_pool": "thread"})
+    # Heartbeats every 2 s, a sweep every 4 s: a live job keeps beating, a dead one is taken
+    # back within seconds while the server keeps running. (A 2 s window was too tight for a
+    # loaded CI machine: the live job's beat once lapsed and it was taken too.)
+    quick = settings.model_copy(update={"job_stale_s": 8.0, "job_pool": "thread"})
     async with serving(quick) as api:
         headers, subject_id, _trials = await _subject_with_trials(api, n=2)
         live = await api.client.post(

@@ -44,7 +44,7 @@ from ..db.models import (
 )
 from ..errors import ConflictError, ForbiddenError, InvalidInputError
 from ..settings import Settings
-from . import approvals, audit, exploration_end
+from . import approvals, audit, exploration_end, set_documents
 from .common import get_or_404
 from .signing import SigningKey
 from .threshold_sets import get_set, lock_subject
@@ -338,38 +338,34 @@ def _unsigned(
     """The single-trial document to sign; ValueError says why this set must not be signed."""
     _require_still_signable(session, found, row)
     device = session.get_one(DeviceRow, visit.device_id)
-    thresholds = ThresholdSet.from_dict(row.document).validate()  # Ω, checked again
-    if thresholds.exo_model != device.exo_model:
-        raise ValueError(f"the set is for a {thresholds.exo_model!r} exoskeleton")
     subject = session.get_one(SubjectRow, visit.subject_id)
     signer = session.get_one(UserRow, found.granted_by) if found.granted_by else None
     started = trial.started_at
     not_after = started + timedelta(seconds=found.max_duration_s)
-    return {
-        "format": documents.FORMAT,
-        "subject_code": subject.code,
-        "subject_id": subject.id,
-        "device_serial": device.serial,
-        "version": row.version,
-        "threshold_set_id": row.id,
-        **thresholds.to_dict(),
-        "approved_by": signer.email if signer else None,
-        "approved_at": audit.format_time(found.granted_at),
-        "meaning": (
+    document = set_documents.unsigned(
+        subject=subject,
+        device=device,
+        version=row.version,
+        set_id=row.id,
+        thresholds=set_documents.fitting(row.document, device),  # Ω and model, checked again
+        approved_by=signer.email if signer else None,
+        approved_at=audit.format_time(found.granted_at),
+        meaning=(
             f"for one exploration trial only (trial {trial.number}, id {trial.id}, of session "
             f"{visit.id}): not approved for use"
         ),
-        "issued_at": audit.format_time(started),
-        documents.SCOPE: {
-            documents.SINGLE_TRIAL: {
-                "grant_id": found.id,
-                "trial_id": trial.id,
-                "session_id": visit.id,
-                "not_after": audit.format_time(not_after),
-                "max_duration_s": found.max_duration_s,
-            }
-        },
+        issued_at=audit.format_time(started),
+    )
+    document[documents.SCOPE] = {
+        documents.SINGLE_TRIAL: {
+            "grant_id": found.id,
+            "trial_id": trial.id,
+            "session_id": visit.id,
+            "not_after": audit.format_time(not_after),
+            "max_duration_s": found.max_duration_s,
+        }
     }
+    return document
 
 
 def _require_still_signable(

@@ -36,7 +36,7 @@ from ..db.models import (
     UserRow,
     VisitSessionRow,
 )
-from . import audit, exploration
+from . import audit, exploration, set_documents
 from .signing import SigningKey
 
 log = logging.getLogger(__name__)
@@ -138,20 +138,17 @@ def _defaults(session: Session, *, device: DeviceRow, visit: VisitSessionRow) ->
     replaces it as any newer version does.
     """
     subject = session.get_one(SubjectRow, visit.subject_id)
-    code = subject.code
-    return {
-        "format": documents.FORMAT,
-        "subject_code": code,
-        "subject_id": subject.id,
-        "device_serial": device.serial,
-        "version": documents.DEFAULTS_VERSION,
-        "threshold_set_id": None,
-        **ThresholdSet.default(device.exo_model).to_dict(),
-        "approved_by": None,
-        "approved_at": None,
-        "meaning": f"no threshold set is approved for {code}: the Table I defaults",
-        "issued_at": _issued_at(visit.started_at, subject.code_changed_at),
-    }
+    return set_documents.unsigned(
+        subject=subject,
+        device=device,
+        version=documents.DEFAULTS_VERSION,
+        set_id=None,
+        thresholds=ThresholdSet.default(device.exo_model),
+        approved_by=None,
+        approved_at=None,
+        meaning=f"no threshold set is approved for {subject.code}: the Table I defaults",
+        issued_at=_issued_at(visit.started_at, subject.code_changed_at),
+    )
 
 
 def _issued_at(*moments: datetime | None) -> str:
@@ -176,25 +173,17 @@ def _unsigned(
         raise ValueError(f"the set is {row.status}, not approved")
     if row.decided_at is None or approver is None:
         raise ValueError("the approval has no recorded approver or time")
-    thresholds = ThresholdSet.from_dict(row.document).validate()  # Ω, checked again
-    if thresholds.exo_model != device.exo_model:
-        raise ValueError(
-            f"the set is for a {thresholds.exo_model!r} exoskeleton but device {device.serial} "
-            f"is a {device.exo_model!r} one"
-        )
-    return {
-        "format": documents.FORMAT,
-        "subject_code": subject.code,
-        "subject_id": subject.id,
-        "device_serial": device.serial,
-        "version": row.version,
-        "threshold_set_id": row.id,
-        **thresholds.to_dict(),  # exo_model, thresholds, thr_band_deg, detector
-        "approved_by": approver,
-        "approved_at": audit.format_time(row.decided_at),
-        "meaning": row.decision_meaning or "",
-        "issued_at": _issued_at(row.decided_at, visit.started_at, subject.code_changed_at),
-    }
+    return set_documents.unsigned(
+        subject=subject,
+        device=device,
+        version=row.version,
+        set_id=row.id,
+        thresholds=set_documents.fitting(row.document, device),  # Ω and model, checked again
+        approved_by=approver,
+        approved_at=audit.format_time(row.decided_at),
+        meaning=row.decision_meaning or "",
+        issued_at=_issued_at(row.decided_at, visit.started_at, subject.code_changed_at),
+    )
 
 
 def _refuse(session: Session, *, row: ThresholdSetRow, device: DeviceRow, reason: str) -> None:
