@@ -13,6 +13,7 @@ from collections.abc import AsyncIterator
 import pytest
 from sqlalchemy import func, select
 
+from exotune.core.types import ThresholdSet
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import (
     AuditEventRow,
@@ -63,6 +64,7 @@ async def test_step_two_continues_step_one_on_the_grown_trials(api: Api) -> None
     [one] = run["steps"]
     assert one["job_status"] == "succeeded", one
     assert (one["number"], one["trial_ids"]) == (1, [t1])
+    assert one["best_j_per_trial"] == one["best_j"]  # one trial
     assert one["evaluations"] == {PAIR.value: STEP}
     assert run["evaluations"] == {PAIR.value: STEP}
     assert one["set_id"] is not None, one["reason"]
@@ -83,6 +85,7 @@ async def test_step_two_continues_step_one_on_the_grown_trials(api: Api) -> None
     two = run["steps"][1]
     assert two["job_status"] == "succeeded", two
     assert (two["number"], two["trial_ids"]) == (2, [t1, t2])
+    assert two["best_j_per_trial"] == {PAIR.value: two["best_j"][PAIR.value] / 2}
     second = observations(api, two["job_id"])
     candidate = (one["thresholds"][go], one["thresholds"][back])
     earlier = [tuple(o.x) for o in first]
@@ -174,6 +177,12 @@ async def test_approving_a_set_of_the_subject_ends_the_run(api: Api) -> None:
     assert run["candidate"] is not None, run
     set_id = run["candidate"]["set_id"]
     version = run["candidate"]["version"]
+    table_i = ThresholdSet.default("ewalk").to_dict()["thresholds"]  # make_subject's model
+    assert run["started_from"] == {"set_id": None, "version": None, "thresholds": table_i}
+    step_one = run["steps"][0]
+    assert step_one["changed"] == {
+        t: [table_i[t], v] for t, v in step_one["thresholds"].items() if v != table_i[t]
+    }
     approved = await api.client.post(
         f"{API}/threshold-sets/{set_id}/approve",
         json={"password": PASSWORD, "meaning": "approved for use"}
@@ -183,6 +192,16 @@ async def test_approving_a_set_of_the_subject_ends_the_run(api: Api) -> None:
     assert approved.status_code == 200, approved.text
     shown = await api.client.get(f"{API}/personalization-runs/{run['id']}", headers=world.observer)
     assert (shown.json()["status"], shown.json()["end_reason"]) == ("ended", "approved")
+    # The ended run still compares its candidate with what the device ran during the run
+    # (the Table I defaults), not with the set its approval made the approved one.
+    assert shown.json()["started_from"] == run["started_from"]
+    assert shown.json()["steps"][0]["changed"] == step_one["changed"]
+    board = await api.client.get(
+        f"{API}/personalization-runs/{run['id']}/scoreboard", headers=world.observer
+    )
+    assert board.status_code == 200, board.text
+    assert board.json()["approved"] == {"set_id": None, "version": None}
+    assert board.json()["candidate"]["set_id"] == set_id
     with api.db() as s:
         entry = s.scalars(
             select(AuditEventRow).where(

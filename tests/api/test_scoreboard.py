@@ -280,8 +280,13 @@ async def test_a_candidate_offered_live_and_by_its_verdict_is_approved_as_it_is(
     await _record(api, world)
     approved = await _approve(api, world, None)
     assert approved.status_code == 200, approved.text
-    board = await _scoreboard(api, world)  # the candidate is the approved set now
-    assert board["approved"] == {"set_id": world.candidate_id, "version": 1}
+    # The candidate is the approved set now; the ended run's board still compares it with
+    # the set the device ran during the run (here the Table I defaults): its live proof.
+    board = await _scoreboard(api, world)
+    assert board["approved"] == {"set_id": None, "version": None}
+    assert board["candidate"]["set_id"] == world.candidate_id
     approved_row, candidate_row = board["trials"][0]["rows"]
-    assert numbers(approved_row) == numbers(candidate_row) == expected_row(stored(), GOOD)
+    assert numbers(approved_row) == expected_row(stored(), TABLE_I)
+    assert numbers(candidate_row) == expected_row(stored(), GOOD)
+    assert numbers(approved_row) != numbers(candidate_row)
     assert np.isclose(board["unseen"]["approved"]["wrong_mode_s"], approved_row["wrong_mode_s"])

@@ -18,6 +18,9 @@ from .conftest import DemoServer, allow_console_errors, login, screenshot
 
 DEVICE = "EXO-DEMO-1"
 SUBJECT = "SIM-003"  # the subject of the device's open demo session
+STEP_1_TUNING = (
+    r"Step 1 is tuning on \d+ labelled trial\(s\) \(tuning job \d+, (queued|running)\)\."
+)
 
 
 def hook(page: Page, name: str) -> Any:
@@ -80,9 +83,11 @@ def test_a_clinician_starts_and_stops_a_run_that_an_observer_follows_read_only(
     assert (run["method"], run["budget_per_pair"], run["step_iterations"]) == ("bo", 24, 8)
     assert run["quiet_s"] == 12.5
     assert run["created_by_email"] == demo_server.accounts["clinician"].email
-    # Its first step may be queued or already running by the time the page shows it.
+    # Its first step may be queued or already running by the time the page shows it, or not
+    # yet queued when the demo's trials stopped less than the quiet time ago.
     waiting = re.escape(run["waiting_for"]).replace(r"queued", "(queued|running)")
-    expect(hook(page, "live-run-waiting")).to_have_text(re.compile(waiting))
+    either = re.compile(f"^({waiting}|{STEP_1_TUNING})$")
+    expect(hook(page, "live-run-waiting")).to_have_text(either)
     expect(hook(page, "live-run-evaluations")).to_have_text(
         "Evaluations: W-SA/SA-W 0 of 24 · W-SD/SD-W 0 of 24"
     )
@@ -99,7 +104,8 @@ def test_a_clinician_starts_and_stops_a_run_that_an_observer_follows_read_only(
         login(observer, demo_server, "observer")
         open_live(observer, subject_id, device_id)
         expect(hook(observer, "live-run")).to_have_attribute("data-run-id", str(run_id))
-        expect(hook(observer, "live-run-waiting")).to_have_text(run["waiting_for"])
+        # The demo's trials may become quiet (12.5 s after their stop) since: step 1 then runs.
+        expect(hook(observer, "live-run-waiting")).to_have_text(either)
         expect(hook(observer, "live-run-stop")).to_have_count(0)
         expect(hook(observer, "live-run-form")).to_have_count(0)
 

@@ -207,6 +207,13 @@ def test_a_run_proposes_during_the_session_proves_it_live_and_the_clinician_sign
     expect(hook(page, "run-candidate")).to_have_attribute("data-set-id", str(candidate["set_id"]))
     expect(hook(page, "run-convergence")).to_have_attribute("data-drawn", "true")
     expect(page.locator('[data-hook="run-steps"] tbody tr')).to_have_count(len(run["steps"]))
+    # What the run started from is shown with its values (the approved set, else Table I).
+    shown = client.get(f"/personalization-runs/{run_id}").json()
+    for transition, value in shown["started_from"]["thresholds"].items():
+        start_cell = page.locator(
+            f'[data-hook="run-candidates"] tr[data-transition="{transition}"] td'
+        ).nth(1)  # after the transition's name
+        expect(start_cell).to_have_text(f"{value:.2f}")
     screenshot(page, "personalization-run-page", docs=True)
     hook(page, "run-approve").click()
     dialog = hook(page, "approve-dialog")

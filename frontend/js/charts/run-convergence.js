@@ -1,7 +1,9 @@
-// A personalization run's convergence across steps: the best J of each pair after each step
-// (lower is better; each step re-evaluates earlier points on the grown data, so a best J may
-// rise when a new trial makes the problem harder). Built here from the run's steps (RunOut),
-// drawn as an svg plotly figure; pairs differ by marker, dash and name, not by colour alone.
+// A personalization run's convergence across steps: the best J of each pair after each step,
+// per trial it trained on (J sums over every sample of every trial, so the raw best J grows
+// with each trial; divided by the step's trial count it is comparable across steps). Lower is
+// better; each step re-evaluates earlier points on the grown data, so a value may rise when a
+// new trial makes the problem harder. Built here from the run's steps (RunOut), drawn as an
+// svg plotly figure; pairs differ by marker, dash and name, not by colour alone.
 
 import { drawFigure } from "./plot.js";
 
@@ -11,17 +13,21 @@ const STYLES = [
   { color: "#009e73", symbol: "triangle-up", dash: "dot" },
 ];
 
-/** The figure {data, layout} of best J per pair per step; null when no step has a J. */
+const perTrial = (st, pair) => (st.best_j_per_trial ? st.best_j_per_trial[pair] : undefined);
+
+/** The figure {data, layout} of best J per trial, per pair per step; null when no step has a J. */
 export function convergenceFigure(run) {
   const steps = [...(run.steps || [])].sort((a, b) => a.number - b.number);
   const data = (run.pairs || []).map((pair, k) => {
     const style = STYLES[k % STYLES.length];
-    const points = steps.filter((st) => st.best_j && st.best_j[pair] !== null && st.best_j[pair] !== undefined);
+    const points = steps.filter((st) => perTrial(st, pair) !== null && perTrial(st, pair) !== undefined);
     return { type: "scatter", mode: "lines+markers", name: pair,
-      x: points.map((st) => st.number), y: points.map((st) => st.best_j[pair]),
+      x: points.map((st) => st.number), y: points.map((st) => perTrial(st, pair)),
+      customdata: points.map((st) => [st.trial_ids.length, st.best_j[pair]]),
       line: { color: style.color, dash: style.dash, width: 2 },
       marker: { color: style.color, symbol: style.symbol, size: 9 },
-      hovertemplate: `${pair}<br>step %{x}: best J %{y:.4f}<extra></extra>` };
+      hovertemplate: `${pair}<br>step %{x}: best J per trial %{y:.4f}`
+        + "<br>(best J %{customdata[1]:.4f} over %{customdata[0]} trials)<extra></extra>" };
   }).filter((trace) => trace.x.length);
   if (!data.length) return null;
   const last = steps.length ? steps[steps.length - 1].number : 1;
@@ -30,7 +36,7 @@ export function convergenceFigure(run) {
     legend: { orientation: "h", x: 0, y: -0.42 },
     xaxis: { title: { text: "step (one per trial whose labels are done)" }, dtick: 1,
       range: [0.5, last + 0.5], fixedrange: true, zeroline: false },
-    yaxis: { title: { text: "best J (lower is better)" }, fixedrange: true, rangemode: "tozero" },
+    yaxis: { title: { text: "best J per trial (lower is better)" }, fixedrange: true, rangemode: "tozero" },
   } };
 }
 

@@ -1,5 +1,5 @@
 // A personalization run (#/runs/<id>): what it waits for, the candidate of each step (thresholds,
-// what changed from the step before), its convergence across steps (best J per pair), the
+// what changed from the step before), its convergence across steps (best J per trial, per pair), the
 // scoreboard of approved vs candidate on the live trials, and — for a clinician — approving the
 // candidate with the job page's signature dialog (js/tuning/approval.js). Polled every 2 s while
 // the run is active.
@@ -55,15 +55,21 @@ function header(run, subject) {
     ]));
 }
 
-/** The thresholds per step beside the approved set's; a value that changed from the column before is marked. */
-function candidatesTable(run, approved) {
+/** The column of what the run started from: the set approved then, or the Table I defaults. */
+function startLabel(start) {
+  if (!start) return "Started from (no Table I for this exoskeleton)";
+  return start.version === null ? "Table I defaults (no set approved)" : `Approved v${start.version} (at the run's start)`;
+}
+
+/** The thresholds per step beside the run's start; a value that changed from the column before is marked. */
+function candidatesTable(run) {
+  const start = run.started_from ? run.started_from.thresholds : null;
   const steps = [...run.steps].sort((a, b) => a.number - b.number).filter((st) => st.thresholds);
   const columns = [{ label: "Transition", value: (t) => h("strong", {}, t) },
-    { label: approved ? `Approved v${approved.version}` : "Approved (Table I defaults, not shown)", num: true,
-      value: (t) => (approved ? num(approved.thresholds.thresholds[t]) : "—") }];
+    { label: startLabel(run.started_from), num: true, value: (t) => (start ? num(start[t]) : "—") }];
   steps.forEach((st, k) => {
     columns.push({ label: `Step ${st.number}`, num: true, value: (t) => {
-      const before = k ? steps[k - 1].thresholds[t] : approved ? approved.thresholds.thresholds[t] : null;
+      const before = k ? steps[k - 1].thresholds[t] : start ? start[t] : null;
       const value = st.thresholds[t];
       if (before === null || before === undefined || Math.abs(value - before) <= CHANGED) return num(value);
       return h("span", { class: "run-value-changed", dataset: { changed: "true" } },
@@ -72,7 +78,7 @@ function candidatesTable(run, approved) {
   });
   columns.push({ label: "Unit", value: unitOf });
   const el = table(columns, TRANSITIONS, { hookName: "run-candidates", rowHook: (t) => ({ transition: t }),
-    caption: "↑ / ↓: changed from the column before (the approved set for step 1)." });
+    caption: "↑ / ↓: changed from the column before (for step 1, what the run started from)." });
   el.classList.add("run-candidates");
   el.querySelectorAll("[data-changed]").forEach((span) => span.closest("td").classList.add("changed"));
   return el;
@@ -84,9 +90,9 @@ function stepsTable(run, numberOf) {
     { label: "Step", value: (st) => String(st.number), num: true },
     { label: "Trained on", value: (st) => trialsText(st.trial_ids, numberOf) },
     { label: "Job", value: stepJob },
-    ...pairs.map((pair) => ({ label: `best J ${pair}`, num: true,
-      value: (st) => (st.best_j && st.best_j[pair] !== null && st.best_j[pair] !== undefined
-        ? Number(st.best_j[pair]).toFixed(4) : "—") })),
+    ...pairs.map((pair) => ({ label: `best J per trial ${pair}`, num: true,
+      value: (st) => (st.best_j_per_trial && st.best_j_per_trial[pair] !== null && st.best_j_per_trial[pair] !== undefined
+        ? Number(st.best_j_per_trial[pair]).toFixed(4) : "—") })),
     { label: "Changed from the step before", value: (st) => (st.thresholds ? changedList(st.changed, "run-step-changed")
       : h("span", { class: "muted" }, "no candidate")) },
     { label: "Verdict", value: (st) => h("span", { class: "small" }, st.reason || "—") },
@@ -142,9 +148,8 @@ export async function render(main, ctx) {
     seen = signature(run);
     plots.splice(0).forEach(purge);
     const conv = h("div", { class: "run-convergence", hook: "run-convergence", role: "img",
-      "aria-label": "Best J per pair after each step" });
+      "aria-label": "Best J per trial, per pair, after each step" });
     plots.push(conv);
-    const approved = sets.find((x) => x.status === "approved") || null;
     const numberOf = (id) => numbers.get(id) ?? `#${id}`;
     replace(main, h("div", { class: "tuning run-page", hook: "run-page", dataset: { runStatus: run.status,
       steps: String(run.steps.length) } },
@@ -155,7 +160,7 @@ export async function render(main, ctx) {
         h("h2", { id: "run-conv-title" }, "Convergence across steps"), conv),
       h("section", { class: "panel", "aria-labelledby": "run-cands-title" },
         h("h2", { id: "run-cands-title" }, "Candidate per step"),
-        run.steps.some((st) => st.thresholds) ? candidatesTable(run, approved)
+        run.steps.some((st) => st.thresholds) ? candidatesTable(run)
           : h("p", { class: "muted" }, "No step has proposed thresholds yet."))),
     h("section", { class: "panel", "aria-labelledby": "run-steps-title" },
       h("h2", { id: "run-steps-title" }, "Steps"),

@@ -59,6 +59,14 @@ class CandidateOut(OutputModel):
     thresholds: dict[str, float]
 
 
+class StartedFromOut(OutputModel):
+    """The thresholds a run started from: the approved set then, or the Table I defaults."""
+
+    set_id: int | None
+    version: int | None
+    thresholds: dict[str, float]
+
+
 class StepOut(OutputModel):
     """One step: the tuning job over the labelled trials so far and what it proposed."""
 
@@ -69,7 +77,14 @@ class StepOut(OutputModel):
     created_at: datetime
     set_id: int | None
     thresholds: dict[str, float] | None
-    best_j: dict[str, float | None]
+    best_j: dict[str, float | None] = Field(
+        description="Pair → J of the step's best point on the trials it trained on (J sums "
+        "over every sample of every trial, so it grows as trials are added)."
+    )
+    best_j_per_trial: dict[str, float | None] = Field(
+        description="Pair → best_j divided by the number of trials the step trained on: "
+        "comparable across steps (the run page's convergence)."
+    )
     changed: dict[str, list[float]] = Field(
         description="Transition → [before, after] for each threshold the step changed "
         "(before: the candidate before the step, else the thresholds the run started from)."
@@ -98,4 +113,8 @@ class RunOut(OutputModel):
     waiting_for: str = Field(description="What the run waits for, in one sentence.")
     evaluations: dict[str, int] = Field(description="Pair → BO points so far (budget spent).")
     candidate: CandidateOut | None
+    started_from: StartedFromOut | None = Field(
+        description="The set approved when the run started (what its steps tune from and the "
+        "scoreboard's 'approved'), or the Table I defaults (set_id and version null)."
+    )
     steps: list[StepOut]

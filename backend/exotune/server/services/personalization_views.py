@@ -7,6 +7,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from ...core.types import EXO_MODELS, ThresholdSet
 from ..db.models import (
     PersonalizationRunRow,
     PersonalizationStepRow,
@@ -16,7 +17,7 @@ from ..db.models import (
 )
 from .personalization_end import BUSY
 from .personalization_steps import evaluations_of, run_pairs
-from .threshold_sets import base_thresholds, emails_of
+from .threshold_sets import approved_set_at, emails_of
 
 ENDINGS = {
     "approved": "a threshold set of the subject was approved",
@@ -89,9 +90,9 @@ def run_view(session: Session, run: PersonalizationRunRow) -> dict[str, Any]:
         )
     }
     subject = session.get_one(SubjectRow, run.subject_id)
-    start = base_thresholds(session, subject=subject).to_dict()["thresholds"]
+    started_from = _started_from(session, run, subject)
     step_views: list[dict[str, Any]] = []
-    before: dict[str, float] | None = {str(k): float(v) for k, v in start.items()}
+    before = None if started_from is None else started_from["thresholds"]
     for step in steps:
         job = jobs.get(step.job_id) if step.job_id else None
         view = _step_view(session, step, job, sets.get(step.threshold_set_id or -1), before)
@@ -116,7 +117,25 @@ def run_view(session: Session, run: PersonalizationRunRow) -> dict[str, Any]:
         "waiting_for": _waiting_for(run, steps, jobs),
         "evaluations": _spent(run, step_views),
         "candidate": _candidate(run, steps, sets),
+        "started_from": started_from,
         "steps": step_views,
+    }
+
+
+def _started_from(
+    session: Session, run: PersonalizationRunRow, subject: SubjectRow
+) -> dict[str, Any] | None:
+    """The set approved when the run started (its steps' base), else the Table I defaults."""
+    row = approved_set_at(session, subject_id=run.subject_id, moment=run.created_at)
+    if row is not None:
+        return {"set_id": row.id, "version": row.version, "thresholds": _thresholds(row)}
+    if subject.exo_model not in EXO_MODELS:
+        return None  # no approved set and no Table I: nothing to compare the first step with
+    defaults = ThresholdSet.default(subject.exo_model).to_dict()["thresholds"]
+    return {
+        "set_id": None,
+        "version": None,
+        "thresholds": {str(k): float(v) for k, v in defaults.items()},
     }
 
 
@@ -128,6 +147,8 @@ def _step_view(
     before: dict[str, float] | None,
 ) -> dict[str, Any]:
     after = _thresholds(row)
+    best = _best_j(job)
+    trained = max(len(step.trial_ids), 1)  # every step trains on one trial at least
     return {
         "number": step.number,
         "job_id": step.job_id,
@@ -136,7 +157,8 @@ def _step_view(
         "created_at": step.created_at,
         "set_id": step.threshold_set_id,
         "thresholds": after,
-        "best_j": _best_j(job),
+        "best_j": best,
+        "best_j_per_trial": {p: None if j is None else j / trained for p, j in best.items()},
         "changed": _changed(before, after),
         "reason": _reason(job),
         "evaluations": evaluations_of(session, step.job_id),

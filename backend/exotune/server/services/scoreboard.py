@@ -53,7 +53,7 @@ from ..db.models import (
 from ..errors import NotFoundError
 from . import live
 from .samples import active_labels, core_trial, load_samples
-from .threshold_sets import approved_set
+from .threshold_sets import approved_set_at
 from .trial_rows import trials_missing_chunks
 
 SCORE_KEYS = ("detected", "missed", "labelled", "false_switches", "wrong_mode_s", "labelled_s")
@@ -105,7 +105,12 @@ def get_run(session: Session, *, run_id: int) -> PersonalizationRunRow:
 
 
 def scored_sets(session: Session, run: PersonalizationRunRow) -> tuple[ScoredSet, list[ScoredSet]]:
-    """The approved set (or Table I) and every candidate of the run, oldest step first."""
+    """The approved set (or Table I) and every candidate of the run, oldest step first.
+
+    "Approved" is the set approved when the run started: the one the device ran during it (an
+    approval ends the run), so a run that ended by approving its candidate still compares the
+    candidate with the set it replaced.
+    """
     steps = list(
         session.scalars(
             select(PersonalizationStepRow)
@@ -114,7 +119,7 @@ def scored_sets(session: Session, run: PersonalizationRunRow) -> tuple[ScoredSet
         )
     )
     proposed = {s.threshold_set_id: s for s in steps if s.threshold_set_id is not None}
-    approved_row = approved_set(session, subject_id=run.subject_id)
+    approved_row = approved_set_at(session, subject_id=run.subject_id, moment=run.created_at)
     if approved_row is None:
         subject = session.get_one(SubjectRow, run.subject_id)
         approved = ScoredSet(

@@ -9,6 +9,7 @@ no service changes an approved set's document.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import func, select
@@ -52,6 +53,26 @@ def approved_set(session: Session, *, subject_id: int) -> ThresholdSetRow | None
         select(ThresholdSetRow).where(
             ThresholdSetRow.subject_id == subject_id, ThresholdSetRow.status == "approved"
         )
+    )
+
+
+def approved_set_at(
+    session: Session, *, subject_id: int, moment: datetime
+) -> ThresholdSetRow | None:
+    """The set that was the subject's approved one at ``moment`` (it may be superseded now).
+
+    An approval supersedes the set before it and keeps its own ``decided_at``, so the set in
+    force at ``moment`` is the newest approval decided by then.
+    """
+    return session.scalar(
+        select(ThresholdSetRow)
+        .where(
+            ThresholdSetRow.subject_id == subject_id,
+            ThresholdSetRow.status.in_(("approved", "superseded")),
+            ThresholdSetRow.decided_at <= moment,
+        )
+        .order_by(ThresholdSetRow.decided_at.desc(), ThresholdSetRow.version.desc())
+        .limit(1)
     )
 
 
