@@ -25,7 +25,7 @@ from ..db.base import utcnow
 from ..db.models import AuthTokenRow, SubjectRow, ThresholdSetRow, TuningJobRow, UserRow
 from ..errors import AppError, ConflictError, ForbiddenError, InvalidInputError
 from ..settings import Settings
-from . import audit, auth, exploration_end, personalization_end, scoreboard, set_verdicts
+from . import audit, auth, exploration_end, live_proof, personalization_end, set_verdicts
 from .set_verdicts import NOT_OFFERED
 from .threshold_sets import current_version, get_set, lock_subject, snapshot
 
@@ -387,7 +387,7 @@ def approve(
 
 def _live_regressions(session: Session, row: ThresholdSetRow) -> list[str]:
     """The live verdict's regressions when the set is a personalization run's candidate."""
-    verdict = scoreboard.live_verdict(session, set_row=row)
+    verdict = live_proof.live_verdict(session, set_row=row)
     return [] if verdict is None else list(verdict.regressions)
 
 
@@ -427,7 +427,7 @@ def despite(
     its ``metrics.approve_despite``, no more and no fewer (in any order); a stale or partial
     acknowledgement is refused, and so is one for a set with nothing to acknowledge. ``live``
     are the regressions of a personalization run's live verdict on the set (services/
-    scoreboard.py): each must be acknowledged too, as ``LIVE_PREFIX`` + the phrase, offered
+    live_proof.py): each must be acknowledged too, as ``LIVE_PREFIX`` + the phrase, offered
     by its job or not.
     """
     offered = row.metrics.get("offered")

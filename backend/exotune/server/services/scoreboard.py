@@ -17,7 +17,7 @@ transitions), ``missed``, ``labelled`` (ground-truth transitions), ``false_switc
 current candidate did not train on; the verdict is ``core.tuning.proof.judge_untrained`` on
 them, the approved set against the candidate, and ``ready_to_sign`` is its ``offered``. Each
 earlier candidate still proposed gets the same proof on the trials its own step did not train
-on (``earlier_candidates``): it stays approvable, and :func:`live_verdict` is what its
+on (``earlier_candidates``): it stays approvable, and ``live_proof.live_verdict`` is what its
 approval must acknowledge.
 The offline pipeline takes the GRF reference as every other evaluation does (the set's, else
 the trial's percentile); the live band (services/shadow.py) freezes it from the trial's first
@@ -152,14 +152,16 @@ def _scored(row: ThresholdSetRow, role: str, step: PersonalizationStepRow | None
 
 
 @dataclass
-class _TrialFacts:
+class TrialFacts:
+    """A trial of the session: its samples so far, whether it has labels, can be scored."""
+
     row: TrialRow
     n_samples: int
     labelled: bool
     scorable: bool
 
 
-def _session_trials(session: Session, session_id: int) -> list[_TrialFacts]:
+def session_trials(session: Session, session_id: int) -> list[TrialFacts]:
     """The session's trials by number, with their sample counts and whether they have labels."""
     trials = list(
         session.scalars(
@@ -186,11 +188,11 @@ def _session_trials(session: Session, session_id: int) -> list[_TrialFacts]:
     for t in trials:
         n = int(counts.get(t.id) or 0)
         has_labels = t.id in labelled
-        out.append(_TrialFacts(t, n, has_labels, has_labels and n >= 2 and t.id not in gappy))
+        out.append(TrialFacts(t, n, has_labels, has_labels and n >= 2 and t.id not in gappy))
     return out
 
 
-class _Trials:
+class SessionTrials:
     """Core trials of the session, loaded once per fetch."""
 
     def __init__(self, session: Session, subject: SubjectRow) -> None:
@@ -224,12 +226,13 @@ def _upsert(session: Session, values: dict[str, Any]) -> None:
 def _scores(
     session: Session,
     run: PersonalizationRunRow,
-    facts: _TrialFacts,
+    facts: TrialFacts,
     scored: ScoredSet,
     stored: dict[tuple[int, str], ShadowScoreRow],
-    trials: _Trials,
+    trials: SessionTrials,
+    store: bool,
 ) -> dict[str, Any]:
-    """One set's scores on one trial: the stored row when fresh, else scored and upserted."""
+    """One set's scores on one trial: the stored row when fresh, else scored (and upserted)."""
     trial = facts.row
     trained = trial.id in scored.trained_on
     row = stored.get((trial.id, scored.key))
@@ -247,6 +250,8 @@ def _scores(
         scores = scores_of(evaluate([trials.get(trial)], scored.thresholds))
     except ValueError:  # e.g. no load yet on a trial's first samples: nothing to score
         scores = dict.fromkeys(SCORE_KEYS, 0) | {"wrong_mode_s": 0.0, "labelled_s": 0.0}
+    if not store:
+        return scores
     _upsert(
         session,
         {
@@ -265,8 +270,11 @@ def _scores(
     return scores
 
 
-def scoreboard(session: Session, *, run_id: int) -> dict[str, Any]:
-    """The run's scoreboard (docs/api.md); stale or missing rows are scored first."""
+def scoreboard(session: Session, *, run_id: int, store: bool = True) -> dict[str, Any]:
+    """The run's scoreboard (docs/api.md); stale or missing rows are scored first.
+
+    ``store`` False (the report, a read): those rows are scored the same way but not written.
+    """
     run = get_run(session, run_id=run_id)
     subject = session.get_one(SubjectRow, run.subject_id)
     approved, candidates = scored_sets(session, run)
@@ -275,14 +283,14 @@ def scoreboard(session: Session, *, run_id: int) -> dict[str, Any]:
         (r.trial_id, r.set_key): r
         for r in session.scalars(select(ShadowScoreRow).where(ShadowScoreRow.run_id == run.id))
     }
-    trials = _Trials(session, subject)
+    trials = SessionTrials(session, subject)
     out_trials = []
-    scored_trials: list[tuple[_TrialFacts, list[dict[str, Any]]]] = []
-    for facts in _session_trials(session, run.session_id):
+    scored_trials: list[tuple[TrialFacts, list[dict[str, Any]]]] = []
+    for facts in session_trials(session, run.session_id):
         rows = []
         if facts.scorable:
             for scored in (approved, *candidates):
-                scores = _scores(session, run, facts, scored, stored, trials)
+                scores = _scores(session, run, facts, scored, stored, trials, store)
                 rows.append(_row_json(scored, facts.row.id, scores))
             scored_trials.append((facts, rows))
         out_trials.append(
@@ -320,8 +328,8 @@ def _candidate_json(scored: ScoredSet) -> dict[str, Any]:
 def _proof(
     approved: ScoredSet,
     candidate: ScoredSet,
-    scored_trials: list[tuple[_TrialFacts, list[dict[str, Any]]]],
-    trials: _Trials,
+    scored_trials: list[tuple[TrialFacts, list[dict[str, Any]]]],
+    trials: SessionTrials,
 ) -> dict[str, Any]:
     """A candidate's live proof: the scored trials its step did not train on, both sets' sums
     there, and ``judge_untrained`` on them (the approved set against the candidate)."""
@@ -342,7 +350,7 @@ def _proof(
 
 
 def _unseen_json(
-    unseen: list[tuple[_TrialFacts, list[dict[str, Any]]]], candidate: ScoredSet | None
+    unseen: list[tuple[TrialFacts, list[dict[str, Any]]]], candidate: ScoredSet | None
 ) -> dict[str, Any]:
     """The unseen trials' ids and both sets' sums over them (the approved row comes first)."""
     mine = (
@@ -374,44 +382,6 @@ def _verdict_json(verdict: Verdict) -> dict[str, Any]:
         "regressions": list(verdict.regressions),
         "gains": list(verdict.gains),
     }
-
-
-def live_verdict(session: Session, *, set_row: ThresholdSetRow) -> Verdict | None:
-    """The live verdict on a set a run's step proposed (the newest such step), else None.
-
-    Judged on the scored trials of the run's session that step did not train on, against
-    the subject's approved set: the same proof whether the set is the run's candidate now or
-    an earlier step's that a later one replaced (it is still proposed, so approvable).
-    """
-    step = session.scalar(
-        select(PersonalizationStepRow)
-        .where(PersonalizationStepRow.threshold_set_id == set_row.id)
-        .order_by(PersonalizationStepRow.id.desc())
-        .limit(1)
-    )
-    run = (
-        session.get_one(PersonalizationRunRow, step.run_id)
-        if step is not None
-        else session.scalar(  # a candidate no step proposed (none does today): trained on none
-            select(PersonalizationRunRow)
-            .where(PersonalizationRunRow.candidate_set_id == set_row.id)
-            .order_by(PersonalizationRunRow.id.desc())
-            .limit(1)
-        )
-    )
-    if run is None:
-        return None
-    subject = session.get_one(SubjectRow, run.subject_id)
-    approved, _ = scored_sets(session, run)
-    trained_on = set(step.trial_ids) if step is not None else set()
-    trials = _Trials(session, subject)
-    unseen = [
-        trials.get(f.row)
-        for f in _session_trials(session, run.session_id)
-        if f.scorable and f.row.id not in trained_on
-    ]
-    proposal = ThresholdSet.from_dict(set_row.document)
-    return judge_untrained(unseen, approved.thresholds, proposal, basis="live trials")
 
 
 def notices(session: Session, *, trial_id: int) -> list[tuple[int, dict[str, Any]]]:
