@@ -1,7 +1,8 @@
 """The subject page's report links: the PDF downloads, the HTML opens (and loads nothing else).
 
-Also the screenshots of docs/report.md: the HTML report as Chromium shows it and page 1 of
-the PDF (rendered with pdftoppm, or pypdfium2 when that is installed; else not taken).
+Also the screenshots of docs/report.md: the HTML report as Chromium shows it, page 1 of the
+PDF and its page of personalization runs (the demo subject's finished run; rendered with
+pdftoppm, or pypdfium2 when that is installed; else not taken).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 from playwright.sync_api import Page, expect
+from pypdf import PdfReader
 
 from .conftest import DOC_SCREENSHOTS, SCREENSHOTS, DemoServer, login, screenshot
 
@@ -32,12 +34,13 @@ def _tuned_subject(server: DemoServer) -> dict[str, object]:
             time.sleep(0.5)
 
 
-def _first_page_png(pdf: Path, target: Path) -> bool:
-    """Page 1 of ``pdf`` as a PNG; False when neither pdftoppm nor pypdfium2 is there."""
+def _page_png(pdf: Path, target: Path, number: int = 1) -> bool:
+    """Page ``number`` of ``pdf`` as a PNG; False when neither pdftoppm nor pypdfium2 is there."""
     if shutil.which("pdftoppm"):
         stem = target.with_suffix("")
+        page = str(number)
         subprocess.run(
-            ["pdftoppm", "-png", "-r", "80", "-f", "1", "-l", "1", "-singlefile", pdf, stem],
+            ["pdftoppm", "-png", "-r", "80", "-f", page, "-l", page, "-singlefile", pdf, stem],
             check=True,
         )
         return True
@@ -46,9 +49,15 @@ def _first_page_png(pdf: Path, target: Path) -> bool:
     except ImportError:
         return False
     document = pypdfium2.PdfDocument(str(pdf))
-    document[0].render(scale=80 / 72).to_pil().save(target)
+    document[number - 1].render(scale=80 / 72).to_pil().save(target)
     document.close()
     return True
+
+
+def _page_with(pdf: Path, text: str) -> int:
+    """The number of the first page of ``pdf`` whose text holds ``text``."""
+    pages = PdfReader(pdf).pages
+    return next(k for k, page in enumerate(pages, start=1) if text in (page.extract_text() or ""))
 
 
 def test_report_pdf_button_downloads_a_pdf_and_the_html_opens(
@@ -78,9 +87,14 @@ def test_report_pdf_button_downloads_a_pdf_and_the_html_opens(
     expect(page.locator('[data-hook="report-subject"]')).to_have_text(str(subject["code"]))
     expect(page.locator('[data-hook="report-accuracy"]')).to_be_visible()
     assert page.locator("svg").count() >= 2
+    # the demo's finished run: its candidate proven on the trial it did not train on
+    expect(page.locator('[data-hook="report-runs"] tbody tr')).to_have_count(1)
+    expect(page.locator('[data-hook="report-live-verdict"]').first).to_contain_text("sign")
     screenshot(page, "report-html", docs=True)
 
-    first_page = SCREENSHOTS / "report-pdf-page1.png"
-    if _first_page_png(saved, first_page) and os.environ.get("EXOTUNE_UPDATE_SCREENSHOTS") == "1":
-        DOC_SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(first_page, DOC_SCREENSHOTS / first_page.name)
+    runs_page = _page_with(saved, "6. Personalization runs")
+    for name, number in (("report-pdf-page1", 1), ("report-pdf-runs", runs_page)):
+        target = SCREENSHOTS / f"{name}.png"
+        if _page_png(saved, target, number) and os.environ.get("EXOTUNE_UPDATE_SCREENSHOTS") == "1":
+            DOC_SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(target, DOC_SCREENSHOTS / target.name)

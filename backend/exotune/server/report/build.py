@@ -22,6 +22,7 @@ from ..services.subjects import get_subject
 from . import data
 from .evidence import evidence, finished_jobs, job_table
 from .figures import evidence_figure, history_figure, trajectories_figure
+from .runs import PROOF_ROWS, personalization_runs, runs_version
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,7 @@ def context(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
     modes, trajectory_problems = data.mode_trajectories(session, subject=subject, loaded=loaded)
     jobs = finished_jobs(session, subject=subject)
     pairs = evidence(session, jobs=jobs)
+    lines = {v["id"]: v["live_proof"] for v in history["versions"] if v["live_proof"]}
     return {
         "subject": {"id": subject.id, "code": subject.code, "exo_model": subject.exo_model},
         "version": __version__,
@@ -88,6 +90,8 @@ def context(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
         "trajectory_problems": trajectory_problems,
         "jobs": job_table(session, jobs),
         "evidence": [{"pair": p.pair.value, "item": p, "svg": evidence_figure(p)} for p in pairs],
+        "runs": personalization_runs(session, subject=subject, approval_lines=lines),
+        "proof_rows": PROOF_ROWS,
     }
 
 
@@ -95,15 +99,18 @@ def data_version(session: Session, *, subject_id: int) -> tuple[Any, ...]:
     """What changes whenever the subject's report can change (404 for an unknown subject).
 
     Every write the report reads is audited (sessions, trials, labels, threshold sets, jobs,
-    subjects, users) except sample chunks: the newest audit entry and the newest chunk stand
-    for all of them. Conservative: a write about another subject changes it too.
+    subjects, users) except sample chunks and the scoreboard's stored scores: the newest
+    audit entry, the newest chunk and the subject's runs, steps and scores
+    (``runs.runs_version``) stand for all of them. Conservative: a write about another
+    subject changes it too.
     """
     subject = get_subject(session, subject_id=subject_id)
     audit_id = session.scalar(select(func.max(AuditEventRow.id)))
     chunks = session.execute(
         select(func.max(SampleChunkRow.id), func.count(SampleChunkRow.id))
     ).one()
-    return (subject.id, subject.code, subject.created_at, audit_id, *chunks)
+    runs = runs_version(session, subject_id=subject.id)
+    return (subject.id, subject.code, subject.created_at, audit_id, *chunks, *runs)
 
 
 def render(values: dict[str, Any], *, code: str) -> Report:

@@ -2,7 +2,8 @@
 
 Every number comes from an existing service: trial counts from ``subjects.list_trials``,
 accuracy from ``evaluation.evaluate_trial`` (pooled over the labelled trials here), the
-threshold history from ``threshold_sets.set_views`` and the audit log.
+threshold history from ``threshold_sets.set_views`` and the audit log (an approved run
+candidate's live proof from ``runs.approval_lines``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from ..services.evaluation import evaluate_trial, subject_trials
 from ..services.plots.common import unit
 from ..services.sessions import list_sessions
 from ..services.threshold_sets import approved_set, list_sets, set_views
+from .runs import approval_lines
 from .trajectories import FloatArray, ModeTrajectory, trajectories, trial_cycles
 
 TRANSITION_NAMES = [t.value for t in TRANSITIONS]
@@ -154,9 +156,11 @@ def _approval_entries(session: Session, set_ids: list[int]) -> dict[int, AuditEv
 
 
 def threshold_history(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
-    """Every threshold-set version (oldest first): status, values, who proposed and decided."""
+    """Every threshold-set version (oldest first): status, values, who proposed and decided,
+    and for an approved run candidate its live proof (``runs.approval_line``)."""
     rows = list_sets(session, subject_id=subject.id)[::-1]
     entries = _approval_entries(session, [r.id for r in rows])
+    live = approval_lines(session, subject=subject, entries=entries)
     defaults = ThresholdSet.default(subject.exo_model) if subject.exo_model in EXO_MODELS else None
     versions = []
     for view in set_views(session, rows):
@@ -171,6 +175,7 @@ def threshold_history(session: Session, *, subject: SubjectRow) -> dict[str, Any
                 or (None if view["decided_by"] is None else f"user {view['decided_by']}"),
                 "audit_id": None if entry is None else entry.id,
                 "audit_actor": None if entry is None else entry.actor,
+                "live_proof": live.get(view["id"]),
             }
         )
     return {
