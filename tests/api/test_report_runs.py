@@ -230,13 +230,17 @@ async def test_an_approved_candidate_has_its_live_proof_in_the_history(api: Api)
     )
     assert line == expected
     assert before["verdict"]["gains"] == list(verdict.gains)  # what the approver was shown
-    # the run's candidate is the approved set now: the runs section says so, with that line
+    # the run's candidate was approved: the runs section says so, with that line, and keeps
+    # its proof beside the Table I defaults the device ran during the run (not beside itself)
     [note] = re.findall(r'data-hook="report-run-approved">(.*?)</p>', html, re.S)
     assert " ".join(markup.unescape(note).split()) == (
-        "The candidate v1 is the approved set now, so the scoreboard compares it with itself. "
-        + expected
+        "The candidate v1 was approved (approved now); below, the live proof beside Table I "
+        "defaults, the set the device ran during the run. " + expected
     )
-    assert f"report-proof-{world.run_id}-{world.candidate_id}" not in html
+    after = await _scoreboard(api, world)
+    assert after["approved"] == {"set_id": None, "version": None}
+    assert after["unseen"] == before["unseen"]
+    assert f'data-hook="report-proof-{world.run_id}-{world.candidate_id}"' in html
 
 
 async def test_a_later_approval_is_judged_against_the_set_it_replaced(api: Api) -> None:

@@ -144,7 +144,8 @@ def personalization_runs(
     """The subject's runs, oldest first: what each did and its candidates' live proof.
 
     ``approval_lines``: the history's live-proof line of each approved version (by set id),
-    shown for a candidate that is the approved set now (the scoreboard compares it with itself).
+    shown for a candidate that was approved. Its proof table stays: the scoreboard compares a
+    run's candidates with the set approved when the run started, the one it replaced.
     """
     out = []
     for run in _subject_runs(session, subject.id):
@@ -154,16 +155,17 @@ def personalization_runs(
         except ValueError as exc:  # a set the pipeline refuses: the run is listed, without proof
             board = {"base": None, "base_set_id": None, "proofs": [], "problem": str(exc)}
         candidate = view["candidate"]
-        self_compared = candidate is not None and candidate["set_id"] == board["base_set_id"]
+        status = _candidate_status(session, view)
+        signed = candidate is not None and status in ("approved", "superseded")
         out.append(
             view
             | board
             | {
                 "ending": ENDINGS.get(run.end_reason or "") if run.status == "ended" else None,
                 "n_steps": len(view["steps"]),
-                "candidate_status": _candidate_status(session, view),
-                "self_compared": self_compared,
-                "approval_line": approval_lines.get(candidate["set_id"]) if self_compared else None,
+                "candidate_status": status,
+                "signed": signed,
+                "approval_line": approval_lines.get(candidate["set_id"]) if signed else None,
             }
         )
     return out

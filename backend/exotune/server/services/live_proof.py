@@ -2,9 +2,10 @@
 
 The trials are the scored trials of the run's session that the step did not train on (the
 scoreboard's "unseen" trials, services/scoreboard.py); the judge is
-``core.tuning.proof.judge_untrained`` against the subject's approved set (or Table I), as
+``core.tuning.proof.judge_untrained`` against the subject's approved set now (or Table I), as
 the approval of such a set requires (services/approvals.py), or against another base: the
-report judges an approved candidate against the set its approval replaced.
+report judges an approved candidate against the set its approval replaced. (The scoreboard
+compares with the set approved at its run's start; while the run is active, the same set.)
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from ...core.tuning.proof import judge_untrained
 from ...core.types import ThresholdSet
 from ...core.verdict import Verdict
 from ..db.models import PersonalizationRunRow, PersonalizationStepRow, SubjectRow, ThresholdSetRow
-from .scoreboard import SessionTrials, scored_sets, session_trials
+from .scoreboard import SessionTrials, session_trials
+from .threshold_sets import base_thresholds
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,9 @@ def live_proof(
     if run is None:
         return None
     subject = session.get_one(SubjectRow, run.subject_id)
-    base = against if against is not None else scored_sets(session, run)[0].thresholds
+    # Approving judges the set against what it would replace: the approved set now (which for
+    # a set of an earlier run may be newer than the one that run compared with).
+    base = against if against is not None else base_thresholds(session, subject=subject)
     trained_on = set(step.trial_ids) if step is not None else set()
     trials = SessionTrials(session, subject)
     unseen = [
