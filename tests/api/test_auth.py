@@ -50,6 +50,7 @@ async def test_token_me_logout(api: Api) -> None:
         "reaction_latency_s": 0.25,
         "password_changed_at": me.json()["password_changed_at"],
         "must_change_password": False,
+        "exploration_trials": False,  # the server's setting (off by default)
     }
     with api.db() as s:  # only the digest is stored
         stored = s.scalars(select(AuthTokenRow.token_hash)).all()

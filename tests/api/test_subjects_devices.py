@@ -132,6 +132,8 @@ async def test_device_token_is_shown_once_and_rotates(api: Api) -> None:
         "online": False,
         "active_trial": None,
         "last_rejection": None,
+        "exploration_desired": None,
+        "exploration_reported": None,
     }
     assert listed.json() == [device | twin]
     assert first_token not in listed.text

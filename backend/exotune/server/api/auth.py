@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
 
+from ..db.models import UserRow
 from ..deps import (
     CSRF_COOKIE,
     SESSION_COOKIE,
@@ -16,7 +17,15 @@ from ..deps import (
     SettingsDep,
     client_address,
 )
-from ..schemas.users import LoginIn, LoginOut, MeUpdate, PasswordChange, TokenOut, UserOut
+from ..schemas.users import (
+    LoginIn,
+    LoginOut,
+    MeOut,
+    MeUpdate,
+    PasswordChange,
+    TokenOut,
+    UserOut,
+)
 from ..services import auth, password_changes, users
 from ..services.audit import actor_of
 from ..settings import Settings
@@ -112,19 +121,25 @@ def logout(current: PasswordDueAuth, session: SessionDep) -> Response:
     return response
 
 
+def _me(user: UserRow, settings: Settings) -> MeOut:
+    return MeOut(
+        **user_out(user, settings).model_dump(), exploration_trials=settings.exploration_trials
+    )
+
+
 @router.get("/me")
-def me(current: PasswordDueAuth, settings: SettingsDep) -> UserOut:
+def me(current: PasswordDueAuth, settings: SettingsDep) -> MeOut:
     """Show the logged-in user (also one who must change their password first)."""
-    return user_out(current.user, settings)
+    return _me(current.user, settings)
 
 
 @router.patch("/me", responses=documented(status_422="reaction_latency_s is not within 0–2 s."))
 def update_me(
     body: MeUpdate, session: SessionDep, settings: SettingsDep, user: CurrentUser
-) -> UserOut:
+) -> MeOut:
     """Change one's own reaction latency (any role)."""
     changed = users.update_me(session, user=user, changes=body, actor=actor_of(user=user))
-    return user_out(changed, settings)
+    return _me(changed, settings)
 
 
 @router.post(

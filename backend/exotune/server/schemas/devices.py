@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from .common import Code, ExoModel, InputModel, OutputModel
 from .twin import ActiveTrialOut
@@ -37,6 +37,16 @@ class DeviceWithToken(DeviceOut):
     )
 
 
+class ExplorationServedOut(BaseModel):
+    """The single-trial document the twin serves a device now (an exploration trial records)."""
+
+    threshold_set_id: int
+    version: int = Field(description="The version of the set the device runs for the trial.")
+    trial_id: int
+    not_after: datetime = Field(description="The device reverts to the approved set by then.")
+    document_hash: str = Field(description="What the device reports once it holds it.")
+
+
 class DeviceListItem(DeviceOut):
     """A device as listed: also whether it runs what the server wants (the device twin)."""
 
@@ -52,4 +62,12 @@ class DeviceListItem(DeviceOut):
     active_trial: ActiveTrialOut | None
     last_rejection: dict[str, Any] | None = Field(
         description="The last threshold document the device rejected: version, reason, at."
+    )
+    exploration_desired: ExplorationServedOut | None = Field(
+        description="The single-trial document served now (null: no exploration trial records)."
+    )
+    exploration_reported: dict[str, Any] | None = Field(
+        description="The single-trial document the device reports holding now or last: "
+        "trial_id, threshold_set_id, document_hash, status (pending, in_force, reverting, "
+        "ended), applied_at, ended_at, end_reason."
     )

@@ -35,6 +35,7 @@ class GrantOut(BaseModel):
 
     id: int
     threshold_set_id: int
+    threshold_set_version: int = Field(description="The version of that set (its subject's).")
     session_id: int
     trial_id: int | None = Field(description="The trial it is bound to, once that started.")
     status: str = Field(description="pending, in_force, done, revoked or expired.")

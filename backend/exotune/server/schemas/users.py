@@ -58,6 +58,15 @@ class UserOut(OutputModel):
     )
 
 
+class MeOut(UserOut):
+    """The logged-in user, with what the server lets the dashboard offer them."""
+
+    exploration_trials: bool = Field(
+        description="The server lets clinicians sign a proposed set for one trial only "
+        "(EXOTUNE_EXPLORATION_TRIALS): the live page then offers it."
+    )
+
+
 class MeUpdate(InputModel):
     """Changes to one's own account: today only the reaction latency."""
 

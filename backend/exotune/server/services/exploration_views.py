@@ -14,7 +14,13 @@ from sqlalchemy.orm import Session
 
 from ...device import document as documents
 from ..db.base import utcnow
-from ..db.models import ExplorationGrantRow, SampleChunkRow, UserRow, VisitSessionRow
+from ..db.models import (
+    ExplorationGrantRow,
+    SampleChunkRow,
+    ThresholdSetRow,
+    UserRow,
+    VisitSessionRow,
+)
 from ..errors import NotFoundError
 from .exploration_end import not_after_of, unbound_reason, unbound_too_long
 from .signing import SigningKey
@@ -44,6 +50,7 @@ def grant_view(
 ) -> dict[str, Any]:
     """What the API shows of a grant (in force or pending past its limit: shown as expired)."""
     signer = session.get(UserRow, found.granted_by) if found.granted_by else None
+    explored = session.get_one(ThresholdSetRow, found.threshold_set_id)
     limit = not_after_of(found)
     document_hash = None
     if key is not None and found.document is not None:
@@ -56,6 +63,7 @@ def grant_view(
     return {
         "id": found.id,
         "threshold_set_id": found.threshold_set_id,
+        "threshold_set_version": explored.version,
         "session_id": found.session_id,
         "trial_id": found.trial_id,
         "status": status,

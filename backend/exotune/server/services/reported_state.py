@@ -11,6 +11,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from ...device import document as documents
 from ..db.base import utcnow
 from ..db.models import DeviceRow
 from ..errors import NotFoundError
@@ -132,9 +133,25 @@ def device_list(
                 "online": seen is not None and now - seen <= ONLINE_WINDOW,
                 "active_trial": desired.body["active_trial"],
                 "last_rejection": last_rejection(device),
+                "exploration_desired": _served_exploration(desired.body.get("exploration")),
+                "exploration_reported": report.get("exploration"),
             }
         )
     return listed
+
+
+def _served_exploration(single_trial: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What the device list shows of a served single-trial document (None: none served)."""
+    if single_trial is None:
+        return None
+    scope = single_trial[documents.SCOPE][documents.SINGLE_TRIAL]
+    return {
+        "threshold_set_id": single_trial["threshold_set_id"],
+        "version": single_trial["version"],
+        "trial_id": scope["trial_id"],
+        "not_after": scope["not_after"],
+        "document_hash": documents.document_hash(single_trial),
+    }
 
 
 def twin_view(device: DeviceRow, desired: twin.Desired) -> dict[str, Any]:
