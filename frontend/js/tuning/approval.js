@@ -8,6 +8,7 @@
 import * as api from "../api.js";
 import { TRANSITIONS, banner, busy, field, h, table, when } from "../dom.js";
 import { getScoreboard } from "../runs/terms.js";
+import { openDialog, signatureFields } from "../signature.js";
 import { liveDespite, liveProofView } from "../runs/scoreboard.js";
 import { PROOF_BASIS, num, perMinute, percent, secondsText, setBadge, unitOf, verdictLine }
   from "./terms.js";
@@ -166,13 +167,6 @@ function despiteChecks(despite) {
   return { el, boxes };
 }
 
-function openDialog(page, dialog, opener, first) {
-  page.main.append(dialog);
-  dialog.addEventListener("close", () => { dialog.remove(); opener.focus(); });
-  dialog.showModal();
-  first.focus();
-}
-
 /**
  * For a set a personalization run proposed: "Live trials it did not train on" (approved vs this
  * candidate on them, the verdict, ready to sign or the regressions) and what it adds to confirm.
@@ -211,8 +205,7 @@ async function liveProof(page, set) {
 async function approveDialog(page, set, subject, etag, changedRows, opener) {
   const { ctx } = page;
   const live = set.personalization ? await liveProof(page, set) : null;
-  const password = h("input", { type: "password", required: true, autocomplete: "current-password",
-    hook: "approve-password", name: "password" });
+  const { password, fields } = signatureFields(ctx.user.email, "approve-password");
   // The meaning is one of the server's list (schemas/threshold_sets.SIGNATURE_MEANINGS).
   const meaning = h("select", { required: true, hook: "approve-meaning", name: "meaning" },
     MEANINGS.map((text) => h("option", { value: text }, text)));
@@ -234,10 +227,7 @@ async function approveDialog(page, set, subject, etag, changedRows, opener) {
     changedRows.length ? h("ul", { class: "change-list", hook: "approve-changes" },
       changedRows.map((r) => h("li", {}, h("strong", {}, r.transition), ` ${num(r.old)} → ${num(r.new)} `
         + `${unitOf(r.transition)} (${r.text})`))) : null,
-    // Who signs (for password managers and screen readers; not editable).
-    h("input", { type: "text", name: "username", autocomplete: "username", value: ctx.user.email,
-      hidden: true, readonly: true }),
-    field("Password", password),
+    fields,
     field("Meaning of the signature", meaning, "What you sign for."
       + (despite.length ? " What you confirm below is added to it." : "")),
     checks ? checks.el : null,
@@ -281,7 +271,7 @@ async function approveDialog(page, set, subject, etag, changedRows, opener) {
       + (despite.length ? " despite its verdict." : "."), "ok");
     await page.reload();
   });
-  openDialog(page, dialog, opener, password);
+  openDialog(page.main, dialog, opener, password);
 }
 
 function rejectDialog(page, set, subject, opener) {
@@ -314,7 +304,7 @@ function rejectDialog(page, set, subject, opener) {
     banner(`Threshold set v${set.version} of ${subject.code} is rejected.`, "ok");
     await page.reload();
   });
-  openDialog(page, dialog, opener, reason);
+  openDialog(page.main, dialog, opener, reason);
 }
 
 /**
