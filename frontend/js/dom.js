@@ -122,6 +122,13 @@ export function when(iso) {
     + `${pad(d.getHours())}:${pad(d.getMinutes())}`;
 }
 
+/** "14:03:27" in the browser's zone from an ISO string (— when empty). */
+export function timeOfDay(iso) {
+  if (!iso) return "—";
+  const d = new Date(iso);
+  return [d.getHours(), d.getMinutes(), d.getSeconds()].map((n) => String(n).padStart(2, "0")).join(":");
+}
+
 /** "12 s ago", "3 min ago" … from an ISO string. */
 export function ago(iso, nowMs = Date.now()) {
   if (!iso) return "never";

@@ -4,6 +4,8 @@ A clinician starts a run on the device's open session (pairs, method, budget, st
 seconds as typed), an observer on another browser sees the same run read-only (no form, no
 Stop), the clinician stops it and may start another; an observer stops a trial and says its
 labels are done (``POST /trials/{id}/labels-done``), which the page and the server then show.
+With exploration trials off (the default), the panel offers none and asks the server nothing
+of them (tests/browser/test_exploration.py has them on).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import re
 from typing import Any
 
 import httpx
-from playwright.sync_api import Browser, Page, expect
+from playwright.sync_api import Browser, Page, Request, expect
 
 from .conftest import DemoServer, allow_console_errors, login, screenshot
 
@@ -161,3 +163,33 @@ def test_an_observer_says_a_stopped_trials_labels_are_done(
     number = client.get(f"/trials/{trial_id}").json()["number"]
     expect(done).to_contain_text(f"Labels of trial {number} done")
     screenshot(page, "personalization-labels-done")
+
+
+def test_with_exploration_trials_off_the_panel_shows_none(
+    page: Page, demo_server: DemoServer
+) -> None:
+    client = demo_server.client("clinician")
+    assert client.get("/auth/me").json()["exploration_trials"] is False
+    # SIM-004's open session holds the demo's finished run, whose candidate could be explored.
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-004")
+    visit = next(
+        s for s in client.get("/sessions", params={"open": True}).json()
+        if s["subject_id"] == subject["id"]
+    )  # fmt: skip
+    asked: list[str] = []
+
+    def note(request: Request) -> None:
+        if re.search(r"/exploration-grants|/threshold-sets/\d+/explore", request.url):
+            asked.append(request.url)
+
+    page.on("request", note)
+    login(page, demo_server, "clinician")
+    open_live(page, subject["id"], visit["device_id"])
+    expect(hook(page, "live-run-candidate")).to_be_visible()
+    expect(hook(page, "live-run-steps")).to_be_visible()
+    expect(hook(page, "live-explore")).to_be_hidden()
+    expect(hook(page, "live-explore-sign")).to_have_count(0)
+    expect(hook(page, "live-explore-grants")).to_have_count(0)
+    expect(hook(page, "live-explore-banner")).to_be_empty()
+    page.wait_for_timeout(1000)  # (a request the panel would have sent has been seen by now)
+    assert asked == []

@@ -1,6 +1,7 @@
 // The live page's personalization run (docs/frontend.md, "Personalization during the session"):
 // the session's run (started here by a clinician, js/live/run-form.js; read-only for observers),
-// what it waits for, its steps, Stop; "Labels done" for the page's stopped trial; and the
+// what it waits for, its steps, Stop; exploration trials of its candidate (js/live/exploration.js,
+// when the server has them on); "Labels done" for the page's stopped trial; and the
 // scoreboard (js/runs/scoreboard.js). The run is polled every 2 s while active, the scoreboard
 // refetched when the run changes or the live socket says so ({"type": "scoreboard"}).
 
@@ -10,6 +11,7 @@ import { changedList, evaluationsText, getRun, getScoreboard, listRuns, methodSh
   runBadge, stepJob, trialsText } from "../runs/terms.js";
 import { earlierNames, scoreboardView } from "../runs/scoreboard.js";
 import { message } from "./common.js";
+import { createExploration } from "./exploration.js";
 import { runForm } from "./run-form.js";
 
 const POLL_MS = 2000;
@@ -23,15 +25,16 @@ export function createRunPanel(s, { signal, setup, say }) {
   const clinician = () => Boolean(s.user && ["clinician", "admin"].includes(s.user.role));
   const body = h("div", { hook: "live-run-body" });
   const labelsDone = h("div", { class: "live-labels-done", hook: "live-labels-done-area" });
+  const r = { sessionId: null, run: null, seen: "", shown: "", numbers: new Map(), timer: null, closed: false,
+    boardBusy: false, boardAgain: false, lookup: 0 };
+  const numberOf = (id) => r.numbers.get(id) ?? (s.trial && s.trial.id === id ? s.trial.number : `#${id}`);
+  const explore = createExploration(s, { signal, say, numberOf });
   const el = h("section", { class: "panel live-run", hook: "live-run", "aria-labelledby": "live-run-title" },
     h("h2", { id: "live-run-title" }, "Personalization"), body, labelsDone);
   const boardBody = h("div", { hook: "live-scoreboard-body" });
   const board = h("section", { class: "panel live-scoreboard-panel", hook: "live-scoreboard-panel",
     "aria-labelledby": "live-scoreboard-title", hidden: true },
   h("h2", { id: "live-scoreboard-title" }, "Scoreboard: approved vs candidate"), boardBody);
-
-  const r = { sessionId: null, run: null, seen: "", shown: "", numbers: new Map(), timer: null, closed: false,
-    boardBusy: false, boardAgain: false, lookup: 0 };
 
   /** The session the page is in: its trial's, else the device's open session of the subject. */
   async function findSession() {
@@ -73,6 +76,7 @@ export function createRunPanel(s, { signal, setup, say }) {
     r.seen = signature(run);
     r.shown = JSON.stringify([r.sessionId, run]);
     if (!same) render(); // (an unchanged run is not redrawn: that would take the focus from Stop)
+    explore.show(r.sessionId, run);
     if (changed) void refetchBoard();
     schedulePoll();
   }
@@ -133,6 +137,7 @@ export function createRunPanel(s, { signal, setup, say }) {
     } else if (r.run) {
       parts.push(runView(r.run));
     }
+    parts.push(explore.el); // (the same element each time: it keeps its grants and its state)
     if (r.sessionId && (!r.run || r.run.status !== "active")) {
       parts.push(clinician()
         ? runForm(r.sessionId, { signal, onStarted: (run) => { say(`Personalization run ${run.id} started.`); show(run); } })
@@ -164,7 +169,6 @@ export function createRunPanel(s, { signal, setup, say }) {
   }
 
   function stepsTable(run) {
-    const numberOf = (id) => r.numbers.get(id) ?? `#${id}`;
     return table([
       { label: "Step", value: (st) => String(st.number), num: true },
       { label: "Trained on", value: (st) => trialsText(st.trial_ids, numberOf) },
@@ -227,11 +231,12 @@ export function createRunPanel(s, { signal, setup, say }) {
 
   let known = null; // [trial id, status, session id] the panel last looked up
   return {
-    el, board, refresh,
+    el, board, refresh, banner: explore.banner,
     /** The page's trial changed (entered, stopped): look the session up again when it moved. */
     trialChanged() {
       const now = s.trial ? [s.trial.id, s.trial.status, s.trial.session_id].join() : "";
       if (now === known) return;
+      explore.trialChanged();
       const sessionMoved = !s.trial || s.trial.session_id !== r.sessionId;
       known = now;
       if (sessionMoved) void refresh();
@@ -244,6 +249,7 @@ export function createRunPanel(s, { signal, setup, say }) {
     destroy() {
       r.closed = true;
       clearTimeout(r.timer);
+      explore.destroy();
     },
   };
 }

@@ -66,7 +66,9 @@ export function createStatus(s, { signal }) {
       badge(device.online ? "online" : "offline", device.online ? "ok" : "bad"), " ",
       h("span", { class: "small" }, `seen ${ago(device.last_seen_at)} · ${applied}`,
         device.in_sync ? "" : " (not yet the desired set)"),
-      device.active_trial ? h("span", { class: "small" }, ` · recording trial ${device.active_trial.number}`) : null);
+      device.active_trial ? h("span", { class: "small" }, ` · recording trial ${device.active_trial.number}`) : null,
+      device.exploration_desired ? h("span", { class: "small", hook: "live-status-exploration" },
+        ` · single trial: candidate v${device.exploration_desired.version}`) : null);
     deviceStat.dataset.state = device.online ? "online" : "offline";
   }
 

@@ -1,9 +1,9 @@
 // Devices: the fleet, refreshed every 5 s while the page is open (desired vs applied thresholds,
-// online, active trial, last rejection); admins register devices and rotate their tokens
-// (a token is shown once, in a dialog).
+// a candidate signed for one exploration trial, online, active trial, last rejection); admins
+// register devices and rotate their tokens (a token is shown once, in a dialog).
 
 import * as api from "../api.js";
-import { ago, badge, empty, field, h, replace, showError, table, when } from "../dom.js";
+import { ago, badge, empty, field, h, replace, showError, table, timeOfDay, when } from "../dom.js";
 
 const REFRESH_MS = 5000;
 const EXO_MODELS = [["ewalk", "eWalk"], ["autonomyo", "Autonomyo"], ["other", "Other"]];
@@ -23,10 +23,30 @@ function subjectsByDevice(sessions) {
   return found;
 }
 
+/** What the device says of the single-trial document it holds (its report's status). */
+const HOLDS = { pending: "holds it, not applied yet", in_force: "running it", reverting: "going back to the approved set",
+  ended: "back on the approved set" };
+
+/** A candidate the server serves for one exploration trial, or one the device still reports holding. */
+function explorationLine(d) {
+  const served = d.exploration_desired;
+  const held = d.exploration_reported;
+  const holding = held && held.status !== "ended";
+  if (!served && !holding) return null;
+  const reported = held && (!served || held.document_hash === served.document_hash);
+  const trial = served && d.active_trial && d.active_trial.id === served.trial_id ? ` ${d.active_trial.number}` : "";
+  return h("div", { class: "fleet-exploration", hook: "devices-exploration", dataset: {
+    status: reported ? held.status : "served", version: served ? String(served.version) : "" } },
+  badge("single trial", "warn"), " ",
+  served ? `candidate v${served.version} for trial${trial} only, until ${timeOfDay(served.not_after)}`
+    : "no longer served", h("span", { class: "muted small" }, ` · device: ${reported ? HOLDS[held.status]
+    || held.status : "not reported yet"}`));
+}
+
 function thresholdsCell(d) {
   const desired = version(d.desired_version);
   const applied = version(d.applied_version);
-  return h("div", { class: "fleet-sync" },
+  return h("div", { class: "fleet-stack" }, h("div", { class: "fleet-sync" },
     h("span", { hook: "devices-desired", title: "desired (approved set of the session's subject)" },
       desired || h("span", { class: "muted" }, "none")),
     h("span", { "aria-hidden": "true", class: "muted" }, " → "),
@@ -35,7 +55,8 @@ function thresholdsCell(d) {
       applied || h("span", { class: "muted" }, "none")),
     " ",
     d.in_sync ? h("span", { class: "badge ok", hook: "devices-sync" }, "✓ in sync")
-      : h("span", { class: "badge bad", hook: "devices-sync" }, "✗ out of sync"));
+      : h("span", { class: "badge bad", hook: "devices-sync" }, "✗ out of sync")),
+  explorationLine(d));
 }
 
 function connectionCell(d) {
@@ -127,7 +148,8 @@ export async function render(main, ctx) {
     const tbl = table(columns, devices, { hookName: "devices-table",
       rowHook: (d) => ({ hook: "devices-row", serial: d.serial, deviceId: String(d.id) }),
       caption: "Desired: the approved threshold set of the subject of the device's open session. "
-        + "Applied: what the device reports. Online: seen within the last 90 s." });
+        + "Applied: what the device reports. Single trial: a candidate signed for one exploration "
+        + "trial, beside the approved set. Online: seen within the last 90 s." });
     tbl.classList.add("fleet-table");
     replace(list, tbl);
     if (focused) {

@@ -4,8 +4,9 @@
 // This module assembles the page; the parts are in js/live/: setup.js (the trial form),
 // trial.js (the trial flow: start, resume, stop), status.js (the status strip: connection,
 // device, clock, outbox), stream.js (WebSocket → θ plot), labels.js (mode buttons, latency,
-// label list, undo/edit, keyboard), run.js (the session's personalization run, "labels done",
-// the scoreboard). They share the page state `s` below.
+// label list, undo/edit, keyboard), run.js (the session's personalization run, its exploration
+// trials with the banner while one records, "labels done", the scoreboard). They share the page
+// state `s` below.
 
 import * as api from "../api.js";
 import { h, replace } from "../dom.js";
@@ -57,6 +58,7 @@ export async function render(main, ctx) {
   replace(main, h("section", { class: "live" },
     status.el,
     h("h1", {}, "Live session"),
+    run.banner,
     setup.form,
     notice,
     h("div", { class: "live-grid" }, stream.panel, labels.act),
