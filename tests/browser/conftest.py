@@ -300,11 +300,17 @@ def login(page: Page, server: DemoServer, role: str = "clinician") -> None:
     page.locator("main[data-ready]").wait_for()
 
 
-def screenshot(page: Page, name: str, *, docs: bool = False, full_page: bool = True) -> Path:
-    """Save a screenshot of the page; ``docs`` ones also to docs/screenshots when updating."""
+def screenshot(
+    page: Page, name: str, *, docs: bool = False, full_page: bool = True, element: Any = None
+) -> Path:
+    """Save a screenshot of the page (or of one ``element``, a locator on it); ``docs`` ones
+    also to docs/screenshots when updating."""
     SCREENSHOTS.mkdir(exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
-    page.screenshot(path=str(path), full_page=full_page)
+    if element is not None:
+        element.screenshot(path=str(path))
+    else:
+        page.screenshot(path=str(path), full_page=full_page)
     if docs and os.environ.get("EXOTUNE_UPDATE_SCREENSHOTS") == "1":
         DOC_SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(path, DOC_SCREENSHOTS / f"{name}.png")

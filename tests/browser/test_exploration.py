@@ -59,7 +59,7 @@ def the_session(client: httpx.Client) -> dict[str, Any]:
     run = client.get(f"/sessions/{visit['id']}/personalization-runs").json()[0]
     assert run["candidate"] is not None, run
     return {"subject_id": subject["id"], "device_id": device["id"], "session_id": visit["id"],
-            "candidate": run["candidate"]}  # fmt: skip
+            "candidate": run["candidate"], "started_from": run["started_from"]}  # fmt: skip
 
 
 def grants(client: httpx.Client, session_id: int) -> list[dict[str, Any]]:
@@ -110,10 +110,16 @@ def test_a_clinician_signs_the_candidate_for_one_trial_and_revokes_it(
     )
     expect(hook(page, "explore-meaning")).to_contain_text("when it loses the connection")
     expect(hook(page, "explore-duration")).to_have_value("300")
-    changed = page.locator('[data-hook="explore-changed"] li')
-    expect(changed.first).to_be_visible()
-    # (the demo subject has no approved set: the changes are from the Table I defaults)
+    screenshot(page, "exploration-dialog", docs=True, full_page=False)
+    # The demo subject has no approved set: the changes are from the Table I defaults.
     expect(dialog).to_contain_text("What it changes from the Table I defaults:")
+    before, after = found["started_from"]["thresholds"], candidate["thresholds"]
+    moved = [t for t in after if abs(after[t] - before[t]) > 1e-9]
+    assert moved  # (the demo's candidate changes W-SA and SA-W)
+    expect(page.locator('[data-hook="explore-changed"] li')).to_have_count(len(moved))
+    for t in moved:
+        line = page.locator(f'[data-hook="explore-changed"] li[data-transition="{t}"]')
+        expect(line).to_have_text(re.compile(rf"^{re.escape(t)} {before[t]:.2f} → {after[t]:.2f} "))
 
     # A time limit outside 10–900 s is refused before anything is sent.
     hook(page, "explore-password").fill(demo_server.accounts["clinician"].password)
@@ -138,7 +144,6 @@ def test_a_clinician_signs_the_candidate_for_one_trial_and_revokes_it(
     screenshot(page, "exploration-dialog-refused")
 
     hook(page, "explore-password").fill(demo_server.accounts["clinician"].password)
-    screenshot(page, "exploration-dialog", docs=True, full_page=False)
     hook(page, "explore-submit").click()
     expect(dialog).to_have_count(0)
     row = page.locator('[data-hook="live-explore-grants"] tbody tr')
@@ -221,6 +226,7 @@ def test_an_exploration_trial_runs_the_candidate_on_the_device_for_that_trial_on
     expect(hook(page, "live-explore-sign")).to_have_count(0)
     expect(hook(page, "live-explore-busy")).to_contain_text(f"Grant {grant['id']} is in force")
     screenshot(page, "exploration-live-trial", docs=True)
+    screenshot(page, "exploration-grants", docs=True, element=hook(page, "live-explore"))
 
     # The Devices page, in another tab, shows the single-trial set the device runs.
     devices = page.context.new_page()

@@ -24,16 +24,11 @@ const STATUS = {
 };
 
 /**
- * What the candidate changes from what the device runs otherwise: the approved set's values, or
- * without one the Table I defaults, which are the values step by step changed first from.
+ * What the candidate changes from what the device runs otherwise: the approved set now, else
+ * the Table I defaults (what the run started from, as nothing was approved since).
  */
 function changesOf(run, candidate, approved) {
-  const before = approved ? { ...approved.thresholds.thresholds } : {};
-  if (!approved) {
-    for (const st of [...run.steps].sort((a, b) => a.number - b.number)) {
-      for (const [t, [value]] of Object.entries(st.changed || {})) if (!(t in before)) before[t] = value;
-    }
-  }
+  const before = approved ? approved.thresholds.thresholds : (run.started_from || {}).thresholds || {};
   return Object.fromEntries(Object.entries(candidate.thresholds || {})
     .filter(([t, value]) => t in before && Math.abs(value - before[t]) > CHANGED)
     .map(([t, value]) => [t, [before[t], value]]));
@@ -228,8 +223,8 @@ export function createExploration(s, { signal, say, numberOf }) {
       e.key = key;
       void load(true);
     },
-    /** The page's trial started or stopped: a grant binds or ends then. */
-    trialChanged() {
+    /** Fetch the grants again now (the page's trial started or stopped, the socket said hello). */
+    refresh() {
       if (!enabled()) return;
       renderBanner();
       void load(false);

@@ -232,11 +232,11 @@ export function createRunPanel(s, { signal, setup, say }) {
   let known = null; // [trial id, status, session id] the panel last looked up
   return {
     el, board, refresh, banner: explore.banner,
-    /** The page's trial changed (entered, stopped): look the session up again when it moved. */
+    /** The page's trial changed (entered, stopped; the socket's hello): look the session up again if it moved. */
     trialChanged() {
+      explore.refresh(); // (a trial's start binds a pending grant, its stop ends it)
       const now = s.trial ? [s.trial.id, s.trial.status, s.trial.session_id].join() : "";
       if (now === known) return;
-      explore.trialChanged();
       const sessionMoved = !s.trial || s.trial.session_id !== r.sessionId;
       known = now;
       if (sessionMoved) void refresh();
