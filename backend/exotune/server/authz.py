@@ -147,6 +147,6 @@ def require_signature(user: UserRow, password: str) -> None:
     """Refuse a signature whose re-entered password is not the signer's (403, kept writes)."""
     if not verify_password(user.password_hash, password):
         raise ForbiddenError(
-            "The password is not correct: approval is signed by re-entering your password.",
+            "The password is not correct: a signature is given by re-entering your own password.",
             keep_writes=True,
         )
