@@ -7,6 +7,7 @@ low stair flexion, whose W-SA Table I misses), cut into 1 s chunks as a device s
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 from functools import cache
@@ -31,7 +32,7 @@ from exotune.server.db.models import (
 )
 
 from .factories import make_device, make_subject, make_token, make_user
-from .helpers import bearer
+from .helpers import API, Api, bearer
 
 T0_S = 1000.0
 CHUNK = 100  # samples: 1 s at the simulator's 100 Hz
@@ -253,3 +254,19 @@ def wait_until_idle(app: Any, *, limit_s: float = 120.0) -> None:
     while not app.state.shadow.idle():
         assert time.monotonic() < deadline, "the shadow worker never caught up"
         time.sleep(0.02)
+
+
+async def record(api: Api, world: World, labels: list[dict[str, Any]] | None = None) -> None:
+    """Stream the world's trial through the device API, label it (``label_bodies`` unless
+    ``labels`` is given) and stop it; return once the server's background work is done."""
+    for seq, body in enumerate(chunk_bodies()):
+        url = f"{API}/device/trials/{world.trial_id}/chunks/{seq}"
+        answer = await api.client.put(url, json=body, headers=world.device)
+        assert answer.status_code == 201, answer.text
+    for label in labels if labels is not None else label_bodies():
+        url = f"{API}/trials/{world.trial_id}/labels"
+        answer = await api.client.post(url, json=label, headers=world.clinician)
+        assert answer.status_code == 201, answer.text
+    stopped = await api.client.post(f"{API}/trials/{world.trial_id}/stop", headers=world.clinician)
+    assert stopped.status_code == 200, stopped.text
+    await asyncio.to_thread(wait_until_idle, api.app)

@@ -40,12 +40,10 @@ from .shadow_world import (
     TABLE_I,
     World,
     add_step,
-    chunk_bodies,
-    label_bodies,
     make_world,
+    record,
     stored,
     unthrottled,
-    wait_until_idle,
 )
 
 pytestmark = pytest.mark.anyio
@@ -66,17 +64,7 @@ async def _recorded(
     with api.db() as s:
         world = make_world(s, candidate=first)
         second_id = add_step(s, world, second, trained_on_trial=second_trained)
-    for seq, body in enumerate(chunk_bodies()):
-        url = f"{API}/device/trials/{world.trial_id}/chunks/{seq}"
-        answer = await api.client.put(url, json=body, headers=world.device)
-        assert answer.status_code == 201, answer.text
-    for label in label_bodies():
-        url = f"{API}/trials/{world.trial_id}/labels"
-        answer = await api.client.post(url, json=label, headers=world.clinician)
-        assert answer.status_code == 201, answer.text
-    stopped = await api.client.post(f"{API}/trials/{world.trial_id}/stop", headers=world.clinician)
-    assert stopped.status_code == 200, stopped.text
-    await asyncio.to_thread(wait_until_idle, api.app)
+    await record(api, world)
     return world, second_id
 
 

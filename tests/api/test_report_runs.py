@@ -10,7 +10,6 @@ carries its live proof in the threshold history: better on the unseen live trial
 
 from __future__ import annotations
 
-import asyncio
 import html as markup
 import re
 from collections.abc import AsyncIterator
@@ -32,12 +31,10 @@ from .shadow_world import (
     TABLE_I,
     World,
     add_step,
-    chunk_bodies,
-    label_bodies,
     make_world,
+    record,
     stored,
     unthrottled,
-    wait_until_idle,
 )
 from .test_report import pdf_text, table_rows
 
@@ -57,17 +54,7 @@ async def _recorded(api: Api, candidate: Any) -> World:
     labelled and stopped."""
     with api.db() as s:
         world = make_world(s, candidate=candidate)
-    for seq, body in enumerate(chunk_bodies()):
-        url = f"{API}/device/trials/{world.trial_id}/chunks/{seq}"
-        answer = await api.client.put(url, json=body, headers=world.device)
-        assert answer.status_code == 201, answer.text
-    for label in label_bodies():
-        url = f"{API}/trials/{world.trial_id}/labels"
-        answer = await api.client.post(url, json=label, headers=world.clinician)
-        assert answer.status_code == 201, answer.text
-    stopped = await api.client.post(f"{API}/trials/{world.trial_id}/stop", headers=world.clinician)
-    assert stopped.status_code == 200, stopped.text
-    await asyncio.to_thread(wait_until_idle, api.app)
+    await record(api, world)
     return world
 
 

@@ -36,13 +36,12 @@ from .shadow_world import (
     GOOD,
     TABLE_I,
     World,
-    chunk_bodies,
     label_bodies,
     make_world,
     modes_of_labels,
+    record,
     stored,
     unthrottled,
-    wait_until_idle,
 )
 
 pytestmark = pytest.mark.anyio
@@ -80,21 +79,6 @@ async def _world(api: Api, **kwargs: Any) -> World:
         return make_world(s, **kwargs)
 
 
-async def _record(api: Api, world: World, labels: list[dict[str, Any]] | None = None) -> None:
-    """Stream the trial, label it and stop it."""
-    for seq, body in enumerate(chunk_bodies()):
-        url = f"{API}/device/trials/{world.trial_id}/chunks/{seq}"
-        answer = await api.client.put(url, json=body, headers=world.device)
-        assert answer.status_code == 201, answer.text
-    for label in labels if labels is not None else label_bodies():
-        url = f"{API}/trials/{world.trial_id}/labels"
-        answer = await api.client.post(url, json=label, headers=world.clinician)
-        assert answer.status_code == 201, answer.text
-    stopped = await api.client.post(f"{API}/trials/{world.trial_id}/stop", headers=world.clinician)
-    assert stopped.status_code == 200, stopped.text
-    await asyncio.to_thread(wait_until_idle, api.app)
-
-
 async def _scoreboard(api: Api, world: World) -> dict[str, Any]:
     answer = await api.client.get(
         f"{API}/personalization-runs/{world.run_id}/scoreboard", headers=world.clinician
@@ -113,7 +97,7 @@ async def test_the_rows_are_core_match_transitions_and_the_verdict_judge_untrain
     api: Api,
 ) -> None:
     world = await _world(api, candidate=GOOD)
-    await _record(api, world)
+    await record(api, world)
     board = await _scoreboard(api, world)
     trial = stored()
     assert board["run_id"] == world.run_id
@@ -159,7 +143,7 @@ async def test_the_rows_are_core_match_transitions_and_the_verdict_judge_untrain
 
 async def test_a_deleted_label_is_rescored_in_the_same_rows(api: Api) -> None:
     world = await _world(api, candidate=BAD)
-    await _record(api, world)
+    await record(api, world)
     before = await _scoreboard(api, world)
     labels = await api.client.get(f"{API}/trials/{world.trial_id}/labels", headers=world.clinician)
     last = max(labels.json(), key=lambda label: label["corrected_t_s"])
@@ -178,7 +162,7 @@ async def test_a_deleted_label_is_rescored_in_the_same_rows(api: Api) -> None:
 
 async def test_a_trial_the_candidate_trained_on_is_not_unseen(api: Api) -> None:
     world = await _world(api, candidate=GOOD, trained_on_trial=True)
-    await _record(api, world)
+    await record(api, world)
     board = await _scoreboard(api, world)
     approved, candidate = board["trials"][0]["rows"]
     assert (approved["trained_on"], candidate["trained_on"]) == (False, True)
@@ -192,7 +176,7 @@ async def test_a_trial_the_candidate_trained_on_is_not_unseen(api: Api) -> None:
 
 async def test_without_a_candidate_the_approved_rows_only_and_no_verdict(api: Api) -> None:
     world = await _world(api, candidate=None)
-    await _record(api, world)
+    await record(api, world)
     board = await _scoreboard(api, world)
     assert board["candidate"] is None
     assert board["verdict"] is None
@@ -203,7 +187,7 @@ async def test_without_a_candidate_the_approved_rows_only_and_no_verdict(api: Ap
 
 async def test_an_unlabelled_trial_has_no_rows_and_an_unknown_run_is_404(api: Api) -> None:
     world = await _world(api)
-    await _record(api, world, labels=[])
+    await record(api, world, labels=[])
     board = await _scoreboard(api, world)
     assert board["trials"][0]["labelled"] is False
     assert board["trials"][0]["rows"] == []
@@ -228,7 +212,7 @@ async def test_an_observer_may_read_it(api: Api) -> None:
 @pytest.mark.parametrize("fetches", [2, 8])
 async def test_concurrent_fetches_write_one_row_per_trial_and_set(api: Api, fetches: int) -> None:
     world = await _world(api, candidate=GOOD)
-    await _record(api, world)
+    await record(api, world)
     boards = await asyncio.gather(*(_scoreboard(api, world) for _ in range(fetches)))
     assert all(board == boards[0] for board in boards)
     assert _rows_in_db(api, world) == 2
@@ -247,7 +231,7 @@ async def _approve(api: Api, world: World, despite: list[str] | None) -> Any:
 
 async def test_approving_a_candidate_must_acknowledge_the_live_regressions(api: Api) -> None:
     world = await _world(api, candidate=BAD)
-    await _record(api, world)
+    await record(api, world)
     live = list(judge_untrained([stored()], TABLE_I, BAD).regressions)
     assert live  # the bad candidate is worse on the live trial
     refused = await _approve(api, world, None)
@@ -277,7 +261,7 @@ async def test_approving_a_candidate_must_acknowledge_the_live_regressions(api: 
 
 async def test_a_candidate_offered_live_and_by_its_verdict_is_approved_as_it_is(api: Api) -> None:
     world = await _world(api, candidate=GOOD)
-    await _record(api, world)
+    await record(api, world)
     approved = await _approve(api, world, None)
     assert approved.status_code == 200, approved.text
     # The candidate is the approved set now; the ended run's board still compares it with
