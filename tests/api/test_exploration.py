@@ -27,7 +27,7 @@ from exotune.server.db.models import (
     SampleChunkRow,
     ThresholdSetRow,
 )
-from exotune.server.services import exploration
+from exotune.server.services import exploration, exploration_end
 from exotune.server.settings import Settings
 
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
@@ -420,3 +420,32 @@ async def test_concurrent_grants_make_one(settings: Settings, sends: int) -> Non
                 .where(AuditEventRow.action == "exploration.granted")
             )
         assert granted == 1
+
+
+@pytest.mark.parametrize("when", ["pending", "in_force"])
+async def test_a_server_started_with_them_off_ends_the_grants_made_while_on(
+    settings: Settings, when: str
+) -> None:
+    async with serving(_on(settings)) as api:
+        world = await _world(api)
+        grant = (await _explore(api, world)).json()
+        if when == "in_force":
+            await api.client.post(f"{API}/sessions/{world.session_id}/trials", headers=world.signer)
+            assert "exploration" in await _twin(api, world)
+    async with serving(settings) as api:  # restarted with exploration trials off
+        shown = await api.client.get(
+            f"{API}/exploration-grants/{grant['id']}", headers=world.signer
+        )
+        assert shown.status_code == 200, shown.text
+        assert (shown.json()["status"], shown.json()["end_reason"]) == (
+            "expired",
+            exploration_end.TURNED_OFF,
+        )
+        [(actor, after)] = _audit(api, "exploration.expired", grant["id"])
+        assert actor == "system"
+        assert after["reason"] == exploration_end.TURNED_OFF
+        if when == "pending":  # the next trial does not bind it
+            await api.client.post(f"{API}/sessions/{world.session_id}/trials", headers=world.signer)
+        assert "exploration" not in await _twin(api, world)
+    async with serving(settings) as api:  # nothing more to end: no second entry
+        assert len(_audit(api, "exploration.expired", grant["id"])) == 1

@@ -25,6 +25,7 @@ from exotune.core.sim import SimulatedTrial
 from exotune.core.types import Mode, ThresholdSet, Transition
 from exotune.device.applier import ExplorationStatus, OfferStatus, ThresholdApplier
 from exotune.device.client import DeviceClient, DeviceConfig
+from exotune.device.clock import OffsetEstimate
 from exotune.device.document import DocumentRejected, document_hash, sign, verify
 from exotune.device.sources import TrialSource
 from exotune.device.state import StateDir
@@ -265,6 +266,96 @@ def test_a_revert_waits_for_a_safe_moment_one_second_at_most(
     _feed(applier, sim, 400, 700, clocks, before=stop_at)
     assert ended
     assert 410 <= ended[0] <= 410 + 101
+
+
+def test_the_next_trials_document_ends_the_one_held(
+    signing_key: Ed25519PrivateKey, tmp_path: Path
+) -> None:
+    # The answer in which trial 21 stopped was missed: the next one shows trial 22 with its
+    # own single-trial document. Trial 21's candidate must not run on into trial 22.
+    sim, clocks = simulated(), Clocks()
+    applier = _applier(signing_key, sim, tmp_path, clocks)
+    _feed(applier, sim, 0, 150, clocks)
+    applier.offer_exploration(_single(signing_key), recording_trial_id=21, seen_start=True)
+    _feed(applier, sim, 150, 400, clocks)
+    held = applier.exploration
+    assert held is not None
+    assert held.status is ExplorationStatus.IN_FORCE
+    applier.offer_exploration(
+        _single(signing_key, trial_id=22), recording_trial_id=22, seen_start=True
+    )
+    assert held.end_reason == "trial 21 is no longer recording"
+    fed = _feed(applier, sim, 400, 700, clocks)
+    assert held.status is ExplorationStatus.ENDED
+    assert not fed[-1][1]
+    assert applier.thresholds.values == APPROVED.values
+
+
+def _bare_client(
+    key: Ed25519PrivateKey, tmp_path: Path, now: list[float]
+) -> tuple[DeviceClient, dict[str, Any]]:
+    """A device client that never connects, its clock known, running the approved set
+    (returned with it)."""
+    config = DeviceConfig(
+        server_url="http://127.0.0.1:9",
+        token="unused",
+        serial=SERIAL,
+        exo_model="ewalk",
+        state_dir=tmp_path / "state",
+        server_key=key.public_key(),
+    )
+    client = DeviceClient(
+        config, sample_rate_hz=100.0, grf_reference=None, local_clock=lambda: now[0]
+    )
+    client.clock.seed(OffsetEstimate(0.0, 0.01, now[0], 1))
+    approved = make_document(
+        key, thresholds=APPROVED, version=1, subject_id=SUBJECT, issued_at="2027-01-15T07:00:00Z"
+    )
+    client.handle_desired(
+        {"threshold_set": approved, "session_id": 9, "active_trial": None}, "test"
+    )
+    client.applier.apply_if_idle()
+    return client, approved
+
+
+def _answer(approved: Any, trial_id: int, exploration: Any) -> dict[str, Any]:
+    trial = {"id": trial_id, "session_id": 9, "number": trial_id - 20}
+    return {"threshold_set": approved, "session_id": 9, "active_trial": trial} | (
+        {"exploration": exploration} if exploration is not None else {}
+    )
+
+
+@pytest.mark.parametrize("next_document", ["its own", "tampered"])
+def test_a_missed_stop_ends_the_held_document_in_the_client(
+    signing_key: Ed25519PrivateKey, tmp_path: Path, next_document: str
+) -> None:
+    now = [T0 + 1.0]
+    client, approved = _bare_client(signing_key, tmp_path, now)
+    try:
+        client.handle_desired(_answer(approved, 21, _single(signing_key)), "test")
+        client.applier.apply_if_idle()
+        held = client.applier.exploration
+        assert held is not None
+        assert held.status is ExplorationStatus.IN_FORCE
+        assert client.applier.thresholds.values == CANDIDATE.values
+        now[0] += 3.0
+        following = _single(signing_key, trial_id=22)
+        if next_document == "tampered":
+            following["thresholds"]["W-S"] = 99.0  # no longer verifies
+        client.handle_desired(_answer(approved, 22, following), "test")
+        client.applier.apply_if_idle()
+        assert held.end_reason == "trial 21 stopped"
+        assert held.status is ExplorationStatus.ENDED
+        in_force = client.applier.in_force
+        if next_document == "tampered":  # refused: the approved set runs
+            assert client.applier.thresholds.values == APPROVED.values
+            assert not in_force.single_trial
+        else:  # trial 22's own document, from its start
+            assert client.applier.exploration is not held
+            assert in_force.single_trial
+            assert in_force.document_hash == document_hash(following)
+    finally:
+        client.spool.close()
 
 
 # ----- the client against a real server ---------------------------------------------------

@@ -375,6 +375,11 @@ class ThresholdApplier:
         except (DocumentRejected, ValueError) as exc:
             return self.record_rejection(version, f"single-trial document: {exc}")
         with self._offer_lock, self._lock:
+            held = self._exploration
+            if held is not None and held.trial_id != recording_trial_id:
+                # its trial no longer records: it ends (reverts at a safe moment) before
+                # another trial's document is judged
+                self._end_exploration_locked(f"trial {held.trial_id} is no longer recording")
             problem = self._exploration_problem(single, recording_trial_id, seen_start)
             if problem == "":
                 return Offer(OfferStatus.NOOP, version)

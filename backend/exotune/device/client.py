@@ -347,13 +347,16 @@ class DeviceClient:
             self._seen_start.add(trial_id)  # this process saw the trial start
         self._observed_trial = trial_id
         held = self.applier.exploration
+        # The held document ends when its trial no longer records, whatever else the answer
+        # carries (the next trial's own document, one that does not verify): an answer in
+        # which its trial stopped may have been missed.
+        if held is not None and held.end_reason is None and trial_id != held.trial_id:
+            self.applier.end_exploration(f"trial {held.trial_id} stopped")
+        elif held is not None and held.end_reason is None and document is None:
+            self.applier.end_exploration(
+                "the server no longer serves it (revoked, or its time is up)"
+            )
         if document is None:
-            if held is not None and held.end_reason is None:
-                self.applier.end_exploration(
-                    f"trial {held.trial_id} stopped"
-                    if trial_id != held.trial_id
-                    else "the server no longer serves it (revoked, or its time is up)"
-                )
             return
         offer = self.applier.offer_exploration(
             document, recording_trial_id=trial_id, seen_start=trial_id in self._seen_start

@@ -56,6 +56,7 @@ from .middleware import BodyLimitMiddleware, NoSniffMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
 from .push import MqttPublisher, relay
 from .push.live import LiveHub
+from .services import exploration_end
 from .services import jobs as jobs_service
 from .services.shadow import ShadowService
 from .settings import Settings
@@ -176,6 +177,8 @@ def _lifespan(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if migrate:
             upgrade(engine)
+        if not settings.exploration_trials:
+            _end_explorations(app)
         live_hub: LiveHub = app.state.live_hub
         live_hub.start(asyncio.get_running_loop())
         app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
@@ -225,6 +228,20 @@ async def _step_sweep(app: FastAPI, queue: JobQueue) -> None:
             await asyncio.wait_for(wake.wait(), STEP_SWEEP_S)
         wake.clear()
         await asyncio.to_thread(sweep_runs, app.state.sessions, queue)
+
+
+def _end_explorations(app: FastAPI) -> None:
+    """Exploration trials are off: grants made while they were on end (none binds or is served)."""
+    try:
+        with transaction(app.state.sessions) as session:
+            ended = exploration_end.on_turned_off(session)
+    except SQLAlchemyError:  # no database or no schema yet: /readyz reports it
+        log.warning("exploration grants not checked: the database is not ready", exc_info=True)
+        return
+    if ended:
+        log.warning(
+            "exploration trials are off: %d pending or in-force grant(s) expired", len(ended)
+        )
 
 
 def _recover_jobs(app: FastAPI, settings: Settings, queue: JobQueue, *, at_start: bool) -> None:

@@ -33,6 +33,7 @@ LIVE = ("pending", "in_force")
 SET_REJECTED = "threshold set rejected"
 #: Why a grant ends when a set of its subject is approved (``expired``).
 APPROVED_CHANGED = "the approved set changed"
+TURNED_OFF = "exploration trials are off on this server"
 
 
 def not_after_of(found: ExplorationGrantRow) -> datetime | None:
@@ -118,3 +119,9 @@ def on_approved_set_changed(
         reason=APPROVED_CHANGED,
         actor=actor,
     )
+
+
+def on_turned_off(session: Session) -> list[ExplorationGrantRow]:
+    """At the start of a server with exploration trials off: no grant made while they were on
+    binds or is served any more (each ends ``expired``, audited with actor ``system``)."""
+    return _end_live(session, where=[], status="expired", reason=TURNED_OFF, actor="system")
