@@ -183,7 +183,7 @@ def _job_starter(session: Session, row: ThresholdSetRow) -> int | None:
     return None if job is None else job.created_by
 
 
-def _require_current(session: Session, row: ThresholdSetRow, if_match: int) -> None:
+def require_current(session: Session, row: ThresholdSetRow, if_match: int) -> None:
     current = current_version(session, subject_id=row.subject_id)
     if if_match != current:
         raise PreconditionFailedError(
@@ -330,7 +330,7 @@ def approve(
     """
     row = get_set(session, set_id=set_id)
     actor = audit.actor_of(user=user)
-    _require_current(session, row, if_match)
+    require_current(session, row, if_match)
     _require_proposed(row)
     if not allow_self_approval:
         _require_other_signer(session, row, user)
@@ -338,7 +338,7 @@ def approve(
     judged = _verdict_to_record(session, row)  # slow (every labelled trial): before the lock
     live = _live_regressions(session, row)  # slow too: the run's unseen trials
     row = _reload_locked(session, row)
-    _require_current(session, row, if_match)
+    require_current(session, row, if_match)
     _require_proposed(row)
     previous = _approved_now(session, row.subject_id)
     _require_approvable(row, previous)
@@ -523,7 +523,7 @@ def check_signer(
     sign it (403, four eyes), and the password is right, counted as a login (403, 429).
     A refusal is audited as ``refused``.
     """
-    _require_current(session, row, if_match)
+    require_current(session, row, if_match)
     _require_proposed(row, "signed for an exploration trial")
     if not allow_self_approval:
         _require_other_signer(session, row, user, refused=refused)

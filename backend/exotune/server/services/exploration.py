@@ -162,6 +162,7 @@ def grant(
     session.refresh(row)
     if row.status != "proposed":
         raise ConflictError(f"Threshold set {row.id} is {row.status} now; reload and decide again.")
+    approvals.require_current(session, row, if_match)  # again, under the lock
     stale = _pending_of(session, visit.id)
     if stale is not None and exploration_end.unbound_too_long(stale):
         reason = exploration_end.unbound_reason(stale)
