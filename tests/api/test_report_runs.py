@@ -222,7 +222,7 @@ async def test_an_approved_candidate_has_its_live_proof_in_the_history(api: Api)
     [note] = re.findall(r'data-hook="report-run-approved">(.*?)</p>', html, re.S)
     assert " ".join(markup.unescape(note).split()) == (
         "The candidate v1 was approved (approved now); below, the live proof beside Table I "
-        "defaults, the set the device ran during the run. " + expected
+        "defaults, the set approved during the run. " + expected
     )
     after = await _scoreboard(api, world)
     assert after["approved"] == {"set_id": None, "version": None}
