@@ -31,7 +31,7 @@ from exotune.server.db.models import (
     VisitSessionRow,
 )
 
-from .factories import make_device, make_subject, make_token, make_user
+from .factories import PASSWORD, make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
 
 T0_S = 1000.0
@@ -270,3 +270,24 @@ async def record(api: Api, world: World, labels: list[dict[str, Any]] | None = N
     stopped = await api.client.post(f"{API}/trials/{world.trial_id}/stop", headers=world.clinician)
     assert stopped.status_code == 200, stopped.text
     await asyncio.to_thread(wait_until_idle, api.app)
+
+
+async def approve(
+    api: Api, world: World, despite: list[str] | None, set_id: int | None = None, version: int = 1
+) -> Any:
+    """Approve the world's candidate (or ``set_id``) as its signer, naming ``approve_despite``
+    when given; the response. ``version``: the If-Match (the subject's newest version)."""
+    body: dict[str, Any] = {"password": PASSWORD, "meaning": "approved for use"}
+    if despite is not None:
+        body["approve_despite"] = despite
+    return await api.client.post(
+        f"{API}/threshold-sets/{set_id or world.candidate_id}/approve",
+        json=body,
+        headers=world.signer | {"If-Match": f'"{version}"'},
+    )
+
+
+def own_despite(api: Api, set_id: int) -> list[str]:
+    """The set's own verdict's phrases (judged by a refused attempt, which keeps them)."""
+    with api.db() as s:
+        return list(s.get_one(ThresholdSetRow, set_id).metrics.get("approve_despite") or [])

@@ -32,7 +32,6 @@ from exotune.server.services.personalization_end import end_run
 from exotune.server.services.personalization_steps import lock_run
 from exotune.server.settings import Settings
 
-from .factories import PASSWORD
 from .helpers import API, Api, serving
 from .shadow_world import (
     BAD,
@@ -40,7 +39,9 @@ from .shadow_world import (
     TABLE_I,
     World,
     add_step,
+    approve,
     make_world,
+    own_despite,
     record,
     stored,
     unthrottled,
@@ -74,25 +75,6 @@ async def _scoreboard(api: Api, world: World) -> dict[str, Any]:
     )
     assert answer.status_code == 200, answer.text
     return dict(answer.json())
-
-
-async def _approve(
-    api: Api, world: World, set_id: int, despite: list[str] | None, version: int = 2
-) -> Any:
-    body: dict[str, Any] = {"password": PASSWORD, "meaning": "approved for use"}
-    if despite is not None:
-        body["approve_despite"] = despite
-    return await api.client.post(
-        f"{API}/threshold-sets/{set_id}/approve",
-        json=body,
-        headers=world.signer | {"If-Match": f'"{version}"'},
-    )
-
-
-def _own_despite(api: Api, set_id: int) -> list[str]:
-    """The set's own verdict's phrases (judged by a refused attempt, which keeps them)."""
-    with api.db() as s:
-        return list(s.get_one(ThresholdSetRow, set_id).metrics["approve_despite"])
 
 
 def _approvals(api: Api, set_id: int) -> list[dict[str, Any]]:
@@ -141,15 +123,15 @@ async def test_an_earlier_candidate_is_judged_on_the_trials_its_own_step_did_not
         "ready_to_sign": False,
     }
 
-    refused = await _approve(api, world, first_id, None)
+    refused = await approve(api, world, None, first_id, version=2)
     assert refused.status_code == 409, refused.text
     live_phrases = [LIVE_PREFIX + p for p in live.regressions]
     assert all(p in refused.json()["detail"] for p in live_phrases)
-    own = _own_despite(api, first_id)
-    only_own = await _approve(api, world, first_id, own)
+    own = own_despite(api, first_id)
+    only_own = await approve(api, world, own, first_id, version=2)
     assert only_own.status_code == 409, only_own.text
     assert LIVE_PREFIX + live.regressions[0] in only_own.json()["detail"]
-    approved = await _approve(api, world, first_id, own + live_phrases)
+    approved = await approve(api, world, own + live_phrases, first_id, version=2)
     assert approved.status_code == 200, approved.text
     assert approved.json()["status"] == "approved"
     [entry] = _approvals(api, first_id)
@@ -173,12 +155,12 @@ async def test_the_current_candidate_still_needs_its_own_live_phrases(api: Api) 
     [earlier] = board["earlier_candidates"]
     assert (earlier["set_id"], earlier["ready_to_sign"]) == (world.candidate_id, True)
     assert earlier["verdict"]["regressions"] == []
-    refused = await _approve(api, world, second_id, None)
+    refused = await approve(api, world, None, second_id, version=2)
     assert refused.status_code == 409, refused.text
-    own = _own_despite(api, second_id)
-    assert (await _approve(api, world, second_id, own)).status_code == 409
+    own = own_despite(api, second_id)
+    assert (await approve(api, world, own, second_id, version=2)).status_code == 409
     live_phrases = [LIVE_PREFIX + p for p in live.regressions]
-    approved = await _approve(api, world, second_id, own + live_phrases)
+    approved = await approve(api, world, own + live_phrases, second_id, version=2)
     assert approved.status_code == 200, approved.text
     [entry] = _approvals(api, second_id)
     assert entry["live_regressions"] == list(live.regressions)
@@ -187,10 +169,10 @@ async def test_the_current_candidate_still_needs_its_own_live_phrases(api: Api) 
 async def test_an_earlier_candidate_offered_live_is_approved_as_it_is(api: Api) -> None:
     world, _ = await _recorded(api, GOOD, BAD, second_trained=False)
     assert world.candidate_id is not None
-    needless = await _approve(api, world, world.candidate_id, [LIVE_PREFIX + "anything"])
+    needless = await approve(api, world, [LIVE_PREFIX + "anything"], world.candidate_id, version=2)
     assert needless.status_code == 409, needless.text
     assert "not one to approve despite anything" in needless.json()["detail"]
-    approved = await _approve(api, world, world.candidate_id, None)
+    approved = await approve(api, world, None, world.candidate_id, version=2)
     assert approved.status_code == 200, approved.text
     [entry] = _approvals(api, world.candidate_id)
     assert (entry["live_regressions"], entry["despite"]) == ([], [])
@@ -203,11 +185,11 @@ async def test_concurrent_approvals_of_an_earlier_candidate_sign_it_once(
     world, _ = await _recorded(api, BAD, GOOD, second_trained=True)
     first_id = world.candidate_id
     assert first_id is not None
-    assert (await _approve(api, world, first_id, None)).status_code == 409
+    assert (await approve(api, world, None, first_id, version=2)).status_code == 409
     live = judge_untrained([stored()], TABLE_I, BAD, basis="live trials")
-    despite = _own_despite(api, first_id) + [LIVE_PREFIX + p for p in live.regressions]
+    despite = own_despite(api, first_id) + [LIVE_PREFIX + p for p in live.regressions]
     answers = await asyncio.gather(
-        *(_approve(api, world, first_id, despite) for _ in range(attempts))
+        *(approve(api, world, despite, first_id, version=2) for _ in range(attempts))
     )
     codes = sorted(a.status_code for a in answers)
     assert codes[0] == 200, [a.text for a in answers]

@@ -19,11 +19,11 @@ import pytest
 from sqlalchemy import func, select
 
 from exotune.core.tuning.proof import judge_untrained
-from exotune.server.db.models import ShadowScoreRow, ThresholdSetRow
+from exotune.server.db.models import ShadowScoreRow
 from exotune.server.services.approvals import LIVE_PREFIX
 from exotune.server.settings import Settings
 
-from .factories import PASSWORD, make_subject, make_token, make_user
+from .factories import make_subject, make_token, make_user
 from .helpers import API, Api, bearer, serving
 from .shadow_world import (
     BAD,
@@ -31,7 +31,9 @@ from .shadow_world import (
     TABLE_I,
     World,
     add_step,
+    approve,
     make_world,
+    own_despite,
     record,
     stored,
     unthrottled,
@@ -110,26 +112,6 @@ def _section(html: str, hook: str) -> str:
     return html[start : html.index("</section>", start)]
 
 
-async def _approve(
-    api: Api, world: World, despite: list[str] | None, set_id: int | None = None, version: int = 1
-) -> Any:
-    """Approve the world's candidate (or ``set_id``) as its signer; the response."""
-    body: dict[str, Any] = {"password": PASSWORD, "meaning": "approved for use"}
-    if despite is not None:
-        body["approve_despite"] = despite
-    return await api.client.post(
-        f"{API}/threshold-sets/{set_id or world.candidate_id}/approve",
-        json=body,
-        headers=world.signer | {"If-Match": f'"{version}"'},
-    )
-
-
-def _own_despite(api: Api, set_id: int) -> list[str]:
-    """The set's own verdict's phrases (judged by a refused attempt, which keeps them)."""
-    with api.db() as s:
-        return list(s.get_one(ThresholdSetRow, set_id).metrics.get("approve_despite") or [])
-
-
 async def test_a_finished_runs_live_proof_is_the_scoreboards(api: Api) -> None:
     world = await _recorded(api, GOOD)
     stopped = await api.client.post(
@@ -184,10 +166,10 @@ async def test_a_regressing_candidate_is_not_ready_and_its_approval_names_the_li
     assert live
     section = _text(_section(await _report(api, world), "runs"))
     assert f"Not ready to sign. {board['verdict']['reason']}" in section
-    refused = await _approve(api, world, None)
+    refused = await approve(api, world, None)
     assert refused.status_code == 409, refused.text
     phrases = [LIVE_PREFIX + p for p in live]
-    approved = await _approve(api, world, _own_despite(api, world.candidate_id or 0) + phrases)
+    approved = await approve(api, world, own_despite(api, world.candidate_id or 0) + phrases)
     assert approved.status_code == 200, approved.text
     html = await _report(api, world)
     [line] = _live_proof_lines(html)
@@ -203,7 +185,7 @@ async def test_an_approved_candidate_has_its_live_proof_in_the_history(api: Api)
     world = await _recorded(api, GOOD)
     before = await _scoreboard(api, world)
     assert before["ready_to_sign"] is True
-    approved = await _approve(api, world, None)
+    approved = await approve(api, world, None)
     assert approved.status_code == 200, approved.text
     html = await _report(api, world)
     verdict = judge_untrained([stored()], TABLE_I, GOOD, basis="live trials")
@@ -232,16 +214,16 @@ async def test_an_approved_candidate_has_its_live_proof_in_the_history(api: Api)
 
 async def test_a_later_approval_is_judged_against_the_set_it_replaced(api: Api) -> None:
     world = await _recorded(api, GOOD)
-    assert (await _approve(api, world, None)).status_code == 200
+    assert (await approve(api, world, None)).status_code == 200
     with api.db() as s:  # a later step's set (the helper writes it even though the run ended)
         second_id = add_step(s, world, BAD, trained_on_trial=False)
     live = judge_untrained([stored()], GOOD, BAD, basis="live trials")
     assert live.regressions  # against v1 (approved now), not against Table I
-    refused = await _approve(api, world, None, second_id, version=2)
+    refused = await approve(api, world, None, second_id, version=2)
     assert refused.status_code == 409, refused.text
     phrases = [LIVE_PREFIX + p for p in live.regressions]
-    despite = _own_despite(api, second_id) + phrases
-    assert (await _approve(api, world, despite, second_id, version=2)).status_code == 200
+    despite = own_despite(api, second_id) + phrases
+    assert (await approve(api, world, despite, second_id, version=2)).status_code == 200
     first, second = _live_proof_lines(await _report(api, world))  # oldest version first
     assert first.startswith("Approved with live proof: candidate better on 1 unseen live trial")
     assert "than the Table I defaults" in first  # v1 replaced no set: judged against Table I

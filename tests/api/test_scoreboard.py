@@ -29,13 +29,14 @@ from exotune.server.db.models import AuditEventRow, ShadowScoreRow, ThresholdSet
 from exotune.server.services.approvals import LIVE_PREFIX
 from exotune.server.settings import Settings
 
-from .factories import PASSWORD, make_token, make_user
+from .factories import make_token, make_user
 from .helpers import API, Api, bearer, serving
 from .shadow_world import (
     BAD,
     GOOD,
     TABLE_I,
     World,
+    approve,
     label_bodies,
     make_world,
     modes_of_labels,
@@ -218,32 +219,21 @@ async def test_concurrent_fetches_write_one_row_per_trial_and_set(api: Api, fetc
     assert _rows_in_db(api, world) == 2
 
 
-async def _approve(api: Api, world: World, despite: list[str] | None) -> Any:
-    body: dict[str, Any] = {"password": PASSWORD, "meaning": "approved for use"}
-    if despite is not None:
-        body["approve_despite"] = despite
-    return await api.client.post(
-        f"{API}/threshold-sets/{world.candidate_id}/approve",
-        json=body,
-        headers=world.signer | {"If-Match": '"1"'},
-    )
-
-
 async def test_approving_a_candidate_must_acknowledge_the_live_regressions(api: Api) -> None:
     world = await _world(api, candidate=BAD)
     await record(api, world)
     live = list(judge_untrained([stored()], TABLE_I, BAD).regressions)
     assert live  # the bad candidate is worse on the live trial
-    refused = await _approve(api, world, None)
+    refused = await approve(api, world, None)
     assert refused.status_code == 409, refused.text
     with api.db() as s:  # the set's own verdict, judged by that attempt (kept)
         own = list(s.get_one(ThresholdSetRow, world.candidate_id).metrics["approve_despite"])
     live_phrases = [LIVE_PREFIX + p for p in live]
     assert all(p in refused.json()["detail"] for p in live_phrases)
-    only_own = await _approve(api, world, own)
+    only_own = await approve(api, world, own)
     assert only_own.status_code == 409, only_own.text
     assert LIVE_PREFIX + live[0] in only_own.json()["detail"]
-    approved = await _approve(api, world, own + live_phrases)
+    approved = await approve(api, world, own + live_phrases)
     assert approved.status_code == 200, approved.text
     assert approved.json()["status"] == "approved"
     assert all(p in approved.json()["meaning"] for p in live_phrases)
@@ -262,7 +252,7 @@ async def test_approving_a_candidate_must_acknowledge_the_live_regressions(api: 
 async def test_a_candidate_offered_live_and_by_its_verdict_is_approved_as_it_is(api: Api) -> None:
     world = await _world(api, candidate=GOOD)
     await record(api, world)
-    approved = await _approve(api, world, None)
+    approved = await approve(api, world, None)
     assert approved.status_code == 200, approved.text
     # The candidate is the approved set now; the ended run's board still compares it with
     # the set the device ran during the run (here the Table I defaults): its live proof.
