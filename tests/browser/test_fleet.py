@@ -128,7 +128,10 @@ def test_admin_lists_devices_and_registers_one(page: Page, demo_server: DemoServ
         row = page.locator(sel("devices-row", serial=serial))
         expect(row.locator(sel("devices-desired"))).to_be_visible()
         expect(row.locator(sel("devices-applied"))).to_be_visible()
-        expect(row.locator(sel("devices-sync"))).to_have_text(re.compile(r"(in sync|out of sync)$"))
+        # Offline: in sync as last reported, or waiting (never "out of sync": that is online only).
+        expect(row.locator(sel("devices-sync"))).to_have_attribute(
+            "data-sync", re.compile(r"^(in-sync|offline|never-seen)$")
+        )
         expect(row.locator(sel("devices-online"))).to_contain_text("offline")
         expect(row.locator(sel("devices-subject"))).to_contain_text(subject)
     expect(page.locator(sel("devices-updated"))).to_have_text(re.compile(r"^updated \d+ s ago$"))
@@ -154,6 +157,8 @@ def test_admin_lists_devices_and_registers_one(page: Page, demo_server: DemoServ
     expect(new_row).to_be_visible()
     expect(new_row).to_contain_text("Autonomyo")
     expect(new_row).to_contain_text("never seen")
+    expect(new_row.locator(sel("devices-sync"))).to_have_text("○ never connected")
+    expect(new_row.locator(sel("devices-sync"))).to_have_attribute("data-sync", "never-seen")
 
     # Rotating asks first, then shows a new token the same way.
     new_row.locator(sel("devices-rotate")).click()

@@ -54,9 +54,25 @@ function thresholdsCell(d) {
     h("span", { hook: "devices-applied", title: "applied (reported by the device)" },
       applied || h("span", { class: "muted" }, "none")),
     " ",
-    d.in_sync ? h("span", { class: "badge ok", hook: "devices-sync" }, "✓ in sync")
-      : h("span", { class: "badge bad", hook: "devices-sync" }, "✗ out of sync")),
+    syncBadge(d)),
   explorationLine(d));
+}
+
+/** In sync, or why not: a device never seen or offline is waiting, not out of sync. */
+function syncBadge(d) {
+  const desired = version(d.desired_version);
+  const sync = (state, kind, text, title) => h("span", { class: `badge ${kind}`, hook: "devices-sync",
+    dataset: { sync: state }, title }, text);
+  if (!d.last_seen_at) { // "none → none" is no proof of anything
+    return sync("never-seen", "neutral", "○ never connected",
+      desired ? `it gets ${desired} when it first connects` : "nothing desired yet");
+  }
+  if (d.in_sync) return sync("in-sync", "ok", "✓ in sync", "the device reports the desired set applied");
+  if (!d.online) {
+    return sync("offline", "neutral", desired ? `○ offline: ${desired} not yet applied` : "○ offline",
+      "it applies the desired set at a safe moment once it is back");
+  }
+  return sync("out-of-sync", "bad", "✗ out of sync", "online, and not running the desired set");
 }
 
 function connectionCell(d) {
