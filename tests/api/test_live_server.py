@@ -306,3 +306,20 @@ def test_serve_demo_seeds_once_and_its_accounts_log_in(tmp_path: Path) -> None:
         assert "seeded earlier" in text  # a second --demo seeds nothing new
         admin = _token(client, "admin@demo.exotune.invalid", accounts["admin"])
         assert len(_ok(client.get(f"{API}/subjects", headers=admin), 200)) == 4
+
+
+def test_serve_on_a_port_in_use_says_how_to_choose_another(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = int(taken.getsockname()[1])
+        env = _env(Settings(data_dir=tmp_path / "data"), port)
+        result = _cli(env, "serve", "--demo")
+    assert result.returncode == 2, result.stdout + result.stderr
+    message = " ".join(result.stderr.split())
+    assert f"port {port} on 127.0.0.1 is in use" in message
+    assert f"--port (exotune serve --port {port + 1}) or EXOTUNE_PORT" in message
+    assert "Errno" not in result.stderr
+    assert not (tmp_path / "data").exists() or not any(
+        (tmp_path / "data").iterdir()
+    )  # nothing seeded

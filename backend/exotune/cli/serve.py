@@ -6,8 +6,10 @@ are imported inside the commands, so that the other commands start without them.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
+import socket
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -51,6 +53,7 @@ def serve_cmd(
         configure_logging(settings.log_format)  # json: before the app logs anything
         if (problem := embedded_write_problem(settings)) is not None:
             raise UsageError(problem)
+        _require_free(host or settings.host, port or settings.port)
         if demo:
             _seed_demo(settings)
         application = create_app(settings)
@@ -66,6 +69,24 @@ def serve_cmd(
         server_header=False,  # no "server: uvicorn" advertised
         **uvicorn_log_options(settings.log_format),
     )
+
+
+def _require_free(host: str, port: int) -> None:
+    """A usage error naming ``--port`` and ``EXOTUNE_PORT`` when the address is taken, before
+    anything else is done (uvicorn would only print ``[Errno 98]`` after the start-up)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            if exc.errno not in (errno.EADDRINUSE, errno.EACCES):
+                raise
+            why = "is in use" if exc.errno == errno.EADDRINUSE else "is not allowed for you"
+            raise UsageError(
+                f"port {port} on {host} {why} (another exotune, or another program): choose "
+                f"another one with --port (exotune serve --port {port + 1}) or EXOTUNE_PORT."
+            ) from None
 
 
 def _seed_demo(settings: Settings) -> None:
