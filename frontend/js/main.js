@@ -95,11 +95,12 @@ async function route() {
   }
   clearBanners();
   if (!state.user && path !== "login") {
+    const asked = window.location.hash; // where they were going, before the check
     try {
       setUser(await api.me());
     } catch (err) {
       if (err.status !== 401) showError(err, "Could not check who is logged in");
-      const next = window.location.hash && path !== "login" ? window.location.hash : "";
+      const next = asked && !asked.startsWith("#/login") ? asked : "";
       window.location.hash = `#/login${next ? `?next=${encodeURIComponent(next)}` : ""}`;
       return;
     }
@@ -146,7 +147,8 @@ async function route() {
 
 window.addEventListener("hashchange", route);
 window.addEventListener("exotune:unauthorized", () => {
-  if (parseHash().path === "login") return;
+  // Nobody was logged in (a first visit): route() sends them to the login page, not "expired".
+  if (parseHash().path === "login" || !state.user) return;
   state.user = null;
   navigate("login", { next: window.location.hash, expired: 1 });
 });

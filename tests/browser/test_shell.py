@@ -11,8 +11,14 @@ def test_login_page_refuses_a_wrong_password_with_a_sentence(
     page: Page, demo_server: DemoServer
 ) -> None:
     allow_console_errors(page, "401")
+    # A first visit is sent to the login page: not "expired", no login page as where to go next.
+    page.goto("/#/subjects/2")
+    expect(page.locator('[data-hook="login-email"]')).to_be_visible()
+    assert page.evaluate("window.location.hash") == "#/login?next=%23%2Fsubjects%2F2"
     page.goto("/")
     expect(page.locator('[data-hook="login-email"]')).to_be_visible()
+    assert page.evaluate("window.location.hash") == "#/login"
+    expect(page.locator('[data-hook="banner-info"]')).to_have_count(0)
     screenshot(page, "login", docs=True)
     page.locator('[data-hook="login-email"]').fill(demo_server.accounts["observer"].email)
     page.locator('[data-hook="login-password"]').fill("not the password")
@@ -49,3 +55,16 @@ def test_pages_carry_a_content_security_policy(page: Page) -> None:
     script = page.request.get("/static/js/main.js")
     assert script.headers["content-security-policy"] == policy
     assert page.request.get("/static/vendor/plotly.min.js").ok
+
+
+def test_a_session_that_ends_while_logged_in_says_so(page: Page, demo_server: DemoServer) -> None:
+    login(page, demo_server, "observer")
+    expect(page.locator('[data-hook="whoami-role"]')).to_have_text("observer")
+    allow_console_errors(page, "401")
+    page.context.clear_cookies()  # the session is gone on this side: the next request is refused
+    page.goto("/#/devices")
+    expect(page.locator('[data-hook="login-email"]')).to_be_visible()
+    expect(page.locator('[data-hook="banner-info"] [data-hook="banner-text"]')).to_have_text(
+        "Your session ended; log in again."
+    )
+    assert page.evaluate("window.location.hash") == "#/login?next=%23%2Fdevices&expired=1"
