@@ -129,9 +129,11 @@ def test_clinician_starts_and_labels_a_streaming_trial_through_reload_and_networ
     assert [s["subject_id"] for s in open_sessions] == [subject_id]
 
     # The simulated exoskeleton sees the active trial in its twin and streams into it.
-    simulator(device_id, DEVICE)
+    device = simulator(device_id, DEVICE)
     wait_for_chunks(page, 5)
     expect(hook(page, "live-status-ws")).to_have_attribute("data-state", "open")
+    expect(hook(page, "live-status-ws")).to_have_attribute("data-data", "receiving")
+    expect(hook(page, "live-status-ws")).to_have_text("live: receiving")
     device_status = hook(page, "live-status-device")
     expect(device_status).to_have_attribute("data-state", "online", timeout=20_000)
     expect(device_status).to_contain_text(DEVICE)
@@ -261,6 +263,15 @@ def test_clinician_starts_and_labels_a_streaming_trial_through_reload_and_networ
     assert small == 0
     screenshot(page, "live-session-tablet", full_page=False)
 
+    # The device stops streaming (its process dies) while the trial records: the strip says so.
+    device.kill()
+    device.wait(timeout=30)
+    ws_status = hook(page, "live-status-ws")
+    expect(ws_status).to_have_attribute("data-data", "stalled", timeout=15_000)
+    expect(ws_status).to_contain_text(
+        re.compile(r"live: no data for \d+ s: is the device streaming\?")
+    )
+
     # Stop: the trial ends, the device stops streaming into it, the page offers the review.
     hook(page, "live-stop").click()
     expect(hook(page, "live-review-link")).to_have_attribute("href", f"#/trials/{trial_id}")
@@ -286,6 +297,9 @@ def test_a_trial_still_recording_in_the_session_is_offered_to_continue(
     hook(page, "live-resume").click()
     expect(hook(page, "live-trial")).to_have_attribute("data-trial-id", str(running["id"]))
     expect(hook(page, "live-status-ws")).to_have_attribute("data-state", "open")
+    # No device streams into it: the strip says so instead of "receiving".
+    expect(hook(page, "live-status-ws")).to_have_attribute("data-data", "waiting")
+    expect(hook(page, "live-status-ws")).to_contain_text("live: connected, no data yet")
     expect(hook(page, "live-labels-empty")).to_be_visible()
     hook(page, "live-mode-sit").click()  # a tap on the button labels as the key does
     expect(page.locator(f'{ROWS}[data-state="saved"]')).to_have_count(1)

@@ -10,6 +10,7 @@ import { secs } from "./common.js";
 
 const DEVICE_POLL_MS = 4000;
 const CLOCK_REFRESH_MS = 5 * 60 * 1000;
+const STALL_S = 3; // a streaming device sends a chunk every 0.1 s: this long without one is a stall
 
 const signed = (value, digits = 3) => {
   const rounded = Number(value.toFixed(digits));
@@ -38,15 +39,25 @@ export function createStatus(s, { signal }) {
   const timers = [];
   const deviceOf = (id) => s.devices.find((x) => x.id === id) || null;
 
+  /** An open socket of a recording trial: are samples coming? [text, kind, data state]. */
+  function flow() {
+    if (!s.trial || s.trial.status !== "recording") return ["live: connected", "ok", "idle"];
+    const since = (Date.now() - (s.lastChunkAt || s.wsOpenedAt || Date.now())) / 1000;
+    if (since < STALL_S) return ["live: receiving", "ok", "receiving"];
+    const gap = `${Math.floor(since)} s`;
+    return s.lastChunkAt ? [`live: no data for ${gap}: is the device streaming?`, "bad", "stalled"]
+      : [`live: connected, no data yet (${gap})`, "warn", "waiting"];
+  }
+
   function renderConnection() {
     const ws = {
       idle: ["no trial", "neutral"], connecting: ["live: connecting…", "warn"],
-      open: ["live: receiving", "ok"], closed: ["live: reconnecting…", "bad"],
-      stopped: ["live: closed", "neutral"],
-    }[s.wsState] || ["live: ?", "neutral"];
+      closed: ["live: reconnecting…", "bad"], stopped: ["live: closed", "neutral"],
+    }[s.wsState] || (s.wsState === "open" ? flow() : ["live: ?", "neutral"]);
     replace(wsStat, badge(ws[0], ws[1]));
     wsStat.title = s.wsProblem || "";
     wsStat.dataset.state = s.wsState;
+    wsStat.dataset.data = s.wsState === "open" ? ws[2] : "";
     replace(apiStat, badge(s.apiOk ? "server: reachable" : "server: unreachable", s.apiOk ? "ok" : "bad"));
     apiStat.dataset.state = s.apiOk ? "ok" : "unreachable";
     apiStat.title = s.apiProblem || "";
@@ -148,6 +159,7 @@ export function createStatus(s, { signal }) {
     start() {
       void measureClock();
       timers.push(setInterval(() => void measureClock(), CLOCK_REFRESH_MS));
+      timers.push(setInterval(() => { if (s.wsState === "open") renderConnection(); }, 1000));
       timers.push(setInterval(() => void pollDevices(), DEVICE_POLL_MS));
     },
     stop() {

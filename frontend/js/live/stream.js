@@ -137,6 +137,8 @@ export function createStream(s, { signal, status, onTrial, onStopped, onLabels, 
   function handle(msg) {
     if (msg.type === "hello") {
       s.wsState = "open";
+      s.wsOpenedAt = Date.now();
+      s.lastChunkAt = null; // the samples of the gap are refetched; new ones restart the count
       s.wsTries = 0;
       s.wsProblem = null;
       if (msg.trial) {
@@ -150,8 +152,9 @@ export function createStream(s, { signal, status, onTrial, onStopped, onLabels, 
       if (msg.trial && msg.trial.status !== "recording") onStopped(msg.trial);
     } else if (msg.type === "chunk") {
       window.exotuneLive.receivedAt[msg.seq] = performance.timeOrigin + performance.now();
-      if (s.trial && msg.trial_id === s.trial.id && plot.addChunk(msg)) {
-        s.chunks += 1;
+      if (s.trial && msg.trial_id === s.trial.id) {
+        s.lastChunkAt = Date.now();
+        if (plot.addChunk(msg)) s.chunks += 1;
       }
     } else if (msg.type === "shadow") {
       if (s.trial && msg.trial_id === s.trial.id) plot.addShadow(msg);

@@ -29,6 +29,7 @@ function pageState(me, user, subjects, devices) {
     trial: null, subjectId: null, deviceId: null,
     serverLabels: new Map(), ws: null, wsState: "idle", wsTries: 0, wsTimer: null,
     wsProblem: null, apiOk: true, apiProblem: null, chunks: 0, closed: false,
+    wsOpenedAt: null, lastChunkAt: null, // when the socket said hello, when the last chunk came
   };
 }
 
