@@ -205,6 +205,11 @@ def test_an_exploration_trial_runs_the_candidate_on_the_device_for_that_trial_on
     expect(row).to_have_attribute("data-status", "pending")
     banner = hook(page, "live-explore-banner")
     expect(banner).to_be_empty()
+    # The device must see the trial start (a device that first hears of a trial already
+    # recording refuses its single-trial document): wait until it is online first.
+    expect(hook(page, "live-status-device")).to_have_attribute(
+        "data-state", "online", timeout=60_000
+    )
 
     hook(page, "live-start").click()
     expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
