@@ -64,7 +64,9 @@ log = logging.getLogger(__name__)
 ROLES = ("admin", "clinician", "observer", "device")
 BACKENDS = ["sqlite", "postgresql"] if FULL else ["sqlite"]
 SUBJECT = "S-REL-01"
-EXAMPLES = budget(2, 30)  # per operation, role and mode (positive, negative)
+# Per operation, role and mode (positive, negative). Full: 15 since 2026-12-24 (30 took ~22 min
+# of CI for 73 operations on the 2-core machine, against ~7 min for 56 operations before).
+EXAMPLES = budget(2, 15)
 SEEDED_COMBINATIONS = 6  # at most this many seeded path-id combinations per operation
 CHECKS = [
     schemathesis.checks.not_a_server_error,
