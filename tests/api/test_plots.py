@@ -183,7 +183,15 @@ async def test_trial_timeline(api: Api) -> None:
     detected = _trace(figure, "detected")
     expected = [d["detected_time_s"] - origin for d in detections if d["detected"]]
     assert detected["x"] == pytest.approx(expected)
-    assert len(_trace(figure, "missed")["x"]) == sum(not d["detected"] for d in detections)
+    missed = _trace(figure, "missed")
+    assert len(missed["x"]) == sum(not d["detected"] for d in detections)
+    # a missed ✖ stands where the detection is missing, not under the label's own marker
+    assert set(missed["y"]) <= {"FSM replay"}
+    expected_missed = [d["gt_time_s"] - origin for d in detections if not d["detected"]]
+    assert missed["x"] == pytest.approx(expected_missed)
+    for name, bar in bands.items():  # each interval carries its mode's name: not colour alone
+        assert bar["text"] == [name] * len(bar["x"])
+        assert bar["textposition"] == "inside"
     first = next(d for d in detections if d["detected"])
     assert f"delay {first['delay_s']:+.2f} s" in detected["hovertext"][0]
 

@@ -180,16 +180,59 @@ async def test_a_set_without_a_verdict_is_judged_when_approved(api: Api) -> None
 async def test_a_set_judged_against_an_older_approved_set_is_judged_again(api: Api) -> None:
     clinician, subject_id, _ = await _subject_with_trials(api)
     helps = await _propose(api, subject_id, clinician, {"W-SD": 5.0, "SD-W": 4.5})
-    same = await _propose(api, subject_id, clinician, {"W-SD": 5.0, "SD-W": 4.5})
+    same = await _propose(api, subject_id, clinician, {"W-SD": 5.0, "SD-W": 4.55})
     assert same["metrics"]["offered"] is True  # against Table I, like the first
     assert (await _approve(api, helps["id"], clinician)).status_code == 200
-    # Against the approved v1 the second set changes nothing: judged anew, not offered.
+    # Against the approved v1 the second set changes nothing on the trials: judged anew, not
+    # offered (a set with v1's very values is refused outright: the test below).
     again = await _approve(api, same["id"], clinician)
     assert again.status_code == 409, again.text
-    assert "it changes no threshold" in again.json()["detail"]
+    assert "it changes nothing" in again.json()["detail"]
     with api.db() as s:
         judged = s.get_one(ThresholdSetRow, same["id"]).metrics["judged"]
     assert judged == {
         "at": "approval",
         "against": {"threshold_set_id": helps["id"], "version": helps["version"]},
     }
+
+
+async def test_a_set_that_changes_nothing_the_device_runs_is_not_approved(api: Api) -> None:
+    """Issue 20 #4: a job that started before an approval can propose the values approved
+    since ("0 of 6 thresholds changed"); the defaults when nothing is approved likewise."""
+    clinician, subject_id, _ = await _subject_with_trials(api)
+    helps = await _propose(api, subject_id, clinician, {"W-SD": 5.0, "SD-W": 4.5})
+    assert (await _approve(api, helps["id"], clinician)).status_code == 200
+    with api.db() as s:
+        approved = s.get_one(ThresholdSetRow, helps["id"])
+        same = ThresholdSetRow(
+            subject_id=subject_id, version=approved.version + 1, status="proposed",
+            document=dict(approved.document), source_method="bo",
+            metrics={"offered": True, "approve_despite": [], "judged": {"at": "proposal"}},
+        )  # fmt: skip
+        s.add(same)
+        s.flush()
+        same_id, same_version = same.id, same.version
+    refused = await _approve(api, same_id, clinician)
+    assert refused.status_code == 409, refused.text
+    assert refused.json()["detail"] == (
+        f"Version {same_version} has the same thresholds as the approved version "
+        f"{approved.version}: approving it would change nothing the device runs. "
+        "Reject it, or leave it proposed."
+    )
+    with api.db() as s:
+        assert s.get_one(ThresholdSetRow, same_id).status == "proposed"
+        assert s.get_one(ThresholdSetRow, helps["id"]).status == "approved"
+
+    with api.db() as s:
+        other = make_subject(s, code="SIM-202")
+        defaults = ThresholdSetRow(
+            subject_id=other.id, version=1, status="proposed",
+            document=ThresholdSet.default(other.exo_model).to_dict(), source_method="manual",
+            metrics={"offered": False, "approve_despite": [UNPROVEN], "judged": {"at": "proposal"}},
+        )  # fmt: skip
+        s.add(defaults)
+        s.flush()
+        defaults_id = defaults.id
+    refused = await _approve(api, defaults_id, clinician, [UNPROVEN])
+    assert refused.status_code == 409, refused.text
+    assert "has the Table I defaults the device runs" in refused.json()["detail"]

@@ -40,6 +40,8 @@ async def test_subject_lifecycle(api: Api) -> None:
         "approved_set_id": None,
         "approved_accuracy": None,
         "proposed_count": 0,
+        "last_trial_at": None,
+        "accuracy": None,  # no labelled trial to measure on
     }
     url = f"{API}/subjects/{subject['id']}"
     assert (await api.client.get(url, headers=observer)).json() == subject

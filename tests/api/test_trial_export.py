@@ -161,6 +161,7 @@ async def test_round_trip_through_csv_and_parquet(api: Api) -> None:
         "sample_rate_hz": "100.0",
         "leg": "right",
         "source": "simulated",
+        "time_origin_s": "0.0",  # an imported trial counts from its first sample
     }
     assert exported.mode is not None
     assert exported.mode[:40].tolist() == [UNLABELLED] * 40

@@ -23,6 +23,7 @@ from exotune.server.db.models import (
     SampleChunkRow,
     SubjectRow,
     ThresholdSetRow,
+    TrialRow,
     TuningJobRow,
 )
 from exotune.server.jobs.runner import run_job
@@ -155,14 +156,32 @@ async def test_bo_job_to_approved_set(api: Api) -> None:
     assert ("system", "threshold_set.proposed") in actions
     assert any(action == "threshold_set.approved" for _, action in actions)
 
-    # editing a label the job used marks its result stale
+    # editing a label the job used marks its result stale ...
     labels = await api.client.get(f"{API}/trials/{_trials[0]}/labels", headers=clinician)
+    last = labels.json()[-1]
     edited = await api.client.patch(
-        f"{API}/labels/{labels.json()[-1]['id']}", json={"t_s": 1.0}, headers=clinician
+        f"{API}/labels/{last['id']}", json={"t_s": 1.0}, headers=clinician
     )
     assert edited.status_code == 200, edited.text
     again = await api.client.get(f"{API}/tuning-jobs/{job['id']}", headers=clinician)
     assert again.json()["stale"] is True
+    listed = await api.client.get(f"{API}/subjects/{subject_id}/tuning-jobs", headers=clinician)
+    assert [j["stale"] for j in listed.json() if j["id"] == job["id"]] == [True]
+
+    # ... and moving it back to where the job read it does not (issue 20 #4): by content
+    back = await api.client.patch(
+        f"{API}/labels/{last['id']}",
+        json={"t_s": last["pressed_t_s"], "latency_correction_s": last["latency_correction_s"]},
+        headers=clinician,
+    )
+    assert back.status_code == 200, back.text
+    assert back.json()["corrected_t_s"] == pytest.approx(last["corrected_t_s"], abs=1e-9)
+    with api.db() as s:
+        assert s.get_one(TrialRow, _trials[0]).label_revision > 1  # the revision moved on
+    again = await api.client.get(f"{API}/tuning-jobs/{job['id']}", headers=clinician)
+    assert again.json()["stale"] is False
+    listed = await api.client.get(f"{API}/subjects/{subject_id}/tuning-jobs", headers=clinician)
+    assert [j["stale"] for j in listed.json() if j["id"] == job["id"]] == [False]
 
     events = await api.client.get(f"{API}/tuning-jobs/{job['id']}/events", headers=clinician)
     assert events.headers["content-type"].startswith("text/event-stream")

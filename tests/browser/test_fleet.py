@@ -43,10 +43,22 @@ def test_clinician_searches_and_creates_subjects(page: Page, demo_server: DemoSe
     for code in SIM_CODES:
         expect(page.locator(sel("subjects-row", code=code))).to_be_visible()
     header = page.locator(f"{sel('subjects-table')} thead")
-    for column in ("Code", "Exoskeleton", "Last session", "Trials", "Thresholds", "Accuracy"):
+    for column in ("Code", "Exoskeleton", "Last trial", "Trials", "Thresholds", "Accuracy"):
         expect(header).to_contain_text(column)
     first = page.locator(sel("subjects-row", code="SIM-001"))
     expect(first).to_contain_text("eWalk")
+    # One accuracy (issue 20 #5): what the device runs over every labelled trial, as the API says.
+    listed = demo_server.client("clinician").get(
+        "/subjects", params={"q": "SIM-001", "accuracy": True}
+    )
+    listed = listed.json()
+    accuracy = listed[0]["accuracy"]
+    assert (accuracy["set"], accuracy["trials"]) == ("table_i", 5)
+    switches = accuracy["false_switches"]
+    expect(first.locator(sel("subjects-accuracy"))).to_have_text(
+        f"{accuracy['accuracy']:.1f} % ({accuracy['detected']}/{accuracy['labelled']}) · "
+        f"{switches} false switch{'' if switches == 1 else 'es'}"
+    )
     expect(first).to_contain_text("5 (5 labelled)")
     expect(first).to_contain_text("Table I defaults")
     outlier = page.locator(sel("subjects-row", code="SIM-004"))

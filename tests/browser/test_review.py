@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from datetime import datetime
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
@@ -13,7 +14,7 @@ import pytest
 from playwright.sync_api import Page, Request, expect
 
 from exotune.core.sim import simulate_cohort
-from exotune.core.types import MODES
+from exotune.core.types import MODES, Mode
 
 from .conftest import DemoServer, allow_console_errors, login, screenshot
 
@@ -305,3 +306,90 @@ def test_a_trial_without_samples_or_labels_says_what_to_do(
         f"Trial {trial['id']} has no samples yet to evaluate."
     )
     expect(hook(page, "trial-status")).to_have_text("recording")
+
+
+def recorded_live_trial(demo_server: DemoServer, *, first_sample_after_s: float) -> int:
+    """A stopped live trial on a new device whose first sample came some seconds after its start.
+
+    Its samples and labels are stamped in server time (UNIX seconds), as a device streams them.
+    """
+    admin = demo_server.client("admin")
+    device = admin.post("/devices", json={"serial": "EW-TIME", "exo_model": "ewalk"})
+    assert device.status_code == 201, device.text
+    clinician = demo_server.client("clinician")
+    subject = clinician.post("/subjects", json={"code": "TIME-01", "exo_model": "ewalk"})
+    assert subject.status_code == 201, subject.text
+    visit = clinician.post(
+        "/sessions", json={"subject_id": subject.json()["id"], "device_id": device.json()["id"]}
+    )
+    assert visit.status_code == 201, visit.text
+    trial = clinician.post(f"/sessions/{visit.json()['id']}/trials").json()
+    start = datetime.fromisoformat(trial["started_at"]).timestamp()
+    simulated = simulate_cohort(1, seed=4, exo_model="ewalk", profile="typical", n_trials=1)[0][1][
+        0
+    ].trial
+    shift = start + first_sample_after_s - float(simulated.time_s[0])
+    rate = simulated.sample_rate_hz
+    device_auth = {"Authorization": f"Bearer {device.json()['token']}"}
+    edges = np.linspace(0, len(simulated), 9).astype(int)
+    for seq, (a, b) in enumerate(zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True)):
+        body = {
+            "t0": float(simulated.time_s[a]) + shift,
+            "sample_rate_hz": rate,
+            "thigh_angle_deg": simulated.thigh_angle_deg[a:b].tolist(),
+            "grf": simulated.grf[a:b].tolist(),
+        }
+        put = httpx.put(
+            f"{demo_server.url}/api/v1/device/trials/{trial['id']}/chunks/{seq}",
+            json=body,
+            headers=device_auth,
+            timeout=30,
+        )
+        assert put.status_code == 201, put.text
+    assert simulated.mode is not None
+    previous = None
+    for index in range(len(simulated)):
+        code = int(simulated.mode[index])
+        if code >= 0 and code != previous:
+            posted = clinician.post(
+                f"/trials/{trial['id']}/labels",
+                json={
+                    "t_s": float(simulated.time_s[index]) + shift,
+                    "mode": Mode.from_code(code).value,
+                    "client_id": f"time-{index}",
+                },
+            )
+            assert posted.status_code == 201, posted.text
+            previous = code
+    clinician.post(f"/trials/{trial['id']}/stop").raise_for_status()
+    return int(trial["id"])
+
+
+def test_a_live_trial_reads_in_seconds_from_its_start(page: Page, demo_server: DemoServer) -> None:
+    """Issue 20 #1 and #3: the Labelled transitions table of a live trial said epoch seconds,
+    its Show buttons did nothing, and review counted from the first sample (not the start)."""
+    after = 8.73
+    trial_id = recorded_live_trial(demo_server, first_sample_after_s=after)
+    client = demo_server.client("clinician")
+    origin = client.get(f"/trials/{trial_id}").json()["time_origin_s"]
+    report = client.get(f"/trials/{trial_id}/evaluation").json()
+    first = report["trials"][0]["detections"][0]
+    open_trial(page, demo_server, trial_id)
+    table = hook(page, "trial-detection-table")
+    expect(table.locator("tbody tr")).to_have_count(len(report["trials"][0]["detections"]))
+    cell = table.locator("tbody tr").first.locator("td").nth(1)
+    expect(cell).to_have_text(f"{first['gt_time_s'] - origin:.2f} s")
+    assert float(cell.inner_text().removesuffix(" s")) < 600  # seconds into the trial, not epoch
+    plot = hook(page, "trial-timeline")
+    axis = plot.evaluate("el => el.layout.xaxis4.title.text")
+    assert axis == "time since the trial started (s)"
+    first_x = plot.evaluate("el => el.data.find((t) => t.name === 'θ').x[0]")
+    assert first_x == pytest.approx(after, abs=0.01)  # the device streamed 8.73 s in
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=" in r.url) as shown:
+        table.locator("tbody tr").first.get_by_role("button", name="Show").click()
+    query = query_of(shown.value)
+    at = first["gt_time_s"] - origin
+    assert float(query["t0"]) == pytest.approx(max(0.0, at - 4), abs=0.01)
+    assert float(query["t1"]) == pytest.approx(at + 4, abs=0.01)
+    expect(plot).not_to_have_attribute("data-window", "all")
+    screenshot(page, "review-live-trial-time", docs=True, element=hook(page, "trial-detections"))

@@ -14,10 +14,13 @@ from typing import Any
 
 import pytest
 from playwright.sync_api import Page, expect
+from sqlalchemy import create_engine, func, select
+from sqlalchemy.orm import Session
 
 from exotune.core.sim import simulate_cohort
 from exotune.core.trial import Trial
 from exotune.core.trialio import format_trial
+from exotune.server.db.models import ThresholdSetRow, TuningJobRow
 
 from .conftest import (
     BusyJobQueue,
@@ -234,6 +237,42 @@ def test_observer_sees_results_but_cannot_decide(
     expect(page.locator('[data-hook="tune-form"]')).to_have_count(0)
 
 
+def test_a_stale_job_says_so_in_the_approval_dialog_until_its_labels_are_back(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    """Issue 20 #4: the stale warning was not repeated where one signs, and stayed after the
+    labels were moved back to where the job read them."""
+    client = demo_server.client("clinician")
+    job = client.get(f"/tuning-jobs/{seeded.job_id}").json()
+    assert job["stale"] is False
+    trial_id = int(next(iter(job["label_revisions"])))
+    label = client.get(f"/trials/{trial_id}/labels").json()[1]
+    moved = client.patch(f"/labels/{label['id']}", json={"t_s": label["pressed_t_s"] + 0.5})
+    assert moved.status_code == 200, moved.text
+
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/jobs/{seeded.job_id}")
+    expect(page.locator('[data-hook="job-stale"]')).to_be_visible()
+    page.locator('[data-hook="job-approve"]').click()
+    dialog = page.locator('[data-hook="approve-dialog"]')
+    expect(dialog.locator('[data-hook="approve-stale"]')).to_contain_text(
+        "have changed since it ran"
+    )
+    screenshot(page, "job-approve-stale", element=dialog)
+    dialog.locator('[data-hook="approve-cancel"]').click()
+    expect(dialog).to_have_count(0)
+
+    back = client.patch(f"/labels/{label['id']}", json={"t_s": label["pressed_t_s"]})
+    assert back.status_code == 200, back.text
+    page.reload()
+    expect(page.locator('[data-hook="job-set"]')).to_have_attribute("data-status", "proposed")
+    expect(page.locator('[data-hook="job-stale"]')).to_have_count(0)
+    page.locator('[data-hook="job-approve"]').click()
+    expect(dialog).to_be_visible()
+    expect(dialog.locator('[data-hook="approve-stale"]')).to_have_count(0)
+    dialog.locator('[data-hook="approve-cancel"]').click()
+
+
 def test_clinician_rejects_a_proposed_set_with_a_reason(
     page: Page, demo_server: DemoServer, seeded: Seeded
 ) -> None:
@@ -443,4 +482,62 @@ def test_a_set_not_offered_is_approved_only_despite_each_regression(
     page.goto(f"/#/subjects/{subject_id}")
     row = page.locator(f'[data-hook="subject-set-row"][data-set-id="{proposed["id"]}"]')
     expect(row.locator('[data-hook="subject-set-not-offered"]')).to_have_text("was not offered")
-    expect(page.locator('[data-hook="subject-approved-false-switches"]')).to_contain_text("per min")
+    # one accuracy (issue 20 #5): the approved set over every labelled trial, false switches beside
+    accuracy = demo_server.client("clinician").get(f"/subjects/{subject_id}").json()["accuracy"]
+    assert (accuracy["set"], accuracy["version"]) == ("approved", proposed["version"])
+    expect(page.locator('[data-hook="subject-accuracy"]')).to_contain_text(
+        f"{accuracy['accuracy']:.1f} % ({accuracy['detected']}/{accuracy['labelled']})"
+    )
+    expect(page.locator('[data-hook="subject-accuracy"]')).to_contain_text("false switch")
+
+    # Issue 20 #4: a job that started before this approval proposes the very values approved
+    # since (its own baseline was the older set). Its page says so and offers no approval; the
+    # server refuses one too (tests/api/test_set_verdicts.py). Made here as the race leaves it.
+    raced_job = copy_of_job_proposing(demo_server, job_id, proposed["id"])
+    page.goto(f"/#/jobs/{raced_job}")
+    expect(page.locator('[data-hook="job-page"]')).to_have_attribute("data-job-status", "succeeded")
+    unchanged = page.locator('[data-hook="job-set-unchanged"]')
+    expect(unchanged).to_contain_text(f"same thresholds as Approved v{proposed['version']}")
+    expect(page.locator('[data-hook="job-approve"]')).to_have_count(0)
+    expect(page.locator('[data-hook="job-reject"]')).to_be_visible()
+    screenshot(page, "job-unchanged", element=page.locator('[data-hook="job-set"]'))
+
+
+def copy_of_job_proposing(demo_server: DemoServer, job_id: int, set_id: int) -> int:
+    """A succeeded copy of job ``job_id`` whose proposed set has the values of set ``set_id``,
+    written into the demo's database (what a job running across that set's approval leaves)."""
+    engine = create_engine(f"sqlite:///{demo_server.data_dir / 'exotune.db'}")
+    try:
+        with Session(engine) as s, s.begin():
+            job = s.get_one(TuningJobRow, job_id)
+            values = {c.key: getattr(job, c.key) for c in TuningJobRow.__table__.columns}
+            copy = TuningJobRow(**{k: v for k, v in values.items() if k != "id"})
+            s.add(copy)
+            s.flush()
+            model = s.get_one(ThresholdSetRow, set_id)
+            newest = s.scalar(
+                select(func.max(ThresholdSetRow.version)).where(
+                    ThresholdSetRow.subject_id == model.subject_id
+                )
+            )
+            s.add(
+                ThresholdSetRow(
+                    subject_id=model.subject_id,
+                    version=int(newest or 0) + 1,
+                    status="proposed",
+                    document=dict(model.document),
+                    source_method=model.source_method,
+                    tuning_job_id=copy.id,
+                    created_by=model.created_by,
+                    metrics={
+                        "offered": True,
+                        "approve_despite": [],
+                        "regressions": [],
+                        "reason": "Offered (proven against the set approved before).",
+                        "judged": {"at": "proposal"},
+                    },
+                )  # fmt: skip
+            )
+            return int(copy.id)
+    finally:
+        engine.dispose()

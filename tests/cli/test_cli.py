@@ -587,3 +587,27 @@ def test_map_apply_refuses_weights_that_leave_the_angle_range(cohort: Path, tmp_
     assert code == 2
     assert "outside [-90, 180]" in stderr
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_help_lists_what_to_run_first_and_flags_take_no_value() -> None:
+    """Issue 20 #11: `--help <bool>` read as if flags took values; serve and demo were buried."""
+    code, stdout, _ = run("--help")
+    assert code == 0
+    assert "<bool>" not in stdout
+    panels = [line.strip("╭─ ").split(" ─")[0] for line in stdout.splitlines() if "╭─" in line]
+    assert panels == [
+        "Options",
+        "Start here",
+        "Data: trials, subjects, reports",
+        "Thresholds and tuning",
+        "Devices",
+        "Administration",
+    ]
+    start = stdout.index("Start here")
+    assert stdout.index("serve", start) < stdout.index("demo", start) < stdout.index("Data:")
+    for command in (("device", "simulate"), ("device", "run"), ("evaluate",)):
+        code, stdout, _ = run(*command, "--help")
+        assert code == 0, command
+        assert "<bool>" not in stdout, command
+    code, stdout, _ = run("device", "simulate", "--help")
+    assert "<float" in stdout  # options that take a value still show its type

@@ -160,7 +160,16 @@ def test_list_shows_every_subject_and_filters_by_code(settings: Settings) -> Non
     assert "P-knee-01" in out
     assert "S001" not in out
     header = next(line for line in out.splitlines() if line.startswith("┃ code"))
-    for column in ("exo", "height", "weight", "trials", "labelled", "last session", "approved"):
+    for column in (
+        "exo",
+        "height",
+        "weight",
+        "trials",
+        "labelled",
+        "last trial",
+        "approved",
+        "accuracy",
+    ):
         assert column in header
     code, out, err = cli(settings, "subjects", "list", "--q", "x" * 65)
     assert (code, out) == (2, "")

@@ -43,24 +43,33 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-# Registered in the order `exotune --help` lists them.
-app.add_typer(map_app, name="map")
-app.add_typer(db_app, name="db")
-app.add_typer(users_app, name="users")
-app.add_typer(audit_app, name="audit")
-app.add_typer(subjects_app, name="subjects")  # as /api/v1/subjects (docs/cli.md)
-app.command("server-key")(server_key_cmd)  # the public key devices are provisioned with
-app.command("worker")(worker)  # Celery worker for tuning jobs (docs/deployment.md)
-app.add_typer(device_app, name="device")
-app.command("export")(export_cmd)  # one subject as a zip (docs/cli.md)
-app.command("export-trials")(export_trials_cmd)  # trial files (docs/export.md)
-app.command("export-cohort")(export_cohort_cmd)
-app.command("import")(import_cmd)
-app.command("import-trials")(import_trials_cmd)  # recorded trial files (docs/import.md)
-app.command("report")(report_cmd)  # one subject's report, PDF or HTML (docs/report.md)
-app.command("simulate")(simulate)
-app.command("evaluate")(evaluate_cmd)
-app.command("train")(train)
-app.command("tune")(tune_cmd)
-app.command("demo")(demo)
-app.command("serve")(serve_cmd)
+# `exotune --help` lists the commands in panels, in this order: what a newcomer runs first,
+# then a researcher's files, tuning, the device, and administration. Within a panel typer lists
+# single commands before command groups.
+START, DATA, TUNING, DEVICE, ADMIN = (
+    "Start here",
+    "Data: trials, subjects, reports",
+    "Thresholds and tuning",
+    "Devices",
+    "Administration",
+)
+app.command("serve", rich_help_panel=START)(serve_cmd)
+app.command("demo", rich_help_panel=START)(demo)
+app.command("simulate", rich_help_panel=START)(simulate)
+app.command("import-trials", rich_help_panel=DATA)(import_trials_cmd)  # docs/import.md
+app.command("export-trials", rich_help_panel=DATA)(export_trials_cmd)  # docs/export.md
+app.command("export-cohort", rich_help_panel=DATA)(export_cohort_cmd)
+app.command("report", rich_help_panel=DATA)(report_cmd)  # PDF or HTML (docs/report.md)
+app.command("export", rich_help_panel=DATA)(export_cmd)  # one subject as a zip (docs/cli.md)
+app.command("import", rich_help_panel=DATA)(import_cmd)
+app.add_typer(subjects_app, name="subjects", rich_help_panel=DATA)  # as /api/v1/subjects
+app.command("evaluate", rich_help_panel=TUNING)(evaluate_cmd)
+app.command("tune", rich_help_panel=TUNING)(tune_cmd)
+app.command("train", rich_help_panel=TUNING)(train)
+app.add_typer(map_app, name="map", rich_help_panel=TUNING)
+app.add_typer(device_app, name="device", rich_help_panel=DEVICE)
+app.command("server-key", rich_help_panel=DEVICE)(server_key_cmd)  # devices are provisioned with it
+app.add_typer(users_app, name="users", rich_help_panel=ADMIN)
+app.add_typer(audit_app, name="audit", rich_help_panel=ADMIN)
+app.add_typer(db_app, name="db", rich_help_panel=ADMIN)
+app.command("worker", rich_help_panel=ADMIN)(worker)  # Celery worker (docs/deployment.md)

@@ -27,8 +27,10 @@ def export_cmd(
     ],
     out: Annotated[Path, typer.Option("--out", help="The zip file to write.", show_default=False)],
 ) -> None:
-    """Write one subject, its sessions, samples, labels, threshold sets, jobs and audit entries;
-    the manifest signed with this server's key (manifest.sig)."""
+    """Write one subject as a zip: sessions, samples, labels, sets, jobs, audit, signed.
+
+    The manifest is signed with this server's key (manifest.sig).
+    """
     from ..server.db.engine import transaction
     from ..server.services.archive import export_subject
     from ..server.services.signing import SigningKeyError, load_or_create

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
+import typer.core
 from rich.console import Console, ConsoleDimensions
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -98,6 +99,24 @@ FilesArg = Annotated[
 
 class UsageError(ValueError):
     """A bad option value, reported like a bad file."""
+
+
+def _flags_take_no_value() -> None:
+    """Rich help without a type beside a flag.
+
+    typer (0.2x) prints ``--help <bool>`` and ``--realtime <bool>`` in the type column, which
+    reads as if the flag took a value (``--realtime true``); a flag shows no type here, every
+    other option its type as typer shows it.
+    """
+    shown = typer.core.TyperOption.display_type_rich
+
+    def display_type_rich(self: typer.core.TyperOption, ctx: Any) -> str | None:
+        return None if self.is_flag else shown(self, ctx)
+
+    typer.core.TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
+
+
+_flags_take_no_value()
 
 
 def accuracy_config(early_s: float, late_strides: float) -> AccuracyConfig:

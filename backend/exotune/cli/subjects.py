@@ -215,11 +215,17 @@ def _number(value: float | None, unit: str) -> str:
     return "—" if value is None else f"{value:g} {unit}"
 
 
-def _approved(version: int | None, accuracy: float | None) -> str:
-    """'v3 (93.3 %)', 'v3' or '—'."""
-    if version is None:
+def _approved(version: int | None) -> str:
+    """'v3', or 'Table I defaults' when nothing is approved."""
+    return "Table I defaults" if version is None else f"v{version}"
+
+
+def _accuracy(found: Any) -> str:
+    """What the device runs over every labelled trial: '85.7 % (6/7), 1 false switch' or '—'."""
+    if found is None or found.accuracy is None:
         return "—"
-    return f"v{version}" + ("" if accuracy is None else f" ({100 * accuracy:.1f} %)")
+    switches = f"{found.false_switches} false switch{'' if found.false_switches == 1 else 'es'}"
+    return f"{found.accuracy:.1f} % ({found.detected}/{found.labelled}), {switches}"
 
 
 def _subjects_table(found: Sequence[Any], q: str | None) -> Table:
@@ -233,8 +239,9 @@ def _subjects_table(found: Sequence[Any], q: str | None) -> Table:
         ("weight", "right"),
         ("trials", "right"),
         ("labelled", "right"),
-        ("last session", "left"),
+        ("last trial", "left"),
         ("approved", "left"),
+        ("accuracy", "right"),
         ("proposed", "right"),
     ):
         table.add_column(name, justify=justify)  # type: ignore[arg-type]
@@ -246,8 +253,9 @@ def _subjects_table(found: Sequence[Any], q: str | None) -> Table:
             _number(s.weight_kg, "kg"),
             str(s.trial_count),
             str(s.labelled_trial_count),
-            _when(s.last_session_at),
-            _approved(s.approved_version, s.approved_accuracy),
+            _when(s.last_trial_at or s.last_session_at),
+            _approved(s.approved_version),
+            _accuracy(s.accuracy),
             str(s.proposed_count),
         )
     return table
@@ -268,7 +276,9 @@ def _subject_table(s: Any, session_count: int) -> Table:
         ("sessions", str(session_count)),
         ("last session", _when(s.last_session_at)),
         ("trials", f"{s.trial_count} ({s.labelled_trial_count} labelled)"),
-        ("approved thresholds", _approved(s.approved_version, s.approved_accuracy)),
+        ("last trial", _when(s.last_trial_at)),
+        ("approved thresholds", _approved(s.approved_version)),
+        ("accuracy (all labelled trials)", _accuracy(s.accuracy)),
         ("proposals awaiting approval", str(s.proposed_count)),
     ):
         table.add_row(name, value)

@@ -1,5 +1,6 @@
 // Small helpers shared by the trial review's modules (views/trial.js and js/review/*.js).
-// Times on the review page count from the trial's first sample (state.origin, server time).
+// Times on the review page count from the trial's start (state.origin, server time; for a live
+// trial the moment it was started, as on the live page).
 
 import { MODES, h } from "../dom.js";
 
@@ -9,7 +10,7 @@ export const isAbort = (err) => err && err.name === "AbortError";
 export const round6 = (t) => Math.round(t * 1e6) / 1e6;
 export const modeName = (mode) => (MODES[mode] ? MODES[mode].label.toLowerCase() : "no mode");
 
-/** A label's time on the plot: corrected time from the first sample, plus a nudge not yet sent. */
+/** A label's time on the plot: corrected time from the trial's start, plus a nudge not yet sent. */
 export function plotTime(state, label) {
   return label.corrected_t_s - state.origin
     + (state.pending && state.pending.id === label.id ? state.pending.delta : 0);

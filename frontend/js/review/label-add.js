@@ -1,4 +1,4 @@
-// The trial review's form that adds a label: a time (from the first sample; a click on the plot
+// The trial review's form that adds a label: a time (from the trial's start; a click on the plot
 // fills it in) and the mode from then on. Used by review/labels.js.
 
 import * as api from "../api.js";
@@ -20,7 +20,7 @@ export function createAddForm(page, { afterEdit }) {
   const addBtn = h("button", { type: "submit", class: "primary", hook: "trial-add" }, "Add label");
   const addForm = h("form", { class: "review-add", hook: "trial-add-form",
     onsubmit: (e) => { e.preventDefault(); addLabel(); } },
-  h("label", { for: "trial-add-time" }, "Time (s from the first sample)", addTime),
+  h("label", { for: "trial-add-time" }, "Time (s from the trial's start)", addTime),
   h("label", { for: "trial-add-mode" }, "Mode from then on", addMode),
   addBtn);
 

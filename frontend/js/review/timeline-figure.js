@@ -63,7 +63,7 @@ function composedLayout(state, layout, shapes, trialId) {
   const caption = layout.meta && layout.meta.threshold_set ? layout.meta.threshold_set.caption : "";
   const out = { ...layout, shapes, uirevision: `trial-${trialId}`, height: 760,
     title: { ...(layout.title || {}), text: `Labels (GT) vs FSM replay with ${caption}` },
-    margin: { t: 50, r: 20, b: 50, l: 70 }, legend: { ...(layout.legend || {}), groupclick: "toggleitem" } };
+    margin: { t: 50, r: 20, b: 50, l: 96 }, legend: { ...(layout.legend || {}), groupclick: "toggleitem" } };
   if (state.view) {
     for (const axis of ["xaxis", "xaxis2", "xaxis3", "xaxis4"]) {
       out[axis] = { ...(layout[axis] || {}), range: [...state.view], autorange: false };

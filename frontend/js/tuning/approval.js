@@ -69,9 +69,10 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
   const diff = diffTable(baseline && baseline.values, newValues,
     baseline ? baseline.caption : "Before", `Proposed v${proposed.version}`);
   const changedRows = diff.rows.filter((r) => r.changed);
+  const unchanged = baseline !== null && changedRows.length === 0;
   section.append(h("p", {}, `Version ${proposed.version} of ${subject.code} `,
     h("span", { hook: "job-set-status" }, setBadge(proposed.status)),
-    ` · ${changedRows.length} of 6 thresholds changed`));
+    baseline ? ` · ${changedRows.length} of 6 thresholds changed` : ""));
   if (proposed.personalization) {
     const { run_id: runId, step } = proposed.personalization;
     section.append(h("p", { class: "small", hook: "job-set-run" }, `The candidate of step ${step} of `,
@@ -101,17 +102,31 @@ export function decisionPanel(page, { job, subject, etag, proposed, baseline }) 
       + `a threshold set is for clinicians; you are logged in as ${ctx.user.role}.`));
     return section;
   }
+  if (unchanged) {
+    // What the device runs already: the server refuses to sign it (services/approvals.py).
+    section.append(h("p", { class: "banner info", hook: "job-set-unchanged", role: "status" },
+      `Version ${proposed.version} has the same thresholds as ${baseline.caption}: approving it `
+      + "would change nothing the device runs, so it is not offered. Reject it, or leave it proposed."),
+    h("div", { class: "row decision-actions" }, rejectButton(page, proposed, subject)));
+    return section;
+  }
   const despite = despiteOf(proposed);
   const approve = h("button", { type: "button", class: "primary", hook: "job-approve",
     dataset: { despite: String(despite.length > 0) } }, despite.length ? "Approve despite…" : "Approve…");
-  const reject = h("button", { type: "button", hook: "job-reject" }, "Reject…");
-  approve.addEventListener("click", () => void approveDialog(page, proposed, subject, etag, changedRows, approve)
+  const reject = rejectButton(page, proposed, subject);
+  approve.addEventListener("click", () => void approveDialog(page, proposed, subject, etag, changedRows, approve,
+    { stale: Boolean(job.stale) })
     .catch((err) => { if (err.name !== "AbortError") banner(err.message, "error"); }));
-  reject.addEventListener("click", () => rejectDialog(page, proposed, subject, reject));
   section.append(h("div", { class: "row decision-actions" }, approve, reject,
     h("span", { class: "muted small" }, "Approval is signed with your password; the device uses "
       + "the approved set from its next step on.")));
   return section;
+}
+
+function rejectButton(page, proposed, subject) {
+  const reject = h("button", { type: "button", hook: "job-reject" }, "Reject…");
+  reject.addEventListener("click", () => rejectDialog(page, proposed, subject, reject));
+  return reject;
 }
 
 /** What approving `set` must confirm it is approved despite ([] for a set offered as is). */
@@ -202,7 +217,7 @@ async function liveProof(page, set) {
   return { el, despite: proof ? liveDespite(proof) : [] };
 }
 
-async function approveDialog(page, set, subject, etag, changedRows, opener) {
+async function approveDialog(page, set, subject, etag, changedRows, opener, { stale = false } = {}) {
   const { ctx } = page;
   const live = set.personalization ? await liveProof(page, set) : null;
   const { password, fields } = signatureFields(ctx.user.email, "approve-password");
@@ -221,6 +236,9 @@ async function approveDialog(page, set, subject, etag, changedRows, opener) {
       + (despite.length ? " despite its verdict" : "")),
     h("p", {}, "Re-enter your password to sign. The signature, its meaning and the time are "
       + "recorded in the audit log; the previously approved set is superseded."),
+    stale ? h("p", { class: "banner warn", hook: "approve-stale", role: "alert" }, "Labels of the "
+      + "trials this job used have changed since it ran: the result and the verdict below may not "
+      + "match the current labels. Consider running the job again before you sign.") : null,
     verdictLine(m.offered, m.reason, "approve-verdict"),
     feelSummary(set),
     live ? live.el : null,

@@ -88,3 +88,10 @@ export function verdictLine(offered, reason, hookName) {
   badge(offered ? "offered" : "not offered", offered ? "ok" : "bad"), " ",
   h("span", { hook: `${hookName}-reason` }, reason || ""));
 }
+
+/** What the device runs over every labelled trial (docs/api.md "Accuracy"), with its false switches. */
+export function accuracyText(a) {
+  if (!a || a.accuracy === null || a.accuracy === undefined) return null;
+  const switches = `${a.false_switches} false switch${a.false_switches === 1 ? "" : "es"}`;
+  return `${a.accuracy.toFixed(1)} % (${a.detected}/${a.labelled}) · ${switches}`;
+}

@@ -3,9 +3,9 @@
 
 import * as api from "../api.js";
 import { plotInto, purge } from "../charts/plot.js";
-import { TRANSITIONS, badge, empty, h, pct, replace, table, when } from "../dom.js";
+import { TRANSITIONS, badge, empty, h, replace, table, when } from "../dom.js";
 import { people } from "../people.js";
-import { METHODS, jobBadge, num, pairLabel, perMinute, percent, setBadge, unitOf }
+import { METHODS, accuracyText, jobBadge, num, pairLabel, perMinute, percent, setBadge, unitOf }
   from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
 
@@ -31,16 +31,13 @@ function thresholdsTable(document, hookName) {
 }
 
 function header(subject, sets) {
-  // The approved set's own metrics (percent), read from the list of versions.
-  const approvedSet = sets.status === "fulfilled"
-    ? sets.value.data.find((x) => x.status === "approved") : null;
-  const accuracy = approvedSet && approvedSet.metrics
-    ? percent(approvedSet.metrics.after_overall_accuracy) : pct(subject.approved_accuracy);
-  // Beside it, the false switches its job measured on unseen trials (sets proven since issue 16).
-  const switches = approvedSet && approvedSet.metrics
-    && approvedSet.metrics.after_false_switches_per_min !== undefined
-    ? h("span", { hook: "subject-approved-false-switches" },
-      ` · false switches ${perMinute(approvedSet.metrics.after_false_switches_per_min)}`) : null;
+  // One accuracy (docs/api.md "Accuracy"): what the device runs, over every labelled trial.
+  const a = subject.accuracy;
+  const accuracy = accuracyText(a)
+    ? h("span", { hook: "subject-accuracy" }, accuracyText(a), h("span", { class: "muted small" },
+      ` — ${a.set === "approved" ? `approved v${a.version}` : "Table I defaults"} over `
+      + `${a.trials} labelled trial${a.trials === 1 ? "" : "s"}`))
+    : h("span", { class: "muted", hook: "subject-accuracy" }, "no labelled trials yet");
   const approved = subject.approved_version !== null && subject.approved_version !== undefined
     ? h("span", {}, `version ${subject.approved_version} `, badge("approved", "ok"))
     : h("span", { class: "muted" }, "none yet (Table I defaults)");
@@ -49,7 +46,7 @@ function header(subject, sets) {
     ["Height", subject.height_cm ? `${subject.height_cm} cm` : "—"],
     ["Weight", subject.weight_kg ? `${subject.weight_kg} kg` : "—"],
     ["Approved thresholds", approved],
-    ["Approved set accuracy", switches ? h("span", {}, accuracy, switches) : accuracy],
+    ["Accuracy (what the device runs)", accuracy],
     ["Awaiting approval", subject.proposed_count ? `${subject.proposed_count} set(s)`
       : "none"],
   ];
@@ -134,9 +131,9 @@ function historySection(sets, who, ctx, plots) {
         ? h("a", { href: `#/jobs/${s.tuning_job_id}`, hook: "subject-set-job" }, `job ${s.tuning_job_id}`)
         : s.created_by_email || who(s.created_by)) },
       { label: "Created", value: (s) => when(s.created_at) },
-      { label: "Accuracy before → after", value: (s) => (has(s, "after_overall_accuracy")
+      { label: "Accuracy before → after (proof trials)", value: (s) => (has(s, "after_overall_accuracy")
         ? `${metric(s, "before_overall_accuracy")} → ${metric(s, "after_overall_accuracy")}` : "—") },
-      { label: "False switches before → after", value: (s) => (has(s, "after_false_switches_per_min")
+      { label: "False switches before → after (proof trials)", value: (s) => (has(s, "after_false_switches_per_min")
         ? `${perMinute(s.metrics.before_false_switches_per_min)} → `
           + `${perMinute(s.metrics.after_false_switches_per_min)}` : "—") },
       { label: "Decided by", value: (s) => (s.decided_at ? s.decided_by_email || who(s.decided_by)

@@ -2,7 +2,8 @@
 // trials and approved thresholds, and (clinician and up) a form to create a pseudonymous subject.
 
 import * as api from "../api.js";
-import { badge, empty, field, h, pct, replace, showError, table, when } from "../dom.js";
+import { accuracyText } from "../tuning/terms.js";
+import { badge, empty, field, h, replace, showError, table, when } from "../dom.js";
 
 // The server's pattern for pseudonymous codes (schemas/common.py CODE_PATTERN).
 const CODE_PATTERN = /^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$/;
@@ -25,10 +26,11 @@ function codeProblem(code) {
 // A contract field the server may not send yet: undefined means "not known", null means "none".
 const known = (subject, name) => Object.prototype.hasOwnProperty.call(subject, name);
 
-function lastSession(s) {
+/** The newest trial's start (a new trial in an open session moves it), else the newest session's. */
+function lastActivity(s) {
+  const at = s.last_trial_at || s.last_session_at;
   if (!known(s, "last_session_at")) return "—";
-  return s.last_session_at ? h("time", { datetime: s.last_session_at }, when(s.last_session_at))
-    : h("span", { class: "muted" }, "never");
+  return at ? h("time", { datetime: at }, when(at)) : h("span", { class: "muted" }, "never");
 }
 
 function trials(s) {
@@ -44,8 +46,27 @@ function thresholds(s) {
   return h("span", {}, `v${s.approved_version}`, h("span", { class: "muted" }, " approved"));
 }
 
+/** The accuracy cell's content: measuring (the list comes first), the figure, or none. */
+function accuracyContent(s, measured) {
+  if (!measured) return h("span", { class: "muted small", hook: "subjects-accuracy-pending" }, "measuring…");
+  const text = accuracyText(s.accuracy);
+  if (!text) return h("span", { class: "muted" }, s.labelled_trial_count ? "—" : "no labelled trials");
+  return h("span", { hook: "subjects-accuracy", title: `${s.accuracy.set === "approved"
+    ? `approved v${s.accuracy.version}` : "Table I defaults"} over ${s.accuracy.trials} labelled trial(s)` },
+  text);
+}
+
 function accuracy(s) {
-  return known(s, "approved_accuracy") ? pct(s.approved_accuracy) : "—";
+  return h("span", { hook: "subjects-accuracy-cell", dataset: { subjectId: String(s.id) } },
+    accuracyContent(s, false));
+}
+
+/** Fill the accuracy cells from a list that has them (`GET /subjects?accuracy=true`). */
+function fillAccuracy(list, subjects) {
+  for (const s of subjects) {
+    const cell = list.querySelector(`[data-hook="subjects-accuracy-cell"][data-subject-id="${s.id}"]`);
+    if (cell) replace(cell, accuracyContent(s, true));
+  }
 }
 
 function status(s) {
@@ -57,10 +78,10 @@ const COLUMNS = [
   { label: "Code", value: (s) => h("a", { href: `#/subjects/${s.id}`, hook: "subjects-code-link",
     class: "fleet-code" }, s.code) },
   { label: "Exoskeleton", value: (s) => EXO_LABEL[s.exo_model] || s.exo_model },
-  { label: "Last session", value: lastSession },
+  { label: "Last trial", value: lastActivity },
   { label: "Trials", value: trials, num: true },
   { label: "Thresholds", value: thresholds },
-  { label: "Accuracy (approved)", value: accuracy, num: true },
+  { label: "Accuracy (what the device runs)", value: accuracy, num: true },
   { label: "Status", value: status },
 ];
 
@@ -81,8 +102,9 @@ function noSubjects(ctx, query, clear) {
 function subjectTable(subjects, highlight) {
   const tbl = table(COLUMNS, subjects, { hookName: "subjects-table",
     rowHook: (s) => ({ hook: "subjects-row", subjectId: String(s.id), code: s.code }),
-    caption: "Pseudonymous codes only. Trials: recorded (labelled). Accuracy: overall detection "
-      + "accuracy of the approved thresholds after tuning." });
+    caption: "Pseudonymous codes only. Trials: recorded (labelled). Accuracy: labelled transitions "
+      + "detected by what the device runs (the approved set, else the Table I defaults) over every "
+      + "labelled trial of the subject, and its false switches there." });
   tbl.classList.add("fleet-table");
   if (highlight !== null) {
     const row = tbl.querySelector(`tr[data-subject-id="${highlight}"]`);
@@ -151,9 +173,23 @@ export async function render(main, ctx) {
     ctx.signal.addEventListener("abort", abort, { once: true });
     list.setAttribute("aria-busy", "true");
     try {
-      const subjects = await api.get("/subjects", { q: query || undefined, limit: 1000 },
-        { signal: controller.signal });
-      if (controller === pending) drawList(subjects);
+      const asked = { q: query || undefined, limit: 1000 };
+      const subjects = await api.get("/subjects", asked, { signal: controller.signal });
+      if (controller !== pending) return;
+      drawList(subjects);
+      // The accuracy replays labelled trials (cached once measured): it follows the list.
+      if (subjects.length) {
+        try {
+          const measured = await api.get("/subjects", { ...asked, accuracy: true }, { signal: controller.signal });
+          if (controller === pending) fillAccuracy(list, measured);
+        } catch (err) {
+          if (err.name === "AbortError") throw err;
+          list.querySelectorAll('[data-hook="subjects-accuracy-pending"]').forEach((el) => {
+            el.textContent = "not measured";
+            el.title = err.message;
+          });
+        }
+      }
     } finally {
       ctx.signal.removeEventListener("abort", abort);
       if (controller === pending) {

@@ -1,7 +1,8 @@
 // Trial review (#/trials/<id>): the timeline (θ, θ̇, GRF, events, GT vs FSM bands), jumps
 // between disagreements of labels and FSM, label corrections (nudge, drag, re-label, delete,
 // add) with their history, and the accuracy per transition with any threshold set.
-// Times on this page count from the trial's first sample (the figure's meta.time_origin_s).
+// Times on this page count from the trial's start (trial.time_origin_s; for a live trial the
+// moment it was started, as the live page counts; docs/api.md "Trial time").
 // This module loads the trial and lays the page out; js/review/timeline.js, labels.js and
 // accuracy.js fill their parts and call each other through `page`.
 
@@ -31,7 +32,7 @@ async function fetchTrial(trialId, signal) {
 function reviewState(trial, sets, askedSetId) {
   const state = {
     trial, labels: [], includeDeleted: false, selectedId: null, pending: null, cursor: null,
-    origin: null, duration: null, view: null, figure: null, disagreements: [], current: -1,
+    origin: trial.time_origin_s ?? null, duration: null, view: null, figure: null, disagreements: [], current: -1,
     setId: null, timers: {}, controllers: {}, seq: { timeline: 0, evaluation: 0, history: 0 },
     listening: false,
   };

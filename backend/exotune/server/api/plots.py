@@ -46,9 +46,9 @@ def trial_timeline(
     _user: CurrentUser,
     threshold_set_id: SetId = None,
     t0: Annotated[
-        float | None, Query(description="Window start (s from the first sample).")
+        float | None, Query(description="Window start (s from the trial's start).")
     ] = None,
-    t1: Annotated[float | None, Query(description="Window end (s from the first sample).")] = None,
+    t1: Annotated[float | None, Query(description="Window end (s from the trial's start).")] = None,
     max_points: Annotated[
         int, Query(ge=2, le=1_000_000, description="Decimate (stride) each signal to at most this.")
     ] = trial_plots.DEFAULT_MAX_POINTS,

@@ -32,10 +32,18 @@ def list_subjects(
     q: Annotated[str | None, Query(max_length=64, description="Part of the code.")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0)] = 0,
+    accuracy: Annotated[
+        bool,
+        Query(
+            description="Also each subject's `accuracy` (replays every labelled trial not "
+            "replayed since it changed; null without this)."
+        ),
+    ] = False,
 ) -> list[SubjectOut]:
     """List subjects by code (optionally those whose code contains ``q``), with summaries."""
     found = subjects.list_subjects(session, q=q, limit=limit, offset=offset)
-    return [SubjectOut.model_validate(s) for s in subjects.views(session, found)]
+    views = subjects.views(session, found, accuracy=accuracy)
+    return [SubjectOut.model_validate(s) for s in views]
 
 
 @router.get("/{subject_id}", responses=_404)

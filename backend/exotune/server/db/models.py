@@ -331,6 +331,9 @@ class TuningJobRow(Base):
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
     label_revisions: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # trial id → fingerprint of its labels as the job read them (``jobs.label_fingerprints``);
+    # null for jobs that ran before migration 0014 (their staleness is by revision).
+    label_fingerprints: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     stale: Mapped[bool] = mapped_column(Boolean, default=False)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))

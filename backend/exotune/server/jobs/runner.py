@@ -217,6 +217,7 @@ def _plan(sessions: Any, job_id: int) -> _Plan | None:
             _finish(session, job, "failed", error=f"Tuning cannot run: {exc}.")
             return None
         job.label_revisions = chosen.label_revisions
+        job.label_fingerprints = chosen.label_fingerprints
         step = step_of_job(session, job.id)
         return _Plan(
             method=job.method,

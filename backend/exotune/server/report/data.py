@@ -24,6 +24,7 @@ from ..services import subjects as subjects_service
 from ..services.evaluation import evaluate_trial, subject_trials
 from ..services.plots.common import unit
 from ..services.sessions import list_sessions
+from ..services.subject_accuracy import felt, pooled
 from ..services.threshold_sets import approved_set, list_sets, set_views
 from .runs import approval_lines
 from .trajectories import FloatArray, ModeTrajectory, trajectories, trial_cycles
@@ -64,35 +65,6 @@ def sessions_and_trials(session: Session, *, subject: SubjectRow) -> list[dict[s
     return out
 
 
-def _felt(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """False switches (count, per minute) and time in a wrong mode, summed over trials."""
-    labelled = sum(float(r.get("labelled_s") or 0.0) for r in reports)
-    count = sum(int((r.get("false_switches") or {}).get("count") or 0) for r in reports)
-    wrong = sum(float((r.get("wrong_mode") or {}).get("s") or 0.0) for r in reports)
-    return {
-        "false_switches": count,
-        "per_min": count / (labelled / 60.0) if labelled > 0 else None,
-        "wrong_mode_s": wrong,
-        "wrong_mode_pct": 100.0 * wrong / labelled if labelled > 0 else None,
-        "labelled_s": labelled,
-    }
-
-
-def _pooled(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Correct/total per transition and overall, summed over per-trial evaluations."""
-    out: dict[str, Any] = {}
-    for name in [*TRANSITION_NAMES, "overall"]:
-        parts = [r["overall"] if name == "overall" else r["transitions"][name] for r in reports]
-        correct = sum(int(p["correct"]) for p in parts)
-        total = sum(int(p["total"]) for p in parts)
-        out[name] = {
-            "correct": correct,
-            "total": total,
-            "accuracy": 100.0 * correct / total if total else None,
-        }
-    return out
-
-
 def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> dict[str, Any]:
     """Accuracy per transition, false switches and wrong-mode time: Table I and the approved set.
 
@@ -127,8 +99,8 @@ def accuracy(session: Session, *, subject: SubjectRow, trial_ids: list[int]) -> 
                     )
                 except AppError as exc:
                     skipped[trial_id] = exc.message
-            column["counts"] = _pooled(reports) if reports else None
-            column["felt"] = _felt(reports) if reports else None
+            column["counts"] = pooled(reports) if reports else None
+            column["felt"] = felt(reports) if reports else None
             column["n_trials"] = len(reports)
         columns.append(column)
     return {

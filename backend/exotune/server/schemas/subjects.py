@@ -42,6 +42,23 @@ class SubjectUpdate(InputModel):
         return self
 
 
+class SubjectAccuracyOut(OutputModel):
+    """The accuracy of what the subject's device runs, over every labelled trial (docs/api.md)."""
+
+    set: str = Field(description="`approved` (the approved set) or `table_i` (the defaults).")
+    version: int | None = Field(description="The approved set's version (null for Table I).")
+    accuracy: float | None = Field(
+        description="Labelled transitions detected, in per cent (null: none labelled)."
+    )
+    detected: int
+    labelled: int = Field(description="Labelled transitions over those trials.")
+    trials: int = Field(description="Labelled trials evaluated (those with every chunk).")
+    false_switches: int = Field(description="FSM mode changes that match no labelled transition.")
+    per_min: float | None = Field(description="False switches per minute of labelled time.")
+    wrong_mode_s: float = Field(description="Labelled time the FSM spent in another mode (s).")
+    wrong_mode_pct: float | None
+
+
 class SubjectOut(OutputModel):
     """A subject as the API shows it."""
 
@@ -54,12 +71,21 @@ class SubjectOut(OutputModel):
     created_at: datetime
 
     last_session_at: datetime | None = Field(description="Start of the newest session.")
+    last_trial_at: datetime | None = Field(
+        default=None, description="Start of the newest trial (recorded or imported)."
+    )
     trial_count: int = Field(description="Trials in all its sessions.")
     labelled_trial_count: int = Field(description="Trials with at least one label not deleted.")
     approved_version: int | None = Field(description="Version of the approved threshold set.")
     approved_set_id: int | None
     approved_accuracy: float | None = Field(
-        description="Overall accuracy (0–1) after tuning of the approved set, from its metrics."
+        description="The approving job's overall accuracy (0–1) on its own evaluation trials, "
+        "from the set's metrics; `accuracy` is the subject's accuracy over all labelled trials."
+    )
+    accuracy: SubjectAccuracyOut | None = Field(
+        default=None,
+        description="What the device runs (approved set, else Table I) over every labelled "
+        "trial: detected / labelled, false switches, time in a wrong mode; null without any.",
     )
     proposed_count: int = Field(description="Threshold sets awaiting approval.")
 

@@ -78,6 +78,12 @@ class TrialOut(OutputModel):
     labels_done_at: datetime | None = Field(
         default=None, description="When an observer marked the trial's labels complete."
     )
+    time_origin_s: float | None = Field(
+        default=None,
+        description="Where the trial's times count from, in its samples' time base (s): a live "
+        "trial's start (or its first sample, if earlier), an imported trial's first sample (or "
+        "the start its file names). The dashboard, exports and report show times from here.",
+    )
     chunk_count: int = 0
     sample_count: int = 0
     received_seqs: list[SeqRange] = []

@@ -192,16 +192,47 @@ def require_current(session: Session, row: ThresholdSetRow, if_match: int) -> No
         )
 
 
-def _require_approvable(row: ThresholdSetRow, previous: ThresholdSetRow | None) -> None:
+def _require_approvable(
+    session: Session, row: ThresholdSetRow, previous: ThresholdSetRow | None
+) -> None:
     if previous is not None and previous.version > row.version:
         raise ConflictError(
             f"Version {previous.version} of this subject is approved already; "
             f"approving the older version {row.version} would replace newer thresholds."
         )
     try:
-        ThresholdSet.from_dict(row.document).validate()
+        proposed = ThresholdSet.from_dict(row.document)
+        proposed.validate()
     except ValueError as exc:
         raise InvalidInputError(f"Threshold set {row.id} cannot be approved: {exc}.") from None
+    _require_a_change(session, row, proposed, previous)
+
+
+def _require_a_change(
+    session: Session,
+    row: ThresholdSetRow,
+    proposed: ThresholdSet,
+    previous: ThresholdSetRow | None,
+) -> None:
+    """409 when the set is what the device runs already: signing it would change nothing.
+
+    A job that started before another approval can propose the very values approved since;
+    its page then says "0 of 6 thresholds changed" (issue 20).
+    """
+    if previous is not None:
+        if ThresholdSet.from_dict(previous.document) == proposed:
+            raise ConflictError(
+                f"Version {row.version} has the same thresholds as the approved version "
+                f"{previous.version}: approving it would change nothing the device runs. "
+                "Reject it, or leave it proposed."
+            )
+        return
+    exo_model = session.get_one(SubjectRow, row.subject_id).exo_model
+    if ThresholdSet.default(exo_model) == proposed:
+        raise ConflictError(
+            f"Version {row.version} has the Table I defaults the device runs when nothing is "
+            "approved: approving it would change nothing. Reject it, or leave it proposed."
+        )
 
 
 def _check_signature(
@@ -341,7 +372,7 @@ def approve(
     require_current(session, row, if_match)
     _require_proposed(row)
     previous = _approved_now(session, row.subject_id)
-    _require_approvable(row, previous)
+    _require_approvable(session, row, previous)
     _record_verdict(session, row, judged, previous, actor)
     confirmed = _confirmed(session, row, approve_despite, actor, live)
     before = snapshot(row)

@@ -5,6 +5,9 @@ The database is the job's state; :func:`exotune.server.jobs.runner.run_job` does
 
 from __future__ import annotations
 
+import hashlib
+from collections import defaultdict
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -189,6 +192,7 @@ class JobTrials:
     train: list[Trial] | None
     eval: list[Trial] | None
     label_revisions: dict[str, int]  # trial id → the label revision read, for ``is_stale``
+    label_fingerprints: dict[str, str]  # trial id → its labels as read (``label_fingerprints``)
 
 
 def job_trials(session: Session, *, job: TuningJobRow) -> JobTrials:
@@ -212,17 +216,79 @@ def job_trials(session: Session, *, job: TuningJobRow) -> JobTrials:
         train=[by_id[i] for i in train_ids] or None,
         eval=[by_id[i] for i in eval_ids] or None,
         label_revisions={str(row.id): row.label_revision for row, _ in loaded},
+        label_fingerprints=label_fingerprints(session, [row.id for row, _ in loaded]),
     )
 
 
+#: Label times are compared to the microsecond: a nudge and its undo land on the same time.
+FINGERPRINT_DECIMALS = 6
+
+
+def label_fingerprints(session: Session, trial_ids: Collection[int]) -> dict[str, str]:
+    """Per trial: a SHA-256 of its active labels (corrected time to the microsecond, mode).
+
+    Two fingerprints are equal exactly when the trial's labels say the same modes from the same
+    times, whatever edits happened between (moved and moved back, deleted and added again).
+    """
+    if not trial_ids:
+        return {}
+    rows = session.execute(
+        select(LabelRow.trial_id, LabelRow.t_s, LabelRow.mode)
+        .where(LabelRow.trial_id.in_(list(trial_ids)), LabelRow.deleted_at.is_(None))
+        .order_by(LabelRow.trial_id, LabelRow.t_s, LabelRow.id)
+    )
+    labels: dict[int, list[str]] = defaultdict(list)
+    for trial_id, t_s, mode in rows:
+        labels[trial_id].append(
+            f"{round(t_s, FINGERPRINT_DECIMALS):.{FINGERPRINT_DECIMALS}f}:{mode}"
+        )
+    return {
+        str(i): hashlib.sha256(";".join(labels.get(i, [])).encode()).hexdigest() for i in trial_ids
+    }
+
+
+def _stale_jobs(session: Session, jobs: Iterable[TuningJobRow]) -> dict[int, bool]:
+    """Per job: True when the labels of a trial it used differ from those it read.
+
+    A trial whose label revision is unchanged is as the job read it; for one whose revision
+    moved, its labels' fingerprint decides (a job without fingerprints, from before migration
+    0014, is stale on any revision change). Two queries for any number of jobs.
+    """
+    jobs = list(jobs)
+    ids = {int(key) for job in jobs for key in (job.label_revisions or {})}
+    now: dict[int, int] = {}
+    if ids:
+        now = dict(
+            session.execute(
+                select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids))
+            ).all()
+        )
+    moved = {
+        job.id: [k for k, rev in (job.label_revisions or {}).items() if now.get(int(k)) != rev]
+        for job in jobs
+    }
+    checkable = {
+        int(k)
+        for job in jobs
+        if job.label_fingerprints
+        for k in moved[job.id]
+        if int(k) in now and k in job.label_fingerprints
+    }
+    current = label_fingerprints(session, checkable)
+    return {
+        job.id: any(
+            not job.label_fingerprints
+            or current.get(k) is None
+            or current[k] != job.label_fingerprints.get(k)
+            for k in moved[job.id]
+        )
+        for job in jobs
+    }
+
+
 def is_stale(session: Session, *, job: TuningJobRow) -> bool:
-    """True when a label of a trial the job used changed since the job read it."""
-    if not job.label_revisions:
-        return False
-    ids = [int(key) for key in job.label_revisions]
-    rows = session.execute(select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids)))
-    now = dict(rows.all())
-    return any(now.get(int(key)) != revision for key, revision in job.label_revisions.items())
+    """True when the labels of a trial the job used differ from those it read."""
+    return _stale_jobs(session, [job])[job.id]
 
 
 def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
@@ -287,28 +353,9 @@ def list_jobs(
             .offset(offset)
         )
     )
-    # Staleness of every job from one query of the revisions their trials have now.
-    ids = {int(key) for job in found for key in (job.label_revisions or {})}
-    now: dict[int, int] = {}
-    if ids:
-        now = dict(
-            session.execute(
-                select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids))
-            ).all()
-        )
+    stale = _stale_jobs(session, found)  # a fixed number of queries for the page
     emails = emails_of(session, [job.created_by for job in found])  # one query for all
-    return [
-        _view(
-            job,
-            trace=[],
-            stale=any(
-                now.get(int(key)) != revision
-                for key, revision in (job.label_revisions or {}).items()
-            ),
-            emails=emails,
-        )
-        for job in found
-    ]
+    return [_view(job, trace=[], stale=stale[job.id], emails=emails) for job in found]
 
 
 def cancel_job(session: Session, *, job_id: int, user: UserRow) -> TuningJobRow:

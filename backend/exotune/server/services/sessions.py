@@ -23,7 +23,7 @@ from ..errors import ConflictError, NotFoundError
 from ..schemas.trials import SessionCreate
 from . import audit, exploration, personalization_end
 from .common import get_or_404
-from .trial_rows import get_trial, missing_seqs, seq_ranges
+from .trial_rows import first_sample_s, get_trial, missing_seqs, seq_ranges, time_origin_s
 
 
 def create_session(
@@ -255,6 +255,7 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
         "started_at stopped_at labels_done_at"
     ).split()
     return {name: getattr(trial, name) for name in fields} | {
+        "time_origin_s": time_origin_s(trial, first_sample_s(session, trial_id=trial.id)),
         "chunk_count": len(rows),
         "sample_count": sum(n for _, n in rows),
         "received_seqs": seq_ranges(seqs),

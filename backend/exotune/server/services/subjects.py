@@ -22,6 +22,7 @@ from ..schemas.subjects import SubjectCreate, SubjectUpdate
 from . import audit
 from .codes import shown
 from .common import get_or_404
+from .subject_accuracy import device_accuracy
 
 FIELDS = ("code", "exo_model", "height_cm", "weight_kg", "notes")
 
@@ -131,6 +132,13 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
     if not subject_ids:
         return {}
     ids = list(subject_ids)
+    last_trial = _by_subject(
+        session,
+        select(VisitSessionRow.subject_id, func.max(TrialRow.started_at))
+        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
+        .where(VisitSessionRow.subject_id.in_(ids))
+        .group_by(VisitSessionRow.subject_id),
+    )
     last_session = _by_subject(
         session,
         select(VisitSessionRow.subject_id, func.max(VisitSessionRow.started_at))
@@ -172,6 +180,7 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
         accuracy = None if row is None else (row.metrics or {}).get("after_overall_accuracy")
         out[subject_id] = {
             "last_session_at": last_session.get(subject_id),
+            "last_trial_at": last_trial.get(subject_id),
             "trial_count": int(trials.get(subject_id, 0)),
             "labelled_trial_count": int(labelled.get(subject_id, 0)),
             "approved_version": None if row is None else row.version,
@@ -184,10 +193,20 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
     return out
 
 
-def views(session: Session, found: list[SubjectRow]) -> list[dict[str, Any]]:
-    """Subjects as the API shows them: their fields and their summary."""
+def views(
+    session: Session, found: list[SubjectRow], *, accuracy: bool = True
+) -> list[dict[str, Any]]:
+    """Subjects as the API shows them: their fields, their summary and (``accuracy``) the
+    accuracy of what their device runs, which replays every labelled trial not cached yet."""
     summary = summaries(session, subject_ids=[s.id for s in found])
-    return [{"id": s.id, "created_at": s.created_at} | snapshot(s) | summary[s.id] for s in found]
+    measured = device_accuracy(session, subjects=found) if accuracy else {}
+    return [
+        {"id": s.id, "created_at": s.created_at}
+        | snapshot(s)
+        | summary[s.id]
+        | {"accuracy": measured.get(s.id)}
+        for s in found
+    ]
 
 
 def subject_view(session: Session, *, subject: SubjectRow) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from .codes import exportable_code, spreadsheet_cell
 from .evaluation import subject_trials, thresholds_for
 from .samples import active_labels, core_trial, load_samples
 from .threshold_sets import approved_set
-from .trial_rows import get_trial, require_every_chunk
+from .trial_rows import TIME_ORIGIN_KEY, get_trial, require_every_chunk, time_origin_s
 
 #: The ``source`` of an exported trial that was streamed live.
 RECORDED_SOURCE = "exotune recording"
@@ -121,6 +121,11 @@ def stored_trial(session: Session, *, trial: TrialRow, subject: SubjectRow) -> T
     if file_metadata.get("grf_unit") in ("N", "raw", "flag"):
         metadata["grf_unit"] = str(file_metadata["grf_unit"])
     metadata["source"] = export_source(trial)
+    # Where the dashboard and the report count the trial's times from (its start, for a live
+    # trial); importing the file back keeps it (trial_rows.time_origin_s).
+    origin = time_origin_s(trial, float(samples["time_s"][0]))
+    if origin is not None:
+        metadata[TIME_ORIGIN_KEY] = repr(origin)
     # A live trial's times step at chunk boundaries (each chunk's t0 is the device clock at
     # its first sample): the file says how irregular it is, so it imports back as it is.
     needed = needed_tolerance(samples["time_s"])

@@ -7,6 +7,7 @@ of them (``sessions`` calls exploration and run endings, which reach the evaluat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection
 
 from sqlalchemy import Select, func, select
@@ -20,6 +21,53 @@ from .common import get_or_404
 def get_trial(session: Session, *, trial_id: int) -> TrialRow:
     """The trial with this id, or 404."""
     return get_or_404(session, TrialRow, trial_id, "trial")
+
+
+#: A trial's ``file_metadata`` key (and an exported trial file's metadata line) that names where
+#: its times count from, in the samples' own time base.
+TIME_ORIGIN_KEY = "time_origin_s"
+#: How far before its first sample an imported file's named start is believed (s).
+MAX_NAMED_LEAD_S = 3600.0
+
+
+def time_origin_s(trial: TrialRow, first_sample_s: float | None) -> float | None:
+    """Where a trial's times count from, in its samples' time base (s); None without either.
+
+    One time base for the live page, the review, the exports and the report (docs/api.md,
+    "Trial time"): a trial recorded live counts from its start, the moment it was started
+    (the live page's clock), or from its first sample when that came earlier (a device clock
+    ahead of the server's, or a test device whose times start at 0). An imported trial counts
+    from the start its file names (``time_origin_s``, written by exotune's export of a live
+    trial) when that lies up to an hour before its first sample, else from its first sample.
+    """
+    if trial.status == "imported":
+        start = _named_start((trial.file_metadata or {}).get(TIME_ORIGIN_KEY))
+        if start is not None and first_sample_s is not None:
+            if not first_sample_s - MAX_NAMED_LEAD_S <= start <= first_sample_s:
+                start = None  # a named start after the samples, or far before them: not believed
+    else:
+        start = trial.started_at.timestamp()
+    candidates = [t for t in (start, first_sample_s) if t is not None]
+    return min(candidates) if candidates else None
+
+
+def _named_start(value: object) -> float | None:
+    """A file's ``time_origin_s`` metadata (a text line, or a number) as a finite float."""
+    if isinstance(value, bool) or not isinstance(value, str | int | float):
+        return None
+    try:
+        number = float(value)
+    except ValueError:
+        return None
+    return number if math.isfinite(number) else None
+
+
+def first_sample_s(session: Session, *, trial_id: int) -> float | None:
+    """The time of a trial's first stored sample (its earliest chunk's t0), or None."""
+    found = session.scalar(
+        select(func.min(SampleChunkRow.t0_s)).where(SampleChunkRow.trial_id == trial_id)
+    )
+    return None if found is None else float(found)
 
 
 def seq_ranges(seqs: list[int]) -> list[dict[str, int]]:

@@ -29,6 +29,7 @@ from ....core.types import MODES, ThresholdSet
 from ...db.models import SampleChunkRow, SubjectRow, TrialRow
 from ...errors import ConflictError, InvalidInputError
 from ..samples import active_labels, core_trial, load_samples
+from ..trial_rows import time_origin_s
 from .common import FloatArray
 
 #: Analyses kept (each holds the trial's arrays: about 35 MB for 900 000 samples).
@@ -45,6 +46,8 @@ class TimelineData:
     rows: dict[str, npt.NDArray[Any] | None]
     accuracy: TrialAccuracy | None
     disagreements: list[dict[str, Any]]
+    #: Where the trial's times count from (``trial_rows.time_origin_s``; the samples' time base).
+    origin_s: float
 
 
 _cache: OrderedDict[tuple[Any, ...], TimelineData] = OrderedDict()
@@ -106,7 +109,9 @@ def _analyse(
         "FSM replay": replayed,
         "device FSM": None if device is None else np.where(np.isfinite(device), device, -1),
     }
-    relative = core.time_s - core.time_s[0]
+    origin = time_origin_s(trial, float(core.time_s[0]))
+    assert origin is not None  # the trial has samples
+    relative = core.time_s - origin
     return TimelineData(
         core=core,
         velocity_deg_s=velocity,
@@ -114,6 +119,7 @@ def _analyse(
         rows=rows,
         accuracy=processed.accuracy(thresholds) if labels else None,
         disagreements=[] if gt is None else disagreements(relative, gt, replayed),
+        origin_s=origin,
     )
 
 

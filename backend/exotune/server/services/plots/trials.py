@@ -58,7 +58,7 @@ def trial_timeline(
     )
     data = timeline_data(session, trial=trial, subject=subject, thresholds=thresholds)
     core = data.core
-    origin = float(core.time_s[0])
+    origin = data.origin_s
     relative = core.time_s - origin
     start = 0.0 if t0_s is None else t0_s
     stop = float(relative[-1]) if t1_s is None else t1_s
@@ -68,7 +68,7 @@ def trial_timeline(
     if not len(window):
         raise InvalidInputError(
             f"The window [{start:g}, {stop:g}] s holds no samples of trial {trial.id}, "
-            f"which lasts {relative[-1]:.2f} s (times count from its first sample)."
+            f"which lasts {relative[-1]:.2f} s (times count from its start)."
         )
     step = decimation_step(len(window), max_points)  # as the samples endpoint strides
     meta = {
@@ -131,7 +131,7 @@ def timeline_figure(
 ) -> Figure:
     """Four stacked rows over time: θ, θ̇, GRF and the mode bands with the transitions.
 
-    ``time_s`` counts from the first sample (``origin`` is its absolute time); ``window``
+    ``time_s`` counts from the trial's start (``origin``, in the samples' time base); ``window``
     holds the indices of the samples in the window, of which every ``step``-th is drawn;
     bands and events are clipped to the window but never decimated.
     """
@@ -209,10 +209,18 @@ def timeline_figure(
     fig.update_yaxes(
         type="category", categoryorder="array", categoryarray=categories[::-1], row=4, col=1
     )
-    fig.update_xaxes(title_text="time since the trial's first sample (s)", row=4, col=1)
+    fig.update_xaxes(title_text="time since the trial started (s)", row=4, col=1)
     fig.update_xaxes(range=[lo, hi + dt])
     return figure_json(
-        laid_out(fig, title, meta, barmode="overlay", height=820, hovermode="closest")
+        laid_out(
+            fig,
+            title,
+            meta,
+            barmode="overlay",
+            height=820,
+            hovermode="closest",
+            uniformtext={"minsize": 9, "mode": "hide"},
+        )
     )
 
 
@@ -254,6 +262,11 @@ def _mode_bands(
             orientation="h",
             name=MODE_NAMES[mode],
             marker={"color": MODE_COLOURS[mode]},
+            # the mode's name inside each interval wide enough for it: never colour alone
+            text=[MODE_NAMES[mode]] * len(items),
+            textposition="inside",
+            insidetextanchor="middle",
+            constraintext="inside",
             legendgroup="modes",
             legendgrouptitle_text="modes",
             hoverinfo="text",
@@ -266,7 +279,11 @@ def _mode_bands(
 def _transition_marks(
     fig: go.Figure, accuracy: TrialAccuracy, origin: float, lo: float, hi: float, *, row: int
 ) -> None:
-    """Detected (on the FSM row) and missed (on the GT row) transitions, and false switches."""
+    """Detected and missed transitions and false switches, all on the FSM row.
+
+    A missed transition's ✖ stands on the FSM row at the label's time, where its detection is
+    missing (on the labels row it hid under the label's own marker).
+    """
     detected, missed, false = [], [], []
     for d in accuracy.detections:
         gt = d.gt_time_s - origin
@@ -282,7 +299,7 @@ def _transition_marks(
         false.append((t, text))
     for name, items, band, symbol, colour in (
         ("detected", detected, "FSM replay", "circle", INK),
-        ("missed", missed, "labels (GT)", "x", ACCENT),
+        ("missed", missed, "FSM replay", "x", ACCENT),
         ("false switch", false, "FSM replay", "diamond-open", FALSE_SWITCH),
     ):
         shown = [(x, text) for x, text in items if lo <= x <= hi]
@@ -293,7 +310,7 @@ def _transition_marks(
             mode="markers",
             marker={
                 "symbol": symbol,
-                "size": 10,
+                "size": 13 if symbol == "x" else 10,
                 "color": colour,
                 "line": {"width": 1.5, "color": "white" if symbol == "circle" else colour},
             },
