@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import socket
 import uuid
 import zlib
@@ -22,6 +23,7 @@ import redis
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
+from exotune.server.db.migrate import upgrade
 from exotune.server.settings import Settings
 
 from .helpers import Api, serving
@@ -128,10 +130,62 @@ def anyio_backend() -> str:
     return "asyncio"
 
 
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An SQLite database file migrated to the newest schema once per test session."""
+    path = tmp_path_factory.mktemp("schema") / "exotune.db"
+    engine = create_engine(f"sqlite:///{path}")
+    upgrade(engine)
+    engine.dispose()
+    return path
+
+
+@pytest.fixture(scope="session")
+def postgres_template(postgres_url: str) -> Iterator[str]:
+    """A PostgreSQL database migrated to the newest schema once per test session (its name)."""
+    name = f"exotune_template_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    engine = create_engine(make_url(postgres_url).set(database=name))
+    upgrade(engine)
+    engine.dispose()  # a template database must have no connections when it is copied
+    try:
+        yield name
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+def with_schema(request: pytest.FixtureRequest, settings: Settings) -> Settings:
+    """``settings``' (empty) database given the newest schema by copying a migrated template.
+
+    Migrating a database costs about 0.4 s; copying the template about 0.05 s (a file copy,
+    or PostgreSQL's ``CREATE DATABASE … TEMPLATE``, which copies the migrated one). The app
+    starting on it finds it at the newest revision and migrates nothing. The migrations
+    themselves are tested where they run (tests/api/test_migrations.py, test_ops.py).
+    """
+    if settings.is_embedded:
+        target = settings.data_dir / "exotune.db"
+        assert settings.effective_database_url == f"sqlite:///{target}"
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
+        return settings
+    template = request.getfixturevalue("postgres_template")
+    database = make_url(settings.database_url).database
+    admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{database}" WITH (FORCE)'))
+        conn.execute(text(f'CREATE DATABASE "{database}" TEMPLATE "{template}"'))
+    admin.dispose()
+    return settings
+
+
 @pytest.fixture
-async def api(settings: Settings) -> AsyncIterator[Api]:
-    """The app on this test's database, with an httpx client."""
-    async with serving(settings) as running:
+async def api(request: pytest.FixtureRequest, settings: Settings) -> AsyncIterator[Api]:
+    """The app on this test's database (the newest schema), with an httpx client."""
+    async with serving(with_schema(request, settings)) as running:
         yield running
 
 

@@ -45,7 +45,7 @@ def test_migrations_make_the_whole_schema(settings: Settings) -> None:
     engine = make_engine(settings)
     assert current_revision(engine) is None
     upgrade(engine)
-    assert current_revision(engine) == head_revision() == "0013"
+    assert current_revision(engine) == head_revision() == "0014"
     assert set(inspect(engine).get_table_names()) == TABLES
     upgrade(engine)  # idempotent
     engine.dispose()
@@ -66,7 +66,7 @@ async def test_ready_only_with_a_current_schema(settings: Settings) -> None:
     assert "exotune db upgrade" in response.json()["detail"]
     response = await _get(settings, "/readyz", migrate=True)
     assert response.status_code == 200
-    assert response.json() == {"status": "ok", "schema": "0013", "schema_head": "0013"}
+    assert response.json() == {"status": "ok", "schema": "0014", "schema_head": "0014"}
     assert (await _get(settings, "/healthz", migrate=False)).json() == {"status": "ok"}
 
 

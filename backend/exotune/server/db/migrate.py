@@ -21,7 +21,13 @@ def alembic_config() -> Config:
 
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
-    """Bring the database schema to ``revision`` (default: the newest)."""
+    """Bring the database schema to ``revision`` (default: the newest).
+
+    A database already at the newest revision is left as it is without starting alembic's
+    machinery (a server start, and every test's app, ask this of a migrated database).
+    """
+    if revision == "head" and is_current(engine):
+        return
     cfg = alembic_config()
     with engine.begin() as connection:
         cfg.attributes["connection"] = connection
