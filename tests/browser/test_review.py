@@ -95,6 +95,8 @@ def test_label_corrections_are_sent_and_kept_in_the_history(
     hook(page, "trial-label-select").nth(1).click()
     expect(hook(page, "trial-selected")).to_contain_text(f"Label {label['id']}")
     expect(hook(page, "trial-history-entry")).to_have_count(1)
+    # the list is drawn again: the focus stays on the label's button (issue 20 #8), not <body>
+    expect(hook(page, "trial-label-select").nth(1)).to_be_focused()
 
     # nudge with the keyboard: one PATCH of the raw press time, then the history shows it
     with page.expect_request(

@@ -44,6 +44,11 @@ export function renderLabelList(labelList, state, { shown, select }) {
     replace(labelList, noLabels(state));
     return;
   }
+  // A click on a label's button re-draws the list: keep the focus on that label's button (it
+  // fell to <body>, and a keyboard user lost their place).
+  const active = document.activeElement;
+  const focused = active && labelList.contains(active) && active.closest("tr")
+    ? active.closest("tr").dataset.labelId : null;
   const rows = state.labels.map((label) => labelRow(label,
     { selected: label.id === state.selectedId, shown, select }));
   const list = h("table", { class: "data review-label-table", hook: "trial-label-table" },
@@ -53,4 +58,8 @@ export function renderLabelList(labelList, state, { shown, select }) {
     h("tbody", {}, rows));
   replace(labelList, list);
   revealSelected(labelList, list);
+  if (focused) {
+    const again = labelList.querySelector(`tr[data-label-id="${focused}"] [data-hook="trial-label-select"]`);
+    if (again) again.focus({ preventScroll: true });
+  }
 }
