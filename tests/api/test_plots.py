@@ -21,6 +21,7 @@ from exotune.server.db.models import BoObservationRow, SubjectRow, TuningJobRow
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.services.plots import MODE_COLOURS
+from exotune.server.services.plots.surfaces import _cache as surface_cache
 
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
 from .helpers import API, Api, acknowledging_stored, bearer
@@ -426,6 +427,25 @@ async def test_tuning_job_plots(api: Api) -> None:
     assert grid["x"] == axis.tolist()
     assert figure["layout"]["xaxis"]["title"]["text"] == "W-SD threshold (deg)"
     assert figure["layout"]["yaxis3"]["title"]["text"] == "SD-W threshold (deg)"
+
+    # a finished job's figure is kept (it took seconds a visit), until its trials' labels change
+    url = str(api.app.state.engine.url)
+
+    def cached() -> set[tuple[Any, ...]]:
+        return {k for k in surface_cache if k[:2] == (url, bo["id"])}
+
+    kept = cached()
+    assert len(kept) == 1
+    assert await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician) == figure
+    assert cached() == kept
+    trial_id = next(iter(bo["label_revisions"]))
+    label = (await api.client.get(f"{API}/trials/{trial_id}/labels", headers=clinician)).json()[0]
+    moved = await api.client.patch(
+        f"{API}/labels/{label['id']}", json={"t_s": label["pressed_t_s"] + 0.01}, headers=clinician
+    )
+    assert moved.status_code == 200, moved.text
+    await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
+    assert len(cached() - kept) == 1
 
     # a GSA job shows its own grid
     figure = await _figure(api, f"/tuning-jobs/{gsa['id']}/surrogate", clinician)

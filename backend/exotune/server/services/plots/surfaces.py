@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
 from plotly.subplots import make_subplots
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ....core.tuning import Observation, SurrogateGrid
 from ....core.types import Pair
+from ...db.models import BoObservationRow, TrialRow, TuningJobRow
 from ...serialization import finite_list
-from ..jobs import ALL_PAIRS, get_job, observations
+from ..jobs import ALL_PAIRS, FINISHED, get_job, observations
 from .common import Figure, add_note, figure_json, laid_out
 from .jobs import job_title, refuse_sba, stored_observations
 from .pair_surfaces import job_surrogate_pairs
@@ -26,12 +30,55 @@ from .surface_parts import (
 )
 
 SURROGATE_GRID_N = 50
+#: Finished jobs' figures kept: rebuilding BO's surrogate and J on a 50 × 50 grid of the
+#: training trials took 5-13 s a visit (issue 20 #7); each figure is a few hundred kB.
+CACHE_SIZE = 16
+
+_cache: OrderedDict[tuple[Any, ...], Figure] = OrderedDict()
+_lock = threading.Lock()
+
+
+def _finished_key(session: Session, job: TuningJobRow, grid_n: int) -> tuple[Any, ...] | None:
+    """What a finished job's figure depends on (None for a job still going: not kept)."""
+    if job.status not in FINISHED:
+        return None
+    count = session.scalar(
+        select(func.count()).select_from(BoObservationRow).where(BoObservationRow.job_id == job.id)
+    )
+    ids = [int(k) for k in job.label_revisions or {}]
+    revisions = sorted(
+        (int(i), int(r))
+        for i, r in session.execute(
+            select(TrialRow.id, TrialRow.label_revision).where(TrialRow.id.in_(ids))
+        )
+    )  # the J grid is computed on the training trials' current labels
+    when = job.finished_at.isoformat() if job.finished_at else None
+    url = str(session.get_bind().engine.url)
+    return (url, job.id, job.status, when, count, tuple(revisions), grid_n)
 
 
 def job_surrogate(session: Session, *, job_id: int, grid_n: int = SURROGATE_GRID_N) -> Figure:
-    """BO: surrogate mean and acquisition with the samples in order, beside GSA's J grid."""
+    """BO: surrogate mean and acquisition with the samples in order, beside GSA's J grid.
+
+    A finished job's figure is kept (``CACHE_SIZE``) until its trials' labels change.
+    """
     job = get_job(session, job_id=job_id)
     refuse_sba(job, "surface")
+    key = _finished_key(session, job, grid_n)
+    with _lock:
+        if key is not None and key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+    figure = _job_surrogate(session, job=job, grid_n=grid_n)
+    if key is not None:
+        with _lock:
+            _cache[key] = figure
+            while len(_cache) > CACHE_SIZE:
+                _cache.popitem(last=False)
+    return figure
+
+
+def _job_surrogate(session: Session, *, job: TuningJobRow, grid_n: int) -> Figure:
     if job.pair == ALL_PAIRS:
         return job_surrogate_pairs(session, job=job, grid_n=grid_n)
     pair = Pair.parse(job.pair)
