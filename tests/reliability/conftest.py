@@ -15,9 +15,11 @@ from api.conftest import (  # noqa: F401  (fixtures shared with the API tests)
     anyio_backend,
     api,
     broker,
+    postgres_template,
     postgres_url,
     redis_url,
     settings,
+    sqlite_template,
 )
 
 FULL = os.environ.get("EXOTUNE_RELIABILITY") == "full"
