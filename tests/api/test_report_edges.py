@@ -31,8 +31,7 @@ PERSON_FILE = "Mueller_Hans_walk1.csv"
 @pytest.fixture(autouse=True)
 def _no_cached_pdfs() -> None:
     """Forget the process's PDFs: the SQLite and PostgreSQL runs build the same documents."""
-    with pdf._cache_lock:
-        pdf._cache.clear()
+    pdf._cache.clear()
 
 
 def cut(start: int, stop: int) -> Trial:

@@ -56,7 +56,10 @@ function actorCell(e) {
     return h("span", {}, badge(kind, "neutral"), rest.length ? " " : null,
       rest.length ? h("span", { class: "fleet-code" }, rest.join(":")) : null);
   }
-  return h("span", { class: "fleet-actor" }, e.actor);
+  // An email wraps before its "@" (and after its dots) rather than mid-word (issue 20 #10).
+  const parts = e.actor.split(/(?=@)|(?<=\.)/);
+  return h("span", { class: "fleet-actor" },
+    parts.flatMap((part, i) => (i ? [h("wbr"), part] : [part])));
 }
 
 function entityCell(e) {

@@ -15,10 +15,10 @@ import signal
 import subprocess
 import tempfile
 import threading
-from collections import OrderedDict
 from pathlib import Path
 
 from ..errors import AppError
+from ..lru import Lru
 
 RENDER_TIMEOUT_S = 60.0
 #: What a request refused while another prints is told to wait (a print takes a few seconds).
@@ -28,8 +28,7 @@ CANDIDATES = ("chromium", "chromium-browser", "google-chrome")
 CACHE_SIZE = 16
 
 _render_lock = threading.Lock()
-_cache: OrderedDict[str, bytes] = OrderedDict()
-_cache_lock = threading.Lock()
+_cache: Lru[bytes] = Lru(CACHE_SIZE)
 
 
 class RendererUnavailableError(AppError):
@@ -93,13 +92,7 @@ def html_to_pdf(
 
 
 def _cached(key: str | None) -> bytes | None:
-    if key is None:
-        return None
-    with _cache_lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key]
-    return None
+    return None if key is None else _cache.get(key)
 
 
 def _print(html: str, *, chromium: str, key: str | None, timeout_s: float) -> bytes:
@@ -150,8 +143,5 @@ def _print(html: str, *, chromium: str, key: str | None, timeout_s: float) -> by
             )
         pdf = target.read_bytes()
     if key is not None:
-        with _cache_lock:
-            _cache[key] = pdf
-            while len(_cache) > CACHE_SIZE:
-                _cache.popitem(last=False)
+        _cache.put(key, pdf)
     return pdf

@@ -16,8 +16,6 @@ each labelled trial's label revision and chunks), so a list costs replays only a
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,14 +32,14 @@ from ..db.models import (
     VisitSessionRow,
 )
 from ..errors import AppError
+from ..lru import Lru
 from .evaluation import evaluate_trial
 
 TRANSITION_NAMES = [t.value for t in TRANSITIONS]
 #: Subjects' answers kept (each a few numbers).
 CACHE_SIZE = 4096
 
-_cache: OrderedDict[tuple[Any, ...], dict[str, Any] | None] = OrderedDict()
-_lock = threading.Lock()
+_cache: Lru[dict[str, Any] | None] = Lru(CACHE_SIZE)
 
 
 def pooled(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -156,11 +154,10 @@ def device_accuracy(
             continue
         set_key = ("table_i", subject.exo_model) if approved is None else ("set", approved.id)
         key = (url, subject.id, set_key, tuple(trials[subject.id]))
-        with _lock:
-            if key in _cache:
-                _cache.move_to_end(key)
-                out[subject.id] = _cache[key]
-                continue
+        kept, value = _cache.lookup(key)
+        if kept:
+            out[subject.id] = value
+            continue
         found = _evaluate(
             session, [t[0] for t in trials[subject.id]], None if approved is None else approved.id
         )
@@ -169,9 +166,6 @@ def device_accuracy(
                 "set": "table_i" if approved is None else "approved",
                 "version": None if approved is None else approved.version,
             }
-        with _lock:
-            _cache[key] = found
-            while len(_cache) > CACHE_SIZE:
-                _cache.popitem(last=False)
+        _cache.put(key, found)
         out[subject.id] = found
     return out

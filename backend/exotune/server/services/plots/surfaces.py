@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -14,6 +12,7 @@ from sqlalchemy.orm import Session
 from ....core.tuning import Observation, SurrogateGrid
 from ....core.types import Pair
 from ...db.models import BoObservationRow, TrialRow, TuningJobRow
+from ...lru import Lru
 from ...serialization import finite_list
 from ..jobs import ALL_PAIRS, FINISHED, get_job, observations
 from .common import Figure, add_note, figure_json, laid_out
@@ -34,8 +33,7 @@ SURROGATE_GRID_N = 50
 #: training trials took 5-13 s a visit (issue 20 #7); each figure is a few hundred kB.
 CACHE_SIZE = 16
 
-_cache: OrderedDict[tuple[Any, ...], Figure] = OrderedDict()
-_lock = threading.Lock()
+_cache: Lru[Figure] = Lru(CACHE_SIZE)
 
 
 def _finished_key(session: Session, job: TuningJobRow, grid_n: int) -> tuple[Any, ...] | None:
@@ -65,16 +63,12 @@ def job_surrogate(session: Session, *, job_id: int, grid_n: int = SURROGATE_GRID
     job = get_job(session, job_id=job_id)
     refuse_sba(job, "surface")
     key = _finished_key(session, job, grid_n)
-    with _lock:
-        if key is not None and key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key]
+    found = None if key is None else _cache.get(key)
+    if found is not None:
+        return found
     figure = _job_surrogate(session, job=job, grid_n=grid_n)
     if key is not None:
-        with _lock:
-            _cache[key] = figure
-            while len(_cache) > CACHE_SIZE:
-                _cache.popitem(last=False)
+        _cache.put(key, figure)
     return figure
 
 

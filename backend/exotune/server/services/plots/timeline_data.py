@@ -10,8 +10,6 @@ A new chunk, a label edit or other thresholds make a new key; nothing is ever st
 from __future__ import annotations
 
 import json
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +26,7 @@ from ....core.trial import Trial
 from ....core.types import MODES, ThresholdSet
 from ...db.models import SampleChunkRow, SubjectRow, TrialRow
 from ...errors import ConflictError, InvalidInputError
+from ...lru import Lru
 from ..samples import active_labels, core_trial, load_samples
 from ..trial_rows import time_origin_s
 from .common import FloatArray
@@ -50,8 +49,7 @@ class TimelineData:
     origin_s: float
 
 
-_cache: OrderedDict[tuple[Any, ...], TimelineData] = OrderedDict()
-_lock = threading.Lock()
+_cache: Lru[TimelineData] = Lru(CACHE_SIZE)
 
 
 def timeline_data(
@@ -72,15 +70,11 @@ def timeline_data(
         trial.label_revision,
         json.dumps(thresholds.to_dict(), sort_keys=True),
     )
-    with _lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key]
+    found = _cache.get(key)
+    if found is not None:
+        return found
     data = _analyse(session, trial=trial, subject=subject, thresholds=thresholds)
-    with _lock:
-        _cache[key] = data
-        while len(_cache) > CACHE_SIZE:
-            _cache.popitem(last=False)
+    _cache.put(key, data)
     return data
 
 
