@@ -25,12 +25,12 @@ typecheck: $(STAMP)
 
 # pytest in two passes: every test not marked `serial`, then the `serial` ones (load figures;
 # kills, restarts and full disks) alone. Either pass fails the target on a failed test or when it
-# collects nothing (pytest exits 5). PYTEST_WORKERS > 0 runs the first pass on that many
-# pytest-xdist workers (a file per worker; each worker has its own databases, Redis number,
-# temporary directories and ports: tests/*/conftest.py). Measured on the 2-core machine the suite
-# is CPU-bound and 3 workers were slower than one process (docs/benchmarks.md, "Test suite wall
-# time"), so the default is one process; on a machine with more cores try `make unit PYTEST_WORKERS=4`.
-PYTEST_WORKERS ?= 0
+# collects nothing (pytest exits 5). The first pass runs on PYTEST_WORKERS pytest-xdist workers
+# (a whole file per worker; each worker has its own databases, Redis number, temporary
+# directories and ports: tests/*/conftest.py); PYTEST_WORKERS=0 runs it in one process. On the
+# 2-core machine 2 workers took the first pass from ~80 to ~39 min: one process left a core idle
+# through the API, unit and CLI files (docs/benchmarks.md, "Test suite wall time").
+PYTEST_WORKERS ?= 2
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not serial"

@@ -70,7 +70,18 @@ export async function requestFull(method, path, { body, query, headers = {}, sig
   const type = response.headers.get("content-type") || "";
   if (response.status !== 204) {
     if (type.includes("json")) {
-      try { data = await response.json(); } catch { data = null; }
+      try {
+        data = await response.json();
+      } catch (err) {
+        // The body broke off (the page left, the connection dropped): not an empty answer.
+        if (err && err.name === "AbortError") throw err;
+        if (signal && signal.aborted) throw new DOMException("The request was aborted.", "AbortError");
+        if (response.ok) {
+          throw new ApiError(0, "The server's answer was cut off: check the network connection "
+            + "and try again.");
+        }
+        data = null;
+      }
     } else {
       data = await response.text();
     }

@@ -56,6 +56,11 @@ def _cli(env: dict[str, str], *args: str, stdin: str = "") -> subprocess.Complet
     )
 
 
+#: How long ``exotune serve`` may take to answer /readyz: ``--demo`` seeds first (three BO step
+#: jobs of its finished run), which took over 60 s beside another pytest worker on 2 cores.
+READY_TIMEOUT_S = 240.0
+
+
 @contextmanager
 def running_server(env: dict[str, str], *args: str) -> Iterator[tuple[httpx.Client, list[str]]]:
     """``exotune serve ARGS`` until it answers /readyz; yields a client and its output so far."""
@@ -67,7 +72,8 @@ def running_server(env: dict[str, str], *args: str) -> Iterator[tuple[httpx.Clie
     base = f"http://127.0.0.1:{env['EXOTUNE_PORT']}"
     try:
         with httpx.Client(base_url=base, timeout=30) as client:
-            for _ in range(600):
+            deadline = time.monotonic() + READY_TIMEOUT_S
+            while time.monotonic() < deadline:
                 if process.poll() is not None:
                     raise AssertionError(f"exotune serve exited:\n{log.read_text()}")
                 try:
