@@ -40,8 +40,12 @@ async def test_the_subject_accuracy_is_what_the_device_runs_over_every_labelled_
     clinician, subject_id, trial_ids = await _subject_with_trials(api)
 
     async def shown() -> dict[str, Any]:
-        one = await api.client.get(f"{API}/subjects/{subject_id}", headers=clinician)
+        one = await api.client.get(
+            f"{API}/subjects/{subject_id}", params={"accuracy": "true"}, headers=clinician
+        )
         assert one.status_code == 200, one.text
+        bare = await api.client.get(f"{API}/subjects/{subject_id}", headers=clinician)
+        assert bare.json()["accuracy"] is None  # only when asked: it replays the trials
         listed = await api.client.get(
             f"{API}/subjects", params={"accuracy": "true"}, headers=clinician
         )

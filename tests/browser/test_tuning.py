@@ -483,7 +483,10 @@ def test_a_set_not_offered_is_approved_only_despite_each_regression(
     row = page.locator(f'[data-hook="subject-set-row"][data-set-id="{proposed["id"]}"]')
     expect(row.locator('[data-hook="subject-set-not-offered"]')).to_have_text("was not offered")
     # one accuracy (issue 20 #5): the approved set over every labelled trial, false switches beside
-    accuracy = demo_server.client("clinician").get(f"/subjects/{subject_id}").json()["accuracy"]
+    measured = demo_server.client("clinician").get(
+        f"/subjects/{subject_id}", params={"accuracy": True}
+    )
+    accuracy = measured.json()["accuracy"]
     assert (accuracy["set"], accuracy["version"]) == ("approved", proposed["version"])
     expect(page.locator('[data-hook="subject-accuracy"]')).to_contain_text(
         f"{accuracy['accuracy']:.1f} % ({accuracy['detected']}/{accuracy['labelled']})"

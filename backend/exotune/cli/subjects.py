@@ -134,7 +134,7 @@ def list_cmd(
             raise UsageError(f"--q is part of a code: at most {MAX_QUERY} characters")
         with database() as sessions, transaction(sessions) as session:
             rows = _every(lambda offset: list_subjects(session, q=q, limit=PAGE, offset=offset))
-            found = [SubjectOut.model_validate(v) for v in views(session, rows)]
+            found = [SubjectOut.model_validate(v) for v in views(session, rows, accuracy=True)]
     if json_mode:
         emit_json([s.model_dump(mode="json") for s in found])
     else:
@@ -161,7 +161,7 @@ def show_cmd(
                 row = get_subject_by_code(session, code=code)
             except NotFoundError as exc:
                 raise UsageError(f"{exc.message} `exotune subjects list` shows them.") from None
-            subject = SubjectOut.model_validate(subject_view(session, subject=row))
+            subject = SubjectOut.model_validate(subject_view(session, subject=row, accuracy=True))
             visits = [SessionListItem.model_validate(v) for v in _sessions_of(session, subject.id)]
             sets = [
                 ThresholdSetOut.model_validate(v)

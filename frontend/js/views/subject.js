@@ -31,13 +31,9 @@ function thresholdsTable(document, hookName) {
 }
 
 function header(subject, sets) {
-  // One accuracy (docs/api.md "Accuracy"): what the device runs, over every labelled trial.
-  const a = subject.accuracy;
-  const accuracy = accuracyText(a)
-    ? h("span", { hook: "subject-accuracy" }, accuracyText(a), h("span", { class: "muted small" },
-      ` — ${a.set === "approved" ? `approved v${a.version}` : "Table I defaults"} over `
-      + `${a.trials} labelled trial${a.trials === 1 ? "" : "s"}`))
-    : h("span", { class: "muted", hook: "subject-accuracy" }, "no labelled trials yet");
+  // One accuracy (docs/api.md "Accuracy"): filled in once measured (render() asks for it).
+  const accuracy = h("span", { hook: "subject-accuracy-cell" },
+    h("span", { class: "muted small", hook: "subject-accuracy-pending" }, "measuring…"));
   const approved = subject.approved_version !== null && subject.approved_version !== undefined
     ? h("span", {}, `version ${subject.approved_version} `, badge("approved", "ok"))
     : h("span", { class: "muted" }, "none yet (Table I defaults)");
@@ -64,6 +60,27 @@ function header(subject, sets) {
       h("a", { class: "button", href: `${api.API}/subjects/${subject.id}/report.html`,
         target: "_blank", rel: "noopener", hook: "subject-report-html" }, "Report (HTML)")),
     h("dl", { class: "facts" }, facts.map(([k, v]) => h("div", {}, h("dt", {}, k), h("dd", {}, v)))));
+}
+
+/** What the device runs, over every labelled trial (`GET /subjects/{id}?accuracy=true`). */
+function accuracyContent(a) {
+  const text = accuracyText(a);
+  if (!text) return h("span", { class: "muted", hook: "subject-accuracy" }, "no labelled trials yet");
+  return h("span", { hook: "subject-accuracy" }, text, h("span", { class: "muted small" },
+    ` — ${a.set === "approved" ? `approved v${a.version}` : "Table I defaults"} over `
+    + `${a.trials} labelled trial${a.trials === 1 ? "" : "s"}`));
+}
+
+/** Measure the subject's accuracy after the page is drawn (it replays the labelled trials). */
+async function fillAccuracy(main, subjectId, opts) {
+  const cell = () => main.querySelector('[data-hook="subject-accuracy-cell"]');
+  try {
+    const measured = await api.get(`/subjects/${subjectId}`, { accuracy: true }, opts);
+    if (cell()) replace(cell(), accuracyContent(measured.accuracy));
+  } catch (err) {
+    if (err.name === "AbortError") return;
+    if (cell()) replace(cell(), h("span", { class: "muted", title: err.message }, "not measured"));
+  }
 }
 
 function trialsSection(result) {
@@ -214,5 +231,6 @@ export async function render(main, ctx) {
     icfSection(c, plots),
     h("div", { class: "grid-2" }, jobsSection(jobs), tunePanel(c, trials))));
   document.title = `${subject.code} · exotune`;
+  void fillAccuracy(main, subjectId, opts);
   return () => plots.forEach(purge);
 }

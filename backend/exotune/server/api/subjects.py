@@ -47,10 +47,22 @@ def list_subjects(
 
 
 @router.get("/{subject_id}", responses=_404)
-def get_subject(subject_id: int, session: SessionDep, _user: CurrentUser) -> SubjectOut:
+def get_subject(
+    subject_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    accuracy: Annotated[
+        bool,
+        Query(
+            description="Also the subject's `accuracy` (replays its labelled trials not replayed "
+            "since they changed; null without this)."
+        ),
+    ] = False,
+) -> SubjectOut:
     """Show one subject with its summary."""
     subject = subjects.get_subject(session, subject_id=subject_id)
-    return SubjectOut.model_validate(subjects.subject_view(session, subject=subject))
+    view = subjects.subject_view(session, subject=subject, accuracy=accuracy)
+    return SubjectOut.model_validate(view)
 
 
 @router.get("/{subject_id}/trials", responses=_404)

@@ -194,7 +194,7 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
 
 
 def views(
-    session: Session, found: list[SubjectRow], *, accuracy: bool = True
+    session: Session, found: list[SubjectRow], *, accuracy: bool = False
 ) -> list[dict[str, Any]]:
     """Subjects as the API shows them: their fields, their summary and (``accuracy``) the
     accuracy of what their device runs, which replays every labelled trial not cached yet."""
@@ -209,9 +209,11 @@ def views(
     ]
 
 
-def subject_view(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
-    """One subject as the API shows it: its fields and its summary."""
-    return views(session, [subject])[0]
+def subject_view(
+    session: Session, *, subject: SubjectRow, accuracy: bool = False
+) -> dict[str, Any]:
+    """One subject as the API shows it: its fields, its summary and (``accuracy``) its accuracy."""
+    return views(session, [subject], accuracy=accuracy)[0]
 
 
 def list_trials(
