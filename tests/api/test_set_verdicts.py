@@ -236,3 +236,17 @@ async def test_a_set_that_changes_nothing_the_device_runs_is_not_approved(api: A
     refused = await _approve(api, defaults_id, clinician, [UNPROVEN])
     assert refused.status_code == 409, refused.text
     assert "has the Table I defaults the device runs" in refused.json()["detail"]
+
+    # an exoskeleton without Table I defaults runs nothing until a set is approved: no 500
+    with api.db() as s:
+        other = make_subject(s, code="SIM-203", exo_model="other")
+        first = ThresholdSetRow(
+            subject_id=other.id, version=1, status="proposed",
+            document=ThresholdSet.default("ewalk").to_dict(), source_method="manual",
+            metrics={"offered": False, "approve_despite": [UNPROVEN], "judged": {"at": "proposal"}},
+        )  # fmt: skip
+        s.add(first)
+        s.flush()
+        first_id = first.id
+    approved = await _approve(api, first_id, clinician, [UNPROVEN])
+    assert approved.status_code == 200, approved.text

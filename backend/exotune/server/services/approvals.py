@@ -19,7 +19,7 @@ from typing import Any
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, aliased
 
-from ...core.types import ThresholdSet
+from ...core.types import EXO_MODELS, ThresholdSet
 from .. import authz
 from ..db.base import utcnow
 from ..db.models import AuthTokenRow, SubjectRow, ThresholdSetRow, TuningJobRow, UserRow
@@ -228,6 +228,8 @@ def _require_a_change(
             )
         return
     exo_model = session.get_one(SubjectRow, row.subject_id).exo_model
+    if exo_model not in EXO_MODELS:
+        return  # no Table I defaults (an "other" exoskeleton): nothing runs without a set
     if ThresholdSet.default(exo_model) == proposed:
         raise ConflictError(
             f"Version {row.version} has the Table I defaults the device runs when nothing is "
