@@ -23,7 +23,7 @@ from ..errors import ConflictError, NotFoundError
 from ..schemas.trials import SessionCreate
 from . import audit, exploration, personalization_end
 from .common import get_or_404
-from .trial_rows import first_sample_s, get_trial, missing_seqs, seq_ranges, time_origin_s
+from .trial_rows import get_trial, missing_seqs, seq_ranges, time_origin_s
 
 
 def create_session(
@@ -240,11 +240,12 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
     """A trial's metadata with chunk and sample counts, received and missing seqs, labels."""
     trial = get_trial(session, trial_id=trial_id)
     rows = session.execute(
-        select(SampleChunkRow.seq, SampleChunkRow.n_samples)
+        select(SampleChunkRow.seq, SampleChunkRow.n_samples, SampleChunkRow.t0_s)
         .where(SampleChunkRow.trial_id == trial.id)
         .order_by(SampleChunkRow.seq)
     ).all()
-    seqs = [seq for seq, _ in rows]
+    seqs = [seq for seq, _, _ in rows]
+    first_sample_s = min((float(t0) for _, _, t0 in rows), default=None)
     labels = session.scalar(
         select(func.count())
         .select_from(LabelRow)
@@ -255,9 +256,9 @@ def trial_summary(session: Session, *, trial_id: int) -> dict[str, Any]:
         "started_at stopped_at labels_done_at"
     ).split()
     return {name: getattr(trial, name) for name in fields} | {
-        "time_origin_s": time_origin_s(trial, first_sample_s(session, trial_id=trial.id)),
+        "time_origin_s": time_origin_s(trial, first_sample_s),
         "chunk_count": len(rows),
-        "sample_count": sum(n for _, n in rows),
+        "sample_count": sum(n for _, n, _ in rows),
         "received_seqs": seq_ranges(seqs),
         "missing_seqs": missing_seqs(seqs),
         "label_count": labels or 0,

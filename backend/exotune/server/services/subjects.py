@@ -132,26 +132,23 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
     if not subject_ids:
         return {}
     ids = list(subject_ids)
-    last_trial = _by_subject(
-        session,
-        select(VisitSessionRow.subject_id, func.max(TrialRow.started_at))
-        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
-        .where(VisitSessionRow.subject_id.in_(ids))
-        .group_by(VisitSessionRow.subject_id),
-    )
     last_session = _by_subject(
         session,
         select(VisitSessionRow.subject_id, func.max(VisitSessionRow.started_at))
         .where(VisitSessionRow.subject_id.in_(ids))
         .group_by(VisitSessionRow.subject_id),
     )
-    trials = _by_subject(
-        session,
-        select(VisitSessionRow.subject_id, func.count(TrialRow.id))
-        .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
-        .where(VisitSessionRow.subject_id.in_(ids))
-        .group_by(VisitSessionRow.subject_id),
-    )
+    trials = {  # subject id → (trials, the newest trial's start)
+        subject_id: (count, newest)
+        for subject_id, count, newest in session.execute(
+            select(
+                VisitSessionRow.subject_id, func.count(TrialRow.id), func.max(TrialRow.started_at)
+            )
+            .join(TrialRow, TrialRow.session_id == VisitSessionRow.id)
+            .where(VisitSessionRow.subject_id.in_(ids))
+            .group_by(VisitSessionRow.subject_id)
+        )
+    }
     labelled = _by_subject(
         session,
         select(VisitSessionRow.subject_id, func.count(distinct(TrialRow.id)))
@@ -180,8 +177,8 @@ def summaries(session: Session, *, subject_ids: list[int]) -> dict[int, dict[str
         accuracy = None if row is None else (row.metrics or {}).get("after_overall_accuracy")
         out[subject_id] = {
             "last_session_at": last_session.get(subject_id),
-            "last_trial_at": last_trial.get(subject_id),
-            "trial_count": int(trials.get(subject_id, 0)),
+            "last_trial_at": trials.get(subject_id, (0, None))[1],
+            "trial_count": int(trials.get(subject_id, (0, None))[0]),
             "labelled_trial_count": int(labelled.get(subject_id, 0)),
             "approved_version": None if row is None else row.version,
             "approved_set_id": None if row is None else row.id,

@@ -62,14 +62,6 @@ def _named_start(value: object) -> float | None:
     return number if math.isfinite(number) else None
 
 
-def first_sample_s(session: Session, *, trial_id: int) -> float | None:
-    """The time of a trial's first stored sample (its earliest chunk's t0), or None."""
-    found = session.scalar(
-        select(func.min(SampleChunkRow.t0_s)).where(SampleChunkRow.trial_id == trial_id)
-    )
-    return None if found is None else float(found)
-
-
 def seq_ranges(seqs: list[int]) -> list[dict[str, int]]:
     """Sorted seqs as runs ``{first, last}`` without gaps."""
     runs: list[dict[str, int]] = []
