@@ -12,21 +12,6 @@ export function createAccuracy(page) {
   const accuracyEl = h("div", { hook: "trial-evaluation" });
   const detectionsEl = h("div", { hook: "trial-detections" });
 
-  let shown = null; // the report on the page
-  let shownOrigin = null; // the time origin its detections table was drawn with
-
-  /** The labelled transitions, counted from the trial's start (again when that becomes known). */
-  function renderDetections() {
-    if (!shown) return;
-    shownOrigin = state.origin;
-    replace(detectionsEl, detectionsTable(shown));
-  }
-
-  /** The timeline learnt the time origin: redraw the detections if they were drawn without it. */
-  function originKnown() {
-    if (shown && shownOrigin !== state.origin) renderDetections();
-  }
-
   async function load() {
     if (ctx.signal.aborted) return;
     const seq = ++state.seq.evaluation;
@@ -37,15 +22,13 @@ export function createAccuracy(page) {
         { signal: page.controllerFor("evaluation") });
       if (seq !== state.seq.evaluation) return;
       replace(accuracyEl, accuracyTable(report), feelTable(report));
-      shown = report;
-      renderDetections();
+      replace(detectionsEl, detectionsTable(report));
     } catch (err) {
       if (isAbort(err) || seq !== state.seq.evaluation) return;
       const next = err.status === 409 && /no labels/i.test(err.message)
         ? " Add labels below, or label the trial on the live page while it is recorded." : "";
       replace(accuracyEl, h("p", { class: "review-error", hook: "trial-evaluation-error", role: "status" },
         `No evaluation: ${err.message}${next}`));
-      shown = null;
       replace(detectionsEl);
     } finally {
       if (seq === state.seq.evaluation) accuracyEl.removeAttribute("aria-busy");
@@ -109,8 +92,8 @@ export function createAccuracy(page) {
     const trialReport = report.trials && report.trials[0];
     const detections = trialReport ? trialReport.detections : [];
     if (!detections.length) return h("p", { class: "muted small" }, "No labelled transitions.");
-    if (state.origin === null) return h("p", { class: "muted small" }, "Loading the trial's times…");
-    const origin = state.origin;
+    // From the trial's start (GET /trials/{id} time_origin_s: known before anything loads).
+    const origin = state.origin !== null ? state.origin : 0;
     return [h("h3", {}, "Labelled transitions"), table([
       { label: "Transition", value: (d) => d.transition },
       { label: "Labelled at", value: (d) => sec(d.gt_time_s - origin), num: true },
@@ -123,5 +106,5 @@ export function createAccuracy(page) {
     ], detections, { hookName: "trial-detection-table", rowHook: (d) => ({ transition: d.transition }) })];
   }
 
-  return { accuracyEl, detectionsEl, load, originKnown };
+  return { accuracyEl, detectionsEl, load };
 }

@@ -67,7 +67,6 @@ export function createTimeline(page) {
       plotStatus.textContent = shownText(meta);
       updateWhere();
       if (state.labels.length || state.origin !== null) page.labels.render();
-      if (page.accuracy) page.accuracy.originKnown();
       plotEl.dataset.loading = "false";
     } catch (err) {
       if (isAbort(err) || seq !== state.seq.timeline) return;

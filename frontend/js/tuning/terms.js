@@ -95,3 +95,9 @@ export function accuracyText(a) {
   const switches = `${a.false_switches} false switch${a.false_switches === 1 ? "" : "es"}`;
   return `${a.accuracy.toFixed(1)} % (${a.detected}/${a.labelled}) · ${switches}`;
 }
+
+/** What that accuracy was measured with and on: "approved v2 over 5 labelled trials". */
+export function accuracyBasis(a) {
+  return `${a.set === "approved" ? `approved v${a.version}` : "Table I defaults"} over `
+    + `${a.trials} labelled trial${a.trials === 1 ? "" : "s"}`;
+}

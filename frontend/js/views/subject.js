@@ -5,8 +5,8 @@ import * as api from "../api.js";
 import { plotInto, purge } from "../charts/plot.js";
 import { TRANSITIONS, badge, empty, h, replace, table, when } from "../dom.js";
 import { people } from "../people.js";
-import { METHODS, accuracyText, jobBadge, num, pairLabel, perMinute, percent, setBadge, unitOf }
-  from "../tuning/terms.js";
+import { METHODS, accuracyBasis, accuracyText, jobBadge, num, pairLabel, perMinute, percent, setBadge,
+  unitOf } from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
 
 const TRIAL_KIND = { recording: "warn", stopped: "neutral", imported: "neutral" };
@@ -66,9 +66,8 @@ function header(subject, sets) {
 function accuracyContent(a) {
   const text = accuracyText(a);
   if (!text) return h("span", { class: "muted", hook: "subject-accuracy" }, "no labelled trials yet");
-  return h("span", { hook: "subject-accuracy" }, text, h("span", { class: "muted small" },
-    ` — ${a.set === "approved" ? `approved v${a.version}` : "Table I defaults"} over `
-    + `${a.trials} labelled trial${a.trials === 1 ? "" : "s"}`));
+  return h("span", { hook: "subject-accuracy" }, text,
+    h("span", { class: "muted small" }, ` — ${accuracyBasis(a)}`));
 }
 
 /** Measure the subject's accuracy after the page is drawn (it replays the labelled trials). */

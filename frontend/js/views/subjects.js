@@ -2,7 +2,7 @@
 // trials and approved thresholds, and (clinician and up) a form to create a pseudonymous subject.
 
 import * as api from "../api.js";
-import { accuracyText } from "../tuning/terms.js";
+import { accuracyBasis, accuracyText } from "../tuning/terms.js";
 import { badge, empty, field, h, replace, showError, table, when } from "../dom.js";
 
 // The server's pattern for pseudonymous codes (schemas/common.py CODE_PATTERN).
@@ -51,9 +51,7 @@ function accuracyContent(s, measured) {
   if (!measured) return h("span", { class: "muted small", hook: "subjects-accuracy-pending" }, "measuring…");
   const text = accuracyText(s.accuracy);
   if (!text) return h("span", { class: "muted" }, s.labelled_trial_count ? "—" : "no labelled trials");
-  return h("span", { hook: "subjects-accuracy", title: `${s.accuracy.set === "approved"
-    ? `approved v${s.accuracy.version}` : "Table I defaults"} over ${s.accuracy.trials} labelled trial(s)` },
-  text);
+  return h("span", { hook: "subjects-accuracy", title: accuracyBasis(s.accuracy) }, text);
 }
 
 function accuracy(s) {
