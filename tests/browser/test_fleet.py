@@ -183,12 +183,16 @@ def test_admin_lists_devices_and_registers_one(page: Page, demo_server: DemoServ
     screenshot(page, "devices", docs=True)
 
 
+VERIFY_TIMEOUT_MS = 30_000
+
+
 def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServer) -> None:
     login(page, demo_server, "admin")
     page.goto("/#/audit")
     expect(page.locator('main[data-ready="audit"]')).to_be_visible()
+    # Verifying walks the whole chain: beside another worker's tests it can take over 5 s.
     expect(page.locator(sel("audit-verify-status"))).to_contain_text(
-        re.compile(r"Chain verified: \d+ entries intact")
+        re.compile(r"Chain verified: \d+ entries intact"), timeout=VERIFY_TIMEOUT_MS
     )
     rows = page.locator(sel("audit-row"))
     expect(rows.first).to_be_visible()
@@ -209,7 +213,7 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
     expect(first.locator(sel("audit-diff-table"))).to_contain_text("code")
 
     page.locator(sel("audit-verify-again")).click()
-    expect(page.locator(sel("audit-verify-ok"))).to_be_visible()
+    expect(page.locator(sel("audit-verify-ok"))).to_be_visible(timeout=VERIFY_TIMEOUT_MS)
     page.locator(sel("audit-filter-clear")).click()
     expect(rows).to_have_count(total)
 
