@@ -23,6 +23,11 @@ SUBJECT = "SIM-003"  # the subject of the device's open demo session
 STEP_1_TUNING = (
     r"Step 1 is tuning on \d+ labelled trial\(s\) \(tuning job \d+, (queued|running)\)\."
 )
+# Before step 1 is queued, while the demo's stopped trials are not yet quiet for the run's 12.5 s.
+WAITING_FOR_QUIET = re.escape(
+    "A stopped trial with labels: mark its labels done, or leave them unchanged for 12.5 s "
+    "after the stop, and the next step starts."
+)
 
 
 def hook(page: Page, name: str) -> Any:
@@ -86,9 +91,10 @@ def test_a_clinician_starts_and_stops_a_run_that_an_observer_follows_read_only(
     assert run["quiet_s"] == 12.5
     assert run["created_by_email"] == demo_server.accounts["clinician"].email
     # Its first step may be queued or already running by the time the page shows it, or not
-    # yet queued when the demo's trials stopped less than the quiet time ago.
+    # yet queued when the demo's trials stopped less than the quiet time ago; the page may also
+    # show the state of its last poll, before the one the API answered just now.
     waiting = re.escape(run["waiting_for"]).replace(r"queued", "(queued|running)")
-    either = re.compile(f"^({waiting}|{STEP_1_TUNING})$")
+    either = re.compile(f"^({waiting}|{STEP_1_TUNING}|{WAITING_FOR_QUIET})$")
     expect(hook(page, "live-run-waiting")).to_have_text(either)
     expect(hook(page, "live-run-evaluations")).to_have_text(
         "Evaluations: W-SA/SA-W 0 of 24 · W-SD/SD-W 0 of 24"

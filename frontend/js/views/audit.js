@@ -281,5 +281,8 @@ export async function render(main, ctx) {
     chain.el,
     form, count, list,
     h("div", { class: "row fleet-more" }, more, end));
-  await Promise.all([chain.verify(), page(true)]);
+  // The page is ready with its entries; the chain's verification walks the whole log and
+  // fills its panel when it is done (it may take seconds on a long log).
+  chain.verify();
+  await page(true);
 }
