@@ -104,15 +104,15 @@ def test_a_lab_session_from_a_new_subject_to_the_device_applying_its_thresholds(
         device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
     import_recordings(demo_server, subject["id"])
 
-    # The live session: the device is still in a demo session; end it, start the trial.
+    # The live session: the demo left this device free, so the trial starts at once (a
+    # session of the subject opens on the device; no one else's has to end).
     hook(page, "subjects-start-live").click()
     expect(page.locator('main[data-ready="live"]')).to_be_visible()
     expect(hook(page, "live-subject")).to_have_value(str(subject["id"]))
     hook(page, "live-device").select_option(str(device["id"]))
     hook(page, "live-start").click()
-    expect(hook(page, "live-conflict")).to_be_visible()
-    hook(page, "live-end-session").click()
     expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
+    expect(hook(page, "live-conflict")).to_have_count(0)
     trial_id = int(hook(page, "live-trial").get_attribute("data-trial-id"))
 
     simulator(device["id"], DEVICE)

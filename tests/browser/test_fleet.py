@@ -136,7 +136,8 @@ def test_admin_lists_devices_and_registers_one(page: Page, demo_server: DemoServ
     expect(page.locator('main[data-ready="devices"]')).to_be_visible()
     header = page.locator(f"{sel('devices-table')} thead")
     expect(header).to_contain_text("desired → applied")
-    for serial, subject in (("EXO-DEMO-1", "SIM-003"), ("EXO-DEMO-2", "SIM-004")):
+    # The demo leaves EXO-DEMO-1 free and EXO-DEMO-2 on its personalization run's session.
+    for serial, subject in (("EXO-DEMO-1", "no open session"), ("EXO-DEMO-2", "SIM-004")):
         row = page.locator(sel("devices-row", serial=serial))
         expect(row.locator(sel("devices-desired"))).to_be_visible()
         expect(row.locator(sel("devices-applied"))).to_be_visible()

@@ -22,7 +22,8 @@ from playwright.sync_api import Page, expect
 from .conftest import DemoServer, allow_console_errors, login, screenshot
 
 DEVICE = "EXO-DEMO-1"
-SUBJECT = "SIM-001"  # not the subject of the device's open demo session (that is SIM-003)
+SUBJECT = "SIM-001"
+OTHER = "SIM-003"  # the subject whose open session the clinician's trial ends
 ROWS = '[data-hook="live-label"]'
 LABEL_POSTS = "**/api/v1/trials/*/labels"
 
@@ -93,7 +94,7 @@ def test_an_observer_cannot_put_a_device_on_a_subject(page: Page, demo_server: D
     expect(notice).to_contain_text("Only a clinician may put a device on a subject")
     expect(hook(page, "live-end-session")).to_have_count(0)  # nothing offered to end
     after = client.get("/sessions", params={"device_id": device_id, "open": True}).json()
-    assert after == before  # the demo's SIM-003 session is still the device's
+    assert after == before
 
     # The server refuses it too, whatever the page does.
     refused = client.post("/sessions", json={"subject_id": subject_id, "device_id": device_id})
@@ -115,10 +116,13 @@ def test_clinician_starts_and_labels_a_streaming_trial_through_reload_and_networ
     expect(hook(page, "live-status-clock")).to_have_attribute("data-offset-s", re.compile(r"\S"))
     expect(hook(page, "live-mode-walk")).to_be_disabled()
 
-    # The demo left the device in SIM-003's open session: the page offers to end it.
+    # The device is in another subject's open session: the page offers to end it.
+    other = next(s for s in client.get("/subjects").json() if s["code"] == OTHER)
+    opened = client.post("/sessions", json={"subject_id": other["id"], "device_id": device_id})
+    assert opened.status_code == 201, opened.text
     hook(page, "live-start").click()
     expect(hook(page, "live-conflict")).to_contain_text(f"{DEVICE} is in session")
-    expect(hook(page, "live-conflict")).to_contain_text("SIM-003")
+    expect(hook(page, "live-conflict")).to_contain_text(OTHER)
     hook(page, "live-end-session").click()
     expect(hook(page, "live-stop")).to_be_visible()
     trial_id = int(hook(page, "live-trial").get_attribute("data-trial-id"))

@@ -13,13 +13,16 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import httpx
 from playwright.sync_api import Browser, Page, Request, expect
+
+from exotune.core.sim import simulate_cohort
+from exotune.core.trialio import format_trial
+from exotune.server.demo import DEMO_EXO, DEMO_SEED, DEMO_SUBJECTS
 
 from .conftest import DemoServer, allow_console_errors, login, screenshot
 
 DEVICE = "EXO-DEMO-1"
-SUBJECT = "SIM-003"  # the subject of the device's open demo session
+SUBJECT = "SIM-003"  # its demo session ended: the tests open one on the free demo device
 STEP_1_TUNING = (
     r"Step 1 is tuning on \d+ labelled trial\(s\) \(tuning job \d+, (queued|running)\)\."
 )
@@ -34,12 +37,31 @@ def hook(page: Page, name: str) -> Any:
     return page.locator(f'[data-hook="{name}"]')
 
 
-def demo_session(client: httpx.Client) -> tuple[int, int, int]:
-    """(subject id, device id, session id) of the device's open demo session."""
-    subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
-    device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
-    sessions = client.get("/sessions", params={"device_id": device["id"], "open": True}).json()
-    session = next(s for s in sessions if s["subject_id"] == subject["id"])
+def demo_session(demo_server: DemoServer) -> tuple[int, int, int]:
+    """(subject id, device id, session id) of the subject's open session on the device.
+
+    The demo ended the subject's session and left the device free: the first call opens a
+    session of the subject on the device (as a clinician; only a clinician binds a device)
+    with the five labelled trials the demo seeded for it, later calls find that session."""
+    with demo_server.client("clinician") as client:
+        subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
+        device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
+        sessions = client.get("/sessions", params={"device_id": device["id"], "open": True})
+        session = next((s for s in sessions.json() if s["subject_id"] == subject["id"]), None)
+        if session is None:
+            body = {"subject_id": subject["id"], "device_id": device["id"]}
+            opened = client.post("/sessions", json=body)
+            assert opened.status_code == 201, opened.text
+            session = opened.json()
+            cohort = simulate_cohort(
+                DEMO_SUBJECTS, seed=DEMO_SEED, exo_model=DEMO_EXO, profile="mixed"
+            )
+            params, sims = next(c for c in cohort if c[0].code == SUBJECT)
+            for number, sim in enumerate(sims, start=1):
+                name = f"{params.code}-trial{number}.csv"
+                files = {"file": (name, format_trial(sim.trial), "text/csv")}
+                imported = client.post(f"/sessions/{session['id']}/trials/import", files=files)
+                assert imported.status_code == 201, imported.text
     return subject["id"], device["id"], session["id"]
 
 
@@ -52,7 +74,7 @@ def test_a_clinician_starts_and_stops_a_run_that_an_observer_follows_read_only(
     page: Page, browser: Browser, demo_server: DemoServer
 ) -> None:
     client = demo_server.client("clinician")
-    subject_id, device_id, session_id = demo_session(client)
+    subject_id, device_id, session_id = demo_session(demo_server)
     assert client.get(f"/sessions/{session_id}/personalization-runs").json() == []
 
     login(page, demo_server, "clinician")
@@ -142,7 +164,7 @@ def test_an_observer_says_a_stopped_trials_labels_are_done(
 ) -> None:
     allow_console_errors(page, "409")  # none expected; a refused repeat would say 409
     client = demo_server.client("observer")
-    subject_id, device_id, _session_id = demo_session(client)
+    subject_id, device_id, _session_id = demo_session(demo_server)
     login(page, demo_server, "observer")
     open_live(page, subject_id, device_id)
     expect(hook(page, "live-labels-done")).to_have_count(0)  # no trial on the page yet

@@ -9,10 +9,12 @@ its simulated outlier kind gets wrong), which the server runs as soon as it star
 *proposed* threshold set waiting for the clinician's approval; the admin account started the
 job, since who proposes a set does not sign it unless EXOTUNE_ALLOW_SELF_APPROVAL is set).
 
-That outlier's open session also holds a finished personalization run (docs/personalization.md):
-three steps over its first two, three and four trials, each a real tuning job run by the job
-runner while ``--demo`` seeds (a few seconds), BO going on from the step before, ended when its
-budget was spent. Its candidate did not train on the fifth trial: the scoreboard proves it there.
+That outlier's session is the only one left open (on EXO-DEMO-2, whose twin follows it;
+EXO-DEMO-1 is free, so a first live trial asks to end no one's session). It holds a finished
+personalization run (docs/personalization.md): three steps over its first two, three and four
+trials, each a real tuning job run by the job runner while ``--demo`` seeds (a few seconds), BO
+going on from the step before, ended when its budget was spent. Its candidate did not train on
+the fifth trial: the scoreboard proves it there.
 
 Everything goes through the same services as the API (audit entries included), in
 one transaction: the database is seeded completely or not at all. The data are
@@ -109,7 +111,6 @@ class _Outlier:
     subject_id: int
     pair: str
     session_id: int
-    session_open: bool
     trial_ids: tuple[int, ...]
 
 
@@ -129,6 +130,7 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...], l
     ]
     codes: list[str] = []
     outlier: _Outlier | None = None
+    held: set[int] = set()  # the device ids in an open session
     cohort = simulate_cohort(DEMO_SUBJECTS, seed=DEMO_SEED, exo_model=DEMO_EXO, profile="mixed")
     for index, (params, sims) in enumerate(cohort):
         meta = sims[0].trial.metadata
@@ -144,11 +146,10 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...], l
             ),
             actor=ACTOR,
         )
+        free = [d for d in devices if d.id not in held]
         visit = create_session(
             session,
-            session_in=SessionCreate(
-                subject_id=subject.id, device_id=devices[index % len(devices)].id
-            ),
+            session_in=SessionCreate(subject_id=subject.id, device_id=free[index % len(free)].id),
             user_id=clinician.id,
             actor=ACTOR,
         )
@@ -163,14 +164,15 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...], l
                 actor=ACTOR,
             )
             trial_ids.append(trial.id)
-        ends = index < len(cohort) - len(devices)
-        if ends:
-            # A device is worn by one subject at a time: the last subject per device
-            # keeps its session open (the device twin follows it), earlier ones end.
-            end_session(session, session_id=visit.id, actor=ACTOR)
         if outlier is None and meta.get("outlier_kind") in PAIR_OF_KIND:
+            # Its session stays open for the demo's personalization run (the device twin
+            # follows it); every other session ends, so the other device is free for the
+            # first live trial (it asks to end no one's session).
             pair = PAIR_OF_KIND[meta["outlier_kind"]]
-            outlier = _Outlier(subject.id, pair, visit.id, not ends, tuple(trial_ids))
+            outlier = _Outlier(subject.id, pair, visit.id, tuple(trial_ids))
+            held.add(free[index % len(free)].id)
+        else:
+            end_session(session, session_id=visit.id, actor=ACTOR)
         codes.append(params.code)
     steps: list[int] = []
     if outlier is not None:
@@ -180,8 +182,7 @@ def _seed(session: Session) -> tuple[tuple[DemoAccount, ...], tuple[str, ...], l
             job_in=TuningJobCreate(method="bo", pair=outlier.pair, iterations=30, seed=DEMO_SEED),
             user=users["admin"],  # the clinician signs its result: not who started it (four eyes)
         )
-        if outlier.session_open:
-            steps = _finished_run_steps(session, outlier, users["admin"])
+        steps = _finished_run_steps(session, outlier, users["admin"])
     return accounts, tuple(codes), steps
 
 

@@ -114,7 +114,7 @@ function deviceColumns(admin, sessionOf, rotate) {
       return s ? h("a", { href: `#/subjects/${s.subject_id}`, hook: "devices-subject",
         dataset: { focusKey: `subject-${d.id}` } }, s.subject_code,
       h("span", { class: "muted small" }, ` · session ${s.id}`))
-        : h("span", { class: "muted" }, "no open session");
+        : h("span", { class: "muted", hook: "devices-subject" }, "no open session");
     } },
     { label: "Thresholds: desired → applied", value: thresholdsCell },
     { label: "Connection", value: connectionCell },
