@@ -311,3 +311,117 @@ def test_a_trial_still_recording_in_the_session_is_offered_to_continue(
     expect(hook(page, "live-review-link")).to_be_visible()
     assert client.get(f"/trials/{running['id']}").json()["status"] == "stopped"
     assert [x["mode"] for x in server_labels(client, running["id"])] == ["sit"]
+
+
+def clock_s(text: str) -> float:
+    """ "1:23.4" (the trial timer) → 83.4."""
+    minutes, seconds = text.split(":")
+    return int(minutes) * 60 + float(seconds)
+
+
+def test_labelling_aids_time_the_trial_prompt_the_protocol_take_other_keys_and_warn_when_data_stop(
+    page: Page, demo_server: DemoServer, simulator: Any
+) -> None:
+    client = demo_server.client("clinician")
+    created = client.post("/subjects", json={"code": "LAB-AIDS-01", "exo_model": "ewalk"})
+    assert created.status_code == 201, created.text
+    device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
+    for visit in client.get("/sessions", params={"device_id": device["id"], "open": True}).json():
+        client.post(f"/sessions/{visit['id']}/end").raise_for_status()
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/live?subject={created.json()['id']}&device={device['id']}")
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    expect(hook(page, "live-timer")).to_have_attribute("data-state", "none")
+    expect(hook(page, "live-next")).to_have_text("Start a trial: the prompt follows its labels.")
+
+    hook(page, "live-start").click()
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
+    expect(hook(page, "live-timer")).to_have_attribute("data-state", "recording")
+    # Nothing streams yet: the warning says so where the observer looks, the timer runs.
+    stopped = hook(page, "live-data-stopped")
+    expect(stopped).to_be_visible(timeout=10_000)
+    expect(stopped).to_contain_text(f"No data from {DEVICE} yet")
+    first = clock_s(hook(page, "live-timer").inner_text())
+    page.wait_for_timeout(1_200)
+    assert clock_s(hook(page, "live-timer").inner_text()) >= first + 1.0
+
+    # The protocol's next mode, its button marked in words; a repeat stays on it, a wrong mode
+    # is named, undo puts the prompt back.
+    prompt = hook(page, "live-next")
+    expect(prompt).to_have_text("Next (step 1 of 7): W Walk")
+    walk_tag = hook(page, "live-mode-walk").locator('[data-hook="live-mode-next"]')
+    expect(walk_tag).to_be_visible()
+    expect(walk_tag).to_have_text("next")
+    press(page, "w", 1)
+    expect(prompt).to_have_text("Next (step 2 of 7): S Sit")
+    expect(walk_tag).to_be_hidden()
+    press(page, "s", 2)
+    press(page, "s", 3)  # pressed twice: still sitting
+    expect(prompt).to_have_text("Next (step 3 of 7): W Walk")
+    press(page, "a", 4)
+    expect(prompt).to_have_attribute("data-state", "off")
+    expect(prompt).to_have_text(
+        "Off the protocol: the 4th label is Stair ascent, where it expects Walk. "
+        "Correct the label, or choose the protocol None."
+    )
+    press(page, "Backspace", 3)
+    expect(prompt).to_have_text("Next (step 3 of 7): W Walk")
+    steps = page.evaluate(
+        """async () => {
+            const { PROTOCOLS, protocolStep } = await import("/static/js/live/aids.js");
+            const p = PROTOCOLS.paper.modes;
+            return [protocolStep(p, p), protocolStep(p, []), protocolStep(p, ["sit"]),
+                    protocolStep(p, [...p, "sit"])];
+        }"""
+    )
+    assert steps == [
+        {"state": "done"},
+        {"state": "next", "mode": "walk", "step": 1, "of": 7},
+        {"state": "off", "index": 0, "got": "sit", "expected": "walk"},
+        {"state": "off", "index": 7, "got": "sit", "expected": None},
+    ]
+    hook(page, "live-keys").locator("summary").click()  # "Protocol and keys" unfolds
+    hook(page, "live-protocol").select_option("free")
+    expect(prompt).to_be_hidden()
+    expect(page.locator('[data-hook="live-mode-next"]:visible')).to_have_count(0)
+    hook(page, "live-protocol").select_option("paper")
+    expect(prompt).to_have_text("Next (step 3 of 7): W Walk")
+
+    # Other keys: refused when two modes share one, kept in this browser, through a reload.
+    hook(page, "live-key-walk").fill("s")
+    hook(page, "live-keys-save").click()
+    expect(hook(page, "live-keys-error")).to_have_text(
+        "Walk and Sit both have the key S: give each mode its own."
+    )
+    for mode, key in (("walk", "j"), ("sit", "k"), ("stair_ascent", "l"), ("stair_descent", "m")):
+        hook(page, f"live-key-{mode}").fill(key)
+    hook(page, "live-keys-save").click()
+    expect(hook(page, "live-keys-error")).to_have_text("")
+    expect(hook(page, "live-mode-walk").locator("kbd")).to_have_text("J")
+    expect(hook(page, "live-mode-walk")).to_have_attribute("aria-keyshortcuts", "J")
+    expect(prompt).to_have_text("Next (step 3 of 7): J Walk")
+    page.keyboard.press("w")  # no longer a mode key
+    press(page, "j", 4)
+    expect(prompt).to_have_text("Next (step 4 of 7): L Stair ascent")
+    page.evaluate("() => window.scrollTo(0, 0)")
+    screenshot(page, "live-labelling-aids", full_page=False)
+    page.reload()
+    expect(page.locator('main[data-ready="live"]')).to_be_visible()
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")
+    expect(hook(page, "live-mode-sit").locator("kbd")).to_have_text("K")
+    expect(hook(page, "live-next")).to_have_text("Next (step 4 of 7): L Stair ascent")
+
+    # The device streams: the warning goes; it stops: the warning says for how long.
+    process = simulator(device["id"], DEVICE)
+    wait_for_chunks(page, 5)
+    expect(hook(page, "live-data-stopped")).to_be_hidden()
+    process.kill()
+    process.wait(timeout=30)
+    expect(hook(page, "live-data-stopped")).to_be_visible(timeout=10_000)
+    expect(hook(page, "live-data-stopped")).to_contain_text(f"No data from {DEVICE} for")
+    hook(page, "live-keys").locator("summary").click()
+    hook(page, "live-keys-default").click()
+    expect(hook(page, "live-mode-walk").locator("kbd")).to_have_text("W")
+    hook(page, "live-stop").click()
+    expect(hook(page, "live-trial")).to_have_attribute("data-status", "stopped")
+    expect(hook(page, "live-data-stopped")).to_be_hidden()

@@ -1,15 +1,16 @@
-// Labelling on the live page: four large mode buttons (keys W S A D), the observer's reaction
-// latency (js/live/latency.js), and the trial's label list with undo (Backspace / Ctrl+Z), edit and delete. Each
+// Labelling on the live page: four large mode buttons (keys W S A D, or this browser's choice:
+// js/live/keys.js), the observer's reaction latency (js/live/latency.js), and the trial's label
+// list with undo (Backspace / Ctrl+Z), edit and delete. Each
 // press is stamped in server time (the clock offset the status strip measured) with the
 // reaction latency as correction, and kept in the outbox (outbox.js) until the server has it.
 
 import { MODES, badge, h, modeChip, replace } from "../dom.js";
 import * as outbox from "../outbox.js";
 import { recording, secs } from "./common.js";
+import { keyList, readKeys } from "./keys.js";
 import { createLatencyForm } from "./latency.js";
 
 const NUDGE_S = 0.1;
-const KEY_MODES = { w: "walk", s: "sit", a: "stair_ascent", d: "stair_descent" };
 const STATE_BADGE = { saved: ["saved", "ok"], pending: ["waiting to be sent", "warn"],
   sending: ["sending…", "neutral"], saving: ["saving change…", "warn"], failed: ["refused", "bad"] };
 
@@ -18,9 +19,9 @@ const typing = (el) => el && (el.isContentEditable || ["INPUT", "SELECT", "TEXTA
 /** A large mode button; a press counts from when the finger or pointer went down. */
 function modeButton(mode, meta, press) {
   const button = h("button", { type: "button", class: `live-mode live-mode-${mode}`,
-    hook: `live-mode-${mode}`, disabled: true, "aria-keyshortcuts": meta.key,
-    dataset: { mode } },
-  h("kbd", {}, meta.key), h("span", { class: `mode mode-${mode}` }, meta.label));
+    hook: `live-mode-${mode}`, disabled: true, dataset: { mode } },
+  h("kbd", {}, meta.key), h("span", { class: `mode mode-${mode}` }, meta.label),
+  h("span", { class: "live-mode-next-tag", hook: "live-mode-next", hidden: true }, "next"));
   let downAt = null;
   button.addEventListener("pointerdown", (event) => { downAt = event.timeStamp; });
   button.addEventListener("click", (event) => {
@@ -49,10 +50,10 @@ function stateCell(r, lastTry, discard) {
 }
 
 /** The "Change" cell: another mode, 0.1 s earlier or later, delete. */
-function changeCell(r, rel, { edit, removeRow }) {
+function changeCell(r, rel, { edit, removeRow, keys }) {
   const select = h("select", { hook: "live-label-mode-edit", "aria-label": `Mode of the label at ${rel(r.corrected_t_s)}` },
     Object.entries(MODES).map(([m, meta]) => h("option", { value: m, selected: m === r.mode },
-      `${meta.key} · ${meta.label}`)));
+      `${keys[m].toUpperCase()} · ${meta.label}`)));
   select.addEventListener("change", () => edit(r, { mode: select.value }));
   return h("td", { class: "live-label-actions" }, select,
     h("button", { type: "button", hook: "live-label-earlier", "aria-label": `0.1 s earlier`,
@@ -93,7 +94,8 @@ function refocus(labelList, [hookName, clientId]) {
  * render() redraws the list (and the plot's label lines), setRecording(rec) enables the
  * buttons. Listens to the keyboard and the outbox until destroy().
  */
-export function createLabels(s, { signal, plot, status, say, setUser }) {
+export function createLabels(s, { signal, plot, status, say, setUser, aids }) {
+  let keys = readKeys();
   const modeButtons = Object.entries(MODES).map(([mode, meta]) => modeButton(mode, meta, press));
   const latencyForm = createLatencyForm(s, { signal, say, setUser });
   const modesHint = h("p", { class: "small muted", hook: "live-modes-hint" });
@@ -102,9 +104,11 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
   const labelList = h("div", { class: "live-labels", hook: "live-labels" });
 
   const act = h("section", { class: "panel live-act", "aria-label": "Label the subject's mode" },
-    h("h2", {}, "The subject is now…"),
+    h("div", { class: "row live-act-head" }, h("h2", {}, "The subject is now…"), aids.timer),
+    aids.el,
     h("div", { class: "live-modes", hook: "live-modes" }, modeButtons),
     modesHint,
+    aids.settings,
     latencyForm);
   const list = h("section", { class: "panel", "aria-label": "Labels of this trial" },
     h("div", { class: "row live-labels-head" }, h("h2", {}, "Labels of this trial"),
@@ -132,6 +136,11 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
   const visibleLabels = () => (s.trial ? outbox.labelRows(s.trial.id, s.serverLabels) : []);
 
   function renderLabels() {
+    renderList();
+    aids.render();
+  }
+
+  function renderList() {
     status.renderOutbox();
     const rows = visibleLabels();
     plot.setLabels(rows.map((r) => ({ t_s: r.corrected_t_s, mode: r.mode, pending: r.state !== "saved" })));
@@ -145,13 +154,14 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
     }
     if (!rows.length) {
       replace(labelList, h("p", { class: "muted", hook: "live-labels-empty" },
-        "No labels yet: press W, S, A or D (or the buttons) when the subject's mode changes."));
+        `No labels yet: press ${keyList(keys).replaceAll(" ", ", ").replace(/, (\S+)$/, " or $1")} `
+        + "(or the buttons) when the subject's mode changes."));
       return;
     }
     const startS = Date.parse(s.trial.started_at) / 1000;
     const rel = (t) => secs(t - startS);
     const lastTry = outbox.status().lastError;
-    replace(labelList, labelTable(rows, { rel, lastTry, edit, removeRow,
+    replace(labelList, labelTable(rows, { rel, lastTry, edit, removeRow, keys,
       discard: (r) => { outbox.discard(r.client_id); renderLabels(); } }));
     if (focused) refocus(labelList, focused);
   }
@@ -192,7 +202,7 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
       return;
     }
     if (event.ctrlKey || event.metaKey || event.altKey) return;
-    const mode = KEY_MODES[key];
+    const mode = Object.keys(keys).find((m) => keys[m] === key);
     if (!mode) return;
     event.preventDefault();
     if (!event.repeat) press(mode, event.timeStamp);
@@ -208,14 +218,45 @@ export function createLabels(s, { signal, plot, status, say, setUser }) {
     renderLabels();
   });
 
+  let recordingNow = false;
+  function renderKeys() {
+    for (const b of modeButtons) {
+      const key = keys[b.dataset.mode].toUpperCase();
+      b.querySelector("kbd").textContent = key;
+      b.setAttribute("aria-keyshortcuts", key);
+    }
+    modesHint.textContent = recordingNow
+      ? `Press when the subject's mode changes (keys ${keyList(keys)}; Backspace or Ctrl+Z undoes the last).`
+      : "Start a trial to label: labels belong to a trial (the list below stays editable).";
+  }
+  renderKeys();
+
   return {
     act, list, render: renderLabels,
     /** Enable the mode buttons while a trial records, and say so. */
     setRecording(rec) {
+      recordingNow = Boolean(rec);
       for (const b of modeButtons) b.disabled = !rec;
-      modesHint.textContent = rec
-        ? "Press when the subject's mode changes (keys W S A D; Backspace or Ctrl+Z undoes the last)."
-        : "Start a trial to label: labels belong to a trial (the list below stays editable).";
+      renderKeys();
+      aids.render();
+    },
+    /** The mode keys in use ({mode: lower-case key}); setKeys(keys) changes them. */
+    keys: () => keys,
+    setKeys(next) {
+      keys = next;
+      renderKeys();
+      renderLabels();
+      say(`Keys saved: ${keyList(keys)}.`);
+    },
+    /** The trial's labels shown (the outbox's and the server's), in no particular order. */
+    rows: visibleLabels,
+    /** Mark the button of `mode` as the one expected next (null: none). */
+    markNext(mode) {
+      for (const b of modeButtons) {
+        const next = b.dataset.mode === mode;
+        b.classList.toggle("live-mode-expected", next);
+        b.querySelector('[data-hook="live-mode-next"]').hidden = !next;
+      }
     },
     destroy() {
       document.removeEventListener("keydown", onKey);

@@ -3,9 +3,8 @@
 // buttons are driven by js/live/trial.js; everything is read from the page state `s`.
 
 import { badge, field, h, replace, when } from "../dom.js";
-import { recording } from "./common.js";
+import { mmss, recording, trialElapsedS } from "./common.js";
 
-const mmss = (seconds) => `${Math.floor(seconds / 60)}:${String(Math.floor(seconds % 60)).padStart(2, "0")}`;
 
 /**
  * The form (`form`) and its controls; `onStart` runs when it is submitted. render() shows
@@ -58,10 +57,7 @@ export function createSetup(s, { subjects, devices, status, onStart }) {
     const rec = recording(s);
     const t = s.trial;
     const device = status.deviceOf(s.deviceId);
-    const startedS = Date.parse(t.started_at) / 1000;
-    const nowS = Date.now() / 1000 + (s.clock ? s.clock.offset_s : 0);
-    const until = t.stopped_at ? Date.parse(t.stopped_at) / 1000 : nowS;
-    const elapsed = Math.max(0, until - startedS);
+    const elapsed = trialElapsedS(s);
     replace(trialInfo, h("strong", {}, `Trial ${t.number}`), ` (id ${t.id}) · ${codeOf(s.subjectId)} on `
       + `${device ? device.serial : "?"} · `, badge(rec ? "recording" : t.status, rec ? "ok" : "neutral"),
     ` · ${rec ? "since" : "started"} ${when(t.started_at)} · ${mmss(elapsed)} · ${s.chunks} chunks received`);

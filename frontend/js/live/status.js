@@ -6,11 +6,10 @@
 import * as api from "../api.js";
 import { ago, badge, h, replace, when } from "../dom.js";
 import * as outbox from "../outbox.js";
-import { secs } from "./common.js";
+import { STALL_S, secs } from "./common.js";
 
 const DEVICE_POLL_MS = 4000;
 const CLOCK_REFRESH_MS = 5 * 60 * 1000;
-const STALL_S = 3; // a streaming device sends a chunk every 0.1 s: this long without one is a stall
 
 const signed = (value, digits = 3) => {
   const rounded = Number(value.toFixed(digits));

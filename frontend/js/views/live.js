@@ -4,12 +4,14 @@
 // This module assembles the page; the parts are in js/live/: setup.js (the trial form),
 // trial.js (the trial flow: start, resume, stop), status.js (the status strip: connection,
 // device, clock, outbox), stream.js (WebSocket → θ plot), labels.js (mode buttons, latency,
-// label list, undo/edit, keyboard), run.js (the session's personalization run, its exploration
+// label list, undo/edit, keyboard), aids.js (trial timer, the protocol's next mode, the warning
+// when data stop, the mode keys), run.js (the session's personalization run, its exploration
 // trials with the banner while one records, "labels done", the scoreboard). They share the page
 // state `s` below.
 
 import * as api from "../api.js";
 import { h, replace } from "../dom.js";
+import { createAids } from "../live/aids.js";
 import { createLabels } from "../live/labels.js";
 import { createRunPanel } from "../live/run.js";
 import { createSetup } from "../live/setup.js";
@@ -53,7 +55,10 @@ export async function render(main, ctx) {
   const stream = parts.stream = createStream(s, { signal, status, onTrial: () => flow.renderTrial(),
     onStopped: (trial) => flow.trialStopped(trial), onLabels: () => labels.render(), setNotice,
     onScoreboard: (runId) => run.scoreboardChanged(runId) });
-  const labels = parts.labels = createLabels(s, { signal, plot: stream.plot, status, say, setUser: ctx.setUser });
+  const aids = createAids(s, { labelsOf: () => parts.labels,
+    deviceSerial: () => (status.deviceOf(s.deviceId) || { serial: "the device" }).serial });
+  const labels = parts.labels = createLabels(s, { signal, plot: stream.plot, status, say,
+    setUser: ctx.setUser, aids });
   const flow = createTrialFlow(s, { signal, parts, setNotice, say });
 
   replace(main, h("section", { class: "live" },
@@ -92,6 +97,7 @@ export async function render(main, ctx) {
     status.stop();
     clearInterval(tick);
     labels.destroy();
+    aids.destroy();
     run.destroy();
     stream.destroy();
   };
