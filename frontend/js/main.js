@@ -15,13 +15,14 @@ const ROUTES = [
   [/^subjects\/(\d+)$/, "subject", "observer", null],
   [/^live$/, "live", "observer", "Live session"],
   [/^trials\/(\d+)$/, "trial", "observer", null],
+  [/^jobs$/, "jobs", "observer", "Tuning jobs"],
   [/^jobs\/(\d+)$/, "job", "observer", null],
   [/^runs\/(\d+)$/, "run", "observer", null],
   [/^devices$/, "devices", "observer", "Devices"],
   [/^audit$/, "audit", "admin", "Audit log"],
   [/^password$/, "password", "observer", null],
 ];
-const NAV = [["subjects", "Subjects"], ["live", "Live session"], ["devices", "Devices"],
+const NAV = [["subjects", "Subjects"], ["live", "Live session"], ["jobs", "Tuning jobs"], ["devices", "Devices"],
   ["audit", "Audit log", "admin"]];
 
 export const state = { user: null };

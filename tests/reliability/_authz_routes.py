@@ -364,6 +364,7 @@ CASES = [
         json=lambda _w, _n: {"method": "sba", "pair": "W-S"},
     ),
     Case("GET", API + "/subjects/{subject_id}/tuning-jobs", Rule.ANY_USER),
+    Case("GET", API + "/tuning-jobs", Rule.ANY_USER),
     Case("GET", API + "/tuning-jobs/{done_job_id}", Rule.ANY_USER),
     Case("POST", API + "/tuning-jobs/{job_id}/cancel", Rule.CLINICIAN, cell=_fresh_queued_job),
     Case("GET", API + "/tuning-jobs/{done_job_id}/events", Rule.ANY_USER),

@@ -64,6 +64,26 @@ def list_tuning_jobs(
     return [TuningJobOut.model_validate(j) for j in found]
 
 
+@router.get(
+    "/tuning-jobs",
+    responses=documented(status_404="No such subject.", status_422="Unknown method or status."),
+)
+def list_all_tuning_jobs(
+    session: SessionDep,
+    _user: CurrentUser,
+    subject_id: Annotated[int | None, Query(description="Only this subject's jobs.")] = None,
+    method: Annotated[str | None, Query(description="Only jobs of this method.")] = None,
+    status: Annotated[str | None, Query(description="Only jobs in this status.")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[TuningJobOut]:
+    """List every subject's jobs newest first, to compare runs across subjects (no trace)."""
+    found = jobs.list_jobs(
+        session, subject_id=subject_id, method=method, status=status, limit=limit, offset=offset
+    )
+    return [TuningJobOut.model_validate(j) for j in found]
+
+
 @router.get("/tuning-jobs/{job_id}", responses=_404)
 def get_tuning_job(job_id: int, session: SessionDep, _user: CurrentUser) -> TuningJobOut:
     """Show a job: status, progress, trace so far, result, error and whether it is stale."""

@@ -30,6 +30,7 @@ class TuningJobOut(OutputModel):
 
     id: int
     subject_id: int
+    subject_code: str | None = Field(None, description="The subject's pseudonymous code.")
     method: str
     pair: str
     params: dict[str, Any]

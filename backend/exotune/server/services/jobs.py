@@ -19,7 +19,15 @@ from ...core.trial import Trial
 from ...core.tuning import METHODS, TuningError
 from ...core.types import Pair
 from ..db.base import utcnow
-from ..db.models import BoObservationRow, LabelRow, SubjectRow, TrialRow, TuningJobRow, UserRow
+from ..db.models import (
+    JOB_STATUSES,
+    BoObservationRow,
+    LabelRow,
+    SubjectRow,
+    TrialRow,
+    TuningJobRow,
+    UserRow,
+)
 from ..errors import ConflictError, InvalidInputError
 from ..schemas.jobs import TuningJobCreate
 from . import audit
@@ -309,16 +317,24 @@ def job_view(session: Session, *, job_id: int) -> dict[str, Any]:
             }
         )
     emails = emails_of(session, [job.created_by])
-    return _view(job, trace=trace, stale=is_stale(session, job=job), emails=emails)
+    code = session.scalar(select(SubjectRow.code).where(SubjectRow.id == job.subject_id))
+    stale = is_stale(session, job=job)
+    return _view(job, trace=trace, stale=stale, emails=emails, subject_code=code)
 
 
 def _view(
-    job: TuningJobRow, *, trace: list[dict[str, Any]], stale: bool, emails: dict[int, str]
+    job: TuningJobRow,
+    *,
+    trace: list[dict[str, Any]],
+    stale: bool,
+    emails: dict[int, str],
+    subject_code: str | None,
 ) -> dict[str, Any]:
     """The fields of ``TuningJobOut``; ``emails`` maps user ids to their emails."""
     return {
         "id": job.id,
         "subject_id": job.subject_id,
+        "subject_code": subject_code,
         "method": job.method,
         "pair": job.pair,
         "params": job.params,
@@ -340,22 +356,45 @@ def _view(
 
 
 def list_jobs(
-    session: Session, *, subject_id: int, limit: int = 100, offset: int = 0
+    session: Session,
+    *,
+    subject_id: int | None = None,
+    method: str | None = None,
+    status: str | None = None,
+    limit: int = 100,
+    offset: int = 0,
 ) -> list[dict[str, Any]]:
-    """A subject's jobs newest first, as the API shows them but without their trace."""
-    get_subject(session, subject_id=subject_id)
-    found = list(
-        session.scalars(
-            select(TuningJobRow)
-            .where(TuningJobRow.subject_id == subject_id)
-            .order_by(TuningJobRow.created_at.desc(), TuningJobRow.id.desc())
-            .limit(limit)
-            .offset(offset)
-        )
+    """Jobs newest first (a subject's, or every subject's), as the API shows them but without
+    their trace; ``method`` and ``status`` narrow them. A fixed number of queries per page."""
+    query = select(TuningJobRow, SubjectRow.code).join(
+        SubjectRow, SubjectRow.id == TuningJobRow.subject_id
     )
-    stale = _stale_jobs(session, found)  # a fixed number of queries for the page
+    if subject_id is not None:
+        get_subject(session, subject_id=subject_id)
+        query = query.where(TuningJobRow.subject_id == subject_id)
+    if method is not None:
+        if method not in METHODS:
+            raise InvalidInputError(f"Unknown method {method!r}; use one of {sorted(METHODS)}.")
+        query = query.where(TuningJobRow.method == method)
+    if status is not None:
+        if status not in JOB_STATUSES:
+            raise InvalidInputError(
+                f"Unknown job status {status!r}; use one of {list(JOB_STATUSES)}."
+            )
+        query = query.where(TuningJobRow.status == status)
+    rows = session.execute(
+        query.order_by(TuningJobRow.created_at.desc(), TuningJobRow.id.desc())
+        .limit(limit)
+        .offset(offset)
+    ).all()
+    found = [job for job, _code in rows]
+    codes = {job.id: code for job, code in rows}
+    stale = _stale_jobs(session, found)
     emails = emails_of(session, [job.created_by for job in found])  # one query for all
-    return [_view(job, trace=[], stale=stale[job.id], emails=emails) for job in found]
+    return [
+        _view(job, trace=[], stale=stale[job.id], emails=emails, subject_code=codes[job.id])
+        for job in found
+    ]
 
 
 def cancel_job(session: Session, *, job_id: int, user: UserRow) -> TuningJobRow:
