@@ -117,7 +117,7 @@ async def test_get_audit_filters_and_pages(api: Api) -> None:
     first = everything[-1]
     assert set(first) == {
         "id", "at", "actor", "action", "entity_type", "entity_id", "before", "after",
-        "prev_hash", "hash",
+        "prev_hash", "hash", "subject_id", "subject_code", "trial_id", "tuning_job_id",
     }  # fmt: skip
 
 

@@ -265,6 +265,9 @@ CASES = [
     # audit
     Case("GET", API + "/audit", Rule.ADMIN),
     Case("GET", API + "/audit/verify", Rule.ADMIN),
+    Case("GET", API + "/audit/actions", Rule.ADMIN),
+    Case("GET", API + "/audit/export.jsonl", Rule.ADMIN),
+    Case("GET", API + "/audit/export.csv", Rule.ADMIN),
     # sessions and trials
     Case(
         "POST",

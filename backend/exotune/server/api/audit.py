@@ -1,38 +1,132 @@
-"""``/audit`` (admin): read the hash-chained audit log."""
+"""``/audit`` (admin): read, filter and export the hash-chained audit log."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import StreamingResponse
 
+from ..db.engine import transaction
 from ..deps import RequireAdmin, SessionDep
-from ..schemas.audit import AuditEventOut, AuditVerifyOut
-from ..services import audit
+from ..schemas.audit import AuditActionOut, AuditEventOut, AuditVerifyOut
+from ..services import audit, audit_context, audit_export
+from ..services.audit import AuditFilter
+from . import documented
 
 router = APIRouter(prefix="/audit", tags=["audit"])
 
+_BAD_FILTER = documented(status_422="A date that is not ISO 8601, or 'from' not before 'to'.")
 
-@router.get("")
-def list_audit_events(
-    session: SessionDep,
-    _admin: RequireAdmin,
+
+def _filters(
     entity_type: Annotated[str | None, Query(max_length=32, examples=["subject"])] = None,
     entity_id: Annotated[str | None, Query(max_length=64)] = None,
     action: Annotated[str | None, Query(max_length=64, examples=["auth.login_failed"])] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
-) -> list[AuditEventOut]:
-    """List audit entries, newest first, optionally of one entity or action."""
-    events = audit.list_events(
-        session,
+    since: Annotated[
+        str | None,
+        Query(
+            alias="from",
+            max_length=40,
+            description="At or after: an ISO date (that UTC day's start) or date and time.",
+            examples=["2026-12-14"],
+        ),
+    ] = None,
+    until: Annotated[
+        str | None,
+        Query(
+            alias="to",
+            max_length=40,
+            description="Before: an ISO date and time, or a date (through that UTC day).",
+            examples=["2026-12-14"],
+        ),
+    ] = None,
+    include_logins: Annotated[
+        bool,
+        Query(description="false: leave out routine logins, logouts and session ends."),
+    ] = True,
+) -> AuditFilter:
+    return audit_export.audit_filter(
         entity_type=entity_type,
         entity_id=entity_id,
         action=action,
-        limit=limit,
-        offset=offset,
+        since=since,
+        until=until,
+        include_logins=include_logins,
     )
-    return [AuditEventOut.model_validate(e) for e in events]
+
+
+@router.get("", responses=_BAD_FILTER)
+def list_audit_events(
+    session: SessionDep,
+    _admin: RequireAdmin,
+    where: Annotated[AuditFilter, Depends(_filters)],
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[AuditEventOut]:
+    """List audit entries, newest first, filtered; each with the subject it concerns."""
+    events = audit.list_events(session, where=where, limit=limit, offset=offset)
+    found = audit_context.contexts(session, events)
+    return [
+        AuditEventOut.model_validate(e).model_copy(
+            update=vars(found.get(e.id, audit_context.NO_CONTEXT))
+        )
+        for e in events
+    ]
+
+
+@router.get("/actions")
+def list_audit_actions(session: SessionDep, _admin: RequireAdmin) -> list[AuditActionOut]:
+    """List the actions the log holds, with their number of entries."""
+    return [
+        AuditActionOut(action=action, entries=count, login=action in audit.LOGIN_ACTIONS)
+        for action, count in audit.action_counts(session)
+    ]
+
+
+def _download(
+    request: Request, where: AuditFilter, suffix: str, media_type: str
+) -> StreamingResponse:
+    factory = request.app.state.sessions
+    write = audit_export.json_lines if suffix == "jsonl" else audit_export.csv_lines
+
+    def stream() -> Iterator[str]:
+        with transaction(factory) as s:  # the request's session ends before the body is sent
+            yield from write(s, where)
+
+    filename = f"exotune-audit-{audit_export.stamp()}.{suffix}"
+    return StreamingResponse(
+        stream(),
+        media_type=media_type,
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
+@router.get(
+    "/export.jsonl",
+    response_class=StreamingResponse,
+    responses=_BAD_FILTER
+    | {200: {"description": "JSON lines, oldest first.", "content": {"application/x-ndjson": {}}}},
+)
+def export_audit_jsonl(
+    request: Request, _admin: RequireAdmin, where: Annotated[AuditFilter, Depends(_filters)]
+) -> StreamingResponse:
+    """Download the filtered log as JSON lines, oldest first, with the chain hashes."""
+    return _download(request, where, "jsonl", "application/x-ndjson; charset=utf-8")
+
+
+@router.get(
+    "/export.csv",
+    response_class=StreamingResponse,
+    responses=_BAD_FILTER
+    | {200: {"description": "CSV, oldest first.", "content": {"text/csv": {}}}},
+)
+def export_audit_csv(
+    request: Request, _admin: RequireAdmin, where: Annotated[AuditFilter, Depends(_filters)]
+) -> StreamingResponse:
+    """Download the filtered log as CSV, oldest first, with the chain hashes."""
+    return _download(request, where, "csv", "text/csv; charset=utf-8")
 
 
 @router.get("/verify")

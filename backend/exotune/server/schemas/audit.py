@@ -23,6 +23,21 @@ class AuditEventOut(OutputModel):
     after: dict[str, Any] | None
     prev_hash: str
     hash: str
+    # Resolved by the server, not part of the hashed entry (services/audit_context.py).
+    subject_id: int | None = Field(None, description="The subject the entry concerns.")
+    subject_code: str | None = Field(None, description="That subject's pseudonymous code.")
+    trial_id: int | None = Field(None, description="The trial it concerns (trial, label).")
+    tuning_job_id: int | None = Field(
+        None, description="The tuning job it concerns (job, the set a job proposed)."
+    )
+
+
+class AuditActionOut(OutputModel):
+    """An action the audit log holds."""
+
+    action: str
+    entries: int = Field(description="How many entries have this action.")
+    login: bool = Field(description="A routine login entry, left out by include_logins=false.")
 
 
 class AuditVerifyOut(OutputModel):

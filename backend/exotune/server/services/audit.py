@@ -1,4 +1,4 @@
-"""Append-only, hash-chained audit log: record entries, list them, verify the chain.
+"""Append-only, hash-chained audit log: record entries, list and filter them, verify the chain.
 
 Each entry stores ``prev_hash`` (the hash of the entry before it; 64 zeros for the
 first) and ``hash = sha256(prev_hash + canonical JSON of the entry)``. The canonical
@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import func, select, text
+from sqlalchemy import Select, func, select, text
 from sqlalchemy.orm import Session
 
 from ..db.base import utcnow
@@ -164,24 +164,71 @@ def record(
     return event
 
 
+#: Routine sign-in entries: the page hides them by default (``include_logins=False``) so
+#: that approvals and rejections are not drowned. Failed and blocked logins are not routine.
+LOGIN_ACTIONS = frozenset({"auth.login", "auth.logout", "auth.session_ended"})
+
+
+@dataclass(frozen=True)
+class AuditFilter:
+    """Which entries a list or an export holds; ``since`` inclusive, ``until`` exclusive."""
+
+    entity_type: str | None = None
+    entity_id: str | None = None
+    action: str | None = None
+    since: datetime | None = None
+    until: datetime | None = None
+    include_logins: bool = True
+
+
+def _filtered(query: Select[AuditEventRow], where: AuditFilter) -> Select[AuditEventRow]:
+    if where.entity_type is not None:
+        query = query.where(AuditEventRow.entity_type == where.entity_type)
+    if where.entity_id is not None:
+        query = query.where(AuditEventRow.entity_id == where.entity_id)
+    if where.action is not None:
+        query = query.where(AuditEventRow.action == where.action)
+    if where.since is not None:
+        query = query.where(AuditEventRow.at >= where.since)
+    if where.until is not None:
+        query = query.where(AuditEventRow.at < where.until)
+    if not where.include_logins:
+        query = query.where(AuditEventRow.action.not_in(sorted(LOGIN_ACTIONS)))
+    return query
+
+
 def list_events(
     session: Session,
     *,
     entity_type: str | None = None,
     entity_id: str | None = None,
     action: str | None = None,
+    where: AuditFilter | None = None,
     limit: int = 100,
     offset: int = 0,
 ) -> list[AuditEventRow]:
-    """List audit entries, newest first."""
+    """List audit entries, newest first (``where``, or the three keyword filters)."""
+    where = where or AuditFilter(entity_type=entity_type, entity_id=entity_id, action=action)
     query = select(AuditEventRow).order_by(AuditEventRow.id.desc()).limit(limit).offset(offset)
-    if entity_type is not None:
-        query = query.where(AuditEventRow.entity_type == entity_type)
-    if entity_id is not None:
-        query = query.where(AuditEventRow.entity_id == entity_id)
-    if action is not None:
-        query = query.where(AuditEventRow.action == action)
-    return list(session.scalars(query))
+    return list(session.scalars(_filtered(query, where)))
+
+
+def iter_events(
+    session: Session, *, where: AuditFilter, batch: int = 500
+) -> Iterator[AuditEventRow]:
+    """Yield the matching entries oldest first (chain order), ``batch`` rows at a time."""
+    query = _filtered(select(AuditEventRow).order_by(AuditEventRow.id), where)
+    yield from session.scalars(query.execution_options(yield_per=batch))
+
+
+def action_counts(session: Session) -> list[tuple[str, int]]:
+    """Every action the log holds, with its number of entries, by name."""
+    query = (
+        select(AuditEventRow.action, func.count())
+        .group_by(AuditEventRow.action)
+        .order_by(AuditEventRow.action)
+    )
+    return [(action, count) for action, count in session.execute(query)]
 
 
 @dataclass(frozen=True)
