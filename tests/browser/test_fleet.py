@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 
@@ -199,7 +200,11 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
     total = rows.count()
     assert total > 4
 
-    page.locator(sel("audit-filter-action")).fill("subject.created")
+    # The actions are a list of those the log holds, each with its number of entries.
+    expect(
+        page.locator(sel("audit-filter-action") + ' option[value="subject.created"]')
+    ).to_have_text(re.compile(r"^subject\.created \(\d+\)$"))
+    page.locator(sel("audit-filter-action")).select_option("subject.created")
     page.locator(sel("audit-filter-apply")).click()
     expect(page).to_have_url(re.compile(r"#/audit\?action=subject\.created$"))
     filtered = page.locator(sel("audit-row", action="subject.created"))
@@ -208,6 +213,13 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
         0
     )
     assert filtered.count() < total
+    # Each entry names its subject (a code, linked to its page) and links to its own page.
+    subject = filtered.first.locator(sel("audit-subject"))
+    expect(subject).to_have_text(re.compile(r"^SIM-\d{3}$"))
+    expect(subject).to_have_attribute("href", re.compile(r"^#/subjects/\d+$"))
+    expect(filtered.first.locator(sel("audit-entity"))).to_have_attribute(
+        "href", re.compile(r"^#/subjects/\d+$")
+    )
     first = rows.first
     first.locator(sel("audit-diff-summary")).click()
     expect(first.locator(sel("audit-diff-table"))).to_contain_text("code")
@@ -231,3 +243,83 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
     ).click()
     page.evaluate("window.scrollTo(0, 0)")
     screenshot(page, "audit", docs=True, full_page=False)
+
+
+def _local_day(page: Page, days: int = 0) -> str:
+    """Today (+ ``days``) in the browser's zone, as the date inputs take it: YYYY-MM-DD."""
+    return str(
+        page.evaluate(
+            "days => { const d = new Date(); d.setDate(d.getDate() + days); "
+            "const p = (n) => String(n).padStart(2, '0'); "
+            "return `${d.getFullYear()}-${p(d.getMonth() + 1)}-${p(d.getDate())}`; }",
+            days,
+        )
+    )
+
+
+def test_audit_log_folds_logins_and_filters_by_date(page: Page, demo_server: DemoServer) -> None:
+    wait_for_demo_proposal(demo_server)
+    for _ in range(3):  # consecutive logins, newest in the log
+        demo_server.client("admin").close()
+    login(page, demo_server, "admin")
+    page.goto("/#/audit")
+    expect(page.locator('main[data-ready="audit"]')).to_be_visible()
+    rows = page.locator(sel("audit-row"))
+    expect(rows.first).to_be_visible()
+    # Routine logins are hidden: what the proposals and approvals did comes first.
+    expect(page.locator(sel("audit-count"))).to_contain_text("routine logins hidden")
+    expect(page.locator(sel("audit-row", action="auth.login"))).to_have_count(0)
+    proposed = page.locator(sel("audit-row", action="threshold_set.proposed")).first
+    expect(proposed.locator(sel("audit-entity"))).to_have_attribute(
+        "href", re.compile(r"^#/jobs/\d+$")
+    )
+    expect(proposed.locator(sel("audit-subject"))).to_have_text("SIM-004")
+
+    # Shown, consecutive logins fold into one row that opens on a click.
+    page.locator(sel("audit-show-logins")).check()
+    expect(page).to_have_url(re.compile(r"#/audit\?logins=1$"))
+    fold = page.locator(sel("audit-fold")).first
+    expect(fold).to_be_visible()
+    assert int(fold.get_attribute("data-count") or 0) >= 4
+    expect(fold.locator(sel("audit-fold-summary"))).to_contain_text(
+        re.compile(r"^\d+ logins by admin@demo\.exotune\.invalid")
+    )
+    login_rows = page.locator(sel("audit-row", action="auth.login"))
+    expect(login_rows.first).to_be_hidden()
+    fold.locator(sel("audit-fold-toggle")).click()
+    expect(login_rows.first).to_be_visible()
+    expect(fold.locator(sel("audit-fold-toggle"))).to_have_attribute("aria-expanded", "true")
+    page.locator(sel("audit-show-logins")).uncheck()
+    expect(page.locator(sel("audit-fold"))).to_have_count(0)
+
+    # A date range: today holds every entry, the day before none.
+    today, yesterday = _local_day(page), _local_day(page, -1)
+    page.locator(sel("audit-filter-from")).fill(today)
+    page.locator(sel("audit-filter-to")).fill(today)
+    page.locator(sel("audit-filter-apply")).click()
+    expect(page).to_have_url(re.compile(rf"#/audit\?from={today}&to={today}$"))
+    expect(rows.first).to_be_visible()
+    href = page.locator(sel("audit-export-jsonl")).get_attribute("href") or ""
+    assert "from=" in href
+    assert "include_logins=false" in href
+    exported = page.request.get(href)
+    assert exported.ok
+    lines = [json.loads(line) for line in exported.text().splitlines()]
+    assert lines
+    assert lines == sorted(lines, key=lambda e: e["id"])  # chain order, oldest first
+    assert {e["action"] for e in lines}.isdisjoint({"auth.login", "auth.logout"})
+    assert all(len(e["hash"]) == 64 and len(e["prev_hash"]) == 64 for e in lines)
+    page.locator(sel("audit-filter-from")).fill(yesterday)
+    page.locator(sel("audit-filter-to")).fill(yesterday)
+    page.locator(sel("audit-filter-apply")).click()
+    expect(page.locator(sel("audit-list")).locator(sel("empty"))).to_contain_text(
+        "No audit entries match these filters"
+    )
+    # A range that ends before it starts is refused before anything is sent.
+    page.locator(sel("audit-filter-from")).fill(today)
+    page.locator(sel("audit-filter-apply")).click()
+    expect(page.locator(sel("audit-filter-error"))).to_contain_text("ends before it starts")
+    expect(page).to_have_url(re.compile(rf"#/audit\?from={yesterday}&to={yesterday}$"))
+    page.locator(sel("audit-filter-clear")).click()
+    expect(rows.first).to_be_visible()
+    expect(page.locator(sel("audit-filter-error"))).to_be_empty()

@@ -1,24 +1,16 @@
-// Audit log (admin): the hash-chained log, newest first, with filters, paging and the chain's
-// verification status at the top. Filters are kept in the URL so a reload keeps them.
+// Audit log (admin): the hash-chained log, newest first, with filters (audit/filters.js), paging
+// and the chain's verification status at the top. Each entry names the subject it concerns (the
+// server resolves it) and links to its page; routine logins are hidden unless asked for, and
+// then consecutive ones fold into one row. Filters are kept in the URL so a reload keeps them.
 
 import * as api from "../api.js";
-import { badge, empty, field, h, replace, showError, table } from "../dom.js";
+import { badge, empty, h, replace, showError, table } from "../dom.js";
+import { anyFilter, apiQuery, fillActions, filterForm, readFilters, setUrl }
+  from "../audit/filters.js";
 
 const PAGE = 40;
-const ENTITY_TYPES = ["user", "subject", "device", "session", "trial", "label", "threshold_set",
-  "tuning_job"];
-// Actions the server records (services/*: audit.record); the field also takes any other.
-const ACTIONS = ["auth.login", "auth.login_failed", "auth.login_blocked", "auth.logins_refused",
-  "auth.session_ended", "auth.logout", "user.created", "user.updated", "subject.created",
-  "subject.updated", "device.created",
-  "device.token_rotated", "device.applied", "device.document_rejected", "session.created",
-  "session.ended", "trial.started", "trial.stopped", "trial.imported", "label.created",
-  "label.updated", "label.deleted", "threshold_set.proposed", "threshold_set.approved",
-  "threshold_set.rejected", "threshold_set.approval_refused", "tuning_job.created",
-  "tuning_job.succeeded", "tuning_job.failed", "tuning_job.cancelled",
-  "tuning_job.cancel_requested", "tuning_job.requeued"];
-const FILTERS = ["entity_type", "entity_id", "action"];
-const ROUTE_OF = { subject: "subjects", trial: "trials", tuning_job: "jobs" };
+// Routine login entries (GET /audit/actions marks them `login`); folded when shown.
+const LOGINS = new Set(["auth.login", "auth.logout", "auth.session_ended"]);
 // Fields that say most about an entry, shown first in its one-line summary.
 const FIRST_KEYS = ["code", "serial", "email", "role", "status", "version", "mode", "method",
   "pair", "number", "reason", "subject_id"];
@@ -62,14 +54,35 @@ function actorCell(e) {
     parts.flatMap((part, i) => (i ? [h("wbr"), part] : [part])));
 }
 
+/** The page of what an entry concerns, or null: the server gives its subject, trial and job. */
+function entityHref(e) {
+  const id = e.entity_id && /^\d+$/.test(e.entity_id) ? e.entity_id : null;
+  const subject = e.subject_id ? `#/subjects/${e.subject_id}` : null;
+  switch (e.entity_type) {
+    case "subject": return id ? `#/subjects/${id}` : null;
+    case "trial": case "label": return e.trial_id ? `#/trials/${e.trial_id}` : null;
+    case "tuning_job": return id ? `#/jobs/${id}` : null;
+    case "threshold_set": return e.tuning_job_id ? `#/jobs/${e.tuning_job_id}` : subject;
+    case "personalization_run": return id ? `#/runs/${id}` : null;
+    case "exploration_grant": return e.trial_id ? `#/trials/${e.trial_id}` : subject;
+    case "session": return subject;
+    case "device": return "#/devices";
+    default: return null;
+  }
+}
+
 function entityCell(e) {
   const label = `${e.entity_type}${e.entity_id ? ` #${e.entity_id}` : ""}`;
-  const route = ROUTE_OF[e.entity_type];
-  if (route && e.entity_id && /^\d+$/.test(e.entity_id)) {
-    return h("a", { href: `#/${route}/${e.entity_id}` }, label);
-  }
-  if (e.entity_type === "device") return h("a", { href: "#/devices" }, label);
-  return label;
+  const href = entityHref(e);
+  return href ? h("a", { href, hook: "audit-entity" }, label)
+    : h("span", { hook: "audit-entity" }, label);
+}
+
+/** The subject's pseudonymous code, linked to its page; "—" for users and devices. */
+function subjectCell(e) {
+  if (!e.subject_code) return h("span", { class: "muted" }, "—");
+  return h("a", { href: `#/subjects/${e.subject_id}`, class: "fleet-code", hook: "audit-subject" },
+    e.subject_code);
 }
 
 function changeCell(e) {
@@ -109,6 +122,7 @@ const COLUMNS = [
   { label: "Actor", value: actorCell },
   { label: "Action", value: (e) => h("code", { hook: "audit-action" }, e.action) },
   { label: "Entity", value: entityCell },
+  { label: "Subject", value: subjectCell },
   { label: "Change (before → after)", value: changeCell },
 ];
 
@@ -160,92 +174,137 @@ function chainBroken(result) {
     + "keep a copy of the database and investigate before trusting this log."));
 }
 
-/** The filter form and its fields, set to `filters` (an unknown entity type is kept). */
-function filterForm(filters) {
-  const entityType = h("select", { name: "entity_type", hook: "audit-filter-entity-type" },
-    h("option", { value: "" }, "any"), ENTITY_TYPES.map((t) => h("option", { value: t }, t)));
-  if (filters.entity_type && !ENTITY_TYPES.includes(filters.entity_type)) {
-    entityType.append(h("option", { value: filters.entity_type }, filters.entity_type));
-  }
-  entityType.value = filters.entity_type;
-  const entityId = h("input", { name: "entity_id", value: filters.entity_id, maxlength: 64,
-    size: 8, autocomplete: "off", hook: "audit-filter-entity-id", inputmode: "numeric" });
-  const action = h("input", { name: "action", value: filters.action, maxlength: 64,
-    list: "audit-actions", autocomplete: "off", spellcheck: "false", hook: "audit-filter-action",
-    placeholder: "e.g. subject.created" });
-  const actions = h("datalist", { id: "audit-actions" }, ACTIONS.map((a) => h("option", { value: a })));
-  const clear = h("button", { type: "button", hook: "audit-filter-clear" }, "Clear");
-  const form = h("form", { class: "panel fleet-filters", hook: "audit-filters",
-    "aria-label": "Filter the audit log" },
-  h("div", { class: "row" },
-    field("Entity type", entityType), field("Entity id", entityId),
-    h("label", { class: "grow" }, "Action", action), actions,
-    h("button", { type: "submit", class: "primary", hook: "audit-filter-apply" }, "Apply filters"),
-    clear));
-  return { form, entityType, entityId, action, clear };
-}
-
-/** Keep the filters in the address, so a reload keeps them. */
-function setUrl(filters) {
-  const search = new URLSearchParams(Object.entries(filters).filter(([, v]) => v)).toString();
-  const target = `#/audit${search ? `?${search}` : ""}`;
-  if (window.location.hash !== target) window.history.replaceState(null, "", target);
-}
-
 const rowHook = (e) => ({ hook: "audit-row", entryId: String(e.id), action: e.action });
 
 /** What the list says when a first page came back empty. */
 function noEntries(filters) {
-  const any = FILTERS.some((k) => filters[k]);
+  const any = anyFilter(filters);
+  const hidden = !filters.logins && !filters.action;
   return empty(any ? "No audit entries match these filters"
-    : "The audit log is empty", any ? "Change or clear the filters." : "Entries appear "
-    + "here as people log in and change subjects, devices, labels and thresholds.");
+    : "No audit entries to show", any ? "Change or clear the filters." : "Entries appear "
+    + "here as people change subjects, devices, labels and thresholds"
+    + `${hidden ? "; tick Show logins to see the logins" : ""}.`);
+}
+
+/** "9 auth.login, 3 auth.logout": what a run of login entries holds. */
+function tally(entries) {
+  const counts = new Map();
+  for (const e of entries) counts.set(e.action, (counts.get(e.action) || 0) + 1);
+  return [...counts].map(([action, n]) => `${n} ${action}`).join(", ");
+}
+
+/** "ana@…, ben@… and 2 others": who a run of login entries is by. */
+function actors(entries) {
+  const names = [...new Set(entries.map((e) => e.actor))];
+  const shown = names.slice(0, 3).join(", ");
+  const others = names.length - 3;
+  return others > 0 ? `${shown} and ${others} other${others === 1 ? "" : "s"}` : shown;
+}
+
+/** One row standing for consecutive login entries, which it shows or hides on a click. */
+function loginFold(columns) {
+  const run = [];
+  let open = false;
+  const when = h("td", { class: "fleet-time" });
+  const what = h("span", { hook: "audit-fold-summary" });
+  const toggle = h("button", { type: "button", class: "fleet-fold-toggle",
+    hook: "audit-fold-toggle", "aria-expanded": "false" });
+  const row = h("tr", { class: "fleet-fold", hook: "audit-fold" }, when,
+    h("td", { colspan: String(columns - 1) }, what, " ", toggle));
+
+  function update() {
+    const newest = run[0].entry.at;
+    const oldest = run[run.length - 1].entry.at;
+    replace(when, stamp(newest), newest === oldest ? null : h("br"),
+      newest === oldest ? null : h("span", { class: "muted" }, `back to ${stamp(oldest)}`));
+    row.dataset.count = String(run.length);
+    what.textContent = `${run.length} logins by ${actors(run.map((r) => r.entry))} `
+      + `(${tally(run.map((r) => r.entry))})`;
+    toggle.textContent = open ? "Hide them" : `Show the ${run.length}`;
+    toggle.setAttribute("aria-expanded", String(open));
+    for (const r of run) r.tr.hidden = !open;
+  }
+  toggle.addEventListener("click", () => { open = !open; update(); });
+  return {
+    row,
+    add(entry, tr) { run.push({ entry, tr }); update(); },
+  };
+}
+
+/** Appends entries to a table body, folding consecutive logins (across pages too). */
+function entryWriter(tbody, { fold }) {
+  let run = [];  // the trailing login entries: [{entry, tr}]
+  let folded = null;
+  return (entries) => {
+    const rows = table(COLUMNS, entries, { rowHook }).tBodies[0].rows;
+    [...rows].forEach((tr, i) => {
+      const entry = entries[i];
+      tbody.append(tr);
+      if (!fold || !LOGINS.has(entry.action)) {
+        run = [];
+        folded = null;
+        return;
+      }
+      run.push({ entry, tr });
+      if (folded) {
+        folded.add(entry, tr);
+      } else if (run.length === 2) {
+        folded = loginFold(COLUMNS.length);
+        run[0].tr.before(folded.row);
+        for (const r of run) folded.add(r.entry, r.tr);
+      }
+    });
+  };
 }
 
 export async function render(main, ctx) {
-  const filters = Object.fromEntries(FILTERS.map((k) => [k, (ctx.query[k] || "").trim()]));
+  let filters = readFilters(ctx.query);
   let entries = 0;
   let generation = 0;
+  let write = null;
   const chain = verifyPanel(ctx);
-  const { form, entityType, entityId, action, clear } = filterForm(filters);
+  const form = filterForm(filters);
   const count = h("p", { class: "muted small", hook: "audit-count", "aria-live": "polite" });
   const list = h("div", { hook: "audit-list" });
   const more = h("button", { type: "button", hook: "audit-load-more" }, "Load more");
   const end = h("p", { class: "muted small", hook: "audit-end" });
-  let tbody = null;
+
+  async function loadActions() {
+    const actions = await api.get("/audit/actions", {}, { signal: ctx.signal });
+    for (const a of actions) if (a.login) LOGINS.add(a.action);
+    fillActions(form.action, actions, filters.action);
+  }
 
   async function page(first) {
     const mine = first ? ++generation : generation;
-    const found = await api.get("/audit", { ...filters, limit: PAGE, offset: first ? 0 : entries },
-      { signal: ctx.signal });
+    const found = await api.get("/audit", { ...apiQuery(filters), limit: PAGE,
+      offset: first ? 0 : entries }, { signal: ctx.signal });
     if (mine !== generation) return;
     if (first) {
       entries = 0;
-      tbody = null;
+      write = null;
       if (!found.length) {
         replace(list, noEntries(filters));
       } else {
-        const tbl = table(COLUMNS, found, { hookName: "audit-table", rowHook });
+        const tbl = table(COLUMNS, [], { hookName: "audit-table" });
         tbl.classList.add("fleet-table", "fleet-audit");
-        tbody = tbl.tBodies[0];
+        write = entryWriter(tbl.tBodies[0], { fold: Boolean(filters.logins) && !filters.action });
         replace(list, tbl);
       }
-    } else if (tbody) {
-      const extra = table(COLUMNS, found, { rowHook });
-      tbody.append(...extra.tBodies[0].rows);
     }
+    if (write) write(found);
     entries += found.length;
     const complete = found.length < PAGE;
     more.hidden = complete;
-    count.textContent = entries ? `Showing ${entries} entr${entries === 1 ? "y" : "ies"}, newest first`
-      : "";
+    const hidden = !filters.logins && !filters.action ? " (routine logins hidden)" : "";
+    count.textContent = entries
+      ? `Showing ${entries} entr${entries === 1 ? "y" : "ies"}, newest first${hidden}` : "";
     end.textContent = complete && entries ? "End of the log." : "";
   }
 
-  async function apply() {
-    filters.entity_type = entityType.value;
-    filters.entity_id = entityId.value.trim();
-    filters.action = action.value.trim();
+  async function apply(next) {
+    filters = next;
+    form.show(filters);
     setUrl(filters);
     list.setAttribute("aria-busy", "true");
     try {
@@ -256,13 +315,16 @@ export async function render(main, ctx) {
       list.removeAttribute("aria-busy");
     }
   }
-  form.addEventListener("submit", (event) => { event.preventDefault(); apply(); });
-  clear.addEventListener("click", () => {
-    entityType.value = "";
-    entityId.value = "";
-    action.value = "";
-    apply();
+  form.form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    const next = form.values();
+    if (next) apply(next);
   });
+  form.logins.addEventListener("change", () => {
+    const next = form.values();
+    if (next) apply(next);
+  });
+  form.clear.addEventListener("click", () => apply(readFilters({})));
   more.addEventListener("click", async () => {
     more.disabled = true;
     more.textContent = "Loading…";
@@ -279,10 +341,10 @@ export async function render(main, ctx) {
   replace(main,
     h("div", { class: "fleet-head" }, h("h1", {}, "Audit log")),
     chain.el,
-    form, count, list,
+    form.form, count, list,
     h("div", { class: "row fleet-more" }, more, end));
   // The page is ready with its entries; the chain's verification walks the whole log and
   // fills its panel when it is done (it may take seconds on a long log).
   chain.verify();
-  await page(true);
+  await Promise.all([loadActions(), page(true)]);
 }
