@@ -54,6 +54,13 @@ function actorCell(e) {
     parts.flatMap((part, i) => (i ? [h("wbr"), part] : [part])));
 }
 
+/** The action, which may wrap after its dots and underscores (never mid-word). */
+function actionCell(e) {
+  const parts = e.action.split(/(?<=[._])/);
+  return h("code", { hook: "audit-action" },
+    parts.flatMap((part, i) => (i ? [h("wbr"), part] : [part])));
+}
+
 /** The page of what an entry concerns, or null: the server gives its subject, trial and job. */
 function entityHref(e) {
   const id = e.entity_id && /^\d+$/.test(e.entity_id) ? e.entity_id : null;
@@ -120,7 +127,7 @@ function changeCell(e) {
 const COLUMNS = [
   { label: "Time", value: (e) => h("time", { datetime: e.at, class: "fleet-time" }, stamp(e.at)) },
   { label: "Actor", value: actorCell },
-  { label: "Action", value: (e) => h("code", { hook: "audit-action" }, e.action) },
+  { label: "Action", value: actionCell },
   { label: "Entity", value: entityCell },
   { label: "Subject", value: subjectCell },
   { label: "Change (before → after)", value: changeCell },
@@ -227,7 +234,11 @@ function loginFold(columns) {
   toggle.addEventListener("click", () => { open = !open; update(); });
   return {
     row,
-    add(entry, tr) { run.push({ entry, tr }); update(); },
+    add(entry, tr) {
+      tr.classList.add("fleet-folded");
+      run.push({ entry, tr });
+      update();
+    },
   };
 }
 
