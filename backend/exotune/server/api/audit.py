@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import asdict
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
@@ -70,7 +71,7 @@ def list_audit_events(
     found = audit_context.contexts(session, events)
     return [
         AuditEventOut.model_validate(e).model_copy(
-            update=vars(found.get(e.id, audit_context.NO_CONTEXT))
+            update=asdict(found.get(e.id, audit_context.NO_CONTEXT))
         )
         for e in events
     ]
