@@ -146,7 +146,8 @@ async def test_subjects_of_a_page_take_one_query_whatever_its_length(api: Api) -
         with _statements(api) as seen:
             page = await api.client.get(f"{API}/audit", params={"limit": 5 * n}, headers=headers)
         assert {e["subject_code"] for e in page.json()} == {"S-017"}
-        queries.append([q for q in seen if "auth_tokens" not in q and "users" not in q])
+        # Only the page's own statements: the app's background loops query the engine too.
+        queries.append([q for q in seen if "audit_events" in q or "subjects" in q])
     assert len(queries[0]) == len(queries[1]) == 2  # the page, then every subject on it
 
 
