@@ -21,7 +21,7 @@ _TRIAL = documented(
     status_409="The trial has no samples yet.",
     status_422=(
         "An empty or inverted window, no Table I defaults for the exoskeleton, or both "
-        "threshold_set_id and table_i."
+        "threshold_set_id and table_i (or both compare_threshold_set_id and compare_table_i)."
     ),
 )
 _SUBJECT = documented(status_404="No such subject, or no such threshold set of it.")
@@ -58,8 +58,15 @@ def trial_timeline(
             description="Replay with the Table I defaults even if the subject has an approved set."
         ),
     ] = False,
+    compare_threshold_set_id: Annotated[
+        int | None,
+        Query(description="A second set of the subject: its decisions and explanations too."),
+    ] = None,
+    compare_table_i: Annotated[
+        bool, Query(description="Compare with the Table I defaults.")
+    ] = False,
 ) -> Figure:
-    """Plot θ, θ̇, GRF, gait events, GT vs FSM modes and detected/missed transitions."""
+    """Plot θ, θ̇, GRF, gait events, GT vs FSM modes, transitions and the FSM's decisions."""
     figure = trial_plots.trial_timeline(
         session,
         trial_id=trial_id,
@@ -68,6 +75,8 @@ def trial_timeline(
         t1_s=t1,
         max_points=max_points,
         table_i=table_i,
+        compare_threshold_set_id=compare_threshold_set_id,
+        compare_table_i=compare_table_i,
     )
     return Figure.model_validate(figure)
 

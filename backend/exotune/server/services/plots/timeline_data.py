@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from ....core.accuracy import TrialAccuracy
 from ....core.events import EventStream
+from ....core.explain import Explanation, explain
 from ....core.pipeline import process_trial
 from ....core.signals import thigh_velocity
 from ....core.trial import Trial
@@ -37,7 +38,7 @@ CACHE_SIZE = 2
 
 @dataclass(frozen=True, eq=False)
 class TimelineData:
-    """A trial's signals, events, mode rows, accuracy and disagreements (whole trial)."""
+    """A trial's signals, events, mode rows, accuracy, disagreements and the FSM's decisions."""
 
     core: Trial
     velocity_deg_s: FloatArray
@@ -45,6 +46,8 @@ class TimelineData:
     rows: dict[str, npt.NDArray[Any] | None]
     accuracy: TrialAccuracy | None
     disagreements: list[dict[str, Any]]
+    #: Every event the FSM judged and, when labelled, why each transition was missed or not.
+    explanation: Explanation
     #: Where the trial's times count from (``trial_rows.time_origin_s``; the samples' time base).
     origin_s: float
 
@@ -95,7 +98,8 @@ def _analyse(
     if velocity is None:  # what the detectors used (detect_events)
         cutoff = thresholds.detector.velocity_cutoff_hz
         velocity = thigh_velocity(core.thigh_angle_deg, core.sample_rate_hz, cutoff)
-    replayed = processed.timeline(thresholds).mode_per_sample()
+    timeline = processed.timeline(thresholds)
+    replayed = timeline.mode_per_sample()
     device = samples.get("fsm_mode")
     gt = core.mode if labels else None
     rows = {
@@ -113,6 +117,7 @@ def _analyse(
         rows=rows,
         accuracy=processed.accuracy(thresholds) if labels else None,
         disagreements=[] if gt is None else disagreements(relative, gt, replayed),
+        explanation=explain(core, processed.events, thresholds, timeline),
         origin_s=origin,
     )
 

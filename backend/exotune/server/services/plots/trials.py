@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -13,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from ....core.accuracy import TrialAccuracy
 from ....core.events import EventKind, EventStream
+from ....core.explain import Decision, Explanation
 from ....core.types import MODES
 from ...db.models import SubjectRow, VisitSessionRow
 from ...errors import InvalidInputError
@@ -34,6 +36,13 @@ from .common import (
     plot_thresholds,
 )
 from .timeline_data import timeline_data
+from .timeline_explain import (
+    COMPARE_COLOUR,
+    SHOWN_COLOUR,
+    add_threshold_ticks,
+    explanation_json,
+    in_window,
+)
 
 DEFAULT_MAX_POINTS = 4000
 
@@ -47,8 +56,14 @@ def trial_timeline(
     t1_s: float | None = None,
     max_points: int = DEFAULT_MAX_POINTS,
     table_i: bool = False,
+    compare_threshold_set_id: int | None = None,
+    compare_table_i: bool = False,
 ) -> Figure:
-    """θ, θ̇, GRF, events, GT vs FSM bands and detected/missed transitions of a trial."""
+    """θ, θ̇, GRF, events, GT vs FSM bands, detected/missed transitions and the FSM's decisions.
+
+    With ``compare_threshold_set_id`` (or ``compare_table_i``) the decisions and explanations
+    of a second set come too (``meta.compare``), and its thresholds are drawn beside.
+    """
     trial = get_trial(session, trial_id=trial_id)
     subject = session.get_one(
         SubjectRow, session.get_one(VisitSessionRow, trial.session_id).subject_id
@@ -57,6 +72,16 @@ def trial_timeline(
         session, subject=subject, threshold_set_id=threshold_set_id, table_i=table_i
     )
     data = timeline_data(session, trial=trial, subject=subject, thresholds=thresholds)
+    drawn = [(data, used, SHOWN_COLOUR)]
+    if compare_threshold_set_id is not None or compare_table_i:
+        other, other_used = plot_thresholds(
+            session,
+            subject=subject,
+            threshold_set_id=compare_threshold_set_id,
+            table_i=compare_table_i,
+        )
+        other_data = timeline_data(session, trial=trial, subject=subject, thresholds=other)
+        drawn.append((other_data, other_used, COMPARE_COLOUR))
     core = data.core
     origin = data.origin_s
     relative = core.time_s - origin
@@ -71,6 +96,12 @@ def trial_timeline(
             f"which lasts {relative[-1]:.2f} s (times count from its start)."
         )
     step = decimation_step(len(window), max_points)  # as the samples endpoint strides
+    lo, hi = float(relative[window[0]]), float(relative[window[-1]])
+    until = hi + float(np.median(np.diff(relative)))  # events of the last sample's period
+    explained, ticks = [], []
+    for d, u, colour in drawn:
+        explained.append(_set_json(d.explanation, u, origin, lo, until))
+        ticks.append((in_window(d.explanation, origin, lo, until), u["caption"], colour))
     meta = {
         "trial_id": trial.id,
         "subject": subject.code,
@@ -80,6 +111,9 @@ def trial_timeline(
         "n_samples": len(core),
         "step": step,
         "disagreements": data.disagreements,
+        "decisions": explained[0]["decisions"],
+        "explanations": explained[0]["explanations"],
+        "compare": explained[1] if len(explained) > 1 else None,
     }
     title = f"Trial {trial.id} of {subject.code}: GT vs FSM with {used['caption']}"
     return timeline_figure(
@@ -96,7 +130,18 @@ def trial_timeline(
         step=step,
         title=title,
         meta=meta,
+        ticks=ticks,
     )
+
+
+def _set_json(
+    explanation: Explanation, used: dict[str, Any], origin: float, lo: float, hi: float
+) -> dict[str, Any]:
+    """A set's caption, its decisions in the window and its explanations, as JSON."""
+    return {
+        "threshold_set": {k: used[k] for k in ("id", "source", "caption")},
+        **explanation_json(explanation, origin, lo, hi),
+    }
 
 
 def _runs(
@@ -128,8 +173,12 @@ def timeline_figure(
     step: int,
     title: str,
     meta: dict[str, Any],
+    ticks: Sequence[tuple[list[Decision], str, str]] = (),
 ) -> Figure:
     """Four stacked rows over time: θ, θ̇, GRF and the mode bands with the transitions.
+
+    ``ticks`` are ``(decisions, caption, colour)`` of each threshold set drawn: its
+    thresholds on their feature at each judged event (``timeline_explain``).
 
     ``time_s`` counts from the trial's start (``origin``, in the samples' time base); ``window``
     holds the indices of the samples in the window, of which every ``step``-th is drawn;
@@ -198,6 +247,10 @@ def timeline_figure(
             legendgrouptitle_text="events",
             row=row,
             col=1,
+        )
+    for k, (decisions, caption, colour) in enumerate(ticks):
+        add_threshold_ticks(
+            fig, decisions, origin, caption=caption, colour=colour, group=f"thresholds-{k}"
         )
     _mode_bands(fig, time_s, mode_rows, lo, hi + dt, row=4)
     if accuracy is not None:
