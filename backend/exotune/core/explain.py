@@ -275,14 +275,31 @@ def explain(
     return Explanation(found, context.findings(accuracy), accuracy)
 
 
-@dataclass(frozen=True)
 class _Context:
-    trial: Trial
-    events: EventStream
-    timeline: Timeline
-    found: tuple[Decision, ...]
-    early_s: float
-    late_s: float
+    """What the findings of one trial are looked up in (decisions by time and by sample)."""
+
+    def __init__(
+        self,
+        trial: Trial,
+        events: EventStream,
+        timeline: Timeline,
+        found: tuple[Decision, ...],
+        early_s: float,
+        late_s: float,
+    ) -> None:
+        self.trial, self.events, self.timeline, self.found = trial, events, timeline, found
+        self.early_s, self.late_s = early_s, late_s
+        # decisions are in sample order: a window of them is a slice
+        self._times = np.asarray([d.time_s for d in found], dtype=np.float64)
+        self._fired: dict[int, list[Decision]] = {}
+        for d in found:
+            if d.fired:
+                self._fired.setdefault(d.index, []).append(d)
+
+    def _between(self, lo: float, hi: float) -> tuple[Decision, ...]:
+        a = np.searchsorted(self._times, lo, side="left")
+        b = np.searchsorted(self._times, hi, side="right")
+        return self.found[int(a) : int(b)]
 
     def findings(self, accuracy: TrialAccuracy) -> tuple[Finding, ...]:
         false = list(accuracy.false_switches)
@@ -315,7 +332,7 @@ class _Context:
     def _fired_at(self, time_s: float, target: Mode) -> tuple[Decision, ...]:
         """The decision that switched to ``target`` on the sample of ``time_s`` (a switch's)."""
         k = int(np.searchsorted(self.trial.time_s, time_s))
-        fired = [d for d in self.found if d.fired and d.index == k]
+        fired = self._fired.get(k, [])
         hit = [d for d in fired if d.transition.target is target]
         return tuple(hit[-1:] or fired[-1:])
 
@@ -336,7 +353,7 @@ class _Context:
     def _missed(self, d: Detection, late: FalseSwitch | None) -> Finding:
         t = d.transition
         lo, hi = self._window(d.gt_time_s)
-        judged = [x for x in self.found if x.transition is t and lo <= x.time_s <= hi]
+        judged = [x for x in self._between(lo, hi) if x.transition is t]
         mode, since = self._fsm_mode_at(d.gt_time_s)
         shown: tuple[Decision, ...] = (_closest_to_firing(judged),) if judged else ()
         if late is not None:
