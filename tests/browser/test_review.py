@@ -294,7 +294,7 @@ def test_a_trial_without_samples_or_labels_says_what_to_do(
 ) -> None:
     allow_console_errors(page, "409")  # the timeline and the evaluation answer 409 here
     client = demo_server.client("clinician")
-    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-002")
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-001")
     visit = client.post("/sessions", json={"subject_id": subject["id"]}).json()
     trial = client.post(f"/sessions/{visit['id']}/trials").json()
     login(page, demo_server, "clinician")
@@ -395,3 +395,70 @@ def test_a_live_trial_reads_in_seconds_from_its_start(page: Page, demo_server: D
     assert float(query["t1"]) == pytest.approx(at + 4, abs=0.01)
     expect(plot).not_to_have_attribute("data-window", "all")
     screenshot(page, "review-live-trial-time", docs=True, element=hook(page, "trial-detections"))
+
+
+def test_a_missed_transition_says_why_beside_another_set(
+    page: Page, demo_server: DemoServer
+) -> None:
+    """Issue 20 "Why was this missed?": the explanation names the ICF value and the threshold."""
+    client = demo_server.client("clinician")
+    subject = next(s for s in client.get("/subjects").json() if s["code"] == "SIM-001")
+    made = client.post(  # the top of Ω: no stair ascent is detected with it
+        f"/subjects/{subject['id']}/threshold-sets", json={"thresholds": {"W-SA": 65.0}}
+    )
+    assert made.status_code == 201, made.text
+    proposal = made.json()
+    # the demo's first recorded trial of SIM-001 (an earlier test may open a newer, empty one);
+    # Table I detects its six transitions
+    visits = [v for v in client.get("/sessions").json() if v["subject_code"] == "SIM-001"]
+    trial_id = min(
+        int(t["id"])
+        for v in visits
+        for t in client.get(f"/sessions/{v['id']}").json()["trials"]
+        if client.get(f"/trials/{t['id']}").json()["sample_count"] > 0
+    )
+    timeline = client.get(
+        f"/plots/trials/{trial_id}/timeline",
+        params={"threshold_set_id": proposal["id"], "compare_table_i": "true"},
+    )
+    assert timeline.status_code == 200, timeline.text
+    meta = timeline.json()["layout"]["meta"]
+    missed = next(e for e in meta["explanations"] if e["transition"] == "W-SA")
+    assert missed["outcome"] == "missed", missed
+    decision = missed["decisions"][0]
+    assert decision["threshold"] == 65.0
+    open_trial(page, demo_server, trial_id)
+
+    with page.expect_request(
+        lambda r: is_timeline(r, trial_id) and f"threshold_set_id={proposal['id']}" in r.url
+    ):
+        hook(page, "trial-threshold-set").select_option(str(proposal["id"]))
+    row = hook(page, "trial-why-table").locator(
+        f"tbody tr[data-transition='W-SA'][data-t='{missed['t']:.2f}']"
+    )
+    expect(row).to_have_attribute("data-outcome", "missed")
+    shown = row.locator("[data-hook='trial-why-text']")
+    expect(shown).to_have_count(1)
+    expect(shown).to_contain_text("missed")  # the outcome in words, not colour alone
+    expect(shown).to_contain_text(f"ICF-1 = {decision['value']:.1f}° < W-SA 65.00°")
+    expect(shown).to_contain_text(missed["text"])
+    # the Labelled transitions table says why too
+    detections = hook(page, "trial-detection-table")
+    expect(detections.locator("[data-hook='trial-detection-why']").first).to_contain_text("< W-SA")
+
+    # beside the Table I defaults: a second column, where the same transition is detected
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "compare_table_i" in r.url):
+        hook(page, "trial-compare-set").select_option("table_i")
+    expect(row.locator("[data-hook='trial-why-text']")).to_have_count(2)
+    other = row.locator("[data-hook='trial-why-text']").nth(1)
+    expect(other).to_have_attribute("data-outcome", "detected")
+    expect(other).to_contain_text("> W-SA 50.52°")
+    headers = hook(page, "trial-why-table").locator("thead th")
+    expect(headers.nth(2)).to_contain_text(f"threshold set v{proposal['version']}")
+    expect(headers.nth(3)).to_contain_text("Table I defaults")
+    # the thresholds in force are drawn on θ at each judged MHF, for both sets
+    plot = hook(page, "trial-timeline")
+    names = plot.evaluate("el => el.data.map((t) => t.name)")
+    assert "threshold on θ (Table I defaults)" in names
+    assert any(n.startswith("threshold on θ (threshold set v") for n in names)
+    screenshot(page, "review-why-missed", element=hook(page, "trial-explanations"))

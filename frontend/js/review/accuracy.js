@@ -11,6 +11,7 @@ export function createAccuracy(page) {
   const { ctx, trialId, state } = page;
   const accuracyEl = h("div", { hook: "trial-evaluation" });
   const detectionsEl = h("div", { hook: "trial-detections" });
+  let lastReport = null;
 
   async function load() {
     if (ctx.signal.aborted) return;
@@ -22,6 +23,7 @@ export function createAccuracy(page) {
         { signal: page.controllerFor("evaluation") });
       if (seq !== state.seq.evaluation) return;
       replace(accuracyEl, accuracyTable(report), feelTable(report));
+      lastReport = report;
       replace(detectionsEl, detectionsTable(report));
     } catch (err) {
       if (isAbort(err) || seq !== state.seq.evaluation) return;
@@ -29,6 +31,7 @@ export function createAccuracy(page) {
         ? " Add labels below, or label the trial on the live page while it is recorded." : "";
       replace(accuracyEl, h("p", { class: "review-error", hook: "trial-evaluation-error", role: "status" },
         `No evaluation: ${err.message}${next}`));
+      lastReport = null;
       replace(detectionsEl);
     } finally {
       if (seq === state.seq.evaluation) accuracyEl.removeAttribute("aria-busy");
@@ -88,6 +91,23 @@ export function createAccuracy(page) {
     return out;
   }
 
+  /** The timeline's explanation of a labelled transition (same thresholds), if it has come. */
+  function explanationOf(d, origin) {
+    const meta = state.figure && state.figure.layout.meta;
+    const shown = meta && meta.threshold_set ? meta.threshold_set.id : undefined;
+    if (!meta || shown !== reportSetId(lastReport)) return null;
+    const t = d.gt_time_s - origin;
+    return (meta.explanations || []).find((e) => e.outcome !== "false_switch"
+      && e.transition === d.transition && Math.abs(e.t - t) <= 0.011) || null;
+  }
+
+  function whyCell(d, origin) {
+    const e = explanationOf(d, origin);
+    if (d.detected) return e ? h("span", { class: "small muted" }, e.decisions.length ? e.decisions[0].text : "") : "";
+    return e ? h("span", { class: "small review-why", hook: "trial-detection-why" }, e.text)
+      : h("span", { class: "small muted" }, "…");
+  }
+
   function detectionsTable(report) {
     const trialReport = report.trials && report.trials[0];
     const detections = trialReport ? trialReport.detections : [];
@@ -99,6 +119,7 @@ export function createAccuracy(page) {
       { label: "Labelled at", value: (d) => sec(d.gt_time_s - origin), num: true },
       { label: "FSM", value: (d) => (d.detected ? badge("detected", "ok") : badge("missed", "bad")) },
       { label: "Delay", value: (d) => (d.delay_s === null ? "—" : signed(d.delay_s)), num: true },
+      { label: "Why", value: (d) => whyCell(d, origin) },
       { label: "", value: (d) => h("button", { type: "button", class: "small-button",
         "aria-label": `Show the ${d.transition} labelled at ${sec(d.gt_time_s - origin)}`,
         onclick: () => page.timeline.showWindow([d.gt_time_s - origin - 4, d.gt_time_s - origin + 4]) },
@@ -106,5 +127,15 @@ export function createAccuracy(page) {
     ], detections, { hookName: "trial-detection-table", rowHook: (d) => ({ transition: d.transition }) })];
   }
 
-  return { accuracyEl, detectionsEl, load };
+  /** The timeline came (with its explanations): fill the Why column. */
+  function explained() {
+    if (lastReport) replace(detectionsEl, detectionsTable(lastReport));
+  }
+
+  return { accuracyEl, detectionsEl, load, explained };
+}
+
+/** The threshold set id of an evaluation report (null: Table I), as the timeline's meta has it. */
+function reportSetId(report) {
+  return report && report.threshold_set ? report.threshold_set.id : undefined;
 }

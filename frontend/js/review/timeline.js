@@ -48,6 +48,8 @@ export function createTimeline(page) {
     const query = { max_points: maxPoints() };
     if (state.setId !== null) query.threshold_set_id = state.setId;
     else query.table_i = true;
+    if (state.compareId === "table_i") query.compare_table_i = true;
+    else if (state.compareId !== null) query.compare_threshold_set_id = state.compareId;
     if (view) { query.t0 = view[0].toFixed(3); query.t1 = view[1].toFixed(3); }
     plotEl.dataset.maxPoints = String(query.max_points);
     plotStatus.textContent = view ? `Loading ${sec(view[0])} – ${sec(view[1])}…` : "Loading the timeline…";
@@ -63,6 +65,8 @@ export function createTimeline(page) {
       state.view = view;
       state.disagreements = meta.disagreements || [];
       replace(plotMessage);
+      page.explain.render(meta);
+      page.accuracy.explained();
       await draw();
       plotStatus.textContent = shownText(meta);
       updateWhere();
@@ -182,9 +186,11 @@ export function createTimeline(page) {
       replace(where, `${list.length} disagreement${list.length === 1 ? "" : "s"} of labels and FSM; press N for the next.`);
     } else {
       const d = list[state.current];
+      const why = page.explain.within(d.t0, d.t1);
       replace(where, h("strong", {}, `${state.current + 1} of ${list.length}: `),
         `labels say ${modeName(d.gt)}, FSM says ${modeName(d.fsm)}, ${sec(d.t0)} – ${sec(d.t1)} `
-        + `(${sec(d.t1 - d.t0)})`);
+        + `(${sec(d.t1 - d.t0)})`,
+        why ? h("span", { class: "review-where-why", hook: "trial-disagreement-why" }, ` — ${why.text}`) : null);
     }
     prevBtn.disabled = nextBtn.disabled = !list.length;
   }

@@ -1,16 +1,19 @@
-// Trial review (#/trials/<id>): the timeline (θ, θ̇, GRF, events, GT vs FSM bands), jumps
-// between disagreements of labels and FSM, label corrections (nudge, drag, re-label, delete,
-// add) with their history, and the accuracy per transition with any threshold set.
+// Trial review (#/trials/<id>): the timeline (θ, θ̇, GRF, events, GT vs FSM bands, the threshold
+// in force at each judged event), jumps between disagreements of labels and FSM, why each
+// transition was missed or switched falsely (beside a second set to compare with), label
+// corrections (nudge, drag, re-label, delete, add) with their history, and the accuracy per
+// transition with any threshold set.
 // Times on this page count from the trial's start (trial.time_origin_s; for a live trial the
 // moment it was started, as the live page counts; docs/api.md "Trial time").
-// This module loads the trial and lays the page out; js/review/timeline.js, labels.js and
-// accuracy.js fill their parts and call each other through `page`.
+// This module loads the trial and lays the page out; js/review/timeline.js, explain.js,
+// labels.js and accuracy.js fill their parts and call each other through `page`.
 
 import * as api from "../api.js";
 import { MODES, badge, h, replace, when } from "../dom.js";
 import { plotly, purge } from "../charts/plot.js";
 import { createAccuracy } from "../review/accuracy.js";
 import { sec } from "../review/common.js";
+import { createExplain } from "../review/explain.js";
 import { NUDGE_BIG_S, NUDGE_S } from "../review/label-editor.js";
 import { createLabels } from "../review/labels.js";
 import { createTimeline } from "../review/timeline.js";
@@ -33,7 +36,8 @@ function reviewState(trial, sets, askedSetId) {
   const state = {
     trial, labels: [], includeDeleted: false, selectedId: null, pending: null, cursor: null,
     origin: trial.time_origin_s ?? null, duration: null, view: null, figure: null, disagreements: [], current: -1,
-    setId: null, timers: {}, controllers: {}, seq: { timeline: 0, evaluation: 0, history: 0 },
+    setId: null, compareId: null, timers: {}, controllers: {},
+    seq: { timeline: 0, evaluation: 0, history: 0 },
     listening: false,
   };
   const approved = sets.find((s) => s.status === "approved");
@@ -46,6 +50,27 @@ function setChooser(sets, state) {
     h("option", { value: "" }, "Table I defaults"),
     sets.map((s) => h("option", { value: String(s.id), selected: s.id === state.setId },
       `v${s.version} · ${s.status} · ${s.source_method}`)));
+}
+
+/** The set whose explanations stand beside: none, Table I ("table_i") or a set's id. */
+function compareChooser(sets) {
+  return h("select", { hook: "trial-compare-set", id: "trial-compare-set" },
+    h("option", { value: "" }, "nothing (one column)"),
+    h("option", { value: "table_i" }, "Table I defaults"),
+    sets.map((s) => h("option", { value: String(s.id) },
+      `v${s.version} · ${s.status} · ${s.source_method}`)));
+}
+
+function whyPanel(explain, compareSelect) {
+  return h("section", { class: "panel", "aria-labelledby": "trial-why-title" },
+    h("div", { class: "row review-panel-head" },
+      h("h2", { id: "trial-why-title", class: "grow" }, "Why missed, late or false"),
+      h("label", { for: "trial-compare-set", class: "inline small" }, "Compare with ", compareSelect)),
+    h("p", { class: "small muted review-why-intro" },
+      "On the θ and θ̇ plots a short line marks the threshold in force at each event the FSM "
+      + "judged (ICF-1 at each MHF and ICF-2 at each heel strike on θ, ICF-3 at each THR entry on θ̇), "
+      + "with a dotted line from the event's value to it; hover for the decision."),
+    explain.el);
 }
 
 function reviewHeader(trial, visit, subject) {
@@ -141,21 +166,29 @@ export async function render(main, ctx) {
   const timeline = page.timeline = createTimeline(page);
   const labels = page.labels = createLabels(page);
   const accuracy = page.accuracy = createAccuracy(page);
+  const explain = page.explain = createExplain(page);
   page.refreshAnalysis = () => {
     timeline.load(state.view);
     accuracy.load();
   };
 
   const setSelect = setChooser(sets, state);
+  const compareSelect = compareChooser(sets);
   replace(main,
     reviewHeader(trial, visit, subject),
     toolbar(setSelect, timeline),
     h("section", { class: "panel review-plot-panel", "aria-label": "Timeline" },
       timeline.plotStatus, timeline.plotMessage, timeline.plotEl),
+    whyPanel(explain, compareSelect),
     h("div", { class: "review-grid" }, labelsPanel(labels), accuracyPanel(accuracy)));
   setSelect.addEventListener("change", () => {
     state.setId = setSelect.value ? Number(setSelect.value) : null;
     page.refreshAnalysis();
+  });
+  compareSelect.addEventListener("change", () => {
+    const value = compareSelect.value;
+    state.compareId = value === "" ? null : value === "table_i" ? "table_i" : Number(value);
+    timeline.load(state.view);
   });
   const onKey = keyHandler(state, timeline, labels);
   document.addEventListener("keydown", onKey);
