@@ -119,13 +119,27 @@ def test_a_late_switch_is_one_late_detection_not_also_a_false_switch() -> None:
     )
 
 
+def test_a_stay_in_another_mode_inside_the_window_is_named() -> None:
+    """An MHF confirmed while the FSM sat (a false sit) was not judged: say that, not "no HS"."""
+    trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT)])
+    stream = events(
+        [(4.5, UP, 30.0), (4.6, MHF, 60.0), (4.7, HS, 5.0), (4.8, DOWN, -30.0)]
+        + [(7.0, HS, math.nan)]
+    )
+    (line,) = texts(trial, stream)[Outcome.MISSED]
+    assert line == (
+        "missed walk → stair ascent at 5.00 s: no MHF judged in 4.00–7.30 s; "
+        "the FSM was in sit 4.50–4.80 s, not walk"
+    )
+
+
 def test_an_mhf_no_heel_strike_confirmed_is_named_as_never_judged() -> None:
     trial = trial_with_gt([(5.0, Mode.STAIR_ASCENT)])
     stream = events([(5.1, MHF, 60.0), (5.2, HS, math.nan)])
     (line,) = texts(trial, stream)[Outcome.MISSED]
     assert line == (
-        "missed walk → stair ascent at 5.00 s: no MHF judged in 4.00–6.20 s "
-        "(the MHF at 5.10 s had no heel strike ending its swing)"
+        "missed walk → stair ascent at 5.00 s: no MHF judged in 4.00–6.20 s; "
+        "the MHF at 5.10 s had no heel strike ending its swing"
     )
 
 

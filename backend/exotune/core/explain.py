@@ -199,6 +199,10 @@ def switches(found: tuple[Decision, ...] | list[Decision]) -> list[tuple[int, Mo
     return out
 
 
+#: A stay of the FSM in one mode: ``(mode, from s, to s)``.
+Stay = tuple[Mode, float, float]
+
+
 class Outcome(StrEnum):
     """What happened to a labelled transition, or a switch no label explains."""
 
@@ -215,10 +219,11 @@ class Finding:
     ``time_s`` is the label's time (the switch's for a false switch); ``window_s`` the
     matching window searched; ``decisions`` the nearest relevant ones (for a missed
     transition: the judged event of its type in the window closest to firing); ``judged``
-    how many of its type were judged in the window; ``fsm_mode`` the FSM's mode at the
-    label (missed transitions: it may not have been in the source mode at all);
-    ``labelled_mode`` the label at a false switch; ``unjudged_mhf_s`` MHFs in the window
-    no heel strike confirmed (never judged).
+    how many of its type were judged in the window; ``fsm_elsewhere`` the FSM's stays in
+    another mode than the transition's source that overlap the window, as ``(mode, from s,
+    to s)`` (no rule of the transition is judged there); ``labelled_mode`` the label at a
+    false switch; ``unjudged_mhf_s`` MHFs in the window no heel strike confirmed (never
+    judged, in any mode).
     """
 
     outcome: Outcome
@@ -230,8 +235,7 @@ class Finding:
     switch_time_s: float | None = None
     decisions: tuple[Decision, ...] = ()
     judged: int = 0
-    fsm_mode: Mode | None = None
-    fsm_since_s: float | None = None
+    fsm_elsewhere: tuple[Stay, ...] = ()
     labelled_mode: Mode | None = None
     unjudged_mhf_s: tuple[float, ...] = ()
 
@@ -291,6 +295,7 @@ class _Context:
         self.early_s, self.late_s = early_s, late_s
         # decisions are in sample order: a window of them is a slice
         self._times = np.asarray([d.time_s for d in found], dtype=np.float64)
+        self._pairs = _swing_pairs(events)
         self._fired: dict[int, list[Decision]] = {}
         for d in found:
             if d.fired:
@@ -354,7 +359,6 @@ class _Context:
         t = d.transition
         lo, hi = self._window(d.gt_time_s)
         judged = [x for x in self._between(lo, hi) if x.transition is t]
-        mode, since = self._fsm_mode_at(d.gt_time_s)
         shown: tuple[Decision, ...] = (_closest_to_firing(judged),) if judged else ()
         if late is not None:
             shown = (*shown, *self._fired_at(late.time_s, t.target))
@@ -368,8 +372,7 @@ class _Context:
             switch_time_s=None if late is None else late.time_s,
             decisions=shown,
             judged=len(judged),
-            fsm_mode=mode,
-            fsm_since_s=since,
+            fsm_elsewhere=self._elsewhere(t.source, lo, hi),
             unjudged_mhf_s=self._unjudged_mhf(lo, hi) if ICF_OF[t] is ICF.MHF_ANGLE else (),
         )
 
@@ -389,19 +392,22 @@ class _Context:
             labelled_mode=None if label == UNLABELLED else Mode.from_code(label),
         )
 
-    def _fsm_mode_at(self, time_s: float) -> tuple[Mode, float]:
-        """The FSM's mode at a time and since when (the trial's start if it never switched)."""
+    def _elsewhere(self, source: Mode, lo: float, hi: float) -> tuple[Stay, ...]:
+        """The FSM's stays in other modes than ``source`` overlapping ``[lo, hi]``."""
         tl, time = self.timeline, self.trial.time_s
-        k = int(np.searchsorted(time, time_s))
-        j = int(np.searchsorted(tl.switch_index, k, side="right"))
-        since = float(time[tl.switch_index[j - 1]]) if j > 0 else float(time[0])
-        return Mode.from_code(int(tl.modes[j])), since
+        starts = [float(time[0]), *(float(time[k]) for k in tl.switch_index)]
+        ends = [*starts[1:], float(time[-1])]
+        return tuple(
+            (Mode.from_code(int(code)), a, b)
+            for code, a, b in zip(tl.modes.tolist(), starts, ends, strict=True)
+            if code != source.code and a <= hi and b >= lo
+        )
 
     def _unjudged_mhf(self, lo: float, hi: float) -> tuple[float, ...]:
         """MHFs in ``[lo, hi]`` that no heel strike confirmed (the FSM never saw them)."""
-        seen = {x.event_time_s for x in self.found if x.kind is EventKind.MHF}
+        confirmed = {mhf.time_s for mhf, _ in self._pairs.values()}
         mhf = self.events.times(EventKind.MHF)
-        return tuple(float(t) for t in mhf if lo <= t <= hi and float(t) not in seen)
+        return tuple(float(t) for t in mhf if lo <= t <= hi and float(t) not in confirmed)
 
 
 def _closest_to_firing(judged: list[Decision]) -> Decision:
@@ -462,16 +468,22 @@ def _why_none(f: Finding, event: str, origin: float) -> str:
     assert f.transition is not None
     lo, hi = (w - origin for w in f.window_s)
     span = f"{lo:.2f}–{hi:.2f} s"
-    if f.fsm_mode is not None and f.fsm_mode is not f.source:
-        since = "" if f.fsm_since_s is None else f" (since {f.fsm_since_s - origin:.2f} s)"
+    source = mode_name(f.source)
+    whole = [(m, a) for m, a, b in f.fsm_elsewhere if a <= f.window_s[0] and b >= f.window_s[1]]
+    if whole:
+        mode, since = whole[0]
         return (
-            f" the FSM was in {mode_name(f.fsm_mode)}{since}, not {mode_name(f.source)}, so "
-            f"{f.transition.value} was not judged in {span}"
+            f" the FSM was in {mode_name(mode)} (since {since - origin:.2f} s), not {source}, "
+            f"so {f.transition.value} was not judged in {span}"
         )
     text = f" no {event} judged in {span}"
+    if f.fsm_elsewhere:
+        stays = ", ".join(
+            f"{mode_name(m)} {a - origin:.2f}–{b - origin:.2f} s" for m, a, b in f.fsm_elsewhere
+        )
+        text += f"; the FSM was in {stays}, not {source}"
     if f.unjudged_mhf_s:
         text += (
-            f" (the MHF at {f.unjudged_mhf_s[0] - origin:.2f} s had no heel strike ending "
-            "its swing)"
+            f"; the MHF at {f.unjudged_mhf_s[0] - origin:.2f} s had no heel strike ending its swing"
         )
     return text
