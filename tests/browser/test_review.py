@@ -456,8 +456,14 @@ def test_a_missed_transition_says_why_beside_another_set(
     headers = hook(page, "trial-why-table").locator("thead th")
     expect(headers.nth(2)).to_contain_text(f"threshold set v{proposal['version']}")
     expect(headers.nth(3)).to_contain_text("Table I defaults")
-    # the thresholds in force are drawn on θ at each judged MHF, for both sets
+    # its time button shows it on the timeline; the panel stays (and the focus on the button)
+    with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=" in r.url):
+        row.get_by_role("button").click()
     plot = hook(page, "trial-timeline")
+    expect(plot).not_to_have_attribute("data-window", "all")
+    expect(plot).to_have_attribute("data-loading", "false")
+    expect(row.get_by_role("button")).to_be_focused()
+    # the thresholds in force are drawn on θ at each judged MHF, for both sets
     names = plot.evaluate("el => el.data.map((t) => t.name)")
     assert "threshold on θ (Table I defaults)" in names
     assert any(n.startswith("threshold on θ (threshold set v") for n in names)

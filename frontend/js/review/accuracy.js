@@ -12,6 +12,7 @@ export function createAccuracy(page) {
   const accuracyEl = h("div", { hook: "trial-evaluation" });
   const detectionsEl = h("div", { hook: "trial-detections" });
   let lastReport = null;
+  let explainedKey = null; // explanationsKey() of the Why column drawn
 
   async function load() {
     if (ctx.signal.aborted) return;
@@ -24,6 +25,7 @@ export function createAccuracy(page) {
       if (seq !== state.seq.evaluation) return;
       replace(accuracyEl, accuracyTable(report), feelTable(report));
       lastReport = report;
+      explainedKey = explanationsKey();
       replace(detectionsEl, detectionsTable(report));
     } catch (err) {
       if (isAbort(err) || seq !== state.seq.evaluation) return;
@@ -127,9 +129,18 @@ export function createAccuracy(page) {
     ], detections, { hookName: "trial-detection-table", rowHook: (d) => ({ transition: d.transition }) })];
   }
 
-  /** The timeline came (with its explanations): fill the Why column. */
+  /** What the Why column was drawn from: the timeline's set and explanations. */
+  function explanationsKey() {
+    const meta = state.figure && state.figure.layout.meta;
+    return JSON.stringify([meta && meta.threshold_set, meta && meta.explanations]);
+  }
+
+  /** The timeline came (with its explanations): fill the Why column, if they changed. */
   function explained() {
-    if (lastReport) replace(detectionsEl, detectionsTable(lastReport));
+    const key = explanationsKey();
+    if (!lastReport || key === explainedKey) return; // a zoom: keep the table (and its focus)
+    explainedKey = key;
+    replace(detectionsEl, detectionsTable(lastReport));
   }
 
   return { accuracyEl, detectionsEl, load, explained };

@@ -56,11 +56,16 @@ export function createExplain(page) {
   const { state } = page;
   const el = h("div", { hook: "trial-explanations", "aria-live": "polite" });
 
+  let drawn = null; // what the panel shows: a zoom brings the same explanations again
+
   function render(meta) {
     const shown = meta.explanations || [];
     const compare = meta.compare ? meta.compare.explanations : null;
     const captions = [meta.threshold_set ? meta.threshold_set.caption : "these thresholds"];
     if (meta.compare) captions.push(meta.compare.threshold_set.caption);
+    const key = JSON.stringify([shown, compare, captions, state.origin]);
+    if (key === drawn) return; // keep the focus on a time button that asked for the zoom
+    drawn = key;
     if (state.origin === null || (!shown.length && !compare)) {
       replace(el, h("p", { class: "muted small" }, "No labelled transitions to explain."));
       return;
