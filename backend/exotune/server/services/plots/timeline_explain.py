@@ -23,7 +23,7 @@ from typing import Any
 import plotly.graph_objects as go
 
 from ....core.events import EventKind
-from ....core.explain import Decision, Explanation, Finding
+from ....core.explain import Decision, Explanation, Finding, mode_name
 from ....core.types import ICF
 
 #: Tick colours: the set shown (near-black), the set it is compared with (blue, Okabe–Ito).
@@ -124,7 +124,7 @@ def add_threshold_ticks(
         y = [level for _, (_, _, level, _) in drawn]
         hover = [
             f"{caption}<br>{d.text(origin)}<br>"
-            + (f"fired: → {d.transition.target.value}" if d.fired else "did not fire")
+            + (f"fired: → {mode_name(d.transition.target)}" if d.fired else "did not fire")
             for d, _ in drawn
         ]
         fig.add_scatter(
