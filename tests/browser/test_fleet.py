@@ -216,7 +216,8 @@ def test_admin_reads_and_filters_the_audit_log(page: Page, demo_server: DemoServ
     assert filtered.count() < total
     # Each entry names its subject (a code, linked to its page) and links to its own page.
     subject = filtered.first.locator(sel("audit-subject"))
-    expect(subject).to_have_text(re.compile(r"^SIM-\d{3}$"))
+    # (the newest: a demo subject, or one another test of this module created before)
+    expect(subject).to_have_text(re.compile(r"^(SIM-\d{3}|S-TEST-\d+)$"))
     expect(subject).to_have_attribute("href", re.compile(r"^#/subjects/\d+$"))
     expect(filtered.first.locator(sel("audit-entity"))).to_have_attribute(
         "href", re.compile(r"^#/subjects/\d+$")
