@@ -21,6 +21,8 @@ from exotune.server.db.models import BoObservationRow, SubjectRow, TuningJobRow
 from exotune.server.jobs.runner import run_job
 from exotune.server.services.evaluation import subject_trials
 from exotune.server.services.plots import MODE_COLOURS
+from exotune.server.services.plots.common import counted
+from exotune.server.services.plots.jobs import SOURCE_NAMES
 from exotune.server.services.plots.surfaces import _cache as surface_cache
 
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
@@ -65,6 +67,27 @@ def _trace(figure: dict[str, Any], name: str, axis: str | None = None) -> dict[s
     ]
     assert len(found) == 1, (name, axis, [t.get("name") for t in figure["data"]])
     return found[0]
+
+
+def _samples(figure: dict[str, Any], axis: str) -> list[dict[str, Any]]:
+    """The BO samples drawn on ``axis``, in order: number, x, y, source name, marker symbol.
+
+    One trace per source (so that its legend entry shows its marker), markers only: a line
+    through the samples in order tangled across the map (issue 20 #7).
+    """
+    traces = [
+        t
+        for t in figure["data"]
+        if t["name"].startswith("BO sample: ") and t.get("xaxis", "x") == axis
+    ]
+    points = []
+    for t in traces:
+        assert "lines" not in t["mode"]
+        assert isinstance(t["marker"]["symbol"], str)  # one shape per trace = its legend's
+        for k, x, y in zip(t["text"], t["x"], t["y"], strict=True):
+            points.append({"k": int(k), "x": x, "y": y, "trace": t})
+    assert len({t["name"] for t in traces}) == len(traces)
+    return sorted(points, key=lambda p: p["k"])
 
 
 async def _import(
@@ -323,6 +346,14 @@ async def test_icf_and_threshold_history(api: Api) -> None:
     table_i = [s for s in history["layout"]["shapes"] if s["name"] == "Table I default"]
     assert [s["y0"] for s in table_i] == [ThresholdSet.default("ewalk")[t] for t in Transition]
     assert history["layout"]["xaxis5"]["title"]["text"] == "version"
+    assert history["layout"]["title"]["text"].endswith("(3 versions)")
+    for k, t in enumerate(Transition, start=1):  # every value and Table I default inside
+        shown = [
+            v for tr in history["data"] if tr.get("xaxis", "x") == f"x{_n(k)}" for v in tr["y"]
+        ]
+        _inside(
+            history["layout"][f"yaxis{_n(k)}"]["range"], [*shown, ThresholdSet.default("ewalk")[t]]
+        )
 
     # ICF: default = the approved set (v3); compare with the rejected v2 as "new"
     figure = await _figure(
@@ -336,6 +367,27 @@ async def test_icf_and_threshold_history(api: Api) -> None:
     assert all(s["x0"] == s["x1"] for s in current)
     assert new[4]["x0"] == 11.0
     assert current[0]["name"] == "current: threshold set v3 (approved)"
+    assert "(1 labelled trial)" in figure["layout"]["title"]["text"]
+    labels = {a.get("name"): a for a in figure["layout"]["annotations"] if a.get("name")}
+    for k, t in enumerate(Transition, start=1):
+        lines = [s for s in shapes if s["xref"] == f"x{_n(k)}"]
+        assert len(lines) == 2
+        values = [s["x0"] for s in lines]
+        points = [
+            v for tr in figure["data"] if tr.get("xaxis", "x") == f"x{_n(k)}" for v in tr["x"]
+        ]
+        _inside(figure["layout"][f"xaxis{_n(k)}"]["range"], [*values, *points])
+        places = set()
+        for line in lines:  # each line's value written on it, level, inside its panel
+            label = labels[f"{line['name']}: {t.value}"]
+            assert label["x"] == line["x0"]
+            assert label["text"] == f"{line['x0']:.4g} {'deg/s' if t.pair is Pair.SIT else 'deg'}"
+            assert label.get("textangle", 0) == 0
+            assert label["yref"] == f"y{_n(k)} domain"
+            assert label["font"]["size"] >= 11
+            assert (label["y"], label["yanchor"]) in ((1.0, "top"), (0.0, "bottom"))
+            places.add(label["y"])
+        assert len(places) == 2  # current at the top, new at the bottom: never on each other
     with api.db() as s:
         subject = s.get_one(SubjectRow, subject_id)
         processed = [
@@ -367,6 +419,33 @@ async def test_icf_and_threshold_history(api: Api) -> None:
     assert "no labelled trials" in unlabelled.json()["detail"]
     nothing = await _figure(api, f"/subjects/{empty}/threshold-history", clinician)
     assert "no threshold sets yet" in nothing["layout"]["annotations"][-1]["text"]
+    assert nothing["layout"]["title"]["text"].endswith("(0 versions)")
+    one = await api.client.post(
+        f"{API}/subjects/{empty}/threshold-sets",
+        json={"thresholds": {"W-SD": 12.0}},
+        headers=clinician,
+    )
+    assert one.status_code == 201, one.text
+    single = await _figure(api, f"/subjects/{empty}/threshold-history", clinician)
+    assert single["layout"]["title"]["text"].endswith("(1 version)")
+
+
+def _n(k: int) -> str:
+    """Subplot ``k``'s axis suffix: "", "2", "3", …"""
+    return "" if k == 1 else str(k)
+
+
+def _inside(axis_range: list[float], values: list[float]) -> None:
+    """Every value inside the axis range, at least 4 % of the span from either edge."""
+    low, high = axis_range
+    margin = 0.04 * (high - low)
+    for v in values:
+        assert low + margin <= v <= high - margin, (axis_range, v)
+
+
+def test_counted_says_one_in_the_singular() -> None:
+    assert [counted(n, "version") for n in (0, 1, 2)] == ["0 versions", "1 version", "2 versions"]
+    assert counted(1, "labelled trial") == "1 labelled trial"
 
 
 async def test_tuning_job_plots(api: Api) -> None:
@@ -381,15 +460,26 @@ async def test_tuning_job_plots(api: Api) -> None:
     # accuracy: the bars are the result's before/after accuracies
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/accuracy", clinician)
     names = [t.value for t in Transition] + ["overall"]
-    for trace, key in zip(figure["data"], ("before", "after"), strict=True):
+    bars = [t for t in figure["data"] if t["type"] == "bar"]
+    for trace, key in zip(bars, ("before", "after"), strict=True):
         report = bo["result"][key]
-        assert trace["type"] == "bar"
+        counts = [report["transitions"][n] for n in names[:-1]] + [report["overall"]]
+        assert trace["orientation"] == "h"
         assert trace["name"].startswith(key)
-        assert trace["x"] == names
-        assert trace["y"] == [report["transitions"][n]["accuracy"] for n in names[:-1]] + [
-            report["overall"]["accuracy"]
+        assert trace["y"] == names
+        assert trace["x"] == [c["accuracy"] if c["total"] else None for c in counts]
+        assert trace["text"] == [
+            f"{c['correct']} of {c['total']}" if c["total"] else "" for c in counts
         ]
-    assert figure["data"][1]["marker"]["color"][4] == MODE_COLOURS[Transition.W_SD.target]
+        # one colour per series: the legend's swatch is what the bars are drawn in
+        assert isinstance(trace["marker"]["color"], str)
+    assert bars[0]["marker"]["color"] != bars[1]["marker"]["color"]
+    layout = figure["layout"]
+    assert layout["title"]["text"] == "Accuracy before and after tuning"  # short: not cut
+    n = len(bo["result"]["before"]["trials"])
+    trials = "1 evaluation trial" if n == 1 else f"{n} evaluation trials"
+    assert layout["title"]["subtitle"]["text"] == f"job {bo['id']}, BO W-SD/SD-W, on {trials}"
+    assert layout["xaxis"]["range"][1] > 100  # room for the count beside a full bar
 
     # convergence: J per evaluation and a non-increasing best so far, as stored
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/convergence", clinician)
@@ -403,10 +493,14 @@ async def test_tuning_job_plots(api: Api) -> None:
     # surrogate: the samples in order, the GP surface of a faithful rebuild, GSA's own grid
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
     for axis in ("x", "x2", "x3"):
-        samples = _trace(figure, "BO samples, in order", axis)
-        assert samples["x"] == [row["thresholds"][0] for row in bo["trace"]]
-        assert samples["y"] == [row["thresholds"][1] for row in bo["trace"]]
-        assert samples["text"] == [str(k) for k in range(1, 7)]
+        samples = _samples(figure, axis)
+        assert [p["x"] for p in samples] == [row["thresholds"][0] for row in bo["trace"]]
+        assert [p["y"] for p in samples] == [row["thresholds"][1] for row in bo["trace"]]
+        assert [p["k"] for p in samples] == list(range(1, 7))
+        for p, row in zip(samples, bo["trace"], strict=True):
+            assert p["trace"]["name"] == f"BO sample: {SOURCE_NAMES[row['source']]}"
+    _marks_in_view(figure, ("x", "x2", "x3"))
+    _colour_bars(figure, grid="J (grid)", mean="surrogate mean", acquisition="acquisition")
     history = [Observation(tuple(r["thresholds"]), r["j"], r["source"]) for r in bo["trace"]]
     warm = tuple((o.x, o.source) for o in history if o.source in ("current", "sba"))
     assert warm == tuple((o.x, o.source) for o in history[: len(warm)])
@@ -481,12 +575,8 @@ async def test_tuning_job_plots(api: Api) -> None:
     figure = await _figure(api, f"/tuning-jobs/{running_id}/convergence", clinician)
     assert _trace(figure, "best so far")["y"] == [r["best_j"] for r in bo["trace"][:2]]
     assert "2 of 6" in figure["layout"]["title"]["text"]
-    samples = _trace(
-        await _figure(api, f"/tuning-jobs/{running_id}/surrogate", clinician),
-        "BO samples, in order",
-        "x2",
-    )
-    assert len(samples["x"]) == 2
+    samples = _samples(await _figure(api, f"/tuning-jobs/{running_id}/surrogate", clinician), "x2")
+    assert len(samples) == 2
     for path, status, words in (
         (f"/tuning-jobs/{running_id}/accuracy", 409, "is running"),
         (f"/tuning-jobs/{sba_id}/surrogate", 409, "SBA evaluates no objective"),
@@ -499,6 +589,39 @@ async def test_tuning_job_plots(api: Api) -> None:
         response = await api.client.get(f"{API}/plots{path}", headers=clinician)
         assert response.status_code == status, (path, response.text)
         assert words in response.json()["detail"]
+
+
+def _marks_in_view(figure: dict[str, Any], axes: tuple[str, ...]) -> None:
+    """The proposal is drawn under BO's best star, hollow and larger, on every panel."""
+    for axis in axes:
+        names = [t["name"] for t in figure["data"] if t.get("xaxis", "x") == axis]
+        assert names.index("proposed thresholds") < names.index("lowest J of BO")
+        proposed = _trace(figure, "proposed thresholds", axis)["marker"]
+        star = _trace(figure, "lowest J of BO", axis)["marker"]
+        assert proposed["symbol"].endswith("-open")
+        assert proposed["size"] > star["size"]
+
+
+def _colour_bars(figure: dict[str, Any], *, grid: str, mean: str, acquisition: str) -> None:
+    """Every panel has its colour bar, titled with what it shows and its unit, at its right;
+    the grid's and the mean's span one range (both are J)."""
+    layout = figure["layout"]
+    axes = {}
+    for name in (grid, mean, acquisition):
+        heatmap = _trace(figure, name)
+        axes[name] = layout[heatmap["coloraxis"]]
+        bar = axes[name]["colorbar"]
+        assert "no unit" in bar["title"]["text"]
+        x_axis = "xaxis" + heatmap["xaxis"][1:]
+        assert layout[x_axis]["domain"][1] <= bar["x"]  # right of its own panel …
+        k = int(heatmap["xaxis"][1:] or 1)
+        if k % 3:  # … and left of the next one's
+            assert bar["x"] < layout[f"xaxis{k + 1}"]["domain"][0]
+    assert len({_trace(figure, n)["coloraxis"] for n in axes}) == 3
+    assert axes[grid]["cmin"] == axes[mean]["cmin"]
+    assert axes[grid]["cmax"] == axes[mean]["cmax"]
+    assert "J" in axes[grid]["colorbar"]["title"]["text"]
+    assert "LCB" in axes[acquisition]["colorbar"]["title"]["text"]
 
 
 def _in_group(figure: dict[str, Any], pair: Pair, name: str) -> dict[str, Any]:
@@ -519,8 +642,8 @@ async def test_all_pairs_job_plots(api: Api) -> None:
     pairs = list(Pair)
 
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/accuracy", clinician)
-    assert "BO all pairs" in figure["layout"]["title"]["text"]
-    overall = [trace["y"][-1] for trace in figure["data"]]
+    assert "BO all pairs" in figure["layout"]["title"]["subtitle"]["text"]
+    overall = [trace["x"][-1] for trace in figure["data"]]
     assert overall == [bo["result"][k]["overall"]["accuracy"] for k in ("before", "after")]
 
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/convergence", clinician)
@@ -548,8 +671,16 @@ async def test_all_pairs_job_plots(api: Api) -> None:
         mean = _trace(figure, f"{pair.value}: surrogate mean")
         assert mean["xaxis"] == f"x{3 * k + 2}"
         assert np.allclose(mean["z"], expected.mean, rtol=1e-6, atol=1e-9)
-        samples = _trace(figure, "BO samples, in order", f"x{3 * k + 3}")
-        assert samples["x"] == [r["thresholds"][0] for r in rows]
+        samples = _samples(figure, f"x{3 * k + 3}")
+        assert [p["x"] for p in samples] == [r["thresholds"][0] for r in rows]
+        axes = ("x" if k == 0 else f"x{3 * k + 1}", f"x{3 * k + 2}", f"x{3 * k + 3}")
+        _marks_in_view(figure, axes)
+        _colour_bars(
+            figure,
+            grid=f"{pair.value}: J (grid)",
+            mean=f"{pair.value}: surrogate mean",
+            acquisition=f"{pair.value}: acquisition",
+        )
         assert _trace(figure, f"{pair.value}: J (grid)")["x"] == grid_axis(pair).tolist()
         go_t = pair.transitions[0].value
         title = figure["layout"][f"xaxis{'' if k == 0 else 3 * k + 1}"]["title"]["text"]

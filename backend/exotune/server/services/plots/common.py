@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -40,6 +42,25 @@ def transition_colour(transition: Transition) -> str:
 def unit(transition: Transition) -> str:
     """The unit of a transition's threshold."""
     return "deg/s" if transition.pair is Pair.SIT else "deg"
+
+
+def counted(n: int, noun: str, plural: str | None = None) -> str:
+    """``n`` and the noun in the number it takes: "1 version", "4 versions"."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
+def padded_range(values: Iterable[float], *, margin: float = 0.08) -> list[float] | None:
+    """An axis range holding every finite value with ``margin`` of the span on each side.
+
+    None when no value is finite (the axis keeps its own range). A single value (or
+    several equal ones) gets one unit either side: a line there is not on the edge.
+    """
+    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+    if not finite:
+        return None
+    low, high = min(finite), max(finite)
+    pad = (high - low) * margin if high > low else 1.0
+    return [low - pad, high + pad]
 
 
 def figure_json(fig: go.Figure) -> Figure:

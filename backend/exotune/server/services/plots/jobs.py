@@ -22,9 +22,9 @@ from .common import (
     NEUTRAL,
     Figure,
     add_note,
+    counted,
     figure_json,
     laid_out,
-    transition_colour,
 )
 
 #: How the figures name and mark an evaluation by where its point came from.
@@ -35,6 +35,7 @@ SOURCE_NAMES = {
     "model": "GP-guided",
     "manual": "manual",
     "grid": "grid point",
+    "earlier": "earlier step's point",
 }
 SOURCE_SYMBOLS = {
     "current": "square",
@@ -43,6 +44,7 @@ SOURCE_SYMBOLS = {
     "model": "circle",
     "manual": "star",
     "grid": "circle",
+    "earlier": "triangle-down-open",
 }
 
 
@@ -101,50 +103,95 @@ def job_accuracy(session: Session, *, job_id: int) -> Figure:
     """
     job = get_job(session, job_id=job_id)
     result = _finished_result(job, "accuracy")
-    n = len(result["before"].get("trials", []))
-    trials = f"{n} evaluation trial{'' if n == 1 else 's'}"
-    title = f"Accuracy before and after tuning ({job_title(job)}, {trials})"
+    trials = counted(len(result["before"].get("trials", [])), "evaluation trial")
     meta = {"job_id": job.id, "method": job.method, "pair": job.pair, "status": job.status}
-    return accuracy_figure(result["before"], result["after"], title=title, meta=meta)
+    return accuracy_figure(
+        result["before"],
+        result["after"],
+        title="Accuracy before and after tuning",
+        subtitle=f"{job_title(job)}, on {trials}",
+        meta=meta,
+    )
+
+
+#: The two bar series: name, colour (one per series, so the legend shows what is drawn).
+ACCURACY_SERIES = (
+    ("before (current thresholds)", NEUTRAL),
+    ("after (tuned thresholds)", ACCENT),
+)
+#: The accuracy axis ends past 100 % so that the count beside a full bar fits.
+ACCURACY_AXIS_END = 128
 
 
 def accuracy_figure(
-    before: dict[str, Any], after: dict[str, Any], *, title: str, meta: dict[str, Any]
+    before: dict[str, Any],
+    after: dict[str, Any],
+    *,
+    title: str,
+    subtitle: str,
+    meta: dict[str, Any],
 ) -> Figure:
-    """Grouped bars per transition (and overall): before in grey, after in the mode colours."""
+    """Horizontal grouped bars per transition (and overall): before grey, after in the accent.
+
+    Bars lie down so that each one's count ("3 of 4") has room at its end, however narrow
+    the figure; a transition with no labelled instance says so in its row.
+    """
     names = [t.value for t in TRANSITIONS] + ["overall"]
     fig = go.Figure()
-    for label, report, colours in (
-        ("before (current thresholds)", before, [NEUTRAL] * len(names)),
-        (
-            "after (tuned thresholds)",
-            after,
-            [transition_colour(t) for t in TRANSITIONS] + [INK],
-        ),
-    ):
+    for (label, colour), report in zip(ACCURACY_SERIES, (before, after), strict=True):
         counts = [report["transitions"].get(n, {}) for n in names[:-1]] + [report["overall"]]
-        y = [c.get("accuracy") for c in counts]
-        text = [f"{c.get('correct', 0)}/{c.get('total', 0)}" for c in counts]
+        x = [c.get("accuracy") if c.get("total") else None for c in counts]
+        text = [f"{c['correct']} of {c['total']}" if c.get("total") else "" for c in counts]
         hover = [
             f"{n} {label.split(' ')[0]}: {c.get('correct', 0)} of {c.get('total', 0)} correct"
             + ("" if a is None else f" ({a:.1f} %)")
-            for n, c, a in zip(names, counts, y, strict=True)
+            for n, c, a in zip(names, counts, x, strict=True)
         ]
         fig.add_bar(
-            x=names,
-            y=y,
+            x=x,
+            y=names,
+            orientation="h",
             name=label,
             text=text,
             textposition="outside",
-            marker_color=colours,
+            textfont={"size": 12},
+            cliponaxis=False,
+            marker_color=colour,
             hovertext=hover,
             hoverinfo="text",
         )
-    fig.update_yaxes(title_text="correctly detected transitions (%)", range=[0, 110])
-    fig.update_xaxes(title_text="transition")
-    if not any(before["transitions"][n]["total"] for n in names[:-1]):
+    missing = [n for n in names[:-1] if not before["transitions"].get(n, {}).get("total")]
+    for n in missing if len(missing) < len(names) - 1 else []:  # else one note says it all
+        fig.add_annotation(
+            x=0,
+            y=n,
+            text="no labelled transitions",
+            showarrow=False,
+            xanchor="left",
+            font={"color": "#666", "size": 12},
+        )
+    fig.update_xaxes(
+        title_text="correctly detected transitions (%)",
+        range=[0, ACCURACY_AXIS_END],
+        tickvals=list(range(0, 101, 20)),
+    )
+    fig.update_yaxes(
+        title_text="transition", type="category", categoryarray=names, autorange="reversed"
+    )
+    if len(missing) == len(names) - 1:
         add_note(fig, "no labelled transitions in the evaluation trials")
-    return figure_json(laid_out(fig, title, meta, barmode="group", height=480))
+    fig = laid_out(
+        fig,
+        title,
+        meta,
+        barmode="group",
+        bargap=0.25,
+        height=480,
+        legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "traceorder": "normal"},
+    )
+    # A short title and the job in a subtitle: one long line was cut in the half-width panel.
+    fig.update_layout(title={"subtitle": {"text": subtitle}, "automargin": True})
+    return figure_json(fig)
 
 
 def job_convergence(session: Session, *, job_id: int) -> Figure:

@@ -16,7 +16,10 @@ from ..jobs import observations
 from .common import Figure, add_note, axis_id, figure_json, laid_out
 from .jobs import job_title, observations_by_pair
 from .surface_parts import (
+    J_BAR_TITLE,
+    LCB_BAR_TITLE,
     Points,
+    colour_bar,
     grid_heatmap,
     grid_on_training_trials,
     job_proposal,
@@ -24,6 +27,7 @@ from .surface_parts import (
     point_marks,
     rebuilt_surrogate,
     require_evaluations,
+    shared_j_range,
 )
 
 ROW_HEIGHT_PX = 380
@@ -75,11 +79,11 @@ def job_surrogate_pairs(session: Session, *, job: TuningJobRow, grid_n: int) -> 
     )
 
 
-def _colorbar(fig: Any, row: int, rows: int, x: float, text: str) -> dict[str, Any]:
+def _row_bar(fig: Any, row: int, rows: int, x: float, text: str) -> dict[str, Any]:
     """A colour bar beside one row: as tall as the row, at its height."""
     low, high = fig.layout[f"yaxis{axis_id((row - 1) * 3 + 1)}"].domain
-    bar = {"title": {"text": text}, "x": x, "xanchor": "left", "thickness": 12}
-    return bar | {"y": (low + high) / 2, "len": (high - low) * (1.0 if rows == 1 else 1.05)}
+    place = {"y": (low + high) / 2, "len": (high - low) * (1.0 if rows == 1 else 1.05)}
+    return colour_bar(x, text, **place)
 
 
 def pairs_surrogate_figure(
@@ -94,8 +98,8 @@ def pairs_surrogate_figure(
 ) -> Figure:
     """One row per pair: J on the grid, the GP's mean of J and the LCB acquisition.
 
-    Within a row the grid and the mean share one colour scale; every row has its own
-    (J of different pairs are different functions).
+    Every panel has its colour bar; within a row the grid's and the mean's span one range,
+    and every row has its own (J of different pairs are different functions).
     """
     pairs = list(surrogates)
     rows = len(pairs)
@@ -105,17 +109,19 @@ def pairs_surrogate_figure(
         rows=rows,
         cols=3,
         subplot_titles=titles,
-        horizontal_spacing=0.09,
+        horizontal_spacing=0.12,
         vertical_spacing=0.3 / rows,
     )
     layout: dict[str, Any] = {}
     for row, pair in enumerate(pairs, start=1):
-        j_axis, lcb_axis = f"coloraxis{2 * row - 1}", f"coloraxis{2 * row}"
+        # Each panel its own colour axis (and bar): mean, acquisition, grid.
+        j_axis, lcb_axis, grid_axis = (f"coloraxis{3 * row - 2 + k}" for k in range(3))
         j_axis = "coloraxis" if row == 1 else j_axis
         cell = (row - 1) * 3 + 1
         grid, surrogate = grids[pair], surrogates[pair]
         if grid is not None:
-            grid_heatmap(fig, pair, grid, row=row, name=f"{pair.value}: J (grid)", coloraxis=j_axis)
+            name = f"{pair.value}: J (grid)"
+            grid_heatmap(fig, pair, grid, row=row, name=name, coloraxis=grid_axis)
         else:
             why = problems.get(pair.value) or "not known"
             add_note(fig, f"no grid: {why}", f"x{axis_id(cell)} domain", f"y{axis_id(cell)} domain")
@@ -144,15 +150,16 @@ def pairs_surrogate_figure(
             first = row == 1 and col == 1
             point_marks(fig, col, samples[pair], proposed[pair], first=first, row=row)
             pair_axes(fig, pair, col, row)
-        x2_end = fig.layout[f"xaxis{axis_id(cell + 1)}"].domain[1]
-        layout[j_axis] = {
-            "colorscale": "Viridis",
-            "colorbar": _colorbar(fig, row, rows, x2_end + 0.005, "J"),
-        }
-        layout[lcb_axis] = {
-            "colorscale": "Cividis",
-            "colorbar": _colorbar(fig, row, rows, 1.0, "LCB"),
-        }
+        j_range = shared_j_range(grid, None if surrogate is None else surrogate.mean)
+        ends = [fig.layout[f"xaxis{axis_id(cell + k)}"].domain[1] + 0.005 for k in (0, 1)]
+        if surrogate is not None:
+            bar = _row_bar(fig, row, rows, ends[1], J_BAR_TITLE)
+            layout[j_axis] = {"colorscale": "Viridis", "colorbar": bar} | j_range
+            bar = _row_bar(fig, row, rows, 1.0, LCB_BAR_TITLE)
+            layout[lcb_axis] = {"colorscale": "Cividis", "colorbar": bar}
+        if grid is not None:
+            bar = _row_bar(fig, row, rows, ends[0], J_BAR_TITLE)
+            layout[grid_axis] = {"colorscale": "Viridis", "colorbar": bar} | j_range
     height = 140 + ROW_HEIGHT_PX * rows
     legend = {"orientation": "h", "y": -0.25 / rows}
     return figure_json(laid_out(fig, title, meta, height=height, legend=legend, **layout))
@@ -185,7 +192,11 @@ def pairs_grid_figure(
         low, high = fig.layout[f"yaxis{axis_id(row)}"].domain
         layout[axis_name] = {
             "colorscale": "Viridis",
-            "colorbar": {"title": {"text": "J"}, "y": (low + high) / 2, "len": high - low},
+            "colorbar": {
+                "title": {"text": J_BAR_TITLE, "side": "right"},
+                "y": (low + high) / 2,
+                "len": high - low,
+            },
         }
         if not grids[pair]:
             add_note(

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 from sqlalchemy.orm import Session
 
@@ -23,9 +24,11 @@ from .common import (
     Figure,
     add_note,
     axis_id,
+    counted,
     figure_json,
     grid_cell,
     laid_out,
+    padded_range,
     plot_thresholds,
     transition_colour,
     unit,
@@ -73,8 +76,18 @@ def subject_icf(
         "trial_ids": [row.id for row, _ in loaded],
         "threshold_sets": [{k: u[k] for k in ("id", "source", "caption")} for _, _, u in sets],
     }
-    title = f"ICF values of {subject.code} ({len(loaded)} labelled trials) and thresholds"
+    trials = counted(len(loaded), "labelled trial")
+    title = f"ICF values of {subject.code} ({trials}) and thresholds"
     return icf_figure(found, lines, title=title, meta=meta)
+
+
+#: How the threshold sets' lines are drawn, in order (current, new): colour and dash.
+LINE_STYLES = (("#000000", "dash"), ("#D55E00", "dot"), ("#56B4E9", "dashdot"))
+#: Where each set's value sits on its line, inside the panel: the first at the top, the
+#: second at the bottom (two close values never collide, nor does either with the titles).
+LABEL_PLACES = ((1.0, "top"), (0.0, "bottom"), (0.5, "middle"))
+#: Room (in category units) above and below the two strips for the threshold values.
+LABEL_ROOM = 0.45
 
 
 def icf_figure(
@@ -84,14 +97,16 @@ def icf_figure(
     title: str,
     meta: dict[str, Any],
 ) -> Figure:
-    """Strip plots per transition (cycles vs steady events) with vertical threshold lines."""
+    """Strip plots per transition (cycles vs steady events) with vertical threshold lines.
+
+    Each line's value is written on it, horizontally, inside its panel; each x axis spans
+    the values and every threshold with a margin, so a line is never on the axis edge.
+    """
     titles = []
     for t in TRANSITIONS:
         sign = ">" if t.lower_bounded else "<"
         titles.append(f"{t.value}: switches when {ICF_OF[t].value} {sign} threshold")
     fig = make_subplots(rows=3, cols=2, subplot_titles=titles, vertical_spacing=0.14)
-    dashes = ("dash", "dot", "dashdot")
-    line_colours = ("#000000", "#D55E00", "#56B4E9")
     for t in TRANSITIONS:
         row, col, k = grid_cell(t)
         obs = observations_by_transition[t]
@@ -119,29 +134,61 @@ def icf_figure(
                 col=col,
             )
         for n, (name, thresholds) in enumerate(threshold_lines):
-            value = thresholds[t]
-            fig.add_shape(
-                type="line",
-                x0=value,
-                x1=value,
-                y0=0,
-                y1=1,
-                xref=f"x{axis_id(k)}",
-                yref=f"y{axis_id(k)} domain",
-                name=name,
-                showlegend=k == 1,
-                legendgroup=name,
-                line={"color": line_colours[n % 3], "dash": dashes[n % 3], "width": 2},
-                label={"text": f"{value:.4g}", "textposition": "end", "font": {"size": 10}},
-            )
-        fig.update_xaxes(title_text=ICF_AXIS[obs.icf], row=row, col=col)
-        fig.update_yaxes(  # both rows, also an empty one
-            type="category", categoryorder="array", categoryarray=categories, row=row, col=col
+            _threshold_line(fig, t, k, name, thresholds[t], n)
+        x_range = padded_range(
+            [*obs.negatives, *obs.positives, *(th[t] for _, th in threshold_lines)]
+        )
+        fig.update_xaxes(title_text=ICF_AXIS[obs.icf], range=x_range, row=row, col=col)
+        fig.update_yaxes(  # both rows, also an empty one; room for the values above and below
+            type="category",
+            categoryorder="array",
+            categoryarray=categories,
+            range=[-0.5 - LABEL_ROOM, len(categories) - 0.5 + LABEL_ROOM],
+            row=row,
+            col=col,
         )
         if not len(obs.positives) and not len(obs.negatives):
             add_note(fig, "no events", f"x{axis_id(k)} domain", f"y{axis_id(k)} domain")
     return figure_json(
         laid_out(fig, title, meta, height=900, legend={"orientation": "h", "y": -0.08})
+    )
+
+
+def _threshold_line(
+    fig: go.Figure, transition: Transition, k: int, name: str, value: float, n: int
+) -> None:
+    """Set ``n``'s threshold in subplot ``k``: a vertical line with its value written on it."""
+    colour, dash = LINE_STYLES[n % len(LINE_STYLES)]
+    fig.add_shape(
+        type="line",
+        x0=value,
+        x1=value,
+        y0=0,
+        y1=1,
+        xref=f"x{axis_id(k)}",
+        yref=f"y{axis_id(k)} domain",
+        name=name,
+        showlegend=k == 1,
+        legendgroup=name,
+        line={"color": colour, "dash": dash, "width": 2},
+    )
+    y, anchor = LABEL_PLACES[n % len(LABEL_PLACES)]
+    fig.add_annotation(
+        x=value,
+        y=y,
+        xref=f"x{axis_id(k)}",
+        yref=f"y{axis_id(k)} domain",
+        text=f"{value:.4g} {unit(transition)}",
+        name=f"{name}: {transition.value}",
+        showarrow=False,
+        xanchor="center",
+        yanchor=anchor,
+        font={"size": 12, "color": colour},
+        bgcolor="rgba(255,255,255,0.9)",
+        bordercolor=colour,
+        borderwidth=1,
+        borderpad=2,
+        hovertext=f"{name}: {transition.value} = {value:.4g} {unit(transition)}",
     )
 
 
@@ -163,7 +210,7 @@ def threshold_history(session: Session, *, subject_id: int) -> Figure:
     versions = [_version_view(r, emails) for r in rows]
     defaults = ThresholdSet.default(subject.exo_model) if subject.exo_model in EXO_MODELS else None
     meta = {"subject": subject.code, "versions": [v["version"] for v in versions]}
-    title = f"Threshold history of {subject.code} ({len(rows)} versions)"
+    title = f"Threshold history of {subject.code} ({counted(len(rows), 'version')})"
     return history_figure(versions, defaults, title=title, meta=meta)
 
 
@@ -258,7 +305,10 @@ def history_figure(
                 showlegend=k == 1,
                 line={"color": NEUTRAL, "dash": "dash", "width": 1},
             )
-        fig.update_yaxes(title_text=f"threshold ({unit(t)})", row=row, col=col)
+        shown = [*y, *([] if defaults is None else [defaults[t]])]  # the default not on the edge
+        fig.update_yaxes(
+            title_text=f"threshold ({unit(t)})", range=padded_range(shown), row=row, col=col
+        )
     fig.update_xaxes(title_text="version", tickmode="linear", dtick=1, row=3)
     if not versions:
         add_note(fig, "no threshold sets yet: only the Table I defaults")

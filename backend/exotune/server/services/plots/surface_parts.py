@@ -33,7 +33,7 @@ from ...serialization import finite_list
 from ..jobs import job_trials
 from ..threshold_sets import base_thresholds
 from .common import ACCENT, FloatArray, unit
-from .jobs import SOURCE_NAMES, SOURCE_SYMBOLS
+from .jobs import SOURCE_NAMES
 
 Points = list[tuple[float, float, float]]
 
@@ -129,6 +129,23 @@ def pair_axes(fig: go.Figure, pair: Pair, col: int, row: int = 1) -> None:
     fig.update_yaxes(title_text=f"{back.value} threshold ({unit(back)})", row=row, col=col)
 
 
+#: The number beside each sample: white with a dark halo, legible on every colour of the map.
+SAMPLE_NUMBER_FONT = {"size": 10, "color": "white", "shadow": "0 0 2px black, 0 0 2px black"}
+#: A sample's marker on the maps, by source: the shapes of the convergence figure, "open"
+#: ones white-filled (a white outline alone vanishes from the legend's white background).
+SAMPLE_MARKERS: dict[str, dict[str, Any]] = {
+    "current": {"symbol": "square", "color": "white"},
+    "sba": {"symbol": "triangle-up", "color": "white"},  # not a diamond: that is the proposal
+    "initial": {"symbol": "circle", "color": "white"},
+    "model": {"symbol": "circle", "color": "black", "line": {"color": "white", "width": 1}},
+    "manual": {"symbol": "cross", "color": "white"},
+    "earlier": {"symbol": "triangle-down", "color": "white"},
+}
+BEST_STAR = {"symbol": "star", "size": 15, "color": "#F0E442", "line": {"width": 1}}
+#: Hollow and larger than the star: the proposal is often BO's best point, and both must show.
+PROPOSED_DIAMOND = {"symbol": "diamond-open", "size": 22, "color": ACCENT, "line": {"width": 3}}
+
+
 def point_marks(
     fig: go.Figure,
     col: int,
@@ -138,43 +155,36 @@ def point_marks(
     first: bool,
     row: int = 1,
 ) -> None:
-    """The BO samples in order (numbered, joined), the lowest J and the proposed thresholds."""
-    if samples:
+    """The BO samples (numbered in order), the proposed thresholds and the lowest J.
+
+    The samples are not joined: a line through them in order tangled across the map and
+    said nothing that the numbers do not. One trace per source, so that each legend entry
+    shows the marker drawn. The proposal goes under the star of BO's best point.
+    """
+    numbered = list(enumerate(samples, start=1))
+    for source in dict.fromkeys(o.source for o in samples):
+        mine = [(k, o) for k, o in numbered if o.source == source]
         fig.add_scatter(
-            x=[o.x[0] for o in samples],
-            y=[o.x[1] for o in samples],
-            name="BO samples, in order",
-            mode="lines+markers+text",
-            text=[str(k) for k in range(1, len(samples) + 1)],
+            x=[o.x[0] for _, o in mine],
+            y=[o.x[1] for _, o in mine],
+            name=f"BO sample: {SOURCE_NAMES.get(source, source)}",
+            mode="markers+text",
+            text=[str(k) for k, _ in mine],
             textposition="top center",
-            textfont={"size": 9, "color": "white"},
-            line={"color": "white", "width": 1},
+            textfont=SAMPLE_NUMBER_FONT,
             marker={
-                "color": "white",
-                "size": 7,
-                "symbol": [SOURCE_SYMBOLS.get(o.source, "circle") for o in samples],
+                "size": 8,
                 "line": {"color": "black", "width": 1},
+                **SAMPLE_MARKERS.get(source, SAMPLE_MARKERS["initial"]),
             },
-            legendgroup="samples",
+            legendgroup=f"samples: {source}",
             showlegend=first,
             hovertext=[
                 f"#{k} ({SOURCE_NAMES.get(o.source, o.source)}): "
                 f"{o.x[0]:.3g}, {o.x[1]:.3g} → J {o.y:.4g}"
-                for k, o in enumerate(samples, start=1)
+                for k, o in mine
             ],
             hoverinfo="text",
-            row=row,
-            col=col,
-        )
-        best = min(samples, key=lambda o: o.y)
-        fig.add_scatter(
-            x=[best.x[0]],
-            y=[best.x[1]],
-            name="lowest J of BO",
-            mode="markers",
-            marker={"symbol": "star", "size": 15, "color": "#F0E442", "line": {"width": 1}},
-            legendgroup="best",
-            showlegend=first,
             row=row,
             col=col,
         )
@@ -184,12 +194,49 @@ def point_marks(
             y=[proposed[1]],
             name="proposed thresholds",
             mode="markers",
-            marker={"symbol": "diamond", "size": 13, "color": ACCENT, "line": {"width": 1}},
+            marker=PROPOSED_DIAMOND,
             legendgroup="proposed",
             showlegend=first,
+            hovertext=f"proposed: {proposed[0]:.4g}, {proposed[1]:.4g}",
+            hoverinfo="text",
             row=row,
             col=col,
         )
+    if samples:
+        best = min(samples, key=lambda o: o.y)
+        fig.add_scatter(
+            x=[best.x[0]],
+            y=[best.x[1]],
+            name="lowest J of BO",
+            mode="markers",
+            marker=BEST_STAR,
+            legendgroup="best",
+            showlegend=first,
+            hovertext=f"lowest J of BO: {best.x[0]:.4g}, {best.x[1]:.4g} → J {best.y:.4g}",
+            hoverinfo="text",
+            row=row,
+            col=col,
+        )
+
+
+#: The colour bars' titles: J has no unit (a weighted count of samples in a wrong mode).
+J_BAR_TITLE = "J, tuning error (no unit)"
+LCB_BAR_TITLE = "LCB = mean − κ·std (J, no unit)"
+
+
+def colour_bar(x: float, text: str, **place: float) -> dict[str, Any]:
+    """A slim colour bar at paper ``x`` (its left edge), titled along its side."""
+    bar = {"title": {"text": text, "side": "right"}, "x": x, "xanchor": "left", "thickness": 12}
+    return bar | place
+
+
+def shared_j_range(
+    grid: Sequence[tuple[float, float, float]] | None, mean: FloatArray | None
+) -> dict[str, float]:
+    """``cmin``/``cmax`` over the grid's J and the GP's mean: both panels read on one scale."""
+    values = [j for _, _, j in grid or []] + ([] if mean is None else mean.ravel().tolist())
+    finite = [float(v) for v in values if np.isfinite(v)]
+    return {"cmin": min(finite), "cmax": max(finite)} if finite else {}
 
 
 def _grid_minimum(fig: go.Figure, axis: FloatArray, z: FloatArray, col: int, row: int = 1) -> None:

@@ -15,10 +15,13 @@ from ...db.models import BoObservationRow, TrialRow, TuningJobRow
 from ...lru import Lru
 from ...serialization import finite_list
 from ..jobs import ALL_PAIRS, FINISHED, get_job, observations
-from .common import Figure, add_note, figure_json, laid_out
+from .common import Figure, add_note, axis_id, figure_json, laid_out
 from .jobs import job_title, refuse_sba, stored_observations
 from .pair_surfaces import job_surrogate_pairs
 from .surface_parts import (
+    J_BAR_TITLE,
+    LCB_BAR_TITLE,
+    colour_bar,
     grid_heatmap,
     grid_on_training_trials,
     job_proposal,
@@ -26,6 +29,7 @@ from .surface_parts import (
     point_marks,
     rebuilt_surrogate,
     require_evaluations,
+    shared_j_range,
 )
 
 SURROGATE_GRID_N = 50
@@ -101,7 +105,8 @@ def grid_figure(
 ) -> Figure:
     """The J heatmap of a grid search (cells not evaluated yet are empty)."""
     fig = make_subplots(rows=1, cols=1)
-    grid_heatmap(fig, pair, points, colorscale="Viridis", colorbar={"title": {"text": "J"}})
+    bar = {"title": {"text": J_BAR_TITLE, "side": "right"}}
+    grid_heatmap(fig, pair, points, colorscale="Viridis", colorbar=bar)
     point_marks(fig, 1, [], proposed, first=True)
     pair_axes(fig, pair, 1)
     if not points:
@@ -123,16 +128,17 @@ def surrogate_figure(
 ) -> Figure:
     """Three panels: J on the grid (GSA), the GP's mean of J, and the LCB acquisition.
 
-    The grid and the mean share one colour scale (both are J); the acquisition has its own.
+    Each panel has its colour bar at its right; the grid's and the mean's span one range
+    (both are J), the acquisition has its own.
     """
     titles = (
         "J on the grid (GSA, training trials)",
         "surrogate mean of J (GP)",
         "acquisition: mean − κ·std (LCB)",
     )
-    fig = make_subplots(rows=1, cols=3, subplot_titles=titles, horizontal_spacing=0.09)
+    fig = make_subplots(rows=1, cols=3, subplot_titles=titles, horizontal_spacing=0.12)
     if grid is not None:
-        grid_heatmap(fig, pair, grid, coloraxis="coloraxis")
+        grid_heatmap(fig, pair, grid, coloraxis="coloraxis3")
     else:
         add_note(fig, f"no grid: {meta.get('grid_note')}", "x domain", "y domain")
     for col, name, values, axis_name in (
@@ -151,31 +157,15 @@ def surrogate_figure(
     for col in (1, 2, 3):
         point_marks(fig, col, samples, proposed, first=col == 1)
         pair_axes(fig, pair, col)
-    x2_end = fig.layout.xaxis2.domain[1]
-    return figure_json(
-        laid_out(
-            fig,
-            title,
-            meta,
-            height=520,
-            coloraxis={
-                "colorscale": "Viridis",
-                "colorbar": {
-                    "title": {"text": "J"},
-                    "x": x2_end + 0.005,
-                    "xanchor": "left",
-                    "thickness": 12,
-                },
-            },
-            coloraxis2={
-                "colorscale": "Cividis",
-                "colorbar": {
-                    "title": {"text": "LCB"},
-                    "x": 1.0,
-                    "xanchor": "left",
-                    "thickness": 12,
-                },
-            },
-            legend={"orientation": "h", "y": -0.2},
-        )
-    )
+    j_range = shared_j_range(grid, surrogate.mean)
+    ends = [fig.layout[f"xaxis{axis_id(col)}"].domain[1] for col in (1, 2)]
+    layout = {
+        "coloraxis": {"colorscale": "Viridis", "colorbar": colour_bar(ends[1] + 0.005, J_BAR_TITLE)}
+        | j_range,
+        "coloraxis2": {"colorscale": "Cividis", "colorbar": colour_bar(1.0, LCB_BAR_TITLE)},
+    }
+    if grid is not None:
+        bar = colour_bar(ends[0] + 0.005, J_BAR_TITLE)
+        layout["coloraxis3"] = {"colorscale": "Viridis", "colorbar": bar} | j_range
+    legend = {"orientation": "h", "y": -0.2}
+    return figure_json(laid_out(fig, title, meta, height=520, legend=legend, **layout))
