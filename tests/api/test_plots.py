@@ -520,7 +520,9 @@ async def test_tuning_job_plots(api: Api) -> None:
     assert np.allclose(np.array(grid["z"], dtype=float), gsa_z, atol=1e-12)
     assert grid["x"] == axis.tolist()
     assert figure["layout"]["xaxis"]["title"]["text"] == "W-SD threshold (deg)"
-    assert figure["layout"]["yaxis3"]["title"]["text"] == "SD-W threshold (deg)"
+    assert figure["layout"]["yaxis"]["title"]["text"] == "SD-W threshold (deg)"
+    assert "title" not in figure["layout"]["yaxis2"]  # one y title per row: the others met
+    assert "title" not in figure["layout"]["yaxis3"]  # the colour bar on their left
 
     # a finished job's figure is kept (it took seconds a visit), until its trials' labels change
     url = str(api.app.state.engine.url)

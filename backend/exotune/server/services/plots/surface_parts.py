@@ -124,9 +124,15 @@ def grid_z(
 
 
 def pair_axes(fig: go.Figure, pair: Pair, col: int, row: int = 1) -> None:
+    """Name a panel's axes by the pair's thresholds; the y axis only in the row's first panel.
+
+    The panels of a row share their y axis; a title on each collided with the colour bar of
+    the panel to its left (issue 20 #7).
+    """
     go_t, back = pair.transitions
     fig.update_xaxes(title_text=f"{go_t.value} threshold ({unit(go_t)})", row=row, col=col)
-    fig.update_yaxes(title_text=f"{back.value} threshold ({unit(back)})", row=row, col=col)
+    if col == 1:
+        fig.update_yaxes(title_text=f"{back.value} threshold ({unit(back)})", row=row, col=col)
 
 
 #: The number beside each sample: white with a dark halo, legible on every colour of the map.
@@ -178,6 +184,7 @@ def point_marks(
                 **SAMPLE_MARKERS.get(source, SAMPLE_MARKERS["initial"]),
             },
             legendgroup=f"samples: {source}",
+            cliponaxis=False,  # a number above a sample on Ω's edge
             showlegend=first,
             hovertext=[
                 f"#{k} ({SOURCE_NAMES.get(o.source, o.source)}): "
