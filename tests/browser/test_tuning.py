@@ -237,6 +237,98 @@ def test_observer_sees_results_but_cannot_decide(
     expect(page.locator('[data-hook="tune-form"]')).to_have_count(0)
 
 
+# In a drawn plotly figure: each legend entry's marker (shape by its path's commands, fill)
+# and those of every point its trace draws; the boxes of the texts that must not collide.
+_LEGEND_VS_DRAWN = """(el) => {
+  const shape = (path) =>
+    `${(path.getAttribute("d") || "").replace(/[^A-Za-z]/g, "")} ${path.style.fill}`;
+  const layers = [...el.querySelectorAll(".scatterlayer .trace, .barlayer .trace")];
+  return [...el.querySelectorAll(".legend .traces")].map((item) => {
+    const trace = item.__data__[0].trace;
+    const layer = layers.find((g) => g.__data__[0].trace.index === trace.index);
+    const drawn = layer ? [...layer.querySelectorAll(".points path, .point path")] : [];
+    const legend = shape(item.querySelector(".legendpoints path"));
+    return { name: trace.name, type: trace.type, legend, drawn: [...new Set(drawn.map(shape))] };
+  });
+}"""
+_TEXT_BOXES = """(el) => {
+  const box = (n) => { const r = n.getBoundingClientRect();
+    return { text: n.textContent, left: r.left, right: r.right, top: r.top, bottom: r.bottom }; };
+  return { svg: box(el.querySelector(".main-svg")),
+    titles: [...el.querySelectorAll(".gtitle, .gtitle-subtitle")].map(box),
+    annotations: [...el.querySelectorAll(".annotation-text")].map(box),
+    bar_texts: [...el.querySelectorAll(".barlayer text.bartext")].filter((t) => t.textContent)
+      .map(box) };
+}"""
+THRESHOLD_VALUE = re.compile(r"^-?[0-9.]+ deg(/s)?$")
+
+
+def _overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return (
+        a["left"] < b["right"]
+        and b["left"] < a["right"]
+        and a["top"] < b["bottom"]
+        and (b["top"] < a["bottom"])
+    )
+
+
+def _inside(inner: dict[str, Any], outer: dict[str, Any]) -> bool:
+    return (
+        outer["left"] <= inner["left"]
+        and inner["right"] <= outer["right"]
+        and (outer["top"] <= inner["top"] and inner["bottom"] <= outer["bottom"])
+    )
+
+
+def test_result_plots_legends_match_what_is_drawn_and_no_text_collides(
+    page: Page, demo_server: DemoServer, seeded: Seeded
+) -> None:
+    """Issue 20 #7, in a 1024 px window: the accuracy and surrogate legends show the colours
+    and marker shapes drawn; no count, title or threshold value is cut or on another."""
+    page.set_viewport_size({"width": 1024, "height": 900})
+    login(page, demo_server, "clinician")
+    page.goto(f"/#/jobs/{seeded.job_id}")
+    plots = {}
+    for name in ("job-surrogate-plot", "job-accuracy-plot", "job-icf-plot"):
+        plots[name] = page.locator(f'[data-hook="{name}"]')
+        expect(plots[name]).to_have_attribute("data-drawn", "true", timeout=TIMEOUT_MS)
+
+    for name in ("job-accuracy-plot", "job-surrogate-plot"):
+        entries = plots[name].evaluate(_LEGEND_VS_DRAWN)
+        assert entries, name
+        for entry in entries:
+            if entry["type"] == "bar":  # a bar's swatch is a square: its colour is the match
+                assert {d.split(" ", 1)[1] for d in entry["drawn"]} == {
+                    entry["legend"].split(" ", 1)[1]
+                }, entry
+            else:
+                assert entry["drawn"] == [entry["legend"]], entry
+    names = [e["name"] for e in plots["job-surrogate-plot"].evaluate(_LEGEND_VS_DRAWN)]
+    assert "proposed thresholds" in names
+    assert "lowest J of BO" in names
+
+    accuracy = plots["job-accuracy-plot"].evaluate(_TEXT_BOXES)
+    for title in accuracy["titles"]:
+        assert _inside(title, accuracy["svg"]), title  # not cut
+    counts = accuracy["bar_texts"]
+    assert len(counts) >= 7
+    for k, a in enumerate(counts):
+        assert _inside(a, accuracy["svg"]), a
+        for b in counts[k + 1 :]:
+            assert not _overlap(a, b), (a, b)
+
+    icf = plots["job-icf-plot"].evaluate(_TEXT_BOXES)
+    values = [a for a in icf["annotations"] if THRESHOLD_VALUE.match(a["text"])]
+    others = [a for a in icf["annotations"] if not THRESHOLD_VALUE.match(a["text"])]
+    assert len(values) == 12, icf["annotations"]  # six thresholds of two sets, each written
+    assert any("switches when" in a["text"] for a in others)
+    for k, value in enumerate(values):
+        assert _inside(value, icf["svg"]), value
+        for other in others + values[k + 1 :]:
+            assert not _overlap(value, other), (value, other)
+    screenshot(page, "job-result-plots-1024")
+
+
 def test_a_stale_job_says_so_in_the_approval_dialog_until_its_labels_are_back(
     page: Page, demo_server: DemoServer, seeded: Seeded
 ) -> None:
