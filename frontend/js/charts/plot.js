@@ -29,7 +29,7 @@ export function purge(el) {
 /**
  * Draw the server's figure at path into el; on failure show the server's sentence instead.
  * `top` makes room between the figure's title and its subplot titles; y-axis labels get the
- * left margin they need (category names such as "steady walk (n=114)").
+ * left margin they need (category names such as "steady walk<br>(n=114)").
  */
 export async function plotInto(el, path, query, signal, { top = null, loading = "Loading the figure…" } = {}) {
   if (el.dataset.drawn !== "true") {

@@ -101,12 +101,17 @@ def icf_figure(
 
     Each line's value is written on it, horizontally, inside its panel; each x axis spans
     the values and every threshold with a margin, so a line is never on the axis edge.
+    Category names take two lines ("steady stair descent", "(n=25)"): on one they ran into
+    the left panel's points in a 1024 px window.
     """
     titles = []
     for t in TRANSITIONS:
         sign = ">" if t.lower_bounded else "<"
         titles.append(f"{t.value}: switches when {ICF_OF[t].value} {sign} threshold")
-    fig = make_subplots(rows=3, cols=2, subplot_titles=titles, vertical_spacing=0.14)
+    # The right column's category names sit in the gap: wide enough for them in 1024 px.
+    fig = make_subplots(
+        rows=3, cols=2, subplot_titles=titles, vertical_spacing=0.14, horizontal_spacing=0.16
+    )
     for t in TRANSITIONS:
         row, col, k = grid_cell(t)
         obs = observations_by_transition[t]
@@ -115,7 +120,7 @@ def icf_figure(
             (obs.negatives, f"steady {MODE_NAMES[t.source]}", t.source),
             (obs.positives, f"{t.value} cycles", t.target),
         ):
-            category = f"{label} (n={len(values)})"
+            category = f"{label}<br>(n={len(values)})"  # two lines: narrower
             categories.append(category)
             fig.add_box(
                 x=finite_list(values),
@@ -135,8 +140,8 @@ def icf_figure(
             )
         for n, (name, thresholds) in enumerate(threshold_lines):
             _threshold_line(fig, t, k, name, thresholds[t], n)
-        x_range = padded_range(
-            [*obs.negatives, *obs.positives, *(th[t] for _, th in threshold_lines)]
+        x_range = padded_range(  # room for half a value's box beside a line at the end
+            [*obs.negatives, *obs.positives, *(th[t] for _, th in threshold_lines)], margin=0.12
         )
         fig.update_xaxes(title_text=ICF_AXIS[obs.icf], range=x_range, row=row, col=col)
         fig.update_yaxes(  # both rows, also an empty one; room for the values above and below
