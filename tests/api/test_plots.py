@@ -483,12 +483,21 @@ async def test_tuning_job_plots(api: Api) -> None:
 
     # convergence: J per evaluation and a non-increasing best so far, as stored
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/convergence", clinician)
-    j = _trace(figure, "J of the evaluation")
     best = _trace(figure, "best so far")
-    assert j["y"] == [row["j"] for row in bo["trace"]]
+    evaluated = {}  # one trace, and one marker shape, per source: the legend shows each
+    for trace in figure["data"]:
+        if trace["name"].startswith("J of the evaluation: "):
+            assert isinstance(trace["marker"]["symbol"], str)
+            evaluated |= {
+                x: (y, trace["name"]) for x, y in zip(trace["x"], trace["y"], strict=True)
+            }
+    assert sorted(evaluated) == best["x"] == list(range(1, 7))
+    assert [evaluated[k][0] for k in best["x"]] == [row["j"] for row in bo["trace"]]
+    assert [evaluated[k][1] for k in best["x"]] == [
+        f"J of the evaluation: {SOURCE_NAMES[row['source']]}" for row in bo["trace"]
+    ]
     assert best["y"] == [row["best_j"] for row in bo["trace"]]
     assert all(b <= a for a, b in zip(best["y"], best["y"][1:], strict=False))
-    assert j["x"] == best["x"] == list(range(1, 7))
 
     # surrogate: the samples in order, the GP surface of a faithful rebuild, GSA's own grid
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
@@ -653,6 +662,7 @@ async def test_all_pairs_job_plots(api: Api) -> None:
     for k, pair in enumerate(pairs):
         rows = [r for r in bo["trace"] if r["pair"] == pair.value]
         j = _in_group(figure, pair, "J of the evaluation")
+        assert j["marker"]["symbol"] == "circle"  # one shape: its legend entry's
         assert j["legendgrouptitle"]["text"] == pair.value
         assert j["x"] == list(range(6 * k + 1, 6 * k + 7))
         assert j["y"] == [r["j"] for r in rows]

@@ -240,8 +240,8 @@ def test_observer_sees_results_but_cannot_decide(
 # In a drawn plotly figure: each legend entry's marker (shape by its path's commands, fill)
 # and those of every point its trace draws; the boxes of the texts that must not collide.
 _LEGEND_VS_DRAWN = """(el) => {
-  const shape = (path) =>
-    `${(path.getAttribute("d") || "").replace(/[^A-Za-z]/g, "")} ${path.style.fill}`;
+  const shape = (path) => (path === null ? null  // a line's legend entry: no marker
+    : `${(path.getAttribute("d") || "").replace(/[^A-Za-z]/g, "")} ${path.style.fill}`);
   const layers = [...el.querySelectorAll(".scatterlayer .trace, .barlayer .trace")];
   return [...el.querySelectorAll(".legend .traces")].map((item) => {
     const trace = item.__data__[0].trace;
@@ -283,20 +283,23 @@ def _inside(inner: dict[str, Any], outer: dict[str, Any]) -> bool:
 def test_result_plots_legends_match_what_is_drawn_and_no_text_collides(
     page: Page, demo_server: DemoServer, seeded: Seeded
 ) -> None:
-    """Issue 20 #7, in a 1024 px window: the accuracy and surrogate legends show the colours
-    and marker shapes drawn; no count, title or threshold value is cut or on another."""
+    """Issue 20 #7, in a 1024 px window: the accuracy, surrogate and convergence legends show
+    the colours and marker shapes drawn; no count, title or threshold value is cut or on
+    another."""
     page.set_viewport_size({"width": 1024, "height": 900})
     login(page, demo_server, "clinician")
     page.goto(f"/#/jobs/{seeded.job_id}")
     plots = {}
-    for name in ("job-surrogate-plot", "job-accuracy-plot", "job-icf-plot"):
+    for name in ("job-surrogate-plot", "job-accuracy-plot", "job-icf-plot", "job-convergence-plot"):
         plots[name] = page.locator(f'[data-hook="{name}"]')
         expect(plots[name]).to_have_attribute("data-drawn", "true", timeout=TIMEOUT_MS)
 
-    for name in ("job-accuracy-plot", "job-surrogate-plot"):
+    for name in ("job-accuracy-plot", "job-surrogate-plot", "job-convergence-plot"):
         entries = plots[name].evaluate(_LEGEND_VS_DRAWN)
         assert entries, name
         for entry in entries:
+            if entry["legend"] is None:
+                continue  # a line (best so far): no marker to match
             if entry["type"] == "bar":  # a bar's swatch is a square: its colour is the match
                 assert {d.split(" ", 1)[1] for d in entry["drawn"]} == {
                     entry["legend"].split(" ", 1)[1]

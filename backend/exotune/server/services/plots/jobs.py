@@ -224,7 +224,8 @@ def pairs_convergence_figure(
 
     The x axis counts evaluations across the pairs; each pair has its own colour and
     legend group, titled with the pair (J of different pairs are different functions,
-    so each pair's best so far starts afresh).
+    so each pair's best so far starts afresh). A pair's evaluations are circles of its
+    colour: shaped by source, its legend entry showed only the first one's shape.
     """
     fig = go.Figure()
     for pair, numbered in samples.items():
@@ -238,11 +239,8 @@ def pairs_convergence_figure(
             legendgroup=name,
             legendgrouptitle={"text": name},
             mode="markers",
-            marker={
-                "color": colour,
-                "size": 8,
-                "symbol": [SOURCE_SYMBOLS.get(o.source, "circle") for _, o in numbered],
-            },
+            # One shape for all: a legend entry shows one marker (the source is in the hover).
+            marker={"color": colour, "size": 8, "symbol": "circle"},
             hovertext=[
                 f"{name} #{k} ({SOURCE_NAMES.get(o.source, o.source)}): "
                 f"{o.x[0]:.3g}, {o.x[1]:.3g} → J {o.y:.4g}"
@@ -279,28 +277,33 @@ def pairs_convergence_figure(
 def convergence_figure(
     samples: Sequence[Observation], chosen_j: float | None, *, title: str, meta: dict[str, Any]
 ) -> Figure:
-    """J of every evaluation (symbol by source) and the best so far as a step line."""
+    """J of every evaluation (one trace, and shape, per source) and the best so far as a step.
+
+    One trace per source so that each legend entry shows the shape its points have.
+    """
     fig = go.Figure()
     x = list(range(1, len(samples) + 1))
     y = [o.y for o in samples]
     best = np.minimum.accumulate(y).tolist() if y else []
-    fig.add_scatter(
-        x=x,
-        y=y,
-        name="J of the evaluation",
-        mode="markers",
-        marker={
-            "color": MODE_COLOURS[Mode.WALK],
-            "size": 8,
-            "symbol": [SOURCE_SYMBOLS.get(o.source, "circle") for o in samples],
-        },
-        hovertext=[
-            f"#{k} ({SOURCE_NAMES.get(o.source, o.source)}): {o.x[0]:.3g}, {o.x[1]:.3g}"
-            f" → J {o.y:.4g}"
-            for k, o in zip(x, samples, strict=True)
-        ],
-        hoverinfo="text",
-    )
+    for source in dict.fromkeys(o.source for o in samples):
+        mine = [(k, o) for k, o in zip(x, samples, strict=True) if o.source == source]
+        fig.add_scatter(
+            x=[k for k, _ in mine],
+            y=[o.y for _, o in mine],
+            name=f"J of the evaluation: {SOURCE_NAMES.get(source, source)}",
+            mode="markers",
+            marker={
+                "color": MODE_COLOURS[Mode.WALK],
+                "size": 8,
+                "symbol": SOURCE_SYMBOLS.get(source, "circle"),
+            },
+            hovertext=[
+                f"#{k} ({SOURCE_NAMES.get(o.source, o.source)}): {o.x[0]:.3g}, {o.x[1]:.3g}"
+                f" → J {o.y:.4g}"
+                for k, o in mine
+            ],
+            hoverinfo="text",
+        )
     fig.add_scatter(
         x=x, y=best, name="best so far", mode="lines", line={"shape": "hv", "color": ACCENT}
     )
