@@ -498,6 +498,11 @@ async def test_tuning_job_plots(api: Api) -> None:
     ]
     assert best["y"] == [row["best_j"] for row in bo["trace"]]
     assert all(b <= a for a, b in zip(best["y"], best["y"][1:], strict=False))
+    assert figure["layout"]["title"]["text"] == "Convergence of J"  # short: not cut
+    assert figure["layout"]["title"]["subtitle"]["text"] == (
+        f"job {bo['id']}, BO W-SD/SD-W: 6 of 6 evaluations (succeeded)"
+    )
+    assert figure["layout"]["legend"]["orientation"] == "h"  # under the plot, not beside it
 
     # surrogate: the samples in order, the GP surface of a faithful rebuild, GSA's own grid
     figure = await _figure(api, f"/tuning-jobs/{bo['id']}/surrogate", clinician)
@@ -585,7 +590,7 @@ async def test_tuning_job_plots(api: Api) -> None:
         running_id, sba_id = running.id, sba.id
     figure = await _figure(api, f"/tuning-jobs/{running_id}/convergence", clinician)
     assert _trace(figure, "best so far")["y"] == [r["best_j"] for r in bo["trace"][:2]]
-    assert "2 of 6" in figure["layout"]["title"]["text"]
+    assert "2 of 6" in figure["layout"]["title"]["subtitle"]["text"]
     samples = _samples(await _figure(api, f"/tuning-jobs/{running_id}/surrogate", clinician), "x2")
     assert len(samples) == 2
     for path, status, words in (

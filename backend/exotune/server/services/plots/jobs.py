@@ -189,9 +189,9 @@ def accuracy_figure(
         height=480,
         legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "traceorder": "normal"},
     )
-    # A short title and the job in a subtitle: one long line was cut in the half-width panel.
-    fig.update_layout(title={"subtitle": {"text": subtitle}, "automargin": True})
-    return figure_json(fig)
+    # A short title and the job in a subtitle: one long line was cut in the half-width panel;
+    # the legend sits between them and the bars.
+    return _subtitled(fig, subtitle, top_px=108)
 
 
 def job_convergence(session: Session, *, job_id: int) -> Figure:
@@ -204,13 +204,16 @@ def job_convergence(session: Session, *, job_id: int) -> Figure:
     total = job.progress.get("total") if job.progress else None
     meta = {"job_id": job.id, "method": job.method, "status": job.status, "total": total}
     done = f"{len(stored)} of {total}" if total else str(len(stored))
-    title = f"Convergence of {job_title(job)}: {done} evaluations ({job.status})"
+    title = "Convergence of J"  # short, the job in the subtitle: the panel is half the page
+    subtitle = f"{job_title(job)}: {done} evaluations ({job.status})"
     if job.pair == ALL_PAIRS:
         by_pair = observations_by_pair(job, rows)
         chosen_by_pair = (job.result or {}).get("best_j_by_pair") or {}
         meta["pairs"] = [p.value for p in by_pair]
-        return pairs_convergence_figure(by_pair, chosen_by_pair, title=title, meta=meta)
-    return convergence_figure(stored, chosen, title=title, meta=meta)
+        return pairs_convergence_figure(
+            by_pair, chosen_by_pair, title=title, subtitle=subtitle, meta=meta
+        )
+    return convergence_figure(stored, chosen, title=title, subtitle=subtitle, meta=meta)
 
 
 def pairs_convergence_figure(
@@ -218,6 +221,7 @@ def pairs_convergence_figure(
     chosen_j: dict[str, float | None],
     *,
     title: str,
+    subtitle: str,
     meta: dict[str, Any],
 ) -> Figure:
     """A multi-pair job: per pair, J of its evaluations and its best so far, in run order.
@@ -270,12 +274,18 @@ def pairs_convergence_figure(
     fig.update_yaxes(title_text="J on the training trials")
     if not any(samples.values()):
         add_note(fig, "no evaluations yet")
-    legend = {"orientation": "h", "y": -0.25, "yanchor": "top", "groupclick": "togglegroup"}
-    return figure_json(laid_out(fig, title, meta, height=520, legend=legend))
+    legend = {"orientation": "h", "y": -0.2, "yanchor": "top", "groupclick": "togglegroup"}
+    # Under the plot, the three pairs' legend groups stack in a half-page panel: room for them.
+    return _subtitled(laid_out(fig, title, meta, height=700, legend=legend), subtitle)
 
 
 def convergence_figure(
-    samples: Sequence[Observation], chosen_j: float | None, *, title: str, meta: dict[str, Any]
+    samples: Sequence[Observation],
+    chosen_j: float | None,
+    *,
+    title: str,
+    subtitle: str,
+    meta: dict[str, Any],
 ) -> Figure:
     """J of every evaluation (one trace, and shape, per source) and the best so far as a step.
 
@@ -318,4 +328,24 @@ def convergence_figure(
     fig.update_yaxes(title_text="J on the training trials")
     if not samples:
         add_note(fig, "no evaluations yet")
-    return figure_json(laid_out(fig, title, meta, height=440))
+    legend = {"orientation": "h", "x": 0, "y": -0.2, "yanchor": "top"}  # beside: it ate the plot
+    return _subtitled(laid_out(fig, title, meta, height=480, legend=legend), subtitle)
+
+
+def _subtitled(fig: go.Figure, subtitle: str, *, top_px: int = 72) -> Figure:
+    """The figure as JSON with ``subtitle`` under its title, both in a top margin of ``top_px``.
+
+    The title hangs from the top with padding; the margin is set (with the page's other
+    three), as the title's automargin left the subtitle on the plot or on a legend.
+    """
+    fig.update_layout(
+        title={
+            "subtitle": {"text": subtitle},
+            "yref": "container",
+            "y": 1,
+            "yanchor": "top",
+            "pad": {"t": 12},
+        },
+        margin={"t": top_px, "r": 20, "b": 45, "l": 60},
+    )
+    return figure_json(fig)
