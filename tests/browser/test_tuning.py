@@ -310,9 +310,12 @@ def test_result_plots_legends_match_what_is_drawn_and_no_text_collides(
     assert "proposed thresholds" in names
     assert "lowest J of BO" in names
 
+    for name in ("job-accuracy-plot", "job-convergence-plot"):  # the half-width panels
+        boxes = plots[name].evaluate(_TEXT_BOXES)
+        assert len(boxes["titles"]) == 2, boxes["titles"]  # a title and its subtitle
+        for title in boxes["titles"]:
+            assert _inside(title, boxes["svg"]), title  # not cut
     accuracy = plots["job-accuracy-plot"].evaluate(_TEXT_BOXES)
-    for title in accuracy["titles"]:
-        assert _inside(title, accuracy["svg"]), title  # not cut
     counts = accuracy["bar_texts"]
     assert len(counts) >= 7
     for k, a in enumerate(counts):
