@@ -9,6 +9,7 @@ from typing import Any
 
 import httpx
 from fastapi import FastAPI
+from sqlalchemy import event
 from sqlalchemy.orm import Session
 
 from exotune.server.app import create_app
@@ -63,3 +64,19 @@ def acknowledging_stored(api: Api, set_id: int) -> dict[str, list[str]]:
     with api.db() as session:
         metrics = session.get_one(ThresholdSetRow, set_id).metrics
     return {"approve_despite": list(metrics.get("approve_despite") or [])}
+
+
+@contextmanager
+def statements(api: Api) -> Iterator[list[str]]:
+    """The SQL statements the app's engine runs inside the block (to count queries per page)."""
+    seen: list[str] = []
+
+    def count(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
+        seen.append(statement)
+
+    engine = api.app.state.engine
+    event.listen(engine, "before_cursor_execute", count)
+    try:
+        yield seen
+    finally:
+        event.remove(engine, "before_cursor_execute", count)

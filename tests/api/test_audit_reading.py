@@ -6,13 +6,11 @@ import csv
 import hashlib
 import io
 import json
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import timedelta
 from typing import Any
 
 import pytest
-from sqlalchemy import event, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from exotune.server.db.models import (
@@ -28,6 +26,7 @@ from exotune.server.services import audit
 
 from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
+from .helpers import statements as _statements
 
 pytestmark = pytest.mark.anyio
 
@@ -84,21 +83,6 @@ def _world(s: Session, user: UserRow) -> dict[str, int]:
         "device": device.id,
         "user": user.id,
     }
-
-
-@contextmanager
-def _statements(api: Api) -> Iterator[list[str]]:
-    seen: list[str] = []
-
-    def count(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
-        seen.append(statement)
-
-    engine = api.app.state.engine
-    event.listen(engine, "before_cursor_execute", count)
-    try:
-        yield seen
-    finally:
-        event.remove(engine, "before_cursor_execute", count)
 
 
 async def test_each_entry_carries_its_subject_and_page(api: Api) -> None:

@@ -3,14 +3,12 @@ the user's reaction latency, session filters, and the migration that added the l
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import timedelta
 from typing import Any
 
 import pytest
 from alembic import command
-from sqlalchemy import JSON, bindparam, event, inspect, select, text
+from sqlalchemy import JSON, bindparam, inspect, select, text
 from sqlalchemy.orm import Session
 
 from exotune.server.db.base import UtcDateTime, utcnow
@@ -32,6 +30,7 @@ from exotune.server.settings import Settings
 
 from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
+from .helpers import statements as _statements
 from .trialdata import trial_csv
 
 pytestmark = pytest.mark.anyio
@@ -92,21 +91,6 @@ def _set(s: Session, subject_id: int, version: int, status: str, **metrics: floa
     s.add(row)
     s.flush()
     return row.id
-
-
-@contextmanager
-def _statements(api: Api) -> Iterator[list[str]]:
-    seen: list[str] = []
-
-    def count(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
-        seen.append(statement)
-
-    engine = api.app.state.engine
-    event.listen(engine, "before_cursor_execute", count)
-    try:
-        yield seen
-    finally:
-        event.remove(engine, "before_cursor_execute", count)
 
 
 async def test_subjects_carry_their_summary(api: Api) -> None:
