@@ -93,7 +93,7 @@ def test_an_observer_lists_filters_and_compares_jobs_across_subjects(
         expect(cell).to_have_text(f"{proposed:.2f} deg")
     verdicts = compare.locator('[data-hook="jobs-compare-verdict"]')
     expect(verdicts).to_have_count(2)
-    screenshot(page, "jobs-compare")
+    screenshot(page, "jobs-compare", docs=True)
     page.reload()
     expect(page.locator('main[data-ready="jobs"]')).to_be_visible()
     expect(hook(page, "jobs-compare-table").locator("thead th")).to_have_count(3)

@@ -404,7 +404,7 @@ def test_labelling_aids_time_the_trial_prompt_the_protocol_take_other_keys_and_w
     press(page, "j", 4)
     expect(prompt).to_have_text("Next (step 4 of 7): L Stair ascent")
     page.evaluate("() => window.scrollTo(0, 0)")
-    screenshot(page, "live-labelling-aids", full_page=False)
+    screenshot(page, "live-labelling-aids", full_page=False, docs=True)
     page.reload()
     expect(page.locator('main[data-ready="live"]')).to_be_visible()
     expect(hook(page, "live-trial")).to_have_attribute("data-status", "recording")

@@ -467,4 +467,4 @@ def test_a_missed_transition_says_why_beside_another_set(
     names = plot.evaluate("el => el.data.map((t) => t.name)")
     assert "threshold on θ (Table I defaults)" in names
     assert any(n.startswith("threshold on θ (threshold set v") for n in names)
-    screenshot(page, "review-why-missed", element=hook(page, "trial-explanations"))
+    screenshot(page, "review-why-missed", element=hook(page, "trial-explanations"), docs=True)
