@@ -143,8 +143,8 @@ async def test_trial_timeline(api: Api) -> None:
     n = layout["meta"]["n_samples"]
     assert layout["meta"]["step"] == math.ceil(n / 300)
     for name, axis, title in (
-        ("θ", "x", "θ (deg)"),
-        ("θ̇", "x2", "θ̇ (deg/s)"),
+        ("θ angle", "x", "θ (deg)"),
+        ("θ̇ velocity", "x2", "θ̇ (deg/s)"),
         ("GRF", "x3", "GRF (device units)"),
     ):
         trace = _trace(figure, name)
@@ -161,12 +161,12 @@ async def test_trial_timeline(api: Api) -> None:
     samples = await api.client.get(
         f"{API}/trials/{trial_id}/samples?max_points=300", headers=observer
     )
-    assert _trace(figure, "θ")["y"] == pytest.approx(samples.json()["thigh_angle_deg"])
+    assert _trace(figure, "θ angle")["y"] == pytest.approx(samples.json()["thigh_angle_deg"])
     assert _trace(figure, "GRF")["x"] == pytest.approx(
         [t - origin for t in samples.json()["time_s"]]
     )
     full = await _figure(api, f"/trials/{trial_id}/timeline?t0=5&t1=15&max_points=5000", observer)
-    velocity = _trace(full, "θ̇")
+    velocity = _trace(full, "θ̇ velocity")
     assert full["layout"]["meta"]["step"] == 1
     assert len(velocity["x"]) == 1001  # 100 Hz, both ends included
     for name in ("THR up", "THR down"):  # θ̇ at the band entry is the ICF-3 of the event
@@ -220,7 +220,7 @@ async def test_trial_timeline(api: Api) -> None:
     assert f"delay {first['delay_s']:+.2f} s" in detected["hovertext"][0]
 
     window = await _figure(api, f"/trials/{trial_id}/timeline?t0=10&t1=20", observer)
-    theta = _trace(window, "θ")
+    theta = _trace(window, "θ angle")
     assert 10.0 <= min(theta["x"])
     assert max(theta["x"]) <= 20.0
     assert all(10.0 <= x <= 20.05 for x in _trace(window, "MHF")["x"])

@@ -89,8 +89,8 @@ async def test_decisions_and_explanations_agree_with_the_evaluation(api: Api) ->
     assert false + late == len(report["false_switches"])
 
     # the threshold in force as a tick on its feature at each judged event
-    on_theta = _trace(figure, "threshold on θ (Table I defaults)")
-    on_velocity = _trace(figure, "threshold on θ̇ (Table I defaults)")
+    on_theta = _trace(figure, "threshold on θ angle (Table I defaults)")
+    on_velocity = _trace(figure, "threshold on θ̇ velocity (Table I defaults)")
     assert on_theta.get("xaxis", "x") == "x"
     assert on_velocity["xaxis"] == "x2"
     icf1 = [d for d in decisions if d["icf"] == "ICF-1"]
@@ -141,7 +141,7 @@ async def test_a_proposal_beside_the_approved_set(api: Api) -> None:
         assert e["text"].startswith(f"missed walk → stair ascent at {e['t']:.2f} s: ICF-1 = ")
         assert "< W-SA 65.00°" in e["text"]
     # the proposal's thresholds are drawn beside the shown set's
-    ticks = _trace(figure, f"threshold on θ ({caption})")
+    ticks = _trace(figure, f"threshold on θ angle ({caption})")
     assert 65.0 in ticks["y"]
     assert any(d["threshold"] == 65.0 for d in compare["decisions"])
 

@@ -18,7 +18,7 @@ from exotune.core.types import MODES, Mode
 
 from .conftest import DemoServer, allow_console_errors, login, screenshot
 
-SIGNALS = ("θ", "θ̇", "GRF")
+SIGNALS = ("θ angle", "θ̇ velocity", "GRF")
 
 
 def hook(page: Page, name: str) -> Any:
@@ -385,7 +385,7 @@ def test_a_live_trial_reads_in_seconds_from_its_start(page: Page, demo_server: D
     plot = hook(page, "trial-timeline")
     axis = plot.evaluate("el => el.layout.xaxis4.title.text")
     assert axis == "time since the trial started (s)"
-    first_x = plot.evaluate("el => el.data.find((t) => t.name === 'θ').x[0]")
+    first_x = plot.evaluate("el => el.data.find((t) => t.name === 'θ angle').x[0]")
     assert first_x == pytest.approx(after, abs=0.01)  # the device streamed 8.73 s in
     with page.expect_request(lambda r: is_timeline(r, trial_id) and "t0=" in r.url) as shown:
         table.locator("tbody tr").first.get_by_role("button", name="Show").click()
@@ -465,6 +465,6 @@ def test_a_missed_transition_says_why_beside_another_set(
     expect(row.get_by_role("button")).to_be_focused()
     # the thresholds in force are drawn on θ at each judged MHF, for both sets
     names = plot.evaluate("el => el.data.map((t) => t.name)")
-    assert "threshold on θ (Table I defaults)" in names
-    assert any(n.startswith("threshold on θ (threshold set v") for n in names)
+    assert "threshold on θ angle (Table I defaults)" in names
+    assert any(n.startswith("threshold on θ angle (threshold set v") for n in names)
     screenshot(page, "review-why-missed", element=hook(page, "trial-explanations"), docs=True)

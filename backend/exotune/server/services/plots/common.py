@@ -22,6 +22,8 @@ Figure = dict[str, Any]
 FloatArray = npt.NDArray[np.float64]
 
 #: Okabe–Ito colours (readable with the common colour-vision deficiencies).
+#: The timeline's signal names (the legend's font may drop the dot of θ̇: the words tell them apart).
+ANGLE, VELOCITY = "θ angle", "θ̇ velocity"
 MODE_COLOURS: dict[Mode, str] = {
     Mode.WALK: "#0072B2",
     Mode.SIT: "#E69F00",

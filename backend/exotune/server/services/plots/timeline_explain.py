@@ -25,6 +25,7 @@ import plotly.graph_objects as go
 from ....core.events import EventKind
 from ....core.explain import Decision, Explanation, Finding, mode_name
 from ....core.types import ICF
+from .common import ANGLE, VELOCITY
 
 #: Tick colours: the set shown (near-black), the set it is compared with (blue, Okabe–Ito).
 SHOWN_COLOUR, COMPARE_COLOUR = "#222222", "#0072B2"
@@ -118,7 +119,7 @@ def add_threshold_ticks(
     group: str,
 ) -> None:
     """Ticks at the threshold in force and dotted margins, on the θ and θ̇ rows."""
-    for row, feature in ((1, "θ"), (2, "θ̇")):
+    for row, feature in ((1, ANGLE), (2, VELOCITY)):
         drawn = [(d, tick) for d in decisions if (tick := _tick(d)) is not None and tick[0] == row]
         x = [t - origin for _, (_, t, _, _) in drawn]
         y = [level for _, (_, _, level, _) in drawn]

@@ -23,12 +23,14 @@ from ..samples import decimation_step
 from ..trial_rows import get_trial
 from .common import (
     ACCENT,
+    ANGLE,
     EVENT,
     FALSE_SWITCH,
     INK,
     MODE_COLOURS,
     MODE_NAMES,
     NEUTRAL,
+    VELOCITY,
     Figure,
     FloatArray,
     figure_json,
@@ -192,8 +194,8 @@ def timeline_figure(
     lo, hi = float(time_s[window[0]]), float(time_s[window[-1]])
     dt = float(np.median(np.diff(time_s))) if len(time_s) > 1 else 0.0
     for row, name, values in (
-        (1, "θ", angle_deg),
-        (2, "θ̇", velocity_deg_s),
+        (1, ANGLE, angle_deg),
+        (2, VELOCITY, velocity_deg_s),
         (3, "GRF", grf),
     ):
         fig.add_scatter(
