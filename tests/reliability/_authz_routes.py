@@ -400,6 +400,8 @@ CASES = [
     Case("GET", API + "/plots/trials/{trial_id}/timeline", Rule.ANY_USER),
     Case("GET", API + "/plots/subjects/{subject_id}/icf", Rule.ANY_USER),
     Case("GET", API + "/plots/subjects/{subject_id}/threshold-history", Rule.ANY_USER),
+    # no transition asked for: users pass authorization and get 422 there
+    Case("GET", API + "/plots/subjects/{subject_id}/overlay", Rule.ANY_USER, 422),
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/accuracy", Rule.ANY_USER, 409),
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/surrogate", Rule.ANY_USER, 409),
     Case("GET", API + "/plots/tuning-jobs/{done_job_id}/convergence", Rule.ANY_USER),

@@ -9,6 +9,7 @@ from pydantic import BaseModel
 
 from ..deps import CurrentUser, SessionDep
 from ..services.plots import jobs as job_plots
+from ..services.plots import overlay as overlay_plots
 from ..services.plots import subjects as subject_plots
 from ..services.plots import surfaces as surface_plots
 from ..services.plots import trials as trial_plots
@@ -98,6 +99,51 @@ def subject_icf(
     figure = subject_plots.subject_icf(
         session,
         subject_id=subject_id,
+        threshold_set_id=threshold_set_id,
+        compare_threshold_set_id=compare_threshold_set_id,
+    )
+    return Figure.model_validate(figure)
+
+
+@router.get(
+    "/subjects/{subject_id}/overlay",
+    responses=_SUBJECT
+    | documented(
+        status_409="No labelled instance of the transition in the chosen trials.",
+        status_422=(
+            "An unknown transition, a window outside 0.5–10 s, or a trial of another subject."
+        ),
+    ),
+)
+def subject_overlay(
+    subject_id: int,
+    session: SessionDep,
+    _user: CurrentUser,
+    transition: Annotated[str, Query(description="W-S, S-W, W-SA, SA-W, W-SD or SD-W.")],
+    window_s: Annotated[
+        float,
+        Query(
+            ge=overlay_plots.MIN_WINDOW_S,
+            le=overlay_plots.MAX_WINDOW_S,
+            description="Seconds drawn either side of each label.",
+        ),
+    ] = overlay_plots.DEFAULT_WINDOW_S,
+    trial_ids: Annotated[
+        str | None,
+        Query(description="Trials of the subject, e.g. 1,2,3; default: every labelled one."),
+    ] = None,
+    threshold_set_id: SetId = None,
+    compare_threshold_set_id: Annotated[
+        int | None, Query(description="A second set of the subject, drawn dashed.")
+    ] = None,
+) -> Figure:
+    """Overlay the subject's trials at each labelled instance of one transition."""
+    figure = overlay_plots.subject_overlay(
+        session,
+        subject_id=subject_id,
+        transition=transition,
+        window_s=window_s,
+        trial_ids=trial_ids,
         threshold_set_id=threshold_set_id,
         compare_threshold_set_id=compare_threshold_set_id,
     )
