@@ -8,6 +8,7 @@ import { people } from "../people.js";
 import { METHODS, accuracyBasis, accuracyText, jobBadge, num, pairLabel, perMinute, percent, setBadge,
   unitOf } from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
+import { overlaySection } from "../subject/overlay.js";
 
 const TRIAL_KIND = { recording: "warn", stopped: "neutral", imported: "neutral" };
 
@@ -228,6 +229,7 @@ export async function render(main, ctx) {
     h("div", { class: "grid-2" }, trialsSection(trials), approvedSection(sets)),
     historySection(sets, who, c, plots),
     icfSection(c, plots),
+    overlaySection(c, sets, plots),
     h("div", { class: "grid-2" }, jobsSection(jobs), tunePanel(c, trials))));
   document.title = `${subject.code} · exotune`;
   void fillAccuracy(main, subjectId, opts);

@@ -253,7 +253,8 @@ def summary_text(instances: list[Instance], transition: Transition, threshold: f
     if not values:
         return f"{head}: none found in a transition cycle; {transition.value} {threshold:.2f}{u}."
     lo, hi = min(values), max(values)
-    span = f"{lo:.1f}{u}" if lo == hi else f"{lo:.1f}–{hi:.1f}{u}"
+    between = " to " if lo < 0 else "–"  # "−75.4 to −57.0", not "−75.4–−57.0"
+    span = f"{lo:.1f}{u}" if lo == hi else f"{lo:.1f}{between}{hi:.1f}{u}"
     # the side on which the rule does not fire: below a lower bound, above an upper one
     side = "below" if transition.lower_bounded else "above"
     failing = sum(

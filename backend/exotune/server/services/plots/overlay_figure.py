@@ -28,6 +28,8 @@ TRIAL_COLOURS = (
 )  # fmt: skip
 #: Threshold sets: the one in force solid black, the compared one dashed vermillion.
 SET_STYLES = (("#000000", "solid"), ("#D55E00", "dash"))
+#: Margins (px): the title and subtitle above, the x axis title and the legend below.
+TOP_PX, BOTTOM_PX = 80, 110
 EVENT_NAMES = {Pair.STAIR_ASCENT: "MHF", Pair.STAIR_DESCENT: "HS", Pair.SIT: "THR entry"}
 FEATURE_AXIS = {
     Pair.STAIR_ASCENT: "θ (deg); ICF-1 = θ at MHF",
@@ -64,8 +66,11 @@ def overlay_figure(
             y0=thr_band_deg[0], y1=thr_band_deg[1], row=1, col=1, fillcolor=NEUTRAL,
             opacity=0.2, line_width=0, layer="below", name="THR band",
         )  # fmt: skip
-    feature_values = [
-        v for i in instances for v in (i.event_value if pair is not Pair.STAIR_ASCENT else [])
+    # the second row spans what it draws and every threshold: θ̇ curves (sit) or ICF-2 points
+    second_row = [
+        v
+        for i in instances
+        for v in (i.velocity_deg_s if pair is Pair.SIT else i.event_value).tolist()
     ]
     for n, (name, value) in enumerate(threshold_lines):
         _threshold_line(fig, transition, rows, name, value, n)
@@ -74,7 +79,7 @@ def overlay_figure(
     if rows == 2:
         fig.update_yaxes(
             title_text=FEATURE_AXIS[pair],
-            range=padded_range([*feature_values, *(v for _, v in threshold_lines)]),
+            range=padded_range([*second_row, *(v for _, v in threshold_lines)]),
             row=2,
             col=1,
         )
@@ -82,14 +87,18 @@ def overlay_figure(
         fig.update_yaxes(title_text=FEATURE_AXIS[pair], row=1, col=1)
     fig.update_xaxes(title_text=f"time from the {transition.value} label (s)", row=rows, col=1)
     fig.update_xaxes(range=[-meta["window_s"], meta["window_s"]])
+    height_px = 460 if rows == 1 else 640
     laid_out(
-        fig, title, meta, height=380 if rows == 1 else 560, hovermode="closest",
-        legend={"title": {"text": "trial"}},
+        fig, title, meta, height=height_px, hovermode="closest",
+        # under the figure, 60 px below the plot area (clear of the axis title): beside it,
+        # the legend took half of a 1024 px panel
+        legend={"orientation": "h", "x": 0, "xanchor": "left", "yanchor": "top",
+                "y": -60 / (height_px - TOP_PX - BOTTOM_PX)},
     )  # fmt: skip
     fig.update_layout(
         title={"subtitle": {"text": subtitle}, "yref": "container", "y": 1, "yanchor": "top",
                "pad": {"t": 12}},
-        margin={"t": 80, "r": 20, "b": 45, "l": 60},
+        margin={"t": TOP_PX, "r": 20, "b": BOTTOM_PX, "l": 60},
     )  # fmt: skip
     return figure_json(fig)
 
