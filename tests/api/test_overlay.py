@@ -183,6 +183,8 @@ async def test_overlay(api: Api) -> None:
     texts = [a["text"] for a in both["layout"]["annotations"]]
     assert {"W-SA 48.00 deg", "W-SA 44.00 deg"} <= set(texts)
     assert "W-SA 48.00°" in both["layout"]["meta"]["summary"]
+    subtitle = both["layout"]["title"]["subtitle"]["text"]
+    assert "threshold set v1 (approved) (solid), threshold set v2 (proposed) (dashed)" in subtitle
 
     # the 4xx
     for query, status, words in (

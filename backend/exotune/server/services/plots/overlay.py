@@ -146,7 +146,9 @@ def subject_overlay(
         f"{subject.code}: {counted(len(instances), kind.value + ' instance')} from "
         f"{counted(n_trials, 'trial')}, aligned at the label"
     )
-    subtitle = f"{ICF_OF[kind].value} marked on each curve; {used['caption']}"
+    subtitle = f"◆ {ICF_OF[kind].value} of each transition cycle; thresholds: {used['caption']}"
+    if len(sets) > 1:
+        subtitle += f" (solid), {sets[1][0].removeprefix('compare: ')} (dashed)"
     return overlay_figure(
         instances,
         kind,
@@ -201,7 +203,7 @@ def trial_instances(
     found = icf_observations([processed], transition, lead_s=CYCLE_LEAD_S)
     unmatched = {u.time_s for u in found.unmatched}
     values = iter(found.positives.tolist())
-    kind: EventKind = _EVENT_OF_TRANSITION[transition]
+    kind: EventKind = _EVENT_OF_TRANSITION[transition]  # the core's table: one source
     of_kind = events.of_kind(kind)
     ev_t, ev_angle, ev_value = (
         events.time_s[of_kind],
