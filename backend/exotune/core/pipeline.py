@@ -19,7 +19,8 @@ from .fsm import Timeline, replay
 from .trial import Trial, gt_transitions
 from .types import ICF, ICF_OF, MODE_CODES, ThresholdSet, Transition
 
-_EVENT_OF_TRANSITION: dict[Transition, EventKind] = {
+#: The event at which the FSM judges each transition's ICF (fsm.transition_rule's table).
+EVENT_OF_TRANSITION: dict[Transition, EventKind] = {
     Transition.W_S: EventKind.THR_UP,
     Transition.S_W: EventKind.THR_DOWN,
     Transition.W_SA: EventKind.MHF,
@@ -130,7 +131,7 @@ def icf_observations(
     subject without the two cycles statistics-based tuning needs.
     """
     cfg = config or AccuracyConfig()
-    kind = _EVENT_OF_TRANSITION[transition]
+    kind = EVENT_OF_TRANSITION[transition]
     positives: list[float] = []
     negatives: list[float] = []
     unmatched: list[UnmatchedTransition] = []

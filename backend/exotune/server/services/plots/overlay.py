@@ -21,7 +21,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ....core.events import EventKind
-from ....core.pipeline import _EVENT_OF_TRANSITION, ProcessedTrial, icf_observations, process_trial
+from ....core.pipeline import EVENT_OF_TRANSITION, ProcessedTrial, icf_observations, process_trial
 from ....core.signals import thigh_velocity
 from ....core.trial import gt_transitions
 from ....core.types import ICF_OF, TRANSITIONS, ThresholdSet, Transition
@@ -203,7 +203,7 @@ def trial_instances(
     found = icf_observations([processed], transition, lead_s=CYCLE_LEAD_S)
     unmatched = {u.time_s for u in found.unmatched}
     values = iter(found.positives.tolist())
-    kind: EventKind = _EVENT_OF_TRANSITION[transition]  # the core's table: one source
+    kind: EventKind = EVENT_OF_TRANSITION[transition]  # the core's table: one source
     of_kind = events.of_kind(kind)
     ev_t, ev_angle, ev_value = (
         events.time_s[of_kind],
