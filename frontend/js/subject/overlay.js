@@ -33,12 +33,12 @@ export function overlaySection(ctx, sets, plots) {
   const summary = h("p", { class: "overlay-summary", hook: "overlay-summary", "aria-live": "polite" });
   plots.push(plot);
   let pending = null;
+  ctx.signal.addEventListener("abort", () => { if (pending) pending.abort(); }, { once: true });
 
   async function draw() {
     if (pending) pending.abort();
     const controller = new AbortController();
     pending = controller;
-    ctx.signal.addEventListener("abort", () => controller.abort(), { once: true });
     const windowS = Number(c.windowS.value);
     const query = { transition: c.transition.value, window_s: Number.isFinite(windowS) ? windowS : DEFAULT_WINDOW_S };
     if (c.compare.value) query.compare_threshold_set_id = c.compare.value;
