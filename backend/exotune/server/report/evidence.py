@@ -91,7 +91,7 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
             return float(value) if isinstance(value, int | float) else None
 
         proof = result.get("proof") or {}
-        switches = (proof.get("deltas") or {}).get("false_switches")
+        deltas = proof.get("deltas") or {}
         rows.append(
             {
                 "id": job.id,
@@ -112,7 +112,10 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
                 },
                 # A result that changes no threshold proposes none, and says so.
                 "no_set": (result.get("threshold_set") or {}).get("message"),
-                "switches": switches,
+                # what the user feels before → after, on the trials of ``basis``
+                "switches": deltas.get("false_switches"),
+                "wrong_mode": deltas.get("wrong_mode_s"),
+                "basis": proof.get("basis"),
                 "verdict": proof.get("reason"),
                 "error": job.error,
             }
