@@ -138,6 +138,11 @@ def test_evaluate_json_contract(cohort: Path) -> None:
 def test_evaluate_table(cohort: Path) -> None:
     code, stdout, _ = run("evaluate", *trial_files(cohort))
     assert code == 0
+    text = " ".join(stdout.split())
+    n = len(trial_files(cohort))
+    # the basis in words, on both tables (issue 20): which set, over how many labelled trials
+    assert f"Accuracy of Table I defaults (ewalk) over {n} labelled trials" in text
+    assert f"time in a wrong mode of Table I defaults (ewalk) over {n} labelled trials" in text
     assert "overall" in stdout
     assert "W-SD" in stdout
     assert "in a wrong mode" in stdout

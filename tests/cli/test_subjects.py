@@ -15,10 +15,11 @@ from sqlalchemy import func, select
 from typer.testing import CliRunner
 
 from exotune.cli import app
+from exotune.cli.subjects import _accuracy
 from exotune.server.db.engine import make_engine, session_factory, transaction
 from exotune.server.db.migrate import upgrade
 from exotune.server.db.models import AuditEventRow, SubjectRow
-from exotune.server.schemas.subjects import SubjectCreate
+from exotune.server.schemas.subjects import SubjectAccuracyOut, SubjectCreate
 from exotune.server.schemas.trials import SessionCreate
 from exotune.server.services.sessions import create_session, end_session
 from exotune.server.services.subjects import create_subject
@@ -215,3 +216,16 @@ def test_show_prints_the_subject_its_sessions_and_threshold_sets(settings: Setti
     assert err == (
         "error: There is no subject with the code 'P03'. `exotune subjects list` shows them.\n"
     )
+
+
+def test_a_subjects_accuracy_reads_with_what_the_user_feels_and_its_basis() -> None:
+    found = SubjectAccuracyOut(
+        set="approved", version=2, accuracy=85.71, detected=24, labelled=28, trials=5,
+        false_switches=1, per_min=0.2, wrong_mode_s=9.84, wrong_mode_pct=3.1,
+    )  # fmt: skip
+    assert _accuracy(found) == (
+        "85.7 % (24/28), 1 false switch, 9.8 s in a wrong mode (approved v2 over 5 labelled trials)"
+    )
+    defaults = found.model_copy(update={"set": "table_i", "version": None, "trials": 1})
+    assert _accuracy(defaults).endswith("(Table I defaults over 1 labelled trial)")
+    assert _accuracy(None) == "—"

@@ -221,11 +221,20 @@ def _approved(version: int | None) -> str:
 
 
 def _accuracy(found: Any) -> str:
-    """What the device runs over every labelled trial: '85.7 % (6/7), 1 false switch' or '—'."""
+    """What the device runs over every labelled trial, with what the user feels, and its basis.
+
+    '85.7 % (6/7), 1 false switch, 9.8 s in a wrong mode (approved v2 over 5 labelled trials)'
+    or '—' (the dashboard's words: frontend/js/tuning/terms.js accuracyText, accuracyBasis).
+    """
     if found is None or found.accuracy is None:
         return "—"
     switches = f"{found.false_switches} false switch{'' if found.false_switches == 1 else 'es'}"
-    return f"{found.accuracy:.1f} % ({found.detected}/{found.labelled}), {switches}"
+    wrong = f"{found.wrong_mode_s:.1f} s in a wrong mode"
+    ran = "Table I defaults" if found.set == "table_i" else f"approved v{found.version}"
+    basis = f"{ran} over {found.trials} labelled trial{'' if found.trials == 1 else 's'}"
+    return (
+        f"{found.accuracy:.1f} % ({found.detected}/{found.labelled}), {switches}, {wrong} ({basis})"
+    )
 
 
 def _subjects_table(found: Sequence[Any], q: str | None) -> Table:

@@ -67,8 +67,13 @@ def evaluate_cmd(
             | report_dict(report)
         )
     else:
-        stdout.print(accuracy_table(report, title=f"Accuracy ({exo}, {len(trials)} trials)"))
-        stdout.print(feel_table(report))
+        # The basis in words: which set, over which trials (docs/accuracy.md).
+        used = "Table I defaults" if thresholds_file is None else escape(thresholds_file.name)
+        basis = f"{used} ({exo}) over {len(trials)} labelled trial{'' if len(trials) == 1 else 's'}"
+        stdout.print(accuracy_table(report, title=f"Accuracy of {basis}"))
+        stdout.print(
+            feel_table(report, title=f"False switches and time in a wrong mode of {basis}")
+        )
 
 
 def train(
@@ -131,9 +136,11 @@ def accuracy_table(report: AccuracyReport, *, title: str) -> Table:
     return table
 
 
-def feel_table(report: AccuracyReport) -> Table:
+def feel_table(
+    report: AccuracyReport, *, title: str = "False switches and time in a wrong mode"
+) -> Table:
     """What the user feels: false switches, time in a wrong mode per labelled mode, delays."""
-    table = Table(title="False switches and time in a wrong mode", caption_justify="left")
+    table = Table(title=title, caption_justify="left")
     table.add_column("labelled mode")
     table.add_column("labelled", justify="right")
     table.add_column("in a wrong mode", justify="right")

@@ -248,6 +248,11 @@ def print_tuning(
                 fmt_pct(result.before.counts()[t]),
                 fmt_pct(result.after.counts()[t]),
             )
+        if result.proof is not None and result.before.trials:
+            # the basis in words; false switches and wrong-mode time follow in the verdict line
+            table.caption = (
+                f"accuracy on {len(result.before.trials)} unseen trial(s) ({result.proof.basis})"
+            )
         console.print(table)
         for note in result.notes:
             console.print(f"[yellow]note:[/] {escape(note)}")
