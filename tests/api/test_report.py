@@ -238,6 +238,15 @@ async def test_report_pdf_and_html_of_a_tuned_subject(api: Api) -> None:
     assert "approver@clinic.example" in squeezed
     for job_id in built.job_ids.values():
         assert f"job {job_id}" in text
+    # Each job's accuracy has its false switches, wrong-mode time and basis beside it (issue 20).
+    with api.db() as s:
+        results = {k: s.get_one(TuningJobRow, j).result for k, j in built.job_ids.items()}
+    job_rows = [row for row in table_rows(html, "report-jobs") if len(row) > 2]  # not verdicts
+    assert len(job_rows) == len(results)
+    for row, result in zip(job_rows, results.values(), strict=True):
+        wrong = result["proof"]["deltas"]["wrong_mode_s"]
+        assert row[8] == f"{wrong['before']:.1f} s → {wrong['after']:.1f} s", row
+        assert row[9] in ("the evaluation trials", "held-out trials (leave-one-trial-out)"), row
     for mode in ("walk", "sit", "stair ascent", "stair descent"):
         assert re.search(rf"{mode} \(n = [1-9]\d*\)", text), mode  # each mode has cycles
 
