@@ -246,7 +246,7 @@ async def test_report_pdf_and_html_of_a_tuned_subject(api: Api) -> None:
     for row, result in zip(job_rows, results.values(), strict=True):
         wrong = result["proof"]["deltas"]["wrong_mode_s"]
         assert row[8] == f"{wrong['before']:.1f} s → {wrong['after']:.1f} s", row
-        assert row[9] in ("the evaluation trials", "held-out trials (leave-one-trial-out)"), row
+        assert row[9] in ("evaluation trials", "leave-one-trial-out"), row
     for mode in ("walk", "sit", "stair ascent", "stair descent"):
         assert re.search(rf"{mode} \(n = [1-9]\d*\)", text), mode  # each mode has cycles
 

@@ -24,11 +24,11 @@ from .evidence import evidence, finished_jobs, job_table
 from .figures import evidence_figure, history_figure, trajectories_figure
 from .runs import PROOF_ROWS, personalization_runs, runs_version
 
-#: Where a job's before → after were measured, in the dashboard's words (tuning/terms.js).
+#: Where a job's before → after were measured, in a table cell's few words (the note says more).
 PROOF_BASIS = {
-    "evaluation trials": "the evaluation trials",
-    "leave-one-trial-out": "held-out trials (leave-one-trial-out)",
-    "labelled trials": "the subject's labelled trials",
+    "evaluation trials": "evaluation trials",
+    "leave-one-trial-out": "leave-one-trial-out",
+    "labelled trials": "labelled trials",
     "none": "no unseen trial",
 }
 
