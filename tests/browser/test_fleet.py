@@ -58,7 +58,11 @@ def test_clinician_searches_and_creates_subjects(page: Page, demo_server: DemoSe
     switches = accuracy["false_switches"]
     expect(first.locator(sel("subjects-accuracy"))).to_have_text(
         f"{accuracy['accuracy']:.1f} % ({accuracy['detected']}/{accuracy['labelled']}) · "
-        f"{switches} false switch{'' if switches == 1 else 'es'}"
+        f"{switches} false switch{'' if switches == 1 else 'es'} · "
+        f"{accuracy['wrong_mode_s']:.1f} s ({accuracy['wrong_mode_pct']:.1f} %) in a wrong mode"
+    )
+    expect(first.locator(sel("subjects-accuracy-basis"))).to_have_text(
+        "Table I defaults over 5 labelled trials"
     )
     expect(first).to_contain_text("5 (5 labelled)")
     expect(first).to_contain_text("Table I defaults")

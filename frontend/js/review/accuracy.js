@@ -58,7 +58,8 @@ export function createAccuracy(page) {
       { label: "Mean delay", value: (r) => (r.delay === null ? "—" : signed(r.delay)), num: true },
     ], rows, { hookName: "trial-accuracy", rowHook: (r) => ({ transition: r.t }),
       caption: `FSM replay with ${report.threshold_set.source === "table_i" ? "the Table I defaults"
-        : `threshold set v${report.threshold_set.version}`}; detection window ${sec(report.trials[0].window_s)}.` });
+        : `threshold set v${report.threshold_set.version}`} on this trial; detection window `
+        + `${sec(report.trials[0].window_s)}.` });
     out.dataset.thresholdSet = report.threshold_set.id === null ? "table_i" : String(report.threshold_set.id);
     const o = report.overall;
     out.append(h("tfoot", {}, h("tr", { hook: "trial-accuracy-overall" }, h("th", { scope: "row" }, "All"),

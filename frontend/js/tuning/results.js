@@ -130,7 +130,7 @@ export function summaryPanel(job, trialName) {
       r.results ? ["Pairs tuned", `${(r.ran || []).join(" → ") || "none"}`
         + (r.stopped ? " (stopped before the end)" : "")]
         : ["J of the proposed thresholds", r.best_j === null ? "—" : Number(r.best_j).toPrecision(4)],
-      ["Overall accuracy", beforeAfter(r, (x) => x && x.overall && x.overall.accuracy, percent)],
+      [`Overall accuracy ${where(r)}`, beforeAfter(r, (x) => x && x.overall && x.overall.accuracy, percent)],
       feel && ["False switches", beforeAfter(r, (x) => x && x.false_switches.per_min, perMinute)],
       feel && ["Time in a wrong mode", beforeAfter(r, (x) => x && x.wrong_mode.s, secondsText)],
       [proof ? "Unseen trials" : "Evaluation trials", evalNames.length ? evalNames.join(", ")

@@ -89,11 +89,21 @@ export function verdictLine(offered, reason, hookName) {
   h("span", { hook: `${hookName}-reason` }, reason || ""));
 }
 
-/** What the device runs over every labelled trial (docs/api.md "Accuracy"), with its false switches. */
+/**
+ * What the device runs over every labelled trial (docs/api.md "Accuracy"), with what the user
+ * feels of the same replay: its false switches and its time in a wrong mode.
+ */
 export function accuracyText(a) {
   if (!a || a.accuracy === null || a.accuracy === undefined) return null;
   const switches = `${a.false_switches} false switch${a.false_switches === 1 ? "" : "es"}`;
-  return `${a.accuracy.toFixed(1)} % (${a.detected}/${a.labelled}) · ${switches}`;
+  return `${a.accuracy.toFixed(1)} % (${a.detected}/${a.labelled}) · ${switches} · `
+    + `${wrongModeText(a.wrong_mode_s, a.wrong_mode_pct)} in a wrong mode`;
+}
+
+/** Time in a wrong mode as text: "9.8 s (3.1 %)" (the share of the labelled time, when known). */
+export function wrongModeText(seconds, pct) {
+  const share = pct === null || pct === undefined ? "" : ` (${Number(pct).toFixed(1)} %)`;
+  return `${secondsText(seconds)}${share}`;
 }
 
 /** What that accuracy was measured with and on: "approved v2 over 5 labelled trials". */

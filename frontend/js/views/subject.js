@@ -5,8 +5,8 @@ import * as api from "../api.js";
 import { plotInto, purge } from "../charts/plot.js";
 import { TRANSITIONS, badge, empty, h, replace, table, when } from "../dom.js";
 import { people } from "../people.js";
-import { METHODS, accuracyBasis, accuracyText, jobBadge, num, pairLabel, perMinute, percent, setBadge,
-  unitOf } from "../tuning/terms.js";
+import { METHODS, PROOF_BASIS, accuracyBasis, accuracyText, jobBadge, num, pairLabel, perMinute, percent,
+  secondsText, setBadge, unitOf } from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
 
 const TRIAL_KIND = { recording: "warn", stopped: "neutral", imported: "neutral" };
@@ -67,7 +67,8 @@ function accuracyContent(a) {
   const text = accuracyText(a);
   if (!text) return h("span", { class: "muted", hook: "subject-accuracy" }, "no labelled trials yet");
   return h("span", { hook: "subject-accuracy" }, text,
-    h("span", { class: "muted small" }, ` — ${accuracyBasis(a)}`));
+    h("span", { class: "muted small subject-accuracy-basis", hook: "subject-accuracy-basis" },
+      accuracyBasis(a)));
 }
 
 /** Measure the subject's accuracy after the page is drawn (it replays the labelled trials). */
@@ -122,6 +123,13 @@ function approvedSection(sets) {
   return h("section", { class: "panel", "aria-labelledby": "approved-title" }, body);
 }
 
+/** Where a set's before → after were measured, in words (a set without a verdict: its job's split). */
+function provenOn(metrics) {
+  const m = metrics || {};
+  if (m.proof_basis) return PROOF_BASIS[m.proof_basis] || m.proof_basis;
+  return "after_overall_accuracy" in m ? "on the job's evaluation trials" : "—";
+}
+
 function historySection(sets, who, ctx, plots) {
   const body = [h("h2", { id: "history-title" }, "Threshold set history")];
   const historyPlot = h("div", { class: "plot", hook: "subject-history-plot",
@@ -147,11 +155,17 @@ function historySection(sets, who, ctx, plots) {
         ? h("a", { href: `#/jobs/${s.tuning_job_id}`, hook: "subject-set-job" }, `job ${s.tuning_job_id}`)
         : s.created_by_email || who(s.created_by)) },
       { label: "Created", value: (s) => when(s.created_at) },
-      { label: "Accuracy before → after (proof trials)", value: (s) => (has(s, "after_overall_accuracy")
-        ? `${metric(s, "before_overall_accuracy")} → ${metric(s, "after_overall_accuracy")}` : "—") },
-      { label: "False switches before → after (proof trials)", value: (s) => (has(s, "after_false_switches_per_min")
-        ? `${perMinute(s.metrics.before_false_switches_per_min)} → `
-          + `${perMinute(s.metrics.after_false_switches_per_min)}` : "—") },
+      // Before → after on the trials the set's verdict was proven on, named in the "Proven" column.
+      { label: "Accuracy before → after", value: (s) => (has(s, "after_overall_accuracy")
+        ? h("span", { hook: "subject-set-accuracy" },
+          `${metric(s, "before_overall_accuracy")} → ${metric(s, "after_overall_accuracy")}`) : "—") },
+      { label: "False switches before → after", value: (s) => (has(s, "after_false_switches_per_min")
+        ? h("span", { hook: "subject-set-false-switches" }, `${perMinute(s.metrics.before_false_switches_per_min)} → `
+          + `${perMinute(s.metrics.after_false_switches_per_min)}`) : "—") },
+      { label: "Time in a wrong mode before → after", value: (s) => (has(s, "after_wrong_mode_s")
+        ? h("span", { hook: "subject-set-wrong-mode" }, `${secondsText(s.metrics.before_wrong_mode_s)} → `
+          + `${secondsText(s.metrics.after_wrong_mode_s)}`) : "—") },
+      { label: "Proven", value: (s) => h("span", { hook: "subject-set-basis" }, provenOn(s.metrics)) },
       { label: "Decided by", value: (s) => (s.decided_at ? s.decided_by_email || who(s.decided_by)
         : "—") },
       { label: "Decided", value: (s) => when(s.decided_at) },

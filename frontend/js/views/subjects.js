@@ -51,7 +51,10 @@ function accuracyContent(s, measured) {
   if (!measured) return h("span", { class: "muted small", hook: "subjects-accuracy-pending" }, "measuring…");
   const text = accuracyText(s.accuracy);
   if (!text) return h("span", { class: "muted" }, s.labelled_trial_count ? "—" : "no labelled trials");
-  return h("span", { hook: "subjects-accuracy", title: accuracyBasis(s.accuracy) }, text);
+  // The basis in words under the figure: which set, over how many labelled trials.
+  return h("span", { class: "fleet-accuracy" }, h("span", { hook: "subjects-accuracy" }, text),
+    h("span", { class: "muted small fleet-accuracy-basis", hook: "subjects-accuracy-basis" },
+      accuracyBasis(s.accuracy)));
 }
 
 function accuracy(s) {
@@ -102,7 +105,7 @@ function subjectTable(subjects, highlight) {
     rowHook: (s) => ({ hook: "subjects-row", subjectId: String(s.id), code: s.code }),
     caption: "Pseudonymous codes only. Trials: recorded (labelled). Accuracy: labelled transitions "
       + "detected by what the device runs (the approved set, else the Table I defaults) over every "
-      + "labelled trial of the subject, and its false switches there." });
+      + "labelled trial of the subject, with its false switches and its time in a wrong mode there." });
   tbl.classList.add("fleet-table");
   if (highlight !== null) {
     const row = tbl.querySelector(`tr[data-subject-id="${highlight}"]`);
