@@ -248,6 +248,15 @@ def test_demo_json() -> None:
     assert data["typical"]["overall"]["total"] > 0
 
 
+def test_demo_table_shows_wrong_mode_time_beside_accuracy() -> None:
+    code, stdout, stderr = run("demo", "--subjects", "2")
+    assert code == 0, stderr
+    text = " ".join(stdout.split())
+    assert "false switches" in text
+    assert text.count("time in a wrong mode") >= 2  # the cohort's column and the totals' row
+    assert "over each profile's simulated trials" in text
+
+
 # --- bad input: one clear line on stderr, exit code 2, nothing on stdout ----------------------
 
 

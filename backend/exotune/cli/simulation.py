@@ -142,6 +142,13 @@ def simulate_table(written: Sequence[Mapping[str, Any]], out_dir: Path) -> Table
     return table
 
 
+def _wrong_mode(report: AccuracyReport) -> str:
+    """Time in a wrong mode over the report's trials: '12.3 s (4.1 %)'."""
+    labelled = report.labelled_s
+    share = f" ({100 * report.wrong_mode_s / labelled:.1f} %)" if labelled > 0 else ""
+    return f"{report.wrong_mode_s:.1f} s{share}"
+
+
 def print_demo(
     console: Console,
     reports: Mapping[str, AccuracyReport],
@@ -154,11 +161,15 @@ def print_demo(
     cohort.add_column("profile")
     cohort.add_column("accuracy", justify="right")
     cohort.add_column("false switches", justify="right")
+    cohort.add_column("time in a wrong mode", justify="right")
     for code, kind, report in subjects:
         false = sum(len(t.false_switches) for t in report.trials)
-        cohort.add_row(code, kind, fmt_pct(report.overall()), str(false))
+        cohort.add_row(code, kind, fmt_pct(report.overall()), str(false), _wrong_mode(report))
     console.print(cohort)
-    table = Table(title="Recognition accuracy with the default thresholds (paper Table I)")
+    table = Table(
+        title="Recognition accuracy with the default thresholds (paper Table I), "
+        "over each profile's simulated trials"
+    )
     table.add_column("transition")
     for name in reports:
         table.add_column(name, justify="right")
@@ -174,6 +185,7 @@ def print_demo(
         "false switches",
         *(str(sum(len(t.false_switches) for t in r.trials)) for r in reports.values()),
     )
+    table.add_row("time in a wrong mode", *(_wrong_mode(r) for r in reports.values()))
     console.print(table)
     console.print(
         "Outlier subjects are what tuning is for. Try `exotune simulate`, `exotune evaluate` "
