@@ -38,6 +38,19 @@ def pct(report: AccuracyReport, transition: object | None = None) -> str:
     return "—" if not counts.total else f"{counts.accuracy:.1f}"
 
 
+#: The hand-written part of docs/accuracy.md from this heading on is kept when it is regenerated.
+KEPT_FROM = "## Where accuracy is shown"
+
+
+def kept_sections(path: Path) -> str:
+    """The hand-written sections at the end of the existing file ('' when there are none)."""
+    if not path.exists():
+        return ""
+    text = path.read_text(encoding="utf-8")
+    at = text.find(KEPT_FROM)
+    return "" if at < 0 else "\n" + text[at:]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("docs/accuracy.md"))
@@ -53,7 +66,11 @@ def main() -> None:
         "label). The test suite checks the same cohorts: typical ≥ 90 % pooled, and each outlier",
         "kind's affected pair clearly below the typical cohort. Typical simulated subjects",
         "score 100 %: their ICFs are drawn inside the thresholds' margins, cleaner than the",
-        "paper's real subjects (below).",
+        "paper's real subjects (below). Beside accuracy, what the user feels: false switches",
+        "(FSM mode changes that match no labelled transition) and time in a wrong mode (labelled",
+        "time the FSM spent in another mode, and its share of the labelled time). A 100 % cohort",
+        "still spends about 2 % of its labelled time in a wrong mode: the FSM switches after the",
+        "label, within the accuracy window, and the time between is wrong-mode time.",
         "",
         "Paper, for comparison (real subjects, median per transition): eWalk 100, 90, 100, 90,",
         "100, 100; autonomyo 80, 80, 90, 100, 70, 70 (W-S, S-W, W-SA, SA-W, W-SD, SD-W).",
@@ -67,15 +84,21 @@ def main() -> None:
             "",
             "| cohort | "
             + " | ".join(t.value for t in TRANSITIONS)
-            + " | overall | false switches |",
-            "|---" * (len(TRANSITIONS) + 3) + "|",
+            + " | overall | false switches | time in a wrong mode |",
+            "|---" * (len(TRANSITIONS) + 4) + "|",
         ]
         rows = [("typical (10)", typical), ("outlier (10)", outlier)]
         rows += [(f"outlier: {k} ({len(r.trials) // 5})", r) for k, r in sorted(kinds.items())]
         for name, report in rows:
             false = sum(len(t.false_switches) for t in report.trials)
             cells = [pct(report, t) for t in TRANSITIONS]
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {pct(report)} | {false} |")
+            wrong = report.wrong_mode_s
+            share = 100.0 * wrong / report.labelled_s if report.labelled_s > 0 else float("nan")
+            lines.append(
+                f"| {name} | "
+                + " | ".join(cells)
+                + f" | {pct(report)} | {false} | {wrong:.1f} s ({share:.1f} %) |"
+            )
         lines.append("")
     lines += [
         "Reading the outlier rows: `low_stair_flexion` misses W-SA/SA-W (swing flexion on",
@@ -89,7 +112,7 @@ def main() -> None:
         "detected (before that change: 0 %, and 156 / 227 false switches).",
         "",
     ]
-    args.out.write_text("\n".join(lines), encoding="utf-8")
+    args.out.write_text("\n".join(lines) + kept_sections(args.out), encoding="utf-8")
     print("\n".join(lines))
 
 
