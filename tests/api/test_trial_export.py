@@ -434,6 +434,17 @@ async def test_cohort_csv_matches_the_evaluation_service(api: Api) -> None:
         assert float(empty["default_threshold"]) == ThresholdSet.default("autonomyo")[transition]
         assert empty["default_accuracy_pct"] == ""
     assert sum(int(by[("CO-B-PLAIN", t.value)]["default_false_switches"]) for t in TRANSITIONS)
+    # Beside the accuracies, the subject's time in a wrong mode (issue 20), as the evaluation says.
+    for code, reports, prefix in (
+        ("CO-A-TUNED", tuned_default, "default"),
+        ("CO-A-TUNED", tuned_approved, "approved"),
+        ("CO-B-PLAIN", plain_default, "default"),
+    ):
+        wrong = sum(r["wrong_mode"]["s"] for r in reports)
+        for t in TRANSITIONS:
+            assert float(by[(code, t.value)][f"{prefix}_wrong_mode_s"]) == pytest.approx(wrong)
+    assert by[("CO-B-PLAIN", "W-S")]["approved_wrong_mode_s"] == ""
+    assert by[("CO-C-EMPTY", "W-S")]["default_wrong_mode_s"] == ""
     # the approved set changed what W-SD detects: nobody descends with ICF-2 > 24°
     assert by[("CO-A-TUNED", "W-SD")]["approved_detected"] == "0"
     assert by[("CO-A-TUNED", "W-SD")]["default_detected"] != "0"

@@ -63,6 +63,10 @@ COHORT_COLUMNS: tuple[str, ...] = (
     *(f"default_{name}" for name in _SET_COLUMNS),
     *(f"approved_{name}" for name in _SET_COLUMNS),
     "skipped_trials",
+    # Appended (issue 20), so the columns before keep their places: what the user feels beside
+    # the accuracies, the subject's time in a wrong mode over its labelled trials (every row).
+    "default_wrong_mode_s",
+    "approved_wrong_mode_s",
 )
 
 
@@ -314,6 +318,8 @@ def _subject_rows(session: Session, subject: SubjectRow) -> list[dict[str, str]]
         for prefix, report in (("default", default_report), ("approved", approved_report)):
             cells |= {f"{prefix}_{k}": v for k, v in _set_cells(report, transition).items()}
         cells["skipped_trials"] = "; ".join(skipped)
+        for prefix, report in (("default", default_report), ("approved", approved_report)):
+            cells[f"{prefix}_wrong_mode_s"] = "" if report is None else _number(report.wrong_mode_s)
         out.append(cells)
     return out
 
