@@ -241,12 +241,16 @@ async def test_report_pdf_and_html_of_a_tuned_subject(api: Api) -> None:
     # Each job's accuracy has its false switches, wrong-mode time and basis beside it (issue 20).
     with api.db() as s:
         results = {k: s.get_one(TuningJobRow, j).result for k, j in built.job_ids.items()}
-    job_rows = [row for row in table_rows(html, "report-jobs") if len(row) > 2]  # not verdicts
-    assert len(job_rows) == len(results)
-    for row, result in zip(job_rows, results.values(), strict=True):
+    rows = table_rows(html, "report-jobs")
+    job_rows = [row for row in rows if len(row) > 2]
+    verdicts = [row[1] for row in rows if len(row) == 2]  # the verdict under each job's row
+    assert len(job_rows) == len(verdicts) == len(results)
+    for row, verdict, result in zip(job_rows, verdicts, results.values(), strict=True):
         wrong = result["proof"]["deltas"]["wrong_mode_s"]
         assert row[8] == f"{wrong['before']:.1f} s → {wrong['after']:.1f} s", row
-        assert row[9] in ("evaluation trials", "leave-one-trial-out"), row
+        basis = {"evaluation trials": "on the evaluation trials",
+                 "leave-one-trial-out": "on held-out trials (leave-one-trial-out)"}  # fmt: skip
+        assert basis[result["proof"]["basis"]] in verdict, verdict
     for mode in ("walk", "sit", "stair ascent", "stair descent"):
         assert re.search(rf"{mode} \(n = [1-9]\d*\)", text), mode  # each mode has cycles
 

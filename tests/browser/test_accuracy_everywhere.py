@@ -90,7 +90,7 @@ def test_accuracy_has_false_switches_wrong_mode_and_basis_on_every_page(
     # The report (HTML): the tuning jobs' table shows their wrong-mode time and proof trials.
     page.goto(f"/api/v1/subjects/{subject['id']}/report.html")
     expect(page.locator('[data-hook="report-accuracy"]')).to_contain_text("time in a wrong mode")
-    expect(page.locator('[data-hook="report-jobs"]')).to_contain_text("Proven on")
+    expect(page.locator('[data-hook="report-verdict"]').first).to_contain_text("trials")
     expect(page.locator('[data-hook="report-jobs"]')).to_contain_text("Wrong mode")
     expect(page.locator('[data-hook="report-job-wrong-mode"]').first).to_contain_text(" s → ")
     screenshot(page, "accuracy-report")

@@ -24,14 +24,6 @@ from .evidence import evidence, finished_jobs, job_table
 from .figures import evidence_figure, history_figure, trajectories_figure
 from .runs import PROOF_ROWS, personalization_runs, runs_version
 
-#: Where a job's before → after were measured, in a table cell's few words (the note says more).
-PROOF_BASIS = {
-    "evaluation trials": "evaluation trials",
-    "leave-one-trial-out": "leave-one-trial-out",
-    "labelled trials": "labelled trials",
-    "none": "no unseen trial",
-}
-
 
 @dataclass(frozen=True)
 class Report:
@@ -100,7 +92,6 @@ def context(session: Session, *, subject: SubjectRow) -> dict[str, Any]:
         "evidence": [{"pair": p.pair.value, "item": p, "svg": evidence_figure(p)} for p in pairs],
         "runs": personalization_runs(session, subject=subject, approval_lines=lines),
         "proof_rows": PROOF_ROWS,
-        "proof_basis": PROOF_BASIS,
     }
 
 

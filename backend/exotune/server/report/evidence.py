@@ -112,10 +112,9 @@ def job_table(session: Session, jobs: list[TuningJobRow]) -> list[dict[str, Any]
                 },
                 # A result that changes no threshold proposes none, and says so.
                 "no_set": (result.get("threshold_set") or {}).get("message"),
-                # what the user feels before → after, on the trials of ``basis``
+                # what the user feels before → after, on the trials the verdict names
                 "switches": deltas.get("false_switches"),
                 "wrong_mode": deltas.get("wrong_mode_s"),
-                "basis": proof.get("basis"),
                 "verdict": proof.get("reason"),
                 "error": job.error,
             }
