@@ -138,6 +138,11 @@ def test_evaluate_json_contract(cohort: Path) -> None:
 def test_evaluate_table(cohort: Path) -> None:
     code, stdout, _ = run("evaluate", *trial_files(cohort))
     assert code == 0
+    text = " ".join(stdout.split())
+    n = len(trial_files(cohort))
+    # the basis in words, on both tables (issue 20): which set, over how many labelled trials
+    assert f"Accuracy of Table I defaults (ewalk) over {n} labelled trials" in text
+    assert f"time in a wrong mode of Table I defaults (ewalk) over {n} labelled trials" in text
     assert "overall" in stdout
     assert "W-SD" in stdout
     assert "in a wrong mode" in stdout
@@ -241,6 +246,15 @@ def test_demo_json() -> None:
     data = json.loads(stdout)
     assert set(data) == {"typical", "outlier"}
     assert data["typical"]["overall"]["total"] > 0
+
+
+def test_demo_table_shows_wrong_mode_time_beside_accuracy() -> None:
+    code, stdout, stderr = run("demo", "--subjects", "2")
+    assert code == 0, stderr
+    text = " ".join(stdout.split())
+    assert "false switches" in text
+    assert text.count("time in a wrong mode") >= 2  # the cohort's column and the totals' row
+    assert "over each profile's simulated trials" in text
 
 
 # --- bad input: one clear line on stderr, exit code 2, nothing on stdout ----------------------
