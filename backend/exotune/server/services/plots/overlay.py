@@ -14,7 +14,6 @@ the event that carries each value, to place its marker.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy import select
@@ -30,7 +29,7 @@ from ...errors import ConflictError, InvalidInputError
 from ..evaluation import subject_trials
 from ..subjects import get_subject
 from .common import Figure, FloatArray, counted, plot_thresholds, unit
-from .overlay_figure import overlay_figure
+from .overlay_figure import Instance, overlay_figure
 
 #: The window either side of the label: default and the bounds the endpoint accepts (s).
 DEFAULT_WINDOW_S, MIN_WINDOW_S, MAX_WINDOW_S = 3.0, 0.5, 10.0
@@ -38,23 +37,6 @@ DEFAULT_WINDOW_S, MIN_WINDOW_S, MAX_WINDOW_S = 3.0, 0.5, 10.0
 MAX_POINTS_PER_CURVE = 800
 #: What ``icf_observations`` takes as a transition cycle's start: this long before the label.
 CYCLE_LEAD_S = 0.5
-
-
-@dataclass(frozen=True)
-class Instance:
-    """One labelled transition cut out of its trial; times count from the label."""
-
-    trial_id: int
-    label_time_s: float
-    time_s: FloatArray
-    angle_deg: FloatArray
-    velocity_deg_s: FloatArray
-    #: Events of the rule's kind in the window: time from the label, θ there, their ICF.
-    event_time_s: FloatArray
-    event_angle_deg: FloatArray
-    event_value: FloatArray
-    #: Which of those is the transition cycle's (``icf_observations``), if any.
-    cycle: int | None
 
 
 def parse_transition(value: str) -> Transition:

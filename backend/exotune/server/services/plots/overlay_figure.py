@@ -8,17 +8,15 @@ Rows by the transition's pair: W-SA/SA-W one row, θ, whose MHF points are ICF-1
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any
 
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from ....core.types import ICF_OF, Pair, Transition
 from ...serialization import finite_list
-from .common import NEUTRAL, Figure, axis_id, figure_json, laid_out, padded_range, unit
-
-if TYPE_CHECKING:
-    from .overlay import Instance
+from .common import NEUTRAL, Figure, FloatArray, axis_id, figure_json, laid_out, padded_range, unit
 
 #: One colour per trial (Paul Tol's muted scheme: readable with colour-vision deficiencies,
 #: and none is the black or vermillion of the threshold lines).
@@ -36,6 +34,23 @@ FEATURE_AXIS = {
     Pair.STAIR_DESCENT: "ICF-2 = θ(MHF) − θ(HS) (deg)",
     Pair.SIT: "θ̇ (deg/s); ICF-3 at THR entry",
 }
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One labelled transition cut out of its trial; times count from the label."""
+
+    trial_id: int
+    label_time_s: float
+    time_s: FloatArray
+    angle_deg: FloatArray
+    velocity_deg_s: FloatArray
+    #: Events of the rule's kind in the window: time from the label, θ there, their ICF.
+    event_time_s: FloatArray
+    event_angle_deg: FloatArray
+    event_value: FloatArray
+    #: Which of those is the transition cycle's (``icf_observations``), if any.
+    cycle: int | None
 
 
 def overlay_figure(
