@@ -45,7 +45,18 @@ def _instant(text: str, name: str, *, end: bool) -> datetime:
             f"'{name}' must be an ISO date (2026-12-14) or date and time "
             f"(2026-12-14T18:07:00Z); got {text!r}."
         ) from None
-    return at.replace(tzinfo=UTC) if at.tzinfo is None else at.astimezone(UTC)
+    except OverflowError:  # 9999-12-31 as 'to': its next day's start is past year 9999
+        raise _out_of_range(text, name) from None
+    try:
+        return at.replace(tzinfo=UTC) if at.tzinfo is None else at.astimezone(UTC)
+    except OverflowError:  # 0001-01-01T00:00+01:00 is before year 1 in UTC
+        raise _out_of_range(text, name) from None
+
+
+def _out_of_range(text: str, name: str) -> InvalidInputError:
+    return InvalidInputError(
+        f"'{name}' ({text}) lies outside the years 1 to 9999 in UTC; leave it out for no bound."
+    )
 
 
 def audit_filter(
