@@ -7,9 +7,13 @@ are imported inside the commands, so that the other commands start without them.
 from __future__ import annotations
 
 import errno
+import fcntl
 import logging
 import os
 import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -93,9 +97,32 @@ def _seed_demo(settings: Settings) -> None:
     """Seed the demo data (schema upgraded first) and print the demo accounts."""
     from ..server.demo import seed_demo
 
-    with database(settings) as sessions, stdout.status("seeding demo data (simulating subjects)…"):
+    with (
+        _one_demo_at_a_time(settings.data_dir),
+        database(settings) as sessions,
+        stdout.status("seeding demo data (simulating subjects)…"),
+    ):
         seed = seed_demo(settings, sessions)
     print_demo_seed(stdout, seed)
+
+
+#: In the data directory: held by the ``--demo`` that upgrades the schema and seeds.
+DEMO_LOCK_FILE = "demo-seed.lock"
+
+
+@contextmanager
+def _one_demo_at_a_time(data_dir: Path) -> Iterator[None]:
+    """Wait for any other ``--demo`` on this data directory to finish upgrading and seeding.
+
+    Two started at once on an empty directory would both upgrade the schema ("table
+    audit_events already exists") or both seed ("a user … already exists"), and one would
+    exit; after the wait the second finds the demo seeded earlier. The lock is the kernel's
+    (flock): it goes with the process, so a killed --demo leaves no stale lock.
+    """
+    data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # as the signing key's (private)
+    with (data_dir / DEMO_LOCK_FILE).open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
 
 
 def print_demo_seed(console: Console, seed: DemoSeed) -> None:
