@@ -1,0 +1,80 @@
+"""The timeline's comparison (issue 20) asked for what is not there, or not the trial's.
+
+A second set of another subject is refused (it would draw one subject's thresholds over
+another's trial), a missing one is a 404, and a trial of two or three samples still plots.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from exotune.server.db.models import ThresholdSetRow
+
+from .factories import make_subject, make_token, make_user
+from .helpers import API, Api, bearer
+from .trialdata import trial_csv
+
+pytestmark = pytest.mark.anyio
+CODE = "SIM-001"
+
+
+async def _trial(api: Api, *, n: int | None = None) -> tuple[dict[str, str], int, int]:
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=clinician
+    )
+    imported = await api.client.post(
+        f"{API}/sessions/{visit.json()['id']}/trials/import",
+        files={"file": ("t.csv", trial_csv(CODE, n=n).encode())},
+        headers=clinician,
+    )
+    assert imported.status_code == 201, imported.text
+    return clinician, subject_id, imported.json()["trials"][0]["id"]
+
+
+def _set(api: Api, subject_id: int, status: str = "proposed") -> int:
+    document = {"exo_model": "generic", "thresholds_deg": {}}
+    with api.db() as s:
+        row = ThresholdSetRow(
+            subject_id=subject_id, version=1, status=status, document=document,
+            source_method="manual",
+        )  # fmt: skip
+        s.add(row)
+        s.flush()
+        return row.id
+
+
+async def _get(api: Api, trial_id: int, headers: dict[str, str], **query: Any) -> Any:
+    return await api.client.get(
+        f"{API}/plots/trials/{trial_id}/timeline", params=query, headers=headers
+    )
+
+
+async def test_a_set_of_another_subject_or_none_is_refused(api: Api) -> None:
+    clinician, _subject, trial_id = await _trial(api)
+    with api.db() as s:
+        other = make_subject(s, code="SIM-OTHER").id
+    foreign = _set(api, other)
+    for query in (
+        {"compare_threshold_set_id": foreign},
+        {"compare_threshold_set_id": 2**40},
+        {"compare_threshold_set_id": -1},
+        {"threshold_set_id": foreign},
+    ):
+        answer = await _get(api, trial_id, clinician, **query)
+        assert answer.status_code in (404, 422), (query, answer.text)  # 2**40: too large in PG
+        assert "has no threshold set" in answer.json()["detail"] or "too large" in answer.text
+        assert "SIM-OTHER" not in answer.text  # the other subject is not named
+    both = await _get(api, trial_id, clinician, compare_threshold_set_id=1, compare_table_i=True)
+    assert both.status_code in (404, 422), both.text
+
+
+@pytest.mark.parametrize("n", [2, 3])  # one sample is refused at import
+async def test_a_trial_of_two_or_three_samples_plots(api: Api, n: int) -> None:
+    clinician, _subject, trial_id = await _trial(api, n=n)
+    answer = await _get(api, trial_id, clinician, compare_table_i=True)
+    assert answer.status_code in (200, 409), answer.text
