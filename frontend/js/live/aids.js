@@ -43,7 +43,7 @@ export function protocolStep(modes, labelModes) {
 function readProtocol() {
   try {
     const kept = window.localStorage.getItem(PROTOCOL_KEY);
-    return kept in PROTOCOLS ? kept : "paper";
+    return Object.hasOwn(PROTOCOLS, kept) ? kept : "paper"; // own names only: not "toString"
   } catch { return "paper"; }
 }
 
