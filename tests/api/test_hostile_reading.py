@@ -5,9 +5,14 @@ Each answer is a readable 4xx or a correct 200, never a 500, on SQLite and Postg
 
 from __future__ import annotations
 
-import pytest
+from typing import Any
 
-from .factories import make_subject, make_token, make_user
+import pytest
+from sqlalchemy import event
+
+from exotune.server.db.models import TrialRow, TuningJobRow, VisitSessionRow
+
+from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
 
 pytestmark = pytest.mark.anyio
@@ -77,3 +82,60 @@ async def test_a_repeated_subject_filter_narrows_to_one_subject(api: Api) -> Non
         f"{API}/tuning-jobs?subject_id={a}&subject_id={b}", headers=_headers(api, "observer")
     )
     assert answer.status_code in (200, 422), answer.text
+
+
+def _many_jobs(api: Api, n: int) -> None:
+    """``n`` jobs of ``n`` subjects and creators, each having read a trial since relabelled."""
+    with api.db() as s:
+        for k in range(n):
+            user = make_user(s, role="clinician")
+            subject = make_subject(s, code=f"MANY-{k:03d}")
+            visit = VisitSessionRow(subject_id=subject.id, created_by=user.id)
+            s.add(visit)
+            s.flush()
+            trial = TrialRow(session_id=visit.id, number=1, status="stopped", label_revision=2)
+            s.add(trial)
+            s.flush()
+            s.add(
+                TuningJobRow(
+                    subject_id=subject.id, method="bo", pair="W-S", status="succeeded",
+                    created_by=user.id, label_revisions={str(trial.id): 1},
+                    label_fingerprints={str(trial.id): "old"},
+                )
+            )  # fmt: skip
+
+
+#: What a jobs page reads: jobs with their subjects' codes, creators' emails, trials' label
+#: revisions and labels' fingerprints (the app's job and run loops query other tables).
+PAGE_TABLES = ("JOIN subjects", "FROM users", "FROM trials", "FROM labels")
+
+
+async def test_a_jobs_page_takes_the_same_queries_whatever_its_length(api: Api) -> None:
+    headers = _headers(api, "observer")
+    _many_jobs(api, 30)
+    counts, seen = {}, []
+
+    def count(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
+        if any(table in statement for table in PAGE_TABLES):
+            seen.append(statement)  # the page's own (the app's background loops query too)
+
+    engine = api.app.state.engine
+    for limit in (3, 30):
+        seen.clear()
+        event.listen(engine, "before_cursor_execute", count)
+        try:
+            page = await api.client.get(f"{API}/tuning-jobs?limit={limit}", headers=headers)
+        finally:
+            event.remove(engine, "before_cursor_execute", count)
+        assert page.status_code == 200, page.text
+        assert len(page.json()) == limit
+        assert all(j["stale"] for j in page.json())
+        counts[limit] = len(seen)
+    assert counts[30] == counts[3] >= 3, (counts, seen)
+
+
+async def test_a_device_token_does_not_list_jobs(api: Api) -> None:
+    with api.db() as s:
+        _device, token = make_device(s)
+    answer = await api.client.get(f"{API}/tuning-jobs", headers=bearer(token))
+    assert answer.status_code in (401, 403), answer.text
