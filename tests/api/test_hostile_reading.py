@@ -5,6 +5,8 @@ Each answer is a readable 4xx or a correct 200, never a 500, on SQLite and Postg
 
 from __future__ import annotations
 
+import csv
+import io
 from typing import Any
 
 import pytest
@@ -139,3 +141,34 @@ async def test_a_device_token_does_not_list_jobs(api: Api) -> None:
         _device, token = make_device(s)
     answer = await api.client.get(f"{API}/tuning-jobs", headers=bearer(token))
     assert answer.status_code in (401, 403), answer.text
+
+
+#: Emails a spreadsheet would read as formulas (the audit names a typed email as the actor).
+FORMULAS = (
+    "=1+2@clinic.example",
+    "+1+1@clinic.example",
+    "-1+1@clinic.example",
+    "@sum@clinic.example",
+    "=cmd|'/c calc'!a0@clinic.example",
+    "\t=1@clinic.example",
+)
+
+
+async def test_what_an_anonymous_caller_writes_cannot_start_a_formula_in_the_csv(
+    api: Api,
+) -> None:
+    for email in FORMULAS:
+        refused = await api.client.post(
+            f"{API}/auth/login", json={"email": email, "password": "wrong"}
+        )
+        assert refused.status_code in (401, 422, 429), refused.text
+    table = await api.client.get(f"{API}/audit/export.csv", headers=_headers(api, "admin"))
+    assert table.status_code == 200
+    rows = list(csv.reader(io.StringIO(table.text)))
+    actors = {row[2] for row in rows[1:]}
+    assert "'=1+2@clinic.example" in actors, actors  # kept, as text
+    for row in rows[1:]:
+        for cell in row:
+            assert not cell.startswith(("=", "+", "-", "@", "\t", "\r")), row
+            assert "\r" not in cell, row
+            assert "\n" not in cell, row
