@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import csv
 import io
+from datetime import UTC, datetime
 from typing import Any
 
 import pytest
 from sqlalchemy import event
 
 from exotune.server.db.models import TrialRow, TuningJobRow, VisitSessionRow
+from exotune.server.services import audit
 
 from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
@@ -172,3 +174,15 @@ async def test_what_an_anonymous_caller_writes_cannot_start_a_formula_in_the_csv
             assert not cell.startswith(("=", "+", "-", "@", "\t", "\r")), row
             assert "\r" not in cell, row
             assert "\n" not in cell, row
+
+
+@pytest.mark.parametrize("day", ["2026-12-14", "20261214", "2026-W51-1"])
+async def test_any_iso_form_of_a_day_as_to_reaches_through_that_day(api: Api, day: str) -> None:
+    with api.db() as s:
+        entry = audit.record(s, actor="ana@clinic.example", action="x.day", entity_type="user")
+        entry.at = datetime(2026, 12, 14, 18, 7, tzinfo=UTC)  # a test's own row: its time set
+    listed = await api.client.get(
+        f"{API}/audit", params={"action": "x.day", "to": day}, headers=_headers(api, "admin")
+    )
+    assert listed.status_code == 200, listed.text
+    assert len(listed.json()) == 1, f"to={day} left out the entry of 18:07 that day"

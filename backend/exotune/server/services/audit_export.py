@@ -36,8 +36,8 @@ CSV_COLUMNS = (
 def _instant(text: str, name: str, *, end: bool) -> datetime:
     """An ISO date (a whole UTC day: its start, or the next day's start if ``end``) or datetime."""
     try:
-        if len(text) == 10:
-            day = date.fromisoformat(text)
+        day = _day(text)  # any ISO date form (2026-12-14, 20261214, 2026-W51-1): a whole day
+        if day is not None:
             return datetime.combine(day + timedelta(days=1 if end else 0), time(), UTC)
         at = datetime.fromisoformat(text)
     except ValueError:
@@ -51,6 +51,13 @@ def _instant(text: str, name: str, *, end: bool) -> datetime:
         return at.replace(tzinfo=UTC) if at.tzinfo is None else at.astimezone(UTC)
     except OverflowError:  # 0001-01-01T00:00+01:00 is before year 1 in UTC
         raise _out_of_range(text, name) from None
+
+
+def _day(text: str) -> date | None:
+    try:
+        return date.fromisoformat(text)
+    except ValueError:
+        return None
 
 
 def _out_of_range(text: str, name: str) -> InvalidInputError:
