@@ -78,3 +78,24 @@ async def test_a_trial_of_two_or_three_samples_plots(api: Api, n: int) -> None:
     clinician, _subject, trial_id = await _trial(api, n=n)
     answer = await _get(api, trial_id, clinician, compare_table_i=True)
     assert answer.status_code in (200, 409), answer.text
+
+
+async def test_a_rejected_set_beside_says_it_was_rejected(api: Api) -> None:
+    clinician, subject_id, trial_id = await _trial(api)
+    made = await api.client.post(
+        f"{API}/subjects/{subject_id}/threshold-sets",
+        json={"thresholds": {"W-SA": 65.0}},
+        headers=clinician,
+    )
+    assert made.status_code == 201, made.text
+    set_id = made.json()["id"]
+    rejected = await api.client.post(
+        f"{API}/threshold-sets/{set_id}/reject",
+        json={"reason": "=HYPERLINK(1) too high"},
+        headers=clinician,
+    )
+    assert rejected.status_code == 200, rejected.text
+    answer = await _get(api, trial_id, clinician, compare_threshold_set_id=set_id)
+    assert answer.status_code == 200, answer.text
+    compare = answer.json()["layout"]["meta"]["compare"]
+    assert compare["threshold_set"]["caption"].endswith("(rejected)")
