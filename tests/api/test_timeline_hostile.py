@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
 from exotune.server.db.models import ThresholdSetRow
 
-from .factories import make_subject, make_token, make_user
+from .factories import make_device, make_recording_trial, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
-from .trialdata import trial_csv
+from .trialdata import binary_chunk, trial_csv
 
 pytestmark = pytest.mark.anyio
 CODE = "SIM-001"
@@ -99,3 +100,47 @@ async def test_a_rejected_set_beside_says_it_was_rejected(api: Api) -> None:
     assert answer.status_code == 200, answer.text
     compare = answer.json()["layout"]["meta"]["compare"]
     assert compare["threshold_set"]["caption"].endswith("(rejected)")
+
+
+async def test_a_trial_rich_in_nan_plots_or_is_refused_at_import(api: Api) -> None:
+    with api.db() as s:
+        clinician = bearer(make_token(s, make_user(s, role="clinician")))
+        subject_id = make_subject(s, code=CODE).id
+    lines = trial_csv(CODE).splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("time_s"))
+    for i in range(head + 1, len(lines), 3):  # every third sample: θ and GRF unknown
+        t, _theta, _grf, mode = lines[i].split(",")
+        lines[i] = f"{t},nan,nan,{mode}"
+    visit = await api.client.post(
+        f"{API}/sessions", json={"subject_id": subject_id}, headers=clinician
+    )
+    imported = await api.client.post(
+        f"{API}/sessions/{visit.json()['id']}/trials/import",
+        files={"file": ("t.csv", ("\n".join(lines) + "\n").encode())},
+        headers=clinician,
+    )
+    assert imported.status_code in (201, 422), imported.text
+    if imported.status_code == 201:
+        trial_id = imported.json()["trials"][0]["id"]
+        answer = await _get(api, trial_id, clinician, compare_table_i=True)
+        assert answer.status_code in (200, 409, 422), answer.text
+
+
+@pytest.mark.parametrize("n", [1, 2])
+async def test_a_streamed_trial_of_one_or_two_samples_plots(api: Api, n: int) -> None:
+    with api.db() as s:
+        user = make_user(s, role="clinician")
+        headers = bearer(make_token(s, user))
+        device, token = make_device(s)
+        trial_id = make_recording_trial(s, device=device, user=user).id
+    body = binary_chunk(1.0, 100.0, np.full(n, 5.0), np.full(n, 300.0))
+    put = await api.client.put(
+        f"{API}/device/trials/{trial_id}/chunks/0",
+        content=body,
+        headers={"Authorization": f"Bearer {token}", "Content-Type": "application/octet-stream"},
+    )
+    assert put.status_code == 201, put.text
+    for query in ({}, {"compare_table_i": True}):
+        answer = await _get(api, trial_id, headers, **query)
+        # one sample is not yet a plot (409: the trial says 'no samples yet'); two are
+        assert answer.status_code == (409 if n == 1 else 200), answer.text
