@@ -188,13 +188,6 @@ async def test_any_iso_form_of_a_day_as_to_reaches_through_that_day(api: Api, da
     assert len(listed.json()) == 1, f"to={day} left out the entry of 18:07 that day"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="GET /tuning-jobs leaves each job's trace out ('GET the job for it') but still sends "
-    "result.trace, the tuning engine's own copy of it (a quarter of a ~15 KB result): a page of "
-    "1000 jobs is ~15 MB. Trimming result in the list changes the API (docs/api.md, jobs.js "
-    "reads result.before/after/proof): left for the owner of the jobs list to decide.",
-)
 async def test_the_jobs_list_leaves_every_trace_out(api: Api) -> None:
     trace = [
         {"iteration": i, "thresholds": {"W-S": 20.0 + i}, "j": 1.0 / (i + 1)} for i in range(30)
@@ -212,3 +205,12 @@ async def test_the_jobs_list_leaves_every_trace_out(api: Api) -> None:
     assert page.status_code == 200
     assert all(j["trace"] == [] for j in page.json())
     assert all("trace" not in j["result"] for j in page.json()), f"{len(page.content)} bytes"
+    assert all(j["result"]["best_j"] == 0.1 for j in page.json())  # what each job found stays
+    per_subject = await api.client.get(
+        f"{API}/subjects/{subject.id}/tuning-jobs", headers=_headers(api, "observer")
+    )
+    assert all("trace" not in j["result"] for j in per_subject.json())
+    one = await api.client.get(
+        f"{API}/tuning-jobs/{page.json()[0]['id']}", headers=_headers(api, "observer")
+    )
+    assert one.json()["result"]["trace"] == trace  # the job's own page keeps it

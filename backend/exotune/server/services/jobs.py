@@ -391,10 +391,26 @@ def list_jobs(
     codes = {job.id: code for job, code in rows}
     stale = _stale_jobs(session, found)
     emails = emails_of(session, [job.created_by for job in found])  # one query for all
-    return [
-        _view(job, trace=[], stale=stale[job.id], emails=emails, subject_code=codes[job.id])
-        for job in found
-    ]
+    views = []
+    for job in found:
+        view = _view(job, trace=[], stale=stale[job.id], emails=emails, subject_code=codes[job.id])
+        view["result"] = _without_traces(view["result"])
+        views.append(view)
+    return views
+
+
+def _without_traces(result: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A job's result without the search traces in it (and in each pair's of an all-pairs job):
+    a list shows what each job found; its trace is for the job's own page (a quarter of a
+    result, 30 evaluations' thresholds and J)."""
+    if result is None:
+        return None
+    kept = {key: value for key, value in result.items() if key != "trace"}
+    if isinstance(kept.get("results"), list):
+        kept["results"] = [
+            _without_traces(part) if isinstance(part, dict) else part for part in kept["results"]
+        ]
+    return kept
 
 
 def cancel_job(session: Session, *, job_id: int, user: UserRow) -> TuningJobRow:
