@@ -12,6 +12,7 @@ with them off (the default) is in test_personalization.py.
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -51,8 +52,17 @@ def hook(page: Page, name: str) -> Any:
 
 
 def the_session(client: httpx.Client) -> dict[str, Any]:
-    """SIM-004's open session on its device, with its run's candidate."""
+    """SIM-004's open session on its device, with its run's candidate, once the demo's queued
+    BO job of SIM-004 has finished (its proposal would change the subject's version, the
+    If-Match of a signature, while a test signs: 412)."""
     subject = next(s for s in client.get("/subjects").json() if s["code"] == SUBJECT)
+    deadline = time.monotonic() + 180
+    while any(
+        j["status"] in ("queued", "running")
+        for j in client.get(f"/subjects/{subject['id']}/tuning-jobs").raise_for_status().json()
+    ):
+        assert time.monotonic() < deadline, "the demo's tuning jobs did not finish in 180 s"
+        time.sleep(0.5)
     device = next(d for d in client.get("/devices").json() if d["serial"] == DEVICE)
     sessions = client.get("/sessions", params={"device_id": device["id"], "open": True}).json()
     visit = next(s for s in sessions if s["subject_id"] == subject["id"])
