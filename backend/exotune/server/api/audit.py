@@ -78,11 +78,17 @@ def list_audit_events(
 
 
 @router.get("/actions")
-def list_audit_actions(session: SessionDep, _admin: RequireAdmin) -> list[AuditActionOut]:
-    """List the actions the log holds, with their number of entries."""
+def list_audit_actions(
+    session: SessionDep,
+    _admin: RequireAdmin,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[AuditActionOut]:
+    """List the actions the log holds, by name, with their number of entries (paged like every
+    list; the code's few dozen actions fit the first page)."""
     return [
         AuditActionOut(action=action, entries=count, login=action in audit.LOGIN_ACTIONS)
-        for action, count in audit.action_counts(session)
+        for action, count in audit.action_counts(session, limit=limit, offset=offset)
     ]
 
 

@@ -221,12 +221,14 @@ def iter_events(
     yield from session.scalars(query.execution_options(yield_per=batch))
 
 
-def action_counts(session: Session) -> list[tuple[str, int]]:
-    """Every action the log holds, with its number of entries, by name."""
+def action_counts(session: Session, *, limit: int, offset: int = 0) -> list[tuple[str, int]]:
+    """The actions the log holds, with their number of entries, by name (a page of them)."""
     query = (
         select(AuditEventRow.action, func.count())
         .group_by(AuditEventRow.action)
         .order_by(AuditEventRow.action)
+        .limit(limit)
+        .offset(offset)
     )
     return [(action, count) for action, count in session.execute(query)]
 
