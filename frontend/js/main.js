@@ -129,6 +129,7 @@ async function route() {
   active = { controller, cleanup: null };
   replace(main, h("p", { class: "loading" }, "Loading…"));
   main.dataset.view = viewName;
+  delete main.dataset.ready; // set again when this view has rendered
   try {
     const view = await import(`./views/${viewName}.js`);
     const params = path.match(pattern).slice(1);
@@ -136,7 +137,13 @@ async function route() {
       params, query, signal: controller.signal, user: state.user, navigate, hasRole,
       setUser: (user) => { setUser(user); renderChrome(path); },
     });
-    if (active && active.controller === controller) active.cleanup = cleanup || null;
+    if (!active || active.controller !== controller) {
+      // A newer route took over while this view rendered: the page shown is that one's (a
+      // late subjects list said "ready" over a trial review opened meanwhile).
+      try { if (cleanup) cleanup(); } catch (err) { console.warn(err); }
+      return;
+    }
+    active.cleanup = cleanup || null;
     main.dataset.ready = viewName;
   } catch (err) {
     if (controller.signal.aborted) return;

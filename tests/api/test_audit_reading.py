@@ -290,3 +290,13 @@ async def test_only_an_admin_reads_or_exports_the_log(api: Api, path: str, role:
     assert "x.secret" not in refused.text
     anonymous = await api.client.get(f"{API}/audit{path}")
     assert anonymous.status_code == 401
+
+
+async def test_a_nul_in_a_filter_is_refused_before_an_export_streams(api: Api) -> None:
+    headers = _admin(api)
+    for path in ("", "/export.jsonl", "/export.csv"):
+        answer = await api.client.get(
+            f"{API}/audit{path}", params={"action": "auth.lo\x00gin"}, headers=headers
+        )
+        assert answer.status_code == 422, (path, answer.text)
+        assert "NUL" in answer.json()["detail"]

@@ -44,7 +44,7 @@ async def _json(api: Api, path: str, headers: dict[str, str]) -> Any:
 async def _first_x(api: Api, trial_id: int, headers: dict[str, str]) -> tuple[float, float]:
     """(time_origin_s of the timeline, first θ time on its axis)."""
     figure = await _json(api, f"/plots/trials/{trial_id}/timeline?max_points=400", headers)
-    theta = next(t for t in figure["data"] if t.get("name") == "θ")
+    theta = next(t for t in figure["data"] if t.get("name") == "θ angle")
     return figure["layout"]["meta"]["time_origin_s"], theta["x"][0]
 
 

@@ -11,6 +11,8 @@ from fastapi.responses import StreamingResponse
 
 from ..db.engine import transaction
 from ..deps import RequireAdmin, SessionDep
+from ..errors import InvalidInputError
+from ..handlers import NUL_IN_TEXT
 from ..schemas.audit import AuditActionOut, AuditEventOut, AuditVerifyOut
 from ..services import audit, audit_context, audit_export
 from ..services.audit import AuditFilter
@@ -48,6 +50,10 @@ def _filters(
         Query(description="false: leave out routine logins, logouts and session ends."),
     ] = True,
 ) -> AuditFilter:
+    # Checked here, not by the database: an export's query runs once its body streams, too
+    # late for the 422 a NUL gets elsewhere (PostgreSQL refuses NUL in text).
+    if any("\x00" in (v or "") for v in (entity_type, entity_id, action, since, until)):
+        raise InvalidInputError(NUL_IN_TEXT)
     return audit_export.audit_filter(
         entity_type=entity_type,
         entity_id=entity_id,
