@@ -5,7 +5,7 @@
 // (js/live/keys.js). The protocol and the keys are this browser's choice, kept in it.
 
 import { MODES, field, h, replace } from "../dom.js";
-import { STALL_S, mmss, recording, trialElapsedS } from "./common.js";
+import { STALL_S, dataGapS, mmss, recording, trialElapsedS } from "./common.js";
 import { DEFAULT_KEYS, keysProblem, readKeys, writeKeys } from "./keys.js";
 
 const PROTOCOL_KEY = "exotune.live.protocol.v1";
@@ -128,8 +128,7 @@ export function createAids(s, { labelsOf, deviceSerial }) {
 
   /** The trial records, its socket said hello, and no chunk came for STALL_S or more. */
   function renderStall() {
-    const since = s.lastChunkAt || s.wsOpenedAt;
-    const gap = recording(s) && since ? (Date.now() - since) / 1000 : 0;
+    const gap = recording(s) ? dataGapS(s) : 0;
     const stall = gap >= STALL_S;
     if (stall) {
       const what = s.lastChunkAt ? `No data from ${deviceSerial()} for ${Math.floor(gap)} s`

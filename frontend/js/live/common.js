@@ -26,6 +26,12 @@ export const recording = (s) => s.trial && s.trial.status === "recording";
 /** Seconds without a chunk that make a stall: a streaming device sends one every 0.1 s. */
 export const STALL_S = 3;
 
+/** Seconds since the last chunk came (or the socket said hello, before any); 0 before both. */
+export function dataGapS(s) {
+  const since = s.lastChunkAt || s.wsOpenedAt;
+  return since ? (Date.now() - since) / 1000 : 0;
+}
+
 /** Now on the server's clock (the offset the status strip measured), in epoch seconds. */
 export const serverNowS = (s) => Date.now() / 1000 + (s.clock ? s.clock.offset_s : 0);
 

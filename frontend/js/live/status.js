@@ -6,7 +6,7 @@
 import * as api from "../api.js";
 import { ago, badge, h, replace, when } from "../dom.js";
 import * as outbox from "../outbox.js";
-import { STALL_S, secs } from "./common.js";
+import { STALL_S, dataGapS, secs } from "./common.js";
 
 const DEVICE_POLL_MS = 4000;
 const CLOCK_REFRESH_MS = 5 * 60 * 1000;
@@ -41,7 +41,7 @@ export function createStatus(s, { signal }) {
   /** An open socket of a recording trial: are samples coming? [text, kind, data state]. */
   function flow() {
     if (!s.trial || s.trial.status !== "recording") return ["live: connected", "ok", "idle"];
-    const since = (Date.now() - (s.lastChunkAt || s.wsOpenedAt || Date.now())) / 1000;
+    const since = dataGapS(s);
     if (since < STALL_S) return ["live: receiving", "ok", "receiving"];
     const gap = `${Math.floor(since)} s`;
     return s.lastChunkAt ? [`live: no data for ${gap}: is the device streaming?`, "bad", "stalled"]

@@ -5,7 +5,7 @@
 
 import * as api from "../api.js";
 import { PAIRS, badge, h } from "../dom.js";
-import { METHODS, jobBadge, num, unitOf } from "../tuning/terms.js";
+import { jobBadge, methodShort, num, unitOf } from "../tuning/terms.js";
 
 /** Why a run ended, in words. */
 export const END_REASONS = {
@@ -25,7 +25,7 @@ export function runBadge(run) {
 }
 
 /** "BO" for the method (the short name of the tuning pages). */
-export const methodShort = (method) => (METHODS[method] ? METHODS[method].short : method);
+export { methodShort }; // the tuning vocabulary's (tuning/terms.js)
 
 /** The pairs of a run as the page names them ("all three pairs" when they are). */
 export function pairsText(pairs) {

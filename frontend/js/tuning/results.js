@@ -103,8 +103,9 @@ function pairsTable(r) {
     caption: "The pairs in the order they were tuned; each starts from the previous one's result" });
 }
 
-/** "a → b" of a result's before/after through `pick` and `format`. */
-function beforeAfter(r, pick, format) {
+/** "a → b" of a result's before/after through `pick` and `format` (— without them). */
+export function beforeAfter(r, pick, format) {
+  if (!r || !r.before || !r.after) return h("span", { class: "muted" }, "—");
   return `${format(pick(r.before))} → ${format(pick(r.after))}`;
 }
 

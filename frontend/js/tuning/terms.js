@@ -21,6 +21,9 @@ export const METHODS = {
       + "slowest, the exhaustive reference." },
 };
 
+/** A method's short name ("BO"), or the value itself for one this page does not know. */
+export const methodShort = (method) => (METHODS[method] ? METHODS[method].short : method);
+
 /** The pair value of a job that tunes the three pairs one after another. */
 export const ALL_PAIRS = "all";
 

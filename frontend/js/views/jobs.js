@@ -7,7 +7,8 @@
 
 import * as api from "../api.js";
 import { TRANSITIONS, badge, empty, field, h, replace, table, when } from "../dom.js";
-import { METHODS, PROOF_BASIS, jobBadge, num, pairLabel, percent, secondsText, unitOf,
+import { beforeAfter } from "../tuning/results.js";
+import { METHODS, PROOF_BASIS, jobBadge, methodShort, num, pairLabel, percent, secondsText, unitOf,
   verdictLine } from "../tuning/terms.js";
 
 const PAGE = 100;
@@ -18,12 +19,6 @@ const overall = (report) => (report && report.overall) || null;
 const switches = (report) => (report && report.false_switches ? report.false_switches.count : null);
 const wrongS = (report) => (report && report.wrong_mode ? report.wrong_mode.s : null);
 
-/** "a → b" of before/after through `pick` and `format`; — without a result. */
-function beforeAfter(result, pick, format) {
-  if (!result || !result.before || !result.after) return h("span", { class: "muted" }, "—");
-  return `${format(pick(result.before))} → ${format(pick(result.after))}`;
-}
-
 const accuracyOf = (c) => (c && c.total ? `${percent(c.accuracy)} (${c.correct}/${c.total})` : "—");
 const count = (n) => (n === null || n === undefined ? "—" : String(n));
 
@@ -32,10 +27,6 @@ function verdictBadge(job) {
   const proof = job.result && job.result.proof;
   if (!proof) return h("span", { class: "muted" }, "—");
   return badge(proof.offered ? "offered" : "not offered", proof.offered ? "ok" : "bad");
-}
-
-function methodName(method) {
-  return METHODS[method] ? METHODS[method].short : method;
 }
 
 /** The filter form; a change goes to the address (which draws the page again). */
@@ -77,7 +68,7 @@ function comparison(jobs) {
   };
   const rows = [
     ["Subject", (j) => j.subject_code || `subject ${j.subject_id}`],
-    ["Method · pair", (j) => `${methodName(j.method)} · ${pairLabel(j.pair)}`],
+    ["Method · pair", (j) => `${methodShort(j.method)} · ${pairLabel(j.pair)}`],
     ["Status", (j) => jobBadge(j.status)],
     ["Verdict", (j) => (r(j) && r(j).proof ? verdictLine(r(j).proof.offered, r(j).proof.reason,
       "jobs-compare-verdict") : verdictBadge(j))],
@@ -149,7 +140,7 @@ export async function render(main, ctx) {
     { label: "Job", value: (j) => h("a", { href: `#/jobs/${j.id}`, hook: "jobs-link" }, `job ${j.id}`) },
     { label: "Subject", value: (j) => h("a", { href: `#/subjects/${j.subject_id}` },
       j.subject_code || `subject ${j.subject_id}`) },
-    { label: "Method", value: (j) => methodName(j.method) },
+    { label: "Method", value: (j) => methodShort(j.method) },
     { label: "Pair", value: (j) => pairLabel(j.pair) },
     { label: "Status", value: (j) => jobBadge(j.status) },
     { label: "Verdict", value: verdictBadge },

@@ -5,7 +5,7 @@ import * as api from "../api.js";
 import { plotInto, purge } from "../charts/plot.js";
 import { TRANSITIONS, badge, empty, h, replace, table, when } from "../dom.js";
 import { people } from "../people.js";
-import { METHODS, PROOF_BASIS, accuracyBasis, accuracyText, jobBadge, num, pairLabel, perMinute, percent,
+import { PROOF_BASIS, accuracyBasis, accuracyText, jobBadge, methodShort, num, pairLabel, perMinute, percent,
   secondsText, setBadge, unitOf } from "../tuning/terms.js";
 import { tunePanel } from "../tuning/tune-form.js";
 import { overlaySection } from "../subject/overlay.js";
@@ -150,8 +150,7 @@ function historySection(sets, who, ctx, plots) {
         ? [setBadge(s.status), " ", h("span", { hook: "subject-set-not-offered" },
           badge(s.status === "proposed" ? "not offered" : "was not offered", "bad"))]
         : setBadge(s.status)) },
-      { label: "Method", value: (s) => (METHODS[s.source_method] ? METHODS[s.source_method].short
-        : s.source_method) },
+      { label: "Method", value: (s) => methodShort(s.source_method) },
       { label: "Proposed by", value: (s) => (s.tuning_job_id
         ? h("a", { href: `#/jobs/${s.tuning_job_id}`, hook: "subject-set-job" }, `job ${s.tuning_job_id}`)
         : s.created_by_email || who(s.created_by)) },
@@ -210,7 +209,7 @@ function jobsSection(result) {
   } else {
     body.push(table([
       { label: "Job", value: (j) => h("a", { href: `#/jobs/${j.id}`, hook: "subject-job-link" }, `job ${j.id}`) },
-      { label: "Method", value: (j) => (METHODS[j.method] ? METHODS[j.method].short : j.method) },
+      { label: "Method", value: (j) => methodShort(j.method) },
       { label: "Pair", value: (j) => pairLabel(j.pair) },
       { label: "Status", value: (j) => jobBadge(j.status) },
       { label: "Progress", value: (j) => progressText(j), num: true },
