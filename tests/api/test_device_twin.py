@@ -18,7 +18,7 @@ import stat
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -35,12 +35,13 @@ from exotune.device.applier import OfferStatus, ThresholdApplier
 from exotune.server.db.base import utcnow
 from exotune.server.db.models import AuditEventRow, DeviceRow, ThresholdSetRow, VisitSessionRow
 from exotune.server.services import signing
+from exotune.server.services.sessions import end_session
 from exotune.server.services.set_verdicts import UNPROVEN
 from exotune.server.settings import Settings
 
 from .conftest import MQTT_HOST, MQTT_PORT
 from .factories import PASSWORD, make_device, make_subject, make_token, make_user
-from .helpers import API, Api, acknowledging, bearer, serving
+from .helpers import API, Api, acknowledging, bearer, serving, statements
 
 pytestmark = pytest.mark.anyio
 
@@ -125,9 +126,10 @@ def _audits(api: Api, action: str) -> list[AuditEventRow]:
 async def test_twin_follows_sessions_approvals_and_trials(api: Api) -> None:
     w = _world(api)
     hub = api.app.state.twin_hub
+    await api.app.state.twin_watch.stop()  # the routes' own notifications, alone
     notified = [hub.version(w.device_id)]
 
-    def woken() -> bool:  # the last change notified the device's waiters (not just the re-check)
+    def woken() -> bool:  # the last change notified the device's waiters (not the audit watch)
         notified.append(hub.version(w.device_id))
         return notified[-1] == notified[-2] + 1
 
@@ -459,10 +461,11 @@ async def test_long_poll_wakes_on_an_approval_and_times_out_with_304(api: Api) -
     await asyncio.sleep(0.2)
     assert not waiting.done()
     hub = api.app.state.twin_hub
+    await api.app.state.twin_watch.stop()  # woken by the approval's route, not the audit watch
     notified = hub.version(w.device_id)
     approved_at = time.monotonic()
     await _approve(api, w, proposed["id"])
-    assert hub.version(w.device_id) == notified + 1  # woken by the approval, not the re-check
+    assert hub.version(w.device_id) == notified + 1
     woken = await waiting
     assert time.monotonic() - approved_at < 5  # ~immediately; latency is for benchmarks
     assert woken.status_code == 200
@@ -479,16 +482,80 @@ async def test_long_poll_sees_a_change_made_by_another_process(api: Api) -> None
 
     def end_directly() -> None:  # no route, no notification: like the CLI or another worker
         with api.db() as s:
-            visit = s.get(VisitSessionRow, session_id)
-            assert visit is not None
-            visit.ended_at = utcnow()
+            end_session(s, session_id=session_id, actor="cli:test")  # audited, as every change
 
     changed_at = time.monotonic()
     await asyncio.to_thread(end_directly)
     woken = await waiting
-    assert time.monotonic() - changed_at < 5  # the 1 s re-check: about a second
+    assert time.monotonic() - changed_at < 5  # the audit watch, each second
     assert woken.status_code == 200
     assert woken.json()["desired"]["session_id"] is None
+
+
+async def test_an_unchanged_twin_is_answered_without_the_database(api: Api) -> None:
+    w = _world(api)
+    await _open_session(api, w)
+    first = await _state(api, w)
+    held = first.headers["ETag"]
+    await api.app.state.twin_watch.stop()  # its own query each second is not the poll's
+    with statements(api) as queries:
+        for _ in range(5):
+            assert (await _state(api, w, etag=held)).status_code == 304
+        again = await _state(api, w)
+    assert queries == []  # neither the token nor the twin was read again
+    assert again.status_code == 200
+    assert again.headers["ETag"] == held
+    body, before = again.json(), first.json()
+    assert body.pop("server_time") >= before.pop("server_time")  # the time is the answer's
+    assert body == before
+
+
+async def test_a_change_outside_the_audit_log_is_served_within_the_cache_age(api: Api) -> None:
+    w = _world(api)
+    session_id = await _open_session(api, w)
+    api.app.state.twin_cache.max_age_s = 0.5  # what is read from now on is kept 0.5 s
+    held = (await _state(api, w)).headers["ETag"]
+    waiting = asyncio.create_task(_state(api, w, etag=held, wait=30))
+    await asyncio.sleep(0.2)
+
+    def end_behind_the_audit_log() -> None:  # a raw edit: nothing notifies, nothing audits
+        with api.db() as s:
+            visit = s.get(VisitSessionRow, session_id)
+            assert visit is not None
+            visit.ended_at = utcnow()
+
+    await asyncio.to_thread(end_behind_the_audit_log)
+    woken = await asyncio.wait_for(waiting, timeout=10)
+    assert woken.status_code == 200
+    assert woken.json()["desired"]["session_id"] is None
+
+
+async def test_a_rotated_token_is_refused_although_its_twin_was_kept(api: Api) -> None:
+    w = _world(api)
+    await _open_session(api, w)
+    held = (await _state(api, w)).headers["ETag"]
+    waiting = asyncio.create_task(_state(api, w, etag=held, wait=30))
+    await asyncio.sleep(0.2)
+    with api.db() as s:
+        admin = bearer(make_token(s, make_user(s, role="admin")))
+    rotated = await api.client.post(f"{API}/devices/{w.device_id}/rotate-token", headers=admin)
+    assert rotated.status_code == 200, rotated.text
+    assert (await asyncio.wait_for(waiting, timeout=10)).status_code == 401
+    assert (await _state(api, w, etag=held)).status_code == 401
+    fresh = replace(w, device=bearer(rotated.json()["token"]))
+    assert (await _state(api, fresh, etag=held)).status_code == 304
+
+
+async def test_a_report_shows_in_the_kept_twin(api: Api) -> None:
+    w = _world(api)
+    await _open_session(api, w)
+    assert (await _state(api, w)).json()["reported"] is None
+    report = {"firmware": "test 1.0", "battery_pct": 71.0}
+    sent = await api.client.post(f"{API}/device/state/reported", json=report, headers=w.device)
+    assert sent.status_code == 200, sent.text
+    shown = (await _state(api, w)).json()["reported"]
+    assert shown is not None
+    assert shown["battery_pct"] == 71.0
 
 
 async def test_a_third_waiting_request_of_a_device_gets_429(api: Api) -> None:

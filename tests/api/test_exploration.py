@@ -320,6 +320,8 @@ async def test_past_its_time_limit_it_is_no_longer_served(settings: Settings) ->
                 .where(ExplorationGrantRow.id == grant["id"])
                 .values(started_at=utcnow() - timedelta(seconds=11))
             )
+        # The kept twin expires at not_after by the clock; the clock did not move here.
+        api.app.state.twin_hub.wake_all()
         assert "exploration" not in await _twin(api, world)
         shown = (
             await api.client.get(f"{API}/exploration-grants/{grant['id']}", headers=world.signer)

@@ -66,8 +66,13 @@ log = logging.getLogger(__name__)
 STEP_SWEEP_S = 1.0
 
 
-# Included in this order, each under API_PREFIX (ingest and twin both serve /device).
+# Included in this order, each under API_PREFIX (ingest and twin both serve /device). The
+# device channel comes first: a request is matched against the routes in order, and its
+# routes take most of the requests (docs/benchmarks.md, "Device twin").
 ROUTERS: tuple[APIRouter, ...] = (
+    ingest_api.router,
+    twin_api.router,
+    clock_api.router,
     auth_api.router,
     users_api.router,
     subjects_api.router,
@@ -76,9 +81,6 @@ ROUTERS: tuple[APIRouter, ...] = (
     trials_api.router,
     live_api.router,
     labels_api.router,
-    ingest_api.router,
-    twin_api.router,
-    clock_api.router,
     audit_api.router,
     threshold_sets_api.router,
     jobs_api.router,
@@ -269,8 +271,8 @@ def _add_ops_routes(app: FastAPI, engine: Engine) -> None:
     """``/healthz`` (alive) and ``/readyz`` (database, schema, Redis, broker; MQTT degrades)."""
 
     @app.get("/healthz", tags=["ops"])
-    def healthz() -> dict[str, str]:
-        """Report that the process is alive."""
+    async def healthz() -> dict[str, str]:
+        """Report that the process is alive (on the event loop: no thread is needed)."""
         return {"status": "ok"}
 
     @app.get("/readyz", tags=["ops"])

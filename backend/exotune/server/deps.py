@@ -8,6 +8,10 @@ returns and rolls back when it raises (except an ``AppError`` with ``keep_writes
 such as a failed login, whose record is the point). It has ``scope="function"``, so
 the commit happens before the response is sent: a failed commit is an error response,
 never a success the database does not hold.
+
+The dependencies that only hand over what is on ``app.state`` are ``async``: FastAPI runs a
+plain ``def`` dependency in a worker thread, and two such hops were a sixth of the cost of
+a device's poll (docs/benchmarks.md, "Device twin").
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ from fastapi.security import (
     HTTPBearer,
     OAuth2PasswordBearer,
 )
+from fastapi.security.utils import get_authorization_scheme_param
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from . import authz
 from .admission import SESSION_COOKIE as SESSION_COOKIE
@@ -51,15 +57,22 @@ _session_cookie = APIKeyCookie(
     scheme_name="SessionCookie",
     description=f"Browser session from POST /api/v1/auth/login; writes also need {CSRF_HEADER}.",
 )
+DEVICE_SCHEME = "DeviceToken"  # the OpenAPI security scheme of the device's token
 _device_bearer = HTTPBearer(
     auto_error=False,
-    scheme_name="DeviceToken",
+    scheme_name=DEVICE_SCHEME,
     description="A device's bearer token from POST /api/v1/devices (admin).",
 )
 
 
-def get_settings(request: Request) -> Settings:
+def app_settings(request: Request) -> Settings:
     """The app's settings."""
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+async def get_settings(request: Request) -> Settings:
+    """The app's settings (a dependency: async, so FastAPI runs it without a thread)."""
     settings: Settings = request.app.state.settings
     return settings
 
@@ -135,7 +148,7 @@ def get_auth(
 ) -> Authenticated:
     """The logged-in user, whose password need not be changed first (else 403)."""
     current = _authenticated(request, session, bearer, cookie)
-    max_age_days = get_settings(request).password_max_age_days
+    max_age_days = app_settings(request).password_max_age_days
     authz.require_password_current(current.user, max_age_days=max_age_days)
     return current
 
@@ -193,7 +206,19 @@ RequireAdmin = Annotated[UserRow, Depends(require_admin)]
 DeviceCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_device_bearer)]
 
 
-def get_device_token(credentials: DeviceCredentials) -> str:
+def device_token_of(request: HTTPConnection) -> str:
+    """The device bearer token of a request, read as ``HTTPBearer`` reads it; else 401.
+
+    For the device's poll (api/twin.py), which reads it without a dependency: resolving
+    dependencies was a third of the cost of answering an unchanged twin from memory.
+    """
+    scheme, credentials = get_authorization_scheme_param(request.headers.get("Authorization"))
+    if not (scheme and credentials) or scheme.lower() != "bearer":
+        return authz.require_device_token(None)
+    return credentials
+
+
+async def get_device_token(credentials: DeviceCredentials) -> str:
     """The device bearer token of the request, not yet checked against the database.
 
     For routes that check it in their own short transaction: a long-poll must not hold
@@ -213,13 +238,13 @@ def get_device(session: SessionDep, token: DeviceToken) -> DeviceRow:
 DeviceAuth = Annotated[DeviceRow, Depends(get_device)]
 
 
-def get_signing_key(request: Request) -> SigningKey:
+async def get_signing_key(request: Request) -> SigningKey:
     """The key that signs threshold documents (loaded at start-up)."""
     key: SigningKey = request.app.state.signing_key
     return key
 
 
-def get_twin_hub(request: Request) -> TwinHub:
+async def get_twin_hub(request: Request) -> TwinHub:
     """The in-process notifier of device-twin changes."""
     hub: TwinHub = request.app.state.twin_hub
     return hub

@@ -312,6 +312,21 @@ class Settings(BaseSettings):
         description="Ed25519 private key (PEM) that signs threshold documents; default: "
         "signing-key.pem in data_dir, generated (mode 0600) on first start if absent.",
     )
+    twin_watch_s: float = Field(
+        default=1.0,
+        gt=0,
+        le=60,
+        description="How often each API process reads the audit log for changes of what "
+        "devices are served that it was not told of (the command line, another process "
+        "without Redis): such a change reaches the devices within about this long.",
+    )
+    twin_cache_max_age_s: float = Field(
+        default=60.0,
+        gt=0,
+        le=3600,
+        description="A device's twin kept in memory is read from the database again after "
+        "this long even if no change was heard of (a change made outside the audit log).",
+    )
     mqtt_url: str | None = Field(
         default=None,
         description="MQTT broker for pushing desired device state, mqtt://[user:pass@]host[:port] "

@@ -5,12 +5,15 @@ A device reads its desired state (``GET /device/state``), reports what it applie
 (``GET /device/signing-key``). Chunk uploads under the same ``/device`` prefix are
 api/ingest.py's; the registry of devices (``/devices``) is api/devices.py's.
 
-``GET /device/state`` is a long-poll. It does not use the request's database session:
-it authenticates and reads in a worker thread, each time in its own short transaction,
-and waits on the event loop in between, so a waiting request holds neither a database
-connection nor a thread. It wakes when a route of this process commits a change for the
-device (the TwinHub) and re-reads the database every ``RECHECK_S`` anyway, which catches
-changes made by other processes and the command line.
+``GET /device/state`` is a long-poll. What it reads is kept in memory until the device's
+state may have changed (push/twin_cache.py), so a poll of an unchanged twin is answered
+without the database: a 304 sends kept headers, a 200 kept bytes. When it must read, it
+does not use the request's database session: it authenticates and reads in a worker
+thread, in its own short transaction, and waits on the event loop in between, so a waiting
+request holds neither a database connection nor a thread. It wakes when the device is
+notified: a route of this process committed a change for it (the TwinHub), another process
+did (through Redis), or the audit log shows one (push/twin_watch.py, each second), and when
+the kept answer expires.
 """
 
 from __future__ import annotations
@@ -18,23 +21,27 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, BackgroundTasks, Header, Query, Request, Response
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from .. import push
 from ..db.engine import transaction
-from ..deps import DeviceAuth, DeviceToken, SessionDep, SigningKeyDep, TwinHubDep
+from ..deps import DEVICE_SCHEME, DeviceAuth, SessionDep, SigningKeyDep, device_token_of
+from ..push.hub import TwinHub
+from ..push.twin_cache import Served, TwinCache
 from ..schemas.twin import ReportIn, ReportOut, SigningKeyOut, TwinOut
 from ..services import devices, reported_state, twin
+from ..services.security import token_digest
 from ..services.signing import SigningKey
 from . import documented
 
 router = APIRouter(prefix="/device", tags=["device twin"], lifespan=push.lifespan)
 
-RECHECK_S = 1.0
 _NO_CACHE = {"Cache-Control": "no-cache"}
+#: A waiting request looks this often whether its client is gone (then its slot is freed);
+#: what it holds is looked at in memory then, not read again.
+DISCONNECT_CHECK_S = 1.0
 
 
 @router.get("/signing-key")
@@ -43,25 +50,43 @@ def get_signing_key(key: SigningKeyDep) -> SigningKeyOut:
     return SigningKeyOut.model_validate(key.public_info())
 
 
-def _first_look(
-    factory: sessionmaker[Session], key: SigningKey, token: str
-) -> tuple[int, dict[str, Any], str]:
-    """Authenticate (401), note that the device was seen, and read its twin."""
+def _read(
+    factory: sessionmaker[Session], key: SigningKey, token: str, *, max_age_s: float
+) -> Served:
+    """Authenticate (401), stamp ``last_seen_at``, and read the device's twin (a thread)."""
     with transaction(factory) as session:
         device = devices.authenticate_device(session, token=token)
         reported_state.mark_seen(device)
         desired = twin.desired_state(session, device=device, key=key)
-        return device.id, reported_state.twin_view(device, desired), desired.etag
+        return Served.of(
+            device_id=device.id,
+            serial=device.serial,
+            desired=desired.body,
+            etag=desired.etag,
+            reported=reported_state.last_reported_state(device),
+            valid_until=desired.valid_until,
+            max_age_s=max_age_s,
+        )
 
 
-def _look_again(
-    factory: sessionmaker[Session], key: SigningKey, token: str
-) -> tuple[dict[str, Any], str]:
-    """Authenticate again (401 once the token was rotated) and read the device's twin again."""
-    with transaction(factory) as session:
-        device = devices.authenticate_device(session, token=token)
-        desired = twin.desired_state(session, device=device, key=key)
-        return reported_state.twin_view(device, desired), desired.etag
+async def _current(request: Request, key: SigningKey, token: str, digest: str) -> Served:
+    """The device's twin: kept in memory (twin_cache.py) or read again, and then kept."""
+    cache: TwinCache = request.app.state.twin_cache
+    served = cache.lookup(digest)
+    if served is not None:
+        cache.seen(served.device_id)
+        return served
+    hub = cache.hub
+    known = cache.device_of(digest)  # the device's stamp before the read, when known
+    stamp = hub.stamp(known) if known is not None else None
+    generation = hub.generation
+    served = await run_in_threadpool(
+        _read, request.app.state.sessions, key, token, max_age_s=cache.max_age_s
+    )
+    if served.device_id != known:  # without a stamp from before: any notification since
+        stamp = hub.stamp(served.device_id) if hub.generation == generation else None
+    cache.seen(served.device_id, stamped=True)
+    return cache.keep(digest, served, stamp=stamp)
 
 
 def _matches(if_none_match: str | None, etag: str) -> bool:
@@ -71,8 +96,10 @@ def _matches(if_none_match: str | None, etag: str) -> bool:
     return etag in tags or "*" in tags
 
 
-def _twin(view: dict[str, Any], etag: str) -> JSONResponse:
-    return JSONResponse(view, headers={"ETag": etag} | _NO_CACHE)
+def _twin(served: Served) -> Response:
+    return Response(
+        served.body(), media_type="application/json", headers={"ETag": served.etag} | _NO_CACHE
+    )
 
 
 def _not_modified(etag: str) -> Response:
@@ -82,6 +109,8 @@ def _not_modified(etag: str) -> Response:
 @router.get(
     "/state",
     response_model=TwinOut,
+    # The device's token, read without a dependency (deps.device_token_of says why).
+    openapi_extra={"security": [{DEVICE_SCHEME: []}]},
     responses=documented(
         status_304="The desired state is still the one named by If-None-Match.",
         status_429="Two requests of this device wait already; retry after Retry-After.",
@@ -89,9 +118,6 @@ def _not_modified(etag: str) -> Response:
 )
 async def get_state(
     request: Request,
-    token: DeviceToken,
-    key: SigningKeyDep,
-    hub: TwinHubDep,
     wait: Annotated[
         float,
         Query(
@@ -106,37 +132,53 @@ async def get_state(
     ] = None,
 ) -> Response:
     """Return the device's twin: desired state (signed threshold document, trial), reported."""
-    factory = request.app.state.sessions
-    generation = hub.generation
-    device_id, view, etag = await run_in_threadpool(_first_look, factory, key, token)
+    token = device_token_of(request)
+    key: SigningKey = request.app.state.signing_key
+    digest = token_digest(token)
+    served = await _current(request, key, token, digest)
+    etag = served.etag
     if not _matches(if_none_match, etag):
-        return _twin(view, etag)
+        return _twin(served)
     if wait == 0:
         return _not_modified(etag)
+    hub: TwinHub = request.app.state.twin_hub
+    device_id = served.device_id
     deadline = time.monotonic() + wait
-    # A notification that came while we read may be for this device: then look again at once.
-    seen = hub.version(device_id) if hub.generation == generation else -1
     with hub.waiting(device_id, until=deadline):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return _not_modified(etag)
-            await hub.wait(device_id, seen=seen, timeout_s=min(RECHECK_S, remaining))
-            if await request.is_disconnected():
-                return _not_modified(etag)  # nobody reads it; the slot is free again
-            seen = hub.version(device_id)
-            view, current = await run_in_threadpool(_look_again, factory, key, token)
-            if current != etag:
-                return _twin(view, current)
+            if hub.stamp(device_id) == served.stamp:  # else a notification came meanwhile
+                until_stale = served.expires_at - time.monotonic()
+                timeout_s = min(remaining, until_stale, DISCONNECT_CHECK_S)
+                await hub.wait(device_id, seen=served.stamp[1], timeout_s=timeout_s)
+                if await request.is_disconnected():
+                    return _not_modified(etag)  # nobody reads it; the slot is free again
+            served = await _current(request, key, token, digest)
+            if served.etag != etag:
+                return _twin(served)
 
 
 @router.post(
     "/state/reported",
     responses=documented(status_422="Not a valid report (unknown field, NaN, bad hash, …)."),
 )
-def report_state(body: ReportIn, session: SessionDep, device: DeviceAuth) -> ReportOut:
+def report_state(
+    body: ReportIn,
+    request: Request,
+    background: BackgroundTasks,
+    session: SessionDep,
+    device: DeviceAuth,
+) -> ReportOut:
     """Store the device's report of itself: applied document, recording trial, rejection."""
     stored = reported_state.record_reported_state(
         session, device_id=device.id, report=body.model_dump(mode="json")
     )
+    background.add_task(_show_report, request.app.state.twin_cache, device.id, stored)
     return ReportOut.model_validate(stored)
+
+
+async def _show_report(cache: TwinCache, device_id: int, stored: dict[str, Any]) -> None:
+    """The twin kept in memory shows the report from now on (after the commit; on the loop)."""
+    cache.reported(device_id, stored)

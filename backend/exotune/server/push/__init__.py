@@ -2,7 +2,8 @@
 
 :func:`lifespan` is the device channel's part of the app's lifespan (the device-state
 router carries it; FastAPI merges a router's lifespan into the app's, after the app's own
-start-up: migrations first). It loads the signing key once, starts the hub and, with
+start-up: migrations first). It loads the signing key once, starts the hub, the twin's
+cache and the audit-log watch that keeps it current (twin_cache.py, twin_watch.py) and, with
 ``EXOTUNE_MQTT_URL``, the MQTT publisher, and keeps them on ``app.state``; with
 ``EXOTUNE_REDIS_URL`` the hub's notifications also reach the other API processes.
 """
@@ -20,8 +21,10 @@ from ..settings import Settings
 from .hub import TwinHub
 from .mqtt import MqttPublisher
 from .relay import attach_twin
+from .twin_cache import TwinCache
+from .twin_watch import TwinWatch
 
-__all__ = ["MqttPublisher", "TwinHub", "lifespan"]
+__all__ = ["MqttPublisher", "TwinCache", "TwinHub", "lifespan"]
 
 
 @asynccontextmanager
@@ -31,6 +34,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     key = await asyncio.to_thread(signing.load_or_create, settings.effective_signing_key_file)
     hub = TwinHub()
     hub.start(asyncio.get_running_loop())
+    cache = TwinCache(hub, max_age_s=settings.twin_cache_max_age_s)
+    watch = TwinWatch(app.state.sessions, hub, cache, interval_s=settings.twin_watch_s)
+    watch.start()
     attach_twin(getattr(app.state, "redis_bridge", None), hub)  # the app's lifespan made it
     publisher = None
     if settings.mqtt_url is not None:
@@ -43,9 +49,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         hub.add_listener(publisher.notify)
         publisher.start()
     app.state.signing_key, app.state.twin_hub, app.state.mqtt = key, hub, publisher
+    app.state.twin_cache, app.state.twin_watch = cache, watch
     try:
         yield
     finally:
+        await watch.stop()
         hub.stop()
         if publisher is not None:
             await asyncio.to_thread(publisher.stop)

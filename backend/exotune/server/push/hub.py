@@ -40,6 +40,7 @@ class TwinHub(RelayedHub):
         super().__init__()
         self.max_waiters_per_device = max_waiters_per_device
         self.generation = 0  # bumped by every notification, whichever devices it names
+        self.epoch = 0  # bumped by a notification of every device (wake_all)
         self._versions: Counter[int] = Counter()
         self._events: dict[int, asyncio.Event] = {}
         self._deadlines: defaultdict[int, list[float]] = defaultdict(list)
@@ -61,17 +62,41 @@ class TwinHub(RelayedHub):
 
     def receive(self, payload: str) -> None:
         """Wake the waiters of another process's notification (``<id>,<id>,…``; on the loop)."""
-        self._wake_soon(frozenset(int(part) for part in payload.split(",")))
+        self.wake_local(frozenset(int(part) for part in payload.split(",")))
+
+    def wake_local(self, device_ids: Iterable[int]) -> None:
+        """Wake this process's waiters of these devices, without the listeners or the relay.
+
+        For changes another process made, heard of by the relay or read from the audit log
+        (push/twin_watch.py): that process told its own listeners.
+        """
+        ids = frozenset(device_ids)
+        if ids:
+            self._wake_soon(ids)
+
+    def wake_all(self) -> None:
+        """Say that every device's desired state may have changed (in this process only)."""
+        loop = self._loop
+        if loop is None:
+            self.epoch += 1
+        elif _on(loop):
+            self._wake_every()
+        else:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._wake_every)
+
+    def _wake_every(self) -> None:
+        self.generation += 1
+        self.epoch += 1
+        events, self._events = self._events, {}
+        for event in events.values():
+            event.set()
 
     def _wake_soon(self, ids: frozenset[int]) -> None:
         loop = self._loop
         if loop is None:
             return
-        try:
-            on_loop = asyncio.get_running_loop() is loop
-        except RuntimeError:
-            on_loop = False
-        if on_loop:
+        if _on(loop):
             self._wake(ids)
         else:
             with contextlib.suppress(RuntimeError):  # the loop closed: nobody waits any more
@@ -89,8 +114,19 @@ class TwinHub(RelayedHub):
         """How many notifications named this device so far (in this process)."""
         return self._versions[device_id]
 
+    def stamp(self, device_id: int) -> tuple[int, int]:
+        """What changes with every notification of this device: (epoch, version).
+
+        What was read of a device when its stamp was ``s`` may be kept while its stamp is
+        still ``s`` (push/twin_cache.py).
+        """
+        return self.epoch, self._versions[device_id]
+
     async def wait(self, device_id: int, *, seen: int, timeout_s: float) -> None:
-        """Return when the device's version differs from ``seen``, or after ``timeout_s``."""
+        """Return when the device's version differs from ``seen``, or after ``timeout_s``.
+
+        A :meth:`wake_all` also ends the wait (the caller compares versions or stamps).
+        """
         if self._versions[device_id] != seen or timeout_s <= 0:
             return
         event = self._events.setdefault(device_id, asyncio.Event())
@@ -120,3 +156,11 @@ class TwinHub(RelayedHub):
     def waiters(self, device_id: int) -> int:
         """How many requests wait for this device's state now."""
         return len(self._deadlines.get(device_id, ()))
+
+
+def _on(loop: asyncio.AbstractEventLoop) -> bool:
+    """Whether this code runs on ``loop`` (else in another thread)."""
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False

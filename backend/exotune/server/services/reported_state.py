@@ -6,9 +6,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from datetime import datetime, timedelta
 from typing import Any
 
+from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from ...device import document as documents
@@ -40,6 +42,15 @@ def mark_seen(device: DeviceRow, *, now: datetime | None = None) -> None:
     now = now or utcnow()
     if device.last_seen_at is None or now - device.last_seen_at >= SEEN_RESOLUTION:
         device.last_seen_at = now
+
+
+def stamp_seen(session: Session, device_ids: Iterable[int]) -> None:
+    """Stamp ``last_seen_at`` of devices whose polls were answered from memory (twin cache)."""
+    ids = sorted(set(device_ids))
+    if ids:
+        session.execute(
+            update(DeviceRow).where(DeviceRow.id.in_(ids)).values(last_seen_at=utcnow())
+        )
 
 
 def record_reported_state(

@@ -1,9 +1,11 @@
 """The device twin's desired state: the signed threshold document, the session, the trial.
 
-*Desired* (docs/device-channel.md, section 2) is computed from the database on every
-read, never cached: the approved set of the subject of the device's newest session that
-has not ended, as a document signed by the server (the exoskeleton's Table I defaults as
-version 0 when the subject has none), plus that session's recording trial.
+*Desired* (docs/device-channel.md, section 2) is computed from the database here (the API
+keeps what it read until a change: push/twin_cache.py; :func:`changes_since` says which
+devices a committed change may concern): the approved set of the subject of the device's
+newest session that has not ended, as a document signed by the server (the exoskeleton's
+Table I defaults as version 0 when the subject has none), plus that session's recording
+trial.
 The document is deterministic (``issued_at`` is the latest of the approval, the session
 start and the last change of the subject's code; Ed25519 signatures are deterministic), so
 the same state always yields the same bytes and the same ETag.
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ...core.types import ThresholdSet
@@ -30,6 +32,7 @@ from ...device import document as documents
 from ..db.models import (
     AuditEventRow,
     DeviceRow,
+    ExplorationGrantRow,
     SubjectRow,
     ThresholdSetRow,
     TrialRow,
@@ -52,6 +55,7 @@ class Desired:
     etag: str
     version: int | None  # the threshold set's version, if one is desired
     document_hash: str | None  # what the device reports once it applied the document
+    valid_until: datetime | None = None  # a served single-trial document's not_after
 
 
 def etag_of(desired: dict[str, Any]) -> str:
@@ -92,17 +96,20 @@ def desired_state(session: Session, *, device: DeviceRow, key: SigningKey) -> De
         "session_id": visit.id if visit is not None else None,
         "active_trial": active_trial,
     }
+    valid_until = None
     if visit is not None and active_trial is not None:  # only while that trial records
         single_trial = exploration.in_force_document(
             session, visit=visit, trial_id=active_trial["id"], key=key
         )
         if single_trial is not None:
             body["exploration"] = single_trial
+            valid_until = datetime.fromisoformat(single_trial["scope"]["single_trial"]["not_after"])
     return Desired(
         body=body,
         etag=etag_of(body),
         version=document["version"] if document else None,
         document_hash=documents.document_hash(document) if document else None,
+        valid_until=valid_until,
     )
 
 
@@ -217,6 +224,85 @@ def _refuse(session: Session, *, row: ThresholdSetRow, device: DeviceRow, reason
         entity_id=row.id,
         after=after,
     )
+
+
+#: What audit entries of these entities change: no device's desired state.
+UNRELATED_ENTITIES = frozenset({"user", "tuning_job", "label", "personalization_run"})
+#: More new audit entries than this at once: every device is told to look again.
+MAX_CHANGES = 1000
+
+
+@dataclass(frozen=True)
+class Changes:
+    """What was committed after an audit entry: the newest entry, the devices it may concern."""
+
+    last_id: int
+    device_ids: frozenset[int]
+    every_device: bool = False
+
+
+def audit_watermark(session: Session) -> int:
+    """The newest audit entry's id (0 for an empty log)."""
+    return session.scalar(select(func.max(AuditEventRow.id))) or 0
+
+
+def changes_since(session: Session, *, after_id: int) -> Changes:
+    """The devices whose desired state the changes audited after ``after_id`` may concern.
+
+    Every change of what a device is served (an approval or a rejection, a session, a
+    trial, a rename, an exploration grant, a token rotation, an import) is audited in its
+    own transaction, and the audit chain's lock is held until the commit, so ids grow in
+    the order of the commits: nothing committed is ever behind the watermark. An entry of
+    an entity this function does not know concerns every device.
+    """
+    rows = session.execute(
+        select(AuditEventRow.id, AuditEventRow.entity_type, AuditEventRow.entity_id)
+        .where(AuditEventRow.id > after_id)
+        .order_by(AuditEventRow.id)
+        .limit(MAX_CHANGES + 1)
+    ).all()
+    if not rows:
+        return Changes(after_id, frozenset())
+    if len(rows) > MAX_CHANGES:
+        return Changes(audit_watermark(session), frozenset(), every_device=True)
+    found: set[int] = set()
+    for _id, entity_type, entity_id in rows:
+        if entity_type in UNRELATED_ENTITIES:
+            continue
+        devices = _devices_of_entity(session, entity_type, entity_id)
+        if devices is None:
+            return Changes(rows[-1].id, frozenset(), every_device=True)
+        found.update(devices)
+    return Changes(rows[-1].id, frozenset(found))
+
+
+def _devices_of_entity(
+    session: Session, entity_type: str, entity_id: str | None
+) -> list[int] | None:
+    """The devices an audited entity's change may concern; None: any device."""
+    try:
+        key = int(entity_id or "")
+    except ValueError:
+        return None
+    if entity_type == "device":
+        return [key]
+    if entity_type == "session":
+        return device_of_session(session, session_id=key)
+    if entity_type == "trial":
+        return device_of_trial(session, trial_id=key)
+    if entity_type == "subject":
+        return devices_following(session, subject_id=key)
+    if entity_type == "threshold_set":
+        subject_id = session.scalar(
+            select(ThresholdSetRow.subject_id).where(ThresholdSetRow.id == key)
+        )
+        return [] if subject_id is None else devices_following(session, subject_id=subject_id)
+    if entity_type == "exploration_grant":
+        session_id = session.scalar(
+            select(ExplorationGrantRow.session_id).where(ExplorationGrantRow.id == key)
+        )
+        return [] if session_id is None else device_of_session(session, session_id=session_id)
+    return None
 
 
 def devices_following(session: Session, *, subject_id: int) -> list[int]:
