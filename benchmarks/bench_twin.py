@@ -206,6 +206,12 @@ def main() -> None:
     parser.add_argument("--devices", type=int, default=100, help="polled in turn")
     parser.add_argument("--postgres", metavar="URL", help="an admin URL of a PostgreSQL server")
     parser.add_argument("--quick", action="store_true", help="3 s per figure")
+    parser.add_argument(
+        "--log-format",
+        choices=("json", "text"),
+        default="json",
+        help="the server's EXOTUNE_LOG_FORMAT (json, as deploy/exotune.env.example has it)",
+    )
     args = parser.parse_args()
     if shutil.which("wrk") is None:
         raise SystemExit("wrk is not installed (Debian: apt-get install wrk)")
@@ -218,10 +224,13 @@ def main() -> None:
     figures: list[Figure] = []
     with tempfile.TemporaryDirectory(prefix="exotune-bench-twin-") as tmp, database as db_url:
         workdir = Path(tmp)
-        env = dict(os.environ) | {"EXOTUNE_LOG_LEVEL": "warning"}
+        env = dict(os.environ) | {"EXOTUNE_LOG_FORMAT": args.log_format}
         if db_url is not None:
             env["EXOTUNE_DATABASE_URL"] = db_url
-        print(f"  database: {'PostgreSQL' if db_url else 'SQLite (embedded)'}")
+        print(
+            f"  database: {'PostgreSQL' if db_url else 'SQLite (embedded)'}, "
+            f"EXOTUNE_LOG_FORMAT={args.log_format}"
+        )
         with bare_server(workdir) as bare:
             for c in (1, args.connections):
                 figures.append(

@@ -55,7 +55,7 @@ async def test_a_kept_answer_is_used_until_the_device_is_notified() -> None:
     assert found.etag == '"etag-1"'
     cache.hub.notify([1])
     assert cache.lookup("digest-1") is None  # the token is checked again, the twin read again
-    assert cache.device_of("digest-1") is None
+    assert cache.device_of("digest-1") == 1  # … with the stamp from before that read
     assert cache.lookup("digest-2") is not None  # another device's answer stays
 
 
@@ -72,9 +72,15 @@ async def test_a_read_during_which_the_device_was_notified_is_not_kept() -> None
     cache.hub.notify([1])  # a change committed while the read ran: it may predate it
     served = cache.keep("digest-1", _read(1), stamp=before)
     assert served.etag == '"etag-1"'  # answered
-    assert cache.lookup("digest-1") is None  # but not kept
-    assert cache.keep("digest-1", _read(1), stamp=None) is not None  # unknown stamp: not kept
-    assert cache.lookup("digest-1") is None
+    assert served.stamp == twin_cache.STALE  # a long-poll looks again at once
+    assert served.stamp != cache.hub.stamp(1)
+    assert cache.lookup("digest-1") is None  # not kept
+    assert cache.device_of("digest-1") == 1  # the next read knows whose stamp to take
+    assert cache.keep("digest-2", _read(2), stamp=None).stamp == twin_cache.STALE
+    assert cache.lookup("digest-2") is None
+    again = cache.keep("digest-1", _read(1), stamp=cache.hub.stamp(1))
+    assert again.stamp == cache.hub.stamp(1)
+    assert cache.lookup("digest-1") == again
 
 
 async def test_an_answer_expires_with_its_age_and_its_single_trial_document() -> None:

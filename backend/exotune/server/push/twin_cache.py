@@ -38,6 +38,8 @@ from .hub import TwinHub
 MAX_ENTRIES = 100_000
 
 Stamp = tuple[int, int]
+#: The stamp of an answer that may predate a change: no device ever has it.
+STALE: Stamp = (-1, -1)
 _RESOLUTION_S = SEEN_RESOLUTION.total_seconds()
 
 
@@ -75,7 +77,7 @@ class Served:
         if valid_until is not None:
             age_s = min(age_s, (valid_until - utcnow()).total_seconds())
         head = b'{"device_serial":' + _json(serial) + b',"desired":' + _json(desired)
-        return cls(device_id, (-1, -1), etag, head, _json(reported), time.monotonic() + age_s)
+        return cls(device_id, STALE, etag, head, _json(reported), time.monotonic() + age_s)
 
     def body(self) -> bytes:
         """The JSON body, with the server's time now (a device measures its clock by it)."""
@@ -108,7 +110,6 @@ class TwinCache:
             return None
         device_id, stamp = found
         if self.hub.stamp(device_id) != stamp:  # notified since: the token is checked again
-            del self._devices[digest]
             return None
         served = self._served.get(device_id)
         if served is None or served.stamp != stamp or time.monotonic() >= served.expires_at:
@@ -119,12 +120,15 @@ class TwinCache:
         """Keep ``served``, read when the device's stamp was ``stamp`` (None: not known).
 
         Kept only if the stamp is still the same: a notification during the read may mean
-        that the read saw the state before the change.
+        that the read saw the state before the change. Then the answer is returned stamped
+        ``STALE`` (a long-poll reads again at once), and only its token's device is kept, so
+        that the next read knows the stamp to compare with.
         """
         current = self.hub.stamp(served.device_id)
-        served = replace(served, stamp=current)
         if stamp is None or stamp != current:
-            return served
+            _bounded_put(self._devices, digest, (served.device_id, STALE))
+            return replace(served, stamp=STALE)
+        served = replace(served, stamp=current)
         _bounded_put(self._devices, digest, (served.device_id, current))
         _bounded_put(self._served, served.device_id, served)
         return served
