@@ -34,6 +34,7 @@ from starlette.requests import HTTPConnection
 from . import authz
 from .admission import SESSION_COOKIE as SESSION_COOKIE
 from .admission import Places
+from .db.engine import run_after_commit
 from .db.models import AuthTokenRow, DeviceRow, UserRow
 from .errors import AppError
 from .push.hub import TwinHub
@@ -94,13 +95,18 @@ async def admitted(request: Request) -> AsyncIterator[None]:
 def get_session(
     request: Request, _place: Annotated[None, Depends(admitted, scope="function")]
 ) -> Iterator[Session]:
-    """One database session per request: commit on success, roll back on error."""
+    """One database session per request: commit on success, roll back on error.
+
+    What a route gave :func:`~.db.engine.after_commit` runs after the commit, before the
+    answer is sent.
+    """
     session: Session = request.app.state.sessions()
     try:
         yield session
     except AppError as exc:
         if exc.keep_writes:
             session.commit()
+            run_after_commit(session)
         else:
             session.rollback()
         raise
@@ -109,6 +115,7 @@ def get_session(
         raise
     else:
         session.commit()
+        run_after_commit(session)
     finally:
         session.close()
 

@@ -6,8 +6,9 @@ uploads) and api/twin.py (its state and the signing key).
 
 from __future__ import annotations
 
-from fastapi import APIRouter, BackgroundTasks, status
+from fastapi import APIRouter, status
 
+from ..db.engine import after_commit
 from ..db.models import DeviceRow
 from ..deps import CurrentUser, RequireAdmin, SessionDep, SigningKeyDep, TwinHubDep
 from ..schemas.devices import DeviceCreate, DeviceListItem, DeviceOut, DeviceWithToken
@@ -49,7 +50,6 @@ def list_devices(
 @router.post("/{device_id}/rotate-token", responses=documented(status_404="No such device."))
 def rotate_token(
     device_id: int,
-    background: BackgroundTasks,
     session: SessionDep,
     admin: RequireAdmin,
     hub: TwinHubDep,
@@ -57,5 +57,5 @@ def rotate_token(
     """Give a device a new token; the old one stops working at once."""
     device, token = devices.rotate_token(session, device_id=device_id, actor=actor_of(user=admin))
     # The twin's kept answers know the old token: after the commit, they are dropped.
-    background.add_task(hub.notify, [device.id])
+    after_commit(session, hub.notify, [device.id])
     return _with_token(device, token)

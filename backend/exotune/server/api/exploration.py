@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Header, Query, Request, status
+from fastapi import APIRouter, Header, Query, Request, status
 
+from ..db.engine import after_commit
 from ..deps import (
     CurrentUser,
     RequireClinician,
@@ -78,7 +79,6 @@ def explore_threshold_set(
 )
 def revoke_grant(
     grant_id: int,
-    background: BackgroundTasks,
     session: SessionDep,
     user: RequireClinician,
     key: SigningKeyDep,
@@ -86,7 +86,7 @@ def revoke_grant(
 ) -> GrantOut:
     """End a pending or in-force grant: the device reverts to the approved set."""
     found = exploration.revoke(session, grant_id=grant_id, user=user)
-    background.add_task(hub.notify, twin.device_of_session(session, session_id=found.session_id))
+    after_commit(session, hub.notify, twin.device_of_session(session, session_id=found.session_id))
     return GrantOut.model_validate(exploration_views.grant_view(session, found, key=key))
 
 

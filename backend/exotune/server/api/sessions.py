@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, BackgroundTasks, File, Form, Query, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from sqlalchemy.orm import Session
 
+from ..db.engine import after_commit
 from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.trial_import import TrialImportOut
 from ..schemas.trials import SessionCreate, SessionListItem, SessionOut, TrialBrief, TrialOut
@@ -30,7 +31,6 @@ _ENDED = documented(status_409="The session has ended.")
 )
 def create_session(
     body: SessionCreate,
-    background: BackgroundTasks,
     session: SessionDep,
     user: CurrentUser,
     hub: TwinHubDep,
@@ -43,7 +43,7 @@ def create_session(
     visit = sessions.create_session(
         session, session_in=body, user_id=user.id, actor=actor_of(user=user)
     )
-    background.add_task(hub.notify, twin.device_of_session(session, session_id=visit.id))
+    after_commit(session, hub.notify, twin.device_of_session(session, session_id=visit.id))
     return SessionOut.model_validate(visit)
 
 
@@ -92,28 +92,26 @@ def get_session(session_id: int, session: SessionDep, _user: CurrentUser) -> Ses
 )
 def end_session(
     session_id: int,
-    background: BackgroundTasks,
     session: SessionDep,
     user: CurrentUser,
     hub: TwinHubDep,
 ) -> SessionOut:
     """End a session (no trial may be recording); it then takes no new trials."""
     sessions.end_session(session, session_id=session_id, actor=actor_of(user=user))
-    background.add_task(hub.notify, twin.device_of_session(session, session_id=session_id))
+    after_commit(session, hub.notify, twin.device_of_session(session, session_id=session_id))
     return _with_trials(session, session_id)
 
 
 @router.post("/{session_id}/trials", status_code=status.HTTP_201_CREATED, responses=_404 | _ENDED)
 def start_trial(
     session_id: int,
-    background: BackgroundTasks,
     session: SessionDep,
     user: CurrentUser,
     hub: TwinHubDep,
 ) -> TrialOut:
     """Start the next trial of a session (status recording)."""
     trial = sessions.start_trial(session, session_id=session_id, actor=actor_of(user=user))
-    background.add_task(hub.notify, twin.device_of_session(session, session_id=session_id))
+    after_commit(session, hub.notify, twin.device_of_session(session, session_id=session_id))
     return TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial.id))
 
 

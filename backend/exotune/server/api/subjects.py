@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Query, status
+from fastapi import APIRouter, Query, status
 
+from ..db.engine import after_commit
 from ..deps import CurrentUser, RequireClinician, SessionDep, TwinHubDep
 from ..schemas.subjects import SubjectCreate, SubjectOut, SubjectTrialOut, SubjectUpdate
 from ..services import subjects, twin
@@ -82,7 +83,6 @@ def list_subject_trials(
 def update_subject(
     subject_id: int,
     body: SubjectUpdate,
-    background: BackgroundTasks,
     session: SessionDep,
     user: RequireClinician,
     hub: TwinHubDep,
@@ -92,5 +92,5 @@ def update_subject(
         session, subject_id=subject_id, changes=body, actor=actor_of(user=user)
     )
     # The signed document names the subject's code: its devices get it re-issued.
-    background.add_task(hub.notify, twin.devices_following(session, subject_id=subject.id))
+    after_commit(session, hub.notify, twin.devices_following(session, subject_id=subject.id))
     return SubjectOut.model_validate(subjects.subject_view(session, subject=subject))

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Header, Request, Response, status
+from fastapi import APIRouter, Header, Request, Response, status
 
+from ..db.engine import after_commit
 from ..deps import (
     CurrentUser,
     RequireClinician,
@@ -85,7 +86,6 @@ def propose_threshold_set(
 def approve_threshold_set(
     set_id: int,
     body: ApprovalIn,
-    background: BackgroundTasks,
     request: Request,
     session: SessionDep,
     current: RequireClinicianAuth,
@@ -109,7 +109,7 @@ def approve_threshold_set(
         allow_self_approval=settings.allow_self_approval,
     )
     # Devices in a session of this subject get the new document: wake them after the commit.
-    background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
+    after_commit(session, hub.notify, twin.devices_following(session, subject_id=row.subject_id))
     return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))
 
 
@@ -120,7 +120,6 @@ def approve_threshold_set(
 def reject_threshold_set(
     set_id: int,
     body: RejectionIn,
-    background: BackgroundTasks,
     session: SessionDep,
     user: RequireClinician,
     hub: TwinHubDep,
@@ -128,5 +127,5 @@ def reject_threshold_set(
     """Reject a proposed set, with the reason; its exploration grant ends (the device reverts)."""
     row = approvals.reject(session, set_id=set_id, user=user, reason=body.reason)
     # A device exploring it (a session of this subject) loses it: wake it after the commit.
-    background.add_task(hub.notify, twin.devices_following(session, subject_id=row.subject_id))
+    after_commit(session, hub.notify, twin.devices_following(session, subject_id=row.subject_id))
     return ThresholdSetOut.model_validate(threshold_sets.set_view(session, row))

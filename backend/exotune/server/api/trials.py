@@ -6,6 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, BackgroundTasks, Query, Response, status
 
+from ..db.engine import after_commit
 from ..deps import CurrentUser, SessionDep, TwinHubDep
 from ..schemas.labels import LabelCreate, LabelOut
 from ..schemas.trials import SamplesOut, TrialOut
@@ -37,7 +38,7 @@ def stop_trial(
 ) -> TrialOut:
     """Stop a recording trial (again: no change)."""
     sessions.stop_trial(session, trial_id=trial_id, actor=actor_of(user=user))
-    background.add_task(hub.notify, twin.device_of_trial(session, trial_id=trial_id))
+    after_commit(session, hub.notify, twin.device_of_trial(session, trial_id=trial_id))
     out = TrialOut.model_validate(sessions.trial_summary(session, trial_id=trial_id))
     background.add_task(live_hub.publish, trial_id, live.trial(out.model_dump(mode="json")))
     for target, notice in scoreboard.notices(session, trial_id=trial_id):

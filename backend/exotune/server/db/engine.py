@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -11,6 +12,8 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from ..settings import Settings
+
+log = logging.getLogger(__name__)
 
 
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
@@ -104,13 +107,37 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
+_AFTER_COMMIT = "exotune.after_commit"
+
+
+def after_commit(session: Session, action: Callable[..., object], *args: Any) -> None:
+    """Have ``action(*args)`` run once ``session``'s transaction has committed.
+
+    A request's session commits before the answer is sent (deps.get_session), and so do
+    these actions: whoever got the answer of a change can rely on them having run (the
+    device twin's notification, push/hub.py: the next poll of the device reads the change).
+    Nothing runs if the transaction rolls back.
+    """
+    session.info.setdefault(_AFTER_COMMIT, []).append((action, args))
+
+
+def run_after_commit(session: Session) -> None:
+    """Run the actions :func:`after_commit` gave ``session`` (call right after its commit)."""
+    for action, args in session.info.pop(_AFTER_COMMIT, ()):
+        try:
+            action(*args)
+        except Exception:  # committed already: the answer stands; the failure is logged
+            log.exception("an action after the commit failed: %r", action)
+
+
 @contextmanager
 def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
-    """One unit of work: commit on success, roll back on any error."""
+    """One unit of work: commit on success (then its after-commit actions), roll back on error."""
     session = factory()
     try:
         yield session
         session.commit()
+        run_after_commit(session)
     except BaseException:
         session.rollback()
         raise

@@ -1,14 +1,19 @@
 """In-process wake-ups for the device twin: a version counter per device, and listeners.
 
 Routes call :meth:`TwinHub.notify` with the devices whose desired state a committed change
-may have altered (as a background task, so after the commit). Waiting long-polls wake at
-once; listeners (the MQTT publisher) hear of it too. The hub only says "look again": what
-the desired state *is* always comes from the database, so a wasted wake-up costs one query
-and a missed one (a change made by another process) is caught by the waiters' periodic
-re-check. With a relay attached (``EXOTUNE_REDIS_URL``: push/relay.py) every
-notification also goes to the other processes, whose waiters wake at once
-(:meth:`TwinHub.receive`; their listeners are not called: the notifying process's
-MQTT publisher has published already).
+may have altered (``db.engine.after_commit``: after the commit, before the answer is sent,
+so whoever got the answer finds the device notified). Waiting long-polls wake at once;
+listeners (the MQTT publisher) hear of it too; the twin's answers kept in memory
+(push/twin_cache.py) compare their device's :meth:`TwinHub.stamp` and are read again. The
+hub only says "look again": what the desired state *is* always comes from the database, so
+a wasted wake-up costs one read. A change made by another process reaches this one through
+a relay (``EXOTUNE_REDIS_URL``: push/relay.py; :meth:`TwinHub.receive`, without calling the
+listeners: the notifying process's MQTT publisher has published already) or from the audit
+log (push/twin_watch.py: :meth:`TwinHub.wake_local`, :meth:`TwinHub.wake_all`).
+
+A notification from a worker thread reaches the loop by ``call_soon_threadsafe``, ahead of
+the route's own completion, which comes the same way: the version changes before the
+answer of the route that notified is sent.
 
 The waiting side runs on the event loop; ``notify`` may be called from any thread.
 """
