@@ -41,7 +41,7 @@ from pathlib import Path
 
 import httpx
 
-from live_server import free_port, postgres_database, running_server
+from live_server import exotune_command, free_port, postgres_database, running_server
 from machine import cpu_model
 
 API = "/api/v1"
@@ -227,6 +227,8 @@ def main() -> None:
         env = dict(os.environ) | {"EXOTUNE_LOG_FORMAT": args.log_format}
         if db_url is not None:
             env["EXOTUNE_DATABASE_URL"] = db_url
+            subprocess.run([exotune_command(), "db", "upgrade"], env=env, check=True,
+                           capture_output=True)  # fmt: skip
         print(
             f"  database: {'PostgreSQL' if db_url else 'SQLite (embedded)'}, "
             f"EXOTUNE_LOG_FORMAT={args.log_format}"
@@ -236,6 +238,7 @@ def main() -> None:
                 figures.append(
                     wrk("bare", bare + "/hello", connections=c, seconds=seconds, headers={})
                 )
+        (workdir / "data").mkdir()
         with running_server(workdir / "data", env, admin=ADMIN) as (url, _pid):
             devices = provision(url, args.devices)
             path = API + "/device/state"

@@ -21,13 +21,16 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, BackgroundTasks, Header, Query, Request, Response
+from fastapi import APIRouter, BackgroundTasks, Request, Response
+from pydantic import Field, TypeAdapter, ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from .. import push
 from ..db.engine import transaction
 from ..deps import DEVICE_SCHEME, DeviceAuth, SessionDep, SigningKeyDep, device_token_of
+from ..errors import InvalidInputError
+from ..handlers import describe_validation_errors
 from ..push.hub import TwinHub
 from ..push.twin_cache import Served, TwinCache
 from ..schemas.twin import ReportIn, ReportOut, SigningKeyOut, TwinOut
@@ -106,33 +109,64 @@ def _not_modified(etag: str) -> Response:
     return Response(status_code=304, headers={"ETag": etag} | _NO_CACHE)
 
 
+#: ``?wait=``, read without FastAPI's parameter machinery (deps.device_token_of says why).
+_WAIT = TypeAdapter(
+    Annotated[
+        float,
+        Field(
+            ge=0,
+            le=60,
+            description="With If-None-Match: hold the request up to this many seconds until "
+            "the desired state changes (then 304).",
+        ),
+    ]
+)
+_PARAMETERS = [
+    {
+        "name": "wait",
+        "in": "query",
+        "required": False,
+        "schema": _WAIT.json_schema() | {"default": 0, "title": "Wait"},
+        "description": _WAIT.json_schema()["description"],
+    },
+    {
+        "name": "if-none-match",
+        "in": "header",
+        "required": False,
+        "schema": {"type": "string", "title": "If-None-Match"},
+        "description": "The ETag of the desired state the device holds.",
+    },
+]
+
+
+def _wait_of(request: Request) -> float:
+    """The request's ``?wait=`` in seconds (0 without), or 422 as FastAPI words it."""
+    raw = request.query_params.get("wait")
+    if raw is None:
+        return 0.0
+    try:
+        return float(_WAIT.validate_python(raw))
+    except ValidationError as exc:
+        located = [{**e, "loc": ("query", "wait")} for e in exc.errors(include_url=False)]
+        raise InvalidInputError(describe_validation_errors(located)) from None
+
+
 @router.get(
     "/state",
     response_model=TwinOut,
-    # The device's token, read without a dependency (deps.device_token_of says why).
-    openapi_extra={"security": [{DEVICE_SCHEME: []}]},
+    # The token and the parameters are read without dependencies (deps.device_token_of).
+    openapi_extra={"security": [{DEVICE_SCHEME: []}], "parameters": _PARAMETERS},
     responses=documented(
         status_304="The desired state is still the one named by If-None-Match.",
+        status_422="A wait that is not a number of seconds from 0 to 60.",
         status_429="Two requests of this device wait already; retry after Retry-After.",
     ),
 )
-async def get_state(
-    request: Request,
-    wait: Annotated[
-        float,
-        Query(
-            ge=0,
-            le=60,
-            description="With If-None-Match: hold the request up to this many seconds "
-            "until the desired state changes (then 304).",
-        ),
-    ] = 0,
-    if_none_match: Annotated[
-        str | None, Header(description="The ETag of the desired state the device holds.")
-    ] = None,
-) -> Response:
+async def get_state(request: Request) -> Response:
     """Return the device's twin: desired state (signed threshold document, trial), reported."""
     token = device_token_of(request)
+    wait = _wait_of(request)
+    if_none_match = request.headers.get("if-none-match")
     key: SigningKey = request.app.state.signing_key
     digest = token_digest(token)
     served = await _current(request, key, token, digest)
