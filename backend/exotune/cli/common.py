@@ -6,8 +6,11 @@ files, bad options) print one ``error: …`` line on stderr and exit 2 (:func:`u
 
 The command modules import this one; it imports none of them (tests/cli/test_cli_layering.py).
 The server stack (SQLAlchemy, the settings, the services) is imported inside the functions
-that use it, here and in the command modules: ``exotune --help``, the research commands and
-the device client start without loading it.
+that use it, here and in the command modules: the research commands and the device client
+start without loading it. The numeric stack (numpy, scipy, scikit-learn, scikit-optimize and
+the core modules built on them) is imported inside the commands too: ``exotune --help`` and
+``exotune <group> --help`` load typer, rich and :mod:`exotune.core.types` only
+(tests/cli/test_startup_imports.py; docs/cli.md, "Start-up").
 """
 
 from __future__ import annotations
@@ -21,24 +24,19 @@ from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
 import typer
 import typer.core
 from rich.console import Console, ConsoleDimensions
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ..core import trialio
-from ..core.accuracy import AccuracyConfig
-from ..core.misalignment import MisalignmentError
-from ..core.training import TrainingError
-from ..core.trial import Trial
 from ..core.types import EXO_MODELS, ThresholdSet
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
-    from ..core.accuracy import Counts
+    from ..core.accuracy import AccuracyConfig, Counts
+    from ..core.trial import Trial
     from ..server.db.models import UserRow
     from ..server.schemas.subjects import SubjectCreate
     from ..server.settings import Settings
@@ -76,8 +74,6 @@ stderr = WideOffTerminal(stderr=True)
 
 ExoOpt = Annotated[str, typer.Option("--exo", help=f"Exoskeleton model: {', '.join(EXO_MODELS)}.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
-#: The accuracy window's defaults (ARCHITECTURE 2.3): 1.0 s early, one stride late.
-DEFAULT_WINDOW = AccuracyConfig()
 EarlyOpt = Annotated[
     float,
     typer.Option(
@@ -121,6 +117,8 @@ _flags_take_no_value()
 
 def accuracy_config(early_s: float, late_strides: float) -> AccuracyConfig:
     """The accuracy window of ``--early-s`` / ``--late-strides``; a bad value is a usage error."""
+    from ..core.accuracy import AccuracyConfig  # the numeric stack: imported on use
+
     try:
         return AccuracyConfig(early_s=early_s, late_strides=late_strides)
     except ValueError as exc:
@@ -214,16 +212,15 @@ def window_dict(window: AccuracyConfig) -> dict[str, float]:
 
 @contextmanager
 def user_errors() -> Iterator[None]:
-    """Turn errors a user can cause into one stderr line and exit code 2."""
+    """Turn errors a user can cause into one stderr line and exit code 2.
+
+    The core's errors (a bad trial file's TrialFormatError, TrainingError,
+    MisalignmentError) are ValueErrors, as UsageError is: one clause catches them without
+    importing the modules that define them.
+    """
     try:
         yield
-    except (
-        trialio.TrialFormatError,
-        TrainingError,
-        MisalignmentError,
-        UsageError,
-        ValueError,
-    ) as exc:
+    except ValueError as exc:
         stderr.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except OSError as exc:
@@ -252,11 +249,14 @@ def jsonable(value: Any) -> Any:
         return {str(jsonable(k)): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
+    # A numpy value exists only once numpy is imported: no import of it here for a command
+    # whose values are plain.
+    np = sys.modules.get("numpy")
+    if np is not None and isinstance(value, np.ndarray):
         return [jsonable(v) for v in value.tolist()]
     if isinstance(value, Enum):
         return value.value
-    if isinstance(value, np.generic):
+    if np is not None and isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -303,6 +303,8 @@ def load_thresholds(path: Path | None, exo: str) -> ThresholdSet:
 
 def read_trials(files: Sequence[Path], json_mode: bool, label: str = "reading") -> list[Trial]:
     """Read trial files with a progress bar; the first bad file stops with its error."""
+    from ..core import trialio  # the numeric stack: imported on use
+
     if not files:
         raise UsageError("no trial files given")
     trials = []

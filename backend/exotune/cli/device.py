@@ -27,8 +27,6 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from ..core import trialio
-from ..core.events import grf_reference_level
 from ..core.types import DetectorConfig
 from .common import UsageError, check_exo, progress, stderr, stdout, user_errors
 
@@ -291,6 +289,8 @@ def _interrupt_on_sigterm() -> None:
 
 def _load_source(spec: str, *, exo: str, seed: int) -> SampleSource:
     """``none``, ``sim:typical|outlier``, ``csv:FILE`` or ``py:MODULE:FACTORY``."""
+    from ..core import trialio  # the numeric stack: imported on use (cli/common.py)
+    from ..core.events import grf_reference_level
     from ..device.sources import NoSource, TrialSource, simulated_source
 
     kind, _, rest = spec.partition(":")

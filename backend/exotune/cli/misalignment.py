@@ -14,29 +14,14 @@ import json
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from ..core import trialio
-from ..core.misalignment import (
-    PAPER_TABLE_II,
-    MisalignmentError,
-    MisalignmentWeights,
-    reference_cycle,
-)
-from ..core.misalignment.proof import (
-    cross_validate_fit,
-    fit_on_trials,
-    judge_weights,
-    mapped_trial,
-)
-from ..core.trial import Trial
 from ..core.types import Mode, ThresholdSet
-from ..core.verdict import Verdict
 from .common import (
     ExoOpt,
     FilesArg,
@@ -52,6 +37,11 @@ from .common import (
     user_errors,
 )
 from .tuning import print_verdict
+
+if TYPE_CHECKING:
+    from ..core.misalignment import MisalignmentWeights
+    from ..core.trial import Trial
+    from ..core.verdict import Verdict
 
 map_app = typer.Typer(help="Misalignment mapping (paper eqs. 1-4): fit weights, apply them.")
 
@@ -70,6 +60,10 @@ def map_fit(
     json_mode: JsonOpt = False,
 ) -> None:
     """Fit misalignment-mapping weights, and judge them on trials they were not fitted on."""
+    # The numeric stack: imported on use (`exotune --help` loads none of it; cli/common.py).
+    from ..core.misalignment import MisalignmentError, reference_cycle
+    from ..core.misalignment.proof import cross_validate_fit, fit_on_trials
+
     with user_errors():
         exo = check_exo(exo)
         try:
@@ -135,6 +129,8 @@ def map_apply(
     json_mode: JsonOpt = False,
 ) -> None:
     """Write copies of trials with the thigh angle corrected — only if it does no harm there."""
+    from ..core import trialio  # imported on use, as in map_fit
+
     with user_errors():
         exo = check_exo(exo)
         weights = _weights(weights_file, preset)
@@ -228,6 +224,8 @@ def _other_exo(
 
 def _judge(trials: list[Trial], weights: MisalignmentWeights, exo: str) -> Verdict | None:
     """The mapping judged on the labelled trials with the defaults of ``exo`` (None: unlabelled)."""
+    from ..core.misalignment.proof import judge_weights
+
     if not all(t.is_labelled for t in trials):
         return None
     return judge_weights(trials, weights, ThresholdSet.default(exo))
@@ -235,6 +233,9 @@ def _judge(trials: list[Trial], weights: MisalignmentWeights, exo: str) -> Verdi
 
 def _mapped(path: Path, trial: Trial, weights: MisalignmentWeights) -> Trial:
     """A copy of the trial with its thigh angle mapped; UsageError if it leaves the valid range."""
+    from ..core.misalignment import MisalignmentError
+    from ..core.misalignment.proof import mapped_trial
+
     try:
         return mapped_trial(trial, weights)
     except MisalignmentError as exc:
@@ -256,6 +257,8 @@ def _mapped_paths(files: Sequence[Path], out_dir: Path) -> list[Path]:
 
 
 def _weights(weights_file: Path | None, preset: str | None) -> MisalignmentWeights:
+    from ..core.misalignment import PAPER_TABLE_II, MisalignmentWeights
+
     if (weights_file is None) == (preset is None):
         raise UsageError("give exactly one of --weights FILE or --preset paper")
     if preset is not None:

@@ -8,16 +8,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from ..core import trialio
-from ..core.accuracy import AccuracyReport, report_dict
-from ..core.pipeline import evaluate
-from ..core.sim import simulate_cohort
 from ..core.types import TRANSITIONS, ThresholdSet
 from .common import (
     ExoOpt,
@@ -30,6 +26,9 @@ from .common import (
     stdout,
     user_errors,
 )
+
+if TYPE_CHECKING:
+    from ..core.accuracy import AccuracyReport
 
 
 def simulate(
@@ -55,6 +54,10 @@ def simulate(
     json_mode: JsonOpt = False,
 ) -> None:
     """Simulate labelled trials of a cohort (for tests and demos; files say 'source: simulated')."""
+    # The numeric stack: imported on use (`exotune --help` loads none of it; cli/common.py).
+    from ..core import trialio
+    from ..core.sim import simulate_cohort
+
     with user_errors():
         exo = check_exo(exo)
         if profile not in ("typical", "outlier", "mixed"):
@@ -102,6 +105,10 @@ def demo(
     json_mode: JsonOpt = False,
 ) -> None:
     """Simulate a small cohort and show the default thresholds' accuracy per transition."""
+    from ..core.accuracy import AccuracyReport, report_dict  # imported on use, as above
+    from ..core.pipeline import evaluate
+    from ..core.sim import simulate_cohort
+
     with user_errors():
         exo = check_exo(exo)
         thresholds = ThresholdSet.default(exo)

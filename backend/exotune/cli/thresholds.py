@@ -9,19 +9,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from ..core.accuracy import AccuracyReport, report_dict
-from ..core.pipeline import evaluate
-from ..core.types import TRANSITIONS, ThresholdSet
+from ..core.types import DEFAULT_EARLY_S, DEFAULT_LATE_STRIDES, TRANSITIONS, ThresholdSet
 from .common import (
-    DEFAULT_WINDOW,
     EarlyOpt,
     ExoOpt,
     FilesArg,
@@ -41,6 +37,9 @@ from .common import (
     window_dict,
 )
 
+if TYPE_CHECKING:
+    from ..core.accuracy import AccuracyReport
+
 
 def evaluate_cmd(
     files: FilesArg,
@@ -49,11 +48,15 @@ def evaluate_cmd(
         Path | None,
         typer.Option("--thresholds", help="Threshold set JSON (default: paper Table I)."),
     ] = None,
-    early_s: EarlyOpt = DEFAULT_WINDOW.early_s,
-    late_strides: LateOpt = DEFAULT_WINDOW.late_strides,
+    early_s: EarlyOpt = DEFAULT_EARLY_S,
+    late_strides: LateOpt = DEFAULT_LATE_STRIDES,
     json_mode: JsonOpt = False,
 ) -> None:
     """Accuracy per transition (paper eq. 10), false switches and time in a wrong mode."""
+    # The numeric stack: imported on use (`exotune --help` loads none of it; cli/common.py).
+    from ..core.accuracy import report_dict
+    from ..core.pipeline import evaluate
+
     with user_errors():
         exo = check_exo(exo)
         window = accuracy_config(early_s, late_strides)
@@ -118,6 +121,8 @@ def train(
 
 def accuracy_table(report: AccuracyReport, *, title: str) -> Table:
     """Per-transition accuracy with the pooled row."""
+    import numpy as np
+
     table = Table(title=title)
     table.add_column("transition")
     table.add_column("accuracy", justify="right")
@@ -140,6 +145,8 @@ def feel_table(
     report: AccuracyReport, *, title: str = "False switches and time in a wrong mode"
 ) -> Table:
     """What the user feels: false switches, time in a wrong mode per labelled mode, delays."""
+    import numpy as np
+
     table = Table(title=title, caption_justify="left")
     table.add_column("labelled mode")
     table.add_column("labelled", justify="right")

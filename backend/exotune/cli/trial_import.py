@@ -18,7 +18,6 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from ..core.recordings import MAPPING_LEGS, ColumnMapping, ImportReport, find_files
 from .common import (
     JsonOpt,
     UsageError,
@@ -35,6 +34,7 @@ from .common import (
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session
 
+    from ..core.recordings import ColumnMapping, ImportReport
     from ..server.db.models import SubjectRow, UserRow, VisitSessionRow
     from ..server.schemas.subjects import SubjectCreate
     from ..server.services.trial_import import UploadedFile
@@ -183,6 +183,8 @@ def import_trials_cmd(
 
 def _check_options(folder: Path, *, leg: str | None, dry_run: bool, as_email: str | None) -> None:
     """Refuse a bad --leg, a folder that is none, and a real import without --as."""
+    from ..core.recordings import MAPPING_LEGS  # the numeric stack: imported on use
+
     if leg is not None and leg not in MAPPING_LEGS:
         raise UsageError(f"--leg must be left, right or unknown, got {leg!r}")
     if not folder.is_dir():
@@ -303,6 +305,7 @@ def _stored_subject(session: Session, target: _Target, user: UserRow) -> Subject
 
 def _trial_paths(folder: Path, mapping: ColumnMapping | None) -> list[Path]:
     """The folder's trial files: exotune files, or those the mapping names (at most MAX_FILES)."""
+    from ..core.recordings import find_files
     from ..server.services.trial_import import MAX_FILES
 
     patterns = EXOTUNE_FILES if mapping is None else (*mapping.files, "*.parquet")

@@ -16,9 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from ..core.trial import Trial
-from ..core.tuning.objective import DEFAULT_VARIANT
-from ..core.types import Pair, ThresholdSet
+from ..core.types import DEFAULT_OBJECTIVE, Pair, ThresholdSet
 from .common import (
     ExoOpt,
     JsonOpt,
@@ -35,6 +33,7 @@ from .common import (
 )
 
 if TYPE_CHECKING:
+    from ..core.trial import Trial
     from ..core.tuning import MultiPairResult, PopulationStats
 
 
@@ -74,7 +73,7 @@ def tune_cmd(
         typer.Option(
             "--objective", help="strict (default), guarded or paper (Algorithm 2 exactly)."
         ),
-    ] = DEFAULT_VARIANT,
+    ] = DEFAULT_OBJECTIVE,
     out_file: Annotated[
         Path | None, typer.Option("--out", help="Write the tuned threshold set JSON here.")
     ] = None,

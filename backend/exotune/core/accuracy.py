@@ -27,7 +27,15 @@ import numpy.typing as npt
 from .events import EventKind, EventStream
 from .fsm import Timeline
 from .trial import Trial, gt_transitions
-from .types import MODES, TRANSITIONS, UNLABELLED, Mode, Transition
+from .types import (
+    DEFAULT_EARLY_S,
+    DEFAULT_LATE_STRIDES,
+    MODES,
+    TRANSITIONS,
+    UNLABELLED,
+    Mode,
+    Transition,
+)
 
 FALLBACK_WINDOW_S = 1.2
 FloatArray = npt.NDArray[np.float64]
@@ -46,9 +54,9 @@ class AccuracyConfig:
     one-step delay" (ARCHITECTURE 2.3).
     """
 
-    early_s: float = 1.0
+    early_s: float = DEFAULT_EARLY_S
     window_s: float | None = None
-    late_strides: float = 1.0
+    late_strides: float = DEFAULT_LATE_STRIDES
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.early_s) and self.early_s >= 0):

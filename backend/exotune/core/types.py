@@ -38,6 +38,19 @@ MODES: tuple[Mode, ...] = (Mode.WALK, Mode.SIT, Mode.STAIR_ASCENT, Mode.STAIR_DE
 MODE_CODES: dict[Mode, int] = {m: i for i, m in enumerate(MODES)}
 UNLABELLED = -1
 
+#: The accuracy window's defaults (ARCHITECTURE 2.3): a switch up to 1.0 s before the label,
+#: or up to one gait cycle after it, counts. core.accuracy.AccuracyConfig's defaults; here,
+#: beside the other domain constants, so that the command line shows them without importing
+#: the numeric modules.
+DEFAULT_EARLY_S = 1.0
+DEFAULT_LATE_STRIDES = 1.0
+
+#: Tuning's objective variants (core.tuning.objective): Algorithm 2 exactly, with the guard,
+#: with the guard and switch costs; and the one tuning minimizes unless told otherwise. Here
+#: for the same reason as the accuracy window's defaults.
+OBJECTIVE_VARIANTS = ("paper", "guarded", "strict")
+DEFAULT_OBJECTIVE = "strict"
+
 
 class Transition(StrEnum):
     """The six walk-to-other (and back) transitions, written as in the paper."""

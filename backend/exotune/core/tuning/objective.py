@@ -54,7 +54,16 @@ from ..events import EventKind, swing_confirmed
 from ..fsm import next_state, transition_rule
 from ..pipeline import ProcessedTrial
 from ..trial import gt_transitions
-from ..types import MODE_CODES, MODES, UNLABELLED, Mode, Pair, ThresholdSet
+from ..types import (
+    DEFAULT_OBJECTIVE,
+    MODE_CODES,
+    MODES,
+    OBJECTIVE_VARIANTS,
+    UNLABELLED,
+    Mode,
+    Pair,
+    ThresholdSet,
+)
 from .result import TuningError
 
 C1 = 0.005
@@ -69,9 +78,9 @@ REGULARIZATION: dict[Pair, tuple[float, str]] = {
 }
 
 #: Objective variants: Algorithm 2 exactly, with the guard, with the guard and switch costs.
-VARIANTS = ("paper", "guarded", "strict")
+VARIANTS = OBJECTIVE_VARIANTS
 #: The variant tuning minimizes unless told otherwise.
-DEFAULT_VARIANT = "strict"
+DEFAULT_VARIANT = DEFAULT_OBJECTIVE
 
 _WALK = MODE_CODES[Mode.WALK]
 _N_STATES = len(MODES)

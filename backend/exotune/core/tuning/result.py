@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from ..accuracy import AccuracyReport, report_dict
-from ..types import Pair, ThresholdSet
+from ..types import DEFAULT_OBJECTIVE, Pair, ThresholdSet
 from .errors import TuningError
 
 __all__ = ["TuningError", "TuningResult", "trace_row"]
@@ -70,7 +70,7 @@ class TuningResult:
     best_j: float
     trace: list[dict[str, Any]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
-    objective: str = "strict"  # objective.DEFAULT_VARIANT (that module imports this one)
+    objective: str = DEFAULT_OBJECTIVE
     proof: Verdict | None = None
 
     @property
