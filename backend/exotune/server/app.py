@@ -54,7 +54,7 @@ from .jobs.step_sweep import sweep_runs
 from .metrics import Metrics, install_metrics_route
 from .middleware import BodyLimitMiddleware, NoSniffMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
-from .push import MqttPublisher, relay
+from .push import MqttPublisher, mqtt_chunks, relay
 from .push.live import LiveHub
 from .services import exploration_end
 from .services import jobs as jobs_service
@@ -184,9 +184,13 @@ def _lifespan(
         app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
         queue, sweeper = _start_job_queue(app, settings)
         stepper = asyncio.create_task(_step_sweep(app, queue))
+        # Chunks over MQTT (None unless EXOTUNE_MQTT_ACCEPT_CHUNKS): after the live hub.
+        app.state.mqtt_chunks = mqtt_chunks.start(settings, app.state)
         try:
             yield
         finally:
+            if app.state.mqtt_chunks is not None:
+                await asyncio.to_thread(app.state.mqtt_chunks.stop)
             await asyncio.to_thread(app.state.shadow.stop)
             live_hub.stop()
             await relay.stop(app.state.redis_bridge)

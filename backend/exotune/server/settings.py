@@ -325,6 +325,21 @@ class Settings(BaseSettings):
         "its own topic alone (deploy/mosquitto); else anyone could report for any device.",
     )
 
+    mqtt_accept_chunks: bool = Field(
+        default=False,
+        description="Store sample chunks devices publish on exotune/devices/<serial>/chunks/"
+        "<trial_id>/<seq> (a shared subscription: several API processes split them) and "
+        "acknowledge each on exotune/devices/<serial>/acks. As for reports, turn on only when "
+        "the broker authenticates devices and its ACL lets each write its own topics alone.",
+    )
+
+    mqtt_share_group: str = Field(
+        default="exotune",
+        description="The shared subscription's group ($share/<group>/…): the API processes of "
+        "one deployment share one group, and each chunk goes to one of them.",
+        pattern=r"^[A-Za-z0-9_.-]{1,64}$",
+    )
+
     @field_validator("mqtt_url")
     @classmethod
     def _mqtt_scheme(cls, value: str | None) -> str | None:

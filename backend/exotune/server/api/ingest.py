@@ -16,6 +16,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request, Response, status
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import State
 
 from ...device.chunks import IN_FORCE_HEADER
 from .. import authz
@@ -104,7 +105,15 @@ class Ingestion:
         It belongs with the app (``app.state``) but needs nothing at start-up; made here, the
         router stays self-contained.
         """
-        state = request.app.state
+        return cls.of_app(request.app.state)
+
+    @classmethod
+    def of_app(cls, state: State) -> Ingestion:
+        """The ingestion state of the app whose ``app.state`` this is (made on first use).
+
+        Made on the event loop, as by :meth:`of`: the MQTT ingestion (push/mqtt_chunks.py)
+        takes it in the lifespan.
+        """
         found: Ingestion | None = getattr(state, "ingestion", None)
         if found is None:
             settings: Settings = state.settings
@@ -135,6 +144,35 @@ def receive_chunk(
     to the shadow replay (services/shadow.py), which does not wait either.
     """
     device_id = ingestion.writer.authenticate(token)
+    return receive_device_chunk(
+        ingestion,
+        device_id=device_id,
+        trial_id=trial_id,
+        seq=seq,
+        media_type=media_type,
+        body=body,
+        live_hub=live_hub,
+        in_force=in_force,
+        shadow=shadow,
+    )
+
+
+def receive_device_chunk(
+    ingestion: Ingestion,
+    *,
+    device_id: int,
+    trial_id: int,
+    seq: int,
+    media_type: str,
+    body: bytes,
+    live_hub: LiveHub | None = None,
+    in_force: str | None = None,
+    shadow: ShadowService | None = None,
+) -> tuple[chunk_store.StoredChunk, bool]:
+    """:func:`receive_chunk` for a device authenticated already (over MQTT: by the broker).
+
+    The rate (429), the body (415/422), the store and the fan-out are :func:`receive_chunk`'s.
+    """
     ingestion.rate.take(device_id)
     encoded = ingest.encode(parse_chunk(media_type, body, in_force), seq=seq)
     stored, created = ingestion.writer.store(
