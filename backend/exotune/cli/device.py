@@ -72,6 +72,14 @@ TofuOpt = Annotated[
 MqttOpt = Annotated[
     str | None, typer.Option("--mqtt", help="Also follow the desired state over MQTT (mqtt://…).")
 ]
+TransportOpt = Annotated[
+    str,
+    typer.Option(
+        "--transport",
+        help="How chunks reach the server: http (PUT) or mqtt (published to the broker of "
+        "--mqtt, acknowledged by the server; docs/device-channel.md).",
+    ),
+]
 ChunkOpt = Annotated[
     float, typer.Option("--chunk-s", min=0.01, max=10.0, help="Seconds of samples per chunk.")
 ]
@@ -89,6 +97,7 @@ def _config(
     mqtt: str | None,
     chunk_s: float,
     long_poll_s: float,
+    transport: str = "http",
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
     from ..device.client import DeviceConfig
@@ -110,6 +119,10 @@ def _config(
             raise UsageError(
                 "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
             )
+    if transport not in ("http", "mqtt"):
+        raise UsageError(f"--transport must be http or mqtt, not {transport!r}")
+    if transport == "mqtt" and mqtt is None:
+        raise UsageError("--transport mqtt needs --mqtt URL (the broker chunks are sent to)")
     exo_model = check_exo(exo)
     key = _trust_anchor(server_key, state_dir, trust_on_first_use=trust_on_first_use)
     return DeviceConfig(
@@ -121,6 +134,7 @@ def _config(
         server_key=key,
         trust_on_first_use=trust_on_first_use,
         mqtt_url=mqtt,
+        upload_transport=transport,
         chunk_s=chunk_s,
         long_poll_s=long_poll_s,
     )
@@ -363,6 +377,7 @@ def run(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
+    transport: TransportOpt = "http",
     source: Annotated[
         str,
         typer.Option(
@@ -397,6 +412,7 @@ def run(
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,
+            transport=transport,
         )
         sample_source = _load_source(source, exo=config.exo_model, seed=0)
         reference = _calibration(source, sample_source, grf_reference)
@@ -479,6 +495,7 @@ def simulate(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
+    transport: TransportOpt = "http",
     chunk_s: ChunkOpt = 0.1,
     drain_timeout_s: Annotated[
         float, typer.Option("--drain-timeout-s", min=0.0, help="Wait for the spool to empty.")
@@ -502,6 +519,7 @@ def simulate(
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,
+            transport=transport,
         )
 
         def local_clock() -> float:

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
@@ -33,6 +33,9 @@ from .spool import Spool
 from .state import StateDir
 from .twin import TwinFollower, fetch_signing_key
 from .uploader import Attempt, Outcome, Uploader, backoff_s
+
+if TYPE_CHECKING:
+    from .mqtt_uploader import MqttUploader
 
 FIRMWARE = "exotune-device/0.1"
 NOT_CONTACTED = "not contacted yet"
@@ -52,6 +55,9 @@ class DeviceConfig:
     #: whoever answers first, a proxy in the middle included, is trusted). Off by default.
     trust_on_first_use: bool = False
     mqtt_url: str | None = None
+    #: How chunks reach the server: ``http`` (PUT, the default) or ``mqtt`` (through the
+    #: broker of ``mqtt_url``; device/mqtt_uploader.py).
+    upload_transport: str = "http"
     firmware: str = FIRMWARE
     chunk_s: float = 0.1
     long_poll_s: float = 30.0
@@ -138,7 +144,7 @@ class DeviceClient:
         self.clock = ServerClock(
             misc_http, local_clock=local_clock, refresh_s=config.clock_refresh_s
         )
-        self.uploader = Uploader(upload_http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        self.uploader = self._uploader(upload_http)
         self.follower = TwinFollower(
             poll_http,
             on_desired=self.handle_desired,
@@ -191,6 +197,20 @@ class DeviceClient:
             headers={"Authorization": f"Bearer {self.config.token}"},
             timeout=self.config.http_timeout_s,
         )
+
+    def _uploader(self, http: httpx.Client) -> Uploader | MqttUploader:
+        """The spool's sender: PUT over ``http``, or MQTT (``upload_transport="mqtt"``)."""
+        if self.config.upload_transport == "mqtt" and self.config.mqtt_url:
+            from .mqtt_uploader import MqttUploader  # paho only when MQTT is used (as .mqtt)
+
+            return MqttUploader(
+                self.config.mqtt_url,
+                serial=self.config.serial,
+                spool=self.spool,
+                rng=self.rng,
+                on_attempt=self._attempt,
+            )
+        return Uploader(http, self.spool, rng=self.rng, on_attempt=self._attempt)
 
     def _pinned_key(self) -> Ed25519PublicKey | None:
         pinned = self.state.pinned_key()

@@ -153,12 +153,18 @@ class Spool:
 
     def oldest(self) -> SpooledChunk | None:
         """The oldest chunk waiting, or None."""
+        found = self.oldest_chunks(1)
+        return found[0] if found else None
+
+    def oldest_chunks(self, limit: int) -> list[SpooledChunk]:
+        """The ``limit`` oldest chunks waiting, oldest first (a window of them in flight)."""
         with self._lock:
-            row = self._db.execute(
+            rows = self._db.execute(
                 "SELECT id, trial_id, seq, content_type, body, n_samples, created_at, attempts,"
-                " in_force FROM chunks ORDER BY id LIMIT 1"
-            ).fetchone()
-        return None if row is None else SpooledChunk(*row)
+                " in_force FROM chunks ORDER BY id LIMIT ?",
+                (limit,),
+            ).fetchall()
+        return [SpooledChunk(*row) for row in rows]
 
     def wait_for_chunk(self, timeout_s: float) -> SpooledChunk | None:
         """The oldest chunk, waiting up to ``timeout_s`` for one to be appended."""
