@@ -52,6 +52,7 @@ from bench_ingest import (
     start_trials,
     stored_exactly_once,
 )
+from exotune.server.push.mqtt_chunks import no_delay
 from live_server import free_port, running_server
 from machine import cpu_model, process_cpu_s
 
@@ -64,6 +65,7 @@ class Sent:
 
     latencies_s: list[float] = field(default_factory=list)
     statuses: dict[int, int] = field(default_factory=dict)
+    timeouts: int = 0  # waits of 5 s for an acknowledgement that did not come
 
 
 @contextmanager
@@ -75,7 +77,7 @@ def private_broker(root: Path) -> Iterator[str]:
     stay = "user root\n" if os.geteuid() == 0 else ""
     config.write_text(
         f"{stay}listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
-        "max_queued_messages 10000\n"
+        "max_queued_messages 10000\nset_tcp_nodelay true\n"
     )
     process = subprocess.Popen([binary, "-c", str(config)], stderr=subprocess.DEVNULL)
     time.sleep(0.5)
@@ -126,6 +128,7 @@ def send_mqtt(
     client.on_message = on_ack
     client.on_subscribe = lambda *_args: subscribed.set()
     client.connect(host, int(port))
+    no_delay(client)  # as device/mqtt_uploader.py does
     client.subscribe(f"exotune/devices/{serial}/acks", qos=1)
     client.loop_start()
     subscribed.wait(10)
@@ -133,7 +136,8 @@ def send_mqtt(
     try:
         while time.monotonic() < stop_at:
             with room:
-                room.wait_for(lambda: len(sent_at) < window, timeout=5)
+                if not room.wait_for(lambda: len(sent_at) < window, timeout=5):
+                    out.timeouts += 1
                 sent_at[seq] = time.perf_counter()
             topic = f"exotune/devices/{serial}/chunks/{trial_id}/{seq}"
             client.publish(topic, chunk_body(CASE, signals, seq, t_start), qos=1)
@@ -189,6 +193,7 @@ def run_case(
         "p99_ms": 1000 * float(np.percentile(latencies, 99)),
         "server_cpu_ms_per_chunk": 1000 * cpu_s / max(chunks, 1),
         "statuses": statuses,
+        "ack_timeouts": sum(r.timeouts for r in results),
         "problems": problems,
     }
 
@@ -245,7 +250,10 @@ def main() -> None:
             f"{row['server_cpu_ms_per_chunk']:.2f} |"
         )
     for row in rows:
-        print(f"{row['case']}: answers {row['statuses']}; read back: {row['problems'] or 'ok'}")
+        print(
+            f"{row['case']}: answers {row['statuses']}, {row['ack_timeouts']} acknowledgement "
+            f"timeouts; read back: {row['problems'] or 'ok'}"
+        )
 
 
 if __name__ == "__main__":

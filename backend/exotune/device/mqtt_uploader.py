@@ -24,6 +24,7 @@ import json
 import logging
 import queue
 import random
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -133,6 +134,9 @@ class MqttUploader:
         if reason_code.is_failure:
             self.stats.last_error = f"MQTT broker refused the connection ({reason_code})"
             return
+        sock = client.socket()  # Nagle off: a small chunk is sent at once (as the server's)
+        if isinstance(sock, socket.socket):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         client.subscribe(ack_topic(self.serial), qos=1)
 
     def _on_subscribe(self, *_args: Any) -> None:

@@ -46,7 +46,7 @@ from ..db.models import DeviceRow
 from ..errors import AppError
 from ..services.chunks import BINARY_MAGIC
 from ..settings import Settings
-from .mqtt import MAX_QUEUED_MESSAGES, BrokerAddress
+from .mqtt import BrokerAddress
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,8 @@ ACK_TOPIC = "exotune/devices/{serial}/acks"
 IN_FORCE_PROPERTY = "thresholds_in_force"
 WORKERS = 4
 MAX_PENDING = 2_000
+MAX_INFLIGHT_ACKS = 1_000
+MAX_QUEUED_ACKS = 10_000
 #: How long an unknown serial is not looked up again (a flood of them must not load the database).
 UNKNOWN_SERIAL_S = 10.0
 
@@ -100,6 +102,19 @@ def in_force_of(properties: Properties | None) -> str | None:
     return None
 
 
+def no_delay(client: mqtt.Client) -> None:
+    """Turn Nagle's algorithm off on the client's socket (paho leaves it on).
+
+    An acknowledgement is a small packet answering a small packet: with Nagle on both ends
+    and the peer's delayed ACK, each waited ~40 ms (measured: p50 96 ms per chunk on
+    loopback, docs/benchmarks.md). The broker needs ``set_tcp_nodelay true`` too
+    (deploy/mosquitto/mosquitto.conf).
+    """
+    sock = client.socket()
+    if isinstance(sock, socket.socket):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
 def ack_payload(chunk: ChunkMessage, status: int, **extra: Any) -> bytes:
     """The acknowledgement's JSON: trial, seq and the PUT's status (plus message, retry)."""
     body = {"trial_id": chunk.trial_id, "seq": chunk.seq, "status": status}
@@ -135,7 +150,11 @@ class MqttChunkIngest:
             self.client.username_pw_set(self.address.username, self.address.password)
         if self.address.tls:
             self.client.tls_set()
-        self.client.max_queued_messages_set(MAX_QUEUED_MESSAGES)
+        # Acknowledgements go out QoS 1: paho's defaults (20 in flight, the rest queued up to
+        # MAX_QUEUED_MESSAGES, then dropped) lost acknowledgements with 10 devices × 32
+        # chunks in flight, and the devices re-sent after their timeout.
+        self.client.max_inflight_messages_set(MAX_INFLIGHT_ACKS)
+        self.client.max_queued_messages_set(MAX_QUEUED_ACKS)
         self.client.reconnect_delay_set(min_delay=1, max_delay=30)
         self.client.on_connect = self._on_connect
         self.client.on_disconnect = self._on_disconnect
@@ -175,6 +194,7 @@ class MqttChunkIngest:
                 "MQTT broker %s refused the ingest connection: %s", self.address, reason_code
             )
             return
+        no_delay(client)
         client.subscribe(self.subscription, qos=1)
         log.info("taking device chunks from the MQTT broker %s", self.address)
 
