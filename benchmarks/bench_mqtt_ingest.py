@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,7 +53,7 @@ from bench_ingest import (
     stored_exactly_once,
 )
 from exotune.server.push.mqtt_chunks import no_delay
-from live_server import free_port, running_server
+from live_server import exotune_command, free_port, postgres_database, running_server
 from machine import cpu_model, process_cpu_s
 
 CASE = Case("binary", 500.0, 0.1)
@@ -204,8 +204,14 @@ def main() -> None:
     parser.add_argument("--devices", type=int, default=10)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--window", type=int, default=32)
+    parser.add_argument(
+        "--postgres",
+        metavar="ADMIN_URL",
+        help="run on a new database of this PostgreSQL server (postgresql://postgres@host/db) "
+        "instead of the embedded SQLite",
+    )
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(prefix="exotune-bench-mqtt-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="exotune-bench-mqtt-") as tmp, ExitStack() as stack:
         root = Path(tmp)
         with private_broker(root) as broker:
             env = os.environ | {
@@ -214,6 +220,10 @@ def main() -> None:
                 "EXOTUNE_MQTT_ACCEPT_CHUNKS": "true",
             }
             (root / "data").mkdir()
+            if args.postgres:
+                env["EXOTUNE_DATABASE_URL"] = stack.enter_context(postgres_database(args.postgres))
+                upgrade = [exotune_command(), "db", "upgrade"]
+                subprocess.run(upgrade, env=env, check=True, capture_output=True, timeout=300)
             admin_login = (ADMIN_EMAIL, ADMIN_PASSWORD)
             with running_server(root / "data", env, admin=admin_login) as (url, pid):
                 with httpx.Client(base_url=url, timeout=60) as api:
@@ -239,7 +249,8 @@ def main() -> None:
     print(
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.machine()}, "
         f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
-        f"{args.devices} devices × {args.seconds:g} s, {CASE.name}, SQLite\n"
+        f"{args.devices} devices × {args.seconds:g} s, {CASE.name}, "
+        f"{'PostgreSQL' if args.postgres else 'SQLite'}\n"
     )
     print("| transport | chunks | chunks/s | samples/s | p50 ms | p99 ms | server CPU ms/chunk |")
     print("|---|---:|---:|---:|---:|---:|---:|")
