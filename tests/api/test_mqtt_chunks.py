@@ -213,3 +213,41 @@ async def test_a_chunk_of_an_unknown_serial_is_ignored_and_logged(
 async def test_chunks_over_mqtt_are_off_unless_accepted(settings: Settings, broker: str) -> None:
     async with serving(settings.model_copy(update={"mqtt_url": broker})) as api:
         assert api.app.state.mqtt_chunks is None
+
+
+def _stored_by(api: Api) -> float:
+    """Chunks this app stored (its own metrics registry)."""
+    registry = api.app.state.metrics.registry
+    return registry.get_sample_value("exotune_ingested_chunks_total") or 0.0
+
+
+async def test_two_api_processes_split_the_chunks_of_one_shared_subscription(
+    settings: Settings, broker: str
+) -> None:
+    """Two apps on one database in one share group: each chunk is stored and answered once."""
+    configured = settings.model_copy(
+        update={
+            "mqtt_url": broker,
+            "mqtt_accept_chunks": True,
+            "mqtt_share_group": f"test-{uuid.uuid4().hex[:12]}",
+        }
+    )
+    async with serving(configured) as first, serving(configured) as second:
+        for api in (first, second):
+            ingest = api.app.state.mqtt_chunks
+            assert await asyncio.to_thread(ingest.subscribed.wait, 10), "not subscribed"
+        _device_id, serial, trial_id, _observer = _world(first)
+        device = FakeDevice(serial)
+        try:
+            for seq in range(40):
+                device.publish(trial_id, seq, chunk_body(t0=seq * 0.05))
+            acks = [await device.ack() for _ in range(40)]
+            with pytest.raises(queue.Empty):
+                await device.ack(timeout_s=0.5)  # one answer per chunk, not one per process
+        finally:
+            device.close()
+        assert sorted(a["seq"] for a in acks) == list(range(40))
+        assert {a["status"] for a in acks} == {201}
+        assert [r["seq"] for r in _rows(first, trial_id)] == list(range(40))
+        assert min(_stored_by(first), _stored_by(second)) > 0  # both took some …
+        assert _stored_by(first) + _stored_by(second) == 40  # … and none twice
