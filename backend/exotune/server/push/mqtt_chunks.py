@@ -31,6 +31,7 @@ import queue
 import socket
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,7 +143,10 @@ class MqttChunkIngest:
             threading.Thread(target=self._run, name=f"exotune-mqtt-chunks-{i}", daemon=True)
             for i in range(workers)
         ]
-        client_id = f"exotune-ingest-{socket.gethostname()}-{os.getpid()}"
+        # Unique per client: two with one id take the session from each other (two apps in
+        # one process, or containers with one host name and pid 1). The session is clean, and
+        # a device re-sends what a process took but did not acknowledge.
+        client_id = f"exotune-ingest-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.client = mqtt.Client(
             CallbackAPIVersion.VERSION2, client_id=client_id, protocol=mqtt.MQTTv5
         )
