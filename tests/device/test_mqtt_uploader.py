@@ -113,3 +113,14 @@ def test_an_unacknowledged_chunk_is_sent_again_and_a_late_answer_is_ignored(
     uploader._acks.put({"trial_id": 7, "seq": 0, "status": 200})  # the re-send's
     uploader.step(wait_s=0.01)
     assert uploader.spool.pending_count() == 0
+
+
+def test_a_window_that_times_out_together_backs_off_once(uploader: Any) -> None:
+    uploader.ack_timeout_s = 0.0
+    _spool(uploader, 4)
+    uploader.step(wait_s=0.01)  # four in flight
+    uploader.step(wait_s=0.01)  # all four late at once
+    late = [a for a in uploader.stats.last_attempts if a.outcome is Outcome.BACKOFF]
+    assert len(late) == 4
+    assert uploader._failures == 1  # one outage, not four failures: 0.25–0.5 s, not 2–4 s
+    assert all(a.wait_s <= 0.5 for a in late)

@@ -235,9 +235,7 @@ class MqttUploader:
             sent = self._in_flight.pop(key)
             message = f"no acknowledgement within {self.ack_timeout_s:g} s"
             self.spool.record_failure(sent.chunk.id, message)
-            self._failures += 1
-            wait_s = backoff_s(self._failures, self.rng)
-            self._hold(wait_s)
+            wait_s = self._back_off()
             self._count(Attempt(sent.chunk, Outcome.BACKOFF, None, message, wait_s))
 
     def _handle(self, ack: dict[str, Any]) -> None:
@@ -263,13 +261,23 @@ class MqttUploader:
             self._count(Attempt(chunk, Outcome.RETRY_AFTER, status, detail, wait_s))
         else:
             self.spool.record_failure(chunk.id, f"{status}: {detail}")
-            self._failures += 1
-            wait_s = backoff_s(self._failures, self.rng)
-            self._hold(wait_s)
+            wait_s = self._back_off()
             self._count(Attempt(chunk, Outcome.BACKOFF, status, detail, wait_s))
 
     def _hold(self, wait_s: float) -> None:
         self._hold_until = max(self._hold_until, time.monotonic() + wait_s)
+
+    def _back_off(self) -> float:
+        """Hold sending for the next backoff; the wait grows once per hold, not per chunk.
+
+        A window of chunks fails together (the server away: every one times out): counted
+        per chunk, 32 failures would jump to the 30 s ceiling at the first outage.
+        """
+        now = time.monotonic()
+        if now >= self._hold_until:
+            self._failures += 1
+            self._hold(backoff_s(self._failures, self.rng))
+        return max(self._hold_until - now, 0.0)
 
     def _count(self, attempt: Attempt) -> None:
         stats = self.stats
