@@ -123,10 +123,21 @@ async def test_a_chunk_over_mqtt_is_stored_as_a_put_stores_it(mqtt_api: Api) -> 
     with api.db() as s:  # a second device and trial take the same chunk by PUT
         other, token = make_device(s, serial=unique_serial())
         put_trial = make_recording_trial(s, device=other, user=make_user(s)).id
+    hub = api.app.state.live_hub
+    fanned_out: list[tuple[int, Any]] = []
+    publish = hub.publish
+
+    def recording(trial: int, message: Any) -> None:
+        fanned_out.append((trial, message))
+        publish(trial, message)
+
+    hub.publish = recording
     device = FakeDevice(serial)
     try:
         ack = await device.send(trial_id, 0, chunk_body())
         assert ack["status"] == 201, ack
+        # A new chunk goes to the trial's live watchers as a PUT's does (re-sends do not).
+        assert [(t, m["type"], m["seq"]) for t, m in fanned_out] == [(trial_id, "chunk", 0)]
         put = await api.client.put(
             f"{API}/device/trials/{put_trial}/chunks/0",
             content=chunk_body(),
@@ -155,7 +166,13 @@ async def test_a_chunk_over_mqtt_is_stored_as_a_put_stores_it(mqtt_api: Api) -> 
         assert conflict["status"] == 409
         assert "different samples" in conflict["message"]
         assert [r["seq"] for r in _rows(api, trial_id)] == [0, 1]
+        assert [(t, m["seq"]) for t, m in fanned_out] == [
+            (trial_id, 0),
+            (put_trial, 0),
+            (trial_id, 1),
+        ]
     finally:
+        hub.publish = publish
         device.close()
 
 
