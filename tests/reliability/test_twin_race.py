@@ -12,6 +12,7 @@ it. Reads that straddle a commit are where a kept answer could go stale.
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -129,3 +130,34 @@ def test_no_poll_after_an_approval_is_served_the_old_set(settings: Settings) -> 
         assert _version(long_polled.json()) == 1
         before = [version for sent, version in device.polls if sent <= approved_at]
         assert set(before) <= {0, 1}
+
+
+def test_a_long_poll_whose_device_went_away_frees_its_place_at_once(settings: Settings) -> None:
+    # A device has two waiting requests at most (a third: 429). One that lost its connection
+    # must not keep a place until its wait is over, or the device's next polls are refused.
+    with running_server(_served(settings)) as (client, _output):
+        _, devices = _set_up(client)
+        device = devices[0]
+        held = client.get(f"{API}/device/state", headers=device.headers).headers["ETag"]
+        host, port = client.base_url.host, client.base_url.port
+        assert port is not None
+        request = (
+            f"GET {API}/device/state?wait=30 HTTP/1.1\r\nHost: {host}\r\n"
+            f"Authorization: {device.headers['Authorization']}\r\nIf-None-Match: {held}\r\n\r\n"
+        ).encode()
+        for _ in range(3):  # more than the two places, one after another
+            with socket.create_connection((host, port), timeout=5) as conn:
+                conn.sendall(request)
+                time.sleep(0.3)  # it waits now
+        started = time.monotonic()
+        while True:
+            answered = client.get(
+                f"{API}/device/state",
+                params={"wait": 0.5},
+                headers=device.headers | {"If-None-Match": held},
+            )
+            if answered.status_code != 429 or time.monotonic() - started > 10:
+                break
+            time.sleep(0.05)
+        assert answered.status_code == 304, answered.text
+        assert time.monotonic() - started < 2  # not after the abandoned waits' 30 s

@@ -18,7 +18,10 @@ the kept answer expires.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import time
+from collections.abc import Iterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, BackgroundTasks, Request, Response
@@ -42,9 +45,6 @@ from . import documented
 router = APIRouter(prefix="/device", tags=["device twin"], lifespan=push.lifespan)
 
 _NO_CACHE = {"Cache-Control": "no-cache"}
-#: A waiting request looks this often whether its client is gone (then its slot is freed);
-#: what it holds is looked at in memory then, not read again.
-DISCONNECT_CHECK_S = 1.0
 
 
 @router.get("/signing-key")
@@ -178,20 +178,43 @@ async def get_state(request: Request) -> Response:
     hub: TwinHub = request.app.state.twin_hub
     device_id = served.device_id
     deadline = time.monotonic() + wait
-    with hub.waiting(device_id, until=deadline):
+    with hub.waiting(device_id, until=deadline), _watching(request) as gone:
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return _not_modified(etag)
             if hub.stamp(device_id) == served.stamp:  # else a notification came meanwhile
                 until_stale = served.expires_at - time.monotonic()
-                timeout_s = min(remaining, until_stale, DISCONNECT_CHECK_S)
-                await hub.wait(device_id, seen=served.stamp[1], timeout_s=timeout_s)
-                if await request.is_disconnected():
+                waited = asyncio.ensure_future(
+                    hub.wait(device_id, seen=served.stamp[1], timeout_s=min(remaining, until_stale))
+                )
+                await asyncio.wait((waited, gone), return_when=asyncio.FIRST_COMPLETED)
+                if gone.done():
+                    waited.cancel()
                     return _not_modified(etag)  # nobody reads it; the slot is free again
             served = await _current(request, key, token, digest)
             if served.etag != etag:
                 return _twin(served)
+
+
+@contextlib.contextmanager
+def _watching(request: Request) -> Iterator[asyncio.Future[None]]:
+    """A future done when the client of ``request`` goes away (its connection closed).
+
+    A waiting request does nothing until its device is notified, its kept twin expires, its
+    time is up or its client leaves: then its waiter slot is freed at once.
+    """
+    gone = asyncio.ensure_future(_disconnected(request))
+    try:
+        yield gone
+    finally:
+        gone.cancel()
+
+
+async def _disconnected(request: Request) -> None:
+    """Return once the server says the client disconnected (a GET has no body to read)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 @router.post(
