@@ -163,13 +163,3 @@ def _served_exploration(single_trial: dict[str, Any] | None) -> dict[str, Any] |
         "not_after": scope["not_after"],
         "document_hash": documents.document_hash(single_trial),
     }
-
-
-def twin_view(device: DeviceRow, desired: twin.Desired) -> dict[str, Any]:
-    """The body of ``GET /device/state``."""
-    return {
-        "device_serial": device.serial,
-        "desired": desired.body,
-        "reported": last_reported_state(device),
-        "server_time": audit.format_time(utcnow()),
-    }
