@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import platform
 import shutil
@@ -51,6 +52,9 @@ ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/test"
 REDIS_URL = "redis://127.0.0.1:6379/14"
 ADMIN = ("fleet-admin@clinic.example", "quiet orchard lantern one")
 WAIT_S = 30
+#: Devices per HTTP client (a client's pool looks through its connections on every request:
+#: one client for a thousand devices made the client the bottleneck).
+DEVICES_PER_CLIENT = 50
 PROVISIONING = 8  # requests at once while the fleet is made (a caller has 10 in hand at most)
 
 
@@ -75,6 +79,7 @@ class Phase:
     seconds: float
     api_cpu_s: float
     postgres_cpu_s: float
+    client_cpu_s: float  # the devices' process (this one)
     answers: dict[int, int]
     latencies_s: list[float]
 
@@ -155,11 +160,22 @@ async def run_fleet(
 ) -> list[Phase]:
     """Provision the fleet, let it settle, then the idle and the change phases."""
     postgres = postgres_meter(ADMIN_URL, database)
-    limits = httpx.Limits(max_connections=n_devices + 32, max_keepalive_connections=n_devices + 32)
-    async with httpx.AsyncClient(base_url=url, timeout=WAIT_S + 30, limits=limits) as http:
+    n_clients = -(-n_devices // DEVICES_PER_CLIENT)
+    limits = httpx.Limits(max_connections=DEVICES_PER_CLIENT, max_keepalive_connections=None)
+    async with contextlib.AsyncExitStack() as stack:
+        http = await stack.enter_async_context(httpx.AsyncClient(base_url=url, timeout=60))
+        pools = [
+            await stack.enter_async_context(
+                httpx.AsyncClient(base_url=url, timeout=WAIT_S + 30, limits=limits)
+            )
+            for _ in range(n_clients)
+        ]
         admin, devices = await provision(http, n_devices)
         stop = asyncio.Event()
-        followers = [asyncio.create_task(follow(http, d, stop)) for d in devices]
+        followers = [
+            asyncio.create_task(follow(pools[k // DEVICES_PER_CLIENT], d, stop))
+            for k, d in enumerate(devices)
+        ]
         while any(not d.etag for d in devices):  # every device holds its twin
             await asyncio.sleep(0.2)
         await asyncio.sleep(2.0)
@@ -169,15 +185,17 @@ async def run_fleet(
                 d.answers.clear()
                 d.latencies_s.clear()
             api0, pg0, t0 = tree_cpu_s(api_pid), sum(postgres().values()), time.monotonic()
+            me0 = time.process_time()
             await work  # type: ignore[misc]
             seconds = time.monotonic() - t0
             api1, pg1 = tree_cpu_s(api_pid), sum(postgres().values())
+            client_cpu_s = time.process_time() - me0
             answers: dict[int, int] = {}
             for d in devices:
                 for status, count in d.answers.items():
                     answers[status] = answers.get(status, 0) + count
             latencies = sorted(x for d in devices for x in d.latencies_s)
-            return Phase(name, seconds, api1 - api0, pg1 - pg0, answers, latencies)
+            return Phase(name, seconds, api1 - api0, pg1 - pg0, client_cpu_s, answers, latencies)
 
         async def renames() -> None:
             period = 1.0 / args.change_rate
@@ -221,7 +239,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--devices", type=int, default=1000)
     parser.add_argument("--processes", type=int, nargs="+", default=[1, 2, 4])
-    parser.add_argument("--idle-s", type=float, default=30.0)
+    parser.add_argument(
+        "--idle-s", type=float, default=65.0, help="past a wait (30 s) and a kept twin's age (60 s)"
+    )
     parser.add_argument("--changes", type=int, default=200)
     parser.add_argument("--change-rate", type=float, default=10.0, help="renames per second")
     parser.add_argument("--quick", action="store_true")
@@ -239,10 +259,10 @@ def main() -> None:
             phases = asyncio.run(run_fleet(url, api_pid, database, args, args.devices))
         rows += [(workers, phase) for phase in phases]
     print(
-        "\n| API processes | phase | s | API CPU % | PostgreSQL CPU % | API CPU µs per device·s "
-        "| answers | change → device p50 / p99 / max ms |"
+        "\n| API processes | phase | s | API CPU % | PostgreSQL CPU % | devices' CPU % "
+        "| API CPU µs per device·s | answers | change → device p50 / p99 / max ms |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for workers, p in rows:
         per_device = p.api_cpu_s / p.seconds / args.devices * 1e6
         answers = ", ".join(f"{status}: {n}" for status, n in sorted(p.answers.items()))
@@ -250,7 +270,8 @@ def main() -> None:
         latency = f"{_ms(lat, 0.5)} / {_ms(lat, 0.99)} / {_ms(lat, 1.0)}" if lat else "–"
         print(
             f"| {workers} | {p.name} | {p.seconds:.0f} | {100 * p.api_cpu_s / p.seconds:.1f} "
-            f"| {100 * p.postgres_cpu_s / p.seconds:.1f} | {per_device:.0f} | {answers} "
+            f"| {100 * p.postgres_cpu_s / p.seconds:.1f} | {100 * p.client_cpu_s / p.seconds:.1f} "
+            f"| {per_device:.0f} | {answers} "
             f"| {latency} |"
         )
     if rows and all(p.latencies_s for _, p in rows if p.name == "changes"):
