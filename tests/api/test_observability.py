@@ -293,3 +293,21 @@ def test_json_log_format_takes_over_the_process_logging() -> None:
         root.setLevel(saved[1])
         access.handlers[:] = saved[2]
         access.propagate, access.disabled = saved[3], False
+
+
+async def test_a_304_is_counted_but_not_logged_at_info(api: Api, log_lines: io.StringIO) -> None:
+    # A fleet's polls of unchanged twins would be most of the log, and a fifth of their cost.
+    with api.db() as s:
+        device, token = make_device(s)
+    state = f"{API}/device/state"
+    first = await api.client.get(state, headers=bearer(token))
+    assert first.status_code == 200
+    held = bearer(token) | {"If-None-Match": first.headers["ETag"]}
+    for _ in range(3):
+        assert (await api.client.get(state, headers=held)).status_code == 304
+    access = [line for line in _parsed(log_lines) if line["logger"] == "exotune.access"]
+    assert [line["status"] for line in access if line["route"] == state] == [200]
+    counted = await _scrape(api)
+    polls = (("method", "GET"), ("route", state))
+    assert counted[("exotune_http_requests_total", (*polls, ("status", "304")))] == 3.0
+    assert counted[("exotune_http_requests_total", (*polls, ("status", "200")))] == 1.0

@@ -40,6 +40,15 @@ _LINE_FIELDS = (*_CONTEXT_FIELDS, "status", "duration_ms")
 access_log = logging.getLogger(ACCESS_LOGGER)
 
 
+def _access_level(status: int) -> int:
+    """INFO, but DEBUG for a 304: "nothing changed" is what a fleet's polls mostly answer.
+
+    Those answers are counted in /metrics; as log lines they would be most of the log (a
+    device polling its unchanged twin) and a fifth of the cost of answering them.
+    """
+    return logging.DEBUG if status == 304 else logging.INFO
+
+
 def route_template(scope: Scope, root_path_before: str = "") -> str:
     """The path template of the route that took the request, or ``"unmatched"``.
 
@@ -146,7 +155,8 @@ class RequestObservabilityMiddleware:
                     method=context.method, route=route, status=status, duration_s=duration_s
                 )
             duration_ms = round(duration_s * 1000, 2)
-            access_log.info(
+            access_log.log(
+                _access_level(status),
                 "%s %s %s %.1f ms",
                 context.method,
                 route,
