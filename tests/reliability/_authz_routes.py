@@ -409,8 +409,11 @@ CASES = [
     Case("GET", API + "/personalization-runs/{run_id}/scoreboard", Rule.ANY_USER, cell=_fresh_run),
 ]
 
-# Not HTTP: its cells are test_live_socket_matrix's (hello, or close code 4401).
-WEBSOCKETS = {API + "/trials/{trial_id}/live": Rule.ANY_USER}
+# Not HTTP: their cells are test_live_socket_matrix's (hello, or close code 4401) and
+# test_device_stream_matrix's (a chunk frame's ack status, or close code 4401).
+LIVE_SOCKET = API + "/trials/{trial_id}/live"
+DEVICE_STREAM = API + "/device/stream"
+WEBSOCKETS = {LIVE_SOCKET: Rule.ANY_USER, DEVICE_STREAM: Rule.OWN_DEVICE}
 
 # Placeholders whose value is a world object of another name than the route's parameter.
 RENAMED = {"recording_trial_id": "trial_id", "done_job_id": "job_id"}

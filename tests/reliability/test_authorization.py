@@ -34,6 +34,7 @@ from starlette.websockets import WebSocketDisconnect
 from api.factories import PASSWORD, count_rows, make_device, make_subject, make_token, make_user
 from api.helpers import API, Api, acknowledging, bearer, serving
 from api.trialdata import binary_chunk, trial_csv
+from exotune.device.frames import encode_frame
 from exotune.server.app import create_app
 from exotune.server.db import models
 from exotune.server.db.engine import transaction
@@ -42,7 +43,15 @@ from exotune.server.services.jobs import FINISHED
 from exotune.server.services.sessions import new_trial
 from exotune.server.settings import Settings
 
-from ._authz_routes import CASES, WEBSOCKETS, Case, Cell, route_template
+from ._authz_routes import (
+    CASES,
+    DEVICE_STREAM,
+    LIVE_SOCKET,
+    WEBSOCKETS,
+    Case,
+    Cell,
+    route_template,
+)
 from ._authz_support import (
     CALLERS,
     DEAD_CREDENTIALS,
@@ -288,7 +297,7 @@ def test_live_socket_matrix(socket_client: TestClient) -> None:
     factory = socket_client.app.state.sessions  # type: ignore[attr-defined]
     with transaction(factory) as s:
         world = build_world(s)
-    ((path, rule),) = WEBSOCKETS.items()
+    path, rule = LIVE_SOCKET, WEBSOCKETS[LIVE_SOCKET]
     mismatches = []
     for caller in CALLERS:
         with transaction(factory) as s:
@@ -304,6 +313,34 @@ def test_live_socket_matrix(socket_client: TestClient) -> None:
         if got != expected:
             mismatches.append(f"live socket as {caller}: {got} (expected {expected})")
     assert not mismatches, "\n".join(mismatches)
+
+
+def test_device_stream_matrix(socket_client: TestClient) -> None:
+    """Every caller streams one chunk to device A's recording trial: only A's is stored."""
+    factory = socket_client.app.state.sessions  # type: ignore[attr-defined]
+    with transaction(factory) as s:
+        world = build_world(s)
+        before = count_rows(s, models.SampleChunkRow)
+    mismatches, stored = [], 0
+    for caller in CALLERS:
+        with transaction(factory) as s:
+            headers = credentials(s, world, caller)
+        expected = expected_status(WEBSOCKETS[DEVICE_STREAM], 201, "PUT", caller)
+        seq = next(_n) - SEQ_BASE
+        body = binary_chunk(1.0 + seq * 0.02, 100.0, [1.0, 2.0], [0.0, 0.1])
+        with socket_client.websocket_connect(DEVICE_STREAM, headers=headers) as ws:
+            try:
+                ws.send_bytes(encode_frame(world.recording_trial_id, seq, body))
+                got = ws.receive_json()["status"]
+            except WebSocketDisconnect as closed:
+                got = {4401: 401}.get(closed.code, closed.code)
+        stored += got == 201
+        if got != expected:
+            mismatches.append(f"device stream as {caller}: {got} (expected {expected})")
+    assert not mismatches, "\n".join(mismatches)
+    with transaction(factory) as s:
+        after = count_rows(s, models.SampleChunkRow)
+    assert after["sample_chunks"] == before["sample_chunks"] + stored == 1 + before["sample_chunks"]
 
 
 # --- Object level: a device touches only its own trials and twin ---------------------------

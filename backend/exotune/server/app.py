@@ -40,6 +40,7 @@ from .api import plots as plots_api
 from .api import reports as reports_api
 from .api import scoreboard as scoreboard_api
 from .api import sessions as sessions_api
+from .api import stream as stream_api
 from .api import subjects as subjects_api
 from .api import threshold_sets as threshold_sets_api
 from .api import trials as trials_api
@@ -66,7 +67,7 @@ log = logging.getLogger(__name__)
 STEP_SWEEP_S = 1.0
 
 
-# Included in this order, each under API_PREFIX (ingest and twin both serve /device).
+# Included in this order, each under API_PREFIX (ingest, stream and twin serve /device).
 ROUTERS: tuple[APIRouter, ...] = (
     auth_api.router,
     users_api.router,
@@ -77,6 +78,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     live_api.router,
     labels_api.router,
     ingest_api.router,
+    stream_api.router,
     twin_api.router,
     clock_api.router,
     audit_api.router,

@@ -16,6 +16,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request, Response, status
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.requests import HTTPConnection
 
 from ...device.chunks import IN_FORCE_HEADER
 from .. import authz
@@ -25,6 +26,7 @@ from ..handlers import describe_validation_errors
 from ..push.live import LiveHub
 from ..schemas.trials import ChunkIn, ChunkOut, InForceIn
 from ..services import chunk_store, chunks, ingest, live, overload
+from ..services.chunks import EncodedChunk
 from ..services.shadow import ShadowService
 from ..settings import Settings
 from . import PathInt, documented
@@ -54,8 +56,17 @@ async def raw_body(request: Request) -> tuple[str, bytes]:
     return media_type, await request.body()
 
 
-def parse_chunk(media_type: str, body: bytes, in_force: str | None = None) -> chunks.ChunkData:
-    """A chunk from a JSON or binary body (``in_force``: the binary body's header), or 415/422."""
+def parse_chunk(
+    media_type: str,
+    body: bytes,
+    in_force: str | bytes | None = None,
+    *,
+    model: type[ChunkIn] = ChunkIn,
+) -> chunks.ChunkData:
+    """A chunk from a JSON or binary body (``in_force``: the binary body's header), or 415/422.
+
+    ``model``: the JSON body's schema (a stream's frame adds its trial and seq to it).
+    """
     if media_type == BINARY_TYPE:
         parsed = chunks.from_binary(body)
         return (
@@ -68,7 +79,7 @@ def parse_chunk(media_type: str, body: bytes, in_force: str | None = None) -> ch
             status_code=status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
         )
     try:
-        return chunks.from_json(ChunkIn.model_validate_json(body))
+        return chunks.from_json(model.model_validate_json(body))
     except ValidationError as exc:
         errors = exc.errors(include_url=False)
         if errors and errors[0]["type"] == "json_invalid":
@@ -78,7 +89,7 @@ def parse_chunk(media_type: str, body: bytes, in_force: str | None = None) -> ch
         raise InvalidInputError(describe_validation_errors(located)) from None
 
 
-def _in_force(header: str) -> dict[str, object]:
+def _in_force(header: str | bytes) -> dict[str, object]:
     """The ``X-Exotune-Thresholds-In-Force`` header's JSON, checked like the JSON body's (422)."""
     try:
         return InForceIn.model_validate_json(header).model_dump()
@@ -98,7 +109,7 @@ class Ingestion:
     rate: overload.DeviceRateLimit
 
     @classmethod
-    def of(cls, request: Request) -> Ingestion:
+    def of(cls, request: HTTPConnection) -> Ingestion:
         """The app's ingestion state, made with its first upload (on the event loop: no race).
 
         It belongs with the app (``app.state``) but needs nothing at start-up; made here, the
@@ -140,11 +151,24 @@ def receive_chunk(
     stored, created = ingestion.writer.store(
         device_id=device_id, trial_id=trial_id, seq=seq, encoded=encoded
     )
-    if created and live_hub is not None:
-        live_hub.publish(trial_id, live.chunk(trial_id=trial_id, seq=seq, data=encoded.chunk))
-    if created and shadow is not None and live_hub is not None:
-        shadow.submit(trial_id, seq, encoded.chunk, live_hub)
+    if created:
+        announce(trial_id, seq, encoded, live_hub=live_hub, shadow=shadow)
     return stored, created
+
+
+def announce(
+    trial_id: int,
+    seq: int,
+    encoded: EncodedChunk,
+    *,
+    live_hub: LiveHub | None,
+    shadow: ShadowService | None,
+) -> None:
+    """Hand a new (committed) chunk to the trial's live watchers and the shadow replay."""
+    if live_hub is not None:
+        live_hub.publish(trial_id, live.chunk(trial_id=trial_id, seq=seq, data=encoded.chunk))
+    if shadow is not None and live_hub is not None:
+        shadow.submit(trial_id, seq, encoded.chunk, live_hub)
 
 
 @router.put(

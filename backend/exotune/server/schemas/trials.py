@@ -132,6 +132,13 @@ class ChunkIn(InputModel):
     )
 
 
+class StreamChunkIn(ChunkIn):
+    """A chunk as a text frame of ``/device/stream``: the PUT's JSON body, its trial and seq."""
+
+    trial_id: int
+    seq: int
+
+
 class ChunkOut(OutputModel):
     """A stored chunk (as acknowledged to the device)."""
 

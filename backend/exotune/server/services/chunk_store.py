@@ -25,17 +25,17 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, bindparam, insert, select, update
+from sqlalchemy import Connection, Table, and_, bindparam, func, insert, select, tuple_, update
 
 from .. import authz
 from ..db.base import utcnow
 from ..db.models import DeviceRow, SampleChunkRow, TrialRow, VisitSessionRow
-from ..errors import ConflictError, InvalidInputError, NotFoundError
+from ..errors import AppError, ConflictError, InvalidInputError, NotFoundError
 from .chunks import Array, EncodedChunk, content_hash, encode_chunk, stored_columns
 
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
@@ -56,17 +56,17 @@ _chunks = cast(Table, SampleChunkRow.__table__)
 # The statements are built once: building one and computing its cache key per chunk was
 # a tenth of the server's CPU time (ingestion is the hot path, docs/benchmarks.md).
 _INSERT = insert(_chunks)
-_TRIAL = (
-    select(_trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
+_TRIALS = (
+    select(_trials.c.id, _trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
     .join(_sessions, _sessions.c.id == _trials.c.session_id)
-    .where(_trials.c.id == bindparam("trial_id"))
+    .where(_trials.c.id.in_(bindparam("trial_ids", expanding=True)))
 )
-_TOUCH_DEVICE = (
+_TOUCH_DEVICES = (
     update(_devices)
-    .where(_devices.c.id == bindparam("device_id"))
+    .where(_devices.c.id.in_(bindparam("device_ids", expanding=True)))
     .values(last_seen_at=bindparam("now", type_=_devices.c.last_seen_at.type))
 )
-_STORED = select(
+_STORED_MANY = select(
     _chunks.c.trial_id,
     _chunks.c.seq,
     _chunks.c.n_samples,
@@ -74,18 +74,22 @@ _STORED = select(
     _chunks.c.sample_rate_hz,
     _chunks.c.content_hash,
     _chunks.c.received_at,
-).where(_chunks.c.trial_id == bindparam("trial_id"), _chunks.c.seq == bindparam("seq"))
+).where(tuple_(_chunks.c.trial_id, _chunks.c.seq).in_(bindparam("keys", expanding=True)))
 _CLAIM_RATE = (
     update(_trials)
     .where(_trials.c.id == bindparam("trial_id"), _trials.c.sample_rate_hz.is_(None))
     .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
 )
 _TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
-_NEWEST = (
-    select(_chunks.c.seq, _chunks.c.t0_s)
-    .where(_chunks.c.trial_id == bindparam("trial_id"))
-    .order_by(_chunks.c.seq.desc())
-    .limit(1)
+_NEWEST_SEQ = (
+    select(_chunks.c.trial_id, func.max(_chunks.c.seq).label("seq"))
+    .where(_chunks.c.trial_id.in_(bindparam("trial_ids", expanding=True)))
+    .group_by(_chunks.c.trial_id)
+    .subquery()
+)
+_NEWEST_MANY = select(_chunks.c.trial_id, _chunks.c.seq, _chunks.c.t0_s).join(
+    _NEWEST_SEQ,
+    and_(_chunks.c.trial_id == _NEWEST_SEQ.c.trial_id, _chunks.c.seq == _NEWEST_SEQ.c.seq),
 )
 
 
@@ -158,6 +162,30 @@ class StoredChunk:
     received_at: datetime
 
 
+@dataclass(frozen=True)
+class DeviceChunk:
+    """One chunk a device sent: its trial and seq, checked and compressed (``EncodedChunk``)."""
+
+    device_id: int
+    trial_id: int
+    seq: int
+    encoded: EncodedChunk
+
+
+#: How :func:`store_device_chunks` decides each chunk: stored (and whether it is new), or refused.
+Decision = tuple[StoredChunk, bool] | AppError
+
+
+@dataclass
+class _TrialState:
+    """What the rules need of a trial, kept up to date while a batch is decided."""
+
+    status: str
+    rate_hz: float | None
+    owner_id: int | None
+    newest: tuple[int, float] | None  # (seq, t0_s) of its highest seq
+
+
 def store_device_chunk(
     conn: Connection, *, device_id: int, trial_id: int, seq: int, encoded: EncodedChunk
 ) -> tuple[StoredChunk, bool]:
@@ -165,41 +193,107 @@ def store_device_chunk(
 
     Every refusal is raised before anything is written; the caller commits.
     """
-    trial = conn.execute(_TRIAL, {"trial_id": trial_id}).one_or_none()
-    if trial is None:
-        raise NotFoundError(f"There is no trial with id {trial_id}.")
-    status, trial_rate, owner_id = trial
-    authz.require_own_trial(trial_id=trial_id, owner_device_id=owner_id, device_id=device_id)
-    now = utcnow()
-    existing = conn.execute(_STORED, {"trial_id": trial_id, "seq": seq}).one_or_none()
-    if existing is not None:  # a re-send is answered even after the trial stopped
-        stored = _same_or_conflict(StoredChunk(*existing), encoded.content_hash)
-        conn.execute(_TOUCH_DEVICE, {"device_id": device_id, "now": now})
-        return stored, False
-    if status != "recording":
-        raise ConflictError(
-            f"Trial {trial_id} is {status}: it takes no new chunks "
-            "(start a new trial to record more)."
+    (decision,) = store_device_chunks(conn, [DeviceChunk(device_id, trial_id, seq, encoded)])
+    if isinstance(decision, AppError):
+        raise decision
+    return decision
+
+
+def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list[Decision]:
+    """Check and write devices' chunks, deciding each one as if they came one after another.
+
+    A refused chunk writes nothing and is returned as its ``AppError``; the others are
+    stored. A few statements for the whole batch (its trials, its stored seqs, the trials'
+    newest chunks; one multi-row INSERT; one touch of the devices), so a group commit
+    costs a handful of round trips, not a dozen per chunk. The caller commits; an
+    ``IntegrityError`` (another transaction stored one of the seqs meanwhile) means: roll
+    back and decide the batch again.
+    """
+    if not chunks:
+        return []
+    trial_ids = sorted({c.trial_id for c in chunks})
+    trials = _trial_states(conn, trial_ids)
+    keys = sorted({(c.trial_id, c.seq) for c in chunks if c.trial_id in trials})
+    stored = {
+        (int(row.trial_id), int(row.seq)): StoredChunk(*row)
+        for row in conn.execute(_STORED_MANY, {"keys": keys})
+    }
+    batch = _Batch(conn, trials, stored, now=utcnow())
+    decisions = [batch.decide(chunk) for chunk in chunks]
+    insert_chunks(conn, batch.new)
+    if batch.devices:
+        conn.execute(_TOUCH_DEVICES, {"device_ids": sorted(batch.devices), "now": batch.now})
+    return decisions
+
+
+def _trial_states(conn: Connection, trial_ids: list[int]) -> dict[int, _TrialState]:
+    trials = {
+        int(row.id): _TrialState(row.status, row.sample_rate_hz, row.device_id, None)
+        for row in conn.execute(_TRIALS, {"trial_ids": trial_ids})
+    }
+    if trials:
+        for row in conn.execute(_NEWEST_MANY, {"trial_ids": sorted(trials)}):
+            trials[int(row.trial_id)].newest = (int(row.seq), float(row.t0_s))
+    return trials
+
+
+@dataclass
+class _Batch:
+    """A batch being decided: what is stored, including the chunks accepted so far."""
+
+    conn: Connection
+    trials: dict[int, _TrialState]
+    stored: dict[tuple[int, int], StoredChunk]
+    now: datetime
+    new: list[NewChunk] = field(default_factory=list)
+    devices: set[int] = field(default_factory=set)
+
+    def decide(self, chunk: DeviceChunk) -> Decision:
+        try:
+            return self._decide(chunk)
+        except AppError as exc:
+            return exc
+
+    def _decide(self, request: DeviceChunk) -> tuple[StoredChunk, bool]:
+        trial_id, seq = request.trial_id, request.seq
+        trial = self.trials.get(trial_id)
+        if trial is None:
+            raise NotFoundError(f"There is no trial with id {trial_id}.")
+        authz.require_own_trial(
+            trial_id=trial_id, owner_device_id=trial.owner_id, device_id=request.device_id
         )
-    chunk = encoded.chunk
-    _check_place(conn, trial_id, seq, chunk.t0_s)
-    _check_rate(conn, trial_id, chunk.sample_rate_hz, trial_rate)
-    new = NewChunk(
-        trial_id=trial_id,
-        seq=seq,
-        t0_s=chunk.t0_s,
-        sample_rate_hz=chunk.sample_rate_hz,
-        n_samples=chunk.n_samples,
-        columns=stored_columns(chunk.columns),
-        payload=encoded.payload,
-        content_hash=encoded.content_hash,
-        received_at=now,
-        thresholds_in_force=chunk.thresholds_in_force,
-    )
-    insert_chunks(conn, [new])
-    conn.execute(_TOUCH_DEVICE, {"device_id": device_id, "now": now})
-    fields = (new.n_samples, new.t0_s, new.sample_rate_hz, new.content_hash)
-    return StoredChunk(trial_id, seq, *fields, received_at=now), True
+        existing = self.stored.get((trial_id, seq))
+        if existing is not None:  # a re-send is answered even after the trial stopped
+            stored = _same_or_conflict(existing, request.encoded.content_hash)
+            self.devices.add(request.device_id)
+            return stored, False
+        if trial.status != "recording":
+            raise ConflictError(
+                f"Trial {trial_id} is {trial.status}: it takes no new chunks "
+                "(start a new trial to record more)."
+            )
+        chunk = request.encoded.chunk
+        _check_place(trial_id, seq, chunk.t0_s, trial.newest)
+        trial.rate_hz = _check_rate(self.conn, trial_id, chunk.sample_rate_hz, trial.rate_hz)
+        new = NewChunk(
+            trial_id=trial_id,
+            seq=seq,
+            t0_s=chunk.t0_s,
+            sample_rate_hz=chunk.sample_rate_hz,
+            n_samples=chunk.n_samples,
+            columns=stored_columns(chunk.columns),
+            payload=request.encoded.payload,
+            content_hash=request.encoded.content_hash,
+            received_at=self.now,
+            thresholds_in_force=chunk.thresholds_in_force,
+        )
+        self.new.append(new)
+        self.devices.add(request.device_id)
+        if trial.newest is None or seq > trial.newest[0]:
+            trial.newest = (seq, chunk.t0_s)
+        fields = (new.n_samples, new.t0_s, new.sample_rate_hz, new.content_hash)
+        stored = self.stored[trial_id, seq] = StoredChunk(trial_id, seq, *fields, self.now)
+        return stored, True
 
 
 def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
@@ -211,45 +305,44 @@ def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:
     return stored
 
 
-def _check_place(conn: Connection, trial_id: int, seq: int, t0_s: float) -> None:
-    """A new chunk belongs near the trial's newest one, in seq and in time (422).
+def _check_place(trial_id: int, seq: int, t0_s: float, newest: tuple[int, float] | None) -> None:
+    """A new chunk belongs near the trial's newest one (``newest``: seq, t0), in seq and time (422).
 
-    One index lookup (the newest seq of the trial). Refused: a seq more than
-    ``MAX_SEQ_AHEAD`` past it (a gap no device fills, which would make the trial unevaluable
-    and unexportable for good), a t0 more than ``MAX_T0_GAP_S`` from the newest chunk's (a
-    1970 stamp beside a 2026 one: two time bases in one trial), and any |t0| over
-    ``MAX_ABS_T0_S``.
+    Refused: a seq more than ``MAX_SEQ_AHEAD`` past the newest (a gap no device fills, which
+    would make the trial unevaluable and unexportable for good), a t0 more than
+    ``MAX_T0_GAP_S`` from the newest chunk's (a 1970 stamp beside a 2026 one: two time bases
+    in one trial), and any |t0| over ``MAX_ABS_T0_S``.
     """
     if abs(t0_s) > MAX_ABS_T0_S:
         raise InvalidInputError(
             f"t0 = {t0_s:.6g} s is not a plausible time (|t0| at most {MAX_ABS_T0_S:.0e} s: "
             "seconds since the epoch, or since the trial's start)."
         )
-    newest = conn.execute(_NEWEST, {"trial_id": trial_id}).one_or_none()
-    newest_seq = -1 if newest is None else int(newest.seq)
+    newest_seq = -1 if newest is None else newest[0]
     if seq > newest_seq + MAX_SEQ_AHEAD:
         where = "its first chunk" if newest is None else f"its newest chunk, seq {newest_seq}"
         raise InvalidInputError(
             f"seq {seq} is more than {MAX_SEQ_AHEAD} past {where} of trial {trial_id}: "
             "number chunks consecutively (the gap could never be filled)."
         )
-    if newest is not None and abs(t0_s - float(newest.t0_s)) > MAX_T0_GAP_S:
+    if newest is not None and abs(t0_s - newest[1]) > MAX_T0_GAP_S:
         raise InvalidInputError(
             f"t0 = {t0_s:.6g} s is more than {MAX_T0_GAP_S / 3600:g} h from the trial's newest "
-            f"chunk (seq {newest_seq}, t0 = {float(newest.t0_s):.6g} s): one trial's chunks "
+            f"chunk (seq {newest_seq}, t0 = {newest[1]:.6g} s): one trial's chunks "
             "share one time base."
         )
 
 
-def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> None:
+def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: float | None) -> float:
     """The first chunk sets the trial's rate; later ones must agree with it (422).
 
-    The rate is claimed only when no refusal can follow (the insert comes next).
+    Returns the trial's rate. It is claimed only when no refusal can follow (the chunk is
+    inserted next).
     """
     if trial_rate is None:
         claimed = conn.execute(_CLAIM_RATE, {"trial_id": trial_id, "rate": rate_hz})
         if claimed.rowcount == 1:
-            return
+            return rate_hz
         # A concurrent first chunk (PostgreSQL) set it meanwhile.
         trial_rate = conn.scalar(_TRIAL_RATE, {"trial_id": trial_id})
         assert trial_rate is not None
@@ -258,6 +351,7 @@ def _check_rate(conn: Connection, trial_id: int, rate_hz: float, trial_rate: flo
             f"sample_rate_hz is {rate_hz:g} but trial {trial_id} records at "
             f"{trial_rate:g} Hz (set by its first chunk)."
         )
+    return trial_rate
 
 
 def _hash_of(chunk: NewChunk) -> str | None:

@@ -33,7 +33,7 @@ from ..db.engine import make_engine
 from ..db.models import DeviceRow
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..settings import Settings
-from .chunk_store import StoredChunk, store_device_chunk
+from .chunk_store import Decision, DeviceChunk, StoredChunk, store_device_chunks
 from .chunks import ChunkData, EncodedChunk, check_chunk, encode_chunk
 from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
@@ -60,28 +60,30 @@ def encode(chunk: ChunkData, *, seq: int) -> EncodedChunk:
 class _Pending:
     """A chunk waiting for the group commit; ``done`` is set once it is decided."""
 
-    device_id: int
-    trial_id: int
-    seq: int
-    encoded: EncodedChunk
+    chunk: DeviceChunk
     done: threading.Event = field(default_factory=threading.Event)
-    result: tuple[StoredChunk, bool] | None = None
-    error: AppError | None = None
+    decision: Decision | None = None
     failure: BaseException | None = None  # the batch's database failure, if it failed
 
 
+#: Attempts at one batch when another transaction stores one of its seqs first (PostgreSQL).
+BATCH_ATTEMPTS = 3
+
+
 class ChunkWriter:
-    """Authenticates devices and stores chunks; with SQLite, by group commit.
+    """Authenticates devices and stores chunks by group commit, on SQLite and PostgreSQL.
 
-    PostgreSQL: one transaction per chunk (``lock_timeout`` bounded; a concurrent insert
-    of the same seq by another transaction is decided again by its hash).
+    Uploads (a PUT's chunk, a stream's frames) queue here; whichever thread gets the write
+    lock writes every queued chunk in one transaction, commits (one fsync for all of them)
+    and wakes the others: each chunk gets its own answer (chunk_store.store_device_chunks
+    decides each one), and only after the commit. A database failure fails the whole
+    batch (503 or 507), nothing of it written.
 
-    SQLite has one writer at a time. Uploads queue here; whichever thread gets the write
-    lock writes every queued chunk in one ``BEGIN IMMEDIATE`` transaction, commits (one
-    fsync for all of them) and wakes the others: each gets its own answer, and only after
-    the commit. Writes go through an engine of their own, whose ``busy_timeout`` is
+    SQLite: ``BEGIN IMMEDIATE`` through an engine of its own, whose ``busy_timeout`` is
     ``lock_timeout_s`` (another process holding the database lock); it is disposed with
-    the app's engine.
+    the app's engine. PostgreSQL: ``lock_timeout`` bounded; when another process stored
+    one of the batch's seqs meanwhile (``IntegrityError``), the batch is rolled back and
+    decided again, so that seq is answered by its hash (200 or 409).
     """
 
     def __init__(self, engine: Engine, settings: Settings) -> None:
@@ -110,84 +112,104 @@ class ChunkWriter:
         self, *, device_id: int, trial_id: int, seq: int, encoded: EncodedChunk
     ) -> tuple[StoredChunk, bool]:
         """Store a chunk and commit; return it and whether it is new (False: a re-send)."""
-        pending = _Pending(device_id, trial_id, seq, encoded)
-        if not self.is_sqlite:
-            return self._store_alone(pending)
-        self._group_commit(pending)
-        if pending.failure is not None:  # shared by the batch: each thread raises its own
-            refusal = database_error(pending.failure)  # busy, disk full, read-only
-            if refusal is None:
-                raise RuntimeError("writing a batch of chunks failed") from pending.failure
-            if not isinstance(refusal, ServerBusyError):  # a full disk: an operator must act
-                log.error("chunk not stored: %s", pending.failure)
-            raise refusal from pending.failure
-        if pending.error is not None:
-            raise pending.error
-        assert pending.result is not None
-        return pending.result
+        (decision,) = self.store_many([DeviceChunk(device_id, trial_id, seq, encoded)])
+        if isinstance(decision, AppError):
+            raise decision
+        return decision
 
-    def _store_alone(self, pending: _Pending) -> tuple[StoredChunk, bool]:
-        with database_busy_is_503():
-            try:
-                return self._one_transaction(pending)
-            except IntegrityError:  # another transaction committed this seq first
-                return self._one_transaction(pending)  # … so its hash decides: 200 or 409
+    def store_many(self, chunks: list[DeviceChunk]) -> list[Decision]:
+        """Store chunks (committed together or with others' by the time this returns).
 
-    def _one_transaction(self, pending: _Pending) -> tuple[StoredChunk, bool]:
-        with self.engine.begin() as conn:
-            wait_ms = max(1, round(self.lock_timeout_s * 1000))
-            conn.exec_driver_sql(f"SET LOCAL lock_timeout = {wait_ms}")
-            return _store(conn, pending)
+        Each chunk's decision, in order; a database failure is every chunk's 503 (or 507).
+        """
+        pending = [_Pending(chunk) for chunk in chunks]
+        busy = self._group_commit(pending)
+        refused = set() if busy is None else busy.refused
+        return [_decision(p) if p not in refused or busy is None else busy for p in pending]
 
-    def _group_commit(self, pending: _Pending) -> None:
-        """Have ``pending`` written: by this thread, or by the one writing when it queued."""
+    def _group_commit(self, pending: list[_Pending]) -> _Refused | None:
+        """Have ``pending`` written: by this thread, or by the one writing when they queued.
+
+        Returns the refusal of those no writer took within ``lock_timeout_s`` (unwritten).
+        """
         with self._queue_lock:
-            self._queue.append(pending)
+            self._queue.extend(pending)
         if not self._write_lock.acquire(timeout=self.lock_timeout_s):
             with self._queue_lock:
-                if pending in self._queue:  # no writer took it: refuse it, unwritten
-                    self._queue.remove(pending)
-                    raise ServerBusyError(busy_message("The server is busy writing other chunks"))
-            pending.done.wait()  # a writer holds it: its answer comes with that commit
-            return
+                left = {p for p in pending if p in self._queue}
+                self._queue = [p for p in self._queue if p not in left]
+            for p in pending:
+                if p not in left:
+                    p.done.wait()  # a writer holds it: its answer comes with that commit
+            if left:
+                return _Refused(busy_message("The server is busy writing other chunks"), left)
+            return None
         try:
-            if not pending.done.is_set():
+            if not all(p.done.is_set() for p in pending):
                 with self._queue_lock:
                     batch, self._queue = self._queue, []
                 self._write_batch(batch)
         finally:
             self._write_lock.release()
+        for p in pending:  # written by an earlier writer
+            p.done.wait()
+        return None
 
     def _write_batch(self, batch: list[_Pending]) -> None:
         """Write and commit a batch in one transaction; decide every chunk of it."""
         try:
             with self._write_engine.connect() as conn:
-                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
-                for pending in batch:
-                    try:
-                        pending.result = _store(conn, pending)
-                    except AppError as exc:  # raised before the chunk wrote anything
-                        pending.error = exc
-                conn.commit()
+                decisions = self._decide_and_commit(conn, [p.chunk for p in batch])
+            for pending, decision in zip(batch, decisions, strict=True):
+                pending.decision = decision
         except Exception as exc:  # the database failed: nothing of the batch is stored
             for pending in batch:
-                pending.result, pending.error, pending.failure = None, None, exc
+                pending.decision, pending.failure = None, exc
         finally:
             for pending in batch:
                 pending.done.set()
+
+    def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
+        for attempt in range(1, BATCH_ATTEMPTS + 1):
+            if self.is_sqlite:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
+            else:
+                wait_ms = max(1, round(self.lock_timeout_s * 1000))
+                conn.exec_driver_sql(f"SET LOCAL lock_timeout = {wait_ms}")
+            try:
+                decisions = store_device_chunks(conn, chunks)
+                conn.commit()
+                return decisions
+            except IntegrityError:  # another transaction committed one of these seqs first
+                conn.rollback()
+                if attempt == BATCH_ATTEMPTS:
+                    raise
+        raise AssertionError("unreachable")
+
+
+class _Refused(ServerBusyError):
+    """The 503 of the chunks no writer took in time (``refused``)."""
+
+    def __init__(self, message: str, refused: set[_Pending]) -> None:
+        super().__init__(message)
+        self.refused = refused
+
+
+def _decision(pending: _Pending) -> Decision:
+    """A pending chunk's decision; the batch's database failure as its 503/507 refusal."""
+    if pending.failure is None:
+        assert pending.decision is not None
+        return pending.decision
+    refusal = database_error(pending.failure)  # busy, disk full, read-only
+    if refusal is None:
+        raise RuntimeError("writing a batch of chunks failed") from pending.failure
+    if not isinstance(refusal, ServerBusyError):  # a full disk: an operator must act
+        log.error("chunk not stored: %s", pending.failure)
+    refusal.__cause__ = pending.failure
+    return refusal
 
 
 def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute(f"PRAGMA busy_timeout={wait_ms}")
     cursor.close()
-
-
-def _store(conn: Connection, pending: _Pending) -> tuple[StoredChunk, bool]:
-    return store_device_chunk(
-        conn,
-        device_id=pending.device_id,
-        trial_id=pending.trial_id,
-        seq=pending.seq,
-        encoded=pending.encoded,
-    )
