@@ -52,14 +52,15 @@ def create_admin(env: Mapping[str, str], admin: tuple[str, str]) -> None:
 
 @contextmanager
 def running_server(
-    data_dir: Path, env: Mapping[str, str], *, admin: tuple[str, str]
+    data_dir: Path, env: Mapping[str, str], *, admin: tuple[str, str], port: int | None = None
 ) -> Iterator[tuple[str, int]]:
-    """``exotune serve`` with ``env`` on a free loopback port, after ``exotune users create``
-    made the ``admin`` (email, password); yields (url, pid) once ``/readyz`` answers."""
+    """``exotune serve`` with ``env`` on ``port`` (default: a free loopback port), after
+    ``exotune users create`` made the ``admin`` (email, password); yields (url, pid) once
+    ``/readyz`` answers."""
     exe = exotune_command()
     environment = dict(env) | {"EXOTUNE_DATA_DIR": str(data_dir)}
     create_admin(environment, admin)
-    port = free_port()
+    port = port or free_port()
     log_path = data_dir / "server.log"
     with open(log_path, "w", encoding="utf-8") as log:
         server = subprocess.Popen(

@@ -219,3 +219,31 @@ def test_simulate_refuses_a_bad_subject(
     assert code == 2, (stdout, stderr)
     assert stderr.startswith("error: ")
     assert message in stderr.replace("\n", " ")
+
+
+def test_the_transport_option_chooses_stream_or_put(
+    tmp_path: Path, token_file: Path, key_file: Path
+) -> None:
+    from exotune.cli.device import TransportChoice, _config
+
+    made = {
+        choice: _config(
+            server="http://127.0.0.1:8000",
+            token_file=token_file,
+            serial="EW-9",
+            exo="ewalk",
+            state_dir=tmp_path / "state",
+            server_key=key_file,
+            trust_on_first_use=False,
+            mqtt=None,
+            chunk_s=0.1,
+            long_poll_s=30.0,
+            transport=choice,
+        ).transport
+        for choice in TransportChoice
+    }
+    assert made == {TransportChoice.stream: "stream", TransportChoice.put: "put"}
+    code, stdout, _stderr = _run("device", "run", "--help")
+    assert code == 0
+    assert "--transport" in stdout
+    assert "[default: stream]" in stdout.replace("\n", " ")

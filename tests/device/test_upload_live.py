@@ -13,11 +13,13 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 from exotune.device.chunks import CONTENT_TYPE, encode_exo1
-from exotune.device.client import DeviceClient, DeviceConfig
+from exotune.device.client import DeviceClient, DeviceConfig, Transport
 from exotune.device.sources import Sample
 from exotune.device.spool import Spool
+from exotune.device.streamer import StreamUploader
 from exotune.device.uploader import Outcome, Uploader
 
 from .helpers import API, Clinic, grf_reference, ok, samples_of, simulated, start_clinic
@@ -49,7 +51,10 @@ def _feed(client: DeviceClient, samples: list[Sample]) -> list[str]:
     return [client.feed(s).value for s in samples]
 
 
-def test_kill_the_server_mid_stream_and_reboot_the_device(tmp_path: Path) -> None:
+@pytest.mark.parametrize("transport", ["stream", "put"])
+def test_kill_the_server_mid_stream_and_reboot_the_device(
+    tmp_path: Path, transport: Transport
+) -> None:
     clinic = start_clinic(tmp_path / "data")
     try:
         device = clinic.provision("EW-KILL-1", "SIM-KILL-1")
@@ -64,9 +69,11 @@ def test_kill_the_server_mid_stream_and_reboot_the_device(tmp_path: Path) -> Non
             state_dir=tmp_path / "device",
             chunk_s=0.5,
             long_poll_s=3.0,
+            transport=transport,
         )
         events: list[str] = []
         client = _client(config, grf_reference(sim), events).start()
+        assert isinstance(client.uploader, StreamUploader) == (transport == "stream")
         assert _wait(lambda: client.status().desired_trial_id == device.trial_id, 10), events
         assert client.clock.offset_s is not None
         assert abs(client.clock.offset_s + CLOCK_ERROR_S) < 0.05
@@ -114,6 +121,8 @@ def test_kill_the_server_mid_stream_and_reboot_the_device(tmp_path: Path) -> Non
         assert np.allclose(stored["time_s"], local - CLOCK_ERROR_S, atol=0.05)
         assert stats.dead == 0
         assert any("unreachable" in e for e in events)
+        streamed = any("streaming chunks over ws://" in e for e in events)
+        assert streamed == (transport == "stream"), events
     finally:
         clinic.server.stop()
 

@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 from urllib.parse import urlsplit
@@ -74,6 +75,23 @@ TofuOpt = Annotated[
 MqttOpt = Annotated[
     str | None, typer.Option("--mqtt", help="Also follow the desired state over MQTT (mqtt://…).")
 ]
+
+
+class TransportChoice(StrEnum):
+    """How chunks go up (DeviceConfig.transport)."""
+
+    stream = "stream"
+    put = "put"
+
+
+TransportOpt = Annotated[
+    TransportChoice,
+    typer.Option(
+        "--transport",
+        help="stream: one WebSocket for every chunk, falling back to PUT when the server has "
+        "none; put: one PUT request per chunk (docs/device-channel.md).",
+    ),
+]
 ChunkOpt = Annotated[
     float, typer.Option("--chunk-s", min=0.01, max=10.0, help="Seconds of samples per chunk.")
 ]
@@ -91,6 +109,7 @@ def _config(
     mqtt: str | None,
     chunk_s: float,
     long_poll_s: float,
+    transport: TransportChoice = TransportChoice.stream,
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
     from ..device.client import DeviceConfig
@@ -125,6 +144,7 @@ def _config(
         mqtt_url=mqtt,
         chunk_s=chunk_s,
         long_poll_s=long_poll_s,
+        transport="put" if transport is TransportChoice.put else "stream",
     )
 
 
@@ -363,6 +383,7 @@ def run(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
+    transport: TransportOpt = TransportChoice.stream,
     source: Annotated[
         str,
         typer.Option(
@@ -397,6 +418,7 @@ def run(
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,
+            transport=transport,
         )
         sample_source = _load_source(source, exo=config.exo_model, seed=0)
         reference = _calibration(source, sample_source, grf_reference)
@@ -479,6 +501,7 @@ def simulate(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
+    transport: TransportOpt = TransportChoice.stream,
     chunk_s: ChunkOpt = 0.1,
     drain_timeout_s: Annotated[
         float, typer.Option("--drain-timeout-s", min=0.0, help="Wait for the spool to empty.")
@@ -502,6 +525,7 @@ def simulate(
             mqtt=mqtt,
             chunk_s=chunk_s,
             long_poll_s=30.0,
+            transport=transport,
         )
 
         def local_clock() -> float:

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
@@ -31,10 +31,12 @@ from .reported_state import StateReporter
 from .sources import Sample
 from .spool import Spool
 from .state import StateDir
+from .streamer import StreamUploader
 from .twin import TwinFollower, fetch_signing_key
 from .uploader import Attempt, Outcome, Uploader, backoff_s
 
 FIRMWARE = "exotune-device/0.1"
+Transport = Literal["stream", "put"]
 NOT_CONTACTED = "not contacted yet"
 
 
@@ -52,6 +54,9 @@ class DeviceConfig:
     #: whoever answers first, a proxy in the middle included, is trusted). Off by default.
     trust_on_first_use: bool = False
     mqtt_url: str | None = None
+    #: How chunks go up: ``stream`` (one WebSocket, falling back to PUT; device/streamer.py)
+    #: or ``put`` (one request per chunk; device/uploader.py).
+    transport: Transport = "stream"
     firmware: str = FIRMWARE
     chunk_s: float = 0.1
     long_poll_s: float = 30.0
@@ -138,7 +143,16 @@ class DeviceClient:
         self.clock = ServerClock(
             misc_http, local_clock=local_clock, refresh_s=config.clock_refresh_s
         )
-        self.uploader = Uploader(upload_http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        put = Uploader(upload_http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        self.uploader: Uploader | StreamUploader = put
+        if config.transport == "stream":
+            self.uploader = StreamUploader(
+                put,
+                server_url=config.server_url,
+                token=config.token,
+                ack_timeout_s=config.http_timeout_s,
+                on_event=self._event,
+            )
         self.follower = TwinFollower(
             poll_http,
             on_desired=self.handle_desired,

@@ -160,6 +160,16 @@ class Spool:
             ).fetchone()
         return None if row is None else SpooledChunk(*row)
 
+    def after(self, chunk_id: int, limit: int) -> list[SpooledChunk]:
+        """Up to ``limit`` chunks waiting, oldest first, spooled after chunk ``chunk_id``."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, trial_id, seq, content_type, body, n_samples, created_at, attempts,"
+                " in_force FROM chunks WHERE id > ? ORDER BY id LIMIT ?",
+                (chunk_id, limit),
+            ).fetchall()
+        return [SpooledChunk(*row) for row in rows]
+
     def wait_for_chunk(self, timeout_s: float) -> SpooledChunk | None:
         """The oldest chunk, waiting up to ``timeout_s`` for one to be appended."""
         found = self.oldest()

@@ -77,8 +77,13 @@ def backoff_s(failures: int, rng: random.Random) -> float:
 
 def retry_after_s(response: httpx.Response, rng: random.Random) -> float:
     """The server's ``Retry-After`` (seconds; 1 if absent or unreadable) plus 0–20 % jitter."""
+    return jittered(response.headers.get("Retry-After", "1"), rng)
+
+
+def jittered(retry_after: object, rng: random.Random) -> float:
+    """A ``Retry-After`` of seconds (1 if unreadable) plus 0–20 % jitter."""
     try:
-        base = max(float(response.headers.get("Retry-After", "1")), 0.0)
+        base = max(float(str(retry_after)), 0.0)
     except ValueError:
         base = 1.0
     return base + rng.uniform(0.0, 0.2 * max(base, 0.5))
@@ -124,6 +129,15 @@ class Uploader:
         """Ask ``run`` to return (after the request in flight)."""
         self._stop.set()
 
+    @property
+    def stopped(self) -> bool:
+        """True once ``stop()`` was called."""
+        return self._stop.is_set()
+
+    def wait(self, seconds: float) -> None:
+        """Wait (cut short by ``stop()``, unless the sleep was replaced)."""
+        self._sleep(seconds)
+
     def send(self, chunk: SpooledChunk) -> Attempt:
         """One attempt to send ``chunk``; updates the spool by its outcome."""
         url = f"/api/v1/device/trials/{chunk.trial_id}/chunks/{chunk.seq}"
@@ -139,26 +153,49 @@ class Uploader:
             return Attempt(
                 chunk, Outcome.BACKOFF, None, message, backoff_s(self._failures, self.rng)
             )
-        status = response.status_code
+        return self.judge(
+            chunk,
+            response.status_code,
+            _detail(response),
+            from_server=_server_detail(response) is not None,
+            retry_after=response.headers.get("Retry-After", "1"),
+        )
+
+    def judge(
+        self,
+        chunk: SpooledChunk,
+        status: int,
+        detail: str,
+        *,
+        from_server: bool,
+        retry_after: object = 1,
+    ) -> Attempt:
+        """Update the spool by an answer's status (the table above); the attempt it was.
+
+        Refused for good only by the server itself (``from_server``): the same status from a
+        proxy or a wrong base URL (no exotune ``detail``) is retried, never dead-lettered.
+        """
         if status in (200, 201):
             self.spool.acknowledge(chunk.id)
             self._failures = 0
             return Attempt(chunk, Outcome.ACKNOWLEDGED, status, "")
-        detail = _detail(response)
-        # Refused for good only by the server itself: the same status from a proxy or a
-        # wrong base URL (no exotune ``detail``) is retried, never dead-lettered.
-        if status in DEAD_STATUSES and _server_detail(response) is not None:
+        if status in DEAD_STATUSES and from_server:
             self.spool.dead_letter(chunk, status=status, detail=detail)
             return Attempt(chunk, Outcome.DEAD, status, detail)
         self.spool.record_failure(chunk.id, f"{status}: {detail}")
         if status in RETRY_AFTER_STATUSES:
-            return Attempt(
-                chunk, Outcome.RETRY_AFTER, status, detail, retry_after_s(response, self.rng)
-            )
-        self._failures += 1
-        return Attempt(chunk, Outcome.BACKOFF, status, detail, backoff_s(self._failures, self.rng))
+            wait_s = jittered(retry_after, self.rng)
+            return Attempt(chunk, Outcome.RETRY_AFTER, status, detail, wait_s)
+        return self.failed(chunk, status, detail)
 
-    def _count(self, attempt: Attempt) -> None:
+    def failed(self, chunk: SpooledChunk, status: int | None, detail: str) -> Attempt:
+        """A failure to back off from (exponentially); the chunk stays first in line."""
+        self._failures += 1
+        wait_s = backoff_s(self._failures, self.rng)
+        return Attempt(chunk, Outcome.BACKOFF, status, detail, wait_s)
+
+    def count(self, attempt: Attempt) -> None:
+        """Count an attempt in ``stats`` and tell ``on_attempt``."""
         stats = self.stats
         if attempt.outcome is Outcome.ACKNOWLEDGED:
             stats.acknowledged += 1
@@ -189,7 +226,7 @@ class Uploader:
         if chunk is None:
             return None
         attempt = self.send(chunk)
-        self._count(attempt)
+        self.count(attempt)
         if attempt.wait_s > 0:
             self._sleep(attempt.wait_s)
         return attempt
