@@ -10,6 +10,7 @@ transaction; services/chunk_store.py what a stored chunk must satisfy).
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass, replace
 from typing import Annotated
 
@@ -107,6 +108,8 @@ class Ingestion:
     writer: ingest.ChunkWriter
     inflight: overload.InflightLimit
     rate: overload.DeviceRateLimit
+    #: The chunk stream's batches in hand at once (api/stream.py): they wait for one.
+    stream_slots: asyncio.Semaphore
 
     @classmethod
     def of(cls, request: HTTPConnection) -> Ingestion:
@@ -123,6 +126,7 @@ class Ingestion:
                 writer=ingest.ChunkWriter(state.engine, settings),
                 inflight=overload.InflightLimit(settings.ingest_max_inflight),
                 rate=overload.DeviceRateLimit(settings.ingest_max_chunks_per_s_per_device),
+                stream_slots=asyncio.Semaphore(settings.ingest_max_inflight),
             )
         return found
 

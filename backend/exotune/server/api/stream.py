@@ -10,8 +10,11 @@ that chunk would answer: 201, 200, 409, 403, 404, 413, 422, 429, 503, 507 (docs/
 The chunks are stored by the same code as a PUT's (api/ingest.py's parse and rate limit,
 services/ingest.py's group-committing writer, chunk_store's rules). Frames are read ahead
 (``READ_AHEAD`` of them): whatever has arrived is handled in one worker thread and written
-with the other uploads of the process in one transaction, and the acks go out in the
-frames' order once it is committed. One batch holds one of ``ingest_max_inflight``'s slots.
+with the other uploads of the process in one transaction (no thread waits for the commit:
+``ChunkWriter.store_async``), and the acks go out in the frames' order once it is
+committed. At most ``ingest_max_inflight`` sockets have a batch in hand at once
+(``Ingestion.stream_slots``); the others wait for a slot (a PUT would be refused with 503),
+reading no more frames meanwhile.
 
 The token is checked again every ``RECHECK_S`` (before the next batch): after a rotation
 the socket is closed with 4401 at the latest then, the batch in hand unanswered (the
@@ -139,8 +142,8 @@ class _Stream:
         self.shadow = getattr(state, "shadow", None)
         self.metrics = state.metrics
 
-    def handle(self, frames: list[Frame]) -> tuple[list[dict[str, Any]], int]:
-        """Parse, limit and store a batch of frames (worker thread); their acks and samples."""
+    def prepare(self, frames: list[Frame]) -> tuple[list[Decision | None], list[DeviceChunk]]:
+        """Limit and parse a batch of frames: refusals, and chunks to store."""
         decisions: list[Decision | None] = []
         wanted: list[DeviceChunk] = []
         for frame in frames:
@@ -162,11 +165,19 @@ class _Stream:
                 continue
             decisions.append(None)
             wanted.append(DeviceChunk(self.device_id, frame.trial_id, frame.seq, encoded))
-        stored = self._store(wanted)
-        acks, samples = [], 0
+        return decisions, wanted
+
+    def finish(
+        self,
+        frames: list[Frame],
+        decisions: list[Decision | None],
+        stored: list[tuple[DeviceChunk, Decision]],
+    ) -> tuple[list[str], int]:
+        """Announce the new chunks and write the acks; and the new samples."""
+        acks, samples, left = [], 0, iter(stored)
         for frame, decision in zip(frames, decisions, strict=True):
             if decision is None:
-                request, decision = stored.pop(0)
+                request, decision = next(left)
                 if not isinstance(decision, AppError) and decision[1]:
                     samples += decision[0].n_samples
                     announce(
@@ -176,18 +187,21 @@ class _Stream:
                         live_hub=self.live_hub,
                         shadow=self.shadow,
                     )
-            acks.append(ack(frame.trial_id, frame.seq, decision))
+            acks.append(json.dumps(ack(frame.trial_id, frame.seq, decision), allow_nan=False))
         return acks, samples
 
-    def _store(self, wanted: list[DeviceChunk]) -> list[tuple[DeviceChunk, Decision]]:
-        if not wanted:
-            return []
-        try:
-            with self.ingestion.inflight.slot():
-                decisions = self.ingestion.writer.store_many(wanted)
-        except AppError as exc:  # every slot taken: 503
-            decisions = [exc] * len(wanted)
-        return list(zip(wanted, decisions, strict=True))
+    async def handle(self, frames: list[Frame]) -> tuple[list[str], int]:
+        """Parse, store (committed) and answer a batch of frames, holding a stream slot.
+
+        Parsing and answering run on the event loop (a batch of 16 frames costs ~1 ms of
+        CPU): a worker thread per batch cost more in GIL hand-offs than it saved. Unlike a
+        PUT, refused at once when every slot is taken, the stream waits for one: meanwhile
+        it reads no more frames, and the device's window fills up.
+        """
+        async with self.ingestion.stream_slots:
+            decisions, wanted = self.prepare(frames)
+            stored = await self.ingestion.writer.store_async(wanted)
+            return self.finish(frames, decisions, list(zip(wanted, stored, strict=True)))
 
     async def serve(self) -> None:
         """Read frames ahead, answer them batch by batch until the device disconnects."""
@@ -235,7 +249,7 @@ class _Stream:
                     return
                 next_check = loop.time() + RECHECK_S
             try:
-                acks, samples = await run_in_threadpool(self.handle, batch)
+                acks, samples = await self.handle(batch)
             except Exception:  # not a refusal: an unexpected failure of the writer
                 await _close(self.websocket, CLOSE_SERVER_ERROR, "The server failed; re-send.")
                 raise
@@ -243,7 +257,7 @@ class _Stream:
                 self.metrics.chunk_stored(samples)
             try:
                 for message in acks:
-                    await self.websocket.send_text(json.dumps(message, allow_nan=False))
+                    await self.websocket.send_text(message)
             except (WebSocketDisconnect, RuntimeError, OSError):  # the device went away
                 return
 

@@ -6,7 +6,8 @@ before answering (services/ingest.py), or the request's session for the importer
 (``session.connection()``; they flush their trial first). What each caller checks
 before it writes stays its own:
 
-- A device's chunk (:func:`store_device_chunk`): the trial exists (404) and is of the
+- A device's chunks (:func:`store_device_chunks`, a batch of a group commit, each decided
+  as if alone; :func:`store_device_chunk`, one): the trial exists (404) and is of the
   device's session (``authz.require_own_trial``, 403). A seq stored already is a replay
   when its content hash is the same (answered, even after the trial stopped) and a
   conflict when not (409); a new seq needs a ``recording`` trial (409) whose rate it
@@ -22,6 +23,7 @@ The content hash is always that of the decoded values (services/chunks.py).
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -30,7 +32,7 @@ from datetime import datetime
 from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, and_, bindparam, func, insert, select, tuple_, update
+from sqlalchemy import Connection, Table, TextualSelect, bindparam, insert, select, text, update
 
 from .. import authz
 from ..db.base import utcnow
@@ -56,8 +58,29 @@ _chunks = cast(Table, SampleChunkRow.__table__)
 # The statements are built once: building one and computing its cache key per chunk was
 # a tenth of the server's CPU time (ingestion is the hot path, docs/benchmarks.md).
 _INSERT = insert(_chunks)
+
+
+def _newest(column: Any) -> Any:
+    """The value of ``column`` in the trial's highest seq (an index lookup, not a scan)."""
+    return (
+        select(column)
+        .where(_chunks.c.trial_id == _trials.c.id)
+        .order_by(_chunks.c.seq.desc())
+        .limit(1)
+        .correlate(_trials)
+        .scalar_subquery()
+    )
+
+
 _TRIALS = (
-    select(_trials.c.id, _trials.c.status, _trials.c.sample_rate_hz, _sessions.c.device_id)
+    select(
+        _trials.c.id,
+        _trials.c.status,
+        _trials.c.sample_rate_hz,
+        _sessions.c.device_id,
+        _newest(_chunks.c.seq).label("newest_seq"),
+        _newest(_chunks.c.t0_s).label("newest_t0_s"),
+    )
     .join(_sessions, _sessions.c.id == _trials.c.session_id)
     .where(_trials.c.id.in_(bindparam("trial_ids", expanding=True)))
 )
@@ -66,7 +89,7 @@ _TOUCH_DEVICES = (
     .where(_devices.c.id.in_(bindparam("device_ids", expanding=True)))
     .values(last_seen_at=bindparam("now", type_=_devices.c.last_seen_at.type))
 )
-_STORED_MANY = select(
+_STORED_COLUMNS = (
     _chunks.c.trial_id,
     _chunks.c.seq,
     _chunks.c.n_samples,
@@ -74,23 +97,31 @@ _STORED_MANY = select(
     _chunks.c.sample_rate_hz,
     _chunks.c.content_hash,
     _chunks.c.received_at,
-).where(tuple_(_chunks.c.trial_id, _chunks.c.seq).in_(bindparam("keys", expanding=True)))
+)
+
+
+@functools.lru_cache(maxsize=256)
+def _stored_of(n_keys: int) -> TextualSelect:
+    """The stored chunks among ``n_keys`` (trial, seq) keys: ``:t0, :s0, :t1, …``.
+
+    A join to a VALUES list, which both databases run as one index lookup per key (a
+    ``(trial_id, seq) IN (VALUES …)`` made SQLite scan the whole table). One statement per
+    batch size, built once.
+    """
+    keys = ", ".join(f"(:t{i}, :s{i})" for i in range(n_keys))
+    names = ", ".join(f"c.{column.name}" for column in _STORED_COLUMNS)
+    return text(
+        f"SELECT {names} FROM (VALUES {keys}) AS k "
+        f"JOIN {_chunks.name} AS c ON c.trial_id = k.column1 AND c.seq = k.column2"
+    ).columns(*_STORED_COLUMNS)
+
+
 _CLAIM_RATE = (
     update(_trials)
     .where(_trials.c.id == bindparam("trial_id"), _trials.c.sample_rate_hz.is_(None))
     .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
 )
 _TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
-_NEWEST_SEQ = (
-    select(_chunks.c.trial_id, func.max(_chunks.c.seq).label("seq"))
-    .where(_chunks.c.trial_id.in_(bindparam("trial_ids", expanding=True)))
-    .group_by(_chunks.c.trial_id)
-    .subquery()
-)
-_NEWEST_MANY = select(_chunks.c.trial_id, _chunks.c.seq, _chunks.c.t0_s).join(
-    _NEWEST_SEQ,
-    and_(_chunks.c.trial_id == _NEWEST_SEQ.c.trial_id, _chunks.c.seq == _NEWEST_SEQ.c.seq),
-)
 
 
 @dataclass(frozen=True)
@@ -214,10 +245,7 @@ def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list
     trial_ids = sorted({c.trial_id for c in chunks})
     trials = _trial_states(conn, trial_ids)
     keys = sorted({(c.trial_id, c.seq) for c in chunks if c.trial_id in trials})
-    stored = {
-        (int(row.trial_id), int(row.seq)): StoredChunk(*row)
-        for row in conn.execute(_STORED_MANY, {"keys": keys})
-    }
+    stored = _stored(conn, keys)
     batch = _Batch(conn, trials, stored, now=utcnow())
     decisions = [batch.decide(chunk) for chunk in chunks]
     insert_chunks(conn, batch.new)
@@ -227,14 +255,25 @@ def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list
 
 
 def _trial_states(conn: Connection, trial_ids: list[int]) -> dict[int, _TrialState]:
-    trials = {
-        int(row.id): _TrialState(row.status, row.sample_rate_hz, row.device_id, None)
-        for row in conn.execute(_TRIALS, {"trial_ids": trial_ids})
-    }
-    if trials:
-        for row in conn.execute(_NEWEST_MANY, {"trial_ids": sorted(trials)}):
-            trials[int(row.trial_id)].newest = (int(row.seq), float(row.t0_s))
+    """The batch's trials (one statement): status, rate, owner and newest chunk."""
+    trials = {}
+    for row in conn.execute(_TRIALS, {"trial_ids": trial_ids}):
+        newest = None
+        if row.newest_seq is not None:
+            newest = (int(row.newest_seq), float(row.newest_t0_s))
+        trials[int(row.id)] = _TrialState(row.status, row.sample_rate_hz, row.device_id, newest)
     return trials
+
+
+def _stored(conn: Connection, keys: list[tuple[int, int]]) -> dict[tuple[int, int], StoredChunk]:
+    """The chunks stored under some (trial, seq) keys (one statement)."""
+    if not keys:
+        return {}
+    params = {}
+    for i, (trial_id, seq) in enumerate(keys):
+        params[f"t{i}"], params[f"s{i}"] = trial_id, seq
+    rows = conn.execute(_stored_of(len(keys)), params)
+    return {(int(row.trial_id), int(row.seq)): StoredChunk(*row) for row in rows}
 
 
 @dataclass

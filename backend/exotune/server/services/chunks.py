@@ -146,14 +146,14 @@ def check_chunk(chunk: ChunkData) -> ChunkData:
                 f"'{name}' has {len(values)} samples but 'thigh_angle_deg' has {n}: "
                 "every column must have the same length."
             )
-        bad = np.flatnonzero(~np.isfinite(values))
-        if len(bad):
-            raise InvalidInputError(f"'{name}' has a non-finite value at index {int(bad[0])}.")
+        finite = np.isfinite(values)
+        if not finite.all():  # the index is looked for only then (the hot path: ingestion)
+            bad = int(np.flatnonzero(~finite)[0])
+            raise InvalidInputError(f"'{name}' has a non-finite value at index {bad}.")
     low, high = THIGH_ANGLE_RANGE_DEG
     angle = chunk.columns["thigh_angle_deg"]
-    outside = np.flatnonzero((angle < low) | (angle > high))
-    if len(outside):
-        i = int(outside[0])
+    if angle.min() < low or angle.max() > high:
+        i = int(np.flatnonzero((angle < low) | (angle > high))[0])
         raise InvalidInputError(
             f"'thigh_angle_deg' at index {i} is {float(angle[i]):g}, "
             f"outside [{low:g}, {high:g}] degrees."

@@ -20,8 +20,11 @@ processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-send
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, cast
@@ -61,44 +64,53 @@ class _Pending:
     """A chunk waiting for the group commit; ``done`` is set once it is decided."""
 
     chunk: DeviceChunk
-    done: threading.Event = field(default_factory=threading.Event)
+    queued_at: float = field(default_factory=time.monotonic)
+    #: Set by the writer once decided (a waiting thread's); or ``on_done`` is called (the
+    #: event loop's: an Event per chunk was a tenth of the stream's CPU).
+    done: threading.Event | None = None
+    on_done: Callable[[], None] | None = None
     decision: Decision | None = None
     failure: BaseException | None = None  # the batch's database failure, if it failed
 
 
 #: Attempts at one batch when another transaction stores one of its seqs first (PostgreSQL).
 BATCH_ATTEMPTS = 3
+#: At most this many chunks in one transaction (the rest go into the next one at once).
+MAX_BATCH = 1000
 
 
 class ChunkWriter:
     """Authenticates devices and stores chunks by group commit, on SQLite and PostgreSQL.
 
-    Uploads (a PUT's chunk, a stream's frames) queue here; whichever thread gets the write
-    lock writes every queued chunk in one transaction, commits (one fsync for all of them)
-    and wakes the others: each chunk gets its own answer (chunk_store.store_device_chunks
-    decides each one), and only after the commit. A database failure fails the whole
-    batch (503 or 507), nothing of it written.
+    Uploads (a PUT's chunk, a stream's frames) queue here; one writer thread of the process
+    takes every queued chunk, writes them in one transaction, commits (one fsync for all of
+    them) and wakes their uploads: each chunk gets its own answer (chunk_store's
+    ``store_device_chunks`` decides each one), and only after the commit. A chunk that
+    waited longer than ``lock_timeout_s`` before its batch began is refused (503), unwritten.
+    A database failure fails the whole batch (503 or 507), nothing of it written.
 
     SQLite: ``BEGIN IMMEDIATE`` through an engine of its own, whose ``busy_timeout`` is
     ``lock_timeout_s`` (another process holding the database lock); it is disposed with
-    the app's engine. PostgreSQL: ``lock_timeout`` bounded; when another process stored
-    one of the batch's seqs meanwhile (``IntegrityError``), the batch is rolled back and
-    decided again, so that seq is answered by its hash (200 or 409).
+    the app's engine, and the writer thread ends then. PostgreSQL: ``lock_timeout``
+    bounded; when another process stored one of the batch's seqs meanwhile
+    (``IntegrityError``), the batch is rolled back and decided again, so that seq is
+    answered by its hash (200 or 409).
     """
 
     def __init__(self, engine: Engine, settings: Settings) -> None:
         self.engine = engine
         self.lock_timeout_s = settings.ingest_lock_timeout_s
         self.is_sqlite = engine.dialect.name == "sqlite"
-        self._write_lock = threading.Lock()
         self._queue: list[_Pending] = []
-        self._queue_lock = threading.Lock()
+        self._wake = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._closed = False
         self._write_engine = engine
         if self.is_sqlite and engine.url.database not in (None, "", ":memory:"):
             self._write_engine = make_engine(settings)
             wait_ms = max(1, round(self.lock_timeout_s * 1000))
             event.listen(self._write_engine, "connect", partial(_busy_timeout, wait_ms=wait_ms))
-            event.listen(engine, "engine_disposed", lambda _engine: self._write_engine.dispose())
+        event.listen(engine, "engine_disposed", self._close)
 
     def authenticate(self, token: str) -> int:
         """The id of the device a bearer token belongs to, or 401."""
@@ -118,56 +130,85 @@ class ChunkWriter:
         return decision
 
     def store_many(self, chunks: list[DeviceChunk]) -> list[Decision]:
-        """Store chunks (committed together or with others' by the time this returns).
-
-        Each chunk's decision, in order; a database failure is every chunk's 503 (or 507).
-        """
-        pending = [_Pending(chunk) for chunk in chunks]
-        busy = self._group_commit(pending)
-        refused = set() if busy is None else busy.refused
-        return [_decision(p) if p not in refused or busy is None else busy for p in pending]
-
-    def _group_commit(self, pending: list[_Pending]) -> _Refused | None:
-        """Have ``pending`` written: by this thread, or by the one writing when they queued.
-
-        Returns the refusal of those no writer took within ``lock_timeout_s`` (unwritten).
-        """
-        with self._queue_lock:
-            self._queue.extend(pending)
-        if not self._write_lock.acquire(timeout=self.lock_timeout_s):
-            with self._queue_lock:
-                left = {p for p in pending if p in self._queue}
-                self._queue = [p for p in self._queue if p not in left]
-            for p in pending:
-                if p not in left:
-                    p.done.wait()  # a writer holds it: its answer comes with that commit
-            if left:
-                return _Refused(busy_message("The server is busy writing other chunks"), left)
-            return None
-        try:
-            if not all(p.done.is_set() for p in pending):
-                with self._queue_lock:
-                    batch, self._queue = self._queue, []
-                self._write_batch(batch)
-        finally:
-            self._write_lock.release()
-        for p in pending:  # written by an earlier writer
+        """Store chunks; each one's decision once its batch is committed (or refused)."""
+        pending = [_Pending(chunk, done=threading.Event()) for chunk in chunks]
+        self._submit(pending)
+        for p in pending:
+            assert p.done is not None
             p.done.wait()
-        return None
+        return [_decision(p) for p in pending]
+
+    async def store_async(self, chunks: list[DeviceChunk]) -> list[Decision]:
+        """``store_many`` for the event loop: no thread waits for the commit."""
+        if not chunks:
+            return []
+        loop = asyncio.get_running_loop()
+        decided: asyncio.Future[None] = loop.create_future()
+        left = [len(chunks)]
+
+        def one_done() -> None:  # on the writer thread
+            left[0] -= 1
+            if left[0] == 0:
+                loop.call_soon_threadsafe(_resolve, decided)
+
+        pending = [_Pending(chunk, on_done=one_done) for chunk in chunks]
+        self._submit(pending)
+        await decided
+        return [_decision(p) for p in pending]
+
+    def _submit(self, pending: list[_Pending]) -> None:
+        with self._wake:
+            self._queue.extend(pending)
+            if self._thread is None or not self._thread.is_alive():
+                self._closed = False
+                self._thread = threading.Thread(
+                    target=self._run, name="exotune-chunk-writer", daemon=True
+                )
+                self._thread.start()
+            self._wake.notify()
+
+    def _close(self, _engine: Engine) -> None:
+        """End the writer thread once the queue is written (the app's engine is disposed)."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        if self._write_engine is not self.engine:
+            self._write_engine.dispose()
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while not self._queue and not self._closed:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                batch, self._queue = self._queue[:MAX_BATCH], self._queue[MAX_BATCH:]
+            self._write_batch(batch)
 
     def _write_batch(self, batch: list[_Pending]) -> None:
         """Write and commit a batch in one transaction; decide every chunk of it."""
+        started = time.monotonic()
+        fresh = [p for p in batch if started - p.queued_at <= self.lock_timeout_s]
+        if len(fresh) < len(batch):
+            busy = _Refused(busy_message("The server is busy writing other chunks"))
+            for p in batch:
+                if p not in fresh:
+                    p.decision = busy
         try:
-            with self._write_engine.connect() as conn:
-                decisions = self._decide_and_commit(conn, [p.chunk for p in batch])
-            for pending, decision in zip(batch, decisions, strict=True):
-                pending.decision = decision
+            if fresh:
+                with self._write_engine.connect() as conn:
+                    decisions = self._decide_and_commit(conn, [p.chunk for p in fresh])
+                for pending, decision in zip(fresh, decisions, strict=True):
+                    pending.decision = decision
         except Exception as exc:  # the database failed: nothing of the batch is stored
-            for pending in batch:
+            for pending in fresh:
                 pending.decision, pending.failure = None, exc
         finally:
             for pending in batch:
-                pending.done.set()
+                if pending.done is not None:
+                    pending.done.set()
+                if pending.on_done is not None:
+                    pending.on_done()
 
     def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
         for attempt in range(1, BATCH_ATTEMPTS + 1):
@@ -187,12 +228,13 @@ class ChunkWriter:
         raise AssertionError("unreachable")
 
 
-class _Refused(ServerBusyError):
-    """The 503 of the chunks no writer took in time (``refused``)."""
+def _resolve(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
 
-    def __init__(self, message: str, refused: set[_Pending]) -> None:
-        super().__init__(message)
-        self.refused = refused
+
+class _Refused(ServerBusyError):
+    """The 503 of the chunks that waited too long for their batch."""
 
 
 def _decision(pending: _Pending) -> Decision:

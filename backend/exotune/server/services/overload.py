@@ -84,20 +84,30 @@ class InflightLimit:
     @contextmanager
     def slot(self) -> Iterator[None]:
         """Hold one of the slots while the block runs, or raise ``ServerBusyError``."""
-        with self._lock:
-            if self._count >= self.limit:
-                raise ServerBusyError(
-                    busy_message(
-                        f"The server is busy: {self.limit} chunk uploads are in progress "
-                        "(EXOTUNE_INGEST_MAX_INFLIGHT)"
-                    )
+        if not self.try_take():
+            raise ServerBusyError(
+                busy_message(
+                    f"The server is busy: {self.limit} chunk uploads are in progress "
+                    "(EXOTUNE_INGEST_MAX_INFLIGHT)"
                 )
-            self._count += 1
+            )
         try:
             yield
         finally:
-            with self._lock:
-                self._count -= 1
+            self.give_back()
+
+    def try_take(self) -> bool:
+        """Take a slot if one is free (True); ``give_back`` returns it."""
+        with self._lock:
+            if self._count >= self.limit:
+                return False
+            self._count += 1
+            return True
+
+    def give_back(self) -> None:
+        """Return a slot taken by ``try_take``."""
+        with self._lock:
+            self._count -= 1
 
 
 class DeviceRateLimit:
