@@ -10,6 +10,7 @@ import math
 import random
 import re
 import struct
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -310,3 +311,84 @@ def test_frame_layout_is_as_documented() -> None:
     assert frame[22:] == body
     assert STREAM_PATH == API + "/device/stream"
     assert not math.isnan(struct.unpack_from("<d", body, 8)[0])
+
+
+# --- Two processes' writers racing for one seq ---------------------------------------------
+
+
+def test_two_writers_racing_for_the_same_seqs_store_each_once(settings: Settings) -> None:
+    """Two processes' group-committing writers (two engines on one database) race for the
+    same seqs: each seq is stored once, and the loser is answered by the hash (200 or 409).
+
+    On PostgreSQL the loser's INSERT waits on the unique key, fails (IntegrityError) once
+    the winner commits, and its batch is decided again; on SQLite the write lock orders them.
+    """
+    from exotune.server.api.ingest import parse_chunk
+    from exotune.server.db.engine import make_engine
+    from exotune.server.services import ingest
+    from exotune.server.services.chunk_store import DeviceChunk
+
+    with TestClient(create_app(settings, migrate=True)) as client:
+        with transaction(client.app.state.sessions) as s:  # type: ignore[attr-defined]
+            device, _token = make_device(s)
+            trial_id = make_recording_trial(s, device=device, user=make_user(s)).id
+            device_id = device.id
+        engines = [make_engine(settings), make_engine(settings)]
+        writers = [ingest.ChunkWriter(engine, settings) for engine in engines]
+        try:
+
+            def batch(angle: float) -> list[DeviceChunk]:
+                return [
+                    DeviceChunk(
+                        device_id,
+                        trial_id,
+                        seq,
+                        ingest.encode(
+                            parse_chunk(
+                                "application/octet-stream",
+                                binary_chunk(seq * 0.05, 100.0, [angle + seq] * 5, [1.0] * 5),
+                            ),
+                            seq=seq,
+                        ),
+                    )
+                    for seq in range(20)
+                ]
+
+            mine, same, other = batch(10.0), batch(10.0), batch(20.0)
+            barrier = threading.Barrier(3)
+            results: dict[str, Any] = {}
+
+            def race(name: str, writer: ingest.ChunkWriter, chunks: list[DeviceChunk]) -> None:
+                barrier.wait()
+                results[name] = writer.store_many(chunks)
+
+            threads = [
+                threading.Thread(target=race, args=("a", writers[0], mine)),
+                threading.Thread(target=race, args=("b", writers[1], same)),
+                threading.Thread(target=race, args=("c", writers[1], other)),
+            ]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(timeout=60)
+        finally:
+            for engine in engines:
+                engine.dispose()
+        with transaction(client.app.state.sessions) as s:  # type: ignore[attr-defined]
+            rows = s.execute(
+                select(SampleChunkRow.seq, SampleChunkRow.content_hash).where(
+                    SampleChunkRow.trial_id == trial_id
+                )
+            ).all()
+    assert sorted(r.seq for r in rows) == list(range(20))  # each seq once
+    stored = {r.seq: r.content_hash for r in rows}
+    for seq in range(20):
+        answers = {name: results[name][seq] for name in "abc"}
+        created = [n for n, d in answers.items() if isinstance(d, tuple) and d[1]]
+        assert len(created) == 1, answers  # one winner per seq
+        for name, decision in answers.items():
+            sent = {"a": mine, "b": same, "c": other}[name][seq].encoded.content_hash
+            if sent == stored[seq]:
+                assert isinstance(decision, tuple), decision  # 201 or 200
+            else:
+                assert getattr(decision, "status_code", None) == 409, decision

@@ -92,6 +92,14 @@ class LiveHub(RelayedHub):
         self.queue_size = queue_size
         self._subscribers: dict[int, set[Subscription]] = {}
 
+    def wants(self, trial_id: int) -> bool:
+        """Whether a message of the trial would reach anyone (here, or another process).
+
+        Lets a publisher skip building a message nobody gets (a chunk's, on the ingestion
+        path); a subscriber that arrives meanwhile reads the trial anyway.
+        """
+        return self._loop is not None and (self._relay is not None or trial_id in self._subscribers)
+
     def publish(self, trial_id: int, message: Message) -> None:
         """Send a message to the trial's subscribers (any thread; never blocks)."""
         loop = self._loop

@@ -89,10 +89,11 @@ class ChunkWriter:
     waited longer than ``lock_timeout_s`` before its batch began is refused (503), unwritten.
     A database failure fails the whole batch (503 or 507), nothing of it written.
 
-    SQLite: ``BEGIN IMMEDIATE`` through an engine of its own, whose ``busy_timeout`` is
-    ``lock_timeout_s`` (another process holding the database lock); it is disposed with
-    the app's engine, and the writer thread ends then. PostgreSQL: ``lock_timeout``
-    bounded; when another process stored one of the batch's seqs meanwhile
+    Writes go through an engine of their own (one more connection per process), disposed
+    with the app's engine; the writer thread ends then. SQLite: ``BEGIN IMMEDIATE``, and a
+    ``busy_timeout`` of ``lock_timeout_s`` (another process holding the database lock).
+    PostgreSQL: a ``lock_timeout`` of ``lock_timeout_s``; when another process stored one
+    of the batch's seqs meanwhile
     (``IntegrityError``), the batch is rolled back and decided again, so that seq is
     answered by its hash (200 or 409).
     """
@@ -106,10 +107,13 @@ class ChunkWriter:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._write_engine = engine
+        wait_ms = max(1, round(self.lock_timeout_s * 1000))
         if self.is_sqlite and engine.url.database not in (None, "", ":memory:"):
             self._write_engine = make_engine(settings)
-            wait_ms = max(1, round(self.lock_timeout_s * 1000))
             event.listen(self._write_engine, "connect", partial(_busy_timeout, wait_ms=wait_ms))
+        elif not self.is_sqlite:  # its lock_timeout set once per connection: a round trip less
+            self._write_engine = make_engine(settings)
+            event.listen(self._write_engine, "connect", partial(_lock_timeout, wait_ms=wait_ms))
         event.listen(engine, "engine_disposed", self._close)
 
     def authenticate(self, token: str) -> int:
@@ -214,9 +218,6 @@ class ChunkWriter:
         for attempt in range(1, BATCH_ATTEMPTS + 1):
             if self.is_sqlite:
                 conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
-            else:
-                wait_ms = max(1, round(self.lock_timeout_s * 1000))
-                conn.exec_driver_sql(f"SET LOCAL lock_timeout = {wait_ms}")
             try:
                 decisions = store_device_chunks(conn, chunks)
                 conn.commit()
@@ -255,3 +256,12 @@ def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute(f"PRAGMA busy_timeout={wait_ms}")
     cursor.close()
+
+
+def _lock_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
+    """PostgreSQL: every lock wait of the writer's connections bounded (committed: a
+    rolled-back ``SET`` would be undone)."""
+    cursor = dbapi_connection.cursor()
+    cursor.execute(f"SET lock_timeout = {wait_ms}")
+    cursor.close()
+    dbapi_connection.commit()
