@@ -392,3 +392,18 @@ def test_two_writers_racing_for_the_same_seqs_store_each_once(settings: Settings
                 assert isinstance(decision, tuple), decision  # 201 or 200
             else:
                 assert getattr(decision, "status_code", None) == 409, decision
+
+
+def test_a_device_over_its_allowance_gets_429_acks_with_retry_after(settings: Settings) -> None:
+    settings = settings.model_copy(update={"ingest_max_chunks_per_s_per_device": 2.0})
+    with TestClient(create_app(settings, migrate=True)) as client:
+        with transaction(client.app.state.sessions) as s:  # type: ignore[attr-defined]
+            device, token = make_device(s)
+            trial_id = make_recording_trial(s, device=device, user=make_user(s)).id
+        with client.websocket_connect(API + "/device/stream", headers=bearer(token)) as ws:
+            for seq in range(4):
+                send(ws, trial_id, seq, chunk(t0=seq * 0.05))
+            acks = [ws.receive_json() for _ in range(4)]
+    assert [a["status"] for a in acks] == [201, 201, 429, 429]
+    assert acks[2]["retry_after_s"] >= 1
+    assert "faster than 2 per second" in acks[2]["detail"]
