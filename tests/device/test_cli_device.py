@@ -224,7 +224,7 @@ def test_simulate_refuses_a_bad_subject(
 def test_the_transport_option_chooses_stream_or_put(
     tmp_path: Path, token_file: Path, key_file: Path
 ) -> None:
-    from exotune.cli.device import TransportChoice, _config
+    from exotune.cli.device import _config
 
     made = {
         choice: _config(
@@ -239,10 +239,10 @@ def test_the_transport_option_chooses_stream_or_put(
             chunk_s=0.1,
             long_poll_s=30.0,
             transport=choice,
-        ).transport
-        for choice in TransportChoice
+        ).upload_transport
+        for choice in ("stream", "put", "http")
     }
-    assert made == {TransportChoice.stream: "stream", TransportChoice.put: "put"}
+    assert made == {"stream": "stream", "put": "put", "http": "http"}
     code, stdout, _stderr = _run("device", "run", "--help")
     assert code == 0
     assert "--transport" in stdout

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from exotune.device.chunks import CONTENT_TYPE, encode_exo1
-from exotune.device.client import DeviceClient, DeviceConfig, Transport
+from exotune.device.client import DeviceClient, DeviceConfig
 from exotune.device.sources import Sample
 from exotune.device.spool import Spool
 from exotune.device.streamer import StreamUploader
@@ -52,9 +52,7 @@ def _feed(client: DeviceClient, samples: list[Sample]) -> list[str]:
 
 
 @pytest.mark.parametrize("transport", ["stream", "put"])
-def test_kill_the_server_mid_stream_and_reboot_the_device(
-    tmp_path: Path, transport: Transport
-) -> None:
+def test_kill_the_server_mid_stream_and_reboot_the_device(tmp_path: Path, transport: str) -> None:
     clinic = start_clinic(tmp_path / "data")
     try:
         device = clinic.provision("EW-KILL-1", "SIM-KILL-1")
@@ -69,7 +67,7 @@ def test_kill_the_server_mid_stream_and_reboot_the_device(
             state_dir=tmp_path / "device",
             chunk_s=0.5,
             long_poll_s=3.0,
-            transport=transport,
+            upload_transport=transport,
         )
         events: list[str] = []
         client = _client(config, grf_reference(sim), events).start()

@@ -19,7 +19,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 from urllib.parse import urlsplit
@@ -28,8 +27,6 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from ..core import trialio
-from ..core.events import grf_reference_level
 from ..core.types import DetectorConfig
 from .common import UsageError, check_exo, progress, stderr, stdout, user_errors
 
@@ -75,21 +72,16 @@ TofuOpt = Annotated[
 MqttOpt = Annotated[
     str | None, typer.Option("--mqtt", help="Also follow the desired state over MQTT (mqtt://…).")
 ]
-
-
-class TransportChoice(StrEnum):
-    """How chunks go up (DeviceConfig.transport)."""
-
-    stream = "stream"
-    put = "put"
-
-
+#: ``--transport`` values: ``http`` is ``put``'s name from before the stream.
+TRANSPORTS = ("stream", "put", "http", "mqtt")
 TransportOpt = Annotated[
-    TransportChoice,
+    str,
     typer.Option(
         "--transport",
-        help="stream: one WebSocket for every chunk, falling back to PUT when the server has "
-        "none; put: one PUT request per chunk (docs/device-channel.md).",
+        help="How chunks reach the server: stream (one WebSocket for every chunk, falling "
+        "back to PUT when the server has none), put or http (one PUT per chunk), or mqtt "
+        "(published to the broker of --mqtt, acknowledged by the server; "
+        "docs/device-channel.md).",
     ),
 ]
 ChunkOpt = Annotated[
@@ -109,7 +101,7 @@ def _config(
     mqtt: str | None,
     chunk_s: float,
     long_poll_s: float,
-    transport: TransportChoice = TransportChoice.stream,
+    transport: str = "stream",
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
     from ..device.client import DeviceConfig
@@ -131,6 +123,12 @@ def _config(
             raise UsageError(
                 "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
             )
+    if transport not in TRANSPORTS:
+        raise UsageError(  # the words before "(" as the message was before the stream
+            f"--transport must be http or mqtt (or stream, the default, or put), not {transport!r}"
+        )
+    if transport == "mqtt" and mqtt is None:
+        raise UsageError("--transport mqtt needs --mqtt URL (the broker chunks are sent to)")
     exo_model = check_exo(exo)
     key = _trust_anchor(server_key, state_dir, trust_on_first_use=trust_on_first_use)
     return DeviceConfig(
@@ -142,9 +140,9 @@ def _config(
         server_key=key,
         trust_on_first_use=trust_on_first_use,
         mqtt_url=mqtt,
+        upload_transport=transport,
         chunk_s=chunk_s,
         long_poll_s=long_poll_s,
-        transport="put" if transport is TransportChoice.put else "stream",
     )
 
 
@@ -311,6 +309,8 @@ def _interrupt_on_sigterm() -> None:
 
 def _load_source(spec: str, *, exo: str, seed: int) -> SampleSource:
     """``none``, ``sim:typical|outlier``, ``csv:FILE`` or ``py:MODULE:FACTORY``."""
+    from ..core import trialio  # the numeric stack: imported on use (cli/common.py)
+    from ..core.events import grf_reference_level
     from ..device.sources import NoSource, TrialSource, simulated_source
 
     kind, _, rest = spec.partition(":")
@@ -383,7 +383,7 @@ def run(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
-    transport: TransportOpt = TransportChoice.stream,
+    transport: TransportOpt = "stream",
     source: Annotated[
         str,
         typer.Option(
@@ -501,7 +501,7 @@ def simulate(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
-    transport: TransportOpt = TransportChoice.stream,
+    transport: TransportOpt = "stream",
     chunk_s: ChunkOpt = 0.1,
     drain_timeout_s: Annotated[
         float, typer.Option("--drain-timeout-s", min=0.0, help="Wait for the spool to empty.")

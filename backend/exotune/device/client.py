@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import httpx
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
@@ -35,8 +35,10 @@ from .streamer import StreamUploader
 from .twin import TwinFollower, fetch_signing_key
 from .uploader import Attempt, Outcome, Uploader, backoff_s
 
+if TYPE_CHECKING:
+    from .mqtt_uploader import MqttUploader
+
 FIRMWARE = "exotune-device/0.1"
-Transport = Literal["stream", "put"]
 NOT_CONTACTED = "not contacted yet"
 
 
@@ -54,9 +56,11 @@ class DeviceConfig:
     #: whoever answers first, a proxy in the middle included, is trusted). Off by default.
     trust_on_first_use: bool = False
     mqtt_url: str | None = None
-    #: How chunks go up: ``stream`` (one WebSocket, falling back to PUT; device/streamer.py)
-    #: or ``put`` (one request per chunk; device/uploader.py).
-    transport: Transport = "stream"
+    #: How chunks reach the server: ``stream`` (one WebSocket, falling back to PUT; the
+    #: default; device/streamer.py), ``put`` (or ``http``: one PUT per chunk;
+    #: device/uploader.py) or ``mqtt`` (through the broker of ``mqtt_url``;
+    #: device/mqtt_uploader.py).
+    upload_transport: str = "stream"
     firmware: str = FIRMWARE
     chunk_s: float = 0.1
     long_poll_s: float = 30.0
@@ -143,16 +147,7 @@ class DeviceClient:
         self.clock = ServerClock(
             misc_http, local_clock=local_clock, refresh_s=config.clock_refresh_s
         )
-        put = Uploader(upload_http, self.spool, rng=self.rng, on_attempt=self._attempt)
-        self.uploader: Uploader | StreamUploader = put
-        if config.transport == "stream":
-            self.uploader = StreamUploader(
-                put,
-                server_url=config.server_url,
-                token=config.token,
-                ack_timeout_s=config.http_timeout_s,
-                on_event=self._event,
-            )
+        self.uploader = self._uploader(upload_http)
         self.follower = TwinFollower(
             poll_http,
             on_desired=self.handle_desired,
@@ -204,6 +199,30 @@ class DeviceClient:
             base_url=self.config.server_url,
             headers={"Authorization": f"Bearer {self.config.token}"},
             timeout=self.config.http_timeout_s,
+        )
+
+    def _uploader(self, http: httpx.Client) -> Uploader | StreamUploader | MqttUploader:
+        """The spool's sender: the chunk stream (falling back to PUT over ``http``), PUT
+        alone (``upload_transport="put"`` or ``"http"``), or MQTT (``"mqtt"``)."""
+        if self.config.upload_transport == "mqtt" and self.config.mqtt_url:
+            from .mqtt_uploader import MqttUploader  # paho only when MQTT is used (as .mqtt)
+
+            return MqttUploader(
+                self.config.mqtt_url,
+                serial=self.config.serial,
+                spool=self.spool,
+                rng=self.rng,
+                on_attempt=self._attempt,
+            )
+        put = Uploader(http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        if self.config.upload_transport != "stream":
+            return put
+        return StreamUploader(
+            put,
+            server_url=self.config.server_url,
+            token=self.config.token,
+            ack_timeout_s=self.config.http_timeout_s,
+            on_event=self._event,
         )
 
     def _pinned_key(self) -> Ed25519PublicKey | None:

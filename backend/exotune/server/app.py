@@ -55,7 +55,7 @@ from .jobs.step_sweep import sweep_runs
 from .metrics import Metrics, install_metrics_route
 from .middleware import BodyLimitMiddleware, NoSniffMiddleware
 from .observability import RequestObservabilityMiddleware, configure_logging
-from .push import MqttPublisher, relay
+from .push import MqttPublisher, mqtt_chunks, relay
 from .push.live import LiveHub
 from .services import exploration_end
 from .services import jobs as jobs_service
@@ -67,8 +67,14 @@ log = logging.getLogger(__name__)
 STEP_SWEEP_S = 1.0
 
 
-# Included in this order, each under API_PREFIX (ingest, stream and twin serve /device).
+# Included in this order, each under API_PREFIX (ingest, stream and twin serve /device). The
+# device channel comes first: a request is matched against the routes in order, and its
+# routes take most of the requests (docs/benchmarks.md, "Device twin").
 ROUTERS: tuple[APIRouter, ...] = (
+    ingest_api.router,
+    stream_api.router,
+    twin_api.router,
+    clock_api.router,
     auth_api.router,
     users_api.router,
     subjects_api.router,
@@ -77,10 +83,6 @@ ROUTERS: tuple[APIRouter, ...] = (
     trials_api.router,
     live_api.router,
     labels_api.router,
-    ingest_api.router,
-    stream_api.router,
-    twin_api.router,
-    clock_api.router,
     audit_api.router,
     threshold_sets_api.router,
     jobs_api.router,
@@ -186,9 +188,13 @@ def _lifespan(
         app.state.redis_bridge = await relay.start(settings, live_hub)  # None without Redis
         queue, sweeper = _start_job_queue(app, settings)
         stepper = asyncio.create_task(_step_sweep(app, queue))
+        # Chunks over MQTT (None unless EXOTUNE_MQTT_ACCEPT_CHUNKS): after the live hub.
+        app.state.mqtt_chunks = mqtt_chunks.start(settings, app.state)
         try:
             yield
         finally:
+            if app.state.mqtt_chunks is not None:
+                await asyncio.to_thread(app.state.mqtt_chunks.stop)
             await asyncio.to_thread(app.state.shadow.stop)
             live_hub.stop()
             await relay.stop(app.state.redis_bridge)
@@ -271,8 +277,8 @@ def _add_ops_routes(app: FastAPI, engine: Engine) -> None:
     """``/healthz`` (alive) and ``/readyz`` (database, schema, Redis, broker; MQTT degrades)."""
 
     @app.get("/healthz", tags=["ops"])
-    def healthz() -> dict[str, str]:
-        """Report that the process is alive."""
+    async def healthz() -> dict[str, str]:
+        """Report that the process is alive (on the event loop: no thread is needed)."""
         return {"status": "ok"}
 
     @app.get("/readyz", tags=["ops"])

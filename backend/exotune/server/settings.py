@@ -312,6 +312,21 @@ class Settings(BaseSettings):
         description="Ed25519 private key (PEM) that signs threshold documents; default: "
         "signing-key.pem in data_dir, generated (mode 0600) on first start if absent.",
     )
+    twin_watch_s: float = Field(
+        default=1.0,
+        gt=0,
+        le=60,
+        description="How often each API process reads the audit log for changes of what "
+        "devices are served that it was not told of (the command line, another process "
+        "without Redis): such a change reaches the devices within about this long.",
+    )
+    twin_cache_max_age_s: float = Field(
+        default=60.0,
+        gt=0,
+        le=3600,
+        description="A device's twin kept in memory is read from the database again after "
+        "this long even if no change was heard of (a change made outside the audit log).",
+    )
     mqtt_url: str | None = Field(
         default=None,
         description="MQTT broker for pushing desired device state, mqtt://[user:pass@]host[:port] "
@@ -323,6 +338,21 @@ class Settings(BaseSettings):
         description="Store device reports published on exotune/devices/<serial>/reported. "
         "Turn on only when the broker authenticates devices and its ACL lets each write "
         "its own topic alone (deploy/mosquitto); else anyone could report for any device.",
+    )
+
+    mqtt_accept_chunks: bool = Field(
+        default=False,
+        description="Store sample chunks devices publish on exotune/devices/<serial>/chunks/"
+        "<trial_id>/<seq> (a shared subscription: several API processes split them) and "
+        "acknowledge each on exotune/devices/<serial>/acks. As for reports, turn on only when "
+        "the broker authenticates devices and its ACL lets each write its own topics alone.",
+    )
+
+    mqtt_share_group: str = Field(
+        default="exotune",
+        description="The shared subscription's group ($share/<group>/…): the API processes of "
+        "one deployment share one group, and each chunk goes to one of them.",
+        pattern=r"^[A-Za-z0-9_.-]{1,64}$",
     )
 
     @field_validator("mqtt_url")
