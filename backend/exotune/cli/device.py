@@ -72,12 +72,16 @@ TofuOpt = Annotated[
 MqttOpt = Annotated[
     str | None, typer.Option("--mqtt", help="Also follow the desired state over MQTT (mqtt://…).")
 ]
+#: ``--transport`` values: ``http`` is ``put``'s name from before the stream.
+TRANSPORTS = ("stream", "put", "http", "mqtt")
 TransportOpt = Annotated[
     str,
     typer.Option(
         "--transport",
-        help="How chunks reach the server: http (PUT) or mqtt (published to the broker of "
-        "--mqtt, acknowledged by the server; docs/device-channel.md).",
+        help="How chunks reach the server: stream (one WebSocket for every chunk, falling "
+        "back to PUT when the server has none), put or http (one PUT per chunk), or mqtt "
+        "(published to the broker of --mqtt, acknowledged by the server; "
+        "docs/device-channel.md).",
     ),
 ]
 ChunkOpt = Annotated[
@@ -97,7 +101,7 @@ def _config(
     mqtt: str | None,
     chunk_s: float,
     long_poll_s: float,
-    transport: str = "http",
+    transport: str = "stream",
 ) -> DeviceConfig:
     """Check the options and build the client configuration (UsageError on a bad one)."""
     from ..device.client import DeviceConfig
@@ -119,8 +123,10 @@ def _config(
             raise UsageError(
                 "--mqtt must look like mqtt://[user:password@]host:1883 or mqtts://host"
             )
-    if transport not in ("http", "mqtt"):
-        raise UsageError(f"--transport must be http or mqtt, not {transport!r}")
+    if transport not in TRANSPORTS:
+        raise UsageError(  # the words before "(" as the message was before the stream
+            f"--transport must be http or mqtt (or stream, the default, or put), not {transport!r}"
+        )
     if transport == "mqtt" and mqtt is None:
         raise UsageError("--transport mqtt needs --mqtt URL (the broker chunks are sent to)")
     exo_model = check_exo(exo)
@@ -377,7 +383,7 @@ def run(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
-    transport: TransportOpt = "http",
+    transport: TransportOpt = "stream",
     source: Annotated[
         str,
         typer.Option(
@@ -495,7 +501,7 @@ def simulate(
     server_key: KeyOpt = None,
     trust_on_first_use: TofuOpt = False,
     mqtt: MqttOpt = None,
-    transport: TransportOpt = "http",
+    transport: TransportOpt = "stream",
     chunk_s: ChunkOpt = 0.1,
     drain_timeout_s: Annotated[
         float, typer.Option("--drain-timeout-s", min=0.0, help="Wait for the spool to empty.")

@@ -31,6 +31,7 @@ from .reported_state import StateReporter
 from .sources import Sample
 from .spool import Spool
 from .state import StateDir
+from .streamer import StreamUploader
 from .twin import TwinFollower, fetch_signing_key
 from .uploader import Attempt, Outcome, Uploader, backoff_s
 
@@ -55,9 +56,11 @@ class DeviceConfig:
     #: whoever answers first, a proxy in the middle included, is trusted). Off by default.
     trust_on_first_use: bool = False
     mqtt_url: str | None = None
-    #: How chunks reach the server: ``http`` (PUT, the default) or ``mqtt`` (through the
-    #: broker of ``mqtt_url``; device/mqtt_uploader.py).
-    upload_transport: str = "http"
+    #: How chunks reach the server: ``stream`` (one WebSocket, falling back to PUT; the
+    #: default; device/streamer.py), ``put`` (or ``http``: one PUT per chunk;
+    #: device/uploader.py) or ``mqtt`` (through the broker of ``mqtt_url``;
+    #: device/mqtt_uploader.py).
+    upload_transport: str = "stream"
     firmware: str = FIRMWARE
     chunk_s: float = 0.1
     long_poll_s: float = 30.0
@@ -198,8 +201,9 @@ class DeviceClient:
             timeout=self.config.http_timeout_s,
         )
 
-    def _uploader(self, http: httpx.Client) -> Uploader | MqttUploader:
-        """The spool's sender: PUT over ``http``, or MQTT (``upload_transport="mqtt"``)."""
+    def _uploader(self, http: httpx.Client) -> Uploader | StreamUploader | MqttUploader:
+        """The spool's sender: the chunk stream (falling back to PUT over ``http``), PUT
+        alone (``upload_transport="put"`` or ``"http"``), or MQTT (``"mqtt"``)."""
         if self.config.upload_transport == "mqtt" and self.config.mqtt_url:
             from .mqtt_uploader import MqttUploader  # paho only when MQTT is used (as .mqtt)
 
@@ -210,7 +214,16 @@ class DeviceClient:
                 rng=self.rng,
                 on_attempt=self._attempt,
             )
-        return Uploader(http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        put = Uploader(http, self.spool, rng=self.rng, on_attempt=self._attempt)
+        if self.config.upload_transport != "stream":
+            return put
+        return StreamUploader(
+            put,
+            server_url=self.config.server_url,
+            token=self.config.token,
+            ack_timeout_s=self.config.http_timeout_s,
+            on_event=self._event,
+        )
 
     def _pinned_key(self) -> Ed25519PublicKey | None:
         pinned = self.state.pinned_key()

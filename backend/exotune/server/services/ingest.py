@@ -20,8 +20,11 @@ processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-send
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, cast
@@ -33,7 +36,7 @@ from ..db.engine import make_engine
 from ..db.models import DeviceRow
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..settings import Settings
-from .chunk_store import StoredChunk, store_device_chunk
+from .chunk_store import Decision, DeviceChunk, StoredChunk, store_device_chunks
 from .chunks import ChunkData, EncodedChunk, check_chunk, encode_chunk
 from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
@@ -60,43 +63,58 @@ def encode(chunk: ChunkData, *, seq: int) -> EncodedChunk:
 class _Pending:
     """A chunk waiting for the group commit; ``done`` is set once it is decided."""
 
-    device_id: int
-    trial_id: int
-    seq: int
-    encoded: EncodedChunk
-    done: threading.Event = field(default_factory=threading.Event)
-    result: tuple[StoredChunk, bool] | None = None
-    error: AppError | None = None
+    chunk: DeviceChunk
+    queued_at: float = field(default_factory=time.monotonic)
+    #: Set by the writer once decided (a waiting thread's); or ``on_done`` is called (the
+    #: event loop's: an Event per chunk was a tenth of the stream's CPU).
+    done: threading.Event | None = None
+    on_done: Callable[[], None] | None = None
+    decision: Decision | None = None
     failure: BaseException | None = None  # the batch's database failure, if it failed
 
 
+#: Attempts at one batch when another transaction stores one of its seqs first (PostgreSQL).
+BATCH_ATTEMPTS = 3
+#: At most this many chunks in one transaction (the rest go into the next one at once).
+MAX_BATCH = 1000
+
+
 class ChunkWriter:
-    """Authenticates devices and stores chunks; with SQLite, by group commit.
+    """Authenticates devices and stores chunks by group commit, on SQLite and PostgreSQL.
 
-    PostgreSQL: one transaction per chunk (``lock_timeout`` bounded; a concurrent insert
-    of the same seq by another transaction is decided again by its hash).
+    Uploads (a PUT's chunk, a stream's frames) queue here; one writer thread of the process
+    takes every queued chunk, writes them in one transaction, commits (one fsync for all of
+    them) and wakes their uploads: each chunk gets its own answer (chunk_store's
+    ``store_device_chunks`` decides each one), and only after the commit. A chunk that
+    waited longer than ``lock_timeout_s`` before its batch began is refused (503), unwritten.
+    A database failure fails the whole batch (503 or 507), nothing of it written.
 
-    SQLite has one writer at a time. Uploads queue here; whichever thread gets the write
-    lock writes every queued chunk in one ``BEGIN IMMEDIATE`` transaction, commits (one
-    fsync for all of them) and wakes the others: each gets its own answer, and only after
-    the commit. Writes go through an engine of their own, whose ``busy_timeout`` is
-    ``lock_timeout_s`` (another process holding the database lock); it is disposed with
-    the app's engine.
+    Writes go through an engine of their own (one more connection per process), disposed
+    with the app's engine; the writer thread ends then. SQLite: ``BEGIN IMMEDIATE``, and a
+    ``busy_timeout`` of ``lock_timeout_s`` (another process holding the database lock).
+    PostgreSQL: a ``lock_timeout`` of ``lock_timeout_s``; when another process stored one
+    of the batch's seqs meanwhile
+    (``IntegrityError``), the batch is rolled back and decided again, so that seq is
+    answered by its hash (200 or 409).
     """
 
     def __init__(self, engine: Engine, settings: Settings) -> None:
         self.engine = engine
         self.lock_timeout_s = settings.ingest_lock_timeout_s
         self.is_sqlite = engine.dialect.name == "sqlite"
-        self._write_lock = threading.Lock()
         self._queue: list[_Pending] = []
-        self._queue_lock = threading.Lock()
+        self._wake = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._closed = False
         self._write_engine = engine
+        wait_ms = max(1, round(self.lock_timeout_s * 1000))
         if self.is_sqlite and engine.url.database not in (None, "", ":memory:"):
             self._write_engine = make_engine(settings)
-            wait_ms = max(1, round(self.lock_timeout_s * 1000))
             event.listen(self._write_engine, "connect", partial(_busy_timeout, wait_ms=wait_ms))
-            event.listen(engine, "engine_disposed", lambda _engine: self._write_engine.dispose())
+        elif not self.is_sqlite:  # its lock_timeout set once per connection: a round trip less
+            self._write_engine = make_engine(settings)
+            event.listen(self._write_engine, "connect", partial(_lock_timeout, wait_ms=wait_ms))
+        event.listen(engine, "engine_disposed", self._close)
 
     def authenticate(self, token: str) -> int:
         """The id of the device a bearer token belongs to, or 401."""
@@ -110,71 +128,128 @@ class ChunkWriter:
         self, *, device_id: int, trial_id: int, seq: int, encoded: EncodedChunk
     ) -> tuple[StoredChunk, bool]:
         """Store a chunk and commit; return it and whether it is new (False: a re-send)."""
-        pending = _Pending(device_id, trial_id, seq, encoded)
-        if not self.is_sqlite:
-            return self._store_alone(pending)
-        self._group_commit(pending)
-        if pending.failure is not None:  # shared by the batch: each thread raises its own
-            refusal = database_error(pending.failure)  # busy, disk full, read-only
-            if refusal is None:
-                raise RuntimeError("writing a batch of chunks failed") from pending.failure
-            if not isinstance(refusal, ServerBusyError):  # a full disk: an operator must act
-                log.error("chunk not stored: %s", pending.failure)
-            raise refusal from pending.failure
-        if pending.error is not None:
-            raise pending.error
-        assert pending.result is not None
-        return pending.result
+        (decision,) = self.store_many([DeviceChunk(device_id, trial_id, seq, encoded)])
+        if isinstance(decision, AppError):
+            raise decision
+        return decision
 
-    def _store_alone(self, pending: _Pending) -> tuple[StoredChunk, bool]:
-        with database_busy_is_503():
-            try:
-                return self._one_transaction(pending)
-            except IntegrityError:  # another transaction committed this seq first
-                return self._one_transaction(pending)  # … so its hash decides: 200 or 409
+    def store_many(self, chunks: list[DeviceChunk]) -> list[Decision]:
+        """Store chunks; each one's decision once its batch is committed (or refused)."""
+        pending = [_Pending(chunk, done=threading.Event()) for chunk in chunks]
+        self._submit(pending)
+        for p in pending:
+            assert p.done is not None
+            p.done.wait()
+        return [_decision(p) for p in pending]
 
-    def _one_transaction(self, pending: _Pending) -> tuple[StoredChunk, bool]:
-        with self.engine.begin() as conn:
-            wait_ms = max(1, round(self.lock_timeout_s * 1000))
-            conn.exec_driver_sql(f"SET LOCAL lock_timeout = {wait_ms}")
-            return _store(conn, pending)
+    async def store_async(self, chunks: list[DeviceChunk]) -> list[Decision]:
+        """``store_many`` for the event loop: no thread waits for the commit."""
+        if not chunks:
+            return []
+        loop = asyncio.get_running_loop()
+        decided: asyncio.Future[None] = loop.create_future()
+        left = [len(chunks)]
 
-    def _group_commit(self, pending: _Pending) -> None:
-        """Have ``pending`` written: by this thread, or by the one writing when it queued."""
-        with self._queue_lock:
-            self._queue.append(pending)
-        if not self._write_lock.acquire(timeout=self.lock_timeout_s):
-            with self._queue_lock:
-                if pending in self._queue:  # no writer took it: refuse it, unwritten
-                    self._queue.remove(pending)
-                    raise ServerBusyError(busy_message("The server is busy writing other chunks"))
-            pending.done.wait()  # a writer holds it: its answer comes with that commit
-            return
-        try:
-            if not pending.done.is_set():
-                with self._queue_lock:
-                    batch, self._queue = self._queue, []
-                self._write_batch(batch)
-        finally:
-            self._write_lock.release()
+        def one_done() -> None:  # on the writer thread
+            left[0] -= 1
+            if left[0] == 0:
+                loop.call_soon_threadsafe(_resolve, decided)
+
+        pending = [_Pending(chunk, on_done=one_done) for chunk in chunks]
+        self._submit(pending)
+        await decided
+        return [_decision(p) for p in pending]
+
+    def _submit(self, pending: list[_Pending]) -> None:
+        with self._wake:
+            self._queue.extend(pending)
+            if self._thread is None or not self._thread.is_alive():
+                self._closed = False
+                self._thread = threading.Thread(
+                    target=self._run, name="exotune-chunk-writer", daemon=True
+                )
+                self._thread.start()
+            self._wake.notify()
+
+    def _close(self, _engine: Engine) -> None:
+        """End the writer thread once the queue is written (the app's engine is disposed)."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        if self._write_engine is not self.engine:
+            self._write_engine.dispose()
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while not self._queue and not self._closed:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                batch, self._queue = self._queue[:MAX_BATCH], self._queue[MAX_BATCH:]
+            self._write_batch(batch)
 
     def _write_batch(self, batch: list[_Pending]) -> None:
         """Write and commit a batch in one transaction; decide every chunk of it."""
+        started = time.monotonic()
+        fresh = [p for p in batch if started - p.queued_at <= self.lock_timeout_s]
+        if len(fresh) < len(batch):
+            busy = _Refused(busy_message("The server is busy writing other chunks"))
+            for p in batch:
+                if p not in fresh:
+                    p.decision = busy
         try:
-            with self._write_engine.connect() as conn:
-                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
-                for pending in batch:
-                    try:
-                        pending.result = _store(conn, pending)
-                    except AppError as exc:  # raised before the chunk wrote anything
-                        pending.error = exc
-                conn.commit()
+            if fresh:
+                with self._write_engine.connect() as conn:
+                    decisions = self._decide_and_commit(conn, [p.chunk for p in fresh])
+                for pending, decision in zip(fresh, decisions, strict=True):
+                    pending.decision = decision
         except Exception as exc:  # the database failed: nothing of the batch is stored
-            for pending in batch:
-                pending.result, pending.error, pending.failure = None, None, exc
+            for pending in fresh:
+                pending.decision, pending.failure = None, exc
         finally:
             for pending in batch:
-                pending.done.set()
+                if pending.done is not None:
+                    pending.done.set()
+                if pending.on_done is not None:
+                    pending.on_done()
+
+    def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
+        for attempt in range(1, BATCH_ATTEMPTS + 1):
+            if self.is_sqlite:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
+            try:
+                decisions = store_device_chunks(conn, chunks)
+                conn.commit()
+                return decisions
+            except IntegrityError:  # another transaction committed one of these seqs first
+                conn.rollback()
+                if attempt == BATCH_ATTEMPTS:
+                    raise
+        raise AssertionError("unreachable")
+
+
+def _resolve(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
+class _Refused(ServerBusyError):
+    """The 503 of the chunks that waited too long for their batch."""
+
+
+def _decision(pending: _Pending) -> Decision:
+    """A pending chunk's decision; the batch's database failure as its 503/507 refusal."""
+    if pending.failure is None:
+        assert pending.decision is not None
+        return pending.decision
+    refusal = database_error(pending.failure)  # busy, disk full, read-only
+    if refusal is None:
+        raise RuntimeError("writing a batch of chunks failed") from pending.failure
+    if not isinstance(refusal, ServerBusyError):  # a full disk: an operator must act
+        log.error("chunk not stored: %s", pending.failure)
+    refusal.__cause__ = pending.failure
+    return refusal
 
 
 def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
@@ -183,11 +258,10 @@ def _busy_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
     cursor.close()
 
 
-def _store(conn: Connection, pending: _Pending) -> tuple[StoredChunk, bool]:
-    return store_device_chunk(
-        conn,
-        device_id=pending.device_id,
-        trial_id=pending.trial_id,
-        seq=pending.seq,
-        encoded=pending.encoded,
-    )
+def _lock_timeout(dbapi_connection: Any, _record: Any, *, wait_ms: int) -> None:
+    """PostgreSQL: every lock wait of the writer's connections bounded (committed: a
+    rolled-back ``SET`` would be undone)."""
+    cursor = dbapi_connection.cursor()
+    cursor.execute(f"SET lock_timeout = {wait_ms}")
+    cursor.close()
+    dbapi_connection.commit()
