@@ -71,9 +71,9 @@ STEP_SWEEP_S = 1.0
 # device channel comes first: a request is matched against the routes in order, and its
 # routes take most of the requests (docs/benchmarks.md, "Device twin").
 ROUTERS: tuple[APIRouter, ...] = (
+    twin_api.router,  # the polls: the most requests
     ingest_api.router,
     stream_api.router,
-    twin_api.router,
     clock_api.router,
     auth_api.router,
     users_api.router,

@@ -35,8 +35,8 @@ from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from ...device.frames import FrameError, decode_frame
-from .. import authz
 from ..db.base import INT_MAX
+from ..deps import device_token_of
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..middleware import BodyTooLargeError
 from ..schemas.trials import ChunkOut, StreamChunkIn
@@ -263,9 +263,9 @@ class _Stream:
 
     async def _still_valid(self) -> bool:
         """Check the token again; close the socket (4401) once it no longer is this device's."""
-        token = _bearer(self.websocket)
         try:
-            device_id = await run_in_threadpool(self.ingestion.writer.authenticate, token or "")
+            token = device_token_of(self.websocket)
+            device_id = await run_in_threadpool(self.ingestion.writer.authenticate, token)
         except AuthenticationError as exc:
             await _close(self.websocket, CLOSE_UNAUTHENTICATED, exc.message)
             return False
@@ -275,11 +275,6 @@ class _Stream:
             await _close(self.websocket, CLOSE_UNAUTHENTICATED, BAD_DEVICE_TOKEN)
             return False
         return True
-
-
-def _bearer(websocket: WebSocket) -> str | None:
-    scheme, _, token = websocket.headers.get("authorization", "").partition(" ")
-    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
 
 async def _close(websocket: WebSocket, code: int, reason: str) -> None:
@@ -297,7 +292,7 @@ async def device_stream(websocket: WebSocket) -> None:
     refusal: tuple[int, str] | None = None
     device_id = 0
     try:
-        token = authz.require_device_token(_bearer(websocket))
+        token = device_token_of(websocket)
         device_id = await run_in_threadpool(ingestion.writer.authenticate, token)
     except AuthenticationError as exc:
         refusal = (CLOSE_UNAUTHENTICATED, exc.message)
