@@ -40,6 +40,7 @@ from .uploader import (
     Outcome,
     UploadStats,
     backoff_s,
+    record,
 )
 
 log = logging.getLogger(__name__)
@@ -280,26 +281,6 @@ class MqttUploader:
         return max(self._hold_until - now, 0.0)
 
     def _count(self, attempt: Attempt) -> None:
-        stats = self.stats
-        if attempt.outcome is Outcome.ACKNOWLEDGED:
-            stats.acknowledged += 1
-            if attempt.status == 201:
-                stats.created += 1
-            else:
-                stats.duplicates += 1
-        elif attempt.outcome is Outcome.DEAD:
-            stats.dead += 1
-            chunk = attempt.chunk
-            stats.last_error = (
-                f"chunk {chunk.seq} of trial {chunk.trial_id} refused ({attempt.status}): "
-                f"{attempt.detail}"
-            )
-        else:
-            stats.retries += 1
-            stats.last_error = (
-                f"{attempt.status or 'no answer'}: {attempt.detail}"
-                f" (re-sending in {attempt.wait_s:.1f} s)"
-            )
-        stats.last_attempts = [*stats.last_attempts[-19:], attempt]
+        record(self.stats, attempt)
         if self.on_attempt is not None:
             self.on_attempt(attempt)

@@ -104,6 +104,30 @@ def _detail(response: httpx.Response) -> str:
     return detail if detail is not None else (response.text[:500] or response.reason_phrase)
 
 
+def record(stats: UploadStats, attempt: Attempt) -> None:
+    """Count ``attempt`` in ``stats`` (any transport's uploader: PUT, stream, MQTT)."""
+    if attempt.outcome is Outcome.ACKNOWLEDGED:
+        stats.acknowledged += 1
+        if attempt.status == 201:
+            stats.created += 1
+        else:
+            stats.duplicates += 1
+    elif attempt.outcome is Outcome.DEAD:
+        stats.dead += 1
+        chunk = attempt.chunk
+        stats.last_error = (
+            f"chunk {chunk.seq} of trial {chunk.trial_id} refused ({attempt.status}): "
+            f"{attempt.detail}"
+        )
+    else:
+        stats.retries += 1
+        stats.last_error = (
+            f"{attempt.status or 'no answer'}: {attempt.detail}"
+            f" (re-sending in {attempt.wait_s:.1f} s)"
+        )
+    stats.last_attempts = [*stats.last_attempts[-19:], attempt]
+
+
 class Uploader:
     """Drains a spool over one httpx client (whose base URL and device token are set)."""
 
@@ -196,27 +220,7 @@ class Uploader:
 
     def count(self, attempt: Attempt) -> None:
         """Count an attempt in ``stats`` and tell ``on_attempt``."""
-        stats = self.stats
-        if attempt.outcome is Outcome.ACKNOWLEDGED:
-            stats.acknowledged += 1
-            if attempt.status == 201:
-                stats.created += 1
-            else:
-                stats.duplicates += 1
-        elif attempt.outcome is Outcome.DEAD:
-            stats.dead += 1
-            chunk = attempt.chunk
-            stats.last_error = (
-                f"chunk {chunk.seq} of trial {chunk.trial_id} refused ({attempt.status}): "
-                f"{attempt.detail}"
-            )
-        else:
-            stats.retries += 1
-            stats.last_error = (
-                f"{attempt.status or 'no answer'}: {attempt.detail}"
-                f" (re-sending in {attempt.wait_s:.1f} s)"
-            )
-        stats.last_attempts = [*stats.last_attempts[-19:], attempt]
+        record(self.stats, attempt)
         if self.on_attempt is not None:
             self.on_attempt(attempt)
 
