@@ -102,6 +102,20 @@ def embedded_write_problem(settings: Settings) -> str | None:
     return None
 
 
+def background_engine(settings: Settings, engine: Engine) -> Engine:
+    """An engine of one connection for a background loop beside the app's ``engine``.
+
+    Its queries never wait for a connection of the requests' pool (nor take one from a
+    request), and they are not counted as the requests' (the API tests count queries per
+    page). An in-memory SQLite database has one connection only: its engine is shared.
+    """
+    if engine.dialect.name == "sqlite" and engine.url.database in (None, "", ":memory:"):
+        return engine
+    own = make_engine(settings.model_copy(update={"db_pool_size": 1, "db_max_overflow": 0}))
+    event.listen(engine, "engine_disposed", lambda _engine: own.dispose())
+    return own
+
+
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     """Sessions that do not expire objects on commit (responses are built after commit)."""
     return sessionmaker(bind=engine, expire_on_commit=False)

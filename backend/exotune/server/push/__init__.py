@@ -16,6 +16,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from ..db.engine import background_engine, session_factory
 from ..services import signing
 from ..settings import Settings
 from .hub import TwinHub
@@ -35,7 +36,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     hub = TwinHub()
     hub.start(asyncio.get_running_loop())
     cache = TwinCache(hub, max_age_s=settings.twin_cache_max_age_s)
-    watch = TwinWatch(app.state.sessions, hub, cache, interval_s=settings.twin_watch_s)
+    watched = session_factory(background_engine(settings, app.state.engine))
+    watch = TwinWatch(watched, hub, cache, interval_s=settings.twin_watch_s)
     watch.start()
     attach_twin(getattr(app.state, "redis_bridge", None), hub)  # the app's lifespan made it
     publisher = None
