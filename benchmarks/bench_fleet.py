@@ -15,6 +15,11 @@ after each answer). Per topology, after every device holds its twin:
    subject after another (``PATCH /subjects/{id}``; the signed document names the code, so
    the device's desired state changes). Measured: from the rename's answer to its device
    receiving the 200 with the new code (p50, p99, max), with the CPU over the phase.
+3. **streaming** (``--streaming`` devices, ``--stream-s`` seconds): that many of the devices
+   start a trial and stream it live over the chunk stream (``/device/stream``), a 0.1 s chunk
+   of 50 samples (500 Hz, binary) every 0.1 s each, up to 16 unacknowledged (the device
+   client's window; bench_stream_ingest.stream_device), while every device keeps
+   long-polling. Measured: chunks/s, send → ack (p50, p99), the CPU per chunk.
 
 Numbers are this machine's, client and servers on the same cores; "100 %" is one core.
 
@@ -35,7 +40,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -43,7 +48,12 @@ from typing import Any
 import httpx
 from sqlalchemy.engine import make_url
 
+from bench_ingest import chunk_body, device_signals
 from bench_scaleout_ingest import postgres_meter, postgres_version
+from bench_stream_ingest import CASE as STREAM_CASE
+from bench_stream_ingest import PERIOD_S as CHUNK_PERIOD_S
+from bench_stream_ingest import StreamResult, stream_device
+from exotune.device.frames import STREAM_PATH
 from live_server import postgres_database, running_topology
 from machine import cpu_model, tree_cpu_s
 
@@ -55,6 +65,7 @@ WAIT_S = 30
 #: Devices per HTTP client (a client's pool looks through its connections on every request:
 #: one client for a thousand devices made the client the bottleneck).
 DEVICES_PER_CLIENT = 50
+WINDOW = 16  # unacknowledged chunks per streaming device (the device client's window)
 PROVISIONING = 8  # requests at once while the fleet is made (a caller has 10 in hand at most)
 
 
@@ -64,6 +75,7 @@ class Device:
 
     token: str
     subject_id: int
+    session_id: int
     etag: str = ""
     code: str = ""
     answers: dict[int, int] = field(default_factory=dict)  # status → count
@@ -82,6 +94,7 @@ class Phase:
     client_cpu_s: float  # the devices' process (this one)
     answers: dict[int, int]
     latencies_s: list[float]
+    chunks: int = 0  # streamed and acknowledged (the streaming phase)
 
 
 def _ok(response: httpx.Response) -> dict[str, Any]:
@@ -105,8 +118,10 @@ async def provision(http: httpx.AsyncClient, n_devices: int) -> tuple[dict[str, 
             body = {"serial": f"FL-DEV-{k:05d}", "exo_model": "ewalk"}
             device = _ok(await http.post(f"{API}/devices", json=body, headers=admin))
             body = {"subject_id": subject["id"], "device_id": device["id"]}
-            _ok(await http.post(f"{API}/sessions", json=body, headers=admin))
-            return Device(str(device["token"]), int(subject["id"]), code=f"FL-{k:05d}")
+            visit = _ok(await http.post(f"{API}/sessions", json=body, headers=admin))
+            return Device(
+                str(device["token"]), int(subject["id"]), int(visit["id"]), code=f"FL-{k:05d}"
+            )
 
     return admin, list(await asyncio.gather(*(one(k) for k in range(n_devices))))
 
@@ -214,10 +229,46 @@ async def run_fleet(
             while any(d.renamed_at for d in devices) and time.monotonic() < deadline:
                 await asyncio.sleep(0.1)
 
+        async def streams(result: StreamResult) -> None:
+            streaming = devices[: args.streaming]
+            trials = []
+            for device in streaming:
+                made = await http.post(f"{API}/sessions/{device.session_id}/trials", headers=admin)
+                trials.append(int(_ok(made)["id"]))
+            n_chunks = round(args.stream_s / CHUNK_PERIOD_S)
+            url = url_of(http) + STREAM_PATH
+            await asyncio.gather(
+                *(
+                    stream_device(
+                        url,
+                        device.token,
+                        trial_id,
+                        chunk_bodies(trial_id, k, n_chunks),
+                        range(n_chunks),
+                        WINDOW,
+                        CHUNK_PERIOD_S,
+                        result,
+                    )
+                    for k, (device, trial_id) in enumerate(zip(streaming, trials, strict=True))
+                )
+            )
+
+        streamed = StreamResult()
         phases = [
             await measured("idle", asyncio.sleep(args.idle_s)),
             await measured("changes", renames()),
         ]
+        if args.streaming:
+            phase = await measured("streaming", streams(streamed))
+            phases.append(
+                replace(
+                    phase,
+                    latencies_s=sorted(streamed.latencies_s),
+                    chunks=sum(streamed.statuses.values()),
+                )
+            )
+            if streamed.errors:
+                print(f"  {len(streamed.errors)} chunks not stored as new: {streamed.errors[:3]}")
         missing = sum(len(d.renamed_at) for d in devices)
         if missing:
             print(f"  {missing} renames did not reach their device within 10 s")
@@ -226,6 +277,24 @@ async def run_fleet(
             task.cancel()
         await asyncio.gather(*followers, return_exceptions=True)
         return phases
+
+
+def url_of(http: httpx.AsyncClient) -> str:
+    """The ws:// address of the client's server."""
+    return str(http.base_url).rstrip("/").replace("http://", "ws://", 1)
+
+
+def chunk_bodies(trial_id: int, k: int, n_chunks: int) -> list[bytes]:
+    """The binary EXO1 bodies of one device's trial, chunk by chunk (the stream benchmark's)."""
+    signals = device_signals(STREAM_CASE.sample_rate_hz, seed=trial_id)
+    t_start = 1.765e9 + 1000.0 * k
+    return [chunk_body(STREAM_CASE, signals, seq, t_start) for seq in range(n_chunks)]
+
+
+def _chunks(p: Phase) -> str:
+    if not p.chunks:
+        return "–"
+    return f"{p.chunks / p.seconds:.0f}, {1000 * p.api_cpu_s / p.chunks:.2f}"
 
 
 def _ms(values: list[float], q: float) -> str:
@@ -244,10 +313,13 @@ def main() -> None:
     )
     parser.add_argument("--changes", type=int, default=200)
     parser.add_argument("--change-rate", type=float, default=10.0, help="renames per second")
+    parser.add_argument("--streaming", type=int, default=100, help="devices that also stream")
+    parser.add_argument("--stream-s", type=float, default=20.0)
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     if args.quick:
         args.devices, args.processes, args.idle_s, args.changes = 200, [1, 2], 10.0, 50
+        args.streaming, args.stream_s = 20, 5.0
     print(
         f"# bench_fleet on {cpu_model()}, {os.cpu_count()} cores, Python "
         f"{platform.python_version()}, {postgres_version(ADMIN_URL)}, "
@@ -260,9 +332,10 @@ def main() -> None:
         rows += [(workers, phase) for phase in phases]
     print(
         "\n| API processes | phase | s | API CPU % | PostgreSQL CPU % | devices' CPU % "
-        "| API CPU µs per device·s | answers | change → device p50 / p99 / max ms |"
+        "| API CPU µs per device·s | answers | change → device, or send → ack: p50 / p99 / max ms "
+        "| chunks/s, API CPU ms per chunk |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for workers, p in rows:
         per_device = p.api_cpu_s / p.seconds / args.devices * 1e6
         answers = ", ".join(f"{status}: {n}" for status, n in sorted(p.answers.items()))
@@ -272,9 +345,9 @@ def main() -> None:
             f"| {workers} | {p.name} | {p.seconds:.0f} | {100 * p.api_cpu_s / p.seconds:.1f} "
             f"| {100 * p.postgres_cpu_s / p.seconds:.1f} | {100 * p.client_cpu_s / p.seconds:.1f} "
             f"| {per_device:.0f} | {answers} "
-            f"| {latency} |"
+            f"| {latency} | {_chunks(p)} |"
         )
-    if rows and all(p.latencies_s for _, p in rows if p.name == "changes"):
+    if rows and all(p.latencies_s for _, p in rows if p.name == "changes"):  # renames only
         medians = [statistics.median(p.latencies_s) for _, p in rows if p.name == "changes"]
         print(f"\nmedian change → device over the topologies: {min(medians) * 1000:.0f}–"
               f"{max(medians) * 1000:.0f} ms")  # fmt: skip

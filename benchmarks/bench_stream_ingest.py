@@ -93,7 +93,7 @@ class StreamResult:
 # --- stream clients (one child process) ----------------------------------------------------
 
 
-async def _one_device(
+async def stream_device(
     url: str,
     token: str,
     trial_id: int,
@@ -163,14 +163,14 @@ async def _stream_devices(
         bodies[trial_id] = [chunk_body(CASE, signals, seq, t_start) for seq in range(n_chunks + 1)]
     warm = StreamResult()
     await asyncio.gather(
-        *(_one_device(url, t, i, bodies[i], range(1), 1, None, warm) for t, i in devices)
+        *(stream_device(url, t, i, bodies[i], range(1), 1, None, warm) for t, i in devices)
     )
     await asyncio.get_running_loop().run_in_executor(None, barrier.wait)
     out = StreamResult(errors=warm.errors)
     cpu0, t0 = time.process_time(), time.monotonic()
     await asyncio.gather(
         *(
-            _one_device(url, t, i, bodies[i], range(1, n_chunks + 1), window, period_s, out)
+            stream_device(url, t, i, bodies[i], range(1, n_chunks + 1), window, period_s, out)
             for t, i in devices
         )
     )
