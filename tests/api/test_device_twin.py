@@ -493,11 +493,11 @@ async def test_long_poll_sees_a_change_made_by_another_process(api: Api) -> None
 
 
 async def test_an_unchanged_twin_is_answered_without_the_database(api: Api) -> None:
+    await api.app.state.twin_watch.stop()  # its first look makes every device read again
     w = _world(api)
     await _open_session(api, w)
     first = await _state(api, w)
     held = first.headers["ETag"]
-    await api.app.state.twin_watch.stop()  # its own query each second is not the poll's
     with statements(api) as queries:
         for _ in range(5):
             assert (await _state(api, w, etag=held)).status_code == 304

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 
 import pytest
 
+from exotune.server.push.twin_watch import TwinWatch
+from exotune.server.schemas.subjects import SubjectUpdate
 from exotune.server.services import audit, twin
+from exotune.server.services.subjects import update_subject
 
 from .factories import make_device, make_subject, make_token, make_user
 from .helpers import API, Api, bearer
@@ -163,9 +166,6 @@ async def test_the_watch_wakes_a_long_poll_for_a_change_nobody_notified(api: Api
     )
     await asyncio.sleep(0.2)
     with api.db() as s:  # as the command line would, in its own process: no notification
-        from exotune.server.schemas.subjects import SubjectUpdate
-        from exotune.server.services.subjects import update_subject
-
         update_subject(
             s,
             subject_id=clinic.subjects[0],
@@ -175,3 +175,16 @@ async def test_the_watch_wakes_a_long_poll_for_a_change_nobody_notified(api: Api
     woken = await asyncio.wait_for(waiting, timeout=10)
     assert woken.status_code == 200
     assert woken.json()["desired"]["threshold_set"]["subject_code"] == "CLI-RENAMED"
+
+
+async def test_the_first_look_at_the_log_has_every_kept_twin_read_again(api: Api) -> None:
+    # A twin kept before the log was first read (or while it could not be) may predate a
+    # change that the watermark then covers: the first look wakes every device.
+    hub = api.app.state.twin_hub
+    await api.app.state.twin_watch.stop()  # the app's own: only this one looks
+    watch = TwinWatch(api.app.state.sessions, hub, api.app.state.twin_cache, interval_s=60)
+    before = hub.epoch
+    await watch.tick()
+    assert hub.epoch == before + 1
+    await watch.tick()  # later looks wake only the devices that entries concern
+    assert hub.epoch == before + 1

@@ -85,6 +85,9 @@ class TwinWatch:
         """Look at the audit log once, wake whom it concerns, stamp the polls seen."""
         if self.after_id is None:
             self.after_id = await asyncio.to_thread(self._watermark)
+            # What was kept before the log was first read (or while it could not be) may
+            # predate a change the watermark now covers: every device reads again.
+            self.hub.wake_all()
         else:
             changes = await asyncio.to_thread(self._changes, self.after_id)
             if changes.every_device:
