@@ -11,6 +11,7 @@ a decision never leaves its set in force.
 from __future__ import annotations
 
 import asyncio
+import time
 from datetime import timedelta
 from typing import Any
 
@@ -214,7 +215,13 @@ async def test_the_twin_serves_it_only_while_the_set_is_proposed(settings: Setti
                     .where(ThresholdSetRow.id == world.proposed["id"])
                     .values(status=status)
                 )
-            assert ("exploration" in await _twin(api, world)) is served, status
+            if served:  # nothing tells the twin of an edit behind its back: tell it here
+                api.app.state.twin_hub.wake_all()
+            # A kept twin serving the document is read again within a second (twin_cache).
+            deadline = time.monotonic() + 5
+            while ("exploration" in await _twin(api, world)) is not served:
+                assert time.monotonic() < deadline, status
+                await asyncio.sleep(0.1)
         assert _stored(api, grant["id"]) == ("in_force", None)  # a twin read writes nothing
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from datetime import datetime, timedelta
 
 import pytest
@@ -92,6 +93,9 @@ async def test_an_answer_expires_with_its_age_and_its_single_trial_document() ->
     assert cache.lookup("digest-2") is not None
     await asyncio.sleep(0.3)
     assert cache.lookup("digest-2") is None  # the grant's not_after passed: read again
+    later = utcnow() + timedelta(hours=1)  # a single-trial document: re-checked each second
+    kept = cache.keep("digest-3", _read(3, valid_until=later), stamp=cache.hub.stamp(3))
+    assert kept.expires_at - time.monotonic() <= twin_cache.EXPLORATION_MAX_AGE_S
 
 
 async def test_the_body_is_what_json_response_renders_with_the_time_now() -> None:

@@ -10,9 +10,9 @@ An answer is kept with the device's stamp (:meth:`TwinHub.stamp`) from before it
 used only while the stamp is unchanged. Every notification of the device changes it: this
 process's routes after their commit, another process's through Redis (push/relay.py), and
 every change anyone commits, read from the audit log each second (push/twin_watch.py: the
-command line, a process without Redis). Answers also expire, after ``max_age_s`` and when
-a served single-trial document's ``not_after`` passes, so a change that nothing reported
-is served within ``max_age_s`` anyway.
+command line, a process without Redis). Answers also expire, after ``max_age_s``, so a
+change that nothing reported is served within ``max_age_s`` anyway; one serving a
+single-trial document after ``EXPLORATION_MAX_AGE_S`` and at its ``not_after``.
 
 A token maps to its device with the stamp too: a rotated token (``device.token_rotated``
 notifies the device) is checked against the database again, and refused.
@@ -36,6 +36,12 @@ from .hub import TwinHub
 
 #: Kept tokens and answers, each, before the oldest go (a fleet is smaller than this).
 MAX_ENTRIES = 100_000
+#: How long a twin serving a single-trial (exploration) document is kept at most. Such a
+#: document is served only while its set is still proposed and its grant in force; every
+#: change of either is audited (and so heard of within a second), but the guard that
+#: re-checks them on each read also covers a grant left in force behind the server's back:
+#: re-read each second, it stops serving the document within a second of any change.
+EXPLORATION_MAX_AGE_S = 1.0
 
 Stamp = tuple[int, int]
 #: The stamp of an answer that may predate a change: no device ever has it.
@@ -74,8 +80,8 @@ class Served:
     ) -> Served:
         """An answer read now (its stamp is set when it is kept: :meth:`TwinCache.keep`)."""
         age_s = max_age_s
-        if valid_until is not None:
-            age_s = min(age_s, (valid_until - utcnow()).total_seconds())
+        if valid_until is not None:  # a single-trial document: kept a second at most
+            age_s = min(age_s, EXPLORATION_MAX_AGE_S, (valid_until - utcnow()).total_seconds())
         head = b'{"device_serial":' + _json(serial) + b',"desired":' + _json(desired)
         return cls(device_id, STALE, etag, head, _json(reported), time.monotonic() + age_s)
 
