@@ -30,7 +30,7 @@ from typing import Any
 from urllib.parse import unquote, urlsplit
 
 import paho.mqtt.client as mqtt
-from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
 from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 from pydantic import ValidationError
@@ -77,6 +77,18 @@ class BrokerAddress:
             password=unquote(parts.password) if parts.password else None,
             tls=tls,
         )
+
+    def new_client(
+        self, client_id: str, *, protocol: MQTTProtocolVersion = mqtt.MQTTv311
+    ) -> mqtt.Client:
+        """A paho client for this broker: its login, TLS for mqtts, reconnecting 1–30 s apart."""
+        client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id, protocol=protocol)
+        if self.username is not None:
+            client.username_pw_set(self.username, self.password)
+        if self.tls:
+            client.tls_set()
+        client.reconnect_delay_set(min_delay=1, max_delay=30)
+        return client
 
     def __str__(self) -> str:  # never the password
         return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
@@ -127,13 +139,8 @@ class MqttPublisher:
         self._published: dict[int, str] = {}  # device id → ETag last published (worker only)
         self._worker = threading.Thread(target=self._run, name="exotune-mqtt", daemon=True)
         client_id = f"exotune-server-{socket.gethostname()}-{os.getpid()}"
-        self.client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id)
-        if self.address.username is not None:
-            self.client.username_pw_set(self.address.username, self.address.password)
-        if self.address.tls:
-            self.client.tls_set()
+        self.client = self.address.new_client(client_id)
         self.client.max_queued_messages_set(MAX_QUEUED_MESSAGES)
-        self.client.reconnect_delay_set(min_delay=1, max_delay=30)
         self.client.on_connect = self._on_connect
         self.client.on_connect_fail = self._on_connect_fail
         self.client.on_disconnect = self._on_disconnect

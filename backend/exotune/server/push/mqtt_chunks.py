@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import paho.mqtt.client as mqtt
-from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 from sqlalchemy import Engine, select
@@ -147,19 +146,12 @@ class MqttChunkIngest:
         # one process, or containers with one host name and pid 1). The session is clean, and
         # a device re-sends what a process took but did not acknowledge.
         client_id = f"exotune-ingest-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self.client = mqtt.Client(
-            CallbackAPIVersion.VERSION2, client_id=client_id, protocol=mqtt.MQTTv5
-        )
-        if self.address.username is not None:
-            self.client.username_pw_set(self.address.username, self.address.password)
-        if self.address.tls:
-            self.client.tls_set()
+        self.client = self.address.new_client(client_id, protocol=mqtt.MQTTv5)
         # Acknowledgements go out QoS 1: paho's defaults (20 in flight, the rest queued up to
         # MAX_QUEUED_MESSAGES, then dropped) lost acknowledgements with 10 devices × 32
         # chunks in flight, and the devices re-sent after their timeout.
         self.client.max_inflight_messages_set(MAX_INFLIGHT_ACKS)
         self.client.max_queued_messages_set(MAX_QUEUED_ACKS)
-        self.client.reconnect_delay_set(min_delay=1, max_delay=30)
         self.client.on_connect = self._on_connect
         self.client.on_disconnect = self._on_disconnect
         self.client.on_message = self._on_message
