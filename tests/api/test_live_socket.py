@@ -219,8 +219,12 @@ async def test_hub_fans_out_across_threads_and_overflows() -> None:
     hub.publish(1, {"n": 0})  # not started: nothing happens
     hub.start(asyncio.get_running_loop())
     hub.publish(1, {"n": 0})  # nobody watches: nothing happens
+    assert not hub.wants(1)  # so ingestion builds no message
     with hub.subscribe(1) as first, hub.subscribe(1) as second, hub.subscribe(2) as other:
         assert hub.subscribers(1) == 2
+        assert hub.wants(1)
+        assert hub.wants(2)
+        assert not hub.wants(3)
         thread = threading.Thread(target=hub.publish, args=(1, {"n": 1}))
         thread.start()
         thread.join()
@@ -237,7 +241,18 @@ async def test_hub_fans_out_across_threads_and_overflows() -> None:
         assert hub.subscribers(1) == 0
         hub.publish(1, {"n": 9})  # no-op once everyone overflowed
     assert hub.subscribers(2) == 0
+    assert not hub.wants(2)
+    hub.attach(_NoRelay())  # another process's page may watch any trial
+    assert hub.wants(3)
     hub.stop()
+    assert not hub.wants(3)
+
+
+class _NoRelay:
+    """A relay that sends nowhere (what ``LiveHub.wants`` asks is only whether one is attached)."""
+
+    def publish(self, channel: str, payload: str) -> None:
+        pass
 
 
 def test_sockets_get_an_access_line_and_metrics(

@@ -25,6 +25,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from exotune.server.db.models import SampleChunkRow
+from exotune.server.push.live import Subscription
 from exotune.server.settings import Settings
 
 from .conftest import MQTT_HOST, MQTT_PORT
@@ -124,20 +125,33 @@ async def test_a_chunk_over_mqtt_is_stored_as_a_put_stores_it(mqtt_api: Api) -> 
         other, token = make_device(s, serial=unique_serial())
         put_trial = make_recording_trial(s, device=other, user=make_user(s)).id
     hub = api.app.state.live_hub
-    fanned_out: list[tuple[int, Any]] = []
-    publish = hub.publish
-
-    def recording(trial: int, message: Any) -> None:
-        fanned_out.append((trial, message))
-        publish(trial, message)
-
-    hub.publish = recording
     device = FakeDevice(serial)
+    with hub.subscribe(trial_id) as watched, hub.subscribe(put_trial) as watched_put:
+        await _watch_both(api, device, trial_id, put_trial, token, watched, watched_put)
+
+
+async def _announced(watched: Subscription) -> list[tuple[str, int]]:
+    """The messages a watcher of the trial got so far: (type, seq)."""
+    got = []
+    while (message := await watched.next(timeout_s=0.3)) is not None:
+        got.append((message["type"], message["seq"]))
+    return got
+
+
+async def _watch_both(
+    api: Api,
+    device: FakeDevice,
+    trial_id: int,
+    put_trial: int,
+    token: str,
+    watched: Subscription,
+    watched_put: Subscription,
+) -> None:
     try:
         ack = await device.send(trial_id, 0, chunk_body())
         assert ack["status"] == 201, ack
         # A new chunk goes to the trial's live watchers as a PUT's does (re-sends do not).
-        assert [(t, m["type"], m["seq"]) for t, m in fanned_out] == [(trial_id, "chunk", 0)]
+        assert await _announced(watched) == [("chunk", 0)]
         put = await api.client.put(
             f"{API}/device/trials/{put_trial}/chunks/0",
             content=chunk_body(),
@@ -166,13 +180,9 @@ async def test_a_chunk_over_mqtt_is_stored_as_a_put_stores_it(mqtt_api: Api) -> 
         assert conflict["status"] == 409
         assert "different samples" in conflict["message"]
         assert [r["seq"] for r in _rows(api, trial_id)] == [0, 1]
-        assert [(t, m["seq"]) for t, m in fanned_out] == [
-            (trial_id, 0),
-            (put_trial, 0),
-            (trial_id, 1),
-        ]
+        assert await _announced(watched) == [("chunk", 1)]
+        assert await _announced(watched_put) == [("chunk", 0)]
     finally:
-        hub.publish = publish
         device.close()
 
 

@@ -10,16 +10,20 @@ missing message is seen, not waited for.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from sqlalchemy import event
 from starlette.testclient import TestClient, WebSocketTestSession
 
 from exotune.server.app import create_app
 from exotune.server.db.engine import transaction
+from exotune.server.db.models import PersonalizationRunRow
 from exotune.server.schemas.trials import ChunkIn
 from exotune.server.services import chunks
+from exotune.server.services.shadow import ShadowService
 from exotune.server.settings import Settings
 
 from .helpers import API
@@ -210,3 +214,68 @@ def test_a_chunk_read_back_before_its_own_hand_over_is_sent_when_that_comes(
     assert sorted(m["seq"] for m in shadow) == list(range(12))
     assert [m["seq"] for m in shadow][-1] == 10  # sent when its hand-over came
     assert _joined_modes(shadow) == shadow_modes(GOOD)[: 12 * len(chunk_bodies()[0]["grf"])]
+
+
+class _Recorded:
+    """A hub that keeps what the shadow worker publishes (the test reads it, no socket)."""
+
+    def __init__(self) -> None:
+        self.messages: list[tuple[int, dict[str, Any]]] = []
+
+    def publish(self, trial_id: int, message: dict[str, Any]) -> None:
+        self.messages.append((trial_id, message))
+
+
+def test_a_trial_without_an_active_run_costs_no_lookup_and_its_run_is_seen_once_it_starts(
+    client: TestClient,
+) -> None:
+    """The common case: no personalization run. Its chunks are not queued, its run is not
+    looked up per trial; once the run is active, the next chunks get shadow messages."""
+    app: Any = client.app
+    world = _world(client, run_status="ended")
+    now = [1000.0]
+    service = ShadowService(app.state.sessions, clock=lambda: now[0])
+    hub = _Recorded()
+    bodies = [chunks.from_json(ChunkIn.model_validate(b)) for b in chunk_bodies()]
+    _stream(client, world, list(range(12)))  # stored: the replay reads them back
+    wait_until_idle(app)  # the app's own worker is done with them
+    lookups: list[str] = []
+
+    def seen(_conn: Any, _cursor: Any, statement: str, *_: Any) -> None:
+        if "threshold_sets" in statement:  # lookup_candidate's join, one per trial
+            lookups.append(statement)
+
+    event.listen(app.state.engine, "before_cursor_execute", seen)
+    try:
+        service.submit(world.trial_id, 0, bodies[0], hub)  # type: ignore[arg-type]
+        _until(service.idle)  # its session is learned, and that no run of it is active
+        for seq in range(1, 6):
+            now[0] += 5.0  # past every cache
+            _until(lambda: service._active_until > now[0])  # the worker read them again
+            service.submit(world.trial_id, seq, bodies[seq], hub)  # type: ignore[arg-type]
+            assert service.idle()  # not even queued
+        assert lookups == []
+        assert hub.messages == []
+
+        with transaction(app.state.sessions) as s:
+            s.get(PersonalizationRunRow, world.run_id).status = "active"  # type: ignore[union-attr]
+        now[0] += 5.0
+        _until(lambda: service._active_until > now[0])
+        for seq in range(6, 12):
+            service.submit(world.trial_id, seq, bodies[seq], hub)  # type: ignore[arg-type]
+        _until(lambda: service.idle() and len(hub.messages) >= 6)
+    finally:
+        event.remove(app.state.engine, "before_cursor_execute", seen)
+        service.stop()
+    assert len(lookups) == 1  # the trial's candidate, once (cached for REFRESH_S)
+    shadow = [m for _, m in hub.messages if m["type"] == "shadow"]
+    assert [m["seq"] for m in shadow] == list(range(6, 12))
+    per_chunk = len(chunk_bodies()[0]["grf"])
+    assert _joined_modes(shadow) == shadow_modes(GOOD)[6 * per_chunk : 12 * per_chunk]
+
+
+def _until(done: Any, *, limit_s: float = 30.0) -> None:
+    deadline = time.monotonic() + limit_s
+    while not done():
+        assert time.monotonic() < deadline, "the shadow worker did not get there"
+        time.sleep(0.01)

@@ -207,7 +207,7 @@ def announce(
     shadow: ShadowService | None,
 ) -> None:
     """Hand a new (committed) chunk to the trial's live watchers and the shadow replay."""
-    if live_hub is not None:
+    if live_hub is not None and live_hub.wants(trial_id):
         live_hub.publish(trial_id, live.chunk(trial_id=trial_id, seq=seq, data=encoded.chunk))
     if shadow is not None and live_hub is not None:
         shadow.submit(trial_id, seq, encoded.chunk, live_hub)

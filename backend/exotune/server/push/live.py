@@ -92,6 +92,15 @@ class LiveHub(RelayedHub):
         self.queue_size = queue_size
         self._subscribers: dict[int, set[Subscription]] = {}
 
+    def wants(self, trial_id: int) -> bool:
+        """Whether a message of this trial would reach anyone (any thread).
+
+        True when a page of this process watches the trial, or another process's might (a
+        relay is attached). Ingestion asks before it builds a chunk's message: most chunks
+        are watched by nobody.
+        """
+        return self._loop is not None and (self._relay is not None or trial_id in self._subscribers)
+
     def publish(self, trial_id: int, message: Message) -> None:
         """Send a message to the trial's subscribers (any thread; never blocks)."""
         loop = self._loop

@@ -100,13 +100,15 @@ _STORED_COLUMNS = (
 )
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=32)
 def _stored_of(n_keys: int) -> TextualSelect:
     """The stored chunks among ``n_keys`` (trial, seq) keys: ``:t0, :s0, :t1, …``.
 
     A join to a VALUES list, which both databases run as one index lookup per key (a
     ``(trial_id, seq) IN (VALUES …)`` made SQLite scan the whole table). One statement per
-    batch size, built once.
+    power of two (:func:`_stored` pads the keys), built and compiled once: a statement per
+    batch size was compiled again and again (its cache key alone was a tenth of the
+    writer's time).
     """
     keys = ", ".join(f"(:t{i}, :s{i})" for i in range(n_keys))
     names = ", ".join(f"c.{column.name}" for column in _STORED_COLUMNS)
@@ -269,10 +271,11 @@ def _stored(conn: Connection, keys: list[tuple[int, int]]) -> dict[tuple[int, in
     """The chunks stored under some (trial, seq) keys (one statement)."""
     if not keys:
         return {}
+    padded = keys + keys[-1:] * ((1 << (len(keys) - 1).bit_length()) - len(keys))
     params = {}
-    for i, (trial_id, seq) in enumerate(keys):
+    for i, (trial_id, seq) in enumerate(padded):
         params[f"t{i}"], params[f"s{i}"] = trial_id, seq
-    rows = conn.execute(_stored_of(len(keys)), params)
+    rows = conn.execute(_stored_of(len(padded)), params)
     return {(int(row.trial_id), int(row.seq)): StoredChunk(*row) for row in rows}
 
 

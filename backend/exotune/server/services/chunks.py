@@ -1,7 +1,8 @@
-"""Compact sample chunks: float32 little-endian columns, zlib-compressed, hashed by value.
+"""Compact sample chunks: float32 little-endian columns in a zlib stream, hashed by value.
 
 Payload: ``zlib(column_0 ‖ column_1 ‖ …)``, each column ``n`` float32 little-endian
-values in the order of ``columns``. Mode columns (``fsm_mode``) hold mode codes
+values in the order of ``columns`` (a device's chunks as stored blocks, ``DEVICE_LEVEL``;
+imported ones compressed). Mode columns (``fsm_mode``) hold mode codes
 (``Mode.code``; -1 for none), which float32 represents exactly.
 
 ``content_hash`` is the SHA-256 of the *decoded values*, not of the request text or
@@ -90,21 +91,35 @@ def content_hash(t0_s: float, sample_rate_hz: float, columns: Mapping[str, Array
     """The SHA-256 of a chunk's decoded values (see the module docstring)."""
     names = [name for name in COLUMN_ORDER if name in columns]
     n = len(columns[names[0]]) if names else 0
+    raw = b"".join(np.ascontiguousarray(columns[name], dtype=_DTYPE).tobytes() for name in names)
+    return _raw_hash(t0_s, sample_rate_hz, n, names, raw)
+
+
+def _raw_hash(t0_s: float, sample_rate_hz: float, n: int, names: list[str], raw: bytes) -> str:
     digest = hashlib.sha256(_HASH_PREFIX)
     digest.update(struct.pack("<ddI", t0_s, sample_rate_hz, n))
     digest.update(",".join(names).encode("ascii"))
-    for name in names:
-        digest.update(np.ascontiguousarray(columns[name], dtype=_DTYPE).tobytes())
+    digest.update(raw)
     return digest.hexdigest()
 
 
+#: zlib level of a device's chunk: stored blocks, no compression. The float32 samples of a
+#: 0.1 s chunk (800 bytes) shrink by a quarter at level 1, for ~40 µs of CPU per chunk: a
+#: fifth of the chunk stream's work per chunk (docs/benchmarks.md, "Streaming ingestion").
+#: The payload stays a zlib stream, decoded as any other.
+DEVICE_LEVEL = 0
+#: zlib level of an imported trial's chunks (not on the hot path).
+IMPORT_LEVEL = 1
+
+
 def encode_chunk(
-    arrays: Mapping[str, Array], *, t0_s: float, sample_rate_hz: float
+    arrays: Mapping[str, Array], *, t0_s: float, sample_rate_hz: float, level: int = IMPORT_LEVEL
 ) -> tuple[bytes, str]:
     """Compress float32 columns into a payload; return it with the hash of its values."""
-    columns = {n: np.asarray(arrays[n], dtype=_DTYPE) for n in COLUMN_ORDER if n in arrays}
-    raw = b"".join(values.tobytes() for values in columns.values())
-    return zlib.compress(raw, 1), content_hash(t0_s, sample_rate_hz, columns)
+    names = [name for name in COLUMN_ORDER if name in arrays]
+    raw = b"".join(np.asarray(arrays[name], dtype=_DTYPE).tobytes() for name in names)
+    n = len(arrays[names[0]]) if names else 0
+    return zlib.compress(raw, level), _raw_hash(t0_s, sample_rate_hz, n, names, raw)
 
 
 def stored_columns(arrays: Mapping[str, Array]) -> list[str]:

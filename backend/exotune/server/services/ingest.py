@@ -37,7 +37,7 @@ from ..db.models import DeviceRow
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..settings import Settings
 from .chunk_store import Decision, DeviceChunk, StoredChunk, store_device_chunks
-from .chunks import ChunkData, EncodedChunk, check_chunk, encode_chunk
+from .chunks import DEVICE_LEVEL, ChunkData, EncodedChunk, check_chunk, encode_chunk
 from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
 
@@ -49,12 +49,12 @@ _DEVICE_BY_TOKEN = select(_devices.c.id).where(_devices.c.token_hash == bindpara
 
 
 def encode(chunk: ChunkData, *, seq: int) -> EncodedChunk:
-    """Check a chunk and its seq (422) and compress it (done outside any transaction)."""
+    """Check a chunk and its seq (422) and encode it (done outside any transaction)."""
     if seq < 0:
         raise InvalidInputError(f"seq must be 0 or more, not {seq}.")
     check_chunk(chunk)
     payload, digest = encode_chunk(
-        chunk.columns, t0_s=chunk.t0_s, sample_rate_hz=chunk.sample_rate_hz
+        chunk.columns, t0_s=chunk.t0_s, sample_rate_hz=chunk.sample_rate_hz, level=DEVICE_LEVEL
     )
     return EncodedChunk(chunk, payload, digest)
 

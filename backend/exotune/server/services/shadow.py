@@ -8,10 +8,12 @@ order through the candidate of its session's active personalization run
 (the core detectors and FSM over a carried window: the modes of the offline replay) and
 publishes a ``shadow`` message per chunk through the live hub (docs/api.md).
 
-- **The run lookup is cached** per trial for ``REFRESH_S``: a trial without a candidate
-  costs ingestion one dictionary look-up per chunk, and the worker one query per trial and
-  interval. A changed candidate (a new step) starts the trial's replay afresh, rebuilt
-  from its stored chunks, and sends ``scoreboard``.
+- **Most trials have no candidate**, and cost ingestion two dictionary look-ups per chunk:
+  the worker keeps the sessions that have an active run (one query every ``REFRESH_S / 2``
+  for the whole process, refreshed while it idles) and each trial's session (one query per
+  trial, ever). A trial in such a session has its run looked up every ``REFRESH_S``. A
+  changed candidate (a new step) starts the trial's replay afresh, rebuilt from its stored
+  chunks, and sends ``scoreboard``.
 - **Out of order**: a chunk whose predecessors are not all replayed waits; when they are
   stored (another process took them, this queue was full, or ingestion's thread has not
   handed them over yet) they are read back and replayed first; a read-back chunk's message
@@ -39,7 +41,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from ...core.shadow import ShadowReplay
@@ -173,6 +175,10 @@ class ShadowService:
             maxsize=queue_size
         )
         self._cache: dict[int, _Cached] = {}
+        # The sessions with an active run, and until when that answer is used (the worker's).
+        self._active: frozenset[int] = frozenset()
+        self._active_until = float("-inf")
+        self._session_of: dict[int, int] = {}  # trial → its session (never changes)
         self._trials: dict[int, _TrialShadow] = {}
         self._lost: dict[int, set[int]] = {}  # trial → seqs dropped from a full queue
         self._lost_lock = threading.Lock()
@@ -184,9 +190,13 @@ class ShadowService:
 
     def submit(self, trial_id: int, seq: int, data: ChunkData, hub: LiveHub) -> None:
         """Queue a newly stored chunk for its trial's candidate (messages go to ``hub``)."""
+        now = self._clock()
         cached = self._cache.get(trial_id)
-        if cached is not None and cached.candidate is None and cached.until > self._clock():
+        if cached is not None and cached.candidate is None and cached.until > now:
             return  # known: no candidate for this trial now
+        session_id = self._session_of.get(trial_id)
+        if session_id is not None and self._active_until > now and session_id not in self._active:
+            return  # its session has no active run
         self._ensure_worker()
         chunk = _Chunk(seq, data.t0_s, data.sample_rate_hz, chunk_samples(data), mine=True)
         try:
@@ -228,6 +238,7 @@ class ShadowService:
 
     def _work(self) -> None:
         while True:
+            self._refresh_active()
             try:
                 batch = [self._queue.get(timeout=_IDLE_S)]
             except queue.Empty:
@@ -288,13 +299,40 @@ class ShadowService:
                 self._late(trial_id, state, chunk)
         self._drain(trial_id, state)
 
+    def _refresh_active(self) -> None:
+        """Read again which sessions have an active run, once half of ``REFRESH_S`` passed."""
+        now = self._clock()
+        if self._active_until - now > REFRESH_S / 2:
+            return
+        try:
+            with self._sessions() as session:
+                active = frozenset(session.scalars(_ACTIVE_SESSIONS))
+        except Exception:  # the database is away: every chunk goes to the queue meanwhile
+            log.warning("shadow replay: the active runs could not be read", exc_info=True)
+            self._active_until = float("-inf")
+            return
+        self._active, self._active_until = active, now + REFRESH_S
+
     def _candidate(self, trial_id: int) -> Candidate | None:
         """The trial's candidate, from the cache or (every ``REFRESH_S``) the database."""
         now = self._clock()
         cached = self._cache.get(trial_id)
         if cached is not None and cached.until > now:
             return cached.candidate
+        self._refresh_active()
         with self._sessions() as session:
+            session_id = self._session_of.get(trial_id)
+            if session_id is None:
+                session_id = session.scalar(_SESSION_OF, {"trial_id": trial_id})
+                if session_id is not None:
+                    if len(self._session_of) > 4 * QUEUE_SIZE:
+                        self._session_of.clear()
+                    self._session_of[trial_id] = session_id
+            if session_id is None or (
+                self._active_until > now and session_id not in self._active
+            ):  # not cached per trial: the active sessions say when its session has a run
+                self._cache.pop(trial_id, None)
+                return None
             found = lookup_candidate(session, trial_id=trial_id)
         if cached is not None and cached.candidate != found and found is not None:
             self._publish(trial_id, live.scoreboard(found.run_id))
@@ -420,6 +458,12 @@ def _feed_args(samples: Samples) -> dict[str, Any]:
         "grf": samples["grf"],
         "thigh_velocity_deg_s": samples.get("thigh_velocity_deg_s"),
     }
+
+
+_ACTIVE_SESSIONS = select(PersonalizationRunRow.session_id).where(
+    PersonalizationRunRow.status == "active"
+)
+_SESSION_OF = select(TrialRow.session_id).where(TrialRow.id == bindparam("trial_id"))
 
 
 def lookup_candidate(session: Session, *, trial_id: int) -> Candidate | None:
