@@ -89,8 +89,8 @@ class ChunkWriter:
     waited longer than ``lock_timeout_s`` before its batch began is refused (503), unwritten.
     A database failure fails the whole batch (503 or 507), nothing of it written.
 
-    Writes go through an engine of their own (one more connection per process), disposed
-    with the app's engine; the writer thread ends then. SQLite: ``BEGIN IMMEDIATE``, and a
+    Writes go through an engine of their own (one more connection per process, not tested
+    before each batch), disposed with the app's engine; the writer thread ends then. SQLite: ``BEGIN IMMEDIATE``, and a
     ``busy_timeout`` of ``lock_timeout_s`` (another process holding the database lock).
     PostgreSQL: a ``lock_timeout`` of ``lock_timeout_s``; when another process stored one
     of the batch's seqs meanwhile
@@ -108,11 +108,17 @@ class ChunkWriter:
         self._closed = False
         self._write_engine = engine
         wait_ms = max(1, round(self.lock_timeout_s * 1000))
+        # One connection, for the one writer thread. Not tested before each batch (on
+        # PostgreSQL that ping was a round trip per batch): a connection lost meanwhile fails
+        # its batch with 503, the device re-sends, and the next batch connects again.
+        own = settings.model_copy(
+            update={"db_pool_size": 1, "db_max_overflow": 0, "db_pool_pre_ping": False}
+        )
         if self.is_sqlite and engine.url.database not in (None, "", ":memory:"):
-            self._write_engine = make_engine(settings)
+            self._write_engine = make_engine(own)
             event.listen(self._write_engine, "connect", partial(_busy_timeout, wait_ms=wait_ms))
         elif not self.is_sqlite:  # its lock_timeout set once per connection: a round trip less
-            self._write_engine = make_engine(settings)
+            self._write_engine = make_engine(own)
             event.listen(self._write_engine, "connect", partial(_lock_timeout, wait_ms=wait_ms))
         event.listen(engine, "engine_disposed", self._close)
 
