@@ -228,3 +228,40 @@ async def test_a_chunk_far_from_the_trials_newest_in_seq_or_time_is_refused(api:
         assert ok.status_code == 201, ok.text
     again = await api.client.put(f"{url}/0", json=chunk(t0=now), headers=device)
     assert again.status_code == 200
+
+
+async def test_a_device_streaming_is_stamped_seen_once_a_second_not_once_a_batch(api: Api) -> None:
+    """``last_seen_at`` is for "online" (90 s); an UPDATE per batch bought nothing."""
+    from sqlalchemy import event
+
+    from exotune.server.api.ingest import Ingestion
+    from exotune.server.services.ingest import TOUCH_EVERY_S
+
+    trial_id, device, _other, _observer = await _recording(api)
+    url = f"{API}/device/trials/{trial_id}/chunks"
+    assert (await api.client.put(f"{url}/0", json=chunk(), headers=device)).status_code == 201
+    writer = Ingestion.of_app(api.app.state).writer
+    stamps: list[str] = []
+
+    def seen(_conn: Any, _cursor: Any, statement: str, *_: Any) -> None:
+        if statement.lstrip().upper().startswith("UPDATE DEVICES"):
+            stamps.append(statement)
+
+    engine = writer._write_engine
+    event.listen(engine, "before_cursor_execute", seen)
+    try:
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        for seq in range(1, 6):
+            answer = await api.client.put(f"{url}/{seq}", json=chunk(t0=seq * 0.05), headers=device)
+            assert answer.status_code == 201, answer.text
+        quick = loop.time() - started < TOUCH_EVERY_S
+        await asyncio.sleep(TOUCH_EVERY_S)
+        answer = await api.client.put(f"{url}/6", json=chunk(t0=0.3), headers=device)
+        assert answer.status_code == 201
+    finally:
+        event.remove(engine, "before_cursor_execute", seen)
+    if quick:  # five chunks within the second after chunk 0's stamp: none stamped again
+        assert len(stamps) == 1  # chunk 6's, a second later
+    else:
+        assert 1 <= len(stamps) <= 3

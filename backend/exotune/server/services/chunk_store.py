@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import math
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, cast
@@ -124,6 +124,10 @@ _CLAIM_RATE = (
     .values(sample_rate_hz=bindparam("rate", type_=_trials.c.sample_rate_hz.type))
 )
 _TRIAL_RATE = select(_trials.c.sample_rate_hz).where(_trials.c.id == bindparam("trial_id"))
+
+
+def _never(_device_id: int) -> bool:
+    return False
 
 
 @dataclass(frozen=True)
@@ -232,7 +236,9 @@ def store_device_chunk(
     return decision
 
 
-def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list[Decision]:
+def store_device_chunks(
+    conn: Connection, chunks: Sequence[DeviceChunk], *, seen: Callable[[int], bool] = _never
+) -> list[Decision]:
     """Check and write devices' chunks, deciding each one as if they came one after another.
 
     A refused chunk writes nothing and is returned as its ``AppError``; the others are
@@ -240,7 +246,8 @@ def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list
     newest chunks; one multi-row INSERT; one touch of the devices), so a group commit
     costs a handful of round trips, not a dozen per chunk. The caller commits; an
     ``IntegrityError`` (another transaction stored one of the seqs meanwhile) means: roll
-    back and decide the batch again.
+    back and decide the batch again. ``seen(device_id)``: the caller stamped that device's
+    ``last_seen_at`` a moment ago (its devices are not touched again).
     """
     if not chunks:
         return []
@@ -251,9 +258,19 @@ def store_device_chunks(conn: Connection, chunks: Sequence[DeviceChunk]) -> list
     batch = _Batch(conn, trials, stored, now=utcnow())
     decisions = [batch.decide(chunk) for chunk in chunks]
     insert_chunks(conn, batch.new)
-    if batch.devices:
-        conn.execute(_TOUCH_DEVICES, {"device_ids": sorted(batch.devices), "now": batch.now})
+    touched = sorted(d for d in batch.devices if not seen(d))
+    if touched:
+        conn.execute(_TOUCH_DEVICES, {"device_ids": touched, "now": batch.now})
     return decisions
+
+
+def touched_devices(decisions: Sequence[Decision], chunks: Sequence[DeviceChunk]) -> set[int]:
+    """The devices whose ``last_seen_at`` a batch stamps: those with an answered chunk."""
+    return {
+        chunk.device_id
+        for chunk, decision in zip(chunks, decisions, strict=True)
+        if not isinstance(decision, AppError)
+    }
 
 
 def _trial_states(conn: Connection, trial_ids: list[int]) -> dict[int, _TrialState]:

@@ -36,7 +36,13 @@ from ..db.engine import make_engine
 from ..db.models import DeviceRow
 from ..errors import AppError, AuthenticationError, InvalidInputError
 from ..settings import Settings
-from .chunk_store import Decision, DeviceChunk, StoredChunk, store_device_chunks
+from .chunk_store import (
+    Decision,
+    DeviceChunk,
+    StoredChunk,
+    store_device_chunks,
+    touched_devices,
+)
 from .chunks import DEVICE_LEVEL, ChunkData, EncodedChunk, check_chunk, encode_chunk
 from .overload import ServerBusyError, busy_message, database_busy_is_503, database_error
 from .security import token_digest
@@ -77,6 +83,8 @@ class _Pending:
 BATCH_ATTEMPTS = 3
 #: At most this many chunks in one transaction (the rest go into the next one at once).
 MAX_BATCH = 1000
+#: A device's ``last_seen_at`` is stamped by at most one batch this often (s).
+TOUCH_EVERY_S = 1.0
 
 
 class ChunkWriter:
@@ -90,8 +98,10 @@ class ChunkWriter:
     A database failure fails the whole batch (503 or 507), nothing of it written.
 
     Writes go through an engine of their own (one more connection per process, not tested
-    before each batch), disposed with the app's engine; the writer thread ends then. SQLite: ``BEGIN IMMEDIATE``, and a
-    ``busy_timeout`` of ``lock_timeout_s`` (another process holding the database lock).
+    before each batch), disposed with the app's engine; the writer thread ends then. A
+    device's ``last_seen_at`` is stamped by at most one batch per ``TOUCH_EVERY_S``. SQLite:
+    ``BEGIN IMMEDIATE``, and a ``busy_timeout`` of ``lock_timeout_s`` (another process holding
+    the database lock).
     PostgreSQL: a ``lock_timeout`` of ``lock_timeout_s``; when another process stored one
     of the batch's seqs meanwhile
     (``IntegrityError``), the batch is rolled back and decided again, so that seq is
@@ -106,6 +116,7 @@ class ChunkWriter:
         self._wake = threading.Condition()
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._touched: dict[int, float] = {}  # device → when a batch stamped it (the writer's)
         self._write_engine = engine
         wait_ms = max(1, round(self.lock_timeout_s * 1000))
         # One connection, for the one writer thread. Not tested before each batch (on
@@ -225,14 +236,28 @@ class ChunkWriter:
             if self.is_sqlite:
                 conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
             try:
-                decisions = store_device_chunks(conn, chunks)
+                now = time.monotonic()
+                decisions = store_device_chunks(conn, chunks, seen=partial(self._seen, now=now))
                 conn.commit()
+                for device_id in touched_devices(decisions, chunks):
+                    self._touched.setdefault(device_id, now)
                 return decisions
             except IntegrityError:  # another transaction committed one of these seqs first
                 conn.rollback()
                 if attempt == BATCH_ATTEMPTS:
                     raise
         raise AssertionError("unreachable")
+
+    def _seen(self, device_id: int, *, now: float) -> bool:
+        """Whether this writer stamped the device's ``last_seen_at`` less than
+        ``TOUCH_EVERY_S`` ago (then a batch does not stamp it again: an UPDATE less)."""
+        stamped = self._touched.get(device_id)
+        if stamped is not None and now - stamped < TOUCH_EVERY_S:
+            return True
+        self._touched.pop(device_id, None)
+        if len(self._touched) > 10_000:  # forget devices long gone
+            self._touched = {d: t for d, t in self._touched.items() if now - t < TOUCH_EVERY_S}
+        return False
 
 
 def _resolve(future: asyncio.Future[None]) -> None:
