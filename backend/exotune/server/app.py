@@ -23,6 +23,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from .. import __version__
+from . import openapi_doc
 from .admission import AdmissionMiddleware, Places, default_capacity
 from .api import API_PREFIX
 from .api import audit as audit_api
@@ -116,6 +117,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     _add_database(app, settings, engine)
     _add_live_hub(app)
     install_error_handlers(app)
+    openapi_doc.install(app)
     _add_middleware(app, settings, engine)
     _include_routers(app)
     _add_ops_routes(app, engine)

@@ -21,7 +21,7 @@ from starlette.datastructures import State
 from starlette.requests import HTTPConnection
 
 from ...device.chunks import IN_FORCE_HEADER
-from .. import authz
+from .. import authz, openapi_doc
 from ..deps import DeviceCredentials  # authentication happens below, in the worker thread
 from ..errors import AppError, InvalidInputError
 from ..handlers import describe_validation_errors
@@ -38,17 +38,36 @@ router = APIRouter(prefix="/device", tags=["device ingestion"])
 JSON_TYPE = "application/json"
 BINARY_TYPE = "application/octet-stream"
 
+#: The body, read by :func:`raw_body` (not a FastAPI parameter), documented in either form,
+#: and the header that says which set judged a binary body's samples.
 _BODY_DOC = {
+    "parameters": [
+        {
+            "name": IN_FORCE_HEADER,
+            "in": "header",
+            "required": False,
+            "description": "With the binary body: which set judged its samples, as the JSON "
+            "body's thresholds_in_force (JSON; ignored with the JSON body).",
+            "schema": {
+                "type": "string",
+                "contentMediaType": JSON_TYPE,
+                "contentSchema": openapi_doc.component(InForceIn),
+            },
+        }
+    ],
     "requestBody": {
         "required": True,
         "content": {
-            JSON_TYPE: {"schema": ChunkIn.model_json_schema()},
+            JSON_TYPE: {"schema": openapi_doc.component(ChunkIn)},
             BINARY_TYPE: {
-                "schema": {"type": "string", "format": "binary"},
-                "description": "EXO1 little-endian layout, see docs/api.md.",
+                "schema": {
+                    "type": "string",
+                    "format": "binary",
+                    "description": "EXO1 little-endian layout, see docs/api.md.",
+                }
             },
         },
-    }
+    },
 }
 
 
@@ -217,8 +236,8 @@ def announce(
     "/trials/{trial_id}/chunks/{seq}",
     status_code=status.HTTP_201_CREATED,
     openapi_extra=_BODY_DOC,
-    responses=documented(
-        status_200="An identical re-send of a stored chunk.",
+    responses={200: {"description": "An identical re-send of a stored chunk.", "model": ChunkOut}}
+    | documented(
         status_403="The trial belongs to another device's session.",
         status_404="No such trial.",
         status_409="A different chunk is stored under this seq, or the trial is stopped.",
