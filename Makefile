@@ -13,6 +13,17 @@ $(STAMP): pyproject.toml setup.py
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# openapi-python-client in a venv of its own: every release pins typer < 0.28 and httpx < 0.29,
+# older than the CLI needs (cli/common.py). tests/api/test_generated_client.py runs it.
+CLIENTS_VENV := .venv-clients
+CLIENTS_STAMP := $(CLIENTS_VENV)/.installed
+
+$(CLIENTS_STAMP): clients/requirements.txt
+	$(PYTHON) -m venv $(CLIENTS_VENV)
+	$(CLIENTS_VENV)/bin/pip install --quiet --upgrade pip
+	$(CLIENTS_VENV)/bin/pip install --quiet -r clients/requirements.txt
+	touch $(CLIENTS_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/exotune serve --demo
 
@@ -32,7 +43,7 @@ typecheck: $(STAMP)
 # through the API, unit and CLI files (docs/benchmarks.md, "Test suite wall time").
 PYTEST_WORKERS ?= 2
 
-unit: $(STAMP)
+unit: $(STAMP) $(CLIENTS_STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not serial"
 	$(BIN)/python -m pytest -m serial
 
@@ -42,4 +53,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(CLIENTS_VENV) .pytest_cache .mypy_cache .ruff_cache
