@@ -34,18 +34,22 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-# pytest in two passes: every test not marked `serial`, then the `serial` ones (load figures;
-# kills, restarts and full disks) alone. Either pass fails the target on a failed test or when it
-# collects nothing (pytest exits 5). The first pass runs on PYTEST_WORKERS pytest-xdist workers
-# (a whole file per worker; each worker has its own databases, Redis number, temporary
+# pytest in two passes: every test not marked `serial`, then the `serial` ones (the load suite;
+# kills, restarts and full disks) apart from them. Either pass fails the target on a failed test
+# or when it collects nothing (pytest exits 5). The first pass runs on PYTEST_WORKERS pytest-xdist
+# workers (a whole file per worker; each worker has its own databases, Redis number, temporary
 # directories and ports: tests/*/conftest.py); PYTEST_WORKERS=0 runs it in one process. On the
 # 2-core machine 2 workers took the first pass from ~80 to ~39 min: one process left a core idle
-# through the API, unit and CLI files (docs/benchmarks.md, "Test suite wall time").
+# through the API, unit and CLI files (docs/benchmarks.md, "Test suite wall time"). The serial
+# pass runs its 14 tests on SERIAL_WORKERS workers, test by test (`--dist load`): one at a time
+# they took 11 min; two at once, a core each, is what they were kept apart from the other 2 300
+# for (beside 4 workers on a starved machine their kills and restarts ran past their waits).
 PYTEST_WORKERS ?= 2
+SERIAL_WORKERS ?= 2
 
 unit: $(STAMP) $(CLIENTS_STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not serial"
-	$(BIN)/python -m pytest -m serial
+	$(BIN)/python -m pytest -n $(SERIAL_WORKERS) --dist load -m serial
 
 test: lint typecheck unit
 

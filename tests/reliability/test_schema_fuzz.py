@@ -8,8 +8,9 @@ refused (4xx); an operation that needs credentials refuses the same request with
 with invalid ones. Path ids are seeded ones for most cases (a subject with labelled trials, a
 recording trial with chunks, labels, approved and proposed threshold sets, a finished BO job,
 the device of the session), generated for the rest. Hypothesis runs derandomized (a fixed seed),
-without shrinking, with ``EXAMPLES`` cases per operation, role and mode. The app runs in-process
-(schemathesis's ASGI transport, the lifespan included), so a 500 comes with its traceback.
+without shrinking, with ``EXAMPLES`` cases per operation, role and mode (``EXAMPLES_POSTGRES``
+on PostgreSQL). The app runs in-process (schemathesis's ASGI transport, the lifespan
+included), so a 500 comes with its traceback.
 
 The figures of a run (cases, requests by status) are logged:
 ``-o log_cli=true --log-cli-level=INFO``.
@@ -67,6 +68,11 @@ SUBJECT = "S-REL-01"
 # Per operation, role and mode (positive, negative). Full: 15 since 2026-12-24 (30 took ~22 min
 # of CI for 73 operations on the 2-core machine, against ~7 min for 56 operations before).
 EXAMPLES = budget(2, 15)
+# On PostgreSQL fewer: those runs are for what the database itself refuses or mangles
+# (types, lengths, constraints, integer ranges), which the same operations meet in their first
+# cases; the four roles' checks are the SQLite runs' too. 15 there made the fuzz ~12 min of a
+# CI run's test time, the most of any file (docs/benchmarks.md, "Test suite wall time").
+EXAMPLES_POSTGRES = budget(2, 8)
 SEEDED_COMBINATIONS = 6  # at most this many seeded path-id combinations per operation
 CHECKS = [
     schemathesis.checks.not_a_server_error,
@@ -263,12 +269,17 @@ def refuses_without_credentials(case: Case) -> None:
 
 
 def fuzz(
-    operation: Any, mode: GenerationMode, world: World, auth: Callable[[], dict[str, str]]
+    operation: Any,
+    mode: GenerationMode,
+    world: World,
+    auth: Callable[[], dict[str, str]],
+    *,
+    examples: int,
 ) -> str | None:
-    """Run the examples of one operation in one mode; the first failure found, if any."""
+    """Run ``examples`` cases of one operation in one mode; the first failure found, if any."""
 
     @hypothesis.settings(
-        max_examples=EXAMPLES,
+        max_examples=examples,
         derandomize=True,
         database=None,
         deadline=None,
@@ -301,12 +312,19 @@ def test_every_operation_as_each_role(settings: Settings, role: str) -> None:
         seeding = sum(counting.statuses.values())
         operations = [result.ok() for result in schema.get_all_operations()]
         failures = []
+        examples = EXAMPLES if settings.database_url is None else EXAMPLES_POSTGRES
         for operation in operations:
             modes = [GenerationMode.POSITIVE]
             if has_inputs(operation):
                 modes.append(GenerationMode.NEGATIVE)
             for mode in modes:
-                failure = fuzz(operation, mode, world, lambda: credentials(app, world, role))
+                failure = fuzz(
+                    operation,
+                    mode,
+                    world,
+                    lambda: credentials(app, world, role),
+                    examples=examples,
+                )
                 if failure is not None:
                     failures.append(failure)
         statuses = counting.statuses

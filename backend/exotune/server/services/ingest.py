@@ -21,6 +21,7 @@ processes, PostgreSQL ``lock_timeout``): past it the device gets 503 and re-send
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import threading
 import time
@@ -85,6 +86,8 @@ BATCH_ATTEMPTS = 3
 MAX_BATCH = 1000
 #: A device's ``last_seen_at`` is stamped by at most one batch this often (s).
 TOUCH_EVERY_S = 1.0
+#: The writer keeps its connection while batches come at least this often (s).
+HOLD_CONNECTION_S = 1.0
 
 
 class ChunkWriter:
@@ -197,17 +200,33 @@ class ChunkWriter:
             self._write_engine.dispose()
 
     def _run(self) -> None:
-        while True:
-            with self._wake:
-                while not self._queue and not self._closed:
-                    self._wake.wait()
-                if not self._queue:
-                    return
-                batch, self._queue = self._queue[:MAX_BATCH], self._queue[MAX_BATCH:]
-            self._write_batch(batch)
+        """Write batches while there are chunks; keep the connection between them.
 
-    def _write_batch(self, batch: list[_Pending]) -> None:
-        """Write and commit a batch in one transaction; decide every chunk of it."""
+        Taking it from the pool and handing it back per batch cost a checkout and a reset each
+        time, at live pace once per chunk or two; it goes back once the queue stayed empty for
+        ``HOLD_CONNECTION_S``, or when a batch failed.
+        """
+        conn: Connection | None = None
+        try:
+            while True:
+                with self._wake:
+                    while not self._queue and not self._closed:
+                        if not self._wake.wait(HOLD_CONNECTION_S) and conn is not None:
+                            conn.close()
+                            conn = None
+                    if not self._queue:
+                        return
+                    batch, self._queue = self._queue[:MAX_BATCH], self._queue[MAX_BATCH:]
+                conn = self._write_batch(batch, conn)
+        finally:
+            if conn is not None:
+                conn.close()
+
+    def _write_batch(self, batch: list[_Pending], conn: Connection | None) -> Connection | None:
+        """Write and commit a batch in one transaction; decide every chunk of it.
+
+        Returns the connection to write the next batch on (None after a failure).
+        """
         started = time.monotonic()
         fresh = [p for p in batch if started - p.queued_at <= self.lock_timeout_s]
         if len(fresh) < len(batch):
@@ -217,19 +236,25 @@ class ChunkWriter:
                     p.decision = busy
         try:
             if fresh:
-                with self._write_engine.connect() as conn:
-                    decisions = self._decide_and_commit(conn, [p.chunk for p in fresh])
+                if conn is None:
+                    conn = self._write_engine.connect()
+                decisions = self._decide_and_commit(conn, [p.chunk for p in fresh])
                 for pending, decision in zip(fresh, decisions, strict=True):
                     pending.decision = decision
         except Exception as exc:  # the database failed: nothing of the batch is stored
             for pending in fresh:
                 pending.decision, pending.failure = None, exc
+            if conn is not None:
+                with contextlib.suppress(Exception):  # a lost connection cannot even close
+                    conn.close()
+                conn = None
         finally:
             for pending in batch:
                 if pending.done is not None:
                     pending.done.set()
                 if pending.on_done is not None:
                     pending.on_done()
+        return conn
 
     def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
         for attempt in range(1, BATCH_ATTEMPTS + 1):
