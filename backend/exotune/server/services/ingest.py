@@ -211,7 +211,9 @@ class ChunkWriter:
             while True:
                 with self._wake:
                     while not self._queue and not self._closed:
-                        if not self._wake.wait(HOLD_CONNECTION_S) and conn is not None:
+                        # Without a connection, idle: no wake-up until a chunk comes.
+                        timeout = None if conn is None else HOLD_CONNECTION_S
+                        if not self._wake.wait(timeout) and conn is not None:
                             conn.close()
                             conn = None
                     if not self._queue:
