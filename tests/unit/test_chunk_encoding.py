@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import struct
 import zlib
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -79,3 +80,28 @@ def test_a_stored_device_chunk_decodes_to_its_values() -> None:
     assert np.array_equal(decoded["thigh_angle_deg"], angle)
     assert np.array_equal(decoded["grf"], grf)
     assert np.allclose(decoded["time_s"], 5.0 + np.arange(50) / 500.0)
+
+
+DOCS_API = Path(__file__).parents[2] / "docs" / "api.md"
+
+
+def test_the_documented_exo1_example_decodes_to_its_values_and_hash() -> None:
+    """docs/api.md's worked example of the binary body, byte for byte (issue 22)."""
+    text = DOCS_API.read_text(encoding="utf-8")
+    block = text.split("<!-- exo1-example:", 1)[1].split("```text\n", 1)[1].split("```", 1)[0]
+    rows = block.splitlines()[1:]  # below the heading row
+    hex_bytes: list[bytes] = []
+    for row in rows:
+        offset, rest = row.split(maxsplit=1)
+        assert int(offset) == sum(len(b) for b in hex_bytes)  # the offsets add up
+        hex_bytes.append(bytes.fromhex(rest[:27]))
+    body = b"".join(hex_bytes)
+    assert len(body) == 51
+    chunk = chunks.from_binary(body)
+    assert (chunk.t0_s, chunk.sample_rate_hz, chunk.n_samples) == (12.5, 100.0, 2)
+    assert chunk.columns["thigh_angle_deg"].tolist() == [10.0, 12.5]
+    assert chunk.columns["grf"].tolist() == [0.0, 1.0]
+    assert chunk.columns["thigh_velocity_deg_s"].tolist() == [250.0, -50.0]
+    assert chunk.columns["fsm_mode"].tolist() == [0.0, 2.0]
+    digest = chunks.content_hash(chunk.t0_s, chunk.sample_rate_hz, chunk.columns)
+    assert f"is `{digest}`" in text
