@@ -703,6 +703,22 @@ async def _connected(api: Api) -> None:
     raise AssertionError("the server did not connect to the broker")
 
 
+async def test_two_servers_in_one_process_stay_connected_to_the_broker(
+    settings: Settings, broker: str, tmp_path: Path
+) -> None:
+    """Each publisher has its own client id: with one id the broker drops each in turn."""
+    other = settings.model_copy(update={"data_dir": tmp_path / "other"})
+    async with (
+        serving(settings.model_copy(update={"mqtt_url": broker})) as first,
+        serving(other.model_copy(update={"mqtt_url": broker})) as second,
+    ):
+        await _connected(first)
+        await _connected(second)
+        await asyncio.sleep(1.5)  # a taken-over session is dropped within moments
+        assert first.app.state.mqtt.client.is_connected()
+        assert second.app.state.mqtt.client.is_connected()
+
+
 async def test_mqtt_publishes_the_desired_state_retained(settings: Settings, broker: str) -> None:
     serial = f"MQ-{uuid.uuid4().hex[:10]}"  # retained messages outlive the test: a fresh topic
     topic = f"exotune/devices/{serial}/desired"

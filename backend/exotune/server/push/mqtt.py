@@ -25,6 +25,7 @@ import os
 import queue
 import socket
 import threading
+import uuid
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import unquote, urlsplit
@@ -138,7 +139,9 @@ class MqttPublisher:
         self._work: queue.Queue[_Work] = queue.Queue(maxsize=MAX_PENDING_WORK)
         self._published: dict[int, str] = {}  # device id → ETag last published (worker only)
         self._worker = threading.Thread(target=self._run, name="exotune-mqtt", daemon=True)
-        client_id = f"exotune-server-{socket.gethostname()}-{os.getpid()}"
+        # Unique per publisher: two with one id (two apps in a process, or containers whose
+        # host name and pid agree) would have the broker drop each in turn, forever.
+        client_id = f"exotune-server-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.client = self.address.new_client(client_id)
         self.client.max_queued_messages_set(MAX_QUEUED_MESSAGES)
         self.client.on_connect = self._on_connect
