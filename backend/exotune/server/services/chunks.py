@@ -89,10 +89,14 @@ class StoredValues(Protocol):
 
 def content_hash(t0_s: float, sample_rate_hz: float, columns: Mapping[str, Array]) -> str:
     """The SHA-256 of a chunk's decoded values (see the module docstring)."""
-    names = [name for name in COLUMN_ORDER if name in columns]
-    n = len(columns[names[0]]) if names else 0
-    raw = b"".join(np.ascontiguousarray(columns[name], dtype=_DTYPE).tobytes() for name in names)
-    return _raw_hash(t0_s, sample_rate_hz, n, names, raw)
+    return _raw_hash(t0_s, sample_rate_hz, *_packed(columns))
+
+
+def _packed(arrays: Mapping[str, Array]) -> tuple[int, list[str], bytes]:
+    """``(n, names, raw)``: the samples per column, the stored names, the payload's bytes."""
+    names = stored_columns(arrays)
+    n = len(arrays[names[0]]) if names else 0
+    return n, names, b"".join(np.asarray(arrays[name], dtype=_DTYPE).tobytes() for name in names)
 
 
 def _raw_hash(t0_s: float, sample_rate_hz: float, n: int, names: list[str], raw: bytes) -> str:
@@ -116,9 +120,7 @@ def encode_chunk(
     arrays: Mapping[str, Array], *, t0_s: float, sample_rate_hz: float, level: int = IMPORT_LEVEL
 ) -> tuple[bytes, str]:
     """Compress float32 columns into a payload; return it with the hash of its values."""
-    names = [name for name in COLUMN_ORDER if name in arrays]
-    raw = b"".join(np.asarray(arrays[name], dtype=_DTYPE).tobytes() for name in names)
-    n = len(arrays[names[0]]) if names else 0
+    n, names, raw = _packed(arrays)
     return zlib.compress(raw, level), _raw_hash(t0_s, sample_rate_hz, n, names, raw)
 
 
