@@ -265,3 +265,116 @@ async def test_a_device_streaming_is_stamped_seen_once_a_second_not_once_a_batch
         assert len(stamps) == 1  # chunk 6's, a second later
     else:
         assert 1 <= len(stamps) <= 3
+
+
+def _writer_chunk(device_id: int, trial_id: int, seq: int, *, variant: int, rate: float) -> Any:
+    """A device's chunk for the writer, of seq ``seq``; ``variant`` changes its samples."""
+    import numpy as np
+
+    from exotune.server.services import ingest
+    from exotune.server.services.chunk_store import DeviceChunk
+    from exotune.server.services.chunks import ChunkData
+
+    angle = np.arange(5, dtype=np.float32) + np.float32(10 + variant)
+    columns = {"thigh_angle_deg": angle, "grf": np.ones(5, dtype=np.float32)}
+    data = ChunkData(t0_s=seq * 0.05, sample_rate_hz=rate, columns=columns)
+    return DeviceChunk(device_id, trial_id, seq, ingest.encode(data, seq=seq))
+
+
+def _outcome(decision: Any) -> tuple[Any, ...]:
+    """What a device is told of a decision (the time it was stored aside)."""
+    from exotune.server.errors import AppError
+
+    if isinstance(decision, AppError):
+        return (decision.status_code, decision.message)
+    stored, created = decision
+    return (201 if created else 200, stored.seq, stored.content_hash, stored.n_samples)
+
+
+async def test_the_optimistic_first_attempt_decides_as_the_look_up_would(api: Api) -> None:
+    """Every batch the writer stores (first without looking up stored seqs) is answered as
+    the look-up's way answers it in the same state: new, re-sent, conflicting, refused,
+    duplicated within the batch, in a stopped trial, another device's trial, no trial."""
+    from hypothesis import HealthCheck, given
+    from hypothesis import settings as hypothesis_settings
+    from hypothesis import strategies as st
+
+    from exotune.server.api.ingest import Ingestion
+    from exotune.server.db.models import TrialRow
+    from exotune.server.services.chunk_store import store_device_chunks
+
+    with api.db() as s:
+        device, _token = make_device(s)
+        other, _other_token = make_device(s)
+        user = make_user(s, role="observer")
+        trials = [make_recording_trial(s, device=device, user=user).id for _ in range(2)]
+        stopped = make_recording_trial(s, device=device, user=user)
+        foreign = make_recording_trial(s, device=other, user=user).id
+        trials += [stopped.id, foreign, 99_999]
+        device_id = device.id
+    writer = Ingestion.of_app(api.app.state).writer
+    stopped_id = trials[2]
+
+    one = st.tuples(
+        st.sampled_from(range(len(trials))),
+        st.integers(0, 6),  # seq
+        st.integers(0, 1),  # which samples
+        st.sampled_from([100.0, 100.0, 100.0, 200.0]),
+    )
+
+    @hypothesis_settings(
+        max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    )
+    @given(batches=st.lists(st.lists(one, min_size=1, max_size=6), min_size=1, max_size=4))
+    def check(batches: list[list[tuple[int, int, int, float]]]) -> None:
+        for batch in batches:
+            chunks = [
+                _writer_chunk(device_id, trials[t], seq, variant=v, rate=rate)
+                for t, seq, v, rate in batch
+            ]
+            with writer._write_engine.connect() as conn:  # the look-up's way, undone
+                if writer.is_sqlite:
+                    conn.exec_driver_sql("BEGIN IMMEDIATE")
+                expected = [_outcome(d) for d in store_device_chunks(conn, chunks)]
+                conn.rollback()
+            got = [_outcome(d) for d in writer.store_many(chunks)]
+            assert got == expected
+        with api.db() as s:  # the trial stopped after its first batches
+            s.query(TrialRow).filter(TrialRow.id == stopped_id).update({"status": "stopped"})
+
+    check()
+
+
+async def test_new_chunks_are_stored_without_looking_up_stored_seqs(api: Api) -> None:
+    """The optimistic attempt: a batch of new chunks costs no look-up of stored seqs; a
+    batch with a re-sent one is rolled back and decided with it (nothing stored twice)."""
+    from sqlalchemy import event
+
+    from exotune.server.api.ingest import Ingestion
+
+    with api.db() as s:
+        device, _token = make_device(s)
+        trial_id = make_recording_trial(s, device=device, user=make_user(s)).id
+        device_id = device.id
+    writer = Ingestion.of_app(api.app.state).writer
+    statements: list[str] = []
+
+    def seen(_conn: Any, _cursor: Any, statement: str, *_: Any) -> None:
+        statements.append(statement)
+
+    def store(*seqs: int) -> list[Any]:
+        statements.clear()
+        batch = [_writer_chunk(device_id, trial_id, q, variant=0, rate=100.0) for q in seqs]
+        return [_outcome(d)[0] for d in writer.store_many(batch)]
+
+    assert store(0) == [201]  # the trial's first chunk claims its rate: decided the usual way
+    event.listen(writer._write_engine, "before_cursor_execute", seen)
+    try:
+        assert store(1, 2, 3) == [201, 201, 201]
+        assert not [q for q in statements if "FROM (VALUES" in q]
+        assert store(2, 4) == [200, 201]
+        assert [q for q in statements if "FROM (VALUES" in q]
+    finally:
+        event.remove(writer._write_engine, "before_cursor_execute", seen)
+    with api.db() as s:
+        assert count_rows(s, SampleChunkRow) == {"sample_chunks": 5}

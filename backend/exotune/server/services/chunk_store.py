@@ -27,17 +27,24 @@ import functools
 import math
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Any, cast
 
 import numpy as np
 from sqlalchemy import Connection, Table, TextualSelect, bindparam, insert, select, text, update
+from sqlalchemy.dialects import postgresql, sqlite
 
 from .. import authz
 from ..db.base import utcnow
 from ..db.models import DeviceRow, SampleChunkRow, TrialRow, VisitSessionRow
-from ..errors import AppError, ConflictError, InvalidInputError, NotFoundError
+from ..errors import (
+    AppError,
+    ConflictError,
+    ForbiddenError,
+    InvalidInputError,
+    NotFoundError,
+)
 from .chunks import Array, EncodedChunk, content_hash, encode_chunk, stored_columns
 
 RATE_AGREEMENT = 1e-6  # relative: a device's clock rate does not change between chunks
@@ -58,6 +65,13 @@ _chunks = cast(Table, SampleChunkRow.__table__)
 # The statements are built once: building one and computing its cache key per chunk was
 # a tenth of the server's CPU time (ingestion is the hot path, docs/benchmarks.md).
 _INSERT = insert(_chunks)
+_KEY = (_chunks.c.trial_id, _chunks.c.seq)
+_INSERT_NEW_PG = (
+    postgresql.insert(_chunks).on_conflict_do_nothing(index_elements=_KEY).returning(_chunks.c.seq)
+)
+_INSERT_NEW_SQLITE = (
+    sqlite.insert(_chunks).on_conflict_do_nothing(index_elements=_KEY).returning(_chunks.c.seq)
+)
 
 
 def _newest(column: Any) -> Any:
@@ -237,7 +251,11 @@ def store_device_chunk(
 
 
 def store_device_chunks(
-    conn: Connection, chunks: Sequence[DeviceChunk], *, seen: Callable[[int], bool] = _never
+    conn: Connection,
+    chunks: Sequence[DeviceChunk],
+    *,
+    seen: Callable[[int], bool] = _never,
+    optimistic: bool = False,
 ) -> list[Decision]:
     """Check and write devices' chunks, deciding each one as if they came one after another.
 
@@ -248,20 +266,63 @@ def store_device_chunks(
     ``IntegrityError`` (another transaction stored one of the seqs meanwhile) means: roll
     back and decide the batch again. ``seen(device_id)``: the caller stamped that device's
     ``last_seen_at`` a moment ago (its devices are not touched again).
+
+    ``optimistic``: first assume that none of the seqs is stored (a streaming device sends
+    each seq once), skipping the look-up of stored seqs: a statement, and on PostgreSQL a
+    round trip, per batch. The assumption only ever shortens the way to the same decisions:
+    if every chunk would be new, the INSERT proves it (a stored seq is an ``IntegrityError``:
+    the caller rolls back and decides again, not optimistically); a chunk that would be
+    refused, or the first of its trial (which claims the trial's rate), is decided the usual
+    way, with the look-up, before anything is written; a seq stored after all raises
+    ``StoredMeanwhile`` (roll back, decide again without ``optimistic``).
     """
     if not chunks:
         return []
     trial_ids = sorted({c.trial_id for c in chunks})
     trials = _trial_states(conn, trial_ids)
+    now = utcnow()
+    if optimistic:
+        first = _Batch(conn, {k: replace(v) for k, v in trials.items()}, {}, now, optimistic=True)
+        try:
+            decisions = [first.decide(chunk) for chunk in chunks]
+        except _NeedsLookup:
+            pass
+        else:
+            _insert_new(conn, first.new)
+            _touch(conn, first, seen)
+            return decisions
     keys = sorted({(c.trial_id, c.seq) for c in chunks if c.trial_id in trials})
     stored = _stored(conn, keys)
-    batch = _Batch(conn, trials, stored, now=utcnow())
+    batch = _Batch(conn, trials, stored, now)
     decisions = [batch.decide(chunk) for chunk in chunks]
     insert_chunks(conn, batch.new)
+    _touch(conn, batch, seen)
+    return decisions
+
+
+class StoredMeanwhile(Exception):
+    """A seq an optimistic batch took for new is stored: roll back, decide it with the look-up."""
+
+
+def _insert_new(conn: Connection, chunks: Sequence[NewChunk]) -> None:
+    """Insert chunks believed new; ``StoredMeanwhile`` when a seq is stored already.
+
+    ``ON CONFLICT DO NOTHING`` rather than the unique key's error: a device re-sending its
+    window after a reconnect is no error for the database's log.
+    """
+    if not chunks:
+        return
+    insert = _INSERT_NEW_PG if conn.dialect.name == "postgresql" else _INSERT_NEW_SQLITE
+    inserted = conn.execute(insert, [chunk.params() for chunk in chunks]).all()
+    if len(inserted) < len(chunks):
+        raise StoredMeanwhile
+
+
+def _touch(conn: Connection, batch: _Batch, seen: Callable[[int], bool]) -> None:
+    """Stamp ``last_seen_at`` of the batch's answered devices not ``seen`` a moment ago."""
     touched = sorted(d for d in batch.devices if not seen(d))
     if touched:
         conn.execute(_TOUCH_DEVICES, {"device_ids": touched, "now": batch.now})
-    return decisions
 
 
 def touched_devices(decisions: Sequence[Decision], chunks: Sequence[DeviceChunk]) -> set[int]:
@@ -304,13 +365,20 @@ class _Batch:
     trials: dict[int, _TrialState]
     stored: dict[tuple[int, int], StoredChunk]
     now: datetime
+    #: The stored seqs were not looked up: a chunk these rules would refuse, or that would
+    #: claim its trial's rate, raises ``_NeedsLookup`` instead (see store_device_chunks).
+    optimistic: bool = False
     new: list[NewChunk] = field(default_factory=list)
     devices: set[int] = field(default_factory=set)
 
     def decide(self, chunk: DeviceChunk) -> Decision:
         try:
             return self._decide(chunk)
+        except (NotFoundError, ForbiddenError) as exc:  # whatever is stored
+            return exc
         except AppError as exc:
+            if self.optimistic:  # a stored seq would be answered instead (200 or 409)
+                raise _NeedsLookup from exc
             return exc
 
     def _decide(self, request: DeviceChunk) -> tuple[StoredChunk, bool]:
@@ -333,6 +401,8 @@ class _Batch:
             )
         chunk = request.encoded.chunk
         _check_place(trial_id, seq, chunk.t0_s, trial.newest)
+        if self.optimistic and trial.rate_hz is None:
+            raise _NeedsLookup  # claiming the rate writes: only once the chunk is known new
         trial.rate_hz = _check_rate(self.conn, trial_id, chunk.sample_rate_hz, trial.rate_hz)
         new = NewChunk(
             trial_id=trial_id,
@@ -353,6 +423,10 @@ class _Batch:
         fields = (new.n_samples, new.t0_s, new.sample_rate_hz, new.content_hash)
         stored = self.stored[trial_id, seq] = StoredChunk(trial_id, seq, *fields, self.now)
         return stored, True
+
+
+class _NeedsLookup(Exception):
+    """An optimistic batch met a chunk it cannot decide without the stored seqs."""
 
 
 def _same_or_conflict(stored: StoredChunk, digest: str) -> StoredChunk:

@@ -41,6 +41,7 @@ from .chunk_store import (
     Decision,
     DeviceChunk,
     StoredChunk,
+    StoredMeanwhile,
     store_device_chunks,
     touched_devices,
 )
@@ -80,8 +81,9 @@ class _Pending:
     failure: BaseException | None = None  # the batch's database failure, if it failed
 
 
-#: Attempts at one batch when another transaction stores one of its seqs first (PostgreSQL).
-BATCH_ATTEMPTS = 3
+#: Attempts at one batch: the optimistic one, then with the look-up of stored seqs (again
+#: when another transaction stores one of its seqs first, on PostgreSQL).
+BATCH_ATTEMPTS = 4
 #: At most this many chunks in one transaction (the rest go into the next one at once).
 MAX_BATCH = 1000
 #: A device's ``last_seen_at`` is stamped by at most one batch this often (s).
@@ -259,17 +261,25 @@ class ChunkWriter:
         return conn
 
     def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
+        """Decide and write a batch in one transaction and commit it.
+
+        The first attempt is optimistic (chunk_store: no look-up of stored seqs); when one
+        was stored after all (a re-send, or another process's transaction), the batch is
+        rolled back and decided again with the look-up.
+        """
         for attempt in range(1, BATCH_ATTEMPTS + 1):
             if self.is_sqlite:
                 conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
             try:
                 now = time.monotonic()
-                decisions = store_device_chunks(conn, chunks, seen=partial(self._seen, now=now))
+                decisions = store_device_chunks(
+                    conn, chunks, seen=partial(self._seen, now=now), optimistic=attempt == 1
+                )
                 conn.commit()
                 for device_id in touched_devices(decisions, chunks):
                     self._touched.setdefault(device_id, now)
                 return decisions
-            except IntegrityError:  # another transaction committed one of these seqs first
+            except (IntegrityError, StoredMeanwhile):  # a seq was stored (meanwhile)
                 conn.rollback()
                 if attempt == BATCH_ATTEMPTS:
                     raise
