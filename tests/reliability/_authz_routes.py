@@ -142,6 +142,10 @@ def _fresh_user(s: Session, _w: World) -> Cell:
     return Cell({"user_id": make_user(s).id})
 
 
+def _schema_name(_s: Session, _w: World) -> Cell:
+    return Cell({"name": "device-state"})
+
+
 Body = Callable[[World, int], dict[str, Any]]
 
 
@@ -323,6 +327,9 @@ CASES = [
         json=_chunk,
     ),
     Case("GET", API + "/device/signing-key", Rule.PUBLIC),
+    # the device channel's contract: published files, no login (docs/device-channel.md §6)
+    Case("GET", API + "/device/asyncapi.json", Rule.PUBLIC),
+    Case("GET", API + "/device/schemas/{name}.json", Rule.PUBLIC, cell=_schema_name),
     Case("GET", API + "/device/state", Rule.ANY_DEVICE),
     Case(
         "POST",

@@ -29,6 +29,7 @@ from .api import API_PREFIX
 from .api import audit as audit_api
 from .api import auth as auth_api
 from .api import clock as clock_api
+from .api import contract as contract_api
 from .api import devices as devices_api
 from .api import exploration as exploration_api
 from .api import exports as exports_api
@@ -76,6 +77,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     ingest_api.router,
     stream_api.router,
     clock_api.router,
+    contract_api.router,  # the device channel's AsyncAPI and JSON Schemas
     auth_api.router,
     users_api.router,
     subjects_api.router,
