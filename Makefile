@@ -24,6 +24,21 @@ $(CLIENTS_STAMP): clients/requirements.txt
 	$(CLIENTS_VENV)/bin/pip install --quiet -r clients/requirements.txt
 	touch $(CLIENTS_STAMP)
 
+# The official AsyncAPI parser (clients/asyncapi: its exact version in package.json, every
+# dependency pinned with its hash in package-lock.json; no install scripts run), which
+# tests/api/test_asyncapi.py runs on the published AsyncAPI document. Without npm nothing is
+# installed and that test skips, unless EXOTUNE_REQUIRE_NODE=1 (CI) makes it fail.
+ASYNCAPI_DIR := clients/asyncapi
+ASYNCAPI_STAMP := $(ASYNCAPI_DIR)/node_modules/.installed
+
+$(ASYNCAPI_STAMP): $(ASYNCAPI_DIR)/package.json $(ASYNCAPI_DIR)/package-lock.json
+	@if command -v npm >/dev/null; then \
+		npm ci --prefix $(ASYNCAPI_DIR) --ignore-scripts --no-audit --no-fund --loglevel=error \
+			&& touch $@; \
+	else \
+		echo "npm not found: the AsyncAPI parser is not installed (tests/api/test_asyncapi.py skips)"; \
+	fi
+
 demo: $(STAMP)
 	$(BIN)/exotune serve --demo
 
@@ -47,7 +62,7 @@ typecheck: $(STAMP)
 PYTEST_WORKERS ?= 2
 SERIAL_WORKERS ?= 2
 
-unit: $(STAMP) $(CLIENTS_STAMP)
+unit: $(STAMP) $(CLIENTS_STAMP) $(ASYNCAPI_STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not serial"
 	$(BIN)/python -m pytest -n $(SERIAL_WORKERS) --dist load -m serial
 
@@ -57,4 +72,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
 
 clean:
-	rm -rf $(VENV) $(CLIENTS_VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(CLIENTS_VENV) $(ASYNCAPI_DIR)/node_modules .pytest_cache .mypy_cache .ruff_cache
