@@ -96,3 +96,28 @@ def test_the_installed_wheel_serves_the_dashboard_and_migrates(wheel: Path, tmp_
     assert (Path(migrations) / "env.py").is_file()
     versions = sorted((REPO / "migrations" / "versions").glob("*.py"))
     assert head == versions[-1].name.split("_")[0]
+
+
+def test_the_installed_wheel_has_the_device_contract_files(wheel: Path, tmp_path: Path) -> None:
+    """The AsyncAPI document and JSON Schemas the server publishes come from the package."""
+    target = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
+         str(wheel)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    probe = (
+        "import json, exotune.server.contract as c;"
+        "names = [c.ASYNCAPI_FILE, *c.SCHEMA_FILES.values()];"
+        "print(c.__file__); print(sum(len(json.loads(c.published_bytes(n))) > 0 for n in names))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
+        check=True, capture_output=True, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    module, readable = result.stdout.split()
+    assert Path(module).is_relative_to(target)  # the wheel's copy, not the repository's
+    from exotune.server.contract import SCHEMA_FILES
+
+    assert int(readable) == len(SCHEMA_FILES) + 1

@@ -8,7 +8,9 @@ before any device exists (docs/device-channel.md, section 6). The files are pack
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Response
 
 from .. import contract
 from ..errors import NotFoundError
@@ -17,6 +19,14 @@ from . import Responses, documented
 router = APIRouter(prefix="/device", tags=["device contract"])
 
 SCHEMA_TYPE = "application/schema+json"
+#: The names, documented as an enum; any other is looked up too, and is a 404 (not a 422).
+SchemaName = Annotated[
+    str,
+    Path(
+        description="One of the published schemas.",
+        json_schema_extra={"enum": sorted(contract.SCHEMA_FILES)},
+    ),
+]
 
 
 def _file(media_type: str, text: str) -> Responses:
@@ -39,7 +49,7 @@ def get_asyncapi() -> Response:
     responses=_file(SCHEMA_TYPE, "A JSON Schema (draft 2020-12) of the device channel.")
     | documented(status_404="No published schema has this name."),
 )
-def get_schema(name: str) -> Response:
+def get_schema(name: SchemaName) -> Response:
     """Return one JSON Schema of the device channel, by name (no login needed)."""
     file_name = contract.SCHEMA_FILES.get(name)
     if file_name is None:
