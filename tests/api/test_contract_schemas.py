@@ -321,7 +321,9 @@ async def test_the_retained_desired_message_is_valid(settings: Settings, broker:
             for _ in range(50):  # until the approved set's message is the retained one
                 late = Subscriber(topic)
                 retained = await late.next()
-                if json.loads(retained.payload) == expected:
+                # the first message of a new subscription: the retained one (a live one, if
+                # nothing was retained yet, has retain false and is not what is tested here)
+                if retained.retain and json.loads(retained.payload) == expected:
                     break
                 late.close()
                 late = None

@@ -289,10 +289,12 @@ def _stored_report(defs: dict[str, Schema]) -> Schema:
     properties = dict(report["properties"]) | {"received_at": UTC_TIME}
     return report | {
         "title": "StoredReport",
-        "description": "The device's last report as it sent it, every field written out, "
-        "with the server's received_at.",
+        "description": "The device's last report as the server stored it, with its "
+        "received_at. This server writes every field out; a report stored by an older one "
+        "lacks the fields added since (dead_letter_chunks, exploration), so only firmware "
+        "and received_at are required.",
         "properties": properties,
-        "required": list(properties),
+        "required": ["firmware", "received_at"],
     }
 
 
