@@ -16,6 +16,7 @@ import asyncio
 import copy
 import json
 import random
+import time
 import uuid
 from collections.abc import Callable
 from typing import Any
@@ -35,7 +36,6 @@ from .contract_support import Contract, served_contract
 from .helpers import API, Api, bearer, serving
 from .test_device_twin import (
     Subscriber,
-    World,
     _approve,
     _connected,
     _open_session,
@@ -102,13 +102,15 @@ async def test_the_files_are_served_as_they_are_without_login(api: Api) -> None:
         assert "endpoint" in refused.json()["detail"]
 
 
-def _device(w: World, key: Any) -> tuple[ThresholdApplier, StateReporter]:
+def _device(serial: str, key: Any) -> tuple[ThresholdApplier, StateReporter]:
+    """The device client's applier and reporter (the server runs in this process: its clock)."""
     applier = ThresholdApplier(
-        device_serial=w.serial,
+        device_serial=serial,
         exo_model="ewalk",
         public_key=key,
         sample_rate_hz=100.0,
         grf_reference=700.0,
+        server_now=time.time,
     )
     unused = httpx.Client()  # body() sends nothing; the test posts what it builds
     reporter = StateReporter(
@@ -145,7 +147,7 @@ async def test_real_documents_twin_answers_and_reports_are_valid(api: Api) -> No
     assert (doc["version"], doc["thresholds"]["W-SD"]) == (1, 7.5)
     found.check("threshold-document", doc)
 
-    applier, reporter = _device(w, await _public_key(api))
+    applier, reporter = _device(w.serial, await _public_key(api))
     assert applier.offer(version_0).status is OfferStatus.PENDING
     assert applier.apply_if_idle() is not None
     tampered = doc | {"version": 9}  # refused by the device: its rejection is reported
@@ -274,18 +276,37 @@ async def test_a_single_trial_document_is_valid_and_is_no_threshold_set(
     async with serving(_on(settings)) as api:
         found = await served_contract(api)
         world = await _exploration_world(api)
+        device = bearer(world.device_token)
+        applier, reporter = _device(world.serial, await _public_key(api))
+        approved = (await api.client.get(f"{API}/device/state", headers=device)).json()
+        assert applier.offer(approved["desired"]["threshold_set"]).status is OfferStatus.PENDING
+        assert applier.apply_if_idle() is not None
         granted = await _explore(api, world, max_duration_s=120)
         assert granted.status_code == 201, granted.text
         started = await api.client.post(
             f"{API}/sessions/{world.session_id}/trials", headers=world.signer
         )
         assert started.status_code == 201, started.text
-        answer = await api.client.get(f"{API}/device/state", headers=bearer(world.device_token))
-        state = answer.json()
+        trial_id = started.json()["id"]
+        state = (await api.client.get(f"{API}/device/state", headers=device)).json()
         found.check("device-state", state)
         single = state["desired"]["exploration"]
-        assert single["scope"]["single_trial"]["trial_id"] == started.json()["id"]
+        assert single["scope"]["single_trial"]["trial_id"] == trial_id
         found.check("single-trial-document", single)
+
+        # The device takes it: its report says so, and the twin shows that report.
+        offer = applier.offer_exploration(single, recording_trial_id=trial_id, seen_start=True)
+        assert offer.status is OfferStatus.PENDING, offer.reason
+        applier.apply_if_idle()
+        body = reporter.body(recording_trial_id=trial_id)
+        assert body["exploration"]["document_hash"] == document.document_hash(single)
+        found.check("reported-state", body, channel="reported", message="reported")
+        stored = await api.client.post(f"{API}/device/state/reported", json=body, headers=device)
+        assert stored.status_code == 200, stored.text
+        after = (await api.client.get(f"{API}/device/state", headers=device)).json()
+        found.check("device-state", after)
+        assert after["reported"]["exploration"] == body["exploration"]
+
         assert found.errors("threshold-document", single)  # never the device's threshold set
         assert found.errors("single-trial-document", state["desired"]["threshold_set"])
         _refused(
