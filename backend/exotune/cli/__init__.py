@@ -11,7 +11,8 @@ database) and never import each other (tests/cli/test_cli_layering.py):
 - :mod:`.archive` ``export``, ``import`` (one subject as a zip); :mod:`.trial_import`
   ``import-trials``; :mod:`.trial_export` ``export-trials``, ``export-cohort``;
   :mod:`.report` ``report``
-- :mod:`.device` ``device run|simulate`` (the client on the exoskeleton)
+- :mod:`.device` ``device run|simulate`` (the client on the exoskeleton); :mod:`.conformance`
+  ``device conformance`` (the kit a device implementation is run against)
 
 Every command prints a readable rich table on a terminal, or with ``--json`` one JSON
 document on stdout (shapes in docs/cli.md). Errors a user can cause (bad files, bad options)
@@ -24,6 +25,7 @@ import typer
 
 from .admin import audit_app, db_app, server_key_cmd, users_app
 from .archive import export_cmd, import_cmd
+from .conformance import conformance_cmd
 from .device import device_app
 from .misalignment import map_app
 from .report import report_cmd
@@ -67,6 +69,7 @@ app.command("evaluate", rich_help_panel=TUNING)(evaluate_cmd)
 app.command("tune", rich_help_panel=TUNING)(tune_cmd)
 app.command("train", rich_help_panel=TUNING)(train)
 app.add_typer(map_app, name="map", rich_help_panel=TUNING)
+device_app.command("conformance")(conformance_cmd)  # docs/device-channel.md, section 7
 app.add_typer(device_app, name="device", rich_help_panel=DEVICE)
 app.command("server-key", rich_help_panel=DEVICE)(server_key_cmd)  # devices are provisioned with it
 app.add_typer(users_app, name="users", rich_help_panel=ADMIN)

@@ -1,0 +1,127 @@
+"""The conformance kit (docs/device-channel.md, section 7), run as a device engineer runs it.
+
+``exotune device conformance`` in its own process, launching the device under test with
+``--device-cmd``: our own client (``exotune device run --source sim:typical``, real time)
+must pass every check; a deliberately broken device (broken_device.py: applies every
+document unverified, never re-sends a chunk) must fail the refusals and the re-sends — so
+the kit can fail. Real sockets and processes throughout; the simulator stands in for the
+sensors.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from api.test_live_server import EXOTUNE
+from exotune.conformance.checks import TITLES
+from exotune.conformance.documents import DocumentFactory
+from exotune.device import document
+
+BROKEN_DEVICE = Path(__file__).with_name("broken_device.py")
+OUR_CLIENT = (
+    f"{EXOTUNE} device run --server {{url}} --token-file {{token_file}} --spool {{state_dir}} "
+    "--serial {serial} --exo {exo} --server-key {server_key} --source sim:typical "
+    "--status-every-s 0"
+)
+
+
+def _conformance(
+    out: Path, device_cmd: str | None, *options: str
+) -> tuple[int, dict[str, Any], str]:
+    """Run the kit; its exit code, JSON report and stdout (the table)."""
+    report = out / "report.json"
+    command = [EXOTUNE, "device", "conformance", "--out", str(out), "--report-json", str(report)]
+    if device_cmd is not None:
+        command += ["--device-cmd", device_cmd]
+    run = subprocess.run(
+        [*command, *options], capture_output=True, text=True, timeout=240, check=False
+    )
+    assert report.exists(), run.stderr
+    return run.returncode, json.loads(report.read_text(encoding="utf-8")), run.stdout
+
+
+def _statuses(report: dict[str, Any]) -> dict[str, str]:
+    return {c["id"]: c["status"] for c in report["checks"]}
+
+
+def test_our_device_client_passes_every_check(tmp_path: Path) -> None:
+    started = time.monotonic()
+    code, report, table = _conformance(tmp_path / "kit", OUR_CLIENT, "--timeout-s", "30")
+    failing = [c for c in report["checks"] if c["status"] != "PASS"]
+    device_log = (tmp_path / "kit" / "device.log").read_text(encoding="utf-8", errors="replace")
+    assert failing == [], device_log[-3000:]
+    assert code == 0
+    assert report["passed"] is True
+    assert set(_statuses(report)) == set(TITLES)
+    assert "9 of 9 checks passed" in table
+    checks = {c["id"]: c for c in report["checks"]}
+    # what each verdict rests on, as seen on the wire
+    assert checks["C8"]["details"]["faults"] == {
+        "3": "503 with Retry-After",
+        "7": "connection dropped before the answer",
+    }
+    assert checks["C7"]["details"]["last_sample_before"]["fsm_mode"] in ("walk", "sit")
+    assert len(checks["C3"]["details"]["rejections"]) == 2
+    assert report["device"]["exit_code"] == 0  # stopped cleanly by SIGTERM
+    files = {p.name for p in (tmp_path / "kit").iterdir()}
+    assert {"token", "server-key.pem", "device.json", "device.log"} <= files
+    print(f"conformance run of our client: {time.monotonic() - started:.1f} s")  # noqa: T201
+
+
+def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) -> None:
+    device_cmd = f"{sys.executable} {BROKEN_DEVICE} {{url}} {{token_file}}"
+    code, report, table = _conformance(tmp_path / "kit", device_cmd, "--timeout-s", "10")
+    statuses = _statuses(report)
+    assert code == 1
+    assert report["passed"] is False
+    assert statuses["C1"] == "PASS"  # it applies a valid document and hashes it correctly
+    for check_id in ("C2", "C3", "C4", "C5", "C6", "C8"):
+        assert statuses[check_id] == "FAIL", (check_id, report["checks"])
+    reasons = {c["id"]: c["reason"] for c in report["checks"]}
+    assert "the device reported it applied" in reasons["C2"]
+    assert "never re-sent" in reasons["C8"]
+    assert "FAIL" in table
+
+
+def test_no_device_fails_every_check_and_exits_1(tmp_path: Path) -> None:
+    code, report, _table = _conformance(tmp_path / "kit", None, "--start-timeout-s", "1")
+    assert code == 1
+    assert set(_statuses(report).values()) == {"FAIL"}
+    token = (tmp_path / "kit" / "token").read_text(encoding="utf-8").strip()
+    assert len(token) >= 20
+    device = json.loads((tmp_path / "kit" / "device.json").read_text(encoding="utf-8"))
+    assert device["serial"] == "EXO-CONFORMANCE-1"
+    assert device["server_url"].startswith("http://127.0.0.1:")
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        "tampered",
+        "foreign_key",
+        "forged_key_id",
+        "out_of_omega",
+        "detector_out_of_bounds",
+        "other_serial",
+        "other_model",
+    ],
+)
+def test_every_hostile_document_is_one_our_verification_refuses(method: str) -> None:
+    factory = DocumentFactory("EXO-1", "ewalk")
+    hostile = getattr(factory, method)(2)
+    with pytest.raises(document.DocumentRejected):
+        document.verify(
+            hostile,
+            public_key=factory.key.private_key.public_key(),
+            device_serial="EXO-1",
+            exo_model="ewalk",
+        )
+    valid = factory.valid(2)
+    assert hostile != valid
