@@ -2,8 +2,9 @@
 
 It speaks the device channel correctly on the surface — long-polls the twin, reports, PUTs
 JSON chunks with ``fsm_mode`` and ``thresholds_in_force`` — but applies every document it
-gets without verifying anything (signature, key, serial, model, Ω, version), and never
-re-sends a chunk: whatever the answer, it goes on with the next seq.
+gets without verifying anything (signature, key, serial, model, Ω, version), at once
+(with the foot in the air: each of its chunks ends in a swing), and never re-sends a chunk:
+whatever the answer, it goes on with the next seq.
 
 Run: ``python broken_device.py URL TOKEN_FILE``; stops on SIGTERM.
 """
@@ -83,7 +84,9 @@ class BrokenDevice:
                 "t0": time.time(),
                 "sample_rate_hz": RATE_HZ,
                 "thigh_angle_deg": [10.0] * CHUNK_SAMPLES,
-                "grf": [500.0] * CHUNK_SAMPLES,
+                # stance, then swing: every chunk ends with the foot in the air, so each
+                # switch of this device (at once, at a chunk's end) is at an unsafe moment
+                "grf": [500.0] * (CHUNK_SAMPLES // 2) + [0.0] * (CHUNK_SAMPLES // 2),
                 "fsm_mode": ["walk"] * CHUNK_SAMPLES,
                 "thresholds_in_force": {
                     "threshold_set_id": None if doc is None else doc["threshold_set_id"],

@@ -67,7 +67,9 @@ def test_our_device_client_passes_every_check(tmp_path: Path) -> None:
         "3": "503 with Retry-After",
         "7": "connection dropped before the answer",
     }
-    assert checks["C7"]["details"]["last_sample_before"]["fsm_mode"] in ("walk", "sit")
+    switches = checks["C7"]["details"]["switches"]
+    assert len(switches) == 5
+    assert {s["last_sample_before"]["fsm_mode"] for s in switches} <= {"walk", "sit"}
     assert len(checks["C3"]["details"]["rejections"]) == 2
     assert report["device"]["exit_code"] == 0  # stopped cleanly by SIGTERM
     files = {p.name for p in (tmp_path / "kit").iterdir()}
@@ -82,11 +84,13 @@ def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) 
     assert code == 1
     assert report["passed"] is False
     assert statuses["C1"] == "PASS"  # it applies a valid document and hashes it correctly
-    for check_id in ("C2", "C3", "C4", "C5", "C6", "C8"):
+    for check_id in ("C2", "C3", "C4", "C5", "C6", "C7", "C8", "C9"):
         assert statuses[check_id] == "FAIL", (check_id, report["checks"])
     reasons = {c["id"]: c["reason"] for c in report["checks"]}
     assert "the device reported it applied" in reasons["C2"]
     assert "never re-sent" in reasons["C8"]
+    assert "walk in swing" in reasons["C7"]
+    assert "no valid document the kit served" in reasons["C9"]
     assert "FAIL" in table
 
 

@@ -6,12 +6,16 @@ device's reports, its chunk uploads and what they carry — never the device's i
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from ..core.types import MODES, Mode
+import numpy as np
+
+from ..core.events import grf_reference_level
+from ..core.types import MODES, DetectorConfig, Mode
 from .wire import Fault, Report, StoredChunk, Upload
 
 
@@ -76,15 +80,22 @@ def in_force_hash(chunk: StoredChunk) -> str | None:
     return None if chunk.in_force is None else chunk.in_force.get("document_hash")
 
 
-def judge_switch(
-    check: Check, chunks: list[StoredChunk], *, old: Mapping[str, Any], new_hash: str
-) -> None:
-    """C7: the first chunk under the new set follows a sample the FSM could switch after.
+#: The kit's GRF reference is its own estimate (the trial's 95th percentile), the device's a
+#: calibration of its own: a sample counts as loaded above this share of the release level.
+STANCE_MARGIN = 0.5
 
-    Observable on the wire: the chunk before the switch ends with a sample whose
-    ``fsm_mode`` is walk with θ below the old set's THR band, or sit with θ above it (the
-    necessary part of ``OnlineRecognizer.safe_to_switch``; stance needs the device's GRF
-    calibration, which the wire does not carry), and the two chunks are contiguous in time.
+
+def judge_switches(
+    check: Check, chunks: list[StoredChunk], *, served: Mapping[str, Mapping[str, Any]]
+) -> None:
+    """C7: each change of the set in force follows a sample the FSM could switch after.
+
+    ``served``: the valid documents in the order the kit served them (hash → document).
+    Observable on the wire: the chunk before a switch ends with a sample whose ``fsm_mode``
+    is walk with θ below the old set's THR band and the foot loaded (GRF above the release
+    level of the heel-strike detector, against the kit's estimate of the GRF reference), or
+    sit with θ above the band — the necessary part of ``OnlineRecognizer.safe_to_switch`` —
+    and the two chunks are consecutive in seq and time.
     """
     if not chunks:
         check.failed("the device sent no chunk while the trial recorded")
@@ -95,47 +106,64 @@ def judge_switch(
     if any(c.fsm_mode is None for c in chunks):
         check.failed("a chunk carries no fsm_mode column: the switch cannot be judged")
         return
-    first = next((i for i, c in enumerate(chunks) if in_force_hash(c) == new_hash), None)
-    if first is None:
-        check.failed("no chunk was judged by the new set: it never came into force while recording")
-        return
-    if first == 0:
-        check.failed("the trial's first chunk already ran the new set: no switch was observed")
-        return
-    before, after = chunks[first - 1], chunks[first]
-    if before.seq + 1 != after.seq:
-        check.failed(f"chunks {before.seq}..{after.seq} around the switch are not consecutive")
-        return
-    step_s = 1.0 / before.sample_rate_hz
-    expected_t0 = before.t0_s + before.n_samples * step_s
-    if abs(after.t0_s - expected_t0) > 1.5 * step_s:
-        check.failed(
-            f"a gap in time at the switch: chunk {after.seq} starts at {after.t0_s:.3f} s, "
-            f"{after.t0_s - expected_t0:+.3f} s after chunk {before.seq} ends"
-        )
-        return
-    code, theta = before.fsm_mode[-1], before.thigh_angle_deg[-1]  # type: ignore[index]
+    order = list(served)
+    grf = np.concatenate([np.asarray(c.grf, dtype=np.float64) for c in chunks])
+    reference = grf_reference_level(grf, DetectorConfig())
+    switches = []
+    for before, after in itertools.pairwise(chunks):
+        old, new = in_force_hash(before), in_force_hash(after)
+        if old == new:
+            continue
+        if old is None or new is None or old not in served or new not in served:
+            check.failed(f"chunk {after.seq} changed to a set that is not a newer one served")
+            return
+        if order.index(new) < order.index(old):
+            check.failed(f"chunk {after.seq} changed to a set that is not the newer one served")
+            return
+        switches.append(_judge_one(check, before, after, served[old], reference))
+    check.details |= {"switches": switches, "grf_reference_estimate": reference}
+    if not switches:
+        check.failed("no switch was observed while recording: the new sets never came into force")
+    elif len(switches) < len(order) - 1:
+        check.failed(f"{len(switches)} switch(es) for {len(order) - 1} newer documents served")
+    else:
+        check.passed(f"{len(switches)} switches, each after a safe sample")
+
+
+def _judge_one(
+    check: Check,
+    before: StoredChunk,
+    after: StoredChunk,
+    old: Mapping[str, Any],
+    reference: float,
+) -> dict[str, Any]:
+    """One switch, between ``before`` (old set) and ``after`` (new set)."""
+    assert before.fsm_mode is not None
+    code, theta, grf = before.fsm_mode[-1], before.thigh_angle_deg[-1], before.grf[-1]
     low, high = old["thr_band_deg"]
-    details = {
-        "switch_chunk_seq": after.seq,
-        "last_sample_before": {"fsm_mode": _mode_name(code), "thigh_angle_deg": theta},
+    release = float(old["detector"].get("hs_release_fraction", 0.075)) * reference
+    found = {
+        "chunk_seq": after.seq,
+        "last_sample_before": {"fsm_mode": _mode_name(code), "thigh_angle_deg": theta, "grf": grf},
         "thr_band_deg": [low, high],
     }
+    step_s = 1.0 / before.sample_rate_hz
+    gap_s = after.t0_s - (before.t0_s + before.n_samples * step_s)
     mode = Mode.from_code(code) if 0 <= code < len(MODES) else None
-    if mode is Mode.WALK and theta < low:
-        check.passed(f"switched at chunk {after.seq}, after walk with θ {theta:.1f}° < {low:g}°")
-    elif mode is Mode.SIT and theta > high:
-        check.passed(f"switched at chunk {after.seq}, after sit with θ {theta:.1f}° > {high:g}°")
+    if before.seq + 1 != after.seq or abs(gap_s) > 1.5 * step_s:
+        problem = f"chunks {before.seq} and {after.seq} are not contiguous ({gap_s:+.3f} s)"
+    elif mode is Mode.WALK and theta >= low:
+        problem = f"walk with θ {theta:.1f}° not below the band's {low:g}°"
+    elif mode is Mode.WALK and grf <= STANCE_MARGIN * release:
+        problem = f"walk in swing (GRF {grf:.1f}, loaded above ~{release:.1f})"
+    elif mode is Mode.SIT and theta <= high:
+        problem = f"sit with θ {theta:.1f}° not above the band's {high:g}°"
+    elif mode not in (Mode.WALK, Mode.SIT):
+        problem = f"in {_mode_name(code)}"
     else:
-        check.failed(
-            f"switched at chunk {after.seq} after a sample in {_mode_name(code)} with θ "
-            f"{theta:.1f}° (band [{low:g}, {high:g}]°): not a safe moment",
-            **details,
-        )
-    check.details |= details
-    later = [c.seq for c in chunks[first:] if in_force_hash(c) != new_hash]
-    if later:
-        check.failed(f"chunks {later[:5]} went back to another set after the switch")
+        return found | {"safe": True}
+    check.failed(f"switched at chunk {after.seq} after a sample {problem}: not a safe moment")
+    return found | {"safe": False, "problem": problem}
 
 
 def _mode_name(code: int) -> str:

@@ -6,8 +6,9 @@
    a new rejection in a report while the applied document stays the one before.
 4. C4: serve a valid v10 (applied), then a valid older v9 and v1 itself again (rejected).
 5. C7, C8: start the trial; the kit answers one chunk 503 after storing it and drops the
-   connection after storing another; once chunks flow, serve a valid v11 and record the
-   switch; stop the trial and wait for the uploads to go quiet.
+   connection after storing another; once chunks flow, serve valid v11–v15 in turn
+   (each once a few chunks ran the one before) and record the switches; stop the trial and
+   wait for the uploads to go quiet.
 6. C9 and the hostile checks once more: no report and no chunk ever named a hostile document.
 """
 
@@ -19,7 +20,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..device.document import document_hash
-from .checks import TITLES, Check, Status, in_force_hash, judge_reports, judge_resends, judge_switch
+from .checks import (
+    TITLES,
+    Check,
+    Status,
+    in_force_hash,
+    judge_reports,
+    judge_resends,
+    judge_switches,
+)
 from .documents import DocumentFactory
 from .wire import Fault, Report, Wire
 
@@ -31,7 +40,11 @@ class Timing:
     timeout_s: float = 30.0  # each wait for the device (a report, chunks)
     start_timeout_s: float = 60.0  # the device's first twin request
     chunks_before_switch: int = 12
-    chunks_after_switch: int = 5
+    chunks_after_switch: int = 4
+    #: Newer documents served while recording (v11, v12, …). Each switch of a device that
+    #: switches at any moment passes C7 by chance with p ≈ 0.45 on the simulated subject's walk
+    #: (docs/device-channel.md, section 7): five leave it ≈ 2 %.
+    switches: int = 5
     busy_seq: int = 3  # answered 503 (Retry-After: 1) once stored
     drop_seq: int = 7  # its connection closed once stored
     quiet_s: float = 2.0  # no upload for this long: the device has sent what it had
@@ -214,35 +227,38 @@ class Scenario:
             self.wire.faults = {t.busy_seq: Fault.BUSY, t.drop_seq: Fault.DROP}
         self.say("starting the trial")
         self.wire.set_recording(True)
-        new: dict[str, Any] | None = None
         if not self._wait(lambda: len(self.wire.chunks) >= t.chunks_before_switch):
             c7.failed(f"fewer than {t.chunks_before_switch} chunks arrived while recording")
-        else:
-            new = self.factory.valid(11)
-            digest = document_hash(new)
-            self.valid[digest] = new
-            self.say(f"serving valid v11 while recording ({digest[:12]}…)")
-            self.wire.serve(new)
-
-            def switched() -> bool:
-                under = [c for c in self.wire.chunks.values() if in_force_hash(c) == digest]
-                return len(under) >= t.chunks_after_switch
-
-            if not self._wait(switched):
-                c7.failed(f"fewer than {t.chunks_after_switch} chunks ran the new v11")
+        for version in range(11, 11 + t.switches):
+            if c7.status is Status.FAIL or self.died:
+                break
+            self._switch_to(c7, version)
         with self.wire.changed:
             stop_mark = len(self.wire.reports)
         self.wire.set_recording(False)
         self.say("trial stopped; waiting for the uploads to go quiet")
         self._wait(lambda: self._quiet(stop_mark), t.timeout_s)
         chunks = [self.wire.chunks[s] for s in sorted(self.wire.chunks)]
-        old = next((d for d in self.valid.values() if d["version"] == 10), None)
-        if c7.status is not Status.FAIL and old is not None and new is not None:
-            judge_switch(c7, chunks, old=old, new_hash=document_hash(new))
-        elif old is None:
-            c7.failed("no valid document was in force when the trial started (see C4)")
+        served = {h: d for h, d in self.valid.items() if d["version"] >= 10}
+        if c7.status is not Status.FAIL:
+            judge_switches(c7, chunks, served=served)
         judge_resends(c8, self.wire.uploads, self.wire.chunks)
         judge_reports(self.checks["C9"], self.wire.reports, chunks, self.valid)
+
+    def _switch_to(self, check: Check, version: int) -> None:
+        """Serve a valid ``version`` while recording; wait for chunks that ran it."""
+        doc = self.factory.valid(version)
+        digest = document_hash(doc)
+        self.valid[digest] = doc
+        self.say(f"serving valid v{version} while recording ({digest[:12]}…)")
+        self.wire.serve(doc)
+
+        def switched() -> bool:
+            under = [c for c in self.wire.chunks.values() if in_force_hash(c) == digest]
+            return len(under) >= self.timing.chunks_after_switch
+
+        if not self._wait(switched):
+            check.failed(f"fewer than {self.timing.chunks_after_switch} chunks ran v{version}")
 
     def _quiet(self, stop_mark: int) -> bool:
         """The device reported it no longer records, and has uploaded nothing for a while."""

@@ -51,6 +51,7 @@ class StoredChunk:
     sample_rate_hz: float
     n_samples: int
     thigh_angle_deg: list[float]
+    grf: list[float]
     fsm_mode: list[int] | None  # mode codes, -1 unlabelled; None: the chunk has no column
     content_hash: str
     at_s: float
@@ -211,6 +212,7 @@ def _parsed(
         sample_rate_hz=chunk.sample_rate_hz,
         n_samples=chunk.n_samples,
         thigh_angle_deg=[float(v) for v in chunk.columns["thigh_angle_deg"]],
+        grf=[float(v) for v in chunk.columns["grf"]],
         fsm_mode=None if modes is None else [int(v) for v in modes],
         content_hash=encoded.content_hash,
         at_s=now,
