@@ -10,6 +10,8 @@ relative (resolved against the module's package), at the top, inside a function,
 * ``exotune.device`` runs on the exoskeleton: nothing of the server or the CLI.
 * The server's services, jobs and database layer know no HTTP: no FastAPI, no Starlette,
   nothing of ``exotune.server.api``.
+* Neither the server nor the device ever imports ``exotune.conformance``: the conformance kit
+  makes the documents a server must never serve (tampered, out of Ω, for another device).
 
 The CLI is matched as ``exotune.cli`` (module or package) and ``exotune.cli_*`` alike.
 """
@@ -51,6 +53,7 @@ FRAMEWORKS = frozenset(
     }
 )
 SERVER, DEVICE, INTERCHANGE = "exotune.server", "exotune.device", "exotune.interchange"
+CONFORMANCE = "exotune.conformance"
 HTTP_LAYER = ("fastapi", "starlette", "exotune.server.api")
 NO_HTTP = ("exotune.server.services", "exotune.server.jobs", "exotune.server.db")
 
@@ -160,6 +163,13 @@ def device_problem(name: str) -> str | None:
     """Why ``exotune.device`` may not import ``name``, or None."""
     if is_within(name, SERVER) or is_cli(name):
         return "the device runs without the server and the CLI"
+    return server_problem(name)
+
+
+def server_problem(name: str) -> str | None:
+    """Why the server (or the device) may not import ``name``, or None."""
+    if is_within(name, CONFORMANCE):
+        return "the conformance kit makes hostile documents: production code never loads it"
     return None
 
 
@@ -175,6 +185,7 @@ RULES = [
     (INTERCHANGE, interchange_problem),
     (DEVICE, device_problem),
     *((package, http_problem) for package in NO_HTTP),
+    (SERVER, server_problem),  # after its subpackages' own rules (the self-tests take the first)
 ]
 
 
@@ -241,6 +252,8 @@ SELF_TESTS = [
     ("exotune.interchange.parquet", False, "from ..device import spool", "exotune.device"),
     ("exotune.interchange.parquet", False, "from .. import cli", "exotune.cli"),
     ("exotune.server.services.ingest", False, "from ..api import deps", "exotune.server.api"),
+    ("exotune.server.api.twin", False, "from ...conformance import documents", CONFORMANCE),
+    ("exotune.device.client", False, "def f():\n    import exotune.conformance", CONFORMANCE),
     ("exotune.server.jobs.runner", False, "from starlette.requests import Request", "starlette"),
     ("exotune.server.db.models", False, "def f():\n    import fastapi", "fastapi"),
 ]
