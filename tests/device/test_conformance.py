@@ -18,8 +18,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from typer.testing import CliRunner
 
 from api.test_live_server import EXOTUNE
+from exotune.cli import app
 from exotune.conformance.checks import TITLES
 from exotune.conformance.documents import DocumentFactory
 from exotune.device import document
@@ -129,3 +131,21 @@ def test_every_hostile_document_is_one_our_verification_refuses(method: str) -> 
         )
     valid = factory.valid(2)
     assert hostile != valid
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--listen", "8765"], "--listen must be HOST:PORT"),
+        (["--device-cmd", "firmware --url {server}"], "--device-cmd"),
+        (["--public-url", "192.168.1.20:8765"], "--public-url must be an http(s) URL"),
+        (["--exo", "rollerblade"], "--exo must be one of"),
+    ],
+)
+def test_a_bad_option_exits_2_before_anything_is_served(
+    tmp_path: Path, options: list[str], message: str
+) -> None:
+    result = CliRunner().invoke(app, ["device", "conformance", "--out", str(tmp_path), *options])
+    assert result.exit_code == 2
+    assert message in result.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing provisioned

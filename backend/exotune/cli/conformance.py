@@ -47,6 +47,15 @@ def conformance_cmd(
     listen: Annotated[
         str, typer.Option("--listen", help="HOST:PORT the kit serves on (port 0: any free one).")
     ] = "127.0.0.1:0",
+    public_url: Annotated[
+        str | None,
+        typer.Option(
+            "--public-url",
+            help="The URL the device is given, when it is not http://HOST:PORT of --listen "
+            "(e.g. --listen 0.0.0.0:8765 --public-url http://192.168.1.20:8765).",
+            show_default=False,
+        ),
+    ] = None,
     serial: Annotated[
         str, typer.Option("--serial", help="The device's serial under test.")
     ] = "EXO-CONFORMANCE-1",
@@ -85,6 +94,8 @@ def conformance_cmd(
 
     with user_errors():
         host, port = _listen(listen)
+        if public_url is not None and not public_url.startswith(("http://", "https://")):
+            raise UsageError(f"--public-url must be an http(s) URL, not {public_url!r}")
         if not serial.strip():
             raise UsageError("--serial must not be empty")
         if device_cmd is not None:
@@ -101,6 +112,7 @@ def conformance_cmd(
             serial=serial.strip(),
             exo_model=check_exo(exo),
             device_cmd=device_cmd,
+            public_url=None if public_url is None else public_url.rstrip("/"),
             timing=Timing(timeout_s=timeout_s, start_timeout_s=start_timeout_s),
         )
         run = run_kit(options, say=_say)

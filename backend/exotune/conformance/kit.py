@@ -42,6 +42,7 @@ class KitOptions:
     serial: str
     exo_model: str
     device_cmd: str | None = None
+    public_url: str | None = None  # what the device is given; default http://HOST:PORT
     timing: Timing = field(default_factory=Timing)
 
 
@@ -119,8 +120,9 @@ def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
     wire = Wire(secrets.token_urlsafe(24), options.serial, factory.key.public_info())
     server = KitServer(wire, host=options.host, port=options.port).start()
     started = datetime.now(UTC)
-    values = provision(options.out, url=server.url, wire=wire, factory=factory)
-    say(f"conformance server on {server.url} (key {factory.key_id}); files in {options.out}")
+    url = options.public_url or server.url
+    values = provision(options.out, url=url, wire=wire, factory=factory)
+    say(f"conformance server on {url} (key {factory.key_id}); files in {options.out}")
     device: Device | None = None
     exit_code: int | None = None
     t0 = time.monotonic()
@@ -148,7 +150,7 @@ def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
         "started_at": started.isoformat().replace("+00:00", "Z"),
         "duration_s": round(time.monotonic() - t0, 3),
         "passed": all(c.status is Status.PASS for c in checks),
-        "kit": {"url": server.url, "key_id": factory.key_id}
+        "kit": {"url": url, "key_id": factory.key_id}
         | {k: values[k] for k in ("serial", "exo", "state_dir")},
         "device": {"command": options.device_cmd, "exit_code": exit_code},
         "observed": {
