@@ -155,7 +155,10 @@ def _judge_one(
     elif mode is Mode.WALK and theta >= low:
         problem = f"walk with θ {theta:.1f}° not below the band's {low:g}°"
     elif mode is Mode.WALK and grf <= STANCE_MARGIN * release:
-        problem = f"walk in swing (GRF {grf:.1f}, loaded above ~{release:.1f})"
+        problem = (
+            f"walk in swing (GRF {grf:.1f} ≤ {STANCE_MARGIN * release:.1f}, half the "
+            "heel-strike release level)"
+        )
     elif mode is Mode.SIT and theta <= high:
         problem = f"sit with θ {theta:.1f}° not above the band's {high:g}°"
     elif mode not in (Mode.WALK, Mode.SIT):

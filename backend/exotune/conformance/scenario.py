@@ -169,7 +169,10 @@ class Scenario:
             return
         kind, report = outcome
         if kind in ("applied", "other hash"):
-            check.failed(f"{what}: the device reported it applied", applied_hash=digest)
+            check.failed(f"{what}: the device reported it applied")
+            check.details.setdefault("applied", []).append(
+                {"document": what, "version": doc.get("version"), "hash": digest}
+            )
             return
         if report.body.get("applied_document_hash") != applied_before:
             check.failed(f"{what}: rejected, but the applied document changed meanwhile")
