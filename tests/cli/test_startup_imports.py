@@ -74,6 +74,7 @@ def imported_by(*args: str) -> tuple[str, list[str]]:
         ("--help",),
         ("device", "--help"),
         ("device", "run", "--help"),
+        ("device", "conformance", "--help"),
         ("subjects", "--help"),
         ("map", "--help"),
         ("tune", "--help"),
