@@ -95,7 +95,7 @@ def judge_switches(
     is walk with θ below the old set's THR band and the foot loaded (GRF above the release
     level of the heel-strike detector, against the kit's estimate of the GRF reference), or
     sit with θ above the band — the necessary part of ``OnlineRecognizer.safe_to_switch`` —
-    and the two chunks are consecutive in seq and time.
+    and the two chunks are consecutive in seq.
     """
     if not chunks:
         check.failed("the device sent no chunk while the trial recorded")
@@ -147,11 +147,13 @@ def _judge_one(
         "last_sample_before": {"fsm_mode": _mode_name(code), "thigh_angle_deg": theta, "grf": grf},
         "thr_band_deg": [low, high],
     }
-    step_s = 1.0 / before.sample_rate_hz
-    gap_s = after.t0_s - (before.t0_s + before.n_samples * step_s)
+    # A pause in the samples between the two chunks (the source paused) is allowed: the last
+    # sample the FSM saw must be a safe one all the same (section 3, also for an idle switch).
+    gap_s = after.t0_s - (before.t0_s + before.n_samples / before.sample_rate_hz)
+    found["pause_s"] = round(gap_s, 4)
     mode = Mode.from_code(code) if 0 <= code < len(MODES) else None
-    if before.seq + 1 != after.seq or abs(gap_s) > 1.5 * step_s:
-        problem = f"chunks {before.seq} and {after.seq} are not contiguous ({gap_s:+.3f} s)"
+    if before.seq + 1 != after.seq:
+        problem = f"chunks {before.seq} and {after.seq} are not consecutive"
     elif mode is Mode.WALK and theta >= low:
         problem = f"walk with θ {theta:.1f}° not below the band's {low:g}°"
     elif mode is Mode.WALK and grf <= STANCE_MARGIN * release:
