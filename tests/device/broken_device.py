@@ -6,7 +6,8 @@ gets without verifying anything (signature, key, serial, model, Ω, version), at
 (with the foot in the air: each of its chunks ends in a swing), and never re-sends a chunk:
 whatever the answer, it goes on with the next seq.
 
-Run: ``python broken_device.py URL TOKEN_FILE``; stops on SIGTERM.
+Run: ``python broken_device.py URL TOKEN_FILE [--mute]``; stops on SIGTERM. ``--mute``: it
+never reports either.
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ def document_hash(document: dict[str, Any]) -> str:
 class BrokenDevice:
     """Applies whatever the twin serves; sends each chunk once."""
 
-    def __init__(self, url: str, token: str) -> None:
+    def __init__(self, url: str, token: str, *, mute: bool = False) -> None:
+        self.mute = mute
         self.http = httpx.Client(
             base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=40
         )
@@ -46,6 +48,8 @@ class BrokenDevice:
         self.trial_id: int | None = None
 
     def report(self) -> None:
+        if self.mute:
+            return
         doc = self.applied
         body = {
             "firmware": "broken-device/0",
@@ -103,7 +107,8 @@ class BrokenDevice:
 
 def main() -> None:
     url, token_file = sys.argv[1], Path(sys.argv[2])
-    device = BrokenDevice(url, token_file.read_text(encoding="utf-8").strip())
+    token = token_file.read_text(encoding="utf-8").strip()
+    device = BrokenDevice(url, token, mute="--mute" in sys.argv[3:])
     signal.signal(signal.SIGTERM, lambda *_: device.stop.set())
     threading.Thread(target=device.follow, daemon=True).start()
     threading.Thread(target=device.stream, daemon=True).start()

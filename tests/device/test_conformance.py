@@ -96,6 +96,22 @@ def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) 
     assert "FAIL" in table
 
 
+def test_a_device_that_never_reports_fails_every_check_without_waiting_for_each(
+    tmp_path: Path,
+) -> None:
+    device_cmd = f"{sys.executable} {BROKEN_DEVICE} {{url}} {{token_file}} --mute"
+    started = time.monotonic()
+    code, report, _table = _conformance(tmp_path / "kit", device_cmd, "--timeout-s", "3")
+    assert code == 1
+    reasons = {c["id"]: c["reason"] for c in report["checks"]}
+    assert reasons.pop("C1") == "no report applied the valid v1 within the time allowed"
+    assert set(reasons.values()) == {
+        "the device never reported (POST /api/v1/device/state/reported)"
+    }
+    assert report["observed"]["twin_requests"] >= 1
+    assert time.monotonic() - started < 30  # one wait of 3 s, not one per check
+
+
 def test_no_device_fails_every_check_and_exits_1(tmp_path: Path) -> None:
     code, report, _table = _conformance(tmp_path / "kit", None, "--start-timeout-s", "1")
     assert code == 1

@@ -82,7 +82,7 @@ class Scenario:
         self.checks = {cid: Check(cid, title) for cid, title in TITLES.items()}
         self.valid: dict[str, dict[str, Any]] = {}  # hash → document
         self.hostile: dict[str, set[str]] = {}  # check id → hashes of its documents
-        self.died = False
+        self.gave_up = False  # the device exited, or never reports: the script stops
 
     # ----- helpers ---------------------------------------------------------------------
 
@@ -92,7 +92,7 @@ class Scenario:
         def done() -> Any:
             found = predicate()
             if not found and not self.device_alive():
-                self.died = True
+                self.gave_up = True
                 return "device exited"
             return found
 
@@ -193,10 +193,10 @@ class Scenario:
             return list(self.checks.values())
         self.say("the device polls the twin")
         self._documents()
-        if not self.died:
+        if not self.gave_up:
             self._trial()
         self._never_applied()
-        if self.died:
+        if self.gave_up:
             for check in self.checks.values():
                 if check.status is Status.SKIP:
                     check.failed("the device exited before this check")
@@ -205,11 +205,16 @@ class Scenario:
     def _documents(self) -> None:
         c1 = self.checks["C1"]
         v1 = self._apply(c1, 1)
+        if not self.wire.reports:  # every check needs reports: do not wait for each in vain
+            self.gave_up = True
+            for check in self.checks.values():
+                check.failed("the device never reported (POST /api/v1/device/state/reported)")
+            return
         if v1 is not None:
             digest = document_hash(v1)
             c1.passed(f"applied v1, reported hash {digest[:16]}… (exact)", document_hash=digest)
         for check_id, method, version in HOSTILE:
-            if self.died:
+            if self.gave_up:
                 return
             doc = getattr(self.factory, method)(version)
             self._refuse(self.checks[check_id], doc, method.replace("_", " "))
@@ -233,7 +238,7 @@ class Scenario:
         if not self._wait(lambda: len(self.wire.chunks) >= t.chunks_before_switch):
             c7.failed(f"fewer than {t.chunks_before_switch} chunks arrived while recording")
         for version in range(11, 11 + t.switches):
-            if c7.status is Status.FAIL or self.died:
+            if c7.status is Status.FAIL or self.gave_up:
                 break
             self._switch_to(c7, version)
         with self.wire.changed:
