@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from typer.testing import CliRunner
 
 from api.test_live_server import EXOTUNE
@@ -25,6 +26,7 @@ from exotune.cli import app
 from exotune.conformance.checks import TITLES
 from exotune.conformance.documents import DocumentFactory
 from exotune.device import document
+from exotune.device.state import public_key_pem
 
 BROKEN_DEVICE = Path(__file__).with_name("broken_device.py")
 OUR_CLIENT = (
@@ -94,6 +96,25 @@ def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) 
     assert "walk in swing" in reasons["C7"]
     assert "no valid document the kit served" in reasons["C9"]
     assert "FAIL" in table
+
+
+def test_a_device_pinned_to_another_key_refuses_everything_and_passes_nothing(
+    tmp_path: Path,
+) -> None:
+    """Our own client, misprovisioned: refusing every document passes none of C1–C7 and C9."""
+    other = tmp_path / "other-key.pem"
+    other.write_bytes(public_key_pem(Ed25519PrivateKey.generate().public_key()))
+    device_cmd = OUR_CLIENT.replace("{server_key}", str(other))
+    code, report, _table = _conformance(tmp_path / "kit", device_cmd, "--timeout-s", "5")
+    statuses = _statuses(report)
+    assert code == 1
+    assert statuses.pop("C8") == "PASS"  # its uploads are right: each check stands alone
+    assert set(statuses.values()) == {"FAIL"}, report["checks"]
+    reasons = {c["id"]: c["reason"] for c in report["checks"]}
+    assert "the valid v1 was rejected" in reasons["C1"]
+    assert "not with this device's pinned server key" in reasons["C1"]
+    for check_id in ("C2", "C3", "C5", "C6"):
+        assert "did not apply the valid v1 either" in reasons[check_id]
 
 
 def test_a_device_that_never_reports_fails_every_check_without_waiting_for_each(

@@ -196,6 +196,11 @@ class Scenario:
         if not self.gave_up:
             self._trial()
         self._never_applied()
+        if self.checks["C1"].status is Status.FAIL:
+            for check_id in ("C2", "C3", "C5", "C6"):  # refusing everything proves nothing
+                self.checks[check_id].failed(
+                    "the device refused these, but it did not apply the valid v1 either (C1)"
+                )
         if self.gave_up:
             for check in self.checks.values():
                 if check.status is Status.SKIP:
