@@ -28,7 +28,7 @@ from starlette.types import Receive, Scope, Send
 
 from ..device.chunks import IN_FORCE_HEADER
 from ..server.schemas.twin import ReportIn
-from .wire import Fault, Wire, iso
+from .wire import Fault, StoredChunk, Wire, iso
 
 API = "/api/v1"
 MAX_WAIT_S = 60.0
@@ -100,6 +100,7 @@ def create_app(wire: Wire, *, closing: threading.Event) -> Starlette:
         except ValidationError as exc:
             first = exc.errors(include_url=False)[0]
             detail = f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"
+            wire.refuse_report(detail)
             return JSONResponse({"detail": detail}, status_code=422)
         return JSONResponse(wire.take_report(report.model_dump(mode="json")))
 
@@ -152,7 +153,8 @@ class ChunkEndpoint:
         await answer(scope, receive, send)
 
 
-def _chunk_out(trial_id: int, stored: Any) -> dict[str, Any]:
+def _chunk_out(trial_id: int, stored: StoredChunk) -> dict[str, Any]:
+    """The PUT's answer body (the server's ``ChunkOut``)."""
     return {
         "trial_id": trial_id,
         "seq": stored.seq,

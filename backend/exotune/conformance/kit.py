@@ -156,6 +156,7 @@ def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
         "observed": {
             "twin_requests": wire.polls,
             "reports": len(wire.reports),
+            "reports_refused": wire.refused_reports[:20],
             "chunk_uploads": len(wire.uploads),
             "chunks_stored": len(wire.chunks),
         },

@@ -212,8 +212,11 @@ class Scenario:
         v1 = self._apply(c1, 1)
         if not self.wire.reports:  # every check needs reports: do not wait for each in vain
             self.gave_up = True
+            why = "the device never reported (POST /api/v1/device/state/reported)"
+            if self.wire.refused_reports:
+                why = f"every report was refused (422), first: {self.wire.refused_reports[0]}"
             for check in self.checks.values():
-                check.failed("the device never reported (POST /api/v1/device/state/reported)")
+                check.failed(why)
             return
         if v1 is not None:
             digest = document_hash(v1)
@@ -241,7 +244,9 @@ class Scenario:
         self.say("starting the trial")
         self.wire.set_recording(True)
         if not self._wait(lambda: len(self.wire.chunks) >= t.chunks_before_switch):
-            c7.failed(f"fewer than {t.chunks_before_switch} chunks arrived while recording")
+            refused = [u for u in self.wire.uploads if u.status in (404, 415, 422)]
+            why = f" (first refused: {refused[0].status} {refused[0].detail})" if refused else ""
+            c7.failed(f"fewer than {t.chunks_before_switch} chunks arrived while recording{why}")
         for version in range(11, 11 + t.switches):
             if c7.status is Status.FAIL or self.gave_up:
                 break

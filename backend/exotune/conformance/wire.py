@@ -82,6 +82,7 @@ class Wire:
     )
     polls: int = 0
     reports: list[Report] = field(default_factory=list)
+    refused_reports: list[str] = field(default_factory=list)  # why each 422 report was refused
     chunks: dict[int, StoredChunk] = field(default_factory=dict)
     uploads: list[Upload] = field(default_factory=list)
     faults: dict[int, Fault] = field(default_factory=dict)
@@ -147,6 +148,12 @@ class Wire:
             self.reports.append(Report(time.monotonic(), stored))
             self.changed.notify_all()
         return stored
+
+    def refuse_report(self, detail: str) -> None:
+        """Note a report the server's ``ReportIn`` refused (422)."""
+        with self.changed:
+            self.refused_reports.append(detail)
+            self.changed.notify_all()
 
     def take_chunk(
         self,
