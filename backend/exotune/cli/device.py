@@ -553,6 +553,7 @@ def simulate(
             on_event=_say,
         )
         client.start()
+    _interrupt_on_sigterm()
     try:
         _wait_for_twin(client, timeout_s=10.0)
         with progress(realtime or not trials) as bar:
@@ -567,6 +568,8 @@ def simulate(
         drained = client.flush(drain_timeout_s)
         if not drained:
             _say(f"the spool did not empty within {drain_timeout_s:g} s; it is kept on disk")
+    except KeyboardInterrupt:  # before the walk (waiting for the twin) or while draining
+        _say("interrupted: stopping (spooled chunks are kept for the next start)")
     finally:
         status = client.status()
         client.stop()
