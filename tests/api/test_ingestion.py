@@ -323,7 +323,7 @@ async def test_the_optimistic_first_attempt_decides_as_the_look_up_would(api: Ap
     )
 
     @hypothesis_settings(
-        max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+        max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow]
     )
     @given(batches=st.lists(st.lists(one, min_size=1, max_size=6), min_size=1, max_size=4))
     def check(batches: list[list[tuple[int, int, int, float]]]) -> None:
@@ -332,7 +332,7 @@ async def test_the_optimistic_first_attempt_decides_as_the_look_up_would(api: Ap
                 _writer_chunk(device_id, trials[t], seq, variant=v, rate=rate)
                 for t, seq, v, rate in batch
             ]
-            with writer._write_engine.connect() as conn:  # the look-up's way, undone
+            with writer.engine.connect() as conn:  # the look-up's way, undone
                 if writer.is_sqlite:
                     conn.exec_driver_sql("BEGIN IMMEDIATE")
                 expected = [_outcome(d) for d in store_device_chunks(conn, chunks)]

@@ -69,9 +69,7 @@ _KEY = (_chunks.c.trial_id, _chunks.c.seq)
 _INSERT_NEW_PG = (
     postgresql.insert(_chunks).on_conflict_do_nothing(index_elements=_KEY).returning(_chunks.c.seq)
 )
-_INSERT_NEW_SQLITE = (
-    sqlite.insert(_chunks).on_conflict_do_nothing(index_elements=_KEY).returning(_chunks.c.seq)
-)
+_INSERT_NEW_SQLITE = sqlite.insert(_chunks).on_conflict_do_nothing(index_elements=_KEY)
 
 
 def _newest(column: Any) -> Any:
@@ -312,9 +310,12 @@ def _insert_new(conn: Connection, chunks: Sequence[NewChunk]) -> None:
     """
     if not chunks:
         return
-    insert = _INSERT_NEW_PG if conn.dialect.name == "postgresql" else _INSERT_NEW_SQLITE
-    inserted = conn.execute(insert, [chunk.params() for chunk in chunks]).all()
-    if len(inserted) < len(chunks):
+    params = [chunk.params() for chunk in chunks]
+    if conn.dialect.name == "postgresql":
+        inserted = len(conn.execute(_INSERT_NEW_PG, params).all())
+    else:
+        inserted = conn.execute(_INSERT_NEW_SQLITE, params).rowcount
+    if inserted < len(chunks):
         raise StoredMeanwhile
 
 
