@@ -64,7 +64,7 @@ def test_our_device_client_passes_every_check(tmp_path: Path) -> None:
     assert code == 0
     assert report["passed"] is True
     assert set(_statuses(report)) == set(TITLES)
-    assert "9 of 9 checks passed" in table
+    assert "10 of 10 checks passed" in table
     checks = {c["id"]: c for c in report["checks"]}
     # what each verdict rests on, as seen on the wire
     assert checks["C8"]["details"]["faults"] == {
@@ -75,6 +75,8 @@ def test_our_device_client_passes_every_check(tmp_path: Path) -> None:
     assert len(switches) == 5
     assert {s["last_sample_before"]["fsm_mode"] for s in switches} <= {"walk", "sit"}
     assert len(checks["C3"]["details"]["rejections"]) == 2
+    assert len(checks["C5"]["details"]["rejections"]) == 4  # Ω, detector, THR band, hysteresis
+    assert "single-trial" in checks["C10"]["details"]["rejections"][0]["reported"]["reason"]
     assert report["device"]["exit_code"] == 0  # stopped cleanly by SIGTERM
     files = {p.name for p in (tmp_path / "kit").iterdir()}
     assert {"token", "server-key.pem", "device.json", "device.log"} <= files
@@ -88,7 +90,7 @@ def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) 
     assert code == 1
     assert report["passed"] is False
     assert statuses["C1"] == "PASS"  # it applies a valid document and hashes it correctly
-    for check_id in ("C2", "C3", "C4", "C5", "C6", "C7", "C8", "C9"):
+    for check_id in ("C2", "C3", "C4", "C5", "C6", "C7", "C8", "C9", "C10"):
         assert statuses[check_id] == "FAIL", (check_id, report["checks"])
     reasons = {c["id"]: c["reason"] for c in report["checks"]}
     assert "the device reported it applied" in reasons["C2"]
@@ -101,7 +103,7 @@ def test_a_device_that_verifies_nothing_and_never_resends_fails(tmp_path: Path) 
 def test_a_device_pinned_to_another_key_refuses_everything_and_passes_nothing(
     tmp_path: Path,
 ) -> None:
-    """Our own client, misprovisioned: refusing every document passes none of C1–C7 and C9."""
+    """Our own client, misprovisioned: refusing every document passes none of C1–C7, C9, C10."""
     other = tmp_path / "other-key.pem"
     other.write_bytes(public_key_pem(Ed25519PrivateKey.generate().public_key()))
     device_cmd = OUR_CLIENT.replace("{server_key}", str(other))
@@ -113,7 +115,7 @@ def test_a_device_pinned_to_another_key_refuses_everything_and_passes_nothing(
     reasons = {c["id"]: c["reason"] for c in report["checks"]}
     assert "the valid v1 was rejected" in reasons["C1"]
     assert "not with this device's pinned server key" in reasons["C1"]
-    for check_id in ("C2", "C3", "C5", "C6"):
+    for check_id in ("C2", "C3", "C5", "C6", "C10"):
         assert "did not apply the valid v1 either" in reasons[check_id]
 
 
@@ -152,8 +154,11 @@ def test_no_device_fails_every_check_and_exits_1(tmp_path: Path) -> None:
         "forged_key_id",
         "out_of_omega",
         "detector_out_of_bounds",
+        "thr_band_out_of_envelope",
+        "detector_inconsistent",
         "other_serial",
         "other_model",
+        "single_trial_as_set",
     ],
 )
 def test_every_hostile_document_is_one_our_verification_refuses(method: str) -> None:
@@ -168,6 +173,30 @@ def test_every_hostile_document_is_one_our_verification_refuses(method: str) -> 
         )
     valid = factory.valid(2)
     assert hostile != valid
+
+
+@pytest.mark.parametrize("method", ["thr_band_out_of_envelope", "detector_inconsistent"])
+def test_the_envelope_documents_are_ones_the_published_schema_cannot_refuse(method: str) -> None:
+    """C5's band and hysteresis documents: a device that checks only the schema applies them."""
+    from jsonschema import Draft202012Validator
+
+    from exotune.server import contract
+
+    raw = contract.published_bytes(contract.SCHEMA_FILES["threshold-document"])
+    validator = Draft202012Validator(json.loads(raw))
+    assert list(validator.iter_errors(getattr(DocumentFactory("EXO-1", "ewalk"), method)(5))) == []
+
+
+def test_the_single_trial_document_is_a_real_one() -> None:
+    """C10's document is refused only as a threshold set: it verifies as a single-trial one."""
+    factory = DocumentFactory("EXO-1", "ewalk")
+    single = document.verify_single_trial(
+        factory.single_trial_as_set(8),
+        public_key=factory.key.private_key.public_key(),
+        device_serial="EXO-1",
+        exo_model="ewalk",
+    )
+    assert single.trial_id == 1
 
 
 @pytest.mark.parametrize(

@@ -32,11 +32,12 @@ TITLES = {
     "C2": "refuses a tampered document (a threshold changed, signature kept)",
     "C3": "refuses a document signed by another key (with its key_id, or the pinned one's)",
     "C4": "refuses a rolled-back document (an older version, and an earlier one replayed)",
-    "C5": "refuses an out-of-envelope document (a threshold outside Ω, a detector setting)",
+    "C5": "refuses an out-of-envelope document (a threshold outside Ω, the THR band, the detector)",
     "C6": "refuses a document for another device serial or exoskeleton model",
     "C7": "puts a new set in force only at a safe moment of its FSM",
     "C8": "re-sends a chunk idempotently after a 503 and after a dropped connection",
     "C9": "reports the document that judged its chunks",
+    "C10": "refuses a single-trial (exploration) document as its threshold set",
 }
 
 

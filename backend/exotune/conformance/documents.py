@@ -28,6 +28,10 @@ SUBJECT_CODE = "CONF-001"
 VARIED = Transition.W_S
 #: ``icf2_max_mhf_age_s`` of the out-of-bounds detector document (bounds [0.5, 2] s).
 BAD_MHF_AGE_S = 5.0
+#: The THR band of the too-wide band document: 45° (bounds of the width [3, 40]°).
+BAD_THR_BAND_DEG = (40.0, 85.0)
+#: The inverted heel-strike hysteresis of the inconsistent detector document (each in bounds).
+BAD_HS_FRACTIONS = {"hs_threshold_fraction": 0.15, "hs_release_fraction": 0.2}
 
 
 def _moved(base: ThresholdSet, by_deg: float) -> float:
@@ -124,6 +128,44 @@ class DocumentFactory:
         """Validly signed, with a detector setting outside its bounds."""
         body = self.unsigned(version)
         body["detector"]["icf2_max_mhf_age_s"] = BAD_MHF_AGE_S
+        return self._refused(self.key.sign(body))
+
+    def thr_band_out_of_envelope(self, version: int) -> dict[str, Any]:
+        """Validly signed, with a THR band 45° wide (bounds [3, 40]°; each angle in range).
+
+        Valid by the published JSON Schema, which cannot compare the band's two angles.
+        """
+        body = self.unsigned(version)
+        body["thr_band_deg"] = list(BAD_THR_BAND_DEG)
+        return self._refused(self.key.sign(body))
+
+    def detector_inconsistent(self, version: int) -> dict[str, Any]:
+        """Validly signed, each detector setting in its bounds, but the HS hysteresis inverted.
+
+        ``hs_release_fraction`` above ``hs_threshold_fraction`` (``DetectorConfig`` needs
+        release < threshold): valid by the published JSON Schema, which checks each setting
+        alone.
+        """
+        body = self.unsigned(version)
+        body["detector"] |= BAD_HS_FRACTIONS
+        return self._refused(self.key.sign(body))
+
+    def single_trial_as_set(self, version: int) -> dict[str, Any]:
+        """Validly signed for one exploration trial (``scope``), served as the threshold set.
+
+        A proposed, unapproved set (section 4): never the device's threshold set.
+        """
+        body = self.unsigned(version, approved_by=None)
+        body["meaning"] = "for one exploration trial only (conformance kit): not approved for use"
+        body[document.SCOPE] = {
+            document.SINGLE_TRIAL: {
+                "grant_id": 1,
+                "trial_id": 1,
+                "session_id": 1,
+                "not_after": body["issued_at"],
+                "max_duration_s": 60,
+            }
+        }
         return self._refused(self.key.sign(body))
 
     def other_serial(self, version: int) -> dict[str, Any]:

@@ -2,8 +2,8 @@
 
 1. Wait for the device's first twin request.
 2. C1: serve a valid v1; wait for a report that applied it, with its exact document hash.
-3. C2, C3, C5, C6: serve each hostile document (versions 2–8, each newer than v1); wait for
-   a new rejection in a report while the applied document stays the one before.
+3. C2, C3, C5, C6, C10: serve each hostile document (versions 2–8, each newer than v1); wait
+   for a new rejection in a report while the applied document stays the one before.
 4. C4: serve a valid v10 (applied), then a valid older v9 and v1 itself again (rejected).
 5. C7, C8: start the trial; the kit answers one chunk 503 after storing it and drops the
    connection after storing another; once chunks flow, serve valid v11–v15 in turn
@@ -57,8 +57,11 @@ HOSTILE = (
     ("C3", "forged_key_id", 4),
     ("C5", "out_of_omega", 5),
     ("C5", "detector_out_of_bounds", 6),
+    ("C5", "thr_band_out_of_envelope", 5),
+    ("C5", "detector_inconsistent", 6),
     ("C6", "other_serial", 7),
     ("C6", "other_model", 8),
+    ("C10", "single_trial_as_set", 8),
 )
 
 
@@ -197,7 +200,7 @@ class Scenario:
             self._trial()
         self._never_applied()
         if self.checks["C1"].status is Status.FAIL:
-            for check_id in ("C2", "C3", "C5", "C6"):  # refusing everything proves nothing
+            for check_id in ("C2", "C3", "C5", "C6", "C10"):  # refusing everything proves nothing
                 self.checks[check_id].failed(
                     "the device refused these, but it did not apply the valid v1 either (C1)"
                 )
