@@ -215,3 +215,90 @@ def test_a_bad_option_exits_2_before_anything_is_served(
     assert result.exit_code == 2
     assert message in result.stderr
     assert list(tmp_path.iterdir()) == []  # nothing provisioned
+
+
+def test_a_failed_provisioning_stops_the_server_and_exits(tmp_path: Path) -> None:
+    """``--out`` a file: the kit says why and exits (its server thread used to keep it alive)."""
+    out = tmp_path / "a-file"
+    out.write_text("", encoding="utf-8")
+    run = subprocess.run(
+        [EXOTUNE, "device", "conformance", "--out", str(out), "--start-timeout-s", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert run.returncode == 2, run.stderr
+    assert "File exists" in run.stderr
+
+
+def test_sigterm_stops_the_device_and_everything_it_started(tmp_path: Path) -> None:
+    """A SIGTERM (a CI timeout) stops the device's whole process group, as Ctrl-C does."""
+    import os
+    import signal
+
+    marker = f"conformance-sigterm-{os.getpid()}-{time.monotonic_ns()}"
+    script = tmp_path / "device.sh"
+    sleeper = f"{sys.executable} -c 'import time; time.sleep(300)' {marker}"
+    script.write_text(f"{sleeper} &\nexec {sleeper}\n", encoding="utf-8")
+    out = tmp_path / "kit"
+    kit = subprocess.Popen(
+        [EXOTUNE, "device", "conformance", "--out", str(out), "--device-cmd", f"sh {script}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "device.log").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert len(_pids_named(marker)) == 2, "the device did not start"
+        kit.send_signal(signal.SIGTERM)
+        assert kit.wait(timeout=60) != 0
+        assert _pids_named(marker) == []
+    finally:
+        if kit.poll() is None:
+            kit.kill()
+
+
+def _pids_named(marker: str) -> list[int]:
+    from pathlib import Path as P
+
+    found = []
+    for proc in P("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if marker.encode() in (proc / "cmdline").read_bytes():
+                    found.append(int(proc.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_the_kit_answers_a_body_over_the_servers_limit_413() -> None:
+    """A device cannot make the kit hold gigabytes: the server's body limit, as JSON."""
+    import threading
+
+    from starlette.testclient import TestClient
+
+    from exotune.conformance.app import MAX_BODY_BYTES, create_app
+    from exotune.conformance.wire import Wire
+
+    wire = Wire("t0ken", "EXO-1", {})
+    with TestClient(create_app(wire, closing=threading.Event())) as client:
+        auth = {"Authorization": "Bearer t0ken"}
+        big = b"0" * (MAX_BODY_BYTES + 1)
+        for method, path, kind in (
+            ("POST", "/api/v1/device/state/reported", "application/json"),
+            ("PUT", "/api/v1/device/trials/1/chunks/0", "application/octet-stream"),
+        ):
+            declared = client.request(
+                method, path, content=big, headers=auth | {"Content-Type": kind}
+            )
+            streamed = client.request(
+                method, path, content=iter([big]), headers=auth | {"Content-Type": kind}
+            )
+            for answer in (declared, streamed):
+                assert answer.status_code == 413, answer.text
+                assert "too large" in answer.json()["detail"]
+    assert wire.uploads == []

@@ -21,17 +21,22 @@ from typing import Any
 import uvicorn
 from pydantic import ValidationError
 from starlette.applications import Starlette
+from starlette.exceptions import HTTPException
+from starlette.middleware import Middleware
 from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 from starlette.types import Receive, Scope, Send
 
 from ..device.chunks import IN_FORCE_HEADER
+from ..server.middleware import BodyLimitMiddleware
 from ..server.schemas.twin import ReportIn
+from ..server.settings import Settings
 from .wire import Fault, StoredChunk, Wire, iso
 
 API = "/api/v1"
 MAX_WAIT_S = 60.0
+MAX_BODY_BYTES = Settings.model_fields["max_body_bytes"].default
 _NO_CACHE = {"Cache-Control": "no-store"}
 
 
@@ -115,7 +120,18 @@ def create_app(wire: Wire, *, closing: threading.Event) -> Starlette:
             methods=["PUT"],
         ),
     ]
-    return Starlette(routes=routes)
+    # The production server's limit on a body (settings.max_body_bytes): a device that sends
+    # more is answered 413, and the kit never holds a body of gigabytes in memory.
+    limit = Middleware(BodyLimitMiddleware, max_body_bytes=MAX_BODY_BYTES)
+    return Starlette(
+        routes=routes, middleware=[limit], exception_handlers={HTTPException: _http_error}
+    )
+
+
+async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+    """An HTTPException (a body over the limit, read in a route) as the server's JSON."""
+    assert isinstance(exc, HTTPException)
+    return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
 
 class ChunkEndpoint:

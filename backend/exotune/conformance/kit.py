@@ -8,6 +8,7 @@ output of ``--device-cmd``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import secrets
@@ -15,6 +16,7 @@ import shlex
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -93,9 +95,13 @@ class Device:
 
     def __init__(self, argv: list[str], log_path: Path) -> None:
         self.log = log_path.open("wb")
-        self.proc = subprocess.Popen(
-            argv, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
-        )
+        try:
+            self.proc = subprocess.Popen(
+                argv, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
+            )
+        except BaseException:
+            self.log.close()
+            raise
 
     def alive(self) -> bool:
         """True while the process runs."""
@@ -104,14 +110,36 @@ class Device:
     def stop(self, timeout_s: float = 20.0) -> int:
         """SIGTERM its process group, SIGKILL after ``timeout_s``; its exit code."""
         if self.alive():
-            os.killpg(self.proc.pid, signal.SIGTERM)
+            self._signal_group(signal.SIGTERM)
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
+                self._signal_group(signal.SIGKILL)
                 self.proc.wait()
+        # What the device left running in its group (a shell's children, a worker) goes too.
+        self._signal_group(signal.SIGKILL)
         self.log.close()
         return self.proc.returncode
+
+    def _signal_group(self, signum: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signum)
+
+
+def _interrupted(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def _terminate_as_interrupt() -> Any:
+    """SIGTERM unwinds like Ctrl-C (the ``finally`` stops the device and the server)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _interrupted)
+
+
+def _restore_terminate(previous: Any) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
@@ -121,12 +149,15 @@ def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
     server = KitServer(wire, host=options.host, port=options.port).start()
     started = datetime.now(UTC)
     url = options.public_url or server.url
-    values = provision(options.out, url=url, wire=wire, factory=factory)
-    say(f"conformance server on {url} (key {factory.key_id}); files in {options.out}")
     device: Device | None = None
     exit_code: int | None = None
     t0 = time.monotonic()
+    # From here on the server's thread (not a daemon) and the device's process group are
+    # stopped whatever happens: a failed provisioning, an error, Ctrl-C or a SIGTERM.
+    previous_term = _terminate_as_interrupt()
     try:
+        values = provision(options.out, url=url, wire=wire, factory=factory)
+        say(f"conformance server on {url} (key {factory.key_id}); files in {options.out}")
         if options.device_cmd is not None:
             argv = device_argv(options.device_cmd, values)
             device = Device(argv, options.out / "device.log")
@@ -142,9 +173,12 @@ def run_kit(options: KitOptions, *, say: Callable[[str], object]) -> KitRun:
         )
         checks = scenario.run()
     finally:
-        if device is not None:
-            exit_code = device.stop()
-        server.stop()
+        try:
+            if device is not None:
+                exit_code = device.stop()
+        finally:
+            server.stop()
+            _restore_terminate(previous_term)
     report = {
         "format": REPORT_FORMAT,
         "started_at": started.isoformat().replace("+00:00", "Z"),
