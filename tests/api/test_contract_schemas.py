@@ -198,6 +198,7 @@ def _mutations() -> dict[str, Mutation]:
         "a scope": put("scope", {"single_trial": {}}),
         "an unknown detector setting": put("detector/gain", 2.0),
         "a detector setting outside its envelope": put("detector/icf2_max_mhf_age_s", 3.0),
+        "an mhf_lead_s of 0.2 s (DetectorConfig needs < 0.2)": put("detector/mhf_lead_s", 0.2),
         "no detector setting": put("detector", {}),
         "a THR band of three angles": put("thr_band_deg", [62.0, 70.0, 75.0]),
         "an approved set without its id": put("threshold_set_id", None),

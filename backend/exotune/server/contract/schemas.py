@@ -90,8 +90,9 @@ def _thr_band() -> Schema:
         "items": {"type": "number", "minimum": low.low, "maximum": low.high + width.high},
         "minItems": 2,
         "maxItems": 2,
-        "description": f"[low, high] in degrees: low in [{low.low:g}, {low.high:g}], "
-        f"high - low in [{width.low:g}, {width.high:g}] (a device checks the width).",
+        "description": f"[low, high] in degrees: low < high, low in [{low.low:g}, {low.high:g}], "
+        f"high - low in [{width.low:g}, {width.high:g}]. This schema bounds each angle only "
+        "(it cannot compare the two): a device checks the order, the low bound and the width.",
     }
 
 
@@ -111,6 +112,8 @@ def _detector() -> Schema:
             "maximum": bound.high,
             "description": bound.reason,
         }
+        if field.name in _EXCLUSIVE_HIGH:  # DetectorConfig refuses the bound itself
+            schema["exclusiveMaximum"] = schema.pop("maximum")
         optional = type(None) in typing.get_args(hint)
         properties[field.name] = _nullable(schema) if optional else schema
     return {
@@ -118,8 +121,15 @@ def _detector() -> Schema:
         "properties": properties,
         "required": list(properties),
         "additionalProperties": False,
-        "description": "Every field of DetectorConfig, inside its envelope (core.types.ENVELOPE).",
+        "description": "Every field of DetectorConfig, inside its envelope (core.types.ENVELOPE). "
+        "DetectorConfig also needs what this schema cannot compare, which a device checks: "
+        "hs_release_fraction < hs_threshold_fraction, "
+        "mhf_velocity_band_deg_s <= mhf_max_band_deg_s.",
     }
+
+
+#: Settings whose envelope's upper bound DetectorConfig itself refuses (``mhf_lead_s < 0.2``).
+_EXCLUSIVE_HIGH = frozenset({"mhf_lead_s"})
 
 
 def _version_zero_is_the_defaults() -> list[Schema]:
