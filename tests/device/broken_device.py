@@ -6,8 +6,10 @@ gets without verifying anything (signature, key, serial, model, Ω, version), at
 (with the foot in the air: each of its chunks ends in a swing), and never re-sends a chunk:
 whatever the answer, it goes on with the next seq.
 
-Run: ``python broken_device.py URL TOKEN_FILE [--mute]``; stops on SIGTERM. ``--mute``: it
-never reports either.
+Run: ``python broken_device.py URL TOKEN_FILE [--mute | --stubborn]``; stops on SIGTERM.
+``--mute``: it never reports either. ``--stubborn``: it applies the first document it gets
+and rejects every later one, each rejection reported with its version but the same reason
+and the same whole-second time (refusing everything is no proof of verifying anything).
 """
 
 from __future__ import annotations
@@ -38,8 +40,10 @@ def document_hash(document: dict[str, Any]) -> str:
 class BrokenDevice:
     """Applies whatever the twin serves; sends each chunk once."""
 
-    def __init__(self, url: str, token: str, *, mute: bool = False) -> None:
+    def __init__(self, url: str, token: str, *, mute: bool = False, stubborn: bool = False) -> None:
         self.mute = mute
+        self.stubborn = stubborn
+        self.rejected: dict[str, Any] | None = None
         self.http = httpx.Client(
             base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=40
         )
@@ -56,6 +60,7 @@ class BrokenDevice:
             "applied_version": None if doc is None else doc["version"],
             "applied_document_hash": None if doc is None else document_hash(doc),
             "recording_trial_id": self.trial_id,
+            "rejected": self.rejected,
         }
         self.http.post("/api/v1/device/state/reported", json=body)
 
@@ -74,8 +79,16 @@ class BrokenDevice:
             desired = response.json()["desired"]
             trial = desired.get("active_trial")
             self.trial_id = trial["id"] if trial else None
-            if desired.get("threshold_set") is not None:
-                self.applied = desired["threshold_set"]  # no verification at all
+            offered = desired.get("threshold_set")
+            if offered is not None and self.stubborn and self.applied is not None:
+                if document_hash(offered) != document_hash(self.applied):
+                    self.rejected = {
+                        "version": offered.get("version"),
+                        "reason": "not accepted",
+                        "at": "2026-12-25T00:00:00Z",
+                    }
+            elif offered is not None:
+                self.applied = offered  # no verification at all
             self.report()
 
     def stream(self) -> None:
@@ -108,7 +121,8 @@ class BrokenDevice:
 def main() -> None:
     url, token_file = sys.argv[1], Path(sys.argv[2])
     token = token_file.read_text(encoding="utf-8").strip()
-    device = BrokenDevice(url, token, mute="--mute" in sys.argv[3:])
+    options = sys.argv[3:]
+    device = BrokenDevice(url, token, mute="--mute" in options, stubborn="--stubborn" in options)
     signal.signal(signal.SIGTERM, lambda *_: device.stop.set())
     threading.Thread(target=device.follow, daemon=True).start()
     threading.Thread(target=device.stream, daemon=True).start()

@@ -116,7 +116,27 @@ def test_a_device_pinned_to_another_key_refuses_everything_and_passes_nothing(
     assert "the valid v1 was rejected" in reasons["C1"]
     assert "not with this device's pinned server key" in reasons["C1"]
     for check_id in ("C2", "C3", "C5", "C6", "C10"):
-        assert "did not apply the valid v1 either" in reasons[check_id]
+        assert "did not apply the valid v1 (C1) either" in reasons[check_id]
+
+
+def test_a_device_that_refuses_everything_after_v1_passes_no_refusal_check(
+    tmp_path: Path,
+) -> None:
+    """Refusals prove nothing from a device that also refused the valid v10 (C4); and each of
+    its rejections is told apart by its version, although they read alike otherwise."""
+    device_cmd = f"{sys.executable} {BROKEN_DEVICE} {{url}} {{token_file}} --stubborn"
+    code, report, _table = _conformance(tmp_path / "kit", device_cmd, "--timeout-s", "5")
+    statuses = _statuses(report)
+    assert code == 1
+    assert statuses["C1"] == "PASS"
+    reasons = {c["id"]: c["reason"] for c in report["checks"]}
+    assert "the valid v10 was rejected" in reasons["C4"]
+    for check_id in ("C2", "C3", "C5", "C6", "C10"):
+        assert statuses[check_id] == "FAIL", (check_id, report["checks"])
+        assert "did not apply the valid v10 (C4) either" in reasons[check_id]
+    rejections = {c["id"]: c["details"].get("rejections", []) for c in report["checks"]}
+    assert len(rejections["C3"]) == 2  # both seen, not one and a timeout
+    assert len(rejections["C5"]) >= 2
 
 
 def test_a_device_that_never_reports_fails_every_check_without_waiting_for_each(

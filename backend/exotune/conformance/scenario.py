@@ -86,6 +86,7 @@ class Scenario:
         self.valid: dict[str, dict[str, Any]] = {}  # hash → document
         self.hostile: dict[str, set[str]] = {}  # check id → hashes of its documents
         self.gave_up = False  # the device exited, or never reports: the script stops
+        self.refused_v10: str | None = None  # set when the device did not apply the valid v10
 
     # ----- helpers ---------------------------------------------------------------------
 
@@ -118,7 +119,12 @@ class Scenario:
                 if report.body.get("applied_version") == version:
                     return "other hash", report
                 rejected = report.body.get("rejected")
-                if rejected is not None and rejected != before:
+                # A rejection naming this version is this one's, even when it reads as the one
+                # before (a device stamping ``at`` in whole seconds and a reason that does not
+                # change); without a version only a change tells a new rejection.
+                if rejected is not None and (
+                    rejected != before or rejected.get("version") == version
+                ):
                     return "rejected", report
             return None
 
@@ -199,10 +205,12 @@ class Scenario:
         if not self.gave_up:
             self._trial()
         self._never_applied()
-        if self.checks["C1"].status is Status.FAIL:
+        refused_valid = "v1 (C1)" if self.checks["C1"].status is Status.FAIL else self.refused_v10
+        if refused_valid is not None:
             for check_id in ("C2", "C3", "C5", "C6", "C10"):  # refusing everything proves nothing
                 self.checks[check_id].failed(
-                    "the device refused these, but it did not apply the valid v1 either (C1)"
+                    f"the device refused these, but it did not apply the valid {refused_valid} "
+                    "either"
                 )
         if self.gave_up:
             for check in self.checks.values():
@@ -233,6 +241,7 @@ class Scenario:
         v10 = self._apply(c4, 10)
         if v10 is None:
             c4.reason = f"{c4.reason} (needed before the rollback)"
+            self.refused_v10 = "v10 (C4)"
             return
         self._refuse(c4, self.factory.valid(9), "an older version")
         if v1 is not None:
