@@ -84,6 +84,11 @@ class _Pending:
 #: Attempts at one batch: the optimistic one, then with the look-up of stored seqs (again
 #: when another transaction stores one of its seqs first, on PostgreSQL).
 BATCH_ATTEMPTS = 4
+#: On PostgreSQL a batch is written optimistically up to this many chunks: past it the
+#: INSERT's RETURNING costs more than the look-up it saves (benchmarks/bench_writer_batches.py:
+#: 18 % less CPU per batch of 1–4 chunks, 7 % more at 10). SQLite counts the rows inserted
+#: without RETURNING: optimistic at every size.
+OPTIMISTIC_MAX_PG = 6
 #: At most this many chunks in one transaction (the rest go into the next one at once).
 MAX_BATCH = 1000
 #: A device's ``last_seen_at`` is stamped by at most one batch this often (s).
@@ -263,17 +268,19 @@ class ChunkWriter:
     def _decide_and_commit(self, conn: Connection, chunks: list[DeviceChunk]) -> list[Decision]:
         """Decide and write a batch in one transaction and commit it.
 
-        The first attempt is optimistic (chunk_store: no look-up of stored seqs); when one
-        was stored after all (a re-send, or another process's transaction), the batch is
-        rolled back and decided again with the look-up.
+        The first attempt is optimistic (chunk_store: no look-up of stored seqs; on
+        PostgreSQL for small batches only, ``OPTIMISTIC_MAX_PG``); when one was stored after
+        all (a re-send, or another process's transaction), the batch is rolled back and
+        decided again with the look-up.
         """
+        optimistic = self.is_sqlite or len(chunks) <= OPTIMISTIC_MAX_PG
         for attempt in range(1, BATCH_ATTEMPTS + 1):
             if self.is_sqlite:
                 conn.exec_driver_sql("BEGIN IMMEDIATE")  # the write lock, before any read
             try:
                 now = time.monotonic()
                 decisions = store_device_chunks(
-                    conn, chunks, seen=partial(self._seen, now=now), optimistic=attempt == 1
+                    conn, chunks, seen=partial(self._seen, now=now), optimistic=optimistic
                 )
                 conn.commit()
                 for device_id in touched_devices(decisions, chunks):
@@ -281,6 +288,7 @@ class ChunkWriter:
                 return decisions
             except (IntegrityError, StoredMeanwhile):  # a seq was stored (meanwhile)
                 conn.rollback()
+                optimistic = False
                 if attempt == BATCH_ATTEMPTS:
                     raise
         raise AssertionError("unreachable")
