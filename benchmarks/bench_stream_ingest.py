@@ -21,7 +21,8 @@ Every trial is read back: each chunk stored exactly once. The per-device rate li
 (devices here send as fast as they are answered); the in-flight limit keeps its default.
 
 ``flock /tmp/exotune-bench.lock .venv/bin/python benchmarks/bench_stream_ingest.py``
-(``--quick`` for a short run; ``--databases sqlite``). Results go into docs/benchmarks.md.
+(``--quick`` for a short run; ``--databases sqlite``; ``--paced-only``: phase 3 alone, on a
+fresh server and database). Results go into docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -331,7 +332,7 @@ class DatabaseResult:
     put_chunks_per_s: float
     put_p99_ms: float
     put_server_ms_per_chunk: float
-    stream: StreamResult
+    stream: StreamResult | None  # None: the paced phase alone (--paced-only)
     paced: StreamResult
     raw: dict[int, float]
     errors: list[str]
@@ -347,9 +348,19 @@ def measure(database: str, args: argparse.Namespace) -> DatabaseResult:
             n_sessions = max(args.devices, args.put_devices)
             admin, sessions = register_devices(api, n_sessions)
             meter = pid_meter(pid, process_cpu_s)
+            bench = Bench(base_url, meter, api, admin, sessions, "lean", 1)
+            if args.paced_only:
+                paced = run_stream(
+                    bench,
+                    args.devices,
+                    round(args.paced_s / PERIOD_S),
+                    window=args.window,
+                    period_s=PERIOD_S,
+                    processes=args.client_processes,
+                )
+                return DatabaseResult(database, 0.0, 0.0, 0.0, None, paced, {}, paced.errors)
             put_bench = Bench(base_url, meter, api, admin, sessions[: args.put_devices], "lean", 2)
             put = run_case(put_bench, CASE, args.chunks)
-            bench = Bench(base_url, meter, api, admin, sessions, "lean", 1)
             stream = run_stream(
                 bench,
                 args.devices,
@@ -389,6 +400,15 @@ def measure(database: str, args: argparse.Namespace) -> DatabaseResult:
 def report(r: DatabaseResult) -> None:
     s, p = r.stream, r.paced
     print(f"\n== {r.database}")
+    if s is None:
+        print(
+            f"stream, paced alone: {p.chunks_per_s:8.0f} chunks/s  p50 {p.p(50):6.1f}  p95 "
+            f"{p.p(95):6.1f}  p99 {p.p(99):6.1f} ms  server "
+            f"{p.server_cpu_s / max(p.chunks, 1) * 1e3:.2f} ms CPU/chunk"
+        )
+        for error in r.errors[:5]:
+            print(f"error: {error}")
+        return
     print(
         f"PUT, saturated:     {r.put_chunks_per_s:8.0f} chunks/s  p99 {r.put_p99_ms:6.1f} ms"
         f"  server {r.put_server_ms_per_chunk:.2f} ms CPU/chunk"
@@ -423,6 +443,9 @@ def main() -> None:
     parser.add_argument("--client-processes", type=int, default=1)
     parser.add_argument("--raw-chunks", type=int, default=3000)
     parser.add_argument("--port", type=int, default=8711)
+    parser.add_argument(
+        "--paced-only", action="store_true", help="only the paced phase, on a fresh server"
+    )
     args = parser.parse_args()
     args.chunks = args.chunks or (40 if args.quick else 300)
     args.paced_s = args.paced_s or (5.0 if args.quick else 20.0)
