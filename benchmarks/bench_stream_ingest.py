@@ -349,15 +349,20 @@ def measure(database: str, args: argparse.Namespace) -> DatabaseResult:
             admin, sessions = register_devices(api, n_sessions)
             meter = pid_meter(pid, process_cpu_s)
             bench = Bench(base_url, meter, api, admin, sessions, "lean", 1)
-            if args.paced_only:
-                paced = run_stream(
+
+            def run_paced() -> StreamResult:
+                n_chunks = round(args.paced_s / PERIOD_S)
+                return run_stream(
                     bench,
                     args.devices,
-                    round(args.paced_s / PERIOD_S),
+                    n_chunks,
                     window=args.window,
                     period_s=PERIOD_S,
                     processes=args.client_processes,
                 )
+
+            if args.paced_only:
+                paced = run_paced()
                 return DatabaseResult(database, 0.0, 0.0, 0.0, None, paced, {}, paced.errors)
             put_bench = Bench(base_url, meter, api, admin, sessions[: args.put_devices], "lean", 2)
             put = run_case(put_bench, CASE, args.chunks)
@@ -369,14 +374,7 @@ def measure(database: str, args: argparse.Namespace) -> DatabaseResult:
                 period_s=None,
                 processes=args.client_processes,
             )
-            paced = run_stream(
-                bench,
-                args.devices,
-                round(args.paced_s / PERIOD_S),
-                window=args.window,
-                period_s=PERIOD_S,
-                processes=args.client_processes,
-            )
+            paced = run_paced()
             raw_n = args.raw_chunks
             raw = (
                 raw_sqlite(data_dir / "raw.sqlite", raw_n)

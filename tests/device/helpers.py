@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import queue
 import signal
 import subprocess
+import threading
 import time
 from dataclasses import dataclass
 from functools import cache
@@ -220,3 +223,30 @@ def start_clinic(data_dir: Path, **settings: str) -> Clinic:
             )
         )["access_token"]
     return Clinic(server, {"Authorization": f"Bearer {token}"})
+
+
+def sigterm_once(args: list[str], *, marker: str) -> tuple[int, str]:
+    """Run an ``exotune`` command until a line of its output holds ``marker``, then SIGTERM it;
+    its exit code and all it printed (stdout and stderr in one stream)."""
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    process = subprocess.Popen(
+        [EXOTUNE, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(x) for x in process.stdout or ()])
+    reader.start()
+    seen: list[str] = []
+    try:
+        while not any(marker in line for line in seen):
+            assert process.poll() is None, "".join(seen)
+            seen.append(lines.get(timeout=60))
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    reader.join(timeout=10)
+    while not lines.empty():
+        seen.append(lines.get())
+    return process.returncode, "".join(seen)

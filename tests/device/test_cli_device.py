@@ -19,7 +19,7 @@ from exotune.core.trial import Trial
 from exotune.device.state import StateDir, load_public_key, public_key_pem
 from exotune.server.services.signing import load_or_create
 
-from .helpers import API, Clinic, ok
+from .helpers import API, Clinic, ok, sigterm_once
 
 runner = CliRunner()
 
@@ -252,41 +252,28 @@ def test_the_transport_option_chooses_stream_or_put(
 def test_simulate_stops_cleanly_on_sigterm(tmp_path: Path, token_file: Path) -> None:
     """Both device commands stop on SIGTERM as on Ctrl-C (docs/device-channel.md, section 3):
     the partial chunk spooled, the summary printed, exit code 0."""
-    import os
-    import queue
-    import signal
-
-    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
-    command = [
-        EXOTUNE, "device", "simulate", "--server", f"http://127.0.0.1:{_closed_port()}",
-        "--token-file", str(token_file), "--serial", "EW-9", "--state", str(tmp_path / "s"),
-        "--trust-on-first-use", "--realtime", "--trials", "0", "--status-every-s", "0.2",
-        "--drain-timeout-s", "0",
-    ]  # fmt: skip
-    process = subprocess.Popen(
-        command,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
+    code, text = sigterm_once(
+        [
+            "device",
+            "simulate",
+            "--server",
+            f"http://127.0.0.1:{_closed_port()}",
+            "--token-file",
+            str(token_file),
+            "--serial",
+            "EW-9",
+            "--state",
+            str(tmp_path / "s"),
+            "--trust-on-first-use",
+            "--realtime",
+            "--trials",
+            "0",
+            "--status-every-s",
+            "0.2",
+            "--drain-timeout-s",
+            "0",
+        ],  # fmt: skip
+        marker="thresholds",  # a status line: the sample loop runs
     )
-    lines: queue.Queue[str] = queue.Queue()
-    reader = threading.Thread(target=lambda: [lines.put(x) for x in process.stdout or ()])
-    reader.start()
-    seen: list[str] = []
-    try:
-        while not any("thresholds" in line for line in seen):  # the sample loop runs
-            assert process.poll() is None, "".join(seen)
-            seen.append(lines.get(timeout=60))
-        process.send_signal(signal.SIGTERM)
-        process.wait(timeout=60)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    reader.join(timeout=10)
-    while not lines.empty():
-        seen.append(lines.get())
-    text = "".join(seen)
-    assert process.returncode == 0, text
+    assert code == 0, text
     assert "samples through the FSM" in text  # the summary table

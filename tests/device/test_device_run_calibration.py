@@ -7,25 +7,19 @@ calibration still needs ``--grf-reference``, and the error says why.
 
 from __future__ import annotations
 
-import os
-import queue
-import signal
 import socket
-import subprocess
-import threading
 from pathlib import Path
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from typer.testing import CliRunner
 
-from api.test_live_server import EXOTUNE
 from exotune.cli import app
 from exotune.core.types import ThresholdSet, Transition
 from exotune.device.applier import OfferStatus, ThresholdApplier
 from exotune.device.state import StateDir, public_key_pem
 
-from .helpers import SERIAL, make_document
+from .helpers import SERIAL, make_document, sigterm_once
 
 NEW = ThresholdSet.default("ewalk").with_values({Transition.W_S: 55.0})
 
@@ -59,39 +53,11 @@ def _options(tmp_path: Path) -> list[str]:
 
 
 def test_source_none_starts_without_a_grf_reference_and_stops_on_sigterm(tmp_path: Path) -> None:
-    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
-    process = subprocess.Popen(
-        [EXOTUNE, *_options(tmp_path), "--status-every-s", "0.2"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,  # events, status lines and the summary, in one stream
-        text=True,
-        env=env,
+    # A status line comes from the sample loop: the client runs (and handles SIGTERM).
+    code, text = sigterm_once(
+        [*_options(tmp_path), "--status-every-s", "0.2"], marker="thresholds Table I;"
     )
-    lines: queue.Queue[str] = queue.Queue()
-
-    def read() -> None:
-        for line in process.stdout or ():
-            lines.put(line)
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    seen = []
-    try:
-        # A status line comes from the sample loop: the client runs (and handles SIGTERM).
-        while not any("thresholds Table I;" in line for line in seen):
-            assert process.poll() is None, "".join(seen)
-            seen.append(lines.get(timeout=60))
-        process.send_signal(signal.SIGTERM)
-        process.wait(timeout=60)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    reader.join(timeout=10)
-    while not lines.empty():
-        seen.append(lines.get())
-    text = "".join(seen)
-    assert process.returncode == 0, text
+    assert code == 0, text
     assert "error" not in text
     assert "running on the Table I defaults of ewalk" in text
     assert "samples through the FSM" in text  # the summary table
