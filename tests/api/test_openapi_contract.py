@@ -108,3 +108,24 @@ def test_the_chunk_upload_takes_json_or_binary(document: dict[str, Any]) -> None
     for status in ("200", "201"):  # a re-send is acknowledged with the stored chunk too
         answer = operation["responses"][status]["content"]["application/json"]["schema"]
         assert answer == {"$ref": COMPONENT + "ChunkOut"}
+
+
+@pytest.mark.parametrize(
+    ("path", "method", "header", "statuses"),
+    [
+        ("/api/v1/device/state", "get", "ETag", ("200", "304")),
+        ("/api/v1/device/state", "get", "Retry-After", ("429",)),
+        (*CHUNK_PUT, "Retry-After", ("429", "503", "507")),
+    ],
+)
+def test_the_headers_a_device_acts_on_are_declared(
+    document: dict[str, Any], path: str, method: str, header: str, statuses: tuple[str, ...]
+) -> None:
+    """A generated client learns of the twin's ETag and of Retry-After from the document."""
+    responses = document["paths"][path][method]["responses"]
+    for status in statuses:
+        declared = responses[status].get("headers", {})
+        assert header in declared, (path, status, sorted(responses))
+        assert declared[header]["schema"]["type"] in ("string", "integer")
+    if header == "ETag":
+        assert responses["200"]["content"]["application/json"]["schema"]["$ref"].endswith("TwinOut")

@@ -25,3 +25,21 @@ def documented(**by_status: str) -> Responses:
     return {
         int(key.removeprefix("status_")): {"description": text} for key, text in by_status.items()
     }
+
+
+#: Response headers a device acts on, declared on the statuses that carry them.
+RETRY_AFTER = {
+    "Retry-After": {
+        "description": "Seconds to wait before sending the same request again.",
+        "schema": {"type": "integer", "minimum": 0},
+    }
+}
+
+
+def with_headers(responses: Responses, headers: dict[str, Any], *statuses: int) -> Responses:
+    """``responses`` with ``headers`` declared on each of ``statuses`` (added if absent)."""
+    out = {status: dict(doc) for status, doc in responses.items()}
+    for status in statuses:
+        doc = out.setdefault(status, {})
+        doc["headers"] = doc.get("headers", {}) | headers
+    return out

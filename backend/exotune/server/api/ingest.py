@@ -31,7 +31,7 @@ from ..services import chunk_store, chunks, ingest, live, overload
 from ..services.chunks import EncodedChunk
 from ..services.shadow import ShadowService
 from ..settings import Settings
-from . import PathInt, documented
+from . import RETRY_AFTER, PathInt, documented, with_headers
 
 router = APIRouter(prefix="/device", tags=["device ingestion"])
 
@@ -236,15 +236,22 @@ def announce(
     "/trials/{trial_id}/chunks/{seq}",
     status_code=status.HTTP_201_CREATED,
     openapi_extra=_BODY_DOC,
-    responses={200: {"description": "An identical re-send of a stored chunk.", "model": ChunkOut}}
-    | documented(
-        status_403="The trial belongs to another device's session.",
-        status_404="No such trial.",
-        status_409="A different chunk is stored under this seq, or the trial is stopped.",
-        status_415="Neither JSON nor the binary layout.",
-        status_422="Bad payload: ragged, empty, non-finite, out of range, wrong rate.",
-        status_429="This device sends too fast; nothing stored, re-send after Retry-After.",
-        status_503="The server or database is busy; nothing stored, re-send after Retry-After.",
+    responses=with_headers(
+        {200: {"description": "An identical re-send of a stored chunk.", "model": ChunkOut}}
+        | documented(
+            status_403="The trial belongs to another device's session.",
+            status_404="No such trial.",
+            status_409="A different chunk is stored under this seq, or the trial is stopped.",
+            status_415="Neither JSON nor the binary layout.",
+            status_422="Bad payload: ragged, empty, non-finite, out of range, wrong rate.",
+            status_429="This device sends too fast; nothing stored, re-send after Retry-After.",
+            status_503="The server or database is busy; nothing stored, re-send after Retry-After.",
+            status_507="The server's disk is full; nothing stored, re-send after Retry-After.",
+        ),
+        RETRY_AFTER,
+        429,
+        503,
+        507,
     ),
 )
 async def put_chunk(

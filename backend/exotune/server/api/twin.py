@@ -40,7 +40,7 @@ from ..schemas.twin import ReportIn, ReportOut, SigningKeyOut, TwinOut
 from ..services import devices, reported_state, twin
 from ..services.security import token_digest
 from ..services.signing import SigningKey
-from . import documented
+from . import RETRY_AFTER, documented, with_headers
 
 router = APIRouter(prefix="/device", tags=["device twin"], lifespan=push.lifespan)
 
@@ -138,6 +138,13 @@ _PARAMETERS = [
     },
 ]
 
+_ETAG = {
+    "ETag": {
+        "description": "The desired state's tag: send it back as If-None-Match (section 2).",
+        "schema": {"type": "string"},
+    }
+}
+
 
 def _wait_of(request: Request) -> float:
     """The request's ``?wait=`` in seconds (0 without), or 422 as FastAPI words it."""
@@ -156,10 +163,19 @@ def _wait_of(request: Request) -> float:
     response_model=TwinOut,
     # The token and the parameters are read without dependencies (deps.device_token_of).
     openapi_extra={"security": [{DEVICE_SCHEME: []}], "parameters": _PARAMETERS},
-    responses=documented(
-        status_304="The desired state is still the one named by If-None-Match.",
-        status_422="A wait that is not a number of seconds from 0 to 60.",
-        status_429="Two requests of this device wait already; retry after Retry-After.",
+    responses=with_headers(
+        with_headers(
+            documented(
+                status_304="The desired state is still the one named by If-None-Match.",
+                status_422="A wait that is not a number of seconds from 0 to 60.",
+                status_429="Two requests of this device wait already; retry after Retry-After.",
+            ),
+            _ETAG,
+            200,
+            304,
+        ),
+        RETRY_AFTER,
+        429,
     ),
 )
 async def get_state(request: Request) -> Response:
