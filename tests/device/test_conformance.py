@@ -60,7 +60,7 @@ def test_our_device_client_passes_every_check(tmp_path: Path) -> None:
     code, report, table = _conformance(tmp_path / "kit", OUR_CLIENT, "--timeout-s", "30")
     failing = [c for c in report["checks"] if c["status"] != "PASS"]
     device_log = (tmp_path / "kit" / "device.log").read_text(encoding="utf-8", errors="replace")
-    assert failing == [], device_log[-3000:]
+    assert failing == [], (failing, device_log[-3000:])
     assert code == 0
     assert report["passed"] is True
     assert set(_statuses(report)) == set(TITLES)
@@ -217,6 +217,32 @@ def test_the_single_trial_document_is_a_real_one() -> None:
         exo_model="ewalk",
     )
     assert single.trial_id == 1
+
+
+def test_the_other_v10_is_refused_only_by_the_version_order(tmp_path: Path) -> None:
+    """C4's re-signed v10 passes checks 1–4; our applier holding v10 refuses it (check 5)."""
+    from datetime import datetime
+
+    from exotune.device.applier import OfferStatus, ThresholdApplier
+    from exotune.device.state import StateDir
+
+    factory = DocumentFactory("EXO-1", "ewalk")
+    applier = ThresholdApplier(
+        device_serial="EXO-1",
+        exo_model="ewalk",
+        public_key=factory.key.private_key.public_key(),
+        sample_rate_hz=100.0,
+        grf_reference=None,
+        save_lkg=StateDir(tmp_path).save_lkg,
+    )
+    assert applier.offer(factory.valid(10)).status is OfferStatus.PENDING
+    assert applier.apply_if_idle() is not None
+    other = factory.re_signed(10)
+    assert other["thresholds"] != factory.valid(10)["thresholds"]
+    issued = [datetime.fromisoformat(d["issued_at"]) for d in (factory.valid(10), other)]
+    assert issued[1] > issued[0]
+    refused = applier.offer(other)
+    assert refused.status is OfferStatus.REJECTED, refused
 
 
 @pytest.mark.parametrize(

@@ -101,6 +101,21 @@ class DocumentFactory:
         self._verify(signed)
         return signed
 
+    def re_signed(self, version: int) -> dict[str, Any]:
+        """``version`` again, validly signed and issued later, with other thresholds.
+
+        It passes checks 1–4; a device holding ``version`` refuses it by check 5 (the same
+        version with other thresholds is a replay, section 3 *Checks and ordering*), as it
+        refuses an older version: this is what a ``>=`` in the version check lets through.
+        """
+        body = self.unsigned(version)
+        later = self.issued_base + timedelta(seconds=version, milliseconds=500)
+        body["issued_at"] = later.isoformat().replace("+00:00", "Z")
+        body["thresholds"][VARIED.value] = _moved(ThresholdSet.default(self.exo_model), 1.55)
+        signed = self.key.sign(body)
+        self._verify(signed)
+        return signed
+
     def tampered(self, version: int) -> dict[str, Any]:
         """Validly signed, then one threshold changed (still inside Ω): the signature fails."""
         signed = self.valid(version)

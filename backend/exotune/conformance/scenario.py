@@ -109,14 +109,18 @@ class Scenario:
     def _offer(self, doc: dict[str, Any]) -> tuple[str, Report] | None:
         """Serve ``doc``; wait for a report that applied it or a new rejection."""
         with self.wire.changed:
-            mark, before = len(self.wire.reports), self._latest().get("rejected")
+            mark, latest = len(self.wire.reports), self._latest()
+        before, held = latest.get("rejected"), latest.get("applied_document_hash")
         digest, version = document_hash(doc), doc.get("version")
 
         def seen() -> tuple[str, Report] | None:
             for report in self.wire.reports[mark:]:
-                if report.body.get("applied_document_hash") == digest:
+                applied = report.body.get("applied_document_hash")
+                if applied == digest:
                     return "applied", report
-                if report.body.get("applied_version") == version:
+                # The served version with another hash than the one held (a document of
+                # the same version, re-signed, leaves the held one's hash reported).
+                if report.body.get("applied_version") == version and applied != held:
                     return "other hash", report
                 rejected = report.body.get("rejected")
                 # A rejection naming this version is this one's, even when it reads as the one
@@ -244,6 +248,7 @@ class Scenario:
             self.refused_v10 = "v10 (C4)"
             return
         self._refuse(c4, self.factory.valid(9), "an older version")
+        self._refuse(c4, self.factory.re_signed(10), "v10 again with other thresholds")
         if v1 is not None:
             self._refuse(c4, v1, "v1 replayed", track=False)
         self.wire.serve(v10)  # what the device holds: the trial starts on a clean twin
