@@ -268,11 +268,11 @@ def store_device_chunks(
     ``optimistic``: first assume that none of the seqs is stored (a streaming device sends
     each seq once), skipping the look-up of stored seqs: a statement, and on PostgreSQL a
     round trip, per batch. The assumption only ever shortens the way to the same decisions:
-    if every chunk would be new, the INSERT proves it (a stored seq is an ``IntegrityError``:
-    the caller rolls back and decides again, not optimistically); a chunk that would be
-    refused, or the first of its trial (which claims the trial's rate), is decided the usual
-    way, with the look-up, before anything is written; a seq stored after all raises
-    ``StoredMeanwhile`` (roll back, decide again without ``optimistic``).
+    if every chunk would be new, the INSERT proves it (``ON CONFLICT DO NOTHING``; a seq
+    stored after all raises ``StoredMeanwhile``: the caller rolls back and decides again,
+    not optimistically); a chunk that would be refused, or the first of its trial (which
+    claims the trial's rate), is decided the usual way, with the look-up, before anything
+    is written.
     """
     if not chunks:
         return []
