@@ -71,53 +71,55 @@ def test_the_wheel_holds_the_core_package_data(wheel: Path) -> None:
     assert not missing, f"the wheel lacks {missing} (pyproject.toml package-data)"
 
 
-def test_the_installed_wheel_serves_the_dashboard_and_migrates(wheel: Path, tmp_path: Path) -> None:
-    target = tmp_path / "site"
+@pytest.fixture(scope="module")
+def installed(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The wheel installed into a folder of its own (no dependencies: those of the venv)."""
+    target = tmp_path_factory.mktemp("site")
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
          str(wheel)],
         check=True, capture_output=True,
     )  # fmt: skip
+    return target
+
+
+def _probe(installed: Path, code: str, cwd: Path) -> list[str]:
+    """What ``code`` prints, run with only the installed wheel on the path (not the repo)."""
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        env={"PYTHONPATH": str(installed), "PATH": "/usr/bin:/bin"},
+        check=True, capture_output=True, text=True, cwd=cwd,
+    )  # fmt: skip
+    return result.stdout.split()
+
+
+def test_the_installed_wheel_serves_the_dashboard_and_migrates(
+    installed: Path, tmp_path: Path
+) -> None:
     probe = (
         "import exotune, exotune.server.frontend as f, exotune.server.db.migrate as m;"
         "print(exotune.__file__); print(f.FRONTEND_DIR / 'index.html');"
         "print(m.alembic_config().get_main_option('script_location')); print(m.head_revision())"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", probe],
-        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
-        check=True, capture_output=True, text=True, cwd=tmp_path,
-    )  # fmt: skip
-    package, index, migrations, head = result.stdout.split()
-    assert Path(package).is_relative_to(target)  # the wheel's copy, not the repository's
-    assert Path(index).is_relative_to(target)
+    package, index, migrations, head = _probe(installed, probe, tmp_path)
+    assert Path(package).is_relative_to(installed)  # the wheel's copy, not the repository's
+    assert Path(index).is_relative_to(installed)
     assert Path(index).is_file()
-    assert Path(migrations).is_relative_to(target)
+    assert Path(migrations).is_relative_to(installed)
     assert (Path(migrations) / "env.py").is_file()
     versions = sorted((REPO / "migrations" / "versions").glob("*.py"))
     assert head == versions[-1].name.split("_")[0]
 
 
-def test_the_installed_wheel_has_the_device_contract_files(wheel: Path, tmp_path: Path) -> None:
+def test_the_installed_wheel_has_the_device_contract_files(installed: Path, tmp_path: Path) -> None:
     """The AsyncAPI document and JSON Schemas the server publishes come from the package."""
-    target = tmp_path / "site"
-    subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
-         str(wheel)],
-        check=True, capture_output=True,
-    )  # fmt: skip
     probe = (
         "import json, exotune.server.contract as c;"
         "names = [c.ASYNCAPI_FILE, *c.SCHEMA_FILES.values()];"
         "print(c.__file__); print(sum(len(json.loads(c.published_bytes(n))) > 0 for n in names))"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", probe],
-        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
-        check=True, capture_output=True, text=True, cwd=tmp_path,
-    )  # fmt: skip
-    module, readable = result.stdout.split()
-    assert Path(module).is_relative_to(target)  # the wheel's copy, not the repository's
+    module, readable = _probe(installed, probe, tmp_path)
+    assert Path(module).is_relative_to(installed)  # the wheel's copy, not the repository's
     from exotune.server.contract import SCHEMA_FILES
 
     assert int(readable) == len(SCHEMA_FILES) + 1
