@@ -9,6 +9,7 @@ number per session, and under xdist one per worker (``redis_url``).
 
 from __future__ import annotations
 
+import asyncio
 import os
 import random
 import shutil
@@ -207,3 +208,19 @@ def broker() -> str:
             pytest.fail(message + " and EXOTUNE_REQUIRE_MQTT=1")
         pytest.skip(message)
     return f"mqtt://{MQTT_HOST}:{MQTT_PORT}"
+
+
+@pytest.fixture
+async def mqtt_api(settings: Settings, broker: str) -> AsyncIterator[Api]:
+    """The app with chunks over MQTT on (a share group of its own), its subscription in place."""
+    configured = settings.model_copy(
+        update={
+            "mqtt_url": broker,
+            "mqtt_accept_chunks": True,
+            "mqtt_share_group": f"test-{uuid.uuid4().hex[:12]}",
+        }
+    )
+    async with serving(configured) as api:
+        ingest = api.app.state.mqtt_chunks
+        assert await asyncio.to_thread(ingest.subscribed.wait, 10), "not subscribed"
+        yield api

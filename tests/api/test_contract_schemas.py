@@ -363,33 +363,24 @@ async def test_the_retained_desired_message_is_valid(settings: Settings, broker:
                 late.close()
 
 
-async def test_real_acks_are_valid(settings: Settings, broker: str) -> None:
-    configured = settings.model_copy(
-        update={
-            "mqtt_url": broker,
-            "mqtt_accept_chunks": True,
-            "mqtt_share_group": f"test-{uuid.uuid4().hex[:12]}",
-        }
-    )
-    async with serving(configured) as api:
-        assert await asyncio.to_thread(api.app.state.mqtt_chunks.subscribed.wait, 10)
-        found = await served_contract(api)
-        with api.db() as s:
-            from .factories import make_device, make_recording_trial, make_user
+async def test_real_acks_are_valid(mqtt_api: Api) -> None:
+    found = await served_contract(mqtt_api)
+    with mqtt_api.db() as s:
+        from .factories import make_device, make_recording_trial, make_user
 
-            device_row, _token = make_device(s, serial=unique_serial())
-            serial = device_row.serial
-            trial_id = make_recording_trial(s, device=device_row, user=make_user(s)).id
-        device = FakeDevice(serial)
-        try:
-            acks = [
-                await device.send(trial_id, 0, chunk_body()),
-                await device.send(trial_id, 0, chunk_body()),
-                await device.send(trial_id, 0, chunk_body(angle=11.0)),
-                await device.send(trial_id, 1, b"EXO1 is not a whole header"),
-            ]
-        finally:
-            device.close()
+        device_row, _token = make_device(s, serial=unique_serial())
+        serial = device_row.serial
+        trial_id = make_recording_trial(s, device=device_row, user=make_user(s)).id
+    device = FakeDevice(serial)
+    try:
+        acks = [
+            await device.send(trial_id, 0, chunk_body()),
+            await device.send(trial_id, 0, chunk_body()),
+            await device.send(trial_id, 0, chunk_body(angle=11.0)),
+            await device.send(trial_id, 1, b"EXO1 is not a whole header"),
+        ]
+    finally:
+        device.close()
     assert [ack["status"] for ack in acks] == [201, 200, 409, 422]
     for ack in acks:
         found.check("mqtt-ack", ack, channel="acks", message="ack")

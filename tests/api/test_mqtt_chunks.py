@@ -86,22 +86,6 @@ def chunk_body(n: int = 5, *, t0: float = 0.0, angle: float = 10.0) -> bytes:
     return binary_chunk(t0, 100.0, [angle + i for i in range(n)], [1.0] * n)
 
 
-@pytest.fixture
-async def mqtt_api(settings: Settings, broker: str) -> Any:
-    """The app with chunks over MQTT on, its subscription in place."""
-    configured = settings.model_copy(
-        update={
-            "mqtt_url": broker,
-            "mqtt_accept_chunks": True,
-            "mqtt_share_group": f"test-{uuid.uuid4().hex[:12]}",
-        }
-    )
-    async with serving(configured) as api:
-        ingest = api.app.state.mqtt_chunks
-        assert await asyncio.to_thread(ingest.subscribed.wait, 10), "not subscribed"
-        yield api
-
-
 def _world(api: Api) -> tuple[Any, str, int, dict[str, str]]:
     """A device with a fresh serial, its recording trial, and an observer's headers."""
     with api.db() as s:
